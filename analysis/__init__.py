@@ -1,0 +1,1 @@
+"""python-control models of the discretized servo loop, step metrics, regression checks, reports."""
