@@ -1,0 +1,61 @@
+"""Deadband on the tracker's feature error, as in the paper's vision tracker (section 5).
+
+The paper introduced a deadband "in the vision tracker in order to reduce
+oscillations in commanded motion due to image tracking noise"; Table 1's
+repeatability column is two object-space pixels, i.e. a 2 px deadband.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class DeadbandError(ValueError):
+    """Bad input to :func:`apply_deadband` (shape or deadband value)."""
+
+
+def apply_deadband(error_px, deadband_px: float) -> np.ndarray:
+    """Zero each feature's 2-vector error whose Euclidean norm lies within the deadband.
+
+    For feature ``i`` with error ``e_i = (e_x, e_y)`` (pixels)::
+
+        d(e_i) = 0        if ||e_i||_2 <= deadband_px
+        d(e_i) = e_i      otherwise
+
+    The deadband is a disc (norm), not a square (per axis): it does not depend on
+    how the image axes happen to be oriented against the motion, and a feature
+    outside the disc keeps its full error vector, so the direction of the
+    correction is not distorted. The error is passed unchanged outside the
+    deadband (no subtraction of the deadband width), which is what a tracker that
+    "reports zero error inside a deadband" does.
+
+    Parameters
+    ----------
+    error_px : array_like, shape (N, 2) or (2,)
+        Feature errors in pixels (x(k) - x_D, eq. 17's sign). NaN rows (lost
+        features) stay NaN.
+    deadband_px : float
+        Radius of the deadband in pixels, finite and >= 0.
+
+    Returns
+    -------
+    numpy.ndarray
+        Array of the same shape as ``error_px`` (float).
+
+    Examples
+    --------
+    >>> apply_deadband([[1.0, 1.0], [3.0, 0.0]], 2.0)
+    array([[0., 0.],
+           [3., 0.]])
+    """
+    try:
+        db = float(deadband_px)
+    except (TypeError, ValueError):
+        raise DeadbandError(f"deadband_px={deadband_px!r} is not a number; a finite value >= 0 px is allowed") from None
+    if not np.isfinite(db) or db < 0:
+        raise DeadbandError(f"deadband_px={db!r} is not allowed; a finite value >= 0 px is required")
+    e = np.array(error_px, dtype=float)
+    if e.ndim not in (1, 2) or e.shape[-1] != 2:
+        raise DeadbandError(f"error_px has shape {e.shape}; shape (N, 2) or (2,) is required")
+    inside = np.linalg.norm(e, axis=-1) <= db  # NaN norms compare False: lost rows stay NaN
+    e[inside] = 0.0
+    return e
