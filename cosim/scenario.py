@@ -1,0 +1,370 @@
+"""Scenario files: TOML in, a frozen, validated :class:`Scenario` out.
+
+Every key has a documented default, so a file names only what it changes; an
+empty file is the paper's 100X, 50-pixel step. The schema *is* the dataclasses
+below: each field's metadata carries its doc string, its unit and its check.
+Validation collects every problem of a file (unknown key, wrong type, value out
+of range) and raises one :class:`ScenarioError` that names each key path, the
+value found and what is allowed.
+
+Units at this edge are the user's: µm, px, mm/s, frames, seconds. The master
+converts to SI when it builds the parts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+OBJECTIVES = ("20X", "100X", "200X", "500X")
+#: Table 1's experimentally tuned diagonal Q per objective (dimensionless weight on px^2).
+TABLE1_Q = {"20X": 90.0, "100X": 75.0, "200X": 100.0, "500X": 75.0}
+SCENES = ("electrostatic_column", "file_serration", "image")
+DOFS = ("x", "y", "z", "theta")
+
+
+class ScenarioError(ValueError):
+    """All problems found in one scenario, one per line, each naming its key path."""
+
+    def __init__(self, problems: list[str], source: str = "scenario"):
+        self.problems = list(problems)
+        self.source = source
+        super().__init__(f"{source}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
+
+
+def _f(default, doc, check=None, unit=""):
+    """A schema field: default value, doc string, optional check returning an error text or None."""
+    return field(default=default, metadata={"doc": doc, "check": check, "unit": unit})
+
+
+def _ff(factory, doc, check=None, unit=""):
+    return field(default_factory=factory, metadata={"doc": doc, "check": check, "unit": unit})
+
+
+def _positive(v):
+    return None if v > 0 and math.isfinite(v) else "must be a finite number > 0"
+
+
+def _non_negative(v):
+    return None if v >= 0 and math.isfinite(v) else "must be a finite number >= 0"
+
+
+def _one_of(options):
+    def check(v):
+        return None if v in options else f"must be one of {', '.join(map(repr, options))}"
+    return check
+
+
+def _between(lo, hi):
+    def check(v):
+        return None if lo <= v <= hi else f"must be between {lo} and {hi}"
+    return check
+
+
+def _dofs(v):
+    bad = [d for d in v if d not in DOFS]
+    if bad or not v:
+        return f"must be a non-empty list drawn from {list(DOFS)}"
+    if len(set(v)) != len(v):
+        return "must not repeat a degree of freedom"
+    return None
+
+
+def _points(v):
+    for p in v:
+        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(c, (int, float)) for c in p)):
+            return "must be a list of [x_px, y_px] pairs"
+    return None
+
+
+def _q(v):
+    if v is None:
+        return None
+    if isinstance(v, (int, float)):
+        return None if v >= 0 else "a scalar Q must be >= 0 (Q is positive semi-definite)"
+    if isinstance(v, list) and v and all(isinstance(r, (int, float)) for r in v):
+        return None if min(v) >= 0 else "a diagonal Q must have entries >= 0"
+    if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+        return None  # full matrix: shape and definiteness are checked by the controller
+    return "must be a number, a list (diagonal) or a list of lists (full matrix)"
+
+
+def _l(v):
+    if isinstance(v, (int, float)):
+        return None if v > 0 else "a scalar L must be > 0 (L is positive definite)"
+    if isinstance(v, list) and v and all(isinstance(r, (int, float)) for r in v):
+        return None if min(v) > 0 else "a diagonal L must have entries > 0"
+    if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+        return None
+    return "must be a number, a list (diagonal) or a list of lists (full matrix)"
+
+
+@dataclass(frozen=True)
+class RunSection:
+    seed: int = _f(1, "seed of every random draw in the run (noise, start jitter)", _non_negative)
+    duration_s: float = _f(1.0, "simulated time", _positive, "s")
+    frame_rate_hz: float = _f(30.0, "vision frame rate; the servo loop is closed at this rate (paper: 30 Hz)", _positive, "Hz")
+    render: str = _f("roi", "'full' renders whole frames; 'roi' renders only the tracker's windows (same pixels there)",
+                     _one_of(("full", "roi")))
+    stage_samples_per_frame: int = _f(10, "stage-rate samples recorded per vision frame (the PID runs at its own rate regardless)",
+                                      _between(1, 1000))
+    start_jitter_px: float = _f(0.5, "seeded uniform offset of the start pose, +/- this many pixels per axis", _non_negative, "px")
+
+
+@dataclass(frozen=True)
+class OpticsSection:
+    objective: str = _f("100X", "objective from the catalog (Table 1)", _one_of(OBJECTIVES))
+
+
+@dataclass(frozen=True)
+class SceneSection:
+    name: str = _f("electrostatic_column", "procedural scene, or 'image' for a user's texture", _one_of(SCENES))
+    image: str = _f("", "with name = 'image': path of a PNG/TIFF texture (relative to the scenario file)")
+    pixel_size_um: float = _f(1.0, "with name = 'image': physical size of one texture pixel", _positive, "µm")
+    height_map: str = _f("", "with name = 'image': optional height-map image (grey 0..255 -> 0..height_scale_um)")
+    height_scale_um: float = _f(0.0, "with name = 'image': height of a white height-map pixel", _non_negative, "µm")
+
+
+@dataclass(frozen=True)
+class FeaturesSection:
+    count: int = _f(5, "features chosen automatically when points_px is empty (paper: up to 5)", _between(1, 32))
+    points_px: list = _ff(list, "feature positions [[x, y], ...] in frame 0 (pixels, (0,0) = centre of top-left pixel); empty = automatic", _points, "px")
+    template_px: int = _f(16, "SSD template size (paper: 16x16)", _between(4, 128), "px")
+    search_radius_px: int = _f(8, "SSD search radius around the predicted position", _between(1, 128), "px")
+
+
+@dataclass(frozen=True)
+class StepSection:
+    px: float = _f(50.0, "commanded step of the desired feature positions (Table 1: 50 px)", _non_negative, "px")
+    direction_deg: float = _f(0.0, "step direction in the image, degrees from +column towards +row", _between(-360, 360), "deg")
+
+
+@dataclass(frozen=True)
+class ControllerSection:
+    q: Any = _f(None, "diagonal weight of eq. 16/17: a number, a diagonal list or a full matrix; default: Table 1's gain for the objective", _q)
+    l: Any = _f(1.0e8, "control-energy weight L of eq. 16/17 (px^2 s^2/m^2): a number, a diagonal list or a full matrix; the same for every objective (see README)", _l)
+    dofs: list = _ff(lambda: ["x", "y"], "stage degrees of freedom the visual servo drives", _dofs)
+    latency_frames: int = _f(0, "whole frames between imaging and applying the command (0 = eq. 15's timing)", _between(0, 30), "frames")
+    deadband_px: float = _f(1.0, "tracker deadband: feature errors within this norm count as zero (Table 1's repeatability is 2 px wide)", _non_negative, "px")
+    v_max_mm_s: float = _f(10.0, "velocity limit of the servo command (scales the whole vector)", _positive, "mm/s")
+    diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')", _positive, "px")
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    read_noise_grey: float = _f(2.0, "read-noise standard deviation", _non_negative, "grey levels")
+    shot_noise: bool = _f(True, "add photon shot noise")
+
+
+@dataclass(frozen=True)
+class ThermalSection:
+    dT_K: float = _f(0.0, "amplitude of the lead screws' temperature rise (0 = off)", _between(0.0, 100.0), "K")
+    tau_s: float = _f(60.0, "time constant of the temperature rise", _positive, "s")
+    compare_encoder_only: bool = _f(True, "also run encoder-only positioning (no vision) and report its drift")
+
+
+@dataclass(frozen=True)
+class StageSection:
+    params: dict = _ff(dict, "StageServo FMU parameters by name, SI units (see `microservo fmu info`)")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    run: RunSection = field(default_factory=RunSection)
+    optics: OpticsSection = field(default_factory=OpticsSection)
+    scene: SceneSection = field(default_factory=SceneSection)
+    features: FeaturesSection = field(default_factory=FeaturesSection)
+    step: StepSection = field(default_factory=StepSection)
+    controller: ControllerSection = field(default_factory=ControllerSection)
+    camera: CameraSection = field(default_factory=CameraSection)
+    thermal: ThermalSection = field(default_factory=ThermalSection)
+    stage: StageSection = field(default_factory=StageSection)
+    #: where relative paths in the file are resolved (not a key of the file)
+    base_dir: str = field(default=".", compare=False)
+
+    @property
+    def q_value(self):
+        """Q as given, or Table 1's gain for the objective."""
+        return TABLE1_Q[self.optics.objective] if self.controller.q is None else self.controller.q
+
+    def to_dict(self) -> dict:
+        """The resolved scenario as plain data (every key, defaults filled in)."""
+        out = {}
+        for sec in dataclasses.fields(self):
+            if sec.name == "base_dir":
+                continue
+            section = getattr(self, sec.name)
+            out[sec.name] = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
+        if out["controller"]["q"] is None:
+            out["controller"]["q"] = self.q_value
+        return out
+
+    def replace(self, **sections) -> "Scenario":
+        """A copy with whole sections or ``section__key=value`` entries replaced (validated)."""
+        data = self.to_dict()
+        for key, value in sections.items():
+            sec, _, name = key.partition("__")
+            data[sec][name] = value
+        return from_dict(data, base_dir=self.base_dir)
+
+
+def _type_ok(value, default, fieldname: str) -> str | None:
+    if fieldname in ("q", "l"):
+        return None
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else "must be true or false"
+    if isinstance(default, int):
+        return None if isinstance(value, int) and not isinstance(value, bool) else "must be an integer"
+    if isinstance(default, float):
+        return None if isinstance(value, (int, float)) and not isinstance(value, bool) else "must be a number"
+    if isinstance(default, str):
+        return None if isinstance(value, str) else "must be a string"
+    if isinstance(default, list):
+        return None if isinstance(value, list) else "must be a list"
+    if isinstance(default, dict):
+        return None if isinstance(value, dict) else "must be a table"
+    return None
+
+
+def _coerce(value, default):
+    if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") -> Scenario:
+    """Validate plain data (as read from TOML) into a frozen Scenario; all problems at once."""
+    problems: list[str] = []
+    sections = {f.name: f for f in dataclasses.fields(Scenario) if f.name != "base_dir"}
+    if not isinstance(data, dict):
+        raise ScenarioError(["the scenario must be a table of sections"], source)
+    for key in data:
+        if key not in sections:
+            problems.append(_unknown(key, list(sections)))
+    built = {}
+    for name, sec_field in sections.items():
+        cls = sec_field.default_factory().__class__
+        given = data.get(name, {})
+        if not isinstance(given, dict):
+            problems.append(f"{name} = {given!r}: must be a table [{name}]")
+            given = {}
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for key, value in given.items():
+            if key not in fields:
+                problems.append(_unknown(f"{name}.{key}", [f"{name}.{k}" for k in fields]))
+                continue
+            f = fields[key]
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            err = _type_ok(value, default, key)
+            if err is None and f.metadata.get("check") is not None:
+                try:
+                    err = f.metadata["check"](value)
+                except TypeError:
+                    err = "has the wrong type"
+            if err:
+                unit = f" [{f.metadata['unit']}]" if f.metadata.get("unit") else ""
+                problems.append(f"{name}.{key} = {value!r}{unit}: {err}")
+                continue
+            kwargs[key] = _coerce(value, default)
+        built[name] = cls(**kwargs)
+    if not problems:
+        problems += _cross_checks(built)
+    if problems:
+        raise ScenarioError(problems, source)
+    return Scenario(**built, base_dir=str(base_dir))
+
+
+def _cross_checks(s: dict) -> list[str]:
+    out = []
+    scene = s["scene"]
+    if scene.name == "image" and not scene.image:
+        out.append("scene.image = '': with scene.name = 'image' a texture path is required")
+    ctrl = s["controller"]
+    for key in ("q", "l"):
+        v = getattr(ctrl, key)
+        if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+            n = len(v)
+            if any(len(r) != n for r in v):
+                out.append(f"controller.{key}: a full matrix must be square, got rows of lengths {[len(r) for r in v]}")
+    if isinstance(ctrl.l, list):
+        n = len(ctrl.l)
+        if n != len(ctrl.dofs):
+            out.append(f"controller.l has {n} entries: must match controller.dofs ({len(ctrl.dofs)} entries: {ctrl.dofs})")
+    return out
+
+
+def _unknown(key: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(key, known, n=3)
+    hint = f"; did you mean {', '.join(close)}?" if close else f"; known: {', '.join(known)}"
+    return f"{key}: unknown key{hint}"
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``key.path=value`` (value in TOML syntax; a bare word is taken as a string)."""
+    if "=" not in text:
+        raise ScenarioError([f"--set {text!r}: must be key.path=value, e.g. controller.latency_frames=1"], "command line")
+    key, _, raw = text.partition("=")
+    path = key.strip().split(".")
+    if len(path) != 2 or not all(path):
+        raise ScenarioError([f"--set {text!r}: the key must be section.key, e.g. optics.objective"], "command line")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return path, value
+
+
+def load(path: str | Path | None = None, overrides: list[str] = ()) -> Scenario:
+    """Read, override and validate a scenario file (None: the defaults, the paper's 100X step)."""
+    data: dict = {}
+    source = "defaults"
+    base = Path(".")
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        base = p.parent
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ScenarioError([f"file not found: {p}"], source) from None
+        except OSError as exc:
+            raise ScenarioError([f"cannot read {p}: {exc.strerror}"], source) from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError([f"not valid TOML: {exc}"], source) from None
+    for item in overrides:
+        (sec, key), value = parse_override(item)
+        data.setdefault(sec, {})
+        if not isinstance(data[sec], dict):
+            raise ScenarioError([f"--set {item!r}: {sec} is not a table"], "command line")
+        data[sec][key] = value
+    return from_dict(data, source=source, base_dir=base)
+
+
+def dumps(scenario: Scenario) -> str:
+    """The resolved scenario as TOML (every key, defaults filled in), re-loadable by :func:`load`."""
+    import tomli_w
+
+    data = scenario.to_dict()
+    return tomli_w.dumps(data)
+
+
+def describe() -> str:
+    """Every key with its default, unit and doc string (for the README and ``--help``)."""
+    lines = []
+    for sec in dataclasses.fields(Scenario):
+        if sec.name == "base_dir":
+            continue
+        lines.append(f"[{sec.name}]")
+        for f in dataclasses.fields(sec.default_factory().__class__):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            unit = f" [{f.metadata['unit']}]" if f.metadata.get("unit") else ""
+            lines.append(f"  {f.name} = {default!r}{unit}  # {f.metadata['doc']}")
+    return "\n".join(lines)

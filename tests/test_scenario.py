@@ -1,0 +1,61 @@
+"""Scenario files: defaults, validation of every problem at once, overrides, round trip."""
+import subprocess
+import sys
+
+import pytest
+
+from cosim import scenario as sc
+
+
+def test_empty_file_is_the_papers_100x_step(tmp_path):
+    f = tmp_path / "empty.toml"
+    f.write_text("")
+    s = sc.load(f)
+    assert s.optics.objective == "100X"
+    assert s.step.px == 50.0
+    assert s.q_value == 75.0  # Table 1's gain at 100X
+    assert s.run.frame_rate_hz == 30.0
+
+
+def test_all_problems_reported_with_key_value_and_allowed(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('[run]\nseed = -3\nduraton_s = 2\n[controller]\nlatency_frames = "one"\nl = 0\n'
+                 '[optics]\nobjective = "50X"\n[nonsense]\n')
+    with pytest.raises(sc.ScenarioError) as exc:
+        sc.load(f)
+    text = str(exc.value)
+    assert len(exc.value.problems) == 6
+    assert "run.seed = -3" in text and ">= 0" in text
+    assert "run.duraton_s: unknown key; did you mean run.duration_s?" in text
+    assert "controller.latency_frames = 'one'" in text and "integer" in text
+    assert "controller.l = 0" in text and "positive definite" in text
+    assert "optics.objective = '50X'" in text and "'500X'" in text
+    assert "nonsense: unknown key" in text
+
+
+def test_overrides_are_validated_like_file_keys():
+    s = sc.load(None, ["optics.objective=20X", "controller.dofs=['x']", "run.render=full"])
+    assert (s.optics.objective, s.controller.dofs, s.run.render) == ("20X", ["x"], "full")
+    with pytest.raises(sc.ScenarioError, match="controller.deadband_px = -1"):
+        sc.load(None, ["controller.deadband_px=-1"])
+    with pytest.raises(sc.ScenarioError, match="must be key.path=value"):
+        sc.load(None, ["controller.deadband_px"])
+
+
+def test_resolved_scenario_round_trips(tmp_path):
+    s = sc.load(None, ["optics.objective=500X", "step.px=20", "stage.params={Kp_x = 1.0}"])
+    f = tmp_path / "resolved.toml"
+    f.write_text(sc.dumps(s))
+    again = sc.load(f)
+    assert again.to_dict() == s.to_dict()
+    assert again.q_value == 75.0
+
+
+def test_full_q_must_be_square():
+    with pytest.raises(sc.ScenarioError, match="must be square"):
+        sc.from_dict({"controller": {"q": [[1.0, 0.0], [0.0]]}})
+
+
+def test_missing_file_is_a_clear_error(tmp_path):
+    with pytest.raises(sc.ScenarioError, match="file not found"):
+        sc.load(tmp_path / "nope.toml")
