@@ -1,0 +1,162 @@
+"""Eq. (15)-(17) controller: closed forms, optimality of eq. 17 for eq. 16, validation."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.law import (ControlledActiveVision, DesignError, LawError, closed_loop_matrix,
+                             control_from_error, control_input, control_weight_for_pole,
+                             discrete_model, gain_matrix, limit_velocity, translation_pole)
+
+PITCH_M = 87.5e-6
+T = 1 / 30
+TABLE1_MQ = [(20, 90.0), (100, 75.0), (200, 100.0), (500, 75.0)]   # magnification, Q (Table 1)
+
+
+def translation_jacobian(m, n_features=1):
+    """Stage x, y Jacobian of M features under pure translation (eqs. 5, 6 with {C}/{T} signs)."""
+    return np.tile(np.diag([m / PITCH_M, -m / PITCH_M]), (n_features, 1))
+
+
+def cost(x, xd, J, u, Q, L):
+    """Eq. (16) evaluated on the eq. (15) prediction."""
+    e = x + T * J @ u - xd
+    return e @ Q @ e + u @ L @ u
+
+
+def random_design(rng, rows=6, n=3, rank=4):
+    B = rng.normal(size=(rows, rank))
+    Q = B @ B.T                                  # PSD, rank-deficient on purpose
+    C = rng.normal(size=(n, n))
+    L = (C @ C.T + 0.5 * np.eye(n)) * 1e8        # PD, in the px^2 s^2/m^2 range of the stage
+    J = rng.normal(size=(rows, n)) * 2e5         # px/m, the 20X order of magnitude
+    return J, Q, L
+
+
+@pytest.mark.parametrize("m, q", TABLE1_MQ)
+@pytest.mark.parametrize("n_features", [1, 3])
+@pytest.mark.parametrize("L", [1e8, 3e10])
+def test_closed_loop_eigenvalues_equal_translation_pole(m, q, n_features, L):
+    J = translation_jacobian(m, n_features)
+    K = ControlledActiveVision(Q=q, L=L, T=T).gain(J)
+    eig = np.sort(np.linalg.eigvals(closed_loop_matrix(J, K, T)).real)
+    p = translation_pole(m / PITCH_M, n_features * q, L, T)   # J^2 summed over the M features
+    expected = np.sort(np.r_[p, p, np.ones(2 * n_features - 2)])
+    # eigenvalues of a 6x6 float matrix: rounding ~1e-15 relative to its unit-size entries
+    np.testing.assert_allclose(eig, expected, rtol=0, atol=1e-9)
+
+
+def test_pole_inverse_and_deadbeat_regime():
+    J = np.array([m / PITCH_M for m, _ in TABLE1_MQ])
+    Q = np.array([q for _, q in TABLE1_MQ])
+    L = control_weight_for_pole(0.3, J, Q, T)
+    np.testing.assert_allclose(translation_pole(J, Q, L, T), 0.3, rtol=1e-12)   # algebraic inverse
+    # one L for all four: poles differ by the factor T^2 J^2 Q spans (625 * Q ratio), all near 0
+    p = translation_pole(J, Q, 1e8, T)
+    assert np.all(p < 0.02) and p[0] / p[-1] > 400
+
+
+def test_eq17_minimises_eq16():
+    rng = np.random.default_rng(17)
+    J, Q, L = random_design(rng)
+    law = ControlledActiveVision(Q=Q, L=L, T=T)
+    x = rng.uniform(0, 640, 6)
+    xd = rng.uniform(0, 640, 6)
+    u = control_input(law, J, x, xd)
+    # stationarity of eq. 16: 2 T J^T Q (x + T J u - x_D) + 2 L u = 0
+    grad = 2 * T * J.T @ Q @ (x + T * J @ u - xd) + 2 * L @ u
+    scale = np.abs(2 * T * J.T @ Q @ (x - xd)).max()
+    assert np.abs(grad).max() < 1e-9 * scale      # linear solve: rounding ~1e-13 of the scale
+    F0 = cost(x, xd, J, u, Q, L)
+    H = T * T * J.T @ Q @ J + L
+    for _ in range(50):
+        d = rng.normal(size=3) * np.abs(u).max() * rng.choice([1e-3, 1e-1, 1.0])
+        F1 = cost(x, xd, J, u + d, Q, L)
+        assert F1 > F0
+        # quadratic identity F(u + d) - F(u) = d^T H d at the minimiser; float rounding of F ~1e-12 F
+        assert F1 - F0 == pytest.approx(d @ H @ d, rel=1e-6, abs=1e-10 * F0)
+
+
+def test_gain_matrix_forms_agree_and_match_inverse_formula():
+    rng = np.random.default_rng(3)
+    J, _, _ = random_design(rng)
+    qd = rng.uniform(0, 100, 6)
+    K_scalar = gain_matrix(J, 75.0, 1e8, T)
+    K_full = gain_matrix(J, 75.0 * np.eye(6), 1e8 * np.eye(3), T)
+    K_diag = gain_matrix(J, qd, np.full(3, 1e8), T)
+    inv = np.linalg.inv(T * J.T @ np.diag(qd) @ (T * J) + 1e8 * np.eye(3)) @ (T * J.T @ np.diag(qd))
+    np.testing.assert_allclose(K_scalar, K_full, rtol=1e-12)   # same arithmetic up to rounding
+    np.testing.assert_allclose(K_diag, inv, rtol=1e-8)         # inverse vs solve: cond ~1e3
+    assert K_scalar.shape == (3, 6)
+
+
+def test_discrete_model_step_and_deadbeat_translation():
+    m = 500
+    J = translation_jacobian(m, 2)
+    law = ControlledActiveVision(Q=75.0, L=1e-6, T=T)     # L << T^2 J^2 Q: deadbeat
+    x = np.array([[369.5, 239.5], [400.0, 100.0]])
+    xd = x - (50.0, 0.0)
+    u = control_input(law, J, x, xd)
+    x1 = discrete_model(x, J, u, T)
+    assert x1.shape == (2, 2)
+    np.testing.assert_allclose(x1, xd, atol=1e-6)           # pole ~1e-18: one-step convergence
+    np.testing.assert_allclose(u, [-50 * PITCH_M / m / T, 0.0], rtol=1e-9)   # 0.26 mm/s at 500X
+    np.testing.assert_allclose(discrete_model(x.ravel(), J, u, T), x1.ravel())
+
+
+def test_velocity_limit_keeps_direction():
+    J = translation_jacobian(20)
+    law = ControlledActiveVision(Q=90.0, L=1e6, T=T, v_max=(1e-3, 2e-3))
+    u_free = control_input(ControlledActiveVision(Q=90.0, L=1e6, T=T), J, [[369.5, 289.5]], [[319.5, 239.5]])
+    u = control_input(law, J, [[369.5, 289.5]], [[319.5, 239.5]])
+    assert np.max(np.abs(u) / (1e-3, 2e-3)) == pytest.approx(1.0, rel=1e-12)   # binding limit met exactly
+    np.testing.assert_allclose(u / np.linalg.norm(u), u_free / np.linalg.norm(u_free), rtol=1e-12)
+    np.testing.assert_array_equal(limit_velocity([1e-4, -1e-4], 1e-3), [1e-4, -1e-4])   # inside: untouched
+    np.testing.assert_array_equal(limit_velocity([4e-3, -1e-3], 2e-3), [2e-3, -0.5e-3])
+
+
+def test_control_from_error_equals_control_input():
+    J = translation_jacobian(100, 2)
+    law = ControlledActiveVision(Q=75.0, L=1e8, T=T)
+    x = np.array([[300.0, 200.0], [310.0, 220.0]])
+    xd = np.array([[290.0, 205.0], [300.0, 225.0]])
+    np.testing.assert_array_equal(control_input(law, J, x, xd), control_from_error(law, J, x - xd))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(Q=-1.0, L=1.0, T=T), "Q"),
+    (dict(Q=np.diag([1.0, -0.5]), L=1.0, T=T), "Q has eigenvalue -0.5"),
+    (dict(Q=[[1.0, 2.0], [0.0, 1.0]], L=1.0, T=T), "Q is not symmetric"),
+    (dict(Q=np.ones((2, 3)), L=1.0, T=T), r"Q has shape \(2, 3\)"),
+    (dict(Q=1.0, L=0.0, T=T), "L"),
+    (dict(Q=1.0, L=[[1.0, 2.0], [2.0, 1.0]], T=T), "L has eigenvalue -1"),
+    (dict(Q=1.0, L=[1.0, np.nan], T=T), "L contains non-finite"),
+    (dict(Q=1.0, L=1.0, T=0.0), "T=0"),
+    (dict(Q=1.0, L=1.0, T=T, v_max=[1.0, -1.0]), "v_max"),
+])
+def test_bad_designs_raise_design_error(kwargs, match):
+    with pytest.raises(DesignError, match=match):
+        ControlledActiveVision(**kwargs)
+
+
+def test_psd_q_with_zero_eigenvalue_is_allowed():
+    law = ControlledActiveVision(Q=np.diag([1.0, 0.0]), L=1.0, T=T)
+    assert law.Q.shape == (2, 2) and not law.Q.flags.writeable
+
+
+def test_bad_runtime_inputs_raise_law_error():
+    J = translation_jacobian(100, 2)
+    law = ControlledActiveVision(Q=75.0, L=1e8, T=T, v_max=[1e-3, 1e-3, 1e-3])
+    good = np.zeros((2, 2))
+    with pytest.raises(LawError, match=r"x is non-finite at feature\(s\) \[1\]"):
+        control_input(law, J, [[0.0, 0.0], [np.nan, 0.0]], good)
+    with pytest.raises(LawError, match="x_desired_next has shape"):
+        control_input(law, J, good, np.zeros(3))
+    with pytest.raises(LawError, match="J has shape"):
+        control_input(law, np.zeros((3, 2)), good, good)
+    with pytest.raises(LawError, match="v_max has 3 limits"):
+        control_input(law, J, good, good)
+    with pytest.raises(LawError, match="Q has shape"):
+        gain_matrix(J, np.eye(2), 1.0, T)
+    with pytest.raises(LawError, match="K has shape"):
+        closed_loop_matrix(J, np.zeros((4, 2)), T)
