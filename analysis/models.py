@@ -36,6 +36,7 @@ True
 from __future__ import annotations
 
 import math
+import warnings
 
 import control
 import numpy as np
@@ -191,7 +192,8 @@ def margins(loop: control.LTI) -> tuple[float, float]:
     (``z = -1``), which is where an integrating loop ``g/(z - 1)`` crosses (gain margin
     ``2/g``); that crossing is added here from ``L(-1)``.
     """
-    with np.errstate(divide="ignore", invalid="ignore"):  # an integrator's pole at z = 1 meets w = 0
+    with warnings.catch_warnings():  # an integrator's pole at z = 1 meets w = 0 in the frequency search
+        warnings.simplefilter("ignore", RuntimeWarning)
         gm, pm, *_ = control.stability_margins(loop)
     gm = math.inf if gm is None or not np.isfinite(gm) else float(gm)
     pm = math.inf if pm is None or not np.isfinite(pm) else float(pm)
