@@ -28,6 +28,21 @@ deadbeat 50 px step asks 6.6 mm/s at 20X, 0.26 mm/s at 500X: the paper's "mm/s
 range"). Were J in px/um instead, T^2 J^2 Q would be 5e-3 ... 2.7 and an L of
 order 1 would make 20X far slower than 500X, which the paper does not report.
 
+The paper's units: L weighs the command in image units
+------------------------------------------------------
+There is one reading of the paper under which one L *does* give the same pole at
+every objective with Table 1's Q: the control energy is measured in the image,
+on the feature velocity the command produces, ``(J u)^T (J u)`` summed over the
+features, i.e. ``L = l J^T J`` (:func:`image_space_weight`; ``l`` in s^2). Then
+eq. 17 becomes a scaled pseudo-inverse law, ``u = -(T q / (T^2 q + l)) J^+ e``
+for Q = q I, and every error mode has the pole ``p = l / (T^2 q + l)``, free of
+magnification and feature count. With T = 1/30 s and l = 0.02 s^2, Table 1's
+Q = 90, 75, 100, 75 give p = 0.167, 0.194, 0.153, 0.194: a first-order
+(critically damped) response that enters the 2 % band at the third frame,
+0.1 s, at all four objectives -- the paper's Figure 5 -- and Q's "relatively
+small adjustments" move p only by a few hundredths. microservo's scenarios give
+``controller.l`` in these units.
+
 Velocity limit
 --------------
 ``v_max`` (per dof, m/s or rad/s) is applied by scaling the whole vector,
@@ -193,6 +208,26 @@ class ControlledActiveVision:
     def gain(self, J) -> np.ndarray:
         """The eq. (17) gain ``K`` (n x 2M) of this design for the Jacobian ``J``."""
         return gain_matrix(J, self.Q, self.L, self.T)
+
+
+def image_space_weight(J, l) -> np.ndarray:
+    """Control weight measured in the image: ``L = diag(sqrt(l)) J^T J diag(sqrt(l))`` (px^2 s^2/m^2).
+
+    ``l`` (s^2) is a scalar or one value per dof. With a scalar ``l`` and Q = q I the
+    eq. 17 loop has the single pole ``l / (T^2 q + l)`` whatever the magnification
+    (see the module docstring). J must have full column rank (the dofs must be visible).
+    """
+    J = _jacobian(J)
+    n = J.shape[1]
+    lv = np.broadcast_to(np.asarray(l, dtype=float), (n,))
+    if not np.all(np.isfinite(lv)) or lv.min() <= 0:
+        raise DesignError(f"l = {np.asarray(l).tolist()}: allowed: values > 0 (L is positive definite)")
+    s = np.sqrt(lv)
+    L = (J.T @ J) * np.outer(s, s)
+    if np.linalg.matrix_rank(J) < n:
+        raise DesignError(f"the Jacobian ({J.shape[0]}x{n}) is rank deficient: some controlled dof does not move "
+                          f"any feature, so an image-space weight L = l J^T J is singular")
+    return L
 
 
 def gain_matrix(J, Q, L, T) -> np.ndarray:

@@ -160,3 +160,27 @@ def test_bad_runtime_inputs_raise_law_error():
         gain_matrix(J, np.eye(2), 1.0, T)
     with pytest.raises(LawError, match="K has shape"):
         closed_loop_matrix(J, np.zeros((4, 2)), T)
+
+
+def test_image_space_weight_gives_one_pole_at_every_magnification():
+    # L = l J^T J: the closed loop's non-trivial eigenvalues are l/(T^2 q + l) whatever m and M.
+    from controllers.law import image_space_weight
+
+    T, l = 1 / 30, 0.02
+    for m, q in [(20, 90.0), (100, 75.0), (200, 100.0), (500, 75.0)]:
+        j = m / 87.5e-6
+        J = np.tile(np.array([[j, 0.0], [0.0, -j]]), (3, 1))  # 3 features, x/y translation
+        L = image_space_weight(J, l)
+        K = gain_matrix(J, q, L, T)
+        ev = np.sort(np.linalg.eigvals(closed_loop_matrix(J, K, T)).real)
+        expected = l / (T ** 2 * q + l)
+        assert ev[:2] == pytest.approx([expected, expected], rel=1e-9)   # the two controllable modes
+        assert ev[2:] == pytest.approx(np.ones(4), rel=1e-12)            # error modes no dof can move
+
+
+def test_image_space_weight_refuses_invisible_dof():
+    from controllers.law import DesignError, image_space_weight
+
+    J = np.array([[1.0, 0.0], [0.0, 0.0]])
+    with pytest.raises(DesignError, match="rank deficient"):
+        image_space_weight(J, 0.02)
