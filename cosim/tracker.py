@@ -1,0 +1,608 @@
+"""SSD feature tracker: coarse SSD search (OpenCV) + inverse-compositional Lucas-Kanade.
+
+The paper's vision system tracks up to five 16x16 templates at 30 Hz by the
+Sum-of-Squared-Differences (SSD) optical-flow technique (section 3.3, ref. [10]).
+This module does the same on the camera model's frames:
+
+1. **Coarse search.** Around the predicted position the SSD surface
+
+   .. math:: S(d) = \\sum_{x \\in \\mathcal{T}} [I(x + d) - T(x)]^2
+
+   is evaluated at every integer shift ``d`` within the search radius with
+   ``cv2.matchTemplate(..., TM_SQDIFF)`` and its minimum taken. With
+   ``pyramid_levels > 1`` the search runs coarse to fine on a Gaussian pyramid
+   (``cv2.pyrDown``) of the window, so the reach grows to
+   ``search_radius_px * 2**(pyramid_levels - 1)`` at the same cost per level.
+2. **Sub-pixel refinement.** Inverse-compositional Lucas-Kanade (Baker and
+   Matthews 2004) minimises the same SSD cost over a continuous warp
+   ``W(x; p)``, a translation ``p = (t_x, t_y)`` or, with ``rotation=True``, a
+   rigid motion ``p = (t_x, t_y, theta)``:
+
+   .. math:: \\Delta p = H^{-1} \\sum_x [\\nabla T \\, \\partial W/\\partial p]^T [I(W(x; p)) - T(x)],
+             \\qquad W \\leftarrow W \\circ W(\\Delta p)^{-1},
+
+   with the template's gradient and Gauss-Newton Hessian ``H`` computed once at
+   selection. The image is sampled bilinearly; all features iterate together.
+
+Units: positions in pixels as (column, row) with (0, 0) the centre of the
+top-left pixel (the convention of :mod:`controllers.projection`); residuals in
+grey levels squared per pixel (mean squared difference); texture in grey levels
+squared per pixel squared.
+
+Templates are cut on the pixel grid: a feature asked for at a sub-pixel point
+``p`` gets the template whose centre ``c0`` is the grid-aligned point nearest to
+``p``, and the tracker remembers ``p - c0`` (at most half a pixel per axis). The
+template is then exact frame-0 pixels, not an interpolated (blurred) copy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from controllers.deadband import apply_deadband
+
+__all__ = ["SSDTracker", "TrackResult", "TrackerError", "FlatTemplateError", "apply_deadband"]
+
+# Extra pixels around the integer-shift footprint of a window, per side: one for
+# the bilinear neighbours of sub-pixel samples, one of slack for LK's last half pixel.
+_LK_MARGIN_PX = 2
+
+
+class TrackerError(ValueError):
+    """Bad input to the tracker: a parameter, a frame, or a feature position."""
+
+
+class FlatTemplateError(TrackerError):
+    """A template at a requested position has too little texture to be tracked."""
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """One frame's measurement (arrays are read-only).
+
+    Attributes
+    ----------
+    positions : ndarray, shape (N, 2)
+        Feature positions in pixels (column, row). For a lost feature whose
+        window left the frame this is the prediction it was searched at.
+    residuals : ndarray, shape (N,)
+        Mean squared grey-level difference per template pixel at the final warp
+        (grey levels^2); NaN when the feature could not be measured at all.
+    lost : ndarray of bool, shape (N,)
+        Residual over ``lost_residual``, or the template/window left the frame.
+    angles_rad : ndarray, shape (N,)
+        In-plane rotation of each template since selection (rad, counter-clockwise
+        in the image as displayed, i.e. from +column towards +row); zeros
+        unless the tracker was built with ``rotation=True``.
+    """
+
+    positions: np.ndarray
+    residuals: np.ndarray
+    lost: np.ndarray
+    angles_rad: np.ndarray
+
+    def __post_init__(self):
+        for name in ("positions", "residuals", "lost", "angles_rad"):
+            arr = np.array(getattr(self, name))
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+
+def _check_int(name: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise TrackerError(f"{name}={value!r} is not allowed; an integer >= {lo} is required")
+    return int(value)
+
+
+def _check_float(name: str, value, lo: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TrackerError(f"{name}={value!r} is not a number; a finite value >= {lo} is required") from None
+    if not np.isfinite(v) or v < lo:
+        raise TrackerError(f"{name}={value!r} is not allowed; a finite value >= {lo} is required")
+    return v
+
+
+def _check_frame(frame) -> np.ndarray:
+    f = np.asarray(frame)
+    if f.ndim != 2 or f.dtype.kind not in "uif" or f.dtype == np.float16:
+        raise TrackerError(f"frame has shape {f.shape} and dtype {f.dtype}; a 2-D grey image "
+                           "(uint8, uint16 or float32/float64) is required")
+    return np.ascontiguousarray(f)
+
+
+def structure_tensor_min_eig(patch_grad_x, patch_grad_y) -> float:
+    """Smaller eigenvalue of the mean structure tensor ``mean([[gx^2, gx gy], [gx gy, gy^2]])``.
+
+    Units: (grey levels / px)^2. For a 16x16 template and noise sigma grey levels the
+    Cramer-Rao bound of the shift along the weakest direction is about
+    ``sigma / sqrt(256 * lambda_min)`` px.
+    """
+    a = float(np.mean(patch_grad_x * patch_grad_x))
+    b = float(np.mean(patch_grad_x * patch_grad_y))
+    c = float(np.mean(patch_grad_y * patch_grad_y))
+    return 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b * b)
+
+
+class SSDTracker:
+    """Track up to ``max_features`` templates frame to frame by SSD (see module docstring).
+
+    Parameters
+    ----------
+    template_size : int
+        Side of the square templates in pixels (the paper's 16).
+    search_radius_px : int
+        Integer shifts searched around the prediction per pyramid level (the
+        search actually covers ``search_radius_px + 1``, the outer ring being kept
+        for the sub-pixel margin).
+    max_features : int
+        Most features one tracker holds.
+    lost_residual : float
+        Mean squared grey-level difference per pixel above which a feature is
+        reported lost (grey levels^2). The default 400 is an RMS difference of
+        20 grey levels, seven times the 2.8 grey levels that sigma = 2 noise in both
+        the template and the frame gives.
+    min_texture : float
+        Least smaller eigenvalue of the template's mean structure tensor
+        ((grey levels/px)^2); flatter templates are refused at selection. The
+        default 10 bounds the noise-limited error of a 16x16 template at sigma = 2
+        grey levels to about 2 / sqrt(256 * 10) = 0.04 px along its weakest direction.
+    pyramid_levels : int
+        1 = single-level search; L > 1 searches coarse to fine over L levels,
+        reaching ``search_radius_px * 2**(L-1)`` px. Templates then need
+        ``template_size * 2**(L-1)`` px of frame-0 context around them.
+    rotation : bool
+        Also estimate each template's in-plane rotation (rigid warp) in the
+        refinement; the coarse search stays translational.
+    max_iterations : int
+        Lucas-Kanade iterations at most.
+    tolerance_px : float
+        LK stops for a feature once its update moves it less than this (px).
+    """
+
+    def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
+                 lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
+                 rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 1e-3):
+        self.template_size = _check_int("template_size", template_size, 4)
+        self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
+        self.max_features = _check_int("max_features", max_features, 1)
+        self.lost_residual = _check_float("lost_residual", lost_residual, 0.0)
+        self.min_texture = _check_float("min_texture", min_texture, 0.0)
+        self.pyramid_levels = _check_int("pyramid_levels", pyramid_levels, 1)
+        self.rotation = bool(rotation)
+        self.max_iterations = _check_int("max_iterations", max_iterations, 1)
+        self.tolerance_px = _check_float("tolerance_px", tolerance_px, 0.0)
+        if self.template_size >> (self.pyramid_levels - 1) < 4:
+            raise TrackerError(f"pyramid_levels={pyramid_levels} with template_size={template_size} "
+                               "leaves coarse templates under 4 px of detail; use fewer levels")
+        t = self.template_size
+        h = (t - 1) / 2.0
+        v, u = np.mgrid[0:t, 0:t].astype(np.float64) - h
+        self._u = u.ravel()  # template grid relative to its centre, columns
+        self._v = v.ravel()  # rows
+        self._half = h
+        self._block, self._block_width = None, -1  # gather offsets of a (T+1)^2 block, per frame width
+        self._clear()
+
+    # ------------------------------------------------------------------ state
+    def _clear(self):
+        self._templates = np.zeros((0, self.template_size ** 2))
+        # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
+        self._gain = np.zeros((0, 3 if self.rotation else 2, self.template_size ** 2))
+        self._match_templates: list[np.ndarray] = []
+        self._coarse: list[list[tuple[np.ndarray, np.ndarray]]] = []
+        self._offsets = np.zeros((0, 2))
+        self._positions = np.zeros((0, 2))
+        self._angles = np.zeros(0)
+        self._lost = np.zeros(0, bool)
+
+    @property
+    def n_features(self) -> int:
+        """Number of features selected."""
+        return len(self._offsets)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Last measured (or, for lost features, last searched) positions, (N, 2) px."""
+        return self._positions.copy()
+
+    @property
+    def templates(self) -> np.ndarray:
+        """The templates as cut from the selection frame, (N, T, T) float."""
+        t = self.template_size
+        return self._templates.reshape(-1, t, t).copy()
+
+    # -------------------------------------------------------------- selection
+    def _context_px(self) -> int:
+        """Pixels needed on each side of a template centre at selection."""
+        s = 1 << (self.pyramid_levels - 1)
+        need = self._half + 1.5  # template + 1 px for its central-difference gradient
+        if s > 1:
+            need = max(need, (self.template_size * s) / 2.0 + 2 * s + 1)
+        return int(np.ceil(need))
+
+    def select(self, frame, points=None, n: int = 5) -> np.ndarray:
+        """Cut the templates in ``frame`` and make them the tracker's features.
+
+        Parameters
+        ----------
+        frame : ndarray (H, W)
+            Grey image.
+        points : array_like (N, 2), optional
+            Feature positions (column, row) in pixels, sub-pixel allowed. If
+            omitted, the ``n`` strongest Shi-Tomasi corners
+            (``cv2.goodFeaturesToTrack``) are chosen, at least one template size
+            apart and far enough from the border to be tracked.
+        n : int
+            Number of features to choose automatically.
+
+        Returns
+        -------
+        ndarray (N, 2)
+            The selected positions (the given points, or the corners chosen).
+
+        Raises
+        ------
+        FlatTemplateError
+            A given point's template has less texture than ``min_texture``.
+        TrackerError
+            Too many points, a point too close to the border, a bad frame.
+        """
+        f = _check_frame(frame)
+        hgt, wid = f.shape
+        ctx = self._context_px()
+        if points is None:
+            n = _check_int("n", n, 1)
+            if n > self.max_features:
+                raise TrackerError(f"n={n} features asked for; at most max_features={self.max_features} are allowed")
+            pts = self._auto_points(f, n, ctx)
+        else:
+            pts = np.array(points, dtype=float)
+            if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
+                raise TrackerError(f"points has shape {pts.shape}; an (N, 2) array of (column, row) px is required")
+            if len(pts) > self.max_features:
+                raise TrackerError(f"{len(pts)} points given; at most max_features={self.max_features} are allowed")
+        feats = []
+        for i, p in enumerate(pts):
+            if not np.all(np.isfinite(p)):
+                raise TrackerError(f"feature {i} position {tuple(p)} is not finite")
+            lo, hi_x, hi_y = ctx - 0.5, wid - 0.5 - ctx, hgt - 0.5 - ctx
+            if not (lo <= p[0] <= hi_x and lo <= p[1] <= hi_y):
+                raise TrackerError(
+                    f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px is too close to the border of the "
+                    f"{wid}x{hgt} frame: its template needs {ctx} px around it, so columns "
+                    f"{lo:.1f}..{hi_x:.1f} and rows {lo:.1f}..{hi_y:.1f} are allowed")
+            feats.append(self._cut(f, i, p))
+        self._clear()
+        for tmpl, gain, mt, coarse, off, p in feats:
+            self._templates = np.vstack((self._templates, tmpl[None]))
+            self._gain = np.concatenate((self._gain, gain[None]))
+            self._match_templates.append(mt)
+            self._coarse.append(coarse)
+            self._offsets = np.vstack((self._offsets, off))
+            self._positions = np.vstack((self._positions, p))
+        self._angles = np.zeros(len(feats))
+        self._lost = np.zeros(len(feats), bool)
+        return self._positions.copy()
+
+    def _auto_points(self, f: np.ndarray, n: int, ctx: int) -> np.ndarray:
+        hgt, wid = f.shape
+        # Room for the whole search window around the feature, plus a pixel of play.
+        margin = max(ctx, self._window_half()) + 1
+        mask = np.zeros(f.shape, np.uint8)
+        mask[margin:hgt - margin, margin:wid - margin] = 255
+        img = f if f.dtype == np.uint8 or f.dtype == np.float32 else f.astype(np.float32)
+        # Ask for extra corners: some may fail the texture test.
+        corners = cv2.goodFeaturesToTrack(img, maxCorners=4 * n, qualityLevel=0.01,
+                                          minDistance=float(self.template_size), mask=mask,
+                                          blockSize=5, useHarrisDetector=False)
+        chosen = []
+        for c in (corners.reshape(-1, 2) if corners is not None else []):
+            try:
+                self._cut(f, len(chosen), c)
+            except FlatTemplateError:
+                continue
+            chosen.append(c)
+            if len(chosen) == n:
+                break
+        if not chosen:
+            raise FlatTemplateError(f"no corner in the {wid}x{hgt} frame has texture >= "
+                                    f"min_texture={self.min_texture:g} (grey/px)^2 for a "
+                                    f"{self.template_size}x{self.template_size} template")
+        return np.array(chosen, dtype=float)
+
+    def _cut(self, f: np.ndarray, i: int, p):
+        t, h = self.template_size, self._half
+        c0 = np.round(np.asarray(p, float) - h) + h  # grid-aligned template centre
+        x0, y0 = int(c0[0] - h), int(c0[1] - h)  # template top-left pixel
+        big = f[y0 - 1:y0 + t + 1, x0 - 1:x0 + t + 1].astype(np.float64)
+        gx = 0.5 * (big[1:-1, 2:] - big[1:-1, :-2])
+        gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
+        lam = structure_tensor_min_eig(gx, gy)
+        if lam < self.min_texture:
+            raise FlatTemplateError(
+                f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px has too little texture to track: the "
+                f"smaller structure-tensor eigenvalue of its {t}x{t} template is {lam:.3g} (grey/px)^2, "
+                f"min_texture={self.min_texture:g} is required")
+        tmpl = big[1:-1, 1:-1]
+        gxr, gyr = gx.ravel(), gy.ravel()
+        cols = [gxr, gyr] + ([-self._v * gxr + self._u * gyr] if self.rotation else [])
+        sd = np.stack(cols, axis=1)  # steepest-descent images, dW/dp at p = 0
+        gain = np.linalg.solve(sd.T @ sd, sd.T)  # H^-1 SD^T
+        coarse = []
+        for lev in range(1, self.pyramid_levels):
+            coarse.append(self._coarse_template(f, c0, lev))
+        return (tmpl.ravel(), gain, tmpl.astype(np.float32), coarse,
+                np.asarray(p, float) - c0, np.asarray(p, float))
+
+    def _coarse_patch(self, f: np.ndarray, centre, half_px: int, lev: int):
+        """Window of +-half_px around centre, reduced ``lev`` times; returns (image, origin)."""
+        ox, oy = int(np.floor(centre[0])) - half_px, int(np.floor(centre[1])) - half_px
+        size = 2 * half_px + 1
+        img = f[oy:oy + size, ox:ox + size].astype(np.float32)
+        for _ in range(lev):
+            img = cv2.pyrDown(img)
+        return img, np.array([ox, oy], float)
+
+    def _coarse_template(self, f, c0, lev):
+        s = 1 << lev
+        t = self.template_size
+        half = int(np.ceil(t * s / 2.0 + 2 * s))
+        img, origin = self._coarse_patch(f, c0, half, lev)
+        # Level-lev pixel j lies at full-resolution origin + s * j (pyrDown keeps even samples).
+        cl = (c0 - origin) / s
+        tl = np.round(cl - self._half).astype(int)
+        tmpl = img[tl[1]:tl[1] + t, tl[0]:tl[0] + t].copy()
+        centre_full = origin + s * (tl + self._half)
+        return tmpl, centre_full - c0  # template and where its centre lies relative to c0
+
+    # ---------------------------------------------------------------- windows
+    def _predicted(self, predicted) -> np.ndarray:
+        if self.n_features == 0:
+            raise TrackerError("no features selected; call select(frame, points) first")
+        if predicted is None:
+            return self._positions.copy()
+        p = np.array(predicted, dtype=float)
+        if p.shape != (self.n_features, 2) or not np.all(np.isfinite(p)):
+            raise TrackerError(f"predicted has shape {p.shape}; a finite ({self.n_features}, 2) array of px is required")
+        return p
+
+    def _predicted_centres(self, pred: np.ndarray) -> np.ndarray:
+        c, s = np.cos(self._angles), np.sin(self._angles)
+        ox, oy = self._offsets[:, 0], self._offsets[:, 1]
+        return pred - np.column_stack((c * ox - s * oy, s * ox + c * oy))
+
+    def _raw_windows(self, pred: np.ndarray) -> list[tuple[int, int, int, int]]:
+        t, h, r = self.template_size, self._half, self.search_radius_px
+        s = 1 << (self.pyramid_levels - 1)
+        out = []
+        for c in self._predicted_centres(pred):
+            tl = np.round(c - h).astype(int)  # predicted template top-left pixel
+            if s == 1:
+                m = r + _LK_MARGIN_PX
+                out.append((int(tl[0] - m), int(tl[1] - m), t + 2 * m, t + 2 * m))
+            else:
+                half = self._pyramid_half(s)
+                ox, oy = int(np.floor(c[0])) - half, int(np.floor(c[1])) - half
+                out.append((ox, oy, 2 * half + 1, 2 * half + 1))
+        return out
+
+    def _pyramid_half(self, s: int) -> int:
+        # top-level footprint: template (t*s) + search (r*s) + pyrDown border (2 s) per side
+        return int(np.ceil(self.template_size * s / 2.0 + (self.search_radius_px + 2) * s))
+
+    def _window_half(self) -> int:
+        """Most pixels a window reaches from the feature's position, per side."""
+        s = 1 << (self.pyramid_levels - 1)
+        if s > 1:
+            return self._pyramid_half(s) + 1
+        return int(np.ceil(self._half + 1.0)) + self.search_radius_px + _LK_MARGIN_PX
+
+    def windows(self, predicted=None) -> list[tuple[int, int, int, int]]:
+        """Frame rectangles ``(x0, y0, w, h)`` (pixels, x0/y0 the first column/row) that
+        :meth:`track` reads for this prediction, one per feature. A camera in ROI mode
+        renders only these and ``track`` then gives the same result as on the full
+        frame. They are not clipped: a rectangle reaching outside the frame means that
+        feature will be reported lost (and nothing of it is read)."""
+        return self._raw_windows(self._predicted(predicted))
+
+    # --------------------------------------------------------------- tracking
+    def track(self, frame, predicted=None) -> TrackResult:
+        """Measure every feature in ``frame``.
+
+        Parameters
+        ----------
+        frame : ndarray (H, W)
+            Grey image (only the :meth:`windows` rectangles are read).
+        predicted : array_like (N, 2), optional
+            Where each feature is expected (px); default its last position. In
+            the visual servo this is the last position plus the commanded motion.
+
+        Returns
+        -------
+        TrackResult
+        """
+        f = _check_frame(frame)
+        hgt, wid = f.shape
+        pred = self._predicted(predicted)
+        n = self.n_features
+        wins = self._raw_windows(pred)
+        t, h = self.template_size, self._half
+        centres = self._predicted_centres(pred)
+        ok = np.ones(n, bool)
+        start = np.zeros((n, 2))
+        for i, (x0, y0, w, hh) in enumerate(wins):
+            if x0 < 0 or y0 < 0 or x0 + w > wid or y0 + hh > hgt:
+                ok[i] = False
+                continue
+            start[i] = self._coarse_search(f, i, centres[i], (x0, y0, w, hh))
+        pos = pred.copy()
+        res = np.full(n, np.nan)
+        ang = self._angles.copy()
+        idx = np.flatnonzero(ok)
+        if len(idx):
+            p_c, p_a, r_i, inside = self._refine(f, idx, start[idx], self._angles[idx], wins)
+            c, s = np.cos(p_a), np.sin(p_a)
+            off = self._offsets[idx]
+            pos[idx] = p_c + np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+            res[idx] = r_i
+            ang[idx] = p_a
+            ok[idx] = inside
+        lost = ~ok | ~(res <= self.lost_residual)
+        # Keep the measurement of features that were seen; lost ones stay where searched.
+        keep = ~lost
+        self._positions = np.where(keep[:, None], pos, pred)
+        self._angles = np.where(keep, ang, self._angles)
+        self._lost = lost
+        out_pos = np.where(keep[:, None] | np.isfinite(res)[:, None], pos, pred)
+        return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n))
+
+    def _coarse_search(self, f, i, centre, win) -> np.ndarray:
+        """Integer template-centre estimate (px) from the SSD minimum over the window."""
+        x0, y0, w, hh = win
+        t, h = self.template_size, self._half
+        if self.pyramid_levels > 1:
+            centre = self._pyramid_search(f, i, centre, win)
+            tl = np.round(centre - h).astype(int)
+            rad = 2  # finest level: +-2 px around the pyramid's estimate
+            sx0, sy0 = tl[0] - rad - 1, tl[1] - rad - 1
+            sub = f[sy0:sy0 + t + 2 * rad + 2, sx0:sx0 + t + 2 * rad + 2]
+        else:
+            sx0, sy0 = x0 + _LK_MARGIN_PX - 1, y0 + _LK_MARGIN_PX - 1
+            sub = f[sy0:y0 + hh - _LK_MARGIN_PX + 1, sx0:x0 + w - _LK_MARGIN_PX + 1]
+        ssd = cv2.matchTemplate(sub.astype(np.float32), self._match_templates[i], cv2.TM_SQDIFF)
+        # The outer ring of shifts is not a candidate: it keeps 1 px for the refinement.
+        _, _, loc, _ = cv2.minMaxLoc(ssd[1:-1, 1:-1])
+        return np.array([sx0 + 1 + loc[0] + h, sy0 + 1 + loc[1] + h])
+
+    def _pyramid_search(self, f, i, centre, win) -> np.ndarray:
+        x0, y0, w, hh = win
+        levels = self.pyramid_levels
+        pyr = [f[y0:y0 + hh, x0:x0 + w].astype(np.float32)]
+        for _ in range(levels - 1):
+            pyr.append(cv2.pyrDown(pyr[-1]))
+        origin = np.array([x0, y0], float)
+        est = centre  # estimate of the full-resolution template centre c0
+        t, h = self.template_size, self._half
+        for lev in range(levels - 1, 0, -1):
+            s = 1 << lev
+            tmpl, delta = self._coarse[i][lev - 1]
+            rad = self.search_radius_px if lev == levels - 1 else 2
+            img = pyr[lev]
+            cl = (est + delta - origin) / s  # where the coarse template's centre should be
+            tl = np.round(cl - h).astype(int)
+            a0 = np.clip(tl - rad, 0, None)
+            a1 = np.minimum(tl + rad + t, img.shape[::-1])
+            sub = img[a0[1]:a1[1], a0[0]:a1[0]]
+            if sub.shape[0] < t or sub.shape[1] < t:
+                continue
+            ssd = cv2.matchTemplate(sub, tmpl, cv2.TM_SQDIFF)
+            _, _, loc, _ = cv2.minMaxLoc(ssd)
+            est = origin + s * (a0 + np.array(loc) + h) - delta
+        return est
+
+    def _sample(self, f: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear samples of ``f`` at (x, y) px (arrays of equal shape; assumed inside)."""
+        x0 = np.floor(x)
+        y0 = np.floor(y)
+        ax, ay = x - x0, y - y0
+        wid = f.shape[1]
+        k = y0.astype(np.intp) * wid + x0.astype(np.intp)
+        flat = f.ravel()
+        i00, i01 = flat[k], flat[k + 1]
+        i10, i11 = flat[k + wid], flat[k + wid + 1]
+        top = i00 + ax * (i01 - i00.astype(np.float64))
+        bot = i10 + ax * (i11 - i10.astype(np.float64))
+        return top + ay * (bot - top)
+
+    def _refine(self, f, idx, centres, angles, wins):
+        """Inverse-compositional LK for features ``idx`` from integer starts, all at once.
+
+        Returns (centres, angles, residuals, inside). The residual is that of the last
+        warp sampled, which lies within ``tolerance_px`` of the returned one when the
+        iteration converged.
+        """
+        c = centres.astype(float).copy()
+        a = angles.astype(float).copy()
+        gain, tmpl = self._gain[idx], self._templates[idx]
+        rect = np.array([wins[i] for i in idx], float)
+        lo = rect[:, :2]
+        hi = rect[:, :2] + rect[:, 2:] - 2  # last valid floor() for a bilinear sample
+        n, t, h = len(idx), self.template_size, self._half
+        active = np.ones(n, bool)
+        inside = np.ones(n, bool)
+        res = np.full(n, np.nan)
+        wid = f.shape[1]
+        flat = f.ravel()
+        if not self.rotation:
+            # Pure translation: every template pixel shares one fractional offset, so the
+            # bilinear sample is a 2x2 blend of one (T+1)x(T+1) block of the frame.
+            if self._block_width != wid:
+                gy, gx = np.mgrid[0:t + 1, 0:t + 1]
+                self._block, self._block_width = (gy * wid + gx).ravel(), wid
+            block = self._block
+        u, v = self._u, self._v
+        for _ in range(self.max_iterations):
+            k = np.flatnonzero(active)
+            if not len(k):
+                break
+            if self.rotation:
+                cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
+                x = c[k, 0, None] + cs * u - sn * v
+                y = c[k, 1, None] + sn * u + cs * v
+                good = ((x.min(1) >= lo[k, 0]) & (np.floor(x.max(1)) <= hi[k, 0])
+                        & (y.min(1) >= lo[k, 1]) & (np.floor(y.max(1)) <= hi[k, 1]))
+            else:
+                tl = c[k] - h  # sub-pixel position of the template's top-left pixel
+                tli = np.floor(tl)
+                good = np.all((tli >= lo[k]) & (tli + t - 1 <= hi[k]), axis=1)
+            if not good.all():
+                inside[k[~good]] = False
+                active[k[~good]] = False
+                k = k[good]
+                if not len(k):
+                    break
+                if self.rotation:
+                    x, y = x[good], y[good]
+                else:
+                    tl, tli = tl[good], tli[good]
+            if self.rotation:
+                smp = self._sample(f, x, y)
+            else:
+                base = tli[:, 1].astype(np.intp) * wid + tli[:, 0].astype(np.intp)
+                b = flat[base[:, None] + block].reshape(len(k), t + 1, t + 1).astype(np.float64)
+                fx, fy = (tl - tli).T[:, :, None, None]
+                rows = b[:, :, :-1] + fx * (b[:, :, 1:] - b[:, :, :-1])
+                smp = (rows[:, :-1] + fy * (rows[:, 1:] - rows[:, :-1])).reshape(len(k), -1)
+            e = smp - tmpl[k]
+            res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
+            dp = np.matmul(gain[k], e[:, :, None])[:, :, 0]
+            if self.rotation:
+                a[k] -= dp[:, 2]
+                cs, sn = np.cos(a[k]), np.sin(a[k])
+                c[k, 0] -= cs * dp[:, 0] - sn * dp[:, 1]
+                c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
+            else:
+                c[k] -= dp
+            done = dp[:, 0] ** 2 + dp[:, 1] ** 2 < self.tolerance_px ** 2
+            active[k[done]] = False
+        res[~inside] = np.nan
+        return c, a, res, inside
+
+    # ------------------------------------------------------------------ error
+    def error(self, desired_px, deadband_px: float = 0.0) -> np.ndarray:
+        """Feature error ``x(k) - x_D`` (eq. 17's sign) with the deadband applied, (N, 2) px.
+
+        Uses the last positions measured by :meth:`track`; lost features (as of the
+        last call) get NaN rows, so a controller cannot mistake them for features
+        at rest. See :func:`controllers.deadband.apply_deadband` (disc deadband).
+        """
+        d = np.array(desired_px, dtype=float)
+        if d.shape != (self.n_features, 2):
+            raise TrackerError(f"desired_px has shape {d.shape}; ({self.n_features}, 2) px is required")
+        e = self._positions - d
+        e[self._lost] = np.nan
+        return apply_deadband(e, deadband_px)
