@@ -1,0 +1,431 @@
+"""Focus measures over every window of a focal stack (section 4.2 of the paper).
+
+A focus measure maps an image window to a number that is largest when the window
+is in best focus. All measures here share one interface and are vectorised over
+all windows of all frames of a stack (OpenCV filters per frame, numpy/scipy FFTs
+over all patches of a frame at once).
+
+Two forms
+---------
+* :func:`focus_measure` gives one value **per image pixel**: the measure of the
+  ``window_px`` x ``window_px`` window centred on that pixel (image borders are
+  mirrored, OpenCV's ``BORDER_REFLECT_101``). For ``"fft"`` the patches are taken on
+  a grid of stride ``stride_px`` (default half a window, the usual 50 % overlap) and
+  the per-patch values are interpolated bilinearly to every pixel; ``stride_px=1``
+  gives the exact per-pixel value (slow).
+* :func:`focus_measure_patches` gives one value **per patch** of a regular grid
+  (patch top-left corners ``0, s, 2s, ...``), with the patch centres in pixels.
+
+The measures (``I`` grey level, ``<.>`` the mean over the window, units in brackets)
+--------------------------------------------------------------------------------------
+``"fft"``  the paper's frequency-based measure (its ref. [11]): band energy of the
+    discrete Fourier transform of the Hann-windowed, mean-removed patch,
+    ``F = sum_{f_lo <= |f| <= f_hi} |DFT[h (P - <P>_h)](f)|^2 / (w^2 sum h^2)``
+    with ``h`` the separable Hann window ``h_n = sin^2(pi (n + 1) / (w + 1))``,
+    ``|f| = sqrt(f_x^2 + f_y^2)`` in cycles per image pixel (bin ``k`` of a ``w``-point
+    DFT is ``k / w``). By Parseval the normalisation makes ``F`` the window-weighted
+    variance of the band-passed patch [grey^2]; white read noise of standard
+    deviation ``sigma`` adds about ``sigma^2 x`` (fraction of DFT bins in the band).
+    The upper band edge is kept below Nyquist (0.5 cycle/pixel) and inside the
+    optical cutoff: the incoherent optical transfer function of an objective of
+    numerical aperture NA at wavelength lambda is zero beyond ``f_c = 2 NA / lambda``
+    cycles per metre in the object, i.e. ``f_c * p_obj`` cycles per image pixel for an
+    object-space pixel ``p_obj``; beyond it a pixel holds only noise. See
+    :func:`fft_band`.
+``"tenengrad"``  gradient energy ``<G_x^2 + G_y^2>`` with 3x3 Sobel derivatives
+    [grey^2 per pixel^2, Sobel scale].
+``"variance"``  grey-level variance ``<I^2> - <I>^2`` [grey^2].
+``"normalized_variance"``  ``(<I^2> - <I>^2) / <I>`` [grey]; 0 where ``<I> = 0``.
+``"sml"``  sum-modified Laplacian (Nayar & Nakagawa 1994, eq. 8 and 9 with step 1):
+    ``ML = |2 I - I(x-1, y) - I(x+1, y)| + |2 I - I(x, y-1) - I(x, y+1)|``, and
+    ``SML = <ML * [ML >= threshold]>`` (the mean rather than the sum over the window,
+    a constant factor) [grey].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.fft
+
+METHODS: tuple[str, ...] = ("fft", "tenengrad", "variance", "normalized_variance", "sml")
+
+#: Default lower band edge of the ``"fft"`` measure in DFT bins of the window: the
+#: Hann window's main lobe is 2 bins wide, so bins below 2 still hold leaked DC.
+DEFAULT_F_LO_BINS = 2.0
+
+
+class StackInputError(ValueError):
+    """Bad focal stack, window, band or z list; the message names the field and value."""
+
+
+@dataclass(frozen=True)
+class PatchMeasures:
+    """Focus measure per patch of a regular grid.
+
+    Attributes
+    ----------
+    values : ndarray, shape (K, n_rows, n_cols)
+        Measure of each patch in each frame (units of the method, see module docstring).
+    centre_rows_px, centre_cols_px : ndarray
+        Pixel coordinates of the patch centres ((0, 0) is the centre of the top-left pixel).
+    window_px, stride_px : int
+        Patch side and grid stride in pixels.
+    """
+
+    values: np.ndarray
+    centre_rows_px: np.ndarray
+    centre_cols_px: np.ndarray
+    window_px: int
+    stride_px: int
+
+
+# --------------------------------------------------------------------------- input
+
+def as_stack(stack, *, min_frames: int = 1, name: str = "stack") -> np.ndarray:
+    """Validate a focal stack and return it as a float32 array of shape (K, H, W).
+
+    Accepts a (K, H, W) array, a single (H, W) image (K = 1), or a sequence of 2-D
+    images of one size. Raises :class:`StackInputError` for fewer than ``min_frames``
+    images, images of different sizes, non-2-D images or non-finite grey levels.
+    """
+    if isinstance(stack, np.ndarray):
+        arr = stack
+        if arr.ndim == 2:
+            arr = arr[None]
+        if arr.ndim != 3:
+            raise StackInputError(
+                f"{name}: shape {arr.shape} is not an image (H, W) or a stack (K, H, W)")
+    else:
+        frames = [np.asarray(f) for f in stack]
+        for i, f in enumerate(frames):
+            if f.ndim != 2:
+                raise StackInputError(
+                    f"{name}: frame {i} has shape {f.shape}; each frame must be a 2-D grey image")
+        shapes = sorted({f.shape for f in frames})
+        if len(shapes) > 1:
+            first = frames[0].shape
+            bad = next(i for i, f in enumerate(frames) if f.shape != first)
+            raise StackInputError(
+                f"{name}: images of different sizes: frame 0 is {first[1]}x{first[0]} px but "
+                f"frame {bad} is {frames[bad].shape[1]}x{frames[bad].shape[0]} px; all frames "
+                "of a focal stack must have one size")
+        arr = np.stack(frames) if frames else np.empty((0, 0, 0))
+    k = arr.shape[0]
+    if k < min_frames:
+        raise StackInputError(
+            f"{name}: has {k} image{'s' if k != 1 else ''}; at least {min_frames} are needed")
+    if arr.shape[1] < 1 or arr.shape[2] < 1:
+        raise StackInputError(f"{name}: frames of shape {arr.shape[1:]} are empty")
+    if arr.dtype.kind == "c":
+        raise StackInputError(f"{name}: complex grey levels (dtype {arr.dtype}) are not allowed")
+    out = np.ascontiguousarray(arr, dtype=np.float32)
+    if not np.isfinite(out).all():
+        raise StackInputError(f"{name}: contains NaN or infinite grey levels")
+    return out
+
+
+def _check_window(window_px, shape_hw) -> int:
+    if isinstance(window_px, bool) or int(window_px) != window_px:
+        raise StackInputError(f"window_px={window_px!r}: must be an integer number of pixels")
+    w = int(window_px)
+    if w < 3 or w % 2 == 0:
+        raise StackInputError(f"window_px={w}: must be an odd integer >= 3 (the window is centred on a pixel)")
+    if w > min(shape_hw):
+        raise StackInputError(
+            f"window_px={w}: larger than the image ({shape_hw[1]}x{shape_hw[0]} px)")
+    return w
+
+
+def _check_method(method: str) -> str:
+    if method not in METHODS:
+        raise StackInputError(f"method={method!r}: unknown focus measure; allowed: {', '.join(METHODS)}")
+    return method
+
+
+# --------------------------------------------------------------------------- fft band
+
+def optical_cutoff_cyc_per_px(optics) -> float:
+    """Incoherent optical cutoff ``f_c = 2 NA / lambda`` in cycles per image pixel.
+
+    ``optics`` needs ``numerical_aperture``, ``wavelength_m`` and ``object_pixel_m``
+    (the pixel pitch referred to the object, metres; a pair ``(p_x, p_y)`` uses the
+    smaller, which gives the stricter limit in cycles per pixel). At 100X (NA 0.28, 0.55 um,
+    0.875 um object pixel) this is 0.89 cycle/pixel, above Nyquist.
+    """
+    pixel = np.min(np.atleast_1d(np.asarray(optics.object_pixel_m, dtype=float)))  # (p_x, p_y): the stricter
+    return 2.0 * float(optics.numerical_aperture) / float(optics.wavelength_m) * float(pixel)
+
+
+def fft_band(window_px: int, optics=None, band_cyc_per_px=None) -> tuple[float, float]:
+    """Band ``(f_lo, f_hi)`` in cycles per pixel of the ``"fft"`` measure.
+
+    Default: ``f_lo = 2 / w`` (above the Hann main lobe around DC) and
+    ``f_hi = min(0.5, f_c)`` with ``f_c`` the optical cutoff (:func:`optical_cutoff_cyc_per_px`,
+    only applied when ``optics`` is given). A given band must satisfy
+    ``0 <= f_lo < f_hi <= min(Nyquist, f_c)``.
+    """
+    nyquist = 0.5
+    f_c = optical_cutoff_cyc_per_px(optics) if optics is not None else np.inf
+    limit = min(nyquist, f_c)
+    if band_cyc_per_px is None:
+        lo, hi = DEFAULT_F_LO_BINS / window_px, limit
+    else:
+        try:
+            lo, hi = (float(v) for v in band_cyc_per_px)
+        except (TypeError, ValueError):
+            raise StackInputError(
+                f"band_cyc_per_px={band_cyc_per_px!r}: must be a pair (f_lo, f_hi) in cycles/pixel") from None
+        if not (0.0 <= lo < hi):
+            raise StackInputError(
+                f"band_cyc_per_px=({lo}, {hi}): need 0 <= f_lo < f_hi (cycles/pixel)")
+        if hi > limit + 1e-12:
+            why = "Nyquist 0.5" if limit == nyquist else f"the optical cutoff 2 NA/lambda = {f_c:.4f}"
+            raise StackInputError(
+                f"band_cyc_per_px=({lo}, {hi}): f_hi must not exceed {why} cycles/pixel "
+                "(beyond it a pixel holds only noise)")
+    if hi <= lo:
+        raise StackInputError(
+            f"fft band ({lo:.4f}, {hi:.4f}) cycles/pixel is empty for window_px={window_px} "
+            "(the optical cutoff is below the lowest usable DFT bin); use a larger window")
+    return float(lo), float(hi)
+
+
+def hann_window(window_px: int) -> np.ndarray:
+    """Separable 2-D Hann window ``h_m h_n``, ``h_n = sin^2(pi (n + 1) / (w + 1))``, float32 (w, w)."""
+    n = np.arange(window_px)
+    h = np.sin(np.pi * (n + 1) / (window_px + 1)) ** 2
+    return np.outer(h, h).astype(np.float32)
+
+
+def _rfft_band_weights(window_px: int, band: tuple[float, float]) -> np.ndarray:
+    """Weights over the rfft2 half-plane (w, w//2 + 1): band indicator times the
+    multiplicity of each bin in the full spectrum (2 for bins with a mirror twin)."""
+    w = window_px
+    fy = np.fft.fftfreq(w)[:, None]
+    fx = np.fft.rfftfreq(w)[None, :]
+    f = np.hypot(fx, fy)
+    inband = (f >= band[0] - 1e-12) & (f <= band[1] + 1e-12)
+    mult = np.full(fx.shape, 2.0)
+    mult[:, 0] = 1.0
+    if w % 2 == 0:
+        mult[:, -1] = 1.0
+    return (inband * mult).astype(np.float32)
+
+
+def _fft_patch_energy(patches: np.ndarray, window_px: int, band) -> np.ndarray:
+    """Band energy (module docstring) of patches (..., w, w) -> (...), float32 grey^2.
+
+    The mean removal is done in the frequency domain, using linearity:
+    ``DFT[h (P - m)] = DFT[h P] - m DFT[h]`` with ``m = sum(h P) / sum(h)``.
+    """
+    h = hann_window(window_px)
+    x = np.array(patches, dtype=np.float32, order="C")  # one fast contiguous copy of the strided view
+    x *= h
+    mean = x.sum(axis=(-2, -1)) / float(h.sum())
+    spec = scipy.fft.rfft2(x, workers=-1)
+    spec -= mean[..., None, None] * scipy.fft.rfft2(h).astype(np.complex64)
+    power = np.abs(spec)
+    power *= power
+    wts = _rfft_band_weights(window_px, band)
+    norm = window_px * window_px * float((h.astype(np.float64) ** 2).sum())
+    return (np.einsum("...ij,ij->...", power, wts) / norm).astype(np.float32)
+
+
+def _fft_grid(frame: np.ndarray, window_px: int, stride_px: int, band,
+              chunk_patches: int = 40000) -> np.ndarray:
+    """FFT band energy of every patch on the stride grid of one frame -> (n_rows, n_cols)."""
+    view = np.lib.stride_tricks.sliding_window_view(frame, (window_px, window_px))[::stride_px, ::stride_px]
+    n_rows, n_cols = view.shape[:2]
+    out = np.empty((n_rows, n_cols), np.float32)
+    rows_per_chunk = max(1, chunk_patches // max(1, n_cols))
+    for r0 in range(0, n_rows, rows_per_chunk):
+        out[r0:r0 + rows_per_chunk] = _fft_patch_energy(view[r0:r0 + rows_per_chunk], window_px, band)
+    return out
+
+
+# --------------------------------------------------------------------------- local (box) measures
+
+_BORDER = cv2.BORDER_REFLECT_101
+
+
+def _box(img: np.ndarray, w: int) -> np.ndarray:
+    return cv2.boxFilter(img, cv2.CV_32F, (w, w), normalize=True, borderType=_BORDER)
+
+
+_ML_KX = np.array([[-1.0, 2.0, -1.0]], np.float32)
+
+
+def _pointwise(frame: np.ndarray, method: str, sml_threshold: float) -> np.ndarray:
+    """Per-pixel quantity averaged by the gradient/Laplacian measures (H, W) float32."""
+    if method == "tenengrad":
+        gx = cv2.Sobel(frame, cv2.CV_32F, 1, 0, ksize=3, borderType=_BORDER)
+        gy = cv2.Sobel(frame, cv2.CV_32F, 0, 1, ksize=3, borderType=_BORDER)
+        return gx * gx + gy * gy
+    if method == "sml":
+        ml = (np.abs(cv2.filter2D(frame, cv2.CV_32F, _ML_KX, borderType=_BORDER))
+              + np.abs(cv2.filter2D(frame, cv2.CV_32F, _ML_KX.T, borderType=_BORDER)))
+        if sml_threshold > 0:
+            ml = np.where(ml >= sml_threshold, ml, 0.0).astype(np.float32)
+        return ml
+    raise AssertionError(method)
+
+
+def _local_measure(frame: np.ndarray, method: str, w: int, sml_threshold: float) -> np.ndarray:
+    """Per-pixel sliding-window measure of one float32 frame (H, W)."""
+    if method in ("variance", "normalized_variance"):
+        m = _box(frame, w)
+        var = np.maximum(_box(frame * frame, w) - m * m, 0.0)
+        if method == "variance":
+            return var
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nv = np.where(m > 0, var / m, 0.0)
+        return nv.astype(np.float32)
+    return _box(_pointwise(frame, method, sml_threshold), w)
+
+
+# --------------------------------------------------------------------------- public API
+
+def _grid_centres(n: int, w: int, s: int) -> np.ndarray:
+    return (np.arange(n) * s + (w - 1) / 2.0).astype(float)
+
+
+def focus_measure_patches(stack, method: str = "fft", *, window_px: int = 15, stride_px: int | None = None,
+                          optics=None, band_cyc_per_px=None, sml_threshold: float = 0.0) -> PatchMeasures:
+    """Focus measure of each patch of a regular grid, for every frame of a stack.
+
+    Parameters
+    ----------
+    stack : array (K, H, W) or (H, W), or sequence of 2-D images
+        Grey levels (any real dtype).
+    method : {"fft", "tenengrad", "variance", "normalized_variance", "sml"}
+        See the module docstring for each formula and its units.
+    window_px : int
+        Patch side in pixels, odd, >= 3.
+    stride_px : int, optional
+        Grid stride in pixels (default ``window_px // 2``, 50 % overlap).
+    optics : object, optional
+        With ``numerical_aperture``, ``wavelength_m``, ``object_pixel_m``: bounds the
+        ``"fft"`` band by the optical cutoff 2 NA / lambda.
+    band_cyc_per_px : (float, float), optional
+        ``"fft"`` band (f_lo, f_hi) in cycles per pixel (default :func:`fft_band`).
+    sml_threshold : float
+        Nayar & Nakagawa's threshold T1 on the modified Laplacian, grey levels.
+
+    Returns
+    -------
+    PatchMeasures
+        ``values`` of shape (K, n_rows, n_cols), float32 (a 2-D input gives K = 1).
+        Patch (i, j) covers rows ``i s .. i s + w - 1`` and columns ``j s .. j s + w - 1``.
+        For the local measures the value is exactly the mean of the per-pixel
+        quantity over the patch.
+    """
+    arr = as_stack(stack)
+    _check_method(method)
+    w = _check_window(window_px, arr.shape[1:])
+    s = max(1, w // 2) if stride_px is None else int(stride_px)
+    if s < 1:
+        raise StackInputError(f"stride_px={stride_px!r}: must be a positive integer")
+    h_img, w_img = arr.shape[1:]
+    n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
+    out = np.empty((arr.shape[0], n_rows, n_cols), np.float32)
+    c = (w - 1) // 2
+    for k, frame in enumerate(arr):
+        if method == "fft":
+            out[k] = _fft_grid(frame, w, s, fft_band(w, optics, band_cyc_per_px))
+        else:
+            full = _local_measure(frame, method, w, sml_threshold)
+            out[k] = full[c:c + (n_rows - 1) * s + 1:s, c:c + (n_cols - 1) * s + 1:s]
+    return PatchMeasures(out, _grid_centres(n_rows, w, s), _grid_centres(n_cols, w, s), w, s)
+
+
+def focus_measure(stack, method: str = "fft", *, window_px: int = 15, stride_px: int | None = None,
+                  optics=None, band_cyc_per_px=None, sml_threshold: float = 0.0) -> np.ndarray:
+    """Focus measure per image pixel: the measure of the window centred on each pixel.
+
+    Parameters are those of :func:`focus_measure_patches`. The local measures
+    (``tenengrad``, ``variance``, ``normalized_variance``, ``sml``) are computed exactly
+    at every pixel with a ``window_px`` box filter (``stride_px`` is ignored). ``"fft"``
+    is computed on the patch grid of stride ``stride_px`` (default ``window_px // 2``)
+    and interpolated bilinearly to every pixel (values beyond the outermost patch
+    centres are held); ``stride_px=1`` evaluates it at every pixel.
+
+    Returns
+    -------
+    ndarray, float32, shape (K, H, W) (or (H, W) for a single 2-D image).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> sharp = rng.normal(128, 20, (64, 64))
+    >>> blurred = cv2.GaussianBlur(sharp, (0, 0), 2.0)
+    >>> f = focus_measure(np.stack([blurred, sharp]), "tenengrad", window_px=9)
+    >>> bool((f[1] > f[0]).all())
+    True
+    """
+    single = isinstance(stack, np.ndarray) and stack.ndim == 2
+    arr = as_stack(stack)
+    _check_method(method)
+    w = _check_window(window_px, arr.shape[1:])
+    k, h_img, w_img = arr.shape
+    if method != "fft":
+        out = np.empty(arr.shape, np.float32)
+        for i, frame in enumerate(arr):
+            out[i] = _local_measure(frame, method, w, sml_threshold)
+    else:
+        pm = focus_measure_patches(arr, "fft", window_px=w, stride_px=stride_px, optics=optics,
+                                   band_cyc_per_px=band_cyc_per_px)
+        out = upsample_patch_grid(pm, (h_img, w_img))
+    return out[0] if single else out
+
+
+def upsample_patch_grid(pm: PatchMeasures, shape_hw) -> np.ndarray:
+    """Bilinear interpolation of per-patch values (K, n_rows, n_cols) to every pixel (K, H, W).
+
+    Pixel (r, c) takes the value at fractional grid position
+    ``((r - r_0) / s, (c - c_0) / s)`` with ``r_0, c_0`` the first patch centre, clamped
+    to the grid (values beyond the outer patch centres are held), via ``cv2.remap``.
+    """
+    h_img, w_img = shape_hw
+    s = pm.stride_px
+    gy = np.clip((np.arange(h_img) - pm.centre_rows_px[0]) / s, 0, len(pm.centre_rows_px) - 1)
+    gx = np.clip((np.arange(w_img) - pm.centre_cols_px[0]) / s, 0, len(pm.centre_cols_px) - 1)
+    map_x = np.broadcast_to(gx[None, :], (h_img, w_img)).astype(np.float32)
+    map_y = np.broadcast_to(gy[:, None], (h_img, w_img)).astype(np.float32)
+    out = np.empty((pm.values.shape[0], h_img, w_img), np.float32)
+    for i, grid in enumerate(pm.values):
+        out[i] = cv2.remap(np.ascontiguousarray(grid), map_x, map_y, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def region_focus_measure(image, method: str = "fft", *, optics=None, band_cyc_per_px=None,
+                         sml_threshold: float = 0.0) -> float:
+    """One focus measure for a whole image region (e.g. a tracked feature's patch).
+
+    The region is one window: for ``"fft"`` the band energy of the whole Hann-windowed
+    region (band from :func:`fft_band` with ``window_px`` the smaller side), for the
+    local measures the mean of the per-pixel quantity over the region. This is the
+    scalar a focus servo climbs.
+    """
+    arr = as_stack(image, name="image")
+    if arr.shape[0] != 1:
+        raise StackInputError(f"image: shape {np.shape(image)} is not one 2-D region")
+    _check_method(method)
+    region = arr[0]
+    side = min(region.shape)
+    if side < 3:
+        raise StackInputError(f"image: region {region.shape[1]}x{region.shape[0]} px is smaller than 3x3")
+    if method == "fft":
+        w = side if side % 2 else side - 1
+        r0, c0 = (region.shape[0] - w) // 2, (region.shape[1] - w) // 2
+        patch = region[r0:r0 + w, c0:c0 + w]
+        return float(_fft_patch_energy(patch, w, fft_band(w, optics, band_cyc_per_px)))
+    if method in ("variance", "normalized_variance"):
+        var = float(region.astype(np.float64).var())
+        if method == "variance":
+            return var
+        mean = float(region.mean())
+        return var / mean if mean > 0 else 0.0
+    return float(np.mean(_pointwise(region, method, sml_threshold), dtype=np.float64))
