@@ -166,7 +166,46 @@ def axis_loop(J, K, T: float, axis: int, stage=None, latency_frames: int = 0) ->
     E = np.eye(n)
     E[axis, axis] = 0.0
     closed = control.feedback(G, E)
-    return control.ss(closed.A, closed.B[:, [axis]], closed.C[[axis], :], closed.D[[axis]][:, [axis]], dt=G.dt)
+    return minimal(control.ss(closed.A, closed.B[:, [axis]], closed.C[[axis], :], closed.D[[axis]][:, [axis]],
+                              dt=G.dt))
+
+
+def _reachable_basis(A: np.ndarray, B: np.ndarray, rtol: float) -> np.ndarray:
+    """Orthonormal basis of the reachable subspace span{B, AB, A^2 B, ...} (orthogonalised Krylov)."""
+    n = A.shape[0]
+    scale = max(np.linalg.norm(B), 1e-300)
+    V = np.zeros((n, 0))
+    new = B
+    for _ in range(n):
+        new = new - V @ (V.T @ new)
+        u, s, _ = np.linalg.svd(new, full_matrices=False)
+        keep = s > rtol * scale
+        if not keep.any():
+            break
+        V = np.hstack([V, u[:, keep]])
+        new = A @ u[:, keep]
+    return V
+
+
+def minimal(sys: control.StateSpace, rtol: float = 1e-9) -> control.StateSpace:
+    """Drop the unreachable and unobservable states of a state-space model.
+
+    An orthogonal projection on the reachable subspace, then on the observable one (its
+    dual), with singular values below ``rtol`` times the input (output) matrix's norm
+    treated as zero. ``control.minreal`` would need slycot; this is the textbook Kalman
+    decomposition, enough for the small loops here (tens of states). Loops with states
+    the input never reaches (the other axes of a decoupled stage) otherwise show
+    spurious crossings in ``control.stability_margins``.
+    """
+    A, B, C, D = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
+    if A.shape[0] == 0:
+        return sys
+    V = _reachable_basis(A, B, rtol)
+    A, B, C = V.T @ A @ V, V.T @ B, C @ V
+    if A.shape[0]:
+        W = _reachable_basis(A.T, C.T, rtol)
+        A, B, C = W.T @ A @ W, W.T @ B, C @ W
+    return control.ss(A, B, C, D, dt=sys.dt)
 
 
 def max_stable_latency(J, K, T: float, stage=None, limit_frames: int = 30) -> int:
@@ -192,8 +231,11 @@ def margins(loop: control.LTI) -> tuple[float, float]:
     (``z = -1``), which is where an integrating loop ``g/(z - 1)`` crosses (gain margin
     ``2/g``); that crossing is added here from ``L(-1)``.
     """
+    if isinstance(loop, control.StateSpace) and loop.nstates == 0 and not np.any(loop.D):
+        return math.inf, math.inf  # no loop at all (K = 0)
     with warnings.catch_warnings():  # an integrator's pole at z = 1 meets w = 0 in the frequency search
         warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.filterwarnings("ignore", message="stability_margins: Falling back")
         gm, pm, *_ = control.stability_margins(loop)
     gm = math.inf if gm is None or not np.isfinite(gm) else float(gm)
     pm = math.inf if pm is None or not np.isfinite(pm) else float(pm)

@@ -1,0 +1,132 @@
+"""``microservo analyze [SCENARIO.toml] [--objectives 20X,100X,...] --out DIR``.
+
+The python-control prediction of a design at each objective: DIR/analysis.json (per
+objective: poles, stable, damping, settling_time_s, overshoot_pct, gain_margin_db,
+phase_margin_deg, max_stable_latency_frames, ...), DIR/pole_map.png (closed-loop poles
+as Q sweeps ``--q-range``, unit circle drawn), DIR/step_response.png (predicted steps of
+the objectives) and a table on stdout. Exit 0 when every design is stable, 1 when one
+is not (it is flagged in the table and the JSON), 2 on a user error.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from cosim.cli import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "analyze", help="predict stability, margins and step response of the design (python-control)",
+        description="Linear analysis of the discretized visual-servo loop (eq. 15 closed by eq. 17) at each "
+                    "objective: closed-loop poles, damping, settling time, overshoot, gain/phase margins, "
+                    "largest stable latency; a pole map as Q varies and the predicted step responses.")
+    p.add_argument("scenario", nargs="?", help="scenario TOML file (omit for the defaults)")
+    p.add_argument("--objectives", default=None,
+                   help="comma-separated objectives (default: 20X,100X,200X,500X)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set controller.latency_frames=1 (repeatable)")
+    p.add_argument("--q-range", default="0.01:1000:41", metavar="LO:HI:N",
+                   help="Q values of the pole map, N log-spaced from LO to HI (1/px^2); default 0.01:1000:41")
+    p.add_argument("--ideal-stage", action="store_true",
+                   help="model the stage as the ideal integrator T/(z-1) of eq. 15 instead of its PID loop")
+    p.set_defaults(func=handle)
+
+
+def _objectives(text: str | None) -> list[str]:
+    from analysis.design import OBJECTIVES, objective_names
+
+    if text is None:
+        return list(OBJECTIVES)
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    known = objective_names()
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise UserError(f"--objectives {text!r}: unknown objective(s) {', '.join(bad) or '(none given)'}; "
+                        f"known: {', '.join(known)}")
+    return names
+
+
+def _q_range(text: str) -> np.ndarray:
+    try:
+        lo, hi, n = text.split(":")
+        lo, hi, n = float(lo), float(hi), int(n)
+        if not (0 < lo < hi and np.isfinite(hi) and n >= 2):
+            raise ValueError
+    except ValueError:
+        raise UserError(f"--q-range {text!r}: must be LO:HI:N with 0 < LO < HI (1/px^2) and N >= 2 points") from None
+    return np.logspace(np.log10(lo), np.log10(hi), n)
+
+
+def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True) -> dict:
+    """Compute the figures of ``scenario``'s design at each objective and write DIR's files.
+
+    Returns the analysis dict written to DIR/analysis.json.
+    """
+    from analysis import design as dz
+    from cosim.files import write_json
+
+    designs = {name: dz.design_from_scenario(scenario, name, stage_dynamics) for name in objectives}
+    stage = dz.stage_for(next(iter(designs.values())))
+    results, loci, steps = {}, {}, {}
+    for name, d in designs.items():
+        results[name] = dz.figures(d, stage)
+        loci[name] = (q_values, dz.pole_locus(d, name, q_values, stage))
+        sys = dz.closed_loop(d, stage)
+        if results[name]["stable"]:
+            steps[name] = dz.step_response(sys, dz.design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
+        results[name]["preflight_problems"] = dz.preflight(d, stage=stage)
+    first = next(iter(designs.values()))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = {
+        "tool": "microservo analyze",
+        "scenario_source": getattr(scenario, "source", None),
+        "seed": int(scenario.run.seed),
+        "T_s": first.T_s,
+        "stage_model": results[next(iter(results))]["stage_model"],
+        "settling_band": dz.SETTLING_BAND,
+        "step_px": first.step_px,
+        "preflight_thresholds": {"min_gain_margin_db": dz.MIN_GAIN_MARGIN_DB,
+                                 "min_phase_margin_deg": dz.MIN_PHASE_MARGIN_DEG},
+        "objectives": results,
+        "pole_map": {"q_values_per_px2": list(map(float, q_values)),
+                     "poles": {k: [[[float(z.real), float(z.imag)] for z in row] for row in v[1]]
+                               for k, v in loci.items()}},
+    }
+    write_json(out / "analysis.json", data)
+    dz.plot_pole_map(loci, out / "pole_map.png",
+                     title=f"Closed-loop poles as Q varies (l = {first.l} ({first.l_space}), "
+                           f"latency {first.latency_frames})")
+    dz.plot_steps(steps, out / "step_response.png", first.step_px)
+    return data
+
+
+def handle(args) -> int:
+    from analysis import design as dz
+    from analysis.models import ModelError
+    from controllers.law import LawError
+    from cosim import scenario as scenario_mod
+
+    objectives = _objectives(args.objectives)
+    q_values = _q_range(args.q_range)
+    try:
+        scenario = scenario_mod.load(args.scenario, args.overrides)
+    except scenario_mod.ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        data = analyze(scenario, objectives, args.out, q_values, stage_dynamics=not args.ideal_stage)
+    except (dz.DesignInputError, LawError, ModelError) as exc:
+        raise UserError(str(exc)) from None
+    rows = list(data["objectives"].values())
+    print(f"stage model: {data['stage_model']}; T = {data['T_s']:.5f} s; step {data['step_px']:g} px")
+    print(dz.format_table(rows))
+    unstable = [r["objective"] for r in rows if not r["stable"]]
+    for r in rows:
+        for problem in r["preflight_problems"]:
+            print(f"warning: {problem}")
+    print(f"results in {args.out}")
+    return 1 if unstable else 0

@@ -1,0 +1,493 @@
+"""Per-design figures and sweeps of the visual-servo loop (eqs. 15, 17) with python-control.
+
+A *design* is an objective (its optics set the image Jacobian), a feature set, the
+weights ``Q`` (1/px^2) and ``L`` (px^2 s^2/m^2), the latency in frames, the vision
+period ``T`` and whether the stage's closed PID loop replaces the ideal integrator.
+:func:`figures` gives its closed-loop poles, stability, damping, step figures, margins
+and largest stable latency; :func:`sweep` tabulates designs across objectives and
+weights; :func:`preflight` lists the problems ``microservo run`` refuses to run.
+
+What the paper's numbers imply (one feature at the image centre, pure translation,
+ideal stage, ``T = 1/30 s``): the pole is ``p = L / (T^2 J^2 Q + L)`` per axis with
+``J = m / s`` px/m, ``s = 87.5 um``::
+
+    objective  J (px/m)    Q (Table 1)  T^2 J^2 Q      p at L = 1e8
+    20X        2.286e5     90           5.22e9         1.9e-2
+    100X       1.143e6     75           1.09e11        9.2e-4
+    200X       2.286e6     100          5.80e11        1.7e-4
+    500X       5.714e6     75           2.72e12        3.7e-5
+
+``J^2`` spans a factor 625 from 20X to 500X while Table 1's Q varies only by 4/3, so
+no single ``L`` gives the same pole at every objective: with ``L << T^2 J^2 Q`` (any
+``L`` below ~1e8) the loop is deadbeat-like at all four (one-frame settling), and the
+settling time the paper reports (~0.1 s, three frames) is set by the latency and the
+stage's own dynamics, not by Q. For the pole to be 0.5 at every objective ``L`` would
+have to be ``T^2 J^2 Q``, i.e. 5.2e9 at 20X but 2.7e12 at 500X.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import control
+import numpy as np
+
+from analysis import models
+from cosim.files import save_figure
+from cosim.scenario import TABLE1_Q as _SCENARIO_TABLE1_Q
+from cosim.scenario import ControllerSection as _ScenarioController
+
+#: Vision period (s): the paper closes the loop at the 30 Hz frame rate.
+T_DEFAULT_S = 1.0 / 30.0
+#: Table 1's experimentally tuned diagonal of Q (1/px^2) per objective (the scenario schema's copy).
+TABLE1_Q = dict(_SCENARIO_TABLE1_Q)
+#: How ``l`` is read: "image" (the scenario's and the master's reading): ``L = l J^T J``
+#: (``controllers.law.image_space_weight``, l in s^2, the command weighed by the image
+#: motion it causes); "stage": L itself in px^2 s^2/m^2 (times the identity if scalar).
+L_SPACES = ("image", "stage")
+#: Default weight and its reading: the scenario schema's (``cosim.scenario``), so that
+#: ``analyze`` predicts what ``run`` simulates. p = l/(T^2 q + l) at every objective.
+DEFAULT_L = float(_ScenarioController().l)
+DEFAULT_L_SPACE = "image"
+#: The earlier provisional stage-space choice, L = 1e8 px^2 s^2/m^2 (p(20X) ~ 0.02,
+#: deadbeat-like elsewhere); kept for comparison (``l_space="stage"``).
+STAGE_SPACE_L = 1.0e8
+#: Objectives of the paper, in Table 1's order.
+OBJECTIVES = ("20X", "100X", "200X", "500X")
+#: preflight thresholds: below these margins a design is reported as a problem.
+MIN_GAIN_MARGIN_DB = 3.0
+MIN_PHASE_MARGIN_DEG = 20.0
+#: Settling band of control.step_info (2 %).
+SETTLING_BAND = 0.02
+#: Largest latency (frames) that max_stable_latency_frames searches.
+LATENCY_SEARCH_FRAMES = 30
+#: Horizon of the predicted step (frames); a response not settled by then has no settling time.
+STEP_HORIZON_FRAMES = 300
+
+
+class DesignInputError(ValueError):
+    """A design input that cannot be analysed; the message names the field, value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class DesignInputs:
+    """The inputs of one design (until the scenario file is wired in, these are the defaults).
+
+    Parameters
+    ----------
+    objective : str
+        Objective name in ``cosim.optics.catalog()`` ("20X", "100X", "200X", "500X").
+    q : float or array or None
+        Q in 1/px^2: a scalar (times the identity), the diagonal (2M,) or the full
+        (2M, 2M) matrix. None takes Table 1's value for the objective.
+    l : float or array
+        The control weight, read as ``l_space`` says. "image": l in s^2, a scalar or one
+        value per dof, ``L = l J^T J``. "stage": L in px^2 s^2/m^2, a scalar (times the
+        identity), the diagonal (n,) or the full (n, n) matrix.
+    l_space : str
+        "image" (default, as the scenario and the master) or "stage".
+    latency_frames : int
+        Whole frames ``d`` between the frame and the command reaching the stage.
+    features_px : tuple of (col, row) or None
+        Feature positions in pixels; None is one feature at the image centre.
+    dofs : tuple of str
+        Controlled stage degrees of freedom (``controllers.jacobian`` names).
+    T_s : float
+        Vision period, s.
+    stage_dynamics : bool
+        True: the stage's closed PID loop from the FMU's parameters
+        (:mod:`analysis.stage_model`); False: the ideal integrator of eq. (15).
+    step_px : float
+        Size of the step in the predicted step response, px (the paper's 50).
+    stage_params : dict
+        StageServo FMU parameter overrides by name (SI), as the scenario's ``[stage] params``.
+    """
+
+    objective: str = "100X"
+    q: object = None
+    l: object = DEFAULT_L
+    l_space: str = DEFAULT_L_SPACE
+    latency_frames: int = 0
+    features_px: tuple | None = None
+    dofs: tuple = ("x", "y")
+    T_s: float = T_DEFAULT_S
+    stage_dynamics: bool = True
+    step_px: float = 50.0
+    stage_params: dict = dataclasses.field(default_factory=dict)
+
+    def replace(self, **changes) -> "DesignInputs":
+        return dataclasses.replace(self, **changes)
+
+
+#: Radius (px) of the ring on which :func:`design_from_scenario` places automatically
+#: chosen features when the design rotates (the translation columns do not depend on it).
+AUTO_FEATURE_RING_PX = 100.0
+
+
+def design_from_scenario(scenario, objective: str | None = None, stage_dynamics: bool = True) -> DesignInputs:
+    """The design inputs of a ``cosim.scenario.Scenario`` (optionally at another objective).
+
+    Q, L, dofs, latency and ``T = 1/frame_rate_hz`` come from the scenario; Q None keeps
+    Table 1's value for whichever objective is analysed. Features: ``points_px`` when
+    given; otherwise ``features.count`` features (the scene picks them at run time). For
+    x/y translation their positions do not enter J, so they sit at the image centre;
+    with theta they are spread on a ring of ``AUTO_FEATURE_RING_PX`` around it.
+    """
+    from cosim.master import table1_stage_params
+
+    c = scenario.controller
+    pts = scenario.features.points_px
+    if pts:
+        features = tuple(tuple(float(v) for v in p) for p in pts)
+    else:
+        n = int(scenario.features.count)
+        name = objective or scenario.optics.objective
+        w, h = _optics(name).image_size
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        r = AUTO_FEATURE_RING_PX if "theta" in c.dofs and n > 1 else 0.0
+        ang = 2 * np.pi * np.arange(n) / n
+        features = tuple((cx + r * np.cos(a), cy + r * np.sin(a)) for a in ang)
+    return DesignInputs(
+        objective=objective or scenario.optics.objective,
+        q=c.q, l=c.l, l_space="image", latency_frames=int(c.latency_frames), features_px=features,
+        dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
+        step_px=float(scenario.step.px) or 50.0, stage_params=dict(table1_stage_params(scenario)),
+    )
+
+
+def objective_names() -> list[str]:
+    """Names of the objectives the optics catalogue knows."""
+    from cosim import optics
+
+    return list(optics.catalog())
+
+
+def _optics(name: str):
+    from cosim import optics
+
+    names = list(optics.catalog())
+    if name not in names:
+        raise DesignInputError(f"objective = {name!r}: unknown objective; known: {', '.join(names)}")
+    return optics.objective(name)
+
+
+def _weight(value, size: int, field: str, unit: str) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.ndim == 0:
+        out = float(a) * np.eye(size)
+    elif a.shape == (size,):
+        out = np.diag(a)
+    elif a.shape == (size, size):
+        out = a
+    else:
+        raise DesignInputError(f"{field}: shape {a.shape}; must be a scalar, ({size},) or ({size}, {size}) [{unit}]")
+    if not np.all(np.isfinite(out)):
+        raise DesignInputError(f"{field} = {value!r}: must be finite [{unit}]")
+    return out
+
+
+@dataclass(frozen=True)
+class DesignMatrices:
+    """J (2M, n) px/m, Q (2M, 2M) 1/px^2, L (n, n) px^2 s^2/m^2, K (n, 2M) m/s per px."""
+
+    J: np.ndarray
+    Q: np.ndarray
+    L: np.ndarray
+    K: np.ndarray
+
+
+def design_matrices(design: DesignInputs) -> DesignMatrices:
+    """Jacobian, weights and the eq. (17) gain ``K = (T^2 J^T Q J + L)^-1 T J^T Q`` of a design.
+
+    Q positive semi-definite and L positive definite are checked by
+    ``controllers.law.ControlledActiveVision`` (its ``DesignError`` propagates).
+    """
+    from controllers.jacobian import stage_jacobian
+    from controllers.law import ControlledActiveVision, gain_matrix
+
+    opt = _optics(design.objective)
+    if design.features_px is None:
+        w, h = opt.image_size
+        points = np.array([[(w - 1) / 2.0, (h - 1) / 2.0]])
+    else:
+        points = np.atleast_2d(np.asarray(design.features_px, dtype=float))
+        if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
+            raise DesignInputError(f"features_px: shape {points.shape}; must be (M, 2) pixel (col, row) pairs, M >= 1")
+    J = np.asarray(stage_jacobian(points, opt, (0.0, 0.0, 0.0, 0.0), dofs=tuple(design.dofs)), dtype=float)
+    m2, n = J.shape
+    q = TABLE1_Q.get(design.objective) if design.q is None else design.q
+    if q is None:
+        raise DesignInputError(f"q: no Table 1 value for objective {design.objective!r}; give Q explicitly")
+    Q = _weight(q, m2, "Q", "1/px^2")
+    if design.l_space == "image":
+        from controllers.law import image_space_weight
+
+        l = np.asarray(design.l, dtype=float)
+        if l.ndim > 1 or (l.ndim == 1 and l.shape != (n,)):
+            raise DesignInputError(f"l = {design.l!r}: with l_space = 'image' it must be a number or one value per dof "
+                                   f"({n} values, s^2)")
+        L = image_space_weight(J, l)
+    elif design.l_space == "stage":
+        L = _weight(design.l, n, "L", "px^2 s^2/m^2")
+    else:
+        raise DesignInputError(f"l_space = {design.l_space!r}: must be one of {', '.join(L_SPACES)}")
+    ControlledActiveVision(Q, L, design.T_s)  # validation: Q PSD, L PD, T > 0
+    K = np.asarray(gain_matrix(J, Q, L, design.T_s), dtype=float)
+    return DesignMatrices(J=J, Q=Q, L=L, K=K)
+
+
+def stage_for(design: DesignInputs):
+    """The discrete per-axis stage models of a design (None for the ideal integrator)."""
+    if not design.stage_dynamics:
+        return None
+    from analysis import stage_model
+
+    return stage_model.discrete_stage_models(design.T_s, design.dofs, design.stage_params)
+
+
+def closed_loop(design: DesignInputs, stage=None, latency_frames: int | None = None) -> control.StateSpace:
+    """The closed servo loop ``x_D -> x`` (px -> px) of a design, :func:`analysis.models.servo_loop`."""
+    mats = design_matrices(design)
+    stage = stage_for(design) if stage is None else stage
+    d = design.latency_frames if latency_frames is None else latency_frames
+    return models.servo_loop(mats.J, mats.K, design.T_s, stage, d)
+
+
+def _finite_or_none(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def damping(sys: control.StateSpace):
+    """Natural frequency (rad/s) and damping ratio of each pole (``control.damp``, z = e^{sT}).
+
+    A pole at ``z = 0`` (deadbeat) has no equivalent s-plane pole; it is reported with
+    damping 1 and natural frequency None (infinite).
+    """
+    poles = sys.poles()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wn, zeta, _ = control.damp(sys, doprint=False)
+    out = []
+    for z, w, c in zip(poles, wn, zeta):
+        if abs(z) < 1e-12:
+            out.append((None, 1.0))
+        else:
+            out.append((_finite_or_none(w), _finite_or_none(c)))
+    return poles, out
+
+
+def figures(design: DesignInputs, stage=None) -> dict:
+    """Every figure of one design, as a JSON-ready dict (SI units; px for the step).
+
+    Keys: objective, q, l, latency_frames, stage_model, T_s, poles ([re, im] pairs),
+    spectral_radius, stable, damping (per pole: wn_rad_s, zeta), min_damping,
+    rise_time_s, settling_time_s (2 % band), overshoot_pct (step of ``step_px`` on the
+    x coordinate of every feature, response of feature 1's x), gain_margin_db and
+    phase_margin_deg (smallest over axes, None when infinite; per axis in ``margins_per_axis``: loop broken
+    at that plant input, other axes closed), max_stable_latency_frames,
+    ideal_poles (eq. 15 closed by eq. 17 without latency or stage dynamics, ``eig(I - T K J)``;
+    ``L/(T^2 J^2 Q + L)`` per axis for one feature in pure translation, ``l/(T^2 q + l)``
+    for the image-space weight).
+    Non-finite values are None.
+    """
+    mats = design_matrices(design)
+    stage = stage_for(design) if stage is None else stage
+    T = design.T_s
+    d = int(design.latency_frames)
+    sys = models.servo_loop(mats.J, mats.K, T, stage, d)
+    poles, damp = damping(sys)
+    rho = float(np.max(np.abs(poles), initial=0.0))
+    stable = rho < 1.0
+    info = step_figures(sys, mats.J, T) if stable else None
+    margins = {}
+    for i, name in enumerate(design.dofs):
+        margins[name] = models.margins(models.axis_loop(mats.J, mats.K, T, i, stage, d))
+    gm_min = min(gm for gm, _ in margins.values())
+    pm_min = min(pm for _, pm in margins.values())
+    zetas = [z for _, z in damp if z is not None]
+    ideal = np.sort_complex(np.linalg.eigvals(np.eye(mats.J.shape[1]) - T * mats.K @ mats.J))
+    return {
+        "objective": design.objective,
+        "q_per_px2": float(mats.Q[0, 0]) if np.allclose(mats.Q, mats.Q[0, 0] * np.eye(len(mats.Q))) else mats.Q.tolist(),
+        "l": np.asarray(design.l, dtype=float).tolist(),
+        "l_space": design.l_space,
+        "L_px2_s2_per_m2": mats.L.tolist(),
+        "latency_frames": d,
+        "stage_model": "stage PID loop (FMU parameters)" if stage is not None else "ideal integrator T/(z-1)",
+        "T_s": T,
+        "poles": [[float(p.real), float(p.imag)] for p in poles],
+        "spectral_radius": rho,
+        "stable": bool(stable),
+        "damping": [{"wn_rad_s": w, "zeta": z} for w, z in damp],
+        "min_damping": min(zetas) if zetas else None,
+        "rise_time_s": None if info is None else info["rise_time_s"],
+        "settling_time_s": None if info is None else info["settling_time_s"],
+        "overshoot_pct": None if info is None else info["overshoot_pct"],
+        "gain_margin_db": _finite_or_none(gm_min),
+        "phase_margin_deg": _finite_or_none(pm_min),
+        "margins_per_axis": {k: {"gain_margin_db": _finite_or_none(gm), "phase_margin_deg": _finite_or_none(pm)}
+                             for k, (gm, pm) in margins.items()},
+        "max_stable_latency_frames": models.max_stable_latency(mats.J, mats.K, T, stage, LATENCY_SEARCH_FRAMES),
+        "ideal_poles": [[float(p.real), float(p.imag)] for p in ideal],
+    }
+
+
+def step_input(J: np.ndarray) -> np.ndarray:
+    """Reference direction of the step: every feature's x coordinate moved by 1 px.
+
+    That is the image of a stage translation along the first controlled axis for any
+    feature set (a rigid image shift), and for one feature a step on one coordinate.
+    """
+    r = np.zeros(J.shape[0])
+    r[0::2] = 1.0
+    return r
+
+
+def step_response(sys: control.StateSpace, J: np.ndarray, T: float, step_px: float = 1.0,
+                  n_frames: int = STEP_HORIZON_FRAMES):
+    """Predicted response of feature 1's x (px) to a ``step_px`` step of :func:`step_input`.
+
+    Returns ``(t_s, x_px)`` at the frame times ``0, T, ..., n_frames T``.
+    """
+    r = step_input(J) * step_px
+    siso = control.ss(sys.A, sys.B @ r[:, None], sys.C[[0], :], sys.D[[0], :] @ r[:, None], dt=sys.dt)
+    t = np.arange(n_frames + 1) * T
+    resp = control.step_response(siso, T=t)
+    return resp.time, np.squeeze(resp.outputs)
+
+
+def step_figures(sys: control.StateSpace, J: np.ndarray, T: float) -> dict:
+    """``control.step_info`` (2 % settling band) of the predicted unit step, in s and %.
+
+    A response that has not settled within ``STEP_HORIZON_FRAMES`` gets settling_time_s None.
+    """
+    t, y = step_response(sys, J, T, 1.0)
+    yfinal = float(np.squeeze(sys.C[[0], :] @ np.linalg.solve(np.eye(sys.nstates) - sys.A, sys.B @ step_input(J))
+                              + sys.D[[0], :] @ step_input(J))) if sys.nstates else float(y[-1])
+    info = control.step_info(y, T=t, yfinal=yfinal, SettlingTimeThreshold=SETTLING_BAND)
+    settled = np.all(np.abs(y[-10:] - yfinal) <= SETTLING_BAND * abs(yfinal))
+    return {
+        "rise_time_s": float(info["RiseTime"]),
+        "settling_time_s": float(info["SettlingTime"]) if settled else None,
+        "overshoot_pct": float(info["Overshoot"]),
+        "final_value": yfinal,
+    }
+
+
+def preflight(design, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
+              min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG, stage=None) -> list[str]:
+    """Problems of a design that ``microservo run`` refuses without ``--allow-unstable``.
+
+    Returns an empty list for a design that is stable with at least the given margins,
+    else one sentence per problem (instability with its spectral radius, each axis
+    whose gain or phase margin falls short). ``design`` is a :class:`DesignInputs` or a
+    ``cosim.scenario.Scenario`` (what ``cosim.cmd_run.PREFLIGHT`` is called with).
+    """
+    if not isinstance(design, DesignInputs):
+        design = design_from_scenario(design)
+    f = figures(design, stage)
+    problems = []
+    label = f"{design.objective} (Q={f['q_per_px2']}, l={f['l']} ({design.l_space}), latency {f['latency_frames']} frames)"
+    if not f["stable"]:
+        problems.append(f"{label}: unstable, largest closed-loop pole |z| = {f['spectral_radius']:.4f} >= 1")
+    for axis, m in f["margins_per_axis"].items():
+        gm, pm = m["gain_margin_db"], m["phase_margin_deg"]
+        if gm is not None and gm < min_gain_margin_db:
+            problems.append(f"{label}: axis {axis} gain margin {gm:.2f} dB < {min_gain_margin_db} dB")
+        if pm is not None and pm < min_phase_margin_deg:
+            problems.append(f"{label}: axis {axis} phase margin {pm:.1f} deg < {min_phase_margin_deg} deg")
+    return problems
+
+
+def sweep(base: DesignInputs, objectives: Iterable[str] = OBJECTIVES, q_values: Sequence | None = None,
+          l_values: Sequence | None = None, stage=None) -> list[dict]:
+    """:func:`figures` for every objective x Q x L (None: the base design's value).
+
+    Each row is the figures dict; a row whose design is unstable has ``stable`` False.
+    """
+    rows = []
+    stage_cache = stage_for(base) if stage is None else stage
+    for obj in objectives:
+        for q in (q_values if q_values is not None else [base.q]):
+            for l in (l_values if l_values is not None else [base.l]):
+                rows.append(figures(base.replace(objective=obj, q=q, l=l), stage_cache))
+    return rows
+
+
+def pole_locus(base: DesignInputs, objective: str, q_values: Sequence, stage=None) -> np.ndarray:
+    """Closed-loop poles (complex, shape (len(q_values), n_poles)) of a design as Q varies."""
+    stage = stage_for(base) if stage is None else stage
+    out = [closed_loop(base.replace(objective=objective, q=q), stage).poles() for q in q_values]
+    return np.array([np.sort_complex(p) for p in out])
+
+
+TABLE_HEADERS = ["objective", "Q 1/px2", "l", "d", "|z|max", "stable", "settle s", "OS %", "GM dB", "PM deg",
+                 "d_max"]
+
+
+def table_rows(rows: Sequence[dict]) -> list[list]:
+    """Rows for ``cosim.terminal.format_table(TABLE_HEADERS, ...)`` from figures dicts."""
+    out = []
+    for r in rows:
+        q = r["q_per_px2"] if not isinstance(r["q_per_px2"], list) else "matrix"
+        l = r["l"] if not isinstance(r["l"], list) else "per dof"
+        out.append([r["objective"], q, l, r["latency_frames"], round(r["spectral_radius"], 6),
+                    "yes" if r["stable"] else "NO (unstable)", r["settling_time_s"], r["overshoot_pct"],
+                    r["gain_margin_db"] if r["gain_margin_db"] is not None else "inf",
+                    r["phase_margin_deg"] if r["phase_margin_deg"] is not None else "inf",
+                    r["max_stable_latency_frames"]])
+    return out
+
+
+def format_table(rows: Sequence[dict]) -> str:
+    """A fixed-width text table of figures rows (one line per design)."""
+    from cosim.terminal import format_table as _fmt
+
+    return _fmt(TABLE_HEADERS, table_rows(rows))
+
+
+def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies") -> None:
+    """Pole-locus plot (matplotlib, Agg): ``loci`` maps objective -> (q_values, poles array
+    from :func:`pole_locus`); the unit circle is drawn. Written atomically to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    th = np.linspace(0, 2 * np.pi, 400)
+    ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8, label="|z| = 1")
+    for (name, (qs, poles)), color in zip(loci.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        ax.scatter(poles.real.ravel(), poles.imag.ravel(), s=10, color=color, label=f"{name} (Q {min(qs):g}..{max(qs):g})")
+        ax.plot(poles[-1].real, poles[-1].imag, "x", color=color, ms=8)
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.15, 1.15)
+    ax.set_ylim(-1.15, 1.15)
+    ax.axhline(0, color="0.8", lw=0.5)
+    ax.axvline(0, color="0.8", lw=0.5)
+    ax.set_xlabel("Re z")
+    ax.set_ylabel("Im z")
+    ax.set_title(title + " (x: largest Q)")
+    ax.legend(fontsize=8, loc="lower left")
+    save_figure(fig, path)
+
+
+def plot_steps(steps: dict, path, step_px: float) -> None:
+    """Predicted step responses: ``steps`` maps objective -> (t_s, x_px). Written atomically (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, (t, y) in steps.items():
+        ax.step(t, y, where="post", label=name)
+    ax.axhspan(step_px * (1 - SETTLING_BAND), step_px * (1 + SETTLING_BAND), color="0.9", label="2 % band")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("feature x (px)")
+    ax.set_title(f"Predicted {step_px:g} px step response (frame times)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
