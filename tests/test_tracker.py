@@ -1,0 +1,255 @@
+"""SSD tracker: sub-pixel accuracy, rotation, pyramid, lost flags, texture refusal, ROI windows."""
+import numpy as np
+import pytest
+
+from cosim.tracker import FlatTemplateError, SSDTracker, TrackerError, TrackResult
+
+H, W = 200, 240
+SIGMA_GREY = 2.0  # the read noise of the issue's accuracy goal
+
+
+def periodic_texture(seed: int, shape=(H, W), blur_px: float = 1.5, contrast_grey: float = 40.0) -> np.ndarray:
+    """Seeded band-limited periodic texture (float grey levels about 128) held as its spectrum."""
+    rng = np.random.default_rng(seed)
+    spec = np.fft.fft2(rng.normal(size=shape))
+    fy = np.fft.fftfreq(shape[0])[:, None]
+    fx = np.fft.fftfreq(shape[1])[None, :]
+    spec *= np.exp(-2 * (np.pi * blur_px) ** 2 * (fx ** 2 + fy ** 2))  # Gaussian blur
+    img = np.real(np.fft.ifft2(spec))
+    return spec * (contrast_grey / img.std())
+
+
+def shifted_frame(spec, shift_px, rng, sigma_grey=SIGMA_GREY) -> np.ndarray:
+    """The texture moved by ``shift_px`` = (d_col, d_row), exactly (Fourier shift theorem), + noise, uint8."""
+    fy = np.fft.fftfreq(spec.shape[0])[:, None]
+    fx = np.fft.fftfreq(spec.shape[1])[None, :]
+    img = 128 + np.real(np.fft.ifft2(spec * np.exp(-2j * np.pi * (fx * shift_px[0] + fy * shift_px[1]))))
+    if sigma_grey:
+        img = img + rng.normal(0, sigma_grey, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def texture():
+    return periodic_texture(7)
+
+
+POINTS = np.array([[60.3, 50.0], [170.0, 60.7], [120.5, 100.2], [60.0, 150.0], [180.0, 150.0]])
+
+
+def test_recovers_subpixel_shifts_with_noise(texture):
+    rng = np.random.default_rng(11)
+    tr = SSDTracker()
+    f0 = shifted_frame(texture, (0, 0), rng)
+    tr.select(f0, POINTS)
+    errs = []
+    for _ in range(20):
+        d = rng.uniform(-8, 8, 2)
+        res = tr.track(shifted_frame(texture, d, rng), predicted=POINTS)
+        assert not res.lost.any()
+        errs.append(res.positions - (POINTS + d))
+    rms = np.sqrt(np.mean(np.square(errs)))
+    # Noise of sigma = 2 grey levels in both template and frame over a 16x16 template with
+    # RMS gradient ~13 grey/px gives a Cramer-Rao error ~ sqrt(2) * 2 / sqrt(256 * 170) = 0.014 px
+    # per axis; bilinear interpolation adds a little. 0.03 px is the issue's goal.
+    assert rms < 0.03, rms
+    # Residual ~ mean squared difference of two sigma = 2 noises, 2 sigma^2 = 8 grey^2 (+ quantisation).
+    assert 4 < np.median(res.residuals) < 16
+
+
+def test_prediction_lets_large_motion_through_a_small_window(texture):
+    rng = np.random.default_rng(3)
+    tr = SSDTracker(search_radius_px=3)
+    tr.select(shifted_frame(texture, (0, 0), rng), POINTS)
+    d = np.array([23.4, -17.8])  # far beyond the window without a prediction
+    res = tr.track(shifted_frame(texture, d, rng), predicted=POINTS + d + [1.6, -2.1])
+    assert not res.lost.any()
+    # One frame, ten coordinates: each within 4 sigma of the ~0.015 px noise error above.
+    np.testing.assert_allclose(res.positions, POINTS + d, atol=0.06)
+
+
+def test_pyramid_reaches_search_radius_times_two_to_the_levels(texture):
+    rng = np.random.default_rng(4)
+    pts = np.array([[120.0, 100.0], [100.0, 90.0]])
+    tr = SSDTracker(search_radius_px=4, pyramid_levels=3)  # reach 4 * 4 = 16 px
+    tr.select(shifted_frame(texture, (0, 0), rng), pts)
+    d = np.array([-13.3, 11.6])
+    res = tr.track(shifted_frame(texture, d, rng))
+    assert not res.lost.any()
+    np.testing.assert_allclose(res.positions, pts + d, atol=0.06)  # same noise bound as above
+    single = SSDTracker(search_radius_px=4)
+    single.select(shifted_frame(texture, (0, 0), rng), pts)
+    assert np.abs(single.track(shifted_frame(texture, d, rng)).positions - (pts + d)).max() > 1.0
+
+
+def rotated_frame(spec, theta, shift, rng, rects):
+    """The texture turned by theta (rad, +column towards +row) about the image centre and moved,
+    rendered only inside ``rects`` (x0, y0, w, h), zero elsewhere.
+
+    Exact: the periodic texture's Fourier series (its terms above 1e-3 of the largest)
+    summed at the back-rotated points, no interpolation.
+    """
+    c0 = np.array([(W - 1) / 2, (H - 1) / 2])
+    mask = np.zeros((H, W), bool)
+    for x0, y0, w, h in rects:
+        mask[y0:y0 + h, x0:x0 + w] = True
+    yy, xx = np.nonzero(mask)
+    qx, qy = xx - c0[0] - shift[0], yy - c0[1] - shift[1]
+    c, s = np.cos(theta), np.sin(theta)
+    px, py = c * qx + s * qy + c0[0], -s * qx + c * qy + c0[1]
+    fy = np.fft.fftfreq(spec.shape[0])
+    fx = np.fft.fftfreq(spec.shape[1])
+    ky, kx = np.nonzero(np.abs(spec) > 1e-3 * np.abs(spec).max())
+    coef = spec[ky, kx] / spec.size
+    val = np.real(np.exp(2j * np.pi * (np.outer(px, fx[kx]) + np.outer(py, fy[ky]))) @ coef)
+    img = np.zeros((H, W))
+    img[mask] = 128 + val + rng.normal(0, SIGMA_GREY, len(val))
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def smooth_texture():
+    # A 64 px period (longer than any search window) keeps the Fourier series short.
+    return periodic_texture(5, shape=(64, 64), blur_px=2.0, contrast_grey=50.0)
+
+
+def test_rotation_mode_recovers_small_rotations(smooth_texture):
+    rng = np.random.default_rng(8)
+    pts = POINTS[[0, 2, 4]]
+    rot, plain = SSDTracker(rotation=True), SSDTracker()
+    context = [(int(x) - 12, int(y) - 12, 25, 25) for x, y in pts]  # template + gradient border
+    f0 = rotated_frame(smooth_texture, 0.0, (0, 0), rng, context)
+    rot.select(f0, pts)
+    plain.select(f0, pts)
+    theta, d = 0.06, np.array([1.7, -2.4])
+    c0 = np.array([(W - 1) / 2, (H - 1) / 2])
+    c, s = np.cos(theta), np.sin(theta)
+    truth = (pts - c0) @ np.array([[c, s], [-s, c]]) + c0 + d
+    frame = rotated_frame(smooth_texture, theta, d, rng, rot.windows(truth))
+    r = rot.track(frame, predicted=truth)
+    p = plain.track(frame, predicted=truth)
+    assert not r.lost.any()
+    # The translation-only fit is biased by the unmodelled rotation; the rigid fit is not:
+    # its error stays at the noise level (0.03 px per coordinate, as above, with a lower
+    # gradient texture) and its angle within 0.01 rad (noise / template radius ~ 0.02 / 5 px, x2.5).
+    assert np.abs(r.positions - truth).max() < 0.05
+    np.testing.assert_allclose(r.angles_rad, theta, atol=0.01)
+    assert np.sqrt(np.mean((r.positions - truth) ** 2)) < np.sqrt(np.mean((p.positions - truth) ** 2))
+    np.testing.assert_array_equal(p.angles_rad, 0.0)
+
+
+def test_feature_leaving_the_frame_is_lost_and_others_are_not(texture):
+    rng = np.random.default_rng(5)
+    tr = SSDTracker()
+    tr.select(shifted_frame(texture, (0, 0), rng), POINTS)
+    pred = POINTS.copy()
+    pred[3] = [5.0, 150.0]  # window reaches past column 0
+    frame = shifted_frame(texture, (0, 0), rng)
+    res = tr.track(frame, predicted=pred)
+    np.testing.assert_array_equal(res.lost, [False, False, False, True, False])
+    assert np.isnan(res.residuals[3]) and np.isfinite(res.residuals[[0, 1, 2, 4]]).all()
+    np.testing.assert_array_equal(res.positions[3], pred[3])
+    x0, y0, w, h = tr.windows(pred)[3]
+    assert x0 < 0
+    e = tr.error(POINTS, deadband_px=0.5)
+    assert np.isnan(e[3]).all() and (e[[0, 1, 2, 4]] == 0).all()  # within 0.5 px: deadband
+
+
+def test_wrong_template_is_lost_by_residual(texture):
+    rng = np.random.default_rng(6)
+    tr = SSDTracker(lost_residual=100.0)
+    tr.select(shifted_frame(texture, (0, 0), rng), POINTS)
+    other = shifted_frame(periodic_texture(99), (0, 0), rng)  # a different scene entirely
+    res = tr.track(other)
+    assert res.lost.all()
+    # Two independent textures of 40 grey RMS differ by ~ 2 * 40^2 = 3200 grey^2; SSD search
+    # picks the best of ~400 shifts, still far above 100.
+    assert (res.residuals > 300).all()
+
+
+def test_flat_template_refused_with_numbers(texture):
+    rng = np.random.default_rng(1)
+    frame = shifted_frame(texture, (0, 0), rng)
+    frame[30:80, 120:200] = 90  # a flat patch around (160, 55)
+    tr = SSDTracker(min_texture=10.0)
+    with pytest.raises(FlatTemplateError) as info:
+        tr.select(frame, [[60.0, 50.0], [160.4, 55.0]])
+    msg = str(info.value)
+    assert "feature 1" in msg and "(160.40, 55.00)" in msg and "min_texture=10" in msg
+    assert "eigenvalue" in msg and " 0 (grey/px)^2" in msg
+    assert tr.n_features == 0  # nothing half-selected
+
+
+def test_automatic_selection_spreads_strong_corners(texture):
+    rng = np.random.default_rng(2)
+    frame = shifted_frame(texture, (0, 0), rng)
+    frame[:, :100] = 100  # the left part is flat: corners must come from the right part
+    tr = SSDTracker()
+    pts = tr.select(frame, n=5)
+    assert pts.shape == (5, 2)
+    assert (pts[:, 0] > 100).all()
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=2) + 1e9 * np.eye(5)
+    assert dist.min() >= 16  # at least one template apart
+    margin = tr._window_half()
+    assert (pts >= margin).all() and (pts[:, 0] <= W - 1 - margin).all() and (pts[:, 1] <= H - 1 - margin).all()
+    res = tr.track(frame)
+    np.testing.assert_allclose(res.positions, pts, atol=1e-9)  # same frame: LK stops at once
+
+
+def test_roi_only_frame_gives_identical_result(texture):
+    rng = np.random.default_rng(9)
+    for kwargs in ({}, {"rotation": True}, {"pyramid_levels": 2}):
+        tr = SSDTracker(**kwargs)
+        tr.select(shifted_frame(texture, (0, 0), rng), POINTS[[0, 2]] if kwargs.get("pyramid_levels") else POINTS)
+        pred = tr.positions + [0.4, -0.3]
+        full = shifted_frame(texture, (2.3, -1.6), rng)
+        roi = np.zeros_like(full)
+        for x0, y0, w, h in tr.windows(pred):
+            roi[y0:y0 + h, x0:x0 + w] = full[y0:y0 + h, x0:x0 + w]
+        state = (tr._positions.copy(), tr._angles.copy())
+        a = tr.track(full, predicted=pred)
+        tr._positions, tr._angles = state
+        b = tr.track(roi, predicted=pred)
+        for name in ("positions", "residuals", "lost", "angles_rad"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{kwargs} {name}")
+
+
+def test_track_result_is_frozen(texture):
+    rng = np.random.default_rng(0)
+    tr = SSDTracker()
+    tr.select(shifted_frame(texture, (0, 0), rng), POINTS)
+    res = tr.track(shifted_frame(texture, (0.5, 0.5), rng))
+    assert isinstance(res, TrackResult)
+    with pytest.raises(ValueError):
+        res.positions[0, 0] = 1.0
+    with pytest.raises(AttributeError):
+        res.lost = None
+
+
+@pytest.mark.parametrize("kwargs, field", [({"template_size": 2}, "template_size"),
+                                           ({"search_radius_px": 0}, "search_radius_px"),
+                                           ({"lost_residual": -1}, "lost_residual"),
+                                           ({"min_texture": float("nan")}, "min_texture"),
+                                           ({"template_size": 8, "pyramid_levels": 3}, "pyramid_levels")])
+def test_bad_parameters_name_the_field(kwargs, field):
+    with pytest.raises(TrackerError, match=field):
+        SSDTracker(**kwargs)
+
+
+def test_bad_calls_are_clear(texture):
+    rng = np.random.default_rng(0)
+    frame = shifted_frame(texture, (0, 0), rng)
+    tr = SSDTracker(max_features=2)
+    with pytest.raises(TrackerError, match="no features selected"):
+        tr.track(frame)
+    with pytest.raises(TrackerError, match="max_features=2"):
+        tr.select(frame, POINTS)
+    with pytest.raises(TrackerError, match=r"feature 0 at \(3.00, 50.00\) px is too close to the border"):
+        tr.select(frame, [[3.0, 50.0]])
+    with pytest.raises(TrackerError, match="frame has shape"):
+        tr.select(np.zeros((4, 4, 3), np.uint8), [[1.0, 1.0]])
+    tr.select(frame, POINTS[:2])
+    with pytest.raises(TrackerError, match=r"predicted has shape \(3, 2\)"):
+        tr.track(frame, predicted=POINTS[:3])
+    with pytest.raises(TrackerError, match="desired_px"):
+        tr.error(np.zeros((5, 2)))
