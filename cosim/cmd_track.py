@@ -1,0 +1,142 @@
+"""``microservo track FRAMES --features "x,y;x,y" --out tracks.csv``: run the SSD tracker on a recording.
+
+FRAMES is a folder of images (frames in file-name order) or a multi-page TIFF,
+read by :func:`cosim.imageio.read_frames`. The features are given in pixels of
+frame 0 as (column, row) with (0, 0) the centre of the top-left pixel, numbered
+0, 1, ... in the order given. Each later frame is searched around the feature's
+last position. The CSV has one row per frame and feature:
+
+    frame, feature, x_px, y_px, residual, lost
+
+``residual`` is the mean squared grey-level difference per template pixel
+(grey levels^2; ``nan`` when the feature could not be measured at all),
+``lost`` is 0 or 1. Frame 0 holds the given positions with residual 0.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+
+from cosim.cli import UserError
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_PAIR = re.compile(rf"^\s*({_NUMBER})\s*,\s*({_NUMBER})\s*$")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "track", help="track features through a recorded image sequence (SSD tracker) into a CSV",
+        description="Track features through a recorded sequence (a folder of images in file-name order, "
+                    "or a multi-page TIFF) with the SSD tracker; writes one CSV row per frame and feature.")
+    p.add_argument("frames", metavar="FRAMES", help="folder of images or multi-page TIFF")
+    p.add_argument("--features", required=True, metavar="X,Y;X,Y;...",
+                   help="feature positions in frame 0, pixels (column,row), (0,0) = centre of the top-left pixel")
+    p.add_argument("--out", required=True, metavar="CSV", help="output CSV (written atomically)")
+    p.add_argument("--template-size", type=int, default=16, metavar="PX", help="template side, px (default 16)")
+    p.add_argument("--search-radius", type=int, default=8, metavar="PX",
+                   help="coarse SSD search radius around the last position, px (default 8)")
+    p.add_argument("--pyramid-levels", type=int, default=1, metavar="N",
+                   help="coarse-to-fine levels; the reach is radius * 2**(N-1) px (default 1)")
+    p.add_argument("--lost-residual", type=float, default=400.0, metavar="GREY2",
+                   help="mean squared grey-level difference above which a feature is lost (default 400)")
+    p.set_defaults(func=handle)
+
+
+def parse_features(text: str) -> np.ndarray:
+    """Parse ``"x,y;x,y;..."`` (pixels) into an (N, 2) array; UserError names the bad item."""
+    items = [t for t in text.split(";")]
+    if items and not items[-1].strip():
+        items = items[:-1]  # a trailing ';' is harmless
+    if not items:
+        raise UserError(f"--features {text!r}: no feature given; expected \"x,y;x,y;...\" in pixels")
+    pts = []
+    for i, item in enumerate(items):
+        m = _PAIR.match(item)
+        if not m:
+            raise UserError(f"--features: item {i} {item.strip()!r} is not a pair of numbers 'x,y' "
+                            f"(expected \"x,y;x,y;...\" in pixels)")
+        pts.append((float(m.group(1)), float(m.group(2))))
+    return np.array(pts)
+
+
+def _grey(frame: np.ndarray, k: int) -> np.ndarray:
+    import cv2
+
+    f = np.asarray(frame)
+    if f.ndim == 3 and f.shape[2] in (3, 4):
+        code = cv2.COLOR_RGB2GRAY if f.shape[2] == 3 else cv2.COLOR_RGBA2GRAY
+        f = cv2.cvtColor(f if f.dtype in (np.uint8, np.uint16, np.float32) else f.astype(np.float32), code)
+    elif f.ndim == 3 and f.shape[2] == 1:
+        f = f[:, :, 0]
+    if f.ndim != 2:
+        raise UserError(f"frame {k} has shape {f.shape}; grey or RGB images are required")
+    return f
+
+
+def track_sequence(frames, points, tracker):
+    """Track ``points`` (px, frame 0) through ``frames``; returns a list of row tuples."""
+    rows = []
+    for j, p in enumerate(points):
+        rows.append((0, j, float(p[0]), float(p[1]), 0.0, 0))
+    for k, frame in enumerate(frames[1:], start=1):
+        res = tracker.track(frame)
+        for j in range(len(points)):
+            rows.append((k, j, float(res.positions[j, 0]), float(res.positions[j, 1]),
+                         float(res.residuals[j]), int(res.lost[j])))
+    return rows
+
+
+def handle(args: argparse.Namespace) -> int:
+    from cosim.files import write_csv
+    from cosim.terminal import format_table
+    from cosim.tracker import SSDTracker, TrackerError
+
+    path = Path(args.frames)
+    if not path.exists():
+        raise UserError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
+    points = parse_features(args.features)
+    try:
+        tracker = SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
+                             pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
+                             max_features=max(len(points), 1))
+    except TrackerError as exc:
+        raise UserError(f"tracker settings: {exc}") from None
+    from cosim.imageio import read_frames
+
+    try:
+        raw = read_frames(path)
+    except ValueError as exc:  # the reader's own input errors (empty folder, unreadable file)
+        raise UserError(f"FRAMES {str(path)!r}: {exc}") from None
+    if len(raw) == 0:
+        raise UserError(f"FRAMES {str(path)!r} holds no frames")
+    frames = [_grey(f, k) for k, f in enumerate(raw)]
+    shape = frames[0].shape
+    for k, f in enumerate(frames):
+        if f.shape != shape:
+            raise UserError(f"frame {k} is {f.shape[1]}x{f.shape[0]} px but frame 0 is {shape[1]}x{shape[0]} px; "
+                            "all frames must have one size")
+    hgt, wid = shape
+    for j, p in enumerate(points):
+        if not (-0.5 <= p[0] <= wid - 0.5 and -0.5 <= p[1] <= hgt - 0.5):
+            raise UserError(f"--features: feature {j} at ({p[0]:g}, {p[1]:g}) px is outside the "
+                            f"{wid}x{hgt} frame (columns -0.5..{wid - 0.5:g}, rows -0.5..{hgt - 0.5:g})")
+    try:
+        tracker.select(frames[0], points=points)
+        rows = track_sequence(frames, points, tracker)
+    except TrackerError as exc:
+        raise UserError(str(exc)) from None
+    out = write_csv(args.out, ["frame", "feature", "x_px", "y_px", "residual", "lost"], rows)
+
+    arr = np.array([r[2:] for r in rows], dtype=float).reshape(len(frames), len(points), 4)
+    table = []
+    for j, p in enumerate(points):
+        later = arr[1:, j] if len(frames) > 1 else arr[:0, j]
+        table.append([j, float(p[0]), float(p[1]), float(arr[-1, j, 0]), float(arr[-1, j, 1]),
+                      float(np.nanmax(later[:, 2])) if len(later) and np.isfinite(later[:, 2]).any() else None,
+                      int(later[:, 3].sum())])
+    print(format_table(["feature", "x0_px", "y0_px", "x_last_px", "y_last_px", "max_residual", "frames_lost"], table))
+    print(f"{len(frames)} frames, {len(points)} features -> {out}")
+    return 0
