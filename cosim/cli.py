@@ -33,6 +33,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 # user's mistake (including the ValueError subclasses that fmus/ and
 # controllers/ raise) into UserError.
 COMMAND_MODULES: list[str] = [
+    "cosim.cmd_track",
 ]
 
 
