@@ -1,0 +1,185 @@
+"""Linear model of one StageServo axis (velocity command -> true position), from the FMU's parameters.
+
+The numbers are the FMU's own: the start values of ``fmus/src/modelDescription.xml``
+(the model description the built .fmu carries), overridden by name like a scenario's
+``[stage] params``; nothing is copied here.
+
+Model (load coordinate; SI: m, s, A, kg; rad for THETA)
+-------------------------------------------------------
+Rigid transmission of ratio ``r`` (lead screw ``pitch / 2 pi`` m/rad, or ``1 / gear_ratio``):
+``M = m + J_rotor / r^2``, ``k_f = K_t / r``, ``b = b_viscous + b_motor / r^2``.
+
+* set-point integrator (velocity mode): ``x_sp' = u`` (u: velocity command, m/s)
+* PMAC-style PID with feed-forward on the following error ``e = x_sp - x``:
+  ``i_cmd = k_p e + k_i int(e) - k_d v + k_vff u + k_aff u'``
+* current-mode amplifier, first order at its bandwidth: ``i' = lam (i_cmd - i)``,
+  ``lam = 2 pi f_current_loop``
+* mechanics: ``M v' = k_f i - b v``, ``x' = v``; output the true position ``x``.
+
+The acceleration feed-forward acts on ``u'``: for a held (piecewise-constant) command an
+impulse at each change. It is realised without a derivative by the state
+``w = i - lam k_aff u`` (the current minus its jump), so that
+``w' = lam (k_p e + k_i int(e) - k_d v + k_vff u - w - lam k_aff u)`` and
+``M v' = k_f (w + lam k_aff u) - b v``. States ``(x_sp, int(e), x, v, w)``.
+
+Continuous PID, and why
+-----------------------
+The PID runs at ``pid_rate_hz`` (2.2 kHz) in the FMU; here it is approximated as
+continuous. Its loop poles (about 25 Hz with the default tuning, ``fmus.tuning``) are two
+decades below the PID rate, so the zero-order hold of the PID output costs a delay of
+half a tick (0.23 ms, 2 deg of phase at 25 Hz); and 2200 / 30 = 73.3 ticks per frame is
+not a whole number, so an exact discrete model at the PID rate would be periodically
+time-varying at the frame rate. The continuous model is discretised once at the vision
+period, ``control.c2d(sys, T, "zoh")``: the velocity command is held over a frame, as the
+master does.
+
+What the linear model leaves out: Coulomb friction, encoder quantisation (the PID sees
+whole counts), the set-point's velocity clamp (``v_max``) and slew limit (``a_max``, a
+command step of ``dv`` lags the set-point by ``dv^2 / (2 a_max)``), the amplifier's
+current and voltage limits, the velocity measured by differencing counts, gravity on Z
+(a constant the integrator holds) and thermal growth.
+"""
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from importlib import resources
+
+import control
+import numpy as np
+
+
+class StageModelError(ValueError):
+    """A stage parameter or axis the linear model cannot use; the message names it."""
+
+
+#: Parameter-name prefix of each stage dof in the model description (axis order X, Y, Z, THETA).
+AXIS_PREFIX = {"x": "x", "y": "y", "z": "z", "theta": "theta"}
+
+
+def model_description_parameters() -> dict[str, float]:
+    """Start values of every Real/Integer ``causality="parameter"`` variable of the FMU's
+    ``modelDescription.xml`` (shipped in the ``fmus`` package), by variable name."""
+    path = resources.files("fmus") / "src" / "modelDescription.xml"
+    root = ET.fromstring(path.read_bytes())
+    out = {}
+    for var in root.iter("ScalarVariable"):
+        if var.get("causality") != "parameter":
+            continue
+        for kind in ("Real", "Integer"):
+            el = var.find(kind)
+            if el is not None and el.get("start") is not None:
+                out[var.get("name")] = float(el.get("start"))
+    return out
+
+
+def fmu_parameters(overrides: dict | None = None) -> dict[str, float]:
+    """The FMU's parameters (model-description start values) with ``overrides`` applied.
+
+    Raises
+    ------
+    StageModelError
+        For an override whose name the FMU does not have, or a non-numeric value.
+    """
+    params = model_description_parameters()
+    for name, value in (overrides or {}).items():
+        if name not in params:
+            import difflib
+
+            near = difflib.get_close_matches(name, params, n=3)
+            hint = f"; did you mean {', '.join(near)}?" if near else ""
+            raise StageModelError(f"stage parameter {name!r}: the StageServo FMU has no such parameter{hint}")
+        try:
+            params[name] = float(value)
+        except (TypeError, ValueError):
+            raise StageModelError(f"stage parameter {name} = {value!r}: must be a number (SI units)") from None
+    return params
+
+
+@dataclass(frozen=True)
+class AxisModel:
+    """The rigid-axis constants and PID gains of one axis (load coordinate, SI units)."""
+
+    axis: str
+    M: float            # equivalent inertia at the load, kg (kg m^2)
+    kf: float           # force per ampere, N/A (N m/A)
+    b: float            # equivalent viscous coefficient, N s/m (N m s/rad)
+    lam: float          # current-loop bandwidth, rad/s
+    kp: float
+    ki: float
+    kd: float
+    kvff: float
+    kaff: float
+    pid_rate_hz: float
+    v_max: float        # set-point velocity clamp, m/s (rad/s)
+    a_max: float        # set-point slew limit, m/s^2 (rad/s^2)
+    count_size: float   # encoder count at the load, m (rad)
+
+
+def axis_model(params: dict, axis: str) -> AxisModel:
+    """Reduce one axis's FMU parameters to the constants of the linear model (see module docstring)."""
+    if axis not in AXIS_PREFIX:
+        raise StageModelError(f"axis = {axis!r}: must be one of {', '.join(AXIS_PREFIX)}")
+    pre = AXIS_PREFIX[axis]
+
+    def get(name):
+        key = f"{pre}.{name}"
+        if key not in params:
+            raise StageModelError(f"stage parameter {key!r} missing from the FMU's parameters")
+        return float(params[key])
+
+    if axis == "theta":
+        r = 1.0 / get("gear_ratio")
+        load = get("inertia")
+        count = 2.0 * math.pi * r / get("counts_per_rev")
+    else:
+        r = get("pitch") / (2.0 * math.pi)
+        load = get("mass")
+        count = 1e-3 / get("counts_per_mm")
+    M = load + get("J_rotor") / r**2
+    kf = get("Kt") / r
+    b = get("b_viscous") + get("b_motor") / r**2
+    for name, val in (("M", M), ("kf", kf)):
+        if not (math.isfinite(val) and val > 0):
+            raise StageModelError(f"axis {axis}: derived {name} = {val!r} must be > 0; check its parameters")
+    return AxisModel(axis=axis, M=M, kf=kf, b=b, lam=2.0 * math.pi * get("f_current_loop"),
+                     kp=get("kp"), ki=get("ki"), kd=get("kd"), kvff=get("kvff"), kaff=get("kaff"),
+                     pid_rate_hz=float(params.get("pid_rate_hz", math.nan)), v_max=get("v_max"),
+                     a_max=get("a_max"), count_size=count)
+
+
+def continuous_stage(params: dict | None = None, axis: str = "x") -> control.StateSpace:
+    """Continuous linear model of one axis: velocity command (m/s) -> true position (m).
+
+    States ``(x_sp, int(e), x, v, w)``; see the module docstring for the equations.
+    ``params`` defaults to :func:`fmu_parameters`.
+    """
+    a = axis_model(fmu_parameters() if params is None else params, axis)
+    lam, M = a.lam, a.M
+    A = np.array([
+        [0.0, 0.0, 0.0, 0.0, 0.0],                                       # x_sp' = u
+        [1.0, 0.0, -1.0, 0.0, 0.0],                                      # int(e)' = x_sp - x
+        [0.0, 0.0, 0.0, 1.0, 0.0],                                       # x' = v
+        [0.0, 0.0, 0.0, -a.b / M, a.kf / M],                             # v' = (kf w - b v)/M + ...
+        [lam * a.kp, lam * a.ki, -lam * a.kp, -lam * a.kd, -lam],        # w' = lam (i_cmd - i) - lam kaff u'
+    ])
+    B = np.array([[1.0], [0.0], [0.0], [a.kf * lam * a.kaff / M], [lam * (a.kvff - lam * a.kaff)]])
+    C = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
+    return control.ss(A, B, C, [[0.0]], inputs=[f"{axis}_v_cmd"], outputs=[f"{axis}_x_true"],
+                      states=["x_sp", "int_e", "x", "v", "w"])
+
+
+def discrete_stage(T: float, axis: str = "x", params: dict | None = None) -> control.StateSpace:
+    """The axis model discretised at the vision period ``T`` (s) with a zero-order hold
+    (``control.c2d(sys, T, "zoh")``): the command held over each frame."""
+    T = float(T)
+    if not (math.isfinite(T) and T > 0):
+        raise StageModelError(f"T = {T!r} s: the vision period must be > 0")
+    return control.c2d(continuous_stage(params, axis), T, "zoh")
+
+
+def discrete_stage_models(T: float, dofs=("x", "y"), overrides: dict | None = None) -> list[control.StateSpace]:
+    """One :func:`discrete_stage` per controlled dof, the FMU's parameters with ``overrides``."""
+    params = fmu_parameters(overrides)
+    return [discrete_stage(T, d, params) for d in dofs]
