@@ -1,0 +1,429 @@
+"""The microscope camera: renders 8-bit frames of a scene at the stage's true pose.
+
+Image formation, one frame (SI units inside, grey levels and pixels at the output)
+---------------------------------------------------------------------------------
+1. **Geometry.** Pixel (column, row) sees the part point given by the projection of
+   :mod:`controllers.projection` (eqs. 4-6, :func:`~controllers.projection.part_from_pixels`),
+   an affine map for a stage pose (X, Y, Z, theta). Motion along Z does not move
+   the image (scaled orthographic projection); it changes the focus.
+2. **Optics.** A Gaussian PSF per point, of object-space variance
+   ``σ² = σ_diff² + (|dz| tan θ / 2)²`` (:func:`cosim.optics.defocus_sigma`):
+   in focus its FWHM equals the resolution R = λ/(2 NA); out of focus it grows
+   with the geometric blur disc radius |dz| tan θ, θ = asin(NA/n). Here dz is the
+   camera-frame depth Z_C = -(Z + p_z - focus_z_m) of the surface point.
+3. **Sensor.** Each pixel integrates over its area; modelled as a Gaussian of
+   1/sqrt(12) px per axis (the box's second moment) added in quadrature.
+   Grey level ``S = black_level_grey + white_grey · reflectance``.
+4. **Noise.** Shot noise (Poisson, approximated as Gaussian of variance
+   ``S / gain_e_per_grey`` grey²) plus read noise ``read_noise_grey``; then rounding
+   to 8 bits with saturation.
+
+Implementation (why a frame costs about a millisecond)
+------------------------------------------------------
+The scene is rasterized once per window of part coordinates (the field of view
+plus a margin) at ``oversample`` samples per object pixel, on a lattice fixed in
+part coordinates. For a given blur the raster is prefiltered once (OpenCV Gaussian
+blur; large blurs on a ``pyrDown`` pyramid level) and cached. A frame is then one
+bilinear resampling of that prefiltered raster: for a pure translation (theta = 0)
+an exact-weight numpy bilinear blend of strided views; otherwise ``cv2.remap`` with
+maps computed from the pixel coordinates. Scenes with a height map use a fixed
+stack of blur levels (σ ratio 2^(1/3) between levels), each resampled and blended
+per pixel by the local dz (hat weights in log σ).
+
+Noise is a deterministic function of (seed, frame_index, pixel): a bank of standard
+normals drawn once from ``default_rng(seed)``, of size (H + 256, W + 256), read at a
+per-frame offset and sign drawn from ``default_rng([seed, frame_index])``. Every
+operation is per pixel and independent of the neighbourhood rendered, so the
+region-of-interest mode gives exactly the full frame's pixels.
+"""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+
+from controllers.projection import part_from_pixels
+from cosim.optics import Optics, diffraction_sigma
+from cosim.scene import Scene
+
+#: Per-axis σ of a pixel's box response, in pixels (1/sqrt(12)).
+PIXEL_BOX_SIGMA_PX = 1.0 / math.sqrt(12.0)
+#: Extra noise-bank rows/columns beyond the frame: per-frame offsets are drawn in [0, NOISE_BANK_MARGIN].
+NOISE_BANK_MARGIN = 256
+#: Ratio of σ between successive blur levels of the height-map stack.
+LEVEL_RATIO = 2.0 ** (1.0 / 3.0)
+_WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
+_MAX_CACHED_LEVELS = 8
+
+
+class CameraError(ValueError):
+    """Bad camera parameters or render request (the message names the field, value and what is allowed)."""
+
+
+def _finite(name, value, minimum=None, strict=False):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise CameraError(f"{name} = {value!r} is not a number") from None
+    if not math.isfinite(v) or (minimum is not None and (v <= minimum if strict else v < minimum)):
+        bound = "" if minimum is None else f" {'>' if strict else '>='} {minimum}"
+        raise CameraError(f"{name} = {value!r} is not allowed; it must be a finite number{bound}")
+    return v
+
+
+class Camera:
+    """A microscope camera looking at ``scene`` through ``optics``.
+
+    Parameters
+    ----------
+    optics : cosim.optics.Optics
+    scene : cosim.scene.Scene
+    seed : int
+        Seed of the noise generator (recorded in result files by the caller).
+    read_noise_grey : float
+        Read-noise σ, grey levels (2.0).
+    full_well_e : float or None
+        Electrons at full scale (255 grey); sets the conversion gain
+        ``gain_e_per_grey = full_well_e / 255`` unless that is given. None (and no
+        gain) disables shot noise.
+    gain_e_per_grey : float or None
+        Conversion gain, electrons per grey level; shot variance is ``S / gain`` grey².
+    white_grey : float
+        Grey level above black of a reflectance-1 surface (exposure), 200.
+    black_level_grey : float
+        Grey level of a reflectance-0 surface, 10 (keeps noise off the 0 clip).
+    focus_z_m : float
+        Stage Z (metres) at which the part plane p_z = 0 is in focus.
+    oversample : int or None
+        Raster samples per object pixel; None picks the smallest integer (1..4)
+        that puts the in-focus PSF at >= 1 raster sample σ.
+    window_margin : float
+        Extra part area rasterized around the field of view, as a fraction of
+        the field's larger side on each side (0.25).
+    """
+
+    def __init__(self, optics: Optics, scene: Scene, *, seed: int, read_noise_grey: float = 2.0,
+                 full_well_e: float | None = 20000.0, gain_e_per_grey: float | None = None,
+                 white_grey: float = 200.0, black_level_grey: float = 10.0, focus_z_m: float = 0.0,
+                 oversample: int | None = None, window_margin: float = 0.25):
+        if not isinstance(optics, Optics):
+            raise CameraError(f"optics = {optics!r} is not allowed; it must be a cosim.optics.Optics")
+        if not isinstance(scene, Scene):
+            raise CameraError(f"scene = {scene!r} is not allowed; it must be a cosim.scene.Scene")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise CameraError(f"seed = {seed!r} is not allowed; it must be an integer >= 0")
+        self.optics, self.scene, self.seed = optics, scene, int(seed)
+        self.read_noise_grey = _finite("read_noise_grey", read_noise_grey, 0.0)
+        if gain_e_per_grey is None and full_well_e is not None:
+            gain_e_per_grey = _finite("full_well_e", full_well_e, 0.0, strict=True) / 255.0
+        self.full_well_e = None if full_well_e is None else float(full_well_e)
+        self.gain_e_per_grey = None if gain_e_per_grey is None else _finite("gain_e_per_grey", gain_e_per_grey,
+                                                                           0.0, strict=True)
+        self.white_grey = _finite("white_grey", white_grey, 0.0, strict=True)
+        self.black_level_grey = _finite("black_level_grey", black_level_grey, 0.0)
+        if self.black_level_grey + self.white_grey > 255.0:
+            raise CameraError(f"white_grey + black_level_grey = {self.white_grey + self.black_level_grey!r} is "
+                              "not allowed; it must be <= 255 (an 8-bit frame)")
+        self.focus_z_m = _finite("focus_z_m", focus_z_m)
+        self.window_margin = _finite("window_margin", window_margin, 0.0)
+        self.width, self.height = optics.image_size
+        self.object_pixel_m = optics.object_pixel_m
+        s0 = diffraction_sigma(optics.wavelength_m, optics.numerical_aperture)
+        self._sigma_focus_m = s0
+        if oversample is None:
+            s_px = min(math.hypot(s0 / p, PIXEL_BOX_SIGMA_PX) for p in self.object_pixel_m)
+            oversample = min(4, max(1, math.ceil(1.0 / s_px)))
+        if isinstance(oversample, bool) or not isinstance(oversample, (int, np.integer)) or not 1 <= oversample <= 8:
+            raise CameraError(f"oversample = {oversample!r} is not allowed; it must be an integer in 1..8")
+        self.oversample = int(oversample)
+        self.raster_pixel_m = (self.object_pixel_m[0] / self.oversample, self.object_pixel_m[1] / self.oversample)
+        bank_rng = np.random.default_rng(self.seed)
+        self._bank = bank_rng.standard_normal((self.height + NOISE_BANK_MARGIN, self.width + NOISE_BANK_MARGIN),
+                                              dtype=np.float32)
+        self._window = None  # (gi0, gj0, ny, nx): global lattice index of sample (0, 0) and shape
+        self._refl = self._height = None
+        self._height_range = (0.0, 0.0)
+        self._pyramid: list[np.ndarray] = []
+        self._height_phases: dict = {}
+        self._levels: OrderedDict = OrderedDict()
+        self.rasterizations = 0  # how many windows were rasterized (for benchmarks and tests)
+
+    # ------------------------------------------------------------------ public
+
+    def render(self, pose, frame_index: int, rois=None) -> np.ndarray:
+        """Render the frame seen at stage pose ``(X, Y, Z, theta)`` (metres, radians; the TRUE pose).
+
+        Parameters
+        ----------
+        pose : sequence of 4 floats
+        frame_index : int
+            Frame number (>= 0); with the seed it fixes the noise.
+        rois : list of (x0, y0, w, h) or None
+            Pixel rectangles (column, row of the top-left pixel, width, height) to
+            render; the rest of the frame is 0. Rectangles are clipped to the frame.
+            Inside them the pixels equal the full frame's exactly.
+
+        Returns
+        -------
+        ndarray, uint8, shape (H, W)
+        """
+        pose = self._check_pose(pose)
+        if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
+            raise CameraError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
+        blocks = self._check_rois(rois)
+        rng = np.random.default_rng([self.seed, int(frame_index)])
+        oy, ox = (int(v) for v in rng.integers(0, NOISE_BANK_MARGIN + 1, size=2))
+        negative = bool(rng.random() < 0.5)
+        state = self._frame_state(pose)
+        if rois is None:
+            grey = self._grey_block(state, 0, 0, self.width, self.height)
+            return self._add_noise(grey, self._bank[oy:oy + self.height, ox:ox + self.width], negative)
+        frame = np.zeros((self.height, self.width), np.uint8)
+        for x0, y0, w, h in blocks:
+            grey = self._grey_block(state, x0, y0, w, h)
+            frame[y0:y0 + h, x0:x0 + w] = self._add_noise(
+                grey, self._bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative)
+        return frame
+
+    def expected_grey(self, pose, rois=None) -> np.ndarray:
+        """The noise-free, unquantized frame (float32 grey levels) at ``pose``; 0 outside ``rois``."""
+        pose = self._check_pose(pose)
+        state = self._frame_state(pose)
+        out = np.zeros((self.height, self.width), np.float32)
+        for x0, y0, w, h in self._check_rois(rois):
+            out[y0:y0 + h, x0:x0 + w] = self._grey_block(state, x0, y0, w, h)
+        return out
+
+    def noise_sigma_grey(self, grey):
+        """Noise σ (grey levels) at mean grey level ``grey``: ``sqrt(read² + max(grey, 0) / gain)``."""
+        g = np.asarray(grey, dtype=np.float32)
+        var = np.float32(self.read_noise_grey ** 2)
+        if self.gain_e_per_grey is not None:
+            var = var + np.maximum(g, 0) / np.float32(self.gain_e_per_grey)
+        out = np.sqrt(var, dtype=np.float32) * np.ones_like(g)
+        return float(out) if out.ndim == 0 else out
+
+    def psf_sigma_px(self, dz_m) -> tuple[float, float]:
+        """Total image-blur σ in pixels (x, y) at defocus dz (metres): optics PSF and pixel box in quadrature."""
+        s = float(self.optics.blur_sigma_m(dz_m))
+        return tuple(math.hypot(s / p, PIXEL_BOX_SIGMA_PX) for p in self.object_pixel_m)
+
+    # ------------------------------------------------------------------ validation
+
+    @staticmethod
+    def _check_pose(pose):
+        try:
+            vals = tuple(float(v) for v in pose)
+        except (TypeError, ValueError):
+            raise CameraError(f"pose = {pose!r} is not allowed; it must be (X, Y, Z, theta) in metres and "
+                              "radians") from None
+        if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+            raise CameraError(f"pose = {pose!r} is not allowed; it must be 4 finite numbers (X, Y, Z, theta) in "
+                              "metres and radians")
+        return vals
+
+    def _check_rois(self, rois):
+        if rois is None:
+            return [(0, 0, self.width, self.height)]
+        out = []
+        for k, r in enumerate(rois):
+            try:
+                x0, y0, w, h = r
+                ints = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (x0, y0, w, h))
+            except (TypeError, ValueError):
+                ints = False
+            if not ints or w < 1 or h < 1:
+                raise CameraError(f"rois[{k}] = {r!r} is not allowed; it must be (x0, y0, w, h) integers in "
+                                  "pixels with w, h >= 1")
+            xa, ya = max(int(x0), 0), max(int(y0), 0)
+            xb, yb = min(int(x0) + int(w), self.width), min(int(y0) + int(h), self.height)
+            if xb > xa and yb > ya:
+                out.append((xa, ya, xb - xa, yb - ya))
+        return out
+
+    # ------------------------------------------------------------------ geometry and rasters
+
+    def _affine(self, pose) -> np.ndarray:
+        """2×3 map from pixel (column, row) to global part-lattice sample coordinates (J, I)."""
+        pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, self.optics.magnification,
+                               self.optics.pixel_pitch_m, self.optics.image_size)
+        dx, dy = self.raster_pixel_m
+        ji = np.column_stack((pts[:, 0] / dx, -pts[:, 1] / dy))  # J = p_x / dx, I = -p_y / dy
+        return np.array([[ji[1, 0] - ji[0, 0], ji[2, 0] - ji[0, 0], ji[0, 0]],
+                         [ji[1, 1] - ji[0, 1], ji[2, 1] - ji[0, 1], ji[0, 1]]])
+
+    def _sigma_raster(self, sigma_obj_m) -> tuple[float, float]:
+        """Raster-sample σ (x, y) of optics σ (metres) with the pixel box in quadrature."""
+        return tuple(self.oversample * math.hypot(sigma_obj_m / p, PIXEL_BOX_SIGMA_PX) for p in self.object_pixel_m)
+
+    def _ensure_window(self, m_global, guard):
+        w, h = self.width, self.height
+        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, h - 0.5, 1], [w - 0.5, h - 0.5, 1]])
+        ji = corners @ m_global.T
+        j_lo, i_lo = ji.min(axis=0) - guard
+        j_hi, i_hi = ji.max(axis=0) + guard
+        if self._window is not None:
+            gi0, gj0, ny, nx = self._window
+            if j_lo >= gj0 and i_lo >= gi0 and j_hi <= gj0 + nx - 1 and i_hi <= gi0 + ny - 1:
+                return False
+        margin = self.window_margin * max(j_hi - j_lo, i_hi - i_lo)
+        gj0 = int(math.floor((j_lo - margin) / _WINDOW_SNAP)) * _WINDOW_SNAP
+        gi0 = int(math.floor((i_lo - margin) / _WINDOW_SNAP)) * _WINDOW_SNAP
+        nx = int(math.ceil((j_hi + margin + 1 - gj0) / _WINDOW_SNAP)) * _WINDOW_SNAP
+        ny = int(math.ceil((i_hi + margin + 1 - gi0) / _WINDOW_SNAP)) * _WINDOW_SNAP
+        dx, dy = self.raster_pixel_m
+        refl, height = self.scene.raster((dx, dy), (gj0 * dx, -gi0 * dy), (ny, nx))
+        self._window = (gi0, gj0, ny, nx)
+        self._refl, self._height = refl, height
+        self._height_range = (0.0, 0.0) if height is None else (float(height.min()), float(height.max()))
+        self._pyramid = [refl]
+        self._height_phases = {}
+        self._levels.clear()
+        self.rasterizations += 1
+        return True
+
+    def _level(self, key, sigma_obj_m) -> dict:
+        """Prefiltered raster in grey levels for optics σ (metres).
+
+        Returns a dict with ``arr`` (float32 grey levels ``black + white · blurred reflectance``),
+        ``k`` (pyrDown steps: sample spacing 2^k base samples) and ``phases`` (polyphase
+        components by stride, filled lazily for the translation path).
+        """
+        lv = self._levels.get(key)
+        if lv is not None:
+            self._levels.move_to_end(key)
+            return lv
+        sx, sy = self._sigma_raster(sigma_obj_m)
+        k = 0
+        while k < 6 and 2.0 ** (k + 1) <= min(sx, sy) / 2.0:
+            k += 1
+        while len(self._pyramid) <= k:
+            self._pyramid.append(cv2.pyrDown(self._pyramid[-1], borderType=cv2.BORDER_REFLECT))
+        acc = (4.0 ** k - 1.0) / 3.0  # variance of k pyrDown kernels, in base samples²
+        scale = 2.0 ** k
+        rx = math.sqrt(max(sx * sx - acc, 0.0)) / scale
+        ry = math.sqrt(max(sy * sy - acc, 0.0)) / scale
+        arr = cv2.GaussianBlur(self._pyramid[k], (0, 0), sigmaX=max(rx, 1e-3), sigmaY=max(ry, 1e-3),
+                               borderType=cv2.BORDER_REFLECT)
+        arr *= np.float32(self.white_grey)
+        arr += np.float32(self.black_level_grey)
+        lv = {"arr": arr, "k": k, "phases": {}}
+        self._levels[key] = lv
+        if len(self._levels) > _MAX_CACHED_LEVELS:
+            self._levels.popitem(last=False)
+        return lv
+
+    @staticmethod
+    def _phases(lv: dict, stride: int):
+        """Polyphase components ``arr[a::stride, b::stride]`` as contiguous arrays (cached)."""
+        ph = lv["phases"].get(stride)
+        if ph is None:
+            arr = lv["arr"]
+            ph = [[np.ascontiguousarray(arr[a::stride, b::stride]) for b in range(stride)] for a in range(stride)]
+            lv["phases"][stride] = ph
+        return ph
+
+    def _sample(self, lv: dict, m_window, x0, y0, w, h) -> np.ndarray:
+        """Bilinear resampling of a level at the pixels of block (x0, y0, w, h); float32 (h, w).
+
+        Translation (theta = 0, integer stride): exact float32 weights on contiguous
+        polyphase views, ``((1-fy)((1-fx) a00 + fx a01) + fy((1-fx) a10 + fx a11))``.
+        Otherwise ``cv2.remap`` (bilinear, OpenCV's 1/32-sample weight grid) with maps
+        computed from absolute pixel coordinates.
+        """
+        arr, k = lv["arr"], lv["k"]
+        m = m_window / (2.0 ** k)
+        stride = self.oversample / (2.0 ** k)
+        s = int(round(stride))
+        tol = 1e-9
+        if (abs(stride - s) < tol and s >= 1 and abs(m[0, 0] - s) < tol and abs(m[1, 1] - s) < tol
+                and abs(m[0, 1]) < tol and abs(m[1, 0]) < tol):
+            tx, ty = m[0, 2] + s * x0, m[1, 2] + s * y0
+            jx, iy = math.floor(tx), math.floor(ty)
+            fx, fy = np.float32(tx - jx), np.float32(ty - iy)
+            if jx < 0 or iy < 0 or jx + s * (w - 1) + 1 >= arr.shape[1] or iy + s * (h - 1) + 1 >= arr.shape[0]:
+                raise RuntimeError("camera raster window does not cover the frame (internal error)")
+            ph = self._phases(lv, s)
+
+            def tap(di, dj):
+                i, j = iy + di, jx + dj
+                return ph[i % s][j % s][i // s:i // s + h, j // s:j // s + w]
+
+            one = np.float32(1.0)
+            top = tap(0, 0) * (one - fx)
+            top += tap(0, 1) * fx
+            bot = tap(1, 0) * (one - fx)
+            bot += tap(1, 1) * fx
+            top *= one - fy
+            bot *= fy
+            top += bot
+            return top
+        cols = np.arange(x0, x0 + w, dtype=np.float64)[None, :]
+        rows = np.arange(y0, y0 + h, dtype=np.float64)[:, None]
+        mx = (m[0, 0] * cols + m[0, 1] * rows + m[0, 2]).astype(np.float32)
+        my = (m[1, 0] * cols + m[1, 1] * rows + m[1, 2]).astype(np.float32)
+        return cv2.remap(arr, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def _frame_state(self, pose):
+        """Per-frame work shared by all blocks: the window affine, and the blur level (flat scenes)."""
+        m_global = self._affine(pose)
+        z_stage = pose[2]
+        opt = self.optics
+        for _ in range(2):  # a height scene's dz range is known only once its window is rasterized
+            hmin, hmax = self._height_range
+            dz_max = max(abs(z_stage + hmin - self.focus_z_m), abs(z_stage + hmax - self.focus_z_m))
+            guard = 4.0 * max(self._sigma_raster(float(opt.blur_sigma_m(dz_max)))) + 3.0 + self.oversample
+            if not self._ensure_window(m_global, guard):
+                break
+        gi0, gj0, _, _ = self._window
+        m_window = m_global - np.array([[0.0, 0.0, gj0], [0.0, 0.0, gi0]])
+        if self._height is None:
+            sig = float(opt.blur_sigma_m(-(z_stage - self.focus_z_m)))
+            return m_window, z_stage, self._level(("exact", round(sig, 15)), sig)
+        return m_window, z_stage, None
+
+    def _grey_block(self, state, x0, y0, w, h) -> np.ndarray:
+        """Noise-free grey levels (float32, a fresh array) of the pixel block (x0, y0, w, h)."""
+        m_window, z_stage, lv = state
+        if lv is not None:
+            return self._sample(lv, m_window, x0, y0, w, h)
+        return self._blend_levels(m_window, z_stage, x0, y0, w, h)
+
+    def _blend_levels(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
+        """Depth-dependent blur: blend the stack level(s) that bracket each pixel's σ (hat weights in log σ)."""
+        height = self._sample({"arr": self._height, "k": 0, "phases": self._height_phases}, m_window, x0, y0, w, h)
+        dz = -(np.float64(z_stage) + height.astype(np.float64) - self.focus_z_m)
+        sigma = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64)
+        u = np.log(np.maximum(sigma / self._sigma_focus_m, 1.0)) / math.log(LEVEL_RATIO)
+        out = np.zeros((h, w), np.float32)
+        lo, hi = int(np.floor(u.min())), int(np.ceil(u.max()))
+        for lvl in range(lo, hi + 1):
+            wgt = np.maximum(1.0 - np.abs(u - lvl), 0.0).astype(np.float32)
+            if not wgt.any():
+                continue
+            lv = self._level(("stack", lvl), self._sigma_focus_m * LEVEL_RATIO ** lvl)
+            out += wgt * self._sample(lv, m_window, x0, y0, w, h)
+        return out
+
+    # ------------------------------------------------------------------ noise
+
+    def _add_noise(self, grey: np.ndarray, bank: np.ndarray, negative: bool) -> np.ndarray:
+        """``round(grey + σ(grey) · (±bank))`` saturated to uint8; ``grey`` (float32) is modified in place."""
+        if self.gain_e_per_grey is not None:
+            t = grey * np.float32(1.0 / self.gain_e_per_grey)
+            t += np.float32(self.read_noise_grey ** 2)
+            np.sqrt(t, out=t)
+            t *= bank
+        elif self.read_noise_grey > 0:
+            t = bank * np.float32(self.read_noise_grey)
+        else:
+            t = None
+        if t is not None:
+            if negative:
+                grey -= t
+            else:
+                grey += t
+        # OpenCV's saturating conversion: round half to even, clip to [0, 255] (as np.rint + np.clip)
+        return cv2.add(grey, 0.0, dtype=cv2.CV_8U)
