@@ -1,0 +1,394 @@
+"""``StageFMU``: the StageServo FMU loaded through fmpy's ``FMU2Slave``, one vector call per direction.
+
+Axis order everywhere: X, Y, Z, THETA (index 0..3).  SI units: m, m/s, rad, rad/s, A.
+
+Example
+-------
+>>> from fmus.stage import StageFMU
+>>> with StageFMU({"dT_amp": 2.0}) as stage:             # doctest: +SKIP
+...     s = stage.step(1 / 30, v_cmd=[6.6e-3, 0, 0, 0])
+...     s.x_true[0], s.ticks
+"""
+from __future__ import annotations
+
+import ctypes
+import difflib
+import os
+import re
+import shutil
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+AXES: tuple[str, ...] = ("x", "y", "z", "theta")
+N_AXES = len(AXES)
+REAL_INPUTS = ("v_cmd", "x_target")
+REAL_OUTPUTS = ("x_true", "x_enc", "v", "following_error", "current")
+MODE_VELOCITY, MODE_POSITION = 0, 1
+
+
+class FMUParameterError(ValueError):
+    """A parameter (or input) the FMU rejected, or a name it does not have.
+
+    Attributes
+    ----------
+    parameter : str or None
+        The variable's name as in modelDescription.xml (``"x.mass"``), when known.
+    """
+
+    def __init__(self, message: str, parameter: str | None = None):
+        super().__init__(message)
+        self.parameter = parameter
+
+
+class FMUError(RuntimeError):
+    """An FMI call failed for a reason other than a bad parameter."""
+
+
+@dataclass(frozen=True)
+class StageState:
+    """Outputs of the stage at one communication point (values at the last PID tick at or before it).
+
+    Attributes
+    ----------
+    time : float
+        Communication time, s.
+    x_true, x_enc, v, following_error, current : numpy.ndarray, shape (4,)
+        Per axis X, Y, Z, THETA: true position (m; rad) including thermal growth,
+        encoder position (count x count size), velocity (m/s; rad/s), set-point minus
+        encoder position, motor current (A).  Read-only views of one buffer.
+    saturated : numpy.ndarray of bool, shape (4,)
+        Amplifier current or voltage limit active.
+    ticks : int
+        PID ticks executed since initialization.
+    """
+
+    time: float
+    x_true: np.ndarray
+    x_enc: np.ndarray
+    v: np.ndarray
+    following_error: np.ndarray
+    current: np.ndarray
+    saturated: np.ndarray
+    ticks: int
+
+
+@dataclass(frozen=True)
+class ParameterInfo:
+    """One tunable parameter of the model description (start value in its SI unit)."""
+
+    name: str
+    value_reference: int
+    type: str
+    unit: str | None
+    start: float | int
+    description: str
+
+
+def _extract_once(fmu: Path) -> Path:
+    """Unzip ``fmu`` next to it into ``<stem>.d`` once (atomically); return the directory."""
+    target = fmu.with_suffix(".d")
+    stamp = f"{fmu.stat().st_size}-{fmu.stat().st_mtime_ns}"
+    if (target / ".extracted").is_file() and (target / ".extracted").read_text() == stamp:
+        return target
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        with zipfile.ZipFile(fmu) as zf:
+            zf.extractall(tmp)
+        (tmp / ".extracted").write_text(stamp)
+        if target.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+            try:
+                os.replace(target, old / "d")
+            except OSError:
+                pass
+            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.replace(tmp, target)
+        except OSError:  # another process won the race with a whole copy
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target
+
+
+class StageFMU:
+    """The four-axis probe-station stage (StageServo FMU), stepped by a co-simulation master.
+
+    Parameters
+    ----------
+    params : mapping of str to float, optional
+        Parameter values by model-description name (``"x.mass"``, ``"pid_rate_hz"``, ...),
+        in SI units (counts per mm / per motor revolution for the encoders).
+    start_time : float
+        Start time of the experiment, s.
+    fmu : path, optional
+        A built StageServo .fmu; default: :func:`fmus.build.fmu_path` (built on first use).
+
+    Raises
+    ------
+    FMUParameterError
+        Unknown parameter name (the message lists close matches) or a value the FMU
+        rejects (the message is the FMU's, naming the parameter and its allowed range).
+    """
+
+    def __init__(self, params: Mapping[str, float] | None = None, start_time: float = 0.0,
+                 fmu: str | os.PathLike | None = None):
+        from fmpy import read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        if fmu is None:
+            from fmus.build import fmu_path
+
+            fmu = fmu_path()
+        self._fmu_file = Path(fmu)
+        unzip = _extract_once(self._fmu_file)
+        self._md = read_model_description(str(unzip / "modelDescription.xml"))
+        self._vars = {v.name: v for v in self._md.modelVariables}
+        self._params = dict(params or {})
+        self._check_names(self._params)
+        self._start_time = float(start_time)
+        self._messages: list[tuple[int, str]] = []
+        self._slave = FMU2Slave(guid=self._md.guid, unzipDirectory=str(unzip),
+                                modelIdentifier=self._md.coSimulation.modelIdentifier, instanceName="stage")
+        self._callbacks = self._make_callbacks()
+        self._open = False
+        self._prepare_calls()
+        try:
+            self._slave.instantiate(callbacks=self._callbacks)
+        except Exception:
+            self._slave.freeLibrary()
+            raise
+        self._open = True
+        try:
+            self._initialize()
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ set-up
+
+    def _make_callbacks(self):
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+        messages = self._messages
+
+        def logger(env, instance, status, category, message):
+            # the FMU doubles '%' so that its text survives a printf-style logger
+            messages.append((int(status), message.decode("utf-8", "replace").replace("%%", "%")))
+
+        cb = fmi2CallbackFunctions()
+        self._logger_ref = fmi2CallbackLoggerTYPE(logger)
+        self._alloc_ref = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self._free_ref = fmi2CallbackFreeMemoryTYPE(free)
+        cb.logger = self._logger_ref
+        cb.allocateMemory = self._alloc_ref
+        cb.freeMemory = self._free_ref
+        return cb
+
+    def _vr(self, name: str) -> int:
+        return self._vars[name].valueReference
+
+    def _prepare_calls(self) -> None:
+        """Pre-build the ctypes arrays of the per-frame calls (one set, one doStep, one get each type)."""
+        from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
+
+        f = self._slave._functions
+        self._c_set_real, self._c_get_real = f["fmi2SetReal"], f["fmi2GetReal"]
+        self._c_set_int, self._c_get_int = f["fmi2SetInteger"], f["fmi2GetInteger"]
+        self._c_get_bool, self._c_do_step = f["fmi2GetBoolean"], f["fmi2DoStep"]
+        in_names = [f"{a}.{k}" for k in REAL_INPUTS for a in AXES]
+        out_names = [f"{a}.{k}" for k in REAL_OUTPUTS for a in AXES]
+        self._vr_in = (fmi2ValueReference * len(in_names))(*map(self._vr, in_names))
+        self._vr_out = (fmi2ValueReference * len(out_names))(*map(self._vr, out_names))
+        self._vr_mode = (fmi2ValueReference * N_AXES)(*(self._vr(f"{a}.mode") for a in AXES))
+        self._vr_int_out = (fmi2ValueReference * 1)(self._vr("ticks"))
+        self._vr_sat = (fmi2ValueReference * N_AXES)(*(self._vr(f"{a}.saturated") for a in AXES))
+        self._in_np = np.zeros(len(in_names))
+        self._in_buf = self._in_np.ctypes.data_as(ctypes.POINTER(fmi2Real))
+        self._n_in, self._n_out = len(in_names), len(out_names)
+        self._mode_buf = (fmi2Integer * N_AXES)()
+        self._ticks_buf = (fmi2Integer * 1)()
+        self._sat_buf = (fmi2Boolean * N_AXES)()
+
+    def _check_names(self, params: Mapping[str, float]) -> None:
+        tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
+        for name in params:
+            if name not in tunable:
+                close = difflib.get_close_matches(name, sorted(tunable), n=5, cutoff=0.5)
+                hint = f"; close matches: {', '.join(close)}" if close else "; see StageFMU.parameters()"
+                raise FMUParameterError(f"unknown parameter {name!r}{hint}", parameter=name)
+
+    def _raise(self, call: str, status: int) -> None:
+        errors = [m for s, m in self._messages if s >= 2]
+        text = errors[-1] if errors else f"{call} returned status {status}"
+        self._messages.clear()
+        m = re.search(r"(?:parameter )?\b((?:x|y|z|theta)\.\w+|pid_rate_hz|alpha|dT_amp|tau_thermal|gravity|substeps)\b = ", text)
+        if m:
+            raise FMUParameterError(f"StageServo: {text}", parameter=m.group(1))
+        raise FMUError(f"StageServo: {text}")
+
+    def _check(self, call: str, status: int) -> None:
+        if status > 1:
+            self._raise(call, status)
+
+    def _initialize(self) -> None:
+        f, comp = self._slave._functions, self._slave.component
+        self._messages.clear()
+        self._check("fmi2SetupExperiment", f["fmi2SetupExperiment"](comp, 0, 0.0, self._start_time, 0, 0.0))
+        self._check("fmi2EnterInitializationMode", f["fmi2EnterInitializationMode"](comp))
+        for name, value in self._params.items():
+            self._set_one(name, value)
+        self._in_np[:] = 0.0
+        self._mode = [MODE_VELOCITY] * N_AXES
+        self._check("fmi2ExitInitializationMode", f["fmi2ExitInitializationMode"](comp))
+        self._time = self._start_time
+
+    def _set_one(self, name: str, value: float) -> None:
+        from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
+
+        var = self._vars[name]
+        vr = (fmi2ValueReference * 1)(var.valueReference)
+        if var.type == "Integer":
+            if float(value) != int(value):
+                raise FMUParameterError(f"parameter {name} = {value!r} is invalid: allowed an integer", parameter=name)
+            status = self._c_set_int(self._slave.component, vr, 1, (fmi2Integer * 1)(int(value)))
+        else:
+            status = self._c_set_real(self._slave.component, vr, 1, (fmi2Real * 1)(float(value)))
+        self._check("fmi2Set", status)
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def time(self) -> float:
+        """Current communication time, s."""
+        return self._time
+
+    @property
+    def fmu_file(self) -> Path:
+        """The .fmu this instance was loaded from."""
+        return self._fmu_file
+
+    def parameters(self) -> dict[str, ParameterInfo]:
+        """The model description's parameters (name -> info with unit, start value, description)."""
+        out = {}
+        for v in self._md.modelVariables:
+            if v.causality != "parameter":
+                continue
+            start = int(v.start) if v.type == "Integer" else float(v.start)
+            out[v.name] = ParameterInfo(v.name, v.valueReference, v.type, v.unit, start, v.description or "")
+        return out
+
+    def step(self, h: float, v_cmd: Sequence[float] | np.ndarray | None = None,
+             x_target: Sequence[float] | np.ndarray | None = None,
+             mode: Sequence[int] | int | None = None) -> StageState:
+        """Hold the inputs over ``[t, t + h)``, advance the FMU by ``h`` seconds and read its outputs.
+
+        Parameters
+        ----------
+        h : float
+            Communication step, s (>= 0).
+        v_cmd : sequence of 4 floats, optional
+            Velocity commands X, Y, Z, THETA (m/s, rad/s) for axes in mode 0; None keeps the last.
+        x_target : sequence of 4 floats, optional
+            Position targets (m, rad) for axes in mode 1; None keeps the last.
+        mode : int or sequence of 4 ints, optional
+            0 = velocity (jog), 1 = position (trapezoidal move); None keeps the last.
+            Sent (one setInteger) only when it changes.
+
+        Returns
+        -------
+        StageState
+            The outputs (one getReal, one getInteger, one getBoolean).
+        """
+        comp = self._slave.component
+        if mode is not None:
+            modes = [int(mode)] * N_AXES if np.isscalar(mode) else [int(m) for m in mode]
+            if len(modes) != N_AXES:
+                raise FMUParameterError(f"mode has {len(modes)} entries; allowed {N_AXES} (X, Y, Z, THETA)", "mode")
+            if modes != self._mode:
+                self._mode_buf[:] = modes
+                self._check("fmi2SetInteger", self._c_set_int(comp, self._vr_mode, N_AXES, self._mode_buf))
+                self._mode = modes
+        if v_cmd is not None:
+            self._in_np[:N_AXES] = v_cmd
+        if x_target is not None:
+            self._in_np[N_AXES:] = x_target
+        status = self._c_set_real(comp, self._vr_in, self._n_in, self._in_buf)
+        if status > 1:
+            self._raise("fmi2SetReal", status)
+        status = self._c_do_step(comp, self._time, h, 1)
+        if status > 1:
+            self._raise("fmi2DoStep", status)
+        self._time += h
+        out = np.empty(self._n_out)
+        self._c_get_real(comp, self._vr_out, self._n_out, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
+        self._c_get_bool(comp, self._vr_sat, N_AXES, self._sat_buf)
+        out.flags.writeable = False
+        sat = np.array(self._sat_buf, dtype=bool)
+        sat.flags.writeable = False
+        return StageState(self._time, out[0:4], out[4:8], out[8:12], out[12:16], out[16:20], sat, int(self._ticks_buf[0]))
+
+    def state(self) -> StageState:
+        """The outputs now, without stepping."""
+        from fmpy.fmi2 import fmi2Real
+
+        comp = self._slave.component
+        out = np.empty(self._n_out)
+        self._check("fmi2GetReal", self._c_get_real(comp, self._vr_out, self._n_out,
+                                                    out.ctypes.data_as(ctypes.POINTER(fmi2Real))))
+        self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
+        self._c_get_bool(comp, self._vr_sat, N_AXES, self._sat_buf)
+        out.flags.writeable = False
+        return StageState(self._time, out[0:4], out[4:8], out[8:12], out[12:16], out[16:20],
+                          np.array(self._sat_buf, dtype=bool), int(self._ticks_buf[0]))
+
+    def reset(self) -> None:
+        """Back to the start: fmi2Reset, then the same parameters and start time, inputs zero, mode 0."""
+        self._messages.clear()
+        self._check("fmi2Reset", self._slave._functions["fmi2Reset"](self._slave.component))
+        self._initialize()
+
+    def close(self) -> None:
+        """Terminate and free the instance and unload the library (idempotent)."""
+        if not self._open:
+            return
+        self._open = False
+        s = self._slave
+        s._functions["fmi2Terminate"](s.component)  # may fail after a rejected initialization: ignored
+        s._functions["fmi2FreeInstance"](s.component)
+        s.freeLibrary()
+
+    def __enter__(self) -> "StageFMU":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def variable_table(fmu: str | os.PathLike) -> list[dict[str, object]]:
+    """All variables of a StageServo .fmu: name, type, causality, variability, unit, start, description."""
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu))
+    rows = []
+    for v in md.modelVariables:
+        rows.append({"name": v.name, "type": v.type, "causality": v.causality, "variability": v.variability,
+                     "unit": v.unit or "", "start": "" if v.start is None else v.start,
+                     "vr": v.valueReference, "description": v.description or ""})
+    return rows
+
