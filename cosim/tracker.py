@@ -165,7 +165,7 @@ class SSDTracker:
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
                  lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
-                 rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 1e-3):
+                 rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3):
         self.template_size = _check_int("template_size", template_size, 4)
         self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
         self.max_features = _check_int("max_features", max_features, 1)
@@ -375,19 +375,20 @@ class SSDTracker:
         ox, oy = self._offsets[:, 0], self._offsets[:, 1]
         return pred - np.column_stack((c * ox - s * oy, s * ox + c * oy))
 
-    def _raw_windows(self, pred: np.ndarray) -> list[tuple[int, int, int, int]]:
+    def _raw_windows(self, pred: np.ndarray) -> np.ndarray:
+        """Windows as an int array (N, 4) of (x0, y0, w, h), from the predicted centres."""
         t, h, r = self.template_size, self._half, self.search_radius_px
         s = 1 << (self.pyramid_levels - 1)
-        out = []
-        for c in self._predicted_centres(pred):
-            tl = np.round(c - h).astype(int)  # predicted template top-left pixel
-            if s == 1:
-                m = r + _LK_MARGIN_PX
-                out.append((int(tl[0] - m), int(tl[1] - m), t + 2 * m, t + 2 * m))
-            else:
-                half = self._pyramid_half(s)
-                ox, oy = int(np.floor(c[0])) - half, int(np.floor(c[1])) - half
-                out.append((ox, oy, 2 * half + 1, 2 * half + 1))
+        c = self._predicted_centres(pred)
+        out = np.empty((len(c), 4), dtype=np.intp)
+        if s == 1:
+            m = r + _LK_MARGIN_PX
+            out[:, :2] = np.round(c - h) - m  # predicted template top-left pixel, less the margin
+            out[:, 2:] = t + 2 * m
+        else:
+            half = self._pyramid_half(s)
+            out[:, :2] = np.floor(c) - half
+            out[:, 2:] = 2 * half + 1
         return out
 
     def _pyramid_half(self, s: int) -> int:
@@ -407,7 +408,7 @@ class SSDTracker:
         renders only these and ``track`` then gives the same result as on the full
         frame. They are not clipped: a rectangle reaching outside the frame means that
         feature will be reported lost (and nothing of it is read)."""
-        return self._raw_windows(self._predicted(predicted))
+        return [tuple(w) for w in self._raw_windows(self._predicted(predicted)).tolist()]
 
     # --------------------------------------------------------------- tracking
     def track(self, frame, predicted=None) -> TrackResult:
@@ -430,11 +431,10 @@ class SSDTracker:
         pred = self._predicted(predicted)
         n = self.n_features
         wins = self._raw_windows(pred)
-        t, h = self.template_size, self._half
         centres = self._predicted_centres(pred)
         ok = np.ones(n, bool)
         start = np.zeros((n, 2))
-        for i, (x0, y0, w, hh) in enumerate(wins):
+        for i, (x0, y0, w, hh) in enumerate(wins.tolist()):
             if x0 < 0 or y0 < 0 or x0 + w > wid or y0 + hh > hgt:
                 ok[i] = False
                 continue
@@ -528,7 +528,7 @@ class SSDTracker:
         c = centres.astype(float).copy()
         a = angles.astype(float).copy()
         gain, tmpl = self._gain[idx], self._templates[idx]
-        rect = np.array([wins[i] for i in idx], float)
+        rect = wins[idx].astype(float)
         lo = rect[:, :2]
         hi = rect[:, :2] + rect[:, 2:] - 2  # last valid floor() for a bilinear sample
         n, t, h = len(idx), self.template_size, self._half
