@@ -348,8 +348,11 @@ def focus_measure(stack, method: str = "fft", *, window_px: int = 15, stride_px:
     (``tenengrad``, ``variance``, ``normalized_variance``, ``sml``) are computed exactly
     at every pixel with a ``window_px`` box filter (``stride_px`` is ignored). ``"fft"``
     is computed on the patch grid of stride ``stride_px`` (default ``window_px // 2``)
-    and interpolated bilinearly to every pixel (values beyond the outermost patch
-    centres are held); ``stride_px=1`` evaluates it at every pixel.
+    and interpolated bilinearly to every pixel. The frame is first mirrored at its
+    bottom/right edge by less than one stride (``BORDER_REFLECT_101``, as the box
+    filters do) so that the grid reaches the last pixel whose window fits; in the
+    outer half-window border the nearest patch value is held. ``stride_px=1``
+    evaluates it at every pixel.
 
     Returns
     -------
@@ -374,7 +377,13 @@ def focus_measure(stack, method: str = "fft", *, window_px: int = 15, stride_px:
         for i, frame in enumerate(arr):
             out[i] = _local_measure(frame, method, w, sml_threshold)
     else:
-        pm = focus_measure_patches(arr, "fft", window_px=w, stride_px=stride_px, optics=optics,
+        s = max(1, w // 2) if stride_px is None else int(stride_px)
+        # mirror a few rows/columns at the bottom/right (BORDER_REFLECT_101, as the box
+        # filters do) so that the last patch centre reaches the last full-window pixel
+        pad_r, pad_c = (-(h_img - w)) % s if s > 0 else 0, (-(w_img - w)) % s if s > 0 else 0
+        if (pad_r or pad_c) and pad_r < h_img and pad_c < w_img:
+            arr = np.pad(arr, ((0, 0), (0, pad_r), (0, pad_c)), mode="reflect")
+        pm = focus_measure_patches(arr, "fft", window_px=w, stride_px=s, optics=optics,
                                    band_cyc_per_px=band_cyc_per_px)
         out = upsample_patch_grid(pm, (h_img, w_img))
     return out[0] if single else out

@@ -1,0 +1,159 @@
+"""Depth from focus (cosim.depth): closed-form peaks, reliability mask, writers, bad input, CLI."""
+import json
+
+import numpy as np
+import pytest
+
+from cosim.depth import (INTERPOLATIONS, check_z_positions, depth_errors, depth_from_focus, height_from_depth,
+                         uniform_z_positions, write_depth_outputs)
+from cosim.focal_stack import synthetic_focal_stack
+from cosim.focus import StackInputError, focus_measure
+
+STEP = 8.6e-6  # the 100X depth of field, m
+
+
+def _curves(fn, z, z0):
+    """(K, H, W) curves fn(z - z0) for a map of peak positions z0 (H, W)."""
+    return fn(z[:, None, None] - z0[None])
+
+
+def test_gaussian_interpolation_is_exact_on_gaussian_curves():
+    z = uniform_z_positions(12, STEP)
+    rng = np.random.default_rng(0)
+    z0 = rng.uniform(z[1], z[-2], (7, 9))  # sub-step positions, interior peaks
+    f = _curves(lambda d: 300.0 * np.exp(-d ** 2 / (2 * (6e-6) ** 2)) + 0.0, z, z0)
+    dm = depth_from_focus(f, z, "gaussian", min_contrast=1.0)
+    assert dm.reliable.all()
+    # exact up to float32 storage of F (relative 6e-8 in ln F -> ~1e-12 m)
+    np.testing.assert_allclose(dm.depth_m, z0, atol=1e-11)
+
+
+def test_gaussian_is_exact_on_non_uniform_spacing_and_parabolic_on_parabolas():
+    z = np.cumsum(np.r_[0.0, np.random.default_rng(1).uniform(6e-6, 11e-6, 10)])
+    z0 = np.array([[z[3] + 1.3e-6, z[5] - 2.9e-6, z[8] + 0.2e-6]])
+    g = _curves(lambda d: np.exp(-d ** 2 / (2 * (7e-6) ** 2)), z, z0)
+    np.testing.assert_allclose(depth_from_focus(g, z, "gaussian").depth_m, z0, atol=1e-11)
+    # a parabola (clipped positive far away) has its vertex found exactly by "parabolic"
+    p = _curves(lambda d: np.maximum(1e4 - 20 * (d / 1e-6) ** 2, 1.0), z, z0)  # zero at 22 µm
+    np.testing.assert_allclose(depth_from_focus(p, z, "parabolic").depth_m, z0, atol=1e-10)
+
+
+def test_argmax_is_within_half_a_step_and_interpolations_beat_it():
+    z = uniform_z_positions(15, STEP)
+    z0 = np.linspace(z[2], z[12], 200)[None]
+    f = _curves(lambda d: np.exp(-d ** 2 / (2 * (8e-6) ** 2)), z, z0)
+    arg = depth_from_focus(f, z, "argmax").depth_m
+    assert np.abs(arg - z0).max() <= STEP / 2 + 1e-12
+    par = depth_from_focus(f, z, "parabolic").depth_m
+    # parabola through a Gaussian's top three samples: error well under a tenth of a step here
+    assert np.abs(par - z0).max() < 0.1 * STEP
+    assert np.abs(par - z0).max() < np.abs(arg - z0).max()
+
+
+def test_mask_flat_end_and_zero_curves():
+    z = uniform_z_positions(10, STEP)
+    k = z.size
+    f = np.ones((k, 1, 5), np.float32)
+    d = z - z[4]
+    f[:, 0, 0] = np.exp(-d ** 2 / (2 * (8e-6) ** 2)) * 10 + 1   # good: contrast ~ 11
+    f[:, 0, 1] = 1.0 + 0.01 * np.exp(-d ** 2 / 1e-10)           # too flat: contrast 1.01
+    f[:, 0, 2] = np.exp(-(z - z[-1]) ** 2 / (2 * (8e-6) ** 2)) * 10 + 1  # peak at the last frame
+    f[:, 0, 3] = 0.0                                              # no texture at all
+    f[:, 0, 4] = np.exp(-(z - z[0]) ** 2 / (2 * (8e-6) ** 2)) * 10 + 1   # peak at the first frame
+    for interp in INTERPOLATIONS:
+        dm = depth_from_focus(f, z, interp)
+        assert dm.reliable.tolist() == [[True, False, False, False, False]]
+        assert np.isnan(dm.depth_m[0, 1:]).all()
+        assert dm.depth_m[0, 0] == pytest.approx(z[4], abs=1e-12)
+    assert depth_from_focus(f, z, min_contrast=1.005).reliable[0, 1]  # the threshold is what masks it
+    # read noise alone (no texture) never passes the default threshold
+    noise = np.random.default_rng(9).normal(128, 2.0, (30, 120, 120))
+    for method in ("fft", "tenengrad", "variance", "normalized_variance", "sml"):
+        dm = depth_from_focus(focus_measure(noise, method, window_px=15), uniform_z_positions(30, STEP),
+                              method=method)
+        assert not dm.reliable.any(), method
+
+
+def test_textureless_patch_is_masked_on_a_synthetic_stack():
+    # left half: textured plane at a sub-step depth; right half: uniform grey (noise only)
+    h, w = 64, 128
+    z = uniform_z_positions(16, STEP)
+    truth = np.full((h, w), z[7] + 3.1e-6)
+    tex = np.full((h, w), 128.0, np.float32)
+    tex[:, :64] = synthetic_focal_stack(truth[:, :64], [truth[0, 0]], seed=3, noise_grey=0).frames[0]
+    st = synthetic_focal_stack(truth, z, seed=3, texture=tex, noise_grey=2.0)
+    for method in ("fft", "tenengrad", "variance", "sml"):
+        dm = depth_from_focus(focus_measure(st.frames, method, window_px=15), z, "gaussian", method=method)
+        assert not dm.reliable[:, 72:].any(), method  # every noise-only window masked (8 px from the seam)
+        assert dm.reliable[:, :56].mean() > 0.99, method
+        err = depth_errors(dm.depth_m, truth, dm.reliable)
+        # a plane 0.36 step past a frame, the worst sub-step position for the bias of a
+        # 3-point Gaussian fit to a focus curve that is not exactly Gaussian: 0.05-0.07
+        # step for the energy measures, 0.13 step for the L1 measure sml
+        limit = 0.16 if method == "sml" else 0.1
+        assert err["rms_m"] < limit * STEP, (method, err)
+
+
+@pytest.mark.parametrize("method", ["fft", "tenengrad", "variance", "normalized_variance", "sml"])
+def test_each_measure_recovers_a_sloped_surface(method):
+    h, w = 48, 160
+    z = uniform_z_positions(20, STEP)
+    xx = np.arange(w)[None, :].repeat(h, 0)
+    truth = z[2] + (z[-3] - z[2]) * xx / (w - 1)  # a ramp across 14 steps
+    st = synthetic_focal_stack(truth, z, seed=4, noise_grey=2.0)
+    f = focus_measure(st.frames, method, window_px=15)
+    inner = np.zeros((h, w), bool)
+    inner[8:-8, 8:-8] = True
+    errs = {}
+    for interp in INTERPOLATIONS:
+        dm = depth_from_focus(f, z, interp, method=method)
+        assert dm.reliable[inner].mean() > 0.99, (method, interp, dm.coverage)
+        errs[interp] = depth_errors(dm.depth_m, truth, dm.reliable & inner)["rms_m"]
+    assert errs["argmax"] < 0.35 * STEP   # uniform rounding error is step/sqrt(12) = 0.29 step
+    assert errs["gaussian"] < 0.2 * STEP  # sub-step (noise, window over the slope, non-Gaussian curve)
+    assert errs["gaussian"] < errs["argmax"]
+
+
+def test_height_convention():
+    # camera convention: a point at height h is in focus at stage Z = focus_z - h
+    assert height_from_depth(np.array([-50e-6]), focus_z_m=10e-6)[0] == pytest.approx(60e-6)
+
+
+def test_bad_input_names_the_problem():
+    f = np.ones((5, 4, 4))
+    z = uniform_z_positions(5, STEP)
+    with pytest.raises(StackInputError, match="has 1 image"):
+        depth_from_focus(f[:1], z[:1])
+    with pytest.raises(StackInputError, match="has 4 z values but the stack has 5 frames"):
+        depth_from_focus(f, z[:4])
+    with pytest.raises(StackInputError, match="step 1 -> 2 is 0"):
+        depth_from_focus(f, np.array([0, 1, 1, 2, 3]) * STEP)
+    with pytest.raises(StackInputError, match="step 0 -> 1 is -8.6e-06"):
+        check_z_positions([0, -STEP, STEP], 3)
+    with pytest.raises(StackInputError, match="z step = 0"):
+        uniform_z_positions(5, 0.0)
+    with pytest.raises(StackInputError, match="z step = -1e-06"):
+        uniform_z_positions(5, -1e-6)
+    with pytest.raises(StackInputError, match="interpolation='cubic'"):
+        depth_from_focus(f, z, "cubic")
+
+
+def test_writers_round_trip(tmp_path):
+    z = uniform_z_positions(8, STEP, start_m=-40e-6)
+    z0 = np.full((6, 7), z[3] + 2e-6)
+    f = _curves(lambda d: np.exp(-d ** 2 / (2 * (7e-6) ** 2)), z, z0)  # exactly Gaussian
+    f[:, 0, 0] = 1.0  # one flat pixel -> masked
+    dm = depth_from_focus(f, z)
+    summary = write_depth_outputs(dm, tmp_path / "out", method="fft", window_px=15, step_m=STEP, seed=5)
+    d = np.load(tmp_path / "out" / "depth_um.npy")
+    assert d.shape == (6, 7) and np.isnan(d[0, 0])
+    # relative to the first frame, in µm
+    np.testing.assert_allclose(d[1:, 1:], (z0[1:, 1:] - z[0]) * 1e6, atol=1e-4)
+    js = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert js["seed"] == 5 and js["step_um"] == pytest.approx(8.6)
+    assert js["coverage"] == pytest.approx(41 / 42)
+    assert js["z_first_frame_um"] == pytest.approx(-40.0)
+    assert js["depth_um"]["median"] == pytest.approx((z0[0, 1] - z[0]) * 1e6, abs=1e-4)
+    assert summary["interpolation"] == "gaussian"
+    assert (tmp_path / "out" / "depth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temp files left
