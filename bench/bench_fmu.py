@@ -1,0 +1,107 @@
+"""Benchmark of the StageServo FMU: PID ticks per second and the cost of one 30 Hz vision period.
+
+Run:  .venv/bin/python bench/bench_fmu.py
+
+Figures (medians of repeated runs), each beside a baseline measured in the same process:
+  * ticks/s of the 4-axis model inside one long doStep (goal >= 1e6), beside a Python
+    loop doing nothing for as many iterations (what a Python-side PID would start from);
+  * one vision period through fmpy (one setReal, one doStep of 1/30 s, one getReal, plus
+    the getInteger/getBoolean of ticks and flags) via StageFMU.step (goal <= 50 us), beside
+    a bare fmi2GetReal call of the 20 outputs.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from fmus.stage import StageFMU  # noqa: E402
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def ticks_per_second(stage: StageFMU, seconds: float = 1.0, repeats: int = 5) -> float:
+    rates = []
+    for _ in range(repeats):
+        stage.reset()
+        stage.step(0.0, v_cmd=[5e-3, -4e-3, 1e-3, 0.1])
+        t0 = time.perf_counter()
+        s = stage.step(seconds)
+        dt = time.perf_counter() - t0
+        rates.append(s.ticks / dt)
+    return statistics.median(rates)
+
+
+def python_empty_loop_rate(n: int, repeats: int = 5) -> float:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            pass
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def vision_period_us(stage: StageFMU, frames: int = 3000) -> float:
+    stage.reset()
+    rng = np.random.default_rng(0)
+    cmds = rng.uniform(-5e-3, 5e-3, size=(frames, 4))
+    times = np.empty(frames)
+    for k in range(frames):
+        t0 = time.perf_counter()
+        stage.step(1.0 / 30.0, v_cmd=cmds[k])
+        times[k] = time.perf_counter() - t0
+    return float(np.median(times) * 1e6)
+
+
+def bare_get_real_us(stage: StageFMU, calls: int = 3000) -> float:
+    f, comp = stage._c_get_real, stage._slave.component
+    vr, n = stage._vr_out, stage._n_out
+    buf = (ctypes.c_double * n)()
+    times = np.empty(calls)
+    for k in range(calls):
+        t0 = time.perf_counter()
+        f(comp, vr, n, buf)
+        times[k] = time.perf_counter() - t0
+    return float(np.median(times) * 1e6)
+
+
+def main() -> None:
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    with StageFMU() as stage:
+        print(f"fmu: {stage.fmu_file}")
+        tps = ticks_per_second(stage)
+        empty = python_empty_loop_rate(2_200_000)
+        vis = vision_period_us(stage)
+        bare = bare_get_real_us(stage)
+    rows = [
+        ("PID ticks/s, 4 axes, one 1 s doStep", f"{tps:,.0f}", ">= 1,000,000", "empty Python loop, iterations/s", f"{empty:,.0f}"),
+        ("30 Hz vision period via StageFMU.step, us", f"{vis:.1f}", "<= 50", "bare fmi2GetReal of 20 outputs, us", f"{bare:.2f}"),
+    ]
+    w = [max(len(r[i]) for r in rows) for i in range(5)]
+    head = ("figure", "median", "goal", "baseline", "median")
+    w = [max(wi, len(h)) for wi, h in zip(w, head)]
+    line = lambda r: "  ".join(str(c).ljust(wi) for c, wi in zip(r, w))  # noqa: E731
+    print(line(head))
+    for r in rows:
+        print(line(r))
+
+
+if __name__ == "__main__":
+    main()

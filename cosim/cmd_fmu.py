@@ -1,0 +1,76 @@
+"""``microservo fmu build [--out PATH]`` and ``microservo fmu info``: the StageServo FMU.
+
+``build`` compiles the FMU from ``fmus/src`` (or takes it from the cache) and prints the
+.fmu path; ``info`` lists its variables with causality, unit, start value and description.
+"""
+from __future__ import annotations
+
+import argparse
+
+from cosim.cli import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fmu", help="build the StageServo stage FMU or list its variables",
+                       description="The StageServo FMI 2.0 Co-Simulation FMU of the probe-station stage.")
+    fsub = p.add_subparsers(dest="fmu_command", metavar="ACTION")
+    b = fsub.add_parser("build", help="build (or take from the cache) the .fmu and print its path")
+    b.add_argument("--out", metavar="PATH", help="also copy the .fmu to PATH (a file, or a directory)")
+    b.add_argument("--force", action="store_true", help="rebuild even if the cache holds these sources")
+    b.set_defaults(func=handle_build)
+    i = fsub.add_parser("info", help="list the FMU's variables with causality, units, start values")
+    i.add_argument("--fmu", metavar="PATH", help="a built .fmu (default: build or take the cached one)")
+    i.add_argument("--causality", choices=("input", "output", "parameter"), help="show only these variables")
+    i.set_defaults(func=handle_info)
+    p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
+
+
+def handle_build(args: argparse.Namespace) -> int:
+    from fmus.build import BuildError, build_fmu
+
+    try:
+        path = build_fmu(args.out, force=args.force)
+    except BuildError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(f"--out {args.out}: {exc.strerror or exc}") from None
+    print(path)
+    return 0
+
+
+def format_table(rows: list[dict[str, object]]) -> str:
+    """Plain-text table of variables: name, causality, type, unit, start, description."""
+    cols = ("name", "causality", "type", "unit", "start", "description")
+    cells = [[str(r[c]) for c in cols] for r in rows]
+    widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(cols[:-1])]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cols[:-1], widths)) + "  description"]
+    lines.append("  ".join("-" * w for w in widths) + "  " + "-" * 11)
+    for row in cells:
+        lines.append("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + "  " + row[-1])
+    return "\n".join(lines)
+
+
+def handle_info(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fmus.build import BuildError, fmu_path
+    from fmus.stage import variable_table
+
+    if args.fmu:
+        path = Path(args.fmu)
+        if not path.is_file():
+            raise UserError(f"--fmu {args.fmu}: no such file")
+    else:
+        try:
+            path = fmu_path()
+        except BuildError as exc:
+            raise UserError(str(exc)) from None
+    try:
+        rows = variable_table(path)
+    except Exception as exc:  # a file that is not an FMU
+        raise UserError(f"--fmu {path}: cannot read its model description ({exc})") from None
+    if args.causality:
+        rows = [r for r in rows if r["causality"] == args.causality]
+    print(f"{path}  ({len(rows)} variables; SI units; value at the last PID tick for outputs)")
+    print(format_table(rows))
+    return 0
