@@ -34,6 +34,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 # controllers/ raise) into UserError.
 COMMAND_MODULES: list[str] = [
     "cosim.cmd_track",
+    "cosim.cmd_fmu",
 ]
 
 
