@@ -253,3 +253,99 @@ def test_bad_calls_are_clear(texture):
         tr.track(frame, predicted=POINTS[:3])
     with pytest.raises(TrackerError, match="desired_px"):
         tr.error(np.zeros((5, 2)))
+
+
+# ---------------------------------------------------------------- on the camera model's frames
+from controllers.projection import part_from_pixels, project_part_points  # noqa: E402
+
+
+class Rig:
+    """Camera at one objective looking at the electrostatic column, sigma = 2 grey (no shot noise)."""
+
+    def __init__(self, name: str, seed: int = 0):
+        from cosim.camera import Camera
+        from cosim.optics import objective
+        from cosim.scene import electrostatic_column
+
+        self.opt = objective(name)
+        self.cam = Camera(self.opt, electrostatic_column(seed), seed=seed, read_noise_grey=SIGMA_GREY,
+                          full_well_e=None)
+        self.pix = np.array(self.opt.object_pixel_m)
+        self.frame0 = self.cam.render(np.zeros(4), 0)
+
+    def pose(self, shift_px, theta=0.0):
+        """Stage pose moving the image by shift_px (+column = +X_T, +row = -Y_T)."""
+        return np.array([shift_px[0] * self.pix[0], -shift_px[1] * self.pix[1], 0.0, theta])
+
+    def truth(self, pts0, pose):
+        o = self.opt
+        part = part_from_pixels(pts0, np.zeros(4), o.magnification, o.pixel_pitch_m, o.image_size)
+        return project_part_points(part, pose, o.magnification, o.pixel_pitch_m, o.image_size)[0]
+
+
+@pytest.fixture(scope="module")
+def rig100():
+    return Rig("100X")
+
+
+@pytest.mark.parametrize("name", ["100X", "500X"])
+def test_rendered_frames_subpixel_shifts(name, rig100):
+    rig = rig100 if name == "100X" else Rig(name)
+    tr = SSDTracker()
+    pts = tr.select(rig.frame0, n=5)
+    rng = np.random.default_rng(21)
+    errs = []
+    for k in range(1, 16):
+        pose = rig.pose(rng.uniform(-8, 8, 2))
+        res = tr.track(rig.cam.render(pose, k, rois=tr.windows(pts)), predicted=pts)
+        assert not res.lost.any()
+        errs.append(res.positions - rig.truth(pts, pose))
+    rms = np.sqrt(np.mean(np.square(errs)))
+    # bench/bench_tracker.py measures 0.014 px (100X) and 0.023 px (500X, softer texture) RMS
+    # over 100 frames; the issue's goal of 0.03 px bounds both with room for 15 frames' scatter.
+    assert rms < 0.03, rms
+
+
+def test_rendered_frames_rotation(rig100):
+    rig = rig100
+    rot, plain = SSDTracker(rotation=True), SSDTracker()
+    pts = rot.select(rig.frame0, n=5)
+    plain.select(rig.frame0, pts)
+    theta = -0.05  # stage angle (counter-clockwise seen from above); the image turns by +0.05
+    pose = rig.pose((1.3, -0.7), theta)
+    truth = rig.truth(pts, pose)
+    frame = rig.cam.render(pose, 1)
+    r, p = rot.track(frame, predicted=truth), plain.track(frame, predicted=truth)
+    assert not r.lost.any()
+    # Image rows point down (Y_C = -Y_T), so a stage turn of theta is -theta in (column, row).
+    np.testing.assert_allclose(r.angles_rad, -theta, atol=0.01)  # noise / template radius, x2.5
+    assert np.abs(r.positions - truth).max() < 0.05  # noise level, as for shifts
+    assert np.sqrt(np.mean((r.positions - truth) ** 2)) < np.sqrt(np.mean((p.positions - truth) ** 2))
+
+
+def test_rendered_roi_frame_gives_identical_result(rig100):
+    rig = rig100
+    tr = SSDTracker()
+    pts = tr.select(rig.frame0, n=5)
+    pose = rig.pose((3.4, -5.1))
+    pred = pts + (3.0, -5.0)
+    full = tr.track(rig.cam.render(pose, 7), predicted=pred)
+    roi = tr.track(rig.cam.render(pose, 7, rois=tr.windows(pred)), predicted=pred)
+    for name in ("positions", "residuals", "lost"):
+        np.testing.assert_array_equal(getattr(full, name), getattr(roi, name))
+
+
+def test_rendered_feature_leaving_the_frame_is_lost(rig100):
+    rig = rig100
+    tr = SSDTracker()
+    pts = tr.select(rig.frame0, n=5)
+    w = rig.opt.image_size[0]
+    i = int(np.argmax(pts[:, 0]))  # the right-most feature
+    shift = np.array([w - 1 - pts[i, 0] + 3.0, 0.0])  # puts it 3 px past the right edge
+    pose = rig.pose(shift)
+    truth = rig.truth(pts, pose)
+    res = tr.track(rig.cam.render(pose, 2), predicted=truth)
+    assert res.lost[i]
+    inside = truth[:, 0] < w - 1 - 20  # features still well inside are tracked
+    assert not res.lost[inside].any() and inside.any()
+    assert np.abs(res.positions[inside] - truth[inside]).max() < 0.06
