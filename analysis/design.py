@@ -371,7 +371,7 @@ def step_figures(sys: control.StateSpace, J: np.ndarray, T: float) -> dict:
     return {
         "rise_time_s": float(info["RiseTime"]),
         "settling_time_s": float(info["SettlingTime"]) if settled else None,
-        "overshoot_pct": float(info["Overshoot"]),
+        "overshoot_pct": float(info["Overshoot"]) if info["Overshoot"] > 1e-9 else 0.0,  # rounding, not overshoot
         "final_value": yfinal,
     }
 

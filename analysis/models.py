@@ -166,46 +166,7 @@ def axis_loop(J, K, T: float, axis: int, stage=None, latency_frames: int = 0) ->
     E = np.eye(n)
     E[axis, axis] = 0.0
     closed = control.feedback(G, E)
-    return minimal(control.ss(closed.A, closed.B[:, [axis]], closed.C[[axis], :], closed.D[[axis]][:, [axis]],
-                              dt=G.dt))
-
-
-def _reachable_basis(A: np.ndarray, B: np.ndarray, rtol: float) -> np.ndarray:
-    """Orthonormal basis of the reachable subspace span{B, AB, A^2 B, ...} (orthogonalised Krylov)."""
-    n = A.shape[0]
-    scale = max(np.linalg.norm(B), 1e-300)
-    V = np.zeros((n, 0))
-    new = B
-    for _ in range(n):
-        new = new - V @ (V.T @ new)
-        u, s, _ = np.linalg.svd(new, full_matrices=False)
-        keep = s > rtol * scale
-        if not keep.any():
-            break
-        V = np.hstack([V, u[:, keep]])
-        new = A @ u[:, keep]
-    return V
-
-
-def minimal(sys: control.StateSpace, rtol: float = 1e-9) -> control.StateSpace:
-    """Drop the unreachable and unobservable states of a state-space model.
-
-    An orthogonal projection on the reachable subspace, then on the observable one (its
-    dual), with singular values below ``rtol`` times the input (output) matrix's norm
-    treated as zero. ``control.minreal`` would need slycot; this is the textbook Kalman
-    decomposition, enough for the small loops here (tens of states). Loops with states
-    the input never reaches (the other axes of a decoupled stage) otherwise show
-    spurious crossings in ``control.stability_margins``.
-    """
-    A, B, C, D = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
-    if A.shape[0] == 0:
-        return sys
-    V = _reachable_basis(A, B, rtol)
-    A, B, C = V.T @ A @ V, V.T @ B, C @ V
-    if A.shape[0]:
-        W = _reachable_basis(A.T, C.T, rtol)
-        A, B, C = W.T @ A @ W, W.T @ B, C @ W
-    return control.ss(A, B, C, D, dt=sys.dt)
+    return control.ss(closed.A, closed.B[:, [axis]], closed.C[[axis], :], closed.D[[axis]][:, [axis]], dt=G.dt)
 
 
 def max_stable_latency(J, K, T: float, stage=None, limit_frames: int = 30) -> int:
@@ -223,25 +184,36 @@ def max_stable_latency(J, K, T: float, stage=None, limit_frames: int = 30) -> in
     return best
 
 
+#: Frequency grid of :func:`margins`: number of log-spaced points and lowest frequency (rad/s).
+MARGIN_GRID_POINTS = 1000
+MARGIN_GRID_LOW_RAD_S = 1e-3
+
+
 def margins(loop: control.LTI) -> tuple[float, float]:
     """Gain margin (dB) and phase margin (deg) of a discrete SISO loop ``L(z)`` (negative feedback).
 
-    From ``control.stability_margins``; ``inf`` when the loop never crosses. python-control
-    does not count a phase crossing that falls exactly on the Nyquist frequency
-    (``z = -1``), which is where an integrating loop ``g/(z - 1)`` crosses (gain margin
-    ``2/g``); that crossing is added here from ``L(-1)``.
+    ``control.stability_margins`` on the loop's frequency response (``control.frd``) over
+    ``MARGIN_GRID_POINTS`` log-spaced frequencies up to the Nyquist frequency ``pi/T``;
+    ``inf`` when the loop never crosses. Two corrections to calling it on the state-space
+    model directly: its polynomial method finds phantom crossings in non-minimal
+    realisations (the other axes' states in a loop-at-a-time model, the stage's
+    near-cancelled poles), and a phase crossing exactly at ``z = -1``, where an
+    integrating loop ``g/(z - 1)`` crosses (gain margin ``2/g``), is added from ``L(-1)``.
+    As python-control does, the margins closest to instability are reported.
     """
     if isinstance(loop, control.StateSpace) and loop.nstates == 0 and not np.any(loop.D):
         return math.inf, math.inf  # no loop at all (K = 0)
+    nyquist = math.pi / loop.dt
+    w = np.logspace(math.log10(MARGIN_GRID_LOW_RAD_S), math.log10(nyquist), MARGIN_GRID_POINTS)
     with warnings.catch_warnings():  # an integrator's pole at z = 1 meets w = 0 in the frequency search
         warnings.simplefilter("ignore", RuntimeWarning)
-        warnings.filterwarnings("ignore", message="stability_margins: Falling back")
-        gm, pm, *_ = control.stability_margins(loop)
+        gm, pm, *_ = control.stability_margins(control.frd(loop, w))
     gm = math.inf if gm is None or not np.isfinite(gm) else float(gm)
     pm = math.inf if pm is None or not np.isfinite(pm) else float(pm)
-    if loop.isdtime():
-        val = complex(np.squeeze(loop(-1.0 + 0j)))
-        if np.isfinite(val) and abs(val.imag) <= 1e-9 * max(1.0, abs(val)) and val.real < 0:
-            gm = min(gm, 1.0 / -val.real)
+    val = complex(np.squeeze(loop(-1.0 + 0j)))
+    if np.isfinite(val) and abs(val.imag) <= 1e-9 * max(1.0, abs(val)) and val.real < 0:
+        gm_n = 1.0 / -val.real
+        if gm == math.inf or abs(math.log(gm_n)) < abs(math.log(gm)):
+            gm = gm_n
     gm_db = 20.0 * math.log10(gm) if gm != math.inf else math.inf
     return gm_db, pm
