@@ -37,6 +37,8 @@ class FocalStack:
         Seed of the camera noise (or of the synthetic stack).
     settle_time_s : ndarray (K,)
         Simulated time spent moving and settling before each frame, seconds.
+    poses_true : ndarray (K, 4)
+        True stage pose (X, Y, Z, theta) at which each frame was rendered (m, rad).
     meta : dict
         Free-form record (objective, tolerances, ...).
     """
@@ -46,6 +48,7 @@ class FocalStack:
     z_true_m: np.ndarray
     seed: int | None = None
     settle_time_s: np.ndarray | None = None
+    poses_true: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
 
 
@@ -110,3 +113,115 @@ def synthetic_focal_stack(depth_true_m, z_positions_m, *, seed: int = 0, blur_px
     return FocalStack(frames=frames, z_encoder_m=z.copy(), z_true_m=z.copy(), seed=seed,
                       meta={"synthetic": True, "blur_px_per_m": blur_px_per_m, "sigma0_px": sigma0_px,
                             "noise_grey": noise_grey})
+
+
+# --------------------------------------------------------------------------- acquisition
+
+class AcquisitionError(RuntimeError):
+    """The stage did not settle at a requested z within the time allowed."""
+
+
+def default_z_positions(optics, n_frames: int = 30, *, z_start_m: float = 0.0, step_m: float | None = None) -> np.ndarray:
+    """``z_start + k step`` for k = 0..n-1, the step defaulting to the objective's depth of
+    field Δ (eq. 19; 8.6 µm at 100X)."""
+    from cosim.depth import uniform_z_positions
+
+    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 3:
+        raise StackInputError(f"n_frames={n_frames!r}: a focal stack needs an integer >= 3 frames")
+    step = float(optics.depth_of_field_m) if step_m is None else step_m
+    return uniform_z_positions(int(n_frames), step, float(z_start_m))
+
+
+def move_z_and_settle(stage, z_target_m: float, *, settle_tol_m: float = 0.25e-6, poll_s: float = 1e-3,
+                      settle_polls: int = 3, timeout_s: float = 2.0):
+    """Position-move (mode 1) the stage's Z axis to ``z_target_m`` and step until settled.
+
+    X, Y and THETA are held in position mode at their encoder positions at the start.
+    Settled means ``|z_target - z_encoder| <= settle_tol_m`` and
+    ``|following_error_z| <= settle_tol_m`` at ``settle_polls`` consecutive
+    communication points ``poll_s`` apart. Returns ``(state, elapsed_s)``; raises
+    :class:`AcquisitionError` after ``timeout_s`` of simulated time.
+    """
+    s0 = stage.state()
+    target = np.array(s0.x_enc, dtype=float)
+    target[AXIS_Z] = float(z_target_m)
+    n_max = max(1, int(np.ceil(timeout_s / poll_s)))
+    ok = 0
+    state = stage.step(poll_s, x_target=target, mode=1)
+    for n in range(1, n_max + 1):
+        err = abs(target[AXIS_Z] - state.x_enc[AXIS_Z])
+        fe = abs(state.following_error[AXIS_Z])
+        ok = ok + 1 if (err <= settle_tol_m and fe <= settle_tol_m) else 0
+        if ok >= settle_polls:
+            return state, n * poll_s
+        state = stage.step(poll_s)
+    raise AcquisitionError(
+        f"stage Z did not settle at {z_target_m * 1e6:.3f} µm within {timeout_s:g} s (encoder at "
+        f"{state.x_enc[AXIS_Z] * 1e6:.3f} µm, following error {state.following_error[AXIS_Z] * 1e6:.3f} µm, "
+        f"tolerance {settle_tol_m * 1e6:.3f} µm)")
+
+
+def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30, step_m: float | None = None,
+                        z_start_m: float | None = None, settle_tol_m: float = 0.25e-6, poll_s: float = 1e-3,
+                        settle_polls: int = 3, timeout_s: float = 2.0, frame_index_start: int = 0) -> FocalStack:
+    """Acquire a focal stack in co-simulation.
+
+    For each z (in order): move the stage FMU's Z axis there with its position-move
+    command (:func:`move_z_and_settle`), render a frame with ``camera`` at the
+    stage's **true** pose ``x_true`` (X, Y, Z, THETA) and record the **encoder** z
+    ``x_enc[Z]`` (and the true z) of that frame.
+
+    Parameters
+    ----------
+    stage : fmus.stage.StageFMU
+        Any object with ``state()`` and ``step(h, x_target=..., mode=...)`` returning
+        per-axis arrays ``x_true``, ``x_enc``, ``following_error``.
+    camera : cosim.camera.Camera
+        ``render(pose, frame_index) -> uint8 (H, W)``; its ``optics`` sets the default step.
+    z_positions_m : array, optional
+        Stage z of each frame, metres, strictly increasing. Default: ``n_frames``
+        positions from ``z_start_m`` (default: the current encoder z) in steps of
+        ``step_m`` (default: the depth of field Δ of ``camera.optics``).
+    settle_tol_m, poll_s, settle_polls, timeout_s
+        Settling criterion (see :func:`move_z_and_settle`); 0.25 µm is two counts
+        of the default Z encoder (8000 counts/mm) and 3 % of Δ at 100X.
+    frame_index_start : int
+        Frame index of the first frame (fixes the camera noise with its seed).
+
+    Returns
+    -------
+    FocalStack
+        ``frames`` (K, H, W) uint8, ``z_encoder_m``, ``z_true_m``, ``seed`` (the camera's),
+        ``settle_time_s`` per frame and ``meta`` (step, tolerance, objective).
+    """
+    from cosim.depth import check_z_positions
+
+    if z_positions_m is None:
+        start = float(stage.state().x_enc[AXIS_Z]) if z_start_m is None else float(z_start_m)
+        z = default_z_positions(camera.optics, n_frames, z_start_m=start, step_m=step_m)
+    else:
+        z = np.asarray(z_positions_m, dtype=float).ravel()
+        if z.size < 3:
+            raise StackInputError(f"z_positions_m: has {z.size} positions; a focal stack needs at least 3")
+        z = check_z_positions(z, z.size, name="z_positions_m")
+    if not (settle_tol_m > 0 and poll_s > 0 and timeout_s > 0 and settle_polls >= 1):
+        raise StackInputError(f"settling: settle_tol_m={settle_tol_m!r}, poll_s={poll_s!r}, timeout_s={timeout_s!r} "
+                              f"must be > 0 and settle_polls={settle_polls!r} >= 1")
+    frames, z_enc, z_true, t_settle, poses = [], [], [], [], []
+    for k, zk in enumerate(z):
+        state, elapsed = move_z_and_settle(stage, zk, settle_tol_m=settle_tol_m, poll_s=poll_s,
+                                           settle_polls=settle_polls, timeout_s=timeout_s)
+        pose = tuple(float(v) for v in state.x_true)
+        frames.append(camera.render(pose, frame_index_start + k))
+        z_enc.append(float(state.x_enc[AXIS_Z]))
+        z_true.append(float(state.x_true[AXIS_Z]))
+        t_settle.append(elapsed)
+        poses.append(pose)
+    optics = getattr(camera, "optics", None)
+    return FocalStack(
+        frames=np.stack(frames), z_encoder_m=np.array(z_enc), z_true_m=np.array(z_true),
+        seed=getattr(camera, "seed", None), settle_time_s=np.array(t_settle), poses_true=np.array(poses),
+        meta={"z_requested_m": z.tolist(), "settle_tol_m": settle_tol_m, "poll_s": poll_s,
+              "settle_polls": settle_polls, "frame_index_start": frame_index_start,
+              "objective": getattr(optics, "name", None),
+              "step_m": float(np.median(np.diff(z)))})
