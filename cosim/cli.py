@@ -35,6 +35,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 COMMAND_MODULES: list[str] = [
     "cosim.cmd_track",
     "cosim.cmd_fmu",
+    "cosim.cmd_run",
+    "cosim.cmd_paper",
+    "cosim.cmd_dfd",
 ]
 
 

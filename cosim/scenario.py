@@ -146,7 +146,9 @@ class StepSection:
 @dataclass(frozen=True)
 class ControllerSection:
     q: Any = _f(None, "diagonal weight of eq. 16/17: a number, a diagonal list or a full matrix; default: Table 1's gain for the objective", _q)
-    l: Any = _f(1.0e8, "control-energy weight L of eq. 16/17 (px^2 s^2/m^2): a number, a diagonal list or a full matrix; the same for every objective (see README)", _l)
+    l: Any = _f(0.02, "control-energy weight of eq. 16/17 on the command expressed in image units (object-space px/s), "
+                      "so L_SI = l * J0^2 per dof (J0: px per unit stage motion); a number, a diagonal list or a full matrix; "
+                      "one value for every objective (see README: the paper's units)", _l, "s^2")
     dofs: list = _ff(lambda: ["x", "y"], "stage degrees of freedom the visual servo drives", _dofs)
     latency_frames: int = _f(0, "whole frames between imaging and applying the command (0 = eq. 15's timing)", _between(0, 30), "frames")
     deadband_px: float = _f(1.0, "tracker deadband: feature errors within this norm count as zero (Table 1's repeatability is 2 px wide)", _non_negative, "px")

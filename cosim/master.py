@@ -1,0 +1,274 @@
+"""The co-simulation master: the StageServo FMU, the microscope camera, the SSD
+tracker and the eq. 17 controller stepped together, one vision period at a time.
+
+Loop timing (analysis/ models exactly this): at frame k, t = kT,
+
+1. the camera images the stage's TRUE pose (thermal growth included);
+2. the tracker measures the features x(k) (px), searching around the position
+   predicted from the command that acted during the last period;
+3. the controller computes u(k) = -K (x(k) - x_D(k+1)) (eq. 17) from the
+   deadbanded error, with the Jacobian at the measured features (eqs. 13-14);
+4. the command applied to the FMU's velocity inputs over [kT, (k+1)T] is
+   u(k - d), d = ``latency_frames`` (0 is eq. 15's own timing);
+5. the FMU advances one period T (its PID ticks at 2.2 kHz inside), in
+   ``stage_samples_per_frame`` communication steps so the stage-rate series is
+   recorded (the FMU's trajectory does not depend on the communication step).
+
+A lost feature or an error beyond ``diverge_px`` stops the run safely: the
+velocity command is set to zero, the stage is stepped to rest for the remaining
+frames, the run is marked, and everything recorded so far is kept.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controllers.deadband import apply_deadband
+from controllers.jacobian import stage_jacobian
+from controllers.law import ControlledActiveVision, control_input, image_space_weight
+from cosim.scenario import DOFS, Scenario
+
+AXIS_INDEX = {name: i for i, name in enumerate(DOFS)}  # FMU axis order X, Y, Z, THETA
+
+
+@dataclass(frozen=True)
+class VisionSeries:
+    """Vision-rate records, one row per frame (px, SI commands)."""
+    t_s: np.ndarray                 # (K,)
+    features_px: np.ndarray         # (K, M, 2) measured
+    true_features_px: np.ndarray    # (K, M, 2) where the features really are (projection of the true pose)
+    error_px: np.ndarray            # (K, M, 2) measured x - x_D, before the deadband
+    residual: np.ndarray            # (K, M) SSD residual
+    lost: np.ndarray                # (K, M) bool
+    command: np.ndarray             # (K, n_dofs) u applied over [t_k, t_k + T], m/s or rad/s
+
+
+@dataclass(frozen=True)
+class StageSeries:
+    """Stage-rate records (SI): axis order X, Y, Z, THETA."""
+    t_s: np.ndarray          # (N,)
+    x_true: np.ndarray       # (N, 4)
+    x_enc: np.ndarray        # (N, 4)
+    current_a: np.ndarray    # (N, 4)
+    saturated: np.ndarray    # (N, 4) bool
+
+
+@dataclass(frozen=True)
+class Run:
+    scenario: Scenario
+    status: str                      # "ok" | "lost" | "diverged"
+    message: str
+    vision: VisionSeries
+    stage: StageSeries
+    desired_px: np.ndarray           # (M, 2)
+    step_vector_px: np.ndarray       # (2,)
+    start_offset_m: np.ndarray       # (2,) seeded placement offset of the part
+    part_points_m: np.ndarray        # (M, 2) the features' points on the part (for true positions at any pose)
+    timings_s: dict = field(default_factory=dict)   # median seconds per frame for each part
+
+    def true_features_at_stage_rate(self) -> np.ndarray:
+        """(N, M, 2) true pixel positions of the features at every stage-rate sample."""
+        from controllers.projection import project_part_points
+        from cosim.master import build_optics
+
+        o = build_optics(self.scenario)
+        out = np.empty((len(self.stage.t_s), len(self.part_points_m), 2))
+        for i, x in enumerate(self.stage.x_true):
+            pose = np.array(x, dtype=float)
+            pose[:2] += self.start_offset_m
+            out[i], _ = project_part_points(self.part_points_m, pose, o.magnification, o.pixel_pitch_m, o.image_size)
+        return out
+
+
+def table1_stage_params(scenario: Scenario) -> dict:
+    """FMU parameters implied by the scenario: thermal settings, then the user's overrides."""
+    params: dict = {}
+    if scenario.thermal.dT_K:
+        params["dT_amp"] = scenario.thermal.dT_K
+        params["tau_thermal"] = scenario.thermal.tau_s
+    params.update(scenario.stage.params)
+    return params
+
+
+def build_optics(scenario: Scenario):
+    from cosim.optics import objective
+
+    return objective(scenario.optics.objective)
+
+
+def build_scene(scenario: Scenario):
+    from cosim import scene as scenes
+
+    s = scenario.scene
+    if s.name == "image":
+        base = Path(scenario.base_dir)
+        hm = str(base / s.height_map) if s.height_map else None
+        return scenes.from_image(str(base / s.image), s.pixel_size_um * 1e-6, height_map_path=hm,
+                                 height_scale_m=s.height_scale_um * 1e-6)
+    return getattr(scenes, s.name)()
+
+
+def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
+    """The eq. 17 law of the scenario; ``controller.l`` is in image units, L = l J0^T J0
+    (:func:`controllers.law.image_space_weight`) with J0 the stage Jacobian at frame 0."""
+    c = scenario.controller
+    n_rows = J0.shape[0]
+    q = np.asarray(scenario.q_value, dtype=float)
+    if q.ndim == 1:
+        q = np.diag(q)
+    if q.ndim == 2 and q.shape != (n_rows, n_rows):
+        from controllers.law import DesignError
+        raise DesignError(f"controller.q: a {q.shape[0]}x{q.shape[1]} matrix was given but {n_rows // 2} features "
+                          f"need {n_rows}x{n_rows}")
+    L = image_space_weight(J0, c.l)
+    T = 1.0 / scenario.run.frame_rate_hz
+    v_max = np.array([c.v_max_mm_s * 1e-3 if d != "theta" else np.inf for d in c.dofs])
+    return ControlledActiveVision(Q=q, L=L, T=T, v_max=v_max)
+
+
+class Master:
+    """Builds the parts of one scenario and runs it (the one object whose state is the loop)."""
+
+    def __init__(self, scenario: Scenario):
+        from cosim.camera import Camera
+        from cosim.tracker import SSDTracker
+        from fmus.stage import StageFMU
+
+        self.scenario = scenario
+        self.optics = build_optics(scenario)
+        self.scene = build_scene(scenario)
+        sc = scenario
+        self.camera = Camera(self.optics, self.scene, seed=sc.run.seed, read_noise_grey=sc.camera.read_noise_grey,
+                             full_well_e=20000.0 if sc.camera.shot_noise else None)
+        self.tracker = SSDTracker(template_size=sc.features.template_px, search_radius_px=sc.features.search_radius_px)
+        self.stage = StageFMU(table1_stage_params(sc))
+        self.dof_index = [AXIS_INDEX[d] for d in sc.controller.dofs]
+
+    def close(self) -> None:
+        self.stage.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def run(self, progress: bool = False) -> Run:
+        sc = self.scenario
+        T = 1.0 / sc.run.frame_rate_hz
+        n_frames = int(round(sc.run.duration_s * sc.run.frame_rate_hz)) + 1
+        substeps = sc.run.stage_samples_per_frame
+        rng = np.random.default_rng([sc.run.seed, 0x5E])
+        offset = rng.uniform(-1.0, 1.0, 2) * sc.run.start_jitter_px * self.optics.object_pixel_m
+        roi_mode = sc.run.render == "roi"
+        dofs = sc.controller.dofs
+
+        def render_pose(state_x_true):
+            pose = np.array(state_x_true, dtype=float)
+            pose[:2] += offset
+            return pose
+
+        state = self.stage.state()
+        pose0 = render_pose(state.x_true)
+        frame0 = self.camera.render(pose0, 0)
+        pts = sc.features.points_px or None
+        x0 = self.tracker.select(frame0, points=pts, n=sc.features.count)
+        m_feat = len(x0)
+        from controllers.projection import part_from_pixels, project_part_points
+        part_pts = part_from_pixels(x0, pose0, self.optics.magnification, self.optics.pixel_pitch_m,
+                                    self.optics.image_size)
+        ang = np.deg2rad(sc.step.direction_deg)
+        step_vec = sc.step.px * np.array([np.cos(ang), np.sin(ang)])
+        x_d = x0 + step_vec
+        J0 = stage_jacobian(x0, self.optics, np.array(state.x_enc, dtype=float), dofs=tuple(dofs))
+        law = build_law(sc, J0)
+
+        queue: deque = deque([np.zeros(len(dofs))] * sc.controller.latency_frames)
+        v_cmd = np.zeros(4)
+        rec_t, rec_x, rec_true, rec_err, rec_res, rec_lost, rec_u = [], [], [], [], [], [], []
+        st_t, st_true, st_enc, st_cur, st_sat = [], [], [], [], []
+        tim = {"fmu": [], "render": [], "track": [], "control": []}
+        status, message = "ok", ""
+        predicted = x0.copy()
+        stopped = False
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=n_frames, unit="frame", desc=f"{sc.optics.objective} run", leave=False)
+        for k in range(n_frames):
+            t_k = k * T
+            pose_true = render_pose(state.x_true)
+            true_px, _ = project_part_points(part_pts, pose_true, self.optics.magnification,
+                                             self.optics.pixel_pitch_m, self.optics.image_size)
+            u_apply = np.zeros(len(dofs))
+            if not stopped:
+                t0 = time.perf_counter()
+                rois = self.tracker.windows(predicted) if roi_mode else None
+                frame = frame0 if k == 0 else self.camera.render(pose_true, k, rois=rois)
+                t1 = time.perf_counter()
+                res = self.tracker.track(frame, predicted=predicted)
+                t2 = time.perf_counter()
+                x = res.positions
+                err = x - x_d
+                if np.any(res.lost):
+                    status, stopped = "lost", True
+                    message = f"feature(s) {np.flatnonzero(res.lost).tolist()} lost at t = {t_k:.3f} s; stage stopped"
+                elif np.max(np.hypot(err[:, 0], err[:, 1])) > sc.controller.diverge_px:
+                    status, stopped = "diverged", True
+                    message = (f"feature error {np.max(np.hypot(err[:, 0], err[:, 1])):.1f} px exceeds "
+                               f"controller.diverge_px = {sc.controller.diverge_px} at t = {t_k:.3f} s; stage stopped")
+                if not stopped:
+                    e_db = apply_deadband(err, sc.controller.deadband_px)
+                    pose_enc = np.array(state.x_enc, dtype=float)
+                    J = stage_jacobian(x, self.optics, pose_enc, dofs=tuple(dofs))
+                    u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
+                    queue.append(u)
+                    u_apply = queue.popleft()
+                    predicted = x + T * (J @ u_apply).reshape(-1, 2)
+                t3 = time.perf_counter()
+                tim["render"].append(t1 - t0)
+                tim["track"].append(t2 - t1)
+                tim["control"].append(t3 - t2)
+                rec_x.append(x)
+                rec_err.append(err)
+                rec_res.append(res.residuals)
+                rec_lost.append(res.lost)
+            else:
+                rec_x.append(np.full((m_feat, 2), np.nan))
+                rec_err.append(np.full((m_feat, 2), np.nan))
+                rec_res.append(np.full(m_feat, np.nan))
+                rec_lost.append(np.zeros(m_feat, bool))
+            rec_t.append(t_k)
+            rec_true.append(true_px)
+            rec_u.append(u_apply)
+            v_cmd[:] = 0.0
+            v_cmd[self.dof_index] = u_apply
+            t0 = time.perf_counter()
+            for _ in range(substeps):
+                state = self.stage.step(T / substeps, v_cmd=v_cmd)
+                st_t.append(state.time)
+                st_true.append(np.array(state.x_true))
+                st_enc.append(np.array(state.x_enc))
+                st_cur.append(np.array(state.current))
+                st_sat.append(np.array(state.saturated, dtype=bool))
+            tim["fmu"].append(time.perf_counter() - t0)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        vision = VisionSeries(np.array(rec_t), np.array(rec_x), np.array(rec_true), np.array(rec_err),
+                              np.array(rec_res), np.array(rec_lost, dtype=bool), np.array(rec_u))
+        stage = StageSeries(np.array(st_t), np.array(st_true), np.array(st_enc), np.array(st_cur),
+                            np.array(st_sat, dtype=bool))
+        timings = {k: float(np.median(v)) if v else 0.0 for k, v in tim.items()}
+        return Run(sc, status, message, vision, stage, x_d, step_vec, offset, part_pts, timings)
+
+
+def run_scenario(scenario: Scenario, progress: bool = False) -> Run:
+    """Build the parts of ``scenario``, run it, release the FMU."""
+    with Master(scenario) as m:
+        return m.run(progress=progress)
