@@ -157,3 +157,104 @@ def test_writers_round_trip(tmp_path):
     assert summary["interpolation"] == "gaussian"
     assert (tmp_path / "out" / "depth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+# --------------------------------------------------------------------------- microservo dfd
+
+def _write_stack(tmp_path, frames, kind="tiff"):
+    import tifffile
+
+    if kind == "tiff":
+        path = tmp_path / "stack.tif"
+        tifffile.imwrite(path, np.asarray(frames))
+        return path
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"z{k}.png"), f)  # z2 before z10: natural file-name order
+    return folder
+
+
+def _cli(argv):
+    from analysis.cli import main
+
+    return main(argv)
+
+
+def _ramp_stack(n=14, seed=7):
+    z = uniform_z_positions(n, STEP)
+    xx = np.arange(96)[None, :].repeat(64, 0)
+    truth = z[2] + (z[-3] - z[2]) * xx / 95
+    return z, truth, synthetic_focal_stack(truth, z, seed=seed).frames
+
+
+@pytest.mark.parametrize("kind", ["tiff", "folder"])
+def test_cli_round_trip(tmp_path, capsys, kind):
+    z, truth, frames = _ramp_stack()
+    src = _write_stack(tmp_path, frames, kind)
+    out = tmp_path / "out"
+    rc = _cli(["dfd", "--stack", str(src), "--z-step-um", "8.6", "--objective", "100X", "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "coverage" in text and str(out) in text
+    d = np.load(out / "depth_um.npy")
+    js = json.loads((out / "summary.json").read_text())
+    assert d.shape == (64, 96) and js["n_frames"] == 14 and js["method"] == "fft"
+    assert np.isnan(d[:7]).all() and np.isnan(d[:, -7:]).all()  # the half-window border is masked
+    rel = (truth - z[0]) * 1e6
+    ok = np.isfinite(d)
+    assert ok[7:-7, 7:-7].all()  # every textured window inside the border is reliable
+    # sub-step accuracy on the synthetic ramp: RMS under 0.15 step (1.3 µm)
+    assert np.sqrt(np.mean((d[ok] - rel[ok]) ** 2)) < 0.15 * 8.6
+
+
+def test_cli_z_list_orders_frames_and_errors_are_user_errors(tmp_path, capsys):
+    z, truth, frames = _ramp_stack()
+    order = np.random.default_rng(0).permutation(len(frames))
+    src = _write_stack(tmp_path, frames[order], "tiff")
+    zl = tmp_path / "z.txt"
+    zl.write_text("# z of each page, µm\n" + "\n".join(f"{z[i] * 1e6 + 100:.4f}" for i in order) + "\n")
+    out = tmp_path / "out"
+    assert _cli(["dfd", "--stack", str(src), "--z-list", str(zl), "--out", str(out),
+                 "--measure", "tenengrad", "--interpolation", "parabolic", "--window", "11"]) == 0
+    d = np.load(out / "depth_um.npy")
+    ok = np.isfinite(d)
+    assert np.sqrt(np.mean((d[ok] - (truth - z[0])[ok] * 1e6) ** 2)) < 0.2 * 8.6  # parabolic: 0.2 step
+    js = json.loads((out / "summary.json").read_text())
+    assert js["z_first_frame_um"] == pytest.approx(100.0) and js["window_px"] == 11
+    capsys.readouterr()
+
+    def err(argv, match):
+        assert _cli(argv) == 2
+        msg = capsys.readouterr().err
+        assert match in msg and "Traceback" not in msg, msg
+
+    base = ["dfd", "--stack", str(src), "--out", str(tmp_path / "bad")]
+    err(base + ["--z-step-um", "0"], "--z-step-um 0: the step must be a positive")
+    err(base + ["--z-step-um", "-8.6"], "--z-step-um -8.6")
+    err(base, "either as --z-step-um S or as --z-list FILE")
+    short = tmp_path / "short.txt"
+    short.write_text("0 8.6 17.2\n")
+    err(base + ["--z-list", str(short)], "has 3 z values but the stack has 14 frames")
+    dup = tmp_path / "dup.txt"
+    dup.write_text(" ".join(["0"] * 2 + [str(8.6 * k) for k in range(1, 13)]))
+    err(base + ["--z-list", str(dup)], "appears twice")
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "one.tif", frames[0])
+    err(["dfd", "--stack", str(tmp_path / "one.tif"), "--z-step-um", "8.6", "--out", str(tmp_path / "b")],
+        "has 1 image; at least 3 are needed")
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    import cv2
+
+    cv2.imwrite(str(mixed / "a0.png"), frames[0])
+    cv2.imwrite(str(mixed / "a1.png"), frames[1][:, :90])
+    cv2.imwrite(str(mixed / "a2.png"), frames[2])
+    err(["dfd", "--stack", str(mixed), "--z-step-um", "8.6", "--out", str(tmp_path / "b")], "one size")
+    err(base + ["--z-step-um", "8.6", "--window", "8"], "window_px=8")
+    err(base + ["--z-step-um", "8.6", "--objective", "42X"], "42X")
+    err(["dfd", "--stack", str(tmp_path / "nope"), "--z-step-um", "8.6", "--out", str(tmp_path / "b")],
+        "no such file")

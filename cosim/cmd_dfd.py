@@ -1,0 +1,150 @@
+"""``microservo dfd --stack PATH --z-step-um S --out DIR``: dense depth map from a user's focal stack.
+
+Reads a folder of images or a multi-page TIFF (:func:`cosim.imageio.read_frames`;
+frames in file-name order), assigns each frame its stage z (``k * S`` from the
+step, or one value per frame from ``--z-list``; frames are then put in increasing
+z), computes the focus measure of every pixel's window, finds each pixel's peak
+(:func:`cosim.depth.depth_from_focus`) and writes DIR/depth_um.npy, DIR/depth.png
+and DIR/summary.json (:func:`cosim.depth.write_depth_outputs`).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cosim.cli import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from cosim.depth import DEFAULT_MIN_CONTRAST, INTERPOLATIONS
+    from cosim.focus import METHODS
+
+    p = sub.add_parser(
+        "dfd", help="dense depth map from a focal stack (depth from focus)",
+        description="Depth from focus: reads a focal stack (a folder of images in file-name order, or a "
+                    "multi-page TIFF), finds per pixel the stage z of best focus and writes DIR/depth_um.npy "
+                    "(µm relative to the first frame, NaN where unreliable), DIR/depth.png and DIR/summary.json.")
+    p.add_argument("--stack", metavar="PATH", help="folder of images or multi-page TIFF, one frame per z")
+    p.add_argument("--z-step-um", type=float, metavar="S",
+                   help="stage step between frames, µm (frame k at z = k S)")
+    p.add_argument("--z-list", metavar="FILE",
+                   help="text file with the stage z (µm) of each frame in file order, one per line "
+                        "(or separated by commas/spaces; '#' starts a comment); instead of --z-step-um")
+    p.add_argument("--objective", default="100X", help="objective of the stack (bounds the fft band by 2 NA/λ); "
+                                                       "default 100X")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--measure", default="fft", choices=METHODS, help="focus measure (default fft)")
+    p.add_argument("--interpolation", default="gaussian", choices=INTERPOLATIONS,
+                   help="peak estimator (default gaussian)")
+    p.add_argument("--window", type=int, default=15, metavar="PX", help="focus window side, odd, px (default 15)")
+    p.add_argument("--min-contrast", type=float, default=None,
+                   help="mask pixels whose focus curve has peak/median below this (default per measure: "
+                        + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_MIN_CONTRAST.items()) + ")")
+    p.set_defaults(func=handle)
+
+
+def read_z_list_um(path) -> np.ndarray:
+    """Numbers (µm) from a text file: one per line or separated by commas/whitespace; '#' comments."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise UserError(f"--z-list {path}: cannot be read ({exc.strerror or exc})") from None
+    values = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].replace(",", " ")
+        for tok in line.split():
+            try:
+                values.append(float(tok))
+            except ValueError:
+                raise UserError(f"--z-list {path}: line {n}: {tok!r} is not a number (z in µm)") from None
+    if not values:
+        raise UserError(f"--z-list {path}: holds no z values")
+    return np.asarray(values, dtype=float)
+
+
+def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple[np.ndarray, np.ndarray | None]:
+    """Stage z (m) of the frames, and the order that sorts them by z (None if already sorted).
+
+    Exactly one of ``z_step_um`` (frame k at ``k S``) and ``z_list_um`` (one value per frame).
+    """
+    from cosim.depth import check_z_positions, uniform_z_positions
+
+    if (z_step_um is None) == (z_list_um is None):
+        raise UserError("give the stage positions either as --z-step-um S or as --z-list FILE (exactly one)")
+    if z_list_um is None:
+        if not np.isfinite(z_step_um) or z_step_um <= 0:
+            raise UserError(f"--z-step-um {z_step_um:g}: the step must be a positive number of µm")
+        return uniform_z_positions(n_frames, z_step_um * 1e-6), None
+    z = np.asarray(z_list_um, float) * 1e-6
+    if z.size != n_frames:
+        raise UserError(f"--z-list: has {z.size} z values but the stack has {n_frames} frames; give one z per frame")
+    order = np.argsort(z, kind="stable")
+    zs = z[order]
+    try:
+        check_z_positions(zs, n_frames, name="--z-list")
+    except ValueError:
+        dup = float(zs[np.argmax(np.diff(zs) <= 0)] * 1e6)
+        raise UserError(f"--z-list: z = {dup:g} µm appears twice (a step of zero); each frame needs its own z") from None
+    return zs, (None if (order == np.arange(n_frames)).all() else order)
+
+
+def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, window_px: int,
+                     min_contrast: float | None = None):
+    """Focus measure then depth map of one stack (the pipeline behind ``microservo dfd``)."""
+    from cosim.depth import depth_from_focus
+    from cosim.focus import as_stack, focus_measure
+
+    stack = as_stack(frames, min_frames=3)
+    measures = focus_measure(stack, method, window_px=window_px, optics=optics)
+    return depth_from_focus(measures, z_m, interpolation, method=method, min_contrast=min_contrast,
+                            border_px=window_px // 2)
+
+
+def handle(args) -> int:
+    from cosim.depth import write_depth_outputs
+    from cosim.focus import as_stack
+    from cosim.terminal import format_table
+
+    if not args.stack:
+        raise UserError("dfd: give a focal stack with --stack PATH (a folder of images or a multi-page TIFF)")
+    start = time.perf_counter()
+    try:
+        from cosim.imageio import read_frames
+        from cosim.optics import objective
+
+        optics = objective(args.objective)
+        path = Path(args.stack)
+        if not path.exists():
+            raise UserError(f"--stack {path}: no such file or folder")
+        frames = read_frames(path)  # grey, one size and dtype (cosim.imageio)
+        stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
+        z_list = read_z_list_um(args.z_list) if args.z_list else None
+        z_m, order = stack_z_positions_m(stack.shape[0], args.z_step_um, z_list)
+        if order is not None:
+            stack = stack[order]
+        dm = depth_from_stack(stack, z_m, optics=optics, method=args.measure, interpolation=args.interpolation,
+                              window_px=args.window, min_contrast=args.min_contrast)
+        step_m = args.z_step_um * 1e-6 if args.z_step_um is not None else None
+        summary = write_depth_outputs(
+            dm, args.out, method=args.measure, window_px=args.window, step_m=step_m,
+            extra={"source": str(path), "objective": args.objective, "border_px": args.window // 2,
+                   "z_list": str(args.z_list) if args.z_list else None,
+                   "wall_time_s": round(time.perf_counter() - start, 3)})
+    except UserError:
+        raise
+    except (ValueError, OSError) as exc:
+        raise UserError(str(exc)) from None
+    d = summary["depth_um"]
+    rows = [["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
+            ["step (µm)", summary["step_um"]],
+            ["measure / interpolation", f"{args.measure} / {args.interpolation}, window {args.window} px"],
+            ["coverage", f"{summary['coverage']:.1%} of pixels reliable"],
+            ["depth min / median / max (µm)",
+             "-" if d["median"] is None else f"{d['min']:.2f} / {d['median']:.2f} / {d['max']:.2f}"],
+            ["time (s)", summary["wall_time_s"]]]
+    print(format_table(["dfd", "value"], rows))
+    print(f"results in {args.out} (depth_um.npy, depth.png, summary.json)")
+    return 0
