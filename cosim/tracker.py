@@ -184,7 +184,6 @@ class SSDTracker:
         self._u = u.ravel()  # template grid relative to its centre, columns
         self._v = v.ravel()  # rows
         self._half = h
-        self._block, self._block_width = None, -1  # gather offsets of a (T+1)^2 block, per frame width
         self._clear()
 
     # ------------------------------------------------------------------ state
@@ -525,70 +524,84 @@ class SSDTracker:
         warp sampled, which lies within ``tolerance_px`` of the returned one when the
         iteration converged.
         """
-        c = centres.astype(float).copy()
-        a = angles.astype(float).copy()
-        gain, tmpl = self._gain[idx], self._templates[idx]
         rect = wins[idx].astype(float)
         lo = rect[:, :2]
         hi = rect[:, :2] + rect[:, 2:] - 2  # last valid floor() for a bilinear sample
-        n, t, h = len(idx), self.template_size, self._half
-        active = np.ones(n, bool)
+        if self.rotation:
+            return self._refine_rigid(f, idx, centres, angles, lo, hi)
+        c, res, inside = self._refine_translation(f, idx, centres, lo, hi)
+        return c, np.zeros(len(idx)), res, inside
+
+    def _refine_translation(self, f, idx, centres, lo, hi):
+        """Translation-only IC-LK. The warped template is one bilinear sub-pixel patch per
+        feature (``cv2.getRectSubPix``, float weights: within 1e-3 grey of exact bilinear)."""
+        n, t = len(idx), self.template_size
+        gain, tmpl = self._gain[idx], self._templates[idx]
+        hi_tl = hi - (t - 1)  # allowed range of the template's top-left floor()
+        c = centres.astype(float)  # a copy
         inside = np.ones(n, bool)
         res = np.full(n, np.nan)
-        wid = f.shape[1]
-        flat = f.ravel()
-        if not self.rotation:
-            # Pure translation: every template pixel shares one fractional offset, so the
-            # bilinear sample is a 2x2 blend of one (T+1)x(T+1) block of the frame.
-            if self._block_width != wid:
-                gy, gx = np.mgrid[0:t + 1, 0:t + 1]
-                self._block, self._block_width = (gy * wid + gx).ravel(), wid
-            block = self._block
-        u, v = self._u, self._v
+        k = np.arange(n)  # features still iterating
+        tol2 = self.tolerance_px ** 2
+        patches = np.empty((n, t, t), np.float32)
+        size = (t, t)
+        img = f if f.dtype in (np.uint8, np.float32) else f.astype(np.float32)
         for _ in range(self.max_iterations):
-            k = np.flatnonzero(active)
-            if not len(k):
-                break
-            if self.rotation:
-                cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
-                x = c[k, 0, None] + cs * u - sn * v
-                y = c[k, 1, None] + sn * u + cs * v
-                good = ((x.min(1) >= lo[k, 0]) & (np.floor(x.max(1)) <= hi[k, 0])
-                        & (y.min(1) >= lo[k, 1]) & (np.floor(y.max(1)) <= hi[k, 1]))
-            else:
-                tl = c[k] - h  # sub-pixel position of the template's top-left pixel
-                tli = np.floor(tl)
-                good = np.all((tli >= lo[k]) & (tli + t - 1 <= hi[k]), axis=1)
+            tli = np.floor(c[k] - self._half)  # the template's top-left pixel, floor()
+            good = ((tli >= lo[k]) & (tli <= hi_tl[k])).all(axis=1)
             if not good.all():
                 inside[k[~good]] = False
-                active[k[~good]] = False
                 k = k[good]
                 if not len(k):
                     break
-                if self.rotation:
-                    x, y = x[good], y[good]
-                else:
-                    tl, tli = tl[good], tli[good]
-            if self.rotation:
-                smp = self._sample(f, x, y)
-            else:
-                base = tli[:, 1].astype(np.intp) * wid + tli[:, 0].astype(np.intp)
-                b = flat[base[:, None] + block].reshape(len(k), t + 1, t + 1).astype(np.float64)
-                fx, fy = (tl - tli).T[:, :, None, None]
-                rows = b[:, :, :-1] + fx * (b[:, :, 1:] - b[:, :, :-1])
-                smp = (rows[:, :-1] + fy * (rows[:, 1:] - rows[:, :-1])).reshape(len(k), -1)
-            e = smp - tmpl[k]
+            m = len(k)
+            for j, (x, y) in enumerate(c[k].tolist()):
+                cv2.getRectSubPix(img, size, (x, y), patches[j], cv2.CV_32F)
+            e = patches[:m].reshape(m, -1) - (tmpl[k] if m < n else tmpl)
+            res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
+            dp = np.matmul(gain[k] if m < n else gain, e[:, :, None])[:, :, 0]
+            c[k] -= dp
+            moving = np.einsum("nk,nk->n", dp, dp) >= tol2
+            if not moving.any():
+                break
+            k = k[moving]
+        res[~inside] = np.nan
+        return c, res, inside
+
+    def _refine_rigid(self, f, idx, centres, angles, lo, hi):
+        """IC-LK over (t_x, t_y, theta): W(x; p) = R(theta) x + t, composed with the inverse update."""
+        c = centres.astype(float)
+        a = angles.astype(float)
+        gain, tmpl = self._gain[idx], self._templates[idx]
+        n = len(idx)
+        inside = np.ones(n, bool)
+        res = np.full(n, np.nan)
+        u, v = self._u, self._v
+        k = np.arange(n)
+        tol2 = self.tolerance_px ** 2
+        for _ in range(self.max_iterations):
+            cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
+            x = c[k, 0, None] + cs * u - sn * v
+            y = c[k, 1, None] + sn * u + cs * v
+            good = ((x.min(1) >= lo[k, 0]) & (np.floor(x.max(1)) <= hi[k, 0])
+                    & (y.min(1) >= lo[k, 1]) & (np.floor(y.max(1)) <= hi[k, 1]))
+            if not good.all():
+                inside[k[~good]] = False
+                k, x, y = k[good], x[good], y[good]
+                if not len(k):
+                    break
+            e = self._sample(f, x, y) - tmpl[k]
             res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
             dp = np.matmul(gain[k], e[:, :, None])[:, :, 0]
-            if self.rotation:
-                a[k] -= dp[:, 2]
-                cs, sn = np.cos(a[k]), np.sin(a[k])
-                c[k, 0] -= cs * dp[:, 0] - sn * dp[:, 1]
-                c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
-            else:
-                c[k] -= dp
-            done = dp[:, 0] ** 2 + dp[:, 1] ** 2 < self.tolerance_px ** 2
-            active[k[done]] = False
+            # W <- W o W(dp)^-1: theta' = theta - dtheta, t' = t - R(theta') dt
+            a[k] -= dp[:, 2]
+            cs, sn = np.cos(a[k]), np.sin(a[k])
+            c[k, 0] -= cs * dp[:, 0] - sn * dp[:, 1]
+            c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
+            moving = dp[:, 0] ** 2 + dp[:, 1] ** 2 >= tol2
+            if not moving.any():
+                break
+            k = k[moving]
         res[~inside] = np.nan
         return c, a, res, inside
 
