@@ -56,6 +56,8 @@ NOISE_BANK_MARGIN = 256
 LEVEL_RATIO = 2.0 ** (1.0 / 3.0)
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
+_RAMP_VARIANCE = 1.0 / 12.0  # a scene's anti-aliased edge: a ramp one raster sample wide
+_BILINEAR_MEAN_VARIANCE = 1.0 / 6.0  # bilinear interpolation at offset t adds t(1 - t) samples²; mean 1/6
 
 
 class CameraError(ValueError):
@@ -301,8 +303,11 @@ class Camera:
             k += 1
         while len(self._pyramid) <= k:
             self._pyramid.append(cv2.pyrDown(self._pyramid[-1], borderType=cv2.BORDER_REFLECT))
-        acc = (4.0 ** k - 1.0) / 3.0  # variance of k pyrDown kernels, in base samples²
         scale = 2.0 ** k
+        # variance already in the image, base samples²: the scene's one-sample edge ramp (1/12), k pyrDown
+        # kernels ((4^k - 1)/3) and, on average over sub-sample positions, the bilinear resampling
+        # (mean of t(1-t) = 1/6 level samples², i.e. 4^k / 6 base samples²)
+        acc = _RAMP_VARIANCE + (4.0 ** k - 1.0) / 3.0 + _BILINEAR_MEAN_VARIANCE * 4.0 ** k
         rx = math.sqrt(max(sx * sx - acc, 0.0)) / scale
         ry = math.sqrt(max(sy * sy - acc, 0.0)) / scale
         arr = cv2.GaussianBlur(self._pyramid[k], (0, 0), sigmaX=max(rx, 1e-3), sigmaY=max(ry, 1e-3),

@@ -162,9 +162,25 @@ class MultiscaleTexture:
         return out
 
 
+#: Variance of one octave of bicubic value noise over unit-variance lattice values (measured, ~0.72):
+#: weights divided by sqrt(n · this) give a texture of unit variance.
+_OCTAVE_VAR = 0.72
+
+
 def _ramp_coverage(distance_px):
     """Anti-aliased coverage of a region whose signed distance is ``distance_px`` samples (< 0 inside)."""
     return np.clip(0.5 - distance_px, 0.0, 1.0)
+
+
+def _textured(base: np.ndarray, texture: np.ndarray, contrast: float) -> np.ndarray:
+    """Texture a reflectance map in logit space: ``sigmoid(logit(base) + contrast · texture)``.
+
+    Keeps reflectance inside (0, 1) without clipping (no flat saturated patches) and
+    leaves texture visible in dark holes as on bright lands.
+    """
+    b = np.clip(base, 1e-3, 1 - 1e-3).astype(np.float32)
+    z = np.log(b / (1 - b)) + np.float32(contrast) * texture
+    return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- procedural scenes
@@ -186,16 +202,19 @@ class ElectrostaticColumn(Scene):
     substrate = 0.30
     outer_radius_m = 1.6e-3
     # (inner radius, outer radius, reflectance) of grooves/lands, µm
-    bands_um = ((0, 12, 0.05), (18, 20, 0.30), (32, 36, 0.28), (70, 78, 0.25), (140, 155, 0.30),
-                (260, 290, 0.25), (450, 500, 0.30), (700, 760, 0.80), (1000, 1080, 0.25), (1300, 1400, 0.30))
+    bands_um = ((0, 12, 0.08), (18, 20, 0.30), (32, 36, 0.28), (70, 78, 0.25), (140, 155, 0.30),
+                (260, 290, 0.25), (450, 500, 0.30), (700, 760, 0.75), (1000, 1080, 0.25), (1300, 1400, 0.30))
     # (ring radius, hole radius, count, reflectance) of hole rings, µm
-    holes_um = ((26, 1.0, 12, 0.08), (50, 2.5, 16, 0.06), (110, 6.0, 12, 0.06), (210, 15.0, 10, 0.05),
-                (380, 35.0, 8, 0.05), (620, 60.0, 6, 0.05), (880, 90.0, 8, 0.05), (1200, 60.0, 12, 0.05))
+    holes_um = ((26, 1.0, 12, 0.10), (50, 2.5, 16, 0.10), (110, 6.0, 12, 0.10), (210, 15.0, 10, 0.10),
+                (380, 35.0, 8, 0.10), (620, 60.0, 6, 0.10), (880, 90.0, 8, 0.10), (1200, 60.0, 12, 0.10))
 
-    def __init__(self, seed: int = 0, texture_contrast: float = 0.35):
+    def __init__(self, seed: int = 0, texture_contrast: float = 1.0):
         self.seed = seed
         self.texture_contrast = float(texture_contrast)
-        self.texture = MultiscaleTexture(seed, 0.4e-6, 12, weights=np.full(12, 1.0 / math.sqrt(12 * 0.45)))
+        # weights fall by 2^(-1/4) per octave from the finest: the finer octaves, seen only at high
+        # magnification through a PSF that attenuates them, carry more variance
+        w = 2.0 ** (-0.25 * np.arange(12))
+        self.texture = MultiscaleTexture(seed, 0.4e-6, 12, weights=w / np.sqrt((w * w).sum() * _OCTAVE_VAR))
         rng = np.random.default_rng([seed, 1])
         self._hole_phase = rng.uniform(0, 2 * np.pi, len(self.holes_um))
 
@@ -231,8 +250,7 @@ class ElectrostaticColumn(Scene):
                 sub = refl[i0:i1, j0:j1]
                 sub += cov * (np.float32(val) - sub)
         tex = self.texture.evaluate(pixel_m, origin_m, shape)
-        refl *= 1.0 + np.float32(self.texture_contrast) * np.clip(tex, -2.5, 2.5)
-        return refl, None
+        return _textured(refl, tex, self.texture_contrast), None
 
 
 class FileSerration(Scene):
@@ -249,7 +267,7 @@ class FileSerration(Scene):
     name = "file_serration"
 
     def __init__(self, seed: int = 0, height_m: float = 220e-6, period_m: float = 600e-6,
-                 ridge_angle_rad: float = 0.0, texture_contrast: float = 0.45):
+                 ridge_angle_rad: float = 0.0, texture_contrast: float = 1.0):
         if not (height_m > 0):
             raise SceneError(f"height_m = {height_m!r} is not allowed; it must be > 0 metres")
         if not (period_m > 0):
@@ -259,7 +277,7 @@ class FileSerration(Scene):
         self.period_m = float(period_m)
         self.ridge_angle_rad = float(ridge_angle_rad)
         self.texture_contrast = float(texture_contrast)
-        self.texture = MultiscaleTexture(seed, 1.0e-6, 7, weights=np.full(7, 1.0 / math.sqrt(7 * 0.45)))
+        self.texture = MultiscaleTexture(seed, 1.0e-6, 7, weights=np.full(7, 1.0 / math.sqrt(7 * _OCTAVE_VAR)))
 
     has_height = True
 
@@ -281,8 +299,7 @@ class FileSerration(Scene):
         left = _ramp_coverage(frac / px)  # 1 on the flank before the crest (frac < 0)
         side = (0.42 + (0.55 - 0.42) * left).astype(np.float32)
         tex = self.texture.evaluate(pixel_m, origin_m, shape)
-        refl = side * (1.0 + np.float32(self.texture_contrast) * np.clip(tex, -2.0, 2.0))
-        return refl, height
+        return _textured(side, tex, self.texture_contrast), height
 
 
 class UniformScene(Scene):
