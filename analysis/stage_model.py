@@ -33,6 +33,17 @@ time-varying at the frame rate. The continuous model is discretised once at the 
 period, ``control.c2d(sys, T, "zoh")``: the velocity command is held over a frame, as the
 master does.
 
+Timing of the PID grid (``input_delay_ticks``, default 1): a command set at a frame time
+reaches the PID at its next tick, the PID's output is held for a tick (half a tick of lag)
+and the FMU reports the state of the last tick at or before the frame time; with 73.3
+ticks per frame these offsets average about one tick. The discrete model therefore holds
+the command over ``[kT + tau, (k+1)T + tau]``, ``tau = input_delay_ticks / pid_rate_hz``,
+built from two ``c2d`` pieces (the modified z-transform):
+``x(k+1) = Phi x(k) + Gamma_1 u(k-1) + Gamma_0 u(k)`` with ``Phi = Phi(T-tau) Phi(tau)``,
+``Gamma_0 = Gamma(T-tau)``, ``Gamma_1 = Phi(T-tau) Gamma(tau)``; one extra state holds
+``u(k-1)``. Against the FMU this halves the error of the undelayed model (0.32 vs 0.74 um
+on a 350 um, <= 1 mm/s sequence; see tests/test_stage_model.py).
+
 What the linear model leaves out: Coulomb friction, encoder quantisation (the PID sees
 whole counts), the set-point's velocity clamp (``v_max``) and slew limit (``a_max``, a
 command step of ``dv`` lags the set-point by ``dv^2 / (2 a_max)``), the amplifier's
@@ -170,16 +181,40 @@ def continuous_stage(params: dict | None = None, axis: str = "x") -> control.Sta
                       states=["x_sp", "int_e", "x", "v", "w"])
 
 
-def discrete_stage(T: float, axis: str = "x", params: dict | None = None) -> control.StateSpace:
-    """The axis model discretised at the vision period ``T`` (s) with a zero-order hold
-    (``control.c2d(sys, T, "zoh")``): the command held over each frame."""
+#: Default delay of the held command behind the frame time, in PID ticks (see module docstring).
+INPUT_DELAY_TICKS = 1.0
+
+
+def discrete_stage(T: float, axis: str = "x", params: dict | None = None,
+                   input_delay_ticks: float = INPUT_DELAY_TICKS) -> control.StateSpace:
+    """The axis model at the vision period ``T`` (s): velocity command held over each frame.
+
+    ``input_delay_ticks = 0`` is exactly ``control.c2d(sys, T, "zoh")``; otherwise the
+    hold is delayed by ``tau = input_delay_ticks / pid_rate_hz`` (< T), modified
+    z-transform from two ``c2d`` pieces, one extra state (the previous command).
+    Input m/s (rad/s), output m (rad), ``dt = T``.
+    """
     T = float(T)
     if not (math.isfinite(T) and T > 0):
         raise StageModelError(f"T = {T!r} s: the vision period must be > 0")
-    return control.c2d(continuous_stage(params, axis), T, "zoh")
+    params = fmu_parameters() if params is None else params
+    sys = continuous_stage(params, axis)
+    tau = float(input_delay_ticks) / float(params["pid_rate_hz"])
+    if not (math.isfinite(tau) and 0.0 <= tau < T):
+        raise StageModelError(f"input_delay_ticks = {input_delay_ticks!r}: the delay must be >= 0 and shorter "
+                              f"than one frame ({T * params['pid_rate_hz']:.1f} ticks)")
+    if tau == 0.0:
+        return control.c2d(sys, T, "zoh")
+    first, rest = control.c2d(sys, tau, "zoh"), control.c2d(sys, T - tau, "zoh")
+    n = sys.nstates
+    A = np.block([[rest.A @ first.A, rest.A @ first.B], [np.zeros((1, n)), np.zeros((1, 1))]])
+    B = np.vstack([rest.B, [[1.0]]])
+    C = np.hstack([sys.C, [[0.0]]])
+    return control.ss(A, B, C, [[0.0]], dt=T)
 
 
-def discrete_stage_models(T: float, dofs=("x", "y"), overrides: dict | None = None) -> list[control.StateSpace]:
+def discrete_stage_models(T: float, dofs=("x", "y"), overrides: dict | None = None,
+                          input_delay_ticks: float = INPUT_DELAY_TICKS) -> list[control.StateSpace]:
     """One :func:`discrete_stage` per controlled dof, the FMU's parameters with ``overrides``."""
     params = fmu_parameters(overrides)
-    return [discrete_stage(T, d, params) for d in dofs]
+    return [discrete_stage(T, d, params, input_delay_ticks) for d in dofs]
