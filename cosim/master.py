@@ -195,6 +195,15 @@ class Master:
         status, message = "ok", ""
         predicted = x0.copy()
         stopped = False
+
+        def record_stage(st):
+            st_t.append(st.time)
+            st_true.append(np.array(st.x_true))
+            st_enc.append(np.array(st.x_enc))
+            st_cur.append(np.array(st.current))
+            st_sat.append(np.array(st.saturated, dtype=bool))
+
+        record_stage(state)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -250,11 +259,7 @@ class Master:
             t0 = time.perf_counter()
             for _ in range(substeps):
                 state = self.stage.step(T / substeps, v_cmd=v_cmd)
-                st_t.append(state.time)
-                st_true.append(np.array(state.x_true))
-                st_enc.append(np.array(state.x_enc))
-                st_cur.append(np.array(state.current))
-                st_sat.append(np.array(state.saturated, dtype=bool))
+                record_stage(state)
             tim["fmu"].append(time.perf_counter() - t0)
             if bar is not None:
                 bar.update(1)

@@ -1,0 +1,124 @@
+"""The co-simulation master end to end: the paper's claims, determinism, ROI = full frames,
+safe stops, and the run command's files. Seeded, so every number here is reproducible."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cosim import scenario as sc_mod
+from cosim.master import run_scenario
+from cosim.metrics import repeatability, step_metrics
+from cosim.paper_table import PAPER_SETTLING_TIME_S, TABLE1
+
+T = 1 / 30
+SEEDS = (1, 2, 3)
+
+
+def _run(*overrides):
+    return run_scenario(sc_mod.load(None, list(overrides)))
+
+
+@pytest.fixture(scope="module")
+def paper_runs():
+    return {obj: [_run(f"optics.objective={obj}", f"run.seed={s}") for s in SEEDS] for obj in TABLE1}
+
+
+@pytest.mark.parametrize("obj", list(TABLE1))
+def test_paper_step_settles_in_a_tenth_of_a_second(paper_runs, obj):
+    # The paper: ~0.1 s settling at all four objectives, critically damped. Claim checked:
+    # 0.1 s +/- one vision frame, overshoot <= 5 %, with Table 1's Q and one l for all.
+    for run in paper_runs[obj]:
+        assert run.status == "ok", run.message
+        m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, 1.0)
+        assert PAPER_SETTLING_TIME_S - T - 1e-9 <= m.settling_time_s <= PAPER_SETTLING_TIME_S + T + 1e-9
+        assert m.overshoot_pct <= 5.0
+
+
+@pytest.mark.parametrize("obj", list(TABLE1))
+def test_repeatability_no_worse_than_table1(paper_runs, obj):
+    finals_um = [run.stage.x_true[-1, :2] * 1e6 for run in paper_runs[obj]]
+    assert repeatability(finals_um) <= TABLE1[obj]["repeatability_um"]
+
+
+def test_final_position_is_the_step_in_micrometres(paper_runs):
+    # 50 px at 100X is 43.75 um of stage travel (4.375 um / 5 per px); the deadband (1 px)
+    # bounds how far from it the stage may stop.
+    for run in paper_runs["100X"]:
+        moved_um = (run.stage.x_true[-1, 0] - run.stage.x_true[0, 0]) * 1e6
+        assert abs(moved_um - 43.75) <= 0.875 + 1e-6
+
+
+def test_same_seed_same_numbers_other_seed_other_noise():
+    a = _run("optics.objective=200X", "run.seed=7", "run.duration_s=0.3")
+    b = _run("optics.objective=200X", "run.seed=7", "run.duration_s=0.3")
+    c = _run("optics.objective=200X", "run.seed=8", "run.duration_s=0.3")
+    np.testing.assert_array_equal(a.vision.features_px, b.vision.features_px)
+    np.testing.assert_array_equal(a.stage.x_true, b.stage.x_true)
+    assert not np.array_equal(a.vision.features_px, c.vision.features_px)
+
+
+def test_roi_rendering_gives_the_same_run_as_full_frames():
+    # ROI mode renders exactly the full frame's pixels inside the tracker's windows,
+    # so the whole closed loop must come out bit-identical.
+    roi = _run("optics.objective=500X", "run.duration_s=0.3", "run.render=roi")
+    full = _run("optics.objective=500X", "run.duration_s=0.3", "run.render=full")
+    np.testing.assert_array_equal(roi.vision.features_px, full.vision.features_px)
+    np.testing.assert_array_equal(roi.stage.x_true, full.stage.x_true)
+
+
+def test_latency_is_whole_frames_of_command_delay():
+    run = _run("optics.objective=100X", "controller.latency_frames=2", "run.duration_s=0.2",
+               "controller.diverge_px=1000")
+    u = run.vision.command[:, 0]
+    assert u[0] == 0.0 and u[1] == 0.0 and u[2] > 0.0
+    # the stage has not moved before the first command reaches it
+    assert np.all(np.abs(run.stage.x_true[:2 * 10 + 1, 0]) < 1e-9)
+
+
+def test_feature_leaving_the_frame_stops_the_stage_and_keeps_the_record():
+    # a 500 px step drives the features off the 640 px frame: the run must stop safely
+    run = _run("optics.objective=500X", "step.px=500", "controller.diverge_px=1000", "run.duration_s=1.0")
+    assert run.status == "lost"
+    k_stop = int(np.argmax(np.isnan(run.vision.features_px[:, 0, 0])))
+    assert k_stop > 0
+    assert np.all(run.vision.command[k_stop:] == 0.0)
+    # with zero command the stage comes to rest: the last 10 stage samples barely move
+    assert np.ptp(run.stage.x_true[-10:, 0]) < 1e-7
+    assert len(run.vision.t_s) == 31  # the whole second is recorded
+
+
+def test_error_beyond_the_divergence_limit_stops_the_run():
+    run = _run("optics.objective=100X", "controller.diverge_px=10")
+    assert run.status == "diverged" and "diverge_px" in run.message
+
+
+def test_run_command_writes_its_files(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "analysis.cli", "run", "--out", str(out),
+                           "--set", "optics.objective=200X", "--set", "run.duration_s=0.5"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    for name in ("summary.json", "vision.csv", "stage.csv", "scenario.toml", "step_response.png"):
+        assert (out / name).stat().st_size > 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("settling_time_s", "rise_time_s", "overshoot_pct", "steady_state_error_um", "final_error_px", "status"):
+        assert key in summary
+    assert summary["seed"] == 1
+    lines = (out / "vision.csv").read_text().splitlines()
+    assert len(lines) == 1 + 16 * 5  # header + frames x features
+    # the resolved scenario reproduces the run
+    again = sc_mod.load(out / "scenario.toml")
+    assert again.optics.objective == "200X" and again.run.duration_s == 0.5
+
+
+def test_run_command_bad_scenario_is_one_clear_error(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[controller]\nlatency_frames = -1\n[optics]\nobjective = 'x'\n")
+    proc = subprocess.run([sys.executable, "-m", "analysis.cli", "run", str(f), "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert "controller.latency_frames = -1" in proc.stderr and "optics.objective = 'x'" in proc.stderr
+    assert not (tmp_path / "o").exists()
