@@ -31,6 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="override a scenario key, e.g. --set controller.latency_frames=1 (repeatable)")
     p.add_argument("--q-range", default="0.01:1000:41", metavar="LO:HI:N",
                    help="Q values of the pole map, N log-spaced from LO to HI (1/px^2); default 0.01:1000:41")
+    p.add_argument("--sweep", action="store_true",
+                   help="also tabulate every objective x Q x l of --sweep-q-factors and --sweep-l into DIR/sweep.json")
+    p.add_argument("--sweep-q-factors", default="0.1,0.3,1,3,10", metavar="F,...",
+                   help="Q values of the sweep as factors of each objective's Q (default 0.1,0.3,1,3,10)")
+    p.add_argument("--sweep-l", default=None, metavar="L,...",
+                   help="l values of the sweep (scenario units; default: the scenario's l times 0.1, 1, 10)")
     p.add_argument("--ideal-stage", action="store_true",
                    help="model the stage as the ideal integrator T/(z-1) of eq. 15 instead of its PID loop")
     p.set_defaults(func=handle)
@@ -61,6 +67,40 @@ def _q_range(text: str) -> np.ndarray:
     return np.logspace(np.log10(lo), np.log10(hi), n)
 
 
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+        if not vals or not all(np.isfinite(v) and v > 0 for v in vals):
+            raise ValueError
+    except ValueError:
+        raise UserError(f"{option} {text!r}: must be a comma-separated list of numbers > 0") from None
+    return vals
+
+
+SWEEP_KEYS = ("objective", "q_per_px2", "l", "latency_frames", "spectral_radius", "stable", "settling_time_s",
+              "overshoot_pct", "gain_margin_db", "phase_margin_deg", "max_stable_latency_frames")
+
+
+def sweep_table(scenario, objectives, q_factors, l_values, out_dir, stage_dynamics: bool = True) -> list[dict]:
+    """Figures of every objective x (Q factor x Table-1/scenario Q) x l; writes DIR/sweep.json."""
+    from analysis import design as dz
+    from cosim.files import write_json
+
+    rows = []
+    stage = None
+    for name in objectives:
+        base = dz.design_from_scenario(scenario, name, stage_dynamics)
+        stage = dz.stage_for(base) if stage is None else stage
+        q0 = np.asarray(dz.design_matrices(base).Q)
+        q_values = [f * (q0[0, 0] if np.allclose(q0, q0[0, 0] * np.eye(len(q0))) else q0) for f in q_factors]
+        for row in dz.sweep(base, [name], q_values, l_values, stage):
+            rows.append({k: row[k] for k in SWEEP_KEYS})
+    write_json(Path(out_dir) / "sweep.json", {"tool": "microservo analyze --sweep", "seed": int(scenario.run.seed),
+                                              "q_factors": list(q_factors), "l_values": list(l_values),
+                                              "rows": rows})
+    return rows
+
+
 def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True) -> dict:
     """Compute the figures of ``scenario``'s design at each objective and write DIR's files.
 
@@ -78,7 +118,7 @@ def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True
         sys = dz.closed_loop(d, stage)
         if results[name]["stable"]:
             steps[name] = dz.step_response(sys, dz.design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
-        results[name]["preflight_problems"] = dz.preflight(d, stage=stage)
+        results[name]["preflight_problems"] = dz.problems_of(results[name])
     first = next(iter(designs.values()))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,6 +148,7 @@ def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True
 def handle(args) -> int:
     from analysis import design as dz
     from analysis.models import ModelError
+    from analysis.stage_model import StageModelError
     from controllers.law import LawError
     from cosim import scenario as scenario_mod
 
@@ -117,9 +158,15 @@ def handle(args) -> int:
         scenario = scenario_mod.load(args.scenario, args.overrides)
     except scenario_mod.ScenarioError as exc:
         raise UserError(str(exc)) from None
+    q_factors = _floats(args.sweep_q_factors, "--sweep-q-factors")
+    l_values = (_floats(args.sweep_l, "--sweep-l") if args.sweep_l is not None
+                else [float(scenario.controller.l) * f for f in (0.1, 1.0, 10.0)]
+                if np.ndim(scenario.controller.l) == 0 else [scenario.controller.l])
     try:
         data = analyze(scenario, objectives, args.out, q_values, stage_dynamics=not args.ideal_stage)
-    except (dz.DesignInputError, LawError, ModelError) as exc:
+        sweep_rows = (sweep_table(scenario, objectives, q_factors, l_values, args.out, not args.ideal_stage)
+                      if args.sweep else None)
+    except (dz.DesignInputError, LawError, ModelError, StageModelError) as exc:
         raise UserError(str(exc)) from None
     rows = list(data["objectives"].values())
     print(f"stage model: {data['stage_model']}; T = {data['T_s']:.5f} s; step {data['step_px']:g} px")
@@ -128,5 +175,8 @@ def handle(args) -> int:
     for r in rows:
         for problem in r["preflight_problems"]:
             print(f"warning: {problem}")
+    if sweep_rows is not None:
+        print(f"\nsweep (Q factors {args.sweep_q_factors} of each objective's Q, l in {l_values}):")
+        print(dz.format_table(sweep_rows))
     print(f"results in {args.out}")
     return 1 if unstable else 0

@@ -387,9 +387,14 @@ def preflight(design, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     """
     if not isinstance(design, DesignInputs):
         design = design_from_scenario(design)
-    f = figures(design, stage)
+    return problems_of(figures(design, stage), min_gain_margin_db, min_phase_margin_deg)
+
+
+def problems_of(f: dict, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
+                min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG) -> list[str]:
+    """:func:`preflight`'s problem sentences from an already computed :func:`figures` dict."""
     problems = []
-    label = f"{design.objective} (Q={f['q_per_px2']}, l={f['l']} ({design.l_space}), latency {f['latency_frames']} frames)"
+    label = f"{f['objective']} (Q={f['q_per_px2']}, l={f['l']} ({f['l_space']}), latency {f['latency_frames']} frames)"
     if not f["stable"]:
         problems.append(f"{label}: unstable, largest closed-loop pole |z| = {f['spectral_radius']:.4f} >= 1")
     for axis, m in f["margins_per_axis"].items():
@@ -449,28 +454,44 @@ def format_table(rows: Sequence[dict]) -> str:
 
 
 def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies") -> None:
-    """Pole-locus plot (matplotlib, Agg): ``loci`` maps objective -> (q_values, poles array
-    from :func:`pole_locus`); the unit circle is drawn. Written atomically to ``path`` (PNG)."""
+    """Pole-locus plot (matplotlib, Agg), one panel per objective: ``loci`` maps objective ->
+    (q_values, poles array from :func:`pole_locus`); poles coloured by log10 Q, unit circle
+    drawn, unstable poles ringed. Written atomically to ``path`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
-    fig, ax = plt.subplots(figsize=(6, 6))
+    n = len(loci)
+    cols = min(n, 2)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
     th = np.linspace(0, 2 * np.pi, 400)
-    ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8, label="|z| = 1")
-    for (name, (qs, poles)), color in zip(loci.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
-        ax.scatter(poles.real.ravel(), poles.imag.ravel(), s=10, color=color, label=f"{name} (Q {min(qs):g}..{max(qs):g})")
-        ax.plot(poles[-1].real, poles[-1].imag, "x", color=color, ms=8)
-    ax.set_aspect("equal")
-    ax.set_xlim(-1.15, 1.15)
-    ax.set_ylim(-1.15, 1.15)
-    ax.axhline(0, color="0.8", lw=0.5)
-    ax.axvline(0, color="0.8", lw=0.5)
-    ax.set_xlabel("Re z")
-    ax.set_ylabel("Im z")
-    ax.set_title(title + " (x: largest Q)")
-    ax.legend(fontsize=8, loc="lower left")
+    all_q = np.concatenate([np.asarray(q, dtype=float) for q, _ in loci.values()])
+    norm = LogNorm(vmin=max(all_q.min(), 1e-300), vmax=all_q.max())
+    sc = None
+    for ax, (name, (qs, poles)) in zip(axes.ravel(), loci.items()):
+        qq = np.repeat(np.asarray(qs, dtype=float)[:, None], poles.shape[1], axis=1)
+        ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8)
+        sc = ax.scatter(poles.real.ravel(), poles.imag.ravel(), c=qq.ravel(), norm=norm, cmap="viridis", s=9)
+        bad = np.abs(poles) >= 1.0
+        if bad.any():
+            ax.scatter(poles.real[bad], poles.imag[bad], s=40, facecolors="none", edgecolors="r", label="unstable")
+            ax.legend(fontsize=7, loc="lower left")
+        ax.set_aspect("equal")
+        ax.set_xlim(-1.15, 1.15)
+        ax.set_ylim(-1.15, 1.15)
+        ax.axhline(0, color="0.85", lw=0.5)
+        ax.axvline(0, color="0.85", lw=0.5)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("Re z")
+        ax.set_ylabel("Im z")
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    if sc is not None:
+        fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.8, label="Q (1/px^2)")
+    fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
 
 
@@ -482,8 +503,9 @@ def plot_steps(steps: dict, path, step_px: float) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    for name, (t, y) in steps.items():
-        ax.step(t, y, where="post", label=name)
+    styles = ["-", "--", "-.", ":"]
+    for i, (name, (t, y)) in enumerate(steps.items()):
+        ax.step(t, y, where="post", label=name, ls=styles[i % len(styles)], lw=1.6)
     ax.axhspan(step_px * (1 - SETTLING_BAND), step_px * (1 + SETTLING_BAND), color="0.9", label="2 % band")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("feature x (px)")

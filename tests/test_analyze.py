@@ -99,8 +99,9 @@ def test_preflight():
 def test_preflight_takes_a_scenario():
     from cosim import scenario
 
-    sc = scenario.load(None, ["controller.latency_frames=2"])
-    problems = dz.preflight(dz.design_from_scenario(sc, stage_dynamics=False))
+    # what `microservo run` calls (cosim.cmd_run.PREFLIGHT): the scenario's design with the stage model
+    assert dz.preflight(scenario.load(None)) == []
+    problems = dz.preflight(scenario.load(None, ["controller.latency_frames=2"]))
     assert any("unstable" in s for s in problems)
 
 
@@ -178,3 +179,25 @@ def test_cli_user_errors(tmp_path, capsys, argv, needle):
     assert rc == 2
     err = capsys.readouterr().err
     assert err.startswith("microservo: error:") and needle in err and "Traceback" not in err
+
+
+def test_stage_model_keeps_the_paper_settling(tmp_path):
+    # with the FMU's PID loop (one-tick delayed hold) the default design still settles in 0.1 s
+    # (3 frames) or less at every objective: the stage adds only ~1 tick (0.45 ms) of lag
+    from cosim import scenario
+
+    for name in dz.OBJECTIVES:
+        f = dz.figures(dz.design_from_scenario(scenario.load(None), name))
+        assert f["stable"] and f["stage_model"].startswith("stage PID")
+        assert f["settling_time_s"] <= 0.1 + 1e-9
+        assert f["overshoot_pct"] < 0.1  # the delay pairs the pole with a fast complex one: ~0 overshoot
+
+
+def test_cli_sweep(tmp_path, capsys):
+    rc = run_cli(["analyze", "--out", str(tmp_path), "--ideal-stage", "--objectives", "20X", "--q-range", "1:10:2",
+                  "--sweep", "--sweep-q-factors", "0.5,1", "--sweep-l", "0.02"])
+    assert rc == 0
+    rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
+    assert [r["q_per_px2"] for r in rows] == [45.0, 90.0]
+    # image-space weight: p = l/(T^2 q + l) exactly (ideal stage, no latency)
+    assert rows[0]["spectral_radius"] == pytest.approx(0.02 / (T**2 * 45 + 0.02), rel=1e-9)
