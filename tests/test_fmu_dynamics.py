@@ -238,3 +238,25 @@ def test_parameters_have_units(stage):
     assert params["theta.counts_per_rev"].start == 8000.0
     assert params["substeps"].type == "Integer"
     assert all(p.unit for p in params.values() if p.type == "Real")
+
+
+def test_fmu_state_round_trip(stage):
+    run(stage, 20, v_cmd=[4e-3, 0, 1e-3, 0])
+    slave = stage._slave
+    snap = slave.getFMUstate()
+    blob = slave.serializeFMUstate(snap)
+    t0 = stage.time
+    a = run(stage, 40, v_cmd=[-3e-3, 2e-3, 0, 0.2])[-1]
+    slave.setFMUstate(slave.deSerializeFMUstate(blob))
+    stage._time = t0
+    b = run(stage, 40, v_cmd=[-3e-3, 2e-3, 0, 0.2])[-1]
+    slave.freeFMUstate(snap)
+    # restoring the serialized state replays the same arithmetic: bit-equal
+    np.testing.assert_array_equal(a.x_true, b.x_true)
+    assert a.ticks == b.ticks
+
+
+def test_nan_input_rejected(stage):
+    with pytest.raises(FMUParameterError) as info:
+        stage.step(T, v_cmd=[float("nan"), 0, 0, 0])
+    assert info.value.parameter == "x.v_cmd"
