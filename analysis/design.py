@@ -7,22 +7,37 @@ period ``T`` and whether the stage's closed PID loop replaces the ideal integrat
 and largest stable latency; :func:`sweep` tabulates designs across objectives and
 weights; :func:`preflight` lists the problems ``microservo run`` refuses to run.
 
-What the paper's numbers imply (one feature at the image centre, pure translation,
-ideal stage, ``T = 1/30 s``): the pole is ``p = L / (T^2 J^2 Q + L)`` per axis with
-``J = m / s`` px/m, ``s = 87.5 um``::
+What the paper's numbers imply (one feature or several, pure translation, ideal stage,
+``T = 1/30 s``, ``J = m / s`` px/m with ``s = 87.5 um``)
+---------------------------------------------------------------------------------
 
-    objective  J (px/m)    Q (Table 1)  T^2 J^2 Q      p at L = 1e8
-    20X        2.286e5     90           5.22e9         1.9e-2
-    100X       1.143e6     75           1.09e11        9.2e-4
-    200X       2.286e6     100          5.80e11        1.7e-4
-    500X       5.714e6     75           2.72e12        3.7e-5
+*L in stage units* (``l_space="stage"``, px^2 s^2/m^2): the pole per axis is
+``p = L / (T^2 M J^2 Q + L)`` (M features)::
 
-``J^2`` spans a factor 625 from 20X to 500X while Table 1's Q varies only by 4/3, so
-no single ``L`` gives the same pole at every objective: with ``L << T^2 J^2 Q`` (any
-``L`` below ~1e8) the loop is deadbeat-like at all four (one-frame settling), and the
-settling time the paper reports (~0.1 s, three frames) is set by the latency and the
-stage's own dynamics, not by Q. For the pole to be 0.5 at every objective ``L`` would
-have to be ``T^2 J^2 Q``, i.e. 5.2e9 at 20X but 2.7e12 at 500X.
+    objective  J (px/m)    Q (Table 1)  T^2 J^2 Q      p at L = 1e8   |z| with 1 frame latency
+    20X        2.286e5     90           5.22e9         1.9e-2         0.9906
+    100X       1.143e6     75           1.09e11        9.2e-4         0.9995
+    200X       2.286e6     100          5.80e11        1.7e-4         0.9999
+    500X       5.714e6     75           2.72e12        3.7e-5         0.99998
+
+``J^2`` spans a factor 625 from 20X to 500X while Table 1's Q varies only by 4/3, so no
+single stage-space ``L`` gives the same pole at every objective: for the pole to be 0.5
+everywhere ``L`` would have to be ``T^2 J^2 Q``, 5.2e9 at 20X but 2.7e12 at 500X. With
+``L << T^2 J^2 Q`` (L = 1e8) the loop is deadbeat-like at all four (settles in one
+frame, GM 6.0-6.2 dB, PM 60-61 deg), so the paper's ~0.1 s would have to come from
+latency and stage dynamics -- but one frame of latency turns a deadbeat loop into the
+nearly undamped pair ``z^2 - z + (1 - p) = 0``, ``|z| = sqrt(1 - p)`` (table), and two
+frames make it unstable.
+
+*L in image units* (``l_space="image"``, the scenario's reading, ``L = l J^T J``,
+``l`` in s^2): every mode has ``p = l / (T^2 q + l)`` whatever the magnification and the
+number of features. The default ``l = 0.02`` gives p = 0.167, 0.194, 0.153, 0.194 with
+Table 1's Q: 2 % settling at the third frame, 0.1 s, at all four objectives, no
+overshoot -- the paper's Figure 5. With the FMU's PID loop (:mod:`analysis.stage_model`,
+one PID tick of delay) the figures barely move: settling 0.1, 0.1, 0.067, 0.1 s, GM
+7.7-8.1 dB, PM 64-66 deg. One frame of latency: stable but 77-82 % overshoot, settling
+1.2-1.6 s, GM 1.4-1.9 dB, PM 15-19 deg; two frames: unstable. The largest stable latency
+is one frame at every objective for both readings.
 """
 from __future__ import annotations
 
