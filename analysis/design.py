@@ -35,8 +35,8 @@ number of features. The default ``l = 0.02`` gives p = 0.167, 0.194, 0.153, 0.19
 Table 1's Q: 2 % settling at the third frame, 0.1 s, at all four objectives, no
 overshoot -- the paper's Figure 5. With the FMU's PID loop (:mod:`analysis.stage_model`,
 one PID tick of delay) the figures barely move: settling 0.1, 0.1, 0.067, 0.1 s, GM
-7.7-8.1 dB, PM 64-66 deg. One frame of latency: stable but 77-82 % overshoot, settling
-1.2-1.6 s, GM 1.4-1.9 dB, PM 15-19 deg; two frames: unstable. The largest stable latency
+7.7-8.1 dB, PM 64-66 deg. One frame of latency: stable but 78-83 % overshoot, settling
+1.2-1.6 s, GM 1.4-1.9 dB, PM 15-18 deg; two frames: unstable. The largest stable latency
 is one frame at every objective for both readings.
 """
 from __future__ import annotations
