@@ -9,7 +9,8 @@ last position. The CSV has one row per frame and feature:
     frame, feature, x_px, y_px, residual, lost
 
 ``residual`` is the mean squared grey-level difference per template pixel
-(grey levels^2; ``nan`` when the feature could not be measured at all),
+(grey levels^2, of the pre-smoothed images; ``nan`` when the feature could not be
+measured at all),
 ``lost`` is 0 or 1. Frame 0 holds the given positions with residual 0.
 """
 from __future__ import annotations

@@ -24,6 +24,14 @@ This module does the same on the camera model's frames:
    with the template's gradient and Gauss-Newton Hessian ``H`` computed once at
    selection. The image is sampled bilinearly; all features iterate together.
 
+Both the template and each window are first smoothed by a small Gaussian
+(``presmooth_px``, 0.8 px by default, ``cv2.GaussianBlur`` on the window alone).
+Bilinear interpolation is itself a shift-dependent low-pass filter, so on sharp
+images it biases the sub-pixel estimate towards whole pixels; smoothing both
+sides alike removes most of the high frequencies it mistreats. On the camera
+model's 100X frames this halves the noise-free error (0.015 -> 0.008 px RMS) and
+lowers the error at sigma = 2 grey levels from 0.018 to 0.014 px.
+
 Units: positions in pixels as (column, row) with (0, 0) the centre of the
 top-left pixel (the convention of :mod:`controllers.projection`); residuals in
 grey levels squared per pixel (mean squared difference); texture in grey levels
@@ -32,7 +40,11 @@ squared per pixel squared.
 Templates are cut on the pixel grid: a feature asked for at a sub-pixel point
 ``p`` gets the template whose centre ``c0`` is the grid-aligned point nearest to
 ``p``, and the tracker remembers ``p - c0`` (at most half a pixel per axis). The
-template is then exact frame-0 pixels, not an interpolated (blurred) copy.
+template is then frame-0 pixels (smoothed as above), not an interpolated copy.
+
+Everything ``track`` reads lies in the rectangles :meth:`SSDTracker.windows`
+returns (each window is copied and smoothed on its own), which is what makes a
+region-of-interest frame give the same result as the full frame.
 """
 from __future__ import annotations
 
@@ -68,8 +80,9 @@ class TrackResult:
         Feature positions in pixels (column, row). For a lost feature whose
         window left the frame this is the prediction it was searched at.
     residuals : ndarray, shape (N,)
-        Mean squared grey-level difference per template pixel at the final warp
-        (grey levels^2); NaN when the feature could not be measured at all.
+        Mean squared grey-level difference per template pixel between the
+        template and the frame warped onto it, both pre-smoothed, at the last
+        warp sampled (grey levels^2); NaN when the feature could not be measured.
     lost : ndarray of bool, shape (N,)
         Residual over ``lost_residual``, or the template/window left the frame.
     angles_rad : ndarray, shape (N,)
@@ -135,21 +148,23 @@ class SSDTracker:
     template_size : int
         Side of the square templates in pixels (the paper's 16).
     search_radius_px : int
-        Integer shifts searched around the prediction per pyramid level (the
-        search actually covers ``search_radius_px + 1``, the outer ring being kept
-        for the sub-pixel margin).
+        Integer shifts searched around the prediction, per axis (at the coarsest
+        level when ``pyramid_levels > 1``).
     max_features : int
         Most features one tracker holds.
     lost_residual : float
-        Mean squared grey-level difference per pixel above which a feature is
-        reported lost (grey levels^2). The default 400 is an RMS difference of
-        20 grey levels, seven times the 2.8 grey levels that sigma = 2 noise in both
-        the template and the frame gives.
+        Mean squared grey-level difference per pixel (of the pre-smoothed
+        template and frame) above which a feature is reported lost (grey
+        levels^2). The default 400 is an RMS difference of 20 grey levels; a
+        tracked feature at sigma = 2 noise shows about 1-10 (noise floor
+        2 sigma^2 / (4 pi presmooth_px^2) = 1.0 plus interpolation and rendering
+        differences), a different texture of 40 grey levels RMS about 3000.
     min_texture : float
-        Least smaller eigenvalue of the template's mean structure tensor
-        ((grey levels/px)^2); flatter templates are refused at selection. The
-        default 10 bounds the noise-limited error of a 16x16 template at sigma = 2
-        grey levels to about 2 / sqrt(256 * 10) = 0.04 px along its weakest direction.
+        Least smaller eigenvalue of the (pre-smoothed) template's mean structure
+        tensor ((grey levels/px)^2); flatter templates are refused at selection.
+        The default 10 bounds the noise-limited error of a 16x16 template at
+        sigma = 2 grey levels to about 2 / sqrt(256 * 10) = 0.04 px along its
+        weakest direction.
     pyramid_levels : int
         1 = single-level search; L > 1 searches coarse to fine over L levels,
         reaching ``search_radius_px * 2**(L-1)`` px. Templates then need
@@ -161,11 +176,15 @@ class SSDTracker:
         Lucas-Kanade iterations at most.
     tolerance_px : float
         LK stops for a feature once its update moves it less than this (px).
+    presmooth_px : float
+        Standard deviation (px) of the Gaussian applied to templates and windows
+        before matching (0 = none); see the module docstring.
     """
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
                  lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
-                 rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3):
+                 rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3,
+                 presmooth_px: float = 0.8):
         self.template_size = _check_int("template_size", template_size, 4)
         self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
         self.max_features = _check_int("max_features", max_features, 1)
@@ -175,6 +194,11 @@ class SSDTracker:
         self.rotation = bool(rotation)
         self.max_iterations = _check_int("max_iterations", max_iterations, 1)
         self.tolerance_px = _check_float("tolerance_px", tolerance_px, 0.0)
+        self.presmooth_px = _check_float("presmooth_px", presmooth_px, 0.0)
+        if self.presmooth_px > 5.0:
+            raise TrackerError(f"presmooth_px={presmooth_px!r} is not allowed; 0 <= presmooth_px <= 5 px is required")
+        # Kernel radius (px): the Gaussian truncated at 2.5 sigma; the same filter on both sides.
+        self._rk = int(np.ceil(2.5 * self.presmooth_px)) if self.presmooth_px > 0 else 0
         if self.template_size >> (self.pyramid_levels - 1) < 4:
             raise TrackerError(f"pyramid_levels={pyramid_levels} with template_size={template_size} "
                                "leaves coarse templates under 4 px of detail; use fewer levels")
@@ -218,7 +242,7 @@ class SSDTracker:
     def _context_px(self) -> int:
         """Pixels needed on each side of a template centre at selection."""
         s = 1 << (self.pyramid_levels - 1)
-        need = self._half + 1.5  # template + 1 px for its central-difference gradient
+        need = self._half + 1.5 + self._rk  # template + 1 px for its gradient + the smoothing kernel
         if s > 1:
             need = max(need, (self.template_size * s) / 2.0 + 2 * s + 1)
         return int(np.ceil(need))
@@ -317,7 +341,9 @@ class SSDTracker:
         t, h = self.template_size, self._half
         c0 = np.round(np.asarray(p, float) - h) + h  # grid-aligned template centre
         x0, y0 = int(c0[0] - h), int(c0[1] - h)  # template top-left pixel
-        big = f[y0 - 1:y0 + t + 1, x0 - 1:x0 + t + 1].astype(np.float64)
+        rk = self._rk
+        big = self._smooth(f[y0 - 1 - rk:y0 + t + 1 + rk, x0 - 1 - rk:x0 + t + 1 + rk])
+        big = (big[rk:-rk, rk:-rk] if rk else big).astype(np.float64)
         gx = 0.5 * (big[1:-1, 2:] - big[1:-1, :-2])
         gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
         lam = structure_tensor_min_eig(gx, gy)
@@ -334,7 +360,7 @@ class SSDTracker:
         coarse = []
         for lev in range(1, self.pyramid_levels):
             coarse.append(self._coarse_template(f, c0, lev))
-        return (tmpl.ravel(), gain, tmpl.astype(np.float32), coarse,
+        return (tmpl.ravel().astype(np.float32), gain, tmpl.astype(np.float32), coarse,
                 np.asarray(p, float) - c0, np.asarray(p, float))
 
     def _coarse_patch(self, f: np.ndarray, centre, half_px: int, lev: int):
@@ -359,6 +385,14 @@ class SSDTracker:
         return tmpl, centre_full - c0  # template and where its centre lies relative to c0
 
     # ---------------------------------------------------------------- windows
+    def _smooth(self, patch: np.ndarray) -> np.ndarray:
+        """``patch`` as float32, smoothed by the pre-smoothing Gaussian (border: reflect-101)."""
+        img = patch.astype(np.float32)
+        if self._rk:
+            k = 2 * self._rk + 1
+            img = cv2.GaussianBlur(img, (k, k), self.presmooth_px, borderType=cv2.BORDER_REFLECT_101)
+        return img
+
     def _predicted(self, predicted) -> np.ndarray:
         if self.n_features == 0:
             raise TrackerError("no features selected; call select(frame, points) first")
@@ -374,32 +408,37 @@ class SSDTracker:
         ox, oy = self._offsets[:, 0], self._offsets[:, 1]
         return pred - np.column_stack((c * ox - s * oy, s * ox + c * oy))
 
-    def _raw_windows(self, pred: np.ndarray) -> np.ndarray:
-        """Windows as an int array (N, 4) of (x0, y0, w, h), from the predicted centres."""
-        t, h, r = self.template_size, self._half, self.search_radius_px
+    def _fine_margin(self, radius: int) -> int:
+        """Pixels around the template footprint of a level-0 patch searched +-radius."""
+        return radius + _LK_MARGIN_PX + self._rk
+
+    def _raw_windows(self, centres: np.ndarray) -> np.ndarray:
+        """Windows as an int array (N, 4) of (x0, y0, w, h), from the predicted template centres."""
+        t, h = self.template_size, self._half
         s = 1 << (self.pyramid_levels - 1)
-        c = self._predicted_centres(pred)
-        out = np.empty((len(c), 4), dtype=np.intp)
+        out = np.empty((len(centres), 4), dtype=np.intp)
         if s == 1:
-            m = r + _LK_MARGIN_PX
-            out[:, :2] = np.round(c - h) - m  # predicted template top-left pixel, less the margin
+            m = self._fine_margin(self.search_radius_px)
+            out[:, :2] = np.round(centres - h) - m  # predicted template top-left pixel, less the margin
             out[:, 2:] = t + 2 * m
         else:
             half = self._pyramid_half(s)
-            out[:, :2] = np.floor(c) - half
+            out[:, :2] = np.floor(centres) - half
             out[:, 2:] = 2 * half + 1
         return out
 
     def _pyramid_half(self, s: int) -> int:
-        # top-level footprint: template (t*s) + search (r*s) + pyrDown border (2 s) per side
-        return int(np.ceil(self.template_size * s / 2.0 + (self.search_radius_px + 2) * s))
+        # top-level footprint: template (t*s) + search (r*s) + pyrDown border (2 s) per side,
+        # and at least the level-0 patch around an estimate at the end of the search
+        fine = self._half + 1 + self._fine_margin(2)
+        return int(np.ceil(max(self.template_size * s / 2.0 + 2 * s, fine) + self.search_radius_px * s))
 
     def _window_half(self) -> int:
         """Most pixels a window reaches from the feature's position, per side."""
         s = 1 << (self.pyramid_levels - 1)
         if s > 1:
             return self._pyramid_half(s) + 1
-        return int(np.ceil(self._half + 1.0)) + self.search_radius_px + _LK_MARGIN_PX
+        return int(np.ceil(self._half + 1.0)) + self._fine_margin(self.search_radius_px)
 
     def windows(self, predicted=None) -> list[tuple[int, int, int, int]]:
         """Frame rectangles ``(x0, y0, w, h)`` (pixels, x0/y0 the first column/row) that
@@ -407,7 +446,8 @@ class SSDTracker:
         renders only these and ``track`` then gives the same result as on the full
         frame. They are not clipped: a rectangle reaching outside the frame means that
         feature will be reported lost (and nothing of it is read)."""
-        return [tuple(w) for w in self._raw_windows(self._predicted(predicted)).tolist()]
+        c = self._predicted_centres(self._predicted(predicted))
+        return [tuple(w) for w in self._raw_windows(c).tolist()]
 
     # --------------------------------------------------------------- tracking
     def track(self, frame, predicted=None) -> TrackResult:
@@ -429,24 +469,36 @@ class SSDTracker:
         hgt, wid = f.shape
         pred = self._predicted(predicted)
         n = self.n_features
-        wins = self._raw_windows(pred)
         centres = self._predicted_centres(pred)
+        wins = self._raw_windows(centres)
         ok = np.ones(n, bool)
-        start = np.zeros((n, 2))
+        patches, origins, starts = [], [], []
         for i, (x0, y0, w, hh) in enumerate(wins.tolist()):
             if x0 < 0 or y0 < 0 or x0 + w > wid or y0 + hh > hgt:
                 ok[i] = False
                 continue
-            start[i] = self._coarse_search(f, i, centres[i], (x0, y0, w, hh))
+            got = self._coarse_search(f, i, centres[i], (x0, y0, w, hh))
+            if got is None:
+                ok[i] = False
+                continue
+            patches.append(got[0])
+            origins.append(got[1])
+            starts.append(got[2])
         pos = pred.copy()
         res = np.full(n, np.nan)
         ang = self._angles.copy()
         idx = np.flatnonzero(ok)
         if len(idx):
-            p_c, p_a, r_i, inside = self._refine(f, idx, start[idx], self._angles[idx], wins)
+            origin = np.array(origins, float)
+            pstack = np.stack(patches)
+            if self.rotation:
+                p_c, p_a, r_i, inside = self._refine_rigid(pstack, idx, np.array(starts), self._angles[idx])
+            else:
+                p_c, r_i, inside = self._refine_translation(pstack, idx, np.array(starts))
+                p_a = np.zeros(len(idx))
             c, s = np.cos(p_a), np.sin(p_a)
             off = self._offsets[idx]
-            pos[idx] = p_c + np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+            pos[idx] = origin + p_c + np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
             res[idx] = r_i
             ang[idx] = p_a
             ok[idx] = inside
@@ -459,23 +511,28 @@ class SSDTracker:
         out_pos = np.where(keep[:, None] | np.isfinite(res)[:, None], pos, pred)
         return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n))
 
-    def _coarse_search(self, f, i, centre, win) -> np.ndarray:
-        """Integer template-centre estimate (px) from the SSD minimum over the window."""
+    def _coarse_search(self, f, i, centre, win):
+        """Level-0 patch (smoothed), its frame origin, and the integer template centre of the
+        SSD minimum in patch coordinates; None if the patch would leave the window."""
         x0, y0, w, hh = win
         t, h = self.template_size, self._half
         if self.pyramid_levels > 1:
-            centre = self._pyramid_search(f, i, centre, win)
-            tl = np.round(centre - h).astype(int)
-            rad = 2  # finest level: +-2 px around the pyramid's estimate
-            sx0, sy0 = tl[0] - rad - 1, tl[1] - rad - 1
-            sub = f[sy0:sy0 + t + 2 * rad + 2, sx0:sx0 + t + 2 * rad + 2]
+            est = self._pyramid_search(f, i, centre, win)
+            m = self._fine_margin(2)  # finest level: +-2 px around the pyramid's estimate
+            px0, py0 = (int(v) for v in np.round(est - h) - m)
+            size = t + 2 * m
+            if px0 < x0 or py0 < y0 or px0 + size > x0 + w or py0 + size > y0 + hh:
+                return None
+            patch = self._smooth(f[py0:py0 + size, px0:px0 + size])
         else:
-            sx0, sy0 = x0 + _LK_MARGIN_PX - 1, y0 + _LK_MARGIN_PX - 1
-            sub = f[sy0:y0 + hh - _LK_MARGIN_PX + 1, sx0:x0 + w - _LK_MARGIN_PX + 1]
-        ssd = cv2.matchTemplate(sub.astype(np.float32), self._match_templates[i], cv2.TM_SQDIFF)
+            px0, py0 = x0, y0
+            patch = self._smooth(f[y0:y0 + hh, x0:x0 + w])
+        b = self._rk + _LK_MARGIN_PX - 1  # first template top-left examined (ring then dropped)
+        sub = patch[b:patch.shape[0] - b, b:patch.shape[1] - b]
+        ssd = cv2.matchTemplate(sub, self._match_templates[i], cv2.TM_SQDIFF)
         # The outer ring of shifts is not a candidate: it keeps 1 px for the refinement.
         _, _, loc, _ = cv2.minMaxLoc(ssd[1:-1, 1:-1])
-        return np.array([sx0 + 1 + loc[0] + h, sy0 + 1 + loc[1] + h])
+        return patch, (px0, py0), (b + 1 + loc[0] + h, b + 1 + loc[1] + h)
 
     def _pyramid_search(self, f, i, centre, win) -> np.ndarray:
         x0, y0, w, hh = win
@@ -503,63 +560,35 @@ class SSDTracker:
             est = origin + s * (a0 + np.array(loc) + h) - delta
         return est
 
-    def _sample(self, f: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear samples of ``f`` at (x, y) px (arrays of equal shape; assumed inside)."""
-        x0 = np.floor(x)
-        y0 = np.floor(y)
-        ax, ay = x - x0, y - y0
-        wid = f.shape[1]
-        k = y0.astype(np.intp) * wid + x0.astype(np.intp)
-        flat = f.ravel()
-        i00, i01 = flat[k], flat[k + 1]
-        i10, i11 = flat[k + wid], flat[k + wid + 1]
-        top = i00 + ax * (i01 - i00.astype(np.float64))
-        bot = i10 + ax * (i11 - i10.astype(np.float64))
-        return top + ay * (bot - top)
-
-    def _refine(self, f, idx, centres, angles, wins):
-        """Inverse-compositional LK for features ``idx`` from integer starts, all at once.
-
-        Returns (centres, angles, residuals, inside). The residual is that of the last
-        warp sampled, which lies within ``tolerance_px`` of the returned one when the
-        iteration converged.
-        """
-        rect = wins[idx].astype(float)
-        lo = rect[:, :2]
-        hi = rect[:, :2] + rect[:, 2:] - 2  # last valid floor() for a bilinear sample
-        if self.rotation:
-            return self._refine_rigid(f, idx, centres, angles, lo, hi)
-        c, res, inside = self._refine_translation(f, idx, centres, lo, hi)
-        return c, np.zeros(len(idx)), res, inside
-
-    def _refine_translation(self, f, idx, centres, lo, hi):
-        """Translation-only IC-LK. The warped template is one bilinear sub-pixel patch per
-        feature (``cv2.getRectSubPix``, float weights: within 1e-3 grey of exact bilinear)."""
+    def _refine_translation(self, patches, idx, centres):
+        """Translation-only IC-LK in patch coordinates. The warped template is one bilinear
+        sub-pixel patch per feature (``cv2.getRectSubPix``, float weights: within 1e-3 grey
+        of exact bilinear). Returns (centres, residuals, inside)."""
         n, t = len(idx), self.template_size
         gain, tmpl = self._gain[idx], self._templates[idx]
-        hi_tl = hi - (t - 1)  # allowed range of the template's top-left floor()
+        lo = self._rk  # first unsmeared pixel of a patch
+        hi_tl = patches.shape[1] - 1 - self._rk - t  # last template top-left floor() with its +1 neighbour
         c = centres.astype(float)  # a copy
         inside = np.ones(n, bool)
         res = np.full(n, np.nan)
         k = np.arange(n)  # features still iterating
         tol2 = self.tolerance_px ** 2
-        patches = np.empty((n, t, t), np.float32)
+        warped = np.empty((n, t, t), np.float32)
         size = (t, t)
-        img = f if f.dtype in (np.uint8, np.float32) else f.astype(np.float32)
         for _ in range(self.max_iterations):
             tli = np.floor(c[k] - self._half)  # the template's top-left pixel, floor()
-            good = ((tli >= lo[k]) & (tli <= hi_tl[k])).all(axis=1)
+            good = ((tli >= lo) & (tli <= hi_tl)).all(axis=1)
             if not good.all():
                 inside[k[~good]] = False
                 k = k[good]
                 if not len(k):
                     break
             m = len(k)
-            for j, (x, y) in enumerate(c[k].tolist()):
-                cv2.getRectSubPix(img, size, (x, y), patches[j], cv2.CV_32F)
-            e = patches[:m].reshape(m, -1) - (tmpl[k] if m < n else tmpl)
+            for j, (x, y) in zip(k.tolist(), c[k].tolist()):
+                cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
+            e = (warped.reshape(n, -1) - tmpl)[k] if m < n else warped.reshape(n, -1) - tmpl
             res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
-            dp = np.matmul(gain[k] if m < n else gain, e[:, :, None])[:, :, 0]
+            dp = np.matmul(gain[k] if m < n else gain, e[:, :, None].astype(np.float64))[:, :, 0]
             c[k] -= dp
             moving = np.einsum("nk,nk->n", dp, dp) >= tol2
             if not moving.any():
@@ -568,12 +597,16 @@ class SSDTracker:
         res[~inside] = np.nan
         return c, res, inside
 
-    def _refine_rigid(self, f, idx, centres, angles, lo, hi):
-        """IC-LK over (t_x, t_y, theta): W(x; p) = R(theta) x + t, composed with the inverse update."""
+    def _refine_rigid(self, patches, idx, centres, angles):
+        """IC-LK over (t_x, t_y, theta) in patch coordinates: W(x; p) = R(theta) x + t, updated
+        by W <- W o W(dp)^-1. Returns (centres, angles, residuals, inside)."""
         c = centres.astype(float)
         a = angles.astype(float)
         gain, tmpl = self._gain[idx], self._templates[idx]
         n = len(idx)
+        ph, pw = patches.shape[1:]
+        flat = patches.ravel()
+        lo, hi = self._rk, pw - 2 - self._rk  # floor() range whose bilinear neighbours are unsmeared
         inside = np.ones(n, bool)
         res = np.full(n, np.nan)
         u, v = self._u, self._v
@@ -583,14 +616,18 @@ class SSDTracker:
             cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
             x = c[k, 0, None] + cs * u - sn * v
             y = c[k, 1, None] + sn * u + cs * v
-            good = ((x.min(1) >= lo[k, 0]) & (np.floor(x.max(1)) <= hi[k, 0])
-                    & (y.min(1) >= lo[k, 1]) & (np.floor(y.max(1)) <= hi[k, 1]))
+            good = ((x.min(1) >= lo) & (np.floor(x.max(1)) <= hi) & (y.min(1) >= lo) & (np.floor(y.max(1)) <= hi))
             if not good.all():
                 inside[k[~good]] = False
                 k, x, y = k[good], x[good], y[good]
                 if not len(k):
                     break
-            e = self._sample(f, x, y) - tmpl[k]
+            x0, y0 = np.floor(x), np.floor(y)
+            ax, ay = x - x0, y - y0
+            q = (k[:, None] * ph + y0.astype(np.intp)) * pw + x0.astype(np.intp)
+            i00, i01, i10, i11 = flat[q], flat[q + 1], flat[q + pw], flat[q + pw + 1]
+            top = i00 + ax * (i01 - i00)
+            e = top + ay * (i10 + ax * (i11 - i10) - top) - tmpl[k]
             res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
             dp = np.matmul(gain[k], e[:, :, None])[:, :, 0]
             # W <- W o W(dp)^-1: theta' = theta - dtheta, t' = t - R(theta') dt

@@ -67,7 +67,10 @@ def test_writes_one_row_per_frame_and_feature(tiff, tmp_path, capsys):
     # 0.06 px is 4 sigma for any single one of these 18 coordinates.
     np.testing.assert_allclose(xy, truth, atol=0.06)
     assert all(r["lost"] == "0" for r in rows)
-    assert 2 < np.median([float(r["residual"]) for r in rows[3:]]) < 20  # ~ 2 sigma^2 = 8 grey^2
+    # Floor 2 sigma^2 / (4 pi 0.8^2) = 1.0 grey^2 (two sigma = 2 noises after the 0.8 px
+    # pre-smoothing) plus bilinear interpolation error at these fractional shifts (measured 1.8-6.8).
+    resid = [float(r["residual"]) for r in rows[3:]]
+    assert 0.8 < min(resid) and max(resid) < 12.0
     out_text = capsys.readouterr().out
     assert "frames_lost" in out_text and "4 frames, 3 features" in out_text
     assert not list(tmp_path.glob(".tracks.csv.*"))  # no temporary file left behind

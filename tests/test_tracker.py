@@ -42,19 +42,22 @@ def test_recovers_subpixel_shifts_with_noise(texture):
     tr = SSDTracker()
     f0 = shifted_frame(texture, (0, 0), rng)
     tr.select(f0, POINTS)
-    errs = []
+    errs, resid = [], []
     for _ in range(20):
         d = rng.uniform(-8, 8, 2)
         res = tr.track(shifted_frame(texture, d, rng), predicted=POINTS)
         assert not res.lost.any()
         errs.append(res.positions - (POINTS + d))
+        resid.append(res.residuals)
     rms = np.sqrt(np.mean(np.square(errs)))
     # Noise of sigma = 2 grey levels in both template and frame over a 16x16 template with
     # RMS gradient ~13 grey/px gives a Cramer-Rao error ~ sqrt(2) * 2 / sqrt(256 * 170) = 0.014 px
     # per axis; bilinear interpolation adds a little. 0.03 px is the goal.
     assert rms < 0.03, rms
-    # Residual ~ mean squared difference of two sigma = 2 noises, 2 sigma^2 = 8 grey^2 (+ quantisation).
-    assert 4 < np.median(res.residuals) < 16
+    # Residual floor: two sigma = 2 noises after the 0.8 px pre-smoothing, which divides
+    # white-noise variance by 4 pi 0.8^2 = 8.0: 2 sigma^2 / 8.0 = 1.0 grey^2. Bilinear
+    # interpolation of this texture at fractional shifts adds a few grey^2 (measured median 2.9).
+    assert 0.8 < np.min(resid) and np.median(resid) < 8.0
 
 
 def test_prediction_lets_large_motion_through_a_small_window(texture):
