@@ -13,8 +13,21 @@ class DeadbandError(ValueError):
     """Bad input to :func:`apply_deadband` (shape or deadband value)."""
 
 
-def apply_deadband(error_px, deadband_px: float) -> np.ndarray:
-    """Zero each feature's 2-vector error whose Euclidean norm lies within the deadband.
+DEADBAND_MODES = ("set", "feature")
+
+
+def apply_deadband(error_px, deadband_px: float, mode: str = "feature") -> np.ndarray:
+    """Zero the feature errors that lie within the deadband.
+
+    ``mode="feature"`` treats each feature on its own (below). ``mode="set"`` treats
+    the feature set as one: all errors are zeroed when the RMS of the features' error
+    norms, ``sqrt(mean_i ||e_i||^2)``, is within the deadband, and all pass unchanged
+    otherwise. With several features moving together (a translation) the per-feature
+    deadband lets single features cross it one at a time, each pulling only 1/M of a
+    correction, so a slowly drifting part (thermal growth) creeps past the deadband;
+    the set deadband corrects the whole set at once and holds it inside.
+
+    Per feature, for feature ``i`` with error ``e_i = (e_x, e_y)`` (pixels)::
 
     For feature ``i`` with error ``e_i = (e_x, e_y)`` (pixels)::
 
@@ -35,6 +48,8 @@ def apply_deadband(error_px, deadband_px: float) -> np.ndarray:
         features) stay NaN.
     deadband_px : float
         Radius of the deadband in pixels, finite and >= 0.
+    mode : {"feature", "set"}
+        Per feature, or for the whole set by its RMS error norm.
 
     Returns
     -------
@@ -56,6 +71,15 @@ def apply_deadband(error_px, deadband_px: float) -> np.ndarray:
     e = np.array(error_px, dtype=float)
     if e.ndim not in (1, 2) or e.shape[-1] != 2:
         raise DeadbandError(f"error_px has shape {e.shape}; shape (N, 2) or (2,) is required")
-    inside = np.linalg.norm(e, axis=-1) <= db  # NaN norms compare False: lost rows stay NaN
+    if mode not in DEADBAND_MODES:
+        raise DeadbandError(f"mode={mode!r} is not allowed; one of {', '.join(map(repr, DEADBAND_MODES))}")
+    norms = np.linalg.norm(e, axis=-1)
+    if mode == "set":
+        if e.ndim == 2 and np.sqrt(np.mean(norms ** 2)) <= db:  # NaN (a lost feature) compares False
+            e[:] = 0.0
+        elif e.ndim == 1 and norms <= db:
+            e[:] = 0.0
+        return e
+    inside = norms <= db  # NaN norms compare False: lost rows stay NaN
     e[inside] = 0.0
     return e

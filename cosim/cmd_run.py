@@ -51,6 +51,14 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
     except (DesignError, ValueError) as exc:
         raise UserError(str(exc)) from None
     summary = summarize(run, wall_time_s=time.perf_counter() - start)
+    if scenario.thermal.dT_K > 0 and scenario.thermal.compare_encoder_only:
+        from pathlib import Path
+
+        from cosim.thermal import plot_thermal, thermal_summary
+
+        summary["thermal"] = thermal_summary(run, summary["object_pixel_um"])
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        plot_thermal(run, summary["thermal"], summary["object_pixel_um"], Path(out_dir) / "thermal.png")
     write_run(run, out_dir, summary)
     return summary
 
@@ -65,6 +73,12 @@ def handle(args) -> int:
             ["settling time (s)", summary["settling_time_s"]], ["rise time (s)", summary["rise_time_s"]],
             ["overshoot (%)", summary["overshoot_pct"]], ["steady-state error (µm)", summary["steady_state_error_um"]],
             ["final error (px)", summary["final_error_px"]], ["real-time factor", summary.get("real_time_factor")]]
+    if "thermal" in summary:
+        th = summary["thermal"]
+        rows += [["thermal: encoder-only drift (µm)", th["encoder_only_drift_um"]],
+                 ["thermal: expected alpha L dT (µm)", th["expected_drift_um"]],
+                 ["thermal: servo max error (px)", th["visual_servo_max_error_px"]],
+                 ["thermal: held within deadband (+ tracking margin)", th["held_within_deadband"]]]
     print(format_table(["metric", "value"], rows))
     if summary["message"]:
         print(summary["message"])

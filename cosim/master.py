@@ -231,7 +231,7 @@ class Master:
                     message = (f"feature error {np.max(np.hypot(err[:, 0], err[:, 1])):.1f} px exceeds "
                                f"controller.diverge_px = {sc.controller.diverge_px} at t = {t_k:.3f} s; stage stopped")
                 if not stopped:
-                    e_db = apply_deadband(err, sc.controller.deadband_px)
+                    e_db = apply_deadband(err, sc.controller.deadband_px, sc.controller.deadband_mode)
                     pose_enc = np.array(state.x_enc, dtype=float)
                     J = stage_jacobian(x, self.optics, pose_enc, dofs=tuple(dofs))
                     u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())

@@ -152,6 +152,8 @@ class ControllerSection:
     dofs: list = _ff(lambda: ["x", "y"], "stage degrees of freedom the visual servo drives", _dofs)
     latency_frames: int = _f(0, "whole frames between imaging and applying the command (0 = eq. 15's timing)", _between(0, 30), "frames")
     deadband_px: float = _f(1.0, "tracker deadband: feature errors within this norm count as zero (Table 1's repeatability is 2 px wide)", _non_negative, "px")
+    deadband_mode: str = _f("set", "'set': the deadband acts on the RMS error of the feature set (all or nothing); "
+                                   "'feature': on each feature alone", _one_of(("set", "feature")))
     v_max_mm_s: float = _f(10.0, "velocity limit of the servo command (scales the whole vector)", _positive, "mm/s")
     diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')", _positive, "px")
 

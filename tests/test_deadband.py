@@ -28,3 +28,25 @@ def test_bad_deadband_names_the_field(db):
 def test_bad_shape_names_the_field():
     with pytest.raises(DeadbandError, match=r"error_px has shape \(3, 3\)"):
         apply_deadband(np.zeros((3, 3)), 1.0)
+
+
+def test_set_mode_zeroes_all_or_nothing_by_rms_norm():
+    import numpy as np
+
+    from controllers.deadband import apply_deadband
+
+    e = np.array([[0.9, 0.0], [1.2, 0.0], [0.8, 0.0]])  # RMS norm 0.980 <= 1: all zero
+    assert np.all(apply_deadband(e, 1.0, mode="set") == 0.0)
+    # per feature, the 1.2 px feature alone passes
+    np.testing.assert_array_equal(apply_deadband(e, 1.0, mode="feature"), [[0, 0], [1.2, 0], [0, 0]])
+    e2 = e * 1.05  # RMS norm 1.029 > 1: every error passes unchanged
+    np.testing.assert_array_equal(apply_deadband(e2, 1.0, mode="set"), e2)
+
+
+def test_unknown_mode_is_refused():
+    import pytest
+
+    from controllers.deadband import DeadbandError, apply_deadband
+
+    with pytest.raises(DeadbandError, match="mode='square'"):
+        apply_deadband([[0.0, 0.0]], 1.0, mode="square")
