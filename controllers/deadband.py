@@ -29,8 +29,6 @@ def apply_deadband(error_px, deadband_px: float, mode: str = "feature") -> np.nd
 
     Per feature, for feature ``i`` with error ``e_i = (e_x, e_y)`` (pixels)::
 
-    For feature ``i`` with error ``e_i = (e_x, e_y)`` (pixels)::
-
         d(e_i) = 0        if ||e_i||_2 <= deadband_px
         d(e_i) = e_i      otherwise
 

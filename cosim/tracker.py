@@ -643,16 +643,18 @@ class SSDTracker:
         return c, a, res, inside
 
     # ------------------------------------------------------------------ error
-    def error(self, desired_px, deadband_px: float = 0.0) -> np.ndarray:
+    def error(self, desired_px, deadband_px: float = 0.0, mode: str = "feature") -> np.ndarray:
         """Feature error ``x(k) - x_D`` (eq. 17's sign) with the deadband applied, (N, 2) px.
 
         Uses the last positions measured by :meth:`track`; lost features (as of the
         last call) get NaN rows, so a controller cannot mistake them for features
-        at rest. See :func:`controllers.deadband.apply_deadband` (disc deadband).
+        at rest. ``mode`` is "feature" (each feature's error zeroed within a disc of
+        ``deadband_px``) or "set" (all zeroed when the set's RMS error norm is
+        within it); see :func:`controllers.deadband.apply_deadband`.
         """
         d = np.array(desired_px, dtype=float)
         if d.shape != (self.n_features, 2):
             raise TrackerError(f"desired_px has shape {d.shape}; ({self.n_features}, 2) px is required")
         e = self._positions - d
         e[self._lost] = np.nan
-        return apply_deadband(e, deadband_px)
+        return apply_deadband(e, deadband_px, mode=mode)
