@@ -23,9 +23,10 @@ Reliability
 -----------
 A pixel is unreliable (``reliable`` False, ``depth_m`` NaN) when
 * its peak is at the first or last frame (the true focus may lie outside the stack),
-* its curve is too flat: ``contrast = F_peak / median_k F_k < min_contrast``
-  (a textureless window sees only read noise, whose measure does not depend on z,
-  so its contrast stays near 1; see :data:`DEFAULT_MIN_CONTRAST`),
+* its curve is too flat: ``contrast = F_peak / median_k F_k < min_contrast``, the
+  median being the upper middle value for an even K (a textureless window sees only
+  read noise, whose measure does not depend on z, so its contrast stays near 1; see
+  :data:`DEFAULT_MIN_CONTRAST`),
 * it lies within ``border_px`` of the image edge (its window does not fit), or
 * it has no texture at all: ``F_peak <= min_peak`` (an exactly uniform window gives
   ``F = 0`` in every frame).
@@ -77,7 +78,8 @@ class DepthMap:
     peak_measure : ndarray (H, W) float32
         ``max_k F_k`` (units of the focus measure).
     contrast : ndarray (H, W) float32
-        ``F_peak / median_k F_k`` (inf where the median is 0 and the peak is not).
+        ``F_peak / median_k F_k`` (upper median for even K; inf where the median is 0
+        and the peak is not).
     peak_index : ndarray (H, W) int
         Frame index of the curve's maximum.
     z_m : ndarray (K,)
@@ -208,7 +210,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
 
     idx = np.argmax(f, axis=0)
     peak = np.take_along_axis(f, idx[None], axis=0)[0]
-    med = np.median(f, axis=0)
+    med = np.partition(f, k // 2, axis=0)[k // 2]  # the (upper) median; one partition, no mean of two
     with np.errstate(divide="ignore", invalid="ignore"):
         contrast = np.where(med > 0, peak / med, np.where(peak > 0, np.inf, 0.0)).astype(np.float32)
     interior = (idx > 0) & (idx < k - 1)
