@@ -16,12 +16,14 @@ ANALYSIS_COMMAND_MODULES = [
 
 
 def main(argv: list[str] | None = None) -> int:
+    import functools
     import importlib
 
     import cosim.cmd_run
     from analysis.design import preflight
 
-    cosim.cmd_run.PREFLIGHT = preflight
+    # run refuses only a design predicted unstable; thin margins are for `analyze` to report
+    cosim.cmd_run.PREFLIGHT = functools.partial(preflight, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)
     parser, sub = build_parser()
     for name in ANALYSIS_COMMAND_MODULES:
         importlib.import_module(name).register(sub)

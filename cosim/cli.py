@@ -60,3 +60,8 @@ def run_parsed(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
     except UserError as exc:
         print(f"microservo: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # output piped into `head` and closed early: not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0

@@ -98,9 +98,7 @@ def _l(v):
         return None if v > 0 else "a scalar L must be > 0 (L is positive definite)"
     if isinstance(v, list) and v and all(isinstance(r, (int, float)) for r in v):
         return None if min(v) > 0 else "a diagonal L must have entries > 0"
-    if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
-        return None
-    return "must be a number, a list (diagonal) or a list of lists (full matrix)"
+    return "must be a number or one number per controlled dof (image-space weight, L = l J^T J)"
 
 
 @dataclass(frozen=True)
@@ -147,7 +145,7 @@ class StepSection:
 class ControllerSection:
     q: Any = _f(None, "diagonal weight of eq. 16/17: a number, a diagonal list or a full matrix; default: Table 1's gain for the objective", _q)
     l: Any = _f(0.02, "control-energy weight of eq. 16/17 on the command expressed in image units (object-space px/s), "
-                      "so L_SI = l * J0^2 per dof (J0: px per unit stage motion); a number, a diagonal list or a full matrix; "
+                      "so L = l J0^T J0 (J0: the stage Jacobian at frame 0); a number or one number per dof; "
                       "one value for every objective (see README: the paper's units)", _l, "s^2")
     dofs: list = _ff(lambda: ["x", "y"], "stage degrees of freedom the visual servo drives", _dofs)
     latency_frames: int = _f(0, "whole frames between imaging and applying the command (0 = eq. 15's timing)", _between(0, 30), "frames")
@@ -289,7 +287,7 @@ def _cross_checks(s: dict) -> list[str]:
     if scene.name == "image" and not scene.image:
         out.append("scene.image = '': with scene.name = 'image' a texture path is required")
     ctrl = s["controller"]
-    for key in ("q", "l"):
+    for key in ("q",):
         v = getattr(ctrl, key)
         if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
             n = len(v)
