@@ -52,10 +52,11 @@ from cosim.scene import Scene
 PIXEL_BOX_SIGMA_PX = 1.0 / math.sqrt(12.0)
 #: Extra noise-bank rows/columns beyond the frame: per-frame offsets are drawn in [0, NOISE_BANK_MARGIN].
 NOISE_BANK_MARGIN = 256
-#: Ratio of σ between successive blur levels of the height-map stack.
-LEVEL_RATIO = 2.0 ** (1.0 / 3.0)
+#: Ratio of σ between successive blur levels of the height-map stack (blends match the variance).
+LEVEL_RATIO = math.sqrt(2.0)
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
+_INTER_TAB = 32.0  # OpenCV's bilinear weight grid: 1/32 sample (INTER_BITS = 5)
 _RAMP_VARIANCE = 1.0 / 12.0  # a scene's anti-aliased edge: a ramp one raster sample wide
 _BILINEAR_MEAN_VARIANCE = 1.0 / 6.0  # bilinear interpolation at offset t adds t(1 - t) samples²; mean 1/6
 
@@ -136,7 +137,7 @@ class Camera:
         self._sigma_focus_m = s0
         if oversample is None:
             s_px = min(math.hypot(s0 / p, PIXEL_BOX_SIGMA_PX) for p in self.object_pixel_m)
-            oversample = min(4, max(1, math.ceil(1.0 / s_px)))
+            oversample = min(4, max(2, math.ceil(1.0 / s_px)))
         if isinstance(oversample, bool) or not isinstance(oversample, (int, np.integer)) or not 1 <= oversample <= 8:
             raise CameraError(f"oversample = {oversample!r} is not allowed; it must be an integer in 1..8")
         self.oversample = int(oversample)
@@ -148,7 +149,6 @@ class Camera:
         self._refl = self._height = None
         self._height_range = (0.0, 0.0)
         self._pyramid: list[np.ndarray] = []
-        self._height_phases: dict = {}
         self._levels: OrderedDict = OrderedDict()
         self.rasterizations = 0  # how many windows were rasterized (for benchmarks and tests)
 
@@ -281,25 +281,24 @@ class Camera:
         self._refl, self._height = refl, height
         self._height_range = (0.0, 0.0) if height is None else (float(height.min()), float(height.max()))
         self._pyramid = [refl]
-        self._height_phases = {}
         self._levels.clear()
         self.rasterizations += 1
         return True
 
-    def _level(self, key, sigma_obj_m) -> dict:
-        """Prefiltered raster in grey levels for optics σ (metres).
+    def _level(self, key, sigma_obj_m) -> tuple[np.ndarray, int]:
+        """Prefiltered raster in grey levels for optics σ (metres), cached under ``key``.
 
-        Returns a dict with ``arr`` (float32 grey levels ``black + white · blurred reflectance``),
-        ``k`` (pyrDown steps: sample spacing 2^k base samples) and ``phases`` (polyphase
-        components by stride, filled lazily for the translation path).
+        Returns ``(arr, k)``: float32 grey levels ``black + white · blurred reflectance`` and
+        the number k of pyrDown steps (sample spacing 2^k base samples). The last
+        ``_MAX_CACHED_LEVELS`` exact levels are kept; stack levels are kept for the window.
         """
         lv = self._levels.get(key)
         if lv is not None:
             self._levels.move_to_end(key)
             return lv
         sx, sy = self._sigma_raster(sigma_obj_m)
-        k = 0
-        while k < 6 and 2.0 ** (k + 1) <= min(sx, sy) / 2.0:
+        k = 0  # decimate only large blurs, keeping >= 4 level samples per σ
+        while k < 6 and 2.0 ** (k + 1) <= min(sx, sy) / 4.0:
             k += 1
         while len(self._pyramid) <= k:
             self._pyramid.append(cv2.pyrDown(self._pyramid[-1], borderType=cv2.BORDER_REFLECT))
@@ -314,61 +313,36 @@ class Camera:
                                borderType=cv2.BORDER_REFLECT)
         arr *= np.float32(self.white_grey)
         arr += np.float32(self.black_level_grey)
-        lv = {"arr": arr, "k": k, "phases": {}}
+        lv = (arr, k)
         self._levels[key] = lv
-        if len(self._levels) > _MAX_CACHED_LEVELS:
-            self._levels.popitem(last=False)
+        if key[0] == "exact" and sum(1 for q in self._levels if q[0] == "exact") > _MAX_CACHED_LEVELS:
+            del self._levels[next(q for q in self._levels if q[0] == "exact")]
         return lv
 
-    @staticmethod
-    def _phases(lv: dict, stride: int):
-        """Polyphase components ``arr[a::stride, b::stride]`` as contiguous arrays (cached)."""
-        ph = lv["phases"].get(stride)
-        if ph is None:
-            arr = lv["arr"]
-            ph = [[np.ascontiguousarray(arr[a::stride, b::stride]) for b in range(stride)] for a in range(stride)]
-            lv["phases"][stride] = ph
-        return ph
-
-    def _sample(self, lv: dict, m_window, x0, y0, w, h) -> np.ndarray:
+    def _sample(self, lv, m_window, x0, y0, w, h) -> np.ndarray:
         """Bilinear resampling of a level at the pixels of block (x0, y0, w, h); float32 (h, w).
 
-        Translation (theta = 0, integer stride): exact float32 weights on contiguous
-        polyphase views, ``((1-fy)((1-fx) a00 + fx a01) + fy((1-fx) a10 + fx a11))``.
-        Otherwise ``cv2.remap`` (bilinear, OpenCV's 1/32-sample weight grid) with maps
-        computed from absolute pixel coordinates.
+        Translation (theta = 0, integer stride): ``cv2.warpAffine`` with the offset rounded
+        to OpenCV's 1/32-sample interpolation grid, so that every fixed-point coordinate is
+        exact and a block equals the full frame bit for bit (at most 1/64 sample of
+        position error, 1/128 px at the default oversampling). Otherwise ``cv2.remap``
+        (same 1/32 grid) with maps computed per pixel from absolute pixel coordinates.
         """
-        arr, k = lv["arr"], lv["k"]
+        arr, k = lv
         m = m_window / (2.0 ** k)
         stride = self.oversample / (2.0 ** k)
         s = int(round(stride))
         tol = 1e-9
         if (abs(stride - s) < tol and s >= 1 and abs(m[0, 0] - s) < tol and abs(m[1, 1] - s) < tol
                 and abs(m[0, 1]) < tol and abs(m[1, 0]) < tol):
-            tx, ty = m[0, 2] + s * x0, m[1, 2] + s * y0
-            jx, iy = math.floor(tx), math.floor(ty)
-            fx, fy = np.float32(tx - jx), np.float32(ty - iy)
-            if jx < 0 or iy < 0 or jx + s * (w - 1) + 1 >= arr.shape[1] or iy + s * (h - 1) + 1 >= arr.shape[0]:
-                raise RuntimeError("camera raster window does not cover the frame (internal error)")
-            ph = self._phases(lv, s)
-
-            def tap(di, dj):
-                i, j = iy + di, jx + dj
-                return ph[i % s][j % s][i // s:i // s + h, j // s:j // s + w]
-
-            one = np.float32(1.0)
-            top = tap(0, 0) * (one - fx)
-            top += tap(0, 1) * fx
-            bot = tap(1, 0) * (one - fx)
-            bot += tap(1, 1) * fx
-            top *= one - fy
-            bot *= fy
-            top += bot
-            return top
+            tx = round(m[0, 2] * _INTER_TAB) / _INTER_TAB + s * x0
+            ty = round(m[1, 2] * _INTER_TAB) / _INTER_TAB + s * y0
+            return cv2.warpAffine(arr, np.array([[s, 0.0, tx], [0.0, s, ty]]), (w, h),
+                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
         cols = np.arange(x0, x0 + w, dtype=np.float64)[None, :]
         rows = np.arange(y0, y0 + h, dtype=np.float64)[:, None]
-        mx = (m[0, 0] * cols + m[0, 1] * rows + m[0, 2]).astype(np.float32)
-        my = (m[1, 0] * cols + m[1, 1] * rows + m[1, 2]).astype(np.float32)
+        mx = np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32))
+        my = np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32))
         return cv2.remap(arr, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def _frame_state(self, pose):
@@ -397,38 +371,42 @@ class Camera:
         return self._blend_levels(m_window, z_stage, x0, y0, w, h)
 
     def _blend_levels(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
-        """Depth-dependent blur: blend the stack level(s) that bracket each pixel's σ (hat weights in log σ)."""
-        height = self._sample({"arr": self._height, "k": 0, "phases": self._height_phases}, m_window, x0, y0, w, h)
+        """Depth-dependent blur from a stack of levels σ_l = σ_diff · LEVEL_RATIO^l.
+
+        Each pixel blends the two levels that bracket its σ (from its own dz), with the
+        weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.
+        """
+        height = self._sample((self._height, 0), m_window, x0, y0, w, h)
         dz = -(np.float64(z_stage) + height.astype(np.float64) - self.focus_z_m)
-        sigma = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64)
-        u = np.log(np.maximum(sigma / self._sigma_focus_m, 1.0)) / math.log(LEVEL_RATIO)
+        var = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64) ** 2
+        s0 = self._sigma_focus_m
+        lvl = np.floor(np.log(np.maximum(var / (s0 * s0), 1.0)) / (2.0 * math.log(LEVEL_RATIO))).astype(np.int64)
+        v_lo = (s0 * LEVEL_RATIO ** lvl) ** 2
+        frac = np.clip((var - v_lo) / (v_lo * (LEVEL_RATIO ** 2 - 1.0)), 0.0, 1.0).astype(np.float32)
         out = np.zeros((h, w), np.float32)
-        lo, hi = int(np.floor(u.min())), int(np.ceil(u.max()))
-        for lvl in range(lo, hi + 1):
-            wgt = np.maximum(1.0 - np.abs(u - lvl), 0.0).astype(np.float32)
+        for l in range(int(lvl.min()), int(lvl.max()) + 2):
+            wgt = np.where(lvl == l, 1.0 - frac, 0.0) + np.where(lvl == l - 1, frac, 0.0)
             if not wgt.any():
                 continue
-            lv = self._level(("stack", lvl), self._sigma_focus_m * LEVEL_RATIO ** lvl)
-            out += wgt * self._sample(lv, m_window, x0, y0, w, h)
+            arr = self._sample(self._level(("stack", l), s0 * LEVEL_RATIO ** l), m_window, x0, y0, w, h)
+            out += wgt.astype(np.float32) * arr
         return out
 
     # ------------------------------------------------------------------ noise
 
     def _add_noise(self, grey: np.ndarray, bank: np.ndarray, negative: bool) -> np.ndarray:
-        """``round(grey + σ(grey) · (±bank))`` saturated to uint8; ``grey`` (float32) is modified in place."""
+        """``round(grey ± σ(grey) · bank)`` saturated to uint8 (round half to even, clip to [0, 255]).
+
+        Only per-element IEEE operations (multiply, add, sqrt), so a block's pixels do not
+        depend on the block. ``grey`` (float32) is used as scratch.
+        """
         if self.gain_e_per_grey is not None:
             t = grey * np.float32(1.0 / self.gain_e_per_grey)
             t += np.float32(self.read_noise_grey ** 2)
-            np.sqrt(t, out=t)
-            t *= bank
+            cv2.sqrt(t, t)
+            cv2.multiply(t, bank, t)
         elif self.read_noise_grey > 0:
             t = bank * np.float32(self.read_noise_grey)
         else:
-            t = None
-        if t is not None:
-            if negative:
-                grey -= t
-            else:
-                grey += t
-        # OpenCV's saturating conversion: round half to even, clip to [0, 255] (as np.rint + np.clip)
-        return cv2.add(grey, 0.0, dtype=cv2.CV_8U)
+            return cv2.add(grey, 0.0, dtype=cv2.CV_8U)
+        return (cv2.subtract if negative else cv2.add)(grey, t, dtype=cv2.CV_8U)

@@ -225,7 +225,8 @@ class ElectrostaticColumn(Scene):
         r = np.hypot(x, y)
         # radial profile: a 1-D anti-aliased table (step px / 4) looked up with np.interp
         r_lo, r_hi = float(r.min()), float(r.max())
-        table_r = np.arange(max(r_lo - 2 * px, 0.0), r_hi + 2 * px, px / 4.0)
+        step = px / 4.0  # table nodes k · step on a lattice fixed in r, so windows agree
+        table_r = step * np.arange(max(int(r_lo / step) - 8, 0), int(r_hi / step) + 9)
         prof = np.full(table_r.shape, self.background)
         for r0, r1, val in self.bands_um:
             inside = _ramp_coverage((table_r - r1 * 1e-6) / px) * _ramp_coverage((r0 * 1e-6 - table_r) / px)

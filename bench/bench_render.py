@@ -1,0 +1,85 @@
+"""Camera render time per frame (medians), beside the baselines it is built from.
+
+    .venv/bin/python bench/bench_render.py [--frames N]
+
+Rows: full 640×480 frames (translation path; rotated path), ROI mode (5 windows of
+48×48 px), a height-map scene (the file serration at 100X, depth-dependent blur),
+and the one-off rasterization of a window (the first frame). Baselines measured in
+the same process: ``cv2.warpAffine`` of a 640×480 float32 frame (bilinear) and
+``numpy`` generation of a 640×480 frame of standard normals. At 30 frames/s a
+real-time factor of 20× leaves 1.67 ms per frame for everything, 100× leaves 0.33 ms.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+from cosim.camera import Camera
+from cosim.optics import objective
+from cosim.scene import electrostatic_column, file_serration
+
+
+def median_ms(fn, n):
+    ts = []
+    for k in range(n):
+        t0 = time.perf_counter()
+        fn(k)
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(ts)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=200, help="frames per measurement (200)")
+    args = ap.parse_args(argv)
+    n = args.frames
+    rows = []
+
+    raster = np.random.default_rng(0).random((1200, 1500), dtype=np.float32)
+    m = np.array([[1.0, 0.0, 100.37], [0.0, 1.0, 200.61]])
+    rows.append(("baseline: cv2.warpAffine 640x480 float32 bilinear",
+                 median_ms(lambda k: cv2.warpAffine(raster, m, (640, 480), flags=cv2.INTER_LINEAR
+                                                    | cv2.WARP_INVERSE_MAP), n)))
+    rng = np.random.default_rng(0)
+    rows.append(("baseline: numpy standard_normal 640x480 float32",
+                 median_ms(lambda k: rng.standard_normal((480, 640), dtype=np.float32), n)))
+
+    col = electrostatic_column()
+    rois = [(60 + 110 * i, 100 + 50 * i, 48, 48) for i in range(5)]
+    for name in ("20X", "500X"):
+        cam = Camera(objective(name), col, seed=1)
+        px = cam.object_pixel_m[0]
+        t0 = time.perf_counter()
+        cam.render((0.0, 0.0, 0.0, 0.0), 0)
+        rows.append((f"{name} first frame (rasterize window {cam._refl.shape[1]}x{cam._refl.shape[0]})",
+                     1e3 * (time.perf_counter() - t0)))
+        # sub-pixel stage motion inside the cached window, as in a servo run
+        pose = lambda k: (0.013 * k * px, -0.007 * k * px, 0.0, 0.0)  # noqa: E731
+        rows.append((f"{name} full frame, translation", median_ms(lambda k: cam.render(pose(k), k), n)))
+        rows.append((f"{name} ROI 5 x 48x48, translation", median_ms(lambda k: cam.render(pose(k), k, rois=rois), n)))
+        rows.append((f"{name} full frame, rotated 0.02 rad",
+                     median_ms(lambda k: cam.render((*pose(k)[:3], 0.02), k), n)))
+        rows.append((f"{name} ROI 5 x 48x48, rotated 0.02 rad",
+                     median_ms(lambda k: cam.render((*pose(k)[:3], 0.02), k, rois=rois), n)))
+        rows.append((f"{name} full frame, 1 DoF defocused (cached level)",
+                     median_ms(lambda k: cam.render((*pose(k)[:2], cam.optics.depth_of_field_m, 0.0), k), n)))
+
+    ser = Camera(objective("100X"), file_serration(), seed=1)
+    ser.render((0.0, 0.0, -110e-6, 0.0), 0)
+    rows.append(("100X serration (height map), full frame",
+                 median_ms(lambda k: ser.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k), max(n // 10, 5))))
+    rows.append(("100X serration (height map), ROI 5 x 48x48",
+                 median_ms(lambda k: ser.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k, rois=rois), n)))
+
+    width = max(len(r[0]) for r in rows)
+    print(f"{'measurement':<{width}}  median ms/frame")
+    for label, ms in rows:
+        print(f"{label:<{width}}  {ms:10.3f}")
+
+
+if __name__ == "__main__":
+    main()
