@@ -1,0 +1,94 @@
+"""Benchmark of the closed loop: real-time factor of the standard 1-second step scenario.
+
+Run:  .venv/bin/python bench/bench_servo.py [--repeats 5] [--objective 100X]
+
+Real-time factor = simulated seconds per wall second of the master's loop (the
+parts built once beforehand: FMU loaded, scene rasterized), for full 640x480
+frames (goal >= 20x) and ROI mode (goal >= 100x), with the median cost per frame
+of each part (FMU, render, track, control). Printed beside two baselines run in
+the same process: the bare FMU loop alone (one set/doStep/get per frame, no
+vision) and cv2.matchTemplate of five 16x16 templates over a full frame, the
+plain way to find five features with no tracker state.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def loop_rtf(render: str, objective: str, samples: int) -> tuple[float, dict]:
+    from cosim import scenario
+    from cosim.master import Master
+
+    sc = scenario.load(None, [f"optics.objective={objective}", f"run.render={render}",
+                              f"run.stage_samples_per_frame={samples}"])
+    with Master(sc) as m:
+        m.camera.render(np.zeros(4), 0)  # rasterize the scene once, outside the timing
+        t0 = time.perf_counter()
+        run = m.run()
+        wall = time.perf_counter() - t0
+    return run.vision.t_s[-1] / wall, run.timings_s
+
+
+def fmu_only_rtf(frames: int = 301) -> float:
+    from fmus.stage import StageFMU
+
+    with StageFMU() as st:
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            st.step(1 / 30, v_cmd=np.zeros(4))
+        return (frames / 30) / (time.perf_counter() - t0)
+
+
+def match_template_ms(repeats: int = 50) -> float:
+    import cv2
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (480, 640), dtype=np.uint8)
+    temps = [frame[100 + 40 * i:116 + 40 * i, 200:216].copy() for i in range(5)]
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for t in temps:
+            cv2.minMaxLoc(cv2.matchTemplate(frame, t, cv2.TM_SQDIFF))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--objective", default="100X")
+    args = ap.parse_args()
+    cpu = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
+                if l.startswith("model name")), platform.processor())
+    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}; objective {args.objective}, "
+          f"medians of {args.repeats} runs of the 1 s step (31 frames)")
+    rows = []
+    for render, goal in (("full", 20), ("roi", 100)):
+        for samples in (10, 1):
+            res = [loop_rtf(render, args.objective, samples) for _ in range(args.repeats)]
+            rtf = statistics.median(r[0] for r in res)
+            parts = {k: statistics.median(r[1][k] for r in res) * 1e6 for k in res[0][1]}
+            rows.append([f"{render}, {samples} stage sample(s)/frame", f"{rtf:.1f}x", f">= {goal}x",
+                         *(f"{parts[k]:.0f}" for k in ("fmu", "render", "track", "control"))])
+    from cosim.terminal import format_table
+
+    print(format_table(["loop", "real-time factor", "goal", "fmu µs", "render µs", "track µs", "control µs"], rows))
+    print()
+    print(format_table(["baseline (same process)", "median"],
+                       [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],
+                        ["cv2.matchTemplate, 5 templates over a full frame, ms", f"{match_template_ms():.2f}"]]))
+
+
+if __name__ == "__main__":
+    main()
