@@ -29,7 +29,7 @@ import numpy as np
 
 from controllers.deadband import apply_deadband
 from controllers.jacobian import stage_jacobian
-from controllers.law import ControlledActiveVision, control_input, image_space_weight
+from controllers.law import ControlledActiveVision, control_input, image_space_weight, limit_velocity
 from cosim.scenario import DOFS, Scenario
 
 AXIS_INDEX = {name: i for i, name in enumerate(DOFS)}  # FMU axis order X, Y, Z, THETA
@@ -72,16 +72,9 @@ class Run:
 
     def true_features_at_stage_rate(self) -> np.ndarray:
         """(N, M, 2) true pixel positions of the features at every stage-rate sample."""
-        from controllers.projection import project_part_points
-        from cosim.master import build_optics
-
-        o = build_optics(self.scenario)
-        out = np.empty((len(self.stage.t_s), len(self.part_points_m), 2))
-        for i, x in enumerate(self.stage.x_true):
-            pose = np.array(x, dtype=float)
-            pose[:2] += self.start_offset_m
-            out[i], _ = project_part_points(self.part_points_m, pose, o.magnification, o.pixel_pitch_m, o.image_size)
-        return out
+        poses = np.array(self.stage.x_true, dtype=float)
+        poses[:, :2] += self.start_offset_m
+        return project_part_points_at_poses(self.part_points_m, poses, build_optics(self.scenario))
 
 
 def table1_stage_params(scenario: Scenario) -> dict:
@@ -130,6 +123,27 @@ def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
     return ControlledActiveVision(Q=q, L=L, T=T, v_max=v_max)
 
 
+def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float, float, float, float]:
+    """Where a feature may start so that the step (plus ``overshoot`` of it) keeps it in the frame.
+
+    Returns ``(x0, y0, x1, y1)`` in pixels; the tracker adds its own border margin.
+    """
+    w, h = image_size
+    reach = np.asarray(step_vec_px, dtype=float) * (1.0 + overshoot)
+    return (max(0.0, -reach[0]), max(0.0, -reach[1]), w - max(0.0, reach[0]), h - max(0.0, reach[1]))
+
+
+def project_part_points_at_poses(part_points_m, poses, optics) -> np.ndarray:
+    """(N, M, 2) pixel positions of part points seen at each of N stage poses (X, Y, Z, theta)."""
+    from controllers.projection import project_part_points
+
+    out = np.empty((len(poses), len(part_points_m), 2))
+    for i, pose in enumerate(poses):
+        out[i], _ = project_part_points(part_points_m, pose, optics.magnification, optics.pixel_pitch_m,
+                                        optics.image_size)
+    return out
+
+
 class Master:
     """Builds the parts of one scenario and runs it (the one object whose state is the loop)."""
 
@@ -176,20 +190,30 @@ class Master:
         pose0 = render_pose(state.x_true)
         frame0 = self.camera.render(pose0, 0)
         pts = sc.features.points_px or None
-        x0 = self.tracker.select(frame0, points=pts, n=sc.features.count)
-        m_feat = len(x0)
-        from controllers.projection import part_from_pixels, project_part_points
-        part_pts = part_from_pixels(x0, pose0, self.optics.magnification, self.optics.pixel_pitch_m,
-                                    self.optics.image_size)
         ang = np.deg2rad(sc.step.direction_deg)
         step_vec = sc.step.px * np.array([np.cos(ang), np.sin(ang)])
+        region = step_region(step_vec, self.optics.image_size)
+        x0 = self.tracker.select(frame0, points=pts, n=sc.features.count, region=region)
+        outside = [i for i, p in enumerate(x0) if not (region[0] <= p[0] <= region[2] and region[1] <= p[1] <= region[3])]
+        if outside:
+            raise ValueError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
+                             f"{sc.step.px} px at {sc.step.direction_deg} deg; allowed: columns {region[0]:.0f}..{region[2]:.0f}, "
+                             f"rows {region[1]:.0f}..{region[3]:.0f}")
+        m_feat = len(x0)
+        from controllers.projection import part_from_pixels
+        part_pts = part_from_pixels(x0, pose0, self.optics.magnification, self.optics.pixel_pitch_m,
+                                    self.optics.image_size)
         x_d = x0 + step_vec
         J0 = stage_jacobian(x0, self.optics, np.array(state.x_enc, dtype=float), dofs=tuple(dofs))
         law = build_law(sc, J0)
+        # Without the rotation dof the Jacobian does not depend on where the features are
+        # (eqs. 13-14: translation columns are m/s), so J and the eq. 17 gain are computed once.
+        constant_J = "theta" not in dofs
+        K0 = law.gain(J0) if constant_J else None
 
         queue: deque = deque([np.zeros(len(dofs))] * sc.controller.latency_frames)
         v_cmd = np.zeros(4)
-        rec_t, rec_x, rec_true, rec_err, rec_res, rec_lost, rec_u = [], [], [], [], [], [], []
+        rec_t, rec_x, rec_err, rec_res, rec_lost, rec_u = [], [], [], [], [], []
         st_t, st_true, st_enc, st_cur, st_sat = [], [], [], [], []
         tim = {"fmu": [], "render": [], "track": [], "control": []}
         status, message = "ok", ""
@@ -211,8 +235,6 @@ class Master:
         for k in range(n_frames):
             t_k = k * T
             pose_true = render_pose(state.x_true)
-            true_px, _ = project_part_points(part_pts, pose_true, self.optics.magnification,
-                                             self.optics.pixel_pitch_m, self.optics.image_size)
             u_apply = np.zeros(len(dofs))
             if not stopped:
                 t0 = time.perf_counter()
@@ -232,9 +254,13 @@ class Master:
                                f"controller.diverge_px = {sc.controller.diverge_px} at t = {t_k:.3f} s; stage stopped")
                 if not stopped:
                     e_db = apply_deadband(err, sc.controller.deadband_px, sc.controller.deadband_mode)
-                    pose_enc = np.array(state.x_enc, dtype=float)
-                    J = stage_jacobian(x, self.optics, pose_enc, dofs=tuple(dofs))
-                    u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
+                    if constant_J:
+                        J = J0
+                        u = limit_velocity(-(K0 @ e_db.ravel()), law.v_max)
+                    else:
+                        pose_enc = np.array(state.x_enc, dtype=float)
+                        J = stage_jacobian(x, self.optics, pose_enc, dofs=tuple(dofs))
+                        u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
                     queue.append(u)
                     u_apply = queue.popleft()
                     predicted = x + T * (J @ u_apply).reshape(-1, 2)
@@ -252,7 +278,6 @@ class Master:
                 rec_res.append(np.full(m_feat, np.nan))
                 rec_lost.append(np.zeros(m_feat, bool))
             rec_t.append(t_k)
-            rec_true.append(true_px)
             rec_u.append(u_apply)
             v_cmd[:] = 0.0
             v_cmd[self.dof_index] = u_apply
@@ -265,7 +290,11 @@ class Master:
                 bar.update(1)
         if bar is not None:
             bar.close()
-        vision = VisionSeries(np.array(rec_t), np.array(rec_x), np.array(rec_true), np.array(rec_err),
+        # where the features really were at each frame: the stage sample at t_k is index k * substeps
+        frame_poses = np.array(st_true)[::substeps][:n_frames].copy()
+        frame_poses[:, :2] += offset
+        true_px = project_part_points_at_poses(part_pts, frame_poses, self.optics)
+        vision = VisionSeries(np.array(rec_t), np.array(rec_x), true_px, np.array(rec_err),
                               np.array(rec_res), np.array(rec_lost, dtype=bool), np.array(rec_u))
         stage = StageSeries(np.array(st_t), np.array(st_true), np.array(st_enc), np.array(st_cur),
                             np.array(st_sat, dtype=bool))

@@ -247,7 +247,7 @@ class SSDTracker:
             need = max(need, (self.template_size * s) / 2.0 + 2 * s + 1)
         return int(np.ceil(need))
 
-    def select(self, frame, points=None, n: int = 5) -> np.ndarray:
+    def select(self, frame, points=None, n: int = 5, region=None) -> np.ndarray:
         """Cut the templates in ``frame`` and make them the tracker's features.
 
         Parameters
@@ -261,6 +261,10 @@ class SSDTracker:
             apart and far enough from the border to be tracked.
         n : int
             Number of features to choose automatically.
+        region : (x0, y0, x1, y1), optional
+            With automatic choice: only corners inside this rectangle (pixels) are
+            taken, e.g. to keep features that a commanded step would carry out of
+            the frame from being chosen.
 
         Returns
         -------
@@ -281,7 +285,7 @@ class SSDTracker:
             n = _check_int("n", n, 1)
             if n > self.max_features:
                 raise TrackerError(f"n={n} features asked for; at most max_features={self.max_features} are allowed")
-            pts = self._auto_points(f, n, ctx)
+            pts = self._auto_points(f, n, ctx, region)
         else:
             pts = np.array(points, dtype=float)
             if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
@@ -311,12 +315,20 @@ class SSDTracker:
         self._lost = np.zeros(len(feats), bool)
         return self._positions.copy()
 
-    def _auto_points(self, f: np.ndarray, n: int, ctx: int) -> np.ndarray:
+    def _auto_points(self, f: np.ndarray, n: int, ctx: int, region=None) -> np.ndarray:
         hgt, wid = f.shape
         # Room for the whole search window around the feature, plus a pixel of play.
         margin = max(ctx, self._window_half()) + 1
         mask = np.zeros(f.shape, np.uint8)
         mask[margin:hgt - margin, margin:wid - margin] = 255
+        if region is not None:
+            x0, y0, x1, y1 = (int(round(v)) for v in region)
+            keep = np.zeros_like(mask)
+            keep[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = 255
+            mask &= keep
+            if not mask.any():
+                raise TrackerError(f"region {tuple(region)} leaves no room for a feature in the {wid}x{hgt} frame "
+                                   f"(templates need {margin} px from the border)")
         img = f if f.dtype == np.uint8 or f.dtype == np.float32 else f.astype(np.float32)
         # Ask for extra corners: some may fail the texture test.
         corners = cv2.goodFeaturesToTrack(img, maxCorners=4 * n, qualityLevel=0.01,

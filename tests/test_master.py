@@ -122,3 +122,14 @@ def test_run_command_bad_scenario_is_one_clear_error(tmp_path):
     assert "Traceback" not in proc.stderr
     assert "controller.latency_frames = -1" in proc.stderr and "optics.objective = 'x'" in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_automatic_features_leave_room_for_the_step():
+    run = _run("optics.objective=100X", "step.px=200", "run.duration_s=0.3")
+    x0 = run.vision.features_px[0]
+    assert np.all(x0[:, 0] + 200 * 1.2 <= 640)  # every feature can make the whole step (+20 %) in frame
+
+
+def test_given_feature_that_the_step_would_carry_out_is_refused():
+    with pytest.raises(ValueError, match=r"features.points_px: feature\(s\) \[1\] would leave the frame"):
+        _run("optics.objective=100X", "features.points_px=[[300, 240], [620, 240]]")
