@@ -2,8 +2,9 @@
 
 Run:  .venv/bin/python bench/bench_servo.py [--repeats 5] [--objective 100X]
 
-Real-time factor = simulated seconds per wall second of the master's loop (the
-parts built once beforehand: FMU loaded, scene rasterized), for full 640x480
+Real-time factor = simulated seconds per wall second, of the whole run (feature
+selection on frame 0 included; the parts are built beforehand: FMU loaded, scene
+rasterized) and of the per-frame loop alone, for full 640x480
 frames (goal >= 20x) and ROI mode (goal >= 100x), with the median cost per frame
 of each part (FMU, render, track, control). Printed beside two baselines run in
 the same process: the bare FMU loop alone (one set/doStep/get per frame, no
@@ -36,7 +37,7 @@ def loop_rtf(render: str, objective: str, samples: int) -> tuple[float, dict]:
         t0 = time.perf_counter()
         run = m.run()
         wall = time.perf_counter() - t0
-    return run.vision.t_s[-1] / wall, run.timings_s
+    return run.vision.t_s[-1] / wall, run.timings_s, (len(run.vision.t_s) / 30) / run.timings_s["loop_s"]
 
 
 def fmu_only_rtf(frames: int = 301) -> float:
@@ -78,12 +79,13 @@ def main() -> None:
         for samples in (10, 1):
             res = [loop_rtf(render, args.objective, samples) for _ in range(args.repeats)]
             rtf = statistics.median(r[0] for r in res)
-            parts = {k: statistics.median(r[1][k] for r in res) * 1e6 for k in res[0][1]}
-            rows.append([f"{render}, {samples} stage sample(s)/frame", f"{rtf:.1f}x", f">= {goal}x",
+            rtf_loop = statistics.median(r[2] for r in res)
+            parts = {k: statistics.median(r[1][k] for r in res) * 1e6 for k in ("fmu", "render", "track", "control")}
+            rows.append([f"{render}, {samples} stage sample(s)/frame", f"{rtf:.1f}x", f"{rtf_loop:.1f}x", f">= {goal}x",
                          *(f"{parts[k]:.0f}" for k in ("fmu", "render", "track", "control"))])
     from cosim.terminal import format_table
 
-    print(format_table(["loop", "real-time factor", "goal", "fmu µs", "render µs", "track µs", "control µs"], rows))
+    print(format_table(["loop", "RTF whole run", "RTF frame loop", "goal", "fmu µs", "render µs", "track µs", "control µs"], rows))
     print()
     print(format_table(["baseline (same process)", "median"],
                        [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],

@@ -232,6 +232,7 @@ class Master:
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=n_frames, unit="frame", desc=f"{sc.optics.objective} run", leave=False)
+        loop_start = time.perf_counter()
         for k in range(n_frames):
             t_k = k * T
             pose_true = render_pose(state.x_true)
@@ -298,7 +299,9 @@ class Master:
                               np.array(rec_res), np.array(rec_lost, dtype=bool), np.array(rec_u))
         stage = StageSeries(np.array(st_t), np.array(st_true), np.array(st_enc), np.array(st_cur),
                             np.array(st_sat, dtype=bool))
+        loop_s = time.perf_counter() - loop_start
         timings = {k: float(np.median(v)) if v else 0.0 for k, v in tim.items()}
+        timings["loop_s"] = loop_s  # wall time of the per-frame loop (setup and post-processing excluded)
         return Run(sc, status, message, vision, stage, x_d, step_vec, offset, part_pts, timings)
 
 
