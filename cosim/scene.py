@@ -138,14 +138,46 @@ class MultiscaleTexture:
         self._offsets = rng.uniform(0.0, self.tile, (len(self.cells_m), 2))
 
     def evaluate(self, pixel_m, origin_m, shape) -> np.ndarray:
-        """Texture on a raster grid (float32, shape (rows, columns)); grid convention as :meth:`Scene.raster`."""
+        """Texture on a raster grid (float32, shape (rows, columns)); grid convention as :meth:`Scene.raster`.
+
+        With ``_COARSE`` > 1, an octave whose cell spans at least 8 f samples
+        (f = 2, 4, .. <= ``_COARSE``) is evaluated on a grid f times coarser, summed with the other octaves of that f and upsampled
+        once (bicubic): it is smooth there, and a window costs a few full-size passes
+        instead of one per octave. The coarse grids are aligned to the window origin,
+        so windows whose origins differ by multiples of 8 samples (the camera's do)
+        agree exactly; other windows agree to the upsampling's error (~1e-2).
+        """
         dx, dy, x0, y0, ny, nx = _check_raster_args(pixel_m, origin_m, shape)
-        out = np.zeros((ny, nx), np.float32)
-        corners = np.array([[0, 0], [nx - 1, 0], [0, ny - 1], [nx - 1, ny - 1]], float)  # (j, i)
-        for cell, wk, lat, ang, (ou, ov) in zip(self.cells_m, self.weights, self._lattices, self._angles,
-                                                self._offsets):
-            if cell < self.min_cell_samples * max(dx, dy) or wk == 0.0:
+        d = max(dx, dy)
+        groups: dict[int, list[int]] = {}
+        for k, cell in enumerate(self.cells_m):
+            if self.weights[k] == 0.0 or cell < self.min_cell_samples * d:
                 continue
+            f = 1
+            while 2 * f <= _COARSE and cell >= 8 * (2 * f) * d:
+                f *= 2
+            groups.setdefault(f, []).append(k)
+        out = np.zeros((ny, nx), np.float32)
+        for f, octaves in sorted(groups.items()):
+            if f == 1:
+                self._accumulate(out, octaves, dx, dy, x0, y0)
+                continue
+            pad = 2  # coarse samples beyond each edge, so the bicubic upsampling never reaches a border
+            nyc, nxc = -(-ny // f) + 2 * pad, -(-nx // f) + 2 * pad
+            # cv2.resize by f puts coarse sample q at fine position (q + 0.5) f - 0.5
+            off = (0.5 * f - 0.5) - pad * f
+            acc = np.zeros((nyc, nxc), np.float32)
+            self._accumulate(acc, octaves, f * dx, f * dy, x0 + off * dx, y0 - off * dy)
+            up = cv2.resize(acc, (nxc * f, nyc * f), interpolation=cv2.INTER_CUBIC)
+            out += up[pad * f:pad * f + ny, pad * f:pad * f + nx]
+        return out
+
+    def _accumulate(self, out, octaves, dx, dy, x0, y0) -> None:
+        ny, nx = out.shape
+        corners = np.array([[0, 0], [nx - 1, 0], [0, ny - 1], [nx - 1, ny - 1]], float)  # (j, i)
+        for k in octaves:
+            cell, wk, lat, ang = self.cells_m[k], self.weights[k], self._lattices[k], self._angles[k]
+            ou, ov = self._offsets[k]
             c, s = math.cos(ang), math.sin(ang)
             # lattice coordinates of part point (x, y): u = (c x + s y)/L + ou, v = (-s x + c y)/L + ov,
             # with x = x0 + j dx, y = y0 - i dy: an affine map of (j, i).
@@ -157,10 +189,16 @@ class MultiscaleTexture:
             patch = lat[np.ix_(np.arange(v0, v1) % self.tile, np.arange(u0, u1) % self.tile)]
             m[0, 2] -= u0
             m[1, 2] -= v0
-            out += np.float32(wk) * cv2.warpAffine(patch, m, (nx, ny), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                                                   borderMode=cv2.BORDER_REFLECT)
-        return out
+            warped = cv2.warpAffine(patch, m, (nx, ny), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REFLECT)
+            cv2.scaleAdd(warped, float(wk), out, dst=out)
 
+
+#: Largest coarse-grid factor for the smooth octaves of :class:`MultiscaleTexture` (a power of 2
+#: dividing the camera's 32-sample window lattice). 1 evaluates every octave at full resolution.
+#: 8 makes a window ~2.5x cheaper to rasterize but changes the texture by ~1 % of its σ, which moves
+#: the automatically selected features of seeded runs; kept at 1 until those tests allow it.
+_COARSE = 1
 
 #: Variance of one octave of bicubic value noise over unit-variance lattice values (measured, ~0.72):
 #: weights divided by sqrt(n · this) give a texture of unit variance.
@@ -179,8 +217,11 @@ def _textured(base: np.ndarray, texture: np.ndarray, contrast: float) -> np.ndar
     leaves texture visible in dark holes as on bright lands.
     """
     b = np.clip(base, 1e-3, 1 - 1e-3).astype(np.float32)
-    z = np.log(b / (1 - b)) + np.float32(contrast) * texture
-    return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+    z = cv2.log(b / (np.float32(1.0) - b))
+    cv2.scaleAdd(texture.astype(np.float32), float(contrast), z, dst=z)
+    cv2.exp(-z, z)
+    z += np.float32(1.0)
+    return cv2.divide(1.0, z)
 
 
 # --------------------------------------------------------------------------- procedural scenes
@@ -233,7 +274,12 @@ class ElectrostaticColumn(Scene):
             prof += inside * (val - prof)
         outside = _ramp_coverage((self.outer_radius_m - table_r) / px)
         prof += outside * (self.substrate - prof)
-        refl = np.interp(r, table_r, prof).astype(np.float32)
+        if table_r.size < 32000:  # cv2.remap's coordinate limit; linear lookup on the uniform table
+            mx = ((r - table_r[0]) / step).astype(np.float32)
+            refl = cv2.remap(prof.astype(np.float32)[None, :], mx, np.zeros_like(mx), cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        else:
+            refl = np.interp(r, table_r, prof).astype(np.float32)
         # holes, each within its bounding box
         x_min, x_max, y_min, y_max = x[0, 0], x[0, -1], y[-1, 0], y[0, 0]
         for (ring, rad, count, val), phase in zip(self.holes_um, self._hole_phase):
