@@ -21,14 +21,17 @@ Image formation, one frame (SI units inside, grey levels and pixels at the outpu
 Implementation (why a frame costs about a millisecond)
 ------------------------------------------------------
 The scene is rasterized once per window of part coordinates (the field of view
-plus a margin) at ``oversample`` samples per object pixel, on a lattice fixed in
-part coordinates. For a given blur the raster is prefiltered once (OpenCV Gaussian
-blur; large blurs on a ``pyrDown`` pyramid level) and cached. A frame is then one
-bilinear resampling of that prefiltered raster: for a pure translation (theta = 0)
-an exact-weight numpy bilinear blend of strided views; otherwise ``cv2.remap`` with
-maps computed from the pixel coordinates. Scenes with a height map use a fixed
-stack of blur levels (σ ratio 2^(1/3) between levels), each resampled and blended
-per pixel by the local dz (hat weights in log σ).
+plus a margin) at ``oversample`` samples per object pixel (default 2, more if the
+in-focus blur is under a sample), on a lattice fixed in part coordinates. For a
+given blur the raster is prefiltered once (OpenCV Gaussian blur; blurs of more
+than 8 samples on a ``pyrDown`` level) and cached; the prefilter leaves out the
+mean blur that the scene's anti-aliasing and the bilinear resampling add. A frame
+is then one bilinear resampling of that level: for a pure translation (theta = 0)
+``cv2.warpAffine`` with the offset on OpenCV's 1/32-sample weight grid (position
+error <= 1/64 sample = 1/128 px, and bit-identical blocks); otherwise ``cv2.remap``
+with per-pixel maps. Scenes with a height map use a fixed stack of blur levels
+(σ ratio sqrt 2), each pixel blending the two that bracket its own σ with the
+weight that matches its variance.
 
 Noise is a deterministic function of (seed, frame_index, pixel): a bank of standard
 normals drawn once from ``default_rng(seed)``, of size (H + 256, W + 256), read at a

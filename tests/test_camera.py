@@ -47,11 +47,15 @@ def test_rendered_dots_land_where_eqs_5_6_say(name):
         for _ in range(3):
             pose = (rng.uniform(-20, 20) * px, rng.uniform(-20, 20) * px, 0.0, theta)
             frame = cam.render(pose, 0)
+            grey = cam.expected_grey(pose)
             pix, _ = project_part_points(centres, pose, o.magnification, o.pixel_pitch_m, o.image_size)
             for col, row in pix:
                 c, r = _centroid(frame, col, row, background=black)
                 # 0.05 px: the brief's bound; 8-bit quantization and bilinear resampling stay well inside it
                 assert abs(c - col) < 0.05 and abs(r - row) < 0.05, (theta, col, row, c, r)
+                c, r = _centroid(grey, col, row, background=black)
+                # before quantization: OpenCV's 1/32-sample grid at 2 samples/px gives <= 1/128 px
+                assert abs(c - col) < 0.01 and abs(r - row) < 0.01, (theta, col, row, c, r)
 
 
 def test_stage_z_does_not_move_the_image():
