@@ -65,7 +65,7 @@ def main(argv=None):
                      median_ms(lambda k: cam.render((*pose(k)[:3], 0.02), k), n)))
         rows.append((f"{name} ROI 5 x 48x48, rotated 0.02 rad",
                      median_ms(lambda k: cam.render((*pose(k)[:3], 0.02), k, rois=rois), n)))
-        rows.append((f"{name} full frame, 1 DoF defocused (cached level)",
+        rows.append((f"{name} full frame, defocused by Δ (cached level)",
                      median_ms(lambda k: cam.render((*pose(k)[:2], cam.optics.depth_of_field_m, 0.0), k), n)))
 
     ser = Camera(objective("100X"), file_serration(), seed=1)
