@@ -1,0 +1,87 @@
+"""``microservo check [--baseline FILE] [--tolerance-s SECONDS] [--update] [--scenarios NAMES]``.
+
+Runs the baseline's scenarios (by default the committed baseline: the paper's four
+objectives and a 20 s thermal hold), prints scenario, metric, baseline, measured,
+tolerance, ok; exit 0 when all hold, 1 naming each regressed metric and scenario,
+2 on a user error (unknown scenario, missing or garbled baseline, unknown metric, a
+baseline written for other scenarios). ``--update`` runs the scenarios and rewrites
+the baseline atomically, keeping its tolerances.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from cosim.cli import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from analysis.check import BUILTIN_SCENARIOS, DEFAULT_CHECK_SCENARIOS
+
+    p = sub.add_parser(
+        "check", help="settling-time regression check against the committed baseline",
+        description="Run the baseline scenarios and compare settling time, overshoot and steady-state error "
+                    "(thermal: the servo's max error and the encoder-only drift) with the baseline file. "
+                    f"Built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}.")
+    p.add_argument("--baseline", default=None, metavar="FILE",
+                   help="baseline TOML (default: the committed analysis/data/baseline.toml)")
+    p.add_argument("--tolerance-s", type=float, default=None, metavar="SECONDS",
+                   help="settling-time tolerance, replacing the baseline's (default: the file's, one frame)")
+    p.add_argument("--scenarios", default=None, metavar="NAME,...",
+                   help="check only these (must be in the baseline); with --update: the scenarios to write "
+                        f"(default: the baseline's, else {','.join(DEFAULT_CHECK_SCENARIOS)})")
+    p.add_argument("--update", action="store_true", help="run the scenarios and rewrite the baseline")
+    p.set_defaults(func=handle)
+
+
+def handle(args) -> int:
+    from analysis import check as ck
+
+    try:
+        if args.update:
+            return _update(args)
+        names = None
+        if args.scenarios is not None:
+            base = ck.load_baseline(args.baseline or ck.default_baseline_path())
+            names = ck.parse_names(args.scenarios, base.scenarios)
+        rows = ck.check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty())
+    except ck.CheckError as exc:
+        raise UserError(str(exc)) from None
+    print(ck.format_rows(rows))
+    bad = ck.failures(rows)
+    for line in bad:
+        print(f"REGRESSION {line}")
+    print(f"{len(rows) - len(bad)}/{len(rows)} metrics within tolerance")
+    return 1 if bad else 0
+
+
+def _update(args) -> int:
+    import math
+
+    from analysis import check as ck
+
+    path = args.baseline or ck.default_baseline_path()
+    old = None
+    try:
+        old = ck.load_baseline(path)
+    except ck.CheckError:
+        pass  # a missing or unreadable file is rewritten with the default tolerances
+    if args.scenarios is not None:
+        names = ck.parse_names(args.scenarios)
+    else:
+        names = [n for n in old.scenarios if n in ck.BUILTIN_SCENARIOS] if old else list(ck.DEFAULT_CHECK_SCENARIOS)
+    tolerances = dict(old.tolerances) if old else {}
+    reasons = dict(old.reasons) if old else {}
+    if args.tolerance_s is not None:
+        if not (args.tolerance_s > 0 and math.isfinite(args.tolerance_s)):
+            raise ck.CheckError(f"--tolerance-s {args.tolerance_s!r}: must be a finite number of seconds > 0")
+        tolerances["settling_time_s"] = args.tolerance_s
+        reasons["settling_time_s"] = "set with --tolerance-s"
+    meas = ck.measure_all(names, progress=sys.stderr.isatty())
+    ck.write_baseline(path, meas, tolerances, reasons)
+    from cosim.terminal import format_table
+
+    print(format_table(["scenario", "metric", "value"],
+                       [[n, k, v] for n, m in meas.items() for k, v in m.metrics.items()]))
+    print(f"baseline written: {path}")
+    return 0
