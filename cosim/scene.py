@@ -140,8 +140,8 @@ class MultiscaleTexture:
     def evaluate(self, pixel_m, origin_m, shape) -> np.ndarray:
         """Texture on a raster grid (float32, shape (rows, columns)); grid convention as :meth:`Scene.raster`.
 
-        With ``_COARSE`` > 1, an octave whose cell spans at least 8 f samples
-        (f = 2, 4, .. <= ``_COARSE``) is evaluated on a grid f times coarser, summed with the other octaves of that f and upsampled
+        An octave whose cell spans at least 8 f samples (f = 2, 4, 8, up to
+        ``_COARSE``) is evaluated on a grid f times coarser, summed with the other octaves of that f and upsampled
         once (bicubic): it is smooth there, and a window costs a few full-size passes
         instead of one per octave. The coarse grids are aligned to the window origin,
         so windows whose origins differ by multiples of 8 samples (the camera's do)
@@ -196,9 +196,8 @@ class MultiscaleTexture:
 
 #: Largest coarse-grid factor for the smooth octaves of :class:`MultiscaleTexture` (a power of 2
 #: dividing the camera's 32-sample window lattice). 1 evaluates every octave at full resolution.
-#: 8 makes a window ~2.5x cheaper to rasterize but changes the texture by ~1 % of its σ, which moves
-#: the automatically selected features of seeded runs; kept at 1 until those tests allow it.
-_COARSE = 1
+#: 8 (the default) makes a window ~2.5x cheaper to rasterize and changes the texture by ~1 % of its σ.
+_COARSE = 8
 
 #: Variance of one octave of bicubic value noise over unit-variance lattice values (measured, ~0.72):
 #: weights divided by sqrt(n · this) give a texture of unit variance.

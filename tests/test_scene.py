@@ -32,7 +32,7 @@ def test_value_at_a_part_point_does_not_depend_on_the_window():
     # 1/32-cell interpolation grid in the texture, 2e-3 reflectance
     sub, _ = col.raster((d, d), (-100e-6 + 40 * d, 80e-6 - 56 * d), (60, 70))
     assert np.abs(big[56:116, 40:110] - sub).max() < 2e-3
-    # any other offset: at most the smooth octaves' bicubic upsampling error (when scene._COARSE > 1)
+    # any other offset: the smooth octaves' bicubic upsampling error, 2e-2 reflectance
     sub, _ = col.raster((d, d), (-100e-6 + 37 * d, 80e-6 - 51 * d), (60, 70))
     assert np.abs(big[51:111, 37:107] - sub).max() < 2e-2
 
@@ -40,9 +40,9 @@ def test_value_at_a_part_point_does_not_depend_on_the_window():
 def test_coarse_octave_evaluation_matches_full_resolution(monkeypatch):
     tex = scene.electrostatic_column().texture
     d = 0.4375e-6
-    full = tex.evaluate((d, d), (-100e-6, 80e-6), (256, 320))
-    monkeypatch.setattr(scene, "_COARSE", 8)
     fast = tex.evaluate((d, d), (-100e-6, 80e-6), (256, 320))
+    monkeypatch.setattr(scene, "_COARSE", 1)
+    full = tex.evaluate((d, d), (-100e-6, 80e-6), (256, 320))
     # bicubic upsampling of octaves >= 8 coarse samples per cell: within 3 % of the texture's σ
     assert np.abs(fast - full).max() < 0.03 * full.std()
 
