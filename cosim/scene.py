@@ -141,8 +141,8 @@ class MultiscaleTexture:
         """Texture on a raster grid (float32, shape (rows, columns)); grid convention as :meth:`Scene.raster`.
 
         An octave whose cell spans at least 8 f samples (f = 2, 4, 8, up to
-        ``_COARSE``) is evaluated on a grid f times coarser, summed with the other octaves of that f and upsampled
-        once (bicubic): it is smooth there, and a window costs a few full-size passes
+        ``_COARSE``) is evaluated on a grid f times coarser, summed with the other
+        octaves of that f and upsampled once (bicubic): it is smooth there, and a window costs a few full-size passes
         instead of one per octave. The coarse grids are aligned to the window origin,
         so windows whose origins differ by multiples of 8 samples (the camera's do)
         agree exactly; other windows agree to the upsampling's error (~1e-2).
