@@ -1,0 +1,115 @@
+"""microservo check: the committed baseline holds; a tampered or foreign one is caught."""
+import math
+import re
+
+import pytest
+
+from analysis import check as ck
+from analysis.cli import main
+
+
+@pytest.fixture(scope="module")
+def measured():
+    base = ck.load_baseline(ck.default_baseline_path())
+    return ck.measure_all(list(base.scenarios))
+
+
+def _tampered(tmp_path, old, new, count=1):
+    text = ck.default_baseline_path().read_text(encoding="utf-8")
+    assert text.count(old) >= 1, old
+    path = tmp_path / "baseline.toml"
+    path.write_text(text.replace(old, new, count), encoding="utf-8")
+    return path
+
+
+def test_committed_baseline_holds(measured):
+    # CI's settling-time regression check: the same comparison `microservo check` makes
+    rows = ck.check(measurements=measured)
+    assert {r.scenario for r in rows} == set(ck.DEFAULT_CHECK_SCENARIOS)
+    assert len(rows) == 4 * 3 + 3
+    assert ck.failures(rows) == [], ck.format_rows(rows)
+
+
+def test_baseline_holds_the_paper_claims():
+    # the committed numbers themselves: ~0.1 s +/- a frame, little overshoot, thermal drift
+    # of the closed form alpha L dT (1 - e^-1) at 20 s, hypot over x and y (L = 0.15 m)
+    b = ck.load_baseline(ck.default_baseline_path())
+    for name in ("paper_20x", "paper_100x", "paper_200x", "paper_500x"):
+        m = b.scenarios[name]["metrics"]
+        assert abs(m["settling_time_s"] - 0.1) <= 1 / 30 + 1e-9
+        assert m["overshoot_pct"] <= 5.0
+    drift = 1.15e-5 * 0.15 * 2.0 * (1 - math.exp(-1)) * math.sqrt(2) * 1e6
+    # the FMU's growth is alpha (L + x) dT; x stays within microns of 0: 1e-4 relative
+    assert b.scenarios["thermal_hold_20s"]["metrics"]["encoder_only_drift_um"] == pytest.approx(drift, rel=1e-4)
+
+
+def test_tampered_settling_time_fails_naming_it(tmp_path, measured, capsys):
+    # baseline says one frame (0.0333 s) where 0.1 s is measured: two frames off, beyond +/- one frame
+    path = _tampered(tmp_path, 'settling_time_s = 0.1\n', 'settling_time_s = 0.0333\n')
+    b = ck.load_baseline(path)
+    tampered = [n for n, r in b.scenarios.items() if r["metrics"].get("settling_time_s") == 0.0333]
+    assert len(tampered) == 1
+    name = tampered[0]
+    rows = ck.check(path, measurements=measured)
+    bad = ck.failures(rows)
+    assert len(bad) == 1 and bad[0].startswith(f"{name}: settling_time_s regressed")
+    # a wider tolerance (0.07 s > 0.0667 s) lets it pass
+    assert not ck.failures(ck.check(path, tolerance_s=0.07, measurements=measured))
+    # the command: exit 1, naming scenario and metric (this one scenario only re-runs)
+    rc = main(["check", "--baseline", str(path), "--scenarios", name])
+    out = capsys.readouterr().out
+    assert rc == 1
+    assert re.search(rf"REGRESSION {name}: settling_time_s regressed: measured 0\.1\b", out)
+    assert "FAIL" in out
+
+
+def test_foreign_baseline_is_refused(tmp_path, capsys):
+    path = _tampered(tmp_path, '"optics.objective=20X"', '"optics.objective=100X"')
+    with pytest.raises(ck.CheckError, match=r"scenario 'paper_20x' was written for overrides \['optics.objective=100X'\]"):
+        ck.check(path, names=["paper_20x"])
+    b = ck.load_baseline(ck.default_baseline_path())
+    h = b.scenarios["paper_500x"]["scenario_sha256"]
+    path = _tampered(tmp_path, h, "0" * 64)
+    with pytest.raises(ck.CheckError, match="scenario 'paper_500x' resolves differently"):
+        ck.check(path, names=["paper_500x"])
+    assert main(["check", "--baseline", str(path), "--scenarios", "paper_500x"]) == 2
+    assert "paper_500x" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("old,new,message", [
+    ("[scenarios.paper_100x.metrics]\n", "[scenarios.paper_100x.metrics]\nrise_time_ms = 3.0\n",
+     "scenarios.paper_100x.metrics.rise_time_ms: unknown metric"),
+    ("[scenarios.paper_200x", "[scenarios.paper_300x", "scenario 'paper_300x' is not a built-in scenario"),
+    ("format = 1", "format = [", "not valid TOML"),
+    ("[tolerances.overshoot_pct]\nvalue = 1.0", "[tolerances.overshoot_pct]\nvalue = -1.0",
+     r"tolerances.overshoot_pct.value = -1.0: must be a finite number >= 0"),
+])
+def test_bad_baselines_are_user_errors(tmp_path, capsys, old, new, message):
+    path = _tampered(tmp_path, old, new, count=-1)
+    with pytest.raises(ck.CheckError, match=message):
+        ck.verify_scenarios(b := ck.load_baseline(path), b.scenarios)
+    assert main(["check", "--baseline", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("microservo: error:") and "Traceback" not in err
+
+
+def test_missing_baseline_and_unknown_scenario_exit_2(tmp_path, capsys):
+    assert main(["check", "--baseline", str(tmp_path / "none.toml")]) == 2
+    assert "file not found" in capsys.readouterr().err
+    assert main(["check", "--scenarios", "paper_50x"]) == 2
+    assert "paper_50x" in capsys.readouterr().err
+    with pytest.raises(ck.CheckError, match="'nope'"):
+        ck.scenario_of("nope")
+
+
+def test_update_round_trip(tmp_path, measured):
+    path = tmp_path / "b.toml"
+    ck.write_baseline(path, measured, {"settling_time_s": 0.05}, {"settling_time_s": "test"})
+    b = ck.load_baseline(path)
+    assert b.tolerances["settling_time_s"] == 0.05 and b.reasons["settling_time_s"] == "test"
+    assert b.reasons["overshoot_pct"].startswith("%-points")  # defaults keep their reasons
+    for name, m in measured.items():
+        assert b.scenarios[name]["metrics"] == pytest.approx(m.metrics, nan_ok=True)
+        assert b.scenarios[name]["overrides"] == list(ck.BUILTIN_SCENARIOS[name])
+    assert not ck.failures(ck.check(path, measurements=measured))
+    assert not list(tmp_path.glob(".b.toml.*"))  # atomic: no temp file left behind
