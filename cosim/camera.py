@@ -59,6 +59,18 @@ NOISE_BANK_MARGIN = 256
 LEVEL_RATIO = math.sqrt(2.0)
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
+#: Blur levels are cached per PSF sigma quantized to this relative step: a stage whose Z
+#: drifts slowly (thermal growth) reuses a level for many frames instead of blurring the
+#: whole raster every frame; 0.5 % of sigma is far below what a focus measure resolves.
+SIGMA_STEP_REL = 0.005
+
+
+def quantized_sigma_m(sigma_m: float) -> float:
+    """``sigma`` rounded to the nearest power of ``1 + SIGMA_STEP_REL`` (metres)."""
+    if sigma_m <= 0:
+        return sigma_m
+    k = round(math.log(sigma_m) / math.log1p(SIGMA_STEP_REL))
+    return math.exp(k * math.log1p(SIGMA_STEP_REL))
 _INTER_TAB = 32.0  # OpenCV's bilinear weight grid: 1/32 sample (INTER_BITS = 5)
 _RAMP_VARIANCE = 1.0 / 12.0  # a scene's anti-aliased edge: a ramp one raster sample wide
 _BILINEAR_MEAN_VARIANCE = 1.0 / 6.0  # bilinear interpolation at offset t adds t(1 - t) samples²; mean 1/6
@@ -362,8 +374,8 @@ class Camera:
         gi0, gj0, _, _ = self._window
         m_window = m_global - np.array([[0.0, 0.0, gj0], [0.0, 0.0, gi0]])
         if self._height is None:
-            sig = float(opt.blur_sigma_m(-(z_stage - self.focus_z_m)))
-            return m_window, z_stage, self._level(("exact", round(sig, 15)), sig)
+            sig = quantized_sigma_m(float(opt.blur_sigma_m(-(z_stage - self.focus_z_m))))
+            return m_window, z_stage, self._level(("exact", sig), sig)
         return m_window, z_stage, None
 
     def _grey_block(self, state, x0, y0, w, h) -> np.ndarray:

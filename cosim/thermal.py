@@ -55,10 +55,11 @@ def thermal_summary(run: Run, object_pixel_um: float) -> dict:
     true_err = np.nanmean(v.true_features_px - run.desired_px[None], axis=1)
     true_err_px = np.hypot(*true_err.T)
     settled = v.t_s >= min(1.0, v.t_s[-1])
-    # the tracker's own error (measured minus true) and one frame of drift bound how far
+    # the tracker's own error (measured minus true, per feature) and one frame of drift bound how far
     # past the deadband a held feature can be seen before the servo acts
-    track_err = np.nanmean(v.features_px - v.true_features_px, axis=1)
-    track_rms_px = float(np.sqrt(np.nanmean(np.sum(track_err ** 2, axis=1))))
+    # per feature: the set deadband is triggered by the features' own measurements
+    track_err = v.features_px - v.true_features_px
+    track_rms_px = float(np.sqrt(np.nanmean(np.sum(track_err ** 2, axis=2))))
     drift_per_frame_px = float(np.max(np.abs(np.diff(drift, axis=0))) * 1e6 / object_pixel_um) if len(drift) > 1 else 0.0
     margin_px = 3.0 * track_rms_px + drift_per_frame_px
     max_err = float(np.nanmax(true_err_px[settled]))
