@@ -174,6 +174,73 @@ class StageSection:
     params: dict = _ff(dict, "StageServo FMU parameters by name, SI units (see `microservo fmu info`)")
 
 
+def _odd_window(v):
+    return None if v >= 3 and v % 2 == 1 else "must be an odd integer >= 3 (the window is centred on a pixel)"
+
+
+def _auto_or(word, check):
+    """A key that is either the string ``word`` or a number passing ``check``."""
+    def chk(v):
+        if v == word:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f"must be {word!r} or a number"
+        return check(v)
+    return chk
+
+
+def _finite(v):
+    return None if math.isfinite(v) else "must be a finite number"
+
+
+def _direction(v):
+    return None if v in (1, -1) else "must be 1 (first probe towards +z) or -1"
+
+
+@dataclass(frozen=True)
+class DfdSection:
+    """``microservo dfd SCENARIO.toml``: a focal stack acquired in co-simulation (scene from [scene],
+    objective from [optics], seed from [run], noise from [camera]); for the paper's Figure 6 set
+    ``scene.name = "file_serration"`` (examples/dfd_serration_100x.toml)."""
+    n_frames: int = _f(30, "frames in the focal stack", _between(3, 1000), "frames")
+    step_um: Any = field(default="delta", metadata={
+        "doc": "stage Z step between frames: 'delta' = the objective's depth of field (eq. 19; 8.6 µm at 100X) "
+               "or a number > 0", "check": _auto_or("delta", _positive), "unit": "µm", "any_type": True})
+    z_start_um: Any = field(default="auto", metadata={
+        "doc": "stage Z of the first frame: 'auto' centres the stack on the stage z at which the scene's "
+               "heights in view are in focus, or a number", "check": _auto_or("auto", _finite), "unit": "µm",
+        "any_type": True})
+    measure: str = _f("fft", "focus measure: fft (the paper's), tenengrad, variance, normalized_variance, sml",
+                      _one_of(("fft", "tenengrad", "variance", "normalized_variance", "sml")))
+    interpolation: str = _f("gaussian", "peak of each pixel's focus curve: gaussian (Nayar & Nakagawa), parabolic, argmax",
+                            _one_of(("gaussian", "parabolic", "argmax")))
+    window_px: int = _f(15, "focus window side (odd)", _odd_window, "px")
+
+
+@dataclass(frozen=True)
+class FocusSection:
+    """The focus servo (section 5.3): Z servoed on the focus measure of one tracked feature
+    (controllers.focus_servo.HillClimbFocus), beside the eq. 17 servo of X/Y."""
+    enabled: bool = _f(False, "servo the stage's Z axis on the focus measure of one feature")
+    feature: int = _f(0, "index of the tracked feature whose window is brought into focus", _between(0, 31))
+    start_defocus_um: float = _f(12.0, "the Z step: stage z at t = 0 minus the z at which the feature is in focus "
+                                       "(the tracker must still find texture in frame 0: about 2 Δ at most)",
+                                 _between(-1e4, 1e4), "µm")
+    method: str = _f("fft", "focus measure of the feature's window (cosim.focus)",
+                     _one_of(("fft", "tenengrad", "variance", "normalized_variance", "sml")))
+    window_px: int = _f(15, "side of the focus window centred on the tracked feature (odd)", _odd_window, "px")
+    step_dof: float = _f(1.0, "probe step of the hill climb, in units of the objective's depth of field Δ",
+                         _between(0.05, 10.0), "Δ")
+    first_direction: int = _f(1, "direction of the first probe: 1 = +z, -1 = -z", _direction)
+    max_probes: int = _f(30, "samples of the focus curve allowed before the search gives up and holds its best",
+                         _between(3, 1000))
+    band_dof: float = _f(0.25, "settling band of the focus step metrics, |z_true - z_focus| <= band_dof Δ",
+                         _between(0.01, 10.0), "Δ")
+    retemplate_dof: float = _f(0.5, "re-cut the SSD templates at the tracked positions whenever Z has moved this "
+                                     "much since they were cut (templates follow the blur); 0 = never",
+                               _between(0.0, 100.0), "Δ")
+
+
 @dataclass(frozen=True)
 class Scenario:
     run: RunSection = field(default_factory=RunSection)
@@ -185,6 +252,8 @@ class Scenario:
     camera: CameraSection = field(default_factory=CameraSection)
     thermal: ThermalSection = field(default_factory=ThermalSection)
     stage: StageSection = field(default_factory=StageSection)
+    dfd: DfdSection = field(default_factory=DfdSection)
+    focus: FocusSection = field(default_factory=FocusSection)
     #: where relative paths in the file are resolved (not a key of the file)
     base_dir: str = field(default=".", compare=False)
 
@@ -262,7 +331,7 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
                 continue
             f = fields[key]
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            err = _type_ok(value, default, key)
+            err = None if f.metadata.get("any_type") else _type_ok(value, default, key)
             if err is None and f.metadata.get("check") is not None:
                 try:
                     err = f.metadata["check"](value)
@@ -293,6 +362,14 @@ def _cross_checks(s: dict) -> list[str]:
             n = len(v)
             if any(len(r) != n for r in v):
                 out.append(f"controller.{key}: a full matrix must be square, got rows of lengths {[len(r) for r in v]}")
+    fc = s["focus"]
+    if fc.enabled:
+        n_feat = len(s["features"].points_px) or s["features"].count
+        if fc.feature >= n_feat:
+            out.append(f"focus.feature = {fc.feature}: out of range; {n_feat} feature(s) are tracked, "
+                       f"allowed 0..{n_feat - 1}")
+        if "z" in ctrl.dofs:
+            out.append("focus.enabled = true: the focus servo drives Z, so controller.dofs must not contain 'z'")
     if isinstance(ctrl.l, list):
         n = len(ctrl.l)
         if n != len(ctrl.dofs):
