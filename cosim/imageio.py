@@ -19,14 +19,14 @@ other files and hidden files are ignored. Colour images are converted to grey
 """
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import tifffile
+
+from cosim.files import atomic_write_with
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm", ".ppm")
 _TIFF = (".tif", ".tiff")
@@ -151,21 +151,6 @@ def to_unit_float(image: np.ndarray) -> np.ndarray:
     return a
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def _check_image(image, what: str) -> np.ndarray:
     a = np.asarray(image)
     if a.ndim != 2 or a.dtype not in (np.uint8, np.uint16):
@@ -180,12 +165,12 @@ def write_image(path, image) -> Path:
     a = _check_image(image, "image")
     suffix = p.suffix.lower()
     if suffix in _TIFF:
-        _atomic_write(p, lambda tmp: tifffile.imwrite(tmp, a))
+        atomic_write_with(p, lambda tmp: tifffile.imwrite(tmp, a))
     elif suffix == ".png":
         ok, buf = cv2.imencode(".png", a)
         if not ok:
             raise ImageIOError(f"{p}: PNG encoding failed")
-        _atomic_write(p, lambda tmp: buf.tofile(tmp))
+        atomic_write_with(p, lambda tmp: buf.tofile(tmp))
     else:
         raise ImageIOError(f"{p}: suffix {p.suffix!r} is not allowed; use .png, .tif or .tiff")
     return p
@@ -204,7 +189,7 @@ def write_frames(path, frames, prefix: str = "frame_") -> Path:
             with tifffile.TiffWriter(tmp) as tw:
                 for a in arrs:
                     tw.write(a, contiguous=False)
-        _atomic_write(p, write)
+        atomic_write_with(p, write)
     else:
         p.mkdir(parents=True, exist_ok=True)
         for i, a in enumerate(arrs):
