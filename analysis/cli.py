@@ -13,6 +13,7 @@ from cosim.cli import build_parser, run_parsed
 ANALYSIS_COMMAND_MODULES = [
     "analysis.cmd_analyze",
     "analysis.cmd_check",
+    "analysis.cmd_report",
 ]
 
 

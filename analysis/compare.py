@@ -494,7 +494,7 @@ def plot_comparisons(comparisons: Sequence[Comparison], path, title: str) -> Non
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
     for ax, c in zip(axes.ravel(), comparisons):
         ax.axhspan(c.step_px - c.band_px, c.step_px + c.band_px, color="0.88")
-        ax.step(c.t_s, c.predicted_px, where="post", color="C0", lw=1.4, label="predicted (python-control)")
+        ax.plot(c.t_s, c.predicted_px, "-x", ms=3.5, color="C0", lw=1.2, label="predicted (python-control)")
         ax.plot(c.t_s, c.cosim_px, "o", ms=2.5, color="C3", label="co-simulated (seed 1)")
         for v, col in ((c.predicted.settling_time_s, "C0"), (c.cosim.settling_time_s, "C3")):
             if math.isfinite(v):

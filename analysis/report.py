@@ -1,0 +1,336 @@
+"""The control-design report: one self-contained HTML file, its PNG figures and report.json.
+
+:func:`build_report` runs, in order (each a section of the HTML and a key of the JSON):
+
+1. ``table1`` -- the paper's servo experiment (:func:`cosim.cmd_paper.servo_experiment`,
+   ``repeats`` seeds per objective) beside Table 1's values, and Figure 5 (seed 1 steps);
+2. ``prediction_vs_cosimulation`` -- :func:`analysis.compare.compare_paper` (seed 1);
+3. ``design`` -- python-control figures per objective: poles, damping, margins, largest
+   stable latency; pole maps as Q varies; predicted steps;
+4. ``latency`` -- the predicted figures for 0..3 frames of latency, and the latency / gain
+   sweep of :func:`analysis.compare.sweep` (where prediction and co-simulation part, and why);
+5. ``thermal`` -- the thermal hold (``analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
+   90 s simulated; 10 s with ``quick``): encoder-only drift beside the servo's hold;
+6. ``depth_from_defocus`` -- HOOK: included when ``cosim.cmd_paper`` offers
+   ``dfd_experiment(out_dir, progress=...) -> dict`` (Figure 6); until then the section
+   says it is not available and the JSON holds ``{"available": false}``.
+
+``quick`` (for tests, < ~30 s): one seed per objective, a coarser pole map, a two-case
+sweep at 20X, a 10 s thermal hold. Every figure is a PNG in ``out`` and is embedded in
+the HTML as base64, so the page has no external reference and opens offline.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cosim.files import atomic_write_text, write_json
+
+OBJECTIVES = ("20X", "100X", "200X", "500X")
+#: Latencies of the sensitivity table (frames).
+LATENCIES = (0, 1, 2, 3)
+QUICK_THERMAL_DURATION_S = 10.0
+QUICK_SWEEP_CASES = ({"latency_frames": 0, "l": 0.002}, {"latency_frames": 1, "l": 0.02})
+
+
+class ReportError(ValueError):
+    """Bad report options (e.g. repeats < 1); the message names the option."""
+
+
+def _fmt(v, digits: int = 4) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (float, np.floating)):
+        return "–" if not math.isfinite(v) else f"{v:.{digits}g}"
+    return html.escape(str(v))
+
+
+def html_table(headers, rows) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{_fmt(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def embed_png(path: Path, alt: str) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(alt)}</figcaption></figure>'
+
+
+class _Stages:
+    """One tqdm bar over the report's stages, on stderr."""
+
+    def __init__(self, names, progress: bool):
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+            self.bar = tqdm(total=len(names), desc="report", unit="stage", file=sys.stderr)
+
+    def step(self, name: str):
+        if self.bar is not None:
+            self.bar.set_postfix_str(name)
+            self.bar.update(1)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
+    from cosim.cmd_paper import plot_figure5, servo_experiment
+
+    records = servo_experiment(out, OBJECTIVES, repeats, progress=progress)
+    fig = plot_figure5(out, OBJECTIVES)
+    rows = []
+    for r in records:
+        p = r["paper"]
+        rows.append([r["objective"], p["numerical_aperture"], r["numerical_aperture"], r["gain_q"],
+                     p["resolution_um"], r["resolution_um"], p["depth_of_field_um"], r["depth_of_field_um"],
+                     p["step_um"], r["step_um"], p["settling_time_s"], r["settling_time_s"], r["overshoot_pct"],
+                     p["repeatability_um"], r["repeatability_um"], ", ".join(r["statuses"])])
+    body = ("<p>The paper's 50 px step at each objective with Table 1's Q and the scenario defaults, "
+            f"{repeats} seed(s) each (seeds {', '.join(map(str, range(1, repeats + 1)))}); settling is the median, "
+            "overshoot and steady-state error the largest, repeatability the largest distance between final positions. "
+            "Paper / model side by side." + (" With one seed the repeatability is 0 by definition." if repeats == 1 else "")
+            + "</p>"
+            + html_table(["TM", "NA paper", "NA model", "Q", "R µm paper", "R µm model", "Δ µm paper", "Δ µm model",
+                          "step µm paper", "step µm model", "settle s paper", "settle s median", "overshoot % max",
+                          "repeat. µm paper", "repeat. µm model", "status"], rows)
+            + embed_png(fig, "Figure 5: the 50 px step at four objectives (seed 1)"))
+    return {"records": records, "repeats": repeats, "figure": fig.name}, body
+
+
+def compare_section(out: Path, progress: bool) -> tuple[dict, str, list]:
+    from analysis import compare as cmp
+
+    cs = cmp.compare_paper(progress=progress)
+    path = out / "prediction_vs_cosimulation.png"
+    cmp.plot_comparisons(cs, path, "Prediction (python-control, stage model) vs co-simulation (seed 1)")
+    body = ("<p>Predicted (python-control: eq. 15 closed by eq. 17 with the stage PID model) and co-simulated "
+            "(FMU, camera, tracker; seed 1) step figures, by one definition (cosim.metrics: control.step_info on the "
+            "frame samples, band max(2 %, deadband)). Tolerances: settling one vision period; overshoot the band "
+            "(2 %-points).</p>" + html_table(cmp.TABLE_HEADERS, cmp.table_rows(cs))
+            + embed_png(path, "Prediction vs co-simulation at the four objectives"))
+    return {"comparisons": [c.as_dict() for c in cs], "figure": path.name}, body, cs
+
+
+def design_section(out: Path, quick: bool) -> tuple[dict, str]:
+    from analysis import design as dz
+    from analysis.compare import paper_overrides
+    from cosim import scenario as scenario_mod
+
+    q_values = np.logspace(-2, 3, 21 if quick else 41)
+    results, loci, steps, stage = {}, {}, {}, None
+    for obj in OBJECTIVES:
+        d = dz.design_from_scenario(scenario_mod.load(None, paper_overrides(obj)))
+        stage = dz.stage_for(d) if stage is None else stage
+        f = dz.figures(d, stage)
+        results[obj] = f
+        loci[obj] = (q_values, dz.pole_locus(d, obj, q_values, stage))
+        steps[obj] = dz.step_response(dz.closed_loop(d, stage), dz.design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
+    pole_png, step_png = out / "pole_map.png", out / "predicted_steps.png"
+    dz.plot_pole_map(loci, pole_png, title="Closed-loop poles as Q varies (l = 0.02 image units, no latency, stage model)")
+    dz.plot_steps(steps, step_png, 50.0)
+    rows = [[o, f["q_per_px2"], f["spectral_radius"], f["min_damping"], f["rise_time_s"], f["settling_time_s"],
+             f["overshoot_pct"], f["gain_margin_db"], f["phase_margin_deg"], f["max_stable_latency_frames"]]
+            for o, f in results.items()]
+    body = ("<p>python-control figures of the paper's design at each objective (stage PID model from the FMU's "
+            "parameters; margins loop-at-a-time, the smallest over the axes).</p>"
+            + html_table(["objective", "Q 1/px²", "|z| max", "min damping", "rise s", "settle s", "overshoot %",
+                          "GM dB", "PM deg", "max stable latency (frames)"], rows)
+            + embed_png(pole_png, "Pole maps: closed-loop poles as Q varies, unit circle drawn")
+            + embed_png(step_png, "Predicted 50 px step responses"))
+    data = {"objectives": results, "pole_map": {
+        "q_values_per_px2": q_values.tolist(),
+        "poles": {k: [[[float(z.real), float(z.imag)] for z in row] for row in v[1]] for k, v in loci.items()}},
+        "figures": [pole_png.name, step_png.name]}
+    return data, body
+
+
+def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from analysis import compare as cmp
+    from analysis import design as dz
+    from cosim import scenario as scenario_mod
+    from cosim.files import save_figure
+
+    table, stage = [], None
+    for obj in OBJECTIVES:
+        d0 = dz.design_from_scenario(scenario_mod.load(None, cmp.paper_overrides(obj)))
+        stage = dz.stage_for(d0) if stage is None else stage
+        for lat in LATENCIES:
+            f = dz.figures(d0.replace(latency_frames=lat), stage)
+            table.append({k: f[k] for k in ("objective", "latency_frames", "spectral_radius", "stable", "min_damping",
+                                            "settling_time_s", "overshoot_pct", "gain_margin_db", "phase_margin_deg")})
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for i, obj in enumerate(OBJECTIVES):
+        r = [row["spectral_radius"] for row in table if row["objective"] == obj]
+        ax.plot(LATENCIES, r, "-o", color=f"C{i}", label=obj)
+    ax.axhline(1.0, color="r", ls="--", lw=1, label="|z| = 1 (stability limit)")
+    ax.set_xlabel("camera latency [frames]")
+    ax.set_ylabel("largest closed-loop |z|")
+    ax.set_xticks(list(LATENCIES))
+    ax.set_title("Latency sensitivity (predicted, Table 1 Q, l = 0.02)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    lat_png = out / "latency_sensitivity.png"
+    save_figure(fig, lat_png)
+    if quick:
+        sweep = cmp.sweep(objectives=("20X",), cases=QUICK_SWEEP_CASES, ablate=True, progress=progress)
+    else:
+        sweep = cmp.sweep(progress=progress)
+    sweep_png = out / "latency_gain_sweep.png"
+    cmp.plot_comparisons(sweep, sweep_png, "Latency / gain sweep: prediction vs co-simulation (seed 1)")
+    abl_rows = [[c.label, m, a["settling_time_s"], a["overshoot_pct"], a["rms_diff_px"]]
+                for c in sweep for m, a in c.ablations.items()]
+    body = ("<p>Predicted figures as latency grows (Table 1 Q, l = 0.02; stage model).</p>"
+            + html_table(["objective", "latency", "|z| max", "stable", "min damping", "settle s", "overshoot %",
+                          "GM dB", "PM deg"], [list(r.values()) for r in table])
+            + embed_png(lat_png, "Largest closed-loop pole vs latency")
+            + "<h3>Where prediction and co-simulation part</h3>"
+            "<p>Each case is co-simulated (seed 1) and re-run with one left-out mechanism removed at a time "
+            "(deadband 0; a_max 1000 m/s²; v/current/voltage limits lifted; 10⁷ counts/mm); the reason named is the "
+            "mechanism whose removal alone brings the parted figure back within tolerance (else the one closing most "
+            "of the gap). With one frame of latency the loop is lightly damped and the settling time moves by half "
+            "periods (~3 frames) for small amplitude changes.</p>"
+            + html_table(cmp.TABLE_HEADERS, cmp.table_rows(sweep))
+            + "<p>The same cases without each mechanism (settling s, overshoot %, RMS difference from the "
+              "prediction, px):</p>"
+            + html_table(["case", "removed", "settle s", "overshoot %", "rms Δ px"], abl_rows)
+            + embed_png(sweep_png, "Latency / gain sweep: predicted (line) vs co-simulated (markers)"))
+    return {"latencies": list(LATENCIES), "predicted": table, "sweep": [c.as_dict() for c in sweep],
+            "figures": [lat_png.name, sweep_png.name]}, body
+
+
+def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
+    from analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
+    from cosim.master import run_scenario
+    from cosim.run_output import summarize
+    from cosim.thermal import plot_thermal, thermal_summary
+
+    sc = scenario_of("thermal_hold")
+    if quick:
+        sc = sc.replace(run__duration_s=QUICK_THERMAL_DURATION_S)
+    run = run_scenario(sc)
+    summary = summarize(run)
+    th = thermal_summary(run, summary["object_pixel_um"])
+    summary["thermal"] = th
+    png = out / "thermal.png"
+    plot_thermal(run, th, summary["object_pixel_um"], png)
+    rows = [["duration (s)", th["duration_s"]], ["ΔT (K), τ (s)", f"{th['dT_K']} K, {th['tau_s']} s"],
+            ["expected growth α L ΔT (µm)", th["expected_drift_um"]],
+            ["encoder-only drift (µm)", th["encoder_only_drift_um"]],
+            ["encoder-only drift (px)", th["encoder_only_drift_px"]],
+            ["visual servo max error after 1 s (px)", th["visual_servo_max_error_px"]],
+            ["visual servo max error (µm)", th["visual_servo_max_error_um"]],
+            ["deadband (px)", th["deadband_px"]], ["hold margin (px)", th["hold_margin_px"]],
+            ["held within deadband + margin", th["held_within_deadband"]],
+            ["servo's encoder correction x, y (µm)", ", ".join(f"{v:.3f}" for v in th["visual_servo_encoder_correction_um"])]]
+    note = (f" Shortened to {QUICK_THERMAL_DURATION_S:g} s simulated (--quick)." if quick else "")
+    body = ("<p>The thermal hold (examples/thermal_hold.toml as built-in overrides: "
+            f"{html.escape(' '.join(BUILTIN_SCENARIOS['thermal_hold']))}).{note} Encoder-only positioning holds its "
+            "count while the screws grow; the visual servo sees the part and moves the encoder to cancel it.</p>"
+            + html_table(["metric", "value"], rows) + embed_png(png, "Thermal growth: encoder-only drift vs visual servo"))
+    th_json = {k: v for k, v in th.items() if k != "encoder_only_series"}
+    return {"scenario": "thermal_hold", "duration_s": float(sc.run.duration_s), "seed": int(sc.run.seed),
+            "quick": quick, "summary": th_json, "metrics": metrics_of(summary),
+            "encoder_only_series": th["encoder_only_series"], "figure": png.name}, body
+
+
+def dfd_section(out: Path, progress: bool) -> tuple[dict, str]:
+    """HOOK: Figure 6 (depth from defocus) when ``cosim.cmd_paper.dfd_experiment`` exists."""
+    import cosim.cmd_paper as cmd_paper
+
+    fn = getattr(cmd_paper, "dfd_experiment", None)
+    if fn is None:
+        return ({"available": False, "hook": "cosim.cmd_paper.dfd_experiment(out_dir, progress=...) -> dict"},
+                "<p class='hook'><b>Not yet available.</b> This section is filled in when "
+                "<code>cosim.cmd_paper</code> offers <code>dfd_experiment(out_dir, progress=...)</code> (the paper's "
+                "Figure 6: focal stack at 100X in steps of Δ = 8.6 µm, depth map of a file serration, repeatability "
+                "≈ 8 µm). See <code>microservo dfd</code> for depth maps of a user's own focal stack.</p>")
+    from cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
+
+    dfd_dir = out / "dfd"
+    result = fn(dfd_dir, progress=progress)
+    result = dict(result) if isinstance(result, dict) else {"result": result}
+    pngs = sorted(dfd_dir.rglob("*.png"))
+    scalars = [[k, v] for k, v in result.items() if isinstance(v, (int, float, str, bool)) or v is None]
+    body = (f"<p>Depth from defocus (cosim.cmd_paper.dfd_experiment); the paper reports a repeatability of about "
+            f"{PAPER_DFD_REPEATABILITY_UM:g} µm.</p>" + html_table(["quantity", "value"], scalars)
+            + "".join(embed_png(p, p.stem.replace("_", " ")) for p in pngs))
+    return {"available": True, "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM, "result": result,
+            "figures": [str(p.relative_to(out)) for p in pngs]}, body
+
+
+CSS = """body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0;font-size:0.85em}th,td{border:1px solid #bbb;padding:3px 7px;text-align:right}
+th{background:#eee}td:first-child{text-align:left}figure{margin:1em 0}img{max-width:100%}
+figcaption{font-size:0.85em;color:#555}.hook{background:#fff6d5;border:1px solid #e0c060;padding:0.6em}
+code{background:#f3f3f3;padding:0 3px}"""
+
+
+def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False) -> dict:
+    """Run everything, write ``out_dir``/report.html, report.json and the PNGs; return the JSON dict."""
+    from cosim import __version__
+
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ReportError(f"--repeats {repeats!r}: must be a whole number >= 1")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if quick:
+        repeats = 1
+    names = ["Table 1 and Figure 5", "prediction vs co-simulation", "design figures and pole maps",
+             "latency sensitivity", "thermal growth", "depth from defocus"]
+    stages = _Stages(names, progress)
+    inner = False  # the stage bar is the report's progress; runs inside stay quiet
+    sections, data = [], {}
+    try:
+        d, body = table1_section(out, repeats, inner)
+        data["table1"] = d
+        sections.append(("table1", names[0], body))
+        stages.step(names[0])
+        d, body, _ = compare_section(out, inner)
+        data["prediction_vs_cosimulation"] = d
+        sections.append(("compare", names[1], body))
+        stages.step(names[1])
+        d, body = design_section(out, quick)
+        data["design"] = d
+        sections.append(("design", "Design figures: poles, margins, pole maps", body))
+        stages.step(names[2])
+        d, body = latency_section(out, quick, inner)
+        data["latency"] = d
+        sections.append(("latency", "Latency sensitivity and where the prediction parts", body))
+        stages.step(names[3])
+        d, body = thermal_section(out, quick)
+        data["thermal"] = d
+        sections.append(("thermal", "Thermal growth: encoder-only vs visual servo", body))
+        stages.step(names[4])
+        d, body = dfd_section(out, inner)
+        data["depth_from_defocus"] = d
+        sections.append(("dfd", "Depth from defocus (Figure 6)", body))
+        stages.step(names[5])
+    finally:
+        stages.close()
+    meta = {"tool": "microservo report", "version": __version__, "quick": quick, "repeats": repeats,
+            "seeds": list(range(1, repeats + 1)), "compare_seed": 1, "T_s": 1 / 30}
+    report = {**meta, **data}
+    write_json(out / "report.json", report)
+    toc = "".join(f"<li><a href='#{sid}'>{html.escape(title)}</a></li>" for sid, title, _ in sections)
+    parts = "".join(f"<section id='{sid}'><h2>{html.escape(title)}</h2>{body}</section>" for sid, title, body in sections)
+    page = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>microservo control-design report</title>"
+            f"<style>{CSS}</style></head><body><h1>microservo control-design report</h1>"
+            f"<p>microservo {html.escape(__version__)}; {'quick run (--quick): ' if quick else ''}{repeats} seed(s) per "
+            f"objective for Table 1, seed 1 for the comparisons. Every number here is also in report.json.</p>"
+            f"<ol>{toc}</ol>{parts}</body></html>\n")
+    atomic_write_text(out / "report.html", page)
+    return report

@@ -1,0 +1,84 @@
+"""microservo report: one self-contained HTML file, its PNGs and report.json (quick mode)."""
+import base64
+import json
+import math
+import re
+
+import pytest
+
+import cosim.cmd_paper
+from analysis import report as rp
+from analysis.cli import main
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert main(["report", "--out", str(out), "--quick"]) == 0
+    return out
+
+
+def test_html_is_self_contained(quick):
+    page = (quick / "report.html").read_text(encoding="utf-8")
+    # opens offline: no external reference of any kind
+    assert not re.search(r"https?://|<link|<script|url\(", page)
+    srcs = re.findall(r'<img [^>]*src="([^"]+)"', page)
+    pngs = sorted(p.name for p in quick.glob("*.png"))
+    assert len(srcs) == len(pngs) == 7  # figure 5, comparison, pole map, steps, latency, sweep, thermal
+    for s in srcs:
+        assert s.startswith("data:image/png;base64,")
+        assert base64.b64decode(s.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    for title in ("Table 1", "Prediction vs co-simulation", "pole", "Latency", "Thermal", "Depth from defocus"):
+        assert title.lower() in page.lower()
+
+
+def test_json_holds_every_section_and_the_numbers_agree(quick):
+    r = json.loads((quick / "report.json").read_text())
+    assert r["quick"] and r["repeats"] == 1 and r["seeds"] == [1]
+    recs = {x["objective"]: x for x in r["table1"]["records"]}
+    assert list(recs) == ["20X", "100X", "200X", "500X"]
+    assert recs["20X"]["paper"]["step_um"] == 218.75 and recs["500X"]["paper"]["repeatability_um"] == 0.35
+    # the Table 1 run (seed 1) and the comparison's co-simulation (seed 1) are the same run: same numbers
+    for c in r["prediction_vs_cosimulation"]["comparisons"]:
+        assert c["cosim"]["settling_time_s"] == recs[c["objective"]]["settling_time_s"]
+        assert c["settling_agrees"]  # within one vision period
+    # design figures: l/(T^2 q + l) with the stage model, stable, one frame of latency at most
+    for f in r["design"]["objectives"].values():
+        assert f["stable"] and f["max_stable_latency_frames"] == 1
+    lat = {(x["objective"], x["latency_frames"]): x for x in r["latency"]["predicted"]}
+    assert lat[("100X", 0)]["stable"] and lat[("100X", 1)]["stable"] and not lat[("100X", 2)]["stable"]
+    assert any(c["parted"] for c in r["latency"]["sweep"])
+    # thermal: 10 s shortened hold; encoder-only drift is the closed form alpha L dT(1 - e^-t/tau),
+    # hypot over x and y (L = 0.15 m); 1e-4 relative: x stays within microns of 0 in alpha (L + x)
+    th = r["thermal"]
+    assert th["duration_s"] == 10.0
+    drift = 1.15e-5 * 0.15 * 2.0 * (1 - math.exp(-10 / 20)) * math.sqrt(2) * 1e6
+    assert th["summary"]["encoder_only_drift_um"] == pytest.approx(drift, rel=1e-4)
+    assert th["summary"]["visual_servo_max_error_px"] < th["summary"]["encoder_only_drift_px"] / 5
+    assert r["depth_from_defocus"]["available"] == hasattr(cosim.cmd_paper, "dfd_experiment")
+
+
+def test_dfd_hook_includes_figure6_when_offered(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def fake_dfd(out_dir, progress=False):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        fig, ax = plt.subplots()
+        ax.plot([0, 1])
+        fig.savefig(out_dir / "figure6_depth.png")
+        plt.close(fig)
+        return {"repeatability_um": 7.5, "frames": 30}
+
+    monkeypatch.setattr(cosim.cmd_paper, "dfd_experiment", fake_dfd, raising=False)
+    data, body = rp.dfd_section(tmp_path, progress=False)
+    assert data["available"] and data["result"]["repeatability_um"] == 7.5
+    assert data["figures"] == ["dfd/figure6_depth.png"]
+    assert "data:image/png;base64," in body and "7.5" in body
+
+
+def test_bad_repeats_is_a_user_error(tmp_path, capsys):
+    assert main(["report", "--out", str(tmp_path), "--repeats", "0"]) == 2
+    assert "--repeats 0" in capsys.readouterr().err
