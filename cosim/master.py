@@ -69,6 +69,7 @@ class Run:
     start_offset_m: np.ndarray       # (2,) seeded placement offset of the part
     part_points_m: np.ndarray        # (M, 2) the features' points on the part (for true positions at any pose)
     timings_s: dict = field(default_factory=dict)   # median seconds per frame for each part
+    focus: "FocusSeries | None" = None               # the focus servo's record (scenario [focus] enabled)
 
     def true_features_at_stage_rate(self) -> np.ndarray:
         """(N, M, 2) true pixel positions of the features at every stage-rate sample."""
@@ -188,17 +189,25 @@ class Master:
 
         state = self.stage.state()
         pose0 = render_pose(state.x_true)
+        focus = FocusLoop(self, state) if sc.focus.enabled else None  # sets the camera focus for the Z step
         frame0 = self.camera.render(pose0, 0)
         pts = sc.features.points_px or None
         ang = np.deg2rad(sc.step.direction_deg)
         step_vec = sc.step.px * np.array([np.cos(ang), np.sin(ang)])
         region = step_region(step_vec, self.optics.image_size)
-        x0 = self.tracker.select(frame0, points=pts, n=sc.features.count, region=region)
+        try:
+            x0 = self.tracker.select(frame0, points=pts, n=sc.features.count, region=region)
+        except ValueError as exc:
+            if focus is None:
+                raise
+            raise focus.explain_selection(exc) from None
         outside = [i for i, p in enumerate(x0) if not (region[0] <= p[0] <= region[2] and region[1] <= p[1] <= region[3])]
         if outside:
             raise ValueError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
                              f"{sc.step.px} px at {sc.step.direction_deg} deg; allowed: columns {region[0]:.0f}..{region[2]:.0f}, "
                              f"rows {region[1]:.0f}..{region[3]:.0f}")
+        if focus is not None:
+            frame0, x0 = focus.start(frame0, x0, pose0)
         m_feat = len(x0)
         from controllers.projection import part_from_pixels
         part_pts = part_from_pixels(x0, pose0, self.optics.magnification, self.optics.pixel_pitch_m,
@@ -240,6 +249,8 @@ class Master:
             if not stopped:
                 t0 = time.perf_counter()
                 rois = self.tracker.windows(predicted) if roi_mode else None
+                if focus is not None:
+                    rois = focus.rois(rois, predicted, state)
                 frame = frame0 if k == 0 else self.camera.render(pose_true, k, rois=rois)
                 t1 = time.perf_counter()
                 res = self.tracker.track(frame, predicted=predicted)
@@ -280,11 +291,16 @@ class Master:
                 rec_lost.append(np.zeros(m_feat, bool))
             rec_t.append(t_k)
             rec_u.append(u_apply)
+            if focus is not None:
+                focus.frame(t_k, None if stopped else frame, None if stopped else x, state)
             v_cmd[:] = 0.0
             v_cmd[self.dof_index] = u_apply
             t0 = time.perf_counter()
             for _ in range(substeps):
-                state = self.stage.step(T / substeps, v_cmd=v_cmd)
+                if focus is None:
+                    state = self.stage.step(T / substeps, v_cmd=v_cmd)
+                else:
+                    state = self.stage.step(T / substeps, v_cmd=v_cmd, x_target=focus.x_target, mode=FocusLoop.MODES)
                 record_stage(state)
             tim["fmu"].append(time.perf_counter() - t0)
             if bar is not None:
@@ -302,7 +318,180 @@ class Master:
         loop_s = time.perf_counter() - loop_start
         timings = {k: float(np.median(v)) if v else 0.0 for k, v in tim.items()}
         timings["loop_s"] = loop_s  # wall time of the per-frame loop (setup and post-processing excluded)
-        return Run(sc, status, message, vision, stage, x_d, step_vec, offset, part_pts, timings)
+        if focus is not None:
+            timings["focus"] = focus.median_cost_s()
+        return Run(sc, status, message, vision, stage, x_d, step_vec, offset, part_pts, timings,
+                   focus=None if focus is None else focus.series())
+
+
+# --------------------------------------------------------------------------- the focus servo (section 5.3)
+
+@dataclass(frozen=True)
+class FocusSeries:
+    """Vision-rate records of the focus servo, one row per frame (SI)."""
+    t_s: np.ndarray          # (K,)
+    measure: np.ndarray      # (K,) focus measure of the feature's window in frame k (NaN after a stop)
+    z_enc_m: np.ndarray      # (K,) encoder z when frame k was taken (what the law sees)
+    z_true_m: np.ndarray     # (K,) true z when frame k was taken
+    z_target_m: np.ndarray   # (K,) Z position target applied over [t_k, t_k + T]
+    phase: np.ndarray        # (K,) the law's phase after frame k ('climb', 'move', 'hold', 'failed', 'stopped')
+    retemplated: np.ndarray  # (K,) bool: the SSD templates were re-cut from frame k
+    z_focus_m: float         # stage z at which the feature is in focus (ground truth, for the metrics only)
+    feature: int
+    feature_height_m: float  # scene height at the feature's part point
+    z_peak_m: float | None   # the law's fitted peak (None if it never bracketed one)
+    band_m: float            # settling band of the metrics
+    depth_of_field_m: float  # Δ of the objective (eq. 19)
+
+
+class FocusLoop:
+    """Z servoed on the focus measure of one tracked feature, beside the eq. 17 X/Y servo.
+
+    Hooked into :meth:`Master.run` (nothing of it runs when ``[focus] enabled`` is false):
+
+    * **The step.** The stage starts at z_s; the camera's focus plane is placed so that
+      the feature is in focus at ``z_focus = z_s - start_defocus`` (a point at height h
+      is in focus at ``Z = focus_z - h``; the feature's height is read from the scene
+      at its part point, and frame 0 is re-rendered and its templates re-cut if it is
+      not 0). Features are selected in the defocused frame 0, as a real system must.
+    * **Timing.** At frame k, after tracking, the focus measure
+      (:func:`cosim.focus.region_focus_measure`, ``focus.method``) of the rendered
+      frame is computed in the ``focus.window_px`` window centred on the feature's
+      tracked position; :class:`controllers.focus_servo.HillClimbFocus` turns it and the
+      frame's encoder z into a Z target, applied over [kT, (k+1)T] as the FMU's Z
+      position move (mode 1; X, Y, THETA stay in velocity mode).
+      ``controller.latency_frames`` delays the X/Y command only.
+    * **Templates follow the sharpening image.** A template cut in a blurred frame
+      matches a sharper one poorly (its SSD minimum moves by up to ~1.5 px at 100X over
+      13 µm of focus change), so whenever the feature's focus measure exceeds
+      ``retemplate_gain`` times its value in the frame the templates were cut from,
+      they are re-cut at the tracked positions of the current frame (only ever from
+      a sharper frame). A re-cut that finds too little texture keeps the old ones.
+    * In ROI mode, squares around every predicted feature large enough for a re-cut
+      (template, its context and the search radius) and the focus window are rendered
+      beside the tracker's windows; the measure is always computed on rendered pixels.
+    """
+
+    MODES = (0, 0, 1, 0)  # FMU command modes X, Y, Z, THETA: velocity, velocity, position, velocity
+
+    def __init__(self, master: "Master", state):
+        from controllers.focus_servo import HillClimbFocus
+
+        self.master = master
+        self.fc = master.scenario.focus
+        self.delta_m = float(master.optics.depth_of_field_m)
+        self.law = HillClimbFocus(self.fc.step_dof * self.delta_m, first_direction=self.fc.first_direction,
+                                  max_probes=self.fc.max_probes)
+        self.z_start_m = float(state.x_true[AXIS_INDEX["z"]])
+        self.d0_m = self.fc.start_defocus_um * 1e-6
+        master.camera.focus_z_m = self.z_start_m - self.d0_m  # a part point at h = 0 in focus at z_s - d0
+        self.height_m = 0.0
+        self.z_focus_m = self.z_start_m - self.d0_m
+        self.x_target = np.zeros(4)
+        self.x_target[AXIS_INDEX["z"]] = float(state.x_enc[AXIS_INDEX["z"]])
+        self.f_templates: float | None = None  # focus measure of the frame the templates were cut from
+        self.stopped = False
+        self.rec: dict[str, list] = {k: [] for k in ("t", "F", "z_enc", "z_true", "z_target", "phase", "recut")}
+        self._cost: list[float] = []
+
+    def explain_selection(self, exc: Exception) -> ValueError:
+        return ValueError(f"focus.start_defocus_um = {self.fc.start_defocus_um}: frame 0 is "
+                          f"{abs(self.d0_m) / self.delta_m:.2f} Δ out of focus and the tracker cannot select "
+                          f"features in it ({exc}); allowed: a start defocus with texture left, about 2 Δ "
+                          f"({2 * self.delta_m * 1e6:.1f} µm) at most")
+
+    def _feature_height(self, x_px, pose) -> float:
+        from controllers.projection import part_from_pixels
+
+        o = self.master.optics
+        p = part_from_pixels(np.asarray(x_px, float)[None], pose, o.magnification, o.pixel_pitch_m, o.image_size)[0]
+        # sample (0, 0) of a tiny raster sits at the origin (2x2: Scene.raster fails on 1x1 today)
+        _, h = self.master.scene.raster((1e-9, 1e-9), (float(p[0]), float(p[1])), (2, 2))
+        return 0.0 if h is None else float(h[0, 0])
+
+    def start(self, frame0, x0, pose0):
+        """After selection in frame 0: check the feature index, place the focus for the feature's height."""
+        n = len(x0)
+        if not 0 <= self.fc.feature < n:
+            raise ValueError(f"focus.feature = {self.fc.feature}: out of range; {n} feature(s) were selected, "
+                             f"allowed 0..{n - 1}")
+        h = self._feature_height(x0[self.fc.feature], pose0)
+        if h != 0.0:
+            cam = self.master.camera
+            cam.focus_z_m = self.z_start_m - self.d0_m + h
+            frame0 = cam.render(pose0, 0)
+            try:
+                x0 = self.master.tracker.select(frame0, points=x0)
+            except ValueError as exc:
+                raise self.explain_selection(exc) from None
+        self.height_m = h
+        self.z_focus_m = self.master.camera.focus_z_m - h
+        return frame0, x0
+
+    def rois(self, rois, predicted, state):
+        """The frame's render rectangles (ROI mode): squares around every predicted feature large
+        enough to re-cut its template wherever the search finds it, and the focus window."""
+        if rois is None:
+            return None
+        f = self.master.scenario.features
+        half_t = f.template_px // 2 + 4 + f.search_radius_px + 2  # template + gradient + smoothing + search
+        half_f = self.fc.window_px // 2 + f.search_radius_px + 2
+        out = list(rois)
+        for i, p in enumerate(predicted):
+            c, r = (int(round(v)) for v in p)
+            half = max(half_t, half_f) if i == self.fc.feature else half_t
+            out.append((c - half, r - half, 2 * half + 1, 2 * half + 1))
+        return out
+
+    def measure(self, frame, pos) -> float:
+        """Focus measure of the ``window_px`` window centred on ``pos`` (kept inside the frame)."""
+        from cosim.focus import region_focus_measure
+
+        h = self.fc.window_px // 2
+        rows, cols = frame.shape
+        c = min(max(int(round(pos[0])), h), cols - 1 - h)
+        r = min(max(int(round(pos[1])), h), rows - 1 - h)
+        return region_focus_measure(frame[r - h:r + h + 1, c - h:c + h + 1], self.fc.method,
+                                    optics=self.master.optics)
+
+    def frame(self, t_k, frame, x, state) -> None:
+        """One frame: measure, law, maybe re-cut templates; ``frame`` None once the run has stopped."""
+        iz = AXIS_INDEX["z"]
+        z_enc, z_true = float(state.x_enc[iz]), float(state.x_true[iz])
+        recut = False
+        if frame is None:
+            if not self.stopped:  # safe stop: hold Z where it is
+                self.stopped = True
+                self.x_target[iz] = z_enc
+            f, phase = float("nan"), "stopped"
+        else:
+            t0 = time.perf_counter()
+            f = self.measure(frame, x[self.fc.feature])
+            self.x_target[iz] = self.law.update(f, z_enc)
+            phase = self.law.phase
+            gain = self.fc.retemplate_gain
+            if self.f_templates is None:
+                self.f_templates = f  # frame 0: the templates were cut from it
+            elif gain > 0 and f >= gain * self.f_templates:
+                try:
+                    self.master.tracker.select(frame, points=x)
+                    self.f_templates, recut = f, True
+                except ValueError:
+                    pass  # too little texture in this frame: keep the old templates
+            self._cost.append(time.perf_counter() - t0)
+        for key, v in zip(("t", "F", "z_enc", "z_true", "z_target", "phase", "recut"),
+                          (t_k, f, z_enc, z_true, float(self.x_target[iz]), phase, recut)):
+            self.rec[key].append(v)
+
+    def median_cost_s(self) -> float:
+        return float(np.median(self._cost)) if self._cost else 0.0
+
+    def series(self) -> FocusSeries:
+        r = self.rec
+        return FocusSeries(np.array(r["t"]), np.array(r["F"]), np.array(r["z_enc"]), np.array(r["z_true"]),
+                           np.array(r["z_target"]), np.array(r["phase"]), np.array(r["recut"], dtype=bool),
+                           self.z_focus_m, self.fc.feature, self.height_m, self.law.z_peak_m,
+                           self.fc.band_dof * self.delta_m, self.delta_m)
 
 
 def run_scenario(scenario: Scenario, progress: bool = False) -> Run:

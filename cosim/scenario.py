@@ -193,6 +193,10 @@ def _finite(v):
     return None if math.isfinite(v) else "must be a finite number"
 
 
+def _retemplate_gain(v):
+    return None if v == 0 or (v >= 1 and math.isfinite(v)) else "must be 0 (never) or a finite factor >= 1"
+
+
 def _direction(v):
     return None if v in (1, -1) else "must be 1 (first probe towards +z) or -1"
 
@@ -236,9 +240,9 @@ class FocusSection:
                          _between(3, 1000))
     band_dof: float = _f(0.25, "settling band of the focus step metrics, |z_true - z_focus| <= band_dof Δ",
                          _between(0.01, 10.0), "Δ")
-    retemplate_dof: float = _f(0.5, "re-cut the SSD templates at the tracked positions whenever Z has moved this "
-                                     "much since they were cut (templates follow the blur); 0 = never",
-                               _between(0.0, 100.0), "Δ")
+    retemplate_gain: float = _f(1.2, "re-cut the SSD templates at the tracked positions whenever the feature's focus "
+                                     "measure exceeds this factor times its value when they were cut (templates follow "
+                                     "the sharpening image); 0 = never", _retemplate_gain)
 
 
 @dataclass(frozen=True)
