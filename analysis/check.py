@@ -1,13 +1,17 @@
 """Settling-time regression checks: the built-in scenarios run against a committed baseline.
 
 The baseline (``analysis/data/baseline.toml``, shipped with the package) records, per
-scenario, the overrides that make it from the defaults, the SHA-256 of the resolved
-scenario (``cosim.scenario.dumps``) and the measured metrics; its ``[tolerances]`` table
-gives each metric's tolerance with the reason for it. :func:`check` runs the scenarios
-the baseline names, refuses a baseline written for other scenarios (other overrides,
-or a resolved scenario whose hash differs because a default changed) and compares
-every metric: ``|measured - baseline| <= tolerance``, a metric that no longer settles
-(NaN) where the baseline had a number is a regression.
+scenario, the overrides that make it from the defaults, the resolved scenario (every
+key, ``cosim.scenario.dumps``) with its SHA-256, and the measured metrics; its
+``[tolerances]`` table gives each metric's tolerance with the reason for it.
+:func:`check` runs the scenarios the baseline names and refuses a baseline written for
+other scenarios: other overrides, or a resolved key whose value differs or that no
+longer exists (a default changed: the error names the keys). Keys the baseline does not
+know (a schema section added since) are accepted with a note -- a new key that changes
+behaviour shows in the metrics, and refusing every schema extension would make the
+check useless while the schema grows. Then every metric: ``|measured - baseline| <=
+tolerance``; a metric that no longer settles (NaN) where the baseline had a number is a
+regression.
 
 The built-in scenarios (:data:`BUILTIN_SCENARIOS`) are override lists on the defaults, so
 they exist in the installed package (``examples/`` is not installed); ``microservo
@@ -96,6 +100,33 @@ def scenario_hash(scenario) -> str:
     from cosim import scenario as scenario_mod
 
     return hashlib.sha256(scenario_mod.dumps(scenario).encode("utf-8")).hexdigest()
+
+
+def resolved_of(scenario) -> dict:
+    """The resolved scenario as plain TOML data (every key, defaults filled in)."""
+    from cosim import scenario as scenario_mod
+
+    return tomllib.loads(scenario_mod.dumps(scenario))
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and prefix == "":
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def scenario_diff(recorded: dict, current: dict) -> tuple[list[str], list[str]]:
+    """``(changed, added)``: ``section.key`` entries recorded with another value or no longer
+    present (as ``"key: recorded -> now"``), and keys present now that the record lacks."""
+    a, b = _flat(recorded), _flat(current)
+    changed = [f"{k}: {a[k]!r} -> {b[k]!r}" if k in b else f"{k}: {a[k]!r} -> (no such key)"
+               for k in a if k not in b or a[k] != b[k]]
+    return changed, [k for k in b if k not in a]
 
 
 def parse_names(text: str | None, known: Iterable[str] | None = None) -> list[str] | None:
@@ -220,14 +251,19 @@ def load_baseline(path: str | Path) -> Baseline:
                 raise CheckError(f"{where}.metrics.{m}: no tolerance for it in [tolerances.{m}]")
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise CheckError(f"{where}.metrics.{m} = {v!r}: must be a number (nan: did not settle)")
-        scenarios[name] = {"overrides": list(ov), "scenario_sha256": h,
+        resolved = rec.get("resolved")
+        if resolved is not None and not isinstance(resolved, dict):
+            raise CheckError(f"{where}.resolved: must be a table of the resolved scenario's sections")
+        scenarios[name] = {"overrides": list(ov), "scenario_sha256": h, "resolved": resolved,
                            "metrics": {m: float(v) for m, v in metrics.items()}}
     return Baseline(str(p), tolerances, reasons, scenarios)
 
 
-def verify_scenarios(baseline: Baseline, names: Iterable[str]) -> None:
+def verify_scenarios(baseline: Baseline, names: Iterable[str]) -> list[str]:
     """Refuse a baseline written for other scenarios: each name must be built in, with the
-    baseline's overrides and the same resolved scenario (hash)."""
+    baseline's overrides and the same resolved scenario (hash; else key by key, where keys
+    added since are accepted). Returns notes on the accepted additions."""
+    notes = []
     for name in names:
         if name not in baseline.scenarios:
             raise CheckError(f"scenario {name!r}: not in baseline {baseline.path}; it holds "
@@ -240,11 +276,22 @@ def verify_scenarios(baseline: Baseline, names: Iterable[str]) -> None:
             raise CheckError(f"baseline {baseline.path}: scenario {name!r} was written for overrides {rec['overrides']}, "
                              f"but the built-in {name!r} is {list(BUILTIN_SCENARIOS[name])}; "
                              f"refresh it with `microservo check --update`")
-        h = scenario_hash(scenario_of(name))
-        if h != rec["scenario_sha256"]:
+        sc = scenario_of(name)
+        h = scenario_hash(sc)
+        if h == rec["scenario_sha256"]:
+            continue
+        if rec["resolved"] is None:
             raise CheckError(f"baseline {baseline.path}: scenario {name!r} resolves differently from the one the "
                              f"baseline was written for (sha256 {h[:12]}... vs {rec['scenario_sha256'][:12]}...): a "
                              f"scenario default changed; review the change, then `microservo check --update`")
+        changed, added = scenario_diff(rec["resolved"], resolved_of(sc))
+        if changed:
+            raise CheckError(f"baseline {baseline.path}: scenario {name!r} resolves differently from the one the "
+                             f"baseline was written for: {'; '.join(changed)}; review the change, then "
+                             f"`microservo check --update`")
+        if added:
+            notes.append(f"{name}: keys added since the baseline (compared by their metrics): {', '.join(added)}")
+    return notes
 
 
 @dataclass(frozen=True)
@@ -280,16 +327,19 @@ def compare_metrics(baseline: Baseline, measured: dict[str, dict], tolerance_s: 
 
 def check(baseline_path: str | Path | None = None, names: Sequence[str] | None = None,
           tolerance_s: float | None = None, progress: bool = False,
-          measurements: dict[str, Measurement] | None = None) -> list[Row]:
+          measurements: dict[str, Measurement] | None = None, notes: list | None = None) -> list[Row]:
     """Run the baseline's scenarios (or ``names``, a subset of them) and compare with it.
 
-    ``measurements`` reuses runs already made (by name) instead of running them again.
+    ``measurements`` reuses runs already made (by name) instead of running them again;
+    ``notes``, when a list, receives :func:`verify_scenarios`' notes.
     """
     if tolerance_s is not None and not (tolerance_s > 0 and math.isfinite(tolerance_s)):
         raise CheckError(f"--tolerance-s {tolerance_s!r}: must be a finite number of seconds > 0")
     baseline = load_baseline(default_baseline_path() if baseline_path is None else baseline_path)
     names = list(baseline.scenarios) if names is None else list(names)
-    verify_scenarios(baseline, names)
+    found = verify_scenarios(baseline, names)
+    if notes is not None:
+        notes.extend(found)
     measurements = dict(measurements or {})
     todo = [n for n in names if n not in measurements]
     measurements.update(measure_all(todo, progress))
@@ -336,10 +386,12 @@ def render_baseline(measurements: dict[str, Measurement], tolerances: dict | Non
             "scenario_sha256": scenario_hash(meas.scenario),
             "seed": int(meas.scenario.run.seed),
             "metrics": {k: float(v) for k, v in meas.metrics.items()},
+            "resolved": resolved_of(meas.scenario),
         }
     header = ("# microservo check baseline: the built-in scenarios' metrics, seeded (each scenario's run.seed).\n"
               "# Written by `microservo check --update`; compare with `microservo check`.\n"
-              "# A scenario is refused when its overrides or the hash of its resolved scenario differ.\n"
+              "# A scenario is refused when its overrides, or a key of its resolved scenario, differ\n"
+              "# (keys added to the schema since are accepted and compared by the metrics).\n"
               "# nan = the run did not settle. Units are in the metric names.\n\n")
     return header + tomli_w.dumps(data)
 

@@ -44,9 +44,12 @@ def handle(args) -> int:
         if args.scenarios is not None:
             base = ck.load_baseline(args.baseline or ck.default_baseline_path())
             names = ck.parse_names(args.scenarios, base.scenarios)
-        rows = ck.check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty())
+        notes: list[str] = []
+        rows = ck.check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty(), notes=notes)
     except ck.CheckError as exc:
         raise UserError(str(exc)) from None
+    for note in notes:
+        print(f"note: {note}")
     print(ck.format_rows(rows))
     bad = ck.failures(rows)
     for line in bad:

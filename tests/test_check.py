@@ -63,17 +63,54 @@ def test_tampered_settling_time_fails_naming_it(tmp_path, measured, capsys):
     assert "FAIL" in out
 
 
+def _edited(tmp_path, edit):
+    """The committed baseline with ``edit(data)`` applied to its parsed TOML."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(ck.default_baseline_path().read_text(encoding="utf-8"))
+    edit(data)
+    path = tmp_path / "edited.toml"
+    path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    return path
+
+
 def test_foreign_baseline_is_refused(tmp_path, capsys):
     path = _tampered(tmp_path, '"optics.objective=20X"', '"optics.objective=100X"')
     with pytest.raises(ck.CheckError, match=r"scenario 'paper_20x' was written for overrides \['optics.objective=100X'\]"):
         ck.check(path, names=["paper_20x"])
-    b = ck.load_baseline(ck.default_baseline_path())
-    h = b.scenarios["paper_500x"]["scenario_sha256"]
-    path = _tampered(tmp_path, h, "0" * 64)
-    with pytest.raises(ck.CheckError, match="scenario 'paper_500x' resolves differently"):
+
+    def other_l(data):  # a baseline written when the default l was 0.05
+        rec = data["scenarios"]["paper_500x"]
+        rec["scenario_sha256"] = "0" * 64
+        rec["resolved"]["controller"]["l"] = 0.05
+    path = _edited(tmp_path, other_l)
+    with pytest.raises(ck.CheckError, match=r"scenario 'paper_500x' resolves differently .*controller.l: 0.05 -> 0.02"):
         ck.check(path, names=["paper_500x"])
     assert main(["check", "--baseline", str(path), "--scenarios", "paper_500x"]) == 2
     assert "paper_500x" in capsys.readouterr().err
+
+    def no_resolved(data):  # hash only, and it differs
+        rec = data["scenarios"]["paper_500x"]
+        rec["scenario_sha256"] = "0" * 64
+        del rec["resolved"]
+    with pytest.raises(ck.CheckError, match=r"scenario 'paper_500x' resolves differently .*sha256"):
+        ck.check(_edited(tmp_path, no_resolved), names=["paper_500x"])
+
+
+def test_keys_added_to_the_schema_since_are_accepted_with_a_note(tmp_path, measured):
+    section = []
+
+    def older_schema(data):  # written before the schema's last section existed
+        rec = data["scenarios"]["paper_100x"]
+        rec["scenario_sha256"] = "0" * 64
+        section.append(list(rec["resolved"])[-1])
+        del rec["resolved"][section[0]]
+    notes = []
+    rows = ck.check(_edited(tmp_path, older_schema), names=["paper_100x"], measurements=measured, notes=notes)
+    assert not ck.failures(rows)
+    assert len(notes) == 1 and notes[0].startswith("paper_100x: keys added since the baseline") and f"{section[0]}." in notes[0]
 
 
 @pytest.mark.parametrize("old,new,message", [
