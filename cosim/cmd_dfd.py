@@ -1,6 +1,10 @@
-"""``microservo dfd --stack PATH --z-step-um S --out DIR``: dense depth map from a user's focal stack.
+"""``microservo dfd``: dense depth map from a focal stack (depth from focus, section 4).
 
-Reads a folder of images or a multi-page TIFF (:func:`cosim.imageio.read_frames`;
+``microservo dfd SCENARIO.toml --out DIR`` acquires the stack in co-simulation first (the
+scenario's ``[dfd]`` section, :func:`cosim.dfd_experiment.run_dfd_scenario`) and, since the
+scene's height map is known, also writes the error against the ground truth.
+
+``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a multi-page TIFF (:func:`cosim.imageio.read_frames`;
 frames in file-name order), assigns each frame its stage z (``k * S`` from the
 step, or one value per frame from ``--z-list``; frames are then put in increasing
 z), computes the focus measure of every pixel's window, finds each pixel's peak
@@ -10,6 +14,7 @@ and DIR/summary.json (:func:`cosim.depth.write_depth_outputs`).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -24,22 +29,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "dfd", help="dense depth map from a focal stack (depth from focus)",
-        description="Depth from focus: reads a focal stack (a folder of images in file-name order, or a "
-                    "multi-page TIFF), finds per pixel the stage z of best focus and writes DIR/depth_um.npy "
-                    "(µm relative to the first frame, NaN where unreliable), DIR/depth.png and DIR/summary.json.")
+        description="Depth from focus: acquires a focal stack in co-simulation from SCENARIO.toml ([dfd] section; "
+                    "set scene.name = \"file_serration\" for the paper's Figure 6 part, see "
+                    "examples/dfd_serration_100x.toml), or reads one with --stack (a folder of images in file-name "
+                    "order, or a multi-page TIFF); finds per pixel the stage z of best focus and writes "
+                    "DIR/depth_um.npy (µm relative to the first frame, NaN where unreliable), DIR/depth.png and "
+                    "DIR/summary.json (with the error against the ground truth for a scenario).")
+    p.add_argument("scenario", nargs="?", help="scenario TOML file: acquire the stack in co-simulation "
+                                               "(its [dfd] section sets frames, step, measure, ...)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="with SCENARIO: override a key, e.g. --set dfd.measure=tenengrad (repeatable)")
+    p.add_argument("--save-stack", action="store_true",
+                   help="with SCENARIO: also write DIR/stack.tif and DIR/z_um.txt (readable by --stack/--z-list)")
     p.add_argument("--stack", metavar="PATH", help="folder of images or multi-page TIFF, one frame per z")
     p.add_argument("--z-step-um", type=float, metavar="S",
                    help="stage step between frames, µm (frame k at z = k S)")
     p.add_argument("--z-list", metavar="FILE",
                    help="text file with the stage z (µm) of each frame in file order, one per line "
                         "(or separated by commas/spaces; '#' starts a comment); instead of --z-step-um")
-    p.add_argument("--objective", default="100X", help="objective of the stack (bounds the fft band by 2 NA/λ); "
-                                                       "default 100X")
+    p.add_argument("--objective", default=None, help="objective of the stack (bounds the fft band by 2 NA/λ); "
+                                                     "default 100X")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--measure", default="fft", choices=METHODS, help="focus measure (default fft)")
-    p.add_argument("--interpolation", default="gaussian", choices=INTERPOLATIONS,
+    p.add_argument("--measure", default=None, choices=METHODS, help="focus measure (default fft)")
+    p.add_argument("--interpolation", default=None, choices=INTERPOLATIONS,
                    help="peak estimator (default gaussian)")
-    p.add_argument("--window", type=int, default=15, metavar="PX", help="focus window side, odd, px (default 15)")
+    p.add_argument("--window", type=int, default=None, metavar="PX", help="focus window side, odd, px (default 15)")
     p.add_argument("--min-contrast", type=float, default=None,
                    help="mask pixels whose focus curve has peak/median below this (default per measure: "
                         + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_MIN_CONTRAST.items()) + ")")
@@ -103,13 +117,63 @@ def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, wi
                             border_px=window_px // 2)
 
 
+#: --stack options that have a [dfd] key in scenario mode.
+_SCENARIO_KEYS = {"measure": "dfd.measure", "interpolation": "dfd.interpolation", "window": "dfd.window_px",
+                  "z_step_um": "dfd.step_um", "objective": "optics.objective"}
+
+
+def handle_scenario(args) -> int:
+    """``microservo dfd SCENARIO.toml --out DIR``: acquire in co-simulation, map, compare with the truth."""
+    from cosim.cmd_run import load_scenario
+    from cosim.dfd_experiment import run_dfd_scenario
+    from cosim.terminal import format_table
+
+    for opt, key in _SCENARIO_KEYS.items():
+        if getattr(args, opt) is not None:
+            raise UserError(f"--{opt.replace('_', '-')}: with a scenario the setting is the key {key}; "
+                            f"use --set {key}=VALUE")
+    for opt in ("z_list", "min_contrast"):
+        if getattr(args, opt) is not None:
+            raise UserError(f"--{opt.replace('_', '-')}: applies to --stack only")
+    scenario = load_scenario(args.scenario, args.overrides)
+    try:
+        summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
+    except (ValueError, OSError) as exc:
+        raise UserError(str(exc)) from None
+    d, t = summary["depth_um"], summary["truth"]
+    rows = [["scenario", f"{args.scenario}: {summary['scene']} at {summary['objective']}, seed {summary['seed']}"],
+            ["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
+            ["step (µm)", f"{summary['step_um']:.3f} (Δ = {summary['depth_of_field_um']:.2f})"],
+            ["measure / interpolation", f"{summary['method']} / {summary['interpolation']}, window {summary['window_px']} px"],
+            ["coverage", f"{summary['coverage']:.1%} of pixels reliable"],
+            ["depth min / median / max (µm)",
+             "-" if d["median"] is None else f"{d['min']:.2f} / {d['median']:.2f} / {d['max']:.2f}"],
+            ["RMS error vs truth (µm, Δ)", f"{t['rms_error_um']:.3f} µm = {t['rms_error_dof']:.3f} Δ"],
+            ["bias (µm)", f"{t['bias_um']:+.3f}"],
+            ["time (s)", summary["wall_time_s"]]]
+    print(format_table(["dfd", "value"], rows))
+    print(f"results in {args.out} ({', '.join(summary['files'].values())})")
+    return 0
+
+
 def handle(args) -> int:
     from cosim.depth import write_depth_outputs
     from cosim.focus import as_stack
     from cosim.terminal import format_table
 
+    if args.scenario and args.stack:
+        raise UserError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
+    if args.scenario:
+        return handle_scenario(args)
+    if args.overrides or args.save_stack:
+        raise UserError("--set and --save-stack apply to a SCENARIO.toml only")
     if not args.stack:
-        raise UserError("dfd: give a focal stack with --stack PATH (a folder of images or a multi-page TIFF)")
+        raise UserError("dfd: give a scenario (SCENARIO.toml, acquired in co-simulation) or a focal stack with "
+                        "--stack PATH (a folder of images or a multi-page TIFF)")
+    args.objective = args.objective or "100X"
+    args.measure = args.measure or "fft"
+    args.interpolation = args.interpolation or "gaussian"
+    args.window = 15 if args.window is None else args.window
     start = time.perf_counter()
     try:
         from cosim.imageio import read_frames
