@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for Table 1 (default 5)")
     p.add_argument("--quick", action="store_true",
-                   help="one seed, coarse pole map, 2-case sweep, 10 s thermal hold (~30 s; for tests)")
+                   help="one seed, coarse pole map, 2-case sweep, 10 s thermal hold, no depth from defocus (~20 s; for tests)")
     p.set_defaults(func=handle)
 
 

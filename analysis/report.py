@@ -11,12 +11,13 @@
    sweep of :func:`analysis.compare.sweep` (where prediction and co-simulation part, and why);
 5. ``thermal`` -- the thermal hold (``analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
    90 s simulated; 10 s with ``quick``): encoder-only drift beside the servo's hold;
-6. ``depth_from_defocus`` -- HOOK: included when ``cosim.cmd_paper`` offers
-   ``dfd_experiment(out_dir, progress=...) -> dict`` (Figure 6); until then the section
-   says it is not available and the JSON holds ``{"available": false}``.
+6. ``depth_from_defocus`` -- HOOK: included when ``cosim.cmd_paper`` (or
+   ``cosim.dfd_experiment``) offers ``dfd_experiment(out_dir, [repeats,] progress=...) -> dict``
+   (Figure 6; skipped with ``quick``); until then the section says it is not available
+   and the JSON holds ``{"available": false, "included": false}``.
 
 ``quick`` (for tests, < ~30 s): one seed per objective, a coarser pole map, a two-case
-sweep at 20X, a 10 s thermal hold. Every figure is a PNG in ``out`` and is embedded in
+sweep at 20X, a 10 s thermal hold, no depth from defocus. Every figure is a PNG in ``out`` and is embedded in
 the HTML as base64, so the page has no external reference and opens offline.
 """
 from __future__ import annotations
@@ -247,29 +248,52 @@ def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
             "encoder_only_series": th["encoder_only_series"], "figure": png.name}, body
 
 
-def dfd_section(out: Path, progress: bool) -> tuple[dict, str]:
-    """HOOK: Figure 6 (depth from defocus) when ``cosim.cmd_paper.dfd_experiment`` exists."""
-    import cosim.cmd_paper as cmd_paper
+def find_dfd_experiment():
+    """HOOK: the Figure 6 function, ``dfd_experiment(out_dir, [repeats,] progress=...) -> dict``,
+    from ``cosim.cmd_paper`` or else ``cosim.dfd_experiment``; None while neither offers it."""
+    import importlib
 
-    fn = getattr(cmd_paper, "dfd_experiment", None)
-    if fn is None:
-        return ({"available": False, "hook": "cosim.cmd_paper.dfd_experiment(out_dir, progress=...) -> dict"},
-                "<p class='hook'><b>Not yet available.</b> This section is filled in when "
-                "<code>cosim.cmd_paper</code> offers <code>dfd_experiment(out_dir, progress=...)</code> (the paper's "
-                "Figure 6: focal stack at 100X in steps of Δ = 8.6 µm, depth map of a file serration, repeatability "
-                "≈ 8 µm). See <code>microservo dfd</code> for depth maps of a user's own focal stack.</p>")
+    for module in ("cosim.cmd_paper", "cosim.dfd_experiment"):
+        try:
+            fn = getattr(importlib.import_module(module), "dfd_experiment", None)
+        except ImportError:
+            fn = None
+        if callable(fn):
+            return fn
+    return None
+
+
+def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False) -> tuple[dict, str]:
+    """HOOK: Figure 6 (depth from defocus) when :func:`find_dfd_experiment` finds it
+    (skipped with ``quick``: a 30-frame 640x480 stack costs ~5 s per repeat)."""
+    import inspect
+
+    fn = find_dfd_experiment()
+    if fn is None or quick:
+        why = ("skipped in --quick (a 30-frame 640x480 focal stack costs ~5 s per seed); run the report without "
+               "--quick" if fn is not None else
+               "this section is filled in when <code>cosim.cmd_paper</code> (or <code>cosim.dfd_experiment</code>) "
+               "offers <code>dfd_experiment(out_dir, repeats, progress=...)</code>")
+        return ({"available": fn is not None, "included": False, "skipped_quick": fn is not None and quick,
+                 "hook": "cosim.cmd_paper.dfd_experiment | cosim.dfd_experiment.dfd_experiment"},
+                f"<p class='hook'><b>Not included:</b> {why} (the paper's Figure 6: focal stack at 100X in steps "
+                "of Δ = 8.6 µm, depth map of a file serration, repeatability ≈ 8 µm). See <code>microservo dfd</code> "
+                "for depth maps of a user's own focal stack.</p>")
     from cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
 
     dfd_dir = out / "dfd"
-    result = fn(dfd_dir, progress=progress)
+    kwargs = {"progress": progress}
+    if "repeats" in inspect.signature(fn).parameters:
+        kwargs["repeats"] = max(2, repeats)  # a repeatability needs two seeds
+    result = fn(dfd_dir, **kwargs)
     result = dict(result) if isinstance(result, dict) else {"result": result}
     pngs = sorted(dfd_dir.rglob("*.png"))
     scalars = [[k, v] for k, v in result.items() if isinstance(v, (int, float, str, bool)) or v is None]
-    body = (f"<p>Depth from defocus (cosim.cmd_paper.dfd_experiment); the paper reports a repeatability of about "
-            f"{PAPER_DFD_REPEATABILITY_UM:g} µm.</p>" + html_table(["quantity", "value"], scalars)
+    body = (f"<p>Depth from defocus ({html.escape(fn.__module__)}.dfd_experiment); the paper reports a "
+            f"repeatability of about {PAPER_DFD_REPEATABILITY_UM:g} µm.</p>" + html_table(["quantity", "value"], scalars)
             + "".join(embed_png(p, p.stem.replace("_", " ")) for p in pngs))
-    return {"available": True, "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM, "result": result,
-            "figures": [str(p.relative_to(out)) for p in pngs]}, body
+    return {"available": True, "included": True, "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM,
+            "result": result, "figures": [str(p.relative_to(out)) for p in pngs]}, body
 
 
 CSS = """body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
@@ -315,7 +339,7 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
         data["thermal"] = d
         sections.append(("thermal", "Thermal growth: encoder-only vs visual servo", body))
         stages.step(names[4])
-        d, body = dfd_section(out, inner)
+        d, body = dfd_section(out, inner, repeats, quick)
         data["depth_from_defocus"] = d
         sections.append(("dfd", "Depth from defocus (Figure 6)", body))
         stages.step(names[5])

@@ -55,7 +55,8 @@ def test_json_holds_every_section_and_the_numbers_agree(quick):
     drift = 1.15e-5 * 0.15 * 2.0 * (1 - math.exp(-10 / 20)) * math.sqrt(2) * 1e6
     assert th["summary"]["encoder_only_drift_um"] == pytest.approx(drift, rel=1e-4)
     assert th["summary"]["visual_servo_max_error_px"] < th["summary"]["encoder_only_drift_px"] / 5
-    assert r["depth_from_defocus"]["available"] == hasattr(cosim.cmd_paper, "dfd_experiment")
+    d = r["depth_from_defocus"]
+    assert not d["included"] and d["available"] == (rp.find_dfd_experiment() is not None)  # skipped in --quick
 
 
 def test_dfd_hook_includes_figure6_when_offered(tmp_path, monkeypatch):
@@ -74,7 +75,7 @@ def test_dfd_hook_includes_figure6_when_offered(tmp_path, monkeypatch):
 
     monkeypatch.setattr(cosim.cmd_paper, "dfd_experiment", fake_dfd, raising=False)
     data, body = rp.dfd_section(tmp_path, progress=False)
-    assert data["available"] and data["result"]["repeatability_um"] == 7.5
+    assert data["included"] and data["result"]["repeatability_um"] == 7.5
     assert data["figures"] == ["dfd/figure6_depth.png"]
     assert "data:image/png;base64," in body and "7.5" in body
 
