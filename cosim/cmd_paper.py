@@ -1,10 +1,14 @@
-"""``microservo paper --out DIR``: the paper's experiments reproduced (Table 1, Figure 5).
+"""``microservo paper --out DIR``: the paper's experiments reproduced (Table 1, Figures 5 and 6).
 
 The 50-pixel step at the four objectives with Table 1's gains, each repeated
 with ``--repeats`` seeds for repeatability; every other setting is the
 scenario default, the same for all four objectives (nothing tuned per objective).
 Writes DIR/paper.json, DIR/figure5_step_responses.png and, per objective and
 seed, the run's own files under DIR/runs/<objective>/seed<k>/.
+
+Figure 6 (:func:`dfd_experiment`, ``--dfd-repeats`` seeded stacks; 0 skips it): depth
+from focus of the file serration at 100X in steps of Δ, into DIR/dfd/ and
+paper.json["dfd"] beside the paper's ≈8 µm repeatability (``--set`` does not apply to it).
 """
 from __future__ import annotations
 
@@ -20,15 +24,25 @@ OBJECTIVES = ("20X", "100X", "200X", "500X")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("paper", help="reproduce the paper: Table 1 and Figure 5 (the main job)",
+    p = sub.add_parser("paper", help="reproduce the paper: Table 1, Figures 5 and 6 (the main job)",
                        description="The paper's visual-servo experiment: a 50 px step at 20X, 100X, 200X and 500X "
                                    "with Table 1's Q, repeated with seeds; prints paper vs measured side by side.")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for repeatability (default 5)")
     p.add_argument("--objectives", default=",".join(OBJECTIVES), help="comma-separated subset, e.g. 20X,500X")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key for every run (e.g. controller.latency_frames=1)")
+                   help="override a scenario key for every servo run (e.g. controller.latency_frames=1)")
+    p.add_argument("--dfd-repeats", type=int, default=5, metavar="N",
+                   help="seeded focal stacks for Figure 6 (depth from focus, repeatability); 0 skips it (default 5)")
     p.set_defaults(func=handle)
+
+
+def dfd_experiment(out, repeats: int = 5, progress: bool = False) -> dict:
+    """Figure 6: the serration's depth map at 100X, repeated with seeds
+    (:func:`cosim.dfd_experiment.dfd_experiment`; writes into ``out``, returns paper.json's "dfd")."""
+    from cosim.dfd_experiment import dfd_experiment as run
+
+    return run(out, repeats=repeats, progress=progress)
 
 
 def parse_objectives(text: str) -> list[str]:
@@ -135,9 +149,28 @@ def handle(args) -> int:
 
     out = Path(args.out)
     objectives = parse_objectives(args.objectives)
+    if args.dfd_repeats < 0:
+        raise UserError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
     records = servo_experiment(out, objectives, args.repeats, args.overrides, progress=sys.stderr.isatty())
     plot_figure5(out, objectives)
-    write_json(out / "paper.json", {"servo": records, "repeats": args.repeats, "overrides": args.overrides})
+    dfd = None
+    if args.dfd_repeats:
+        from cosim.dfd_experiment import table as dfd_table
+
+        try:
+            dfd = dfd_experiment(out / "dfd", args.dfd_repeats, progress=sys.stderr.isatty())
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    write_json(out / "paper.json", {"servo": records, "repeats": args.repeats, "overrides": args.overrides,
+                                    **({"dfd": dfd} if dfd is not None else {})})
     print(table(records))
-    print(f"results in {out}: paper.json, figure5_step_responses.png, runs/")
+    if dfd is not None:
+        print(f"\nFigure 6: file serration at 100X, {dfd['n_frames']} frames of {dfd['image_size_px']} px in steps of "
+              f"Δ = {dfd['depth_of_field_um']:.2f} µm (paper: {dfd['paper_step_um']} µm), {dfd['repeats']} seeded stacks; "
+              f"paper: repeatability ≈ {dfd['paper_repeatability_um']:g} µm")
+        print(dfd_table(dfd))
+        print(f"headline {dfd['measure']}/{dfd['interpolation']}: repeatability {dfd['repeatability_um']:.2f} µm "
+              f"(RMS of per-pixel SD), RMS error {dfd['rms_error_um']:.2f} µm = {dfd['rms_error_dof']:.3f} Δ")
+    print(f"results in {out}: paper.json, figure5_step_responses.png, runs/"
+          + (", dfd/ (figure6_depth_map.png, depth_um.npy, ...)" if dfd is not None else ""))
     return 0
