@@ -266,21 +266,22 @@ class Scenario:
         """Q as given, or Table 1's gain for the objective."""
         return TABLE1_Q[self.optics.objective] if self.controller.q is None else self.controller.q
 
-    def to_dict(self) -> dict:
-        """The resolved scenario as plain data (every key, defaults filled in)."""
+    def to_dict(self, resolve_q: bool = True) -> dict:
+        """The resolved scenario as plain data (every key, defaults filled in; with
+        ``resolve_q`` the default Q is written as Table 1's value for the objective)."""
         out = {}
         for sec in dataclasses.fields(self):
             if sec.name == "base_dir":
                 continue
             section = getattr(self, sec.name)
             out[sec.name] = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
-        if out["controller"]["q"] is None:
+        if resolve_q and out["controller"]["q"] is None:
             out["controller"]["q"] = self.q_value
         return out
 
     def replace(self, **sections) -> "Scenario":
         """A copy with whole sections or ``section__key=value`` entries replaced (validated)."""
-        data = self.to_dict()
+        data = self.to_dict(resolve_q=False)  # a default Q stays "Table 1's for the objective"
         for key, value in sections.items():
             sec, _, name = key.partition("__")
             data[sec][name] = value

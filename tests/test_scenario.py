@@ -59,3 +59,19 @@ def test_full_q_must_be_square():
 def test_missing_file_is_a_clear_error(tmp_path):
     with pytest.raises(sc.ScenarioError, match="file not found"):
         sc.load(tmp_path / "nope.toml")
+
+
+def test_replace_keeps_the_default_q_tied_to_the_objective():
+    s = sc.load(None).replace(optics__objective="20X")
+    assert s.q_value == 90.0  # Table 1's 20X gain, not the 100X default's 75
+
+
+def test_result_files_get_ordinary_permissions(tmp_path):
+    import os
+
+    from cosim.files import write_json
+
+    p = write_json(tmp_path / "x.json", {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (p.stat().st_mode & 0o777) == (0o666 & ~mask)
