@@ -342,6 +342,7 @@ class FocusSeries:
     z_peak_m: float | None   # the law's fitted peak (None if it never bracketed one)
     band_m: float            # settling band of the metrics
     depth_of_field_m: float  # Δ of the objective (eq. 19)
+    n_samples: int = 0       # samples of the focus curve the law took
 
 
 class FocusLoop:
@@ -351,9 +352,11 @@ class FocusLoop:
 
     * **The step.** The stage starts at z_s; the camera's focus plane is placed so that
       the feature is in focus at ``z_focus = z_s - start_defocus`` (a point at height h
-      is in focus at ``Z = focus_z - h``; the feature's height is read from the scene
-      at its part point, and frame 0 is re-rendered and its templates re-cut if it is
-      not 0). Features are selected in the defocused frame 0, as a real system must.
+      is in focus at ``Z = focus_z - h``). Features are selected in a frame 0 whose
+      image centre is ``start_defocus`` out of focus, as a real system must select in
+      the frame it sees; then the feature's height is read from the scene at its part
+      point and, if it differs from the centre's, the focus is placed for it, frame 0
+      re-rendered and the templates re-cut there (flat scenes: one frame 0).
     * **Timing.** At frame k, after tracking, the focus measure
       (:func:`cosim.focus.region_focus_measure`, ``focus.method``) of the rendered
       frame is computed in the ``focus.window_px`` window centred on the feature's
@@ -384,8 +387,13 @@ class FocusLoop:
                                   max_probes=self.fc.max_probes)
         self.z_start_m = float(state.x_true[AXIS_INDEX["z"]])
         self.d0_m = self.fc.start_defocus_um * 1e-6
-        master.camera.focus_z_m = self.z_start_m - self.d0_m  # a part point at h = 0 in focus at z_s - d0
-        self.height_m = 0.0
+        # frame 0 for the selection: the part point at the image centre is d0 out of focus
+        # (a point at height h is in focus at Z = focus_z - h); start() then places the focus
+        # for the selected feature's own height
+        w, h = master.optics.image_size
+        pose0 = np.array(state.x_true, dtype=float)
+        self.height_m = self._feature_height(((w - 1) / 2.0, (h - 1) / 2.0), pose0)
+        master.camera.focus_z_m = self.z_start_m - self.d0_m + self.height_m
         self.z_focus_m = self.z_start_m - self.d0_m
         self.x_target = np.zeros(4)
         self.x_target[AXIS_INDEX["z"]] = float(state.x_enc[AXIS_INDEX["z"]])
@@ -416,7 +424,7 @@ class FocusLoop:
             raise ValueError(f"focus.feature = {self.fc.feature}: out of range; {n} feature(s) were selected, "
                              f"allowed 0..{n - 1}")
         h = self._feature_height(x0[self.fc.feature], pose0)
-        if h != 0.0:
+        if h != self.height_m:
             cam = self.master.camera
             cam.focus_z_m = self.z_start_m - self.d0_m + h
             frame0 = cam.render(pose0, 0)
@@ -491,7 +499,7 @@ class FocusLoop:
         return FocusSeries(np.array(r["t"]), np.array(r["F"]), np.array(r["z_enc"]), np.array(r["z_true"]),
                            np.array(r["z_target"]), np.array(r["phase"]), np.array(r["recut"], dtype=bool),
                            self.z_focus_m, self.fc.feature, self.height_m, self.law.z_peak_m,
-                           self.fc.band_dof * self.delta_m, self.delta_m)
+                           self.fc.band_dof * self.delta_m, self.delta_m, len(self.law.samples))
 
 
 def run_scenario(scenario: Scenario, progress: bool = False) -> Run:

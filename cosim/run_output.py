@@ -1,4 +1,5 @@
-"""What a run leaves on disk: summary.json, vision.csv, stage.csv, scenario.toml, step_response.png.
+"""What a run leaves on disk: summary.json, vision.csv, stage.csv, scenario.toml, step_response.png
+(and, with the focus servo on, focus.csv and focus.png; summary.json then has a "focus" block).
 
 Positions are written in µm and px at this edge (SI inside). Every file is
 written atomically (cosim.files), so an interrupted batch keeps finished runs.
@@ -52,7 +53,36 @@ def summarize(run: Run, wall_time_s: float | None = None) -> dict:
     if wall_time_s:
         out["wall_time_s"] = wall_time_s
         out["real_time_factor"] = out["simulated_s"] / wall_time_s
+    if run.focus is not None:
+        out["focus"] = focus_summary(run)
     return out
+
+
+def focus_summary(run: Run) -> dict:
+    """The focus servo's step metrics from the TRUE z at stage rate (µm at this edge):
+    :func:`controllers.focus_servo.focus_step_metrics` of ``dz = z_true - z_focus``."""
+    from controllers.focus_servo import focus_step_metrics
+
+    f = run.focus
+    fc = run.scenario.focus
+    dz = run.stage.x_true[:, 2] - f.z_focus_m
+    m = focus_step_metrics(run.stage.t_s, dz, f.band_m)
+    um = 1e6
+    return {
+        "feature": f.feature, "method": fc.method, "window_px": fc.window_px,
+        "start_defocus_um": float(dz[0] * um), "depth_of_field_um": f.depth_of_field_m * um,
+        "probe_step_um": fc.step_dof * f.depth_of_field_m * um,
+        "band_um": m.band_m * um, "settling_time_s": m.settling_time_s,
+        "overshoot_um": m.overshoot_m * um, "overshoot_pct": m.overshoot_pct,
+        "final_abs_dz_um": m.final_abs_dz_m * um, "max_abs_dz_um": m.max_abs_dz_m * um,
+        "final_phase": str(f.phase[-1]) if len(f.phase) else None,
+        "samples": f.n_samples,
+        "fitted_peak_dz_um": None if f.z_peak_m is None else (f.z_peak_m - f.z_focus_m) * um,
+        "retemplated_frames": np.flatnonzero(f.retemplated).tolist(),
+        "feature_height_um": f.feature_height_m * um, "z_focus_um": f.z_focus_m * um,
+        "meaning": "dz = z_true - z_focus (stage z at which the feature is in focus); settled from the first "
+                   "stage-rate sample after which |dz| <= band_um to the end; overshoot: farthest excursion past focus",
+    }
 
 
 def write_run(run: Run, out_dir: str | Path, summary: dict) -> Path:
@@ -82,7 +112,50 @@ def write_run(run: Run, out_dir: str | Path, summary: dict) -> Path:
     atomic_write_text(out / "scenario.toml", scenario_mod.dumps(run.scenario))
     write_json(out / "summary.json", summary)
     plot_step_response(run, summary, out / "step_response.png")
+    if run.focus is not None:
+        f = run.focus
+        write_csv(out / "focus.csv", ["frame", "t_s", "focus_measure", "z_enc_um", "z_true_um", "dz_true_um",
+                                      "z_target_um", "phase", "retemplated"],
+                  [[k, float(f.t_s[k]), float(f.measure[k]), f.z_enc_m[k] * 1e6, f.z_true_m[k] * 1e6,
+                    (f.z_true_m[k] - f.z_focus_m) * 1e6, f.z_target_m[k] * 1e6, str(f.phase[k]), int(f.retemplated[k])]
+                   for k in range(len(f.t_s))])
+        plot_focus(run, summary["focus"], out / "focus.png")
     return out
+
+
+def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
+    """The focus step: true defocus at stage rate, encoder samples and targets, and the focus measure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    f = run.focus
+    um = 1e6
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    ax.plot(run.stage.t_s, (run.stage.x_true[:, 2] - f.z_focus_m) * um, "-", lw=1, color="0.4",
+            label="true dz (stage rate)")
+    ax.plot(f.t_s, (f.z_enc_m - f.z_focus_m) * um, "o", ms=3, color="C1", label="encoder z at frame times")
+    ax.step(f.t_s, (f.z_target_m - f.z_focus_m) * um, where="post", color="C0", lw=1, label="Z target")
+    band = fsum["band_um"]
+    ax.axhspan(-band, band, color="0.85", label=f"band ±{band:.2g} µm (Δ/{f.depth_of_field_m / f.band_m:.0f})")
+    if fsum["settling_time_s"] is not None:
+        ax.axvline(fsum["settling_time_s"], color="C2", ls="--", label=f"settled {fsum['settling_time_s']:.3f} s")
+    ax.set_ylabel("z - z_focus [µm]")
+    ax.set_title(f"focus servo on feature {f.feature} ({fsum['method']}): start {fsum['start_defocus_um']:.1f} µm, "
+                 f"final |dz| {fsum['final_abs_dz_um']:.2f} µm", fontsize=9)
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8, loc="upper right")
+    ok = np.isfinite(f.measure) & (f.measure > 0)
+    ax2.semilogy(f.t_s[ok], f.measure[ok], "o-", ms=3, color="C3")
+    recut = f.retemplated & ok
+    ax2.semilogy(f.t_s[recut], f.measure[recut], "s", mfc="none", ms=7, color="k", label="templates re-cut")
+    ax2.set_xlabel("time [s]")
+    ax2.set_ylabel("focus measure")
+    ax2.grid(True, alpha=0.4)
+    if recut.any():
+        ax2.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
 
 
 def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
