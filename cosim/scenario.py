@@ -233,8 +233,9 @@ class FocusSection:
     method: str = _f("fft", "focus measure of the feature's window (cosim.focus)",
                      _one_of(("fft", "tenengrad", "variance", "normalized_variance", "sml")))
     window_px: int = _f(15, "side of the focus window centred on the tracked feature (odd)", _odd_window, "px")
-    step_dof: float = _f(1.0, "probe step of the hill climb, in units of the objective's depth of field Δ",
-                         _between(0.05, 10.0), "Δ")
+    step_dof: float = _f(0.5, "probe step of the hill climb, in units of the objective's depth of field Δ (a step "
+                              "of 1 Δ blurs 2.9 px at 500X, where the SSD templates then lose the features; "
+                              "0.5 Δ works at all four objectives)", _between(0.05, 10.0), "Δ")
     first_direction: int = _f(1, "direction of the first probe: 1 = +z, -1 = -z", _direction)
     max_probes: int = _f(30, "samples of the focus curve allowed before the search gives up and holds its best",
                          _between(3, 1000))

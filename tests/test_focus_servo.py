@@ -126,11 +126,19 @@ def test_focus_converges_into_the_band_from_above_and_below(focus_runs, d0):
     dz = _dz(run)
     assert dz[0] == pytest.approx(d0 * 1e-6, abs=1e-12)  # the Z step is the scenario's
     m = focus_step_metrics(run.stage.t_s, dz, band)
-    # hill climb from 1.4 Δ: at most 2 probes towards focus, one past it, one wasted the
-    # wrong way, then the move: 5 frames (+1 for the move to arrive)
-    assert m.settling_time_s is not None and m.settling_time_s <= 6 * T
+    # hill climb from 1.4 Δ in steps of Δ/2: at most 3 probes towards focus, one past it, one
+    # wasted the wrong way, then the move: 6 frames (+1 for the move to arrive)
+    assert m.settling_time_s is not None and m.settling_time_s <= 7 * T
     assert m.final_abs_dz_m <= band
     assert run.focus.phase[-1] == "hold"
+
+
+@pytest.mark.parametrize("d0_dof", [1.4, -1.4])
+def test_focus_at_500x_where_one_delta_blurs_three_pixels(d0_dof):
+    # Δ = 2.2 µm at 500X but 1.3 px of blur per µm: the default Δ/2 probes keep the features
+    run = _run("optics.objective=500X", "focus.enabled=true", f"focus.start_defocus_um={d0_dof * 2.2:.3f}")
+    assert run.status == "ok", run.message
+    assert abs(_dz(run)[-1]) <= run.focus.band_m
 
 
 def test_xy_settle_as_without_focus(focus_runs):
@@ -174,7 +182,9 @@ def test_the_measure_comes_from_rendered_frames(monkeypatch):
     run = _run("focus.enabled=true", "focus.start_defocus_um=-12")
     assert run.status == "ok", run.message
     assert abs(_dz(run)[-1] + 5e-6) <= 0.25 * DELTA
-    assert np.all(np.isfinite(run.focus.measure)) and run.focus.measure.max() > 3 * run.focus.measure.min()  # 7 µm from focus: F is 1/6.7 of its peak
+    # the frames really sharpened: 7 µm from focus the 15 px window's measure is 0.4 of its
+    # peak (measured 741 -> 1850); a servo blind to the images would not have raised it
+    assert np.all(np.isfinite(run.focus.measure)) and run.focus.measure[-1] > 2 * run.focus.measure[0]
 
 
 def test_roi_mode_renders_the_focus_window_exactly():
