@@ -17,6 +17,10 @@ Loop timing (analysis/ models exactly this): at frame k, t = kT,
 A lost feature or an error beyond ``diverge_px`` stops the run safely: the
 velocity command is set to zero, the stage is stepped to rest for the remaining
 frames, the run is marked, and everything recorded so far is kept.
+
+With ``[focus] enabled`` (:class:`FocusLoop`), after step 3 the focus measure of one
+feature's window in frame k drives Z by a position move over [kT, (k+1)T]
+(section 5.3's extra degree of freedom); without it nothing of the above changes.
 """
 from __future__ import annotations
 
