@@ -73,6 +73,12 @@ def handle(args) -> int:
             ["settling time (s)", summary["settling_time_s"]], ["rise time (s)", summary["rise_time_s"]],
             ["overshoot (%)", summary["overshoot_pct"]], ["steady-state error (µm)", summary["steady_state_error_um"]],
             ["final error (px)", summary["final_error_px"]], ["real-time factor", summary.get("real_time_factor")]]
+    if summary.get("focus"):
+        fo = summary["focus"]
+        rows += [["focus: settling time (s)", fo["settling_time_s"]],
+                 ["focus: overshoot (µm)", fo["overshoot_um"]],
+                 ["focus: final |dz| (µm)", fo["final_abs_dz_um"]],
+                 ["focus: band (µm)", fo["band_um"]]]
     if "thermal" in summary:
         th = summary["thermal"]
         rows += [["thermal: encoder-only drift (µm)", th["encoder_only_drift_um"]],
