@@ -441,15 +441,20 @@ def dumps(scenario: Scenario) -> str:
     return tomli_w.dumps(data)
 
 
-def describe() -> str:
-    """Every key with its default, unit and doc string (for the README and ``--help``)."""
-    lines = []
+def describe_markdown() -> str:
+    """The scenario reference as Markdown tables (docs/scenarios.md is this, and a test keeps it so)."""
+    out = ["# Scenario keys", "",
+           "Every key of a scenario file, its default and unit. A file names only what it changes;",
+           "an empty file is the paper's 100X, 50-pixel step. `--set section.key=value` overrides a key",
+           "on the command line. Generated from `cosim/scenario.py` by `cosim.scenario.describe_markdown()`.", ""]
     for sec in dataclasses.fields(Scenario):
         if sec.name == "base_dir":
             continue
-        lines.append(f"[{sec.name}]")
+        out += [f"## [{sec.name}]", "", "| key | default | unit | meaning |", "|---|---|---|---|"]
         for f in dataclasses.fields(sec.default_factory().__class__):
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            unit = f" [{f.metadata['unit']}]" if f.metadata.get("unit") else ""
-            lines.append(f"  {f.name} = {default!r}{unit}  # {f.metadata['doc']}")
-    return "\n".join(lines)
+            shown = "Table 1's gain" if (sec.name, f.name) == ("controller", "q") else f"`{default!r}`"
+            doc = f.metadata["doc"].replace("|", "\\|")
+            out.append(f"| `{f.name}` | {shown} | {f.metadata.get('unit', '')} | {doc} |")
+        out.append("")
+    return "\n".join(out)

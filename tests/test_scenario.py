@@ -75,3 +75,11 @@ def test_result_files_get_ordinary_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert (p.stat().st_mode & 0o777) == (0o666 & ~mask)
+
+
+def test_docs_scenario_reference_is_current():
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "scenarios.md"
+    # regenerate with: python -c "from cosim.scenario import describe_markdown; open('docs/scenarios.md','w').write(describe_markdown())"
+    assert doc.read_text() == sc.describe_markdown()
