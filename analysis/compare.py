@@ -266,7 +266,7 @@ def diagnose(run) -> dict:
     (px) -- the scale at which it can move a band crossing by a frame -- or, for
     saturation, when any clamp or flag occurred.
     """
-    from cosim.master import AXIS_INDEX, build_optics, table1_stage_params
+    from cosim.master import AXIS_INDEX, build_optics, scenario_stage_params
     from fmus.stage import StageFMU
 
     sc = run.scenario
@@ -275,9 +275,9 @@ def diagnose(run) -> dict:
     step = float(np.hypot(*run.step_vector_px))
     band = settling_band_px(step, c.deadband_px)
     pix_m = float(build_optics(sc).object_pixel_m[0])
-    with StageFMU(table1_stage_params(sc)) as stage:
+    with StageFMU(scenario_stage_params(sc)) as stage:
         p = {k: v.start for k, v in stage.parameters().items()}
-    p.update(table1_stage_params(sc))
+    p.update(scenario_stage_params(sc))
     lin = [d for d in c.dofs if d != "theta"]
     cols = [c.dofs.index(d) for d in lin]
     u = run.vision.command[:, cols] if cols else np.zeros((len(run.vision.t_s), 0))

@@ -150,7 +150,7 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     x/y translation their positions do not enter J, so they sit at the image centre;
     with theta they are spread on a ring of ``AUTO_FEATURE_RING_PX`` around it.
     """
-    from cosim.master import table1_stage_params
+    from cosim.master import scenario_stage_params
 
     c = scenario.controller
     pts = scenario.features.points_px
@@ -168,7 +168,7 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
         objective=objective or scenario.optics.objective,
         q=c.q, l=c.l, l_space="image", latency_frames=int(c.latency_frames), features_px=features,
         dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
-        step_px=float(scenario.step.px) or 50.0, stage_params=dict(table1_stage_params(scenario)),
+        step_px=float(scenario.step.px) or 50.0, stage_params=dict(scenario_stage_params(scenario)),
     )
 
 

@@ -117,7 +117,7 @@ def acquire_scenario_stack(scenario, *, z_offset_m: float = 0.0, progress: bool 
     """
     from cosim.camera import Camera
     from cosim.focal_stack import acquire_focal_stack
-    from cosim.master import build_optics, build_scene, table1_stage_params
+    from cosim.master import build_optics, build_scene, scenario_stage_params
     from fmus.stage import StageFMU
 
     sc = scenario
@@ -130,7 +130,7 @@ def acquire_scenario_stack(scenario, *, z_offset_m: float = 0.0, progress: bool 
                     full_well_e=20000.0 if sc.camera.shot_noise else None)
     truth = truth_stage_z(optics, scene, (0.0, 0.0, 0.0, 0.0), camera.focus_z_m)
     z = stack_z_positions(sc, optics, truth, z_offset_m)
-    with StageFMU(table1_stage_params(sc)) as stage:
+    with StageFMU(scenario_stage_params(sc)) as stage:
         stack = acquire_focal_stack(stage, camera, z)
     return stack, truth, optics
 

@@ -82,7 +82,7 @@ class Run:
         return project_part_points_at_poses(self.part_points_m, poses, build_optics(self.scenario))
 
 
-def table1_stage_params(scenario: Scenario) -> dict:
+def scenario_stage_params(scenario: Scenario) -> dict:
     """FMU parameters implied by the scenario: thermal settings, then the user's overrides."""
     params: dict = {}
     if scenario.thermal.dT_K:
@@ -164,7 +164,7 @@ class Master:
         self.camera = Camera(self.optics, self.scene, seed=sc.run.seed, read_noise_grey=sc.camera.read_noise_grey,
                              full_well_e=20000.0 if sc.camera.shot_noise else None)
         self.tracker = SSDTracker(template_size=sc.features.template_px, search_radius_px=sc.features.search_radius_px)
-        self.stage = StageFMU(table1_stage_params(sc))
+        self.stage = StageFMU(scenario_stage_params(sc))
         self.dof_index = [AXIS_INDEX[d] for d in sc.controller.dofs]
 
     def close(self) -> None:

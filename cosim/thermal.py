@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cosim.master import Run, table1_stage_params
+from cosim.master import Run, scenario_stage_params
 from cosim.scenario import Scenario
 
 
@@ -31,7 +31,7 @@ def encoder_only_drift(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
 
     T = 1.0 / scenario.run.frame_rate_hz
     n = int(round(scenario.run.duration_s * scenario.run.frame_rate_hz)) + 1
-    with StageFMU(table1_stage_params(scenario)) as stage:
+    with StageFMU(scenario_stage_params(scenario)) as stage:
         x0 = np.array(stage.state().x_true[:2])
         drift = [np.zeros(2)]
         for _ in range(n - 1):
@@ -45,9 +45,9 @@ def thermal_summary(run: Run, object_pixel_um: float) -> dict:
 
     sc = run.scenario
     t, drift = encoder_only_drift(sc)
-    with StageFMU(table1_stage_params(sc)) as stage:
+    with StageFMU(scenario_stage_params(sc)) as stage:
         p = {k: v.start for k, v in stage.parameters().items()}
-        p.update(table1_stage_params(sc))
+        p.update(scenario_stage_params(sc))
     alpha = float(p["alpha"])
     expected = np.array([expected_drift_m(t[-1], alpha, float(p[f"{a}.L_thermal"]), float(p["dT_amp"]),
                                           float(p["tau_thermal"])) for a in ("x", "y")])
