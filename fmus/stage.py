@@ -78,6 +78,31 @@ class StageState:
 
 
 @dataclass(frozen=True)
+class StageSamples:
+    """Outputs of the stage at ``n`` successive communication points (:meth:`StageFMU.step_samples`).
+
+    Attributes
+    ----------
+    t_s : numpy.ndarray, shape (n,)
+        Communication times, s (each the previous plus ``h``, as successive :meth:`StageFMU.step` calls give).
+    x_true, x_enc, v, following_error, current : numpy.ndarray, shape (n, 4)
+        Per point and axis X, Y, Z, THETA, as in :class:`StageState`. Read-only views of one buffer.
+    saturated : numpy.ndarray of bool, shape (n, 4)
+    last : StageState
+        The state at the last point (``ticks`` included; the other points do not read ticks).
+    """
+
+    t_s: np.ndarray
+    x_true: np.ndarray
+    x_enc: np.ndarray
+    v: np.ndarray
+    following_error: np.ndarray
+    current: np.ndarray
+    saturated: np.ndarray
+    last: StageState
+
+
+@dataclass(frozen=True)
 class ParameterInfo:
     """One tunable parameter of the model description (start value in its SI unit)."""
 
@@ -217,6 +242,7 @@ class StageFMU:
         self._mode_buf = (fmi2Integer * N_AXES)()
         self._ticks_buf = (fmi2Integer * 1)()
         self._sat_buf = (fmi2Boolean * N_AXES)()
+        self._samples_cache: dict = {}
 
     def _check_names(self, params: Mapping[str, float]) -> None:
         tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
@@ -309,6 +335,22 @@ class StageFMU:
             The outputs (one getReal, one getInteger, one getBoolean).
         """
         comp = self._slave.component
+        self._send_inputs(comp, v_cmd, x_target, mode)
+        status = self._c_do_step(comp, self._time, h, 1)
+        if status > 1:
+            self._raise("fmi2DoStep", status)
+        self._time += h
+        out = np.empty(self._n_out)
+        self._c_get_real(comp, self._vr_out, self._n_out, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
+        self._c_get_bool(comp, self._vr_sat, N_AXES, self._sat_buf)
+        out.flags.writeable = False
+        sat = np.array(self._sat_buf, dtype=bool)
+        sat.flags.writeable = False
+        return StageState(self._time, out[0:4], out[4:8], out[8:12], out[12:16], out[16:20], sat, int(self._ticks_buf[0]))
+
+    def _send_inputs(self, comp, v_cmd, x_target, mode) -> None:
+        """The mode (one setInteger, only when it changes) and the real inputs (one setReal)."""
         if mode is not None:
             modes = [int(mode)] * N_AXES if np.isscalar(mode) else [int(m) for m in mode]
             if len(modes) != N_AXES:
@@ -324,18 +366,73 @@ class StageFMU:
         status = self._c_set_real(comp, self._vr_in, self._n_in, self._in_buf)
         if status > 1:
             self._raise("fmi2SetReal", status)
-        status = self._c_do_step(comp, self._time, h, 1)
-        if status > 1:
-            self._raise("fmi2DoStep", status)
-        self._time += h
-        out = np.empty(self._n_out)
-        self._c_get_real(comp, self._vr_out, self._n_out, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+
+    def _sample_buffers(self, n: int):
+        """ctypes buffers for ``n`` rows of outputs and their per-row arguments (built once per n)."""
+        bufs = self._samples_cache.get(n)
+        if bufs is None:
+            from fmpy.fmi2 import fmi2Boolean, fmi2Real
+
+            real = (fmi2Real * self._n_out * n)()
+            sat = (fmi2Boolean * N_AXES * n)()
+            bufs = (real, sat, list(zip(list(real), list(sat))),
+                    np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat))
+            self._samples_cache[n] = bufs
+        return bufs
+
+    def step_samples(self, h: float, n: int, v_cmd: Sequence[float] | np.ndarray | None = None,
+                     x_target: Sequence[float] | np.ndarray | None = None,
+                     mode: Sequence[int] | int | None = None) -> StageSamples:
+        """``n`` communication steps of ``h`` seconds with the inputs held, outputs read after each.
+
+        The same FMU trajectory and outputs as ``n`` calls of :meth:`step` with these inputs
+        (the FMU holds its inputs between steps, so they are set once; ``ticks`` is read at the
+        last point only): a master that records the stage at ``n`` points per vision frame pays
+        one doStep, one getReal and one getBoolean per point.
+
+        Parameters
+        ----------
+        h : float
+            Communication step, s (>= 0).
+        n : int
+            Number of steps (>= 1).
+        v_cmd, x_target, mode
+            As in :meth:`step`, applied over all ``n`` steps.
+
+        Returns
+        -------
+        StageSamples
+        """
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise FMUParameterError(f"n = {n!r} is not allowed; an integer >= 1 is required", "n")
+        n = int(n)
+        comp = self._slave.component
+        self._send_inputs(comp, v_cmd, x_target, mode)
+        _, _, rows, real_np, sat_np = self._sample_buffers(n)
+        do_step, get_real, get_bool = self._c_do_step, self._c_get_real, self._c_get_bool
+        vr_out, n_out, vr_sat = self._vr_out, self._n_out, self._vr_sat
+        t = self._time
+        times = []
+        for real_row, sat_row in rows:
+            status = do_step(comp, t, h, 1)
+            if status > 1:
+                self._time = t
+                self._raise("fmi2DoStep", status)
+            t += h
+            times.append(t)
+            get_real(comp, vr_out, n_out, real_row)
+            get_bool(comp, vr_sat, N_AXES, sat_row)
+        self._time = t
         self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
-        self._c_get_bool(comp, self._vr_sat, N_AXES, self._sat_buf)
+        out = real_np.copy()
         out.flags.writeable = False
-        sat = np.array(self._sat_buf, dtype=bool)
+        sat = sat_np != 0
         sat.flags.writeable = False
-        return StageState(self._time, out[0:4], out[4:8], out[8:12], out[12:16], out[16:20], sat, int(self._ticks_buf[0]))
+        o = out[-1]
+        last = StageState(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
+        t_s = np.array(times)
+        t_s.flags.writeable = False
+        return StageSamples(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat, last)
 
     def state(self) -> StageState:
         """The outputs now, without stepping."""
