@@ -24,6 +24,21 @@ This module does the same on the camera model's frames:
    with the template's gradient and Gauss-Newton Hessian ``H`` computed once at
    selection. The image is sampled bilinearly; all features iterate together.
 
+**Prediction first.** With a single-level search (``pyramid_levels = 1``) and
+``lk_first`` on (the default), step 1 is skipped for a feature whose LK started at
+the prediction itself converges: its last update is under ``tolerance_px`` within
+``max_iterations``, its residual is at most ``lk_first_residual`` and it ended no
+further than ``search_radius_px`` per axis from the prediction (a shift the coarse
+search could have returned). Any other feature gets the coarse search and a fresh
+LK from its minimum, exactly as without the rule. In the visual servo the
+prediction (last position plus the commanded motion) is within a few tenths of a
+pixel after the first frames of a step, so the rule removes most coarse searches;
+where the two paths both converge they agree to about ``tolerance_px``. A wrong
+local minimum (another texture) has residuals of thousands of grey levels^2 and
+is never accepted; on a texture that repeats within the search radius the rule
+prefers the copy nearest the prediction where the coarse search takes the best
+match. The count of coarse searches run is kept in ``SSDTracker.coarse_searches``.
+
 Both the template and each window are first smoothed by a small Gaussian
 (``presmooth_px``, 0.8 px by default, ``cv2.GaussianBlur`` on the window alone).
 Bilinear interpolation is itself a shift-dependent low-pass filter, so on sharp
@@ -43,8 +58,10 @@ Templates are cut on the pixel grid: a feature asked for at a sub-pixel point
 template is then frame-0 pixels (smoothed as above), not an interpolated copy.
 
 Everything ``track`` reads lies in the rectangles :meth:`SSDTracker.windows`
-returns (each window is copied and smoothed on its own), which is what makes a
-region-of-interest frame give the same result as the full frame.
+returns (whichever path a feature takes: each window is copied and smoothed as a
+whole, the single-level windows stacked into one ``cv2.GaussianBlur`` call, whose
+rows are filtered alike wherever they sit), which is what makes a region-of-interest
+frame give the same result as the full frame.
 """
 from __future__ import annotations
 
@@ -179,12 +196,20 @@ class SSDTracker:
     presmooth_px : float
         Standard deviation (px) of the Gaussian applied to templates and windows
         before matching (0 = none); see the module docstring.
+    lk_first : bool
+        Try LK from the prediction before the coarse search (single-level search
+        only; see "Prediction first" in the module docstring).
+    lk_first_residual : float
+        Largest residual (grey levels^2) at which a converged prediction-first LK
+        is accepted without the coarse search. The default 100 (RMS 10 grey levels)
+        is ten times what tracked features show at sigma = 2 noise and far below a
+        different texture (~3000); a feature above it only costs the coarse search.
     """
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
                  lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
                  rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3,
-                 presmooth_px: float = 0.8):
+                 presmooth_px: float = 0.8, lk_first: bool = True, lk_first_residual: float = 100.0):
         self.template_size = _check_int("template_size", template_size, 4)
         self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
         self.max_features = _check_int("max_features", max_features, 1)
@@ -195,6 +220,9 @@ class SSDTracker:
         self.max_iterations = _check_int("max_iterations", max_iterations, 1)
         self.tolerance_px = _check_float("tolerance_px", tolerance_px, 0.0)
         self.presmooth_px = _check_float("presmooth_px", presmooth_px, 0.0)
+        self.lk_first = bool(lk_first)
+        self.lk_first_residual = _check_float("lk_first_residual", lk_first_residual, 0.0)
+        self.coarse_searches = 0  # features that went through the coarse search in track() (all calls)
         if self.presmooth_px > 5.0:
             raise TrackerError(f"presmooth_px={presmooth_px!r} is not allowed; 0 <= presmooth_px <= 5 px is required")
         # Kernel radius (px): the Gaussian truncated at 2.5 sigma; the same filter on both sides.
@@ -483,31 +511,18 @@ class SSDTracker:
         n = self.n_features
         centres = self._predicted_centres(pred)
         wins = self._raw_windows(centres)
-        ok = np.ones(n, bool)
-        patches, origins, starts = [], [], []
-        for i, (x0, y0, w, hh) in enumerate(wins.tolist()):
-            if x0 < 0 or y0 < 0 or x0 + w > wid or y0 + hh > hgt:
-                ok[i] = False
-                continue
-            got = self._coarse_search(f, i, centres[i], (x0, y0, w, hh))
-            if got is None:
-                ok[i] = False
-                continue
-            patches.append(got[0])
-            origins.append(got[1])
-            starts.append(got[2])
+        ok = ((wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid)
+              & (wins[:, 1] + wins[:, 3] <= hgt))
         pos = pred.copy()
         res = np.full(n, np.nan)
         ang = self._angles.copy()
         idx = np.flatnonzero(ok)
         if len(idx):
-            origin = np.array(origins, float)
-            pstack = np.stack(patches)
-            if self.rotation:
-                p_c, p_a, r_i, inside = self._refine_rigid(pstack, idx, np.array(starts), self._angles[idx])
+            if self.pyramid_levels == 1:
+                origin, p_c, p_a, r_i, inside = self._track_single(f, wins, idx, centres)
             else:
-                p_c, r_i, inside = self._refine_translation(pstack, idx, np.array(starts))
-                p_a = np.zeros(len(idx))
+                origin, p_c, p_a, r_i, inside, idx = self._track_pyramid(f, wins, idx, centres, ok)
+        if len(idx):
             c, s = np.cos(p_a), np.sin(p_a)
             off = self._offsets[idx]
             pos[idx] = origin + p_c + np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
@@ -523,28 +538,90 @@ class SSDTracker:
         out_pos = np.where(keep[:, None] | np.isfinite(res)[:, None], pos, pred)
         return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n))
 
-    def _coarse_search(self, f, i, centre, win):
-        """Level-0 patch (smoothed), its frame origin, and the integer template centre of the
-        SSD minimum in patch coordinates; None if the patch would leave the window."""
-        x0, y0, w, hh = win
-        t, h = self.template_size, self._half
-        if self.pyramid_levels > 1:
-            est = self._pyramid_search(f, i, centre, win)
-            m = self._fine_margin(2)  # finest level: +-2 px around the pyramid's estimate
-            px0, py0 = (int(v) for v in np.round(est - h) - m)
-            size = t + 2 * m
-            if px0 < x0 or py0 < y0 or px0 + size > x0 + w or py0 + size > y0 + hh:
-                return None
-            patch = self._smooth(f[py0:py0 + size, px0:px0 + size])
+    def _refine(self, patches, idx, starts, angles):
+        """LK of the features ``idx`` in ``patches`` from ``starts`` (patch coordinates);
+        returns (centres, angles, residuals, inside, converged)."""
+        if self.rotation:
+            return self._refine_rigid(patches, idx, starts, angles)
+        c, r, inside, conv = self._refine_translation(patches, idx, starts)
+        return c, np.zeros(len(idx)), r, inside, conv
+
+    def _track_single(self, f, wins, idx, centres):
+        """Single-level search of the features ``idx`` (windows inside the frame): the windows
+        smoothed in one call, LK from the prediction, the coarse search where that is not
+        accepted (module docstring). Returns (origins, centres, angles, residuals, inside)."""
+        w, hh = int(wins[0, 2]), int(wins[0, 3])  # all windows have one size at a single level
+        m = len(idx)
+        raw = np.empty((m * hh, w), np.float32)
+        for j, (x0, y0) in enumerate(wins[idx, :2].tolist()):
+            raw[j * hh:(j + 1) * hh] = f[y0:y0 + hh, x0:x0 + w]
+        # One blur for all windows stacked vertically: rows closer than the kernel radius to a
+        # window's edge mix with the neighbour, but no path reads them (LK and the coarse search
+        # keep off the outer ``_rk`` rows and columns); every other row equals the window's own blur.
+        patches = self._smooth(raw).reshape(m, hh, w)
+        origin = wins[idx, :2].astype(float)
+        angles = self._angles[idx]
+        if self.lk_first:
+            starts = centres[idx] - origin
+            c, a, r, inside, conv = self._refine(patches, idx, starts, angles)
+            accept = inside & conv & (r <= self.lk_first_residual)
+            accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
+            redo = np.flatnonzero(~accept)
         else:
-            px0, py0 = x0, y0
-            patch = self._smooth(f[y0:y0 + hh, x0:x0 + w])
+            c, a = np.empty((m, 2)), np.empty(m)
+            r, inside = np.empty(m), np.empty(m, bool)
+            redo = np.arange(m)
+        if len(redo):
+            self.coarse_searches += len(redo)
+            sub_p = patches[redo] if len(redo) < m else patches
+            starts = np.array([self._coarse_min(sub_p[j], int(i)) for j, i in enumerate(idx[redo].tolist())])
+            c[redo], a[redo], r[redo], inside[redo], _ = self._refine(sub_p, idx[redo], starts, angles[redo])
+        return origin, c, a, r, inside
+
+    def _track_pyramid(self, f, wins, idx, centres, ok):
+        """Coarse-to-fine search then LK, one feature at a time (``pyramid_levels > 1``).
+        Returns (origins, centres, angles, residuals, inside, idx); ``ok`` is updated in place."""
+        patches, origins, starts = [], [], []
+        for i in idx.tolist():
+            got = self._coarse_search(f, i, centres[i], tuple(int(v) for v in wins[i]))
+            if got is None:
+                ok[i] = False
+                continue
+            patches.append(got[0])
+            origins.append(got[1])
+            starts.append(got[2])
+        self.coarse_searches += len(idx)
+        idx = np.flatnonzero(ok)
+        if not len(idx):
+            return None, None, None, None, None, idx
+        c, a, r, inside, _ = self._refine(np.stack(patches), idx, np.array(starts, float), self._angles[idx])
+        return np.array(origins, float), c, a, r, inside, idx
+
+    def _coarse_min(self, patch, i):
+        """Integer template centre (patch coordinates) of the SSD minimum over the shifts of a
+        smoothed single-level window (``cv2.matchTemplate``, TM_SQDIFF)."""
+        h = self._half
         b = self._rk + _LK_MARGIN_PX - 1  # first template top-left examined (ring then dropped)
         sub = patch[b:patch.shape[0] - b, b:patch.shape[1] - b]
         ssd = cv2.matchTemplate(sub, self._match_templates[i], cv2.TM_SQDIFF)
         # The outer ring of shifts is not a candidate: it keeps 1 px for the refinement.
         _, _, loc, _ = cv2.minMaxLoc(ssd[1:-1, 1:-1])
-        return patch, (px0, py0), (b + 1 + loc[0] + h, b + 1 + loc[1] + h)
+        return (b + 1 + loc[0] + h, b + 1 + loc[1] + h)
+
+    def _coarse_search(self, f, i, centre, win):
+        """Pyramid search: level-0 patch (smoothed) around the pyramid's estimate, its frame
+        origin, and the integer template centre of the SSD minimum in patch coordinates;
+        None if the patch would leave the window."""
+        x0, y0, w, hh = win
+        t, h = self.template_size, self._half
+        est = self._pyramid_search(f, i, centre, win)
+        m = self._fine_margin(2)  # finest level: +-2 px around the pyramid's estimate
+        px0, py0 = (int(v) for v in np.round(est - h) - m)
+        size = t + 2 * m
+        if px0 < x0 or py0 < y0 or px0 + size > x0 + w or py0 + size > y0 + hh:
+            return None
+        patch = self._smooth(f[py0:py0 + size, px0:px0 + size])
+        return patch, (px0, py0), self._coarse_min(patch, i)
 
     def _pyramid_search(self, f, i, centre, win) -> np.ndarray:
         x0, y0, w, hh = win
@@ -575,7 +652,8 @@ class SSDTracker:
     def _refine_translation(self, patches, idx, centres):
         """Translation-only IC-LK in patch coordinates. The warped template is one bilinear
         sub-pixel patch per feature (``cv2.getRectSubPix``, float weights: within 1e-3 grey
-        of exact bilinear). Returns (centres, residuals, inside)."""
+        of exact bilinear). Returns (centres, residuals, inside, converged): converged when
+        the last update moved the feature less than ``tolerance_px``."""
         n, t = len(idx), self.template_size
         gain, tmpl = self._gain[idx], self._templates[idx]
         lo = self._rk  # first unsmeared pixel of a patch
@@ -583,6 +661,7 @@ class SSDTracker:
         c = centres.astype(float)  # a copy
         inside = np.ones(n, bool)
         res = np.full(n, np.nan)
+        conv = np.zeros(n, bool)
         k = np.arange(n)  # features still iterating
         tol2 = self.tolerance_px ** 2
         warped = np.empty((n, t, t), np.float32)
@@ -603,15 +682,16 @@ class SSDTracker:
             dp = np.matmul(gain[k] if m < n else gain, e[:, :, None].astype(np.float64))[:, :, 0]
             c[k] -= dp
             moving = np.einsum("nk,nk->n", dp, dp) >= tol2
+            conv[k[~moving]] = True
             if not moving.any():
                 break
             k = k[moving]
         res[~inside] = np.nan
-        return c, res, inside
+        return c, res, inside, conv
 
     def _refine_rigid(self, patches, idx, centres, angles):
         """IC-LK over (t_x, t_y, theta) in patch coordinates: W(x; p) = R(theta) x + t, updated
-        by W <- W o W(dp)^-1. Returns (centres, angles, residuals, inside)."""
+        by W <- W o W(dp)^-1. Returns (centres, angles, residuals, inside, converged)."""
         c = centres.astype(float)
         a = angles.astype(float)
         gain, tmpl = self._gain[idx], self._templates[idx]
@@ -622,6 +702,7 @@ class SSDTracker:
         inside = np.ones(n, bool)
         res = np.full(n, np.nan)
         u, v = self._u, self._v
+        conv = np.zeros(n, bool)
         k = np.arange(n)
         tol2 = self.tolerance_px ** 2
         for _ in range(self.max_iterations):
@@ -648,11 +729,12 @@ class SSDTracker:
             c[k, 0] -= cs * dp[:, 0] - sn * dp[:, 1]
             c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
             moving = dp[:, 0] ** 2 + dp[:, 1] ** 2 >= tol2
+            conv[k[~moving]] = True
             if not moving.any():
                 break
             k = k[moving]
         res[~inside] = np.nan
-        return c, a, res, inside
+        return c, a, res, inside, conv
 
     # ------------------------------------------------------------------ error
     def error(self, desired_px, deadband_px: float = 0.0, mode: str = "feature") -> np.ndarray:
