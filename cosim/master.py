@@ -300,12 +300,19 @@ class Master:
             v_cmd[:] = 0.0
             v_cmd[self.dof_index] = u_apply
             t0 = time.perf_counter()
-            for _ in range(substeps):
-                if focus is None:
-                    state = self.stage.step(T / substeps, v_cmd=v_cmd)
-                else:
-                    state = self.stage.step(T / substeps, v_cmd=v_cmd, x_target=focus.x_target, mode=FocusLoop.MODES)
-                record_stage(state)
+            # The frame's `substeps` communication steps in one call (StageFMU.step_samples: the
+            # same FMU trajectory and stage-rate records as `substeps` step() calls, inputs set once).
+            if focus is None:
+                smp = self.stage.step_samples(T / substeps, substeps, v_cmd=v_cmd)
+            else:
+                smp = self.stage.step_samples(T / substeps, substeps, v_cmd=v_cmd, x_target=focus.x_target,
+                                              mode=FocusLoop.MODES)
+            state = smp.last
+            st_t.extend(smp.t_s.tolist())
+            st_true.extend(smp.x_true)
+            st_enc.extend(smp.x_enc)
+            st_cur.extend(smp.current)
+            st_sat.extend(smp.saturated)
             tim["fmu"].append(time.perf_counter() - t0)
             if bar is not None:
                 bar.update(1)
