@@ -166,6 +166,8 @@ class Camera:
         self._pyramid: list[np.ndarray] = []
         self._levels: OrderedDict = OrderedDict()
         self.rasterizations = 0  # how many windows were rasterized (for benchmarks and tests)
+        self._map_memo = None  # (key, _level_map result) of the last frame
+        self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
 
     # ------------------------------------------------------------------ public
 
@@ -198,6 +200,30 @@ class Camera:
             grey = self._grey_block(state, 0, 0, self.width, self.height)
             return self._add_noise(grey, self._bank[oy:oy + self.height, ox:ox + self.width], negative)
         frame = np.zeros((self.height, self.width), np.uint8)
+        if state[2] is not None:
+            # Flat scene: blocks of one width resampled into one array, one above the other, so the
+            # noise is one pass over them all (every operation is per pixel: same pixels as block by block).
+            by_width: dict = {}
+            for b in blocks:
+                by_width.setdefault(b[2], []).append(b)
+            for w, group in by_width.items():
+                grey = np.empty((sum(b[3] for b in group), w), np.float32)
+                r = 0
+                for x0, y0, _, h in group:
+                    self._sample(state[2], state[0], x0, y0, w, h, out=grey[r:r + h])
+                    r += h
+                bank = self._bank
+                if len(group) == 1:
+                    x0, y0, _, h = group[0]
+                    noise = bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w]
+                else:
+                    noise = np.concatenate([bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w] for x0, y0, _, h in group])
+                out = self._add_noise(grey, noise, negative)
+                r = 0
+                for x0, y0, _, h in group:
+                    frame[y0:y0 + h, x0:x0 + w] = out[r:r + h]
+                    r += h
+            return frame
         for x0, y0, w, h in blocks:
             grey = self._grey_block(state, x0, y0, w, h)
             frame[y0:y0 + h, x0:x0 + w] = self._add_noise(
@@ -267,9 +293,10 @@ class Camera:
         pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, self.optics.magnification,
                                self.optics.pixel_pitch_m, self.optics.image_size)
         dx, dy = self.raster_pixel_m
-        ji = np.column_stack((pts[:, 0] / dx, -pts[:, 1] / dy))  # J = p_x / dx, I = -p_y / dy
-        return np.array([[ji[1, 0] - ji[0, 0], ji[2, 0] - ji[0, 0], ji[0, 0]],
-                         [ji[1, 1] - ji[0, 1], ji[2, 1] - ji[0, 1], ji[0, 1]]])
+        (x0, y0), (x1, y1), (x2, y2) = pts.tolist()
+        j0, j1, j2 = x0 / dx, x1 / dx, x2 / dx  # J = p_x / dx
+        i0, i1, i2 = -y0 / dy, -y1 / dy, -y2 / dy  # I = -p_y / dy
+        return np.array([[j1 - j0, j2 - j0, j0], [i1 - i0, i2 - i0, i0]])
 
     def _sigma_raster(self, sigma_obj_m) -> tuple[float, float]:
         """Raster-sample σ (x, y) of optics σ (metres) with the pixel box in quadrature."""
@@ -277,10 +304,12 @@ class Camera:
 
     def _ensure_window(self, m_global, guard):
         w, h = self.width, self.height
-        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, h - 0.5, 1], [w - 0.5, h - 0.5, 1]])
-        ji = corners @ m_global.T
-        j_lo, i_lo = ji.min(axis=0) - guard
-        j_hi, i_hi = ji.max(axis=0) + guard
+        (a, b, c), (d, e, f) = m_global.tolist()
+        corners = ((-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5))
+        js = [a * x + b * y + c for x, y in corners]
+        is_ = [d * x + e * y + f for x, y in corners]
+        j_lo, i_lo = min(js) - guard, min(is_) - guard
+        j_hi, i_hi = max(js) + guard, max(is_) + guard
         if self._window is not None:
             gi0, gj0, ny, nx = self._window
             if j_lo >= gj0 and i_lo >= gi0 and j_hi <= gj0 + nx - 1 and i_hi <= gi0 + ny - 1:
@@ -334,7 +363,7 @@ class Camera:
             del self._levels[next(q for q in self._levels if q[0] == "exact")]
         return lv
 
-    def _sample(self, lv, m_window, x0, y0, w, h) -> np.ndarray:
+    def _sample(self, lv, m_window, x0, y0, w, h, out=None) -> np.ndarray:
         """Bilinear resampling of a level at the pixels of block (x0, y0, w, h); float32 (h, w).
 
         Translation (theta = 0, integer stride): ``cv2.warpAffine`` with the offset rounded
@@ -344,39 +373,66 @@ class Camera:
         (same 1/32 grid) with maps computed per pixel from absolute pixel coordinates.
         """
         arr, k = lv
-        m = m_window / (2.0 ** k)
-        stride = self.oversample / (2.0 ** k)
-        s = int(round(stride))
-        tol = 1e-9
-        if (abs(stride - s) < tol and s >= 1 and abs(m[0, 0] - s) < tol and abs(m[1, 1] - s) < tol
-                and abs(m[0, 1]) < tol and abs(m[1, 0]) < tol):
-            tx = round(m[0, 2] * _INTER_TAB) / _INTER_TAB + s * x0
-            ty = round(m[1, 2] * _INTER_TAB) / _INTER_TAB + s * y0
-            return cv2.warpAffine(arr, np.array([[s, 0.0, tx], [0.0, s, ty]]), (w, h),
+        m, tr = self._level_map(k, m_window)
+        if tr is not None:
+            s, tx, ty = tr
+            return cv2.warpAffine(arr, np.array([[s, 0.0, tx + s * x0], [0.0, s, ty + s * y0]]), (w, h), dst=out,
                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
         cols = np.arange(x0, x0 + w, dtype=np.float64)[None, :]
         rows = np.arange(y0, y0 + h, dtype=np.float64)[:, None]
         mx = np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32))
         my = np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32))
-        return cv2.remap(arr, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.remap(arr, mx, my, dst=out, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    @staticmethod
+    def _level_map_uncached(k, m_window, oversample):
+        m = m_window / (2.0 ** k)
+        stride = oversample / (2.0 ** k)
+        s = int(round(stride))
+        tol = 1e-9
+        if (abs(stride - s) < tol and s >= 1 and abs(m[0, 0] - s) < tol and abs(m[1, 1] - s) < tol
+                and abs(m[0, 1]) < tol and abs(m[1, 0]) < tol):
+            return m, (s, round(m[0, 2] * _INTER_TAB) / _INTER_TAB, round(m[1, 2] * _INTER_TAB) / _INTER_TAB)
+        return m, None
+
+    def _level_map(self, k, m_window):
+        """The pixel -> level-sample map of level ``k`` and, for a pure translation with an integer
+        stride, ``(s, tx, ty)``: stride and offset rounded to OpenCV's 1/32-sample grid (else None).
+        Memoized for the last ``m_window`` (every block of a frame asks for the same)."""
+        key = (k, m_window.tobytes())
+        if self._map_memo is None or self._map_memo[0] != key:
+            self._map_memo = (key, self._level_map_uncached(k, m_window, self.oversample))
+        return self._map_memo[1]
 
     def _frame_state(self, pose):
         """Per-frame work shared by all blocks: the window affine, and the blur level (flat scenes)."""
         m_global = self._affine(pose)
         z_stage = pose[2]
-        opt = self.optics
         for _ in range(2):  # a height scene's dz range is known only once its window is rasterized
-            hmin, hmax = self._height_range
-            dz_max = max(abs(z_stage + hmin - self.focus_z_m), abs(z_stage + hmax - self.focus_z_m))
-            guard = 4.0 * max(self._sigma_raster(float(opt.blur_sigma_m(dz_max)))) + 3.0 + self.oversample
+            guard, sig = self._blur_at(z_stage)
             if not self._ensure_window(m_global, guard):
                 break
         gi0, gj0, _, _ = self._window
-        m_window = m_global - np.array([[0.0, 0.0, gj0], [0.0, 0.0, gi0]])
+        m_window = m_global
+        m_window[0, 2] -= gj0
+        m_window[1, 2] -= gi0
         if self._height is None:
-            sig = quantized_sigma_m(float(opt.blur_sigma_m(-(z_stage - self.focus_z_m))))
             return m_window, z_stage, self._level(("exact", sig), sig)
         return m_window, z_stage, None
+
+    def _blur_at(self, z_stage):
+        """``(guard, sigma)`` at stage Z: the raster guard (samples) for the largest defocus over
+        the scene's height range, and the quantized PSF σ (metres) of the part plane. Memoized
+        for the last (Z, focus, height range): a stage holding Z does not recompute them."""
+        key = (z_stage, self.focus_z_m, self._height_range)
+        if self._blur_memo is None or self._blur_memo[0] != key:
+            opt = self.optics
+            hmin, hmax = self._height_range
+            dz_max = max(abs(z_stage + hmin - self.focus_z_m), abs(z_stage + hmax - self.focus_z_m))
+            guard = 4.0 * max(self._sigma_raster(float(opt.blur_sigma_m(dz_max)))) + 3.0 + self.oversample
+            sig = quantized_sigma_m(float(opt.blur_sigma_m(-(z_stage - self.focus_z_m))))
+            self._blur_memo = (key, guard, sig)
+        return self._blur_memo[1], self._blur_memo[2]
 
     def _grey_block(self, state, x0, y0, w, h) -> np.ndarray:
         """Noise-free grey levels (float32, a fresh array) of the pixel block (x0, y0, w, h)."""
