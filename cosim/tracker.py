@@ -65,6 +65,7 @@ frame give the same result as the full frame.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -444,6 +445,8 @@ class SSDTracker:
         return p
 
     def _predicted_centres(self, pred: np.ndarray) -> np.ndarray:
+        if not self.rotation:  # angles stay 0: R(0) offset is the offset
+            return pred - self._offsets
         c, s = np.cos(self._angles), np.sin(self._angles)
         ox, oy = self._offsets[:, 0], self._offsets[:, 1]
         return pred - np.column_stack((c * ox - s * oy, s * ox + c * oy))
@@ -523,9 +526,11 @@ class SSDTracker:
             else:
                 origin, p_c, p_a, r_i, inside, idx = self._track_pyramid(f, wins, idx, centres, ok)
         if len(idx):
-            c, s = np.cos(p_a), np.sin(p_a)
             off = self._offsets[idx]
-            pos[idx] = origin + p_c + np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+            if self.rotation:
+                c, s = np.cos(p_a), np.sin(p_a)
+                off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+            pos[idx] = origin + p_c + off
             res[idx] = r_i
             ang[idx] = p_a
             ok[idx] = inside
@@ -656,36 +661,49 @@ class SSDTracker:
         the last update moved the feature less than ``tolerance_px``."""
         n, t = len(idx), self.template_size
         gain, tmpl = self._gain[idx], self._templates[idx]
+        half = self._half
         lo = self._rk  # first unsmeared pixel of a patch
         hi_tl = patches.shape[1] - 1 - self._rk - t  # last template top-left floor() with its +1 neighbour
         c = centres.astype(float)  # a copy
         inside = np.ones(n, bool)
-        res = np.full(n, np.nan)
         conv = np.zeros(n, bool)
-        k = np.arange(n)  # features still iterating
+        res = np.full(n, np.nan)
+        active = list(range(n))  # features still iterating
         tol2 = self.tolerance_px ** 2
         warped = np.empty((n, t, t), np.float32)
+        flat_w = warped.reshape(n, -1)
         size = (t, t)
         for _ in range(self.max_iterations):
-            tli = np.floor(c[k] - self._half)  # the template's top-left pixel, floor()
-            good = ((tli >= lo) & (tli <= hi_tl)).all(axis=1)
-            if not good.all():
-                inside[k[~good]] = False
-                k = k[good]
-                if not len(k):
-                    break
-            m = len(k)
-            for j, (x, y) in zip(k.tolist(), c[k].tolist()):
-                cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
-            e = (warped.reshape(n, -1) - tmpl)[k] if m < n else warped.reshape(n, -1) - tmpl
-            res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
-            dp = np.matmul(gain[k] if m < n else gain, e[:, :, None].astype(np.float64))[:, :, 0]
-            c[k] -= dp
-            moving = np.einsum("nk,nk->n", dp, dp) >= tol2
-            conv[k[~moving]] = True
-            if not moving.any():
+            cl = c.tolist()
+            k = []
+            for j in active:
+                x, y = cl[j]
+                # the template's top-left pixel, floor(), must keep its bilinear neighbours unsmeared
+                if lo <= math.floor(x - half) <= hi_tl and lo <= math.floor(y - half) <= hi_tl:
+                    cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
+                    k.append(j)
+                else:
+                    inside[j] = False
+            if not k:
                 break
-            k = k[moving]
+            if len(k) == n:
+                e = flat_w - tmpl
+                dp = np.matmul(gain, e[:, :, None].astype(np.float64))[:, :, 0]
+                res[:] = np.einsum("np,np->n", e, e) / e.shape[1]
+                c -= dp
+            else:
+                ka = np.array(k)
+                e = flat_w[ka] - tmpl[ka]
+                dp = np.matmul(gain[ka], e[:, :, None].astype(np.float64))[:, :, 0]
+                res[ka] = np.einsum("np,np->n", e, e) / e.shape[1]
+                c[ka] -= dp
+            moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
+            active = [j for j, mv in zip(k, moving) if mv]
+            for j, mv in zip(k, moving):
+                if not mv:
+                    conv[j] = True
+            if not active:
+                break
         res[~inside] = np.nan
         return c, res, inside, conv
 
