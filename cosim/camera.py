@@ -274,7 +274,8 @@ class Camera:
         for k, r in enumerate(rois):
             try:
                 x0, y0, w, h = r
-                ints = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (x0, y0, w, h))
+                ints = ((type(x0) is int and type(y0) is int and type(w) is int and type(h) is int)  # the usual case
+                        or all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (x0, y0, w, h)))
             except (TypeError, ValueError):
                 ints = False
             if not ints or w < 1 or h < 1:

@@ -241,6 +241,7 @@ class SSDTracker:
 
     # ------------------------------------------------------------------ state
     def _clear(self):
+        self._win_memo = None  # (prediction bytes, centres, windows) of the last windows() call
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, 3 if self.rotation else 2, self.template_size ** 2))
@@ -489,8 +490,13 @@ class SSDTracker:
         renders only these and ``track`` then gives the same result as on the full
         frame. They are not clipped: a rectangle reaching outside the frame means that
         feature will be reported lost (and nothing of it is read)."""
-        c = self._predicted_centres(self._predicted(predicted))
-        return [tuple(w) for w in self._raw_windows(c).tolist()]
+        pred = self._predicted(predicted)
+        c = self._predicted_centres(pred)
+        wins = self._raw_windows(c)
+        # track() with the same prediction (the master's next call) reuses these; select() and
+        # track() clear it, since both change what the centres depend on
+        self._win_memo = (pred.tobytes(), c, wins)
+        return [tuple(w) for w in wins.tolist()]
 
     # --------------------------------------------------------------- tracking
     def track(self, frame, predicted=None) -> TrackResult:
@@ -512,10 +518,14 @@ class SSDTracker:
         hgt, wid = f.shape
         pred = self._predicted(predicted)
         n = self.n_features
-        centres = self._predicted_centres(pred)
-        wins = self._raw_windows(centres)
-        ok = ((wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid)
-              & (wins[:, 1] + wins[:, 3] <= hgt))
+        memo, self._win_memo = self._win_memo, None
+        if memo is not None and memo[0] == pred.tobytes():
+            centres, wins = memo[1], memo[2]
+        else:
+            centres = self._predicted_centres(pred)
+            wins = self._raw_windows(centres)
+        ok = np.array([x0 >= 0 and y0 >= 0 and x0 + w <= wid and y0 + hh <= hgt
+                       for x0, y0, w, hh in wins.tolist()], dtype=bool)
         pos = pred.copy()
         res = np.full(n, np.nan)
         ang = self._angles.copy()
