@@ -78,6 +78,14 @@ __all__ = ["SSDTracker", "TrackResult", "TrackerError", "FlatTemplateError", "ap
 # Extra pixels around the integer-shift footprint of a window, per side: one for
 # the bilinear neighbours of sub-pixel samples, one of slack for LK's last half pixel.
 _LK_MARGIN_PX = 2
+# Iterations the prediction-first LK gets to converge: from a prediction within a few tenths of a
+# pixel it takes 2 (the second confirms the first), rarely 3; a start outside LK's basin is handed to
+# the coarse search after these instead of after max_iterations.
+_LK_FIRST_ITERATIONS = 3
+# ... and a first update larger than this (px, either axis), or a residual at the prediction already
+# above ``lost_residual``, says the prediction is not within LK's reliable reach: the coarse search
+# takes over at once (one iteration spent, not three).
+_LK_FIRST_STEP_PX = 1.0
 
 
 class TrackerError(ValueError):
@@ -553,12 +561,16 @@ class SSDTracker:
         out_pos = np.where(keep[:, None] | np.isfinite(res)[:, None], pos, pred)
         return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n))
 
-    def _refine(self, patches, idx, starts, angles):
-        """LK of the features ``idx`` in ``patches`` from ``starts`` (patch coordinates);
-        returns (centres, angles, residuals, inside, converged)."""
+    def _refine(self, patches, idx, starts, angles, iterations=None, first=None):
+        """LK of the features ``idx`` in ``patches`` from ``starts`` (patch coordinates), at most
+        ``iterations`` (default ``max_iterations``). With ``first = (step_px, residual)`` a feature
+        whose first update exceeds ``step_px`` on either axis, or whose residual at the start
+        exceeds ``residual``, stops there, unconverged. Returns (centres, angles, residuals,
+        inside, converged)."""
+        it = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
         if self.rotation:
-            return self._refine_rigid(patches, idx, starts, angles)
-        c, r, inside, conv = self._refine_translation(patches, idx, starts)
+            return self._refine_rigid(patches, idx, starts, angles, it, first)
+        c, r, inside, conv = self._refine_translation(patches, idx, starts, it, first)
         return c, np.zeros(len(idx)), r, inside, conv
 
     def _track_single(self, f, wins, idx, centres):
@@ -578,7 +590,8 @@ class SSDTracker:
         angles = self._angles[idx]
         if self.lk_first:
             starts = centres[idx] - origin
-            c, a, r, inside, conv = self._refine(patches, idx, starts, angles)
+            c, a, r, inside, conv = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
+                                                 (_LK_FIRST_STEP_PX, self.lost_residual))
             accept = inside & conv & (r <= self.lk_first_residual)
             accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
             redo = np.flatnonzero(~accept)
@@ -664,7 +677,7 @@ class SSDTracker:
             est = origin + s * (a0 + np.array(loc) + h) - delta
         return est
 
-    def _refine_translation(self, patches, idx, centres):
+    def _refine_translation(self, patches, idx, centres, iterations, first=None):
         """Translation-only IC-LK in patch coordinates. The warped template is one bilinear
         sub-pixel patch per feature (``cv2.getRectSubPix``, float weights: within 1e-3 grey
         of exact bilinear). Returns (centres, residuals, inside, converged): converged when
@@ -683,7 +696,7 @@ class SSDTracker:
         warped = np.empty((n, t, t), np.float32)
         flat_w = warped.reshape(n, -1)
         size = (t, t)
-        for _ in range(self.max_iterations):
+        for it in range(iterations):
             cl = c.tolist()
             k = []
             for j in active:
@@ -708,16 +721,19 @@ class SSDTracker:
                 res[ka] = np.einsum("np,np->n", e, e) / e.shape[1]
                 c[ka] -= dp
             moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
-            active = [j for j, mv in zip(k, moving) if mv]
             for j, mv in zip(k, moving):
                 if not mv:
                     conv[j] = True
+            if it == 0 and first is not None:
+                far = ((np.abs(dp).max(axis=1) > first[0]) | (res[k] > first[1])).tolist()
+                moving = [mv and not fa for mv, fa in zip(moving, far)]
+            active = [j for j, mv in zip(k, moving) if mv]
             if not active:
                 break
         res[~inside] = np.nan
         return c, res, inside, conv
 
-    def _refine_rigid(self, patches, idx, centres, angles):
+    def _refine_rigid(self, patches, idx, centres, angles, iterations, first=None):
         """IC-LK over (t_x, t_y, theta) in patch coordinates: W(x; p) = R(theta) x + t, updated
         by W <- W o W(dp)^-1. Returns (centres, angles, residuals, inside, converged)."""
         c = centres.astype(float)
@@ -733,7 +749,7 @@ class SSDTracker:
         conv = np.zeros(n, bool)
         k = np.arange(n)
         tol2 = self.tolerance_px ** 2
-        for _ in range(self.max_iterations):
+        for it in range(iterations):
             cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
             x = c[k, 0, None] + cs * u - sn * v
             y = c[k, 1, None] + sn * u + cs * v
@@ -758,6 +774,8 @@ class SSDTracker:
             c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
             moving = dp[:, 0] ** 2 + dp[:, 1] ** 2 >= tol2
             conv[k[~moving]] = True
+            if it == 0 and first is not None:
+                moving &= (np.abs(dp[:, :2]).max(axis=1) <= first[0]) & (res[k] <= first[1])
             if not moving.any():
                 break
             k = k[moving]
