@@ -6,10 +6,16 @@ Real-time factor = simulated seconds per wall second, of the whole run (feature
 selection on frame 0 included; the parts are built beforehand: FMU loaded, scene
 rasterized) and of the per-frame loop alone, for full 640x480
 frames (goal >= 20x) and ROI mode (goal >= 100x), with the median cost per frame
-of each part (FMU, render, track, control). Printed beside two baselines run in
-the same process: the bare FMU loop alone (one set/doStep/get per frame, no
-vision) and cv2.matchTemplate of five 16x16 templates over a full frame, the
-plain way to find five features with no tracker state.
+of each part (FMU, render, track, control; render includes the tracker's
+windows() call) and the tracker's coarse searches per frame. Printed beside
+baselines run in the same process: the same ROI loop with the tracker's
+prediction-first LK off (the coarse SSD search for every feature in every frame,
+as before it), the bare FMU loop alone (one set/doStep/get per frame, no vision)
+and cv2.matchTemplate of five 16x16 templates over a full frame, the plain way to
+find five features with no tracker state.
+
+The machine is shared: the load average is printed with the figures, and the
+in-process baselines are the fair comparison when it is not idle.
 """
 from __future__ import annotations
 
@@ -26,18 +32,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 
-def loop_rtf(render: str, objective: str, samples: int) -> tuple[float, dict]:
+def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True) -> tuple:
+    """(RTF of the whole run, median part timings, RTF of the frame loop, coarse searches per frame)."""
     from cosim import scenario
     from cosim.master import Master
 
     sc = scenario.load(None, [f"optics.objective={objective}", f"run.render={render}",
                               f"run.stage_samples_per_frame={samples}"])
     with Master(sc) as m:
+        m.tracker.lk_first = lk_first
         m.camera.render(np.zeros(4), 0)  # rasterize the scene once, outside the timing
         t0 = time.perf_counter()
         run = m.run()
         wall = time.perf_counter() - t0
-    return run.vision.t_s[-1] / wall, run.timings_s, (len(run.vision.t_s) / 30) / run.timings_s["loop_s"]
+        coarse = m.tracker.coarse_searches / len(run.vision.t_s)
+    return (run.vision.t_s[-1] / wall, run.timings_s, (len(run.vision.t_s) / 30) / run.timings_s["loop_s"],
+            coarse)
 
 
 def fmu_only_rtf(frames: int = 301) -> float:
@@ -72,20 +82,28 @@ def main() -> None:
     args = ap.parse_args()
     cpu = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
                 if l.startswith("model name")), platform.processor())
-    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}; objective {args.objective}, "
-          f"medians of {args.repeats} runs of the 1 s step (31 frames)")
+    load = os.getloadavg()[0]
+    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, load average {load:.2f}; "
+          f"objective {args.objective}, medians of {args.repeats} runs of the 1 s step (31 frames)")
+    configs = [("full", 10, True, ">= 20x"), ("full", 1, True, ">= 20x"), ("roi", 10, True, ">= 100x"),
+               ("roi", 1, True, ">= 100x"), ("roi", 10, False, "baseline")]
+    results = {c: [] for c in configs}
+    for _ in range(args.repeats):  # configurations interleaved, so a change of load hits them alike
+        for c in configs:
+            results[c].append(loop_rtf(c[0], args.objective, c[1], lk_first=c[2]))
     rows = []
-    for render, goal in (("full", 20), ("roi", 100)):
-        for samples in (10, 1):
-            res = [loop_rtf(render, args.objective, samples) for _ in range(args.repeats)]
-            rtf = statistics.median(r[0] for r in res)
-            rtf_loop = statistics.median(r[2] for r in res)
-            parts = {k: statistics.median(r[1][k] for r in res) * 1e6 for k in ("fmu", "render", "track", "control")}
-            rows.append([f"{render}, {samples} stage sample(s)/frame", f"{rtf:.1f}x", f"{rtf_loop:.1f}x", f">= {goal}x",
-                         *(f"{parts[k]:.0f}" for k in ("fmu", "render", "track", "control"))])
+    for (render, samples, lk_first, goal), res in results.items():
+        rtf = statistics.median(r[0] for r in res)
+        rtf_loop = statistics.median(r[2] for r in res)
+        parts = {k: statistics.median(r[1][k] for r in res) * 1e6 for k in ("fmu", "render", "track", "control")}
+        name = f"{render}, {samples} stage sample(s)/frame" + ("" if lk_first else ", coarse search always")
+        rows.append([name, f"{rtf:.1f}x", f"{rtf_loop:.1f}x", goal,
+                     *(f"{parts[k]:.0f}" for k in ("fmu", "render", "track", "control")),
+                     f"{statistics.median(r[3] for r in res):.2f}"])
     from cosim.terminal import format_table
 
-    print(format_table(["loop", "RTF whole run", "RTF frame loop", "goal", "fmu µs", "render µs", "track µs", "control µs"], rows))
+    print(format_table(["loop", "RTF whole run", "RTF frame loop", "goal", "fmu µs", "render µs", "track µs",
+                        "control µs", "coarse/frame"], rows))
     print()
     print(format_table(["baseline (same process)", "median"],
                        [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],

@@ -27,10 +27,14 @@ This module does the same on the camera model's frames:
 **Prediction first.** With a single-level search (``pyramid_levels = 1``) and
 ``lk_first`` on (the default), step 1 is skipped for a feature whose LK started at
 the prediction itself converges: its last update is under ``tolerance_px`` within
-``max_iterations``, its residual is at most ``lk_first_residual`` and it ended no
+3 iterations, its residual is at most ``lk_first_residual`` and it ended no
 further than ``search_radius_px`` per axis from the prediction (a shift the coarse
-search could have returned). Any other feature gets the coarse search and a fresh
-LK from its minimum, exactly as without the rule. In the visual servo the
+search could have returned). The attempt is given up after its first iteration
+when that update exceeds 1 px on either axis or the residual at the prediction
+exceeds ``lost_residual``: the prediction is then not within LK's reliable reach.
+Any other feature gets the coarse search and a fresh LK from its minimum, exactly
+as without the rule (so a tracker used without a good prediction pays one LK
+iteration more per feature). In the visual servo the
 prediction (last position plus the commanded motion) is within a few tenths of a
 pixel after the first frames of a step, so the rule removes most coarse searches;
 where the two paths both converge they agree to about ``tolerance_px``. A wrong
