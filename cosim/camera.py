@@ -59,6 +59,7 @@ NOISE_BANK_MARGIN = 256
 LEVEL_RATIO = math.sqrt(2.0)
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
+_NOISE_DRAW_BATCH = 16  # frames whose noise offsets are drawn together (Camera._noise_draw)
 #: Blur levels are cached per PSF sigma quantized to this relative step: a stage whose Z
 #: drifts slowly (thermal growth) reuses a level for many frames instead of blurring the
 #: whole raster every frame; 0.5 % of sigma is far below what a focus measure resolves.
@@ -168,6 +169,7 @@ class Camera:
         self.rasterizations = 0  # how many windows were rasterized (for benchmarks and tests)
         self._map_memo = None  # (key, _level_map result) of the last frame
         self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
+        self._noise_draws: dict = {}  # frame index -> (bank row offset, column offset, sign) (_noise_draw)
 
     # ------------------------------------------------------------------ public
 
@@ -192,9 +194,7 @@ class Camera:
         if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
             raise CameraError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
         blocks = self._check_rois(rois)
-        rng = np.random.default_rng([self.seed, int(frame_index)])
-        oy, ox = (int(v) for v in rng.integers(0, NOISE_BANK_MARGIN + 1, size=2))
-        negative = bool(rng.random() < 0.5)
+        oy, ox, negative = self._noise_draw(int(frame_index))
         state = self._frame_state(pose)
         if rois is None:
             grey = self._grey_block(state, 0, 0, self.width, self.height)
@@ -465,6 +465,24 @@ class Camera:
         return out
 
     # ------------------------------------------------------------------ noise
+
+    def _noise_draw(self, frame_index: int) -> tuple[int, int, bool]:
+        """Frame ``frame_index``'s bank offset (rows, columns) and sign, from ``default_rng([seed, frame_index])``.
+
+        Drawn for ``_NOISE_DRAW_BATCH`` successive frames at once and kept: the same numbers,
+        but a frame loop then finds them ready instead of building a generator each frame
+        (which costs several times more between a loop's other work than in a tight loop).
+        """
+        got = self._noise_draws.get(frame_index)
+        if got is None:
+            if len(self._noise_draws) > 4 * _NOISE_DRAW_BATCH:
+                self._noise_draws.clear()
+            for j in range(frame_index, frame_index + _NOISE_DRAW_BATCH):
+                rng = np.random.default_rng([self.seed, j])
+                oy, ox = (int(v) for v in rng.integers(0, NOISE_BANK_MARGIN + 1, size=2))
+                self._noise_draws[j] = (oy, ox, bool(rng.random() < 0.5))
+            got = self._noise_draws[frame_index]
+        return got
 
     def _add_noise(self, grey: np.ndarray, bank: np.ndarray, negative: bool) -> np.ndarray:
         """``round(grey ± σ(grey) · bank)`` saturated to uint8 (round half to even, clip to [0, 255]).
