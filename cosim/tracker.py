@@ -253,7 +253,7 @@ class SSDTracker:
 
     # ------------------------------------------------------------------ state
     def _clear(self):
-        self._win_memo = None  # (prediction bytes, centres, windows) of the last windows() call
+        self._win_memo = None  # (prediction bytes, centres, windows, prediction) of the last windows() call
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, 3 if self.rotation else 2, self.template_size ** 2))
@@ -507,7 +507,7 @@ class SSDTracker:
         wins = self._raw_windows(c)
         # track() with the same prediction (the master's next call) reuses these; select() and
         # track() clear it, since both change what the centres depend on
-        self._win_memo = (pred.tobytes(), c, wins)
+        self._win_memo = (pred.tobytes(), c, wins, pred)
         return [tuple(w) for w in wins.tolist()]
 
     # --------------------------------------------------------------- tracking
@@ -528,12 +528,13 @@ class SSDTracker:
         """
         f = _check_frame(frame)
         hgt, wid = f.shape
-        pred = self._predicted(predicted)
         n = self.n_features
         memo, self._win_memo = self._win_memo, None
-        if memo is not None and memo[0] == pred.tobytes():
-            centres, wins = memo[1], memo[2]
+        if (memo is not None and isinstance(predicted, np.ndarray) and predicted.dtype == np.float64
+                and predicted.shape == memo[3].shape and predicted.tobytes() == memo[0]):
+            pred, centres, wins = memo[3], memo[1], memo[2]  # windows() validated this prediction
         else:
+            pred = self._predicted(predicted)
             centres = self._predicted_centres(pred)
             wins = self._raw_windows(centres)
         ok = np.array([x0 >= 0 and y0 >= 0 and x0 + w <= wid and y0 + hh <= hgt
