@@ -152,6 +152,9 @@ def handle(args) -> int:
     from controllers.law import LawError
     from cosim import scenario as scenario_mod
 
+    from cosim.files import prepare_out_dir
+
+    prepare_out_dir(args.out)
     objectives = _objectives(args.objectives)
     q_values = _q_range(args.q_range)
     try:

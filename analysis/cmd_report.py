@@ -30,6 +30,9 @@ def handle(args) -> int:
     from analysis.compare import CompareError
     from analysis.report import ReportError, build_report
 
+    from cosim.files import prepare_out_dir
+
+    prepare_out_dir(args.out)
     try:
         report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
     except (ReportError, CompareError, CheckError) as exc:

@@ -70,19 +70,10 @@ AXIS_PREFIX = {"x": "x", "y": "y", "z": "z", "theta": "theta"}
 
 
 def model_description_parameters() -> dict[str, float]:
-    """Start values of every Real/Integer ``causality="parameter"`` variable of the FMU's
-    ``modelDescription.xml`` (shipped in the ``fmus`` package), by variable name."""
-    path = resources.files("fmus") / "src" / "modelDescription.xml"
-    root = ET.fromstring(path.read_bytes())
-    out = {}
-    for var in root.iter("ScalarVariable"):
-        if var.get("causality") != "parameter":
-            continue
-        for kind in ("Real", "Integer"):
-            el = var.find(kind)
-            if el is not None and el.get("start") is not None:
-                out[var.get("name")] = float(el.get("start"))
-    return out
+    """Start values of the FMU's parameters, from its shipped ``modelDescription.xml``."""
+    from fmus.parameters import parameter_defaults
+
+    return parameter_defaults()
 
 
 def fmu_parameters(overrides: dict | None = None) -> dict[str, float]:

@@ -29,9 +29,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 
 
 # Modules that own a subcommand, each exposing ``register(subparsers)`` whose
-# parsers set ``func`` to a handler ``handler(args) -> int``. Handlers turn a
-# user's mistake (including the ValueError subclasses that fmus/ and
-# controllers/ raise) into UserError.
+# parsers set ``func`` to a handler ``handler(args) -> int``. A user's mistake
+# raised anywhere below a handler is printed by run_parsed (see is_user_error).
 COMMAND_MODULES: list[str] = [
     "cosim.cmd_track",
     "cosim.cmd_fmu",
@@ -49,6 +48,25 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         importlib.import_module(name).register(sub)
 
 
+#: The project's packages: a ValueError subclass defined in one of them is an input error
+#: with a message written for the user (it names the field, the value and what is allowed).
+PROJECT_PACKAGES = ("cosim", "fmus", "controllers", "analysis")
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """True for a mistake in the user's input, false for a bug.
+
+    User errors are :class:`UserError`, the ValueError subclasses that the project's own
+    modules define (ScenarioError, OpticsError, TrackerError, DesignError, FMUParameterError,
+    ...), and OS errors on the user's paths (an --out that is a file, a missing input).
+    A bare ValueError from inside numpy or a mistake in our code is a bug: it keeps its
+    traceback.
+    """
+    if isinstance(exc, (UserError, OSError)):
+        return True
+    return isinstance(exc, ValueError) and type(exc).__module__.split(".")[0] in PROJECT_PACKAGES
+
+
 def run_parsed(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     import sys
 
@@ -57,11 +75,17 @@ def run_parsed(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
         return 0
     try:
         return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"microservo: error: {exc}", file=sys.stderr)
-        return 2
     except BrokenPipeError:  # output piped into `head` and closed early: not an error
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except Exception as exc:
+        if not is_user_error(exc):
+            raise
+        if isinstance(exc, OSError) and exc.filename:
+            text = f"{exc.filename}: {exc.strerror or exc}"
+        else:
+            text = str(exc)
+        print(f"microservo: error: {text}", file=sys.stderr)
+        return 2

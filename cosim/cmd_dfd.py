@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.cli import UserError
+from cosim.files import prepare_out_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -136,10 +137,8 @@ def handle_scenario(args) -> int:
         if getattr(args, opt) is not None:
             raise UserError(f"--{opt.replace('_', '-')}: applies to --stack only")
     scenario = load_scenario(args.scenario, args.overrides)
-    try:
-        summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
-    except (ValueError, OSError) as exc:
-        raise UserError(str(exc)) from None
+    prepare_out_dir(args.out)
+    summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
     d, t = summary["depth_um"], summary["truth"]
     rows = [["scenario", f"{args.scenario}: {summary['scene']} at {summary['objective']}, seed {summary['seed']}"],
             ["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
@@ -174,33 +173,29 @@ def handle(args) -> int:
     args.measure = args.measure or "fft"
     args.interpolation = args.interpolation or "gaussian"
     args.window = 15 if args.window is None else args.window
+    prepare_out_dir(args.out)
     start = time.perf_counter()
-    try:
-        from cosim.imageio import read_frames
-        from cosim.optics import objective
+    from cosim.imageio import read_frames
+    from cosim.optics import objective
 
-        optics = objective(args.objective)
-        path = Path(args.stack)
-        if not path.exists():
-            raise UserError(f"--stack {path}: no such file or folder")
-        frames = read_frames(path)  # grey, one size and dtype (cosim.imageio)
-        stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
-        z_list = read_z_list_um(args.z_list) if args.z_list else None
-        z_m, order = stack_z_positions_m(stack.shape[0], args.z_step_um, z_list)
-        if order is not None:
-            stack = stack[order]
-        dm = depth_from_stack(stack, z_m, optics=optics, method=args.measure, interpolation=args.interpolation,
-                              window_px=args.window, min_contrast=args.min_contrast)
-        step_m = args.z_step_um * 1e-6 if args.z_step_um is not None else None
-        summary = write_depth_outputs(
-            dm, args.out, method=args.measure, window_px=args.window, step_m=step_m,
-            extra={"source": str(path), "objective": args.objective, "border_px": args.window // 2,
-                   "z_list": str(args.z_list) if args.z_list else None,
-                   "wall_time_s": round(time.perf_counter() - start, 3)})
-    except UserError:
-        raise
-    except (ValueError, OSError) as exc:
-        raise UserError(str(exc)) from None
+    optics = objective(args.objective)
+    path = Path(args.stack)
+    if not path.exists():
+        raise UserError(f"--stack {path}: no such file or folder")
+    frames = read_frames(path)  # grey, one size and dtype (cosim.imageio)
+    stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
+    z_list = read_z_list_um(args.z_list) if args.z_list else None
+    z_m, order = stack_z_positions_m(stack.shape[0], args.z_step_um, z_list)
+    if order is not None:
+        stack = stack[order]
+    dm = depth_from_stack(stack, z_m, optics=optics, method=args.measure, interpolation=args.interpolation,
+                          window_px=args.window, min_contrast=args.min_contrast)
+    step_m = args.z_step_um * 1e-6 if args.z_step_um is not None else None
+    summary = write_depth_outputs(
+        dm, args.out, method=args.measure, window_px=args.window, step_m=step_m,
+        extra={"source": str(path), "objective": args.objective, "border_px": args.window // 2,
+               "z_list": str(args.z_list) if args.z_list else None,
+               "wall_time_s": round(time.perf_counter() - start, 3)})
     d = summary["depth_um"]
     rows = [["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
             ["step (µm)", summary["step_um"]],

@@ -147,7 +147,9 @@ def table(records) -> str:
 def handle(args) -> int:
     from cosim.files import write_json
 
-    out = Path(args.out)
+    from cosim.files import prepare_out_dir
+
+    out = prepare_out_dir(args.out)
     objectives = parse_objectives(args.objectives)
     if args.dfd_repeats < 0:
         raise UserError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
@@ -157,10 +159,7 @@ def handle(args) -> int:
     if args.dfd_repeats:
         from cosim.dfd_experiment import table as dfd_table
 
-        try:
-            dfd = dfd_experiment(out / "dfd", args.dfd_repeats, progress=sys.stderr.isatty())
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
+        dfd = dfd_experiment(out / "dfd", args.dfd_repeats, progress=sys.stderr.isatty())
     write_json(out / "paper.json", {"servo": records, "repeats": args.repeats, "overrides": args.overrides,
                                     **({"dfd": dfd} if dfd is not None else {})})
     print(table(records))

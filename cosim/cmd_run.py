@@ -36,7 +36,6 @@ def load_scenario(path, overrides):
 
 def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = True) -> dict:
     """Run one scenario and write its files; returns the summary."""
-    from controllers.law import DesignError
     from cosim.master import run_scenario
     from cosim.run_output import summarize, write_run
 
@@ -46,10 +45,7 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
             raise UserError("the design is predicted unstable, refusing to run (use --allow-unstable to run it anyway):\n  "
                             + "\n  ".join(problems))
     start = time.perf_counter()
-    try:
-        run = run_scenario(scenario, progress=progress)
-    except (DesignError, ValueError) as exc:
-        raise UserError(str(exc)) from None
+    run = run_scenario(scenario, progress=progress)
     summary = summarize(run, wall_time_s=time.perf_counter() - start)
     if scenario.thermal.dT_K > 0 and scenario.thermal.compare_encoder_only:
         from pathlib import Path
@@ -66,7 +62,10 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
 def handle(args) -> int:
     from cosim.terminal import format_table
 
+    from cosim.files import prepare_out_dir
+
     scenario = load_scenario(args.scenario, args.overrides)
+    prepare_out_dir(args.out)
     summary = execute(scenario, args.out, allow_unstable=args.allow_unstable, progress=sys.stderr.isatty())
     rows = [["status", summary["status"]], ["objective", summary["objective"]],
             ["step", f"{summary['step_px']:.1f} px = {summary['step_um']:.2f} µm"],

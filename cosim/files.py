@@ -16,6 +16,19 @@ from pathlib import Path
 import numpy as np
 
 
+def prepare_out_dir(path: str | Path) -> Path:
+    """Create an output directory before any work is done, so a bad ``--out`` fails at once.
+
+    Raises :class:`NotADirectoryError` (an OSError the CLI prints as a user error) when
+    ``path`` exists and is not a directory.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(20, "exists and is not a directory (--out takes a folder)", str(path))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -35,8 +35,14 @@ from controllers.deadband import apply_deadband
 from controllers.jacobian import stage_jacobian
 from controllers.law import ControlledActiveVision, control_input, image_space_weight, limit_velocity
 from cosim.scenario import DOFS, Scenario
+from cosim.tracker import TrackerError
 
 AXIS_INDEX = {name: i for i, name in enumerate(DOFS)}  # FMU axis order X, Y, Z, THETA
+
+
+class RunSetupError(ValueError):
+    """A valid scenario that cannot start (features the step would carry out of frame, a
+    focus step with no texture left, ...); the message names the scenario key."""
 
 
 @dataclass(frozen=True)
@@ -104,9 +110,16 @@ def build_scene(scenario: Scenario):
     s = scenario.scene
     if s.name == "image":
         base = Path(scenario.base_dir)
+        image = base / s.image
+        if not image.is_file():
+            raise scenes.SceneError(f"scene.image = {s.image!r}: no such file ({image})")
+        if s.height_map and not (base / s.height_map).is_file():
+            raise scenes.SceneError(f"scene.height_map = {s.height_map!r}: no such file ({base / s.height_map})")
+        if s.height_map and not s.height_scale_um > 0:
+            raise scenes.SceneError(f"scene.height_scale_um = {s.height_scale_um!r}: with a height map it must be > 0 µm")
         hm = str(base / s.height_map) if s.height_map else None
-        return scenes.from_image(str(base / s.image), s.pixel_size_um * 1e-6, height_map_path=hm,
-                                 height_scale_m=s.height_scale_um * 1e-6)
+        return scenes.from_image(str(image), s.pixel_size_um * 1e-6, height_map_path=hm,
+                                 height_scale_m=s.height_scale_um * 1e-6 if hm else 1.0)
     return getattr(scenes, s.name)()
 
 
@@ -201,13 +214,13 @@ class Master:
         region = step_region(step_vec, self.optics.image_size)
         try:
             x0 = self.tracker.select(frame0, points=pts, n=sc.features.count, region=region)
-        except ValueError as exc:
+        except TrackerError as exc:
             if focus is None:
                 raise
             raise focus.explain_selection(exc) from None
         outside = [i for i, p in enumerate(x0) if not (region[0] <= p[0] <= region[2] and region[1] <= p[1] <= region[3])]
         if outside:
-            raise ValueError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
+            raise RunSetupError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
                              f"{sc.step.px} px at {sc.step.direction_deg} deg; allowed: columns {region[0]:.0f}..{region[2]:.0f}, "
                              f"rows {region[1]:.0f}..{region[3]:.0f}")
         if focus is not None:
@@ -413,8 +426,8 @@ class FocusLoop:
         self.rec: dict[str, list] = {k: [] for k in ("t", "F", "z_enc", "z_true", "z_target", "phase", "recut")}
         self._cost: list[float] = []
 
-    def explain_selection(self, exc: Exception) -> ValueError:
-        return ValueError(f"focus.start_defocus_um = {self.fc.start_defocus_um}: frame 0 is "
+    def explain_selection(self, exc: Exception) -> RunSetupError:
+        return RunSetupError(f"focus.start_defocus_um = {self.fc.start_defocus_um}: frame 0 is "
                           f"{abs(self.d0_m) / self.delta_m:.2f} Δ out of focus and the tracker cannot select "
                           f"features in it ({exc}); allowed: a start defocus with texture left, about 2 Δ "
                           f"({2 * self.delta_m * 1e6:.1f} µm) at most")
@@ -432,7 +445,7 @@ class FocusLoop:
         """After selection in frame 0: check the feature index, place the focus for the feature's height."""
         n = len(x0)
         if not 0 <= self.fc.feature < n:
-            raise ValueError(f"focus.feature = {self.fc.feature}: out of range; {n} feature(s) were selected, "
+            raise RunSetupError(f"focus.feature = {self.fc.feature}: out of range; {n} feature(s) were selected, "
                              f"allowed 0..{n - 1}")
         h = self._feature_height(x0[self.fc.feature], pose0)
         if h != self.height_m:
@@ -441,7 +454,7 @@ class FocusLoop:
             frame0 = cam.render(pose0, 0)
             try:
                 x0 = self.master.tracker.select(frame0, points=x0)
-            except ValueError as exc:
+            except TrackerError as exc:
                 raise self.explain_selection(exc) from None
         self.height_m = h
         self.z_focus_m = self.master.camera.focus_z_m - h
@@ -495,7 +508,7 @@ class FocusLoop:
                 try:
                     self.master.tracker.select(frame, points=x)
                     self.f_templates, recut = f, True
-                except ValueError:
+                except TrackerError:
                     pass  # too little texture in this frame: keep the old templates
             self._cost.append(time.perf_counter() - t0)
         for key, v in zip(("t", "F", "z_enc", "z_true", "z_target", "phase", "recut"),

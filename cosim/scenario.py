@@ -348,6 +348,8 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
                 problems.append(f"{name}.{key} = {value!r}{unit}: {err}")
                 continue
             kwargs[key] = _coerce(value, default)
+        if name == "stage" and "params" in kwargs:
+            kwargs["params"] = _flatten_params(kwargs["params"])
         built[name] = cls(**kwargs)
     if not problems:
         problems += _cross_checks(built)
@@ -356,8 +358,34 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
     return Scenario(**built, base_dir=str(base_dir))
 
 
+def _flatten_params(params: dict, prefix: str = "") -> dict:
+    """``{x = {R = 1}}`` (what TOML makes of ``x.R = 1``) -> ``{"x.R": 1}``."""
+    flat = {}
+    for key, value in params.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten_params(value, prefix=f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def _stage_param_problems(params: dict) -> list[str]:
+    from fmus.parameters import parameter_defaults
+
+    known = parameter_defaults()
+    out = []
+    for name, value in params.items():
+        if name not in known:
+            out.append(_unknown(f"stage.params.{name}", [f"stage.params.{k}" for k in known]))
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            out.append(f"stage.params.{name} = {value!r}: must be a number (SI units; see `microservo fmu info`)")
+    return out
+
+
 def _cross_checks(s: dict) -> list[str]:
     out = []
+    out += _stage_param_problems(s["stage"].params)
     scene = s["scene"]
     if scene.name == "image" and not scene.image:
         out.append("scene.image = '': with scene.name = 'image' a texture path is required")
@@ -438,6 +466,11 @@ def dumps(scenario: Scenario) -> str:
     import tomli_w
 
     data = scenario.to_dict()
+    # paths in the file are relative to it: write them absolute, so the resolved copy
+    # re-runs from wherever it is saved
+    for key in ("image", "height_map"):
+        if data["scene"][key]:
+            data["scene"][key] = str((Path(scenario.base_dir) / data["scene"][key]).resolve())
     return tomli_w.dumps(data)
 
 

@@ -476,11 +476,12 @@ def from_image(path, pixel_size_m, height_map_path=None, height_scale_m: float =
     """
     from cosim.imageio import read_image, to_unit_float
 
-    if not (height_scale_m > 0):
-        raise SceneError(f"height_scale_m = {height_scale_m!r} is not allowed; it must be > 0 metres")
     img = to_unit_float(read_image(path))
     h = None
     if height_map_path is not None:
+        if not (height_scale_m > 0):
+            raise SceneError(f"height_scale_m = {height_scale_m!r} is not allowed with a height map; it must be "
+                             "> 0 metres")
         hm = to_unit_float(read_image(height_map_path))
         if hm.shape != img.shape:
             raise SceneError(f"height map {height_map_path} has shape {hm.shape}; it must match the image "

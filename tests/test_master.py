@@ -1,6 +1,7 @@
 """The co-simulation master end to end: the paper's claims, determinism, ROI = full frames,
 safe stops, and the run command's files. Seeded, so every number here is reproducible."""
 import json
+from pathlib import Path
 import subprocess
 import sys
 
@@ -133,3 +134,27 @@ def test_automatic_features_leave_room_for_the_step():
 def test_given_feature_that_the_step_would_carry_out_is_refused():
     with pytest.raises(ValueError, match=r"features.points_px: feature\(s\) \[1\] would leave the frame"):
         _run("optics.objective=100X", "features.points_px=[[300, 240], [620, 240]]")
+
+
+def test_a_users_own_texture_runs_and_its_resolved_scenario_reruns(tmp_path):
+    import cv2
+
+    from cosim.cmd_run import execute
+
+    rng = np.random.default_rng(5)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (600, 800)).astype(np.float32), (0, 0), 2.0)
+    cv2.imwrite(str(tmp_path / "part.png"), np.clip(tex, 0, 255).astype(np.uint8))
+    f = tmp_path / "own.toml"
+    f.write_text('[scene]\nname = "image"\nimage = "part.png"\npixel_size_um = 0.5\n[run]\nduration_s = 0.3\n')
+    s = sc_mod.load(f)
+    summary = execute(s, tmp_path / "out", progress=False)
+    assert summary["status"] == "ok"
+    # the resolved scenario names the texture by an absolute path and runs again, elsewhere
+    again = sc_mod.load(tmp_path / "out" / "scenario.toml")
+    assert Path(again.scene.image).is_absolute()
+    assert execute(again, tmp_path / "out2", progress=False)["settling_time_s"] == summary["settling_time_s"]
+
+
+def test_a_missing_texture_is_named():
+    with pytest.raises(ValueError, match=r"scene.image = 'nope.png': no such file"):
+        _run("scene.name=image", "scene.image=nope.png")

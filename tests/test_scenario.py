@@ -43,7 +43,7 @@ def test_overrides_are_validated_like_file_keys():
 
 
 def test_resolved_scenario_round_trips(tmp_path):
-    s = sc.load(None, ["optics.objective=500X", "step.px=20", "stage.params={Kp_x = 1.0}"])
+    s = sc.load(None, ["optics.objective=500X", "step.px=20", "stage.params={x.kp = 1.5e5}"])
     f = tmp_path / "resolved.toml"
     f.write_text(sc.dumps(s))
     again = sc.load(f)
@@ -83,3 +83,13 @@ def test_docs_scenario_reference_is_current():
     doc = Path(__file__).resolve().parents[1] / "docs" / "scenarios.md"
     # regenerate with: python -c "from cosim.scenario import describe_markdown; open('docs/scenarios.md','w').write(describe_markdown())"
     assert doc.read_text() == sc.describe_markdown()
+
+
+def test_stage_params_are_checked_against_the_fmu_by_name_and_type():
+    s = sc.load(None, ["stage.params={x.kp = 1.5e5, alpha = 1e-5}"])  # TOML dotted keys, flattened
+    assert s.stage.params == {"x.kp": 1.5e5, "alpha": 1e-5}
+    with pytest.raises(sc.ScenarioError) as exc:
+        sc.load(None, ['stage.params={x.kpp = 1.0, "y.mass" = "heavy"}'])
+    text = str(exc.value)
+    assert "stage.params.x.kpp: unknown key; did you mean stage.params.x.kp" in text
+    assert "stage.params.y.mass = 'heavy': must be a number" in text
