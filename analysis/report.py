@@ -98,7 +98,7 @@ def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
     body = ("<p>The paper's 50 px step at each objective with Table 1's Q and the scenario defaults, "
             f"{repeats} seed(s) each (seeds {', '.join(map(str, range(1, repeats + 1)))}); settling is the median, "
             "overshoot and steady-state error the largest, repeatability the largest distance between final positions. "
-            "Paper / model side by side." + (" With one seed the repeatability is 0 by definition." if repeats == 1 else "")
+            "Paper / model side by side." + (" With one seed there is no repeatability to measure (shown as -)." if repeats == 1 else "")
             + "</p>"
             + html_table(["TM", "NA paper", "NA model", "Q", "R µm paper", "R µm model", "Δ µm paper", "Δ µm model",
                           "step µm paper", "step µm model", "settle s paper", "settle s median", "overshoot % max",
@@ -248,51 +248,25 @@ def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
             "encoder_only_series": th["encoder_only_series"], "figure": png.name}, body
 
 
-def find_dfd_experiment():
-    """HOOK: the Figure 6 function, ``dfd_experiment(out_dir, [repeats,] progress=...) -> dict``,
-    from ``cosim.cmd_paper`` or else ``cosim.dfd_experiment``; None while neither offers it."""
-    import importlib
-
-    for module in ("cosim.cmd_paper", "cosim.dfd_experiment"):
-        try:
-            fn = getattr(importlib.import_module(module), "dfd_experiment", None)
-        except ImportError:
-            fn = None
-        if callable(fn):
-            return fn
-    return None
-
-
 def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False) -> tuple[dict, str]:
-    """HOOK: Figure 6 (depth from defocus) when :func:`find_dfd_experiment` finds it
-    (skipped with ``quick``: a 30-frame 640x480 stack costs ~5 s per repeat)."""
-    import inspect
-
-    fn = find_dfd_experiment()
-    if fn is None or quick:
-        why = ("skipped in --quick (a 30-frame 640x480 focal stack costs ~5 s per seed); run the report without "
-               "--quick" if fn is not None else
-               "this section is filled in when <code>cosim.cmd_paper</code> (or <code>cosim.dfd_experiment</code>) "
-               "offers <code>dfd_experiment(out_dir, repeats, progress=...)</code>")
-        return ({"available": fn is not None, "included": False, "skipped_quick": fn is not None and quick,
-                 "hook": "cosim.cmd_paper.dfd_experiment | cosim.dfd_experiment.dfd_experiment"},
-                f"<p class='hook'><b>Not included:</b> {why} (the paper's Figure 6: focal stack at 100X in steps "
-                "of Δ = 8.6 µm, depth map of a file serration, repeatability ≈ 8 µm). See <code>microservo dfd</code> "
-                "for depth maps of a user's own focal stack.</p>")
+    """Figure 6 (depth from defocus, :func:`cosim.dfd_experiment.dfd_experiment`); skipped with
+    ``quick``: a 30-frame 640x480 stack costs ~5 s per seed."""
+    from cosim.dfd_experiment import dfd_experiment
     from cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
 
+    if quick:
+        return ({"included": False, "skipped_quick": True},
+                "<p class='hook'><b>Not included:</b> skipped in --quick (a 30-frame 640x480 focal stack costs "
+                "~5 s per seed); run the report without --quick for the paper's Figure 6 (focal stack at 100X in "
+                "steps of Δ = 8.6 µm, depth map of a file serration, repeatability ≈ 8 µm).</p>")
     dfd_dir = out / "dfd"
-    kwargs = {"progress": progress}
-    if "repeats" in inspect.signature(fn).parameters:
-        kwargs["repeats"] = max(2, repeats)  # a repeatability needs two seeds
-    result = fn(dfd_dir, **kwargs)
-    result = dict(result) if isinstance(result, dict) else {"result": result}
+    result = dfd_experiment(dfd_dir, max(2, repeats), progress=progress)  # a repeatability needs two seeds
     pngs = sorted(dfd_dir.rglob("*.png"))
     scalars = [[k, v] for k, v in result.items() if isinstance(v, (int, float, str, bool)) or v is None]
-    body = (f"<p>Depth from defocus ({html.escape(fn.__module__)}.dfd_experiment); the paper reports a "
-            f"repeatability of about {PAPER_DFD_REPEATABILITY_UM:g} µm.</p>" + html_table(["quantity", "value"], scalars)
+    body = (f"<p>Depth from defocus; the paper reports a repeatability of about {PAPER_DFD_REPEATABILITY_UM:g} µm.</p>"
+            + html_table(["quantity", "value"], scalars)
             + "".join(embed_png(p, p.stem.replace("_", " ")) for p in pngs))
-    return {"available": True, "included": True, "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM,
+    return {"included": True, "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM,
             "result": result, "figures": [str(p.relative_to(out)) for p in pngs]}, body
 
 

@@ -40,14 +40,10 @@ def handle_build(args: argparse.Namespace) -> int:
 
 def format_table(rows: list[dict[str, object]]) -> str:
     """Plain-text table of variables: name, causality, type, unit, start, description."""
+    from cosim.terminal import format_table as table
+
     cols = ("name", "causality", "type", "unit", "start", "description")
-    cells = [[str(r[c]) for c in cols] for r in rows]
-    widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(cols[:-1])]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(cols[:-1], widths)) + "  description"]
-    lines.append("  ".join("-" * w for w in widths) + "  " + "-" * 11)
-    for row in cells:
-        lines.append("  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + "  " + row[-1])
-    return "\n".join(lines)
+    return table(list(cols), [[str(r[c]) for c in cols] for r in rows], align="left")
 
 
 def handle_info(args: argparse.Namespace) -> int:

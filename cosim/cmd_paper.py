@@ -6,7 +6,7 @@ scenario default, the same for all four objectives (nothing tuned per objective)
 Writes DIR/paper.json, DIR/figure5_step_responses.png and, per objective and
 seed, the run's own files under DIR/runs/<objective>/seed<k>/.
 
-Figure 6 (:func:`dfd_experiment`, ``--dfd-repeats`` seeded stacks; 0 skips it): depth
+Figure 6 (:func:`cosim.dfd_experiment.dfd_experiment`, ``--dfd-repeats`` seeded stacks; 0 skips it): depth
 from focus of the file serration at 100X in steps of Δ, into DIR/dfd/ and
 paper.json["dfd"] beside the paper's ≈8 µm repeatability (``--set`` does not apply to it).
 """
@@ -35,14 +35,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dfd-repeats", type=int, default=5, metavar="N",
                    help="seeded focal stacks for Figure 6 (depth from focus, repeatability); 0 skips it (default 5)")
     p.set_defaults(func=handle)
-
-
-def dfd_experiment(out, repeats: int = 5, progress: bool = False) -> dict:
-    """Figure 6: the serration's depth map at 100X, repeated with seeds
-    (:func:`cosim.dfd_experiment.dfd_experiment`; writes into ``out``, returns paper.json's "dfd")."""
-    from cosim.dfd_experiment import dfd_experiment as run
-
-    return run(out, repeats=repeats, progress=progress)
 
 
 def parse_objectives(text: str) -> list[str]:
@@ -139,7 +131,8 @@ def table(records) -> str:
         rows.append([r["objective"], r["numerical_aperture"], r["gain_q"], f"{p['resolution_um']} / {r['resolution_um']:.2f}",
                      f"{p['depth_of_field_um']} / {r['depth_of_field_um']:.1f}", f"{p['step_um']} / {r['step_um']:.2f}",
                      f"{p['settling_time_s']} / {r['settling_time_s']:.3f}", f"{r['overshoot_pct']:.1f}",
-                     f"{p['repeatability_um']} / {r['repeatability_um']:.3f}"])
+                     f"{p['repeatability_um']} / " + (f"{r['repeatability_um']:.3f}" if np.isfinite(r['repeatability_um'])
+                                                      else "n/a (1 run)")])
     return format_table(["TM", "NA", "Q", "R µm paper/model", "Δ µm", "step µm", "settle s", "overshoot %",
                          "rep. µm"], rows)
 
@@ -157,6 +150,7 @@ def handle(args) -> int:
     plot_figure5(out, objectives)
     dfd = None
     if args.dfd_repeats:
+        from cosim.dfd_experiment import dfd_experiment
         from cosim.dfd_experiment import table as dfd_table
 
         dfd = dfd_experiment(out / "dfd", args.dfd_repeats, progress=sys.stderr.isatty())

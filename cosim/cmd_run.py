@@ -71,7 +71,7 @@ def handle(args) -> int:
             ["step", f"{summary['step_px']:.1f} px = {summary['step_um']:.2f} µm"],
             ["settling time (s)", summary["settling_time_s"]], ["rise time (s)", summary["rise_time_s"]],
             ["overshoot (%)", summary["overshoot_pct"]], ["steady-state error (µm)", summary["steady_state_error_um"]],
-            ["final error (px)", summary["final_error_px"]], ["real-time factor", summary.get("real_time_factor")]]
+            ["final error (px)", summary["final_error_px"]], ["real-time factor (frame loop)", summary.get("real_time_factor")]]
     if summary.get("focus"):
         fo = summary["focus"]
         rows += [["focus: settling time (s)", fo["settling_time_s"]],

@@ -85,9 +85,10 @@ def repeatability(final_positions) -> float:
 
     Table 1's repeatability is the full width of the controller deadband (2 px), so
     the comparable figure is the diameter of the set of final positions, not a sigma.
+    One run has no spread to measure: NaN (null in JSON, '-' in tables), never 0.
     """
     p = np.atleast_2d(np.asarray(final_positions, dtype=float))
     if len(p) < 2:
-        return 0.0
+        return float("nan")
     d = p[:, None, :] - p[None, :, :]
     return float(np.sqrt((d ** 2).sum(-1)).max())

@@ -48,11 +48,15 @@ def summarize(run: Run, wall_time_s: float | None = None) -> dict:
         "final_true_position_um": (run.stage.x_true[-1, :2] * 1e6).tolist(),
         "frames": int(len(v.t_s)),
         "simulated_s": float(v.t_s[-1]) if len(v.t_s) else 0.0,
-        "median_frame_cost_s": run.timings_s,
+        "median_frame_cost_s": {k: v for k, v in run.timings_s.items() if k != "loop_s"},
+        "loop_wall_s": run.timings_s.get("loop_s"),
     }
+    loop_s = run.timings_s.get("loop_s")
+    if loop_s:
+        # simulated time of the frames the loop ran (n frames span n periods) per wall second of the loop
+        out["real_time_factor"] = len(v.t_s) / sc.run.frame_rate_hz / loop_s
     if wall_time_s:
-        out["wall_time_s"] = wall_time_s
-        out["real_time_factor"] = out["simulated_s"] / wall_time_s
+        out["wall_time_s"] = wall_time_s  # whole run: parts built, frame 0 rasterized, features selected, loop
     if run.focus is not None:
         out["focus"] = focus_summary(run)
     return out

@@ -104,7 +104,7 @@ def _l(v):
 @dataclass(frozen=True)
 class RunSection:
     seed: int = _f(1, "seed of every random draw in the run (noise, start jitter)", _non_negative)
-    duration_s: float = _f(1.0, "simulated time", _positive, "s")
+    duration_s: float = _f(1.0, "simulated time (at most one hour)", _between(1e-3, 3600.0), "s")
     frame_rate_hz: float = _f(30.0, "vision frame rate; the servo loop is closed at this rate (paper: 30 Hz)", _positive, "Hz")
     render: str = _f("roi", "'full' renders whole frames; 'roi' renders only the tracker's windows (same pixels there)",
                      _one_of(("full", "roi")))
@@ -137,7 +137,8 @@ class FeaturesSection:
 
 @dataclass(frozen=True)
 class StepSection:
-    px: float = _f(50.0, "commanded step of the desired feature positions (Table 1: 50 px)", _non_negative, "px")
+    px: float = _f(50.0, "commanded step of the desired feature positions (Table 1: 50 px); at most 500 px, "
+                         "so that features can stay in the 640x480 frame", _between(0.0, 500.0), "px")
     direction_deg: float = _f(0.0, "step direction in the image, degrees from +column towards +row", _between(-360, 360), "deg")
 
 
@@ -436,7 +437,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 def load(path: str | Path | None = None, overrides: list[str] = ()) -> Scenario:
     """Read, override and validate a scenario file (None: the defaults, the paper's 100X step)."""
     data: dict = {}
-    source = "defaults"
+    source = "command line" if overrides else "defaults"
     base = Path(".")
     if path is not None:
         p = Path(path)

@@ -12,11 +12,13 @@ def _cell(v) -> str:
     return str(v)
 
 
-def format_table(headers: list[str], rows: list[list]) -> str:
-    """Right-aligned columns under a header and a rule; None/NaN shown as '-'."""
+def format_table(headers: list[str], rows: list[list], align: str = "right") -> str:
+    """Columns under a header and a rule, right-aligned (numbers) or left-aligned (text);
+    None/NaN shown as '-'. Trailing spaces are trimmed."""
     cells = [[_cell(v) for v in r] for r in rows]
     widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
-    line = lambda vals: "  ".join(v.rjust(w) for v, w in zip(vals, widths))
+    pad = str.rjust if align == "right" else str.ljust
+    line = lambda vals: "  ".join(pad(v, w) for v, w in zip(vals, widths)).rstrip()
     out = [line(headers), "  ".join("-" * w for w in widths)]
     out += [line(r) for r in cells]
     return "\n".join(out)

@@ -55,4 +55,4 @@ def test_unsettled_run_has_no_settling_time():
 def test_repeatability_is_the_diameter_of_final_positions():
     pts = [[0, 0], [3, 4], [1, 1]]
     assert repeatability(pts) == pytest.approx(5.0)
-    assert repeatability([[1, 2]]) == 0.0
+    assert np.isnan(repeatability([[1, 2]]))  # one run has no spread, not a perfect one

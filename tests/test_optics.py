@@ -11,7 +11,9 @@ from controllers.projection import magnification
 from cosim import optics
 from cosim.optics import Optics, OpticsError
 
-TABLE1 = Path(__file__).resolve().parents[2] / "shared/paper/table1.csv"
+# a copy of ../shared/paper/table1.csv, kept in the repo so this test always runs
+# (tests/test_paper_table.py checks the copy against the shared original when it is there)
+TABLE1 = Path(__file__).resolve().parent / "data" / "table1.csv"
 
 
 def _half_unit(text: str) -> float:
@@ -22,8 +24,6 @@ def _half_unit(text: str) -> float:
 
 @pytest.fixture(scope="module")
 def table1():
-    if not TABLE1.is_file():
-        pytest.skip(f"Table 1 data not found at {TABLE1} (the shared/ folder sits beside the repository)")
     with TABLE1.open(newline="") as fh:
         return {row["objective"]: row for row in csv.DictReader(fh)}
 

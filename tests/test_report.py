@@ -6,7 +6,6 @@ import re
 
 import pytest
 
-import cosim.cmd_paper
 from analysis import report as rp
 from analysis.cli import main
 
@@ -56,16 +55,17 @@ def test_json_holds_every_section_and_the_numbers_agree(quick):
     assert th["summary"]["encoder_only_drift_um"] == pytest.approx(drift, rel=1e-4)
     assert th["summary"]["visual_servo_max_error_px"] < th["summary"]["encoder_only_drift_px"] / 5
     d = r["depth_from_defocus"]
-    assert not d["included"] and d["available"] == (rp.find_dfd_experiment() is not None)  # skipped in --quick
+    assert not d["included"] and d["skipped_quick"]
 
 
-def test_dfd_hook_includes_figure6_when_offered(tmp_path, monkeypatch):
+def test_dfd_section_embeds_figure6_and_its_numbers(tmp_path, monkeypatch):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def fake_dfd(out_dir, progress=False):
+    def fake_dfd(out_dir, repeats, progress=False):  # stands in for the ~25 s experiment
+        assert repeats >= 2  # a repeatability needs two seeds
         out_dir.mkdir(parents=True, exist_ok=True)
         fig, ax = plt.subplots()
         ax.plot([0, 1])
@@ -73,7 +73,9 @@ def test_dfd_hook_includes_figure6_when_offered(tmp_path, monkeypatch):
         plt.close(fig)
         return {"repeatability_um": 7.5, "frames": 30}
 
-    monkeypatch.setattr(cosim.cmd_paper, "dfd_experiment", fake_dfd, raising=False)
+    import cosim.dfd_experiment
+
+    monkeypatch.setattr(cosim.dfd_experiment, "dfd_experiment", fake_dfd)
     data, body = rp.dfd_section(tmp_path, progress=False)
     assert data["included"] and data["result"]["repeatability_um"] == 7.5
     assert data["figures"] == ["dfd/figure6_depth.png"]
