@@ -339,6 +339,10 @@ class SSDTracker:
             if not np.all(np.isfinite(p)):
                 raise TrackerError(f"feature {i} position {tuple(p)} is not finite")
             lo, hi_x, hi_y = ctx - 0.5, wid - 0.5 - ctx, hgt - 0.5 - ctx
+            if hi_x < lo or hi_y < lo:
+                raise TrackerError(f"template_size={self.template_size} px does not fit the {wid}x{hgt} frame: a "
+                                   f"feature needs {ctx} px around it, so the frame must be at least "
+                                   f"{2 * ctx + 1} px on each side; allowed: a smaller template")
             if not (lo <= p[0] <= hi_x and lo <= p[1] <= hi_y):
                 raise TrackerError(
                     f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px is too close to the border of the "
