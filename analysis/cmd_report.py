@@ -9,15 +9,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from cosim.cli import UserError
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "report", help="control-design report: one self-contained HTML file, PNG figures and report.json",
         description="Table 1 reproduced beside the paper, Figure 5, prediction vs co-simulation, pole maps, "
                     "margins, latency sensitivity (and where prediction and co-simulation part), the thermal-growth "
-                    "comparison and depth from defocus once it exists.")
+                    "comparison and depth from defocus (Figure 6; skipped with --quick).")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for Table 1 (default 5)")
     p.add_argument("--quick", action="store_true",
@@ -26,22 +24,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args) -> int:
-    from analysis.check import CheckError
-    from analysis.compare import CompareError
-    from analysis.report import ReportError, build_report
-
+    from analysis.report import build_report
     from cosim.files import prepare_out_dir
 
     prepare_out_dir(args.out)
-    try:
-        report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
-    except (ReportError, CompareError, CheckError) as exc:
-        raise UserError(str(exc)) from None
+    # ReportError, CompareError, CheckError are project ValueErrors: run_parsed prints them (exit 2)
+    report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
     rows = report["table1"]["records"]
     print("objective  settle s (paper 0.1)  overshoot %  repeatability µm (paper)")
     for r in rows:
         print(f"{r['objective']:>9}  {r['settling_time_s']:>20.4f}  {r['overshoot_pct']:>11.2f}  "
-              f"{r['repeatability_um']:.3f} ({r['paper']['repeatability_um']})")
+              f"{r['repeatability_um']:.3f} ({r['paper']['repeatability_um']})".replace("nan", "n/a"))
     parted = [c["label"] for c in report["latency"]["sweep"] if c["parted"]]
     print(f"sweep cases where prediction and co-simulation part: {', '.join(parted) or 'none'}")
     print(f"report: {args.out}/report.html (and report.json, PNG figures)")

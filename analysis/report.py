@@ -11,10 +11,8 @@
    sweep of :func:`analysis.compare.sweep` (where prediction and co-simulation part, and why);
 5. ``thermal`` -- the thermal hold (``analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
    90 s simulated; 10 s with ``quick``): encoder-only drift beside the servo's hold;
-6. ``depth_from_defocus`` -- HOOK: included when ``cosim.cmd_paper`` (or
-   ``cosim.dfd_experiment``) offers ``dfd_experiment(out_dir, [repeats,] progress=...) -> dict``
-   (Figure 6; skipped with ``quick``); until then the section says it is not available
-   and the JSON holds ``{"available": false, "included": false}``.
+6. ``depth_from_defocus`` -- Figure 6 from :func:`cosim.dfd_experiment.dfd_experiment`
+   (skipped with ``quick``, where the JSON holds ``{"included": false, "skipped_quick": true}``).
 
 ``quick`` (for tests, < ~30 s): one seed per objective, a coarser pole map, a two-case
 sweep at 20X, a 10 s thermal hold, no depth from defocus. Every figure is a PNG in ``out`` and is embedded in
