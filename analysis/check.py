@@ -2,7 +2,7 @@
 
 The baseline (``analysis/data/baseline.toml``, shipped with the package) records, per
 scenario, the overrides that make it from the defaults, the resolved scenario (every
-key, ``cosim.scenario.dumps``) with its SHA-256, and the measured metrics; its
+key, ``microservo.cosim.scenario.dumps``) with its SHA-256, and the measured metrics; its
 ``[tolerances]`` table gives each metric's tolerance with the reason for it.
 :func:`check` runs the scenarios the baseline names and refuses a baseline written for
 other scenarios: other overrides, or a resolved key whose value differs or that no
@@ -47,11 +47,11 @@ DEFAULT_CHECK_SCENARIOS = ("paper_20x", "paper_100x", "paper_200x", "paper_500x"
 #: Metrics a baseline may hold: unit and meaning. Step scenarios get the first three,
 #: thermal ones the steady-state error and the last two.
 METRICS: dict[str, str] = {
-    "settling_time_s": "s, first frame from which the step stays within max(2 %, deadband) (cosim.metrics)",
+    "settling_time_s": "s, first frame from which the step stays within max(2 %, deadband) (microservo.cosim.metrics)",
     "overshoot_pct": "%, beyond the target along the step",
-    "steady_state_error_um": "µm, true feature error over the last frames (cosim.run_output.summarize)",
+    "steady_state_error_um": "µm, true feature error over the last frames (microservo.cosim.output.run.summarize)",
     "visual_servo_max_error_px": "px, the servo's largest true error while holding against thermal growth",
-    "encoder_only_drift_um": "µm, true drift of encoder-only positioning over the run (cosim.thermal)",
+    "encoder_only_drift_um": "µm, true drift of encoder-only positioning over the run (microservo.cosim.loop.thermal)",
 }
 STEP_METRICS = ("settling_time_s", "overshoot_pct", "steady_state_error_um")
 THERMAL_METRICS = ("steady_state_error_um", "visual_servo_max_error_px", "encoder_only_drift_um")
@@ -83,12 +83,12 @@ class CheckError(ValueError):
 
 def default_baseline_path() -> Path:
     """The committed baseline shipped in the package (``analysis/data/baseline.toml``)."""
-    return Path(str(resources.files("analysis") / "data" / "baseline.toml"))
+    return Path(str(resources.files("microservo.analysis") / "data" / "baseline.toml"))
 
 
 def scenario_of(name: str):
-    """The built-in scenario ``name`` (a validated ``cosim.scenario.Scenario``)."""
-    from cosim import scenario as scenario_mod
+    """The built-in scenario ``name`` (a validated ``microservo.cosim.scenario.Scenario``)."""
+    from microservo.cosim import scenario as scenario_mod
 
     if name not in BUILTIN_SCENARIOS:
         raise CheckError(f"scenario {name!r}: unknown; built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}")
@@ -97,14 +97,14 @@ def scenario_of(name: str):
 
 def scenario_hash(scenario) -> str:
     """SHA-256 (hex) of the resolved scenario's TOML (every key, defaults filled in)."""
-    from cosim import scenario as scenario_mod
+    from microservo.cosim import scenario as scenario_mod
 
     return hashlib.sha256(scenario_mod.dumps(scenario).encode("utf-8")).hexdigest()
 
 
 def resolved_of(scenario) -> dict:
     """The resolved scenario as plain TOML data (every key, defaults filled in)."""
-    from cosim import scenario as scenario_mod
+    from microservo.cosim import scenario as scenario_mod
 
     return tomllib.loads(scenario_mod.dumps(scenario))
 
@@ -168,14 +168,14 @@ def _num(v) -> float:
 
 def measure(name: str) -> Measurement:
     """Run the built-in scenario ``name`` and collect its metrics (thermal ones when it has growth)."""
-    from cosim.master import run_scenario
-    from cosim.run_output import summarize
+    from microservo.cosim.loop.master import run_scenario
+    from microservo.cosim.output.run import summarize
 
     sc = scenario_of(name)
     run = run_scenario(sc)
     summary = summarize(run)
     if sc.thermal.dT_K > 0 and sc.thermal.compare_encoder_only:
-        from cosim.thermal import thermal_summary
+        from microservo.cosim.loop.thermal import thermal_summary
 
         summary["thermal"] = thermal_summary(run, summary["object_pixel_um"])
     return Measurement(name, sc, metrics_of(summary), summary, run)
@@ -361,7 +361,7 @@ def _fmt(v: float) -> str:
 
 
 def format_rows(rows: Sequence[Row]) -> str:
-    from cosim.terminal import format_table
+    from microservo.cosim.output.terminal import format_table
 
     return format_table(["scenario", "metric", "baseline", "measured", "tolerance", "ok"],
                         [[r.scenario, r.metric, r.baseline, r.measured, f"±{r.tolerance:g}", "ok" if r.ok else "FAIL"]
@@ -398,7 +398,7 @@ def render_baseline(measurements: dict[str, Measurement], tolerances: dict | Non
 
 def write_baseline(path: str | Path, measurements: dict[str, Measurement], tolerances: dict | None = None,
                    reasons: dict | None = None) -> Path:
-    """Write the baseline atomically (``cosim.files.atomic_write_text``)."""
-    from cosim.files import atomic_write_text
+    """Write the baseline atomically (``microservo.cosim.output.files.atomic_write_text``)."""
+    from microservo.cosim.output.files import atomic_write_text
 
     return atomic_write_text(path, render_baseline(measurements, tolerances, reasons))

@@ -1,18 +1,18 @@
 """Prediction against co-simulation: python-control's step response beside the co-simulated one.
 
-For one scenario the *prediction* is the closed loop of :mod:`analysis.design` (eq. 15
+For one scenario the *prediction* is the closed loop of :mod:`microservo.analysis.design` (eq. 15
 closed by eq. 17, the latency ``z^-d`` and the linearised stage PID loop of
-:mod:`analysis.stage_model`) driven by the scenario's step; the *co-simulation* is
-:func:`cosim.master.run_scenario` of the same scenario (seed 1 unless the scenario
+:mod:`microservo.analysis.stage_model`) driven by the scenario's step; the *co-simulation* is
+:func:`microservo.cosim.loop.master.run_scenario` of the same scenario (seed 1 unless the scenario
 says otherwise). Both responses are reduced by the same definition,
-:func:`cosim.metrics.step_metrics` (``control.step_info`` on the frame-time samples,
+:func:`microservo.cosim.metrics.step_metrics` (``control.step_info`` on the frame-time samples,
 settling band ``max(2 % of the step, deadband)``), over the same horizon (the run's
 frames), so a difference is a difference of the loops, not of the bookkeeping.
 
 Where they part, and why
 ------------------------
 The linear model leaves out what the co-simulated stage and camera do that is not
-linear (:mod:`analysis.stage_model` lists them). Four mechanisms can move the figures;
+linear (:mod:`microservo.analysis.stage_model` lists them). Four mechanisms can move the figures;
 :func:`diagnose` sizes each on the run's own series (cheap, always computed):
 
 * **deadband** -- the controller does not act while the set's RMS error is within
@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cosim.metrics import settling_band_px, step_metrics
+from microservo.cosim.metrics import settling_band_px, step_metrics
 
 #: The paper's four objectives (Table 1 order).
 PAPER_OBJECTIVES = ("20X", "100X", "200X", "500X")
@@ -92,7 +92,7 @@ class Comparison:
 
     ``predicted_px`` and ``cosim_px`` are the displacement along the step (px, 0 at the
     start, the step size at the target); ``cosim_px`` is the mean measured feature
-    position (what the controller sees), as :func:`cosim.metrics.step_metrics` reads it.
+    position (what the controller sees), as :func:`microservo.cosim.metrics.step_metrics` reads it.
     """
     label: str
     objective: str
@@ -214,10 +214,10 @@ def paper_overrides(objective: str) -> list[str]:
 def predicted_response(scenario, n_frames: int, stage=None) -> tuple[np.ndarray, np.ndarray]:
     """python-control's predicted displacement along the step (px) at frames ``0..n_frames-1``.
 
-    The loop of :func:`analysis.design.closed_loop` (eq. 15 + eq. 17, latency, stage PID
-    model) for the scenario's design, stepped by ``step.px`` (:func:`analysis.design.step_response`).
+    The loop of :func:`microservo.analysis.design.closed_loop` (eq. 15 + eq. 17, latency, stage PID
+    model) for the scenario's design, stepped by ``step.px`` (:func:`microservo.analysis.design.step_response`).
     """
-    from analysis import design as dz
+    from microservo.analysis import design as dz
 
     d = dz.design_from_scenario(scenario)
     sys = dz.closed_loop(d, stage)
@@ -226,7 +226,7 @@ def predicted_response(scenario, n_frames: int, stage=None) -> tuple[np.ndarray,
 
 
 def response_figures(t_s, displacement_px, step_px: float, deadband_px: float) -> Figures:
-    """Step figures of a displacement series (px) by :func:`cosim.metrics.step_metrics`."""
+    """Step figures of a displacement series (px) by :func:`microservo.cosim.metrics.step_metrics`."""
     e = np.asarray(displacement_px, dtype=float) - step_px
     m = step_metrics(t_s, np.stack([e, np.zeros_like(e)], axis=1), np.array([step_px, 0.0]), deadband_px)
     return Figures(m.settling_time_s, m.overshoot_pct, m.rise_time_s, m.settled)
@@ -266,8 +266,8 @@ def diagnose(run) -> dict:
     (px) -- the scale at which it can move a band crossing by a frame -- or, for
     saturation, when any clamp or flag occurred.
     """
-    from cosim.master import AXIS_INDEX, build_optics, scenario_stage_params
-    from fmus.stage import StageFMU
+    from microservo.cosim.loop.master import AXIS_INDEX, build_optics, scenario_stage_params
+    from microservo.fmus.stage import StageFMU
 
     sc = run.scenario
     c = sc.controller
@@ -332,18 +332,18 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
 
     Parameters
     ----------
-    scenario : cosim.scenario.Scenario
+    scenario : microservo.cosim.scenario.Scenario
     label : str, optional
         Name in tables (default: objective, latency and l).
-    stage : per-axis stage models from :func:`analysis.design.stage_for`, optional (cache).
+    stage : per-axis stage models from :func:`microservo.analysis.design.stage_for`, optional (cache).
     ablate : bool
         Also re-run with each of ``mechanisms`` removed (:func:`attribute`); 1 run each.
-    run : cosim.master.Run, optional
+    run : microservo.cosim.loop.master.Run, optional
         An already computed run of the same scenario with seed 1 (saves the run).
     """
-    from analysis import design as dz
-    from cosim.master import run_scenario
-    from cosim.run_output import summarize
+    from microservo.analysis import design as dz
+    from microservo.cosim.loop.master import run_scenario
+    from microservo.cosim.output.run import summarize
 
     sc = scenario.replace(run__seed=COMPARE_SEED)
     run = run_scenario(sc) if run is None else run
@@ -373,7 +373,7 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
 
 def attribute(c: Comparison, scenario, mechanisms: Iterable[str] = tuple(ABLATIONS)) -> Comparison:
     """Re-run ``scenario`` without each mechanism; the figures of each run go into ``c.ablations``."""
-    from cosim.master import run_scenario
+    from microservo.cosim.loop.master import run_scenario
 
     out = {}
     sc = scenario.replace(run__seed=COMPARE_SEED)
@@ -390,8 +390,8 @@ def attribute(c: Comparison, scenario, mechanisms: Iterable[str] = tuple(ABLATIO
 def compare_paper(objectives: Sequence[str] = PAPER_OBJECTIVES, overrides: Sequence[str] = (), ablate: bool = False,
                   progress: bool = False) -> list[Comparison]:
     """:func:`compare` for the paper's scenario at each objective (plus ``overrides``)."""
-    from analysis import design as dz
-    from cosim import scenario as scenario_mod
+    from microservo.analysis import design as dz
+    from microservo.cosim import scenario as scenario_mod
 
     out, stage = [], None
     it = list(objectives)
@@ -423,8 +423,8 @@ def sweep_duration_s(latency_frames: int) -> float:
 def sweep(objectives: Sequence[str] = SWEEP_OBJECTIVES, cases: Sequence[dict] = SWEEP_CASES, ablate: bool = True,
           progress: bool = False) -> list[Comparison]:
     """:func:`compare` over objective x case (``latency_frames``, ``l``), with :func:`attribute` when ``ablate``."""
-    from analysis import design as dz
-    from cosim import scenario as scenario_mod
+    from microservo.analysis import design as dz
+    from microservo.cosim import scenario as scenario_mod
 
     out, stage = [], None
     jobs = [(o, c) for o in objectives for c in cases]
@@ -473,7 +473,7 @@ def table_rows(comparisons: Sequence[Comparison]) -> list[list]:
 
 def format_table(comparisons: Sequence[Comparison]) -> str:
     """Fixed-width text table, one line per comparison."""
-    from cosim.terminal import format_table as _fmt
+    from microservo.cosim.output.terminal import format_table as _fmt
 
     return _fmt(TABLE_HEADERS, table_rows(comparisons))
 
@@ -486,7 +486,7 @@ def plot_comparisons(comparisons: Sequence[Comparison], path, title: str) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cosim.files import save_figure
+    from microservo.cosim.output.files import save_figure
 
     n = len(comparisons)
     cols = min(n, 4)

@@ -33,7 +33,7 @@ frames make it unstable.
 ``l`` in s^2): every mode has ``p = l / (T^2 q + l)`` whatever the magnification and the
 number of features. The default ``l = 0.02`` gives p = 0.167, 0.194, 0.153, 0.194 with
 Table 1's Q: 2 % settling at the third frame, 0.1 s, at all four objectives, no
-overshoot -- the paper's Figure 5. With the FMU's PID loop (:mod:`analysis.stage_model`,
+overshoot -- the paper's Figure 5. With the FMU's PID loop (:mod:`microservo.analysis.stage_model`,
 one PID tick of delay) the figures barely move: settling 0.1, 0.1, 0.067, 0.1 s, GM
 7.7-8.1 dB, PM 64-66 deg. One frame of latency: stable but 78-83 % overshoot, settling
 1.2-1.6 s, GM 1.4-1.9 dB, PM 15-18 deg; two frames: unstable. The largest stable latency
@@ -49,20 +49,20 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from analysis import models
-from cosim.files import save_figure
-from cosim.scenario import TABLE1_Q as _SCENARIO_TABLE1_Q
-from cosim.scenario import ControllerSection as _ScenarioController
+from microservo.analysis import models
+from microservo.cosim.output.files import save_figure
+from microservo.cosim.scenario import TABLE1_Q as _SCENARIO_TABLE1_Q
+from microservo.cosim.scenario import ControllerSection as _ScenarioController
 
 #: Vision period (s): the paper closes the loop at the 30 Hz frame rate.
 T_DEFAULT_S = 1.0 / 30.0
 #: Table 1's experimentally tuned diagonal of Q (1/px^2) per objective (the scenario schema's copy).
 TABLE1_Q = dict(_SCENARIO_TABLE1_Q)
 #: How ``l`` is read: "image" (the scenario's and the master's reading): ``L = l J^T J``
-#: (``controllers.law.image_space_weight``, l in s^2, the command weighed by the image
+#: (``microservo.controllers.law.image_space_weight``, l in s^2, the command weighed by the image
 #: motion it causes); "stage": L itself in px^2 s^2/m^2 (times the identity if scalar).
 L_SPACES = ("image", "stage")
-#: Default weight and its reading: the scenario schema's (``cosim.scenario``), so that
+#: Default weight and its reading: the scenario schema's (``microservo.cosim.scenario``), so that
 #: ``analyze`` predicts what ``run`` simulates. p = l/(T^2 q + l) at every objective.
 DEFAULT_L = float(_ScenarioController().l)
 DEFAULT_L_SPACE = "image"
@@ -93,7 +93,7 @@ class DesignInputs:
     Parameters
     ----------
     objective : str
-        Objective name in ``cosim.optics.catalog()`` ("20X", "100X", "200X", "500X").
+        Objective name in ``microservo.cosim.microscope.optics.catalog()`` ("20X", "100X", "200X", "500X").
     q : float or array or None
         Q in 1/px^2: a scalar (times the identity), the diagonal (2M,) or the full
         (2M, 2M) matrix. None takes Table 1's value for the objective.
@@ -108,12 +108,12 @@ class DesignInputs:
     features_px : tuple of (col, row) or None
         Feature positions in pixels; None is one feature at the image centre.
     dofs : tuple of str
-        Controlled stage degrees of freedom (``controllers.jacobian`` names).
+        Controlled stage degrees of freedom (``microservo.controllers.jacobian`` names).
     T_s : float
         Vision period, s.
     stage_dynamics : bool
         True: the stage's closed PID loop from the FMU's parameters
-        (:mod:`analysis.stage_model`); False: the ideal integrator of eq. (15).
+        (:mod:`microservo.analysis.stage_model`); False: the ideal integrator of eq. (15).
     step_px : float
         Size of the step in the predicted step response, px (the paper's 50).
     stage_params : dict
@@ -142,7 +142,7 @@ AUTO_FEATURE_RING_PX = 100.0
 
 
 def design_from_scenario(scenario, objective: str | None = None, stage_dynamics: bool = True) -> DesignInputs:
-    """The design inputs of a ``cosim.scenario.Scenario`` (optionally at another objective).
+    """The design inputs of a ``microservo.cosim.scenario.Scenario`` (optionally at another objective).
 
     Q, L, dofs, latency and ``T = 1/frame_rate_hz`` come from the scenario; Q None keeps
     Table 1's value for whichever objective is analysed. Features: ``points_px`` when
@@ -150,7 +150,7 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     x/y translation their positions do not enter J, so they sit at the image centre;
     with theta they are spread on a ring of ``AUTO_FEATURE_RING_PX`` around it.
     """
-    from cosim.master import scenario_stage_params
+    from microservo.cosim.loop.master import scenario_stage_params
 
     c = scenario.controller
     pts = scenario.features.points_px
@@ -174,13 +174,13 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
 
 def objective_names() -> list[str]:
     """Names of the objectives the optics catalogue knows."""
-    from cosim import optics
+    from microservo.cosim.microscope import optics
 
     return list(optics.catalog())
 
 
 def _optics(name: str):
-    from cosim import optics
+    from microservo.cosim.microscope import optics
 
     names = list(optics.catalog())
     if name not in names:
@@ -217,10 +217,10 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
     """Jacobian, weights and the eq. (17) gain ``K = (T^2 J^T Q J + L)^-1 T J^T Q`` of a design.
 
     Q positive semi-definite and L positive definite are checked by
-    ``controllers.law.ControlledActiveVision`` (its ``DesignError`` propagates).
+    ``microservo.controllers.law.ControlledActiveVision`` (its ``DesignError`` propagates).
     """
-    from controllers.jacobian import stage_jacobian
-    from controllers.law import ControlledActiveVision, gain_matrix
+    from microservo.controllers.jacobian import stage_jacobian
+    from microservo.controllers.law import ControlledActiveVision, gain_matrix
 
     opt = _optics(design.objective)
     if design.features_px is None:
@@ -237,7 +237,7 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
         raise DesignInputError(f"q: no Table 1 value for objective {design.objective!r}; give Q explicitly")
     Q = _weight(q, m2, "Q", "1/px^2")
     if design.l_space == "image":
-        from controllers.law import image_space_weight
+        from microservo.controllers.law import image_space_weight
 
         l = np.asarray(design.l, dtype=float)
         if l.ndim > 1 or (l.ndim == 1 and l.shape != (n,)):
@@ -257,13 +257,13 @@ def stage_for(design: DesignInputs):
     """The discrete per-axis stage models of a design (None for the ideal integrator)."""
     if not design.stage_dynamics:
         return None
-    from analysis import stage_model
+    from microservo.analysis import stage_model
 
     return stage_model.discrete_stage_models(design.T_s, design.dofs, design.stage_params)
 
 
 def closed_loop(design: DesignInputs, stage=None, latency_frames: int | None = None) -> control.StateSpace:
-    """The closed servo loop ``x_D -> x`` (px -> px) of a design, :func:`analysis.models.servo_loop`."""
+    """The closed servo loop ``x_D -> x`` (px -> px) of a design, :func:`microservo.analysis.models.servo_loop`."""
     mats = design_matrices(design)
     stage = stage_for(design) if stage is None else stage
     d = design.latency_frames if latency_frames is None else latency_frames
@@ -398,7 +398,7 @@ def preflight(design, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     Returns an empty list for a design that is stable with at least the given margins,
     else one sentence per problem (instability with its spectral radius, each axis
     whose gain or phase margin falls short). ``design`` is a :class:`DesignInputs` or a
-    ``cosim.scenario.Scenario`` (what ``cosim.cmd_run.PREFLIGHT`` is called with).
+    ``microservo.cosim.scenario.Scenario`` (what ``microservo.analysis.cli.run.PREFLIGHT`` is called with).
     """
     if not isinstance(design, DesignInputs):
         design = design_from_scenario(design)
@@ -448,7 +448,7 @@ TABLE_HEADERS = ["objective", "Q 1/px2", "l", "d", "|z|max", "stable", "settle s
 
 
 def table_rows(rows: Sequence[dict]) -> list[list]:
-    """Rows for ``cosim.terminal.format_table(TABLE_HEADERS, ...)`` from figures dicts."""
+    """Rows for ``microservo.cosim.output.terminal.format_table(TABLE_HEADERS, ...)`` from figures dicts."""
     out = []
     for r in rows:
         q = r["q_per_px2"] if not isinstance(r["q_per_px2"], list) else "matrix"
@@ -463,7 +463,7 @@ def table_rows(rows: Sequence[dict]) -> list[list]:
 
 def format_table(rows: Sequence[dict]) -> str:
     """A fixed-width text table of figures rows (one line per design)."""
-    from cosim.terminal import format_table as _fmt
+    from microservo.cosim.output.terminal import format_table as _fmt
 
     return _fmt(TABLE_HEADERS, table_rows(rows))
 

@@ -120,7 +120,7 @@ def plant(J, T: float, stage=None, latency_frames: int = 0) -> control.StateSpac
 
     ``P(z) = J G_s(z) z^-d`` with ``G_s`` the stage (velocity command -> true position):
     ``T/(z-1)`` when ``stage`` is None (eq. 15), else the given discrete SISO model
-    (one for all axes, or a sequence of one per axis; see :mod:`analysis.stage_model`).
+    (one for all axes, or a sequence of one per axis; see :mod:`microservo.analysis.stage_model`).
     """
     T = _check_T(T)
     J = np.atleast_2d(np.asarray(J, dtype=float))

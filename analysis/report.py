@@ -2,16 +2,16 @@
 
 :func:`build_report` runs, in order (each a section of the HTML and a key of the JSON):
 
-1. ``table1`` -- the paper's servo experiment (:func:`cosim.cmd_paper.servo_experiment`,
+1. ``table1`` -- the paper's servo experiment (:func:`microservo.cosim.experiments.table1.servo_experiment`,
    ``repeats`` seeds per objective) beside Table 1's values, and Figure 5 (seed 1 steps);
-2. ``prediction_vs_cosimulation`` -- :func:`analysis.compare.compare_paper` (seed 1);
+2. ``prediction_vs_cosimulation`` -- :func:`microservo.analysis.compare.compare_paper` (seed 1);
 3. ``design`` -- python-control figures per objective: poles, damping, margins, largest
    stable latency; pole maps as Q varies; predicted steps;
 4. ``latency`` -- the predicted figures for 0..3 frames of latency, and the latency / gain
-   sweep of :func:`analysis.compare.sweep` (where prediction and co-simulation part, and why);
-5. ``thermal`` -- the thermal hold (``analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
+   sweep of :func:`microservo.analysis.compare.sweep` (where prediction and co-simulation part, and why);
+5. ``thermal`` -- the thermal hold (``microservo.analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
    90 s simulated; 10 s with ``quick``): encoder-only drift beside the servo's hold;
-6. ``depth_from_defocus`` -- Figure 6 from :func:`cosim.dfd_experiment.dfd_experiment`
+6. ``depth_from_defocus`` -- Figure 6 from :func:`microservo.cosim.experiments.figure6.dfd_experiment`
    (skipped with ``quick``, where the JSON holds ``{"included": false, "skipped_quick": true}``).
 
 ``quick`` (for tests, < ~30 s): one seed per objective, a coarser pole map, a two-case
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import atomic_write_text, write_json
+from microservo.cosim.output.files import atomic_write_text, write_json
 
 OBJECTIVES = ("20X", "100X", "200X", "500X")
 #: Latencies of the sensitivity table (frames).
@@ -82,7 +82,7 @@ class _Stages:
 
 
 def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
-    from cosim.cmd_paper import plot_figure5, servo_experiment
+    from microservo.cosim.experiments.table1 import plot_figure5, servo_experiment
 
     records = servo_experiment(out, OBJECTIVES, repeats, progress=progress)
     fig = plot_figure5(out, OBJECTIVES)
@@ -106,13 +106,13 @@ def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
 
 
 def compare_section(out: Path, progress: bool) -> tuple[dict, str, list]:
-    from analysis import compare as cmp
+    from microservo.analysis import compare as cmp
 
     cs = cmp.compare_paper(progress=progress)
     path = out / "prediction_vs_cosimulation.png"
     cmp.plot_comparisons(cs, path, "Prediction (python-control, stage model) vs co-simulation (seed 1)")
     body = ("<p>Predicted (python-control: eq. 15 closed by eq. 17 with the stage PID model) and co-simulated "
-            "(FMU, camera, tracker; seed 1) step figures, by one definition (cosim.metrics: control.step_info on the "
+            "(FMU, camera, tracker; seed 1) step figures, by one definition (microservo.cosim.metrics: control.step_info on the "
             "frame samples, band max(2 %, deadband)). Tolerances: settling one vision period; overshoot the band "
             "(2 %-points).</p>" + html_table(cmp.TABLE_HEADERS, cmp.table_rows(cs))
             + embed_png(path, "Prediction vs co-simulation at the four objectives"))
@@ -120,9 +120,9 @@ def compare_section(out: Path, progress: bool) -> tuple[dict, str, list]:
 
 
 def design_section(out: Path, quick: bool) -> tuple[dict, str]:
-    from analysis import design as dz
-    from analysis.compare import paper_overrides
-    from cosim import scenario as scenario_mod
+    from microservo.analysis import design as dz
+    from microservo.analysis.compare import paper_overrides
+    from microservo.cosim import scenario as scenario_mod
 
     q_values = np.logspace(-2, 3, 21 if quick else 41)
     results, loci, steps, stage = {}, {}, {}, None
@@ -158,10 +158,10 @@ def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from analysis import compare as cmp
-    from analysis import design as dz
-    from cosim import scenario as scenario_mod
-    from cosim.files import save_figure
+    from microservo.analysis import compare as cmp
+    from microservo.analysis import design as dz
+    from microservo.cosim import scenario as scenario_mod
+    from microservo.cosim.output.files import save_figure
 
     table, stage = [], None
     for obj in OBJECTIVES:
@@ -212,10 +212,10 @@ def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
 
 
 def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
-    from analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
-    from cosim.master import run_scenario
-    from cosim.run_output import summarize
-    from cosim.thermal import plot_thermal, thermal_summary
+    from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
+    from microservo.cosim.loop.master import run_scenario
+    from microservo.cosim.output.run import summarize
+    from microservo.cosim.loop.thermal import plot_thermal, thermal_summary
 
     sc = scenario_of("thermal_hold")
     if quick:
@@ -247,10 +247,10 @@ def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
 
 
 def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False) -> tuple[dict, str]:
-    """Figure 6 (depth from defocus, :func:`cosim.dfd_experiment.dfd_experiment`); skipped with
+    """Figure 6 (depth from defocus, :func:`microservo.cosim.experiments.figure6.dfd_experiment`); skipped with
     ``quick``: a 30-frame 640x480 stack costs ~5 s per seed."""
-    from cosim.dfd_experiment import dfd_experiment
-    from cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
+    from microservo.cosim.experiments.figure6 import dfd_experiment
+    from microservo.cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
 
     if quick:
         return ({"included": False, "skipped_quick": True},
@@ -277,7 +277,7 @@ code{background:#f3f3f3;padding:0 3px}"""
 
 def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False) -> dict:
     """Run everything, write ``out_dir``/report.html, report.json and the PNGs; return the JSON dict."""
-    from cosim import __version__
+    from microservo import __version__
 
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise ReportError(f"--repeats {repeats!r}: must be a whole number >= 1")

@@ -25,7 +25,7 @@ impulse at each change. It is realised without a derivative by the state
 Continuous PID, and why
 -----------------------
 The PID runs at ``pid_rate_hz`` (2.2 kHz) in the FMU; here it is approximated as
-continuous. Its loop poles (about 25 Hz with the default tuning, ``fmus.tuning``) are two
+continuous. Its loop poles (about 25 Hz with the default tuning, ``microservo.fmus.tuning``) are two
 decades below the PID rate, so the zero-order hold of the PID output costs a delay of
 half a tick (0.23 ms, 2 deg of phase at 25 Hz); and 2200 / 30 = 73.3 ticks per frame is
 not a whole number, so an exact discrete model at the PID rate would be periodically
@@ -71,7 +71,7 @@ AXIS_PREFIX = {"x": "x", "y": "y", "z": "z", "theta": "theta"}
 
 def model_description_parameters() -> dict[str, float]:
     """Start values of the FMU's parameters, from its shipped ``modelDescription.xml``."""
-    from fmus.parameters import parameter_defaults
+    from microservo.fmus.parameters import parameter_defaults
 
     return parameter_defaults()
 

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from fmus.stage import StageFMU  # noqa: E402
+from microservo.fmus.stage import StageFMU  # noqa: E402
 
 
 def cpu_model() -> str:

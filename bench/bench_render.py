@@ -18,9 +18,9 @@ import time
 import cv2
 import numpy as np
 
-from cosim.camera import Camera
-from cosim.optics import objective
-from cosim.scene import electrostatic_column, file_serration
+from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.microscope.optics import objective
+from microservo.cosim.microscope.scene import electrostatic_column, file_serration
 
 
 def median_ms(fn, n):

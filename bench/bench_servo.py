@@ -34,8 +34,8 @@ import numpy as np  # noqa: E402
 
 def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True) -> tuple:
     """(RTF of the whole run, median part timings, RTF of the frame loop, coarse searches per frame)."""
-    from cosim import scenario
-    from cosim.master import Master
+    from microservo.cosim import scenario
+    from microservo.cosim.loop.master import Master
 
     sc = scenario.load(None, [f"optics.objective={objective}", f"run.render={render}",
                               f"run.stage_samples_per_frame={samples}"])
@@ -51,7 +51,7 @@ def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True) -
 
 
 def fmu_only_rtf(frames: int = 301) -> float:
-    from fmus.stage import StageFMU
+    from microservo.fmus.stage import StageFMU
 
     with StageFMU() as st:
         t0 = time.perf_counter()
@@ -100,7 +100,7 @@ def main() -> None:
         rows.append([name, f"{rtf:.1f}x", f"{rtf_loop:.1f}x", goal,
                      *(f"{parts[k]:.0f}" for k in ("fmu", "render", "track", "control")),
                      f"{statistics.median(r[3] for r in res):.2f}"])
-    from cosim.terminal import format_table
+    from microservo.cosim.output.terminal import format_table
 
     print(format_table(["loop", "RTF whole run", "RTF frame loop", "goal", "fmu µs", "render µs", "track µs",
                         "control µs", "coarse/frame"], rows))

@@ -1,14 +1,14 @@
 """Benchmark: SSD tracker accuracy and speed beside two OpenCV baselines, same frames, one core.
 
-Frames: the camera model (cosim.camera) looking at the electrostatic column through
+Frames: the camera model (microservo.cosim.microscope.camera) looking at the electrostatic column through
 each objective, read noise sigma = 2 grey levels (no shot noise, so sigma is exactly
 2), the stage moved by random sub-pixel shifts uniform in +-8 px per axis (seeded).
 Five features chosen automatically in frame 0, 16x16 templates. Truth: the
-projection (controllers.projection) of the features' part points at each pose.
+projection (microservo.controllers.projection) of the features' part points at each pose.
 
 Methods, all searching around the frame-0 positions (no prediction of the shift):
 
-* ``ssd+ic-lk``: cosim.tracker.SSDTracker (matchTemplate in +-8 px, then
+* ``ssd+ic-lk``: microservo.cosim.vision.tracker.SSDTracker (matchTemplate in +-8 px, then
   inverse-compositional Lucas-Kanade), the default settings.
 * ``matchTemplate+parabola``: cv2.matchTemplate TM_SQDIFF over the same window,
   then a 1-D parabola through the minimum and its neighbours, per axis.
@@ -30,12 +30,12 @@ import time
 import cv2
 import numpy as np
 
-from controllers.projection import part_from_pixels, project_part_points
-from cosim.camera import Camera
-from cosim.optics import objective
-from cosim.scene import electrostatic_column
-from cosim.terminal import format_table
-from cosim.tracker import SSDTracker
+from microservo.controllers.projection import part_from_pixels, project_part_points
+from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.microscope.optics import objective
+from microservo.cosim.microscope.scene import electrostatic_column
+from microservo.cosim.output.terminal import format_table
+from microservo.cosim.vision.tracker import SSDTracker
 
 GOAL_RMS_PX = 0.03
 GOAL_MS = 0.5
@@ -52,7 +52,7 @@ def make_frames(name: str, n_frames: int, seed: int):
     rng = np.random.default_rng(seed)
     pix = np.array(opt.object_pixel_m)
     shifts = rng.uniform(-SHIFT_PX, SHIFT_PX, (n_frames, 2))  # (d_col, d_row) px
-    # Image +column is +X_T, image +row is -Y_T (controllers.projection).
+    # Image +column is +X_T, image +row is -Y_T (microservo.controllers.projection).
     poses = [np.array([d[0] * pix[0], -d[1] * pix[1], 0.0, 0.0]) for d in shifts]
     f0 = cam.render(np.zeros(4), 0)
     frames = [cam.render(p, k + 1) for k, p in enumerate(poses)]

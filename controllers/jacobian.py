@@ -1,6 +1,6 @@
 r"""The optical microscope's image Jacobian (eqs. 5-14) and the probe-station stage Jacobian.
 
-Derivation (camera frame {C} as in :mod:`controllers.projection`; SI units)
+Derivation (camera frame {C} as in :mod:`microservo.controllers.projection`; SI units)
 --------------------------------------------------------------------------
 Eqs. (5), (6): ``x_s = m X_C / s_x``, ``y_s = m Y_C / s_y`` with ``m = g c / (f_o' f_e')``
 (eq. 4) and ``c + f_e'`` constant, so ``c_dot = -fe_dot`` (eq. 7). Differentiating,
@@ -60,7 +60,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from controllers.projection import image_centre_px
+from microservo.controllers.projection import image_centre_px
 
 #: Column names of :func:`image_jacobian`, in order (camera motion in {C}, focal-length rates).
 CAMERA_COLUMNS = ("v_x", "v_y", "v_z", "omega_x", "omega_y", "omega_z", "fdot_o", "fdot_e")
@@ -134,7 +134,7 @@ def image_jacobian(points_px, optics, Z_c=0.0) -> np.ndarray:
     ----------
     points_px : array_like, shape (M, 2)
         Feature positions in pixels as (column, row); the image centre
-        (:func:`controllers.projection.image_centre_px`) is subtracted to get (x_s, y_s).
+        (:func:`microservo.controllers.projection.image_centre_px`) is subtracted to get (x_s, y_s).
     optics : object
         With ``magnification`` (m), ``pixel_pitch_m`` (s_x, s_y in m), ``image_size``
         (W, H in px), ``tube_length_m`` (g, unused: it cancels), ``eyepiece_image_distance_m``

@@ -49,7 +49,7 @@ Velocity limit
 ``u <- u / max(1, max_i |u_i| / v_max_i)``, so the commanded direction in
 dof space is kept (per-axis clipping would bend a diagonal move).
 
-The tracker deadband lives in :mod:`controllers.deadband`; apply it to the error
+The tracker deadband lives in :mod:`microservo.controllers.deadband`; apply it to the error
 and pass that to :func:`control_from_error`.
 """
 from __future__ import annotations

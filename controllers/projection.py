@@ -1,7 +1,7 @@
 """Microscope projection: part -> task frame {T} -> camera frame {C} -> sensor pixels.
 
-This is the one projection that the camera model (cosim.camera) renders with and
-that the image Jacobian (controllers.jacobian) is the derivative of.
+This is the one projection that the camera model (microservo.cosim.microscope.camera) renders with and
+that the image Jacobian (microservo.controllers.jacobian) is the derivative of.
 
 Frames and sign conventions (SI units: metres, radians)
 -------------------------------------------------------

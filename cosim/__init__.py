@@ -1,3 +1,1 @@
-"""Optics, scenes, the microscope camera, SSD tracker, focus/depth, scenarios and the co-simulation master."""
-
-__version__ = "0.1.0"
+"""Optics, scenes, the microscope camera, vision, the co-simulation loop, experiments and run output."""

@@ -225,13 +225,13 @@ class DfdSection:
 @dataclass(frozen=True)
 class FocusSection:
     """The focus servo (section 5.3): Z servoed on the focus measure of one tracked feature
-    (controllers.focus_servo.HillClimbFocus), beside the eq. 17 servo of X/Y."""
+    (microservo.controllers.focus_servo.HillClimbFocus), beside the eq. 17 servo of X/Y."""
     enabled: bool = _f(False, "servo the stage's Z axis on the focus measure of one feature")
     feature: int = _f(0, "index of the tracked feature whose window is brought into focus", _between(0, 31))
     start_defocus_um: float = _f(12.0, "the Z step: stage z at t = 0 minus the z at which the feature is in focus "
                                        "(the tracker must still find texture in frame 0: about 2 Δ at most)",
                                  _between(-1e4, 1e4), "µm")
-    method: str = _f("fft", "focus measure of the feature's window (cosim.focus)",
+    method: str = _f("fft", "focus measure of the feature's window (microservo.cosim.vision.focus)",
                      _one_of(("fft", "tenengrad", "variance", "normalized_variance", "sml")))
     window_px: int = _f(15, "side of the focus window centred on the tracked feature (odd)", _odd_window, "px")
     step_dof: float = _f(0.5, "probe step of the hill climb, in units of the objective's depth of field Δ (a step "
@@ -372,7 +372,7 @@ def _flatten_params(params: dict, prefix: str = "") -> dict:
 
 
 def _stage_param_problems(params: dict) -> list[str]:
-    from fmus.parameters import parameter_defaults
+    from microservo.fmus.parameters import parameter_defaults
 
     known = parameter_defaults()
     out = []
@@ -480,7 +480,7 @@ def describe_markdown() -> str:
     out = ["# Scenario keys", "",
            "Every key of a scenario file, its default and unit. A file names only what it changes;",
            "an empty file is the paper's 100X, 50-pixel step. `--set section.key=value` overrides a key",
-           "on the command line. Generated from `cosim/scenario.py` by `cosim.scenario.describe_markdown()`.", ""]
+           "on the command line. Generated from `cosim/scenario.py` by `microservo.cosim.scenario.describe_markdown()`.", ""]
     for sec in dataclasses.fields(Scenario):
         if sec.name == "base_dir":
             continue

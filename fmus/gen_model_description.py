@@ -2,11 +2,11 @@
 
 Developer tool (the outputs are committed and the build only reads them):
 
-    .venv/bin/python -m fmus.gen_model_description
+    .venv/bin/python -m microservo.fmus.gen_model_description
 
 Value references and slot orders are parsed from ``fmus/src/config.h`` (the one place
 they are defined); names, units, descriptions and default values live in the tables
-below, the default PID gains come from :mod:`fmus.tuning`.  The reasoning behind the
+below, the default PID gains come from :mod:`microservo.fmus.tuning`.  The reasoning behind the
 numbers is in ``docs/stage_model.md``.  ``tests/test_fmu_sources.py`` checks that the
 committed files equal what this script writes.
 """
@@ -17,14 +17,14 @@ import re
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
-from fmus.tuning import pole_placement_gains, rigid_axis, screw_ratio
+from microservo.fmus.tuning import pole_placement_gains, rigid_axis, screw_ratio
 
 SRC = Path(__file__).resolve().parent / "src"
 AXES = ("x", "y", "z", "theta")
 LINEAR = ("x", "y", "z")
 
 # Design pole of the position loops (triple real pole), rad/s: 2 pi 25 Hz gives a
-# reference-to-position -3 dB bandwidth of about 41 Hz (fmus.tuning.bandwidth_hz_of_triple_pole).
+# reference-to-position -3 dB bandwidth of about 41 Hz (microservo.fmus.tuning.bandwidth_hz_of_triple_pole).
 PID_POLE_RAD_S = 2.0 * math.pi * 25.0
 
 # Unit name -> (base-unit exponents, factor).  FMI 2.0 BaseUnit semantics.

@@ -8,7 +8,7 @@ from importlib import resources
 
 @lru_cache(maxsize=1)
 def _defaults() -> dict[str, float]:
-    root = ET.fromstring((resources.files("fmus") / "src" / "modelDescription.xml").read_bytes())
+    root = ET.fromstring((resources.files("microservo.fmus") / "src" / "modelDescription.xml").read_bytes())
     out = {}
     for var in root.iter("ScalarVariable"):
         if var.get("causality") != "parameter":

@@ -4,7 +4,7 @@ Axis order everywhere: X, Y, Z, THETA (index 0..3).  SI units: m, m/s, rad, rad/
 
 Example
 -------
->>> from fmus.stage import StageFMU
+>>> from microservo.fmus.stage import StageFMU
 >>> with StageFMU({"dT_amp": 2.0}) as stage:             # doctest: +SKIP
 ...     s = stage.step(1 / 30, v_cmd=[6.6e-3, 0, 0, 0])
 ...     s.x_true[0], s.ticks
@@ -153,7 +153,7 @@ class StageFMU:
     start_time : float
         Start time of the experiment, s.
     fmu : path, optional
-        A built StageServo .fmu; default: :func:`fmus.build.fmu_path` (built on first use).
+        A built StageServo .fmu; default: :func:`microservo.fmus.build.fmu_path` (built on first use).
 
     Raises
     ------
@@ -168,7 +168,7 @@ class StageFMU:
         from fmpy.fmi2 import FMU2Slave
 
         if fmu is None:
-            from fmus.build import fmu_path
+            from microservo.fmus.build import fmu_path
 
             fmu = fmu_path()
         self._fmu_file = Path(fmu)

@@ -1,12 +1,12 @@
-"""analysis.design figures / sweeps / preflight and the `microservo analyze` command."""
+"""microservo.analysis.design figures / sweeps / preflight and the `microservo analyze` command."""
 import json
 import math
 
 import numpy as np
 import pytest
 
-from analysis import cmd_analyze
-from analysis import design as dz
+from microservo.analysis.cli import analyze as cmd_analyze
+from microservo.analysis import design as dz
 
 T = 1.0 / 30.0
 PITCH_M = 87.5e-6  # effective sensor pitch implied by Table 1 (design.md)
@@ -60,7 +60,7 @@ def test_default_poles_per_objective():
 @pytest.mark.parametrize("objective", dz.OBJECTIVES)
 @pytest.mark.parametrize("features", [None, ((100.0, 100.0), (500.0, 140.0), (320.0, 400.0))])
 def test_image_space_weight_gives_one_pole_everywhere(objective, features):
-    # L = l J^T J: p = l / (T^2 q + l) whatever the magnification and feature count (controllers.law)
+    # L = l J^T J: p = l / (T^2 q + l) whatever the magnification and feature count (microservo.controllers.law)
     d = dz.DesignInputs(objective=objective, stage_dynamics=False, features_px=features)
     assert d.l_space == "image" and d.l == pytest.approx(0.02)  # the scenario's default
     f = dz.figures(d)
@@ -97,9 +97,9 @@ def test_preflight():
 
 
 def test_preflight_takes_a_scenario():
-    from cosim import scenario
+    from microservo.cosim import scenario
 
-    # what `microservo run` calls (cosim.cmd_run.PREFLIGHT): the scenario's design with the stage model
+    # what `microservo run` calls (microservo.analysis.cli.run.PREFLIGHT): the scenario's design with the stage model
     assert dz.preflight(scenario.load(None)) == []
     problems = dz.preflight(scenario.load(None, ["controller.latency_frames=2"]))
     assert any("unstable" in s for s in problems)
@@ -123,7 +123,7 @@ def test_pole_locus_moves_to_origin_as_Q_grows():
 def test_unknown_objective_and_non_pd_L():
     with pytest.raises(dz.DesignInputError, match="objective = '50X'"):
         dz.figures(ideal("50X"))
-    from controllers.law import DesignError
+    from microservo.controllers.law import DesignError
 
     with pytest.raises(DesignError, match="L"):
         dz.figures(ideal("20X", l=np.array([[1.0, 2.0], [2.0, 1.0]])))
@@ -132,7 +132,7 @@ def test_unknown_objective_and_non_pd_L():
 # ---- the command -------------------------------------------------------------------------
 
 def run_cli(argv):
-    from cosim.cli import build_parser, run_parsed
+    from microservo.analysis.cli.common import build_parser, run_parsed
 
     parser, sub = build_parser()
     if "analyze" not in sub.choices:
@@ -184,7 +184,7 @@ def test_cli_user_errors(tmp_path, capsys, argv, needle):
 def test_stage_model_keeps_the_paper_settling(tmp_path):
     # with the FMU's PID loop (one-tick delayed hold) the default design still settles in 0.1 s
     # (3 frames) or less at every objective: the stage adds only ~1 tick (0.45 ms) of lag
-    from cosim import scenario
+    from microservo.cosim import scenario
 
     for name in dz.OBJECTIVES:
         f = dz.figures(dz.design_from_scenario(scenario.load(None), name))

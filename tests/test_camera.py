@@ -6,9 +6,10 @@ import pytest
 from scipy.optimize import curve_fit
 from scipy.special import erf
 
-from controllers.projection import project_part_points
-from cosim import optics, scene
-from cosim.camera import Camera, CameraError
+from microservo.controllers.projection import project_part_points
+from microservo.cosim.microscope import optics
+from microservo.cosim.microscope import scene
+from microservo.cosim.microscope.camera import Camera, CameraError
 
 
 def _dots_scene(centres_m, sigma_m, amplitude=0.7, background=0.1):

@@ -4,8 +4,8 @@ import re
 
 import pytest
 
-from analysis import check as ck
-from analysis.cli import main
+from microservo.analysis import check as ck
+from microservo.analysis.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -1,33 +1,33 @@
 import subprocess
 import sys
 
-from analysis.cli import main
+from microservo.analysis.cli import main
 
 
 def test_version_prints_package_version(capsys):
-    import cosim
+    import microservo
 
     try:
         main(["--version"])
     except SystemExit as exc:
         assert exc.code == 0
-    assert capsys.readouterr().out.strip() == f"microservo {cosim.__version__}"
+    assert capsys.readouterr().out.strip() == f"microservo {microservo.__version__}"
 
 
 def test_help_runs_as_console_module():
-    out = subprocess.run([sys.executable, "-m", "analysis.cli", "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "microservo", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     assert "microservo" in out.stdout
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "analysis.cli", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "microservo", *args], capture_output=True, text=True)
 
 
 def test_user_errors_exit_2_without_traceback_bugs_keep_theirs(tmp_path):
-    from cosim.cli import is_user_error
-    from cosim.scenario import ScenarioError
-    from fmus.stage import FMUParameterError
+    from microservo.analysis.cli.common import is_user_error
+    from microservo.cosim.scenario import ScenarioError
+    from microservo.fmus.stage import FMUParameterError
 
     assert is_user_error(ScenarioError(["x"])) and is_user_error(FMUParameterError("x.R"))
     assert is_user_error(FileNotFoundError(2, "No such file", "a.toml"))

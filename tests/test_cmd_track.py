@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import tifffile
 
-from analysis.cli import main
-from cosim.cmd_track import parse_features
-from cosim.cli import UserError
+from microservo.analysis.cli import main
+from microservo.analysis.cli.track import parse_features
+from microservo.analysis.cli.common import UserError
 
 H, W = 120, 160
 SHIFTS = [(0.0, 0.0), (0.6, -0.4), (1.9, 0.7), (3.2, 2.5)]  # (d_col, d_row) per frame, px
@@ -127,7 +127,7 @@ def test_flat_template_and_missing_path(tmp_path, capsys):
 
 
 def test_console_exit_status_is_2_without_traceback(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "analysis.cli", "track", str(tmp_path / "missing.tif"),
+    out = subprocess.run([sys.executable, "-m", "microservo", "track", str(tmp_path / "missing.tif"),
                           "--features", "1,2", "--out", str(tmp_path / "o.csv")], capture_output=True, text=True)
     assert out.returncode == 2
     assert "does not exist" in out.stderr and "Traceback" not in out.stderr

@@ -1,12 +1,12 @@
-"""analysis.compare: python-control's prediction beside the seeded co-simulation."""
+"""microservo.analysis.compare: python-control's prediction beside the seeded co-simulation."""
 import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from analysis import compare as cmp
-from cosim import scenario as sc_mod
+from microservo.analysis import compare as cmp
+from microservo.cosim import scenario as sc_mod
 
 T = 1 / 30
 

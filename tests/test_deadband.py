@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from controllers.deadband import DeadbandError, apply_deadband
+from microservo.controllers.deadband import DeadbandError, apply_deadband
 
 
 def test_zeroes_within_the_disc_and_keeps_the_rest_unchanged():
@@ -33,7 +33,7 @@ def test_bad_shape_names_the_field():
 def test_set_mode_zeroes_all_or_nothing_by_rms_norm():
     import numpy as np
 
-    from controllers.deadband import apply_deadband
+    from microservo.controllers.deadband import apply_deadband
 
     e = np.array([[0.9, 0.0], [1.2, 0.0], [0.8, 0.0]])  # RMS norm 0.980 <= 1: all zero
     assert np.all(apply_deadband(e, 1.0, mode="set") == 0.0)
@@ -46,7 +46,7 @@ def test_set_mode_zeroes_all_or_nothing_by_rms_norm():
 def test_unknown_mode_is_refused():
     import pytest
 
-    from controllers.deadband import DeadbandError, apply_deadband
+    from microservo.controllers.deadband import DeadbandError, apply_deadband
 
     with pytest.raises(DeadbandError, match="mode='square'"):
         apply_deadband([[0.0, 0.0]], 1.0, mode="square")

@@ -1,13 +1,13 @@
-"""Depth from focus (cosim.depth): closed-form peaks, reliability mask, writers, bad input, CLI."""
+"""Depth from focus (microservo.cosim.vision.depth): closed-form peaks, reliability mask, writers, bad input, CLI."""
 import json
 
 import numpy as np
 import pytest
 
-from cosim.depth import (INTERPOLATIONS, check_z_positions, depth_errors, depth_from_focus, height_from_depth,
+from microservo.cosim.vision.depth import (INTERPOLATIONS, check_z_positions, depth_errors, depth_from_focus, height_from_depth,
                          uniform_z_positions, write_depth_outputs)
-from cosim.focal_stack import synthetic_focal_stack
-from cosim.focus import StackInputError, focus_measure
+from microservo.cosim.loop.focal_stack import synthetic_focal_stack
+from microservo.cosim.vision.focus import StackInputError, focus_measure
 
 STEP = 8.6e-6  # the 100X depth of field, m
 
@@ -178,7 +178,7 @@ def _write_stack(tmp_path, frames, kind="tiff"):
 
 
 def _cli(argv):
-    from analysis.cli import main
+    from microservo.analysis.cli import main
 
     return main(argv)
 

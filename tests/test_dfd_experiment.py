@@ -5,16 +5,16 @@ import json
 import numpy as np
 import pytest
 
-from cosim import scenario as sc_mod
-from cosim.dfd_experiment import (dfd_experiment, repeatability, stack_z_positions, table, truth_stage_z)
-from cosim.optics import objective
+from microservo.cosim import scenario as sc_mod
+from microservo.cosim.experiments.figure6 import (dfd_experiment, repeatability, stack_z_positions, table, truth_stage_z)
+from microservo.cosim.microscope.optics import objective
 
 EXAMPLE = "examples/dfd_serration_100x.toml"
 DELTA_UM = 8.60969387755102  # eq. 19 at 100X
 
 
 def _cli(argv):
-    from analysis.cli import main
+    from microservo.analysis.cli import main
 
     return main(argv)
 
@@ -27,7 +27,7 @@ def serration_run(tmp_path_factory):
 
 
 def test_truth_is_the_serration_closed_form():
-    from cosim.scene import electrostatic_column, file_serration
+    from microservo.cosim.microscope.scene import electrostatic_column, file_serration
 
     o = objective("100X")
     t = truth_stage_z(o, file_serration(), (0.0, 0.0, 0.0, 0.0))

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fmus.build as build
-from fmus import gen_model_description as gen
-from fmus.tuning import bandwidth_hz_of_triple_pole, pole_placement_gains, rigid_axis, screw_ratio
+import microservo.fmus.build as build
+from microservo.fmus import gen_model_description as gen
+from microservo.fmus.tuning import bandwidth_hz_of_triple_pole, pole_placement_gains, rigid_axis, screw_ratio
 
 SRC = Path(build.__file__).resolve().parent / "src"
 
@@ -95,7 +95,7 @@ def test_fmu_contains_sources_and_rebuilds_from_them(fmu, tmp_path):
     lib.fmi2GetVersion.restype = ctypes.c_char_p
     assert lib.fmi2GetVersion() == b"2.0"
     # and the rebuilt binary steps like the packaged one
-    from fmus.stage import StageFMU
+    from microservo.fmus.stage import StageFMU
 
     (tmp_path / "x" / "binaries" / "linux64" / "StageServo.so").write_bytes(so.read_bytes())
     rebuilt = tmp_path / "rebuilt.fmu"
@@ -127,7 +127,7 @@ def test_missing_compiler_error_says_how_to_install(monkeypatch):
 
 
 def test_cli_build_and_info(fmu, capsys):
-    from analysis.cli import main
+    from microservo.analysis.cli import main
 
     assert main(["fmu", "build"]) == 0
     assert capsys.readouterr().out.strip() == str(fmu)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from fmus.stage import FMUParameterError, StageFMU
-from fmus.tuning import rigid_axis, screw_ratio
+from microservo.fmus.stage import FMUParameterError, StageFMU
+from microservo.fmus.tuning import rigid_axis, screw_ratio
 
 T = 1.0 / 2200.0          # default PID period, s
 Q = 1e-3 / 8000.0         # default linear count size, m (0.125 um)

@@ -1,19 +1,19 @@
-"""Focal stacks (cosim.focal_stack): acquisition through the stage FMU and camera, synthetic stacks."""
+"""Focal stacks (microservo.cosim.loop.focal_stack): acquisition through the stage FMU and camera, synthetic stacks."""
 import numpy as np
 import pytest
 
-from cosim.depth import depth_errors, depth_from_focus
-from cosim.focal_stack import (AcquisitionError, acquire_focal_stack, default_z_positions, synthetic_focal_stack)
-from cosim.focus import StackInputError, focus_measure
+from microservo.cosim.vision.depth import depth_errors, depth_from_focus
+from microservo.cosim.loop.focal_stack import (AcquisitionError, acquire_focal_stack, default_z_positions, synthetic_focal_stack)
+from microservo.cosim.vision.focus import StackInputError, focus_measure
 
 
 @pytest.fixture(scope="module")
 def rig():
     """A 128x96 px 100X camera on the file serration and the stage FMU (built on first use)."""
-    fmus_stage = pytest.importorskip("fmus.stage")
-    from cosim.camera import Camera
-    from cosim.optics import Optics
-    from cosim.scene import file_serration
+    fmus_stage = pytest.importorskip("microservo.fmus.stage")
+    from microservo.cosim.microscope.camera import Camera
+    from microservo.cosim.microscope.optics import Optics
+    from microservo.cosim.microscope.scene import file_serration
 
     optics = Optics.from_magnification("100X", 100, 0.28, image_size=(128, 96))
     scene = file_serration(seed=0)
@@ -25,7 +25,7 @@ def rig():
 
 def _truth_stage_z(optics, scene, pose, focus_z_m=0.0):
     """Stage z of best focus per pixel: a point at height h is in focus at Z = focus_z - h."""
-    from controllers.projection import part_from_pixels
+    from microservo.controllers.projection import part_from_pixels
 
     w, h = optics.image_size
     cols, rows = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))

@@ -1,15 +1,15 @@
-"""Focus measures (cosim.focus): closed forms, brute-force windows, the fft band and bad input."""
+"""Focus measures (microservo.cosim.vision.focus): closed forms, brute-force windows, the fft band and bad input."""
 import cv2
 import numpy as np
 import pytest
 
-from cosim.focus import (METHODS, StackInputError, _fft_patch_energy, _rfft_band_weights, fft_band,
+from microservo.cosim.vision.focus import (METHODS, StackInputError, _fft_patch_energy, _rfft_band_weights, fft_band,
                          focus_measure, focus_measure_patches, hann_window, optical_cutoff_cyc_per_px,
                          region_focus_measure, upsample_patch_grid)
 
 
 class _Optics:
-    """Stand-in with the attributes the fft band needs (cosim.optics.Optics has them too)."""
+    """Stand-in with the attributes the fft band needs (microservo.cosim.microscope.optics.Optics has them too)."""
 
     def __init__(self, na, wavelength_m=0.55e-6, object_pixel_m=(0.875e-6, 0.875e-6)):
         self.numerical_aperture = na

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from controllers.focus_servo import (FocusServoError, HillClimbFocus, focus_step_metrics, gaussian_peak_z)
-from cosim import scenario as sc_mod
-from cosim.master import run_scenario
-from cosim.metrics import step_metrics
+from microservo.controllers.focus_servo import (FocusServoError, HillClimbFocus, focus_step_metrics, gaussian_peak_z)
+from microservo.cosim import scenario as sc_mod
+from microservo.cosim.loop.master import run_scenario
+from microservo.cosim.metrics import step_metrics
 
 DELTA = 8.60969387755102e-6  # eq. 19 at 100X
 T = 1 / 30
@@ -169,7 +169,7 @@ def test_focus_off_is_the_unchanged_xy_run():
 def test_the_measure_comes_from_rendered_frames(monkeypatch):
     # A camera whose images are rendered 5 µm higher than the stage really is: a servo that
     # looked at the true z would still end at dz = 0; one that reads the frames ends at -5 µm.
-    from cosim.camera import Camera
+    from microservo.cosim.microscope.camera import Camera
 
     real = Camera.render
 
@@ -212,7 +212,7 @@ def test_bad_focus_settings_name_their_key(tmp_path, capsys):
         sc_mod.load(None, ["focus.window_px=8"])
     with pytest.raises(ValueError, match=r"focus.start_defocus_um = 60.0: frame 0 is 6.97 Δ out of focus"):
         _run("focus.enabled=true", "focus.start_defocus_um=60")
-    from analysis.cli import main
+    from microservo.analysis.cli import main
 
     assert main(["run", "--out", str(tmp_path / "r"), "--set", "focus.enabled=true",
                  "--set", "focus.start_defocus_um=60"]) == 2
@@ -221,7 +221,7 @@ def test_bad_focus_settings_name_their_key(tmp_path, capsys):
 
 
 def test_run_files_carry_the_focus_block(tmp_path):
-    from cosim.cmd_run import execute
+    from microservo.analysis.cli.run import execute
 
     summary = execute(sc_mod.load("examples/xy_and_focus_100x.toml"), tmp_path, progress=False)
     f = summary["focus"]

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from controllers import projection as proj
-from controllers.jacobian import (CAMERA_COLUMNS, STAGE_DOFS, JacobianError, image_jacobian,
+from microservo.controllers import projection as proj
+from microservo.controllers.jacobian import (CAMERA_COLUMNS, STAGE_DOFS, JacobianError, image_jacobian,
                                   select_dofs, stage_jacobian)
 
 
 @dataclass(frozen=True)
 class Optics:
-    """Local stand-in for cosim.optics.Optics (duck-typed fields only)."""
+    """Local stand-in for microservo.cosim.microscope.optics.Optics (duck-typed fields only)."""
     magnification: float
     pixel_pitch_m: tuple
     image_size: tuple

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.law import (ControlledActiveVision, DesignError, LawError, closed_loop_matrix,
+from microservo.controllers.law import (ControlledActiveVision, DesignError, LawError, closed_loop_matrix,
                              control_from_error, control_input, control_weight_for_pole,
                              discrete_model, gain_matrix, limit_velocity, translation_pole)
 
@@ -164,7 +164,7 @@ def test_bad_runtime_inputs_raise_law_error():
 
 def test_image_space_weight_gives_one_pole_at_every_magnification():
     # L = l J^T J: the closed loop's non-trivial eigenvalues are l/(T^2 q + l) whatever m and M.
-    from controllers.law import image_space_weight
+    from microservo.controllers.law import image_space_weight
 
     T, l = 1 / 30, 0.02
     for m, q in [(20, 90.0), (100, 75.0), (200, 100.0), (500, 75.0)]:
@@ -179,7 +179,7 @@ def test_image_space_weight_gives_one_pole_at_every_magnification():
 
 
 def test_image_space_weight_refuses_invisible_dof():
-    from controllers.law import DesignError, image_space_weight
+    from microservo.controllers.law import DesignError, image_space_weight
 
     J = np.array([[1.0, 0.0], [0.0, 0.0]])
     with pytest.raises(DesignError, match="rank deficient"):

@@ -8,10 +8,10 @@ import sys
 import numpy as np
 import pytest
 
-from cosim import scenario as sc_mod
-from cosim.master import run_scenario
-from cosim.metrics import repeatability, step_metrics
-from cosim.paper_table import PAPER_SETTLING_TIME_S, TABLE1
+from microservo.cosim import scenario as sc_mod
+from microservo.cosim.loop.master import run_scenario
+from microservo.cosim.metrics import repeatability, step_metrics
+from microservo.cosim.paper_table import PAPER_SETTLING_TIME_S, TABLE1
 
 T = 1 / 30
 SEEDS = (1, 2, 3)
@@ -97,7 +97,7 @@ def test_error_beyond_the_divergence_limit_stops_the_run():
 
 def test_run_command_writes_its_files(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "analysis.cli", "run", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "microservo", "run", "--out", str(out),
                            "--set", "optics.objective=200X", "--set", "run.duration_s=0.5"],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
@@ -117,7 +117,7 @@ def test_run_command_writes_its_files(tmp_path):
 def test_run_command_bad_scenario_is_one_clear_error(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text("[controller]\nlatency_frames = -1\n[optics]\nobjective = 'x'\n")
-    proc = subprocess.run([sys.executable, "-m", "analysis.cli", "run", str(f), "--out", str(tmp_path / "o")],
+    proc = subprocess.run([sys.executable, "-m", "microservo", "run", str(f), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
@@ -139,7 +139,7 @@ def test_given_feature_that_the_step_would_carry_out_is_refused():
 def test_a_users_own_texture_runs_and_its_resolved_scenario_reruns(tmp_path):
     import cv2
 
-    from cosim.cmd_run import execute
+    from microservo.analysis.cli.run import execute
 
     rng = np.random.default_rng(5)
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (600, 800)).astype(np.float32), (0, 0), 2.0)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from cosim.metrics import repeatability, settling_band_px, step_metrics
+from microservo.cosim.metrics import repeatability, settling_band_px, step_metrics
 
 T = 1 / 30
 

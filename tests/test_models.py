@@ -1,11 +1,11 @@
-"""analysis.models: the discretized loop of eqs. 15/17 against closed forms."""
+"""microservo.analysis.models: the discretized loop of eqs. 15/17 against closed forms."""
 import math
 
 import control
 import numpy as np
 import pytest
 
-from analysis import models
+from microservo.analysis import models
 
 T = 1.0 / 30.0
 
@@ -16,7 +16,7 @@ def eq17_gain(J, Q, L, T):
 
 
 def translation(j, q, l):
-    J = np.diag([j, -j])  # one feature, image y opposite to task Y (controllers.projection)
+    J = np.diag([j, -j])  # one feature, image y opposite to task Y (microservo.controllers.projection)
     return J, eq17_gain(J, q * np.eye(2), l * np.eye(2), T)
 
 
@@ -104,7 +104,7 @@ def test_axis_loop_is_scalar_loop_when_decoupled():
 
 
 def test_multi_feature_rigid_motion():
-    # three features, x, y and in-plane rotation: a J with the structure of controllers.jacobian's
+    # three features, x, y and in-plane rotation: a J with the structure of microservo.controllers.jacobian's
     rng = np.random.default_rng(5)
     j = 1.1429e6
     pts = rng.uniform(-1e-4, 1e-4, size=(3, 2))  # task-frame offsets of the features from the rotation axis, m

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from controllers.projection import magnification
-from cosim import optics
-from cosim.optics import Optics, OpticsError
+from microservo.controllers.projection import magnification
+from microservo.cosim.microscope import optics
+from microservo.cosim.microscope.optics import Optics, OpticsError
 
 # a copy of ../shared/paper/table1.csv, kept in the repo so this test always runs
 # (tests/test_paper_table.py checks the copy against the shared original when it is there)

@@ -11,13 +11,13 @@ PROBE = r"""
 import sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
-import analysis, fmus
+import microservo.fmus as fmus
 assert Path(fmus.__file__).is_relative_to(sys.argv[1]), fmus.__file__
-from fmus.build import build_fmu
-from fmus.parameters import parameter_defaults
-from analysis.check import load_baseline
+from microservo.fmus.build import build_fmu
+from microservo.fmus.parameters import parameter_defaults
+from microservo.analysis.check import load_baseline
 assert parameter_defaults()["pid_rate_hz"] == 2200.0
-from analysis.check import default_baseline_path
+from microservo.analysis.check import default_baseline_path
 assert load_baseline(default_baseline_path()).scenarios, "the default baseline ships"
 fmu = build_fmu(Path(sys.argv[1]) / "StageServo.fmu")
 print(fmu)

@@ -1,11 +1,11 @@
-"""Table 1 as the project holds it: in code (cosim.paper_table) and as the test copy
+"""Table 1 as the project holds it: in code (microservo.cosim.paper_table) and as the test copy
 (tests/data/table1.csv), both equal to the paper's table (../shared/paper/table1.csv)."""
 import csv
 from pathlib import Path
 
 import pytest
 
-from cosim.paper_table import TABLE1
+from microservo.cosim.paper_table import TABLE1
 
 COPY = Path(__file__).resolve().parent / "data" / "table1.csv"
 SHARED = Path(__file__).resolve().parents[2] / "shared/paper/table1.csv"

@@ -3,8 +3,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.deadband import apply_deadband
-from controllers.projection import part_from_pixels, project_part_points
+from microservo.controllers.deadband import apply_deadband
+from microservo.controllers.projection import part_from_pixels, project_part_points
 
 finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False)
 errors = st.lists(st.tuples(finite, finite), min_size=1, max_size=8).map(lambda v: np.array(v, dtype=float))

@@ -6,8 +6,8 @@ import re
 
 import pytest
 
-from analysis import report as rp
-from analysis.cli import main
+from microservo.analysis import report as rp
+from microservo.analysis.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -73,9 +73,9 @@ def test_dfd_section_embeds_figure6_and_its_numbers(tmp_path, monkeypatch):
         plt.close(fig)
         return {"repeatability_um": 7.5, "frames": 30}
 
-    import cosim.dfd_experiment
+    import microservo.cosim.experiments.figure6
 
-    monkeypatch.setattr(cosim.dfd_experiment, "dfd_experiment", fake_dfd)
+    monkeypatch.setattr(microservo.cosim.experiments.figure6, "dfd_experiment", fake_dfd)
     data, body = rp.dfd_section(tmp_path, progress=False)
     assert data["included"] and data["result"]["repeatability_um"] == 7.5
     assert data["figures"] == ["dfd/figure6_depth.png"]

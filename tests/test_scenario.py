@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from cosim import scenario as sc
+from microservo.cosim import scenario as sc
 
 
 def test_empty_file_is_the_papers_100x_step(tmp_path):
@@ -69,7 +69,7 @@ def test_replace_keeps_the_default_q_tied_to_the_objective():
 def test_result_files_get_ordinary_permissions(tmp_path):
     import os
 
-    from cosim.files import write_json
+    from microservo.cosim.output.files import write_json
 
     p = write_json(tmp_path / "x.json", {"a": 1})
     mask = os.umask(0)
@@ -81,7 +81,7 @@ def test_docs_scenario_reference_is_current():
     from pathlib import Path
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "scenarios.md"
-    # regenerate with: python -c "from cosim.scenario import describe_markdown; open('docs/scenarios.md','w').write(describe_markdown())"
+    # regenerate with: python -c "from microservo.cosim.scenario import describe_markdown; open('docs/scenarios.md','w').write(describe_markdown())"
     assert doc.read_text() == sc.describe_markdown()
 
 

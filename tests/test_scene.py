@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 import tifffile
 
-from cosim import imageio, scene
-from cosim.imageio import ImageIOError
-from cosim.scene import SceneError
+from microservo.cosim.output import images as imageio
+from microservo.cosim.microscope import scene
+from microservo.cosim.output.images import ImageIOError
+from microservo.cosim.microscope.scene import SceneError
 
 
 def test_raster_grid_convention_and_range():

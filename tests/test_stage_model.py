@@ -1,11 +1,11 @@
-"""analysis.stage_model: the linear StageServo axis against closed forms and the FMU itself."""
+"""microservo.analysis.stage_model: the linear StageServo axis against closed forms and the FMU itself."""
 import math
 
 import control
 import numpy as np
 import pytest
 
-from analysis import stage_model as sm
+from microservo.analysis import stage_model as sm
 
 T = 1.0 / 30.0
 
@@ -15,7 +15,7 @@ def test_parameters_come_from_the_model_description():
     from importlib import resources
 
     p = sm.fmu_parameters()
-    root = ET.fromstring((resources.files("fmus") / "src" / "modelDescription.xml").read_bytes())
+    root = ET.fromstring((resources.files("microservo.fmus") / "src" / "modelDescription.xml").read_bytes())
     kp = next(v for v in root.iter("ScalarVariable") if v.get("name") == "x.kp").find("Real").get("start")
     assert p["x.kp"] == float(kp)
     assert sm.fmu_parameters({"x.kp": 1.0})["x.kp"] == 1.0
@@ -45,7 +45,7 @@ def test_poles_are_the_pid_loop_characteristic_roots(axis):
 
 
 def test_perfect_feed_forward_makes_an_integrator():
-    # with an ideal current loop and fmus.tuning's feed-forward (kvff = kd + b/kf, kaff = M/kf)
+    # with an ideal current loop and microservo.fmus.tuning's feed-forward (kvff = kd + b/kf, kaff = M/kf)
     # the set-point is tracked exactly: x/u = 1/s at every frequency (checks the w = i - lam kaff u state)
     p = sm.fmu_parameters({"x.f_current_loop": 1e9})
     a = sm.axis_model(p, "x")
@@ -92,7 +92,7 @@ def velocity_sequence(n=45, seed=7):
 
 @pytest.mark.parametrize("axis,index", [("x", 0), ("y", 1)])
 def test_linear_model_matches_the_fmu(axis, index):
-    stage = pytest.importorskip("fmus.stage")
+    stage = pytest.importorskip("microservo.fmus.stage")
     u = velocity_sequence()
     n = len(u)
     with stage.StageFMU() as fmu:

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from cosim import scenario as sc_mod
-from cosim.master import run_scenario
-from cosim.thermal import encoder_only_drift, expected_drift_m, thermal_summary
+from microservo.cosim import scenario as sc_mod
+from microservo.cosim.loop.master import run_scenario
+from microservo.cosim.loop.thermal import encoder_only_drift, expected_drift_m, thermal_summary
 
 ALPHA, L_XY = 11.5e-6, 0.15  # the FMU's defaults: steel screws, 150 mm from bearing to nut
 

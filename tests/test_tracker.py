@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from cosim.tracker import FlatTemplateError, SSDTracker, TrackerError, TrackResult
+from microservo.cosim.vision.tracker import FlatTemplateError, SSDTracker, TrackerError, TrackResult
 
 H, W = 200, 240
 SIGMA_GREY = 2.0  # the read noise of the issue's accuracy goal
@@ -259,16 +259,16 @@ def test_bad_calls_are_clear(texture):
 
 
 # ---------------------------------------------------------------- on the camera model's frames
-from controllers.projection import part_from_pixels, project_part_points  # noqa: E402
+from microservo.controllers.projection import part_from_pixels, project_part_points  # noqa: E402
 
 
 class Rig:
     """Camera at one objective looking at the electrostatic column, sigma = 2 grey (no shot noise)."""
 
     def __init__(self, name: str, seed: int = 0):
-        from cosim.camera import Camera
-        from cosim.optics import objective
-        from cosim.scene import electrostatic_column
+        from microservo.cosim.microscope.camera import Camera
+        from microservo.cosim.microscope.optics import objective
+        from microservo.cosim.microscope.scene import electrostatic_column
 
         self.opt = objective(name)
         self.cam = Camera(self.opt, electrostatic_column(seed), seed=seed, read_noise_grey=SIGMA_GREY,

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cosim.master import Run, scenario_stage_params
-from cosim.scenario import Scenario
+from microservo.cosim.loop.master import Run, scenario_stage_params
+from microservo.cosim.scenario import Scenario
 
 
 def expected_drift_m(t_s, alpha_per_K: float, length_m: float, dT_amp_K: float, tau_s: float) -> np.ndarray:
@@ -27,7 +27,7 @@ def encoder_only_drift(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     Returns ``(t_s, drift_m)``: frame times and the (N, 2) drift of the TRUE X, Y
     position from where it started (m), with the same FMU parameters as the run.
     """
-    from fmus.stage import StageFMU
+    from microservo.fmus.stage import StageFMU
 
     T = 1.0 / scenario.run.frame_rate_hz
     n = int(round(scenario.run.duration_s * scenario.run.frame_rate_hz)) + 1
@@ -41,7 +41,7 @@ def encoder_only_drift(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
 
 def thermal_summary(run: Run, object_pixel_um: float) -> dict:
     """Encoder-only drift vs the visual servo's hold for a run with thermal growth."""
-    from fmus.stage import StageFMU
+    from microservo.fmus.stage import StageFMU
 
     sc = run.scenario
     t, drift = encoder_only_drift(sc)
@@ -91,7 +91,7 @@ def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cosim.files import save_figure
+    from microservo.cosim.output.files import save_figure
 
     v = run.vision
     err_um = np.hypot(*(np.nanmean(v.true_features_px - run.desired_px[None], axis=1).T)) * object_pixel_um

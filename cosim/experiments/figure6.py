@@ -4,15 +4,15 @@ scene's ground truth, and the paper's Figure 6 experiment (section 5.3).
 Acquisition (:func:`acquire_scenario_stack`)
     The scenario's parts -- objective ``[optics]``, scene ``[scene]``, camera noise
     ``[camera]`` seeded by ``run.seed``, StageServo FMU with ``[stage]`` parameters --
-    and :func:`cosim.focal_stack.acquire_focal_stack`: the FMU's Z position move to
+    and :func:`microservo.cosim.loop.focal_stack.acquire_focal_stack`: the FMU's Z position move to
     each z of the ``[dfd]`` stack (X, Y, THETA held at 0), a frame at the true pose,
     the encoder z recorded. The depth map uses the **encoder** z (what a real system
     knows).
 
 Ground truth (:func:`truth_stage_z`)
     A part point at height h is in focus when the stage is at ``Z = focus_z - h``
-    (:mod:`cosim.depth`); the truth of pixel (column, row) is that Z for the part
-    point the pixel sees (:func:`controllers.projection.part_from_pixels`), with h read
+    (:mod:`microservo.cosim.vision.depth`); the truth of pixel (column, row) is that Z for the part
+    point the pixel sees (:func:`microservo.controllers.projection.part_from_pixels`), with h read
     from the scene's height map (0 for flat scenes).
 
 Stack placement (``[dfd] z_start_um = "auto"``)
@@ -47,9 +47,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.depth import INTERPOLATIONS, depth_errors, depth_from_focus, write_depth_outputs
-from cosim.files import atomic_write_bytes, save_figure, write_json
-from cosim.focus import METHODS, StackInputError, focus_measure
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus, write_depth_outputs
+from microservo.cosim.output.files import atomic_write_bytes, save_figure, write_json
+from microservo.cosim.vision.focus import METHODS, StackInputError, focus_measure
 
 #: The headline row of the Figure 6 table (the paper's frequency measure, Nayar & Nakagawa's interpolation).
 HEADLINE = ("fft", "gaussian")
@@ -71,7 +71,7 @@ def truth_stage_z(optics, scene, pose, focus_z_m: float = 0.0) -> np.ndarray:
     ``pose`` is the stage pose (X, Y, Z, theta) of the frame; Z does not change which
     part point a pixel sees (scaled orthographic projection), X, Y and theta do.
     """
-    from controllers.projection import part_from_pixels
+    from microservo.controllers.projection import part_from_pixels
 
     w, h = optics.image_size
     cols, rows = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
@@ -94,7 +94,7 @@ def truth_stage_z(optics, scene, pose, focus_z_m: float = 0.0) -> np.ndarray:
 
 def stack_z_positions(scenario, optics, truth_m, z_offset_m: float = 0.0) -> np.ndarray:
     """Stage z of each frame (metres) from the ``[dfd]`` section (module docstring)."""
-    from cosim.depth import uniform_z_positions
+    from microservo.cosim.vision.depth import uniform_z_positions
 
     d = scenario.dfd
     step_m = optics.depth_of_field_m if d.step_um == "delta" else float(d.step_um) * 1e-6
@@ -111,14 +111,14 @@ def stack_z_positions(scenario, optics, truth_m, z_offset_m: float = 0.0) -> np.
 def acquire_scenario_stack(scenario, *, z_offset_m: float = 0.0, progress: bool = False):
     """The ``[dfd]`` focal stack of ``scenario`` in co-simulation, and its ground truth.
 
-    Returns ``(stack, truth_m, optics)``: a :class:`cosim.focal_stack.FocalStack`
+    Returns ``(stack, truth_m, optics)``: a :class:`microservo.cosim.loop.focal_stack.FocalStack`
     (frames uint8 (K, H, W), encoder and true z), the per-pixel stage z of best focus
     (metres, (H, W)) and the objective.
     """
-    from cosim.camera import Camera
-    from cosim.focal_stack import acquire_focal_stack
-    from cosim.master import build_optics, build_scene, scenario_stage_params
-    from fmus.stage import StageFMU
+    from microservo.cosim.microscope.camera import Camera
+    from microservo.cosim.loop.focal_stack import acquire_focal_stack
+    from microservo.cosim.loop.master import build_optics, build_scene, scenario_stage_params
+    from microservo.fmus.stage import StageFMU
 
     sc = scenario
     optics = build_optics(sc)
@@ -150,15 +150,15 @@ def depth_accuracy(dm, truth_m, delta_m: float) -> dict:
 def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: bool = False) -> dict:
     """``microservo dfd SCENARIO.toml``: acquire, map, compare with the truth, write the files.
 
-    Writes ``depth_um.npy``, ``depth.png``, ``summary.json`` (:func:`cosim.depth.write_depth_outputs`,
+    Writes ``depth_um.npy``, ``depth.png``, ``summary.json`` (:func:`microservo.cosim.vision.depth.write_depth_outputs`,
     with a ``"truth"`` block), ``truth_um.npy`` (the true stage z of best focus, µm relative to
     the first frame, like ``depth_um.npy``), ``scenario.toml`` and, with ``save_stack``,
     ``stack.tif`` (multi-page) and ``z_um.txt`` (encoder z per frame), which
     ``microservo dfd --stack stack.tif --z-list z_um.txt`` reads back.
     """
-    from cosim import scenario as scenario_mod
-    from cosim.cmd_dfd import depth_from_stack
-    from cosim.files import atomic_write_text
+    from microservo.cosim import scenario as scenario_mod
+    from microservo.analysis.cli.dfd import depth_from_stack
+    from microservo.cosim.output.files import atomic_write_text
 
     start = time.perf_counter()
     d = scenario.dfd
@@ -175,7 +175,7 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
     atomic_write_bytes(out / "truth_um.npy", buf.getvalue())
     files = {"truth_um": "truth_um.npy", "scenario": "scenario.toml"}
     if save_stack:
-        from cosim.imageio import write_frames
+        from microservo.cosim.output.images import write_frames
 
         write_frames(out / "stack.tif", list(stack.frames))
         atomic_write_text(out / "z_um.txt", "# encoder z of each frame, µm (microservo dfd --z-list)\n"
@@ -224,8 +224,8 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     ridge against the truth), and that map's ``depth_um.npy``, ``depth.png``,
     ``summary.json``. Returns the record for paper.json (scalars first: the headline).
     """
-    from cosim import scenario as scenario_mod
-    from cosim.master import build_optics
+    from microservo.cosim import scenario as scenario_mod
+    from microservo.cosim.loop.master import build_optics
 
     if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
         raise DfdScenarioError(f"repeats = {repeats!r}: must be an integer >= 1 (>= 2 for a repeatability)")
@@ -288,7 +288,7 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
                                    "scene": "file_serration", "truth": depth_accuracy(head_maps, truth,
                                                                                       optics.depth_of_field_m)})
         plot_figure6(out / "figure6_depth_map.png", fs0.frames, head_maps, truth, optics, head)
-    from cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
+    from microservo.cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
 
     return {
         "measure": head["measure"], "interpolation": head["interpolation"],
@@ -358,7 +358,7 @@ def plot_figure6(path, frames, dm, truth_m, optics, head: dict) -> Path:
 
 def table(result: dict) -> str:
     """The Figure 6 table (every measure x interpolation) as text, headline marked."""
-    from cosim.terminal import format_table
+    from microservo.cosim.output.terminal import format_table
 
     rows = []
     for r in result["table"]:

@@ -1,7 +1,7 @@
 """Command-line interface for the co-simulation side of microservo.
 
 Each subcommand registers itself through ``add_commands(subparsers)``; the
-console script (``analysis.cli:main``) adds the analysis commands on top, since
+console script (``microservo.analysis.cli:main``) adds the analysis commands on top, since
 ``analysis`` is the only package allowed to depend on all the others.
 User mistakes raise :class:`UserError`; ``main`` prints them as one clear
 message and exits with status 2, never with a traceback.
@@ -16,7 +16,7 @@ class UserError(Exception):
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
-    from cosim import __version__
+    from microservo import __version__
 
     parser = argparse.ArgumentParser(
         prog="microservo",
@@ -32,11 +32,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 # parsers set ``func`` to a handler ``handler(args) -> int``. A user's mistake
 # raised anywhere below a handler is printed by run_parsed (see is_user_error).
 COMMAND_MODULES: list[str] = [
-    "cosim.cmd_track",
-    "cosim.cmd_fmu",
-    "cosim.cmd_run",
-    "cosim.cmd_paper",
-    "cosim.cmd_dfd",
+    "microservo.analysis.cli.track",
+    "microservo.analysis.cli.fmu",
+    "microservo.analysis.cli.run",
+    "microservo.cosim.experiments.table1",
+    "microservo.analysis.cli.dfd",
 ]
 
 
@@ -50,7 +50,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 #: The project's packages: a ValueError subclass defined in one of them is an input error
 #: with a message written for the user (it names the field, the value and what is allowed).
-PROJECT_PACKAGES = ("cosim", "fmus", "controllers", "analysis")
+PROJECT_PACKAGES = ("microservo",)
 
 
 def is_user_error(exc: BaseException) -> bool:

@@ -1,15 +1,15 @@
 """``microservo dfd``: dense depth map from a focal stack (depth from focus, section 4).
 
 ``microservo dfd SCENARIO.toml --out DIR`` acquires the stack in co-simulation first (the
-scenario's ``[dfd]`` section, :func:`cosim.dfd_experiment.run_dfd_scenario`) and, since the
+scenario's ``[dfd]`` section, :func:`microservo.cosim.experiments.figure6.run_dfd_scenario`) and, since the
 scene's height map is known, also writes the error against the ground truth.
 
-``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a multi-page TIFF (:func:`cosim.imageio.read_frames`;
+``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a multi-page TIFF (:func:`microservo.cosim.output.images.read_frames`;
 frames in file-name order), assigns each frame its stage z (``k * S`` from the
 step, or one value per frame from ``--z-list``; frames are then put in increasing
 z), computes the focus measure of every pixel's window, finds each pixel's peak
-(:func:`cosim.depth.depth_from_focus`) and writes DIR/depth_um.npy, DIR/depth.png
-and DIR/summary.json (:func:`cosim.depth.write_depth_outputs`).
+(:func:`microservo.cosim.vision.depth.depth_from_focus`) and writes DIR/depth_um.npy, DIR/depth.png
+and DIR/summary.json (:func:`microservo.cosim.vision.depth.write_depth_outputs`).
 """
 from __future__ import annotations
 
@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.cli import UserError
-from cosim.files import prepare_out_dir
+from microservo.analysis.cli.common import UserError
+from microservo.cosim.output.files import prepare_out_dir
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from cosim.depth import DEFAULT_MIN_CONTRAST, INTERPOLATIONS
-    from cosim.focus import METHODS
+    from microservo.cosim.vision.depth import DEFAULT_MIN_CONTRAST, INTERPOLATIONS
+    from microservo.cosim.vision.focus import METHODS
 
     p = sub.add_parser(
         "dfd", help="dense depth map from a focal stack (depth from focus)",
@@ -85,7 +85,7 @@ def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple[np.ndarray
 
     Exactly one of ``z_step_um`` (frame k at ``k S``) and ``z_list_um`` (one value per frame).
     """
-    from cosim.depth import check_z_positions, uniform_z_positions
+    from microservo.cosim.vision.depth import check_z_positions, uniform_z_positions
 
     if (z_step_um is None) == (z_list_um is None):
         raise UserError("give the stage positions either as --z-step-um S or as --z-list FILE (exactly one)")
@@ -109,8 +109,8 @@ def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple[np.ndarray
 def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, window_px: int,
                      min_contrast: float | None = None):
     """Focus measure then depth map of one stack (the pipeline behind ``microservo dfd``)."""
-    from cosim.depth import depth_from_focus
-    from cosim.focus import as_stack, focus_measure
+    from microservo.cosim.vision.depth import depth_from_focus
+    from microservo.cosim.vision.focus import as_stack, focus_measure
 
     stack = as_stack(frames, min_frames=3)
     measures = focus_measure(stack, method, window_px=window_px, optics=optics)
@@ -125,9 +125,9 @@ _SCENARIO_KEYS = {"measure": "dfd.measure", "interpolation": "dfd.interpolation"
 
 def handle_scenario(args) -> int:
     """``microservo dfd SCENARIO.toml --out DIR``: acquire in co-simulation, map, compare with the truth."""
-    from cosim.cmd_run import load_scenario
-    from cosim.dfd_experiment import run_dfd_scenario
-    from cosim.terminal import format_table
+    from microservo.analysis.cli.run import load_scenario
+    from microservo.cosim.experiments.figure6 import run_dfd_scenario
+    from microservo.cosim.output.terminal import format_table
 
     for opt, key in _SCENARIO_KEYS.items():
         if getattr(args, opt) is not None:
@@ -156,9 +156,9 @@ def handle_scenario(args) -> int:
 
 
 def handle(args) -> int:
-    from cosim.depth import write_depth_outputs
-    from cosim.focus import as_stack
-    from cosim.terminal import format_table
+    from microservo.cosim.vision.depth import write_depth_outputs
+    from microservo.cosim.vision.focus import as_stack
+    from microservo.cosim.output.terminal import format_table
 
     if args.scenario and args.stack:
         raise UserError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
@@ -175,14 +175,14 @@ def handle(args) -> int:
     args.window = 15 if args.window is None else args.window
     prepare_out_dir(args.out)
     start = time.perf_counter()
-    from cosim.imageio import read_frames
-    from cosim.optics import objective
+    from microservo.cosim.output.images import read_frames
+    from microservo.cosim.microscope.optics import objective
 
     optics = objective(args.objective)
     path = Path(args.stack)
     if not path.exists():
         raise UserError(f"--stack {path}: no such file or folder")
-    frames = read_frames(path)  # grey, one size and dtype (cosim.imageio)
+    frames = read_frames(path)  # grey, one size and dtype (microservo.cosim.output.images)
     stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
     z_list = read_z_list_um(args.z_list) if args.z_list else None
     z_m, order = stack_z_positions_m(stack.shape[0], args.z_step_um, z_list)

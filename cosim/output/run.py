@@ -2,7 +2,7 @@
 (and, with the focus servo on, focus.csv and focus.png; summary.json then has a "focus" block).
 
 Positions are written in µm and px at this edge (SI inside). Every file is
-written atomically (cosim.files), so an interrupted batch keeps finished runs.
+written atomically (microservo.cosim.output.files), so an interrupted batch keeps finished runs.
 """
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import scenario as scenario_mod
-from cosim.files import atomic_write_text, save_figure, write_csv, write_json
-from cosim.master import Run
-from cosim.metrics import step_metrics
+from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.output.files import atomic_write_text, save_figure, write_csv, write_json
+from microservo.cosim.loop.master import Run
+from microservo.cosim.metrics import step_metrics
 
 
 def object_pixel_um(run: Run) -> float:
-    from cosim.master import build_optics
+    from microservo.cosim.loop.master import build_optics
 
     """Object-space size of one pixel along x (columns), µm."""
     return build_optics(run.scenario).object_pixel_m[0] * 1e6
@@ -64,8 +64,8 @@ def summarize(run: Run, wall_time_s: float | None = None) -> dict:
 
 def focus_summary(run: Run) -> dict:
     """The focus servo's step metrics from the TRUE z at stage rate (µm at this edge):
-    :func:`controllers.focus_servo.focus_step_metrics` of ``dz = z_true - z_focus``."""
-    from controllers.focus_servo import focus_step_metrics
+    :func:`microservo.controllers.focus_servo.focus_step_metrics` of ``dz = z_true - z_focus``."""
+    from microservo.controllers.focus_servo import focus_step_metrics
 
     f = run.focus
     fc = run.scenario.focus

@@ -5,9 +5,9 @@ import argparse
 import sys
 import time
 
-from cosim.cli import UserError
+from microservo.analysis.cli.common import UserError
 
-#: Set by the console script (analysis.cli): a callable(scenario) -> list of problems
+#: Set by the console script (microservo.analysis.cli): a callable(scenario) -> list of problems
 #: that refuses an unstable design before anything runs. cosim cannot import analysis.
 PREFLIGHT = None
 
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def load_scenario(path, overrides):
-    from cosim import scenario as scenario_mod
+    from microservo.cosim import scenario as scenario_mod
 
     try:
         return scenario_mod.load(path, overrides)
@@ -36,8 +36,8 @@ def load_scenario(path, overrides):
 
 def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = True) -> dict:
     """Run one scenario and write its files; returns the summary."""
-    from cosim.master import run_scenario
-    from cosim.run_output import summarize, write_run
+    from microservo.cosim.loop.master import run_scenario
+    from microservo.cosim.output.run import summarize, write_run
 
     if PREFLIGHT is not None:
         problems = PREFLIGHT(scenario)
@@ -50,7 +50,7 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
     if scenario.thermal.dT_K > 0 and scenario.thermal.compare_encoder_only:
         from pathlib import Path
 
-        from cosim.thermal import plot_thermal, thermal_summary
+        from microservo.cosim.loop.thermal import plot_thermal, thermal_summary
 
         summary["thermal"] = thermal_summary(run, summary["object_pixel_um"])
         Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -60,9 +60,9 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
 
 
 def handle(args) -> int:
-    from cosim.terminal import format_table
+    from microservo.cosim.output.terminal import format_table
 
-    from cosim.files import prepare_out_dir
+    from microservo.cosim.output.files import prepare_out_dir
 
     scenario = load_scenario(args.scenario, args.overrides)
     prepare_out_dir(args.out)

@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.deadband import apply_deadband
-from controllers.jacobian import stage_jacobian
-from controllers.law import ControlledActiveVision, control_input, image_space_weight, limit_velocity
-from cosim.scenario import DOFS, Scenario
-from cosim.tracker import TrackerError
+from microservo.controllers.deadband import apply_deadband
+from microservo.controllers.jacobian import stage_jacobian
+from microservo.controllers.law import ControlledActiveVision, control_input, image_space_weight, limit_velocity
+from microservo.cosim.scenario import DOFS, Scenario
+from microservo.cosim.vision.tracker import TrackerError
 
 AXIS_INDEX = {name: i for i, name in enumerate(DOFS)}  # FMU axis order X, Y, Z, THETA
 
@@ -99,13 +99,13 @@ def scenario_stage_params(scenario: Scenario) -> dict:
 
 
 def build_optics(scenario: Scenario):
-    from cosim.optics import objective
+    from microservo.cosim.microscope.optics import objective
 
     return objective(scenario.optics.objective)
 
 
 def build_scene(scenario: Scenario):
-    from cosim import scene as scenes
+    from microservo.cosim.microscope import scene as scenes
 
     s = scenario.scene
     if s.name == "image":
@@ -125,14 +125,14 @@ def build_scene(scenario: Scenario):
 
 def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
     """The eq. 17 law of the scenario; ``controller.l`` is in image units, L = l J0^T J0
-    (:func:`controllers.law.image_space_weight`) with J0 the stage Jacobian at frame 0."""
+    (:func:`microservo.controllers.law.image_space_weight`) with J0 the stage Jacobian at frame 0."""
     c = scenario.controller
     n_rows = J0.shape[0]
     q = np.asarray(scenario.q_value, dtype=float)
     if q.ndim == 1:
         q = np.diag(q)
     if q.ndim == 2 and q.shape != (n_rows, n_rows):
-        from controllers.law import DesignError
+        from microservo.controllers.law import DesignError
         raise DesignError(f"controller.q: a {q.shape[0]}x{q.shape[1]} matrix was given but {n_rows // 2} features "
                           f"need {n_rows}x{n_rows}")
     L = image_space_weight(J0, c.l)
@@ -153,7 +153,7 @@ def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float,
 
 def project_part_points_at_poses(part_points_m, poses, optics) -> np.ndarray:
     """(N, M, 2) pixel positions of part points seen at each of N stage poses (X, Y, Z, theta)."""
-    from controllers.projection import project_part_points
+    from microservo.controllers.projection import project_part_points
 
     out = np.empty((len(poses), len(part_points_m), 2))
     for i, pose in enumerate(poses):
@@ -166,9 +166,9 @@ class Master:
     """Builds the parts of one scenario and runs it (the one object whose state is the loop)."""
 
     def __init__(self, scenario: Scenario):
-        from cosim.camera import Camera
-        from cosim.tracker import SSDTracker
-        from fmus.stage import StageFMU
+        from microservo.cosim.microscope.camera import Camera
+        from microservo.cosim.vision.tracker import SSDTracker
+        from microservo.fmus.stage import StageFMU
 
         self.scenario = scenario
         self.optics = build_optics(scenario)
@@ -226,7 +226,7 @@ class Master:
         if focus is not None:
             frame0, x0 = focus.start(frame0, x0, pose0)
         m_feat = len(x0)
-        from controllers.projection import part_from_pixels
+        from microservo.controllers.projection import part_from_pixels
         part_pts = part_from_pixels(x0, pose0, self.optics.magnification, self.optics.pixel_pitch_m,
                                     self.optics.image_size)
         x_d = x0 + step_vec
@@ -382,9 +382,9 @@ class FocusLoop:
       point and, if it differs from the centre's, the focus is placed for it, frame 0
       re-rendered and the templates re-cut there (flat scenes: one frame 0).
     * **Timing.** At frame k, after tracking, the focus measure
-      (:func:`cosim.focus.region_focus_measure`, ``focus.method``) of the rendered
+      (:func:`microservo.cosim.vision.focus.region_focus_measure`, ``focus.method``) of the rendered
       frame is computed in the ``focus.window_px`` window centred on the feature's
-      tracked position; :class:`controllers.focus_servo.HillClimbFocus` turns it and the
+      tracked position; :class:`microservo.controllers.focus_servo.HillClimbFocus` turns it and the
       frame's encoder z into a Z target, applied over [kT, (k+1)T] as the FMU's Z
       position move (mode 1; X, Y, THETA stay in velocity mode).
       ``controller.latency_frames`` delays the X/Y command only.
@@ -402,7 +402,7 @@ class FocusLoop:
     MODES = (0, 0, 1, 0)  # FMU command modes X, Y, Z, THETA: velocity, velocity, position, velocity
 
     def __init__(self, master: "Master", state):
-        from controllers.focus_servo import HillClimbFocus
+        from microservo.controllers.focus_servo import HillClimbFocus
 
         self.master = master
         self.fc = master.scenario.focus
@@ -433,7 +433,7 @@ class FocusLoop:
                           f"({2 * self.delta_m * 1e6:.1f} µm) at most")
 
     def _feature_height(self, x_px, pose) -> float:
-        from controllers.projection import part_from_pixels
+        from microservo.controllers.projection import part_from_pixels
 
         o = self.master.optics
         p = part_from_pixels(np.asarray(x_px, float)[None], pose, o.magnification, o.pixel_pitch_m, o.image_size)[0]
@@ -477,7 +477,7 @@ class FocusLoop:
 
     def measure(self, frame, pos) -> float:
         """Focus measure of the ``window_px`` window centred on ``pos`` (kept inside the frame)."""
-        from cosim.focus import region_focus_measure
+        from microservo.cosim.vision.focus import region_focus_measure
 
         h = self.fc.window_px // 2
         rows, cols = frame.shape

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from cosim.cli import UserError
+from microservo.analysis.cli.common import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle_build(args: argparse.Namespace) -> int:
-    from fmus.build import BuildError, build_fmu
+    from microservo.fmus.build import BuildError, build_fmu
 
     try:
         path = build_fmu(args.out, force=args.force)
@@ -40,7 +40,7 @@ def handle_build(args: argparse.Namespace) -> int:
 
 def format_table(rows: list[dict[str, object]]) -> str:
     """Plain-text table of variables: name, causality, type, unit, start, description."""
-    from cosim.terminal import format_table as table
+    from microservo.cosim.output.terminal import format_table as table
 
     cols = ("name", "causality", "type", "unit", "start", "description")
     return table(list(cols), [[str(r[c]) for c in cols] for r in rows], align="left")
@@ -49,8 +49,8 @@ def format_table(rows: list[dict[str, object]]) -> str:
 def handle_info(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fmus.build import BuildError, fmu_path
-    from fmus.stage import variable_table
+    from microservo.fmus.build import BuildError, fmu_path
+    from microservo.fmus.stage import variable_table
 
     if args.fmu:
         path = Path(args.fmu)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from cosim.focus import StackInputError
+from microservo.cosim.vision.focus import StackInputError
 
 #: Axis order of the stage FMU's per-axis arrays.
 AXIS_X, AXIS_Y, AXIS_Z, AXIS_THETA = 0, 1, 2, 3
@@ -83,7 +83,7 @@ def synthetic_focal_stack(depth_true_m, z_positions_m, *, seed: int = 0, blur_px
     the two nearest levels per pixel. Read noise: Gaussian, ``noise_grey`` standard
     deviation, from ``default_rng(seed + 1)``; the texture from ``default_rng(seed)``.
     Frames are rounded and clipped to uint8. The default blur matches
-    :mod:`cosim.camera` at 100X: ``kappa = tan(asin NA) / 2 / p_obj`` = 1.67e5 px/m
+    :mod:`microservo.cosim.microscope.camera` at 100X: ``kappa = tan(asin NA) / 2 / p_obj`` = 1.67e5 px/m
     (NA 0.28, 0.875 µm object pixel) and ``sigma0`` = the diffraction PSF and the
     pixel box in quadrature, 0.56 px.
     """
@@ -124,7 +124,7 @@ class AcquisitionError(RuntimeError):
 def default_z_positions(optics, n_frames: int = 30, *, z_start_m: float = 0.0, step_m: float | None = None) -> np.ndarray:
     """``z_start + k step`` for k = 0..n-1, the step defaulting to the objective's depth of
     field Δ (eq. 19; 8.6 µm at 100X)."""
-    from cosim.depth import uniform_z_positions
+    from microservo.cosim.vision.depth import uniform_z_positions
 
     if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 3:
         raise StackInputError(f"n_frames={n_frames!r}: a focal stack needs an integer >= 3 frames")
@@ -173,10 +173,10 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
 
     Parameters
     ----------
-    stage : fmus.stage.StageFMU
+    stage : microservo.fmus.stage.StageFMU
         Any object with ``state()`` and ``step(h, x_target=..., mode=...)`` returning
         per-axis arrays ``x_true``, ``x_enc``, ``following_error``.
-    camera : cosim.camera.Camera
+    camera : microservo.cosim.microscope.camera.Camera
         ``render(pose, frame_index) -> uint8 (H, W)``; its ``optics`` sets the default step.
     z_positions_m : array, optional
         Stage z of each frame, metres, strictly increasing. Default: ``n_frames``
@@ -194,7 +194,7 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
         ``frames`` (K, H, W) uint8, ``z_encoder_m``, ``z_true_m``, ``seed`` (the camera's),
         ``settle_time_s`` per frame and ``meta`` (step, tolerance, objective).
     """
-    from cosim.depth import check_z_positions
+    from microservo.cosim.vision.depth import check_z_positions
 
     if z_positions_m is None:
         start = float(stage.state().x_enc[AXIS_Z]) if z_start_m is None else float(z_start_m)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from controllers.projection import magnification as _magnification_eq4
+from microservo.controllers.projection import magnification as _magnification_eq4
 
 #: Wavelength used by Table 1 (green light), metres.
 DEFAULT_WAVELENGTH_M = 0.55e-6

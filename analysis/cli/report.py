@@ -24,8 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args) -> int:
-    from analysis.report import build_report
-    from cosim.files import prepare_out_dir
+    from microservo.analysis.report import build_report
+    from microservo.cosim.output.files import prepare_out_dir
 
     prepare_out_dir(args.out)
     # ReportError, CompareError, CheckError are project ValueErrors: run_parsed prints them (exit 2)

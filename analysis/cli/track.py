@@ -1,7 +1,7 @@
 """``microservo track FRAMES --features "x,y;x,y" --out tracks.csv``: run the SSD tracker on a recording.
 
 FRAMES is a folder of images (frames in file-name order) or a multi-page TIFF,
-read by :func:`cosim.imageio.read_frames`. The features are given in pixels of
+read by :func:`microservo.cosim.output.images.read_frames`. The features are given in pixels of
 frame 0 as (column, row) with (0, 0) the centre of the top-left pixel, numbered
 0, 1, ... in the order given. Each later frame is searched around the feature's
 last position. The CSV has one row per frame and feature:
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.cli import UserError
+from microservo.analysis.cli.common import UserError
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _PAIR = re.compile(rf"^\s*({_NUMBER})\s*,\s*({_NUMBER})\s*$")
@@ -91,9 +91,9 @@ def track_sequence(frames, points, tracker):
 
 
 def handle(args: argparse.Namespace) -> int:
-    from cosim.files import write_csv
-    from cosim.terminal import format_table
-    from cosim.tracker import SSDTracker, TrackerError
+    from microservo.cosim.output.files import write_csv
+    from microservo.cosim.output.terminal import format_table
+    from microservo.cosim.vision.tracker import SSDTracker, TrackerError
 
     path = Path(args.frames)
     if not path.exists():
@@ -105,7 +105,7 @@ def handle(args: argparse.Namespace) -> int:
                              max_features=max(len(points), 1))
     except TrackerError as exc:
         raise UserError(f"tracker settings: {exc}") from None
-    from cosim.imageio import read_frames
+    from microservo.cosim.output.images import read_frames
 
     try:
         raw = read_frames(path)

@@ -6,7 +6,7 @@ scenario default, the same for all four objectives (nothing tuned per objective)
 Writes DIR/paper.json, DIR/figure5_step_responses.png and, per objective and
 seed, the run's own files under DIR/runs/<objective>/seed<k>/.
 
-Figure 6 (:func:`cosim.dfd_experiment.dfd_experiment`, ``--dfd-repeats`` seeded stacks; 0 skips it): depth
+Figure 6 (:func:`microservo.cosim.experiments.figure6.dfd_experiment`, ``--dfd-repeats`` seeded stacks; 0 skips it): depth
 from focus of the file serration at 100X in steps of Δ, into DIR/dfd/ and
 paper.json["dfd"] beside the paper's ≈8 µm repeatability (``--set`` does not apply to it).
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.cli import UserError
+from microservo.analysis.cli.common import UserError
 
 OBJECTIVES = ("20X", "100X", "200X", "500X")
 
@@ -47,10 +47,10 @@ def parse_objectives(text: str) -> list[str]:
 
 def servo_experiment(out: Path, objectives, repeats: int, overrides=(), progress: bool = False) -> list[dict]:
     """Run the step at each objective ``repeats`` times; returns one record per objective."""
-    from cosim.cmd_run import execute, load_scenario
-    from cosim.master import build_optics
-    from cosim.metrics import repeatability
-    from cosim.paper_table import PAPER_SETTLING_TIME_S, TABLE1
+    from microservo.analysis.cli.run import execute, load_scenario
+    from microservo.cosim.loop.master import build_optics
+    from microservo.cosim.metrics import repeatability
+    from microservo.cosim.paper_table import PAPER_SETTLING_TIME_S, TABLE1
 
     if repeats < 1:
         raise UserError(f"--repeats {repeats}: must be at least 1")
@@ -103,7 +103,7 @@ def plot_figure5(out: Path, objectives) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cosim.files import save_figure
+    from microservo.cosim.output.files import save_figure
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for i, obj in enumerate(objectives):
@@ -123,7 +123,7 @@ def plot_figure5(out: Path, objectives) -> Path:
 
 
 def table(records) -> str:
-    from cosim.terminal import format_table
+    from microservo.cosim.output.terminal import format_table
 
     rows = []
     for r in records:
@@ -138,9 +138,9 @@ def table(records) -> str:
 
 
 def handle(args) -> int:
-    from cosim.files import write_json
+    from microservo.cosim.output.files import write_json
 
-    from cosim.files import prepare_out_dir
+    from microservo.cosim.output.files import prepare_out_dir
 
     out = prepare_out_dir(args.out)
     objectives = parse_objectives(args.objectives)
@@ -150,8 +150,8 @@ def handle(args) -> int:
     plot_figure5(out, objectives)
     dfd = None
     if args.dfd_repeats:
-        from cosim.dfd_experiment import dfd_experiment
-        from cosim.dfd_experiment import table as dfd_table
+        from microservo.cosim.experiments.figure6 import dfd_experiment
+        from microservo.cosim.experiments.figure6 import table as dfd_table
 
         dfd = dfd_experiment(out / "dfd", args.dfd_repeats, progress=sys.stderr.isatty())
     write_json(out / "paper.json", {"servo": records, "repeats": args.repeats, "overrides": args.overrides,

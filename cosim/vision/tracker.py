@@ -52,7 +52,7 @@ model's 100X frames this halves the noise-free error (0.015 -> 0.008 px RMS) and
 lowers the error at sigma = 2 grey levels from 0.018 to 0.014 px.
 
 Units: positions in pixels as (column, row) with (0, 0) the centre of the
-top-left pixel (the convention of :mod:`controllers.projection`); residuals in
+top-left pixel (the convention of :mod:`microservo.controllers.projection`); residuals in
 grey levels squared per pixel (mean squared difference); texture in grey levels
 squared per pixel squared.
 
@@ -75,7 +75,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from controllers.deadband import apply_deadband
+from microservo.controllers.deadband import apply_deadband
 
 __all__ = ["SSDTracker", "TrackResult", "TrackerError", "FlatTemplateError", "apply_deadband"]
 
@@ -799,7 +799,7 @@ class SSDTracker:
         last call) get NaN rows, so a controller cannot mistake them for features
         at rest. ``mode`` is "feature" (each feature's error zeroed within a disc of
         ``deadband_px``) or "set" (all zeroed when the set's RMS error norm is
-        within it); see :func:`controllers.deadband.apply_deadband`.
+        within it); see :func:`microservo.controllers.deadband.apply_deadband`.
         """
         d = np.array(desired_px, dtype=float)
         if d.shape != (self.n_features, 2):

@@ -1,7 +1,7 @@
 """Dense depth from a focal stack: the focus curve's peak per pixel (section 4, Figure 6).
 
 For every pixel, the focus measures ``F_k`` of its window in the K frames of a stack
-(:func:`cosim.focus.focus_measure`) form a *focus curve* over the stage positions
+(:func:`microservo.cosim.vision.focus.focus_measure`) form a *focus curve* over the stage positions
 ``z_k``. The depth of the pixel is the stage z at which that curve peaks:
 
 ``"argmax"``
@@ -34,7 +34,7 @@ A pixel is unreliable (``reliable`` False, ``depth_m`` NaN) when
 Depth and surface height
 ------------------------
 ``depth_m`` is the **stage Z** of best focus, in the coordinates of ``z_m``. With the
-camera's convention (:mod:`controllers.projection`: a part point at height ``h`` is
+camera's convention (:mod:`microservo.controllers.projection`: a part point at height ``h`` is
 at ``Z_C = -(h + Z - focus_z)``), a point at height ``h`` is in focus when the stage
 is at ``Z = focus_z - h``; so ``h = focus_z - depth`` (:func:`height_from_depth`):
 the higher the surface, the lower the stage z of best focus. The files written by
@@ -48,8 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import atomic_write_bytes, write_json
-from cosim.focus import StackInputError
+from microservo.cosim.output.files import atomic_write_bytes, write_json
+from microservo.cosim.vision.focus import StackInputError
 
 INTERPOLATIONS: tuple[str, ...] = ("gaussian", "parabolic", "argmax")
 
@@ -110,7 +110,7 @@ class DepthMap:
 def check_z_positions(z_m, n_frames: int, *, name: str = "z_m") -> np.ndarray:
     """Validate stage positions of a stack: length ``n_frames``, finite, strictly increasing.
 
-    Raises :class:`cosim.focus.StackInputError` naming a wrong length or a step of zero
+    Raises :class:`microservo.cosim.vision.focus.StackInputError` naming a wrong length or a step of zero
     or negative size (with the index where it occurs).
     """
     z = np.asarray(z_m, dtype=float).ravel()
@@ -156,7 +156,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     Parameters
     ----------
     measures : array (K, H, W)
-        Focus measure of every pixel's window in each frame (:func:`cosim.focus.focus_measure`),
+        Focus measure of every pixel's window in each frame (:func:`microservo.cosim.vision.focus.focus_measure`),
         K >= 3.
     z_m : array (K,)
         Stage z of each frame, metres, strictly increasing (any spacing).

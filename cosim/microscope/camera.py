@@ -3,11 +3,11 @@
 Image formation, one frame (SI units inside, grey levels and pixels at the output)
 ---------------------------------------------------------------------------------
 1. **Geometry.** Pixel (column, row) sees the part point given by the projection of
-   :mod:`controllers.projection` (eqs. 4-6, :func:`~controllers.projection.part_from_pixels`),
+   :mod:`microservo.controllers.projection` (eqs. 4-6, :func:`~microservo.controllers.projection.part_from_pixels`),
    an affine map for a stage pose (X, Y, Z, theta). Motion along Z does not move
    the image (scaled orthographic projection); it changes the focus.
 2. **Optics.** A Gaussian PSF per point, of object-space variance
-   ``σ² = σ_diff² + (|dz| tan θ / 2)²`` (:func:`cosim.optics.defocus_sigma`):
+   ``σ² = σ_diff² + (|dz| tan θ / 2)²`` (:func:`microservo.cosim.microscope.optics.defocus_sigma`):
    in focus its FWHM equals the resolution R = λ/(2 NA); out of focus it grows
    with the geometric blur disc radius |dz| tan θ, θ = asin(NA/n). Here dz is the
    camera-frame depth Z_C = -(Z + p_z - focus_z_m) of the surface point.
@@ -47,9 +47,9 @@ from collections import OrderedDict
 import cv2
 import numpy as np
 
-from controllers.projection import part_from_pixels
-from cosim.optics import Optics, diffraction_sigma
-from cosim.scene import Scene
+from microservo.controllers.projection import part_from_pixels
+from microservo.cosim.microscope.optics import Optics, diffraction_sigma
+from microservo.cosim.microscope.scene import Scene
 
 #: Per-axis σ of a pixel's box response, in pixels (1/sqrt(12)).
 PIXEL_BOX_SIGMA_PX = 1.0 / math.sqrt(12.0)
@@ -97,8 +97,8 @@ class Camera:
 
     Parameters
     ----------
-    optics : cosim.optics.Optics
-    scene : cosim.scene.Scene
+    optics : microservo.cosim.microscope.optics.Optics
+    scene : microservo.cosim.microscope.scene.Scene
     seed : int
         Seed of the noise generator (recorded in result files by the caller).
     read_noise_grey : float
@@ -128,9 +128,9 @@ class Camera:
                  white_grey: float = 200.0, black_level_grey: float = 10.0, focus_z_m: float = 0.0,
                  oversample: int | None = None, window_margin: float = 0.25):
         if not isinstance(optics, Optics):
-            raise CameraError(f"optics = {optics!r} is not allowed; it must be a cosim.optics.Optics")
+            raise CameraError(f"optics = {optics!r} is not allowed; it must be a microservo.cosim.microscope.optics.Optics")
         if not isinstance(scene, Scene):
-            raise CameraError(f"scene = {scene!r} is not allowed; it must be a cosim.scene.Scene")
+            raise CameraError(f"scene = {scene!r} is not allowed; it must be a microservo.cosim.microscope.scene.Scene")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise CameraError(f"seed = {seed!r} is not allowed; it must be an integer >= 0")
         self.optics, self.scene, self.seed = optics, scene, int(seed)

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import tifffile
 
-from cosim.files import atomic_write_with
+from microservo.cosim.output.files import atomic_write_with
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm", ".ppm")
 _TIFF = (".tif", ".tiff")

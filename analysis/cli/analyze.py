@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.cli import UserError
+from microservo.analysis.cli.common import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _objectives(text: str | None) -> list[str]:
-    from analysis.design import OBJECTIVES, objective_names
+    from microservo.analysis.design import OBJECTIVES, objective_names
 
     if text is None:
         return list(OBJECTIVES)
@@ -83,8 +83,8 @@ SWEEP_KEYS = ("objective", "q_per_px2", "l", "latency_frames", "spectral_radius"
 
 def sweep_table(scenario, objectives, q_factors, l_values, out_dir, stage_dynamics: bool = True) -> list[dict]:
     """Figures of every objective x (Q factor x Table-1/scenario Q) x l; writes DIR/sweep.json."""
-    from analysis import design as dz
-    from cosim.files import write_json
+    from microservo.analysis import design as dz
+    from microservo.cosim.output.files import write_json
 
     rows = []
     stage = None
@@ -106,8 +106,8 @@ def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True
 
     Returns the analysis dict written to DIR/analysis.json.
     """
-    from analysis import design as dz
-    from cosim.files import write_json
+    from microservo.analysis import design as dz
+    from microservo.cosim.output.files import write_json
 
     designs = {name: dz.design_from_scenario(scenario, name, stage_dynamics) for name in objectives}
     stage = dz.stage_for(next(iter(designs.values())))
@@ -146,13 +146,13 @@ def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True
 
 
 def handle(args) -> int:
-    from analysis import design as dz
-    from analysis.models import ModelError
-    from analysis.stage_model import StageModelError
-    from controllers.law import LawError
-    from cosim import scenario as scenario_mod
+    from microservo.analysis import design as dz
+    from microservo.analysis.models import ModelError
+    from microservo.analysis.stage_model import StageModelError
+    from microservo.controllers.law import LawError
+    from microservo.cosim import scenario as scenario_mod
 
-    from cosim.files import prepare_out_dir
+    from microservo.cosim.output.files import prepare_out_dir
 
     prepare_out_dir(args.out)
     objectives = _objectives(args.objectives)

@@ -12,11 +12,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from cosim.cli import UserError
+from microservo.analysis.cli.common import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from analysis.check import BUILTIN_SCENARIOS, DEFAULT_CHECK_SCENARIOS
+    from microservo.analysis.check import BUILTIN_SCENARIOS, DEFAULT_CHECK_SCENARIOS
 
     p = sub.add_parser(
         "check", help="settling-time regression check against the committed baseline",
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args) -> int:
-    from analysis import check as ck
+    from microservo.analysis import check as ck
 
     try:
         if args.update:
@@ -61,7 +61,7 @@ def handle(args) -> int:
 def _update(args) -> int:
     import math
 
-    from analysis import check as ck
+    from microservo.analysis import check as ck
 
     path = args.baseline or ck.default_baseline_path()
     old = None
@@ -82,7 +82,7 @@ def _update(args) -> int:
         reasons["settling_time_s"] = "set with --tolerance-s"
     meas = ck.measure_all(names, progress=sys.stderr.isatty())
     ck.write_baseline(path, meas, tolerances, reasons)
-    from cosim.terminal import format_table
+    from microservo.cosim.output.terminal import format_table
 
     print(format_table(["scenario", "metric", "value"],
                        [[n, k, v] for n, m in meas.items() for k, v in m.metrics.items()]))

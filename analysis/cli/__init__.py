@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import sys
 
-from cosim.cli import build_parser, run_parsed
+from microservo.analysis.cli.common import build_parser, run_parsed
 
 ANALYSIS_COMMAND_MODULES = [
-    "analysis.cmd_analyze",
-    "analysis.cmd_check",
-    "analysis.cmd_report",
+    "microservo.analysis.cli.analyze",
+    "microservo.analysis.cli.check",
+    "microservo.analysis.cli.report",
 ]
 
 
@@ -21,11 +21,11 @@ def main(argv: list[str] | None = None) -> int:
     import functools
     import importlib
 
-    import cosim.cmd_run
-    from analysis.design import preflight
+    import microservo.analysis.cli.run
+    from microservo.analysis.design import preflight
 
     # run refuses only a design predicted unstable; thin margins are for `analyze` to report
-    cosim.cmd_run.PREFLIGHT = functools.partial(preflight, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)
+    microservo.analysis.cli.run.PREFLIGHT = functools.partial(preflight, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)
     parser, sub = build_parser()
     for name in ANALYSIS_COMMAND_MODULES:
         importlib.import_module(name).register(sub)

@@ -1,6 +1,6 @@
 """Scenes: a flat textured part (reflectance in [0, 1]) plus an optional height map (metres).
 
-A scene lives in part coordinates (metres, see :mod:`controllers.projection`: p_x
+A scene lives in part coordinates (metres, see :mod:`microservo.controllers.projection`: p_x
 right, p_y up when the stage angle is 0, p_z the surface height). It rasterizes
 itself for a sampling the camera asks for::
 
@@ -474,7 +474,7 @@ def from_image(path, pixel_size_m, height_map_path=None, height_scale_m: float =
     be in [0, 1]). An optional height map (same size) is scaled the same way to
     [0, 1] and multiplied by ``height_scale_m`` (metres): full scale is that height.
     """
-    from cosim.imageio import read_image, to_unit_float
+    from microservo.cosim.output.images import read_image, to_unit_float
 
     img = to_unit_float(read_image(path))
     h = None
