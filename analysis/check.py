@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from microservo.errors import InputError
+
 #: Named scenarios as overrides of the defaults (the paper's 100X step): the paper's four
 #: objectives and the thermal hold of examples/thermal_hold.toml (full and shortened).
 _THERMAL = ("optics.objective=500X", "step.px=0.0", "thermal.dT_K=2.0", "thermal.tau_s=20.0")
@@ -76,11 +78,6 @@ DEFAULT_TOLERANCES: dict[str, tuple[float, str]] = {
 BASELINE_FORMAT = 1
 
 
-class CheckError(ValueError):
-    """A baseline or scenario problem (unknown name, missing/garbled file, unknown metric,
-    a baseline written for other scenarios); the message names it."""
-
-
 def default_baseline_path() -> Path:
     """The committed baseline shipped in the package (``analysis/data/baseline.toml``)."""
     return Path(str(resources.files("microservo.analysis") / "data" / "baseline.toml"))
@@ -91,7 +88,7 @@ def scenario_of(name: str):
     from microservo.cosim import scenario as scenario_mod
 
     if name not in BUILTIN_SCENARIOS:
-        raise CheckError(f"scenario {name!r}: unknown; built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}")
+        raise InputError(f"scenario {name!r}: unknown; built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}")
     return scenario_mod.load(None, list(BUILTIN_SCENARIOS[name]))
 
 
@@ -137,7 +134,7 @@ def parse_names(text: str | None, known: Iterable[str] | None = None) -> list[st
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in known]
     if bad or not names:
-        raise CheckError(f"--scenarios {text!r}: unknown scenario(s) {', '.join(bad) or '(none given)'}; "
+        raise InputError(f"--scenarios {text!r}: unknown scenario(s) {', '.join(bad) or '(none given)'}; "
                          f"known: {', '.join(known)}")
     return names
 
@@ -206,54 +203,54 @@ class Baseline:
 
 
 def load_baseline(path: str | Path) -> Baseline:
-    """Read and validate a baseline file; every problem raises :class:`CheckError` naming it."""
+    """Read and validate a baseline file; every problem raises :class:`InputError` naming it."""
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise CheckError(f"baseline {p}: file not found (write one with `microservo check --update --baseline {p}`)") from None
+        raise InputError(f"baseline {p}: file not found (write one with `microservo check --update --baseline {p}`)") from None
     except OSError as exc:
-        raise CheckError(f"baseline {p}: cannot read it: {exc.strerror}") from None
+        raise InputError(f"baseline {p}: cannot read it: {exc.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CheckError(f"baseline {p}: not valid TOML: {exc}") from None
+        raise InputError(f"baseline {p}: not valid TOML: {exc}") from None
     if data.get("format") != BASELINE_FORMAT:
-        raise CheckError(f"baseline {p}: format = {data.get('format')!r}; this version reads format {BASELINE_FORMAT}")
+        raise InputError(f"baseline {p}: format = {data.get('format')!r}; this version reads format {BASELINE_FORMAT}")
     tol_raw, scen_raw = data.get("tolerances"), data.get("scenarios")
     if not isinstance(tol_raw, dict) or not tol_raw:
-        raise CheckError(f"baseline {p}: missing [tolerances] table (one [tolerances.<metric>] with value and why)")
+        raise InputError(f"baseline {p}: missing [tolerances] table (one [tolerances.<metric>] with value and why)")
     if not isinstance(scen_raw, dict) or not scen_raw:
-        raise CheckError(f"baseline {p}: missing [scenarios] table (one [scenarios.<name>] per scenario)")
+        raise InputError(f"baseline {p}: missing [scenarios] table (one [scenarios.<name>] per scenario)")
     tolerances, reasons = {}, {}
     for metric, t in tol_raw.items():
         if metric not in METRICS:
-            raise CheckError(f"baseline {p}: tolerances.{metric}: unknown metric; known: {', '.join(METRICS)}")
+            raise InputError(f"baseline {p}: tolerances.{metric}: unknown metric; known: {', '.join(METRICS)}")
         value = t.get("value") if isinstance(t, dict) else t
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value >= 0 and math.isfinite(value)):
-            raise CheckError(f"baseline {p}: tolerances.{metric}.value = {value!r}: must be a finite number >= 0")
+            raise InputError(f"baseline {p}: tolerances.{metric}.value = {value!r}: must be a finite number >= 0")
         tolerances[metric] = float(value)
         reasons[metric] = t.get("why", "") if isinstance(t, dict) else ""
     scenarios = {}
     for name, rec in scen_raw.items():
         where = f"baseline {p}: scenarios.{name}"
         if not isinstance(rec, dict):
-            raise CheckError(f"{where}: must be a table with overrides, scenario_sha256 and [metrics]")
+            raise InputError(f"{where}: must be a table with overrides, scenario_sha256 and [metrics]")
         ov, h, metrics = rec.get("overrides"), rec.get("scenario_sha256"), rec.get("metrics")
         if not isinstance(ov, list) or not all(isinstance(o, str) for o in ov):
-            raise CheckError(f"{where}.overrides = {ov!r}: must be a list of \"section.key=value\" strings")
+            raise InputError(f"{where}.overrides = {ov!r}: must be a list of \"section.key=value\" strings")
         if not isinstance(h, str) or len(h) != 64:
-            raise CheckError(f"{where}.scenario_sha256 = {h!r}: must be the 64-hex-digit hash of the resolved scenario")
+            raise InputError(f"{where}.scenario_sha256 = {h!r}: must be the 64-hex-digit hash of the resolved scenario")
         if not isinstance(metrics, dict) or not metrics:
-            raise CheckError(f"{where}.metrics: missing or empty; give at least one of {', '.join(METRICS)}")
+            raise InputError(f"{where}.metrics: missing or empty; give at least one of {', '.join(METRICS)}")
         for m, v in metrics.items():
             if m not in METRICS:
-                raise CheckError(f"{where}.metrics.{m}: unknown metric; known: {', '.join(METRICS)}")
+                raise InputError(f"{where}.metrics.{m}: unknown metric; known: {', '.join(METRICS)}")
             if m not in tolerances:
-                raise CheckError(f"{where}.metrics.{m}: no tolerance for it in [tolerances.{m}]")
+                raise InputError(f"{where}.metrics.{m}: no tolerance for it in [tolerances.{m}]")
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise CheckError(f"{where}.metrics.{m} = {v!r}: must be a number (nan: did not settle)")
+                raise InputError(f"{where}.metrics.{m} = {v!r}: must be a number (nan: did not settle)")
         resolved = rec.get("resolved")
         if resolved is not None and not isinstance(resolved, dict):
-            raise CheckError(f"{where}.resolved: must be a table of the resolved scenario's sections")
+            raise InputError(f"{where}.resolved: must be a table of the resolved scenario's sections")
         scenarios[name] = {"overrides": list(ov), "scenario_sha256": h, "resolved": resolved,
                            "metrics": {m: float(v) for m, v in metrics.items()}}
     return Baseline(str(p), tolerances, reasons, scenarios)
@@ -266,14 +263,14 @@ def verify_scenarios(baseline: Baseline, names: Iterable[str]) -> list[str]:
     notes = []
     for name in names:
         if name not in baseline.scenarios:
-            raise CheckError(f"scenario {name!r}: not in baseline {baseline.path}; it holds "
+            raise InputError(f"scenario {name!r}: not in baseline {baseline.path}; it holds "
                              f"{', '.join(baseline.scenarios)}")
         rec = baseline.scenarios[name]
         if name not in BUILTIN_SCENARIOS:
-            raise CheckError(f"baseline {baseline.path}: scenario {name!r} is not a built-in scenario; "
+            raise InputError(f"baseline {baseline.path}: scenario {name!r} is not a built-in scenario; "
                              f"known: {', '.join(BUILTIN_SCENARIOS)}")
         if list(BUILTIN_SCENARIOS[name]) != rec["overrides"]:
-            raise CheckError(f"baseline {baseline.path}: scenario {name!r} was written for overrides {rec['overrides']}, "
+            raise InputError(f"baseline {baseline.path}: scenario {name!r} was written for overrides {rec['overrides']}, "
                              f"but the built-in {name!r} is {list(BUILTIN_SCENARIOS[name])}; "
                              f"refresh it with `microservo check --update`")
         sc = scenario_of(name)
@@ -281,12 +278,12 @@ def verify_scenarios(baseline: Baseline, names: Iterable[str]) -> list[str]:
         if h == rec["scenario_sha256"]:
             continue
         if rec["resolved"] is None:
-            raise CheckError(f"baseline {baseline.path}: scenario {name!r} resolves differently from the one the "
+            raise InputError(f"baseline {baseline.path}: scenario {name!r} resolves differently from the one the "
                              f"baseline was written for (sha256 {h[:12]}... vs {rec['scenario_sha256'][:12]}...): a "
                              f"scenario default changed; review the change, then `microservo check --update`")
         changed, added = scenario_diff(rec["resolved"], resolved_of(sc))
         if changed:
-            raise CheckError(f"baseline {baseline.path}: scenario {name!r} resolves differently from the one the "
+            raise InputError(f"baseline {baseline.path}: scenario {name!r} resolves differently from the one the "
                              f"baseline was written for: {'; '.join(changed)}; review the change, then "
                              f"`microservo check --update`")
         if added:
@@ -313,7 +310,7 @@ def compare_metrics(baseline: Baseline, measured: dict[str, dict], tolerance_s: 
     for name, m in measured.items():
         for metric, base in baseline.scenarios[name]["metrics"].items():
             if metric not in m:
-                raise CheckError(f"baseline {baseline.path}: scenarios.{name}.metrics.{metric}: this scenario does "
+                raise InputError(f"baseline {baseline.path}: scenarios.{name}.metrics.{metric}: this scenario does "
                                  f"not measure it (it measures {', '.join(m)})")
             tol = tolerance_s if (metric == "settling_time_s" and tolerance_s is not None) else baseline.tolerances[metric]
             got = float(m[metric])
@@ -334,7 +331,7 @@ def check(baseline_path: str | Path | None = None, names: Sequence[str] | None =
     ``notes``, when a list, receives :func:`verify_scenarios`' notes.
     """
     if tolerance_s is not None and not (tolerance_s > 0 and math.isfinite(tolerance_s)):
-        raise CheckError(f"--tolerance-s {tolerance_s!r}: must be a finite number of seconds > 0")
+        raise InputError(f"--tolerance-s {tolerance_s!r}: must be a finite number of seconds > 0")
     baseline = load_baseline(default_baseline_path() if baseline_path is None else baseline_path)
     names = list(baseline.scenarios) if names is None else list(names)
     found = verify_scenarios(baseline, names)

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from microservo.cosim.metrics import settling_band_px, step_metrics
+from microservo.errors import InputError
 
 #: The paper's four objectives (Table 1 order).
 PAPER_OBJECTIVES = ("20X", "100X", "200X", "500X")
@@ -68,10 +69,6 @@ ABLATIONS: dict[str, dict] = {
                    "stage": {"{axis}.v_max": 10.0, "{axis}.i_max": 1.0e4, "{axis}.v_supply": 1.0e6}},
     "encoder quantisation": {"stage": {"{axis}.counts_per_mm": 1.0e7}},
 }
-
-
-class CompareError(ValueError):
-    """A comparison that cannot be made (unknown objective or mechanism); the message names it."""
 
 
 @dataclass(frozen=True)
@@ -207,7 +204,7 @@ def _closing(c: Comparison, fig: str) -> list[str]:
 def paper_overrides(objective: str) -> list[str]:
     """The paper's scenario at ``objective``: the defaults with ``optics.objective`` set."""
     if objective not in PAPER_OBJECTIVES:
-        raise CompareError(f"objective = {objective!r}: unknown; known: {', '.join(PAPER_OBJECTIVES)}")
+        raise InputError(f"objective = {objective!r}: unknown; known: {', '.join(PAPER_OBJECTIVES)}")
     return [f"optics.objective={objective}"]
 
 
@@ -251,7 +248,7 @@ def _axis_params(scenario, table: dict) -> dict:
 def without(scenario, mechanism: str):
     """The scenario with one left-out mechanism removed (:data:`ABLATIONS`)."""
     if mechanism not in ABLATIONS:
-        raise CompareError(f"mechanism = {mechanism!r}: unknown; known: {', '.join(ABLATIONS)}")
+        raise InputError(f"mechanism = {mechanism!r}: unknown; known: {', '.join(ABLATIONS)}")
     spec = ABLATIONS[mechanism]
     changes = {f"controller__{k}": v for k, v in spec.get("controller", {}).items()}
     if "stage" in spec:
@@ -355,7 +352,7 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
     t, y_pred = predicted_response(sc, n, stage)
     step = float(sc.step.px)
     if step <= 0:
-        raise CompareError(f"step.px = {step}: a comparison needs a step > 0 px")
+        raise InputError(f"step.px = {step}: a comparison needs a step > 0 px")
     db = sc.controller.deadband_px
     y_sim = cosim_displacement(run)
     c = Comparison(

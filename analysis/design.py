@@ -53,6 +53,7 @@ from microservo.analysis import models
 from microservo.cosim.output.files import save_figure
 from microservo.cosim.scenario import TABLE1_Q as _SCENARIO_TABLE1_Q
 from microservo.cosim.scenario import ControllerSection as _ScenarioController
+from microservo.errors import InputError
 
 #: Vision period (s): the paper closes the loop at the 30 Hz frame rate.
 T_DEFAULT_S = 1.0 / 30.0
@@ -80,10 +81,6 @@ SETTLING_BAND = 0.02
 LATENCY_SEARCH_FRAMES = 30
 #: Horizon of the predicted step (frames); a response not settled by then has no settling time.
 STEP_HORIZON_FRAMES = 300
-
-
-class DesignInputError(ValueError):
-    """A design input that cannot be analysed; the message names the field, value and what is allowed."""
 
 
 @dataclass(frozen=True)
@@ -184,7 +181,7 @@ def _optics(name: str):
 
     names = list(optics.catalog())
     if name not in names:
-        raise DesignInputError(f"objective = {name!r}: unknown objective; known: {', '.join(names)}")
+        raise InputError(f"objective = {name!r}: unknown objective; known: {', '.join(names)}")
     return optics.objective(name)
 
 
@@ -197,9 +194,9 @@ def _weight(value, size: int, field: str, unit: str) -> np.ndarray:
     elif a.shape == (size, size):
         out = a
     else:
-        raise DesignInputError(f"{field}: shape {a.shape}; must be a scalar, ({size},) or ({size}, {size}) [{unit}]")
+        raise InputError(f"{field}: shape {a.shape}; must be a scalar, ({size},) or ({size}, {size}) [{unit}]")
     if not np.all(np.isfinite(out)):
-        raise DesignInputError(f"{field} = {value!r}: must be finite [{unit}]")
+        raise InputError(f"{field} = {value!r}: must be finite [{unit}]")
     return out
 
 
@@ -217,7 +214,7 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
     """Jacobian, weights and the eq. (17) gain ``K = (T^2 J^T Q J + L)^-1 T J^T Q`` of a design.
 
     Q positive semi-definite and L positive definite are checked by
-    ``microservo.controllers.law.ControlledActiveVision`` (its ``DesignError`` propagates).
+    ``microservo.controllers.law.ControlledActiveVision`` (its ``InputError`` propagates).
     """
     from microservo.controllers.jacobian import stage_jacobian
     from microservo.controllers.law import ControlledActiveVision, gain_matrix
@@ -229,25 +226,25 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
     else:
         points = np.atleast_2d(np.asarray(design.features_px, dtype=float))
         if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
-            raise DesignInputError(f"features_px: shape {points.shape}; must be (M, 2) pixel (col, row) pairs, M >= 1")
+            raise InputError(f"features_px: shape {points.shape}; must be (M, 2) pixel (col, row) pairs, M >= 1")
     J = np.asarray(stage_jacobian(points, opt, (0.0, 0.0, 0.0, 0.0), dofs=tuple(design.dofs)), dtype=float)
     m2, n = J.shape
     q = TABLE1_Q.get(design.objective) if design.q is None else design.q
     if q is None:
-        raise DesignInputError(f"q: no Table 1 value for objective {design.objective!r}; give Q explicitly")
+        raise InputError(f"q: no Table 1 value for objective {design.objective!r}; give Q explicitly")
     Q = _weight(q, m2, "Q", "1/px^2")
     if design.l_space == "image":
         from microservo.controllers.law import image_space_weight
 
         l = np.asarray(design.l, dtype=float)
         if l.ndim > 1 or (l.ndim == 1 and l.shape != (n,)):
-            raise DesignInputError(f"l = {design.l!r}: with l_space = 'image' it must be a number or one value per dof "
+            raise InputError(f"l = {design.l!r}: with l_space = 'image' it must be a number or one value per dof "
                                    f"({n} values, s^2)")
         L = image_space_weight(J, l)
     elif design.l_space == "stage":
         L = _weight(design.l, n, "L", "px^2 s^2/m^2")
     else:
-        raise DesignInputError(f"l_space = {design.l_space!r}: must be one of {', '.join(L_SPACES)}")
+        raise InputError(f"l_space = {design.l_space!r}: must be one of {', '.join(L_SPACES)}")
     ControlledActiveVision(Q, L, design.T_s)  # validation: Q PSD, L PD, T > 0
     K = np.asarray(gain_matrix(J, Q, L, design.T_s), dtype=float)
     return DesignMatrices(J=J, Q=Q, L=L, K=K)

@@ -41,21 +41,19 @@ import warnings
 import control
 import numpy as np
 
-
-class ModelError(ValueError):
-    """Inconsistent model inputs (shapes, sampling time, latency); the message names the field."""
+from microservo.errors import InputError
 
 
 def _check_T(T: float) -> float:
     T = float(T)
     if not np.isfinite(T) or T <= 0:
-        raise ModelError(f"T = {T!r} s: the vision period must be a positive finite number of seconds")
+        raise InputError(f"T = {T!r} s: the vision period must be a positive finite number of seconds")
     return T
 
 
 def _check_latency(latency_frames) -> int:
     if isinstance(latency_frames, bool) or int(latency_frames) != latency_frames or latency_frames < 0:
-        raise ModelError(f"latency_frames = {latency_frames!r}: must be a whole number of frames >= 0")
+        raise InputError(f"latency_frames = {latency_frames!r}: must be a whole number of frames >= 0")
     return int(latency_frames)
 
 
@@ -93,13 +91,13 @@ def _stage_block(stage, n: int, T: float) -> control.StateSpace:
     else:
         stages = list(stage)
     if len(stages) != n:
-        raise ModelError(f"stage: {len(stages)} axis models given for {n} controlled degrees of freedom")
+        raise InputError(f"stage: {len(stages)} axis models given for {n} controlled degrees of freedom")
     for i, s in enumerate(stages):
         if s.ninputs != 1 or s.noutputs != 1:
-            raise ModelError(f"stage[{i}]: must be single-input single-output (velocity -> position), "
+            raise InputError(f"stage[{i}]: must be single-input single-output (velocity -> position), "
                              f"got {s.ninputs} in, {s.noutputs} out")
         if not s.isdtime() or not np.isclose(s.dt, T):
-            raise ModelError(f"stage[{i}]: dt = {s.dt!r}; must be discrete with dt = T = {T!r} s "
+            raise InputError(f"stage[{i}]: dt = {s.dt!r}; must be discrete with dt = T = {T!r} s "
                              "(discretise it with control.c2d(sys, T, 'zoh'))")
     ss_stages = [control.ss(s) for s in stages]
     return control.append(*ss_stages) if n > 1 else ss_stages[0]
@@ -109,9 +107,9 @@ def _as_JK(J, K):
     J = np.atleast_2d(np.asarray(J, dtype=float))
     K = np.atleast_2d(np.asarray(K, dtype=float))
     if J.ndim != 2 or K.shape != (J.shape[1], J.shape[0]):
-        raise ModelError(f"K has shape {K.shape}; for J of shape {J.shape} it must be {(J.shape[1], J.shape[0])}")
+        raise InputError(f"K has shape {K.shape}; for J of shape {J.shape} it must be {(J.shape[1], J.shape[0])}")
     if not (np.all(np.isfinite(J)) and np.all(np.isfinite(K))):
-        raise ModelError("J, K: must be finite")
+        raise InputError("J, K: must be finite")
     return J, K
 
 
@@ -160,7 +158,7 @@ def axis_loop(J, K, T: float, axis: int, stage=None, latency_frames: int = 0) ->
     G = loop_transfer(J, K, T, stage, latency_frames)
     n = G.ninputs
     if not 0 <= axis < n:
-        raise ModelError(f"axis = {axis!r}: must be in 0..{n - 1}")
+        raise InputError(f"axis = {axis!r}: must be in 0..{n - 1}")
     if n == 1:
         return G
     E = np.eye(n)

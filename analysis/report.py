@@ -29,16 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim.output.files import atomic_write_text, write_json
+from microservo.errors import InputError
 
 OBJECTIVES = ("20X", "100X", "200X", "500X")
 #: Latencies of the sensitivity table (frames).
 LATENCIES = (0, 1, 2, 3)
 QUICK_THERMAL_DURATION_S = 10.0
 QUICK_SWEEP_CASES = ({"latency_frames": 0, "l": 0.002}, {"latency_frames": 1, "l": 0.02})
-
-
-class ReportError(ValueError):
-    """Bad report options (e.g. repeats < 1); the message names the option."""
 
 
 def _fmt(v, digits: int = 4) -> str:
@@ -214,8 +211,8 @@ def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
 def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
     from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
     from microservo.cosim.loop.master import run_scenario
-    from microservo.cosim.output.run import summarize
     from microservo.cosim.loop.thermal import plot_thermal, thermal_summary
+    from microservo.cosim.output.run import summarize
 
     sc = scenario_of("thermal_hold")
     if quick:
@@ -280,7 +277,7 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
     from microservo import __version__
 
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise ReportError(f"--repeats {repeats!r}: must be a whole number >= 1")
+        raise InputError(f"--repeats {repeats!r}: must be a whole number >= 1")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if quick:

@@ -60,10 +60,7 @@ from importlib import resources
 import control
 import numpy as np
 
-
-class StageModelError(ValueError):
-    """A stage parameter or axis the linear model cannot use; the message names it."""
-
+from microservo.errors import InputError
 
 #: Parameter-name prefix of each stage dof in the model description (axis order X, Y, Z, THETA).
 AXIS_PREFIX = {"x": "x", "y": "y", "z": "z", "theta": "theta"}
@@ -81,7 +78,7 @@ def fmu_parameters(overrides: dict | None = None) -> dict[str, float]:
 
     Raises
     ------
-    StageModelError
+    InputError
         For an override whose name the FMU does not have, or a non-numeric value.
     """
     params = model_description_parameters()
@@ -91,11 +88,11 @@ def fmu_parameters(overrides: dict | None = None) -> dict[str, float]:
 
             near = difflib.get_close_matches(name, params, n=3)
             hint = f"; did you mean {', '.join(near)}?" if near else ""
-            raise StageModelError(f"stage parameter {name!r}: the StageServo FMU has no such parameter{hint}")
+            raise InputError(f"stage parameter {name!r}: the StageServo FMU has no such parameter{hint}")
         try:
             params[name] = float(value)
         except (TypeError, ValueError):
-            raise StageModelError(f"stage parameter {name} = {value!r}: must be a number (SI units)") from None
+            raise InputError(f"stage parameter {name} = {value!r}: must be a number (SI units)") from None
     return params
 
 
@@ -122,13 +119,13 @@ class AxisModel:
 def axis_model(params: dict, axis: str) -> AxisModel:
     """Reduce one axis's FMU parameters to the constants of the linear model (see module docstring)."""
     if axis not in AXIS_PREFIX:
-        raise StageModelError(f"axis = {axis!r}: must be one of {', '.join(AXIS_PREFIX)}")
+        raise InputError(f"axis = {axis!r}: must be one of {', '.join(AXIS_PREFIX)}")
     pre = AXIS_PREFIX[axis]
 
     def get(name):
         key = f"{pre}.{name}"
         if key not in params:
-            raise StageModelError(f"stage parameter {key!r} missing from the FMU's parameters")
+            raise InputError(f"stage parameter {key!r} missing from the FMU's parameters")
         return float(params[key])
 
     if axis == "theta":
@@ -144,7 +141,7 @@ def axis_model(params: dict, axis: str) -> AxisModel:
     b = get("b_viscous") + get("b_motor") / r**2
     for name, val in (("M", M), ("kf", kf)):
         if not (math.isfinite(val) and val > 0):
-            raise StageModelError(f"axis {axis}: derived {name} = {val!r} must be > 0; check its parameters")
+            raise InputError(f"axis {axis}: derived {name} = {val!r} must be > 0; check its parameters")
     return AxisModel(axis=axis, M=M, kf=kf, b=b, lam=2.0 * math.pi * get("f_current_loop"),
                      kp=get("kp"), ki=get("ki"), kd=get("kd"), kvff=get("kvff"), kaff=get("kaff"),
                      pid_rate_hz=float(params.get("pid_rate_hz", math.nan)), v_max=get("v_max"),
@@ -187,12 +184,12 @@ def discrete_stage(T: float, axis: str = "x", params: dict | None = None,
     """
     T = float(T)
     if not (math.isfinite(T) and T > 0):
-        raise StageModelError(f"T = {T!r} s: the vision period must be > 0")
+        raise InputError(f"T = {T!r} s: the vision period must be > 0")
     params = fmu_parameters() if params is None else params
     sys = continuous_stage(params, axis)
     tau = float(input_delay_ticks) / float(params["pid_rate_hz"])
     if not (math.isfinite(tau) and 0.0 <= tau < T):
-        raise StageModelError(f"input_delay_ticks = {input_delay_ticks!r}: the delay must be >= 0 and shorter "
+        raise InputError(f"input_delay_ticks = {input_delay_ticks!r}: the delay must be >= 0 and shorter "
                               f"than one frame ({T * params['pid_rate_hz']:.1f} ticks)")
     if tau == 0.0:
         return control.c2d(sys, T, "zoh")

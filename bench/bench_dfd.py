@@ -31,13 +31,13 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from microservo.controllers.projection import part_from_pixels  # noqa: E402
-from microservo.cosim.microscope.camera import Camera  # noqa: E402
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus  # noqa: E402
 from microservo.cosim.loop.focal_stack import acquire_focal_stack, default_z_positions  # noqa: E402
-from microservo.cosim.vision.focus import METHODS, focus_measure  # noqa: E402
+from microservo.cosim.microscope.camera import Camera  # noqa: E402
 from microservo.cosim.microscope.optics import objective  # noqa: E402
 from microservo.cosim.microscope.scene import file_serration  # noqa: E402
 from microservo.cosim.output.terminal import format_table  # noqa: E402
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus  # noqa: E402
+from microservo.cosim.vision.focus import METHODS, focus_measure  # noqa: E402
 from microservo.fmus.stage import StageFMU  # noqa: E402
 
 WINDOW_PX = 15

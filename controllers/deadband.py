@@ -8,10 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-class DeadbandError(ValueError):
-    """Bad input to :func:`apply_deadband` (shape or deadband value)."""
-
+from microservo.errors import InputError
 
 DEADBAND_MODES = ("set", "feature")
 
@@ -63,14 +60,14 @@ def apply_deadband(error_px, deadband_px: float, mode: str = "feature") -> np.nd
     try:
         db = float(deadband_px)
     except (TypeError, ValueError):
-        raise DeadbandError(f"deadband_px={deadband_px!r} is not a number; a finite value >= 0 px is allowed") from None
+        raise InputError(f"deadband_px={deadband_px!r} is not a number; a finite value >= 0 px is allowed") from None
     if not np.isfinite(db) or db < 0:
-        raise DeadbandError(f"deadband_px={db!r} is not allowed; a finite value >= 0 px is required")
+        raise InputError(f"deadband_px={db!r} is not allowed; a finite value >= 0 px is required")
     e = np.array(error_px, dtype=float)
     if e.ndim not in (1, 2) or e.shape[-1] != 2:
-        raise DeadbandError(f"error_px has shape {e.shape}; shape (N, 2) or (2,) is required")
+        raise InputError(f"error_px has shape {e.shape}; shape (N, 2) or (2,) is required")
     if mode not in DEADBAND_MODES:
-        raise DeadbandError(f"mode={mode!r} is not allowed; one of {', '.join(map(repr, DEADBAND_MODES))}")
+        raise InputError(f"mode={mode!r} is not allowed; one of {', '.join(map(repr, DEADBAND_MODES))}")
     norms = np.linalg.norm(e, axis=-1)
     if mode == "set":
         if e.ndim == 2 and np.sqrt(np.mean(norms ** 2)) <= db:  # NaN (a lost feature) compares False

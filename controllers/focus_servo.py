@@ -41,11 +41,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from microservo.errors import InputError
+
 PHASES = ("climb", "move", "hold", "failed")
-
-
-class FocusServoError(ValueError):
-    """Bad focus-servo parameter or input (the message names it, its value and what is allowed)."""
 
 
 def _vertex(z0: float, z1: float, z2: float, f0: float, f1: float, f2: float) -> float:
@@ -95,13 +93,13 @@ def gaussian_peak_z(z_m, f) -> float:
     z = np.asarray(z_m, dtype=float).ravel()
     v = np.asarray(f, dtype=float).ravel()
     if z.size != 3 or v.size != 3:
-        raise FocusServoError(f"gaussian_peak_z: got {z.size} z and {v.size} measures; exactly 3 samples are needed")
+        raise InputError(f"gaussian_peak_z: got {z.size} z and {v.size} measures; exactly 3 samples are needed")
     if not (np.isfinite(z).all() and np.isfinite(v).all()):
-        raise FocusServoError(f"gaussian_peak_z: samples z={z.tolist()}, F={v.tolist()} must be finite")
+        raise InputError(f"gaussian_peak_z: samples z={z.tolist()}, F={v.tolist()} must be finite")
     order = np.argsort(z)
     z, v = z[order], v[order]
     if not (z[0] < z[1] < z[2]):
-        raise FocusServoError(f"gaussian_peak_z: z = {z.tolist()} m must be three distinct positions")
+        raise InputError(f"gaussian_peak_z: z = {z.tolist()} m must be three distinct positions")
     if (v > 0).all():
         v = np.log(v)
     return _vertex(*z.tolist(), *v.tolist())
@@ -136,16 +134,16 @@ class HillClimbFocus:
     def __init__(self, step_m: float, *, first_direction: int = 1, settle_tol_m: float | None = None,
                  max_probes: int = 30, max_wait_frames: int = 10):
         if not (isinstance(step_m, (int, float, np.floating)) and math.isfinite(step_m) and step_m > 0):
-            raise FocusServoError(f"step_m = {step_m!r}: the probe step must be a finite length > 0 m")
+            raise InputError(f"step_m = {step_m!r}: the probe step must be a finite length > 0 m")
         if first_direction not in (1, -1):
-            raise FocusServoError(f"first_direction = {first_direction!r}: must be +1 or -1")
+            raise InputError(f"first_direction = {first_direction!r}: must be +1 or -1")
         tol = step_m / 10.0 if settle_tol_m is None else settle_tol_m
         if not (math.isfinite(tol) and tol > 0):
-            raise FocusServoError(f"settle_tol_m = {settle_tol_m!r}: must be a finite length > 0 m")
+            raise InputError(f"settle_tol_m = {settle_tol_m!r}: must be a finite length > 0 m")
         if isinstance(max_probes, bool) or int(max_probes) != max_probes or max_probes < 3:
-            raise FocusServoError(f"max_probes = {max_probes!r}: must be an integer >= 3 (a peak needs 3 samples)")
+            raise InputError(f"max_probes = {max_probes!r}: must be an integer >= 3 (a peak needs 3 samples)")
         if isinstance(max_wait_frames, bool) or int(max_wait_frames) != max_wait_frames or max_wait_frames < 0:
-            raise FocusServoError(f"max_wait_frames = {max_wait_frames!r}: must be an integer >= 0")
+            raise InputError(f"max_wait_frames = {max_wait_frames!r}: must be an integer >= 0")
         self.step_m = float(step_m)
         self.direction = int(first_direction)
         self.settle_tol_m = float(tol)
@@ -171,9 +169,9 @@ class HillClimbFocus:
         """One frame: the focus measure of the feature's window and the encoder z of
         that frame in; the Z position target (metres) for the next period out."""
         if not math.isfinite(measure) or measure < 0:
-            raise FocusServoError(f"measure = {measure!r}: a focus measure must be a finite number >= 0")
+            raise InputError(f"measure = {measure!r}: a focus measure must be a finite number >= 0")
         if not math.isfinite(z_encoder_m):
-            raise FocusServoError(f"z_encoder_m = {z_encoder_m!r}: must be a finite position in metres")
+            raise InputError(f"z_encoder_m = {z_encoder_m!r}: must be a finite position in metres")
         z = float(z_encoder_m)
         if self.z_target_m is None:  # first frame: where the stage is
             self.z_target_m = z
@@ -255,9 +253,9 @@ def focus_step_metrics(t_s, dz_true_m, band_m: float) -> FocusStepMetrics:
     t = np.asarray(t_s, dtype=float).ravel()
     dz = np.asarray(dz_true_m, dtype=float).ravel()
     if t.size != dz.size or t.size == 0:
-        raise FocusServoError(f"t_s ({t.size} samples) and dz_true_m ({dz.size}) must be non-empty and of one length")
+        raise InputError(f"t_s ({t.size} samples) and dz_true_m ({dz.size}) must be non-empty and of one length")
     if not (math.isfinite(band_m) and band_m > 0):
-        raise FocusServoError(f"band_m = {band_m!r}: the settling band must be a finite length > 0 m")
+        raise InputError(f"band_m = {band_m!r}: the settling band must be a finite length > 0 m")
     outside = np.abs(dz) > band_m
     if not outside.any():
         settle = 0.0

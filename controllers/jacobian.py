@@ -61,6 +61,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from microservo.controllers.projection import image_centre_px
+from microservo.errors import InputError
 
 #: Column names of :func:`image_jacobian`, in order (camera motion in {C}, focal-length rates).
 CAMERA_COLUMNS = ("v_x", "v_y", "v_z", "omega_x", "omega_y", "omega_z", "fdot_o", "fdot_e")
@@ -68,20 +69,16 @@ CAMERA_COLUMNS = ("v_x", "v_y", "v_z", "omega_x", "omega_y", "omega_z", "fdot_o"
 STAGE_DOFS = ("x", "y", "z", "theta")
 
 
-class JacobianError(ValueError):
-    """Bad input to a Jacobian function; the message names the field, the value and what is allowed."""
-
-
 def _points(points_px) -> np.ndarray:
     p = np.asarray(points_px, dtype=float)
     if p.ndim == 1 and p.shape == (2,):
         p = p[None, :]
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] == 0:
-        raise JacobianError(f"points_px has shape {np.shape(points_px)}; allowed: (M, 2) pixel "
+        raise InputError(f"points_px has shape {np.shape(points_px)}; allowed: (M, 2) pixel "
                             "(column, row) pairs with M >= 1")
     if not np.all(np.isfinite(p)):
         bad = np.flatnonzero(~np.all(np.isfinite(p), axis=1)).tolist()
-        raise JacobianError(f"points_px has non-finite coordinates at feature(s) {bad}; allowed: finite pixels")
+        raise InputError(f"points_px has non-finite coordinates at feature(s) {bad}; allowed: finite pixels")
     return p
 
 
@@ -90,28 +87,28 @@ def _depths(Z_c, n_points: int) -> np.ndarray:
     if z.ndim == 0:
         z = np.full(n_points, float(z))
     elif z.shape != (n_points,):
-        raise JacobianError(f"Z_c has shape {z.shape}; allowed: a scalar or one depth per point, "
+        raise InputError(f"Z_c has shape {z.shape}; allowed: a scalar or one depth per point, "
                             f"shape ({n_points},)")
     if not np.all(np.isfinite(z)):
-        raise JacobianError(f"Z_c contains non-finite values {z.tolist()}; allowed: finite metres")
+        raise InputError(f"Z_c contains non-finite values {z.tolist()}; allowed: finite metres")
     return z
 
 
 def dof_indices(dofs: Sequence[str], columns: Sequence[str] = STAGE_DOFS) -> list[int]:
     """Column indices of the names ``dofs`` among ``columns`` (default :data:`STAGE_DOFS`).
 
-    Raises :class:`JacobianError` for an unknown, repeated or empty selection.
+    Raises :class:`InputError` for an unknown, repeated or empty selection.
     """
     if isinstance(dofs, str):
         dofs = (dofs,)
     dofs = tuple(dofs)
     if not dofs:
-        raise JacobianError(f"dofs is empty; allowed: a non-empty selection from {tuple(columns)}")
+        raise InputError(f"dofs is empty; allowed: a non-empty selection from {tuple(columns)}")
     unknown = [d for d in dofs if d not in columns]
     if unknown:
-        raise JacobianError(f"dofs {unknown} unknown; allowed: names from {tuple(columns)}")
+        raise InputError(f"dofs {unknown} unknown; allowed: names from {tuple(columns)}")
     if len(set(dofs)) != len(dofs):
-        raise JacobianError(f"dofs {dofs} repeats a name; allowed: each of {tuple(columns)} at most once")
+        raise InputError(f"dofs {dofs} repeats a name; allowed: each of {tuple(columns)} at most once")
     return [list(columns).index(d) for d in dofs]
 
 
@@ -123,7 +120,7 @@ def select_dofs(J, dofs: Sequence[str], columns: Sequence[str] = STAGE_DOFS) -> 
     """
     J = np.asarray(J, dtype=float)
     if J.ndim != 2 or J.shape[1] != len(columns):
-        raise JacobianError(f"J has shape {J.shape}; allowed: (2M, {len(columns)}) with columns {tuple(columns)}")
+        raise InputError(f"J has shape {J.shape}; allowed: (2M, {len(columns)}) with columns {tuple(columns)}")
     return J[:, dof_indices(dofs, columns)]
 
 
@@ -187,7 +184,7 @@ def stage_twists(stage_pose, dofs: Sequence[str] = ("x", "y")) -> np.ndarray:
     """
     pose = np.asarray(stage_pose, dtype=float).ravel()
     if pose.shape != (4,) or not np.all(np.isfinite(pose)):
-        raise JacobianError(f"stage_pose is {np.asarray(stage_pose).tolist()}; allowed: four finite "
+        raise InputError(f"stage_pose is {np.asarray(stage_pose).tolist()}; allowed: four finite "
                             "numbers (X, Y, Z in m, theta in rad)")
     X, Y = pose[0], pose[1]
     table = {

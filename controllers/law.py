@@ -58,13 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-class LawError(ValueError):
-    """Bad input to a control-law function; the message names the field, value and what is allowed."""
-
-
-class DesignError(LawError):
-    """An invalid controller design (Q, L, T or v_max)."""
+from microservo.errors import InputError
 
 
 def _check_weight(name: str, value, strict: bool):
@@ -72,31 +66,31 @@ def _check_weight(name: str, value, strict: bool):
     kind = "positive definite" if strict else "positive semi-definite"
     a = np.array(value, dtype=float)
     if not np.all(np.isfinite(a)):
-        raise DesignError(f"{name} contains non-finite entries; allowed: a finite {kind} weight")
+        raise InputError(f"{name} contains non-finite entries; allowed: a finite {kind} weight")
     if a.ndim == 0 or a.ndim == 1:
         if a.size == 0:
-            raise DesignError(f"{name} is empty; allowed: a scalar, a diagonal vector or a square matrix")
+            raise InputError(f"{name} is empty; allowed: a scalar, a diagonal vector or a square matrix")
         low = a.min()
         if (strict and low <= 0) or (not strict and low < 0):
             what = "> 0" if strict else ">= 0"
-            raise DesignError(f"{name} has {'value' if a.ndim == 0 else 'diagonal entry'} {low:g}; "
+            raise InputError(f"{name} has {'value' if a.ndim == 0 else 'diagonal entry'} {low:g}; "
                               f"allowed: {what} ({kind})")
         if a.ndim == 0:
             return float(a)
     elif a.ndim == 2:
         if a.shape[0] != a.shape[1] or a.shape[0] == 0:
-            raise DesignError(f"{name} has shape {a.shape}; allowed: a square matrix, a diagonal vector or a scalar")
+            raise InputError(f"{name} has shape {a.shape}; allowed: a square matrix, a diagonal vector or a scalar")
         scale = np.abs(a).max()
         if not np.allclose(a, a.T, rtol=0, atol=1e-12 * scale):
-            raise DesignError(f"{name} is not symmetric (max |{name} - {name}^T| = "
+            raise InputError(f"{name} is not symmetric (max |{name} - {name}^T| = "
                               f"{np.abs(a - a.T).max():g}); allowed: a symmetric {kind} matrix")
         low = np.linalg.eigvalsh(a).min()
         tol = 1e-12 * scale   # rounding of eigvalsh on a PSD matrix
         if (strict and low <= tol) or (not strict and low < -tol):
-            raise DesignError(f"{name} has eigenvalue {low:g}; allowed: a {kind} matrix "
+            raise InputError(f"{name} has eigenvalue {low:g}; allowed: a {kind} matrix "
                               f"(all eigenvalues {'> 0' if strict else '>= 0'})")
     else:
-        raise DesignError(f"{name} has {a.ndim} dimensions; allowed: a scalar, a diagonal vector or a square matrix")
+        raise InputError(f"{name} has {a.ndim} dimensions; allowed: a scalar, a diagonal vector or a square matrix")
     a.setflags(write=False)
     return a
 
@@ -107,7 +101,7 @@ def _weight_matrix(name: str, w, n: int) -> np.ndarray:
     if a.ndim == 0:
         return float(a) * np.eye(n)
     if a.shape[0] != n:
-        raise LawError(f"{name} has shape {a.shape} but the Jacobian needs {n} x {n}; "
+        raise InputError(f"{name} has shape {a.shape} but the Jacobian needs {n} x {n}; "
                        f"allowed: a scalar, length-{n} diagonal or {n} x {n} matrix")
     return np.diag(a) if a.ndim == 1 else a
 
@@ -118,7 +112,7 @@ def _weighted(Q, J: np.ndarray) -> np.ndarray:
     if a.ndim == 0:
         return float(a) * J
     if a.shape[0] != J.shape[0]:
-        raise LawError(f"Q has shape {a.shape} but the Jacobian has {J.shape[0]} rows; allowed: a "
+        raise InputError(f"Q has shape {a.shape} but the Jacobian has {J.shape[0]} rows; allowed: a "
                        f"scalar, length-{J.shape[0]} diagonal or {J.shape[0]} x {J.shape[0]} matrix")
     return a[:, None] * J if a.ndim == 1 else a @ J
 
@@ -126,9 +120,9 @@ def _weighted(Q, J: np.ndarray) -> np.ndarray:
 def _jacobian(J) -> np.ndarray:
     J = np.asarray(J, dtype=float)
     if J.ndim != 2 or J.shape[0] == 0 or J.shape[1] == 0 or J.shape[0] % 2:
-        raise LawError(f"J has shape {J.shape}; allowed: (2M, n) with M >= 1 features and n >= 1 dofs")
+        raise InputError(f"J has shape {J.shape}; allowed: (2M, n) with M >= 1 features and n >= 1 dofs")
     if not np.all(np.isfinite(J)):
-        raise LawError("J contains non-finite entries; allowed: a finite image Jacobian")
+        raise InputError("J contains non-finite entries; allowed: a finite image Jacobian")
     return J
 
 
@@ -136,11 +130,11 @@ def _features(name: str, x, n_rows: int) -> np.ndarray:
     """Flatten (M, 2) or (2M,) feature pixels to (2M,) in the Jacobian's row order."""
     a = np.asarray(x, dtype=float)
     if a.size != n_rows or a.ndim not in (1, 2) or (a.ndim == 2 and a.shape[1] != 2):
-        raise LawError(f"{name} has shape {a.shape}; allowed: ({n_rows // 2}, 2) or ({n_rows},) to match J")
+        raise InputError(f"{name} has shape {a.shape}; allowed: ({n_rows // 2}, 2) or ({n_rows},) to match J")
     a = a.reshape(-1)
     if not np.all(np.isfinite(a)):
         bad = sorted({int(i) // 2 for i in np.flatnonzero(~np.isfinite(a))})
-        raise LawError(f"{name} is non-finite at feature(s) {bad}; allowed: finite pixels (a lost "
+        raise InputError(f"{name} is non-finite at feature(s) {bad}; allowed: finite pixels (a lost "
                        "feature must stop the loop, not reach the stage)")
     return a
 
@@ -149,9 +143,9 @@ def _check_period(T) -> float:
     try:
         t = float(T)
     except (TypeError, ValueError):
-        raise DesignError(f"T={T!r} is not a number; allowed: a finite period > 0 s") from None
+        raise InputError(f"T={T!r} is not a number; allowed: a finite period > 0 s") from None
     if not np.isfinite(t) or t <= 0:
-        raise DesignError(f"T={t!r} s; allowed: a finite period > 0 s")
+        raise InputError(f"T={t!r} s; allowed: a finite period > 0 s")
     return t
 
 
@@ -175,7 +169,7 @@ class ControlledActiveVision:
 
     Raises
     ------
-    DesignError
+    InputError
         Naming the weight, its offending eigenvalue or shape, and what is allowed.
 
     Examples
@@ -200,7 +194,7 @@ class ControlledActiveVision:
         if self.v_max is not None:
             v = np.array(self.v_max, dtype=float)
             if v.ndim > 1 or v.size == 0 or np.any(np.isnan(v)) or np.any(v <= 0):
-                raise DesignError(f"v_max={np.asarray(self.v_max).tolist()!r}; allowed: None, a scalar or a "
+                raise InputError(f"v_max={np.asarray(self.v_max).tolist()!r}; allowed: None, a scalar or a "
                                   "per-dof vector of limits > 0 (inf for none)")
             v.setflags(write=False)
             object.__setattr__(self, "v_max", float(v) if v.ndim == 0 else v)
@@ -221,11 +215,11 @@ def image_space_weight(J, l) -> np.ndarray:
     n = J.shape[1]
     lv = np.broadcast_to(np.asarray(l, dtype=float), (n,))
     if not np.all(np.isfinite(lv)) or lv.min() <= 0:
-        raise DesignError(f"l = {np.asarray(l).tolist()}: allowed: values > 0 (L is positive definite)")
+        raise InputError(f"l = {np.asarray(l).tolist()}: allowed: values > 0 (L is positive definite)")
     s = np.sqrt(lv)
     L = (J.T @ J) * np.outer(s, s)
     if np.linalg.matrix_rank(J) < n:
-        raise DesignError(f"the Jacobian ({J.shape[0]}x{n}) is rank deficient: some controlled dof does not move "
+        raise InputError(f"the Jacobian ({J.shape[0]}x{n}) is rank deficient: some controlled dof does not move "
                           f"any feature, so an image-space weight L = l J^T J is singular")
     return L
 
@@ -265,7 +259,7 @@ def limit_velocity(u, v_max) -> np.ndarray:
         return u
     v = np.asarray(v_max, dtype=float)
     if v.ndim == 1 and v.shape != u.shape:
-        raise LawError(f"v_max has {v.size} limits but u has {u.size} dofs; allowed: a scalar or {u.size} limits")
+        raise InputError(f"v_max has {v.size} limits but u has {u.size} dofs; allowed: a scalar or {u.size} limits")
     ratio = np.max(np.abs(u) / v)
     return u / ratio if ratio > 1.0 else u
 
@@ -294,7 +288,7 @@ def control_input(law: ControlledActiveVision, J, x, x_desired_next) -> np.ndarr
     -------
     numpy.ndarray, shape (n,)
         Stage velocity command, m/s (rad/s). Non-finite inputs (a lost feature) raise
-        :class:`LawError` instead of producing a NaN command.
+        :class:`InputError` instead of producing a NaN command.
     """
     J = _jacobian(J)
     e = _features("x", x, J.shape[0]) - _features("x_desired_next", x_desired_next, J.shape[0])
@@ -308,7 +302,7 @@ def discrete_model(x, J, u, T) -> np.ndarray:
     flat = _features("x", xa, J.shape[0])
     u = np.asarray(u, dtype=float)
     if u.shape != (J.shape[1],):
-        raise LawError(f"u has shape {u.shape}; allowed: ({J.shape[1]},) to match J")
+        raise InputError(f"u has shape {u.shape}; allowed: ({J.shape[1]},) to match J")
     return (flat + _check_period(T) * (J @ u)).reshape(xa.shape)
 
 
@@ -322,7 +316,7 @@ def closed_loop_matrix(J, K, T) -> np.ndarray:
     J = _jacobian(J)
     K = np.asarray(K, dtype=float)
     if K.shape != (J.shape[1], J.shape[0]):
-        raise LawError(f"K has shape {K.shape}; allowed: ({J.shape[1]}, {J.shape[0]}) to match J")
+        raise InputError(f"K has shape {K.shape}; allowed: ({J.shape[1]}, {J.shape[0]}) to match J")
     return np.eye(J.shape[0]) - _check_period(T) * (J @ K)
 
 
@@ -340,5 +334,5 @@ def control_weight_for_pole(pole, J_px_per_m, Q, T):
     """Inverse of :func:`translation_pole`: the ``L = p T^2 J^2 Q / (1 - p)`` giving pole ``p`` in (0, 1)."""
     p = np.asarray(pole, float)
     if np.any(~(p > 0) | ~(p < 1)):
-        raise DesignError(f"pole={p.tolist()!r}; allowed: 0 < pole < 1 (L must be positive, the loop stable)")
+        raise InputError(f"pole={p.tolist()!r}; allowed: 0 < pole < 1 (L must be positive, the loop stable)")
     return p * np.asarray(T, float) ** 2 * np.asarray(J_px_per_m, float) ** 2 * np.asarray(Q, float) / (1 - p)

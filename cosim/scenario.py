@@ -20,20 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from microservo.errors import ScenarioError
+
 OBJECTIVES = ("20X", "100X", "200X", "500X")
 #: Table 1's experimentally tuned diagonal Q per objective (dimensionless weight on px^2).
 TABLE1_Q = {"20X": 90.0, "100X": 75.0, "200X": 100.0, "500X": 75.0}
 SCENES = ("electrostatic_column", "file_serration", "image")
 DOFS = ("x", "y", "z", "theta")
-
-
-class ScenarioError(ValueError):
-    """All problems found in one scenario, one per line, each naming its key path."""
-
-    def __init__(self, problems: list[str], source: str = "scenario"):
-        self.problems = list(problems)
-        self.source = source
-        super().__init__(f"{source}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
 
 
 def _f(default, doc, check=None, unit=""):

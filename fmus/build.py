@@ -18,6 +18,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from microservo.errors import BuildError
+
 MODEL_IDENTIFIER = "StageServo"
 SRC_DIR = Path(__file__).resolve().parent / "src"
 OUR_SOURCES = ("config.h", "defaults.h", "model.h", "model.c", "fmi2Functions.c")
@@ -26,10 +28,6 @@ FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 CFLAGS = ("-std=c99", "-O2", "-shared", "-fPIC", "-fvisibility=default")
 LIBS = ("-lm",)
 PLATFORM = "linux64"
-
-
-class BuildError(RuntimeError):
-    """The FMU could not be built (no compiler, compile error, missing headers)."""
 
 
 def cache_dir() -> Path:

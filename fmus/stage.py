@@ -24,29 +24,13 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from microservo.errors import FMUError, FMUParameterError
+
 AXES: tuple[str, ...] = ("x", "y", "z", "theta")
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
 REAL_OUTPUTS = ("x_true", "x_enc", "v", "following_error", "current")
 MODE_VELOCITY, MODE_POSITION = 0, 1
-
-
-class FMUParameterError(ValueError):
-    """A parameter (or input) the FMU rejected, or a name it does not have.
-
-    Attributes
-    ----------
-    parameter : str or None
-        The variable's name as in modelDescription.xml (``"x.mass"``), when known.
-    """
-
-    def __init__(self, message: str, parameter: str | None = None):
-        super().__init__(message)
-        self.parameter = parameter
-
-
-class FMUError(RuntimeError):
-    """An FMI call failed for a reason other than a bad parameter."""
 
 
 @dataclass(frozen=True)
@@ -200,8 +184,12 @@ class StageFMU:
 
     def _make_callbacks(self):
         from fmpy import calloc, free
-        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
 
         messages = self._messages
 

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from microservo.analysis.cli import analyze as cmd_analyze
 from microservo.analysis import design as dz
+from microservo.analysis.cli import analyze as cmd_analyze
+from microservo.errors import InputError
 
 T = 1.0 / 30.0
 PITCH_M = 87.5e-6  # effective sensor pitch implied by Table 1 (design.md)
@@ -121,11 +122,11 @@ def test_pole_locus_moves_to_origin_as_Q_grows():
 
 
 def test_unknown_objective_and_non_pd_L():
-    with pytest.raises(dz.DesignInputError, match="objective = '50X'"):
+    with pytest.raises(InputError, match="objective = '50X'"):
         dz.figures(ideal("50X"))
-    from microservo.controllers.law import DesignError
 
-    with pytest.raises(DesignError, match="L"):
+
+    with pytest.raises(InputError, match="L"):
         dz.figures(ideal("20X", l=np.array([[1.0, 2.0], [2.0, 1.0]])))
 
 

@@ -7,9 +7,9 @@ from scipy.optimize import curve_fit
 from scipy.special import erf
 
 from microservo.controllers.projection import project_part_points
-from microservo.cosim.microscope import optics
-from microservo.cosim.microscope import scene
-from microservo.cosim.microscope.camera import Camera, CameraError
+from microservo.cosim.microscope import optics, scene
+from microservo.cosim.microscope.camera import Camera
+from microservo.errors import InputError
 
 
 def _dots_scene(centres_m, sigma_m, amplitude=0.7, background=0.1):
@@ -201,17 +201,17 @@ def test_noise_sigma_on_a_flat_scene_equals_the_configured_value():
 
 def test_bad_requests_name_the_field():
     cam = Camera(optics.objective("20X"), scene.uniform(0.5), seed=0)
-    with pytest.raises(CameraError, match="pose"):
+    with pytest.raises(InputError, match="pose"):
         cam.render((0.0, 0.0, 0.0), 0)
-    with pytest.raises(CameraError, match="pose"):
+    with pytest.raises(InputError, match="pose"):
         cam.render((0.0, float("nan"), 0.0, 0.0), 0)
-    with pytest.raises(CameraError, match="frame_index"):
+    with pytest.raises(InputError, match="frame_index"):
         cam.render((0.0, 0.0, 0.0, 0.0), -1)
-    with pytest.raises(CameraError, match=r"rois\[1\]"):
+    with pytest.raises(InputError, match=r"rois\[1\]"):
         cam.render((0.0, 0.0, 0.0, 0.0), 0, rois=[(0, 0, 4, 4), (0, 0, 0, 4)])
-    with pytest.raises(CameraError, match="seed"):
+    with pytest.raises(InputError, match="seed"):
         Camera(optics.objective("20X"), scene.uniform(0.5), seed=-1)
-    with pytest.raises(CameraError, match="white_grey"):
+    with pytest.raises(InputError, match="white_grey"):
         Camera(optics.objective("20X"), scene.uniform(0.5), seed=0, white_grey=250.0)
 
 

@@ -6,6 +6,7 @@ import pytest
 
 from microservo.analysis import check as ck
 from microservo.analysis.cli import main
+from microservo.errors import InputError
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +79,7 @@ def _edited(tmp_path, edit):
 
 def test_foreign_baseline_is_refused(tmp_path, capsys):
     path = _tampered(tmp_path, '"optics.objective=20X"', '"optics.objective=100X"')
-    with pytest.raises(ck.CheckError, match=r"scenario 'paper_20x' was written for overrides \['optics.objective=100X'\]"):
+    with pytest.raises(InputError, match=r"scenario 'paper_20x' was written for overrides \['optics.objective=100X'\]"):
         ck.check(path, names=["paper_20x"])
 
     def other_l(data):  # a baseline written when the default l was 0.05
@@ -86,7 +87,7 @@ def test_foreign_baseline_is_refused(tmp_path, capsys):
         rec["scenario_sha256"] = "0" * 64
         rec["resolved"]["controller"]["l"] = 0.05
     path = _edited(tmp_path, other_l)
-    with pytest.raises(ck.CheckError, match=r"scenario 'paper_500x' resolves differently .*controller.l: 0.05 -> 0.02"):
+    with pytest.raises(InputError, match=r"scenario 'paper_500x' resolves differently .*controller.l: 0.05 -> 0.02"):
         ck.check(path, names=["paper_500x"])
     assert main(["check", "--baseline", str(path), "--scenarios", "paper_500x"]) == 2
     assert "paper_500x" in capsys.readouterr().err
@@ -95,7 +96,7 @@ def test_foreign_baseline_is_refused(tmp_path, capsys):
         rec = data["scenarios"]["paper_500x"]
         rec["scenario_sha256"] = "0" * 64
         del rec["resolved"]
-    with pytest.raises(ck.CheckError, match=r"scenario 'paper_500x' resolves differently .*sha256"):
+    with pytest.raises(InputError, match=r"scenario 'paper_500x' resolves differently .*sha256"):
         ck.check(_edited(tmp_path, no_resolved), names=["paper_500x"])
 
 
@@ -123,7 +124,7 @@ def test_keys_added_to_the_schema_since_are_accepted_with_a_note(tmp_path, measu
 ])
 def test_bad_baselines_are_user_errors(tmp_path, capsys, old, new, message):
     path = _tampered(tmp_path, old, new, count=-1)
-    with pytest.raises(ck.CheckError, match=message):
+    with pytest.raises(InputError, match=message):
         ck.verify_scenarios(b := ck.load_baseline(path), b.scenarios)
     assert main(["check", "--baseline", str(path)]) == 2
     err = capsys.readouterr().err
@@ -135,7 +136,7 @@ def test_missing_baseline_and_unknown_scenario_exit_2(tmp_path, capsys):
     assert "file not found" in capsys.readouterr().err
     assert main(["check", "--scenarios", "paper_50x"]) == 2
     assert "paper_50x" in capsys.readouterr().err
-    with pytest.raises(ck.CheckError, match="'nope'"):
+    with pytest.raises(InputError, match="'nope'"):
         ck.scenario_of("nope")
 
 

@@ -2,6 +2,7 @@ import subprocess
 import sys
 
 from microservo.analysis.cli import main
+from microservo.errors import FMUParameterError, ScenarioError
 
 
 def test_version_prints_package_version(capsys):
@@ -26,8 +27,7 @@ def _cli(*args):
 
 def test_user_errors_exit_2_without_traceback_bugs_keep_theirs(tmp_path):
     from microservo.analysis.cli.common import is_user_error
-    from microservo.cosim.scenario import ScenarioError
-    from microservo.fmus.stage import FMUParameterError
+
 
     assert is_user_error(ScenarioError(["x"])) and is_user_error(FMUParameterError("x.R"))
     assert is_user_error(FileNotFoundError(2, "No such file", "a.toml"))

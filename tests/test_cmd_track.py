@@ -11,7 +11,7 @@ import tifffile
 
 from microservo.analysis.cli import main
 from microservo.analysis.cli.track import parse_features
-from microservo.analysis.cli.common import UserError
+from microservo.errors import InputError
 
 H, W = 120, 160
 SHIFTS = [(0.0, 0.0), (0.6, -0.4), (1.9, 0.7), (3.2, 2.5)]  # (d_col, d_row) per frame, px
@@ -135,5 +135,5 @@ def test_console_exit_status_is_2_without_traceback(tmp_path):
 
 def test_parse_features():
     np.testing.assert_array_equal(parse_features(" 1.5, 2 ;3e1,-4;"), [[1.5, 2.0], [30.0, -4.0]])
-    with pytest.raises(UserError, match="item 0"):
+    with pytest.raises(InputError, match="item 0"):
         parse_features("1;2")

@@ -7,6 +7,7 @@ import pytest
 
 from microservo.analysis import compare as cmp
 from microservo.cosim import scenario as sc_mod
+from microservo.errors import InputError
 
 T = 1 / 30
 
@@ -91,9 +92,9 @@ def test_without_removes_only_the_named_mechanism():
     # (Scenario.replace fills q = None with the objective's Table 1 value: same Q)
     assert dataclasses.replace(s.controller, q=None) == sc.controller and s.q_value == sc.q_value
     assert cmp.without(sc, "deadband").controller.deadband_px == 0.0
-    with pytest.raises(cmp.CompareError, match="mechanism = 'friction'"):
+    with pytest.raises(InputError, match="mechanism = 'friction'"):
         cmp.without(sc, "friction")
-    with pytest.raises(cmp.CompareError, match="'50X'"):
+    with pytest.raises(InputError, match="'50X'"):
         cmp.paper_overrides("50X")
 
 

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from microservo.controllers.deadband import DeadbandError, apply_deadband
+from microservo.controllers.deadband import apply_deadband
+from microservo.errors import InputError
 
 
 def test_zeroes_within_the_disc_and_keeps_the_rest_unchanged():
@@ -21,12 +22,12 @@ def test_single_vector_zero_deadband_and_nan_rows():
 
 @pytest.mark.parametrize("db", [-1.0, np.inf, np.nan, "two"])
 def test_bad_deadband_names_the_field(db):
-    with pytest.raises(DeadbandError, match="deadband_px"):
+    with pytest.raises(InputError, match="deadband_px"):
         apply_deadband([[1.0, 0.0]], db)
 
 
 def test_bad_shape_names_the_field():
-    with pytest.raises(DeadbandError, match=r"error_px has shape \(3, 3\)"):
+    with pytest.raises(InputError, match=r"error_px has shape \(3, 3\)"):
         apply_deadband(np.zeros((3, 3)), 1.0)
 
 
@@ -46,7 +47,7 @@ def test_set_mode_zeroes_all_or_nothing_by_rms_norm():
 def test_unknown_mode_is_refused():
     import pytest
 
-    from microservo.controllers.deadband import DeadbandError, apply_deadband
+    from microservo.controllers.deadband import apply_deadband
 
-    with pytest.raises(DeadbandError, match="mode='square'"):
+    with pytest.raises(InputError, match="mode='square'"):
         apply_deadband([[0.0, 0.0]], 1.0, mode="square")

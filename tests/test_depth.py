@@ -4,10 +4,18 @@ import json
 import numpy as np
 import pytest
 
-from microservo.cosim.vision.depth import (INTERPOLATIONS, check_z_positions, depth_errors, depth_from_focus, height_from_depth,
-                         uniform_z_positions, write_depth_outputs)
 from microservo.cosim.loop.focal_stack import synthetic_focal_stack
-from microservo.cosim.vision.focus import StackInputError, focus_measure
+from microservo.cosim.vision.depth import (
+    INTERPOLATIONS,
+    check_z_positions,
+    depth_errors,
+    depth_from_focus,
+    height_from_depth,
+    uniform_z_positions,
+    write_depth_outputs,
+)
+from microservo.cosim.vision.focus import focus_measure
+from microservo.errors import InputError
 
 STEP = 8.6e-6  # the 100X depth of field, m
 
@@ -122,19 +130,19 @@ def test_height_convention():
 def test_bad_input_names_the_problem():
     f = np.ones((5, 4, 4))
     z = uniform_z_positions(5, STEP)
-    with pytest.raises(StackInputError, match="has 1 image"):
+    with pytest.raises(InputError, match="has 1 image"):
         depth_from_focus(f[:1], z[:1])
-    with pytest.raises(StackInputError, match="has 4 z values but the stack has 5 frames"):
+    with pytest.raises(InputError, match="has 4 z values but the stack has 5 frames"):
         depth_from_focus(f, z[:4])
-    with pytest.raises(StackInputError, match="step 1 -> 2 is 0"):
+    with pytest.raises(InputError, match="step 1 -> 2 is 0"):
         depth_from_focus(f, np.array([0, 1, 1, 2, 3]) * STEP)
-    with pytest.raises(StackInputError, match="step 0 -> 1 is -8.6e-06"):
+    with pytest.raises(InputError, match="step 0 -> 1 is -8.6e-06"):
         check_z_positions([0, -STEP, STEP], 3)
-    with pytest.raises(StackInputError, match="z step = 0"):
+    with pytest.raises(InputError, match="z step = 0"):
         uniform_z_positions(5, 0.0)
-    with pytest.raises(StackInputError, match="z step = -1e-06"):
+    with pytest.raises(InputError, match="z step = -1e-06"):
         uniform_z_positions(5, -1e-6)
-    with pytest.raises(StackInputError, match="interpolation='cubic'"):
+    with pytest.raises(InputError, match="interpolation='cubic'"):
         depth_from_focus(f, z, "cubic")
 
 

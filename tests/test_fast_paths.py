@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from microservo.cosim.microscope import optics
-from microservo.cosim.microscope import scene
+from microservo.cosim.microscope import optics, scene
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.vision.tracker import SSDTracker
-from microservo.fmus.stage import FMUParameterError, StageFMU
+from microservo.errors import FMUParameterError
+from microservo.fmus.stage import StageFMU
 
 H, W = 160, 200
 POINTS = np.array([[50.3, 45.0], [140.0, 50.7], [100.5, 80.2], [55.0, 115.0], [150.0, 118.0]])

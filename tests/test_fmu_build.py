@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import microservo.fmus.build as build
+from microservo.errors import BuildError
 from microservo.fmus import gen_model_description as gen
 from microservo.fmus.tuning import bandwidth_hz_of_triple_pole, pole_placement_gains, rigid_axis, screw_ratio
 
@@ -122,7 +123,7 @@ def test_cache_by_source_hash(tmp_path, monkeypatch):
 
 def test_missing_compiler_error_says_how_to_install(monkeypatch):
     monkeypatch.setattr(build.shutil, "which", lambda name: None)
-    with pytest.raises(build.BuildError, match="apt-get install gcc"):
+    with pytest.raises(BuildError, match="apt-get install gcc"):
         build.find_compiler()
 
 

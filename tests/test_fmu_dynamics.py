@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from microservo.fmus.stage import FMUParameterError, StageFMU
+from microservo.errors import FMUParameterError
+from microservo.fmus.stage import StageFMU
 from microservo.fmus.tuning import rigid_axis, screw_ratio
 
 T = 1.0 / 2200.0          # default PID period, s

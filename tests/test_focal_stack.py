@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
+from microservo.cosim.loop.focal_stack import acquire_focal_stack, default_z_positions, synthetic_focal_stack
 from microservo.cosim.vision.depth import depth_errors, depth_from_focus
-from microservo.cosim.loop.focal_stack import (AcquisitionError, acquire_focal_stack, default_z_positions, synthetic_focal_stack)
-from microservo.cosim.vision.focus import StackInputError, focus_measure
+from microservo.cosim.vision.focus import focus_measure
+from microservo.errors import AcquisitionError, InputError
 
 
 @pytest.fixture(scope="module")
@@ -65,11 +66,11 @@ def test_settling_timeout_and_bad_positions(rig):
     optics, _scene, camera, stage = rig
     with pytest.raises(AcquisitionError, match="did not settle"):
         acquire_focal_stack(stage, camera, [5e-3, 5.1e-3, 5.2e-3], timeout_s=2e-3)  # 5 mm in 2 ms
-    with pytest.raises(StackInputError, match="at least 3"):
+    with pytest.raises(InputError, match="at least 3"):
         acquire_focal_stack(stage, camera, [0.0, 1e-6])
-    with pytest.raises(StackInputError, match="step 1 -> 2"):
+    with pytest.raises(InputError, match="step 1 -> 2"):
         acquire_focal_stack(stage, camera, [0.0, 1e-5, 1e-5, 2e-5])
-    with pytest.raises(StackInputError, match="n_frames=2"):
+    with pytest.raises(InputError, match="n_frames=2"):
         default_z_positions(optics, 2)
 
 

@@ -3,9 +3,19 @@ import cv2
 import numpy as np
 import pytest
 
-from microservo.cosim.vision.focus import (METHODS, StackInputError, _fft_patch_energy, _rfft_band_weights, fft_band,
-                         focus_measure, focus_measure_patches, hann_window, optical_cutoff_cyc_per_px,
-                         region_focus_measure, upsample_patch_grid)
+from microservo.cosim.vision.focus import (
+    METHODS,
+    _fft_patch_energy,
+    _rfft_band_weights,
+    fft_band,
+    focus_measure,
+    focus_measure_patches,
+    hann_window,
+    optical_cutoff_cyc_per_px,
+    region_focus_measure,
+    upsample_patch_grid,
+)
+from microservo.errors import InputError
 
 
 class _Optics:
@@ -79,9 +89,9 @@ def test_optical_cutoff_limits_the_band():
     assert optical_cutoff_cyc_per_px(o100) == pytest.approx(2 * 0.28 / 0.55 * 0.875)
     assert fft_band(15, o100) == pytest.approx((2 / 15, 0.5))  # 0.89 cyc/px: Nyquist binds
     assert fft_band(15, o500) == pytest.approx((2 / 15, 2 * 0.42 / 0.55 * 0.175))  # 0.267: the optics bind
-    with pytest.raises(StackInputError, match="optical cutoff"):
+    with pytest.raises(InputError, match="optical cutoff"):
         fft_band(15, o500, (0.1, 0.4))
-    with pytest.raises(StackInputError, match="Nyquist"):
+    with pytest.raises(InputError, match="Nyquist"):
         fft_band(15, None, (0.1, 0.6))
     # a pattern at 0.4 cyc/px, beyond the 500X cutoff, is not counted
     x = np.arange(64)
@@ -168,16 +178,16 @@ def test_uniform_image_measures_zero():
 
 def test_bad_input_is_named():
     a, b = np.zeros((20, 30)), np.zeros((20, 31))
-    with pytest.raises(StackInputError, match="different sizes.*frame 1 is 31x20"):
+    with pytest.raises(InputError, match="different sizes.*frame 1 is 31x20"):
         focus_measure([a, b], "variance")
-    with pytest.raises(StackInputError, match="window_px=8"):
+    with pytest.raises(InputError, match="window_px=8"):
         focus_measure(a, "variance", window_px=8)
-    with pytest.raises(StackInputError, match="window_px=41"):
+    with pytest.raises(InputError, match="window_px=41"):
         focus_measure(a, "variance", window_px=41)
-    with pytest.raises(StackInputError, match="method='laplace'"):
+    with pytest.raises(InputError, match="method='laplace'"):
         focus_measure(a, "laplace")
-    with pytest.raises(StackInputError, match="NaN"):
+    with pytest.raises(InputError, match="NaN"):
         focus_measure(np.full((20, 20), np.nan), "variance", window_px=5)
-    with pytest.raises(StackInputError, match="has 0 images"):
+    with pytest.raises(InputError, match="has 0 images"):
         focus_measure([], "variance")
-    assert issubclass(StackInputError, ValueError)
+    assert issubclass(InputError, ValueError)

@@ -6,10 +6,11 @@ import math
 import numpy as np
 import pytest
 
-from microservo.controllers.focus_servo import (FocusServoError, HillClimbFocus, focus_step_metrics, gaussian_peak_z)
+from microservo.controllers.focus_servo import HillClimbFocus, focus_step_metrics, gaussian_peak_z
 from microservo.cosim import scenario as sc_mod
 from microservo.cosim.loop.master import run_scenario
 from microservo.cosim.metrics import step_metrics
+from microservo.errors import InputError, ScenarioError
 
 DELTA = 8.60969387755102e-6  # eq. 19 at 100X
 T = 1 / 30
@@ -42,9 +43,9 @@ def test_gaussian_peak_is_exact_on_gaussians_any_spacing():
 def test_gaussian_peak_falls_back_to_the_parabola_and_rejects_bad_samples():
     # F = 0 at a sample: ln undefined, the parabola's vertex through (0,0), (1,1), (2,0) is 1.
     assert gaussian_peak_z([0.0, 1e-6, 2e-6], [0.0, 1.0, 0.0]) == pytest.approx(1e-6, abs=1e-15)
-    with pytest.raises(FocusServoError, match="exactly 3 samples"):
+    with pytest.raises(InputError, match="exactly 3 samples"):
         gaussian_peak_z([0, 1], [1, 2])
-    with pytest.raises(FocusServoError, match="distinct"):
+    with pytest.raises(InputError, match="distinct"):
         gaussian_peak_z([0, 1e-6, 1e-6], [1, 2, 3])
 
 
@@ -81,9 +82,9 @@ def test_law_rejects_bad_parameters_and_inputs_by_name():
     for kwargs, match in [({"step_m": 0.0}, "step_m = 0.0"), ({"step_m": DELTA, "first_direction": 0}, "first_direction"),
                           ({"step_m": DELTA, "max_probes": 2}, "max_probes = 2"),
                           ({"step_m": DELTA, "settle_tol_m": -1.0}, "settle_tol_m")]:
-        with pytest.raises(FocusServoError, match=match):
+        with pytest.raises(InputError, match=match):
             HillClimbFocus(**kwargs)
-    with pytest.raises(FocusServoError, match="measure = nan"):
+    with pytest.raises(InputError, match="measure = nan"):
         HillClimbFocus(DELTA).update(float("nan"), 0.0)
 
 
@@ -98,7 +99,7 @@ def test_step_metrics_closed_form():
     assert focus_step_metrics(t, -dz, 2e-6).overshoot_m == pytest.approx(5.2e-6)
     assert focus_step_metrics(t, np.r_[dz[:-1], 3e-6], 2e-6).settling_time_s is None  # ends outside
     assert focus_step_metrics(t, np.zeros(6), 2e-6).settling_time_s == 0.0
-    with pytest.raises(FocusServoError, match="band_m = 0"):
+    with pytest.raises(InputError, match="band_m = 0"):
         focus_step_metrics(t, dz, 0)
 
 
@@ -204,11 +205,11 @@ def test_feature_on_a_sloped_scene_is_focused_at_its_height():
 
 
 def test_bad_focus_settings_name_their_key(tmp_path, capsys):
-    with pytest.raises(sc_mod.ScenarioError, match=r"focus.feature = 5: out of range; 5 feature"):
+    with pytest.raises(ScenarioError, match=r"focus.feature = 5: out of range; 5 feature"):
         sc_mod.load(None, ["focus.enabled=true", "focus.feature=5"])
-    with pytest.raises(sc_mod.ScenarioError, match="controller.dofs must not contain 'z'"):
+    with pytest.raises(ScenarioError, match="controller.dofs must not contain 'z'"):
         sc_mod.load(None, ["focus.enabled=true", 'controller.dofs=["x", "y", "z"]'])
-    with pytest.raises(sc_mod.ScenarioError, match="focus.window_px = 8"):
+    with pytest.raises(ScenarioError, match="focus.window_px = 8"):
         sc_mod.load(None, ["focus.window_px=8"])
     with pytest.raises(ValueError, match=r"focus.start_defocus_um = 60.0: frame 0 is 6.97 Δ out of focus"):
         _run("focus.enabled=true", "focus.start_defocus_um=60")

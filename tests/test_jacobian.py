@@ -8,8 +8,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from microservo.controllers import projection as proj
-from microservo.controllers.jacobian import (CAMERA_COLUMNS, STAGE_DOFS, JacobianError, image_jacobian,
-                                  select_dofs, stage_jacobian)
+from microservo.controllers.jacobian import CAMERA_COLUMNS, STAGE_DOFS, image_jacobian, select_dofs, stage_jacobian
+from microservo.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -160,13 +160,13 @@ def test_table1_step_is_fifty_pixels(objective, m, step_px, step_um):
     (np.zeros((3, 2)), np.inf, "Z_c"),
 ])
 def test_bad_input_names_the_field(points, z, msg):
-    with pytest.raises(JacobianError, match=msg):
+    with pytest.raises(InputError, match=msg):
         image_jacobian(points, make_optics(20.0), z)
 
 
 @pytest.mark.parametrize("dofs", [(), ("x", "x"), ("rx",), ["y", "phi"]])
 def test_bad_dofs_rejected(dofs):
-    with pytest.raises(JacobianError, match="dofs"):
+    with pytest.raises(InputError, match="dofs"):
         stage_jacobian(POINTS_PX, make_optics(20.0), (0, 0, 0, 0), dofs)
-    with pytest.raises(JacobianError, match="stage_pose"):
+    with pytest.raises(InputError, match="stage_pose"):
         stage_jacobian(POINTS_PX, make_optics(20.0), (0, 0, 0), ("x",))

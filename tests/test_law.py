@@ -4,9 +4,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from microservo.controllers.law import (ControlledActiveVision, DesignError, LawError, closed_loop_matrix,
-                             control_from_error, control_input, control_weight_for_pole,
-                             discrete_model, gain_matrix, limit_velocity, translation_pole)
+from microservo.controllers.law import (
+    ControlledActiveVision,
+    closed_loop_matrix,
+    control_from_error,
+    control_input,
+    control_weight_for_pole,
+    discrete_model,
+    gain_matrix,
+    limit_velocity,
+    translation_pole,
+)
+from microservo.errors import InputError
 
 PITCH_M = 87.5e-6
 T = 1 / 30
@@ -135,7 +144,7 @@ def test_control_from_error_equals_control_input():
     (dict(Q=1.0, L=1.0, T=T, v_max=[1.0, -1.0]), "v_max"),
 ])
 def test_bad_designs_raise_design_error(kwargs, match):
-    with pytest.raises(DesignError, match=match):
+    with pytest.raises(InputError, match=match):
         ControlledActiveVision(**kwargs)
 
 
@@ -148,17 +157,17 @@ def test_bad_runtime_inputs_raise_law_error():
     J = translation_jacobian(100, 2)
     law = ControlledActiveVision(Q=75.0, L=1e8, T=T, v_max=[1e-3, 1e-3, 1e-3])
     good = np.zeros((2, 2))
-    with pytest.raises(LawError, match=r"x is non-finite at feature\(s\) \[1\]"):
+    with pytest.raises(InputError, match=r"x is non-finite at feature\(s\) \[1\]"):
         control_input(law, J, [[0.0, 0.0], [np.nan, 0.0]], good)
-    with pytest.raises(LawError, match="x_desired_next has shape"):
+    with pytest.raises(InputError, match="x_desired_next has shape"):
         control_input(law, J, good, np.zeros(3))
-    with pytest.raises(LawError, match="J has shape"):
+    with pytest.raises(InputError, match="J has shape"):
         control_input(law, np.zeros((3, 2)), good, good)
-    with pytest.raises(LawError, match="v_max has 3 limits"):
+    with pytest.raises(InputError, match="v_max has 3 limits"):
         control_input(law, J, good, good)
-    with pytest.raises(LawError, match="Q has shape"):
+    with pytest.raises(InputError, match="Q has shape"):
         gain_matrix(J, np.eye(2), 1.0, T)
-    with pytest.raises(LawError, match="K has shape"):
+    with pytest.raises(InputError, match="K has shape"):
         closed_loop_matrix(J, np.zeros((4, 2)), T)
 
 
@@ -179,8 +188,8 @@ def test_image_space_weight_gives_one_pole_at_every_magnification():
 
 
 def test_image_space_weight_refuses_invisible_dof():
-    from microservo.controllers.law import DesignError, image_space_weight
+    from microservo.controllers.law import image_space_weight
 
     J = np.array([[1.0, 0.0], [0.0, 0.0]])
-    with pytest.raises(DesignError, match="rank deficient"):
+    with pytest.raises(InputError, match="rank deficient"):
         image_space_weight(J, 0.02)

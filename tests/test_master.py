@@ -1,9 +1,9 @@
 """The co-simulation master end to end: the paper's claims, determinism, ROI = full frames,
 safe stops, and the run command's files. Seeded, so every number here is reproducible."""
 import json
-from pathlib import Path
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from microservo.analysis import models
+from microservo.errors import InputError
 
 T = 1.0 / 30.0
 
@@ -128,9 +129,9 @@ def test_multi_feature_rigid_motion():
 
 def test_stage_model_shape_and_dt_checked():
     J, K = translation(2e5, 90, 1e8)
-    with pytest.raises(models.ModelError, match="dt"):
+    with pytest.raises(InputError, match="dt"):
         models.servo_loop(J, K, T, stage=control.ss([[0.0]], [[1.0]], [[1.0]], [[0.0]]))
-    with pytest.raises(models.ModelError, match="2 controlled"):
+    with pytest.raises(InputError, match="2 controlled"):
         models.servo_loop(J, K, T, stage=[models.ideal_stage(T)] * 3)
 
 
@@ -144,7 +145,7 @@ def test_bad_latency(kwargs, field):
 
 def test_bad_T_and_shapes():
     J, K = translation(2e5, 90, 1e8)
-    with pytest.raises(models.ModelError, match="T = "):
+    with pytest.raises(InputError, match="T = "):
         models.servo_loop(J, K, 0.0)
-    with pytest.raises(models.ModelError, match="K has shape"):
+    with pytest.raises(InputError, match="K has shape"):
         models.servo_loop(J, K[:, :1], T)

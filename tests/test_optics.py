@@ -9,7 +9,8 @@ from scipy.optimize import brentq
 
 from microservo.controllers.projection import magnification
 from microservo.cosim.microscope import optics
-from microservo.cosim.microscope.optics import Optics, OpticsError
+from microservo.cosim.microscope.optics import Optics
+from microservo.errors import InputError
 
 # a copy of ../shared/paper/table1.csv, kept in the repo so this test always runs
 # (tests/test_paper_table.py checks the copy against the shared original when it is there)
@@ -93,7 +94,7 @@ def test_eq18_is_the_span_where_the_thin_lens_blur_circle_is_below_a_pixel():
 
 
 def test_eq18_beyond_hyperfocal_is_refused():
-    with pytest.raises(OpticsError, match="pixel_size_m"):
+    with pytest.raises(InputError, match="pixel_size_m"):
         optics.depth_of_field_pinhole(100.0, 0.001, 0.05, 1e-3)
 
 
@@ -120,12 +121,12 @@ def test_train_eq4_and_catalog_focal_lengths():
 def test_bad_optics_name_the_field(kwargs, field):
     base = dict(name="t", magnification=20.0, numerical_aperture=0.055)
     base.update(kwargs)
-    with pytest.raises(OpticsError, match=field):
+    with pytest.raises(InputError, match=field):
         Optics(**base)
 
 
 def test_unknown_objective_lists_the_known_ones():
-    with pytest.raises(OpticsError) as exc:
+    with pytest.raises(InputError) as exc:
         optics.objective("50X")
     for name in ("20X", "100X", "200X", "500X"):
         assert name in str(exc.value)

@@ -5,6 +5,7 @@ import sys
 import pytest
 
 from microservo.cosim import scenario as sc
+from microservo.errors import ScenarioError
 
 
 def test_empty_file_is_the_papers_100x_step(tmp_path):
@@ -21,7 +22,7 @@ def test_all_problems_reported_with_key_value_and_allowed(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text('[run]\nseed = -3\nduraton_s = 2\n[controller]\nlatency_frames = "one"\nl = 0\n'
                  '[optics]\nobjective = "50X"\n[nonsense]\n')
-    with pytest.raises(sc.ScenarioError) as exc:
+    with pytest.raises(ScenarioError) as exc:
         sc.load(f)
     text = str(exc.value)
     assert len(exc.value.problems) == 6
@@ -36,9 +37,9 @@ def test_all_problems_reported_with_key_value_and_allowed(tmp_path):
 def test_overrides_are_validated_like_file_keys():
     s = sc.load(None, ["optics.objective=20X", "controller.dofs=['x']", "run.render=full"])
     assert (s.optics.objective, s.controller.dofs, s.run.render) == ("20X", ["x"], "full")
-    with pytest.raises(sc.ScenarioError, match="controller.deadband_px = -1"):
+    with pytest.raises(ScenarioError, match="controller.deadband_px = -1"):
         sc.load(None, ["controller.deadband_px=-1"])
-    with pytest.raises(sc.ScenarioError, match="must be key.path=value"):
+    with pytest.raises(ScenarioError, match="must be key.path=value"):
         sc.load(None, ["controller.deadband_px"])
 
 
@@ -52,12 +53,12 @@ def test_resolved_scenario_round_trips(tmp_path):
 
 
 def test_full_q_must_be_square():
-    with pytest.raises(sc.ScenarioError, match="must be square"):
+    with pytest.raises(ScenarioError, match="must be square"):
         sc.from_dict({"controller": {"q": [[1.0, 0.0], [0.0]]}})
 
 
 def test_missing_file_is_a_clear_error(tmp_path):
-    with pytest.raises(sc.ScenarioError, match="file not found"):
+    with pytest.raises(ScenarioError, match="file not found"):
         sc.load(tmp_path / "nope.toml")
 
 
@@ -88,7 +89,7 @@ def test_docs_scenario_reference_is_current():
 def test_stage_params_are_checked_against_the_fmu_by_name_and_type():
     s = sc.load(None, ["stage.params={x.kp = 1.5e5, alpha = 1e-5}"])  # TOML dotted keys, flattened
     assert s.stage.params == {"x.kp": 1.5e5, "alpha": 1e-5}
-    with pytest.raises(sc.ScenarioError) as exc:
+    with pytest.raises(ScenarioError) as exc:
         sc.load(None, ['stage.params={x.kpp = 1.0, "y.mass" = "heavy"}'])
     text = str(exc.value)
     assert "stage.params.x.kpp: unknown key; did you mean stage.params.x.kp" in text

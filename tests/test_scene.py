@@ -3,10 +3,9 @@ import numpy as np
 import pytest
 import tifffile
 
-from microservo.cosim.output import images as imageio
 from microservo.cosim.microscope import scene
-from microservo.cosim.output.images import ImageIOError
-from microservo.cosim.microscope.scene import SceneError
+from microservo.cosim.output import images as imageio
+from microservo.errors import InputError
 
 
 def test_raster_grid_convention_and_range():
@@ -68,13 +67,13 @@ def test_file_serration_is_a_triangular_ridge_220_um_tall():
 
 
 def test_bad_scene_parameters_name_the_field():
-    with pytest.raises(SceneError, match="pixel_m"):
+    with pytest.raises(InputError, match="pixel_m"):
         scene.electrostatic_column().raster((0.0, 1e-6), (0, 0), (4, 4))
-    with pytest.raises(SceneError, match="shape"):
+    with pytest.raises(InputError, match="shape"):
         scene.uniform().raster((1e-6, 1e-6), (0, 0), (0, 4))
-    with pytest.raises(SceneError, match="height_m"):
+    with pytest.raises(InputError, match="height_m"):
         scene.file_serration(height_m=-1.0)
-    with pytest.raises(SceneError, match="reflectance"):
+    with pytest.raises(InputError, match="reflectance"):
         scene.uniform(1.5)
 
 
@@ -89,7 +88,7 @@ def test_from_image_maps_pixels_to_part_coordinates(tmp_path):
     refl, h = sc.raster((2e-6, 2e-6), (-29.5 * 2e-6, 19.5 * 2e-6), (40, 60))
     np.testing.assert_allclose(refl, img / 255.0, atol=1e-5)  # bilinear at integer positions: exact
     np.testing.assert_allclose(h, hm / 65535.0 * 50e-6, atol=1e-11)
-    with pytest.raises(SceneError, match="shape"):
+    with pytest.raises(InputError, match="shape"):
         imageio.write_image(tmp_path / "small.png", img[:10])
         scene.from_image(tmp_path / "tex.png", 2e-6, height_map_path=tmp_path / "small.png")
 
@@ -123,23 +122,23 @@ def test_read_frames_colour_is_converted_to_grey(tmp_path):
 
 
 def test_read_frames_errors(tmp_path):
-    with pytest.raises(ImageIOError, match="no such"):
+    with pytest.raises(InputError, match="no such"):
         imageio.read_frames(tmp_path / "missing")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(ImageIOError, match="no image files"):
+    with pytest.raises(InputError, match="no image files"):
         imageio.read_frames(empty)
     bad = tmp_path / "bad"
     bad.mkdir()
     imageio.write_image(bad / "a.png", np.zeros((4, 4), np.uint8))
     (bad / "b.png").write_bytes(b"not a png")
-    with pytest.raises(ImageIOError, match="b.png"):
+    with pytest.raises(InputError, match="b.png"):
         imageio.read_frames(bad)
     mixed = tmp_path / "mixed"
     mixed.mkdir()
     imageio.write_image(mixed / "a.png", np.zeros((4, 4), np.uint8))
     imageio.write_image(mixed / "b.png", np.zeros((4, 5), np.uint8))
-    with pytest.raises(ImageIOError, match=r"b.png.*5×4"):
+    with pytest.raises(InputError, match=r"b.png.*5×4"):
         imageio.read_frames(mixed)
-    with pytest.raises(ImageIOError, match="suffix"):
+    with pytest.raises(InputError, match="suffix"):
         imageio.write_image(tmp_path / "x.jpg", np.zeros((4, 4), np.uint8))

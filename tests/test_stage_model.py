@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from microservo.analysis import stage_model as sm
+from microservo.errors import InputError
 
 T = 1.0 / 30.0
 
@@ -23,12 +24,12 @@ def test_parameters_come_from_the_model_description():
 
 @pytest.mark.parametrize("bad,needle", [({"x.kpp": 1.0}, "x.kpp"), ({"x.kp": "fast"}, "x.kp")])
 def test_bad_overrides_name_the_parameter(bad, needle):
-    with pytest.raises(sm.StageModelError, match=needle):
+    with pytest.raises(InputError, match=needle):
         sm.fmu_parameters(bad)
 
 
 def test_unknown_axis():
-    with pytest.raises(sm.StageModelError, match="axis = 'w'"):
+    with pytest.raises(InputError, match="axis = 'w'"):
         sm.continuous_stage(None, "w")
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from microservo.cosim.vision.tracker import FlatTemplateError, SSDTracker, TrackerError, TrackResult
+from microservo.cosim.vision.tracker import SSDTracker, TrackResult
 
 H, W = 200, 240
 SIGMA_GREY = 2.0  # the read noise of the accuracy goal
@@ -175,7 +175,7 @@ def test_flat_template_refused_with_numbers(texture):
     frame = shifted_frame(texture, (0, 0), rng)
     frame[30:80, 120:200] = 90  # a flat patch around (160, 55)
     tr = SSDTracker(min_texture=10.0)
-    with pytest.raises(FlatTemplateError) as info:
+    with pytest.raises(TrackerError) as info:
         tr.select(frame, [[60.0, 50.0], [160.4, 55.0]])
     msg = str(info.value)
     assert "feature 1" in msg and "(160.40, 55.00)" in msg and "min_texture=10" in msg
@@ -260,6 +260,7 @@ def test_bad_calls_are_clear(texture):
 
 # ---------------------------------------------------------------- on the camera model's frames
 from microservo.controllers.projection import part_from_pixels, project_part_points  # noqa: E402
+from microservo.errors import TrackerError
 
 
 class Rig:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.analysis.cli.common import UserError
+from microservo.errors import InputError, ScenarioError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,7 +51,7 @@ def _objectives(text: str | None) -> list[str]:
     known = objective_names()
     bad = [n for n in names if n not in known]
     if bad or not names:
-        raise UserError(f"--objectives {text!r}: unknown objective(s) {', '.join(bad) or '(none given)'}; "
+        raise InputError(f"--objectives {text!r}: unknown objective(s) {', '.join(bad) or '(none given)'}; "
                         f"known: {', '.join(known)}")
     return names
 
@@ -63,7 +63,7 @@ def _q_range(text: str) -> np.ndarray:
         if not (0 < lo < hi and np.isfinite(hi) and n >= 2):
             raise ValueError
     except ValueError:
-        raise UserError(f"--q-range {text!r}: must be LO:HI:N with 0 < LO < HI (1/px^2) and N >= 2 points") from None
+        raise InputError(f"--q-range {text!r}: must be LO:HI:N with 0 < LO < HI (1/px^2) and N >= 2 points") from None
     return np.logspace(np.log10(lo), np.log10(hi), n)
 
 
@@ -73,7 +73,7 @@ def _floats(text: str, option: str) -> list[float]:
         if not vals or not all(np.isfinite(v) and v > 0 for v in vals):
             raise ValueError
     except ValueError:
-        raise UserError(f"{option} {text!r}: must be a comma-separated list of numbers > 0") from None
+        raise InputError(f"{option} {text!r}: must be a comma-separated list of numbers > 0") from None
     return vals
 
 
@@ -147,11 +147,7 @@ def analyze(scenario, objectives, out_dir, q_values, stage_dynamics: bool = True
 
 def handle(args) -> int:
     from microservo.analysis import design as dz
-    from microservo.analysis.models import ModelError
-    from microservo.analysis.stage_model import StageModelError
-    from microservo.controllers.law import LawError
     from microservo.cosim import scenario as scenario_mod
-
     from microservo.cosim.output.files import prepare_out_dir
 
     prepare_out_dir(args.out)
@@ -159,8 +155,8 @@ def handle(args) -> int:
     q_values = _q_range(args.q_range)
     try:
         scenario = scenario_mod.load(args.scenario, args.overrides)
-    except scenario_mod.ScenarioError as exc:
-        raise UserError(str(exc)) from None
+    except ScenarioError as exc:
+        raise InputError(str(exc)) from None
     q_factors = _floats(args.sweep_q_factors, "--sweep-q-factors")
     l_values = (_floats(args.sweep_l, "--sweep-l") if args.sweep_l is not None
                 else [float(scenario.controller.l) * f for f in (0.1, 1.0, 10.0)]
@@ -169,8 +165,8 @@ def handle(args) -> int:
         data = analyze(scenario, objectives, args.out, q_values, stage_dynamics=not args.ideal_stage)
         sweep_rows = (sweep_table(scenario, objectives, q_factors, l_values, args.out, not args.ideal_stage)
                       if args.sweep else None)
-    except (dz.DesignInputError, LawError, ModelError, StageModelError) as exc:
-        raise UserError(str(exc)) from None
+    except (InputError, InputError, InputError, InputError) as exc:
+        raise InputError(str(exc)) from None
     rows = list(data["objectives"].values())
     print(f"stage model: {data['stage_model']}; T = {data['T_s']:.5f} s; step {data['step_px']:g} px")
     print(dz.format_table(rows))

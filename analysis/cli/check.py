@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from microservo.analysis.cli.common import UserError
+from microservo.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,8 +46,8 @@ def handle(args) -> int:
             names = ck.parse_names(args.scenarios, base.scenarios)
         notes: list[str] = []
         rows = ck.check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty(), notes=notes)
-    except ck.CheckError as exc:
-        raise UserError(str(exc)) from None
+    except InputError as exc:
+        raise InputError(str(exc)) from None
     for note in notes:
         print(f"note: {note}")
     print(ck.format_rows(rows))
@@ -67,7 +67,7 @@ def _update(args) -> int:
     old = None
     try:
         old = ck.load_baseline(path)
-    except ck.CheckError:
+    except InputError:
         pass  # a missing or unreadable file is rewritten with the default tolerances
     if args.scenarios is not None:
         names = ck.parse_names(args.scenarios)
@@ -77,7 +77,7 @@ def _update(args) -> int:
     reasons = dict(old.reasons) if old else {}
     if args.tolerance_s is not None:
         if not (args.tolerance_s > 0 and math.isfinite(args.tolerance_s)):
-            raise ck.CheckError(f"--tolerance-s {args.tolerance_s!r}: must be a finite number of seconds > 0")
+            raise InputError(f"--tolerance-s {args.tolerance_s!r}: must be a finite number of seconds > 0")
         tolerances["settling_time_s"] = args.tolerance_s
         reasons["settling_time_s"] = "set with --tolerance-s"
     meas = ck.measure_all(names, progress=sys.stderr.isatty())

@@ -3,16 +3,14 @@
 Each subcommand registers itself through ``add_commands(subparsers)``; the
 console script (``microservo.analysis.cli:main``) adds the analysis commands on top, since
 ``analysis`` is the only package allowed to depend on all the others.
-User mistakes raise :class:`UserError`; ``main`` prints them as one clear
+User mistakes raise :class:`InputError`; ``main`` prints them as one clear
 message and exits with status 2, never with a traceback.
 """
 from __future__ import annotations
 
 import argparse
 
-
-class UserError(Exception):
-    """A mistake in the user's input: printed as ``microservo: error: <message>``, exit status 2."""
+from microservo.errors import FMUParameterError, InputError, ScenarioError, TrackerError
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
@@ -56,13 +54,13 @@ PROJECT_PACKAGES = ("microservo",)
 def is_user_error(exc: BaseException) -> bool:
     """True for a mistake in the user's input, false for a bug.
 
-    User errors are :class:`UserError`, the ValueError subclasses that the project's own
-    modules define (ScenarioError, OpticsError, TrackerError, DesignError, FMUParameterError,
+    User errors are :class:`InputError`, the ValueError subclasses that the project's own
+    modules define (ScenarioError, InputError, TrackerError, InputError, FMUParameterError,
     ...), and OS errors on the user's paths (an --out that is a file, a missing input).
     A bare ValueError from inside numpy or a mistake in our code is a bug: it keeps its
     traceback.
     """
-    if isinstance(exc, (UserError, OSError)):
+    if isinstance(exc, (InputError, OSError)):
         return True
     return isinstance(exc, ValueError) and type(exc).__module__.split(".")[0] in PROJECT_PACKAGES
 

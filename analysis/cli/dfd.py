@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.analysis.cli.common import UserError
 from microservo.cosim.output.files import prepare_out_dir
+from microservo.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,7 +66,7 @@ def read_z_list_um(path) -> np.ndarray:
     try:
         text = Path(path).read_text()
     except OSError as exc:
-        raise UserError(f"--z-list {path}: cannot be read ({exc.strerror or exc})") from None
+        raise InputError(f"--z-list {path}: cannot be read ({exc.strerror or exc})") from None
     values = []
     for n, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].replace(",", " ")
@@ -74,9 +74,9 @@ def read_z_list_um(path) -> np.ndarray:
             try:
                 values.append(float(tok))
             except ValueError:
-                raise UserError(f"--z-list {path}: line {n}: {tok!r} is not a number (z in µm)") from None
+                raise InputError(f"--z-list {path}: line {n}: {tok!r} is not a number (z in µm)") from None
     if not values:
-        raise UserError(f"--z-list {path}: holds no z values")
+        raise InputError(f"--z-list {path}: holds no z values")
     return np.asarray(values, dtype=float)
 
 
@@ -88,21 +88,21 @@ def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple[np.ndarray
     from microservo.cosim.vision.depth import check_z_positions, uniform_z_positions
 
     if (z_step_um is None) == (z_list_um is None):
-        raise UserError("give the stage positions either as --z-step-um S or as --z-list FILE (exactly one)")
+        raise InputError("give the stage positions either as --z-step-um S or as --z-list FILE (exactly one)")
     if z_list_um is None:
         if not np.isfinite(z_step_um) or z_step_um <= 0:
-            raise UserError(f"--z-step-um {z_step_um:g}: the step must be a positive number of µm")
+            raise InputError(f"--z-step-um {z_step_um:g}: the step must be a positive number of µm")
         return uniform_z_positions(n_frames, z_step_um * 1e-6), None
     z = np.asarray(z_list_um, float) * 1e-6
     if z.size != n_frames:
-        raise UserError(f"--z-list: has {z.size} z values but the stack has {n_frames} frames; give one z per frame")
+        raise InputError(f"--z-list: has {z.size} z values but the stack has {n_frames} frames; give one z per frame")
     order = np.argsort(z, kind="stable")
     zs = z[order]
     try:
         check_z_positions(zs, n_frames, name="--z-list")
     except ValueError:
         dup = float(zs[np.argmax(np.diff(zs) <= 0)] * 1e6)
-        raise UserError(f"--z-list: z = {dup:g} µm appears twice (a step of zero); each frame needs its own z") from None
+        raise InputError(f"--z-list: z = {dup:g} µm appears twice (a step of zero); each frame needs its own z") from None
     return zs, (None if (order == np.arange(n_frames)).all() else order)
 
 
@@ -131,11 +131,11 @@ def handle_scenario(args) -> int:
 
     for opt, key in _SCENARIO_KEYS.items():
         if getattr(args, opt) is not None:
-            raise UserError(f"--{opt.replace('_', '-')}: with a scenario the setting is the key {key}; "
+            raise InputError(f"--{opt.replace('_', '-')}: with a scenario the setting is the key {key}; "
                             f"use --set {key}=VALUE")
     for opt in ("z_list", "min_contrast"):
         if getattr(args, opt) is not None:
-            raise UserError(f"--{opt.replace('_', '-')}: applies to --stack only")
+            raise InputError(f"--{opt.replace('_', '-')}: applies to --stack only")
     scenario = load_scenario(args.scenario, args.overrides)
     prepare_out_dir(args.out)
     summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
@@ -156,18 +156,18 @@ def handle_scenario(args) -> int:
 
 
 def handle(args) -> int:
+    from microservo.cosim.output.terminal import format_table
     from microservo.cosim.vision.depth import write_depth_outputs
     from microservo.cosim.vision.focus import as_stack
-    from microservo.cosim.output.terminal import format_table
 
     if args.scenario and args.stack:
-        raise UserError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
+        raise InputError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
     if args.scenario:
         return handle_scenario(args)
     if args.overrides or args.save_stack:
-        raise UserError("--set and --save-stack apply to a SCENARIO.toml only")
+        raise InputError("--set and --save-stack apply to a SCENARIO.toml only")
     if not args.stack:
-        raise UserError("dfd: give a scenario (SCENARIO.toml, acquired in co-simulation) or a focal stack with "
+        raise InputError("dfd: give a scenario (SCENARIO.toml, acquired in co-simulation) or a focal stack with "
                         "--stack PATH (a folder of images or a multi-page TIFF)")
     args.objective = args.objective or "100X"
     args.measure = args.measure or "fft"
@@ -175,13 +175,13 @@ def handle(args) -> int:
     args.window = 15 if args.window is None else args.window
     prepare_out_dir(args.out)
     start = time.perf_counter()
-    from microservo.cosim.output.images import read_frames
     from microservo.cosim.microscope.optics import objective
+    from microservo.cosim.output.images import read_frames
 
     optics = objective(args.objective)
     path = Path(args.stack)
     if not path.exists():
-        raise UserError(f"--stack {path}: no such file or folder")
+        raise InputError(f"--stack {path}: no such file or folder")
     frames = read_frames(path)  # grey, one size and dtype (microservo.cosim.output.images)
     stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
     z_list = read_z_list_um(args.z_list) if args.z_list else None

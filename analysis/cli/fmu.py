@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from microservo.analysis.cli.common import UserError
+from microservo.errors import BuildError, InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,14 +26,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle_build(args: argparse.Namespace) -> int:
-    from microservo.fmus.build import BuildError, build_fmu
+    from microservo.fmus.build import build_fmu
 
     try:
         path = build_fmu(args.out, force=args.force)
     except BuildError as exc:
-        raise UserError(str(exc)) from None
+        raise InputError(str(exc)) from None
     except OSError as exc:
-        raise UserError(f"--out {args.out}: {exc.strerror or exc}") from None
+        raise InputError(f"--out {args.out}: {exc.strerror or exc}") from None
     print(path)
     return 0
 
@@ -49,22 +49,22 @@ def format_table(rows: list[dict[str, object]]) -> str:
 def handle_info(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from microservo.fmus.build import BuildError, fmu_path
+    from microservo.fmus.build import fmu_path
     from microservo.fmus.stage import variable_table
 
     if args.fmu:
         path = Path(args.fmu)
         if not path.is_file():
-            raise UserError(f"--fmu {args.fmu}: no such file")
+            raise InputError(f"--fmu {args.fmu}: no such file")
     else:
         try:
             path = fmu_path()
         except BuildError as exc:
-            raise UserError(str(exc)) from None
+            raise InputError(str(exc)) from None
     try:
         rows = variable_table(path)
     except Exception as exc:  # a file that is not an FMU
-        raise UserError(f"--fmu {path}: cannot read its model description ({exc})") from None
+        raise InputError(f"--fmu {path}: cannot read its model description ({exc})") from None
     if args.causality:
         rows = [r for r in rows if r["causality"] == args.causality]
     print(f"{path}  ({len(rows)} variables; SI units; value at the last PID tick for outputs)")

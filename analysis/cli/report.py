@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from microservo.errors import InputError
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -28,7 +30,7 @@ def handle(args) -> int:
     from microservo.cosim.output.files import prepare_out_dir
 
     prepare_out_dir(args.out)
-    # ReportError, CompareError, CheckError are project ValueErrors: run_parsed prints them (exit 2)
+    # InputError, InputError, InputError are project ValueErrors: run_parsed prints them (exit 2)
     report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
     rows = report["table1"]["records"]
     print("objective  settle s (paper 0.1)  overshoot %  repeatability µm (paper)")

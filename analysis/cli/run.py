@@ -5,7 +5,7 @@ import argparse
 import sys
 import time
 
-from microservo.analysis.cli.common import UserError
+from microservo.errors import InputError, ScenarioError
 
 #: Set by the console script (microservo.analysis.cli): a callable(scenario) -> list of problems
 #: that refuses an unstable design before anything runs. cosim cannot import analysis.
@@ -30,8 +30,8 @@ def load_scenario(path, overrides):
 
     try:
         return scenario_mod.load(path, overrides)
-    except scenario_mod.ScenarioError as exc:
-        raise UserError(str(exc)) from None
+    except ScenarioError as exc:
+        raise InputError(str(exc)) from None
 
 
 def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = True) -> dict:
@@ -42,7 +42,7 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
     if PREFLIGHT is not None:
         problems = PREFLIGHT(scenario)
         if problems and not allow_unstable:
-            raise UserError("the design is predicted unstable, refusing to run (use --allow-unstable to run it anyway):\n  "
+            raise InputError("the design is predicted unstable, refusing to run (use --allow-unstable to run it anyway):\n  "
                             + "\n  ".join(problems))
     start = time.perf_counter()
     run = run_scenario(scenario, progress=progress)
@@ -60,9 +60,8 @@ def execute(scenario, out_dir, allow_unstable: bool = False, progress: bool = Tr
 
 
 def handle(args) -> int:
-    from microservo.cosim.output.terminal import format_table
-
     from microservo.cosim.output.files import prepare_out_dir
+    from microservo.cosim.output.terminal import format_table
 
     scenario = load_scenario(args.scenario, args.overrides)
     prepare_out_dir(args.out)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.analysis.cli.common import UserError
+from microservo.errors import InputError, TrackerError
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _PAIR = re.compile(rf"^\s*({_NUMBER})\s*,\s*({_NUMBER})\s*$")
@@ -47,17 +47,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def parse_features(text: str) -> np.ndarray:
-    """Parse ``"x,y;x,y;..."`` (pixels) into an (N, 2) array; UserError names the bad item."""
+    """Parse ``"x,y;x,y;..."`` (pixels) into an (N, 2) array; InputError names the bad item."""
     items = [t for t in text.split(";")]
     if items and not items[-1].strip():
         items = items[:-1]  # a trailing ';' is harmless
     if not items:
-        raise UserError(f"--features {text!r}: no feature given; expected \"x,y;x,y;...\" in pixels")
+        raise InputError(f"--features {text!r}: no feature given; expected \"x,y;x,y;...\" in pixels")
     pts = []
     for i, item in enumerate(items):
         m = _PAIR.match(item)
         if not m:
-            raise UserError(f"--features: item {i} {item.strip()!r} is not a pair of numbers 'x,y' "
+            raise InputError(f"--features: item {i} {item.strip()!r} is not a pair of numbers 'x,y' "
                             f"(expected \"x,y;x,y;...\" in pixels)")
         pts.append((float(m.group(1)), float(m.group(2))))
     return np.array(pts)
@@ -73,7 +73,7 @@ def _grey(frame: np.ndarray, k: int) -> np.ndarray:
     elif f.ndim == 3 and f.shape[2] == 1:
         f = f[:, :, 0]
     if f.ndim != 2:
-        raise UserError(f"frame {k} has shape {f.shape}; grey or RGB images are required")
+        raise InputError(f"frame {k} has shape {f.shape}; grey or RGB images are required")
     return f
 
 
@@ -93,42 +93,42 @@ def track_sequence(frames, points, tracker):
 def handle(args: argparse.Namespace) -> int:
     from microservo.cosim.output.files import write_csv
     from microservo.cosim.output.terminal import format_table
-    from microservo.cosim.vision.tracker import SSDTracker, TrackerError
+    from microservo.cosim.vision.tracker import SSDTracker
 
     path = Path(args.frames)
     if not path.exists():
-        raise UserError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
+        raise InputError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
     points = parse_features(args.features)
     try:
         tracker = SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
                              pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
                              max_features=max(len(points), 1))
     except TrackerError as exc:
-        raise UserError(f"tracker settings: {exc}") from None
+        raise InputError(f"tracker settings: {exc}") from None
     from microservo.cosim.output.images import read_frames
 
     try:
         raw = read_frames(path)
     except ValueError as exc:  # the reader's own input errors (empty folder, unreadable file)
-        raise UserError(f"FRAMES {str(path)!r}: {exc}") from None
+        raise InputError(f"FRAMES {str(path)!r}: {exc}") from None
     if len(raw) == 0:
-        raise UserError(f"FRAMES {str(path)!r} holds no frames")
+        raise InputError(f"FRAMES {str(path)!r} holds no frames")
     frames = [_grey(f, k) for k, f in enumerate(raw)]
     shape = frames[0].shape
     for k, f in enumerate(frames):
         if f.shape != shape:
-            raise UserError(f"frame {k} is {f.shape[1]}x{f.shape[0]} px but frame 0 is {shape[1]}x{shape[0]} px; "
+            raise InputError(f"frame {k} is {f.shape[1]}x{f.shape[0]} px but frame 0 is {shape[1]}x{shape[0]} px; "
                             "all frames must have one size")
     hgt, wid = shape
     for j, p in enumerate(points):
         if not (-0.5 <= p[0] <= wid - 0.5 and -0.5 <= p[1] <= hgt - 0.5):
-            raise UserError(f"--features: feature {j} at ({p[0]:g}, {p[1]:g}) px is outside the "
+            raise InputError(f"--features: feature {j} at ({p[0]:g}, {p[1]:g}) px is outside the "
                             f"{wid}x{hgt} frame (columns -0.5..{wid - 0.5:g}, rows -0.5..{hgt - 0.5:g})")
     try:
         tracker.select(frames[0], points=points)
         rows = track_sequence(frames, points, tracker)
     except TrackerError as exc:
-        raise UserError(str(exc)) from None
+        raise InputError(str(exc)) from None
     out = write_csv(args.out, ["frame", "feature", "x_px", "y_px", "residual", "lost"], rows)
 
     arr = np.array([r[2:] for r in rows], dtype=float).reshape(len(frames), len(points), 4)

@@ -47,9 +47,10 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus, write_depth_outputs
 from microservo.cosim.output.files import atomic_write_bytes, save_figure, write_json
-from microservo.cosim.vision.focus import METHODS, StackInputError, focus_measure
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus, write_depth_outputs
+from microservo.cosim.vision.focus import METHODS, focus_measure
+from microservo.errors import InputError
 
 #: The headline row of the Figure 6 table (the paper's frequency measure, Nayar & Nakagawa's interpolation).
 HEADLINE = ("fft", "gaussian")
@@ -57,10 +58,6 @@ HEADLINE = ("fft", "gaussian")
 FIGURE6_OVERRIDES = ("optics.objective=100X", "scene.name=file_serration", "dfd.n_frames=30",
                      'dfd.step_um="delta"', 'dfd.z_start_um="auto"', "dfd.window_px=15")
 PAPER_STEP_UM = 8.6
-
-
-class DfdScenarioError(ValueError):
-    """A [dfd] setting that cannot be acquired (the message names the key, its value and what is allowed)."""
 
 
 # --------------------------------------------------------------------------- parts
@@ -86,7 +83,7 @@ def truth_stage_z(optics, scene, pose, focus_z_m: float = 0.0) -> np.ndarray:
         dx = float(pp[0, 1, 0] - pp[0, 0, 0])
         dy = float(pp[0, 0, 1] - pp[1, 0, 1])
         if abs(float(pose[3])) > 0 or dx <= 0 or dy <= 0:
-            raise DfdScenarioError("ground truth for a rotated pose needs a scene with height_at(x, y)")
+            raise InputError("ground truth for a rotated pose needs a scene with height_at(x, y)")
         _, height = scene.raster((dx, dy), (float(x0), float(y0)), (h, w))
         height = np.zeros((h, w)) if height is None else height
     return float(focus_z_m) - np.asarray(height, dtype=float)
@@ -99,7 +96,7 @@ def stack_z_positions(scenario, optics, truth_m, z_offset_m: float = 0.0) -> np.
     d = scenario.dfd
     step_m = optics.depth_of_field_m if d.step_um == "delta" else float(d.step_um) * 1e-6
     if not (np.isfinite(step_m) and step_m > 0):
-        raise DfdScenarioError(f"dfd.step_um = {d.step_um!r}: the step must be 'delta' or a number > 0 µm")
+        raise InputError(f"dfd.step_um = {d.step_um!r}: the step must be 'delta' or a number > 0 µm")
     if d.z_start_um == "auto":
         centre = 0.5 * (float(np.min(truth_m)) + float(np.max(truth_m)))
         start = centre - 0.5 * (d.n_frames - 1) * step_m
@@ -115,16 +112,16 @@ def acquire_scenario_stack(scenario, *, z_offset_m: float = 0.0, progress: bool 
     (frames uint8 (K, H, W), encoder and true z), the per-pixel stage z of best focus
     (metres, (H, W)) and the objective.
     """
-    from microservo.cosim.microscope.camera import Camera
     from microservo.cosim.loop.focal_stack import acquire_focal_stack
     from microservo.cosim.loop.master import build_optics, build_scene, scenario_stage_params
+    from microservo.cosim.microscope.camera import Camera
     from microservo.fmus.stage import StageFMU
 
     sc = scenario
     optics = build_optics(sc)
     scene = build_scene(sc)
     if sc.dfd.window_px > min(optics.image_size):
-        raise DfdScenarioError(f"dfd.window_px = {sc.dfd.window_px}: larger than the "
+        raise InputError(f"dfd.window_px = {sc.dfd.window_px}: larger than the "
                                f"{optics.image_size[0]}x{optics.image_size[1]} px image")
     camera = Camera(optics, scene, seed=sc.run.seed, read_noise_grey=sc.camera.read_noise_grey,
                     full_well_e=20000.0 if sc.camera.shot_noise else None)
@@ -156,8 +153,8 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
     ``stack.tif`` (multi-page) and ``z_um.txt`` (encoder z per frame), which
     ``microservo dfd --stack stack.tif --z-list z_um.txt`` reads back.
     """
-    from microservo.cosim import scenario as scenario_mod
     from microservo.analysis.cli.dfd import depth_from_stack
+    from microservo.cosim import scenario as scenario_mod
     from microservo.cosim.output.files import atomic_write_text
 
     start = time.perf_counter()
@@ -228,7 +225,7 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     from microservo.cosim.loop.master import build_optics
 
     if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
-        raise DfdScenarioError(f"repeats = {repeats!r}: must be an integer >= 1 (>= 2 for a repeatability)")
+        raise InputError(f"repeats = {repeats!r}: must be an integer >= 1 (>= 2 for a repeatability)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

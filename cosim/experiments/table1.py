@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.analysis.cli.common import UserError
+from microservo.errors import InputError
 
 OBJECTIVES = ("20X", "100X", "200X", "500X")
 
@@ -41,7 +41,7 @@ def parse_objectives(text: str) -> list[str]:
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in OBJECTIVES]
     if bad or not names:
-        raise UserError(f"--objectives {text!r}: unknown objective(s) {bad}; known: {', '.join(OBJECTIVES)}")
+        raise InputError(f"--objectives {text!r}: unknown objective(s) {bad}; known: {', '.join(OBJECTIVES)}")
     return names
 
 
@@ -53,7 +53,7 @@ def servo_experiment(out: Path, objectives, repeats: int, overrides=(), progress
     from microservo.cosim.paper_table import PAPER_SETTLING_TIME_S, TABLE1
 
     if repeats < 1:
-        raise UserError(f"--repeats {repeats}: must be at least 1")
+        raise InputError(f"--repeats {repeats}: must be at least 1")
     records = []
     jobs = [(o, k) for o in objectives for k in range(repeats)]
     bar = None
@@ -138,14 +138,12 @@ def table(records) -> str:
 
 
 def handle(args) -> int:
-    from microservo.cosim.output.files import write_json
-
-    from microservo.cosim.output.files import prepare_out_dir
+    from microservo.cosim.output.files import prepare_out_dir, write_json
 
     out = prepare_out_dir(args.out)
     objectives = parse_objectives(args.objectives)
     if args.dfd_repeats < 0:
-        raise UserError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
+        raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
     records = servo_experiment(out, objectives, args.repeats, args.overrides, progress=sys.stderr.isatty())
     plot_figure5(out, objectives)
     dfd = None

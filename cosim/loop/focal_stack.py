@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from microservo.cosim.vision.focus import StackInputError
+from microservo.errors import AcquisitionError, InputError
 
 #: Axis order of the stage FMU's per-axis arrays.
 AXIS_X, AXIS_Y, AXIS_Z, AXIS_THETA = 0, 1, 2, 3
@@ -90,10 +90,10 @@ def synthetic_focal_stack(depth_true_m, z_positions_m, *, seed: int = 0, blur_px
     d = np.asarray(depth_true_m, float)
     z = np.asarray(z_positions_m, float).ravel()
     if d.ndim != 2:
-        raise StackInputError(f"depth_true_m: shape {d.shape} is not a 2-D map")
+        raise InputError(f"depth_true_m: shape {d.shape} is not a 2-D map")
     tex = seeded_texture(d.shape, seed) if texture is None else np.asarray(texture, np.float32)
     if tex.shape != d.shape:
-        raise StackInputError(f"texture: shape {tex.shape} differs from depth_true_m's {d.shape}")
+        raise InputError(f"texture: shape {tex.shape} differs from depth_true_m's {d.shape}")
     sig = defocus_sigma_px(z[:, None, None] - d[None], blur_px_per_m=blur_px_per_m, sigma0_px=sigma0_px)
     levels = np.geomspace(max(sigma0_px, 0.05), max(float(sig.max()), sigma0_px * 1.01), n_levels)
     blurred = np.stack([cv2.GaussianBlur(tex, (0, 0), s, borderType=cv2.BORDER_REFLECT_101) for s in levels])
@@ -117,9 +117,6 @@ def synthetic_focal_stack(depth_true_m, z_positions_m, *, seed: int = 0, blur_px
 
 # --------------------------------------------------------------------------- acquisition
 
-class AcquisitionError(RuntimeError):
-    """The stage did not settle at a requested z within the time allowed."""
-
 
 def default_z_positions(optics, n_frames: int = 30, *, z_start_m: float = 0.0, step_m: float | None = None) -> np.ndarray:
     """``z_start + k step`` for k = 0..n-1, the step defaulting to the objective's depth of
@@ -127,7 +124,7 @@ def default_z_positions(optics, n_frames: int = 30, *, z_start_m: float = 0.0, s
     from microservo.cosim.vision.depth import uniform_z_positions
 
     if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 3:
-        raise StackInputError(f"n_frames={n_frames!r}: a focal stack needs an integer >= 3 frames")
+        raise InputError(f"n_frames={n_frames!r}: a focal stack needs an integer >= 3 frames")
     step = float(optics.depth_of_field_m) if step_m is None else step_m
     return uniform_z_positions(int(n_frames), step, float(z_start_m))
 
@@ -202,10 +199,10 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
     else:
         z = np.asarray(z_positions_m, dtype=float).ravel()
         if z.size < 3:
-            raise StackInputError(f"z_positions_m: has {z.size} positions; a focal stack needs at least 3")
+            raise InputError(f"z_positions_m: has {z.size} positions; a focal stack needs at least 3")
         z = check_z_positions(z, z.size, name="z_positions_m")
     if not (settle_tol_m > 0 and poll_s > 0 and timeout_s > 0 and settle_polls >= 1):
-        raise StackInputError(f"settling: settle_tol_m={settle_tol_m!r}, poll_s={poll_s!r}, timeout_s={timeout_s!r} "
+        raise InputError(f"settling: settle_tol_m={settle_tol_m!r}, poll_s={poll_s!r}, timeout_s={timeout_s!r} "
                               f"must be > 0 and settle_polls={settle_polls!r} >= 1")
     frames, z_enc, z_true, t_settle, poses = [], [], [], [], []
     for k, zk in enumerate(z):

@@ -35,14 +35,9 @@ from microservo.controllers.deadband import apply_deadband
 from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import ControlledActiveVision, control_input, image_space_weight, limit_velocity
 from microservo.cosim.scenario import DOFS, Scenario
-from microservo.cosim.vision.tracker import TrackerError
+from microservo.errors import InputError, TrackerError
 
 AXIS_INDEX = {name: i for i, name in enumerate(DOFS)}  # FMU axis order X, Y, Z, THETA
-
-
-class RunSetupError(ValueError):
-    """A valid scenario that cannot start (features the step would carry out of frame, a
-    focus step with no texture left, ...); the message names the scenario key."""
 
 
 @dataclass(frozen=True)
@@ -112,11 +107,11 @@ def build_scene(scenario: Scenario):
         base = Path(scenario.base_dir)
         image = base / s.image
         if not image.is_file():
-            raise scenes.SceneError(f"scene.image = {s.image!r}: no such file ({image})")
+            raise InputError(f"scene.image = {s.image!r}: no such file ({image})")
         if s.height_map and not (base / s.height_map).is_file():
-            raise scenes.SceneError(f"scene.height_map = {s.height_map!r}: no such file ({base / s.height_map})")
+            raise InputError(f"scene.height_map = {s.height_map!r}: no such file ({base / s.height_map})")
         if s.height_map and not s.height_scale_um > 0:
-            raise scenes.SceneError(f"scene.height_scale_um = {s.height_scale_um!r}: with a height map it must be > 0 µm")
+            raise InputError(f"scene.height_scale_um = {s.height_scale_um!r}: with a height map it must be > 0 µm")
         hm = str(base / s.height_map) if s.height_map else None
         return scenes.from_image(str(image), s.pixel_size_um * 1e-6, height_map_path=hm,
                                  height_scale_m=s.height_scale_um * 1e-6 if hm else 1.0)
@@ -132,8 +127,8 @@ def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
     if q.ndim == 1:
         q = np.diag(q)
     if q.ndim == 2 and q.shape != (n_rows, n_rows):
-        from microservo.controllers.law import DesignError
-        raise DesignError(f"controller.q: a {q.shape[0]}x{q.shape[1]} matrix was given but {n_rows // 2} features "
+
+        raise InputError(f"controller.q: a {q.shape[0]}x{q.shape[1]} matrix was given but {n_rows // 2} features "
                           f"need {n_rows}x{n_rows}")
     L = image_space_weight(J0, c.l)
     T = 1.0 / scenario.run.frame_rate_hz
@@ -220,7 +215,7 @@ class Master:
             raise focus.explain_selection(exc) from None
         outside = [i for i, p in enumerate(x0) if not (region[0] <= p[0] <= region[2] and region[1] <= p[1] <= region[3])]
         if outside:
-            raise RunSetupError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
+            raise InputError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
                              f"{sc.step.px} px at {sc.step.direction_deg} deg; allowed: columns {region[0]:.0f}..{region[2]:.0f}, "
                              f"rows {region[1]:.0f}..{region[3]:.0f}")
         if focus is not None:
@@ -426,8 +421,8 @@ class FocusLoop:
         self.rec: dict[str, list] = {k: [] for k in ("t", "F", "z_enc", "z_true", "z_target", "phase", "recut")}
         self._cost: list[float] = []
 
-    def explain_selection(self, exc: Exception) -> RunSetupError:
-        return RunSetupError(f"focus.start_defocus_um = {self.fc.start_defocus_um}: frame 0 is "
+    def explain_selection(self, exc: Exception) -> InputError:
+        return InputError(f"focus.start_defocus_um = {self.fc.start_defocus_um}: frame 0 is "
                           f"{abs(self.d0_m) / self.delta_m:.2f} Δ out of focus and the tracker cannot select "
                           f"features in it ({exc}); allowed: a start defocus with texture left, about 2 Δ "
                           f"({2 * self.delta_m * 1e6:.1f} µm) at most")
@@ -445,7 +440,7 @@ class FocusLoop:
         """After selection in frame 0: check the feature index, place the focus for the feature's height."""
         n = len(x0)
         if not 0 <= self.fc.feature < n:
-            raise RunSetupError(f"focus.feature = {self.fc.feature}: out of range; {n} feature(s) were selected, "
+            raise InputError(f"focus.feature = {self.fc.feature}: out of range; {n} feature(s) were selected, "
                              f"allowed 0..{n - 1}")
         h = self._feature_height(x0[self.fc.feature], pose0)
         if h != self.height_m:

@@ -50,6 +50,7 @@ import numpy as np
 from microservo.controllers.projection import part_from_pixels
 from microservo.cosim.microscope.optics import Optics, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
+from microservo.errors import InputError
 
 #: Per-axis σ of a pixel's box response, in pixels (1/sqrt(12)).
 PIXEL_BOX_SIGMA_PX = 1.0 / math.sqrt(12.0)
@@ -77,18 +78,14 @@ _RAMP_VARIANCE = 1.0 / 12.0  # a scene's anti-aliased edge: a ramp one raster sa
 _BILINEAR_MEAN_VARIANCE = 1.0 / 6.0  # bilinear interpolation at offset t adds t(1 - t) samples²; mean 1/6
 
 
-class CameraError(ValueError):
-    """Bad camera parameters or render request (the message names the field, value and what is allowed)."""
-
-
 def _finite(name, value, minimum=None, strict=False):
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise CameraError(f"{name} = {value!r} is not a number") from None
+        raise InputError(f"{name} = {value!r} is not a number") from None
     if not math.isfinite(v) or (minimum is not None and (v <= minimum if strict else v < minimum)):
         bound = "" if minimum is None else f" {'>' if strict else '>='} {minimum}"
-        raise CameraError(f"{name} = {value!r} is not allowed; it must be a finite number{bound}")
+        raise InputError(f"{name} = {value!r} is not allowed; it must be a finite number{bound}")
     return v
 
 
@@ -128,11 +125,11 @@ class Camera:
                  white_grey: float = 200.0, black_level_grey: float = 10.0, focus_z_m: float = 0.0,
                  oversample: int | None = None, window_margin: float = 0.25):
         if not isinstance(optics, Optics):
-            raise CameraError(f"optics = {optics!r} is not allowed; it must be a microservo.cosim.microscope.optics.Optics")
+            raise InputError(f"optics = {optics!r} is not allowed; it must be a microservo.cosim.microscope.optics.Optics")
         if not isinstance(scene, Scene):
-            raise CameraError(f"scene = {scene!r} is not allowed; it must be a microservo.cosim.microscope.scene.Scene")
+            raise InputError(f"scene = {scene!r} is not allowed; it must be a microservo.cosim.microscope.scene.Scene")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise CameraError(f"seed = {seed!r} is not allowed; it must be an integer >= 0")
+            raise InputError(f"seed = {seed!r} is not allowed; it must be an integer >= 0")
         self.optics, self.scene, self.seed = optics, scene, int(seed)
         self.read_noise_grey = _finite("read_noise_grey", read_noise_grey, 0.0)
         if gain_e_per_grey is None and full_well_e is not None:
@@ -143,7 +140,7 @@ class Camera:
         self.white_grey = _finite("white_grey", white_grey, 0.0, strict=True)
         self.black_level_grey = _finite("black_level_grey", black_level_grey, 0.0)
         if self.black_level_grey + self.white_grey > 255.0:
-            raise CameraError(f"white_grey + black_level_grey = {self.white_grey + self.black_level_grey!r} is "
+            raise InputError(f"white_grey + black_level_grey = {self.white_grey + self.black_level_grey!r} is "
                               "not allowed; it must be <= 255 (an 8-bit frame)")
         self.focus_z_m = _finite("focus_z_m", focus_z_m)
         self.window_margin = _finite("window_margin", window_margin, 0.0)
@@ -155,7 +152,7 @@ class Camera:
             s_px = min(math.hypot(s0 / p, PIXEL_BOX_SIGMA_PX) for p in self.object_pixel_m)
             oversample = min(4, max(2, math.ceil(1.0 / s_px)))
         if isinstance(oversample, bool) or not isinstance(oversample, (int, np.integer)) or not 1 <= oversample <= 8:
-            raise CameraError(f"oversample = {oversample!r} is not allowed; it must be an integer in 1..8")
+            raise InputError(f"oversample = {oversample!r} is not allowed; it must be an integer in 1..8")
         self.oversample = int(oversample)
         self.raster_pixel_m = (self.object_pixel_m[0] / self.oversample, self.object_pixel_m[1] / self.oversample)
         bank_rng = np.random.default_rng(self.seed)
@@ -192,7 +189,7 @@ class Camera:
         """
         pose = self._check_pose(pose)
         if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
-            raise CameraError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
+            raise InputError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
         blocks = self._check_rois(rois)
         oy, ox, negative = self._noise_draw(int(frame_index))
         state = self._frame_state(pose)
@@ -260,10 +257,10 @@ class Camera:
         try:
             vals = tuple(float(v) for v in pose)
         except (TypeError, ValueError):
-            raise CameraError(f"pose = {pose!r} is not allowed; it must be (X, Y, Z, theta) in metres and "
+            raise InputError(f"pose = {pose!r} is not allowed; it must be (X, Y, Z, theta) in metres and "
                               "radians") from None
         if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
-            raise CameraError(f"pose = {pose!r} is not allowed; it must be 4 finite numbers (X, Y, Z, theta) in "
+            raise InputError(f"pose = {pose!r} is not allowed; it must be 4 finite numbers (X, Y, Z, theta) in "
                               "metres and radians")
         return vals
 
@@ -279,7 +276,7 @@ class Camera:
             except (TypeError, ValueError):
                 ints = False
             if not ints or w < 1 or h < 1:
-                raise CameraError(f"rois[{k}] = {r!r} is not allowed; it must be (x0, y0, w, h) integers in "
+                raise InputError(f"rois[{k}] = {r!r} is not allowed; it must be (x0, y0, w, h) integers in "
                                   "pixels with w, h >= 1")
             xa, ya = max(int(x0), 0), max(int(y0), 0)
             xb, yb = min(int(x0) + int(w), self.width), min(int(y0) + int(h), self.height)

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, field
 
 from microservo.controllers.projection import magnification as _magnification_eq4
+from microservo.errors import InputError
 
 #: Wavelength used by Table 1 (green light), metres.
 DEFAULT_WAVELENGTH_M = 0.55e-6
@@ -49,17 +50,13 @@ _TABLE1 = {  # name: (total magnification, numerical aperture), paper's Table 1
 }
 
 
-class OpticsError(ValueError):
-    """An optics parameter outside its allowed range (the message names field, value and range)."""
-
-
 def _positive(name: str, value) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise OpticsError(f"{name} = {value!r} is not a number; it must be a positive number") from None
+        raise InputError(f"{name} = {value!r} is not a number; it must be a positive number") from None
     if not math.isfinite(v) or v <= 0.0:
-        raise OpticsError(f"{name} = {value!r} is not allowed; it must be a finite number > 0")
+        raise InputError(f"{name} = {value!r} is not allowed; it must be a finite number > 0")
     return v
 
 
@@ -124,17 +121,17 @@ def depth_of_field_pinhole(focus_distance_m: float, aperture_m: float, focal_len
     -----
     The near and far limits of sharpness are ``D a f / (a f ± p (D - f))``; Δ is their
     difference. When ``p (D - f) >= a f`` the far limit is at infinity and a
-    :class:`OpticsError` is raised (the depth of field is unbounded).
+    :class:`InputError` is raised (the depth of field is unbounded).
     """
     d = _positive("focus_distance_m", focus_distance_m)
     a = _positive("aperture_m", aperture_m)
     f = _positive("focal_length_m", focal_length_m)
     p = _positive("pixel_size_m", pixel_size_m)
     if d <= f:
-        raise OpticsError(f"focus_distance_m = {d!r} is not allowed; it must exceed focal_length_m = {f!r}")
+        raise InputError(f"focus_distance_m = {d!r} is not allowed; it must exceed focal_length_m = {f!r}")
     near, far = a * f + p * (d - f), a * f - p * (d - f)
     if far <= 0.0:
-        raise OpticsError(
+        raise InputError(
             f"pixel_size_m = {p!r} is not allowed for this lens: p (D - f) >= a f, the depth of field "
             "extends to infinity (beyond the hyperfocal distance)")
     return d * a * f * (1.0 / far - 1.0 / near)
@@ -145,7 +142,7 @@ def aperture_half_angle(numerical_aperture: float, refractive_index: float = 1.0
     a = _positive("numerical_aperture", numerical_aperture)
     n = _positive("refractive_index", refractive_index)
     if a >= n:
-        raise OpticsError(f"numerical_aperture = {a!r} is not allowed; it must be in (0, refractive_index = {n!r})")
+        raise InputError(f"numerical_aperture = {a!r} is not allowed; it must be in (0, refractive_index = {n!r})")
     return math.asin(a / n)
 
 
@@ -223,19 +220,19 @@ class Optics:
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         if not isinstance(self.name, str) or not self.name:
-            raise OpticsError(f"name = {self.name!r} is not allowed; it must be a non-empty string")
+            raise InputError(f"name = {self.name!r} is not allowed; it must be a non-empty string")
         for k in ("magnification", "wavelength_m", "refractive_index", "tube_length_m",
                   "eyepiece_image_distance_m", "eyepiece_focal_m"):
             set_(k, _positive(k, getattr(self, k)))
         na = _positive("numerical_aperture", self.numerical_aperture)
         if na >= self.refractive_index:
-            raise OpticsError(f"numerical_aperture = {na!r} is not allowed; it must be in "
+            raise InputError(f"numerical_aperture = {na!r} is not allowed; it must be in "
                               f"(0, refractive_index = {self.refractive_index!r})")
         set_("numerical_aperture", na)
         try:
             sx, sy = self.pixel_pitch_m
         except (TypeError, ValueError):
-            raise OpticsError(f"pixel_pitch_m = {self.pixel_pitch_m!r} is not allowed; it must be (s_x, s_y) "
+            raise InputError(f"pixel_pitch_m = {self.pixel_pitch_m!r} is not allowed; it must be (s_x, s_y) "
                               "in metres, both > 0") from None
         set_("pixel_pitch_m", (_positive("pixel_pitch_m[0] (s_x)", sx), _positive("pixel_pitch_m[1] (s_y)", sy)))
         try:
@@ -244,7 +241,7 @@ class Optics:
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            raise OpticsError(f"image_size = {self.image_size!r} is not allowed; it must be (width, height) "
+            raise InputError(f"image_size = {self.image_size!r} is not allowed; it must be (width, height) "
                               "in pixels, integers >= 2")
         set_("image_size", (int(w), int(h)))
         fo = self.objective_focal_m
@@ -254,7 +251,7 @@ class Optics:
         set_("objective_focal_m", fo)
         m4 = _magnification_eq4(self.tube_length_m, self.eyepiece_image_distance_m, fo, self.eyepiece_focal_m)
         if abs(m4 - self.magnification) > 1e-9 * self.magnification:
-            raise OpticsError(
+            raise InputError(
                 f"magnification = {self.magnification!r} is not allowed with this optical train: eq. (4) "
                 f"g c / (f_o' f_e') gives {m4!r}; give consistent tube_length_m, eyepiece_image_distance_m, "
                 "objective_focal_m, eyepiece_focal_m or leave objective_focal_m out")
@@ -320,5 +317,5 @@ def objective(name: str) -> Optics:
     """One catalog configuration by name ("20X", "100X", "200X", "500X")."""
     cat = catalog()
     if name not in cat:
-        raise OpticsError(f"objective = {name!r} is not known; known objectives: {', '.join(cat)}")
+        raise InputError(f"objective = {name!r} is not known; known objectives: {', '.join(cat)}")
     return cat[name]

@@ -30,28 +30,26 @@ from typing import Callable
 import cv2
 import numpy as np
 
-
-class SceneError(ValueError):
-    """Bad scene parameters or raster request (the message names the field, value and what is allowed)."""
+from microservo.errors import InputError
 
 
 def _check_raster_args(pixel_m, origin_m, shape):
     try:
         dx, dy = (float(v) for v in pixel_m)
     except (TypeError, ValueError):
-        raise SceneError(f"pixel_m = {pixel_m!r} is not allowed; it must be (dx, dy) in metres, both > 0") from None
+        raise InputError(f"pixel_m = {pixel_m!r} is not allowed; it must be (dx, dy) in metres, both > 0") from None
     if not (dx > 0 and dy > 0 and math.isfinite(dx) and math.isfinite(dy)):
-        raise SceneError(f"pixel_m = {pixel_m!r} is not allowed; it must be (dx, dy) in metres, both > 0")
+        raise InputError(f"pixel_m = {pixel_m!r} is not allowed; it must be (dx, dy) in metres, both > 0")
     try:
         x0, y0 = (float(v) for v in origin_m)
     except (TypeError, ValueError):
-        raise SceneError(f"origin_m = {origin_m!r} is not allowed; it must be (x0, y0) in metres") from None
+        raise InputError(f"origin_m = {origin_m!r} is not allowed; it must be (x0, y0) in metres") from None
     try:
         ny, nx = (int(v) for v in shape)
     except (TypeError, ValueError):
-        raise SceneError(f"shape = {shape!r} is not allowed; it must be (rows, columns), integers >= 1") from None
+        raise InputError(f"shape = {shape!r} is not allowed; it must be (rows, columns), integers >= 1") from None
     if ny < 1 or nx < 1:
-        raise SceneError(f"shape = {shape!r} is not allowed; it must be (rows, columns), integers >= 1")
+        raise InputError(f"shape = {shape!r} is not allowed; it must be (rows, columns), integers >= 1")
     return dx, dy, x0, y0, ny, nx
 
 
@@ -121,15 +119,15 @@ class MultiscaleTexture:
     def __init__(self, seed: int, cell_min_m: float, n_octaves: int, weights=None, tile: int = 256,
                  min_cell_samples: float = 1.5):
         if not (cell_min_m > 0):
-            raise SceneError(f"cell_min_m = {cell_min_m!r} is not allowed; it must be > 0 metres")
+            raise InputError(f"cell_min_m = {cell_min_m!r} is not allowed; it must be > 0 metres")
         if int(n_octaves) < 1:
-            raise SceneError(f"n_octaves = {n_octaves!r} is not allowed; it must be an integer >= 1")
+            raise InputError(f"n_octaves = {n_octaves!r} is not allowed; it must be an integer >= 1")
         rng = np.random.default_rng(seed)
         self.seed = seed
         self.cells_m = cell_min_m * 2.0 ** np.arange(int(n_octaves))
         w = np.ones(int(n_octaves)) if weights is None else np.asarray(weights, dtype=float)
         if w.shape != self.cells_m.shape:
-            raise SceneError(f"weights has {w.size} entries; it must have n_octaves = {n_octaves} entries")
+            raise InputError(f"weights has {w.size} entries; it must have n_octaves = {n_octaves} entries")
         self.weights = w
         self.tile = int(tile)
         self.min_cell_samples = float(min_cell_samples)
@@ -315,9 +313,9 @@ class FileSerration(Scene):
     def __init__(self, seed: int = 0, height_m: float = 220e-6, period_m: float = 600e-6,
                  ridge_angle_rad: float = 0.0, texture_contrast: float = 1.0):
         if not (height_m > 0):
-            raise SceneError(f"height_m = {height_m!r} is not allowed; it must be > 0 metres")
+            raise InputError(f"height_m = {height_m!r} is not allowed; it must be > 0 metres")
         if not (period_m > 0):
-            raise SceneError(f"period_m = {period_m!r} is not allowed; it must be > 0 metres")
+            raise InputError(f"period_m = {period_m!r} is not allowed; it must be > 0 metres")
         self.seed = seed
         self.height_m = float(height_m)
         self.period_m = float(period_m)
@@ -355,7 +353,7 @@ class UniformScene(Scene):
 
     def __init__(self, reflectance: float = 0.5, height_m: float | None = None):
         if not (0.0 <= reflectance <= 1.0):
-            raise SceneError(f"reflectance = {reflectance!r} is not allowed; it must be in [0, 1]")
+            raise InputError(f"reflectance = {reflectance!r} is not allowed; it must be in [0, 1]")
         self.reflectance = float(reflectance)
         self.height_m = None if height_m is None else float(height_m)
         self.has_height = height_m is not None
@@ -375,9 +373,9 @@ class FunctionScene(Scene):
 
     def __init__(self, reflectance: Callable, height: Callable | None = None, name: str = "function"):
         if not callable(reflectance):
-            raise SceneError(f"reflectance = {reflectance!r} is not allowed; it must be a callable")
+            raise InputError(f"reflectance = {reflectance!r} is not allowed; it must be a callable")
         if height is not None and not callable(height):
-            raise SceneError(f"height = {height!r} is not allowed; it must be a callable or None")
+            raise InputError(f"height = {height!r} is not allowed; it must be a callable or None")
         self._refl, self._height, self.name = reflectance, height, name
         self.has_height = height is not None
 
@@ -400,20 +398,20 @@ class ImageScene(Scene):
     def __init__(self, image: np.ndarray, pixel_size_m, height_m: np.ndarray | None = None, name: str = "image"):
         img = np.asarray(image, dtype=np.float32)
         if img.ndim != 2 or min(img.shape) < 2:
-            raise SceneError(f"image shape = {img.shape!r} is not allowed; it must be a 2-D grey image >= 2×2")
+            raise InputError(f"image shape = {img.shape!r} is not allowed; it must be a 2-D grey image >= 2×2")
         if not np.all(np.isfinite(img)) or img.min() < 0 or img.max() > 1:
-            raise SceneError("image values are not allowed; reflectance must be finite and in [0, 1]")
+            raise InputError("image values are not allowed; reflectance must be finite and in [0, 1]")
         try:
             sx, sy = ((float(pixel_size_m),) * 2 if np.isscalar(pixel_size_m) else (float(v) for v in pixel_size_m))
         except (TypeError, ValueError):
             sx = sy = float("nan")
         if not (sx > 0 and sy > 0):
-            raise SceneError(f"pixel_size_m = {pixel_size_m!r} is not allowed; it must be > 0 metres "
+            raise InputError(f"pixel_size_m = {pixel_size_m!r} is not allowed; it must be > 0 metres "
                              "(one number or (s_x, s_y))")
         if height_m is not None:
             height_m = np.asarray(height_m, dtype=np.float32)
             if height_m.shape != img.shape:
-                raise SceneError(f"height map shape = {height_m.shape!r} is not allowed; it must equal the "
+                raise InputError(f"height map shape = {height_m.shape!r} is not allowed; it must equal the "
                                  f"image's shape {img.shape!r}")
         self.image, self.height_map, self.pixel_size_m, self.name = img, height_m, (sx, sy), name
         self.has_height = height_m is not None
@@ -480,11 +478,11 @@ def from_image(path, pixel_size_m, height_map_path=None, height_scale_m: float =
     h = None
     if height_map_path is not None:
         if not (height_scale_m > 0):
-            raise SceneError(f"height_scale_m = {height_scale_m!r} is not allowed with a height map; it must be "
+            raise InputError(f"height_scale_m = {height_scale_m!r} is not allowed with a height map; it must be "
                              "> 0 metres")
         hm = to_unit_float(read_image(height_map_path))
         if hm.shape != img.shape:
-            raise SceneError(f"height map {height_map_path} has shape {hm.shape}; it must match the image "
+            raise InputError(f"height map {height_map_path} has shape {hm.shape}; it must match the image "
                              f"{path} shape {img.shape}")
         h = hm * np.float32(height_scale_m)
     return ImageScene(img, pixel_size_m, h, name=Path(path).stem)

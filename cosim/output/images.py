@@ -27,13 +27,10 @@ import numpy as np
 import tifffile
 
 from microservo.cosim.output.files import atomic_write_with
+from microservo.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm", ".ppm")
 _TIFF = (".tif", ".tiff")
-
-
-class ImageIOError(ValueError):
-    """A sequence or image that cannot be read or written (the message names the file and the problem)."""
 
 
 def _natural_key(name: str):
@@ -49,7 +46,7 @@ def _to_grey(arr: np.ndarray, path: Path, bgr: bool) -> np.ndarray:
         code = {(3, True): cv2.COLOR_BGR2GRAY, (4, True): cv2.COLOR_BGRA2GRAY,
                 (3, False): cv2.COLOR_RGB2GRAY, (4, False): cv2.COLOR_RGBA2GRAY}[(arr.shape[2], bgr)]
         return cv2.cvtColor(np.ascontiguousarray(arr), code)
-    raise ImageIOError(f"{path}: image of shape {arr.shape} is not allowed; it must be grey (H, W) or colour "
+    raise InputError(f"{path}: image of shape {arr.shape} is not allowed; it must be grey (H, W) or colour "
                        "(H, W, 3|4)")
 
 
@@ -58,7 +55,7 @@ def _read_tiff_pages(path: Path) -> list[np.ndarray]:
         with tifffile.TiffFile(path) as tif:
             pages = [p.asarray() for p in tif.pages]
     except Exception as exc:  # tifffile raises many types for a corrupt file
-        raise ImageIOError(f"{path}: cannot be read as a TIFF ({exc})") from None
+        raise InputError(f"{path}: cannot be read as a TIFF ({exc})") from None
     frames = []
     for page in pages:
         if page.ndim == 3 and page.shape[2] not in (3, 4):  # a stack stored in one page: (N, H, W)
@@ -66,7 +63,7 @@ def _read_tiff_pages(path: Path) -> list[np.ndarray]:
         else:
             frames.append(_to_grey(page, path, bgr=False))
     if not frames:
-        raise ImageIOError(f"{path}: the TIFF holds no pages")
+        raise InputError(f"{path}: the TIFF holds no pages")
     return frames
 
 
@@ -74,10 +71,10 @@ def _read_other(path: Path) -> np.ndarray:
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
-        raise ImageIOError(f"{path}: cannot be read ({exc.strerror})") from None
+        raise InputError(f"{path}: cannot be read ({exc.strerror})") from None
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
-        raise ImageIOError(f"{path}: cannot be decoded as an image (corrupt or not a {path.suffix} file)")
+        raise InputError(f"{path}: cannot be decoded as an image (corrupt or not a {path.suffix} file)")
     return _to_grey(img, path, bgr=True)
 
 
@@ -85,7 +82,7 @@ def read_image(path) -> np.ndarray:
     """One grey image (2-D, file dtype); for a TIFF its first page."""
     p = Path(path)
     if not p.is_file():
-        raise ImageIOError(f"{p}: no such image file")
+        raise InputError(f"{p}: no such image file")
     return _read_tiff_pages(p)[0] if p.suffix.lower() in _TIFF else _read_other(p)
 
 
@@ -93,10 +90,10 @@ def _check_same(frames: list[np.ndarray], names: list[str]) -> None:
     ref = frames[0]
     for f, n in zip(frames, names):
         if f.shape != ref.shape:
-            raise ImageIOError(f"{n}: frame size {f.shape[1]}×{f.shape[0]} px differs from {names[0]}'s "
+            raise InputError(f"{n}: frame size {f.shape[1]}×{f.shape[0]} px differs from {names[0]}'s "
                                f"{ref.shape[1]}×{ref.shape[0]} px; all frames must have one size")
         if f.dtype != ref.dtype:
-            raise ImageIOError(f"{n}: pixel type {f.dtype} differs from {names[0]}'s {ref.dtype}; "
+            raise InputError(f"{n}: pixel type {f.dtype} differs from {names[0]}'s {ref.dtype}; "
                                "all frames must have one pixel type")
 
 
@@ -116,7 +113,7 @@ def read_frames(path) -> list[np.ndarray]:
 
     Raises
     ------
-    ImageIOError
+    InputError
         Missing path, a folder without image files, a file that cannot be decoded,
         or frames of mixed size or pixel type.
     """
@@ -125,7 +122,7 @@ def read_frames(path) -> list[np.ndarray]:
         files = sorted((f for f in p.iterdir() if f.is_file() and not f.name.startswith(".")
                         and f.suffix.lower() in IMAGE_SUFFIXES), key=lambda f: _natural_key(f.name))
         if not files:
-            raise ImageIOError(f"{p}: the folder holds no image files ({', '.join(IMAGE_SUFFIXES)})")
+            raise InputError(f"{p}: the folder holds no image files ({', '.join(IMAGE_SUFFIXES)})")
         frames, names = [], []
         for f in files:
             pages = _read_tiff_pages(f) if f.suffix.lower() in _TIFF else [_read_other(f)]
@@ -135,7 +132,7 @@ def read_frames(path) -> list[np.ndarray]:
         frames = _read_tiff_pages(p) if p.suffix.lower() in _TIFF else [_read_other(p)]
         names = [f"{p.name} page {i}" for i in range(len(frames))]
     else:
-        raise ImageIOError(f"{p}: no such file or folder; give a folder of images or a multi-page TIFF")
+        raise InputError(f"{p}: no such file or folder; give a folder of images or a multi-page TIFF")
     _check_same(frames, names)
     return frames
 
@@ -147,14 +144,14 @@ def to_unit_float(image: np.ndarray) -> np.ndarray:
         return a.astype(np.float32) / np.float32(np.iinfo(a.dtype).max)
     a = a.astype(np.float32)
     if not np.all(np.isfinite(a)) or a.min() < 0 or a.max() > 1:
-        raise ImageIOError("float image values are not allowed outside [0, 1]; scale the image first")
+        raise InputError("float image values are not allowed outside [0, 1]; scale the image first")
     return a
 
 
 def _check_image(image, what: str) -> np.ndarray:
     a = np.asarray(image)
     if a.ndim != 2 or a.dtype not in (np.uint8, np.uint16):
-        raise ImageIOError(f"{what} of shape {a.shape} and dtype {a.dtype} is not allowed; it must be a 2-D "
+        raise InputError(f"{what} of shape {a.shape} and dtype {a.dtype} is not allowed; it must be a 2-D "
                            "uint8 or uint16 image")
     return a
 
@@ -169,10 +166,10 @@ def write_image(path, image) -> Path:
     elif suffix == ".png":
         ok, buf = cv2.imencode(".png", a)
         if not ok:
-            raise ImageIOError(f"{p}: PNG encoding failed")
+            raise InputError(f"{p}: PNG encoding failed")
         atomic_write_with(p, lambda tmp: buf.tofile(tmp))
     else:
-        raise ImageIOError(f"{p}: suffix {p.suffix!r} is not allowed; use .png, .tif or .tiff")
+        raise InputError(f"{p}: suffix {p.suffix!r} is not allowed; use .png, .tif or .tiff")
     return p
 
 
@@ -182,7 +179,7 @@ def write_frames(path, frames, prefix: str = "frame_") -> Path:
     p = Path(path)
     arrs = [_check_image(f, f"frame {i}") for i, f in enumerate(frames)]
     if not arrs:
-        raise ImageIOError("frames is empty; give at least one frame")
+        raise InputError("frames is empty; give at least one frame")
     _check_same(arrs, [f"frame {i}" for i in range(len(arrs))])
     if p.suffix.lower() in _TIFF:
         def write(tmp):

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim import scenario as scenario_mod
-from microservo.cosim.output.files import atomic_write_text, save_figure, write_csv, write_json
 from microservo.cosim.loop.master import Run
 from microservo.cosim.metrics import step_metrics
+from microservo.cosim.output.files import atomic_write_text, save_figure, write_csv, write_json
 
 
 def object_pixel_um(run: Run) -> float:

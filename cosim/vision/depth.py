@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim.output.files import atomic_write_bytes, write_json
-from microservo.cosim.vision.focus import StackInputError
+from microservo.errors import InputError
 
 INTERPOLATIONS: tuple[str, ...] = ("gaussian", "parabolic", "argmax")
 
@@ -110,20 +110,20 @@ class DepthMap:
 def check_z_positions(z_m, n_frames: int, *, name: str = "z_m") -> np.ndarray:
     """Validate stage positions of a stack: length ``n_frames``, finite, strictly increasing.
 
-    Raises :class:`microservo.cosim.vision.focus.StackInputError` naming a wrong length or a step of zero
+    Raises :class:`microservo.cosim.vision.InputError` naming a wrong length or a step of zero
     or negative size (with the index where it occurs).
     """
     z = np.asarray(z_m, dtype=float).ravel()
     if z.size != n_frames:
-        raise StackInputError(
+        raise InputError(
             f"{name}: has {z.size} z value{'s' if z.size != 1 else ''} but the stack has "
             f"{n_frames} frames; give one z per frame")
     if not np.isfinite(z).all():
-        raise StackInputError(f"{name}: contains NaN or infinite values")
+        raise InputError(f"{name}: contains NaN or infinite values")
     steps = np.diff(z)
     if steps.size and (steps <= 0).any():
         i = int(np.argmax(steps <= 0))
-        raise StackInputError(
+        raise InputError(
             f"{name}: step {i} -> {i + 1} is {steps[i]:.6g} m (z {z[i]:.6g} -> {z[i + 1]:.6g}); "
             "z must increase strictly from frame to frame (step > 0)")
     return z
@@ -133,7 +133,7 @@ def uniform_z_positions(n_frames: int, step_m: float, start_m: float = 0.0) -> n
     """``z_k = start + k step`` for k = 0..n-1; the step must be positive and finite."""
     step = float(step_m)
     if not np.isfinite(step) or step <= 0:
-        raise StackInputError(f"z step = {step_m!r} m: must be a positive, finite length")
+        raise InputError(f"z step = {step_m!r} m: must be a positive, finite length")
     return start_m + step * np.arange(int(n_frames), dtype=float)
 
 
@@ -187,24 +187,24 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     31.0
     """
     if interpolation not in INTERPOLATIONS:
-        raise StackInputError(
+        raise InputError(
             f"interpolation={interpolation!r}: allowed: {', '.join(INTERPOLATIONS)}")
     f = np.asarray(measures)
     if f.ndim == 2:
         f = f[None]
     if f.ndim != 3:
-        raise StackInputError(f"measures: shape {f.shape} is not (K, H, W)")
+        raise InputError(f"measures: shape {f.shape} is not (K, H, W)")
     k = f.shape[0]
     if k < 3:
-        raise StackInputError(
+        raise InputError(
             f"stack: has {k} image{'s' if k != 1 else ''}; depth from focus needs at least 3 "
             "frames (a peak between two neighbours)")
     if not np.isfinite(f).all():
-        raise StackInputError("measures: contain NaN or infinite values")
+        raise InputError("measures: contain NaN or infinite values")
     if min_contrast is None:
         min_contrast = DEFAULT_MIN_CONTRAST.get(method, FALLBACK_MIN_CONTRAST)
     if not (np.isfinite(min_contrast) and min_contrast >= 1.0):
-        raise StackInputError(f"min_contrast={min_contrast!r}: must be a finite number >= 1")
+        raise InputError(f"min_contrast={min_contrast!r}: must be a finite number >= 1")
     z = check_z_positions(z_m, k)
     f = f.astype(np.float32, copy=False)
 
@@ -217,7 +217,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     reliable = interior & (contrast >= min_contrast) & (peak > min_peak)
     b = int(border_px)
     if b < 0:
-        raise StackInputError(f"border_px={border_px!r}: must be >= 0 pixels")
+        raise InputError(f"border_px={border_px!r}: must be >= 0 pixels")
     if b:
         reliable[:b] = reliable[-b:] = False
         reliable[:, :b] = reliable[:, -b:] = False
@@ -262,7 +262,7 @@ def depth_errors(depth_m, truth_m, mask=None) -> dict:
     d = np.asarray(depth_m, float)
     t = np.asarray(truth_m, float)
     if d.shape != t.shape:
-        raise StackInputError(f"truth_m: shape {t.shape} differs from the depth map's {d.shape}")
+        raise InputError(f"truth_m: shape {t.shape} differs from the depth map's {d.shape}")
     m = np.isfinite(d) & np.isfinite(t)
     if mask is not None:
         m &= np.asarray(mask, bool)

@@ -49,15 +49,13 @@ import cv2
 import numpy as np
 import scipy.fft
 
+from microservo.errors import InputError
+
 METHODS: tuple[str, ...] = ("fft", "tenengrad", "variance", "normalized_variance", "sml")
 
 #: Default lower band edge of the ``"fft"`` measure in DFT bins of the window: the
 #: Hann window's main lobe is 2 bins wide, so bins below 2 still hold leaked DC.
 DEFAULT_F_LO_BINS = 2.0
-
-
-class StackInputError(ValueError):
-    """Bad focal stack, window, band or z list; the message names the field and value."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +85,7 @@ def as_stack(stack, *, min_frames: int = 1, name: str = "stack") -> np.ndarray:
     """Validate a focal stack and return it as a float32 array of shape (K, H, W).
 
     Accepts a (K, H, W) array, a single (H, W) image (K = 1), or a sequence of 2-D
-    images of one size. Raises :class:`StackInputError` for fewer than ``min_frames``
+    images of one size. Raises :class:`InputError` for fewer than ``min_frames``
     images, images of different sizes, non-2-D images or non-finite grey levels.
     """
     if isinstance(stack, np.ndarray):
@@ -95,52 +93,52 @@ def as_stack(stack, *, min_frames: int = 1, name: str = "stack") -> np.ndarray:
         if arr.ndim == 2:
             arr = arr[None]
         if arr.ndim != 3:
-            raise StackInputError(
+            raise InputError(
                 f"{name}: shape {arr.shape} is not an image (H, W) or a stack (K, H, W)")
     else:
         frames = [np.asarray(f) for f in stack]
         for i, f in enumerate(frames):
             if f.ndim != 2:
-                raise StackInputError(
+                raise InputError(
                     f"{name}: frame {i} has shape {f.shape}; each frame must be a 2-D grey image")
         shapes = sorted({f.shape for f in frames})
         if len(shapes) > 1:
             first = frames[0].shape
             bad = next(i for i, f in enumerate(frames) if f.shape != first)
-            raise StackInputError(
+            raise InputError(
                 f"{name}: images of different sizes: frame 0 is {first[1]}x{first[0]} px but "
                 f"frame {bad} is {frames[bad].shape[1]}x{frames[bad].shape[0]} px; all frames "
                 "of a focal stack must have one size")
         arr = np.stack(frames) if frames else np.empty((0, 0, 0))
     k = arr.shape[0]
     if k < min_frames:
-        raise StackInputError(
+        raise InputError(
             f"{name}: has {k} image{'s' if k != 1 else ''}; at least {min_frames} are needed")
     if arr.shape[1] < 1 or arr.shape[2] < 1:
-        raise StackInputError(f"{name}: frames of shape {arr.shape[1:]} are empty")
+        raise InputError(f"{name}: frames of shape {arr.shape[1:]} are empty")
     if arr.dtype.kind == "c":
-        raise StackInputError(f"{name}: complex grey levels (dtype {arr.dtype}) are not allowed")
+        raise InputError(f"{name}: complex grey levels (dtype {arr.dtype}) are not allowed")
     out = np.ascontiguousarray(arr, dtype=np.float32)
     if not np.isfinite(out).all():
-        raise StackInputError(f"{name}: contains NaN or infinite grey levels")
+        raise InputError(f"{name}: contains NaN or infinite grey levels")
     return out
 
 
 def _check_window(window_px, shape_hw) -> int:
     if isinstance(window_px, bool) or int(window_px) != window_px:
-        raise StackInputError(f"window_px={window_px!r}: must be an integer number of pixels")
+        raise InputError(f"window_px={window_px!r}: must be an integer number of pixels")
     w = int(window_px)
     if w < 3 or w % 2 == 0:
-        raise StackInputError(f"window_px={w}: must be an odd integer >= 3 (the window is centred on a pixel)")
+        raise InputError(f"window_px={w}: must be an odd integer >= 3 (the window is centred on a pixel)")
     if w > min(shape_hw):
-        raise StackInputError(
+        raise InputError(
             f"window_px={w}: larger than the image ({shape_hw[1]}x{shape_hw[0]} px)")
     return w
 
 
 def _check_method(method: str) -> str:
     if method not in METHODS:
-        raise StackInputError(f"method={method!r}: unknown focus measure; allowed: {', '.join(METHODS)}")
+        raise InputError(f"method={method!r}: unknown focus measure; allowed: {', '.join(METHODS)}")
     return method
 
 
@@ -175,18 +173,18 @@ def fft_band(window_px: int, optics=None, band_cyc_per_px=None) -> tuple[float, 
         try:
             lo, hi = (float(v) for v in band_cyc_per_px)
         except (TypeError, ValueError):
-            raise StackInputError(
+            raise InputError(
                 f"band_cyc_per_px={band_cyc_per_px!r}: must be a pair (f_lo, f_hi) in cycles/pixel") from None
         if not (0.0 <= lo < hi):
-            raise StackInputError(
+            raise InputError(
                 f"band_cyc_per_px=({lo}, {hi}): need 0 <= f_lo < f_hi (cycles/pixel)")
         if hi > limit + 1e-12:
             why = "Nyquist 0.5" if limit == nyquist else f"the optical cutoff 2 NA/lambda = {f_c:.4f}"
-            raise StackInputError(
+            raise InputError(
                 f"band_cyc_per_px=({lo}, {hi}): f_hi must not exceed {why} cycles/pixel "
                 "(beyond it a pixel holds only noise)")
     if hi <= lo:
-        raise StackInputError(
+        raise InputError(
             f"fft band ({lo:.4f}, {hi:.4f}) cycles/pixel is empty for window_px={window_px} "
             "(the optical cutoff is below the lowest usable DFT bin); use a larger window")
     return float(lo), float(hi)
@@ -326,7 +324,7 @@ def focus_measure_patches(stack, method: str = "fft", *, window_px: int = 15, st
     w = _check_window(window_px, arr.shape[1:])
     s = max(1, w // 2) if stride_px is None else int(stride_px)
     if s < 1:
-        raise StackInputError(f"stride_px={stride_px!r}: must be a positive integer")
+        raise InputError(f"stride_px={stride_px!r}: must be a positive integer")
     h_img, w_img = arr.shape[1:]
     n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
     out = np.empty((arr.shape[0], n_rows, n_cols), np.float32)
@@ -420,12 +418,12 @@ def region_focus_measure(image, method: str = "fft", *, optics=None, band_cyc_pe
     """
     arr = as_stack(image, name="image")
     if arr.shape[0] != 1:
-        raise StackInputError(f"image: shape {np.shape(image)} is not one 2-D region")
+        raise InputError(f"image: shape {np.shape(image)} is not one 2-D region")
     _check_method(method)
     region = arr[0]
     side = min(region.shape)
     if side < 3:
-        raise StackInputError(f"image: region {region.shape[1]}x{region.shape[0]} px is smaller than 3x3")
+        raise InputError(f"image: region {region.shape[1]}x{region.shape[0]} px is smaller than 3x3")
     if method == "fft":
         w = side if side % 2 else side - 1
         r0, c0 = (region.shape[0] - w) // 2, (region.shape[1] - w) // 2

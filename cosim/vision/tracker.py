@@ -76,8 +76,9 @@ import cv2
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
+from microservo.errors import TrackerError
 
-__all__ = ["SSDTracker", "TrackResult", "TrackerError", "FlatTemplateError", "apply_deadband"]
+__all__ = ["SSDTracker", "TrackResult", "TrackerError", "TrackerError", "apply_deadband"]
 
 # Extra pixels around the integer-shift footprint of a window, per side: one for
 # the bilinear neighbours of sub-pixel samples, one of slack for LK's last half pixel.
@@ -90,14 +91,6 @@ _LK_FIRST_ITERATIONS = 3
 # above ``lost_residual``, says the prediction is not within LK's reliable reach: the coarse search
 # takes over at once (one iteration spent, not three).
 _LK_FIRST_STEP_PX = 1.0
-
-
-class TrackerError(ValueError):
-    """Bad input to the tracker: a parameter, a frame, or a feature position."""
-
-
-class FlatTemplateError(TrackerError):
-    """A template at a requested position has too little texture to be tracked."""
 
 
 @dataclass(frozen=True)
@@ -315,7 +308,7 @@ class SSDTracker:
 
         Raises
         ------
-        FlatTemplateError
+        TrackerError
             A given point's template has less texture than ``min_texture``.
         TrackerError
             Too many points, a point too close to the border, a bad frame.
@@ -384,13 +377,13 @@ class SSDTracker:
         for c in (corners.reshape(-1, 2) if corners is not None else []):
             try:
                 self._cut(f, len(chosen), c)
-            except FlatTemplateError:
+            except TrackerError:
                 continue
             chosen.append(c)
             if len(chosen) == n:
                 break
         if not chosen:
-            raise FlatTemplateError(f"no corner in the {wid}x{hgt} frame has texture >= "
+            raise TrackerError(f"no corner in the {wid}x{hgt} frame has texture >= "
                                     f"min_texture={self.min_texture:g} (grey/px)^2 for a "
                                     f"{self.template_size}x{self.template_size} template")
         return np.array(chosen, dtype=float)
@@ -406,7 +399,7 @@ class SSDTracker:
         gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
         lam = structure_tensor_min_eig(gx, gy)
         if lam < self.min_texture:
-            raise FlatTemplateError(
+            raise TrackerError(
                 f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px has too little texture to track: the "
                 f"smaller structure-tensor eigenvalue of its {t}x{t} template is {lam:.3g} (grey/px)^2, "
                 f"min_texture={self.min_texture:g} is required")
