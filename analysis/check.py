@@ -30,6 +30,13 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+import tomli_w
+
+from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.output.files import atomic_write_text
+from microservo.cosim.output.run import run_and_write
+from microservo.cosim.output.terminal import format_table
+from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
 
 #: Named scenarios as overrides of the defaults (the paper's 100X step): the paper's four
@@ -85,8 +92,6 @@ def default_baseline_path() -> Path:
 
 def scenario_of(name: str):
     """The built-in scenario ``name`` (a validated ``microservo.cosim.scenario.Scenario``)."""
-    from microservo.cosim import scenario as scenario_mod
-
     if name not in BUILTIN_SCENARIOS:
         raise InputError(f"scenario {name!r}: unknown; built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}")
     return scenario_mod.load(None, list(BUILTIN_SCENARIOS[name]))
@@ -94,15 +99,11 @@ def scenario_of(name: str):
 
 def scenario_hash(scenario) -> str:
     """SHA-256 (hex) of the resolved scenario's TOML (every key, defaults filled in)."""
-    from microservo.cosim import scenario as scenario_mod
-
     return hashlib.sha256(scenario_mod.dumps(scenario).encode("utf-8")).hexdigest()
 
 
 def resolved_of(scenario) -> dict:
     """The resolved scenario as plain TOML data (every key, defaults filled in)."""
-    from microservo.cosim import scenario as scenario_mod
-
     return tomllib.loads(scenario_mod.dumps(scenario))
 
 
@@ -165,31 +166,19 @@ def _num(v) -> float:
 
 def measure(name: str) -> Measurement:
     """Run the built-in scenario ``name`` and collect its metrics (thermal ones when it has growth)."""
-    from microservo.cosim.loop.master import run_scenario
-    from microservo.cosim.output.run import summarize
-
     sc = scenario_of(name)
-    run = run_scenario(sc)
-    summary = summarize(run)
-    if sc.thermal.dT_K > 0 and sc.thermal.compare_encoder_only:
-        from microservo.cosim.loop.thermal import thermal_summary
-
-        summary["thermal"] = thermal_summary(run, summary["object_pixel_um"])
-    return Measurement(name, sc, metrics_of(summary), summary, run)
+    res = run_and_write(sc, None)
+    return Measurement(name, sc, metrics_of(res.summary), res.summary, res.run)
 
 
 def measure_all(names: Sequence[str], progress: bool = False) -> dict[str, Measurement]:
+    """:func:`measure` of each name, with a progress bar."""
     out = {}
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(names), desc="check", unit="scenario", leave=False)
+    bar = progress_bar(len(names), "check", "scenario", enabled=progress)
     for n in names:
         out[n] = measure(n)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+        bar.update(1)
+    bar.close()
     return out
 
 
@@ -358,8 +347,6 @@ def _fmt(v: float) -> str:
 
 
 def format_rows(rows: Sequence[Row]) -> str:
-    from microservo.cosim.output.terminal import format_table
-
     return format_table(["scenario", "metric", "baseline", "measured", "tolerance", "ok"],
                         [[r.scenario, r.metric, r.baseline, r.measured, f"±{r.tolerance:g}", "ok" if r.ok else "FAIL"]
                          for r in rows])
@@ -368,8 +355,6 @@ def format_rows(rows: Sequence[Row]) -> str:
 def render_baseline(measurements: dict[str, Measurement], tolerances: dict | None = None,
                     reasons: dict | None = None) -> str:
     """The baseline file's text (TOML): header, tolerances with reasons, one table per scenario."""
-    import tomli_w
-
     tolerances = {k: v for k, (v, _) in DEFAULT_TOLERANCES.items()} | dict(tolerances or {})
     reasons = {k: w for k, (_, w) in DEFAULT_TOLERANCES.items()} | {k: w for k, w in (reasons or {}).items() if w}
     data = {
@@ -396,6 +381,4 @@ def render_baseline(measurements: dict[str, Measurement], tolerances: dict | Non
 def write_baseline(path: str | Path, measurements: dict[str, Measurement], tolerances: dict | None = None,
                    reasons: dict | None = None) -> Path:
     """Write the baseline atomically (``microservo.cosim.output.files.atomic_write_text``)."""
-    from microservo.cosim.output.files import atomic_write_text
-
     return atomic_write_text(path, render_baseline(measurements, tolerances, reasons))

@@ -50,11 +50,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from microservo.analysis import design as dz
+from microservo.cosim import components
+from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.loop.master import run_scenario
 from microservo.cosim.metrics import settling_band_px, step_metrics
+from microservo.cosim.output.run import summarize
+from microservo.cosim.output.terminal import format_table as _fmt
+from microservo.cosim.output.terminal import progress as progress_bar
+from microservo.cosim.paper_table import OBJECTIVES
 from microservo.errors import InputError
+from microservo.fmus.axes import AXIS_INDEX
 
 #: The paper's four objectives (Table 1 order).
-PAPER_OBJECTIVES = ("20X", "100X", "200X", "500X")
 #: Seed of the co-simulated run of a comparison (the scenario's own seed is replaced).
 COMPARE_SEED = 1
 #: Damping ratio below which a settling-time difference is called ill-conditioned.
@@ -203,8 +211,8 @@ def _closing(c: Comparison, fig: str) -> list[str]:
 
 def paper_overrides(objective: str) -> list[str]:
     """The paper's scenario at ``objective``: the defaults with ``optics.objective`` set."""
-    if objective not in PAPER_OBJECTIVES:
-        raise InputError(f"objective = {objective!r}: unknown; known: {', '.join(PAPER_OBJECTIVES)}")
+    if objective not in OBJECTIVES:
+        raise InputError(f"objective = {objective!r}: unknown; known: {', '.join(OBJECTIVES)}")
     return [f"optics.objective={objective}"]
 
 
@@ -214,8 +222,6 @@ def predicted_response(scenario, n_frames: int, stage=None) -> tuple[np.ndarray,
     The loop of :func:`microservo.analysis.design.closed_loop` (eq. 15 + eq. 17, latency, stage PID
     model) for the scenario's design, stepped by ``step.px`` (:func:`microservo.analysis.design.step_response`).
     """
-    from microservo.analysis import design as dz
-
     d = dz.design_from_scenario(scenario)
     sys = dz.closed_loop(d, stage)
     t, y = dz.step_response(sys, dz.design_matrices(d).J, d.T_s, float(scenario.step.px), n_frames=n_frames - 1)
@@ -263,18 +269,15 @@ def diagnose(run) -> dict:
     (px) -- the scale at which it can move a band crossing by a frame -- or, for
     saturation, when any clamp or flag occurred.
     """
-    from microservo.cosim.loop.master import AXIS_INDEX, build_optics, scenario_stage_params
-    from microservo.fmus.stage import StageFMU
-
     sc = run.scenario
     c = sc.controller
     T = 1.0 / sc.run.frame_rate_hz
     step = float(np.hypot(*run.step_vector_px))
     band = settling_band_px(step, c.deadband_px)
-    pix_m = float(build_optics(sc).object_pixel_m[0])
-    with StageFMU(scenario_stage_params(sc)) as stage:
+    pix_m = float(components.build_optics(sc).object_pixel_m[0])
+    with components.build_stage(sc) as stage:
         p = {k: v.start for k, v in stage.parameters().items()}
-    p.update(scenario_stage_params(sc))
+    p.update(components.stage_params(sc))
     lin = [d for d in c.dofs if d != "theta"]
     cols = [c.dofs.index(d) for d in lin]
     u = run.vision.command[:, cols] if cols else np.zeros((len(run.vision.t_s), 0))
@@ -338,10 +341,6 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
     run : microservo.cosim.loop.master.Run, optional
         An already computed run of the same scenario with seed 1 (saves the run).
     """
-    from microservo.analysis import design as dz
-    from microservo.cosim.loop.master import run_scenario
-    from microservo.cosim.output.run import summarize
-
     sc = scenario.replace(run__seed=COMPARE_SEED)
     run = run_scenario(sc) if run is None else run
     summary = summarize(run)
@@ -370,8 +369,6 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
 
 def attribute(c: Comparison, scenario, mechanisms: Iterable[str] = tuple(ABLATIONS)) -> Comparison:
     """Re-run ``scenario`` without each mechanism; the figures of each run go into ``c.ablations``."""
-    from microservo.cosim.loop.master import run_scenario
-
     out = {}
     sc = scenario.replace(run__seed=COMPARE_SEED)
     for m in mechanisms:
@@ -384,15 +381,12 @@ def attribute(c: Comparison, scenario, mechanisms: Iterable[str] = tuple(ABLATIO
     return dataclasses.replace(c, ablations=out)
 
 
-def compare_paper(objectives: Sequence[str] = PAPER_OBJECTIVES, overrides: Sequence[str] = (), ablate: bool = False,
+def compare_paper(objectives: Sequence[str] = OBJECTIVES, overrides: Sequence[str] = (), ablate: bool = False,
                   progress: bool = False) -> list[Comparison]:
     """:func:`compare` for the paper's scenario at each objective (plus ``overrides``)."""
-    from microservo.analysis import design as dz
-    from microservo.cosim import scenario as scenario_mod
-
     out, stage = [], None
     it = list(objectives)
-    bar = _bar(len(it), "prediction vs co-simulation", progress)
+    bar = progress_bar(len(it), "prediction vs co-simulation", "run", enabled=progress)
     for obj in it:
         sc = scenario_mod.load(None, [*paper_overrides(obj), *overrides])
         stage = dz.stage_for(dz.design_from_scenario(sc)) if stage is None else stage
@@ -420,12 +414,9 @@ def sweep_duration_s(latency_frames: int) -> float:
 def sweep(objectives: Sequence[str] = SWEEP_OBJECTIVES, cases: Sequence[dict] = SWEEP_CASES, ablate: bool = True,
           progress: bool = False) -> list[Comparison]:
     """:func:`compare` over objective x case (``latency_frames``, ``l``), with :func:`attribute` when ``ablate``."""
-    from microservo.analysis import design as dz
-    from microservo.cosim import scenario as scenario_mod
-
     out, stage = [], None
     jobs = [(o, c) for o in objectives for c in cases]
-    bar = _bar(len(jobs), "latency/gain sweep", progress)
+    bar = progress_bar(len(jobs), "latency/gain sweep", "run", enabled=progress)
     for obj, case in jobs:
         d = int(case.get("latency_frames", 0))
         ov = [*paper_overrides(obj), f"controller.latency_frames={d}", f"controller.l={float(case.get('l', 0.02))}",
@@ -436,22 +427,6 @@ def sweep(objectives: Sequence[str] = SWEEP_OBJECTIVES, cases: Sequence[dict] = 
         bar.update(1)
     bar.close()
     return out
-
-
-class _NoBar:
-    def update(self, n):
-        pass
-
-    def close(self):
-        pass
-
-
-def _bar(total: int, desc: str, progress: bool):
-    if not progress:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="run", leave=False)
 
 
 TABLE_HEADERS = ["case", "status", "pred settle s", "cosim settle s", "Δ s", "pred OS %", "cosim OS %", "Δ %-pt",
@@ -470,41 +445,6 @@ def table_rows(comparisons: Sequence[Comparison]) -> list[list]:
 
 def format_table(comparisons: Sequence[Comparison]) -> str:
     """Fixed-width text table, one line per comparison."""
-    from microservo.cosim.output.terminal import format_table as _fmt
-
     return _fmt(TABLE_HEADERS, table_rows(comparisons))
 
 
-def plot_comparisons(comparisons: Sequence[Comparison], path, title: str) -> None:
-    """One panel per comparison: predicted (line) and co-simulated (markers) displacement,
-    the settling band and both settling times. PNG, written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from microservo.cosim.output.files import save_figure
-
-    n = len(comparisons)
-    cols = min(n, 4)
-    rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
-    for ax, c in zip(axes.ravel(), comparisons):
-        ax.axhspan(c.step_px - c.band_px, c.step_px + c.band_px, color="0.88")
-        ax.plot(c.t_s, c.predicted_px, "-x", ms=3.5, color="C0", lw=1.2, label="predicted (python-control)")
-        ax.plot(c.t_s, c.cosim_px, "o", ms=2.5, color="C3", label="co-simulated (seed 1)")
-        for v, col in ((c.predicted.settling_time_s, "C0"), (c.cosim.settling_time_s, "C3")):
-            if math.isfinite(v):
-                ax.axvline(v, color=col, ls="--", lw=0.9)
-        parted = c.parted()
-        ax.set_title(c.label + ("" if not parted else "  (parts: " + ", ".join(parted) + ")"), fontsize=8)
-        ax.set_xlabel("time [s]", fontsize=8)
-        ax.set_ylabel("displacement [px]", fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    for ax in axes.ravel()[n:]:
-        ax.set_visible(False)
-    axes[0, 0].legend(fontsize=6, loc="lower right")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path)

@@ -49,29 +49,26 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from microservo.analysis import models
-from microservo.cosim.output.files import save_figure
-from microservo.cosim.scenario import TABLE1_Q as _SCENARIO_TABLE1_Q
-from microservo.cosim.scenario import ControllerSection as _ScenarioController
+from microservo.analysis import models, stage_model
+from microservo.controllers.jacobian import stage_jacobian
+from microservo.controllers.law import ControlledActiveVision, gain_matrix, image_space_weight
+from microservo.cosim import components
+from microservo.cosim.microscope import optics
+from microservo.cosim.output.terminal import format_table as _format_table
+from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
+from microservo.cosim.scenario import ControllerSection
 from microservo.errors import InputError
 
 #: Vision period (s): the paper closes the loop at the 30 Hz frame rate.
 T_DEFAULT_S = 1.0 / 30.0
-#: Table 1's experimentally tuned diagonal of Q (1/px^2) per objective (the scenario schema's copy).
-TABLE1_Q = dict(_SCENARIO_TABLE1_Q)
 #: How ``l`` is read: "image" (the scenario's and the master's reading): ``L = l J^T J``
 #: (``microservo.controllers.law.image_space_weight``, l in s^2, the command weighed by the image
 #: motion it causes); "stage": L itself in px^2 s^2/m^2 (times the identity if scalar).
 L_SPACES = ("image", "stage")
 #: Default weight and its reading: the scenario schema's (``microservo.cosim.scenario``), so that
 #: ``analyze`` predicts what ``run`` simulates. p = l/(T^2 q + l) at every objective.
-DEFAULT_L = float(_ScenarioController().l)
+DEFAULT_L = float(ControllerSection().l)
 DEFAULT_L_SPACE = "image"
-#: The earlier provisional stage-space choice, L = 1e8 px^2 s^2/m^2 (p(20X) ~ 0.02,
-#: deadbeat-like elsewhere); kept for comparison (``l_space="stage"``).
-STAGE_SPACE_L = 1.0e8
-#: Objectives of the paper, in Table 1's order.
-OBJECTIVES = ("20X", "100X", "200X", "500X")
 #: preflight thresholds: below these margins a design is reported as a problem.
 MIN_GAIN_MARGIN_DB = 3.0
 MIN_PHASE_MARGIN_DEG = 20.0
@@ -147,8 +144,6 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     x/y translation their positions do not enter J, so they sit at the image centre;
     with theta they are spread on a ring of ``AUTO_FEATURE_RING_PX`` around it.
     """
-    from microservo.cosim.loop.master import scenario_stage_params
-
     c = scenario.controller
     pts = scenario.features.points_px
     if pts:
@@ -165,20 +160,11 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
         objective=objective or scenario.optics.objective,
         q=c.q, l=c.l, l_space="image", latency_frames=int(c.latency_frames), features_px=features,
         dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
-        step_px=float(scenario.step.px) or 50.0, stage_params=dict(scenario_stage_params(scenario)),
+        step_px=float(scenario.step.px) or 50.0, stage_params=dict(components.stage_params(scenario)),
     )
 
 
-def objective_names() -> list[str]:
-    """Names of the objectives the optics catalogue knows."""
-    from microservo.cosim.microscope import optics
-
-    return list(optics.catalog())
-
-
 def _optics(name: str):
-    from microservo.cosim.microscope import optics
-
     names = list(optics.catalog())
     if name not in names:
         raise InputError(f"objective = {name!r}: unknown objective; known: {', '.join(names)}")
@@ -216,9 +202,6 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
     Q positive semi-definite and L positive definite are checked by
     ``microservo.controllers.law.ControlledActiveVision`` (its ``InputError`` propagates).
     """
-    from microservo.controllers.jacobian import stage_jacobian
-    from microservo.controllers.law import ControlledActiveVision, gain_matrix
-
     opt = _optics(design.objective)
     if design.features_px is None:
         w, h = opt.image_size
@@ -234,8 +217,6 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
         raise InputError(f"q: no Table 1 value for objective {design.objective!r}; give Q explicitly")
     Q = _weight(q, m2, "Q", "1/px^2")
     if design.l_space == "image":
-        from microservo.controllers.law import image_space_weight
-
         l = np.asarray(design.l, dtype=float)
         if l.ndim > 1 or (l.ndim == 1 and l.shape != (n,)):
             raise InputError(f"l = {design.l!r}: with l_space = 'image' it must be a number or one value per dof "
@@ -254,7 +235,6 @@ def stage_for(design: DesignInputs):
     """The discrete per-axis stage models of a design (None for the ideal integrator)."""
     if not design.stage_dynamics:
         return None
-    from microservo.analysis import stage_model
 
     return stage_model.discrete_stage_models(design.T_s, design.dofs, design.stage_params)
 
@@ -395,11 +375,17 @@ def preflight(design, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     Returns an empty list for a design that is stable with at least the given margins,
     else one sentence per problem (instability with its spectral radius, each axis
     whose gain or phase margin falls short). ``design`` is a :class:`DesignInputs` or a
-    ``microservo.cosim.scenario.Scenario`` (what ``microservo.analysis.cli.run.PREFLIGHT`` is called with).
+    :class:`~microservo.cosim.scenario.Scenario`.
     """
     if not isinstance(design, DesignInputs):
         design = design_from_scenario(design)
     return problems_of(figures(design, stage), min_gain_margin_db, min_phase_margin_deg)
+
+
+def run_preflight(scenario) -> list[str]:
+    """The check ``microservo run`` makes before a run: only a design predicted unstable is a problem
+    (thin margins are for ``analyze`` to report)."""
+    return preflight(scenario, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)
 
 
 def problems_of(f: dict, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
@@ -460,68 +446,66 @@ def table_rows(rows: Sequence[dict]) -> list[list]:
 
 def format_table(rows: Sequence[dict]) -> str:
     """A fixed-width text table of figures rows (one line per design)."""
-    from microservo.cosim.output.terminal import format_table as _fmt
-
-    return _fmt(TABLE_HEADERS, table_rows(rows))
+    return _format_table(TABLE_HEADERS, table_rows(rows))
 
 
-def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies") -> None:
-    """Pole-locus plot (matplotlib, Agg), one panel per objective: ``loci`` maps objective ->
-    (q_values, poles array from :func:`pole_locus`); poles coloured by log10 Q, unit circle
-    drawn, unstable poles ringed. Written atomically to ``path`` (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
-
-    n = len(loci)
-    cols = min(n, 2)
-    rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
-    th = np.linspace(0, 2 * np.pi, 400)
-    all_q = np.concatenate([np.asarray(q, dtype=float) for q, _ in loci.values()])
-    norm = LogNorm(vmin=max(all_q.min(), 1e-300), vmax=all_q.max())
-    sc = None
-    for ax, (name, (qs, poles)) in zip(axes.ravel(), loci.items()):
-        qq = np.repeat(np.asarray(qs, dtype=float)[:, None], poles.shape[1], axis=1)
-        ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8)
-        sc = ax.scatter(poles.real.ravel(), poles.imag.ravel(), c=qq.ravel(), norm=norm, cmap="viridis", s=9)
-        bad = np.abs(poles) >= 1.0
-        if bad.any():
-            ax.scatter(poles.real[bad], poles.imag[bad], s=40, facecolors="none", edgecolors="r", label="unstable")
-            ax.legend(fontsize=7, loc="lower left")
-        ax.set_aspect("equal")
-        ax.set_xlim(-1.15, 1.15)
-        ax.set_ylim(-1.15, 1.15)
-        ax.axhline(0, color="0.85", lw=0.5)
-        ax.axvline(0, color="0.85", lw=0.5)
-        ax.set_title(name, fontsize=10)
-        ax.set_xlabel("Re z")
-        ax.set_ylabel("Im z")
-    for ax in axes.ravel()[n:]:
-        ax.set_visible(False)
-    if sc is not None:
-        fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.8, label="Q (1/px^2)")
-    fig.suptitle(title, fontsize=10)
-    save_figure(fig, path)
+SWEEP_KEYS = ("objective", "q_per_px2", "l", "latency_frames", "spectral_radius", "stable", "settling_time_s",
+              "overshoot_pct", "gain_margin_db", "phase_margin_deg", "max_stable_latency_frames")
 
 
-def plot_steps(steps: dict, path, step_px: float) -> None:
-    """Predicted step responses: ``steps`` maps objective -> (t_s, x_px). Written atomically (PNG)."""
-    import matplotlib
+def sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics: bool = True) -> list[dict]:
+    """:func:`figures` (the :data:`SWEEP_KEYS`) of every objective x (factor x the objective's Q) x l."""
+    rows = []
+    stage = None
+    for name in objectives:
+        base = design_from_scenario(scenario, name, stage_dynamics)
+        stage = stage_for(base) if stage is None else stage
+        q0 = np.asarray(design_matrices(base).Q)
+        q_values = [f * (q0[0, 0] if np.allclose(q0, q0[0, 0] * np.eye(len(q0))) else q0) for f in q_factors]
+        for row in sweep(base, [name], q_values, l_values, stage):
+            rows.append({k: row[k] for k in SWEEP_KEYS})
+    return rows
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    styles = ["-", "--", "-.", ":"]
-    for i, (name, (t, y)) in enumerate(steps.items()):
-        ax.step(t, y, where="post", label=name, ls=styles[i % len(styles)], lw=1.6)
-    ax.axhspan(step_px * (1 - SETTLING_BAND), step_px * (1 + SETTLING_BAND), color="0.9", label="2 % band")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("feature x (px)")
-    ax.set_title(f"Predicted {step_px:g} px step response (frame times)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    save_figure(fig, path)
+@dataclass(frozen=True)
+class Analysis:
+    """What :func:`analyze` finds: ``data`` (the JSON record: per objective the :func:`figures`
+    and the preflight problems, the pole map), and for the figures ``loci`` (objective ->
+    (q_values, poles)), ``steps`` (objective -> predicted (t_s, x_px), stable designs only) and
+    ``first`` (the first objective's design inputs)."""
+
+    data: dict
+    loci: dict
+    steps: dict
+    first: DesignInputs
+
+
+def analyze(scenario, objectives, q_values, stage_dynamics: bool = True) -> Analysis:
+    """The linear analysis of ``scenario``'s design at each objective, and its pole map over ``q_values``."""
+    designs = {name: design_from_scenario(scenario, name, stage_dynamics) for name in objectives}
+    stage = stage_for(next(iter(designs.values())))
+    results, loci, steps = {}, {}, {}
+    for name, d in designs.items():
+        results[name] = figures(d, stage)
+        loci[name] = (q_values, pole_locus(d, name, q_values, stage))
+        sys = closed_loop(d, stage)
+        if results[name]["stable"]:
+            steps[name] = step_response(sys, design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
+        results[name]["preflight_problems"] = problems_of(results[name])
+    first = next(iter(designs.values()))
+    data = {
+        "tool": "microservo analyze",
+        "scenario_source": getattr(scenario, "source", None),
+        "seed": int(scenario.run.seed),
+        "T_s": first.T_s,
+        "stage_model": results[next(iter(results))]["stage_model"],
+        "settling_band": SETTLING_BAND,
+        "step_px": first.step_px,
+        "preflight_thresholds": {"min_gain_margin_db": MIN_GAIN_MARGIN_DB,
+                                 "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG},
+        "objectives": results,
+        "pole_map": {"q_values_per_px2": list(map(float, q_values)),
+                     "poles": {k: [[[float(z.real), float(z.imag)] for z in row] for row in v[1]]
+                               for k, v in loci.items()}},
+    }
+    return Analysis(data, loci, steps, first)

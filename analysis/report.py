@@ -23,15 +23,24 @@ from __future__ import annotations
 import base64
 import html
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from microservo import __version__
+from microservo.analysis import compare as cmp
+from microservo.analysis import design, plots
+from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
+from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.experiments.figure6 import dfd_experiment
+from microservo.cosim.experiments.table1 import servo_experiment
 from microservo.cosim.output.files import atomic_write_text, write_json
+from microservo.cosim.output.plots import plot_figure5, plot_thermal
+from microservo.cosim.output.run import run_and_write
+from microservo.cosim.output.terminal import progress as progress_bar
+from microservo.cosim.paper_table import OBJECTIVES, PAPER_DFD_REPEATABILITY_UM
 from microservo.errors import InputError
 
-OBJECTIVES = ("20X", "100X", "200X", "500X")
 #: Latencies of the sensitivity table (frames).
 LATENCIES = (0, 1, 2, 3)
 QUICK_THERMAL_DURATION_S = 10.0
@@ -59,30 +68,10 @@ def embed_png(path: Path, alt: str) -> str:
     return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(alt)}</figcaption></figure>'
 
 
-class _Stages:
-    """One tqdm bar over the report's stages, on stderr."""
-
-    def __init__(self, names, progress: bool):
-        self.bar = None
-        if progress:
-            from tqdm import tqdm
-            self.bar = tqdm(total=len(names), desc="report", unit="stage", file=sys.stderr)
-
-    def step(self, name: str):
-        if self.bar is not None:
-            self.bar.set_postfix_str(name)
-            self.bar.update(1)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-
-
 def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
-    from microservo.cosim.experiments.table1 import plot_figure5, servo_experiment
-
-    records = servo_experiment(out, OBJECTIVES, repeats, progress=progress)
-    fig = plot_figure5(out, OBJECTIVES)
+    servo = servo_experiment(OBJECTIVES, repeats, out=out, progress=progress)
+    records = servo.records
+    fig = plot_figure5(servo.first_runs, out / "figure5_step_responses.png")
     rows = []
     for r in records:
         p = r["paper"]
@@ -103,11 +92,9 @@ def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
 
 
 def compare_section(out: Path, progress: bool) -> tuple[dict, str, list]:
-    from microservo.analysis import compare as cmp
-
     cs = cmp.compare_paper(progress=progress)
     path = out / "prediction_vs_cosimulation.png"
-    cmp.plot_comparisons(cs, path, "Prediction (python-control, stage model) vs co-simulation (seed 1)")
+    plots.plot_comparisons(cs, path, "Prediction (python-control, stage model) vs co-simulation (seed 1)")
     body = ("<p>Predicted (python-control: eq. 15 closed by eq. 17 with the stage PID model) and co-simulated "
             "(FMU, camera, tracker; seed 1) step figures, by one definition (microservo.cosim.metrics: control.step_info on the "
             "frame samples, band max(2 %, deadband)). Tolerances: settling one vision period; overshoot the band "
@@ -117,22 +104,13 @@ def compare_section(out: Path, progress: bool) -> tuple[dict, str, list]:
 
 
 def design_section(out: Path, quick: bool) -> tuple[dict, str]:
-    from microservo.analysis import design as dz
-    from microservo.analysis.compare import paper_overrides
-    from microservo.cosim import scenario as scenario_mod
-
     q_values = np.logspace(-2, 3, 21 if quick else 41)
-    results, loci, steps, stage = {}, {}, {}, None
-    for obj in OBJECTIVES:
-        d = dz.design_from_scenario(scenario_mod.load(None, paper_overrides(obj)))
-        stage = dz.stage_for(d) if stage is None else stage
-        f = dz.figures(d, stage)
-        results[obj] = f
-        loci[obj] = (q_values, dz.pole_locus(d, obj, q_values, stage))
-        steps[obj] = dz.step_response(dz.closed_loop(d, stage), dz.design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
+    result = design.analyze(scenario_mod.load(None), OBJECTIVES, q_values)
+    results = result.data["objectives"]
     pole_png, step_png = out / "pole_map.png", out / "predicted_steps.png"
-    dz.plot_pole_map(loci, pole_png, title="Closed-loop poles as Q varies (l = 0.02 image units, no latency, stage model)")
-    dz.plot_steps(steps, step_png, 50.0)
+    plots.plot_pole_map(result.loci, pole_png,
+                        title="Closed-loop poles as Q varies (l = 0.02 image units, no latency, stage model)")
+    plots.plot_steps(result.steps, step_png, result.first.step_px, design.SETTLING_BAND)
     rows = [[o, f["q_per_px2"], f["spectral_radius"], f["min_damping"], f["rise_time_s"], f["settling_time_s"],
              f["overshoot_pct"], f["gain_margin_db"], f["phase_margin_deg"], f["max_stable_latency_frames"]]
             for o, f in results.items()]
@@ -142,51 +120,27 @@ def design_section(out: Path, quick: bool) -> tuple[dict, str]:
                           "GM dB", "PM deg", "max stable latency (frames)"], rows)
             + embed_png(pole_png, "Pole maps: closed-loop poles as Q varies, unit circle drawn")
             + embed_png(step_png, "Predicted 50 px step responses"))
-    data = {"objectives": results, "pole_map": {
-        "q_values_per_px2": q_values.tolist(),
-        "poles": {k: [[[float(z.real), float(z.imag)] for z in row] for row in v[1]] for k, v in loci.items()}},
-        "figures": [pole_png.name, step_png.name]}
+    data = {"objectives": results, "pole_map": result.data["pole_map"], "figures": [pole_png.name, step_png.name]}
     return data, body
 
 
 def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from microservo.analysis import compare as cmp
-    from microservo.analysis import design as dz
-    from microservo.cosim import scenario as scenario_mod
-    from microservo.cosim.output.files import save_figure
-
     table, stage = [], None
     for obj in OBJECTIVES:
-        d0 = dz.design_from_scenario(scenario_mod.load(None, cmp.paper_overrides(obj)))
-        stage = dz.stage_for(d0) if stage is None else stage
+        d0 = design.design_from_scenario(scenario_mod.load(None, cmp.paper_overrides(obj)))
+        stage = design.stage_for(d0) if stage is None else stage
         for lat in LATENCIES:
-            f = dz.figures(d0.replace(latency_frames=lat), stage)
+            f = design.figures(d0.replace(latency_frames=lat), stage)
             table.append({k: f[k] for k in ("objective", "latency_frames", "spectral_radius", "stable", "min_damping",
                                             "settling_time_s", "overshoot_pct", "gain_margin_db", "phase_margin_deg")})
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    for i, obj in enumerate(OBJECTIVES):
-        r = [row["spectral_radius"] for row in table if row["objective"] == obj]
-        ax.plot(LATENCIES, r, "-o", color=f"C{i}", label=obj)
-    ax.axhline(1.0, color="r", ls="--", lw=1, label="|z| = 1 (stability limit)")
-    ax.set_xlabel("camera latency [frames]")
-    ax.set_ylabel("largest closed-loop |z|")
-    ax.set_xticks(list(LATENCIES))
-    ax.set_title("Latency sensitivity (predicted, Table 1 Q, l = 0.02)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
     lat_png = out / "latency_sensitivity.png"
-    save_figure(fig, lat_png)
+    plots.plot_latency_sensitivity(table, lat_png, "Latency sensitivity (predicted, Table 1 Q, l = 0.02)")
     if quick:
         sweep = cmp.sweep(objectives=("20X",), cases=QUICK_SWEEP_CASES, ablate=True, progress=progress)
     else:
         sweep = cmp.sweep(progress=progress)
     sweep_png = out / "latency_gain_sweep.png"
-    cmp.plot_comparisons(sweep, sweep_png, "Latency / gain sweep: prediction vs co-simulation (seed 1)")
+    plots.plot_comparisons(sweep, sweep_png, "Latency / gain sweep: prediction vs co-simulation (seed 1)")
     abl_rows = [[c.label, m, a["settling_time_s"], a["overshoot_pct"], a["rms_diff_px"]]
                 for c in sweep for m, a in c.ablations.items()]
     body = ("<p>Predicted figures as latency grows (Table 1 Q, l = 0.02; stage model).</p>"
@@ -209,20 +163,13 @@ def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
 
 
 def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
-    from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
-    from microservo.cosim.loop.master import run_scenario
-    from microservo.cosim.loop.thermal import plot_thermal, thermal_summary
-    from microservo.cosim.output.run import summarize
-
     sc = scenario_of("thermal_hold")
     if quick:
         sc = sc.replace(run__duration_s=QUICK_THERMAL_DURATION_S)
-    run = run_scenario(sc)
-    summary = summarize(run)
-    th = thermal_summary(run, summary["object_pixel_um"])
-    summary["thermal"] = th
+    res = run_and_write(sc, None)
+    summary, th = res.summary, res.summary["thermal"]
     png = out / "thermal.png"
-    plot_thermal(run, th, summary["object_pixel_um"], png)
+    plot_thermal(res.run, th, summary["object_pixel_um"], png)
     rows = [["duration (s)", th["duration_s"]], ["ΔT (K), τ (s)", f"{th['dT_K']} K, {th['tau_s']} s"],
             ["expected growth α L ΔT (µm)", th["expected_drift_um"]],
             ["encoder-only drift (µm)", th["encoder_only_drift_um"]],
@@ -245,10 +192,7 @@ def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
 
 def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False) -> tuple[dict, str]:
     """Figure 6 (depth from defocus, :func:`microservo.cosim.experiments.figure6.dfd_experiment`); skipped with
-    ``quick``: a 30-frame 640x480 stack costs ~5 s per seed."""
-    from microservo.cosim.experiments.figure6 import dfd_experiment
-    from microservo.cosim.paper_table import PAPER_DFD_REPEATABILITY_UM
-
+    ``quick``."""
     if quick:
         return ({"included": False, "skipped_quick": True},
                 "<p class='hook'><b>Not included:</b> skipped in --quick (a 30-frame 640x480 focal stack costs "
@@ -274,8 +218,6 @@ code{background:#f3f3f3;padding:0 3px}"""
 
 def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False) -> dict:
     """Run everything, write ``out_dir``/report.html, report.json and the PNGs; return the JSON dict."""
-    from microservo import __version__
-
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise InputError(f"--repeats {repeats!r}: must be a whole number >= 1")
     out = Path(out_dir)
@@ -284,34 +226,34 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
         repeats = 1
     names = ["Table 1 and Figure 5", "prediction vs co-simulation", "design figures and pole maps",
              "latency sensitivity", "thermal growth", "depth from defocus"]
-    stages = _Stages(names, progress)
+    stages = progress_bar(len(names), "report", "stage", enabled=progress, leave=True)
     inner = False  # the stage bar is the report's progress; runs inside stay quiet
     sections, data = [], {}
     try:
         d, body = table1_section(out, repeats, inner)
         data["table1"] = d
         sections.append(("table1", names[0], body))
-        stages.step(names[0])
+        stages.update(1)
         d, body, _ = compare_section(out, inner)
         data["prediction_vs_cosimulation"] = d
         sections.append(("compare", names[1], body))
-        stages.step(names[1])
+        stages.update(1)
         d, body = design_section(out, quick)
         data["design"] = d
         sections.append(("design", "Design figures: poles, margins, pole maps", body))
-        stages.step(names[2])
+        stages.update(1)
         d, body = latency_section(out, quick, inner)
         data["latency"] = d
         sections.append(("latency", "Latency sensitivity and where the prediction parts", body))
-        stages.step(names[3])
+        stages.update(1)
         d, body = thermal_section(out, quick)
         data["thermal"] = d
         sections.append(("thermal", "Thermal growth: encoder-only vs visual servo", body))
-        stages.step(names[4])
+        stages.update(1)
         d, body = dfd_section(out, inner, repeats, quick)
         data["depth_from_defocus"] = d
         sections.append(("dfd", "Depth from defocus (Figure 6)", body))
-        stages.step(names[5])
+        stages.update(1)
     finally:
         stages.close()
     meta = {"tool": "microservo report", "version": __version__, "quick": quick, "repeats": repeats,

@@ -52,15 +52,15 @@ current and voltage limits, the velocity measured by differencing counts, gravit
 """
 from __future__ import annotations
 
+import difflib
 import math
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from importlib import resources
 
 import control
 import numpy as np
 
 from microservo.errors import InputError
+from microservo.fmus.parameters import parameter_defaults
 
 #: Parameter-name prefix of each stage dof in the model description (axis order X, Y, Z, THETA).
 AXIS_PREFIX = {"x": "x", "y": "y", "z": "z", "theta": "theta"}
@@ -68,8 +68,6 @@ AXIS_PREFIX = {"x": "x", "y": "y", "z": "z", "theta": "theta"}
 
 def model_description_parameters() -> dict[str, float]:
     """Start values of the FMU's parameters, from its shipped ``modelDescription.xml``."""
-    from microservo.fmus.parameters import parameter_defaults
-
     return parameter_defaults()
 
 
@@ -84,8 +82,6 @@ def fmu_parameters(overrides: dict | None = None) -> dict[str, float]:
     params = model_description_parameters()
     for name, value in (overrides or {}).items():
         if name not in params:
-            import difflib
-
             near = difflib.get_close_matches(name, params, n=3)
             hint = f"; did you mean {', '.join(near)}?" if near else ""
             raise InputError(f"stage parameter {name!r}: the StageServo FMU has no such parameter{hint}")

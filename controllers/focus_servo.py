@@ -46,21 +46,24 @@ from microservo.errors import InputError
 PHASES = ("climb", "move", "hold", "failed")
 
 
-def _vertex(z0: float, z1: float, z2: float, f0: float, f1: float, f2: float) -> float:
-    """Abscissa of the vertex of the parabola through ``(z0, f0), (z1, f1), (z2, f2)``,
-    ``z0 < z1 < z2`` (any spacing):
+def parabola_vertex(z0, z1, z2, f0, f1, f2):
+    """Abscissa of the vertex of the parabola through ``(z0, f0), (z1, f1), (z2, f2)``, ``z0 < z1 < z2``.
 
-    ``z* = z1 - 1/2 [d0^2 (f1 - f2) - d1^2 (f1 - f0)] / [d0 (f1 - f2) - d1 (f1 - f0)]``,
-    ``d0 = z1 - z0``, ``d1 = z1 - z2``; ``z1`` when the denominator is not positive
-    (no maximum), clamped to ``[z0, z2]``.
+    ``z* = z1 - 1/2 [d0^2 (f1 - f2) - d1^2 (f1 - f0)] / [d0 (f1 - f2) - d1 (f1 - f0)]`` with
+    ``d0 = z1 - z0``, ``d1 = z1 - z2`` (any spacing); ``z1`` where the denominator is not
+    positive (no maximum, or a flat top), clamped to ``[z0, z2]``. Elementwise on arrays;
+    a float for scalars. On the logarithms of a focus curve this is the Gaussian fit of
+    Nayar & Nakagawa.
     """
+    z0, z1, z2, f0, f1, f2 = (np.asarray(v, dtype=float) for v in (z0, z1, z2, f0, f1, f2))
     d0, d1 = z1 - z0, z1 - z2
     a, b = f1 - f2, f1 - f0
+    num = d0 * d0 * a - d1 * d1 * b
     den = d0 * a - d1 * b
-    if not den > 0:
-        return z1
-    zs = z1 - 0.5 * (d0 * d0 * a - d1 * d1 * b) / den
-    return float(min(max(zs, z0), z2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = z1 - 0.5 * num / den
+    out = np.clip(np.where(den > 0, zs, z1), z0, z2)
+    return float(out) if out.ndim == 0 else out
 
 
 def gaussian_peak_z(z_m, f) -> float:
@@ -102,7 +105,7 @@ def gaussian_peak_z(z_m, f) -> float:
         raise InputError(f"gaussian_peak_z: z = {z.tolist()} m must be three distinct positions")
     if (v > 0).all():
         v = np.log(v)
-    return _vertex(*z.tolist(), *v.tolist())
+    return parabola_vertex(*z.tolist(), *v.tolist())
 
 
 class HillClimbFocus:

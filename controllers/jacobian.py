@@ -62,12 +62,10 @@ import numpy as np
 
 from microservo.controllers.projection import image_centre_px
 from microservo.errors import InputError
+from microservo.fmus.axes import AXES
 
 #: Column names of :func:`image_jacobian`, in order (camera motion in {C}, focal-length rates).
 CAMERA_COLUMNS = ("v_x", "v_y", "v_z", "omega_x", "omega_y", "omega_z", "fdot_o", "fdot_e")
-#: Degrees of freedom of the probe-station stage in the task frame {T}.
-STAGE_DOFS = ("x", "y", "z", "theta")
-
 
 def _points(points_px) -> np.ndarray:
     p = np.asarray(points_px, dtype=float)
@@ -94,8 +92,8 @@ def _depths(Z_c, n_points: int) -> np.ndarray:
     return z
 
 
-def dof_indices(dofs: Sequence[str], columns: Sequence[str] = STAGE_DOFS) -> list[int]:
-    """Column indices of the names ``dofs`` among ``columns`` (default :data:`STAGE_DOFS`).
+def dof_indices(dofs: Sequence[str], columns: Sequence[str] = AXES) -> list[int]:
+    """Column indices of the names ``dofs`` among ``columns`` (default :data:`AXES`).
 
     Raises :class:`InputError` for an unknown, repeated or empty selection.
     """
@@ -112,11 +110,11 @@ def dof_indices(dofs: Sequence[str], columns: Sequence[str] = STAGE_DOFS) -> lis
     return [list(columns).index(d) for d in dofs]
 
 
-def select_dofs(J, dofs: Sequence[str], columns: Sequence[str] = STAGE_DOFS) -> np.ndarray:
+def select_dofs(J, dofs: Sequence[str], columns: Sequence[str] = AXES) -> np.ndarray:
     """The columns of ``J`` (whose columns are named ``columns``) for the controlled ``dofs``.
 
     E.g. ``select_dofs(image_jacobian(p, o), ("v_x", "v_y"), CAMERA_COLUMNS)`` or, with
-    the default names, ``select_dofs(stage_jacobian(p, o, pose, STAGE_DOFS), ("x", "y"))``.
+    the default names, ``select_dofs(stage_jacobian(p, o, pose, AXES), ("x", "y"))``.
     """
     J = np.asarray(J, dtype=float)
     if J.ndim != 2 or J.shape[1] != len(columns):
@@ -193,7 +191,7 @@ def stage_twists(stage_pose, dofs: Sequence[str] = ("x", "y")) -> np.ndarray:
         "z": (0.0, 0.0, 1.0, 0.0, 0.0, 0.0),
         "theta": (-Y, -X, 0.0, 0.0, 0.0, 1.0),
     }
-    return np.array([table[STAGE_DOFS[i]] for i in dof_indices(dofs)]).T
+    return np.array([table[AXES[i]] for i in dof_indices(dofs)]).T
 
 
 def stage_jacobian(points_px, optics, stage_pose, dofs: Sequence[str] = ("x", "y"), Z_c=0.0) -> np.ndarray:
@@ -211,7 +209,7 @@ def stage_jacobian(points_px, optics, stage_pose, dofs: Sequence[str] = ("x", "y
     stage_pose : array_like, shape (4,)
         ``(X, Y, Z, theta)``: the chuck's rotation axis sits at (X, Y) (metres).
     dofs : sequence of str
-        From :data:`STAGE_DOFS`: ``x``, ``y``, ``z`` (u in m/s, column in px/m) and
+        From :data:`AXES`: ``x``, ``y``, ``z`` (u in m/s, column in px/m) and
         ``theta`` (rad/s, column in px/rad), in the order wanted.
     Z_c : float or array_like, shape (M,)
         Feature depths (m); they do not affect these dofs but are passed on.

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import control
 import numpy as np
 
 
@@ -48,8 +49,6 @@ def step_metrics(t_s, error_px, step_vector_px, deadband_px: float = 0.0) -> Ste
     step_vector_px : (2,) the commanded displacement of the desired positions.
     deadband_px : tracker deadband, widens the settling band (see module doc).
     """
-    import control
-
     t = np.asarray(t_s, dtype=float)
     e = np.asarray(error_px, dtype=float)
     if e.ndim == 3:

@@ -20,13 +20,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from microservo.errors import ScenarioError
+import tomli_w
 
-OBJECTIVES = ("20X", "100X", "200X", "500X")
-#: Table 1's experimentally tuned diagonal Q per objective (dimensionless weight on px^2).
-TABLE1_Q = {"20X": 90.0, "100X": 75.0, "200X": 100.0, "500X": 75.0}
+from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
+from microservo.errors import ScenarioError
+from microservo.fmus.axes import AXES
+from microservo.fmus.parameters import parameter_defaults
+
 SCENES = ("electrostatic_column", "file_serration", "image")
-DOFS = ("x", "y", "z", "theta")
 
 
 def _f(default, doc, check=None, unit=""):
@@ -59,9 +60,9 @@ def _between(lo, hi):
 
 
 def _dofs(v):
-    bad = [d for d in v if d not in DOFS]
+    bad = [d for d in v if d not in AXES]
     if bad or not v:
-        return f"must be a non-empty list drawn from {list(DOFS)}"
+        return f"must be a non-empty list drawn from {list(AXES)}"
     if len(set(v)) != len(v):
         return "must not repeat a degree of freedom"
     return None
@@ -365,8 +366,6 @@ def _flatten_params(params: dict, prefix: str = "") -> dict:
 
 
 def _stage_param_problems(params: dict) -> list[str]:
-    from microservo.fmus.parameters import parameter_defaults
-
     known = parameter_defaults()
     out = []
     for name, value in params.items():
@@ -457,8 +456,6 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Scenario:
 
 def dumps(scenario: Scenario) -> str:
     """The resolved scenario as TOML (every key, defaults filled in), re-loadable by :func:`load`."""
-    import tomli_w
-
     data = scenario.to_dict()
     # paths in the file are relative to it: write them absolute, so the resolved copy
     # re-runs from wherever it is saved

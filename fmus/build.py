@@ -18,6 +18,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+import fmpy
+
 from microservo.errors import BuildError
 
 MODEL_IDENTIFIER = "StageServo"
@@ -38,8 +40,6 @@ def cache_dir() -> Path:
 
 def fmi_header_dir() -> Path:
     """The FMI 2.0 headers shipped with the installed fmpy (``fmpy/c-code``)."""
-    import fmpy
-
     d = Path(fmpy.__file__).resolve().parent / "c-code"
     missing = [h for h in FMI_HEADERS if not (d / h).is_file()]
     if missing:

@@ -17,10 +17,10 @@ import re
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+from microservo.fmus.axes import AXES
 from microservo.fmus.tuning import pole_placement_gains, rigid_axis, screw_ratio
 
 SRC = Path(__file__).resolve().parent / "src"
-AXES = ("x", "y", "z", "theta")
 LINEAR = ("x", "y", "z")
 
 # Design pole of the position loops (triple real pole), rad/s: 2 pi 25 Hz gives a

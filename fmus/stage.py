@@ -23,10 +23,23 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+from fmpy import calloc, free, read_model_description
+from fmpy.fmi2 import (
+    FMU2Slave,
+    fmi2Boolean,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+    fmi2Integer,
+    fmi2Real,
+    fmi2ValueReference,
+)
 
 from microservo.errors import FMUError, FMUParameterError
+from microservo.fmus.axes import AXES
+from microservo.fmus.build import fmu_path
 
-AXES: tuple[str, ...] = ("x", "y", "z", "theta")
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
 REAL_OUTPUTS = ("x_true", "x_enc", "v", "following_error", "current")
@@ -148,12 +161,8 @@ class StageFMU:
 
     def __init__(self, params: Mapping[str, float] | None = None, start_time: float = 0.0,
                  fmu: str | os.PathLike | None = None):
-        from fmpy import read_model_description
-        from fmpy.fmi2 import FMU2Slave
 
         if fmu is None:
-            from microservo.fmus.build import fmu_path
-
             fmu = fmu_path()
         self._fmu_file = Path(fmu)
         unzip = _extract_once(self._fmu_file)
@@ -183,14 +192,6 @@ class StageFMU:
     # ------------------------------------------------------------------ set-up
 
     def _make_callbacks(self):
-        from fmpy import calloc, free
-        from fmpy.fmi2 import (
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
-        )
-
         messages = self._messages
 
         def logger(env, instance, status, category, message):
@@ -211,8 +212,6 @@ class StageFMU:
 
     def _prepare_calls(self) -> None:
         """Pre-build the ctypes arrays of the per-frame calls (one set, one doStep, one get each type)."""
-        from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
-
         f = self._slave._functions
         self._c_set_real, self._c_get_real = f["fmi2SetReal"], f["fmi2GetReal"]
         self._c_set_int, self._c_get_int = f["fmi2SetInteger"], f["fmi2GetInteger"]
@@ -266,8 +265,6 @@ class StageFMU:
         self._time = self._start_time
 
     def _set_one(self, name: str, value: float) -> None:
-        from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
-
         var = self._vars[name]
         vr = (fmi2ValueReference * 1)(var.valueReference)
         if var.type == "Integer":
@@ -359,8 +356,6 @@ class StageFMU:
         """ctypes buffers for ``n`` rows of outputs and their per-row arguments (built once per n)."""
         bufs = self._samples_cache.get(n)
         if bufs is None:
-            from fmpy.fmi2 import fmi2Boolean, fmi2Real
-
             real = (fmi2Real * self._n_out * n)()
             sat = (fmi2Boolean * N_AXES * n)()
             bufs = (real, sat, list(zip(list(real), list(sat))),
@@ -424,8 +419,6 @@ class StageFMU:
 
     def state(self) -> StageState:
         """The outputs now, without stepping."""
-        from fmpy.fmi2 import fmi2Real
-
         comp = self._slave.component
         out = np.empty(self._n_out)
         self._check("fmi2GetReal", self._c_get_real(comp, self._vr_out, self._n_out,
@@ -467,8 +460,6 @@ class StageFMU:
 
 def variable_table(fmu: str | os.PathLike) -> list[dict[str, object]]:
     """All variables of a StageServo .fmu: name, type, causality, variability, unit, start, description."""
-    from fmpy import read_model_description
-
     md = read_model_description(str(fmu))
     rows = []
     for v in md.modelVariables:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from scipy.optimize import brentq
+
 
 @dataclass(frozen=True)
 class RigidAxis:
@@ -82,8 +84,6 @@ def pole_placement_gains(axis: RigidAxis, pole_rad_s: float) -> dict[str, float]
 
 def bandwidth_hz_of_triple_pole(pole_rad_s: float) -> float:
     """-3 dB frequency (Hz) of ``(3 p^2 s + p^3) / (s + p)^3``, the loop without feed-forward."""
-    from scipy.optimize import brentq
-
     def gap(w: float) -> float:
         return 2.0 * (9.0 * w**2 + 1.0) - (1.0 + w**2) ** 3
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from microservo.analysis import design as dz
-from microservo.analysis.cli import analyze as cmd_analyze
 from microservo.errors import InputError
 
 T = 1.0 / 30.0
@@ -133,12 +132,9 @@ def test_unknown_objective_and_non_pd_L():
 # ---- the command -------------------------------------------------------------------------
 
 def run_cli(argv):
-    from microservo.analysis.cli.common import build_parser, run_parsed
+    from microservo.analysis.cli import main
 
-    parser, sub = build_parser()
-    if "analyze" not in sub.choices:
-        cmd_analyze.register(sub)
-    return run_parsed(parser, parser.parse_args(argv))
+    return main(argv)
 
 
 def test_cli_writes_files(tmp_path, capsys):

@@ -1,43 +1,63 @@
+"""The command line: version and help, the user-error rule (exit 2, one line) against bugs (traceback, exit 1)."""
 import subprocess
 import sys
 
-from microservo.analysis.cli import main
-from microservo.errors import FMUParameterError, ScenarioError
+import pytest
+
+from microservo.analysis.cli import EXIT_FAILED, EXIT_INPUT, main, user_message
+from microservo.errors import FMUParameterError, InputError, ScenarioError, SetupError
 
 
 def test_version_prints_package_version(capsys):
     import microservo
 
-    try:
+    with pytest.raises(SystemExit) as exc:
         main(["--version"])
-    except SystemExit as exc:
-        assert exc.code == 0
+    assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"microservo {microservo.__version__}"
 
 
 def test_help_runs_as_console_module():
     out = subprocess.run([sys.executable, "-m", "microservo", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
-    assert "microservo" in out.stdout
+    for command in ("paper", "run", "analyze", "report", "check", "track", "dfd", "fmu"):
+        assert command in out.stdout
 
 
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "microservo", *args], capture_output=True, text=True)
 
 
-def test_user_errors_exit_2_without_traceback_bugs_keep_theirs(tmp_path):
-    from microservo.analysis.cli.common import is_user_error
+def test_the_user_error_family_is_explicit():
+    assert user_message(ScenarioError(["x"])) and user_message(FMUParameterError("x.R"))
+    assert user_message(InputError("--out: bad")) == "--out: bad"
+    assert user_message(SetupError("no C compiler"))
+    assert "a.toml" in user_message(FileNotFoundError(2, "No such file", "a.toml"))
+    # a plain ValueError, even one raised inside microservo, is a bug, not the user's mistake
+    assert user_message(ValueError("not enough values to unpack")) is None
+    assert user_message(KeyError("x")) is None
 
 
-    assert is_user_error(ScenarioError(["x"])) and is_user_error(FMUParameterError("x.R"))
-    assert is_user_error(FileNotFoundError(2, "No such file", "a.toml"))
-    # a ValueError that no project module defines is a bug, not the user's mistake
-    assert not is_user_error(ValueError("not enough values to unpack"))
-
+def test_user_errors_exit_2_without_traceback(tmp_path):
     (tmp_path / "afile").write_text("")
     for args in (["run", "--out", str(tmp_path / "afile")],
                  ["run", "--set", 'controller.dofs=["z"]', "--out", str(tmp_path / "o")],  # z is invisible to J
                  ["run", "--set", "stage.params={x.R = -1}", "--out", str(tmp_path / "o2")]):
         proc = _cli(*args)
-        assert proc.returncode == 2, (args, proc.stderr)
+        assert proc.returncode == EXIT_INPUT, (args, proc.stderr)
         assert "Traceback" not in proc.stderr and proc.stderr.startswith("microservo: error:")
+
+
+def test_a_plain_value_error_inside_a_command_is_shown_as_a_bug(tmp_path, monkeypatch, capsys):
+    import microservo.cosim.output.run as run_output
+
+    def broken(*args, **kwargs):
+        raise ValueError("operands could not be broadcast together")
+
+    monkeypatch.setattr(run_output, "run_and_write", broken)
+    assert main(["run", "--out", str(tmp_path)]) == EXIT_FAILED
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err
+    assert "ValueError: operands could not be broadcast together" in err
+    assert "this is a bug in microservo" in err
+    assert "microservo: error:" not in err

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from microservo.analysis import compare as cmp
+from microservo.analysis.plots import plot_comparisons
 from microservo.cosim import scenario as sc_mod
 from microservo.errors import InputError
 
@@ -17,7 +18,7 @@ def paper():
     return {c.objective: c for c in cmp.compare_paper()}
 
 
-@pytest.mark.parametrize("obj", cmp.PAPER_OBJECTIVES)
+@pytest.mark.parametrize("obj", cmp.OBJECTIVES)
 def test_paper_prediction_and_cosimulation_settle_within_one_frame(paper, obj):
     # The claim: for the paper's four scenarios the predicted settling time and the
     # co-simulated one (seed 1) agree within one vision period (both are read on the frame grid;
@@ -103,5 +104,5 @@ def test_table_and_plot(paper, tmp_path):
     text = cmp.format_table(cs)
     assert "paper 20X" in text and "paper 500X" in text
     path = tmp_path / "cmp.png"
-    cmp.plot_comparisons(cs, path, "paper")
+    plot_comparisons(cs, path, "paper")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from microservo.cosim.loop.focal_stack import synthetic_focal_stack
+from microservo.cosim.output.depth_map import write_depth_outputs
 from microservo.cosim.vision.depth import (
     INTERPOLATIONS,
     check_z_positions,
@@ -12,7 +13,6 @@ from microservo.cosim.vision.depth import (
     depth_from_focus,
     height_from_depth,
     uniform_z_positions,
-    write_depth_outputs,
 )
 from microservo.cosim.vision.focus import focus_measure
 from microservo.errors import InputError

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from microservo.cosim import scenario as sc_mod
-from microservo.cosim.experiments.figure6 import dfd_experiment, repeatability, stack_z_positions, table, truth_stage_z
+from microservo.cosim.experiments.dfd import stack_z_positions, truth_stage_z
+from microservo.cosim.experiments.figure6 import dfd_experiment, repeatability, table
 from microservo.cosim.microscope.optics import objective
 
 EXAMPLE = "examples/dfd_serration_100x.toml"

@@ -119,7 +119,7 @@ def test_communication_step_independence():
     cmds[:, 3] *= 30.0                               # theta in rad/s
     coarse, fine = StageFMU(), StageFMU()
     try:
-        got_c, got_f = {}, {}
+        got_c = {}
         for k in range(frames):
             s = coarse.step(1 / 30, v_cmd=cmds[k])
             got_c[k + 1] = s

@@ -222,9 +222,9 @@ def test_bad_focus_settings_name_their_key(tmp_path, capsys):
 
 
 def test_run_files_carry_the_focus_block(tmp_path):
-    from microservo.analysis.cli.run import execute
+    from microservo.cosim.output.run import run_and_write
 
-    summary = execute(sc_mod.load("examples/xy_and_focus_100x.toml"), tmp_path, progress=False)
+    summary = run_and_write(sc_mod.load("examples/xy_and_focus_100x.toml"), tmp_path).summary
     f = summary["focus"]
     on_disk = json.loads((tmp_path / "summary.json").read_text())["focus"]
     assert on_disk["final_abs_dz_um"] == pytest.approx(f["final_abs_dz_um"])

@@ -8,8 +8,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from microservo.controllers import projection as proj
-from microservo.controllers.jacobian import CAMERA_COLUMNS, STAGE_DOFS, image_jacobian, select_dofs, stage_jacobian
+from microservo.controllers.jacobian import CAMERA_COLUMNS, image_jacobian, select_dofs, stage_jacobian
 from microservo.errors import InputError
+from microservo.fmus.axes import AXES
 
 
 @dataclass(frozen=True)
@@ -109,9 +110,9 @@ def test_stage_jacobian_matches_finite_differences_of_project_part_points(m):
     parts = np.column_stack((rng.uniform(-0.4, 0.4, (5, 2)) * fov, rng.uniform(-50e-6, 50e-6, 5)))
     pose = np.array([0.1 * fov[0], -0.1 * fov[1], 10e-6, 0.3])   # chuck axis off the optical axis
     pix, z_c = proj.project_part_points(parts, pose, m, optics.pixel_pitch_m, optics.image_size)
-    J = stage_jacobian(pix, optics, pose, STAGE_DOFS, z_c)
+    J = stage_jacobian(pix, optics, pose, AXES, z_c)
     assert J.shape == (10, 4)
-    for j, name in enumerate(STAGE_DOFS):
+    for j, name in enumerate(AXES):
         h = 1e-6 if name == "theta" else 1e-7    # rad / m: small motions, far above rounding
         dp = np.zeros(4)
         dp[j] = h
@@ -130,7 +131,7 @@ def test_stage_jacobian_matches_finite_differences_of_project_part_points(m):
 def test_dof_selection_order_and_select_dofs():
     optics = make_optics(100.0)
     pose = (1e-4, -2e-4, 0.0, 0.1)
-    full = stage_jacobian(POINTS_PX, optics, pose, STAGE_DOFS)
+    full = stage_jacobian(POINTS_PX, optics, pose, AXES)
     sub = stage_jacobian(POINTS_PX, optics, pose, ("theta", "x"))
     np.testing.assert_array_equal(sub, full[:, [3, 0]])
     np.testing.assert_array_equal(select_dofs(full, ("y", "theta")), full[:, [1, 3]])

@@ -139,7 +139,7 @@ def test_given_feature_that_the_step_would_carry_out_is_refused():
 def test_a_users_own_texture_runs_and_its_resolved_scenario_reruns(tmp_path):
     import cv2
 
-    from microservo.analysis.cli.run import execute
+    from microservo.cosim.output.run import run_and_write
 
     rng = np.random.default_rng(5)
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (600, 800)).astype(np.float32), (0, 0), 2.0)
@@ -147,12 +147,12 @@ def test_a_users_own_texture_runs_and_its_resolved_scenario_reruns(tmp_path):
     f = tmp_path / "own.toml"
     f.write_text('[scene]\nname = "image"\nimage = "part.png"\npixel_size_um = 0.5\n[run]\nduration_s = 0.3\n')
     s = sc_mod.load(f)
-    summary = execute(s, tmp_path / "out", progress=False)
+    summary = run_and_write(s, tmp_path / "out").summary
     assert summary["status"] == "ok"
     # the resolved scenario names the texture by an absolute path and runs again, elsewhere
     again = sc_mod.load(tmp_path / "out" / "scenario.toml")
     assert Path(again.scene.image).is_absolute()
-    assert execute(again, tmp_path / "out2", progress=False)["settling_time_s"] == summary["settling_time_s"]
+    assert run_and_write(again, tmp_path / "out2").summary["settling_time_s"] == summary["settling_time_s"]
 
 
 def test_a_missing_texture_is_named():

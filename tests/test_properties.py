@@ -14,7 +14,7 @@ errors = st.lists(st.tuples(finite, finite), min_size=1, max_size=8).map(lambda 
 @given(errors, st.floats(min_value=0, max_value=50))
 def test_set_deadband_is_all_or_nothing(e, db):
     out = apply_deadband(e, db, mode="set")
-    rms = np.sqrt(np.mean(np.sum(e ** 2, axis=1)))
+    rms = np.sqrt(np.mean(np.linalg.norm(e, axis=1) ** 2))  # the documented definition, computed as the code does
     if rms <= db:
         assert np.all(out == 0)
     else:

@@ -73,9 +73,7 @@ def test_dfd_section_embeds_figure6_and_its_numbers(tmp_path, monkeypatch):
         plt.close(fig)
         return {"repeatability_um": 7.5, "frames": 30}
 
-    import microservo.cosim.experiments.figure6
-
-    monkeypatch.setattr(microservo.cosim.experiments.figure6, "dfd_experiment", fake_dfd)
+    monkeypatch.setattr(rp, "dfd_experiment", fake_dfd)
     data, body = rp.dfd_section(tmp_path, progress=False)
     assert data["included"] and data["result"]["repeatability_um"] == 7.5
     assert data["figures"] == ["dfd/figure6_depth.png"]

@@ -1,6 +1,4 @@
 """Scenario files: defaults, validation of every problem at once, overrides, round trip."""
-import subprocess
-import sys
 
 import pytest
 

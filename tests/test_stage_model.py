@@ -1,5 +1,4 @@
 """microservo.analysis.stage_model: the linear StageServo axis against closed forms and the FMU itself."""
-import math
 
 import control
 import numpy as np

@@ -2,7 +2,12 @@
 import numpy as np
 import pytest
 
+from microservo.controllers.projection import part_from_pixels, project_part_points
+from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.microscope.optics import objective
+from microservo.cosim.microscope.scene import electrostatic_column
 from microservo.cosim.vision.tracker import SSDTracker, TrackResult
+from microservo.errors import TrackerError
 
 H, W = 200, 240
 SIGMA_GREY = 2.0  # the read noise of the issue's accuracy goal
@@ -259,18 +264,10 @@ def test_bad_calls_are_clear(texture):
 
 
 # ---------------------------------------------------------------- on the camera model's frames
-from microservo.controllers.projection import part_from_pixels, project_part_points  # noqa: E402
-from microservo.errors import TrackerError
-
-
 class Rig:
     """Camera at one objective looking at the electrostatic column, sigma = 2 grey (no shot noise)."""
 
     def __init__(self, name: str, seed: int = 0):
-        from microservo.cosim.microscope.camera import Camera
-        from microservo.cosim.microscope.optics import objective
-        from microservo.cosim.microscope.scene import electrostatic_column
-
         self.opt = objective(name)
         self.cam = Camera(self.opt, electrostatic_column(seed), seed=seed, read_noise_grey=SIGMA_GREY,
                           full_well_e=None)

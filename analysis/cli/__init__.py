@@ -1,37 +1,77 @@
-"""The ``microservo`` console script: the cosim commands plus analyze / report / check.
+"""The ``microservo`` command line: the parser, one module per command, the user-error rule and the exit codes.
 
-It lives in ``analysis`` because analysis is the one package allowed to depend on
-all the others: it registers its own subcommands beside cosim's and installs the
-linear-analysis preflight that makes ``microservo run`` refuse an unstable design.
+Each command module has ``register(subparsers)``, which adds its parser and sets
+``func`` to its handler ``handle(args) -> int``. A handler parses nothing itself beyond
+its options: it calls library functions and prints. Handlers import the library
+inside the function, so that ``microservo --help`` and ``--version`` import nothing
+heavy. Nothing in the library imports this package.
+
+Exit codes: :data:`EXIT_OK` (0) success; :data:`EXIT_FAILED` (1) the work ran but
+failed its own criterion (a run that had to stop, an unstable design, a regression)
+or microservo has a bug; :data:`EXIT_INPUT` (2) a mistake in the user's input.
+
+The user-error rule (:func:`main`): an :class:`~microservo.errors.InputError` or
+:class:`~microservo.errors.SetupError`, or an OS error on a path the user gave, is
+printed as one line ``microservo: error: ...`` and exits 2; anything else is a bug
+in microservo and is printed with its traceback and a request to report it (exit 1).
 """
 from __future__ import annotations
 
+import argparse
+import os
 import sys
+import traceback
 
-from microservo.analysis.cli.common import build_parser, run_parsed
+from microservo import __version__
+from microservo.analysis.cli import analyze, check, dfd, fmu, paper, report, run, track
+from microservo.errors import InputError, SetupError
 
-ANALYSIS_COMMAND_MODULES = [
-    "microservo.analysis.cli.analyze",
-    "microservo.analysis.cli.check",
-    "microservo.analysis.cli.report",
-]
+EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
+#: The commands, in the order ``--help`` lists them.
+COMMANDS = (paper, run, analyze, report, check, track, dfd, fmu)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole parser: global options and one subparser per command."""
+    parser = argparse.ArgumentParser(prog="microservo",
+                                     description="Design, simulate and verify visually servoed microscope stages.")
+    parser.add_argument("--version", action="version", version=f"microservo {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for command in COMMANDS:
+        command.register(sub)
+    return parser
+
+
+def user_message(exc: BaseException) -> str | None:
+    """The one-line message for a user's mistake, or None when ``exc`` is a bug (module docstring)."""
+    if isinstance(exc, (InputError, SetupError)):
+        return str(exc)
+    if isinstance(exc, OSError):
+        return f"{exc.filename}: {exc.strerror or exc}" if exc.filename else str(exc)
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
-    import functools
-    import importlib
-
-    import microservo.analysis.cli.run
-    from microservo.analysis.design import preflight
-
-    # run refuses only a design predicted unstable; thin margins are for `analyze` to report
-    microservo.analysis.cli.run.PREFLIGHT = functools.partial(preflight, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)
-    parser, sub = build_parser()
-    for name in ANALYSIS_COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    """Parse ``argv`` (default ``sys.argv[1:]``), run the command, return its exit code."""
+    parser = build_parser()
     args = parser.parse_args(argv)
-    return run_parsed(parser, args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_OK
+    try:
+        return int(args.func(args) or EXIT_OK)
+    except BrokenPipeError:  # output piped into `head` and closed early: not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
+    except KeyboardInterrupt:
+        print("microservo: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        text = user_message(exc)
+        if text is not None:
+            print(f"microservo: error: {text}", file=sys.stderr)
+            return EXIT_INPUT
+        traceback.print_exc()
+        print("microservo: internal error: this is a bug in microservo, not a mistake in your input; "
+              "please report it with the traceback above", file=sys.stderr)
+        return EXIT_FAILED

@@ -16,20 +16,17 @@ from microservo.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from microservo.analysis.check import BUILTIN_SCENARIOS, DEFAULT_CHECK_SCENARIOS
-
     p = sub.add_parser(
         "check", help="settling-time regression check against the committed baseline",
         description="Run the baseline scenarios and compare settling time, overshoot and steady-state error "
-                    "(thermal: the servo's max error and the encoder-only drift) with the baseline file. "
-                    f"Built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}.")
+                    "(thermal: the servo's max error and the encoder-only drift) with the baseline file.")
     p.add_argument("--baseline", default=None, metavar="FILE",
                    help="baseline TOML (default: the committed analysis/data/baseline.toml)")
     p.add_argument("--tolerance-s", type=float, default=None, metavar="SECONDS",
                    help="settling-time tolerance, replacing the baseline's (default: the file's, one frame)")
     p.add_argument("--scenarios", default=None, metavar="NAME,...",
-                   help="check only these (must be in the baseline); with --update: the scenarios to write "
-                        f"(default: the baseline's, else {','.join(DEFAULT_CHECK_SCENARIOS)})")
+                   help="check only these (must be in the baseline); with --update: the built-in scenarios to "
+                        "write (default: the baseline's)")
     p.add_argument("--update", action="store_true", help="run the scenarios and rewrite the baseline")
     p.set_defaults(func=handle)
 
@@ -37,17 +34,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def handle(args) -> int:
     from microservo.analysis import check as ck
 
-    try:
-        if args.update:
-            return _update(args)
-        names = None
-        if args.scenarios is not None:
-            base = ck.load_baseline(args.baseline or ck.default_baseline_path())
-            names = ck.parse_names(args.scenarios, base.scenarios)
-        notes: list[str] = []
-        rows = ck.check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty(), notes=notes)
-    except InputError as exc:
-        raise InputError(str(exc)) from None
+    if args.update:
+        return _update(args)
+    names = None
+    if args.scenarios is not None:
+        base = ck.load_baseline(args.baseline or ck.default_baseline_path())
+        names = ck.parse_names(args.scenarios, base.scenarios)
+    notes: list[str] = []
+    rows = ck.check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty(), notes=notes)
     for note in notes:
         print(f"note: {note}")
     print(ck.format_rows(rows))
@@ -62,6 +56,7 @@ def _update(args) -> int:
     import math
 
     from microservo.analysis import check as ck
+    from microservo.cosim.output.terminal import format_table
 
     path = args.baseline or ck.default_baseline_path()
     old = None
@@ -82,8 +77,6 @@ def _update(args) -> int:
         reasons["settling_time_s"] = "set with --tolerance-s"
     meas = ck.measure_all(names, progress=sys.stderr.isatty())
     ck.write_baseline(path, meas, tolerances, reasons)
-    from microservo.cosim.output.terminal import format_table
-
     print(format_table(["scenario", "metric", "value"],
                        [[n, k, v] for n, m in meas.items() for k, v in m.metrics.items()]))
     print(f"baseline written: {path}")

@@ -1,15 +1,13 @@
 """``microservo dfd``: dense depth map from a focal stack (depth from focus, section 4).
 
-``microservo dfd SCENARIO.toml --out DIR`` acquires the stack in co-simulation first (the
-scenario's ``[dfd]`` section, :func:`microservo.cosim.experiments.figure6.run_dfd_scenario`) and, since the
-scene's height map is known, also writes the error against the ground truth.
+``microservo dfd SCENARIO.toml --out DIR`` acquires the stack in co-simulation (the
+scenario's ``[dfd]`` section, :func:`microservo.cosim.experiments.dfd.run_dfd_scenario`)
+and, since the scene's height map is known, also writes the error against the truth.
 
-``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a multi-page TIFF (:func:`microservo.cosim.output.images.read_frames`;
-frames in file-name order), assigns each frame its stage z (``k * S`` from the
-step, or one value per frame from ``--z-list``; frames are then put in increasing
-z), computes the focus measure of every pixel's window, finds each pixel's peak
-(:func:`microservo.cosim.vision.depth.depth_from_focus`) and writes DIR/depth_um.npy, DIR/depth.png
-and DIR/summary.json (:func:`microservo.cosim.vision.depth.write_depth_outputs`).
+``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a
+multi-page TIFF (frames in file-name order), assigns each frame its stage z (``k S``,
+or one value per frame from ``--z-list``; frames are then put in increasing z), and
+writes DIR/depth_um.npy, DIR/depth.png and DIR/summary.json.
 """
 from __future__ import annotations
 
@@ -18,16 +16,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from microservo.cosim.output.files import prepare_out_dir
+from microservo.analysis.cli import options
 from microservo.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from microservo.cosim.vision.depth import DEFAULT_MIN_CONTRAST, INTERPOLATIONS
-    from microservo.cosim.vision.focus import METHODS
-
     p = sub.add_parser(
         "dfd", help="dense depth map from a focal stack (depth from focus)",
         description="Depth from focus: acquires a focal stack in co-simulation from SCENARIO.toml ([dfd] section; "
@@ -50,41 +43,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(or separated by commas/spaces; '#' starts a comment); instead of --z-step-um")
     p.add_argument("--objective", default=None, help="objective of the stack (bounds the fft band by 2 NA/λ); "
                                                      "default 100X")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--measure", default=None, choices=METHODS, help="focus measure (default fft)")
-    p.add_argument("--interpolation", default=None, choices=INTERPOLATIONS,
-                   help="peak estimator (default gaussian)")
+    options.add_out(p)
+    p.add_argument("--measure", default=None, help="focus measure: fft (the default), tenengrad, variance, ...")
+    p.add_argument("--interpolation", default=None, help="peak estimator: gaussian (the default), parabolic, argmax")
     p.add_argument("--window", type=int, default=None, metavar="PX", help="focus window side, odd, px (default 15)")
     p.add_argument("--min-contrast", type=float, default=None,
-                   help="mask pixels whose focus curve has peak/median below this (default per measure: "
-                        + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_MIN_CONTRAST.items()) + ")")
+                   help="mask pixels whose focus curve has peak/median below this (default: per measure)")
     p.set_defaults(func=handle)
 
 
-def read_z_list_um(path) -> np.ndarray:
-    """Numbers (µm) from a text file: one per line or separated by commas/whitespace; '#' comments."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise InputError(f"--z-list {path}: cannot be read ({exc.strerror or exc})") from None
-    values = []
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].replace(",", " ")
-        for tok in line.split():
-            try:
-                values.append(float(tok))
-            except ValueError:
-                raise InputError(f"--z-list {path}: line {n}: {tok!r} is not a number (z in µm)") from None
-    if not values:
-        raise InputError(f"--z-list {path}: holds no z values")
-    return np.asarray(values, dtype=float)
 
 
-def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple[np.ndarray, np.ndarray | None]:
+def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple:
     """Stage z (m) of the frames, and the order that sorts them by z (None if already sorted).
 
     Exactly one of ``z_step_um`` (frame k at ``k S``) and ``z_list_um`` (one value per frame).
     """
+    import numpy as np
+
     from microservo.cosim.vision.depth import check_z_positions, uniform_z_positions
 
     if (z_step_um is None) == (z_list_um is None):
@@ -106,16 +82,6 @@ def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple[np.ndarray
     return zs, (None if (order == np.arange(n_frames)).all() else order)
 
 
-def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, window_px: int,
-                     min_contrast: float | None = None):
-    """Focus measure then depth map of one stack (the pipeline behind ``microservo dfd``)."""
-    from microservo.cosim.vision.depth import depth_from_focus
-    from microservo.cosim.vision.focus import as_stack, focus_measure
-
-    stack = as_stack(frames, min_frames=3)
-    measures = focus_measure(stack, method, window_px=window_px, optics=optics)
-    return depth_from_focus(measures, z_m, interpolation, method=method, min_contrast=min_contrast,
-                            border_px=window_px // 2)
 
 
 #: --stack options that have a [dfd] key in scenario mode.
@@ -125,8 +91,7 @@ _SCENARIO_KEYS = {"measure": "dfd.measure", "interpolation": "dfd.interpolation"
 
 def handle_scenario(args) -> int:
     """``microservo dfd SCENARIO.toml --out DIR``: acquire in co-simulation, map, compare with the truth."""
-    from microservo.analysis.cli.run import load_scenario
-    from microservo.cosim.experiments.figure6 import run_dfd_scenario
+    from microservo.cosim.experiments.dfd import run_dfd_scenario
     from microservo.cosim.output.terminal import format_table
 
     for opt, key in _SCENARIO_KEYS.items():
@@ -136,8 +101,8 @@ def handle_scenario(args) -> int:
     for opt in ("z_list", "min_contrast"):
         if getattr(args, opt) is not None:
             raise InputError(f"--{opt.replace('_', '-')}: applies to --stack only")
-    scenario = load_scenario(args.scenario, args.overrides)
-    prepare_out_dir(args.out)
+    scenario = options.load_scenario(args)
+    options.prepare_out(args.out)
     summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
     d, t = summary["depth_um"], summary["truth"]
     rows = [["scenario", f"{args.scenario}: {summary['scene']} at {summary['objective']}, seed {summary['seed']}"],
@@ -155,10 +120,19 @@ def handle_scenario(args) -> int:
     return 0
 
 
+def check_choice(option: str, value: str, known) -> str:
+    if value not in known:
+        raise InputError(f"{option} {value!r}: unknown; known: {', '.join(known)}")
+    return value
+
+
 def handle(args) -> int:
+    from microservo.cosim.microscope.optics import objective
+    from microservo.cosim.output.depth_map import write_depth_outputs
+    from microservo.cosim.output.images import read_frames, read_z_list_um
     from microservo.cosim.output.terminal import format_table
-    from microservo.cosim.vision.depth import write_depth_outputs
-    from microservo.cosim.vision.focus import as_stack
+    from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_stack
+    from microservo.cosim.vision.focus import METHODS, as_stack
 
     if args.scenario and args.stack:
         raise InputError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
@@ -170,19 +144,16 @@ def handle(args) -> int:
         raise InputError("dfd: give a scenario (SCENARIO.toml, acquired in co-simulation) or a focal stack with "
                         "--stack PATH (a folder of images or a multi-page TIFF)")
     args.objective = args.objective or "100X"
-    args.measure = args.measure or "fft"
-    args.interpolation = args.interpolation or "gaussian"
+    args.measure = check_choice("--measure", args.measure or "fft", METHODS)
+    args.interpolation = check_choice("--interpolation", args.interpolation or "gaussian", INTERPOLATIONS)
     args.window = 15 if args.window is None else args.window
-    prepare_out_dir(args.out)
+    options.prepare_out(args.out)
     start = time.perf_counter()
-    from microservo.cosim.microscope.optics import objective
-    from microservo.cosim.output.images import read_frames
-
     optics = objective(args.objective)
     path = Path(args.stack)
     if not path.exists():
         raise InputError(f"--stack {path}: no such file or folder")
-    frames = read_frames(path)  # grey, one size and dtype (microservo.cosim.output.images)
+    frames = read_frames(path)  # grey, one size and dtype
     stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
     z_list = read_z_list_um(args.z_list) if args.z_list else None
     z_m, order = stack_z_positions_m(stack.shape[0], args.z_step_um, z_list)

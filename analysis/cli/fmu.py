@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from microservo.errors import BuildError, InputError
+from microservo.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,8 +30,6 @@ def handle_build(args: argparse.Namespace) -> int:
 
     try:
         path = build_fmu(args.out, force=args.force)
-    except BuildError as exc:
-        raise InputError(str(exc)) from None
     except OSError as exc:
         raise InputError(f"--out {args.out}: {exc.strerror or exc}") from None
     print(path)
@@ -57,10 +55,7 @@ def handle_info(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise InputError(f"--fmu {args.fmu}: no such file")
     else:
-        try:
-            path = fmu_path()
-        except BuildError as exc:
-            raise InputError(str(exc)) from None
+        path = fmu_path()
     try:
         rows = variable_table(path)
     except Exception as exc:  # a file that is not an FMU

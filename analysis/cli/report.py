@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from microservo.errors import InputError
+from microservo.analysis.cli import options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Table 1 reproduced beside the paper, Figure 5, prediction vs co-simulation, pole maps, "
                     "margins, latency sensitivity (and where prediction and co-simulation part), the thermal-growth "
                     "comparison and depth from defocus (Figure 6; skipped with --quick).")
-    p.add_argument("--out", required=True, help="output directory")
+    options.add_out(p)
     p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for Table 1 (default 5)")
     p.add_argument("--quick", action="store_true",
                    help="one seed, coarse pole map, 2-case sweep, 10 s thermal hold, no depth from defocus (~20 s; for tests)")
@@ -27,10 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def handle(args) -> int:
     from microservo.analysis.report import build_report
-    from microservo.cosim.output.files import prepare_out_dir
 
-    prepare_out_dir(args.out)
-    # InputError, InputError, InputError are project ValueErrors: run_parsed prints them (exit 2)
+    options.prepare_out(args.out)
     report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
     rows = report["table1"]["records"]
     print("objective  settle s (paper 0.1)  overshoot %  repeatability µm (paper)")

@@ -1,7 +1,6 @@
 """``microservo track FRAMES --features "x,y;x,y" --out tracks.csv``: run the SSD tracker on a recording.
 
-FRAMES is a folder of images (frames in file-name order) or a multi-page TIFF,
-read by :func:`microservo.cosim.output.images.read_frames`. The features are given in pixels of
+FRAMES is a folder of images (frames in file-name order) or a multi-page TIFF. The features are given in pixels of
 frame 0 as (column, row) with (0, 0) the centre of the top-left pixel, numbered
 0, 1, ... in the order given. Each later frame is searched around the feature's
 last position. The CSV has one row per frame and feature:
@@ -19,9 +18,7 @@ import argparse
 import re
 from pathlib import Path
 
-import numpy as np
-
-from microservo.errors import InputError, TrackerError
+from microservo.errors import InputError
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _PAIR = re.compile(rf"^\s*({_NUMBER})\s*,\s*({_NUMBER})\s*$")
@@ -46,8 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=handle)
 
 
-def parse_features(text: str) -> np.ndarray:
-    """Parse ``"x,y;x,y;..."`` (pixels) into an (N, 2) array; InputError names the bad item."""
+def parse_features(text: str) -> list[tuple[float, float]]:
+    """Parse ``"x,y;x,y;..."`` (pixels) into (x, y) pairs; InputError names the bad item."""
     items = [t for t in text.split(";")]
     if items and not items[-1].strip():
         items = items[:-1]  # a trailing ';' is harmless
@@ -60,60 +57,34 @@ def parse_features(text: str) -> np.ndarray:
             raise InputError(f"--features: item {i} {item.strip()!r} is not a pair of numbers 'x,y' "
                             f"(expected \"x,y;x,y;...\" in pixels)")
         pts.append((float(m.group(1)), float(m.group(2))))
-    return np.array(pts)
+    return pts
 
 
-def _grey(frame: np.ndarray, k: int) -> np.ndarray:
-    import cv2
-
-    f = np.asarray(frame)
-    if f.ndim == 3 and f.shape[2] in (3, 4):
-        code = cv2.COLOR_RGB2GRAY if f.shape[2] == 3 else cv2.COLOR_RGBA2GRAY
-        f = cv2.cvtColor(f if f.dtype in (np.uint8, np.uint16, np.float32) else f.astype(np.float32), code)
-    elif f.ndim == 3 and f.shape[2] == 1:
-        f = f[:, :, 0]
-    if f.ndim != 2:
-        raise InputError(f"frame {k} has shape {f.shape}; grey or RGB images are required")
-    return f
-
-
-def track_sequence(frames, points, tracker):
-    """Track ``points`` (px, frame 0) through ``frames``; returns a list of row tuples."""
-    rows = []
-    for j, p in enumerate(points):
-        rows.append((0, j, float(p[0]), float(p[1]), 0.0, 0))
-    for k, frame in enumerate(frames[1:], start=1):
-        res = tracker.track(frame)
-        for j in range(len(points)):
-            rows.append((k, j, float(res.positions[j, 0]), float(res.positions[j, 1]),
-                         float(res.residuals[j]), int(res.lost[j])))
-    return rows
 
 
 def handle(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from microservo.cosim.output.files import write_csv
+    from microservo.cosim.output.images import read_frames, to_grey
     from microservo.cosim.output.terminal import format_table
+    from microservo.cosim.vision.recording import track_sequence
     from microservo.cosim.vision.tracker import SSDTracker
 
     path = Path(args.frames)
     if not path.exists():
         raise InputError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
     points = parse_features(args.features)
-    try:
-        tracker = SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
-                             pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
-                             max_features=max(len(points), 1))
-    except TrackerError as exc:
-        raise InputError(f"tracker settings: {exc}") from None
-    from microservo.cosim.output.images import read_frames
-
+    tracker = SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
+                         pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
+                         max_features=max(len(points), 1))
     try:
         raw = read_frames(path)
-    except ValueError as exc:  # the reader's own input errors (empty folder, unreadable file)
+    except InputError as exc:  # the reader's own input errors (empty folder, unreadable file)
         raise InputError(f"FRAMES {str(path)!r}: {exc}") from None
     if len(raw) == 0:
         raise InputError(f"FRAMES {str(path)!r} holds no frames")
-    frames = [_grey(f, k) for k, f in enumerate(raw)]
+    frames = [to_grey(f, k) for k, f in enumerate(raw)]
     shape = frames[0].shape
     for k, f in enumerate(frames):
         if f.shape != shape:
@@ -124,11 +95,8 @@ def handle(args: argparse.Namespace) -> int:
         if not (-0.5 <= p[0] <= wid - 0.5 and -0.5 <= p[1] <= hgt - 0.5):
             raise InputError(f"--features: feature {j} at ({p[0]:g}, {p[1]:g}) px is outside the "
                             f"{wid}x{hgt} frame (columns -0.5..{wid - 0.5:g}, rows -0.5..{hgt - 0.5:g})")
-    try:
-        tracker.select(frames[0], points=points)
-        rows = track_sequence(frames, points, tracker)
-    except TrackerError as exc:
-        raise InputError(str(exc)) from None
+    tracker.select(frames[0], points=points)
+    rows = track_sequence(frames, points, tracker)
     out = write_csv(args.out, ["frame", "feature", "x_px", "y_px", "residual", "lost"], rows)
 
     arr = np.array([r[2:] for r in rows], dtype=float).reshape(len(frames), len(points), 4)

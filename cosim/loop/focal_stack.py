@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from microservo.cosim.vision.depth import check_z_positions, uniform_z_positions
 from microservo.errors import AcquisitionError, InputError
 
 #: Axis order of the stage FMU's per-axis arrays.
@@ -121,8 +122,6 @@ def synthetic_focal_stack(depth_true_m, z_positions_m, *, seed: int = 0, blur_px
 def default_z_positions(optics, n_frames: int = 30, *, z_start_m: float = 0.0, step_m: float | None = None) -> np.ndarray:
     """``z_start + k step`` for k = 0..n-1, the step defaulting to the objective's depth of
     field Δ (eq. 19; 8.6 µm at 100X)."""
-    from microservo.cosim.vision.depth import uniform_z_positions
-
     if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 3:
         raise InputError(f"n_frames={n_frames!r}: a focal stack needs an integer >= 3 frames")
     step = float(optics.depth_of_field_m) if step_m is None else step_m
@@ -191,8 +190,6 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
         ``frames`` (K, H, W) uint8, ``z_encoder_m``, ``z_true_m``, ``seed`` (the camera's),
         ``settle_time_s`` per frame and ``meta`` (step, tolerance, objective).
     """
-    from microservo.cosim.vision.depth import check_z_positions
-
     if z_positions_m is None:
         start = float(stage.state().x_enc[AXIS_Z]) if z_start_m is None else float(z_start_m)
         z = default_z_positions(camera.optics, n_frames, z_start_m=start, step_m=step_m)

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from microservo.cosim.loop.master import Run, scenario_stage_params
+from microservo.cosim.components import stage_params
+from microservo.cosim.loop.record import Run
 from microservo.cosim.scenario import Scenario
+from microservo.fmus.stage import StageFMU
 
 
 def expected_drift_m(t_s, alpha_per_K: float, length_m: float, dT_amp_K: float, tau_s: float) -> np.ndarray:
@@ -27,11 +29,9 @@ def encoder_only_drift(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     Returns ``(t_s, drift_m)``: frame times and the (N, 2) drift of the TRUE X, Y
     position from where it started (m), with the same FMU parameters as the run.
     """
-    from microservo.fmus.stage import StageFMU
-
     T = 1.0 / scenario.run.frame_rate_hz
     n = int(round(scenario.run.duration_s * scenario.run.frame_rate_hz)) + 1
-    with StageFMU(scenario_stage_params(scenario)) as stage:
+    with StageFMU(stage_params(scenario)) as stage:
         x0 = np.array(stage.state().x_true[:2])
         drift = [np.zeros(2)]
         for _ in range(n - 1):
@@ -41,13 +41,11 @@ def encoder_only_drift(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
 
 def thermal_summary(run: Run, object_pixel_um: float) -> dict:
     """Encoder-only drift vs the visual servo's hold for a run with thermal growth."""
-    from microservo.fmus.stage import StageFMU
-
     sc = run.scenario
     t, drift = encoder_only_drift(sc)
-    with StageFMU(scenario_stage_params(sc)) as stage:
+    with StageFMU(stage_params(sc)) as stage:
         p = {k: v.start for k, v in stage.parameters().items()}
-        p.update(scenario_stage_params(sc))
+        p.update(stage_params(sc))
     alpha = float(p["alpha"])
     expected = np.array([expected_drift_m(t[-1], alpha, float(p[f"{a}.L_thermal"]), float(p["dT_amp"]),
                                           float(p["tau_thermal"])) for a in ("x", "y")])
@@ -85,25 +83,3 @@ def thermal_summary(run: Run, object_pixel_um: float) -> dict:
     }
 
 
-def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from microservo.cosim.output.files import save_figure
-
-    v = run.vision
-    err_um = np.hypot(*(np.nanmean(v.true_features_px - run.desired_px[None], axis=1).T)) * object_pixel_um
-    fig, ax = plt.subplots(figsize=(7, 4))
-    s = thermal["encoder_only_series"]
-    ax.plot(s["t_s"], s["drift_um"], label="encoder-only positioning: true drift", color="C3")
-    ax.plot(v.t_s, err_um, label="visual servo: true feature error", color="C0")
-    ax.axhline(thermal["deadband_px"] * object_pixel_um, color="0.5", ls="--",
-               label=f"deadband {thermal['deadband_px']} px = {thermal['deadband_px'] * object_pixel_um:.3g} µm")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("position error [µm]")
-    ax.set_title(f"Thermal growth, ΔT = {thermal['dT_K']} K (τ = {thermal['tau_s']} s), {run.scenario.optics.objective}")
-    ax.grid(True, alpha=0.4)
-    ax.legend(fontsize=8)
-    save_figure(fig, path)

@@ -20,7 +20,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from microservo.controllers.projection import magnification as _magnification_eq4
+from microservo.cosim.paper_table import TABLE1
 from microservo.errors import InputError
 
 #: Wavelength used by Table 1 (green light), metres.
@@ -42,12 +45,6 @@ _FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 #: Geometric defocus: a uniform blur disc of radius rho has per-axis sigma rho / 2.
 GEOMETRIC_SIGMA_PER_RADIUS = 0.5
 
-_TABLE1 = {  # name: (total magnification, numerical aperture), paper's Table 1
-    "20X": (20.0, 0.055),
-    "100X": (100.0, 0.28),
-    "200X": (200.0, 0.42),
-    "500X": (500.0, 0.42),
-}
 
 
 def _positive(name: str, value) -> float:
@@ -169,8 +166,6 @@ def defocus_sigma(dz_m, wavelength_m: float, numerical_aperture: float, refracti
     disc's per-axis second moment (ρ² / 4). σ_diff is :func:`diffraction_sigma`.
     Symmetric in dz; accepts scalars or arrays.
     """
-    import numpy as np
-
     tan_theta = math.tan(aperture_half_angle(numerical_aperture, refractive_index))
     s0 = diffraction_sigma(wavelength_m, numerical_aperture)
     geo = GEOMETRIC_SIGMA_PER_RADIUS * np.abs(np.asarray(dz_m, dtype=float)) * tan_theta
@@ -310,7 +305,8 @@ class Optics:
 
 def catalog() -> dict[str, Optics]:
     """The paper's four configurations (Table 1): ``{"20X": Optics, "100X": ..., "200X": ..., "500X": ...}``."""
-    return {name: Optics.from_magnification(name, m, na) for name, (m, na) in _TABLE1.items()}
+    return {name: Optics.from_magnification(name, float(row["total_magnification"]), row["numerical_aperture"])
+            for name, row in TABLE1.items()}
 
 
 def objective(name: str) -> Optics:

@@ -30,6 +30,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from microservo.cosim.output.images import read_image, to_unit_float
 from microservo.errors import InputError
 
 
@@ -472,8 +473,6 @@ def from_image(path, pixel_size_m, height_map_path=None, height_scale_m: float =
     be in [0, 1]). An optional height map (same size) is scaled the same way to
     [0, 1] and multiplied by ``height_scale_m`` (metres): full scale is that height.
     """
-    from microservo.cosim.output.images import read_image, to_unit_float
-
     img = to_unit_float(read_image(path))
     h = None
     if height_map_path is not None:

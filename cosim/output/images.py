@@ -192,3 +192,35 @@ def write_frames(path, frames, prefix: str = "frame_") -> Path:
         for i, a in enumerate(arrs):
             write_image(p / f"{prefix}{i:05d}.png", a)
     return p
+
+
+def read_z_list_um(path) -> np.ndarray:
+    """Numbers (µm) from a text file: one per line or separated by commas/whitespace; '#' comments."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise InputError(f"--z-list {path}: cannot be read ({exc.strerror or exc})") from None
+    values = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].replace(",", " ")
+        for tok in line.split():
+            try:
+                values.append(float(tok))
+            except ValueError:
+                raise InputError(f"--z-list {path}: line {n}: {tok!r} is not a number (z in µm)") from None
+    if not values:
+        raise InputError(f"--z-list {path}: holds no z values")
+    return np.asarray(values, dtype=float)
+
+
+def to_grey(frame: np.ndarray, k: int = 0) -> np.ndarray:
+    """A grey (H, W) view of frame ``k``: RGB(A) converted, a single channel squeezed, grey as is."""
+    f = np.asarray(frame)
+    if f.ndim == 3 and f.shape[2] in (3, 4):
+        code = cv2.COLOR_RGB2GRAY if f.shape[2] == 3 else cv2.COLOR_RGBA2GRAY
+        f = cv2.cvtColor(f if f.dtype in (np.uint8, np.uint16, np.float32) else f.astype(np.float32), code)
+    elif f.ndim == 3 and f.shape[2] == 1:
+        f = f[:, :, 0]
+    if f.ndim != 2:
+        raise InputError(f"frame {k} has shape {f.shape}; grey or RGB images are required")
+    return f

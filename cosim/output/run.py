@@ -1,26 +1,40 @@
-"""What a run leaves on disk: summary.json, vision.csv, stage.csv, scenario.toml, step_response.png
-(and, with the focus servo on, focus.csv and focus.png; summary.json then has a "focus" block).
+"""One run, summarized and written: the one run-and-write path of ``run``, ``paper``, ``check`` and ``report``.
 
-Positions are written in µm and px at this edge (SI inside). Every file is
-written atomically (microservo.cosim.output.files), so an interrupted batch keeps finished runs.
+A run leaves summary.json, vision.csv, stage.csv, scenario.toml and step_response.png;
+with the focus servo on also focus.csv and focus.png (summary.json then has a "focus"
+block), and with thermal growth thermal.png ("thermal" block). Positions are written in
+µm and px at this edge (SI inside). Every file is written atomically, so an interrupted
+batch keeps the runs it finished.
 """
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from microservo.controllers.focus_servo import focus_step_metrics
 from microservo.cosim import scenario as scenario_mod
-from microservo.cosim.loop.master import Run
+from microservo.cosim.loop.master import run_scenario
+from microservo.cosim.loop.record import Run
+from microservo.cosim.loop.thermal import thermal_summary
 from microservo.cosim.metrics import step_metrics
-from microservo.cosim.output.files import atomic_write_text, save_figure, write_csv, write_json
+from microservo.cosim.output.files import atomic_write_text, write_csv, write_json
+from microservo.cosim.output.plots import plot_focus, plot_step_response, plot_thermal
+from microservo.cosim.scenario import Scenario
+from microservo.errors import InputError
 
 
 def object_pixel_um(run: Run) -> float:
-    from microservo.cosim.loop.master import build_optics
-
     """Object-space size of one pixel along x (columns), µm."""
-    return build_optics(run.scenario).object_pixel_m[0] * 1e6
+    return run.optics.object_pixel_m[0] * 1e6
+
+
+def has_thermal_comparison(scenario: Scenario) -> bool:
+    """True when the run gets the encoder-only twin of :mod:`microservo.cosim.loop.thermal`."""
+    return scenario.thermal.dT_K > 0 and scenario.thermal.compare_encoder_only
 
 
 def summarize(run: Run, wall_time_s: float | None = None) -> dict:
@@ -59,14 +73,14 @@ def summarize(run: Run, wall_time_s: float | None = None) -> dict:
         out["wall_time_s"] = wall_time_s  # whole run: parts built, frame 0 rasterized, features selected, loop
     if run.focus is not None:
         out["focus"] = focus_summary(run)
+    if has_thermal_comparison(sc):
+        out["thermal"] = thermal_summary(run, pix_um)
     return out
 
 
 def focus_summary(run: Run) -> dict:
     """The focus servo's step metrics from the TRUE z at stage rate (µm at this edge):
     :func:`microservo.controllers.focus_servo.focus_step_metrics` of ``dz = z_true - z_focus``."""
-    from microservo.controllers.focus_servo import focus_step_metrics
-
     f = run.focus
     fc = run.scenario.focus
     dz = run.stage.x_true[:, 2] - f.z_focus_m
@@ -89,7 +103,8 @@ def focus_summary(run: Run) -> dict:
     }
 
 
-def write_run(run: Run, out_dir: str | Path, summary: dict) -> Path:
+def write_run(run: Run, out_dir: str | Path, summary: dict, plots: bool = True) -> Path:
+    """Write the run's files into ``out_dir`` (module docstring); ``plots=False`` skips the PNGs."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     v, s = run.vision, run.stage
@@ -115,7 +130,10 @@ def write_run(run: Run, out_dir: str | Path, summary: dict) -> Path:
     write_csv(out / "stage.csv", header, srows)
     atomic_write_text(out / "scenario.toml", scenario_mod.dumps(run.scenario))
     write_json(out / "summary.json", summary)
-    plot_step_response(run, summary, out / "step_response.png")
+    if plots:
+        plot_step_response(run, summary, out / "step_response.png")
+        if "thermal" in summary:
+            plot_thermal(run, summary["thermal"], summary["object_pixel_um"], out / "thermal.png")
     if run.focus is not None:
         f = run.focus
         write_csv(out / "focus.csv", ["frame", "t_s", "focus_measure", "z_enc_um", "z_true_um", "dz_true_um",
@@ -123,70 +141,39 @@ def write_run(run: Run, out_dir: str | Path, summary: dict) -> Path:
                   [[k, float(f.t_s[k]), float(f.measure[k]), f.z_enc_m[k] * 1e6, f.z_true_m[k] * 1e6,
                     (f.z_true_m[k] - f.z_focus_m) * 1e6, f.z_target_m[k] * 1e6, str(f.phase[k]), int(f.retemplated[k])]
                    for k in range(len(f.t_s))])
-        plot_focus(run, summary["focus"], out / "focus.png")
+        if plots:
+            plot_focus(run, summary["focus"], out / "focus.png")
     return out
 
 
-def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
-    """The focus step: true defocus at stage rate, encoder samples and targets, and the focus measure."""
-    import matplotlib
+@dataclass(frozen=True)
+class RunResult:
+    """A finished run and its summary (what :func:`run_and_write` returns)."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    f = run.focus
-    um = 1e6
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    ax.plot(run.stage.t_s, (run.stage.x_true[:, 2] - f.z_focus_m) * um, "-", lw=1, color="0.4",
-            label="true dz (stage rate)")
-    ax.plot(f.t_s, (f.z_enc_m - f.z_focus_m) * um, "o", ms=3, color="C1", label="encoder z at frame times")
-    ax.step(f.t_s, (f.z_target_m - f.z_focus_m) * um, where="post", color="C0", lw=1, label="Z target")
-    band = fsum["band_um"]
-    ax.axhspan(-band, band, color="0.85", label=f"band ±{band:.2g} µm (Δ/{f.depth_of_field_m / f.band_m:.0f})")
-    if fsum["settling_time_s"] is not None:
-        ax.axvline(fsum["settling_time_s"], color="C2", ls="--", label=f"settled {fsum['settling_time_s']:.3f} s")
-    ax.set_ylabel("z - z_focus [µm]")
-    ax.set_title(f"focus servo on feature {f.feature} ({fsum['method']}): start {fsum['start_defocus_um']:.1f} µm, "
-                 f"final |dz| {fsum['final_abs_dz_um']:.2f} µm", fontsize=9)
-    ax.grid(True, alpha=0.4)
-    ax.legend(fontsize=8, loc="upper right")
-    ok = np.isfinite(f.measure) & (f.measure > 0)
-    ax2.semilogy(f.t_s[ok], f.measure[ok], "o-", ms=3, color="C3")
-    recut = f.retemplated & ok
-    ax2.semilogy(f.t_s[recut], f.measure[recut], "s", mfc="none", ms=7, color="k", label="templates re-cut")
-    ax2.set_xlabel("time [s]")
-    ax2.set_ylabel("focus measure")
-    ax2.grid(True, alpha=0.4)
-    if recut.any():
-        ax2.legend(fontsize=8, loc="lower right")
-    return save_figure(fig, path)
+    run: Run
+    summary: dict
 
 
-def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
-    import matplotlib
+#: A stability check before a run: ``preflight(scenario) -> list of problems`` (empty: go ahead).
+Preflight = Callable[[Scenario], list]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    v = run.vision
-    step = run.step_vector_px
-    size = float(np.hypot(*step)) or 1.0
-    d = step / size
-    meas = 1.0 + (np.nanmean(v.error_px, axis=1) @ d) / size
-    true = 1.0 + (np.nanmean(v.true_features_px - run.desired_px[None], axis=1) @ d) / size
-    fig, ax = plt.subplots(figsize=(7, 4))
-    fine = run.true_features_at_stage_rate()
-    fine_y = size + (np.nanmean(fine - run.desired_px[None], axis=1) @ d)
-    ax.plot(run.stage.t_s, fine_y, "-", lw=1, color="0.4", label="true position (stage rate)")
-    ax.step(v.t_s, meas * size, where="post", label="tracked (30 Hz samples)", color="C0")
-    ax.plot(v.t_s, true * size, "o", ms=3, label="true position at frame times", color="C1")
-    band = summary["settling_band_px"]
-    ax.axhspan(size - band, size + band, color="0.85", label=f"settling band ±{band:.2g} px")
-    if np.isfinite(summary.get("settling_time_s") or np.nan):
-        ax.axvline(summary["settling_time_s"], color="C2", ls="--", label=f"settled {summary['settling_time_s']:.3f} s")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("feature displacement along the step [px]")
-    ax.set_title(f"{run.scenario.optics.objective}: {size:.0f} px step ({summary['step_um']:.2f} µm), status {run.status}")
-    ax.grid(True, alpha=0.4)
-    ax.legend(loc="lower right", fontsize=8)
-    return save_figure(fig, path)
+def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: Preflight | None = None,
+                  allow_unstable: bool = False, progress: bool = False, plots: bool = True) -> RunResult:
+    """Run one scenario, summarize it and write its files (``out_dir`` None writes nothing).
+
+    ``preflight`` (for example :func:`microservo.analysis.design.preflight`) is called
+    first; a design it finds problems with is refused with an :class:`InputError` listing
+    them, unless ``allow_unstable``.
+    """
+    if preflight is not None:
+        problems = preflight(scenario)
+        if problems and not allow_unstable:
+            raise InputError("the design is predicted unstable, refusing to run (use --allow-unstable to run it "
+                             "anyway):\n  " + "\n  ".join(problems))
+    start = time.perf_counter()
+    run = run_scenario(scenario, progress=progress)
+    summary = summarize(run, wall_time_s=time.perf_counter() - start)
+    if out_dir is not None:
+        write_run(run, out_dir, summary, plots=plots)
+    return RunResult(run, summary)

@@ -1,5 +1,7 @@
-"""Plain-text tables for the terminal (no colour, fixed width, safe to pipe)."""
+"""What the terminal shows: plain-text tables (no colour, fixed width, safe to pipe) and progress bars."""
 from __future__ import annotations
+
+import sys
 
 
 def _cell(v) -> str:
@@ -22,3 +24,35 @@ def format_table(headers: list[str], rows: list[list], align: str = "right") -> 
     out = [line(headers), "  ".join("-" * w for w in widths)]
     out += [line(r) for r in cells]
     return "\n".join(out)
+
+
+class _NoBar:
+    """What :func:`progress` returns when no bar is shown: the same calls, doing nothing."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix_str(self, text: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+def progress(total: int, desc: str, unit: str, enabled: bool = True, leave: bool = False):
+    """A tqdm progress bar on stderr, or an object with the same ``update``/``close`` that shows nothing.
+
+    ``enabled`` is usually ``sys.stderr.isatty()``: bars on a terminal, none in a pipe or a log.
+    """
+    if not enabled:
+        return _NoBar()
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, leave=leave, file=sys.stderr)

@@ -42,13 +42,12 @@ the higher the surface, the lower the stage z of best focus. The files written b
 """
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from microservo.cosim.output.files import atomic_write_bytes, write_json
+from microservo.controllers.focus_servo import parabola_vertex
+from microservo.cosim.vision.focus import as_stack, focus_measure
 from microservo.errors import InputError
 
 INTERPOLATIONS: tuple[str, ...] = ("gaussian", "parabolic", "argmax")
@@ -137,18 +136,6 @@ def uniform_z_positions(n_frames: int, step_m: float, start_m: float = 0.0) -> n
     return start_m + step * np.arange(int(n_frames), dtype=float)
 
 
-def _vertex(z0, z1, z2, f0, f1, f2):
-    """Abscissa of the vertex of the parabola through three points (module docstring)."""
-    d0, d1 = z1 - z0, z1 - z2
-    a, b = f1 - f2, f1 - f0
-    num = d0 * d0 * a - d1 * d1 * b
-    den = d0 * a - d1 * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        zs = z1 - 0.5 * num / den
-    zs = np.where(den > 0, zs, z1)  # den >= 0 at a maximum; 0 only for a flat top
-    return np.clip(zs, z0, z2)
-
-
 def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: str | None = None,
                      min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0) -> DepthMap:
     """Depth of best focus per pixel from focus measures of a stack.
@@ -231,13 +218,13 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
         f1 = np.take_along_axis(f, i[None], axis=0)[0].astype(float)
         f2 = np.take_along_axis(f, (i + 1)[None], axis=0)[0].astype(float)
         z0, z1, z2 = z[i - 1], z[i], z[i + 1]
-        par = _vertex(z0, z1, z2, f0, f1, f2)
+        par = parabola_vertex(z0, z1, z2, f0, f1, f2)
         if interpolation == "parabolic":
             depth = par
         else:
             pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
             with np.errstate(divide="ignore", invalid="ignore"):
-                lg = _vertex(z0, z1, z2, np.log(np.where(pos, f0, 1.0)), np.log(np.where(pos, f1, 1.0)),
+                lg = parabola_vertex(z0, z1, z2, np.log(np.where(pos, f0, 1.0)), np.log(np.where(pos, f1, 1.0)),
                              np.log(np.where(pos, f2, 1.0)))
             depth = np.where(pos, lg, par)
             fallback = int((~pos & reliable).sum())
@@ -276,86 +263,12 @@ def depth_errors(depth_m, truth_m, mask=None) -> dict:
 
 # --------------------------------------------------------------------------- writers
 
-def depth_summary(dm: DepthMap, *, method: str, window_px: int, step_m: float | None = None,
-                  seed: int | None = None, extra: dict | None = None) -> dict:
-    """The summary.json record of a depth map (µm at this edge; z relative to the first frame)."""
-    rel_um = (dm.depth_m - dm.z_m[0]) * 1e6
-    vals = rel_um[dm.reliable]
-    steps = np.diff(dm.z_m)
 
-    def stat(fn):
-        return float(fn(vals)) if vals.size else None
-
-    out = {
-        "seed": seed,
-        "method": method,
-        "interpolation": dm.interpolation,
-        "window_px": int(window_px),
-        "n_frames": int(dm.z_m.size),
-        "image_size_px": [int(dm.depth_m.shape[1]), int(dm.depth_m.shape[0])],
-        "step_um": float(step_m * 1e6) if step_m is not None else float(np.median(steps) * 1e6),
-        "z_first_frame_um": float(dm.z_m[0] * 1e6),
-        "z_range_um": float((dm.z_m[-1] - dm.z_m[0]) * 1e6),
-        "coverage": dm.coverage,
-        "min_contrast": dm.min_contrast,
-        "n_reliable_px": int(dm.reliable.sum()),
-        "gaussian_fallback_px": int(dm.fallback_count),
-        "depth_um": {
-            "min": stat(np.min), "max": stat(np.max), "mean": stat(np.mean), "median": stat(np.median),
-            "std": stat(np.std),
-            "p05": stat(lambda v: np.percentile(v, 5)), "p95": stat(lambda v: np.percentile(v, 95)),
-        },
-        "contrast_median": float(np.median(dm.contrast[np.isfinite(dm.contrast)]))
-        if np.isfinite(dm.contrast).any() else None,
-        "depth_meaning": "stage z (um) of best focus relative to the first frame; "
-                         "surface height h = focus_z - z (NaN: masked)",
-    }
-    if extra:
-        out.update(extra)
-    return out
-
-
-def write_depth_outputs(dm: DepthMap, out_dir, *, method: str, window_px: int, step_m: float | None = None,
-                        seed: int | None = None, extra: dict | None = None, title: str | None = None) -> dict:
-    """Write ``depth_um.npy``, ``depth.png`` and ``summary.json`` into ``out_dir`` atomically.
-
-    ``depth_um.npy`` is float64 (H, W): the stage z in µm of best focus relative to the
-    first frame, NaN where masked. Returns the summary dict (also written) with the
-    paths added under ``"files"``.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    rel_um = (dm.depth_m - dm.z_m[0]) * 1e6
-    summary = depth_summary(dm, method=method, window_px=window_px, step_m=step_m, seed=seed, extra=extra)
-
-    buf = io.BytesIO()
-    np.save(buf, rel_um.astype(np.float64))
-    atomic_write_bytes(out / "depth_um.npy", buf.getvalue())
-    buf = io.BytesIO()
-    _plot_depth(rel_um, summary, title).savefig(buf, format="png", dpi=110)
-    atomic_write_bytes(out / "depth.png", buf.getvalue())
-    summary = dict(summary, files={"depth_um": "depth_um.npy", "png": "depth.png", "summary": "summary.json"})
-    write_json(out / "summary.json", summary)
-    return summary
-
-
-def _plot_depth(rel_um: np.ndarray, summary: dict, title: str | None):
-    """Figure of the depth map with a colour bar (Agg canvas; no pyplot state)."""
-    import matplotlib
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    h, w = rel_um.shape
-    fig = Figure(figsize=(6.4, 6.4 * h / w + 0.8))
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
-    im = ax.imshow(np.ma.masked_invalid(rel_um), cmap=cmap, interpolation="nearest")
-    cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-    cb.set_label("stage z of best focus [µm]")
-    ax.set_xlabel("column [px]")
-    ax.set_ylabel("row [px]")
-    ax.set_title(title or f"depth from focus: {summary['method']}, {summary['interpolation']}, "
-                          f"coverage {summary['coverage']:.0%} (grey: masked)", fontsize=9)
-    fig.tight_layout()
-    return fig
+def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, window_px: int,
+                     min_contrast: float | None = None):
+    """Focus measure (:func:`microservo.cosim.vision.focus.focus_measure`) then depth map
+    (:func:`depth_from_focus`) of one stack of frames at the stage z ``z_m`` (m)."""
+    stack = as_stack(frames, min_frames=3)
+    measures = focus_measure(stack, method, window_px=window_px, optics=optics)
+    return depth_from_focus(measures, z_m, interpolation, method=method, min_contrast=min_contrast,
+                            border_px=window_px // 2)

@@ -1,28 +1,17 @@
-"""SSD feature tracker: coarse SSD search (OpenCV) + inverse-compositional Lucas-Kanade.
+"""SSD feature tracker: templates followed frame to frame by a coarse SSD search and Lucas-Kanade.
 
 The paper's vision system tracks up to five 16x16 templates at 30 Hz by the
 Sum-of-Squared-Differences (SSD) optical-flow technique (section 3.3, ref. [10]).
-This module does the same on the camera model's frames:
+:class:`SSDTracker` does the same on the camera model's frames, per feature:
 
-1. **Coarse search.** Around the predicted position the SSD surface
-
-   .. math:: S(d) = \\sum_{x \\in \\mathcal{T}} [I(x + d) - T(x)]^2
-
-   is evaluated at every integer shift ``d`` within the search radius with
-   ``cv2.matchTemplate(..., TM_SQDIFF)`` and its minimum taken. With
-   ``pyramid_levels > 1`` the search runs coarse to fine on a Gaussian pyramid
-   (``cv2.pyrDown``) of the window, so the reach grows to
-   ``search_radius_px * 2**(pyramid_levels - 1)`` at the same cost per level.
-2. **Sub-pixel refinement.** Inverse-compositional Lucas-Kanade (Baker and
-   Matthews 2004) minimises the same SSD cost over a continuous warp
-   ``W(x; p)``, a translation ``p = (t_x, t_y)`` or, with ``rotation=True``, a
-   rigid motion ``p = (t_x, t_y, theta)``:
-
-   .. math:: \\Delta p = H^{-1} \\sum_x [\\nabla T \\, \\partial W/\\partial p]^T [I(W(x; p)) - T(x)],
-             \\qquad W \\leftarrow W \\circ W(\\Delta p)^{-1},
-
-   with the template's gradient and Gauss-Newton Hessian ``H`` computed once at
-   selection. The image is sampled bilinearly; all features iterate together.
+1. **Coarse search** (:mod:`microservo.cosim.vision.ssd`): the integer shift
+   minimising the SSD within ``search_radius_px`` of the prediction, or with
+   ``pyramid_levels > 1`` coarse to fine on a Gaussian pyramid of the window,
+   reaching ``search_radius_px * 2**(pyramid_levels - 1)`` px.
+2. **Sub-pixel refinement** (:mod:`microservo.cosim.vision.lk`):
+   inverse-compositional Lucas-Kanade from that minimum, over a translation or,
+   with ``rotation=True``, a rigid motion. The template's gain is computed once at
+   selection; all features iterate together.
 
 **Prediction first.** With a single-level search (``pyramid_levels = 1``) and
 ``lk_first`` on (the default), step 1 is skipped for a feature whose LK started at
@@ -34,27 +23,26 @@ when that update exceeds 1 px on either axis or the residual at the prediction
 exceeds ``lost_residual``: the prediction is then not within LK's reliable reach.
 Any other feature gets the coarse search and a fresh LK from its minimum, exactly
 as without the rule (so a tracker used without a good prediction pays one LK
-iteration more per feature). In the visual servo the
-prediction (last position plus the commanded motion) is within a few tenths of a
-pixel after the first frames of a step, so the rule removes most coarse searches;
-where the two paths both converge they agree to about ``tolerance_px``. A wrong
-local minimum (another texture) has residuals of thousands of grey levels^2 and
-is never accepted; on a texture that repeats within the search radius the rule
-prefers the copy nearest the prediction where the coarse search takes the best
-match. The count of coarse searches run is kept in ``SSDTracker.coarse_searches``.
+iteration more per feature). In the visual servo the prediction is the last
+position plus the commanded motion, close enough for the rule to remove most
+coarse searches; where both paths converge they agree to about ``tolerance_px``.
+A wrong local minimum (an unrelated texture) has a residual of about twice the
+texture's variance and is not accepted; on a texture that repeats within the
+search radius the rule prefers the copy nearest the prediction where the coarse
+search takes the best match. ``SSDTracker.coarse_searches`` counts the coarse
+searches run.
 
-Both the template and each window are first smoothed by a small Gaussian
-(``presmooth_px``, 0.8 px by default, ``cv2.GaussianBlur`` on the window alone).
+**Pre-smoothing.** Both the template and each window are first smoothed by a
+small Gaussian (``presmooth_px``, ``cv2.GaussianBlur`` on the window alone).
 Bilinear interpolation is itself a shift-dependent low-pass filter, so on sharp
 images it biases the sub-pixel estimate towards whole pixels; smoothing both
-sides alike removes most of the high frequencies it mistreats. On the camera
-model's 100X frames this halves the noise-free error (0.015 -> 0.008 px RMS) and
-lowers the error at sigma = 2 grey levels from 0.018 to 0.014 px.
+sides alike removes most of the high frequencies it mistreats. White noise of
+variance ``sigma^2`` leaves ``sigma^2 / (4 pi presmooth_px^2)`` after it.
 
 Units: positions in pixels as (column, row) with (0, 0) the centre of the
-top-left pixel (the convention of :mod:`microservo.controllers.projection`); residuals in
-grey levels squared per pixel (mean squared difference); texture in grey levels
-squared per pixel squared.
+top-left pixel (the convention of :mod:`microservo.controllers.projection`);
+residuals in grey levels squared per pixel (mean squared difference); texture in
+grey levels squared per pixel squared.
 
 Templates are cut on the pixel grid: a feature asked for at a sub-pixel point
 ``p`` gets the template whose centre ``c0`` is the grid-aligned point nearest to
@@ -69,23 +57,23 @@ frame give the same result as the full frame.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
+from microservo.cosim.vision import lk, ssd
 from microservo.errors import TrackerError
 
-__all__ = ["SSDTracker", "TrackResult", "TrackerError", "TrackerError", "apply_deadband"]
+__all__ = ["SSDTracker", "TrackResult", "TrackerError"]
 
 # Extra pixels around the integer-shift footprint of a window, per side: one for
 # the bilinear neighbours of sub-pixel samples, one of slack for LK's last half pixel.
 _LK_MARGIN_PX = 2
 # Iterations the prediction-first LK gets to converge: from a prediction within a few tenths of a
-# pixel it takes 2 (the second confirms the first), rarely 3; a start outside LK's basin is handed to
-# the coarse search after these instead of after max_iterations.
+# pixel the first update lands within tolerance and the second confirms it; a start outside LK's
+# basin is handed to the coarse search after these instead of after max_iterations.
 _LK_FIRST_ITERATIONS = 3
 # ... and a first update larger than this (px, either axis), or a residual at the prediction already
 # above ``lost_residual``, says the prediction is not within LK's reliable reach: the coarse search
@@ -153,9 +141,9 @@ def _check_frame(frame) -> np.ndarray:
 def structure_tensor_min_eig(patch_grad_x, patch_grad_y) -> float:
     """Smaller eigenvalue of the mean structure tensor ``mean([[gx^2, gx gy], [gx gy, gy^2]])``.
 
-    Units: (grey levels / px)^2. For a 16x16 template and noise sigma grey levels the
-    Cramer-Rao bound of the shift along the weakest direction is about
-    ``sigma / sqrt(256 * lambda_min)`` px.
+    Units: (grey levels / px)^2. For a ``t x t`` template and noise of sigma grey levels
+    the Cramer-Rao bound of the shift along the weakest direction is about
+    ``sigma / sqrt(t^2 lambda_min)`` px.
     """
     a = float(np.mean(patch_grad_x * patch_grad_x))
     b = float(np.mean(patch_grad_x * patch_grad_y))
@@ -178,10 +166,11 @@ class SSDTracker:
     lost_residual : float
         Mean squared grey-level difference per pixel (of the pre-smoothed
         template and frame) above which a feature is reported lost (grey
-        levels^2). The default 400 is an RMS difference of 20 grey levels; a
-        tracked feature at sigma = 2 noise shows about 1-10 (noise floor
-        2 sigma^2 / (4 pi presmooth_px^2) = 1.0 plus interpolation and rendering
-        differences), a different texture of 40 grey levels RMS about 3000.
+        levels^2). The default 400 is an RMS difference of 20 grey levels. A
+        tracked feature's floor is the noise of both sides after pre-smoothing,
+        ``2 sigma^2 / (4 pi presmooth_px^2)`` (1.0 at sigma = 2 grey levels and
+        0.8 px), plus interpolation and rendering differences; two unrelated
+        textures of RMS contrast ``c`` differ by about ``2 c^2`` (3200 at c = 40).
     min_texture : float
         Least smaller eigenvalue of the (pre-smoothed) template's mean structure
         tensor ((grey levels/px)^2); flatter templates are refused at selection.
@@ -208,8 +197,9 @@ class SSDTracker:
     lk_first_residual : float
         Largest residual (grey levels^2) at which a converged prediction-first LK
         is accepted without the coarse search. The default 100 (RMS 10 grey levels)
-        is ten times what tracked features show at sigma = 2 noise and far below a
-        different texture (~3000); a feature above it only costs the coarse search.
+        lies well above a tracked feature's floor and far below an unrelated
+        texture's ``2 c^2`` (see ``lost_residual``); a feature above it only costs
+        the coarse search.
     """
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
@@ -236,12 +226,7 @@ class SSDTracker:
         if self.template_size >> (self.pyramid_levels - 1) < 4:
             raise TrackerError(f"pyramid_levels={pyramid_levels} with template_size={template_size} "
                                "leaves coarse templates under 4 px of detail; use fewer levels")
-        t = self.template_size
-        h = (t - 1) / 2.0
-        v, u = np.mgrid[0:t, 0:t].astype(np.float64) - h
-        self._u = u.ravel()  # template grid relative to its centre, columns
-        self._v = v.ravel()  # rows
-        self._half = h
+        self._half = (self.template_size - 1) / 2.0
         self._clear()
 
     # ------------------------------------------------------------------ state
@@ -250,7 +235,7 @@ class SSDTracker:
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, 3 if self.rotation else 2, self.template_size ** 2))
-        self._match_templates: list[np.ndarray] = []
+        self._match_templates: list[np.ndarray] = []  # the templates as float32 (T, T), for cv2.matchTemplate
         self._coarse: list[list[tuple[np.ndarray, np.ndarray]]] = []
         self._offsets = np.zeros((0, 2))
         self._positions = np.zeros((0, 2))
@@ -343,10 +328,10 @@ class SSDTracker:
                     f"{lo:.1f}..{hi_x:.1f} and rows {lo:.1f}..{hi_y:.1f} are allowed")
             feats.append(self._cut(f, i, p))
         self._clear()
-        for tmpl, gain, mt, coarse, off, p in feats:
+        for tmpl, gain, coarse, off, p in feats:
             self._templates = np.vstack((self._templates, tmpl[None]))
             self._gain = np.concatenate((self._gain, gain[None]))
-            self._match_templates.append(mt)
+            self._match_templates.append(tmpl.reshape(self.template_size, self.template_size))
             self._coarse.append(coarse)
             self._offsets = np.vstack((self._offsets, off))
             self._positions = np.vstack((self._positions, p))
@@ -395,45 +380,17 @@ class SSDTracker:
         rk = self._rk
         big = self._smooth(f[y0 - 1 - rk:y0 + t + 1 + rk, x0 - 1 - rk:x0 + t + 1 + rk])
         big = (big[rk:-rk, rk:-rk] if rk else big).astype(np.float64)
-        gx = 0.5 * (big[1:-1, 2:] - big[1:-1, :-2])
-        gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
+        gx, gy = lk.central_gradients(big)
         lam = structure_tensor_min_eig(gx, gy)
         if lam < self.min_texture:
             raise TrackerError(
                 f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px has too little texture to track: the "
                 f"smaller structure-tensor eigenvalue of its {t}x{t} template is {lam:.3g} (grey/px)^2, "
                 f"min_texture={self.min_texture:g} is required")
-        tmpl = big[1:-1, 1:-1]
-        gxr, gyr = gx.ravel(), gy.ravel()
-        cols = [gxr, gyr] + ([-self._v * gxr + self._u * gyr] if self.rotation else [])
-        sd = np.stack(cols, axis=1)  # steepest-descent images, dW/dp at p = 0
-        gain = np.linalg.solve(sd.T @ sd, sd.T)  # H^-1 SD^T
-        coarse = []
-        for lev in range(1, self.pyramid_levels):
-            coarse.append(self._coarse_template(f, c0, lev))
-        return (tmpl.ravel().astype(np.float32), gain, tmpl.astype(np.float32), coarse,
+        gain = lk.prepare_gain(gx, gy, self.rotation)
+        coarse = [ssd.pyramid_template(f, c0, lev, t) for lev in range(1, self.pyramid_levels)]
+        return (big[1:-1, 1:-1].ravel().astype(np.float32), gain, coarse,
                 np.asarray(p, float) - c0, np.asarray(p, float))
-
-    def _coarse_patch(self, f: np.ndarray, centre, half_px: int, lev: int):
-        """Window of +-half_px around centre, reduced ``lev`` times; returns (image, origin)."""
-        ox, oy = int(np.floor(centre[0])) - half_px, int(np.floor(centre[1])) - half_px
-        size = 2 * half_px + 1
-        img = f[oy:oy + size, ox:ox + size].astype(np.float32)
-        for _ in range(lev):
-            img = cv2.pyrDown(img)
-        return img, np.array([ox, oy], float)
-
-    def _coarse_template(self, f, c0, lev):
-        s = 1 << lev
-        t = self.template_size
-        half = int(np.ceil(t * s / 2.0 + 2 * s))
-        img, origin = self._coarse_patch(f, c0, half, lev)
-        # Level-lev pixel j lies at full-resolution origin + s * j (pyrDown keeps even samples).
-        cl = (c0 - origin) / s
-        tl = np.round(cl - self._half).astype(int)
-        tmpl = img[tl[1]:tl[1] + t, tl[0]:tl[0] + t].copy()
-        centre_full = origin + s * (tl + self._half)
-        return tmpl, centre_full - c0  # template and where its centre lies relative to c0
 
     # ---------------------------------------------------------------- windows
     def _smooth(self, patch: np.ndarray) -> np.ndarray:
@@ -451,7 +408,8 @@ class SSDTracker:
             return self._positions.copy()
         p = np.array(predicted, dtype=float)
         if p.shape != (self.n_features, 2) or not np.all(np.isfinite(p)):
-            raise TrackerError(f"predicted has shape {p.shape}; a finite ({self.n_features}, 2) array of px is required")
+            raise TrackerError(f"predicted has shape {p.shape}; a finite ({self.n_features}, 2) array of px "
+                               "is required")
         return p
 
     def _predicted_centres(self, pred: np.ndarray) -> np.ndarray:
@@ -570,9 +528,12 @@ class SSDTracker:
         exceeds ``residual``, stops there, unconverged. Returns (centres, angles, residuals,
         inside, converged)."""
         it = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
+        step, resid = first if first is not None else (None, np.inf)
+        tmpl, gain = self._templates[idx], self._gain[idx]
         if self.rotation:
-            return self._refine_rigid(patches, idx, starts, angles, it, first)
-        c, r, inside, conv = self._refine_translation(patches, idx, starts, it, first)
+            return lk.refine_rigid(patches, tmpl, gain, starts, angles, it, self.tolerance_px, self._rk, step, resid)
+        c, r, inside, conv = lk.refine_translation(patches, tmpl, gain, starts, it, self.tolerance_px, self._rk,
+                                                   step, resid)
         return c, np.zeros(len(idx)), r, inside, conv
 
     def _track_single(self, f, wins, idx, centres):
@@ -628,15 +589,9 @@ class SSDTracker:
         return np.array(origins, float), c, a, r, inside, idx
 
     def _coarse_min(self, patch, i):
-        """Integer template centre (patch coordinates) of the SSD minimum over the shifts of a
-        smoothed single-level window (``cv2.matchTemplate``, TM_SQDIFF)."""
-        h = self._half
-        b = self._rk + _LK_MARGIN_PX - 1  # first template top-left examined (ring then dropped)
-        sub = patch[b:patch.shape[0] - b, b:patch.shape[1] - b]
-        ssd = cv2.matchTemplate(sub, self._match_templates[i], cv2.TM_SQDIFF)
-        # The outer ring of shifts is not a candidate: it keeps 1 px for the refinement.
-        _, _, loc, _ = cv2.minMaxLoc(ssd[1:-1, 1:-1])
-        return (b + 1 + loc[0] + h, b + 1 + loc[1] + h)
+        """Integer template centre (patch coordinates) of feature ``i``'s SSD minimum in a
+        smoothed patch, keeping the margin LK needs (:func:`ssd.coarse_minimum`)."""
+        return ssd.coarse_minimum(patch, self._match_templates[i], self._rk + _LK_MARGIN_PX)
 
     def _coarse_search(self, f, i, centre, win):
         """Pyramid search: level-0 patch (smoothed) around the pyramid's estimate, its frame
@@ -644,7 +599,7 @@ class SSDTracker:
         None if the patch would leave the window."""
         x0, y0, w, hh = win
         t, h = self.template_size, self._half
-        est = self._pyramid_search(f, i, centre, win)
+        est = ssd.pyramid_search(f[y0:y0 + hh, x0:x0 + w], (x0, y0), centre, self._coarse[i], self.search_radius_px)
         m = self._fine_margin(2)  # finest level: +-2 px around the pyramid's estimate
         px0, py0 = (int(v) for v in np.round(est - h) - m)
         size = t + 2 * m
@@ -652,137 +607,6 @@ class SSDTracker:
             return None
         patch = self._smooth(f[py0:py0 + size, px0:px0 + size])
         return patch, (px0, py0), self._coarse_min(patch, i)
-
-    def _pyramid_search(self, f, i, centre, win) -> np.ndarray:
-        x0, y0, w, hh = win
-        levels = self.pyramid_levels
-        pyr = [f[y0:y0 + hh, x0:x0 + w].astype(np.float32)]
-        for _ in range(levels - 1):
-            pyr.append(cv2.pyrDown(pyr[-1]))
-        origin = np.array([x0, y0], float)
-        est = centre  # estimate of the full-resolution template centre c0
-        t, h = self.template_size, self._half
-        for lev in range(levels - 1, 0, -1):
-            s = 1 << lev
-            tmpl, delta = self._coarse[i][lev - 1]
-            rad = self.search_radius_px if lev == levels - 1 else 2
-            img = pyr[lev]
-            cl = (est + delta - origin) / s  # where the coarse template's centre should be
-            tl = np.round(cl - h).astype(int)
-            a0 = np.clip(tl - rad, 0, None)
-            a1 = np.minimum(tl + rad + t, img.shape[::-1])
-            sub = img[a0[1]:a1[1], a0[0]:a1[0]]
-            if sub.shape[0] < t or sub.shape[1] < t:
-                continue
-            ssd = cv2.matchTemplate(sub, tmpl, cv2.TM_SQDIFF)
-            _, _, loc, _ = cv2.minMaxLoc(ssd)
-            est = origin + s * (a0 + np.array(loc) + h) - delta
-        return est
-
-    def _refine_translation(self, patches, idx, centres, iterations, first=None):
-        """Translation-only IC-LK in patch coordinates. The warped template is one bilinear
-        sub-pixel patch per feature (``cv2.getRectSubPix``, float weights: within 1e-3 grey
-        of exact bilinear). Returns (centres, residuals, inside, converged): converged when
-        the last update moved the feature less than ``tolerance_px``."""
-        n, t = len(idx), self.template_size
-        gain, tmpl = self._gain[idx], self._templates[idx]
-        half = self._half
-        lo = self._rk  # first unsmeared pixel of a patch
-        hi_tl = patches.shape[1] - 1 - self._rk - t  # last template top-left floor() with its +1 neighbour
-        c = centres.astype(float)  # a copy
-        inside = np.ones(n, bool)
-        conv = np.zeros(n, bool)
-        res = np.full(n, np.nan)
-        active = list(range(n))  # features still iterating
-        tol2 = self.tolerance_px ** 2
-        warped = np.empty((n, t, t), np.float32)
-        flat_w = warped.reshape(n, -1)
-        size = (t, t)
-        for it in range(iterations):
-            cl = c.tolist()
-            k = []
-            for j in active:
-                x, y = cl[j]
-                # the template's top-left pixel, floor(), must keep its bilinear neighbours unsmeared
-                if lo <= math.floor(x - half) <= hi_tl and lo <= math.floor(y - half) <= hi_tl:
-                    cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
-                    k.append(j)
-                else:
-                    inside[j] = False
-            if not k:
-                break
-            if len(k) == n:
-                e = flat_w - tmpl
-                dp = np.matmul(gain, e[:, :, None].astype(np.float64))[:, :, 0]
-                res[:] = np.einsum("np,np->n", e, e) / e.shape[1]
-                c -= dp
-            else:
-                ka = np.array(k)
-                e = flat_w[ka] - tmpl[ka]
-                dp = np.matmul(gain[ka], e[:, :, None].astype(np.float64))[:, :, 0]
-                res[ka] = np.einsum("np,np->n", e, e) / e.shape[1]
-                c[ka] -= dp
-            moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
-            for j, mv in zip(k, moving):
-                if not mv:
-                    conv[j] = True
-            if it == 0 and first is not None:
-                far = ((np.abs(dp).max(axis=1) > first[0]) | (res[k] > first[1])).tolist()
-                moving = [mv and not fa for mv, fa in zip(moving, far)]
-            active = [j for j, mv in zip(k, moving) if mv]
-            if not active:
-                break
-        res[~inside] = np.nan
-        return c, res, inside, conv
-
-    def _refine_rigid(self, patches, idx, centres, angles, iterations, first=None):
-        """IC-LK over (t_x, t_y, theta) in patch coordinates: W(x; p) = R(theta) x + t, updated
-        by W <- W o W(dp)^-1. Returns (centres, angles, residuals, inside, converged)."""
-        c = centres.astype(float)
-        a = angles.astype(float)
-        gain, tmpl = self._gain[idx], self._templates[idx]
-        n = len(idx)
-        ph, pw = patches.shape[1:]
-        flat = patches.ravel()
-        lo, hi = self._rk, pw - 2 - self._rk  # floor() range whose bilinear neighbours are unsmeared
-        inside = np.ones(n, bool)
-        res = np.full(n, np.nan)
-        u, v = self._u, self._v
-        conv = np.zeros(n, bool)
-        k = np.arange(n)
-        tol2 = self.tolerance_px ** 2
-        for it in range(iterations):
-            cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
-            x = c[k, 0, None] + cs * u - sn * v
-            y = c[k, 1, None] + sn * u + cs * v
-            good = ((x.min(1) >= lo) & (np.floor(x.max(1)) <= hi) & (y.min(1) >= lo) & (np.floor(y.max(1)) <= hi))
-            if not good.all():
-                inside[k[~good]] = False
-                k, x, y = k[good], x[good], y[good]
-                if not len(k):
-                    break
-            x0, y0 = np.floor(x), np.floor(y)
-            ax, ay = x - x0, y - y0
-            q = (k[:, None] * ph + y0.astype(np.intp)) * pw + x0.astype(np.intp)
-            i00, i01, i10, i11 = flat[q], flat[q + 1], flat[q + pw], flat[q + pw + 1]
-            top = i00 + ax * (i01 - i00)
-            e = top + ay * (i10 + ax * (i11 - i10) - top) - tmpl[k]
-            res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
-            dp = np.matmul(gain[k], e[:, :, None])[:, :, 0]
-            # W <- W o W(dp)^-1: theta' = theta - dtheta, t' = t - R(theta') dt
-            a[k] -= dp[:, 2]
-            cs, sn = np.cos(a[k]), np.sin(a[k])
-            c[k, 0] -= cs * dp[:, 0] - sn * dp[:, 1]
-            c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
-            moving = dp[:, 0] ** 2 + dp[:, 1] ** 2 >= tol2
-            conv[k[~moving]] = True
-            if it == 0 and first is not None:
-                moving &= (np.abs(dp[:, :2]).max(axis=1) <= first[0]) & (res[k] <= first[1])
-            if not moving.any():
-                break
-            k = k[moving]
-        res[~inside] = np.nan
-        return c, a, res, inside, conv
 
     # ------------------------------------------------------------------ error
     def error(self, desired_px, deadband_px: float = 0.0, mode: str = "feature") -> np.ndarray:

@@ -1,0 +1,59 @@
+"""``microservo paper --out DIR``: the paper's experiments reproduced (Table 1, Figures 5 and 6): the main job.
+
+Writes DIR/paper.json, DIR/figure5_step_responses.png, per objective and seed the run's
+own files under DIR/runs/<objective>/seed<k>/, and Figure 6 (``--dfd-repeats`` seeded
+stacks, 0 skips it) into DIR/dfd/ and paper.json["dfd"] (``--set`` does not apply to it).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from microservo.analysis.cli import options
+from microservo.errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("paper", help="reproduce the paper: Table 1, Figures 5 and 6 (the main job)",
+                       description="The paper's visual-servo experiment: a 50 px step at 20X, 100X, 200X and 500X "
+                                   "with Table 1's Q, repeated with seeds, and depth from focus of a file serration "
+                                   "(Figure 6); prints paper vs measured side by side.")
+    options.add_out(p)
+    p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for repeatability (default 5)")
+    p.add_argument("--objectives", default=None, help="comma-separated subset, e.g. 20X,500X (default: all four)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key for every servo run (e.g. controller.latency_frames=1)")
+    p.add_argument("--dfd-repeats", type=int, default=5, metavar="N",
+                   help="seeded focal stacks for Figure 6 (depth from focus, repeatability); 0 skips it (default 5)")
+    p.set_defaults(func=handle)
+
+
+def handle(args) -> int:
+    from microservo.analysis.design import run_preflight
+    from microservo.cosim.experiments import figure6, table1
+    from microservo.cosim.output.files import write_json
+    from microservo.cosim.output.plots import plot_figure5
+    from microservo.cosim.paper_table import OBJECTIVES
+
+    objectives = options.parse_objectives(args.objectives, OBJECTIVES)
+    if args.dfd_repeats < 0:
+        raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
+    out = options.prepare_out(args.out)
+    tty = sys.stderr.isatty()
+    servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
+                                    progress=tty)
+    plot_figure5(servo.first_runs, out / "figure5_step_responses.png")
+    dfd = figure6.dfd_experiment(out / "dfd", args.dfd_repeats, progress=tty) if args.dfd_repeats else None
+    write_json(out / "paper.json", {"servo": servo.records, "repeats": args.repeats, "overrides": args.overrides,
+                                    **({"dfd": dfd} if dfd is not None else {})})
+    print(table1.table(servo.records))
+    if dfd is not None:
+        print(f"\nFigure 6: file serration at 100X, {dfd['n_frames']} frames of {dfd['image_size_px']} px in steps of "
+              f"Δ = {dfd['depth_of_field_um']:.2f} µm (paper: {dfd['paper_step_um']} µm), {dfd['repeats']} seeded "
+              f"stacks; paper: repeatability ≈ {dfd['paper_repeatability_um']:g} µm")
+        print(figure6.table(dfd))
+        print(f"headline {dfd['measure']}/{dfd['interpolation']}: repeatability {dfd['repeatability_um']:.2f} µm "
+              f"(RMS of per-pixel SD), RMS error {dfd['rms_error_um']:.2f} µm = {dfd['rms_error_dof']:.3f} Δ")
+    print(f"results in {out}: paper.json, figure5_step_responses.png, runs/"
+          + (", dfd/ (figure6_depth_map.png, depth_um.npy, ...)" if dfd is not None else ""))
+    return 0

@@ -1,0 +1,115 @@
+"""Every figure of the analysis: pole maps, predicted steps, latency sensitivity, prediction beside co-simulation.
+
+Drawn on matplotlib's Agg backend and saved atomically; matplotlib is imported on first use.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from microservo.cosim.output.files import save_figure
+from microservo.cosim.output.plots import pyplot
+
+
+def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies") -> None:
+    """Pole-locus plot (matplotlib, Agg), one panel per objective: ``loci`` maps objective ->
+    (q_values, poles array from :func:`pole_locus`); poles coloured by log10 Q, unit circle
+    drawn, unstable poles ringed. Written atomically to ``path`` (PNG)."""
+    from matplotlib.colors import LogNorm
+
+    plt = pyplot()
+    n = len(loci)
+    cols = min(n, 2)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
+    th = np.linspace(0, 2 * np.pi, 400)
+    all_q = np.concatenate([np.asarray(q, dtype=float) for q, _ in loci.values()])
+    norm = LogNorm(vmin=max(all_q.min(), 1e-300), vmax=all_q.max())
+    sc = None
+    for ax, (name, (qs, poles)) in zip(axes.ravel(), loci.items()):
+        qq = np.repeat(np.asarray(qs, dtype=float)[:, None], poles.shape[1], axis=1)
+        ax.plot(np.cos(th), np.sin(th), "k-", lw=0.8)
+        sc = ax.scatter(poles.real.ravel(), poles.imag.ravel(), c=qq.ravel(), norm=norm, cmap="viridis", s=9)
+        bad = np.abs(poles) >= 1.0
+        if bad.any():
+            ax.scatter(poles.real[bad], poles.imag[bad], s=40, facecolors="none", edgecolors="r", label="unstable")
+            ax.legend(fontsize=7, loc="lower left")
+        ax.set_aspect("equal")
+        ax.set_xlim(-1.15, 1.15)
+        ax.set_ylim(-1.15, 1.15)
+        ax.axhline(0, color="0.85", lw=0.5)
+        ax.axvline(0, color="0.85", lw=0.5)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("Re z")
+        ax.set_ylabel("Im z")
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    if sc is not None:
+        fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.8, label="Q (1/px^2)")
+    fig.suptitle(title, fontsize=10)
+    save_figure(fig, path)
+
+
+def plot_steps(steps: dict, path, step_px: float, band: float) -> None:
+    """Predicted step responses: ``steps`` maps objective -> (t_s, x_px). Written atomically (PNG)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    styles = ["-", "--", "-.", ":"]
+    for i, (name, (t, y)) in enumerate(steps.items()):
+        ax.step(t, y, where="post", label=name, ls=styles[i % len(styles)], lw=1.6)
+    ax.axhspan(step_px * (1 - band), step_px * (1 + band), color="0.9", label=f"{band:.0%} band")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("feature x (px)")
+    ax.set_title(f"Predicted {step_px:g} px step response (frame times)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def plot_comparisons(comparisons, path, title: str) -> None:
+    """One panel per comparison: predicted (line) and co-simulated (markers) displacement,
+    the settling band and both settling times. PNG, written atomically."""
+    plt = pyplot()
+    n = len(comparisons)
+    cols = min(n, 4)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
+    for ax, c in zip(axes.ravel(), comparisons):
+        ax.axhspan(c.step_px - c.band_px, c.step_px + c.band_px, color="0.88")
+        ax.plot(c.t_s, c.predicted_px, "-x", ms=3.5, color="C0", lw=1.2, label="predicted (python-control)")
+        ax.plot(c.t_s, c.cosim_px, "o", ms=2.5, color="C3", label="co-simulated (seed 1)")
+        for v, col in ((c.predicted.settling_time_s, "C0"), (c.cosim.settling_time_s, "C3")):
+            if math.isfinite(v):
+                ax.axvline(v, color=col, ls="--", lw=0.9)
+        parted = c.parted()
+        ax.set_title(c.label + ("" if not parted else "  (parts: " + ", ".join(parted) + ")"), fontsize=8)
+        ax.set_xlabel("time [s]", fontsize=8)
+        ax.set_ylabel("displacement [px]", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    axes[0, 0].legend(fontsize=6, loc="lower right")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_latency_sensitivity(rows, path, title: str):
+    """Largest closed-loop |z| against latency, one curve per objective; ``rows`` are figures dicts."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    objectives = list(dict.fromkeys(r["objective"] for r in rows))
+    latencies = sorted({r["latency_frames"] for r in rows})
+    for i, obj in enumerate(objectives):
+        rs = sorted((r for r in rows if r["objective"] == obj), key=lambda r: r["latency_frames"])
+        ax.plot([r["latency_frames"] for r in rs], [r["spectral_radius"] for r in rs], "-o", color=f"C{i}", label=obj)
+    ax.axhline(1.0, color="r", ls="--", lw=1, label="|z| = 1 (stability limit)")
+    ax.set_xlabel("camera latency [frames]")
+    ax.set_ylabel("largest closed-loop |z|")
+    ax.set_xticks(latencies)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)

@@ -1,0 +1,96 @@
+"""The parts of a run, built from a validated scenario: optics, scene, camera, tracker, stage, control law.
+
+Units change here: the scenario's µm, px and mm/s become the SI the parts take.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from microservo.controllers.law import ControlledActiveVision, image_space_weight
+from microservo.cosim.microscope import scene as scenes
+from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.microscope.optics import Optics, objective
+from microservo.cosim.scenario import Scenario
+from microservo.cosim.vision.tracker import SSDTracker
+from microservo.errors import InputError
+from microservo.fmus.stage import StageFMU
+
+#: Full-well capacity of the camera when ``camera.shot_noise`` is on, electrons.
+FULL_WELL_E = 20000.0
+
+
+def stage_params(scenario: Scenario) -> dict:
+    """FMU parameters implied by the scenario: the thermal settings, then ``[stage] params`` (SI)."""
+    params: dict = {}
+    if scenario.thermal.dT_K:
+        params["dT_amp"] = scenario.thermal.dT_K
+        params["tau_thermal"] = scenario.thermal.tau_s
+    params.update(scenario.stage.params)
+    return params
+
+
+def build_optics(scenario: Scenario) -> Optics:
+    """The scenario's objective (``[optics]``)."""
+    return objective(scenario.optics.objective)
+
+
+def build_scene(scenario: Scenario) -> scenes.Scene:
+    """The scenario's scene (``[scene]``): a procedural one, or the user's texture and height map."""
+    s = scenario.scene
+    if s.name != "image":
+        return getattr(scenes, s.name)()
+    base = Path(scenario.base_dir)
+    image = base / s.image
+    if not image.is_file():
+        raise InputError(f"scene.image = {s.image!r}: no such file ({image})")
+    if s.height_map and not (base / s.height_map).is_file():
+        raise InputError(f"scene.height_map = {s.height_map!r}: no such file ({base / s.height_map})")
+    if s.height_map and not s.height_scale_um > 0:
+        raise InputError(f"scene.height_scale_um = {s.height_scale_um!r}: with a height map it must be > 0 µm")
+    hm = str(base / s.height_map) if s.height_map else None
+    return scenes.from_image(str(image), s.pixel_size_um * 1e-6, height_map_path=hm,
+                             height_scale_m=s.height_scale_um * 1e-6 if hm else 1.0)
+
+
+def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Camera:
+    """The camera of ``[camera]``, its noise seeded by ``run.seed``."""
+    c = scenario.camera
+    return Camera(optics, scene, seed=scenario.run.seed, read_noise_grey=c.read_noise_grey,
+                  full_well_e=FULL_WELL_E if c.shot_noise else None)
+
+
+def build_tracker(scenario: Scenario) -> SSDTracker:
+    """The SSD tracker of ``[features]``."""
+    f = scenario.features
+    return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px)
+
+
+def build_stage(scenario: Scenario) -> StageFMU:
+    """The stage FMU with the scenario's parameters (:func:`stage_params`)."""
+    return StageFMU(stage_params(scenario))
+
+
+def velocity_limits(scenario: Scenario) -> np.ndarray:
+    """Per controlled dof, the servo command's limit: ``controller.v_max_mm_s`` in m/s, none for THETA."""
+    v = scenario.controller.v_max_mm_s * 1e-3
+    return np.array([v if d != "theta" else np.inf for d in scenario.controller.dofs])
+
+
+def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
+    """The eq. 17 law of the scenario.
+
+    ``controller.l`` is in image units: ``L = l J0^T J0``
+    (:func:`microservo.controllers.law.image_space_weight`), J0 the stage Jacobian at frame 0.
+    """
+    n_rows = J0.shape[0]
+    q = np.asarray(scenario.q_value, dtype=float)
+    if q.ndim == 1:
+        q = np.diag(q)
+    if q.ndim == 2 and q.shape != (n_rows, n_rows):
+        raise InputError(f"controller.q: a {q.shape[0]}x{q.shape[1]} matrix was given but {n_rows // 2} features "
+                         f"need {n_rows}x{n_rows}")
+    L = image_space_weight(J0, scenario.controller.l)
+    T = 1.0 / scenario.run.frame_rate_hz
+    return ControlledActiveVision(Q=q, L=L, T=T, v_max=velocity_limits(scenario))

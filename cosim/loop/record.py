@@ -1,0 +1,158 @@
+"""The record of one run: frozen time series at the vision and the stage rates, and the recorder that fills them."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from microservo.controllers.projection import project_part_points
+from microservo.cosim.microscope.optics import Optics
+from microservo.cosim.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class VisionSeries:
+    """Vision-rate records, one row per frame k at t_k = k T (px; commands in SI).
+
+    Attributes
+    ----------
+    t_s : (K,) frame times, s.
+    features_px : (K, M, 2) measured feature positions (NaN after a safe stop).
+    true_features_px : (K, M, 2) where the features really are (projection of the true pose).
+    error_px : (K, M, 2) measured x - x_D, before the deadband.
+    residual : (K, M) the tracker's SSD residual.
+    lost : (K, M) bool, the tracker's lost flags.
+    command : (K, n_dofs) the command u applied over [t_k, t_k + T], m/s (rad/s for THETA).
+    """
+
+    t_s: np.ndarray
+    features_px: np.ndarray
+    true_features_px: np.ndarray
+    error_px: np.ndarray
+    residual: np.ndarray
+    lost: np.ndarray
+    command: np.ndarray
+
+
+@dataclass(frozen=True)
+class StageSeries:
+    """Stage-rate records, axis order X, Y, Z, THETA (m, rad, A).
+
+    Attributes
+    ----------
+    t_s : (N,) sample times, s.
+    x_true, x_enc : (N, 4) true (thermal growth included) and encoder positions.
+    current_a : (N, 4) motor currents, A.
+    saturated : (N, 4) bool, amplifier limit active.
+    """
+
+    t_s: np.ndarray
+    x_true: np.ndarray
+    x_enc: np.ndarray
+    current_a: np.ndarray
+    saturated: np.ndarray
+
+
+@dataclass(frozen=True)
+class Run:
+    """One finished run: its scenario, status and records.
+
+    Attributes
+    ----------
+    status : ``"ok"``, ``"lost"`` or ``"diverged"``; ``message`` says why a run stopped.
+    desired_px : (M, 2) the desired feature positions x_D.
+    step_vector_px : (2,) the commanded step.
+    start_offset_m : (2,) the seeded placement offset of the part.
+    part_points_m : (M, 2) the features' points on the part (their true pixels at any pose).
+    optics : the microscope configuration the pixels refer to.
+    timings_s : median seconds per frame of each part, and ``loop_s`` for the whole frame loop.
+    focus : the focus servo's record (:class:`microservo.cosim.loop.focus_loop.FocusSeries`), or None.
+    """
+
+    scenario: Scenario
+    status: str
+    message: str
+    vision: VisionSeries
+    stage: StageSeries
+    desired_px: np.ndarray
+    step_vector_px: np.ndarray
+    start_offset_m: np.ndarray
+    part_points_m: np.ndarray
+    optics: Optics
+    timings_s: dict = field(default_factory=dict)
+    focus: object = None
+
+    def true_features_at_stage_rate(self) -> np.ndarray:
+        """(N, M, 2) true pixel positions of the features at every stage-rate sample."""
+        poses = np.array(self.stage.x_true, dtype=float)
+        poses[:, :2] += self.start_offset_m
+        return project_part_points_at_poses(self.part_points_m, poses, self.optics)
+
+
+def project_part_points_at_poses(part_points_m, poses, optics: Optics) -> np.ndarray:
+    """(N, M, 2) pixel positions of the part points seen at each of N stage poses (X, Y, Z, theta)."""
+    out = np.empty((len(poses), len(part_points_m), 2))
+    for i, pose in enumerate(poses):
+        out[i], _ = project_part_points(part_points_m, pose, optics.magnification, optics.pixel_pitch_m,
+                                        optics.image_size)
+    return out
+
+
+class Recorder:
+    """Collects a run's rows as the loop produces them and freezes them into a :class:`Run`."""
+
+    def __init__(self, n_features: int):
+        self.m = n_features
+        self.t, self.x, self.err, self.res, self.lost, self.u = [], [], [], [], [], []
+        self.st_t, self.st_true, self.st_enc, self.st_cur, self.st_sat = [], [], [], [], []
+        self.cost = {"fmu": [], "render": [], "track": [], "control": []}
+
+    def stage_state(self, state) -> None:
+        """One stage sample (a :class:`microservo.fmus.stage.StageState`)."""
+        self.st_t.append(state.time)
+        self.st_true.append(np.array(state.x_true))
+        self.st_enc.append(np.array(state.x_enc))
+        self.st_cur.append(np.array(state.current))
+        self.st_sat.append(np.array(state.saturated, dtype=bool))
+
+    def stage_samples(self, samples) -> None:
+        """The stage samples of one frame (a :class:`microservo.fmus.stage.StageSamples`)."""
+        self.st_t.extend(samples.t_s.tolist())
+        self.st_true.extend(samples.x_true)
+        self.st_enc.extend(samples.x_enc)
+        self.st_cur.extend(samples.current)
+        self.st_sat.extend(samples.saturated)
+
+    def frame(self, t_k: float, positions, error, residuals, lost, command) -> None:
+        """One frame's vision row."""
+        self.t.append(t_k)
+        self.x.append(positions)
+        self.err.append(error)
+        self.res.append(residuals)
+        self.lost.append(lost)
+        self.u.append(command)
+
+    def stopped_frame(self, t_k: float, command) -> None:
+        """A frame after a safe stop: nothing measured."""
+        self.frame(t_k, np.full((self.m, 2), np.nan), np.full((self.m, 2), np.nan), np.full(self.m, np.nan),
+                   np.zeros(self.m, bool), command)
+
+    def costs(self, **seconds) -> None:
+        """Wall time of the parts of one frame (fmu, render, track, control)."""
+        for k, v in seconds.items():
+            self.cost[k].append(v)
+
+    def stage_at_frames(self, samples_per_frame: int) -> np.ndarray:
+        """(K, 4) true stage pose at each frame time: the stage sample at t_k is index k * samples_per_frame."""
+        return np.array(self.st_true)[::samples_per_frame][:len(self.t)].copy()
+
+    def vision_series(self, true_features_px) -> VisionSeries:
+        return VisionSeries(np.array(self.t), np.array(self.x), true_features_px, np.array(self.err),
+                            np.array(self.res), np.array(self.lost, dtype=bool), np.array(self.u))
+
+    def stage_series(self) -> StageSeries:
+        return StageSeries(np.array(self.st_t), np.array(self.st_true), np.array(self.st_enc), np.array(self.st_cur),
+                           np.array(self.st_sat, dtype=bool))
+
+    def median_costs(self) -> dict:
+        return {k: float(np.median(v)) if v else 0.0 for k, v in self.cost.items()}

@@ -1,0 +1,195 @@
+"""Every figure the co-simulation side draws: a run's step response, focus and thermal plots,
+Figure 5 (steps at four objectives), Figure 6 and depth maps.
+
+Figures are drawn on matplotlib's Agg backend and saved atomically
+(:func:`microservo.cosim.output.files.save_figure`); matplotlib is imported on first use,
+so the commands that draw nothing do not pay for it.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from microservo.cosim.loop.record import Run
+from microservo.cosim.metrics import settling_band_px
+from microservo.cosim.output.files import save_figure
+
+
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display), imported on first use."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
+    """The focus step: true defocus at stage rate, encoder samples and targets, and the focus measure."""
+    plt = pyplot()
+    f = run.focus
+    um = 1e6
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    ax.plot(run.stage.t_s, (run.stage.x_true[:, 2] - f.z_focus_m) * um, "-", lw=1, color="0.4",
+            label="true dz (stage rate)")
+    ax.plot(f.t_s, (f.z_enc_m - f.z_focus_m) * um, "o", ms=3, color="C1", label="encoder z at frame times")
+    ax.step(f.t_s, (f.z_target_m - f.z_focus_m) * um, where="post", color="C0", lw=1, label="Z target")
+    band = fsum["band_um"]
+    ax.axhspan(-band, band, color="0.85", label=f"band ±{band:.2g} µm (Δ/{f.depth_of_field_m / f.band_m:.0f})")
+    if fsum["settling_time_s"] is not None:
+        ax.axvline(fsum["settling_time_s"], color="C2", ls="--", label=f"settled {fsum['settling_time_s']:.3f} s")
+    ax.set_ylabel("z - z_focus [µm]")
+    ax.set_title(f"focus servo on feature {f.feature} ({fsum['method']}): start {fsum['start_defocus_um']:.1f} µm, "
+                 f"final |dz| {fsum['final_abs_dz_um']:.2f} µm", fontsize=9)
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8, loc="upper right")
+    ok = np.isfinite(f.measure) & (f.measure > 0)
+    ax2.semilogy(f.t_s[ok], f.measure[ok], "o-", ms=3, color="C3")
+    recut = f.retemplated & ok
+    ax2.semilogy(f.t_s[recut], f.measure[recut], "s", mfc="none", ms=7, color="k", label="templates re-cut")
+    ax2.set_xlabel("time [s]")
+    ax2.set_ylabel("focus measure")
+    ax2.grid(True, alpha=0.4)
+    if recut.any():
+        ax2.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
+
+
+def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
+    """One run's step: the true position at stage rate, the tracked and true positions at frame times, the band."""
+    plt = pyplot()
+    v = run.vision
+    step = run.step_vector_px
+    size = float(np.hypot(*step)) or 1.0
+    d = step / size
+    meas = 1.0 + (np.nanmean(v.error_px, axis=1) @ d) / size
+    true = 1.0 + (np.nanmean(v.true_features_px - run.desired_px[None], axis=1) @ d) / size
+    fig, ax = plt.subplots(figsize=(7, 4))
+    fine = run.true_features_at_stage_rate()
+    fine_y = size + (np.nanmean(fine - run.desired_px[None], axis=1) @ d)
+    ax.plot(run.stage.t_s, fine_y, "-", lw=1, color="0.4", label="true position (stage rate)")
+    ax.step(v.t_s, meas * size, where="post", label="tracked (30 Hz samples)", color="C0")
+    ax.plot(v.t_s, true * size, "o", ms=3, label="true position at frame times", color="C1")
+    band = summary["settling_band_px"]
+    ax.axhspan(size - band, size + band, color="0.85", label=f"settling band ±{band:.2g} px")
+    if np.isfinite(summary.get("settling_time_s") or np.nan):
+        ax.axvline(summary["settling_time_s"], color="C2", ls="--", label=f"settled {summary['settling_time_s']:.3f} s")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("feature displacement along the step [px]")
+    ax.set_title(f"{run.scenario.optics.objective}: {size:.0f} px step ({summary['step_um']:.2f} µm), status {run.status}")
+    ax.grid(True, alpha=0.4)
+    ax.legend(loc="lower right", fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> Path:
+    """Encoder-only drift beside the visual servo's true feature error over a thermal hold (µm)."""
+    plt = pyplot()
+    v = run.vision
+    err_um = np.hypot(*(np.nanmean(v.true_features_px - run.desired_px[None], axis=1).T)) * object_pixel_um
+    fig, ax = plt.subplots(figsize=(7, 4))
+    s = thermal["encoder_only_series"]
+    ax.plot(s["t_s"], s["drift_um"], label="encoder-only positioning: true drift", color="C3")
+    ax.plot(v.t_s, err_um, label="visual servo: true feature error", color="C0")
+    ax.axhline(thermal["deadband_px"] * object_pixel_um, color="0.5", ls="--",
+               label=f"deadband {thermal['deadband_px']} px = {thermal['deadband_px'] * object_pixel_um:.3g} µm")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("position error [µm]")
+    ax.set_title(f"Thermal growth, ΔT = {thermal['dT_K']} K (τ = {thermal['tau_s']} s), {run.scenario.optics.objective}")
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_figure5(runs: dict, path) -> Path:
+    """Figure 5: the step response at each objective, from the runs themselves.
+
+    ``runs`` maps an objective's name to one :class:`~microservo.cosim.loop.record.Run`
+    (the first seed). Each curve is the mean measured feature displacement along the step
+    (px); the target and the settling band are the runs' own (``step.px`` and
+    max(2 %, deadband), :func:`microservo.cosim.metrics.settling_band_px`).
+    """
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    sizes, bands = set(), set()
+    for i, (obj, run) in enumerate(runs.items()):
+        size = float(np.hypot(*run.step_vector_px))
+        d = run.step_vector_px / (size or 1.0)
+        y = size + np.nanmean(run.vision.error_px, axis=1) @ d
+        ax.plot(run.vision.t_s, y, "-o", ms=3, color=f"C{i}", label=obj)
+        sizes.add(size)
+        bands.add(settling_band_px(size, run.scenario.controller.deadband_px))
+    for size in sorted(sizes):
+        for band in sorted(bands):
+            ax.axhspan(size - band, size + band, color="0.88", zorder=0,
+                       label=f"target {size:g} px, settling band ±{band:.2g} px")
+    ax.axvline(0.1, color="k", ls=":", label="paper: ≈0.1 s")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("feature displacement along the step [px]")
+    steps = ", ".join(f"{s:g}" for s in sorted(sizes))
+    ax.set_title(f"{steps} px step at {len(runs)} objective(s) (cf. the paper's Figure 5)")
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
+
+
+def plot_figure6(path, frames, dm, truth_m, optics, head: dict) -> Path:
+    """Figure 6-like: sharpest-frame composite, height map with a colour bar, ridge profile vs truth."""
+    import matplotlib
+
+    plt = pyplot()
+    composite = np.take_along_axis(frames, dm.peak_index[None].astype(np.intp), axis=0)[0]
+    height_um = -dm.depth_m * 1e6  # h = focus_z - z_best, focus_z = 0
+    truth_h_um = -truth_m * 1e6
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.3), gridspec_kw={"width_ratios": [1, 1.15, 1.1]})
+    ax = axes[0]
+    ax.imshow(composite, cmap="gray", vmin=0, vmax=255)
+    ax.set_title("sharpest frame per pixel (composite)", fontsize=9)
+    ax.set_xlabel("column [px]")
+    ax.set_ylabel("row [px]")
+    ax = axes[1]
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
+    im = ax.imshow(np.ma.masked_invalid(height_um), cmap=cmap, interpolation="nearest")
+    cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    cb.set_label("surface height [µm]")
+    ax.set_title(f"dense depth map ({head['measure']}, {head['interpolation']}; grey: masked)", fontsize=9)
+    ax.set_xlabel("column [px]")
+    ax = axes[2]
+    x_um = (np.arange(height_um.shape[1]) - (height_um.shape[1] - 1) / 2) * optics.object_pixel_m[0] * 1e6
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # columns with every pixel masked
+        prof = np.nanmedian(height_um, axis=0)
+    ax.plot(x_um, np.median(truth_h_um, axis=0), "k-", lw=1, label="ground truth (scene height map)")
+    ax.plot(x_um, prof, ".", ms=2, color="C1", label="depth from focus (median over rows)")
+    ax.set_xlabel("position across the ridge [µm]")
+    ax.set_ylabel("height [µm]")
+    ax.set_title(f"RMS error {head['rms_error_um']:.2f} µm = {head['rms_error_dof']:.3f} Δ, "
+                 f"repeatability {head['repeatability_um']:.2f} µm (paper ≈ 8)", fontsize=9)
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8, loc="lower center")
+    fig.suptitle(f"File serration at {optics.name}: {frames.shape[0]} frames in steps of "
+                 f"Δ = {optics.depth_of_field_m * 1e6:.2f} µm (cf. the paper's Figure 6)", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_depth_map(rel_um: np.ndarray, summary: dict, path, title: str | None = None) -> Path:
+    """The depth map (µm, NaN masked) with a colour bar."""
+    import matplotlib
+
+    plt = pyplot()
+    h, w = rel_um.shape
+    fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w + 0.8))
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
+    im = ax.imshow(np.ma.masked_invalid(rel_um), cmap=cmap, interpolation="nearest")
+    cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    cb.set_label("stage z of best focus [µm]")
+    ax.set_xlabel("column [px]")
+    ax.set_ylabel("row [px]")
+    ax.set_title(title or f"depth from focus: {summary['method']}, {summary['interpolation']}, "
+                          f"coverage {summary['coverage']:.0%} (grey: masked)", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -1,0 +1,260 @@
+"""Inverse-compositional Lucas-Kanade: sub-pixel template alignment by Gauss-Newton on the SSD.
+
+The warp ``W(x; p)`` maps template coordinates ``x`` (relative to the template's
+centre) into an image: a translation, ``p = (t_x, t_y)``, ``W = x + t``, or a rigid
+motion, ``p = (t_x, t_y, theta)``, ``W = R(theta) x + t``. Inverse-compositional LK
+(Baker and Matthews 2004) minimises
+
+.. math:: \\sum_x [I(W(x; p)) - T(x)]^2
+
+by linearising the template side at ``p = 0``: each iteration takes
+
+.. math:: \\Delta p = H^{-1} \\sum_x [\\nabla T \\, \\partial W/\\partial p]^T [I(W(x; p)) - T(x)],
+          \\qquad H = \\sum_x [\\nabla T \\, \\partial W/\\partial p]^T [\\nabla T \\, \\partial W/\\partial p],
+
+and updates ``W <- W o W(dp)^-1``. The steepest-descent images
+``SD = grad T dW/dp`` and the gain ``G = H^-1 SD^T`` depend on the template only
+and are computed once (:func:`prepare_gain`); an iteration is one warp of the
+image and one product ``G e``.
+
+With ``dW/dp`` at ``p = 0`` equal to ``[[1, 0, -v], [0, 1, u]]`` for a template
+point ``(u, v)``, the steepest-descent images are ``g_x``, ``g_y`` and
+``-v g_x + u g_y``. For the rigid update the composition gives
+``theta' = theta - d_theta`` and ``t' = t - R(theta') dt``; for a translation it
+is ``t' = t - dt``.
+
+Units: positions in pixels as (column, row), (0, 0) the centre of the top-left
+pixel of the image sampled; angles in radians from +column towards +row;
+residuals are mean squared differences per template pixel (grey levels^2).
+Images are sampled bilinearly. All features in a call iterate together, each
+with its own template, gain and image patch.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+__all__ = ["template_grid", "central_gradients", "prepare_gain", "refine_translation", "refine_rigid"]
+
+
+def template_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Template pixel coordinates relative to the template's centre, row-major, px.
+
+    Returns
+    -------
+    u, v : ndarray (size * size,)
+        Column and row offsets, from ``-(size - 1) / 2`` to ``(size - 1) / 2``.
+    """
+    h = (size - 1) / 2.0
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64) - h
+    return u.ravel(), v.ravel()
+
+
+def central_gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference gradients of the interior of ``image`` (1 px border dropped).
+
+    ``g_x = (I[r, c + 1] - I[r, c - 1]) / 2``, ``g_y = (I[r + 1, c] - I[r - 1, c]) / 2``,
+    grey levels per pixel, each of shape ``(H - 2, W - 2)``.
+    """
+    gx = 0.5 * (image[1:-1, 2:] - image[1:-1, :-2])
+    gy = 0.5 * (image[2:, 1:-1] - image[:-2, 1:-1])
+    return gx, gy
+
+
+def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False) -> np.ndarray:
+    """Gauss-Newton gain ``G = H^-1 SD^T`` of a square template from its gradients.
+
+    Parameters
+    ----------
+    grad_x, grad_y : ndarray (t, t)
+        Template gradients (grey levels / px), e.g. from :func:`central_gradients`.
+    rotation : bool
+        Rigid warp (``t_x, t_y, theta``) instead of a translation.
+
+    Returns
+    -------
+    ndarray (k, t * t), float64
+        ``k = 2`` (translation) or 3 (rigid); ``dp = G @ e`` for the error image
+        ``e = I(W(x; p)) - T(x)`` flattened row-major.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        ``H`` is singular (a template without texture in some direction).
+    """
+    gxr, gyr = grad_x.ravel(), grad_y.ravel()
+    cols = [gxr, gyr]
+    if rotation:
+        u, v = template_grid(grad_x.shape[0])
+        cols.append(-v * gxr + u * gyr)
+    sd = np.stack(cols, axis=1)  # steepest-descent images, dW/dp at p = 0
+    return np.linalg.solve(sd.T @ sd, sd.T)
+
+
+def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres,
+                       iterations: int, tolerance_px: float, border_px: int = 0,
+                       first_step_px: float | None = None, first_residual: float = math.inf):
+    """Translation IC-LK of ``N`` templates, each in its own image patch.
+
+    The warped image is one bilinear ``t x t`` sub-pixel patch per feature and
+    iteration (``cv2.getRectSubPix``, single-precision weights). A feature stops
+    once its update moves it less than ``tolerance_px``, or when the template
+    with its bilinear neighbours would reach within ``border_px`` of its patch's
+    edge (it is then not inside).
+
+    Parameters
+    ----------
+    patches : ndarray (N, H, W), float32
+        Image patch of each feature (pre-smoothed like its template).
+    templates : ndarray (N, t * t), float
+        Templates, row-major.
+    gains : ndarray (N, 2, t * t)
+        Gains from :func:`prepare_gain`.
+    centres : ndarray (N, 2)
+        Starting template centres in patch coordinates (px).
+    iterations : int
+        Iterations at most.
+    tolerance_px : float
+        Convergence threshold on the update's length (px).
+    border_px : int
+        Pixels along each patch edge that must not be read (e.g. where a
+        smoothing filter saw the patch border).
+    first_step_px : float, optional
+        When given, a feature whose first update exceeds this on either axis, or
+        whose residual at its start exceeds ``first_residual``, stops after that
+        first update, unconverged unless the update was under ``tolerance_px``.
+    first_residual : float
+        See ``first_step_px`` (grey levels^2).
+
+    Returns
+    -------
+    centres : ndarray (N, 2)
+        Template centres after the last update (px, patch coordinates).
+    residuals : ndarray (N,)
+        Mean squared difference at the last warp sampled (grey levels^2); NaN
+        where not inside.
+    inside : ndarray of bool (N,)
+    converged : ndarray of bool (N,)
+        The last update was under ``tolerance_px``.
+    """
+    n = len(templates)
+    t = math.isqrt(templates.shape[1])
+    half = (t - 1) / 2.0
+    lo = border_px  # first readable pixel of a patch
+    hi_x = patches.shape[2] - 1 - border_px - t  # last top-left floor() whose +1 neighbour is readable
+    hi_y = patches.shape[1] - 1 - border_px - t
+    c = np.array(centres, dtype=float)  # a copy
+    inside = np.ones(n, bool)
+    conv = np.zeros(n, bool)
+    res = np.full(n, np.nan)
+    active = list(range(n))  # features still iterating
+    tol2 = tolerance_px ** 2
+    warped = np.empty((n, t, t), np.float32)
+    flat_w = warped.reshape(n, -1)
+    size = (t, t)
+    for it in range(iterations):
+        cl = c.tolist()
+        k = []
+        for j in active:
+            x, y = cl[j]
+            if lo <= math.floor(x - half) <= hi_x and lo <= math.floor(y - half) <= hi_y:
+                cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
+                k.append(j)
+            else:
+                inside[j] = False
+        if not k:
+            break
+        if len(k) == n:
+            e = flat_w - templates
+            dp = np.matmul(gains, e[:, :, None].astype(np.float64))[:, :, 0]
+            res[:] = np.einsum("np,np->n", e, e) / e.shape[1]
+            c -= dp
+        else:
+            ka = np.array(k)
+            e = flat_w[ka] - templates[ka]
+            dp = np.matmul(gains[ka], e[:, :, None].astype(np.float64))[:, :, 0]
+            res[ka] = np.einsum("np,np->n", e, e) / e.shape[1]
+            c[ka] -= dp
+        moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
+        for j, mv in zip(k, moving):
+            if not mv:
+                conv[j] = True
+        if it == 0 and first_step_px is not None:
+            far = ((np.abs(dp).max(axis=1) > first_step_px) | (res[k] > first_residual)).tolist()
+            moving = [mv and not fa for mv, fa in zip(moving, far)]
+        active = [j for j, mv in zip(k, moving) if mv]
+        if not active:
+            break
+    res[~inside] = np.nan
+    return c, res, inside, conv
+
+
+def refine_rigid(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres, angles,
+                 iterations: int, tolerance_px: float, border_px: int = 0,
+                 first_step_px: float | None = None, first_residual: float = math.inf):
+    """Rigid IC-LK, ``W(x; p) = R(theta) x + t``, of ``N`` templates, each in its own patch.
+
+    The arguments and stopping rules are those of :func:`refine_translation`, with
+    ``gains`` of shape ``(N, 3, t * t)`` and the update's length and ``first_step_px``
+    taken over its translation part. The image is sampled at the rotated template
+    grid by bilinear interpolation in double precision; a feature is inside while
+    every sample keeps its bilinear neighbours ``border_px`` from its patch's edge.
+
+    Parameters
+    ----------
+    angles : ndarray (N,)
+        Starting rotation of each template (rad).
+
+    Returns
+    -------
+    centres, angles, residuals, inside, converged
+        As for :func:`refine_translation`, with each template's angle (rad) after
+        the last update.
+    """
+    c = np.array(centres, dtype=float)
+    a = np.array(angles, dtype=float)
+    n = len(templates)
+    u, v = template_grid(math.isqrt(templates.shape[1]))
+    ph, pw = patches.shape[1:]
+    flat = patches.ravel()
+    lo = border_px  # floor() range whose bilinear neighbours are readable
+    hi_x, hi_y = pw - 2 - border_px, ph - 2 - border_px
+    inside = np.ones(n, bool)
+    res = np.full(n, np.nan)
+    conv = np.zeros(n, bool)
+    k = np.arange(n)
+    tol2 = tolerance_px ** 2
+    for it in range(iterations):
+        cs, sn = np.cos(a[k])[:, None], np.sin(a[k])[:, None]
+        x = c[k, 0, None] + cs * u - sn * v
+        y = c[k, 1, None] + sn * u + cs * v
+        good = (x.min(1) >= lo) & (np.floor(x.max(1)) <= hi_x) & (y.min(1) >= lo) & (np.floor(y.max(1)) <= hi_y)
+        if not good.all():
+            inside[k[~good]] = False
+            k, x, y = k[good], x[good], y[good]
+            if not len(k):
+                break
+        x0, y0 = np.floor(x), np.floor(y)
+        ax, ay = x - x0, y - y0
+        q = (k[:, None] * ph + y0.astype(np.intp)) * pw + x0.astype(np.intp)
+        i00, i01, i10, i11 = flat[q], flat[q + 1], flat[q + pw], flat[q + pw + 1]
+        top = i00 + ax * (i01 - i00)
+        e = top + ay * (i10 + ax * (i11 - i10) - top) - templates[k]
+        res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
+        dp = np.matmul(gains[k], e[:, :, None])[:, :, 0]
+        # W <- W o W(dp)^-1: theta' = theta - dtheta, t' = t - R(theta') dt
+        a[k] -= dp[:, 2]
+        cs, sn = np.cos(a[k]), np.sin(a[k])
+        c[k, 0] -= cs * dp[:, 0] - sn * dp[:, 1]
+        c[k, 1] -= sn * dp[:, 0] + cs * dp[:, 1]
+        moving = dp[:, 0] ** 2 + dp[:, 1] ** 2 >= tol2
+        conv[k[~moving]] = True
+        if it == 0 and first_step_px is not None:
+            moving &= (np.abs(dp[:, :2]).max(axis=1) <= first_step_px) & (res[k] <= first_residual)
+        if not moving.any():
+            break
+        k = k[moving]
+    res[~inside] = np.nan
+    return c, a, res, inside, conv

@@ -1,0 +1,172 @@
+"""Coarse SSD search: the integer shift minimising the sum of squared differences.
+
+For a template ``T`` and an image ``I`` the SSD surface over integer placements
+``d`` (the template's top-left pixel in the image) is
+
+.. math:: S(d) = \\sum_{x \\in \\mathcal{T}} [I(x + d) - T(x)]^2,
+
+evaluated at every placement by ``cv2.matchTemplate(..., TM_SQDIFF)``; its
+minimum is the coarse estimate that the Lucas-Kanade refinement
+(:mod:`microservo.cosim.vision.lk`) starts from. The pyramid variant evaluates
+``S`` on Gaussian pyramids (``cv2.pyrDown``) coarse to fine, so a search of
+``radius_px`` at the top of ``L`` levels reaches ``radius_px * 2**(L - 1)`` px of
+the full-resolution image at the cost of a ``radius_px`` search per level.
+
+Units: positions in pixels as (column, row), (0, 0) the centre of the top-left
+pixel; a template's centre lies at its top-left pixel plus ``(t - 1) / 2`` for a
+``t x t`` template. Images and templates are float32 (what ``matchTemplate``
+takes alongside uint8); ``S`` is in grey levels squared.
+
+``matchTemplate``'s values at one placement depend slightly on the size of the
+image it is given, so the functions below cut their images exactly as
+documented: the same cut is part of the result.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["ssd_surface", "coarse_minimum", "pyramid_template", "pyramid_search"]
+
+
+def ssd_surface(image: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """SSD surface ``S(d)`` of ``template`` over every placement inside ``image``.
+
+    Parameters
+    ----------
+    image : ndarray (H, W), float32
+    template : ndarray (t_y, t_x), float32, no larger than ``image``
+
+    Returns
+    -------
+    ndarray (H - t_y + 1, W - t_x + 1), float32
+        ``S[j, i]`` for the template's top-left pixel at column ``i``, row ``j``
+        (grey levels^2).
+    """
+    return cv2.matchTemplate(image, template, cv2.TM_SQDIFF)
+
+
+def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int) -> tuple[float, float]:
+    """Template centre, in ``patch`` coordinates, of the SSD minimum over the integer
+    placements that keep the template at least ``border_px`` px inside every edge.
+
+    ``S`` is evaluated on ``patch`` less ``border_px - 1`` px on each side and its
+    outer ring of placements is then left out of the minimum.
+
+    Parameters
+    ----------
+    patch : ndarray (H, W), float32
+        The (pre-smoothed) image searched.
+    template : ndarray (t, t), float32
+    border_px : int
+        At least 1; pixels of ``patch`` kept free on each side of every candidate
+        placement (room for the refinement and its interpolation).
+
+    Returns
+    -------
+    (x, y) : tuple of float
+        Column and row of the template centre at the minimum; integers plus
+        ``(t - 1) / 2``.
+    """
+    h = (template.shape[0] - 1) / 2.0
+    b = border_px - 1
+    sub = patch[b:patch.shape[0] - b, b:patch.shape[1] - b]
+    ssd = ssd_surface(sub, template)
+    _, _, loc, _ = cv2.minMaxLoc(ssd[1:-1, 1:-1])
+    return (b + 1 + loc[0] + h, b + 1 + loc[1] + h)
+
+
+def pyramid_template(frame: np.ndarray, centre, level: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``size x size`` template of pyramid level ``level`` nearest to a full-resolution centre.
+
+    A square of ``2 * half + 1`` px, ``half = ceil(size * 2**level / 2 + 2 * 2**level)``,
+    around ``floor(centre)`` is reduced ``level`` times by ``cv2.pyrDown``. Level-``level``
+    pixel ``j`` of it lies at full-resolution ``origin + 2**level * j`` (``pyrDown`` keeps
+    the even samples), so the level template whose centre is nearest to ``centre`` is cut
+    and its centre mapped back to full resolution.
+
+    Parameters
+    ----------
+    frame : ndarray (H, W)
+        Full-resolution grey image; the square above must lie inside it.
+    centre : array_like (2,)
+        Full-resolution template centre (px), grid-aligned for a ``size`` template.
+    level : int
+        Pyramid level, at least 1.
+    size : int
+        Template side (px) at every level.
+
+    Returns
+    -------
+    template : ndarray (size, size), float32
+    delta : ndarray (2,)
+        Full-resolution position of the level template's centre less ``centre`` (px).
+    """
+    s = 1 << level
+    half = int(np.ceil(size * s / 2.0 + 2 * s))
+    ox, oy = int(np.floor(centre[0])) - half, int(np.floor(centre[1])) - half
+    n = 2 * half + 1
+    img = frame[oy:oy + n, ox:ox + n].astype(np.float32)
+    for _ in range(level):
+        img = cv2.pyrDown(img)
+    origin = np.array([ox, oy], float)
+    h = (size - 1) / 2.0
+    tl = np.round((centre - origin) / s - h).astype(int)
+    tmpl = img[tl[1]:tl[1] + size, tl[0]:tl[0] + size].copy()
+    return tmpl, origin + s * (tl + h) - centre
+
+
+def pyramid_search(window: np.ndarray, origin, centre, templates, radius_px: int,
+                   refine_radius_px: int = 2) -> np.ndarray:
+    """Coarse-to-fine SSD estimate of a template centre in ``window``.
+
+    The window is reduced to ``len(templates) + 1`` levels by ``cv2.pyrDown``. From the
+    top level down to level 1 the level template is searched ``radius_px`` (top level)
+    or ``refine_radius_px`` (below it) integer shifts around the current estimate, the
+    search clipped to the level image, and the estimate replaced by the minimum's
+    full-resolution centre. A level whose clipped search area is smaller than the
+    template leaves the estimate as it was. Level 0 is not searched.
+
+    Parameters
+    ----------
+    window : ndarray (H, W)
+        Full-resolution grey image region (not pre-smoothed).
+    origin : array_like (2,)
+        Frame position (column, row) of ``window``'s top-left pixel.
+    centre : array_like (2,)
+        Starting estimate of the full-resolution template centre, frame px.
+    templates : sequence of (template, delta)
+        Per level 1, 2, ...: the level template and its centre offset, as returned
+        by :func:`pyramid_template`.
+    radius_px : int
+        Integer shifts searched per axis at the top level (level px).
+    refine_radius_px : int
+        Integer shifts searched per axis at each lower level (level px).
+
+    Returns
+    -------
+    ndarray (2,)
+        Estimated full-resolution template centre, frame px.
+    """
+    levels = len(templates) + 1
+    pyr = [window.astype(np.float32)]
+    for _ in range(levels - 1):
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    origin = np.asarray(origin, float)
+    est = centre
+    for lev in range(levels - 1, 0, -1):
+        s = 1 << lev
+        tmpl, delta = templates[lev - 1]
+        t = tmpl.shape[0]
+        h = (t - 1) / 2.0
+        rad = radius_px if lev == levels - 1 else refine_radius_px
+        img = pyr[lev]
+        tl = np.round((est + delta - origin) / s - h).astype(int)  # level template's top-left
+        a0 = np.clip(tl - rad, 0, None)
+        a1 = np.minimum(tl + rad + t, img.shape[::-1])
+        sub = img[a0[1]:a1[1], a0[0]:a1[0]]
+        if sub.shape[0] < t or sub.shape[1] < t:
+            continue
+        _, _, loc, _ = cv2.minMaxLoc(ssd_surface(sub, tmpl))
+        est = origin + s * (a0 + np.array(loc) + h) - delta
+    return est
