@@ -16,9 +16,9 @@ regression.
 The built-in scenarios (:data:`BUILTIN_SCENARIOS`) are override lists on the defaults, so
 they exist in the installed package (``examples/`` is not installed); ``microservo
 report`` uses the same dict. The thermal hold of ``examples/thermal_hold.toml`` runs
-90 s simulated (~35 s of wall time); the check runs it shortened to 20 s
-(``thermal_hold_20s``): one time constant, 63 % of the growth, already ~18 px of
-encoder-only drift at 500X against the servo's 1 px hold.
+90 s simulated; the check runs it shortened to 20 s (``thermal_hold_20s``): one time
+constant, 63 % of the growth, already many pixels of encoder-only drift at 500X against
+the servo's 1 px hold.
 """
 from __future__ import annotations
 

@@ -21,12 +21,12 @@ linear (:mod:`microservo.analysis.stage_model` lists them). Four mechanisms can 
   caught early;
 * **a_max slew** -- the FMU slews its set-point velocity at ``a_max``: a command change
   ``dv`` reaches the set-point ``dv / a_max`` later and the set-point lags the linear
-  model's instant velocity step by ``dv^2 / (2 a_max)`` (m; px through the optics). At
-  20X the paper's first command is ~5.5 mm/s: a lag of ~5 px, an overshoot of a few %;
+  model's instant velocity step by ``dv^2 / (2 a_max)`` (m; px through the optics). It
+  matters where the deadbeat-sized first command is large: the 50 px step at 20X;
 * **saturation** -- the command clipped at ``v_max`` (the law's or the FMU's) and the
   amplifier's current/voltage limits (the stage series' ``saturated`` flags);
-* **encoder quantisation** -- the PID holds whole encoder counts (0.125 um with 8000
-  counts/mm): 0.03 px at 20X but 0.7 px at 500X, a good part of the 1 px deadband.
+* **encoder quantisation** -- the PID holds whole encoder counts: one count is a larger
+  fraction of a pixel the higher the magnification, a good part of the 1 px deadband at 500X.
 
 :func:`attribute` settles the question by experiment: it re-runs the scenario with
 each mechanism removed in turn (deadband 0; ``a_max`` 1000 m/s^2; limits lifted;
@@ -36,10 +36,9 @@ Tolerances: settling time one vision period ``T`` (both are read on the frame gr
 agreement means the same frame or the next); overshoot the settling band as a
 percentage of the step (2 %-points for the paper's 50 px step and 1 px deadband:
 inside the band the controller does not act, so the co-simulation cannot be held to
-less). A lightly damped design (one frame of latency: damping ~0.1, an oscillation of
-~6 frames) reaches its band at a peak, so its settling time jumps by half periods
-(~3 frames) for a small change of amplitude: there the settling time is
-ill-conditioned and the table says so.
+less). A lightly damped design (one frame of latency) reaches its band at a peak, so
+its settling time jumps by half periods for a small change of amplitude: there the
+settling time is ill-conditioned and the table says so.
 """
 from __future__ import annotations
 
@@ -292,7 +291,8 @@ def diagnose(run) -> dict:
     first_hold = float(run.vision.t_s[np.argmax(held)]) if held.any() else None
     tail = max(1, min(5, len(run.vision.t_s) // 5))
     resid_px = float(np.hypot(*np.nanmean(run.vision.true_features_px[-tail:] - run.desired_px[None], axis=(0, 1))))
-    v_lim = min(c.v_max_mm_s * 1e-3, min(float(p[f"{d}.v_max"]) for d in lin)) if lin else math.inf
+    law_limit = min(v for d, v in zip(c.dofs, components.velocity_limits(sc)) if d in lin) if lin else math.inf
+    v_lim = min(law_limit, min(float(p[f"{d}.v_max"]) for d in lin)) if lin else math.inf
     clamped = int(np.sum(np.max(np.abs(u), axis=1, initial=0.0) >= v_lim * (1 - 1e-9))) if lin else 0
     sat = run.stage.saturated[:, [AXIS_INDEX[d] for d in c.dofs]]
     count_px = (1e-3 / min(float(p[f"{d}.counts_per_mm"]) for d in lin)) / pix_m if lin else 0.0

@@ -1,43 +1,18 @@
 """Per-design figures and sweeps of the visual-servo loop (eqs. 15, 17) with python-control.
 
 A *design* is an objective (its optics set the image Jacobian), a feature set, the
-weights ``Q`` (1/px^2) and ``L`` (px^2 s^2/m^2), the latency in frames, the vision
-period ``T`` and whether the stage's closed PID loop replaces the ideal integrator.
-:func:`figures` gives its closed-loop poles, stability, damping, step figures, margins
-and largest stable latency; :func:`sweep` tabulates designs across objectives and
-weights; :func:`preflight` lists the problems ``microservo run`` refuses to run.
+weights ``Q`` (1/px^2) and ``l`` or ``L``, the latency in frames, the vision period ``T``
+and whether the stage's closed PID loop (:mod:`microservo.analysis.stage_model`)
+replaces the ideal integrator of eq. 15. :func:`figures` gives its closed-loop poles,
+stability, damping, step figures, gain and phase margins and largest stable latency;
+:func:`sweep` tabulates designs across objectives and weights; :func:`analyze` is what
+``microservo analyze`` and the report compute; :func:`preflight` lists the problems
+``microservo run`` refuses to run.
 
-What the paper's numbers imply (one feature or several, pure translation, ideal stage,
-``T = 1/30 s``, ``J = m / s`` px/m with ``s = 87.5 um``)
----------------------------------------------------------------------------------
-
-*L in stage units* (``l_space="stage"``, px^2 s^2/m^2): the pole per axis is
-``p = L / (T^2 M J^2 Q + L)`` (M features)::
-
-    objective  J (px/m)    Q (Table 1)  T^2 J^2 Q      p at L = 1e8   |z| with 1 frame latency
-    20X        2.286e5     90           5.22e9         1.9e-2         0.9906
-    100X       1.143e6     75           1.09e11        9.2e-4         0.9995
-    200X       2.286e6     100          5.80e11        1.7e-4         0.9999
-    500X       5.714e6     75           2.72e12        3.7e-5         0.99998
-
-``J^2`` spans a factor 625 from 20X to 500X while Table 1's Q varies only by 4/3, so no
-single stage-space ``L`` gives the same pole at every objective: for the pole to be 0.5
-everywhere ``L`` would have to be ``T^2 J^2 Q``, 5.2e9 at 20X but 2.7e12 at 500X. With
-``L << T^2 J^2 Q`` (L = 1e8) the loop is deadbeat-like at all four (settles in one
-frame, GM 6.0-6.2 dB, PM 60-61 deg), so the paper's ~0.1 s would have to come from
-latency and stage dynamics -- but one frame of latency turns a deadbeat loop into the
-nearly undamped pair ``z^2 - z + (1 - p) = 0``, ``|z| = sqrt(1 - p)`` (table), and two
-frames make it unstable.
-
-*L in image units* (``l_space="image"``, the scenario's reading, ``L = l J^T J``,
-``l`` in s^2): every mode has ``p = l / (T^2 q + l)`` whatever the magnification and the
-number of features. The default ``l = 0.02`` gives p = 0.167, 0.194, 0.153, 0.194 with
-Table 1's Q: 2 % settling at the third frame, 0.1 s, at all four objectives, no
-overshoot -- the paper's Figure 5. With the FMU's PID loop (:mod:`microservo.analysis.stage_model`,
-one PID tick of delay) the figures barely move: settling 0.1, 0.1, 0.067, 0.1 s, GM
-7.7-8.1 dB, PM 64-66 deg. One frame of latency: stable but 78-83 % overshoot, settling
-1.2-1.6 s, GM 1.4-1.9 dB, PM 15-18 deg; two frames: unstable. The largest stable latency
-is one frame at every objective for both readings.
+The weight ``l`` is read as the scenario reads it, in image units (``L = l J^T J``, the
+reading under which one l gives the same pole ``p = l / (T^2 q + l)`` at every
+objective; :mod:`microservo.controllers.law` derives it). ``l_space="stage"`` takes L
+itself in px^2 s^2/m^2, for comparison with the literal reading of eq. 17.
 """
 from __future__ import annotations
 
@@ -82,7 +57,7 @@ STEP_HORIZON_FRAMES = 300
 
 @dataclass(frozen=True)
 class DesignInputs:
-    """The inputs of one design (until the scenario file is wired in, these are the defaults).
+    """The inputs of one design (the defaults are the scenario's).
 
     Parameters
     ----------

@@ -14,8 +14,8 @@
 6. ``depth_from_defocus`` -- Figure 6 from :func:`microservo.cosim.experiments.figure6.dfd_experiment`
    (skipped with ``quick``, where the JSON holds ``{"included": false, "skipped_quick": true}``).
 
-``quick`` (for tests, < ~30 s): one seed per objective, a coarser pole map, a two-case
-sweep at 20X, a 10 s thermal hold, no depth from defocus. Every figure is a PNG in ``out`` and is embedded in
+``quick`` (for tests): one seed per objective, a coarser pole map, a two-case sweep at
+20X, a 10 s thermal hold, no depth from defocus. Every figure is a PNG in ``out`` and is embedded in
 the HTML as base64, so the page has no external reference and opens offline.
 """
 from __future__ import annotations
@@ -33,12 +33,12 @@ from microservo.analysis import design, plots
 from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.experiments.figure6 import dfd_experiment
-from microservo.cosim.experiments.table1 import servo_experiment
+from microservo.cosim.experiments.table1 import figure5_curves, servo_experiment
 from microservo.cosim.output.files import atomic_write_text, write_json
 from microservo.cosim.output.plots import plot_figure5, plot_thermal
 from microservo.cosim.output.run import run_and_write
 from microservo.cosim.output.terminal import progress as progress_bar
-from microservo.cosim.paper_table import OBJECTIVES, PAPER_DFD_REPEATABILITY_UM
+from microservo.cosim.paper_table import OBJECTIVES, PAPER_DFD_REPEATABILITY_UM, PAPER_SETTLING_TIME_S
 from microservo.errors import InputError
 
 #: Latencies of the sensitivity table (frames).
@@ -71,7 +71,7 @@ def embed_png(path: Path, alt: str) -> str:
 def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
     servo = servo_experiment(OBJECTIVES, repeats, out=out, progress=progress)
     records = servo.records
-    fig = plot_figure5(servo.first_runs, out / "figure5_step_responses.png")
+    fig = plot_figure5(figure5_curves(servo.first_runs), out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
     rows = []
     for r in records:
         p = r["paper"]
@@ -195,8 +195,8 @@ def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False
     ``quick``."""
     if quick:
         return ({"included": False, "skipped_quick": True},
-                "<p class='hook'><b>Not included:</b> skipped in --quick (a 30-frame 640x480 focal stack costs "
-                "~5 s per seed); run the report without --quick for the paper's Figure 6 (focal stack at 100X in "
+                "<p class='hook'><b>Not included:</b> skipped in --quick (it acquires several seeded 30-frame "
+                "focal stacks); run the report without --quick for the paper's Figure 6 (focal stack at 100X in "
                 "steps of Δ = 8.6 µm, depth map of a file serration, repeatability ≈ 8 µm).</p>")
     dfd_dir = out / "dfd"
     result = dfd_experiment(dfd_dir, max(2, repeats), progress=progress)  # a repeatability needs two seeds

@@ -41,8 +41,7 @@ the command over ``[kT + tau, (k+1)T + tau]``, ``tau = input_delay_ticks / pid_r
 built from two ``c2d`` pieces (the modified z-transform):
 ``x(k+1) = Phi x(k) + Gamma_1 u(k-1) + Gamma_0 u(k)`` with ``Phi = Phi(T-tau) Phi(tau)``,
 ``Gamma_0 = Gamma(T-tau)``, ``Gamma_1 = Phi(T-tau) Gamma(tau)``; one extra state holds
-``u(k-1)``. Against the FMU this halves the error of the undelayed model (0.32 vs 0.74 um
-on a 350 um, <= 1 mm/s sequence; see tests/test_stage_model.py).
+``u(k-1)``.
 
 What the linear model leaves out: Coulomb friction, encoder quantisation (the PID sees
 whole counts), the set-point's velocity clamp (``v_max``) and slew limit (``a_max``, a

@@ -23,22 +23,19 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-
-from microservo.controllers.projection import part_from_pixels  # noqa: E402
-from microservo.cosim.loop.focal_stack import acquire_focal_stack, default_z_positions  # noqa: E402
-from microservo.cosim.microscope.camera import Camera  # noqa: E402
-from microservo.cosim.microscope.optics import objective  # noqa: E402
-from microservo.cosim.microscope.scene import file_serration  # noqa: E402
-from microservo.cosim.output.terminal import format_table  # noqa: E402
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus  # noqa: E402
-from microservo.cosim.vision.focus import METHODS, focus_measure  # noqa: E402
-from microservo.fmus.stage import StageFMU  # noqa: E402
+from microservo.controllers.projection import part_from_pixels
+from microservo.cosim.loop.focal_stack import acquire_focal_stack, default_z_positions
+from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.microscope.optics import objective
+from microservo.cosim.microscope.scene import file_serration
+from microservo.cosim.output.terminal import format_table
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus
+from microservo.cosim.vision.focus import METHODS, focus_measure
+from microservo.fmus.stage import StageFMU
 
 WINDOW_PX = 15
 N_FRAMES = 30

@@ -15,15 +15,12 @@ import ctypes
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from microservo.fmus.stage import StageFMU  # noqa: E402
+from microservo.fmus.stage import StageFMU
 
 
 def cpu_model() -> str:

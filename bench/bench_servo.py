@@ -23,13 +23,10 @@ import argparse
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True) -> tuple:

@@ -13,35 +13,26 @@ Units: x in px, J in px/m (px/rad for a rotation dof), u in m/s (rad/s), T in s.
 Only the ratio of L to Q matters (scaling both leaves K unchanged); taking Q as a
 dimensionless weight (cost in px^2), L is in px^2 s^2/m^2 (px^2 s^2/rad^2 for theta).
 
-What Table 1's Q values imply
------------------------------
-For a pure translation (one axis, J = m/s px/m) the closed-loop error obeys
-``e(k+1) = p e(k)`` with ``p = L / (T^2 J^2 Q + L)`` (:func:`translation_pole`).
-With T = 1/30 s, s = 87.5 um and Table 1's Q = 90, 75, 100, 75 at 20X, 100X,
-200X, 500X, T^2 J^2 Q = 5.2e9, 1.1e11, 5.8e11, 2.7e12 px^2 s^2/m^2: J^2 spans a
-factor 625 and the Q adjustments (0.75-1.0 relative) compensate none of it, so one
-L cannot give the same pole at all four objectives (L = 1e8 gives p = 0.019,
-9e-4, 1.7e-4, 4e-5). The paper's near-equal ~0.1 s settling therefore means
-L << T^2 J^2 Q at every objective: the loop is nearly deadbeat (p ~ 0) everywhere
-and settling is set by the latency, the stage dynamics and its velocity limits (a
-deadbeat 50 px step asks 6.6 mm/s at 20X, 0.26 mm/s at 500X: the paper's "mm/s
-range"). Were J in px/um instead, T^2 J^2 Q would be 5e-3 ... 2.7 and an L of
-order 1 would make 20X far slower than 500X, which the paper does not report.
-
 The paper's units: L weighs the command in image units
 ------------------------------------------------------
-There is one reading of the paper under which one L *does* give the same pole at
-every objective with Table 1's Q: the control energy is measured in the image,
-on the feature velocity the command produces, ``(J u)^T (J u)`` summed over the
-features, i.e. ``L = l J^T J`` (:func:`image_space_weight`; ``l`` in s^2). Then
-eq. 17 becomes a scaled pseudo-inverse law, ``u = -(T q / (T^2 q + l)) J^+ e``
-for Q = q I, and every error mode has the pole ``p = l / (T^2 q + l)``, free of
-magnification and feature count. With T = 1/30 s and l = 0.02 s^2, Table 1's
-Q = 90, 75, 100, 75 give p = 0.167, 0.194, 0.153, 0.194: a first-order
-(critically damped) response that enters the 2 % band at the third frame,
-0.1 s, at all four objectives -- the paper's Figure 5 -- and Q's "relatively
-small adjustments" move p only by a few hundredths. microservo's scenarios give
-``controller.l`` in these units.
+For a pure translation (one axis, ``J = m / s`` px/m, M features) the closed-loop error
+obeys ``e(k+1) = p e(k)`` with ``p = L / (T^2 M J^2 Q + L)``. ``J^2`` spans a factor 625
+from 20X to 500X while Table 1's Q changes by at most 4/3, so one L in stage units
+cannot give the same pole at all four objectives: a small L makes every loop nearly
+deadbeat (settled in one frame, not the paper's three), and one frame of latency then
+leaves the nearly undamped pair ``z^2 - z + (1 - p) = 0``.
+
+The reading that fits the paper measures the control energy in the image, on the
+feature velocity the command produces: ``L = l J^T J`` (:func:`image_space_weight`,
+``l`` in s^2). Eq. 17 becomes a scaled pseudo-inverse law,
+``u = -(T q / (T^2 q + l)) J^+ e`` for ``Q = q I``, and every error mode has the pole
+
+    p = l / (T^2 q + l)
+
+whatever the magnification and the number of features. With ``T = 1/30 s``,
+``l = 0.02 s^2`` and Table 1's Q (90, 75, 100, 75) that is p = 0.167, 0.194, 0.153,
+0.194: a first-order response inside the 2 % band at the third frame, 0.1 s, at all
+four objectives. The scenario's ``controller.l`` is in these units.
 
 Velocity limit
 --------------
@@ -49,8 +40,8 @@ Velocity limit
 ``u <- u / max(1, max_i |u_i| / v_max_i)``, so the commanded direction in
 dof space is kept (per-axis clipping would bend a diagonal move).
 
-The tracker deadband lives in :mod:`microservo.controllers.deadband`; apply it to the error
-and pass that to :func:`control_from_error`.
+The tracker deadband lives in :mod:`microservo.controllers.deadband`; it is applied to the
+error before the law.
 """
 from __future__ import annotations
 
@@ -264,14 +255,6 @@ def limit_velocity(u, v_max) -> np.ndarray:
     return u / ratio if ratio > 1.0 else u
 
 
-def control_from_error(law: ControlledActiveVision, J, error_px) -> np.ndarray:
-    """Eq. (17) from a feature error ``e = x(k) - x_D(k+1)`` (px, (M, 2) or (2M,)): ``u = -K e``,
-    velocity-limited (:func:`limit_velocity`). Returns shape (n,), m/s (rad/s)."""
-    J = _jacobian(J)
-    e = _features("error_px", error_px, J.shape[0])
-    return limit_velocity(-(law.gain(J) @ e), law.v_max)
-
-
 def control_input(law: ControlledActiveVision, J, x, x_desired_next) -> np.ndarray:
     """Eq. (17): ``u(k) = -(T J^T Q T J + L)^-1 T J^T Q [x(k) - x_D(k+1)]``, velocity-limited.
 
@@ -293,46 +276,3 @@ def control_input(law: ControlledActiveVision, J, x, x_desired_next) -> np.ndarr
     J = _jacobian(J)
     e = _features("x", x, J.shape[0]) - _features("x_desired_next", x_desired_next, J.shape[0])
     return limit_velocity(-(law.gain(J) @ e), law.v_max)
-
-
-def discrete_model(x, J, u, T) -> np.ndarray:
-    """Eq. (15): ``x(k+1) = x(k) + T J u(k)`` (px); ``x`` as (M, 2) or (2M,), shape kept."""
-    J = _jacobian(J)
-    xa = np.asarray(x, dtype=float)
-    flat = _features("x", xa, J.shape[0])
-    u = np.asarray(u, dtype=float)
-    if u.shape != (J.shape[1],):
-        raise InputError(f"u has shape {u.shape}; allowed: ({J.shape[1]},) to match J")
-    return (flat + _check_period(T) * (J @ u)).reshape(xa.shape)
-
-
-def closed_loop_matrix(J, K, T) -> np.ndarray:
-    """Error transition of the ideal loop (eq. 15 plant, no latency): ``e(k+1) = (I - T J K) e(k)``.
-
-    Shape (2M, 2M). Its eigenvalues are the closed-loop poles; for M features under
-    a pure translation they are :func:`translation_pole` per axis (with J^2 summed over
-    the features) and 1 for the 2M - n feature combinations the dofs cannot move.
-    """
-    J = _jacobian(J)
-    K = np.asarray(K, dtype=float)
-    if K.shape != (J.shape[1], J.shape[0]):
-        raise InputError(f"K has shape {K.shape}; allowed: ({J.shape[1]}, {J.shape[0]}) to match J")
-    return np.eye(J.shape[0]) - _check_period(T) * (J @ K)
-
-
-def translation_pole(J_px_per_m, Q, L, T):
-    """Closed-loop error pole of one translation axis: ``p = L / (T^2 J^2 Q + L)``.
-
-    ``J_px_per_m`` = m/s (px/m), ``Q`` (dimensionless), ``L`` (px^2 s^2/m^2), ``T`` (s);
-    numpy-broadcast. For M features with the same row, use ``J^2 -> M J^2``.
-    """
-    a = np.asarray(T, float) ** 2 * np.asarray(J_px_per_m, float) ** 2 * np.asarray(Q, float)
-    return np.asarray(L, float) / (a + np.asarray(L, float))
-
-
-def control_weight_for_pole(pole, J_px_per_m, Q, T):
-    """Inverse of :func:`translation_pole`: the ``L = p T^2 J^2 Q / (1 - p)`` giving pole ``p`` in (0, 1)."""
-    p = np.asarray(pole, float)
-    if np.any(~(p > 0) | ~(p < 1)):
-        raise InputError(f"pole={p.tolist()!r}; allowed: 0 < pole < 1 (L must be positive, the loop stable)")
-    return p * np.asarray(T, float) ** 2 * np.asarray(J_px_per_m, float) ** 2 * np.asarray(Q, float) / (1 - p)

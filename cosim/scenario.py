@@ -23,6 +23,8 @@ from typing import Any
 import tomli_w
 
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
+from microservo.cosim.vision.depth import INTERPOLATIONS
+from microservo.cosim.vision.focus import METHODS
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
 from microservo.fmus.parameters import parameter_defaults
@@ -209,10 +211,9 @@ class DfdSection:
         "doc": "stage Z of the first frame: 'auto' centres the stack on the stage z at which the scene's "
                "heights in view are in focus, or a number", "check": _auto_or("auto", _finite), "unit": "µm",
         "any_type": True})
-    measure: str = _f("fft", "focus measure: fft (the paper's), tenengrad, variance, normalized_variance, sml",
-                      _one_of(("fft", "tenengrad", "variance", "normalized_variance", "sml")))
+    measure: str = _f("fft", f"focus measure: {', '.join(METHODS)} (fft is the paper's)", _one_of(METHODS))
     interpolation: str = _f("gaussian", "peak of each pixel's focus curve: gaussian (Nayar & Nakagawa), parabolic, argmax",
-                            _one_of(("gaussian", "parabolic", "argmax")))
+                            _one_of(INTERPOLATIONS))
     window_px: int = _f(15, "focus window side (odd)", _odd_window, "px")
 
 
@@ -226,7 +227,7 @@ class FocusSection:
                                        "(the tracker must still find texture in frame 0: about 2 Δ at most)",
                                  _between(-1e4, 1e4), "µm")
     method: str = _f("fft", "focus measure of the feature's window (microservo.cosim.vision.focus)",
-                     _one_of(("fft", "tenengrad", "variance", "normalized_variance", "sml")))
+                     _one_of(METHODS))
     window_px: int = _f(15, "side of the focus window centred on the tracked feature (odd)", _odd_window, "px")
     step_dof: float = _f(0.5, "probe step of the hill climb, in units of the objective's depth of field Δ (a step "
                               "of 1 Δ blurs 2.9 px at 500X, where the SSD templates then lose the features; "

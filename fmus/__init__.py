@@ -1,1 +1,1 @@
-"""The StageServo FMU: C sources, build into an FMI 2.0 Co-Simulation .fmu, and a small fmpy-backed loader."""
+"""The stage FMU: its C sources, the build into an FMI 2.0 Co-Simulation .fmu, its parameters and a loader over fmpy."""

@@ -7,8 +7,8 @@ Developer tool (the outputs are committed and the build only reads them):
 Value references and slot orders are parsed from ``fmus/src/config.h`` (the one place
 they are defined); names, units, descriptions and default values live in the tables
 below, the default PID gains come from :mod:`microservo.fmus.tuning`.  The reasoning behind the
-numbers is in ``docs/stage_model.md``.  ``tests/test_fmu_sources.py`` checks that the
-committed files equal what this script writes.
+numbers is in ``docs/stage_model.md``; a test checks that the committed files equal
+what this script writes.
 """
 from __future__ import annotations
 

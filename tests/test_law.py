@@ -4,17 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from microservo.controllers.law import (
-    ControlledActiveVision,
-    closed_loop_matrix,
-    control_from_error,
-    control_input,
-    control_weight_for_pole,
-    discrete_model,
-    gain_matrix,
-    limit_velocity,
-    translation_pole,
-)
+from microservo.controllers.law import ControlledActiveVision, control_input, gain_matrix, limit_velocity
 from microservo.errors import InputError
 
 PITCH_M = 87.5e-6
@@ -25,6 +15,16 @@ TABLE1_MQ = [(20, 90.0), (100, 75.0), (200, 100.0), (500, 75.0)]   # magnificati
 def translation_jacobian(m, n_features=1):
     """Stage x, y Jacobian of M features under pure translation (eqs. 5, 6 with {C}/{T} signs)."""
     return np.tile(np.diag([m / PITCH_M, -m / PITCH_M]), (n_features, 1))
+
+
+def error_transition(J, K):
+    """The ideal loop's error transition (eq. 15 closed by u = -K e): e(k+1) = (I - T J K) e(k)."""
+    return np.eye(J.shape[0]) - T * (J @ K)
+
+
+def translation_pole(j_px_per_m, q, L):
+    """Closed form of one translation axis: p = L / (T^2 j^2 q + L)."""
+    return L / (T ** 2 * j_px_per_m ** 2 * q + L)
 
 
 def cost(x, xd, J, u, Q, L):
@@ -48,20 +48,21 @@ def random_design(rng, rows=6, n=3, rank=4):
 def test_closed_loop_eigenvalues_equal_translation_pole(m, q, n_features, L):
     J = translation_jacobian(m, n_features)
     K = ControlledActiveVision(Q=q, L=L, T=T).gain(J)
-    eig = np.sort(np.linalg.eigvals(closed_loop_matrix(J, K, T)).real)
-    p = translation_pole(m / PITCH_M, n_features * q, L, T)   # J^2 summed over the M features
+    eig = np.sort(np.linalg.eigvals(error_transition(J, K)).real)
+    p = translation_pole(m / PITCH_M, n_features * q, L)   # J^2 summed over the M features
     expected = np.sort(np.r_[p, p, np.ones(2 * n_features - 2)])
     # eigenvalues of a 6x6 float matrix: rounding ~1e-15 relative to its unit-size entries
     np.testing.assert_allclose(eig, expected, rtol=0, atol=1e-9)
 
 
-def test_pole_inverse_and_deadbeat_regime():
+def test_one_stage_space_L_cannot_give_one_pole_at_every_objective():
+    # T^2 J^2 Q spans 625 x (Q ratio) across the objectives: with one L the poles differ by about that
     J = np.array([m / PITCH_M for m, _ in TABLE1_MQ])
     Q = np.array([q for _, q in TABLE1_MQ])
-    L = control_weight_for_pole(0.3, J, Q, T)
-    np.testing.assert_allclose(translation_pole(J, Q, L, T), 0.3, rtol=1e-12)   # algebraic inverse
-    # one L for all four: poles differ by the factor T^2 J^2 Q spans (625 * Q ratio), all near 0
-    p = translation_pole(J, Q, 1e8, T)
+    p = np.array([np.sort(np.linalg.eigvals(error_transition(
+        translation_jacobian(m), ControlledActiveVision(Q=q, L=1e8, T=T).gain(translation_jacobian(m)))).real)[0]
+        for m, q in TABLE1_MQ])
+    np.testing.assert_allclose(p, translation_pole(J, Q, 1e8), rtol=1e-9)
     assert np.all(p < 0.02) and p[0] / p[-1] > 400
 
 
@@ -99,18 +100,16 @@ def test_gain_matrix_forms_agree_and_match_inverse_formula():
     assert K_scalar.shape == (3, 6)
 
 
-def test_discrete_model_step_and_deadbeat_translation():
+def test_deadbeat_translation_reaches_the_target_in_one_step():
     m = 500
     J = translation_jacobian(m, 2)
     law = ControlledActiveVision(Q=75.0, L=1e-6, T=T)     # L << T^2 J^2 Q: deadbeat
     x = np.array([[369.5, 239.5], [400.0, 100.0]])
     xd = x - (50.0, 0.0)
     u = control_input(law, J, x, xd)
-    x1 = discrete_model(x, J, u, T)
-    assert x1.shape == (2, 2)
+    x1 = x + T * (J @ u).reshape(-1, 2)                     # eq. 15
     np.testing.assert_allclose(x1, xd, atol=1e-6)           # pole ~1e-18: one-step convergence
     np.testing.assert_allclose(u, [-50 * PITCH_M / m / T, 0.0], rtol=1e-9)   # 0.26 mm/s at 500X
-    np.testing.assert_allclose(discrete_model(x.ravel(), J, u, T), x1.ravel())
 
 
 def test_velocity_limit_keeps_direction():
@@ -122,14 +121,6 @@ def test_velocity_limit_keeps_direction():
     np.testing.assert_allclose(u / np.linalg.norm(u), u_free / np.linalg.norm(u_free), rtol=1e-12)
     np.testing.assert_array_equal(limit_velocity([1e-4, -1e-4], 1e-3), [1e-4, -1e-4])   # inside: untouched
     np.testing.assert_array_equal(limit_velocity([4e-3, -1e-3], 2e-3), [2e-3, -0.5e-3])
-
-
-def test_control_from_error_equals_control_input():
-    J = translation_jacobian(100, 2)
-    law = ControlledActiveVision(Q=75.0, L=1e8, T=T)
-    x = np.array([[300.0, 200.0], [310.0, 220.0]])
-    xd = np.array([[290.0, 205.0], [300.0, 225.0]])
-    np.testing.assert_array_equal(control_input(law, J, x, xd), control_from_error(law, J, x - xd))
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -167,8 +158,6 @@ def test_bad_runtime_inputs_raise_law_error():
         control_input(law, J, good, good)
     with pytest.raises(InputError, match="Q has shape"):
         gain_matrix(J, np.eye(2), 1.0, T)
-    with pytest.raises(InputError, match="K has shape"):
-        closed_loop_matrix(J, np.zeros((4, 2)), T)
 
 
 def test_image_space_weight_gives_one_pole_at_every_magnification():
@@ -181,7 +170,7 @@ def test_image_space_weight_gives_one_pole_at_every_magnification():
         J = np.tile(np.array([[j, 0.0], [0.0, -j]]), (3, 1))  # 3 features, x/y translation
         L = image_space_weight(J, l)
         K = gain_matrix(J, q, L, T)
-        ev = np.sort(np.linalg.eigvals(closed_loop_matrix(J, K, T)).real)
+        ev = np.sort(np.linalg.eigvals(error_transition(J, K)).real)
         expected = l / (T ** 2 * q + l)
         assert ev[:2] == pytest.approx([expected, expected], rel=1e-9)   # the two controllable modes
         assert ev[2:] == pytest.approx(np.ones(4), rel=1e-12)            # error modes no dof can move

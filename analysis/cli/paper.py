@@ -33,7 +33,7 @@ def handle(args) -> int:
     from microservo.cosim.experiments import figure6, table1
     from microservo.cosim.output.files import write_json
     from microservo.cosim.output.plots import plot_figure5
-    from microservo.cosim.paper_table import OBJECTIVES
+    from microservo.cosim.paper_table import OBJECTIVES, PAPER_SETTLING_TIME_S
 
     objectives = options.parse_objectives(args.objectives, OBJECTIVES)
     if args.dfd_repeats < 0:
@@ -42,10 +42,11 @@ def handle(args) -> int:
     tty = sys.stderr.isatty()
     servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
                                     progress=tty)
-    plot_figure5(servo.first_runs, out / "figure5_step_responses.png")
+    figure5 = table1.figure5_curves(servo.first_runs)
+    plot_figure5(figure5, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
     dfd = figure6.dfd_experiment(out / "dfd", args.dfd_repeats, progress=tty) if args.dfd_repeats else None
     write_json(out / "paper.json", {"servo": servo.records, "repeats": args.repeats, "overrides": args.overrides,
-                                    **({"dfd": dfd} if dfd is not None else {})})
+                                    "figure5": figure5, **({"dfd": dfd} if dfd is not None else {})})
     print(table1.table(servo.records))
     if dfd is not None:
         print(f"\nFigure 6: file serration at 100X, {dfd['n_frames']} frames of {dfd['image_size_px']} px in steps of "

@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     options.add_out(p)
     p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for Table 1 (default 5)")
     p.add_argument("--quick", action="store_true",
-                   help="one seed, coarse pole map, 2-case sweep, 10 s thermal hold, no depth from defocus (~20 s; for tests)")
+                   help="one seed, coarse pole map, 2-case sweep, 10 s thermal hold, no depth from defocus (for tests)")
     p.set_defaults(func=handle)
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim import scenario as scenario_mod
-from microservo.cosim.metrics import repeatability
+from microservo.cosim.metrics import repeatability, settling_band_px
 from microservo.cosim.output.run import Preflight, run_and_write
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
@@ -90,3 +90,18 @@ def table(records) -> str:
                      f"{p['repeatability_um']} / {rep}"])
     return format_table(["TM", "NA", "Q", "R µm paper/model", "Δ µm", "step µm", "settle s", "overshoot %",
                          "rep. µm"], rows)
+
+
+def figure5_curves(first_runs: dict) -> dict:
+    """Figure 5's data from the runs themselves: per objective the mean measured feature
+    displacement along the step at each frame (px), and each run's target (its ``step.px``)
+    and settling band (max(2 %, deadband), px)."""
+    curves = {}
+    for obj, run in first_runs.items():
+        size = float(np.hypot(*run.step_vector_px))
+        d = run.step_vector_px / (size or 1.0)
+        curves[obj] = {"t_s": run.vision.t_s.tolist(),
+                       "displacement_px": (size + np.nanmean(run.vision.error_px, axis=1) @ d).tolist(),
+                       "target_px": size,
+                       "band_px": settling_band_px(size, run.scenario.controller.deadband_px)}
+    return curves

@@ -52,8 +52,8 @@ class FocusLoop:
       position move (mode 1; X, Y, THETA stay in velocity mode).
       ``controller.latency_frames`` delays the X/Y command only.
     * **Templates follow the sharpening image.** A template cut in a blurred frame
-      matches a sharper one poorly (its SSD minimum moves by up to ~1.5 px at 100X over
-      13 µm of focus change), so whenever the feature's focus measure exceeds
+      matches a sharper one poorly (its SSD minimum moves by a good part of a pixel over a
+      few Δ of focus change), so whenever the feature's focus measure exceeds
       ``retemplate_gain`` times its value in the frame the templates were cut from,
       they are re-cut at the tracked positions of the current frame (only ever from
       a sharper frame). A re-cut that finds too little texture keeps the old ones.

@@ -1,0 +1,1 @@
+"""What runs leave behind: atomic files, images, figures, terminal tables and progress bars."""

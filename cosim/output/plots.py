@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim.loop.record import Run
-from microservo.cosim.metrics import settling_band_px
 from microservo.cosim.output.files import save_figure
 
 
@@ -104,33 +103,26 @@ def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> Path:
     return save_figure(fig, path)
 
 
-def plot_figure5(runs: dict, path) -> Path:
-    """Figure 5: the step response at each objective, from the runs themselves.
+def plot_figure5(curves: dict, path, paper_settling_s: float | None = None) -> Path:
+    """Figure 5: the step response at each objective.
 
-    ``runs`` maps an objective's name to one :class:`~microservo.cosim.loop.record.Run`
-    (the first seed). Each curve is the mean measured feature displacement along the step
-    (px); the target and the settling band are the runs' own (``step.px`` and
-    max(2 %, deadband), :func:`microservo.cosim.metrics.settling_band_px`).
+    ``curves`` maps an objective to ``{"t_s", "displacement_px", "target_px", "band_px"}``
+    (:func:`microservo.cosim.experiments.table1.figure5_curves`); each target is drawn with
+    its settling band.
     """
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    sizes, bands = set(), set()
-    for i, (obj, run) in enumerate(runs.items()):
-        size = float(np.hypot(*run.step_vector_px))
-        d = run.step_vector_px / (size or 1.0)
-        y = size + np.nanmean(run.vision.error_px, axis=1) @ d
-        ax.plot(run.vision.t_s, y, "-o", ms=3, color=f"C{i}", label=obj)
-        sizes.add(size)
-        bands.add(settling_band_px(size, run.scenario.controller.deadband_px))
-    for size in sorted(sizes):
-        for band in sorted(bands):
-            ax.axhspan(size - band, size + band, color="0.88", zorder=0,
-                       label=f"target {size:g} px, settling band ±{band:.2g} px")
-    ax.axvline(0.1, color="k", ls=":", label="paper: ≈0.1 s")
+    for i, (obj, c) in enumerate(curves.items()):
+        ax.plot(c["t_s"], c["displacement_px"], "-o", ms=3, color=f"C{i}", label=obj)
+    for target, band in sorted({(c["target_px"], c["band_px"]) for c in curves.values()}):
+        ax.axhspan(target - band, target + band, color="0.88", zorder=0,
+                   label=f"target {target:g} px, settling band ±{band:.2g} px")
+    if paper_settling_s is not None:
+        ax.axvline(paper_settling_s, color="k", ls=":", label=f"paper: ≈{paper_settling_s:g} s")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("feature displacement along the step [px]")
-    steps = ", ".join(f"{s:g}" for s in sorted(sizes))
-    ax.set_title(f"{steps} px step at {len(runs)} objective(s) (cf. the paper's Figure 5)")
+    steps = ", ".join(f"{s:g}" for s in sorted({c["target_px"] for c in curves.values()}))
+    ax.set_title(f"{steps} px step at {len(curves)} objective(s) (cf. the paper's Figure 5)")
     ax.grid(True, alpha=0.4)
     ax.legend(fontsize=8, loc="lower right")
     return save_figure(fig, path)

@@ -1,0 +1,1 @@
+"""Vision: SSD search, Lucas-Kanade, the feature tracker, focus measures and depth maps."""

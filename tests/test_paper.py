@@ -1,0 +1,22 @@
+"""``microservo paper``: Figure 5 drawn from the runs themselves, with the step and band the scenario used."""
+import json
+
+import pytest
+
+from microservo.analysis.cli import main
+
+
+@pytest.mark.parametrize("step_px", [20.0])
+def test_figure5_plots_the_step_the_scenario_used(tmp_path, step_px):
+    out = tmp_path / "paper"
+    assert main(["paper", "--out", str(out), "--objectives", "100X", "--repeats", "1", "--dfd-repeats", "0",
+                 "--set", f"step.px={step_px}"]) == 0
+    data = json.loads((out / "paper.json").read_text())
+    curve = data["figure5"]["100X"]
+    assert curve["target_px"] == pytest.approx(step_px)
+    assert curve["band_px"] == pytest.approx(1.0)          # max(2 % of 20 px, the 1 px deadband)
+    assert curve["displacement_px"][0] == pytest.approx(0.0, abs=0.1)
+    assert curve["displacement_px"][-1] == pytest.approx(step_px, abs=curve["band_px"])   # settled on 20, not 50
+    assert data["servo"][0]["step_px"] == pytest.approx(step_px)
+    assert (out / "figure5_step_responses.png").stat().st_size > 10_000
+    assert (out / "runs" / "100X" / "seed1" / "summary.json").is_file()
