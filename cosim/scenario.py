@@ -27,9 +27,19 @@ from microservo.cosim.vision.depth import INTERPOLATIONS
 from microservo.cosim.vision.focus import METHODS
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
+from microservo.fmus.mapping import mapping_problems
 from microservo.fmus.parameters import parameter_defaults
 
 SCENES = ("electrostatic_column", "file_serration", "image")
+#: ``optics.objective`` of an objective given by its own keys.
+CUSTOM_OBJECTIVE = "custom"
+#: Keys of ``[optics]`` that describe a custom objective (0 = not given).
+CUSTOM_OPTICS_KEYS = ("magnification", "numerical_aperture", "tube_length_mm", "eyepiece_image_distance_mm",
+                      "objective_focal_mm", "eyepiece_focal_mm")
+LENS_KEYS = ("tube_length_mm", "eyepiece_image_distance_mm", "objective_focal_mm", "eyepiece_focal_mm")
+FLIPS = ("none", "horizontal", "vertical")
+COMMANDS = ("velocity", "position")
+JACOBIANS = ("model", "calibrated")
 
 
 def _f(default, doc, check=None, unit=""):
@@ -111,7 +121,21 @@ class RunSection:
 
 @dataclass(frozen=True)
 class OpticsSection:
-    objective: str = _f("100X", "objective from the catalog (Table 1)", _one_of(OBJECTIVES))
+    """Either an objective of the catalog (Table 1) or your own: ``objective = "custom"`` (implied
+    when a custom key is given) with ``numerical_aperture`` and either ``magnification`` or the
+    four lens lengths of eq. 4. Resolution and depth of field follow from eqs. 18/19."""
+    objective: str = _f("100X", "objective from the catalog (Table 1), or 'custom' for the keys below",
+                        _one_of((*OBJECTIVES, CUSTOM_OBJECTIVE)))
+    magnification: float = _f(0.0, "custom objective: total magnification m (0 = from the lens data below)",
+                              _between(0.0, 1e4))
+    numerical_aperture: float = _f(0.0, "custom objective: numerical aperture, in air below 1", _between(0.0, 0.999))
+    wavelength_um: float = _f(0.55, "illumination wavelength λ0 (Table 1: 0.55 µm)", _between(0.2, 2.0), "µm")
+    tube_length_mm: float = _f(0.0, "custom objective, eq. 4: tube length g (0 = give the magnification)",
+                               _between(0.0, 1e4), "mm")
+    eyepiece_image_distance_mm: float = _f(0.0, "custom objective, eq. 4: eyepiece-to-sensor distance c",
+                                           _between(0.0, 1e4), "mm")
+    objective_focal_mm: float = _f(0.0, "custom objective, eq. 4: objective focal length f_o'", _between(0.0, 1e4), "mm")
+    eyepiece_focal_mm: float = _f(0.0, "custom objective, eq. 4: eyepiece focal length f_e'", _between(0.0, 1e4), "mm")
 
 
 @dataclass(frozen=True)
@@ -150,11 +174,27 @@ class ControllerSection:
     deadband_mode: str = _f("set", "'set': the deadband acts on the RMS error of the feature set (all or nothing); "
                                    "'feature': on each feature alone", _one_of(("set", "feature")))
     v_max_mm_s: float = _f(10.0, "velocity limit of the servo command (scales the whole vector)", _positive, "mm/s")
+    jacobian: str = _f("model", "the image-to-stage map the controller uses: 'model' (from the optics, eqs. 5-14) or "
+                                "'calibrated' (from controller.calibration)", _one_of(JACOBIANS))
+    calibration: str = _f("", "with jacobian = 'calibrated': calibration.json written by `microservo calibrate`, "
+                              "relative to the scenario file")
     diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')", _positive, "px")
 
 
 @dataclass(frozen=True)
 class CameraSection:
+    width_px: int = _f(640, "sensor width", _between(16, 8192), "px")
+    height_px: int = _f(480, "sensor height", _between(16, 8192), "px")
+    pixel_pitch_um: float = _f(87.5, "effective pixel pitch on the sensor, frame-grabber resampling included "
+                                     "(the paper's rig: 87.5 µm, see README)", _between(0.1, 1000.0), "µm")
+    bit_depth: int = _f(8, "grey levels are 0 .. 2^bit_depth - 1; frames and files keep the depth", _one_of((8, 10, 12, 16)),
+                        "bits")
+    exposure_s: float = _f(0.0, "exposure time ending at the frame time: the image integrates the stage's true motion "
+                                "over it (0 = instantaneous)", _between(0.0, 10.0), "s")
+    rotation_deg: float = _f(0.0, "how the camera sits on the microscope: image columns turned from the stage's +X "
+                                  "by this angle, counter-clockwise as seen in the image", _between(-360.0, 360.0), "deg")
+    flip: str = _f("none", "mirror of the image relative to the stage axes: 'none', 'horizontal' (columns reversed) "
+                           "or 'vertical' (rows reversed)", _one_of(FLIPS))
     read_noise_grey: float = _f(2.0, "read-noise standard deviation", _non_negative, "grey levels")
     shot_noise: bool = _f(True, "add photon shot noise")
 
@@ -166,9 +206,29 @@ class ThermalSection:
     compare_encoder_only: bool = _f(True, "also run encoder-only positioning (no vision) and report its drift")
 
 
+def _axis_map(v):
+    bad = [k for k in v if k not in AXES]
+    if bad:
+        return f"keys must be axis names from {list(AXES)}; got {bad}"
+    if not all(isinstance(x, str) and x for x in v.values()):
+        return "values must be the FMU's variable names (non-empty strings)"
+    return None
+
+
 @dataclass(frozen=True)
 class StageSection:
-    params: dict = _ff(dict, "StageServo FMU parameters by name, SI units (see `microservo fmu info`)")
+    """The stage: the built-in StageServo FMU, or your own FMU mapped onto the axes
+    (docs/own_stage_fmu.md)."""
+    fmu: str = _f("", "path of your own stage FMU (FMI 2.0 or 3.0 co-simulation), relative to the scenario file; "
+                      "empty = the built-in StageServo")
+    command: str = _f("velocity", "what the master sends your FMU's inputs: 'velocity' (the command u) or 'position' "
+                                  "(a set-point, integrating u T each frame); the built-in stage takes velocity",
+                      _one_of(COMMANDS))
+    inputs: dict = _ff(dict, "your FMU: axis name -> input variable, e.g. { x = \"setpoint_x\" }", _axis_map)
+    outputs: dict = _ff(dict, "your FMU: axis name -> output variable of the stage's true position", _axis_map)
+    encoder_outputs: dict = _ff(dict, "your FMU: axis name -> output variable of the encoder reading (optional; "
+                                      "without it the controller sees the position outputs)", _axis_map)
+    params: dict = _ff(dict, "FMU parameters by name, SI units (`microservo fmu info` lists the built-in stage's)")
 
 
 def _odd_window(v):
@@ -348,7 +408,7 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
             kwargs["params"] = _flatten_params(kwargs["params"])
         built[name] = cls(**kwargs)
     if not problems:
-        problems += _cross_checks(built)
+        problems += _cross_checks(built, data, Path(base_dir))
     if problems:
         raise ScenarioError(problems, source)
     return Scenario(**built, base_dir=str(base_dir))
@@ -367,6 +427,7 @@ def _flatten_params(params: dict, prefix: str = "") -> dict:
 
 
 def _stage_param_problems(params: dict) -> list[str]:
+    """``stage.params`` against the built-in StageServo's parameters."""
     known = parameter_defaults()
     out = []
     for name, value in params.items():
@@ -377,13 +438,81 @@ def _stage_param_problems(params: dict) -> list[str]:
     return out
 
 
-def _cross_checks(s: dict) -> list[str]:
+def _optics_problems(s: dict, given: dict) -> list[str]:
+    """A catalog objective or a custom one, not both; a custom one complete. Sets ``objective`` to
+    'custom' in ``s`` when custom keys are given without naming the objective."""
+    o = s["optics"]
+    custom = [k for k in CUSTOM_OPTICS_KEYS if getattr(o, k) != 0]
+    named = given.get("objective") if isinstance(given, dict) else None
+    if custom and named is not None and named != CUSTOM_OBJECTIVE:
+        return [f"optics.objective = {named!r} and optics.{custom[0]} = {getattr(o, custom[0])!r}: name either a "
+                f"catalog objective or a custom one (optics.objective = '{CUSTOM_OBJECTIVE}', or leave it out)"]
+    if custom and named is None:
+        o = s["optics"] = dataclasses.replace(o, objective=CUSTOM_OBJECTIVE)
+    if o.objective != CUSTOM_OBJECTIVE:
+        return []
     out = []
-    out += _stage_param_problems(s["stage"].params)
+    if not o.numerical_aperture > 0:
+        out.append("optics.numerical_aperture = 0: a custom objective needs its numerical aperture (0 < NA < 1)")
+    lens = [k for k in LENS_KEYS if getattr(o, k) > 0]
+    if o.magnification > 0 and lens:
+        out.append(f"optics.magnification = {o.magnification!r} and optics.{lens[0]}: give either the magnification "
+                   "or the eq. 4 lens data, not both")
+    elif not o.magnification > 0 and len(lens) != len(LENS_KEYS):
+        missing = [f"optics.{k}" for k in LENS_KEYS if k not in lens]
+        out.append("optics.magnification = 0: a custom objective needs its magnification, or all four eq. 4 lens "
+                   f"lengths (missing: {', '.join(missing)})")
+    return out
+
+
+def _stage_problems(s: dict, base_dir: Path) -> list[str]:
+    """The built-in stage's parameters, or your own FMU's mapping (:mod:`microservo.fmus.mapping`)."""
+    st = s["stage"]
+    if not st.fmu:
+        out = [f"stage.{k} = {getattr(st, k)!r}: only with your own stage.fmu (the built-in stage maps itself)"
+               for k in ("inputs", "outputs", "encoder_outputs") if getattr(st, k)]
+        return out + _stage_param_problems(st.params)
+    path = base_dir / st.fmu
+    if not path.is_file():
+        return [f"stage.fmu = {st.fmu!r}: no such file ({path})"]
+    out = []
+    if s["thermal"].dT_K > 0:
+        out.append(f"thermal.dT_K = {s['thermal'].dT_K!r}: thermal growth is modelled by the built-in StageServo "
+                   f"only, not by your FMU {st.fmu!r}; set thermal.dT_K = 0 or stage.fmu = ''")
+    driven = list(s["controller"].dofs) + (["z"] if s["focus"].enabled else [])
+    return out + mapping_problems(path, st.command, st.inputs, st.outputs, st.encoder_outputs, st.params,
+                                  driven, key="stage")
+
+
+def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
+    """Problems between keys (``s`` maps section names to built sections; ``data`` is what was given)."""
+    out = _optics_problems(s, data.get("optics", {}))
+    out += _stage_problems(s, base_dir)
+    cam, run, step, ctrl = s["camera"], s["run"], s["step"], s["controller"]
+    if cam.exposure_s > 1.0 / run.frame_rate_hz:
+        out.append(f"camera.exposure_s = {cam.exposure_s!r}: longer than a frame period (1 / run.frame_rate_hz = "
+                   f"{1.0 / run.frame_rate_hz:.6g} s); allowed 0 .. one period")
+    margin = s["features"].template_px + 2 * s["features"].search_radius_px + 8
+    for axis, size, comp in (("x", cam.width_px, math.cos), ("y", cam.height_px, math.sin)):
+        reach = 1.2 * abs(step.px * comp(math.radians(step.direction_deg)))
+        if reach + margin > size:
+            out.append(f"step.px = {step.px!r} at {step.direction_deg} deg: the step (plus 20 % overshoot) reaches "
+                       f"{reach:.0f} px along {axis}, more than the {size} px frame leaves for the features "
+                       f"(template and search margins {margin} px)")
+    if step.px >= ctrl.diverge_px:
+        out.append(f"controller.diverge_px = {ctrl.diverge_px!r}: must exceed step.px = {step.px!r} (the error at "
+                   "t = 0 is the step, so the run would stop as diverged at once)")
+    if ctrl.jacobian == "calibrated":
+        if not ctrl.calibration:
+            out.append("controller.calibration = '': with controller.jacobian = 'calibrated' the calibration.json "
+                       "written by `microservo calibrate` is required")
+        elif not (base_dir / ctrl.calibration).is_file():
+            out.append(f"controller.calibration = {ctrl.calibration!r}: no such file ({base_dir / ctrl.calibration})")
+    elif ctrl.calibration:
+        out.append(f"controller.calibration = {ctrl.calibration!r}: used only with controller.jacobian = 'calibrated'")
     scene = s["scene"]
     if scene.name == "image" and not scene.image:
         out.append("scene.image = '': with scene.name = 'image' a texture path is required")
-    ctrl = s["controller"]
     for key in ("q",):
         v = getattr(ctrl, key)
         if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
@@ -460,9 +589,9 @@ def dumps(scenario: Scenario) -> str:
     data = scenario.to_dict()
     # paths in the file are relative to it: write them absolute, so the resolved copy
     # re-runs from wherever it is saved
-    for key in ("image", "height_map"):
-        if data["scene"][key]:
-            data["scene"][key] = str((Path(scenario.base_dir) / data["scene"][key]).resolve())
+    for section, key in (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("controller", "calibration")):
+        if data[section][key]:
+            data[section][key] = str((Path(scenario.base_dir) / data[section][key]).resolve())
     return tomli_w.dumps(data)
 
 

@@ -91,7 +91,7 @@ def test_feature_leaving_the_frame_stops_the_stage_and_keeps_the_record():
 
 
 def test_error_beyond_the_divergence_limit_stops_the_run():
-    run = _run("optics.objective=100X", "controller.diverge_px=10")
+    run = _run("optics.objective=100X", "controller.latency_frames=3", "controller.diverge_px=60")  # unstable: grows past 60 px
     assert run.status == "diverged" and "diverge_px" in run.message
 
 
@@ -126,7 +126,7 @@ def test_run_command_bad_scenario_is_one_clear_error(tmp_path):
 
 
 def test_automatic_features_leave_room_for_the_step():
-    run = _run("optics.objective=100X", "step.px=200", "run.duration_s=0.3")
+    run = _run("optics.objective=100X", "step.px=200", "controller.diverge_px=300", "run.duration_s=0.3")
     x0 = run.vision.features_px[0]
     assert np.all(x0[:, 0] + 200 * 1.2 <= 640)  # every feature can make the whole step (+20 %) in frame
 
