@@ -18,7 +18,6 @@ import re
 import shutil
 import tempfile
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -39,76 +38,11 @@ from fmpy.fmi2 import (
 from microservo.errors import FMUError, FMUParameterError
 from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_path
+from microservo.fmus.interface import MODE_VELOCITY, ParameterInfo, StageSamples, StageState
 
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
 REAL_OUTPUTS = ("x_true", "x_enc", "v", "following_error", "current")
-MODE_VELOCITY, MODE_POSITION = 0, 1
-
-
-@dataclass(frozen=True)
-class StageState:
-    """Outputs of the stage at one communication point (values at the last PID tick at or before it).
-
-    Attributes
-    ----------
-    time : float
-        Communication time, s.
-    x_true, x_enc, v, following_error, current : numpy.ndarray, shape (4,)
-        Per axis X, Y, Z, THETA: true position (m; rad) including thermal growth,
-        encoder position (count x count size), velocity (m/s; rad/s), set-point minus
-        encoder position, motor current (A).  Read-only views of one buffer.
-    saturated : numpy.ndarray of bool, shape (4,)
-        Amplifier current or voltage limit active.
-    ticks : int
-        PID ticks executed since initialization.
-    """
-
-    time: float
-    x_true: np.ndarray
-    x_enc: np.ndarray
-    v: np.ndarray
-    following_error: np.ndarray
-    current: np.ndarray
-    saturated: np.ndarray
-    ticks: int
-
-
-@dataclass(frozen=True)
-class StageSamples:
-    """Outputs of the stage at ``n`` successive communication points (:meth:`StageFMU.step_samples`).
-
-    Attributes
-    ----------
-    t_s : numpy.ndarray, shape (n,)
-        Communication times, s (each the previous plus ``h``, as successive :meth:`StageFMU.step` calls give).
-    x_true, x_enc, v, following_error, current : numpy.ndarray, shape (n, 4)
-        Per point and axis X, Y, Z, THETA, as in :class:`StageState`. Read-only views of one buffer.
-    saturated : numpy.ndarray of bool, shape (n, 4)
-    last : StageState
-        The state at the last point (``ticks`` included; the other points do not read ticks).
-    """
-
-    t_s: np.ndarray
-    x_true: np.ndarray
-    x_enc: np.ndarray
-    v: np.ndarray
-    following_error: np.ndarray
-    current: np.ndarray
-    saturated: np.ndarray
-    last: StageState
-
-
-@dataclass(frozen=True)
-class ParameterInfo:
-    """One tunable parameter of the model description (start value in its SI unit)."""
-
-    name: str
-    value_reference: int
-    type: str
-    unit: str | None
-    start: float | int
-    description: str
 
 
 def _extract_once(fmu: Path) -> Path:
@@ -142,6 +76,9 @@ def _extract_once(fmu: Path) -> Path:
 class StageFMU:
     """The four-axis probe-station stage (StageServo FMU), stepped by a co-simulation master.
 
+    One implementation of :class:`microservo.fmus.interface.Stage`: every axis takes a velocity
+    or a position target (``mode`` per axis), with encoders and thermal growth.
+
     Parameters
     ----------
     params : mapping of str to float, optional
@@ -158,6 +95,12 @@ class StageFMU:
         Unknown parameter name (the message lists close matches) or a value the FMU
         rejects (the message is the FMU's, naming the parameter and its allowed range).
     """
+
+    name = "StageServo"
+    axes = AXES
+    commands = ("velocity", "position")
+    has_encoders = True
+    has_thermal_growth = True
 
     def __init__(self, params: Mapping[str, float] | None = None, start_time: float = 0.0,
                  fmu: str | os.PathLike | None = None):

@@ -62,8 +62,6 @@ class FocusLoop:
       beside the tracker's windows; the measure is always computed on rendered pixels.
     """
 
-    MODES = (0, 0, 1, 0)  # FMU command modes X, Y, Z, THETA: velocity, velocity, position, velocity
-
     def __init__(self, master, state):
         self.master = master
         self.fc = master.scenario.focus

@@ -33,6 +33,7 @@ from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import control_input, limit_velocity
 from microservo.controllers.projection import part_from_pixels
 from microservo.cosim import components
+from microservo.cosim.loop.drive import StageDrive
 from microservo.cosim.loop.focus_loop import FocusLoop
 from microservo.cosim.loop.record import Recorder, Run, project_part_points_at_poses
 from microservo.cosim.output.terminal import progress as progress_bar
@@ -61,7 +62,8 @@ class Master:
         self.camera = components.build_camera(scenario, self.optics, self.scene)
         self.tracker = components.build_tracker(scenario)
         self.stage = components.build_stage(scenario)
-        self.dof_index = [AXIS_INDEX[d] for d in scenario.controller.dofs]
+        self.drive = StageDrive(self.stage, scenario.controller.dofs, scenario.stage.command,
+                                z_position=scenario.focus.enabled)
 
     def close(self) -> None:
         self.stage.close()
@@ -126,7 +128,6 @@ class Master:
         K0 = law.gain(J0) if constant_J else None
 
         queue: deque = deque([np.zeros(len(dofs))] * c.latency_frames)
-        v_cmd = np.zeros(4)
         rec = Recorder(len(x0))
         rec.stage_state(state)
         status, message = "ok", ""
@@ -175,14 +176,9 @@ class Master:
                 rec.stopped_frame(t_k, u_apply)
             if focus is not None:
                 focus.frame(t_k, None if stopped else frame, None if stopped else x, state)
-            v_cmd[:] = 0.0
-            v_cmd[self.dof_index] = u_apply
             t0 = time.perf_counter()
-            if focus is None:
-                samples = self.stage.step_samples(T / substeps, substeps, v_cmd=v_cmd)
-            else:
-                samples = self.stage.step_samples(T / substeps, substeps, v_cmd=v_cmd, x_target=focus.x_target,
-                                                  mode=FocusLoop.MODES)
+            samples = self.drive.step_frame(T, substeps, u_apply,
+                                            None if focus is None else focus.x_target[AXIS_INDEX["z"]])
             state = samples.last
             rec.stage_samples(samples)
             rec.costs(fmu=time.perf_counter() - t0)
