@@ -1,7 +1,7 @@
 """Focal stacks: acquisition in co-simulation, and a synthetic stack for tests.
 
-:func:`acquire_focal_stack` drives the stage FMU's Z axis with its position-move
-command (mode 1) to each requested z, waits until the move has settled, renders a
+:func:`acquire_focal_stack` moves the stage's Z axis to each requested z with a position
+move, waits until the move has settled, renders a
 frame with the camera at the stage's *true* pose and records the *encoder* z of
 that frame (what a real system knows) beside the true z (what the simulation knows).
 
@@ -15,11 +15,12 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from microservo.cosim.loop.moves import move_and_settle
 from microservo.cosim.vision.depth import check_z_positions, uniform_z_positions
-from microservo.errors import AcquisitionError, InputError
+from microservo.errors import InputError
+from microservo.fmus.axes import AXIS_INDEX
 
-#: Axis order of the stage FMU's per-axis arrays.
-AXIS_X, AXIS_Y, AXIS_Z, AXIS_THETA = 0, 1, 2, 3
+AXIS_Z = AXIS_INDEX["z"]
 
 
 @dataclass(frozen=True)
@@ -128,50 +129,20 @@ def default_z_positions(optics, n_frames: int = 30, *, z_start_m: float = 0.0, s
     return uniform_z_positions(int(n_frames), step, float(z_start_m))
 
 
-def move_z_and_settle(stage, z_target_m: float, *, settle_tol_m: float = 0.25e-6, poll_s: float = 1e-3,
-                      settle_polls: int = 3, timeout_s: float = 2.0):
-    """Position-move (mode 1) the stage's Z axis to ``z_target_m`` and step until settled.
-
-    X, Y and THETA are held in position mode at their encoder positions at the start.
-    Settled means ``|z_target - z_encoder| <= settle_tol_m`` and
-    ``|following_error_z| <= settle_tol_m`` at ``settle_polls`` consecutive
-    communication points ``poll_s`` apart. Returns ``(state, elapsed_s)``; raises
-    :class:`AcquisitionError` after ``timeout_s`` of simulated time.
-    """
-    s0 = stage.state()
-    target = np.array(s0.x_enc, dtype=float)
-    target[AXIS_Z] = float(z_target_m)
-    n_max = max(1, int(np.ceil(timeout_s / poll_s)))
-    ok = 0
-    state = stage.step(poll_s, x_target=target, mode=1)
-    for n in range(1, n_max + 1):
-        err = abs(target[AXIS_Z] - state.x_enc[AXIS_Z])
-        fe = abs(state.following_error[AXIS_Z])
-        ok = ok + 1 if (err <= settle_tol_m and fe <= settle_tol_m) else 0
-        if ok >= settle_polls:
-            return state, n * poll_s
-        state = stage.step(poll_s)
-    raise AcquisitionError(
-        f"stage Z did not settle at {z_target_m * 1e6:.3f} µm within {timeout_s:g} s (encoder at "
-        f"{state.x_enc[AXIS_Z] * 1e6:.3f} µm, following error {state.following_error[AXIS_Z] * 1e6:.3f} µm, "
-        f"tolerance {settle_tol_m * 1e6:.3f} µm)")
-
-
 def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30, step_m: float | None = None,
                         z_start_m: float | None = None, settle_tol_m: float = 0.25e-6, poll_s: float = 1e-3,
                         settle_polls: int = 3, timeout_s: float = 2.0, frame_index_start: int = 0) -> FocalStack:
     """Acquire a focal stack in co-simulation.
 
-    For each z (in order): move the stage FMU's Z axis there with its position-move
-    command (:func:`move_z_and_settle`), render a frame with ``camera`` at the
+    For each z (in order): move the stage's Z axis there with a position move
+    (:func:`microservo.cosim.loop.moves.move_and_settle`), render a frame with ``camera`` at the
     stage's **true** pose ``x_true`` (X, Y, Z, THETA) and record the **encoder** z
     ``x_enc[Z]`` (and the true z) of that frame.
 
     Parameters
     ----------
-    stage : microservo.fmus.stage.StageFMU
-        Any object with ``state()`` and ``step(h, x_target=..., mode=...)`` returning
-        per-axis arrays ``x_true``, ``x_enc``, ``following_error``.
+    stage : microservo.fmus.interface.Stage
+        A stage whose Z axis takes position targets.
     camera : microservo.cosim.microscope.camera.Camera
         ``render(pose, frame_index) -> uint8 (H, W)``; its ``optics`` sets the default step.
     z_positions_m : array, optional
@@ -179,7 +150,7 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
         positions from ``z_start_m`` (default: the current encoder z) in steps of
         ``step_m`` (default: the depth of field Δ of ``camera.optics``).
     settle_tol_m, poll_s, settle_polls, timeout_s
-        Settling criterion (see :func:`move_z_and_settle`); 0.25 µm is two counts
+        Settling criterion (see :func:`microservo.cosim.loop.moves.move_and_settle`); 0.25 µm is two counts
         of the default Z encoder (8000 counts/mm) and 3 % of Δ at 100X.
     frame_index_start : int
         Frame index of the first frame (fixes the camera noise with its seed).
@@ -203,8 +174,8 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
                               f"must be > 0 and settle_polls={settle_polls!r} >= 1")
     frames, z_enc, z_true, t_settle, poses = [], [], [], [], []
     for k, zk in enumerate(z):
-        state, elapsed = move_z_and_settle(stage, zk, settle_tol_m=settle_tol_m, poll_s=poll_s,
-                                           settle_polls=settle_polls, timeout_s=timeout_s)
+        state, elapsed = move_and_settle(stage, {"z": zk}, settle_tol_m=settle_tol_m, poll_s=poll_s,
+                                         settle_polls=settle_polls, timeout_s=timeout_s)
         pose = tuple(float(v) for v in state.x_true)
         frames.append(camera.render(pose, frame_index_start + k))
         z_enc.append(float(state.x_enc[AXIS_Z]))
