@@ -185,3 +185,38 @@ def plot_depth_map(rel_um: np.ndarray, summary: dict, path, title: str | None = 
                           f"coverage {summary['coverage']:.0%} (grey: masked)", fontsize=9)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_calibration(record: dict, path) -> Path:
+    """A calibration: where each move put the features (mean over them, px) beside the fitted map's prediction,
+    and the stage axes as the map draws them in the image."""
+    plt = pyplot()
+    A = np.asarray(record["matrix_px_per_um"], dtype=float)
+    moves = np.asarray(record["moves_um"], dtype=float)
+    D = np.asarray(record["displacements_px"], dtype=float).mean(axis=1)
+    pred = moves @ A.T
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4.4))
+    ax.plot(pred[:, 0], pred[:, 1], "+", ms=10, color="C0", label="fitted map × stage move")
+    ax.plot(D[:, 0], D[:, 1], "o", ms=4, mfc="none", color="C3", label="tracked (mean of the features)")
+    ax.set_xlabel("image displacement, columns [px]")
+    ax.set_ylabel("image displacement, rows [px]")
+    ax.invert_yaxis()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.4)
+    ax.legend(fontsize=8)
+    ax.set_title(f"residual RMS {record['residual_rms_px']:.3f} px, max {record['residual_max_px']:.3f} px", fontsize=9)
+    for j, (d, c) in enumerate(zip(record["dofs"], ("C0", "C2"))):
+        col = A[:, j] / np.linalg.norm(A[:, j])
+        ax2.annotate("", xy=(col[0], col[1]), xytext=(0, 0), arrowprops={"arrowstyle": "->", "color": c, "lw": 2})
+        ax2.text(1.1 * col[0], 1.1 * col[1], f"stage +{d.upper()}", color=c, ha="center", va="center")
+    ax2.set_xlim(-1.4, 1.4)
+    ax2.set_ylim(1.4, -1.4)
+    ax2.set_aspect("equal")
+    ax2.set_xlabel("image columns")
+    ax2.set_ylabel("image rows")
+    ax2.grid(True, alpha=0.3)
+    flip = ", flipped" if record["flipped"] else ""
+    ax2.set_title(f"pixel {record['pixel_size_um'][0]:.4g} × {record['pixel_size_um'][1]:.4g} µm, rotation "
+                  f"{record['rotation_deg']:.2f}°{flip}, shear {record['shear_deg']:.2f}°", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)
