@@ -68,7 +68,7 @@ def handle(args) -> int:
     from microservo.cosim.output.files import write_json
     from microservo.cosim.paper_table import OBJECTIVES
 
-    out = options.prepare_out(args.out)
+    options.check_out(args)
     objectives = options.parse_objectives(args.objectives, OBJECTIVES)
     lo, hi, n = parse_q_range(args.q_range)
     q_values = np.logspace(np.log10(lo), np.log10(hi), n)
@@ -78,18 +78,20 @@ def handle(args) -> int:
     l_values = (parse_floats(args.sweep_l, "--sweep-l") if args.sweep_l is not None
                 else [float(l0) * f for f in (0.1, 1.0, 10.0)] if np.ndim(l0) == 0 else [l0])
     stage_dynamics = not args.ideal_stage
-    result = design.analyze(scenario, objectives, q_values, stage_dynamics=stage_dynamics)
-    data, first = result.data, result.first
-    write_json(out / "analysis.json", data)
-    plots.plot_pole_map(result.loci, out / "pole_map.png",
-                        title=f"Closed-loop poles as Q varies (l = {first.l} ({first.l_space}), "
-                              f"latency {first.latency_frames})")
-    plots.plot_steps(result.steps, out / "step_response.png", first.step_px, design.SETTLING_BAND)
-    sweep_rows = None
-    if args.sweep:
-        sweep_rows = design.sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics)
-        write_json(out / "sweep.json", {"tool": "microservo analyze --sweep", "seed": int(scenario.run.seed),
-                                        "q_factors": list(q_factors), "l_values": list(l_values), "rows": sweep_rows})
+    with options.output(args, "microservo analyze") as out:
+        result = design.analyze(scenario, objectives, q_values, stage_dynamics=stage_dynamics)
+        data, first = result.data, result.first
+        write_json(out / "analysis.json", data)
+        plots.plot_pole_map(result.loci, out / "pole_map.png",
+                            title=f"Closed-loop poles as Q varies (l = {first.l} ({first.l_space}), "
+                                  f"latency {first.latency_frames})")
+        plots.plot_steps(result.steps, out / "step_response.png", first.step_px, design.SETTLING_BAND)
+        sweep_rows = None
+        if args.sweep:
+            sweep_rows = design.sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics)
+            write_json(out / "sweep.json", {"tool": "microservo analyze --sweep", "seed": int(scenario.run.seed),
+                                            "q_factors": list(q_factors), "l_values": list(l_values),
+                                            "rows": sweep_rows})
     rows = list(data["objectives"].values())
     print(f"stage model: {data['stage_model']}; T = {data['T_s']:.5f} s; step {data['step_px']:g} px")
     print(design.format_table(rows))

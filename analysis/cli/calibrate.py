@@ -35,9 +35,11 @@ def handle(args) -> int:
         raise InputError(f"--move-px {args.move_px!r}: allowed 0.5 .. 20 px (the tracker must find every feature "
                          "after each move)")
     scenario = options.load_scenario(args)
-    out = options.prepare_out(args.out)
-    record = calibrate(scenario, move_px=args.move_px)
-    path = write_calibration(record, out)
+    options.check_out(args)
+    with options.output(args, "microservo calibrate") as out:
+        record = calibrate(scenario, move_px=args.move_px)
+        write_calibration(record, out)
+    path = f"{args.out}/calibration.json"
     rows = [["pixel size x, y (µm)", ", ".join(f"{v:.5g}" for v in record["pixel_size_um"])],
             ["rotation (deg)", record["rotation_deg"]], ["flipped", record["flipped"]],
             ["shear (deg)", record["shear_deg"]], ["residual RMS / max (px)",

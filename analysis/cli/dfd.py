@@ -102,8 +102,11 @@ def handle_scenario(args) -> int:
         if getattr(args, opt) is not None:
             raise InputError(f"--{opt.replace('_', '-')}: applies to --stack only")
     scenario = options.load_scenario(args)
-    options.prepare_out(args.out)
-    summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
+    options.check_out(args)
+    start = time.perf_counter()
+    with options.output(args, "microservo dfd") as out:
+        summary = run_dfd_scenario(scenario, out, save_stack=args.save_stack, progress=sys.stderr.isatty())
+    wall_s = time.perf_counter() - start
     d, t = summary["depth_um"], summary["truth"]
     rows = [["scenario", f"{args.scenario}: {summary['scene']} at {summary['objective']}, seed {summary['seed']}"],
             ["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
@@ -114,7 +117,7 @@ def handle_scenario(args) -> int:
              "-" if d["median"] is None else f"{d['min']:.2f} / {d['median']:.2f} / {d['max']:.2f}"],
             ["RMS error vs truth (µm, Δ)", f"{t['rms_error_um']:.3f} µm = {t['rms_error_dof']:.3f} Δ"],
             ["bias (µm)", f"{t['bias_um']:+.3f}"],
-            ["time (s)", summary["wall_time_s"]]]
+            ["time (s)", round(wall_s, 2)]]
     print(format_table(["dfd", "value"], rows))
     print(f"results in {args.out} ({', '.join(summary['files'].values())})")
     return 0
@@ -147,7 +150,7 @@ def handle(args) -> int:
     args.measure = check_choice("--measure", args.measure or "fft", METHODS)
     args.interpolation = check_choice("--interpolation", args.interpolation or "gaussian", INTERPOLATIONS)
     args.window = 15 if args.window is None else args.window
-    options.prepare_out(args.out)
+    options.check_out(args)
     start = time.perf_counter()
     optics = objective(args.objective)
     path = Path(args.stack)
@@ -162,11 +165,12 @@ def handle(args) -> int:
     dm = depth_from_stack(stack, z_m, optics=optics, method=args.measure, interpolation=args.interpolation,
                           window_px=args.window, min_contrast=args.min_contrast)
     step_m = args.z_step_um * 1e-6 if args.z_step_um is not None else None
-    summary = write_depth_outputs(
-        dm, args.out, method=args.measure, window_px=args.window, step_m=step_m,
-        extra={"source": str(path), "objective": args.objective, "border_px": args.window // 2,
-               "z_list": str(args.z_list) if args.z_list else None,
-               "wall_time_s": round(time.perf_counter() - start, 3)})
+    with options.output(args, "microservo dfd") as out:
+        summary = write_depth_outputs(
+            dm, out, method=args.measure, window_px=args.window, step_m=step_m,
+            extra={"source": str(path), "objective": args.objective, "border_px": args.window // 2,
+                   "z_list": str(args.z_list) if args.z_list else None})
+    wall_s = time.perf_counter() - start
     d = summary["depth_um"]
     rows = [["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
             ["step (µm)", summary["step_um"]],
@@ -174,7 +178,7 @@ def handle(args) -> int:
             ["coverage", f"{summary['coverage']:.1%} of pixels reliable"],
             ["depth min / median / max (µm)",
              "-" if d["median"] is None else f"{d['min']:.2f} / {d['median']:.2f} / {d['max']:.2f}"],
-            ["time (s)", summary["wall_time_s"]]]
+            ["time (s)", round(wall_s, 2)]]
     print(format_table(["dfd", "value"], rows))
     print(f"results in {args.out} (depth_um.npy, depth.png, summary.json)")
     return 0

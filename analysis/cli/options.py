@@ -15,8 +15,10 @@ def add_set(p: argparse.ArgumentParser) -> None:
                    help="override a scenario key, e.g. --set controller.latency_frames=1 (repeatable)")
 
 
-def add_out(p: argparse.ArgumentParser, what: str = "output directory") -> None:
-    p.add_argument("--out", required=True, metavar="DIR", help=what)
+def add_out(p: argparse.ArgumentParser, what: str = "output folder") -> None:
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help=f"{what}: written whole (a new folder, or an empty one; an earlier result only with --force)")
+    p.add_argument("--force", action="store_true", help="replace an earlier result in --out whole")
 
 
 def load_scenario(args):
@@ -26,11 +28,19 @@ def load_scenario(args):
     return scenario.load(args.scenario, args.overrides)
 
 
-def prepare_out(path):
-    """Create the ``--out`` folder before any work, so a bad one fails at once."""
-    from microservo.cosim.output.files import prepare_out_dir
+def check_out(args):
+    """Refuse a bad ``--out`` before any work (:func:`microservo.cosim.output.files.check_out_path`)."""
+    from microservo.cosim.output.files import check_out_path
 
-    return prepare_out_dir(path)
+    return check_out_path(args.out, force=args.force)
+
+
+def output(args, what: str = "microservo"):
+    """The ``--out`` folder written whole: a context manager yielding the folder to write into
+    (:func:`microservo.cosim.output.files.result_folder`)."""
+    from microservo.cosim.output.files import result_folder
+
+    return result_folder(args.out, force=args.force, what=what)
 
 
 def parse_objectives(text: str | None, default) -> list[str]:

@@ -38,15 +38,17 @@ def handle(args) -> int:
     objectives = options.parse_objectives(args.objectives, OBJECTIVES)
     if args.dfd_repeats < 0:
         raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
-    out = options.prepare_out(args.out)
+    options.check_out(args)
     tty = sys.stderr.isatty()
-    servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
-                                    progress=tty)
-    figure5 = table1.figure5_curves(servo.first_runs)
-    plot_figure5(figure5, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
-    dfd = figure6.dfd_experiment(out / "dfd", args.dfd_repeats, progress=tty) if args.dfd_repeats else None
-    write_json(out / "paper.json", {"servo": servo.records, "repeats": args.repeats, "overrides": args.overrides,
-                                    "figure5": figure5, **({"dfd": dfd} if dfd is not None else {})})
+    with options.output(args, "microservo paper") as out:
+        servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
+                                        progress=tty)
+        figure5 = table1.figure5_curves(servo.first_runs)
+        plot_figure5(figure5, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
+        dfd = figure6.dfd_experiment(out / "dfd", args.dfd_repeats, progress=tty) if args.dfd_repeats else None
+        write_json(out / "paper.json", {"servo": servo.records, "repeats": args.repeats, "overrides": args.overrides,
+                                        "figure5": figure5, **({"dfd": dfd} if dfd is not None else {})})
+    out = args.out
     print(table1.table(servo.records))
     if dfd is not None:
         print(f"\nFigure 6: file serration at 100X, {dfd['n_frames']} frames of {dfd['image_size_px']} px in steps of "

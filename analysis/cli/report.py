@@ -28,8 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def handle(args) -> int:
     from microservo.analysis.report import build_report
 
-    options.prepare_out(args.out)
-    report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
+    options.check_out(args)
+    with options.output(args, "microservo report") as out:
+        report = build_report(out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
     rows = report["table1"]["records"]
     print("objective  settle s (paper 0.1)  overshoot %  repeatability µm (paper)")
     for r in rows:

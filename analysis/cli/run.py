@@ -19,14 +19,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=handle)
 
 
-def summary_rows(summary: dict) -> list[list]:
-    """The terminal table of one run's summary."""
+def summary_rows(summary: dict, timing: dict | None = None) -> list[list]:
+    """The terminal table of one run's summary (and its real-time factor from ``timing``)."""
     rows = [["status", summary["status"]], ["objective", summary["objective"]],
             ["step", f"{summary['step_px']:.1f} px = {summary['step_um']:.2f} µm"],
             ["settling time (s)", summary["settling_time_s"]], ["rise time (s)", summary["rise_time_s"]],
             ["overshoot (%)", summary["overshoot_pct"]], ["steady-state error (µm)", summary["steady_state_error_um"]],
             ["final error (px)", summary["final_error_px"]],
-            ["real-time factor (frame loop)", summary.get("real_time_factor")]]
+            ["real-time factor (frame loop)", (timing or {}).get("real_time_factor")]]
     if summary.get("focus"):
         fo = summary["focus"]
         rows += [["focus: settling time (s)", fo["settling_time_s"]], ["focus: overshoot (µm)", fo["overshoot_um"]],
@@ -46,10 +46,12 @@ def handle(args) -> int:
     from microservo.cosim.output.terminal import format_table
 
     scenario = options.load_scenario(args)
-    options.prepare_out(args.out)
-    summary = run_and_write(scenario, args.out, preflight=run_preflight, allow_unstable=args.allow_unstable,
-                            progress=sys.stderr.isatty()).summary
-    print(format_table(["metric", "value"], summary_rows(summary)))
+    options.check_out(args)
+    with options.output(args, "microservo run") as out:
+        res = run_and_write(scenario, out, preflight=run_preflight, allow_unstable=args.allow_unstable,
+                            progress=sys.stderr.isatty())
+    summary = res.summary
+    print(format_table(["metric", "value"], summary_rows(summary, res.timings)))
     if summary["message"]:
         print(summary["message"])
     print(f"results in {args.out}")

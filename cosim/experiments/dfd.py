@@ -144,7 +144,8 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
                "border_px": d.window_px // 2, "depth_of_field_um": optics.depth_of_field_m * 1e6,
                "in_focus_range_um": [float((truth.min() - z0) * 1e6), float((truth.max() - z0) * 1e6)],
                "z_encoder_um": (stack.z_encoder_m * 1e6).tolist(), "truth": acc,
-               "acquisition_s": round(t_acq, 3), "wall_time_s": round(time.perf_counter() - start, 3)})
+               })
     summary["files"].update(files)
     write_json(out / "summary.json", summary)
+    write_json(out / "timings.json", {"acquisition_s": t_acq, "wall_time_s": time.perf_counter() - start})
     return summary

@@ -30,6 +30,7 @@ from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.experiments.dfd import acquire_scenario_stack, depth_accuracy
 from microservo.cosim.output.depth_map import write_depth_outputs
+from microservo.cosim.output.files import write_json
 from microservo.cosim.output.plots import plot_figure6
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
@@ -132,6 +133,7 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
         bar.update(1)
     bar.close()
     t_maps = time.perf_counter() - t_maps
+    write_json(out / "timings.json", {"acquisition_s": t_acq, "depth_maps_s": t_maps})
     head = next((r for r in rows if (r["measure"], r["interpolation"]) == HEADLINE), rows[0])
     delta_um = optics.depth_of_field_m * 1e6
     if head_maps is not None:
@@ -148,7 +150,6 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
         "coverage": head["coverage"], "depth_of_field_um": delta_um, "paper_step_um": PAPER_DFD_STEP_UM,
         "n_frames": int(stacks[0].frames.shape[0]), "image_size_px": f"{optics.image_size[0]}x{optics.image_size[1]}",
         "window_px": w, "repeats": len(seeds),
-        "acquisition_s": round(t_acq, 2), "depth_maps_s": round(t_maps, 2),
         "seeds": seeds, "z_start_offsets_um": [o * 1e6 for o in offsets],
         "z_first_frame_um": [float(s.z_encoder_m[0] * 1e6) for s in stacks],
         "in_focus_range_um": [float(truth.min() * 1e6), float(truth.max() * 1e6)],

@@ -1,19 +1,96 @@
-"""Atomic result files: a file is either absent or complete, never half written.
+"""Atomic results: a file is either absent or complete, and so is a result folder.
 
 Each writer writes to a temporary file in the destination's directory and then
-``os.replace``-s it into place, so an interrupted run keeps the results that
-were already on disk.
+``os.replace``-s it into place, so an interrupted run keeps the results that were
+already on disk. :func:`result_folder` does the same for a whole folder: the command
+writes into a hidden sibling marked ``PARTIAL`` and the finished folder replaces the
+old one in one rename, so ``--out`` holds either the previous complete result or the
+new one; a killed command leaves only the marked sibling.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import ctypes
+import ctypes.util
 import io
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from microservo.errors import InputError
+
+#: The file every complete result folder holds (what made it), and the one an unfinished folder holds.
+RESULT_MARKER = ".microservo-result"
+PARTIAL_MARKER = "PARTIAL"
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux renameat2 RENAME_EXCHANGE); False where the system cannot."""
+    libc_name = ctypes.util.find_library("c")
+    if not libc_name:
+        return False
+    libc = ctypes.CDLL(libc_name, use_errno=True)
+    fn = getattr(libc, "renameat2", None)
+    if fn is None:
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+def check_out_path(path, *, force: bool = False, option: str = "--out") -> Path:
+    """The ``option`` folder a command may write: not empty text, not a file, and holding no earlier
+    result unless ``force`` (and then only a microservo result, never other files)."""
+    if path is None or str(path).strip() == "":
+        raise InputError(f"{option} {str(path)!r}: give a folder for the results")
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{option} {str(p)!r}: exists and is not a folder ({option} takes a folder)")
+    if p.is_dir() and any(p.iterdir()):
+        if not (p / RESULT_MARKER).is_file():
+            raise InputError(f"{option} {str(p)!r}: holds files that are not a microservo result; choose an empty "
+                             "or new folder")
+        if not force:
+            raise InputError(f"{option} {str(p)!r}: holds an earlier result; use --force to replace it whole, or "
+                             "choose another folder")
+    return p
+
+
+@contextlib.contextmanager
+def result_folder(path, *, force: bool = False, option: str = "--out", what: str = "microservo"):
+    """Write a result folder whole (module docstring): yields the hidden sibling to write into.
+
+    On success the sibling gets :data:`RESULT_MARKER` and replaces ``path`` in one rename
+    (the previous result, if any, is then removed). On an exception the sibling stays, marked
+    :data:`PARTIAL_MARKER`, unless nothing was written into it; ``path`` is untouched.
+    """
+    final = check_out_path(path, force=force, option=option)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-", dir=final.parent))
+    os.chmod(tmp, 0o777 & ~_umask())
+    (tmp / PARTIAL_MARKER).write_text(f"an unfinished {what} result for {final}: the command was interrupted\n")
+    try:
+        yield tmp
+    except BaseException:
+        if [f.name for f in tmp.iterdir()] == [PARTIAL_MARKER]:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    (tmp / RESULT_MARKER).write_text(f"{what}\n")
+    (tmp / PARTIAL_MARKER).unlink()
+    if final.is_dir() and any(final.iterdir()):
+        if _exchange(tmp, final):
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            old = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+            os.replace(final, old / "d")
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
 
 
 def prepare_out_dir(path: str | Path) -> Path:

@@ -1,10 +1,11 @@
 """One run, summarized and written: the one run-and-write path of ``run``, ``paper``, ``check`` and ``report``.
 
-A run leaves summary.json, vision.csv, stage.csv, scenario.toml and step_response.png;
+A run leaves summary.json, timings.json, vision.csv, stage.csv, scenario.toml and step_response.png;
 with the focus servo on also focus.csv and focus.png (summary.json then has a "focus"
 block), and with thermal growth thermal.png ("thermal" block). Positions are written in
 µm and px at this edge (SI inside). Every file is written atomically, so an interrupted
-batch keeps the runs it finished.
+batch keeps the runs it finished. Wall-clock figures go to timings.json, never to summary.json,
+so that two runs of one seed give byte-identical summaries.
 """
 from __future__ import annotations
 
@@ -37,8 +38,8 @@ def has_thermal_comparison(scenario: Scenario) -> bool:
     return scenario.thermal.dT_K > 0 and scenario.thermal.compare_encoder_only
 
 
-def summarize(run: Run, wall_time_s: float | None = None) -> dict:
-    """The run's step metrics and status (units in the key names)."""
+def summarize(run: Run) -> dict:
+    """The run's step metrics and status (units in the key names); a function of the scenario alone."""
     sc = run.scenario
     v = run.vision
     m = step_metrics(v.t_s, v.error_px, run.step_vector_px, sc.controller.deadband_px)
@@ -62,19 +63,25 @@ def summarize(run: Run, wall_time_s: float | None = None) -> dict:
         "final_true_position_um": (run.stage.x_true[-1, :2] * 1e6).tolist(),
         "frames": int(len(v.t_s)),
         "simulated_s": float(v.t_s[-1]) if len(v.t_s) else 0.0,
-        "median_frame_cost_s": {k: v for k, v in run.timings_s.items() if k != "loop_s"},
-        "loop_wall_s": run.timings_s.get("loop_s"),
     }
-    loop_s = run.timings_s.get("loop_s")
-    if loop_s:
-        # simulated time of the frames the loop ran (n frames span n periods) per wall second of the loop
-        out["real_time_factor"] = len(v.t_s) / sc.run.frame_rate_hz / loop_s
-    if wall_time_s:
-        out["wall_time_s"] = wall_time_s  # whole run: parts built, frame 0 rasterized, features selected, loop
     if run.focus is not None:
         out["focus"] = focus_summary(run)
     if has_thermal_comparison(sc):
         out["thermal"] = thermal_summary(run, pix_um)
+    return out
+
+
+def timings(run: Run, wall_time_s: float | None = None) -> dict:
+    """The run's wall-clock figures (timings.json): median seconds per frame of each part, the frame
+    loop's wall time and real-time factor, and the whole run's wall time."""
+    out = {"median_frame_cost_s": {k: v for k, v in run.timings_s.items() if k != "loop_s"},
+           "loop_wall_s": run.timings_s.get("loop_s")}
+    loop_s = run.timings_s.get("loop_s")
+    if loop_s:
+        # simulated time of the frames the loop ran (n frames span n periods) per wall second of the loop
+        out["real_time_factor"] = len(run.vision.t_s) / run.scenario.run.frame_rate_hz / loop_s
+    if wall_time_s:
+        out["wall_time_s"] = wall_time_s  # whole run: parts built, frame 0 rasterized, features selected, loop
     return out
 
 
@@ -103,7 +110,7 @@ def focus_summary(run: Run) -> dict:
     }
 
 
-def write_run(run: Run, out_dir: str | Path, summary: dict, plots: bool = True) -> Path:
+def write_run(run: Run, out_dir: str | Path, summary: dict, timing: dict | None = None, plots: bool = True) -> Path:
     """Write the run's files into ``out_dir`` (module docstring); ``plots=False`` skips the PNGs."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -130,6 +137,7 @@ def write_run(run: Run, out_dir: str | Path, summary: dict, plots: bool = True) 
     write_csv(out / "stage.csv", header, srows)
     atomic_write_text(out / "scenario.toml", scenario_mod.dumps(run.scenario))
     write_json(out / "summary.json", summary)
+    write_json(out / "timings.json", timing if timing is not None else timings(run))
     if plots:
         plot_step_response(run, summary, out / "step_response.png")
         if "thermal" in summary:
@@ -148,10 +156,11 @@ def write_run(run: Run, out_dir: str | Path, summary: dict, plots: bool = True) 
 
 @dataclass(frozen=True)
 class RunResult:
-    """A finished run and its summary (what :func:`run_and_write` returns)."""
+    """A finished run, its summary and its wall-clock figures (what :func:`run_and_write` returns)."""
 
     run: Run
     summary: dict
+    timings: dict
 
 
 #: A stability check before a run: ``preflight(scenario) -> list of problems`` (empty: go ahead).
@@ -173,7 +182,8 @@ def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: 
                              "anyway):\n  " + "\n  ".join(problems))
     start = time.perf_counter()
     run = run_scenario(scenario, progress=progress)
-    summary = summarize(run, wall_time_s=time.perf_counter() - start)
+    timing = timings(run, wall_time_s=time.perf_counter() - start)
+    summary = summarize(run)
     if out_dir is not None:
-        write_run(run, out_dir, summary, plots=plots)
-    return RunResult(run, summary)
+        write_run(run, out_dir, summary, timing, plots=plots)
+    return RunResult(run, summary, timing)
