@@ -1,10 +1,11 @@
 """Prediction against co-simulation: python-control's step response beside the co-simulated one.
 
 For one scenario the *prediction* is the closed loop of :mod:`microservo.analysis.design` (eq. 15
-closed by eq. 17, the latency ``z^-d`` and the linearised stage PID loop of
-:mod:`microservo.analysis.stage_model`) driven by the scenario's step; the *co-simulation* is
-:func:`microservo.cosim.loop.master.run_scenario` of the same scenario (seed 1 unless the scenario
-says otherwise). Both responses are reduced by the same definition,
+closed by eq. 17, the latency ``z^-d`` and the scenario's stage model,
+:func:`microservo.analysis.design.stage_for`: the built-in stage's linearised PID loop of
+:mod:`microservo.analysis.stage_model`, or your own stage identified) driven by the scenario's step;
+the *co-simulation* is :func:`microservo.cosim.loop.master.run_scenario` of the same scenario (seed 1
+unless the scenario says otherwise). Both responses are reduced by the same definition,
 :func:`microservo.cosim.metrics.step_metrics` (``control.step_info`` on the frame-time samples,
 settling band ``max(2 % of the step, deadband)``), over the same horizon (the run's
 frames), so a difference is a difference of the loops, not of the bookkeeping.
@@ -218,8 +219,9 @@ def paper_overrides(objective: str) -> list[str]:
 def predicted_response(scenario, n_frames: int, stage=None) -> tuple[np.ndarray, np.ndarray]:
     """python-control's predicted displacement along the step (px) at frames ``0..n_frames-1``.
 
-    The loop of :func:`microservo.analysis.design.closed_loop` (eq. 15 + eq. 17, latency, stage PID
-    model) for the scenario's design, stepped by ``step.px`` (:func:`microservo.analysis.design.step_response`).
+    The loop of :func:`microservo.analysis.design.closed_loop` (eq. 15 + eq. 17, latency, the stage
+    model of :func:`microservo.analysis.design.stage_for`) for the scenario's design, stepped by
+    ``step.px`` (:func:`microservo.analysis.design.step_response`).
     """
     d = dz.design_from_scenario(scenario)
     sys = dz.closed_loop(d, stage)

@@ -2,8 +2,10 @@
 
 A *design* is an objective (its optics set the image Jacobian), a feature set, the
 weights ``Q`` (1/px^2) and ``l`` or ``L``, the latency in frames, the vision period ``T``
-and whether the stage's closed PID loop (:mod:`microservo.analysis.stage_model`)
-replaces the ideal integrator of eq. 15. :func:`figures` gives its closed-loop poles,
+and the stage model that replaces the ideal integrator of eq. 15 (:func:`stage_for`): the
+built-in StageServo's closed PID loop from its parameters
+(:mod:`microservo.analysis.stage_model`), or any stage's closed loop identified from its own
+response (:mod:`microservo.analysis.identify`). :func:`figures` gives its closed-loop poles,
 stability, damping, step figures, gain and phase margins and largest stable latency;
 :func:`sweep` tabulates designs across objectives and weights; :func:`analyze` is what
 ``microservo analyze`` and the report compute; :func:`preflight` lists the problems
@@ -17,22 +19,26 @@ itself in px^2 s^2/m^2, for comparison with the literal reading of eq. 17.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import control
 import numpy as np
 
-from microservo.analysis import models, stage_model
+from microservo.analysis import identify, models, stage_model
 from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import ControlledActiveVision, gain_matrix, image_space_weight
 from microservo.cosim import components
+from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.microscope import optics
 from microservo.cosim.output.terminal import format_table as _format_table
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
 from microservo.cosim.scenario import ControllerSection
 from microservo.errors import InputError
+from microservo.fmus.build import fmu_path
 
 #: Vision period (s): the paper closes the loop at the 30 Hz frame rate.
 T_DEFAULT_S = 1.0 / 30.0
@@ -53,6 +59,10 @@ SETTLING_BAND = 0.02
 LATENCY_SEARCH_FRAMES = 30
 #: Horizon of the predicted step (frames); a response not settled by then has no settling time.
 STEP_HORIZON_FRAMES = 300
+#: ``DesignInputs.stage_model``: "auto" (the physical model for the built-in StageServo taking velocity
+#: commands, else identified), "physical" (:mod:`microservo.analysis.stage_model`, the built-in
+#: StageServo in velocity mode only) or "identified" (:mod:`microservo.analysis.identify`).
+STAGE_MODELS = ("auto", "physical", "identified")
 
 
 @dataclass(frozen=True)
@@ -81,12 +91,19 @@ class DesignInputs:
     T_s : float
         Vision period, s.
     stage_dynamics : bool
-        True: the stage's closed PID loop from the FMU's parameters
-        (:mod:`microservo.analysis.stage_model`); False: the ideal integrator of eq. (15).
+        True: the stage's closed loop as ``stage_model`` says (:func:`stage_for`); False: the
+        ideal integrator of eq. (15).
     step_px : float
         Size of the step in the predicted step response, px (the paper's 50).
     stage_params : dict
-        StageServo FMU parameter overrides by name (SI), as the scenario's ``[stage] params``.
+        StageServo FMU parameter overrides by name (SI), as the scenario's ``[stage] params``
+        (the physical model's parameters, and the built-in stage's when ``scenario`` is None).
+    stage_model : str
+        One of :data:`STAGE_MODELS`.
+    scenario : microservo.cosim.scenario.Scenario or None
+        The scenario whose stage (``microservo.cosim.components.build_stage``, commanded as its
+        ``stage.command``) is identified; None: the built-in StageServo with ``stage_params``,
+        velocity commands.
     """
 
     objective: str = "100X"
@@ -100,6 +117,8 @@ class DesignInputs:
     stage_dynamics: bool = True
     step_px: float = 50.0
     stage_params: dict = dataclasses.field(default_factory=dict)
+    stage_model: str = "auto"
+    scenario: object = None
 
     def replace(self, **changes) -> "DesignInputs":
         return dataclasses.replace(self, **changes)
@@ -110,14 +129,16 @@ class DesignInputs:
 AUTO_FEATURE_RING_PX = 100.0
 
 
-def design_from_scenario(scenario, objective: str | None = None, stage_dynamics: bool = True) -> DesignInputs:
+def design_from_scenario(scenario, objective: str | None = None, stage_dynamics: bool = True,
+                         stage_model: str = "auto") -> DesignInputs:
     """The design inputs of a ``microservo.cosim.scenario.Scenario`` (optionally at another objective).
 
     Q, L, dofs, latency and ``T = 1/frame_rate_hz`` come from the scenario; Q None keeps
     Table 1's value for whichever objective is analysed. Features: ``points_px`` when
     given; otherwise ``features.count`` features (the scene picks them at run time). For
     x/y translation their positions do not enter J, so they sit at the image centre;
-    with theta they are spread on a ring of ``AUTO_FEATURE_RING_PX`` around it.
+    with theta they are spread on a ring of ``AUTO_FEATURE_RING_PX`` around it. The stage is
+    the scenario's (``[stage]``), modelled as ``stage_model`` says (:data:`STAGE_MODELS`).
     """
     c = scenario.controller
     pts = scenario.features.points_px
@@ -136,6 +157,7 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
         q=c.q, l=c.l, l_space="image", latency_frames=int(c.latency_frames), features_px=features,
         dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
         step_px=float(scenario.step.px) or 50.0, stage_params=dict(components.stage_params(scenario)),
+        stage_model=stage_model, scenario=scenario,
     )
 
 
@@ -206,12 +228,138 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
     return DesignMatrices(J=J, Q=Q, L=L, K=K)
 
 
-def stage_for(design: DesignInputs):
-    """The discrete per-axis stage models of a design (None for the ideal integrator)."""
+@dataclass(frozen=True)
+class StageModel:
+    """The per-axis stage models of a design (a sequence of them, as :mod:`microservo.analysis.models` takes).
+
+    Attributes
+    ----------
+    kind : str
+        "physical" (:mod:`microservo.analysis.stage_model`) or "identified" (:mod:`microservo.analysis.identify`).
+    dofs : tuple of str
+    systems : tuple of control.LTI
+        One per dof: velocity command (m/s, rad/s) -> true position (m, rad), ``dt = T``.
+    identification : microservo.analysis.identify.StageIdentification or None
+        The identification behind an identified model.
+    """
+
+    kind: str
+    dofs: tuple
+    systems: tuple
+    identification: object = None
+
+    def __iter__(self):
+        return iter(self.systems)
+
+    def __len__(self) -> int:
+        return len(self.systems)
+
+    def __getitem__(self, i):
+        return self.systems[i]
+
+    @property
+    def label(self) -> str:
+        """What the model is, in words (``figures()["stage_model"]``)."""
+        if self.kind == "physical":
+            return "stage PID loop (FMU parameters)"
+        i = self.identification
+        return f"identified from the stage's response ({i.stage_name}, {i.command} commands)"
+
+    def summary(self) -> dict:
+        """JSON-ready: the kind and, per axis, the model's order and (identified) orders, NRMSE, seeds."""
+        out = {"kind": self.kind, "label": self.label, "axes": {}}
+        for d, sys in zip(self.dofs, self.systems):
+            out["axes"][d] = {"states": int(control.ss(sys).nstates)}
+        if self.identification is not None:
+            ident = self.identification.summary()
+            out.update({k: v for k, v in ident.items() if k != "axes"})
+            for d in self.dofs:
+                out["axes"][d].update(ident["axes"][d])
+        return out
+
+
+def stage_model_kind(design: DesignInputs) -> str:
+    """"physical" or "identified": ``design.stage_model`` with "auto" resolved (:data:`STAGE_MODELS`).
+
+    Raises
+    ------
+    InputError
+        An unknown choice, or "physical" for a stage the physical model does not describe.
+    """
+    sc = design.scenario
+    own_fmu = bool(sc is not None and sc.stage.fmu)
+    command = sc.stage.command if sc is not None else "velocity"
+    if design.stage_model not in STAGE_MODELS:
+        raise InputError(f"stage model {design.stage_model!r}: must be one of {', '.join(STAGE_MODELS)}")
+    if design.stage_model == "auto":
+        return "identified" if own_fmu or command != "velocity" else "physical"
+    if design.stage_model == "physical" and (own_fmu or command != "velocity"):
+        what = f"stage.fmu = {sc.stage.fmu!r}" if own_fmu else f"stage.command = {command!r}"
+        raise InputError(f"stage model 'physical': it models the built-in StageServo taking velocity commands, "
+                         f"not {what}; use 'identified' (or 'auto')")
+    return design.stage_model
+
+
+def stage_for(design: DesignInputs) -> StageModel | None:
+    """The stage model of a design (None for the ideal integrator), as :func:`stage_model_kind` chooses.
+
+    Physical: :func:`microservo.analysis.stage_model.discrete_stage_models` of ``stage_params``.
+    Identified: :func:`microservo.analysis.identify.identify_stage` of the design's stage at
+    ``T`` through the master's drive, with the defaults of that module (seed 1; travel
+    ``identify.DEFAULT_TRAVEL``; speed budget the built-in stage's ``<axis>.v_max`` with the
+    overrides, else that module's rule), identified once per process for each (FMU file
+    content, parameters, mapping, command, dofs, T).
+    """
     if not design.stage_dynamics:
         return None
+    dofs = tuple(design.dofs)
+    if stage_model_kind(design) == "physical":
+        systems = stage_model.discrete_stage_models(design.T_s, dofs, design.stage_params)
+        return StageModel("physical", dofs, tuple(systems))
+    ident = identified_stage(_stage_scenario(design), dofs, design.T_s)
+    return StageModel("identified", dofs, ident.systems, ident)
 
-    return stage_model.discrete_stage_models(design.T_s, design.dofs, design.stage_params)
+
+def _stage_scenario(design: DesignInputs):
+    """The scenario whose stage a design identifies (the default one with ``stage_params`` if it has none)."""
+    if design.scenario is not None:
+        return design.scenario
+    return scenario_mod.load(None).replace(stage__params=dict(design.stage_params))
+
+
+#: In-memory identifications: key (see :func:`identified_stage`) -> StageIdentification.
+_IDENTIFIED: dict = {}
+#: File hashes: (path, size, mtime_ns) -> sha256 hex digest.
+_FILE_HASHES: dict = {}
+
+
+def _file_hash(path: Path) -> str:
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FILE_HASHES:
+        _FILE_HASHES[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _FILE_HASHES[key]
+
+
+def identified_stage(scenario, dofs: Sequence[str], T: float):
+    """:func:`microservo.analysis.identify.identify_stage` of ``scenario``'s stage, cached in memory.
+
+    The key is the FMU file's content (sha256), the stage parameters
+    (``microservo.cosim.components.stage_params``), the FMU mapping and command, ``dofs`` and ``T``.
+    """
+    st = scenario.stage
+    path = Path(scenario.base_dir) / st.fmu if st.fmu else Path(fmu_path())
+    params = components.stage_params(scenario)
+    key = (_file_hash(path), tuple(sorted((k, repr(v)) for k, v in params.items())), st.command,
+           tuple(tuple(sorted(m.items())) for m in (st.inputs, st.outputs, st.encoder_outputs)), tuple(dofs), float(T))
+    if key not in _IDENTIFIED:
+        speed = None
+        if not st.fmu:  # the built-in stage: its own velocity limits, with the scenario's overrides
+            p = stage_model.fmu_parameters(params)
+            speed = {d: p[f"{d}.v_max"] for d in dofs}
+        _IDENTIFIED[key] = identify.identify_stage(lambda: components.build_stage(scenario), dofs, st.command,
+                                                   T, speed=speed)
+    return _IDENTIFIED[key]
 
 
 def closed_loop(design: DesignInputs, stage=None, latency_frames: int | None = None) -> control.StateSpace:
@@ -248,7 +396,9 @@ def damping(sys: control.StateSpace):
 def figures(design: DesignInputs, stage=None) -> dict:
     """Every figure of one design, as a JSON-ready dict (SI units; px for the step).
 
-    Keys: objective, q, l, latency_frames, stage_model, T_s, poles ([re, im] pairs),
+    ``stage``: as :func:`models.servo_loop` takes it (a :class:`StageModel`, per-axis models, or None
+    for :func:`stage_for` of the design). Keys: objective, q, l, latency_frames, stage_model (the
+    stage model in words, :func:`stage_label`), T_s, poles ([re, im] pairs),
     spectral_radius, stable, damping (per pole: wn_rad_s, zeta), min_damping,
     rise_time_s, settling_time_s (2 % band), overshoot_pct (step of ``step_px`` on the
     x coordinate of every feature, response of feature 1's x), gain_margin_db and
@@ -282,7 +432,7 @@ def figures(design: DesignInputs, stage=None) -> dict:
         "l_space": design.l_space,
         "L_px2_s2_per_m2": mats.L.tolist(),
         "latency_frames": d,
-        "stage_model": "stage PID loop (FMU parameters)" if stage is not None else "ideal integrator T/(z-1)",
+        "stage_model": stage_label(stage),
         "T_s": T,
         "poles": [[float(p.real), float(p.imag)] for p in poles],
         "spectral_radius": rho,
@@ -299,6 +449,19 @@ def figures(design: DesignInputs, stage=None) -> dict:
         "max_stable_latency_frames": models.max_stable_latency(mats.J, mats.K, T, stage, LATENCY_SEARCH_FRAMES),
         "ideal_poles": [[float(p.real), float(p.imag)] for p in ideal],
     }
+
+
+def held_velocity_response(sys, T: float, v: float = 1e-3, on_frames: int = 10, frames: int = 30) -> np.ndarray:
+    """Position (m) of a stage model at frame times ``0..frames`` for ``v`` m/s held over frames ``0..on_frames-1``, then 0."""
+    k = np.arange(frames + 1)
+    return np.squeeze(control.forced_response(sys, T=k * T, U=np.where(k < on_frames, v, 0.0)).outputs)
+
+
+def stage_label(stage) -> str:
+    """What ``stage`` (as :func:`figures` takes it) is, in words."""
+    if stage is None:
+        return "ideal integrator T/(z-1)"
+    return stage.label if isinstance(stage, StageModel) else "given per-axis models"
 
 
 def step_input(J: np.ndarray) -> np.ndarray:
@@ -428,12 +591,13 @@ SWEEP_KEYS = ("objective", "q_per_px2", "l", "latency_frames", "spectral_radius"
               "overshoot_pct", "gain_margin_db", "phase_margin_deg", "max_stable_latency_frames")
 
 
-def sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics: bool = True) -> list[dict]:
+def sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics: bool = True,
+                stage_model: str = "auto") -> list[dict]:
     """:func:`figures` (the :data:`SWEEP_KEYS`) of every objective x (factor x the objective's Q) x l."""
     rows = []
     stage = None
     for name in objectives:
-        base = design_from_scenario(scenario, name, stage_dynamics)
+        base = design_from_scenario(scenario, name, stage_dynamics, stage_model)
         stage = stage_for(base) if stage is None else stage
         q0 = np.asarray(design_matrices(base).Q)
         q_values = [f * (q0[0, 0] if np.allclose(q0, q0[0, 0] * np.eye(len(q0))) else q0) for f in q_factors]
@@ -444,20 +608,25 @@ def sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics: bool 
 
 @dataclass(frozen=True)
 class Analysis:
-    """What :func:`analyze` finds: ``data`` (the JSON record: per objective the :func:`figures`
-    and the preflight problems, the pole map), and for the figures ``loci`` (objective ->
-    (q_values, poles)), ``steps`` (objective -> predicted (t_s, x_px), stable designs only) and
-    ``first`` (the first objective's design inputs)."""
+    """What :func:`analyze` finds: ``data`` (the JSON record: the stage model
+    (:meth:`StageModel.summary`), per objective the :func:`figures` and the preflight problems,
+    the pole map), and for the figures ``loci`` (objective -> (q_values, poles)), ``steps``
+    (objective -> predicted (t_s, x_px), stable designs only), ``first`` (the first objective's
+    design inputs) and ``stage`` (the :class:`StageModel`, None for the ideal integrator)."""
 
     data: dict
     loci: dict
     steps: dict
     first: DesignInputs
+    stage: StageModel | None = None
 
 
-def analyze(scenario, objectives, q_values, stage_dynamics: bool = True) -> Analysis:
-    """The linear analysis of ``scenario``'s design at each objective, and its pole map over ``q_values``."""
-    designs = {name: design_from_scenario(scenario, name, stage_dynamics) for name in objectives}
+def analyze(scenario, objectives, q_values, stage_dynamics: bool = True, stage_model: str = "auto") -> Analysis:
+    """The linear analysis of ``scenario``'s design at each objective, and its pole map over ``q_values``.
+
+    ``stage_model`` is one of :data:`STAGE_MODELS`; the stage is modelled (identified) once for all objectives.
+    """
+    designs = {name: design_from_scenario(scenario, name, stage_dynamics, stage_model) for name in objectives}
     stage = stage_for(next(iter(designs.values())))
     results, loci, steps = {}, {}, {}
     for name, d in designs.items():
@@ -474,6 +643,7 @@ def analyze(scenario, objectives, q_values, stage_dynamics: bool = True) -> Anal
         "seed": int(scenario.run.seed),
         "T_s": first.T_s,
         "stage_model": results[next(iter(results))]["stage_model"],
+        "stage": stage.summary() if stage is not None else {"kind": "ideal", "label": stage_label(None)},
         "settling_band": SETTLING_BAND,
         "step_px": first.step_px,
         "preflight_thresholds": {"min_gain_margin_db": MIN_GAIN_MARGIN_DB,
@@ -483,4 +653,4 @@ def analyze(scenario, objectives, q_values, stage_dynamics: bool = True) -> Anal
                      "poles": {k: [[[float(z.real), float(z.imag)] for z in row] for row in v[1]]
                                for k, v in loci.items()}},
     }
-    return Analysis(data, loci, steps, first)
+    return Analysis(data, loci, steps, first, stage)

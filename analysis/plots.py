@@ -1,4 +1,4 @@
-"""Every figure of the analysis: pole maps, predicted steps, latency sensitivity, prediction beside co-simulation.
+"""Every figure of the analysis: pole maps, predicted steps, latency sensitivity, prediction beside co-simulation, stage fits.
 
 Drawn on matplotlib's Agg backend and saved atomically; matplotlib is imported on first use.
 """
@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from microservo.analysis.identify import increments
 from microservo.cosim.output.files import save_figure
 from microservo.cosim.output.plots import pyplot
 
@@ -113,3 +114,50 @@ def plot_latency_sensitivity(rows, path, title: str):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path)
+
+
+#: Seconds of the validation record the increment panel of :func:`plot_stage_fit` shows.
+FIT_ZOOM_S = 2.0
+
+
+def plot_stage_fit(identification, path, title: str = "Stage identification: validation record") -> None:
+    """Measured vs simulated response of each identified axis on its validation record (PNG, atomically).
+
+    ``identification`` is a :class:`microservo.analysis.identify.StageIdentification`. Per axis a
+    column: the position from rest (µm) over the record and the increment per sample (µm) over
+    its first ``FIT_ZOOM_S``, measured (dots) and the model's free run (line), the samples outside
+    the fit mask shaded; the NRMSE in the titles.
+    """
+    plt = pyplot()
+    dofs = identification.dofs
+    fig, axes = plt.subplots(2, len(dofs), figsize=(5.2 * len(dofs), 5.6), squeeze=False)
+    for col, d in enumerate(dofs):
+        fit = identification.axes[d]
+        rec = fit.validation
+        t = (np.arange(len(rec.u)) + 1) * fit.h
+        y = (np.asarray(rec.y) - rec.y[0]) * 1e6
+        y_sim = fit.simulate(rec.u) * 1e6
+        inc, inc_sim = increments(rec.y) * 1e6, np.diff(y_sim, prepend=0.0)
+        unit = "µrad" if d == "theta" else "µm"
+        zoom = t <= FIT_ZOOM_S + 1e-9
+        out = ~np.asarray(rec.mask)
+        for ax, keep, meas, sim, label in (
+                (axes[0, col], slice(None), y, y_sim, f"position from rest ({unit})"),
+                (axes[1, col], zoom, inc, inc_sim, f"increment per sample ({unit}), first {FIT_ZOOM_S:g} s")):
+            ax.fill_between(t[keep], 0, 1, where=out[keep], color="0.9", transform=ax.get_xaxis_transform(),
+                            step="pre", label="not fitted")
+            ax.plot(t[keep], meas[keep], ".", ms=3.0, color="C3", label="measured")
+            ax.step(t[keep], sim[keep], where="pre", lw=0.9, color="C0", label="model (free run)")
+            ax.set_ylabel(label, fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+        n = fit.nrmse["validation"]
+        axes[0, col].set_title(f"{d}: orders na={fit.na} nb={fit.nb} nk={fit.nk}; NRMSE position {n['position']:.5f}",
+                               fontsize=9)
+        axes[1, col].set_title(f"{d}: NRMSE increment {n['increment']:.4f} (validation, seed {rec.seed})", fontsize=9)
+        axes[1, col].set_xlabel("time (s)", fontsize=8)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"{title} ({identification.stage_name}, {identification.command} commands, "
+                 f"h = {identification.h * 1e3:.4g} ms)", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)

@@ -7,6 +7,9 @@
 2. ``prediction_vs_cosimulation`` -- :func:`microservo.analysis.compare.compare_paper` (seed 1);
 3. ``design`` -- python-control figures per objective: poles, damping, margins, largest
    stable latency; pole maps as Q varies; predicted steps;
+3a. ``stage_fit`` -- the built-in stage identified from its own response
+   (:mod:`microservo.analysis.identify`) beside its physical model: orders, NRMSE, the fit plot, a
+   held 1 mm/s command, and the predicted settling at each objective with either model;
 4. ``latency`` -- the predicted figures for 0..3 frames of latency, and the latency / gain
    sweep of :func:`microservo.analysis.compare.sweep` (where prediction and co-simulation part, and why);
 5. ``thermal`` -- the thermal hold (``microservo.analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
@@ -25,6 +28,7 @@ import html
 import math
 from pathlib import Path
 
+import control
 import numpy as np
 
 from microservo import __version__
@@ -120,8 +124,64 @@ def design_section(out: Path, quick: bool) -> tuple[dict, str]:
                           "GM dB", "PM deg", "max stable latency (frames)"], rows)
             + embed_png(pole_png, "Pole maps: closed-loop poles as Q varies, unit circle drawn")
             + embed_png(step_png, "Predicted 50 px step responses"))
-    data = {"objectives": results, "pole_map": result.data["pole_map"], "figures": [pole_png.name, step_png.name]}
+    data = {"stage": result.data["stage"], "objectives": results, "pole_map": result.data["pole_map"],
+            "figures": [pole_png.name, step_png.name]}
     return data, body
+
+
+#: The held command of the stage-model comparison: speed (m/s) and frames.
+HELD_V_M_S, HELD_FRAMES = 1e-3, 10
+
+
+def stage_fit_section(out: Path) -> tuple[dict, str]:
+    """The default scenario's stage identified, beside its physical model (the one the other sections use)."""
+    sc = scenario_mod.load(None)
+    base = design.design_from_scenario(sc)
+    phys = design.stage_for(base.replace(stage_model="physical"))
+    ident = design.stage_for(base.replace(stage_model="identified"))
+    idn = ident.identification
+    png = out / "stage_fit.png"
+    plots.plot_stage_fit(idn, png)
+    axes = {}
+    for d, gp, gi in zip(base.dofs, phys, ident):
+        yp, yi = (design.held_velocity_response(g, base.T_s, HELD_V_M_S, HELD_FRAMES) for g in (gp, gi))
+        axes[d] = {**ident.summary()["axes"][d], "physical_states": int(control.ss(gp).nstates),
+                   "held_step_max_diff_um": float(np.max(np.abs(yi - yp)) * 1e6)}
+    objectives = {}
+    for obj in OBJECTIVES:
+        d = design.design_from_scenario(sc, obj)
+        fp, fi = design.figures(d, phys), design.figures(d, ident)
+        objectives[obj] = {k: {"physical": fp[k], "identified": fi[k]}
+                           for k in ("settling_time_s", "overshoot_pct", "spectral_radius")}
+        J = design.design_matrices(d).J
+        yp, yi = (design.step_response(design.closed_loop(d, g), J, d.T_s, d.step_px, n_frames=15)[1]
+                  for g in (phys, ident))
+        objectives[obj]["step_max_diff_px"] = float(np.max(np.abs(yi - yp)))
+    rows = [[d, f"{a['orders']['na']}, {a['orders']['nb']}, {a['orders']['nk']}", a["method"],
+             a["nrmse"]["estimation"]["increment"], a["nrmse"]["validation"]["increment"],
+             a["nrmse"]["validation"]["position"], a["velocity_gain"], a["physical_states"],
+             a["held_step_max_diff_um"]] for d, a in axes.items()]
+    obj_rows = [[o, v["settling_time_s"]["physical"], v["settling_time_s"]["identified"],
+                 v["spectral_radius"]["physical"], v["spectral_radius"]["identified"], v["step_max_diff_px"]]
+                for o, v in objectives.items()]
+    body = (f"<p>Any stage's closed loop can be identified from its own response: each axis is driven through the "
+            f"master's command path with a small bias speed and a seeded random binary perturbation (seeds "
+            f"{axes[base.dofs[0]]['seeds']['estimation']} / {axes[base.dofs[0]]['seeds']['validation']} for estimation "
+            "/ validation), and a discrete model at the vision period is fitted on the per-frame increment, the "
+            "integrator exact (microservo.analysis.identify). NRMSE is 1 − ‖y − ŷ‖/‖y − mean y‖ of the model's free "
+            "run. For the built-in StageServo the analysis uses its physical model; here the identified one is set "
+            "beside it: the largest difference of the position over a "
+            f"{HELD_V_M_S * 1e3:g} mm/s command held {HELD_FRAMES} frames (frame times), and the predicted "
+            "step with either model (frame times; a settling time a frame apart with a step difference of a few "
+            "hundredths of a pixel is a response on the edge of the band).</p>"
+            + html_table(["axis", "na, nb, nk", "method", "NRMSE incr. est.", "NRMSE incr. val.", "NRMSE pos. val.",
+                          "velocity gain", "physical states", "held step Δ µm"], rows)
+            + html_table(["objective", "settle s physical", "settle s identified", "|z| max physical",
+                          "|z| max identified", "step max |Δ| px"], obj_rows)
+            + embed_png(png, "Stage identification: measured vs model on the validation record"))
+    return {"stage": idn.stage_name, "command": idn.command, "T_s": idn.T, "seconds": idn.seconds_runs + idn.seconds_fit,
+            "held_command": {"v_m_s": HELD_V_M_S, "frames": HELD_FRAMES}, "axes": axes, "objectives": objectives,
+            "figure": png.name}, body
 
 
 def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
@@ -225,7 +285,7 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
     if quick:
         repeats = 1
     names = ["Table 1 and Figure 5", "prediction vs co-simulation", "design figures and pole maps",
-             "latency sensitivity", "thermal growth", "depth from defocus"]
+             "stage identification", "latency sensitivity", "thermal growth", "depth from defocus"]
     stages = progress_bar(len(names), "report", "stage", enabled=progress, leave=True)
     inner = False  # the stage bar is the report's progress; runs inside stay quiet
     sections, data = [], {}
@@ -241,6 +301,10 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
         d, body = design_section(out, quick)
         data["design"] = d
         sections.append(("design", "Design figures: poles, margins, pole maps", body))
+        stages.update(1)
+        d, body = stage_fit_section(out)
+        data["stage_fit"] = d
+        sections.append(("stage_fit", "Stage model: identified from the stage's response vs physical", body))
         stages.update(1)
         d, body = latency_section(out, quick, inner)
         data["latency"] = d

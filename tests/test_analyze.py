@@ -198,3 +198,62 @@ def test_cli_sweep(tmp_path, capsys):
     assert [r["q_per_px2"] for r in rows] == [45.0, 90.0]
     # image-space weight: p = l/(T^2 q + l) exactly (ideal stage, no latency)
     assert rows[0]["spectral_radius"] == pytest.approx(0.02 / (T**2 * 45 + 0.02), rel=1e-9)
+
+
+# ---- the stage model: physical or identified ----------------------------------------------
+
+def test_the_default_stage_model_is_the_physical_one():
+    from microservo.analysis import stage_model
+    from microservo.cosim import scenario
+
+    d = dz.design_from_scenario(scenario.load(None), "100X")
+    assert dz.stage_model_kind(d) == "physical"
+    st = dz.stage_for(d)
+    assert st.kind == "physical" and st.identification is None
+    for got, want in zip(st, stage_model.discrete_stage_models(T, ("x", "y"))):  # today's model, bit for bit
+        np.testing.assert_array_equal(got.A, want.A)
+        np.testing.assert_array_equal(got.B, want.B)
+
+
+def test_identified_once_for_every_objective_and_recorded(tmp_path, capsys):
+    from microservo.cosim import scenario
+
+    sc = scenario.load(None)
+    first = dz.stage_for(dz.design_from_scenario(sc, "20X", stage_model="identified"))
+    again = dz.stage_for(dz.design_from_scenario(sc, "500X", stage_model="identified"))
+    assert first.identification is again.identification  # the in-memory cache: one identification
+    other = dz.stage_for(dz.design_from_scenario(scenario.load(None, ["stage.params={\"x.mass\" = 12.0}"]),
+                                                 stage_model="identified"))
+    assert other.identification is not first.identification  # other parameters, another identification
+    rc = run_cli(["analyze", "--out", str(tmp_path), "--stage-model", "identified", "--objectives", "100X,500X",
+                  "--q-range", "1:10:2"])
+    assert rc == 0
+    data = json.loads((tmp_path / "analysis.json").read_text())
+    stage = data["stage"]
+    assert stage["kind"] == "identified" and stage["command"] == "velocity" and stage["T_s"] == pytest.approx(T)
+    for axis in ("x", "y"):
+        a = stage["axes"][axis]
+        assert a["orders"] == {"na": 0, "nb": 2, "nk": 1} and a["seeds"] == {"estimation": 1, "validation": 2}
+        assert a["nrmse"]["validation"]["position"] > 0.999 and a["nrmse"]["estimation"]["increment"] > 0.95
+    assert data["objectives"]["100X"]["stage_model"].startswith("identified")
+    assert (tmp_path / "stage_fit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "orders na=0 nb=2 nk=1" in capsys.readouterr().out
+
+
+def test_own_fmu_is_identified_and_cannot_take_the_physical_model(tmp_path):
+    import shutil
+
+    from microservo.cosim import scenario
+    from microservo.fmus.build import fmu_path
+
+    shutil.copy(fmu_path(), tmp_path / "mine.fmu")
+    (tmp_path / "s.toml").write_text('[stage]\nfmu = "mine.fmu"\ninputs = { x = "x.v_cmd", y = "y.v_cmd" }\n'
+                                     'outputs = { x = "x.x_true", y = "y.x_true" }\n')
+    d = dz.design_from_scenario(scenario.load(tmp_path / "s.toml"))
+    assert dz.stage_model_kind(d) == "identified"
+    with pytest.raises(InputError, match="stage.fmu = 'mine.fmu'"):
+        dz.stage_model_kind(d.replace(stage_model="physical"))
+    with pytest.raises(InputError, match="stage model 'fitted'"):
+        dz.stage_model_kind(d.replace(stage_model="fitted"))
+    pos = dz.design_from_scenario(scenario.load(None, ["stage.command=position"]))
+    assert dz.stage_model_kind(pos) == "identified"  # the physical model is of the velocity mode

@@ -23,11 +23,12 @@ def test_html_is_self_contained(quick):
     assert not re.search(r"https?://|<link|<script|url\(", page)
     srcs = re.findall(r'<img [^>]*src="([^"]+)"', page)
     pngs = sorted(p.name for p in quick.glob("*.png"))
-    assert len(srcs) == len(pngs) == 7  # figure 5, comparison, pole map, steps, latency, sweep, thermal
+    assert len(srcs) == len(pngs) == 8  # figure 5, comparison, pole map, steps, stage fit, latency, sweep, thermal
     for s in srcs:
         assert s.startswith("data:image/png;base64,")
         assert base64.b64decode(s.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
-    for title in ("Table 1", "Prediction vs co-simulation", "pole", "Latency", "Thermal", "Depth from defocus"):
+    for title in ("Table 1", "Prediction vs co-simulation", "pole", "identified", "Latency", "Thermal",
+                  "Depth from defocus"):
         assert title.lower() in page.lower()
 
 
@@ -44,6 +45,18 @@ def test_json_holds_every_section_and_the_numbers_agree(quick):
     # design figures: l/(T^2 q + l) with the stage model, stable, one frame of latency at most
     for f in r["design"]["objectives"].values():
         assert f["stable"] and f["max_stable_latency_frames"] == 1
+    assert r["design"]["stage"]["kind"] == "physical"  # what the design figures use for the built-in stage
+    # the built-in stage identified beside its physical model: 1 mm/s held 10 frames within 0.15 um,
+    # the same settling frame at 100X and 500X (20X and 200X sit on the band's edge, within 0.1 px)
+    fit = r["stage_fit"]
+    assert fit["figure"] == "stage_fit.png" and fit["held_command"] == {"v_m_s": 1e-3, "frames": 10}
+    for a in fit["axes"].values():
+        assert a["orders"] == {"na": 0, "nb": 2, "nk": 1} and a["held_step_max_diff_um"] < 0.15
+        assert a["nrmse"]["validation"]["position"] > 0.999
+    for obj, v in fit["objectives"].items():
+        assert v["step_max_diff_px"] < 0.1
+        if obj in ("100X", "500X"):
+            assert v["settling_time_s"]["physical"] == v["settling_time_s"]["identified"]
     lat = {(x["objective"], x["latency_frames"]): x for x in r["latency"]["predicted"]}
     assert lat[("100X", 0)]["stable"] and lat[("100X", 1)]["stable"] and not lat[("100X", 2)]["stable"]
     assert any(c["parted"] for c in r["latency"]["sweep"])

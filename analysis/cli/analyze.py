@@ -3,8 +3,9 @@
 Writes DIR/analysis.json (per objective: poles, stable, damping, settling_time_s,
 overshoot_pct, gain_margin_db, phase_margin_deg, max_stable_latency_frames, ...),
 DIR/pole_map.png (closed-loop poles as Q sweeps ``--q-range``, unit circle drawn),
-DIR/step_response.png (predicted steps) and a table on stdout. Exit 0 when every
-design is stable, 1 when one is not (flagged in the table and the JSON).
+DIR/step_response.png (predicted steps), with an identified stage model DIR/stage_fit.png
+(measured vs simulated validation response per axis), and a table on stdout. Exit 0 when
+every design is stable, 1 when one is not (flagged in the table and the JSON).
 """
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ import math
 
 from microservo.analysis.cli import options
 from microservo.errors import InputError
+
+#: ``--stage-model`` choices (``microservo.analysis.design.STAGE_MODELS``, not imported: the CLI loads the library lazily).
+STAGE_MODELS = ("auto", "physical", "identified")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep-l", default=None, metavar="L,...",
                    help="l values of the sweep (scenario units; default: the scenario's l times 0.1, 1, 10)")
     p.add_argument("--ideal-stage", action="store_true",
-                   help="model the stage as the ideal integrator T/(z-1) of eq. 15 instead of its PID loop")
+                   help="model the stage as the ideal integrator T/(z-1) of eq. 15 instead of its closed loop")
+    p.add_argument("--stage-model", default="auto", choices=STAGE_MODELS,
+                   help="the stage's closed loop: 'physical' (the built-in StageServo's PID loop from its "
+                        "parameters), 'identified' (fitted to the stage's own response at the vision period), "
+                        "'auto' (default: physical for the built-in stage, identified for your own FMU)")
     p.set_defaults(func=handle)
 
 
@@ -78,20 +86,29 @@ def handle(args) -> int:
     l_values = (parse_floats(args.sweep_l, "--sweep-l") if args.sweep_l is not None
                 else [float(l0) * f for f in (0.1, 1.0, 10.0)] if np.ndim(l0) == 0 else [l0])
     stage_dynamics = not args.ideal_stage
-    result = design.analyze(scenario, objectives, q_values, stage_dynamics=stage_dynamics)
+    result = design.analyze(scenario, objectives, q_values, stage_dynamics=stage_dynamics,
+                            stage_model=args.stage_model)
     data, first = result.data, result.first
     write_json(out / "analysis.json", data)
+    if result.stage is not None and result.stage.identification is not None:
+        plots.plot_stage_fit(result.stage.identification, out / "stage_fit.png")
     plots.plot_pole_map(result.loci, out / "pole_map.png",
                         title=f"Closed-loop poles as Q varies (l = {first.l} ({first.l_space}), "
                               f"latency {first.latency_frames})")
     plots.plot_steps(result.steps, out / "step_response.png", first.step_px, design.SETTLING_BAND)
     sweep_rows = None
     if args.sweep:
-        sweep_rows = design.sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics)
+        sweep_rows = design.sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics, args.stage_model)
         write_json(out / "sweep.json", {"tool": "microservo analyze --sweep", "seed": int(scenario.run.seed),
                                         "q_factors": list(q_factors), "l_values": list(l_values), "rows": sweep_rows})
     rows = list(data["objectives"].values())
     print(f"stage model: {data['stage_model']}; T = {data['T_s']:.5f} s; step {data['step_px']:g} px")
+    for axis, a in data["stage"].get("axes", {}).items():
+        if "nrmse" in a:
+            o, v = a["orders"], a["nrmse"]["validation"]
+            print(f"  {axis}: orders na={o['na']} nb={o['nb']} nk={o['nk']}, validation NRMSE "
+                  f"{v['increment']:.4f} (increment) {v['position']:.5f} (position), velocity gain "
+                  f"{a['velocity_gain']:.5f}")
     print(design.format_table(rows))
     for r in rows:
         for problem in r["preflight_problems"]:
