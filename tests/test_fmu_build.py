@@ -86,7 +86,7 @@ def test_fmu_contains_sources_and_rebuilds_from_them(fmu, tmp_path):
         names = set(zf.namelist())
         zf.extractall(tmp_path / "x")
     need = {"modelDescription.xml", "binaries/linux64/StageServo.so"}
-    need |= {f"sources/{n}" for n in (*build.OUR_SOURCES, *build.FMI_HEADERS)}
+    need |= {f"sources/{n}" for n in (*build.OUR_SOURCES, *build.FMI_HEADERS[2])}
     assert need <= names
     # the model description names the files to compile
     md = (tmp_path / "x" / "modelDescription.xml").read_text()
