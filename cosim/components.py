@@ -15,6 +15,9 @@ from microservo.cosim.microscope.optics import Optics, objective
 from microservo.cosim.scenario import Scenario
 from microservo.cosim.vision.tracker import SSDTracker
 from microservo.errors import InputError
+from microservo.fmus.interface import Stage
+from microservo.fmus.mapped import MappedStage
+from microservo.fmus.mapping import resolve_mapping
 from microservo.fmus.stage import StageFMU
 
 #: Full-well capacity of the camera when ``camera.shot_noise`` is on, electrons.
@@ -67,9 +70,21 @@ def build_tracker(scenario: Scenario) -> SSDTracker:
     return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px)
 
 
-def build_stage(scenario: Scenario) -> StageFMU:
-    """The stage FMU with the scenario's parameters (:func:`stage_params`)."""
-    return StageFMU(stage_params(scenario))
+def build_stage(scenario: Scenario) -> Stage:
+    """The scenario's stage: the built-in StageServo with :func:`stage_params` when ``stage.fmu`` is
+    empty, else your own FMU (relative to the scenario file) mapped as ``[stage]`` says, its
+    ``params`` applied. What the mapping found worth saying once is the stage's ``notes``
+    (empty for the built-in stage); nothing is printed here.
+    """
+    st = scenario.stage
+    if not st.fmu:
+        stage = StageFMU(stage_params(scenario))
+        stage.notes = ()
+        return stage
+    driven = list(scenario.controller.dofs) + (["z"] if scenario.focus.enabled else [])
+    mapping = resolve_mapping(Path(scenario.base_dir) / st.fmu, st.command, st.inputs, st.outputs,
+                              st.encoder_outputs, st.params, driven, key="stage")
+    return MappedStage(mapping)
 
 
 def velocity_limits(scenario: Scenario) -> np.ndarray:

@@ -39,6 +39,7 @@ from microservo.errors import FMUError, FMUParameterError
 from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_path
 from microservo.fmus.interface import MODE_VELOCITY, ParameterInfo, StageSamples, StageState
+from microservo.fmus.mapping import read_lenient, variable_unit
 
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
@@ -402,12 +403,14 @@ class StageFMU:
 
 
 def variable_table(fmu: str | os.PathLike) -> list[dict[str, object]]:
-    """All variables of a StageServo .fmu: name, type, causality, variability, unit, start, description."""
-    md = read_model_description(str(fmu))
+    """All variables of a .fmu (the StageServo or your own, FMI 2.0 or 3.0): name, type, causality,
+    variability, unit (the variable's own or its declared type's, as the FMU declares it), start,
+    value reference, description. An FMU that fails fmpy's validation is read without it."""
+    md, _ = read_lenient(fmu)
     rows = []
     for v in md.modelVariables:
         rows.append({"name": v.name, "type": v.type, "causality": v.causality, "variability": v.variability,
-                     "unit": v.unit or "", "start": "" if v.start is None else v.start,
+                     "unit": variable_unit(v) or "", "start": "" if v.start is None else v.start,
                      "vr": v.valueReference, "description": v.description or ""})
     return rows
 
