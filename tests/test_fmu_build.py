@@ -4,6 +4,7 @@ from __future__ import annotations
 import ctypes
 import math
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 import microservo.fmus.build as build
-from microservo.errors import BuildError
+from microservo.errors import BuildError, InputError
 from microservo.fmus import gen_model_description as gen
 from microservo.fmus.tuning import bandwidth_hz_of_triple_pole, pole_placement_gains, rigid_axis, screw_ratio
 
@@ -136,3 +137,78 @@ def test_cli_build_and_info(fmu, capsys):
     text = capsys.readouterr().out
     assert re.search(r"^x\.mass\s+parameter\s+Real\s+kg\s+8\.0", text, flags=re.M)
     assert main(["fmu", "info", "--fmu", "/nonexistent.fmu"]) == 2
+
+
+# ----------------------------------------------------------------------------- your own sources
+
+
+def test_the_piezo_sources_build_valid_fmi2_and_fmi3_fmus(piezo_fmu, piezo_fmu3):
+    from fmpy.validation import validate_fmu
+
+    for path, bindir, wrapper, extra in ((piezo_fmu, "linux64", "fmi2_piezo.c", "fmi2Functions.h"),
+                                         (piezo_fmu3, "x86_64-linux", "fmi3_piezo.c", "buildDescription.xml")):
+        assert validate_fmu(str(path)) == []
+        with zipfile.ZipFile(path) as zf:
+            names = set(zf.namelist())
+        assert f"binaries/{bindir}/PiezoXY.so" in names
+        assert {f"sources/{n}" for n in ("piezo_model.c", "piezo_access.c", "piezo_config.h", wrapper, extra)} <= names
+        assert not any(n.startswith("sources/fmi" + ("3" if bindir == "linux64" else "2")) for n in names)
+
+
+def test_piezo_value_references_agree_with_its_config_header(piezo_sources):
+    import xml.etree.ElementTree as ET
+
+    header = (piezo_sources / "piezo_config.h").read_text()
+    vr = {m.group(1).lower(): int(m.group(2)) for m in re.finditer(r"\bVR_([A-Z0-9_]+)\s*=\s*(\d+)", header)}
+    guid = re.search(r'#define PZ_GUID "([^"]+)"', header).group(1)
+    for name, tag, token in (("modelDescription.xml", "ScalarVariable", "guid"),
+                             ("modelDescription3.xml", None, "instantiationToken")):
+        root = ET.parse(piezo_sources / name).getroot()
+        assert root.get(token) == guid
+        md = {v.get("name"): int(v.get("valueReference")) for v in root.find("ModelVariables")
+              if tag is None or v.tag == tag}
+        assert md == {k: v for k, v in vr.items() if k != "time" or tag is None}
+
+
+def test_a_source_folder_that_is_not_one(piezo_sources, tmp_path):
+    with pytest.raises(InputError, match="no such folder"):
+        build.read_source_folder(tmp_path / "missing")
+    with pytest.raises(InputError, match="no model description"):
+        build.read_source_folder(tmp_path)
+    src = tmp_path / "piezo"
+    shutil.copytree(piezo_sources, src)
+    assert build.read_source_folder(src).c_files == ("piezo_model.c", "piezo_access.c", "fmi2_piezo.c")
+    assert build.read_source_folder(src, 3).c_files == ("piezo_model.c", "piezo_access.c", "fmi3_piezo.c")
+    (src / "modelDescription3.xml").unlink()
+    with pytest.raises(InputError, match=r"no FMI 3.0 model description; the folder has FMI 2.0 \(modelDescription.xml\)"):
+        build.read_source_folder(src, 3)
+    (src / "piezo_access.c").unlink()
+    with pytest.raises(InputError, match=r"modelDescription.xml lists source file\(s\) \['piezo_access.c'\]"):
+        build.read_source_folder(src)
+    md = (src / "modelDescription.xml").read_text()
+    (src / "modelDescription.xml").write_text(md.replace("<CoSimulation", "<ModelExchange").replace(
+        "</CoSimulation>", "</ModelExchange>"))
+    with pytest.raises(InputError, match="has no <CoSimulation modelIdentifier=...>"):
+        build.read_source_folder(src)
+
+
+def test_an_extracted_source_fmu_builds_again(piezo_fmu, tmp_path, monkeypatch):
+    from microservo.fmus.mapped import MappedStage
+
+    monkeypatch.setenv("MICROSERVO_CACHE_DIR", str(tmp_path / "cache"))
+    with zipfile.ZipFile(piezo_fmu) as zf:                 # modelDescription.xml with its sources/ beside it
+        zf.extractall(tmp_path / "x", members=[n for n in zf.namelist() if not n.startswith("binaries/")])
+    rebuilt = build.build_from_sources(tmp_path / "x", tmp_path / "rebuilt.fmu")
+    mtime = next((tmp_path / "cache").glob("PiezoXY-*.fmu")).stat().st_mtime_ns
+    assert build.build_from_sources(tmp_path / "x") == next((tmp_path / "cache").glob("PiezoXY-*.fmu"))
+    assert next((tmp_path / "cache").glob("PiezoXY-*.fmu")).stat().st_mtime_ns == mtime     # cached
+    io = ({"x": "setpoint_x"}, {"x": "position_x"})
+    with MappedStage.open(rebuilt, "position", *io) as a, MappedStage.open(piezo_fmu, "position", *io) as b:
+        target = [2e-5, 0.0, 0.0, 0.0]
+        np.testing.assert_array_equal(a.step_samples(1e-3, 20, x_target=target).x_true,
+                                      b.step_samples(1e-3, 20, x_target=target).x_true)
+    src = tmp_path / "x" / "sources" / "piezo_model.c"
+    src.write_text(src.read_text() + "\nthis is not C;\n")
+    with pytest.raises(BuildError, match=r"compiling PiezoXY \(.*\) failed"):
+        build.build_from_sources(tmp_path / "x")
+    assert len(list((tmp_path / "cache").glob("PiezoXY-*.fmu"))) == 1 and not list((tmp_path / "cache").glob("*.tmp"))
