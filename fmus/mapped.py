@@ -29,7 +29,19 @@ from pathlib import Path
 
 import fmpy
 import numpy as np
+from fmpy import calloc, free
 from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (
+    FMU2Slave,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+    fmi2Real,
+    fmi2ValueReference,
+)
+from fmpy.fmi3 import FMU3Slave, fmi3Boolean, fmi3Float64, fmi3ValueReference
+from fmpy.logging import addLoggerProxy
 
 from microservo.errors import FMUError, FMUParameterError, InputError
 from microservo.fmus.axes import AXES, AXIS_INDEX
@@ -48,26 +60,15 @@ class _Fmi2:
 
     real = "Real"
 
-    def __init__(self, mapping: StageMapping, unzipdir: str, instance_name: str, log: deque):
-        from fmpy import calloc, free
-        from fmpy.fmi2 import (
-            FMU2Slave,
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
-            fmi2Real,
-            fmi2ValueReference,
-        )
+    def __init__(self, mapping: StageMapping, unzipdir: str, instance_name: str, log):
 
         def logger(env, instance, status, category, message):
-            log.append((int(status), (message or b"").decode("utf-8", "replace")))
+            log(int(status), (message or b"").decode("utf-8", "replace"))
 
         cb = fmi2CallbackFunctions()
         cb.logger = fmi2CallbackLoggerTYPE(logger)
         cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        from fmpy.logging import addLoggerProxy
         addLoggerProxy(ctypes.byref(cb))  # formats the FMU's printf-style messages before they reach Python
         self.callbacks = cb
         self.vr_type, self.value_type = fmi2ValueReference, fmi2Real
@@ -102,11 +103,10 @@ class _Fmi3:
 
     real = "Float64"
 
-    def __init__(self, mapping: StageMapping, unzipdir: str, instance_name: str, log: deque):
-        from fmpy.fmi3 import FMU3Slave, fmi3Boolean, fmi3Float64, fmi3ValueReference
+    def __init__(self, mapping: StageMapping, unzipdir: str, instance_name: str, log):
 
         def log_message(env, status, category, message):
-            log.append((int(status), (message or b"").decode("utf-8", "replace")))
+            log(int(status), (message or b"").decode("utf-8", "replace"))
 
         self.log_message = log_message
         self.vr_type, self.value_type = fmi3ValueReference, fmi3Float64
@@ -174,7 +174,7 @@ class MappedStage:
     notes : tuple of str
         What the mapping found worth saying once (:mod:`microservo.fmus.mapping`).
     log : collections.deque
-        The FMU's last log messages, ``(status, text)``.
+        The FMU's last log messages, ``(sequence number, status, text)``.
 
     Raises
     ------
@@ -196,18 +196,19 @@ class MappedStage:
         self.has_encoders = bool(mapping.encoder_outputs)
         self.notes = mapping.notes
         self.log: deque = deque(maxlen=LOG_LENGTH)
-        self._start = float(start_time)
+        self._logged = 0
+        self._start = self._t = float(start_time)
         self._fixed = mapping.fixed_step_s
         self._mode = MODE_POSITION if mapping.command == "position" else MODE_VELOCITY
         self._backend = None
         self._initialized = False
-        self._unzipdir = None
+        self._unzipdir = None  # close() may run before it exists
         self._unzipdir = tempfile.mkdtemp(prefix=f"microservo-{info.model_identifier}-")
         try:
             fmpy.extract(info.path, unzipdir=self._unzipdir)
             backend = _Fmi3 if info.fmi_major >= 3 else _Fmi2
             try:
-                self._backend = backend(mapping, self._unzipdir, instance_name, self.log)
+                self._backend = backend(mapping, self._unzipdir, instance_name, self._log_message)
             except (OSError, AttributeError) as exc:  # not loadable here, a missing FMI function
                 raise FMUError(f"{self.name}: cannot load {info.expected_binary} from {self.fmu_file}: {exc}") from None
             self._prepare()
@@ -248,33 +249,37 @@ class MappedStage:
         self._out_np = np.ctypeslib.as_array(self._val_out)
         self._in_np = np.ctypeslib.as_array(self._val_in)
 
-    def _messages(self, n: int = 3) -> str:
-        msgs = [text for _, text in list(self.log)[-n:]]
+    def _log_message(self, status: int, text: str) -> None:
+        self._logged += 1
+        self.log.append((self._logged, status, text))
+
+    def _messages(self, since: int, n: int = 3) -> str:
+        """The FMU's messages logged after number ``since`` (else its last ``n``), for an error report."""
+        entries = list(self.log)
+        msgs = [text for seq, _, text in entries if seq > since][-n:] or [text for _, _, text in entries[-n:]]
         return f"; the FMU says: {' | '.join(msgs)}" if msgs else ""
 
     def _call(self, what: str, fn, *args, param: ParamSetting | None = None):
         """Run one FMI call; a failed one raises FMUError, or FMUParameterError for the parameter ``param``
         being set or a parameter the FMU's message names while it initializes."""
+        since = self._logged
         try:
             return fn(*args)
         except FMICallException as exc:
-            text = self._messages()
+            text = self._messages(since)
             if param is None and what == "initialize":
                 param = next((p for n, p in self.mapping.params.items() if re.search(rf"\b{re.escape(n)}\b", text)),
                              None)
             if param is not None:
                 raise FMUParameterError(f"stage.params.{param.name} = {param.value_si!r}: {self.name} rejected it "
                                         f"({exc}){text}", parameter=param.name) from None
-            raise FMUError(f"{self.name}: {what} at t = {self._time_now():.9g} s failed: {exc}{text}") from None
+            raise FMUError(f"{self.name}: {what} at t = {self._t:.9g} s failed: {exc}{text}") from None
         except FMUError:
             raise
         except Exception as exc:  # fmpy raises a plain Exception when instantiation returns NULL
             if what == "instantiate":
-                raise FMUError(f"{self.name}: instantiation failed: {exc}{self._messages()}") from None
+                raise FMUError(f"{self.name}: instantiation failed: {exc}{self._messages(since)}") from None
             raise
-
-    def _time_now(self) -> float:
-        return getattr(self, "_t", self._start)
 
     def _initialize(self) -> None:
         b = self._backend
@@ -284,12 +289,8 @@ class MappedStage:
         for p in self.mapping.params.values():
             self._call("set_param", b.set_param, p, param=p)
         self._call("initialize", b.enter_initialization, self._start)
-        self._call("initialize", self._backend.fmu.exitInitializationMode)
-        self._initialized = True
-        # the input buffer mirrors the FMU's inputs (their start values), so None keeps them
-        self._call("get inputs", b.get_reals, self._vr_in, self._val_in, self._n_in)
-        self._cmd_si = np.zeros(N_AXES)
-        self._cmd_si[self._in_idx] = self._in_factor * self._in_np + self._in_offset
+        self._call("initialize", b.fmu.exitInitializationMode)
+        self._initialized = True  # until commanded, the inputs keep their start values
 
     # ------------------------------------------------------------------ the Stage interface
 
@@ -343,7 +344,6 @@ class MappedStage:
         if cmd.shape != (N_AXES,):
             what = "x_target" if self._mode == MODE_POSITION else "v_cmd"
             raise FMUParameterError(f"{what} has shape {cmd.shape}; allowed {N_AXES} values (X, Y, Z, THETA)", what)
-        self._cmd_si[:] = cmd
         self._in_np[:] = (cmd[self._in_idx] - self._in_offset) / self._in_factor
         self._call("set inputs", self._backend.set_reals, self._vr_in, self._val_in, self._n_in)
 

@@ -524,8 +524,9 @@ def _param(c: _Checker, name: str, raw: Any) -> ParamSetting | None:
     if isinstance(raw, str):
         m = _PARAM_TEXT.match(raw)
         if not m:
+            example = f"{var.start or 1} {unit or ''}".strip()
             c.problems.append(f"{key} = {raw!r}: not a number with a unit; allowed: a number (SI) or a string "
-                              f"such as '{var.start or 1} {unit or ''}'".rstrip("' ") + "'")
+                              f"such as {example!r}")
             return None
         number, given = float(m.group(1)), m.group(2)
         if given:
@@ -533,6 +534,9 @@ def _param(c: _Checker, name: str, raw: Any) -> ParamSetting | None:
                 f2, o2, d2 = _resolve_unit(c.md, given, name, None)
             except _UnitUnknown as exc:
                 c.problems.append(f"{key} = {raw!r}: unit {given!r}: {exc}")
+                return None
+            if unit is None and d2 != DIMENSIONLESS:
+                c.problems.append(f"{key} = {raw!r}: {name!r} has no unit in the FMU; allowed: a plain number")
                 return None
             if unit is not None and d2 != dims:
                 c.problems.append(f"{key} = {raw!r}: {given!r} is {_describe(d2)}, but {name!r} is in {unit!r} "

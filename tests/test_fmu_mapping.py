@@ -196,6 +196,8 @@ def test_parameter_problems(piezo_fmu):
                                         "travel_mm": "0.2 s", "omega_n_hz": "fast", "encoder_resolution_nm": True})
     by_key = {p.split(" = ")[0]: p for p in found}
     assert len(found) == 7
+    assert problems(piezo_fmu, params={"zeta": "0.5 mm"}) == [
+        "stage.params.zeta = '0.5 mm': 'zeta' has no unit in the FMU; allowed: a plain number"]
     assert by_key["stage.params.zeta"] == ("stage.params.zeta = -1.0: is -1 in the FMU, outside the range of 'zeta'; "
                                            "allowed: 0 .. 100")
     assert "'omega_n_rad_s' is a calculatedParameter, not a parameter that can be set (did you mean 'omega_n_hz'?)" \
@@ -205,7 +207,8 @@ def test_parameter_problems(piezo_fmu):
         "stage.params.slew_mm_z = 5: PiezoXY has no variable 'slew_mm_z' (did you mean 'slew_mm_s'?); allowed: "
         "PiezoXY's parameters omega_n_hz, zeta, slew_mm_s, travel_mm, encoder_resolution_nm")
     assert "'s' is time, but 'travel_mm' is in 'mm' (length)" in by_key["stage.params.travel_mm"]
-    assert "not a number with a unit" in by_key["stage.params.omega_n_hz"]
+    assert by_key["stage.params.omega_n_hz"] == ("stage.params.omega_n_hz = 'fast': not a number with a unit; "
+                                                 "allowed: a number (SI) or a string such as '60.0 Hz'")
     assert "allowed: a number (SI)" in by_key["stage.params.encoder_resolution_nm"]
 
 
