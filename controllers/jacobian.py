@@ -53,6 +53,18 @@ dof is therefore a fixed combination of the image-Jacobian columns:
     y:      +J[v_y]                       -> y_s_dot = -m/s_y * y_T_dot
     z:      +J[v_z] = 0
     theta:  -Y J[v_x] - X J[v_y] + J[w_z]  -> x_s_dot = -(m/s_x)(Y_T - Y), y_s_dot = -(m/s_y)(X_T - X)
+
+The camera mount
+----------------
+A camera turned on its mount and/or read out mirrored (``optics.camera_rotation_rad``,
+``optics.camera_flip``; convention in :mod:`microservo.controllers.projection`) sees
+``(x_s, y_s)_mounted = M (x_s, y_s)_square`` with the constant matrix
+``M = diag(1/s) F R diag(s)`` (:func:`~microservo.controllers.projection.mount_pixel_matrix`).
+So each feature's two rows are ``M`` times the square camera's rows, evaluated at the
+square camera's coordinates of that feature, ``M^-1 (x_s, y_s)_mounted``; the {C}
+columns keep their meaning. With the mount this is the true Jacobian of the frames
+the camera renders; ``stage_jacobian(points, optics.without_mount(), ...)`` is the one
+a controller computes from the datasheet when it does not know the mount.
 """
 from __future__ import annotations
 
@@ -60,7 +72,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from microservo.controllers.projection import image_centre_px
+from microservo.controllers.projection import image_centre_px, is_mounted, mount_pixel_matrix
 from microservo.errors import InputError
 from microservo.fmus.axes import AXES
 
@@ -135,6 +147,8 @@ def image_jacobian(points_px, optics, Z_c=0.0) -> np.ndarray:
         (W, H in px), ``tube_length_m`` (g, unused: it cancels), ``eyepiece_image_distance_m``
         (c), ``objective_focal_m`` (f_o') and ``eyepiece_focal_m`` (f_e'), all metres.
         m is taken from ``optics.magnification`` (the value the camera renders with).
+        Optional ``camera_rotation_rad`` and ``camera_flip`` (default 0, "none") are the
+        camera mount (module docstring).
     Z_c : float or array_like, shape (M,)
         Camera-frame depth of each feature in metres (0 in the focal plane).
 
@@ -155,7 +169,12 @@ def image_jacobian(points_px, optics, Z_c=0.0) -> np.ndarray:
     fo = float(optics.objective_focal_m)
     fe = float(optics.eyepiece_focal_m)
     cx, cy = image_centre_px(optics.image_size)
-    xs, ys = p[:, 0] - cx, p[:, 1] - cy
+    rot, flip = getattr(optics, "camera_rotation_rad", 0.0), getattr(optics, "camera_flip", "none")
+    mount = mount_pixel_matrix(rot, flip, (sx, sy)) if is_mounted(rot, flip) else None
+    if mount is None:
+        xs, ys = p[:, 0] - cx, p[:, 1] - cy
+    else:  # the square camera's sensor coordinates of each feature
+        xs, ys = np.linalg.solve(mount, (p - (cx, cy)).T)
     k_e = (c + fe) / (c * fe)
 
     J = np.zeros((2 * len(p), 8))
@@ -170,6 +189,8 @@ def image_jacobian(points_px, optics, Z_c=0.0) -> np.ndarray:
     jy[:, 5] = -sx * xs / sy
     jy[:, 6] = -ys / fo
     jy[:, 7] = -ys * k_e
+    if mount is not None:
+        J[0::2], J[1::2] = mount[0, 0] * jx + mount[0, 1] * jy, mount[1, 0] * jx + mount[1, 1] * jy
     return J
 
 

@@ -21,10 +21,45 @@ Frames and sign conventions (SI units: metres, radians)
   with ``(c_x, c_y) = ((W - 1)/2, (H - 1)/2)`` so that (0, 0) is the centre of the
   top-left pixel. The microscope projection is a scaled orthographic one: motion
   along Z_C does not move a feature (depth must come from focus).
+
+The camera mount (how the camera sits on the microscope)
+--------------------------------------------------------
+The frames above are those of a camera mounted square to the stage. A real camera
+may be turned on its mount and its read-out mirrored; both act on the sensor axes,
+between eqs. (5)/(6) and the pixel grid, in this order:
+
+1. **Rotation** ``rotation_rad`` (φ): the sensor's column axis is the stage's +X_T
+   turned by φ counter-clockwise as seen from above the stage (from +X_T towards
+   +Y_T; the unmounted image shows the stage as seen from above, +X_T to the right
+   and +Y_T up, so this is counter-clockwise as seen in the image). The row axis
+   stays at 90° clockwise from the column axis (rows run down the image). In
+   camera-frame metres, ``(X_S, Y_S) = R (X_C, Y_C)`` with
+   ``R = [[cos φ, -sin φ], [sin φ, cos φ]]``; then ``x_s = m X_S / s_x``,
+   ``y_s = m Y_S / s_y`` (the pitch belongs to the turned sensor). Effect: a stage
+   motion along +X_T moves a feature along (cos φ, sin φ) in (column, row), i.e. φ
+   from +column towards +row, which is clockwise on a display whose rows run down;
+   the scene appears turned by -φ.
+2. **Flip**, applied AFTER the rotation, in the turned sensor's own axes and about
+   the image centre (c_x, c_y): ``"horizontal"`` reverses the columns
+   (``x_s -> -x_s``, column ``c -> W - 1 - c``), ``"vertical"`` reverses the rows
+   (``y_s -> -y_s``, row ``r -> H - 1 - r``), ``"none"`` leaves both.
+
+In sensor pixels from the image centre the mount is the linear map
+``(x_s, y_s)_mounted = M (x_s, y_s)_square``, ``M = diag(1/s) F R diag(s)``
+(:func:`mount_pixel_matrix`, F = diag(±1) the flip; m cancels). With no mount
+(φ = 0, flip "none") nothing of it is computed, so results are the square camera's
+bit for bit.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from microservo.errors import InputError
+
+#: The camera-mount flips: none, columns reversed, rows reversed (module docstring).
+FLIPS = ("none", "horizontal", "vertical")
 
 
 def magnification(tube_length_m: float, eyepiece_image_distance_m: float,
@@ -66,31 +101,79 @@ def image_centre_px(image_size) -> tuple[float, float]:
     return (w - 1) / 2.0, (h - 1) / 2.0
 
 
+def check_mount(rotation_rad, flip, names=("rotation_rad", "flip")) -> tuple[float, str]:
+    """The mount ``(rotation_rad, flip)`` validated: a finite angle (radians) and one of :data:`FLIPS`;
+    ``names`` are the two arguments' names for the message."""
+    try:
+        phi = float(rotation_rad)
+    except (TypeError, ValueError):
+        phi = float("nan")
+    if not math.isfinite(phi):
+        raise InputError(f"{names[0]} = {rotation_rad!r} is not allowed; it must be a finite angle in radians")
+    if flip not in FLIPS:
+        raise InputError(f"{names[1]} = {flip!r} is not allowed; it must be one of {', '.join(map(repr, FLIPS))}")
+    return phi, flip
+
+
+def is_mounted(rotation_rad: float = 0.0, flip: str = "none") -> bool:
+    """True unless the camera sits square on the stage (no rotation, no flip)."""
+    return rotation_rad != 0.0 or flip != "none"
+
+
+def mount_matrix(rotation_rad: float = 0.0, flip: str = "none") -> np.ndarray:
+    """``F R``, 2×2: camera-frame metres (X_C, Y_C) to the mounted sensor's axes (module docstring)."""
+    phi, flip = check_mount(rotation_rad, flip)
+    c, s = math.cos(phi), math.sin(phi)
+    a = np.array([[c, -s], [s, c]])
+    if flip == "horizontal":
+        a[0] = -a[0]
+    elif flip == "vertical":
+        a[1] = -a[1]
+    return a
+
+
+def mount_pixel_matrix(rotation_rad: float, flip: str, pixel_pitch_m) -> np.ndarray:
+    """``M = diag(1/s) F R diag(s)``, 2×2: a square camera's sensor pixels (x_s, y_s) from the
+    image centre to the mounted camera's, ``pixel_pitch_m = (s_x, s_y)``."""
+    sx, sy = (float(v) for v in pixel_pitch_m)
+    return mount_matrix(rotation_rad, flip) * np.array([[1.0, sy / sx], [sx / sy, 1.0]])
+
+
 def project_part_points(points_part_m, pose, magnification: float, pixel_pitch_m, image_size,
-                        focus_z_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                        focus_z_m: float = 0.0, *, rotation_rad: float = 0.0,
+                        flip: str = "none") -> tuple[np.ndarray, np.ndarray]:
     """Project part points seen at stage pose ``(X, Y, Z, theta)`` to pixel coordinates.
 
     Returns ``(pixels, z_c)``: pixels of shape (N, 2) as (column, row) with (0, 0) the
     centre of the top-left pixel, and the camera-frame depth Z_C (metres, negative
-    above the focal plane) of each point, which sets its defocus.
+    above the focal plane) of each point, which sets its defocus. ``rotation_rad``
+    and ``flip`` are the camera mount (module docstring).
     """
     pc = camera_from_task(task_from_part(points_part_m, pose), focus_z_m)
+    if is_mounted(rotation_rad, flip):
+        pc = np.column_stack((pc[:, :2] @ mount_matrix(rotation_rad, flip).T, pc[:, 2]))
     xs = sensor_from_camera(pc, magnification, pixel_pitch_m)
     cx, cy = image_centre_px(image_size)
     return xs + (cx, cy), pc[:, 2]
 
 
-def part_from_pixels(pixels, pose, magnification: float, pixel_pitch_m, image_size) -> np.ndarray:
+def part_from_pixels(pixels, pose, magnification: float, pixel_pitch_m, image_size, *,
+                     rotation_rad: float = 0.0, flip: str = "none") -> np.ndarray:
     """Inverse of :func:`project_part_points` in the plane: the part (p_x, p_y) seen at each pixel.
 
     ``pixels`` is (..., 2) as (column, row); returns (..., 2) in metres. The camera
-    renders by sampling the scene at these points.
+    renders by sampling the scene at these points. ``rotation_rad`` and ``flip`` are
+    the camera mount (module docstring).
     """
     px = np.asarray(pixels, dtype=float)
     cx, cy = image_centre_px(image_size)
     sx, sy = pixel_pitch_m
     xt = (px[..., 0] - cx) * sx / magnification
-    yt = -(px[..., 1] - cy) * sy / magnification
+    yt = (px[..., 1] - cy) * sy / magnification
+    if is_mounted(rotation_rad, flip):
+        a = mount_matrix(rotation_rad, flip)  # orthogonal: its inverse is its transpose
+        xt, yt = a[0, 0] * xt + a[1, 0] * yt, a[0, 1] * xt + a[1, 1] * yt
+    yt = -yt
     x, y, _z, theta = (float(v) for v in pose)
     c, s = np.cos(theta), np.sin(theta)
     dx, dy = xt - x, yt - y

@@ -171,3 +171,87 @@ def test_bad_dofs_rejected(dofs):
         stage_jacobian(POINTS_PX, make_optics(20.0), (0, 0, 0, 0), dofs)
     with pytest.raises(InputError, match="stage_pose"):
         stage_jacobian(POINTS_PX, make_optics(20.0), (0, 0, 0), ("x",))
+
+
+# ---------------------------------------------------------------- the camera mount
+MOUNTS = [(90.0, "none"), (30.0, "none"), (0.0, "horizontal"), (0.0, "vertical"), (-30.0, "vertical")]
+
+
+def mounted_optics(m, rot_deg, flip, pitch=(87.5e-6, 70e-6)):
+    from microservo.cosim.microscope.optics import Optics as RealOptics
+    return RealOptics.from_magnification("mounted", m, 0.28, pixel_pitch_m=pitch,
+                                         camera_rotation_rad=np.deg2rad(rot_deg), camera_flip=flip)
+
+
+@pytest.mark.parametrize("rot_deg, flip", MOUNTS)
+def test_stage_jacobian_with_a_mount_matches_finite_differences(rot_deg, flip):
+    """Every stage column of a turned or mirrored camera against the projection it renders with."""
+    optics = mounted_optics(100.0, rot_deg, flip)
+    m, pitch, size, mount = optics.magnification, optics.pixel_pitch_m, optics.image_size, optics.mount
+    rng = np.random.default_rng(5)
+    fov = np.array(size) * np.array(pitch) / m
+    parts = np.column_stack((rng.uniform(-0.3, 0.3, (5, 2)) * fov, rng.uniform(-50e-6, 50e-6, 5)))
+    pose = np.array([0.1 * fov[0], -0.1 * fov[1], 10e-6, 0.3])
+    pix, z_c = proj.project_part_points(parts, pose, m, pitch, size, **mount)
+    J = stage_jacobian(pix, optics, pose, AXES, z_c)
+    for j, name in enumerate(AXES):
+        h = 1e-6 if name == "theta" else 1e-7
+        dp = np.zeros(4)
+        dp[j] = h
+        plus, _ = proj.project_part_points(parts, pose + dp, m, pitch, size, **mount)
+        minus, _ = proj.project_part_points(parts, pose - dp, m, pitch, size, **mount)
+        fd = ((plus - minus) / (2 * h)).ravel()
+        scale = np.abs(fd).max() + np.abs(J[:, j]).max()
+        np.testing.assert_allclose(J[:, j], fd, rtol=0, atol=1e-6 * max(scale, 1e-300), err_msg=name)
+    # the model the controller computes without the mount is another map: M^-1 of the true one
+    model = stage_jacobian(pix, optics.without_mount(), pose, ("x", "y"))
+    M = proj.mount_pixel_matrix(optics.camera_rotation_rad, flip, pitch)
+    np.testing.assert_allclose(J[:, :2], np.kron(np.eye(len(pix)), M) @ model, rtol=1e-12, atol=1e-6)
+    assert np.abs(J[:, :2] - model).max() > 0.1 * np.abs(model).max()
+
+
+@pytest.mark.parametrize("rot_deg, flip", MOUNTS)
+def test_image_jacobian_with_a_mount_matches_finite_differences(rot_deg, flip):
+    """The eight {C} columns of a mounted camera: camera motion, then the mount, then eqs. 5/6."""
+    optics = mounted_optics(200.0, rot_deg, flip)
+    A = proj.mount_matrix(optics.camera_rotation_rad, flip)
+    c = np.array(proj.image_centre_px(optics.image_size))
+    sq = make_optics(200.0, optics.pixel_pitch_m)
+
+    def pixels(P_c, fo=None, fe=None, cc=None):
+        m = proj.magnification(sq.tube_length_m, sq.eyepiece_image_distance_m if cc is None else cc,
+                               sq.objective_focal_m if fo is None else fo, sq.eyepiece_focal_m if fe is None else fe)
+        mounted = np.column_stack((P_c[:, :2] @ A.T, P_c[:, 2]))
+        return proj.sensor_from_camera(mounted, m, optics.pixel_pitch_m) + c
+
+    # camera-frame points seen at POINTS_PX by the mounted camera
+    P = proj.camera_from_task(proj.task_from_part(proj.part_from_pixels(
+        POINTS_PX, np.zeros(4), optics.magnification, optics.pixel_pitch_m, optics.image_size, **optics.mount),
+        np.zeros(4)))
+    P[:, 2] = Z_C
+    np.testing.assert_allclose(pixels(P), POINTS_PX, atol=1e-9)
+    J = image_jacobian(POINTS_PX, optics, Z_C)
+    fd = np.empty_like(J)
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = 1.0
+        h = 1e-7 if j < 3 else 1e-5
+        R_p = Rotation.from_rotvec(e[3:] * h).as_matrix()
+        R_m = Rotation.from_rotvec(-e[3:] * h).as_matrix()
+        fd[:, j] = ((pixels((P - e[:3] * h) @ R_p) - pixels((P + e[:3] * h) @ R_m)) / (2 * h)).ravel()
+    fo, fe, cc = sq.objective_focal_m, sq.eyepiece_focal_m, sq.eyepiece_image_distance_m
+    h = 1e-6 * fo
+    fd[:, 6] = ((pixels(P, fo=fo + h) - pixels(P, fo=fo - h)) / (2 * h)).ravel()
+    h = 1e-6 * fe
+    fd[:, 7] = ((pixels(P, fe=fe + h, cc=cc - h) - pixels(P, fe=fe - h, cc=cc + h)) / (2 * h)).ravel()
+    for j, name in enumerate(CAMERA_COLUMNS):
+        scale = np.abs(fd[:, j]).max() + np.abs(J[:, j]).max()
+        np.testing.assert_allclose(J[:, j], fd[:, j], rtol=0, atol=1e-6 * max(scale, 1e-300), err_msg=name)
+
+
+def test_no_mount_jacobian_is_bit_identical_to_the_square_camera():
+    real = mounted_optics(100.0, 0.0, "none", pitch=(87.5e-6, 87.5e-6))
+    square = make_optics(100.0)
+    pose = (1e-4, -2e-4, 0.0, 0.1)
+    assert np.array_equal(stage_jacobian(POINTS_PX, real, pose, AXES), stage_jacobian(POINTS_PX, square, pose, AXES))
+    assert np.array_equal(image_jacobian(POINTS_PX, real, Z_C), image_jacobian(POINTS_PX, square, Z_C))
