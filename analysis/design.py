@@ -87,6 +87,10 @@ class DesignInputs:
         Size of the step in the predicted step response, px (the paper's 50).
     stage_params : dict
         StageServo FMU parameter overrides by name (SI), as the scenario's ``[stage] params``.
+    optics : Optics or None
+        The microscope and camera of the design when they are not the catalog's (a custom
+        objective, your own camera), as the controller models them (no camera mount).
+        Used while its ``name`` is ``objective``; otherwise the catalog's objective.
     """
 
     objective: str = "100X"
@@ -100,6 +104,7 @@ class DesignInputs:
     stage_dynamics: bool = True
     step_px: float = 50.0
     stage_params: dict = dataclasses.field(default_factory=dict)
+    optics: object = None
 
     def replace(self, **changes) -> "DesignInputs":
         return dataclasses.replace(self, **changes)
@@ -121,12 +126,14 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     """
     c = scenario.controller
     pts = scenario.features.points_px
+    name = objective or scenario.optics.objective
+    # the scenario's own objective: its optics and camera as the controller models them
+    own = components.build_optics(scenario).without_mount() if name == scenario.optics.objective else None
     if pts:
         features = tuple(tuple(float(v) for v in p) for p in pts)
     else:
         n = int(scenario.features.count)
-        name = objective or scenario.optics.objective
-        w, h = _optics(name).image_size
+        w, h = (own if own is not None else _optics(name)).image_size
         cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
         r = AUTO_FEATURE_RING_PX if "theta" in c.dofs and n > 1 else 0.0
         ang = 2 * np.pi * np.arange(n) / n
@@ -135,7 +142,7 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
         objective=objective or scenario.optics.objective,
         q=c.q, l=c.l, l_space="image", latency_frames=int(c.latency_frames), features_px=features,
         dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
-        step_px=float(scenario.step.px) or 50.0, stage_params=dict(components.stage_params(scenario)),
+        step_px=float(scenario.step.px) or 50.0, stage_params=dict(components.stage_params(scenario)), optics=own,
     )
 
 
@@ -177,7 +184,8 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
     Q positive semi-definite and L positive definite are checked by
     ``microservo.controllers.law.ControlledActiveVision`` (its ``InputError`` propagates).
     """
-    opt = _optics(design.objective)
+    own = design.optics
+    opt = own if own is not None and own.name == design.objective else _optics(design.objective)
     if design.features_px is None:
         w, h = opt.image_size
         points = np.array([[(w - 1) / 2.0, (h - 1) / 2.0]])

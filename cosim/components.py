@@ -4,6 +4,8 @@ Units change here: the scenario's µm, px and mm/s become the SI the parts take.
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +14,7 @@ from microservo.controllers.law import ControlledActiveVision, image_space_weigh
 from microservo.cosim.microscope import scene as scenes
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import Optics, objective
-from microservo.cosim.scenario import Scenario
+from microservo.cosim.scenario import CUSTOM_OBJECTIVE, Scenario
 from microservo.cosim.vision.tracker import SSDTracker
 from microservo.errors import InputError
 from microservo.fmus.stage import StageFMU
@@ -32,8 +34,26 @@ def stage_params(scenario: Scenario) -> dict:
 
 
 def build_optics(scenario: Scenario) -> Optics:
-    """The scenario's objective (``[optics]``)."""
-    return objective(scenario.optics.objective)
+    """The microscope of ``[optics]`` seen through the camera of ``[camera]``.
+
+    A catalog objective (Table 1) keeps its magnification and NA; ``optics.objective =
+    "custom"`` is built from ``magnification`` or, by eq. 4, from the four lens lengths
+    (the scenario's checks guarantee one or the other, and the NA). Both take the
+    wavelength, the camera's pixel pitch and size, and its mount (``camera.rotation_deg``,
+    ``camera.flip``). With every default this is ``objective(name)`` itself.
+    """
+    o, c = scenario.optics, scenario.camera
+    common = {"wavelength_m": o.wavelength_um * 1e-6,
+              "pixel_pitch_m": (c.pixel_pitch_um * 1e-6, c.pixel_pitch_um * 1e-6),
+              "image_size": (c.width_px, c.height_px),
+              "camera_rotation_rad": math.radians(c.rotation_deg), "camera_flip": c.flip}
+    if o.objective != CUSTOM_OBJECTIVE:
+        return dataclasses.replace(objective(o.objective), **common)
+    if o.magnification > 0:
+        return Optics.from_magnification(CUSTOM_OBJECTIVE, o.magnification, o.numerical_aperture, **common)
+    return Optics.from_train(CUSTOM_OBJECTIVE, o.tube_length_mm * 1e-3, o.eyepiece_image_distance_mm * 1e-3,
+                             o.objective_focal_mm * 1e-3, o.eyepiece_focal_mm * 1e-3, o.numerical_aperture,
+                             **common)
 
 
 def build_scene(scenario: Scenario) -> scenes.Scene:
@@ -55,16 +75,19 @@ def build_scene(scenario: Scenario) -> scenes.Scene:
 
 
 def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Camera:
-    """The camera of ``[camera]``, its noise seeded by ``run.seed``."""
+    """The camera of ``[camera]`` (noise, bit depth, exposure), its noise seeded by ``run.seed``.
+    Its size, pitch and mount are those of ``optics`` (:func:`build_optics`)."""
     c = scenario.camera
     return Camera(optics, scene, seed=scenario.run.seed, read_noise_grey=c.read_noise_grey,
-                  full_well_e=FULL_WELL_E if c.shot_noise else None)
+                  full_well_e=FULL_WELL_E if c.shot_noise else None, bit_depth=c.bit_depth,
+                  exposure_s=c.exposure_s)
 
 
 def build_tracker(scenario: Scenario) -> SSDTracker:
-    """The SSD tracker of ``[features]``."""
+    """The SSD tracker of ``[features]``, its grey-level thresholds for ``camera.bit_depth``."""
     f = scenario.features
-    return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px)
+    return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px,
+                      full_scale_grey=2 ** scenario.camera.bit_depth - 1)
 
 
 def build_stage(scenario: Scenario) -> StageFMU:

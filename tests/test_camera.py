@@ -229,3 +229,157 @@ def test_window_follows_the_stage_without_moving_the_texture():
     assert a.rasterizations >= 2 and b.rasterizations == 1
     # a different window gives the same texture up to OpenCV's 1/32-cell interpolation grid: 0.5 grey
     assert np.abs(fa - fb).max() < 0.5
+
+
+# ---------------------------------------------------------------- the camera mount
+MOUNTS = [(90.0, "none"), (30.0, "none"), (0.0, "horizontal"), (0.0, "vertical")]
+
+
+def _mounted(name, rot_deg, flip):
+    import dataclasses
+    return dataclasses.replace(optics.objective(name), camera_rotation_rad=math.radians(rot_deg), camera_flip=flip)
+
+
+@pytest.mark.parametrize("rot_deg, flip", MOUNTS)
+def test_rendered_dots_land_where_the_mounted_projection_says(rot_deg, flip):
+    o = _mounted("100X", rot_deg, flip)
+    px = o.object_pixel_m[0]
+    centres = np.array([[0.0, 0.0], [60 * px, 35 * px], [-90 * px, 50 * px], [70 * px, -80 * px]])
+    cam = _quiet(o, _dots_scene(centres, 1.2 * px))
+    black = cam.black_level_grey + 0.1 * cam.white_grey
+    for pose in ((3.3 * px, -7.1 * px, 0.0, 0.0), (-11.6 * px, 4.2 * px, 0.0, 0.05)):
+        frame = cam.render(pose, 1)
+        grey = cam.expected_grey(pose)
+        pix, _ = project_part_points(centres, pose, o.magnification, o.pixel_pitch_m, o.image_size, **o.mount)
+        square, _ = project_part_points(centres, pose, o.magnification, o.pixel_pitch_m, o.image_size)
+        assert np.abs(pix - square).max() > 10  # the mount moves the dots (the test can fail)
+        for col, row in pix:
+            c, r = _centroid(frame, col, row, background=black)
+            assert abs(c - col) < 0.05 and abs(r - row) < 0.05, (pose, col, row, c, r)
+            c, r = _centroid(grey, col, row, background=black)
+            assert abs(c - col) < 0.01 and abs(r - row) < 0.01, (pose, col, row, c, r)
+        rois = [(100, 100, 40, 40), (301, 207, 48, 48), (600, 440, 48, 48)]
+        part = cam.render(pose, 1, rois=rois)
+        m = _mask(frame.shape, rois)
+        np.testing.assert_array_equal(part[m], frame[m])
+
+
+@pytest.mark.parametrize("flip, axis", [("horizontal", 1), ("vertical", 0)])
+def test_a_flipped_camera_sees_the_mirror_image(flip, axis):
+    """Pure translation: the square camera resamples by warpAffine, the flipped one by remap; the images
+    must be mirrors of each other (to OpenCV's 1/32-sample interpolation grid, 0.5 grey)."""
+    col = scene.electrostatic_column()
+    square = _quiet(optics.objective("200X"), col)
+    flipped = _quiet(_mounted("200X", 0.0, flip), col)
+    px = square.object_pixel_m[0]
+    pose = (2.37 * px, -1.61 * px, 0.0, 0.0)
+    a, b = square.expected_grey(pose), flipped.expected_grey(pose)
+    assert np.abs(a - b).max() > 20  # not symmetric by itself
+    assert np.abs(np.flip(a, axis=axis) - b).max() < 0.5
+
+
+# ---------------------------------------------------------------- bit depth
+def test_a_12_bit_frame_is_16_times_the_8_bit_frame():
+    o, col, pose = optics.objective("100X"), scene.electrostatic_column(), (1e-6, -2e-6, 0.0, 0.0)
+    c8 = Camera(o, col, seed=3, read_noise_grey=2.0)
+    c12 = Camera(o, col, seed=3, read_noise_grey=32.0, bit_depth=12)  # the same noise relative to the scale
+    f8, f12 = c8.render(pose, 2), c12.render(pose, 2)
+    assert f8.dtype == np.uint8 and f12.dtype == np.uint16
+    assert (c12.white_grey, c12.black_level_grey, c12.full_scale_grey) == (3200.0, 160.0, 4095.0)
+    assert c12.gain_e_per_grey == pytest.approx(c8.gain_e_per_grey / 16, rel=1e-15)
+    np.testing.assert_array_equal(c12.expected_grey(pose), 16 * c8.expected_grey(pose))
+    # per pixel round(16 g) / 16 - round(g) lies in [-17/32, 17/32]; its mean over 307200 pixels is ~0
+    assert np.abs(f12 / 16.0 - f8).max() <= 17 / 32
+    assert f12.mean() / 16 == pytest.approx(f8.mean(), abs=0.01)
+    assert f12.max() <= 4095 and f12.std() > 16 * 10
+
+
+@pytest.mark.parametrize("bits, dtype", [(8, np.uint8), (10, np.uint16), (12, np.uint16), (16, np.uint16)])
+def test_frames_saturate_at_the_bit_depth(bits, dtype):
+    full = 2 ** bits - 1
+    cam = Camera(optics.objective("20X"), scene.uniform(1.0), seed=0, read_noise_grey=0.05 * full,
+                 full_well_e=None, bit_depth=bits, white_grey=0.97 * full, black_level_grey=0.02 * full)
+    f = cam.render((0.0, 0.0, 0.0, 0.0), 0)
+    assert f.dtype == dtype and int(f.max()) == full  # the mean sits 1 % under full scale: noise clips
+    rois = cam.render((0.0, 0.0, 0.0, 0.0), 0, rois=[(10, 10, 20, 20)])
+    assert rois.dtype == dtype and np.array_equal(rois[10:30, 10:30], f[10:30, 10:30])
+    with pytest.raises(InputError, match=f"<= {full}"):
+        Camera(optics.objective("20X"), scene.uniform(1.0), seed=0, bit_depth=bits, white_grey=full)
+    with pytest.raises(InputError, match="bit_depth = 14"):
+        Camera(optics.objective("20X"), scene.uniform(1.0), seed=0, bit_depth=14)
+
+
+# ---------------------------------------------------------------- exposure
+def _moving_record(v_px_s, direction_rad, px_m, n=11, period_s=1 / 30):
+    """A stage record over one frame period moving the image at v px/s along ``direction`` (column, row),
+    ending at the origin."""
+    t = np.linspace(0.0, period_s, n)
+    u = np.array([math.cos(direction_rad), math.sin(direction_rad)])
+    poses = np.zeros((n, 4))
+    poses[:, 0] = v_px_s * u[0] * px_m * (t - t[-1])   # +column = +X_T
+    poses[:, 1] = -v_px_s * u[1] * px_m * (t - t[-1])  # +row = -Y_T
+    return t, poses, u
+
+
+def _moments(img, background):
+    w = np.clip(img.astype(float) - background, 0.0, None)
+    rr, cc = np.mgrid[:img.shape[0], :img.shape[1]]
+    m = w.sum()
+    mean = np.array([(w * cc).sum(), (w * rr).sum()]) / m
+    d = np.stack((cc - mean[0], rr - mean[1]))
+    cov = np.einsum("iyx,jyx,yx->ij", d, d, w) / m
+    return mean, cov
+
+
+@pytest.mark.parametrize("v_px_s, exposure_s, direction_rad", [(300.0, 0.02, 0.0), (900.0, 0.03, 0.5)])
+def test_motion_blur_streak_is_speed_times_exposure(v_px_s, exposure_s, direction_rad):
+    o = optics.objective("100X")
+    px = o.object_pixel_m[0]
+    dot = _dots_scene([[0.0, 0.0]], 0.8 * px, amplitude=0.8, background=0.05)
+    cam = _quiet(o, dot, exposure_s=exposure_s, bit_depth=16)  # 16 bits: the streak's faint ends are not rounded off
+    background = cam.black_level_grey + 0.05 * cam.white_grey
+    t, poses, u = _moving_record(v_px_s, direction_rad, px)
+    motion = cam.exposure_motion(t, poses, t[-1])
+    length = v_px_s * exposure_s  # 6 px and 27 px
+    assert 1 + 4 * length <= len(motion) <= 2 + 4 * length  # one sample per quarter pixel
+    np.testing.assert_allclose(motion[-1], poses[-1], atol=1e-15)
+    streak = cam.render(poses[-1], 1, motion=motion)
+    (mean, cov), (mean0, cov0) = _moments(streak, background), _moments(cam.expected_grey(poses[-1]), background)
+    # a uniform streak of length L adds L^2 / 12 to the variance along the motion, nothing across it
+    along = math.sqrt(12 * (u @ cov @ u - u @ cov0 @ u))
+    v = np.array([-u[1], u[0]])
+    # Trapezoid samples h <= 1/4 px apart add h^2 / 6 < 0.011 px^2. The bilinear resampling adds t (1 - t)
+    # samples^2 at sub-sample offset t: the static frame sits at t = 0, the streak averages over t, up to
+    # 1/4 sample^2 = 1/16 px^2 more on either axis (the prefilter removes only its mean). Hence 1 % of the
+    # length along the motion and 1/16 px^2 across it.
+    assert along == pytest.approx(length, rel=0.01)
+    assert v @ cov @ v == pytest.approx(v @ cov0 @ v, abs=1 / 16)
+    # and it is centred half-way along the path that ends at the frame's pose
+    np.testing.assert_allclose(mean, mean0 - 0.5 * length * u, atol=0.05)
+
+
+def test_no_exposure_is_the_instantaneous_frame_bit_for_bit():
+    o = optics.objective("100X")
+    col = scene.electrostatic_column()
+    cam, timed = Camera(o, col, seed=4), Camera(o, col, seed=4, exposure_s=0.01)
+    px = o.object_pixel_m[0]
+    t, poses, _ = _moving_record(300.0, 0.3, px)
+    assert cam.exposure_motion(t, poses, t[-1]) is None  # exposure_s = 0: nothing to integrate
+    pose = tuple(poses[-1])
+    rois = [(100, 100, 40, 40), (300, 200, 40, 40)]
+    for r in (None, rois):
+        np.testing.assert_array_equal(cam.render(pose, 3, rois=r), cam.render(pose, 3, rois=r, motion=[pose]))
+    # a stage at rest during the exposure: one sample, the instantaneous frame
+    rest = np.tile(poses[-1], (len(t), 1))
+    motion = timed.exposure_motion(t, rest, t[-1])
+    assert motion.shape == (1, 4)
+    np.testing.assert_array_equal(timed.render(pose, 3, motion=motion), cam.render(pose, 3))
+    # exposure ROI frames equal the full exposure frame
+    motion = timed.exposure_motion(t, poses, t[-1])
+    full, part = timed.render(pose, 3, motion=motion), timed.render(pose, 3, rois=rois, motion=motion)
+    m = _mask(full.shape, rois)
+    np.testing.assert_array_equal(part[m], full[m])
+    with pytest.raises(InputError, match="covering the exposure"):
+        timed.exposure_motion(t[8:], poses[8:], t[-1])
+    with pytest.raises(InputError, match="motion of shape"):
+        cam.render(pose, 3, motion=np.zeros((2, 3)))

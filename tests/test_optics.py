@@ -144,3 +144,54 @@ def test_defocus_psf_model():
     # far from focus σ -> |dz| tan(asin NA) / 2 (the blur disc's second moment)
     far = o.blur_sigma_m(1e-2)
     assert far == pytest.approx(0.5 * 1e-2 * math.tan(math.asin(0.28)), rel=1e-6)  # σ_diff²/σ² ≈ 1e-7
+
+
+# ---------------------------------------------------------------- your own objective and camera
+def _build(*overrides):
+    from microservo.cosim import components, scenario
+    return components.build_optics(scenario.load(None, list(overrides)))
+
+
+def test_custom_objective_from_the_magnification_closed_forms():
+    o = _build("optics.magnification=50", "optics.numerical_aperture=0.2", "optics.wavelength_um=0.6",
+               "camera.pixel_pitch_um=6.5", "camera.width_px=1024", "camera.height_px=768")
+    assert (o.name, o.magnification, o.numerical_aperture, o.image_size) == ("custom", 50.0, 0.2, (1024, 768))
+    assert o.resolution_m == pytest.approx(0.6e-6 / (2 * 0.2), rel=1e-15)
+    # eq. 19: 0.6 µm / (2 · 0.04) = 7.5 µm; (1/7 mm) / (50 · 0.2) = 14.2857 µm
+    assert o.depth_of_field_m == pytest.approx(7.5e-6 + 1e-3 / 7 / 10, rel=1e-12)
+    assert o.object_pixel_m == pytest.approx((0.13e-6, 0.13e-6), rel=1e-12)
+    assert o.field_of_view_m == pytest.approx((1024 * 0.13e-6, 768 * 0.13e-6), rel=1e-12)
+
+
+def test_custom_objective_from_the_lens_data_is_eq4():
+    o = _build("optics.numerical_aperture=0.4", "optics.tube_length_mm=200", "optics.eyepiece_image_distance_mm=60",
+               "optics.objective_focal_mm=2", "optics.eyepiece_focal_mm=20")
+    m = 0.200 * 0.060 / (0.002 * 0.020)  # eq. 4: g c / (f_o' f_e') = 300
+    assert o.magnification == pytest.approx(m, rel=1e-12) and m == pytest.approx(300.0, rel=1e-12)
+    assert (o.tube_length_m, o.eyepiece_image_distance_m, o.objective_focal_m, o.eyepiece_focal_m) == \
+        pytest.approx((0.2, 0.06, 0.002, 0.02), rel=1e-12)
+    assert o.resolution_m == pytest.approx(0.55e-6 / 0.8, rel=1e-15)
+    assert o.depth_of_field_m == pytest.approx(0.55e-6 / (2 * 0.16) + 1e-3 / 7 / (300 * 0.4), rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["20X", "100X", "200X", "500X"])
+def test_catalog_objective_with_the_default_camera_is_the_catalog_entry(name):
+    assert _build(f"optics.objective={name}") == optics.objective(name)
+    # the wavelength applies to a catalog objective too: R scales with it, m and NA stay
+    o = _build(f"optics.objective={name}", "optics.wavelength_um=0.45")
+    ref = optics.objective(name)
+    assert (o.magnification, o.numerical_aperture) == (ref.magnification, ref.numerical_aperture)
+    assert o.resolution_m == pytest.approx(ref.resolution_m * 0.45 / 0.55, rel=1e-12)
+
+
+def test_camera_mount_and_without_mount():
+    o = _build("camera.rotation_deg=90", "camera.flip=vertical")
+    assert o.camera_rotation_rad == pytest.approx(math.pi / 2, rel=1e-15) and o.camera_flip == "vertical"
+    assert o.mount == {"rotation_rad": o.camera_rotation_rad, "flip": "vertical"}
+    assert o.without_mount() == optics.objective("100X")
+    plain = optics.objective("100X")
+    assert plain.without_mount() is plain
+    with pytest.raises(InputError, match="camera_flip = 'sideways'"):
+        Optics(name="t", magnification=20.0, numerical_aperture=0.055, camera_flip="sideways")
+    with pytest.raises(InputError, match="camera_rotation_rad"):
+        Optics(name="t", magnification=20.0, numerical_aperture=0.055, camera_rotation_rad=float("inf"))

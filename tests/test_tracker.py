@@ -350,3 +350,46 @@ def test_rendered_feature_leaving_the_frame_is_lost(rig100):
     inside = truth[:, 0] < w - 1 - 20  # features still well inside are tracked
     assert not res.lost[inside].any() and inside.any()
     assert np.abs(res.positions[inside] - truth[inside]).max() < 0.06
+
+
+# ---------------------------------------------------------------- bit depth
+def test_thresholds_scale_with_the_full_scale():
+    t8, t12 = SSDTracker(), SSDTracker(full_scale_grey=4095)
+    assert (t8.lost_residual, t8.min_texture, t8.lk_first_residual) == (400.0, 10.0, 100.0)
+    assert (t12.lost_residual, t12.min_texture, t12.lk_first_residual) == (400.0 * 256, 10.0 * 256, 100.0 * 256)
+    with pytest.raises(TrackerError, match="full_scale_grey"):
+        SSDTracker(full_scale_grey=0.0)
+
+
+def test_a_12_bit_sequence_tracks_as_well_as_the_8_bit_one():
+    """The same poses and the same noise (relative to the grey scale) rendered at 8 and 12 bits."""
+    o = objective("100X")
+    col = electrostatic_column(0)
+    cams = {8: Camera(o, col, seed=3, read_noise_grey=SIGMA_GREY),
+            12: Camera(o, col, seed=3, read_noise_grey=16 * SIGMA_GREY, bit_depth=12)}
+    pix = np.array(o.object_pixel_m)
+    out = {}
+    for bits, cam in cams.items():
+        tr = SSDTracker(full_scale_grey=2 ** bits - 1)
+        frame0 = cam.render(np.zeros(4), 0)
+        assert frame0.dtype == (np.uint8 if bits == 8 else np.uint16)
+        pts = tr.select(frame0, n=5)
+        part = part_from_pixels(pts, np.zeros(4), o.magnification, o.pixel_pitch_m, o.image_size)
+        rng = np.random.default_rng(21)
+        errs, resid = [], []
+        for k in range(1, 21):
+            s = rng.uniform(-8, 8, 2)
+            pose = np.array([s[0] * pix[0], -s[1] * pix[1], 0.0, 0.0])
+            res = tr.track(cam.render(pose, k, rois=tr.windows(pts)), predicted=pts)
+            assert not res.lost.any()
+            errs.append(res.positions - project_part_points(part, pose, o.magnification, o.pixel_pitch_m,
+                                                            o.image_size)[0])
+            resid.append(res.residuals)
+        out[bits] = pts, np.array(errs), np.array(resid)
+    np.testing.assert_array_equal(out[8][0], out[12][0])  # the same corners chosen
+    rms8, rms12 = (float(np.sqrt(np.mean(out[b][1] ** 2))) for b in (8, 12))
+    assert rms8 < 0.03 and rms12 == pytest.approx(rms8, abs=0.002)  # 12 bits: only finer rounding
+    assert np.abs(out[12][1] - out[8][1]).max() < 0.01
+    # residuals are in the frames' grey levels: 16^2 times the 8-bit ones (less the 8-bit rounding noise)
+    ratio = np.median(out[12][2] / out[8][2])
+    assert 200 < ratio < 260

@@ -29,7 +29,7 @@ class FocalStack:
     Attributes
     ----------
     frames : ndarray (K, H, W)
-        Grey images (uint8 from the camera).
+        Grey images (from the camera: uint8 at 8 bits, uint16 at 10 to 16).
     z_encoder_m : ndarray (K,)
         Stage Z read by the encoder when each frame was taken, metres.
     z_true_m : ndarray (K,)
@@ -173,7 +173,7 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
         Any object with ``state()`` and ``step(h, x_target=..., mode=...)`` returning
         per-axis arrays ``x_true``, ``x_enc``, ``following_error``.
     camera : microservo.cosim.microscope.camera.Camera
-        ``render(pose, frame_index) -> uint8 (H, W)``; its ``optics`` sets the default step.
+        ``render(pose, frame_index) -> (H, W)`` grey frame; its ``optics`` sets the default step.
     z_positions_m : array, optional
         Stage z of each frame, metres, strictly increasing. Default: ``n_frames``
         positions from ``z_start_m`` (default: the current encoder z) in steps of
@@ -187,7 +187,7 @@ def acquire_focal_stack(stage, camera, z_positions_m=None, *, n_frames: int = 30
     Returns
     -------
     FocalStack
-        ``frames`` (K, H, W) uint8, ``z_encoder_m``, ``z_true_m``, ``seed`` (the camera's),
+        ``frames`` (K, H, W) of the camera's dtype, ``z_encoder_m``, ``z_true_m``, ``seed`` (the camera's),
         ``settle_time_s`` per frame and ``meta`` (step, tolerance, objective).
     """
     if z_positions_m is None:

@@ -93,7 +93,8 @@ class FocusLoop:
 
     def _feature_height(self, x_px, pose) -> float:
         o = self.master.optics
-        p = part_from_pixels(np.asarray(x_px, float)[None], pose, o.magnification, o.pixel_pitch_m, o.image_size)[0]
+        p = part_from_pixels(np.asarray(x_px, float)[None], pose, o.magnification, o.pixel_pitch_m, o.image_size,
+                             **o.mount)[0]
         # sample (0, 0) of a tiny raster sits at the origin (2x2: Scene.raster fails on 1x1 today)
         _, h = self.master.scene.raster((1e-9, 1e-9), (float(p[0]), float(p[1])), (2, 2))
         return 0.0 if h is None else float(h[0, 0])

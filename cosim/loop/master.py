@@ -2,7 +2,9 @@
 
 Loop timing (:mod:`microservo.analysis.models` models exactly this): at frame k, t = kT,
 
-1. the camera images the stage's TRUE pose (thermal growth included);
+1. the camera images the stage's TRUE pose (thermal growth included); with
+   ``camera.exposure_s > 0`` it integrates the true motion over [t_k - exposure_s, t_k],
+   read from the stage-rate record of the last period (:func:`exposure_motion`);
 2. the tracker measures the features x(k) (px), searching around the position
    predicted from the command that acted during the last period;
 3. the controller computes u(k) = -K (x(k) - x_D(k+1)) (eq. 17) from the
@@ -40,6 +42,19 @@ from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.cosim.scenario import Scenario
 from microservo.errors import InputError, TrackerError
 from microservo.fmus.axes import AXIS_INDEX
+
+
+def exposure_motion(camera, rec: Recorder, samples_per_frame: int, offset) -> np.ndarray | None:
+    """The true poses the camera integrates over for the frame at the last stage sample, or None
+    (``camera.exposure_s = 0``). The last frame period's stage samples (``samples_per_frame + 1``
+    of them, shifted by the start ``offset`` like the rendered pose) are the motion record
+    (:meth:`microservo.cosim.microscope.camera.Camera.exposure_motion`)."""
+    if camera.exposure_s == 0.0:
+        return None
+    t = np.array(rec.st_t[-(samples_per_frame + 1):], dtype=float)
+    poses = np.array(rec.st_true[-(samples_per_frame + 1):], dtype=float)
+    poses[:, :2] += offset
+    return camera.exposure_motion(t, poses, t[-1])
 
 
 def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float, float, float, float]:
@@ -118,9 +133,10 @@ class Master:
         if focus is not None:
             frame0, x0 = focus.start(frame0, x0, pose0)
         o = self.optics
-        part_pts = part_from_pixels(x0, pose0, o.magnification, o.pixel_pitch_m, o.image_size)
+        part_pts = part_from_pixels(x0, pose0, o.magnification, o.pixel_pitch_m, o.image_size, **o.mount)
         x_d = x0 + step_vec
-        J0 = stage_jacobian(x0, o, np.array(state.x_enc, dtype=float), dofs=dofs)
+        o_model = o.without_mount()  # the controller's model: the datasheet optics, camera mount unknown
+        J0 = stage_jacobian(x0, o_model, np.array(state.x_enc, dtype=float), dofs=dofs)
         law = components.build_law(sc, J0)
         # Without the rotation dof the Jacobian does not depend on where the features are
         # (eqs. 13-14: translation columns are m/s), so J and the eq. 17 gain are computed once.
@@ -144,7 +160,13 @@ class Master:
                 rois = self.tracker.windows(predicted) if roi_mode else None
                 if focus is not None:
                     rois = focus.rois(rois, predicted, state)
-                frame = frame0 if k == 0 else self.camera.render(render_pose(state.x_true), k, rois=rois)
+                if k == 0:
+                    frame = frame0
+                else:  # the exposure's motion is passed only when the camera has an exposure time
+                    motion = exposure_motion(self.camera, rec, substeps, offset)
+                    pose_k = render_pose(state.x_true)
+                    frame = (self.camera.render(pose_k, k, rois=rois) if motion is None
+                             else self.camera.render(pose_k, k, rois=rois, motion=motion))
                 t1 = time.perf_counter()
                 res = self.tracker.track(frame, predicted=predicted)
                 t2 = time.perf_counter()
@@ -164,7 +186,7 @@ class Master:
                         J = J0
                         u = limit_velocity(-(K0 @ e_db.ravel()), law.v_max)
                     else:
-                        J = stage_jacobian(x, o, np.array(state.x_enc, dtype=float), dofs=dofs)
+                        J = stage_jacobian(x, o_model, np.array(state.x_enc, dtype=float), dofs=dofs)
                         u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
                     queue.append(u)
                     u_apply = queue.popleft()

@@ -94,7 +94,7 @@ def project_part_points_at_poses(part_points_m, poses, optics: Optics) -> np.nda
     out = np.empty((len(poses), len(part_points_m), 2))
     for i, pose in enumerate(poses):
         out[i], _ = project_part_points(part_points_m, pose, optics.magnification, optics.pixel_pitch_m,
-                                        optics.image_size)
+                                        optics.image_size, **optics.mount)
     return out
 
 

@@ -1,11 +1,12 @@
-"""The microscope camera: renders 8-bit frames of a scene at the stage's true pose.
+"""The microscope camera: renders 8- to 16-bit frames of a scene at the stage's true pose.
 
 Image formation, one frame (SI units inside, grey levels and pixels at the output)
 ---------------------------------------------------------------------------------
 1. **Geometry.** Pixel (column, row) sees the part point given by the projection of
-   :mod:`microservo.controllers.projection` (eqs. 4-6, :func:`~microservo.controllers.projection.part_from_pixels`),
-   an affine map for a stage pose (X, Y, Z, theta). Motion along Z does not move
-   the image (scaled orthographic projection); it changes the focus.
+   :mod:`microservo.controllers.projection` (eqs. 4-6, :func:`~microservo.controllers.projection.part_from_pixels`,
+   the camera mount of ``optics`` included), an affine map for a stage pose
+   (X, Y, Z, theta). Motion along Z does not move the image (scaled orthographic
+   projection); it changes the focus.
 2. **Optics.** A Gaussian PSF per point, of object-space variance
    ``σ² = σ_diff² + (|dz| tan θ / 2)²`` (:func:`microservo.cosim.microscope.optics.defocus_sigma`):
    in focus its FWHM equals the resolution R = λ/(2 NA); out of focus it grows
@@ -14,9 +15,20 @@ Image formation, one frame (SI units inside, grey levels and pixels at the outpu
 3. **Sensor.** Each pixel integrates over its area; modelled as a Gaussian of
    1/sqrt(12) px per axis (the box's second moment) added in quadrature.
    Grey level ``S = black_level_grey + white_grey · reflectance``.
-4. **Noise.** Shot noise (Poisson, approximated as Gaussian of variance
-   ``S / gain_e_per_grey`` grey²) plus read noise ``read_noise_grey``; then rounding
-   to 8 bits with saturation.
+4. **Exposure.** With ``exposure_s > 0`` the pixel also integrates over time: the
+   noise-free image is the trapezoid-rule mean of the images at N true poses spaced
+   uniformly over [t_k - exposure_s, t_k] (:meth:`Camera.exposure_motion` picks them:
+   N = 1 + ceil(4 L), one sample per quarter pixel of the largest image motion L over
+   the frame, at most :data:`MAX_EXPOSURE_SAMPLES`).
+5. **Noise.** Shot noise (Poisson, approximated as Gaussian of variance
+   ``S / gain_e_per_grey`` grey²) plus read noise ``read_noise_grey``, added once;
+   then rounding to ``bit_depth`` bits with saturation at ``2^bit_depth - 1``.
+
+Bit depth. A b-bit camera's grey scale is the 8-bit one times ``2^(b - 8)`` (an ADC
+with more bits over the same full well): the default white and black levels and the
+grey level of a full well scale by it, so a scene looks the same at every depth and a
+12-bit frame is 16 times the 8-bit one, to the rounding. Read noise is in grey levels
+of the configured depth. Frames are uint8 for 8 bits and uint16 for 10, 12 and 16.
 
 Implementation (why a frame costs about a millisecond)
 ------------------------------------------------------
@@ -29,7 +41,10 @@ mean blur that the scene's anti-aliasing and the bilinear resampling add. A fram
 is then one bilinear resampling of that level: for a pure translation (theta = 0)
 ``cv2.warpAffine`` with the offset on OpenCV's 1/32-sample weight grid (position
 error <= 1/64 sample = 1/128 px, and bit-identical blocks); otherwise ``cv2.remap``
-with per-pixel maps. Scenes with a height map use a fixed stack of blur levels
+with per-pixel maps. A camera turned or mirrored on its mount never has a pure
+translation's map (its linear part is not the stride times the identity), so it
+always takes ``cv2.remap``. With an exposure, each of its N poses is one such
+resampling of the same levels. Scenes with a height map use a fixed stack of blur levels
 (σ ratio sqrt 2), each pixel blending the two that bracket its own σ with the
 weight that matches its variance.
 
@@ -47,7 +62,7 @@ from collections import OrderedDict
 import cv2
 import numpy as np
 
-from microservo.controllers.projection import part_from_pixels
+from microservo.controllers.projection import part_from_pixels, project_part_points
 from microservo.cosim.microscope.optics import Optics, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
 from microservo.errors import InputError
@@ -61,6 +76,14 @@ LEVEL_RATIO = math.sqrt(2.0)
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
 _NOISE_DRAW_BATCH = 16  # frames whose noise offsets are drawn together (Camera._noise_draw)
+#: Bit depths a camera can have; frames are uint8 for 8 and uint16 for the others.
+BIT_DEPTHS = (8, 10, 12, 16)
+#: The 8-bit camera's white and black levels (grey levels above black of reflectance 1, and of 0).
+WHITE_GREY_8BIT = 200.0
+BLACK_LEVEL_GREY_8BIT = 10.0
+#: Exposure samples per pixel of image motion (one per quarter pixel), and their most.
+EXPOSURE_SAMPLES_PER_PX = 4.0
+MAX_EXPOSURE_SAMPLES = 128
 #: Blur levels are cached per PSF sigma quantized to this relative step: a stage whose Z
 #: drifts slowly (thermal growth) reuses a level for many frames instead of blurring the
 #: whole raster every frame; 0.5 % of sigma is far below what a focus measure resolves.
@@ -99,17 +122,23 @@ class Camera:
     seed : int
         Seed of the noise generator (recorded in result files by the caller).
     read_noise_grey : float
-        Read-noise σ, grey levels (2.0).
+        Read-noise σ, grey levels of the configured depth (2.0).
     full_well_e : float or None
-        Electrons at full scale (255 grey); sets the conversion gain
-        ``gain_e_per_grey = full_well_e / 255`` unless that is given. None (and no
-        gain) disables shot noise.
+        Electrons at full scale (255 · 2^(b-8) grey); sets the conversion gain
+        ``gain_e_per_grey = full_well_e / (255 · 2^(b-8))`` unless that is given. None
+        (and no gain) disables shot noise.
     gain_e_per_grey : float or None
         Conversion gain, electrons per grey level; shot variance is ``S / gain`` grey².
-    white_grey : float
-        Grey level above black of a reflectance-1 surface (exposure), 200.
-    black_level_grey : float
-        Grey level of a reflectance-0 surface, 10 (keeps noise off the 0 clip).
+    white_grey : float or None
+        Grey level above black of a reflectance-1 surface (exposure); None: 200 · 2^(b-8).
+    black_level_grey : float or None
+        Grey level of a reflectance-0 surface (keeps noise off the 0 clip); None: 10 · 2^(b-8).
+    bit_depth : int
+        Bits per pixel, one of :data:`BIT_DEPTHS` (8): grey levels 0 .. 2^b - 1.
+    exposure_s : float
+        Exposure time ending at the frame time, s (0: instantaneous). The camera does
+        not know the motion; the caller passes it to :meth:`render` (``motion``), and
+        :meth:`exposure_motion` samples it from the stage's record.
     focus_z_m : float
         Stage Z (metres) at which the part plane p_z = 0 is in focus.
     oversample : int or None
@@ -122,8 +151,9 @@ class Camera:
 
     def __init__(self, optics: Optics, scene: Scene, *, seed: int, read_noise_grey: float = 2.0,
                  full_well_e: float | None = 20000.0, gain_e_per_grey: float | None = None,
-                 white_grey: float = 200.0, black_level_grey: float = 10.0, focus_z_m: float = 0.0,
-                 oversample: int | None = None, window_margin: float = 0.25):
+                 white_grey: float | None = None, black_level_grey: float | None = None, focus_z_m: float = 0.0,
+                 oversample: int | None = None, window_margin: float = 0.25, bit_depth: int = 8,
+                 exposure_s: float = 0.0):
         if not isinstance(optics, Optics):
             raise InputError(f"optics = {optics!r} is not allowed; it must be a microservo.cosim.microscope.optics.Optics")
         if not isinstance(scene, Scene):
@@ -131,17 +161,28 @@ class Camera:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise InputError(f"seed = {seed!r} is not allowed; it must be an integer >= 0")
         self.optics, self.scene, self.seed = optics, scene, int(seed)
+        if isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS:
+            raise InputError(f"bit_depth = {bit_depth!r} is not allowed; it must be one of "
+                             f"{', '.join(map(str, BIT_DEPTHS))}")
+        self.bit_depth = int(bit_depth)
+        #: Largest grey level of a frame, 2^b - 1.
+        self.full_scale_grey = float(2 ** self.bit_depth - 1)
+        self.dtype = np.uint8 if self.bit_depth == 8 else np.uint16
+        scale = float(2 ** (self.bit_depth - 8))  # grey levels of this depth per 8-bit grey level
         self.read_noise_grey = _finite("read_noise_grey", read_noise_grey, 0.0)
         if gain_e_per_grey is None and full_well_e is not None:
-            gain_e_per_grey = _finite("full_well_e", full_well_e, 0.0, strict=True) / 255.0
+            gain_e_per_grey = _finite("full_well_e", full_well_e, 0.0, strict=True) / (255.0 * scale)
         self.full_well_e = None if full_well_e is None else float(full_well_e)
         self.gain_e_per_grey = None if gain_e_per_grey is None else _finite("gain_e_per_grey", gain_e_per_grey,
                                                                            0.0, strict=True)
-        self.white_grey = _finite("white_grey", white_grey, 0.0, strict=True)
-        self.black_level_grey = _finite("black_level_grey", black_level_grey, 0.0)
-        if self.black_level_grey + self.white_grey > 255.0:
+        self.white_grey = _finite("white_grey", WHITE_GREY_8BIT * scale if white_grey is None else white_grey,
+                                  0.0, strict=True)
+        self.black_level_grey = _finite("black_level_grey", BLACK_LEVEL_GREY_8BIT * scale
+                                        if black_level_grey is None else black_level_grey, 0.0)
+        if self.black_level_grey + self.white_grey > self.full_scale_grey:
             raise InputError(f"white_grey + black_level_grey = {self.white_grey + self.black_level_grey!r} is "
-                              "not allowed; it must be <= 255 (an 8-bit frame)")
+                             f"not allowed; it must be <= {self.full_scale_grey:g} (a {self.bit_depth}-bit frame)")
+        self.exposure_s = _finite("exposure_s", exposure_s, 0.0)
         self.focus_z_m = _finite("focus_z_m", focus_z_m)
         self.window_margin = _finite("window_margin", window_margin, 0.0)
         self.width, self.height = optics.image_size
@@ -170,7 +211,7 @@ class Camera:
 
     # ------------------------------------------------------------------ public
 
-    def render(self, pose, frame_index: int, rois=None) -> np.ndarray:
+    def render(self, pose, frame_index: int, rois=None, motion=None) -> np.ndarray:
         """Render the frame seen at stage pose ``(X, Y, Z, theta)`` (metres, radians; the TRUE pose).
 
         Parameters
@@ -182,21 +223,29 @@ class Camera:
             Pixel rectangles (column, row of the top-left pixel, width, height) to
             render; the rest of the frame is 0. Rectangles are clipped to the frame.
             Inside them the pixels equal the full frame's exactly.
+        motion : array_like (N, 4) or None
+            The true poses at N times spaced uniformly over the exposure, the last
+            one the frame's ``pose`` (:meth:`exposure_motion`). The noise-free image
+            is their trapezoid-rule mean (end samples weighted 1/2), and the noise is
+            added once; one pose gives the instantaneous frame bit for bit. None: the
+            instantaneous frame at ``pose``.
 
         Returns
         -------
-        ndarray, uint8, shape (H, W)
+        ndarray, shape (H, W): uint8 for 8 bits, uint16 for more (values 0 .. 2^b - 1)
         """
         pose = self._check_pose(pose)
         if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
             raise InputError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
         blocks = self._check_rois(rois)
         oy, ox, negative = self._noise_draw(int(frame_index))
+        if motion is not None:
+            return self._render_exposure(self._check_motion(motion), blocks, oy, ox, negative)
         state = self._frame_state(pose)
         if rois is None:
             grey = self._grey_block(state, 0, 0, self.width, self.height)
             return self._add_noise(grey, self._bank[oy:oy + self.height, ox:ox + self.width], negative)
-        frame = np.zeros((self.height, self.width), np.uint8)
+        frame = np.zeros((self.height, self.width), self.dtype)
         if state[2] is not None:
             # Flat scene: blocks of one width resampled into one array, one above the other, so the
             # noise is one pass over them all (every operation is per pixel: same pixels as block by block).
@@ -226,6 +275,73 @@ class Camera:
             frame[y0:y0 + h, x0:x0 + w] = self._add_noise(
                 grey, self._bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative)
         return frame
+
+    def _render_exposure(self, motion, blocks, oy, ox, negative) -> np.ndarray:
+        """The frame of ``blocks`` integrated over the poses ``motion`` (trapezoid weights), noise once."""
+        n = len(motion)
+        weights = np.full(n, 1.0 / max(n - 1, 1))
+        if n > 1:
+            weights[[0, -1]] *= 0.5
+        else:
+            weights[0] = 1.0
+        greys = [np.zeros((h, w), np.float32) for _, _, w, h in blocks]
+        for p, wgt in zip(motion, weights):
+            state = self._frame_state(tuple(float(v) for v in p))  # one pose at a time: its window and levels
+            for g, (x0, y0, w, h) in zip(greys, blocks):
+                blk = self._grey_block(state, x0, y0, w, h)
+                if wgt != 1.0:
+                    blk *= np.float32(wgt)
+                g += blk
+        frame = np.zeros((self.height, self.width), self.dtype)
+        for g, (x0, y0, w, h) in zip(greys, blocks):
+            frame[y0:y0 + h, x0:x0 + w] = self._add_noise(g, self._bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w],
+                                                          negative)
+        return frame
+
+    def exposure_motion(self, t_s, poses, t_end_s: float):
+        """The poses :meth:`render` integrates over for a frame taken at ``t_end_s``, or None.
+
+        ``(t_s, poses)`` is the stage's record, (K,) times (s) and (K, 4) true poses
+        (X, Y, Z, theta), covering [t_end_s - exposure_s, t_end_s]; it is read as
+        piecewise linear. Returns None when ``exposure_s`` is 0, else (N, 4) poses at
+        N times spaced uniformly over the window, the last at ``t_end_s``, with
+        ``N = 1 + ceil(EXPOSURE_SAMPLES_PER_PX · L)`` (at most ``MAX_EXPOSURE_SAMPLES``),
+        L the largest path length in pixels that a corner of the frame travels over the
+        window (:meth:`image_motion_px`); a stage at rest gives N = 1.
+        """
+        if self.exposure_s == 0.0:
+            return None
+        t = np.asarray(t_s, dtype=float).ravel()
+        p = np.asarray(poses, dtype=float)
+        t_end = float(t_end_s)
+        t0 = t_end - self.exposure_s
+        tol = 1e-9 * max(1.0, abs(t_end))
+        if (p.shape != (len(t), 4) or len(t) < 1 or not np.all(np.isfinite(p)) or not np.all(np.diff(t) > 0)
+                or t[0] > t0 + tol or t[-1] < t_end - tol):
+            raise InputError(f"the stage record (times {t[:1].tolist()}..{t[-1:].tolist()} s, poses of shape "
+                             f"{p.shape}) is not allowed for a frame at t = {t_end!r} s: it must be increasing "
+                             f"times with (K, 4) finite poses covering the exposure [{t0!r}, {t_end!r}] s")
+
+        def at(times):
+            return np.column_stack([np.interp(times, t, p[:, j]) for j in range(4)])
+
+        inside = t[(t > t0) & (t < t_end)]
+        length = self.image_motion_px(at(np.concatenate(([t0], inside, [t_end]))))
+        n = min(MAX_EXPOSURE_SAMPLES, 1 + math.ceil(EXPOSURE_SAMPLES_PER_PX * length))
+        return at(np.linspace(t0, t_end, n) if n > 1 else np.array([t_end]))
+
+    def image_motion_px(self, path) -> float:
+        """Largest path length (px) that a corner of the frame travels through the poses ``path`` ((K, 4))."""
+        path = np.asarray(path, dtype=float)
+        o = self.optics
+        w, h = self.width, self.height
+        corners = part_from_pixels(np.array([[0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0], [w - 1.0, h - 1.0]]),
+                                   path[-1], o.magnification, o.pixel_pitch_m, o.image_size, **o.mount)
+        px = np.array([project_part_points(corners, q, o.magnification, o.pixel_pitch_m, o.image_size,
+                                           **o.mount)[0] for q in path])
+        if len(px) < 2:
+            return 0.0
+        return float(np.max(np.sum(np.hypot(*np.moveaxis(np.diff(px, axis=0), -1, 0)), axis=0)))
 
     def expected_grey(self, pose, rois=None) -> np.ndarray:
         """The noise-free, unquantized frame (float32 grey levels) at ``pose``; 0 outside ``rois``."""
@@ -264,6 +380,14 @@ class Camera:
                               "metres and radians")
         return vals
 
+    @staticmethod
+    def _check_motion(motion) -> np.ndarray:
+        m = np.asarray(motion, dtype=float)
+        if m.ndim != 2 or m.shape[1] != 4 or len(m) == 0 or not np.all(np.isfinite(m)):
+            raise InputError(f"motion of shape {np.shape(motion)} is not allowed; it must be (N, 4) finite poses "
+                             "(X, Y, Z, theta) in metres and radians, N >= 1")
+        return m
+
     def _check_rois(self, rois):
         if rois is None:
             return [(0, 0, self.width, self.height)]
@@ -289,7 +413,7 @@ class Camera:
     def _affine(self, pose) -> np.ndarray:
         """2×3 map from pixel (column, row) to global part-lattice sample coordinates (J, I)."""
         pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, self.optics.magnification,
-                               self.optics.pixel_pitch_m, self.optics.image_size)
+                               self.optics.pixel_pitch_m, self.optics.image_size, **self.optics.mount)
         dx, dy = self.raster_pixel_m
         (x0, y0), (x1, y1), (x2, y2) = pts.tolist()
         j0, j1, j2 = x0 / dx, x1 / dx, x2 / dx  # J = p_x / dx
@@ -482,11 +606,13 @@ class Camera:
         return got
 
     def _add_noise(self, grey: np.ndarray, bank: np.ndarray, negative: bool) -> np.ndarray:
-        """``round(grey ± σ(grey) · bank)`` saturated to uint8 (round half to even, clip to [0, 255]).
+        """``round(grey ± σ(grey) · bank)`` saturated to the bit depth (round half to even, clip
+        to [0, 2^b - 1]; uint8 for 8 bits, uint16 for more).
 
         Only per-element IEEE operations (multiply, add, sqrt), so a block's pixels do not
         depend on the block. ``grey`` (float32) is used as scratch.
         """
+        depth = cv2.CV_8U if self.bit_depth == 8 else cv2.CV_16U
         if self.gain_e_per_grey is not None:
             t = grey * np.float32(1.0 / self.gain_e_per_grey)
             t += np.float32(self.read_noise_grey ** 2)
@@ -495,5 +621,11 @@ class Camera:
         elif self.read_noise_grey > 0:
             t = bank * np.float32(self.read_noise_grey)
         else:
-            return cv2.add(grey, 0.0, dtype=cv2.CV_8U)
-        return (cv2.subtract if negative else cv2.add)(grey, t, dtype=cv2.CV_8U)
+            return self._saturate(cv2.add(grey, 0.0, dtype=depth))
+        return self._saturate((cv2.subtract if negative else cv2.add)(grey, t, dtype=depth))
+
+    def _saturate(self, frame: np.ndarray) -> np.ndarray:
+        """Clip a uint16 frame of fewer than 16 bits to 2^b - 1 (uint8 and 16 bits saturate in the cast)."""
+        if self.bit_depth not in (8, 16):
+            np.minimum(frame, np.uint16(self.full_scale_grey), out=frame)
+        return frame

@@ -17,11 +17,13 @@ at 20X, scaling as 1/m (see design.md).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from microservo.controllers.projection import check_mount
 from microservo.controllers.projection import magnification as _magnification_eq4
 from microservo.cosim.paper_table import TABLE1
 from microservo.errors import InputError
@@ -198,6 +200,13 @@ class Optics:
         Sensor size (width, height), pixels.
     tube_length_m, eyepiece_image_distance_m, objective_focal_m, eyepiece_focal_m : float
         g, c, f_o', f_e' of eq. (4), metres.
+    camera_rotation_rad : float
+        How the camera is turned on its mount: its image columns are the stage's +X
+        turned by this angle, counter-clockwise as seen from above (0). Radians.
+    camera_flip : str
+        Mirror of the read-out after the rotation: "none", "horizontal" (columns
+        reversed) or "vertical" (rows reversed), about the image centre. The mount's
+        full convention is in :mod:`microservo.controllers.projection`.
     """
 
     name: str
@@ -211,6 +220,8 @@ class Optics:
     eyepiece_image_distance_m: float = DEFAULT_EYEPIECE_IMAGE_DISTANCE_M
     objective_focal_m: float = field(default=float("nan"))
     eyepiece_focal_m: float = DEFAULT_EYEPIECE_FOCAL_M
+    camera_rotation_rad: float = 0.0
+    camera_flip: str = "none"
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -239,6 +250,8 @@ class Optics:
             raise InputError(f"image_size = {self.image_size!r} is not allowed; it must be (width, height) "
                               "in pixels, integers >= 2")
         set_("image_size", (int(w), int(h)))
+        rot, _ = check_mount(self.camera_rotation_rad, self.camera_flip, ("camera_rotation_rad", "camera_flip"))
+        set_("camera_rotation_rad", rot)
         fo = self.objective_focal_m
         if fo is None or (isinstance(fo, float) and math.isnan(fo)):
             fo = self.tube_length_m * self.eyepiece_image_distance_m / (self.magnification * self.eyepiece_focal_m)
@@ -270,6 +283,19 @@ class Optics:
         return cls(name=name, magnification=_magnification_eq4(g, c, fo, fe), numerical_aperture=numerical_aperture,
                    tube_length_m=g, eyepiece_image_distance_m=c, objective_focal_m=fo, eyepiece_focal_m=fe,
                    **kwargs)
+
+    @property
+    def mount(self) -> dict:
+        """The camera mount as the projection's keywords: ``{"rotation_rad": ..., "flip": ...}``
+        (``project_part_points(..., **optics.mount)``)."""
+        return {"rotation_rad": self.camera_rotation_rad, "flip": self.camera_flip}
+
+    def without_mount(self) -> "Optics":
+        """The same optics with the camera square on the stage (no rotation, no flip): what the
+        datasheet gives, and what a controller that does not know the mount computes with."""
+        if self.camera_rotation_rad == 0.0 and self.camera_flip == "none":
+            return self
+        return dataclasses.replace(self, camera_rotation_rad=0.0, camera_flip="none")
 
     @property
     def object_pixel_m(self) -> tuple[float, float]:

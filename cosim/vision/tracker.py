@@ -44,6 +44,12 @@ top-left pixel (the convention of :mod:`microservo.controllers.projection`);
 residuals in grey levels squared per pixel (mean squared difference); texture in
 grey levels squared per pixel squared.
 
+**Bit depth.** Residuals and texture are in grey levels of the frames tracked. The
+thresholds (``lost_residual``, ``min_texture``, ``lk_first_residual``) are given in
+8-bit grey levels and scaled by ``s²``, ``s = (full_scale_grey + 1) / 256``
+(``2^(b - 8)`` for b-bit frames, whose grey scale is the 8-bit one times s), so a
+12-bit sequence is tracked by the same rules as the 8-bit one; at 8 bits s = 1.
+
 Templates are cut on the pixel grid: a feature asked for at a sub-pixel point
 ``p`` gets the template whose centre ``c0`` is the grid-aligned point nearest to
 ``p``, and the tracker remembers ``p - c0`` (at most half a pixel per axis). The
@@ -200,24 +206,32 @@ class SSDTracker:
         lies well above a tracked feature's floor and far below an unrelated
         texture's ``2 c^2`` (see ``lost_residual``); a feature above it only costs
         the coarse search.
+    full_scale_grey : float
+        Largest grey level of the frames (2^b - 1 for b bits; 255). ``lost_residual``,
+        ``min_texture`` and ``lk_first_residual`` above are in 8-bit grey levels; the
+        attributes of those names hold them scaled to the frames' grey levels by
+        ``((full_scale_grey + 1) / 256)^2`` (module docstring, "Bit depth").
     """
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
                  lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
                  rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3,
-                 presmooth_px: float = 0.8, lk_first: bool = True, lk_first_residual: float = 100.0):
+                 presmooth_px: float = 0.8, lk_first: bool = True, lk_first_residual: float = 100.0,
+                 full_scale_grey: float = 255.0):
         self.template_size = _check_int("template_size", template_size, 4)
         self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
         self.max_features = _check_int("max_features", max_features, 1)
-        self.lost_residual = _check_float("lost_residual", lost_residual, 0.0)
-        self.min_texture = _check_float("min_texture", min_texture, 0.0)
+        self.full_scale_grey = _check_float("full_scale_grey", full_scale_grey, 1.0)
+        grey2 = ((self.full_scale_grey + 1.0) / 256.0) ** 2  # 8-bit grey levels^2 -> the frames'
+        self.lost_residual = _check_float("lost_residual", lost_residual, 0.0) * grey2
+        self.min_texture = _check_float("min_texture", min_texture, 0.0) * grey2
         self.pyramid_levels = _check_int("pyramid_levels", pyramid_levels, 1)
         self.rotation = bool(rotation)
         self.max_iterations = _check_int("max_iterations", max_iterations, 1)
         self.tolerance_px = _check_float("tolerance_px", tolerance_px, 0.0)
         self.presmooth_px = _check_float("presmooth_px", presmooth_px, 0.0)
         self.lk_first = bool(lk_first)
-        self.lk_first_residual = _check_float("lk_first_residual", lk_first_residual, 0.0)
+        self.lk_first_residual = _check_float("lk_first_residual", lk_first_residual, 0.0) * grey2
         self.coarse_searches = 0  # features that went through the coarse search in track() (all calls)
         if self.presmooth_px > 5.0:
             raise TrackerError(f"presmooth_px={presmooth_px!r} is not allowed; 0 <= presmooth_px <= 5 px is required")
