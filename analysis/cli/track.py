@@ -8,8 +8,8 @@ last position. The CSV has one row per frame and feature:
     frame, feature, x_px, y_px, residual, lost
 
 ``residual`` is the mean squared grey-level difference per template pixel
-(grey levels^2, of the pre-smoothed images; ``nan`` when the feature could not be
-measured at all),
+(grey levels^2 of the frames' own depth, of the pre-smoothed images; ``nan`` when the
+feature could not be measured at all),
 ``lost`` is 0 or 1. Frame 0 holds the given positions with residual 0.
 """
 from __future__ import annotations
@@ -39,7 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pyramid-levels", type=int, default=1, metavar="N",
                    help="coarse-to-fine levels; the reach is radius * 2**(N-1) px (default 1)")
     p.add_argument("--lost-residual", type=float, default=400.0, metavar="GREY2",
-                   help="mean squared grey-level difference above which a feature is lost (default 400)")
+                   help="mean squared grey-level difference above which a feature is lost, in 8-bit grey "
+                        "levels (scaled to the frames' bit depth, as the file records it; default 400)")
     p.set_defaults(func=handle)
 
 
@@ -66,7 +67,7 @@ def handle(args: argparse.Namespace) -> int:
     import numpy as np
 
     from microservo.cosim.output.files import write_csv
-    from microservo.cosim.output.images import read_frames, to_grey
+    from microservo.cosim.output.images import read_bit_depth, read_frames, to_grey
     from microservo.cosim.output.terminal import format_table
     from microservo.cosim.vision.recording import track_sequence
     from microservo.cosim.vision.tracker import SSDTracker
@@ -75,15 +76,22 @@ def handle(args: argparse.Namespace) -> int:
     if not path.exists():
         raise InputError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
     points = parse_features(args.features)
-    tracker = SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
-                         pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
-                         max_features=max(len(points), 1))
+
+    def tracker_for(bits: int) -> SSDTracker:
+        return SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
+                          pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
+                          max_features=max(len(points), 1), full_scale_grey=2 ** bits - 1)
+
+    tracker = tracker_for(8)  # the options checked before the frames are read
     try:
         raw = read_frames(path)
+        bits = read_bit_depth(path) if len(raw) and raw[0].dtype.kind in "ui" else 8
     except InputError as exc:  # the reader's own input errors (empty folder, unreadable file)
         raise InputError(f"FRAMES {str(path)!r}: {exc}") from None
     if len(raw) == 0:
         raise InputError(f"FRAMES {str(path)!r} holds no frames")
+    if bits != 8:
+        tracker = tracker_for(bits)
     frames = [to_grey(f, k) for k, f in enumerate(raw)]
     shape = frames[0].shape
     for k, f in enumerate(frames):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.controllers.projection import part_from_pixels
+from microservo.controllers.projection import is_mounted, part_from_pixels
 from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.loop.focal_stack import acquire_focal_stack
@@ -45,7 +45,7 @@ def truth_stage_z(optics, scene, pose, focus_z_m: float = 0.0) -> np.ndarray:
     w, h = optics.image_size
     cols, rows = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     pp = part_from_pixels(np.stack([cols, rows], -1), pose, optics.magnification, optics.pixel_pitch_m,
-                          optics.image_size)
+                          optics.image_size, **optics.mount)
     if not scene.has_height:
         return np.full((h, w), float(focus_z_m))
     if hasattr(scene, "height_at"):
@@ -54,8 +54,9 @@ def truth_stage_z(optics, scene, pose, focus_z_m: float = 0.0) -> np.ndarray:
         x0, y0 = pp[0, 0]
         dx = float(pp[0, 1, 0] - pp[0, 0, 0])
         dy = float(pp[0, 0, 1] - pp[1, 0, 1])
-        if abs(float(pose[3])) > 0 or dx <= 0 or dy <= 0:
-            raise InputError("ground truth for a rotated pose needs a scene with height_at(x, y)")
+        if abs(float(pose[3])) > 0 or is_mounted(**optics.mount) or dx <= 0 or dy <= 0:
+            raise InputError("ground truth for a rotated pose, or a camera turned or mirrored on its mount, needs "
+                             "a scene with height_at(x, y)")
         _, height = scene.raster((dx, dy), (float(x0), float(y0)), (h, w))
         height = np.zeros((h, w)) if height is None else height
     return float(focus_z_m) - np.asarray(height, dtype=float)
@@ -79,7 +80,7 @@ def acquire_scenario_stack(scenario, *, z_offset_m: float = 0.0, progress: bool 
     """The ``[dfd]`` focal stack of ``scenario`` in co-simulation, and its ground truth.
 
     Returns ``(stack, truth_m, optics)``: a :class:`microservo.cosim.loop.focal_stack.FocalStack`
-    (frames uint8 (K, H, W), encoder and true z), the per-pixel stage z of best focus
+    (frames (K, H, W) of the camera's bit depth, encoder and true z), the per-pixel stage z of best focus
     (metres, (H, W)) and the objective.
     """
     sc = scenario
@@ -132,7 +133,7 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
     atomic_write_bytes(out / "truth_um.npy", buf.getvalue())
     files = {"truth_um": "truth_um.npy", "scenario": "scenario.toml"}
     if save_stack:
-        write_frames(out / "stack.tif", list(stack.frames))
+        write_frames(out / "stack.tif", list(stack.frames), bit_depth=scenario.camera.bit_depth)
         atomic_write_text(out / "z_um.txt", "# encoder z of each frame, µm (microservo dfd --z-list)\n"
                           + "\n".join(f"{v * 1e6:.4f}" for v in stack.z_encoder_m) + "\n")
         files.update(stack="stack.tif", z_list="z_um.txt")

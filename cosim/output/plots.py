@@ -138,7 +138,9 @@ def plot_figure6(path, frames, dm, truth_m, optics, head: dict) -> Path:
     truth_h_um = -truth_m * 1e6
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.3), gridspec_kw={"width_ratios": [1, 1.15, 1.1]})
     ax = axes[0]
-    ax.imshow(composite, cmap="gray", vmin=0, vmax=255)
+    # full scale: the smallest 2^b - 1 (b >= 8) that holds the frames (an 8-bit frame's 255, a 12-bit one's 4095)
+    full = 2 ** max(8, int(np.max(frames)).bit_length()) - 1
+    ax.imshow(composite, cmap="gray", vmin=0, vmax=full)
     ax.set_title("sharpest frame per pixel (composite)", fontsize=9)
     ax.set_xlabel("column [px]")
     ax.set_ylabel("row [px]")
