@@ -29,6 +29,7 @@ import control
 import numpy as np
 
 from microservo.analysis import identify, models, stage_model
+from microservo.controllers.calibration import calibrated_jacobian
 from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import ControlledActiveVision, gain_matrix, image_space_weight
 from microservo.cosim import components
@@ -36,7 +37,7 @@ from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.microscope import optics
 from microservo.cosim.output.terminal import format_table as _format_table
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.cosim.scenario import ControllerSection
+from microservo.cosim.scenario import CUSTOM_Q, ControllerSection
 from microservo.errors import InputError
 from microservo.fmus.build import fmu_path
 
@@ -106,8 +107,12 @@ class DesignInputs:
         velocity commands.
     optics : Optics or None
         The microscope and camera of the design when they are not the catalog's (a custom
-        objective, your own camera), as the controller models them (no camera mount).
-        Used while its ``name`` is ``objective``; otherwise the catalog's objective.
+        objective, your own camera, its mounting): the true ones. Used while its ``name`` is
+        ``objective``; otherwise the catalog's objective.
+    calibration : tuple or None
+        ``(dofs, A)``: the calibrated map the controller uses (``controller.jacobian =
+        "calibrated"``, A in px/m); None: the controller uses the optics' model without the
+        camera's mounting (``"model"``).
     """
 
     objective: str = "100X"
@@ -124,6 +129,7 @@ class DesignInputs:
     stage_model: str = "auto"
     scenario: object = None
     optics: object = None
+    calibration: object = None
 
     def replace(self, **changes) -> "DesignInputs":
         return dataclasses.replace(self, **changes)
@@ -148,8 +154,9 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     c = scenario.controller
     pts = scenario.features.points_px
     name = objective or scenario.optics.objective
-    # the scenario's own objective: its optics and camera as the controller models them
-    own = components.build_optics(scenario).without_mount() if name == scenario.optics.objective else None
+    # the scenario's own objective: its optics and camera, mounting included (the plant)
+    own = components.build_optics(scenario) if name == scenario.optics.objective else None
+    cal = components.ControllerJacobian(scenario, own or _optics(name)).calibration
     if pts:
         features = tuple(tuple(float(v) for v in p) for p in pts)
     else:
@@ -164,7 +171,7 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
         q=c.q, l=c.l, l_space="image", latency_frames=int(c.latency_frames), features_px=features,
         dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
         step_px=float(scenario.step.px) or 50.0, stage_params=dict(components.stage_params(scenario)),
-        stage_model=stage_model, scenario=scenario, optics=own,
+        stage_model=stage_model, scenario=scenario, optics=own, calibration=cal,
     )
 
 
@@ -192,12 +199,14 @@ def _weight(value, size: int, field: str, unit: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DesignMatrices:
-    """J (2M, n) px/m, Q (2M, 2M) 1/px^2, L (n, n) px^2 s^2/m^2, K (n, 2M) m/s per px."""
+    """J (2M, n) px/m the true Jacobian (the plant), J_ctrl the one the controller uses, Q (2M, 2M)
+    1/px^2, L (n, n) px^2 s^2/m^2 and K (n, 2M) m/s per px, both built from J_ctrl."""
 
     J: np.ndarray
     Q: np.ndarray
     L: np.ndarray
     K: np.ndarray
+    J_ctrl: np.ndarray = None
 
 
 def design_matrices(design: DesignInputs) -> DesignMatrices:
@@ -215,25 +224,28 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
         points = np.atleast_2d(np.asarray(design.features_px, dtype=float))
         if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
             raise InputError(f"features_px: shape {points.shape}; must be (M, 2) pixel (col, row) pairs, M >= 1")
-    J = np.asarray(stage_jacobian(points, opt, (0.0, 0.0, 0.0, 0.0), dofs=tuple(design.dofs)), dtype=float)
+    pose0 = (0.0, 0.0, 0.0, 0.0)
+    J = np.asarray(stage_jacobian(points, opt, pose0, dofs=tuple(design.dofs)), dtype=float)
+    if design.calibration is not None:
+        J_c = calibrated_jacobian(design.calibration[1], design.calibration[0], len(points), design.dofs)
+    else:
+        J_c = np.asarray(stage_jacobian(points, opt.without_mount(), pose0, dofs=tuple(design.dofs)), dtype=float)
     m2, n = J.shape
-    q = TABLE1_Q.get(design.objective) if design.q is None else design.q
-    if q is None:
-        raise InputError(f"q: no Table 1 value for objective {design.objective!r}; give Q explicitly")
+    q = TABLE1_Q.get(design.objective, CUSTOM_Q) if design.q is None else design.q
     Q = _weight(q, m2, "Q", "1/px^2")
     if design.l_space == "image":
         l = np.asarray(design.l, dtype=float)
         if l.ndim > 1 or (l.ndim == 1 and l.shape != (n,)):
             raise InputError(f"l = {design.l!r}: with l_space = 'image' it must be a number or one value per dof "
                                    f"({n} values, s^2)")
-        L = image_space_weight(J, l)
+        L = image_space_weight(J_c, l)
     elif design.l_space == "stage":
         L = _weight(design.l, n, "L", "px^2 s^2/m^2")
     else:
         raise InputError(f"l_space = {design.l_space!r}: must be one of {', '.join(L_SPACES)}")
     ControlledActiveVision(Q, L, design.T_s)  # validation: Q PSD, L PD, T > 0
-    K = np.asarray(gain_matrix(J, Q, L, design.T_s), dtype=float)
-    return DesignMatrices(J=J, Q=Q, L=L, K=K)
+    K = np.asarray(gain_matrix(J_c, Q, L, design.T_s), dtype=float)
+    return DesignMatrices(J=J, Q=Q, L=L, K=K, J_ctrl=J_c)
 
 
 @dataclass(frozen=True)
@@ -359,14 +371,19 @@ def identified_stage(scenario, dofs: Sequence[str], T: float):
     path = Path(scenario.base_dir) / st.fmu if st.fmu else Path(fmu_path())
     params = components.stage_params(scenario)
     key = (_file_hash(path), tuple(sorted((k, repr(v)) for k, v in params.items())), st.command,
+           st.travel_um, st.max_speed_mm_s,
            tuple(tuple(sorted(m.items())) for m in (st.inputs, st.outputs, st.encoder_outputs)), tuple(dofs), float(T))
     if key not in _IDENTIFIED:
-        speed = None
+        speed = travel = None
         if not st.fmu:  # the built-in stage: its own velocity limits, with the scenario's overrides
             p = stage_model.fmu_parameters(params)
             speed = {d: p[f"{d}.v_max"] for d in dofs}
+        if st.max_speed_mm_s > 0:
+            speed = {d: st.max_speed_mm_s * 1e-3 for d in dofs}
+        if st.travel_um > 0:
+            travel = {d: st.travel_um * 1e-6 for d in dofs}
         _IDENTIFIED[key] = identify.identify_stage(lambda: components.build_stage(scenario), dofs, st.command,
-                                                   T, speed=speed)
+                                                   T, speed=speed, travel=travel)
     return _IDENTIFIED[key]
 
 
@@ -525,7 +542,19 @@ def preflight(design, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     """
     if not isinstance(design, DesignInputs):
         design = design_from_scenario(design)
-    return problems_of(figures(design, stage), min_gain_margin_db, min_phase_margin_deg)
+    problems = problems_of(figures(design, stage), min_gain_margin_db, min_phase_margin_deg)
+    hint = mount_hint(design)
+    return problems + [hint] if problems and hint else problems
+
+
+def mount_hint(design: DesignInputs) -> str | None:
+    """Why a design with a mounted camera and the optics' model map fails, and what to do; None otherwise."""
+    o = design.optics
+    if o is None or design.calibration is not None or (o.camera_rotation_rad == 0 and o.camera_flip == "none"):
+        return None
+    return components.mount_sentence(o)
+
+
 
 
 def run_preflight(scenario) -> list[str]:

@@ -89,6 +89,11 @@ DEFAULT_SPEED = {"x": 10e-3, "y": 10e-3, "z": 10e-3, "theta": 0.5}
 #: Allowed excursion from rest per axis (m; rad) when none is given: +-1 mm (+-0.05 rad), which a
 #: stage with a few millimetres of stroke has on either side of where it starts.
 DEFAULT_TRAVEL = {"x": 1e-3, "y": 1e-3, "z": 1e-3, "theta": 0.05}
+#: A validation fit (NRMSE of the increment) below this is not a model of the stage.
+MIN_NRMSE = 0.9
+#: Without a given travel, a poor fit is retried this many times with the travel and the speed
+#: budget divided by :data:`SHRINK_FACTOR` (a short-stroke stage hits its stops at the default).
+SHRINK_ATTEMPTS, SHRINK_FACTOR = 3, 4.0
 #: Bias speed as a fraction of the speed budget, and the perturbation level as a fraction of the bias.
 BIAS_FRACTION = 0.03
 LEVEL_RATIO = 1.0 / 3.0
@@ -642,12 +647,25 @@ def identify_stage(stage: Stage | Callable[[], Stage], dofs: Sequence[str] = ("x
         for axis in dofs:
             speeds[axis] = _per_axis(speed, axis, _stage_speed(st, axis))
             travels[axis] = _per_axis(travel, axis, DEFAULT_TRAVEL[axis])
-            exc = [design_excitation(speeds[axis], travels[axis], h, n, s) for s in (seed, validation_seed)]
-            t0 = time.perf_counter()
-            recs = [Record(e.u, run_record(st, dofs, command, axis, e), e.fit_mask, e.seed) for e in exc]
-            t1 = time.perf_counter()
-            fits[axis] = fit_axis(recs[0], recs[1], h, axis)
-            t_runs, t_fit = t_runs + t1 - t0, t_fit + time.perf_counter() - t1
+            given = travel is not None
+            for attempt in range(SHRINK_ATTEMPTS + 1):
+                exc = [design_excitation(speeds[axis], travels[axis], h, n, s) for s in (seed, validation_seed)]
+                t0 = time.perf_counter()
+                recs = [Record(e.u, run_record(st, dofs, command, axis, e), e.fit_mask, e.seed) for e in exc]
+                t1 = time.perf_counter()
+                fits[axis] = fit_axis(recs[0], recs[1], h, axis)
+                t_runs, t_fit = t_runs + t1 - t0, t_fit + time.perf_counter() - t1
+                if fits[axis].nrmse["validation"]["increment"] >= MIN_NRMSE or given or attempt == SHRINK_ATTEMPTS:
+                    break
+                # a stage whose stroke is shorter than the excitation hits its stops: a poor fit; go smaller
+                travels[axis] /= SHRINK_FACTOR
+                speeds[axis] /= SHRINK_FACTOR
+            if fits[axis].nrmse["validation"]["increment"] < MIN_NRMSE:
+                raise InputError(
+                    f"{st.name}, axis {axis}: its response does not fit a linear model (validation NRMSE "
+                    f"{fits[axis].nrmse['validation']['increment']:.3f} < {MIN_NRMSE}) with a travel of "
+                    f"+-{travels[axis] * 1e6:.4g} µm at up to {speeds[axis] * 1e3:.4g} mm/s; give the stage's range as "
+                    "stage.travel_um and its speed as stage.max_speed_mm_s")
             biases[axis], levels[axis] = exc[0].bias, exc[0].level
         st.reset()
     finally:

@@ -35,16 +35,17 @@ def describe(matrix_px_per_m, model_px_per_m) -> dict:
     """The map relative to the optics' model map (both (2, 2), columns x, y).
 
     ``pixel_size_um``: object-space size of one pixel along stage x and y (1/|A_j|, µm);
-    ``rotation_deg``: where the stage's +X appears in the image relative to where the
-    model puts it, counter-clockwise as seen in the image; ``flipped``: the map is a
+    ``rotation_deg``: the angle from where the model puts the stage's +X in the image to
+    where it appears, from +column towards +row (the convention of ``camera.rotation_deg``,
+    :mod:`microservo.controllers.projection`); ``flipped``: the map is a
     reflection relative to the model (det(A A_model^-1) < 0); ``shear_deg``: how far the
     images of +X and +Y are from perpendicular.
     """
     A = np.asarray(matrix_px_per_m, dtype=float)
     A0 = np.asarray(model_px_per_m, dtype=float)
 
-    def angle(v):  # image direction with rows up: counter-clockwise as seen in the image is positive
-        return math.atan2(-v[1], v[0])
+    def angle(v):  # image direction (column, row), from +column towards +row
+        return math.atan2(v[1], v[0])
 
     rot = (math.degrees(angle(A[:, 0]) - angle(A0[:, 0])) + 180.0) % 360.0 - 180.0
     cos_xy = float(A[:, 0] @ A[:, 1] / (np.linalg.norm(A[:, 0]) * np.linalg.norm(A[:, 1])))

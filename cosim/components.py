@@ -10,10 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from microservo.controllers.calibration import calibrated_jacobian
+from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import ControlledActiveVision, image_space_weight
 from microservo.cosim.microscope import scene as scenes
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import Optics, objective
+from microservo.cosim.output.calibration_file import load_calibration
 from microservo.cosim.scenario import CUSTOM_OBJECTIVE, Scenario
 from microservo.cosim.vision.tracker import SSDTracker
 from microservo.errors import InputError
@@ -132,3 +135,43 @@ def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
     L = image_space_weight(J0, scenario.controller.l)
     T = 1.0 / scenario.run.frame_rate_hz
     return ControlledActiveVision(Q=q, L=L, T=T, v_max=velocity_limits(scenario))
+
+
+class ControllerJacobian:
+    """The image Jacobian the controller uses (``controller.jacobian``), which is not the true one.
+
+    ``"model"``: eqs. 5-14 from the optics without the camera's mounting (what the datasheet
+    gives; a rotated or flipped camera makes it wrong). ``"calibrated"``: the map that
+    ``microservo calibrate`` fitted (``controller.calibration``), for the translation dofs.
+    """
+
+    def __init__(self, scenario: Scenario, optics: Optics):
+        c = scenario.controller
+        self.dofs = tuple(c.dofs)
+        self.model_optics = optics.without_mount()
+        self.calibration = None
+        if c.jacobian == "calibrated":
+            self.calibration = load_calibration(Path(scenario.base_dir) / c.calibration)
+            calibrated_jacobian(self.calibration[1], self.calibration[0], 1, self.dofs)  # the dofs are covered
+
+    @property
+    def constant(self) -> bool:
+        """True when J does not depend on where the features are (no rotation dof, or a calibrated map)."""
+        return self.calibration is not None or "theta" not in self.dofs
+
+    def __call__(self, points_px, pose) -> np.ndarray:
+        """(2M, n) px/m (px/rad) at the features ``points_px`` (M, 2) for the stage pose (encoders)."""
+        if self.calibration is not None:
+            return calibrated_jacobian(self.calibration[1], self.calibration[0], len(points_px), self.dofs)
+        return stage_jacobian(points_px, self.model_optics, pose, dofs=self.dofs)
+
+
+def mount_sentence(optics) -> str:
+    """The sentence a run and the preflight give for a mounted camera servoed with the model map."""
+    how = []
+    if optics.camera_rotation_rad:
+        how.append(f"rotated {math.degrees(optics.camera_rotation_rad):g} deg (camera.rotation_deg)")
+    if optics.camera_flip != "none":
+        how.append(f"flipped {optics.camera_flip} (camera.flip)")
+    return (f"the camera is {' and '.join(how)} against the stage axes, and controller.jacobian = 'model' does not "
+            "know it: run `microservo calibrate` and servo with controller.jacobian = 'calibrated'")

@@ -33,6 +33,9 @@ from microservo.fmus.parameters import parameter_defaults
 SCENES = ("electrostatic_column", "file_serration", "image")
 #: ``optics.objective`` of an objective given by its own keys.
 CUSTOM_OBJECTIVE = "custom"
+#: The default Q of a custom objective: Table 1's gain at 100X and 500X (with ``l`` in image units
+#: the closed-loop pole does not depend on the magnification, so the paper's gain carries over).
+CUSTOM_Q = 75.0
 #: Keys of ``[optics]`` that describe a custom objective (0 = not given).
 CUSTOM_OPTICS_KEYS = ("magnification", "numerical_aperture", "tube_length_mm", "eyepiece_image_distance_mm",
                       "objective_focal_mm", "eyepiece_focal_mm")
@@ -164,7 +167,8 @@ class StepSection:
 
 @dataclass(frozen=True)
 class ControllerSection:
-    q: Any = _f(None, "diagonal weight of eq. 16/17: a number, a diagonal list or a full matrix; default: Table 1's gain for the objective", _q)
+    q: Any = _f(None, "diagonal weight of eq. 16/17: a number, a diagonal list or a full matrix; default: Table 1's "
+                      f"gain for the objective ({CUSTOM_Q:g} for a custom one)", _q)
     l: Any = _f(0.02, "control-energy weight of eq. 16/17 on the command expressed in image units (object-space px/s), "
                       "so L = l J0^T J0 (J0: the stage Jacobian at frame 0); a number or one number per dof; "
                       "one value for every objective (see README: the paper's units)", _l, "s^2")
@@ -229,6 +233,12 @@ class StageSection:
     encoder_outputs: dict = _ff(dict, "your FMU: axis name -> output variable of the encoder reading (optional; "
                                       "without it the controller sees the position outputs)", _axis_map)
     params: dict = _ff(dict, "FMU parameters by name, SI units (`microservo fmu info` lists the built-in stage's)")
+    travel_um: float = _f(0.0, "your FMU: the range of each servoed axis about its start (+/-), which the "
+                               "identification of the stage for the analysis keeps within; 0 = +/-1000 µm",
+                          _between(0.0, 1e6), "µm")
+    max_speed_mm_s: float = _f(0.0, "your FMU: the fastest the stage moves, the identification's speed budget; "
+                                    "0 = its parameter <axis>.v_max if it has one, else 10 mm/s", _between(0.0, 1e4),
+                               "mm/s")
 
 
 def _odd_window(v):
@@ -320,8 +330,10 @@ class Scenario:
 
     @property
     def q_value(self):
-        """Q as given, or Table 1's gain for the objective."""
-        return TABLE1_Q[self.optics.objective] if self.controller.q is None else self.controller.q
+        """Q as given, or Table 1's gain for the objective (:data:`CUSTOM_Q` for a custom one)."""
+        if self.controller.q is not None:
+            return self.controller.q
+        return TABLE1_Q.get(self.optics.objective, CUSTOM_Q)
 
     def to_dict(self, resolve_q: bool = True) -> dict:
         """The resolved scenario as plain data (every key, defaults filled in; with

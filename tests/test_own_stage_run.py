@@ -96,6 +96,34 @@ def test_the_paper_step_at_100x_settles_on_the_piezo(piezo_fmu, tmp_path):
     assert np.all(np.isnan(run.stage.current_a)) and not run.stage.saturated.any()
 
 
+@pytest.mark.parametrize("omega_n_hz", [80.0, 30.0])   # a fast piezo and a slow one (the loop overshoots)
+def test_analyze_predicts_your_stages_settling_within_one_frame_of_the_cosimulation(piezo_fmu, tmp_path,
+                                                                                     omega_n_hz):
+    from microservo.analysis import design
+
+    sc = sc_mod.load(scenario_file(tmp_path, piezo_fmu, params=f"omega_n_hz = {omega_n_hz}"))
+    f = design.figures(design.design_from_scenario(sc))
+    assert f["stage_model"].startswith("identified") and f["stable"]
+    run = run_scenario(sc)
+    m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, 1.0)
+    assert run.status == "ok" and m.settled
+    assert abs(f["settling_time_s"] - m.settling_time_s) <= T + 1e-9, (f["settling_time_s"], m.settling_time_s)
+
+
+def test_the_custom_rig_example_runs_end_to_end(piezo_fmu, tmp_path):
+    from microservo.analysis.cli import main
+
+    shutil.copyfile(EXAMPLES / "custom_rig.toml", tmp_path / "custom_rig.toml")
+    shutil.copyfile(piezo_fmu, tmp_path / "PiezoXY.fmu")
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "custom_rig.toml"), "--out", str(out)]) == 0    # the preflight passes
+    import json
+
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "ok" and s["objective"] == "custom" and s["settling_time_s"] <= 0.1 + T + 1e-9
+    assert s["object_pixel_um"] == pytest.approx(4.65 / 20.0)
+
+
 def test_the_custom_rig_example_loads(piezo_fmu, tmp_path):
     shutil.copyfile(EXAMPLES / "custom_rig.toml", tmp_path / "custom_rig.toml")
     shutil.copyfile(piezo_fmu, tmp_path / "PiezoXY.fmu")

@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "objective: closed-loop poles, damping, settling time, overshoot, gain/phase margins, "
                     "largest stable latency; a pole map as Q varies and the predicted step responses.")
     options.add_scenario(p, "omit for the defaults")
-    p.add_argument("--objectives", default=None, help="comma-separated objectives (default: 20X,100X,200X,500X)")
+    p.add_argument("--objectives", default=None,
+                   help="comma-separated objectives (default: 20X,100X,200X,500X; a custom objective: itself)")
     options.add_out(p)
     options.add_set(p)
     p.add_argument("--q-range", default="0.01:1000:41", metavar="LO:HI:N",
@@ -77,10 +78,13 @@ def handle(args) -> int:
     from microservo.cosim.paper_table import OBJECTIVES
 
     options.check_out(args)
-    objectives = options.parse_objectives(args.objectives, OBJECTIVES)
+    scenario = options.load_scenario(args)
+    own = scenario.optics.objective
+    # a custom objective is analysed as itself; a catalog one at the paper's four by default
+    objectives = options.parse_objectives(args.objectives, OBJECTIVES if own in OBJECTIVES else [own],
+                                          extra=() if own in OBJECTIVES else (own,))
     lo, hi, n = parse_q_range(args.q_range)
     q_values = np.logspace(np.log10(lo), np.log10(hi), n)
-    scenario = options.load_scenario(args)
     q_factors = parse_floats(args.sweep_q_factors, "--sweep-q-factors")
     l0 = scenario.controller.l
     l_values = (parse_floats(args.sweep_l, "--sweep-l") if args.sweep_l is not None

@@ -43,15 +43,16 @@ def output(args, what: str = "microservo"):
     return result_folder(args.out, force=args.force, what=what)
 
 
-def parse_objectives(text: str | None, default) -> list[str]:
-    """``"20X,500X"`` -> ``["20X", "500X"]``, each one of the optics catalog's names."""
+def parse_objectives(text: str | None, default, extra=()) -> list[str]:
+    """``"20X,500X"`` -> ``["20X", "500X"]``, each one of the optics catalog's names or of ``extra``."""
     from microservo.cosim.paper_table import OBJECTIVES
 
     if text is None:
         return list(default)
+    known = [*OBJECTIVES, *extra]
     names = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [n for n in names if n not in OBJECTIVES]
+    bad = [n for n in names if n not in known]
     if bad or not names:
         raise InputError(f"--objectives {text!r}: unknown objective(s) {', '.join(bad) or '(none given)'}; "
-                         f"known: {', '.join(OBJECTIVES)}")
+                         f"known: {', '.join(known)}")
     return names

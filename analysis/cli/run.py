@@ -51,6 +51,8 @@ def handle(args) -> int:
         res = run_and_write(scenario, out, preflight=run_preflight, allow_unstable=args.allow_unstable,
                             progress=sys.stderr.isatty())
     summary = res.summary
+    for note in summary["notes"]:
+        print(f"note: {note}")
     print(format_table(["metric", "value"], summary_rows(summary, res.timings)))
     if summary["message"]:
         print(summary["message"])

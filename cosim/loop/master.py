@@ -31,7 +31,6 @@ from collections import deque
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
-from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import control_input, limit_velocity
 from microservo.controllers.projection import part_from_pixels
 from microservo.cosim import components
@@ -135,12 +134,12 @@ class Master:
         o = self.optics
         part_pts = part_from_pixels(x0, pose0, o.magnification, o.pixel_pitch_m, o.image_size, **o.mount)
         x_d = x0 + step_vec
-        o_model = o.without_mount()  # the controller's model: the datasheet optics, camera mount unknown
-        J0 = stage_jacobian(x0, o_model, np.array(state.x_enc, dtype=float), dofs=dofs)
+        jacobian = components.ControllerJacobian(sc, o)  # the controller's map, not the true one
+        J0 = jacobian(x0, np.array(state.x_enc, dtype=float))
         law = components.build_law(sc, J0)
-        # Without the rotation dof the Jacobian does not depend on where the features are
-        # (eqs. 13-14: translation columns are m/s), so J and the eq. 17 gain are computed once.
-        constant_J = "theta" not in dofs
+        # Without the rotation dof (or with a calibrated map) the Jacobian does not depend on where
+        # the features are (eqs. 13-14: translation columns are m/s): J and the gain are computed once.
+        constant_J = jacobian.constant
         K0 = law.gain(J0) if constant_J else None
 
         queue: deque = deque([np.zeros(len(dofs))] * c.latency_frames)
@@ -186,7 +185,7 @@ class Master:
                         J = J0
                         u = limit_velocity(-(K0 @ e_db.ravel()), law.v_max)
                     else:
-                        J = stage_jacobian(x, o_model, np.array(state.x_enc, dtype=float), dofs=dofs)
+                        J = jacobian(x, np.array(state.x_enc, dtype=float))
                         u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
                     queue.append(u)
                     u_apply = queue.popleft()
@@ -214,8 +213,11 @@ class Master:
         timings["loop_s"] = loop_s  # wall time of the per-frame loop (setup and post-processing excluded)
         if focus is not None:
             timings["focus"] = focus.median_cost_s()
+        if status != "ok" and sc.controller.jacobian == "model" and (o.camera_rotation_rad or o.camera_flip != "none"):
+            message += f"; {components.mount_sentence(o)}"
         return Run(sc, status, message, rec.vision_series(true_px), rec.stage_series(), x_d, step_vec, offset,
-                   part_pts, o, timings, focus=None if focus is None else focus.series())
+                   part_pts, o, timings, focus=None if focus is None else focus.series(),
+                   notes=tuple(getattr(self.stage, "notes", ())))
 
 
 def run_scenario(scenario: Scenario, progress: bool = False) -> Run:

@@ -67,6 +67,7 @@ class Run:
     optics : the microscope configuration the pixels refer to.
     timings_s : median seconds per frame of each part, and ``loop_s`` for the whole frame loop.
     focus : the focus servo's record (:class:`microservo.cosim.loop.focus_loop.FocusSeries`), or None.
+    notes : what the stage's mapping found worth saying once (a unit taken as SI, ...).
     """
 
     scenario: Scenario
@@ -81,6 +82,7 @@ class Run:
     optics: Optics
     timings_s: dict = field(default_factory=dict)
     focus: object = None
+    notes: tuple = ()
 
     def true_features_at_stage_rate(self) -> np.ndarray:
         """(N, M, 2) true pixel positions of the features at every stage-rate sample."""

@@ -63,6 +63,7 @@ def summarize(run: Run) -> dict:
         "final_true_position_um": (run.stage.x_true[-1, :2] * 1e6).tolist(),
         "frames": int(len(v.t_s)),
         "simulated_s": float(v.t_s[-1]) if len(v.t_s) else 0.0,
+        "notes": list(run.notes),
     }
     if run.focus is not None:
         out["focus"] = focus_summary(run)
