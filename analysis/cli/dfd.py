@@ -4,6 +4,10 @@
 scenario's ``[dfd]`` section, :func:`microservo.cosim.experiments.dfd.run_dfd_scenario`)
 and, since the scene's height map is known, also writes the error against the truth.
 
+With ``--mm`` the stack is an MDA z-stack on a simulated Micro-Manager core
+(:func:`microservo.cosim.mm.experiments.run_dfd_mm`), which also leaves DIR/mda.ome.tiff and
+DIR/z_um.txt for ``--stack``.
+
 ``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a
 multi-page TIFF (frames in file-name order), assigns each frame its stage z (``k S``,
 or one value per frame from ``--z-list``; frames are then put in increasing z), and
@@ -35,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with SCENARIO: override a key, e.g. --set dfd.measure=tenengrad (repeatable)")
     p.add_argument("--save-stack", action="store_true",
                    help="with SCENARIO: also write DIR/stack.tif and DIR/z_um.txt (readable by --stack/--z-list)")
+    p.add_argument("--mm", action="store_true",
+                   help="with SCENARIO: acquire the stack as an MDA z-stack on a simulated Micro-Manager core "
+                        "(writes DIR/mda.ome.tiff and DIR/z_um.txt too); needs microservo[mm]")
     p.add_argument("--stack", metavar="PATH", help="folder of images or multi-page TIFF, one frame per z")
     p.add_argument("--z-step-um", type=float, metavar="S",
                    help="stage step between frames, µm (frame k at z = k S)")
@@ -101,9 +108,15 @@ def handle_scenario(args) -> int:
     for opt in ("z_list", "min_contrast"):
         if getattr(args, opt) is not None:
             raise InputError(f"--{opt.replace('_', '-')}: applies to --stack only")
+    run = run_dfd_scenario
+    if args.mm:
+        from microservo.cosim.mm.extra import load
+
+        load("microservo dfd --mm")
+        from microservo.cosim.mm.experiments import run_dfd_mm as run
     scenario = options.load_scenario(args)
     options.prepare_out(args.out)
-    summary = run_dfd_scenario(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
+    summary = run(scenario, args.out, save_stack=args.save_stack, progress=sys.stderr.isatty())
     d, t = summary["depth_um"], summary["truth"]
     rows = [["scenario", f"{args.scenario}: {summary['scene']} at {summary['objective']}, seed {summary['seed']}"],
             ["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
@@ -138,8 +151,8 @@ def handle(args) -> int:
         raise InputError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
     if args.scenario:
         return handle_scenario(args)
-    if args.overrides or args.save_stack:
-        raise InputError("--set and --save-stack apply to a SCENARIO.toml only")
+    if args.overrides or args.save_stack or args.mm:
+        raise InputError("--set, --save-stack and --mm apply to a SCENARIO.toml only")
     if not args.stack:
         raise InputError("dfd: give a scenario (SCENARIO.toml, acquired in co-simulation) or a focal stack with "
                         "--stack PATH (a folder of images or a multi-page TIFF)")

@@ -108,8 +108,12 @@ def depth_accuracy(dm, truth_m, delta_m: float) -> dict:
                        "height map: z = focus_z - h"}
 
 
-def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: bool = False) -> dict:
+def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: bool = False, acquire=None,
+                     source: str = "co-simulation") -> dict:
     """``microservo dfd SCENARIO.toml``: acquire, map, compare with the truth, write the files.
+
+    ``acquire(scenario, progress=...) -> (stack, truth_m, optics)`` replaces
+    :func:`acquire_scenario_stack` (e.g. a Micro-Manager MDA); ``source`` names it in summary.json.
 
     Writes ``depth_um.npy``, ``depth.png``, ``summary.json`` (:func:`microservo.cosim.vision.depth.write_depth_outputs`,
     with a ``"truth"`` block), ``truth_um.npy`` (the true stage z of best focus, µm relative to
@@ -119,7 +123,7 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
     """
     start = time.perf_counter()
     d = scenario.dfd
-    stack, truth, optics = acquire_scenario_stack(scenario, progress=progress)
+    stack, truth, optics = (acquire or acquire_scenario_stack)(scenario, progress=progress)
     t_acq = time.perf_counter() - start
     dm = depth_from_stack(stack.frames, stack.z_encoder_m, optics=optics, method=d.measure,
                           interpolation=d.interpolation, window_px=d.window_px)
@@ -140,7 +144,7 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
     step_m = float(np.median(np.diff(stack.meta["z_requested_m"])))  # the commanded step (encoder z is quantized)
     summary = write_depth_outputs(
         dm, out, method=d.measure, window_px=d.window_px, step_m=step_m, seed=scenario.run.seed,
-        extra={"source": "co-simulation", "objective": scenario.optics.objective, "scene": scenario.scene.name,
+        extra={"source": source, "objective": scenario.optics.objective, "scene": scenario.scene.name,
                "border_px": d.window_px // 2, "depth_of_field_um": optics.depth_of_field_m * 1e6,
                "in_focus_range_um": [float((truth.min() - z0) * 1e6), float((truth.max() - z0) * 1e6)],
                "z_encoder_um": (stack.z_encoder_m * 1e6).tolist(), "truth": acc,
