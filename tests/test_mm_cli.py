@@ -1,6 +1,7 @@
 """``microservo mm-core`` (instructions, or an interactive session that never waits on a terminal) and
-``servo-mm``'s safety options."""
+``servo-mm``'s safety options, and a turned camera: refused on the model map, servoed on the calibrated one."""
 import csv
+import json
 import subprocess
 import sys
 
@@ -47,3 +48,16 @@ def test_servo_mm_dry_run_sends_nothing_and_a_bad_travel_option_is_refused(tmp_p
     assert len(rows) == 4 and {r["sent"] for r in rows} == {"0"}
     assert main(["servo-mm", "--out", str(tmp_path / "t"), "--travel-um=-10,10,-10,10"]) == 1  # refused: exit 1
     assert main(["servo-mm", "--out", str(tmp_path / "b"), "--travel-um", "10,-10,0"]) == 2
+
+
+def test_servo_mm_of_a_turned_camera_refuses_the_model_map_and_runs_on_the_calibrated_one(tmp_path, capsys):
+    turned = ["--set", "camera.rotation_deg=90", "--set", "run.duration_s=0.3"]
+    assert main(["servo-mm", "--out", str(tmp_path / "model"), *turned]) == 2  # the preflight: unstable, and why
+    assert "camera is rotated 90 deg" in capsys.readouterr().err
+    assert main(["servo-mm", "--out", str(tmp_path / "forced"), "--allow-unstable", *turned]) == 1
+    assert "controller.jacobian = 'model' does not know it" in capsys.readouterr().out
+    assert main(["calibrate", "--mm", "--out", str(tmp_path / "cal"), *turned]) == 0
+    cal = tmp_path / "cal" / "calibration.json"
+    assert main(["servo-mm", "--out", str(tmp_path / "cal_run"), *turned, "--set", "controller.jacobian=calibrated",
+                 "--set", f"controller.calibration={cal}"]) == 0
+    assert json.loads((tmp_path / "cal_run" / "summary.json").read_text())["status"] == "ok"

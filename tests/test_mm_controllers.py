@@ -1,5 +1,6 @@
-"""The controllers on a Micro-Manager core (the simulated one): the visual servo against the native master, the
-safety layer, calibration of the pixel size and a 90° camera, the software autofocus, and an MDA focal stack
+"""The controllers on a Micro-Manager core (the simulated one): the visual servo against the native master (a
+camera turned 90° too, with the model map and with the map `calibrate --mm` fitted), the safety layer,
+calibration of the pixel size and of turned and mirrored cameras, the software autofocus, and an MDA focal stack
 against the native one. Seeded, so every number is reproducible."""
 import json
 
@@ -13,6 +14,7 @@ if not available():
 
 from microservo.analysis.cli import main  # noqa: E402
 from microservo.controllers.calibration import describe  # noqa: E402
+from microservo.cosim import components  # noqa: E402
 from microservo.cosim import scenario as sc_mod  # noqa: E402
 from microservo.cosim.experiments.dfd import run_dfd_scenario  # noqa: E402
 from microservo.cosim.loop.master import run_scenario  # noqa: E402
@@ -49,6 +51,62 @@ def test_the_50px_step_at_100x_settles_within_one_frame_of_the_native_master(see
     lat = mm.summary["micromanager"]["latency"]
     assert lat["median_frames"] == pytest.approx(1.0) and lat["late_frames"] == 0  # each move ends within T
     assert mm.summary["frames"] == native.vision.t_s.size == 31
+
+
+@pytest.fixture(scope="module")
+def calibration_90(tmp_path_factory):
+    """calibration.json of a camera turned 90°, written by `microservo calibrate --mm`."""
+    out = tmp_path_factory.mktemp("cal90")
+    assert main(["calibrate", "--mm", "--set", "camera.rotation_deg=90", "--out", str(out)]) == 0
+    return out / "calibration.json"
+
+
+def test_a_90_degree_camera_on_the_calibrated_map_settles_within_one_frame_of_the_native_master(calibration_90):
+    sc = sc_mod.load(None, ["camera.rotation_deg=90", "controller.jacobian=calibrated",
+                            f"controller.calibration={calibration_90}"])
+    native = run_scenario(sc)
+    mm = run_servo_mm(sc)
+    assert native.status == "ok" and mm.run.status == "ok", mm.run.message
+    s_native = step_metrics(native.vision.t_s, native.vision.error_px, native.step_vector_px, 1.0).settling_time_s
+    s_mm = mm.summary["settling_time_s"]
+    assert abs(s_mm - s_native) <= T + 1e-9, (s_mm, s_native)
+    assert s_mm <= 0.1 + T + 1e-9 and mm.summary["overshoot_pct"] <= 5.0
+    np.testing.assert_allclose(mm.run.desired_px, native.desired_px, atol=1e-9)
+    # the map the servo used is the calibration's (90° off the model), not the core's true affine
+    J = np.array(mm.summary["micromanager"]["image_map_px_per_um"])
+    np.testing.assert_allclose(J, json.loads(calibration_90.read_text())["matrix_px_per_um"], rtol=1e-12)
+    # the ground truth is the projection with the mount: the tracker measures it (within 0.2 px) ...
+    v = mm.run.vision
+    assert np.max(np.abs(v.features_px - v.true_features_px)) <= 0.2
+    # ... and the features really ended within the deadband (1 px) of x_D
+    assert np.max(np.abs(v.true_features_px[-1] - mm.run.desired_px)) <= 1.0
+    # this camera sees +Y as +column: the 50 px step is 43.75 µm along the stage's +Y
+    moved_um = (mm.run.stage.x_true[-1, :2] - mm.run.stage.x_true[0, :2]) * 1e6
+    assert moved_um == pytest.approx([0.0, 43.75], abs=0.875)
+
+
+def test_servo_core_on_any_core_servos_on_the_scenarios_calibration_not_the_cores_affine(calibration_90):
+    sc = sc_mod.load(None, ["camera.rotation_deg=90", "controller.jacobian=calibrated",
+                            f"controller.calibration={calibration_90}"])
+    with sim_core(sc) as core:
+        # a rig's preset still saying "unturned camera": the servo must not believe it
+        core.setPixelSizeAffine(core.getCurrentPixelSizeConfig(), [-0.875, 0.0, 0.0, 0.0, 0.875, 0.0])
+        rec = servo_core(core, sc)
+    assert rec.status == "ok", rec.message
+    np.testing.assert_allclose(rec.image_map_px_per_m * 1e-6, json.loads(calibration_90.read_text())["matrix_px_per_um"],
+                               rtol=1e-12)
+    assert np.max(np.abs(rec.error_px[-1])) <= 1.0  # within the deadband of x_D
+
+
+def test_a_90_degree_camera_on_the_model_map_fails_as_natively_and_says_why():
+    sc = sc_mod.load(None, ["camera.rotation_deg=90"])
+    native = run_scenario(sc)
+    mm = run_servo_mm(sc)
+    assert mm.run.status in ("lost", "diverged") and mm.run.status == native.status, mm.run.message
+    sentence = components.mount_sentence(mm.run.optics)
+    assert "rotated 90 deg" in sentence and mm.run.message.endswith(sentence) and native.message.endswith(sentence)
+    assert mm.summary["status"] == mm.run.status and mm.summary["message"] == mm.run.message
+    assert len(mm.run.vision.t_s) <= 3  # the wrong map moves the features away at once
 
 
 def test_servo_mm_writes_what_run_writes(tmp_path):
@@ -137,17 +195,20 @@ def test_the_safety_layer_on_its_own():
 # ------------------------------------------------------------------------------ calibration
 
 
-@pytest.mark.parametrize("rotation_deg", [0, 90])
-def test_calibration_through_the_core_recovers_the_pixel_size_and_the_camera_rotation(rotation_deg):
-    sc = sc_mod.load(None, [f"camera.rotation_deg={rotation_deg}"])
+@pytest.mark.parametrize("rotation_deg, flip, turned_deg", [(0, "none", 0.0), (90, "none", 90.0), (30, "none", 30.0),
+                                                        (30, "vertical", -30.0)])
+def test_calibration_through_the_core_recovers_the_pixel_size_and_the_camera_mount(rotation_deg, flip, turned_deg):
+    """The camera model renders the mount (any angle, a flip); the fit finds it from the frames."""
+    sc = sc_mod.load(None, [f"camera.rotation_deg={rotation_deg}", f"camera.flip={flip}"])
     rec = calibrate_mm(sc)
     with sim_core(sc, start_jitter=False) as core:
         scope = core.microscope
         truth = describe(scope.image_map_px_per_m, model_image_map(scope.optics))
-    assert abs(truth["rotation_deg"]) == pytest.approx(rotation_deg, abs=1e-9)  # the camera is turned by 90°
+    # the true map is the model's turned by the mount (a vertical flip and +30° read as flipped at -30°)
+    assert truth["rotation_deg"] == pytest.approx(turned_deg, abs=1e-9) and truth["flipped"] is (flip != "none")
     assert rec["pixel_size_um"] == pytest.approx([0.875, 0.875], rel=0.01)  # 100X: 87.5 µm / 100
-    assert rec["rotation_deg"] == pytest.approx(truth["rotation_deg"], abs=0.1)
-    assert rec["flipped"] is False and abs(rec["shear_deg"]) < 0.1
+    assert rec["rotation_deg"] == pytest.approx(turned_deg, abs=0.5)
+    assert rec["flipped"] is truth["flipped"] and abs(rec["shear_deg"]) < 0.1
     np.testing.assert_allclose(rec["affine_um_per_px"], rec["true_affine_um_per_px"], atol=0.01 * 0.875)
 
 
@@ -161,11 +222,11 @@ def test_calibration_applies_the_fitted_affine_to_the_core():
         assert core.getXYPosition() == pytest.approx((0.0, 0.0), abs=SETTLE_UM)  # the moves end at the start
 
 
-def test_calibrate_command_through_the_core_writes_calibration_json(tmp_path):
-    assert main(["calibrate", "--mm", "--set", "camera.rotation_deg=90", "--out", str(tmp_path)]) == 0
-    rec = json.loads((tmp_path / "calibration.json").read_text())
-    assert abs(rec["rotation_deg"]) == pytest.approx(90.0, abs=0.1) and rec["format"] == 1
-    assert (tmp_path / "calibration.png").stat().st_size > 0
+def test_calibrate_command_through_the_core_writes_calibration_json(calibration_90):
+    rec = json.loads(calibration_90.read_text())
+    assert rec["rotation_deg"] == pytest.approx(90.0, abs=0.5) and rec["format"] == 1
+    assert rec["true_affine_um_per_px"] == [0.0, -0.875, 0.0, -0.875, 0.0, 0.0]  # +X moves features to +row, +Y to +column
+    assert (calibration_90.parent / "calibration.png").stat().st_size > 0
 
 
 # ------------------------------------------------------------------------------ focus

@@ -87,7 +87,7 @@ def test_pixel_size_and_affine_follow_the_objective(objective, pixel_um):
         assert core.getPixelSizeAffine() == pytest.approx((-pixel_um, 0, 0, 0, pixel_um, 0), abs=1e-12)
 
 
-@pytest.mark.parametrize("rotation_deg", [0, 90])
+@pytest.mark.parametrize("rotation_deg", [0, 90, 30])
 def test_affine_convention_in_images(rotation_deg):
     """Moving the stage by A (dx, dy) shifts the image content by (-dx, -dy) pixels (Micro-Manager's convention)."""
     sc = sc_mod.load(None, NOISELESS + [f"camera.rotation_deg={rotation_deg}"])

@@ -3,8 +3,9 @@
 ``mm-core [SCENARIO.toml]`` opens a simulated core for an interactive Python session
 (``core`` bound), or with ``--print`` (or when stdin is not a terminal) prints how to get
 one in Python. ``servo-mm [SCENARIO.toml] --out DIR`` runs the scenario's step through
-the core with the Micro-Manager visual servo and writes what ``microservo run`` writes,
-plus commands.csv. Both need the extra ``microservo[mm]`` and say so without it.
+the core with the Micro-Manager visual servo, on the controller's map as ``microservo run``
+(``controller.jacobian``), and writes what ``microservo run`` writes, plus commands.csv.
+Both need the extra ``microservo[mm]`` and say so without it.
 """
 from __future__ import annotations
 
@@ -34,9 +35,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("servo-mm", help="run a scenario through a simulated Micro-Manager core",
                        description="Run the scenario's step (default the paper's 50 px step at 100X) with the visual "
                                    "servo on a simulated Micro-Manager core: frames by snapImage/getImage, commands "
-                                   "as relative XY moves through the safety layer. Writes what `microservo run` "
-                                   "writes (summary.json with a 'micromanager' block, vision.csv, stage.csv, "
-                                   "scenario.toml, step_response.png) and commands.csv. Exit 1 if it had to stop. "
+                                   "as relative XY moves through the safety layer, on the controller's map "
+                                   "(controller.jacobian: 'model', or 'calibrated' with the calibration.json of "
+                                   "`microservo calibrate --mm` for a turned or mirrored camera). Writes what "
+                                   "`microservo run` writes (summary.json with a 'micromanager' block, vision.csv, "
+                                   "stage.csv, scenario.toml, step_response.png) and commands.csv. Exit 1 if it had "
+                                   "to stop. "
                                    "Needs microservo[mm].")
     options.add_scenario(s)
     options.add_out(s)

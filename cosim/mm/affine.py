@@ -32,11 +32,13 @@ def _clean(v: float) -> float:
 
 
 def affine_from_image_map(J_px_per_m) -> tuple[float, ...]:
-    """The affine ``(a, b, 0, c, d, 0)`` (µm/px, 12 significant digits) of the image map ``J`` (px/m, 2 × 2)."""
+    """The affine ``(a, b, 0, c, d, 0)`` (µm/px, 12 significant digits; an entry below 10⁻¹² of the
+    largest, such as cos 90°'s rounding, is 0) of the image map ``J`` (px/m, 2 × 2)."""
     J = np.asarray(J_px_per_m, dtype=float)
     if J.shape != (2, 2) or not np.all(np.isfinite(J)) or abs(np.linalg.det(J)) <= 1e-12 * float(np.abs(J).max()) ** 2:
         raise InputError(f"image map {J.tolist()}: must be a finite, invertible 2 x 2 matrix in px/m")
     A = -np.linalg.inv(J) * 1e6
+    A[np.abs(A) < 1e-12 * float(np.abs(A).max())] = 0.0
     return (_clean(A[0, 0]), _clean(A[0, 1]), 0.0, _clean(A[1, 0]), _clean(A[1, 1]), 0.0)
 
 

@@ -4,7 +4,11 @@ Each builds the scenario's co-simulated microscope as a core (:func:`microservo.
 runs the controller of this package on it exactly as on a rig's core, and writes what the
 native command writes, the simulation's ground truth included:
 
-* :func:`run_servo_mm`: :func:`microservo.cosim.mm.servo.servo_core`; the frame rows and
+* :func:`run_servo_mm`: :func:`microservo.cosim.mm.servo.servo_core` with the native
+  master's controller map (:func:`microservo.cosim.mm.servo.controller_image_map`:
+  ``controller.jacobian``, so a turned or mirrored camera servoed with the model map fails
+  as it does natively, and the message says why); the ground truth is the projection with
+  the camera's mount at the poses the frames were rendered at. The frame rows and
   the stage FMU's record become a :class:`microservo.cosim.loop.record.Run`, so
   summary.json, vision.csv, stage.csv, scenario.toml and step_response.png are those of
   ``microservo run``. summary.json gains a ``"micromanager"`` block (the measured
@@ -18,13 +22,15 @@ native command writes, the simulation's ground truth included:
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
 import numpy as np
 
 from microservo.controllers.jacobian import stage_jacobian
-from microservo.controllers.projection import image_centre_px
+from microservo.controllers.projection import image_centre_px, is_mounted
+from microservo.cosim import components
 from microservo.cosim.experiments.calibration import CALIBRATED_DOFS
 from microservo.cosim.experiments.dfd import run_dfd_scenario, stack_z_positions, truth_stage_z
 from microservo.cosim.loop.record import Run, VisionSeries
@@ -32,7 +38,7 @@ from microservo.cosim.mm.calibration import calibrate_core
 from microservo.cosim.mm.core import sim_core
 from microservo.cosim.mm.extra import installed_versions
 from microservo.cosim.mm.focal_stack import mda_z_stack
-from microservo.cosim.mm.servo import ServoRecord, servo_core
+from microservo.cosim.mm.servo import ServoRecord, controller_image_map, servo_core
 from microservo.cosim.output.files import atomic_write_text, write_csv, write_json
 from microservo.cosim.output.run import RunResult, summarize, timings, write_run
 from microservo.errors import InputError
@@ -78,12 +84,11 @@ def run_servo_mm(scenario, out_dir=None, *, limits=None, plots: bool = True, pro
     start = time.perf_counter()
     with sim_core(scenario, start_jitter=True, record_stage=True) as core:
         scope = core.microscope
-        if scope.mount is not None:
-            raise InputError(f"camera.rotation_deg = {scenario.camera.rotation_deg!r} / camera.flip = "
-                             f"{scenario.camera.flip!r}: the simulated Micro-Manager camera turns the image, but this "
-                             "camera model cannot give servo-mm its ground truth for a turned camera; calibrate "
-                             "--mm works, servo-mm needs a square camera here")
-        rec = servo_core(core, scenario, limits=limits, progress=progress)
+        o = scope.optics
+        rec = servo_core(core, scenario, limits=limits, image_map_px_per_m=controller_image_map(scenario, o),
+                         progress=progress)
+        if rec.status != "ok" and scenario.controller.jacobian == "model" and is_mounted(**o.mount):
+            rec = dataclasses.replace(rec, message=f"{rec.message}; {components.mount_sentence(o)}")
         run = run_from_record(rec, scope, scenario)
         mm = micromanager_summary(rec, core)
     timing = timings(run, wall_time_s=time.perf_counter() - start)
@@ -97,7 +102,7 @@ def run_servo_mm(scenario, out_dir=None, *, limits=None, plots: bool = True, pro
 
 def model_image_map(optics) -> np.ndarray:
     """The datasheet's image map (px/m, 2 × 2): the optics with the camera square on the stage."""
-    model = optics.without_mount() if hasattr(optics, "without_mount") else optics
+    model = optics.without_mount()
     centre = np.array([image_centre_px(model.image_size)])
     return stage_jacobian(centre, model, np.zeros(4), dofs=CALIBRATED_DOFS)
 
@@ -130,8 +135,6 @@ def acquire_stack_mm(scenario, *, output=None, progress: bool = False):
                              f"{o.image_size[1]} px image")
         cam = scope.camera
         truth = truth_stage_z(cam.optics, scope.scene, (0.0, 0.0, 0.0, 0.0), cam.focus_z_m)
-        if scope.mount is not None:
-            truth = truth[scope.mount_index]
         z_m = stack_z_positions(scenario, o, truth)
         stack = mda_z_stack(core, z_m * 1e6, output=output)
     return stack, truth, o

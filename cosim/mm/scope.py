@@ -14,15 +14,13 @@ What the devices call, in µm and simulated seconds (SI inside):
   (thermal growth included; ``start_jitter`` adds the master's seeded placement offset of
   the part). The n-th frame read has noise index n, as the master's frame n. A frame's
   timestamp is its slot time ``k T``.
-* **Pixel size and affine** follow from the objective and the camera's mounting
-  (:mod:`microservo.cosim.mm.affine`): the image map is the stage Jacobian's translation
-  columns, with the mount.
-
-A camera model that does not render the mount itself (``Optics`` without
-``camera_rotation_rad``) gets the scenario's ``camera.rotation_deg`` (multiples of 90°)
-and ``camera.flip`` applied here, on a square render, with the mount convention of
-:mod:`microservo.controllers.projection`: in pixel offsets from the image centre
-``p_mounted = F R p``, ``R`` the rotation from +column towards +row, ``F`` the flip.
+* **The camera's mount.** The camera model renders the scenario's ``camera.rotation_deg``
+  (any angle) and ``camera.flip`` itself (``Optics.mount``), so the frames, the true
+  feature pixels (:meth:`~SimMicroscope.true_pixels`) and the part points seen at a pixel
+  (:meth:`~SimMicroscope.part_points_m`) are all the projection with the mount.
+* **Pixel size and affine** follow from the objective and the camera's mount
+  (:mod:`microservo.cosim.mm.affine`): the image map is the true stage Jacobian's
+  translation columns (eqs. 5, 6, the mount included).
 
 Every method takes one re-entrant lock: the core calls devices from its MDA, sequence and
 ``waitForSystem`` threads.
@@ -52,48 +50,6 @@ def start_offset_m(scenario: Scenario, optics) -> np.ndarray:
     """The part's seeded placement offset (m, (2,)): the master's draw from ``run.seed``."""
     rng = np.random.default_rng([scenario.run.seed, 0x5E])
     return rng.uniform(-1.0, 1.0, 2) * scenario.run.start_jitter_px * np.asarray(optics.object_pixel_m)
-
-
-def renders_mount(optics) -> bool:
-    """True when the camera model renders the camera's mount itself (``Optics.camera_rotation_rad``)."""
-    return hasattr(optics, "camera_rotation_rad")
-
-
-def device_mount(scenario: Scenario, optics) -> np.ndarray | None:
-    """The mount matrix ``F R`` (2 × 2 integers, pixel offsets) the devices apply, or None.
-
-    None when the camera model renders the mount itself, or there is none. Otherwise the
-    scenario's ``camera.rotation_deg`` must be a multiple of 90° (the turned frame is then
-    exact pixels of a square render).
-    """
-    cam = scenario.camera
-    rot, flip = float(getattr(cam, "rotation_deg", 0.0)), getattr(cam, "flip", "none")
-    if renders_mount(optics) or (rot == 0.0 and flip == "none"):
-        return None
-    quarters = rot / 90.0
-    if not quarters.is_integer():
-        raise InputError(f"camera.rotation_deg = {rot!r}: this camera model turns images in its simulated "
-                         "Micro-Manager camera only, by multiples of 90°; allowed: 0, 90, 180, 270, ...")
-    c, s = round(math.cos(math.radians(rot))), round(math.sin(math.radians(rot)))
-    M = np.array([[c, -s], [s, c]], dtype=float)
-    if flip == "horizontal":
-        M[0] = -M[0]
-    elif flip == "vertical":
-        M[1] = -M[1]
-    return M
-
-
-def mount_indices(M: np.ndarray, image_size, side: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) into a ``side`` × ``side`` square render, centred, for each pixel of the
-    mounted ``image_size`` frame: ``p = M⁻¹ p_mounted`` in offsets from the centres."""
-    w, h = image_size
-    cols, rows = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-    dx, dy = cols - (w - 1) / 2.0, rows - (h - 1) / 2.0
-    Mi = np.linalg.inv(M)
-    c0 = (side - 1) / 2.0
-    sx = Mi[0, 0] * dx + Mi[0, 1] * dy + c0
-    sy = Mi[1, 0] * dx + Mi[1, 1] * dy + c0
-    return np.rint(sy).astype(np.intp), np.rint(sx).astype(np.intp)
 
 
 class _RecordingStage:
@@ -141,16 +97,8 @@ class SimMicroscope:
         self.scenario = scenario
         self.optics = components.build_optics(scenario)
         self.scene = components.build_scene(scenario)
-        self.mount = device_mount(scenario, self.optics)
+        self.camera = components.build_camera(scenario, self.optics, self.scene)
         w, h = self.optics.image_size
-        self.mount_index = None
-        if self.mount is None:
-            self.camera = components.build_camera(scenario, self.optics, self.scene)
-        else:
-            side = max(w, h)
-            square = dataclasses.replace(self.optics, image_size=(side, side))
-            self.camera = components.build_camera(scenario, square, self.scene)
-            self.mount_index = mount_indices(self.mount, (w, h), side)
         self.image_size = (int(w), int(h))
         self.frame_period_s = 1.0 / scenario.run.frame_rate_hz
         self.offset_m = start_offset_m(scenario, self.optics) if start_jitter else np.zeros(2)
@@ -175,8 +123,7 @@ class SimMicroscope:
     def image_map_px_per_m(self) -> np.ndarray:
         """The true image map ``J`` (px/m, 2 × 2, columns x, y): eqs. 5, 6 with the camera's mount."""
         centre = np.array([image_centre_px(self.optics.image_size)])
-        J = stage_jacobian(centre, self.optics, np.zeros(4), dofs=("x", "y"))
-        return J if self.mount is None else self.mount @ J
+        return stage_jacobian(centre, self.optics, np.zeros(4), dofs=("x", "y"))
 
     @property
     def bit_depth(self) -> int:
@@ -191,20 +138,12 @@ class SimMicroscope:
     def part_points_m(self, pixels, pose) -> np.ndarray:
         """The part points (m, (M, 2)) seen at ``pixels`` (this camera's frames) with the stage at ``pose``."""
         o = self.optics
-        p = np.asarray(pixels, dtype=float)
-        if self.mount is not None:
-            c = np.array(image_centre_px(o.image_size))
-            p = c + (p - c) @ np.linalg.inv(self.mount).T
-        return part_from_pixels(p, pose, o.magnification, o.pixel_pitch_m, o.image_size,
-                                **getattr(o, "mount", {}))
+        return part_from_pixels(np.asarray(pixels, dtype=float), pose, o.magnification, o.pixel_pitch_m,
+                                o.image_size, **o.mount)
 
     def true_pixels(self, part_points_m, poses) -> np.ndarray:
         """(N, M, 2) where the part points appear in this camera's frames at each of N poses."""
-        px = project_part_points_at_poses(part_points_m, poses, self.optics)
-        if self.mount is not None:
-            c = np.array(image_centre_px(self.optics.image_size))
-            px = c + (px - c) @ self.mount.T
-        return px
+        return project_part_points_at_poses(part_points_m, poses, self.optics)
 
     # ----------------------------------------------------------------- what the devices call
 
@@ -256,8 +195,6 @@ class SimMicroscope:
             pose[:2] += self.offset_m
             index = len(self.frames)
             frame = self.camera.render(pose, index)
-            if self.mount is not None:
-                frame = frame[self.mount_index]
             self.frames.append(FrameRecord(index, slot, slot * T, pose, np.array(state.x_enc, dtype=float)))
             return frame
 

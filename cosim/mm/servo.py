@@ -8,9 +8,12 @@ user's on a rig):
    last move;
 3. the safety layer stops on a lost feature or a diverging error;
 4. the eq. 17 command ``u(k) = -K (x(k) - x_D)`` from the deadbanded error, with the
-   image map of the core (``J = -A⁻¹``, A the core's pixel-size affine,
-   :mod:`microservo.cosim.mm.affine`) or a calibrated one, and the scenario's Q and
-   ``L = l J^T J``; ``controller.latency_frames`` delays it as in the master;
+   controller's image map J and the scenario's Q and ``L = l J^T J``;
+   ``controller.latency_frames`` delays it as in the master. J is the map the controller
+   believes, not the true one: given, or ``controller.jacobian = "calibrated"``'s
+   calibration.json, or else the core's (``J = -A⁻¹``, A the core's pixel-size affine,
+   :mod:`microservo.cosim.mm.affine`). :func:`controller_image_map` is the native
+   master's choice (:class:`microservo.cosim.components.ControllerJacobian`);
 5. Micro-Manager stages take positions: the command is sent as the relative XY move
    ``u T`` (eq. 15, T = 1 / ``run.frame_rate_hz``) through
    :class:`microservo.cosim.mm.safety.SafeStage`, which waits until the stage is there.
@@ -28,6 +31,7 @@ import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
 from microservo.controllers.law import limit_velocity
+from microservo.controllers.projection import image_centre_px
 from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.loop.master import step_region
@@ -108,6 +112,21 @@ def _xy_dofs(scenario) -> tuple:
     return dofs
 
 
+def controller_image_map(scenario, optics) -> np.ndarray:
+    """The controller's map of the native master as the XY stage's image map (px/m, 2 × 2, columns x, y).
+
+    :class:`microservo.cosim.components.ControllerJacobian` of ``scenario`` and ``optics``
+    (``controller.jacobian``: ``"model"``, the optics without the camera's mount, or
+    ``"calibrated"``, ``controller.calibration``'s map), its translation columns (eqs. 13, 14:
+    the same at every pixel and pose). A column of an axis not in ``controller.dofs`` is zero.
+    """
+    dofs = _xy_dofs(scenario)
+    centre = np.array([image_centre_px(optics.image_size)])
+    J = np.zeros((2, 2))
+    J[:, [XY_DOFS.index(d) for d in dofs]] = components.ControllerJacobian(scenario, optics)(centre, np.zeros(4))
+    return J
+
+
 def servo_core(core, scenario=None, *, limits: SafetyLimits | None = None, image_map_px_per_m=None,
                n_frames: int | None = None, progress: bool = False) -> ServoRecord:
     """Run the scenario's step (``[step]``, ``[features]``, ``[controller]``, ``run.frame_rate_hz``,
@@ -122,7 +141,8 @@ def servo_core(core, scenario=None, *, limits: SafetyLimits | None = None, image
     limits : SafetyLimits, optional
         Default: stop on a lost feature and beyond ``controller.diverge_px``, no travel limit.
     image_map_px_per_m : (2, 2), optional
-        The map J (px/m, columns x, y), e.g. a calibration's; default: from the core's affine.
+        The map J the law uses (px/m, columns x, y); default: with ``controller.jacobian =
+        "calibrated"`` the map of ``controller.calibration``, else the core's affine.
     n_frames : int, optional
         Frames to read; default ``run.duration_s * run.frame_rate_hz + 1``.
 
@@ -136,7 +156,10 @@ def servo_core(core, scenario=None, *, limits: SafetyLimits | None = None, image
     T = 1.0 / sc.run.frame_rate_hz
     n_frames = int(round(sc.run.duration_s * sc.run.frame_rate_hz)) + 1 if n_frames is None else int(n_frames)
     limits = SafetyLimits(diverge_px=c.diverge_px) if limits is None else limits
-    J = np.asarray(core_image_map(core) if image_map_px_per_m is None else image_map_px_per_m, dtype=float)
+    if image_map_px_per_m is None:
+        image_map_px_per_m = (controller_image_map(sc, components.build_optics(sc)) if c.jacobian == "calibrated"
+                              else core_image_map(core))
+    J = np.asarray(image_map_px_per_m, dtype=float)
     if J.shape != (2, 2):
         raise InputError(f"image_map_px_per_m: shape {J.shape}; a 2 x 2 map (px/m, columns x, y) is required")
     safe = SafeStage(core, limits)
