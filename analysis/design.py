@@ -452,6 +452,7 @@ def figures(design: DesignInputs, stage=None) -> dict:
     ideal = np.sort_complex(np.linalg.eigvals(np.eye(mats.J.shape[1]) - T * mats.K @ mats.J))
     return {
         "objective": design.objective,
+        "stage_params": {k: v for k, v in design.stage_params.items() if k not in ("dT_amp", "tau_thermal")},
         "q_per_px2": float(mats.Q[0, 0]) if np.allclose(mats.Q, mats.Q[0, 0] * np.eye(len(mats.Q))) else mats.Q.tolist(),
         "l": np.asarray(design.l, dtype=float).tolist(),
         "l_space": design.l_space,
@@ -567,7 +568,11 @@ def problems_of(f: dict, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
                 min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG) -> list[str]:
     """:func:`preflight`'s problem sentences from an already computed :func:`figures` dict."""
     problems = []
-    label = f"{f['objective']} (Q={f['q_per_px2']}, l={f['l']} ({f['l_space']}), latency {f['latency_frames']} frames)"
+    q = f["q_per_px2"] if not isinstance(f["q_per_px2"], list) else "(matrix)"
+    label = (f"{f['objective']} with controller.q = {q}, controller.l = {f['l']} ({f['l_space']} units), "
+             f"controller.latency_frames = {f['latency_frames']}")
+    if f.get("stage_params"):
+        label += ", " + ", ".join(f"stage.params.{k} = {v!r}" for k, v in sorted(f["stage_params"].items()))
     if not f["stable"]:
         problems.append(f"{label}: unstable, largest closed-loop pole |z| = {f['spectral_radius']:.4f} >= 1")
     for axis, m in f["margins_per_axis"].items():

@@ -31,6 +31,12 @@ from microservo.fmus.mapping import mapping_problems
 from microservo.fmus.parameters import parameter_defaults
 
 SCENES = ("electrostatic_column", "file_serration", "image")
+#: Frames in one run at most (duration x frame rate): the record is held in memory.
+MAX_FRAMES = 100_000
+#: The built-in stage's PID ticks per vision frame at least (the stage model holds the command a tick).
+MIN_TICKS_PER_FRAME = 4
+#: Z travel of a focal stack at most, µm.
+MAX_STACK_UM = 1e4
 #: ``optics.objective`` of an objective given by its own keys.
 CUSTOM_OBJECTIVE = "custom"
 #: The default Q of a custom objective: Table 1's gain at 100X and 500X (with ``l`` in image units
@@ -68,9 +74,10 @@ def _one_of(options):
     return check
 
 
-def _between(lo, hi):
+def _between(lo, hi, why: str = ""):
+    """``lo <= v <= hi`` (NaN fails); ``why`` says what the bounds are (appended to the message)."""
     def check(v):
-        return None if lo <= v <= hi else f"must be between {lo} and {hi}"
+        return None if lo <= v <= hi else f"must be between {lo:g} and {hi:g}" + (f" ({why})" if why else "")
     return check
 
 
@@ -83,43 +90,68 @@ def _dofs(v):
     return None
 
 
+def _number(v) -> bool:
+    """A finite int or float (not a bool, not beyond a float's range)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def _points(v):
+    if len(v) > 16:
+        return f"has {len(v)} points; the tracker follows at most 16 templates"
     for p in v:
-        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(c, (int, float)) for c in p)):
-            return "must be a list of [x_px, y_px] pairs"
+        if not (isinstance(p, list) and len(p) == 2 and all(_number(c) for c in p)):
+            return "must be a list of [x_px, y_px] pairs of finite numbers"
     return None
+
+
+#: Bounds of Q's entries, 1/px^2: beyond the top the eq. 17 solve is a deadbeat design in all but its rounding.
+Q_MAX = 1e9
+#: Bounds of l, s^2: the pole l/(T^2 q + l) is within rounding of 0 below and of 1 above for any frame rate.
+L_MIN, L_MAX = 1e-12, 1e6
 
 
 def _q(v):
     if v is None:
         return None
-    if isinstance(v, (int, float)):
-        return None if v >= 0 else "a scalar Q must be >= 0 (Q is positive semi-definite)"
-    if isinstance(v, list) and v and all(isinstance(r, (int, float)) for r in v):
-        return None if min(v) >= 0 else "a diagonal Q must have entries >= 0"
-    if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
-        return None  # full matrix: shape and definiteness are checked by the controller
-    return "must be a number, a list (diagonal) or a list of lists (full matrix)"
+    if _number(v):
+        return None if 0 <= v <= Q_MAX else f"a scalar Q must be in 0 .. {Q_MAX:g} (Q is positive semi-definite)"
+    if isinstance(v, list) and v and all(_number(r) for r in v):
+        return None if 0 <= min(v) and max(v) <= Q_MAX else f"a diagonal Q must have entries in 0 .. {Q_MAX:g}"
+    if isinstance(v, list) and v and all(isinstance(r, list) and r and all(_number(x) for x in r) for r in v):
+        if max(abs(x) for r in v for x in r) > Q_MAX:
+            return f"a full Q must have entries of magnitude <= {Q_MAX:g}"
+        return None  # square and definite: checked with the feature count (cross-checks) and by the controller
+    return "must be a finite number, a list (diagonal) or a list of lists (full matrix) of finite numbers"
 
 
 def _l(v):
-    if isinstance(v, (int, float)):
-        return None if v > 0 else "a scalar L must be > 0 (L is positive definite)"
-    if isinstance(v, list) and v and all(isinstance(r, (int, float)) for r in v):
-        return None if min(v) > 0 else "a diagonal L must have entries > 0"
-    return "must be a number or one number per controlled dof (image-space weight, L = l J^T J)"
+    if _number(v):
+        return None if L_MIN <= v <= L_MAX else f"a scalar l must be in {L_MIN:g} .. {L_MAX:g} (L is positive definite)"
+    if isinstance(v, list) and v and all(_number(r) for r in v):
+        return None if L_MIN <= min(v) and max(v) <= L_MAX else f"a diagonal l must have entries in {L_MIN:g} .. {L_MAX:g}"
+    return "must be a finite number or one finite number per controlled dof (image-space weight, L = l J^T J)"
 
 
 @dataclass(frozen=True)
 class RunSection:
-    seed: int = _f(1, "seed of every random draw in the run (noise, start jitter)", _non_negative)
+    seed: int = _f(1, "seed of every random draw in the run (noise, start jitter)",
+                   _between(0, 2 ** 63 - 1, "a 64-bit integer, as every result file records it"))
     duration_s: float = _f(1.0, "simulated time (at most one hour)", _between(1e-3, 3600.0), "s")
-    frame_rate_hz: float = _f(30.0, "vision frame rate; the servo loop is closed at this rate (paper: 30 Hz)", _positive, "Hz")
+    frame_rate_hz: float = _f(30.0, "vision frame rate; the servo loop is closed at this rate (paper: 30 Hz)",
+                              _between(0.1, 1000.0, "a camera's frame rate: a frame lasts 1/rate of stage time and the "
+                                                    "stage's PID must tick several times in it"), "Hz")
     render: str = _f("roi", "'full' renders whole frames; 'roi' renders only the tracker's windows (same pixels there)",
                      _one_of(("full", "roi")))
     stage_samples_per_frame: int = _f(10, "stage-rate samples recorded per vision frame (the PID runs at its own rate regardless)",
                                       _between(1, 1000))
-    start_jitter_px: float = _f(0.5, "seeded uniform offset of the start pose, +/- this many pixels per axis", _non_negative, "px")
+    start_jitter_px: float = _f(0.5, "seeded uniform offset of the start pose, +/- this many pixels per axis",
+                                _between(0.0, 100.0, "a placement uncertainty; more moves the part out of the frame"),
+                                "px")
 
 
 @dataclass(frozen=True)
@@ -145,14 +177,17 @@ class OpticsSection:
 class SceneSection:
     name: str = _f("electrostatic_column", "procedural scene, or 'image' for a user's texture", _one_of(SCENES))
     image: str = _f("", "with name = 'image': path of a PNG/TIFF texture (relative to the scenario file)")
-    pixel_size_um: float = _f(1.0, "with name = 'image': physical size of one texture pixel", _positive, "µm")
+    pixel_size_um: float = _f(1.0, "with name = 'image': physical size of one texture pixel",
+                              _between(1e-3, 1e4, "from a nanometre to a centimetre per texture pixel"), "µm")
     height_map: str = _f("", "with name = 'image': optional height-map image (grey 0..255 -> 0..height_scale_um)")
-    height_scale_um: float = _f(0.0, "with name = 'image': height of a white height-map pixel", _non_negative, "µm")
+    height_scale_um: float = _f(0.0, "with name = 'image': height of a white height-map pixel",
+                                _between(0.0, 1e4, "up to a centimetre of relief"), "µm")
 
 
 @dataclass(frozen=True)
 class FeaturesSection:
-    count: int = _f(5, "features chosen automatically when points_px is empty (paper: up to 5)", _between(1, 32))
+    count: int = _f(5, "features chosen automatically when points_px is empty (paper: up to 5)",
+                    _between(1, 16, "the tracker follows at most 16 templates"))
     points_px: list = _ff(list, "feature positions [[x, y], ...] in frame 0 (pixels, (0,0) = centre of top-left pixel); empty = automatic", _points, "px")
     template_px: int = _f(16, "SSD template size (paper: 16x16)", _between(4, 128), "px")
     search_radius_px: int = _f(8, "SSD search radius around the predicted position", _between(1, 128), "px")
@@ -174,15 +209,18 @@ class ControllerSection:
                       "one value for every objective (see README: the paper's units)", _l, "s^2")
     dofs: list = _ff(lambda: ["x", "y"], "stage degrees of freedom the visual servo drives", _dofs)
     latency_frames: int = _f(0, "whole frames between imaging and applying the command (0 = eq. 15's timing)", _between(0, 30), "frames")
-    deadband_px: float = _f(1.0, "tracker deadband: feature errors within this norm count as zero (Table 1's repeatability is 2 px wide)", _non_negative, "px")
+    deadband_px: float = _f(1.0, "tracker deadband: feature errors within this norm count as zero (Table 1's "
+                                 "repeatability is 2 px wide)", _between(0.0, 100.0, "a fraction of the frame"), "px")
     deadband_mode: str = _f("set", "'set': the deadband acts on the RMS error of the feature set (all or nothing); "
                                    "'feature': on each feature alone", _one_of(("set", "feature")))
-    v_max_mm_s: float = _f(10.0, "velocity limit of the servo command (scales the whole vector)", _positive, "mm/s")
+    v_max_mm_s: float = _f(10.0, "velocity limit of the servo command (scales the whole vector)",
+                           _between(1e-6, 1e4, "from a nanometre per second to ten metres per second"), "mm/s")
     jacobian: str = _f("model", "the image-to-stage map the controller uses: 'model' (from the optics, eqs. 5-14) or "
                                 "'calibrated' (from controller.calibration)", _one_of(JACOBIANS))
     calibration: str = _f("", "with jacobian = 'calibrated': calibration.json written by `microservo calibrate`, "
                               "relative to the scenario file")
-    diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')", _positive, "px")
+    diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')",
+                           _between(1e-3, 1e5, "more than any frame is wide"), "px")
 
 
 @dataclass(frozen=True)
@@ -199,14 +237,16 @@ class CameraSection:
                                   "by this angle, counter-clockwise as seen in the image", _between(-360.0, 360.0), "deg")
     flip: str = _f("none", "mirror of the image relative to the stage axes: 'none', 'horizontal' (columns reversed) "
                            "or 'vertical' (rows reversed)", _one_of(FLIPS))
-    read_noise_grey: float = _f(2.0, "read-noise standard deviation", _non_negative, "grey levels")
+    read_noise_grey: float = _f(2.0, "read-noise standard deviation, in grey levels of the camera's bit depth",
+                                _between(0.0, 65535.0, "at most the 16-bit full scale"), "grey levels")
     shot_noise: bool = _f(True, "add photon shot noise")
 
 
 @dataclass(frozen=True)
 class ThermalSection:
     dT_K: float = _f(0.0, "amplitude of the lead screws' temperature rise (0 = off)", _between(0.0, 100.0), "K")
-    tau_s: float = _f(60.0, "time constant of the temperature rise", _positive, "s")
+    tau_s: float = _f(60.0, "time constant of the temperature rise", _between(1e-3, 1e6, "a millisecond to 11 days"),
+                      "s")
     compare_encoder_only: bool = _f(True, "also run encoder-only positioning (no vision) and report its drift")
 
 
@@ -246,13 +286,13 @@ def _odd_window(v):
 
 
 def _auto_or(word, check):
-    """A key that is either the string ``word`` or a number passing ``check``."""
+    """A key that is either the string ``word`` or a finite number passing ``check``."""
     def chk(v):
         if v == word:
             return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            return f"must be {word!r} or a number"
-        return check(v)
+        if not _number(v):
+            return f"must be {word!r} or a finite number"
+        return check(float(v))
     return chk
 
 
@@ -276,10 +316,12 @@ class DfdSection:
     n_frames: int = _f(30, "frames in the focal stack", _between(3, 1000), "frames")
     step_um: Any = field(default="delta", metadata={
         "doc": "stage Z step between frames: 'delta' = the objective's depth of field (eq. 19; 8.6 µm at 100X) "
-               "or a number > 0", "check": _auto_or("delta", _positive), "unit": "µm", "any_type": True})
+               "or a number > 0", "check": _auto_or("delta", _between(1e-3, 1e3, "a nanometre to a millimetre")),
+        "unit": "µm", "any_type": True})
     z_start_um: Any = field(default="auto", metadata={
         "doc": "stage Z of the first frame: 'auto' centres the stack on the stage z at which the scene's "
-               "heights in view are in focus, or a number", "check": _auto_or("auto", _finite), "unit": "µm",
+               "heights in view are in focus, or a number",
+        "check": _auto_or("auto", _between(-1e5, 1e5, "within 10 cm of the start")), "unit": "µm",
         "any_type": True})
     measure: str = _f("fft", f"focus measure: {', '.join(METHODS)} (fft is the paper's)", _one_of(METHODS))
     interpolation: str = _f("gaussian", "peak of each pixel's focus curve: gaussian (Nayar & Nakagawa), parabolic, argmax",
@@ -292,10 +334,10 @@ class FocusSection:
     """The focus servo (section 5.3): Z servoed on the focus measure of one tracked feature
     (microservo.controllers.focus_servo.HillClimbFocus), beside the eq. 17 servo of X/Y."""
     enabled: bool = _f(False, "servo the stage's Z axis on the focus measure of one feature")
-    feature: int = _f(0, "index of the tracked feature whose window is brought into focus", _between(0, 31))
+    feature: int = _f(0, "index of the tracked feature whose window is brought into focus", _between(0, 15))
     start_defocus_um: float = _f(12.0, "the Z step: stage z at t = 0 minus the z at which the feature is in focus "
                                        "(the tracker must still find texture in frame 0: about 2 Δ at most)",
-                                 _between(-1e4, 1e4), "µm")
+                                 _between(-1e3, 1e3, "a millimetre; see also the cross-check against Δ"), "µm")
     method: str = _f("fft", "focus measure of the feature's window (microservo.cosim.vision.focus)",
                      _one_of(METHODS))
     window_px: int = _f(15, "side of the focus window centred on the tracked feature (odd)", _odd_window, "px")
@@ -363,9 +405,14 @@ def _type_ok(value, default, fieldname: str) -> str | None:
     if isinstance(default, bool):
         return None if isinstance(value, bool) else "must be true or false"
     if isinstance(default, int):
-        return None if isinstance(value, int) and not isinstance(value, bool) else "must be an integer"
+        if not isinstance(value, int) or isinstance(value, bool):
+            return "must be an integer"
+        return None if abs(value) < 2 ** 63 else "is too large (beyond a 64-bit integer)"
     if isinstance(default, float):
-        return None if isinstance(value, (int, float)) and not isinstance(value, bool) else "must be a number"
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return "must be a number"
+        return None if _number(value) or (isinstance(value, float) and not math.isinf(value)) else \
+            "must be a finite number"
     if isinstance(default, str):
         return None if isinstance(value, str) else "must be a string"
     if isinstance(default, list):
@@ -413,7 +460,7 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
                     err = "has the wrong type"
             if err:
                 unit = f" [{f.metadata['unit']}]" if f.metadata.get("unit") else ""
-                problems.append(f"{name}.{key} = {value!r}{unit}: {err}")
+                problems.append(f"{name}.{key} = {_show(value)}{unit}: {err}")
                 continue
             kwargs[key] = _coerce(value, default)
         if name == "stage" and "params" in kwargs:
@@ -426,16 +473,32 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
     return Scenario(**built, base_dir=str(base_dir))
 
 
-def _flatten_params(params: dict, prefix: str = "") -> dict:
+#: How deep ``stage.params`` tables may nest (``x.R`` is one level: TOML's dotted keys).
+MAX_PARAM_DEPTH = 4
+
+
+def _flatten_params(params: dict, prefix: str = "", depth: int = 0) -> dict:
     """``{x = {R = 1}}`` (what TOML makes of ``x.R = 1``) -> ``{"x.R": 1}``."""
     flat = {}
     for key, value in params.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict):
-            flat.update(_flatten_params(value, prefix=f"{name}."))
+            if depth >= MAX_PARAM_DEPTH:
+                raise ScenarioError([f"stage.params.{name}: nested more than {MAX_PARAM_DEPTH} levels; parameter "
+                                     "names are like x.mass"])
+            flat.update(_flatten_params(value, prefix=f"{name}.", depth=depth + 1))
         else:
             flat[name] = value
     return flat
+
+
+def _show(value, limit: int = 60) -> str:
+    """``repr(value)``, shortened for a message."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return "<a number with too many digits>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _stage_param_problems(params: dict) -> list[str]:
@@ -501,6 +564,24 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     out = _optics_problems(s, data.get("optics", {}))
     out += _stage_problems(s, base_dir)
     cam, run, step, ctrl = s["camera"], s["run"], s["step"], s["controller"]
+    frames = run.duration_s * run.frame_rate_hz
+    if frames > MAX_FRAMES:
+        out.append(f"run.duration_s = {run.duration_s!r} at run.frame_rate_hz = {run.frame_rate_hz!r}: {frames:.0f} "
+                   f"frames; a run holds at most {MAX_FRAMES} (shorten it or lower the rate)")
+    if not s["stage"].fmu:
+        pid = float(s["stage"].params.get("pid_rate_hz", parameter_defaults()["pid_rate_hz"]))
+        if _number(pid) and pid > 0 and pid / run.frame_rate_hz < MIN_TICKS_PER_FRAME:
+            out.append(f"run.frame_rate_hz = {run.frame_rate_hz!r}: the stage's PID (stage.params.pid_rate_hz = "
+                       f"{pid:g} Hz) must tick at least {MIN_TICKS_PER_FRAME} times per frame; allowed up to "
+                       f"{pid / MIN_TICKS_PER_FRAME:g} Hz")
+    full = 2 ** cam.bit_depth - 1
+    if cam.read_noise_grey > full:
+        out.append(f"camera.read_noise_grey = {cam.read_noise_grey!r}: more than the full scale of a "
+                   f"{cam.bit_depth}-bit camera ({full} grey levels)")
+    d = s["dfd"]
+    if d.step_um != "delta" and d.n_frames * float(d.step_um) > MAX_STACK_UM:
+        out.append(f"dfd.n_frames = {d.n_frames} x dfd.step_um = {d.step_um!r}: a stack of "
+                   f"{d.n_frames * float(d.step_um):g} µm; allowed at most {MAX_STACK_UM:g} µm of Z travel")
     if cam.exposure_s > 1.0 / run.frame_rate_hz:
         out.append(f"camera.exposure_s = {cam.exposure_s!r}: longer than a frame period (1 / run.frame_rate_hz = "
                    f"{1.0 / run.frame_rate_hz:.6g} s); allowed 0 .. one period")
@@ -565,6 +646,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except (ValueError, RecursionError):  # a number of thousands of digits, arrays nested thousands deep
+        raise ScenarioError([f"--set {key.strip()}: the value is not a number, string or list this key can "
+                             "hold (too many digits, or nested too deeply)"], "command line") from None
     return path, value
 
 
@@ -581,12 +665,18 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Scenario:
             text = p.read_text(encoding="utf-8")
         except FileNotFoundError:
             raise ScenarioError([f"file not found: {p}"], source) from None
+        except UnicodeDecodeError as exc:
+            raise ScenarioError([f"not a text file in UTF-8 (byte {exc.start}: {exc.reason}); TOML files are "
+                                 "UTF-8"], source) from None
         except OSError as exc:
             raise ScenarioError([f"cannot read {p}: {exc.strerror}"], source) from None
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ScenarioError([f"not valid TOML: {exc}"], source) from None
+        except (ValueError, RecursionError):
+            raise ScenarioError(["not a scenario: a number of thousands of digits, or arrays/tables nested "
+                                 "thousands deep"], source) from None
     for item in overrides:
         (sec, key), value = parse_override(item)
         data.setdefault(sec, {})

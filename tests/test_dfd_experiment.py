@@ -97,7 +97,7 @@ def test_bad_dfd_input_names_the_key(tmp_path, capsys):
 
     out = str(tmp_path / "x")
     err(["dfd", EXAMPLE, "--out", out, "--set", "dfd.n_frames=1"], "dfd.n_frames = 1 [frames]: must be between 3")
-    err(["dfd", EXAMPLE, "--out", out, "--set", "dfd.step_um=0"], "dfd.step_um = 0 [µm]: must be a finite number > 0")
+    err(["dfd", EXAMPLE, "--out", out, "--set", "dfd.step_um=0"], "dfd.step_um = 0 [µm]: must be between 0.001 and 1000")
     err(["dfd", EXAMPLE, "--out", out, "--set", "dfd.step_um=fine"], "dfd.step_um = 'fine' [µm]: must be 'delta'")
     err(["dfd", EXAMPLE, "--out", out, "--set", "dfd.window_px=8"], "dfd.window_px = 8 [px]: must be an odd")
     err(["dfd", EXAMPLE, "--out", out, "--set", "dfd.measure=laplace"], "dfd.measure = 'laplace'")

@@ -24,7 +24,7 @@ def test_all_problems_reported_with_key_value_and_allowed(tmp_path):
         sc.load(f)
     text = str(exc.value)
     assert len(exc.value.problems) == 6
-    assert "run.seed = -3" in text and ">= 0" in text
+    assert "run.seed = -3" in text and "must be between 0 and" in text
     assert "run.duraton_s: unknown key; did you mean run.duration_s?" in text
     assert "controller.latency_frames = 'one'" in text and "integer" in text
     assert "controller.l = 0" in text and "positive definite" in text

@@ -95,9 +95,14 @@ class Master:
         try:
             x0 = self.tracker.select(frame0, points=sc.features.points_px or None, n=sc.features.count, region=region)
         except TrackerError as exc:
-            if focus is None:
-                raise
-            raise focus.explain_selection(exc) from None
+            if focus is not None:
+                raise focus.explain_selection(exc) from None
+            key = "features.points_px" if sc.features.points_px else "features.count"
+            raise InputError(f"{key}: {exc}, in frame 0 of scene.name = {sc.scene.name!r} at "
+                             f"{self.optics.object_pixel_m[0] * 1e6:.4g} µm per pixel (optics.objective = "
+                             f"{sc.optics.objective!r}, camera.pixel_pitch_um = {sc.camera.pixel_pitch_um:g}); "
+                             "choose features on texture, or a scene, objective or pixel pitch that resolves "
+                             "it") from None
         outside = [i for i, p in enumerate(x0) if not (region[0] <= p[0] <= region[2] and region[1] <= p[1] <= region[3])]
         if outside:
             raise InputError(f"features.points_px: feature(s) {outside} would leave the frame during the step of "
