@@ -72,3 +72,11 @@ class FMUError(MicroservoError, RuntimeError):
 
 class AcquisitionError(MicroservoError, RuntimeError):
     """The stage did not settle at a requested position within the time allowed."""
+
+
+class MicroservoWarning(UserWarning):
+    """Something worth saying once that is not an error; the command line prints it as a note."""
+
+
+class CacheRepairedWarning(MicroservoWarning):
+    """A cached build failed its check and was rebuilt."""

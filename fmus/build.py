@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import fmpy
 
-from microservo.errors import BuildError, InputError
+from microservo.errors import BuildError, CacheRepairedWarning, InputError
 
 MODEL_IDENTIFIER = "StageServo"
 SRC_DIR = Path(__file__).resolve().parent / "src"
@@ -207,6 +208,43 @@ def source_hash(folder: SourceFolder, compiler: str | None = None) -> str:
     return h.hexdigest()[:16]
 
 
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _sidecar(fmu: Path) -> Path:
+    return fmu.with_name(fmu.name + ".sha256")
+
+
+def cache_problem(fmu: Path) -> str | None:
+    """What is wrong with a cached .fmu, or None: it must be a file whose SHA-256 is the one
+    written beside it when it was built (a truncated, emptied or replaced archive fails)."""
+    if not fmu.exists() and not fmu.is_symlink():
+        return "not built yet"
+    if not fmu.is_file():
+        return "is not a file"
+    side = _sidecar(fmu)
+    try:
+        expected = side.read_text(encoding="ascii").split()[0]
+    except (OSError, UnicodeDecodeError, IndexError):
+        return "has no checksum beside it"
+    if _sha256(fmu) != expected:
+        return "does not match its checksum (truncated or changed)"
+    return None
+
+
+def _remove(path: Path) -> None:
+    """Remove a file, a symlink or a folder at ``path`` (what a corrupt cache may have put there)."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
 def _atomic_copy(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
@@ -252,6 +290,11 @@ def _build_into(target: Path, folder: SourceFolder, compiler: str) -> None:
         fd, part = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
         os.close(fd)
         shutil.move(str(zpath), part)
+        digest = _sha256(Path(part))
+        fd, side = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".sha256", dir=target.parent)
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            f.write(f"{digest}  {target.name}\n")
+        os.replace(side, _sidecar(target))  # the checksum first: a reader that sees the archive can check it
         os.replace(part, target)
 
 
@@ -285,7 +328,12 @@ def build_from_sources(src_dir: str | os.PathLike, out: str | os.PathLike | None
     cdir = cache_dir()
     cdir.mkdir(parents=True, exist_ok=True)
     cached = cdir / f"{folder.model_identifier}-{source_hash(folder, compiler)}.fmu"
-    if force or not cached.is_file():
+    problem = None if force else cache_problem(cached)
+    if force or problem:
+        if problem and problem != "not built yet":
+            warnings.warn(f"the cached {cached.name} {problem}; rebuilt from its sources", CacheRepairedWarning,
+                          stacklevel=2)
+        _remove(cached)
         _build_into(cached, folder, compiler)
     if out is None:
         return cached

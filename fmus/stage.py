@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import ctypes
 import difflib
+import json
 import os
 import re
 import shutil
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -46,17 +48,45 @@ REAL_INPUTS = ("v_cmd", "x_target")
 REAL_OUTPUTS = ("x_true", "x_enc", "v", "following_error", "current")
 
 
+def _extracted_ok(target: Path, stamp: str) -> bool:
+    """The folder holds an extraction of the archive ``stamp`` names, every file whole (size and CRC-32
+    as the archive listed them: a truncated shared library would crash the process that loads it)."""
+    try:
+        record = json.loads((target / ".extracted").read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(record, dict) or record.get("archive") != stamp:
+        return False
+    try:
+        for name, (size, crc) in record["files"].items():
+            path = target / name
+            if path.stat().st_size != size or zlib.crc32(path.read_bytes()) != crc:
+                return False
+    except (OSError, KeyError, TypeError, ValueError):
+        return False
+    return True
+
+
 def _extract_once(fmu: Path) -> Path:
-    """Unzip ``fmu`` next to it into ``<stem>.d`` once (atomically); return the directory."""
+    """Unzip ``fmu`` next to it into ``<stem>.d`` once (atomically, checked on every use); return the directory.
+
+    Raises :class:`FMUError` when the archive is not a whole FMU (not a zip, no model description).
+    """
     target = fmu.with_suffix(".d")
     stamp = f"{fmu.stat().st_size}-{fmu.stat().st_mtime_ns}"
-    if (target / ".extracted").is_file() and (target / ".extracted").read_text() == stamp:
+    if _extracted_ok(target, stamp):
         return target
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
     try:
-        with zipfile.ZipFile(fmu) as zf:
-            zf.extractall(tmp)
-        (tmp / ".extracted").write_text(stamp)
+        try:
+            with zipfile.ZipFile(fmu) as zf:
+                zf.extractall(tmp)
+                files = {i.filename: [i.file_size, i.CRC] for i in zf.infolist() if not i.is_dir()}
+        except zipfile.BadZipFile as exc:
+            raise FMUError(f"{fmu}: not an FMU archive ({exc})") from None
+        if "modelDescription.xml" not in files:
+            raise FMUError(f"{fmu}: the archive has no modelDescription.xml")
+        (tmp / ".extracted").write_text(json.dumps({"archive": stamp, "files": files}))
         if target.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
             try:

@@ -21,10 +21,11 @@ import argparse
 import os
 import sys
 import traceback
+import warnings
 
 from microservo import __version__
 from microservo.analysis.cli import analyze, calibrate, check, dfd, fmu, mm, paper, report, run, track
-from microservo.errors import InputError, SetupError
+from microservo.errors import InputError, MicroservoWarning, SetupError
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
 #: The commands, in the order ``--help`` lists them.
@@ -51,8 +52,19 @@ def user_message(exc: BaseException) -> str | None:
     return None
 
 
+def _show_note(message, category, filename, lineno, file=None, line=None):
+    if issubclass(category, MicroservoWarning):
+        print(f"microservo: note: {message}", file=sys.stderr)
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (default ``sys.argv[1:]``), run the command, return its exit code."""
+    warnings.showwarning = _show_note
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
