@@ -30,8 +30,8 @@ linear (:mod:`microservo.analysis.stage_model` lists them). Four mechanisms can 
   fraction of a pixel the higher the magnification, a good part of the 1 px deadband at 500X.
 
 :func:`attribute` settles the question by experiment: it re-runs the scenario with
-each mechanism removed in turn (deadband 0; ``a_max`` 1000 m/s^2; limits lifted;
-10^7 counts/mm) and names the mechanisms whose removal alone brings the parted figure
+each mechanism removed in turn (deadband 0; ``a_max`` 660 m/s^2; limits lifted;
+8·10^6 counts/mm: the tops of the parameters' physical ranges) and names the mechanisms whose removal alone brings the parted figure
 back within its tolerance (else the one that closes most of the gap).
 Tolerances: settling time one vision period ``T`` (both are read on the frame grid, so
 agreement means the same frame or the next); overshoot the settling band as a
@@ -72,10 +72,10 @@ LIGHT_DAMPING = 0.3
 #: from the co-simulation (``{axis}`` expands to every controlled dof). SI in stage params.
 ABLATIONS: dict[str, dict] = {
     "deadband": {"controller": {"deadband_px": 0.0}},
-    "a_max slew": {"stage": {"{axis}.a_max": 1000.0}},
+    "a_max slew": {"stage": {"{axis}.a_max": 660.0}},
     "saturation": {"controller": {"v_max_mm_s": 1.0e4},
-                   "stage": {"{axis}.v_max": 10.0, "{axis}.i_max": 1.0e4, "{axis}.v_supply": 1.0e6}},
-    "encoder quantisation": {"stage": {"{axis}.counts_per_mm": 1.0e7}},
+                   "stage": {"{axis}.v_max": 10.0, "{axis}.i_max": 5.0e3, "{axis}.v_supply": 4.8e4}},
+    "encoder quantisation": {"stage": {"{axis}.counts_per_mm": 8.0e6}},
 }
 
 

@@ -522,8 +522,13 @@ def step_figures(sys: control.StateSpace, J: np.ndarray, T: float) -> dict:
     t, y = step_response(sys, J, T, 1.0)
     yfinal = float(np.squeeze(sys.C[[0], :] @ np.linalg.solve(np.eye(sys.nstates) - sys.A, sys.B @ step_input(J))
                               + sys.D[[0], :] @ step_input(J))) if sys.nstates else float(y[-1])
-    info = control.step_info(y, T=t, yfinal=yfinal, SettlingTimeThreshold=SETTLING_BAND)
     settled = np.all(np.abs(y[-10:] - yfinal) <= SETTLING_BAND * abs(yfinal))
+    try:
+        info = control.step_info(y, T=t, yfinal=yfinal, SettlingTimeThreshold=SETTLING_BAND)
+    except IndexError:  # the response never reaches its rise band within the horizon: a slow design, not a bug
+        peak = float(np.max(y)) if len(y) else 0.0
+        over = (peak - yfinal) / abs(yfinal) * 100.0 if yfinal else 0.0
+        return {"rise_time_s": None, "settling_time_s": None, "overshoot_pct": max(0.0, over), "final_value": yfinal}
     return {
         "rise_time_s": float(info["RiseTime"]),
         "settling_time_s": float(info["SettlingTime"]) if settled else None,

@@ -209,7 +209,7 @@ def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
             + embed_png(lat_png, "Largest closed-loop pole vs latency")
             + "<h3>Where prediction and co-simulation part</h3>"
             "<p>Each case is co-simulated (seed 1) and re-run with one left-out mechanism removed at a time "
-            "(deadband 0; a_max 1000 m/s²; v/current/voltage limits lifted; 10⁷ counts/mm); the reason named is the "
+            "(deadband 0; a_max 660 m/s²; v/current/voltage limits lifted; 8·10⁶ counts/mm); the reason named is the "
             "mechanism whose removal alone brings the parted figure back within tolerance (else the one closing most "
             "of the gap). With one frame of latency the loop is lightly damped and the settling time moves by half "
             "periods (~3 frames) for small amplitude changes.</p>"

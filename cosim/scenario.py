@@ -28,7 +28,7 @@ from microservo.cosim.vision.focus import METHODS
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
 from microservo.fmus.mapping import mapping_problems
-from microservo.fmus.parameters import parameter_defaults
+from microservo.fmus.parameters import parameter_defaults, parameter_problems
 
 SCENES = ("electrostatic_column", "file_serration", "image")
 #: Frames in one run at most (duration x frame rate): the record is held in memory.
@@ -510,7 +510,8 @@ def _stage_param_problems(params: dict) -> list[str]:
             out.append(_unknown(f"stage.params.{name}", [f"stage.params.{k}" for k in known]))
         elif isinstance(value, bool) or not isinstance(value, (int, float)):
             out.append(f"stage.params.{name} = {value!r}: must be a number (SI units; see `microservo fmu info`)")
-    return out
+    return out + parameter_problems({k: v for k, v in params.items() if k in known and isinstance(v, (int, float))
+                                     and not isinstance(v, bool)})
 
 
 def _optics_problems(s: dict, given: dict) -> list[str]:

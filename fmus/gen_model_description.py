@@ -108,6 +108,26 @@ GLOBAL_FIELDS = {
     "GP_GRAVITY": ("gravity", "m/s2", 9.80665, "gravitational acceleration loading the Z axis (Z points up)"),
 }
 SUBSTEPS_DEFAULT = 4
+
+# The physical range of every parameter (min/max in the model description; a scenario is checked
+# against it before anything runs): three decades either way of the built-in stage's value -- the
+# same kind of stage, which the linear stage model and the FMU's fixed-step integration still
+# describe -- with 0 allowed where 0 is a real stage (no friction, no damping, no integral or
+# derivative action, no feed-forward).
+SPAN = 1e3
+ZERO_ALLOWED = {"AP_B_MOTOR", "AP_COULOMB", "AP_VISCOUS", "AP_KI", "AP_KD", "AP_KVFF", "AP_KAFF"}
+GLOBAL_RANGES = {
+    "GP_PID_RATE_HZ": (100.0, 50000.0),   # a servo controller's rate
+    "GP_ALPHA": (0.0, 1e-3),              # any solid's expansion coefficient
+    "GP_DT_AMP": (0.0, 100.0),            # as thermal.dT_K
+    "GP_TAU_THERMAL": (1e-3, 1e6),        # as thermal.tau_s
+    "GP_GRAVITY": (0.0, 100.0),           # up to 10 g
+}
+
+
+def axis_range(field: str, value: float) -> tuple[float, float]:
+    """(min, max) of an axis parameter whose built-in value is ``value`` (see :data:`SPAN`)."""
+    return (0.0 if field in ZERO_ALLOWED else value / SPAN), value * SPAN
 AXIS_TITLE = {"x": "X", "y": "Y", "z": "Z", "theta": "THETA"}
 
 
@@ -221,7 +241,9 @@ def build(config_text: str) -> tuple[str, str]:
             f'(current command clipped at i_max at the last tick, or supply voltage reached during it)">\n'
             f'      <Boolean/>\n    </ScalarVariable>', is_output=True)
     for j, (field, (name, unit, start, desc)) in enumerate(GLOBAL_FIELDS.items()):
-        add(real(name, vals["VR_GLOBAL_PARAMS"] + j, "parameter", "fixed", unit, desc, start=start))
+        lo, hi = GLOBAL_RANGES[field]
+        add(real(name, vals["VR_GLOBAL_PARAMS"] + j, "parameter", "fixed", unit, desc, start=start,
+                 extra=f' min="{_fmt(lo)}" max="{_fmt(hi)}"'))
     add(f'    <ScalarVariable name="substeps" valueReference="{vals["VR_SUBSTEPS"]}" causality="parameter" '
         f'variability="fixed" description="plant integration sub-steps per PID tick (1..64)">\n'
         f'      <Integer start="{SUBSTEPS_DEFAULT}" min="1" max="64"/>\n    </ScalarVariable>')
@@ -235,7 +257,9 @@ def build(config_text: str) -> tuple[str, str]:
                 continue
             name = th if a == "theta" else lin
             vr = vals["VR_AXIS_PARAMS"] + f_idx * n_axes + i
-            add(real(f"{a}.{name}", vr, "parameter", "fixed", units_of(a, lu, ru), f"{AXIS_TITLE[a]} {desc}", start=value))
+            lo, hi = axis_range(field, value)
+            add(real(f"{a}.{name}", vr, "parameter", "fixed", units_of(a, lu, ru), f"{AXIS_TITLE[a]} {desc}", start=value,
+                     extra=f' min="{_fmt(lo)}" max="{_fmt(hi)}"'))
         axis_defaults_c.append(row)
 
     unit_xml = []

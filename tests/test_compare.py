@@ -89,7 +89,7 @@ def test_deadbeat_20x_overshoot_is_the_a_max_slew():
 def test_without_removes_only_the_named_mechanism():
     sc = sc_mod.load(None, ["optics.objective=500X"])
     s = cmp.without(sc, "encoder quantisation")
-    assert s.stage.params == {"x.counts_per_mm": 1.0e7, "y.counts_per_mm": 1.0e7}
+    assert s.stage.params == {"x.counts_per_mm": 8.0e6, "y.counts_per_mm": 8.0e6}
     # (Scenario.replace fills q = None with the objective's Table 1 value: same Q)
     assert dataclasses.replace(s.controller, q=None) == sc.controller and s.q_value == sc.q_value
     assert cmp.without(sc, "deadband").controller.deadband_px == 0.0

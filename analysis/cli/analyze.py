@@ -47,15 +47,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=handle)
 
 
+#: The pole map's Q range and points at most (the scenario's Q bounds, and a map a figure can show).
+Q_RANGE = (1e-9, 1e9)
+MAX_Q_POINTS = 1000
+
+
 def parse_q_range(text: str) -> tuple[float, float, int]:
     """``LO:HI:N`` -> (lo, hi, n), 0 < lo < hi finite, n >= 2."""
     try:
         lo, hi, n = text.split(":")
         lo, hi, n = float(lo), float(hi), int(n)
-        if not (0 < lo < hi and math.isfinite(hi) and n >= 2):
+        if not (Q_RANGE[0] <= lo < hi <= Q_RANGE[1] and 2 <= n <= MAX_Q_POINTS):
             raise ValueError
     except ValueError:
-        raise InputError(f"--q-range {text!r}: must be LO:HI:N with 0 < LO < HI (1/px^2) and N >= 2 points") from None
+        raise InputError(f"--q-range {text!r}: must be LO:HI:N with {Q_RANGE[0]:g} <= LO < HI <= {Q_RANGE[1]:g} "
+                         f"(1/px^2) and 2 <= N <= {MAX_Q_POINTS} points") from None
     return lo, hi, n
 
 

@@ -240,271 +240,271 @@
       <Boolean/>
     </ScalarVariable>
     <ScalarVariable name="pid_rate_hz" valueReference="201" causality="parameter" variability="fixed" description="PID (servo) rate of all axes; ticks at exact multiples of 1/rate">
-      <Real unit="Hz" start="2200.0"/>
+      <Real unit="Hz" start="2200.0" min="100.0" max="50000.0"/>
     </ScalarVariable>
     <ScalarVariable name="alpha" valueReference="202" causality="parameter" variability="fixed" description="thermal expansion coefficient of the lead screws (steel)">
-      <Real unit="1/K" start="1.15e-05"/>
+      <Real unit="1/K" start="1.15e-05" min="0.0" max="0.001"/>
     </ScalarVariable>
     <ScalarVariable name="dT_amp" valueReference="203" causality="parameter" variability="fixed" description="steady-state temperature rise of the screws, dT(t) = dT_amp (1 - exp(-t/tau)); 0 = off">
-      <Real unit="K" start="0.0"/>
+      <Real unit="K" start="0.0" min="0.0" max="100.0"/>
     </ScalarVariable>
     <ScalarVariable name="tau_thermal" valueReference="204" causality="parameter" variability="fixed" description="thermal time constant of the screw temperature rise">
-      <Real unit="s" start="600.0"/>
+      <Real unit="s" start="600.0" min="0.001" max="1000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="gravity" valueReference="205" causality="parameter" variability="fixed" description="gravitational acceleration loading the Z axis (Z points up)">
-      <Real unit="m/s2" start="9.80665"/>
+      <Real unit="m/s2" start="9.80665" min="0.0" max="100.0"/>
     </ScalarVariable>
     <ScalarVariable name="substeps" valueReference="221" causality="parameter" variability="fixed" description="plant integration sub-steps per PID tick (1..64)">
       <Integer start="4" min="1" max="64"/>
     </ScalarVariable>
     <ScalarVariable name="x.R" valueReference="301" causality="parameter" variability="fixed" description="X motor winding resistance (DC equivalent)">
-      <Real unit="Ohm" start="1.2"/>
+      <Real unit="Ohm" start="1.2" min="0.0012" max="1200.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.L" valueReference="305" causality="parameter" variability="fixed" description="X motor winding inductance (DC equivalent)">
-      <Real unit="H" start="0.0015"/>
+      <Real unit="H" start="0.0015" min="1.5e-06" max="1.5"/>
     </ScalarVariable>
     <ScalarVariable name="x.Kt" valueReference="309" causality="parameter" variability="fixed" description="X motor torque constant = back-EMF constant (V s/rad)">
-      <Real unit="N.m/A" start="0.05"/>
+      <Real unit="N.m/A" start="0.05" min="5e-05" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.J_rotor" valueReference="313" causality="parameter" variability="fixed" description="X motor rotor inertia">
-      <Real unit="kg.m2" start="2e-05"/>
+      <Real unit="kg.m2" start="2e-05" min="2e-08" max="0.02"/>
     </ScalarVariable>
     <ScalarVariable name="x.b_motor" valueReference="317" causality="parameter" variability="fixed" description="X motor viscous damping">
-      <Real unit="N.m.s/rad" start="1e-06"/>
+      <Real unit="N.m.s/rad" start="1e-06" min="0.0" max="0.001"/>
     </ScalarVariable>
     <ScalarVariable name="x.i_max" valueReference="321" causality="parameter" variability="fixed" description="X amplifier current limit (clips the PID output)">
-      <Real unit="A" start="5.0"/>
+      <Real unit="A" start="5.0" min="0.005" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.v_supply" valueReference="325" causality="parameter" variability="fixed" description="X amplifier supply voltage (limits the current loop)">
-      <Real unit="V" start="48.0"/>
+      <Real unit="V" start="48.0" min="0.048" max="48000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.f_current_loop" valueReference="329" causality="parameter" variability="fixed" description="X amplifier current-loop bandwidth">
-      <Real unit="Hz" start="2000.0"/>
+      <Real unit="Hz" start="2000.0" min="2.0" max="2000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.pitch" valueReference="333" causality="parameter" variability="fixed" description="X lead-screw pitch (linear) / gear ratio motor:chuck (theta)">
-      <Real unit="m" start="0.001"/>
+      <Real unit="m" start="0.001" min="1e-06" max="1.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.mass" valueReference="337" causality="parameter" variability="fixed" description="X moving mass of the carriage (linear) / chuck inertia (theta)">
-      <Real unit="kg" start="8.0"/>
+      <Real unit="kg" start="8.0" min="0.008" max="8000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.F_coulomb" valueReference="341" causality="parameter" variability="fixed" description="X Coulomb friction of the slide (chuck bearing)">
-      <Real unit="N" start="5.0"/>
+      <Real unit="N" start="5.0" min="0.0" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.b_viscous" valueReference="345" causality="parameter" variability="fixed" description="X viscous friction of the slide (chuck bearing)">
-      <Real unit="N.s/m" start="50.0"/>
+      <Real unit="N.s/m" start="50.0" min="0.0" max="50000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.counts_per_mm" valueReference="349" causality="parameter" variability="fixed" description="X encoder resolution on the motor (per mm of travel / per motor revolution)">
-      <Real unit="1/mm" start="8000.0"/>
+      <Real unit="1/mm" start="8000.0" min="8.0" max="8000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.v_max" valueReference="353" causality="parameter" variability="fixed" description="X set-point velocity limit">
-      <Real unit="m/s" start="0.01"/>
+      <Real unit="m/s" start="0.01" min="1e-05" max="10.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.a_max" valueReference="357" causality="parameter" variability="fixed" description="X set-point acceleration limit">
-      <Real unit="m/s2" start="0.66"/>
+      <Real unit="m/s2" start="0.66" min="0.00066" max="660.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.kp" valueReference="361" causality="parameter" variability="fixed" description="X PID proportional gain on the following error">
-      <Real unit="A/m" start="187900.0"/>
+      <Real unit="A/m" start="187900.0" min="187.9" max="187900000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.ki" valueReference="365" causality="parameter" variability="fixed" description="X PID integral gain (conditional integration anti-windup)">
-      <Real unit="A/(m.s)" start="9840000.0"/>
+      <Real unit="A/(m.s)" start="9840000.0" min="0.0" max="9840000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.kd" valueReference="369" causality="parameter" variability="fixed" description="X PID derivative gain on the measured (encoder) velocity">
-      <Real unit="A.s/m" start="1196.0"/>
+      <Real unit="A.s/m" start="1196.0" min="0.0" max="1196000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.kvff" valueReference="373" causality="parameter" variability="fixed" description="X velocity feed-forward on the set-point velocity">
-      <Real unit="A.s/m" start="1196.0"/>
+      <Real unit="A.s/m" start="1196.0" min="0.0" max="1196000.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.kaff" valueReference="377" causality="parameter" variability="fixed" description="X acceleration feed-forward on the set-point acceleration">
-      <Real unit="A.s2/m" start="2.539"/>
+      <Real unit="A.s2/m" start="2.539" min="0.0" max="2539.0"/>
     </ScalarVariable>
     <ScalarVariable name="x.L_thermal" valueReference="381" causality="parameter" variability="fixed" description="X screw length from the fixed bearing to the nut at x = 0 (thermal growth)">
-      <Real unit="m" start="0.15"/>
+      <Real unit="m" start="0.15" min="0.00015" max="150.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.R" valueReference="302" causality="parameter" variability="fixed" description="Y motor winding resistance (DC equivalent)">
-      <Real unit="Ohm" start="1.2"/>
+      <Real unit="Ohm" start="1.2" min="0.0012" max="1200.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.L" valueReference="306" causality="parameter" variability="fixed" description="Y motor winding inductance (DC equivalent)">
-      <Real unit="H" start="0.0015"/>
+      <Real unit="H" start="0.0015" min="1.5e-06" max="1.5"/>
     </ScalarVariable>
     <ScalarVariable name="y.Kt" valueReference="310" causality="parameter" variability="fixed" description="Y motor torque constant = back-EMF constant (V s/rad)">
-      <Real unit="N.m/A" start="0.05"/>
+      <Real unit="N.m/A" start="0.05" min="5e-05" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.J_rotor" valueReference="314" causality="parameter" variability="fixed" description="Y motor rotor inertia">
-      <Real unit="kg.m2" start="2e-05"/>
+      <Real unit="kg.m2" start="2e-05" min="2e-08" max="0.02"/>
     </ScalarVariable>
     <ScalarVariable name="y.b_motor" valueReference="318" causality="parameter" variability="fixed" description="Y motor viscous damping">
-      <Real unit="N.m.s/rad" start="1e-06"/>
+      <Real unit="N.m.s/rad" start="1e-06" min="0.0" max="0.001"/>
     </ScalarVariable>
     <ScalarVariable name="y.i_max" valueReference="322" causality="parameter" variability="fixed" description="Y amplifier current limit (clips the PID output)">
-      <Real unit="A" start="5.0"/>
+      <Real unit="A" start="5.0" min="0.005" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.v_supply" valueReference="326" causality="parameter" variability="fixed" description="Y amplifier supply voltage (limits the current loop)">
-      <Real unit="V" start="48.0"/>
+      <Real unit="V" start="48.0" min="0.048" max="48000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.f_current_loop" valueReference="330" causality="parameter" variability="fixed" description="Y amplifier current-loop bandwidth">
-      <Real unit="Hz" start="2000.0"/>
+      <Real unit="Hz" start="2000.0" min="2.0" max="2000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.pitch" valueReference="334" causality="parameter" variability="fixed" description="Y lead-screw pitch (linear) / gear ratio motor:chuck (theta)">
-      <Real unit="m" start="0.001"/>
+      <Real unit="m" start="0.001" min="1e-06" max="1.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.mass" valueReference="338" causality="parameter" variability="fixed" description="Y moving mass of the carriage (linear) / chuck inertia (theta)">
-      <Real unit="kg" start="5.0"/>
+      <Real unit="kg" start="5.0" min="0.005" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.F_coulomb" valueReference="342" causality="parameter" variability="fixed" description="Y Coulomb friction of the slide (chuck bearing)">
-      <Real unit="N" start="5.0"/>
+      <Real unit="N" start="5.0" min="0.0" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.b_viscous" valueReference="346" causality="parameter" variability="fixed" description="Y viscous friction of the slide (chuck bearing)">
-      <Real unit="N.s/m" start="50.0"/>
+      <Real unit="N.s/m" start="50.0" min="0.0" max="50000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.counts_per_mm" valueReference="350" causality="parameter" variability="fixed" description="Y encoder resolution on the motor (per mm of travel / per motor revolution)">
-      <Real unit="1/mm" start="8000.0"/>
+      <Real unit="1/mm" start="8000.0" min="8.0" max="8000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.v_max" valueReference="354" causality="parameter" variability="fixed" description="Y set-point velocity limit">
-      <Real unit="m/s" start="0.01"/>
+      <Real unit="m/s" start="0.01" min="1e-05" max="10.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.a_max" valueReference="358" causality="parameter" variability="fixed" description="Y set-point acceleration limit">
-      <Real unit="m/s2" start="0.66"/>
+      <Real unit="m/s2" start="0.66" min="0.00066" max="660.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.kp" valueReference="362" causality="parameter" variability="fixed" description="Y PID proportional gain on the following error">
-      <Real unit="A/m" start="187900.0"/>
+      <Real unit="A/m" start="187900.0" min="187.9" max="187900000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.ki" valueReference="366" causality="parameter" variability="fixed" description="Y PID integral gain (conditional integration anti-windup)">
-      <Real unit="A/(m.s)" start="9840000.0"/>
+      <Real unit="A/(m.s)" start="9840000.0" min="0.0" max="9840000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.kd" valueReference="370" causality="parameter" variability="fixed" description="Y PID derivative gain on the measured (encoder) velocity">
-      <Real unit="A.s/m" start="1196.0"/>
+      <Real unit="A.s/m" start="1196.0" min="0.0" max="1196000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.kvff" valueReference="374" causality="parameter" variability="fixed" description="Y velocity feed-forward on the set-point velocity">
-      <Real unit="A.s/m" start="1196.0"/>
+      <Real unit="A.s/m" start="1196.0" min="0.0" max="1196000.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.kaff" valueReference="378" causality="parameter" variability="fixed" description="Y acceleration feed-forward on the set-point acceleration">
-      <Real unit="A.s2/m" start="2.539"/>
+      <Real unit="A.s2/m" start="2.539" min="0.0" max="2539.0"/>
     </ScalarVariable>
     <ScalarVariable name="y.L_thermal" valueReference="382" causality="parameter" variability="fixed" description="Y screw length from the fixed bearing to the nut at x = 0 (thermal growth)">
-      <Real unit="m" start="0.15"/>
+      <Real unit="m" start="0.15" min="0.00015" max="150.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.R" valueReference="303" causality="parameter" variability="fixed" description="Z motor winding resistance (DC equivalent)">
-      <Real unit="Ohm" start="1.2"/>
+      <Real unit="Ohm" start="1.2" min="0.0012" max="1200.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.L" valueReference="307" causality="parameter" variability="fixed" description="Z motor winding inductance (DC equivalent)">
-      <Real unit="H" start="0.0015"/>
+      <Real unit="H" start="0.0015" min="1.5e-06" max="1.5"/>
     </ScalarVariable>
     <ScalarVariable name="z.Kt" valueReference="311" causality="parameter" variability="fixed" description="Z motor torque constant = back-EMF constant (V s/rad)">
-      <Real unit="N.m/A" start="0.05"/>
+      <Real unit="N.m/A" start="0.05" min="5e-05" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.J_rotor" valueReference="315" causality="parameter" variability="fixed" description="Z motor rotor inertia">
-      <Real unit="kg.m2" start="2e-05"/>
+      <Real unit="kg.m2" start="2e-05" min="2e-08" max="0.02"/>
     </ScalarVariable>
     <ScalarVariable name="z.b_motor" valueReference="319" causality="parameter" variability="fixed" description="Z motor viscous damping">
-      <Real unit="N.m.s/rad" start="1e-06"/>
+      <Real unit="N.m.s/rad" start="1e-06" min="0.0" max="0.001"/>
     </ScalarVariable>
     <ScalarVariable name="z.i_max" valueReference="323" causality="parameter" variability="fixed" description="Z amplifier current limit (clips the PID output)">
-      <Real unit="A" start="5.0"/>
+      <Real unit="A" start="5.0" min="0.005" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.v_supply" valueReference="327" causality="parameter" variability="fixed" description="Z amplifier supply voltage (limits the current loop)">
-      <Real unit="V" start="48.0"/>
+      <Real unit="V" start="48.0" min="0.048" max="48000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.f_current_loop" valueReference="331" causality="parameter" variability="fixed" description="Z amplifier current-loop bandwidth">
-      <Real unit="Hz" start="2000.0"/>
+      <Real unit="Hz" start="2000.0" min="2.0" max="2000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.pitch" valueReference="335" causality="parameter" variability="fixed" description="Z lead-screw pitch (linear) / gear ratio motor:chuck (theta)">
-      <Real unit="m" start="0.001"/>
+      <Real unit="m" start="0.001" min="1e-06" max="1.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.mass" valueReference="339" causality="parameter" variability="fixed" description="Z moving mass of the carriage (linear) / chuck inertia (theta)">
-      <Real unit="kg" start="3.0"/>
+      <Real unit="kg" start="3.0" min="0.003" max="3000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.F_coulomb" valueReference="343" causality="parameter" variability="fixed" description="Z Coulomb friction of the slide (chuck bearing)">
-      <Real unit="N" start="5.0"/>
+      <Real unit="N" start="5.0" min="0.0" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.b_viscous" valueReference="347" causality="parameter" variability="fixed" description="Z viscous friction of the slide (chuck bearing)">
-      <Real unit="N.s/m" start="50.0"/>
+      <Real unit="N.s/m" start="50.0" min="0.0" max="50000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.counts_per_mm" valueReference="351" causality="parameter" variability="fixed" description="Z encoder resolution on the motor (per mm of travel / per motor revolution)">
-      <Real unit="1/mm" start="8000.0"/>
+      <Real unit="1/mm" start="8000.0" min="8.0" max="8000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.v_max" valueReference="355" causality="parameter" variability="fixed" description="Z set-point velocity limit">
-      <Real unit="m/s" start="0.01"/>
+      <Real unit="m/s" start="0.01" min="1e-05" max="10.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.a_max" valueReference="359" causality="parameter" variability="fixed" description="Z set-point acceleration limit">
-      <Real unit="m/s2" start="0.66"/>
+      <Real unit="m/s2" start="0.66" min="0.00066" max="660.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.kp" valueReference="363" causality="parameter" variability="fixed" description="Z PID proportional gain on the following error">
-      <Real unit="A/m" start="186700.0"/>
+      <Real unit="A/m" start="186700.0" min="186.7" max="186700000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.ki" valueReference="367" causality="parameter" variability="fixed" description="Z PID integral gain (conditional integration anti-windup)">
-      <Real unit="A/(m.s)" start="9778000.0"/>
+      <Real unit="A/(m.s)" start="9778000.0" min="0.0" max="9778000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.kd" valueReference="371" causality="parameter" variability="fixed" description="Z PID derivative gain on the measured (encoder) velocity">
-      <Real unit="A.s/m" start="1189.0"/>
+      <Real unit="A.s/m" start="1189.0" min="0.0" max="1189000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.kvff" valueReference="375" causality="parameter" variability="fixed" description="Z velocity feed-forward on the set-point velocity">
-      <Real unit="A.s/m" start="1189.0"/>
+      <Real unit="A.s/m" start="1189.0" min="0.0" max="1189000.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.kaff" valueReference="379" causality="parameter" variability="fixed" description="Z acceleration feed-forward on the set-point acceleration">
-      <Real unit="A.s2/m" start="2.523"/>
+      <Real unit="A.s2/m" start="2.523" min="0.0" max="2523.0"/>
     </ScalarVariable>
     <ScalarVariable name="z.L_thermal" valueReference="383" causality="parameter" variability="fixed" description="Z screw length from the fixed bearing to the nut at x = 0 (thermal growth)">
-      <Real unit="m" start="0.05"/>
+      <Real unit="m" start="0.05" min="5e-05" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.R" valueReference="304" causality="parameter" variability="fixed" description="THETA motor winding resistance (DC equivalent)">
-      <Real unit="Ohm" start="1.2"/>
+      <Real unit="Ohm" start="1.2" min="0.0012" max="1200.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.L" valueReference="308" causality="parameter" variability="fixed" description="THETA motor winding inductance (DC equivalent)">
-      <Real unit="H" start="0.0015"/>
+      <Real unit="H" start="0.0015" min="1.5e-06" max="1.5"/>
     </ScalarVariable>
     <ScalarVariable name="theta.Kt" valueReference="312" causality="parameter" variability="fixed" description="THETA motor torque constant = back-EMF constant (V s/rad)">
-      <Real unit="N.m/A" start="0.05"/>
+      <Real unit="N.m/A" start="0.05" min="5e-05" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.J_rotor" valueReference="316" causality="parameter" variability="fixed" description="THETA motor rotor inertia">
-      <Real unit="kg.m2" start="2e-05"/>
+      <Real unit="kg.m2" start="2e-05" min="2e-08" max="0.02"/>
     </ScalarVariable>
     <ScalarVariable name="theta.b_motor" valueReference="320" causality="parameter" variability="fixed" description="THETA motor viscous damping">
-      <Real unit="N.m.s/rad" start="1e-06"/>
+      <Real unit="N.m.s/rad" start="1e-06" min="0.0" max="0.001"/>
     </ScalarVariable>
     <ScalarVariable name="theta.i_max" valueReference="324" causality="parameter" variability="fixed" description="THETA amplifier current limit (clips the PID output)">
-      <Real unit="A" start="5.0"/>
+      <Real unit="A" start="5.0" min="0.005" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.v_supply" valueReference="328" causality="parameter" variability="fixed" description="THETA amplifier supply voltage (limits the current loop)">
-      <Real unit="V" start="48.0"/>
+      <Real unit="V" start="48.0" min="0.048" max="48000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.f_current_loop" valueReference="332" causality="parameter" variability="fixed" description="THETA amplifier current-loop bandwidth">
-      <Real unit="Hz" start="2000.0"/>
+      <Real unit="Hz" start="2000.0" min="2.0" max="2000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.gear_ratio" valueReference="336" causality="parameter" variability="fixed" description="THETA lead-screw pitch (linear) / gear ratio motor:chuck (theta)">
-      <Real unit="1" start="100.0"/>
+      <Real unit="1" start="100.0" min="0.1" max="100000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.inertia" valueReference="340" causality="parameter" variability="fixed" description="THETA moving mass of the carriage (linear) / chuck inertia (theta)">
-      <Real unit="kg.m2" start="0.005"/>
+      <Real unit="kg.m2" start="0.005" min="5e-06" max="5.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.T_coulomb" valueReference="344" causality="parameter" variability="fixed" description="THETA Coulomb friction of the slide (chuck bearing)">
-      <Real unit="N.m" start="0.05"/>
+      <Real unit="N.m" start="0.05" min="0.0" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.b_viscous" valueReference="348" causality="parameter" variability="fixed" description="THETA viscous friction of the slide (chuck bearing)">
-      <Real unit="N.m.s/rad" start="0.05"/>
+      <Real unit="N.m.s/rad" start="0.05" min="0.0" max="50.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.counts_per_rev" valueReference="352" causality="parameter" variability="fixed" description="THETA encoder resolution on the motor (per mm of travel / per motor revolution)">
-      <Real unit="1/rev" start="8000.0"/>
+      <Real unit="1/rev" start="8000.0" min="8.0" max="8000000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.v_max" valueReference="356" causality="parameter" variability="fixed" description="THETA set-point velocity limit">
-      <Real unit="rad/s" start="0.5"/>
+      <Real unit="rad/s" start="0.5" min="0.0005" max="500.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.a_max" valueReference="360" causality="parameter" variability="fixed" description="THETA set-point acceleration limit">
-      <Real unit="rad/s2" start="5.0"/>
+      <Real unit="rad/s2" start="5.0" min="0.005" max="5000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.kp" valueReference="364" causality="parameter" variability="fixed" description="THETA PID proportional gain on the following error">
-      <Real unit="A/rad" start="3035.0"/>
+      <Real unit="A/rad" start="3035.0" min="3.035" max="3035000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.ki" valueReference="368" causality="parameter" variability="fixed" description="THETA PID integral gain (conditional integration anti-windup)">
-      <Real unit="A/(rad.s)" start="158900.0"/>
+      <Real unit="A/(rad.s)" start="158900.0" min="0.0" max="158900000.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.kd" valueReference="372" causality="parameter" variability="fixed" description="THETA PID derivative gain on the measured (encoder) velocity">
-      <Real unit="A.s/rad" start="19.31"/>
+      <Real unit="A.s/rad" start="19.31" min="0.0" max="19310.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.kvff" valueReference="376" causality="parameter" variability="fixed" description="THETA velocity feed-forward on the set-point velocity">
-      <Real unit="A.s/rad" start="19.32"/>
+      <Real unit="A.s/rad" start="19.32" min="0.0" max="19320.0"/>
     </ScalarVariable>
     <ScalarVariable name="theta.kaff" valueReference="380" causality="parameter" variability="fixed" description="THETA acceleration feed-forward on the set-point acceleration">
-      <Real unit="A.s2/rad" start="0.041"/>
+      <Real unit="A.s2/rad" start="0.041" min="0.0" max="41.0"/>
     </ScalarVariable>
   </ModelVariables>
   <ModelStructure>
