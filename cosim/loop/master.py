@@ -36,10 +36,12 @@ from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
 from microservo.cosim.loop.focus_loop import FocusLoop
 from microservo.cosim.loop.record import Recorder, Run, project_part_points_at_poses
+from microservo.cosim.microscope.scene import Scene
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.cosim.scenario import Scenario
 from microservo.errors import InputError, TrackerError
 from microservo.fmus.axes import AXIS_INDEX
+from microservo.fmus.interface import Stage
 
 
 def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float, float, float, float]:
@@ -53,20 +55,27 @@ def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float,
 
 
 class Master:
-    """Builds the parts of one scenario and runs it (the one object whose state is the loop)."""
+    """Builds the parts of one scenario and runs it (the one object whose state is the loop).
 
-    def __init__(self, scenario: Scenario):
+    ``stage`` and ``scene``, when given, are parts of this scenario built beforehand (a batch of
+    runs reuses them): the stage at its start (new or ``reset()``), which the master does not
+    close; the scene as :func:`microservo.cosim.components.build_scene` would build it.
+    """
+
+    def __init__(self, scenario: Scenario, *, stage: Stage | None = None, scene: Scene | None = None):
         self.scenario = scenario
         self.optics = components.build_optics(scenario)
-        self.scene = components.build_scene(scenario)
+        self.scene = components.build_scene(scenario) if scene is None else scene
         self.camera = components.build_camera(scenario, self.optics, self.scene)
         self.tracker = components.build_tracker(scenario)
-        self.stage = components.build_stage(scenario)
+        self._owns_stage = stage is None
+        self.stage = components.build_stage(scenario) if stage is None else stage
         self.drive = StageDrive(self.stage, scenario.controller.dofs, scenario.stage.command,
                                 z_position=scenario.focus.enabled)
 
     def close(self) -> None:
-        self.stage.close()
+        if self._owns_stage:
+            self.stage.close()
 
     def __enter__(self):
         return self
@@ -196,7 +205,8 @@ class Master:
                    part_pts, o, timings, focus=None if focus is None else focus.series())
 
 
-def run_scenario(scenario: Scenario, progress: bool = False) -> Run:
-    """Build the parts of ``scenario``, run it, release the FMU."""
-    with Master(scenario) as m:
+def run_scenario(scenario: Scenario, progress: bool = False, *, stage: Stage | None = None,
+                 scene: Scene | None = None) -> Run:
+    """Build the parts of ``scenario`` (those not given: :class:`Master`), run it, release the FMU it built."""
+    with Master(scenario, stage=stage, scene=scene) as m:
         return m.run(progress=progress)

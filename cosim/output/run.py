@@ -21,10 +21,12 @@ from microservo.cosim.loop.master import run_scenario
 from microservo.cosim.loop.record import Run
 from microservo.cosim.loop.thermal import thermal_summary
 from microservo.cosim.metrics import step_metrics
+from microservo.cosim.microscope.scene import Scene
 from microservo.cosim.output.files import atomic_write_text, write_csv, write_json
 from microservo.cosim.output.plots import plot_focus, plot_step_response, plot_thermal
 from microservo.cosim.scenario import Scenario
 from microservo.errors import InputError
+from microservo.fmus.interface import Stage
 
 
 def object_pixel_um(run: Run) -> float:
@@ -159,12 +161,14 @@ Preflight = Callable[[Scenario], list]
 
 
 def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: Preflight | None = None,
-                  allow_unstable: bool = False, progress: bool = False, plots: bool = True) -> RunResult:
+                  allow_unstable: bool = False, progress: bool = False, plots: bool = True,
+                  stage: Stage | None = None, scene: Scene | None = None) -> RunResult:
     """Run one scenario, summarize it and write its files (``out_dir`` None writes nothing).
 
     ``preflight`` (for example :func:`microservo.analysis.design.preflight`) is called
     first; a design it finds problems with is refused with an :class:`InputError` listing
-    them, unless ``allow_unstable``.
+    them, unless ``allow_unstable``. ``stage`` and ``scene``: parts built beforehand, as
+    :class:`microservo.cosim.loop.master.Master` takes them.
     """
     if preflight is not None:
         problems = preflight(scenario)
@@ -172,7 +176,7 @@ def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: 
             raise InputError("the design is predicted unstable, refusing to run (use --allow-unstable to run it "
                              "anyway):\n  " + "\n  ".join(problems))
     start = time.perf_counter()
-    run = run_scenario(scenario, progress=progress)
+    run = run_scenario(scenario, progress=progress, stage=stage, scene=scene)
     summary = summarize(run, wall_time_s=time.perf_counter() - start)
     if out_dir is not None:
         write_run(run, out_dir, summary, plots=plots)
