@@ -23,12 +23,12 @@ import sys
 import traceback
 
 from microservo import __version__
-from microservo.analysis.cli import analyze, calibrate, check, dfd, fmu, paper, report, run, track
+from microservo.analysis.cli import analyze, calibrate, check, dfd, fmu, paper, report, run, sweep, track
 from microservo.errors import InputError, SetupError
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
 #: The commands, in the order ``--help`` lists them.
-COMMANDS = (paper, run, analyze, report, check, calibrate, track, dfd, fmu)
+COMMANDS = (paper, run, sweep, analyze, report, check, calibrate, track, dfd, fmu)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -220,3 +220,58 @@ def plot_calibration(record: dict, path) -> Path:
                   f"{record['rotation_deg']:.2f}°{flip}, shear {record['shear_deg']:.2f}°", fontsize=9)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_sweep_heatmap(x_key: str, x_values: list, y_key: str, y_values: list, panels: list, quantity: str,
+                       path) -> Path:
+    """A sweep's heat map: ``quantity`` over two grid axes, one panel per ``(title, values)``.
+
+    ``values[i][j]`` is the point at ``y_values[i]``, ``x_values[j]``; axis values are shown as
+    categories in grid order. Each cell is written in it; +inf (a run that did not settle) is
+    hatched and marked "inf", NaN (no run, or a run that raised) is left white and marked "-".
+    """
+    plt = pyplot()
+    import matplotlib
+
+    n = len(panels)
+    cols = min(n, 4)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(1.2 + 0.9 * len(x_values) * cols + 1.2 * cols,
+                                                  0.9 + 0.55 * len(y_values) * rows + 0.6 * rows),
+                             squeeze=False)
+    finite = [v for _, arr in panels for v in np.ravel(arr) if np.isfinite(v)]
+    lo, hi = (min(finite), max(finite)) if finite else (0.0, 1.0)
+    if hi == lo:
+        hi = lo + (abs(lo) or 1.0) * 1e-3
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="white")
+    image = None
+    for k, (title, arr) in enumerate(panels):
+        ax = axes[k // cols][k % cols]
+        arr = np.asarray(arr, dtype=float)
+        image = ax.imshow(np.ma.masked_invalid(arr), cmap=cmap, vmin=lo, vmax=hi, origin="lower", aspect="auto")
+        for i in range(arr.shape[0]):
+            for j in range(arr.shape[1]):
+                v = arr[i, j]
+                if np.isposinf(v):
+                    ax.add_patch(matplotlib.patches.Rectangle((j - 0.5, i - 0.5), 1, 1, facecolor="0.75",
+                                                              hatch="//", edgecolor="0.45", lw=0))
+                    text, colour = "inf", "k"
+                elif np.isnan(v):
+                    text, colour = "-", "0.3"
+                else:
+                    text = f"{v:.3g}"
+                    colour = "w" if (v - lo) / (hi - lo) < 0.6 else "k"
+                ax.text(j, i, text, ha="center", va="center", fontsize=8, color=colour)
+        ax.set_xticks(range(len(x_values)), [str(v) for v in x_values], fontsize=8)
+        ax.set_yticks(range(len(y_values)), [str(v) for v in y_values], fontsize=8)
+        ax.set_xlabel(x_key, fontsize=8)
+        ax.set_ylabel(y_key, fontsize=8)
+        if title:
+            ax.set_title(title, fontsize=8)
+    for k in range(n, rows * cols):
+        axes[k // cols][k % cols].set_visible(False)
+    if image is not None:
+        cb = fig.colorbar(image, ax=axes.ravel().tolist(), fraction=0.046, pad=0.04)
+        cb.set_label(quantity, fontsize=8)
+    fig.suptitle(f"{quantity} per point (hatched: inf, not settled; '-': no value)", fontsize=9)
+    return save_figure(fig, path)

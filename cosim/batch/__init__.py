@@ -1,0 +1,1 @@
+"""Batches of runs: sweep files, their enumeration, workers, executors, the results table and acceptance."""

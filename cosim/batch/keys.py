@@ -1,0 +1,122 @@
+"""Sweep key paths: a scenario's ``section.key``, or ``stage.params.<name>`` (the name may contain dots).
+
+A key path names what a sweep varies. It is checked against the scenario schema
+(:mod:`microservo.cosim.scenario`) and set into a scenario's plain data (as read from
+TOML) before the scenario is built, so every value goes through the scenario's own checks.
+A ``stage.params.<name>`` value is merged into the base file's ``stage.params``.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+from microservo.cosim.scenario import Scenario
+
+PARAMS_PREFIX = "stage.params."
+
+
+@dataclass(frozen=True)
+class KeyPath:
+    """One key path: ``section.key``, or for a stage parameter ``param`` set (``key`` is ``"params"``)."""
+
+    text: str
+    section: str
+    key: str
+    param: str | None = None
+
+
+def schema() -> dict[str, dict[str, dataclasses.Field]]:
+    """Scenario section name -> {key name -> its schema field}."""
+    out = {}
+    for sec in dataclasses.fields(Scenario):
+        if sec.name == "base_dir":
+            continue
+        out[sec.name] = {f.name: f for f in dataclasses.fields(sec.default_factory().__class__)}
+    return out
+
+
+def _known() -> list[str]:
+    return [f"{s}.{k}" for s, fields in schema().items() for k in fields if (s, k) != ("stage", "params")]
+
+
+def parse_key(text) -> KeyPath | str:
+    """The key path of ``text``, or the problem with it (a string naming what is allowed)."""
+    if not isinstance(text, str) or not text:
+        return "must be a key path such as \"controller.q\" or \"stage.params.x.F_coulomb\""
+    if text.startswith(PARAMS_PREFIX):
+        name = text[len(PARAMS_PREFIX):]
+        if not name or name.startswith(".") or name.endswith("."):
+            return "must name one FMU parameter: stage.params.<name>, e.g. stage.params.x.F_coulomb"
+        return KeyPath(text, "stage", "params", name)
+    if text == "stage.params":
+        return "must name one FMU parameter: stage.params.<name>, e.g. stage.params.x.F_coulomb"
+    section, _, key = text.partition(".")
+    fields = schema()
+    if section in fields and key in fields[section]:
+        return KeyPath(text, section, key)
+    close = difflib.get_close_matches(text, _known(), n=3)
+    hint = f"did you mean {', '.join(close)}?" if close else "a scenario section.key (docs/scenarios.md) or stage.params.<name>"
+    return f"unknown key path; {hint}"
+
+
+def flatten_params(params: dict, prefix: str = "") -> dict:
+    """``{x = {R = 1}}`` (what TOML makes of ``x.R = 1``) -> ``{"x.R": 1}``."""
+    flat = {}
+    for key, value in params.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten_params(value, prefix=f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def with_values(base: dict, values: dict[KeyPath, object]) -> dict:
+    """A copy of the scenario data ``base`` with ``values`` set (stage parameters merged into ``stage.params``)."""
+    data = copy.deepcopy(base)
+    for key, value in values.items():
+        section = data.setdefault(key.section, {})
+        if not isinstance(section, dict):  # the base's own problem, reported when the base is checked
+            continue
+        if key.param is None:
+            section[key.key] = copy.deepcopy(value)
+        else:
+            params = section.get("params", {})
+            params = flatten_params(params) if isinstance(params, dict) else {}
+            params[key.param] = value
+            section["params"] = params
+    return data
+
+
+@lru_cache(maxsize=1)
+def _integer_stage_params() -> frozenset:
+    """Names of the built-in StageServo's Integer parameters (from its model description)."""
+    root = ET.fromstring((resources.files("microservo.fmus") / "src" / "modelDescription.xml").read_bytes())
+    return frozenset(v.get("name") for v in root.iter("ScalarVariable")
+                     if v.get("causality") == "parameter" and v.find("Integer") is not None)
+
+
+def numeric_kind(key: KeyPath) -> str | None:
+    """``"int"`` or ``"float"`` when a sampled (continuous) value can be given to the key, else None.
+
+    Integer keys (``controller.latency_frames``, an FMU's Integer parameter) take sampled
+    values rounded to the nearest integer.
+    """
+    if key.param is not None:
+        return "int" if key.param in _integer_stage_params() else "float"
+    f = schema()[key.section][key.key]
+    if f.metadata.get("any_type") or key.key in ("q", "l"):
+        return "float"
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    if isinstance(default, bool):
+        return None
+    if isinstance(default, int):
+        return "int"
+    if isinstance(default, float):
+        return "float"
+    return None

@@ -1,0 +1,161 @@
+"""Run a sweep: its runs submitted to one executor, collected as they finish, each row committed as it arrives.
+
+:func:`run_sweep` opens ``DIR/results.sqlite`` (:mod:`microservo.cosim.batch.results`): a new
+one, or with ``resume`` the one there, whose completed ids are skipped. A folder that already
+holds results is refused unless ``resume`` (finish it; the sweep must be the same runs) or
+``force`` (delete the results and start over). The runs left are submitted to the pool of
+:func:`microservo.cosim.batch.executor.open_pool`, a bounded number at a time, and every row
+is written in its own transaction when its run finishes, so a sweep stopped at any instant
+keeps every finished run and ``resume`` runs exactly the others. The progress bar shows runs
+done of those left, failed (status "error"), runs/s and the time left.
+"""
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from microservo import __version__
+from microservo.cosim.batch import results as results_mod
+from microservo.cosim.batch.accept import METRICS
+from microservo.cosim.batch.executor import open_pool
+from microservo.cosim.batch.results import RESULTS_FILE, Results
+from microservo.cosim.batch.spec import Sweep
+from microservo.cosim.batch.worker import error_text, run_task
+from microservo.cosim.output.files import atomic_write_text, prepare_out_dir
+from microservo.cosim.output.terminal import progress as progress_bar
+from microservo.errors import InputError
+from microservo.fmus.build import fmu_path
+
+#: The copy of the sweep file kept in DIR.
+SWEEP_COPY = "sweep.toml"
+#: Files a sweep's report writes into DIR (removed with the results by ``force``).
+DERIVED_FILES = ("results.parquet", "sweep_summary.json")
+RUNS_DIR = "runs"
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    """What :func:`run_sweep` did: runs in the sweep, found done, run now, of those raised, and wall time (s)."""
+
+    out_dir: Path
+    total: int
+    skipped: int
+    ran: int
+    failed: int
+    wall_s: float
+    pool: str
+
+
+def sweep_meta(sweep: Sweep) -> dict:
+    """What ``meta`` records of a sweep (everything ``sweep-report`` needs, without the sweep file's folder)."""
+    return {
+        "sweep_file": sweep.source, "sweep_text": sweep.text, "sweep": sweep.table(),
+        "base_scenario": sweep.base.to_dict(), "parameter_columns": sweep.parameter_columns,
+        "json_columns": sweep.json_columns, "grid_keys": sweep.grid_keys, "points": list(sweep.points),
+        "runs_per_point": sweep.runs_per_point, "total_runs": len(sweep.runs), "fingerprint": sweep.fingerprint(),
+        "version": __version__,
+    }
+
+
+def open_results(out: Path, sweep: Sweep, resume: bool, force: bool) -> Results:
+    """The results database for this sweep in ``out`` (module docstring: new, resumed, or refused)."""
+    if resume and force:
+        raise InputError("--resume and --force: choose one (--resume finishes the sweep in DIR, --force deletes its "
+                         "results and starts over)")
+    path = out / RESULTS_FILE
+    meta = sweep_meta(sweep)
+    if path.exists() and force:
+        for p in results_mod.sidecar_files(path) + [out / f for f in DERIVED_FILES] + sorted(out.glob("heatmap_*.png")):
+            p.unlink(missing_ok=True)
+    if path.exists():
+        db = Results.open(path)
+        old = db.meta()
+        if not resume:
+            n = db.count()
+            db.close()
+            raise InputError(f"--out {out}: holds the results of a sweep ({n} of {old.get('total_runs', '?')} runs); "
+                             "--resume finishes it, --force deletes them and starts over")
+        if old.get("fingerprint") != meta["fingerprint"]:
+            db.close()
+            raise InputError(f"--resume: {path} holds a different sweep (from {old.get('sweep_file')!r}: other runs "
+                             f"or another order); use a new --out, or --force to start over")
+        db.set_meta({k: meta[k] for k in ("sweep_file", "sweep_text", "sweep", "version")})
+        return db
+    return Results.create(path, meta)
+
+
+def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, scheduler: str | None = None,
+              resume: bool = False, force: bool = False, keep_runs: bool = False, progress: bool = False) -> SweepRun:
+    """Run ``sweep`` into ``out_dir`` (module docstring).
+
+    ``workers``, ``scheduler``: :func:`microservo.cosim.batch.executor.open_pool`. ``keep_runs``:
+    every run also writes its own files (as ``microservo run`` does) into ``out_dir/runs/<id>/``.
+
+    Raises
+    ------
+    InputError
+        The folder holds results and neither ``resume`` nor ``force``; ``resume`` on another sweep's results.
+    concurrent.futures.BrokenExecutor
+        A worker process died (the rows written so far stay; ``resume`` continues).
+    """
+    start = time.perf_counter()
+    out = prepare_out_dir(out_dir)
+    db = open_results(out, sweep, resume, force)
+    try:
+        if sweep.text:
+            atomic_write_text(out / SWEEP_COPY, sweep.text)
+        done = db.completed_ids()
+        todo = [t for t in sweep.runs if t.id not in done]
+        failed = 0
+        pool_name = "none (nothing left to run)"
+        if todo:
+            if any(not t.scenario["stage"]["fmu"] for t in todo):
+                fmu_path()  # built (or found) once here, before any worker needs it
+            with open_pool(scheduler, workers) as pool:
+                pool_name = pool.description
+                bar = progress_bar(len(todo), "sweep", "run", enabled=progress)
+                bar.set_postfix_str("failed 0")
+                queue = iter(todo)
+                pending: dict = {}
+
+                def submit_next() -> None:
+                    task = next(queue, None)
+                    if task is not None:
+                        payload = {**asdict(task), "plots": True,
+                                   "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
+                        pending[pool.executor.submit(run_task, payload)] = task
+
+                for _ in range(pool.in_flight):
+                    submit_next()
+                try:
+                    while pending:
+                        finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                        for fut in finished:
+                            task = pending.pop(fut)
+                            try:
+                                row = fut.result()
+                            except BrokenExecutor:
+                                raise
+                            except Exception as exc:  # the worker itself failed (e.g. a Dask worker lost)
+                                row = failed_row(task, f"the worker failed: {error_text(exc)}")
+                            db.insert(row)
+                            failed += row["status"] == "error"
+                            bar.update(1)
+                            bar.set_postfix_str(f"failed {failed}")
+                            submit_next()
+                finally:
+                    bar.close()
+        return SweepRun(out, len(sweep.runs), len(sweep.runs) - len(todo), len(todo), failed,
+                        time.perf_counter() - start, pool_name)
+    finally:
+        db.close()
+
+
+def failed_row(task, message: str) -> dict:
+    """The row of a run whose worker failed before it could return one."""
+    return {"id": task.id, "point": task.point, "sample": task.sample, "repeat": task.repeat, **task.params,
+            "seed": task.seed, "status": "error", **{m: math.nan for m in METRICS}, "wall_s": math.nan,
+            "error": message}

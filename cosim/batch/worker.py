@@ -1,0 +1,98 @@
+"""What a worker runs for one run of a sweep: the scenario built from the task, run, and its result row returned.
+
+:func:`run_task` is the one function every executor calls (a local process pool and a Dask
+cluster alike). It never raises for a run's own failure: a run that raised returns a row with
+status "error", NaN metrics and the message, so a failure is a row, never a missing one.
+Each process (each thread, on a Dask worker with several) keeps a
+:class:`~microservo.cosim.batch.cache.WorkerCache`: the stage FMU loaded once per distinct
+stage and reset between runs, the scene's rasters once per scene and objective.
+:func:`prepare_process` sets up a local pool's worker process.
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing
+import multiprocessing.connection
+import os
+import signal
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import cv2
+
+from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.batch.accept import METRICS
+from microservo.cosim.batch.cache import WorkerCache
+from microservo.cosim.output.run import run_and_write
+from microservo.errors import MicroservoError
+
+_local = threading.local()
+
+
+def worker_cache() -> WorkerCache:
+    """This thread's cache (made on first use)."""
+    cache = getattr(_local, "cache", None)
+    if cache is None:
+        cache = _local.cache = WorkerCache()
+    return cache
+
+
+def limit_threads() -> None:
+    """One OpenCV thread: a sweep runs one process per core, so a run's own threads would only compete."""
+    cv2.setNumThreads(1)
+
+
+def _exit_with_parent(sentinel) -> None:
+    multiprocessing.connection.wait([sentinel])
+    os._exit(1)
+
+
+def prepare_process() -> None:
+    """Initializer of a local pool's worker process: one OpenCV thread, Ctrl-C left to the sweep (which
+    stops cleanly), and an exit as soon as the sweep's process is gone (even by SIGKILL), so no
+    worker outlives its sweep."""
+    limit_threads()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        threading.Thread(target=_exit_with_parent, args=(parent.sentinel,), daemon=True,
+                         name="exit-with-sweep").start()
+
+
+def error_text(exc: BaseException) -> str:
+    """The message of a run that raised: the user's mistake as it reads, anything else with its type and place."""
+    if isinstance(exc, MicroservoError):
+        return str(exc)
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno} in {tb[-1].name})" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+def run_task(task: dict) -> dict:
+    """Run one task (:class:`microservo.cosim.batch.spec.RunTask` as a dict, plus ``out_dir`` (None: write
+    nothing) and ``plots``); return its result row (:mod:`microservo.cosim.batch.results`)."""
+    start = time.perf_counter()
+    row = {"id": task["id"], "point": task["point"], "sample": task["sample"], "repeat": task["repeat"],
+           **task["params"], "seed": task["seed"], "error": None}
+    cache = worker_cache()
+    sc = None
+    try:
+        sc = scenario_mod.from_dict(task["scenario"], source=f"sweep run {task['id']}", base_dir=task["base_dir"])
+        summary = run_and_write(sc, task.get("out_dir"), plots=task.get("plots", True),
+                                stage=cache.stage(sc), scene=cache.scene(sc)).summary
+        row["status"] = summary["status"]
+        for m in METRICS:
+            v = summary[m]
+            row[m] = math.nan if v is None else float(v)
+        if math.isnan(row["settling_time_s"]):
+            row["settling_time_s"] = math.inf  # did not settle
+    except Exception as exc:
+        if sc is not None:
+            cache.drop_stage(sc)
+        row["status"] = "error"
+        row.update({m: math.nan for m in METRICS})
+        row["error"] = error_text(exc)
+    row["wall_s"] = time.perf_counter() - start
+    return row
