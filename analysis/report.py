@@ -12,7 +12,9 @@
 5. ``thermal`` -- the thermal hold (``microservo.analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
    90 s simulated; 10 s with ``quick``): encoder-only drift beside the servo's hold;
 6. ``depth_from_defocus`` -- Figure 6 from :func:`microservo.cosim.experiments.figure6.dfd_experiment`
-   (skipped with ``quick``, where the JSON holds ``{"included": false, "skipped_quick": true}``).
+   (skipped with ``quick``, where the JSON holds ``{"included": false, "skipped_quick": true}``);
+7. ``sweep`` (only with ``sweep_dir``) -- a finished sweep (:mod:`microservo.cosim.batch.summary`):
+   the per-point percentile table, the accept verdicts and the heat map.
 
 ``quick`` (for tests): one seed per objective, a coarser pole map, a two-case sweep at
 20X, a 10 s thermal hold, no depth from defocus. Every figure is a PNG in ``out`` and is embedded in
@@ -32,6 +34,7 @@ from microservo.analysis import compare as cmp
 from microservo.analysis import design, plots
 from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
 from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.batch import summary as sweep_summary
 from microservo.cosim.experiments.figure6 import dfd_experiment
 from microservo.cosim.experiments.table1 import figure5_curves, servo_experiment
 from microservo.cosim.output.files import atomic_write_text, write_json
@@ -209,6 +212,32 @@ def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False
             "result": result, "figures": [str(p.relative_to(out)) for p in pngs]}, body
 
 
+def sweep_section(out: Path, sweep_dir) -> tuple[dict, str]:
+    """A finished sweep in ``sweep_dir``: its per-point table, verdicts and heat map (drawn into ``out``)."""
+    sm = sweep_summary.summarize(sweep_dir)
+    keys = sm.meta["grid_keys"]
+    rows = []
+    for p in sm.points:
+        st = p["statistics"]
+        rows.append([p["point"], *(p["values"][k] for k in keys), f"{p['runs']}/{p['expected_runs']}", p["ok_fraction"],
+                     st["settling_time_s"]["median"], st["settling_time_s"]["p95"], st["overshoot_pct"]["max"],
+                     st["steady_state_error_um"]["p95"], *(p["criteria"][c] for c in sm.criteria),
+                     "pass" if p["passed"] else f"FAIL: {p['why']}"])
+    png = sweep_summary.write_heatmap(sm, out / f"sweep_{sm.heatmap.file_name}")
+    verdicts = "".join(f"<li>{html.escape(line)}</li>" for line in sweep_summary.verdict_lines(sm))
+    body = (f"<p>The sweep {html.escape(str(sm.meta['sweep_file']))} ({html.escape(str(sweep_dir))}): "
+            f"{sm.meta['total_runs']} runs, {sm.meta['runs_per_point']} per point (samples × repeats); statistics over "
+            "the runs of a point, percentiles by numpy's linear definition, a run that did not settle counted as an "
+            "infinite settling time (shown as –).</p>"
+            + html_table(["point", *keys, "runs", "ok fraction", "settle median s", "settle p95 s", "overshoot max %",
+                          "sse p95 µm", *sm.criteria, "verdict"], rows)
+            + f"<ul>{verdicts}</ul>"
+            + (embed_png(png, f"{sm.heatmap.quantity} over {sm.heatmap.x} × {sm.heatmap.y}") if png else
+               "<p>No heat map: the sweep has fewer than two grid keys.</p>"))
+    data = {"dir": str(sweep_dir), **sm.as_dict(), "figure": png.name if png else None}
+    return data, body
+
+
 CSS = """body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:1em 0;font-size:0.85em}th,td{border:1px solid #bbb;padding:3px 7px;text-align:right}
 th{background:#eee}td:first-child{text-align:left}figure{margin:1em 0}img{max-width:100%}
@@ -216,8 +245,10 @@ figcaption{font-size:0.85em;color:#555}.hook{background:#fff6d5;border:1px solid
 code{background:#f3f3f3;padding:0 3px}"""
 
 
-def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False) -> dict:
-    """Run everything, write ``out_dir``/report.html, report.json and the PNGs; return the JSON dict."""
+def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False, sweep_dir=None) -> dict:
+    """Run everything, write ``out_dir``/report.html, report.json and the PNGs; return the JSON dict.
+
+    ``sweep_dir``: also a section on the sweep whose results are there (``microservo report --sweep DIR``)."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise InputError(f"--repeats {repeats!r}: must be a whole number >= 1")
     out = Path(out_dir)
@@ -254,6 +285,10 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
         data["depth_from_defocus"] = d
         sections.append(("dfd", "Depth from defocus (Figure 6)", body))
         stages.update(1)
+        if sweep_dir is not None:
+            d, body = sweep_section(out, sweep_dir)
+            data["sweep"] = d
+            sections.append(("sweep", "Sweep: per-point statistics and acceptance", body))
     finally:
         stages.close()
     meta = {"tool": "microservo report", "version": __version__, "quick": quick, "repeats": repeats,

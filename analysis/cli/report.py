@@ -1,4 +1,4 @@
-"""``microservo report --out DIR [--repeats N] [--quick]``: the control-design report.
+"""``microservo report --out DIR [--repeats N] [--quick] [--sweep SWEEP_DIR]``: the control-design report.
 
 Writes DIR/report.html (self-contained: figures embedded as base64 PNG, no external
 reference, opens offline), DIR/report.json (every number of the report), the PNG
@@ -22,14 +22,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=int, default=5, help="seeded repeats per objective for Table 1 (default 5)")
     p.add_argument("--quick", action="store_true",
                    help="one seed, coarse pole map, 2-case sweep, 10 s thermal hold, no depth from defocus (for tests)")
+    p.add_argument("--sweep", default=None, metavar="DIR",
+                   help="add a section on the sweep in DIR (the --out of `microservo sweep`): its per-point table, "
+                        "verdicts and heat map")
     p.set_defaults(func=handle)
 
 
 def handle(args) -> int:
     from microservo.analysis.report import build_report
 
+    if args.sweep is not None:
+        from microservo.cosim.batch.summary import summarize
+
+        summarize(args.sweep)  # a folder without sweep results fails here, before the report's runs
     options.prepare_out(args.out)
-    report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty())
+    report = build_report(args.out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty(),
+                          sweep_dir=args.sweep)
     rows = report["table1"]["records"]
     print("objective  settle s (paper 0.1)  overshoot %  repeatability µm (paper)")
     for r in rows:
@@ -37,5 +45,9 @@ def handle(args) -> int:
               f"{r['repeatability_um']:.3f} ({r['paper']['repeatability_um']})".replace("nan", "n/a"))
     parted = [c["label"] for c in report["latency"]["sweep"] if c["parted"]]
     print(f"sweep cases where prediction and co-simulation part: {', '.join(parted) or 'none'}")
+    if "sweep" in report:
+        sw = report["sweep"]
+        print(f"sweep {args.sweep}: " + ("every point passes" if sw["passed"] else
+                                         f"point(s) {', '.join(map(str, sw['failed_points']))} fail"))
     print(f"report: {args.out}/report.html (and report.json, PNG figures)")
     return 0

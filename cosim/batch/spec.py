@@ -281,6 +281,25 @@ def _scenario_problems(data: dict, source: str, base_dir) -> list[str]:
     return []
 
 
+def _value_problems(base: dict, grid, samp: Sampling | None, samples, source: str, base_dir) -> list[str]:
+    """Every grid value, and every sampled axis at both ends (uniform) or its drawn extremes (normal),
+    set alone on the base scenario and built."""
+    out = []
+    for key, values in grid:
+        for i, v in enumerate(values):
+            for p in _scenario_problems(keys.with_values(base, {key: v}), source, base_dir):
+                out.append(f"{_where(key.text)}[{i}] = {v!r}: {p}")
+    for axis in samp.axes if samp else ():
+        drawn = [s[axis.key] for s in samples]
+        uniform = axis.distribution == "uniform"
+        for end in (axis.a, axis.b) if uniform else (min(drawn), max(drawn)):
+            value = int(round(end)) if axis.integer else float(end)
+            for p in _scenario_problems(keys.with_values(base, {keys.parse_key(axis.key): value}), source, base_dir):
+                out.append(f"{_where(axis.key, 'sample')} = {{ {axis.distribution} = [{axis.a:g}, {axis.b:g}] }}, "
+                           f"at its {'end' if uniform else 'drawn extreme'} {value!r}: {p}")
+    return out
+
+
 def from_dict(data: dict, source: str = "sweep", base_dir: str | Path = ".", text: str = "") -> Sweep:
     """Check a sweep file's plain data (as read from TOML) and enumerate its runs; all problems at once."""
     if not isinstance(data, dict):
@@ -322,25 +341,9 @@ def from_dict(data: dict, source: str = "sweep", base_dir: str | Path = ".", tex
                 criteria.append(parsed)
     grid = _check_grid(table.get("grid", {}), combine, problems)
     samp = _check_sample(table["sample"], {k.text for k, _ in grid}, problems) if "sample" in table else None
-    if problems:
-        raise ScenarioError(problems, source)
-
-    # every grid value, and every sampled axis at its ends, on the base alone
-    for key, values in grid:
-        for i, v in enumerate(values):
-            for p in _scenario_problems(keys.with_values(base, {key: v}), source, base_dir):
-                problems.append(f"{_where(key.text)}[{i}] = {v!r}: {p}")
-    samples = draw_samples(samp)
-    for j, axis in enumerate(samp.axes if samp else ()):
-        key = keys.parse_key(axis.key)
-        drawn = [s[axis.key] for s in samples]
-        ends = (axis.a, axis.b) if axis.distribution == "uniform" else (min(drawn), max(drawn))
-        for end in ends:
-            value = int(round(end)) if axis.integer else float(end)
-            for p in _scenario_problems(keys.with_values(base, {key: value}), source, base_dir):
-                where = "end" if axis.distribution == "uniform" else "drawn extreme"
-                problems.append(f"{_where(axis.key, 'sample')} = {{ {axis.distribution} = [{axis.a:g}, {axis.b:g}] }}, "
-                                f"at its {where} {value!r}: {p}")
+    samples = draw_samples(samp) if "sample" not in table or samp is not None else ()
+    if base_scenario is not None:
+        problems += _value_problems(base, grid, samp, samples, source, base_dir)
     if problems:
         raise ScenarioError(problems, source)
 

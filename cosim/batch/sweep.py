@@ -14,13 +14,14 @@ from __future__ import annotations
 import math
 import time
 from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, wait
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from microservo import __version__
 from microservo.cosim.batch import results as results_mod
 from microservo.cosim.batch.accept import METRICS
-from microservo.cosim.batch.executor import open_pool
+from microservo.cosim.batch.executor import Pool, open_pool
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.spec import Sweep
 from microservo.cosim.batch.worker import error_text, run_task
@@ -88,10 +89,12 @@ def open_results(out: Path, sweep: Sweep, resume: bool, force: bool) -> Results:
 
 
 def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, scheduler: str | None = None,
-              resume: bool = False, force: bool = False, keep_runs: bool = False, progress: bool = False) -> SweepRun:
+              resume: bool = False, force: bool = False, keep_runs: bool = False, progress: bool = False,
+              pool: Pool | None = None) -> SweepRun:
     """Run ``sweep`` into ``out_dir`` (module docstring).
 
-    ``workers``, ``scheduler``: :func:`microservo.cosim.batch.executor.open_pool`. ``keep_runs``:
+    ``workers``, ``scheduler``: :func:`microservo.cosim.batch.executor.open_pool`; or ``pool``, one
+    already open (several sweeps then share its started, warmed-up workers). ``keep_runs``:
     every run also writes its own files (as ``microservo run`` does) into ``out_dir/runs/<id>/``.
 
     Raises
@@ -114,7 +117,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
         if todo:
             if any(not t.scenario["stage"]["fmu"] for t in todo):
                 fmu_path()  # built (or found) once here, before any worker needs it
-            with open_pool(scheduler, workers) as pool:
+            with nullcontext(pool) if pool is not None else open_pool(scheduler, workers) as pool:
                 pool_name = pool.description
                 bar = progress_bar(len(todo), "sweep", "run", enabled=progress)
                 bar.set_postfix_str("failed 0")

@@ -234,11 +234,11 @@ def plot_sweep_heatmap(x_key: str, x_values: list, y_key: str, y_values: list, p
     import matplotlib
 
     n = len(panels)
-    cols = min(n, 4)
+    cols = int(np.ceil(np.sqrt(n)))
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(1.2 + 0.9 * len(x_values) * cols + 1.2 * cols,
-                                                  0.9 + 0.55 * len(y_values) * rows + 0.6 * rows),
-                             squeeze=False)
+    panel_w, panel_h = max(2.8, 0.75 * len(x_values) + 1.3), max(2.0, 0.45 * len(y_values) + 1.2)
+    fig, axes = plt.subplots(rows, cols, figsize=(panel_w * cols + 1.0, panel_h * rows + 0.5), squeeze=False,
+                             layout="constrained")
     finite = [v for _, arr in panels for v in np.ravel(arr) if np.isfinite(v)]
     lo, hi = (min(finite), max(finite)) if finite else (0.0, 1.0)
     if hi == lo:

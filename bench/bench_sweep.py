@@ -1,0 +1,157 @@
+"""Benchmark of the sweep machinery: runs per second with 1 and 2 local workers, its overhead per run, runs/s per core.
+
+Run:  .venv/bin/python bench/bench_sweep.py [--repeats 3] [--runs 64]
+
+The sweep is the standard 1-s step at 100X (an empty scenario) repeated with ``--runs``
+seeds. Figures, each the median of ``--repeats``:
+
+* runs/s of the sweep with 1 and 2 local workers, on a pool whose workers are started and
+  have run the step once (their FMU loaded and the scene rasterized: what a long sweep
+  sees), and cold (``run_sweep`` starting its own pool: interpreter start-up and imports of
+  every worker included). Goal: 2 workers >= 1.8x one.
+* the machinery's overhead per run: the 1-worker sweep against ``run_and_write`` called on
+  the same runs in a loop in this process, with the parts the workers reuse (stage reset,
+  rasters remembered) and one OpenCV thread, as in a worker. Goal <= 10 %. The plain loop
+  (every run builds its FMU and rasterizes its scene) is printed beside it.
+* runs/s per core of the 2-worker sweep on this machine's cores. Goal >= 15.
+
+The machine is shared: the load average is printed before and after, and the in-process
+loops are the fair comparison when it is not idle.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SWEEP = """
+[run]
+duration_s = 1.0
+seed = {seed}
+[sweep]
+repeats = {runs}
+"""
+
+
+def load_sweep(folder: Path, runs: int, seed: int):
+    from microservo.cosim.batch import spec
+
+    f = folder / f"bench_{seed}_{runs}.toml"
+    f.write_text(SWEEP.format(runs=runs, seed=seed))
+    return spec.load(f)
+
+
+def timed_sweep(sw, folder: Path, pool=None, workers=None) -> float:
+    """Wall time of one sweep into a new folder (s)."""
+    from microservo.cosim.batch.sweep import run_sweep
+
+    out = Path(tempfile.mkdtemp(dir=folder))
+    t0 = time.perf_counter()
+    done = run_sweep(sw, out, pool=pool, workers=workers)
+    wall = time.perf_counter() - t0
+    assert done.ran == len(sw.runs) and done.failed == 0, done
+    return wall
+
+
+def warm_pool(workers: int, folder: Path):
+    """A started pool whose every worker has run the 1-s step once."""
+    from microservo.cosim.batch.executor import open_pool
+
+    cm = open_pool(None, workers)
+    pool = cm.__enter__()
+    timed_sweep(load_sweep(folder, 4 * workers, 10_000), folder, pool=pool)
+    return cm, pool
+
+
+def in_process_loop(sw, reuse: bool) -> float:
+    """Wall time of ``run_and_write`` on the sweep's runs in this process (s)."""
+    from microservo.cosim import scenario as scenario_mod
+    from microservo.cosim.batch.cache import WorkerCache
+    from microservo.cosim.output.run import run_and_write
+
+    cache = WorkerCache()
+    scenarios = [scenario_mod.from_dict(t.scenario, base_dir=t.base_dir) for t in sw.runs]
+    if reuse:  # warm, as a worker is after its first run
+        run_and_write(scenarios[0].replace(run__seed=10_000), None, stage=cache.stage(scenarios[0]),
+                      scene=cache.scene(scenarios[0]))
+    t0 = time.perf_counter()
+    for sc in scenarios:
+        if reuse:
+            run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc))
+        else:
+            run_and_write(sc, None)
+    wall = time.perf_counter() - t0
+    cache.close()
+    return wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=64)
+    args = ap.parse_args()
+    import cv2
+
+    from microservo.cosim.output.terminal import format_table
+    from microservo.fmus.build import fmu_path
+
+    cv2.setNumThreads(1)  # as in a worker (microservo.cosim.batch.worker.limit_threads)
+    fmu_path()
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    load0 = os.getloadavg()
+    cores = os.cpu_count() or 1
+    print(f"machine: {cpu}, {cores} cores, Python {platform.python_version()}, load average "
+          f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}; {args.runs} runs of the 1-s 100X step per sweep, "
+          f"medians of {args.repeats}", flush=True)
+    n = args.runs
+    with tempfile.TemporaryDirectory(prefix="bench_sweep.") as tmp:
+        folder = Path(tmp)
+        sw = load_sweep(folder, n, 1)
+        res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_plain")}
+        pools = {w: warm_pool(w, folder) for w in (1, 2)}
+        try:
+            for i in range(args.repeats):  # interleaved, so a change of load hits them alike
+                res["w1"].append(timed_sweep(sw, folder, pool=pools[1][1]))
+                res["w2"].append(timed_sweep(sw, folder, pool=pools[2][1]))
+                res["loop_reuse"].append(in_process_loop(sw, reuse=True))
+                if i == 0:
+                    res["loop_plain"].append(in_process_loop(sw, reuse=False))
+                print(f"  repeat {i + 1}: 1 worker {n / res['w1'][-1]:.1f} runs/s, 2 workers "
+                      f"{n / res['w2'][-1]:.1f} runs/s, in-process loop {n / res['loop_reuse'][-1]:.1f} runs/s",
+                      file=sys.stderr, flush=True)
+        finally:
+            for cm, _ in pools.values():
+                cm.__exit__(None, None, None)
+        for _ in range(args.repeats):
+            res["cold1"].append(timed_sweep(sw, folder, workers=1))
+            res["cold2"].append(timed_sweep(sw, folder, workers=2))
+    med = {k: statistics.median(v) for k, v in res.items()}
+    rate = {k: n / v for k, v in med.items()}
+    overhead = (med["w1"] - med["loop_reuse"]) / med["loop_reuse"] * 100
+    per_run_ms = (med["w1"] - med["loop_reuse"]) / n * 1e3
+    rows = [
+        ["sweep, 1 worker (warm pool)", f"{rate['w1']:.1f} runs/s", "",
+         f"in-process loop, parts reused: {rate['loop_reuse']:.1f} runs/s"],
+        ["sweep, 2 workers (warm pool)", f"{rate['w2']:.1f} runs/s", "",
+         f"in-process loop, parts reused: {rate['loop_reuse']:.1f} runs/s"],
+        ["2 workers / 1 worker (warm)", f"{rate['w2'] / rate['w1']:.2f}x", ">= 1.8x", ""],
+        ["sweep, 1 / 2 workers (cold: pool started by the sweep)", f"{rate['cold1']:.1f} / {rate['cold2']:.1f} runs/s",
+         "", f"ratio {rate['cold2'] / rate['cold1']:.2f}x"],
+        ["machinery overhead per run (1 worker vs the loop)", f"{overhead:+.1f} % ({per_run_ms:+.2f} ms)", "<= 10 %",
+         f"plain loop (new FMU and raster per run): {rate['loop_plain']:.1f} runs/s"],
+        [f"runs/s per core (2 workers, {cores} cores)", f"{rate['w2'] / min(2, cores):.1f}", ">= 15",
+         f"in-process loop on one core: {rate['loop_reuse']:.1f}"],
+    ]
+    print(format_table(["figure", "median", "goal", "baseline (same process)"], rows, align="left"))
+    load1 = os.getloadavg()
+    print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
