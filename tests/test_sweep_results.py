@@ -1,13 +1,15 @@
 """The results table: columns, +inf / NaN / JSON values round-trip, WAL journal, and a folder with results refused unless resumed or forced."""
 import math
 import sqlite3
+import sys
 
 import pytest
 
 from microservo.cosim.batch import spec
+from microservo.cosim.batch.executor import open_pool
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.sweep import open_results
-from microservo.errors import InputError
+from microservo.errors import InputError, SetupError
 
 
 def _sweep(tmp_path, name="s.toml", repeats=2):
@@ -79,3 +81,13 @@ def test_a_folder_with_results_is_refused_unless_resumed_or_forced(tmp_path):
         assert db.count() == 0
     with Results.open(out / RESULTS_FILE) as db:
         assert db.meta()["total_runs"] == 8 and db.meta()["fingerprint"] == sw.fingerprint()
+
+
+def test_without_dask_a_scheduler_says_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "dask", None)  # import dask now fails, as where it is not installed
+    with pytest.raises(SetupError, match=r"pip install 'microservo\[dask\]'"):
+        with open_pool("local", 2):
+            pass
+    with pytest.raises(InputError, match="--workers 2: a cluster at tcp://host:8786 has the workers it has"):
+        with open_pool("tcp://host:8786", 2):
+            pass

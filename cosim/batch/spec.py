@@ -355,6 +355,7 @@ def from_dict(data: dict, source: str = "sweep", base_dir: str | Path = ".", tex
         combos = list(itertools.product(*(v for _, v in grid)))
     points = tuple({k.text: v for (k, _), v in zip(grid, combo)} for combo in combos)
     runs, run_problems, seen = [], [], {}
+    task_dir = str(Path(base_dir).resolve())  # a worker may start elsewhere
     for p, pv in enumerate(points):
         for s, sv in enumerate(samples):
             values = {**pv, **sv}
@@ -373,7 +374,7 @@ def from_dict(data: dict, source: str = "sweep", base_dir: str | Path = ".", tex
                     continue
                 seen[rid] = f"point {p}, sample {s}, repeat {r}"
                 runs.append(RunTask(rid, p, s, r, sc_r.run.seed, dict(values), sc_r.to_dict(resolve_q=False),
-                                    str(base_dir)))
+                                    task_dir))
     if run_problems:
         more = len(run_problems) - MAX_LISTED_RUN_PROBLEMS
         problems += run_problems[:MAX_LISTED_RUN_PROBLEMS]

@@ -25,13 +25,11 @@ from microservo.cosim.batch.executor import Pool, open_pool
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.spec import Sweep
 from microservo.cosim.batch.worker import error_text, run_task
-from microservo.cosim.output.files import atomic_write_text, prepare_out_dir
+from microservo.cosim.output.files import prepare_out_dir
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
 from microservo.fmus.build import fmu_path
 
-#: The copy of the sweep file kept in DIR.
-SWEEP_COPY = "sweep.toml"
 #: Files a sweep's report writes into DIR (removed with the results by ``force``).
 DERIVED_FILES = ("results.parquet", "sweep_summary.json")
 RUNS_DIR = "runs"
@@ -108,8 +106,6 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
     out = prepare_out_dir(out_dir)
     db = open_results(out, sweep, resume, force)
     try:
-        if sweep.text:
-            atomic_write_text(out / SWEEP_COPY, sweep.text)
         done = db.completed_ids()
         todo = [t for t in sweep.runs if t.id not in done]
         failed = 0
