@@ -15,6 +15,10 @@ seeds. Figures, each the median of ``--repeats``:
   (every run builds its FMU and rasterizes its scene) is printed beside it.
 * runs/s per core of the 2-worker sweep on this machine's cores. Goal >= 15.
 
+Beside the 2-worker ratio: two independent processes running that in-process loop at the
+same moment against one: what this machine gives two busy processes right now (its own
+ceiling for any 2-worker figure).
+
 The machine is shared: the load average is printed before and after, and the in-process
 loops are the fair comparison when it is not idle.
 """
@@ -90,11 +94,37 @@ def in_process_loop(sw, reuse: bool) -> float:
     return wall
 
 
+def loop_child(runs: int, seed: int, start_at: float) -> None:
+    """In a child process: warm up, wait for ``start_at`` (epoch s), print the in-process loop's runs/s."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    with tempfile.TemporaryDirectory(prefix="bench_sweep_loop.") as tmp:
+        sw = load_sweep(Path(tmp), runs, seed)
+        in_process_loop(load_sweep(Path(tmp), 2, seed + 50_000), reuse=True)
+        time.sleep(max(0.0, start_at - time.time()))
+        print(runs / in_process_loop(sw, reuse=True), flush=True)
+
+
+def parallel_loops(k: int, runs: int) -> float:
+    """Runs/s of ``k`` independent processes each running the in-process loop at the same moment (summed)."""
+    import subprocess
+
+    start_at = time.time() + 12.0  # after every child has started and warmed up
+    procs = [subprocess.Popen([sys.executable, __file__, "--loop-child", str(runs), str(20_000 + 1000 * i),
+                               str(start_at)], stdout=subprocess.PIPE, text=True) for i in range(k)]
+    return sum(float(p.communicate()[0].split()[-1]) for p in procs)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--runs", type=int, default=64)
+    ap.add_argument("--loop-child", nargs=3, metavar=("RUNS", "SEED", "START_AT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.loop_child:
+        loop_child(int(args.loop_child[0]), int(args.loop_child[1]), float(args.loop_child[2]))
+        return
     import cv2
 
     from microservo.cosim.output.terminal import format_table
@@ -113,7 +143,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_sweep.") as tmp:
         folder = Path(tmp)
         sw = load_sweep(folder, n, 1)
-        res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_plain")}
+        res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_plain", "par1", "par2")}
         pools = {w: warm_pool(w, folder) for w in (1, 2)}
         try:
             for i in range(args.repeats):  # interleaved, so a change of load hits them alike
@@ -131,6 +161,8 @@ def main() -> None:
         for _ in range(args.repeats):
             res["cold1"].append(timed_sweep(sw, folder, workers=1))
             res["cold2"].append(timed_sweep(sw, folder, workers=2))
+            res["par1"].append(n / parallel_loops(1, n))
+            res["par2"].append(n / parallel_loops(2, n))
     med = {k: statistics.median(v) for k, v in res.items()}
     rate = {k: n / v for k, v in med.items()}
     overhead = (med["w1"] - med["loop_reuse"]) / med["loop_reuse"] * 100
@@ -140,7 +172,8 @@ def main() -> None:
          f"in-process loop, parts reused: {rate['loop_reuse']:.1f} runs/s"],
         ["sweep, 2 workers (warm pool)", f"{rate['w2']:.1f} runs/s", "",
          f"in-process loop, parts reused: {rate['loop_reuse']:.1f} runs/s"],
-        ["2 workers / 1 worker (warm)", f"{rate['w2'] / rate['w1']:.2f}x", ">= 1.8x", ""],
+        ["2 workers / 1 worker (warm)", f"{rate['w2'] / rate['w1']:.2f}x", ">= 1.8x",
+         f"2 independent in-process loops / 1: {rate['par2'] / rate['par1']:.2f}x"],
         ["sweep, 1 / 2 workers (cold: pool started by the sweep)", f"{rate['cold1']:.1f} / {rate['cold2']:.1f} runs/s",
          "", f"ratio {rate['cold2'] / rate['cold1']:.2f}x"],
         ["machinery overhead per run (1 worker vs the loop)", f"{overhead:+.1f} % ({per_run_ms:+.2f} ms)", "<= 10 %",

@@ -140,3 +140,9 @@ def test_default_heatmap_axes():
     c = summary.heatmap_choice(["optics.objective", "camera.read_noise_grey"], metric="overshoot_pct")
     assert (c.x, c.y, c.quantity) == ("optics.objective", "camera.read_noise_grey", "overshoot_pct.median")
     assert summary.heatmap_choice(["optics.objective"]).x is None
+
+
+def test_report_with_a_folder_without_sweep_results_fails_before_any_run(tmp_path, capsys):
+    assert main(["report", "--out", str(tmp_path / "r"), "--quick", "--sweep", str(tmp_path)]) == 2
+    assert "no sweep results here" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -84,6 +84,23 @@ def test_a_dask_local_cluster_gives_identical_rows(pool_sweep, tmp_path):
     assert table(tmp_path / "dask") == table(out)
 
 
+def test_a_running_dask_cluster_at_its_tcp_address_gives_the_same_runs(pool_sweep, tmp_path):
+    from dask.distributed import LocalCluster
+
+    _, out, _ = pool_sweep
+    # another sweep file holding two of the pool sweep's runs: the same ids, the same values
+    f = tmp_path / "part.toml"
+    f.write_text(SMALL.format(repeats=2, accept="").replace('["20X", "100X"]', '["100X"]').replace("[0, 1]", "[0]"))
+    sw = spec.load(f)
+    with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        done = run_sweep(sw, tmp_path / "tcp", scheduler=cluster.scheduler_address)
+    assert done.pool.startswith(f"the Dask cluster at {cluster.scheduler_address}")
+    whole = table(out)
+    for run_id, row in table(tmp_path / "tcp").items():
+        assert {k: v for k, v in row.items() if k != "point"} == {k: v for k, v in whole[run_id].items() if k != "point"}
+
+
 def test_sweep_report_judges_the_points(pool_sweep, capsys):
     _, out, _ = pool_sweep
     assert main(["sweep-report", str(out)]) == 1
