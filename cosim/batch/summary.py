@@ -33,7 +33,7 @@ from microservo.errors import InputError, SetupError
 
 DEFAULT_METRIC = "settling_time_s.median"
 DEFAULT_AXES = ("controller.q", "controller.latency_frames")
-SUMMARY_FILE, PARQUET_FILE = "sweep_summary.json", "results.parquet"
+SUMMARY_FILE, PARQUET_FILE, HEATMAP_GLOB = "sweep_summary.json", "results.parquet", "heatmap_*.png"
 
 
 @dataclass(frozen=True)

@@ -24,14 +24,13 @@ from microservo.cosim.batch.accept import METRICS
 from microservo.cosim.batch.executor import Pool, open_pool
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.spec import Sweep
+from microservo.cosim.batch.summary import HEATMAP_GLOB, PARQUET_FILE, SUMMARY_FILE
 from microservo.cosim.batch.worker import error_text, run_task
 from microservo.cosim.output.files import prepare_out_dir
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
 from microservo.fmus.build import fmu_path
 
-#: Files a sweep's report writes into DIR (removed with the results by ``force``).
-DERIVED_FILES = ("results.parquet", "sweep_summary.json")
 RUNS_DIR = "runs"
 
 
@@ -67,7 +66,8 @@ def open_results(out: Path, sweep: Sweep, resume: bool, force: bool) -> Results:
     path = out / RESULTS_FILE
     meta = sweep_meta(sweep)
     if path.exists() and force:
-        for p in results_mod.sidecar_files(path) + [out / f for f in DERIVED_FILES] + sorted(out.glob("heatmap_*.png")):
+        derived = [out / PARQUET_FILE, out / SUMMARY_FILE, *out.glob(HEATMAP_GLOB)]  # what the report wrote
+        for p in results_mod.sidecar_files(path) + derived:
             p.unlink(missing_ok=True)
     if path.exists():
         db = Results.open(path)
