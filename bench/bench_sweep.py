@@ -62,13 +62,28 @@ def timed_sweep(sw, folder: Path, pool=None, workers=None) -> float:
     return wall
 
 
+def _warm_worker(task: dict, barrier) -> None:
+    """In a worker: run the step once, then wait until every worker has (so each gets one)."""
+    from microservo.cosim.batch.worker import run_task
+
+    run_task(task)
+    barrier.wait(timeout=600)
+
+
 def warm_pool(workers: int, folder: Path):
-    """A started pool whose every worker has run the 1-s step once."""
+    """A started pool whose every worker has run the 1-s step once (FMU loaded, scene rasterized)."""
+    import multiprocessing
+    from dataclasses import asdict
+
     from microservo.cosim.batch.executor import open_pool
 
     cm = open_pool(None, workers)
     pool = cm.__enter__()
-    timed_sweep(load_sweep(folder, 4 * workers, 10_000), folder, pool=pool)
+    with multiprocessing.get_context("spawn").Manager() as manager:
+        barrier = manager.Barrier(workers)
+        tasks = [{**asdict(t), "out_dir": None} for t in load_sweep(folder, workers, 10_000).runs]
+        for f in [pool.executor.submit(_warm_worker, t, barrier) for t in tasks]:
+            f.result()
     return cm, pool
 
 

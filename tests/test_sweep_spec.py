@@ -237,3 +237,28 @@ repeats = 0
     assert not (tmp_path / "out").exists()  # nothing was started
     assert main(["sweep", str(tmp_path / "none.toml"), "--out", str(tmp_path / "out")]) == EXIT_INPUT
     assert main(["sweep", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "o"), "--scheduler", "tcp:/x"]) == EXIT_INPUT
+
+
+def test_key_paths_quoted_or_written_as_toml_dotted_keys_are_one_sweep(tmp_path):
+    quoted = spec.load(write(tmp_path / "q.toml", """
+[sweep.grid]
+"optics.objective" = ["20X", "100X"]
+"stage.params.x.F_coulomb" = [2.5]
+[sweep.sample]
+method = "lhs"
+count = 2
+[sweep.sample.axes]
+"camera.read_noise_grey" = { uniform = [1.0, 3.0] }
+"""))
+    dotted = spec.load(write(tmp_path / "d.toml", """
+[sweep.grid]
+optics.objective = ["20X", "100X"]
+stage.params.x.F_coulomb = [2.5]
+[sweep.sample]
+method = "lhs"
+count = 2
+[sweep.sample.axes]
+camera.read_noise_grey = { uniform = [1.0, 3.0] }
+"""))
+    assert dotted.parameter_columns == quoted.parameter_columns
+    assert [t.id for t in dotted.runs] == [t.id for t in quoted.runs]

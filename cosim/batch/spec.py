@@ -175,12 +175,24 @@ def _unknown(where: str, key, known) -> str:
     return f"{where}.{key}: unknown key; {hint}"
 
 
+def _dotted(table: dict, is_leaf, prefix: str = "") -> dict:
+    """``{optics = {objective = [...]}}`` (what TOML makes of an unquoted ``optics.objective = [...]``)
+    -> ``{"optics.objective": [...]}``; a table for which ``is_leaf`` holds is a value, not a level."""
+    out = {}
+    for key, value in table.items():
+        if isinstance(value, dict) and value and not is_leaf(value):
+            out.update(_dotted(value, is_leaf, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def _check_grid(grid, combine: str, problems: list) -> list[tuple[keys.KeyPath, tuple]]:
     axes = []
     if not isinstance(grid, dict):
         problems.append(f"sweep.grid = {grid!r}: must be a table of key path = [values]")
         return axes
-    for text, values in grid.items():
+    for text, values in _dotted(grid, lambda v: False).items():
         key = keys.parse_key(text)
         if isinstance(key, str):
             problems.append(f"{_where(text)}: {key}")
@@ -248,7 +260,7 @@ def _check_sample(sample, grid_keys, problems: list) -> Sampling | None:
         problems.append(f"sweep.sample.axes = {axes_in!r}: must be a non-empty table of key path = "
                         "{ uniform = [lo, hi] } or { normal = [mean, sd] }")
     else:
-        for text, spec in axes_in.items():
+        for text, spec in _dotted(axes_in, lambda v: any(k in sampling.DISTRIBUTIONS for k in v)).items():
             if text in grid_keys:
                 problems.append(f"{_where(text, 'sample')}: also in [sweep.grid]; a key is either a grid or a "
                                 "sampled axis")

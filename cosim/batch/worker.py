@@ -86,8 +86,8 @@ def run_task(task: dict) -> dict:
         for m in METRICS:
             v = summary[m]
             row[m] = math.nan if v is None else float(v)
-        if math.isnan(row["settling_time_s"]):
-            row["settling_time_s"] = math.inf  # did not settle
+        if math.isnan(row["settling_time_s"]) and summary["step_px"] > 0 and summary["frames"] >= 3:
+            row["settling_time_s"] = math.inf  # a step that did not settle (no step: no settling time, NaN)
     except Exception as exc:
         if sc is not None:
             cache.drop_stage(sc)
