@@ -146,8 +146,11 @@ duration_s = 0.1
 
 
 def _rows_in(path: Path) -> int:
+    """Rows in the results table so far, read without creating or changing anything."""
+    if not path.exists():
+        return 0
     try:
-        con = sqlite3.connect(path, timeout=5)
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)
         try:
             return con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
         finally:
