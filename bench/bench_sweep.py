@@ -14,6 +14,8 @@ seeds. Figures, each the median of ``--repeats``:
   rasters remembered) and one OpenCV thread, as in a worker. Goal <= 10 %. The plain loop
   (every run builds its FMU and rasterizes its scene) is printed beside it.
 * runs/s per core of the 2-worker sweep on this machine's cores. Goal >= 15.
+* CPU time per run (s of CPU of the workers, and of the sweep's own process, per run; from
+  /proc): a figure the machine's other load changes little, beside the in-process loop's.
 
 Beside the 2-worker ratio: two independent processes running that in-process loop at the
 same moment against one: what this machine gives two busy processes right now (its own
@@ -50,14 +52,30 @@ def load_sweep(folder: Path, runs: int, seed: int):
     return spec.load(f)
 
 
-def timed_sweep(sw, folder: Path, pool=None, workers=None) -> float:
-    """Wall time of one sweep into a new folder (s)."""
+def cpu_s(pids) -> float:
+    """CPU time (user + system, s) the processes ``pids`` have used."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / tick
+
+
+def timed_sweep(sw, folder: Path, pool=None, workers=None, cpu: dict | None = None) -> float:
+    """Wall time of one sweep into a new folder (s); with a ``pool`` and ``cpu``, its workers' and this
+    process's CPU seconds are added to ``cpu["workers"]``, ``cpu["sweep"]``."""
     from microservo.cosim.batch.sweep import run_sweep
 
     out = Path(tempfile.mkdtemp(dir=folder))
+    pids = list(pool.executor._processes) if pool is not None and cpu is not None else []
+    w0, p0 = cpu_s(pids), time.process_time()
     t0 = time.perf_counter()
     done = run_sweep(sw, out, pool=pool, workers=workers)
     wall = time.perf_counter() - t0
+    if cpu is not None:
+        cpu["workers"] = cpu.get("workers", 0.0) + cpu_s(pids) - w0
+        cpu["sweep"] = cpu.get("sweep", 0.0) + time.process_time() - p0
     assert done.ran == len(sw.runs) and done.failed == 0, done
     return wall
 
@@ -98,15 +116,19 @@ def in_process_loop(sw, reuse: bool) -> float:
     if reuse:  # warm, as a worker is after its first run
         run_and_write(scenarios[0].replace(run__seed=10_000), None, stage=cache.stage(scenarios[0]),
                       scene=cache.scene(scenarios[0]))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for sc in scenarios:
         if reuse:
             run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc))
         else:
             run_and_write(sc, None)
     wall = time.perf_counter() - t0
+    LOOP_CPU.append(time.process_time() - c0)
     cache.close()
     return wall
+
+
+LOOP_CPU: list = []  # CPU seconds of each in-process loop (for the table)
 
 
 def loop_child(runs: int, seed: int, start_at: float) -> None:
@@ -127,8 +149,15 @@ def parallel_loops(k: int, runs: int) -> float:
 
     start_at = time.time() + 12.0  # after every child has started and warmed up
     procs = [subprocess.Popen([sys.executable, __file__, "--loop-child", str(runs), str(20_000 + 1000 * i),
-                               str(start_at)], stdout=subprocess.PIPE, text=True) for i in range(k)]
-    return sum(float(p.communicate()[0].split()[-1]) for p in procs)
+                               str(start_at)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(k)]
+    total = 0.0
+    for p in procs:
+        out, err = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"an in-process loop child failed:\n{err}")
+        total += float(out.split()[-1])
+    return total
 
 
 def main() -> None:
@@ -160,11 +189,14 @@ def main() -> None:
         sw = load_sweep(folder, n, 1)
         res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_plain", "par1", "par2")}
         pools = {w: warm_pool(w, folder) for w in (1, 2)}
+        cpu = {1: {}, 2: {}}
+        loop_cpu = []
         try:
             for i in range(args.repeats):  # interleaved, so a change of load hits them alike
-                res["w1"].append(timed_sweep(sw, folder, pool=pools[1][1]))
-                res["w2"].append(timed_sweep(sw, folder, pool=pools[2][1]))
+                res["w1"].append(timed_sweep(sw, folder, pool=pools[1][1], cpu=cpu[1]))
+                res["w2"].append(timed_sweep(sw, folder, pool=pools[2][1], cpu=cpu[2]))
                 res["loop_reuse"].append(in_process_loop(sw, reuse=True))
+                loop_cpu.append(LOOP_CPU[-1])
                 if i == 0:
                     res["loop_plain"].append(in_process_loop(sw, reuse=False))
                 print(f"  repeat {i + 1}: 1 worker {n / res['w1'][-1]:.1f} runs/s, 2 workers "
@@ -195,6 +227,16 @@ def main() -> None:
          f"plain loop (new FMU and raster per run): {rate['loop_plain']:.1f} runs/s"],
         [f"runs/s per core (2 workers, {cores} cores)", f"{rate['w2'] / min(2, cores):.1f}", ">= 15",
          f"in-process loop on one core: {rate['loop_reuse']:.1f}"],
+    ]
+    per_run = {w: {k: v / (args.repeats * n) * 1e3 for k, v in cpu[w].items()} for w in (1, 2)}
+    loop_ms = statistics.median(loop_cpu) / n * 1e3
+    rows += [
+        ["CPU per run, workers + sweep process (1 worker)",
+         f"{per_run[1]['workers']:.1f} + {per_run[1]['sweep']:.1f} ms", "", f"in-process loop: {loop_ms:.1f} ms"],
+        ["CPU per run, workers + sweep process (2 workers)",
+         f"{per_run[2]['workers']:.1f} + {per_run[2]['sweep']:.1f} ms", "", f"in-process loop: {loop_ms:.1f} ms"],
+        ["runs per CPU-second of a worker (2 workers)", f"{1e3 / per_run[2]['workers']:.1f}", "",
+         f"in-process loop: {1e3 / loop_ms:.1f}"],
     ]
     print(format_table(["figure", "median", "goal", "baseline (same process)"], rows, align="left"))
     load1 = os.getloadavg()
