@@ -29,7 +29,7 @@ from microservo.cosim.batch.worker import error_text, run_task
 from microservo.cosim.output.files import prepare_out_dir
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
-from microservo.fmus.build import fmu_path
+from microservo.fmus.stage import StageFMU
 
 RUNS_DIR = "runs"
 
@@ -112,7 +112,8 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
         pool_name = "none (nothing left to run)"
         if todo:
             if any(not t.scenario["stage"]["fmu"] for t in todo):
-                fmu_path()  # built (or found) once here, before any worker needs it
+                # built (or found) and unpacked once here, so that workers starting side by side only load it
+                StageFMU().close()
             with nullcontext(pool) if pool is not None else open_pool(scheduler, workers) as pool:
                 pool_name = pool.description
                 bar = progress_bar(len(todo), "sweep", "run", enabled=progress)
