@@ -20,7 +20,7 @@ def test_the_extra_pins_exact_versions_and_the_test_extra_includes_it():
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert extras["mm"] == ["pymmcore-plus[io]==0.18.1", "pymmcore==12.5.1.75.0"]
     assert {r.split("[")[0].split("==")[0]: r.split("==")[1] for r in extras["mm"]} == PINS
-    assert "microservo[mm]" in extras["test"]
+    assert any(r.startswith("microservo[") and "mm" in r.split("[")[1].rstrip("]").split(",") for r in extras["test"])
     assert "microservo.cosim.mm" in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
 
 

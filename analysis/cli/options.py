@@ -28,6 +28,13 @@ def load_scenario(args):
     return scenario.load(args.scenario, args.overrides)
 
 
+def prepare_out(path):
+    """Create a folder that a command fills as it goes (a sweep's, appended run by run)."""
+    from microservo.cosim.output.files import prepare_out_dir
+
+    return prepare_out_dir(path)
+
+
 def check_out(args):
     """Refuse a bad ``--out`` before any work (:func:`microservo.cosim.output.files.check_out_path`)."""
     from microservo.cosim.output.files import check_out_path

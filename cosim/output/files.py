@@ -93,15 +93,13 @@ def result_folder(path, *, force: bool = False, option: str = "--out", what: str
         os.replace(tmp, final)
 
 
-def prepare_out_dir(path: str | Path) -> Path:
-    """Create an output directory before any work is done, so a bad ``--out`` fails at once.
-
-    Raises :class:`NotADirectoryError` (an OSError the CLI prints as a user error) when
-    ``path`` exists and is not a directory.
-    """
+def prepare_out_dir(path: str | Path, option: str = "--out") -> Path:
+    """Create a folder that a command fills as it goes (a sweep's results), before any work is done."""
+    if path is None or str(path).strip() == "":
+        raise InputError(f"{option} {str(path)!r}: give a folder for the results")
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise NotADirectoryError(20, "exists and is not a directory (--out takes a folder)", str(path))
+        raise InputError(f"{option} {str(path)!r}: exists and is not a folder ({option} takes a folder)")
     path.mkdir(parents=True, exist_ok=True)
     return path
 
