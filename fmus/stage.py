@@ -68,12 +68,14 @@ def _extracted_ok(target: Path, stamp: str) -> bool:
 
 
 def _extract_once(fmu: Path) -> Path:
-    """Unzip ``fmu`` next to it into ``<stem>.d`` once (atomically, checked on every use); return the directory.
+    """Unzip ``fmu`` next to it into ``<stem>-<size>-<mtime>.d`` once (atomically, checked on every use); return it.
 
     Raises :class:`FMUError` when the archive is not a whole FMU (not a zip, no model description).
     """
-    target = fmu.with_suffix(".d")
     stamp = f"{fmu.stat().st_size}-{fmu.stat().st_mtime_ns}"
+    # one folder per archive version, never replaced while whole: a process loading the library from
+    # it is never pulled from under (another process may be extracting a newer archive beside it)
+    target = fmu.with_name(f"{fmu.stem}-{stamp}.d")
     if _extracted_ok(target, stamp):
         return target
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))

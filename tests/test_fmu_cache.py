@@ -66,7 +66,8 @@ def test_a_spoiled_cache_entry_is_rebuilt_and_said_once(cache, how):
 def test_a_truncated_library_in_the_extraction_is_extracted_again(cache):
     fmu = build.build_fmu()
     good = steps(fmu)
-    so = next((fmu.with_suffix(".d") / "binaries").rglob("*.so"))
+    st = fmu.stat()
+    so = next((fmu.with_name(f"{fmu.stem}-{st.st_size}-{st.st_mtime_ns}.d") / "binaries").rglob("*.so"))
     so.write_bytes(so.read_bytes()[:1000])
     assert steps(fmu) == good                     # no SIGBUS: the extraction is checked and redone
 
