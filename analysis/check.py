@@ -202,6 +202,9 @@ def load_baseline(path: str | Path) -> Baseline:
         raise InputError(f"baseline {p}: cannot read it: {exc.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"baseline {p}: not valid TOML: {exc}") from None
+    except (ValueError, RecursionError):
+        raise InputError(f"baseline {p}: not a baseline (a number of thousands of digits, or nested thousands "
+                         "deep)") from None
     if data.get("format") != BASELINE_FORMAT:
         raise InputError(f"baseline {p}: format = {data.get('format')!r}; this version reads format {BASELINE_FORMAT}")
     tol_raw, scen_raw = data.get("tolerances"), data.get("scenarios")

@@ -464,7 +464,11 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
                 continue
             kwargs[key] = _coerce(value, default)
         if name == "stage" and "params" in kwargs:
-            kwargs["params"] = _flatten_params(kwargs["params"])
+            try:
+                kwargs["params"] = _flatten_params(kwargs["params"])
+            except ScenarioError as exc:
+                problems.extend(exc.problems)
+                kwargs.pop("params")
         built[name] = cls(**kwargs)
     if not problems:
         problems += _cross_checks(built, data, Path(base_dir))
@@ -528,16 +532,18 @@ def _optics_problems(s: dict, given: dict) -> list[str]:
     if o.objective != CUSTOM_OBJECTIVE:
         return []
     out = []
+    given_as = (f"optics.{custom[0]} = {getattr(o, custom[0])!r} makes a custom objective, which"
+                if custom else "optics.objective = 'custom':")
     if not o.numerical_aperture > 0:
-        out.append("optics.numerical_aperture = 0: a custom objective needs its numerical aperture (0 < NA < 1)")
+        out.append(f"{given_as} needs optics.numerical_aperture (0 < NA < 1)")
     lens = [k for k in LENS_KEYS if getattr(o, k) > 0]
     if o.magnification > 0 and lens:
         out.append(f"optics.magnification = {o.magnification!r} and optics.{lens[0]}: give either the magnification "
                    "or the eq. 4 lens data, not both")
     elif not o.magnification > 0 and len(lens) != len(LENS_KEYS):
         missing = [f"optics.{k}" for k in LENS_KEYS if k not in lens]
-        out.append("optics.magnification = 0: a custom objective needs its magnification, or all four eq. 4 lens "
-                   f"lengths (missing: {', '.join(missing)})")
+        out.append(f"{given_as} needs optics.magnification, or all four eq. 4 lens lengths (missing: "
+                   f"{', '.join(missing)})")
     return out
 
 

@@ -262,7 +262,7 @@ def test_cli_z_list_orders_frames_and_errors_are_user_errors(tmp_path, capsys):
     cv2.imwrite(str(mixed / "a1.png"), frames[1][:, :90])
     cv2.imwrite(str(mixed / "a2.png"), frames[2])
     err(["dfd", "--stack", str(mixed), "--z-step-um", "8.6", "--out", str(tmp_path / "b")], "one size")
-    err(base + ["--z-step-um", "8.6", "--window", "8"], "window_px=8")
+    err(base + ["--z-step-um", "8.6", "--window", "8"], "--window 8")
     err(base + ["--z-step-um", "8.6", "--objective", "42X"], "42X")
     err(["dfd", "--stack", str(tmp_path / "nope"), "--z-step-um", "8.6", "--out", str(tmp_path / "b")],
         "no such file")

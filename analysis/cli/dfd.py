@@ -16,6 +16,7 @@ writes DIR/depth_um.npy, DIR/depth.png and DIR/summary.json.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -159,13 +160,24 @@ def handle(args) -> int:
     if not args.stack:
         raise InputError("dfd: give a scenario (SCENARIO.toml, acquired in co-simulation) or a focal stack with "
                         "--stack PATH (a folder of images or a multi-page TIFF)")
+    if args.objective is not None and args.objective.strip() == "":
+        raise InputError("--objective '': name the objective of the stack (20X, 100X, 200X, 500X), or leave the "
+                         "option out for 100X")
     args.objective = args.objective or "100X"
     args.measure = check_choice("--measure", args.measure or "fft", METHODS)
     args.interpolation = check_choice("--interpolation", args.interpolation or "gaussian", INTERPOLATIONS)
     args.window = 15 if args.window is None else args.window
+    if not (3 <= args.window <= 255 and args.window % 2 == 1):
+        raise InputError(f"--window {args.window}: must be an odd number of pixels, 3 .. 255 (centred on a pixel)")
+    if args.min_contrast is not None and not (math.isfinite(args.min_contrast) and args.min_contrast >= 1.0):
+        raise InputError(f"--min-contrast {args.min_contrast!r}: must be a finite ratio >= 1 (peak / median of "
+                         "a focus curve)")
+    try:
+        optics = objective(args.objective)
+    except InputError as exc:
+        raise InputError(f"--objective {args.objective!r}: {exc}") from None
     options.check_out(args)
     start = time.perf_counter()
-    optics = objective(args.objective)
     path = Path(args.stack)
     if not path.exists():
         raise InputError(f"--stack {path}: no such file or folder")

@@ -63,6 +63,20 @@ def parse_features(text: str) -> list[tuple[float, float]]:
 
 
 
+def grey_levels(frame, k: int):
+    """A frame in grey levels: a float frame in [0, 1] (as a float TIFF often is) on the 8-bit scale;
+    a frame with NaN or infinite pixels refused, naming it."""
+    import numpy as np
+
+    if frame.dtype.kind != "f":
+        return frame
+    if not np.all(np.isfinite(frame)):
+        raise InputError(f"frame {k}: has NaN or infinite pixels; the tracker needs finite grey levels")
+    if frame.size and 0.0 <= float(frame.min()) and float(frame.max()) <= 1.0:
+        return (frame * np.float32(255.0)).astype(np.float32)
+    return frame
+
+
 def handle(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -75,6 +89,9 @@ def handle(args: argparse.Namespace) -> int:
     path = Path(args.frames)
     if not path.exists():
         raise InputError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
+    out_csv = Path(args.out)
+    if not str(args.out).strip() or out_csv.is_dir():
+        raise InputError(f"--out {str(args.out)!r}: give the name of the CSV file to write (not a folder)")
     points = parse_features(args.features)
 
     def tracker_for(bits: int) -> SSDTracker:
@@ -92,7 +109,7 @@ def handle(args: argparse.Namespace) -> int:
         raise InputError(f"FRAMES {str(path)!r} holds no frames")
     if bits != 8:
         tracker = tracker_for(bits)
-    frames = [to_grey(f, k) for k, f in enumerate(raw)]
+    frames = [grey_levels(to_grey(f, k), k) for k, f in enumerate(raw)]
     shape = frames[0].shape
     for k, f in enumerate(frames):
         if f.shape != shape:

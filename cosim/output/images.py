@@ -301,7 +301,9 @@ def read_bit_depth(path) -> int:
 def read_z_list_um(path) -> np.ndarray:
     """Numbers (µm) from a text file: one per line or separated by commas/whitespace; '#' comments."""
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"--z-list {path}: not a text file in UTF-8") from None
     except OSError as exc:
         raise InputError(f"--z-list {path}: cannot be read ({exc.strerror or exc})") from None
     values = []
