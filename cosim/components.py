@@ -86,7 +86,7 @@ def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Cam
     c = scenario.camera
     return Camera(optics, scene, seed=scenario.run.seed, read_noise_grey=c.read_noise_grey,
                   full_well_e=FULL_WELL_E if c.shot_noise else None, bit_depth=c.bit_depth,
-                  exposure_s=c.exposure_s)
+                  exposure_s=c.exposure_s, psf=c.psf)
 
 
 def build_tracker(scenario: Scenario) -> SSDTracker:

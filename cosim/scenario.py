@@ -22,6 +22,7 @@ from typing import Any
 
 import tomli_w
 
+from microservo.cosim.microscope.camera import PSFS
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
 from microservo.cosim.vision.depth import INTERPOLATIONS
 from microservo.cosim.vision.focus import METHODS
@@ -43,6 +44,10 @@ LENS_KEYS = ("tube_length_mm", "eyepiece_image_distance_mm", "objective_focal_mm
 FLIPS = ("none", "horizontal", "vertical")
 COMMANDS = ("velocity", "position")
 JACOBIANS = ("model", "calibrated")
+#: ``features.match``: how templates are compared (:class:`microservo.cosim.vision.tracker.SSDTracker`).
+MATCHES = ("ssd", "zncc")
+#: ``features.warp``: the template warp the tracker fits; "auto" = rigid when controller.dofs has theta.
+WARPS = ("auto", "translation", "rigid", "similarity")
 
 
 def _f(default, doc, check=None, unit=""):
@@ -201,6 +206,9 @@ class CameraSection:
                            "or 'vertical' (rows reversed)", _one_of(FLIPS))
     read_noise_grey: float = _f(2.0, "read-noise standard deviation", _non_negative, "grey levels")
     shot_noise: bool = _f(True, "add photon shot noise")
+    psf: str = _f("gaussian", "defocus model: 'gaussian' (width from eq. 19's geometry, fast) or 'pupil' (the "
+                              "incoherent PSF of the objective's circular pupil of NA at optics.wavelength_um, "
+                              "Airy pattern in focus; slower per blur level)", _one_of(PSFS))
 
 
 @dataclass(frozen=True)

@@ -7,13 +7,17 @@ Image formation, one frame (SI units inside, grey levels and pixels at the outpu
    the camera mount of ``optics`` included), an affine map for a stage pose
    (X, Y, Z, theta). Motion along Z does not move the image (scaled orthographic
    projection); it changes the focus.
-2. **Optics.** A Gaussian PSF per point, of object-space variance
+2. **Optics.** ``psf = "gaussian"`` (the default): a Gaussian PSF per point, of object-space variance
    ``σ² = σ_diff² + (|dz| tan θ / 2)²`` (:func:`microservo.cosim.microscope.optics.defocus_sigma`):
    in focus its FWHM equals the resolution R = λ/(2 NA); out of focus it grows
    with the geometric blur disc radius |dz| tan θ, θ = asin(NA/n). Here dz is the
    camera-frame depth Z_C = -(Z + p_z - focus_z_m) of the surface point.
+   ``psf = "pupil"``: the incoherent PSF of the objective's circular pupil defocused by
+   dz (:mod:`microservo.cosim.microscope.psf`: the Airy pattern in focus, rings and a
+   blur disc of radius |dz| tan θ out of focus), applied through its OTF.
 3. **Sensor.** Each pixel integrates over its area; modelled as a Gaussian of
-   1/sqrt(12) px per axis (the box's second moment) added in quadrature.
+   1/sqrt(12) px per axis (the box's second moment) added in quadrature (with the
+   pupil PSF: the box itself, its transfer ``sinc(f_x p) sinc(f_y p)``).
    Grey level ``S = black_level_grey + white_grey · reflectance``.
 4. **Exposure.** With ``exposure_s > 0`` the pixel also integrates over time: the
    noise-free image is the trapezoid-rule mean of the images at N true poses spaced
@@ -45,8 +49,16 @@ with per-pixel maps. A camera turned or mirrored on its mount never has a pure
 translation's map (its linear part is not the stride times the identity), so it
 always takes ``cv2.remap``. With an exposure, each of its N poses is one such
 resampling of the same levels. Scenes with a height map use a fixed stack of blur levels
-(σ ratio sqrt 2), each pixel blending the two that bracket its own σ with the
-weight that matches its variance.
+(σ ratio sqrt 2; 2^(1/4) with the pupil PSF), each pixel blending the two that bracket its
+own σ with the weight that matches its variance.
+
+With the pupil PSF a level is the raster (or its ``pyrDown`` level, by the same rule)
+multiplied in the Fourier domain (one ``rfft2`` of the level, reflect-padded by the PSF's
+reach, and one inverse) by the pupil's OTF at the defocus whose Gaussian-equivalent σ is the
+level's (:func:`microservo.cosim.microscope.optics.defocus_from_sigma`, so levels are cached
+under the same keys), times the pixel box's transfer, divided by the Gaussian of the blur
+the raster's ramps, the pyramid and the resampling already add (the variance the Gaussian
+path subtracts); that costs a few tens of milliseconds per level where a Gaussian costs a few.
 
 Noise is a deterministic function of (seed, frame_index, pixel): a bank of standard
 normals drawn once from ``default_rng(seed)``, of size (H + 256, W + 256), read at a
@@ -61,9 +73,11 @@ from collections import OrderedDict
 
 import cv2
 import numpy as np
+import scipy.fft as scipy_fft
 
 from microservo.controllers.projection import part_from_pixels, project_part_points
-from microservo.cosim.microscope.optics import Optics, diffraction_sigma
+from microservo.cosim.microscope import psf as pupil_psf
+from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
 from microservo.errors import InputError
 
@@ -73,6 +87,12 @@ PIXEL_BOX_SIGMA_PX = 1.0 / math.sqrt(12.0)
 NOISE_BANK_MARGIN = 256
 #: Ratio of σ between successive blur levels of the height-map stack (blends match the variance).
 LEVEL_RATIO = math.sqrt(2.0)
+#: The same with the pupil PSF: its levels differ in shape as well as width, so they are closer.
+PUPIL_LEVEL_RATIO = 2.0 ** 0.25
+#: The defocus PSF models a camera renders with (``psf``).
+PSFS = ("gaussian", "pupil")
+#: Airy radii of the in-focus PSF's tails kept by the pupil levels' padding (beyond: < 1e-4 of the peak).
+_PUPIL_TAIL_AIRY_RADII = 8.0
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
 _NOISE_DRAW_BATCH = 16  # frames whose noise offsets are drawn together (Camera._noise_draw)
@@ -147,13 +167,16 @@ class Camera:
     window_margin : float
         Extra part area rasterized around the field of view, as a fraction of
         the field's larger side on each side (0.25).
+    psf : str
+        Defocus PSF, one of :data:`PSFS`: "gaussian" (the default) or "pupil" (module
+        docstring, "Optics").
     """
 
     def __init__(self, optics: Optics, scene: Scene, *, seed: int, read_noise_grey: float = 2.0,
                  full_well_e: float | None = 20000.0, gain_e_per_grey: float | None = None,
                  white_grey: float | None = None, black_level_grey: float | None = None, focus_z_m: float = 0.0,
                  oversample: int | None = None, window_margin: float = 0.25, bit_depth: int = 8,
-                 exposure_s: float = 0.0):
+                 exposure_s: float = 0.0, psf: str = "gaussian"):
         if not isinstance(optics, Optics):
             raise InputError(f"optics = {optics!r} is not allowed; it must be a microservo.cosim.microscope.optics.Optics")
         if not isinstance(scene, Scene):
@@ -161,6 +184,10 @@ class Camera:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise InputError(f"seed = {seed!r} is not allowed; it must be an integer >= 0")
         self.optics, self.scene, self.seed = optics, scene, int(seed)
+        if psf not in PSFS:
+            raise InputError(f"psf = {psf!r} is not allowed; it must be one of {', '.join(map(repr, PSFS))}")
+        self.psf = psf
+        self._level_ratio = PUPIL_LEVEL_RATIO if psf == "pupil" else LEVEL_RATIO
         if isinstance(bit_depth, bool) or bit_depth not in BIT_DEPTHS:
             raise InputError(f"bit_depth = {bit_depth!r} is not allowed; it must be one of "
                              f"{', '.join(map(str, BIT_DEPTHS))}")
@@ -473,10 +500,13 @@ class Camera:
         # kernels ((4^k - 1)/3) and, on average over sub-sample positions, the bilinear resampling
         # (mean of t(1-t) = 1/6 level samples², i.e. 4^k / 6 base samples²)
         acc = _RAMP_VARIANCE + (4.0 ** k - 1.0) / 3.0 + _BILINEAR_MEAN_VARIANCE * 4.0 ** k
-        rx = math.sqrt(max(sx * sx - acc, 0.0)) / scale
-        ry = math.sqrt(max(sy * sy - acc, 0.0)) / scale
-        arr = cv2.GaussianBlur(self._pyramid[k], (0, 0), sigmaX=max(rx, 1e-3), sigmaY=max(ry, 1e-3),
-                               borderType=cv2.BORDER_REFLECT)
+        if self.psf == "pupil":
+            arr = self._pupil_blur(self._pyramid[k], k, sigma_obj_m, acc)
+        else:
+            rx = math.sqrt(max(sx * sx - acc, 0.0)) / scale
+            ry = math.sqrt(max(sy * sy - acc, 0.0)) / scale
+            arr = cv2.GaussianBlur(self._pyramid[k], (0, 0), sigmaX=max(rx, 1e-3), sigmaY=max(ry, 1e-3),
+                                   borderType=cv2.BORDER_REFLECT)
         arr *= np.float32(self.white_grey)
         arr += np.float32(self.black_level_grey)
         lv = (arr, k)
@@ -484,6 +514,33 @@ class Camera:
         if key[0] == "exact" and sum(1 for q in self._levels if q[0] == "exact") > _MAX_CACHED_LEVELS:
             del self._levels[next(q for q in self._levels if q[0] == "exact")]
         return lv
+
+    def _pupil_blur(self, img: np.ndarray, k: int, sigma_obj_m: float, acc: float) -> np.ndarray:
+        """Level ``img`` (``k`` pyrDown steps of the raster) through the pupil PSF at the defocus of
+        Gaussian-equivalent σ ``sigma_obj_m`` (metres) and the pixel box, less the Gaussian blur of
+        variance ``acc`` (base samples²) already in the image; float32 of ``img``'s shape."""
+        o = self.optics
+        dz = defocus_from_sigma(sigma_obj_m, o.wavelength_m, o.numerical_aperture, o.refractive_index)
+        scale = 2.0 ** k
+        dxm, dym = self.raster_pixel_m[0] * scale, self.raster_pixel_m[1] * scale  # level spacing, m
+        reach_m = dz * math.tan(o.aperture_half_angle_rad) + _PUPIL_TAIL_AIRY_RADII * pupil_psf.airy_first_zero_m(
+            o.wavelength_m, o.numerical_aperture)
+        ny, nx = img.shape
+        px = min(int(math.ceil(reach_m / dxm)) + 2, nx - 1)
+        py = min(int(math.ceil(reach_m / dym)) + 2, ny - 1)
+        padded = cv2.copyMakeBorder(img, py, py, px, px, cv2.BORDER_REFLECT)
+        shape = (scipy_fft.next_fast_len(padded.shape[0], real=True), scipy_fft.next_fast_len(padded.shape[1], real=True))
+        fy = np.fft.fftfreq(shape[0])[:, None]  # cycles per level sample
+        fx = np.fft.rfftfreq(shape[1])[None, :]
+        h = pupil_psf.otf(fx / dxm, fy / dym, dz, o.wavelength_m, o.numerical_aperture, o.refractive_index)
+        box = self.oversample / scale  # the pixel's width in level samples
+        h *= np.sinc(fx * box) * np.sinc(fy * box)
+        h *= np.exp(2.0 * math.pi ** 2 * (acc / (scale * scale)) * (fx * fx + fy * fy))
+        np.clip(h, -1.0, 1.0, out=h)
+        spec = scipy_fft.rfft2(padded, s=shape)
+        spec *= h.astype(np.float32)
+        out = scipy_fft.irfft2(spec, s=shape)
+        return np.ascontiguousarray(out[py:py + ny, px:px + nx], dtype=np.float32)
 
     def _sample(self, lv, m_window, x0, y0, w, h, out=None) -> np.ndarray:
         """Bilinear resampling of a level at the pixels of block (x0, y0, w, h); float32 (h, w).
@@ -564,7 +621,7 @@ class Camera:
         return self._blend_levels(m_window, z_stage, x0, y0, w, h)
 
     def _blend_levels(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
-        """Depth-dependent blur from a stack of levels σ_l = σ_diff · LEVEL_RATIO^l.
+        """Depth-dependent blur from a stack of levels σ_l = σ_diff · r^l, r = LEVEL_RATIO (PUPIL_LEVEL_RATIO).
 
         Each pixel blends the two levels that bracket its σ (from its own dz), with the
         weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.
@@ -573,15 +630,16 @@ class Camera:
         dz = -(np.float64(z_stage) + height.astype(np.float64) - self.focus_z_m)
         var = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64) ** 2
         s0 = self._sigma_focus_m
-        lvl = np.floor(np.log(np.maximum(var / (s0 * s0), 1.0)) / (2.0 * math.log(LEVEL_RATIO))).astype(np.int64)
-        v_lo = (s0 * LEVEL_RATIO ** lvl) ** 2
-        frac = np.clip((var - v_lo) / (v_lo * (LEVEL_RATIO ** 2 - 1.0)), 0.0, 1.0).astype(np.float32)
+        ratio = self._level_ratio
+        lvl = np.floor(np.log(np.maximum(var / (s0 * s0), 1.0)) / (2.0 * math.log(ratio))).astype(np.int64)
+        v_lo = (s0 * ratio ** lvl) ** 2
+        frac = np.clip((var - v_lo) / (v_lo * (ratio ** 2 - 1.0)), 0.0, 1.0).astype(np.float32)
         out = np.zeros((h, w), np.float32)
         for l in range(int(lvl.min()), int(lvl.max()) + 2):
             wgt = np.where(lvl == l, 1.0 - frac, 0.0) + np.where(lvl == l - 1, frac, 0.0)
             if not wgt.any():
                 continue
-            arr = self._sample(self._level(("stack", l), s0 * LEVEL_RATIO ** l), m_window, x0, y0, w, h)
+            arr = self._sample(self._level(("stack", l), s0 * ratio ** l), m_window, x0, y0, w, h)
             out += wgt.astype(np.float32) * arr
         return out
 

@@ -175,6 +175,16 @@ def defocus_sigma(dz_m, wavelength_m: float, numerical_aperture: float, refracti
     return float(out) if out.ndim == 0 else out
 
 
+def defocus_from_sigma(sigma_m, wavelength_m: float, numerical_aperture: float, refractive_index: float = 1.0):
+    """The distance from focus ``|dz|`` (metres) at which :func:`defocus_sigma` is ``sigma_m``: its inverse,
+    ``|dz| = sqrt(max(σ² - σ_diff², 0)) / (k tan θ)`` (0 for σ at or below σ_diff). Scalars or arrays."""
+    tan_theta = math.tan(aperture_half_angle(numerical_aperture, refractive_index))
+    s0 = diffraction_sigma(wavelength_m, numerical_aperture)
+    s = np.asarray(sigma_m, dtype=float)
+    out = np.sqrt(np.maximum(s * s - s0 * s0, 0.0)) / (GEOMETRIC_SIGMA_PER_RADIUS * tan_theta)
+    return float(out) if out.ndim == 0 else out
+
+
 @dataclass(frozen=True)
 class Optics:
     """A microscope configuration: optical train, aperture and sensor.

@@ -23,6 +23,22 @@ point ``(u, v)``, the steepest-descent images are ``g_x``, ``g_y`` and
 ``theta' = theta - d_theta`` and ``t' = t - R(theta') dt``; for a translation it
 is ``t' = t - dt``.
 
+**Similarity warp.** ``p = (t_x, t_y, a, b)``, ``W = [[1 + a, -b], [b, 1 + a]] x + t``: a
+rotation and a scale (``dW/dp`` at 0 adds ``u g_x + v g_y`` for ``a``); the state is kept as
+the matrix ``M`` and the update is ``M' = M D^-1``, ``t' = t - M' d`` for ``W(dp) = D x + d``
+(:func:`refine_warp`, which also does the rigid warp with the matrix ``D = R(d_theta)``).
+
+**Gain and bias** (``appearance``). The image may be the template seen under another lamp:
+``I(W(x; p)) = (1 + g) T(x) + b``. The project-out method (Hager and Belhumeur 1998; Baker
+and Matthews 2004, part 3) minimises the error left after the best gain and bias are
+fitted: the steepest-descent images are projected orthogonal to the span of ``{1, T}``
+(:func:`prepare_gain` with ``appearance=True``), so ``dp = G e`` ignores gain and bias, and
+the error's coefficients on that span give ``g`` and ``b``. As the image's gradients are
+``(1 + g)`` times the template's, the update is divided by ``1 + g`` (clamped to
+:data:`GAIN_RANGE`). The residual reported is the projected error's mean square divided by
+``(1 + g)^2`` (grey levels^2 of the template), and ``1 + g`` is returned: a flat occluder
+or an inverted patch fits with a gain near 0 or below, which the tracker reports as lost.
+
 Units: positions in pixels as (column, row), (0, 0) the centre of the top-left
 pixel of the image sampled; angles in radians from +column towards +row;
 residuals are mean squared differences per template pixel (grey levels^2).
@@ -36,7 +52,13 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["template_grid", "central_gradients", "prepare_gain", "refine_translation", "refine_rigid"]
+__all__ = ["template_grid", "central_gradients", "prepare_gain", "appearance_basis", "refine_translation",
+           "refine_rigid", "refine_warp", "GAIN_RANGE", "WARP_PARAMS"]
+
+#: Least and largest image/template gain ``1 + g`` that the update is divided by (appearance mode).
+GAIN_RANGE = (0.25, 4.0)
+#: Parameters of each warp: translation (t_x, t_y), rigid (+ theta), similarity (+ a, b).
+WARP_PARAMS = {"translation": 2, "rigid": 3, "similarity": 4}
 
 
 def template_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -63,7 +85,19 @@ def central_gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gx, gy
 
 
-def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False) -> np.ndarray:
+def appearance_basis(template: np.ndarray) -> np.ndarray:
+    """Orthonormal basis ``(2, t * t)`` of the span of ``{1, T}`` (bias, gain) of a template (any shape):
+    the constant image and the mean-removed template, each of unit norm. A flat template has
+    no gain direction: its second row is then zero."""
+    t = np.asarray(template, np.float64).ravel()
+    one = np.full(t.size, 1.0 / math.sqrt(t.size))
+    tc = t - t.mean()
+    nrm = float(np.sqrt(tc @ tc))
+    return np.stack([one, tc / nrm if nrm > 0 else np.zeros_like(tc)])
+
+
+def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False, *, warp: str | None = None,
+                 appearance: np.ndarray | None = None) -> np.ndarray:
     """Gauss-Newton gain ``G = H^-1 SD^T`` of a square template from its gradients.
 
     Parameters
@@ -71,12 +105,17 @@ def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False)
     grad_x, grad_y : ndarray (t, t)
         Template gradients (grey levels / px), e.g. from :func:`central_gradients`.
     rotation : bool
-        Rigid warp (``t_x, t_y, theta``) instead of a translation.
+        Rigid warp (``t_x, t_y, theta``) instead of a translation (when ``warp`` is not given).
+    warp : {"translation", "rigid", "similarity"}, optional
+        The warp (module docstring); overrides ``rotation``.
+    appearance : ndarray (2, t * t), optional
+        :func:`appearance_basis` of the template: the steepest-descent images are projected
+        orthogonal to it (gain and bias; module docstring).
 
     Returns
     -------
     ndarray (k, t * t), float64
-        ``k = 2`` (translation) or 3 (rigid); ``dp = G @ e`` for the error image
+        ``k = 2`` (translation), 3 (rigid) or 4 (similarity); ``dp = G @ e`` for the error image
         ``e = I(W(x; p)) - T(x)`` flattened row-major.
 
     Raises
@@ -84,18 +123,26 @@ def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False)
     numpy.linalg.LinAlgError
         ``H`` is singular (a template without texture in some direction).
     """
+    warp = warp or ("rigid" if rotation else "translation")
+    if warp not in WARP_PARAMS:
+        raise ValueError(f"warp={warp!r}; one of {', '.join(WARP_PARAMS)}")
     gxr, gyr = grad_x.ravel(), grad_y.ravel()
     cols = [gxr, gyr]
-    if rotation:
+    if warp != "translation":
         u, v = template_grid(grad_x.shape[0])
+        if warp == "similarity":
+            cols.append(u * gxr + v * gyr)
         cols.append(-v * gxr + u * gyr)
     sd = np.stack(cols, axis=1)  # steepest-descent images, dW/dp at p = 0
+    if appearance is not None:
+        sd = sd - appearance.T @ (appearance @ sd)
     return np.linalg.solve(sd.T @ sd, sd.T)
 
 
 def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres,
                        iterations: int, tolerance_px: float, border_px: int = 0,
-                       first_step_px: float | None = None, first_residual: float = math.inf):
+                       first_step_px: float | None = None, first_residual: float = math.inf,
+                       appearance: np.ndarray | None = None):
     """Translation IC-LK of ``N`` templates, each in its own image patch.
 
     The warped image is one bilinear ``t x t`` sub-pixel patch per feature and
@@ -127,6 +174,9 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
         first update, unconverged unless the update was under ``tolerance_px``.
     first_residual : float
         See ``first_step_px`` (grey levels^2).
+    appearance : ndarray (N, 2, t * t), optional
+        Each template's :func:`appearance_basis`, with ``gains`` prepared with it: gain
+        and bias are fitted (module docstring) and the gains ``1 + g`` are returned too.
 
     Returns
     -------
@@ -138,6 +188,8 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     inside : ndarray of bool (N,)
     converged : ndarray of bool (N,)
         The last update was under ``tolerance_px``.
+    gain : ndarray (N,)
+        Only with ``appearance``: ``1 + g`` at the last warp sampled (NaN where not inside).
     """
     n = len(templates)
     t = math.isqrt(templates.shape[1])
@@ -154,6 +206,9 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     warped = np.empty((n, t, t), np.float32)
     flat_w = warped.reshape(n, -1)
     size = (t, t)
+    if appearance is not None:
+        return _refine_translation_appearance(patches, templates, gains, c, iterations, tolerance_px, lo, hi_x,
+                                              hi_y, half, first_step_px, first_residual, appearance, warped)
     for it in range(iterations):
         cl = c.tolist()
         k = []
@@ -189,6 +244,144 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
             break
     res[~inside] = np.nan
     return c, res, inside, conv
+
+
+def _photometric(e: np.ndarray, appearance: np.ndarray, tnorm: np.ndarray, n_px: int):
+    """Gain ``1 + g`` and the normalised residual of error images ``e`` (M, P) (module docstring)."""
+    lam = np.einsum("mkp,mp->mk", appearance, e)
+    gain = 1.0 + lam[:, 1] / tnorm
+    left = np.maximum(np.einsum("mp,mp->m", e, e) - lam[:, 0] ** 2 - lam[:, 1] ** 2, 0.0)
+    g_safe = np.clip(gain, *GAIN_RANGE)
+    return gain, g_safe, left / n_px / (g_safe * g_safe)
+
+
+def _template_norms(templates: np.ndarray, appearance: np.ndarray) -> np.ndarray:
+    """``||T - mean T||`` of each template, from its basis: ``T . a_2`` (0 for a flat one, kept > 0)."""
+    return np.maximum(np.einsum("np,np->n", templates.astype(np.float64), appearance[:, 1]), 1e-12)
+
+
+def _refine_translation_appearance(patches, templates, gains, c, iterations, tolerance_px, lo, hi_x, hi_y, half,
+                                   first_step_px, first_residual, appearance, warped):
+    """:func:`refine_translation` with gain and bias fitted (its ``appearance`` case)."""
+    n, t = len(templates), warped.shape[1]
+    flat_w = warped.reshape(n, -1)
+    inside = np.ones(n, bool)
+    conv = np.zeros(n, bool)
+    res = np.full(n, np.nan)
+    gain_out = np.full(n, np.nan)
+    tnorm = _template_norms(templates, appearance)
+    active = list(range(n))
+    tol2 = tolerance_px ** 2
+    for it in range(iterations):
+        cl = c.tolist()
+        k = []
+        for j in active:
+            x, y = cl[j]
+            if lo <= math.floor(x - half) <= hi_x and lo <= math.floor(y - half) <= hi_y:
+                cv2.getRectSubPix(patches[j], (t, t), (x, y), warped[j], cv2.CV_32F)
+                k.append(j)
+            else:
+                inside[j] = False
+        if not k:
+            break
+        ka = np.array(k)
+        e = (flat_w[ka] - templates[ka]).astype(np.float64)
+        gain, g_safe, r = _photometric(e, appearance[ka], tnorm[ka], e.shape[1])
+        dp = np.matmul(gains[ka], e[:, :, None])[:, :, 0] / g_safe[:, None]
+        res[ka] = r
+        gain_out[ka] = gain
+        c[ka] -= dp
+        moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
+        for j, mv in zip(k, moving):
+            if not mv:
+                conv[j] = True
+        if it == 0 and first_step_px is not None:
+            far = ((np.abs(dp).max(axis=1) > first_step_px) | (r > first_residual)).tolist()
+            moving = [mv and not fa for mv, fa in zip(moving, far)]
+        active = [j for j, mv in zip(k, moving) if mv]
+        if not active:
+            break
+    res[~inside] = np.nan
+    gain_out[~inside] = np.nan
+    return c, res, inside, conv, gain_out
+
+
+def refine_warp(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres, matrices,
+                iterations: int, tolerance_px: float, border_px: int = 0, first_step_px: float | None = None,
+                first_residual: float = math.inf, warp: str = "similarity", appearance: np.ndarray | None = None):
+    """Rigid or similarity IC-LK, ``W(x; p) = M x + t``, of ``N`` templates, each in its own patch.
+
+    The arguments and stopping rules are those of :func:`refine_rigid`, with ``gains`` of
+    shape ``(N, k, t * t)`` for ``warp`` (:data:`WARP_PARAMS`) and the state given as the
+    2x2 matrices ``M`` (``matrices``, (N, 2, 2): ``s R(theta)``) instead of angles; with
+    ``appearance`` as in :func:`refine_translation`.
+
+    Returns
+    -------
+    centres, matrices, residuals, inside, converged, gain
+        ``matrices`` (N, 2, 2) after the last update; ``gain`` ``1 + g`` (ones without
+        ``appearance``; NaN where not inside).
+    """
+    c = np.array(centres, dtype=float)
+    mat = np.array(matrices, dtype=float).reshape(-1, 2, 2)
+    n = len(templates)
+    u, v = template_grid(math.isqrt(templates.shape[1]))
+    ph, pw = patches.shape[1:]
+    flat = patches.ravel()
+    lo = border_px
+    hi_x, hi_y = pw - 2 - border_px, ph - 2 - border_px
+    inside = np.ones(n, bool)
+    res = np.full(n, np.nan)
+    gain_out = np.ones(n) if appearance is None else np.full(n, np.nan)
+    conv = np.zeros(n, bool)
+    tnorm = _template_norms(templates, appearance) if appearance is not None else None
+    k = np.arange(n)
+    tol2 = tolerance_px ** 2
+    tmpl64 = templates.astype(np.float64)
+    for it in range(iterations):
+        m = mat[k]
+        x = c[k, 0, None] + m[:, 0, 0, None] * u + m[:, 0, 1, None] * v
+        y = c[k, 1, None] + m[:, 1, 0, None] * u + m[:, 1, 1, None] * v
+        good = (x.min(1) >= lo) & (np.floor(x.max(1)) <= hi_x) & (y.min(1) >= lo) & (np.floor(y.max(1)) <= hi_y)
+        if not good.all():
+            inside[k[~good]] = False
+            k, x, y = k[good], x[good], y[good]
+            if not len(k):
+                break
+        x0, y0 = np.floor(x), np.floor(y)
+        ax, ay = x - x0, y - y0
+        q = (k[:, None] * ph + y0.astype(np.intp)) * pw + x0.astype(np.intp)
+        i00, i01, i10, i11 = flat[q], flat[q + 1], flat[q + pw], flat[q + pw + 1]
+        top = i00 + ax * (i01 - i00)
+        e = top + ay * (i10 + ax * (i11 - i10) - top) - tmpl64[k]
+        dp = np.matmul(gains[k], e[:, :, None])[:, :, 0]
+        if appearance is None:
+            res[k] = np.einsum("np,np->n", e, e) / e.shape[1]
+        else:
+            gain, g_safe, r = _photometric(e, appearance[k], tnorm[k], e.shape[1])
+            dp = dp / g_safe[:, None]
+            res[k] = r
+            gain_out[k] = gain
+        # W <- W o W(dp)^-1: M' = M D^-1, t' = t - M' d
+        if warp == "rigid":
+            cs, sn = np.cos(dp[:, 2]), np.sin(dp[:, 2])
+            d_inv = np.stack([np.stack([cs, sn], -1), np.stack([-sn, cs], -1)], -2)
+        else:
+            a, b = 1.0 + dp[:, 2], dp[:, 3]
+            det = a * a + b * b
+            d_inv = np.stack([np.stack([a, b], -1), np.stack([-b, a], -1)], -2) / det[:, None, None]
+        mat[k] = np.matmul(mat[k], d_inv)
+        c[k] -= np.einsum("nij,nj->ni", mat[k], dp[:, :2])
+        moving = dp[:, 0] ** 2 + dp[:, 1] ** 2 >= tol2
+        conv[k[~moving]] = True
+        if it == 0 and first_step_px is not None:
+            moving &= (np.abs(dp[:, :2]).max(axis=1) <= first_step_px) & (res[k] <= first_residual)
+        if not moving.any():
+            break
+        k = k[moving]
+    res[~inside] = np.nan
+    gain_out[~inside] = np.nan
+    return c, mat, res, inside, conv, gain_out
 
 
 def refine_rigid(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres, angles,

@@ -17,6 +17,11 @@ pixel; a template's centre lies at its top-left pixel plus ``(t - 1) / 2`` for a
 ``t x t`` template. Images and templates are float32 (what ``matchTemplate``
 takes alongside uint8); ``S`` is in grey levels squared.
 
+**ZNCC** (``method = "zncc"``): the placement maximising the zero-mean normalised
+cross-correlation ``C(d) = sum (I - <I>_d)(T - <T>) / (|I - <I>_d| |T - <T>|)``
+(``cv2.TM_CCOEFF_NORMED``) instead: it does not change when the image's grey levels are
+scaled and offset (a lamp's gain and drift).
+
 ``matchTemplate``'s values at one placement depend slightly on the size of the
 image it is given, so the functions below cut their images exactly as
 documented: the same cut is part of the result.
@@ -26,7 +31,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["ssd_surface", "coarse_minimum", "pyramid_template", "pyramid_search"]
+__all__ = ["ssd_surface", "zncc_surface", "coarse_minimum", "pyramid_template", "pyramid_search", "METHODS"]
+
+#: The coarse search's criteria: SSD minimum, or ZNCC maximum.
+METHODS = ("ssd", "zncc")
 
 
 def ssd_surface(image: np.ndarray, template: np.ndarray) -> np.ndarray:
@@ -46,7 +54,23 @@ def ssd_surface(image: np.ndarray, template: np.ndarray) -> np.ndarray:
     return cv2.matchTemplate(image, template, cv2.TM_SQDIFF)
 
 
-def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int) -> tuple[float, float]:
+def zncc_surface(image: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """ZNCC surface ``C(d)`` (in [-1, 1]) of ``template`` over every placement inside ``image``;
+    shapes as :func:`ssd_surface`."""
+    return cv2.matchTemplate(image, template, cv2.TM_CCOEFF_NORMED)
+
+
+def _best(surface: np.ndarray, method: str):
+    """Location (column, row) of the SSD minimum or the ZNCC maximum of a surface."""
+    _, _, lo, hi = cv2.minMaxLoc(surface)
+    return hi if method == "zncc" else lo
+
+
+def _surface(image, template, method):
+    return zncc_surface(image, template) if method == "zncc" else ssd_surface(image, template)
+
+
+def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int, method: str = "ssd") -> tuple[float, float]:
     """Template centre, in ``patch`` coordinates, of the SSD minimum over the integer
     placements that keep the template at least ``border_px`` px inside every edge.
 
@@ -61,6 +85,8 @@ def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int) -> t
     border_px : int
         At least 1; pixels of ``patch`` kept free on each side of every candidate
         placement (room for the refinement and its interpolation).
+    method : {"ssd", "zncc"}
+        SSD minimum (the default) or ZNCC maximum (module docstring).
 
     Returns
     -------
@@ -71,8 +97,7 @@ def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int) -> t
     h = (template.shape[0] - 1) / 2.0
     b = border_px - 1
     sub = patch[b:patch.shape[0] - b, b:patch.shape[1] - b]
-    ssd = ssd_surface(sub, template)
-    _, _, loc, _ = cv2.minMaxLoc(ssd[1:-1, 1:-1])
+    loc = _best(_surface(sub, template, method)[1:-1, 1:-1], method)
     return (b + 1 + loc[0] + h, b + 1 + loc[1] + h)
 
 
@@ -117,7 +142,7 @@ def pyramid_template(frame: np.ndarray, centre, level: int, size: int) -> tuple[
 
 
 def pyramid_search(window: np.ndarray, origin, centre, templates, radius_px: int,
-                   refine_radius_px: int = 2) -> np.ndarray:
+                   refine_radius_px: int = 2, method: str = "ssd") -> np.ndarray:
     """Coarse-to-fine SSD estimate of a template centre in ``window``.
 
     The window is reduced to ``len(templates) + 1`` levels by ``cv2.pyrDown``. From the
@@ -142,6 +167,8 @@ def pyramid_search(window: np.ndarray, origin, centre, templates, radius_px: int
         Integer shifts searched per axis at the top level (level px).
     refine_radius_px : int
         Integer shifts searched per axis at each lower level (level px).
+    method : {"ssd", "zncc"}
+        SSD minimum or ZNCC maximum at each level.
 
     Returns
     -------
@@ -167,6 +194,6 @@ def pyramid_search(window: np.ndarray, origin, centre, templates, radius_px: int
         sub = img[a0[1]:a1[1], a0[0]:a1[0]]
         if sub.shape[0] < t or sub.shape[1] < t:
             continue
-        _, _, loc, _ = cv2.minMaxLoc(ssd_surface(sub, tmpl))
+        loc = _best(_surface(sub, tmpl, method), method)
         est = origin + s * (a0 + np.array(loc) + h) - delta
     return est

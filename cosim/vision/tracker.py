@@ -32,6 +32,23 @@ search radius the rule prefers the copy nearest the prediction where the coarse
 search takes the best match. ``SSDTracker.coarse_searches`` counts the coarse
 searches run.
 
+**Matching under another lamp** (``match = "zncc"``). With the default ``"ssd"`` a
+lamp that drifts or flickers between frames (a gain and an offset on the grey levels)
+raises the residual and pulls the estimate. With ``"zncc"`` the coarse search
+maximises the zero-mean normalised cross-correlation (``cv2.TM_CCOEFF_NORMED``), and
+Lucas-Kanade fits a gain and a bias with the motion by the project-out method
+(:mod:`microservo.cosim.vision.lk`, "Gain and bias"): the residual is then the error left
+after the best gain and bias, in the template's grey levels, and a feature whose
+fitted gain ``1 + g`` lies outside :data:`LOST_GAIN_RANGE` is lost (a flat occluder fits
+with a gain near 0). The estimate's noise grows a little (two fewer degrees of freedom
+of the 256 pixels) and a frame costs two dot products more per feature and iteration.
+
+**Warps** (``warp``). ``"translation"`` (the default), ``"rigid"`` (rotation,
+``rotation=True``) or ``"similarity"`` (rotation and scale): the refinement fits that
+warp; the coarse search stays translational (a 16-px template turned by 10 degrees
+still finds its integer minimum), and each feature's angle and scale are carried
+from frame to frame.
+
 **Pre-smoothing.** Both the template and each window are first smoothed by a
 small Gaussian (``presmooth_px``, ``cv2.GaussianBlur`` on the window alone).
 Bilinear interpolation is itself a shift-dependent low-pass filter, so on sharp
@@ -72,7 +89,15 @@ from microservo.controllers.deadband import apply_deadband
 from microservo.cosim.vision import lk, ssd
 from microservo.errors import TrackerError
 
-__all__ = ["SSDTracker", "TrackResult", "TrackerError"]
+__all__ = ["SSDTracker", "TrackResult", "TrackerError", "MATCHES", "WARPS", "LOST_GAIN_RANGE"]
+
+#: How templates are compared: plain SSD, or zero-mean normalised (gain and bias compensated).
+MATCHES = ("ssd", "zncc")
+#: Template warps the refinement fits.
+WARPS = tuple(lk.WARP_PARAMS)
+#: With ``match = "zncc"``: a fitted image/template gain ``1 + g`` outside this range marks the
+#: feature lost (a lamp changes the gain by tens of percent; an occluder or a flat patch by far more).
+LOST_GAIN_RANGE = (0.5, 2.0)
 
 # Extra pixels around the integer-shift footprint of a window, per side: one for
 # the bilinear neighbours of sub-pixel samples, one of slack for LK's last half pixel.
@@ -105,16 +130,27 @@ class TrackResult:
     angles_rad : ndarray, shape (N,)
         In-plane rotation of each template since selection (rad, counter-clockwise
         in the image as displayed, i.e. from +column towards +row); zeros
-        unless the tracker was built with ``rotation=True``.
+        unless the tracker fits a rigid or similarity warp.
+    scales : ndarray, shape (N,)
+        Scale of each template since selection (1 unless ``warp = "similarity"``).
+    gains : ndarray, shape (N,)
+        Fitted image/template gain ``1 + g`` (``match = "zncc"``; ones for "ssd"; NaN where
+        not measured).
     """
 
     positions: np.ndarray
     residuals: np.ndarray
     lost: np.ndarray
     angles_rad: np.ndarray
+    scales: np.ndarray = None
+    gains: np.ndarray = None
 
     def __post_init__(self):
-        for name in ("positions", "residuals", "lost", "angles_rad"):
+        n = len(np.asarray(self.positions))
+        for name in ("scales", "gains"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.ones(n))
+        for name in ("positions", "residuals", "lost", "angles_rad", "scales", "gains"):
             arr = np.array(getattr(self, name))
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -189,7 +225,7 @@ class SSDTracker:
         ``template_size * 2**(L-1)`` px of frame-0 context around them.
     rotation : bool
         Also estimate each template's in-plane rotation (rigid warp) in the
-        refinement; the coarse search stays translational.
+        refinement; the coarse search stays translational. Same as ``warp="rigid"``.
     max_iterations : int
         Lucas-Kanade iterations at most.
     tolerance_px : float
@@ -211,13 +247,19 @@ class SSDTracker:
         ``min_texture`` and ``lk_first_residual`` above are in 8-bit grey levels; the
         attributes of those names hold them scaled to the frames' grey levels by
         ``((full_scale_grey + 1) / 256)^2`` (module docstring, "Bit depth").
+    match : str
+        ``"ssd"`` (the default) or ``"zncc"``: gain- and bias-compensated matching
+        (module docstring, "Matching under another lamp").
+    warp : str, optional
+        ``"translation"``, ``"rigid"`` or ``"similarity"`` (module docstring, "Warps");
+        default: rigid with ``rotation``, else translation.
     """
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
                  lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
                  rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3,
                  presmooth_px: float = 0.8, lk_first: bool = True, lk_first_residual: float = 100.0,
-                 full_scale_grey: float = 255.0):
+                 full_scale_grey: float = 255.0, match: str = "ssd", warp: str | None = None):
         self.template_size = _check_int("template_size", template_size, 4)
         self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
         self.max_features = _check_int("max_features", max_features, 1)
@@ -226,7 +268,15 @@ class SSDTracker:
         self.lost_residual = _check_float("lost_residual", lost_residual, 0.0) * grey2
         self.min_texture = _check_float("min_texture", min_texture, 0.0) * grey2
         self.pyramid_levels = _check_int("pyramid_levels", pyramid_levels, 1)
-        self.rotation = bool(rotation)
+        if match not in MATCHES:
+            raise TrackerError(f"match={match!r} is not allowed; one of {', '.join(map(repr, MATCHES))} is required")
+        if warp is not None and warp not in WARPS:
+            raise TrackerError(f"warp={warp!r} is not allowed; one of {', '.join(map(repr, WARPS))} is required")
+        self.match = match
+        self.warp = warp or ("rigid" if rotation else "translation")
+        self.rotation = self.warp != "translation"
+        # the matrix-state refinement (lk.refine_warp) for similarity and for a compensated rigid warp
+        self._matrix_warp = self.warp == "similarity" or (self.warp == "rigid" and match == "zncc")
         self.max_iterations = _check_int("max_iterations", max_iterations, 1)
         self.tolerance_px = _check_float("tolerance_px", tolerance_px, 0.0)
         self.presmooth_px = _check_float("presmooth_px", presmooth_px, 0.0)
@@ -248,12 +298,14 @@ class SSDTracker:
         self._win_memo = None  # (prediction bytes, centres, windows, prediction) of the last windows() call
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
-        self._gain = np.zeros((0, 3 if self.rotation else 2, self.template_size ** 2))
+        self._gain = np.zeros((0, lk.WARP_PARAMS[self.warp], self.template_size ** 2))
+        self._appearance = np.zeros((0, 2, self.template_size ** 2))  # lk.appearance_basis per feature (zncc)
         self._match_templates: list[np.ndarray] = []  # the templates as float32 (T, T), for cv2.matchTemplate
         self._coarse: list[list[tuple[np.ndarray, np.ndarray]]] = []
         self._offsets = np.zeros((0, 2))
         self._positions = np.zeros((0, 2))
         self._angles = np.zeros(0)
+        self._scales = np.zeros(0)
         self._lost = np.zeros(0, bool)
 
     @property
@@ -345,11 +397,14 @@ class SSDTracker:
         for tmpl, gain, coarse, off, p in feats:
             self._templates = np.vstack((self._templates, tmpl[None]))
             self._gain = np.concatenate((self._gain, gain[None]))
+            if self.match == "zncc":
+                self._appearance = np.concatenate((self._appearance, lk.appearance_basis(tmpl)[None]))
             self._match_templates.append(tmpl.reshape(self.template_size, self.template_size))
             self._coarse.append(coarse)
             self._offsets = np.vstack((self._offsets, off))
             self._positions = np.vstack((self._positions, p))
         self._angles = np.zeros(len(feats))
+        self._scales = np.ones(len(feats))
         self._lost = np.zeros(len(feats), bool)
         return self._positions.copy()
 
@@ -401,9 +456,11 @@ class SSDTracker:
                 f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px has too little texture to track: the "
                 f"smaller structure-tensor eigenvalue of its {t}x{t} template is {lam:.3g} (grey/px)^2, "
                 f"min_texture={self.min_texture:g} is required")
-        gain = lk.prepare_gain(gx, gy, self.rotation)
+        tmpl = big[1:-1, 1:-1].ravel().astype(np.float32)
+        gain = lk.prepare_gain(gx, gy, warp=self.warp,
+                               appearance=lk.appearance_basis(tmpl) if self.match == "zncc" else None)
         coarse = [ssd.pyramid_template(f, c0, lev, t) for lev in range(1, self.pyramid_levels)]
-        return (big[1:-1, 1:-1].ravel().astype(np.float32), gain, coarse,
+        return (tmpl, gain, coarse,
                 np.asarray(p, float) - c0, np.asarray(p, float))
 
     # ---------------------------------------------------------------- windows
@@ -429,7 +486,7 @@ class SSDTracker:
     def _predicted_centres(self, pred: np.ndarray) -> np.ndarray:
         if not self.rotation:  # angles stay 0: R(0) offset is the offset
             return pred - self._offsets
-        c, s = np.cos(self._angles), np.sin(self._angles)
+        c, s = self._scales * np.cos(self._angles), self._scales * np.sin(self._angles)
         ox, oy = self._offsets[:, 0], self._offsets[:, 1]
         return pred - np.column_stack((c * ox - s * oy, s * ox + c * oy))
 
@@ -511,49 +568,72 @@ class SSDTracker:
         pos = pred.copy()
         res = np.full(n, np.nan)
         ang = self._angles.copy()
+        scl = self._scales.copy()
+        gns = np.full(n, np.nan) if self.match == "zncc" else np.ones(n)
         idx = np.flatnonzero(ok)
         if len(idx):
             if self.pyramid_levels == 1:
-                origin, p_c, p_a, r_i, inside = self._track_single(f, wins, idx, centres)
+                origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(f, wins, idx, centres)
             else:
-                origin, p_c, p_a, r_i, inside, idx = self._track_pyramid(f, wins, idx, centres, ok)
+                origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(f, wins, idx, centres, ok)
         if len(idx):
             off = self._offsets[idx]
             if self.rotation:
-                c, s = np.cos(p_a), np.sin(p_a)
+                c, s = p_s * np.cos(p_a), p_s * np.sin(p_a)
                 off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
             pos[idx] = origin + p_c + off
             res[idx] = r_i
             ang[idx] = p_a
+            scl[idx] = p_s
+            gns[idx] = p_g
             ok[idx] = inside
         lost = ~ok | ~(res <= self.lost_residual)
+        if self.match == "zncc":
+            lost |= ~((gns >= LOST_GAIN_RANGE[0]) & (gns <= LOST_GAIN_RANGE[1]))
         # Keep the measurement of features that were seen; lost ones stay where searched.
         keep = ~lost
         self._positions = np.where(keep[:, None], pos, pred)
         self._angles = np.where(keep, ang, self._angles)
+        self._scales = np.where(keep, scl, self._scales)
         self._lost = lost
         out_pos = np.where(keep[:, None] | np.isfinite(res)[:, None], pos, pred)
-        return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n))
+        return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n), scl, gns)
 
     def _refine(self, patches, idx, starts, angles, iterations=None, first=None):
         """LK of the features ``idx`` in ``patches`` from ``starts`` (patch coordinates), at most
         ``iterations`` (default ``max_iterations``). With ``first = (step_px, residual)`` a feature
         whose first update exceeds ``step_px`` on either axis, or whose residual at the start
         exceeds ``residual``, stops there, unconverged. Returns (centres, angles, residuals,
-        inside, converged)."""
+        inside, converged, scales, gains)."""
         it = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
         step, resid = first if first is not None else (None, np.inf)
         tmpl, gain = self._templates[idx], self._gain[idx]
+        app = self._appearance[idx] if self.match == "zncc" else None
+        m = len(idx)
+        if self._matrix_warp:
+            sc = self._scales[idx]
+            cs, sn = sc * np.cos(angles), sc * np.sin(angles)
+            mats = np.stack([np.stack([cs, -sn], -1), np.stack([sn, cs], -1)], -2)
+            c, mats, r, inside, conv, g = lk.refine_warp(patches, tmpl, gain, starts, mats, it, self.tolerance_px,
+                                                         self._rk, step, resid, self.warp, app)
+            a = np.arctan2(mats[:, 1, 0], mats[:, 0, 0])
+            return c, a, r, inside, conv, np.hypot(mats[:, 0, 0], mats[:, 1, 0]), g
         if self.rotation:
-            return lk.refine_rigid(patches, tmpl, gain, starts, angles, it, self.tolerance_px, self._rk, step, resid)
+            c, a, r, inside, conv = lk.refine_rigid(patches, tmpl, gain, starts, angles, it, self.tolerance_px,
+                                                    self._rk, step, resid)
+            return c, a, r, inside, conv, np.ones(m), np.ones(m)
+        if app is not None:
+            c, r, inside, conv, g = lk.refine_translation(patches, tmpl, gain, starts, it, self.tolerance_px,
+                                                          self._rk, step, resid, app)
+            return c, np.zeros(m), r, inside, conv, np.ones(m), g
         c, r, inside, conv = lk.refine_translation(patches, tmpl, gain, starts, it, self.tolerance_px, self._rk,
                                                    step, resid)
-        return c, np.zeros(len(idx)), r, inside, conv
+        return c, np.zeros(m), r, inside, conv, np.ones(m), np.ones(m)
 
     def _track_single(self, f, wins, idx, centres):
         """Single-level search of the features ``idx`` (windows inside the frame): the windows
         smoothed in one call, LK from the prediction, the coarse search where that is not
-        accepted (module docstring). Returns (origins, centres, angles, residuals, inside)."""
+        accepted (module docstring). Returns (origins, centres, angles, residuals, inside, scales, gains)."""
         w, hh = int(wins[0, 2]), int(wins[0, 3])  # all windows have one size at a single level
         m = len(idx)
         raw = np.empty((m * hh, w), np.float32)
@@ -567,25 +647,29 @@ class SSDTracker:
         angles = self._angles[idx]
         if self.lk_first:
             starts = centres[idx] - origin
-            c, a, r, inside, conv = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
-                                                 (_LK_FIRST_STEP_PX, self.lost_residual))
+            c, a, r, inside, conv, sc, g = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
+                                                        (_LK_FIRST_STEP_PX, self.lost_residual))
             accept = inside & conv & (r <= self.lk_first_residual)
             accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
+            if self.match == "zncc":
+                accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
             redo = np.flatnonzero(~accept)
         else:
             c, a = np.empty((m, 2)), np.empty(m)
             r, inside = np.empty(m), np.empty(m, bool)
+            sc, g = np.ones(m), np.ones(m)
             redo = np.arange(m)
         if len(redo):
             self.coarse_searches += len(redo)
             sub_p = patches[redo] if len(redo) < m else patches
             starts = np.array([self._coarse_min(sub_p[j], int(i)) for j, i in enumerate(idx[redo].tolist())])
-            c[redo], a[redo], r[redo], inside[redo], _ = self._refine(sub_p, idx[redo], starts, angles[redo])
-        return origin, c, a, r, inside
+            c[redo], a[redo], r[redo], inside[redo], _, sc[redo], g[redo] = self._refine(sub_p, idx[redo], starts,
+                                                                                        angles[redo])
+        return origin, c, a, r, inside, sc, g
 
     def _track_pyramid(self, f, wins, idx, centres, ok):
         """Coarse-to-fine search then LK, one feature at a time (``pyramid_levels > 1``).
-        Returns (origins, centres, angles, residuals, inside, idx); ``ok`` is updated in place."""
+        Returns (origins, centres, angles, residuals, inside, scales, gains, idx); ``ok`` is updated in place."""
         patches, origins, starts = [], [], []
         for i in idx.tolist():
             got = self._coarse_search(f, i, centres[i], tuple(int(v) for v in wins[i]))
@@ -598,14 +682,14 @@ class SSDTracker:
         self.coarse_searches += len(idx)
         idx = np.flatnonzero(ok)
         if not len(idx):
-            return None, None, None, None, None, idx
-        c, a, r, inside, _ = self._refine(np.stack(patches), idx, np.array(starts, float), self._angles[idx])
-        return np.array(origins, float), c, a, r, inside, idx
+            return None, None, None, None, None, None, None, idx
+        c, a, r, inside, _, sc, g = self._refine(np.stack(patches), idx, np.array(starts, float), self._angles[idx])
+        return np.array(origins, float), c, a, r, inside, sc, g, idx
 
     def _coarse_min(self, patch, i):
         """Integer template centre (patch coordinates) of feature ``i``'s SSD minimum in a
         smoothed patch, keeping the margin LK needs (:func:`ssd.coarse_minimum`)."""
-        return ssd.coarse_minimum(patch, self._match_templates[i], self._rk + _LK_MARGIN_PX)
+        return ssd.coarse_minimum(patch, self._match_templates[i], self._rk + _LK_MARGIN_PX, self.match)
 
     def _coarse_search(self, f, i, centre, win):
         """Pyramid search: level-0 patch (smoothed) around the pyramid's estimate, its frame
@@ -613,7 +697,8 @@ class SSDTracker:
         None if the patch would leave the window."""
         x0, y0, w, hh = win
         t, h = self.template_size, self._half
-        est = ssd.pyramid_search(f[y0:y0 + hh, x0:x0 + w], (x0, y0), centre, self._coarse[i], self.search_radius_px)
+        est = ssd.pyramid_search(f[y0:y0 + hh, x0:x0 + w], (x0, y0), centre, self._coarse[i], self.search_radius_px,
+                                 method=self.match)
         m = self._fine_margin(2)  # finest level: +-2 px around the pyramid's estimate
         px0, py0 = (int(v) for v in np.round(est - h) - m)
         size = t + 2 * m
