@@ -90,10 +90,14 @@ def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Cam
 
 
 def build_tracker(scenario: Scenario) -> SSDTracker:
-    """The SSD tracker of ``[features]``, its grey-level thresholds for ``camera.bit_depth``."""
+    """The SSD tracker of ``[features]``, its grey-level thresholds for ``camera.bit_depth``: its
+    ``match``, and its ``warp`` ("auto": rigid when ``controller.dofs`` servos theta)."""
     f = scenario.features
+    warp = f.warp
+    if warp == "auto":
+        warp = "rigid" if "theta" in scenario.controller.dofs else "translation"
     return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px,
-                      full_scale_grey=2 ** scenario.camera.bit_depth - 1)
+                      full_scale_grey=2 ** scenario.camera.bit_depth - 1, match=f.match, warp=warp)
 
 
 def build_stage(scenario: Scenario) -> Stage:

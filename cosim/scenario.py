@@ -24,7 +24,8 @@ import tomli_w
 
 from microservo.cosim.microscope.camera import PSFS
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.cosim.vision.depth import INTERPOLATIONS
+from microservo.cosim.vision import tracker
+from microservo.cosim.vision.depth import DEFAULT_MIN_CONFIDENCE, INTERPOLATIONS
 from microservo.cosim.vision.focus import METHODS
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
@@ -45,9 +46,9 @@ FLIPS = ("none", "horizontal", "vertical")
 COMMANDS = ("velocity", "position")
 JACOBIANS = ("model", "calibrated")
 #: ``features.match``: how templates are compared (:class:`microservo.cosim.vision.tracker.SSDTracker`).
-MATCHES = ("ssd", "zncc")
+MATCHES = tracker.MATCHES
 #: ``features.warp``: the template warp the tracker fits; "auto" = rigid when controller.dofs has theta.
-WARPS = ("auto", "translation", "rigid", "similarity")
+WARPS = ("auto", *tracker.WARPS)
 
 
 def _f(default, doc, check=None, unit=""):
@@ -161,6 +162,12 @@ class FeaturesSection:
     points_px: list = _ff(list, "feature positions [[x, y], ...] in frame 0 (pixels, (0,0) = centre of top-left pixel); empty = automatic", _points, "px")
     template_px: int = _f(16, "SSD template size (paper: 16x16)", _between(4, 128), "px")
     search_radius_px: int = _f(8, "SSD search radius around the predicted position", _between(1, 128), "px")
+    match: str = _f("ssd", "template comparison: 'ssd' (the paper's) or 'zncc' (zero-mean normalised: the coarse "
+                           "search by ZNCC and Lucas-Kanade fitting a gain and a bias, so a drifting or flickering "
+                           "lamp does not bias the estimate)", _one_of(MATCHES))
+    warp: str = _f("auto", "template warp fitted: 'translation', 'rigid' (and rotation), 'similarity' (rotation and "
+                           "scale), or 'auto' = rigid when controller.dofs servos theta, else translation",
+                   _one_of(WARPS))
 
 
 @dataclass(frozen=True)
@@ -293,6 +300,10 @@ class DfdSection:
     interpolation: str = _f("gaussian", "peak of each pixel's focus curve: gaussian (Nayar & Nakagawa), parabolic, argmax",
                             _one_of(INTERPOLATIONS))
     window_px: int = _f(15, "focus window side (odd)", _odd_window, "px")
+    min_confidence: float = _f(DEFAULT_MIN_CONFIDENCE, "a pixel's depth is kept when its focus curve's peak stands "
+                               "this many standard deviations of the stack's own noise above the curve on each "
+                               "side (summary.json's coverage_curve shows the coverage and expected error of "
+                               "other values)", _between(0.0, 1e6), "σ")
 
 
 @dataclass(frozen=True)

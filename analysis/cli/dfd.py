@@ -11,7 +11,9 @@ DIR/z_um.txt for ``--stack``.
 ``microservo dfd --stack PATH --z-step-um S --out DIR`` reads a folder of images or a
 multi-page TIFF (frames in file-name order), assigns each frame its stage z (``k S``,
 or one value per frame from ``--z-list``; frames are then put in increasing z), and
-writes DIR/depth_um.npy, DIR/depth.png and DIR/summary.json.
+writes DIR/depth_um.npy, DIR/depth_sigma_um.npy (each kept pixel's expected error, µm),
+DIR/depth.png (the map, the uncertainty and the coverage-versus-error curve) and
+DIR/summary.json. ``--min-confidence`` picks the operating point on that curve.
 """
 from __future__ import annotations
 
@@ -55,7 +57,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--interpolation", default=None, help="peak estimator: gaussian (the default), parabolic, argmax")
     p.add_argument("--window", type=int, default=None, metavar="PX", help="focus window side, odd, px (default 15)")
     p.add_argument("--min-contrast", type=float, default=None,
-                   help="mask pixels whose focus curve has peak/median below this (default: per measure)")
+                   help="also mask pixels whose focus curve has peak/median below this (default: not applied; "
+                        "the mask comes from the stack's own noise, see --min-confidence)")
+    p.add_argument("--min-confidence", type=float, default=None, metavar="SIGMA",
+                   help="keep a pixel when its focus curve's peak stands this many standard deviations of the "
+                        "stack's own noise above the curve on each side (default 5; summary.json's coverage_curve "
+                        "and depth.png show the coverage and expected error of other values)")
     p.set_defaults(func=handle)
 
 
@@ -93,7 +100,7 @@ def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple:
 
 #: --stack options that have a [dfd] key in scenario mode.
 _SCENARIO_KEYS = {"measure": "dfd.measure", "interpolation": "dfd.interpolation", "window": "dfd.window_px",
-                  "z_step_um": "dfd.step_um", "objective": "optics.objective"}
+                  "z_step_um": "dfd.step_um", "objective": "optics.objective", "min_confidence": "dfd.min_confidence"}
 
 
 def handle_scenario(args) -> int:
@@ -125,15 +132,21 @@ def handle_scenario(args) -> int:
             ["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
             ["step (µm)", f"{summary['step_um']:.3f} (Δ = {summary['depth_of_field_um']:.2f})"],
             ["measure / interpolation", f"{summary['method']} / {summary['interpolation']}, window {summary['window_px']} px"],
-            ["coverage", f"{summary['coverage']:.1%} of pixels reliable"],
+            ["coverage", f"{summary['coverage']:.1%} of pixels reliable (>= {summary['min_confidence']:g} σ)"],
             ["depth min / median / max (µm)",
              "-" if d["median"] is None else f"{d['min']:.2f} / {d['median']:.2f} / {d['max']:.2f}"],
             ["RMS error vs truth (µm, Δ)", f"{t['rms_error_um']:.3f} µm = {t['rms_error_dof']:.3f} Δ"],
+            ["expected error, mean / RMS σ (µm)",
+             f"{_fmt(summary['expected_error_um']['mean_sigma'])} / {_fmt(summary['expected_error_um']['rms_sigma'])}"],
             ["bias (µm)", f"{t['bias_um']:+.3f}"],
             ["time (s)", round(wall_s, 2)]]
     print(format_table(["dfd", "value"], rows))
     print(f"results in {args.out} ({', '.join(summary['files'].values())})")
     return 0
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def check_choice(option: str, value: str, known) -> str:
@@ -143,6 +156,8 @@ def check_choice(option: str, value: str, known) -> str:
 
 
 def handle(args) -> int:
+    import numpy as np
+
     from microservo.cosim.microscope.optics import objective
     from microservo.cosim.output.depth_map import write_depth_outputs
     from microservo.cosim.output.images import read_frames, read_z_list_um
@@ -171,12 +186,17 @@ def handle(args) -> int:
         raise InputError(f"--stack {path}: no such file or folder")
     frames = read_frames(path)  # grey, one size and dtype
     stack = as_stack(frames, min_frames=3, name=f"--stack {path}")
+    raw_stack = np.stack(frames) if not isinstance(frames, np.ndarray) else frames  # its dtype: the noise floor
     z_list = read_z_list_um(args.z_list) if args.z_list else None
     z_m, order = stack_z_positions_m(stack.shape[0], args.z_step_um, z_list)
     if order is not None:
         stack = stack[order]
-    dm = depth_from_stack(stack, z_m, optics=optics, method=args.measure, interpolation=args.interpolation,
-                          window_px=args.window, min_contrast=args.min_contrast)
+        raw_stack = raw_stack[order]
+    if args.min_confidence is not None and not (args.min_confidence >= 0 and args.min_confidence < float("inf")):
+        raise InputError(f"--min-confidence {args.min_confidence:g}: must be a finite number >= 0 (standard "
+                         "deviations of the stack's noise)")
+    dm = depth_from_stack(raw_stack, z_m, optics=optics, method=args.measure, interpolation=args.interpolation,
+                          window_px=args.window, min_contrast=args.min_contrast, min_confidence=args.min_confidence)
     step_m = args.z_step_um * 1e-6 if args.z_step_um is not None else None
     with options.output(args, "microservo dfd") as out:
         summary = write_depth_outputs(
@@ -188,10 +208,11 @@ def handle(args) -> int:
     rows = [["frames", f"{summary['n_frames']} of {summary['image_size_px'][0]}x{summary['image_size_px'][1]} px"],
             ["step (µm)", summary["step_um"]],
             ["measure / interpolation", f"{args.measure} / {args.interpolation}, window {args.window} px"],
-            ["coverage", f"{summary['coverage']:.1%} of pixels reliable"],
+            ["coverage", f"{summary['coverage']:.1%} of pixels reliable (>= {summary['min_confidence']:g} σ)"],
+            ["expected error, mean σ (µm)", _fmt(summary["expected_error_um"]["mean_sigma"])],
             ["depth min / median / max (µm)",
              "-" if d["median"] is None else f"{d['min']:.2f} / {d['median']:.2f} / {d['max']:.2f}"],
             ["time (s)", round(wall_s, 2)]]
     print(format_table(["dfd", "value"], rows))
-    print(f"results in {args.out} (depth_um.npy, depth.png, summary.json)")
+    print(f"results in {args.out} ({', '.join(summary['files'].values())})")
     return 0

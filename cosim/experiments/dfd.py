@@ -127,7 +127,7 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
     stack, truth, optics = (acquire or acquire_scenario_stack)(scenario, progress=progress)
     t_acq = time.perf_counter() - start
     dm = depth_from_stack(stack.frames, stack.z_encoder_m, optics=optics, method=d.measure,
-                          interpolation=d.interpolation, window_px=d.window_px)
+                          interpolation=d.interpolation, window_px=d.window_px, min_confidence=d.min_confidence)
     acc = depth_accuracy(dm, truth, optics.depth_of_field_m)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -149,7 +149,7 @@ def run_dfd_scenario(scenario, out_dir, *, save_stack: bool = False, progress: b
                "border_px": d.window_px // 2, "depth_of_field_um": optics.depth_of_field_m * 1e6,
                "in_focus_range_um": [float((truth.min() - z0) * 1e6), float((truth.max() - z0) * 1e6)],
                "z_encoder_um": (stack.z_encoder_m * 1e6).tolist(), "truth": acc,
-               })
+               }, truth_m=truth)
     summary["files"].update(files)
     write_json(out / "summary.json", summary)
     write_json(out / "timings.json", {"acquisition_s": t_acq, "wall_time_s": time.perf_counter() - start})

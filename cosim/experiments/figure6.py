@@ -35,7 +35,7 @@ from microservo.cosim.output.plots import plot_figure6
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.cosim.paper_table import PAPER_DFD_REPEATABILITY_UM, PAPER_DFD_STEP_UM
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_focus
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_focus, stack_model
 from microservo.cosim.vision.focus import METHODS, focus_measure
 from microservo.errors import InputError
 
@@ -112,8 +112,9 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
         per_it = {it: ([], []) for it in interpolations}
         for i, stack in enumerate(stacks):
             f = focus_measure(stack.frames, m, window_px=w, optics=optics)
+            model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics)
             for it in interpolations:
-                dm = depth_from_focus(f, stack.z_encoder_m, it, method=m, border_px=w // 2)
+                dm = depth_from_focus(f, stack.z_encoder_m, it, method=m, border_px=w // 2, **model)
                 per_it[it][0].append(dm.depth_m.astype(np.float32))
                 per_it[it][1].append(dm.reliable)
                 if (m, it) == HEADLINE and i == 0:

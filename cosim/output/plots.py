@@ -222,3 +222,54 @@ def plot_calibration(record: dict, path) -> Path:
                   f"{record['rotation_deg']:.2f}°{flip}, shear {record['shear_deg']:.2f}°", fontsize=9)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_depth_map_with_uncertainty(rel_um: np.ndarray, sigma_um: np.ndarray, summary: dict, path,
+                                    title: str | None = None) -> Path:
+    """The depth map (µm, NaN masked), each kept pixel's expected error (µm), and the coverage-versus-error
+    curve of ``summary["coverage_curve"]`` (expected RMS error against the fraction of pixels kept, one
+    point per confidence threshold, the map's own marked)."""
+    import matplotlib
+
+    plt = pyplot()
+    h, w = rel_um.shape
+    fig, axes = plt.subplots(1, 3, figsize=(15.0, 4.6 * max(h / w, 0.6) + 0.8),
+                             gridspec_kw={"width_ratios": [1.0, 1.0, 0.9]})
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
+    im = axes[0].imshow(np.ma.masked_invalid(rel_um), cmap=cmap, interpolation="nearest")
+    fig.colorbar(im, ax=axes[0], fraction=0.046, pad=0.04).set_label("stage z of best focus [µm]")
+    axes[0].set_title(title or f"depth from focus: {summary['method']}, {summary['interpolation']}, "
+                               f"coverage {summary['coverage']:.0%} (grey: masked)", fontsize=9)
+    scmap = matplotlib.colormaps["magma"].with_extremes(bad="0.6")
+    finite = sigma_um[np.isfinite(sigma_um)]
+    vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
+    im2 = axes[1].imshow(np.ma.masked_invalid(sigma_um), cmap=scmap, vmin=0.0, vmax=vmax, interpolation="nearest")
+    fig.colorbar(im2, ax=axes[1], fraction=0.046, pad=0.04).set_label("expected depth error σ [µm]")
+    axes[1].set_title("per-pixel uncertainty (depth_sigma_um.npy)", fontsize=9)
+    for ax in axes[:2]:
+        ax.set_xlabel("column [px]")
+        ax.set_ylabel("row [px]")
+    ax = axes[2]
+    curve = summary.get("coverage_curve") or []
+    pts = [(c["coverage"], c["expected_rms_um"], c["min_confidence"]) for c in curve
+           if c["expected_rms_um"] is not None and np.isfinite(c["expected_rms_um"])]
+    if pts:
+        cov, err, conf = (np.array(v) for v in zip(*pts))
+        ax.plot(100 * cov, err, "o-", color="C0", label="expected RMS error (from σ)")
+        for x, y, c in zip(cov, err, conf):
+            ax.annotate(f"{c:g}", (100 * x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        here = summary.get("min_confidence")
+        sel = [i for i, c in enumerate(conf) if here is not None and abs(c - here) < 1e-9]
+        if sel:
+            ax.plot(100 * cov[sel], err[sel], "s", ms=10, mfc="none", mec="C3", label=f"this map (≥ {here:g} σ)")
+        measured = [(c["coverage"], c["rms_error_um"]) for c in curve if c.get("rms_error_um") is not None]
+        if measured:
+            mc, me = (np.array(v) for v in zip(*measured))
+            ax.plot(100 * mc, me, "x--", color="C1", label="measured RMS error (truth)")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("pixels kept [%]")
+    ax.set_ylabel("RMS depth error [µm]")
+    ax.set_title("coverage vs error (labels: min confidence, σ)", fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -19,8 +19,44 @@ For every pixel, the focus measures ``F_k`` of its window in the K frames of a s
 
 Interpolated peaks are clamped to ``[z_{i-1}, z_{i+1}]``.
 
-Reliability
------------
+Reliability from the stack's own noise (``noise`` given; :func:`depth_from_stack` does it)
+----------------------------------------------------------------------------------------
+The noise of every pixel's focus curve is the stack's noise model
+(:func:`microservo.cosim.vision.focus.focus_noise`: ``var(F) = var_floor + var_slope F``,
+measured from the frames themselves). A pixel is kept when
+
+* its peak is inside the stack: the maximum is not the first or the last frame, and
+* the peak stands above the curve's lowest point on **each** side of it by at least
+  ``min_confidence`` standard deviations of that difference (default
+  :data:`DEFAULT_MIN_CONFIDENCE` = 5): the *confidence*
+  ``c = min_side (F_peak - min F_side) / sqrt(var(F_peak) + var(min F_side))``.
+  A curve of noise alone (no texture, or a focus outside the stack on one side) stays
+  near 2-3 (the range of K noise samples); a textured window through its focus reaches
+  tens to thousands. Pixels within ``border_px`` of the edge are masked as below, and
+* the curve has no second peak: walking away from the maximum it never rises again by
+  :data:`SECOND_PEAK_SIGMA` standard deviations to half the maximum's height above its
+  minimum (texture just outside the window blurs into it out of focus and makes a second
+  focus; such a curve gets confidence 0).
+
+A sloped surface (``border_px > 0``). A window measures the texture-weighted mean of the
+surface it sees, so on a slope ``∇z`` (metres per pixel, the least-squares plane of the kept
+depths within one window of the pixel: :func:`surface_gradient`) a window whose texture lies
+off its centre by ``o`` (``centroid_offset_px``, from
+:func:`microservo.cosim.vision.focus.texture_centroid_offset`) is biased by ``∇z . o``; that is
+subtracted from the depth.
+
+Every pixel's expected depth error ``sigma_m`` adds three terms in quadrature:
+
+* the noise of its three peak samples propagated through the interpolation:
+  ``Σ_j (∂z*/∂g_j)² var(g_j)`` with ``g = ln F`` (gaussian, ``var(ln F) = var(F) / F²``) or
+  ``F`` (parabolic), the vertex's derivatives in closed form; argmax:
+  ``(z_{i+1} - z_{i-1}) / sqrt(48)`` (a uniform error over one step);
+* the centroid correction itself, ``|∇z| |o|`` (it is trusted to within its own size);
+* ``k |∇z| w`` for the window's other mixing of depths, ``w`` the window side and ``k``
+  :data:`WINDOW_SLOPE_COEFFICIENT`.
+
+Reliability by contrast thresholds (no ``noise``)
+-------------------------------------------------
 A pixel is unreliable (``reliable`` False, ``depth_m`` NaN) when
 * its peak is at the first or last frame (the true focus may lie outside the stack),
 * its curve is too flat: ``contrast = F_peak / median_k F_k < min_contrast``, the
@@ -47,7 +83,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from microservo.controllers.focus_servo import parabola_vertex
-from microservo.cosim.vision.focus import as_stack, focus_measure
+from microservo.cosim.vision.focus import FocusNoise, as_stack, focus_measure, focus_noise, texture_centroid_offset
 from microservo.errors import InputError
 
 INTERPOLATIONS: tuple[str, ...] = ("gaussian", "parabolic", "argmax")
@@ -62,6 +98,22 @@ DEFAULT_MIN_CONTRAST: dict[str, float] = {"fft": 3.0, "tenengrad": 2.5, "varianc
                                           "normalized_variance": 2.0, "sml": 1.6}
 #: Threshold used when the measure is not named.
 FALLBACK_MIN_CONTRAST = 3.0
+#: Default significance of a kept peak (module docstring, "Reliability from the stack's own noise"),
+#: in standard deviations of the drop from the peak to the lowest point on each side.
+DEFAULT_MIN_CONFIDENCE = 5.0
+#: The share ``k`` of the surface's rise across a window, ``k |∇z| w``, that a pixel's expected error
+#: keeps beyond the centroid correction (module docstring); fitted once on the tuned natural textures
+#: of bench/natural_textures.py (moment matching of the error against the noise and centroid terms).
+WINDOW_SLOPE_COEFFICIENT = 0.07
+#: Radius (in windows) of the neighbourhood in which the surface's slope is fitted.
+SLOPE_RADIUS_WINDOWS = 1.0
+#: A curve that rises again by this many standard deviations, walking away from its maximum, to at
+#: least this fraction of the maximum's height above the curve's minimum, has a second peak (texture
+#: just outside the window blurs into it out of focus): it is not kept.
+SECOND_PEAK_SIGMA = 3.0
+SECOND_PEAK_FRACTION = 0.5
+#: Confidence thresholds at which the coverage-versus-error curve is tabulated.
+CONFIDENCE_LEVELS = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -85,9 +137,21 @@ class DepthMap:
         Stage z of each frame, metres.
     interpolation : str
     min_contrast : float
-        Contrast threshold that was applied.
+        Contrast threshold that was applied (NaN when none was: the noise rule alone).
     fallback_count : int
         Pixels where Gaussian interpolation fell back to parabolic (non-positive neighbour).
+    confidence : ndarray (H, W) float32 or None
+        With a noise model: the peak's significance (module docstring); 0 where the peak is
+        at an end of the stack or within the border.
+    sigma_all_m : ndarray (H, W) float64 or None
+        With a noise model: the expected depth error of every pixel's estimate, metres
+        (NaN where there is no interior peak); :attr:`sigma_m` keeps the reliable ones.
+    depth_all_m : ndarray (H, W) float64 or None
+        The estimate of every pixel with an interior peak, reliable or not (NaN elsewhere).
+    min_confidence : float
+        The confidence threshold applied (NaN without a noise model).
+    noise : FocusNoise or None
+        The noise model used.
     """
 
     depth_m: np.ndarray
@@ -99,11 +163,43 @@ class DepthMap:
     interpolation: str
     min_contrast: float = FALLBACK_MIN_CONTRAST
     fallback_count: int = 0
+    confidence: np.ndarray | None = None
+    sigma_all_m: np.ndarray | None = None
+    depth_all_m: np.ndarray | None = None
+    min_confidence: float = float("nan")
+    noise: FocusNoise | None = None
 
     @property
     def coverage(self) -> float:
         """Fraction of pixels with a reliable depth."""
         return float(self.reliable.mean()) if self.reliable.size else 0.0
+
+    @property
+    def sigma_m(self) -> np.ndarray | None:
+        """Expected depth error of the reliable pixels, metres (NaN where masked); None without a noise model."""
+        if self.sigma_all_m is None:
+            return None
+        return np.where(self.reliable, self.sigma_all_m, np.nan)
+
+    def coverage_curve(self, levels=CONFIDENCE_LEVELS) -> list[dict]:
+        """Coverage and expected error for confidence thresholds (needs a noise model).
+
+        For each threshold ``c``: the fraction of pixels with an interior peak of confidence
+        ``>= c`` outside the border (``coverage``), the root mean square of their ``sigma``
+        (``expected_rms_m``, what their error should be) and its mean (``mean_sigma_m``).
+        The map's own threshold is one of the rows when it is in ``levels``.
+        """
+        if self.confidence is None:
+            return []
+        base = np.isfinite(self.sigma_all_m) & (self.confidence > 0)
+        out = []
+        for c in levels:
+            keep = base & (self.confidence >= c)
+            s = self.sigma_all_m[keep]
+            out.append({"min_confidence": float(c), "coverage": float(keep.mean()) if keep.size else 0.0,
+                        "expected_rms_m": float(np.sqrt(np.mean(s * s))) if s.size else float("nan"),
+                        "mean_sigma_m": float(np.mean(s)) if s.size else float("nan")})
+        return out
 
 
 def check_z_positions(z_m, n_frames: int, *, name: str = "z_m") -> np.ndarray:
@@ -136,8 +232,93 @@ def uniform_z_positions(n_frames: int, step_m: float, start_m: float = 0.0) -> n
     return start_m + step * np.arange(int(n_frames), dtype=float)
 
 
+def _vertex_gradient(z0, z1, z2, g0, g1, g2):
+    """Derivatives of :func:`microservo.controllers.focus_servo.parabola_vertex` in ``g0, g1, g2`` (closed form)."""
+    d0, d1 = z1 - z0, z1 - z2
+    a, b = g1 - g2, g1 - g0
+    num = d0 * d0 * a - d1 * d1 * b
+    den = d0 * a - d1 * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / (den * den)
+        # z* = z1 - num / (2 den): dz*/dg = -(num' den - num den') / (2 den^2)
+        grads = [-0.5 * (dn * den - num * dd) * inv for dn, dd in ((d1 * d1, d1), (d0 * d0 - d1 * d1, d0 - d1),
+                                                                   (-d0 * d0, -d0))]
+    ok = den > 0
+    return [np.where(ok, g, 0.0) for g in grads]
+
+
+def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient ``(dz/dcolumn, dz/drow)`` of a depth map (metres per pixel): the least-squares plane
+    through the ``mask`` pixels of the ``(2 radius_px + 1)``-square around each pixel; 0 where fewer
+    than 3 of them (or a degenerate set) are there."""
+    import cv2
+
+    h, w = depth_m.shape
+    k = (2 * int(radius_px) + 1,) * 2
+    m = mask.astype(np.float64)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.where(mask, np.nan_to_num(depth_m - np.nanmean(depth_m[mask]) if mask.any() else depth_m), 0.0)
+
+    def box(a):
+        return cv2.boxFilter(a, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    # local coordinates (about each pixel) keep the sums small: x' = x - x0 is the kernel's offset
+    n, sx, sy, sd = box(m), box(m * xx) - xx * box(m), box(m * yy) - yy * box(m), box(m * d)
+    sxx = box(m * xx * xx) - 2 * xx * box(m * xx) + xx * xx * n
+    syy = box(m * yy * yy) - 2 * yy * box(m * yy) + yy * yy * n
+    sxy = box(m * xx * yy) - xx * box(m * yy) - yy * box(m * xx) + xx * yy * n
+    sxd = box(m * xx * d) - xx * sd
+    syd = box(m * yy * d) - yy * sd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cxx, cyy, cxy = sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n
+        cxd, cyd = sxd - sx * sd / n, syd - sy * sd / n
+        det = cxx * cyy - cxy * cxy
+        gx = (cyy * cxd - cxy * cyd) / det
+        gy = (cxx * cyd - cxy * cxd) / det
+        ok = (n >= 3) & (det > 1e-9 * cxx * cyy) & np.isfinite(gx) & np.isfinite(gy)
+    return np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+
+
+def _curve_shape(f: np.ndarray, idx: np.ndarray, noise: FocusNoise):
+    """Per curve with its maximum at ``idx``: the lowest value before and after it (inf where that side
+    is empty), and whether it has a second peak: walking away from the maximum, a rise from the lowest
+    point passed so far of at least :data:`SECOND_PEAK_SIGMA` standard deviations of that difference, to a
+    height above the curve's minimum of at least :data:`SECOND_PEAK_FRACTION` of the maximum's."""
+    k = f.shape[0]
+    i_lo, i_hi = np.clip(idx - 1, 0, k - 1), np.clip(idx + 1, 0, k - 1)
+    inf = np.float32(np.inf)
+    before = np.minimum.accumulate(f, axis=0)  # min of f[0..j]
+    after = np.minimum.accumulate(f[::-1], axis=0)[::-1]  # min of f[j..k-1]
+    left = np.where(idx > 0, np.take_along_axis(before, i_lo[None], axis=0)[0], inf)
+    right = np.where(idx < k - 1, np.take_along_axis(after, i_hi[None], axis=0)[0], inf)
+    peak = np.take_along_axis(f, idx[None], axis=0)[0]
+    floor = np.minimum(np.minimum(left, right), peak)
+    tall = floor + np.float32(SECOND_PEAK_FRACTION) * (peak - floor)
+    # only curves with another tall point (not the maximum or its neighbours) can have a second peak
+    n_tall = (f >= tall).sum(axis=0)
+    nb = ((idx > 0) & (np.take_along_axis(f, i_lo[None], axis=0)[0] >= tall)).astype(int)
+    nb += (idx < k - 1) & (np.take_along_axis(f, i_hi[None], axis=0)[0] >= tall)
+    cand = n_tall - 1 - nb > 0
+    second = np.zeros(idx.shape, bool)
+    if cand.any():
+        g_all, i_c, t_c = f[:, cand].astype(np.float64), idx[cand], tall[cand]
+        kc = np.arange(k)[:, None]
+        found = np.zeros(len(i_c), bool)
+        for forward in (False, True):  # before the maximum (walking down in k), then after it
+            g = g_all if forward else g_all[::-1]
+            start = i_c if forward else k - 1 - i_c
+            low = np.minimum.accumulate(np.where(kc < start, np.inf, g), axis=0)
+            with np.errstate(invalid="ignore"):
+                rise = (g - low) / np.sqrt(noise.sigma(g) ** 2 + noise.sigma(low) ** 2)
+            found |= ((kc > start) & (rise >= SECOND_PEAK_SIGMA) & (g >= t_c)).any(axis=0)
+        second[cand] = found
+    return left, right, second
+
+
 def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: str | None = None,
-                     min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0) -> DepthMap:
+                     min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
+                     noise: FocusNoise | None = None, min_confidence: float | None = None,
+                     centroid_offset_px=None) -> DepthMap:
     """Depth of best focus per pixel from focus measures of a stack.
 
     Parameters
@@ -159,6 +340,17 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     border_px : int
         Pixels closer than this to the image edge are masked (pass ``window_px // 2``:
         there the window is mirrored, not centred on its pixel).
+    noise : FocusNoise, optional
+        The stack's noise model (:func:`microservo.cosim.vision.focus.focus_noise`): the
+        reliability then comes from it (module docstring) and every pixel gets its expected
+        error; ``min_contrast`` is then applied only when given.
+    min_confidence : float, optional
+        With ``noise``: the significance a kept peak needs (default
+        :data:`DEFAULT_MIN_CONFIDENCE`), standard deviations.
+    centroid_offset_px : (ndarray (H, W), ndarray (H, W)), optional
+        With ``noise``: where each window's texture lies
+        (:func:`microservo.cosim.vision.focus.texture_centroid_offset`); the depth of a sloped
+        surface is then corrected by ``-∇z . o`` (module docstring).
 
     Returns
     -------
@@ -188,6 +380,20 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
             "frames (a peak between two neighbours)")
     if not np.isfinite(f).all():
         raise InputError("measures: contain NaN or infinite values")
+    if noise is not None and not isinstance(noise, FocusNoise):
+        raise InputError(f"noise={noise!r}: must be a FocusNoise (microservo.cosim.vision.focus.focus_noise)")
+    if noise is None and min_confidence is not None:
+        raise InputError("min_confidence: needs the stack's noise model (noise=focus_noise(...), or depth_from_stack)")
+    if noise is not None:
+        min_confidence = DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence
+        try:
+            ok_conf = np.isfinite(float(min_confidence)) and float(min_confidence) >= 0
+        except (TypeError, ValueError):
+            ok_conf = False
+        if not ok_conf:
+            raise InputError(f"min_confidence={min_confidence!r}: must be a finite number >= 0 (standard deviations)")
+        min_confidence = float(min_confidence)
+    use_contrast = noise is None or min_contrast is not None
     if min_contrast is None:
         min_contrast = DEFAULT_MIN_CONTRAST.get(method, FALLBACK_MIN_CONTRAST)
     if not (np.isfinite(min_contrast) and min_contrast >= 1.0):
@@ -201,17 +407,36 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     with np.errstate(divide="ignore", invalid="ignore"):
         contrast = np.where(med > 0, peak / med, np.where(peak > 0, np.inf, 0.0)).astype(np.float32)
     interior = (idx > 0) & (idx < k - 1)
-    reliable = interior & (contrast >= min_contrast) & (peak > min_peak)
+    reliable = interior & (peak > min_peak)
+    if use_contrast:
+        reliable &= contrast >= min_contrast
     b = int(border_px)
     if b < 0:
         raise InputError(f"border_px={border_px!r}: must be >= 0 pixels")
+    inner = np.ones(idx.shape, bool)
     if b:
-        reliable[:b] = reliable[-b:] = False
-        reliable[:, :b] = reliable[:, -b:] = False
+        inner[:b] = inner[-b:] = False
+        inner[:, :b] = inner[:, -b:] = False
+    reliable &= inner
+    confidence = None
+    if noise is not None:
+        left, right, second = _curve_shape(f, idx, noise)
+        var_pk = noise.sigma(peak) ** 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c_l = (peak - left) / np.sqrt(var_pk + noise.sigma(np.where(np.isfinite(left), left, 0.0)) ** 2)
+            c_r = (peak - right) / np.sqrt(var_pk + noise.sigma(np.where(np.isfinite(right), right, 0.0)) ** 2)
+        confidence = np.where(interior & inner & ~second,
+                              np.nan_to_num(np.minimum(c_l, c_r), nan=0.0, posinf=np.inf), 0.0)
+        confidence = confidence.astype(np.float32)
+        reliable &= confidence >= min_confidence
 
     fallback = 0
+    sigma_all = None
     if interpolation == "argmax":
         depth = z[idx]
+        if noise is not None:
+            i = np.clip(idx, 1, k - 2)
+            sigma_all = (z[i + 1] - z[i - 1]) / np.sqrt(48.0)
     else:
         i = np.clip(idx, 1, k - 2)
         f0 = np.take_along_axis(f, (i - 1)[None], axis=0)[0].astype(float)
@@ -219,20 +444,52 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
         f2 = np.take_along_axis(f, (i + 1)[None], axis=0)[0].astype(float)
         z0, z1, z2 = z[i - 1], z[i], z[i + 1]
         par = parabola_vertex(z0, z1, z2, f0, f1, f2)
+        if noise is not None:
+            v = [noise.sigma(fj) ** 2 for fj in (f0, f1, f2)]
+            gp = _vertex_gradient(z0, z1, z2, f0, f1, f2)
+            var_par = sum(g * g * vj for g, vj in zip(gp, v))
         if interpolation == "parabolic":
             depth = par
+            if noise is not None:
+                sigma_all = np.sqrt(var_par)
         else:
             pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
             with np.errstate(divide="ignore", invalid="ignore"):
-                lg = parabola_vertex(z0, z1, z2, np.log(np.where(pos, f0, 1.0)), np.log(np.where(pos, f1, 1.0)),
-                             np.log(np.where(pos, f2, 1.0)))
+                l0, l1, l2 = (np.log(np.where(pos, fj, 1.0)) for fj in (f0, f1, f2))
+            lg = parabola_vertex(z0, z1, z2, l0, l1, l2)
             depth = np.where(pos, lg, par)
             fallback = int((~pos & reliable).sum())
+            if noise is not None:
+                gl = _vertex_gradient(z0, z1, z2, l0, l1, l2)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    var_lg = sum(g * g * vj / np.where(pos, fj * fj, 1.0) for g, vj, fj in zip(gl, v, (f0, f1, f2)))
+                sigma_all = np.sqrt(np.where(pos, var_lg, var_par))
         depth = np.where(interior, depth, z[idx])
+    depth_all = None
+    if noise is not None:
+        depth_all = np.where(interior & inner, depth, np.nan).astype(float)
+        if b > 0:
+            window = 2 * b + 1
+            gx, gy = surface_gradient(depth_all, reliable, max(1, int(round(SLOPE_RADIUS_WINDOWS * window))))
+            slope = np.hypot(gx, gy)
+            var_mix = (WINDOW_SLOPE_COEFFICIENT * slope * window) ** 2
+            if centroid_offset_px is not None:
+                ox, oy = (np.nan_to_num(np.asarray(v, float)) for v in centroid_offset_px)
+                if ox.shape != depth_all.shape or oy.shape != depth_all.shape:
+                    raise InputError(f"centroid_offset_px: shapes {ox.shape}, {oy.shape} differ from the "
+                                     f"measures' {depth_all.shape}")
+                corr = gx * ox + gy * oy
+                depth_all = depth_all - corr
+                depth = np.where(interior, depth - corr, depth)
+                var_mix = var_mix + (slope * np.hypot(ox, oy)) ** 2
+            sigma_all = np.sqrt(sigma_all ** 2 + var_mix)
+        sigma_all = np.where(interior & inner, sigma_all, np.nan).astype(float)
     depth = np.where(reliable, depth, np.nan)
     return DepthMap(depth_m=depth.astype(float), reliable=reliable, peak_measure=peak, contrast=contrast,
                     peak_index=idx, z_m=z, interpolation=interpolation,
-                    min_contrast=float(min_contrast), fallback_count=fallback)
+                    min_contrast=float(min_contrast) if use_contrast else float("nan"), fallback_count=fallback,
+                    confidence=confidence, sigma_all_m=sigma_all, depth_all_m=depth_all,
+                    min_confidence=float(min_confidence) if noise is not None else float("nan"), noise=noise)
 
 
 def height_from_depth(depth_m, focus_z_m: float = 0.0) -> np.ndarray:
@@ -265,10 +522,24 @@ def depth_errors(depth_m, truth_m, mask=None) -> dict:
 
 
 def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, window_px: int,
-                     min_contrast: float | None = None):
-    """Focus measure (:func:`microservo.cosim.vision.focus.focus_measure`) then depth map
-    (:func:`depth_from_focus`) of one stack of frames at the stage z ``z_m`` (m)."""
-    stack = as_stack(frames, min_frames=3)
+                     min_contrast: float | None = None, min_confidence: float | None = None,
+                     seed: int = 0) -> DepthMap:
+    """Focus measure (:func:`microservo.cosim.vision.focus.focus_measure`), the stack's noise model
+    (:func:`microservo.cosim.vision.focus.focus_noise`, its added noise seeded by ``seed``) and the
+    depth map (:func:`depth_from_focus`, reliability from that noise at ``min_confidence``;
+    ``min_contrast`` applied as well when given) of one stack of frames at the stage z ``z_m`` (m)."""
+    raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
+    stack = as_stack(raw, min_frames=3)
     measures = focus_measure(stack, method, window_px=window_px, optics=optics)
+    model = stack_model(raw, method, measures=measures, window_px=window_px, optics=optics, seed=seed)
     return depth_from_focus(measures, z_m, interpolation, method=method, min_contrast=min_contrast,
-                            border_px=window_px // 2)
+                            border_px=window_px // 2, min_confidence=min_confidence, **model)
+
+
+def stack_model(frames, method: str, *, measures=None, window_px: int = 15, optics=None, seed: int = 0) -> dict:
+    """What :func:`depth_from_focus` learns from the frames beyond their measures, as its keywords:
+    ``{"noise": focus_noise(...), "centroid_offset_px": texture_centroid_offset(...)}`` (module docstring;
+    ``seed`` seeds the noise model's added noise)."""
+    raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
+    return {"noise": focus_noise(raw, method, measures=measures, window_px=window_px, optics=optics, seed=seed),
+            "centroid_offset_px": texture_centroid_offset(raw, method, window_px=window_px)}

@@ -436,3 +436,184 @@ def region_focus_measure(image, method: str = "fft", *, optics=None, band_cyc_pe
         mean = float(region.mean())
         return var / mean if mean > 0 else 0.0
     return float(np.mean(_pointwise(region, method, sml_threshold), dtype=np.float64))
+
+
+# --------------------------------------------------------------------------- noise of a focus curve
+
+#: Frames of a stack measured once more with added noise to fit :class:`FocusNoise` (evenly spaced).
+NOISE_FRAMES = 8
+#: Most (pixel, frame) samples of the re-measured increment used in the fit (a seeded subset beyond).
+NOISE_SAMPLES = 200_000
+#: Quantile bins of F in which the variance of the re-measured increment is taken.
+NOISE_BINS = 48
+#: Immerkær's noise-estimation kernel (the difference of two Laplacians; sum of squares 36).
+_IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+@dataclass(frozen=True)
+class FocusNoise:
+    """The noise of a stack's focus measures: ``var(F) = var_floor + var_slope F`` (units of the measure²).
+
+    Attributes
+    ----------
+    image_sigma_grey : float
+        Standard deviation of the frames' own noise (grey levels) that the model was measured with.
+    var_floor, var_slope : float
+        The model's coefficients (>= 0): the variance of a measure of noise alone, and its growth
+        with the measure (the noise's cross term with the texture, ``4 σ² <s, Q² s>`` for a
+        quadratic measure ``F = x^T Q x``).
+    method : str
+        The focus measure.
+    """
+
+    image_sigma_grey: float
+    var_floor: float
+    var_slope: float
+    method: str
+
+    def sigma(self, measure):
+        """Standard deviation of the measure at ``measure`` (broadcast), float64."""
+        f = np.maximum(np.asarray(measure, dtype=np.float64), 0.0)
+        return np.sqrt(self.var_floor + self.var_slope * f)
+
+
+def image_noise_sigma(stack, *, name: str = "stack") -> float:
+    """Standard deviation of the white noise in a stack's frames (grey levels), from the frames alone.
+
+    Per frame, Immerkær's estimate ``σ = 1.4826 median|N * I| / 6`` with ``N`` the
+    difference of two Laplacians (texture that is locally linear cancels; the median keeps
+    edges out); the smallest over the frames (the most defocused frame has the least texture
+    left in the filter). Integer frames are floored at their rounding noise ``1 / sqrt(12)``.
+    """
+    raw = stack if isinstance(stack, np.ndarray) else np.asarray(stack)
+    integer = raw.dtype.kind in "ui"
+    arr = as_stack(raw, name=name)
+    est = []
+    for f in arr:
+        r = cv2.filter2D(f, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REFLECT_101)[1:-1, 1:-1]
+        est.append(1.4826 * float(np.median(np.abs(r))) / 6.0)
+    sigma = min(est) if est else 0.0
+    if integer:
+        sigma = max(sigma, 1.0 / np.sqrt(12.0))
+    else:
+        span = float(arr.max() - arr.min()) if arr.size else 0.0
+        sigma = max(sigma, 1e-6 * span, np.finfo(np.float32).tiny)
+    return float(sigma)
+
+
+def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 15, stride_px: int | None = None,
+                optics=None, band_cyc_per_px=None, sml_threshold: float = 0.0, seed: int = 0) -> FocusNoise:
+    """The noise model of a stack's focus measures, estimated from the stack itself.
+
+    The frames' noise σ (:func:`image_noise_sigma`) is added once more, as seeded white
+    noise, to :data:`NOISE_FRAMES` evenly spaced frames, which are measured again; the
+    increment ``D = F(I + n') - F(I)`` then has about the variance that the frames' own noise
+    gives ``F`` at that level (both noises alike; for a quadratic measure exactly
+    ``4 σ² <s, Q² s> + 2 σ⁴ tr Q²`` with ``s`` the frame as measured). Its robust variance
+    (``(1.4826 MAD)²``) in :data:`NOISE_BINS` quantile bins of ``F`` is fitted by
+    ``var_floor + var_slope F`` (least squares, both >= 0).
+
+    Parameters
+    ----------
+    stack : array (K, H, W) or sequence of 2-D images
+        The frames (any real dtype).
+    method, window_px, stride_px, optics, band_cyc_per_px, sml_threshold
+        As for :func:`focus_measure`: the measure whose noise is wanted.
+    measures : array (K, H, W), optional
+        :func:`focus_measure` of ``stack`` with those arguments, if already computed.
+    seed : int
+        Seed of the added noise.
+    """
+    raw = stack if isinstance(stack, np.ndarray) else np.asarray(stack)
+    sigma = image_noise_sigma(raw)
+    arr = as_stack(raw)
+    k = arr.shape[0]
+    pick = np.unique(np.round(np.linspace(0, k - 1, min(NOISE_FRAMES, k))).astype(int))
+    kw = dict(window_px=window_px, stride_px=stride_px, optics=optics, band_cyc_per_px=band_cyc_per_px,
+              sml_threshold=sml_threshold)
+    base = (np.asarray(measures, np.float32)[pick] if measures is not None
+            else focus_measure(arr[pick], method, **kw))
+    rng = np.random.default_rng(seed)
+    noisy = arr[pick] + rng.standard_normal(arr[pick].shape, dtype=np.float32) * np.float32(sigma)
+    again = focus_measure(noisy, method, **kw)
+    x = base.astype(np.float64).ravel()
+    d = (again.astype(np.float64) - base).ravel()
+    if x.size > NOISE_SAMPLES:  # a seeded subset is plenty for two coefficients
+        keep = rng.choice(x.size, NOISE_SAMPLES, replace=False)
+        x, d = x[keep], d[keep]
+    edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, NOISE_BINS + 1)))
+    which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, len(edges) - 2)
+    xs, vs, ns = [], [], []
+    for b in range(len(edges) - 1):
+        sel = which == b
+        if sel.sum() < 16:
+            continue
+        db = d[sel]
+        mad = np.median(np.abs(db - np.median(db)))
+        xs.append(x[sel].mean())
+        vs.append((1.4826 * mad) ** 2)
+        ns.append(sel.sum())
+    xs, vs, ns = np.array(xs), np.array(vs), np.array(ns, float)
+    if len(xs) < 2:
+        return FocusNoise(sigma, float(vs[0]) if len(vs) else 0.0, 0.0, method)
+    # weighted least squares, a, b >= 0: a bin's variance estimate has a spread ~ v / sqrt(n)
+    w = np.sqrt(ns) / np.maximum(vs, np.finfo(float).tiny)
+    a_mat = np.stack([np.ones_like(xs), xs], 1) * w[:, None]
+    coef = np.linalg.lstsq(a_mat, vs * w, rcond=None)[0]
+    if coef[0] < 0 or coef[1] < 0:  # one term alone: the better of the two
+        fits = []
+        for j in (0, 1):
+            col = a_mat[:, j]
+            c = max(float(col @ (vs * w) / (col @ col)), 0.0)
+            fits.append((float(np.sum((col * c - vs * w) ** 2)), j, c))
+        _, j, c = min(fits)
+        coef = np.array([c, 0.0]) if j == 0 else np.array([0.0, c])
+    return FocusNoise(sigma, float(coef[0]), float(coef[1]), method)
+
+
+def texture_centroid_offset(stack, method: str = "fft", *, window_px: int = 15, stride_px: int | None = None):
+    """Where, within each pixel's focus window, its texture lies: the offset (px) of the centroid of the
+    window's weights times the texture energy from the pixel, ``(o_x, o_y)`` each (H, W) float64.
+
+    The texture energy of a pixel is ``e = max_k G_k - min_k G_k`` over the frames of its 3x3-box-smoothed
+    gradient energy ``G = S_x² + S_y²`` (Sobel): what it adds to a measure when in focus, less the
+    noise that it has in every frame. The window's weight is that of the measure: ``h²`` of the Hann
+    window for ``"fft"`` on its patch grid of stride ``stride_px`` (default ``window_px // 2``), the patch
+    sums interpolated to the pixels as :func:`focus_measure` does; the box of ``window_px`` for the others.
+    A window whose texture sits off its centre measures the surface there: a depth map of a sloped
+    surface is biased by ``∇z . o`` (:func:`microservo.cosim.vision.depth.depth_from_focus`).
+    """
+    arr = as_stack(stack)
+    _check_method(method)
+    w = _check_window(window_px, arr.shape[1:])
+    g_max = g_min = None
+    for f in arr:
+        g = (cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, borderType=_BORDER) ** 2
+             + cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, borderType=_BORDER) ** 2)
+        g = cv2.boxFilter(g, cv2.CV_32F, (3, 3), borderType=_BORDER)
+        g_max = g if g_max is None else np.maximum(g_max, g)
+        g_min = g if g_min is None else np.minimum(g_min, g)
+    e = (g_max - g_min).astype(np.float64)
+    h_img, w_img = e.shape
+    yy, xx = np.mgrid[0:h_img, 0:w_img].astype(np.float64)
+    xx -= w_img / 2.0  # about the frame centre: small sums
+    yy -= h_img / 2.0
+    if method == "fft":
+        s = max(1, w // 2) if stride_px is None else int(stride_px)
+        kern = hann_window(w).astype(np.float64) ** 2
+        c = (w - 1) // 2
+        n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
+
+        def weighted(img):
+            full = cv2.filter2D(img, cv2.CV_64F, kern, borderType=_BORDER)
+            grid = full[c:c + (n_rows - 1) * s + 1:s, c:c + (n_cols - 1) * s + 1:s].astype(np.float32)
+            pm = PatchMeasures(grid[None], _grid_centres(n_rows, w, s), _grid_centres(n_cols, w, s), w, s)
+            return upsample_patch_grid(pm, (h_img, w_img))[0].astype(np.float64)
+    else:
+        def weighted(img):
+            return cv2.boxFilter(img, cv2.CV_64F, (w, w), normalize=True, borderType=_BORDER)
+    m0 = weighted(e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ox = np.where(m0 > 0, weighted(e * xx) / m0 - xx, 0.0)
+        oy = np.where(m0 > 0, weighted(e * yy) / m0 - yy, 0.0)
+    return ox, oy
