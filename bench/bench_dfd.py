@@ -16,6 +16,17 @@ Figures, each printed as a table:
     ``--repeats`` stacks with different camera seeds, as an RMS over the pixels reliable
     in every stack (goal <= 1 µm; the paper reports about 8 µm).
 Rendering is not timed in the depth-map figures (it is printed once, for context).
+
+Natural textures (``--natural``, on by default; bench/natural_textures.py): the tuned and the
+held-out scikit-image textures on a smooth surface 40 µm deep, 100X, 16 frames in steps of Δ
+from 3 Δ below the lowest point (the surface in the stack's lower quarter: not symmetric about
+it), read noise σ = 2, with both PSFs. A pixel is *textured* when its window's in-focus,
+noise-free band energy (the fft measure of the in-focus frame) is at least the mean band energy
+of the noise alone. Per texture and PSF: the textured fraction; the share of the textured
+pixels the map keeps and their RMS error (Δ) with the noise rule (``depth_from_stack``, its
+default significance) beside the contrast rule of before (the in-process baseline); the mean
+and RMS of the reported σ, and the error over them (honest: within 1.5). Goals (issue 15):
+>= 80 % of the textured pixels kept, RMS <= 0.1 Δ, error / mean σ within 1.5.
 """
 from __future__ import annotations
 
@@ -33,7 +44,7 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import file_serration
 from microservo.cosim.output.terminal import format_table
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus, stack_model
 from microservo.cosim.vision.focus import METHODS, focus_measure
 from microservo.fmus.stage import StageFMU
 
@@ -72,7 +83,12 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="stacks with different camera seeds (default 3)")
     ap.add_argument("--seed", type=int, default=1, help="first camera seed (default 1)")
     ap.add_argument("--timing-runs", type=int, default=5, help="runs per timing median (default 5)")
+    ap.add_argument("--natural", default="tuned,held-out",
+                    help="natural-texture parts to measure ('' = none; default tuned,held-out)")
+    ap.add_argument("--skip-serration", action="store_true", help="only the natural textures")
     args = ap.parse_args(argv)
+    if args.skip_serration:
+        return natural(args.natural)
 
     optics = objective("100X")
     scene = file_serration(seed=0)
@@ -110,8 +126,16 @@ def main(argv=None) -> int:
         f = focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics)
         return depth_from_focus(f, fs0.z_encoder_m, "gaussian", method="fft", border_px=WINDOW_PX // 2)
 
+    def whole_noise():
+        f = focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics)
+        model = stack_model(fs0.frames, "fft", measures=f, window_px=WINDOW_PX, optics=optics)
+        return depth_from_focus(f, fs0.z_encoder_m, "gaussian", method="fft", border_px=WINDOW_PX // 2, **model)
+
     t_whole = median_time(whole, runs)
-    rows.append(["whole depth map: fft + gaussian (goal <= 500 ms)", t_whole * 1e3, t_whole / base])
+    rows.append(["whole depth map: fft + gaussian, contrast mask (goal <= 500 ms)", t_whole * 1e3, t_whole / base])
+    t_noise = median_time(whole_noise, runs)
+    rows.append(["whole depth map: fft + gaussian, noise mask, σ map, slope correction", t_noise * 1e3,
+                 t_noise / base])
     print(f"Timing, {N_FRAMES} frames of 640x480, medians of {runs} runs")
     print(format_table(["step", "median (ms)", "x baseline"], rows))
     print()
@@ -122,7 +146,8 @@ def main(argv=None) -> int:
         per_stack = [measures[m]] + [focus_measure(fs.frames, m, window_px=WINDOW_PX, optics=optics)
                                      for fs in stacks[1:]]
         for it in INTERPOLATIONS:
-            dms = [depth_from_focus(f, fs.z_encoder_m, it, method=m, border_px=WINDOW_PX // 2)
+            dms = [depth_from_focus(f, fs.z_encoder_m, it, method=m, border_px=WINDOW_PX // 2,
+                                    **stack_model(fs.frames, m, measures=f, window_px=WINDOW_PX, optics=optics))
                    for f, fs in zip(per_stack, stacks)]
             errs = [depth_errors(dm.depth_m, truth, dm.reliable) for dm in dms]
             rms = float(np.sqrt(np.mean([e["rms_m"] ** 2 for e in errs])))
@@ -140,6 +165,73 @@ def main(argv=None) -> int:
           f"goals with gaussian: RMS <= 0.1 Δ = {0.1 * delta * 1e6:.2f} µm, repeatability <= 1 µm")
     print(format_table(["measure", "interpolation", "coverage", "RMS (µm)", "RMS (Δ)", "bias (µm)",
                         "repeat. (µm)", "repeat. (Δ)"], rows))
+    print()
+    return natural(args.natural)
+
+
+def natural(parts: str) -> int:
+    """The natural-texture table (module docstring)."""
+    if not parts:
+        return 0
+    import os
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import natural_textures as nt
+
+    names = [n for p in parts.split(",") for n in (nt.TUNED if p == "tuned" else nt.HELD_OUT)]
+    rng = np.random.default_rng(5)
+    rows, pooled = [], {}
+    for name in names:
+        for psf in ("gaussian", "pupil"):
+            t0 = time.perf_counter()
+            frames, z, truth, clean, o = nt.focal_stack(name, psf, 1, n_frames=16)
+            t_render = time.perf_counter() - t0
+            delta = o.depth_of_field_m
+            floor = float(np.mean(focus_measure(rng.normal(100.0, 2.0, (1,) + clean.shape), "fft",
+                                                window_px=WINDOW_PX, optics=o)))
+            clean_f = focus_measure(clean[None], "fft", window_px=WINDOW_PX, optics=o)[0]
+            inner = np.zeros(clean.shape, bool)
+            b = WINDOW_PX // 2
+            inner[b:-b, b:-b] = True
+            tex = (clean_f >= floor) & inner
+            f = focus_measure(frames, "fft", window_px=WINDOW_PX, optics=o)
+            t0 = time.perf_counter()
+            model = stack_model(frames, "fft", measures=f, window_px=WINDOW_PX, optics=o)
+            new = depth_from_focus(f, z, "gaussian", method="fft", border_px=b, **model)
+            t_map = time.perf_counter() - t0
+            old = depth_from_focus(f, z, "gaussian", method="fft", border_px=b)
+            e_new = (new.depth_m - truth)[new.reliable] / delta
+            e_old = (old.depth_m - truth)[old.reliable] / delta
+            sig = new.sigma_m[new.reliable] / delta
+            rms = float(np.sqrt(np.mean(e_new ** 2)))
+            key = (nt.PART[name], psf)
+            acc = pooled.setdefault(key, {"e": [], "s": [], "kept": 0, "tex": 0, "e_old": [], "kept_old": 0})
+            acc["e"].append(e_new)
+            acc["s"].append(sig)
+            acc["e_old"].append(e_old)
+            acc["kept"] += int((new.reliable & tex).sum())
+            acc["kept_old"] += int((old.reliable & tex).sum())
+            acc["tex"] += int(tex.sum())
+            rows.append([name, nt.PART[name], psf, f"{tex.mean():.0%}", f"{(new.reliable & tex).sum() / tex.sum():.1%}",
+                         round(rms, 4), round(float(sig.mean()), 4), round(rms / float(sig.mean()), 2),
+                         round(rms / float(np.sqrt(np.mean(sig ** 2))), 2),
+                         f"{(old.reliable & tex).sum() / tex.sum():.1%}", round(float(np.sqrt(np.mean(e_old ** 2))), 4),
+                         round(t_render, 2), round(t_map, 2)])
+            print(f"  {name} {psf} done", file=sys.stderr, flush=True)
+    print("Natural textures at 100X, 16 frames, σ = 2 grey, fft + gaussian (RMS and σ in units of Δ); "
+          "baseline: the contrast mask")
+    print(format_table(["texture", "part", "psf", "textured", "kept/textured", "RMS Δ", "mean σ Δ", "RMS/mean σ",
+                        "RMS/RMS σ", "baseline kept", "baseline RMS Δ", "render s", "map s"], rows))
+    rows = []
+    for (part, psf), acc in pooled.items():
+        e, s_, eo = np.concatenate(acc["e"]), np.concatenate(acc["s"]), np.concatenate(acc["e_old"])
+        rms = float(np.sqrt(np.mean(e ** 2)))
+        rows.append([part, psf, f"{acc['kept'] / acc['tex']:.1%}", round(rms, 4), round(float(s_.mean()), 4),
+                     round(rms / float(s_.mean()), 2), round(rms / float(np.sqrt(np.mean(s_ ** 2))), 2),
+                     f"{acc['kept_old'] / acc['tex']:.1%}", round(float(np.sqrt(np.mean(eo ** 2))), 4)])
+    print("pooled per part and PSF")
+    print(format_table(["part", "psf", "kept/textured", "RMS Δ", "mean σ Δ", "RMS/mean σ", "RMS/RMS σ",
+                        "baseline kept", "baseline RMS Δ"], rows))
     return 0
 
 

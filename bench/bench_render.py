@@ -4,7 +4,9 @@
 
 Rows: full 640×480 frames (translation path; rotated path), ROI mode (5 windows of
 48×48 px), a height-map scene (the file serration at 100X, depth-dependent blur),
-and the one-off rasterization of a window (the first frame). Baselines measured in
+the one-off rasterization of a window (the first frame), and the pupil PSF against the
+Gaussian one (``camera.psf``: a new blur level per frame, a cached one, a height-map
+scene's level stack). Baselines measured in
 the same process: ``cv2.warpAffine`` of a 640×480 float32 frame (bilinear) and
 ``numpy`` generation of a 640×480 frame of standard normals. At 30 frames/s a
 real-time factor of 20× leaves 1.67 ms per frame for everything, 100× leaves 0.33 ms.
@@ -74,6 +76,24 @@ def main(argv=None):
                  median_ms(lambda k: ser.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k), max(n // 10, 5))))
     rows.append(("100X serration (height map), ROI 5 x 48x48",
                  median_ms(lambda k: ser.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k, rois=rois), n)))
+
+    # the pupil PSF against the Gaussian one: a new blur level per frame (a focal stack through Z), a
+    # cached level (a servo holding Z), and the height-map scene's first frame (its whole level stack)
+    d = objective("100X").depth_of_field_m
+    k_new = max(n // 20, 5)
+    for psf in ("gaussian", "pupil"):
+        cam = Camera(objective("100X"), col, seed=1, psf=psf)
+        cam.render((0.0, 0.0, 0.0, 0.0), 0)
+        rows.append((f"100X {psf} PSF: new blur level each frame (focal stack, steps of Δ/7)",
+                     median_ms(lambda k: cam.render((0.0, 0.0, (k + 1) * d / 7, 0.0), k), k_new)))
+        rows.append((f"100X {psf} PSF: cached level (Z held)",
+                     median_ms(lambda k: cam.render((1e-9 * k, 0.0, d, 0.0), k), n)))
+        hs = Camera(objective("100X"), file_serration(), seed=1, psf=psf)
+        t0 = time.perf_counter()
+        hs.render((0.0, 0.0, -110e-6, 0.0), 0)
+        rows.append((f"100X {psf} PSF: serration first frame (its blur-level stack)", 1e3 * (time.perf_counter() - t0)))
+        rows.append((f"100X {psf} PSF: serration next frames",
+                     median_ms(lambda k: hs.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k), max(n // 10, 5))))
 
     width = max(len(r[0]) for r in rows)
     print(f"{'measurement':<{width}}  median ms/frame")

@@ -383,3 +383,56 @@ def test_no_exposure_is_the_instantaneous_frame_bit_for_bit():
         timed.exposure_motion(t[8:], poses[8:], t[-1])
     with pytest.raises(InputError, match="motion of shape"):
         cam.render(pose, 3, motion=np.zeros((2, 3)))
+
+
+def _pupil_esf(o, dz_m, x_px):
+    """The pupil camera's edge response at ``x_px`` (pixels from the edge): 1/2 plus the sine transform of
+    the OTF along f_x times the pixel box, ``ESF(x) = 1/2 + ∫_0^fc OTF(f) sinc(f p) sin(2 π f x) / (π f) df``
+    (the OTF is 0 beyond the cutoff fc = 2 NA / λ; ``sin(2 π f x) / (π f) = 2 x sinc(2 f x)``)."""
+    from microservo.cosim.microscope import psf
+
+    p = o.object_pixel_m[0]
+    f = np.linspace(0.0, 1.0, 8001) * 2 * o.numerical_aperture / o.wavelength_m
+    h = psf.otf(f, 0.0, dz_m, o.wavelength_m, o.numerical_aperture) * np.sinc(f * p)
+    x = np.asarray(x_px, float)[:, None] * p
+    return 0.5 + np.trapezoid(h * 2 * x * np.sinc(2 * f * x), f, axis=1)
+
+
+@pytest.mark.parametrize("dz_dof", [0.0, 1.0, 3.0])
+def test_pupil_psf_renders_the_pupils_edge_response(dz_dof):
+    o = optics.objective("100X")
+    d = o.depth_of_field_m
+    px = o.object_pixel_m[0]
+    cam = _quiet(o, EDGE, psf="pupil")
+    img = cam.expected_grey((0.3 * px, 0.0, -dz_dof * d, 0.0))
+    row = img[200:280].astype(float).mean(axis=0)
+    lo, hi = cam.black_level_grey + 0.2 * cam.white_grey, cam.black_level_grey + 0.8 * cam.white_grey
+    c = (o.image_size[0] - 1) / 2.0 + 0.3  # the edge: the part's x = 0 with the stage at +0.3 px
+    cols = np.arange(round(c) - 40, round(c) + 41)
+    want = lo + (hi - lo) * _pupil_esf(o, dz_dof * d, cols - c)
+    # within 0.5 % of the step out of focus; in focus 2 % at the two pixels beside the edge, whose
+    # values the raster's one-sample edge ramp and the bilinear resampling change with the sub-sample
+    # position (the compensation removes only their mean blur)
+    tol = 0.02 if dz_dof == 0.0 else 0.005
+    assert np.max(np.abs(row[cols] - want)) < tol * (hi - lo), np.max(np.abs(row[cols] - want))
+    # defocus is symmetric: the same frame 1 Δ on the other side of focus
+    other = cam.expected_grey((0.3 * px, 0.0, dz_dof * d, 0.0))
+    np.testing.assert_allclose(other, img, atol=0.02)
+
+
+def test_pupil_psf_keeps_roi_equal_to_full_frame_and_the_scene_mean():
+    o = optics.objective("100X")
+    col = scene.electrostatic_column()
+    gauss = Camera(o, col, seed=4)
+    pupil = Camera(o, col, seed=4, psf="pupil")
+    rois = [(0, 0, 48, 48), (301, 207, 48, 48), (600, 440, 48, 48)]
+    m = _mask((o.image_size[1], o.image_size[0]), rois)
+    for k, z in enumerate((0.0, 6e-6, -20e-6)):
+        full = pupil.render((0.0, 0.0, z, 0.0), k)
+        part = pupil.render((0.0, 0.0, z, 0.0), k, rois=rois)
+        np.testing.assert_array_equal(part[m], full[m])
+        # both models keep the scene's mean grey (OTF(0) = 1): within 0.1 grey level
+        assert float(pupil.expected_grey((0.0, 0.0, z, 0.0)).mean()) == pytest.approx(
+            float(gauss.expected_grey((0.0, 0.0, z, 0.0)).mean()), abs=0.1)
+    with pytest.raises(InputError, match="psf = 'airy'"):
+        Camera(o, col, seed=4, psf="airy")

@@ -266,3 +266,195 @@ def test_cli_z_list_orders_frames_and_errors_are_user_errors(tmp_path, capsys):
     err(base + ["--z-step-um", "8.6", "--objective", "42X"], "42X")
     err(["dfd", "--stack", str(tmp_path / "nope"), "--z-step-um", "8.6", "--out", str(tmp_path / "b")],
         "no such file")
+
+
+# --------------------------------------------------------------------------- reliability from the stack's noise
+
+from microservo.cosim.vision.depth import DEFAULT_MIN_CONFIDENCE, depth_from_stack  # noqa: E402
+from microservo.cosim.vision.focus import FocusNoise, focus_noise, image_noise_sigma  # noqa: E402
+
+
+def test_image_noise_is_estimated_from_the_frames():
+    rng = np.random.default_rng(31)
+    assert image_noise_sigma(rng.normal(100, 2.0, (6, 120, 120))) == pytest.approx(2.0, rel=0.03)
+    z = uniform_z_positions(12, STEP)
+    st = synthetic_focal_stack(np.full((80, 80), z[5]), z, seed=2, noise_grey=2.0)
+    # texture leaks into the estimate only in the sharpest frames; the least textured frame sets it
+    assert image_noise_sigma(st.frames) == pytest.approx(2.0, rel=0.08)
+    clean = synthetic_focal_stack(np.full((80, 80), z[5]), z, seed=2, noise_grey=0.0).frames
+    assert image_noise_sigma(clean) >= 1 / np.sqrt(12) - 1e-9  # integer frames: at least their rounding
+
+
+def test_noise_model_predicts_the_spread_of_the_measure_over_noise_draws():
+    h, w = 64, 96
+    z = uniform_z_positions(12, STEP)
+    xx = np.arange(w)[None, :].repeat(h, 0)
+    truth = z[2] + (z[-3] - z[2]) * xx / (w - 1)
+    tex = synthetic_focal_stack(truth, [0.0], seed=6, noise_grey=0).frames[0].astype(np.float32)
+    stacks = [synthetic_focal_stack(truth, z, seed=s, texture=tex, noise_grey=2.0).frames for s in range(8)]
+    f = np.stack([focus_measure(st, "fft", window_px=15) for st in stacks])  # (8, K, H, W)
+    model = focus_noise(stacks[0], "fft", window_px=15)
+    assert model.image_sigma_grey == pytest.approx(2.0, rel=0.1)
+    mean, var = f.mean(axis=0).ravel(), f.var(axis=0, ddof=1).ravel()
+    pred = model.sigma(mean) ** 2
+    # near the floor (most of a stack), in the middle, and at the peaks: within 35 %
+    for lo, hi in ((0, 50), (50, 90), (90, 99), (99, 100)):
+        sel = (mean >= np.percentile(mean, lo)) & (mean <= np.percentile(mean, hi))
+        assert np.mean(var[sel]) == pytest.approx(np.mean(pred[sel]), rel=0.35), (lo, hi)
+
+
+def test_noise_rule_keeps_textured_peaks_and_masks_noise_alone():
+    h, w = 64, 128
+    z = uniform_z_positions(16, STEP)
+    truth = np.full((h, w), z[7] + 3.1e-6)
+    tex = np.full((h, w), 128.0, np.float32)
+    tex[:, :64] = synthetic_focal_stack(truth[:, :64], [truth[0, 0]], seed=3, noise_grey=0).frames[0]
+    st = synthetic_focal_stack(truth, z, seed=3, texture=tex, noise_grey=2.0)
+    for method in ("fft", "tenengrad", "variance", "sml"):
+        dm = depth_from_stack(st.frames, z, optics=None, method=method, interpolation="gaussian", window_px=15)
+        assert dm.min_confidence == DEFAULT_MIN_CONFIDENCE and np.isnan(dm.min_contrast)
+        # every noise-only window masked: 9 px from the seam (half a window and the Sobel's pixel)
+        assert not dm.reliable[:, 73:].any(), method
+        assert dm.reliable[8:-8, 8:56].mean() > 0.99, method  # inside the 7 px border
+        assert np.isfinite(dm.sigma_m[dm.reliable]).all() and np.isnan(dm.sigma_m[~dm.reliable]).all()
+    # a stack of noise alone: false peaks at the stated significance are rare (here none of 60 000)
+    noise = np.random.default_rng(9).normal(128, 2.0, (30, 200, 300))
+    for method in ("fft", "tenengrad", "variance", "normalized_variance", "sml"):
+        dm = depth_from_stack(noise, uniform_z_positions(30, STEP), optics=None, method=method,
+                              interpolation="gaussian", window_px=15)
+        assert dm.reliable.sum() == 0, (method, dm.reliable.sum())
+
+
+def _noisy_curves(z, z0, model, rng, amp=400.0, width=7e-6, floor=5.0):
+    f = _curves(lambda d: amp * np.exp(-d ** 2 / (2 * width ** 2)) + floor, z, z0)
+    return (f + rng.standard_normal(f.shape) * model.sigma(f)).astype(np.float32)
+
+
+def test_expected_error_is_the_noise_propagated_through_the_peak():
+    rng = np.random.default_rng(12)
+    z = uniform_z_positions(14, STEP)
+    z0 = rng.uniform(z[3], z[-4], (60, 80))
+    model = FocusNoise(2.0, 4.0, 0.5, "fft")
+    f = _noisy_curves(z, z0, model, rng)
+    for interp in ("gaussian", "parabolic"):
+        dm = depth_from_focus(f, z, interp, noise=model)
+        assert dm.coverage > 0.99
+        err = (dm.depth_m - z0)[dm.reliable]
+        sig = dm.sigma_m[dm.reliable]
+        if interp == "gaussian":  # exact on Gaussian curves: what is left is the noise, and σ is its size
+            assert np.sqrt(np.mean(err ** 2)) == pytest.approx(np.sqrt(np.mean(sig ** 2)), rel=0.1)
+            assert np.median(np.abs(err) / sig) == pytest.approx(0.6745, rel=0.1)  # a normal's median |z|
+    # a stronger texture (higher curve) is measured better
+    strong = depth_from_focus(_noisy_curves(z, z0, model, rng, amp=4000.0), z, noise=model)
+    assert np.nanmean(strong.sigma_m) < 0.5 * np.nanmean(dm.sigma_m)
+
+
+def test_a_second_peak_and_a_peak_outside_the_stack_are_not_kept():
+    z = uniform_z_positions(16, STEP)
+    d = z - z[6]
+    model = FocusNoise(2.0, 1.0, 0.0, "fft")
+    f = np.full((16, 1, 4), 5.0, np.float32)
+    f[:, 0, 0] = 100 * np.exp(-d ** 2 / (2 * 8e-6 ** 2)) + 5  # one clean peak
+    f[:, 0, 1] = f[:, 0, 0] + 80 * np.exp(-(z - z[11]) ** 2 / (2 * 8e-6 ** 2))  # and a second, lower one
+    f[:, 0, 2] = 100 * np.exp(-(z - z[15] - 10e-6) ** 2 / (2 * 12e-6 ** 2)) + 5  # focus beyond the last frame
+    f[:, 0, 3] = f[:, 0, 0] + 10 * np.exp(-(z - z[12]) ** 2 / (2 * 5e-6 ** 2))  # a bump 10 % of the peak
+    dm = depth_from_focus(f, z, noise=model)
+    assert dm.reliable.tolist() == [[True, False, False, True]]
+    assert dm.confidence[0, 1] == 0.0 and dm.confidence[0, 2] == 0.0
+    assert dm.confidence[0, 0] > 30
+
+
+def test_uneven_asymmetric_16_bit_and_float_stacks_give_the_same_map():
+    h, w = 48, 140
+    steps = np.random.default_rng(3).uniform(5e-6, 12e-6, 17)
+    z = np.cumsum(np.r_[0.0, steps])  # uneven
+    xx = np.arange(w)[None, :].repeat(h, 0)
+    # the surface in the lower third of the stack: far from symmetric about it
+    truth = z[2] + (z[7] - z[2]) * xx / (w - 1)
+    st = synthetic_focal_stack(truth, z, seed=5, noise_grey=2.0)
+    maps = {}
+    for kind, frames in (("8 bit", st.frames), ("16 bit", st.frames.astype(np.uint16) * 257),
+                         ("float", st.frames.astype(np.float32) / 255.0)):
+        maps[kind] = depth_from_stack(frames, z, optics=None, method="fft", interpolation="gaussian", window_px=15)
+    inner = np.zeros((h, w), bool)
+    inner[8:-8, 8:-8] = True
+    base = maps["8 bit"]
+    assert base.reliable[inner].mean() > 0.97
+    err = depth_errors(base.depth_m, truth, base.reliable)
+    assert err["rms_m"] < 0.1 * np.median(steps)
+    for kind in ("16 bit", "float"):  # the grey scale does not matter: the noise is measured in it
+        m = maps[kind]
+        assert (m.reliable == base.reliable).mean() > 0.995, kind
+        both = m.reliable & base.reliable
+        np.testing.assert_allclose(m.depth_m[both], base.depth_m[both], atol=1e-3 * STEP)
+        np.testing.assert_allclose(m.sigma_m[both], base.sigma_m[both], rtol=0.05)
+
+
+def test_centroid_correction_takes_the_slope_times_the_offset_off():
+    # a plane seen by windows whose texture sits off their centres by a known o: each curve peaks at
+    # the plane's depth at the texture's centroid, truth + grad . o; the correction removes it
+    h, w = 50, 70
+    z = uniform_z_positions(24, STEP)
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    g = np.array([0.5e-6, -0.3e-6])  # m per px: 13 steps across the map
+    truth = z[5] + g[0] * xx + g[1] * (yy - h)
+    rng = np.random.default_rng(4)
+    ox, oy = rng.uniform(-4, 4, (h, w)), rng.uniform(-4, 4, (h, w))
+    seen = truth + g[0] * ox + g[1] * oy
+    f = _curves(lambda d: 500.0 * np.exp(-d ** 2 / (2 * (7e-6) ** 2)) + 5.0, z, seen)
+    model = FocusNoise(2.0, 1e-6, 1e-9, "fft")
+    raw = depth_from_focus(f, z, noise=model, border_px=7)
+    corr = depth_from_focus(f, z, noise=model, border_px=7, centroid_offset_px=(ox, oy))
+    inner = raw.reliable & corr.reliable
+    assert inner.sum() > 0.9 * (h - 14) * (w - 14)
+    assert depth_errors(raw.depth_m, truth, inner)["rms_m"] > 0.1 * STEP
+    # the slope is fitted from the (biased) map itself: it is the plane's, so the bias goes
+    assert depth_errors(corr.depth_m, truth, inner)["rms_m"] < 0.01 * STEP
+    # and each pixel's expected error carries the correction's size, |grad| |o|, and the window's share
+    # k |grad| w of the slope (the noise is negligible here)
+    from microservo.cosim.vision.depth import WINDOW_SLOPE_COEFFICIENT
+
+    slope = np.hypot(*g)
+    want = np.hypot(slope * np.hypot(ox, oy), WINDOW_SLOPE_COEFFICIENT * slope * 15)
+    np.testing.assert_allclose(corr.sigma_m[inner], want[inner], rtol=0.1, atol=0.01 * STEP)
+
+
+def test_writers_add_the_uncertainty_and_the_coverage_curve(tmp_path):
+    z, truth, frames = _ramp_stack()
+    dm = depth_from_stack(frames, z, optics=None, method="fft", interpolation="gaussian", window_px=15)
+    summary = write_depth_outputs(dm, tmp_path / "out", method="fft", window_px=15, step_m=STEP, truth_m=truth)
+    d = np.load(tmp_path / "out" / "depth_um.npy")
+    s = np.load(tmp_path / "out" / "depth_sigma_um.npy")
+    np.testing.assert_array_equal(np.isnan(d), np.isnan(s))
+    np.testing.assert_allclose(s[np.isfinite(s)], dm.sigma_m[dm.reliable] * 1e6)
+    js = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert js["files"]["depth_sigma_um"] == "depth_sigma_um.npy" and js["min_confidence"] == DEFAULT_MIN_CONFIDENCE
+    curve = js["coverage_curve"]
+    cov = [c["coverage"] for c in curve]
+    assert cov == sorted(cov, reverse=True)  # a stricter threshold keeps fewer pixels
+    here = next(c for c in curve if c["min_confidence"] == DEFAULT_MIN_CONFIDENCE)
+    assert here["coverage"] == pytest.approx(js["coverage"])
+    assert here["expected_rms_um"] == pytest.approx(js["expected_error_um"]["rms_sigma"])
+    assert all("rms_error_um" in c for c in curve)
+    assert summary["noise_model"]["image_sigma_grey"] == pytest.approx(2.0, rel=0.15)
+    assert (tmp_path / "out" / "depth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_min_confidence_picks_the_operating_point(tmp_path, capsys):
+    z, truth, frames = _ramp_stack()
+    src = _write_stack(tmp_path, frames, "tiff")
+    cov = {}
+    for c in ("8", "400"):
+        out = tmp_path / f"out{c}"
+        assert _cli(["dfd", "--stack", str(src), "--z-step-um", "8.6", "--out", str(out), "--min-confidence", c]) == 0
+        js = json.loads((out / "summary.json").read_text())
+        assert js["min_confidence"] == float(c) and (out / "depth_sigma_um.npy").is_file()
+        cov[c] = js["coverage"]
+    assert cov["400"] < cov["8"]
+    capsys.readouterr()
+    assert _cli(["dfd", "--stack", str(src), "--z-step-um", "8.6", "--out", str(tmp_path / "b"),
+                 "--min-confidence", "-1"]) == 2
+    assert "--min-confidence -1" in capsys.readouterr().err
+    assert _cli(["dfd", "examples/dfd_serration_100x.toml", "--out", str(tmp_path / "c"),
+                 "--min-confidence", "3"]) == 2
+    assert "dfd.min_confidence" in capsys.readouterr().err

@@ -168,3 +168,74 @@ def test_start_at_the_edge_is_not_inside(rotation):
         c, r, inside, _ = lk.refine_translation(img, tmpl[None].repeat(3, 0), gain[None].repeat(3, 0), starts, **kw)
     np.testing.assert_array_equal(inside, [False, True, False])
     assert np.isnan(r[[0, 2]]).all() and r[1] < 1e-6
+
+
+def test_projected_gain_ignores_gain_and_bias_and_still_inverts_the_motion():
+    spec = spectrum(4)
+    img = moved(spec)
+    big = img[23 - 1:23 + 17, 23 - 1:23 + 17]
+    gx, gy = lk.central_gradients(big)
+    tmpl = big[1:-1, 1:-1].ravel()
+    basis = lk.appearance_basis(tmpl)
+    np.testing.assert_allclose(basis @ basis.T, np.eye(2), atol=1e-12)  # orthonormal
+    for warp, k in lk.WARP_PARAMS.items():
+        g = lk.prepare_gain(gx, gy, warp=warp, appearance=basis)
+        assert g.shape == (k, 256)
+        # a gain or a bias of the image moves nothing ...
+        np.testing.assert_allclose(g @ np.ones(256), 0.0, atol=1e-10)
+        np.testing.assert_allclose(g @ tmpl, 0.0, atol=1e-8)
+        # ... and the steepest-descent images are still inverted: G SD = I
+        u, v = lk.template_grid(16)
+        cols = [gx.ravel(), gy.ravel()]
+        if warp != "translation":
+            cols += ([u * gx.ravel() + v * gy.ravel()] if warp == "similarity" else [])
+            cols.append(-v * gx.ravel() + u * gy.ravel())
+        np.testing.assert_allclose(g @ np.stack(cols, 1), np.eye(k), atol=1e-9)
+
+
+def test_translation_with_gain_and_bias_recovers_the_shift_and_the_lamp():
+    spec = spectrum(5)
+    tmpl, _ = template_of(moved(spec))
+    big = moved(spec)[23:41, 23:41]  # the template of template_of with its gradient border
+    gx, gy = lk.central_gradients(big)
+    basis = lk.appearance_basis(tmpl)
+    gain = lk.prepare_gain(gx, gy, appearance=basis)
+    for d, g, b in (([2.0, -3.0], 1.3, 20.0), ([-1.0, 1.0], 0.75, -15.0)):
+        img = (g * moved(spec, shift=d) + b).astype(np.float32)
+        c, r, inside, conv, gn = lk.refine_translation(img[None], tmpl[None], gain[None], [[31.5 + d[0] + 0.4,
+                                                       31.5 + d[1] - 0.3]], iterations=20, tolerance_px=1e-5,
+                                                       appearance=basis[None])
+        assert inside[0] and conv[0]
+        np.testing.assert_allclose(c[0], [31.5 + d[0], 31.5 + d[1]], atol=1e-3)  # whole pixels: exact
+        assert gn[0] == pytest.approx(g, rel=1e-4) and r[0] < 1e-4
+        # without the compensation the same start is pulled off or cannot fit
+        _, g_plain = template_of(moved(spec))
+        c2, r2, _, _ = lk.refine_translation(img[None], tmpl[None], g_plain[None], [[31.5 + d[0] + 0.4,
+                                             31.5 + d[1] - 0.3]], iterations=20, tolerance_px=1e-5)
+        assert r2[0] > 100.0
+
+
+@pytest.mark.parametrize("warp", ["rigid", "similarity"])
+def test_matrix_warp_recovers_rotation_scale_and_shift(warp):
+    rng = np.random.default_rng(9)
+    for seed in range(4):
+        spec = spectrum(seed)
+        tmpl, _ = template_of(moved(spec))
+        big = moved(spec)[23:41, 23:41]  # the template of template_of with its gradient border
+        gx, gy = lk.central_gradients(big)
+        gain = lk.prepare_gain(gx, gy, warp=warp)
+        theta, d = rng.uniform(-0.08, 0.08), rng.uniform(-1.5, 1.5, 2)
+        scale = rng.uniform(0.96, 1.04) if warp == "similarity" else 1.0
+        # the texture turned and scaled about the centre: sampled from its Fourier series
+        yy, xx = np.mgrid[0:N, 0:N].astype(float)
+        qx, qy = xx - 31.5 - d[0], yy - 31.5 - d[1]
+        c, s = np.cos(theta), np.sin(theta)
+        img = sample(spec, (c * qx + s * qy) / scale + 31.5, (-s * qx + c * qy) / scale + 31.5).astype(np.float32)
+        start = np.round(31.5 + d)[None]
+        cc, mats, r, inside, conv, gn = lk.refine_warp(img[None], tmpl[None], gain[None], start, np.eye(2)[None],
+                                                        iterations=30, tolerance_px=1e-5, warp=warp)
+        assert inside[0] and conv[0]
+        assert np.arctan2(mats[0, 1, 0], mats[0, 0, 0]) == pytest.approx(theta, abs=3e-3)
+        assert np.hypot(mats[0, 0, 0], mats[0, 1, 0]) == pytest.approx(scale, abs=3e-3)
+        assert np.abs(cc[0] - (31.5 + d)).max() < 0.03
+        np.testing.assert_array_equal(gn, 1.0)

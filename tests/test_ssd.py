@@ -93,3 +93,13 @@ def test_pyramid_search_reaches_beyond_its_radius():
     patch = frame[tl[1] - b:tl[1] + 16 + b, tl[0] - b:tl[0] + 16 + b]
     x, y = ssd.coarse_minimum(patch, frame0[tl[1]:tl[1] + 16, tl[0]:tl[0] + 16], 1)
     assert abs(x - (b + 7.5) - 13) > 1.0
+
+
+def test_zncc_search_does_not_see_the_lamp():
+    patch = smooth_texture(3, shape=(40, 40))
+    template = patch[12:28, 9:25].copy()
+    lit = (1.2 * patch + 25.0).astype(np.float32)  # a brighter lamp and an offset
+    assert ssd.coarse_minimum(lit, template, 3, "zncc") == (9 + 7.5, 12 + 7.5)
+    s = ssd.zncc_surface(lit, template)
+    assert s.max() == pytest.approx(1.0, abs=1e-4) and s.min() >= -1.0 - 1e-5
+    np.testing.assert_allclose(ssd.zncc_surface(patch, template), s, atol=2e-4)  # invariant to gain, offset

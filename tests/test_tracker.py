@@ -90,9 +90,10 @@ def test_pyramid_reaches_search_radius_times_two_to_the_levels(texture):
     assert np.abs(single.track(shifted_frame(texture, d, rng)).positions - (pts + d)).max() > 1.0
 
 
-def rotated_frame(spec, theta, shift, rng, rects):
-    """The texture turned by theta (rad, +column towards +row) about the image centre and moved,
-    rendered only inside ``rects`` (x0, y0, w, h), zero elsewhere.
+def rotated_frame(spec, theta, shift, rng, rects, scale=1.0, gain=1.0, offset=0.0):
+    """The texture turned by theta (rad, +column towards +row) and scaled by ``scale`` about the image
+    centre and moved, lit by ``gain`` and ``offset``, rendered only inside ``rects`` (x0, y0, w, h),
+    zero elsewhere.
 
     Exact: the periodic texture's Fourier series (its terms above 1e-3 of the largest)
     summed at the back-rotated points, no interpolation.
@@ -104,14 +105,14 @@ def rotated_frame(spec, theta, shift, rng, rects):
     yy, xx = np.nonzero(mask)
     qx, qy = xx - c0[0] - shift[0], yy - c0[1] - shift[1]
     c, s = np.cos(theta), np.sin(theta)
-    px, py = c * qx + s * qy + c0[0], -s * qx + c * qy + c0[1]
+    px, py = (c * qx + s * qy) / scale + c0[0], (-s * qx + c * qy) / scale + c0[1]
     fy = np.fft.fftfreq(spec.shape[0])
     fx = np.fft.fftfreq(spec.shape[1])
     ky, kx = np.nonzero(np.abs(spec) > 1e-3 * np.abs(spec).max())
     coef = spec[ky, kx] / spec.size
     val = np.real(np.exp(2j * np.pi * (np.outer(px, fx[kx]) + np.outer(py, fy[ky]))) @ coef)
     img = np.zeros((H, W))
-    img[mask] = 128 + val + rng.normal(0, SIGMA_GREY, len(val))
+    img[mask] = gain * (128 + val) + offset + rng.normal(0, SIGMA_GREY, len(val))
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
@@ -393,3 +394,114 @@ def test_a_12_bit_sequence_tracks_as_well_as_the_8_bit_one():
     # residuals are in the frames' grey levels: 16^2 times the 8-bit ones (less the 8-bit rounding noise)
     ratio = np.median(out[12][2] / out[8][2])
     assert 200 < ratio < 260
+
+
+# --------------------------------------------------------------------------- lamp drift, occlusion, similarity
+
+
+def lit_frame(spec, shift_px, rng, gain=1.0, offset=0.0, ramp=(0.0, 0.0)):
+    """:func:`shifted_frame` under another lamp: ``gain (128 + texture) + offset + ramp . (x, y) / size``."""
+    fy = np.fft.fftfreq(spec.shape[0])[:, None]
+    fx = np.fft.fftfreq(spec.shape[1])[None, :]
+    img = 128 + np.real(np.fft.ifft2(spec * np.exp(-2j * np.pi * (fx * shift_px[0] + fy * shift_px[1]))))
+    yy, xx = np.mgrid[0:spec.shape[0], 0:spec.shape[1]]
+    img = gain * img + offset + ramp[0] * xx / spec.shape[1] + ramp[1] * yy / spec.shape[0]
+    img = img + rng.normal(0, SIGMA_GREY, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def test_zncc_is_not_biased_by_lamp_drift_and_flicker_where_ssd_is(texture):
+    rng = np.random.default_rng(21)
+    f0 = shifted_frame(texture, (0, 0), rng)
+    zn, plain = SSDTracker(match="zncc"), SSDTracker()
+    zn.select(f0, POINTS)
+    plain.select(f0, POINTS)
+    ez, ep, lost_p, gains = [], [], 0, []
+    for _ in range(20):
+        d = rng.uniform(-8, 8, 2)
+        g, o = rng.uniform(0.8, 1.2), rng.uniform(-10, 10)
+        f = lit_frame(texture, d, rng, g, o, rng.uniform(-10, 10, 2))
+        r = zn.track(f, predicted=POINTS)
+        p = plain.track(f, predicted=POINTS)
+        assert not r.lost.any()
+        ez.append(r.positions - (POINTS + d))
+        gains.append(r.gains / g)  # fitted over true
+        ep.append((p.positions - (POINTS + d))[~p.lost])
+        lost_p += int(p.lost.sum())
+    rms_z = np.sqrt(np.mean(np.square(ez)))
+    rms_p = np.sqrt(np.mean(np.concatenate(ep) ** 2))
+    # the same noise bound as a steady lamp (the gain and bias cost two of 256 degrees of freedom)
+    assert rms_z < 0.03, rms_z
+    # the fitted gain follows the lamp's; it reads low by the contrast that bilinear interpolation at a
+    # sub-pixel offset smooths away (up to 5 % at half a pixel) and the 8-bit clipping of the brightest
+    # texels under a gain of up to 1.2 (the ramp adds at most 0.4 grey levels across a template)
+    gains = np.array(gains)
+    assert np.all((gains > 0.85) & (gains < 1.01)), gains
+    assert np.std(np.median(gains, axis=1)) < 0.03
+    # plain SSD loses features or is pulled off by the lamp
+    assert lost_p > 0 or rms_p > 5 * rms_z, (lost_p, rms_p)
+
+
+def test_zncc_flags_an_occluded_template_and_one_leaving_the_frame(texture):
+    rng = np.random.default_rng(22)
+    zn = SSDTracker(match="zncc")
+    zn.select(shifted_frame(texture, (0, 0), rng), POINTS)
+    f = shifted_frame(texture, (0.4, -0.3), rng).copy()
+    x, y = np.round(POINTS[2]).astype(int)
+    f[y - 10:y + 11, x - 10:x + 11] = 120  # a flat occluder over feature 2's template
+    r = zn.track(f, predicted=POINTS + (0.4, -0.3))
+    assert r.lost.tolist() == [False, False, True, False, False]
+    assert r.gains[2] < 0.5  # a flat patch is the template at a gain near 0
+    other = periodic_texture(99)  # another texture in feature 2's place: not correlated with it
+    g = shifted_frame(texture, (0.4, -0.3), rng).copy()
+    g[y - 10:y + 11, x - 10:x + 11] = shifted_frame(other, (0, 0), rng)[y - 10:y + 11, x - 10:x + 11]
+    assert zn.track(g, predicted=POINTS + (0.4, -0.3)).lost.tolist() == [False, False, True, False, False]
+    # a template carried out of the frame is lost, not placed
+    out = zn.track(shifted_frame(texture, (-70.0, 0.0), rng), predicted=POINTS + (-70.0, 0.0))
+    assert out.lost[0] and out.lost[3]  # columns 60 - 70 < 0
+
+
+def test_similarity_warp_recovers_rotation_and_scale(smooth_texture):
+    rng = np.random.default_rng(23)
+    pts = np.array([[20.5, 22.5], [44.5, 22.5], [20.5, 44.5], [44.5, 44.5]]) + np.array([(W - 64) / 2, (H - 64) / 2])
+    sim, plain = SSDTracker(match="zncc", warp="similarity"), SSDTracker(match="zncc")
+    context = [(int(x) - 14, int(y) - 14, 29, 29) for x, y in pts]
+    f0 = rotated_frame(smooth_texture, 0.0, (0, 0), rng, context)
+    sim.select(f0, pts)
+    plain.select(f0, pts)
+    c0 = np.array([(W - 1) / 2, (H - 1) / 2])
+    for theta, scale in ((0.17, 1.05), (-0.17, 0.95)):  # about 10 degrees, 5 %
+        d = np.array([1.2, -0.8])
+        c, s = np.cos(theta), np.sin(theta)
+        truth = scale * (pts - c0) @ np.array([[c, s], [-s, c]]) + c0 + d
+        sim._angles[:], sim._scales[:] = 0.0, 1.0  # each case from the selection
+        frame = rotated_frame(smooth_texture, theta, d, rng, sim.windows(truth) + plain.windows(truth),
+                              scale=scale, gain=1.1, offset=-6.0)
+        r = sim.track(frame, predicted=truth + rng.uniform(-1, 1, truth.shape))
+        p = plain.track(frame, predicted=truth)
+        assert not r.lost.any()
+        # noise / template radius for the angle and the scale (x3), the noise level for the position
+        np.testing.assert_allclose(r.angles_rad, theta, atol=0.015)
+        np.testing.assert_allclose(r.scales, scale, atol=0.015)
+        assert np.abs(r.positions - truth).max() < 0.06
+        assert np.sqrt(np.mean((r.positions - truth) ** 2)) < 0.5 * np.sqrt(np.mean((p.positions - truth) ** 2))
+
+
+@pytest.mark.parametrize("kwargs, field", [({"match": "ncc"}, "match"), ({"warp": "affine"}, "warp"),
+                                           ({"min_correlation": 1.0}, "min_correlation")])
+def test_bad_match_and_warp_name_the_field(kwargs, field):
+    with pytest.raises(TrackerError, match=field):
+        SSDTracker(**kwargs)
+
+
+def test_the_scenario_picks_the_match_and_the_warp():
+    from microservo.cosim import components
+    from microservo.cosim import scenario as scenario_mod
+
+    t = components.build_tracker(scenario_mod.load(None, []))
+    assert (t.match, t.warp) == ("ssd", "translation")  # the paper's tracker, unchanged
+    sc = scenario_mod.load(None, ['features.match="zncc"', 'controller.dofs=["x", "y", "theta"]'])
+    t = components.build_tracker(sc)
+    assert (t.match, t.warp) == ("zncc", "rigid")  # a theta servo gets the rotation-aware warp
+    sc = scenario_mod.load(None, ['features.warp="similarity"'])
+    assert components.build_tracker(sc).warp == "similarity"

@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the mask comes from the stack's own noise, see --min-confidence)")
     p.add_argument("--min-confidence", type=float, default=None, metavar="SIGMA",
                    help="keep a pixel when its focus curve's peak stands this many standard deviations of the "
-                        "stack's own noise above the curve on each side (default 5; summary.json's coverage_curve "
+                        "stack's own noise above the curve on each side (default 8; summary.json's coverage_curve "
                         "and depth.png show the coverage and expected error of other values)")
     p.set_defaults(func=handle)
 

@@ -535,7 +535,13 @@ class Camera:
         h = pupil_psf.otf(fx / dxm, fy / dym, dz, o.wavelength_m, o.numerical_aperture, o.refractive_index)
         box = self.oversample / scale  # the pixel's width in level samples
         h *= np.sinc(fx * box) * np.sinc(fy * box)
-        h *= np.exp(2.0 * math.pi ** 2 * (acc / (scale * scale)) * (fx * fx + fy * fy))
+        # undo what the image already has: the raster's ramp and the resampling as the Gaussians the Gaussian
+        # path subtracts, and the k pyrDown kernels [1 4 6 4 1]/16 exactly (transfer cos^4(pi f) at each step)
+        gauss = acc - (4.0 ** k - 1.0) / 3.0
+        h *= np.exp(2.0 * math.pi ** 2 * (gauss / (scale * scale)) * (fx * fx + fy * fy))
+        for j in range(k):
+            step = 2.0 ** (j - k)  # that pyrDown's sample spacing in level samples
+            h /= np.maximum((np.cos(np.pi * fx * step) * np.cos(np.pi * fy * step)) ** 4, 0.25 ** 2)
         np.clip(h, -1.0, 1.0, out=h)
         spec = scipy_fft.rfft2(padded, s=shape)
         spec *= h.astype(np.float32)

@@ -28,7 +28,7 @@ measured from the frames themselves). A pixel is kept when
 * its peak is inside the stack: the maximum is not the first or the last frame, and
 * the peak stands above the curve's lowest point on **each** side of it by at least
   ``min_confidence`` standard deviations of that difference (default
-  :data:`DEFAULT_MIN_CONFIDENCE` = 5): the *confidence*
+  :data:`DEFAULT_MIN_CONFIDENCE` = 8, chosen on the tuned natural textures of bench/): the *confidence*
   ``c = min_side (F_peak - min F_side) / sqrt(var(F_peak) + var(min F_side))``.
   A curve of noise alone (no texture, or a focus outside the stack on one side) stays
   near 2-3 (the range of K noise samples); a textured window through its focus reaches
@@ -100,11 +100,11 @@ DEFAULT_MIN_CONTRAST: dict[str, float] = {"fft": 3.0, "tenengrad": 2.5, "varianc
 FALLBACK_MIN_CONTRAST = 3.0
 #: Default significance of a kept peak (module docstring, "Reliability from the stack's own noise"),
 #: in standard deviations of the drop from the peak to the lowest point on each side.
-DEFAULT_MIN_CONFIDENCE = 5.0
+DEFAULT_MIN_CONFIDENCE = 8.0
 #: The share ``k`` of the surface's rise across a window, ``k |∇z| w``, that a pixel's expected error
 #: keeps beyond the centroid correction (module docstring); fitted once on the tuned natural textures
 #: of bench/natural_textures.py (moment matching of the error against the noise and centroid terms).
-WINDOW_SLOPE_COEFFICIENT = 0.07
+WINDOW_SLOPE_COEFFICIENT = 0.08
 #: Radius (in windows) of the neighbourhood in which the surface's slope is fitted.
 SLOPE_RADIUS_WINDOWS = 1.0
 #: A curve that rises again by this many standard deviations, walking away from its maximum, to at

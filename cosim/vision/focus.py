@@ -444,6 +444,8 @@ def region_focus_measure(image, method: str = "fft", *, optics=None, band_cyc_pe
 NOISE_FRAMES = 8
 #: Most (pixel, frame) samples of the re-measured increment used in the fit (a seeded subset beyond).
 NOISE_SAMPLES = 200_000
+#: The slope is fitted on samples at least this many floor standard deviations above the floor's mean.
+NOISE_FIT_SIGMAS = 3.0
 #: Quantile bins of F in which the variance of the re-measured increment is taken.
 NOISE_BINS = 48
 #: Immerkær's noise-estimation kernel (the difference of two Laplacians; sum of squares 36).
@@ -452,28 +454,32 @@ _IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 
 @dataclass(frozen=True)
 class FocusNoise:
-    """The noise of a stack's focus measures: ``var(F) = var_floor + var_slope F`` (units of the measure²).
+    """The noise of a stack's focus measures: ``var(F) = var_floor + var_slope max(F - mean_floor, 0)``
+    (units of the measure²).
 
     Attributes
     ----------
     image_sigma_grey : float
         Standard deviation of the frames' own noise (grey levels) that the model was measured with.
     var_floor, var_slope : float
-        The model's coefficients (>= 0): the variance of a measure of noise alone, and its growth
-        with the measure (the noise's cross term with the texture, ``4 σ² <s, Q² s>`` for a
-        quadratic measure ``F = x^T Q x``).
+        The model's coefficients (>= 0): the variance of the measure of noise alone, and its growth
+        with the texture's part of the measure (the noise's cross term with the texture,
+        ``4 σ² <s, Q² s>`` for a quadratic measure ``F = x^T Q x``).
     method : str
         The focus measure.
+    mean_floor : float
+        The mean measure of noise alone (what a textureless window reads).
     """
 
     image_sigma_grey: float
     var_floor: float
     var_slope: float
     method: str
+    mean_floor: float = 0.0
 
     def sigma(self, measure):
         """Standard deviation of the measure at ``measure`` (broadcast), float64."""
-        f = np.maximum(np.asarray(measure, dtype=np.float64), 0.0)
+        f = np.maximum(np.asarray(measure, dtype=np.float64) - self.mean_floor, 0.0)
         return np.sqrt(self.var_floor + self.var_slope * f)
 
 
@@ -505,13 +511,16 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
                 optics=None, band_cyc_per_px=None, sml_threshold: float = 0.0, seed: int = 0) -> FocusNoise:
     """The noise model of a stack's focus measures, estimated from the stack itself.
 
-    The frames' noise σ (:func:`image_noise_sigma`) is added once more, as seeded white
-    noise, to :data:`NOISE_FRAMES` evenly spaced frames, which are measured again; the
-    increment ``D = F(I + n') - F(I)`` then has about the variance that the frames' own noise
-    gives ``F`` at that level (both noises alike; for a quadratic measure exactly
-    ``4 σ² <s, Q² s> + 2 σ⁴ tr Q²`` with ``s`` the frame as measured). Its robust variance
-    (``(1.4826 MAD)²``) in :data:`NOISE_BINS` quantile bins of ``F`` is fitted by
-    ``var_floor + var_slope F`` (least squares, both >= 0).
+    The frames' noise σ (:func:`image_noise_sigma`) gives the floor: seeded white noise of
+    that σ alone, in frames of the stack's size, measured: the mean and the variance of its
+    measure over the pixels are ``mean_floor`` and ``var_floor``. The slope: the same noise is
+    added once more to :data:`NOISE_FRAMES` evenly spaced frames of the stack, which are
+    measured again; the increment ``D = F(I + n') - F(I)`` grows with the texture as ``F``'s
+    own noise does (for a quadratic measure ``F = x^T Q x``, ``var D = 4 σ² <s, Q² s> + 6 σ⁴ tr Q²``
+    where ``var F = 4 σ² <s, Q² s> + 2 σ⁴ tr Q²``: the same slope in ``F``, a different floor). The
+    robust variance (``(1.4826 MAD)²``) of ``D`` in :data:`NOISE_BINS` quantile bins of ``F``, over the
+    samples :data:`NOISE_FIT_SIGMAS` floor deviations above the floor, is fitted by a line (least
+    squares) whose slope, clipped at 0, is ``var_slope`` (0 without texture).
 
     Parameters
     ----------
@@ -534,41 +543,46 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
     base = (np.asarray(measures, np.float32)[pick] if measures is not None
             else focus_measure(arr[pick], method, **kw))
     rng = np.random.default_rng(seed)
+    # the floor: the measure of noise alone, in frames of the stack's size (its border, where the
+    # windows are mirrored, left out)
+    pure = rng.standard_normal((2,) + arr.shape[1:], dtype=np.float32) * np.float32(sigma)
+    pure += np.float32(arr.mean())
+    fp = focus_measure(pure, method, **kw)
+    bd = window_px // 2
+    fp = fp[:, bd:fp.shape[1] - bd, bd:fp.shape[2] - bd] if min(fp.shape[1:]) > 2 * bd + 2 else fp
+    mean_floor, var_floor = float(fp.mean()), float(fp.var())
+    # the slope: the increment's variance against F, over the samples clearly above the floor (below it
+    # the selection by F's own noise bends the relation)
     noisy = arr[pick] + rng.standard_normal(arr[pick].shape, dtype=np.float32) * np.float32(sigma)
     again = focus_measure(noisy, method, **kw)
-    x = base.astype(np.float64).ravel()
     d = (again.astype(np.float64) - base).ravel()
-    if x.size > NOISE_SAMPLES:  # a seeded subset is plenty for two coefficients
+    # binned by the mean of the two measures, which the increment's noise does not move (to first order)
+    x = 0.5 * (base.astype(np.float64).ravel() + again.astype(np.float64).ravel())
+    above = x >= mean_floor + NOISE_FIT_SIGMAS * np.sqrt(var_floor)
+    x, d = x[above], d[above]
+    if x.size > NOISE_SAMPLES:  # a seeded subset is plenty for a slope
         keep = rng.choice(x.size, NOISE_SAMPLES, replace=False)
         x, d = x[keep], d[keep]
-    edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, NOISE_BINS + 1)))
-    which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, len(edges) - 2)
     xs, vs, ns = [], [], []
-    for b in range(len(edges) - 1):
-        sel = which == b
-        if sel.sum() < 16:
-            continue
-        db = d[sel]
-        mad = np.median(np.abs(db - np.median(db)))
-        xs.append(x[sel].mean())
-        vs.append((1.4826 * mad) ** 2)
-        ns.append(sel.sum())
+    if x.size >= 64:
+        edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, NOISE_BINS + 1)))
+        which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, len(edges) - 2)
+        for b in range(len(edges) - 1):
+            sel = which == b
+            if sel.sum() < 16:
+                continue
+            db = d[sel]
+            mad = np.median(np.abs(db - np.median(db)))
+            xs.append(x[sel].mean())
+            vs.append((1.4826 * mad) ** 2)
+            ns.append(sel.sum())
     xs, vs, ns = np.array(xs), np.array(vs), np.array(ns, float)
-    if len(xs) < 2:
-        return FocusNoise(sigma, float(vs[0]) if len(vs) else 0.0, 0.0, method)
-    # weighted least squares, a, b >= 0: a bin's variance estimate has a spread ~ v / sqrt(n)
-    w = np.sqrt(ns) / np.maximum(vs, np.finfo(float).tiny)
-    a_mat = np.stack([np.ones_like(xs), xs], 1) * w[:, None]
-    coef = np.linalg.lstsq(a_mat, vs * w, rcond=None)[0]
-    if coef[0] < 0 or coef[1] < 0:  # one term alone: the better of the two
-        fits = []
-        for j in (0, 1):
-            col = a_mat[:, j]
-            c = max(float(col @ (vs * w) / (col @ col)), 0.0)
-            fits.append((float(np.sum((col * c - vs * w) ** 2)), j, c))
-        _, j, c = min(fits)
-        coef = np.array([c, 0.0]) if j == 0 else np.array([0.0, c])
-    return FocusNoise(sigma, float(coef[0]), float(coef[1]), method)
+    if len(xs) < 2 or not np.any(vs > 0):  # no texture: the floor alone
+        return FocusNoise(sigma, var_floor, 0.0, method, mean_floor)
+    # least squares of a line through the bins (of equal counts)
+    a_mat = np.stack([np.ones_like(xs), xs], 1) * np.sqrt(ns)[:, None]
+    coef = np.linalg.lstsq(a_mat, vs * np.sqrt(ns), rcond=None)[0]
+    return FocusNoise(sigma, var_floor, max(float(coef[1]), 0.0), method, mean_floor)
 
 
 def texture_centroid_offset(stack, method: str = "fft", *, window_px: int = 15, stride_px: int | None = None):

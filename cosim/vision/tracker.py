@@ -38,9 +38,12 @@ raises the residual and pulls the estimate. With ``"zncc"`` the coarse search
 maximises the zero-mean normalised cross-correlation (``cv2.TM_CCOEFF_NORMED``), and
 Lucas-Kanade fits a gain and a bias with the motion by the project-out method
 (:mod:`microservo.cosim.vision.lk`, "Gain and bias"): the residual is then the error left
-after the best gain and bias, in the template's grey levels, and a feature whose
-fitted gain ``1 + g`` lies outside :data:`LOST_GAIN_RANGE` is lost (a flat occluder fits
-with a gain near 0). The estimate's noise grows a little (two fewer degrees of freedom
+after the best gain and bias, in the template's grey levels, and a feature is lost
+whose fitted gain ``1 + g`` lies outside :data:`LOST_GAIN_RANGE` (a flat occluder fits
+with a gain near 0) or whose correlation with its template, ``sqrt(v_T / (v_T + r))`` for
+the template's variance ``v_T`` and the residual ``r``, is under ``min_correlation`` (a
+wrong alignment on other texture, which the absolute ``lost_residual`` lets pass on a
+low-contrast template). The estimate's noise grows a little (two fewer degrees of freedom
 of the 256 pixels) and a frame costs two dot products more per feature and iteration.
 
 **Warps** (``warp``). ``"translation"`` (the default), ``"rigid"`` (rotation,
@@ -253,13 +256,17 @@ class SSDTracker:
     warp : str, optional
         ``"translation"``, ``"rigid"`` or ``"similarity"`` (module docstring, "Warps");
         default: rigid with ``rotation``, else translation.
+    min_correlation : float
+        With ``match = "zncc"``: least correlation of a tracked feature with its template
+        (default 0.8; module docstring).
     """
 
     def __init__(self, template_size: int = 16, search_radius_px: int = 8, max_features: int = 16,
                  lost_residual: float = 400.0, min_texture: float = 10.0, pyramid_levels: int = 1,
                  rotation: bool = False, max_iterations: int = 10, tolerance_px: float = 5e-3,
                  presmooth_px: float = 0.8, lk_first: bool = True, lk_first_residual: float = 100.0,
-                 full_scale_grey: float = 255.0, match: str = "ssd", warp: str | None = None):
+                 full_scale_grey: float = 255.0, match: str = "ssd", warp: str | None = None,
+                 min_correlation: float = 0.8):
         self.template_size = _check_int("template_size", template_size, 4)
         self.search_radius_px = _check_int("search_radius_px", search_radius_px, 1)
         self.max_features = _check_int("max_features", max_features, 1)
@@ -273,6 +280,10 @@ class SSDTracker:
         if warp is not None and warp not in WARPS:
             raise TrackerError(f"warp={warp!r} is not allowed; one of {', '.join(map(repr, WARPS))} is required")
         self.match = match
+        self.min_correlation = _check_float("min_correlation", min_correlation, 0.0)
+        if self.min_correlation >= 1.0:
+            raise TrackerError(f"min_correlation={min_correlation!r} is not allowed; 0 <= min_correlation < 1 "
+                               "is required")
         self.warp = warp or ("rigid" if rotation else "translation")
         self.rotation = self.warp != "translation"
         # the matrix-state refinement (lk.refine_warp) for similarity and for a compensated rigid warp
@@ -590,6 +601,7 @@ class SSDTracker:
         lost = ~ok | ~(res <= self.lost_residual)
         if self.match == "zncc":
             lost |= ~((gns >= LOST_GAIN_RANGE[0]) & (gns <= LOST_GAIN_RANGE[1]))
+            lost |= ~(res <= self._max_zncc_residual())
         # Keep the measurement of features that were seen; lost ones stay where searched.
         keep = ~lost
         self._positions = np.where(keep[:, None], pos, pred)
@@ -598,6 +610,13 @@ class SSDTracker:
         self._lost = lost
         out_pos = np.where(keep[:, None] | np.isfinite(res)[:, None], pos, pred)
         return TrackResult(out_pos, res, lost, ang if self.rotation else np.zeros(n), scl, gns)
+
+    def _max_zncc_residual(self) -> np.ndarray:
+        """Per feature, the residual at which its correlation is ``min_correlation``: ``v_T (1/ρ² - 1)``."""
+        v_t = np.einsum("np,np->n", self._templates.astype(np.float64), self._appearance[:, 1]) ** 2
+        v_t /= self._templates.shape[1]
+        rho = max(self.min_correlation, 1e-6)
+        return v_t * (1.0 / (rho * rho) - 1.0)
 
     def _refine(self, patches, idx, starts, angles, iterations=None, first=None):
         """LK of the features ``idx`` in ``patches`` from ``starts`` (patch coordinates), at most
