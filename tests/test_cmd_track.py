@@ -137,3 +137,26 @@ def test_parse_features():
     np.testing.assert_array_equal(parse_features(" 1.5, 2 ;3e1,-4;"), [[1.5, 2.0], [30.0, -4.0]])
     with pytest.raises(InputError, match="item 0"):
         parse_features("1;2")
+
+
+def test_zncc_tracks_a_sequence_under_a_changing_lamp(tmp_path, capsys):
+    lit = [f if k == 0 else np.clip(np.round(f.astype(float) * g + o), 0, 255).astype(np.uint8)
+           for k, (f, g, o) in enumerate(zip(sequence(), (1.0, 1.2, 0.85, 1.1), (0.0, -12.0, 9.0, 4.0)))]
+    path = tmp_path / "lamp.tif"
+    tifffile.imwrite(path, np.stack(lit), photometric="minisblack")
+    truth = np.array(FEATURES)[None] + np.array(SHIFTS)[:, None]
+    out = {}
+    for match in ("ssd", "zncc"):
+        out[match] = tmp_path / f"{match}.csv"
+        assert main(["track", str(path), "--features", feature_arg(), "--out", str(out[match]), "--match", match]) == 0
+    z = read_rows(out["zncc"])
+    xy = np.array([[float(r["x_px"]), float(r["y_px"])] for r in z]).reshape(4, 3, 2)
+    assert all(r["lost"] == "0" for r in z)
+    np.testing.assert_allclose(xy, truth, atol=0.06)  # the steady lamp's bound
+    s = read_rows(out["ssd"])
+    xs = np.array([[float(r["x_px"]), float(r["y_px"])] for r in s]).reshape(4, 3, 2)
+    assert any(r["lost"] == "1" for r in s) or np.abs(xs - truth).max() > 0.06
+    capsys.readouterr()
+    assert main(["track", str(path), "--features", feature_arg(), "--out", str(tmp_path / "x.csv"),
+                 "--match", "ncc"]) == 2
+    assert "--match 'ncc'" in capsys.readouterr().err

@@ -41,6 +41,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lost-residual", type=float, default=400.0, metavar="GREY2",
                    help="mean squared grey-level difference above which a feature is lost, in 8-bit grey "
                         "levels (scaled to the frames' bit depth, as the file records it; default 400)")
+    p.add_argument("--match", default="ssd", metavar="ssd|zncc",
+                   help="template comparison: ssd (default) or zncc: gain and offset compensated, for a lamp "
+                        "that drifts or flickers between frames (a feature is then also lost when its fitted "
+                        "gain leaves 0.5..2 or its correlation with the template falls under 0.8)")
+    p.add_argument("--warp", default="translation", metavar="translation|rigid|similarity",
+                   help="template warp fitted: translation (default), rigid (and rotation) or similarity "
+                        "(rotation and scale)")
     p.set_defaults(func=handle)
 
 
@@ -77,10 +84,18 @@ def handle(args: argparse.Namespace) -> int:
         raise InputError(f"FRAMES {str(path)!r} does not exist (a folder of images or a multi-page TIFF is required)")
     points = parse_features(args.features)
 
+    from microservo.cosim.vision.tracker import MATCHES, WARPS
+
+    if args.match not in MATCHES:
+        raise InputError(f"--match {args.match!r}: unknown; known: {', '.join(MATCHES)}")
+    if args.warp not in WARPS:
+        raise InputError(f"--warp {args.warp!r}: unknown; known: {', '.join(WARPS)}")
+
     def tracker_for(bits: int) -> SSDTracker:
         return SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
                           pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
-                          max_features=max(len(points), 1), full_scale_grey=2 ** bits - 1)
+                          max_features=max(len(points), 1), full_scale_grey=2 ** bits - 1,
+                          match=args.match, warp=args.warp)
 
     tracker = tracker_for(8)  # the options checked before the frames are read
     try:

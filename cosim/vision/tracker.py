@@ -50,7 +50,8 @@ of the 256 pixels) and a frame costs two dot products more per feature and itera
 ``rotation=True``) or ``"similarity"`` (rotation and scale): the refinement fits that
 warp; the coarse search stays translational (a 16-px template turned by 10 degrees
 still finds its integer minimum), and each feature's angle and scale are carried
-from frame to frame.
+from frame to frame. A similarity fit whose scale leaves :data:`LOST_SCALE_RANGE` is
+lost (four parameters can shrink a template onto other texture).
 
 **Pre-smoothing.** Both the template and each window are first smoothed by a
 small Gaussian (``presmooth_px``, ``cv2.GaussianBlur`` on the window alone).
@@ -92,7 +93,7 @@ from microservo.controllers.deadband import apply_deadband
 from microservo.cosim.vision import lk, ssd
 from microservo.errors import TrackerError
 
-__all__ = ["SSDTracker", "TrackResult", "TrackerError", "MATCHES", "WARPS", "LOST_GAIN_RANGE"]
+__all__ = ["SSDTracker", "TrackResult", "TrackerError", "MATCHES", "WARPS", "LOST_GAIN_RANGE", "LOST_SCALE_RANGE"]
 
 #: How templates are compared: plain SSD, or zero-mean normalised (gain and bias compensated).
 MATCHES = ("ssd", "zncc")
@@ -101,6 +102,10 @@ WARPS = tuple(lk.WARP_PARAMS)
 #: With ``match = "zncc"``: a fitted image/template gain ``1 + g`` outside this range marks the
 #: feature lost (a lamp changes the gain by tens of percent; an occluder or a flat patch by far more).
 LOST_GAIN_RANGE = (0.5, 2.0)
+#: With ``warp = "similarity"``: a fitted scale outside this range marks the feature lost (the image
+#: scale of a microscope does not change by a fifth between frames; a template shrunk onto other
+#: texture does).
+LOST_SCALE_RANGE = (0.8, 1.25)
 
 # Extra pixels around the integer-shift footprint of a window, per side: one for
 # the bilinear neighbours of sub-pixel samples, one of slack for LK's last half pixel.
@@ -602,6 +607,8 @@ class SSDTracker:
         if self.match == "zncc":
             lost |= ~((gns >= LOST_GAIN_RANGE[0]) & (gns <= LOST_GAIN_RANGE[1]))
             lost |= ~(res <= self._max_zncc_residual())
+        if self.warp == "similarity":
+            lost |= ~((scl >= LOST_SCALE_RANGE[0]) & (scl <= LOST_SCALE_RANGE[1]))
         # Keep the measurement of features that were seen; lost ones stay where searched.
         keep = ~lost
         self._positions = np.where(keep[:, None], pos, pred)
@@ -672,6 +679,8 @@ class SSDTracker:
             accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
             if self.match == "zncc":
                 accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
+            if self.warp == "similarity":
+                accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
             redo = np.flatnonzero(~accept)
         else:
             c, a = np.empty((m, 2)), np.empty(m)
