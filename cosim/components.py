@@ -86,14 +86,18 @@ def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Cam
     c = scenario.camera
     return Camera(optics, scene, seed=scenario.run.seed, read_noise_grey=c.read_noise_grey,
                   full_well_e=FULL_WELL_E if c.shot_noise else None, bit_depth=c.bit_depth,
-                  exposure_s=c.exposure_s)
+                  exposure_s=c.exposure_s, psf=c.psf)
 
 
 def build_tracker(scenario: Scenario) -> SSDTracker:
-    """The SSD tracker of ``[features]``, its grey-level thresholds for ``camera.bit_depth``."""
+    """The SSD tracker of ``[features]``, its grey-level thresholds for ``camera.bit_depth``: its
+    ``match``, and its ``warp`` ("auto": rigid when ``controller.dofs`` servos theta)."""
     f = scenario.features
+    warp = f.warp
+    if warp == "auto":
+        warp = "rigid" if "theta" in scenario.controller.dofs else "translation"
     return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px,
-                      full_scale_grey=2 ** scenario.camera.bit_depth - 1)
+                      full_scale_grey=2 ** scenario.camera.bit_depth - 1, match=f.match, warp=warp)
 
 
 def build_stage(scenario: Scenario) -> Stage:

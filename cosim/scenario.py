@@ -22,8 +22,10 @@ from typing import Any
 
 import tomli_w
 
+from microservo.cosim.microscope.camera import PSFS
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.cosim.vision.depth import INTERPOLATIONS
+from microservo.cosim.vision import tracker
+from microservo.cosim.vision.depth import DEFAULT_MIN_CONFIDENCE, INTERPOLATIONS
 from microservo.cosim.vision.focus import METHODS
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
@@ -49,6 +51,10 @@ LENS_KEYS = ("tube_length_mm", "eyepiece_image_distance_mm", "objective_focal_mm
 FLIPS = ("none", "horizontal", "vertical")
 COMMANDS = ("velocity", "position")
 JACOBIANS = ("model", "calibrated")
+#: ``features.match``: how templates are compared (:class:`microservo.cosim.vision.tracker.SSDTracker`).
+MATCHES = tracker.MATCHES
+#: ``features.warp``: the template warp the tracker fits; "auto" = rigid when controller.dofs has theta.
+WARPS = ("auto", *tracker.WARPS)
 
 
 def _f(default, doc, check=None, unit=""):
@@ -191,6 +197,12 @@ class FeaturesSection:
     points_px: list = _ff(list, "feature positions [[x, y], ...] in frame 0 (pixels, (0,0) = centre of top-left pixel); empty = automatic", _points, "px")
     template_px: int = _f(16, "SSD template size (paper: 16x16)", _between(4, 128), "px")
     search_radius_px: int = _f(8, "SSD search radius around the predicted position", _between(1, 128), "px")
+    match: str = _f("ssd", "template comparison: 'ssd' (the paper's) or 'zncc' (zero-mean normalised: the coarse "
+                           "search by ZNCC and Lucas-Kanade fitting a gain and a bias, so a drifting or flickering "
+                           "lamp does not bias the estimate)", _one_of(MATCHES))
+    warp: str = _f("auto", "template warp fitted: 'translation', 'rigid' (and rotation), 'similarity' (rotation and "
+                           "scale), or 'auto' = rigid when controller.dofs servos theta, else translation",
+                   _one_of(WARPS))
 
 
 @dataclass(frozen=True)
@@ -240,6 +252,9 @@ class CameraSection:
     read_noise_grey: float = _f(2.0, "read-noise standard deviation, in grey levels of the camera's bit depth",
                                 _between(0.0, 65535.0, "at most the 16-bit full scale"), "grey levels")
     shot_noise: bool = _f(True, "add photon shot noise")
+    psf: str = _f("gaussian", "defocus model: 'gaussian' (width from eq. 19's geometry, fast) or 'pupil' (the "
+                              "incoherent PSF of the objective's circular pupil of NA at optics.wavelength_um, "
+                              "Airy pattern in focus; slower per blur level)", _one_of(PSFS))
 
 
 @dataclass(frozen=True)
@@ -327,6 +342,10 @@ class DfdSection:
     interpolation: str = _f("gaussian", "peak of each pixel's focus curve: gaussian (Nayar & Nakagawa), parabolic, argmax",
                             _one_of(INTERPOLATIONS))
     window_px: int = _f(15, "focus window side (odd)", _odd_window, "px")
+    min_confidence: float = _f(DEFAULT_MIN_CONFIDENCE, "a pixel's depth is kept when its focus curve's peak stands "
+                               "this many standard deviations of the stack's own noise above the curve on each "
+                               "side (summary.json's coverage_curve shows the coverage and expected error of "
+                               "other values)", _between(0.0, 1e6), "σ")
 
 
 @dataclass(frozen=True)
