@@ -5,7 +5,9 @@ Each writer writes to a temporary file in the destination's directory and then
 already on disk. :func:`result_folder` does the same for a whole folder: the command
 writes into a hidden sibling marked ``PARTIAL`` and the finished folder replaces the
 old one in one rename, so ``--out`` holds either the previous complete result or the
-new one; a killed command leaves only the marked sibling.
+new one; a killed command leaves only the marked sibling. The replaced result is marked
+``PARTIAL`` before it is removed and the marker goes last, so wherever a ``kill -9``
+lands, every folder is complete with :data:`RESULT_MARKER`, marked ``PARTIAL``, or empty.
 """
 from __future__ import annotations
 
@@ -83,14 +85,32 @@ def result_folder(path, *, force: bool = False, option: str = "--out", what: str
     (tmp / PARTIAL_MARKER).unlink()
     if final.is_dir() and any(final.iterdir()):
         if _exchange(tmp, final):
-            shutil.rmtree(tmp, ignore_errors=True)
+            _discard(tmp, what)
         else:
             old = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+            (old / PARTIAL_MARKER).write_text(f"a replaced {what} result being removed\n")
             os.replace(final, old / "d")
             os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
+            _discard(old, what)
     else:
         os.replace(tmp, final)
+
+
+def _discard(folder: Path, what: str) -> None:
+    """Remove a replaced result so that it never looks complete while half gone: it is marked
+    ``PARTIAL`` and loses :data:`RESULT_MARKER` first, and the ``PARTIAL`` marker is removed last."""
+    (folder / PARTIAL_MARKER).write_text(f"a replaced {what} result being removed\n")
+    with contextlib.suppress(FileNotFoundError):
+        (folder / RESULT_MARKER).unlink()
+    for entry in folder.iterdir():
+        if entry.name == PARTIAL_MARKER:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                entry.unlink()
+    shutil.rmtree(folder, ignore_errors=True)
 
 
 def prepare_out_dir(path: str | Path, option: str = "--out") -> Path:
