@@ -632,12 +632,18 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     scene = s["scene"]
     if scene.name == "image" and not scene.image:
         out.append("scene.image = '': with scene.name = 'image' a texture path is required")
-    for key in ("q",):
-        v = getattr(ctrl, key)
-        if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
-            n = len(v)
-            if any(len(r) != n for r in v):
-                out.append(f"controller.{key}: a full matrix must be square, got rows of lengths {[len(r) for r in v]}")
+    q = ctrl.q
+    if isinstance(q, list):
+        rows = 2 * (len(s["features"].points_px) or s["features"].count)
+        if q and all(isinstance(r, list) for r in q):
+            if any(len(r) != len(q) for r in q):
+                out.append(f"controller.q: a full matrix must be square, got rows of lengths {[len(r) for r in q]}")
+            elif len(q) != rows:
+                out.append(f"controller.q: a {len(q)}x{len(q)} matrix; the {rows // 2} tracked feature(s) need "
+                           f"{rows}x{rows} (or a scalar, or a list of {rows} diagonal entries)")
+        elif len(q) != rows:
+            out.append(f"controller.q = {q!r}: a list of {len(q)} diagonal entries; the {rows // 2} tracked "
+                       f"feature(s) need {rows} (x, y per feature), or a scalar, or a {rows}x{rows} matrix")
     fc = s["focus"]
     if fc.enabled:
         n_feat = len(s["features"].points_px) or s["features"].count

@@ -92,3 +92,13 @@ def test_stage_params_are_checked_against_the_fmu_by_name_and_type():
     text = str(exc.value)
     assert "stage.params.x.kpp: unknown key; did you mean stage.params.x.kp" in text
     assert "stage.params.y.mass = 'heavy': must be a number" in text
+
+
+@pytest.mark.parametrize("q, match", [([0.0], "a list of 1 diagonal entries; the 5 tracked feature"),
+                                      ([[1.0]], "a 1x1 matrix; the 5 tracked feature"),
+                                      ([1.0] * 8, "need 10 .x, y per feature")])
+def test_a_q_of_the_wrong_size_names_controller_q_and_the_size_the_features_need(q, match):
+    # found by the long fuzz profile: controller.q = [0] was reported as "Q: shape (1,)"
+    with pytest.raises(ScenarioError, match=match):
+        sc.from_dict({"controller": {"q": q}})
+    assert sc.from_dict({"controller": {"q": [1.0] * 4}, "features": {"count": 2}}).q_value == [1.0] * 4
