@@ -137,17 +137,50 @@ def build_law(scenario: Scenario, J0: np.ndarray) -> ControlledActiveVision:
     return ControlledActiveVision(Q=q, L=L, T=T, v_max=velocity_limits(scenario))
 
 
+#: ``controller.map_flip`` as a 2x2 mirror of a feature's image motion (columns, rows).
+MAP_FLIPS = {"none": np.eye(2), "horizontal": np.diag([-1.0, 1.0]), "vertical": np.diag([1.0, -1.0])}
+
+
+def map_error_matrix(scale=(1.0, 1.0), rotation_rad: float = 0.0, flip: str = "none", matrix=None) -> np.ndarray:
+    """The 2x2 error ``E`` of the controller's map: ``E = F R(rotation) diag(scale)``, or ``matrix`` itself.
+
+    ``F`` the mirror of ``flip`` (:data:`MAP_FLIPS`), ``R`` the counter-clockwise rotation in the
+    image (column, row) plane. The controller believes a stage motion moves a feature ``E`` times
+    what its map (model or calibrated) says: ``J_ctrl = (I_M kron E) J_map``.
+    """
+    if matrix is not None and len(matrix):
+        return np.asarray(matrix, dtype=float).reshape(2, 2)
+    c, s = math.cos(rotation_rad), math.sin(rotation_rad)
+    return MAP_FLIPS[flip] @ np.array([[c, -s], [s, c]]) @ np.diag(np.asarray(scale, dtype=float))
+
+
+def scenario_map_error(scenario: Scenario) -> np.ndarray:
+    """``controller.map_*`` of a scenario as :func:`map_error_matrix`."""
+    c = scenario.controller
+    return map_error_matrix(c.map_scale, math.radians(c.map_rotation_deg), c.map_flip, c.map_error)
+
+
+def apply_map_error(J: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """``(I_M kron E) J``: each feature's two rows of a (2M, n) Jacobian through the 2x2 error ``E``."""
+    J = np.asarray(J, dtype=float)
+    return np.kron(np.eye(J.shape[0] // 2), E) @ J
+
+
 class ControllerJacobian:
     """The image Jacobian the controller uses (``controller.jacobian``), which is not the true one.
 
     ``"model"``: eqs. 5-14 from the optics without the camera's mounting (what the datasheet
     gives; a rotated or flipped camera makes it wrong). ``"calibrated"``: the map that
     ``microservo calibrate`` fitted (``controller.calibration``), for the translation dofs.
+    Either is then taken through the map error of ``controller.map_*``
+    (:func:`scenario_map_error`, :func:`apply_map_error`; the identity by default).
     """
 
     def __init__(self, scenario: Scenario, optics: Optics):
         c = scenario.controller
         self.dofs = tuple(c.dofs)
+        self.error = scenario_map_error(scenario)
+        self._exact = bool(np.array_equal(self.error, np.eye(2)))
         self.model_optics = optics.without_mount()
         self.calibration = None
         if c.jacobian == "calibrated":
@@ -162,8 +195,10 @@ class ControllerJacobian:
     def __call__(self, points_px, pose) -> np.ndarray:
         """(2M, n) px/m (px/rad) at the features ``points_px`` (M, 2) for the stage pose (encoders)."""
         if self.calibration is not None:
-            return calibrated_jacobian(self.calibration[1], self.calibration[0], len(points_px), self.dofs)
-        return stage_jacobian(points_px, self.model_optics, pose, dofs=self.dofs)
+            J = calibrated_jacobian(self.calibration[1], self.calibration[0], len(points_px), self.dofs)
+        else:
+            J = stage_jacobian(points_px, self.model_optics, pose, dofs=self.dofs)
+        return J if self._exact else apply_map_error(J, self.error)
 
 
 def mount_sentence(optics) -> str:

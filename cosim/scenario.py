@@ -109,6 +109,32 @@ def _points(v):
     return None
 
 
+#: Bounds of a map-error entry (the controller's map against the true one).
+MAP_ERROR_MAX = 100.0
+
+
+def _map_scale(v):
+    if not (isinstance(v, list) and len(v) == 2 and all(_number(x) for x in v)):
+        return "must be [scale_columns, scale_rows], two finite numbers"
+    if not all(1.0 / MAP_ERROR_MAX <= abs(x) <= MAP_ERROR_MAX for x in v):
+        return f"each scale must have a magnitude in {1.0 / MAP_ERROR_MAX:g} .. {MAP_ERROR_MAX:g} (0 is no map at all)"
+    return None
+
+
+def _map_error(v):
+    if v == []:
+        return None
+    if not (isinstance(v, list) and len(v) == 2 and all(isinstance(r, list) and len(r) == 2 and all(_number(x) for x in r)
+                                                        for r in v)):
+        return "must be empty or a 2x2 matrix [[e11, e12], [e21, e22]] of finite numbers"
+    if max(abs(x) for r in v for x in r) > MAP_ERROR_MAX:
+        return f"entries must have a magnitude <= {MAP_ERROR_MAX:g}"
+    det = v[0][0] * v[1][1] - v[0][1] * v[1][0]
+    if abs(det) < 1.0 / MAP_ERROR_MAX ** 2:
+        return f"is singular (det = {det:g}): the controller's map must be invertible"
+    return None
+
+
 #: Bounds of Q's entries, 1/px^2: beyond the top the eq. 17 solve is a deadbeat design in all but its rounding.
 Q_MAX = 1e9
 #: Bounds of l, s^2: the pole l/(T^2 q + l) is within rounding of 0 below and of 1 above for any frame rate.
@@ -221,6 +247,16 @@ class ControllerSection:
                               "relative to the scenario file")
     diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')",
                            _between(1e-3, 1e5, "more than any frame is wide"), "px")
+    map_scale: list = _ff(lambda: [1.0, 1.0], "error of the controller's image-to-stage map: its image motion "
+                                              "scaled along image columns and rows (1 = right; -1 on both = the sign "
+                                              "error of positive feedback, on one = a reflection)", _map_scale)
+    map_rotation_deg: float = _f(0.0, "error of the controller's map: its image motion turned by this angle "
+                                      "(counter-clockwise in the image)", _between(-360.0, 360.0), "deg")
+    map_flip: str = _f("none", "error of the controller's map: mirrored ('horizontal': columns, 'vertical': rows; a "
+                               "reflection, det < 0)", _one_of(FLIPS))
+    map_error: list = _ff(list, "the controller's map error as a general 2x2 matrix E [[e11, e12], [e21, e22]] "
+                                "applied to each feature's image motion (replaces map_scale, map_rotation_deg and "
+                                "map_flip; empty = built from them: E = flip R(rotation) diag(scale))", _map_error)
 
 
 @dataclass(frozen=True)
@@ -240,6 +276,30 @@ class CameraSection:
     read_noise_grey: float = _f(2.0, "read-noise standard deviation, in grey levels of the camera's bit depth",
                                 _between(0.0, 65535.0, "at most the 16-bit full scale"), "grey levels")
     shot_noise: bool = _f(True, "add photon shot noise")
+
+
+#: The rig's delays at most, s (a second of readout or computation is no servo).
+MAX_DELAY_S = 1.0
+JITTER_DISTRIBUTIONS = ("uniform", "late")
+
+
+@dataclass(frozen=True)
+class TimingSection:
+    """When the command of frame k reaches the stage: ``kT + latency_frames T + readout_s + compute_s + j_k``
+    (``j_k`` the seeded jitter); with ``camera.exposure_s`` the image is the motion over the exposure (its midpoint
+    half an exposure before the frame time). All zero: eq. 15's timing."""
+    readout_s: float = _f(0.0, "camera readout: the frame reaches the tracker this long after the frame time",
+                          _between(0.0, MAX_DELAY_S), "s")
+    compute_s: float = _f(0.0, "tracking and the control law: the command reaches the stage this long after readout",
+                          _between(0.0, MAX_DELAY_S), "s")
+    jitter_s: float = _f(0.0, "per-frame extra delay of the command, at most this (drawn as jitter_distribution says, "
+                              "seeded by run.seed); less than a frame period, so commands keep their order",
+                         _between(0.0, MAX_DELAY_S), "s")
+    jitter_distribution: str = _f("uniform", "'uniform': the extra delay uniform in [0, jitter_s]; 'late': jitter_s "
+                                             "with probability late_probability, else 0",
+                                  _one_of(JITTER_DISTRIBUTIONS))
+    late_probability: float = _f(0.5, "with jitter_distribution = 'late': the fraction of frames whose command is late",
+                                 _between(0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -363,6 +423,7 @@ class Scenario:
     step: StepSection = field(default_factory=StepSection)
     controller: ControllerSection = field(default_factory=ControllerSection)
     camera: CameraSection = field(default_factory=CameraSection)
+    timing: TimingSection = field(default_factory=TimingSection)
     thermal: ThermalSection = field(default_factory=ThermalSection)
     stage: StageSection = field(default_factory=StageSection)
     dfd: DfdSection = field(default_factory=DfdSection)
@@ -621,6 +682,19 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
                        f"allowed 0..{n_feat - 1}")
         if "z" in ctrl.dofs:
             out.append("focus.enabled = true: the focus servo drives Z, so controller.dofs must not contain 'z'")
+    if ctrl.map_error and (ctrl.map_scale != [1.0, 1.0] or ctrl.map_rotation_deg != 0.0 or ctrl.map_flip != "none"):
+        out.append(f"controller.map_error = {ctrl.map_error!r}: a general error matrix replaces controller.map_scale, "
+                   "map_rotation_deg and map_flip; give either the matrix or those keys")
+    tm = s["timing"]
+    period = 1.0 / run.frame_rate_hz
+    if tm.jitter_s >= period:
+        out.append(f"timing.jitter_s = {tm.jitter_s!r}: must be shorter than a frame period (1 / run.frame_rate_hz = "
+                   f"{period:.6g} s), so that commands reach the stage in the order they were computed")
+    total = ctrl.latency_frames * period + tm.readout_s + tm.compute_s + tm.jitter_s
+    if total > 30 * period:
+        out.append(f"controller.latency_frames = {ctrl.latency_frames} with timing.readout_s + compute_s + jitter_s = "
+                   f"{tm.readout_s + tm.compute_s + tm.jitter_s:g} s: a delay of {total / period:.1f} frames; allowed "
+                   "at most 30 frames")
     if isinstance(ctrl.l, list):
         n = len(ctrl.l)
         if n != len(ctrl.dofs):

@@ -9,6 +9,11 @@ set-points (``[stage] command = "position"``) gets the set-point integrated once
 held over ``[kT, (k+1)T]`` (for an ideal position stage that is eq. 15 itself). Z can
 be given a position target of its own (the focus servo). The analysis identifies a
 stage through this same drive, so it models the loop that runs.
+
+A command may also take effect inside a period (:meth:`StageDrive.step_frame_timed`, the rig's
+readout, computation and jitter): the communication step holding that instant is split there,
+the new velocity (or the set-point's increment ``u T``) set at it, and the stage's own PID sees
+it at its next tick. The samples are those of the unsplit grid.
 """
 from __future__ import annotations
 
@@ -70,3 +75,64 @@ class StageDrive:
             return self.stage.step_samples(T / substeps, substeps, v_cmd=self.v_cmd)
         return self.stage.step_samples(T / substeps, substeps, v_cmd=self.v_cmd, x_target=self.x_target,
                                        mode=self.mode)
+
+    def _set(self, u, increment: bool, T: float) -> None:
+        if self.command == "position":
+            if increment:
+                self.x_target[self.index] += np.asarray(u, dtype=float) * T
+        else:
+            self.v_cmd[:] = 0.0
+            self.v_cmd[self.index] = u
+
+    def _steps(self, h: float, n: int) -> StageSamples:
+        if self.mode is None:
+            return self.stage.step_samples(h, n, v_cmd=self.v_cmd)
+        return self.stage.step_samples(h, n, v_cmd=self.v_cmd, x_target=self.x_target, mode=self.mode)
+
+    def step_frame_timed(self, T: float, substeps: int, u_start, changes=(), z_target: float | None = None
+                         ) -> StageSamples:
+        """One period ``T`` in ``substeps`` communication steps, the commands changing inside it.
+
+        ``u_start``: the command in effect at the period's start (already applied: a position
+        stage's set-point is not advanced for it). ``changes``: ``(offset_s, u)`` in time order,
+        ``0 <= offset_s < T``, each a command taking effect ``offset_s`` after the period's start
+        (a position stage's set-point advances by ``u T`` there). The samples are at the ends
+        of the ``substeps`` steps, as :meth:`step_frame` records them.
+        """
+        h = T / substeps
+        self._set(u_start, False, T)
+        if z_target is not None:
+            self.x_target[AXIS_INDEX["z"]] = z_target
+        pending = list(changes)
+        parts: list[StageSamples] = []
+        i = 0
+        while i < substeps:
+            t0 = i * h
+            while pending and pending[0][0] <= t0 + 1e-12 * T:  # at (or rounding-close to) a grid point
+                self._set(pending.pop(0)[1], True, T)
+            inside = [c for c in pending if c[0] < t0 + h - 1e-12 * T]
+            if not inside:  # no change before the next grid point: run to it (or to the step holding the next one)
+                nxt = substeps if not pending else min(substeps, int((pending[0][0] + 1e-12 * T) // h))
+                n = max(1, nxt - i)
+                parts.append(self._steps(h, n))
+                i += n
+                continue
+            t = t0
+            for off, u in inside:  # split the step at each change inside it; keep its end sample only
+                if off > t:
+                    self._steps(off - t, 1)
+                self._set(u, True, T)
+                pending.pop(0)
+                t = off
+            parts.append(self._steps(t0 + h - t, 1))
+            i += 1
+        return _concat(parts)
+
+
+def _concat(parts: list[StageSamples]) -> StageSamples:
+    """One :class:`StageSamples` of successive ones (their last state the last's)."""
+    if len(parts) == 1:
+        return parts[0]
+    cat = {f: np.concatenate([getattr(p, f) for p in parts]) for f in
+           ("t_s", "x_true", "x_enc", "v", "following_error", "current", "saturated")}
+    return StageSamples(**cat, last=parts[-1].last)

@@ -10,7 +10,12 @@ Loop timing (:mod:`microservo.analysis.models` models exactly this): at frame k,
 3. the controller computes u(k) = -K (x(k) - x_D(k+1)) (eq. 17) from the
    deadbanded error, with the Jacobian at the measured features (eqs. 13-14);
 4. the command applied to the FMU's velocity inputs over [kT, (k+1)T] is
-   u(k - d), d = ``controller.latency_frames`` (0 is eq. 15's own timing);
+   u(k - d), d = ``controller.latency_frames`` (0 is eq. 15's own timing); with the
+   rig's delays of ``[timing]`` the command u(k) takes effect instead at
+   ``kT + d T + readout_s + compute_s + j_k`` (``j_k`` the jitter, drawn per frame from
+   its own seeded stream, :func:`jitter_draws`), inside a period: the communication step
+   holding that instant is split there (:meth:`StageDrive.step_frame_timed`) and the
+   stage's PID sees the new command at its next tick;
 5. the FMU advances one period T (its PID ticks at its own rate inside), in
    ``run.stage_samples_per_frame`` communication steps so the stage-rate series is
    recorded (the FMU's trajectory does not depend on the communication step).
@@ -56,6 +61,21 @@ def exposure_motion(camera, rec: Recorder, samples_per_frame: int, offset) -> np
     poses = np.array(rec.st_true[-(samples_per_frame + 1):], dtype=float)
     poses[:, :2] += offset
     return camera.exposure_motion(t, poses, t[-1])
+
+
+def jitter_draws(timing, n: int, seed: int) -> np.ndarray:
+    """The per-frame extra delays (s) of ``timing`` (a :class:`~microservo.cosim.scenario.TimingSection`) for
+    ``n`` frames: uniform in [0, jitter_s], or jitter_s with probability late_probability (``'late'``), from
+    ``numpy.random.default_rng([seed, 0x7173])`` (a stream of its own: the other draws of a run stay the same)."""
+    rng = np.random.default_rng([int(seed), 0x7173])
+    if timing.jitter_distribution == "late":
+        return np.where(rng.random(n) < timing.late_probability, timing.jitter_s, 0.0)
+    return rng.uniform(0.0, 1.0, n) * timing.jitter_s
+
+
+def timed(timing) -> bool:
+    """Whether ``timing`` moves commands inside the period (any of readout, compute, jitter > 0)."""
+    return bool(timing.readout_s > 0 or timing.compute_s > 0 or timing.jitter_s > 0)
 
 
 def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float, float, float, float]:
@@ -157,6 +177,12 @@ class Master:
         K0 = law.gain(J0) if constant_J else None
 
         queue: deque = deque([np.zeros(len(dofs))] * c.latency_frames)
+        fractional = timed(sc.timing)
+        if fractional:  # the rig's delays: each command's instant of effect, in stage time
+            delays = c.latency_frames * T + sc.timing.readout_s + sc.timing.compute_s + jitter_draws(
+                sc.timing, n_frames, sc.run.seed)
+            pending: list = []  # (t_effect_s, u) in time order
+            u_now = np.zeros(len(dofs))
         rec = Recorder(len(x0))
         rec.stage_state(state)
         status, message = "ok", ""
@@ -201,9 +227,14 @@ class Master:
                     else:
                         J = jacobian(x, np.array(state.x_enc, dtype=float))
                         u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
-                    queue.append(u)
-                    u_apply = queue.popleft()
-                    predicted = x + T * (J @ u_apply).reshape(-1, 2)
+                    if fractional:
+                        pending.append((t_k + delays[k], u))
+                        changes, u_apply, moved = _period_changes(pending, u_now, t_k, T)
+                        predicted = x + (J @ moved).reshape(-1, 2)
+                    else:
+                        queue.append(u)
+                        u_apply = queue.popleft()
+                        predicted = x + T * (J @ u_apply).reshape(-1, 2)
                 t3 = time.perf_counter()
                 rec.costs(render=t1 - t0, track=t2 - t1, control=t3 - t2)
                 rec.frame(t_k, x, err, res.residuals, res.lost, u_apply)
@@ -212,8 +243,16 @@ class Master:
             if focus is not None:
                 focus.frame(t_k, None if stopped else frame, None if stopped else x, state)
             t0 = time.perf_counter()
-            samples = self.drive.step_frame(T, substeps, u_apply,
-                                            None if focus is None else focus.x_target[AXIS_INDEX["z"]])
+            z_target = None if focus is None else focus.x_target[AXIS_INDEX["z"]]
+            if not fractional:
+                samples = self.drive.step_frame(T, substeps, u_apply, z_target)
+            elif stopped:  # stop at once: nothing pending reaches the stage
+                pending.clear()
+                u_now = np.zeros(len(dofs))
+                samples = self.drive.step_frame_timed(T, substeps, u_now, (), z_target)
+            else:
+                samples = self.drive.step_frame_timed(T, substeps, u_now, changes, z_target)
+                u_now = u_apply
             state = samples.last
             rec.stage_samples(samples)
             rec.costs(fmu=time.perf_counter() - t0)
@@ -232,6 +271,24 @@ class Master:
         return Run(sc, status, message, rec.vision_series(true_px), rec.stage_series(), x_d, step_vec, offset,
                    part_pts, o, timings, focus=None if focus is None else focus.series(),
                    notes=tuple(getattr(self.stage, "notes", ())))
+
+
+def _period_changes(pending: list, u_now, t_k: float, T: float):
+    """The commands of ``pending`` (``(t_effect_s, u)``, popped) taking effect in ``[t_k, t_k + T)``.
+
+    Returns ``(changes, u_end, moved)``: the ``(offset_s, u)`` of :meth:`StageDrive.step_frame_timed`, the
+    command in effect at the period's end and the commanded displacement over the period (``int u dt``, m).
+    """
+    changes = []
+    while pending and pending[0][0] < t_k + T * (1.0 - 1e-12):
+        t_eff, u = pending.pop(0)
+        changes.append((max(0.0, t_eff - t_k), u))
+    moved, t, u_cur = np.zeros(len(u_now)), 0.0, u_now
+    for off, u in changes:
+        moved += u_cur * (off - t)
+        t, u_cur = off, u
+    moved += u_cur * (T - t)
+    return changes, u_cur, moved
 
 
 def run_scenario(scenario: Scenario, progress: bool = False, *, stage: Stage | None = None,
