@@ -113,6 +113,17 @@ class DesignInputs:
         ``(dofs, A)``: the calibrated map the controller uses (``controller.jacobian =
         "calibrated"``, A in px/m); None: the controller uses the optics' model without the
         camera's mounting (``"model"``).
+    map_error : array (2, 2) or None
+        The error of the controller's map (``controller.map_*``,
+        :func:`microservo.cosim.components.map_error_matrix`): the controller's Jacobian is
+        ``(I_M kron E) J_map``; None is no error.
+    delay_s : float
+        The rig's delay beyond ``latency_frames``, s: the exposure's midpoint (half of
+        ``camera.exposure_s``), readout and computation (``[timing]``); a fractional frame.
+    jitter_s, jitter_distribution, late_probability
+        The per-frame extra delay of ``[timing]``: at most ``jitter_s`` (s), drawn as
+        ``microservo.cosim.loop.master.jitter_draws`` draws it. :func:`figures` analyses the
+        worst case, ``delay_s + jitter_s``.
     """
 
     objective: str = "100X"
@@ -130,6 +141,11 @@ class DesignInputs:
     scenario: object = None
     optics: object = None
     calibration: object = None
+    map_error: object = None
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    jitter_distribution: str = "uniform"
+    late_probability: float = 0.5
 
     def replace(self, **changes) -> "DesignInputs":
         return dataclasses.replace(self, **changes)
@@ -172,7 +188,18 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
         dofs=tuple(c.dofs), T_s=1.0 / float(scenario.run.frame_rate_hz), stage_dynamics=stage_dynamics,
         step_px=float(scenario.step.px) or 50.0, stage_params=dict(components.stage_params(scenario)),
         stage_model=stage_model, scenario=scenario, optics=own, calibration=cal,
+        **timing_of(scenario),
     )
+
+
+def timing_of(scenario) -> dict:
+    """The map error and the rig's delays of a scenario as :class:`DesignInputs` fields (module docstring)."""
+    E = components.scenario_map_error(scenario)
+    tm = scenario.timing
+    return {"map_error": None if np.array_equal(E, np.eye(2)) else E,
+            "delay_s": float(scenario.camera.exposure_s) / 2.0 + float(tm.readout_s) + float(tm.compute_s),
+            "jitter_s": float(tm.jitter_s), "jitter_distribution": tm.jitter_distribution,
+            "late_probability": float(tm.late_probability)}
 
 
 def _optics(name: str):
@@ -230,6 +257,8 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
         J_c = calibrated_jacobian(design.calibration[1], design.calibration[0], len(points), design.dofs)
     else:
         J_c = np.asarray(stage_jacobian(points, opt.without_mount(), pose0, dofs=tuple(design.dofs)), dtype=float)
+    if design.map_error is not None:
+        J_c = components.apply_map_error(J_c, np.asarray(design.map_error, dtype=float))
     m2, n = J.shape
     q = TABLE1_Q.get(design.objective, CUSTOM_Q) if design.q is None else design.q
     Q = _weight(q, m2, "Q", "1/px^2")
@@ -438,14 +467,19 @@ def figures(design: DesignInputs, stage=None) -> dict:
     stage = stage_for(design) if stage is None else stage
     T = design.T_s
     d = int(design.latency_frames)
+    rig_delay_s = float(design.delay_s) + float(design.jitter_s)  # the worst case of the jitter
+    if rig_delay_s > 0:
+        stage, d = delayed_stage(design, stage, d * T + rig_delay_s)
     sys = models.servo_loop(mats.J, mats.K, T, stage, d)
     poles, damp = damping(sys)
     rho = float(np.max(np.abs(poles), initial=0.0))
     stable = rho < 1.0
     info = step_figures(sys, mats.J, T) if stable else None
-    margins = {}
+    margins, disks = {}, {}
     for i, name in enumerate(design.dofs):
-        margins[name] = models.margins(models.axis_loop(mats.J, mats.K, T, i, stage, d))
+        loop = models.axis_loop(mats.J, mats.K, T, i, stage, d)
+        margins[name] = models.margins(loop)
+        disks[name] = models.disk_margin(loop) if stable else (0.0, 0.0, 0.0)
     gm_min = min(gm for gm, _ in margins.values())
     pm_min = min(pm for _, pm in margins.values())
     zetas = [z for _, z in damp if z is not None]
@@ -470,11 +504,68 @@ def figures(design: DesignInputs, stage=None) -> dict:
         "overshoot_pct": None if info is None else info["overshoot_pct"],
         "gain_margin_db": _finite_or_none(gm_min),
         "phase_margin_deg": _finite_or_none(pm_min),
-        "margins_per_axis": {k: {"gain_margin_db": _finite_or_none(gm), "phase_margin_deg": _finite_or_none(pm)}
+        "margins_per_axis": {k: {"gain_margin_db": _finite_or_none(gm), "phase_margin_deg": _finite_or_none(pm),
+                                 "disk_margin": _finite_or_none(disks[k][0]),
+                                 "disk_gain_margin_db": _finite_or_none(disks[k][1]),
+                                 "disk_phase_margin_deg": _finite_or_none(disks[k][2])}
                              for k, (gm, pm) in margins.items()},
+        "disk_margin": _finite_or_none(min(v[0] for v in disks.values())),
+        "map_error": None if design.map_error is None else np.asarray(design.map_error, dtype=float).tolist(),
+        "rig_delay_s": rig_delay_s,
+        "delay_frames": int(design.latency_frames) + rig_delay_s / T,
         "max_stable_latency_frames": models.max_stable_latency(mats.J, mats.K, T, stage, LATENCY_SEARCH_FRAMES),
         "ideal_poles": [[float(p.real), float(p.imag)] for p in ideal],
     }
+
+
+def delayed_stage(design: DesignInputs, stage, tau_s: float):
+    """The stage of a design with its command delayed by ``tau_s`` (s): ``(stage, whole_frames)``.
+
+    ``tau_s = (d + alpha) T``: ``d`` whole frames (returned, for :func:`models.servo_loop`'s shift
+    register) and the fraction ``alpha`` inside the stage model. The physical model: the modified
+    z-transform of its continuous PID loop with the hold starting ``alpha T`` (plus its PID tick)
+    late, exact for that model (:func:`microservo.analysis.stage_model.discrete_stage`). An identified
+    model or the ideal integrator: the held command split at ``alpha T``,
+    ``G(z) ((1 - alpha) + alpha z^-1)`` (:func:`models.split_hold`), exact for the integrator.
+    """
+    T = design.T_s
+    whole = int(math.floor(tau_s / T + 1e-9))
+    alpha = max(0.0, tau_s / T - whole)
+    if alpha < 1e-9:
+        return stage, whole
+    if isinstance(stage, StageModel) and stage.kind == "physical":
+        params = stage_model.fmu_parameters(design.stage_params)
+        ticks = stage_model.INPUT_DELAY_TICKS + alpha * T * params["pid_rate_hz"]
+        if ticks / params["pid_rate_hz"] >= T:  # the PID tick carries the hold into the next frame
+            whole, ticks = whole + 1, ticks - T * params["pid_rate_hz"]
+        systems = tuple(stage_model.discrete_stage(T, a, params, ticks) for a in stage.dofs)
+        return StageModel("physical", stage.dofs, systems), whole
+    base = [models.ideal_stage(T)] * len(design.dofs) if stage is None else list(stage)
+    systems = tuple(models.split_hold(g, alpha) for g in base)
+    if stage is None:
+        return StageModel("ideal", tuple(design.dofs), systems), whole
+    return StageModel(stage.kind, stage.dofs, systems, stage.identification), whole
+
+
+def map_reason(design: DesignInputs) -> str | None:
+    """Why the controller's map makes the loop unstable, in words, or None (it does not by itself).
+
+    The static loop gain ``T K J`` (n x n) has an eigenvalue with a negative real part when the
+    controller's map points against the true one along some direction: the command pushes the
+    error away there (positive feedback). ``det E < 0`` (a reflection) always gives one.
+    """
+    mats = design_matrices(design)
+    lam = np.linalg.eigvals(design.T_s * mats.K @ mats.J)
+    E = None if design.map_error is None else np.asarray(design.map_error, dtype=float)
+    if E is not None and np.linalg.det(E) < 0:
+        return (f"the controller's map is a reflection of the true one (controller.map_*: det E = "
+                f"{np.linalg.det(E):.3g} < 0): along the mirrored direction the command pushes the error away "
+                "(positive feedback)")
+    if np.any(lam.real < 0):
+        return (f"the controller's map points against the true one (loop gain eigenvalues "
+                f"{', '.join(f'{z.real:.3g}{z.imag:+.3g}j' for z in lam)}; a real part < 0 is positive feedback: "
+                "a sign error, or a rotation beyond 90 deg)")
+    return None
 
 
 def held_velocity_response(sys, T: float, v: float = 1e-3, on_frames: int = 10, frames: int = 30) -> np.ndarray:
@@ -548,8 +639,13 @@ def preflight(design, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     """
     if not isinstance(design, DesignInputs):
         design = design_from_scenario(design)
-    problems = problems_of(figures(design, stage), min_gain_margin_db, min_phase_margin_deg)
+    f = figures(design, stage)
+    problems = problems_of(f, min_gain_margin_db, min_phase_margin_deg)
     hint = mount_hint(design)
+    if not f["stable"]:
+        reason = map_reason(design)
+        if reason:
+            problems = problems + [reason]
     return problems + [hint] if problems and hint else problems
 
 
@@ -576,6 +672,10 @@ def problems_of(f: dict, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     q = f["q_per_px2"] if not isinstance(f["q_per_px2"], list) else "(matrix)"
     label = (f"{f['objective']} with controller.q = {q}, controller.l = {f['l']} ({f['l_space']} units), "
              f"controller.latency_frames = {f['latency_frames']}")
+    if f.get("rig_delay_s"):
+        label += f" and {f['rig_delay_s'] * 1e3:.4g} ms of rig delay (camera.exposure_s / 2 + [timing], jitter worst case)"
+    if f.get("map_error") is not None:
+        label += f", the controller's map error E = {np.round(f['map_error'], 4).tolist()} (controller.map_*)"
     if f.get("stage_params"):
         label += ", " + ", ".join(f"stage.params.{k} = {v!r}" for k, v in sorted(f["stage_params"].items()))
     if not f["stable"]:

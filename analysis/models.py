@@ -215,3 +215,39 @@ def margins(loop: control.LTI) -> tuple[float, float]:
             gm = gm_n
     gm_db = 20.0 * math.log10(gm) if gm != math.inf else math.inf
     return gm_db, pm
+
+
+def split_hold(stage: control.LTI, alpha: float) -> control.StateSpace:
+    """A discrete stage whose held command starts ``alpha`` of a period late: ``G(z) ((1 - alpha) + alpha z^-1)``.
+
+    Over each period the stage gets the previous command for ``alpha T`` and the new one for the
+    rest; for the ideal integrator ``T/(z-1)`` the position at the frame times is exactly this
+    (the period's displacement ``T ((1 - alpha) u(k) + alpha u(k-1))``); for a stage with its own
+    dynamics it is the first-order (in ``alpha T`` against its time constants) model. ``0 <= alpha < 1``.
+    """
+    if not 0.0 <= alpha < 1.0:
+        raise InputError(f"alpha = {alpha!r}: the fraction of a period must be in [0, 1)")
+    T = stage.dt
+    mix = control.ss([[0.0]], [[1.0]], [[alpha]], [[1.0 - alpha]], dt=T)  # (1 - alpha) + alpha z^-1
+    return control.series(mix, control.ss(stage))
+
+
+def disk_margin(loop: control.LTI) -> tuple[float, float, float]:
+    """Symmetric disk margin of a discrete SISO loop ``L(z)`` (negative feedback): ``(alpha, gain dB, phase deg)``.
+
+    ``control.disk_margins(L, w, skew=0)`` (the balanced sensitivity ``(S - T)/2``, Blight, Dailey &
+    Gangsaas; Seiler, Packard & Gahinet) on the grid of :func:`margins`: ``alpha`` the largest
+    disk of simultaneous gain and phase variation ``(1 + alpha/2 delta)/(1 - alpha/2 delta)``,
+    ``|delta| < 1``, the loop tolerates; the gain (dB, the disk's upper gain) and phase (deg) margins
+    that disk implies. ``inf`` for no loop at all. Call it for a stable closed loop only (the disk
+    margin assumes the nominal loop stable).
+    """
+    if isinstance(loop, control.StateSpace) and loop.nstates == 0 and not np.any(loop.D):
+        return math.inf, math.inf, math.inf
+    nyquist = math.pi / loop.dt
+    w = np.logspace(math.log10(MARGIN_GRID_LOW_RAD_S), math.log10(nyquist), MARGIN_GRID_POINTS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        dm, dgm, dpm = control.disk_margins(control.ss(loop), w, skew=0.0)
+    dgm = float(dgm)
+    return float(dm), (20.0 * math.log10(dgm) if math.isfinite(dgm) and dgm > 0 else math.inf), float(dpm)

@@ -1,0 +1,475 @@
+"""Robustness of the visual-servo loop (eqs. 15, 17): the controller's map error, the rig's delay and jitter.
+
+Calibration error
+-----------------
+The controller's Jacobian is its map (model or calibrated) through a 2x2 error ``E`` on each
+feature's image motion, ``J_ctrl = (I_M kron E) J_map``
+(:func:`microservo.cosim.components.map_error_matrix`: ``E = F R(theta) diag(s_x, s_y)``). The gain
+``K`` of eq. 17 is built from ``J_ctrl``, the plant is the true ``J``: for one feature in pure
+translation with the image-space weight the static loop gain is ``T K J = g E^-1`` (``g = T^2 q /
+(T^2 q + l)``), so a rotation turns the loop's eigenvalues by ``theta`` and a scale divides them by
+``s``; ``E`` with ``det E < 0`` (a reflection) or a negative scale on both axes (the sign error)
+gives an eigenvalue with a negative real part: positive feedback. Errors here compose with the
+design's own (``map_error``): the tested error is ``E_test E_design``.
+
+Latency
+-------
+The rig's delay ``tau = d T + e/2 + readout + compute (+ jitter)`` (``e`` the exposure; its
+midpoint is where the image samples a motion linear over the exposure) is ``(d + alpha) T``:
+:func:`microservo.analysis.design.delayed_stage` (the modified z-transform of the physical stage
+model; the split hold ``G(z)((1 - alpha) + alpha z^-1)`` for an identified stage, exact for the
+ideal integrator). Jitter: the worst case is the largest delay of its range (the LTI loop at
+``delay_s + jitter_s``, what :func:`microservo.analysis.design.figures` analyses), and
+:func:`jitter_monte_carlo` simulates the time-varying loop with seeded per-frame delays drawn as
+the master draws them (:func:`microservo.cosim.loop.master.jitter_draws`): each frame's command
+held from its own instant, propagated exactly through the continuous physical model (matrix
+exponentials of each piece) or by the split hold of a discrete one.
+
+Maps, margins and settling here use the closed-loop poles and a numpy simulation of the
+predicted step (the response of feature 1's x to a step on every feature's x, the 2 % band of
+``control.step_info``: the first frame after the last one outside the band).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import control
+import numpy as np
+from scipy.linalg import expm
+
+from microservo.analysis import design as dz
+from microservo.analysis import models, stage_model
+from microservo.cosim import components
+from microservo.errors import InputError
+
+#: Default map grids: uniform scale error (log-spaced) and rotation error (deg).
+MAP_SCALES = tuple(np.round(np.geomspace(0.25, 4.0, 25), 4))
+MAP_ROTATIONS_DEG = tuple(float(v) for v in np.linspace(-90.0, 90.0, 25))
+#: Extra delays (frames) at which the maps are drawn: none, half a frame, one frame.
+MAP_EXTRA_DELAYS = (0.0, 0.5, 1.0)
+#: Bisection steps of the margins (scale: a factor 2^-30; rotation: 180 / 2^30 deg).
+BISECT_STEPS = 30
+#: Scale error searched for the margins: 1/MAP_ERROR_MAX .. MAP_ERROR_MAX (the scenario's bound).
+SCALE_LIMIT = 100.0
+#: Delay scan of :func:`max_stable_delay_s`: steps per frame and frames at most.
+DELAY_SCAN_PER_FRAME = 10
+DELAY_SCAN_FRAMES = 30
+#: Monte-Carlo jitter runs and their seed.
+MC_SAMPLES = 200
+MC_SEED = 1
+
+
+def with_error(design: dz.DesignInputs, E) -> dz.DesignInputs:
+    """``design`` with the map error ``E`` composed on its own: ``E @ design.map_error``."""
+    E = np.asarray(E, dtype=float)
+    own = np.eye(2) if design.map_error is None else np.asarray(design.map_error, dtype=float)
+    return design.replace(map_error=E @ own)
+
+
+def error_matrix(scale: float = 1.0, rotation_deg: float = 0.0, flip: str = "none") -> np.ndarray:
+    """A uniform scale, rotation and flip as :func:`microservo.cosim.components.map_error_matrix`."""
+    return components.map_error_matrix((scale, scale), math.radians(rotation_deg), flip)
+
+
+@dataclass(frozen=True)
+class Loop:
+    """One design's loop parts computed once: the stage with the design's delay and whole frames,
+    the true J, the step input and the period (a map then only rebuilds K)."""
+
+    design: dz.DesignInputs
+    stage: object
+    frames: int
+    J: np.ndarray
+
+    @classmethod
+    def of(cls, design: dz.DesignInputs, stage=None, extra_delay_s: float = 0.0) -> "Loop":
+        stage = dz.stage_for(design) if stage is None else stage
+        T = design.T_s
+        tau = design.latency_frames * T + design.delay_s + design.jitter_s + extra_delay_s
+        st, d = dz.delayed_stage(design, stage, tau) if tau > 0 else (stage, 0)
+        return cls(design, st, d, dz.design_matrices(design).J)
+
+    def system(self, E=None) -> control.StateSpace:
+        """The closed loop with the map error ``E`` (None: the design's own) composed on the design's."""
+        des = self.design if E is None else with_error(self.design, E)
+        K = dz.design_matrices(des).K
+        return models.servo_loop(self.J, K, self.design.T_s, self.stage, self.frames)
+
+    def radius(self, E=None) -> float:
+        """Spectral radius of :meth:`system`."""
+        return float(np.max(np.abs(self.system(E).poles()), initial=0.0))
+
+    def settling_s(self, E=None, horizon: int = dz.STEP_HORIZON_FRAMES) -> float | None:
+        """Predicted settling time (s) of :meth:`system`'s step (module docstring); None if unstable or unsettled."""
+        sys = self.system(E)
+        if np.max(np.abs(sys.poles()), initial=0.0) >= 1.0:
+            return None
+        return step_settling(sys, self.J, self.design.T_s, horizon)[0]
+
+
+def step_settling(sys: control.StateSpace, J: np.ndarray, T: float, horizon: int = dz.STEP_HORIZON_FRAMES,
+                  band: float = dz.SETTLING_BAND) -> tuple[float | None, float]:
+    """``(settling_s, overshoot_pct)`` of the unit step of :func:`microservo.analysis.design.step_input`,
+    simulated with numpy (feature 1's x; the 2 % band of ``control.step_info``)."""
+    r = dz.step_input(J)
+    A, B, C, D = sys.A, sys.B @ r, sys.C[0], float(sys.D[0] @ r)
+    x = np.zeros(A.shape[0])
+    y = np.empty(horizon + 1)
+    for k in range(horizon + 1):
+        y[k] = C @ x + D
+        x = A @ x + B
+    return settling_of(y, T, band)
+
+
+def settling_of(y: np.ndarray, T: float, band: float = dz.SETTLING_BAND, final: float = 1.0
+                ) -> tuple[float | None, float]:
+    """Settling time (s; None when the last 10 samples are not all in the band) and overshoot (%) of a
+    response ``y`` at the frame times ``k T`` to a step of ``final``."""
+    out = np.nonzero(np.abs(y / final - 1.0) >= band)[0]
+    if out.size and out[-1] >= len(y) - 10:
+        ts = None
+    else:
+        ts = 0.0 if out.size == 0 else float((out[-1] + 1) * T)
+    over = max(0.0, (float(np.max(y)) - final) / abs(final) * 100.0)
+    return ts, (over if over > 1e-9 else 0.0)
+
+
+def _bisect(stable_at, lo: float, hi: float, steps: int = BISECT_STEPS) -> float:
+    """The boundary between ``lo`` (stable) and ``hi`` (unstable) of a one-parameter family."""
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stable_at(mid) else (lo, mid)
+    return lo
+
+
+def robust_margins(design: dz.DesignInputs, stage=None) -> dict:
+    """The map error and delay a design tolerates (stability), with its delay as designed.
+
+    ``max_rotation_deg``: every rotation error in ``[-that, that]`` is stable (scale 1);
+    ``scale_min``/``scale_max``: the uniform scale errors between are stable (no rotation; None
+    beyond ``SCALE_LIMIT``: stable at every scale the scenario allows); ``max_extra_delay_s``: the
+    largest delay on top of the design's own for which the loop is stable (:func:`max_stable_delay_s`);
+    ``flips``: each mirror's spectral radius and reason. A design unstable as it stands has all None.
+    """
+    loop = Loop.of(design, stage)
+    nominal = loop.radius(np.eye(2))
+    out = {"nominal_spectral_radius": nominal, "stable": nominal < 1.0}
+    if nominal >= 1.0:
+        out.update({"max_rotation_deg": None, "scale_min": None, "scale_max": None, "max_extra_delay_s": None,
+                    "max_extra_delay_frames": None})
+    else:
+        def rot_ok(sign):
+            return lambda a: loop.radius(error_matrix(1.0, sign * a)) < 1.0
+        rot = [180.0 if rot_ok(s)(180.0) else _bisect(rot_ok(s), 0.0, 180.0) for s in (1.0, -1.0)]
+
+        def scale_ok(log_s):
+            return loop.radius(error_matrix(math.exp(log_s))) < 1.0
+        lim = math.log(SCALE_LIMIT)
+        lo = None if scale_ok(-lim) else math.exp(_bisect(scale_ok, 0.0, -lim))
+        hi = None if scale_ok(lim) else math.exp(_bisect(scale_ok, 0.0, lim))
+        extra = max_stable_delay_s(design, stage)
+        out.update({"max_rotation_deg": min(rot), "scale_min": lo, "scale_max": hi, "max_extra_delay_s": extra,
+                    "max_extra_delay_frames": None if extra is None else extra / design.T_s})
+    flips = {}
+    for flip in ("horizontal", "vertical"):
+        des = with_error(design, error_matrix(1.0, 0.0, flip))
+        rho = Loop.of(des, loop_stage(design, stage)).radius()
+        flips[flip] = {"spectral_radius": rho, "stable": rho < 1.0,
+                       "reason": None if rho < 1.0 else dz.map_reason(des)}
+    out["flips"] = flips
+    return out
+
+
+def loop_stage(design, stage):
+    """The undelayed stage of a design (``stage`` itself when given)."""
+    return dz.stage_for(design) if stage is None else stage
+
+
+def max_stable_delay_s(design: dz.DesignInputs, stage=None, limit_frames: int = DELAY_SCAN_FRAMES) -> float | None:
+    """The largest extra delay (s) on top of the design's own such that every delay up to it is stable.
+
+    Scanned in steps of ``T / DELAY_SCAN_PER_FRAME`` up to the first unstable one, then bisected;
+    ``limit_frames * T`` when everything scanned is stable; None when the design is unstable as it is.
+    """
+    stage = loop_stage(design, stage)
+    T = design.T_s
+
+    def ok(extra):
+        return Loop.of(design, stage, extra).radius() < 1.0
+
+    if not ok(0.0):
+        return None
+    step = T / DELAY_SCAN_PER_FRAME
+    prev = 0.0
+    for i in range(1, limit_frames * DELAY_SCAN_PER_FRAME + 1):
+        if not ok(i * step):
+            return _bisect(ok, prev, i * step, 20)
+        prev = i * step
+    return prev
+
+
+def calibration_map(design: dz.DesignInputs, stage=None, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG,
+                    extra_delay_frames: float = 0.0) -> dict:
+    """Stability and settling over (uniform scale error, rotation error), the design's delay plus
+    ``extra_delay_frames``: JSON-ready, rows = scales, columns = rotations (settling None where unstable
+    or unsettled); the nominal point is scale 1, rotation 0."""
+    loop = Loop.of(design, loop_stage(design, stage), extra_delay_frames * design.T_s)
+    rho = np.empty((len(scales), len(rotations_deg)))
+    settle = []
+    for i, s in enumerate(scales):
+        row = []
+        for j, a in enumerate(rotations_deg):
+            sys = loop.system(error_matrix(float(s), float(a)))
+            rho[i, j] = float(np.max(np.abs(sys.poles()), initial=0.0))
+            row.append(step_settling(sys, loop.J, design.T_s)[0] if rho[i, j] < 1.0 else None)
+        settle.append(row)
+    return {"objective": design.objective, "extra_delay_frames": float(extra_delay_frames),
+            "delay_frames": design.latency_frames + (design.delay_s + design.jitter_s) / design.T_s
+            + float(extra_delay_frames),
+            "scales": [float(s) for s in scales], "rotations_deg": [float(a) for a in rotations_deg],
+            "spectral_radius": rho.tolist(), "stable": (rho < 1.0).tolist(), "settling_time_s": settle}
+
+
+def latency_curve(design: dz.DesignInputs, stage=None, frames: float = 3.0, per_frame: int = 10) -> dict:
+    """Spectral radius and predicted settling as the extra delay grows from 0 to ``frames`` (fractional frames)."""
+    stage = loop_stage(design, stage)
+    delays = np.linspace(0.0, frames, int(round(frames * per_frame)) + 1)
+    rho, settle = [], []
+    for x in delays:
+        loop = Loop.of(design, stage, float(x) * design.T_s)
+        sys = loop.system()
+        r = float(np.max(np.abs(sys.poles()), initial=0.0))
+        rho.append(r)
+        settle.append(step_settling(sys, loop.J, design.T_s)[0] if r < 1.0 else None)
+    return {"objective": design.objective, "extra_delay_frames": delays.tolist(), "spectral_radius": rho,
+            "settling_time_s": settle}
+
+
+# --- jitter: the time-varying loop ------------------------------------------------------------------------
+
+class _AxisPropagator:
+    """One axis's stage over a period with its command changing inside it (module docstring)."""
+
+    def __init__(self, design: dz.DesignInputs, stage, axis: int):
+        T = design.T_s
+        self.T = T
+        self.physical = isinstance(stage, dz.StageModel) and stage.kind == "physical"
+        if self.physical:
+            params = stage_model.fmu_parameters(design.stage_params)
+            c = stage_model.continuous_stage(params, stage.dofs[axis])
+            self.A, self.B, self.C = c.A, c.B[:, 0], c.C[0]
+            self.tick = stage_model.INPUT_DELAY_TICKS / params["pid_rate_hz"]
+            self._cache: dict = {}
+        else:
+            g = models.ideal_stage(T) if stage is None else control.ss(stage[axis])
+            self.A, self.B, self.C, self.D = g.A, g.B[:, 0], g.C[0], float(g.D[0, 0])
+            self.tick = 0.0
+
+    def start(self) -> np.ndarray:
+        return np.zeros(self.A.shape[0])
+
+    def _phi(self, h: float):
+        key = round(h, 12)
+        if key not in self._cache:
+            n = self.A.shape[0]
+            M = np.zeros((n + 1, n + 1))
+            M[:n, :n], M[:n, n] = self.A * h, self.B * h
+            E = expm(M)
+            self._cache[key] = (E[:n, :n], E[:n, n])
+        return self._cache[key]
+
+    def period(self, x: np.ndarray, pieces) -> np.ndarray:
+        """Advance over one period: ``pieces`` = [(duration_s, u), ...] summing to T."""
+        if self.physical:
+            for h, u in pieces:
+                if h > 0:
+                    Phi, Gam = self._phi(h)
+                    x = Phi @ x + Gam * u
+            return x
+        u_eff = sum(h * u for h, u in pieces) / self.T
+        return self.A @ x + self.B * u_eff
+
+    def output(self, x: np.ndarray, u_now: float) -> float:
+        return float(self.C @ x) + (0.0 if self.physical else self.D * u_now)
+
+
+def simulate_delays(design: dz.DesignInputs, stage, delays_s, horizon: int = dz.STEP_HORIZON_FRAMES,
+                    step_px: float = 1.0) -> np.ndarray:
+    """Feature 1's x (px) at the frame times of the step response with the command of frame k taking
+    effect ``delays_s[k]`` after the frame (s, including whole frames), the loop of :func:`models.servo_loop`
+    otherwise (no deadband, no limits); :func:`simulate_step` with the step along x."""
+    return simulate_step(design, stage, delays_s, horizon, (step_px, 0.0))["x_px"]
+
+
+def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_vec_px) -> dict:
+    """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
+
+    Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
+    ``|x - x_D|`` per frame) and ``prediction_error_px``: per frame, how far the tracker's prediction
+    (the master's: the last position plus the controller's map of the commanded displacement,
+    ``J_ctrl int u dt``) is from where the features are a frame later (the largest over the features).
+    """
+    mats = dz.design_matrices(design)
+    J, K, T, Jc = mats.J, mats.K, design.T_s, mats.J_ctrl
+    n = J.shape[1]
+    axes = [_AxisPropagator(design, stage, i) for i in range(n)]
+    xs = [a.start() for a in axes]
+    r = np.tile(np.asarray(step_vec_px, dtype=float), J.shape[0] // 2)
+    u_now = np.zeros(n)
+    pending: list = []
+    y, err, pred = np.empty(horizon + 1), np.empty(horizon + 1), np.zeros(horizon + 1)
+    tick = axes[0].tick
+    predicted = None
+    for k in range(horizon + 1):
+        p = np.array([a.output(x, u_now[i]) for i, (a, x) in enumerate(zip(axes, xs))])
+        feat = J @ p
+        if not np.all(np.isfinite(feat)) or np.max(np.abs(feat)) > 1e9:
+            y[k:], err[k:], pred[k:] = np.inf, np.inf, np.inf
+            break
+        y[k] = feat[0]
+        e = (feat - r).reshape(-1, 2)
+        err[k] = float(np.max(np.hypot(e[:, 0], e[:, 1])))
+        if predicted is not None:
+            miss = (feat - predicted).reshape(-1, 2)
+            pred[k] = float(np.max(np.hypot(miss[:, 0], miss[:, 1])))
+        u = -K @ (feat - r)
+        pending.append((k * T + float(delays_s[k]) + tick, u))
+        t0 = k * T
+        pieces, t, cur = [], 0.0, u_now
+        while pending and pending[0][0] < t0 + T * (1.0 - 1e-12):
+            te, un = pending.pop(0)
+            off = max(0.0, te - t0)
+            pieces.append((off - t, cur))
+            t, cur = off, un
+        pieces.append((T - t, cur))
+        moved = sum(h * uu for h, uu in pieces)  # the commanded displacement over the period (ticks aside)
+        predicted = feat + Jc @ moved
+        for i, a in enumerate(axes):
+            xs[i] = a.period(xs[i], [(h, uu[i]) for h, uu in pieces])
+        u_now = cur
+    return {"x_px": y, "error_px": err, "prediction_error_px": pred}
+
+
+def predicted_status(design: dz.DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
+                     diverge_px: float = 200.0, frames: int = 60) -> dict:
+    """What the linear model predicts a run of ``frames`` frames ends as: "ok", "diverged" or "lost".
+
+    Unstable loops diverge (or lose the features first: the tracker's prediction misses by more than
+    ``search_radius_px``, which is what a run reports when it comes first); a stable loop whose
+    tracker prediction misses by more than the search radius on the step loses the features
+    (:func:`simulate_step`, the design's delay without jitter); otherwise "ok" with the predicted settling.
+    """
+    stage = loop_stage(design, stage)
+    loop = Loop.of(design, stage)
+    rho = loop.radius()
+    T = design.T_s
+    delays = np.full(frames + 1, design.latency_frames * T + design.delay_s + design.jitter_s)
+    sim = simulate_step(design, stage, delays, frames, step_vec_px)
+    miss = float(np.max(sim["prediction_error_px"]))
+    k_lost = np.nonzero(sim["prediction_error_px"] > search_radius_px)[0]
+    k_div = np.nonzero(sim["error_px"] > diverge_px)[0]
+    if rho >= 1.0:
+        status = "lost" if k_lost.size and (not k_div.size or k_lost[0] <= k_div[0]) else "diverged"
+    else:
+        status = "lost" if k_lost.size else "ok"
+    return {"status": status, "spectral_radius": rho, "max_prediction_error_px": miss,
+            "settling_time_s": loop.settling_s() if rho < 1.0 else None}
+
+
+def jitter_monte_carlo(design: dz.DesignInputs, stage=None, samples: int = MC_SAMPLES, seed: int = MC_SEED,
+                       horizon: int = dz.STEP_HORIZON_FRAMES) -> dict:
+    """Settling percentiles of the step under the design's jitter, ``samples`` seeded draws.
+
+    Run ``i`` draws its delays as the master draws those of a run with seed ``seed + i``
+    (:func:`microservo.cosim.loop.master.jitter_draws`), so a co-simulation with that seed meets the
+    same delays. Returns the settling times (s, None = unsettled or diverged), their 50/95th
+    percentiles and maximum over the runs that settle, the fraction that settle, and the worst case
+    (the LTI loop at the largest delay).
+    """
+    from microservo.cosim.loop.master import jitter_draws  # the master's own draws
+
+    if samples < 1:
+        raise InputError(f"samples = {samples!r}: must be >= 1")
+    stage = loop_stage(design, stage)
+    timing = _timing(design)
+    T = design.T_s
+    base = design.latency_frames * T + design.delay_s
+    settle = []
+    for i in range(samples):
+        delays = base + jitter_draws(timing, horizon + 1, seed + i)
+        y = simulate_delays(design, stage, delays, horizon)
+        ok = bool(np.all(np.isfinite(y)) and np.max(np.abs(y)) < 1e6)
+        settle.append(settling_of(y, T)[0] if ok else None)
+    done = np.array([s for s in settle if s is not None])
+    worst = Loop.of(design, stage)
+    return {"objective": design.objective, "samples": samples, "seeds": [seed, seed + samples - 1],
+            "jitter_s": design.jitter_s, "distribution": design.jitter_distribution,
+            "delay_s": design.delay_s, "settling_time_s": settle,
+            "settled_fraction": float(len(done) / samples),
+            "p50_s": float(np.percentile(done, 50)) if len(done) else None,
+            "p95_s": float(np.percentile(done, 95)) if len(done) else None,
+            "max_s": float(done.max()) if len(done) else None,
+            "worst_case": {"delay_s": design.delay_s + design.jitter_s, "spectral_radius": worst.radius(),
+                           "settling_time_s": worst.settling_s()},
+            "no_jitter": {"settling_time_s": Loop.of(design.replace(jitter_s=0.0), stage).settling_s()}}
+
+
+@dataclass(frozen=True)
+class _Timing:
+    jitter_s: float
+    jitter_distribution: str
+    late_probability: float
+
+
+def _timing(design: dz.DesignInputs) -> _Timing:
+    return _Timing(design.jitter_s, design.jitter_distribution, design.late_probability)
+
+
+def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_choice: str = "auto",
+               maps: bool = False, monte_carlo: int = 0) -> dict:
+    """Per objective: the robust margins (:func:`robust_margins`), the figures (disk margins included);
+    with ``maps`` the calibration maps at :data:`MAP_EXTRA_DELAYS` and the latency curve; with
+    ``monte_carlo`` > 0 and jitter in the scenario, :func:`jitter_monte_carlo` of that many runs."""
+    out = {}
+    stage = None
+    for name in objectives:
+        d = dz.design_from_scenario(scenario, name, stage_dynamics, stage_model_choice)
+        stage = dz.stage_for(d) if stage is None else stage
+        f = dz.figures(d, stage)
+        entry = {"figures": {k: f[k] for k in ("stable", "spectral_radius", "settling_time_s", "overshoot_pct",
+                                               "gain_margin_db", "phase_margin_deg", "disk_margin",
+                                               "margins_per_axis", "rig_delay_s", "delay_frames", "map_error")},
+                 "margins": robust_margins(d, stage)}
+        if maps:
+            entry["maps"] = [calibration_map(d, stage, extra_delay_frames=x) for x in MAP_EXTRA_DELAYS]
+            entry["latency"] = latency_curve(d, stage)
+        if monte_carlo and d.jitter_s > 0:
+            entry["jitter"] = jitter_monte_carlo(d, stage, monte_carlo)
+        out[name] = entry
+    return out
+
+
+MARGIN_HEADERS = ["objective", "stable", "GM dB", "PM deg", "disk α", "disk GM dB", "disk PM deg",
+                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip"]
+
+
+def margin_rows(rob: dict) -> list[list]:
+    """Rows of :data:`MARGIN_HEADERS` from :func:`robustness` (per axis the smallest disk margin)."""
+    rows = []
+    for name, e in rob.items():
+        f, m = e["figures"], e["margins"]
+        axis = min(f["margins_per_axis"].values(), key=lambda a: a["disk_margin"] if a["disk_margin"] is not None
+                   else math.inf)
+        ms = m.get("max_extra_delay_s")
+        flips = ", ".join(k for k, v in m["flips"].items() if not v["stable"]) or "stable"
+        rows.append([name, "yes" if f["stable"] else "NO", _r(f["gain_margin_db"]), _r(f["phase_margin_deg"]),
+                     _r(axis["disk_margin"], 3), _r(axis["disk_gain_margin_db"]), _r(axis["disk_phase_margin_deg"]),
+                     _r(m["max_rotation_deg"]), _r(m["scale_min"], 3), "none" if m["stable"] and m["scale_max"] is None
+                     else _r(m["scale_max"], 3), None if ms is None else round(ms * 1e3, 2),
+                     f"unstable ({flips})" if flips != "stable" else "stable"])
+    return rows
+
+
+def _r(v, digits: int = 2):
+    return None if v is None else round(float(v), digits)
