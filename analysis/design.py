@@ -471,6 +471,7 @@ def figures(design: DesignInputs, stage=None) -> dict:
     if rig_delay_s > 0:
         stage, d = delayed_stage(design, stage, d * T + rig_delay_s)
     sys = models.servo_loop(mats.J, mats.K, T, stage, d)
+    d_design = int(design.latency_frames)
     poles, damp = damping(sys)
     rho = float(np.max(np.abs(poles), initial=0.0))
     stable = rho < 1.0
@@ -491,7 +492,7 @@ def figures(design: DesignInputs, stage=None) -> dict:
         "l": np.asarray(design.l, dtype=float).tolist(),
         "l_space": design.l_space,
         "L_px2_s2_per_m2": mats.L.tolist(),
-        "latency_frames": d,
+        "latency_frames": d_design,
         "stage_model": stage_label(stage),
         "T_s": T,
         "poles": [[float(p.real), float(p.imag)] for p in poles],

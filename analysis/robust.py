@@ -465,7 +465,7 @@ def margin_rows(rob: dict) -> list[list]:
         flips = ", ".join(k for k, v in m["flips"].items() if not v["stable"]) or "stable"
         rows.append([name, "yes" if f["stable"] else "NO", _r(f["gain_margin_db"]), _r(f["phase_margin_deg"]),
                      _r(axis["disk_margin"], 3), _r(axis["disk_gain_margin_db"]), _r(axis["disk_phase_margin_deg"]),
-                     _r(m["max_rotation_deg"]), _r(m["scale_min"], 3), "none" if m["stable"] and m["scale_max"] is None
+                     _r(m["max_rotation_deg"]), _r(m["scale_min"], 3), "inf" if m["stable"] and m["scale_max"] is None
                      else _r(m["scale_max"], 3), None if ms is None else round(ms * 1e3, 2),
                      f"unstable ({flips})" if flips != "stable" else "stable"])
     return rows

@@ -4,7 +4,9 @@ Writes DIR/analysis.json (per objective: poles, stable, damping, settling_time_s
 overshoot_pct, gain_margin_db, phase_margin_deg, max_stable_latency_frames, ...),
 DIR/pole_map.png (closed-loop poles as Q sweeps ``--q-range``, unit circle drawn),
 DIR/step_response.png (predicted steps), with an identified stage model DIR/stage_fit.png
-(measured vs simulated validation response per axis), and a table on stdout. Exit 0 when
+(measured vs simulated validation response per axis), DIR/robust.json (per objective the disk
+margins and the robust margins: the largest rotation error, the scale range and the extra delay
+the design tolerates, each flip's verdict), and the tables on stdout. Exit 0 when
 every design is stable, 1 when one is not (flagged in the table and the JSON).
 """
 from __future__ import annotations
@@ -79,7 +81,8 @@ def parse_floats(text: str, option: str) -> list[float]:
 def handle(args) -> int:
     import numpy as np
 
-    from microservo.analysis import design, plots
+    from microservo.analysis import design, plots, robust
+    from microservo.cosim.output.terminal import format_table
     from microservo.cosim.output.files import write_json
     from microservo.cosim.paper_table import OBJECTIVES
 
@@ -107,6 +110,9 @@ def handle(args) -> int:
                             title=f"Closed-loop poles as Q varies (l = {first.l} ({first.l_space}), "
                                   f"latency {first.latency_frames})")
         plots.plot_steps(result.steps, out / "step_response.png", first.step_px, design.SETTLING_BAND)
+        rob = robust.robustness(scenario, objectives, stage_dynamics, args.stage_model)
+        write_json(out / "robust.json", {"tool": "microservo analyze", "scenario_source": data["scenario_source"],
+                                         "objectives": rob})
         sweep_rows = None
         if args.sweep:
             sweep_rows = design.sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics,
@@ -126,6 +132,8 @@ def handle(args) -> int:
     for r in rows:
         for problem in r["preflight_problems"]:
             print(f"warning: {problem}")
+    print("\nrobust margins (stability; the design's map error and rig delay included):")
+    print(format_table(robust.MARGIN_HEADERS, robust.margin_rows(rob)))
     if sweep_rows is not None:
         print(f"\nsweep (Q factors {args.sweep_q_factors} of each objective's Q, l in {l_values}):")
         print(design.format_table(sweep_rows))
