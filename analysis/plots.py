@@ -161,3 +161,105 @@ def plot_stage_fit(identification, path, title: str = "Stage identification: val
                  f"h = {identification.h * 1e3:.4g} ms)", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
+
+
+def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling over the controller's map error"):
+    """``maps``: objective -> list of :func:`microservo.analysis.robust.calibration_map` dicts (one per extra
+    delay). One panel each: predicted settling time (colour, s) where stable, grey where unstable, the
+    stability boundary (|z| = 1) drawn, the nominal point (scale 1, rotation 0) marked. PNG, atomically."""
+    from matplotlib.colors import LogNorm
+
+    plt = pyplot()
+    names = list(maps)
+    cols = max(len(v) for v in maps.values())
+    fig, axes = plt.subplots(len(names), cols, figsize=(3.5 * cols, 3.0 * len(names)), squeeze=False)
+    mesh = None
+    for r, name in enumerate(names):
+        for c, m in enumerate(maps[name]):
+            ax = axes[r, c]
+            rot, sc = np.array(m["rotations_deg"]), np.array(m["scales"])
+            rho = np.array(m["spectral_radius"])
+            ts = np.array([[np.nan if v is None else max(v, 1e-3) for v in row] for row in m["settling_time_s"]])
+            ax.pcolormesh(rot, sc, np.where(rho >= 1.0, 1.0, np.nan), cmap="Greys", vmin=0, vmax=2, shading="nearest")
+            mesh = ax.pcolormesh(rot, sc, ts, cmap="viridis_r", norm=LogNorm(vmin=1 / 30, vmax=10), shading="nearest")
+            ax.contour(rot, sc, rho, levels=[1.0], colors="r", linewidths=1.2)
+            ax.plot([0], [1], "k+", ms=10, mew=2)
+            ax.set_yscale("log")
+            ax.set_title(f"{name}, {m['delay_frames']:.2g} frames delay", fontsize=8)
+            ax.set_xlabel("rotation error (deg)", fontsize=8)
+            ax.set_ylabel("scale error", fontsize=8)
+            ax.tick_params(labelsize=7)
+        for c in range(len(maps[name]), cols):
+            axes[r, c].set_visible(False)
+    if mesh is not None:
+        fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="predicted settling (s); grey: unstable")
+    fig.suptitle(title + " (red: |z| = 1; +: nominal)", fontsize=10)
+    save_figure(fig, path)
+
+
+def plot_latency_curves(curves: dict, path, title: str = "Largest closed-loop pole as the delay grows"):
+    """``curves``: objective -> :func:`microservo.analysis.robust.latency_curve`. PNG, atomically."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for name, cv in curves.items():
+        ax.plot(cv["extra_delay_frames"], cv["spectral_radius"], "-", lw=1.4, label=name)
+    ax.axhline(1.0, color="r", lw=0.9, ls="--", label="|z| = 1")
+    ax.set_xlabel("extra delay (frames, fractional)")
+    ax.set_ylabel("largest |z|")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def plot_jitter(mc: dict, path, cosim: dict | None = None, title: str = "Settling under jitter"):
+    """``mc``: objective -> :func:`microservo.analysis.robust.jitter_monte_carlo`; ``cosim``: objective ->
+    co-simulated settling times (s) to mark. Histograms of the Monte-Carlo settling times, the worst case
+    (largest delay) and no jitter drawn. PNG, atomically."""
+    plt = pyplot()
+    n = len(mc)
+    fig, axes = plt.subplots(1, n, figsize=(3.8 * n, 3.2), squeeze=False)
+    for ax, (name, m) in zip(axes.ravel(), mc.items()):
+        vals = [v for v in m["settling_time_s"] if v is not None]
+        if vals:
+            ax.hist(vals, bins=np.arange(0, max(vals) + 2 / 30, 1 / 30) - 1 / 60, color="C0", alpha=0.7,
+                    label=f"Monte Carlo ({m['samples']} draws)")
+        for v, lab, col in ((m["worst_case"]["settling_time_s"], "worst case", "r"),
+                            (m["no_jitter"]["settling_time_s"], "no jitter", "k")):
+            if v is not None:
+                ax.axvline(v, color=col, ls="--", lw=1, label=lab)
+        for v in (cosim or {}).get(name, []):
+            if v is not None and math.isfinite(v):
+                ax.axvline(v, color="C3", lw=1.5, alpha=0.6)
+        ax.set_title(f"{name}: p50 {m['p50_s']}, p95 {m['p95_s']} s" if m["p50_s"] is not None else name, fontsize=8)
+        ax.set_xlabel("settling time (s)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    fig.suptitle(title + (" (red lines: co-simulated seeds)" if cosim else ""), fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_design_search(panels: dict, path, title: str = "Design search: predicted vs co-simulated"):
+    """``panels``: objective -> {label: {"predicted": (t_s, x_px), "cosim": (t_s, x_px)}}. Per objective the
+    predicted steps (left) and the co-simulated ones (right), side by side. PNG, atomically."""
+    plt = pyplot()
+    n = len(panels)
+    fig, axes = plt.subplots(n, 2, figsize=(9, 2.6 * n), squeeze=False)
+    for r, (name, curves) in enumerate(panels.items()):
+        for i, (label, c) in enumerate(curves.items()):
+            for col, key in ((0, "predicted"), (1, "cosim")):
+                if c.get(key) is not None:
+                    t, y = c[key]
+                    axes[r, col].step(t, y, where="post", color=f"C{i}", lw=1.4, label=label)
+        for col, what in ((0, "predicted (linear model)"), (1, "co-simulated (seed of the scenario)")):
+            ax = axes[r, col]
+            ax.set_title(f"{name}: {what}", fontsize=8)
+            ax.set_xlabel("time (s)", fontsize=8)
+            ax.set_ylabel("displacement (px)", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)

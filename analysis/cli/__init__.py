@@ -24,12 +24,12 @@ import traceback
 import warnings
 
 from microservo import __version__
-from microservo.analysis.cli import analyze, calibrate, check, dfd, fmu, mm, paper, report, run, sweep, track
+from microservo.analysis.cli import analyze, calibrate, check, design, dfd, fmu, mm, paper, report, run, sweep, track
 from microservo.errors import InputError, MicroservoWarning, SetupError
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
 #: The commands, in the order ``--help`` lists them.
-COMMANDS = (paper, run, sweep, analyze, report, check, calibrate, track, dfd, fmu, mm)
+COMMANDS = (paper, run, sweep, analyze, design, report, check, calibrate, track, dfd, fmu, mm)
 
 
 def build_parser() -> argparse.ArgumentParser:
