@@ -180,8 +180,9 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
             rot, sc = np.array(m["rotations_deg"]), np.array(m["scales"])
             rho = np.array(m["spectral_radius"])
             ts = np.array([[np.nan if v is None else max(v, 1e-3) for v in row] for row in m["settling_time_s"]])
-            ax.pcolormesh(rot, sc, np.where(rho >= 1.0, 1.0, np.nan), cmap="Greys", vmin=0, vmax=2, shading="nearest")
-            mesh = ax.pcolormesh(rot, sc, ts, cmap="viridis_r", norm=LogNorm(vmin=1 / 30, vmax=10), shading="nearest")
+            re, se = _edges(rot, log=False), _edges(sc, log=True)
+            ax.pcolormesh(re, se, np.where(rho >= 1.0, 1.0, np.nan), cmap="Greys", vmin=0, vmax=2, shading="flat")
+            mesh = ax.pcolormesh(re, se, ts, cmap="viridis_r", norm=LogNorm(vmin=1 / 30, vmax=10), shading="flat")
             ax.contour(rot, sc, rho, levels=[1.0], colors="r", linewidths=1.2)
             ax.plot([0], [1], "k+", ms=10, mew=2)
             ax.set_yscale("log")
@@ -195,6 +196,14 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
         fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="predicted settling (s); grey: unstable")
     fig.suptitle(title + " (red: |z| = 1; +: nominal)", fontsize=10)
     save_figure(fig, path)
+
+
+def _edges(centres: np.ndarray, log: bool) -> np.ndarray:
+    """Cell edges around grid centres (midpoints; geometric ones on a log axis)."""
+    c = np.log(centres) if log else np.asarray(centres, dtype=float)
+    mid = (c[1:] + c[:-1]) / 2.0
+    e = np.concatenate([[c[0] - (mid[0] - c[0])], mid, [c[-1] + (c[-1] - mid[-1])]])
+    return np.exp(e) if log else e
 
 
 def plot_latency_curves(curves: dict, path, title: str = "Largest closed-loop pole as the delay grows"):

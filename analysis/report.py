@@ -12,6 +12,10 @@
    held 1 mm/s command, and the predicted settling at each objective with either model;
 4. ``latency`` -- the predicted figures for 0..3 frames of latency, and the latency / gain
    sweep of :func:`microservo.analysis.compare.sweep` (where prediction and co-simulation part, and why);
+4a. ``robustness`` -- :mod:`microservo.analysis.robust`: the margins table (gain, phase, disk; the
+   rotation, scale and delay each objective tolerates; the flips), the calibration-error maps at
+   0, 0.5 and 1 frame of extra delay, the fractional-latency curve, the jitter's Monte-Carlo settling
+   beside seeded co-simulation, and (not ``quick``) the design search of :mod:`microservo.analysis.search`;
 5. ``thermal`` -- the thermal hold (``microservo.analysis.check.BUILTIN_SCENARIOS["thermal_hold"]``,
    90 s simulated; 10 s with ``quick``): encoder-only drift beside the servo's hold;
 6. ``depth_from_defocus`` -- Figure 6 from :func:`microservo.cosim.experiments.figure6.dfd_experiment`
@@ -225,6 +229,84 @@ def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
             "figures": [lat_png.name, sweep_png.name]}, body
 
 
+#: The jitter of the robustness section: 10 ms of computation and up to 20 ms more, uniform.
+JITTER_OVERRIDES = ("timing.compute_s=0.010", "timing.jitter_s=0.020", "timing.jitter_distribution='uniform'")
+
+
+def robustness_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
+    """The calibration-error maps, the margins table, latency and jitter, and (not ``quick``) the design search."""
+    from microservo.analysis import robust, search
+    from microservo.cosim.loop.master import run_scenario
+    from microservo.cosim.metrics import step_metrics
+
+    sc = scenario_mod.load(None)
+    objectives = ("100X",) if quick else OBJECTIVES
+    grid = {} if not quick else {"scales": robust.MAP_SCALES[::3], "rotations_deg": robust.MAP_ROTATIONS_DEG[::3]}
+    rob = robust.robustness(sc, OBJECTIVES, maps=False)
+    mapped = robust.robustness(sc, objectives, maps=True, **grid)
+    map_png, lat_png, jit_png = out / "calibration_maps.png", out / "latency_fractional.png", out / "jitter_settling.png"
+    plots.plot_calibration_maps({k: v["maps"] for k, v in mapped.items()}, map_png)
+    plots.plot_latency_curves({k: v["latency"] for k, v in mapped.items()}, lat_png)
+    jsc = scenario_mod.load(None, list(JITTER_OVERRIDES))
+    seeds = 2 if quick else 5
+    jitter, cosim = {}, {}
+    for name in objectives:
+        d = design.design_from_scenario(jsc, name)
+        jitter[name] = robust.jitter_monte_carlo(d, samples=30 if quick else robust.MC_SAMPLES)
+        runs = []
+        for seed in range(1, seeds + 1):
+            r = run_scenario(jsc.replace(optics__objective=name, run__seed=seed))
+            m = step_metrics(r.vision.t_s, r.vision.error_px, r.step_vector_px, jsc.controller.deadband_px)
+            runs.append(m.settling_time_s if r.status == "ok" and math.isfinite(m.settling_time_s) else None)
+        cosim[name] = runs
+    plots.plot_jitter(jitter, jit_png, cosim, "Settling with 10 ms compute and up to 20 ms uniform jitter")
+    data = {"margins": {k: v["margins"] for k, v in rob.items()}, "figures": {k: v["figures"] for k, v in rob.items()},
+            "maps": {k: v["maps"] for k, v in mapped.items()}, "latency": {k: v["latency"] for k, v in mapped.items()},
+            "jitter": {"overrides": list(JITTER_OVERRIDES), "monte_carlo": jitter, "cosim_settling_s": cosim,
+                       "cosim_seeds": list(range(1, seeds + 1))},
+            "figures_files": [map_png.name, lat_png.name, jit_png.name]}
+    jrows = [[k, m["p50_s"], m["p95_s"], m["max_s"], m["settled_fraction"], m["worst_case"]["settling_time_s"],
+              m["no_jitter"]["settling_time_s"], ", ".join("–" if v is None else f"{v:.3g}" for v in cosim[k])]
+             for k, m in jitter.items()]
+    body = ("<p>The controller's map is the true one through an error E (controller.map_*: scale, rotation, flip, or "
+            "a 2×2 matrix); the rig's delay is the exposure's midpoint, readout and computation, a fractional frame "
+            "(modified z-transform of the stage model), plus per-frame jitter ([timing]). Margins below: gain/phase "
+            "(loop at a time), the symmetric disk margin α (python-control's disk_margins, per axis, smallest shown) "
+            "and what the design tolerates: the largest rotation error, the uniform scale range, the extra delay "
+            "and each mirror's verdict.</p>"
+            + html_table(robust.MARGIN_HEADERS, robust.margin_rows(rob))
+            + embed_png(map_png, "Stability (red boundary) and predicted settling over scale × rotation error, at "
+                                 "0, 0.5 and 1 frame of extra delay; + the nominal design")
+            + embed_png(lat_png, "Largest closed-loop pole as a fractional delay grows")
+            + "<p>Jitter (" + html.escape(" ".join(JITTER_OVERRIDES)) + "): the Monte-Carlo settling percentiles of "
+              "the time-varying linear loop (the master's seeded draws), the worst case (the LTI loop at the largest "
+              f"delay) and the co-simulated settling of seeds 1..{seeds}.</p>"
+            + html_table(["objective", "MC p50 s", "MC p95 s", "MC max s", "settled fraction", "worst case s",
+                          "no jitter s", "co-simulated s"], jrows)
+            + embed_png(jit_png, "Settling under jitter: Monte Carlo, worst case, co-simulation"))
+    if quick:
+        data["design_search"] = {"included": False, "skipped_quick": True}
+        body += "<p class='hook'><b>Design search not included</b> in --quick; run `microservo design`.</p>"
+        return data, body
+    rec = search.design_search(sc, OBJECTIVES, out / "design_search", top=2, seeds=3, progress=progress)
+    srows = []
+    for name, res in rec["objectives"].items():
+        ch, t1 = res["chosen"], res["table1_cosim"]
+        srows.append([name, None if ch is None else ch["q"], None if ch is None else ch["predicted"]["settling_time_s"],
+                      None if ch is None else ch["settling_median_s"], None if ch is None else ch["overshoot_max_pct"],
+                      search.table1_q(name), res["table1"]["settling_time_s"], None if t1 is None else t1["settling_median_s"],
+                      None if t1 is None else t1["overshoot_max_pct"]])
+    data["design_search"] = {"included": True, **{k: v for k, v in rec.items() if k != "objectives"},
+                             "objectives": {k: {kk: vv for kk, vv in v.items() if kk != "rows"} | {"rows": v["rows"]}
+                                            for k, v in rec["objectives"].items()}}
+    body += ("<h3>Design search</h3><p>The fastest Q per objective under the default constraints of `microservo "
+             f"design` ({html.escape(str(rec['constraints']))}), searched on the linear model, its best two "
+             "candidates and Table 1's Q co-simulated with seeds 1..3 (the sweep engine).</p>"
+             + html_table(["objective", "Q found", "predicted settle s", "co-sim median s", "co-sim OS % max",
+                           "Q Table 1", "T1 predicted s", "T1 co-sim median s", "T1 OS % max"], srows))
+    return data, body
+
+
 def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
     sc = scenario_of("thermal_hold")
     if quick:
@@ -316,7 +398,7 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
     if quick:
         repeats = 1
     names = ["Table 1 and Figure 5", "prediction vs co-simulation", "design figures and pole maps",
-             "stage identification", "latency sensitivity", "thermal growth", "depth from defocus"]
+             "stage identification", "latency sensitivity", "robustness", "thermal growth", "depth from defocus"]
     stages = progress_bar(len(names), "report", "stage", enabled=progress, leave=True)
     inner = False  # the stage bar is the report's progress; runs inside stay quiet
     sections, data = [], {}
@@ -340,6 +422,11 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
         d, body = latency_section(out, quick, inner)
         data["latency"] = d
         sections.append(("latency", "Latency sensitivity and where the prediction parts", body))
+        stages.update(1)
+        d, body = robustness_section(out, quick, inner)
+        data["robustness"] = d
+        sections.append(("robustness", "Robustness: calibration error, fractional latency, jitter, disk margins, "
+                                       "design search", body))
         stages.update(1)
         d, body = thermal_section(out, quick)
         data["thermal"] = d

@@ -427,7 +427,7 @@ def _timing(design: dz.DesignInputs) -> _Timing:
 
 
 def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_choice: str = "auto",
-               maps: bool = False, monte_carlo: int = 0) -> dict:
+               maps: bool = False, monte_carlo: int = 0, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG) -> dict:
     """Per objective: the robust margins (:func:`robust_margins`), the figures (disk margins included);
     with ``maps`` the calibration maps at :data:`MAP_EXTRA_DELAYS` and the latency curve; with
     ``monte_carlo`` > 0 and jitter in the scenario, :func:`jitter_monte_carlo` of that many runs."""
@@ -442,7 +442,8 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
                                                "margins_per_axis", "rig_delay_s", "delay_frames", "map_error")},
                  "margins": robust_margins(d, stage)}
         if maps:
-            entry["maps"] = [calibration_map(d, stage, extra_delay_frames=x) for x in MAP_EXTRA_DELAYS]
+            entry["maps"] = [calibration_map(d, stage, scales, rotations_deg, extra_delay_frames=x)
+                             for x in MAP_EXTRA_DELAYS]
             entry["latency"] = latency_curve(d, stage)
         if monte_carlo and d.jitter_s > 0:
             entry["jitter"] = jitter_monte_carlo(d, stage, monte_carlo)
