@@ -311,6 +311,8 @@ class StageModel:
         """What the model is, in words (``figures()["stage_model"]``)."""
         if self.kind == "physical":
             return "stage PID loop (FMU parameters)"
+        if self.kind == "ideal":  # the ideal integrator with a fractional delay (delayed_stage)
+            return "ideal integrator T/(z-1)"
         i = self.identification
         return f"identified from the stage's response ({i.stage_name}, {i.command} commands)"
 

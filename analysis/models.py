@@ -249,5 +249,4 @@ def disk_margin(loop: control.LTI) -> tuple[float, float, float]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         dm, dgm, dpm = control.disk_margins(control.ss(loop), w, skew=0.0)
-    dgm = float(dgm)
-    return float(dm), (20.0 * math.log10(dgm) if math.isfinite(dgm) and dgm > 0 else math.inf), float(dpm)
+    return float(dm), float(dgm), float(dpm)  # python-control gives the gain margin in dB, the phase in deg

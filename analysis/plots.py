@@ -167,6 +167,7 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
     """``maps``: objective -> list of :func:`microservo.analysis.robust.calibration_map` dicts (one per extra
     delay). One panel each: predicted settling time (colour, s) where stable, grey where unstable, the
     stability boundary (|z| = 1) drawn, the nominal point (scale 1, rotation 0) marked. PNG, atomically."""
+    from matplotlib.cm import ScalarMappable
     from matplotlib.colors import LogNorm
 
     plt = pyplot()
@@ -181,8 +182,12 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
             rho = np.array(m["spectral_radius"])
             ts = np.array([[np.nan if v is None else max(v, 1e-3) for v in row] for row in m["settling_time_s"]])
             re, se = _edges(rot, log=False), _edges(sc, log=True)
-            ax.pcolormesh(re, se, np.where(rho >= 1.0, 1.0, np.nan), cmap="Greys", vmin=0, vmax=2, shading="flat")
-            mesh = ax.pcolormesh(re, se, ts, cmap="viridis_r", norm=LogNorm(vmin=1 / 30, vmax=10), shading="flat")
+            norm = LogNorm(vmin=1 / 30, vmax=10)
+            rgba = plt.get_cmap("viridis_r")(norm(np.nan_to_num(ts, nan=1.0)))
+            rgba[np.isnan(ts)] = (1.0, 1.0, 1.0, 1.0)  # stable, not settled within the horizon
+            rgba[rho >= 1.0] = (0.6, 0.6, 0.6, 1.0)  # unstable
+            ax.pcolormesh(re, se, rgba, shading="flat")
+            mesh = ScalarMappable(norm=norm, cmap="viridis_r")
             ax.contour(rot, sc, rho, levels=[1.0], colors="r", linewidths=1.2)
             ax.plot([0], [1], "k+", ms=10, mew=2)
             ax.set_yscale("log")
@@ -193,7 +198,7 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
         for c in range(len(maps[name]), cols):
             axes[r, c].set_visible(False)
     if mesh is not None:
-        fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="predicted settling (s); grey: unstable")
+        fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, label="predicted settling (s); grey: unstable; white: unsettled")
     fig.suptitle(title + " (red: |z| = 1; +: nominal)", fontsize=10)
     save_figure(fig, path)
 

@@ -306,7 +306,8 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
     """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
 
     Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
-    ``|x - x_D|`` per frame) and ``prediction_error_px``: per frame, how far the tracker's prediction
+    ``|x - x_D|`` per frame), ``progress`` (the mean feature error along the step as a fraction of
+    it, ``1 + e.d / S``: what :func:`microservo.cosim.metrics.step_metrics` reads) and ``prediction_error_px``: per frame, how far the tracker's prediction
     (the master's: the last position plus the controller's map of the commanded displacement,
     ``J_ctrl int u dt``) is from where the features are a frame later (the largest over the features).
     """
@@ -319,16 +320,20 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
     u_now = np.zeros(n)
     pending: list = []
     y, err, pred = np.empty(horizon + 1), np.empty(horizon + 1), np.zeros(horizon + 1)
+    prog = np.empty(horizon + 1)
+    size = float(np.hypot(*np.asarray(step_vec_px, dtype=float)))
+    direction = np.asarray(step_vec_px, dtype=float) / max(size, 1e-300)
     tick = axes[0].tick
     predicted = None
     for k in range(horizon + 1):
         p = np.array([a.output(x, u_now[i]) for i, (a, x) in enumerate(zip(axes, xs))])
         feat = J @ p
         if not np.all(np.isfinite(feat)) or np.max(np.abs(feat)) > 1e9:
-            y[k:], err[k:], pred[k:] = np.inf, np.inf, np.inf
+            y[k:], err[k:], pred[k:], prog[k:] = np.inf, np.inf, np.inf, np.inf
             break
         y[k] = feat[0]
         e = (feat - r).reshape(-1, 2)
+        prog[k] = 1.0 + float(e.mean(axis=0) @ direction) / max(size, 1e-300)
         err[k] = float(np.max(np.hypot(e[:, 0], e[:, 1])))
         if predicted is not None:
             miss = (feat - predicted).reshape(-1, 2)
@@ -348,33 +353,53 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
         for i, a in enumerate(axes):
             xs[i] = a.period(xs[i], [(h, uu[i]) for h, uu in pieces])
         u_now = cur
-    return {"x_px": y, "error_px": err, "prediction_error_px": pred}
+    return {"x_px": y, "error_px": err, "prediction_error_px": pred, "progress": prog}
 
 
 def predicted_status(design: dz.DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
-                     diverge_px: float = 200.0, frames: int = 60) -> dict:
+                     diverge_px: float = 200.0, frames: int = 60, seed: int | None = None,
+                     deadband_px: float = 0.0) -> dict:
     """What the linear model predicts a run of ``frames`` frames ends as: "ok", "diverged" or "lost".
 
-    Unstable loops diverge (or lose the features first: the tracker's prediction misses by more than
-    ``search_radius_px``, which is what a run reports when it comes first); a stable loop whose
-    tracker prediction misses by more than the search radius on the step loses the features
-    (:func:`simulate_step`, the design's delay without jitter); otherwise "ok" with the predicted settling.
+    The delays: with ``seed`` None the worst case, constant (``delay_s + jitter_s``); with a seed the
+    per-frame draws of the master's run with that seed (:func:`microservo.cosim.loop.master.jitter_draws`).
+    A run is "lost" when the tracker's prediction misses by more than ``search_radius_px`` before the
+    error passes ``diverge_px`` ("diverged"), as a run reports whichever comes first; with a seed the
+    simulated loop decides, without one the LTI loop's poles (an unstable loop is "diverged" or "lost",
+    a stable one "ok" unless the tracker misses). ``settling_time_s``: the simulated step's, in the
+    co-simulation's band ``max(2 %, deadband_px)`` (:func:`microservo.cosim.metrics.settling_band_px`).
     """
+    from microservo.cosim.loop.master import jitter_draws
+    from microservo.cosim.metrics import settling_band_px
+
     stage = loop_stage(design, stage)
-    loop = Loop.of(design, stage)
-    rho = loop.radius()
     T = design.T_s
-    delays = np.full(frames + 1, design.latency_frames * T + design.delay_s + design.jitter_s)
+    base = design.latency_frames * T + design.delay_s
+    if seed is None:
+        delays = np.full(frames + 1, base + design.jitter_s)
+    else:
+        delays = base + jitter_draws(_timing(design), frames + 1, seed)
     sim = simulate_step(design, stage, delays, frames, step_vec_px)
-    miss = float(np.max(sim["prediction_error_px"]))
-    k_lost = np.nonzero(sim["prediction_error_px"] > search_radius_px)[0]
+    miss = sim["prediction_error_px"]
+    k_lost = np.nonzero(miss > search_radius_px)[0]
     k_div = np.nonzero(sim["error_px"] > diverge_px)[0]
-    if rho >= 1.0:
+    first_fail = min([k for k in (k_lost[:1].tolist() + k_div[:1].tolist())], default=None)
+    if seed is None:
+        rho = Loop.of(design, stage).radius()
+        unstable = rho >= 1.0
+    else:
+        rho = None
+        tail = sim["error_px"][-10:]
+        unstable = bool(k_div.size or not np.all(np.isfinite(tail)) or tail.max() > 2.0 * sim["error_px"][0])
+    if first_fail is not None:
         status = "lost" if k_lost.size and (not k_div.size or k_lost[0] <= k_div[0]) else "diverged"
     else:
-        status = "lost" if k_lost.size else "ok"
-    return {"status": status, "spectral_radius": rho, "max_prediction_error_px": miss,
-            "settling_time_s": loop.settling_s() if rho < 1.0 else None}
+        status = "diverged" if unstable else "ok"
+    size = float(np.hypot(*np.asarray(step_vec_px, dtype=float)))
+    band = settling_band_px(size, deadband_px) / size
+    ts = settling_of(sim["progress"], T, band)[0] if status == "ok" else None
+    return {"status": status, "spectral_radius": rho, "max_prediction_error_px": float(np.max(miss)),
+            "settling_time_s": ts, "unstable": bool(unstable)}
 
 
 def jitter_monte_carlo(design: dz.DesignInputs, stage=None, samples: int = MC_SAMPLES, seed: int = MC_SEED,

@@ -257,3 +257,18 @@ def test_own_fmu_is_identified_and_cannot_take_the_physical_model(tmp_path):
         dz.stage_model_kind(d.replace(stage_model="fitted"))
     pos = dz.design_from_scenario(scenario.load(None, ["stage.command=position"]))
     assert dz.stage_model_kind(pos) == "identified"  # the physical model is of the velocity mode
+
+
+def test_cli_prints_and_writes_the_robust_margins(tmp_path, capsys):
+    import json
+
+    from microservo.analysis.cli import main
+
+    assert main(["analyze", "--objectives", "100X", "--q-range", "1:100:3", "--out", str(tmp_path / "a")]) == 0
+    text = capsys.readouterr().out
+    assert "robust margins" in text and "max rot. err deg" in text
+    rob = json.loads((tmp_path / "a" / "robust.json").read_text())["objectives"]["100X"]
+    f = rob["figures"]
+    assert rob["margins"]["max_rotation_deg"] == pytest.approx(f["phase_margin_deg"], abs=0.05)
+    assert rob["margins"]["flips"]["horizontal"]["stable"] is False
+    assert 0 < f["disk_margin"] < 2

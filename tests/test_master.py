@@ -158,3 +158,56 @@ def test_a_users_own_texture_runs_and_its_resolved_scenario_reruns(tmp_path):
 def test_a_missing_texture_is_named():
     with pytest.raises(ValueError, match=r"scene.image = 'nope.png': no such file"):
         _run("scene.name=image", "scene.image=nope.png")
+
+
+def test_timed_drive_without_changes_is_the_plain_step():
+    from microservo.cosim.loop.drive import StageDrive
+    from microservo.fmus.stage import StageFMU
+
+    u = np.array([1e-3, -5e-4])
+    out = []
+    for timed in (False, True):
+        with StageFMU() as st:
+            drive = StageDrive(st, ("x", "y"))
+            s = drive.step_frame_timed(T, 10, u) if timed else drive.step_frame(T, 10, u)
+            out.append(np.array(s.x_true))
+    assert np.array_equal(out[0], out[1])
+
+
+def test_a_command_one_period_late_is_one_frame_of_latency():
+    # compute_s = T applies u(k) at (k + 1) T, split inside the PID's tick grid: the loop of latency_frames = 1
+    a = _run("timing.compute_s=0.0333333333333333", "run.duration_s=0.5")
+    b = _run("controller.latency_frames=1", "run.duration_s=0.5")
+    assert np.max(np.abs(a.vision.error_px - b.vision.error_px)) < 0.2
+
+
+def test_a_command_inside_the_period_moves_the_stage_from_that_instant():
+    from microservo.cosim.loop.drive import StageDrive
+    from microservo.fmus.stage import StageFMU
+
+    v = 2e-3
+    with StageFMU() as st:
+        drive = StageDrive(st, ("x", "y"))
+        s = drive.step_frame_timed(T, 10, np.zeros(2), [(T / 2, np.array([v, 0.0]))])
+        for _ in range(9):
+            s = drive.step_frame_timed(T, 10, np.array([v, 0.0]))
+        late = s.last.x_true[0]
+    with StageFMU() as st:
+        drive = StageDrive(st, ("x", "y"))
+        for _ in range(10):
+            s = drive.step_frame(T, 10, np.array([v, 0.0]))
+        on_time = s.last.x_true[0]
+    # half a period later: v T / 2 behind once the stage follows its set-point
+    assert on_time - late == pytest.approx(v * T / 2, rel=0.05)
+
+
+def test_jitter_draws_are_seeded_and_in_range():
+    from microservo.cosim.loop.master import jitter_draws
+
+    tm = sc_mod.load(None, ["timing.jitter_s=0.01"]).timing
+    a, b = jitter_draws(tm, 500, 3), jitter_draws(tm, 500, 3)
+    assert np.array_equal(a, b) and 0 <= a.min() and a.max() <= 0.01 and a.std() > 0.002
+    late = sc_mod.load(None, ["timing.jitter_s=0.01", "timing.jitter_distribution='late'",
+                              "timing.late_probability=0.25"]).timing
+    d = jitter_draws(late, 4000, 1)
+    assert set(np.unique(d)) == {0.0, 0.01} and np.mean(d > 0) == pytest.approx(0.25, abs=0.03)
