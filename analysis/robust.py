@@ -309,7 +309,8 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
     ``|x - x_D|`` per frame), ``progress`` (the mean feature error along the step as a fraction of
     it, ``1 + e.d / S``: what :func:`microservo.cosim.metrics.step_metrics` reads) and ``prediction_error_px``: per frame, how far the tracker's prediction
     (the master's: the last position plus the controller's map of the commanded displacement,
-    ``J_ctrl int u dt``) is from where the features are a frame later (the largest over the features).
+    ``J_ctrl int u dt``) is from where the features are a frame later, per axis (the tracker searches
+    ``search_radius_px`` per axis around it), the largest over the features and axes.
     """
     mats = dz.design_matrices(design)
     J, K, T, Jc = mats.J, mats.K, design.T_s, mats.J_ctrl
@@ -337,7 +338,7 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
         err[k] = float(np.max(np.hypot(e[:, 0], e[:, 1])))
         if predicted is not None:
             miss = (feat - predicted).reshape(-1, 2)
-            pred[k] = float(np.max(np.hypot(miss[:, 0], miss[:, 1])))
+            pred[k] = float(np.max(np.abs(miss)))  # per axis: the tracker searches a square around its prediction
         u = -K @ (feat - r)
         pending.append((k * T + float(delays_s[k]) + tick, u))
         t0 = k * T
