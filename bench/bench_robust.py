@@ -74,7 +74,6 @@ def main(argv=None) -> int:
     ap.add_argument("--objective", default="100X")
     args = ap.parse_args(argv)
 
-    import numpy as np
 
     from microservo.analysis import design, robust
     from microservo.cosim import scenario as sc_mod

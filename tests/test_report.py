@@ -23,11 +23,13 @@ def test_html_is_self_contained(quick):
     assert not re.search(r"https?://|<link|<script|url\(", page)
     srcs = re.findall(r'<img [^>]*src="([^"]+)"', page)
     pngs = sorted(p.name for p in quick.glob("*.png"))
-    assert len(srcs) == len(pngs) == 8  # figure 5, comparison, pole map, steps, stage fit, latency, sweep, thermal
+    # figure 5, comparison, pole map, steps, stage fit, latency, sweep, calibration maps, fractional latency,
+    # jitter, thermal
+    assert len(srcs) == len(pngs) == 11
     for s in srcs:
         assert s.startswith("data:image/png;base64,")
         assert base64.b64decode(s.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
-    for title in ("Table 1", "Prediction vs co-simulation", "pole", "identified", "Latency", "Thermal",
+    for title in ("Table 1", "Prediction vs co-simulation", "pole", "identified", "Latency", "Robustness", "Thermal",
                   "Depth from defocus"):
         assert title.lower() in page.lower()
 
@@ -96,3 +98,17 @@ def test_dfd_section_embeds_figure6_and_its_numbers(tmp_path, monkeypatch):
 def test_bad_repeats_is_a_user_error(tmp_path, capsys):
     assert main(["report", "--out", str(tmp_path), "--repeats", "0"]) == 2
     assert "--repeats 0" in capsys.readouterr().err
+
+
+def test_json_holds_the_robustness_numbers(quick):
+    rob = json.loads((quick / "report.json").read_text())["robustness"]
+    m, f = rob["margins"]["100X"], rob["figures"]["100X"]
+    assert m["max_rotation_deg"] == pytest.approx(f["phase_margin_deg"], abs=0.05)
+    maps = rob["maps"]["100X"]
+    assert [x["extra_delay_frames"] for x in maps] == [0.0, 0.5, 1.0]
+    # the nominal point is stable, and the stable region shrinks as the delay grows
+    counts = [sum(map(sum, x["stable"])) for x in maps]
+    assert counts[0] > counts[1] > counts[2] > 0
+    mc = rob["jitter"]["monte_carlo"]["100X"]
+    assert mc["settled_fraction"] == 1.0 and len(rob["jitter"]["cosim_settling_s"]["100X"]) == 2
+    assert rob["design_search"] == {"included": False, "skipped_quick": True}

@@ -82,8 +82,8 @@ def handle(args) -> int:
     import numpy as np
 
     from microservo.analysis import design, plots, robust
-    from microservo.cosim.output.terminal import format_table
     from microservo.cosim.output.files import write_json
+    from microservo.cosim.output.terminal import format_table
     from microservo.cosim.paper_table import OBJECTIVES
 
     options.check_out(args)
