@@ -15,7 +15,9 @@ Loop timing (:mod:`microservo.analysis.models` models exactly this): at frame k,
    ``kT + d T + readout_s + compute_s + j_k`` (``j_k`` the jitter, drawn per frame from
    its own seeded stream, :func:`jitter_draws`), inside a period: the communication step
    holding that instant is split there (:meth:`StageDrive.step_frame_timed`) and the
-   stage's PID sees the new command at its next tick;
+   stage's PID sees the new command at its next tick (the record's command of frame k is
+   then the one in effect at the period's end, and the tracker's prediction moves the
+   features by the controller's map of the commanded displacement over the period);
 5. the FMU advances one period T (its PID ticks at its own rate inside), in
    ``run.stage_samples_per_frame`` communication steps so the stage-rate series is
    recorded (the FMU's trajectory does not depend on the communication step).
