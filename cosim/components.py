@@ -148,6 +148,8 @@ MAP_FLIPS = {"none": np.eye(2), "horizontal": np.diag([-1.0, 1.0]), "vertical": 
 def map_error_matrix(scale=(1.0, 1.0), rotation_rad: float = 0.0, flip: str = "none", matrix=None) -> np.ndarray:
     """The 2x2 error ``E`` of the controller's map: ``E = F R(rotation) diag(scale)``, or ``matrix`` itself.
 
+    ``scale`` is (columns, rows) or one number for both (a pixel-size error).
+
     ``F`` the mirror of ``flip`` (:data:`MAP_FLIPS`), ``R`` the counter-clockwise rotation in the
     image (column, row) plane. The controller believes a stage motion moves a feature ``E`` times
     what its map (model or calibrated) says: ``J_ctrl = (I_M kron E) J_map``.
@@ -155,7 +157,7 @@ def map_error_matrix(scale=(1.0, 1.0), rotation_rad: float = 0.0, flip: str = "n
     if matrix is not None and len(matrix):
         return np.asarray(matrix, dtype=float).reshape(2, 2)
     c, s = math.cos(rotation_rad), math.sin(rotation_rad)
-    return MAP_FLIPS[flip] @ np.array([[c, -s], [s, c]]) @ np.diag(np.asarray(scale, dtype=float))
+    return MAP_FLIPS[flip] @ np.array([[c, -s], [s, c]]) @ np.diag(np.broadcast_to(np.asarray(scale, dtype=float), (2,)))
 
 
 def scenario_map_error(scenario: Scenario) -> np.ndarray:

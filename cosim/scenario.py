@@ -120,8 +120,10 @@ MAP_ERROR_MAX = 100.0
 
 
 def _map_scale(v):
+    if _number(v):
+        v = [v, v]
     if not (isinstance(v, list) and len(v) == 2 and all(_number(x) for x in v)):
-        return "must be [scale_columns, scale_rows], two finite numbers"
+        return "must be one finite number (the same scale on both axes) or [scale_columns, scale_rows]"
     if not all(1.0 / MAP_ERROR_MAX <= abs(x) <= MAP_ERROR_MAX for x in v):
         return f"each scale must have a magnitude in {1.0 / MAP_ERROR_MAX:g} .. {MAP_ERROR_MAX:g} (0 is no map at all)"
     return None
@@ -259,9 +261,11 @@ class ControllerSection:
                               "relative to the scenario file")
     diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')",
                            _between(1e-3, 1e5, "more than any frame is wide"), "px")
-    map_scale: list = _ff(lambda: [1.0, 1.0], "error of the controller's image-to-stage map: its image motion "
-                                              "scaled along image columns and rows (1 = right; -1 on both = the sign "
-                                              "error of positive feedback, on one = a reflection)", _map_scale)
+    map_scale: Any = field(default_factory=lambda: [1.0, 1.0], metadata={
+        "doc": "error of the controller's image-to-stage map: its image motion scaled along image columns and "
+               "rows, or one number for both (1 = right; 1.02 = a pixel size 2 % off; -1 on both = the sign "
+               "error of positive feedback, on one = a reflection)", "check": _map_scale, "unit": "",
+        "any_type": True})
     map_rotation_deg: float = _f(0.0, "error of the controller's map: its image motion turned by this angle "
                                       "(counter-clockwise in the image)", _between(-360.0, 360.0), "deg")
     map_flip: str = _f("none", "error of the controller's map: mirrored ('horizontal': columns, 'vertical': rows; a "
@@ -713,7 +717,7 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
                        f"allowed 0..{n_feat - 1}")
         if "z" in ctrl.dofs:
             out.append("focus.enabled = true: the focus servo drives Z, so controller.dofs must not contain 'z'")
-    if ctrl.map_error and (ctrl.map_scale != [1.0, 1.0] or ctrl.map_rotation_deg != 0.0 or ctrl.map_flip != "none"):
+    if ctrl.map_error and (ctrl.map_scale not in (1, [1, 1]) or ctrl.map_rotation_deg != 0.0 or ctrl.map_flip != "none"):
         out.append(f"controller.map_error = {ctrl.map_error!r}: a general error matrix replaces controller.map_scale, "
                    "map_rotation_deg and map_flip; give either the matrix or those keys")
     tm = s["timing"]

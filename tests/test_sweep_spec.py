@@ -262,3 +262,16 @@ camera.read_noise_grey = { uniform = [1.0, 3.0] }
 """))
     assert dotted.parameter_columns == quoted.parameter_columns
     assert [t.id for t in dotted.runs] == [t.id for t in quoted.runs]
+
+
+def test_the_tolerance_example_samples_the_pixel_size_the_controller_assumes():
+    # controller.map_scale takes one number (both axes), so a sampled axis can be a pixel-size error
+    from pathlib import Path
+
+    from microservo.cosim import components
+
+    s = spec.load(Path(__file__).parents[1] / "examples" / "tolerance_montecarlo.toml")
+    scales = [t.scenario["controller"]["map_scale"] for t in s.runs]
+    assert all(0.98 <= v <= 1.02 for v in scales) and max(scales) - min(scales) > 0.03
+    E = components.scenario_map_error(scenario_mod.from_dict(s.runs[0].scenario))
+    assert np.allclose(E, np.diag([scales[0]] * 2))
