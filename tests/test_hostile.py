@@ -142,3 +142,16 @@ def test_track_out_must_be_a_file_and_the_message_names_it(tmp_path):
     tifffile.imwrite(tmp_path / "f.tif", rng.integers(0, 255, (3, 64, 64), dtype=np.uint8), photometric="minisblack")
     rc, err = cli(["track", str(tmp_path / "f.tif"), "--features", "32,32", "--out", str(tmp_path)])
     assert rc == 2 and "--out" in err and ".tmp" not in err                  # named a temporary file before
+
+
+@pytest.mark.parametrize("argv, named", [(["--z-step-um", "1e300"], "--z-step-um 1e+300: allowed"),
+                                         (["--z-step-um", "1e-9"], "--z-step-um 1e-09: allowed"),
+                                         (["--z-list", "z.txt"], "--z-list: z = 1e+09 µm")])
+def test_dfd_stage_positions_are_bounded(tmp_path, argv, named):
+    # found by the long fuzz profile: a 1e300 µm step overflowed inside the depth uncertainty
+    rng = np.random.default_rng(0)
+    tifffile.imwrite(tmp_path / "stack.tif", rng.integers(0, 255, (4, 32, 32), dtype=np.uint8), photometric="minisblack")
+    (tmp_path / "z.txt").write_text("0\n1\n2\n1e9\n")
+    argv = [a if a != "z.txt" else str(tmp_path / a) for a in argv]
+    rc, err = cli(["dfd", "--stack", str(tmp_path / "stack.tif"), *argv, "--out", str(tmp_path / "d")])
+    assert rc == 2 and named in err and not (tmp_path / "d").exists()

@@ -69,6 +69,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 
+#: Bounds of --z-step-um and of a --z-list value, µm.
+Z_STEP_MIN_UM, Z_STEP_MAX_UM, Z_LIST_MAX_UM = 1e-4, 1e4, 1e5
+
+
 def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple:
     """Stage z (m) of the frames, and the order that sorts them by z (None if already sorted).
 
@@ -83,8 +87,14 @@ def stack_z_positions_m(n_frames: int, z_step_um, z_list_um) -> tuple:
     if z_list_um is None:
         if not np.isfinite(z_step_um) or z_step_um <= 0:
             raise InputError(f"--z-step-um {z_step_um:g}: the step must be a positive number of µm")
+        if not Z_STEP_MIN_UM <= z_step_um <= Z_STEP_MAX_UM:
+            raise InputError(f"--z-step-um {z_step_um:g}: allowed {Z_STEP_MIN_UM:g} .. {Z_STEP_MAX_UM:g} µm "
+                             "(from below any focus drive's resolution to a centimetre of travel)")
         return uniform_z_positions(n_frames, z_step_um * 1e-6), None
     z = np.asarray(z_list_um, float) * 1e-6
+    if np.isfinite(z).all() and np.abs(z).max(initial=0.0) > Z_LIST_MAX_UM * 1e-6:
+        raise InputError(f"--z-list: z = {float(z[np.argmax(np.abs(z))] * 1e6):g} µm; allowed within "
+                         f"±{Z_LIST_MAX_UM:g} µm (10 cm, beyond any focus drive's travel)")
     if z.size != n_frames:
         raise InputError(f"--z-list: has {z.size} z values but the stack has {n_frames} frames; give one z per frame")
     order = np.argsort(z, kind="stable")

@@ -238,7 +238,7 @@ def _vertex_gradient(z0, z1, z2, g0, g1, g2):
     a, b = g1 - g2, g1 - g0
     num = d0 * d0 * a - d1 * d1 * b
     den = d0 * a - d1 * b
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a flat curve: unbounded (inf)
         inv = 1.0 / (den * den)
         # z* = z1 - num / (2 den): dz*/dg = -(num' den - num den') / (2 den^2)
         grads = [-0.5 * (dn * den - num * dd) * inv for dn, dd in ((d1 * d1, d1), (d0 * d0 - d1 * d1, d0 - d1),
