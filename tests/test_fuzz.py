@@ -6,7 +6,8 @@ it is added; so are the commands' options and input files. The invariant of ever
 * the exit code is 0, 1 or 2, and nothing is a bug report (no traceback);
 * exit 2 names the key or the option the case set;
 * no case allocates more than :data:`MEMORY_BUDGET_BYTES` of address space beyond what the
-  process had, and none takes longer than :data:`TIME_BUDGET_S`.
+  process had, and none takes longer than :data:`TIME_BUDGET_S`;
+* no numeric RuntimeWarning (an overflow or invalid value that a user would see printed).
 
 Profiles: ``ci`` (the default: a few hundred cases, under a minute) and ``long`` (thousands,
 by hand: ``MICROSERVO_FUZZ=long .venv/bin/python -m pytest tests/test_fuzz.py``).
@@ -34,6 +35,7 @@ settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True
 settings.register_profile("long", max_examples=1500, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 PROFILE = os.environ.get("MICROSERVO_FUZZ", "ci")
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
 
 #: Address space a case may add to the process, bytes.
 MEMORY_BUDGET_BYTES = 3 * 2 ** 30

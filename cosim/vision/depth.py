@@ -409,7 +409,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     interior = (idx > 0) & (idx < k - 1)
     reliable = interior & (peak > min_peak)
     if use_contrast:
-        reliable &= contrast >= min_contrast
+        reliable &= contrast >= np.float32(min(float(min_contrast), float(np.finfo(np.float32).max)))  # 1e300: only inf
     b = int(border_px)
     if b < 0:
         raise InputError(f"border_px={border_px!r}: must be >= 0 pixels")
