@@ -44,7 +44,7 @@ from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.batch import summary as sweep_summary
 from microservo.cosim.experiments.figure6 import dfd_experiment
-from microservo.cosim.experiments.table1 import figure5_curves, servo_experiment
+from microservo.cosim.experiments.table1 import servo_experiment
 from microservo.cosim.output.files import atomic_write_text, write_json
 from microservo.cosim.output.plots import plot_figure5, plot_thermal
 from microservo.cosim.output.run import run_and_write
@@ -82,7 +82,7 @@ def embed_png(path: Path, alt: str) -> str:
 def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
     servo = servo_experiment(OBJECTIVES, repeats, out=out, progress=progress)
     records = servo.records
-    fig = plot_figure5(figure5_curves(servo.first_runs), out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
+    fig = plot_figure5(servo.curves, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
     rows = []
     for r in records:
         p = r["paper"]

@@ -3,10 +3,13 @@
 The response of a step of size ``S`` (px) is the progress along the step
 direction, ``y(k) = 1 - e_par(k) / S``, where ``e_par`` is the mean feature
 error projected on the step direction (px). Rise time, settling time and
-overshoot come from :func:`control.step_info` on those samples, so that the
-co-simulation and python-control's predictions (analysis/) use one definition:
+overshoot are those of :func:`control.step_info` on those samples, so that the
+co-simulation and python-control's predictions (analysis/) use one definition;
+:func:`step_info` computes them with numpy alone, operation for operation as
+python-control 0.10 does (a test compares the two), so that a run does not import
+python-control:
 
-* rise time: 10 % to 90 % of the step (python-control interpolates between samples);
+* rise time: from the first sample at or above 10 % of the step to the first at or above 90 %;
 * settling time: the time of the first sample from which the response stays
   within the band ``max(2 % of S, deadband)`` of the target -- the tracker
   deadband widens the 2 % band when it is larger, since inside the deadband the
@@ -20,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 
 
@@ -37,6 +39,22 @@ class StepMetrics:
 def settling_band_px(step_px: float, deadband_px: float, fraction: float = 0.02) -> float:
     """Half-width of the settling band: ``max(fraction * step, deadband)`` in px."""
     return max(fraction * abs(step_px), deadband_px)
+
+
+def step_info(y, t_s, settling_threshold: float) -> dict:
+    """``control.step_info(y, timepts=t_s, final_output=1.0, SettlingTimeThreshold=settling_threshold)``'s
+    RiseTime, SettlingTime and Overshoot (python-control 0.10's operations on a response whose final
+    value is 1, NaN samples included); raises IndexError where the response never reaches 10 % or 90 %."""
+    y = np.asarray(y, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    lower = np.nonzero(y - 0.1 >= 0)[0][0]
+    upper = np.nonzero(y - 0.9 >= 0)[0][0]
+    outside = np.nonzero(np.abs(y - 1) >= settling_threshold)[0]
+    settled = 0 if outside.size == 0 else outside[-1] + 1
+    dy_os = np.abs(y.max()) - 1.0
+    return {"RiseTime": float(t[upper] - t[lower]),
+            "SettlingTime": float(t[settled]) if settled < len(t) else float("nan"),
+            "Overshoot": float(np.abs(100.0 * dy_os)) if dy_os > 0 else 0.0}
 
 
 def step_metrics(t_s, error_px, step_vector_px, deadband_px: float = 0.0) -> StepMetrics:
@@ -65,8 +83,8 @@ def step_metrics(t_s, error_px, step_vector_px, deadband_px: float = 0.0) -> Ste
     inside = np.abs(y - 1.0) <= band / size
     settled = bool(inside[-1])
     try:
-        info = control.step_info(y, timepts=t - t[0], final_output=1.0, SettlingTimeThreshold=band / size)
-    except IndexError:  # python-control cannot find the 10-90 % crossings: the response never rose
+        info = step_info(y, t - t[0], band / size)
+    except IndexError:  # no 10-90 % crossings: the response never rose
         info = {"RiseTime": float("nan"), "SettlingTime": float("nan"),
                 "Overshoot": max(0.0, float(np.nanmax(y) - 1.0) * 100.0)}
     return StepMetrics(

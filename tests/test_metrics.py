@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from microservo.cosim import metrics
 from microservo.cosim.metrics import repeatability, settling_band_px, step_metrics
 
 T = 1 / 30
@@ -56,3 +57,37 @@ def test_repeatability_is_the_diameter_of_final_positions():
     pts = [[0, 0], [3, 4], [1, 1]]
     assert repeatability(pts) == pytest.approx(5.0)
     assert np.isnan(repeatability([[1, 2]]))  # one run has no spread, not a perfect one
+
+
+def test_step_info_is_python_controls_on_seeded_responses():
+    """metrics.step_info (numpy only, so a run need not import python-control) gives control.step_info's
+    RiseTime, SettlingTime and Overshoot to the bit on seeded responses: underdamped, overdamped, noisy,
+    with NaN samples, starting above 10 %, and never rising (both raise IndexError)."""
+    import control
+
+    rng = np.random.default_rng(20261220)
+    t = np.arange(40) / 30.0
+    cases = []
+    for _ in range(300):
+        zeta, wn = rng.uniform(0.05, 2.0), rng.uniform(5, 60)
+        y = 1 - np.exp(-zeta * wn * t) * np.cos(wn * np.sqrt(abs(1 - zeta ** 2)) * t)
+        y = y + rng.normal(0, rng.choice([0.0, 0.01, 0.05]), t.size)
+        if rng.random() < 0.2:
+            y[rng.integers(0, t.size, 3)] = np.nan
+        if rng.random() < 0.1:
+            y = y * 0.05  # never reaches 10 %
+        cases.append(y)
+    checked = 0
+    for y in cases:
+        thr = float(rng.choice([0.02, 0.05, 0.2]))
+        try:
+            ref = control.step_info(y, timepts=t, final_output=1.0, SettlingTimeThreshold=thr)
+        except IndexError:
+            with pytest.raises(IndexError):
+                metrics.step_info(y, t, thr)
+            continue
+        got = metrics.step_info(y, t, thr)
+        for k in ("RiseTime", "SettlingTime", "Overshoot"):
+            assert got[k] == ref[k] or (np.isnan(got[k]) and np.isnan(ref[k])), (k, got[k], ref[k])
+        checked += 1
+    assert checked > 200

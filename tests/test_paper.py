@@ -20,3 +20,17 @@ def test_figure5_plots_the_step_the_scenario_used(tmp_path, step_px):
     assert data["servo"][0]["step_px"] == pytest.approx(step_px)
     assert (out / "figure5_step_responses.png").stat().st_size > 10_000
     assert (out / "runs" / "100X" / "seed1" / "summary.json").is_file()
+
+
+def test_paper_numbers_do_not_depend_on_the_workers(tmp_path):
+    """Two worker processes (the runs and Figure 6 on a pool) give paper.json byte for byte as one
+    process does; per-run PNGs only with --run-plots."""
+    args = ["--objectives", "100X,500X", "--repeats", "2", "--dfd-repeats", "2", "--set", "run.duration_s=0.3"]
+    assert main(["paper", "--out", str(tmp_path / "one"), "--workers", "1", *args]) == 0
+    assert main(["paper", "--out", str(tmp_path / "two"), "--workers", "2", "--run-plots", *args]) == 0
+    assert (tmp_path / "one" / "paper.json").read_bytes() == (tmp_path / "two" / "paper.json").read_bytes()
+    assert not (tmp_path / "one" / "runs" / "100X" / "seed1" / "step_response.png").exists()
+    assert (tmp_path / "two" / "runs" / "500X" / "seed2" / "step_response.png").stat().st_size > 10_000
+    for name in ("summary.json", "vision.csv", "stage.csv"):
+        assert (tmp_path / "one" / "runs" / "500X" / "seed2" / name).read_bytes() == \
+               (tmp_path / "two" / "runs" / "500X" / "seed2" / name).read_bytes()

@@ -116,7 +116,7 @@ def parse_travel(text: str | None):
 
 def handle_servo(args) -> int:
     from microservo.analysis.cli.run import summary_rows
-    from microservo.analysis.design import run_preflight
+    from microservo.analysis.preflight import run_preflight
     from microservo.cosim.mm.extra import load
     from microservo.cosim.output.terminal import format_table
 

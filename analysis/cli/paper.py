@@ -1,12 +1,15 @@
 """``microservo paper --out DIR``: the paper's experiments reproduced (Table 1, Figures 5 and 6): the main job.
 
 Writes DIR/paper.json, DIR/figure5_step_responses.png, per objective and seed the run's
-own files under DIR/runs/<objective>/seed<k>/, and Figure 6 (``--dfd-repeats`` seeded
-stacks, 0 skips it) into DIR/dfd/ and paper.json["dfd"] (``--set`` does not apply to it).
+own files under DIR/runs/<objective>/seed<k>/ (their PNGs with ``--run-plots``), and Figure 6
+(``--dfd-repeats`` seeded stacks, 0 skips it) into DIR/dfd/ and paper.json["dfd"] (``--set``
+does not apply to it). The runs and Figure 6 share ``--workers`` local processes (default: the
+machine's cores; 1 runs everything in this process); the numbers do not depend on it.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from microservo.analysis.cli import options
@@ -23,13 +26,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objectives", default=None, help="comma-separated subset, e.g. 20X,500X (default: all four)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key for every servo run (e.g. controller.latency_frames=1)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes for the runs and Figure 6 (default: the machine's cores; 1: none)")
+    p.add_argument("--run-plots", action="store_true",
+                   help="also draw each run's step_response.png under runs/ (the slowest part of a short run)")
     p.add_argument("--dfd-repeats", type=int, default=5, metavar="N",
                    help="seeded focal stacks for Figure 6 (depth from focus, repeatability); 0 skips it (default 5)")
     p.set_defaults(func=handle)
 
 
 def handle(args) -> int:
-    from microservo.analysis.design import run_preflight
+    from microservo.analysis.preflight import run_preflight
+    from microservo.cosim.batch.executor import check_scheduler, default_workers, open_pool
     from microservo.cosim.experiments import figure6, table1
     from microservo.cosim.output.files import write_json
     from microservo.cosim.output.plots import plot_figure5
@@ -38,14 +46,23 @@ def handle(args) -> int:
     objectives = options.parse_objectives(args.objectives, OBJECTIVES)
     if args.dfd_repeats < 0:
         raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
+    check_scheduler(None, args.workers)
     options.check_out(args)
     tty = sys.stderr.isatty()
-    with options.output(args, "microservo paper") as out:
+    workers = args.workers or default_workers()
+    with options.output(args, "microservo paper") as out, contextlib.ExitStack() as stack:
+        executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
+        # Figure 6 first: the longest task, started while the designs are checked and the runs queued
+        dfd_future = (executor.submit(figure6.dfd_experiment, out / "dfd", args.dfd_repeats)
+                      if executor is not None and args.dfd_repeats else None)
         servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
-                                        progress=tty)
-        figure5 = table1.figure5_curves(servo.first_runs)
+                                        progress=tty, plots=args.run_plots, executor=executor)
+        figure5 = servo.curves
         plot_figure5(figure5, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
-        dfd = figure6.dfd_experiment(out / "dfd", args.dfd_repeats, progress=tty) if args.dfd_repeats else None
+        if dfd_future is not None:
+            dfd = dfd_future.result()
+        else:
+            dfd = figure6.dfd_experiment(out / "dfd", args.dfd_repeats, progress=tty) if args.dfd_repeats else None
         write_json(out / "paper.json", {"servo": servo.records, "repeats": args.repeats, "overrides": args.overrides,
                                         "figure5": figure5, **({"dfd": dfd} if dfd is not None else {})})
     out = args.out

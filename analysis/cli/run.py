@@ -41,7 +41,7 @@ def summary_rows(summary: dict, timing: dict | None = None) -> list[list]:
 
 
 def handle(args) -> int:
-    from microservo.analysis.design import run_preflight
+    from microservo.analysis.preflight import run_preflight
     from microservo.cosim.output.run import run_and_write
     from microservo.cosim.output.terminal import format_table
 

@@ -7,12 +7,14 @@ final positions (:func:`microservo.cosim.metrics.repeatability`), beside Table 1
 """
 from __future__ import annotations
 
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.batch.worker import worker_cache
 from microservo.cosim.metrics import repeatability, settling_band_px
 from microservo.cosim.output.run import Preflight, run_and_write
 from microservo.cosim.output.terminal import format_table
@@ -23,45 +25,78 @@ from microservo.errors import InputError
 
 @dataclass(frozen=True)
 class ServoExperiment:
-    """The experiment's result: one record per objective and, per objective, the run of the first seed."""
+    """The experiment's result: one record per objective and, per objective, Figure 5's curve of the first seed."""
 
     records: list
-    first_runs: dict
+    curves: dict
+
+
+def scenario_of(objective: str, seed: int, overrides=()):
+    """The scenario of one run of the experiment."""
+    return scenario_mod.load(None, [f"optics.objective={objective}", f"run.seed={seed}", *overrides])
+
+
+def servo_run(task: dict) -> dict:
+    """One seeded run of the experiment (in a pool's worker or in-process): the run's summary, the
+    objective's optics figures and Q, and (``curve``) its Figure 5 curve. The stage and the scene's
+    rasters come from this process's :class:`~microservo.cosim.batch.cache.WorkerCache`."""
+    sc = scenario_of(task["objective"], task["seed"], task["overrides"])
+    cache = worker_cache()
+    res = run_and_write(sc, task["out_dir"], plots=task["plots"], stage=cache.stage(sc), scene=cache.scene(sc))
+    o = res.run.optics
+    return {"summary": res.summary, "gain_q": sc.q_value, "numerical_aperture": o.numerical_aperture,
+            "resolution_um": o.resolution_m * 1e6, "depth_of_field_um": o.depth_of_field_m * 1e6,
+            "curve": figure5_curve(res.run) if task["curve"] else None}
 
 
 def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, out: Path | None = None,
-                     preflight: Preflight | None = None, progress: bool = False) -> ServoExperiment:
+                     preflight: Preflight | None = None, progress: bool = False, plots: bool = False,
+                     executor: Executor | None = None) -> ServoExperiment:
     """Run the step at each objective with seeds 1..``repeats``.
 
-    With ``out``, each run's files go to ``out/runs/<objective>/seed<k>/``.
-    ``overrides`` are ``--set``-style ``key=value`` strings applied to every run.
+    With ``out``, each run's files go to ``out/runs/<objective>/seed<k>/`` (``plots``: with its
+    PNGs). ``overrides`` are ``--set``-style ``key=value`` strings applied to every run.
+    ``preflight`` checks each objective's design in this process before its runs start (a
+    refused design stops the experiment with the reasons). With ``executor`` (a
+    ``concurrent.futures.Executor``, e.g. :func:`microservo.cosim.batch.executor.open_pool`'s) the
+    runs go to it as they are cleared; the records do not depend on where or in which order
+    they ran.
     """
     if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
         raise InputError(f"--repeats {repeats}: must be an integer >= 1")
     unknown = [o for o in objectives if o not in TABLE1]
     if unknown:
         raise InputError(f"--objectives: unknown objective(s) {unknown}; known: {', '.join(OBJECTIVES)}")
-    records, first_runs = [], {}
+    seeds = list(range(1, repeats + 1))
     bar = progress_bar(len(objectives) * repeats, "paper", "run", enabled=progress)
+    pending = {}
     for obj in objectives:
-        summaries = []
-        for k in range(1, repeats + 1):
-            sc = scenario_mod.load(None, [f"optics.objective={obj}", f"run.seed={k}", *overrides])
-            res = run_and_write(sc, None if out is None else Path(out) / "runs" / obj / f"seed{k}",
-                                preflight=preflight)
-            summaries.append(res.summary)
-            if k == 1:
-                first_runs[obj] = res.run
-            bar.update(1)
-        optics = first_runs[obj].optics
+        for k in seeds:
+            if preflight is not None:
+                problems = preflight(scenario_of(obj, k, overrides))
+                if problems:
+                    raise InputError("the design is predicted unstable, refusing to run:\n  " + "\n  ".join(problems))
+            task = {"objective": obj, "seed": k, "overrides": list(overrides), "plots": plots, "curve": k == 1,
+                    "out_dir": None if out is None else str(Path(out) / "runs" / obj / f"seed{k}")}
+            pending[obj, k] = executor.submit(servo_run, task) if executor is not None else _done(servo_run(task))
+    results = {}
+    for key in pending:  # in order, so the bar moves as the records fill
+        results[key] = pending[key].result()
+        bar.update(1)
+    bar.close()
+    records, curves = [], {}
+    for obj in objectives:
+        done = [results[obj, k] for k in seeds]
+        summaries = [d["summary"] for d in done]
+        curves[obj] = done[0]["curve"]
         finals = np.array([s["final_true_position_um"] for s in summaries])
         settle = np.array([np.nan if s["settling_time_s"] is None else s["settling_time_s"] for s in summaries])
         records.append({
             "objective": obj,
-            "numerical_aperture": optics.numerical_aperture,
-            "resolution_um": optics.resolution_m * 1e6,
-            "depth_of_field_um": optics.depth_of_field_m * 1e6,
-            "gain_q": sc.q_value,
+            "numerical_aperture": done[0]["numerical_aperture"],
+            "resolution_um": done[0]["resolution_um"],
+            "depth_of_field_um": done[0]["depth_of_field_um"],
+            "gain_q": done[-1]["gain_q"],
             "step_px": summaries[0]["step_px"],
             "step_um": summaries[0]["step_um"],
             "settling_time_s": float(np.median(settle)),
@@ -70,11 +105,16 @@ def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, o
             "steady_state_error_um": float(np.max([s["steady_state_error_um"] for s in summaries])),
             "repeatability_um": repeatability(finals),
             "statuses": [s["status"] for s in summaries],
-            "seeds": list(range(1, repeats + 1)),
+            "seeds": seeds,
             "paper": {**TABLE1[obj], "settling_time_s": PAPER_SETTLING_TIME_S},
         })
-    bar.close()
-    return ServoExperiment(records, first_runs)
+    return ServoExperiment(records, curves)
+
+
+def _done(value) -> Future:
+    f = Future()
+    f.set_result(value)
+    return f
 
 
 def table(records) -> str:
@@ -92,16 +132,12 @@ def table(records) -> str:
                          "rep. µm"], rows)
 
 
-def figure5_curves(first_runs: dict) -> dict:
-    """Figure 5's data from the runs themselves: per objective the mean measured feature
-    displacement along the step at each frame (px), and each run's target (its ``step.px``)
-    and settling band (max(2 %, deadband), px)."""
-    curves = {}
-    for obj, run in first_runs.items():
-        size = float(np.hypot(*run.step_vector_px))
-        d = run.step_vector_px / (size or 1.0)
-        curves[obj] = {"t_s": run.vision.t_s.tolist(),
-                       "displacement_px": (size + np.nanmean(run.vision.error_px, axis=1) @ d).tolist(),
-                       "target_px": size,
-                       "band_px": settling_band_px(size, run.scenario.controller.deadband_px)}
-    return curves
+def figure5_curve(run) -> dict:
+    """Figure 5's data of one run: the mean measured feature displacement along the step at each
+    frame (px), the run's target (its ``step.px``) and settling band (max(2 %, deadband), px)."""
+    size = float(np.hypot(*run.step_vector_px))
+    d = run.step_vector_px / (size or 1.0)
+    return {"t_s": run.vision.t_s.tolist(),
+            "displacement_px": (size + np.nanmean(run.vision.error_px, axis=1) @ d).tolist(),
+            "target_px": size,
+            "band_px": settling_band_px(size, run.scenario.controller.deadband_px)}

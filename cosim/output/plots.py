@@ -107,7 +107,7 @@ def plot_figure5(curves: dict, path, paper_settling_s: float | None = None) -> P
     """Figure 5: the step response at each objective.
 
     ``curves`` maps an objective to ``{"t_s", "displacement_px", "target_px", "band_px"}``
-    (:func:`microservo.cosim.experiments.table1.figure5_curves`); each target is drawn with
+    (:func:`microservo.cosim.experiments.table1.figure5_curve`); each target is drawn with
     its settling band.
     """
     plt = pyplot()
