@@ -616,6 +616,8 @@ def step_figures(sys: control.StateSpace, J: np.ndarray, T: float) -> dict:
     t, y = step_response(sys, J, T, 1.0)
     yfinal = float(np.squeeze(sys.C[[0], :] @ np.linalg.solve(np.eye(sys.nstates) - sys.A, sys.B @ step_input(J))
                               + sys.D[[0], :] @ step_input(J))) if sys.nstates else float(y[-1])
+    if not (np.isfinite(yfinal) and yfinal):  # Q = 0: the step never moves the stage; no rise, no settling
+        return {"rise_time_s": None, "settling_time_s": None, "overshoot_pct": 0.0, "final_value": yfinal}
     settled = np.all(np.abs(y[-10:] - yfinal) <= SETTLING_BAND * abs(yfinal))
     try:
         info = control.step_info(y, T=t, yfinal=yfinal, SettlingTimeThreshold=SETTLING_BAND)
