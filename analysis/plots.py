@@ -10,7 +10,7 @@ import numpy as np
 
 from microservo.analysis.identify import increments
 from microservo.cosim.output.files import save_figure
-from microservo.cosim.output.plots import pyplot
+from microservo.cosim.output.plots import colormap, subplots
 
 
 def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies") -> None:
@@ -19,11 +19,10 @@ def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies"
     drawn, unstable poles ringed. Written atomically to ``path`` (PNG)."""
     from matplotlib.colors import LogNorm
 
-    plt = pyplot()
     n = len(loci)
     cols = min(n, 2)
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
+    fig, axes = subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
     th = np.linspace(0, 2 * np.pi, 400)
     all_q = np.concatenate([np.asarray(q, dtype=float) for q, _ in loci.values()])
     norm = LogNorm(vmin=max(all_q.min(), 1e-300), vmax=all_q.max())
@@ -54,8 +53,7 @@ def plot_pole_map(loci: dict, path, title: str = "Closed-loop poles as Q varies"
 
 def plot_steps(steps: dict, path, step_px: float, band: float) -> None:
     """Predicted step responses: ``steps`` maps objective -> (t_s, x_px). Written atomically (PNG)."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots(figsize=(7, 4))
     styles = ["-", "--", "-.", ":"]
     for i, (name, (t, y)) in enumerate(steps.items()):
         ax.step(t, y, where="post", label=name, ls=styles[i % len(styles)], lw=1.6)
@@ -71,11 +69,10 @@ def plot_steps(steps: dict, path, step_px: float, band: float) -> None:
 def plot_comparisons(comparisons, path, title: str) -> None:
     """One panel per comparison: predicted (line) and co-simulated (markers) displacement,
     the settling band and both settling times. PNG, written atomically."""
-    plt = pyplot()
     n = len(comparisons)
     cols = min(n, 4)
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
+    fig, axes = subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
     for ax, c in zip(axes.ravel(), comparisons):
         ax.axhspan(c.step_px - c.band_px, c.step_px + c.band_px, color="0.88")
         ax.plot(c.t_s, c.predicted_px, "-x", ms=3.5, color="C0", lw=1.2, label="predicted (python-control)")
@@ -99,8 +96,7 @@ def plot_comparisons(comparisons, path, title: str) -> None:
 
 def plot_latency_sensitivity(rows, path, title: str):
     """Largest closed-loop |z| against latency, one curve per objective; ``rows`` are figures dicts."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    fig, ax = subplots(figsize=(6.5, 3.8))
     objectives = list(dict.fromkeys(r["objective"] for r in rows))
     latencies = sorted({r["latency_frames"] for r in rows})
     for i, obj in enumerate(objectives):
@@ -128,9 +124,8 @@ def plot_stage_fit(identification, path, title: str = "Stage identification: val
     its first ``FIT_ZOOM_S``, measured (dots) and the model's free run (line), the samples outside
     the fit mask shaded; the NRMSE in the titles.
     """
-    plt = pyplot()
     dofs = identification.dofs
-    fig, axes = plt.subplots(2, len(dofs), figsize=(5.2 * len(dofs), 5.6), squeeze=False)
+    fig, axes = subplots(2, len(dofs), figsize=(5.2 * len(dofs), 5.6), squeeze=False)
     for col, d in enumerate(dofs):
         fit = identification.axes[d]
         rec = fit.validation
@@ -170,10 +165,9 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import LogNorm
 
-    plt = pyplot()
     names = list(maps)
     cols = max(len(v) for v in maps.values())
-    fig, axes = plt.subplots(len(names), cols, figsize=(3.5 * cols, 3.0 * len(names)), squeeze=False)
+    fig, axes = subplots(len(names), cols, figsize=(3.5 * cols, 3.0 * len(names)), squeeze=False)
     mesh = None
     for r, name in enumerate(names):
         for c, m in enumerate(maps[name]):
@@ -183,7 +177,7 @@ def plot_calibration_maps(maps: dict, path, title: str = "Stability and settling
             ts = np.array([[np.nan if v is None else max(v, 1e-3) for v in row] for row in m["settling_time_s"]])
             re, se = _edges(rot, log=False), _edges(sc, log=True)
             norm = LogNorm(vmin=1 / 30, vmax=10)
-            rgba = plt.get_cmap("viridis_r")(norm(np.nan_to_num(ts, nan=1.0)))
+            rgba = colormap("viridis_r")(norm(np.nan_to_num(ts, nan=1.0)))
             rgba[np.isnan(ts)] = (1.0, 1.0, 1.0, 1.0)  # stable, not settled within the horizon
             rgba[rho >= 1.0] = (0.6, 0.6, 0.6, 1.0)  # unstable
             ax.pcolormesh(re, se, rgba, shading="flat")
@@ -213,8 +207,7 @@ def _edges(centres: np.ndarray, log: bool) -> np.ndarray:
 
 def plot_latency_curves(curves: dict, path, title: str = "Largest closed-loop pole as the delay grows"):
     """``curves``: objective -> :func:`microservo.analysis.robust.latency_curve`. PNG, atomically."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    fig, ax = subplots(figsize=(6.5, 3.8))
     for name, cv in curves.items():
         ax.plot(cv["extra_delay_frames"], cv["spectral_radius"], "-", lw=1.4, label=name)
     ax.axhline(1.0, color="r", lw=0.9, ls="--", label="|z| = 1")
@@ -230,9 +223,8 @@ def plot_jitter(mc: dict, path, cosim: dict | None = None, title: str = "Settlin
     """``mc``: objective -> :func:`microservo.analysis.robust.jitter_monte_carlo`; ``cosim``: objective ->
     co-simulated settling times (s) to mark. Histograms of the Monte-Carlo settling times, the worst case
     (largest delay) and no jitter drawn. PNG, atomically."""
-    plt = pyplot()
     n = len(mc)
-    fig, axes = plt.subplots(1, n, figsize=(3.8 * n, 3.2), squeeze=False)
+    fig, axes = subplots(1, n, figsize=(3.8 * n, 3.2), squeeze=False)
     for ax, (name, m) in zip(axes.ravel(), mc.items()):
         vals = [v for v in m["settling_time_s"] if v is not None]
         if vals:
@@ -257,9 +249,8 @@ def plot_jitter(mc: dict, path, cosim: dict | None = None, title: str = "Settlin
 def plot_design_search(panels: dict, path, title: str = "Design search: predicted vs co-simulated"):
     """``panels``: objective -> {label: {"predicted": (t_s, x_px), "cosim": (t_s, x_px)}}. Per objective the
     predicted steps (left) and the co-simulated ones (right), side by side. PNG, atomically."""
-    plt = pyplot()
     n = len(panels)
-    fig, axes = plt.subplots(n, 2, figsize=(9, 2.6 * n), squeeze=False)
+    fig, axes = subplots(n, 2, figsize=(9, 2.6 * n), squeeze=False)
     for r, (name, curves) in enumerate(panels.items()):
         for i, (label, c) in enumerate(curves.items()):
             for col, key in ((0, "predicted"), (1, "cosim")):

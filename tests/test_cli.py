@@ -61,3 +61,25 @@ def test_a_plain_value_error_inside_a_command_is_shown_as_a_bug(tmp_path, monkey
     assert "ValueError: operands could not be broadcast together" in err
     assert "this is a bug in microservo" in err
     assert "microservo: error:" not in err
+
+
+def test_parsing_the_command_line_imports_nothing_heavy():
+    """--version, --help, every command's --help and an argparse usage error answer without importing
+    numpy, OpenCV, python-control, matplotlib or fmpy: each command imports what it uses, in its handler."""
+    import subprocess
+    import sys
+
+    code = """
+import contextlib, io, sys
+from microservo.analysis.cli import build_parser, main
+names = sorted(build_parser()._subparsers._group_actions[0].choices)
+for argv in [['--version'], ['--help'], ['run', '--no-such-option']] + [[n, '--help'] for n in names]:
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        try:
+            main(argv)
+        except SystemExit:
+            pass
+print(len(names), sorted(m for m in ('numpy', 'scipy', 'cv2', 'control', 'matplotlib', 'fmpy') if m in sys.modules))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
+    assert int(out[0]) >= 14 and out[1].strip() == "[]", out

@@ -16,22 +16,28 @@ from microservo.cosim.loop.record import Run
 from microservo.cosim.output.files import save_figure
 
 
-def pyplot():
-    """matplotlib's pyplot on the Agg backend (files only, no display), imported on first use."""
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kwargs):
+    """``(figure, axes)`` as ``pyplot.subplots`` makes them, on a bare ``matplotlib.figure.Figure``:
+    no pyplot, no backend, no figure manager (``savefig`` renders with Agg), so a run that draws
+    one PNG does not import pyplot. matplotlib is imported on first use."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def colormap(name: str):
+    """matplotlib's registered colormap ``name``."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return matplotlib.colormaps[name]
 
 
 def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
     """The focus step: true defocus at stage rate, encoder samples and targets, and the focus measure."""
-    plt = pyplot()
     f = run.focus
     um = 1e6
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (ax, ax2) = subplots(2, 1, figsize=(7, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     ax.plot(run.stage.t_s, (run.stage.x_true[:, 2] - f.z_focus_m) * um, "-", lw=1, color="0.4",
             label="true dz (stage rate)")
     ax.plot(f.t_s, (f.z_enc_m - f.z_focus_m) * um, "o", ms=3, color="C1", label="encoder z at frame times")
@@ -59,14 +65,13 @@ def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
 
 def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
     """One run's step: the true position at stage rate, the tracked and true positions at frame times, the band."""
-    plt = pyplot()
     v = run.vision
     step = run.step_vector_px
     size = float(np.hypot(*step)) or 1.0
     d = step / size
     meas = 1.0 + (np.nanmean(v.error_px, axis=1) @ d) / size
     true = 1.0 + (np.nanmean(v.true_features_px - run.desired_px[None], axis=1) @ d) / size
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots(figsize=(7, 4))
     fine = run.true_features_at_stage_rate()
     fine_y = size + (np.nanmean(fine - run.desired_px[None], axis=1) @ d)
     ax.plot(run.stage.t_s, fine_y, "-", lw=1, color="0.4", label="true position (stage rate)")
@@ -86,10 +91,9 @@ def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
 
 def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> Path:
     """Encoder-only drift beside the visual servo's true feature error over a thermal hold (µm)."""
-    plt = pyplot()
     v = run.vision
     err_um = np.hypot(*(np.nanmean(v.true_features_px - run.desired_px[None], axis=1).T)) * object_pixel_um
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots(figsize=(7, 4))
     s = thermal["encoder_only_series"]
     ax.plot(s["t_s"], s["drift_um"], label="encoder-only positioning: true drift", color="C3")
     ax.plot(v.t_s, err_um, label="visual servo: true feature error", color="C0")
@@ -110,8 +114,7 @@ def plot_figure5(curves: dict, path, paper_settling_s: float | None = None) -> P
     (:func:`microservo.cosim.experiments.table1.figure5_curve`); each target is drawn with
     its settling band.
     """
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = subplots(figsize=(7, 4.2))
     for i, (obj, c) in enumerate(curves.items()):
         ax.plot(c["t_s"], c["displacement_px"], "-o", ms=3, color=f"C{i}", label=obj)
     for target, band in sorted({(c["target_px"], c["band_px"]) for c in curves.values()}):
@@ -132,11 +135,10 @@ def plot_figure6(path, frames, dm, truth_m, optics, head: dict) -> Path:
     """Figure 6-like: sharpest-frame composite, height map with a colour bar, ridge profile vs truth."""
     import matplotlib
 
-    plt = pyplot()
     composite = np.take_along_axis(frames, dm.peak_index[None].astype(np.intp), axis=0)[0]
     height_um = -dm.depth_m * 1e6  # h = focus_z - z_best, focus_z = 0
     truth_h_um = -truth_m * 1e6
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.3), gridspec_kw={"width_ratios": [1, 1.15, 1.1]})
+    fig, axes = subplots(1, 3, figsize=(15, 4.3), gridspec_kw={"width_ratios": [1, 1.15, 1.1]})
     ax = axes[0]
     # full scale: the smallest 2^b - 1 (b >= 8) that holds the frames (an 8-bit frame's 255, a 12-bit one's 4095)
     full = 2 ** max(8, int(np.max(frames)).bit_length()) - 1
@@ -174,9 +176,8 @@ def plot_depth_map(rel_um: np.ndarray, summary: dict, path, title: str | None = 
     """The depth map (µm, NaN masked) with a colour bar."""
     import matplotlib
 
-    plt = pyplot()
     h, w = rel_um.shape
-    fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w + 0.8))
+    fig, ax = subplots(figsize=(6.4, 6.4 * h / w + 0.8))
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
     im = ax.imshow(np.ma.masked_invalid(rel_um), cmap=cmap, interpolation="nearest")
     cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
@@ -192,12 +193,11 @@ def plot_depth_map(rel_um: np.ndarray, summary: dict, path, title: str | None = 
 def plot_calibration(record: dict, path) -> Path:
     """A calibration: where each move put the features (mean over them, px) beside the fitted map's prediction,
     and the stage axes as the map draws them in the image."""
-    plt = pyplot()
     A = np.asarray(record["matrix_px_per_um"], dtype=float)
     moves = np.asarray(record["moves_um"], dtype=float)
     D = np.asarray(record["displacements_px"], dtype=float).mean(axis=1)
     pred = moves @ A.T
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4.4))
+    fig, (ax, ax2) = subplots(1, 2, figsize=(10, 4.4))
     ax.plot(pred[:, 0], pred[:, 1], "+", ms=10, color="C0", label="fitted map × stage move")
     ax.plot(D[:, 0], D[:, 1], "o", ms=4, mfc="none", color="C3", label="tracked (mean of the features)")
     ax.set_xlabel("image displacement, columns [px]")
@@ -232,14 +232,13 @@ def plot_sweep_heatmap(x_key: str, x_values: list, y_key: str, y_values: list, p
     categories in grid order. Each cell is written in it; +inf (a run that did not settle) is
     hatched and marked "inf", NaN (no run, or a run that raised) is left white and marked "-".
     """
-    plt = pyplot()
     import matplotlib
 
     n = len(panels)
     cols = int(np.ceil(np.sqrt(n)))
     rows = -(-n // cols)
     panel_w, panel_h = max(2.8, 0.75 * len(x_values) + 1.3), max(2.0, 0.45 * len(y_values) + 1.2)
-    fig, axes = plt.subplots(rows, cols, figsize=(panel_w * cols + 1.0, panel_h * rows + 0.5), squeeze=False,
+    fig, axes = subplots(rows, cols, figsize=(panel_w * cols + 1.0, panel_h * rows + 0.5), squeeze=False,
                              layout="constrained")
     finite = [v for _, arr in panels for v in np.ravel(arr) if np.isfinite(v)]
     lo, hi = (min(finite), max(finite)) if finite else (0.0, 1.0)
@@ -286,9 +285,8 @@ def plot_depth_map_with_uncertainty(rel_um: np.ndarray, sigma_um: np.ndarray, su
     point per confidence threshold, the map's own marked)."""
     import matplotlib
 
-    plt = pyplot()
     h, w = rel_um.shape
-    fig, axes = plt.subplots(1, 3, figsize=(15.0, 4.6 * max(h / w, 0.6) + 0.8),
+    fig, axes = subplots(1, 3, figsize=(15.0, 4.6 * max(h / w, 0.6) + 0.8),
                              gridspec_kw={"width_ratios": [1.0, 1.0, 0.9]})
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
     im = axes[0].imshow(np.ma.masked_invalid(rel_um), cmap=cmap, interpolation="nearest")
