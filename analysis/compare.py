@@ -54,7 +54,7 @@ from microservo.analysis import design as dz
 from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.loop.master import run_scenario
-from microservo.cosim.metrics import settling_band_px, step_metrics
+from microservo.cosim.metrics import feature_mean, settling_band_px, step_metrics
 from microservo.cosim.output.run import summarize
 from microservo.cosim.output.terminal import format_table as _fmt
 from microservo.cosim.output.terminal import progress as progress_bar
@@ -241,7 +241,7 @@ def cosim_displacement(run) -> np.ndarray:
     step = run.step_vector_px
     size = float(np.hypot(*step))
     d = step / size if size else np.array([1.0, 0.0])
-    return size + np.nanmean(run.vision.error_px, axis=1) @ d
+    return size + feature_mean(run.vision.error_px) @ d
 
 
 def _axis_params(scenario, table: dict) -> dict:

@@ -117,6 +117,8 @@ class DesignInputs:
         The error of the controller's map (``controller.map_*``,
         :func:`microservo.cosim.components.map_error_matrix`): the controller's Jacobian is
         ``(I_M kron E) J_map``; None is no error.
+    map_keys : str
+        The scenario keys that set ``map_error``, as the user wrote them (for messages).
     delay_s : float
         The rig's delay beyond ``latency_frames``, s: the exposure's midpoint (half of
         ``camera.exposure_s``), readout and computation (``[timing]``); a fractional frame.
@@ -142,6 +144,7 @@ class DesignInputs:
     optics: object = None
     calibration: object = None
     map_error: object = None
+    map_keys: str = "controller.map_*"
     delay_s: float = 0.0
     jitter_s: float = 0.0
     jitter_distribution: str = "uniform"
@@ -192,11 +195,24 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     )
 
 
+def map_keys(controller) -> str:
+    """The ``controller.map_*`` keys a scenario sets away from no error, as ``key = value`` (for messages)."""
+    c = controller
+    scale = np.broadcast_to(np.asarray(c.map_scale, dtype=float), (2,))
+    keys = [f"controller.{k} = {v!r}" for k, v, is_set in (
+        ("map_scale", c.map_scale, not np.array_equal(scale, [1.0, 1.0])),
+        ("map_rotation_deg", c.map_rotation_deg, c.map_rotation_deg != 0.0),
+        ("map_flip", c.map_flip, c.map_flip != "none"), ("map_error", c.map_error, bool(c.map_error))) if is_set]
+    return ", ".join(keys) or "controller.map_*"
+
+
 def timing_of(scenario) -> dict:
     """The map error and the rig's delays of a scenario as :class:`DesignInputs` fields (module docstring)."""
     E = components.scenario_map_error(scenario)
     tm = scenario.timing
+    keys = map_keys(scenario.controller)
     return {"map_error": None if np.array_equal(E, np.eye(2)) else E,
+            "map_keys": keys,
             "delay_s": float(scenario.camera.exposure_s) / 2.0 + float(tm.readout_s) + float(tm.compute_s),
             "jitter_s": float(tm.jitter_s), "jitter_distribution": tm.jitter_distribution,
             "late_probability": float(tm.late_probability)}
@@ -514,6 +530,7 @@ def figures(design: DesignInputs, stage=None) -> dict:
                              for k, (gm, pm) in margins.items()},
         "disk_margin": _finite_or_none(min(v[0] for v in disks.values())),
         "map_error": None if design.map_error is None else np.asarray(design.map_error, dtype=float).tolist(),
+        "map_keys": design.map_keys,
         "rig_delay_s": rig_delay_s,
         "delay_frames": int(design.latency_frames) + rig_delay_s / T,
         "max_stable_latency_frames": models.max_stable_latency(mats.J, mats.K, T, stage, LATENCY_SEARCH_FRAMES),
@@ -561,7 +578,7 @@ def map_reason(design: DesignInputs) -> str | None:
     lam = np.linalg.eigvals(design.T_s * mats.K @ mats.J)
     E = None if design.map_error is None else np.asarray(design.map_error, dtype=float)
     if E is not None and np.linalg.det(E) < 0:
-        return (f"the controller's map is a reflection of the true one (controller.map_*: det E = "
+        return (f"the controller's map is a reflection of the true one ({design.map_keys}: det E = "
                 f"{np.linalg.det(E):.3g} < 0): along the mirrored direction the command pushes the error away "
                 "(positive feedback)")
     if np.any(lam.real < 0):
@@ -680,7 +697,7 @@ def problems_of(f: dict, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
     if f.get("rig_delay_s"):
         label += f" and {f['rig_delay_s'] * 1e3:.4g} ms of rig delay (camera.exposure_s / 2 + [timing], jitter worst case)"
     if f.get("map_error") is not None:
-        label += f", the controller's map error E = {np.round(f['map_error'], 4).tolist()} (controller.map_*)"
+        label += f", the controller's map error E = {np.round(f['map_error'], 4).tolist()} ({f.get('map_keys', 'controller.map_*')})"
     if f.get("stage_params"):
         label += ", " + ", ".join(f"stage.params.{k} = {v!r}" for k, v in sorted(f["stage_params"].items()))
     if not f["stable"]:

@@ -21,6 +21,7 @@ Times are seconds from the frame at which the step is commanded.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,15 @@ class StepMetrics:
     settling_band_px: float
     final_error_px: float
     settled: bool
+
+
+def feature_mean(a) -> np.ndarray:
+    """Mean over the features (axis 1) of a (K, M, ...) series, ignoring lost (NaN) features; NaN where
+    every feature of a frame is lost (as ``np.nanmean``, without its warning: a lost frame is a result)."""
+    a = np.asarray(a, dtype=float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(a, axis=1)
 
 
 def settling_band_px(step_px: float, deadband_px: float, fraction: float = 0.02) -> float:
@@ -70,7 +80,7 @@ def step_metrics(t_s, error_px, step_vector_px, deadband_px: float = 0.0) -> Ste
     t = np.asarray(t_s, dtype=float)
     e = np.asarray(error_px, dtype=float)
     if e.ndim == 3:
-        e = np.nanmean(e, axis=1)
+        e = feature_mean(e)
     step = np.asarray(step_vector_px, dtype=float)
     size = float(np.hypot(*step))
     final_error = float(np.hypot(*e[-1])) if len(e) else float("nan")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 
 import numpy as np
 import pytest
@@ -156,3 +157,24 @@ def test_dfd_stage_positions_are_bounded(tmp_path, argv, named):
     argv = [a if a != "z.txt" else str(tmp_path / a) for a in argv]
     rc, err = cli(["dfd", "--stack", str(tmp_path / "stack.tif"), *argv, "--out", str(tmp_path / "d")])
     assert rc == 2 and named in err and not (tmp_path / "d").exists()
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_a_run_whose_features_are_all_lost_summarizes_without_a_warning(tmp_path):
+    """controller.map_scale = 2 loses every feature in the first frames: a lost frame is NaN in the mean
+    error, not numpy's 'Mean of empty slice' (found by the long fuzz profile)."""
+    rc, err = cli(["run", "--out", str(tmp_path / "r"), "--set", "controller.map_scale=2", *SHORT])
+    assert rc == 1 and "Traceback" not in err
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["status"] == "lost" and summary["settling_time_s"] is None
+
+
+@pytest.mark.parametrize("setting, named", [
+    ("controller.map_scale=-1", "controller.map_scale = -1"),
+    ('controller.map_flip="vertical"', "controller.map_flip = 'vertical'"),
+    ("controller.map_rotation_deg=150", "controller.map_rotation_deg = 150.0"),
+    ("controller.map_error=[[0.0,1.0],[1.0,0.0]]", "controller.map_error = [[0.0, 1.0], [1.0, 0.0]]"),
+])
+def test_a_refused_map_error_names_the_key_the_user_set(tmp_path, setting, named):
+    rc, err = cli(["run", "--out", str(tmp_path / "r"), "--set", setting, *SHORT])
+    assert rc == 2 and named in err, err

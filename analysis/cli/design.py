@@ -63,6 +63,7 @@ def handle(args) -> int:
     from microservo.analysis import plots, search
     from microservo.analysis.cli.analyze import parse_floats, parse_q_range
     from microservo.cosim.loop.master import run_scenario
+    from microservo.cosim.metrics import feature_mean
     from microservo.cosim.output.files import write_json
     from microservo.cosim.output.terminal import format_table
     from microservo.cosim.paper_table import OBJECTIVES
@@ -94,7 +95,7 @@ def handle(args) -> int:
                 run = run_scenario(scenario.replace(optics__objective=name, controller__q=float(p["q"]),
                                                     controller__deadband_px=float(p["deadband_px"])))
                 v = run.step_vector_px / max(float(np.hypot(*run.step_vector_px)), 1e-12)
-                disp = float(np.hypot(*run.step_vector_px)) + np.nanmean(run.vision.error_px, axis=1) @ v
+                disp = float(np.hypot(*run.step_vector_px)) + feature_mean(run.vision.error_px) @ v
                 curves[f"{label}: Q = {p['q']:.4g}"] = {"predicted": (pred[0].tolist(), pred[1].tolist()),
                                                        "cosim": (run.vision.t_s[:16].tolist(), disp[:16].tolist())}
             panels[name] = curves

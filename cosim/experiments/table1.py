@@ -15,7 +15,7 @@ import numpy as np
 
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.batch.worker import worker_cache
-from microservo.cosim.metrics import repeatability, settling_band_px
+from microservo.cosim.metrics import feature_mean, repeatability, settling_band_px
 from microservo.cosim.output.run import Preflight, run_and_write
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
@@ -138,6 +138,6 @@ def figure5_curve(run) -> dict:
     size = float(np.hypot(*run.step_vector_px))
     d = run.step_vector_px / (size or 1.0)
     return {"t_s": run.vision.t_s.tolist(),
-            "displacement_px": (size + np.nanmean(run.vision.error_px, axis=1) @ d).tolist(),
+            "displacement_px": (size + feature_mean(run.vision.error_px) @ d).tolist(),
             "target_px": size,
             "band_px": settling_band_px(size, run.scenario.controller.deadband_px)}

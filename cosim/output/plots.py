@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim.loop.record import Run
+from microservo.cosim.metrics import feature_mean
 from microservo.cosim.output.files import save_figure
 
 
@@ -69,7 +70,7 @@ def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
     step = run.step_vector_px
     size = float(np.hypot(*step)) or 1.0
     d = step / size
-    meas = 1.0 + (np.nanmean(v.error_px, axis=1) @ d) / size
+    meas = 1.0 + (feature_mean(v.error_px) @ d) / size
     true = 1.0 + (np.nanmean(v.true_features_px - run.desired_px[None], axis=1) @ d) / size
     fig, ax = subplots(figsize=(7, 4))
     fine = run.true_features_at_stage_rate()

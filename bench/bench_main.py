@@ -1,0 +1,105 @@
+"""Benchmark of the commands as a user starts them: the main job, one run, and the CLI's answer, as processes.
+
+Run:  .venv/bin/python bench/bench_main.py [--repeats 3] [--skip-paper]
+
+Each figure is the median wall time of ``--repeats`` processes, with the CPU time (user +
+system of the process and its children) beside it, and its baseline measured in the same
+script, one after the other:
+
+* ``microservo --version`` and ``microservo run --help`` (goal <= 0.3 s), beside a bare
+  ``python -c pass`` of the same interpreter;
+* ``microservo run --out D`` of the default scenario (goal <= 1.5 s), with the preflight
+  answered from its cache (a repeated run, what a user meets from the second run on) and cold
+  (the cache entry removed first: python-control imported and the margins computed), beside
+  ``python -c "import numpy, cv2, fmpy"``, the least any run imports;
+* ``microservo paper --out D`` on defaults (the runs and Figure 6 on a pool of the machine's
+  cores; goal <= 10 s), beside ``paper --workers 1 --run-plots``: the previous shape of the
+  job (everything in one process, each run's PNG drawn).
+
+The machine's load average is printed before and after: on a shared machine compare the
+figures with their baselines, not with another day's.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+EXE = [sys.executable, "-m", "microservo"]
+
+
+def timed(argv, env=None) -> tuple[float, float]:
+    """Wall and CPU seconds (this child and its children) of one process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def median_of(make_argv, repeats: int, before=None) -> tuple[float, float]:
+    walls, cpus = [], []
+    for i in range(repeats):
+        if before is not None:
+            before()
+        w, c = timed(make_argv(i))
+        walls.append(w)
+        cpus.append(c)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def row(name, figure, baseline_name, baseline, goal) -> list[str]:
+    return [name, f"{figure[0]:.2f} s ({figure[1]:.2f} s CPU)", goal,
+            f"{baseline_name}: {baseline[0]:.2f} s ({baseline[1]:.2f} s CPU)"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-paper", action="store_true", help="only the CLI and run figures")
+    args = ap.parse_args()
+    from microservo.analysis import preflight
+    from microservo.cosim import scenario
+    from microservo.cosim.output.terminal import format_table
+
+    print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_main_"))
+    n = args.repeats
+    rows = []
+    try:
+        subprocess.run([*EXE, "run", "--out", str(tmp / "warm")], check=True, capture_output=True)  # FMU built, cache filled
+        bare = median_of(lambda i: [sys.executable, "-c", "pass"], n)
+        rows.append(row("microservo --version", median_of(lambda i: [*EXE, "--version"], n), "python -c pass", bare,
+                        "<= 0.3 s"))
+        rows.append(row("microservo run --help", median_of(lambda i: [*EXE, "run", "--help"], n), "python -c pass",
+                        bare, "<= 0.3 s"))
+        imports = median_of(lambda i: [sys.executable, "-c", "import numpy, cv2, fmpy"], n)
+        warm = median_of(lambda i: [*EXE, "run", "--out", str(tmp / f"run{i}")], n)
+        rows.append(row("microservo run (preflight cached)", warm, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
+        entry = preflight.cache_dir() / f"{preflight.design_key(scenario.load(None, []))}.json"
+        cold = median_of(lambda i: [*EXE, "run", "--out", str(tmp / f"cold{i}")], n,
+                         before=lambda: entry.unlink(missing_ok=True))
+        rows.append(row("microservo run (preflight cold)", cold, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
+        if not args.skip_paper:
+            old = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p1_{i}"), "--workers", "1", "--run-plots"], n)
+            new = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p_{i}")], n)
+            rows.append(row("microservo paper (defaults)", new, "--workers 1 --run-plots", old, "<= 10 s"))
+            same = (tmp / "p_0" / "paper.json").read_bytes() == (tmp / "p1_0" / "paper.json").read_bytes()
+            print(f"paper.json identical between the two: {same}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(format_table(["command", "median (CPU)", "goal", "baseline in the same run"], rows))
+    print(f"load average after: {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
