@@ -178,3 +178,16 @@ def test_a_run_whose_features_are_all_lost_summarizes_without_a_warning(tmp_path
 def test_a_refused_map_error_names_the_key_the_user_set(tmp_path, setting, named):
     rc, err = cli(["run", "--out", str(tmp_path / "r"), "--set", setting, *SHORT])
     assert rc == 2 and named in err, err
+
+
+def test_dfd_a_window_too_small_for_the_fft_band_names_the_option(tmp_path):
+    window = "3"
+    # found by the long fuzz profile: the message named the internal window_px
+    rng = np.random.default_rng(0)
+    tifffile.imwrite(tmp_path / "stack.tif", rng.integers(0, 255, (4, 32, 32), dtype=np.uint8), photometric="minisblack")
+    rc, err = cli(["dfd", "--stack", str(tmp_path / "stack.tif"), "--z-step-um", "1", "--window", window,
+                   "--out", str(tmp_path / "d")])
+    assert rc == 2 and f"--window {window}" in err and "fft band" in err and not (tmp_path / "d").exists()
+    rc, err = cli(["dfd", "--stack", str(tmp_path / "stack.tif"), "--z-step-um", "1", "--window", window,
+                   "--measure", "sml", "--out", str(tmp_path / "d")])
+    assert rc == 0, err                                                     # the other measures take it

@@ -174,7 +174,7 @@ def handle(args) -> int:
     from microservo.cosim.output.images import read_frames, read_z_list_um
     from microservo.cosim.output.terminal import format_table
     from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_stack
-    from microservo.cosim.vision.focus import METHODS, as_stack
+    from microservo.cosim.vision.focus import METHODS, as_stack, fft_band
 
     if args.scenario and args.stack:
         raise InputError("dfd: give either SCENARIO.toml (acquire in co-simulation) or --stack PATH, not both")
@@ -201,6 +201,11 @@ def handle(args) -> int:
         optics = objective(args.objective)
     except InputError as exc:
         raise InputError(f"--objective {args.objective!r}: {exc}") from None
+    if args.measure == "fft":
+        try:
+            fft_band(args.window, optics)
+        except InputError as exc:
+            raise InputError(f"--window {args.window} (--measure fft at {args.objective}): {exc}") from None
     options.check_out(args)
     start = time.perf_counter()
     path = Path(args.stack)
