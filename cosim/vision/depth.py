@@ -80,9 +80,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from microservo.controllers.focus_servo import parabola_vertex
 from microservo.cosim.vision.focus import FocusNoise, as_stack, focus_measure, focus_noise, texture_centroid_offset
 from microservo.errors import InputError
 
@@ -247,72 +247,143 @@ def _vertex_gradient(z0, z1, z2, g0, g1, g2):
     return [np.where(ok, g, 0.0) for g in grads]
 
 
-def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gradient ``(dz/dcolumn, dz/drow)`` of a depth map (metres per pixel): the least-squares plane
-    through the ``mask`` pixels of the ``(2 radius_px + 1)``-square around each pixel; 0 where fewer
-    than 3 of them (or a degenerate set) are there."""
-    import cv2
-
-    h, w = depth_m.shape
+def _plane_terms(mask: np.ndarray, radius_px: int) -> dict:
+    """The parts of :func:`surface_gradient`'s least-squares planes that depend on the mask alone (shared
+    by the depth maps of one mask: the interpolations of one stack)."""
+    h, w = mask.shape
     k = (2 * int(radius_px) + 1,) * 2
     m = mask.astype(np.float64)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    d = np.where(mask, np.nan_to_num(depth_m - np.nanmean(depth_m[mask]) if mask.any() else depth_m), 0.0)
+    xx = np.arange(w, dtype=np.float64)[None, :]  # pixel coordinates, broadcast
+    yy = np.arange(h, dtype=np.float64)[:, None]
 
     def box(a):
         return cv2.boxFilter(a, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
 
     # local coordinates (about each pixel) keep the sums small: x' = x - x0 is the kernel's offset
-    n, sx, sy, sd = box(m), box(m * xx) - xx * box(m), box(m * yy) - yy * box(m), box(m * d)
-    sxx = box(m * xx * xx) - 2 * xx * box(m * xx) + xx * xx * n
-    syy = box(m * yy * yy) - 2 * yy * box(m * yy) + yy * yy * n
-    sxy = box(m * xx * yy) - xx * box(m * yy) - yy * box(m * xx) + xx * yy * n
-    sxd = box(m * xx * d) - xx * sd
-    syd = box(m * yy * d) - yy * sd
+    mx, my = m * xx, m * yy
+    n, bx, by = box(m), box(mx), box(my)
+    sx, sy = bx - xx * n, by - yy * n
+    sxx = box(mx * xx) - 2 * xx * bx + xx * xx * n
+    syy = box(my * yy) - 2 * yy * by + yy * yy * n
+    sxy = box(mx * yy) - xx * by - yy * bx + xx * yy * n
     with np.errstate(divide="ignore", invalid="ignore"):
         cxx, cyy, cxy = sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n
-        cxd, cyd = sxd - sx * sd / n, syd - sy * sd / n
         det = cxx * cyy - cxy * cxy
+        well_posed = (n >= 3) & (det > 1e-9 * cxx * cyy)
+    return {"mx": mx, "my": my, "xx": xx, "yy": yy, "box": box, "n": n, "sx": sx, "sy": sy, "cxx": cxx,
+            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed}
+
+
+def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
+                     _terms: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient ``(dz/dcolumn, dz/drow)`` of a depth map (metres per pixel): the least-squares plane
+    through the ``mask`` pixels of the ``(2 radius_px + 1)``-square around each pixel; 0 where fewer
+    than 3 of them (or a degenerate set) are there."""
+    t = _plane_terms(mask, radius_px) if _terms is None else _terms
+    xx, yy, box, n, sx, sy = t["xx"], t["yy"], t["box"], t["n"], t["sx"], t["sy"]
+    d = np.where(mask, np.nan_to_num(depth_m - np.nanmean(depth_m[mask]) if mask.any() else depth_m), 0.0)
+    sd = box(d)  # the mask's sums of d (d is 0 off the mask)
+    sxd = box(t["mx"] * d) - xx * sd
+    syd = box(t["my"] * d) - yy * sd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cxx, cyy, cxy, det = t["cxx"], t["cyy"], t["cxy"], t["det"]
+        cxd, cyd = sxd - sx * sd / n, syd - sy * sd / n
         gx = (cyy * cxd - cxy * cyd) / det
         gy = (cxx * cyd - cxy * cxd) / det
-        ok = (n >= 3) & (det > 1e-9 * cxx * cyy) & np.isfinite(gx) & np.isfinite(gy)
+        ok = t["well_posed"] & np.isfinite(gx) & np.isfinite(gy)
     return np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
 
 
-def _curve_shape(f: np.ndarray, idx: np.ndarray, noise: FocusNoise):
-    """Per curve with its maximum at ``idx``: the lowest value before and after it (inf where that side
-    is empty), and whether it has a second peak: walking away from the maximum, a rise from the lowest
-    point passed so far of at least :data:`SECOND_PEAK_SIGMA` standard deviations of that difference, to a
-    height above the curve's minimum of at least :data:`SECOND_PEAK_FRACTION` of the maximum's."""
+def _peak_stats(f: np.ndarray, sides: bool):
+    """One pass over the frames of ``f`` (K, H, W) float32: the first index of each curve's maximum
+    (as ``np.argmax``), the maximum and, with ``sides``, the lowest value before and after it (inf where
+    that side is empty). Frame by frame (whole-frame compare, minimum and copy): a reduction along the
+    first axis of a (K, H, W) array would walk it with a stride of a frame."""
     k = f.shape[0]
-    i_lo, i_hi = np.clip(idx - 1, 0, k - 1), np.clip(idx + 1, 0, k - 1)
+    shape = f.shape[1:]
+    peak = f[0].copy()
+    idx = np.zeros(shape, np.intp)
     inf = np.float32(np.inf)
-    before = np.minimum.accumulate(f, axis=0)  # min of f[0..j]
-    after = np.minimum.accumulate(f[::-1], axis=0)[::-1]  # min of f[j..k-1]
-    left = np.where(idx > 0, np.take_along_axis(before, i_lo[None], axis=0)[0], inf)
-    right = np.where(idx < k - 1, np.take_along_axis(after, i_hi[None], axis=0)[0], inf)
-    peak = np.take_along_axis(f, idx[None], axis=0)[0]
+    left = right = None
+    if sides:
+        left = np.full(shape, inf, np.float32)
+        run = f[0].copy()  # min of f[0..j-1]
+    new = np.empty(shape, bool)
+    for j in range(1, k):
+        fj = f[j]
+        np.greater(fj, peak, out=new)  # strictly greater: the first maximum, as np.argmax
+        if sides:
+            np.copyto(left, run, where=new)
+            np.minimum(run, fj, out=run)
+        np.copyto(peak, fj, where=new)
+        np.copyto(idx, j, where=new)
+    if sides:
+        right = np.full(shape, inf, np.float32)
+        run = np.full(shape, inf, np.float32)  # min of f[j..k-1]
+        for j in range(k - 1, 0, -1):
+            np.minimum(run, f[j], out=run)
+            np.equal(idx, j - 1, out=new)
+            np.copyto(right, run, where=new)
+    return idx, peak, left, right
+
+
+def _upper_median(f: np.ndarray) -> np.ndarray:
+    """``np.partition(f, K // 2, axis=0)[K // 2]`` (the upper median of each curve), in row blocks: the
+    partition copies each block once with the K axis last instead of the whole stack."""
+    k = f.shape[0]
+    out = np.empty(f.shape[1:], f.dtype)
+    rows = max(1, (1 << 16) // max(1, f.shape[2]))
+    for r0 in range(0, f.shape[1], rows):
+        blk = np.moveaxis(f[:, r0:r0 + rows], 0, -1)
+        out[r0:r0 + rows] = np.partition(blk, k // 2, axis=-1)[..., k // 2]
+    return out
+
+
+def _second_peak(f: np.ndarray, idx: np.ndarray, peak, left, right, noise: FocusNoise) -> np.ndarray:
+    """Whether each curve (maximum ``peak`` at ``idx``, lowest values ``left`` / ``right`` on each side)
+    has a second peak: walking away from the maximum, a rise from the lowest point passed so far of at
+    least :data:`SECOND_PEAK_SIGMA` standard deviations of that difference, to a height above the curve's
+    minimum of at least :data:`SECOND_PEAK_FRACTION` of the maximum's.
+
+    Only a walk towards a tall point beyond the maximum's neighbours can find one (a neighbour rises from
+    nothing lower than itself), so each side is walked, for the curves that have such a point, as far as
+    the farthest tall point on it."""
+    k = f.shape[0]
     floor = np.minimum(np.minimum(left, right), peak)
     tall = floor + np.float32(SECOND_PEAK_FRACTION) * (peak - floor)
-    # only curves with another tall point (not the maximum or its neighbours) can have a second peak
-    n_tall = (f >= tall).sum(axis=0)
-    nb = ((idx > 0) & (np.take_along_axis(f, i_lo[None], axis=0)[0] >= tall)).astype(int)
-    nb += (idx < k - 1) & (np.take_along_axis(f, i_hi[None], axis=0)[0] >= tall)
-    cand = n_tall - 1 - nb > 0
-    second = np.zeros(idx.shape, bool)
-    if cand.any():
-        g_all, i_c, t_c = f[:, cand].astype(np.float64), idx[cand], tall[cand]
-        kc = np.arange(k)[:, None]
-        found = np.zeros(len(i_c), bool)
-        for forward in (False, True):  # before the maximum (walking down in k), then after it
-            g = g_all if forward else g_all[::-1]
-            start = i_c if forward else k - 1 - i_c
-            low = np.minimum.accumulate(np.where(kc < start, np.inf, g), axis=0)
+    first = np.zeros(idx.shape, np.intp)  # the first and the last tall point of each curve (the maximum is tall)
+    last = np.zeros(idx.shape, np.intp)
+    ge = np.empty(idx.shape, bool)
+    for j in range(k):
+        np.greater_equal(f[j], tall, out=ge)
+        np.copyto(last, j, where=ge)
+    for j in range(k - 1, -1, -1):
+        np.greater_equal(f[j], tall, out=ge)
+        np.copyto(first, j, where=ge)
+    flat = f.reshape(k, -1)
+    i_f, t_f = idx.ravel(), tall.ravel()
+    second = np.zeros(idx.size, bool)
+    for step, far in ((-1, first.ravel()), (1, last.ravel())):  # before the maximum (walking down in k), after it
+        reach = (far - i_f) * step
+        act = np.flatnonzero(reach >= 2)
+        if not act.size:
+            continue
+        reach, i_a, t_a = reach[act], i_f[act], t_f[act].astype(np.float64)
+        low = flat[i_a, act].astype(np.float64)  # the lowest point walked so far, from the maximum
+        var_low = noise.sigma(low) ** 2
+        for o in range(1, int(reach.max()) + 1):
+            live = reach >= o
+            if not live.all():
+                act, reach, i_a, t_a, low, var_low = (a[live] for a in (act, reach, i_a, t_a, low, var_low))
+            g = flat[i_a + step * o, act].astype(np.float64)
+            vg = noise.sigma(g) ** 2
+            lower = g < low
+            low = np.where(lower, g, low)
+            var_low = np.where(lower, vg, var_low)
             with np.errstate(invalid="ignore"):
-                rise = (g - low) / np.sqrt(noise.sigma(g) ** 2 + noise.sigma(low) ** 2)
-            found |= ((kc > start) & (rise >= SECOND_PEAK_SIGMA) & (g >= t_c)).any(axis=0)
-        second[cand] = found
-    return left, right, second
+                rise = (g - low) / np.sqrt(vg + var_low)
+            second[act[(rise >= SECOND_PEAK_SIGMA) & (g >= t_a)]] = True
+    return second.reshape(idx.shape)
 
 
 def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: str | None = None,
@@ -368,6 +439,30 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     if interpolation not in INTERPOLATIONS:
         raise InputError(
             f"interpolation={interpolation!r}: allowed: {', '.join(INTERPOLATIONS)}")
+    return depth_maps(measures, z_m, (interpolation,), method=method, min_contrast=min_contrast,
+                      min_peak=min_peak, border_px=border_px, noise=noise, min_confidence=min_confidence,
+                      centroid_offset_px=centroid_offset_px)[interpolation]
+
+
+def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | None = None,
+               min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
+               noise: FocusNoise | None = None, min_confidence: float | None = None,
+               centroid_offset_px=None, detail: bool = True) -> dict[str, DepthMap]:
+    """:func:`depth_from_focus` of one stack's measures for several interpolations at once,
+    ``{interpolation: DepthMap}`` (the same maps, bit for bit).
+
+    What does not depend on the interpolation is done once: the peak, the contrast, the confidence
+    and the reliability (the maps share those arrays: do not modify them in place), the three samples
+    around the peak, and the mask's part of the slope fit. ``detail=False`` computes only what the
+    depth and its reliability need: ``sigma_all_m`` is then None, and so is ``contrast`` unless it is
+    a criterion (no noise model, or ``min_contrast`` given); ``depth_m``, ``reliable`` and the rest are
+    the same (for experiments that score many maps).
+    """
+    interpolations = (interpolations,) if isinstance(interpolations, str) else tuple(interpolations)
+    bad = [it for it in interpolations if it not in INTERPOLATIONS]
+    if bad or not interpolations:
+        raise InputError(
+            f"interpolation={(bad or [None])[0]!r}: allowed: {', '.join(INTERPOLATIONS)}")
     f = np.asarray(measures)
     if f.ndim == 2:
         f = f[None]
@@ -401,11 +496,12 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     z = check_z_positions(z_m, k)
     f = f.astype(np.float32, copy=False)
 
-    idx = np.argmax(f, axis=0)
-    peak = np.take_along_axis(f, idx[None], axis=0)[0]
-    med = np.partition(f, k // 2, axis=0)[k // 2]  # the (upper) median; one partition, no mean of two
-    with np.errstate(divide="ignore", invalid="ignore"):
-        contrast = np.where(med > 0, peak / med, np.where(peak > 0, np.inf, 0.0)).astype(np.float32)
+    idx, peak, left, right = _peak_stats(f, sides=noise is not None)
+    contrast = None
+    if detail or use_contrast:
+        med = _upper_median(f)  # the (upper) median; one partition, no mean of two
+        with np.errstate(divide="ignore", invalid="ignore"):
+            contrast = np.where(med > 0, peak / med, np.where(peak > 0, np.inf, 0.0)).astype(np.float32)
     interior = (idx > 0) & (idx < k - 1)
     reliable = interior & (peak > min_peak)
     if use_contrast:
@@ -420,7 +516,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
     reliable &= inner
     confidence = None
     if noise is not None:
-        left, right, second = _curve_shape(f, idx, noise)
+        second = _second_peak(f, idx, peak, left, right, noise)
         var_pk = noise.sigma(peak) ** 2
         with np.errstate(invalid="ignore", divide="ignore"):
             c_l = (peak - left) / np.sqrt(var_pk + noise.sigma(np.where(np.isfinite(left), left, 0.0)) ** 2)
@@ -430,66 +526,154 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
         confidence = confidence.astype(np.float32)
         reliable &= confidence >= min_confidence
 
+    errors = noise if detail else None  # the noise model, where the expected errors are wanted
+    est = _peak_estimates(f, idx, z, errors, interpolations)
+    maps = {}
+    for it in dict.fromkeys(interpolations):
+        depth, depth_all, sigma_all, fallback = _finish(est, it, idx, z, noise, errors is not None, interior,
+                                                         inner, reliable, b, centroid_offset_px)
+        maps[it] = DepthMap(depth_m=depth, reliable=reliable, peak_measure=peak, contrast=contrast,
+                            peak_index=idx, z_m=z, interpolation=it,
+                            min_contrast=float(min_contrast) if use_contrast else float("nan"),
+                            fallback_count=fallback, confidence=confidence, sigma_all_m=sigma_all,
+                            depth_all_m=depth_all,
+                            min_confidence=float(min_confidence) if noise is not None else float("nan"),
+                            noise=noise)
+    return maps
+
+
+#: Pixels per block of the interpolations' float64 arithmetic (its temporaries stay in the cache).
+_BLOCK_PX = 8192
+
+
+def _vertex_and_gradient(t: dict, j, g0, g1, g2, gradient: bool):
+    """:func:`microservo.controllers.focus_servo.parabola_vertex` through ``(z_{i-1}, g0), (z_i, g1),
+    (z_{i+1}, g2)`` and, with ``gradient``, :func:`_vertex_gradient` (the same expressions, their common
+    terms once; the stage-z terms from the per-frame tables ``t`` at ``j = i - 1``)."""
+    z0, z1, z2 = t["z0"][j], t["z1"][j], t["z2"][j]
+    d0, d1 = t["d0"][j], t["d1"][j]
+    a, b = g1 - g2, g1 - g0
+    num = t["d0d0"][j] * a - t["d1d1"][j] * b
+    den = d0 * a - d1 * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = z1 - 0.5 * num / den
+    ok = den > 0
+    vertex = np.clip(np.where(ok, zs, z1), z0, z2)
+    if not gradient:
+        return vertex, None
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a flat curve: unbounded (inf)
+        inv = 1.0 / (den * den)
+        grads = [-0.5 * (t[dn][j] * den - num * t[dd][j]) * inv for dn, dd in (("d1d1", "d1"), ("dsq", "dd"),
+                                                                               ("nd0d0", "nd0"))]
+    return vertex, [np.where(ok, g, 0.0) for g in grads]
+
+
+def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interpolations) -> dict:
+    """Per interpolation other than argmax, over all pixels (flat): the vertex through the three samples
+    around the peak (``"depth"``) and, with a noise model, the variance of their noise propagated
+    through it (``"var"``); for gaussian also where all three are positive (``"pos"``). Computed in
+    blocks of pixels, parabolic and Gaussian sharing the samples, their noise and the z terms."""
+    k = f.shape[0]
+    want = [it for it in dict.fromkeys(interpolations) if it != "argmax"]
+    if not want:
+        return {}
+    z0, z1, z2 = z[:-2], z[1:-1], z[2:]
+    d0, d1 = z1 - z0, z1 - z2
+    t = {"z0": z0, "z1": z1, "z2": z2, "d0": d0, "d1": d1, "d0d0": d0 * d0, "d1d1": d1 * d1,
+         "dsq": d0 * d0 - d1 * d1, "dd": d0 - d1, "nd0d0": -d0 * d0, "nd0": -d0}
+    n = idx.size
+    flat, i_all = f.reshape(k, -1), np.clip(idx, 1, k - 2).ravel()
+    has_noise = noise is not None
+    out = {it: {"depth": np.empty(n)} for it in want}
+    for it in want:
+        if has_noise:
+            out[it]["var"] = np.empty(n)
+    if "gaussian" in out:
+        out["gaussian"]["pos"] = np.empty(n, bool)
+    for s0 in range(0, n, _BLOCK_PX):
+        sl = slice(s0, min(s0 + _BLOCK_PX, n))
+        i = i_all[sl]
+        cols = np.arange(sl.start, sl.stop)
+        f0, f1, f2 = (flat[i + d, cols].astype(float) for d in (-1, 0, 1))
+        j = i - 1
+        par, gp = _vertex_and_gradient(t, j, f0, f1, f2, has_noise)
+        if has_noise:
+            v = [noise.sigma(fj) ** 2 for fj in (f0, f1, f2)]
+            var_par = sum(g * g * vj for g, vj in zip(gp, v))
+        if "parabolic" in out:
+            out["parabolic"]["depth"][sl] = par
+            if has_noise:
+                out["parabolic"]["var"][sl] = var_par
+        if "gaussian" in out:
+            pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                l0, l1, l2 = (np.log(np.where(pos, fj, 1.0)) for fj in (f0, f1, f2))
+            lg, gl = _vertex_and_gradient(t, j, l0, l1, l2, has_noise)
+            o = out["gaussian"]
+            o["depth"][sl] = np.where(pos, lg, par)
+            o["pos"][sl] = pos
+            if has_noise:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    var_lg = sum(g * g * vj / np.where(pos, fj * fj, 1.0) for g, vj, fj in zip(gl, v, (f0, f1, f2)))
+                o["var"][sl] = np.where(pos, var_lg, var_par)
+    return {it: {key: a.reshape(idx.shape) for key, a in o.items()} for it, o in out.items()}
+
+
+def _finish(est: dict, interpolation: str, idx, z, noise, errors: bool, interior, inner, reliable, b: int,
+            centroid_offset_px):
+    """One interpolation's ``(depth_m, depth_all_m, sigma_all_m, fallback_count)`` (:func:`depth_maps`):
+    its estimates, the slope correction and (with ``errors``) the expected errors. What the
+    interpolations share is kept in ``est``."""
+    k = z.size
     fallback = 0
     sigma_all = None
     if interpolation == "argmax":
         depth = z[idx]
-        if noise is not None:
+        if errors:
             i = np.clip(idx, 1, k - 2)
             sigma_all = (z[i + 1] - z[i - 1]) / np.sqrt(48.0)
     else:
-        i = np.clip(idx, 1, k - 2)
-        f0 = np.take_along_axis(f, (i - 1)[None], axis=0)[0].astype(float)
-        f1 = np.take_along_axis(f, i[None], axis=0)[0].astype(float)
-        f2 = np.take_along_axis(f, (i + 1)[None], axis=0)[0].astype(float)
-        z0, z1, z2 = z[i - 1], z[i], z[i + 1]
-        par = parabola_vertex(z0, z1, z2, f0, f1, f2)
-        if noise is not None:
-            v = [noise.sigma(fj) ** 2 for fj in (f0, f1, f2)]
-            gp = _vertex_gradient(z0, z1, z2, f0, f1, f2)
-            var_par = sum(g * g * vj for g, vj in zip(gp, v))
-        if interpolation == "parabolic":
-            depth = par
-            if noise is not None:
-                sigma_all = np.sqrt(var_par)
-        else:
-            pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                l0, l1, l2 = (np.log(np.where(pos, fj, 1.0)) for fj in (f0, f1, f2))
-            lg = parabola_vertex(z0, z1, z2, l0, l1, l2)
-            depth = np.where(pos, lg, par)
-            fallback = int((~pos & reliable).sum())
-            if noise is not None:
-                gl = _vertex_gradient(z0, z1, z2, l0, l1, l2)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    var_lg = sum(g * g * vj / np.where(pos, fj * fj, 1.0) for g, vj, fj in zip(gl, v, (f0, f1, f2)))
-                sigma_all = np.sqrt(np.where(pos, var_lg, var_par))
+        e = est[interpolation]
+        depth = e["depth"]
+        if errors:
+            sigma_all = np.sqrt(e["var"])
+        if interpolation == "gaussian":
+            fallback = int((~e["pos"] & reliable).sum())
         depth = np.where(interior, depth, z[idx])
     depth_all = None
     if noise is not None:
-        depth_all = np.where(interior & inner, depth, np.nan).astype(float)
+        valid = est.get("valid")
+        if valid is None:
+            valid = est["valid"] = interior & inner
+        depth_all = np.where(valid, depth, np.nan).astype(float)
         if b > 0:
             window = 2 * b + 1
-            gx, gy = surface_gradient(depth_all, reliable, max(1, int(round(SLOPE_RADIUS_WINDOWS * window))))
-            slope = np.hypot(gx, gy)
-            var_mix = (WINDOW_SLOPE_COEFFICIENT * slope * window) ** 2
+            radius = max(1, int(round(SLOPE_RADIUS_WINDOWS * window)))
+            if "plane" not in est:
+                est["plane"] = _plane_terms(reliable, radius)
+            gx, gy = surface_gradient(depth_all, reliable, radius, _terms=est["plane"])
+            if errors:
+                slope = np.hypot(gx, gy)
+                var_mix = (WINDOW_SLOPE_COEFFICIENT * slope * window) ** 2
             if centroid_offset_px is not None:
-                ox, oy = (np.nan_to_num(np.asarray(v, float)) for v in centroid_offset_px)
-                if ox.shape != depth_all.shape or oy.shape != depth_all.shape:
-                    raise InputError(f"centroid_offset_px: shapes {ox.shape}, {oy.shape} differ from the "
-                                     f"measures' {depth_all.shape}")
+                if "offset" not in est:
+                    ox, oy = (np.nan_to_num(np.asarray(v, float)) for v in centroid_offset_px)
+                    if ox.shape != depth_all.shape or oy.shape != depth_all.shape:
+                        raise InputError(f"centroid_offset_px: shapes {ox.shape}, {oy.shape} differ from the "
+                                         f"measures' {depth_all.shape}")
+                    est["offset"] = (ox, oy, np.hypot(ox, oy) if errors else None)
+                ox, oy, o_len = est["offset"]
                 corr = gx * ox + gy * oy
                 depth_all = depth_all - corr
                 depth = np.where(interior, depth - corr, depth)
-                var_mix = var_mix + (slope * np.hypot(ox, oy)) ** 2
-            sigma_all = np.sqrt(sigma_all ** 2 + var_mix)
-        sigma_all = np.where(interior & inner, sigma_all, np.nan).astype(float)
+                if errors:
+                    var_mix = var_mix + (slope * o_len) ** 2
+            if errors:
+                sigma_all = np.sqrt(sigma_all ** 2 + var_mix)
+        if errors:
+            sigma_all = np.where(valid, sigma_all, np.nan).astype(float)
     depth = np.where(reliable, depth, np.nan)
-    return DepthMap(depth_m=depth.astype(float), reliable=reliable, peak_measure=peak, contrast=contrast,
-                    peak_index=idx, z_m=z, interpolation=interpolation,
-                    min_contrast=float(min_contrast) if use_contrast else float("nan"), fallback_count=fallback,
-                    confidence=confidence, sigma_all_m=sigma_all, depth_all_m=depth_all,
-                    min_confidence=float(min_confidence) if noise is not None else float("nan"), noise=noise)
+    return depth.astype(float), depth_all, sigma_all, fallback
 
 
 def height_from_depth(depth_m, focus_z_m: float = 0.0) -> np.ndarray:

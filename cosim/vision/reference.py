@@ -1,0 +1,228 @@
+"""The plain implementations that the fast paths of depth from focus replaced, kept as references.
+
+:func:`depth_from_focus_reference` is :func:`microservo.cosim.vision.depth.depth_from_focus` before
+issue 14 ("Speed"): reductions along the K axis of the (K, H, W) measures (``np.argmax``,
+``np.partition``, ``np.minimum.accumulate``) and everything redone per interpolation. The fast path
+(:func:`microservo.cosim.vision.depth.depth_maps`) gives the same maps bit for bit; tests check it on
+seeded stacks and ``bench/bench_dfd.py`` times both.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from microservo.controllers.focus_servo import parabola_vertex
+from microservo.cosim.vision.depth import (
+    DEFAULT_MIN_CONFIDENCE,
+    DEFAULT_MIN_CONTRAST,
+    FALLBACK_MIN_CONTRAST,
+    INTERPOLATIONS,
+    SECOND_PEAK_FRACTION,
+    SECOND_PEAK_SIGMA,
+    SLOPE_RADIUS_WINDOWS,
+    WINDOW_SLOPE_COEFFICIENT,
+    DepthMap,
+    _vertex_gradient,
+    check_z_positions,
+)
+from microservo.cosim.vision.focus import FocusNoise
+from microservo.errors import InputError
+
+
+def surface_gradient_reference(depth_m: np.ndarray, mask: np.ndarray, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient ``(dz/dcolumn, dz/drow)`` of a depth map (metres per pixel): the least-squares plane
+    through the ``mask`` pixels of the ``(2 radius_px + 1)``-square around each pixel; 0 where fewer
+    than 3 of them (or a degenerate set) are there."""
+    h, w = depth_m.shape
+    k = (2 * int(radius_px) + 1,) * 2
+    m = mask.astype(np.float64)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.where(mask, np.nan_to_num(depth_m - np.nanmean(depth_m[mask]) if mask.any() else depth_m), 0.0)
+
+    def box(a):
+        return cv2.boxFilter(a, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    # local coordinates (about each pixel) keep the sums small: x' = x - x0 is the kernel's offset
+    n, sx, sy, sd = box(m), box(m * xx) - xx * box(m), box(m * yy) - yy * box(m), box(m * d)
+    sxx = box(m * xx * xx) - 2 * xx * box(m * xx) + xx * xx * n
+    syy = box(m * yy * yy) - 2 * yy * box(m * yy) + yy * yy * n
+    sxy = box(m * xx * yy) - xx * box(m * yy) - yy * box(m * xx) + xx * yy * n
+    sxd = box(m * xx * d) - xx * sd
+    syd = box(m * yy * d) - yy * sd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cxx, cyy, cxy = sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n
+        cxd, cyd = sxd - sx * sd / n, syd - sy * sd / n
+        det = cxx * cyy - cxy * cxy
+        gx = (cyy * cxd - cxy * cyd) / det
+        gy = (cxx * cyd - cxy * cxd) / det
+        ok = (n >= 3) & (det > 1e-9 * cxx * cyy) & np.isfinite(gx) & np.isfinite(gy)
+    return np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+
+
+def curve_shape_reference(f: np.ndarray, idx: np.ndarray, noise: FocusNoise):
+    """Per curve with its maximum at ``idx``: the lowest value before and after it (inf where that side
+    is empty), and whether it has a second peak: walking away from the maximum, a rise from the lowest
+    point passed so far of at least :data:`SECOND_PEAK_SIGMA` standard deviations of that difference, to a
+    height above the curve's minimum of at least :data:`SECOND_PEAK_FRACTION` of the maximum's."""
+    k = f.shape[0]
+    i_lo, i_hi = np.clip(idx - 1, 0, k - 1), np.clip(idx + 1, 0, k - 1)
+    inf = np.float32(np.inf)
+    before = np.minimum.accumulate(f, axis=0)  # min of f[0..j]
+    after = np.minimum.accumulate(f[::-1], axis=0)[::-1]  # min of f[j..k-1]
+    left = np.where(idx > 0, np.take_along_axis(before, i_lo[None], axis=0)[0], inf)
+    right = np.where(idx < k - 1, np.take_along_axis(after, i_hi[None], axis=0)[0], inf)
+    peak = np.take_along_axis(f, idx[None], axis=0)[0]
+    floor = np.minimum(np.minimum(left, right), peak)
+    tall = floor + np.float32(SECOND_PEAK_FRACTION) * (peak - floor)
+    # only curves with another tall point (not the maximum or its neighbours) can have a second peak
+    n_tall = (f >= tall).sum(axis=0)
+    nb = ((idx > 0) & (np.take_along_axis(f, i_lo[None], axis=0)[0] >= tall)).astype(int)
+    nb += (idx < k - 1) & (np.take_along_axis(f, i_hi[None], axis=0)[0] >= tall)
+    cand = n_tall - 1 - nb > 0
+    second = np.zeros(idx.shape, bool)
+    if cand.any():
+        g_all, i_c, t_c = f[:, cand].astype(np.float64), idx[cand], tall[cand]
+        kc = np.arange(k)[:, None]
+        found = np.zeros(len(i_c), bool)
+        for forward in (False, True):  # before the maximum (walking down in k), then after it
+            g = g_all if forward else g_all[::-1]
+            start = i_c if forward else k - 1 - i_c
+            low = np.minimum.accumulate(np.where(kc < start, np.inf, g), axis=0)
+            with np.errstate(invalid="ignore"):
+                rise = (g - low) / np.sqrt(noise.sigma(g) ** 2 + noise.sigma(low) ** 2)
+            found |= ((kc > start) & (rise >= SECOND_PEAK_SIGMA) & (g >= t_c)).any(axis=0)
+        second[cand] = found
+    return left, right, second
+
+
+def depth_from_focus_reference(measures, z_m, interpolation: str = "gaussian", *, method: str | None = None,
+                     min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
+                     noise: FocusNoise | None = None, min_confidence: float | None = None,
+                     centroid_offset_px=None) -> DepthMap:
+    """:func:`microservo.cosim.vision.depth.depth_from_focus` as it was before the shared one-pass core
+    (issue 14): argmax, partition and ``minimum.accumulate`` along the K axis, per interpolation."""
+    if interpolation not in INTERPOLATIONS:
+        raise InputError(
+            f"interpolation={interpolation!r}: allowed: {', '.join(INTERPOLATIONS)}")
+    f = np.asarray(measures)
+    if f.ndim == 2:
+        f = f[None]
+    if f.ndim != 3:
+        raise InputError(f"measures: shape {f.shape} is not (K, H, W)")
+    k = f.shape[0]
+    if k < 3:
+        raise InputError(
+            f"stack: has {k} image{'s' if k != 1 else ''}; depth from focus needs at least 3 "
+            "frames (a peak between two neighbours)")
+    if not np.isfinite(f).all():
+        raise InputError("measures: contain NaN or infinite values")
+    if noise is not None and not isinstance(noise, FocusNoise):
+        raise InputError(f"noise={noise!r}: must be a FocusNoise (microservo.cosim.vision.focus.focus_noise)")
+    if noise is None and min_confidence is not None:
+        raise InputError("min_confidence: needs the stack's noise model (noise=focus_noise(...), or depth_from_stack)")
+    if noise is not None:
+        min_confidence = DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence
+        try:
+            ok_conf = np.isfinite(float(min_confidence)) and float(min_confidence) >= 0
+        except (TypeError, ValueError):
+            ok_conf = False
+        if not ok_conf:
+            raise InputError(f"min_confidence={min_confidence!r}: must be a finite number >= 0 (standard deviations)")
+        min_confidence = float(min_confidence)
+    use_contrast = noise is None or min_contrast is not None
+    if min_contrast is None:
+        min_contrast = DEFAULT_MIN_CONTRAST.get(method, FALLBACK_MIN_CONTRAST)
+    if not (np.isfinite(min_contrast) and min_contrast >= 1.0):
+        raise InputError(f"min_contrast={min_contrast!r}: must be a finite number >= 1")
+    z = check_z_positions(z_m, k)
+    f = f.astype(np.float32, copy=False)
+
+    idx = np.argmax(f, axis=0)
+    peak = np.take_along_axis(f, idx[None], axis=0)[0]
+    med = np.partition(f, k // 2, axis=0)[k // 2]  # the (upper) median; one partition, no mean of two
+    with np.errstate(divide="ignore", invalid="ignore"):
+        contrast = np.where(med > 0, peak / med, np.where(peak > 0, np.inf, 0.0)).astype(np.float32)
+    interior = (idx > 0) & (idx < k - 1)
+    reliable = interior & (peak > min_peak)
+    if use_contrast:
+        reliable &= contrast >= np.float32(min(float(min_contrast), float(np.finfo(np.float32).max)))  # 1e300: only inf
+    b = int(border_px)
+    if b < 0:
+        raise InputError(f"border_px={border_px!r}: must be >= 0 pixels")
+    inner = np.ones(idx.shape, bool)
+    if b:
+        inner[:b] = inner[-b:] = False
+        inner[:, :b] = inner[:, -b:] = False
+    reliable &= inner
+    confidence = None
+    if noise is not None:
+        left, right, second = curve_shape_reference(f, idx, noise)
+        var_pk = noise.sigma(peak) ** 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c_l = (peak - left) / np.sqrt(var_pk + noise.sigma(np.where(np.isfinite(left), left, 0.0)) ** 2)
+            c_r = (peak - right) / np.sqrt(var_pk + noise.sigma(np.where(np.isfinite(right), right, 0.0)) ** 2)
+        confidence = np.where(interior & inner & ~second,
+                              np.nan_to_num(np.minimum(c_l, c_r), nan=0.0, posinf=np.inf), 0.0)
+        confidence = confidence.astype(np.float32)
+        reliable &= confidence >= min_confidence
+
+    fallback = 0
+    sigma_all = None
+    if interpolation == "argmax":
+        depth = z[idx]
+        if noise is not None:
+            i = np.clip(idx, 1, k - 2)
+            sigma_all = (z[i + 1] - z[i - 1]) / np.sqrt(48.0)
+    else:
+        i = np.clip(idx, 1, k - 2)
+        f0 = np.take_along_axis(f, (i - 1)[None], axis=0)[0].astype(float)
+        f1 = np.take_along_axis(f, i[None], axis=0)[0].astype(float)
+        f2 = np.take_along_axis(f, (i + 1)[None], axis=0)[0].astype(float)
+        z0, z1, z2 = z[i - 1], z[i], z[i + 1]
+        par = parabola_vertex(z0, z1, z2, f0, f1, f2)
+        if noise is not None:
+            v = [noise.sigma(fj) ** 2 for fj in (f0, f1, f2)]
+            gp = _vertex_gradient(z0, z1, z2, f0, f1, f2)
+            var_par = sum(g * g * vj for g, vj in zip(gp, v))
+        if interpolation == "parabolic":
+            depth = par
+            if noise is not None:
+                sigma_all = np.sqrt(var_par)
+        else:
+            pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                l0, l1, l2 = (np.log(np.where(pos, fj, 1.0)) for fj in (f0, f1, f2))
+            lg = parabola_vertex(z0, z1, z2, l0, l1, l2)
+            depth = np.where(pos, lg, par)
+            fallback = int((~pos & reliable).sum())
+            if noise is not None:
+                gl = _vertex_gradient(z0, z1, z2, l0, l1, l2)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    var_lg = sum(g * g * vj / np.where(pos, fj * fj, 1.0) for g, vj, fj in zip(gl, v, (f0, f1, f2)))
+                sigma_all = np.sqrt(np.where(pos, var_lg, var_par))
+        depth = np.where(interior, depth, z[idx])
+    depth_all = None
+    if noise is not None:
+        depth_all = np.where(interior & inner, depth, np.nan).astype(float)
+        if b > 0:
+            window = 2 * b + 1
+            gx, gy = surface_gradient_reference(depth_all, reliable, max(1, int(round(SLOPE_RADIUS_WINDOWS * window))))
+            slope = np.hypot(gx, gy)
+            var_mix = (WINDOW_SLOPE_COEFFICIENT * slope * window) ** 2
+            if centroid_offset_px is not None:
+                ox, oy = (np.nan_to_num(np.asarray(v, float)) for v in centroid_offset_px)
+                if ox.shape != depth_all.shape or oy.shape != depth_all.shape:
+                    raise InputError(f"centroid_offset_px: shapes {ox.shape}, {oy.shape} differ from the "
+                                     f"measures' {depth_all.shape}")
+                corr = gx * ox + gy * oy
+                depth_all = depth_all - corr
+                depth = np.where(interior, depth - corr, depth)
+                var_mix = var_mix + (slope * np.hypot(ox, oy)) ** 2
+            sigma_all = np.sqrt(sigma_all ** 2 + var_mix)
+        sigma_all = np.where(interior & inner, sigma_all, np.nan).astype(float)
+    depth = np.where(reliable, depth, np.nan)
+    return DepthMap(depth_m=depth.astype(float), reliable=reliable, peak_measure=peak, contrast=contrast,
+                    peak_index=idx, z_m=z, interpolation=interpolation,
+                    min_contrast=float(min_contrast) if use_contrast else float("nan"), fallback_count=fallback,
+                    confidence=confidence, sigma_all_m=sigma_all, depth_all_m=depth_all,
+                    min_confidence=float(min_confidence) if noise is not None else float("nan"), noise=noise)
