@@ -35,7 +35,7 @@ from microservo.cosim.output.plots import plot_figure6
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.cosim.paper_table import PAPER_DFD_REPEATABILITY_UM, PAPER_DFD_STEP_UM
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_focus, stack_model
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_maps, stack_model, stack_shared
 from microservo.cosim.vision.focus import METHODS, focus_measure
 from microservo.errors import InputError
 
@@ -93,7 +93,7 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     seeds = [first_seed + i for i in range(int(repeats))]
-    bar = progress_bar(len(seeds) + len(methods), "dfd", "step", enabled=progress)
+    bar = progress_bar(2 * len(seeds), "dfd", "step", enabled=progress)
     stacks, offsets = [], []
     for s in seeds:
         sc = scenario_mod.load(None, [*FIGURE6_OVERRIDES, f"run.seed={s}"])
@@ -108,21 +108,26 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     w = sc.dfd.window_px
     rows, head_maps = [], None
     t_maps = time.perf_counter()
-    for m in methods:
-        per_it = {it: ([], []) for it in interpolations}
-        for i, stack in enumerate(stacks):
+    per = {(m, it): ([], []) for m in methods for it in interpolations}
+    for i, stack in enumerate(stacks):
+        shared = stack_shared(stack.frames)  # what the measures of one stack share (noise draws, texture)
+        for m in methods:
             f = focus_measure(stack.frames, m, window_px=w, optics=optics)
-            model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics)
-            for it in interpolations:
-                dm = depth_from_focus(f, stack.z_encoder_m, it, method=m, border_px=w // 2, **model)
-                per_it[it][0].append(dm.depth_m.astype(np.float32))
-                per_it[it][1].append(dm.reliable)
-                if (m, it) == HEADLINE and i == 0:
-                    head_maps = dm
-            del f
+            model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics, shared=shared)
+            head = m == HEADLINE[0] and i == 0  # the map written out: every detail of it
+            maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head,
+                              **model)
+            for it, dm in maps.items():
+                per[m, it][0].append(dm.depth_m.astype(np.float32))
+                per[m, it][1].append(dm.reliable)
+            if head and HEADLINE[1] in maps:
+                head_maps = maps[HEADLINE[1]]
+            del f, maps
+        bar.update(1)
+    for m in methods:
         for it in interpolations:
-            d = np.stack(per_it[it][0]).astype(float)
-            ok = np.stack(per_it[it][1])
+            d = np.stack(per[m, it][0]).astype(float)
+            ok = np.stack(per[m, it][1])
             err = (d - truth[None])[ok]
             rms = float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan")
             rep = repeatability(d, ok)
@@ -131,7 +136,6 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
                          "bias_um": float(err.mean()) * 1e6 if err.size else float("nan"),
                          "repeatability_um": rep["rms_sd_um"], "repeatability_median_um": rep["median_sd_um"],
                          "repeatability_n_px": rep["n_px"]})
-        bar.update(1)
     bar.close()
     t_maps = time.perf_counter() - t_maps
     write_json(out / "timings.json", {"acquisition_s": t_acq, "depth_maps_s": t_maps})

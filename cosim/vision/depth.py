@@ -83,7 +83,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from microservo.cosim.vision.focus import FocusNoise, as_stack, focus_measure, focus_noise, texture_centroid_offset
+from microservo.cosim.vision.focus import (
+    FocusNoise,
+    as_stack,
+    focus_measure,
+    focus_noise,
+    noise_probe,
+    texture_centroid_offset,
+    texture_energy,
+)
 from microservo.errors import InputError
 
 INTERPOLATIONS: tuple[str, ...] = ("gaussian", "parabolic", "argmax")
@@ -720,10 +728,24 @@ def depth_from_stack(frames, z_m, *, optics, method: str, interpolation: str, wi
                             border_px=window_px // 2, min_confidence=min_confidence, **model)
 
 
-def stack_model(frames, method: str, *, measures=None, window_px: int = 15, optics=None, seed: int = 0) -> dict:
+def stack_model(frames, method: str, *, measures=None, window_px: int = 15, optics=None, seed: int = 0,
+                shared: dict | None = None) -> dict:
     """What :func:`depth_from_focus` learns from the frames beyond their measures, as its keywords:
     ``{"noise": focus_noise(...), "centroid_offset_px": texture_centroid_offset(...)}`` (module docstring;
-    ``seed`` seeds the noise model's added noise)."""
+    ``seed`` seeds the noise model's added noise). ``shared``: :func:`stack_shared` of the frames with
+    ``seed``, for several measures of one stack (the same result)."""
     raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
-    return {"noise": focus_noise(raw, method, measures=measures, window_px=window_px, optics=optics, seed=seed),
-            "centroid_offset_px": texture_centroid_offset(raw, method, window_px=window_px)}
+    if shared is None:
+        shared = {"probe": None, "energy": None}
+    return {"noise": focus_noise(raw, method, measures=measures, window_px=window_px, optics=optics, seed=seed,
+                                 probe=shared["probe"]),
+            "centroid_offset_px": texture_centroid_offset(raw, method, window_px=window_px,
+                                                          energy=shared["energy"])}
+
+
+def stack_shared(frames, *, seed: int = 0) -> dict:
+    """The part of :func:`stack_model` that every focus measure of a stack shares: the noise model's
+    draws (:func:`microservo.cosim.vision.focus.noise_probe`) and the texture energy
+    (:func:`microservo.cosim.vision.focus.texture_energy`)."""
+    raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
+    return {"probe": noise_probe(raw, seed=seed), "energy": texture_energy(raw)}

@@ -483,6 +483,16 @@ class FocusNoise:
         return np.sqrt(self.var_floor + self.var_slope * f)
 
 
+def _integer_median(values: np.ndarray) -> float:
+    """``np.median`` of non-negative whole numbers below 2^23 (float32), by counting: the middle value, or
+    the mean of the two middle values (exact in float32, as ``np.median`` computes it)."""
+    v = values.ravel()
+    n = v.size
+    counts = np.cumsum(np.bincount(v.astype(np.int64)))
+    lo, hi = np.searchsorted(counts, [(n - 1) // 2, n // 2], side="right")
+    return float((lo + hi) / 2.0)
+
+
 def image_noise_sigma(stack, *, name: str = "stack") -> float:
     """Standard deviation of the white noise in a stack's frames (grey levels), from the frames alone.
 
@@ -496,8 +506,8 @@ def image_noise_sigma(stack, *, name: str = "stack") -> float:
     arr = as_stack(raw, name=name)
     est = []
     for f in arr:
-        r = cv2.filter2D(f, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REFLECT_101)[1:-1, 1:-1]
-        est.append(1.4826 * float(np.median(np.abs(r))) / 6.0)
+        r = np.abs(cv2.filter2D(f, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REFLECT_101)[1:-1, 1:-1])
+        est.append(1.4826 * (_integer_median(r) if integer else float(np.median(r))) / 6.0)
     sigma = min(est) if est else 0.0
     if integer:
         sigma = max(sigma, 1.0 / np.sqrt(12.0))
@@ -507,8 +517,46 @@ def image_noise_sigma(stack, *, name: str = "stack") -> float:
     return float(sigma)
 
 
+@dataclass(frozen=True)
+class NoiseProbe:
+    """What :func:`focus_noise` draws from a stack before it measures anything, the same for every focus
+    measure of that stack: the frames' noise σ (:func:`image_noise_sigma`, grey levels), the picked frames
+    (indices ``pick``, float32 ``frames``), the seeded noise-alone frames ``pure`` (floor) and the picked
+    frames with the same noise added once more, ``noisy`` (slope), and the state of the generator after
+    those draws (the seeded subset of the fit continues from it)."""
+
+    image_sigma_grey: float
+    pick: np.ndarray
+    frames: np.ndarray
+    pure: np.ndarray
+    noisy: np.ndarray
+    state: dict
+
+    def generator(self) -> np.random.Generator:
+        """A generator in the state the draws left (a new one each call)."""
+        bg = np.random.PCG64()
+        bg.state = self.state
+        return np.random.Generator(bg)
+
+
+def noise_probe(stack, *, seed: int = 0) -> NoiseProbe:
+    """:class:`NoiseProbe` of a stack (:func:`focus_noise`'s draws, seeded by ``seed``)."""
+    raw = stack if isinstance(stack, np.ndarray) else np.asarray(stack)
+    sigma = image_noise_sigma(raw)
+    arr = as_stack(raw)
+    k = arr.shape[0]
+    pick = np.unique(np.round(np.linspace(0, k - 1, min(NOISE_FRAMES, k))).astype(int))
+    rng = np.random.default_rng(seed)
+    pure = rng.standard_normal((2,) + arr.shape[1:], dtype=np.float32) * np.float32(sigma)
+    pure += np.float32(arr.mean())
+    frames = arr[pick]
+    noisy = frames + rng.standard_normal(frames.shape, dtype=np.float32) * np.float32(sigma)
+    return NoiseProbe(sigma, pick, frames, pure, noisy, rng.bit_generator.state)
+
+
 def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 15, stride_px: int | None = None,
-                optics=None, band_cyc_per_px=None, sml_threshold: float = 0.0, seed: int = 0) -> FocusNoise:
+                optics=None, band_cyc_per_px=None, sml_threshold: float = 0.0, seed: int = 0,
+                probe: NoiseProbe | None = None) -> FocusNoise:
     """The noise model of a stack's focus measures, estimated from the stack itself.
 
     The frames' noise σ (:func:`image_noise_sigma`) gives the floor: seeded white noise of
@@ -532,32 +580,31 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
         :func:`focus_measure` of ``stack`` with those arguments, if already computed.
     seed : int
         Seed of the added noise.
+    probe : NoiseProbe, optional
+        :func:`noise_probe` of ``stack`` with ``seed``, if already drawn (it is the same for every
+        measure of a stack; ``seed`` is then ignored).
     """
-    raw = stack if isinstance(stack, np.ndarray) else np.asarray(stack)
-    sigma = image_noise_sigma(raw)
-    arr = as_stack(raw)
-    k = arr.shape[0]
-    pick = np.unique(np.round(np.linspace(0, k - 1, min(NOISE_FRAMES, k))).astype(int))
+    if probe is None:
+        probe = noise_probe(stack, seed=seed)
+    sigma, pick = probe.image_sigma_grey, probe.pick
     kw = dict(window_px=window_px, stride_px=stride_px, optics=optics, band_cyc_per_px=band_cyc_per_px,
               sml_threshold=sml_threshold)
     base = (np.asarray(measures, np.float32)[pick] if measures is not None
-            else focus_measure(arr[pick], method, **kw))
-    rng = np.random.default_rng(seed)
+            else focus_measure(probe.frames, method, **kw))
+    rng = probe.generator()
     # the floor: the measure of noise alone, in frames of the stack's size (its border, where the
     # windows are mirrored, left out)
-    pure = rng.standard_normal((2,) + arr.shape[1:], dtype=np.float32) * np.float32(sigma)
-    pure += np.float32(arr.mean())
-    fp = focus_measure(pure, method, **kw)
+    fp = focus_measure(probe.pure, method, **kw)
     bd = window_px // 2
     fp = fp[:, bd:fp.shape[1] - bd, bd:fp.shape[2] - bd] if min(fp.shape[1:]) > 2 * bd + 2 else fp
     mean_floor, var_floor = float(fp.mean()), float(fp.var())
     # the slope: the increment's variance against F, over the samples clearly above the floor (below it
     # the selection by F's own noise bends the relation)
-    noisy = arr[pick] + rng.standard_normal(arr[pick].shape, dtype=np.float32) * np.float32(sigma)
-    again = focus_measure(noisy, method, **kw)
-    d = (again.astype(np.float64) - base).ravel()
+    again = focus_measure(probe.noisy, method, **kw)
+    again64, base64 = again.astype(np.float64).ravel(), base.astype(np.float64).ravel()
+    d = again64 - base64
     # binned by the mean of the two measures, which the increment's noise does not move (to first order)
-    x = 0.5 * (base.astype(np.float64).ravel() + again.astype(np.float64).ravel())
+    x = 0.5 * (base64 + again64)
     above = x >= mean_floor + NOISE_FIT_SIGMAS * np.sqrt(var_floor)
     x, d = x[above], d[above]
     if x.size > NOISE_SAMPLES:  # a seeded subset is plenty for a slope
@@ -567,15 +614,18 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
     if x.size >= 64:
         edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, NOISE_BINS + 1)))
         which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, len(edges) - 2)
+        order = np.argsort(which, kind="stable")  # the samples bin by bin, each bin in its original order
+        bounds = np.searchsorted(which[order], np.arange(len(edges)))
+        x_o, d_o = x[order], d[order]
         for b in range(len(edges) - 1):
-            sel = which == b
-            if sel.sum() < 16:
+            lo, hi = bounds[b], bounds[b + 1]
+            if hi - lo < 16:
                 continue
-            db = d[sel]
+            db = d_o[lo:hi]
             mad = np.median(np.abs(db - np.median(db)))
-            xs.append(x[sel].mean())
+            xs.append(x_o[lo:hi].mean())
             vs.append((1.4826 * mad) ** 2)
-            ns.append(sel.sum())
+            ns.append(hi - lo)
     xs, vs, ns = np.array(xs), np.array(vs), np.array(ns, float)
     if len(xs) < 2 or not np.any(vs > 0):  # no texture: the floor alone
         return FocusNoise(sigma, var_floor, 0.0, method, mean_floor)
@@ -585,7 +635,21 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
     return FocusNoise(sigma, var_floor, max(float(coef[1]), 0.0), method, mean_floor)
 
 
-def texture_centroid_offset(stack, method: str = "fft", *, window_px: int = 15, stride_px: int | None = None):
+def texture_energy(stack) -> np.ndarray:
+    """The texture energy of each pixel (:func:`texture_centroid_offset`), float64 (H, W)."""
+    arr = as_stack(stack)
+    g_max = g_min = None
+    for f in arr:
+        g = (cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, borderType=_BORDER) ** 2
+             + cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, borderType=_BORDER) ** 2)
+        g = cv2.boxFilter(g, cv2.CV_32F, (3, 3), borderType=_BORDER)
+        g_max = g if g_max is None else np.maximum(g_max, g)
+        g_min = g if g_min is None else np.minimum(g_min, g)
+    return (g_max - g_min).astype(np.float64)
+
+
+def texture_centroid_offset(stack, method: str = "fft", *, window_px: int = 15, stride_px: int | None = None,
+                            energy=None):
     """Where, within each pixel's focus window, its texture lies: the offset (px) of the centroid of the
     window's weights times the texture energy from the pixel, ``(o_x, o_y)`` each (H, W) float64.
 
@@ -596,18 +660,16 @@ def texture_centroid_offset(stack, method: str = "fft", *, window_px: int = 15, 
     sums interpolated to the pixels as :func:`focus_measure` does; the box of ``window_px`` for the others.
     A window whose texture sits off its centre measures the surface there: a depth map of a sloped
     surface is biased by ``∇z . o`` (:func:`microservo.cosim.vision.depth.depth_from_focus`).
+    ``energy``: :func:`texture_energy` of ``stack``, if already computed (the same for every measure).
     """
-    arr = as_stack(stack)
+    arr = as_stack(stack) if energy is None else None
     _check_method(method)
-    w = _check_window(window_px, arr.shape[1:])
-    g_max = g_min = None
-    for f in arr:
-        g = (cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, borderType=_BORDER) ** 2
-             + cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, borderType=_BORDER) ** 2)
-        g = cv2.boxFilter(g, cv2.CV_32F, (3, 3), borderType=_BORDER)
-        g_max = g if g_max is None else np.maximum(g_max, g)
-        g_min = g if g_min is None else np.minimum(g_min, g)
-    e = (g_max - g_min).astype(np.float64)
+    if energy is None:
+        w = _check_window(window_px, arr.shape[1:])
+        e = texture_energy(arr)
+    else:
+        e = np.asarray(energy, np.float64)
+        w = _check_window(window_px, e.shape)
     h_img, w_img = e.shape
     yy, xx = np.mgrid[0:h_img, 0:w_img].astype(np.float64)
     xx -= w_img / 2.0  # about the frame centre: small sums
