@@ -95,6 +95,11 @@ PSFS = ("gaussian", "pupil")
 _PUPIL_TAIL_AIRY_RADII = 8.0
 _WINDOW_SNAP = 32  # raster windows start on multiples of this many samples of the part lattice
 _MAX_CACHED_LEVELS = 8
+#: Windows whose pyramid and blur levels are shared between cameras (Camera._level_store): repeated runs
+#: of one scene (seeds of a focal stack) blur its window once. A window's levels of the serration at 100X
+#: are about 150 MB.
+_SHARED_WINDOWS: OrderedDict = OrderedDict()
+_MAX_SHARED_WINDOWS = 1
 _NOISE_DRAW_BATCH = 16  # frames whose noise offsets are drawn together (Camera._noise_draw)
 #: Bit depths a camera can have; frames are uint8 for 8 and uint16 for the others.
 BIT_DEPTHS = (8, 10, 12, 16)
@@ -233,6 +238,7 @@ class Camera:
         self._levels: OrderedDict = OrderedDict()
         self.rasterizations = 0  # how many windows were rasterized (for benchmarks and tests)
         self._map_memo = None  # (key, _level_map result) of the last frame
+        self._resampled: dict = {}  # level key -> (map key, the level resampled over a whole frame) (_blend_levels)
         self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
         self._noise_draws: dict = {}  # frame index -> (bank row offset, column offset, sign) (_noise_draw)
 
@@ -473,10 +479,31 @@ class Camera:
         self._window = (gi0, gj0, ny, nx)
         self._refl, self._height = refl, height
         self._height_range = (0.0, 0.0) if height is None else (float(height.min()), float(height.max()))
-        self._pyramid = [refl]
-        self._levels.clear()
+        self._pyramid, self._levels = self._level_store(refl)
+        self._resampled.clear()
         self.rasterizations += 1
         return True
+
+    def _level_store(self, refl):
+        """A new window's raster pyramid and level cache: shared with the cameras that rasterized the same
+        window of the same scene (:meth:`microservo.cosim.microscope.scene.Scene.cache_key`) with the same
+        optics, PSF and grey scale (the last :data:`_MAX_SHARED_WINDOWS` such windows in this process; a
+        level is a function of those alone), else new."""
+        scene_key = self.scene.cache_key()
+        if scene_key is None:
+            return [refl], OrderedDict()
+        o = self.optics
+        key = (type(self.scene), scene_key, self._window, self.raster_pixel_m, self.oversample, self.psf,
+               self.white_grey, self.black_level_grey, o.wavelength_m, o.numerical_aperture, o.refractive_index,
+               tuple(o.object_pixel_m))
+        got = _SHARED_WINDOWS.get(key)
+        if got is None:
+            got = _SHARED_WINDOWS[key] = ([refl], OrderedDict())
+            while len(_SHARED_WINDOWS) > _MAX_SHARED_WINDOWS:
+                _SHARED_WINDOWS.popitem(last=False)
+        else:
+            _SHARED_WINDOWS.move_to_end(key)
+        return got
 
     def _level(self, key, sigma_obj_m) -> tuple[np.ndarray, int]:
         """Prefiltered raster in grey levels for optics σ (metres), cached under ``key``.
@@ -628,6 +655,77 @@ class Camera:
 
     def _blend_levels(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
         """Depth-dependent blur from a stack of levels σ_l = σ_diff · r^l, r = LEVEL_RATIO (PUPIL_LEVEL_RATIO).
+
+        Each pixel blends the two levels that bracket its σ (from its own dz), with the
+        weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.
+        A level is resampled and added only over the rectangle of the pixels that use it (a
+        rectangle of a frame is the frame's pixels, :meth:`_sample`; elsewhere in it the weight is 0,
+        which adds exactly nothing): the pixels of :meth:`_blend_levels_reference`, bit for bit.
+        """
+        height = self._resample(("height",), (self._height, 0), m_window, x0, y0, w, h)
+        flat_rows = h > 1 and bool((height == height[:1]).all())  # a surface that varies along x only
+        hgt = height[:1] if flat_rows else height  # per-pixel values are then those of one row
+        dz = -(np.float64(z_stage) + hgt.astype(np.float64) - self.focus_z_m)
+        var = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64) ** 2
+        s0 = self._sigma_focus_m
+        ratio = self._level_ratio
+        lvl = np.floor(np.log(np.maximum(var / (s0 * s0), 1.0)) / (2.0 * math.log(ratio))).astype(np.int64)
+        l_min, l_max = int(lvl.min()), int(lvl.max())
+        v_table = (s0 * ratio ** np.arange(l_min, l_max + 1)) ** 2  # (s0 r^l)^2 of every level in the range
+        v_lo = v_table[lvl - l_min]
+        frac = np.clip((var - v_lo) / (v_lo * (ratio ** 2 - 1.0)), 0.0, 1.0).astype(np.float32)
+        w_lo = 1.0 - frac  # float32, as the reference's weights
+        # the columns and rows where each level can be used: [min, max + 1] of the levels there
+        c_lo, c_hi = lvl.min(axis=0), lvl.max(axis=0) + 1
+        r_lo, r_hi = (np.full(h, l_min), np.full(h, l_max + 1)) if flat_rows else (lvl.min(axis=1),
+                                                                                  lvl.max(axis=1) + 1)
+        out = np.zeros((h, w), np.float32)
+        for l in range(l_min, l_max + 2):
+            cols = np.flatnonzero((c_lo <= l) & (c_hi >= l))
+            rows = np.flatnonzero((r_lo <= l) & (r_hi >= l))
+            if not cols.size or not rows.size:
+                continue
+            ca, cb, ra, rb = int(cols[0]), int(cols[-1]) + 1, int(rows[0]), int(rows[-1]) + 1
+            rs = slice(0, 1) if flat_rows else slice(ra, rb)  # one row of weights serves every row
+            lv_b, fr_b, wl_b = lvl[rs, ca:cb], frac[rs, ca:cb], w_lo[rs, ca:cb]
+            wgt = np.where(lv_b == l, wl_b, 0.0) + np.where(lv_b == l - 1, fr_b, 0.0)
+            if not wgt.any():
+                continue
+            key = ("stack", l)
+            arr = self._resample(key, None, m_window, x0, y0, w, h, sigma_m=s0 * ratio ** l, part=(ra, rb, ca, cb))
+            out[ra:rb, ca:cb] += arr * wgt
+        return out
+
+    def _resample(self, key, lv, m_window, x0, y0, w, h, *, sigma_m=None, part=None) -> np.ndarray:
+        """:meth:`_sample` of a level (``lv``, or :meth:`_level` of ``key`` at ``sigma_m``) over the block
+        (x0, y0, w, h), or its rows ``ra:rb`` and columns ``ca:cb`` of ``part`` (the same pixels). A whole
+        frame's resampling is kept, one per level, while its map stays the same (a focal stack moves Z only:
+        every frame of it then blends levels resampled once); blocks smaller than a frame are not kept."""
+        full = (x0, y0, w, h) == (0, 0, self.width, self.height)
+        if lv is None:
+            lv = self._level(key, sigma_m)
+        if not full:
+            if part is None:
+                return self._sample(lv, m_window, x0, y0, w, h)
+            ra, rb, ca, cb = part
+            return self._sample(lv, m_window, x0 + ca, y0 + ra, cb - ca, rb - ra)
+        k = lv[1]
+        tr = self._level_map(k, m_window)[1]
+        mkey = (k, tr) if tr is not None else (k, m_window.tobytes())  # what decides the resampled pixels
+        got = self._resampled.get(key)
+        if got is None or got[0] != mkey:
+            got = self._resampled[key] = (mkey, self._sample(lv, m_window, x0, y0, w, h))
+        arr = got[1]
+        if part is None:
+            return arr
+        ra, rb, ca, cb = part
+        return arr[ra:rb, ca:cb]
+
+    def _blend_levels_reference(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
+        """:meth:`_blend_levels` as it was before issue 14 (kept as its reference: the same pixels, bit for bit):
+        every level of the frame's range resampled over the whole block and weighted there.
+
+        Depth-dependent blur from a stack of levels σ_l = σ_diff · r^l, r = LEVEL_RATIO (PUPIL_LEVEL_RATIO).
 
         Each pixel blends the two levels that bracket its σ (from its own dz), with the
         weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.

@@ -24,6 +24,7 @@ Procedural scenes shipped in code (no data files): :func:`electrostatic_column`
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from pathlib import Path
 from typing import Callable
 
@@ -88,17 +89,41 @@ class Scene:
         height : ndarray, float32, metres, or None (flat part at height 0)
         """
         dx, dy, x0, y0, ny, nx = _check_raster_args(pixel_m, origin_m, shape)
+        key = self.cache_key()
+        if key is not None:
+            key = (type(self), key, dx, dy, x0, y0, ny, nx)
+            got = _RASTERS.get(key)
+            if got is not None:
+                _RASTERS.move_to_end(key)
+                return got[0].copy(), None if got[1] is None else got[1].copy()
         refl, height = self._raster((dx, dy), (x0, y0), (ny, nx))
         refl = np.clip(np.asarray(refl, dtype=np.float32), 0.0, 1.0)
         if height is not None:
             height = np.ascontiguousarray(np.broadcast_to(np.asarray(height, dtype=np.float32), (ny, nx)))
-        return np.ascontiguousarray(np.broadcast_to(refl, (ny, nx))), height
+        refl = np.ascontiguousarray(np.broadcast_to(refl, (ny, nx)))
+        if key is not None:
+            _RASTERS[key] = (refl.copy(), None if height is None else height.copy())
+            while len(_RASTERS) > _MAX_CACHED_RASTERS:
+                _RASTERS.popitem(last=False)
+        return refl, height
+
+    def cache_key(self):
+        """What decides this scene's rasters (a hashable value), or None: a scene with a key has its
+        rasters kept (the last :data:`_MAX_CACHED_RASTERS`, in this process) and shared with every scene of
+        its type and key, so that the cameras of repeated runs do not rasterize the same window again."""
+        return None
 
     def _raster(self, pixel_m, origin_m, shape):  # pragma: no cover - abstract
         raise NotImplementedError
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}>"
+
+
+#: Rasters of scenes with a :meth:`Scene.cache_key` kept per process (key -> (reflectance, height)).
+_RASTERS: OrderedDict = OrderedDict()
+#: How many such rasters are kept (a window of the serration at 100X is about 40 MB).
+_MAX_CACHED_RASTERS = 2
 
 
 # --------------------------------------------------------------------------- texture
@@ -257,6 +282,10 @@ class ElectrostaticColumn(Scene):
         rng = np.random.default_rng([seed, 1])
         self._hole_phase = rng.uniform(0, 2 * np.pi, len(self.holes_um))
 
+    def cache_key(self):
+        """The seed and texture contrast (everything else is fixed in the class)."""
+        return (self.seed, self.texture_contrast)
+
     def _raster(self, pixel_m, origin_m, shape):
         dx, dy = pixel_m
         px = math.sqrt(dx * dy)
@@ -332,6 +361,10 @@ class FileSerration(Scene):
         u = (np.asarray(x_m) * c + np.asarray(y_m) * s) / self.period_m
         frac = u - np.floor(u + 0.5)  # in [-0.5, 0.5), 0 at a crest
         return self.height_m * (1.0 - 2.0 * np.abs(frac))
+
+    def cache_key(self):
+        """The seed, ridge geometry and texture contrast."""
+        return (self.seed, self.height_m, self.period_m, self.ridge_angle_rad, self.texture_contrast)
 
     def _raster(self, pixel_m, origin_m, shape):
         x, y = grid_coordinates(pixel_m, origin_m, shape)
