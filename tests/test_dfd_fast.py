@@ -1,0 +1,210 @@
+"""The fast paths of depth from focus and of the height-map render (issue 14) compute what the
+plain paths compute, bit for bit: depth_maps against depth_from_focus_reference (the previous
+implementation), the shared noise draws and texture energy against the per-measure ones, the
+counted median against np.median, and the camera's rectangle-wise blend of blur levels (and its
+resampling kept across a focal stack, its rasters and levels shared across cameras) against
+_blend_levels_reference and fresh cameras."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from microservo.cosim.loop.focal_stack import synthetic_focal_stack
+from microservo.cosim.microscope import camera as camera_mod
+from microservo.cosim.microscope import scene as scene_mod
+from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.microscope.optics import objective
+from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_focus, depth_maps, stack_model, stack_shared
+from microservo.cosim.vision.focus import (
+    METHODS,
+    _integer_median,
+    focus_measure,
+    focus_noise,
+    image_noise_sigma,
+    noise_probe,
+    texture_centroid_offset,
+    texture_energy,
+)
+from microservo.cosim.vision.reference import depth_from_focus_reference
+
+W = 15
+
+
+def assert_same_map(a, b):
+    """Every field of two DepthMaps equal, arrays bit for bit (NaN where NaN, the sign of zeros)."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape, f.name
+            assert np.array_equal(x, y, equal_nan=True), f.name
+            if x.dtype.kind == "f":
+                assert np.array_equal(np.signbit(x), np.signbit(y)), f.name
+        elif isinstance(x, float) and np.isnan(x):
+            assert np.isnan(y), f.name
+        else:
+            assert x == y, f.name
+
+
+@pytest.fixture(scope="module")
+def stack():
+    """A seeded synthetic stack of a slope with a step (second focus peaks at the step), a flat zero
+    patch (every measure 0 there: ties) and a bright saturated corner."""
+    rng = np.random.default_rng(4)
+    h, w = 96, 128
+    cols = np.arange(w)[None, :]
+    depth = 20e-6 + 0.6e-6 * cols + np.zeros((h, 1))
+    depth[:, 70:] += 60e-6  # a step: windows across it see two foci
+    z = np.cumsum(np.r_[0.0, rng.uniform(7.5e-6, 9.5e-6, 19)])  # 20 frames, uneven steps
+    fs = synthetic_focal_stack(depth, z, seed=3)
+    frames = fs.frames.copy()
+    frames[:, 5:30, 5:35] = 0  # textureless black: measures exactly 0
+    frames[:, 70:90, 100:120] = 255
+    return frames, z
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_depth_maps_equal_the_reference_bit_for_bit(stack, method):
+    frames, z = stack
+    f = focus_measure(frames, method, window_px=W)
+    model = stack_model(frames, method, measures=f, window_px=W)
+    for kw in ({"border_px": W // 2, **model}, {"border_px": 0}, {"border_px": W // 2, "noise": model["noise"]},
+               {"border_px": 3, "noise": model["noise"], "min_contrast": 1.5, "min_confidence": 3.0}):
+        maps = depth_maps(f, z, method=method, **kw)
+        assert list(maps) == list(INTERPOLATIONS)
+        for it in INTERPOLATIONS:
+            ref = depth_from_focus_reference(f, z, it, method=method, **kw)
+            assert_same_map(maps[it], ref)
+            assert_same_map(depth_from_focus(f, z, it, method=method, **kw), ref)
+        if "noise" in kw:  # the walk for second peaks was exercised where the curves have two foci
+            assert ref.confidence is not None
+
+
+def test_second_peaks_are_found_and_match(stack):
+    frames, z = stack
+    f = focus_measure(frames, "variance", window_px=W)
+    noise = stack_model(frames, "variance", measures=f, window_px=W)["noise"]
+    new = depth_maps(f, z, ("gaussian",), method="variance", border_px=W // 2, noise=noise)["gaussian"]
+    ref = depth_from_focus_reference(f, z, "gaussian", method="variance", border_px=W // 2, noise=noise)
+    inner = np.zeros(f.shape[1:], bool)
+    inner[W // 2:-(W // 2), W // 2:-(W // 2)] = True
+    second = inner & (ref.peak_index > 0) & (ref.peak_index < len(z) - 1) & (ref.confidence == 0)
+    assert second.sum() > 20  # the step gives curves with a second focus: the check means something
+    assert np.array_equal(new.confidence, ref.confidence)
+
+
+def test_detail_false_keeps_depth_and_reliability(stack):
+    frames, z = stack
+    f = focus_measure(frames, "fft", window_px=W)
+    model = stack_model(frames, "fft", measures=f, window_px=W)
+    full = depth_maps(f, z, method="fft", border_px=W // 2, **model)
+    lean = depth_maps(f, z, method="fft", border_px=W // 2, detail=False, **model)
+    for it in INTERPOLATIONS:
+        assert np.array_equal(full[it].depth_m, lean[it].depth_m, equal_nan=True)
+        assert np.array_equal(full[it].reliable, lean[it].reliable)
+        assert np.array_equal(full[it].depth_all_m, lean[it].depth_all_m, equal_nan=True)
+        assert lean[it].sigma_all_m is None and lean[it].contrast is None
+    # a contrast criterion keeps the contrast
+    lean_c = depth_maps(f, z, ("argmax",), method="fft", detail=False, min_contrast=2.0, **model)["argmax"]
+    ref_c = depth_from_focus_reference(f, z, "argmax", method="fft", min_contrast=2.0, **model)
+    assert np.array_equal(lean_c.contrast, ref_c.contrast) and np.array_equal(lean_c.reliable, ref_c.reliable)
+
+
+def test_depth_maps_rejects_an_unknown_interpolation(stack):
+    frames, z = stack
+    f = focus_measure(frames, "variance", window_px=W)
+    with pytest.raises(Exception, match="interpolation='cubic'"):
+        depth_maps(f, z, ("gaussian", "cubic"))
+    assert list(depth_maps(f, z, "argmax")) == ["argmax"]
+
+
+def test_shared_noise_draws_and_texture_give_the_same_model(stack):
+    frames, _ = stack
+    shared = stack_shared(frames)
+    for m in METHODS:
+        f = focus_measure(frames, m, window_px=W)
+        a = stack_model(frames, m, measures=f, window_px=W)
+        b = stack_model(frames, m, measures=f, window_px=W, shared=shared)
+        assert a["noise"] == b["noise"]
+        assert all(np.array_equal(x, y) for x, y in zip(a["centroid_offset_px"], b["centroid_offset_px"]))
+    # a probe is a function of the stack and the seed
+    p1, p2 = noise_probe(frames, seed=2), noise_probe(frames, seed=2)
+    assert np.array_equal(p1.noisy, p2.noisy) and p1.generator().random() == p2.generator().random()
+    assert focus_noise(frames, "sml", seed=2) == focus_noise(frames, "sml", probe=p1)
+    e = texture_energy(frames)
+    assert all(np.array_equal(x, y) for x, y in zip(texture_centroid_offset(frames, "fft", window_px=W),
+                                                     texture_centroid_offset(frames, "fft", window_px=W, energy=e)))
+
+
+def test_counted_median_is_np_median():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 10, 11, 4096, 4097):
+        for top in (1, 3, 1000, 60000):
+            v = rng.integers(0, top, n).astype(np.float32)
+            assert _integer_median(v) == float(np.median(v))
+    frames = rng.integers(0, 256, (4, 40, 50)).astype(np.uint8)
+    floats = frames.astype(np.float32)  # the float path (np.median); integer frames floor at 1/sqrt(12)
+    assert image_noise_sigma(frames) == max(image_noise_sigma(floats), 1 / np.sqrt(12.0))
+
+
+# --------------------------------------------------------------------------- render
+
+O100 = objective("100X")
+ZS = -235e-6 + np.arange(0, 30, 4) * O100.depth_of_field_m
+
+
+def blends(cam, pose, blocks):
+    m_window, z, _ = cam._frame_state(pose)
+    return [(cam._blend_levels(m_window.copy(), z, *b), cam._blend_levels_reference(m_window.copy(), z, *b))
+            for b in blocks]
+
+
+@pytest.mark.parametrize("angle, theta, psf", [(0.0, 0.0, "gaussian"), (0.6, 0.0, "gaussian"),
+                                               (0.0, 0.02, "gaussian"), (0.0, 0.0, "pupil")])
+def test_blend_equals_the_reference_bit_for_bit(angle, theta, psf):
+    cam = Camera(O100, scene_mod.file_serration(ridge_angle_rad=angle), seed=1, psf=psf)
+    blocks = [(0, 0, cam.width, cam.height), (10, 20, 48, 48), (600, 400, 40, 80)]
+    zs = ZS if psf == "gaussian" else ZS[::3]
+    for z in zs:
+        for new, ref in blends(cam, (1e-6, -2e-6, float(z), theta), blocks):
+            assert new.dtype == ref.dtype == np.float32
+            assert np.array_equal(new, ref)  # the bound: 0 (the same pixels)
+
+
+def test_a_stack_through_one_camera_equals_the_plain_path():
+    """The resampled levels kept across frames, and the rasters and levels shared between cameras,
+    do not change a pixel: a stack (Z moves, then X) through a camera whose window another camera
+    blurred already equals the same stack through a camera with nothing cached or shared and the
+    reference blend. (A frame depends on the window the camera rasterized for its first frame, so the
+    two replay the same poses.)"""
+    poses = [(0.0, 0.0, float(z), 0.0) for z in ZS[:4]] + [(3e-7, 0.0, float(ZS[3]), 0.0),
+                                                           (3e-7, 1e-7, float(ZS[2]), 0.0)]
+    first = Camera(O100, scene_mod.file_serration(), seed=4)
+    first.render(poses[0], 0)
+    cam = Camera(O100, scene_mod.file_serration(), seed=3)
+    frames = [cam.render(p, k) for k, p in enumerate(poses)]
+    assert cam._levels is first._levels  # the second camera of the window blurred nothing itself
+    scene_mod._RASTERS.clear()
+    camera_mod._SHARED_WINDOWS.clear()
+    plain = Camera(O100, scene_mod.file_serration(), seed=3)
+    plain._blend_levels = plain._blend_levels_reference
+    plain._level_store = lambda refl: ([refl], camera_mod.OrderedDict())
+    for k, p in enumerate(poses):
+        assert np.array_equal(plain.render(p, k), frames[k])
+    assert plain._levels is not cam._levels
+
+
+def test_raster_cache_returns_copies_of_the_same_raster():
+    s = scene_mod.file_serration(seed=2)
+    args = ((1e-6, 1e-6), (-50e-6, 40e-6), (64, 80))
+    scene_mod._RASTERS.clear()
+    r1, h1 = s.raster(*args)
+    r2, h2 = scene_mod.file_serration(seed=2).raster(*args)  # a hit: a copy of the kept raster
+    assert not np.shares_memory(r1, r2) and not np.shares_memory(r2, next(iter(scene_mod._RASTERS.values()))[0])
+    scene_mod._RASTERS.clear()
+    r3, h3 = s.raster(*args)
+    assert np.array_equal(r2, r3) and np.array_equal(h2, h3) and r2.max() > 0
+    r4, _ = scene_mod.file_serration(seed=3).raster(*args)  # another texture seed: another raster
+    assert not np.array_equal(r4, r3)
+    assert scene_mod.uniform(0.5).cache_key() is None
