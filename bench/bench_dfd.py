@@ -9,7 +9,9 @@ rendered by the camera with read noise σ = 2 grey levels (shot noise off), seed
 Figures, each printed as a table:
   * time per focus measure over the whole stack and per interpolation (medians of
     ``--timing-runs``), beside a plain cv2.GaussianBlur (σ = 2 px) over the same stack
-    as the baseline, and the whole depth map (fft + gaussian) against the 0.5 s goal;
+    as the baseline, and the whole depth map (fft + gaussian) against the 0.2 s goal (issue 14);
+  * the depth maps and stack models against the previous implementation, kept as a reference
+    (cosim/vision/reference.py), timed in the same process;
   * accuracy per measure x interpolation: coverage, RMS depth error against the scene's
     ground truth over reliable pixels (µm and units of Δ; goal <= 0.1 Δ with Gaussian
     interpolation), bias, and repeatability: per-pixel standard deviation over
@@ -31,6 +33,7 @@ and RMS of the reported σ, and the error over them (honest: within 1.5). Goals 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -44,8 +47,16 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import file_serration
 from microservo.cosim.output.terminal import format_table
-from microservo.cosim.vision.depth import INTERPOLATIONS, depth_errors, depth_from_focus, stack_model
+from microservo.cosim.vision.depth import (
+    INTERPOLATIONS,
+    depth_errors,
+    depth_from_focus,
+    depth_maps,
+    stack_model,
+    stack_shared,
+)
 from microservo.cosim.vision.focus import METHODS, focus_measure
+from microservo.cosim.vision.reference import depth_from_focus_reference
 from microservo.fmus.stage import StageFMU
 
 WINDOW_PX = 15
@@ -132,12 +143,43 @@ def main(argv=None) -> int:
         return depth_from_focus(f, fs0.z_encoder_m, "gaussian", method="fft", border_px=WINDOW_PX // 2, **model)
 
     t_whole = median_time(whole, runs)
-    rows.append(["whole depth map: fft + gaussian, contrast mask (goal <= 500 ms)", t_whole * 1e3, t_whole / base])
+    rows.append(["whole depth map: fft + gaussian, contrast mask (goal <= 200 ms)", t_whole * 1e3, t_whole / base])
     t_noise = median_time(whole_noise, runs)
     rows.append(["whole depth map: fft + gaussian, noise mask, σ map, slope correction", t_noise * 1e3,
                  t_noise / base])
-    print(f"Timing, {N_FRAMES} frames of 640x480, medians of {runs} runs")
+    print(f"Timing, {N_FRAMES} frames of 640x480, medians of {runs} runs; load average "
+          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(format_table(["step", "median (ms)", "x baseline"], rows))
+    print()
+
+    # ---------------------------------------------------------------- against the previous implementation
+    f = measures["fft"]
+    model = stack_model(fs0.frames, "fft", measures=f, window_px=WINDOW_PX, optics=optics)
+    kw = dict(method="fft", border_px=WINDOW_PX // 2)
+    rows = []
+    for label, new, old in (
+            ("depth_from_focus gaussian, contrast mask",
+             lambda: depth_from_focus(f, fs0.z_encoder_m, "gaussian", **kw),
+             lambda: depth_from_focus_reference(f, fs0.z_encoder_m, "gaussian", **kw)),
+            ("depth_from_focus gaussian, noise mask, σ map, slope correction",
+             lambda: depth_from_focus(f, fs0.z_encoder_m, "gaussian", **kw, **model),
+             lambda: depth_from_focus_reference(f, fs0.z_encoder_m, "gaussian", **kw, **model)),
+            ("all 3 interpolations, noise mask (depth_maps / 3 x reference)",
+             lambda: depth_maps(f, fs0.z_encoder_m, **kw, **model),
+             lambda: [depth_from_focus_reference(f, fs0.z_encoder_m, it, **kw, **model) for it in INTERPOLATIONS]),
+            ("all 3, depth and reliability only (detail=False, as Figure 6 scores them)",
+             lambda: depth_maps(f, fs0.z_encoder_m, **kw, **model, detail=False),
+             lambda: [depth_from_focus_reference(f, fs0.z_encoder_m, it, **kw, **model) for it in INTERPOLATIONS]),
+            ("stack model of 5 measures (shared draws / per measure)",
+             lambda: [stack_model(fs0.frames, m, measures=measures[m], window_px=WINDOW_PX, optics=optics,
+                                  shared=sh) for sh in [stack_shared(fs0.frames)] for m in METHODS],
+             lambda: [stack_model(fs0.frames, m, measures=measures[m], window_px=WINDOW_PX, optics=optics)
+                      for m in METHODS])):
+        t_new, t_old = median_time(new, runs), median_time(old, runs)
+        rows.append([label, t_new * 1e3, t_old * 1e3, t_old / t_new])
+    print("Against the previous implementation in the same process (cosim/vision/reference.py; the same maps "
+          "bit for bit), medians")
+    print(format_table(["step", "now (ms)", "previous (ms)", "speed-up"], rows))
     print()
 
     # ---------------------------------------------------------------- accuracy and repeatability

@@ -4,7 +4,9 @@
 
 Rows: full 640×480 frames (translation path; rotated path), ROI mode (5 windows of
 48×48 px), a height-map scene (the file serration at 100X, depth-dependent blur),
-the one-off rasterization of a window (the first frame), and the pupil PSF against the
+the one-off rasterization of a window (the first frame), a focal stack of the serration (Z in
+steps of Δ) against the previous per-level blend kept as the reference (``_blend_levels_reference``,
+the same pixels), and the pupil PSF against the
 Gaussian one (``camera.psf``: a new blur level per frame, a cached one, a height-map
 scene's level stack). Baselines measured in
 the same process: ``cv2.warpAffine`` of a 640×480 float32 frame (bilinear) and
@@ -14,6 +16,7 @@ real-time factor of 20× leaves 1.67 ms per frame for everything, 100× leaves 0
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -70,6 +73,21 @@ def main(argv=None):
         rows.append((f"{name} full frame, defocused by Δ (cached level)",
                      median_ms(lambda k: cam.render((*pose(k)[:2], cam.optics.depth_of_field_m, 0.0), k), n)))
 
+    # a focal stack of the serration (Z in steps of Δ, as Figure 6), its blur levels made by a first pass:
+    # the blend of the levels (issue 14) against the previous per-level blend kept as the reference
+    d100 = objective("100X").depth_of_field_m
+    stack_z = [-235e-6 + k * d100 for k in range(30)]
+    for label, ref in (("", False), (" (reference blend, before issue 14)", True)):
+        cam = Camera(objective("100X"), file_serration(), seed=1)
+        if ref:
+            cam._blend_levels = cam._blend_levels_reference
+        for k, z in enumerate(stack_z):
+            cam.render((0.0, 0.0, z, 0.0), k)
+        rows.append((f"100X serration, focal stack frame (30 x Δ){label}",
+                     median_ms(lambda k: cam.render((0.0, 0.0, stack_z[k % 30], 0.0), k), 60)))
+        rows.append((f"100X serration, focal stack frame, rotated 0.02 rad{label}",
+                     median_ms(lambda k: cam.render((0.0, 0.0, stack_z[k % 30], 0.02), k), 30)))
+
     ser = Camera(objective("100X"), file_serration(), seed=1)
     ser.render((0.0, 0.0, -110e-6, 0.0), 0)
     rows.append(("100X serration (height map), full frame",
@@ -96,6 +114,7 @@ def main(argv=None):
                      median_ms(lambda k: hs.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k), max(n // 10, 5))))
 
     width = max(len(r[0]) for r in rows)
+    print(f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(f"{'measurement':<{width}}  median ms/frame")
     for label, ms in rows:
         print(f"{label:<{width}}  {ms:10.3f}")

@@ -310,7 +310,7 @@ def _peak_stats(f: np.ndarray, sides: bool):
     k = f.shape[0]
     shape = f.shape[1:]
     peak = f[0].copy()
-    idx = np.zeros(shape, np.intp)
+    idx = np.zeros(shape, _index_dtype(k))  # the narrowest that holds k (as intp at the end)
     inf = np.float32(np.inf)
     left = right = None
     if sides:
@@ -332,7 +332,12 @@ def _peak_stats(f: np.ndarray, sides: bool):
             np.minimum(run, f[j], out=run)
             np.equal(idx, j - 1, out=new)
             np.copyto(right, run, where=new)
-    return idx, peak, left, right
+    return idx.astype(np.intp), peak, left, right
+
+
+def _index_dtype(k: int):
+    """The narrowest unsigned integer type that holds the frame indices 0..k-1."""
+    return np.uint8 if k <= 256 else np.uint16 if k <= 65536 else np.intp
 
 
 def _upper_median(f: np.ndarray) -> np.ndarray:
@@ -359,8 +364,8 @@ def _second_peak(f: np.ndarray, idx: np.ndarray, peak, left, right, noise: Focus
     k = f.shape[0]
     floor = np.minimum(np.minimum(left, right), peak)
     tall = floor + np.float32(SECOND_PEAK_FRACTION) * (peak - floor)
-    first = np.zeros(idx.shape, np.intp)  # the first and the last tall point of each curve (the maximum is tall)
-    last = np.zeros(idx.shape, np.intp)
+    first = np.zeros(idx.shape, _index_dtype(k))  # the first and the last tall point (the maximum is tall)
+    last = np.zeros(idx.shape, _index_dtype(k))
     ge = np.empty(idx.shape, bool)
     for j in range(k):
         np.greater_equal(f[j], tall, out=ge)
@@ -371,7 +376,7 @@ def _second_peak(f: np.ndarray, idx: np.ndarray, peak, left, right, noise: Focus
     flat = f.reshape(k, -1)
     i_f, t_f = idx.ravel(), tall.ravel()
     second = np.zeros(idx.size, bool)
-    for step, far in ((-1, first.ravel()), (1, last.ravel())):  # before the maximum (walking down in k), after it
+    for step, far in ((-1, first.ravel().astype(np.intp)), (1, last.ravel().astype(np.intp))):  # before the maximum (walking down in k), after it
         reach = (far - i_f) * step
         act = np.flatnonzero(reach >= 2)
         if not act.size:

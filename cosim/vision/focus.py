@@ -517,6 +517,15 @@ def image_noise_sigma(stack, *, name: str = "stack") -> float:
     return float(sigma)
 
 
+def _increments_above(base: np.ndarray, again: np.ndarray, threshold: float):
+    """``x = (base + again) / 2`` and ``d = again - base`` (float64) where ``x >= threshold``, in their order
+    (gathered by index: a boolean mask of millions of samples selects several times slower)."""
+    a, b = again.astype(np.float64), base.astype(np.float64)
+    x = 0.5 * (b + a)
+    keep = np.flatnonzero(x >= threshold)
+    return x[keep], (a - b)[keep]
+
+
 @dataclass(frozen=True)
 class NoiseProbe:
     """What :func:`focus_noise` draws from a stack before it measures anything, the same for every focus
@@ -601,12 +610,8 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
     # the slope: the increment's variance against F, over the samples clearly above the floor (below it
     # the selection by F's own noise bends the relation)
     again = focus_measure(probe.noisy, method, **kw)
-    again64, base64 = again.astype(np.float64).ravel(), base.astype(np.float64).ravel()
-    d = again64 - base64
     # binned by the mean of the two measures, which the increment's noise does not move (to first order)
-    x = 0.5 * (base64 + again64)
-    above = x >= mean_floor + NOISE_FIT_SIGMAS * np.sqrt(var_floor)
-    x, d = x[above], d[above]
+    x, d = _increments_above(base.ravel(), again.ravel(), mean_floor + NOISE_FIT_SIGMAS * np.sqrt(var_floor))
     if x.size > NOISE_SAMPLES:  # a seeded subset is plenty for a slope
         keep = rng.choice(x.size, NOISE_SAMPLES, replace=False)
         x, d = x[keep], d[keep]
