@@ -50,7 +50,11 @@ translation's map (its linear part is not the stride times the identity), so it
 always takes ``cv2.remap``. With an exposure, each of its N poses is one such
 resampling of the same levels. Scenes with a height map use a fixed stack of blur levels
 (σ ratio sqrt 2; 2^(1/4) with the pupil PSF), each pixel blending the two that bracket its
-own σ with the weight that matches its variance.
+own σ with the weight that matches its variance; a level is resampled and weighted only over
+the rectangle of the pixels that use it, and a whole frame's resampled levels are kept while the
+stage's X, Y and angle hold (a focal stack then costs a few milliseconds a frame). The raster of
+a procedural scene, and the window's pyramid and blur levels, are shared by the cameras (of other
+seeds) that rasterize the same window (:meth:`Scene.cache_key`).
 
 With the pupil PSF a level is the raster (or its ``pyrDown`` level, by the same rule)
 multiplied in the Fourier domain (one ``rfft2`` of the level, reflect-padded by the PSF's

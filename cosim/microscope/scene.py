@@ -13,7 +13,8 @@ orientation. ``reflectance`` is float32 in [0, 1]; ``height`` is float32 metres 
 depend on the window asked for, so a camera may re-rasterize a moved window and
 the texture stays put. Scenes anti-alias themselves for the sampling asked for:
 edges are ramps one sample wide and texture finer than 1.5 samples is left out
-(a pixel averages it away).
+(a pixel averages it away). A scene with a :meth:`Scene.cache_key` (the procedural ones) keeps
+its last rasters: the cameras of repeated runs (seeds) do not rasterize a window again.
 
 Procedural scenes shipped in code (no data files): :func:`electrostatic_column`
 (rings and holes at several scales, for tracking at 20X..500X) and

@@ -17,7 +17,8 @@ For every pixel, the focus measures ``F_k`` of its window in the K frames of a s
     the three points. Exact when the focus curve is Gaussian. Where a neighbour is
     not positive (ln undefined) the parabolic vertex is used instead.
 
-Interpolated peaks are clamped to ``[z_{i-1}, z_{i+1}]``.
+Interpolated peaks are clamped to ``[z_{i-1}, z_{i+1}]``. :func:`depth_maps` gives the maps of
+several interpolations of one stack from one pass (what they share computed once).
 
 Reliability from the stack's own noise (``noise`` given; :func:`depth_from_stack` does it)
 ----------------------------------------------------------------------------------------
