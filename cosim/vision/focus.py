@@ -517,13 +517,21 @@ def image_noise_sigma(stack, *, name: str = "stack") -> float:
     return float(sigma)
 
 
-def _increments_above(base: np.ndarray, again: np.ndarray, threshold: float):
-    """``x = (base + again) / 2`` and ``d = again - base`` (float64) where ``x >= threshold``, in their order
-    (gathered by index: a boolean mask of millions of samples selects several times slower)."""
-    a, b = again.astype(np.float64), base.astype(np.float64)
-    x = 0.5 * (b + a)
-    keep = np.flatnonzero(x >= threshold)
-    return x[keep], (a - b)[keep]
+def _increments_above(base: np.ndarray, again: np.ndarray, threshold: float, rng: np.random.Generator,
+                      n_max: int, chunk: int = 1 << 15):
+    """``x = (base + again) / 2`` and ``d = again - base`` (float64) where ``x >= threshold``, in their order;
+    of more than ``n_max`` such samples a seeded subset of ``n_max`` (``rng.choice``). By index: ``d`` is
+    computed for the samples kept only, and a boolean mask of millions of samples selects several times
+    slower than their indices."""
+    parts = []
+    for s0 in range(0, base.size, chunk):  # float64 copies of a chunk at a time, not of the whole stack
+        a, b = again[s0:s0 + chunk].astype(np.float64), base[s0:s0 + chunk].astype(np.float64)
+        parts.append(np.flatnonzero(0.5 * (b + a) >= threshold) + s0)
+    keep = np.concatenate(parts) if parts else np.empty(0, np.intp)
+    if keep.size > n_max:  # a seeded subset is plenty for a slope
+        keep = keep[rng.choice(keep.size, n_max, replace=False)]
+    a, b = again[keep].astype(np.float64), base[keep].astype(np.float64)
+    return 0.5 * (b + a), a - b
 
 
 @dataclass(frozen=True)
@@ -611,10 +619,8 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
     # the selection by F's own noise bends the relation)
     again = focus_measure(probe.noisy, method, **kw)
     # binned by the mean of the two measures, which the increment's noise does not move (to first order)
-    x, d = _increments_above(base.ravel(), again.ravel(), mean_floor + NOISE_FIT_SIGMAS * np.sqrt(var_floor))
-    if x.size > NOISE_SAMPLES:  # a seeded subset is plenty for a slope
-        keep = rng.choice(x.size, NOISE_SAMPLES, replace=False)
-        x, d = x[keep], d[keep]
+    x, d = _increments_above(base.ravel(), again.ravel(), mean_floor + NOISE_FIT_SIGMAS * np.sqrt(var_floor),
+                             rng, NOISE_SAMPLES)
     xs, vs, ns = [], [], []
     if x.size >= 64:
         edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, NOISE_BINS + 1)))
