@@ -111,8 +111,9 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     per = {(m, it): ([], []) for m in methods for it in interpolations}
     for i, stack in enumerate(stacks):
         shared = stack_shared(stack.frames)  # what the measures of one stack share (noise draws, texture)
+        grey = shared["probe"].stack  # the frames as float32, converted once for every measure
         for m in methods:
-            f = focus_measure(stack.frames, m, window_px=w, optics=optics)
+            f = focus_measure(grey, m, window_px=w, optics=optics)
             model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics, shared=shared)
             head = m == HEADLINE[0] and i == 0  # the map written out: every detail of it
             maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head,

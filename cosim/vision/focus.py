@@ -539,8 +539,8 @@ class NoiseProbe:
     """What :func:`focus_noise` draws from a stack before it measures anything, the same for every focus
     measure of that stack: the frames' noise σ (:func:`image_noise_sigma`, grey levels), the picked frames
     (indices ``pick``, float32 ``frames``), the seeded noise-alone frames ``pure`` (floor) and the picked
-    frames with the same noise added once more, ``noisy`` (slope), and the state of the generator after
-    those draws (the seeded subset of the fit continues from it)."""
+    frames with the same noise added once more, ``noisy`` (slope), the state of the generator after
+    those draws (the seeded subset of the fit continues from it), and the stack as float32."""
 
     image_sigma_grey: float
     pick: np.ndarray
@@ -548,6 +548,8 @@ class NoiseProbe:
     pure: np.ndarray
     noisy: np.ndarray
     state: dict
+    #: The whole stack as float32 (:func:`as_stack`), for measuring it.
+    stack: np.ndarray | None = None
 
     def generator(self) -> np.random.Generator:
         """A generator in the state the draws left (a new one each call)."""
@@ -568,7 +570,7 @@ def noise_probe(stack, *, seed: int = 0) -> NoiseProbe:
     pure += np.float32(arr.mean())
     frames = arr[pick]
     noisy = frames + rng.standard_normal(frames.shape, dtype=np.float32) * np.float32(sigma)
-    return NoiseProbe(sigma, pick, frames, pure, noisy, rng.bit_generator.state)
+    return NoiseProbe(sigma, pick, frames, pure, noisy, rng.bit_generator.state, arr)
 
 
 def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 15, stride_px: int | None = None,
