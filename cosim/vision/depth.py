@@ -315,7 +315,8 @@ def _peak_stats(f: np.ndarray, sides: bool):
     inf = np.float32(np.inf)
     left = right = None
     if sides:
-        left = np.full(shape, inf, np.float32)
+        left = np.full(shape, inf, np.float32)  # min of f[0..idx-1]
+        right = np.full(shape, inf, np.float32)  # min of f[idx+1..j]: restarts at each new maximum
         run = f[0].copy()  # min of f[0..j-1]
     new = np.empty(shape, bool)
     for j in range(1, k):
@@ -324,15 +325,10 @@ def _peak_stats(f: np.ndarray, sides: bool):
         if sides:
             np.copyto(left, run, where=new)
             np.minimum(run, fj, out=run)
+            np.minimum(right, fj, out=right)
+            np.copyto(right, inf, where=new)
         np.copyto(peak, fj, where=new)
         np.copyto(idx, j, where=new)
-    if sides:
-        right = np.full(shape, inf, np.float32)
-        run = np.full(shape, inf, np.float32)  # min of f[j..k-1]
-        for j in range(k - 1, 0, -1):
-            np.minimum(run, f[j], out=run)
-            np.equal(idx, j - 1, out=new)
-            np.copyto(right, run, where=new)
     return idx.astype(np.intp), peak, left, right
 
 
