@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 from microservo.analysis.cli import options
 from microservo.errors import InputError
@@ -52,9 +53,11 @@ def handle(args) -> int:
     workers = args.workers or default_workers()
     with options.output(args, "microservo paper") as out, contextlib.ExitStack() as stack:
         executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
-        # Figure 6 first: the longest task, started while the designs are checked and the runs queued
-        dfd_future = (executor.submit(figure6.dfd_experiment, out / "dfd", args.dfd_repeats)
-                      if executor is not None and args.dfd_repeats else None)
+        # Figure 6's stacks first (the longest tasks), queued from a thread while the designs are checked
+        # and the runs queued behind them; both go to the same pool
+        side = stack.enter_context(ThreadPoolExecutor(1)) if executor is not None and args.dfd_repeats else None
+        dfd_future = (side.submit(figure6.dfd_experiment, out / "dfd", args.dfd_repeats, executor=executor)
+                      if side is not None else None)
         servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
                                         progress=tty, plots=args.run_plots, executor=executor)
         figure5 = servo.curves

@@ -22,6 +22,7 @@ Figure 6 (:func:`dfd_experiment`)
 from __future__ import annotations
 
 import time
+from concurrent.futures import Executor
 from pathlib import Path
 
 import numpy as np
@@ -46,18 +47,6 @@ FIGURE6_OVERRIDES = ("optics.objective=100X", "scene.name=file_serration", "dfd.
                      'dfd.step_um="delta"', 'dfd.z_start_um="auto"', "dfd.window_px=15")
 
 
-# --------------------------------------------------------------------------- parts
-
-
-
-
-
-
-
-
-
-
-
 # --------------------------------------------------------------------------- Figure 6
 
 def repeatability(depths: np.ndarray, reliable: np.ndarray) -> dict:
@@ -78,57 +67,81 @@ def repeatability(depths: np.ndarray, reliable: np.ndarray) -> dict:
             "n_px": n}
 
 
+def stack_result(seed: int, out=None, methods=METHODS, interpolations=INTERPOLATIONS) -> dict:
+    """One seeded stack of the experiment (in a pool's worker or in-process): acquired, every focus
+    measure taken once, every interpolation's depth map and reliability (float32 depth, metres).
+
+    With ``out`` (the first seed's), the headline map's files (``depth_um.npy``, ``depth.png``,
+    ``summary.json``) are written there and the stack's frames and headline map come back for the figure.
+    """
+    t0 = time.perf_counter()
+    sc = scenario_mod.load(None, [*FIGURE6_OVERRIDES, f"run.seed={seed}"])
+    rng = np.random.default_rng([seed, 0xDFD])
+    off = float(rng.uniform(-0.5, 0.5))
+    delta = components.build_optics(sc).depth_of_field_m
+    stack, truth, optics = acquire_scenario_stack(sc, z_offset_m=off * delta)
+    t1 = time.perf_counter()
+    w = sc.dfd.window_px
+    per, head_maps = {}, None
+    shared = stack_shared(stack.frames)  # what the measures of one stack share (noise draws, texture)
+    grey = shared["probe"].stack  # the frames as float32, converted once for every measure
+    for m in methods:
+        f = focus_measure(grey, m, window_px=w, optics=optics)
+        model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics, shared=shared)
+        head = m == HEADLINE[0] and out is not None  # the map written out: every detail of it
+        maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head, **model)
+        for it, dm in maps.items():
+            per[m, it] = (dm.depth_m.astype(np.float32), dm.reliable)
+        if head and HEADLINE[1] in maps:
+            head_maps = maps[HEADLINE[1]]
+        del f, maps
+    if head_maps is not None:
+        write_depth_outputs(head_maps, Path(out), method=HEADLINE[0], window_px=w, seed=seed,
+                            extra={"source": "microservo paper: Figure 6", "objective": "100X",
+                                   "scene": "file_serration", "truth": depth_accuracy(head_maps, truth,
+                                                                                      optics.depth_of_field_m)})
+    return {"seed": seed, "offset_m": off * delta, "z_first_m": float(stack.z_encoder_m[0]), "maps": per,
+            "truth_m": truth, "optics": optics, "window_px": w, "n_frames": int(stack.frames.shape[0]),
+            "frames": stack.frames if out is not None else None, "head_map": head_maps,
+            "acquisition_s": t1 - t0, "depth_maps_s": time.perf_counter() - t1}
+
+
 def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed: int = 1,
-                   methods=METHODS, interpolations=INTERPOLATIONS) -> dict:
+                   methods=METHODS, interpolations=INTERPOLATIONS, executor: Executor | None = None) -> dict:
     """The paper's Figure 6, reproduced and measured (module docstring).
 
     Writes into ``out``: ``figure6_depth_map.png`` (seed ``first_seed``, fft/gaussian: a
     sharpest-frame composite, the height map with a colour bar, a profile across the
     ridge against the truth), and that map's ``depth_um.npy``, ``depth.png``,
     ``summary.json``. Returns the record for paper.json (scalars first: the headline).
+    With ``executor`` (a ``concurrent.futures.Executor``) the stacks (:func:`stack_result`) go
+    to it; the record does not depend on where they ran.
     """
     if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
         raise InputError(f"repeats = {repeats!r}: must be an integer >= 1 (>= 2 for a repeatability)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
     seeds = [first_seed + i for i in range(int(repeats))]
-    bar = progress_bar(2 * len(seeds), "dfd", "step", enabled=progress)
-    stacks, offsets = [], []
-    for s in seeds:
-        sc = scenario_mod.load(None, [*FIGURE6_OVERRIDES, f"run.seed={s}"])
-        rng = np.random.default_rng([s, 0xDFD])
-        off = float(rng.uniform(-0.5, 0.5))
-        delta = components.build_optics(sc).depth_of_field_m
-        stack, truth, optics = acquire_scenario_stack(sc, z_offset_m=off * delta)
-        stacks.append(stack)
-        offsets.append(off * delta)
-        bar.update(1)
-    t_acq = time.perf_counter() - t_start
-    w = sc.dfd.window_px
-    rows, head_maps = [], None
-    t_maps = time.perf_counter()
-    per = {(m, it): ([], []) for m in methods for it in interpolations}
-    for i, stack in enumerate(stacks):
-        shared = stack_shared(stack.frames)  # what the measures of one stack share (noise draws, texture)
-        grey = shared["probe"].stack  # the frames as float32, converted once for every measure
-        for m in methods:
-            f = focus_measure(grey, m, window_px=w, optics=optics)
-            model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics, shared=shared)
-            head = m == HEADLINE[0] and i == 0  # the map written out: every detail of it
-            maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head,
-                              **model)
-            for it, dm in maps.items():
-                per[m, it][0].append(dm.depth_m.astype(np.float32))
-                per[m, it][1].append(dm.reliable)
-            if head and HEADLINE[1] in maps:
-                head_maps = maps[HEADLINE[1]]
-            del f, maps
-        bar.update(1)
+    bar = progress_bar(len(seeds), "dfd", "stack", enabled=progress)
+    args = [(s, out if s == seeds[0] else None, tuple(methods), tuple(interpolations)) for s in seeds]
+    if executor is not None:
+        futures = [executor.submit(stack_result, *a) for a in args]
+        stacks = []
+        for f in futures:
+            stacks.append(f.result())
+            bar.update(1)
+    else:
+        stacks = []
+        for a in args:
+            stacks.append(stack_result(*a))
+            bar.update(1)
+    bar.close()
+    optics, truth, w = stacks[0]["optics"], stacks[0]["truth_m"], stacks[0]["window_px"]
+    rows = []
     for m in methods:
         for it in interpolations:
-            d = np.stack(per[m, it][0]).astype(float)
-            ok = np.stack(per[m, it][1])
+            d = np.stack([st["maps"][m, it][0] for st in stacks]).astype(float)
+            ok = np.stack([st["maps"][m, it][1] for st in stacks])
             err = (d - truth[None])[ok]
             rms = float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan")
             rep = repeatability(d, ok)
@@ -137,27 +150,21 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
                          "bias_um": float(err.mean()) * 1e6 if err.size else float("nan"),
                          "repeatability_um": rep["rms_sd_um"], "repeatability_median_um": rep["median_sd_um"],
                          "repeatability_n_px": rep["n_px"]})
-    bar.close()
-    t_maps = time.perf_counter() - t_maps
-    write_json(out / "timings.json", {"acquisition_s": t_acq, "depth_maps_s": t_maps})
+    write_json(out / "timings.json", {"acquisition_s": sum(st["acquisition_s"] for st in stacks),
+                                      "depth_maps_s": sum(st["depth_maps_s"] for st in stacks)})
     head = next((r for r in rows if (r["measure"], r["interpolation"]) == HEADLINE), rows[0])
     delta_um = optics.depth_of_field_m * 1e6
-    if head_maps is not None:
-        fs0 = stacks[0]
-        write_depth_outputs(head_maps, out, method=HEADLINE[0], window_px=w, seed=seeds[0],
-                            extra={"source": "microservo paper: Figure 6", "objective": "100X",
-                                   "scene": "file_serration", "truth": depth_accuracy(head_maps, truth,
-                                                                                      optics.depth_of_field_m)})
-        plot_figure6(out / "figure6_depth_map.png", fs0.frames, head_maps, truth, optics, head)
+    if stacks[0]["head_map"] is not None:
+        plot_figure6(out / "figure6_depth_map.png", stacks[0]["frames"], stacks[0]["head_map"], truth, optics, head)
     return {
         "measure": head["measure"], "interpolation": head["interpolation"],
         "repeatability_um": head["repeatability_um"], "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM,
         "rms_error_um": head["rms_error_um"], "rms_error_dof": head["rms_error_dof"], "bias_um": head["bias_um"],
         "coverage": head["coverage"], "depth_of_field_um": delta_um, "paper_step_um": PAPER_DFD_STEP_UM,
-        "n_frames": int(stacks[0].frames.shape[0]), "image_size_px": f"{optics.image_size[0]}x{optics.image_size[1]}",
+        "n_frames": stacks[0]["n_frames"], "image_size_px": f"{optics.image_size[0]}x{optics.image_size[1]}",
         "window_px": w, "repeats": len(seeds),
-        "seeds": seeds, "z_start_offsets_um": [o * 1e6 for o in offsets],
-        "z_first_frame_um": [float(s.z_encoder_m[0] * 1e6) for s in stacks],
+        "seeds": seeds, "z_start_offsets_um": [st["offset_m"] * 1e6 for st in stacks],
+        "z_first_frame_um": [st["z_first_m"] * 1e6 for st in stacks],
         "in_focus_range_um": [float(truth.min() * 1e6), float(truth.max() * 1e6)],
         "statistics": {
             "rms_error": "sqrt(mean((depth - truth)^2)) over the reliable pixels of all repeats pooled",
@@ -168,8 +175,6 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
         "table": rows,
         "figure": "figure6_depth_map.png",
     }
-
-
 
 
 def table(result: dict) -> str:
