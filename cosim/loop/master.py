@@ -151,6 +151,11 @@ class Master:
         rng = np.random.default_rng([sc.run.seed, 0x5E])
         offset = rng.uniform(-1.0, 1.0, 2) * sc.run.start_jitter_px * self.optics.object_pixel_m
         roi_mode = sc.run.render == "roi"
+        # ROI mode without the focus servo: the camera renders the tracker's windows stacked and the
+        # tracker reads them as they are (Camera.render_windows, SSDTracker.track_windows: the same
+        # pixels and results as a frame holding them)
+        stack_mode = roi_mode and not sc.focus.enabled
+        width, height = self.optics.image_size
         dofs = tuple(c.dofs)
 
         def render_pose(x_true):
@@ -198,18 +203,30 @@ class Master:
             frame = x = None
             if not stopped:
                 t0 = time.perf_counter()
-                rois = self.tracker.windows(predicted) if roi_mode else None
-                if focus is not None:
-                    rois = focus.rois(rois, predicted, state)
-                if k == 0:
-                    frame = frame0
-                else:  # the exposure's motion is passed only when the camera has an exposure time
-                    motion = exposure_motion(self.camera, rec, substeps, offset)
-                    pose_k = render_pose(state.x_true)
-                    frame = (self.camera.render(pose_k, k, rois=rois) if motion is None
-                             else self.camera.render(pose_k, k, rois=rois, motion=motion))
-                t1 = time.perf_counter()
-                res = self.tracker.track(frame, predicted=predicted)
+                motion = None if k == 0 else exposure_motion(self.camera, rec, substeps, offset)
+                if stack_mode and k > 0:
+                    wins = self.tracker.window_array(predicted)
+                    if _inside(wins, width, height):  # the windows alone, stacked: no frame is built
+                        stack = self.camera.render_windows(render_pose(state.x_true), k, wins, motion)
+                        t1 = time.perf_counter()
+                        res = self.tracker.track_windows(stack, predicted=predicted)
+                    else:  # a window leaves the frame: that feature is lost (the frame path says so)
+                        frame = self.camera.render(render_pose(state.x_true), k, rois=self.tracker.windows(predicted),
+                                                   motion=motion)
+                        t1 = time.perf_counter()
+                        res = self.tracker.track(frame, predicted=predicted)
+                else:
+                    rois = self.tracker.windows(predicted) if roi_mode else None
+                    if focus is not None:
+                        rois = focus.rois(rois, predicted, state)
+                    if k == 0:
+                        frame = frame0
+                    else:  # the exposure's motion is passed only when the camera has an exposure time
+                        pose_k = render_pose(state.x_true)
+                        frame = (self.camera.render(pose_k, k, rois=rois) if motion is None
+                                 else self.camera.render(pose_k, k, rois=rois, motion=motion))
+                    t1 = time.perf_counter()
+                    res = self.tracker.track(frame, predicted=predicted)
                 t2 = time.perf_counter()
                 x = res.positions
                 err = x - x_d
@@ -273,6 +290,12 @@ class Master:
         return Run(sc, status, message, rec.vision_series(true_px), rec.stage_series(), x_d, step_vec, offset,
                    part_pts, o, timings, focus=None if focus is None else focus.series(),
                    notes=tuple(getattr(self.stage, "notes", ())))
+
+
+def _inside(wins: np.ndarray, width: int, height: int) -> bool:
+    """Every window ``(x0, y0, w, h)`` of ``wins`` (N, 4) lies inside the ``width x height`` frame."""
+    return bool(wins[:, :2].min() >= 0 and (wins[:, 0] + wins[:, 2]).max() <= width
+                and (wins[:, 1] + wins[:, 3]).max() <= height)
 
 
 def _period_changes(pending: list, u_now, t_k: float, T: float):

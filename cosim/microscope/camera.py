@@ -226,6 +226,8 @@ class Camera:
         bank_rng = np.random.default_rng(self.seed)
         self._bank = bank_rng.standard_normal((self.height + NOISE_BANK_MARGIN, self.width + NOISE_BANK_MARGIN),
                                               dtype=np.float32)
+        self._bank_flat = self._bank.reshape(-1)
+        self._window_cache: dict = {}  # (n, w, h) -> render_windows' map buffers and index grids
         self._window = None  # (gi0, gj0, ny, nx): global lattice index of sample (0, 0) and shape
         self._refl = self._height = None
         self._height_range = (0.0, 0.0)
@@ -302,6 +304,68 @@ class Camera:
             frame[y0:y0 + h, x0:x0 + w] = self._add_noise(
                 grey, self._bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative)
         return frame
+
+    def render_windows(self, pose, frame_index: int, windows, motion=None) -> np.ndarray:
+        """The pixels of ``windows`` in the frame :meth:`render` gives, stacked: ``(N, h, w)``.
+
+        ``windows`` is an integer array ``(N, 4)`` of ``(x0, y0, w, h)``, every rectangle of one
+        size and inside the frame (a tracker's windows, :meth:`SSDTracker.window_array
+        <microservo.cosim.vision.tracker.SSDTracker.window_array>`). Window ``i`` equals
+        ``render(pose, frame_index, rois=windows, motion=motion)[y0:y0 + h, x0:x0 + w]`` bit for
+        bit. A flat scene's instantaneous frame is one resampling of all windows (one ``cv2.remap``
+        with the maps of every window's pixels, which samples exactly as ``cv2.warpAffine`` of each
+        block does: the translation's coordinates are on the 1/32-sample grid), one noise gather
+        and one noise pass; a height map or an exposure renders the rectangles as :meth:`render`
+        does and cuts them out.
+        """
+        wins = np.asarray(windows)
+        if (wins.ndim != 2 or wins.shape[1] != 4 or len(wins) == 0 or wins.dtype.kind not in "iu"
+                or np.any(wins[:, 2:] != wins[0, 2:]) or wins[0, 2] < 1 or wins[0, 3] < 1
+                or np.any(wins[:, :2] < 0) or np.any(wins[:, 0] + wins[0, 2] > self.width)
+                or np.any(wins[:, 1] + wins[0, 3] > self.height)):
+            raise InputError(f"windows = {windows!r} is not allowed; it must be (N, 4) integers (x0, y0, w, h) "
+                             f"of one size, each inside the {self.width}x{self.height} frame")
+        n, w, h = len(wins), int(wins[0, 2]), int(wins[0, 3])
+        pose = self._check_pose(pose)
+        if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
+            raise InputError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
+        state = None if motion is not None else self._frame_state(pose)
+        if state is None or state[2] is None:  # height map or exposure: the general path, cut out
+            frame = self.render(pose, frame_index, rois=[tuple(r) for r in wins.tolist()], motion=motion)
+            return np.stack([frame[y0:y0 + h, x0:x0 + w] for x0, y0, _, _ in wins.tolist()])
+        oy, ox, negative = self._noise_draw(int(frame_index))
+        mx, my, grid = self._window_buffers(n, w, h)
+        x0, y0 = wins[:, 0, None], wins[:, 1, None]
+        arr, k = state[2]
+        m, tr = self._level_map(k, state[0])
+        if tr is not None:  # _sample's warpAffine coordinates, s (x0 + i) + tx, exact in float32
+            s, tx, ty = tr
+            np.copyto(mx, (s * (x0 + grid[2]) + tx)[:, None, :], casting="same_kind")
+            np.copyto(my, (s * (y0 + grid[3]) + ty)[:, :, None], casting="same_kind")
+        else:  # _sample's remap maps, per pixel from absolute pixel coordinates
+            cols = (x0 + grid[2]).astype(np.float64)[:, None, :]
+            rows = (y0 + grid[3]).astype(np.float64)[:, :, None]
+            np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32), out=mx)
+            np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32), out=my)
+        grey = cv2.remap(arr, mx.reshape(n * h, w), my.reshape(n * h, w), interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        start = (oy + wins[:, 1]) * self._bank.shape[1] + (ox + wins[:, 0])
+        noise = np.take(self._bank_flat, start[:, None, None] + grid[0]).reshape(n * h, w)
+        return self._add_noise(grey, noise, negative).reshape(n, h, w)
+
+    def _window_buffers(self, n: int, w: int, h: int):
+        """Map buffers ``(n, h, w)`` float32 for :meth:`render_windows` and the index grids of a ``w x h``
+        window: bank offsets of its pixels, and ``arange(w)``, ``arange(h)``; built once per size."""
+        key = (n, w, h)
+        got = self._window_cache.get(key)
+        if got is None:
+            grid = ((np.arange(h)[:, None] * self._bank.shape[1] + np.arange(w)[None, :]), None,
+                    np.arange(w), np.arange(h))
+            got = (np.empty((n, h, w), np.float32), np.empty((n, h, w), np.float32), grid)
+            if len(self._window_cache) > 8:
+                self._window_cache.clear()
+            self._window_cache[key] = got
+        return got
 
     def _render_exposure(self, motion, blocks, oy, ox, negative) -> np.ndarray:
         """The frame of ``blocks`` integrated over the poses ``motion`` (trapezoid weights), noise once."""

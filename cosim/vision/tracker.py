@@ -544,13 +544,20 @@ class SSDTracker:
         renders only these and ``track`` then gives the same result as on the full
         frame. They are not clipped: a rectangle reaching outside the frame means that
         feature will be reported lost (and nothing of it is read)."""
+        return [tuple(w) for w in self.window_array(predicted).tolist()]
+
+    def window_array(self, predicted=None) -> np.ndarray:
+        """:meth:`windows` as an integer array ``(N, 4)`` (read-only), which a camera's
+        :meth:`~microservo.cosim.microscope.camera.Camera.render_windows` renders stacked for
+        :meth:`track_windows`."""
         pred = self._predicted(predicted)
         c = self._predicted_centres(pred)
         wins = self._raw_windows(c)
+        wins.flags.writeable = False
         # track() with the same prediction (the master's next call) reuses these; select() and
         # track() clear it, since both change what the centres depend on
         self._win_memo = (pred.tobytes(), c, wins, pred)
-        return [tuple(w) for w in wins.tolist()]
+        return wins
 
     # --------------------------------------------------------------- tracking
     def track(self, frame, predicted=None) -> TrackResult:
@@ -570,17 +577,47 @@ class SSDTracker:
         """
         f = _check_frame(frame)
         hgt, wid = f.shape
-        n = self.n_features
+        pred, centres, wins = self._prepared(predicted)
+        ok = (wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid) & (wins[:, 1] + wins[:, 3] <= hgt)
+        return self._measure(pred, centres, wins, ok, frame=f)
+
+    def track_windows(self, stack, predicted=None) -> TrackResult:
+        """:meth:`track` of a frame whose :meth:`window_array` windows hold ``stack``.
+
+        ``stack`` is ``(N, h, w)``: window ``i``'s pixels, every window inside the frame (a
+        camera's :meth:`~microservo.cosim.microscope.camera.Camera.render_windows` of this
+        prediction's windows). The result equals ``track(frame, predicted)`` on any frame with
+        those pixels there, bit for bit; the windows are not copied out of a frame first.
+        """
+        pred, centres, wins = self._prepared(predicted)
+        st = np.asarray(stack)
+        if (st.ndim != 3 or len(st) != len(wins) or st.shape[2] != wins[0, 2] or st.shape[1] != wins[0, 3]
+                or st.dtype.kind not in "uif" or st.dtype == np.float16):
+            raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(wins)}, {wins[0, 3]}, "
+                               f"{wins[0, 2]}) grey pixels of the windows of this prediction are required")
+        if self.pyramid_levels != 1:  # the pyramid search reads sub-windows: track a frame holding them
+            hgt = int(wins[:, 1].max() + wins[0, 3])
+            f = np.zeros((hgt, int(wins[:, 0].max() + wins[0, 2])), st.dtype)
+            for (x0, y0, w, h), px in zip(wins.tolist(), st):
+                f[y0:y0 + h, x0:x0 + w] = px
+            return self._measure(pred, centres, wins, np.ones(len(wins), bool), frame=f)
+        return self._measure(pred, centres, wins, np.ones(len(wins), bool), stack=st)
+
+    def _prepared(self, predicted):
+        """(prediction, predicted template centres, windows), from :meth:`window_array`'s memo when
+        it was called with this very prediction (then already validated)."""
         memo, self._win_memo = self._win_memo, None
         if (memo is not None and isinstance(predicted, np.ndarray) and predicted.dtype == np.float64
                 and predicted.shape == memo[3].shape and predicted.tobytes() == memo[0]):
-            pred, centres, wins = memo[3], memo[1], memo[2]  # windows() validated this prediction
-        else:
-            pred = self._predicted(predicted)
-            centres = self._predicted_centres(pred)
-            wins = self._raw_windows(centres)
-        ok = np.array([x0 >= 0 and y0 >= 0 and x0 + w <= wid and y0 + hh <= hgt
-                       for x0, y0, w, hh in wins.tolist()], dtype=bool)
+            return memo[3], memo[1], memo[2]
+        pred = self._predicted(predicted)
+        centres = self._predicted_centres(pred)
+        return pred, centres, self._raw_windows(centres)
+
+    def _measure(self, pred, centres, wins, ok, frame=None, stack=None) -> TrackResult:
+        """Track the features whose windows are ``ok`` in ``frame`` (or, every window inside, in
+        ``stack``), update the state and return the result."""
+        n = self.n_features
         pos = pred.copy()
         res = np.full(n, np.nan)
         ang = self._angles.copy()
@@ -589,9 +626,9 @@ class SSDTracker:
         idx = np.flatnonzero(ok)
         if len(idx):
             if self.pyramid_levels == 1:
-                origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(f, wins, idx, centres)
+                origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(frame, wins, idx, centres, stack)
             else:
-                origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(f, wins, idx, centres, ok)
+                origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(frame, wins, idx, centres, ok)
         if len(idx):
             off = self._offsets[idx]
             if self.rotation:
@@ -656,15 +693,19 @@ class SSDTracker:
                                                    step, resid)
         return c, np.zeros(m), r, inside, conv, np.ones(m), np.ones(m)
 
-    def _track_single(self, f, wins, idx, centres):
-        """Single-level search of the features ``idx`` (windows inside the frame): the windows
-        smoothed in one call, LK from the prediction, the coarse search where that is not
-        accepted (module docstring). Returns (origins, centres, angles, residuals, inside, scales, gains)."""
+    def _track_single(self, f, wins, idx, centres, stack=None):
+        """Single-level search of the features ``idx`` (windows inside the frame ``f``, or all of them,
+        in order, in ``stack``): the windows smoothed in one call, LK from the prediction, the coarse
+        search where that is not accepted (module docstring). Returns (origins, centres, angles,
+        residuals, inside, scales, gains)."""
         w, hh = int(wins[0, 2]), int(wins[0, 3])  # all windows have one size at a single level
         m = len(idx)
-        raw = np.empty((m * hh, w), np.float32)
-        for j, (x0, y0) in enumerate(wins[idx, :2].tolist()):
-            raw[j * hh:(j + 1) * hh] = f[y0:y0 + hh, x0:x0 + w]
+        if stack is not None:
+            raw = stack.reshape(m * hh, w)
+        else:
+            raw = np.empty((m * hh, w), np.float32)
+            for j, (x0, y0) in enumerate(wins[idx, :2].tolist()):
+                raw[j * hh:(j + 1) * hh] = f[y0:y0 + hh, x0:x0 + w]
         # One blur for all windows stacked vertically: rows closer than the kernel radius to a
         # window's edge mix with the neighbour, but no path reads them (LK and the coarse search
         # keep off the outer ``_rk`` rows and columns); every other row equals the window's own blur.
