@@ -75,7 +75,13 @@ import cv2
 import numpy as np
 import scipy.fft as scipy_fft
 
-from microservo.controllers.projection import part_from_pixels, project_part_points
+from microservo.controllers.projection import (
+    image_centre_px,
+    is_mounted,
+    mount_matrix,
+    part_from_pixels,
+    project_part_points,
+)
 from microservo.cosim.microscope import psf as pupil_psf
 from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
@@ -226,8 +232,7 @@ class Camera:
         bank_rng = np.random.default_rng(self.seed)
         self._bank = bank_rng.standard_normal((self.height + NOISE_BANK_MARGIN, self.width + NOISE_BANK_MARGIN),
                                               dtype=np.float32)
-        self._bank_flat = self._bank.reshape(-1)
-        self._window_cache: dict = {}  # (n, w, h) -> render_windows' map buffers and index grids
+        self._window_cache: dict = {}  # (n, w, h) -> render_windows' map buffers and index ranges
         self._window = None  # (gi0, gj0, ny, nx): global lattice index of sample (0, 0) and shape
         self._refl = self._height = None
         self._height_range = (0.0, 0.0)
@@ -319,49 +324,47 @@ class Camera:
         does and cuts them out.
         """
         wins = np.asarray(windows)
-        if (wins.ndim != 2 or wins.shape[1] != 4 or len(wins) == 0 or wins.dtype.kind not in "iu"
-                or np.any(wins[:, 2:] != wins[0, 2:]) or wins[0, 2] < 1 or wins[0, 3] < 1
-                or np.any(wins[:, :2] < 0) or np.any(wins[:, 0] + wins[0, 2] > self.width)
-                or np.any(wins[:, 1] + wins[0, 3] > self.height)):
+        wl = wins.tolist() if wins.ndim == 2 and wins.shape[1] == 4 and wins.dtype.kind in "iu" else None
+        n = len(wl) if wl else 0
+        w, h = (wl[0][2], wl[0][3]) if n else (0, 0)
+        if (not n or w < 1 or h < 1 or any(r[2] != w or r[3] != h or r[0] < 0 or r[1] < 0 or r[0] + w > self.width
+                                           or r[1] + h > self.height for r in wl)):
             raise InputError(f"windows = {windows!r} is not allowed; it must be (N, 4) integers (x0, y0, w, h) "
                              f"of one size, each inside the {self.width}x{self.height} frame")
-        n, w, h = len(wins), int(wins[0, 2]), int(wins[0, 3])
         pose = self._check_pose(pose)
         if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
             raise InputError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
         state = None if motion is not None else self._frame_state(pose)
         if state is None or state[2] is None:  # height map or exposure: the general path, cut out
-            frame = self.render(pose, frame_index, rois=[tuple(r) for r in wins.tolist()], motion=motion)
-            return np.stack([frame[y0:y0 + h, x0:x0 + w] for x0, y0, _, _ in wins.tolist()])
+            frame = self.render(pose, frame_index, rois=[tuple(r) for r in wl], motion=motion)
+            return np.stack([frame[y0:y0 + h, x0:x0 + w] for x0, y0, _, _ in wl])
         oy, ox, negative = self._noise_draw(int(frame_index))
-        mx, my, grid = self._window_buffers(n, w, h)
+        mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
         x0, y0 = wins[:, 0, None], wins[:, 1, None]
         arr, k = state[2]
         m, tr = self._level_map(k, state[0])
         if tr is not None:  # _sample's warpAffine coordinates, s (x0 + i) + tx, exact in float32
             s, tx, ty = tr
-            np.copyto(mx, (s * (x0 + grid[2]) + tx)[:, None, :], casting="same_kind")
-            np.copyto(my, (s * (y0 + grid[3]) + ty)[:, :, None], casting="same_kind")
+            np.copyto(mx, (s * (x0 + ar_w) + tx)[:, None, :], casting="same_kind")
+            np.copyto(my, (s * (y0 + ar_h) + ty)[:, :, None], casting="same_kind")
         else:  # _sample's remap maps, per pixel from absolute pixel coordinates
-            cols = (x0 + grid[2]).astype(np.float64)[:, None, :]
-            rows = (y0 + grid[3]).astype(np.float64)[:, :, None]
+            cols = (x0 + ar_w).astype(np.float64)[:, None, :]
+            rows = (y0 + ar_h).astype(np.float64)[:, :, None]
             np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32), out=mx)
             np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32), out=my)
         grey = cv2.remap(arr, mx.reshape(n * h, w), my.reshape(n * h, w), interpolation=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
-        start = (oy + wins[:, 1]) * self._bank.shape[1] + (ox + wins[:, 0])
-        noise = np.take(self._bank_flat, start[:, None, None] + grid[0]).reshape(n * h, w)
+        bank = self._bank
+        noise = np.concatenate([bank[oy + b:oy + b + h, ox + a:ox + a + w] for a, b, _, _ in wl])
         return self._add_noise(grey, noise, negative).reshape(n, h, w)
 
     def _window_buffers(self, n: int, w: int, h: int):
-        """Map buffers ``(n, h, w)`` float32 for :meth:`render_windows` and the index grids of a ``w x h``
-        window: bank offsets of its pixels, and ``arange(w)``, ``arange(h)``; built once per size."""
+        """Map buffers ``(n, h, w)`` float32 for :meth:`render_windows`, and ``arange(w)``, ``arange(h)``;
+        built once per size."""
         key = (n, w, h)
         got = self._window_cache.get(key)
         if got is None:
-            grid = ((np.arange(h)[:, None] * self._bank.shape[1] + np.arange(w)[None, :]), None,
-                    np.arange(w), np.arange(h))
-            got = (np.empty((n, h, w), np.float32), np.empty((n, h, w), np.float32), grid)
+            got = (np.empty((n, h, w), np.float32), np.empty((n, h, w), np.float32), np.arange(w), np.arange(h))
             if len(self._window_cache) > 8:
                 self._window_cache.clear()
             self._window_cache[key] = got
@@ -502,13 +505,32 @@ class Camera:
     # ------------------------------------------------------------------ geometry and rasters
 
     def _affine(self, pose) -> np.ndarray:
-        """2×3 map from pixel (column, row) to global part-lattice sample coordinates (J, I)."""
-        pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, self.optics.magnification,
-                               self.optics.pixel_pitch_m, self.optics.image_size, **self.optics.mount)
+        """2×3 map from pixel (column, row) to global part-lattice sample coordinates (J, I).
+
+        The part points of pixels (0, 0), (1, 0) and (0, 1) by
+        :func:`~microservo.controllers.projection.part_from_pixels`'s arithmetic, written out on
+        floats (the same IEEE operations in the same order: the same bits, without a dozen array
+        calls on three points)."""
+        o = self.optics
+        cx, cy = image_centre_px(o.image_size)
+        sx, sy = o.pixel_pitch_m
+        mag = o.magnification
+        x, y, _z, theta = (float(v) for v in pose)
+        c, s = float(np.cos(theta)), float(np.sin(theta))
+        mounted = is_mounted(o.camera_rotation_rad, o.camera_flip)
+        a = mount_matrix(o.camera_rotation_rad, o.camera_flip).tolist() if mounted else None
         dx, dy = self.raster_pixel_m
-        (x0, y0), (x1, y1), (x2, y2) = pts.tolist()
-        j0, j1, j2 = x0 / dx, x1 / dx, x2 / dx  # J = p_x / dx
-        i0, i1, i2 = -y0 / dy, -y1 / dy, -y2 / dy  # I = -p_y / dy
+        row_j, row_i = [], []
+        for u, v in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)):
+            xt = (u - cx) * sx / mag
+            yt = (v - cy) * sy / mag
+            if mounted:
+                xt, yt = a[0][0] * xt + a[1][0] * yt, a[0][1] * xt + a[1][1] * yt
+            yt = -yt
+            ex, ey = xt - x, yt - y
+            row_j.append((c * ex + s * ey) / dx)  # J = p_x / dx
+            row_i.append(-(-s * ex + c * ey) / dy)  # I = -p_y / dy
+        (j0, j1, j2), (i0, i1, i2) = row_j, row_i
         return np.array([[j1 - j0, j2 - j0, j0], [i1 - i0, i2 - i0, i0]])
 
     def _sigma_raster(self, sigma_obj_m) -> tuple[float, float]:

@@ -163,6 +163,16 @@ class TrackResult:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 
+    @classmethod
+    def _owned(cls, positions, residuals, lost, angles_rad, scales, gains) -> "TrackResult":
+        """The result of arrays no one else holds (the tracker's fresh ones): made read-only, not copied."""
+        out = object.__new__(cls)
+        for name, arr in (("positions", positions), ("residuals", residuals), ("lost", lost),
+                          ("angles_rad", angles_rad), ("scales", scales), ("gains", gains)):
+            arr.flags.writeable = False
+            object.__setattr__(out, name, arr)
+        return out
+
 
 def _check_int(name: str, value, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -618,28 +628,46 @@ class SSDTracker:
         """Track the features whose windows are ``ok`` in ``frame`` (or, every window inside, in
         ``stack``), update the state and return the result."""
         n = self.n_features
-        pos = pred.copy()
-        res = np.full(n, np.nan)
-        ang = self._angles.copy()
-        scl = self._scales.copy()
-        gns = np.full(n, np.nan) if self.match == "zncc" else np.ones(n)
         idx = np.flatnonzero(ok)
-        if len(idx):
+        gns = None
+        if len(idx) == n:  # every window inside: the measurements are the arrays themselves
             if self.pyramid_levels == 1:
-                origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(frame, wins, idx, centres, stack)
+                origin, p_c, ang, res, inside, scl, gns = self._track_single(frame, wins, idx, centres, stack)
             else:
-                origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(frame, wins, idx, centres, ok)
-        if len(idx):
-            off = self._offsets[idx]
+                origin, p_c, ang, res, inside, scl, gns, idx = self._track_pyramid(frame, wins, idx, centres, ok)
+        if gns is not None and len(idx) == n:
+            off = self._offsets
             if self.rotation:
-                c, s = p_s * np.cos(p_a), p_s * np.sin(p_a)
+                c, s = scl * np.cos(ang), scl * np.sin(ang)
                 off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
-            pos[idx] = origin + p_c + off
-            res[idx] = r_i
-            ang[idx] = p_a
-            scl[idx] = p_s
-            gns[idx] = p_g
-            ok[idx] = inside
+            pos = origin + p_c + off
+            ok = inside
+        else:
+            pos = pred.copy()
+            res = np.full(n, np.nan)
+            ang = self._angles.copy()
+            scl = self._scales.copy()
+            g_all = np.full(n, np.nan) if self.match == "zncc" else np.ones(n)
+            if len(idx) and gns is None:
+                if self.pyramid_levels == 1:
+                    origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(frame, wins, idx, centres, stack)
+                else:
+                    origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(frame, wins, idx, centres, ok)
+            elif len(idx):  # the pyramid search dropped some: the ones it kept, as measured above
+                p_a, r_i, p_s, p_g = ang, res, scl, gns
+                ang, res, scl = self._angles.copy(), np.full(n, np.nan), self._scales.copy()
+            if len(idx):
+                off = self._offsets[idx]
+                if self.rotation:
+                    c, s = p_s * np.cos(p_a), p_s * np.sin(p_a)
+                    off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+                pos[idx] = origin + p_c + off
+                res[idx] = r_i
+                ang[idx] = p_a
+                scl[idx] = p_s
+                g_all[idx] = p_g
+                ok[idx] = inside
+            gns = g_all
         lost = ~ok | ~(res <= self.lost_residual)
         if self.match == "zncc":
             lost |= ~((gns >= LOST_GAIN_RANGE[0]) & (gns <= LOST_GAIN_RANGE[1]))
@@ -647,6 +675,11 @@ class SSDTracker:
         if self.warp == "similarity":
             lost |= ~((scl >= LOST_SCALE_RANGE[0]) & (scl <= LOST_SCALE_RANGE[1]))
         # Keep the measurement of features that were seen; lost ones stay where searched.
+        if not lost.any():
+            self._positions, self._angles, self._scales = pos, ang, scl
+            self._lost = lost.copy()
+            return TrackResult._owned(pos.copy(), res, lost, ang.copy() if self.rotation else np.zeros(n),
+                                      scl.copy(), gns)
         keep = ~lost
         self._positions = np.where(keep[:, None], pos, pred)
         self._angles = np.where(keep, ang, self._angles)
