@@ -6,6 +6,8 @@ repeatability column is two object-space pixels, i.e. a 2 px deadband.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from microservo.errors import InputError
@@ -61,16 +63,18 @@ def apply_deadband(error_px, deadband_px: float, mode: str = "feature") -> np.nd
         db = float(deadband_px)
     except (TypeError, ValueError):
         raise InputError(f"deadband_px={deadband_px!r} is not a number; a finite value >= 0 px is allowed") from None
-    if not np.isfinite(db) or db < 0:
+    if not math.isfinite(db) or db < 0:
         raise InputError(f"deadband_px={db!r} is not allowed; a finite value >= 0 px is required")
     e = np.array(error_px, dtype=float)
     if e.ndim not in (1, 2) or e.shape[-1] != 2:
         raise InputError(f"error_px has shape {e.shape}; shape (N, 2) or (2,) is required")
     if mode not in DEADBAND_MODES:
         raise InputError(f"mode={mode!r} is not allowed; one of {', '.join(map(repr, DEADBAND_MODES))}")
-    norms = np.linalg.norm(e, axis=-1)
+    # np.linalg.norm(e, axis=-1) and np.mean(norms ** 2) by the ufuncs they call (the same bits, a
+    # fifth of the cost: the loop calls this every frame)
+    norms = np.sqrt(np.add.reduce(e * e, axis=-1))
     if mode == "set":
-        if e.ndim == 2 and np.sqrt(np.mean(norms ** 2)) <= db:  # NaN (a lost feature) compares False
+        if e.ndim == 2 and np.sqrt(np.add.reduce(norms * norms) / len(norms)) <= db:  # NaN (lost) compares False
             e[:] = 0.0
         elif e.ndim == 1 and norms <= db:
             e[:] = 0.0

@@ -251,7 +251,7 @@ def limit_velocity(u, v_max) -> np.ndarray:
     v = np.asarray(v_max, dtype=float)
     if v.ndim == 1 and v.shape != u.shape:
         raise InputError(f"v_max has {v.size} limits but u has {u.size} dofs; allowed: a scalar or {u.size} limits")
-    ratio = np.max(np.abs(u) / v)
+    ratio = (np.abs(u) / v).max()
     return u / ratio if ratio > 1.0 else u
 
 

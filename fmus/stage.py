@@ -34,6 +34,7 @@ from fmpy.fmi2 import (
     fmi2CallbackLoggerTYPE,
     fmi2Integer,
     fmi2Real,
+    fmi2Status,
     fmi2ValueReference,
 )
 
@@ -206,6 +207,16 @@ class StageFMU:
         self._ticks_buf = (fmi2Integer * 1)()
         self._sat_buf = (fmi2Boolean * N_AXES)()
         self._samples_cache: dict = {}
+        # step_samples' per-point calls through prototype-less pointers to the same functions, with
+        # their arguments built once as ctypes objects: ctypes then converts nothing per call (half the
+        # cost of a call through fmpy's prototypes; the C functions and what they compute are the same)
+        raw = ctypes.CFUNCTYPE(fmi2Status)
+        self._raw_do_step = raw(ctypes.cast(self._c_do_step, ctypes.c_void_p).value)
+        self._raw_get_real = raw(ctypes.cast(self._c_get_real, ctypes.c_void_p).value)
+        self._raw_get_bool = raw(ctypes.cast(self._c_get_bool, ctypes.c_void_p).value)
+        self._arg_t, self._arg_h = ctypes.c_double(0.0), ctypes.c_double(0.0)
+        self._arg_true = fmi2Boolean(1)
+        self._arg_n_out, self._arg_n_axes = ctypes.c_size_t(len(out_names)), ctypes.c_size_t(N_AXES)
 
     def _check_names(self, params: Mapping[str, float]) -> None:
         tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
@@ -368,19 +379,23 @@ class StageFMU:
         comp = self._slave.component
         self._send_inputs(comp, v_cmd, x_target, mode)
         _, _, rows, real_np, sat_np = self._sample_buffers(n)
-        do_step, get_real, get_bool = self._c_do_step, self._c_get_real, self._c_get_bool
-        vr_out, n_out, vr_sat = self._vr_out, self._n_out, self._vr_sat
+        do_step, get_real, get_bool = self._raw_do_step, self._raw_get_real, self._raw_get_bool
+        c_comp = ctypes.c_void_p(comp)
+        arg_t, arg_h, arg_true = self._arg_t, self._arg_h, self._arg_true
+        vr_out, n_out, vr_sat, n_axes = self._vr_out, self._arg_n_out, self._vr_sat, self._arg_n_axes
+        arg_h.value = h
         t = self._time
         times = []
         for real_row, sat_row in rows:
-            status = do_step(comp, t, h, 1)
+            arg_t.value = t
+            status = do_step(c_comp, arg_t, arg_h, arg_true)
             if status > 1:
                 self._time = t
                 self._raise("fmi2DoStep", status)
             t += h
             times.append(t)
-            get_real(comp, vr_out, n_out, real_row)
-            get_bool(comp, vr_sat, N_AXES, sat_row)
+            get_real(c_comp, vr_out, n_out, real_row)
+            get_bool(c_comp, vr_sat, n_axes, sat_row)
         self._time = t
         self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
         out = real_np.copy()

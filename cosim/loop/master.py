@@ -156,6 +156,7 @@ class Master:
         # pixels and results as a frame holding them)
         stack_mode = roi_mode and not sc.focus.enabled
         width, height = self.optics.image_size
+        off_x, off_y = offset.tolist()
         dofs = tuple(c.dofs)
 
         def render_pose(x_true):
@@ -207,7 +208,9 @@ class Master:
                 if stack_mode and k > 0:
                     wins = self.tracker.window_array(predicted)
                     if _inside(wins, width, height):  # the windows alone, stacked: no frame is built
-                        stack = self.camera.render_windows(render_pose(state.x_true), k, wins, motion)
+                        xt = state.x_true.tolist()  # render_pose on floats (the same sums)
+                        stack = self.camera.render_windows((xt[0] + off_x, xt[1] + off_y, xt[2], xt[3]), k, wins,
+                                                           motion)
                         t1 = time.perf_counter()
                         res = self.tracker.track_windows(stack, predicted=predicted)
                     else:  # a window leaves the frame: that feature is lost (the frame path says so)
@@ -230,8 +233,8 @@ class Master:
                 t2 = time.perf_counter()
                 x = res.positions
                 err = x - x_d
-                worst = np.max(np.hypot(err[:, 0], err[:, 1]))
-                if np.any(res.lost):
+                worst = np.hypot(err[:, 0], err[:, 1]).max()
+                if res.lost.any():
                     status, stopped = "lost", True
                     message = f"feature(s) {np.flatnonzero(res.lost).tolist()} lost at t = {t_k:.3f} s; stage stopped"
                 elif worst > c.diverge_px:
@@ -294,8 +297,7 @@ class Master:
 
 def _inside(wins: np.ndarray, width: int, height: int) -> bool:
     """Every window ``(x0, y0, w, h)`` of ``wins`` (N, 4) lies inside the ``width x height`` frame."""
-    return bool(wins[:, :2].min() >= 0 and (wins[:, 0] + wins[:, 2]).max() <= width
-                and (wins[:, 1] + wins[:, 3]).max() <= height)
+    return all(x0 >= 0 and y0 >= 0 and x0 + w <= width and y0 + h <= height for x0, y0, w, h in wins.tolist())
 
 
 def _period_changes(pending: list, u_now, t_k: float, T: float):

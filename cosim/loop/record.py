@@ -119,11 +119,11 @@ class Recorder:
 
     def stage_samples(self, samples) -> None:
         """The stage samples of one frame (a :class:`microservo.fmus.stage.StageSamples`)."""
-        self.st_t.extend(samples.t_s.tolist())
-        self.st_true.extend(samples.x_true)
-        self.st_enc.extend(samples.x_enc)
-        self.st_cur.extend(samples.current)
-        self.st_sat.extend(samples.saturated)
+        self.st_t.extend(samples.t_s.tolist())  # rows as lists: one call per series, not one view per row
+        self.st_true.extend(samples.x_true.tolist())
+        self.st_enc.extend(samples.x_enc.tolist())
+        self.st_cur.extend(samples.current.tolist())
+        self.st_sat.extend(samples.saturated.tolist())
 
     def frame(self, t_k: float, positions, error, residuals, lost, command) -> None:
         """One frame's vision row."""
