@@ -1,15 +1,28 @@
 """The closed loop's fast paths compute what the plain paths compute: the tracker's
 prediction-first LK (and its fall-back to the coarse search), StageFMU.step_samples
-against step() calls, and the camera's grouped ROI blocks against the full frame."""
+against step() calls, the camera's grouped ROI blocks against the full frame, and (issue 14)
+the stacked windows (Camera.render_windows, SSDTracker.track_windows) against a frame holding
+them, the camera's float affine against part_from_pixels, the LK loop's float stopping rules
+against the array ones it replaced, and the ROI loop with and without the stack, all bit for bit."""
 from __future__ import annotations
 
+import dataclasses
+import math
+
+import cv2
 import numpy as np
 import pytest
 
+from microservo.controllers.deadband import apply_deadband
+from microservo.controllers.law import limit_velocity
+from microservo.controllers.projection import part_from_pixels
+from microservo.cosim import scenario
+from microservo.cosim.loop.master import Master
 from microservo.cosim.microscope import optics, scene
 from microservo.cosim.microscope.camera import Camera
+from microservo.cosim.vision import lk
 from microservo.cosim.vision.tracker import SSDTracker
-from microservo.errors import FMUParameterError
+from microservo.errors import FMUParameterError, InputError, TrackerError
 from microservo.fmus.stage import StageFMU
 
 H, W = 160, 200
@@ -128,3 +141,234 @@ def test_roi_blocks_of_mixed_sizes_equal_the_full_frame():
             mask[y:y + h, x:x + w] = True
         np.testing.assert_array_equal(part[mask], full[mask])
         assert not part[~mask].any()
+
+
+# ---------------------------------------------------------------- issue 14: the stacked ROI loop
+
+
+def _windows_of(frame, wins):
+    return np.stack([frame[y:y + h, x:x + w] for x, y, w, h in np.asarray(wins).tolist()])
+
+
+@pytest.mark.parametrize("kw", [{}, {"bit_depth": 12}, {"full_well_e": None, "read_noise_grey": 0.0}])
+def test_render_windows_equal_the_frames_windows(kw):
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=5, **kw)
+    px = cam.object_pixel_m[0]
+    rng = np.random.default_rng(8)
+    for k, theta in enumerate((0.0, 0.0, 0.05, -0.2)):
+        pose = (rng.uniform(-30, 30) * px, rng.uniform(-30, 30) * px, 2e-6 * k, theta)
+        wins = np.column_stack([rng.integers(0, 600, 5), rng.integers(0, 440, 5), np.full(5, 40), np.full(5, 40)])
+        wins[1, :2] = wins[0, :2] + 7  # overlapping windows get the same pixels
+        wins[2, :2] = (600, 440)  # touching the frame's edge
+        got = cam.render_windows(pose, k + 1, wins)
+        assert got.shape == (5, 40, 40) and got.dtype == cam.dtype
+        np.testing.assert_array_equal(got, _windows_of(cam.render(pose, k + 1, rois=wins.tolist()), wins))
+        np.testing.assert_array_equal(got, _windows_of(cam.render(pose, k + 1), wins))
+
+
+def test_render_windows_of_a_mounted_camera_a_height_map_and_an_exposure():
+    rng = np.random.default_rng(9)
+    o = optics.objective("100X")
+    mounted = Camera(dataclasses.replace(o, camera_rotation_rad=0.3, camera_flip="vertical"),
+                     scene.electrostatic_column(), seed=2)
+    tall = Camera(o, scene.FileSerration(seed=1), seed=4)
+    moving = Camera(o, scene.electrostatic_column(), seed=3, exposure_s=0.01)
+    wins = np.column_stack([rng.integers(0, 600, 4), rng.integers(0, 440, 4), np.full(4, 36), np.full(4, 36)])
+    px = o.object_pixel_m[0]
+    pose = (3.3 * px, -2.1 * px, 5e-6, 0.01)
+    for cam in (mounted, tall):
+        np.testing.assert_array_equal(cam.render_windows(pose, 4, wins), _windows_of(cam.render(pose, 4), wins))
+    motion = np.array([[0.0, 0.0, 0.0, 0.0], [2 * px, px, 0.0, 0.0], [4 * px, 2 * px, 0.0, 0.0]])
+    np.testing.assert_array_equal(moving.render_windows(motion[-1], 2, wins, motion=motion),
+                                  _windows_of(moving.render(motion[-1], 2, motion=motion), wins))
+
+
+@pytest.mark.parametrize("bad", [[[0, 0, 40, 40], [10, 10, 30, 40]], [[-1, 0, 40, 40]], [[610, 0, 40, 40]],
+                                 [[0.5, 0, 40, 40]], [], [[0, 0, 0, 5]]])
+def test_render_windows_refuses_windows_it_cannot_stack(bad):
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=5)
+    with pytest.raises(InputError, match="windows = "):
+        cam.render_windows(np.zeros(4), 1, np.array(bad))
+
+
+def _old_affine(cam, pose):
+    """Camera._affine before issue 14: part_from_pixels of three pixels."""
+    o = cam.optics
+    pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, o.magnification, o.pixel_pitch_m,
+                           o.image_size, **o.mount)
+    dx, dy = cam.raster_pixel_m
+    (x0, y0), (x1, y1), (x2, y2) = pts.tolist()
+    j0, j1, j2, i0, i1, i2 = x0 / dx, x1 / dx, x2 / dx, -y0 / dy, -y1 / dy, -y2 / dy
+    return np.array([[j1 - j0, j2 - j0, j0], [i1 - i0, i2 - i0, i0]])
+
+
+@pytest.mark.parametrize("objective,rotation_deg,flip", [("100X", 0.0, "none"), ("20X", 17.0, "none"),
+                                                         ("500X", -33.0, "vertical"), ("100X", 0.0, "horizontal")])
+def test_camera_affine_on_floats_is_part_from_pixels_bit_for_bit(objective, rotation_deg, flip):
+    sc = scenario.load(None, [f"optics.objective={objective}", f"camera.rotation_deg={rotation_deg}",
+                              f"camera.flip={flip}"])
+    with Master(sc) as m:
+        cam = m.camera
+    rng = np.random.default_rng(11)
+    for _ in range(2000):
+        pose = (rng.normal(0, 1e-4), rng.normal(0, 1e-4), rng.normal(0, 1e-5),
+                rng.normal(0, 0.1) if rng.random() < 0.7 else 0.0)
+        np.testing.assert_array_equal(cam._affine(pose), _old_affine(cam, pose))
+
+
+@pytest.mark.parametrize("kw", [{}, {"match": "zncc"}, {"warp": "rigid"}, {"match": "zncc", "warp": "similarity"},
+                                {"pyramid_levels": 2}, {"lk_first": False}])
+def test_track_windows_equals_track_of_a_frame(frames, kw):
+    f0, shifts, fs = frames
+    a, b = SSDTracker(**kw), SSDTracker(**kw)
+    a.select(f0, POINTS)
+    b.select(f0, POINTS)
+    rng = np.random.default_rng(12)
+    for i, (d, f) in enumerate(zip(shifts, fs)):
+        off = rng.uniform(-0.3, 0.3, 2) if i % 3 else rng.uniform(-5, 5, 2)  # near, and beyond LK's reach
+        pred = POINTS + d + off
+        wins = a.window_array(pred)
+        if not all(x >= 0 and y >= 0 and x + w <= W and y + h <= H for x, y, w, h in wins.tolist()):
+            continue
+        ra = a.track_windows(_windows_of(f, wins), predicted=pred)
+        b.windows(pred)
+        rb = b.track(f, predicted=pred)
+        for name in ("positions", "residuals", "lost", "angles_rad", "scales", "gains"):
+            np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+            assert not getattr(ra, name).flags.writeable
+        np.testing.assert_array_equal(a.positions, b.positions)
+    assert a.coarse_searches == b.coarse_searches > 0
+
+
+def test_track_windows_of_an_occluded_feature_is_lost_as_in_the_frame(frames):
+    f0, shifts, fs = frames
+    a, b = SSDTracker(), SSDTracker()
+    a.select(f0, POINTS)
+    b.select(f0, POINTS)
+    pred = POINTS + shifts[2]
+    f = fs[2].copy()
+    x, y, w, h = a.window_array(pred)[3].tolist()
+    f[y:y + h, x:x + w] = 90  # a flat occluder over feature 3
+    ra = a.track_windows(_windows_of(f, a.window_array(pred)), predicted=pred)
+    rb = b.track(f, predicted=pred)
+    assert ra.lost.tolist() == rb.lost.tolist() == [False, False, False, True, False]
+    np.testing.assert_array_equal(ra.positions, rb.positions)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    with pytest.raises(TrackerError, match="stack has shape"):
+        a.track_windows(np.zeros((2, 4, 4), np.uint8), predicted=pred)
+
+
+def reference_refine_translation(patches, templates, gains, centres, iterations, tolerance_px, border_px=0,
+                                 first_step_px=None, first_residual=math.inf):
+    """lk.refine_translation as it was before its stopping rules went onto floats (the SSD path): the reference."""
+    n = len(templates)
+    t = math.isqrt(templates.shape[1])
+    half = (t - 1) / 2.0
+    lo = border_px  # first readable pixel of a patch
+    hi_x = patches.shape[2] - 1 - border_px - t  # last top-left floor() whose +1 neighbour is readable
+    hi_y = patches.shape[1] - 1 - border_px - t
+    c = np.array(centres, dtype=float)  # a copy
+    inside = np.ones(n, bool)
+    conv = np.zeros(n, bool)
+    res = np.full(n, np.nan)
+    active = list(range(n))  # features still iterating
+    tol2 = tolerance_px ** 2
+    warped = np.empty((n, t, t), np.float32)
+    flat_w = warped.reshape(n, -1)
+    size = (t, t)
+    for it in range(iterations):
+        cl = c.tolist()
+        k = []
+        for j in active:
+            x, y = cl[j]
+            if lo <= math.floor(x - half) <= hi_x and lo <= math.floor(y - half) <= hi_y:
+                cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
+                k.append(j)
+            else:
+                inside[j] = False
+        if not k:
+            break
+        if len(k) == n:
+            e = flat_w - templates
+            dp = np.matmul(gains, e[:, :, None].astype(np.float64))[:, :, 0]
+            res[:] = np.einsum("np,np->n", e, e) / e.shape[1]
+            c -= dp
+        else:
+            ka = np.array(k)
+            e = flat_w[ka] - templates[ka]
+            dp = np.matmul(gains[ka], e[:, :, None].astype(np.float64))[:, :, 0]
+            res[ka] = np.einsum("np,np->n", e, e) / e.shape[1]
+            c[ka] -= dp
+        moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
+        for j, mv in zip(k, moving):
+            if not mv:
+                conv[j] = True
+        if it == 0 and first_step_px is not None:
+            far = ((np.abs(dp).max(axis=1) > first_step_px) | (res[k] > first_residual)).tolist()
+            moving = [mv and not fa for mv, fa in zip(moving, far)]
+        active = [j for j, mv in zip(k, moving) if mv]
+        if not active:
+            break
+    res[~inside] = np.nan
+    return c, res, inside, conv
+
+
+
+
+@pytest.mark.parametrize("first", [None, (1.0, 400.0), (0.3, 50.0)])
+def test_lk_loop_with_float_rules_equals_the_array_rules(first):
+    rng = np.random.default_rng(13)
+    t, n = 16, 7
+    for trial in range(40):
+        img = cv2.GaussianBlur(rng.normal(128, 40, (n * 44, 44)).astype(np.float32), (7, 7), 1.2).reshape(n, 44, 44)
+        tmpls, gains = [], []
+        for j in range(n):
+            big = img[j, 13:13 + t + 2, 13:13 + t + 2].astype(np.float64)
+            gx, gy = lk.central_gradients(big)
+            tmpls.append(big[1:-1, 1:-1].ravel().astype(np.float32).astype(np.float64))
+            gains.append(lk.prepare_gain(gx, gy))
+        tmpls, gains = np.array(tmpls), np.array(gains)
+        starts = 21.5 + rng.uniform(-2.5, 2.5, (n, 2)) * (1 + (trial % 4 == 0) * 6)  # some leave the patch
+        kw = {} if first is None else {"first_step_px": first[0], "first_residual": first[1]}
+        its = 3 if first else 10
+        got = lk.refine_translation(img, tmpls, gains, starts, its, 5e-3, 2, **kw)
+        ref = reference_refine_translation(img, tmpls, gains, starts, its, 5e-3, 2, **kw)
+        for g, r in zip(got, ref):
+            np.testing.assert_array_equal(g, r)
+
+
+def test_deadband_and_velocity_limit_by_ufuncs_equal_their_numpy_forms():
+    rng = np.random.default_rng(14)
+    for _ in range(3000):
+        e = rng.normal(0, rng.uniform(0.1, 2.0), (int(rng.integers(1, 17)), 2))
+        db = float(rng.uniform(0.0, 2.0))
+        want = e.copy()
+        if np.sqrt(np.mean(np.linalg.norm(e, axis=-1) ** 2)) <= db:
+            want[:] = 0.0
+        np.testing.assert_array_equal(apply_deadband(e, db, "set"), want)
+        want = e.copy()
+        want[np.linalg.norm(e, axis=-1) <= db] = 0.0
+        np.testing.assert_array_equal(apply_deadband(e, db, "feature"), want)
+        u = rng.normal(0, 1e-2, 3)
+        ratio = np.max(np.abs(u) / 5e-3)
+        np.testing.assert_array_equal(limit_velocity(u, 5e-3), u / ratio if ratio > 1.0 else u)
+
+
+@pytest.mark.parametrize("overrides", [[], ["optics.objective=500X"], ["features.match=zncc", "features.warp=similarity"],
+                                       ["camera.exposure_s=0.004"],
+                                       ["optics.objective=500X", "step.px=500", "controller.diverge_px=1000"]])
+def test_roi_loop_with_the_stack_is_the_frame_loop_bit_for_bit(overrides):
+    # the last: a 500 px step carries the features out of the frame (the loop's frame path says "lost")
+    sc = scenario.load(None, ["run.duration_s=0.5"] + overrides)
+    runs = []
+    for stacked in (True, False):
+        with Master(sc) as m:
+            m.stacked = stacked
+            runs.append(m.run())
+    a, b = runs
+    assert a.status == b.status and a.message == b.message
+    assert (a.status == "lost") == ("step.px=500" in overrides)
+    for name in ("features_px", "error_px", "residual", "lost", "command", "true_features_px"):
+        np.testing.assert_array_equal(getattr(a.vision, name), getattr(b.vision, name), err_msg=name)
+    for name in ("t_s", "x_true", "x_enc", "current_a", "saturated"):
+        np.testing.assert_array_equal(getattr(a.stage, name), getattr(b.stage, name), err_msg=name)

@@ -108,6 +108,9 @@ class Master:
         self.stage = components.build_stage(scenario) if stage is None else stage
         self.drive = StageDrive(self.stage, scenario.controller.dofs, scenario.stage.command,
                                 z_position=scenario.focus.enabled)
+        #: ROI mode renders the tracker's windows stacked and tracks the stack (False: renders them into
+        #: a frame and tracks the frame, the earlier path; the same results, kept as the benchmark's reference)
+        self.stacked = True
 
     def close(self) -> None:
         if self._owns_stage:
@@ -154,7 +157,7 @@ class Master:
         # ROI mode without the focus servo: the camera renders the tracker's windows stacked and the
         # tracker reads them as they are (Camera.render_windows, SSDTracker.track_windows: the same
         # pixels and results as a frame holding them)
-        stack_mode = roi_mode and not sc.focus.enabled
+        stack_mode = roi_mode and not sc.focus.enabled and self.stacked
         width, height = self.optics.image_size
         off_x, off_y = offset.tolist()
         dofs = tuple(c.dofs)

@@ -209,13 +209,15 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     if appearance is not None:
         return _refine_translation_appearance(patches, templates, gains, c, iterations, tolerance_px, lo, hi_x,
                                               hi_y, half, first_step_px, first_residual, appearance, warped)
+    n_px = templates.shape[1]
+    get_sub_pix, cv_32f = cv2.getRectSubPix, cv2.CV_32F
     for it in range(iterations):
         cl = c.tolist()
         k = []
         for j in active:
             x, y = cl[j]
             if lo <= math.floor(x - half) <= hi_x and lo <= math.floor(y - half) <= hi_y:
-                cv2.getRectSubPix(patches[j], size, (x, y), warped[j], cv2.CV_32F)
+                get_sub_pix(patches[j], size, (x, y), warped[j], cv_32f)
                 k.append(j)
             else:
                 inside[j] = False
@@ -223,27 +225,42 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
             break
         if len(k) == n:
             e = flat_w - templates
-            dp = np.matmul(gains, e[:, :, None].astype(np.float64))[:, :, 0]
-            res[:] = np.einsum("np,np->n", e, e) / e.shape[1]
+            dp = np.matmul(gains, _f64(e)[:, :, None])[:, :, 0]
+            r = np.einsum("np,np->n", e, e) / n_px
+            res[:] = r
             c -= dp
         else:
             ka = np.array(k)
             e = flat_w[ka] - templates[ka]
-            dp = np.matmul(gains[ka], e[:, :, None].astype(np.float64))[:, :, 0]
-            res[ka] = np.einsum("np,np->n", e, e) / e.shape[1]
+            dp = np.matmul(gains[ka], _f64(e)[:, :, None])[:, :, 0]
+            r = np.einsum("np,np->n", e, e) / n_px
+            res[ka] = r
             c[ka] -= dp
-        moving = (np.einsum("nk,nk->n", dp, dp) >= tol2).tolist()
-        for j, mv in zip(k, moving):
-            if not mv:
-                conv[j] = True
+        # the stopping rules on floats: |dp|^2 as einsum("nk,nk->n") sums it (dx dx + dy dy), the
+        # first-update test by abs and max, which are exact
         if it == 0 and first_step_px is not None:
-            far = ((np.abs(dp).max(axis=1) > first_step_px) | (res[k] > first_residual)).tolist()
-            moving = [mv and not fa for mv, fa in zip(moving, far)]
-        active = [j for j, mv in zip(k, moving) if mv]
+            active = []
+            for j, (dx, dy), rj in zip(k, dp.tolist(), r.tolist()):
+                if dx * dx + dy * dy < tol2:
+                    conv[j] = True
+                elif not (max(abs(dx), abs(dy)) > first_step_px or rj > first_residual):
+                    active.append(j)
+        else:
+            active = []
+            for j, (dx, dy) in zip(k, dp.tolist()):
+                if dx * dx + dy * dy < tol2:
+                    conv[j] = True
+                else:
+                    active.append(j)
         if not active:
             break
     res[~inside] = np.nan
     return c, res, inside, conv
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    """``a`` as float64: itself when it is (float64 templates make the error float64), else a copy."""
+    return a if a.dtype == np.float64 else a.astype(np.float64)
 
 
 def _photometric(e: np.ndarray, appearance: np.ndarray, tnorm: np.ndarray, n_px: int):
