@@ -52,6 +52,8 @@ import math
 import cv2
 import numpy as np
 
+from microservo.cosim.vision import lk_native
+
 __all__ = ["template_grid", "central_gradients", "prepare_gain", "appearance_basis", "refine_translation",
            "refine_rigid", "refine_warp", "GAIN_RANGE", "WARP_PARAMS"]
 
@@ -142,7 +144,7 @@ def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False,
 def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres,
                        iterations: int, tolerance_px: float, border_px: int = 0,
                        first_step_px: float | None = None, first_residual: float = math.inf,
-                       appearance: np.ndarray | None = None):
+                       appearance: np.ndarray | None = None, native: bool = True):
     """Translation IC-LK of ``N`` templates, each in its own image patch.
 
     The warped image is one bilinear ``t x t`` sub-pixel patch per feature and
@@ -177,6 +179,10 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     appearance : ndarray (N, 2, t * t), optional
         Each template's :func:`appearance_basis`, with ``gains`` prepared with it: gain
         and bias are fitted (module docstring) and the gains ``1 + g`` are returned too.
+    native : bool
+        Without ``appearance``, with float32 patches and float64 templates and gains: run the
+        loop compiled from C (:mod:`microservo.cosim.vision.lk_native`) where it was found to
+        give this loop's bits on this machine (False: always this Python loop, the reference).
 
     Returns
     -------
@@ -193,6 +199,14 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     """
     n = len(templates)
     t = math.isqrt(templates.shape[1])
+    if (native and appearance is None and n and patches.dtype == np.float32 and templates.dtype == np.float64
+            and gains.dtype == np.float64 and gains.shape[1:] == (2, t * t) and patches.ndim == 3
+            and lk_native.usable(t, refine_translation)):
+        got = lk_native.run(np.ascontiguousarray(patches), np.ascontiguousarray(templates),
+                            np.ascontiguousarray(gains), centres, iterations, tolerance_px, border_px,
+                            first_step_px, first_residual)
+        if got is not None:
+            return got
     half = (t - 1) / 2.0
     lo = border_px  # first readable pixel of a patch
     hi_x = patches.shape[2] - 1 - border_px - t  # last top-left floor() whose +1 neighbour is readable

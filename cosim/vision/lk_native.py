@@ -1,0 +1,152 @@
+"""The translation Lucas-Kanade loop compiled from C, used only where it gives the Python loop's bits.
+
+:func:`microservo.cosim.vision.lk.refine_translation` (plain SSD) spends a frame of the visual
+servo mostly in per-call overheads: one ``cv2.getRectSubPix`` per feature and iteration and a
+dozen small array calls per iteration. ``kernels/lk_translation.c`` runs the same loop in one
+call: the same bilinear sampling (``getRectSubPix``'s float arithmetic), the same sums in the same
+order as ``np.matmul`` and ``np.einsum`` make them, the same stopping rules (the file's header
+says which operation is which).
+
+It is built the way the stage FMU is built (:func:`microservo.fmus.build.compile_shared_library`:
+the machine's C compiler, the FMU's flags), once per source hash, into the FMU cache's sibling
+folder ``kernels/``. Before it is used for a template size it is run beside the Python loop on
+seeded patches (features converging, given up on the first-step rule, leaving the patch, several
+iteration limits); only if every output is the same bits is it used for that size, so a machine
+whose BLAS or numpy sums in another order, or one without a compiler, keeps the Python loop and
+the same results, only slower. :func:`status` says which.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from microservo.errors import BuildError
+from microservo.fmus.build import CFLAGS, LIBS, cache_dir, compile_shared_library, find_compiler
+
+SOURCE = Path(__file__).resolve().parent / "kernels" / "lk_translation.c"
+
+_state: dict = {"lib": None, "error": None, "sizes": {}}
+_P = ctypes.c_void_p
+
+
+def library_path(compiler: str) -> Path:
+    """Where the kernel built from this source by ``compiler`` is cached (by a hash of both and the flags)."""
+    h = hashlib.sha256(SOURCE.read_bytes())
+    h.update(" ".join((compiler, *CFLAGS, *LIBS)).encode())
+    return cache_dir().parent / "kernels" / f"lk_translation-{h.hexdigest()[:16]}.so"
+
+
+def _load():
+    if _state["lib"] is not None or _state["error"] is not None:
+        return _state["lib"]
+    try:
+        cc = find_compiler()
+        path = library_path(cc)
+        if not path.is_file():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".so", dir=path.parent)
+            os.close(fd)
+            try:
+                compile_shared_library(SOURCE.parent, Path(tmp), cc, c_files=(SOURCE.name,),
+                                       what="the Lucas-Kanade kernel")
+                os.replace(tmp, path)  # whole or not at all, as the FMU cache
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        lib = ctypes.CDLL(str(path))
+        fn = lib.lk_translation
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_int,
+                       ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_double, ctypes.c_double, _P, _P]
+        _state["lib"] = fn
+    except (BuildError, OSError, AttributeError) as exc:
+        _state["error"] = f"{type(exc).__name__}: {exc}"
+    return _state["lib"]
+
+
+def run(patches, templates, gains, centres, iterations, tolerance_px, border_px, first_step_px, first_residual):
+    """The kernel on C-contiguous ``patches`` (N, H, W) float32, ``templates`` (N, P) and ``gains`` (N, 2, P)
+    float64: ``(centres, residuals, inside, converged)`` as :func:`lk.refine_translation` returns them, or
+    None when a sample left the block the kernel reads (the caller runs the Python loop)."""
+    fn = _state["lib"]
+    n, ph, pw = patches.shape
+    t = math.isqrt(templates.shape[1])
+    c = np.array(centres, dtype=np.float64)  # a copy, C-contiguous
+    res = np.empty(n)
+    flags = np.empty((3, n), np.uint8)  # inside, converged, the kernel's scratch
+    use_first = first_step_px is not None
+    status = fn(n, ph, pw, t, _ptr(patches), _ptr(templates), _ptr(gains), _ptr(c), int(iterations),
+                float(tolerance_px), int(border_px), int(use_first), float(first_step_px) if use_first else 0.0,
+                float(first_residual), _ptr(res), _ptr(flags))
+    if status != 0:
+        return None
+    flags = flags.view(bool)  # 0 and 1 bytes
+    return c, res, flags[0], flags[1]
+
+
+def _ptr(a: np.ndarray):
+    """A pointer to ``a``'s data for a ``c_void_p`` argument (a third of ``a.ctypes.data``'s cost)."""
+    try:
+        return ctypes.byref(ctypes.c_char.from_buffer(a))
+    except (TypeError, ValueError):  # a read-only array
+        return a.ctypes.data
+
+
+def usable(t: int, python_loop) -> bool:
+    """Whether the kernel is built and gives ``python_loop``'s bits for ``t x t`` templates (checked once
+    per size on seeded patches; ``python_loop`` is :func:`lk.refine_translation` without the kernel)."""
+    got = _state["sizes"].get(t)
+    if got is None:
+        got = _load() is not None and _agrees(t, python_loop)
+        _state["sizes"][t] = got
+    return got
+
+
+def _agrees(t: int, python_loop) -> bool:
+    rng = np.random.default_rng([0x1C, t])
+    n, side, rk = 6, t + 2 * (8 + 2 + 2), 2
+    for trial in range(12):
+        img = rng.normal(128.0, 40.0, (n * side, side)).astype(np.float32)
+        img = cv2.GaussianBlur(img, (5, 5), 0.8 + 0.1 * (trial % 4)).reshape(n, side, side)
+        tmpls, gains = [], []
+        c0 = (side - t) // 2
+        for j in range(n):
+            big = img[j, c0 - 1:c0 + t + 1, c0 - 1:c0 + t + 1].astype(np.float64)
+            gx = 0.5 * (big[1:-1, 2:] - big[1:-1, :-2])
+            gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
+            sd = np.stack([gx.ravel(), gy.ravel()], axis=1)
+            tmpls.append(big[1:-1, 1:-1].ravel().astype(np.float32))
+            gains.append(np.linalg.solve(sd.T @ sd, sd.T))
+        tmpls = np.array(tmpls).astype(np.float64)
+        gains = np.ascontiguousarray(gains)
+        spread = (0.4, 1.5, 3.0, 9.0)[trial % 4]  # converging, slow, given up, leaving the patch
+        starts = c0 + (t - 1) / 2.0 + rng.uniform(-spread, spread, (n, 2))
+        first = (1.0, 400.0) if trial % 2 else None
+        its = (3, 10, 1)[trial % 3]
+        kw = {} if first is None else {"first_step_px": first[0], "first_residual": first[1]}
+        want = python_loop(img, tmpls, gains, starts, its, 5e-3, rk, native=False, **kw)
+        got = run(img, tmpls, gains, starts, its, 5e-3, rk, *(first or (None, math.inf)))
+        if got is None or not all(np.array_equal(a, b, equal_nan=True) and a.dtype == b.dtype
+                                  for a, b in zip(got, want)):
+            return False
+    return True
+
+
+def status() -> str:
+    """One line: whether the kernel is in use, and for which template sizes (or why not)."""
+    if _state["error"] is not None:
+        return f"C kernel unavailable ({_state['error']}): the Python loop"
+    if _state["lib"] is None:
+        return "C kernel not loaded yet"
+    sizes = _state["sizes"]
+    ok = sorted(t for t, v in sizes.items() if v)
+    bad = sorted(t for t, v in sizes.items() if not v)
+    return (f"C kernel in use for {ok or 'no'} px templates"
+            + (f"; the Python loop for {bad} px (the kernel's bits differed from it here)" if bad else ""))
