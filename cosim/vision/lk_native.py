@@ -32,6 +32,9 @@ from microservo.fmus.build import CFLAGS, LIBS, cache_dir, compile_shared_librar
 
 SOURCE = Path(__file__).resolve().parent / "kernels" / "lk_translation.c"
 
+#: Use the kernel where it is usable (False: the Python loop everywhere; benchmarks set it to time both).
+enabled = True
+
 _state: dict = {"lib": None, "error": None, "sizes": {}}
 _P = ctypes.c_void_p
 
@@ -102,6 +105,8 @@ def _ptr(a: np.ndarray):
 def usable(t: int, python_loop) -> bool:
     """Whether the kernel is built and gives ``python_loop``'s bits for ``t x t`` templates (checked once
     per size on seeded patches; ``python_loop`` is :func:`lk.refine_translation` without the kernel)."""
+    if not enabled:
+        return False
     got = _state["sizes"].get(t)
     if got is None:
         got = _load() is not None and _agrees(t, python_loop)
