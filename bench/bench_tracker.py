@@ -9,7 +9,10 @@ projection (microservo.controllers.projection) of the features' part points at e
 Methods, all searching around the frame-0 positions (no prediction of the shift):
 
 * ``ssd+ic-lk``: microservo.cosim.vision.tracker.SSDTracker (matchTemplate in +-8 px, then
-  inverse-compositional Lucas-Kanade), the default settings.
+  inverse-compositional Lucas-Kanade), the default settings; its LK loop runs in the C kernel
+  (microservo.cosim.vision.lk_native) where that gives the Python loop's bits.
+* ``ssd+ic-lk, Python LK loop``: the same tracker with lk_native.enabled = False, the reference
+  of the kernel (the same positions bit for bit: the script checks it) and the time before it.
 * ``matchTemplate+parabola``: cv2.matchTemplate TM_SQDIFF over the same window,
   then a 1-D parabola through the minimum and its neighbours, per axis.
 * ``pyrLK``: cv2.calcOpticalFlowPyrLK, 16x16 window, 2 pyramid levels (reach
@@ -18,7 +21,7 @@ Methods, all searching around the frame-0 positions (no prediction of the shift)
 
 Figures: RMS and max position error (px, over all frames, features and both axes)
 and the median time per frame for the five features (ms), cv2.setNumThreads(1).
-Goals (issue 3): RMS <= 0.03 px, median <= 0.5 ms.
+Goals: RMS <= 0.03 px (issue 3), median <= 0.15 ms (issue 14; 0.5 ms in issue 3).
 
     .venv/bin/python bench/bench_tracker.py [--frames 100] [--seed 0] [--objectives 20X,100X,200X,500X]
 """
@@ -35,10 +38,11 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import electrostatic_column
 from microservo.cosim.output.terminal import format_table
+from microservo.cosim.vision import lk_native
 from microservo.cosim.vision.tracker import SSDTracker
 
 GOAL_RMS_PX = 0.03
-GOAL_MS = 0.5
+GOAL_MS = 0.15
 SHIFT_PX = 8.0
 N_FEATURES = 5
 TEMPLATE = 16
@@ -75,6 +79,14 @@ def run_ours(f0, frames, pts0):
         ts.append(time.perf_counter() - t0)
         out.append(r.positions)
     return np.array(out), ts
+
+
+def run_ours_python_lk(f0, frames, pts0):
+    lk_native.enabled = False
+    try:
+        return run_ours(f0, frames, pts0)
+    finally:
+        lk_native.enabled = True
 
 
 def _parabola(a, b, c):
@@ -118,7 +130,8 @@ def run_klt(f0, frames, pts0):
     return np.array(out, dtype=float), ts
 
 
-METHODS = [("ssd+ic-lk (ours)", run_ours), ("matchTemplate+parabola", run_parabola), ("pyrLK", run_klt)]
+METHODS = [("ssd+ic-lk (ours)", run_ours), ("ssd+ic-lk, Python LK loop", run_ours_python_lk),
+           ("matchTemplate+parabola", run_parabola), ("pyrLK", run_klt)]
 
 
 def main(argv=None) -> int:
@@ -129,28 +142,38 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timing passes over the frames (medians pooled)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    print(f"seed {args.seed}, {args.frames} frames per objective, shifts uniform +-{SHIFT_PX:g} px, "
+    import os
+
+    print(f"load average {os.getloadavg()[0]:.2f}; seed {args.seed}, {args.frames} frames per objective, shifts uniform +-{SHIFT_PX:g} px, "
           f"sigma = 2 grey, {N_FEATURES} features {TEMPLATE}x{TEMPLATE}, cv2 threads = {cv2.getNumThreads()}")
     rows = []
     for name in args.objectives.split(","):
         opt, f0, frames, poses = make_frames(name, args.frames, args.seed)
         pts0 = SSDTracker(template_size=TEMPLATE, search_radius_px=RADIUS).select(f0, n=N_FEATURES)
         truth = truth_px(opt, pts0, poses)
-        for label, fn in METHODS:
-            times = []
-            for _ in range(args.repeats):  # interleaved passes would be fairer on a busy machine;
-                est, ts = fn(f0, frames, pts0)  # each pass is the same frames, so errors repeat
-                times += ts
+        times = {label: [] for label, _ in METHODS}
+        ests = {}
+        for _ in range(args.repeats):  # methods interleaved, so a change of load hits them alike;
+            for label, fn in METHODS:  # each pass is the same frames, so errors repeat
+                ests[label], ts = fn(f0, frames, pts0)
+                times[label] += ts
+        a, b = ests["ssd+ic-lk (ours)"], ests["ssd+ic-lk, Python LK loop"]
+        if not np.array_equal(a, b, equal_nan=True):
+            raise SystemExit(f"{name}: the C kernel's positions differ from the Python loop's")
+        for label, _ in METHODS:
+            est = ests[label]
             err = est - truth
             ok = np.isfinite(err).all(axis=(1, 2))
             rms = float(np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else float("nan")
             rows.append([name, label, rms, float(np.nanmax(np.abs(err))), int((~ok).sum()),
-                         1e3 * float(np.median(times))])
+                         1e3 * float(np.median(times[label]))])
     print(format_table(["objective", "method", "rms_err_px", "max_err_px", "frames_failed", "median_ms/frame"], rows))
-    ours = [r for r in rows if r[1].startswith("ssd")]
+    ours = [r for r in rows if r[1] == "ssd+ic-lk (ours)"]
+    ref = [r for r in rows if r[1] == "ssd+ic-lk, Python LK loop"]
     worst_rms, worst_ms = max(r[2] for r in ours), max(r[5] for r in ours)
     print(f"ours: worst RMS {worst_rms:.4f} px (goal <= {GOAL_RMS_PX}), worst median {worst_ms:.3f} ms "
-          f"(goal <= {GOAL_MS})")
+          f"(goal <= {GOAL_MS}); with the Python LK loop {max(r[5] for r in ref):.3f} ms, the same positions; "
+          f"{lk_native.status()}")
     return 0
 
 
