@@ -372,3 +372,40 @@ def test_roi_loop_with_the_stack_is_the_frame_loop_bit_for_bit(overrides):
         np.testing.assert_array_equal(getattr(a.vision, name), getattr(b.vision, name), err_msg=name)
     for name in ("t_s", "x_true", "x_enc", "current_a", "saturated"):
         np.testing.assert_array_equal(getattr(a.stage, name), getattr(b.stage, name), err_msg=name)
+
+
+def test_lk_kernel_is_used_where_it_gives_the_python_loops_bits(monkeypatch):
+    from microservo.cosim.vision import lk_native
+
+    assert lk_native.usable(16, lk.refine_translation), lk_native.status()  # this machine builds and agrees
+    assert "in use for [" in lk_native.status()
+    rng = np.random.default_rng(15)
+    img = cv2.GaussianBlur(rng.normal(128, 40, (5 * 40, 40)).astype(np.float32), (5, 5), 0.8).reshape(5, 40, 40)
+    tmpls = img[:, 11:27, 11:27].reshape(5, -1).astype(np.float64)
+    gains = np.array([lk.prepare_gain(*lk.central_gradients(img[j, 10:28, 10:28].astype(np.float64)))
+                      for j in range(5)])
+    starts = 18.5 + rng.uniform(-1.0, 1.0, (5, 2))
+    calls = []
+    monkeypatch.setattr(lk_native, "run", lambda *a, _run=lk_native.run: calls.append(1) or _run(*a))
+    fast = lk.refine_translation(img, tmpls, gains, starts, 10, 1e-4, 2)
+    assert calls  # the kernel ran
+    slow = lk.refine_translation(img, tmpls, gains, starts, 10, 1e-4, 2, native=False)
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
+    assert fast[3].all()  # converged: a real alignment was compared
+    monkeypatch.setattr(lk_native, "enabled", False)
+    calls.clear()
+    lk.refine_translation(img, tmpls, gains, starts, 10, 1e-4, 2)
+    assert not calls  # switched off: the Python loop
+
+
+def test_lk_kernel_refuses_a_size_whose_bits_differ(monkeypatch):
+    from microservo.cosim.vision import lk_native
+
+    def other_loop(*args, **kw):  # a "Python loop" summing differently (the last bit of every residual)
+        c, r, inside, conv = lk.refine_translation(*args, **kw)
+        return c, np.nextafter(r, np.inf), inside, conv
+
+    monkeypatch.setitem(lk_native._state, "sizes", {})
+    assert not lk_native.usable(12, other_loop)
+    assert "the Python loop for [12] px" in lk_native.status()
