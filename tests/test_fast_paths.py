@@ -409,3 +409,19 @@ def test_lk_kernel_refuses_a_size_whose_bits_differ(monkeypatch):
     monkeypatch.setitem(lk_native._state, "sizes", {})
     assert not lk_native.usable(12, other_loop)
     assert "the Python loop for [12] px" in lk_native.status()
+
+
+@pytest.mark.parametrize("name", ["20X", "100X", "500X"])
+def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
+    from microservo.controllers.projection import project_part_points
+    from microservo.cosim.loop.record import project_part_points_at_poses
+
+    o = optics.objective(name)
+    rng = np.random.default_rng(16)
+    for _ in range(50):
+        pts = rng.normal(0, 2e-4, (int(rng.integers(1, 9)), 2))
+        poses = np.column_stack([rng.normal(0, 1e-4, 31), rng.normal(0, 1e-4, 31), rng.normal(0, 1e-6, 31),
+                                 np.where(rng.random(31) < 0.5, 0.0, rng.normal(0, 0.1, 31))])
+        want = np.array([project_part_points(pts, q, o.magnification, o.pixel_pitch_m, o.image_size)[0]
+                         for q in poses])
+        np.testing.assert_array_equal(project_part_points_at_poses(pts, poses, o), want)

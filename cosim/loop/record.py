@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from microservo.controllers.projection import project_part_points
+from microservo.controllers.projection import image_centre_px, is_mounted, project_part_points
 from microservo.cosim.microscope.optics import Optics
 from microservo.cosim.scenario import Scenario
 
@@ -92,11 +92,31 @@ class Run:
 
 
 def project_part_points_at_poses(part_points_m, poses, optics: Optics) -> np.ndarray:
-    """(N, M, 2) pixel positions of the part points seen at each of N stage poses (X, Y, Z, theta)."""
-    out = np.empty((len(poses), len(part_points_m), 2))
-    for i, pose in enumerate(poses):
-        out[i], _ = project_part_points(part_points_m, pose, optics.magnification, optics.pixel_pitch_m,
-                                        optics.image_size, **optics.mount)
+    """(N, M, 2) pixel positions of the part points seen at each of N stage poses (X, Y, Z, theta).
+
+    A camera square on its mount: :func:`~microservo.controllers.projection.project_part_points`'s
+    operations for all poses at once (each pose's cos and sin as it takes them, the rest elementwise in
+    the same order: the same bits); a mounted one: pose by pose."""
+    poses = np.asarray(poses, dtype=float)
+    p = np.atleast_2d(np.asarray(part_points_m, dtype=float))
+    if is_mounted(optics.camera_rotation_rad, optics.camera_flip) or p.shape[1] != 2 or poses.ndim != 2:
+        out = np.empty((len(poses), len(part_points_m), 2))
+        for i, pose in enumerate(poses):
+            out[i], _ = project_part_points(part_points_m, pose, optics.magnification, optics.pixel_pitch_m,
+                                            optics.image_size, **optics.mount)
+        return out
+    theta = poses[:, 3].tolist()
+    c = np.array([np.cos(t) for t in theta])[:, None]
+    s = np.array([np.sin(t) for t in theta])[:, None]
+    x, y = poses[:, 0, None], poses[:, 1, None]
+    m = optics.magnification
+    sx, sy = optics.pixel_pitch_m
+    cx, cy = image_centre_px(optics.image_size)
+    xt = c * p[:, 0] - s * p[:, 1] + x  # task_from_part
+    yt = s * p[:, 0] + c * p[:, 1] + y
+    out = np.empty((len(poses), len(p), 2))
+    out[:, :, 0] = m * xt / sx + cx  # camera_from_task (X_C = X_T), sensor_from_camera, the image centre
+    out[:, :, 1] = m * -yt / sy + cy  # Y_C = -Y_T
     return out
 
 
