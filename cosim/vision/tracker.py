@@ -504,7 +504,7 @@ class SSDTracker:
         if predicted is None:
             return self._positions.copy()
         p = np.array(predicted, dtype=float)
-        if p.shape != (self.n_features, 2) or not np.all(np.isfinite(p)):
+        if p.shape != (self.n_features, 2) or not np.isfinite(p).all():
             raise TrackerError(f"predicted has shape {p.shape}; a finite ({self.n_features}, 2) array of px "
                                "is required")
         return p
@@ -703,9 +703,13 @@ class SSDTracker:
         inside, converged, scales, gains)."""
         it = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
         step, resid = first if first is not None else (None, np.inf)
-        tmpl, gain = self._templates[idx], self._gain[idx]
-        app = self._appearance[idx] if self.match == "zncc" else None
         m = len(idx)
+        if m == self.n_features:  # idx is every feature, in order: the arrays themselves, not copies
+            tmpl, gain = self._templates, self._gain
+            app = self._appearance if self.match == "zncc" else None
+        else:
+            tmpl, gain = self._templates[idx], self._gain[idx]
+            app = self._appearance[idx] if self.match == "zncc" else None
         if self._matrix_warp:
             sc = self._scales[idx]
             cs, sn = sc * np.cos(angles), sc * np.sin(angles)
@@ -749,13 +753,20 @@ class SSDTracker:
             starts = centres[idx] - origin
             c, a, r, inside, conv, sc, g = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
                                                         (_LK_FIRST_STEP_PX, self.lost_residual))
-            accept = inside & conv & (r <= self.lk_first_residual)
-            accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
-            if self.match == "zncc":
-                accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
-            if self.warp == "similarity":
-                accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
-            redo = np.flatnonzero(~accept)
+            if self.match == "ssd" and self.warp != "similarity":  # the rule on floats (a NaN residual fails it)
+                lim, rad = self.lk_first_residual, self.search_radius_px
+                redo = [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
+                    inside.tolist(), conv.tolist(), r.tolist(), c.tolist(), starts.tolist()))
+                    if not (ok_j and cv_j and r_j <= lim and max(abs(cx - sx), abs(cy - sy)) <= rad)]
+                redo = np.array(redo, dtype=np.intp)
+            else:
+                accept = inside & conv & (r <= self.lk_first_residual)
+                accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
+                if self.match == "zncc":
+                    accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
+                if self.warp == "similarity":
+                    accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
+                redo = np.flatnonzero(~accept)
         else:
             c, a = np.empty((m, 2)), np.empty(m)
             r, inside = np.empty(m), np.empty(m, bool)
