@@ -397,8 +397,9 @@ class SSDTracker:
             n = _check_int("n", n, 1)
             if n > self.max_features:
                 raise TrackerError(f"n={n} features asked for; at most max_features={self.max_features} are allowed")
-            pts = self._auto_points(f, n, ctx, region)
+            pts, cuts = self._auto_points(f, n, ctx, region)
         else:
+            cuts = None
             pts = np.array(points, dtype=float)
             if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
                 raise TrackerError(f"points has shape {pts.shape}; an (N, 2) array of (column, row) px is required")
@@ -418,7 +419,7 @@ class SSDTracker:
                     f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px is too close to the border of the "
                     f"{wid}x{hgt} frame: its template needs {ctx} px around it, so columns "
                     f"{lo:.1f}..{hi_x:.1f} and rows {lo:.1f}..{hi_y:.1f} are allowed")
-            feats.append(self._cut(f, i, p))
+            feats.append(cuts[i] if cuts is not None else self._cut(f, i, p))  # the choice cut them already
         self._clear()
         for tmpl, gain, coarse, off, p in feats:
             self._templates = np.vstack((self._templates, tmpl[None]))
@@ -434,7 +435,8 @@ class SSDTracker:
         self._lost = np.zeros(len(feats), bool)
         return self._positions.copy()
 
-    def _auto_points(self, f: np.ndarray, n: int, ctx: int, region=None) -> np.ndarray:
+    def _auto_points(self, f: np.ndarray, n: int, ctx: int, region=None) -> tuple[np.ndarray, list]:
+        """The ``n`` strongest corners with texture enough (N, 2) px, and their cuts (:meth:`_cut`)."""
         hgt, wid = f.shape
         # Room for the whole search window around the feature, plus a pixel of play.
         margin = max(ctx, self._window_half()) + 1
@@ -453,20 +455,21 @@ class SSDTracker:
         corners = cv2.goodFeaturesToTrack(img, maxCorners=4 * n, qualityLevel=0.01,
                                           minDistance=float(self.template_size), mask=mask,
                                           blockSize=5, useHarrisDetector=False)
-        chosen = []
+        chosen, cuts = [], []
         for c in (corners.reshape(-1, 2) if corners is not None else []):
             try:
-                self._cut(f, len(chosen), c)
+                cut = self._cut(f, len(chosen), c)
             except TrackerError:
                 continue
             chosen.append(c)
+            cuts.append(cut)
             if len(chosen) == n:
                 break
         if not chosen:
             raise TrackerError(f"no corner in the {wid}x{hgt} frame has texture >= "
                                     f"min_texture={self.min_texture:g} (grey/px)^2 for a "
                                     f"{self.template_size}x{self.template_size} template")
-        return np.array(chosen, dtype=float)
+        return np.array(chosen, dtype=float), cuts
 
     def _cut(self, f: np.ndarray, i: int, p):
         t, h = self.template_size, self._half
