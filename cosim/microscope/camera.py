@@ -657,18 +657,20 @@ class Camera:
 
     @staticmethod
     def _level_map_uncached(k, m_window, oversample):
-        m = m_window / (2.0 ** k)
-        stride = oversample / (2.0 ** k)
+        scale = 2.0 ** k
+        (a, b, c), (d, e, f) = ([v / scale for v in row] for row in m_window.tolist())  # m_window / 2^k, same bits
+        stride = oversample / scale
         s = int(round(stride))
         tol = 1e-9
-        if (abs(stride - s) < tol and s >= 1 and abs(m[0, 0] - s) < tol and abs(m[1, 1] - s) < tol
-                and abs(m[0, 1]) < tol and abs(m[1, 0]) < tol):
-            return m, (s, round(m[0, 2] * _INTER_TAB) / _INTER_TAB, round(m[1, 2] * _INTER_TAB) / _INTER_TAB)
-        return m, None
+        if (abs(stride - s) < tol and s >= 1 and abs(a - s) < tol and abs(e - s) < tol
+                and abs(b) < tol and abs(d) < tol):
+            return None, (s, round(c * _INTER_TAB) / _INTER_TAB, round(f * _INTER_TAB) / _INTER_TAB)
+        return m_window / scale, None
 
     def _level_map(self, k, m_window):
-        """The pixel -> level-sample map of level ``k`` and, for a pure translation with an integer
-        stride, ``(s, tx, ty)``: stride and offset rounded to OpenCV's 1/32-sample grid (else None).
+        """The pixel -> level-sample map of level ``k`` (None for a translation, which needs only the
+        rest) and, for a pure translation with an integer stride, ``(s, tx, ty)``: stride and offset
+        rounded to OpenCV's 1/32-sample grid (else None).
         Memoized for the last ``m_window`` (every block of a frame asks for the same)."""
         key = (k, m_window.tobytes())
         if self._map_memo is None or self._map_memo[0] != key:
