@@ -52,6 +52,7 @@ def test_the_wheel_installs_one_top_level_package_with_its_data(tmp_path):
         if rel.parts[0] in ("fmus", "controllers", "cosim", "analysis"):
             assert f"microservo/{rel.as_posix()}" in names, rel
     for data in ("microservo/fmus/src/model.c", "microservo/fmus/src/modelDescription.xml",
+                 "microservo/cosim/vision/kernels/lk_translation.c",
                  "microservo/analysis/data/baseline.toml", "microservo/errors.py"):
         assert data in names, data
     assert not any(n.startswith(("microservo/tests/", "microservo/bench/")) for n in names)
