@@ -8,10 +8,10 @@ order as ``np.matmul`` and ``np.einsum`` make them, the same stopping rules (the
 says which operation is which).
 
 It is built the way the stage FMU is built (:func:`microservo.fmus.build.compile_shared_library`:
-the machine's C compiler, the FMU's flags), once per source hash, into the FMU cache's sibling
-folder ``kernels/``. Before it is used for a template size it is run beside the Python loop on
-seeded patches (features converging, given up on the first-step rule, leaving the patch, several
-iteration limits); only if every output is the same bits is it used for that size, so a machine
+the machine's C compiler, the FMU's flags), once per source hash, into the folder ``kernels/``
+of the FMU cache (:func:`~microservo.fmus.build.cache_dir`). Before it is used for a template
+size it is run beside the Python loop on seeded patches (features converging, given up on the
+first-step rule, leaving the patch, several iteration limits); only if every output is the same bits is it used for that size, so a machine
 whose BLAS or numpy sums in another order, or one without a compiler, keeps the Python loop and
 the same results, only slower. :func:`status` says which.
 """
@@ -43,7 +43,7 @@ def library_path(compiler: str) -> Path:
     """Where the kernel built from this source by ``compiler`` is cached (by a hash of both and the flags)."""
     h = hashlib.sha256(SOURCE.read_bytes())
     h.update(" ".join((compiler, *CFLAGS, *LIBS)).encode())
-    return cache_dir().parent / "kernels" / f"lk_translation-{h.hexdigest()[:16]}.so"
+    return cache_dir() / "kernels" / f"lk_translation-{h.hexdigest()[:16]}.so"
 
 
 def _load():
