@@ -108,6 +108,9 @@ class Master:
         self.stage = components.build_stage(scenario) if stage is None else stage
         self.drive = StageDrive(self.stage, scenario.controller.dofs, scenario.stage.command,
                                 z_position=scenario.focus.enabled)
+        #: ROI mode renders the tracker's windows stacked and tracks the stack (False: renders them into
+        #: a frame and tracks the frame, the earlier path; the same results, kept as the benchmark's reference)
+        self.stacked = True
 
     def close(self) -> None:
         if self._owns_stage:
@@ -151,6 +154,12 @@ class Master:
         rng = np.random.default_rng([sc.run.seed, 0x5E])
         offset = rng.uniform(-1.0, 1.0, 2) * sc.run.start_jitter_px * self.optics.object_pixel_m
         roi_mode = sc.run.render == "roi"
+        # ROI mode without the focus servo: the camera renders the tracker's windows stacked and the
+        # tracker reads them as they are (Camera.render_windows, SSDTracker.track_windows: the same
+        # pixels and results as a frame holding them)
+        stack_mode = roi_mode and not sc.focus.enabled and self.stacked
+        width, height = self.optics.image_size
+        off_x, off_y = offset.tolist()
         dofs = tuple(c.dofs)
 
         def render_pose(x_true):
@@ -198,23 +207,37 @@ class Master:
             frame = x = None
             if not stopped:
                 t0 = time.perf_counter()
-                rois = self.tracker.windows(predicted) if roi_mode else None
-                if focus is not None:
-                    rois = focus.rois(rois, predicted, state)
-                if k == 0:
-                    frame = frame0
-                else:  # the exposure's motion is passed only when the camera has an exposure time
-                    motion = exposure_motion(self.camera, rec, substeps, offset)
-                    pose_k = render_pose(state.x_true)
-                    frame = (self.camera.render(pose_k, k, rois=rois) if motion is None
-                             else self.camera.render(pose_k, k, rois=rois, motion=motion))
-                t1 = time.perf_counter()
-                res = self.tracker.track(frame, predicted=predicted)
+                motion = None if k == 0 else exposure_motion(self.camera, rec, substeps, offset)
+                if stack_mode and k > 0:
+                    wins = self.tracker.window_array(predicted)
+                    if _inside(wins, width, height):  # the windows alone, stacked: no frame is built
+                        xt = state.x_true.tolist()  # render_pose on floats (the same sums)
+                        stack = self.camera.render_windows((xt[0] + off_x, xt[1] + off_y, xt[2], xt[3]), k, wins,
+                                                           motion)
+                        t1 = time.perf_counter()
+                        res = self.tracker.track_windows(stack, predicted=predicted)
+                    else:  # a window leaves the frame: that feature is lost (the frame path says so)
+                        frame = self.camera.render(render_pose(state.x_true), k, rois=self.tracker.windows(predicted),
+                                                   motion=motion)
+                        t1 = time.perf_counter()
+                        res = self.tracker.track(frame, predicted=predicted)
+                else:
+                    rois = self.tracker.windows(predicted) if roi_mode else None
+                    if focus is not None:
+                        rois = focus.rois(rois, predicted, state)
+                    if k == 0:
+                        frame = frame0
+                    else:  # the exposure's motion is passed only when the camera has an exposure time
+                        pose_k = render_pose(state.x_true)
+                        frame = (self.camera.render(pose_k, k, rois=rois) if motion is None
+                                 else self.camera.render(pose_k, k, rois=rois, motion=motion))
+                    t1 = time.perf_counter()
+                    res = self.tracker.track(frame, predicted=predicted)
                 t2 = time.perf_counter()
                 x = res.positions
                 err = x - x_d
-                worst = np.max(np.hypot(err[:, 0], err[:, 1]))
-                if np.any(res.lost):
+                worst = np.hypot(err[:, 0], err[:, 1]).max()
+                if res.lost.any():
                     status, stopped = "lost", True
                     message = f"feature(s) {np.flatnonzero(res.lost).tolist()} lost at t = {t_k:.3f} s; stage stopped"
                 elif worst > c.diverge_px:
@@ -273,6 +296,11 @@ class Master:
         return Run(sc, status, message, rec.vision_series(true_px), rec.stage_series(), x_d, step_vec, offset,
                    part_pts, o, timings, focus=None if focus is None else focus.series(),
                    notes=tuple(getattr(self.stage, "notes", ())))
+
+
+def _inside(wins: np.ndarray, width: int, height: int) -> bool:
+    """Every window ``(x0, y0, w, h)`` of ``wins`` (N, 4) lies inside the ``width x height`` frame."""
+    return all(x0 >= 0 and y0 >= 0 and x0 + w <= width and y0 + h <= height for x0, y0, w, h in wins.tolist())
 
 
 def _period_changes(pending: list, u_now, t_k: float, T: float):

@@ -79,7 +79,13 @@ import cv2
 import numpy as np
 import scipy.fft as scipy_fft
 
-from microservo.controllers.projection import part_from_pixels, project_part_points
+from microservo.controllers.projection import (
+    image_centre_px,
+    is_mounted,
+    mount_matrix,
+    part_from_pixels,
+    project_part_points,
+)
 from microservo.cosim.microscope import psf as pupil_psf
 from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
@@ -235,6 +241,7 @@ class Camera:
         bank_rng = np.random.default_rng(self.seed)
         self._bank = bank_rng.standard_normal((self.height + NOISE_BANK_MARGIN, self.width + NOISE_BANK_MARGIN),
                                               dtype=np.float32)
+        self._window_cache: dict = {}  # (n, w, h) -> render_windows' map buffers and index ranges
         self._window = None  # (gi0, gj0, ny, nx): global lattice index of sample (0, 0) and shape
         self._refl = self._height = None
         self._height_range = (0.0, 0.0)
@@ -312,6 +319,66 @@ class Camera:
             frame[y0:y0 + h, x0:x0 + w] = self._add_noise(
                 grey, self._bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative)
         return frame
+
+    def render_windows(self, pose, frame_index: int, windows, motion=None) -> np.ndarray:
+        """The pixels of ``windows`` in the frame :meth:`render` gives, stacked: ``(N, h, w)``.
+
+        ``windows`` is an integer array ``(N, 4)`` of ``(x0, y0, w, h)``, every rectangle of one
+        size and inside the frame (a tracker's windows, :meth:`SSDTracker.window_array
+        <microservo.cosim.vision.tracker.SSDTracker.window_array>`). Window ``i`` equals
+        ``render(pose, frame_index, rois=windows, motion=motion)[y0:y0 + h, x0:x0 + w]`` bit for
+        bit. A flat scene's instantaneous frame is one resampling of all windows (one ``cv2.remap``
+        with the maps of every window's pixels, which samples exactly as ``cv2.warpAffine`` of each
+        block does: the translation's coordinates are on the 1/32-sample grid), one noise gather
+        and one noise pass; a height map or an exposure renders the rectangles as :meth:`render`
+        does and cuts them out.
+        """
+        wins = np.asarray(windows)
+        wl = wins.tolist() if wins.ndim == 2 and wins.shape[1] == 4 and wins.dtype.kind in "iu" else None
+        n = len(wl) if wl else 0
+        w, h = (wl[0][2], wl[0][3]) if n else (0, 0)
+        if (not n or w < 1 or h < 1 or any(r[2] != w or r[3] != h or r[0] < 0 or r[1] < 0 or r[0] + w > self.width
+                                           or r[1] + h > self.height for r in wl)):
+            raise InputError(f"windows = {windows!r} is not allowed; it must be (N, 4) integers (x0, y0, w, h) "
+                             f"of one size, each inside the {self.width}x{self.height} frame")
+        pose = self._check_pose(pose)
+        if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
+            raise InputError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
+        state = None if motion is not None else self._frame_state(pose)
+        if state is None or state[2] is None:  # height map or exposure: the general path, cut out
+            frame = self.render(pose, frame_index, rois=[tuple(r) for r in wl], motion=motion)
+            return np.stack([frame[y0:y0 + h, x0:x0 + w] for x0, y0, _, _ in wl])
+        oy, ox, negative = self._noise_draw(int(frame_index))
+        mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
+        x0, y0 = wins[:, 0, None], wins[:, 1, None]
+        arr, k = state[2]
+        m, tr = self._level_map(k, state[0])
+        if tr is not None:  # _sample's warpAffine coordinates, s (x0 + i) + tx, exact in float32
+            s, tx, ty = tr
+            np.copyto(mx, (s * (x0 + ar_w) + tx)[:, None, :], casting="same_kind")
+            np.copyto(my, (s * (y0 + ar_h) + ty)[:, :, None], casting="same_kind")
+        else:  # _sample's remap maps, per pixel from absolute pixel coordinates
+            cols = (x0 + ar_w).astype(np.float64)[:, None, :]
+            rows = (y0 + ar_h).astype(np.float64)[:, :, None]
+            np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32), out=mx)
+            np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32), out=my)
+        grey = cv2.remap(arr, mx.reshape(n * h, w), my.reshape(n * h, w), interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        bank = self._bank
+        noise = np.concatenate([bank[oy + b:oy + b + h, ox + a:ox + a + w] for a, b, _, _ in wl])
+        return self._add_noise(grey, noise, negative).reshape(n, h, w)
+
+    def _window_buffers(self, n: int, w: int, h: int):
+        """Map buffers ``(n, h, w)`` float32 for :meth:`render_windows`, and ``arange(w)``, ``arange(h)``;
+        built once per size."""
+        key = (n, w, h)
+        got = self._window_cache.get(key)
+        if got is None:
+            got = (np.empty((n, h, w), np.float32), np.empty((n, h, w), np.float32), np.arange(w), np.arange(h))
+            if len(self._window_cache) > 8:
+                self._window_cache.clear()
+            self._window_cache[key] = got
+        return got
 
     def _render_exposure(self, motion, blocks, oy, ox, negative) -> np.ndarray:
         """The frame of ``blocks`` integrated over the poses ``motion`` (trapezoid weights), noise once."""
@@ -448,13 +515,32 @@ class Camera:
     # ------------------------------------------------------------------ geometry and rasters
 
     def _affine(self, pose) -> np.ndarray:
-        """2×3 map from pixel (column, row) to global part-lattice sample coordinates (J, I)."""
-        pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, self.optics.magnification,
-                               self.optics.pixel_pitch_m, self.optics.image_size, **self.optics.mount)
+        """2×3 map from pixel (column, row) to global part-lattice sample coordinates (J, I).
+
+        The part points of pixels (0, 0), (1, 0) and (0, 1) by
+        :func:`~microservo.controllers.projection.part_from_pixels`'s arithmetic, written out on
+        floats (the same IEEE operations in the same order: the same bits, without a dozen array
+        calls on three points)."""
+        o = self.optics
+        cx, cy = image_centre_px(o.image_size)
+        sx, sy = o.pixel_pitch_m
+        mag = o.magnification
+        x, y, _z, theta = (float(v) for v in pose)
+        c, s = float(np.cos(theta)), float(np.sin(theta))
+        mounted = is_mounted(o.camera_rotation_rad, o.camera_flip)
+        a = mount_matrix(o.camera_rotation_rad, o.camera_flip).tolist() if mounted else None
         dx, dy = self.raster_pixel_m
-        (x0, y0), (x1, y1), (x2, y2) = pts.tolist()
-        j0, j1, j2 = x0 / dx, x1 / dx, x2 / dx  # J = p_x / dx
-        i0, i1, i2 = -y0 / dy, -y1 / dy, -y2 / dy  # I = -p_y / dy
+        row_j, row_i = [], []
+        for u, v in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)):
+            xt = (u - cx) * sx / mag
+            yt = (v - cy) * sy / mag
+            if mounted:
+                xt, yt = a[0][0] * xt + a[1][0] * yt, a[0][1] * xt + a[1][1] * yt
+            yt = -yt
+            ex, ey = xt - x, yt - y
+            row_j.append((c * ex + s * ey) / dx)  # J = p_x / dx
+            row_i.append(-(-s * ex + c * ey) / dy)  # I = -p_y / dy
+        (j0, j1, j2), (i0, i1, i2) = row_j, row_i
         return np.array([[j1 - j0, j2 - j0, j0], [i1 - i0, i2 - i0, i0]])
 
     def _sigma_raster(self, sigma_obj_m) -> tuple[float, float]:
@@ -602,18 +688,20 @@ class Camera:
 
     @staticmethod
     def _level_map_uncached(k, m_window, oversample):
-        m = m_window / (2.0 ** k)
-        stride = oversample / (2.0 ** k)
+        scale = 2.0 ** k
+        (a, b, c), (d, e, f) = ([v / scale for v in row] for row in m_window.tolist())  # m_window / 2^k, same bits
+        stride = oversample / scale
         s = int(round(stride))
         tol = 1e-9
-        if (abs(stride - s) < tol and s >= 1 and abs(m[0, 0] - s) < tol and abs(m[1, 1] - s) < tol
-                and abs(m[0, 1]) < tol and abs(m[1, 0]) < tol):
-            return m, (s, round(m[0, 2] * _INTER_TAB) / _INTER_TAB, round(m[1, 2] * _INTER_TAB) / _INTER_TAB)
-        return m, None
+        if (abs(stride - s) < tol and s >= 1 and abs(a - s) < tol and abs(e - s) < tol
+                and abs(b) < tol and abs(d) < tol):
+            return None, (s, round(c * _INTER_TAB) / _INTER_TAB, round(f * _INTER_TAB) / _INTER_TAB)
+        return m_window / scale, None
 
     def _level_map(self, k, m_window):
-        """The pixel -> level-sample map of level ``k`` and, for a pure translation with an integer
-        stride, ``(s, tx, ty)``: stride and offset rounded to OpenCV's 1/32-sample grid (else None).
+        """The pixel -> level-sample map of level ``k`` (None for a translation, which needs only the
+        rest) and, for a pure translation with an integer stride, ``(s, tx, ty)``: stride and offset
+        rounded to OpenCV's 1/32-sample grid (else None).
         Memoized for the last ``m_window`` (every block of a frame asks for the same)."""
         key = (k, m_window.tobytes())
         if self._map_memo is None or self._map_memo[0] != key:

@@ -163,6 +163,16 @@ class TrackResult:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 
+    @classmethod
+    def _owned(cls, positions, residuals, lost, angles_rad, scales, gains) -> "TrackResult":
+        """The result of arrays no one else holds (the tracker's fresh ones): made read-only, not copied."""
+        out = object.__new__(cls)
+        for name, arr in (("positions", positions), ("residuals", residuals), ("lost", lost),
+                          ("angles_rad", angles_rad), ("scales", scales), ("gains", gains)):
+            arr.flags.writeable = False
+            object.__setattr__(out, name, arr)
+        return out
+
 
 def _check_int(name: str, value, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -387,8 +397,9 @@ class SSDTracker:
             n = _check_int("n", n, 1)
             if n > self.max_features:
                 raise TrackerError(f"n={n} features asked for; at most max_features={self.max_features} are allowed")
-            pts = self._auto_points(f, n, ctx, region)
+            pts, cuts = self._auto_points(f, n, ctx, region)
         else:
+            cuts = None
             pts = np.array(points, dtype=float)
             if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
                 raise TrackerError(f"points has shape {pts.shape}; an (N, 2) array of (column, row) px is required")
@@ -408,7 +419,7 @@ class SSDTracker:
                     f"feature {i} at ({p[0]:.2f}, {p[1]:.2f}) px is too close to the border of the "
                     f"{wid}x{hgt} frame: its template needs {ctx} px around it, so columns "
                     f"{lo:.1f}..{hi_x:.1f} and rows {lo:.1f}..{hi_y:.1f} are allowed")
-            feats.append(self._cut(f, i, p))
+            feats.append(cuts[i] if cuts is not None else self._cut(f, i, p))  # the choice cut them already
         self._clear()
         for tmpl, gain, coarse, off, p in feats:
             self._templates = np.vstack((self._templates, tmpl[None]))
@@ -424,7 +435,8 @@ class SSDTracker:
         self._lost = np.zeros(len(feats), bool)
         return self._positions.copy()
 
-    def _auto_points(self, f: np.ndarray, n: int, ctx: int, region=None) -> np.ndarray:
+    def _auto_points(self, f: np.ndarray, n: int, ctx: int, region=None) -> tuple[np.ndarray, list]:
+        """The ``n`` strongest corners with texture enough (N, 2) px, and their cuts (:meth:`_cut`)."""
         hgt, wid = f.shape
         # Room for the whole search window around the feature, plus a pixel of play.
         margin = max(ctx, self._window_half()) + 1
@@ -443,20 +455,21 @@ class SSDTracker:
         corners = cv2.goodFeaturesToTrack(img, maxCorners=4 * n, qualityLevel=0.01,
                                           minDistance=float(self.template_size), mask=mask,
                                           blockSize=5, useHarrisDetector=False)
-        chosen = []
+        chosen, cuts = [], []
         for c in (corners.reshape(-1, 2) if corners is not None else []):
             try:
-                self._cut(f, len(chosen), c)
+                cut = self._cut(f, len(chosen), c)
             except TrackerError:
                 continue
             chosen.append(c)
+            cuts.append(cut)
             if len(chosen) == n:
                 break
         if not chosen:
             raise TrackerError(f"no corner in the {wid}x{hgt} frame has texture >= "
                                     f"min_texture={self.min_texture:g} (grey/px)^2 for a "
                                     f"{self.template_size}x{self.template_size} template")
-        return np.array(chosen, dtype=float)
+        return np.array(chosen, dtype=float), cuts
 
     def _cut(self, f: np.ndarray, i: int, p):
         t, h = self.template_size, self._half
@@ -494,7 +507,7 @@ class SSDTracker:
         if predicted is None:
             return self._positions.copy()
         p = np.array(predicted, dtype=float)
-        if p.shape != (self.n_features, 2) or not np.all(np.isfinite(p)):
+        if p.shape != (self.n_features, 2) or not np.isfinite(p).all():
             raise TrackerError(f"predicted has shape {p.shape}; a finite ({self.n_features}, 2) array of px "
                                "is required")
         return p
@@ -544,13 +557,20 @@ class SSDTracker:
         renders only these and ``track`` then gives the same result as on the full
         frame. They are not clipped: a rectangle reaching outside the frame means that
         feature will be reported lost (and nothing of it is read)."""
+        return [tuple(w) for w in self.window_array(predicted).tolist()]
+
+    def window_array(self, predicted=None) -> np.ndarray:
+        """:meth:`windows` as an integer array ``(N, 4)`` (read-only), which a camera's
+        :meth:`~microservo.cosim.microscope.camera.Camera.render_windows` renders stacked for
+        :meth:`track_windows`."""
         pred = self._predicted(predicted)
         c = self._predicted_centres(pred)
         wins = self._raw_windows(c)
+        wins.flags.writeable = False
         # track() with the same prediction (the master's next call) reuses these; select() and
         # track() clear it, since both change what the centres depend on
         self._win_memo = (pred.tobytes(), c, wins, pred)
-        return [tuple(w) for w in wins.tolist()]
+        return wins
 
     # --------------------------------------------------------------- tracking
     def track(self, frame, predicted=None) -> TrackResult:
@@ -570,39 +590,87 @@ class SSDTracker:
         """
         f = _check_frame(frame)
         hgt, wid = f.shape
-        n = self.n_features
+        pred, centres, wins = self._prepared(predicted)
+        ok = (wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid) & (wins[:, 1] + wins[:, 3] <= hgt)
+        return self._measure(pred, centres, wins, ok, frame=f)
+
+    def track_windows(self, stack, predicted=None) -> TrackResult:
+        """:meth:`track` of a frame whose :meth:`window_array` windows hold ``stack``.
+
+        ``stack`` is ``(N, h, w)``: window ``i``'s pixels, every window inside the frame (a
+        camera's :meth:`~microservo.cosim.microscope.camera.Camera.render_windows` of this
+        prediction's windows). The result equals ``track(frame, predicted)`` on any frame with
+        those pixels there, bit for bit; the windows are not copied out of a frame first.
+        """
+        pred, centres, wins = self._prepared(predicted)
+        st = np.asarray(stack)
+        if (st.ndim != 3 or len(st) != len(wins) or st.shape[2] != wins[0, 2] or st.shape[1] != wins[0, 3]
+                or st.dtype.kind not in "uif" or st.dtype == np.float16):
+            raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(wins)}, {wins[0, 3]}, "
+                               f"{wins[0, 2]}) grey pixels of the windows of this prediction are required")
+        if self.pyramid_levels != 1:  # the pyramid search reads sub-windows: track a frame holding them
+            hgt = int(wins[:, 1].max() + wins[0, 3])
+            f = np.zeros((hgt, int(wins[:, 0].max() + wins[0, 2])), st.dtype)
+            for (x0, y0, w, h), px in zip(wins.tolist(), st):
+                f[y0:y0 + h, x0:x0 + w] = px
+            return self._measure(pred, centres, wins, np.ones(len(wins), bool), frame=f)
+        return self._measure(pred, centres, wins, np.ones(len(wins), bool), stack=st)
+
+    def _prepared(self, predicted):
+        """(prediction, predicted template centres, windows), from :meth:`window_array`'s memo when
+        it was called with this very prediction (then already validated)."""
         memo, self._win_memo = self._win_memo, None
         if (memo is not None and isinstance(predicted, np.ndarray) and predicted.dtype == np.float64
                 and predicted.shape == memo[3].shape and predicted.tobytes() == memo[0]):
-            pred, centres, wins = memo[3], memo[1], memo[2]  # windows() validated this prediction
-        else:
-            pred = self._predicted(predicted)
-            centres = self._predicted_centres(pred)
-            wins = self._raw_windows(centres)
-        ok = np.array([x0 >= 0 and y0 >= 0 and x0 + w <= wid and y0 + hh <= hgt
-                       for x0, y0, w, hh in wins.tolist()], dtype=bool)
-        pos = pred.copy()
-        res = np.full(n, np.nan)
-        ang = self._angles.copy()
-        scl = self._scales.copy()
-        gns = np.full(n, np.nan) if self.match == "zncc" else np.ones(n)
+            return memo[3], memo[1], memo[2]
+        pred = self._predicted(predicted)
+        centres = self._predicted_centres(pred)
+        return pred, centres, self._raw_windows(centres)
+
+    def _measure(self, pred, centres, wins, ok, frame=None, stack=None) -> TrackResult:
+        """Track the features whose windows are ``ok`` in ``frame`` (or, every window inside, in
+        ``stack``), update the state and return the result."""
+        n = self.n_features
         idx = np.flatnonzero(ok)
-        if len(idx):
+        gns = None
+        if len(idx) == n:  # every window inside: the measurements are the arrays themselves
             if self.pyramid_levels == 1:
-                origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(f, wins, idx, centres)
+                origin, p_c, ang, res, inside, scl, gns = self._track_single(frame, wins, idx, centres, stack)
             else:
-                origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(f, wins, idx, centres, ok)
-        if len(idx):
-            off = self._offsets[idx]
+                origin, p_c, ang, res, inside, scl, gns, idx = self._track_pyramid(frame, wins, idx, centres, ok)
+        if gns is not None and len(idx) == n:
+            off = self._offsets
             if self.rotation:
-                c, s = p_s * np.cos(p_a), p_s * np.sin(p_a)
+                c, s = scl * np.cos(ang), scl * np.sin(ang)
                 off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
-            pos[idx] = origin + p_c + off
-            res[idx] = r_i
-            ang[idx] = p_a
-            scl[idx] = p_s
-            gns[idx] = p_g
-            ok[idx] = inside
+            pos = origin + p_c + off
+            ok = inside
+        else:
+            pos = pred.copy()
+            res = np.full(n, np.nan)
+            ang = self._angles.copy()
+            scl = self._scales.copy()
+            g_all = np.full(n, np.nan) if self.match == "zncc" else np.ones(n)
+            if len(idx) and gns is None:
+                if self.pyramid_levels == 1:
+                    origin, p_c, p_a, r_i, inside, p_s, p_g = self._track_single(frame, wins, idx, centres, stack)
+                else:
+                    origin, p_c, p_a, r_i, inside, p_s, p_g, idx = self._track_pyramid(frame, wins, idx, centres, ok)
+            elif len(idx):  # the pyramid search dropped some: the ones it kept, as measured above
+                p_a, r_i, p_s, p_g = ang, res, scl, gns
+                ang, res, scl = self._angles.copy(), np.full(n, np.nan), self._scales.copy()
+            if len(idx):
+                off = self._offsets[idx]
+                if self.rotation:
+                    c, s = p_s * np.cos(p_a), p_s * np.sin(p_a)
+                    off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+                pos[idx] = origin + p_c + off
+                res[idx] = r_i
+                ang[idx] = p_a
+                scl[idx] = p_s
+                g_all[idx] = p_g
+                ok[idx] = inside
+            gns = g_all
         lost = ~ok | ~(res <= self.lost_residual)
         if self.match == "zncc":
             lost |= ~((gns >= LOST_GAIN_RANGE[0]) & (gns <= LOST_GAIN_RANGE[1]))
@@ -610,6 +678,11 @@ class SSDTracker:
         if self.warp == "similarity":
             lost |= ~((scl >= LOST_SCALE_RANGE[0]) & (scl <= LOST_SCALE_RANGE[1]))
         # Keep the measurement of features that were seen; lost ones stay where searched.
+        if not lost.any():
+            self._positions, self._angles, self._scales = pos, ang, scl
+            self._lost = lost.copy()
+            return TrackResult._owned(pos.copy(), res, lost, ang.copy() if self.rotation else np.zeros(n),
+                                      scl.copy(), gns)
         keep = ~lost
         self._positions = np.where(keep[:, None], pos, pred)
         self._angles = np.where(keep, ang, self._angles)
@@ -633,9 +706,13 @@ class SSDTracker:
         inside, converged, scales, gains)."""
         it = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
         step, resid = first if first is not None else (None, np.inf)
-        tmpl, gain = self._templates[idx], self._gain[idx]
-        app = self._appearance[idx] if self.match == "zncc" else None
         m = len(idx)
+        if m == self.n_features:  # idx is every feature, in order: the arrays themselves, not copies
+            tmpl, gain = self._templates, self._gain
+            app = self._appearance if self.match == "zncc" else None
+        else:
+            tmpl, gain = self._templates[idx], self._gain[idx]
+            app = self._appearance[idx] if self.match == "zncc" else None
         if self._matrix_warp:
             sc = self._scales[idx]
             cs, sn = sc * np.cos(angles), sc * np.sin(angles)
@@ -656,15 +733,19 @@ class SSDTracker:
                                                    step, resid)
         return c, np.zeros(m), r, inside, conv, np.ones(m), np.ones(m)
 
-    def _track_single(self, f, wins, idx, centres):
-        """Single-level search of the features ``idx`` (windows inside the frame): the windows
-        smoothed in one call, LK from the prediction, the coarse search where that is not
-        accepted (module docstring). Returns (origins, centres, angles, residuals, inside, scales, gains)."""
+    def _track_single(self, f, wins, idx, centres, stack=None):
+        """Single-level search of the features ``idx`` (windows inside the frame ``f``, or all of them,
+        in order, in ``stack``): the windows smoothed in one call, LK from the prediction, the coarse
+        search where that is not accepted (module docstring). Returns (origins, centres, angles,
+        residuals, inside, scales, gains)."""
         w, hh = int(wins[0, 2]), int(wins[0, 3])  # all windows have one size at a single level
         m = len(idx)
-        raw = np.empty((m * hh, w), np.float32)
-        for j, (x0, y0) in enumerate(wins[idx, :2].tolist()):
-            raw[j * hh:(j + 1) * hh] = f[y0:y0 + hh, x0:x0 + w]
+        if stack is not None:
+            raw = stack.reshape(m * hh, w)
+        else:
+            raw = np.empty((m * hh, w), np.float32)
+            for j, (x0, y0) in enumerate(wins[idx, :2].tolist()):
+                raw[j * hh:(j + 1) * hh] = f[y0:y0 + hh, x0:x0 + w]
         # One blur for all windows stacked vertically: rows closer than the kernel radius to a
         # window's edge mix with the neighbour, but no path reads them (LK and the coarse search
         # keep off the outer ``_rk`` rows and columns); every other row equals the window's own blur.
@@ -675,13 +756,20 @@ class SSDTracker:
             starts = centres[idx] - origin
             c, a, r, inside, conv, sc, g = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
                                                         (_LK_FIRST_STEP_PX, self.lost_residual))
-            accept = inside & conv & (r <= self.lk_first_residual)
-            accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
-            if self.match == "zncc":
-                accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
-            if self.warp == "similarity":
-                accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
-            redo = np.flatnonzero(~accept)
+            if self.match == "ssd" and self.warp != "similarity":  # the rule on floats (a NaN residual fails it)
+                lim, rad = self.lk_first_residual, self.search_radius_px
+                redo = [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
+                    inside.tolist(), conv.tolist(), r.tolist(), c.tolist(), starts.tolist()))
+                    if not (ok_j and cv_j and r_j <= lim and max(abs(cx - sx), abs(cy - sy)) <= rad)]
+                redo = np.array(redo, dtype=np.intp)
+            else:
+                accept = inside & conv & (r <= self.lk_first_residual)
+                accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
+                if self.match == "zncc":
+                    accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
+                if self.warp == "similarity":
+                    accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
+                redo = np.flatnonzero(~accept)
         else:
             c, a = np.empty((m, 2)), np.empty(m)
             r, inside = np.empty(m), np.empty(m, bool)
