@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -425,3 +426,30 @@ def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
         want = np.array([project_part_points(pts, q, o.magnification, o.pixel_pitch_m, o.image_size)[0]
                          for q in poses])
         np.testing.assert_array_equal(project_part_points_at_poses(pts, poses, o), want)
+
+
+def test_a_spoiled_cached_lk_kernel_is_rebuilt_never_loaded(tmp_path):
+    """The kernel's library is cached with its SHA-256 beside it, as the FMU is: a truncated library (which
+    crashes a process that loads it with SIGBUS) or a missing checksum is rebuilt. Each load is a new process
+    (a library once loaded stays mapped in its process)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from microservo.cosim.vision import lk_native; from microservo.fmus import build; "
+            "assert lk_native._load() is not None, lk_native._state['error']; "
+            "p = lk_native.library_path(build.find_compiler()); print(p, build.cache_problem(p))")
+    env = {**os.environ, "MICROSERVO_CACHE_DIR": str(tmp_path)}
+
+    def load():
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        path, problem = r.stdout.split()
+        assert problem == "None"
+        return Path(path)
+
+    path = load()
+    good = path.read_bytes()
+    for spoil in (lambda: path.write_bytes(good[:1000]), lambda: path.with_name(path.name + ".sha256").unlink()):
+        spoil()
+        assert load() == path and path.read_bytes() == good

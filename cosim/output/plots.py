@@ -17,13 +17,13 @@ from microservo.cosim.metrics import feature_mean
 from microservo.cosim.output.files import save_figure
 
 
-def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kwargs):
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, layout=None, **kwargs):
     """``(figure, axes)`` as ``pyplot.subplots`` makes them, on a bare ``matplotlib.figure.Figure``:
     no pyplot, no backend, no figure manager (``savefig`` renders with Agg), so a run that draws
     one PNG does not import pyplot. matplotlib is imported on first use."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize)
+    fig = Figure(figsize=figsize, layout=layout)
     return fig, fig.subplots(nrows, ncols, **kwargs)
 
 

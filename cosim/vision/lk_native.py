@@ -9,7 +9,8 @@ says which operation is which).
 
 It is built the way the stage FMU is built (:func:`microservo.fmus.build.compile_shared_library`:
 the machine's C compiler, the FMU's flags), once per source hash, into the folder ``kernels/``
-of the FMU cache (:func:`~microservo.fmus.build.cache_dir`). Before it is used for a template
+of the FMU cache (:func:`~microservo.fmus.build.cache_dir`), with its SHA-256 beside it: a library
+that does not match it is rebuilt, never loaded (as the FMU cache does). Before it is used for a template
 size it is run beside the Python loop on seeded patches (features converging, given up on the
 first-step rule, leaving the patch, several iteration limits); only if every output is the same bits is it used for that size, so a machine
 whose BLAS or numpy sums in another order, or one without a compiler, keeps the Python loop and
@@ -28,7 +29,7 @@ import cv2
 import numpy as np
 
 from microservo.errors import BuildError
-from microservo.fmus.build import CFLAGS, LIBS, cache_dir, compile_shared_library, find_compiler
+from microservo.fmus.build import CFLAGS, LIBS, cache_dir, cache_problem, compile_shared_library, find_compiler
 
 SOURCE = Path(__file__).resolve().parent / "kernels" / "lk_translation.c"
 
@@ -52,17 +53,23 @@ def _load():
     try:
         cc = find_compiler()
         path = library_path(cc)
-        if not path.is_file():
+        if cache_problem(path) is not None:  # not built, or truncated or changed: never loaded as it is
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".so", dir=path.parent)
+            os.close(fd)
+            fd, side = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".sha256", dir=path.parent)
             os.close(fd)
             try:
                 compile_shared_library(SOURCE.parent, Path(tmp), cc, c_files=(SOURCE.name,),
                                        what="the Lucas-Kanade kernel")
-                os.replace(tmp, path)  # whole or not at all, as the FMU cache
+                digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
+                Path(side).write_text(f"{digest}  {path.name}\n", encoding="ascii")
+                os.replace(side, path.with_name(path.name + ".sha256"))  # the checksum first, as the FMU cache
+                os.replace(tmp, path)  # whole or not at all
             finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
+                for leftover in (tmp, side):
+                    if os.path.exists(leftover):
+                        os.unlink(leftover)
         lib = ctypes.CDLL(str(path))
         fn = lib.lk_translation
         fn.restype = ctypes.c_int
