@@ -16,8 +16,10 @@ script, one after the other:
   cores; goal <= 10 s), beside ``paper --workers 1 --run-plots``: the previous shape of the
   job (everything in one process, each run's PNG drawn).
 
-The machine's load average is printed before and after: on a shared machine compare the
-figures with their baselines, not with another day's.
+The children run with Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from
+their environment), as on a user's machine; with it off every process compiles microservo's
+~200 modules again (about 0.3-0.5 s here). The machine's load average is printed before and
+after: on a shared machine compare the figures with their baselines, not with another day's.
 """
 from __future__ import annotations
 
@@ -35,11 +37,15 @@ from pathlib import Path
 EXE = [sys.executable, "-m", "microservo"]
 
 
-def timed(argv, env=None) -> tuple[float, float]:
+#: The children's environment: the user's, with the bytecode cache on (module docstring).
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def timed(argv) -> tuple[float, float]:
     """Wall and CPU seconds (this child and its children) of one process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -75,7 +81,8 @@ def main() -> int:
     n = args.repeats
     rows = []
     try:
-        subprocess.run([*EXE, "run", "--out", str(tmp / "warm")], check=True, capture_output=True)  # FMU built, cache filled
+        # FMU built, caches filled, bytecode written
+        subprocess.run([*EXE, "run", "--out", str(tmp / "warm")], check=True, capture_output=True, env=ENV)
         bare = median_of(lambda i: [sys.executable, "-c", "pass"], n)
         rows.append(row("microservo --version", median_of(lambda i: [*EXE, "--version"], n), "python -c pass", bare,
                         "<= 0.3 s"))

@@ -77,7 +77,6 @@ from collections import OrderedDict
 
 import cv2
 import numpy as np
-import scipy.fft as scipy_fft
 
 from microservo.controllers.projection import (
     image_centre_px,
@@ -646,6 +645,8 @@ class Camera:
         px = min(int(math.ceil(reach_m / dxm)) + 2, nx - 1)
         py = min(int(math.ceil(reach_m / dym)) + 2, ny - 1)
         padded = cv2.copyMakeBorder(img, py, py, px, px, cv2.BORDER_REFLECT)
+        import scipy.fft as scipy_fft  # deliberate lazy import: only the pupil PSF needs it (0.3-0.5 s a process)
+
         shape = (scipy_fft.next_fast_len(padded.shape[0], real=True), scipy_fft.next_fast_len(padded.shape[1], real=True))
         fy = np.fft.fftfreq(shape[0])[:, None]  # cycles per level sample
         fx = np.fft.rfftfreq(shape[1])[None, :]

@@ -31,7 +31,6 @@ import math
 from functools import lru_cache
 
 import numpy as np
-import scipy.fft
 
 from microservo.errors import InputError
 
@@ -72,6 +71,8 @@ def pupil_samples(dz_m: float, wavelength_m: float, numerical_aperture: float,
 
 @lru_cache(maxsize=256)
 def _radial_otf_cached(dz_m: float, lam: float, na: float, n: float) -> tuple[np.ndarray, np.ndarray]:
+    import scipy.fft  # deliberate lazy import: a run with the Gaussian PSF never needs it (0.3-0.5 s a process)
+
     nr = pupil_samples(dz_m, lam, na, n)
     step = (na / lam) / nr  # cycles/m per pupil sample
     m = scipy.fft.next_fast_len(4 * nr + 4)

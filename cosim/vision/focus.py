@@ -47,7 +47,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import scipy.fft
 
 from microservo.errors import InputError
 
@@ -218,6 +217,8 @@ def _fft_patch_energy(patches: np.ndarray, window_px: int, band) -> np.ndarray:
     The mean removal is done in the frequency domain, using linearity:
     ``DFT[h (P - m)] = DFT[h P] - m DFT[h]`` with ``m = sum(h P) / sum(h)``.
     """
+    import scipy.fft  # deliberate lazy import: only the fft measure needs it (0.3-0.5 s a process)
+
     h = hann_window(window_px)
     x = np.array(patches, dtype=np.float32, order="C")  # one fast contiguous copy of the strided view
     x *= h
