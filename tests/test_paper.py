@@ -34,3 +34,14 @@ def test_paper_numbers_do_not_depend_on_the_workers(tmp_path):
     for name in ("summary.json", "vision.csv", "stage.csv"):
         assert (tmp_path / "one" / "runs" / "500X" / "seed2" / name).read_bytes() == \
                (tmp_path / "two" / "runs" / "500X" / "seed2" / name).read_bytes()
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--set", "controller.map_scale=-1"], "controller.map_scale = -1"),   # refused before Figure 6 starts
+    (["--repeats", "0"], "--repeats 0"), (["--repeats", "1001"], "--repeats 1001"),
+    (["--dfd-repeats", "51"], "--dfd-repeats 51"), (["--workers", "0"], "--workers 0"),
+])
+def test_paper_refuses_before_anything_runs(tmp_path, capsys, argv, named):
+    assert main(["paper", "--out", str(tmp_path / "p"), *argv]) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()

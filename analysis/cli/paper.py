@@ -16,6 +16,9 @@ from concurrent.futures import ThreadPoolExecutor
 from microservo.analysis.cli import options
 from microservo.errors import InputError
 
+#: Bounds of --repeats (runs per objective) and --dfd-repeats (focal stacks held in memory at once).
+MAX_REPEATS, MAX_DFD_REPEATS = 1000, 50
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("paper", help="reproduce the paper: Table 1, Figures 5 and 6 (the main job)",
@@ -45,12 +48,16 @@ def handle(args) -> int:
     from microservo.cosim.paper_table import OBJECTIVES, PAPER_SETTLING_TIME_S
 
     objectives = options.parse_objectives(args.objectives, OBJECTIVES)
-    if args.dfd_repeats < 0:
-        raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be >= 0 (0 skips Figure 6)")
+    if not 1 <= args.repeats <= MAX_REPEATS:
+        raise InputError(f"--repeats {args.repeats}: must be an integer 1 .. {MAX_REPEATS} (seeded runs per objective)")
+    if not 0 <= args.dfd_repeats <= MAX_DFD_REPEATS:
+        raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be 0 .. {MAX_DFD_REPEATS} (0 skips Figure 6; each "
+                         "stack's 15 depth maps are held until the table is made, about 25 MB a stack)")
     check_scheduler(None, args.workers)
     options.check_out(args)
     tty = sys.stderr.isatty()
     workers = args.workers or default_workers()
+    table1.check_designs(objectives, args.repeats, args.overrides, run_preflight)  # before Figure 6 starts
     with options.output(args, "microservo paper") as out, contextlib.ExitStack() as stack:
         executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
         # Figure 6's stacks first (the longest tasks), queued from a thread while the designs are checked

@@ -49,6 +49,18 @@ def servo_run(task: dict) -> dict:
             "curve": figure5_curve(res.run) if task["curve"] else None}
 
 
+def check_designs(objectives, repeats: int, overrides=(), preflight: Preflight | None = None) -> None:
+    """``preflight`` of every run of the experiment, before any starts; a refused design raises
+    :class:`InputError` with the reasons (a preflight that caches per design pays once per objective)."""
+    if preflight is None:
+        return
+    for obj in objectives:
+        for k in range(1, repeats + 1):
+            problems = preflight(scenario_of(obj, k, overrides))
+            if problems:
+                raise InputError("the design is predicted unstable, refusing to run:\n  " + "\n  ".join(problems))
+
+
 def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, out: Path | None = None,
                      preflight: Preflight | None = None, progress: bool = False, plots: bool = False,
                      executor: Executor | None = None) -> ServoExperiment:
@@ -56,8 +68,8 @@ def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, o
 
     With ``out``, each run's files go to ``out/runs/<objective>/seed<k>/`` (``plots``: with its
     PNGs). ``overrides`` are ``--set``-style ``key=value`` strings applied to every run.
-    ``preflight`` checks each objective's design in this process before its runs start (a
-    refused design stops the experiment with the reasons). With ``executor`` (a
+    ``preflight`` checks every design in this process before any run starts
+    (:func:`check_designs`). With ``executor`` (a
     ``concurrent.futures.Executor``, e.g. :func:`microservo.cosim.batch.executor.open_pool`'s) the
     runs go to it as they are cleared; the records do not depend on where or in which order
     they ran.
@@ -69,13 +81,10 @@ def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, o
         raise InputError(f"--objectives: unknown objective(s) {unknown}; known: {', '.join(OBJECTIVES)}")
     seeds = list(range(1, repeats + 1))
     bar = progress_bar(len(objectives) * repeats, "paper", "run", enabled=progress)
+    check_designs(objectives, repeats, overrides, preflight)
     pending = {}
     for obj in objectives:
         for k in seeds:
-            if preflight is not None:
-                problems = preflight(scenario_of(obj, k, overrides))
-                if problems:
-                    raise InputError("the design is predicted unstable, refusing to run:\n  " + "\n  ".join(problems))
             task = {"objective": obj, "seed": k, "overrides": list(overrides), "plots": plots, "curve": k == 1,
                     "out_dir": None if out is None else str(Path(out) / "runs" / obj / f"seed{k}")}
             pending[obj, k] = executor.submit(servo_run, task) if executor is not None else _done(servo_run(task))
