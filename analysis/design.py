@@ -210,9 +210,8 @@ def timing_of(scenario) -> dict:
     """The map error and the rig's delays of a scenario as :class:`DesignInputs` fields (module docstring)."""
     E = components.scenario_map_error(scenario)
     tm = scenario.timing
-    keys = map_keys(scenario.controller)
     return {"map_error": None if np.array_equal(E, np.eye(2)) else E,
-            "map_keys": keys,
+            "map_keys": map_keys(scenario.controller),
             "delay_s": float(scenario.camera.exposure_s) / 2.0 + float(tm.readout_s) + float(tm.compute_s),
             "jitter_s": float(tm.jitter_s), "jitter_distribution": tm.jitter_distribution,
             "late_probability": float(tm.late_probability)}

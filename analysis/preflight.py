@@ -17,6 +17,7 @@ sources, so that a changed design, a changed file or another version of the code
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -31,7 +32,6 @@ SOURCE_PACKAGES = ("fmus", "controllers", "cosim", "analysis")
 SOURCE_SUFFIXES = (".py", ".c", ".h", ".xml")
 _PACKAGE = Path(__file__).resolve().parent.parent
 _memory: dict[str, list[str]] = {}
-_code_hash: list[str] = []
 
 
 def cache_dir() -> Path:
@@ -40,17 +40,16 @@ def cache_dir() -> Path:
     return (Path(env).expanduser() if env else Path.home() / ".cache" / "microservo") / "preflight"
 
 
+@functools.cache
 def code_hash() -> str:
     """SHA-256 of microservo's sources (the package's .py, and the FMU's C sources and model description)."""
-    if not _code_hash:
-        h = hashlib.sha256()
-        files = list(_PACKAGE.glob("*.py"))
-        for sub in SOURCE_PACKAGES:
-            files += [p for p in (_PACKAGE / sub).rglob("*") if p.suffix in SOURCE_SUFFIXES and p.is_file()]
-        for p in sorted(files):
-            h.update(str(p.relative_to(_PACKAGE)).encode() + b"\0" + p.read_bytes() + b"\0")
-        _code_hash.append(h.hexdigest())
-    return _code_hash[0]
+    h = hashlib.sha256()
+    files = list(_PACKAGE.glob("*.py"))
+    for sub in SOURCE_PACKAGES:
+        files += [p for p in (_PACKAGE / sub).rglob("*") if p.suffix in SOURCE_SUFFIXES and p.is_file()]
+    for p in sorted(files):
+        h.update(str(p.relative_to(_PACKAGE)).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def design_key(scenario: Scenario) -> str:

@@ -29,7 +29,7 @@ def test_seed_shares_the_key_and_design_changes_it():
 def test_key_follows_the_code(monkeypatch):
     sc = sc_mod.load(None, [])
     before = preflight.design_key(sc)
-    monkeypatch.setattr(preflight, "_code_hash", ["another version"])
+    monkeypatch.setattr(preflight, "code_hash", lambda: "another version")
     assert preflight.design_key(sc) != before
 
 

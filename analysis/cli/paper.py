@@ -65,8 +65,7 @@ def handle(args) -> int:
         side = stack.enter_context(ThreadPoolExecutor(1)) if executor is not None and args.dfd_repeats else None
         dfd_future = (side.submit(figure6.dfd_experiment, out / "dfd", args.dfd_repeats, executor=executor)
                       if side is not None else None)
-        servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, preflight=run_preflight,
-                                        progress=tty, plots=args.run_plots, executor=executor)
+        servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, progress=tty, plots=args.run_plots, executor=executor)
         figure5 = servo.curves
         plot_figure5(figure5, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
         if dfd_future is not None:

@@ -126,15 +126,13 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     args = [(s, out if s == seeds[0] else None, tuple(methods), tuple(interpolations)) for s in seeds]
     if executor is not None:
         futures = [executor.submit(stack_result, *a) for a in args]
-        stacks = []
-        for f in futures:
-            stacks.append(f.result())
-            bar.update(1)
+        results = (f.result() for f in futures)
     else:
-        stacks = []
-        for a in args:
-            stacks.append(stack_result(*a))
-            bar.update(1)
+        results = (stack_result(*a) for a in args)
+    stacks = []
+    for st in results:
+        stacks.append(st)
+        bar.update(1)
     bar.close()
     optics, truth, w = stacks[0]["optics"], stacks[0]["truth_m"], stacks[0]["window_px"]
     rows = []

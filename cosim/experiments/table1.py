@@ -62,14 +62,13 @@ def check_designs(objectives, repeats: int, overrides=(), preflight: Preflight |
 
 
 def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, out: Path | None = None,
-                     preflight: Preflight | None = None, progress: bool = False, plots: bool = False,
+                     progress: bool = False, plots: bool = False,
                      executor: Executor | None = None) -> ServoExperiment:
     """Run the step at each objective with seeds 1..``repeats``.
 
     With ``out``, each run's files go to ``out/runs/<objective>/seed<k>/`` (``plots``: with its
     PNGs). ``overrides`` are ``--set``-style ``key=value`` strings applied to every run.
-    ``preflight`` checks every design in this process before any run starts
-    (:func:`check_designs`). With ``executor`` (a
+    The caller checks the designs first (:func:`check_designs`). With ``executor`` (a
     ``concurrent.futures.Executor``, e.g. :func:`microservo.cosim.batch.executor.open_pool`'s) the
     runs go to it as they are cleared; the records do not depend on where or in which order
     they ran.
@@ -81,7 +80,6 @@ def servo_experiment(objectives=OBJECTIVES, repeats: int = 5, overrides=(), *, o
         raise InputError(f"--objectives: unknown objective(s) {unknown}; known: {', '.join(OBJECTIVES)}")
     seeds = list(range(1, repeats + 1))
     bar = progress_bar(len(objectives) * repeats, "paper", "run", enabled=progress)
-    check_designs(objectives, repeats, overrides, preflight)
     pending = {}
     for obj in objectives:
         for k in seeds:
