@@ -513,11 +513,7 @@ class SSDTracker:
         return p
 
     def _predicted_centres(self, pred: np.ndarray) -> np.ndarray:
-        if not self.rotation:  # angles stay 0: R(0) offset is the offset
-            return pred - self._offsets
-        c, s = self._scales * np.cos(self._angles), self._scales * np.sin(self._angles)
-        ox, oy = self._offsets[:, 0], self._offsets[:, 1]
-        return pred - np.column_stack((c * ox - s * oy, s * ox + c * oy))
+        return pred - self._turned_offsets(self._offsets, self._angles, self._scales)  # R(0): the offset itself
 
     def _fine_margin(self, radius: int) -> int:
         """Pixels around the template footprint of a level-0 patch searched +-radius."""
@@ -627,6 +623,14 @@ class SSDTracker:
         centres = self._predicted_centres(pred)
         return pred, centres, self._raw_windows(centres)
 
+    def _turned_offsets(self, off, angles, scales):
+        """Each feature's template-to-feature offset ``off`` (M, 2) turned by its angle and scaled (with
+        rotation; else ``off`` itself)."""
+        if not self.rotation:
+            return off
+        c, s = scales * np.cos(angles), scales * np.sin(angles)
+        return np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
+
     def _measure(self, pred, centres, wins, ok, frame=None, stack=None) -> TrackResult:
         """Track the features whose windows are ``ok`` in ``frame`` (or, every window inside, in
         ``stack``), update the state and return the result."""
@@ -639,11 +643,7 @@ class SSDTracker:
             else:
                 origin, p_c, ang, res, inside, scl, gns, idx = self._track_pyramid(frame, wins, idx, centres, ok)
         if gns is not None and len(idx) == n:
-            off = self._offsets
-            if self.rotation:
-                c, s = scl * np.cos(ang), scl * np.sin(ang)
-                off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
-            pos = origin + p_c + off
+            pos = origin + p_c + self._turned_offsets(self._offsets, ang, scl)
             ok = inside
         else:
             pos = pred.copy()
@@ -660,11 +660,7 @@ class SSDTracker:
                 p_a, r_i, p_s, p_g = ang, res, scl, gns
                 ang, res, scl = self._angles.copy(), np.full(n, np.nan), self._scales.copy()
             if len(idx):
-                off = self._offsets[idx]
-                if self.rotation:
-                    c, s = p_s * np.cos(p_a), p_s * np.sin(p_a)
-                    off = np.column_stack((c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]))
-                pos[idx] = origin + p_c + off
+                pos[idx] = origin + p_c + self._turned_offsets(self._offsets[idx], p_a, p_s)
                 res[idx] = r_i
                 ang[idx] = p_a
                 scl[idx] = p_s
