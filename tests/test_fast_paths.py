@@ -428,17 +428,18 @@ def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
         np.testing.assert_array_equal(project_part_points_at_poses(pts, poses, o), want)
 
 
-def test_a_spoiled_cached_lk_kernel_is_rebuilt_never_loaded(tmp_path):
-    """The kernel's library is cached with its SHA-256 beside it, as the FMU is: a truncated library (which
+@pytest.mark.parametrize("module", ["microservo.cosim.vision.lk_native", "microservo.cosim.microscope.render_native"])
+def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
+    """A kernel's library is cached with its SHA-256 beside it, as the FMU is: a truncated library (which
     crashes a process that loads it with SIGBUS) or a missing checksum is rebuilt. Each load is a new process
     (a library once loaded stays mapped in its process)."""
     import os
     import subprocess
     import sys
 
-    code = ("from microservo.cosim.vision import lk_native; from microservo.fmus import build; "
-            "assert lk_native._load() is not None, lk_native._state['error']; "
-            "p = lk_native.library_path(build.find_compiler()); print(p, build.cache_problem(p))")
+    code = (f"import {module} as k; from microservo.fmus import build, native; "
+            "assert k._load() is not None, k._state['error']; "
+            "p = native.library_path(k.SOURCE, build.find_compiler()); print(p, build.cache_problem(p))")
     env = {**os.environ, "MICROSERVO_CACHE_DIR": str(tmp_path)}
 
     def load():
@@ -453,3 +454,53 @@ def test_a_spoiled_cached_lk_kernel_is_rebuilt_never_loaded(tmp_path):
     for spoil in (lambda: path.write_bytes(good[:1000]), lambda: path.with_name(path.name + ".sha256").unlink()):
         spoil()
         assert load() == path and path.read_bytes() == good
+
+
+def test_lk_kernel_path_is_the_shared_kernel_cache():
+    from microservo.cosim.vision import lk_native
+    from microservo.fmus import build, native
+
+    cc = build.find_compiler()
+    assert lk_native.library_path(cc) == native.library_path(lk_native.SOURCE, cc)
+    assert lk_native.library_path(cc).parent == build.cache_dir() / "kernels"
+
+
+@pytest.mark.parametrize("kw", [{}, {"bit_depth": 12}, {"bit_depth": 16, "full_well_e": None},
+                                {"full_well_e": None, "read_noise_grey": 0.0}, {"oversample": 3}])
+def test_render_kernel_gives_the_python_paths_windows(monkeypatch, kw):
+    from microservo.cosim.microscope import render_native
+
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6, **kw)
+    px = cam.object_pixel_m[0]
+    rng = np.random.default_rng(17)
+    cam.render_windows((0.0, 0.0, 0.0, 0.0), 1, np.array([[9, 9, 40, 40]]))  # the setting checked first
+    calls = []
+    monkeypatch.setattr(render_native, "run", lambda *a, _run=render_native.run: calls.append(1) or _run(*a))
+    for k in range(6):
+        pose = (rng.uniform(-40, 40) * px, rng.uniform(-40, 40) * px, 1e-6 * k, 0.0)
+        wins = np.column_stack([rng.integers(0, 600, 5), rng.integers(0, 440, 5), np.full(5, 40), np.full(5, 40)])
+        fast = cam.render_windows(pose, k + 1, wins)
+        monkeypatch.setattr(render_native, "enabled", False)
+        slow = cam.render_windows(pose, k + 1, wins)
+        monkeypatch.setattr(render_native, "enabled", True)
+        assert fast.dtype == slow.dtype == cam.dtype
+        np.testing.assert_array_equal(fast, slow)
+    assert len(calls) == 6, render_native.status()  # the kernel rendered every frame (enabled)
+    assert "in use for (stride, w, h) [" in render_native.status()
+
+
+def test_render_kernel_refuses_a_setting_whose_bits_differ(monkeypatch):
+    from microservo.cosim.microscope import render_native
+
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6)
+
+    def other_path(*args):  # a "Python path" rounding differently (one grey level off somewhere)
+        out = cam._windows_translation(*args).copy()
+        out.flat[7] ^= 1
+        return out
+
+    monkeypatch.setitem(render_native._state, "keys", {})
+    assert not render_native.usable((2, 24, 24), other_path, cam._native_noise(), cam.dtype)
+    assert "the Python path for [(2, 24, 24)]" in render_native.status()
+    monkeypatch.setitem(render_native._state, "keys", {})  # the camera's own path agrees at this size
+    assert render_native.usable((2, 24, 24), cam._windows_translation, cam._native_noise(), cam.dtype)

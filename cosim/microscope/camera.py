@@ -86,6 +86,7 @@ from microservo.controllers.projection import (
     project_part_points,
 )
 from microservo.cosim.microscope import psf as pupil_psf
+from microservo.cosim.microscope import render_native
 from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
 from microservo.errors import InputError
@@ -348,24 +349,57 @@ class Camera:
             frame = self.render(pose, frame_index, rois=[tuple(r) for r in wl], motion=motion)
             return np.stack([frame[y0:y0 + h, x0:x0 + w] for x0, y0, _, _ in wl])
         oy, ox, negative = self._noise_draw(int(frame_index))
-        mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
-        x0, y0 = wins[:, 0, None], wins[:, 1, None]
         arr, k = state[2]
         m, tr = self._level_map(k, state[0])
-        if tr is not None:  # _sample's warpAffine coordinates, s (x0 + i) + tx, exact in float32
+        if tr is not None:
             s, tx, ty = tr
-            np.copyto(mx, (s * (x0 + ar_w) + tx)[:, None, :], casting="same_kind")
-            np.copyto(my, (s * (y0 + ar_h) + ty)[:, :, None], casting="same_kind")
-        else:  # _sample's remap maps, per pixel from absolute pixel coordinates
-            cols = (x0 + ar_w).astype(np.float64)[:, None, :]
-            rows = (y0 + ar_h).astype(np.float64)[:, :, None]
-            np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32), out=mx)
-            np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32), out=my)
+            if render_native.enabled and arr.flags.c_contiguous:  # one C call where it gives these bits
+                noise = self._native_noise()
+                if render_native.usable((s, w, h), self._windows_translation, noise, self.dtype):
+                    out = np.empty((n, h, w), self.dtype)
+                    wi = wins if wins.dtype == np.int64 and wins.flags.c_contiguous else np.ascontiguousarray(
+                        wins, np.int64)
+                    if render_native.run(arr, s, tx, ty, wi, self._bank, oy, ox, negative, noise, out):
+                        return out
+            return self._windows_translation(arr, s, tx, ty, wins, self._bank, oy, ox, negative)
+        mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
+        x0, y0 = wins[:, 0, None], wins[:, 1, None]
+        # _sample's remap maps, per pixel from absolute pixel coordinates
+        cols = (x0 + ar_w).astype(np.float64)[:, None, :]
+        rows = (y0 + ar_h).astype(np.float64)[:, :, None]
+        np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32), out=mx)
+        np.add((m[1, 0] * cols).astype(np.float32), (m[1, 1] * rows + m[1, 2]).astype(np.float32), out=my)
         grey = cv2.remap(arr, mx.reshape(n * h, w), my.reshape(n * h, w), interpolation=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
         bank = self._bank
         noise = np.concatenate([bank[oy + b:oy + b + h, ox + a:ox + a + w] for a, b, _, _ in wl])
         return self._add_noise(grey, noise, negative).reshape(n, h, w)
+
+    def _windows_translation(self, arr, s, tx, ty, wins, bank, oy, ox, negative) -> np.ndarray:
+        """:meth:`render_windows`'s Python path at a translation ``(s, tx, ty)`` of level ``arr``: one
+        ``cv2.remap`` with _sample's warpAffine coordinates ``s (x0 + i) + tx`` (exact in float32), the
+        noise of ``bank`` at ``(oy, ox)`` gathered and added in one pass (the reference of the C kernel,
+        :mod:`microservo.cosim.microscope.render_native`)."""
+        n, w, h = len(wins), int(wins[0, 2]), int(wins[0, 3])
+        mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
+        x0, y0 = wins[:, 0, None], wins[:, 1, None]
+        np.copyto(mx, (s * (x0 + ar_w) + tx)[:, None, :], casting="same_kind")
+        np.copyto(my, (s * (y0 + ar_h) + ty)[:, :, None], casting="same_kind")
+        grey = cv2.remap(arr, mx.reshape(n * h, w), my.reshape(n * h, w), interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        noise = np.concatenate([bank[oy + b:oy + b + h, ox + a:ox + a + w] for a, b in wins[:, :2].tolist()])
+        return self._add_noise(grey, noise, negative).reshape(n, h, w)
+
+    def _native_noise(self) -> tuple:
+        """:meth:`_add_noise`'s setting as the render kernel takes it: (mode, 1/gain, read variance, read σ,
+        largest grey level), the constants as the float32 values the Python path multiplies and adds."""
+        if self.gain_e_per_grey is not None:
+            mode = render_native.NOISE_SHOT
+        else:
+            mode = render_native.NOISE_READ if self.read_noise_grey > 0 else render_native.NOISE_NONE
+        inv_gain = float(np.float32(1.0 / self.gain_e_per_grey)) if self.gain_e_per_grey is not None else 0.0
+        return (mode, inv_gain, float(np.float32(self.read_noise_grey ** 2)), float(np.float32(self.read_noise_grey)),
+                int(self.full_scale_grey))
 
     def _window_buffers(self, n: int, w: int, h: int):
         """Map buffers ``(n, h, w)`` float32 for :meth:`render_windows`, and ``arange(w)``, ``arange(h)``;

@@ -7,10 +7,9 @@ call: the same bilinear sampling (``getRectSubPix``'s float arithmetic), the sam
 order as ``np.matmul`` and ``np.einsum`` make them, the same stopping rules (the file's header
 says which operation is which).
 
-It is built the way the stage FMU is built (:func:`microservo.fmus.build.compile_shared_library`:
-the machine's C compiler, the FMU's flags), once per source hash, into the folder ``kernels/``
-of the FMU cache (:func:`~microservo.fmus.build.cache_dir`), with its SHA-256 beside it: a library
-that does not match it is rebuilt, never loaded (as the FMU cache does). Before it is used for a template
+It is built the way the stage FMU is built, once per source hash, into the folder ``kernels/``
+of the FMU cache with its SHA-256 beside it: a library that does not match it is rebuilt, never
+loaded (:mod:`microservo.fmus.native`, as the FMU cache does). Before it is used for a template
 size it is run beside the Python loop on seeded patches (features converging, given up on the
 first-step rule, leaving the patch, several iteration limits); only if every output is the same bits is it used for that size, so a machine
 whose BLAS or numpy sums in another order, or one without a compiler, keeps the Python loop and
@@ -19,17 +18,14 @@ the same results, only slower. :func:`status` says which.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from microservo.errors import BuildError
-from microservo.fmus.build import CFLAGS, LIBS, cache_dir, cache_problem, compile_shared_library, find_compiler
+from microservo.fmus import native
 
 SOURCE = Path(__file__).resolve().parent / "kernels" / "lk_translation.c"
 
@@ -41,36 +37,15 @@ _P = ctypes.c_void_p
 
 
 def library_path(compiler: str) -> Path:
-    """Where the kernel built from this source by ``compiler`` is cached (by a hash of both and the flags)."""
-    h = hashlib.sha256(SOURCE.read_bytes())
-    h.update(" ".join((compiler, *CFLAGS, *LIBS)).encode())
-    return cache_dir() / "kernels" / f"lk_translation-{h.hexdigest()[:16]}.so"
+    """Where the kernel built from this source by ``compiler`` is cached (:func:`microservo.fmus.native.library_path`)."""
+    return native.library_path(SOURCE, compiler)
 
 
 def _load():
     if _state["lib"] is not None or _state["error"] is not None:
         return _state["lib"]
     try:
-        cc = find_compiler()
-        path = library_path(cc)
-        if cache_problem(path) is not None:  # not built, or truncated or changed: never loaded as it is
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".so", dir=path.parent)
-            os.close(fd)
-            fd, side = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".sha256", dir=path.parent)
-            os.close(fd)
-            try:
-                compile_shared_library(SOURCE.parent, Path(tmp), cc, c_files=(SOURCE.name,),
-                                       what="the Lucas-Kanade kernel")
-                digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
-                Path(side).write_text(f"{digest}  {path.name}\n", encoding="ascii")
-                os.replace(side, path.with_name(path.name + ".sha256"))  # the checksum first, as the FMU cache
-                os.replace(tmp, path)  # whole or not at all
-            finally:
-                for leftover in (tmp, side):
-                    if os.path.exists(leftover):
-                        os.unlink(leftover)
-        lib = ctypes.CDLL(str(path))
+        lib = native.load_library(SOURCE, "the Lucas-Kanade kernel")
         fn = lib.lk_translation
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_int,
@@ -101,12 +76,7 @@ def run(patches, templates, gains, centres, iterations, tolerance_px, border_px,
     return c, res, flags[0], flags[1]
 
 
-def _ptr(a: np.ndarray):
-    """A pointer to ``a``'s data for a ``c_void_p`` argument (a third of ``a.ctypes.data``'s cost)."""
-    try:
-        return ctypes.byref(ctypes.c_char.from_buffer(a))
-    except (TypeError, ValueError):  # a read-only array
-        return a.ctypes.data
+_ptr = native.pointer
 
 
 def usable(t: int, python_loop) -> bool:

@@ -1,0 +1,118 @@
+"""The camera's stacked windows at a pure translation, rendered in one C call where it gives the Python path's bits.
+
+:meth:`microservo.cosim.microscope.camera.Camera.render_windows` of a flat scene without an exposure is,
+for a translation of the stage (the camera's 1/32-sample grid), one ``cv2.remap`` of the level at every
+window's pixels, one gather of the noise bank and the noise pass of :meth:`Camera._add_noise
+<microservo.cosim.microscope.camera.Camera._add_noise>`: five OpenCV calls and a dozen numpy ones whose
+overheads are most of a frame's render. ``kernels/render_windows.c`` does the same arithmetic per
+pixel in one call (its header says which operation is which).
+
+It is built like the stage FMU (:mod:`microservo.fmus.native`: once per source hash, cached with its
+SHA-256 beside it). Before it is used for a window size, stride and noise setting it is run beside
+the camera's own path on seeded levels, offsets on the whole 1/32-sample grid, grey levels beyond
+both ends of the bit depth and both noise signs; only if every pixel is the same bits is it used for
+that setting, so a machine whose OpenCV interpolates in another order (another SIMD width, no FMA), or
+one without a compiler, keeps the Python path and the same frames, only slower. :func:`status` says which.
+"""
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from microservo.errors import BuildError
+from microservo.fmus import native
+
+SOURCE = Path(__file__).resolve().parent / "kernels" / "render_windows.c"
+
+#: Use the kernel where it is usable (False: the Python path everywhere; benchmarks set it to time both).
+enabled = True
+
+_state: dict = {"fn": None, "error": None, "keys": {}}
+_P = ctypes.c_void_p
+_I, _D, _F = ctypes.c_int, ctypes.c_double, ctypes.c_float
+
+#: Noise modes of the kernel: none, read noise only, shot and read noise.
+NOISE_NONE, NOISE_READ, NOISE_SHOT = 0, 1, 2
+
+
+def _load():
+    if _state["fn"] is not None or _state["error"] is not None:
+        return _state["fn"]
+    try:
+        fn = native.load_library(SOURCE, "the window render kernel").render_windows
+        fn.restype = _I
+        fn.argtypes = [_P, _I, _I, _I, _D, _D, _I, _P, _I, _I, _P, _I, _I, _I, _I, _I, _F, _F, _F, _I, _I, _P]
+        _state["fn"] = fn
+    except (BuildError, OSError, AttributeError) as exc:
+        _state["error"] = f"{type(exc).__name__}: {exc}"
+    return _state["fn"]
+
+
+def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank: np.ndarray, oy: int, ox: int,
+        negative: bool, noise: tuple, out: np.ndarray) -> bool:
+    """The kernel into ``out`` (N, h, w) of uint8 or uint16: ``wins`` (N, 4) int64 windows of the C-contiguous
+    float32 ``level`` at stride ``s`` and offset ``(tx, ty)`` (level samples), noise from the C-contiguous
+    ``bank`` at ``(oy, ox)``; ``noise = (mode, inv_gain, read_var, read_sigma, maxval)``. False when a sample
+    needs the level's border (nothing useful written: the caller takes the Python path)."""
+    n, h, w = out.shape
+    mode, inv_gain, read_var, read_sigma, maxval = noise
+    lh, lw = level.shape
+    return _state["fn"](native.pointer(level), lw, lh, int(s), float(tx), float(ty), n, native.pointer(wins), w, h,
+                        native.pointer(bank), bank.shape[1], int(oy), int(ox), int(bool(negative)), int(mode),
+                        inv_gain, read_var, read_sigma, int(out.dtype == np.uint16), int(maxval),
+                        native.pointer(out)) == 0
+
+
+def usable(key: tuple, reference, noise: tuple, dtype) -> bool:
+    """Whether the kernel is built and gives ``reference``'s bits for ``key = (s, w, h)`` and this ``noise``
+    (:func:`run`) and output ``dtype``; checked once per setting on seeded inputs. ``reference(level, s, tx,
+    ty, wins, bank, oy, ox, negative)`` is the camera's Python path (the stacked uint frame of the windows)."""
+    if not enabled:
+        return False
+    full = (key, noise, np.dtype(dtype).str)
+    got = _state["keys"].get(full)
+    if got is None:
+        got = _load() is not None and _agrees(key, reference, noise, np.dtype(dtype))
+        _state["keys"][full] = got
+    return got
+
+
+def _agrees(key, reference, noise, dtype) -> bool:
+    s, w, h = key
+    maxval = noise[4]
+    rng = np.random.default_rng([0x5E4D, s, w, h])
+    fw, fh = max(160, 3 * w), max(160, 3 * h)  # a frame the windows lie in
+    lw, lh = s * fw + 24, s * fh + 24
+    for trial in range(8):
+        lo, hi = (-0.1 * maxval, 1.1 * maxval) if trial % 2 else (0.04 * maxval, 0.85 * maxval)
+        level = cv2.GaussianBlur(rng.uniform(lo, hi, (lh, lw)).astype(np.float32), (0, 0), 1.0 + 0.5 * (trial % 3))
+        bank = rng.standard_normal((fh + 256, fw + 256), dtype=np.float32) * np.float32(1 + 20 * (trial % 2))
+        n = 1 + trial % 6
+        wins = np.column_stack([rng.integers(0, fw - w + 1, n), rng.integers(0, fh - h + 1, n),
+                                np.full(n, w), np.full(n, h)]).astype(np.int64)
+        tx, ty = (float(v) for v in rng.integers(0, 32 * 20, 2) / 32.0)  # every 1/32 fraction, over trials
+        oy, ox = (int(v) for v in rng.integers(0, 257, 2))
+        negative = bool(trial % 4 >= 2)
+        want = reference(level, s, tx, ty, wins, bank, oy, ox, negative)
+        got = np.empty((n, h, w), dtype)
+        if not run(level, s, tx, ty, wins, bank, oy, ox, negative, noise, got):
+            return False
+        if want.dtype != dtype or not np.array_equal(got, want):
+            return False
+    return True
+
+
+def status() -> str:
+    """One line: whether the kernel is in use, and for which settings (or why not)."""
+    if _state["error"] is not None:
+        return f"C kernel unavailable ({_state['error']}): the Python path"
+    if _state["fn"] is None:
+        return "C kernel not loaded yet"
+    keys = _state["keys"]
+    ok = sorted({k[0] for k, v in keys.items() if v})
+    bad = sorted({k[0] for k, v in keys.items() if not v})
+    return (f"C kernel in use for (stride, w, h) {ok or 'none'}"
+            + (f"; the Python path for {bad} (the kernel's bits differed from it here)" if bad else ""))

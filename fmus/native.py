@@ -1,0 +1,69 @@
+"""Small C kernels built the way the stage FMU is built, cached and checked the way its .fmu is.
+
+A kernel is one C file compiled by :func:`microservo.fmus.build.compile_shared_library` (the machine's
+C compiler, the FMU's flags) into ``kernels/`` of the FMU cache (:func:`~microservo.fmus.build.cache_dir`),
+named by a hash of its source, the compiler and the flags, with its SHA-256 written beside it first:
+a library that does not match its checksum (truncated, changed, the checksum missing) is rebuilt,
+never loaded (a truncated library crashes the process that maps it). Both files are written to
+temporary names and moved into place, so two processes building at once end with one whole library.
+
+The kernels' users (:mod:`microservo.cosim.vision.lk_native`, :mod:`microservo.cosim.microscope.render_native`,
+:mod:`microservo.fmus.stage`'s step loop) check on seeded inputs that a kernel gives their Python path's bits
+before they use it, and keep the Python path where it does not (or where no compiler is found).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+from microservo.errors import BuildError
+from microservo.fmus.build import CFLAGS, LIBS, cache_dir, cache_problem, compile_shared_library, find_compiler
+
+__all__ = ["library_path", "load_library"]
+
+
+def library_path(source: Path, compiler: str) -> Path:
+    """Where the kernel built from ``source`` by ``compiler`` is cached (by a hash of both and the flags)."""
+    h = hashlib.sha256(Path(source).read_bytes())
+    h.update(" ".join((compiler, *CFLAGS, *LIBS)).encode())
+    return cache_dir() / "kernels" / f"{Path(source).stem}-{h.hexdigest()[:16]}.so"
+
+
+def load_library(source: Path, what: str) -> ctypes.CDLL:
+    """The kernel of the C file ``source`` (built and cached when it is not, or not whole), loaded.
+
+    Raises :class:`~microservo.errors.BuildError` (no compiler, or it failed) or :class:`OSError`.
+    """
+    source = Path(source)
+    cc = find_compiler()
+    path = library_path(source, cc)
+    if cache_problem(path) is not None:  # not built, or truncated or changed: never loaded as it is
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".so", dir=path.parent)
+        os.close(fd)
+        fd, side = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".sha256", dir=path.parent)
+        os.close(fd)
+        try:
+            compile_shared_library(source.parent, Path(tmp), cc, c_files=(source.name,), what=what)
+            digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
+            Path(side).write_text(f"{digest}  {path.name}\n", encoding="ascii")
+            os.replace(side, path.with_name(path.name + ".sha256"))  # the checksum first, as the FMU cache
+            os.replace(tmp, path)  # whole or not at all
+        finally:
+            for leftover in (tmp, side):
+                if os.path.exists(leftover):
+                    os.unlink(leftover)
+    if cache_problem(path) is not None:  # pragma: no cover - another process replaced it meanwhile
+        raise BuildError(f"{what}: the cached library {path} {cache_problem(path)}")
+    return ctypes.CDLL(str(path))
+
+
+def pointer(a):
+    """A pointer to numpy array ``a``'s data for a ``c_void_p`` argument (a third of ``a.ctypes.data``'s cost)."""
+    try:
+        return ctypes.byref(ctypes.c_char.from_buffer(a))
+    except (TypeError, ValueError):  # a read-only array
+        return a.ctypes.data
