@@ -284,6 +284,38 @@ def test_track_windows_of_an_occluded_feature_is_lost_as_in_the_frame(frames):
         a.track_windows(np.zeros((2, 4, 4), np.uint8), predicted=pred)
 
 
+def test_lean_stack_path_is_the_general_path_bit_for_bit(frames, monkeypatch):
+    """SSDTracker._track_stack_lean (the servo's usual setting) against track_windows' general path: near
+    predictions, ones beyond LK's reach (the coarse search), an occluded feature (lost) and the state after."""
+    f0, shifts, fs = frames
+    a, b = SSDTracker(), SSDTracker()
+    a.select(f0, POINTS)
+    b.select(f0, POINTS)
+    b._lean_on = False
+    taken = []
+    monkeypatch.setattr(SSDTracker, "_track_stack_lean",
+                        lambda self, *args, _f=SSDTracker._track_stack_lean: taken.append(1) or _f(self, *args))
+    rng = np.random.default_rng(13)
+    for i, (d, f) in enumerate(zip(shifts, fs)):
+        pred = POINTS + d + (rng.uniform(-0.3, 0.3, 2) if i % 3 else rng.uniform(-5, 5, 2))
+        f = f.copy()
+        if i == 4:
+            x, y, w, h = a.window_array(pred)[1].tolist()
+            f[y:y + h, x:x + w] = 90  # a flat occluder: feature 1 lost
+        wins = a.window_array(pred)
+        if not all(x >= 0 and y >= 0 and x + w <= W and y + h <= H for x, y, w, h in wins.tolist()):
+            continue
+        ra = a.track_windows(_windows_of(f, wins), predicted=pred)
+        rb = b.track_windows(_windows_of(f, b.window_array(pred)), predicted=pred)
+        for name in ("positions", "residuals", "lost", "angles_rad", "scales", "gains"):
+            np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+            assert not getattr(ra, name).flags.writeable
+        for name in ("_positions", "_angles", "_scales", "_lost"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert ra.lost.any() == (i == 4)
+    assert len(taken) >= 8 and a.coarse_searches == b.coarse_searches > 0
+
+
 def reference_refine_translation(patches, templates, gains, centres, iterations, tolerance_px, border_px=0,
                                  first_step_px=None, first_residual=math.inf):
     """lk.refine_translation as it was before its stopping rules went onto floats (the SSD path): the reference."""

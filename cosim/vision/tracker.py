@@ -90,7 +90,7 @@ import cv2
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
-from microservo.cosim.vision import lk, ssd
+from microservo.cosim.vision import lk, lk_native, ssd
 from microservo.errors import TrackerError
 
 __all__ = ["SSDTracker", "TrackResult", "TrackerError", "MATCHES", "WARPS", "LOST_GAIN_RANGE", "LOST_SCALE_RANGE"]
@@ -604,6 +604,10 @@ class SSDTracker:
                 or st.dtype.kind not in "uif" or st.dtype == np.float16):
             raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(wins)}, {wins[0, 3]}, "
                                f"{wins[0, 2]}) grey pixels of the windows of this prediction are required")
+        if self._lean:
+            got = self._track_stack_lean(pred, centres, wins, st)
+            if got is not None:
+                return got
         if self.pyramid_levels != 1:  # the pyramid search reads sub-windows: track a frame holding them
             hgt = int(wins[:, 1].max() + wins[0, 3])
             f = np.zeros((hgt, int(wins[:, 0].max() + wins[0, 2])), st.dtype)
@@ -611,6 +615,56 @@ class SSDTracker:
                 f[y0:y0 + h, x0:x0 + w] = px
             return self._measure(pred, centres, wins, np.ones(len(wins), bool), frame=f)
         return self._measure(pred, centres, wins, np.ones(len(wins), bool), stack=st)
+
+    #: track_windows may take the lean path (False: the general one, the reference the tests and bench compare with)
+    _lean_on = True
+
+    @property
+    def _lean(self) -> bool:
+        """Whether :meth:`track_windows` may take :meth:`_track_stack_lean` (the servo's usual setting:
+        single level, SSD, translation, prediction first) and the LK kernel is in use for the template size."""
+        return (self._lean_on and self.pyramid_levels == 1 and self.match == "ssd" and self.warp == "translation" and self.lk_first
+                and self._gain.dtype == np.float64 and lk_native.usable(self.template_size, lk.refine_translation))
+
+    def _track_stack_lean(self, pred, centres, wins, st):
+        """:meth:`_measure` of a stack (every window inside) for the usual setting (:attr:`_lean`), in its own
+        few calls: the windows smoothed at once, the prediction-first LK of all features in one kernel call,
+        its acceptance rule on floats, the coarse search for the rest (as :meth:`_track_single`), the result
+        as :meth:`_measure` makes it. The same operations on the same values: the same bits. None when the
+        kernel declines (a sample outside the block it reads): the caller takes the general path."""
+        n, hh, w = st.shape
+        patches = self._smooth(st.reshape(n * hh, w)).reshape(n, hh, w)
+        origin = wins[:, :2].astype(float)
+        starts = centres - origin
+        got = lk_native.run(patches, self._templates, self._gain, starts, min(_LK_FIRST_ITERATIONS, self.max_iterations),
+                            self.tolerance_px, self._rk, _LK_FIRST_STEP_PX, self.lost_residual)
+        if got is None:
+            return None
+        c, r, inside, conv = got
+        lim, rad = self.lk_first_residual, self.search_radius_px
+        redo = [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
+            inside.tolist(), conv.tolist(), r.tolist(), c.tolist(), starts.tolist()))
+            if not (ok_j and cv_j and r_j <= lim and max(abs(cx - sx), abs(cy - sy)) <= rad)]
+        if redo:
+            redo = np.array(redo, dtype=np.intp)
+            self.coarse_searches += len(redo)
+            sub_p = patches[redo] if len(redo) < n else patches
+            s_redo = np.array([self._coarse_min(sub_p[j], int(i)) for j, i in enumerate(redo.tolist())])
+            c[redo], _, r[redo], inside[redo], _, _, _ = self._refine(sub_p, redo, s_redo, self._angles[redo])
+        pos = origin + c + self._offsets
+        lost = ~inside | ~(r <= self.lost_residual)
+        scl = np.ones(n)
+        if not lost.any():
+            self._positions, self._angles, self._scales = pos, np.zeros(n), scl
+            self._lost = lost.copy()
+            return TrackResult._owned(pos.copy(), r, lost, np.zeros(n), scl.copy(), np.ones(n))
+        keep = ~lost
+        self._positions = np.where(keep[:, None], pos, pred)
+        self._angles = np.where(keep, np.zeros(n), self._angles)
+        self._scales = np.where(keep, scl, self._scales)
+        self._lost = lost
+        out_pos = np.where(keep[:, None] | np.isfinite(r)[:, None], pos, pred)
+        return TrackResult(out_pos, r, lost, np.zeros(n), scl, np.ones(n))
 
     def _prepared(self, predicted):
         """(prediction, predicted template centres, windows), from :meth:`window_array`'s memo when

@@ -25,7 +25,7 @@
 #include <stddef.h>
 #include <stdlib.h>
 
-static int subpix(const float *patch, int pw, int ph, double x, double y, int t, double *warped_minus_t,
+static inline int subpix(const float *patch, int pw, int ph, double x, double y, int t, double *warped_minus_t,
                   const double *tmpl)
 {
     float cx = (float)x, cy = (float)y;
@@ -88,6 +88,11 @@ static double einsum_sq(const double *e, int p)
     return l0 + l1;
 }
 
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+/* the FMA instruction where the CPU has it (libm's exact fmaf otherwise, several times slower): the same
+ * bits either way */
+__attribute__((target_clones("fma", "default")))
+#endif
 /* patches (n, ph, pw) float32; templates (n, t*t) and gains (n, 2, t*t) double; c (n, 2) in/out;
  * res (n) out (NaN where not inside); flags (3 n) out: inside, converged, and scratch. */
 int lk_translation(int n, int ph, int pw, int t, const float *patches, const double *templates,
