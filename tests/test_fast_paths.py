@@ -288,9 +288,9 @@ def test_lean_stack_path_is_the_general_path_bit_for_bit(frames, monkeypatch):
     """SSDTracker._track_stack_lean (the servo's usual setting) against track_windows' general path: near
     predictions, ones beyond LK's reach (the coarse search), an occluded feature (lost) and the state after."""
     f0, shifts, fs = frames
-    a, b = SSDTracker(), SSDTracker()
-    a.select(f0, POINTS)
-    b.select(f0, POINTS)
+    a, b, c = SSDTracker(), SSDTracker(), SSDTracker()  # lean on a stack, general on a stack, lean on the frame
+    for t in (a, b, c):
+        t.select(f0, POINTS)
     b._lean_on = False
     taken = []
     monkeypatch.setattr(SSDTracker, "_track_stack_lean",
@@ -307,13 +307,16 @@ def test_lean_stack_path_is_the_general_path_bit_for_bit(frames, monkeypatch):
             continue
         ra = a.track_windows(_windows_of(f, wins), predicted=pred)
         rb = b.track_windows(_windows_of(f, b.window_array(pred)), predicted=pred)
+        rc = c.track(f, predicted=pred)
         for name in ("positions", "residuals", "lost", "angles_rad", "scales", "gains"):
             np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+            np.testing.assert_array_equal(getattr(rc, name), getattr(rb, name), err_msg=name)
             assert not getattr(ra, name).flags.writeable
         for name in ("_positions", "_angles", "_scales", "_lost"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+            np.testing.assert_array_equal(getattr(c, name), getattr(b, name), err_msg=name)
         assert ra.lost.any() == (i == 4)
-    assert len(taken) >= 8 and a.coarse_searches == b.coarse_searches > 0
+    assert len(taken) >= 16 and a.coarse_searches == b.coarse_searches == c.coarse_searches > 0
 
 
 def reference_refine_translation(patches, templates, gains, centres, iterations, tolerance_px, border_px=0,

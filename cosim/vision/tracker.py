@@ -588,6 +588,14 @@ class SSDTracker:
         hgt, wid = f.shape
         pred, centres, wins = self._prepared(predicted)
         ok = (wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid) & (wins[:, 1] + wins[:, 3] <= hgt)
+        if self._lean and ok.all():  # the windows copied out as _track_single copies them, then the lean path
+            w, hh = int(wins[0, 2]), int(wins[0, 3])
+            st = np.empty((len(wins), hh, w), f.dtype)
+            for j, (x0, y0) in enumerate(wins[:, :2].tolist()):
+                st[j] = f[y0:y0 + hh, x0:x0 + w]
+            got = self._track_stack_lean(pred, centres, wins, st)
+            if got is not None:
+                return got
         return self._measure(pred, centres, wins, ok, frame=f)
 
     def track_windows(self, stack, predicted=None) -> TrackResult:
