@@ -44,21 +44,23 @@ def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True, r
     ``reference``: the frame path and the Python LK loop (module docstring)."""
     from microservo.cosim import scenario
     from microservo.cosim.loop.master import Master
+    from microservo.cosim.microscope import render_native
     from microservo.cosim.vision import lk_native
+    from microservo.fmus.stage import StageFMU
 
     sc = scenario.load(None, [f"optics.objective={objective}", f"run.render={render}",
                               f"run.stage_samples_per_frame={samples}"])
     with Master(sc) as m:
         m.tracker.lk_first = lk_first
         m.stacked = not reference
-        lk_native.enabled = not reference
+        lk_native.enabled = render_native.enabled = StageFMU.native_steps = not reference
         try:
             m.camera.render(np.zeros(4), 0)  # rasterize the scene once, outside the timing
             t0 = time.perf_counter()
             run = m.run()
             wall = time.perf_counter() - t0
         finally:
-            lk_native.enabled = True
+            lk_native.enabled = render_native.enabled = StageFMU.native_steps = True
         coarse = m.tracker.coarse_searches / len(run.vision.t_s)
     return (run.vision.t_s[-1] / wall, run.timings_s, (len(run.vision.t_s) / 30) / run.timings_s["loop_s"],
             coarse)
@@ -125,8 +127,11 @@ def main() -> None:
     print(f"frame loop vs its reference paths (same process): ROI {by[('roi', 10, True, False)] / by[('roi', 10, True, True)]:.2f}x"
           f" faster, full frames {by[('full', 10, True, False)] / by[('full', 10, True, True)]:.2f}x; "
           f"load average now {os.getloadavg()[0]:.2f}")
+    from microservo.cosim.microscope import render_native
     from microservo.cosim.vision import lk_native
-    print(f"Lucas-Kanade: {lk_native.status()}")
+    from microservo.fmus import stage as stage_module
+    print(f"Lucas-Kanade: {lk_native.status()}; window render: {render_native.status()}; FMU step loop: "
+          + ("C" if stage_module._STEP_LOOP["fn"] is not None else f"Python ({stage_module._STEP_LOOP['error']})"))
     print()
     print(format_table(["baseline (same process)", "median"],
                        [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],
