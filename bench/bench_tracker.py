@@ -12,7 +12,8 @@ Methods, all searching around the frame-0 positions (no prediction of the shift)
   inverse-compositional Lucas-Kanade), the default settings; its LK loop runs in the C kernel
   (microservo.cosim.vision.lk_native) where that gives the Python loop's bits.
 * ``ssd+ic-lk, Python LK loop``: the same tracker with lk_native.enabled = False, the reference
-  of the kernel (the same positions bit for bit: the script checks it) and the time before it.
+  of the kernel (the same positions bit for bit: the script checks it) and the time before it
+  (the tracker's lean path, SSDTracker._track_stack_lean, needs the kernel: this is the general path).
 * ``matchTemplate+parabola``: cv2.matchTemplate TM_SQDIFF over the same window,
   then a 1-D parabola through the minimum and its neighbours, per axis.
 * ``pyrLK``: cv2.calcOpticalFlowPyrLK, 16x16 window, 2 pyramid levels (reach
