@@ -38,8 +38,7 @@ from fmpy.fmi2 import (
     fmi2ValueReference,
 )
 
-from microservo.errors import BuildError, FMUError, FMUParameterError
-from microservo.fmus import native
+from microservo.errors import FMUError, FMUParameterError
 from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_path
 from microservo.fmus.interface import MODE_VELOCITY, ParameterInfo, StageSamples, StageState
@@ -48,26 +47,6 @@ from microservo.fmus.mapping import read_lenient, variable_unit
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
 REAL_OUTPUTS = ("x_true", "x_enc", "v", "following_error", "current")
-
-
-_STEP_LOOP: dict = {"fn": None, "error": None}
-_STEP_SOURCE = Path(__file__).resolve().parent / "kernels" / "step_samples.c"
-
-
-def _native_step_loop():
-    """:meth:`StageFMU.step_samples`' loop compiled from ``kernels/step_samples.c`` (built and cached like
-    the FMU, :mod:`microservo.fmus.native`), or None where it cannot be built (the Python loop then)."""
-    if _STEP_LOOP["fn"] is None and _STEP_LOOP["error"] is None:
-        try:
-            fn = native.load_library(_STEP_SOURCE, "the FMU step loop").step_samples
-            p = ctypes.c_void_p
-            fn.restype = ctypes.c_int
-            fn.argtypes = [p, p, p, p, ctypes.c_double, ctypes.c_double, ctypes.c_int, p, ctypes.c_size_t, p,
-                           ctypes.c_size_t, p, p, p, p]
-            _STEP_LOOP["fn"] = fn
-        except (BuildError, OSError, AttributeError) as exc:
-            _STEP_LOOP["error"] = f"{type(exc).__name__}: {exc}"
-    return _STEP_LOOP["fn"]
 
 
 def _extracted_ok(target: Path, stamp: str) -> bool:
@@ -152,8 +131,6 @@ class StageFMU:
     """
 
     name = "StageServo"
-    #: step_samples' loop in one C call where the kernel builds (False: the Python loop, its reference)
-    native_steps = True
     axes = AXES
     commands = ("velocity", "position")
     has_encoders = True
@@ -240,10 +217,6 @@ class StageFMU:
         self._arg_t, self._arg_h = ctypes.c_double(0.0), ctypes.c_double(0.0)
         self._arg_true = fmi2Boolean(1)
         self._arg_n_out, self._arg_n_axes = ctypes.c_size_t(len(out_names)), ctypes.c_size_t(N_AXES)
-        # the same loop in one C call (kernels/step_samples.c), given these functions' addresses
-        self._fn_ptrs = tuple(ctypes.c_void_p(ctypes.cast(fn, ctypes.c_void_p).value)
-                              for fn in (self._c_do_step, self._c_get_real, self._c_get_bool))
-        self._arg_status = ctypes.c_int(0)
 
     def _check_names(self, params: Mapping[str, float]) -> None:
         tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
@@ -372,9 +345,8 @@ class StageFMU:
         if bufs is None:
             real = (fmi2Real * self._n_out * n)()
             sat = (fmi2Boolean * N_AXES * n)()
-            times = (fmi2Real * n)()
             bufs = (real, sat, list(zip(list(real), list(sat))),
-                    np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat), times, np.ctypeslib.as_array(times))
+                    np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat))
             self._samples_cache[n] = bufs
         return bufs
 
@@ -406,36 +378,24 @@ class StageFMU:
         n = int(n)
         comp = self._slave.component
         self._send_inputs(comp, v_cmd, x_target, mode)
-        real, sat_rows, rows, real_np, sat_np, times_buf, times_np = self._sample_buffers(n)
+        _, _, rows, real_np, sat_np = self._sample_buffers(n)
+        do_step, get_real, get_bool = self._raw_do_step, self._raw_get_real, self._raw_get_bool
         c_comp = ctypes.c_void_p(comp)
-        loop = _native_step_loop() if self.native_steps else None
-        if loop is not None:  # the loop below in one call: the same FMU calls, the same times
-            t0 = self._time
-            done = loop(*self._fn_ptrs, c_comp, t0, h, n, self._vr_out, self._arg_n_out, self._vr_sat,
-                        self._arg_n_axes, real, sat_rows, times_buf, ctypes.byref(self._arg_status))
-            if done < n:
-                self._time = float(times_np[done - 1]) if done else t0
-                self._raise("fmi2DoStep", self._arg_status.value)
-            t = float(times_np[n - 1])
-            t_s = times_np.copy()
-        else:
-            do_step, get_real, get_bool = self._raw_do_step, self._raw_get_real, self._raw_get_bool
-            arg_t, arg_h, arg_true = self._arg_t, self._arg_h, self._arg_true
-            vr_out, n_out, vr_sat, n_axes = self._vr_out, self._arg_n_out, self._vr_sat, self._arg_n_axes
-            arg_h.value = h
-            t = self._time
-            times = []
-            for real_row, sat_row in rows:
-                arg_t.value = t
-                status = do_step(c_comp, arg_t, arg_h, arg_true)
-                if status > 1:
-                    self._time = t
-                    self._raise("fmi2DoStep", status)
-                t += h
-                times.append(t)
-                get_real(c_comp, vr_out, n_out, real_row)
-                get_bool(c_comp, vr_sat, n_axes, sat_row)
-            t_s = np.array(times)
+        arg_t, arg_h, arg_true = self._arg_t, self._arg_h, self._arg_true
+        vr_out, n_out, vr_sat, n_axes = self._vr_out, self._arg_n_out, self._vr_sat, self._arg_n_axes
+        arg_h.value = h
+        t = self._time
+        times = []
+        for real_row, sat_row in rows:
+            arg_t.value = t
+            status = do_step(c_comp, arg_t, arg_h, arg_true)
+            if status > 1:
+                self._time = t
+                self._raise("fmi2DoStep", status)
+            t += h
+            times.append(t)
+            get_real(c_comp, vr_out, n_out, real_row)
+            get_bool(c_comp, vr_sat, n_axes, sat_row)
         self._time = t
         self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
         out = real_np.copy()
@@ -444,6 +404,7 @@ class StageFMU:
         sat.flags.writeable = False
         o = out[-1]
         last = StageState(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
+        t_s = np.array(times)
         t_s.flags.writeable = False
         return StageSamples(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat, last)
 

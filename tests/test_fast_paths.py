@@ -120,31 +120,6 @@ def test_step_samples_equal_step_calls():
         assert not got.x_true.flags.writeable
 
 
-def test_step_samples_loop_in_c_is_the_python_loop_bit_for_bit(monkeypatch):
-    from microservo.errors import FMUError
-    from microservo.fmus import stage as stage_module
-
-    assert stage_module._native_step_loop() is not None, stage_module._STEP_LOOP["error"]  # this machine builds it
-    runs = []
-    for native in (True, False):
-        monkeypatch.setattr(StageFMU, "native_steps", native)
-        rng = np.random.default_rng(3)
-        out = []
-        with StageFMU() as st:
-            for k in range(8):
-                kw = {"x_target": [0, 0, 15e-6 * k, 0], "mode": (0, 0, 1, 0)} if k >= 4 else {}
-                got = st.step_samples(1 / 300, int(rng.integers(1, 12)), v_cmd=rng.uniform(-4e-3, 4e-3, 4), **kw)
-                out.append([got.t_s, got.x_true, got.x_enc, got.v, got.following_error, got.current, got.saturated,
-                            got.last.time, got.last.ticks, got.last.x_true, st.time])
-            with pytest.raises(FMUError, match="communicationStepSize"):  # a step the FMU refuses
-                st.step_samples(-1e-3, 3)
-            out.append([st.time])
-        runs.append(out)
-    for a, b in zip(*runs):
-        for x, y in zip(a, b):
-            np.testing.assert_array_equal(x, y)
-
-
 @pytest.mark.parametrize("n", [0, -1, 2.5, True])
 def test_step_samples_bad_n_names_it(n):
     with StageFMU() as s, pytest.raises(FMUParameterError, match="n = "):
@@ -488,8 +463,7 @@ def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
         np.testing.assert_array_equal(project_part_points_at_poses(pts, poses, o), want)
 
 
-@pytest.mark.parametrize("module", ["microservo.cosim.vision.lk_native", "microservo.cosim.microscope.render_native",
-                                    "microservo.fmus.stage"])
+@pytest.mark.parametrize("module", ["microservo.cosim.vision.lk_native", "microservo.cosim.microscope.render_native"])
 def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
     """A kernel's library is cached with its SHA-256 beside it, as the FMU is: a truncated library (which
     crashes a process that loads it with SIGBUS) or a missing checksum is rebuilt. Each load is a new process
@@ -498,10 +472,9 @@ def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
     import subprocess
     import sys
 
-    load_it, source = (("_native_step_loop()", "_STEP_SOURCE") if module.endswith("stage") else ("_load()", "SOURCE"))
     code = (f"import {module} as k; from microservo.fmus import build, native; "
-            f"assert k.{load_it} is not None; "
-            f"p = native.library_path(k.{source}, build.find_compiler()); print(p, build.cache_problem(p))")
+            "assert k._load() is not None, k._state['error']; "
+            "p = native.library_path(k.SOURCE, build.find_compiler()); print(p, build.cache_problem(p))")
     env = {**os.environ, "MICROSERVO_CACHE_DIR": str(tmp_path)}
 
     def load():
