@@ -53,14 +53,14 @@ def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True, r
     with Master(sc) as m:
         m.tracker.lk_first = lk_first
         m.stacked = not reference
-        lk_native.enabled = render_native.enabled = StageFMU.native_steps = not reference
+        lk_native.enabled = render_native.enabled = not reference
         try:
             m.camera.render(np.zeros(4), 0)  # rasterize the scene once, outside the timing
             t0 = time.perf_counter()
             run = m.run()
             wall = time.perf_counter() - t0
         finally:
-            lk_native.enabled = render_native.enabled = StageFMU.native_steps = True
+            lk_native.enabled = render_native.enabled = True
         coarse = m.tracker.coarse_searches / len(run.vision.t_s)
     return (run.vision.t_s[-1] / wall, run.timings_s, (len(run.vision.t_s) / 30) / run.timings_s["loop_s"],
             coarse)
