@@ -46,7 +46,6 @@ def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True, r
     from microservo.cosim.loop.master import Master
     from microservo.cosim.microscope import render_native
     from microservo.cosim.vision import lk_native
-    from microservo.fmus.stage import StageFMU
 
     sc = scenario.load(None, [f"optics.objective={objective}", f"run.render={render}",
                               f"run.stage_samples_per_frame={samples}"])
