@@ -3,7 +3,9 @@ plain paths compute, bit for bit: depth_maps against depth_from_focus_reference 
 implementation), the shared noise draws and texture energy against the per-measure ones, the
 counted median against np.median, and the camera's rectangle-wise blend of blur levels (and its
 resampling kept across a focal stack, its rasters and levels shared across cameras) against
-_blend_levels_reference and fresh cameras."""
+_blend_levels_reference and fresh cameras. The fft measure's separable transform is not bitwise its
+FFT reference (focus_measure_fft_reference): the tests at the end bound it at float32 rounding, and the
+depth maps made from the two."""
 from __future__ import annotations
 
 import dataclasses
@@ -27,7 +29,7 @@ from microservo.cosim.vision.focus import (
     texture_centroid_offset,
     texture_energy,
 )
-from microservo.cosim.vision.reference import depth_from_focus_reference
+from microservo.cosim.vision.reference import depth_from_focus_reference, focus_measure_fft_reference
 
 W = 15
 
@@ -208,3 +210,63 @@ def test_raster_cache_returns_copies_of_the_same_raster():
     r4, _ = scene_mod.file_serration(seed=3).raster(*args)  # another texture seed: another raster
     assert not np.array_equal(r4, r3)
     assert scene_mod.uniform(0.5).cache_key() is None
+
+
+# --------------------------------------------------------------------------- the fft measure's transform
+
+#: The separable real transform (focus._fft_grid_stack) against the FFT of every patch (the reference):
+#: float32 sums in another order. Measured on the fixture and on Figure 6's 100X stacks: at most 9e-6
+#: relative (the reference's own error against a float64 computation is 6-7e-6, the new one's 5-6e-6).
+#: A uniform window that is not 0 (the saturated corner) measures a rounding residue in both, below
+#: ``(1e-6 max grey)^2``; an exactly zero window measures exactly 0 in both.
+FFT_RTOL = 2e-5
+
+
+def fft_atol(frames) -> float:
+    return (1e-6 * float(np.max(frames))) ** 2
+
+
+@pytest.mark.parametrize("stride", [None, 1, 4])
+def test_fft_measure_is_the_reference_to_float32_rounding(stack, stride):
+    frames, _ = stack
+    new = focus_measure(frames, "fft", window_px=W, stride_px=stride)
+    ref = focus_measure_fft_reference(frames, window_px=W, stride_px=stride)
+    assert new.dtype == ref.dtype == np.float32 and new.shape == ref.shape
+    zero = ref == 0
+    assert zero.any() and np.array_equal(new == 0, zero)  # the black patch: exactly 0 in both (ties)
+    np.testing.assert_allclose(new[~zero], ref[~zero], rtol=FFT_RTOL, atol=fft_atol(frames))
+    assert np.max(np.abs(new - ref)[ref > 1e-3] / ref[ref > 1e-3]) <= FFT_RTOL  # the textured windows
+    assert not np.array_equal(new, ref)  # not the bits: the bound above is what holds
+
+
+def test_fft_measure_other_windows_and_bands():
+    rng = np.random.default_rng(8)
+    img = (rng.normal(120, 25, (3, 61, 83))).astype(np.float32)
+    for w, band in ((5, (0.0, 0.5)), (9, (0.05, 0.3)), (31, None), (15, (0.0, 0.5))):
+        new = focus_measure(img, "fft", window_px=w, band_cyc_per_px=band)
+        ref = focus_measure_fft_reference(img, window_px=w, band_cyc_per_px=band)
+        np.testing.assert_allclose(new, ref, rtol=FFT_RTOL, atol=fft_atol(img))
+    flat = np.full((2, 40, 50), 77.0, np.float32)
+    # a uniform window: a rounding residue, as the reference's (0 only where the window is 0)
+    assert focus_measure(flat, "fft", window_px=15).max() <= fft_atol(flat)
+    assert focus_measure_fft_reference(flat, window_px=15).max() <= fft_atol(flat)
+
+
+def test_fft_depth_maps_match_the_reference_measure(stack):
+    """The maps from the new measure and from the reference measure: the same reliable pixels and peak
+    frames, depths within 1e-5 of a step (Figure 6's stacks: 3e-6 of Δ at most)."""
+    frames, z = stack
+    new = focus_measure(frames, "fft", window_px=W)
+    ref = focus_measure_fft_reference(frames, window_px=W)
+    step = float(np.min(np.diff(z)))
+    for kw in ({"border_px": W // 2}, {"border_px": W // 2, "noise": stack_model(frames, "fft", measures=ref,
+                                                                                  window_px=W)["noise"]}):
+        a = depth_maps(new, z, method="fft", **kw)
+        b = depth_maps(ref, z, method="fft", **kw)
+        for it in INTERPOLATIONS:
+            same = a[it].reliable == b[it].reliable
+            assert same.mean() >= 0.999, it
+            assert (a[it].peak_index == b[it].peak_index).mean() >= 0.999, it
+            both = a[it].reliable & b[it].reliable
+            assert both.sum() > 1000
+            assert np.max(np.abs(a[it].depth_m[both] - b[it].depth_m[both])) <= 1e-5 * step, it

@@ -43,6 +43,7 @@ The measures (``I`` grey level, ``<.>`` the mean over the window, units in brack
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -232,15 +233,87 @@ def _fft_patch_energy(patches: np.ndarray, window_px: int, band) -> np.ndarray:
     return (np.einsum("...ij,ij->...", power, wts) / norm).astype(np.float32)
 
 
-def _fft_grid(frame: np.ndarray, window_px: int, stride_px: int, band,
-              chunk_patches: int = 40000) -> np.ndarray:
-    """FFT band energy of every patch on the stride grid of one frame -> (n_rows, n_cols)."""
-    view = np.lib.stride_tricks.sliding_window_view(frame, (window_px, window_px))[::stride_px, ::stride_px]
-    n_rows, n_cols = view.shape[:2]
-    out = np.empty((n_rows, n_cols), np.float32)
-    rows_per_chunk = max(1, chunk_patches // max(1, n_cols))
-    for r0 in range(0, n_rows, rows_per_chunk):
-        out[r0:r0 + rows_per_chunk] = _fft_patch_energy(view[r0:r0 + rows_per_chunk], window_px, band)
+#: Most multiply-adds (m n k) of one matrix product of the ``"fft"`` grid: OpenBLAS runs a product of up to
+#: 2^18 (4 x its 65536 threshold) on one thread, and a threaded one of these skinny shapes stalls when other
+#: processes hold the cores (10-50x slower on a shared machine); one thread also keeps the sums' order fixed.
+_GEMM_MNK = 1 << 18
+
+
+@functools.lru_cache(maxsize=16)
+def _real_dft_basis(window_px: int, band: tuple[float, float]):
+    """The ``"fft"`` measure as a separable real transform (:func:`_fft_grid_stack`), float32, read-only.
+
+    ``T`` (w, w): the rows ``h_n cos(2 pi k n / w)`` for k = 0..(w-1)/2 and ``h_n sin(2 pi k n / w)`` for
+    k = 1..(w-1)/2 (``h`` the 1-D Hann window), so that ``Y = T P T^T`` holds the real and imaginary parts
+    of the Hann-windowed patch's DFT on one quadrant of bins. The band energy of the full spectrum is
+    ``sum_ab wt_ab (Y - m U)_ab^2``: a bin (k_y, k_x) and its mirror images contribute
+    ``c(k_y) c(k_x) (cc^2 + cs^2 + sc^2 + ss^2)`` with c(0) = 1, c(k > 0) = 2 (the conjugate pairs of the
+    full spectrum), ``wt`` the band indicator times that multiplicity over the module docstring's
+    normalisation; ``Y_00 U`` removes the weighted mean (``Y_00 = sum h P`` is the mean times ``(sum h)^2``,
+    ``U = (T 1)(T 1)^T / (sum h)^2`` the window's transform over its sum, ``U_00 = 1``).
+    Returns ``T``, ``T^T`` and ``wt``, ``U`` flattened in the order (column, row) = (b, a)."""
+    w = window_px
+    n = np.arange(w)
+    h = np.sin(np.pi * (n + 1) / (w + 1)) ** 2
+    half = (w - 1) // 2
+    ks = np.r_[np.arange(half + 1), np.arange(1, half + 1)]
+    ang = 2.0 * np.pi * ks[:, None] * n[None, :] / w
+    t = np.r_[np.cos(ang[:half + 1]), np.sin(ang[half + 1:])] * h[None, :]
+    f = np.hypot(ks[:, None] / w, ks[None, :] / w)
+    inband = (f >= band[0] - 1e-12) & (f <= band[1] + 1e-12)  # as _rfft_band_weights
+    mult = np.where(ks == 0, 1.0, 2.0)
+    norm = w * w * float((np.outer(h, h) ** 2).sum())
+    wt = inband * mult[:, None] * mult[None, :] / norm
+    u = t.sum(axis=1)
+    u_mat = np.outer(u, u) / h.sum() ** 2
+    out = (t.astype(np.float32), np.ascontiguousarray(t.T, dtype=np.float32),
+           np.ascontiguousarray(wt.T, dtype=np.float32).ravel(), np.ascontiguousarray(u_mat.T, dtype=np.float32).ravel())
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
+def _fft_grid_stack(arr: np.ndarray, window_px: int, stride_px: int, band) -> np.ndarray:
+    """FFT band energy of every patch on the stride grid of every frame of a float32 stack (K, H, W)
+    -> (K, n_rows, n_cols) float32: the module docstring's ``F``, computed as the separable real
+    transform of :func:`_real_dft_basis` with float32 matrix products (no FFT).
+
+    Per frame: each row's ``w``-pixel segments at the patch columns are transformed by ``T`` (one
+    product for all of them), then each patch row's ``w`` transformed rows by ``T`` again, which gives
+    the 15 x 15 real coefficients of every patch; the weighted mean removed, squared and summed with
+    the band weights. The same numbers as the FFT of each patch (:func:`_fft_patch_energy`, kept as
+    the reference in :mod:`microservo.cosim.vision.reference`) up to float32 rounding in another order
+    (relative 1e-5; tests/test_dfd_fast.py bounds it): an exactly zero window gives exactly 0. Every
+    product stays within :data:`_GEMM_MNK`."""
+    w, s = window_px, stride_px
+    t, t_t, wt, u_mat = _real_dft_basis(w, (float(band[0]), float(band[1])))
+    k, h_img, w_img = arr.shape
+    n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
+    n_groups = -(-n_cols * w ** 3 // _GEMM_MNK)  # patch columns in groups whose second product fits
+    per_group = -(-n_cols // n_groups)
+    seg_rows = max(1, _GEMM_MNK // (n_cols * w * w))  # image rows per first product
+    chunk = max(1, _GEMM_MNK // (n_groups * per_group * w * w))  # patch rows per second product
+    out = np.empty((k, n_rows, n_cols), np.float32)
+    z1 = np.zeros((h_img, n_groups * per_group * w), np.float32)  # rows' coefficients, groups padded by 0
+    z1_cols = z1.reshape(h_img, n_groups * per_group, w)
+    it = z1.itemsize
+    # (patch row, group, (patch column, b), image row within the patch): each group a (jb w, w) matrix
+    windows = np.lib.stride_tricks.as_strided(
+        z1, shape=(n_rows, n_groups, per_group * w, w),
+        strides=(s * z1.strides[0], per_group * w * it, it, z1.strides[0]), writeable=False)
+    ybuf = np.empty((chunk, n_groups, per_group * w, w), np.float32)
+    for i in range(k):
+        seg = np.ascontiguousarray(
+            np.lib.stride_tricks.sliding_window_view(arr[i], w, axis=1)[:, :(n_cols - 1) * s + 1:s])
+        for r0 in range(0, h_img, seg_rows):
+            blk = seg[r0:r0 + seg_rows]
+            z1_cols[r0:r0 + seg_rows, :n_cols] = (blk.reshape(-1, w) @ t_t).reshape(blk.shape)
+        for i0 in range(0, n_rows, chunk):
+            c = min(chunk, n_rows - i0)
+            y = np.matmul(windows[i0:i0 + c], t_t, out=ybuf[:c]).reshape(-1, w * w)  # (patch, (b, a))
+            y -= y[:, :1] * u_mat[None, :]  # the weighted mean: Y_00 U (the product is taken first)
+            y *= y
+            out[i, i0:i0 + c] = (y @ wt).reshape(c, n_groups * per_group)[:, :n_cols]
     return out
 
 
@@ -330,12 +403,11 @@ def focus_measure_patches(stack, method: str = "fft", *, window_px: int = 15, st
     n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
     out = np.empty((arr.shape[0], n_rows, n_cols), np.float32)
     c = (w - 1) // 2
-    for k, frame in enumerate(arr):
-        if method == "fft":
-            out[k] = _fft_grid(frame, w, s, fft_band(w, optics, band_cyc_per_px))
-        else:
-            full = _local_measure(frame, method, w, sml_threshold)
-            out[k] = full[c:c + (n_rows - 1) * s + 1:s, c:c + (n_cols - 1) * s + 1:s]
+    if method == "fft":
+        out[:] = _fft_grid_stack(arr, w, s, fft_band(w, optics, band_cyc_per_px))
+    for k, frame in enumerate(arr if method != "fft" else ()):
+        full = _local_measure(frame, method, w, sml_threshold)
+        out[k] = full[c:c + (n_rows - 1) * s + 1:s, c:c + (n_cols - 1) * s + 1:s]
     return PatchMeasures(out, _grid_centres(n_rows, w, s), _grid_centres(n_cols, w, s), w, s)
 
 
@@ -376,16 +448,29 @@ def focus_measure(stack, method: str = "fft", *, window_px: int = 15, stride_px:
         for i, frame in enumerate(arr):
             out[i] = _local_measure(frame, method, w, sml_threshold)
     else:
-        s = max(1, w // 2) if stride_px is None else int(stride_px)
-        # mirror a few rows/columns at the bottom/right (BORDER_REFLECT_101, as the box
-        # filters do) so that the last patch centre reaches the last full-window pixel
-        pad_r, pad_c = (-(h_img - w)) % s if s > 0 else 0, (-(w_img - w)) % s if s > 0 else 0
-        if (pad_r or pad_c) and pad_r < h_img and pad_c < w_img:
-            arr = np.pad(arr, ((0, 0), (0, pad_r), (0, pad_c)), mode="reflect")
-        pm = focus_measure_patches(arr, "fft", window_px=w, stride_px=s, optics=optics,
-                                   band_cyc_per_px=band_cyc_per_px)
-        out = upsample_patch_grid(pm, (h_img, w_img))
+        out = _fft_measure(arr, w, stride_px, optics, band_cyc_per_px, _fft_grid_stack)
     return out[0] if single else out
+
+
+def _fft_measure(arr: np.ndarray, w: int, stride_px, optics, band_cyc_per_px, grid) -> np.ndarray:
+    """:func:`focus_measure`'s ``"fft"`` per pixel of a float32 stack (K, H, W), its patch grid from
+    ``grid(stack, w, s, band)`` (:func:`_fft_grid_stack`; the reference passes the FFT's)."""
+    h_img, w_img = arr.shape[1:]
+    s = max(1, w // 2) if stride_px is None else int(stride_px)
+    if s < 1:
+        raise InputError(f"stride_px={stride_px!r}: must be a positive integer")
+    # mirror a few rows/columns at the bottom/right (BORDER_REFLECT_101, as the box
+    # filters do) so that the last patch centre reaches the last full-window pixel
+    pad_r, pad_c = (-(h_img - w)) % s, (-(w_img - w)) % s
+    if (pad_r or pad_c) and pad_r < h_img and pad_c < w_img:  # np.pad's "reflect", a frame at a time (faster)
+        padded = np.empty((arr.shape[0], h_img + pad_r, w_img + pad_c), np.float32)
+        for frame, dst in zip(arr, padded):
+            cv2.copyMakeBorder(frame, 0, pad_r, 0, pad_c, cv2.BORDER_REFLECT_101, dst=dst)
+        arr = padded
+    n_rows, n_cols = (arr.shape[1] - w) // s + 1, (arr.shape[2] - w) // s + 1
+    values = grid(arr, w, s, fft_band(w, optics, band_cyc_per_px))
+    pm = PatchMeasures(values, _grid_centres(n_rows, w, s), _grid_centres(n_cols, w, s), w, s)
+    return upsample_patch_grid(pm, (h_img, w_img))
 
 
 def upsample_patch_grid(pm: PatchMeasures, shape_hw) -> np.ndarray:

@@ -5,6 +5,11 @@ issue 14 ("Speed"): reductions along the K axis of the (K, H, W) measures (``np.
 ``np.partition``, ``np.minimum.accumulate``) and everything redone per interpolation. The fast path
 (:func:`microservo.cosim.vision.depth.depth_maps`) gives the same maps bit for bit; tests check it on
 seeded stacks and ``bench/bench_dfd.py`` times both.
+
+:func:`focus_measure_fft_reference` is the ``"fft"`` focus measure as it was before issue 14's separable
+transform (:func:`microservo.cosim.vision.focus._fft_grid_stack`): ``scipy.fft.rfft2`` of every
+Hann-windowed patch, the mean removed in the frequency domain. The two agree to float32 rounding, not to
+the bit (the sums run in another order); tests/test_dfd_fast.py bounds the difference on seeded stacks.
 """
 from __future__ import annotations
 
@@ -25,7 +30,13 @@ from microservo.cosim.vision.depth import (
     _vertex_gradient,
     check_z_positions,
 )
-from microservo.cosim.vision.focus import FocusNoise
+from microservo.cosim.vision.focus import (
+    FocusNoise,
+    _check_window,
+    _fft_measure,
+    _fft_patch_energy,
+    as_stack,
+)
 from microservo.errors import InputError
 
 
@@ -226,3 +237,28 @@ def depth_from_focus_reference(measures, z_m, interpolation: str = "gaussian", *
                     min_contrast=float(min_contrast) if use_contrast else float("nan"), fallback_count=fallback,
                     confidence=confidence, sigma_all_m=sigma_all, depth_all_m=depth_all,
                     min_confidence=float(min_confidence) if noise is not None else float("nan"), noise=noise)
+
+
+def fft_grid_reference(arr: np.ndarray, window_px: int, stride_px: int, band, chunk_patches: int = 40000) -> np.ndarray:
+    """The ``"fft"`` band energy of every patch on the stride grid of each frame of a float32 stack (K, H, W)
+    -> (K, n_rows, n_cols): ``scipy.fft.rfft2`` of the patches of a frame at a time (in chunks of about
+    ``chunk_patches``), as before issue 14."""
+    w, s = window_px, stride_px
+    k, h_img, w_img = arr.shape
+    n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
+    out = np.empty((k, n_rows, n_cols), np.float32)
+    rows_per_chunk = max(1, chunk_patches // max(1, n_cols))
+    for i, frame in enumerate(arr):
+        view = np.lib.stride_tricks.sliding_window_view(frame, (w, w))[::s, ::s]
+        for r0 in range(0, n_rows, rows_per_chunk):
+            out[i, r0:r0 + rows_per_chunk] = _fft_patch_energy(view[r0:r0 + rows_per_chunk], w, band)
+    return out
+
+
+def focus_measure_fft_reference(stack, *, window_px: int = 15, stride_px: int | None = None, optics=None,
+                                band_cyc_per_px=None) -> np.ndarray:
+    """:func:`microservo.cosim.vision.focus.focus_measure` ``(stack, "fft", ...)`` with the patch grid of
+    :func:`fft_grid_reference` (the same padding and interpolation to every pixel), (K, H, W) float32."""
+    arr = as_stack(stack)
+    w = _check_window(window_px, arr.shape[1:])
+    return _fft_measure(arr, w, stride_px, optics, band_cyc_per_px, fft_grid_reference)
