@@ -1,6 +1,6 @@
 """Benchmark of depth from focus on the file serration at 100X (the paper's Figure 6).
 
-Run:  .venv/bin/python bench/bench_dfd.py [--repeats 3] [--seed 1] [--timing-runs 5]
+Run:  .venv/bin/python bench/bench_dfd.py [--repeats 3] [--seed 1] [--timing-runs 5] [--figure6 5]
 
 A 30-frame 640x480 focal stack of the serration scene (ridge 220 µm tall), acquired
 through the stage FMU's Z position moves in steps of the depth of field Δ (8.6 µm),
@@ -10,8 +10,12 @@ Figures, each printed as a table:
   * time per focus measure over the whole stack and per interpolation (medians of
     ``--timing-runs``), beside a plain cv2.GaussianBlur (σ = 2 px) over the same stack
     as the baseline, and the whole depth map (fft + gaussian) against the 0.2 s goal (issue 14);
-  * the depth maps and stack models against the previous implementation, kept as a reference
-    (cosim/vision/reference.py), timed in the same process;
+  * the depth maps, stack models and the fft measure against the previous implementation, kept as a
+    reference (cosim/vision/reference.py), timed in the same process (the fft measure's separable
+    transform against its FFT: not the bits, float32 rounding; the largest relative difference printed);
+  * with ``--figure6 R``: the paper's Figure 6 experiment (``dfd_experiment(out, R)``, in-process) with
+    the fft measure and with its FFT reference, alternately, CPU and wall time, and how far the table
+    moves (largest difference per column);
   * accuracy per measure x interpolation: coverage, RMS depth error against the scene's
     ground truth over reliable pixels (µm and units of Δ; goal <= 0.1 Δ with Gaussian
     interpolation), bias, and repeatability: per-pixel standard deviation over
@@ -36,12 +40,16 @@ import argparse
 import os
 import statistics
 import sys
+import tempfile
 import time
+from pathlib import Path
+from unittest import mock
 
 import cv2
 import numpy as np
 
 from microservo.controllers.projection import part_from_pixels
+from microservo.cosim.experiments import figure6
 from microservo.cosim.loop.focal_stack import acquire_focal_stack, default_z_positions
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
@@ -56,7 +64,7 @@ from microservo.cosim.vision.depth import (
     stack_shared,
 )
 from microservo.cosim.vision.focus import METHODS, focus_measure
-from microservo.cosim.vision.reference import depth_from_focus_reference
+from microservo.cosim.vision.reference import depth_from_focus_reference, focus_measure_fft_reference
 from microservo.fmus.stage import StageFMU
 
 WINDOW_PX = 15
@@ -97,7 +105,11 @@ def main(argv=None) -> int:
     ap.add_argument("--natural", default="tuned,held-out",
                     help="natural-texture parts to measure ('' = none; default tuned,held-out)")
     ap.add_argument("--skip-serration", action="store_true", help="only the natural textures")
+    ap.add_argument("--figure6", type=int, default=0, metavar="R",
+                    help="also time Figure 6 (R stacks) with the fft measure and with its FFT reference")
     args = ap.parse_args(argv)
+    if args.figure6:
+        figure6_against_reference(args.figure6)
     if args.skip_serration:
         return natural(args.natural)
 
@@ -158,6 +170,9 @@ def main(argv=None) -> int:
     kw = dict(method="fft", border_px=WINDOW_PX // 2)
     rows = []
     for label, new, old in (
+            ("fft focus measure (separable transform / FFT per patch)",
+             lambda: focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics),
+             lambda: focus_measure_fft_reference(fs0.frames, window_px=WINDOW_PX, optics=optics)),
             ("depth_from_focus gaussian, contrast mask",
              lambda: depth_from_focus(f, fs0.z_encoder_m, "gaussian", **kw),
              lambda: depth_from_focus_reference(f, fs0.z_encoder_m, "gaussian", **kw)),
@@ -177,8 +192,11 @@ def main(argv=None) -> int:
                       for m in METHODS])):
         t_new, t_old = median_time(new, runs), median_time(old, runs)
         rows.append([label, t_new * 1e3, t_old * 1e3, t_old / t_new])
+    ref_f = focus_measure_fft_reference(fs0.frames, window_px=WINDOW_PX, optics=optics)
+    rel = float(np.max(np.abs(f - ref_f) / np.maximum(ref_f, 1e-30)))
     print("Against the previous implementation in the same process (cosim/vision/reference.py; the same maps "
-          "bit for bit), medians")
+          f"bit for bit; the fft measure within {rel:.2g} relative of its FFT reference), medians; load average "
+          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(format_table(["step", "now (ms)", "previous (ms)", "speed-up"], rows))
     print()
 
@@ -209,6 +227,45 @@ def main(argv=None) -> int:
                         "repeat. (µm)", "repeat. (Δ)"], rows))
     print()
     return natural(args.natural)
+
+
+def figure6_against_reference(repeats: int, rounds: int = 2) -> None:
+    """Figure 6 in this process with the fft measure and with its FFT reference (alternating, ``rounds``
+    each after a warm-up of one stack), CPU and wall medians, and the table's largest moves."""
+    def reference_measure(stack, method, **kw):
+        if method == "fft":
+            return focus_measure_fft_reference(stack, **{k: v for k, v in kw.items() if k != "sml_threshold"})
+        return focus_measure(stack, method, **kw)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        figure6.stack_result(1, None, ("fft",), ("gaussian",))  # warm-up: imports, the scene's raster
+        times, tables = {"now": [], "reference": []}, {}
+        for _ in range(rounds):
+            for label in ("now", "reference"):
+                patch = mock.patch.object(figure6, "focus_measure", reference_measure) if label == "reference" \
+                    else mock.patch.object(figure6, "focus_measure", focus_measure)
+                with patch:
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    r = figure6.dfd_experiment(Path(tmp) / label, repeats)
+                    times[label].append((time.process_time() - c0, time.perf_counter() - t0))
+                tables[label] = r["table"]
+    rows = []
+    for label in ("now", "reference"):
+        cpu = statistics.median(t[0] for t in times[label])
+        wall = statistics.median(t[1] for t in times[label])
+        rows.append([f"dfd_experiment(out, {repeats}), fft measure: {label}", cpu, wall])
+    print(f"Figure 6 alone, in-process, medians of {rounds}; load average "
+          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(format_table(["run", "CPU (s)", "wall (s)"], rows))
+    keys = [k for k, v in tables["now"][0].items() if isinstance(v, float)]
+    moves = []
+    for k in keys:
+        d = [abs(a[k] - b[k]) for a, b in zip(tables["now"], tables["reference"])]
+        rel = [abs(a[k] - b[k]) / abs(b[k]) if b[k] else 0.0 for a, b in zip(tables["now"], tables["reference"])]
+        moves.append([k, max(d), max(rel)])
+    print("How far the table moves (every measure x interpolation; fft rows only can move)")
+    print(format_table(["column", "largest |difference|", "largest relative"], moves))
+    print()
 
 
 def natural(parts: str) -> int:
