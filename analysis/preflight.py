@@ -17,20 +17,16 @@ sources, so that a changed design, a changed file or another version of the code
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
 from pathlib import Path
 
 from microservo.cosim.batch.ids import PATH_KEYS, canonical
+from microservo.cosim.code_version import code_hash
 from microservo.cosim.output.files import atomic_write_text
 from microservo.cosim.scenario import Scenario
 
-#: The package folders and file suffixes whose content is part of the key.
-SOURCE_PACKAGES = ("fmus", "controllers", "cosim", "analysis")
-SOURCE_SUFFIXES = (".py", ".c", ".h", ".xml")
-_PACKAGE = Path(__file__).resolve().parent.parent
 _memory: dict[str, list[str]] = {}
 
 
@@ -38,18 +34,6 @@ def cache_dir() -> Path:
     """``$MICROSERVO_CACHE_DIR/preflight`` or ``~/.cache/microservo/preflight``."""
     env = os.environ.get("MICROSERVO_CACHE_DIR")
     return (Path(env).expanduser() if env else Path.home() / ".cache" / "microservo") / "preflight"
-
-
-@functools.cache
-def code_hash() -> str:
-    """SHA-256 of microservo's sources (the package's .py, and the FMU's C sources and model description)."""
-    h = hashlib.sha256()
-    files = list(_PACKAGE.glob("*.py"))
-    for sub in SOURCE_PACKAGES:
-        files += [p for p in (_PACKAGE / sub).rglob("*") if p.suffix in SOURCE_SUFFIXES and p.is_file()]
-    for p in sorted(files):
-        h.update(str(p.relative_to(_PACKAGE)).encode() + b"\0" + p.read_bytes() + b"\0")
-    return h.hexdigest()
 
 
 def design_key(scenario: Scenario) -> str:

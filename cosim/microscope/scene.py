@@ -14,7 +14,8 @@ depend on the window asked for, so a camera may re-rasterize a moved window and
 the texture stays put. Scenes anti-alias themselves for the sampling asked for:
 edges are ramps one sample wide and texture finer than 1.5 samples is left out
 (a pixel averages it away). A scene with a :meth:`Scene.cache_key` (the procedural ones) keeps
-its last rasters: the cameras of repeated runs (seeds) do not rasterize a window again.
+its last rasters: the cameras of repeated runs (seeds) do not rasterize a window again, in this
+process nor, through the disk cache of :mod:`microservo.cosim.microscope.raster_cache`, in the next.
 
 Procedural scenes shipped in code (no data files): :func:`electrostatic_column`
 (rings and holes at several scales, for tracking at 20X..500X) and
@@ -32,6 +33,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from microservo.cosim.microscope import raster_cache
 from microservo.cosim.output.images import read_image, to_unit_float
 from microservo.errors import InputError
 
@@ -91,17 +93,25 @@ class Scene:
         """
         dx, dy, x0, y0, ny, nx = _check_raster_args(pixel_m, origin_m, shape)
         key = self.cache_key()
+        got = disk_key = None
         if key is not None:
             key = (type(self), key, dx, dy, x0, y0, ny, nx)
             got = _RASTERS.get(key)
             if got is not None:
                 _RASTERS.move_to_end(key)
                 return got[0].copy(), None if got[1] is None else got[1].copy()
-        refl, height = self._raster((dx, dy), (x0, y0), (ny, nx))
-        refl = np.clip(np.asarray(refl, dtype=np.float32), 0.0, 1.0)
-        if height is not None:
-            height = np.ascontiguousarray(np.broadcast_to(np.asarray(height, dtype=np.float32), (ny, nx)))
-        refl = np.ascontiguousarray(np.broadcast_to(refl, (ny, nx)))
+            disk_key = raster_cache.raster_key(type(self), key[1], (dx, dy), (x0, y0), (ny, nx))
+            got = raster_cache.load(disk_key, (ny, nx))
+        if got is not None:
+            refl, height = got
+        else:
+            refl, height = self._raster((dx, dy), (x0, y0), (ny, nx))
+            refl = np.clip(np.asarray(refl, dtype=np.float32), 0.0, 1.0)
+            if height is not None:
+                height = np.ascontiguousarray(np.broadcast_to(np.asarray(height, dtype=np.float32), (ny, nx)))
+            refl = np.ascontiguousarray(np.broadcast_to(refl, (ny, nx)))
+            if disk_key is not None:
+                raster_cache.store(disk_key, refl, height)
         if key is not None:
             _RASTERS[key] = (refl.copy(), None if height is None else height.copy())
             while len(_RASTERS) > _MAX_CACHED_RASTERS:
