@@ -159,7 +159,6 @@ class MultiscaleTexture:
             raise InputError(f"cell_min_m = {cell_min_m!r} is not allowed; it must be > 0 metres")
         if int(n_octaves) < 1:
             raise InputError(f"n_octaves = {n_octaves!r} is not allowed; it must be an integer >= 1")
-        rng = np.random.default_rng(seed)
         self.seed = seed
         self.cells_m = cell_min_m * 2.0 ** np.arange(int(n_octaves))
         w = np.ones(int(n_octaves)) if weights is None else np.asarray(weights, dtype=float)
@@ -168,6 +167,11 @@ class MultiscaleTexture:
         self.weights = w
         self.tile = int(tile)
         self.min_cell_samples = float(min_cell_samples)
+        self._lattices = None  # drawn on first use (:meth:`_draw`): a raster read from disk needs none
+
+    def _draw(self) -> None:
+        """The octaves' lattices, angles and offsets, drawn from ``default_rng(seed)`` in that order."""
+        rng = np.random.default_rng(self.seed)
         self._lattices = [rng.standard_normal((self.tile, self.tile)).astype(np.float32) for _ in self.cells_m]
         self._angles = rng.uniform(0.0, np.pi, len(self.cells_m))
         self._offsets = rng.uniform(0.0, self.tile, (len(self.cells_m), 2))
@@ -208,6 +212,8 @@ class MultiscaleTexture:
         return out
 
     def _accumulate(self, out, octaves, dx, dy, x0, y0) -> None:
+        if self._lattices is None:
+            self._draw()
         ny, nx = out.shape
         corners = np.array([[0, 0], [nx - 1, 0], [0, ny - 1], [nx - 1, ny - 1]], float)  # (j, i)
         for k in octaves:
