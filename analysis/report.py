@@ -32,6 +32,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+from concurrent.futures import Executor, ThreadPoolExecutor
 from pathlib import Path
 
 import control
@@ -79,8 +80,8 @@ def embed_png(path: Path, alt: str) -> str:
     return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(alt)}</figcaption></figure>'
 
 
-def table1_section(out: Path, repeats: int, progress: bool) -> tuple[dict, str]:
-    servo = servo_experiment(OBJECTIVES, repeats, out=out, progress=progress)
+def table1_section(out: Path, repeats: int, progress: bool, executor: Executor | None = None) -> tuple[dict, str]:
+    servo = servo_experiment(OBJECTIVES, repeats, out=out, progress=progress, executor=executor)
     records = servo.records
     fig = plot_figure5(servo.curves, out / "figure5_step_responses.png", PAPER_SETTLING_TIME_S)
     rows = []
@@ -335,16 +336,23 @@ def thermal_section(out: Path, quick: bool) -> tuple[dict, str]:
             "encoder_only_series": th["encoder_only_series"], "figure": png.name}, body
 
 
-def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False) -> tuple[dict, str]:
-    """Figure 6 (depth from defocus, :func:`microservo.cosim.experiments.figure6.dfd_experiment`); skipped with
-    ``quick``."""
+def dfd_repeats(repeats: int) -> int:
+    """Figure 6's seeded stacks for a report of ``repeats`` seeds: at least two (a repeatability needs two)."""
+    return max(2, repeats)
+
+
+def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False,
+                result: dict | None = None) -> tuple[dict, str]:
+    """Figure 6 (depth from defocus, :func:`microservo.cosim.experiments.figure6.dfd_experiment` into
+    ``out``/dfd, or its ``result`` computed there beforehand); skipped with ``quick``."""
     if quick:
         return ({"included": False, "skipped_quick": True},
                 "<p class='hook'><b>Not included:</b> skipped in --quick (it acquires several seeded 30-frame "
                 "focal stacks); run the report without --quick for the paper's Figure 6 (focal stack at 100X in "
                 "steps of Δ = 8.6 µm, depth map of a file serration, repeatability ≈ 8 µm).</p>")
     dfd_dir = out / "dfd"
-    result = dfd_experiment(dfd_dir, max(2, repeats), progress=progress)  # a repeatability needs two seeds
+    if result is None:
+        result = dfd_experiment(dfd_dir, dfd_repeats(repeats), progress=progress)
     pngs = sorted(dfd_dir.rglob("*.png"))
     scalars = [[k, v] for k, v in result.items() if isinstance(v, (int, float, str, bool)) or v is None]
     body = (f"<p>Depth from defocus; the paper reports a repeatability of about {PAPER_DFD_REPEATABILITY_UM:g} µm.</p>"
@@ -387,10 +395,14 @@ figcaption{font-size:0.85em;color:#555}.hook{background:#fff6d5;border:1px solid
 code{background:#f3f3f3;padding:0 3px}"""
 
 
-def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False, sweep_dir=None) -> dict:
+def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool = False, sweep_dir=None,
+                 executor: Executor | None = None) -> dict:
     """Run everything, write ``out_dir``/report.html, report.json and the PNGs; return the JSON dict.
 
-    ``sweep_dir``: also a section on the sweep whose results are there (``microservo report --sweep DIR``)."""
+    ``sweep_dir``: also a section on the sweep whose results are there (``microservo report --sweep DIR``).
+    ``executor`` (a ``concurrent.futures.Executor``, e.g. :func:`microservo.cosim.batch.executor.open_pool`'s):
+    Table 1's runs and Figure 6's stacks go to it, the stacks first (the longest tasks; queued from a thread
+    while the other sections compute here); the report does not depend on where they ran."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise InputError(f"--repeats {repeats!r}: must be a whole number >= 1")
     out = Path(out_dir)
@@ -402,8 +414,11 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
     stages = progress_bar(len(names), "report", "stage", enabled=progress, leave=True)
     inner = False  # the stage bar is the report's progress; runs inside stay quiet
     sections, data = [], {}
+    side = ThreadPoolExecutor(1) if executor is not None and not quick else None
+    dfd_future = (side.submit(dfd_experiment, out / "dfd", dfd_repeats(repeats), executor=executor)
+                  if side is not None else None)
     try:
-        d, body = table1_section(out, repeats, inner)
+        d, body = table1_section(out, repeats, inner, executor)
         data["table1"] = d
         sections.append(("table1", names[0], body))
         stages.update(1)
@@ -432,7 +447,7 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
         data["thermal"] = d
         sections.append(("thermal", "Thermal growth: encoder-only vs visual servo", body))
         stages.update(1)
-        d, body = dfd_section(out, inner, repeats, quick)
+        d, body = dfd_section(out, inner, repeats, quick, None if dfd_future is None else dfd_future.result())
         data["depth_from_defocus"] = d
         sections.append(("dfd", "Depth from defocus (Figure 6)", body))
         stages.update(1)
@@ -442,6 +457,8 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
             sections.append(("sweep", "Sweep: per-point statistics and acceptance", body))
     finally:
         stages.close()
+        if side is not None:
+            side.shutdown(wait=True, cancel_futures=True)
     meta = {"tool": "microservo report", "version": __version__, "quick": quick, "repeats": repeats,
             "seeds": list(range(1, repeats + 1)), "compare_seed": 1, "T_s": 1 / 30}
     report = {**meta, **data}

@@ -112,3 +112,37 @@ def test_json_holds_the_robustness_numbers(quick):
     mc = rob["jitter"]["monte_carlo"]["100X"]
     assert mc["settled_fraction"] == 1.0 and len(rob["jitter"]["cosim_settling_s"]["100X"]) == 2
     assert rob["design_search"] == {"included": False, "skipped_quick": True}
+
+
+def test_report_numbers_do_not_depend_on_the_workers(tmp_path, monkeypatch):
+    """Table 1's runs on a pool of two processes give report.json byte for byte as one process does, and
+    Figure 6 is handed the same pool (its stacks' numbers on a pool: test_paper). The other sections, which
+    run in the report's own process either way, are stubbed out, and so is Figure 6 (about 10 s a stack)."""
+    from microservo.cosim.batch.executor import open_pool
+
+    for name in ("design_section", "stage_fit_section", "latency_section", "robustness_section", "thermal_section"):
+        monkeypatch.setattr(rp, name, lambda out, *a, _n=name, **k: ({"stub": _n}, f"<p>{_n}</p>"))
+    monkeypatch.setattr(rp, "compare_section", lambda out, *a, **k: ({"stub": "compare"}, "<p>compare</p>", []))
+    handed = []
+
+    def fake_dfd(out_dir, repeats, progress=False, executor=None):
+        handed.append((repeats, executor))
+        return {"repeatability_um": 0.25, "repeats": repeats}
+
+    monkeypatch.setattr(rp, "dfd_experiment", fake_dfd)
+    one = rp.build_report(tmp_path / "one", repeats=1)
+    with open_pool(workers=2) as pool:
+        two = rp.build_report(tmp_path / "two", repeats=1, executor=pool.executor)
+    assert handed == [(2, None), (2, pool.executor)]
+    assert (tmp_path / "one" / "report.json").read_bytes() == (tmp_path / "two" / "report.json").read_bytes()
+    assert two["depth_from_defocus"]["result"] == {"repeatability_um": 0.25, "repeats": 2}
+    assert [r["objective"] for r in two["table1"]["records"]] == ["20X", "100X", "200X", "500X"]
+    assert one["table1"]["records"][0]["settling_time_s"] > 0
+    for rel in ("runs/500X/seed1/summary.json", "runs/20X/seed1/vision.csv"):
+        assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "two" / rel).read_bytes()
+
+
+@pytest.mark.parametrize("argv, named", [(["--workers", "0"], "--workers 0"), (["--repeats", "0"], "--repeats 0")])
+def test_report_refuses_bad_workers_before_anything_runs(tmp_path, capsys, argv, named):
+    assert main(["report", "--out", str(tmp_path / "r"), *argv]) == 2
+    assert named in capsys.readouterr().err and not (tmp_path / "r").exists()

@@ -1,15 +1,19 @@
-"""``microservo report --out DIR [--repeats N] [--quick] [--sweep SWEEP_DIR]``: the control-design report.
+"""``microservo report --out DIR [--repeats N] [--quick] [--sweep SWEEP_DIR] [--workers N]``: the control-design report.
 
 Writes DIR/report.html (self-contained: figures embedded as base64 PNG, no external
 reference, opens offline), DIR/report.json (every number of the report), the PNG
 figures and the paper runs' own files under DIR/runs/. A progress bar goes to stderr.
+Table 1's runs and Figure 6's stacks share ``--workers`` local processes, as in ``paper``
+(default: the machine's cores; 1 runs everything in this process); report.json does not depend on it.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from microservo.analysis.cli import options
+from microservo.errors import InputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,20 +29,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep", default=None, metavar="DIR",
                    help="add a section on the sweep in DIR (the --out of `microservo sweep`): its per-point table, "
                         "verdicts and heat map")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes for Table 1's runs and Figure 6 (default: the machine's cores; 1: none)")
     p.set_defaults(func=handle)
 
 
 def handle(args) -> int:
     from microservo.analysis.report import build_report
+    from microservo.cosim.batch.executor import check_scheduler, default_workers, open_pool
 
     if args.sweep is not None:
         from microservo.cosim.batch.summary import summarize
 
         summarize(args.sweep)  # a folder without sweep results fails here, before the report's runs
+    if args.repeats < 1:  # before the pool starts (build_report checks it too)
+        raise InputError(f"--repeats {args.repeats!r}: must be a whole number >= 1")
+    check_scheduler(None, args.workers)
     options.check_out(args)
-    with options.output(args, "microservo report") as out:
+    workers = args.workers or default_workers()
+    with options.output(args, "microservo report") as out, contextlib.ExitStack() as stack:
+        executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
         report = build_report(out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty(),
-                              sweep_dir=args.sweep)
+                              sweep_dir=args.sweep, executor=executor)
     rows = report["table1"]["records"]
     print("objective  settle s (paper 0.1)  overshoot %  repeatability µm (paper)")
     for r in rows:
