@@ -8,15 +8,18 @@ script, one after the other:
 
 * ``microservo --version`` and ``microservo run --help`` (goal <= 0.3 s), beside a bare
   ``python -c pass`` of the same interpreter;
-* ``microservo run --out D`` of the default scenario (goal <= 1.5 s), with the preflight
-  answered from its cache (a repeated run, what a user meets from the second run on) and cold
-  (the cache entry removed first: python-control imported and the margins computed), beside
+* ``microservo run --out D`` of the default scenario (goal <= 1.5 s), with the preflight and the
+  scene's raster answered from their disk caches (a repeated run, what a user meets from the second
+  run on); with the raster cache emptied first (the scene rasterized, as every process did before
+  the raster cache: the previous implementation); with the preflight's entry removed first
+  (python-control imported and the margins computed); and with both (a first run), beside
   ``python -c "import numpy, cv2, fmpy"``, the least any run imports;
 * ``microservo paper --out D`` on defaults (the runs and Figure 6 on a pool of the machine's
   cores; goal <= 10 s), beside ``paper --workers 1 --run-plots``: the previous shape of the
   job (everything in one process, each run's PNG drawn).
 
-The children run with Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from
+The children use a cache folder of their own (``MICROSERVO_CACHE_DIR`` set to a temporary
+folder: the FMU is built there by the first, untimed run). They run with Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from
 their environment), as on a user's machine; with it off every process compiles microservo's
 ~200 modules again (about 0.3-0.5 s here). The machine's load average is printed before and
 after: on a shared machine compare the figures with their baselines, not with another day's.
@@ -72,12 +75,14 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true", help="only the CLI and run figures")
     args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_main_"))
+    ENV["MICROSERVO_CACHE_DIR"] = os.environ["MICROSERVO_CACHE_DIR"] = str(tmp / "cache")
     from microservo.analysis import preflight
     from microservo.cosim import scenario
+    from microservo.cosim.microscope import raster_cache
     from microservo.cosim.output.terminal import format_table
 
     print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores")
-    tmp = Path(tempfile.mkdtemp(prefix="bench_main_"))
     n = args.repeats
     rows = []
     try:
@@ -89,12 +94,19 @@ def main() -> int:
         rows.append(row("microservo run --help", median_of(lambda i: [*EXE, "run", "--help"], n), "python -c pass",
                         bare, "<= 0.3 s"))
         imports = median_of(lambda i: [sys.executable, "-c", "import numpy, cv2, fmpy"], n)
-        warm = median_of(lambda i: [*EXE, "run", "--out", str(tmp / f"run{i}")], n)
-        rows.append(row("microservo run (preflight cached)", warm, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
         entry = preflight.cache_dir() / f"{preflight.design_key(scenario.load(None, []))}.json"
-        cold = median_of(lambda i: [*EXE, "run", "--out", str(tmp / f"cold{i}")], n,
-                         before=lambda: entry.unlink(missing_ok=True))
-        rows.append(row("microservo run (preflight cold)", cold, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
+
+        def no_rasters():
+            shutil.rmtree(raster_cache.cache_dir(), ignore_errors=True)
+
+        def first_run():
+            no_rasters()
+            entry.unlink(missing_ok=True)
+
+        for name, before in (("caches warm", None), ("raster cache cold: the previous implementation", no_rasters),
+                             ("preflight cold", lambda: entry.unlink(missing_ok=True)), ("both cold", first_run)):
+            fig = median_of(lambda i: [*EXE, "run", "--out", str(tmp / f"run_{len(rows)}_{i}")], n, before=before)
+            rows.append(row(f"microservo run ({name})", fig, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
         if not args.skip_paper:
             old = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p1_{i}"), "--workers", "1", "--run-plots"], n)
             new = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p_{i}")], n)
