@@ -1,6 +1,6 @@
 """Benchmark of the commands as a user starts them: the main job, one run, and the CLI's answer, as processes.
 
-Run:  .venv/bin/python bench/bench_main.py [--repeats 3] [--skip-paper]
+Run:  .venv/bin/python bench/bench_main.py [--repeats 3] [--skip-paper] [--report]
 
 Each figure is the median wall time of ``--repeats`` processes, with the CPU time (user +
 system of the process and its children) beside it, and its baseline measured in the same
@@ -16,7 +16,10 @@ script, one after the other:
   ``python -c "import numpy, cv2, fmpy"``, the least any run imports;
 * ``microservo paper --out D`` on defaults (the runs and Figure 6 on a pool of the machine's
   cores; goal <= 10 s), beside ``paper --workers 1 --run-plots``: the previous shape of the
-  job (everything in one process, each run's PNG drawn).
+  job (everything in one process, each run's PNG drawn);
+* with ``--report``: ``microservo report --out D`` on defaults (Table 1's runs and Figure 6 on the
+  pool), beside ``report --workers 1`` (everything in one process, as before the pool), and whether
+  their report.json agree (every number but the one wall-clock figure, stage_fit.seconds).
 
 The children use a cache folder of their own (``MICROSERVO_CACHE_DIR`` set to a temporary
 folder: the FMU is built there by the first, untimed run). They run with Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from
@@ -27,6 +30,7 @@ after: on a shared machine compare the figures with their baselines, not with an
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import shutil
@@ -74,6 +78,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true", help="only the CLI and run figures")
+    ap.add_argument("--report", action="store_true", help="also time `report` with its pool and in one process")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_main_"))
     ENV["MICROSERVO_CACHE_DIR"] = os.environ["MICROSERVO_CACHE_DIR"] = str(tmp / "cache")
@@ -113,6 +118,18 @@ def main() -> int:
             rows.append(row("microservo paper (defaults)", new, "--workers 1 --run-plots", old, "<= 10 s"))
             same = (tmp / "p_0" / "paper.json").read_bytes() == (tmp / "p1_0" / "paper.json").read_bytes()
             print(f"paper.json identical between the two: {same}")
+        if args.report:
+            old = median_of(lambda i: [*EXE, "report", "--out", str(tmp / f"r1_{i}"), "--workers", "1"], n)
+            new = median_of(lambda i: [*EXE, "report", "--out", str(tmp / f"r_{i}")], n)
+            rows.append(row("microservo report (defaults)", new, "--workers 1", old, "—"))
+
+            def numbers(path):
+                data = json.loads(path.read_text())
+                data["stage_fit"].pop("seconds")  # wall clock
+                return data
+
+            same = numbers(tmp / "r_0" / "report.json") == numbers(tmp / "r1_0" / "report.json")
+            print(f"report.json the same between the two (but stage_fit.seconds): {same}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(format_table(["command", "median (CPU)", "goal", "baseline in the same run"], rows))
