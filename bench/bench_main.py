@@ -108,9 +108,18 @@ def main() -> int:
             no_rasters()
             entry.unlink(missing_ok=True)
 
-        for name, before in (("caches warm", None), ("raster cache cold: the previous implementation", no_rasters),
-                             ("preflight cold", lambda: entry.unlink(missing_ok=True)), ("both cold", first_run)):
-            fig = median_of(lambda i: [*EXE, "run", "--out", str(tmp / f"run_{len(rows)}_{i}")], n, before=before)
+        variants = (("caches warm", None), ("raster cache cold: the previous implementation", no_rasters),
+                    ("preflight cold", lambda: entry.unlink(missing_ok=True)), ("both cold", first_run))
+        times = {name: ([], []) for name, _ in variants}
+        for i in range(n):  # the variants in turn, so that a change of the machine's load reaches them all
+            for name, before in variants:
+                if before is not None:
+                    before()
+                w, c = timed([*EXE, "run", "--out", str(tmp / f"run_{len(times[name][0])}_{name[:4]}")])
+                times[name][0].append(w)
+                times[name][1].append(c)  # the run filled again what its ``before`` emptied
+        for name, _ in variants:
+            fig = statistics.median(times[name][0]), statistics.median(times[name][1])
             rows.append(row(f"microservo run ({name})", fig, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
         if not args.skip_paper:
             old = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p1_{i}"), "--workers", "1", "--run-plots"], n)

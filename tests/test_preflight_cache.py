@@ -61,11 +61,12 @@ def test_a_spoiled_entry_is_recomputed_and_rewritten(cache, content):
 
 
 def test_a_repeated_run_does_not_import_python_control(tmp_path):
+    """... nor scipy or pandas (python-control's own imports, and what a sweep's results use)."""
     code = ("import sys; from microservo.analysis.cli import main; "
             "rc = main(['run', '--out', sys.argv[1], '--set', 'run.duration_s=0.2']); "
-            "print(rc, 'control' in sys.modules)")
+            "print(rc, [m for m in ('control', 'scipy', 'pandas') if m in sys.modules])")
     first = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a")], capture_output=True, text=True)
     second = subprocess.run([sys.executable, "-c", code, str(tmp_path / "b")], capture_output=True, text=True)
     assert first.returncode == 0 and second.returncode == 0, first.stderr + second.stderr
-    assert second.stdout.strip().splitlines()[-1] == "0 False"
+    assert second.stdout.strip().splitlines()[-1] == "0 []"
     assert (tmp_path / "a" / "summary.json").read_bytes() == (tmp_path / "b" / "summary.json").read_bytes()
