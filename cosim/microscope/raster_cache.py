@@ -46,7 +46,7 @@ from microservo.cosim.output.files import atomic_write_bytes
 #: Rasters smaller than this many samples are not written to disk.
 MIN_SAMPLES = 1 << 16
 #: The most bytes the folder holds after a write (least recently used entries removed first).
-MAX_BYTES = 1 << 30
+MAX_BYTES = 1 << 29
 
 
 def cache_dir() -> Path:
