@@ -57,11 +57,15 @@ def handle(args) -> int:
     options.check_out(args)
     tty = sys.stderr.isatty()
     workers = args.workers or default_workers()
-    table1.check_designs(objectives, args.repeats, args.overrides, run_preflight)  # before Figure 6 starts
-    with options.output(args, "microservo paper") as out, contextlib.ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
         executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
-        # Figure 6's stacks first (the longest tasks), queued from a thread while the designs are checked
-        # and the runs queued behind them; both go to the same pool
+        if executor is not None:  # the workers start (spawn, imports) while the designs are checked here
+            for _ in range(workers):
+                executor.submit(figure6.warm)
+        table1.check_designs(objectives, args.repeats, args.overrides, run_preflight)  # before Figure 6 starts
+        out = stack.enter_context(options.output(args, "microservo paper"))
+        # Figure 6's stacks first (the longest tasks), queued from a thread while the runs are queued
+        # behind them; both go to the same pool
         side = stack.enter_context(ThreadPoolExecutor(1)) if executor is not None and args.dfd_repeats else None
         dfd_future = (side.submit(figure6.dfd_experiment, out / "dfd", args.dfd_repeats, executor=executor)
                       if side is not None else None)

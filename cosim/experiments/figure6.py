@@ -106,6 +106,11 @@ def stack_result(seed: int, out=None, methods=METHODS, interpolations=INTERPOLAT
             "acquisition_s": t1 - t0, "depth_maps_s": time.perf_counter() - t1}
 
 
+def warm() -> None:
+    """A task that does nothing: a pool's worker that has run it has imported this module (with the
+    depth, focus and camera code) before its first stack arrives."""
+
+
 def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed: int = 1,
                    methods=METHODS, interpolations=INTERPOLATIONS, executor: Executor | None = None) -> dict:
     """The paper's Figure 6, reproduced and measured (module docstring).
