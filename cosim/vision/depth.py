@@ -307,29 +307,45 @@ def _peak_stats(f: np.ndarray, sides: bool):
     """One pass over the frames of ``f`` (K, H, W) float32: the first index of each curve's maximum
     (as ``np.argmax``), the maximum and, with ``sides``, the lowest value before and after it (inf where
     that side is empty). Frame by frame (whole-frame compare, minimum and copy): a reduction along the
-    first axis of a (K, H, W) array would walk it with a stride of a frame."""
+    first axis of a (K, H, W) array would walk it with a stride of a frame. The masked copies are
+    OpenCV's (:func:`_copy_where`)."""
     k = f.shape[0]
+    f = np.ascontiguousarray(f)
     shape = f.shape[1:]
     peak = f[0].copy()
     idx = np.zeros(shape, _index_dtype(k))  # the narrowest that holds k (as intp at the end)
-    inf = np.float32(np.inf)
+    fill = np.empty(shape, idx.dtype)  # the frame index, as a frame
+    inf = np.full(shape, np.inf, np.float32)
     left = right = None
     if sides:
-        left = np.full(shape, inf, np.float32)  # min of f[0..idx-1]
-        right = np.full(shape, inf, np.float32)  # min of f[idx+1..j]: restarts at each new maximum
+        left = inf.copy()  # min of f[0..idx-1]
+        right = inf.copy()  # min of f[idx+1..j]: restarts at each new maximum
         run = f[0].copy()  # min of f[0..j-1]
-    new = np.empty(shape, bool)
+    new = np.empty(shape, np.uint8)
     for j in range(1, k):
         fj = f[j]
-        np.greater(fj, peak, out=new)  # strictly greater: the first maximum, as np.argmax
+        np.greater(fj, peak, out=new.view(bool))  # strictly greater: the first maximum, as np.argmax
         if sides:
-            np.copyto(left, run, where=new)
+            _copy_where(left, run, new)
             np.minimum(run, fj, out=run)
             np.minimum(right, fj, out=right)
-            np.copyto(right, inf, where=new)
-        np.copyto(peak, fj, where=new)
-        np.copyto(idx, j, where=new)
+            _copy_where(right, inf, new)
+        _copy_where(peak, fj, new)
+        fill.fill(j)
+        _copy_where(idx, fill, new)
     return idx.astype(np.intp), peak, left, right
+
+
+def _copy_where(dst: np.ndarray, src: np.ndarray, mask: np.ndarray) -> None:
+    """``np.copyto(dst, src, where=mask)`` of 2-D arrays of one shape and dtype, ``mask`` uint8 (non-zero:
+    copy): OpenCV's masked copy (``cv2.copyTo``, the same bytes; 2-5x faster than numpy's on the masks of a
+    focus curve's walk), numpy's for what OpenCV does not hold (64-bit integers, empty frames)."""
+    if dst.dtype.itemsize == 8 and dst.dtype.kind != "f" or dst.size == 0:
+        np.copyto(dst, src, where=mask.view(bool))
+        return
+    out = cv2.copyTo(src, mask, dst=dst)
+    if out is not dst and not np.shares_memory(out, dst):  # never seen: OpenCV wrote a new array
+        np.copyto(dst, out)
 
 
 def _index_dtype(k: int):
@@ -361,15 +377,19 @@ def _second_peak(f: np.ndarray, idx: np.ndarray, peak, left, right, noise: Focus
     k = f.shape[0]
     floor = np.minimum(np.minimum(left, right), peak)
     tall = floor + np.float32(SECOND_PEAK_FRACTION) * (peak - floor)
+    f = np.ascontiguousarray(f)
     first = np.zeros(idx.shape, _index_dtype(k))  # the first and the last tall point (the maximum is tall)
     last = np.zeros(idx.shape, _index_dtype(k))
-    ge = np.empty(idx.shape, bool)
+    fill = np.empty(idx.shape, first.dtype)
+    ge = np.empty(idx.shape, np.uint8)
     for j in range(k):
-        np.greater_equal(f[j], tall, out=ge)
-        np.copyto(last, j, where=ge)
+        np.greater_equal(f[j], tall, out=ge.view(bool))
+        fill.fill(j)
+        _copy_where(last, fill, ge)
     for j in range(k - 1, -1, -1):
-        np.greater_equal(f[j], tall, out=ge)
-        np.copyto(first, j, where=ge)
+        np.greater_equal(f[j], tall, out=ge.view(bool))
+        fill.fill(j)
+        _copy_where(first, fill, ge)
     flat = f.reshape(k, -1)
     i_f, t_f = idx.ravel(), tall.ravel()
     second = np.zeros(idx.size, bool)
@@ -739,10 +759,15 @@ def stack_model(frames, method: str, *, measures=None, window_px: int = 15, opti
     raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
     if shared is None:
         shared = {"probe": None, "energy": None}
+    # the centroid offsets depend on the window's weights alone: the box's for every measure but fft; with
+    # ``shared`` they are computed once per weighting (kept in it, under "centroid")
+    cache = shared.setdefault("centroid", {}) if shared.get("energy") is not None else {}
+    key = ("fft" if method == "fft" else "box", int(window_px))
+    if key not in cache:
+        cache[key] = texture_centroid_offset(raw, method, window_px=window_px, energy=shared["energy"])
     return {"noise": focus_noise(raw, method, measures=measures, window_px=window_px, optics=optics, seed=seed,
                                  probe=shared["probe"]),
-            "centroid_offset_px": texture_centroid_offset(raw, method, window_px=window_px,
-                                                          energy=shared["energy"])}
+            "centroid_offset_px": cache[key]}
 
 
 def stack_shared(frames, *, seed: int = 0) -> dict:
@@ -750,4 +775,5 @@ def stack_shared(frames, *, seed: int = 0) -> dict:
     draws (:func:`microservo.cosim.vision.focus.noise_probe`) and the texture energy
     (:func:`microservo.cosim.vision.focus.texture_energy`)."""
     raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
-    return {"probe": noise_probe(raw, seed=seed), "energy": texture_energy(raw)}
+    arr = as_stack(raw)  # converted once for both
+    return {"probe": noise_probe(raw, seed=seed, _arr=arr), "energy": texture_energy(arr)}

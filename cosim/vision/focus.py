@@ -119,7 +119,7 @@ def as_stack(stack, *, min_frames: int = 1, name: str = "stack") -> np.ndarray:
     if arr.dtype.kind == "c":
         raise InputError(f"{name}: complex grey levels (dtype {arr.dtype}) are not allowed")
     out = np.ascontiguousarray(arr, dtype=np.float32)
-    if not np.isfinite(out).all():
+    if arr.dtype.kind not in "uib" and not np.isfinite(out).all():  # whole numbers cast are finite
         raise InputError(f"{name}: contains NaN or infinite grey levels")
     return out
 
@@ -579,7 +579,7 @@ def _integer_median(values: np.ndarray) -> float:
     return float((lo + hi) / 2.0)
 
 
-def image_noise_sigma(stack, *, name: str = "stack") -> float:
+def image_noise_sigma(stack, *, name: str = "stack", _arr: np.ndarray | None = None) -> float:
     """Standard deviation of the white noise in a stack's frames (grey levels), from the frames alone.
 
     Per frame, Immerkær's estimate ``σ = 1.4826 median|N * I| / 6`` with ``N`` the
@@ -589,7 +589,7 @@ def image_noise_sigma(stack, *, name: str = "stack") -> float:
     """
     raw = stack if isinstance(stack, np.ndarray) else np.asarray(stack)
     integer = raw.dtype.kind in "ui"
-    arr = as_stack(raw, name=name)
+    arr = as_stack(raw, name=name) if _arr is None else _arr  # _arr: as_stack(stack), already made
     est = []
     for f in arr:
         r = np.abs(cv2.filter2D(f, cv2.CV_32F, _IMMERKAER, borderType=cv2.BORDER_REFLECT_101)[1:-1, 1:-1])
@@ -610,9 +610,14 @@ def _increments_above(base: np.ndarray, again: np.ndarray, threshold: float, rng
     computed for the samples kept only, and a boolean mask of millions of samples selects several times
     slower than their indices."""
     parts = []
-    for s0 in range(0, base.size, chunk):  # float64 copies of a chunk at a time, not of the whole stack
-        a, b = again[s0:s0 + chunk].astype(np.float64), base[s0:s0 + chunk].astype(np.float64)
-        parts.append(np.flatnonzero(0.5 * (b + a) >= threshold) + s0)
+    # 0.5 (b + a) >= t  <=>  b + a >= 2 t, bit for bit: a sum of two float32 in float64 is 0 or far above
+    # float64's subnormals (0.5 of it exact), and 2 t is exact below overflow
+    twice = 2.0 * float(threshold)
+    buf = np.empty(min(chunk, base.size), np.float64)
+    for s0 in range(0, base.size, chunk):  # float64 sums of a chunk at a time, not of the whole stack
+        b, a = base[s0:s0 + chunk], again[s0:s0 + chunk]
+        sm = np.add(b, a, out=buf[:b.size], dtype=np.float64)  # b + a, each cast to float64 first
+        parts.append(np.flatnonzero(sm >= twice) + s0)
     keep = np.concatenate(parts) if parts else np.empty(0, np.intp)
     if keep.size > n_max:  # a seeded subset is plenty for a slope
         keep = keep[rng.choice(keep.size, n_max, replace=False)]
@@ -644,11 +649,12 @@ class NoiseProbe:
         return np.random.Generator(bg)
 
 
-def noise_probe(stack, *, seed: int = 0) -> NoiseProbe:
-    """:class:`NoiseProbe` of a stack (:func:`focus_noise`'s draws, seeded by ``seed``)."""
+def noise_probe(stack, *, seed: int = 0, _arr: np.ndarray | None = None) -> NoiseProbe:
+    """:class:`NoiseProbe` of a stack (:func:`focus_noise`'s draws, seeded by ``seed``; ``_arr``:
+    :func:`as_stack` of it, if already made)."""
     raw = stack if isinstance(stack, np.ndarray) else np.asarray(stack)
-    sigma = image_noise_sigma(raw)
-    arr = as_stack(raw)
+    arr = as_stack(raw) if _arr is None else _arr
+    sigma = image_noise_sigma(raw, _arr=arr)
     k = arr.shape[0]
     pick = np.unique(np.round(np.linspace(0, k - 1, min(NOISE_FRAMES, k))).astype(int))
     rng = np.random.default_rng(seed)
@@ -713,7 +719,8 @@ def focus_noise(stack, method: str = "fft", *, measures=None, window_px: int = 1
     if x.size >= 64:
         edges = np.unique(np.quantile(x, np.linspace(0.0, 1.0, NOISE_BINS + 1)))
         which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, len(edges) - 2)
-        order = np.argsort(which, kind="stable")  # the samples bin by bin, each bin in its original order
+        key = which.astype(np.uint8) if len(edges) <= 256 else which  # a stable sort of bytes is a radix sort
+        order = np.argsort(key, kind="stable")  # the samples bin by bin, each bin in its original order
         bounds = np.searchsorted(which[order], np.arange(len(edges)))
         x_o, d_o = x[order], d[order]
         for b in range(len(edges) - 1):
