@@ -290,7 +290,9 @@ def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
     than 3 of them (or a degenerate set) are there."""
     t = _plane_terms(mask, radius_px) if _terms is None else _terms
     xx, yy, box, n, sx, sy = t["xx"], t["yy"], t["box"], t["n"], t["sx"], t["sy"]
-    d = np.where(mask, np.nan_to_num(depth_m - np.nanmean(depth_m[mask]) if mask.any() else depth_m), 0.0)
+    d = np.where(mask, depth_m - _nanmean(depth_m[mask]) if mask.any() else depth_m, 0.0)
+    if not np.isfinite(d).all():  # np.nan_to_num of the mask's values (0 stays 0 elsewhere)
+        d = np.nan_to_num(d)
     sd = box(d)  # the mask's sums of d (d is 0 off the mask)
     sxd = box(t["mx"] * d) - xx * sd
     syd = box(t["my"] * d) - yy * sd
@@ -301,6 +303,12 @@ def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
         gy = (cxx * cyd - cxy * cxd) / det
         ok = t["well_posed"] & np.isfinite(gx) & np.isfinite(gy)
     return np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+
+
+def _nanmean(x: np.ndarray) -> float:
+    """``np.nanmean`` of a 1-D float array, bit for bit: its sum and count are the mean's when there is no
+    NaN (then taken as ``mean``, 15x faster than nanmean's copy and masked sums)."""
+    return x.mean() if not np.isnan(x).any() else np.nanmean(x)
 
 
 def _peak_stats(f: np.ndarray, sides: bool):
@@ -576,14 +584,14 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
 _BLOCK_PX = 8192
 
 
-def _vertex_and_gradient(t: dict, j, g0, g1, g2, gradient: bool):
+def _vertex_and_gradient(t: dict, g0, g1, g2, gradient: bool):
     """:func:`microservo.controllers.focus_servo.parabola_vertex` through ``(z_{i-1}, g0), (z_i, g1),
     (z_{i+1}, g2)`` and, with ``gradient``, :func:`_vertex_gradient` (the same expressions, their common
-    terms once; the stage-z terms from the per-frame tables ``t`` at ``j = i - 1``)."""
-    z0, z1, z2 = t["z0"][j], t["z1"][j], t["z2"][j]
-    d0, d1 = t["d0"][j], t["d1"][j]
+    terms once; the stage-z terms ``t`` per pixel, from the per-frame tables at ``j = i - 1``)."""
+    z0, z1, z2 = t["z0"], t["z1"], t["z2"]
+    d0, d1 = t["d0"], t["d1"]
     a, b = g1 - g2, g1 - g0
-    num = t["d0d0"][j] * a - t["d1d1"][j] * b
+    num = t["d0d0"] * a - t["d1d1"] * b
     den = d0 * a - d1 * b
     with np.errstate(divide="ignore", invalid="ignore"):
         zs = z1 - 0.5 * num / den
@@ -593,8 +601,8 @@ def _vertex_and_gradient(t: dict, j, g0, g1, g2, gradient: bool):
         return vertex, None
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a flat curve: unbounded (inf)
         inv = 1.0 / (den * den)
-        grads = [-0.5 * (t[dn][j] * den - num * t[dd][j]) * inv for dn, dd in (("d1d1", "d1"), ("dsq", "dd"),
-                                                                               ("nd0d0", "nd0"))]
+        grads = [-0.5 * (t[dn] * den - num * t[dd]) * inv for dn, dd in (("d1d1", "d1"), ("dsq", "dd"),
+                                                                         ("nd0d0", "nd0"))]
     return vertex, [np.where(ok, g, 0.0) for g in grads]
 
 
@@ -612,8 +620,10 @@ def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interp
     t = {"z0": z0, "z1": z1, "z2": z2, "d0": d0, "d1": d1, "d0d0": d0 * d0, "d1d1": d1 * d1,
          "dsq": d0 * d0 - d1 * d1, "dd": d0 - d1, "nd0d0": -d0 * d0, "nd0": -d0}
     n = idx.size
-    flat, i_all = f.reshape(k, -1), np.clip(idx, 1, k - 2).ravel()
+    flat, i_all = np.ascontiguousarray(f).ravel(), np.clip(idx, 1, k - 2).ravel()
     has_noise = noise is not None
+    if not has_noise:  # the vertex alone
+        t = {key: t[key] for key in ("z0", "z1", "z2", "d0", "d1", "d0d0", "d1d1")}
     out = {it: {"depth": np.empty(n)} for it in want}
     for it in want:
         if has_noise:
@@ -623,10 +633,11 @@ def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interp
     for s0 in range(0, n, _BLOCK_PX):
         sl = slice(s0, min(s0 + _BLOCK_PX, n))
         i = i_all[sl]
-        cols = np.arange(sl.start, sl.stop)
-        f0, f1, f2 = (flat[i + d, cols].astype(float) for d in (-1, 0, 1))
+        at = i * n + np.arange(sl.start, sl.stop)  # f[i, pixel] in the flat stack
+        f0, f1, f2 = (flat.take(at + d * n).astype(float) for d in (-1, 0, 1))
         j = i - 1
-        par, gp = _vertex_and_gradient(t, j, f0, f1, f2, has_noise)
+        tj = {key: a.take(j) for key, a in t.items()}  # the z terms per pixel, for both interpolations
+        par, gp = _vertex_and_gradient(tj, f0, f1, f2, has_noise)
         if has_noise:
             v = [noise.sigma(fj) ** 2 for fj in (f0, f1, f2)]
             var_par = sum(g * g * vj for g, vj in zip(gp, v))
@@ -638,7 +649,7 @@ def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interp
             pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
             with np.errstate(divide="ignore", invalid="ignore"):
                 l0, l1, l2 = (np.log(np.where(pos, fj, 1.0)) for fj in (f0, f1, f2))
-            lg, gl = _vertex_and_gradient(t, j, l0, l1, l2, has_noise)
+            lg, gl = _vertex_and_gradient(tj, l0, l1, l2, has_noise)
             o = out["gaussian"]
             o["depth"][sl] = np.where(pos, lg, par)
             o["pos"][sl] = pos
