@@ -79,6 +79,7 @@ the higher the surface, the lower the stage z of best focus. The files written b
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -258,29 +259,45 @@ def _vertex_gradient(z0, z1, z2, g0, g1, g2):
 
 def _plane_terms(mask: np.ndarray, radius_px: int) -> dict:
     """The parts of :func:`surface_gradient`'s least-squares planes that depend on the mask alone (shared
-    by the depth maps of one mask: the interpolations of one stack)."""
+    by the depth maps of one mask: the interpolations of one stack). In place where a temporary would be
+    a fresh (H, W) float64 array (each one's first touch page-faults): the same operations in the same
+    order, so the same bits."""
     h, w = mask.shape
     k = (2 * int(radius_px) + 1,) * 2
     m = mask.astype(np.float64)
     xx = np.arange(w, dtype=np.float64)[None, :]  # pixel coordinates, broadcast
     yy = np.arange(h, dtype=np.float64)[:, None]
 
-    def box(a):
-        return cv2.boxFilter(a, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    def box(a, dst=None):
+        return cv2.boxFilter(a, cv2.CV_64F, k, dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT)
 
+    buf = np.empty((h, w))
+    mul = functools.partial(np.multiply, out=buf)
     # local coordinates (about each pixel) keep the sums small: x' = x - x0 is the kernel's offset
     mx, my = m * xx, m * yy
     n, bx, by = box(m), box(mx), box(my)
-    sx, sy = bx - xx * n, by - yy * n
-    sxx = box(mx * xx) - 2 * xx * bx + xx * xx * n
-    syy = box(my * yy) - 2 * yy * by + yy * yy * n
-    sxy = box(mx * yy) - xx * by - yy * bx + xx * yy * n
+    sx = bx - mul(xx, n)  # bx - xx n
+    sy = by - mul(yy, n)
+    sxx = box(mul(mx, xx))  # box(mx xx) - 2 xx bx + xx xx n
+    sxx -= mul(2 * xx, bx)
+    sxx += mul(xx * xx, n)
+    syy = box(mul(my, yy))  # box(my yy) - 2 yy by + yy yy n
+    syy -= mul(2 * yy, by)
+    syy += mul(yy * yy, n)
+    sxy = box(mul(mx, yy))  # box(mx yy) - xx by - yy bx + xx yy n
+    sxy -= mul(xx, by)
+    sxy -= mul(yy, bx)
+    sxy += np.multiply(xx * yy, n, out=bx)  # bx is not needed any more
     with np.errstate(divide="ignore", invalid="ignore"):
-        cxx, cyy, cxy = sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n
-        det = cxx * cyy - cxy * cxy
-        well_posed = (n >= 3) & (det > 1e-9 * cxx * cyy)
+        cxx, cyy, cxy = sxx, syy, sxy  # sxx - sx sx / n, syy - sy sy / n, sxy - sx sy / n
+        cxx -= np.divide(mul(sx, sx), n, out=buf)
+        cyy -= np.divide(mul(sy, sy), n, out=buf)
+        cxy -= np.divide(mul(sx, sy), n, out=buf)
+        det = cxx * cyy  # cxx cyy - cxy cxy
+        det -= mul(cxy, cxy)
+        well_posed = (n >= 3) & (det > np.multiply(mul(1e-9, cxx), cyy, out=buf))  # 1e-9 cxx cyy
     return {"mx": mx, "my": my, "xx": xx, "yy": yy, "box": box, "n": n, "sx": sx, "sy": sy, "cxx": cxx,
-            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed}
+            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed, "buf": by}  # by: a spare (H, W)
 
 
 def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
@@ -290,19 +307,57 @@ def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
     than 3 of them (or a degenerate set) are there."""
     t = _plane_terms(mask, radius_px) if _terms is None else _terms
     xx, yy, box, n, sx, sy = t["xx"], t["yy"], t["box"], t["n"], t["sx"], t["sy"]
-    d = np.where(mask, depth_m - _nanmean(depth_m[mask]) if mask.any() else depth_m, 0.0)
+    # every (H, W) float64 array in a workspace kept with the mask's terms (a fresh one page-faults on its
+    # first touch: that was half the time), the operations those of the formulas in their order: the same
+    # bits; with ``_terms`` the gradient returned is that workspace's, overwritten by the next call
+    ws = t.setdefault("ws", {})
+    shape = mask.shape
+    buf = t["buf"]
+    ws_ok = isinstance(depth_m, np.ndarray) and depth_m.dtype == np.float64 and depth_m.shape == shape
+    if not ws_ok:
+        d = np.where(mask, depth_m - _nanmean(depth_m[mask]) if mask.any() else depth_m, 0.0)
+    else:  # np.where(mask, depth_m - mean, 0.0)
+        d = ws["d"] if "d" in ws else ws.setdefault("d", np.empty(shape))
+        if mask.any():
+            np.subtract(depth_m, _nanmean(depth_m[mask]), out=d)
+        else:
+            np.copyto(d, depth_m)
+        off = t["off"] if "off" in t else t.setdefault("off", ~mask)
+        np.copyto(d, 0.0, where=off)
     if not np.isfinite(d).all():  # np.nan_to_num of the mask's values (0 stays 0 elsewhere)
-        d = np.nan_to_num(d)
-    sd = box(d)  # the mask's sums of d (d is 0 off the mask)
-    sxd = box(t["mx"] * d) - xx * sd
-    syd = box(t["my"] * d) - yy * sd
+        d = np.nan_to_num(d, copy=False)
+
+    def new(name):
+        return ws[name] if name in ws else ws.setdefault(name, np.empty(shape))
+
+    sd = _into(box(d, dst=new("sd")), ws, "sd")  # the mask's sums of d (d is 0 off the mask)
+    sxd = _into(box(np.multiply(t["mx"], d, out=buf), dst=new("sxd")), ws, "sxd")  # box(mx d) - xx sd
+    sxd -= np.multiply(xx, sd, out=buf)
+    syd = _into(box(np.multiply(t["my"], d, out=buf), dst=new("syd")), ws, "syd")  # box(my d) - yy sd
+    syd -= np.multiply(yy, sd, out=buf)
     with np.errstate(divide="ignore", invalid="ignore"):
         cxx, cyy, cxy, det = t["cxx"], t["cyy"], t["cxy"], t["det"]
-        cxd, cyd = sxd - sx * sd / n, syd - sy * sd / n
-        gx = (cyy * cxd - cxy * cyd) / det
-        gy = (cxx * cyd - cxy * cxd) / det
+        cxd, cyd = sxd, syd  # sxd - sx sd / n, syd - sy sd / n
+        cxd -= np.divide(np.multiply(sx, sd, out=buf), n, out=buf)
+        cyd -= np.divide(np.multiply(sy, sd, out=buf), n, out=buf)
+        gx = np.multiply(cyy, cxd, out=new("gx"))  # (cyy cxd - cxy cyd) / det
+        gx -= np.multiply(cxy, cyd, out=buf)
+        gx /= det
+        gy = np.multiply(cxx, cyd, out=new("gy"))  # (cxx cyd - cxy cxd) / det
+        gy -= np.multiply(cxy, cxd, out=buf)
+        gy /= det
         ok = t["well_posed"] & np.isfinite(gx) & np.isfinite(gy)
-    return np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+    bad = ~ok  # np.where(ok, g, 0.0), in place
+    np.copyto(gx, 0.0, where=bad)
+    np.copyto(gy, 0.0, where=bad)
+    return gx, gy
+
+
+def _into(out: np.ndarray, ws: dict, name: str) -> np.ndarray:
+    """``out`` of an OpenCV call given ``dst=ws[name]``, kept as ``ws[name]`` (OpenCV writes into ``dst``
+    when it fits; if it ever made a new array, that one is kept)."""
+    ws[name] = out
+    return out
 
 
 def _nanmean(x: np.ndarray) -> float:
