@@ -85,11 +85,13 @@ def stack_result(seed: int, out=None, methods=METHODS, interpolations=INTERPOLAT
     per, head_maps = {}, None
     shared = stack_shared(stack.frames)  # what the measures of one stack share (noise draws, texture)
     grey = shared["probe"].stack  # the frames as float32, converted once for every measure
+    workspace = {}  # the depth maps' scratch arrays, reused from measure to measure
     for m in methods:
         f = focus_measure(grey, m, window_px=w, optics=optics)
         model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics, shared=shared)
         head = m == HEADLINE[0] and out is not None  # the map written out: every detail of it
-        maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head, **model)
+        maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head,
+                          workspace=workspace, **model)
         for it, dm in maps.items():
             per[m, it] = (dm.depth_m.astype(np.float32), dm.reliable)
         if head and HEADLINE[1] in maps:

@@ -257,34 +257,47 @@ def _vertex_gradient(z0, z1, z2, g0, g1, g2):
     return [np.where(ok, g, 0.0) for g in grads]
 
 
-def _plane_terms(mask: np.ndarray, radius_px: int) -> dict:
+def _plane_terms(mask: np.ndarray, radius_px: int, workspace: dict | None = None) -> dict:
     """The parts of :func:`surface_gradient`'s least-squares planes that depend on the mask alone (shared
-    by the depth maps of one mask: the interpolations of one stack). In place where a temporary would be
-    a fresh (H, W) float64 array (each one's first touch page-faults): the same operations in the same
+    by the depth maps of one mask: the interpolations of one stack). Every (H, W) float64 array is made
+    in place (a fresh one page-faults on its first touch), in ``workspace`` if given (its arrays reused
+    by the next call with it: the terms returned are valid until then): the same operations in the same
     order, so the same bits."""
     h, w = mask.shape
     k = (2 * int(radius_px) + 1,) * 2
-    m = mask.astype(np.float64)
+    ws = {} if workspace is None else workspace
+    if ws.get("shape") != (h, w):
+        ws.clear()
+        ws["shape"] = (h, w)
+
+    def new(name):
+        return ws[name] if name in ws else ws.setdefault(name, np.empty((h, w)))
+
+    m = new("m")
+    np.copyto(m, mask)  # mask.astype(float64)
     xx = np.arange(w, dtype=np.float64)[None, :]  # pixel coordinates, broadcast
     yy = np.arange(h, dtype=np.float64)[:, None]
 
     def box(a, dst=None):
         return cv2.boxFilter(a, cv2.CV_64F, k, dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT)
 
-    buf = np.empty((h, w))
+    def box_into(a, name):
+        return _into(box(a, dst=new(name)), ws, name)
+
+    buf = new("buf")
     mul = functools.partial(np.multiply, out=buf)
     # local coordinates (about each pixel) keep the sums small: x' = x - x0 is the kernel's offset
-    mx, my = m * xx, m * yy
-    n, bx, by = box(m), box(mx), box(my)
-    sx = bx - mul(xx, n)  # bx - xx n
-    sy = by - mul(yy, n)
-    sxx = box(mul(mx, xx))  # box(mx xx) - 2 xx bx + xx xx n
+    mx, my = np.multiply(m, xx, out=new("mx")), np.multiply(m, yy, out=new("my"))
+    n, bx, by = box_into(m, "n"), box_into(mx, "bx"), box_into(my, "by")
+    sx = np.subtract(bx, mul(xx, n), out=new("sx"))  # bx - xx n
+    sy = np.subtract(by, mul(yy, n), out=new("sy"))
+    sxx = box_into(mul(mx, xx), "sxx")  # box(mx xx) - 2 xx bx + xx xx n
     sxx -= mul(2 * xx, bx)
     sxx += mul(xx * xx, n)
-    syy = box(mul(my, yy))  # box(my yy) - 2 yy by + yy yy n
+    syy = box_into(mul(my, yy), "syy")  # box(my yy) - 2 yy by + yy yy n
     syy -= mul(2 * yy, by)
     syy += mul(yy * yy, n)
-    sxy = box(mul(mx, yy))  # box(mx yy) - xx by - yy bx + xx yy n
+    sxy = box_into(mul(mx, yy), "sxy")  # box(mx yy) - xx by - yy bx + xx yy n
     sxy -= mul(xx, by)
     sxy -= mul(yy, bx)
     sxy += np.multiply(xx * yy, n, out=bx)  # bx is not needed any more
@@ -293,11 +306,13 @@ def _plane_terms(mask: np.ndarray, radius_px: int) -> dict:
         cxx -= np.divide(mul(sx, sx), n, out=buf)
         cyy -= np.divide(mul(sy, sy), n, out=buf)
         cxy -= np.divide(mul(sx, sy), n, out=buf)
-        det = cxx * cyy  # cxx cyy - cxy cxy
+        det = np.multiply(cxx, cyy, out=new("det"))  # cxx cyy - cxy cxy
         det -= mul(cxy, cxy)
         well_posed = (n >= 3) & (det > np.multiply(mul(1e-9, cxx), cyy, out=buf))  # 1e-9 cxx cyy
+    grad = ws.setdefault("grad", {})  # surface_gradient's own arrays
+    grad["buf"] = by  # by: a spare (H, W)
     return {"mx": mx, "my": my, "xx": xx, "yy": yy, "box": box, "n": n, "sx": sx, "sy": sy, "cxx": cxx,
-            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed, "buf": by}  # by: a spare (H, W)
+            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed, "ws": grad}
 
 
 def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
@@ -310,9 +325,9 @@ def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
     # every (H, W) float64 array in a workspace kept with the mask's terms (a fresh one page-faults on its
     # first touch: that was half the time), the operations those of the formulas in their order: the same
     # bits; with ``_terms`` the gradient returned is that workspace's, overwritten by the next call
-    ws = t.setdefault("ws", {})
+    ws = t["ws"]
     shape = mask.shape
-    buf = t["buf"]
+    buf = ws["buf"]
     ws_ok = isinstance(depth_m, np.ndarray) and depth_m.dtype == np.float64 and depth_m.shape == shape
     if not ws_ok:
         d = np.where(mask, depth_m - _nanmean(depth_m[mask]) if mask.any() else depth_m, 0.0)
@@ -322,7 +337,7 @@ def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
             np.subtract(depth_m, _nanmean(depth_m[mask]), out=d)
         else:
             np.copyto(d, depth_m)
-        off = t["off"] if "off" in t else t.setdefault("off", ~mask)
+        off = ~mask
         np.copyto(d, 0.0, where=off)
     if not np.isfinite(d).all():  # np.nan_to_num of the mask's values (0 stays 0 elsewhere)
         d = np.nan_to_num(d, copy=False)
@@ -540,7 +555,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
 def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | None = None,
                min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
                noise: FocusNoise | None = None, min_confidence: float | None = None,
-               centroid_offset_px=None, detail: bool = True) -> dict[str, DepthMap]:
+               centroid_offset_px=None, detail: bool = True, workspace: dict | None = None) -> dict[str, DepthMap]:
     """:func:`depth_from_focus` of one stack's measures for several interpolations at once,
     ``{interpolation: DepthMap}`` (the same maps, bit for bit).
 
@@ -549,7 +564,9 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
     around the peak, and the mask's part of the slope fit. ``detail=False`` computes only what the
     depth and its reliability need: ``sigma_all_m`` is then None, and so is ``contrast`` unless it is
     a criterion (no noise model, or ``min_contrast`` given); ``depth_m``, ``reliable`` and the rest are
-    the same (for experiments that score many maps).
+    the same (for experiments that score many maps). ``workspace``: a dict kept by the caller across
+    calls (from one thread) in which the slope fit's scratch arrays are reused (the same maps; fewer fresh
+    arrays, whose first touch page-faults).
     """
     interpolations = (interpolations,) if isinstance(interpolations, str) else tuple(interpolations)
     bad = [it for it in interpolations if it not in INTERPOLATIONS]
@@ -621,6 +638,7 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
 
     errors = noise if detail else None  # the noise model, where the expected errors are wanted
     est = _peak_estimates(f, idx, z, errors, interpolations)
+    est["workspace"] = workspace
     maps = {}
     for it in dict.fromkeys(interpolations):
         depth, depth_all, sigma_all, fallback = _finish(est, it, idx, z, noise, errors is not None, interior,
@@ -746,7 +764,7 @@ def _finish(est: dict, interpolation: str, idx, z, noise, errors: bool, interior
             window = 2 * b + 1
             radius = max(1, int(round(SLOPE_RADIUS_WINDOWS * window)))
             if "plane" not in est:
-                est["plane"] = _plane_terms(reliable, radius)
+                est["plane"] = _plane_terms(reliable, radius, est["workspace"])
             gx, gy = surface_gradient(depth_all, reliable, radius, _terms=est["plane"])
             if errors:
                 slope = np.hypot(gx, gy)
