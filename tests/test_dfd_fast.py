@@ -18,6 +18,8 @@ from microservo.cosim.microscope import camera as camera_mod
 from microservo.cosim.microscope import scene as scene_mod
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
+from microservo.cosim.vision import depth as depth_mod
+from microservo.cosim.vision import focus as focus_mod
 from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_focus, depth_maps, stack_model, stack_shared
 from microservo.cosim.vision.focus import (
     METHODS,
@@ -137,6 +139,68 @@ def test_shared_noise_draws_and_texture_give_the_same_model(stack):
     e = texture_energy(frames)
     assert all(np.array_equal(x, y) for x, y in zip(texture_centroid_offset(frames, "fft", window_px=W),
                                                      texture_centroid_offset(frames, "fft", window_px=W, energy=e)))
+
+
+def test_a_workspace_kept_across_measures_gives_the_same_maps(stack):
+    """depth_maps(workspace=) reusing the slope fit's arrays from measure to measure (as Figure 6 does) and
+    across frame sizes: every map bit for bit the reference's."""
+    frames, z = stack
+    ws = {}
+    for fr in (frames, frames[:, :80, :112], frames):
+        for method in ("fft", "variance", "sml"):
+            f = focus_measure(fr, method, window_px=W)
+            model = stack_model(fr, method, measures=f, window_px=W)
+            maps = depth_maps(f, z, method=method, border_px=W // 2, workspace=ws, **model)
+            for it in INTERPOLATIONS:
+                assert_same_map(maps[it], depth_from_focus_reference(f, z, it, method=method, border_px=W // 2,
+                                                                     **model))
+
+
+def _increments_above_before(base, again, threshold, rng, n_max, chunk=1 << 15):
+    """focus._increments_above as it was (float64 copies of both chunks, 0.5 (b + a) >= threshold)."""
+    parts = []
+    for s0 in range(0, base.size, chunk):
+        a, b = again[s0:s0 + chunk].astype(np.float64), base[s0:s0 + chunk].astype(np.float64)
+        parts.append(np.flatnonzero(0.5 * (b + a) >= threshold) + s0)
+    keep = np.concatenate(parts) if parts else np.empty(0, np.intp)
+    if keep.size > n_max:
+        keep = keep[rng.choice(keep.size, n_max, replace=False)]
+    a, b = again[keep].astype(np.float64), base[keep].astype(np.float64)
+    return 0.5 * (b + a), a - b
+
+
+def test_increments_above_are_the_previous_selection_bit_for_bit():
+    rng = np.random.default_rng(11)
+    base = (rng.gamma(0.7, 40.0, 300_001) * rng.choice([1e-3, 1.0, 1e4], 300_001)).astype(np.float32)
+    again = (base * rng.uniform(0.5, 1.5, base.size)).astype(np.float32)
+    again[:50] = base[:50] = 0.0  # zeros, and sums exactly at the threshold below
+    again[50:60], base[50:60] = np.float32(3.0), np.float32(5.0)
+    for thr in (4.0, 0.0, float(np.median(base)), 3e5, 1e-30, float("inf")):
+        for n_max in (10, 40_000, 10**9):
+            old = _increments_above_before(base, again, thr, np.random.default_rng(5), n_max, chunk=4099)
+            new = focus_mod._increments_above(base, again, thr, np.random.default_rng(5), n_max, chunk=4099)
+            assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(old, new)), (thr, n_max)
+    # the bins' stable order by bytes (a radix sort) is the one by int64
+    which = rng.integers(0, 48, 200_003)
+    assert np.array_equal(np.argsort(which, kind="stable"), np.argsort(which.astype(np.uint8), kind="stable"))
+
+
+def test_masked_copy_and_nanmean_are_numpys():
+    rng = np.random.default_rng(2)
+    mask = (rng.random((37, 53)) < 0.3).astype(np.uint8)
+    for dtype in (np.uint8, np.uint16, np.int64, np.float32, np.float64):
+        dst = (rng.standard_normal((37, 53)) * 50).astype(dtype)
+        src = (rng.standard_normal((37, 53)) * 50).astype(dtype)
+        src[0, :5] = -0.0 if dtype in (np.float32, np.float64) else src[0, :5]
+        want = dst.copy()
+        np.copyto(want, src, where=mask.view(bool))
+        depth_mod._copy_where(dst, src, mask)
+        assert np.array_equal(dst.view(np.uint8), want.view(np.uint8)), dtype
+    for n in (1, 7, 129, 1000, 100_003):
+        x = rng.standard_normal(n) * 1e-5 + 3e-4
+        assert depth_mod._nanmean(x) == np.nanmean(x)
+        x[1::3] = np.nan  # some NaN (none in a 1-sample array)
+        assert np.array_equal(depth_mod._nanmean(x), np.nanmean(x), equal_nan=True)
 
 
 def test_counted_median_is_np_median():
