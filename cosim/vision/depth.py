@@ -759,7 +759,7 @@ def _finish(est: dict, interpolation: str, idx, z, noise, errors: bool, interior
         valid = est.get("valid")
         if valid is None:
             valid = est["valid"] = interior & inner
-        depth_all = np.where(valid, depth, np.nan).astype(float)
+        depth_all = np.where(valid, depth, np.nan).astype(float, copy=False)  # a new array: no copy of it
         if b > 0:
             window = 2 * b + 1
             radius = max(1, int(round(SLOPE_RADIUS_WINDOWS * window)))
@@ -777,17 +777,19 @@ def _finish(est: dict, interpolation: str, idx, z, noise, errors: bool, interior
                                          f"measures' {depth_all.shape}")
                     est["offset"] = (ox, oy, np.hypot(ox, oy) if errors else None)
                 ox, oy, o_len = est["offset"]
-                corr = gx * ox + gy * oy
-                depth_all = depth_all - corr
-                depth = np.where(interior, depth - corr, depth)
+                # gx ox + gy oy, in the gradient's workspace (not needed after this: the slope is taken)
+                corr = np.multiply(gx, ox, out=gx)
+                corr += np.multiply(gy, oy, out=gy)
+                depth_all -= corr  # depth_all - corr (depth_all is this call's own)
+                depth = np.where(interior, np.subtract(depth, corr, out=corr), depth)  # depth - corr
                 if errors:
                     var_mix = var_mix + (slope * o_len) ** 2
             if errors:
                 sigma_all = np.sqrt(sigma_all ** 2 + var_mix)
         if errors:
-            sigma_all = np.where(valid, sigma_all, np.nan).astype(float)
+            sigma_all = np.where(valid, sigma_all, np.nan).astype(float, copy=False)
     depth = np.where(reliable, depth, np.nan)
-    return depth.astype(float), depth_all, sigma_all, fallback
+    return depth.astype(float, copy=False), depth_all, sigma_all, fallback
 
 
 def height_from_depth(depth_m, focus_z_m: float = 0.0) -> np.ndarray:
