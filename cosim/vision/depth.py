@@ -79,6 +79,7 @@ the higher the surface, the lower the stage z of best focus. The files written b
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -256,31 +257,62 @@ def _vertex_gradient(z0, z1, z2, g0, g1, g2):
     return [np.where(ok, g, 0.0) for g in grads]
 
 
-def _plane_terms(mask: np.ndarray, radius_px: int) -> dict:
+def _plane_terms(mask: np.ndarray, radius_px: int, workspace: dict | None = None) -> dict:
     """The parts of :func:`surface_gradient`'s least-squares planes that depend on the mask alone (shared
-    by the depth maps of one mask: the interpolations of one stack)."""
+    by the depth maps of one mask: the interpolations of one stack). Every (H, W) float64 array is made
+    in place (a fresh one page-faults on its first touch), in ``workspace`` if given (its arrays reused
+    by the next call with it: the terms returned are valid until then): the same operations in the same
+    order, so the same bits."""
     h, w = mask.shape
     k = (2 * int(radius_px) + 1,) * 2
-    m = mask.astype(np.float64)
+    ws = {} if workspace is None else workspace
+    if ws.get("shape") != (h, w):
+        ws.clear()
+        ws["shape"] = (h, w)
+
+    def new(name):
+        return ws[name] if name in ws else ws.setdefault(name, np.empty((h, w)))
+
+    m = new("m")
+    np.copyto(m, mask)  # mask.astype(float64)
     xx = np.arange(w, dtype=np.float64)[None, :]  # pixel coordinates, broadcast
     yy = np.arange(h, dtype=np.float64)[:, None]
 
-    def box(a):
-        return cv2.boxFilter(a, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    def box(a, dst=None):
+        return cv2.boxFilter(a, cv2.CV_64F, k, dst=dst, normalize=False, borderType=cv2.BORDER_CONSTANT)
 
+    def box_into(a, name):
+        return _into(box(a, dst=new(name)), ws, name)
+
+    buf = new("buf")
+    mul = functools.partial(np.multiply, out=buf)
     # local coordinates (about each pixel) keep the sums small: x' = x - x0 is the kernel's offset
-    mx, my = m * xx, m * yy
-    n, bx, by = box(m), box(mx), box(my)
-    sx, sy = bx - xx * n, by - yy * n
-    sxx = box(mx * xx) - 2 * xx * bx + xx * xx * n
-    syy = box(my * yy) - 2 * yy * by + yy * yy * n
-    sxy = box(mx * yy) - xx * by - yy * bx + xx * yy * n
+    mx, my = np.multiply(m, xx, out=new("mx")), np.multiply(m, yy, out=new("my"))
+    n, bx, by = box_into(m, "n"), box_into(mx, "bx"), box_into(my, "by")
+    sx = np.subtract(bx, mul(xx, n), out=new("sx"))  # bx - xx n
+    sy = np.subtract(by, mul(yy, n), out=new("sy"))
+    sxx = box_into(mul(mx, xx), "sxx")  # box(mx xx) - 2 xx bx + xx xx n
+    sxx -= mul(2 * xx, bx)
+    sxx += mul(xx * xx, n)
+    syy = box_into(mul(my, yy), "syy")  # box(my yy) - 2 yy by + yy yy n
+    syy -= mul(2 * yy, by)
+    syy += mul(yy * yy, n)
+    sxy = box_into(mul(mx, yy), "sxy")  # box(mx yy) - xx by - yy bx + xx yy n
+    sxy -= mul(xx, by)
+    sxy -= mul(yy, bx)
+    sxy += np.multiply(xx * yy, n, out=bx)  # bx is not needed any more
     with np.errstate(divide="ignore", invalid="ignore"):
-        cxx, cyy, cxy = sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n
-        det = cxx * cyy - cxy * cxy
-        well_posed = (n >= 3) & (det > 1e-9 * cxx * cyy)
+        cxx, cyy, cxy = sxx, syy, sxy  # sxx - sx sx / n, syy - sy sy / n, sxy - sx sy / n
+        cxx -= np.divide(mul(sx, sx), n, out=buf)
+        cyy -= np.divide(mul(sy, sy), n, out=buf)
+        cxy -= np.divide(mul(sx, sy), n, out=buf)
+        det = np.multiply(cxx, cyy, out=new("det"))  # cxx cyy - cxy cxy
+        det -= mul(cxy, cxy)
+        well_posed = (n >= 3) & (det > np.multiply(mul(1e-9, cxx), cyy, out=buf))  # 1e-9 cxx cyy
+    grad = ws.setdefault("grad", {})  # surface_gradient's own arrays
+    grad["buf"] = by  # by: a spare (H, W)
     return {"mx": mx, "my": my, "xx": xx, "yy": yy, "box": box, "n": n, "sx": sx, "sy": sy, "cxx": cxx,
-            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed}
+            "cyy": cyy, "cxy": cxy, "det": det, "well_posed": well_posed, "ws": grad}
 
 
 def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
@@ -290,46 +322,108 @@ def surface_gradient(depth_m: np.ndarray, mask: np.ndarray, radius_px: int, *,
     than 3 of them (or a degenerate set) are there."""
     t = _plane_terms(mask, radius_px) if _terms is None else _terms
     xx, yy, box, n, sx, sy = t["xx"], t["yy"], t["box"], t["n"], t["sx"], t["sy"]
-    d = np.where(mask, np.nan_to_num(depth_m - np.nanmean(depth_m[mask]) if mask.any() else depth_m), 0.0)
-    sd = box(d)  # the mask's sums of d (d is 0 off the mask)
-    sxd = box(t["mx"] * d) - xx * sd
-    syd = box(t["my"] * d) - yy * sd
+    # every (H, W) float64 array in a workspace kept with the mask's terms (a fresh one page-faults on its
+    # first touch: that was half the time), the operations those of the formulas in their order: the same
+    # bits; with ``_terms`` the gradient returned is that workspace's, overwritten by the next call
+    ws = t["ws"]
+    shape = mask.shape
+    buf = ws["buf"]
+    ws_ok = isinstance(depth_m, np.ndarray) and depth_m.dtype == np.float64 and depth_m.shape == shape
+    if not ws_ok:
+        d = np.where(mask, depth_m - _nanmean(depth_m[mask]) if mask.any() else depth_m, 0.0)
+    else:  # np.where(mask, depth_m - mean, 0.0)
+        d = ws["d"] if "d" in ws else ws.setdefault("d", np.empty(shape))
+        if mask.any():
+            np.subtract(depth_m, _nanmean(depth_m[mask]), out=d)
+        else:
+            np.copyto(d, depth_m)
+        off = ~mask
+        np.copyto(d, 0.0, where=off)
+    if not np.isfinite(d).all():  # np.nan_to_num of the mask's values (0 stays 0 elsewhere)
+        d = np.nan_to_num(d, copy=False)
+
+    def new(name):
+        return ws[name] if name in ws else ws.setdefault(name, np.empty(shape))
+
+    sd = _into(box(d, dst=new("sd")), ws, "sd")  # the mask's sums of d (d is 0 off the mask)
+    sxd = _into(box(np.multiply(t["mx"], d, out=buf), dst=new("sxd")), ws, "sxd")  # box(mx d) - xx sd
+    sxd -= np.multiply(xx, sd, out=buf)
+    syd = _into(box(np.multiply(t["my"], d, out=buf), dst=new("syd")), ws, "syd")  # box(my d) - yy sd
+    syd -= np.multiply(yy, sd, out=buf)
     with np.errstate(divide="ignore", invalid="ignore"):
         cxx, cyy, cxy, det = t["cxx"], t["cyy"], t["cxy"], t["det"]
-        cxd, cyd = sxd - sx * sd / n, syd - sy * sd / n
-        gx = (cyy * cxd - cxy * cyd) / det
-        gy = (cxx * cyd - cxy * cxd) / det
+        cxd, cyd = sxd, syd  # sxd - sx sd / n, syd - sy sd / n
+        cxd -= np.divide(np.multiply(sx, sd, out=buf), n, out=buf)
+        cyd -= np.divide(np.multiply(sy, sd, out=buf), n, out=buf)
+        gx = np.multiply(cyy, cxd, out=new("gx"))  # (cyy cxd - cxy cyd) / det
+        gx -= np.multiply(cxy, cyd, out=buf)
+        gx /= det
+        gy = np.multiply(cxx, cyd, out=new("gy"))  # (cxx cyd - cxy cxd) / det
+        gy -= np.multiply(cxy, cxd, out=buf)
+        gy /= det
         ok = t["well_posed"] & np.isfinite(gx) & np.isfinite(gy)
-    return np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+    bad = ~ok  # np.where(ok, g, 0.0), in place
+    np.copyto(gx, 0.0, where=bad)
+    np.copyto(gy, 0.0, where=bad)
+    return gx, gy
+
+
+def _into(out: np.ndarray, ws: dict, name: str) -> np.ndarray:
+    """``out`` of an OpenCV call given ``dst=ws[name]``, kept as ``ws[name]`` (OpenCV writes into ``dst``
+    when it fits; if it ever made a new array, that one is kept)."""
+    ws[name] = out
+    return out
+
+
+def _nanmean(x: np.ndarray) -> float:
+    """``np.nanmean`` of a 1-D float array, bit for bit: its sum and count are the mean's when there is no
+    NaN (then taken as ``mean``, 15x faster than nanmean's copy and masked sums)."""
+    return x.mean() if not np.isnan(x).any() else np.nanmean(x)
 
 
 def _peak_stats(f: np.ndarray, sides: bool):
     """One pass over the frames of ``f`` (K, H, W) float32: the first index of each curve's maximum
     (as ``np.argmax``), the maximum and, with ``sides``, the lowest value before and after it (inf where
     that side is empty). Frame by frame (whole-frame compare, minimum and copy): a reduction along the
-    first axis of a (K, H, W) array would walk it with a stride of a frame."""
+    first axis of a (K, H, W) array would walk it with a stride of a frame. The masked copies are
+    OpenCV's (:func:`_copy_where`)."""
     k = f.shape[0]
+    f = np.ascontiguousarray(f)
     shape = f.shape[1:]
     peak = f[0].copy()
     idx = np.zeros(shape, _index_dtype(k))  # the narrowest that holds k (as intp at the end)
-    inf = np.float32(np.inf)
+    fill = np.empty(shape, idx.dtype)  # the frame index, as a frame
+    inf = np.full(shape, np.inf, np.float32)
     left = right = None
     if sides:
-        left = np.full(shape, inf, np.float32)  # min of f[0..idx-1]
-        right = np.full(shape, inf, np.float32)  # min of f[idx+1..j]: restarts at each new maximum
+        left = inf.copy()  # min of f[0..idx-1]
+        right = inf.copy()  # min of f[idx+1..j]: restarts at each new maximum
         run = f[0].copy()  # min of f[0..j-1]
-    new = np.empty(shape, bool)
+    new = np.empty(shape, np.uint8)
     for j in range(1, k):
         fj = f[j]
-        np.greater(fj, peak, out=new)  # strictly greater: the first maximum, as np.argmax
+        np.greater(fj, peak, out=new.view(bool))  # strictly greater: the first maximum, as np.argmax
         if sides:
-            np.copyto(left, run, where=new)
+            _copy_where(left, run, new)
             np.minimum(run, fj, out=run)
             np.minimum(right, fj, out=right)
-            np.copyto(right, inf, where=new)
-        np.copyto(peak, fj, where=new)
-        np.copyto(idx, j, where=new)
+            _copy_where(right, inf, new)
+        _copy_where(peak, fj, new)
+        fill.fill(j)
+        _copy_where(idx, fill, new)
     return idx.astype(np.intp), peak, left, right
+
+
+def _copy_where(dst: np.ndarray, src: np.ndarray, mask: np.ndarray) -> None:
+    """``np.copyto(dst, src, where=mask)`` of 2-D arrays of one shape and dtype, ``mask`` uint8 (non-zero:
+    copy): OpenCV's masked copy (``cv2.copyTo``, the same bytes; 2-5x faster than numpy's on the masks of a
+    focus curve's walk), numpy's for what OpenCV does not hold (64-bit integers, empty frames)."""
+    if dst.dtype.itemsize == 8 and dst.dtype.kind != "f" or dst.size == 0:
+        np.copyto(dst, src, where=mask.view(bool))
+        return
+    out = cv2.copyTo(src, mask, dst=dst)
+    if out is not dst and not np.shares_memory(out, dst):  # never seen: OpenCV wrote a new array
+        np.copyto(dst, out)
 
 
 def _index_dtype(k: int):
@@ -361,15 +455,19 @@ def _second_peak(f: np.ndarray, idx: np.ndarray, peak, left, right, noise: Focus
     k = f.shape[0]
     floor = np.minimum(np.minimum(left, right), peak)
     tall = floor + np.float32(SECOND_PEAK_FRACTION) * (peak - floor)
+    f = np.ascontiguousarray(f)
     first = np.zeros(idx.shape, _index_dtype(k))  # the first and the last tall point (the maximum is tall)
     last = np.zeros(idx.shape, _index_dtype(k))
-    ge = np.empty(idx.shape, bool)
+    fill = np.empty(idx.shape, first.dtype)
+    ge = np.empty(idx.shape, np.uint8)
     for j in range(k):
-        np.greater_equal(f[j], tall, out=ge)
-        np.copyto(last, j, where=ge)
+        np.greater_equal(f[j], tall, out=ge.view(bool))
+        fill.fill(j)
+        _copy_where(last, fill, ge)
     for j in range(k - 1, -1, -1):
-        np.greater_equal(f[j], tall, out=ge)
-        np.copyto(first, j, where=ge)
+        np.greater_equal(f[j], tall, out=ge.view(bool))
+        fill.fill(j)
+        _copy_where(first, fill, ge)
     flat = f.reshape(k, -1)
     i_f, t_f = idx.ravel(), tall.ravel()
     second = np.zeros(idx.size, bool)
@@ -457,7 +555,7 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
 def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | None = None,
                min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
                noise: FocusNoise | None = None, min_confidence: float | None = None,
-               centroid_offset_px=None, detail: bool = True) -> dict[str, DepthMap]:
+               centroid_offset_px=None, detail: bool = True, workspace: dict | None = None) -> dict[str, DepthMap]:
     """:func:`depth_from_focus` of one stack's measures for several interpolations at once,
     ``{interpolation: DepthMap}`` (the same maps, bit for bit).
 
@@ -466,7 +564,9 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
     around the peak, and the mask's part of the slope fit. ``detail=False`` computes only what the
     depth and its reliability need: ``sigma_all_m`` is then None, and so is ``contrast`` unless it is
     a criterion (no noise model, or ``min_contrast`` given); ``depth_m``, ``reliable`` and the rest are
-    the same (for experiments that score many maps).
+    the same (for experiments that score many maps). ``workspace``: a dict kept by the caller across
+    calls (from one thread) in which the slope fit's scratch arrays are reused (the same maps; fewer fresh
+    arrays, whose first touch page-faults).
     """
     interpolations = (interpolations,) if isinstance(interpolations, str) else tuple(interpolations)
     bad = [it for it in interpolations if it not in INTERPOLATIONS]
@@ -538,6 +638,7 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
 
     errors = noise if detail else None  # the noise model, where the expected errors are wanted
     est = _peak_estimates(f, idx, z, errors, interpolations)
+    est["workspace"] = workspace
     maps = {}
     for it in dict.fromkeys(interpolations):
         depth, depth_all, sigma_all, fallback = _finish(est, it, idx, z, noise, errors is not None, interior,
@@ -556,14 +657,14 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
 _BLOCK_PX = 8192
 
 
-def _vertex_and_gradient(t: dict, j, g0, g1, g2, gradient: bool):
+def _vertex_and_gradient(t: dict, g0, g1, g2, gradient: bool):
     """:func:`microservo.controllers.focus_servo.parabola_vertex` through ``(z_{i-1}, g0), (z_i, g1),
     (z_{i+1}, g2)`` and, with ``gradient``, :func:`_vertex_gradient` (the same expressions, their common
-    terms once; the stage-z terms from the per-frame tables ``t`` at ``j = i - 1``)."""
-    z0, z1, z2 = t["z0"][j], t["z1"][j], t["z2"][j]
-    d0, d1 = t["d0"][j], t["d1"][j]
+    terms once; the stage-z terms ``t`` per pixel, from the per-frame tables at ``j = i - 1``)."""
+    z0, z1, z2 = t["z0"], t["z1"], t["z2"]
+    d0, d1 = t["d0"], t["d1"]
     a, b = g1 - g2, g1 - g0
-    num = t["d0d0"][j] * a - t["d1d1"][j] * b
+    num = t["d0d0"] * a - t["d1d1"] * b
     den = d0 * a - d1 * b
     with np.errstate(divide="ignore", invalid="ignore"):
         zs = z1 - 0.5 * num / den
@@ -573,8 +674,8 @@ def _vertex_and_gradient(t: dict, j, g0, g1, g2, gradient: bool):
         return vertex, None
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a flat curve: unbounded (inf)
         inv = 1.0 / (den * den)
-        grads = [-0.5 * (t[dn][j] * den - num * t[dd][j]) * inv for dn, dd in (("d1d1", "d1"), ("dsq", "dd"),
-                                                                               ("nd0d0", "nd0"))]
+        grads = [-0.5 * (t[dn] * den - num * t[dd]) * inv for dn, dd in (("d1d1", "d1"), ("dsq", "dd"),
+                                                                         ("nd0d0", "nd0"))]
     return vertex, [np.where(ok, g, 0.0) for g in grads]
 
 
@@ -592,8 +693,10 @@ def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interp
     t = {"z0": z0, "z1": z1, "z2": z2, "d0": d0, "d1": d1, "d0d0": d0 * d0, "d1d1": d1 * d1,
          "dsq": d0 * d0 - d1 * d1, "dd": d0 - d1, "nd0d0": -d0 * d0, "nd0": -d0}
     n = idx.size
-    flat, i_all = f.reshape(k, -1), np.clip(idx, 1, k - 2).ravel()
+    flat, i_all = np.ascontiguousarray(f).ravel(), np.clip(idx, 1, k - 2).ravel()
     has_noise = noise is not None
+    if not has_noise:  # the vertex alone
+        t = {key: t[key] for key in ("z0", "z1", "z2", "d0", "d1", "d0d0", "d1d1")}
     out = {it: {"depth": np.empty(n)} for it in want}
     for it in want:
         if has_noise:
@@ -603,10 +706,11 @@ def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interp
     for s0 in range(0, n, _BLOCK_PX):
         sl = slice(s0, min(s0 + _BLOCK_PX, n))
         i = i_all[sl]
-        cols = np.arange(sl.start, sl.stop)
-        f0, f1, f2 = (flat[i + d, cols].astype(float) for d in (-1, 0, 1))
+        at = i * n + np.arange(sl.start, sl.stop)  # f[i, pixel] in the flat stack
+        f0, f1, f2 = (flat.take(at + d * n).astype(float) for d in (-1, 0, 1))
         j = i - 1
-        par, gp = _vertex_and_gradient(t, j, f0, f1, f2, has_noise)
+        tj = {key: a.take(j) for key, a in t.items()}  # the z terms per pixel, for both interpolations
+        par, gp = _vertex_and_gradient(tj, f0, f1, f2, has_noise)
         if has_noise:
             v = [noise.sigma(fj) ** 2 for fj in (f0, f1, f2)]
             var_par = sum(g * g * vj for g, vj in zip(gp, v))
@@ -618,7 +722,7 @@ def _peak_estimates(f: np.ndarray, idx: np.ndarray, z: np.ndarray, noise, interp
             pos = (f0 > 0) & (f1 > 0) & (f2 > 0)
             with np.errstate(divide="ignore", invalid="ignore"):
                 l0, l1, l2 = (np.log(np.where(pos, fj, 1.0)) for fj in (f0, f1, f2))
-            lg, gl = _vertex_and_gradient(t, j, l0, l1, l2, has_noise)
+            lg, gl = _vertex_and_gradient(tj, l0, l1, l2, has_noise)
             o = out["gaussian"]
             o["depth"][sl] = np.where(pos, lg, par)
             o["pos"][sl] = pos
@@ -655,12 +759,12 @@ def _finish(est: dict, interpolation: str, idx, z, noise, errors: bool, interior
         valid = est.get("valid")
         if valid is None:
             valid = est["valid"] = interior & inner
-        depth_all = np.where(valid, depth, np.nan).astype(float)
+        depth_all = np.where(valid, depth, np.nan).astype(float, copy=False)  # a new array: no copy of it
         if b > 0:
             window = 2 * b + 1
             radius = max(1, int(round(SLOPE_RADIUS_WINDOWS * window)))
             if "plane" not in est:
-                est["plane"] = _plane_terms(reliable, radius)
+                est["plane"] = _plane_terms(reliable, radius, est["workspace"])
             gx, gy = surface_gradient(depth_all, reliable, radius, _terms=est["plane"])
             if errors:
                 slope = np.hypot(gx, gy)
@@ -673,17 +777,19 @@ def _finish(est: dict, interpolation: str, idx, z, noise, errors: bool, interior
                                          f"measures' {depth_all.shape}")
                     est["offset"] = (ox, oy, np.hypot(ox, oy) if errors else None)
                 ox, oy, o_len = est["offset"]
-                corr = gx * ox + gy * oy
-                depth_all = depth_all - corr
-                depth = np.where(interior, depth - corr, depth)
+                # gx ox + gy oy, in the gradient's workspace (not needed after this: the slope is taken)
+                corr = np.multiply(gx, ox, out=gx)
+                corr += np.multiply(gy, oy, out=gy)
+                depth_all -= corr  # depth_all - corr (depth_all is this call's own)
+                depth = np.where(interior, np.subtract(depth, corr, out=corr), depth)  # depth - corr
                 if errors:
                     var_mix = var_mix + (slope * o_len) ** 2
             if errors:
                 sigma_all = np.sqrt(sigma_all ** 2 + var_mix)
         if errors:
-            sigma_all = np.where(valid, sigma_all, np.nan).astype(float)
+            sigma_all = np.where(valid, sigma_all, np.nan).astype(float, copy=False)
     depth = np.where(reliable, depth, np.nan)
-    return depth.astype(float), depth_all, sigma_all, fallback
+    return depth.astype(float, copy=False), depth_all, sigma_all, fallback
 
 
 def height_from_depth(depth_m, focus_z_m: float = 0.0) -> np.ndarray:
@@ -739,10 +845,15 @@ def stack_model(frames, method: str, *, measures=None, window_px: int = 15, opti
     raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
     if shared is None:
         shared = {"probe": None, "energy": None}
+    # the centroid offsets depend on the window's weights alone: the box's for every measure but fft; with
+    # ``shared`` they are computed once per weighting (kept in it, under "centroid")
+    cache = shared.setdefault("centroid", {}) if shared.get("energy") is not None else {}
+    key = ("fft" if method == "fft" else "box", int(window_px))
+    if key not in cache:
+        cache[key] = texture_centroid_offset(raw, method, window_px=window_px, energy=shared["energy"])
     return {"noise": focus_noise(raw, method, measures=measures, window_px=window_px, optics=optics, seed=seed,
                                  probe=shared["probe"]),
-            "centroid_offset_px": texture_centroid_offset(raw, method, window_px=window_px,
-                                                          energy=shared["energy"])}
+            "centroid_offset_px": cache[key]}
 
 
 def stack_shared(frames, *, seed: int = 0) -> dict:
@@ -750,4 +861,5 @@ def stack_shared(frames, *, seed: int = 0) -> dict:
     draws (:func:`microservo.cosim.vision.focus.noise_probe`) and the texture energy
     (:func:`microservo.cosim.vision.focus.texture_energy`)."""
     raw = frames if isinstance(frames, np.ndarray) else np.asarray(frames)
-    return {"probe": noise_probe(raw, seed=seed), "energy": texture_energy(raw)}
+    arr = as_stack(raw)  # converted once for both
+    return {"probe": noise_probe(raw, seed=seed, _arr=arr), "energy": texture_energy(arr)}
