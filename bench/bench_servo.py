@@ -128,9 +128,7 @@ def main() -> None:
           f"load average now {os.getloadavg()[0]:.2f}")
     from microservo.cosim.microscope import render_native
     from microservo.cosim.vision import lk_native
-    from microservo.fmus import stage as stage_module
-    print(f"Lucas-Kanade: {lk_native.status()}; window render: {render_native.status()}; FMU step loop: "
-          + ("C" if stage_module._STEP_LOOP["fn"] is not None else f"Python ({stage_module._STEP_LOOP['error']})"))
+    print(f"Lucas-Kanade: {lk_native.status()}; window render: {render_native.status()}")
     print()
     print(format_table(["baseline (same process)", "median"],
                        [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],

@@ -7,9 +7,10 @@ a library that does not match its checksum (truncated, changed, the checksum mis
 never loaded (a truncated library crashes the process that maps it). Both files are written to
 temporary names and moved into place, so two processes building at once end with one whole library.
 
-The kernels' users (:mod:`microservo.cosim.vision.lk_native`, :mod:`microservo.cosim.microscope.render_native`,
-:mod:`microservo.fmus.stage`'s step loop) check on seeded inputs that a kernel gives their Python path's bits
-before they use it, and keep the Python path where it does not (or where no compiler is found).
+A :class:`Kernel` is one function of such a library, loaded on first use, with its verdict per setting.
+Its users (:mod:`microservo.cosim.vision.lk_native`, :mod:`microservo.cosim.microscope.render_native`) check
+on seeded inputs that it gives their Python path's bits for a setting before they use it there, and keep
+the Python path where it does not (or where no compiler is found).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from pathlib import Path
 from microservo.errors import BuildError
 from microservo.fmus.build import CFLAGS, LIBS, cache_dir, cache_problem, compile_shared_library, find_compiler
 
-__all__ = ["library_path", "load_library"]
+__all__ = ["Kernel", "library_path", "load_library"]
 
 
 def library_path(source: Path, compiler: str) -> Path:
@@ -67,3 +68,35 @@ def pointer(a):
         return ctypes.byref(ctypes.c_char.from_buffer(a))
     except (TypeError, ValueError):  # a read-only array
         return a.ctypes.data
+
+
+class Kernel:
+    """The function ``symbol`` of the kernel built from ``source`` (:func:`load_library`), loaded on first
+    use with its ``restype`` and ``argtypes``, and ``verdicts``: per setting, whether the kernel gives its
+    Python path's bits there (each setting checked once per process)."""
+
+    def __init__(self, source: Path, symbol: str, what: str, restype, argtypes: list):
+        self.source, self.symbol, self.what = Path(source), symbol, what
+        self._restype, self._argtypes = restype, argtypes
+        self.fn = None
+        self.error: str | None = None  # why it could not be built or loaded
+        self.verdicts: dict = {}
+
+    def load(self):
+        """The function, or None when it cannot be built or loaded (:attr:`error` says why; tried once)."""
+        if self.fn is None and self.error is None:
+            try:
+                fn = getattr(load_library(self.source, self.what), self.symbol)
+                fn.restype, fn.argtypes = self._restype, self._argtypes
+                self.fn = fn
+            except (BuildError, OSError, AttributeError) as exc:
+                self.error = f"{type(exc).__name__}: {exc}"
+        return self.fn
+
+    def usable(self, setting, agrees) -> bool:
+        """Whether the kernel loads and ``agrees()`` (its bits equal to the Python path's) for ``setting``;
+        the verdict is kept, so ``agrees`` runs once per setting."""
+        got = self.verdicts.get(setting)
+        if got is None:
+            got = self.verdicts[setting] = self.load() is not None and bool(agrees())
+        return got

@@ -442,7 +442,7 @@ def test_lk_kernel_refuses_a_size_whose_bits_differ(monkeypatch):
         c, r, inside, conv = lk.refine_translation(*args, **kw)
         return c, np.nextafter(r, np.inf), inside, conv
 
-    monkeypatch.setitem(lk_native._state, "sizes", {})
+    monkeypatch.setattr(lk_native.KERNEL, "verdicts", {})
     assert not lk_native.usable(12, other_loop)
     assert "the Python loop for [12] px" in lk_native.status()
 
@@ -473,7 +473,7 @@ def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
     import sys
 
     code = (f"import {module} as k; from microservo.fmus import build, native; "
-            "assert k._load() is not None, k._state['error']; "
+            "assert k.KERNEL.load() is not None, k.KERNEL.error; "
             "p = native.library_path(k.SOURCE, build.find_compiler()); print(p, build.cache_problem(p))")
     env = {**os.environ, "MICROSERVO_CACHE_DIR": str(tmp_path)}
 
@@ -534,8 +534,8 @@ def test_render_kernel_refuses_a_setting_whose_bits_differ(monkeypatch):
         out.flat[7] ^= 1
         return out
 
-    monkeypatch.setitem(render_native._state, "keys", {})
+    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
     assert not render_native.usable((2, 24, 24), other_path, cam._native_noise(), cam.dtype)
     assert "the Python path for [(2, 24, 24)]" in render_native.status()
-    monkeypatch.setitem(render_native._state, "keys", {})  # the camera's own path agrees at this size
+    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})  # the camera's own path agrees at this size
     assert render_native.usable((2, 24, 24), cam._windows_translation, cam._native_noise(), cam.dtype)

@@ -22,7 +22,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from microservo.errors import BuildError
 from microservo.fmus import native
 
 SOURCE = Path(__file__).resolve().parent / "kernels" / "render_windows.c"
@@ -30,25 +29,13 @@ SOURCE = Path(__file__).resolve().parent / "kernels" / "render_windows.c"
 #: Use the kernel where it is usable (False: the Python path everywhere; benchmarks set it to time both).
 enabled = True
 
-_state: dict = {"fn": None, "error": None, "keys": {}}
 _P = ctypes.c_void_p
 _I, _D, _F = ctypes.c_int, ctypes.c_double, ctypes.c_float
+KERNEL = native.Kernel(SOURCE, "render_windows", "the window render kernel", _I,
+                       [_P, _I, _I, _I, _D, _D, _I, _P, _I, _I, _P, _I, _I, _I, _I, _I, _F, _F, _F, _I, _I, _P])
 
 #: Noise modes of the kernel: none, read noise only, shot and read noise.
 NOISE_NONE, NOISE_READ, NOISE_SHOT = 0, 1, 2
-
-
-def _load():
-    if _state["fn"] is not None or _state["error"] is not None:
-        return _state["fn"]
-    try:
-        fn = native.load_library(SOURCE, "the window render kernel").render_windows
-        fn.restype = _I
-        fn.argtypes = [_P, _I, _I, _I, _D, _D, _I, _P, _I, _I, _P, _I, _I, _I, _I, _I, _F, _F, _F, _I, _I, _P]
-        _state["fn"] = fn
-    except (BuildError, OSError, AttributeError) as exc:
-        _state["error"] = f"{type(exc).__name__}: {exc}"
-    return _state["fn"]
 
 
 def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank: np.ndarray, oy: int, ox: int,
@@ -60,24 +47,18 @@ def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank:
     n, h, w = out.shape
     mode, inv_gain, read_var, read_sigma, maxval = noise
     lh, lw = level.shape
-    return _state["fn"](native.pointer(level), lw, lh, int(s), float(tx), float(ty), n, native.pointer(wins), w, h,
-                        native.pointer(bank), bank.shape[1], int(oy), int(ox), int(bool(negative)), int(mode),
-                        inv_gain, read_var, read_sigma, int(out.dtype == np.uint16), int(maxval),
-                        native.pointer(out)) == 0
+    return KERNEL.fn(native.pointer(level), lw, lh, int(s), float(tx), float(ty), n, native.pointer(wins), w, h,
+                     native.pointer(bank), bank.shape[1], int(oy), int(ox), int(bool(negative)), int(mode),
+                     inv_gain, read_var, read_sigma, int(out.dtype == np.uint16), int(maxval),
+                     native.pointer(out)) == 0
 
 
 def usable(key: tuple, reference, noise: tuple, dtype) -> bool:
     """Whether the kernel is built and gives ``reference``'s bits for ``key = (s, w, h)`` and this ``noise``
     (:func:`run`) and output ``dtype``; checked once per setting on seeded inputs. ``reference(level, s, tx,
     ty, wins, bank, oy, ox, negative)`` is the camera's Python path (the stacked uint frame of the windows)."""
-    if not enabled:
-        return False
-    full = (key, noise, np.dtype(dtype).str)
-    got = _state["keys"].get(full)
-    if got is None:
-        got = _load() is not None and _agrees(key, reference, noise, np.dtype(dtype))
-        _state["keys"][full] = got
-    return got
+    dtype = np.dtype(dtype)
+    return enabled and KERNEL.usable((key, noise, dtype.str), lambda: _agrees(key, reference, noise, dtype))
 
 
 def _agrees(key, reference, noise, dtype) -> bool:
@@ -107,12 +88,11 @@ def _agrees(key, reference, noise, dtype) -> bool:
 
 def status() -> str:
     """One line: whether the kernel is in use, and for which settings (or why not)."""
-    if _state["error"] is not None:
-        return f"C kernel unavailable ({_state['error']}): the Python path"
-    if _state["fn"] is None:
+    if KERNEL.error is not None:
+        return f"C kernel unavailable ({KERNEL.error}): the Python path"
+    if KERNEL.fn is None:
         return "C kernel not loaded yet"
-    keys = _state["keys"]
-    ok = sorted({k[0] for k, v in keys.items() if v})
-    bad = sorted({k[0] for k, v in keys.items() if not v})
+    ok = sorted({k[0] for k, v in KERNEL.verdicts.items() if v})
+    bad = sorted({k[0] for k, v in KERNEL.verdicts.items() if not v})
     return (f"C kernel in use for (stride, w, h) {ok or 'none'}"
             + (f"; the Python path for {bad} (the kernel's bits differed from it here)" if bad else ""))

@@ -552,27 +552,11 @@ def depth_from_focus(measures, z_m, interpolation: str = "gaussian", *, method: 
                       centroid_offset_px=centroid_offset_px)[interpolation]
 
 
-def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | None = None,
-               min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
-               noise: FocusNoise | None = None, min_confidence: float | None = None,
-               centroid_offset_px=None, detail: bool = True, workspace: dict | None = None) -> dict[str, DepthMap]:
-    """:func:`depth_from_focus` of one stack's measures for several interpolations at once,
-    ``{interpolation: DepthMap}`` (the same maps, bit for bit).
-
-    What does not depend on the interpolation is done once: the peak, the contrast, the confidence
-    and the reliability (the maps share those arrays: do not modify them in place), the three samples
-    around the peak, and the mask's part of the slope fit. ``detail=False`` computes only what the
-    depth and its reliability need: ``sigma_all_m`` is then None, and so is ``contrast`` unless it is
-    a criterion (no noise model, or ``min_contrast`` given); ``depth_m``, ``reliable`` and the rest are
-    the same (for experiments that score many maps). ``workspace``: a dict kept by the caller across
-    calls (from one thread) in which the slope fit's scratch arrays are reused (the same maps; fewer fresh
-    arrays, whose first touch page-faults).
-    """
-    interpolations = (interpolations,) if isinstance(interpolations, str) else tuple(interpolations)
-    bad = [it for it in interpolations if it not in INTERPOLATIONS]
-    if bad or not interpolations:
-        raise InputError(
-            f"interpolation={(bad or [None])[0]!r}: allowed: {', '.join(INTERPOLATIONS)}")
+def _checked_inputs(measures, z_m, method, noise, min_confidence, min_contrast):
+    """:func:`depth_maps`' arguments checked (each refusal names the argument): ``(f, z, min_contrast,
+    min_confidence, use_contrast)``, the measures as float32 (K, H, W) with K >= 3, the frames' z (m), the
+    contrast threshold (the method's default when None), the confidence threshold (with a noise model) and
+    whether the contrast is a criterion (no noise model, or ``min_contrast`` given)."""
     f = np.asarray(measures)
     if f.ndim == 2:
         f = f[None]
@@ -604,7 +588,33 @@ def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | No
     if not (np.isfinite(min_contrast) and min_contrast >= 1.0):
         raise InputError(f"min_contrast={min_contrast!r}: must be a finite number >= 1")
     z = check_z_positions(z_m, k)
-    f = f.astype(np.float32, copy=False)
+    return f.astype(np.float32, copy=False), z, min_contrast, min_confidence, use_contrast
+
+
+def depth_maps(measures, z_m, interpolations=INTERPOLATIONS, *, method: str | None = None,
+               min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
+               noise: FocusNoise | None = None, min_confidence: float | None = None,
+               centroid_offset_px=None, detail: bool = True, workspace: dict | None = None) -> dict[str, DepthMap]:
+    """:func:`depth_from_focus` of one stack's measures for several interpolations at once,
+    ``{interpolation: DepthMap}`` (the same maps, bit for bit).
+
+    What does not depend on the interpolation is done once: the peak, the contrast, the confidence
+    and the reliability (the maps share those arrays: do not modify them in place), the three samples
+    around the peak, and the mask's part of the slope fit. ``detail=False`` computes only what the
+    depth and its reliability need: ``sigma_all_m`` is then None, and so is ``contrast`` unless it is
+    a criterion (no noise model, or ``min_contrast`` given); ``depth_m``, ``reliable`` and the rest are
+    the same (for experiments that score many maps). ``workspace``: a dict kept by the caller across
+    calls (from one thread) in which the slope fit's scratch arrays are reused (the same maps; fewer fresh
+    arrays, whose first touch page-faults).
+    """
+    interpolations = (interpolations,) if isinstance(interpolations, str) else tuple(interpolations)
+    bad = [it for it in interpolations if it not in INTERPOLATIONS]
+    if bad or not interpolations:
+        raise InputError(
+            f"interpolation={(bad or [None])[0]!r}: allowed: {', '.join(INTERPOLATIONS)}")
+    f, z, min_contrast, min_confidence, use_contrast = _checked_inputs(measures, z_m, method, noise,
+                                                                       min_confidence, min_contrast)
+    k = f.shape[0]
 
     idx, peak, left, right = _peak_stats(f, sides=noise is not None)
     contrast = None

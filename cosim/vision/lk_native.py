@@ -24,7 +24,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from microservo.errors import BuildError
 from microservo.fmus import native
 
 SOURCE = Path(__file__).resolve().parent / "kernels" / "lk_translation.c"
@@ -32,8 +31,10 @@ SOURCE = Path(__file__).resolve().parent / "kernels" / "lk_translation.c"
 #: Use the kernel where it is usable (False: the Python loop everywhere; benchmarks set it to time both).
 enabled = True
 
-_state: dict = {"lib": None, "error": None, "sizes": {}}
 _P = ctypes.c_void_p
+KERNEL = native.Kernel(SOURCE, "lk_translation", "the Lucas-Kanade kernel", ctypes.c_int,
+                       [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_int,
+                        ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_double, ctypes.c_double, _P, _P])
 
 
 def library_path(compiler: str) -> Path:
@@ -41,26 +42,11 @@ def library_path(compiler: str) -> Path:
     return native.library_path(SOURCE, compiler)
 
 
-def _load():
-    if _state["lib"] is not None or _state["error"] is not None:
-        return _state["lib"]
-    try:
-        lib = native.load_library(SOURCE, "the Lucas-Kanade kernel")
-        fn = lib.lk_translation
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_int,
-                       ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_double, ctypes.c_double, _P, _P]
-        _state["lib"] = fn
-    except (BuildError, OSError, AttributeError) as exc:
-        _state["error"] = f"{type(exc).__name__}: {exc}"
-    return _state["lib"]
-
-
 def run(patches, templates, gains, centres, iterations, tolerance_px, border_px, first_step_px, first_residual):
     """The kernel on C-contiguous ``patches`` (N, H, W) float32, ``templates`` (N, P) and ``gains`` (N, 2, P)
     float64: ``(centres, residuals, inside, converged)`` as :func:`lk.refine_translation` returns them, or
     None when a sample left the block the kernel reads (the caller runs the Python loop)."""
-    fn = _state["lib"]
+    fn = KERNEL.fn
     n, ph, pw = patches.shape
     t = math.isqrt(templates.shape[1])
     c = np.array(centres, dtype=np.float64)  # a copy, C-contiguous
@@ -82,13 +68,7 @@ _ptr = native.pointer
 def usable(t: int, python_loop) -> bool:
     """Whether the kernel is built and gives ``python_loop``'s bits for ``t x t`` templates (checked once
     per size on seeded patches; ``python_loop`` is :func:`lk.refine_translation` without the kernel)."""
-    if not enabled:
-        return False
-    got = _state["sizes"].get(t)
-    if got is None:
-        got = _load() is not None and _agrees(t, python_loop)
-        _state["sizes"][t] = got
-    return got
+    return enabled and KERNEL.usable(t, lambda: _agrees(t, python_loop))
 
 
 def _agrees(t: int, python_loop) -> bool:
@@ -123,12 +103,11 @@ def _agrees(t: int, python_loop) -> bool:
 
 def status() -> str:
     """One line: whether the kernel is in use, and for which template sizes (or why not)."""
-    if _state["error"] is not None:
-        return f"C kernel unavailable ({_state['error']}): the Python loop"
-    if _state["lib"] is None:
+    if KERNEL.error is not None:
+        return f"C kernel unavailable ({KERNEL.error}): the Python loop"
+    if KERNEL.fn is None:
         return "C kernel not loaded yet"
-    sizes = _state["sizes"]
-    ok = sorted(t for t, v in sizes.items() if v)
-    bad = sorted(t for t, v in sizes.items() if not v)
+    ok = sorted(t for t, v in KERNEL.verdicts.items() if v)
+    bad = sorted(t for t, v in KERNEL.verdicts.items() if not v)
     return (f"C kernel in use for {ok or 'no'} px templates"
             + (f"; the Python loop for {bad} px (the kernel's bits differed from it here)" if bad else ""))

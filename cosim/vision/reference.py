@@ -18,17 +18,14 @@ import numpy as np
 
 from microservo.controllers.focus_servo import parabola_vertex
 from microservo.cosim.vision.depth import (
-    DEFAULT_MIN_CONFIDENCE,
-    DEFAULT_MIN_CONTRAST,
-    FALLBACK_MIN_CONTRAST,
     INTERPOLATIONS,
     SECOND_PEAK_FRACTION,
     SECOND_PEAK_SIGMA,
     SLOPE_RADIUS_WINDOWS,
     WINDOW_SLOPE_COEFFICIENT,
     DepthMap,
+    _checked_inputs,
     _vertex_gradient,
-    check_z_positions,
 )
 from microservo.cosim.vision.focus import (
     FocusNoise,
@@ -115,38 +112,9 @@ def depth_from_focus_reference(measures, z_m, interpolation: str = "gaussian", *
     if interpolation not in INTERPOLATIONS:
         raise InputError(
             f"interpolation={interpolation!r}: allowed: {', '.join(INTERPOLATIONS)}")
-    f = np.asarray(measures)
-    if f.ndim == 2:
-        f = f[None]
-    if f.ndim != 3:
-        raise InputError(f"measures: shape {f.shape} is not (K, H, W)")
+    f, z, min_contrast, min_confidence, use_contrast = _checked_inputs(measures, z_m, method, noise,
+                                                                       min_confidence, min_contrast)
     k = f.shape[0]
-    if k < 3:
-        raise InputError(
-            f"stack: has {k} image{'s' if k != 1 else ''}; depth from focus needs at least 3 "
-            "frames (a peak between two neighbours)")
-    if not np.isfinite(f).all():
-        raise InputError("measures: contain NaN or infinite values")
-    if noise is not None and not isinstance(noise, FocusNoise):
-        raise InputError(f"noise={noise!r}: must be a FocusNoise (microservo.cosim.vision.focus.focus_noise)")
-    if noise is None and min_confidence is not None:
-        raise InputError("min_confidence: needs the stack's noise model (noise=focus_noise(...), or depth_from_stack)")
-    if noise is not None:
-        min_confidence = DEFAULT_MIN_CONFIDENCE if min_confidence is None else min_confidence
-        try:
-            ok_conf = np.isfinite(float(min_confidence)) and float(min_confidence) >= 0
-        except (TypeError, ValueError):
-            ok_conf = False
-        if not ok_conf:
-            raise InputError(f"min_confidence={min_confidence!r}: must be a finite number >= 0 (standard deviations)")
-        min_confidence = float(min_confidence)
-    use_contrast = noise is None or min_contrast is not None
-    if min_contrast is None:
-        min_contrast = DEFAULT_MIN_CONTRAST.get(method, FALLBACK_MIN_CONTRAST)
-    if not (np.isfinite(min_contrast) and min_contrast >= 1.0):
-        raise InputError(f"min_contrast={min_contrast!r}: must be a finite number >= 1")
-    z = check_z_positions(z_m, k)
-    f = f.astype(np.float32, copy=False)
 
     idx = np.argmax(f, axis=0)
     peak = np.take_along_axis(f, idx[None], axis=0)[0]
