@@ -44,7 +44,7 @@ from microservo.analysis import design, plots
 from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.batch import summary as sweep_summary
-from microservo.cosim.experiments.figure6 import dfd_experiment
+from microservo.cosim.experiments.figure6 import Figure6Job, dfd_experiment
 from microservo.cosim.experiments.table1 import servo_experiment
 from microservo.cosim.output.files import atomic_write_text, write_json
 from microservo.cosim.output.plots import plot_figure5, plot_thermal
@@ -401,8 +401,9 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
 
     ``sweep_dir``: also a section on the sweep whose results are there (``microservo report --sweep DIR``).
     ``executor`` (a ``concurrent.futures.Executor``, e.g. :func:`microservo.cosim.batch.executor.open_pool`'s):
-    Table 1's runs and Figure 6's stacks go to it, the stacks first (the longest tasks; queued from a thread
-    while the other sections compute here); the report does not depend on where they ran."""
+    Table 1's runs and Figure 6's stacks go to it, the stacks first (the longest tasks, queued here before the
+    runs; a thread collects them while the other sections compute here); the report does not depend on
+    where they ran."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise InputError(f"--repeats {repeats!r}: must be a whole number >= 1")
     out = Path(out_dir)
@@ -415,7 +416,7 @@ def build_report(out_dir, repeats: int = 5, quick: bool = False, progress: bool 
     inner = False  # the stage bar is the report's progress; runs inside stay quiet
     sections, data = [], {}
     side = ThreadPoolExecutor(1) if executor is not None and not quick else None
-    dfd_future = (side.submit(dfd_experiment, out / "dfd", dfd_repeats(repeats), executor=executor)
+    dfd_future = (side.submit(Figure6Job(out / "dfd", dfd_repeats(repeats), executor=executor).result)
                   if side is not None else None)
     try:
         d, body = table1_section(out, repeats, inner, executor)

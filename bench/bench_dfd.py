@@ -238,7 +238,7 @@ def figure6_against_reference(repeats: int, rounds: int = 2) -> None:
         return focus_measure(stack, method, **kw)
 
     with tempfile.TemporaryDirectory() as tmp:
-        figure6.stack_result(1, None, ("fft",), ("gaussian",))  # warm-up: imports, the scene's raster
+        figure6.stack_result(1, False, ("fft",), ("gaussian",))  # warm-up: imports, the scene's raster
         times, tables = {"now": [], "reference": []}, {}
         for _ in range(rounds):
             for label in ("now", "reference"):

@@ -174,7 +174,7 @@ def main() -> None:
     from microservo.cosim.output.terminal import format_table
     from microservo.fmus.build import fmu_path
 
-    cv2.setNumThreads(1)  # as in a worker (microservo.cosim.batch.worker.limit_threads)
+    cv2.setNumThreads(1)  # as in a worker (microservo.cosim.batch.process.limit_threads)
     fmu_path()
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())

@@ -129,7 +129,15 @@ def test_report_numbers_do_not_depend_on_the_workers(tmp_path, monkeypatch):
         handed.append((repeats, executor))
         return {"repeatability_um": 0.25, "repeats": repeats}
 
+    class FakeJob:  # what the report makes with a pool: the stacks queued before Table 1's runs
+        def __init__(self, out_dir, repeats, executor=None):
+            self.out_dir, self.repeats, self.executor = out_dir, repeats, executor
+
+        def result(self, progress=False):
+            return fake_dfd(self.out_dir, self.repeats, progress, self.executor)
+
     monkeypatch.setattr(rp, "dfd_experiment", fake_dfd)
+    monkeypatch.setattr(rp, "Figure6Job", FakeJob)
     one = rp.build_report(tmp_path / "one", repeats=1)
     with open_pool(workers=2) as pool:
         two = rp.build_report(tmp_path / "two", repeats=1, executor=pool.executor)

@@ -18,6 +18,8 @@ from microservo.errors import InputError
 
 #: Bounds of --repeats (runs per objective) and --dfd-repeats (focal stacks held in memory at once).
 MAX_REPEATS, MAX_DFD_REPEATS = 1000, 50
+#: What the workers run (imported by each as it starts, while this process imports its own share).
+WORKER_MODULES = ("microservo.cosim.experiments.figure6", "microservo.cosim.experiments.table1")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,11 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args) -> int:
-    from microservo.analysis.preflight import run_preflight
     from microservo.cosim.batch.executor import check_scheduler, default_workers, open_pool
-    from microservo.cosim.experiments import figure6, table1
-    from microservo.cosim.output.files import write_json
-    from microservo.cosim.output.plots import plot_figure5
+    from microservo.cosim.batch.process import preload
     from microservo.cosim.paper_table import OBJECTIVES, PAPER_SETTLING_TIME_S
 
     objectives = options.parse_objectives(args.objectives, OBJECTIVES)
@@ -59,15 +58,20 @@ def handle(args) -> int:
     workers = args.workers or default_workers()
     with contextlib.ExitStack() as stack:
         executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
-        if executor is not None:  # the workers start (spawn, imports) while the designs are checked here
+        if executor is not None:  # the workers start (spawn, imports) while this process imports and checks
             for _ in range(workers):
-                executor.submit(figure6.warm)
+                executor.submit(preload, *WORKER_MODULES)
+        from microservo.analysis.preflight import run_preflight
+        from microservo.cosim.experiments import figure6, table1
+        from microservo.cosim.output.files import write_json
+        from microservo.cosim.output.plots import plot_figure5
+
         table1.check_designs(objectives, args.repeats, args.overrides, run_preflight)  # before Figure 6 starts
         out = stack.enter_context(options.output(args, "microservo paper"))
-        # Figure 6's stacks first (the longest tasks), queued from a thread while the runs are queued
-        # behind them; both go to the same pool
+        # Figure 6's stacks first (the longest tasks), the runs queued behind them on the same pool; a
+        # thread collects the stacks (and draws their figures) while this one collects the runs
         side = stack.enter_context(ThreadPoolExecutor(1)) if executor is not None and args.dfd_repeats else None
-        dfd_future = (side.submit(figure6.dfd_experiment, out / "dfd", args.dfd_repeats, executor=executor)
+        dfd_future = (side.submit(figure6.Figure6Job(out / "dfd", args.dfd_repeats, executor=executor).result)
                       if side is not None else None)
         servo = table1.servo_experiment(objectives, args.repeats, args.overrides, out=out, progress=tty, plots=args.run_plots, executor=executor)
         figure5 = servo.curves

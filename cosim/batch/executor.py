@@ -3,7 +3,8 @@
 * no scheduler: a ``ProcessPoolExecutor`` of ``workers`` processes (default: the machine's
   cores, ``os.cpu_count()``) started by "spawn" (fresh interpreters: no FMU or OpenCV state
   copied from the sweep's process), each prepared by
-  :func:`microservo.cosim.batch.worker.prepare_process`. Standard library only.
+  :func:`microservo.cosim.batch.process.prepare_process`. Standard library only (this module
+  and that one: a command can start its workers before it imports numpy and OpenCV itself).
 * ``"local"``: a ``dask.distributed.LocalCluster`` of ``workers`` processes with one thread each,
   on loopback (127.0.0.1), no dashboard.
 * ``"tcp://HOST:PORT"``: the Dask scheduler of an existing cluster (its workers need microservo
@@ -25,7 +26,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from microservo.cosim.batch import worker
+from microservo.cosim.batch import process
 from microservo.errors import InputError, SetupError
 
 LOCAL_SCHEDULER = "local"
@@ -81,7 +82,7 @@ def open_pool(scheduler: str | None = None, workers: int | None = None) -> Itera
     if scheduler is None:
         n = workers or default_workers()
         ex = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=worker.prepare_process)
+                                 initializer=process.prepare_process)
         try:
             yield Pool(ex, IN_FLIGHT_PER_WORKER * n, f"{n} local process(es)")
         finally:
@@ -103,7 +104,7 @@ def open_pool(scheduler: str | None = None, workers: int | None = None) -> Itera
                 raise InputError(f"--scheduler {scheduler}: no Dask scheduler answered ({exc})") from None
             where = f"the Dask cluster at {scheduler}"
         try:
-            client.run(worker.limit_threads)
+            client.run(process.limit_threads)
             threads = sum(client.nthreads().values()) or 1
             ex = client.get_executor()
             try:

@@ -6,21 +6,15 @@ status "error", NaN metrics and the message, so a failure is a row, never a miss
 Each process (each thread, on a Dask worker with several) keeps a
 :class:`~microservo.cosim.batch.cache.WorkerCache`: the stage FMU loaded once per distinct
 stage and reset between runs, the scene's rasters once per scene and objective.
-:func:`prepare_process` sets up a local pool's worker process.
+:func:`microservo.cosim.batch.process.prepare_process` sets up a local pool's worker process.
 """
 from __future__ import annotations
 
 import math
-import multiprocessing
-import multiprocessing.connection
-import os
-import signal
 import threading
 import time
 import traceback
 from pathlib import Path
-
-import cv2
 
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.batch.accept import METRICS
@@ -37,28 +31,6 @@ def worker_cache() -> WorkerCache:
     if cache is None:
         cache = _local.cache = WorkerCache()
     return cache
-
-
-def limit_threads() -> None:
-    """One OpenCV thread: a sweep runs one process per core, so a run's own threads would only compete."""
-    cv2.setNumThreads(1)
-
-
-def _exit_with_parent(sentinel) -> None:
-    multiprocessing.connection.wait([sentinel])
-    os._exit(1)
-
-
-def prepare_process() -> None:
-    """Initializer of a local pool's worker process: one OpenCV thread, Ctrl-C left to the sweep (which
-    stops cleanly), and an exit as soon as the sweep's process is gone (even by SIGKILL), so no
-    worker outlives its sweep."""
-    limit_threads()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    parent = multiprocessing.parent_process()
-    if parent is not None:
-        threading.Thread(target=_exit_with_parent, args=(parent.sentinel,), daemon=True,
-                         name="exit-with-sweep").start()
 
 
 def error_text(exc: BaseException) -> str:

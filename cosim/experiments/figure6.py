@@ -22,7 +22,7 @@ Figure 6 (:func:`dfd_experiment`)
 from __future__ import annotations
 
 import time
-from concurrent.futures import Executor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -67,12 +67,13 @@ def repeatability(depths: np.ndarray, reliable: np.ndarray) -> dict:
             "n_px": n}
 
 
-def stack_result(seed: int, out=None, methods=METHODS, interpolations=INTERPOLATIONS) -> dict:
+def stack_result(seed: int, head: bool = False, methods=METHODS, interpolations=INTERPOLATIONS) -> dict:
     """One seeded stack of the experiment (in a pool's worker or in-process): acquired, every focus
     measure taken once, every interpolation's depth map and reliability (float32 depth, metres).
 
-    With ``out`` (the first seed's), the headline map's files (``depth_um.npy``, ``depth.png``,
-    ``summary.json``) are written there and the stack's frames and headline map come back for the figure.
+    With ``head`` (the first seed's), the stack's frames and the headline map with every detail come
+    back too, for the figure and the files :func:`write_head_outputs` writes (drawn where matplotlib
+    is already imported: the process that makes the figure, not a pool's worker).
     """
     t0 = time.perf_counter()
     sc = scenario_mod.load(None, [*FIGURE6_OVERRIDES, f"run.seed={seed}"])
@@ -89,28 +90,66 @@ def stack_result(seed: int, out=None, methods=METHODS, interpolations=INTERPOLAT
     for m in methods:
         f = focus_measure(grey, m, window_px=w, optics=optics)
         model = stack_model(stack.frames, m, measures=f, window_px=w, optics=optics, shared=shared)
-        head = m == HEADLINE[0] and out is not None  # the map written out: every detail of it
-        maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=head,
+        detail = m == HEADLINE[0] and head  # the map written out: every detail of it
+        maps = depth_maps(f, stack.z_encoder_m, interpolations, method=m, border_px=w // 2, detail=detail,
                           workspace=workspace, **model)
         for it, dm in maps.items():
             per[m, it] = (dm.depth_m.astype(np.float32), dm.reliable)
-        if head and HEADLINE[1] in maps:
+        if detail and HEADLINE[1] in maps:
             head_maps = maps[HEADLINE[1]]
         del f, maps
-    if head_maps is not None:
-        write_depth_outputs(head_maps, Path(out), method=HEADLINE[0], window_px=w, seed=seed,
-                            extra={"source": "microservo paper: Figure 6", "objective": "100X",
-                                   "scene": "file_serration", "truth": depth_accuracy(head_maps, truth,
-                                                                                      optics.depth_of_field_m)})
     return {"seed": seed, "offset_m": off * delta, "z_first_m": float(stack.z_encoder_m[0]), "maps": per,
             "truth_m": truth, "optics": optics, "window_px": w, "n_frames": int(stack.frames.shape[0]),
-            "frames": stack.frames if out is not None else None, "head_map": head_maps,
+            "frames": stack.frames if head else None, "head_map": head_maps,
             "acquisition_s": t1 - t0, "depth_maps_s": time.perf_counter() - t1}
 
 
-def warm() -> None:
-    """A task that does nothing: a pool's worker that has run it has imported this module (with the
-    depth, focus and camera code) before its first stack arrives."""
+def write_head_outputs(st: dict, out) -> None:
+    """The headline map's files of a :func:`stack_result` made with ``head``: ``depth_um.npy``,
+    ``depth_sigma_um.npy``, ``depth.png`` and ``summary.json`` in ``out``."""
+    if st["head_map"] is None:
+        return
+    write_depth_outputs(st["head_map"], Path(out), method=HEADLINE[0], window_px=st["window_px"], seed=st["seed"],
+                        extra={"source": "microservo paper: Figure 6", "objective": "100X",
+                               "scene": "file_serration", "truth": depth_accuracy(st["head_map"], st["truth_m"],
+                                                                                  st["optics"].depth_of_field_m)})
+
+
+class Figure6Job:
+    """Figure 6's stacks under way: :func:`stack_result` of each seed, submitted to ``executor`` (a
+    ``concurrent.futures.Executor``) when the job is made, the first seed's first (the longest task:
+    it also brings back its frames and headline map), or computed in this process by :meth:`result`
+    without one. Made where the pool's queue is filled, so the stacks are queued before what is
+    submitted after them; :meth:`result` can then wait for them from another thread."""
+
+    def __init__(self, out, repeats: int = 5, *, first_seed: int = 1, methods=METHODS,
+                 interpolations=INTERPOLATIONS, executor: Executor | None = None):
+        if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
+            raise InputError(f"repeats = {repeats!r}: must be an integer >= 1 (>= 2 for a repeatability)")
+        self.out = Path(out)
+        self.seeds = [first_seed + i for i in range(int(repeats))]
+        self.methods, self.interpolations = tuple(methods), tuple(interpolations)
+        self._args = [(s, s == self.seeds[0], self.methods, self.interpolations) for s in self.seeds]
+        self._futures = (None if executor is None else
+                         [executor.submit(stack_result, *a) for a in self._args])
+
+    def result(self, progress: bool = False) -> dict:
+        """The record of :func:`dfd_experiment`, with its files written into ``out``."""
+        out, seeds, methods, interpolations = self.out, self.seeds, self.methods, self.interpolations
+        out.mkdir(parents=True, exist_ok=True)
+        bar = progress_bar(len(seeds), "dfd", "stack", enabled=progress)
+        if self._futures is not None:
+            results = (f.result() for f in self._futures)
+        else:
+            results = (stack_result(*a) for a in self._args)
+        stacks = []
+        for st in results:
+            if not stacks:  # the first seed's files, drawn while the other stacks compute
+                write_head_outputs(st, out)
+            stacks.append(st)
+            bar.update(1)
+        bar.close()
+        return _record(stacks, out, seeds, methods, interpolations)
 
 
 def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed: int = 1,
@@ -122,45 +161,45 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
     ridge against the truth), and that map's ``depth_um.npy``, ``depth.png``,
     ``summary.json``. Returns the record for paper.json (scalars first: the headline).
     With ``executor`` (a ``concurrent.futures.Executor``) the stacks (:func:`stack_result`) go
-    to it; the record does not depend on where they ran.
+    to it; the record does not depend on where they ran (:class:`Figure6Job`).
     """
-    if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
-        raise InputError(f"repeats = {repeats!r}: must be an integer >= 1 (>= 2 for a repeatability)")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    seeds = [first_seed + i for i in range(int(repeats))]
-    bar = progress_bar(len(seeds), "dfd", "stack", enabled=progress)
-    args = [(s, out if s == seeds[0] else None, tuple(methods), tuple(interpolations)) for s in seeds]
-    if executor is not None:
-        futures = [executor.submit(stack_result, *a) for a in args]
-        results = (f.result() for f in futures)
-    else:
-        results = (stack_result(*a) for a in args)
-    stacks = []
-    for st in results:
-        stacks.append(st)
-        bar.update(1)
-    bar.close()
+    return Figure6Job(out, repeats, first_seed=first_seed, methods=methods, interpolations=interpolations,
+                      executor=executor).result(progress)
+
+
+def _record(stacks: list, out: Path, seeds: list, methods, interpolations) -> dict:
+    """The Figure 6 table and record of the finished stacks (:func:`dfd_experiment`)."""
     optics, truth, w = stacks[0]["optics"], stacks[0]["truth_m"], stacks[0]["window_px"]
-    rows = []
-    for m in methods:
-        for it in interpolations:
-            d = np.stack([st["maps"][m, it][0] for st in stacks]).astype(float)
-            ok = np.stack([st["maps"][m, it][1] for st in stacks])
-            err = (d - truth[None])[ok]
-            rms = float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan")
-            rep = repeatability(d, ok)
-            rows.append({"measure": m, "interpolation": it, "coverage": float(ok.mean()),
-                         "rms_error_um": rms * 1e6, "rms_error_dof": rms / optics.depth_of_field_m,
-                         "bias_um": float(err.mean()) * 1e6 if err.size else float("nan"),
-                         "repeatability_um": rep["rms_sd_um"], "repeatability_median_um": rep["median_sd_um"],
-                         "repeatability_n_px": rep["n_px"]})
+
+    def row(m, it):
+        d = np.stack([st["maps"][m, it][0] for st in stacks]).astype(float)
+        ok = np.stack([st["maps"][m, it][1] for st in stacks])
+        err = (d - truth[None])[ok]
+        rms = float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan")
+        rep = repeatability(d, ok)
+        return {"measure": m, "interpolation": it, "coverage": float(ok.mean()),
+                "rms_error_um": rms * 1e6, "rms_error_dof": rms / optics.depth_of_field_m,
+                "bias_um": float(err.mean()) * 1e6 if err.size else float("nan"),
+                "repeatability_um": rep["rms_sd_um"], "repeatability_median_um": rep["median_sd_um"],
+                "repeatability_n_px": rep["n_px"]}
+
+    keys = [(m, it) for m in methods for it in interpolations]
+    first = HEADLINE if HEADLINE in keys else keys[0]
+    done = {first: row(*first)}
+    head = done[first]
+    with ThreadPoolExecutor(1) as draw:  # the figure (it needs the headline row only) beside the other rows
+        figure = (draw.submit(plot_figure6, out / "figure6_depth_map.png", stacks[0]["frames"],
+                              stacks[0]["head_map"], truth, optics, head)
+                  if stacks[0]["head_map"] is not None else None)
+        for key in keys:
+            if key not in done:
+                done[key] = row(*key)
+        if figure is not None:
+            figure.result()
+    rows = [done[key] for key in keys]
     write_json(out / "timings.json", {"acquisition_s": sum(st["acquisition_s"] for st in stacks),
                                       "depth_maps_s": sum(st["depth_maps_s"] for st in stacks)})
-    head = next((r for r in rows if (r["measure"], r["interpolation"]) == HEADLINE), rows[0])
     delta_um = optics.depth_of_field_m * 1e6
-    if stacks[0]["head_map"] is not None:
-        plot_figure6(out / "figure6_depth_map.png", stacks[0]["frames"], stacks[0]["head_map"], truth, optics, head)
     return {
         "measure": head["measure"], "interpolation": head["interpolation"],
         "repeatability_um": head["repeatability_um"], "paper_repeatability_um": PAPER_DFD_REPEATABILITY_UM,
