@@ -83,3 +83,29 @@ print(len(names), sorted(m for m in ('numpy', 'scipy', 'cv2', 'control', 'matplo
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
     assert int(out[0]) >= 14 and out[1].strip() == "[]", out
+
+
+def test_the_process_exit_keeps_what_an_ordinary_exit_does():
+    """exit_process: the status, buffered output and atexit's handlers as at an ordinary exit; a non-daemon
+    thread still running gets the ordinary exit (it is waited for), not a cut."""
+    import subprocess
+    import sys
+
+    code = ("import atexit, sys; from microservo.analysis.cli import exit_process; "
+            "atexit.register(lambda: print('handler ran')); sys.stdout.write('buffered '); exit_process(3)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert (p.returncode, p.stdout) == (3, "buffered handler ran\n")
+    code = ("import threading, time; from microservo.analysis.cli import exit_process; "
+            "threading.Thread(target=lambda: (time.sleep(0.3), print('thread done'))).start(); exit_process(4)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert (p.returncode, p.stdout) == (4, "thread done\n")
+
+
+def test_the_script_exits_with_the_commands_status(tmp_path):
+    """``python -m microservo`` ends through entry(): a user's mistake is status 2 with its one line."""
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "microservo", "paper", "--out", str(tmp_path / "x"), "--repeats", "0"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.startswith("microservo: error: --repeats 0"), p.stderr

@@ -6,6 +6,9 @@ its options: it calls library functions and prints. Handlers import the library
 inside the function, so that ``microservo --help`` and ``--version`` import nothing
 heavy. Nothing in the library imports this package.
 
+The ``microservo`` script and ``python -m microservo`` run :func:`entry`: :func:`main`, then
+:func:`exit_process`.
+
 Exit codes: :data:`EXIT_OK` (0) success; :data:`EXIT_FAILED` (1) the work ran but
 failed its own criterion (a run that had to stop, an unstable design, a regression)
 or microservo has a bug; :data:`EXIT_INPUT` (2) a mistake in the user's input.
@@ -18,8 +21,10 @@ in microservo and is printed with its traceback and a request to report it (exit
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
 import sys
+import threading
 import traceback
 import warnings
 
@@ -87,3 +92,31 @@ def main(argv: list[str] | None = None) -> int:
         print("microservo: internal error: this is a bug in microservo, not a mistake in your input; "
               "please report it with the traceback above", file=sys.stderr)
         return EXIT_FAILED
+
+
+def exit_process(code: int):
+    """End the process with exit status ``code`` as Python's own exit does, less its last step.
+
+    As at a normal exit: the standard streams are flushed and atexit's handlers run (what the
+    libraries registered: logging, multiprocessing, temporary folders). Not done: freeing every
+    object and module one by one, which costs 0.1-0.4 s once matplotlib or python-control is
+    imported (more than a command's own work, for some) and changes nothing outside the process.
+    A non-daemon thread still running (what an executor's own exit hook would stop), or an
+    interpreter without atexit's runner, gets the ordinary exit instead.
+    """
+    main_thread = threading.main_thread()
+    if any(t is not main_thread and not t.daemon and t.is_alive() for t in threading.enumerate()) \
+            or not hasattr(atexit, "_run_exitfuncs"):
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (stdout into `head`) or a closed stream: nothing to flush
+            pass
+    os._exit(code)
+
+
+def entry():
+    """The ``microservo`` script: :func:`main` on the process's arguments, its code the exit status."""
+    exit_process(main())
