@@ -101,6 +101,20 @@ def test_the_process_exit_keeps_what_an_ordinary_exit_does():
     assert (p.returncode, p.stdout) == (4, "thread done\n")
 
 
+def test_a_profiled_command_still_writes_its_profile(tmp_path):
+    """``python -m cProfile -o F -m microservo ...``: cProfile writes F after the program, so the exit is the
+    ordinary one under a profiler."""
+    import pstats
+    import subprocess
+    import sys
+
+    prof = tmp_path / "cli.prof"
+    p = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "microservo", "paper", "--out",
+                        str(tmp_path / "x"), "--repeats", "0"], capture_output=True, text=True)  # main returns 2
+    assert "--repeats 0" in p.stderr and prof.is_file(), p.stderr  # (cProfile itself swallows the status)
+    assert pstats.Stats(str(prof)).total_calls > 0
+
+
 def test_the_script_exits_with_the_commands_status(tmp_path):
     """``python -m microservo`` ends through entry(): a user's mistake is status 2 with its one line."""
     import subprocess

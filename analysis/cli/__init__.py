@@ -101,12 +101,13 @@ def exit_process(code: int):
     libraries registered: logging, multiprocessing, temporary folders). Not done: freeing every
     object and module one by one, which costs 0.1-0.4 s once matplotlib or python-control is
     imported (more than a command's own work, for some) and changes nothing outside the process.
-    A non-daemon thread still running (what an executor's own exit hook would stop), or an
-    interpreter without atexit's runner, gets the ordinary exit instead.
+    A non-daemon thread still running (what an executor's own exit hook would stop), a profiler or
+    tracer (``python -m cProfile``, a debugger, coverage: they write their results after the
+    program), or an interpreter without atexit's runner gets the ordinary exit instead.
     """
     main_thread = threading.main_thread()
     if any(t is not main_thread and not t.daemon and t.is_alive() for t in threading.enumerate()) \
-            or not hasattr(atexit, "_run_exitfuncs"):
+            or sys.getprofile() is not None or sys.gettrace() is not None or not hasattr(atexit, "_run_exitfuncs"):
         sys.exit(code)
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
