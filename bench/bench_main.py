@@ -16,7 +16,8 @@ script, one after the other:
   ``python -c "import numpy, cv2, fmpy"``, the least any run imports;
 * ``microservo paper --out D`` on defaults (the runs and Figure 6 on a pool of the machine's
   cores; goal <= 10 s), beside ``paper --workers 1 --run-plots``: the previous shape of the
-  job (everything in one process, each run's PNG drawn);
+  job (everything in one process, each run's PNG drawn), the two in turn after one untimed
+  process of each (:func:`alternating`);
 * with ``--report``: ``microservo report --out D`` on defaults (Table 1's runs and Figure 6 on the
   pool), beside ``report --workers 1`` (everything in one process, as before the pool), and whether
   their report.json agree (every number but the one wall-clock figure, stage_fit.seconds).
@@ -67,6 +68,21 @@ def median_of(make_argv, repeats: int, before=None) -> tuple[float, float]:
         walls.append(w)
         cpus.append(c)
     return statistics.median(walls), statistics.median(cpus)
+
+
+def alternating(make_a, make_b, repeats: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """:func:`median_of` of two commands run in turn (a, b, b, a, a, b, ...), so that a change of the
+    machine's load during the bench reaches both alike. The first process of each is not timed: it
+    fills what it caches (the Figure 6 raster, the preflight of each objective)."""
+    timed(make_a(-1))
+    timed(make_b(-1))
+    got = ([], []), ([], [])
+    for i in range(repeats):
+        for which in ((0, 1) if i % 2 == 0 else (1, 0)):
+            w, c = timed((make_a, make_b)[which](i))
+            got[which][0].append(w)
+            got[which][1].append(c)
+    return tuple((statistics.median(ws), statistics.median(cs)) for ws, cs in got)
 
 
 def row(name, figure, baseline_name, baseline, goal) -> list[str]:
@@ -122,8 +138,8 @@ def main() -> int:
             fig = statistics.median(times[name][0]), statistics.median(times[name][1])
             rows.append(row(f"microservo run ({name})", fig, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
         if not args.skip_paper:
-            old = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p1_{i}"), "--workers", "1", "--run-plots"], n)
-            new = median_of(lambda i: [*EXE, "paper", "--out", str(tmp / f"p_{i}")], n)
+            old, new = alternating(lambda i: [*EXE, "paper", "--out", str(tmp / f"p1_{i}"), "--workers", "1", "--run-plots"],
+                                   lambda i: [*EXE, "paper", "--out", str(tmp / f"p_{i}")], n)
             rows.append(row("microservo paper (defaults)", new, "--workers 1 --run-plots", old, "<= 10 s"))
             same = (tmp / "p_0" / "paper.json").read_bytes() == (tmp / "p1_0" / "paper.json").read_bytes()
             print(f"paper.json identical between the two: {same}")
