@@ -334,3 +334,25 @@ def test_fft_depth_maps_match_the_reference_measure(stack):
             both = a[it].reliable & b[it].reliable
             assert both.sum() > 1000
             assert np.max(np.abs(a[it].depth_m[both] - b[it].depth_m[both])) <= 1e-5 * step, it
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_fft_measure_is_the_same_on_any_number_of_threads(threads):
+    """The fft measure's frames shared among threads (frame_threads: OpenCV's thread count) give the one
+    thread's numbers bit for bit, with frames left over (5 frames on 2 or 3 threads) and a stride grid."""
+    import cv2
+
+    rng = np.random.default_rng(14)
+    stack = (rng.random((5, 61, 83)) * 255).astype(np.float32)
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        assert focus_mod.frame_threads() == 1
+        one = focus_mod.focus_measure(stack, "fft", window_px=9, stride_px=2)
+        cv2.setNumThreads(threads)
+        assert focus_mod.frame_threads() == min(threads, __import__("os").cpu_count())
+        many = focus_mod.focus_measure(stack, "fft", window_px=9, stride_px=2)
+    finally:
+        cv2.setNumThreads(before)
+    assert many.dtype == np.float32 and np.array_equal(one, many)
+    assert np.all(one[:, 4:-4, 4:-4] > 0)  # a textured stack: every window has band energy

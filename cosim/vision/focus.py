@@ -44,6 +44,8 @@ The measures (``I`` grey level, ``<.>`` the mean over the window, units in brack
 from __future__ import annotations
 
 import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -284,16 +286,39 @@ def _fft_grid_stack(arr: np.ndarray, window_px: int, stride_px: int, band) -> np
     the band weights. The same numbers as the FFT of each patch (:func:`_fft_patch_energy`, kept as
     the reference in :mod:`microservo.cosim.vision.reference`) up to float32 rounding in another order
     (relative 1e-5; tests/test_dfd_fast.py bounds it): an exactly zero window gives exactly 0. Every
-    product stays within :data:`_GEMM_MNK`."""
+    product stays within :data:`_GEMM_MNK`. The frames are shared among :func:`frame_threads`
+    threads (each its own frames and buffers: the same numbers with any count)."""
+    k = arr.shape[0]
+    out = np.empty((k, (arr.shape[1] - window_px) // stride_px + 1, (arr.shape[2] - window_px) // stride_px + 1),
+                   np.float32)
+    n = min(frame_threads(), k)
+    if n <= 1:
+        _fft_grid_frames(arr, out, window_px, stride_px, band)
+        return out
+    bounds = [k * j // n for j in range(n + 1)]
+    with ThreadPoolExecutor(n) as ex:  # numpy's products and copies let go of the GIL
+        for f in [ex.submit(_fft_grid_frames, arr[a:b], out[a:b], window_px, stride_px, band)
+                  for a, b in zip(bounds[:-1], bounds[1:])]:
+            f.result()
+    return out
+
+
+def frame_threads() -> int:
+    """Threads a stack's frames are shared among: OpenCV's thread count (``cv2.getNumThreads()``; one in a
+    pool's worker, :func:`microservo.cosim.batch.process.limit_threads`), at most the machine's cores."""
+    return max(1, min(cv2.getNumThreads(), os.cpu_count() or 1))
+
+
+def _fft_grid_frames(arr: np.ndarray, out: np.ndarray, window_px: int, stride_px: int, band) -> None:
+    """:func:`_fft_grid_stack` of the frames ``arr`` into ``out`` (K, n_rows, n_cols), in this thread."""
     w, s = window_px, stride_px
     t, t_t, wt, u_mat = _real_dft_basis(w, (float(band[0]), float(band[1])))
     k, h_img, w_img = arr.shape
-    n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
+    n_rows, n_cols = out.shape[1:]
     n_groups = -(-n_cols * w ** 3 // _GEMM_MNK)  # patch columns in groups whose second product fits
     per_group = -(-n_cols // n_groups)
     seg_rows = max(1, _GEMM_MNK // (n_cols * w * w))  # image rows per first product
     chunk = max(1, _GEMM_MNK // (n_groups * per_group * w * w))  # patch rows per second product
-    out = np.empty((k, n_rows, n_cols), np.float32)
     z1 = np.zeros((h_img, n_groups * per_group * w), np.float32)  # rows' coefficients, groups padded by 0
     z1_cols = z1.reshape(h_img, n_groups * per_group, w)
     it = z1.itemsize
@@ -314,7 +339,6 @@ def _fft_grid_stack(arr: np.ndarray, window_px: int, stride_px: int, band) -> np
             y -= y[:, :1] * u_mat[None, :]  # the weighted mean: Y_00 U (the product is taken first)
             y *= y
             out[i, i0:i0 + c] = (y @ wt).reshape(c, n_groups * per_group)[:, :n_cols]
-    return out
 
 
 # --------------------------------------------------------------------------- local (box) measures
