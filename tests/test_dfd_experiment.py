@@ -125,3 +125,38 @@ def test_figure6_experiment_small(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["truth"]["rms_error_dof"] <= 0.1
     text = table(r)
     assert "fft *" in text and "argmax" in text
+
+
+@pytest.mark.parametrize("rms_um", [0.41, 12.345])
+def test_figure6_drawn_early_and_retitled_is_the_figure_drawn_at_the_end(tmp_path, rms_um):
+    """Figure 6's figure is laid out when the first stack arrives, with a placeholder title, and given the
+    table's title at the end (retitle_figure6): the PNG is plot_figure6's pixel for pixel, with a title of
+    the placeholder's length (retitled in place) and a longer one (not retitled: drawn afresh)."""
+    from types import SimpleNamespace
+
+    import matplotlib.image as mpimg
+
+    from microservo.cosim.output.files import save_figure
+    from microservo.cosim.output.plots import figure6_figure, plot_figure6, retitle_figure6
+
+    rng = np.random.default_rng(6)
+    frames = rng.integers(0, 256, (4, 30, 40), dtype=np.uint8)
+    peak = rng.integers(0, 4, (30, 40))
+    z = np.arange(4) * 1e-6
+    depth = z[peak] + rng.normal(0, 1e-7, peak.shape)
+    depth[:3, :5] = np.nan
+    dm = SimpleNamespace(depth_m=depth, peak_index=peak)  # what the figure reads of a DepthMap
+    optics = objective("100X")
+    head = {"measure": "fft", "interpolation": "gaussian", "rms_error_um": rms_um, "rms_error_dof": rms_um / 8.61,
+            "repeatability_um": 0.2}
+    placeholder = {**head, "rms_error_um": 0.0, "rms_error_dof": 0.0, "repeatability_um": 0.0}
+    plot_figure6(tmp_path / "end.png", frames, dm, -depth, optics, head)
+    fig = figure6_figure(frames, dm, -depth, optics, placeholder)
+    kept = retitle_figure6(fig, head)
+    assert kept == (rms_um < 10)  # "12.35" is one character longer than the placeholder's "0.00"
+    if not kept:  # as Figure6Job does: drawn afresh
+        fig = figure6_figure(frames, dm, -depth, optics, head)
+    save_figure(fig, tmp_path / "early.png")
+    a, b = mpimg.imread(tmp_path / "end.png"), mpimg.imread(tmp_path / "early.png")
+    assert a.shape == b.shape and np.array_equal(a, b)
+    assert fig.axes[2].get_title().startswith(f"RMS error {rms_um:.2f} µm")

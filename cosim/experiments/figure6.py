@@ -31,8 +31,8 @@ from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.experiments.dfd import acquire_scenario_stack, depth_accuracy
 from microservo.cosim.output.depth_map import write_depth_outputs
-from microservo.cosim.output.files import write_json
-from microservo.cosim.output.plots import plot_figure6
+from microservo.cosim.output.files import save_figure, write_json
+from microservo.cosim.output.plots import figure6_figure, retitle_figure6
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.cosim.paper_table import PAPER_DFD_REPEATABILITY_UM, PAPER_DFD_STEP_UM
@@ -42,6 +42,8 @@ from microservo.errors import InputError
 
 #: The headline row of the Figure 6 table (the paper's frequency measure, Nayar & Nakagawa's interpolation).
 HEADLINE = ("fft", "gaussian")
+#: Threads computing the table's rows after the last stack (beside the one drawing the figure).
+ROW_THREADS = 2
 #: Scenario overrides of the paper's Figure 6 experiment (the rest are the defaults).
 FIGURE6_OVERRIDES = ("optics.objective=100X", "scene.name=file_serration", "dfd.n_frames=30",
                      'dfd.step_um="delta"', 'dfd.z_start_um="auto"', "dfd.window_px=15")
@@ -142,14 +144,28 @@ class Figure6Job:
             results = (f.result() for f in self._futures)
         else:
             results = (stack_result(*a) for a in self._args)
-        stacks = []
+        stacks, draft = [], None
         for st in results:
-            if not stacks:  # the first seed's files, drawn while the other stacks compute
+            if not stacks:  # the first seed's files and figure, drawn while the other stacks compute
                 write_head_outputs(st, out)
+                draft = _draft_figure(st)
             stacks.append(st)
             bar.update(1)
         bar.close()
-        return _record(stacks, out, seeds, methods, interpolations)
+        return _record(stacks, out, seeds, methods, interpolations, draft)
+
+
+#: The headline row before the table is known: the figure's title laid out with these (retitle_figure6).
+_PLACEHOLDER_HEAD = {"measure": HEADLINE[0], "interpolation": HEADLINE[1], "rms_error_um": 0.0,
+                     "rms_error_dof": 0.0, "repeatability_um": 0.0}
+
+
+def _draft_figure(st: dict):
+    """Figure 6's figure of the first stack (:func:`stack_result` with ``head``), laid out with a
+    placeholder title, or None without a headline map."""
+    if st["head_map"] is None:
+        return None
+    return figure6_figure(st["frames"], st["head_map"], st["truth_m"], st["optics"], _PLACEHOLDER_HEAD)
 
 
 def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed: int = 1,
@@ -167,7 +183,7 @@ def dfd_experiment(out, repeats: int = 5, progress: bool = False, *, first_seed:
                       executor=executor).result(progress)
 
 
-def _record(stacks: list, out: Path, seeds: list, methods, interpolations) -> dict:
+def _record(stacks: list, out: Path, seeds: list, methods, interpolations, draft=None) -> dict:
     """The Figure 6 table and record of the finished stacks (:func:`dfd_experiment`)."""
     optics, truth, w = stacks[0]["optics"], stacks[0]["truth_m"], stacks[0]["window_px"]
 
@@ -187,13 +203,19 @@ def _record(stacks: list, out: Path, seeds: list, methods, interpolations) -> di
     first = HEADLINE if HEADLINE in keys else keys[0]
     done = {first: row(*first)}
     head = done[first]
-    with ThreadPoolExecutor(1) as draw:  # the figure (it needs the headline row only) beside the other rows
-        figure = (draw.submit(plot_figure6, out / "figure6_depth_map.png", stacks[0]["frames"],
-                              stacks[0]["head_map"], truth, optics, head)
-                  if stacks[0]["head_map"] is not None else None)
-        for key in keys:
-            if key not in done:
-                done[key] = row(*key)
+
+    def draw_figure():
+        fig = draft
+        if not retitle_figure6(fig, head):  # another title's length: laid out afresh
+            fig = figure6_figure(stacks[0]["frames"], stacks[0]["head_map"], truth, optics, head)
+        save_figure(fig, out / "figure6_depth_map.png")
+
+    # the figure (it needs the headline row only) beside the other rows, which share the cores
+    # (numpy lets go of the GIL in their array operations); each row is the same on any thread
+    with ThreadPoolExecutor(1 + ROW_THREADS) as pool:
+        figure = pool.submit(draw_figure) if draft is not None else None
+        pending = {key: pool.submit(row, *key) for key in keys if key not in done}
+        done.update((key, f.result()) for key, f in pending.items())
         if figure is not None:
             figure.result()
     rows = [done[key] for key in keys]

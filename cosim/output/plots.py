@@ -134,6 +134,31 @@ def plot_figure5(curves: dict, path, paper_settling_s: float | None = None) -> P
 
 def plot_figure6(path, frames, dm, truth_m, optics, head: dict) -> Path:
     """Figure 6-like: sharpest-frame composite, height map with a colour bar, ridge profile vs truth."""
+    return save_figure(figure6_figure(frames, dm, truth_m, optics, head), path)
+
+
+def figure6_title(head: dict) -> str:
+    """The profile panel's title of :func:`figure6_figure`: the headline row's error and repeatability."""
+    return (f"RMS error {head['rms_error_um']:.2f} µm = {head['rms_error_dof']:.3f} Δ, "
+            f"repeatability {head['repeatability_um']:.2f} µm (paper ≈ 8)")
+
+
+def retitle_figure6(fig, head: dict) -> bool:
+    """Give a :func:`figure6_figure` drawn before the table was known (with a placeholder ``head``) the
+    title of ``head``, if it has as many characters as the one it replaces: the same width in a font of
+    equal-width digits (and a title narrower than its panel does not move the layout anyway), so the
+    figure is the one :func:`plot_figure6` draws. False (the figure left as it was) otherwise: it needs
+    drawing afresh."""
+    title = fig.axes[2].title
+    text = figure6_title(head)
+    if len(text) != len(title.get_text()):
+        return False
+    title.set_text(text)
+    return True
+
+
+def figure6_figure(frames, dm, truth_m, optics, head: dict):
+    """The matplotlib figure of :func:`plot_figure6`, laid out, not yet drawn."""
     import matplotlib
 
     composite = np.take_along_axis(frames, dm.peak_index[None].astype(np.intp), axis=0)[0]
@@ -163,14 +188,13 @@ def plot_figure6(path, frames, dm, truth_m, optics, head: dict) -> Path:
     ax.plot(x_um, prof, ".", ms=2, color="C1", label="depth from focus (median over rows)")
     ax.set_xlabel("position across the ridge [µm]")
     ax.set_ylabel("height [µm]")
-    ax.set_title(f"RMS error {head['rms_error_um']:.2f} µm = {head['rms_error_dof']:.3f} Δ, "
-                 f"repeatability {head['repeatability_um']:.2f} µm (paper ≈ 8)", fontsize=9)
+    ax.set_title(figure6_title(head), fontsize=9)
     ax.grid(True, alpha=0.4)
     ax.legend(fontsize=8, loc="lower center")
     fig.suptitle(f"File serration at {optics.name}: {frames.shape[0]} frames in steps of "
                  f"Δ = {optics.depth_of_field_m * 1e6:.2f} µm (cf. the paper's Figure 6)", fontsize=10)
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
 
 
 def plot_depth_map(rel_um: np.ndarray, summary: dict, path, title: str | None = None) -> Path:
