@@ -356,3 +356,21 @@ def test_fft_measure_is_the_same_on_any_number_of_threads(threads):
         cv2.setNumThreads(before)
     assert many.dtype == np.float32 and np.array_equal(one, many)
     assert np.all(one[:, 4:-4, 4:-4] > 0)  # a textured stack: every window has band energy
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("k", [7, 30])
+def test_upper_median_on_threads_is_numpys_selection(threads, k):
+    """The contrast's upper median, its row blocks shared among threads: np.partition's K // 2-th value of
+    every curve bit for bit, with ties and an odd and an even number of frames."""
+    import cv2
+
+    rng = np.random.default_rng(k)
+    f = rng.integers(0, 50, (k, 37, 53)).astype(np.float32)  # many equal values
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(threads)
+        got = depth_mod._upper_median(f)
+    finally:
+        cv2.setNumThreads(before)
+    assert np.array_equal(got, np.partition(f, k // 2, axis=0)[k // 2])

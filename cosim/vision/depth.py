@@ -80,6 +80,7 @@ the higher the surface, the lower the stage z of best focus. The files written b
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -90,6 +91,7 @@ from microservo.cosim.vision.focus import (
     as_stack,
     focus_measure,
     focus_noise,
+    frame_threads,
     noise_probe,
     texture_centroid_offset,
     texture_energy,
@@ -433,13 +435,25 @@ def _index_dtype(k: int):
 
 def _upper_median(f: np.ndarray) -> np.ndarray:
     """``np.partition(f, K // 2, axis=0)[K // 2]`` (the upper median of each curve), in row blocks: the
-    partition copies each block once with the K axis last instead of the whole stack."""
+    partition copies each block once with the K axis last instead of the whole stack. The blocks are
+    shared among :func:`~microservo.cosim.vision.focus.frame_threads` threads (numpy's partition lets
+    go of the GIL); a selection picks one of the values, so any count of threads gives the same bits."""
     k = f.shape[0]
     out = np.empty(f.shape[1:], f.dtype)
-    rows = max(1, (1 << 16) // max(1, f.shape[2]))
-    for r0 in range(0, f.shape[1], rows):
+    n = frame_threads()
+    rows = max(1, min((1 << 16) // max(1, f.shape[2]), -(-f.shape[1] // (4 * n))))  # >= 4 blocks a thread
+    starts = range(0, f.shape[1], rows)
+
+    def block(r0):
         blk = np.moveaxis(f[:, r0:r0 + rows], 0, -1)
         out[r0:r0 + rows] = np.partition(blk, k // 2, axis=-1)[..., k // 2]
+
+    if n <= 1 or len(starts) <= 1:
+        for r0 in starts:
+            block(r0)
+    else:
+        with ThreadPoolExecutor(n) as ex:
+            list(ex.map(block, starts))
     return out
 
 
