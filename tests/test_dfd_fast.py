@@ -9,6 +9,7 @@ depth maps made from the two."""
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -350,7 +351,7 @@ def test_fft_measure_is_the_same_on_any_number_of_threads(threads):
         assert focus_mod.frame_threads() == 1
         one = focus_mod.focus_measure(stack, "fft", window_px=9, stride_px=2)
         cv2.setNumThreads(threads)
-        assert focus_mod.frame_threads() == min(threads, __import__("os").cpu_count())
+        assert focus_mod.frame_threads() == min(threads, os.cpu_count())
         many = focus_mod.focus_measure(stack, "fft", window_px=9, stride_px=2)
     finally:
         cv2.setNumThreads(before)

@@ -80,7 +80,6 @@ the higher the surface, the lower the stage z of best focus. The files written b
 from __future__ import annotations
 
 import functools
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -93,6 +92,7 @@ from microservo.cosim.vision.focus import (
     focus_noise,
     frame_threads,
     noise_probe,
+    on_threads,
     texture_centroid_offset,
     texture_energy,
 )
@@ -442,18 +442,13 @@ def _upper_median(f: np.ndarray) -> np.ndarray:
     out = np.empty(f.shape[1:], f.dtype)
     n = frame_threads()
     rows = max(1, min((1 << 16) // max(1, f.shape[2]), -(-f.shape[1] // (4 * n))))  # >= 4 blocks a thread
-    starts = range(0, f.shape[1], rows)
+    starts = list(range(0, f.shape[1], rows))
 
     def block(r0):
         blk = np.moveaxis(f[:, r0:r0 + rows], 0, -1)
         out[r0:r0 + rows] = np.partition(blk, k // 2, axis=-1)[..., k // 2]
 
-    if n <= 1 or len(starts) <= 1:
-        for r0 in starts:
-            block(r0)
-    else:
-        with ThreadPoolExecutor(n) as ex:
-            list(ex.map(block, starts))
+    on_threads(block, starts)
     return out
 
 

@@ -292,14 +292,9 @@ def _fft_grid_stack(arr: np.ndarray, window_px: int, stride_px: int, band) -> np
     out = np.empty((k, (arr.shape[1] - window_px) // stride_px + 1, (arr.shape[2] - window_px) // stride_px + 1),
                    np.float32)
     n = min(frame_threads(), k)
-    if n <= 1:
-        _fft_grid_frames(arr, out, window_px, stride_px, band)
-        return out
-    bounds = [k * j // n for j in range(n + 1)]
-    with ThreadPoolExecutor(n) as ex:  # numpy's products and copies let go of the GIL
-        for f in [ex.submit(_fft_grid_frames, arr[a:b], out[a:b], window_px, stride_px, band)
-                  for a, b in zip(bounds[:-1], bounds[1:])]:
-            f.result()
+    bounds = [k * j // n for j in range(n + 1)]  # numpy's products and copies let go of the GIL
+    on_threads(lambda ab: _fft_grid_frames(arr[ab[0]:ab[1]], out[ab[0]:ab[1]], window_px, stride_px, band),
+               list(zip(bounds[:-1], bounds[1:])))
     return out
 
 
@@ -307,6 +302,18 @@ def frame_threads() -> int:
     """Threads a stack's frames are shared among: OpenCV's thread count (``cv2.getNumThreads()``; one in a
     pool's worker, :func:`microservo.cosim.batch.process.limit_threads`), at most the machine's cores."""
     return max(1, min(cv2.getNumThreads(), os.cpu_count() or 1))
+
+
+def on_threads(fn, items) -> None:
+    """``fn(item)`` for each of ``items`` (independent work on disjoint outputs), on up to
+    :func:`frame_threads` threads; in this thread alone when that is one (or there is one item)."""
+    n = min(frame_threads(), len(items))
+    if n <= 1:
+        for item in items:
+            fn(item)
+        return
+    with ThreadPoolExecutor(n) as ex:
+        list(ex.map(fn, items))  # re-raises the first error
 
 
 def _fft_grid_frames(arr: np.ndarray, out: np.ndarray, window_px: int, stride_px: int, band) -> None:
