@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from microservo.analysis.cli import options
@@ -40,16 +41,26 @@ def summary_rows(summary: dict, timing: dict | None = None) -> list[list]:
     return rows
 
 
+#: What the PNG helper imports while the run is set up and simulated (module docstring of cosim.batch.helper).
+DRAWING_MODULES = ("microservo.cosim.output.plots", "matplotlib.figure", "matplotlib.backends.backend_agg")
+
+
 def handle(args) -> int:
-    from microservo.analysis.preflight import run_preflight
-    from microservo.cosim.output.run import run_and_write
+    from microservo.cosim.batch.helper import Helper, worth_a_helper
+
+    # first, so that matplotlib is imported on the other core while this process imports and runs
+    with contextlib.ExitStack() as stack:
+        drawer = stack.enter_context(Helper(*DRAWING_MODULES)) if worth_a_helper() else None
+        from microservo.analysis.preflight import run_preflight
+        from microservo.cosim.output.run import run_and_write
+
+        scenario = options.load_scenario(args)
+        options.check_out(args)
+        with options.output(args, "microservo run") as out:
+            res = run_and_write(scenario, out, preflight=run_preflight, allow_unstable=args.allow_unstable,
+                                progress=sys.stderr.isatty(), drawer=drawer)
     from microservo.cosim.output.terminal import format_table
 
-    scenario = options.load_scenario(args)
-    options.check_out(args)
-    with options.output(args, "microservo run") as out:
-        res = run_and_write(scenario, out, preflight=run_preflight, allow_unstable=args.allow_unstable,
-                            progress=sys.stderr.isatty())
     summary = res.summary
     for note in summary["notes"]:
         print(f"note: {note}")

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from microservo.cosim.loop.record import Run
 from microservo.cosim.metrics import feature_mean
 from microservo.cosim.output.files import save_figure
+
+if TYPE_CHECKING:  # a run's figures are drawn from plain series too, in a process that never loads a run
+    from microservo.cosim.loop.record import Run
 
 
 def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, layout=None, **kwargs):
@@ -34,28 +37,37 @@ def colormap(name: str):
     return matplotlib.colormaps[name]
 
 
-def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
-    """The focus step: true defocus at stage rate, encoder samples and targets, and the focus measure."""
+def focus_series(run: Run, fsum: dict) -> dict:
+    """What :func:`draw_focus` draws of a run's focus step: plain arrays (µm, s) and numbers."""
     f = run.focus
     um = 1e6
+    ok = np.isfinite(f.measure) & (f.measure > 0)
+    return {"t_stage_s": run.stage.t_s, "dz_true_um": (run.stage.x_true[:, 2] - f.z_focus_m) * um, "t_s": f.t_s,
+            "dz_enc_um": (f.z_enc_m - f.z_focus_m) * um, "dz_target_um": (f.z_target_m - f.z_focus_m) * um,
+            "band_ratio": f.depth_of_field_m / f.band_m, "feature": f.feature, "measure": f.measure, "ok": ok,
+            "recut": f.retemplated & ok, "summary": fsum}
+
+
+def draw_focus(series: dict, path: Path) -> Path:
+    """The focus step (:func:`focus_series`): true defocus at stage rate, encoder samples and targets,
+    and the focus measure."""
+    fsum = series["summary"]
     fig, (ax, ax2) = subplots(2, 1, figsize=(7, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    ax.plot(run.stage.t_s, (run.stage.x_true[:, 2] - f.z_focus_m) * um, "-", lw=1, color="0.4",
-            label="true dz (stage rate)")
-    ax.plot(f.t_s, (f.z_enc_m - f.z_focus_m) * um, "o", ms=3, color="C1", label="encoder z at frame times")
-    ax.step(f.t_s, (f.z_target_m - f.z_focus_m) * um, where="post", color="C0", lw=1, label="Z target")
+    ax.plot(series["t_stage_s"], series["dz_true_um"], "-", lw=1, color="0.4", label="true dz (stage rate)")
+    ax.plot(series["t_s"], series["dz_enc_um"], "o", ms=3, color="C1", label="encoder z at frame times")
+    ax.step(series["t_s"], series["dz_target_um"], where="post", color="C0", lw=1, label="Z target")
     band = fsum["band_um"]
-    ax.axhspan(-band, band, color="0.85", label=f"band ±{band:.2g} µm (Δ/{f.depth_of_field_m / f.band_m:.0f})")
+    ax.axhspan(-band, band, color="0.85", label=f"band ±{band:.2g} µm (Δ/{series['band_ratio']:.0f})")
     if fsum["settling_time_s"] is not None:
         ax.axvline(fsum["settling_time_s"], color="C2", ls="--", label=f"settled {fsum['settling_time_s']:.3f} s")
     ax.set_ylabel("z - z_focus [µm]")
-    ax.set_title(f"focus servo on feature {f.feature} ({fsum['method']}): start {fsum['start_defocus_um']:.1f} µm, "
-                 f"final |dz| {fsum['final_abs_dz_um']:.2f} µm", fontsize=9)
+    ax.set_title(f"focus servo on feature {series['feature']} ({fsum['method']}): start "
+                 f"{fsum['start_defocus_um']:.1f} µm, final |dz| {fsum['final_abs_dz_um']:.2f} µm", fontsize=9)
     ax.grid(True, alpha=0.4)
     ax.legend(fontsize=8, loc="upper right")
-    ok = np.isfinite(f.measure) & (f.measure > 0)
-    ax2.semilogy(f.t_s[ok], f.measure[ok], "o-", ms=3, color="C3")
-    recut = f.retemplated & ok
-    ax2.semilogy(f.t_s[recut], f.measure[recut], "s", mfc="none", ms=7, color="k", label="templates re-cut")
+    t, meas, ok, recut = series["t_s"], series["measure"], series["ok"], series["recut"]
+    ax2.semilogy(t[ok], meas[ok], "o-", ms=3, color="C3")
+    ax2.semilogy(t[recut], meas[recut], "s", mfc="none", ms=7, color="k", label="templates re-cut")
     ax2.set_xlabel("time [s]")
     ax2.set_ylabel("focus measure")
     ax2.grid(True, alpha=0.4)
@@ -64,48 +76,80 @@ def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
-    """One run's step: the true position at stage rate, the tracked and true positions at frame times, the band."""
+def plot_focus(run: Run, fsum: dict, path: Path) -> Path:
+    """:func:`draw_focus` of the run's :func:`focus_series`."""
+    return draw_focus(focus_series(run, fsum), path)
+
+
+def step_response_series(run: Run, summary: dict) -> dict:
+    """What :func:`draw_step_response` draws of one run: plain arrays (px, s) and numbers."""
     v = run.vision
     step = run.step_vector_px
     size = float(np.hypot(*step)) or 1.0
     d = step / size
     meas = 1.0 + (feature_mean(v.error_px) @ d) / size
     true = 1.0 + (np.nanmean(v.true_features_px - run.desired_px[None], axis=1) @ d) / size
-    fig, ax = subplots(figsize=(7, 4))
     fine = run.true_features_at_stage_rate()
     fine_y = size + (np.nanmean(fine - run.desired_px[None], axis=1) @ d)
-    ax.plot(run.stage.t_s, fine_y, "-", lw=1, color="0.4", label="true position (stage rate)")
-    ax.step(v.t_s, meas * size, where="post", label="tracked (30 Hz samples)", color="C0")
-    ax.plot(v.t_s, true * size, "o", ms=3, label="true position at frame times", color="C1")
+    return {"size_px": size, "t_stage_s": run.stage.t_s, "fine_px": fine_y, "t_s": v.t_s, "tracked_px": meas * size,
+            "true_px": true * size, "objective": run.scenario.optics.objective, "status": run.status,
+            "summary": summary}
+
+
+def draw_step_response(series: dict, path: Path) -> Path:
+    """One run's step (:func:`step_response_series`): the true position at stage rate, the tracked and
+    true positions at frame times, the band."""
+    summary, size = series["summary"], series["size_px"]
+    fig, ax = subplots(figsize=(7, 4))
+    ax.plot(series["t_stage_s"], series["fine_px"], "-", lw=1, color="0.4", label="true position (stage rate)")
+    ax.step(series["t_s"], series["tracked_px"], where="post", label="tracked (30 Hz samples)", color="C0")
+    ax.plot(series["t_s"], series["true_px"], "o", ms=3, label="true position at frame times", color="C1")
     band = summary["settling_band_px"]
     ax.axhspan(size - band, size + band, color="0.85", label=f"settling band ±{band:.2g} px")
     if np.isfinite(summary.get("settling_time_s") or np.nan):
         ax.axvline(summary["settling_time_s"], color="C2", ls="--", label=f"settled {summary['settling_time_s']:.3f} s")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("feature displacement along the step [px]")
-    ax.set_title(f"{run.scenario.optics.objective}: {size:.0f} px step ({summary['step_um']:.2f} µm), status {run.status}")
+    ax.set_title(f"{series['objective']}: {size:.0f} px step ({summary['step_um']:.2f} µm), status {series['status']}")
     ax.grid(True, alpha=0.4)
     ax.legend(loc="lower right", fontsize=8)
     return save_figure(fig, path)
 
 
-def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> Path:
-    """Encoder-only drift beside the visual servo's true feature error over a thermal hold (µm)."""
+def plot_step_response(run: Run, summary: dict, path: Path) -> Path:
+    """:func:`draw_step_response` of the run's :func:`step_response_series`."""
+    return draw_step_response(step_response_series(run, summary), path)
+
+
+def thermal_series(run: Run, thermal: dict, object_pixel_um: float) -> dict:
+    """What :func:`draw_thermal` draws of a thermal hold: plain arrays (µm, s) and numbers."""
     v = run.vision
     err_um = np.hypot(*(np.nanmean(v.true_features_px - run.desired_px[None], axis=1).T)) * object_pixel_um
+    return {"t_s": v.t_s, "error_um": err_um, "object_pixel_um": object_pixel_um,
+            "objective": run.scenario.optics.objective, "thermal": thermal}
+
+
+def draw_thermal(series: dict, path) -> Path:
+    """Encoder-only drift beside the visual servo's true feature error over a thermal hold (µm;
+    :func:`thermal_series`)."""
+    thermal, pix_um = series["thermal"], series["object_pixel_um"]
     fig, ax = subplots(figsize=(7, 4))
     s = thermal["encoder_only_series"]
     ax.plot(s["t_s"], s["drift_um"], label="encoder-only positioning: true drift", color="C3")
-    ax.plot(v.t_s, err_um, label="visual servo: true feature error", color="C0")
-    ax.axhline(thermal["deadband_px"] * object_pixel_um, color="0.5", ls="--",
-               label=f"deadband {thermal['deadband_px']} px = {thermal['deadband_px'] * object_pixel_um:.3g} µm")
+    ax.plot(series["t_s"], series["error_um"], label="visual servo: true feature error", color="C0")
+    ax.axhline(thermal["deadband_px"] * pix_um, color="0.5", ls="--",
+               label=f"deadband {thermal['deadband_px']} px = {thermal['deadband_px'] * pix_um:.3g} µm")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("position error [µm]")
-    ax.set_title(f"Thermal growth, ΔT = {thermal['dT_K']} K (τ = {thermal['tau_s']} s), {run.scenario.optics.objective}")
+    ax.set_title(f"Thermal growth, ΔT = {thermal['dT_K']} K (τ = {thermal['tau_s']} s), {series['objective']}")
     ax.grid(True, alpha=0.4)
     ax.legend(fontsize=8)
     return save_figure(fig, path)
+
+
+def plot_thermal(run: Run, thermal: dict, object_pixel_um: float, path) -> Path:
+    """:func:`draw_thermal` of the run's :func:`thermal_series`."""
+    return draw_thermal(thermal_series(run, thermal, object_pixel_um), path)
 
 
 def plot_figure5(curves: dict, path, paper_settling_s: float | None = None) -> Path:

@@ -18,13 +18,21 @@ import numpy as np
 
 from microservo.controllers.focus_servo import focus_step_metrics
 from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.batch.helper import HelperLost
 from microservo.cosim.loop.master import run_scenario
 from microservo.cosim.loop.record import Run
 from microservo.cosim.loop.thermal import thermal_summary
 from microservo.cosim.metrics import step_metrics
 from microservo.cosim.microscope.scene import Scene
 from microservo.cosim.output.files import atomic_write_text, write_csv, write_json
-from microservo.cosim.output.plots import plot_focus, plot_step_response, plot_thermal
+from microservo.cosim.output.plots import (
+    draw_focus,
+    draw_step_response,
+    draw_thermal,
+    focus_series,
+    step_response_series,
+    thermal_series,
+)
 from microservo.cosim.scenario import Scenario
 from microservo.errors import InputError
 from microservo.fmus.interface import Stage
@@ -113,10 +121,24 @@ def focus_summary(run: Run) -> dict:
     }
 
 
-def write_run(run: Run, out_dir: str | Path, summary: dict, timing: dict | None = None, plots: bool = True) -> Path:
-    """Write the run's files into ``out_dir`` (module docstring); ``plots=False`` skips the PNGs."""
+def write_run(run: Run, out_dir: str | Path, summary: dict, timing: dict | None = None, plots: bool = True,
+              drawer=None) -> Path:
+    """Write the run's files into ``out_dir`` (module docstring); ``plots=False`` skips the PNGs.
+
+    ``drawer``: a :class:`microservo.cosim.batch.helper.Helper` (or an executor) the PNGs are drawn in,
+    beside the CSV files written here; they are all on disk when this returns (drawn here instead if
+    the helper is gone). The same PNGs either way."""
     out = Path(out_dir)
+    pngs: list = []  # (drawing function, its series, the file) of each PNG, submitted to the drawer first
     out.mkdir(parents=True, exist_ok=True)
+    if plots:
+        pngs.append((draw_step_response, step_response_series(run, summary), out / "step_response.png"))
+        if "thermal" in summary:
+            pngs.append((draw_thermal, thermal_series(run, summary["thermal"], summary["object_pixel_um"]),
+                         out / "thermal.png"))
+        if run.focus is not None:
+            pngs.append((draw_focus, focus_series(run, summary["focus"]), out / "focus.png"))
+    pending = [drawer.submit(*png) for png in pngs] if drawer is not None else []
     v, s = run.vision, run.stage
     m = v.features_px.shape[1]
     rows = []
@@ -141,10 +163,6 @@ def write_run(run: Run, out_dir: str | Path, summary: dict, timing: dict | None 
     atomic_write_text(out / "scenario.toml", scenario_mod.dumps(run.scenario))
     write_json(out / "summary.json", summary)
     write_json(out / "timings.json", timing if timing is not None else timings(run))
-    if plots:
-        plot_step_response(run, summary, out / "step_response.png")
-        if "thermal" in summary:
-            plot_thermal(run, summary["thermal"], summary["object_pixel_um"], out / "thermal.png")
     if run.focus is not None:
         f = run.focus
         write_csv(out / "focus.csv", ["frame", "t_s", "focus_measure", "z_enc_um", "z_true_um", "dz_true_um",
@@ -152,8 +170,14 @@ def write_run(run: Run, out_dir: str | Path, summary: dict, timing: dict | None 
                   [[k, float(f.t_s[k]), float(f.measure[k]), f.z_enc_m[k] * 1e6, f.z_true_m[k] * 1e6,
                     (f.z_true_m[k] - f.z_focus_m) * 1e6, f.z_target_m[k] * 1e6, str(f.phase[k]), int(f.retemplated[k])]
                    for k in range(len(f.t_s))])
-        if plots:
-            plot_focus(run, summary["focus"], out / "focus.png")
+    for j, (draw, series, path) in enumerate(pngs):
+        if j < len(pending):
+            try:
+                pending[j].result()
+                continue
+            except HelperLost:  # drawn here instead
+                pass
+        draw(series, path)
     return out
 
 
@@ -172,13 +196,14 @@ Preflight = Callable[[Scenario], list]
 
 def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: Preflight | None = None,
                   allow_unstable: bool = False, progress: bool = False, plots: bool = True,
-                  stage: Stage | None = None, scene: Scene | None = None) -> RunResult:
+                  stage: Stage | None = None, scene: Scene | None = None, drawer=None) -> RunResult:
     """Run one scenario, summarize it and write its files (``out_dir`` None writes nothing).
 
     ``preflight`` (for example :func:`microservo.analysis.design.preflight`) is called
     first; a design it finds problems with is refused with an :class:`InputError` listing
     them, unless ``allow_unstable``. ``stage`` and ``scene``: parts built beforehand, as
-    :class:`microservo.cosim.loop.master.Master` takes them.
+    :class:`microservo.cosim.loop.master.Master` takes them; ``drawer``: where the PNGs are drawn
+    (:func:`write_run`).
     """
     if preflight is not None:
         problems = preflight(scenario)
@@ -190,5 +215,5 @@ def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: 
     timing = timings(run, wall_time_s=time.perf_counter() - start)
     summary = summarize(run)
     if out_dir is not None:
-        write_run(run, out_dir, summary, timing, plots=plots)
+        write_run(run, out_dir, summary, timing, plots=plots, drawer=drawer)
     return RunResult(run, summary, timing)
