@@ -11,6 +11,10 @@ Methods, all searching around the frame-0 positions (no prediction of the shift)
 * ``ssd+ic-lk``: microservo.cosim.vision.tracker.SSDTracker (matchTemplate in +-8 px, then
   inverse-compositional Lucas-Kanade), the default settings; its LK loop runs in the C kernel
   (microservo.cosim.vision.lk_native) where that gives the Python loop's bits.
+* ``ssd+ic-lk, matchTemplate search``: the same tracker with its coarse search on
+  ``cv2.matchTemplate``'s single-precision surface (ssd.matchtemplate_search = True), the search
+  before issue 14's fifth pass (its double-precision sums, all features in one C call,
+  microservo.cosim.vision.ssd_native); the script prints the largest position difference.
 * ``ssd+ic-lk, Python LK loop``: the same tracker with lk_native.enabled = False, the reference
   of the kernel (the same positions bit for bit: the script checks it) and the time before it
   (the tracker's lean path, SSDTracker._track_stack_lean, needs the kernel: this is the general path).
@@ -29,6 +33,7 @@ Goals: RMS <= 0.03 px (issue 3), median <= 0.15 ms (issue 14; 0.5 ms in issue 3)
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import cv2
@@ -39,7 +44,7 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import electrostatic_column
 from microservo.cosim.output.terminal import format_table
-from microservo.cosim.vision import lk_native
+from microservo.cosim.vision import lk_native, ssd, ssd_native
 from microservo.cosim.vision.tracker import SSDTracker
 
 GOAL_RMS_PX = 0.03
@@ -80,6 +85,14 @@ def run_ours(f0, frames, pts0):
         ts.append(time.perf_counter() - t0)
         out.append(r.positions)
     return np.array(out), ts
+
+
+def run_ours_matchtemplate(f0, frames, pts0):
+    ssd.matchtemplate_search = True
+    try:
+        return run_ours(f0, frames, pts0)
+    finally:
+        ssd.matchtemplate_search = False
 
 
 def run_ours_python_lk(f0, frames, pts0):
@@ -131,7 +144,9 @@ def run_klt(f0, frames, pts0):
     return np.array(out, dtype=float), ts
 
 
-METHODS = [("ssd+ic-lk (ours)", run_ours), ("ssd+ic-lk, Python LK loop", run_ours_python_lk),
+MT_SEARCH = "ssd+ic-lk, matchTemplate search"
+METHODS = [("ssd+ic-lk (ours)", run_ours), (MT_SEARCH, run_ours_matchtemplate),
+           ("ssd+ic-lk, Python LK loop", run_ours_python_lk),
            ("matchTemplate+parabola", run_parabola), ("pyrLK", run_klt)]
 
 
@@ -148,6 +163,7 @@ def main(argv=None) -> int:
     print(f"load average {os.getloadavg()[0]:.2f}; seed {args.seed}, {args.frames} frames per objective, shifts uniform +-{SHIFT_PX:g} px, "
           f"sigma = 2 grey, {N_FEATURES} features {TEMPLATE}x{TEMPLATE}, cv2 threads = {cv2.getNumThreads()}")
     rows = []
+    same_mt = {}  # objective -> largest position difference from the matchTemplate search (px)
     for name in args.objectives.split(","):
         opt, f0, frames, poses = make_frames(name, args.frames, args.seed)
         pts0 = SSDTracker(template_size=TEMPLATE, search_radius_px=RADIUS).select(f0, n=N_FEATURES)
@@ -161,6 +177,7 @@ def main(argv=None) -> int:
         a, b = ests["ssd+ic-lk (ours)"], ests["ssd+ic-lk, Python LK loop"]
         if not np.array_equal(a, b, equal_nan=True):
             raise SystemExit(f"{name}: the C kernel's positions differ from the Python loop's")
+        same_mt[name] = float(np.nanmax(np.abs(a - ests[MT_SEARCH])))
         for label, _ in METHODS:
             est = ests[label]
             err = est - truth
@@ -171,10 +188,15 @@ def main(argv=None) -> int:
     print(format_table(["objective", "method", "rms_err_px", "max_err_px", "frames_failed", "median_ms/frame"], rows))
     ours = [r for r in rows if r[1] == "ssd+ic-lk (ours)"]
     ref = [r for r in rows if r[1] == "ssd+ic-lk, Python LK loop"]
+    mt = [r for r in rows if r[1] == MT_SEARCH]
     worst_rms, worst_ms = max(r[2] for r in ours), max(r[5] for r in ours)
+    ratio = statistics.median(m[5] / o[5] for m, o in zip(mt, ours))
     print(f"ours: worst RMS {worst_rms:.4f} px (goal <= {GOAL_RMS_PX}), worst median {worst_ms:.3f} ms "
           f"(goal <= {GOAL_MS}); with the Python LK loop {max(r[5] for r in ref):.3f} ms, the same positions; "
           f"{lk_native.status()}")
+    print(f"the matchTemplate search (before this pass): {max(r[5] for r in mt):.3f} ms worst, ours {ratio:.2f}x "
+          f"faster (median over objectives); largest position difference {max(same_mt.values()):.3g} px; "
+          f"SSD search: {ssd_native.status()}")
     return 0
 
 

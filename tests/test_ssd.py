@@ -103,3 +103,77 @@ def test_zncc_search_does_not_see_the_lamp():
     s = ssd.zncc_surface(lit, template)
     assert s.max() == pytest.approx(1.0, abs=1e-4) and s.min() >= -1.0 - 1e-5
     np.testing.assert_allclose(ssd.zncc_surface(patch, template), s, atol=2e-4)  # invariant to gain, offset
+
+
+def test_reference_search_is_the_minimum_of_the_brute_force_surface():
+    """ssd_minimum_reference (the search's definition) picks the brute-force SSD's minimum over its placements."""
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        patch = rng.uniform(0, 255, (31 + trial, 29)).astype(np.float32)
+        template = rng.uniform(0, 255, (9, 9)).astype(np.float32)
+        border = 1 + trial % 3
+        s = brute_ssd(patch, template)[border:patch.shape[0] - border - 9 + 1, border:patch.shape[1] - border - 9 + 1]
+        j, i = np.unravel_index(np.argmin(s), s.shape)
+        assert ssd.ssd_minimum_reference(patch, template, border) == (border + i, border + j)
+
+
+def test_ties_take_the_first_placement_and_nan_is_never_the_minimum():
+    flat = np.full((40, 40), 77.25, np.float32)
+    template = smooth_texture(5, shape=(16, 16))
+    assert ssd.coarse_minimum(flat, template, 3) == (3 + 7.5, 3 + 7.5)  # every placement ties: the first
+    patch = smooth_texture(6, shape=(40, 40))
+    template = patch[10:26, 12:28].copy()
+    poisoned = patch.copy()
+    poisoned[15, 20] = np.nan  # inside the exact copy: every placement reading it is skipped
+    x, y = ssd.coarse_minimum(poisoned, template, 3)
+    assert (x, y) != (12 + 7.5, 10 + 7.5) and not (x - 7.5 <= 20 < x + 8.5 and y - 7.5 <= 15 < y + 8.5)
+    assert ssd.coarse_minimum(np.full((40, 40), np.nan, np.float32), template, 3) == (3 + 7.5, 3 + 7.5)
+
+
+@pytest.mark.parametrize("t", [8, 15, 16, 24])
+def test_the_c_search_gives_the_numpy_search_minima(t):
+    """All features in one kernel call, the same minima as the numpy definition (sizes, borders, uneven
+    patches, several templates per stack)."""
+    from microservo.cosim.vision import ssd_native
+
+    rng = np.random.default_rng([7, t])
+    side = t + 2 * 11 + 3
+    patches = np.stack([smooth_texture(s, shape=(side, side + 2)) for s in range(5)])
+    templates = np.stack([patches[j % 5, 4:4 + t, 6:6 + t] + rng.normal(0, 3, (t, t)).astype(np.float32)
+                          for j in range(7)]).astype(np.float32)
+    which = np.array([6, 0, 3, 3, 1])
+    for border in (1, 3, 5):
+        got = ssd.coarse_minima(patches, templates, which, border)
+        want = [ssd.ssd_minimum_reference(p, templates[i], border) for p, i in zip(patches, which)]
+        np.testing.assert_array_equal(got, np.array(want, float) + (t - 1) / 2.0)
+    assert ssd_native.usable(t, ssd.ssd_minimum_reference), ssd_native.status()
+    assert f"{t}" in ssd_native.status()
+
+
+def test_the_double_precision_search_tracks_as_the_matchtemplate_search_did():
+    """The bounded change of issue 14: on seeded frames shifted up to 8 px (a coarse search for every feature in
+    every frame) the tracked positions with the double-precision search equal those with cv2.matchTemplate's
+    (its single-precision sums could only differ where two placements' SSDs are a few parts in a million apart)."""
+    from microservo.cosim.microscope.camera import Camera
+    from microservo.cosim.microscope.optics import objective
+    from microservo.cosim.microscope.scene import electrostatic_column
+    from microservo.cosim.vision.tracker import SSDTracker
+
+    opt = objective("100X")
+    cam = Camera(opt, electrostatic_column(3), seed=3, read_noise_grey=2.0, full_well_e=None)
+    rng = np.random.default_rng(3)
+    pix = opt.object_pixel_m
+    frames = [cam.render(np.array([dx * pix[0], dy * pix[1], 0.0, 0.0]), k + 1)
+              for k, (dx, dy) in enumerate(rng.uniform(-8, 8, (40, 2)))]
+    f0 = cam.render(np.zeros(4), 0)
+    out = {}
+    for mt in (False, True):
+        ssd.matchtemplate_search = mt
+        try:
+            tr = SSDTracker(template_size=16, search_radius_px=8)
+            pts0 = tr.select(f0, n=5)
+            out[mt] = np.array([tr.track(f, predicted=pts0).positions for f in frames])
+            assert tr.coarse_searches >= 5 * 35
+        finally:
+            ssd.matchtemplate_search = False
+    np.testing.assert_array_equal(out[False], out[True])

@@ -5,9 +5,13 @@ For a template ``T`` and an image ``I`` the SSD surface over integer placements
 
 .. math:: S(d) = \\sum_{x \\in \\mathcal{T}} [I(x + d) - T(x)]^2,
 
-evaluated at every placement by ``cv2.matchTemplate(..., TM_SQDIFF)``; its
-minimum is the coarse estimate that the Lucas-Kanade refinement
-(:mod:`microservo.cosim.vision.lk`) starts from. The pyramid variant evaluates
+and its minimum is the coarse estimate that the Lucas-Kanade refinement
+(:mod:`microservo.cosim.vision.lk`) starts from. The tracker's search
+(:func:`coarse_minimum`, :func:`coarse_minima`) evaluates ``S`` in double precision in a
+fixed order of sums (:func:`ssd_minimum_reference`; all features in one C call,
+:mod:`microservo.cosim.vision.ssd_native`), so its minimum depends on the pixels alone.
+:func:`ssd_surface` is ``cv2.matchTemplate(..., TM_SQDIFF)``'s single-precision surface (the
+pyramid's levels, and the search before issue 14). The pyramid variant evaluates
 ``S`` on Gaussian pyramids (``cv2.pyrDown``) coarse to fine, so a search of
 ``radius_px`` at the top of ``L`` levels reaches ``radius_px * 2**(L - 1)`` px of
 the full-resolution image at the cost of a ``radius_px`` search per level.
@@ -31,10 +35,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["ssd_surface", "zncc_surface", "coarse_minimum", "pyramid_template", "pyramid_search", "METHODS"]
+from microservo.cosim.vision import ssd_native
+
+__all__ = ["ssd_surface", "zncc_surface", "coarse_minimum", "coarse_minima", "ssd_minimum_reference",
+           "coarse_minimum_matchtemplate", "pyramid_template", "pyramid_search", "METHODS"]
 
 #: The coarse search's criteria: SSD minimum, or ZNCC maximum.
 METHODS = ("ssd", "zncc")
+
+#: True: :func:`coarse_minima` takes the minima of ``cv2.matchTemplate``'s surface instead
+#: (:func:`coarse_minimum_matchtemplate`, the search before issue 14): only for the benchmarks
+#: and the test that bound the difference.
+matchtemplate_search = False
 
 
 def ssd_surface(image: np.ndarray, template: np.ndarray) -> np.ndarray:
@@ -70,12 +82,61 @@ def _surface(image, template, method):
     return zncc_surface(image, template) if method == "zncc" else ssd_surface(image, template)
 
 
+def ssd_minimum_reference(patch: np.ndarray, template: np.ndarray, border_px: int) -> tuple[int, int]:
+    """Top-left ``(x, y)`` of the SSD minimum over the placements with ``border_px <= x <= W - border_px - t``
+    (likewise ``y``), in numpy: the definition the C search (:mod:`microservo.cosim.vision.ssd_native`) is
+    checked against.
+
+    Each ``S(x, y)`` in double: the differences ``patch - template`` of every pixel (exact for float32
+    grey levels), their squares summed down each template column (rows in order), the column sums added
+    left to right. The minimum is the first placement in row-major order below every earlier one
+    (``cv2.minMaxLoc``'s rule); a NaN ``S`` is never the minimum (the first placement if all are).
+    """
+    t = template.shape[0]
+    hgt, wid = patch.shape
+    b = int(border_px)
+    win = np.lib.stride_tricks.sliding_window_view(patch.astype(np.float64), (t, t))[b:hgt - b - t + 1,
+                                                                                     b:wid - b - t + 1]
+    tm = template.astype(np.float64)
+    acc = np.zeros(win.shape[:2] + (t,))
+    for r in range(t):
+        d = win[:, :, r, :] - tm[r]
+        acc += d * d
+    ssd = np.zeros(win.shape[:2])
+    for c in range(t):
+        ssd += acc[:, :, c]
+    flat = ssd.ravel()
+    j = int(np.nanargmin(flat)) if not np.isnan(flat).all() else 0
+    return (b + j % ssd.shape[1], b + j // ssd.shape[1])
+
+
+def coarse_minima(patches: np.ndarray, templates: np.ndarray, which, border_px: int) -> np.ndarray:
+    """Template centres ``(M, 2)``, in patch coordinates, of the SSD minima of templates ``which`` (M,) in the
+    float32 ``patches`` (M, H, W), over the placements that keep each template at least ``border_px`` px
+    inside every edge: :func:`ssd_minimum_reference` of each, in one C call where the kernel gives its
+    minima (:mod:`microservo.cosim.vision.ssd_native`), else in numpy. ``templates`` (N, t, t) float32."""
+    t = templates.shape[1]
+    h = (t - 1) / 2.0
+    which = np.ascontiguousarray(which, dtype=np.int64)
+    if matchtemplate_search:
+        return np.array([coarse_minimum_matchtemplate(p, templates[i], border_px) for p, i in
+                         zip(patches, which.tolist())], dtype=float).reshape(-1, 2)
+    if (patches.dtype == np.float32 and templates.dtype == np.float32 and len(which)
+            and ssd_native.usable(t, ssd_minimum_reference)):
+        got = ssd_native.run(np.ascontiguousarray(patches), np.ascontiguousarray(templates), which, border_px)
+        if got is not None:
+            return got + h
+    return np.array([ssd_minimum_reference(p, templates[i], border_px) for p, i in zip(patches, which.tolist())],
+                    dtype=float).reshape(-1, 2) + h
+
+
 def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int, method: str = "ssd") -> tuple[float, float]:
     """Template centre, in ``patch`` coordinates, of the SSD minimum over the integer
     placements that keep the template at least ``border_px`` px inside every edge.
 
-    ``S`` is evaluated on ``patch`` less ``border_px - 1`` px on each side and its
-    outer ring of placements is then left out of the minimum.
+    SSD: :func:`coarse_minima` of the one patch (the sums in double, a fixed order). ZNCC: the
+    maximum of :func:`zncc_surface` on ``patch`` less ``border_px - 1`` px on each side, its
+    outer ring of placements left out.
 
     Parameters
     ----------
@@ -94,6 +155,19 @@ def coarse_minimum(patch: np.ndarray, template: np.ndarray, border_px: int, meth
         Column and row of the template centre at the minimum; integers plus
         ``(t - 1) / 2``.
     """
+    if method != "zncc":
+        x, y = coarse_minima(patch[None], template[None], [0], border_px)[0].tolist()
+        return (x, y)
+    return coarse_minimum_matchtemplate(patch, template, border_px, method)
+
+
+def coarse_minimum_matchtemplate(patch: np.ndarray, template: np.ndarray, border_px: int,
+                                 method: str = "ssd") -> tuple[float, float]:
+    """:func:`coarse_minimum` on ``cv2.matchTemplate``'s surface (:func:`ssd_surface` or
+    :func:`zncc_surface`) of ``patch`` less ``border_px - 1`` px on each side, its outer ring of
+    placements left out of the extremum. ZNCC's search; for SSD, the search before issue 14 (kept as
+    the reference of the benchmarks): matchTemplate's single-precision sums can pick a placement
+    whose SSD is a few parts in a million above the minimum's, where two are that close."""
     h = (template.shape[0] - 1) / 2.0
     b = border_px - 1
     sub = patch[b:patch.shape[0] - b, b:patch.shape[1] - b]

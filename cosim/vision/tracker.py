@@ -5,7 +5,8 @@ Sum-of-Squared-Differences (SSD) optical-flow technique (section 3.3, ref. [10])
 :class:`SSDTracker` does the same on the camera model's frames, per feature:
 
 1. **Coarse search** (:mod:`microservo.cosim.vision.ssd`): the integer shift
-   minimising the SSD within ``search_radius_px`` of the prediction, or with
+   minimising the SSD within ``search_radius_px`` of the prediction (its sums in
+   double precision, every feature's search in one call: :func:`ssd.coarse_minima`), or with
    ``pyramid_levels > 1`` coarse to fine on a Gaussian pyramid of the window,
    reaching ``search_radius_px * 2**(pyramid_levels - 1)`` px.
 2. **Sub-pixel refinement** (:mod:`microservo.cosim.vision.lk`):
@@ -326,7 +327,8 @@ class SSDTracker:
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, lk.WARP_PARAMS[self.warp], self.template_size ** 2))
         self._appearance = np.zeros((0, 2, self.template_size ** 2))  # lk.appearance_basis per feature (zncc)
-        self._match_templates: list[np.ndarray] = []  # the templates as float32 (T, T), for cv2.matchTemplate
+        self._match_templates: list[np.ndarray] = []  # the templates as float32 (T, T), for the coarse search
+        self._search_templates = np.zeros((0, self.template_size, self.template_size), np.float32)  # stacked
         self._coarse: list[list[tuple[np.ndarray, np.ndarray]]] = []
         self._offsets = np.zeros((0, 2))
         self._positions = np.zeros((0, 2))
@@ -430,6 +432,8 @@ class SSDTracker:
             self._coarse.append(coarse)
             self._offsets = np.vstack((self._offsets, off))
             self._positions = np.vstack((self._positions, p))
+        self._search_templates = np.array(self._match_templates, np.float32).reshape(
+            -1, self.template_size, self.template_size)
         self._angles = np.zeros(len(feats))
         self._scales = np.ones(len(feats))
         self._lost = np.zeros(len(feats), bool)
@@ -657,7 +661,7 @@ class SSDTracker:
             redo = np.array(redo, dtype=np.intp)
             self.coarse_searches += len(redo)
             sub_p = patches[redo] if len(redo) < n else patches
-            s_redo = np.array([self._coarse_min(sub_p[j], int(i)) for j, i in enumerate(redo.tolist())])
+            s_redo = self._coarse_mins(sub_p, redo)
             c[redo], _, r[redo], inside[redo], _, _, _ = self._refine(sub_p, redo, s_redo, self._angles[redo])
         pos = origin + c + self._offsets
         lost = ~inside | ~(r <= self.lost_residual)
@@ -836,7 +840,7 @@ class SSDTracker:
         if len(redo):
             self.coarse_searches += len(redo)
             sub_p = patches[redo] if len(redo) < m else patches
-            starts = np.array([self._coarse_min(sub_p[j], int(i)) for j, i in enumerate(idx[redo].tolist())])
+            starts = self._coarse_mins(sub_p, idx[redo])
             c[redo], a[redo], r[redo], inside[redo], _, sc[redo], g[redo] = self._refine(sub_p, idx[redo], starts,
                                                                                         angles[redo])
         return origin, c, a, r, inside, sc, g
@@ -859,6 +863,13 @@ class SSDTracker:
             return None, None, None, None, None, None, None, idx
         c, a, r, inside, _, sc, g = self._refine(np.stack(patches), idx, np.array(starts, float), self._angles[idx])
         return np.array(origins, float), c, a, r, inside, sc, g, idx
+
+    def _coarse_mins(self, patches, idx):
+        """:meth:`_coarse_min` of each feature ``idx[j]`` in ``patches[j]`` (M, 2); the SSD searches in one call
+        (:func:`ssd.coarse_minima`)."""
+        if self.match == "zncc":
+            return np.array([self._coarse_min(p, int(i)) for p, i in zip(patches, idx.tolist())])
+        return ssd.coarse_minima(patches, self._search_templates, idx, self._rk + _LK_MARGIN_PX)
 
     def _coarse_min(self, patch, i):
         """Integer template centre (patch coordinates) of feature ``i``'s SSD minimum in a
