@@ -12,7 +12,8 @@ Figures, each printed as a table:
     as the baseline, and the whole depth map (fft + gaussian) against the 0.2 s goal (issue 14);
   * the depth maps, stack models and the fft measure against the previous implementation, kept as a
     reference (cosim/vision/reference.py), timed in the same process (the fft measure's separable
-    transform against its FFT: not the bits, float32 rounding; the largest relative difference printed);
+    transform against its FFT: not the bits, float32 rounding; the largest relative difference printed;
+    and its C kernel against the BLAS products of issue 14's fourth pass, reference.fft_grid_blas);
   * with ``--figure6 R``: the paper's Figure 6 experiment (``dfd_experiment(out, R)``, in-process) with
     the fft measure and with its FFT reference, alternately, CPU and wall time, and how far the table
     moves (largest difference per column);
@@ -55,6 +56,7 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import file_serration
 from microservo.cosim.output.terminal import format_table
+from microservo.cosim.vision import fft_native
 from microservo.cosim.vision.depth import (
     INTERPOLATIONS,
     depth_errors,
@@ -63,8 +65,8 @@ from microservo.cosim.vision.depth import (
     stack_model,
     stack_shared,
 )
-from microservo.cosim.vision.focus import METHODS, focus_measure
-from microservo.cosim.vision.reference import depth_from_focus_reference, focus_measure_fft_reference
+from microservo.cosim.vision.focus import METHODS, _fft_measure, as_stack, focus_measure
+from microservo.cosim.vision.reference import depth_from_focus_reference, fft_grid_blas, focus_measure_fft_reference
 from microservo.fmus.stage import StageFMU
 
 WINDOW_PX = 15
@@ -173,6 +175,9 @@ def main(argv=None) -> int:
             ("fft focus measure (separable transform / FFT per patch)",
              lambda: focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics),
              lambda: focus_measure_fft_reference(fs0.frames, window_px=WINDOW_PX, optics=optics)),
+            (f"fft focus measure ({fft_native.status()} / the BLAS products before)",
+             lambda: focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics),
+             lambda: _fft_measure(as_stack(fs0.frames), WINDOW_PX, None, optics, None, fft_grid_blas)),
             ("depth_from_focus gaussian, contrast mask",
              lambda: depth_from_focus(f, fs0.z_encoder_m, "gaussian", **kw),
              lambda: depth_from_focus_reference(f, fs0.z_encoder_m, "gaussian", **kw)),

@@ -25,6 +25,7 @@ from microservo.cosim.vision.depth import INTERPOLATIONS, depth_from_focus, dept
 from microservo.cosim.vision.focus import (
     METHODS,
     _integer_median,
+    fft_band,
     focus_measure,
     focus_noise,
     image_noise_sigma,
@@ -335,6 +336,42 @@ def test_fft_depth_maps_match_the_reference_measure(stack):
             both = a[it].reliable & b[it].reliable
             assert both.sum() > 1000
             assert np.max(np.abs(a[it].depth_m[both] - b[it].depth_m[both])) <= 1e-5 * step, it
+
+
+@pytest.mark.parametrize("w", [5, 7, 15, 17, 31])
+def test_fft_kernel_gives_the_numpy_sums_bits(w):
+    """The C kernel of the fft grid (cosim/vision/kernels/fft_grid.c) against _fft_grid_sums, the numpy
+    definition of its sums: the same bits, for windows on its fast path (m <= 16 coefficients) and its
+    general one, strides from 1 to a whole window, uneven frame sizes, a zero and a flat frame."""
+    from microservo.cosim.vision import fft_native
+
+    rng = np.random.default_rng([21, w])
+    stack = rng.normal(110, 35, (4, w + 29, w + 41)).astype(np.float32)
+    stack[1] = 0.0
+    stack[2, : w + 5] = 64.0
+    for s in (1, 2, max(1, w // 2), w):
+        for band in (fft_band(w), (0.0, 0.5)):
+            got = focus_mod._fft_grid_stack(stack, w, s, band)
+            want = focus_mod._fft_grid_sums(stack, w, s, band)
+            assert got.dtype == np.float32 and np.array_equal(got, want), (s, band)
+    assert (got[1] == 0).all() and got[0].min() > 0
+    assert fft_native.usable(w, focus_mod._fft_grid_sums), fft_native.status()
+    assert f"{w}" in fft_native.status()
+
+
+def test_fft_grid_is_the_fourth_passs_blas_products_to_float32_rounding(stack):
+    """The bounded change of issue 14's fifth pass: the kernel's fixed-order sums against the BLAS products
+    they replaced (reference.fft_grid_blas), on the fixture's 100X stack: within 1e-6 relative of the
+    largest value (Figure 6's outputs moved in their 8th significant digit)."""
+    from microservo.cosim.vision.reference import fft_grid_blas
+
+    frames, _ = stack
+    arr = np.ascontiguousarray(frames, dtype=np.float32)
+    band = fft_band(W)
+    new = focus_mod._fft_grid_stack(arr, W, W // 2, band)
+    old = fft_grid_blas(arr, W, W // 2, band)
+    assert np.max(np.abs(new - old)) <= 1e-6 * np.max(old)
+    assert np.array_equal(new == 0, old == 0)
 
 
 @pytest.mark.parametrize("threads", [2, 3])

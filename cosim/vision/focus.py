@@ -235,12 +235,6 @@ def _fft_patch_energy(patches: np.ndarray, window_px: int, band) -> np.ndarray:
     return (np.einsum("...ij,ij->...", power, wts) / norm).astype(np.float32)
 
 
-#: Most multiply-adds (m n k) of one matrix product of the ``"fft"`` grid: OpenBLAS runs a product of up to
-#: 2^18 (4 x its 65536 threshold) on one thread, and a threaded one of these skinny shapes stalls when other
-#: processes hold the cores (10-50x slower on a shared machine); one thread also keeps the sums' order fixed.
-_GEMM_MNK = 1 << 18
-
-
 @functools.lru_cache(maxsize=16)
 def _real_dft_basis(window_px: int, band: tuple[float, float]):
     """The ``"fft"`` measure as a separable real transform (:func:`_fft_grid_stack`), float32, read-only.
@@ -278,23 +272,71 @@ def _real_dft_basis(window_px: int, band: tuple[float, float]):
 def _fft_grid_stack(arr: np.ndarray, window_px: int, stride_px: int, band) -> np.ndarray:
     """FFT band energy of every patch on the stride grid of every frame of a float32 stack (K, H, W)
     -> (K, n_rows, n_cols) float32: the module docstring's ``F``, computed as the separable real
-    transform of :func:`_real_dft_basis` with float32 matrix products (no FFT).
+    transform of :func:`_real_dft_basis` (no FFT), its sums in the fixed order of :func:`_fft_grid_sums`.
 
-    Per frame: each row's ``w``-pixel segments at the patch columns are transformed by ``T`` (one
-    product for all of them), then each patch row's ``w`` transformed rows by ``T`` again, which gives
-    the 15 x 15 real coefficients of every patch; the weighted mean removed, squared and summed with
-    the band weights. The same numbers as the FFT of each patch (:func:`_fft_patch_energy`, kept as
-    the reference in :mod:`microservo.cosim.vision.reference`) up to float32 rounding in another order
-    (relative 1e-5; tests/test_dfd_fast.py bounds it): an exactly zero window gives exactly 0. Every
-    product stays within :data:`_GEMM_MNK`. The frames are shared among :func:`frame_threads`
-    threads (each its own frames and buffers: the same numbers with any count)."""
+    In one C call per thread where the kernel gives :func:`_fft_grid_sums`'s bits
+    (:mod:`microservo.cosim.vision.fft_native`), else in numpy: the same numbers either way. They
+    equal the FFT of each patch (:func:`_fft_patch_energy`, kept as the reference in
+    :mod:`microservo.cosim.vision.reference`) up to float32 rounding in another order (relative 1e-5;
+    tests/test_dfd_fast.py bounds it): an exactly zero window gives exactly 0. The frames are shared
+    among :func:`frame_threads` threads (each its own frames: the same numbers with any count)."""
+    from microservo.cosim.vision import fft_native
+
     k = arr.shape[0]
-    out = np.empty((k, (arr.shape[1] - window_px) // stride_px + 1, (arr.shape[2] - window_px) // stride_px + 1),
-                   np.float32)
+    w, s = window_px, stride_px
+    out = np.empty((k, (arr.shape[1] - w) // s + 1, (arr.shape[2] - w) // s + 1), np.float32)
+    basis = _real_dft_basis(w, (float(band[0]), float(band[1])))
+    native = arr.flags.c_contiguous and fft_native.usable(w, _fft_grid_sums)
+
+    def frames(ab):
+        a, b = ab
+        if not (native and fft_native.run(arr[a:b], w, s, basis, out[a:b])):
+            out[a:b] = _fft_grid_sums(arr[a:b], w, s, band)
+
     n = min(frame_threads(), k)
-    bounds = [k * j // n for j in range(n + 1)]  # numpy's products and copies let go of the GIL
-    on_threads(lambda ab: _fft_grid_frames(arr[ab[0]:ab[1]], out[ab[0]:ab[1]], window_px, stride_px, band),
-               list(zip(bounds[:-1], bounds[1:])))
+    bounds = [k * j // n for j in range(n + 1)]  # the kernel and numpy's loops let go of the GIL
+    on_threads(frames, list(zip(bounds[:-1], bounds[1:])))
+    return out
+
+
+def _fft_grid_sums(arr: np.ndarray, window_px: int, stride_px: int, band) -> np.ndarray:
+    """:func:`_fft_grid_stack` in numpy, the definition of its sums (the C kernel's header repeats it):
+    float32 throughout, each product rounded then added, for the transform ``T`` (m coefficients of w
+    pixels), the band weights ``WT`` and the mean's transform ``U`` of :func:`_real_dft_basis`:
+
+    * ``Z[y][j][b] = sum_n P[y][j s + n] T[b][n]``, n in order from 0 (each row's segment at patch column j);
+    * ``Y[a][b] = sum_r Z[i s + r][j][b] T[a][r]``, r in order from 0 (patch (i, j));
+    * ``F = sum_b sum_a (D D) WT[b][a]`` with ``D = Y[a][b] - Y[0][0] U[b][a]``: the inner sums over a in
+      order from 0, then b in order from 0.
+    """
+    t, _, wt, u_mat = _real_dft_basis(window_px, (float(band[0]), float(band[1])))
+    w, s = window_px, stride_px
+    m = t.shape[0]
+    wt_ba, u_ba = wt.reshape(m, m), u_mat.reshape(m, m)
+    k, h_img, w_img = arr.shape
+    n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
+    used = (n_rows - 1) * s + w
+    out = np.empty((k, n_rows, n_cols), np.float32)
+    for f in range(k):
+        seg = np.lib.stride_tricks.sliding_window_view(arr[f, :used], w, axis=1)[:, :(n_cols - 1) * s + 1:s]
+        z = np.zeros((used, n_cols, m), np.float32)  # [y, j, b]
+        for n in range(w):
+            z += seg[:, :, n, None] * t[None, None, :, n]
+        zw = np.lib.stride_tricks.sliding_window_view(z, w, axis=0)[::s]  # [i, j, b, r]
+        y = np.zeros((n_rows, n_cols, m, m), np.float32)  # [i, j, a, b]
+        for r in range(w):
+            zr = zw[:, :, :, r]
+            for a in range(m):
+                y[:, :, a, :] += t[a, r] * zr
+        y00 = y[:, :, :1, 0]
+        acc = np.zeros((n_rows, n_cols, m), np.float32)  # [i, j, b]
+        for a in range(m):
+            d = y[:, :, a, :] - y00 * u_ba[:, a]
+            acc += (d * d) * wt_ba[:, a]
+        e = np.zeros((n_rows, n_cols), np.float32)
+        for b in range(m):
+            e += acc[:, :, b]
+        out[f] = e
     return out
 
 
@@ -314,38 +356,6 @@ def on_threads(fn, items) -> None:
         return
     with ThreadPoolExecutor(n) as ex:
         list(ex.map(fn, items))  # re-raises the first error
-
-
-def _fft_grid_frames(arr: np.ndarray, out: np.ndarray, window_px: int, stride_px: int, band) -> None:
-    """:func:`_fft_grid_stack` of the frames ``arr`` into ``out`` (K, n_rows, n_cols), in this thread."""
-    w, s = window_px, stride_px
-    t, t_t, wt, u_mat = _real_dft_basis(w, (float(band[0]), float(band[1])))
-    k, h_img, w_img = arr.shape
-    n_rows, n_cols = out.shape[1:]
-    n_groups = -(-n_cols * w ** 3 // _GEMM_MNK)  # patch columns in groups whose second product fits
-    per_group = -(-n_cols // n_groups)
-    seg_rows = max(1, _GEMM_MNK // (n_cols * w * w))  # image rows per first product
-    chunk = max(1, _GEMM_MNK // (n_groups * per_group * w * w))  # patch rows per second product
-    z1 = np.zeros((h_img, n_groups * per_group * w), np.float32)  # rows' coefficients, groups padded by 0
-    z1_cols = z1.reshape(h_img, n_groups * per_group, w)
-    it = z1.itemsize
-    # (patch row, group, (patch column, b), image row within the patch): each group a (jb w, w) matrix
-    windows = np.lib.stride_tricks.as_strided(
-        z1, shape=(n_rows, n_groups, per_group * w, w),
-        strides=(s * z1.strides[0], per_group * w * it, it, z1.strides[0]), writeable=False)
-    ybuf = np.empty((chunk, n_groups, per_group * w, w), np.float32)
-    for i in range(k):
-        seg = np.ascontiguousarray(
-            np.lib.stride_tricks.sliding_window_view(arr[i], w, axis=1)[:, :(n_cols - 1) * s + 1:s])
-        for r0 in range(0, h_img, seg_rows):
-            blk = seg[r0:r0 + seg_rows]
-            z1_cols[r0:r0 + seg_rows, :n_cols] = (blk.reshape(-1, w) @ t_t).reshape(blk.shape)
-        for i0 in range(0, n_rows, chunk):
-            c = min(chunk, n_rows - i0)
-            y = np.matmul(windows[i0:i0 + c], t_t, out=ybuf[:c]).reshape(-1, w * w)  # (patch, (b, a))
-            y -= y[:, :1] * u_mat[None, :]  # the weighted mean: Y_00 U (the product is taken first)
-            y *= y
-            out[i, i0:i0 + c] = (y @ wt).reshape(c, n_groups * per_group)[:, :n_cols]
 
 
 # --------------------------------------------------------------------------- local (box) measures

@@ -10,6 +10,8 @@ seeded stacks and ``bench/bench_dfd.py`` times both.
 transform (:func:`microservo.cosim.vision.focus._fft_grid_stack`): ``scipy.fft.rfft2`` of every
 Hann-windowed patch, the mean removed in the frequency domain. The two agree to float32 rounding, not to
 the bit (the sums run in another order); tests/test_dfd_fast.py bounds the difference on seeded stacks.
+:func:`fft_grid_blas` is that transform as issue 14's fourth pass computed it (float32 matrix products through
+numpy's BLAS), before its sums were fixed in order and moved to a C kernel; ``bench/bench_dfd.py`` times both.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ from microservo.cosim.vision.focus import (
     _check_window,
     _fft_measure,
     _fft_patch_energy,
+    _real_dft_basis,
     as_stack,
 )
 from microservo.errors import InputError
@@ -220,6 +223,55 @@ def fft_grid_reference(arr: np.ndarray, window_px: int, stride_px: int, band, ch
         view = np.lib.stride_tricks.sliding_window_view(frame, (w, w))[::s, ::s]
         for r0 in range(0, n_rows, rows_per_chunk):
             out[i, r0:r0 + rows_per_chunk] = _fft_patch_energy(view[r0:r0 + rows_per_chunk], w, band)
+    return out
+
+
+#: Most multiply-adds (m n k) of one matrix product of the ``"fft"`` grid: OpenBLAS runs a product of up to
+#: 2^18 (4 x its 65536 threshold) on one thread, and a threaded one of these skinny shapes stalls when other
+#: processes hold the cores (10-50x slower on a shared machine); one thread also keeps the sums' order fixed.
+_GEMM_MNK = 1 << 18
+
+
+#: Most multiply-adds (m n k) of one matrix product of :func:`fft_grid_blas`: OpenBLAS runs a product of up to
+#: 2^18 (4 x its 65536 threshold) on one thread, and a threaded one of these skinny shapes stalls when other
+#: processes hold the cores (10-50x slower on a shared machine).
+_GEMM_MNK = 1 << 18
+
+
+def fft_grid_blas(arr: np.ndarray, window_px: int, stride_px: int, band) -> np.ndarray:
+    """:func:`microservo.cosim.vision.focus._fft_grid_stack` as issue 14's fourth pass made it: the same
+    separable transform as float32 matrix products (numpy's BLAS, every product within :data:`_GEMM_MNK`),
+    in this thread. Within float32 rounding of the kernel's sums (their order differs), (K, n_rows, n_cols)."""
+    k0, h0, w0 = arr.shape
+    out = np.empty((k0, (h0 - window_px) // stride_px + 1, (w0 - window_px) // stride_px + 1), np.float32)
+    w, s = window_px, stride_px
+    t, t_t, wt, u_mat = _real_dft_basis(w, (float(band[0]), float(band[1])))
+    k, h_img, w_img = arr.shape
+    n_rows, n_cols = out.shape[1:]
+    n_groups = -(-n_cols * w ** 3 // _GEMM_MNK)  # patch columns in groups whose second product fits
+    per_group = -(-n_cols // n_groups)
+    seg_rows = max(1, _GEMM_MNK // (n_cols * w * w))  # image rows per first product
+    chunk = max(1, _GEMM_MNK // (n_groups * per_group * w * w))  # patch rows per second product
+    z1 = np.zeros((h_img, n_groups * per_group * w), np.float32)  # rows' coefficients, groups padded by 0
+    z1_cols = z1.reshape(h_img, n_groups * per_group, w)
+    it = z1.itemsize
+    # (patch row, group, (patch column, b), image row within the patch): each group a (jb w, w) matrix
+    windows = np.lib.stride_tricks.as_strided(
+        z1, shape=(n_rows, n_groups, per_group * w, w),
+        strides=(s * z1.strides[0], per_group * w * it, it, z1.strides[0]), writeable=False)
+    ybuf = np.empty((chunk, n_groups, per_group * w, w), np.float32)
+    for i in range(k):
+        seg = np.ascontiguousarray(
+            np.lib.stride_tricks.sliding_window_view(arr[i], w, axis=1)[:, :(n_cols - 1) * s + 1:s])
+        for r0 in range(0, h_img, seg_rows):
+            blk = seg[r0:r0 + seg_rows]
+            z1_cols[r0:r0 + seg_rows, :n_cols] = (blk.reshape(-1, w) @ t_t).reshape(blk.shape)
+        for i0 in range(0, n_rows, chunk):
+            c = min(chunk, n_rows - i0)
+            y = np.matmul(windows[i0:i0 + c], t_t, out=ybuf[:c]).reshape(-1, w * w)  # (patch, (b, a))
+            y -= y[:, :1] * u_mat[None, :]  # the weighted mean: Y_00 U (the product is taken first)
+            y *= y
+            out[i, i0:i0 + c] = (y @ wt).reshape(c, n_groups * per_group)[:, :n_cols]
     return out
 
 
