@@ -73,3 +73,28 @@ def test_a_lost_helper_leaves_the_pngs_to_be_drawn_here(tmp_path, short_run):
     assert (out / "step_response.png").read_bytes() == write_run(run, tmp_path / "s", summary).joinpath(
         "step_response.png").read_bytes()
     h.close()
+
+
+def test_only_the_script_starts_the_png_helper(tmp_path, monkeypatch):
+    """``main`` called by a caller's own code starts no process (a spawned one would import the caller's
+    script again); the script's ``main(helpers=True)`` draws the PNG in the helper, the same file."""
+    from microservo.analysis import cli
+    from microservo.analysis.cli.run import DRAWING_MODULES
+    from microservo.cosim.batch import helper as helper_mod
+
+    made = []
+
+    class Recorded(helper_mod.Helper):
+        def __init__(self, *modules):
+            made.append(modules)
+            super().__init__(*modules)
+
+    monkeypatch.setattr(helper_mod, "Helper", Recorded)
+    argv = ["--set", "optics.objective=200X", "--set", "run.duration_s=0.3"]
+    assert cli.main(["run", "--out", str(tmp_path / "a"), *argv]) == 0
+    assert made == []
+    if not helper_mod.worth_a_helper():
+        pytest.skip("one core: the script draws in its own process too")
+    assert cli.main(["run", "--out", str(tmp_path / "b"), *argv], helpers=True) == 0
+    assert made == [DRAWING_MODULES]
+    assert (tmp_path / "b" / "step_response.png").read_bytes() == (tmp_path / "a" / "step_response.png").read_bytes()

@@ -67,11 +67,17 @@ def _show_note(message, category, filename, lineno, file=None, line=None):
 _default_showwarning = warnings.showwarning
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` (default ``sys.argv[1:]``), run the command, return its exit code."""
+def main(argv: list[str] | None = None, *, helpers: bool = False) -> int:
+    """Parse ``argv`` (default ``sys.argv[1:]``), run the command, return its exit code.
+
+    ``helpers``: a command may start helper processes of its own (``run``'s PNG helper,
+    :mod:`microservo.cosim.batch.helper`). Only the script does (:func:`entry`): a spawned process
+    imports the main module again, which a caller's own script without a ``__main__`` guard would
+    run again."""
     warnings.showwarning = _show_note
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.helpers = helpers
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_OK
@@ -119,5 +125,6 @@ def exit_process(code: int):
 
 
 def entry():
-    """The ``microservo`` script: :func:`main` on the process's arguments, its code the exit status."""
-    exit_process(main())
+    """The ``microservo`` script: :func:`main` on the process's arguments (helper processes allowed), its code
+    the exit status."""
+    exit_process(main(helpers=True))

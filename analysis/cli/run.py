@@ -50,7 +50,7 @@ def handle(args) -> int:
 
     # first, so that matplotlib is imported on the other core while this process imports and runs
     with contextlib.ExitStack() as stack:
-        drawer = stack.enter_context(Helper(*DRAWING_MODULES)) if worth_a_helper() else None
+        drawer = stack.enter_context(Helper(*DRAWING_MODULES)) if args.helpers and worth_a_helper() else None
         from microservo.analysis.preflight import run_preflight
         from microservo.cosim.output.run import run_and_write
 
