@@ -63,11 +63,14 @@ def load_library(source: Path, what: str) -> ctypes.CDLL:
 
 
 def pointer(a):
-    """A pointer to numpy array ``a``'s data for a ``c_void_p`` argument (a third of ``a.ctypes.data``'s cost)."""
-    try:
-        return ctypes.byref(ctypes.c_char.from_buffer(a))
-    except (TypeError, ValueError):  # a read-only array
-        return a.ctypes.data
+    """A pointer to numpy array ``a``'s data for a ``c_void_p`` argument (a third of ``a.ctypes.data``'s cost;
+    a read-only array, which ``from_buffer`` refuses, by ``a.ctypes.data`` without the refusal's exception)."""
+    if a.flags.writeable:
+        try:
+            return ctypes.byref(ctypes.c_char.from_buffer(a))
+        except (TypeError, ValueError):  # not a buffer ctypes takes (e.g. not contiguous)
+            pass
+    return a.ctypes.data
 
 
 class Kernel:

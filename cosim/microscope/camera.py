@@ -86,7 +86,7 @@ from microservo.controllers.projection import (
     project_part_points,
 )
 from microservo.cosim.microscope import psf as pupil_psf
-from microservo.cosim.microscope import render_native
+from microservo.cosim.microscope import frame_draws, render_native
 from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
 from microservo.errors import InputError
@@ -882,15 +882,17 @@ class Camera:
         Drawn for ``_NOISE_DRAW_BATCH`` successive frames at once and kept: the same numbers,
         but a frame loop then finds them ready instead of building a generator each frame
         (which costs several times more between a loop's other work than in a tight loop).
+        The numbers come from :func:`frame_draws.frame_draw` (the generator's definitions in
+        Python integers, about half its cost) where it gives the generator's own, which it is
+        checked against once per process.
         """
         got = self._noise_draws.get(frame_index)
         if got is None:
             if len(self._noise_draws) > 4 * _NOISE_DRAW_BATCH:
                 self._noise_draws.clear()
+            draw = frame_draws.frame_draw if frame_draws.usable() else frame_draws.frame_draw_reference
             for j in range(frame_index, frame_index + _NOISE_DRAW_BATCH):
-                rng = np.random.default_rng([self.seed, j])
-                oy, ox = (int(v) for v in rng.integers(0, NOISE_BANK_MARGIN + 1, size=2))
-                self._noise_draws[j] = (oy, ox, bool(rng.random() < 0.5))
+                self._noise_draws[j] = draw(self.seed, j, NOISE_BANK_MARGIN)
             got = self._noise_draws[frame_index]
         return got
 

@@ -27,6 +27,61 @@
 #define ROUND_LIMIT 4194304.0f
 #define MAX_W 4096
 
+#if defined(__GNUC__) && !defined(__clang__)
+/* the row loops vectorized (O3) and sqrtf the instruction (no errno, which nothing reads): IEEE arithmetic
+ * either way, the same bits */
+#pragma GCC optimize("O3", "no-math-errno")
+#endif
+
+/* The bilinear sample of a row whose columns are STRIDE samples apart with one weight fa (a translation):
+ * the general loop's operations, the stride a constant so that the loop vectorizes; the AVX2 + FMA build is
+ * taken where the CPU has both (the same fmaf, so the same bits). */
+#define SAMPLE_AFFINE(NAME, STRIDE, ATTR)                                                                      \
+    ATTR static void NAME(const float *restrict r0, const float *restrict r1, float fa, float b,               \
+                          float *restrict row, int w)                                                         \
+    {                                                                                                         \
+        for (int i = 0; i < w; i++) {                                                                         \
+            float p00 = r0[STRIDE * i], p01 = r0[STRIDE * i + 1];                                             \
+            float p10 = r1[STRIDE * i], p11 = r1[STRIDE * i + 1];                                             \
+            float t0 = fmaf(fa, p01 - p00, p00);                                                              \
+            float t1 = fmaf(fa, p11 - p10, p10);                                                              \
+            row[i] = fmaf(b, t1 - t0, t0);                                                                    \
+        }                                                                                                     \
+    }
+
+SAMPLE_AFFINE(sample_stride1, 1, )
+SAMPLE_AFFINE(sample_stride2, 2, )
+#if defined(__GNUC__) && defined(__x86_64__)
+#define HAVE_AVX2_SAMPLERS 1
+SAMPLE_AFFINE(sample_stride1_avx2, 1, __attribute__((target("avx2,fma"))))
+SAMPLE_AFFINE(sample_stride2_avx2, 2, __attribute__((target("avx2,fma"))))
+#endif
+
+typedef void (*sample_fn)(const float *restrict, const float *restrict, float, float, float *restrict, int);
+
+/* the sampler of a translation's rows of stride s (1 or 2) for this CPU */
+static sample_fn affine_sampler(int s)
+{
+#ifdef HAVE_AVX2_SAMPLERS
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+        return s == 1 ? sample_stride1_avx2 : sample_stride2_avx2;
+    }
+#endif
+    return s == 1 ? sample_stride1 : sample_stride2;
+}
+
+/* cvRound's half-to-even and the saturation of the general integer code, branch-free: g <= 0 and NaN give 0,
+ * 0 < g < ROUND_LIMIT the rounded value clipped to fmax, ROUND_LIMIT <= g < 2^31 fmax, beyond it 0 (cvRound's
+ * INT_MIN saturated) */
+static inline float saturate(float g, float fmax)
+{
+    float r = (g + ROUND_MAGIC) - ROUND_MAGIC;
+    r = r > fmax ? fmax : r;
+    r = g > 0.f ? r : 0.f;
+    return g < ROUND_LIMIT ? r : (g < 2147483648.f ? fmax : 0.f);
+}
+
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
 /* the FMA instruction where the CPU has it (libm's exact fmaf otherwise): the same bits either way */
 __attribute__((target_clones("fma", "default")))
@@ -51,6 +106,7 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
     }
     size_t col[MAX_W];
     float frac[MAX_W], row[MAX_W];
+    const float fmax = (float)maxval;
     for (int k = 0; k < n; k++) {
         int64_t x0 = wins[4 * k], y0 = wins[4 * k + 1];
         for (int i = 0; i < w; i++) {  /* the coordinates are >= 0 (checked above): floor is the cast */
@@ -58,6 +114,14 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
             col[i] = (size_t)cx;
             frac[i] = cx - (float)col[i];
         }
+        /* a translation's columns: one weight, one stride (s = 1 or 2 samples) along the whole row */
+        int affine = s == 1 || s == 2;
+        for (int i = 1; i < w && affine; i++) {
+            if (frac[i] != frac[0] || col[i] != col[0] + (size_t)s * (size_t)i) {
+                affine = 0;
+            }
+        }
+        sample_fn sampler = affine ? affine_sampler(s) : NULL;
         for (int j = 0; j < h; j++) {
             float cy = (float)((double)s * (double)(y0 + j) + ty);
             size_t iy = (size_t)cy;
@@ -65,45 +129,58 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
             const float *r0 = level + iy * (size_t)lw, *r1 = r0 + lw;
             const float *nrow = bank + (size_t)(oy + y0 + j) * (size_t)bank_w + (size_t)(ox + x0);
             size_t o = ((size_t)k * h + j) * (size_t)w;
-            for (int i = 0; i < w; i++) {
-                size_t c = col[i];
-                float fa = frac[i];
-                float p00 = r0[c], p01 = r0[c + 1], p10 = r1[c], p11 = r1[c + 1];
-                float t0 = fmaf(fa, p01 - p00, p00);
-                float t1 = fmaf(fa, p11 - p10, p10);
-                row[i] = fmaf(b, t1 - t0, t0);
+            if (sampler != NULL) {
+                sampler(r0 + col[0], r1 + col[0], frac[0], b, row, w);
+            } else {
+                for (int i = 0; i < w; i++) {
+                    size_t c = col[i];
+                    float fa = frac[i];
+                    float p00 = r0[c], p01 = r0[c + 1], p10 = r1[c], p11 = r1[c + 1];
+                    float t0 = fmaf(fa, p01 - p00, p00);
+                    float t1 = fmaf(fa, p11 - p10, p10);
+                    row[i] = fmaf(b, t1 - t0, t0);
+                }
             }
             if (mode == 2) {
-                for (int i = 0; i < w; i++) {
-                    float t = row[i] * inv_gain;
-                    t = t + read_var;
-                    t = sqrtf(t);
-                    t = t * nrow[i];
-                    row[i] = negative ? row[i] - t : row[i] + t;
+                if (negative) {
+                    for (int i = 0; i < w; i++) {
+                        float t = row[i] * inv_gain;
+                        t = t + read_var;
+                        t = sqrtf(t) * nrow[i];
+                        row[i] = row[i] - t;
+                    }
+                } else {
+                    for (int i = 0; i < w; i++) {
+                        float t = row[i] * inv_gain;
+                        t = t + read_var;
+                        t = sqrtf(t) * nrow[i];
+                        row[i] = row[i] + t;
+                    }
                 }
             } else if (mode == 1) {
-                for (int i = 0; i < w; i++) {
-                    float t = nrow[i] * read_sigma;
-                    row[i] = negative ? row[i] - t : row[i] + t;
+                if (negative) {
+                    for (int i = 0; i < w; i++) {
+                        row[i] = row[i] - nrow[i] * read_sigma;
+                    }
+                } else {
+                    for (int i = 0; i < w; i++) {
+                        row[i] = row[i] + nrow[i] * read_sigma;
+                    }
                 }
             } else {
                 for (int i = 0; i < w; i++) {
                     row[i] = row[i] + 0.0f;
                 }
             }
-            for (int i = 0; i < w; i++) {
-                float g = row[i];
-                int q;
-                if (g < ROUND_LIMIT) {  /* also NaN (cvRound's INT_MIN) and negatives: saturated to 0 */
-                    q = g > 0.f ? (int)((g + ROUND_MAGIC) - ROUND_MAGIC) : 0;
-                    q = q > maxval ? maxval : q;
-                } else {
-                    q = g < 2147483648.f ? maxval : 0;  /* beyond int's range cvRound gives INT_MIN */
+            if (out16) {
+                uint16_t *dst = (uint16_t *)out + o;
+                for (int i = 0; i < w; i++) {
+                    dst[i] = (uint16_t)(int)saturate(row[i], fmax);
                 }
-                if (out16) {
-                    ((uint16_t *)out)[o + i] = (uint16_t)q;
-                } else {
-                    ((uint8_t *)out)[o + i] = (uint8_t)q;
+            } else {
+                uint8_t *dst = (uint8_t *)out + o;
+                for (int i = 0; i < w; i++) {
+                    dst[i] = (uint8_t)(int)saturate(row[i], fmax);
                 }
             }
         }
