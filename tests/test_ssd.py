@@ -177,3 +177,20 @@ def test_the_double_precision_search_tracks_as_the_matchtemplate_search_did():
         finally:
             ssd.matchtemplate_search = False
     np.testing.assert_array_equal(out[False], out[True])
+
+
+@pytest.mark.parametrize("t", [3, 4, 6, 9])
+def test_the_pruned_c_search_keeps_the_first_of_equal_minima(t):
+    """Grey levels of three values make many placements' SSDs equal: the kernel's pruned search (a bound from
+    its best first-columns candidate) still returns numpy's first minimum in row-major order, every time."""
+    rng = np.random.default_rng([33, t])
+    for trial in range(150):
+        patches = rng.integers(0, 3, (4, 20 + trial % 5, 22)).astype(np.float32)
+        templates = rng.integers(0, 3, (4, t, t)).astype(np.float32)
+        if trial % 3 == 0:  # an exact copy twice: two minima of 0, the earlier one wins
+            templates[0] = patches[0, 9:9 + t, 11:11 + t]
+            patches[0, 2:2 + t, 13:13 + t] = templates[0]
+        which = np.array([0, 1, 2, 3])
+        got = ssd.coarse_minima(patches, templates, which, 2)
+        want = [ssd.ssd_minimum_reference(p, templates[i], 2) for p, i in zip(patches, which)]
+        np.testing.assert_array_equal(got, np.array(want, float) + (t - 1) / 2.0, err_msg=f"trial {trial}")

@@ -14,6 +14,12 @@
  * row-major order (y, then x) whose S is less than every earlier one (cv2.minMaxLoc's rule); a placement
  * whose S is NaN is never taken (the first placement if every S is NaN). Out: (x, y) per feature.
  * Returns 0, or -1 when the sizes leave no placement or exceed the kernel's buffers.
+ *
+ * Pruned, exactly: every acc(c) is >= 0, so S's running sum over the columns never decreases (IEEE
+ * addition of a non-negative number). A first pass sums the first four columns of every placement; the
+ * placement with the least such sum is summed to the end, and its S bounds the search: in the second pass a
+ * group of four placements whose running sums all exceed that bound is left, since none can be the minimum
+ * or tie with it. Every S that is finished is the same sum in the same order, so the minimum is the same.
  */
 #include <stddef.h>
 #include <stdint.h>
@@ -29,6 +35,46 @@ typedef double v4d __attribute__((vector_size(32)));
 #define MAX_T 64
 #define MAX_W 256
 
+/* S's column sums acc(c) for c in [c0, c1) of the four placements at pd_row + x (the patch as doubles, rows
+ * `stride` apart), added in order to s4 */
+#define ADD_COLUMNS(s4, base, c0, c1)                                                                          \
+    do {                                                                                                       \
+        int c_ = (c0);                                                                                         \
+        for (; c_ + 4 <= (c1); c_ += 4) {                                                                      \
+            v4d a0 = zero, a1 = zero, a2 = zero, a3 = zero;                                                    \
+            for (int r = 0; r < t; r++) {                                                                      \
+                const double *row = (base) + (size_t)r * stride + c_, *tr = tmpl + r * t + c_;                 \
+                v4d d0, d1, d2, d3;                                                                            \
+                LOAD4(d0, row);                                                                                \
+                LOAD4(d1, row + 1);                                                                            \
+                LOAD4(d2, row + 2);                                                                            \
+                LOAD4(d3, row + 3);                                                                            \
+                d0 = d0 - tr[0];                                                                               \
+                d1 = d1 - tr[1];                                                                               \
+                d2 = d2 - tr[2];                                                                               \
+                d3 = d3 - tr[3];                                                                               \
+                a0 = a0 + d0 * d0;                                                                             \
+                a1 = a1 + d1 * d1;                                                                             \
+                a2 = a2 + d2 * d2;                                                                             \
+                a3 = a3 + d3 * d3;                                                                             \
+            }                                                                                                  \
+            s4 = s4 + a0;                                                                                      \
+            s4 = s4 + a1;                                                                                      \
+            s4 = s4 + a2;                                                                                      \
+            s4 = s4 + a3;                                                                                      \
+        }                                                                                                      \
+        for (; c_ < (c1); c_++) {                                                                              \
+            v4d a0 = zero;                                                                                     \
+            for (int r = 0; r < t; r++) {                                                                      \
+                v4d d0;                                                                                        \
+                LOAD4(d0, (base) + (size_t)r * stride + c_);                                                   \
+                d0 = d0 - tmpl[r * t + c_];                                                                    \
+                a0 = a0 + d0 * d0;                                                                             \
+            }                                                                                                  \
+            s4 = s4 + a0;                                                                                      \
+        }                                                                                                      \
+    } while (0)
+
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
 /* four doubles a step where the CPU has AVX2 (the same operations, so the same bits, either way) */
 __attribute__((target_clones("avx2", "default")))
@@ -40,11 +86,16 @@ int ssd_minima(int n, int ph, int pw, const float *patches, const int64_t *which
     if (t < 1 || t > MAX_T || border < 0 || x_hi < border || y_hi < border || x_hi - border + 1 > MAX_W) {
         return -1;
     }
-    int nx = x_hi - border + 1;
-    double ssd[MAX_W + 4], tmpl[MAX_T * MAX_T];
+    const int nx = x_hi - border + 1, ny = y_hi - border + 1, nxp = (nx + 3) / 4 * 4;
+    const int c1 = t < 4 ? t : 4;  /* the first pass's columns */
+    const v4d zero = {0.0, 0.0, 0.0, 0.0};
+    double tmpl[MAX_T * MAX_T];
     const int stride = pw + 4;
     double *pd = malloc(sizeof(double) * (size_t)ph * (size_t)stride);
-    if (pd == NULL) {
+    double *part = malloc(sizeof(double) * (size_t)ny * (size_t)nxp);  /* the first pass's running sums */
+    if (pd == NULL || part == NULL) {
+        free(pd);
+        free(part);
         return -1;
     }
     for (int k = 0; k < n; k++) {
@@ -62,57 +113,75 @@ int ssd_minima(int n, int ph, int pw, const float *patches, const int64_t *which
                 pd[(size_t)r * stride + i] = 0.0;
             }
         }
+        /* pass 1: the first c1 columns of every placement; its least (not NaN) sum, the candidate */
+        int cx = -1, cy = -1;
+        double cmin = 0.0;
+        for (int y = 0; y < ny; y++) {
+            for (int x0 = 0; x0 < nx; x0 += 4) {
+                v4d s4 = zero;
+                const double *base = pd + (size_t)(border + y) * stride + border + x0;
+                ADD_COLUMNS(s4, base, 0, c1);
+                memcpy(part + (size_t)y * nxp + x0, &s4, sizeof s4);
+                for (int j = 0; j < 4 && x0 + j < nx; j++) {
+                    if (s4[j] == s4[j] && (cx < 0 || s4[j] < cmin)) {
+                        cmin = s4[j];
+                        cx = x0 + j;
+                        cy = y;
+                    }
+                }
+            }
+        }
+        /* the candidate's S (the same sum as pass 2 would finish): the bound */
         double best = 0.0;
         int64_t bx = border, by = border;
         int have = 0;
-        for (int y = border; y <= y_hi; y++) {
-            /* four placements at a time (the row padded), each S built column by column, each column's sum
-             * row by row; four columns' sums at once (independent, so their adds overlap), added in order */
-            for (int x0 = 0; x0 < nx; x0 += 4) {
-                v4d s4 = {0.0, 0.0, 0.0, 0.0};
-                int c = 0;
-                for (; c + 4 <= t; c += 4) {
-                    v4d a0 = {0.0, 0.0, 0.0, 0.0}, a1 = a0, a2 = a0, a3 = a0;
-                    for (int r = 0; r < t; r++) {
-                        const double *row = pd + (size_t)(y + r) * stride + border + x0 + c, *tr = tmpl + r * t + c;
-                        v4d d0, d1, d2, d3;
-                        LOAD4(d0, row);
-                        LOAD4(d1, row + 1);
-                        LOAD4(d2, row + 2);
-                        LOAD4(d3, row + 3);
-                        d0 = d0 - tr[0];
-                        d1 = d1 - tr[1];
-                        d2 = d2 - tr[2];
-                        d3 = d3 - tr[3];
-                        a0 = a0 + d0 * d0;
-                        a1 = a1 + d1 * d1;
-                        a2 = a2 + d2 * d2;
-                        a3 = a3 + d3 * d3;
-                    }
-                    s4 = s4 + a0;
-                    s4 = s4 + a1;
-                    s4 = s4 + a2;
-                    s4 = s4 + a3;
-                }
-                for (; c < t; c++) {
-                    v4d a0 = {0.0, 0.0, 0.0, 0.0};
-                    for (int r = 0; r < t; r++) {
-                        v4d d0;
-                        LOAD4(d0, pd + (size_t)(y + r) * stride + border + x0 + c);
-                        d0 = d0 - tmpl[r * t + c];
-                        a0 = a0 + d0 * d0;
-                    }
-                    s4 = s4 + a0;
-                }
-                memcpy(ssd + x0, &s4, sizeof s4);
+        if (cx >= 0) {
+            int x0 = cx / 4 * 4, j = cx - x0;
+            v4d s4;
+            memcpy(&s4, part + (size_t)cy * nxp + x0, sizeof s4);
+            const double *base = pd + (size_t)(border + cy) * stride + border + x0;
+            ADD_COLUMNS(s4, base, c1, t);
+            if (s4[j] == s4[j]) {
+                best = s4[j];
+                bx = border + cx;
+                by = border + cy;
+                have = 1;
             }
-            for (int i = 0; i < nx; i++) {
-                double s = ssd[i];
-                if (s == s && (!have || s < best)) {
-                    best = s;
-                    bx = border + i;
-                    by = y;
-                    have = 1;
+        }
+        /* pass 2: every placement in row-major order, a group of four left once all its sums exceed the bound */
+        for (int y = 0; y < ny; y++) {
+            for (int x0 = 0; x0 < nx; x0 += 4) {
+                const int nv = nx - x0 < 4 ? nx - x0 : 4;
+                v4d s4;
+                memcpy(&s4, part + (size_t)y * nxp + x0, sizeof s4);
+                const double *base = pd + (size_t)(border + y) * stride + border + x0;
+                int c = c1, left = 0;
+                while (c < t) {
+                    if (have) {
+                        left = 1;
+                        for (int j = 0; j < nv; j++) {
+                            left &= s4[j] > best;
+                        }
+                        if (left) {
+                            break;
+                        }
+                    }
+                    int c_next = c + 4 <= t ? c + 4 : t;
+                    ADD_COLUMNS(s4, base, c, c_next);
+                    c = c_next;
+                }
+                if (left) {
+                    continue;
+                }
+                for (int j = 0; j < nv; j++) {
+                    double sv = s4[j];
+                    int64_t px = border + x0 + j, py = border + y;
+                    if (sv == sv && (!have || sv < best || (sv == best && (py < by || (py == by && px < bx))))) {
+                        best = sv;
+                        bx = px;
+                        by = py;
+                        have = 1;
+                    }
                 }
             }
         }
@@ -120,5 +189,6 @@ int ssd_minima(int n, int ph, int pw, const float *patches, const int64_t *which
         out[2 * k + 1] = by;
     }
     free(pd);
+    free(part);
     return 0;
 }
