@@ -47,43 +47,44 @@ def _words(x: int) -> list[int]:
 
 
 def _seed_state(entropy: list[int]) -> tuple[int, int]:
-    """``SeedSequence(entropy).generate_state(4, uint64)`` as PCG64 reads it: (128-bit seed, 128-bit increment)."""
+    """``SeedSequence(entropy).generate_state(4, uint64)`` as PCG64 reads it: (128-bit seed, 128-bit increment).
+    numpy's ``hashmix`` (``h`` the running hash constant) and ``mix``, written out in the loops."""
     words = [w for x in entropy for w in _words(x)]
+    m32, ma, sh = _M32, _MULT_A, _XSHIFT
     h = _INIT_A
     pool = []
     for i in range(_POOL):  # hashmix of each entropy word (0 past the end)
         v = (words[i] if i < len(words) else 0) ^ h
-        h = (h * _MULT_A) & _M32
-        v = (v * h) & _M32
-        pool.append(v ^ (v >> _XSHIFT))
-
-    def hashmix(v):
-        nonlocal h
-        v ^= h
-        h = (h * _MULT_A) & _M32
-        v = (v * h) & _M32
-        return v ^ (v >> _XSHIFT)
-
-    def mix(x, y):
-        r = (_MIX_MULT_L * x - _MIX_MULT_R * y) & _M32
-        return r ^ (r >> _XSHIFT)
-
+        h = (h * ma) & m32
+        v = (v * h) & m32
+        pool.append(v ^ (v >> sh))
+    ml, mr = _MIX_MULT_L, _MIX_MULT_R
     for i_src in range(_POOL):
         for i_dst in range(_POOL):
             if i_src != i_dst:
-                pool[i_dst] = mix(pool[i_dst], hashmix(pool[i_src]))
+                v = pool[i_src] ^ h  # hashmix(pool[i_src])
+                h = (h * ma) & m32
+                v = (v * h) & m32
+                v ^= v >> sh
+                r = (ml * pool[i_dst] - mr * v) & m32  # mix(pool[i_dst], v)
+                pool[i_dst] = r ^ (r >> sh)
     for i_src in range(_POOL, len(words)):
         for i_dst in range(_POOL):
-            pool[i_dst] = mix(pool[i_dst], hashmix(words[i_src]))
+            v = words[i_src] ^ h
+            h = (h * ma) & m32
+            v = (v * h) & m32
+            v ^= v >> sh
+            r = (ml * pool[i_dst] - mr * v) & m32
+            pool[i_dst] = r ^ (r >> sh)
     hb = _INIT_B
     out = []
     for i in range(8):  # generate_state: 8 uint32 words, read as 4 little-endian uint64
         v = pool[i % _POOL] ^ hb
-        hb = (hb * _MULT_B) & _M32
-        v = (v * hb) & _M32
-        out.append(v ^ (v >> _XSHIFT))
-    u = [out[2 * i] | (out[2 * i + 1] << 32) for i in range(4)]
-    return (u[0] << 64) | u[1], (u[2] << 64) | u[3]
+        hb = (hb * _MULT_B) & m32
+        v = (v * hb) & m32
+        out.append(v ^ (v >> sh))
+    return (((out[0] | (out[1] << 32)) << 64) | out[2] | (out[3] << 32),
+            ((out[4] | (out[5] << 32)) << 64) | out[6] | (out[7] << 32))
 
 
 def frame_draw(seed: int, frame_index: int, margin: int) -> tuple[int, int, bool]:
