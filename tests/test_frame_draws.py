@@ -11,7 +11,7 @@ from microservo.cosim.microscope.scene import electrostatic_column
 
 @pytest.mark.parametrize("seed", [0, 1, 5, 2 ** 32 - 1, 2 ** 32, 2 ** 64 + 17, 10 ** 30])
 def test_the_draw_is_numpys(seed):
-    for j in list(range(0, 400)) + [2 ** 31, 2 ** 40 + 3]:
+    for j in [*range(400), 2 ** 31, 2 ** 40 + 3]:
         for margin in (NOISE_BANK_MARGIN, 0, 1, 2, 1000, 2 ** 31 + 1):
             assert frame_draws.frame_draw(seed, j, margin) == frame_draws.frame_draw_reference(seed, j, margin), \
                 (seed, j, margin)
