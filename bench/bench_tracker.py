@@ -87,20 +87,20 @@ def run_ours(f0, frames, pts0):
     return np.array(out), ts
 
 
-def run_ours_matchtemplate(f0, frames, pts0):
-    ssd.matchtemplate_search = True
-    try:
-        return run_ours(f0, frames, pts0)
-    finally:
-        ssd.matchtemplate_search = False
+def _ours_with(module, flag: str, value: bool):
+    """run_ours with ``module.flag`` set to ``value`` for the call (a reference path of the tracker)."""
+    def run(f0, frames, pts0):
+        before = getattr(module, flag)
+        setattr(module, flag, value)
+        try:
+            return run_ours(f0, frames, pts0)
+        finally:
+            setattr(module, flag, before)
+    return run
 
 
-def run_ours_python_lk(f0, frames, pts0):
-    lk_native.enabled = False
-    try:
-        return run_ours(f0, frames, pts0)
-    finally:
-        lk_native.enabled = True
+run_ours_matchtemplate = _ours_with(ssd, "matchtemplate_search", True)
+run_ours_python_lk = _ours_with(lk_native, "enabled", False)
 
 
 def _parabola(a, b, c):

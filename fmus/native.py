@@ -96,6 +96,19 @@ class Kernel:
                 self.error = f"{type(exc).__name__}: {exc}"
         return self.fn
 
+    def status(self, what: str, fallback: str, key=None) -> str:
+        """One line: whether the kernel is in use and for which settings (``what`` names them, ``key`` picks
+        that part of a verdict's setting), or why not; ``fallback`` names the path taken where it is not."""
+        if self.error is not None:
+            return f"C kernel unavailable ({self.error}): {fallback}"
+        if self.fn is None:
+            return "C kernel not loaded yet"
+        key = key or (lambda setting: setting)
+        ok = sorted({key(s) for s, v in self.verdicts.items() if v})
+        bad = sorted({key(s) for s, v in self.verdicts.items() if not v})
+        return (f"C kernel in use for {what} {ok or 'none'}"
+                + (f"; {fallback} for {what} {bad} (the kernel's results differed from it here)" if bad else ""))
+
     def usable(self, setting, agrees) -> bool:
         """Whether the kernel loads and ``agrees()`` (its bits equal to the Python path's) for ``setting``;
         the verdict is kept, so ``agrees`` runs once per setting."""

@@ -414,7 +414,7 @@ def test_lk_kernel_is_used_where_it_gives_the_python_loops_bits(monkeypatch):
     from microservo.cosim.vision import lk_native
 
     assert lk_native.usable(16, lk.refine_translation), lk_native.status()  # this machine builds and agrees
-    assert "in use for [" in lk_native.status()
+    assert "in use for template sizes (px) [" in lk_native.status()
     rng = np.random.default_rng(15)
     img = cv2.GaussianBlur(rng.normal(128, 40, (5 * 40, 40)).astype(np.float32), (5, 5), 0.8).reshape(5, 40, 40)
     tmpls = img[:, 11:27, 11:27].reshape(5, -1).astype(np.float64)
@@ -444,7 +444,7 @@ def test_lk_kernel_refuses_a_size_whose_bits_differ(monkeypatch):
 
     monkeypatch.setattr(lk_native.KERNEL, "verdicts", {})
     assert not lk_native.usable(12, other_loop)
-    assert "the Python loop for [12] px" in lk_native.status()
+    assert "the Python loop for template sizes (px) [12]" in lk_native.status()
 
 
 @pytest.mark.parametrize("name", ["20X", "100X", "500X"])
@@ -536,6 +536,6 @@ def test_render_kernel_refuses_a_setting_whose_bits_differ(monkeypatch):
 
     monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
     assert not render_native.usable((2, 24, 24), other_path, cam._native_noise(), cam.dtype)
-    assert "the Python path for [(2, 24, 24)]" in render_native.status()
+    assert "the Python path for (stride, w, h) [(2, 24, 24)]" in render_native.status()
     monkeypatch.setattr(render_native.KERNEL, "verdicts", {})  # the camera's own path agrees at this size
     assert render_native.usable((2, 24, 24), cam._windows_translation, cam._native_noise(), cam.dtype)

@@ -88,11 +88,4 @@ def _agrees(key, reference, noise, dtype) -> bool:
 
 def status() -> str:
     """One line: whether the kernel is in use, and for which settings (or why not)."""
-    if KERNEL.error is not None:
-        return f"C kernel unavailable ({KERNEL.error}): the Python path"
-    if KERNEL.fn is None:
-        return "C kernel not loaded yet"
-    ok = sorted({k[0] for k, v in KERNEL.verdicts.items() if v})
-    bad = sorted({k[0] for k, v in KERNEL.verdicts.items() if not v})
-    return (f"C kernel in use for (stride, w, h) {ok or 'none'}"
-            + (f"; the Python path for {bad} (the kernel's bits differed from it here)" if bad else ""))
+    return KERNEL.status("(stride, w, h)", "the Python path", key=lambda setting: setting[0])

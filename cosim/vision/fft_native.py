@@ -74,11 +74,4 @@ def _agrees(w: int, reference) -> bool:
 
 def status() -> str:
     """One line: whether the kernel is in use, and for which window sizes (or why not)."""
-    if KERNEL.error is not None:
-        return f"C kernel unavailable ({KERNEL.error}): the numpy sums"
-    if KERNEL.fn is None:
-        return "C kernel not loaded yet"
-    ok = sorted(t for t, v in KERNEL.verdicts.items() if v)
-    bad = sorted(t for t, v in KERNEL.verdicts.items() if not v)
-    return (f"C kernel in use for {ok or 'no'} px windows"
-            + (f"; the numpy sums for {bad} px (the kernel's bits differed from them here)" if bad else ""))
+    return KERNEL.status("window sizes (px)", "the numpy sums")

@@ -103,11 +103,4 @@ def _agrees(t: int, python_loop) -> bool:
 
 def status() -> str:
     """One line: whether the kernel is in use, and for which template sizes (or why not)."""
-    if KERNEL.error is not None:
-        return f"C kernel unavailable ({KERNEL.error}): the Python loop"
-    if KERNEL.fn is None:
-        return "C kernel not loaded yet"
-    ok = sorted(t for t, v in KERNEL.verdicts.items() if v)
-    bad = sorted(t for t, v in KERNEL.verdicts.items() if not v)
-    return (f"C kernel in use for {ok or 'no'} px templates"
-            + (f"; the Python loop for {bad} px (the kernel's bits differed from it here)" if bad else ""))
+    return KERNEL.status("template sizes (px)", "the Python loop")

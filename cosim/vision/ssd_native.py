@@ -77,11 +77,4 @@ def _agrees(t: int, reference) -> bool:
 
 def status() -> str:
     """One line: whether the kernel is in use, and for which template sizes (or why not)."""
-    if KERNEL.error is not None:
-        return f"C kernel unavailable ({KERNEL.error}): the numpy search"
-    if KERNEL.fn is None:
-        return "C kernel not loaded yet"
-    ok = sorted(t for t, v in KERNEL.verdicts.items() if v)
-    bad = sorted(t for t, v in KERNEL.verdicts.items() if not v)
-    return (f"C kernel in use for {ok or 'no'} px templates"
-            + (f"; the numpy search for {bad} px (the kernel's minima differed from it here)" if bad else ""))
+    return KERNEL.status("template sizes (px)", "the numpy search")

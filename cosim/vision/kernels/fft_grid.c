@@ -32,9 +32,60 @@ typedef float v8f __attribute__((vector_size(32)));
 #define CLONES
 #endif
 
-/* Every frame with the coefficients padded to 16 lanes, two vectors (lo, hi), m <= 16: stage 1 four segments
- * at a time and stage 2 four coefficients at a time, in named sums (registers); each sum in the header's order.
- * (m <= 8 uses it too: the high vectors are zeros and cost their share.) */
+#if defined(__GNUC__)
+#define INLINE static inline __attribute__((always_inline))
+#else
+#define INLINE static inline
+#endif
+
+/* Both stages' products, 16 lanes (two vectors) wide: o[c][0..15] = sum_i s_c[i] v[i][0..15] for the four
+ * scalar streams s_0..s_3 (stride 1) against one vector stream v (rows vstride apart), each sum i = 0 .. n-1
+ * in order from 0; the four sums kept apart (registers), so their adds overlap. */
+INLINE void sums4(const float *s0, const float *s1, const float *s2, const float *s3, const float *v, size_t vstride,
+                  int n, float *o)
+{
+    const v8f zero = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f};
+    v8f a0 = zero, b0 = zero, a1 = zero, b1 = zero, a2 = zero, b2 = zero, a3 = zero, b3 = zero, lo, hi;
+    for (int i = 0; i < n; i++) {
+        LOADV(lo, v + (size_t)i * vstride);
+        LOADV(hi, v + (size_t)i * vstride + 8);
+        a0 = a0 + s0[i] * lo;
+        b0 = b0 + s0[i] * hi;
+        a1 = a1 + s1[i] * lo;
+        b1 = b1 + s1[i] * hi;
+        a2 = a2 + s2[i] * lo;
+        b2 = b2 + s2[i] * hi;
+        a3 = a3 + s3[i] * lo;
+        b3 = b3 + s3[i] * hi;
+    }
+    STOREV(o, a0);
+    STOREV(o + 8, b0);
+    STOREV(o + 16, a1);
+    STOREV(o + 24, b1);
+    STOREV(o + 32, a2);
+    STOREV(o + 40, b2);
+    STOREV(o + 48, a3);
+    STOREV(o + 56, b3);
+}
+
+/* sums4 of one scalar stream (the columns or coefficients left over) */
+INLINE void sums1(const float *s0, const float *v, size_t vstride, int n, float *o)
+{
+    const v8f zero = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f};
+    v8f a0 = zero, b0 = zero, lo, hi;
+    for (int i = 0; i < n; i++) {
+        LOADV(lo, v + (size_t)i * vstride);
+        LOADV(hi, v + (size_t)i * vstride + 8);
+        a0 = a0 + s0[i] * lo;
+        b0 = b0 + s0[i] * hi;
+    }
+    STOREV(o, a0);
+    STOREV(o + 8, b0);
+}
+
+/* Every frame with the coefficients padded to 16 lanes, m <= 16: stage 1 four segments at a time (scalars the
+ * pixels, vectors tt's rows) and stage 2 four coefficients at a time (scalars T's rows, vectors Z's rows); each
+ * sum in the header's order. (m <= 8 uses it too: the high vectors are zeros and cost their share.) */
 CLONES static void frames_16(int k, int h, int wi, const float *arr, int win, int m, int stride, int n_rows, int n_cols,
                              const float *t, const float *tt, const float *ub, const float *wb, float *z, float *y,
                              float *out)
@@ -50,41 +101,11 @@ CLONES static void frames_16(int k, int h, int wi, const float *arr, int win, in
             float *zrow = z + (size_t)yy * zr;
             int j = 0;
             for (; j + 4 <= n_cols; j += 4) {
-                v8f a0 = zero, b0 = zero, a1 = zero, b1 = zero, a2 = zero, b2 = zero, a3 = zero, b3 = zero, tl, th;
-                const float *q0 = row + (size_t)j * stride, *q1 = q0 + stride, *q2 = q1 + stride, *q3 = q2 + stride;
-                for (int n = 0; n < win; n++) {
-                    LOADV(tl, tt + (size_t)n * VW);
-                    LOADV(th, tt + (size_t)n * VW + 8);
-                    a0 = a0 + q0[n] * tl;
-                    b0 = b0 + q0[n] * th;
-                    a1 = a1 + q1[n] * tl;
-                    b1 = b1 + q1[n] * th;
-                    a2 = a2 + q2[n] * tl;
-                    b2 = b2 + q2[n] * th;
-                    a3 = a3 + q3[n] * tl;
-                    b3 = b3 + q3[n] * th;
-                }
-                float *o = zrow + (size_t)j * VW;
-                STOREV(o, a0);
-                STOREV(o + 8, b0);
-                STOREV(o + 16, a1);
-                STOREV(o + 24, b1);
-                STOREV(o + 32, a2);
-                STOREV(o + 40, b2);
-                STOREV(o + 48, a3);
-                STOREV(o + 56, b3);
+                const float *q0 = row + (size_t)j * stride;
+                sums4(q0, q0 + stride, q0 + 2 * stride, q0 + 3 * stride, tt, VW, win, zrow + (size_t)j * VW);
             }
             for (; j < n_cols; j++) {
-                v8f a0 = zero, b0 = zero, tl, th;
-                const float *q0 = row + (size_t)j * stride;
-                for (int n = 0; n < win; n++) {
-                    LOADV(tl, tt + (size_t)n * VW);
-                    LOADV(th, tt + (size_t)n * VW + 8);
-                    a0 = a0 + q0[n] * tl;
-                    b0 = b0 + q0[n] * th;
-                }
-                STOREV(zrow + (size_t)j * VW, a0);
-                STOREV(zrow + (size_t)j * VW + 8, b0);
+                sums1(row + (size_t)j * stride, tt, VW, win, zrow + (size_t)j * VW);
             }
         }
         for (int i = 0; i < n_rows; i++) {  /* stage 2 and the band energy, patch by patch */
@@ -92,41 +113,11 @@ CLONES static void frames_16(int k, int h, int wi, const float *arr, int win, in
                 const float *zp = z + (size_t)i * stride * zr + (size_t)j * VW;
                 int a = 0;
                 for (; a + 4 <= m; a += 4) {
-                    v8f a0 = zero, b0 = zero, a1 = zero, b1 = zero, a2 = zero, b2 = zero, a3 = zero, b3 = zero, zl, zh;
-                    const float *t0 = t + (size_t)a * win, *t1 = t0 + win, *t2 = t1 + win, *t3 = t2 + win;
-                    for (int r = 0; r < win; r++) {
-                        LOADV(zl, zp + (size_t)r * zr);
-                        LOADV(zh, zp + (size_t)r * zr + 8);
-                        a0 = a0 + t0[r] * zl;
-                        b0 = b0 + t0[r] * zh;
-                        a1 = a1 + t1[r] * zl;
-                        b1 = b1 + t1[r] * zh;
-                        a2 = a2 + t2[r] * zl;
-                        b2 = b2 + t2[r] * zh;
-                        a3 = a3 + t3[r] * zl;
-                        b3 = b3 + t3[r] * zh;
-                    }
-                    float *o = y + (size_t)a * VW;
-                    STOREV(o, a0);
-                    STOREV(o + 8, b0);
-                    STOREV(o + 16, a1);
-                    STOREV(o + 24, b1);
-                    STOREV(o + 32, a2);
-                    STOREV(o + 40, b2);
-                    STOREV(o + 48, a3);
-                    STOREV(o + 56, b3);
+                    const float *t0 = t + (size_t)a * win;
+                    sums4(t0, t0 + win, t0 + 2 * win, t0 + 3 * win, zp, zr, win, y + (size_t)a * VW);
                 }
                 for (; a < m; a++) {
-                    v8f a0 = zero, b0 = zero, zl, zh;
-                    const float *t0 = t + (size_t)a * win;
-                    for (int r = 0; r < win; r++) {
-                        LOADV(zl, zp + (size_t)r * zr);
-                        LOADV(zh, zp + (size_t)r * zr + 8);
-                        a0 = a0 + t0[r] * zl;
-                        b0 = b0 + t0[r] * zh;
-                    }
-                    STOREV(y + (size_t)a * VW, a0);
-                    STOREV(y + (size_t)a * VW + 8, b0);
+                    sums1(t + (size_t)a * win, zp, zr, win, y + (size_t)a * VW);
                 }
                 const float y00 = y[0];
                 v8f el = zero, eh = zero, yl, yh, ul, uh, wl, wh, dl, dh;
