@@ -11,6 +11,11 @@ Methods, all searching around the frame-0 positions (no prediction of the shift)
 * ``ssd+ic-lk``: microservo.cosim.vision.tracker.SSDTracker (matchTemplate in +-8 px, then
   inverse-compositional Lucas-Kanade), the default settings; its LK loop runs in the C kernel
   (microservo.cosim.vision.lk_native) where that gives the Python loop's bits.
+* ``ssd+ic-lk, multi-call``: the same tracker with lean_native.enabled = False, the lean path before
+  issue 14's sixth pass: the windows smoothed by ``cv2.GaussianBlur``, then the LK kernel, the acceptance
+  rule in Python, the search kernel and the LK kernel again, each its own call (lean_native.reference);
+  ours runs them in one call of microservo.cosim.vision.lean_native's kernel, reading the windows out of
+  the frame (the script checks the positions are the same bits).
 * ``ssd+ic-lk, matchTemplate search``: the same tracker with its coarse search on
   ``cv2.matchTemplate``'s single-precision surface (ssd.matchtemplate_search = True), the search
   before issue 14's fifth pass (its double-precision sums, all features in one C call,
@@ -44,7 +49,7 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import electrostatic_column
 from microservo.cosim.output.terminal import format_table
-from microservo.cosim.vision import lk_native, ssd, ssd_native
+from microservo.cosim.vision import lean_native, lk_native, ssd, ssd_native
 from microservo.cosim.vision.tracker import SSDTracker
 
 GOAL_RMS_PX = 0.03
@@ -99,6 +104,7 @@ def _ours_with(module, flag: str, value: bool):
     return run
 
 
+run_ours_multicall = _ours_with(lean_native, "enabled", False)
 run_ours_matchtemplate = _ours_with(ssd, "matchtemplate_search", True)
 run_ours_python_lk = _ours_with(lk_native, "enabled", False)
 
@@ -145,7 +151,8 @@ def run_klt(f0, frames, pts0):
 
 
 MT_SEARCH = "ssd+ic-lk, matchTemplate search"
-METHODS = [("ssd+ic-lk (ours)", run_ours), (MT_SEARCH, run_ours_matchtemplate),
+MULTI = "ssd+ic-lk, multi-call"
+METHODS = [("ssd+ic-lk (ours)", run_ours), (MULTI, run_ours_multicall), (MT_SEARCH, run_ours_matchtemplate),
            ("ssd+ic-lk, Python LK loop", run_ours_python_lk),
            ("matchTemplate+parabola", run_parabola), ("pyrLK", run_klt)]
 
@@ -177,6 +184,8 @@ def main(argv=None) -> int:
         a, b = ests["ssd+ic-lk (ours)"], ests["ssd+ic-lk, Python LK loop"]
         if not np.array_equal(a, b, equal_nan=True):
             raise SystemExit(f"{name}: the C kernel's positions differ from the Python loop's")
+        if not np.array_equal(a, ests[MULTI], equal_nan=True):
+            raise SystemExit(f"{name}: the lean kernel's positions differ from the multi-call path's")
         same_mt[name] = float(np.nanmax(np.abs(a - ests[MT_SEARCH])))
         for label, _ in METHODS:
             est = ests[label]
@@ -189,12 +198,16 @@ def main(argv=None) -> int:
     ours = [r for r in rows if r[1] == "ssd+ic-lk (ours)"]
     ref = [r for r in rows if r[1] == "ssd+ic-lk, Python LK loop"]
     mt = [r for r in rows if r[1] == MT_SEARCH]
+    multi = [r for r in rows if r[1] == MULTI]
     worst_rms, worst_ms = max(r[2] for r in ours), max(r[5] for r in ours)
     ratio = statistics.median(m[5] / o[5] for m, o in zip(mt, ours))
     print(f"ours: worst RMS {worst_rms:.4f} px (goal <= {GOAL_RMS_PX}), worst median {worst_ms:.3f} ms "
           f"(goal <= {GOAL_MS}); with the Python LK loop {max(r[5] for r in ref):.3f} ms, the same positions; "
           f"{lk_native.status()}")
-    print(f"the matchTemplate search (before this pass): {max(r[5] for r in mt):.3f} ms worst, ours {ratio:.2f}x "
+    print(f"the multi-call path (before the sixth pass): {max(r[5] for r in multi):.3f} ms worst, ours "
+          f"{statistics.median(m[5] / o[5] for m, o in zip(multi, ours)):.2f}x faster (median over objectives), "
+          f"the same positions; lean kernel: {lean_native.status()}")
+    print(f"the matchTemplate search (before the fifth pass): {max(r[5] for r in mt):.3f} ms worst, ours {ratio:.2f}x "
           f"faster (median over objectives); largest position difference {max(same_mt.values()):.3g} px; "
           f"SSD search: {ssd_native.status()}")
     return 0

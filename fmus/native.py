@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -26,9 +27,27 @@ from microservo.fmus.build import CFLAGS, LIBS, cache_dir, cache_problem, compil
 __all__ = ["Kernel", "library_path", "load_library"]
 
 
+def _sources(source: Path) -> list[Path]:
+    """``source`` and the files it includes by ``#include "name"`` (beside it, transitively), in order."""
+    out, todo = [], [Path(source)]
+    while todo:
+        path = todo.pop(0)
+        if path in out:
+            continue
+        out.append(path)
+        todo += [path.parent / name for name in _INCLUDE.findall(path.read_text(encoding="utf-8"))]
+    return out
+
+
+_INCLUDE = re.compile(r'^\s*#\s*include\s+"([^"]+)"', re.MULTILINE)
+
+
 def library_path(source: Path, compiler: str) -> Path:
-    """Where the kernel built from ``source`` by ``compiler`` is cached (by a hash of both and the flags)."""
-    h = hashlib.sha256(Path(source).read_bytes())
+    """Where the kernel built from ``source`` by ``compiler`` is cached (by a hash of both, the files it
+    includes and the flags)."""
+    h = hashlib.sha256()
+    for path in _sources(source):
+        h.update(path.read_bytes())
     h.update(" ".join((compiler, *CFLAGS, *LIBS)).encode())
     return cache_dir() / "kernels" / f"{Path(source).stem}-{h.hexdigest()[:16]}.so"
 

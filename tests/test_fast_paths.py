@@ -259,39 +259,67 @@ def test_track_windows_of_an_occluded_feature_is_lost_as_in_the_frame(frames):
         a.track_windows(np.zeros((2, 4, 4), np.uint8), predicted=pred)
 
 
-def test_lean_stack_path_is_the_general_path_bit_for_bit(frames, monkeypatch):
-    """SSDTracker._track_stack_lean (the servo's usual setting) against track_windows' general path: near
-    predictions, ones beyond LK's reach (the coarse search), an occluded feature (lost) and the state after."""
+@pytest.mark.parametrize("path", ["kernel", "kernel, OpenCV smoothing", "multi-call"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32, np.float64])
+def test_lean_paths_are_the_general_path_bit_for_bit(frames, monkeypatch, path, dtype):
+    """The servo's usual setting (single level, SSD, translation, prediction first) on the lean paths: the
+    lean kernel from the prediction to the result (lean_native, its smoothing in C or by OpenCV) and the
+    multi-call path (lean_native.reference), against track_windows' general path: near predictions, ones
+    beyond LK's reach (the coarse search), windows leaving the frame, an occluded feature (lost), every
+    frame dtype, and the state after."""
+    from microservo.cosim.vision import lean_native
+
     f0, shifts, fs = frames
-    a, b, c = SSDTracker(), SSDTracker(), SSDTracker()  # lean on a stack, general on a stack, lean on the frame
+    scale = {np.uint16: 16, np.float32: 1.25, np.float64: 0.75}.get(dtype, 1)
+    full = 4095.0 if dtype == np.uint16 else 255.0
+    a, b, c = (SSDTracker(full_scale_grey=full) for _ in range(3))  # lean on a stack, general, lean on the frame
     for t in (a, b, c):
-        t.select(f0, POINTS)
+        t.select((f0 * float(scale)).astype(dtype), POINTS)
     b._lean_on = False
-    taken = []
-    monkeypatch.setattr(SSDTracker, "_track_stack_lean",
-                        lambda self, *args, _f=SSDTracker._track_stack_lean: taken.append(1) or _f(self, *args))
+    assert lean_native.usable(16), lean_native.status()  # this machine builds and agrees (checked first, once)
+    modes, refs = [], []
+    monkeypatch.setattr(lean_native.Plan, "run", lambda self, c_, src, mode, _f=lean_native.Plan.run:
+                        modes.append(mode) or _f(self, c_, src, mode))
+    monkeypatch.setattr(lean_native, "reference", lambda *args, _f=lean_native.reference: refs.append(1) or _f(*args))
+    if path == "multi-call":
+        monkeypatch.setattr(lean_native, "enabled", False)
+    if path == "kernel, OpenCV smoothing":
+        monkeypatch.setattr(SSDTracker, "_smoothing_in_c", lambda self, dtype: False)
     rng = np.random.default_rng(13)
+    outside = 0
     for i, (d, f) in enumerate(zip(shifts, fs)):
         pred = POINTS + d + (rng.uniform(-0.3, 0.3, 2) if i % 3 else rng.uniform(-5, 5, 2))
-        f = f.copy()
+        if i == 7:
+            pred[2] = (W - 12.0, 8.5)  # feature 2's window leaves the frame: lost, the general path
+        f = (f * float(scale)).astype(dtype)
         if i == 4:
             x, y, w, h = a.window_array(pred)[1].tolist()
-            f[y:y + h, x:x + w] = 90  # a flat occluder: feature 1 lost
+            f[y:y + h, x:x + w] = 90 * scale  # a flat occluder: feature 1 lost
         wins = a.window_array(pred)
-        if not all(x >= 0 and y >= 0 and x + w <= W and y + h <= H for x, y, w, h in wins.tolist()):
-            continue
-        ra = a.track_windows(_windows_of(f, wins), predicted=pred)
-        rb = b.track_windows(_windows_of(f, b.window_array(pred)), predicted=pred)
         rc = c.track(f, predicted=pred)
+        if not all(x >= 0 and y >= 0 and x + w <= W and y + h <= H for x, y, w, h in wins.tolist()):
+            outside += 1
+            rb = b.track(f, predicted=pred)
+            a.track(f, predicted=pred)
+            ra = rb
+        else:
+            ra = a.track_windows(_windows_of(f, wins), predicted=pred)
+            rb = b.track_windows(_windows_of(f, b.window_array(pred)), predicted=pred)
         for name in ("positions", "residuals", "lost", "angles_rad", "scales", "gains"):
             np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
             np.testing.assert_array_equal(getattr(rc, name), getattr(rb, name), err_msg=name)
-            assert not getattr(ra, name).flags.writeable
+            assert not getattr(ra, name).flags.writeable and not getattr(rc, name).flags.writeable
         for name in ("_positions", "_angles", "_scales", "_lost"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
             np.testing.assert_array_equal(getattr(c, name), getattr(b, name), err_msg=name)
-        assert ra.lost.any() == (i == 4)
-    assert len(taken) >= 16 and a.coarse_searches == b.coarse_searches == c.coarse_searches > 0
+        assert rc.lost.any() == (i in (4, 7))
+    assert outside >= 1 and a.coarse_searches == b.coarse_searches == c.coarse_searches > 0
+    if path == "kernel":  # from the frame (mode 0) and the stack (1), nothing else
+        assert set(modes) == {0, 1} and len(modes) >= 20 and not refs
+    elif path == "kernel, OpenCV smoothing":  # the windows smoothed by OpenCV, then the kernel (mode 2)
+        assert set(modes) == {2} and len(modes) >= 20 and not refs
+    else:
+        assert not modes and len(refs) >= 20
 
 
 def reference_refine_translation(patches, templates, gains, centres, iterations, tolerance_px, border_px=0,

@@ -77,17 +77,8 @@ def _agrees(t: int, python_loop) -> bool:
     for trial in range(12):
         img = rng.normal(128.0, 40.0, (n * side, side)).astype(np.float32)
         img = cv2.GaussianBlur(img, (5, 5), 0.8 + 0.1 * (trial % 4)).reshape(n, side, side)
-        tmpls, gains = [], []
         c0 = (side - t) // 2
-        for j in range(n):
-            big = img[j, c0 - 1:c0 + t + 1, c0 - 1:c0 + t + 1].astype(np.float64)
-            gx = 0.5 * (big[1:-1, 2:] - big[1:-1, :-2])
-            gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
-            sd = np.stack([gx.ravel(), gy.ravel()], axis=1)
-            tmpls.append(big[1:-1, 1:-1].ravel().astype(np.float32))
-            gains.append(np.linalg.solve(sd.T @ sd, sd.T))
-        tmpls = np.array(tmpls).astype(np.float64)
-        gains = np.ascontiguousarray(gains)
+        tmpls, gains = seeded_templates(img, t, c0)
         spread = (0.4, 1.5, 3.0, 9.0)[trial % 4]  # converging, slow, given up, leaving the patch
         starts = c0 + (t - 1) / 2.0 + rng.uniform(-spread, spread, (n, 2))
         first = (1.0, 400.0) if trial % 2 else None
@@ -99,6 +90,21 @@ def _agrees(t: int, python_loop) -> bool:
                                   for a, b in zip(got, want)):
             return False
     return True
+
+
+def seeded_templates(patches: np.ndarray, t: int, c0: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``t x t`` template at ``(c0, c0)`` of each of ``patches`` (N, H, W) float32, as float64 (N, t t)
+    rows of float32 values, and its translation gain (N, 2, t t) from central differences: the seeded
+    features the kernels' checks run on."""
+    tmpls, gains = [], []
+    for patch in patches:
+        big = patch[c0 - 1:c0 + t + 1, c0 - 1:c0 + t + 1].astype(np.float64)
+        gx = 0.5 * (big[1:-1, 2:] - big[1:-1, :-2])
+        gy = 0.5 * (big[2:, 1:-1] - big[:-2, 1:-1])
+        sd = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        tmpls.append(big[1:-1, 1:-1].ravel().astype(np.float32))
+        gains.append(np.linalg.solve(sd.T @ sd, sd.T))
+    return np.array(tmpls).astype(np.float64), np.ascontiguousarray(gains)
 
 
 def status() -> str:

@@ -91,7 +91,7 @@ import cv2
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
-from microservo.cosim.vision import lk, lk_native, ssd
+from microservo.cosim.vision import lean_native, lk, lk_native, ssd
 from microservo.errors import TrackerError
 
 __all__ = ["SSDTracker", "TrackResult", "TrackerError", "MATCHES", "WARPS", "LOST_GAIN_RANGE", "LOST_SCALE_RANGE"]
@@ -163,6 +163,15 @@ class TrackResult:
             arr = np.array(getattr(self, name))
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+
+    @classmethod
+    def _frozen(cls, positions, residuals, lost, angles_rad, scales, gains) -> "TrackResult":
+        """The result of read-only arrays no one can change (the lean kernel's fresh ones): neither copied
+        nor flagged again."""
+        out = object.__new__(cls)
+        out.__dict__.update(positions=positions, residuals=residuals, lost=lost, angles_rad=angles_rad,
+                            scales=scales, gains=gains)
+        return out
 
     @classmethod
     def _owned(cls, positions, residuals, lost, angles_rad, scales, gains) -> "TrackResult":
@@ -323,6 +332,7 @@ class SSDTracker:
     # ------------------------------------------------------------------ state
     def _clear(self):
         self._win_memo = None  # (prediction bytes, centres, windows, prediction) of the last windows() call
+        self._lean_plan = None  # (settings, lean_native.Plan or False: not in use) of the selected features, made on use
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, lk.WARP_PARAMS[self.warp], self.template_size ** 2))
@@ -589,15 +599,16 @@ class SSDTracker:
         TrackResult
         """
         f = _check_frame(frame)
+        if self._lean:  # the lean kernel from the prediction to the result (every window inside the frame)
+            got = self._track_lean(*self._peek_prediction(predicted), frame=f)
+            if got is not None:
+                self._win_memo = None
+                return got
         hgt, wid = f.shape
         pred, centres, wins = self._prepared(predicted)
         ok = (wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid) & (wins[:, 1] + wins[:, 3] <= hgt)
-        if self._lean and ok.all():  # the windows copied out as _track_single copies them, then the lean path
-            w, hh = int(wins[0, 2]), int(wins[0, 3])
-            st = np.empty((len(wins), hh, w), f.dtype)
-            for j, (x0, y0) in enumerate(wins[:, :2].tolist()):
-                st[j] = f[y0:y0 + hh, x0:x0 + w]
-            got = self._track_stack_lean(pred, centres, wins, st)
+        if self._lean and ok.all():
+            got = self._track_stack_lean(pred, centres, wins, frame=f)
             if got is not None:
                 return got
         return self._measure(pred, centres, wins, ok, frame=f)
@@ -617,7 +628,9 @@ class SSDTracker:
             raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(wins)}, {wins[0, 3]}, "
                                f"{wins[0, 2]}) grey pixels of the windows of this prediction are required")
         if self._lean:
-            got = self._track_stack_lean(pred, centres, wins, st)
+            got = self._track_lean(pred, centres, stack=st)
+            if got is None:
+                got = self._track_stack_lean(pred, centres, wins, st)
             if got is not None:
                 return got
         if self.pyramid_levels != 1:  # the pyramid search reads sub-windows: track a frame holding them
@@ -638,38 +651,37 @@ class SSDTracker:
         return (self._lean_on and self.pyramid_levels == 1 and self.match == "ssd" and self.warp == "translation" and self.lk_first
                 and self._gain.dtype == np.float64 and lk_native.usable(self.template_size, lk.refine_translation))
 
-    def _track_stack_lean(self, pred, centres, wins, st):
-        """:meth:`_measure` of a stack (every window inside) for the usual setting (:attr:`_lean`), in its own
-        few calls: the windows smoothed at once, the prediction-first LK of all features in one kernel call,
-        its acceptance rule on floats, the coarse search for the rest (as :meth:`_track_single`), the result
-        as :meth:`_measure` makes it. The same operations on the same values: the same bits. None when the
-        kernel declines (a sample outside the block it reads): the caller takes the general path."""
-        n, hh, w = st.shape
-        patches = self._smooth(st.reshape(n * hh, w)).reshape(n, hh, w)
-        origin = wins[:, :2].astype(float)
-        starts = centres - origin
-        got = lk_native.run(patches, self._templates, self._gain, starts, min(_LK_FIRST_ITERATIONS, self.max_iterations),
-                            self.tolerance_px, self._rk, _LK_FIRST_STEP_PX, self.lost_residual)
+    def _track_lean(self, pred, centres, frame=None, stack=None):
+        """:meth:`_measure` of ``frame`` (or of the windows' ``stack``) for the usual setting (:attr:`_lean`)
+        in one call of the lean kernel (:mod:`~microservo.cosim.vision.lean_native`): from the predicted
+        template centres to the result, the same operations on the same values as :meth:`_track_stack_lean`.
+        None where it is not in use (the template size, the frame's dtype or layout, the smoothing), a window
+        leaves the frame, or it declines: the caller takes the other paths."""
+        plan = self._plan()
+        if plan is False:
+            return None
+        if frame is not None:
+            a, mode = frame, 0
+        else:
+            a, mode = stack.reshape(-1, stack.shape[2]), 1
+        if (a.dtype not in lean_native.KINDS or a.strides[1] != a.itemsize or a.strides[0] <= 0
+                or a.strides[0] % a.itemsize or (plan.taps is None) != (self._rk == 0)
+                or (plan.taps is not None and not self._smoothing_in_c(a.dtype))):
+            return None
+        got = plan.run(centres, a, mode)
         if got is None:
             return None
-        c, r, inside, conv = got
-        lim, rad = self.lk_first_residual, self.search_radius_px
-        redo = [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
-            inside.tolist(), conv.tolist(), r.tolist(), c.tolist(), starts.tolist()))
-            if not (ok_j and cv_j and r_j <= lim and max(abs(cx - sx), abs(cy - sy)) <= rad)]
-        if redo:
-            redo = np.array(redo, dtype=np.intp)
-            self.coarse_searches += len(redo)
-            sub_p = patches[redo] if len(redo) < n else patches
-            s_redo = self._coarse_mins(sub_p, redo)
-            c[redo], _, r[redo], inside[redo], _, _, _ = self._refine(sub_p, redo, s_redo, self._angles[redo])
-        pos = origin + c + self._offsets
-        lost = ~inside | ~(r <= self.lost_residual)
-        scl = np.ones(n)
-        if not lost.any():
-            self._positions, self._angles, self._scales = pos, np.zeros(n), scl
-            self._lost = lost.copy()
-            return TrackResult._owned(pos.copy(), r, lost, np.zeros(n), scl.copy(), np.ones(n))
+        return self._lean_result(pred, *got)
+
+    def _lean_result(self, pred, out, lost, n_lost, searched):
+        """The result of the lean path: ``out`` (N, 6) read-only (position, residual, angle, scale, gain per
+        feature), ``lost`` (N,) read-only; the state updated as :meth:`_measure` updates it."""
+        self.coarse_searches += searched
+        pos, r, ang, scl, gns = out[:, :2], out[:, 2], out[:, 3], out[:, 4], out[:, 5]
+        if not n_lost:
+            self._positions, self._angles, self._scales, self._lost = pos, ang, scl, lost
+            return TrackResult._frozen(pos, r, lost, ang, scl, gns)
+        n = len(lost)
         keep = ~lost
         self._positions = np.where(keep[:, None], pos, pred)
         self._angles = np.where(keep, np.zeros(n), self._angles)
@@ -678,12 +690,95 @@ class SSDTracker:
         out_pos = np.where(keep[:, None] | np.isfinite(r)[:, None], pos, pred)
         return TrackResult(out_pos, r, lost, np.zeros(n), scl, np.ones(n))
 
-    def _prepared(self, predicted):
-        """(prediction, predicted template centres, windows), from :meth:`window_array`'s memo when
-        it was called with this very prediction (then already validated)."""
-        memo, self._win_memo = self._win_memo, None
+    def _track_stack_lean(self, pred, centres, wins, st=None, frame=None):
+        """:meth:`_measure` of a stack ``st`` (every window inside), or of the windows of ``frame``, for the
+        usual setting (:attr:`_lean`) where :meth:`_track_lean` is not taken: the windows smoothed at once by
+        :meth:`_smooth`, then the rest in one call of the lean kernel where it is in use for the template
+        size, else in its few calls (:func:`lean_native.reference`): the prediction-first LK of all features
+        in one kernel call, its acceptance rule on floats, the coarse search for the rest (as
+        :meth:`_track_single`), the result as :meth:`_measure` makes it. The same operations on the same
+        values: the same bits. None when the LK kernel declines (a sample outside the block it reads): the
+        caller takes the general path."""
+        n, w, hh = len(wins), int(wins[0, 2]), int(wins[0, 3])
+        if st is None:
+            st = np.empty((n, hh, w), frame.dtype)
+            for j, (x0, y0) in enumerate(wins[:, :2].tolist()):
+                st[j] = frame[y0:y0 + hh, x0:x0 + w]
+        patches = self._smooth(st.reshape(n * hh, w)).reshape(n, hh, w)
+        plan = self._plan()
+        if plan is not False:
+            plan.patches[:] = patches
+            got = plan.run(centres, None, 2)
+            if got is not None:
+                return self._lean_result(pred, *got)
+        origin = wins[:, :2].astype(float)
+        got = lean_native.reference(patches, self._templates, self._gain, self._search_templates,
+                                    centres - origin, *self._lean_params())
+        if got is None:
+            return None
+        c, r, inside, searched = got
+        lost = ~inside | ~(r <= self.lost_residual)
+        out = np.column_stack((origin + c + self._offsets, r, np.zeros(n), np.ones(n), np.ones(n)))
+        out.flags.writeable = False
+        lost.flags.writeable = False
+        return self._lean_result(pred, out, lost, int(lost.sum()), searched)
+
+    def _lean_params(self):
+        """:func:`lean_native.reference`'s parameters after the starts, for this tracker's settings."""
+        return (min(_LK_FIRST_ITERATIONS, self.max_iterations), self.max_iterations, self.tolerance_px, self._rk,
+                _LK_FIRST_STEP_PX, self.lost_residual, self.lk_first_residual, self.search_radius_px,
+                self._rk + _LK_MARGIN_PX)
+
+    def _plan(self):
+        """The lean kernel's :class:`lean_native.Plan` for the selected features and the current settings
+        (made on first use after :meth:`select` and again when a setting changed), or False where the
+        kernel is not in use for the template size."""
+        params = self._lean_params()
+        key = (params, self.presmooth_px, self.lost_residual)
+        memo = self._lean_plan
+        if memo is not None and memo[0] == key:
+            return memo[1]
+        plan = False
+        if lean_native.usable(self.template_size):
+            taps = lean_native.smoothing_taps(self.presmooth_px, self._rk) if self._rk else None
+            side = self.template_size + 2 * self._fine_margin(self.search_radius_px)
+            plan = lean_native.Plan(self._templates, self._gain, self._search_templates, self._offsets, side, side,
+                                    self._fine_margin(self.search_radius_px), params, self.lost_residual, taps)
+        self._lean_plan = (key, plan)
+        return plan
+
+    def _smoothing_in_c(self, dtype) -> bool:
+        """Whether the lean kernel's smoothing gives :meth:`_smooth`'s bits for this tracker's windows of
+        ``dtype`` (lean_native.smoothing_usable, its verdict kept by the plan)."""
+        plan = self._lean_plan[1]
+        got = plan.smooth_ok.get(dtype)
+        if got is None:
+            n, hh, w = plan.patches.shape
+            got = plan.smooth_ok[dtype] = lean_native.smoothing_usable(n, hh, w, self.presmooth_px, self._rk, dtype)
+        return got
+
+    def _memo_for(self, predicted):
+        """:meth:`window_array`'s memo when it was called with this very prediction (then already validated),
+        else None."""
+        memo = self._win_memo
         if (memo is not None and isinstance(predicted, np.ndarray) and predicted.dtype == np.float64
                 and predicted.shape == memo[3].shape and predicted.tobytes() == memo[0]):
+            return memo
+        return None
+
+    def _peek_prediction(self, predicted):
+        """(prediction, predicted template centres) as :meth:`_prepared` makes them, its memo left for it."""
+        memo = self._memo_for(predicted)
+        if memo is not None:
+            return memo[3], memo[1]
+        pred = self._predicted(predicted)
+        return pred, self._predicted_centres(pred)
+
+    def _prepared(self, predicted):
+        """(prediction, predicted template centres, windows), from :meth:`window_array`'s memo when
+        it was called with this very prediction (then already validated); the memo is cleared."""
+        memo, self._win_memo = self._memo_for(predicted), None
+        if memo is not None:
             return memo[3], memo[1], memo[2]
         pred = self._predicted(predicted)
         centres = self._predicted_centres(pred)
