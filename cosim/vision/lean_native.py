@@ -169,6 +169,7 @@ class Plan:
         self._addr_rest = [None if taps is None else taps.ctypes.data] + [a.ctypes.data for a in (
             self.patches, self.templates, self.gains, self.search_templates, self.out, self.flags, self.wins)]
         self.smooth_ok: dict = {}  # dtype -> whether the kernel's smoothing is in use for it (kept by the caller)
+        self._layout = (0, 0, 0, 0, 0)  # ip[4:7] and ip[13:15] as last set
 
     def run(self, centres, src, mode: int):
         """The kernel from the predicted template ``centres`` (N, 2): ``(out, lost, n_lost, searched)``, ``out``
@@ -181,12 +182,13 @@ class Plan:
         ip = self.ip
         a = self._addr
         if mode == 2:
-            ip[4:7] = (0, 0, 2)
-            src_addr = None
+            layout, src_addr = (0, 0, 2, 0, 0), None
         else:
-            ip[4:7] = (KINDS[src.dtype], src.strides[0] // src.itemsize, mode)
-            ip[13:15] = src.shape
-            src_addr = src.ctypes.data
+            layout = (KINDS[src.dtype], src.strides[0] // src.itemsize, mode, *src.shape)
+            src_addr = native.pointer(src)
+        if layout != self._layout:  # another source dtype, stride, mode or frame size than the last call's
+            ip[4:7], ip[13:15] = layout[:3], layout[3:]
+            self._layout = layout
         self.centres[:] = centres
         r = self._addr_rest
         if TRACK.fn(a[0], a[1], src_addr, a[2], a[3], r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]) != 0:

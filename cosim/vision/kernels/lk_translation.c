@@ -14,6 +14,7 @@
  *   res     np.einsum("np,np->n", e, e) / P: two lanes, blocks of eight pixels summed into each
  *           lane from the last pair of the block to the first (a * b + acc, not fused), the
  *           lanes added at the end; then / P;
+ *           (dp's and res's six running sums made in one pass over e, each in the order above);
  *   stop    |dp|^2 = dx dx + dy dy under tolerance^2: converged; on the first iteration with
  *           use_first, max(|dx|, |dy|) > first_step or res > first_residual: given up.
  *
@@ -24,6 +25,13 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdlib.h>
+
+#if defined(__GNUC__) && !defined(__clang__)
+/* the sampling loop vectorized (O3: IEEE arithmetic either way, no sum reordered without -ffast-math), for
+ * this file only (it is included by track_lean.c) */
+#pragma GCC push_options
+#pragma GCC optimize("O3")
+#endif
 
 static inline int subpix(const float *patch, int pw, int ph, double x, double y, int t, double *warped_minus_t,
                   const double *tmpl)
@@ -53,25 +61,20 @@ static inline int subpix(const float *patch, int pw, int ph, double x, double y,
     return 0;
 }
 
-static double gemv_row(const double *g, const double *e, int p)
+/* dp and res's sums of one feature in one pass over e (six independent running sums, each added in its
+ * own order as the header says: the gain rows' even and odd pixels from 0, the squares' two lanes in
+ * blocks of eight from the block's last pair to its first) */
+static void lk_sums(const double *gx, const double *gy, const double *e, int p, double *dx, double *dy, double *sq)
 {
-    double s0 = 0.0, s1 = 0.0;
-    int i = 0;
-    for (; i + 1 < p; i += 2) {
-        s0 += g[i] * e[i];
-        s1 += g[i + 1] * e[i + 1];
-    }
-    if (i < p) {
-        s0 += g[i] * e[i];
-    }
-    return s0 + s1;
-}
-
-static double einsum_sq(const double *e, int p)
-{
-    double l0 = 0.0, l1 = 0.0;
+    double x0 = 0.0, x1 = 0.0, y0 = 0.0, y1 = 0.0, l0 = 0.0, l1 = 0.0;
     int i = 0;
     for (; p - i >= 8; i += 8) {
+        for (int k = i; k < i + 8; k += 2) {
+            x0 += gx[k] * e[k];
+            x1 += gx[k + 1] * e[k + 1];
+            y0 += gy[k] * e[k];
+            y1 += gy[k + 1] * e[k + 1];
+        }
         l0 = e[i + 6] * e[i + 6] + l0;
         l1 = e[i + 7] * e[i + 7] + l1;
         l0 = e[i + 4] * e[i + 4] + l0;
@@ -81,11 +84,23 @@ static double einsum_sq(const double *e, int p)
         l0 = e[i] * e[i] + l0;
         l1 = e[i + 1] * e[i + 1] + l1;
     }
-    for (; i < p; i += 2) {
-        l0 = e[i] * e[i] + l0;
-        l1 = (i + 1 < p ? e[i + 1] * e[i + 1] : 0.0) + l1;
+    for (int k = i; k < p; k += 2) {
+        l0 = e[k] * e[k] + l0;
+        l1 = (k + 1 < p ? e[k + 1] * e[k + 1] : 0.0) + l1;
     }
-    return l0 + l1;
+    for (; i + 1 < p; i += 2) {
+        x0 += gx[i] * e[i];
+        x1 += gx[i + 1] * e[i + 1];
+        y0 += gy[i] * e[i];
+        y1 += gy[i + 1] * e[i + 1];
+    }
+    if (i < p) {
+        x0 += gx[i] * e[i];
+        y0 += gy[i] * e[i];
+    }
+    *dx = x0 + x1;
+    *dy = y0 + y1;
+    *sq = l0 + l1;
 }
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -134,8 +149,9 @@ int lk_translation(int n, int ph, int pw, int t, const float *patches, const dou
             }
             sampled++;
             const double *g = gains + (size_t)j * 2 * p;
-            double dx = gemv_row(g, scratch, p), dy = gemv_row(g + p, scratch, p);
-            double r = einsum_sq(scratch, p) / p;
+            double dx, dy, r;
+            lk_sums(g, g + p, scratch, p, &dx, &dy, &r);
+            r /= p;
             res[j] = r;
             c[2 * j] -= dx;
             c[2 * j + 1] -= dy;
@@ -168,3 +184,7 @@ int lk_translation(int n, int ph, int pw, int t, const float *patches, const dou
     free(scratch);
     return 0;
 }
+
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC pop_options
+#endif
