@@ -111,3 +111,25 @@ def test_library_key_covers_the_included_sources(tmp_path):
     h = hashlib.sha256(alone.read_bytes())
     h.update(" ".join((cc, *build.CFLAGS, *build.LIBS)).encode())
     assert native.library_path(alone, cc).name == f"alone-{h.hexdigest()[:16]}.so"  # one file: the key as before
+
+
+def test_a_copied_or_unpickled_tracker_uses_its_own_buffers():
+    """The lean plan keeps its arrays' addresses: a deep copy or an unpickled tracker must take its own
+    (the kernel would otherwise write into the original's buffers, or freed ones)."""
+    import copy
+    import pickle
+
+    pts = np.array([[40.2, 35.0], [100.0, 40.6], [75.5, 80.1]])
+    a = SSDTracker()
+    a.select(_texture((0, 0)), pts)
+    a.track(_texture((0.5, 0.3)), predicted=pts + 0.5)  # the plan made
+    plan = a._lean_plan[1]
+    assert plan is not False
+    for b in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
+        other = b._lean_plan[1]
+        assert other._addr[2] == other.centres.ctypes.data != plan.centres.ctypes.data
+        before = plan.out.copy()
+        f, pred = _texture((2.0, -1.0)), pts + (2.0, -1.0)
+        rb, ra = b.track(f, predicted=pred), copy.deepcopy(a).track(f, predicted=pred)
+        np.testing.assert_array_equal(rb.positions, ra.positions)
+        np.testing.assert_array_equal(plan.out, before)  # the original's buffers untouched

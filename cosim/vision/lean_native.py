@@ -165,11 +165,23 @@ class Plan:
         self.flags = np.empty((4, n), np.uint8)
         self.wins = np.empty((n, 4), np.int64)
         self.patches = np.empty((n, h, w), np.float32)  # the smoothed windows (mode 2: filled by the caller)
-        self._addr = [a.ctypes.data for a in (self.ip, self.dp, self.centres, self.offsets)]
-        self._addr_rest = [None if taps is None else taps.ctypes.data] + [a.ctypes.data for a in (
-            self.patches, self.templates, self.gains, self.search_templates, self.out, self.flags, self.wins)]
         self.smooth_ok: dict = {}  # dtype -> whether the kernel's smoothing is in use for it (kept by the caller)
         self._layout = (0, 0, 0, 0, 0)  # ip[4:7] and ip[13:15] as last set
+        self._take_addresses()
+
+    def _take_addresses(self) -> None:
+        self._addr = [a.ctypes.data for a in (self.ip, self.dp, self.centres, self.offsets)]
+        self._addr_rest = [None if self.taps is None else self.taps.ctypes.data] + [a.ctypes.data for a in (
+            self.patches, self.templates, self.gains, self.search_templates, self.out, self.flags, self.wins)]
+
+    def __getstate__(self) -> dict:  # a copy or an unpickled plan takes its own arrays' addresses
+        state = self.__dict__.copy()
+        del state["_addr"], state["_addr_rest"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._take_addresses()
 
     def run(self, centres, src, mode: int):
         """The kernel from the predicted template ``centres`` (N, 2): ``(out, lost, n_lost, searched)``, ``out``
