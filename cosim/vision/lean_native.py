@@ -74,7 +74,7 @@ def windows(src: np.ndarray, offsets: np.ndarray, h: int, w: int, taps: np.ndarr
     out = np.empty((len(offsets), h, w), np.float32)
     stride = src.strides[0] // src.itemsize
     got = fn(len(offsets), h, w, native.pointer(src), KINDS[src.dtype], native.pointer(offsets), stride,
-                     None if taps is None else native.pointer(taps), native.pointer(out))
+             None if taps is None else native.pointer(taps), native.pointer(out))
     return out if got == 0 else None
 
 
@@ -97,6 +97,8 @@ def _smooth_agrees(n, h, w, sigma_px, radius_px, dtype) -> bool:
         if trial == 1:  # smooth texture, and a flat window
             vals = cv2.GaussianBlur(vals, (0, 0), 2.0)
             vals[0] = top / 3
+        if trial == 2 and dtype.kind == "f":  # float frames scaled to [0, 1]
+            vals /= top
         if dtype.kind in "ui":
             vals = np.round(vals)
         stack = np.ascontiguousarray(vals.astype(dtype))

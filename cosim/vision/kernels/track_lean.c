@@ -25,10 +25,11 @@
  * built for AVX2): microservo.cosim.vision.lean_native uses them only where they give cv2.GaussianBlur's
  * bits for the setting on this machine, and the whole call only where it gives the multi-call path's.
  *
- * Out: c (N, 2) template centres in window coordinates, res (N), flags (3 N): inside, and scratch;
- * *searched: how many features took the search. Returns 0, -1 when a sample left the block LK reads
- * without getRectSubPix's border path, or the search's sizes are not the kernel's (the caller then takes
- * the multi-call path), -2 when out of memory.
+ * Out (track_lean, below): each feature's position (its window's origin + its centre + its offset), residual
+ * and lost flag, and the windows; how many features took the search and how many are lost. Returns 0; -1
+ * when a sample left the block LK reads without getRectSubPix's border path, or the search's sizes are not
+ * the kernel's (the caller then takes the multi-call path); -2 when out of memory; -3 when a window
+ * reaches outside the frame (the general path: that feature is lost).
  */
 #include "lk_translation.c"
 #include "ssd_search.c"
