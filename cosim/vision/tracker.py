@@ -85,6 +85,7 @@ frame give the same result as the full frame.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -521,7 +522,7 @@ class SSDTracker:
         if predicted is None:
             return self._positions.copy()
         p = np.array(predicted, dtype=float)
-        if p.shape != (self.n_features, 2) or not np.isfinite(p).all():
+        if p.shape != (self.n_features, 2) or not all(map(math.isfinite, p.ravel().tolist())):
             raise TrackerError(f"predicted has shape {p.shape}; a finite ({self.n_features}, 2) array of px "
                                "is required")
         return p
@@ -537,15 +538,17 @@ class SSDTracker:
         """Windows as an int array (N, 4) of (x0, y0, w, h), from the predicted template centres."""
         t, h = self.template_size, self._half
         s = 1 << (self.pyramid_levels - 1)
-        out = np.empty((len(centres), 4), dtype=np.intp)
         if s == 1:
             m = self._fine_margin(self.search_radius_px)
-            out[:, :2] = np.round(centres - h) - m  # predicted template top-left pixel, less the margin
-            out[:, 2:] = t + 2 * m
-        else:
-            half = self._pyramid_half(s)
-            out[:, :2] = np.floor(centres) - half
-            out[:, 2:] = 2 * half + 1
+            tl = np.rint(centres - h)  # predicted template top-left pixel (np.round's half to even), less the margin
+            tl -= m
+            out = np.full((len(centres), 4), t + 2 * m, dtype=np.intp)
+            out[:, :2] = tl
+            return out
+        half = self._pyramid_half(s)
+        out = np.empty((len(centres), 4), dtype=np.intp)
+        out[:, :2] = np.floor(centres) - half
+        out[:, 2:] = 2 * half + 1
         return out
 
     def _pyramid_half(self, s: int) -> int:
