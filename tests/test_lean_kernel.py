@@ -133,3 +133,28 @@ def test_a_copied_or_unpickled_tracker_uses_its_own_buffers():
         rb, ra = b.track(f, predicted=pred), copy.deepcopy(a).track(f, predicted=pred)
         np.testing.assert_array_equal(rb.positions, ra.positions)
         np.testing.assert_array_equal(plan.out, before)  # the original's buffers untouched
+
+
+@pytest.mark.parametrize("kw", [{"template_size": 8, "search_radius_px": 3}, {"template_size": 12},
+                                {"template_size": 24, "search_radius_px": 12}, {"template_size": 16, "max_iterations": 4,
+                                                                                "tolerance_px": 0.05},
+                                {"template_size": 16, "presmooth_px": 0.5, "lk_first_residual": 20.0}])
+def test_lean_kernel_is_the_general_path_across_settings(kw):
+    """Other template sizes, search radii, iteration limits, tolerances, smoothing and acceptance settings:
+    the lean kernel's results and state are the general path's, frame after frame."""
+    size = (160, 200)
+    f0 = _texture((0, 0), seed=9, size=size)
+    lean, plain = SSDTracker(**kw), SSDTracker(**kw)
+    pts = lean.select(f0, n=4)
+    plain.select(f0, pts)
+    plain._lean_on = False
+    rng = np.random.default_rng(41)
+    for k in range(8):
+        d = rng.uniform(-4, 4, 2)
+        f = _texture(d, seed=9, size=size)
+        pred = pts + d + rng.uniform(-0.4, 0.4, 2) * (1 if k % 2 else 6)
+        a, b = lean.track(f, predicted=pred), plain.track(f, predicted=pred)
+        for name in ("positions", "residuals", "lost"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name} {kw}")
+        np.testing.assert_array_equal(lean.positions, plain.positions)
+    assert lean._lean_plan[1] is not False and lean.coarse_searches == plain.coarse_searches
