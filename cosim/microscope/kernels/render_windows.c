@@ -20,6 +20,9 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
+#if defined(__SSE__)
+#include <immintrin.h>
+#endif
 
 /* x + 1.5 * 2^23 - 1.5 * 2^23 rounds a float of magnitude under 2^22 to an integer, half to even (the
  * default rounding mode, as cvRound's); above ROUND_LIMIT every value saturates anyway. */
@@ -28,9 +31,9 @@
 #define MAX_W 4096
 
 #if defined(__GNUC__) && !defined(__clang__)
-/* the row loops vectorized (O3) and sqrtf the instruction (no errno, which nothing reads): IEEE arithmetic
- * either way, the same bits */
-#pragma GCC optimize("O3", "no-math-errno")
+/* the row loops vectorized (O3): IEEE arithmetic either way, the same bits. (A "no-math-errno" here changed
+ * nothing: sqrtf kept its errno branch and stayed scalar; shot_noise below takes SSE's square root.) */
+#pragma GCC optimize("O3")
 #endif
 
 /* The bilinear sample of a row whose columns are STRIDE samples apart with one weight fa (a translation):
@@ -69,6 +72,30 @@ static sample_fn affine_sampler(int s)
     }
 #endif
     return s == 1 ? sample_stride1 : sample_stride2;
+}
+
+/* the shot and read noise of a row: t = sqrt(v * inv_gain + read_var) * n, v - t (negative) or v + t, each
+ * operation rounded in float; four at a time with SSE's square root where the compiler has it (the same IEEE
+ * operations, no FMA: ISO C mode contracts nothing; sqrtf would vectorize only with -fno-math-errno) */
+static inline void shot_noise(float *restrict row, const float *restrict nrow, int w, float inv_gain, float read_var,
+                              int negative)
+{
+    int i = 0;
+#if defined(__SSE__)
+    const __m128 g = _mm_set1_ps(inv_gain), v = _mm_set1_ps(read_var);
+    for (; i + 4 <= w; i += 4) {
+        __m128 r = _mm_loadu_ps(row + i);
+        __m128 t = _mm_add_ps(_mm_mul_ps(r, g), v);
+        t = _mm_mul_ps(_mm_sqrt_ps(t), _mm_loadu_ps(nrow + i));
+        _mm_storeu_ps(row + i, negative ? _mm_sub_ps(r, t) : _mm_add_ps(r, t));
+    }
+#endif
+    for (; i < w; i++) {
+        float t = row[i] * inv_gain;
+        t = t + read_var;
+        t = sqrtf(t) * nrow[i];
+        row[i] = negative ? row[i] - t : row[i] + t;
+    }
 }
 
 /* cvRound's half-to-even and the saturation of the general integer code, branch-free: g <= 0 and NaN give 0,
@@ -142,21 +169,7 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
                 }
             }
             if (mode == 2) {
-                if (negative) {
-                    for (int i = 0; i < w; i++) {
-                        float t = row[i] * inv_gain;
-                        t = t + read_var;
-                        t = sqrtf(t) * nrow[i];
-                        row[i] = row[i] - t;
-                    }
-                } else {
-                    for (int i = 0; i < w; i++) {
-                        float t = row[i] * inv_gain;
-                        t = t + read_var;
-                        t = sqrtf(t) * nrow[i];
-                        row[i] = row[i] + t;
-                    }
-                }
+                shot_noise(row, nrow, w, inv_gain, read_var, negative);
             } else if (mode == 1) {
                 if (negative) {
                     for (int i = 0; i < w; i++) {
