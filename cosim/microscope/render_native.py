@@ -17,6 +17,7 @@ one without a compiler, keeps the Python path and the same frames, only slower. 
 from __future__ import annotations
 
 import ctypes
+import threading
 from pathlib import Path
 
 import cv2
@@ -30,12 +31,25 @@ SOURCE = Path(__file__).resolve().parent / "kernels" / "render_windows.c"
 enabled = True
 
 _P = ctypes.c_void_p
-_I, _D, _F = ctypes.c_int, ctypes.c_double, ctypes.c_float
-KERNEL = native.Kernel(SOURCE, "render_windows", "the window render kernel", _I,
-                       [_P, _I, _I, _I, _D, _D, _I, _P, _I, _I, _P, _I, _I, _I, _I, _I, _F, _F, _F, _I, _I, _P])
+KERNEL = native.Kernel(SOURCE, "render_windows_packed", "the window render kernel", ctypes.c_int, [_P] * 7)
 
 #: Noise modes of the kernel: none, read noise only, shot and read noise.
 NOISE_NONE, NOISE_READ, NOISE_SHOT = 0, 1, 2
+
+
+class _Arguments:
+    """The kernel's packed arguments, their addresses taken once (one per thread: :func:`run` fills them)."""
+
+    def __init__(self):
+        self.ip = np.zeros(13, np.int64)
+        self.dp = np.zeros(2)
+        self.fp = np.zeros(3, np.float32)
+        self.addr = (self.ip.ctypes.data, self.dp.ctypes.data, self.fp.ctypes.data)
+        self.wins = np.empty((0, 4), np.int64)  # a copy of the windows (theirs are read-only: a slower address)
+        self.wins_addr = self.wins.ctypes.data
+
+
+_local = threading.local()
 
 
 def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank: np.ndarray, oy: int, ox: int,
@@ -44,12 +58,21 @@ def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank:
     float32 ``level`` at stride ``s`` and offset ``(tx, ty)`` (level samples), noise from the C-contiguous
     ``bank`` at ``(oy, ox)``; ``noise = (mode, inv_gain, read_var, read_sigma, maxval)``. False when a sample
     needs the level's border (nothing useful written: the caller takes the Python path)."""
+    args = getattr(_local, "args", None)
+    if args is None:
+        args = _local.args = _Arguments()
     n, h, w = out.shape
     mode, inv_gain, read_var, read_sigma, maxval = noise
     lh, lw = level.shape
-    return KERNEL.fn(native.pointer(level), lw, lh, int(s), float(tx), float(ty), n, native.pointer(wins), w, h,
-                     native.pointer(bank), bank.shape[1], int(oy), int(ox), int(bool(negative)), int(mode),
-                     inv_gain, read_var, read_sigma, int(out.dtype == np.uint16), int(maxval),
+    if len(args.wins) != n:
+        args.wins = np.empty((n, 4), np.int64)
+        args.wins_addr = args.wins.ctypes.data
+    args.wins[:] = wins
+    args.ip[:] = (lw, lh, s, n, w, h, bank.shape[1], oy, ox, bool(negative), mode, out.dtype == np.uint16, maxval)
+    args.dp[:] = (tx, ty)
+    args.fp[:] = (inv_gain, read_var, read_sigma)
+    a = args.addr
+    return KERNEL.fn(a[0], a[1], a[2], native.pointer(level), args.wins_addr, native.pointer(bank),
                      native.pointer(out)) == 0
 
 

@@ -200,3 +200,14 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
     }
     return 0;
 }
+
+/* render_windows with its arguments packed (one ctypes conversion per array instead of 22 arguments'):
+ * ip (int64) lw, lh, s, n, w, h, bank_w, oy, ox, negative, mode, out16, maxval; dp tx, ty; fp inv_gain,
+ * read_var, read_sigma */
+int render_windows_packed(const int64_t *ip, const double *dp, const float *fp, const float *level,
+                          const int64_t *wins, const float *bank, void *out)
+{
+    return render_windows(level, (int)ip[0], (int)ip[1], (int)ip[2], dp[0], dp[1], (int)ip[3], wins, (int)ip[4],
+                          (int)ip[5], bank, (int)ip[6], (int)ip[7], (int)ip[8], (int)ip[9], (int)ip[10], fp[0], fp[1],
+                          fp[2], (int)ip[11], (int)ip[12], out);
+}
