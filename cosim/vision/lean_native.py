@@ -109,6 +109,15 @@ def _smooth_agrees(n, h, w, sigma_px, radius_px, dtype) -> bool:
     return True
 
 
+def not_accepted(inside, converged, residuals, centres, starts, accept_residual: float, radius_px: float) -> list:
+    """The features whose prediction-first LK is not accepted (they take the coarse search): the tracker's rule
+    on floats, as the kernel applies it. Accepted: inside, converged, residual <= ``accept_residual`` (a NaN
+    fails) and moved at most ``radius_px`` from its start on either axis (Python's ``max`` of the two)."""
+    return [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
+        inside.tolist(), converged.tolist(), residuals.tolist(), centres.tolist(), starts.tolist()))
+        if not (ok_j and cv_j and r_j <= accept_residual and max(abs(cx - sx), abs(cy - sy)) <= radius_px)]
+
+
 def reference(patches, templates, gains, search_templates, starts, first_iterations, iterations, tolerance_px,
               border_px, first_step_px, first_residual, accept_residual, radius_px, search_border):
     """The lean path in several calls, on smoothed ``patches`` (N, h, w) float32: ``(centres, residuals,
@@ -120,9 +129,7 @@ def reference(patches, templates, gains, search_templates, starts, first_iterati
     if got is None:
         return None
     c, r, inside, conv = got
-    redo = [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
-        inside.tolist(), conv.tolist(), r.tolist(), c.tolist(), starts.tolist()))
-        if not (ok_j and cv_j and r_j <= accept_residual and max(abs(cx - sx), abs(cy - sy)) <= radius_px)]
+    redo = not_accepted(inside, conv, r, c, starts, accept_residual, radius_px)
     if redo:
         redo = np.array(redo, dtype=np.intp)
         sub_p = patches[redo] if len(redo) < n else patches

@@ -736,8 +736,8 @@ class SSDTracker:
         """The lean kernel's :class:`lean_native.Plan` for the selected features and the current settings
         (made on first use after :meth:`select` and again when a setting changed), or False where the
         kernel is not in use for the template size."""
-        params = self._lean_params()
-        key = (params, self.presmooth_px, self.lost_residual)
+        params = self._lean_params()  # lost_residual among them (the first-step residual)
+        key = (params, self.presmooth_px)
         memo = self._lean_plan
         if memo is not None and memo[0] == key:
             return memo[1]
@@ -917,11 +917,8 @@ class SSDTracker:
             c, a, r, inside, conv, sc, g = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
                                                         (_LK_FIRST_STEP_PX, self.lost_residual))
             if self.match == "ssd" and self.warp != "similarity":  # the rule on floats (a NaN residual fails it)
-                lim, rad = self.lk_first_residual, self.search_radius_px
-                redo = [j for j, (ok_j, cv_j, r_j, (cx, cy), (sx, sy)) in enumerate(zip(
-                    inside.tolist(), conv.tolist(), r.tolist(), c.tolist(), starts.tolist()))
-                    if not (ok_j and cv_j and r_j <= lim and max(abs(cx - sx), abs(cy - sy)) <= rad)]
-                redo = np.array(redo, dtype=np.intp)
+                redo = np.array(lean_native.not_accepted(inside, conv, r, c, starts, self.lk_first_residual,
+                                                         self.search_radius_px), dtype=np.intp)
             else:
                 accept = inside & conv & (r <= self.lk_first_residual)
                 accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
