@@ -882,17 +882,16 @@ class Camera:
         Drawn for ``_NOISE_DRAW_BATCH`` successive frames at once and kept: the same numbers,
         but a frame loop then finds them ready instead of building a generator each frame
         (which costs several times more between a loop's other work than in a tight loop).
-        The numbers come from :func:`frame_draws.frame_draw` (the generator's definitions in
-        Python integers, about half its cost) where it gives the generator's own, which it is
-        checked against once per process.
+        The numbers come from :func:`frame_draws.frame_draws` (the generator's definitions in C, or
+        in Python integers) where they are the generator's own, which they are checked against
+        once per process.
         """
         got = self._noise_draws.get(frame_index)
         if got is None:
             if len(self._noise_draws) > 4 * _NOISE_DRAW_BATCH:
                 self._noise_draws.clear()
-            draw = frame_draws.frame_draw if frame_draws.usable() else frame_draws.frame_draw_reference
-            for j in range(frame_index, frame_index + _NOISE_DRAW_BATCH):
-                self._noise_draws[j] = draw(self.seed, j, NOISE_BANK_MARGIN)
+            draws = frame_draws.frame_draws(self.seed, frame_index, _NOISE_DRAW_BATCH, NOISE_BANK_MARGIN)
+            self._noise_draws.update(zip(range(frame_index, frame_index + _NOISE_DRAW_BATCH), draws))
             got = self._noise_draws[frame_index]
         return got
 

@@ -17,12 +17,22 @@ definitions in Python integers:
 :func:`usable` checks it against numpy's generator on seeded pairs once per process (large seeds,
 frame 0, margins of several sizes); only if every draw is the same is it used, so another numpy whose
 streams differ keeps numpy's draws and the same frames.
+
+:func:`frame_draws` gives the draws of several successive frames at once: ``kernels/frame_draws.c``
+(the same steps in C, built like the stage FMU by :mod:`microservo.fmus.native`) where it is checked to
+give numpy's numbers on those pairs, else :func:`frame_draw` per frame. The Python integers cost about
+27 µs a frame, a tenth of a region-of-interest frame of the servo; the C call about 1 µs.
 """
 from __future__ import annotations
 
+import ctypes
+from pathlib import Path
+
 import numpy as np
 
-__all__ = ["frame_draw", "frame_draw_reference", "usable"]
+from microservo.fmus import native
+
+__all__ = ["frame_draw", "frame_draw_reference", "frame_draws", "usable"]
 
 _M32 = 0xFFFFFFFF
 _M64 = (1 << 64) - 1
@@ -137,12 +147,57 @@ def frame_draw_reference(seed: int, frame_index: int, margin: int) -> tuple[int,
 
 _verdict: bool | None = None
 
+KERNEL = native.Kernel(Path(__file__).resolve().parent / "kernels" / "frame_draws.c", "frame_draws",
+                       "the frame draw kernel", ctypes.c_int,
+                       [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint64, ctypes.c_int, ctypes.c_uint32,
+                        ctypes.c_void_p])
+_MAX_SEED_WORDS = 16  # the kernel's MAX_SEED_WORDS
+_CHECK_PAIRS = [(s, j, m) for s in (0, 1, 7, 2 ** 31 + 3, 2 ** 40 + 9, 123456789012345678901)
+                for j in (0, 1, 2, 31, 1000, 2 ** 32 - 1, 2 ** 33) for m in (256, 0, 1, 65535)]
+
 
 def usable() -> bool:
     """Whether :func:`frame_draw` gives numpy's draws here (checked once per process on seeded pairs)."""
     global _verdict
     if _verdict is None:
-        pairs = [(s, j, m) for s in (0, 1, 7, 2 ** 31 + 3, 2 ** 40 + 9, 123456789012345678901)
-                 for j in (0, 1, 2, 31, 1000, 2 ** 33) for m in (256, 0, 1, 65535)]
-        _verdict = all(frame_draw(*p) == frame_draw_reference(*p) for p in pairs)
+        _verdict = all(frame_draw(*p) == frame_draw_reference(*p) for p in _CHECK_PAIRS)
     return _verdict
+
+
+def _native(seed: int, frame0: int, count: int, margin: int) -> list[tuple[int, int, bool]] | None:
+    """The kernel's draws of frames ``frame0 .. frame0 + count - 1``, or None where it does not take them."""
+    if seed < 0:
+        return None
+    words = _words(int(seed))
+    if (KERNEL.load() is None or not 0 <= margin < _M32 or len(words) > _MAX_SEED_WORDS or frame0 < 0
+            or frame0 + count > 1 << 64 or count < 1):
+        return None
+    seed_words = np.array(words, np.uint32)
+    out = np.empty((count, 3), np.int64)
+    if KERNEL.fn(seed_words.ctypes.data, len(words), frame0, count, margin, out.ctypes.data) != 0:
+        return None
+    return [(oy, ox, bool(neg)) for oy, ox, neg in out.tolist()]
+
+
+def _native_agrees() -> bool:
+    return all(_native(s, j, 1, m) == [frame_draw_reference(s, j, m)] for s, j, m in _CHECK_PAIRS) and \
+        _native(5, 40, 8, 256) == [frame_draw_reference(5, j, 256) for j in range(40, 48)]
+
+
+def frame_draws(seed: int, frame0: int, count: int, margin: int) -> list[tuple[int, int, bool]]:
+    """:func:`frame_draw` of frames ``frame0 .. frame0 + count - 1``: numpy's draws, by the C kernel where it
+    is checked to give them (once per process), else by :func:`frame_draw` (or numpy where that is not)."""
+    if KERNEL.usable("draws", _native_agrees):
+        got = _native(seed, frame0, count, margin)
+        if got is not None:
+            return got
+    draw = frame_draw if usable() else frame_draw_reference
+    return [draw(seed, j, margin) for j in range(frame0, frame0 + count)]
+
+
+def status() -> str:
+    """Whether the C kernel draws the frames, or why not."""
+    if KERNEL.error is not None:
+        return f"C kernel unavailable ({KERNEL.error}): the draws in Python integers"
+    return {None: "C kernel not checked yet", True: "C kernel in use",
+            False: "the draws in Python integers (the kernel's differed from numpy's)"}[KERNEL.verdicts.get("draws")]
