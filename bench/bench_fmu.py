@@ -7,7 +7,10 @@ Figures (medians of repeated runs), each beside a baseline measured in the same 
     loop doing nothing for as many iterations (what a Python-side PID would start from);
   * one vision period through fmpy (one setReal, one doStep of 1/30 s, one getReal, plus
     the getInteger/getBoolean of ticks and flags) via StageFMU.step (goal <= 50 us), beside
-    a bare fmi2GetReal call of the 20 outputs.
+    a bare fmi2GetReal call of the 20 outputs;
+  * one vision period recorded at 10 stage points via StageFMU.step_samples (10 doSteps, 10 getReals,
+    10 getBooleans: the ROI loop's stage part), its loop in one C call (fmus/kernels/fmi2_samples.c),
+    beside the same calls made from Python through ctypes, alternating in the same process.
 """
 from __future__ import annotations
 
@@ -79,6 +82,29 @@ def bare_get_real_us(stage: StageFMU, calls: int = 3000) -> float:
     return float(np.median(times) * 1e6)
 
 
+def sample_loop_us(stage: StageFMU, blocks: int = 20, frames: int = 300) -> tuple[float, float, int]:
+    """(C loop us, Python loop us, blocks where the C loop was faster) of step_samples(1/300, 10), alternating."""
+    from microservo.fmus import stage as stage_module
+
+    cmds = np.random.default_rng(1).uniform(-5e-3, 5e-3, size=(frames, 4))
+    got = {True: [], False: []}
+    try:
+        for _ in range(blocks):
+            for native in (True, False):
+                stage_module.native_samples = native
+                stage.reset()
+                times = np.empty(frames)
+                for k in range(frames):
+                    t0 = time.perf_counter()
+                    stage.step_samples(1.0 / 300.0, 10, v_cmd=cmds[k])
+                    times[k] = time.perf_counter() - t0
+                got[native].append(float(np.median(times) * 1e6))
+    finally:
+        stage_module.native_samples = True
+    wins = sum(a < b for a, b in zip(got[True], got[False]))
+    return statistics.median(got[True]), statistics.median(got[False]), wins
+
+
 def main() -> None:
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     with StageFMU() as stage:
@@ -87,9 +113,12 @@ def main() -> None:
         empty = python_empty_loop_rate(2_200_000)
         vis = vision_period_us(stage)
         bare = bare_get_real_us(stage)
+        c_loop, py_loop, wins = sample_loop_us(stage)
     rows = [
         ("PID ticks/s, 4 axes, one 1 s doStep", f"{tps:,.0f}", ">= 1,000,000", "empty Python loop, iterations/s", f"{empty:,.0f}"),
         ("30 Hz vision period via StageFMU.step, us", f"{vis:.1f}", "<= 50", "bare fmi2GetReal of 20 outputs, us", f"{bare:.2f}"),
+        ("30 Hz period at 10 points via step_samples (C loop), us", f"{c_loop:.1f}", "",
+         "the same calls from Python (ctypes), us", f"{py_loop:.1f}"),
     ]
     w = [max(len(r[i]) for r in rows) for i in range(5)]
     head = ("figure", "median", "goal", "baseline", "median")
@@ -98,6 +127,7 @@ def main() -> None:
     print(line(head))
     for r in rows:
         print(line(r))
+    print(f"step_samples: the C loop was faster in {wins} of 20 alternating blocks; load average {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,14 @@ from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_path
 from microservo.fmus.interface import MODE_VELOCITY, ParameterInfo, StageSamples, StageState
 from microservo.fmus.mapping import read_lenient, variable_unit
+from microservo.fmus.native import Kernel
+
+#: step_samples' loop in one C call (kernels/fmi2_samples.c) where it is built (False: the Python loop,
+#: which makes the same FMI calls; benchmarks and tests set it to run both).
+native_samples = True
+_SAMPLES = Kernel(Path(__file__).resolve().parent / "kernels" / "fmi2_samples.c", "fmi2_samples",
+                  "the FMU sample loop", ctypes.c_int, [ctypes.c_void_p] * 9)
+_FAILED_CALL = ("fmi2DoStep", "fmi2GetReal", "fmi2GetBoolean")
 
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
@@ -219,6 +227,9 @@ class StageFMU:
         self._arg_t, self._arg_h = ctypes.c_double(0.0), ctypes.c_double(0.0)
         self._arg_true = fmi2Boolean(1)
         self._arg_n_out, self._arg_n_axes = ctypes.c_size_t(len(out_names)), ctypes.c_size_t(N_AXES)
+        # the same three functions for the C loop, and the component once it is instantiated
+        self._fns = np.array([ctypes.cast(c, ctypes.c_void_p).value for c in
+                              (self._c_do_step, self._c_get_real, self._c_get_bool)] + [0], np.uint64)
 
     def _check_names(self, params: Mapping[str, float]) -> None:
         tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
@@ -342,13 +353,19 @@ class StageFMU:
             self._raise("fmi2SetReal", status)
 
     def _sample_buffers(self, n: int):
-        """ctypes buffers for ``n`` rows of outputs and their per-row arguments (built once per n)."""
+        """ctypes buffers for ``n`` rows of outputs, their per-row arguments and the C loop's arguments (their
+        addresses; the step's times in ``dp``), built once per n."""
         bufs = self._samples_cache.get(n)
         if bufs is None:
             real = (fmi2Real * self._n_out * n)()
             sat = (fmi2Boolean * N_AXES * n)()
-            bufs = (real, sat, list(zip(list(real), list(sat))),
-                    np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat))
+            real_np, sat_np = np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat)
+            ip, dp = np.array([n, self._n_out, N_AXES], np.int64), np.zeros(2)
+            times, fail = np.zeros(n), np.zeros(3, np.int64)
+            addrs = (self._fns.ctypes.data, ip.ctypes.data, dp.ctypes.data, ctypes.addressof(self._vr_out),
+                     ctypes.addressof(self._vr_sat), real_np.ctypes.data, sat_np.ctypes.data, times.ctypes.data,
+                     fail.ctypes.data)
+            bufs = (real, sat, list(zip(list(real), list(sat))), real_np, sat_np, (ip, dp, times, fail, addrs))
             self._samples_cache[n] = bufs
         return bufs
 
@@ -380,7 +397,38 @@ class StageFMU:
         n = int(n)
         comp = self._slave.component
         self._send_inputs(comp, v_cmd, x_target, mode)
-        _, _, rows, real_np, sat_np = self._sample_buffers(n)
+        _, _, rows, real_np, sat_np, c_args = self._sample_buffers(n)
+        loop = _SAMPLES.load() if native_samples else None
+        if loop is not None:
+            t_s = self._step_samples_c(loop, comp, h, c_args)
+            t = float(t_s[-1])
+        else:
+            t, t_s = self._step_samples_python(comp, h, rows)
+        self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
+        out = real_np.copy()
+        out.flags.writeable = False
+        sat = sat_np != 0
+        sat.flags.writeable = False
+        o = out[-1]
+        last = StageState(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
+        t_s.flags.writeable = False
+        return StageSamples(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat, last)
+
+    def _step_samples_c(self, loop, comp, h: float, c_args) -> np.ndarray:
+        """The steps by kernels/fmi2_samples.c (the same calls as :meth:`_step_samples_python`); their end times."""
+        _, dp, times, fail, addrs = c_args
+        self._fns[3] = comp
+        dp[0], dp[1] = self._time, h
+        if loop(*addrs) != 0:
+            call, status, i = fail.tolist()
+            done = i + (call > 0)  # the steps taken (a failed get follows its step)
+            self._time = float(times[done - 1]) if done else self._time
+            self._raise(_FAILED_CALL[call], status)
+        self._time = float(times[-1])
+        return times.copy()
+
+    def _step_samples_python(self, comp, h: float, rows) -> tuple[float, np.ndarray]:
+        """The steps by ctypes calls, one doStep, one getReal and one getBoolean per point; (end time, times)."""
         do_step, get_real, get_bool = self._raw_do_step, self._raw_get_real, self._raw_get_bool
         c_comp = ctypes.c_void_p(comp)
         arg_t, arg_h, arg_true = self._arg_t, self._arg_h, self._arg_true
@@ -396,19 +444,13 @@ class StageFMU:
                 self._raise("fmi2DoStep", status)
             t += h
             times.append(t)
-            get_real(c_comp, vr_out, n_out, real_row)
-            get_bool(c_comp, vr_sat, n_axes, sat_row)
+            for call, status in (("fmi2GetReal", get_real(c_comp, vr_out, n_out, real_row)),
+                                 ("fmi2GetBoolean", get_bool(c_comp, vr_sat, n_axes, sat_row))):
+                if status > 1:
+                    self._time = t
+                    self._raise(call, status)
         self._time = t
-        self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
-        out = real_np.copy()
-        out.flags.writeable = False
-        sat = sat_np != 0
-        sat.flags.writeable = False
-        o = out[-1]
-        last = StageState(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
-        t_s = np.array(times)
-        t_s.flags.writeable = False
-        return StageSamples(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat, last)
+        return t, np.array(times)
 
     def state(self) -> StageState:
         """The outputs now, without stepping."""

@@ -120,6 +120,39 @@ def test_step_samples_equal_step_calls():
         assert not got.x_true.flags.writeable
 
 
+def test_step_samples_c_loop_is_the_python_loop_bit_for_bit(monkeypatch):
+    from microservo.fmus import stage as stage_module
+
+    assert stage_module._SAMPLES.load() is not None, stage_module._SAMPLES.error
+    rng = np.random.default_rng(4)
+    cmds = rng.uniform(-5e-3, 5e-3, (40, 4))
+    runs = {}
+    for native in (True, False):
+        monkeypatch.setattr(stage_module, "native_samples", native)
+        with StageFMU({"x.i_max": 0.3}) as st:  # jogs, then position moves, at 7, 1 and 13 points a frame (X saturates)
+            runs[native] = [st.step_samples(1 / 30 / n, n, v_cmd=cmds[k], x_target=cmds[k] * 4e-3,
+                                            mode=(k // 10) % 2) for k in range(40) for n in (7, 1, 13)]
+    for a, b in zip(runs[True], runs[False]):
+        for name in ("t_s", "x_true", "x_enc", "v", "following_error", "current", "saturated"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert (a.last.time, a.last.ticks) == (b.last.time, b.last.ticks)
+    assert any(r.saturated.any() for r in runs[True]) and np.ptp(runs[True][-1].x_true[:, 0]) > 0
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_a_failed_step_in_the_loop_names_the_fmus_message_and_keeps_the_time(monkeypatch, native):
+    from microservo.errors import FMUError
+    from microservo.fmus import stage as stage_module
+
+    monkeypatch.setattr(stage_module, "native_samples", native)
+    with StageFMU() as st:
+        st.step_samples(1e-3, 4, v_cmd=[1e-3, 0, 0, 0])
+        with pytest.raises(FMUError, match="communicationStepSize = nan is invalid"):
+            st.step_samples(float("nan"), 5)
+        assert st.time == pytest.approx(4e-3, abs=1e-15)
+        assert st.step_samples(1e-3, 2).t_s[-1] == pytest.approx(6e-3, abs=1e-15)  # and it goes on from there
+
+
 @pytest.mark.parametrize("n", [0, -1, 2.5, True])
 def test_step_samples_bad_n_names_it(n):
     with StageFMU() as s, pytest.raises(FMUParameterError, match="n = "):
