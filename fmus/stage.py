@@ -49,8 +49,8 @@ from microservo.fmus.native import Kernel
 #: which makes the same FMI calls; benchmarks and tests set it to run both).
 native_samples = True
 _SAMPLES = Kernel(Path(__file__).resolve().parent / "kernels" / "fmi2_samples.c", "fmi2_samples",
-                  "the FMU sample loop", ctypes.c_int, [ctypes.c_void_p] * 9)
-_FAILED_CALL = ("fmi2DoStep", "fmi2GetReal", "fmi2GetBoolean")
+                  "the FMU sample loop", ctypes.c_int, [ctypes.c_void_p] * 4)
+_FAILED_CALL = ("fmi2DoStep", "fmi2GetReal", "fmi2GetBoolean", "fmi2SetReal", "fmi2GetInteger")
 
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
@@ -229,7 +229,8 @@ class StageFMU:
         self._arg_n_out, self._arg_n_axes = ctypes.c_size_t(len(out_names)), ctypes.c_size_t(N_AXES)
         # the same three functions for the C loop, and the component once it is instantiated
         self._fns = np.array([ctypes.cast(c, ctypes.c_void_p).value for c in
-                              (self._c_do_step, self._c_get_real, self._c_get_bool)] + [0], np.uint64)
+                              (self._c_do_step, self._c_get_real, self._c_get_bool, self._c_set_real,
+                               self._c_get_int)] + [0], np.uint64)
 
     def _check_names(self, params: Mapping[str, float]) -> None:
         tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
@@ -336,6 +337,13 @@ class StageFMU:
 
     def _send_inputs(self, comp, v_cmd, x_target, mode) -> None:
         """The mode (one setInteger, only when it changes) and the real inputs (one setReal)."""
+        self._hold_inputs(comp, v_cmd, x_target, mode)
+        status = self._c_set_real(comp, self._vr_in, self._n_in, self._in_buf)
+        if status > 1:
+            self._raise("fmi2SetReal", status)
+
+    def _hold_inputs(self, comp, v_cmd, x_target, mode) -> None:
+        """The mode (one setInteger, only when it changes) and the real inputs into their buffer."""
         if mode is not None:
             modes = [int(mode)] * N_AXES if np.isscalar(mode) else [int(m) for m in mode]
             if len(modes) != N_AXES:
@@ -348,9 +356,6 @@ class StageFMU:
             self._in_np[:N_AXES] = v_cmd
         if x_target is not None:
             self._in_np[N_AXES:] = x_target
-        status = self._c_set_real(comp, self._vr_in, self._n_in, self._in_buf)
-        if status > 1:
-            self._raise("fmi2SetReal", status)
 
     def _sample_buffers(self, n: int):
         """ctypes buffers for ``n`` rows of outputs, their per-row arguments and the C loop's arguments (their
@@ -360,12 +365,14 @@ class StageFMU:
             real = (fmi2Real * self._n_out * n)()
             sat = (fmi2Boolean * N_AXES * n)()
             real_np, sat_np = np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat)
-            ip, dp = np.array([n, self._n_out, N_AXES], np.int64), np.zeros(2)
+            ip, dp = np.array([n, self._n_out, N_AXES, self._n_in], np.int64), np.zeros(2)
             times, fail = np.zeros(n), np.zeros(3, np.int64)
-            addrs = (self._fns.ctypes.data, ip.ctypes.data, dp.ctypes.data, ctypes.addressof(self._vr_out),
-                     ctypes.addressof(self._vr_sat), real_np.ctypes.data, sat_np.ctypes.data, times.ctypes.data,
-                     fail.ctypes.data)
-            bufs = (real, sat, list(zip(list(real), list(sat))), real_np, sat_np, (ip, dp, times, fail, addrs))
+            ptrs = np.array([ctypes.addressof(self._vr_out), ctypes.addressof(self._vr_sat), real_np.ctypes.data,
+                             sat_np.ctypes.data, times.ctypes.data, fail.ctypes.data, ctypes.addressof(self._vr_in),
+                             self._in_np.ctypes.data, ctypes.addressof(self._vr_int_out),
+                             ctypes.addressof(self._ticks_buf)], np.uint64)
+            addrs = (self._fns.ctypes.data, ip.ctypes.data, dp.ctypes.data, ptrs.ctypes.data)
+            bufs = (real, sat, list(zip(list(real), list(sat))), real_np, sat_np, (ip, dp, times, fail, ptrs, addrs))
             self._samples_cache[n] = bufs
         return bufs
 
@@ -396,15 +403,16 @@ class StageFMU:
             raise FMUParameterError(f"n = {n!r} is not allowed; an integer >= 1 is required", "n")
         n = int(n)
         comp = self._slave.component
-        self._send_inputs(comp, v_cmd, x_target, mode)
         _, _, rows, real_np, sat_np, c_args = self._sample_buffers(n)
         loop = _SAMPLES.load() if native_samples else None
-        if loop is not None:
+        if loop is not None:  # setReal, the steps and getInteger in one call
+            self._hold_inputs(comp, v_cmd, x_target, mode)
             t_s = self._step_samples_c(loop, comp, h, c_args)
             t = float(t_s[-1])
         else:
+            self._send_inputs(comp, v_cmd, x_target, mode)
             t, t_s = self._step_samples_python(comp, h, rows)
-        self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
+            self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
         out = real_np.copy()
         out.flags.writeable = False
         sat = sat_np != 0
@@ -416,12 +424,12 @@ class StageFMU:
 
     def _step_samples_c(self, loop, comp, h: float, c_args) -> np.ndarray:
         """The steps by kernels/fmi2_samples.c (the same calls as :meth:`_step_samples_python`); their end times."""
-        _, dp, times, fail, addrs = c_args
-        self._fns[3] = comp
+        _, dp, times, fail, _, addrs = c_args
+        self._fns[5] = comp
         dp[0], dp[1] = self._time, h
         if loop(*addrs) != 0:
             call, status, i = fail.tolist()
-            done = i + (call > 0)  # the steps taken (a failed get follows its step)
+            done = 0 if call == 3 else i + (call > 0)  # the steps taken (a failed get follows its step)
             self._time = float(times[done - 1]) if done else self._time
             self._raise(_FAILED_CALL[call], status)
         self._time = float(times[-1])
