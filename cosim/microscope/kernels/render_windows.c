@@ -57,17 +57,51 @@ SAMPLE_AFFINE(sample_stride2, 2, )
 #if defined(__GNUC__) && defined(__x86_64__)
 #define HAVE_AVX2_SAMPLERS 1
 SAMPLE_AFFINE(sample_stride1_avx2, 1, __attribute__((target("avx2,fma"))))
-SAMPLE_AFFINE(sample_stride2_avx2, 2, __attribute__((target("avx2,fma"))))
+SAMPLE_AFFINE(sample_stride2_avx2_loop, 2, __attribute__((target("avx2,fma"))))
+
+/* Stride 2 eight at a time: a row's samples 2i and 2i + 1 are the even and odd elements of sixteen
+ * consecutive ones, split by two in-lane shuffles and a cross-lane permute (the compiler's gathers of the
+ * loop above took eight permutes); then the same three fmaf of each pixel, the rest by the loop. */
+__attribute__((target("avx2,fma"))) static void sample_stride2_avx2(const float *restrict r0, const float *restrict r1,
+                                                                     float fa, float b, float *restrict row, int w)
+{
+    const __m256 va = _mm256_set1_ps(fa), vb = _mm256_set1_ps(b);
+    int i = 0;
+    for (; i + 8 <= w; i += 8) {
+        const __m256 a0 = _mm256_loadu_ps(r0 + 2 * i), a1 = _mm256_loadu_ps(r0 + 2 * i + 8);
+        const __m256 c0 = _mm256_loadu_ps(r1 + 2 * i), c1 = _mm256_loadu_ps(r1 + 2 * i + 8);
+        const __m256 p00 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(_mm256_shuffle_ps(a0, a1, 0x88)), 0xD8));
+        const __m256 p01 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(_mm256_shuffle_ps(a0, a1, 0xDD)), 0xD8));
+        const __m256 p10 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(_mm256_shuffle_ps(c0, c1, 0x88)), 0xD8));
+        const __m256 p11 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(_mm256_shuffle_ps(c0, c1, 0xDD)), 0xD8));
+        const __m256 t0 = _mm256_fmadd_ps(va, _mm256_sub_ps(p01, p00), p00);
+        const __m256 t1 = _mm256_fmadd_ps(va, _mm256_sub_ps(p11, p10), p10);
+        _mm256_storeu_ps(row + i, _mm256_fmadd_ps(vb, _mm256_sub_ps(t1, t0), t0));
+    }
+    if (i < w) {
+        sample_stride2_avx2_loop(r0 + 2 * i, r1 + 2 * i, fa, b, row + i, w - i);
+    }
+}
 #endif
 
 typedef void (*sample_fn)(const float *restrict, const float *restrict, float, float, float *restrict, int);
+typedef void (*store_fn)(const float *restrict, int, float, void *restrict);
+
+static int have_avx2(void)
+{
+#ifdef HAVE_AVX2_SAMPLERS
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 0;
+#endif
+}
 
 /* the sampler of a translation's rows of stride s (1 or 2) for this CPU */
 static sample_fn affine_sampler(int s)
 {
 #ifdef HAVE_AVX2_SAMPLERS
-    __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+    if (have_avx2()) {
         return s == 1 ? sample_stride1_avx2 : sample_stride2_avx2;
     }
 #endif
@@ -98,6 +132,23 @@ static inline void shot_noise(float *restrict row, const float *restrict nrow, i
     }
 }
 
+#ifdef HAVE_AVX2_SAMPLERS
+/* shot_noise eight at a time with AVX's square root (the same IEEE operations), the rest four at a time */
+__attribute__((target("avx2,fma"))) static void shot_noise_avx2(float *restrict row, const float *restrict nrow, int w,
+                                                                 float inv_gain, float read_var, int negative)
+{
+    const __m256 g = _mm256_set1_ps(inv_gain), v = _mm256_set1_ps(read_var);
+    int i = 0;
+    for (; i + 8 <= w; i += 8) {
+        const __m256 r = _mm256_loadu_ps(row + i);
+        __m256 t = _mm256_add_ps(_mm256_mul_ps(r, g), v);
+        t = _mm256_mul_ps(_mm256_sqrt_ps(t), _mm256_loadu_ps(nrow + i));
+        _mm256_storeu_ps(row + i, negative ? _mm256_sub_ps(r, t) : _mm256_add_ps(r, t));
+    }
+    shot_noise(row + i, nrow + i, w - i, inv_gain, read_var, negative);
+}
+#endif
+
 /* cvRound's half-to-even and the saturation of the general integer code, branch-free: g <= 0 and NaN give 0,
  * 0 < g < ROUND_LIMIT the rounded value clipped to fmax, ROUND_LIMIT <= g < 2^31 fmax, beyond it 0 (cvRound's
  * INT_MIN saturated) */
@@ -107,6 +158,78 @@ static inline float saturate(float g, float fmax)
     r = r > fmax ? fmax : r;
     r = g > 0.f ? r : 0.f;
     return g < ROUND_LIMIT ? r : (g < 2147483648.f ? fmax : 0.f);
+}
+
+static void store_u8(const float *restrict row, int w, float fmax, void *restrict out)
+{
+    uint8_t *dst = out;
+    for (int i = 0; i < w; i++) {
+        dst[i] = (uint8_t)(int)saturate(row[i], fmax);
+    }
+}
+
+static void store_u16(const float *restrict row, int w, float fmax, void *restrict out)
+{
+    uint16_t *dst = out;
+    for (int i = 0; i < w; i++) {
+        dst[i] = (uint16_t)(int)saturate(row[i], fmax);
+    }
+}
+
+#ifdef HAVE_AVX2_SAMPLERS
+/* saturate() of eight at a time: the same float additions and the same selections (ordered compares, false
+ * for NaN as C's), then the cast of values already integers in [0, fmax] */
+__attribute__((target("avx2,fma"))) static inline __m256i saturate8(__m256 g, __m256 fmax)
+{
+    const __m256 zero = _mm256_setzero_ps(), magic = _mm256_set1_ps(ROUND_MAGIC);
+    __m256 r = _mm256_sub_ps(_mm256_add_ps(g, magic), magic);
+    r = _mm256_blendv_ps(r, fmax, _mm256_cmp_ps(r, fmax, _CMP_GT_OQ));
+    r = _mm256_blendv_ps(zero, r, _mm256_cmp_ps(g, zero, _CMP_GT_OQ));
+    const __m256 big = _mm256_blendv_ps(zero, fmax, _mm256_cmp_ps(g, _mm256_set1_ps(2147483648.f), _CMP_LT_OQ));
+    r = _mm256_blendv_ps(big, r, _mm256_cmp_ps(g, _mm256_set1_ps(ROUND_LIMIT), _CMP_LT_OQ));
+    return _mm256_cvttps_epi32(r);
+}
+
+/* sixteen at a time: two vectors of eight 32-bit values packed (unsigned saturation, which values in [0, fmax]
+ * never reach) and put back in order */
+__attribute__((target("avx2,fma"))) static void store_u8_avx2(const float *restrict row, int w, float fmax,
+                                                               void *restrict out)
+{
+    uint8_t *dst = out;
+    const __m256 vmax = _mm256_set1_ps(fmax);
+    int i = 0;
+    for (; i + 16 <= w; i += 16) {
+        const __m256i a = saturate8(_mm256_loadu_ps(row + i), vmax), b = saturate8(_mm256_loadu_ps(row + i + 8), vmax);
+        const __m256i ab = _mm256_permute4x64_epi64(_mm256_packus_epi32(a, b), 0xD8); /* 16 x u16, in order */
+        const __m128i u8 = _mm_packus_epi16(_mm256_castsi256_si128(ab), _mm256_extracti128_si256(ab, 1));
+        _mm_storeu_si128((__m128i *)(dst + i), u8);
+    }
+    store_u8(row + i, w - i, fmax, dst + i);
+}
+
+__attribute__((target("avx2,fma"))) static void store_u16_avx2(const float *restrict row, int w, float fmax,
+                                                                void *restrict out)
+{
+    uint16_t *dst = out;
+    const __m256 vmax = _mm256_set1_ps(fmax);
+    int i = 0;
+    for (; i + 16 <= w; i += 16) {
+        const __m256i a = saturate8(_mm256_loadu_ps(row + i), vmax), b = saturate8(_mm256_loadu_ps(row + i + 8), vmax);
+        _mm256_storeu_si256((__m256i *)(dst + i), _mm256_permute4x64_epi64(_mm256_packus_epi32(a, b), 0xD8));
+    }
+    store_u16(row + i, w - i, fmax, dst + i);
+}
+#endif
+
+/* the row store (rounding and saturation) for this CPU and output type */
+static store_fn row_store(int out16)
+{
+#ifdef HAVE_AVX2_SAMPLERS
+    if (have_avx2()) {
+        return out16 ? store_u16_avx2 : store_u8_avx2;
+    }
+#endif
+    return out16 ? store_u16 : store_u8;
 }
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
@@ -134,6 +257,8 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
     size_t col[MAX_W];
     float frac[MAX_W], row[MAX_W];
     const float fmax = (float)maxval;
+    const store_fn store = row_store(out16);
+    const int avx2 = have_avx2();
     for (int k = 0; k < n; k++) {
         int64_t x0 = wins[4 * k], y0 = wins[4 * k + 1];
         for (int i = 0; i < w; i++) {  /* the coordinates are >= 0 (checked above): floor is the cast */
@@ -169,6 +294,11 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
                 }
             }
             if (mode == 2) {
+#ifdef HAVE_AVX2_SAMPLERS
+                if (avx2) {
+                    shot_noise_avx2(row, nrow, w, inv_gain, read_var, negative);
+                } else
+#endif
                 shot_noise(row, nrow, w, inv_gain, read_var, negative);
             } else if (mode == 1) {
                 if (negative) {
@@ -180,22 +310,8 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
                         row[i] = row[i] + nrow[i] * read_sigma;
                     }
                 }
-            } else {
-                for (int i = 0; i < w; i++) {
-                    row[i] = row[i] + 0.0f;
-                }
-            }
-            if (out16) {
-                uint16_t *dst = (uint16_t *)out + o;
-                for (int i = 0; i < w; i++) {
-                    dst[i] = (uint16_t)(int)saturate(row[i], fmax);
-                }
-            } else {
-                uint8_t *dst = (uint8_t *)out + o;
-                for (int i = 0; i < w; i++) {
-                    dst[i] = (uint8_t)(int)saturate(row[i], fmax);
-                }
-            }
+            } /* mode 0 adds 0, which turns only -0 into +0: both saturate to 0, so nothing is added */
+            store(row, w, fmax, out16 ? (void *)((uint16_t *)out + o) : (void *)((uint8_t *)out + o));
         }
     }
     return 0;
