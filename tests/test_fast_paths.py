@@ -600,3 +600,47 @@ def test_render_kernel_refuses_a_setting_whose_bits_differ(monkeypatch):
     assert "the Python path for (stride, w, h) [(2, 24, 24)]" in render_native.status()
     monkeypatch.setattr(render_native.KERNEL, "verdicts", {})  # the camera's own path agrees at this size
     assert render_native.usable((2, 24, 24), cam._windows_translation, cam._native_noise(), cam.dtype)
+
+
+@pytest.mark.parametrize("kw", [{}, {"bit_depth": 12}, {"bit_depth": 16, "full_well_e": None},
+                                {"full_well_e": None, "read_noise_grey": 0.0}, {"oversample": 1}])
+def test_whole_frames_by_the_render_kernel_are_the_python_paths(monkeypatch, kw):
+    from microservo.cosim.microscope import render_native
+
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=8, **kw)
+    px = cam.object_pixel_m[0]
+    calls = []
+    monkeypatch.setattr(render_native, "run", lambda *a, _run=render_native.run: calls.append(a[4].tolist()) or _run(*a))
+    rng = np.random.default_rng(3)
+    for k in range(4):
+        pose = (rng.uniform(-30, 30) * px, rng.uniform(-30, 30) * px, 0.0, 0.0)
+        fast = cam.render(pose, k)
+        monkeypatch.setattr(render_native, "enabled", False)
+        slow = cam.render(pose, k)
+        monkeypatch.setattr(render_native, "enabled", True)
+        assert fast.shape == (480, 640) and fast.dtype == slow.dtype == cam.dtype
+        np.testing.assert_array_equal(fast, slow)
+        assert fast.std() > 5 * (cam.full_scale_grey / 255)  # a textured frame, not a flat one
+    # the first whole frame is the Python path's (no check for one frame); the kernel renders the others
+    assert calls[-3:] == [[[0, 0, 640, 480]]] * 3, render_native.status()
+
+
+def test_the_whole_frames_verdict_is_its_own(monkeypatch):
+    from microservo.cosim.microscope import render_native
+
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6)
+
+    def other_path(*args):  # a frame path rounding differently (one grey level off somewhere)
+        out = cam._frames_translation(*args).copy()
+        out.flat[11] ^= 1
+        return out
+
+    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
+    noise = cam._native_noise()
+    assert render_native.usable((2, 640, 480), cam._windows_translation, noise, cam.dtype)  # the windows' verdict
+    assert not render_native.checked((2, 640, 480), noise, cam.dtype, path="frame")
+    assert not render_native.usable((2, 640, 480), other_path, noise, cam.dtype, path="frame")
+    assert render_native.checked((2, 640, 480), noise, cam.dtype, path="frame")
+    frame = cam.render((0.0, 0.0, 0.0, 0.0), 3)  # refused: the Python path's frame, the same pixels
+    monkeypatch.setattr(render_native, "enabled", False)
+    np.testing.assert_array_equal(frame, cam.render((0.0, 0.0, 0.0, 0.0), 3))

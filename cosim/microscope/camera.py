@@ -252,6 +252,7 @@ class Camera:
         self._resampled: dict = {}  # level key -> (map key, the level resampled over a whole frame) (_blend_levels)
         self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
         self._noise_draws: dict = {}  # frame index -> (bank row offset, column offset, sign) (_noise_draw)
+        self._whole_frames = 0  # whole frames asked of the render kernel (_frame_native)
 
     # ------------------------------------------------------------------ public
 
@@ -287,6 +288,9 @@ class Camera:
             return self._render_exposure(self._check_motion(motion), blocks, oy, ox, negative)
         state = self._frame_state(pose)
         if rois is None:
+            frame = self._frame_native(state, oy, ox, negative)
+            if frame is not None:
+                return frame
             grey = self._grey_block(state, 0, 0, self.width, self.height)
             return self._add_noise(grey, self._bank[oy:oy + self.height, ox:ox + self.width], negative)
         frame = np.zeros((self.height, self.width), self.dtype)
@@ -389,6 +393,43 @@ class Camera:
                          borderMode=cv2.BORDER_REPLICATE)
         noise = np.concatenate([bank[oy + b:oy + b + h, ox + a:ox + a + w] for a, b in wins[:, :2].tolist()])
         return self._add_noise(grey, noise, negative).reshape(n, h, w)
+
+    def _frame_native(self, state, oy, ox, negative) -> np.ndarray | None:
+        """The whole frame of a flat scene at a translation by the render kernel (its one window the frame),
+        where the kernel gives :meth:`_frames_translation`'s bits (checked once per setting); else None.
+
+        The check (some 15-40 ms) is made from a camera's second whole frame on, so that a camera that
+        renders one (the ROI servo's frame 0) does not pay it; the frames are the same either way."""
+        lv = state[2]
+        if lv is None or not render_native.enabled or not lv[0].flags.c_contiguous:
+            return None
+        _, tr = self._level_map(lv[1], state[0])
+        if tr is None:
+            return None
+        s, tx, ty = tr
+        w, h = self.width, self.height
+        noise = self._native_noise()
+        self._whole_frames += 1
+        if self._whole_frames < 2 and not render_native.checked((s, w, h), noise, self.dtype, path="frame"):
+            return None
+        if not render_native.usable((s, w, h), self._frames_translation, noise, self.dtype, path="frame"):
+            return None
+        out = np.empty((1, h, w), self.dtype)
+        if not render_native.run(lv[0], s, tx, ty, np.array([[0, 0, w, h]], np.int64), self._bank, oy, ox, negative,
+                                 noise, out):
+            return None
+        return out[0]
+
+    def _frames_translation(self, arr, s, tx, ty, wins, bank, oy, ox, negative) -> np.ndarray:
+        """:meth:`render`'s Python path for whole frames at a translation ``(s, tx, ty)`` of level ``arr``, one
+        per window ``(x0, y0, w, h)`` (the frame's block there, :meth:`_sample`'s ``cv2.warpAffine``) with the
+        noise of ``bank`` at ``(oy, ox)``, stacked: the reference of the render kernel's frames."""
+        out = []
+        for x0, y0, w, h in wins.tolist():
+            grey = cv2.warpAffine(arr, np.array([[s, 0.0, tx + s * x0], [0.0, s, ty + s * y0]]), (w, h),
+                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            out.append(self._add_noise(grey, bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative))
+        return np.stack(out)
 
     def _native_noise(self) -> tuple:
         """:meth:`_add_noise`'s setting as the render kernel takes it: (mode, 1/gain, read variance, read σ,

@@ -76,29 +76,54 @@ def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank:
                      native.pointer(out)) == 0
 
 
-def usable(key: tuple, reference, noise: tuple, dtype) -> bool:
+#: Rows of the windows a whole frame's setting is checked on: every row is computed by the same code
+#: whatever the window's height (the height is only the row loop's count), so a frame's width is checked
+#: on windows this high (a few ms, not the ~0.5 s of frame-sized ones).
+FRAME_CHECK_ROWS = 32
+
+
+def usable(key: tuple, reference, noise: tuple, dtype, path: str = "windows") -> bool:
     """Whether the kernel is built and gives ``reference``'s bits for ``key = (s, w, h)`` and this ``noise``
     (:func:`run`) and output ``dtype``; checked once per setting on seeded inputs. ``reference(level, s, tx,
-    ty, wins, bank, oy, ox, negative)`` is the camera's Python path (the stacked uint frame of the windows)."""
+    ty, wins, bank, oy, ox, negative)`` is the camera's Python path (the stacked uint frame of the windows);
+    ``path`` names which: ``"windows"`` (its stacked windows) or ``"frame"`` (its whole frames, checked on
+    windows :data:`FRAME_CHECK_ROWS` high), each against its own."""
     dtype = np.dtype(dtype)
-    return enabled and KERNEL.usable((key, noise, dtype.str), lambda: _agrees(key, reference, noise, dtype))
+    s, w, h = key
+    if path == "frame":
+        check = lambda: _agrees((s, w, min(h, FRAME_CHECK_ROWS)), reference, noise, dtype, trials=4, small=True)
+    else:
+        check = lambda: _agrees(key, reference, noise, dtype)
+    return enabled and KERNEL.usable((key, noise, dtype.str, path), check)
 
 
-def _agrees(key, reference, noise, dtype) -> bool:
+def checked(key: tuple, noise: tuple, dtype, path: str = "windows") -> bool:
+    """Whether :func:`usable`'s check of this setting has run in this process (whatever its verdict)."""
+    return (key, noise, np.dtype(dtype).str, path) in KERNEL.verdicts
+
+
+def _agrees(key, reference, noise, dtype, trials: int = 8, small: bool = False) -> bool:
+    """The kernel against ``reference`` on ``trials`` seeded inputs: both grey ranges (inside the bit depth and
+    beyond both ends), both noise signs, three blurs, 1 to 6 windows, every 1/32 offset over the trials.
+    ``small``: a frame only 64 px larger than the windows and noise offsets up to 32 (a whole frame's width
+    checked in some 15 ms instead of some 80)."""
     s, w, h = key
     maxval = noise[4]
     rng = np.random.default_rng([0x5E4D, s, w, h])
-    fw, fh = max(160, 3 * w), max(160, 3 * h)  # a frame the windows lie in
+    if small:
+        fw, fh, margin = w + 64, h + 64, 32
+    else:  # a frame the windows lie in
+        fw, fh, margin = max(160, min(3 * w, w + 128)), max(160, min(3 * h, h + 128)), 256
     lw, lh = s * fw + 24, s * fh + 24
-    for trial in range(8):
+    for trial in range(trials):
         lo, hi = (-0.1 * maxval, 1.1 * maxval) if trial % 2 else (0.04 * maxval, 0.85 * maxval)
         level = cv2.GaussianBlur(rng.uniform(lo, hi, (lh, lw)).astype(np.float32), (0, 0), 1.0 + 0.5 * (trial % 3))
-        bank = rng.standard_normal((fh + 256, fw + 256), dtype=np.float32) * np.float32(1 + 20 * (trial % 2))
+        bank = rng.standard_normal((fh + margin, fw + margin), dtype=np.float32) * np.float32(1 + 20 * (trial % 2))
         n = 1 + trial % 6
         wins = np.column_stack([rng.integers(0, fw - w + 1, n), rng.integers(0, fh - h + 1, n),
                                 np.full(n, w), np.full(n, h)]).astype(np.int64)
         tx, ty = (float(v) for v in rng.integers(0, 32 * 20, 2) / 32.0)  # every 1/32 fraction, over trials
-        oy, ox = (int(v) for v in rng.integers(0, 257, 2))
+        oy, ox = (int(v) for v in rng.integers(0, margin + 1, 2))
         negative = bool(trial % 4 >= 2)
         want = reference(level, s, tx, ty, wins, bank, oy, ox, negative)
         got = np.empty((n, h, w), dtype)
