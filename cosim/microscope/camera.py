@@ -253,6 +253,8 @@ class Camera:
         self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
         self._noise_draws: dict = {}  # frame index -> (bank row offset, column offset, sign) (_noise_draw)
         self._whole_frames = 0  # whole frames asked of the render kernel (_frame_native)
+        self._points_memo = None  # (optics, raster pitch, _affine_points())
+        self._noise_memo = None  # (noise settings, _native_noise())
 
     # ------------------------------------------------------------------ public
 
@@ -433,14 +435,21 @@ class Camera:
 
     def _native_noise(self) -> tuple:
         """:meth:`_add_noise`'s setting as the render kernel takes it: (mode, 1/gain, read variance, read σ,
-        largest grey level), the constants as the float32 values the Python path multiplies and adds."""
+        largest grey level), the constants as the float32 values the Python path multiplies and adds (kept
+        while the camera's noise settings stay)."""
+        key = (self.gain_e_per_grey, self.read_noise_grey, self.full_scale_grey)
+        memo = self._noise_memo
+        if memo is not None and memo[0] == key:
+            return memo[1]
         if self.gain_e_per_grey is not None:
             mode = render_native.NOISE_SHOT
         else:
             mode = render_native.NOISE_READ if self.read_noise_grey > 0 else render_native.NOISE_NONE
         inv_gain = float(np.float32(1.0 / self.gain_e_per_grey)) if self.gain_e_per_grey is not None else 0.0
-        return (mode, inv_gain, float(np.float32(self.read_noise_grey ** 2)), float(np.float32(self.read_noise_grey)),
-                int(self.full_scale_grey))
+        noise = (mode, inv_gain, float(np.float32(self.read_noise_grey ** 2)), float(np.float32(self.read_noise_grey)),
+                 int(self.full_scale_grey))
+        self._noise_memo = (key, noise)
+        return noise
 
     def _window_buffers(self, n: int, w: int, h: int):
         """Map buffers ``(n, h, w)`` float32 for :meth:`render_windows`, and ``arange(w)``, ``arange(h)``;
@@ -594,28 +603,39 @@ class Camera:
         The part points of pixels (0, 0), (1, 0) and (0, 1) by
         :func:`~microservo.controllers.projection.part_from_pixels`'s arithmetic, written out on
         floats (the same IEEE operations in the same order: the same bits, without a dozen array
-        calls on three points)."""
-        o = self.optics
-        cx, cy = image_centre_px(o.image_size)
-        sx, sy = o.pixel_pitch_m
-        mag = o.magnification
+        calls on three points). The three points' camera-frame coordinates do not depend on the pose:
+        they are kept per optics and raster pitch (:meth:`_affine_points`)."""
         x, y, _z, theta = (float(v) for v in pose)
         c, s = float(np.cos(theta)), float(np.sin(theta))
-        mounted = is_mounted(o.camera_rotation_rad, o.camera_flip)
-        a = mount_matrix(o.camera_rotation_rad, o.camera_flip).tolist() if mounted else None
-        dx, dy = self.raster_pixel_m
+        points, dx, dy = self._affine_points()
         row_j, row_i = [], []
-        for u, v in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)):
-            xt = (u - cx) * sx / mag
-            yt = (v - cy) * sy / mag
-            if mounted:
-                xt, yt = a[0][0] * xt + a[1][0] * yt, a[0][1] * xt + a[1][1] * yt
-            yt = -yt
+        for xt, yt in points:
             ex, ey = xt - x, yt - y
             row_j.append((c * ex + s * ey) / dx)  # J = p_x / dx
             row_i.append(-(-s * ex + c * ey) / dy)  # I = -p_y / dy
         (j0, j1, j2), (i0, i1, i2) = row_j, row_i
         return np.array([[j1 - j0, j2 - j0, j0], [i1 - i0, i2 - i0, i0]])
+
+    def _affine_points(self):
+        """The camera-frame points (m, Y up) of pixels (0, 0), (1, 0) and (0, 1) and the raster pitch (dx, dy):
+        :func:`~microservo.controllers.projection.part_from_pixels`'s first steps, kept per optics and pitch."""
+        o, pitch = self.optics, self.raster_pixel_m
+        memo = self._points_memo
+        if memo is None or memo[0] is not o or memo[1] != pitch:
+            cx, cy = image_centre_px(o.image_size)
+            sx, sy = o.pixel_pitch_m
+            mag = o.magnification
+            mounted = is_mounted(o.camera_rotation_rad, o.camera_flip)
+            a = mount_matrix(o.camera_rotation_rad, o.camera_flip).tolist() if mounted else None
+            points = []
+            for u, v in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)):
+                xt = (u - cx) * sx / mag
+                yt = (v - cy) * sy / mag
+                if mounted:
+                    xt, yt = a[0][0] * xt + a[1][0] * yt, a[0][1] * xt + a[1][1] * yt
+                points.append((xt, -yt))
+            memo = self._points_memo = (o, pitch, (tuple(points), *pitch))
+        return memo[2]
 
     def _sigma_raster(self, sigma_obj_m) -> tuple[float, float]:
         """Raster-sample σ (x, y) of optics σ (metres) with the pixel box in quadrature."""

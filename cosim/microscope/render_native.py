@@ -47,6 +47,10 @@ class _Arguments:
         self.addr = (self.ip.ctypes.data, self.dp.ctypes.data, self.fp.ctypes.data)
         self.wins = np.empty((0, 4), np.int64)  # a copy of the windows (theirs are read-only: a slower address)
         self.wins_addr = self.wins.ctypes.data
+        # the last level and noise bank and their addresses (held, so the addresses stay theirs): a servo's
+        # frames render from the same ones
+        self.level = self.bank = None
+        self.level_addr = self.bank_addr = 0
 
 
 _local = threading.local()
@@ -71,9 +75,12 @@ def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank:
     args.ip[:] = (lw, lh, s, n, w, h, bank.shape[1], oy, ox, bool(negative), mode, out.dtype == np.uint16, maxval)
     args.dp[:] = (tx, ty)
     args.fp[:] = (inv_gain, read_var, read_sigma)
+    if level is not args.level:
+        args.level, args.level_addr = level, level.ctypes.data
+    if bank is not args.bank:
+        args.bank, args.bank_addr = bank, bank.ctypes.data
     a = args.addr
-    return KERNEL.fn(a[0], a[1], a[2], native.pointer(level), args.wins_addr, native.pointer(bank),
-                     native.pointer(out)) == 0
+    return KERNEL.fn(a[0], a[1], a[2], args.level_addr, args.wins_addr, args.bank_addr, native.pointer(out)) == 0
 
 
 #: Rows of the windows a whole frame's setting is checked on: every row is computed by the same code
