@@ -49,6 +49,14 @@ class StageState:
     saturated: np.ndarray
     ticks: int
 
+    @classmethod
+    def _made(cls, *values) -> "StageState":
+        """The state of ``values`` in field order, set as the frozen ``__init__`` sets them (without its
+        per-field ``object.__setattr__`` calls: a stage makes one per frame)."""
+        out = object.__new__(cls)
+        out.__dict__.update(zip(_STATE_FIELDS, values))
+        return out
+
 
 @dataclass(frozen=True)
 class StageSamples:
@@ -73,6 +81,17 @@ class StageSamples:
     current: np.ndarray
     saturated: np.ndarray
     last: StageState
+
+    @classmethod
+    def _made(cls, *values) -> "StageSamples":
+        """:meth:`StageState._made` for samples."""
+        out = object.__new__(cls)
+        out.__dict__.update(zip(_SAMPLES_FIELDS, values))
+        return out
+
+
+_STATE_FIELDS = tuple(StageState.__dataclass_fields__)
+_SAMPLES_FIELDS = tuple(StageSamples.__dataclass_fields__)
 
 
 @dataclass(frozen=True)

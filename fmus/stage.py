@@ -418,9 +418,10 @@ class StageFMU:
         sat = sat_np != 0
         sat.flags.writeable = False
         o = out[-1]
-        last = StageState(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
+        last = StageState._made(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
         t_s.flags.writeable = False
-        return StageSamples(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat, last)
+        return StageSamples._made(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat,
+                                  last)
 
     def _step_samples_c(self, loop, comp, h: float, c_args) -> np.ndarray:
         """The steps by kernels/fmi2_samples.c (the same calls as :meth:`_step_samples_python`); their end times."""

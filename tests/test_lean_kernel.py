@@ -127,7 +127,8 @@ def test_a_copied_or_unpickled_tracker_uses_its_own_buffers():
     assert plan is not False
     for b in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
         other = b._lean_plan[1]
-        assert other._addr[2] == other.centres.ctypes.data != plan.centres.ctypes.data
+        assert other._args[3] == other.centres.ctypes.data != plan.centres.ctypes.data
+        assert other._args[10] == other.out.ctypes.data != plan.out.ctypes.data
         before = plan.out.copy()
         f, pred = _texture((2.0, -1.0)), pts + (2.0, -1.0)
         rb, ra = b.track(f, predicted=pred), copy.deepcopy(a).track(f, predicted=pred)

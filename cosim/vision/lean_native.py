@@ -37,7 +37,7 @@ SOURCE = Path(__file__).resolve().parent / "kernels" / "track_lean.c"
 enabled = True
 
 _P = ctypes.c_void_p
-TRACK = native.Kernel(SOURCE, "track_lean", "the tracker's lean-path kernel", ctypes.c_int, [_P] * 13)
+TRACK = native.Kernel(SOURCE, "track_lean_packed", "the tracker's lean-path kernel", ctypes.c_int, [_P])
 WINDOWS = native.Kernel(SOURCE, "lean_windows", "the tracker's lean-path kernel", ctypes.c_int,
                         [ctypes.c_int, ctypes.c_int, ctypes.c_int, _P, ctypes.c_int, _P, ctypes.c_int64, _P, _P])
 
@@ -179,13 +179,16 @@ class Plan:
         self._take_addresses()
 
     def _take_addresses(self) -> None:
-        self._addr = [a.ctypes.data for a in (self.ip, self.dp, self.centres, self.offsets)]
-        self._addr_rest = [None if self.taps is None else self.taps.ctypes.data] + [a.ctypes.data for a in (
-            self.patches, self.templates, self.gains, self.search_templates, self.out, self.flags, self.wins)]
+        """The kernel's 13 arguments as one array of addresses (slot 2, the source, set per call)."""
+        self._args = np.array([a.ctypes.data for a in (self.ip, self.dp)] + [0] + [a.ctypes.data for a in (
+            self.centres, self.offsets)] + [0 if self.taps is None else self.taps.ctypes.data] + [a.ctypes.data for a in (
+            self.patches, self.templates, self.gains, self.search_templates, self.out, self.flags, self.wins)],
+            np.uint64)
+        self._args_addr = self._args.ctypes.data
 
     def __getstate__(self) -> dict:  # a copy or an unpickled plan takes its own arrays' addresses
         state = self.__dict__.copy()
-        del state["_addr"], state["_addr_rest"]
+        del state["_args"], state["_args_addr"]
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -201,18 +204,17 @@ class Plan:
         None when one reaches outside it; 1: ``src`` is the stack of the windows (N h rows of w); 2: from
         :attr:`patches` as the caller filled them (smoothed), ``src`` not read."""
         ip = self.ip
-        a = self._addr
         if mode == 2:
-            layout, src_addr = (0, 0, 2, 0, 0), None
+            layout, src_addr = (0, 0, 2, 0, 0), 0
         else:
             layout = (KINDS[src.dtype], src.strides[0] // src.itemsize, mode, *src.shape)
-            src_addr = native.pointer(src)
+            src_addr = src.__array_interface__["data"][0]
         if layout != self._layout:  # another source dtype, stride, mode or frame size than the last call's
             ip[4:7], ip[13:15] = layout[:3], layout[3:]
             self._layout = layout
         self.centres[:] = centres
-        r = self._addr_rest
-        if TRACK.fn(a[0], a[1], src_addr, a[2], a[3], r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]) != 0:
+        self._args[2] = src_addr
+        if TRACK.fn(self._args_addr) != 0:
             return None
         out = self.out.copy()
         out.flags.writeable = False

@@ -275,3 +275,10 @@ int track_lean(int64_t *ip, const double *dp, const void *src, const double *cen
     ip[12] = n_lost;
     return 0;
 }
+
+/* track_lean with its 13 arguments as one array of addresses, in its order (one ctypes argument per call,
+ * not 13) */
+int track_lean_packed(void *const *a)
+{
+    return track_lean(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12]);
+}
