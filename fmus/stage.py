@@ -227,7 +227,8 @@ class StageFMU:
         self._arg_t, self._arg_h = ctypes.c_double(0.0), ctypes.c_double(0.0)
         self._arg_true = fmi2Boolean(1)
         self._arg_n_out, self._arg_n_axes = ctypes.c_size_t(len(out_names)), ctypes.c_size_t(N_AXES)
-        # the same three functions for the C loop, and the component once it is instantiated
+        # the same functions for the C loop (doStep, getReal, getBoolean, setReal, getInteger), and the
+        # component once it is instantiated
         self._fns = np.array([ctypes.cast(c, ctypes.c_void_p).value for c in
                               (self._c_do_step, self._c_get_real, self._c_get_bool, self._c_set_real,
                                self._c_get_int)] + [0], np.uint64)
@@ -453,11 +454,15 @@ class StageFMU:
                 self._raise("fmi2DoStep", status)
             t += h
             times.append(t)
-            for call, status in (("fmi2GetReal", get_real(c_comp, vr_out, n_out, real_row)),
-                                 ("fmi2GetBoolean", get_bool(c_comp, vr_sat, n_axes, sat_row))):
-                if status > 1:
-                    self._time = t
-                    self._raise(call, status)
+            status = get_real(c_comp, vr_out, n_out, real_row)
+            if status <= 1:
+                status = get_bool(c_comp, vr_sat, n_axes, sat_row)
+                call = "fmi2GetBoolean"
+            else:
+                call = "fmi2GetReal"
+            if status > 1:
+                self._time = t
+                self._raise(call, status)
         self._time = t
         return t, np.array(times)
 
