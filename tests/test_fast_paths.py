@@ -644,3 +644,15 @@ def test_the_whole_frames_verdict_is_its_own(monkeypatch):
     frame = cam.render((0.0, 0.0, 0.0, 0.0), 3)  # refused: the Python path's frame, the same pixels
     monkeypatch.setattr(render_native, "enabled", False)
     np.testing.assert_array_equal(frame, cam.render((0.0, 0.0, 0.0, 0.0), 3))
+
+
+def test_windows_wider_than_the_kernel_takes_are_not_checked(monkeypatch):
+    from microservo.cosim.microscope import render_native
+
+    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6)
+    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
+    wide = (2, render_native.MAX_WIDTH_PX + 1, 8)
+    assert not render_native.usable(wide, cam._frames_translation, cam._native_noise(), cam.dtype, path="frame")
+    assert render_native.KERNEL.verdicts == {}  # declined at once: no check, no "differed" verdict
+    assert render_native.usable((2, render_native.MAX_WIDTH_PX, 8), cam._frames_translation, cam._native_noise(),
+                                cam.dtype, path="frame")

@@ -33,6 +33,9 @@ enabled = True
 _P = ctypes.c_void_p
 KERNEL = native.Kernel(SOURCE, "render_windows_packed", "the window render kernel", ctypes.c_int, [_P] * 7)
 
+#: The widest window the kernel renders (its MAX_W): wider ones take the Python path unchecked.
+MAX_WIDTH_PX = 4096
+
 #: Noise modes of the kernel: none, read noise only, shot and read noise.
 NOISE_NONE, NOISE_READ, NOISE_SHOT = 0, 1, 2
 
@@ -97,6 +100,8 @@ def usable(key: tuple, reference, noise: tuple, dtype, path: str = "windows") ->
     windows :data:`FRAME_CHECK_ROWS` high), each against its own."""
     dtype = np.dtype(dtype)
     s, w, h = key
+    if w > MAX_WIDTH_PX:
+        return False
     if path == "frame":
         check = lambda: _agrees((s, w, min(h, FRAME_CHECK_ROWS)), reference, noise, dtype, trials=4, small=True)
     else:
