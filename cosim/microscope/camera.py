@@ -400,7 +400,7 @@ class Camera:
         """The whole frame of a flat scene at a translation by the render kernel (its one window the frame),
         where the kernel gives :meth:`_frames_translation`'s bits (checked once per setting); else None.
 
-        The check (some 15-40 ms) is made from a camera's second whole frame on, so that a camera that
+        The check (some 10 ms) is made from a camera's second whole frame on, so that a camera that
         renders one (the ROI servo's frame 0) does not pay it; the frames are the same either way."""
         lv = state[2]
         if lv is None or not render_native.enabled or not lv[0].flags.c_contiguous:

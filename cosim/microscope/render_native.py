@@ -88,8 +88,8 @@ def run(level: np.ndarray, s: int, tx: float, ty: float, wins: np.ndarray, bank:
 
 #: Rows of the windows a whole frame's setting is checked on: every row is computed by the same code
 #: whatever the window's height (the height is only the row loop's count), so a frame's width is checked
-#: on windows this high (a few ms, not the ~0.5 s of frame-sized ones).
-FRAME_CHECK_ROWS = 32
+#: on windows this high (some 10 ms, not the ~0.5 s of frame-sized ones).
+FRAME_CHECK_ROWS = 16
 
 
 def usable(key: tuple, reference, noise: tuple, dtype, path: str = "windows") -> bool:
@@ -117,13 +117,13 @@ def checked(key: tuple, noise: tuple, dtype, path: str = "windows") -> bool:
 def _agrees(key, reference, noise, dtype, trials: int = 8, small: bool = False) -> bool:
     """The kernel against ``reference`` on ``trials`` seeded inputs: both grey ranges (inside the bit depth and
     beyond both ends), both noise signs, three blurs, 1 to 6 windows, every 1/32 offset over the trials.
-    ``small``: a frame only 64 px larger than the windows and noise offsets up to 32 (a whole frame's width
-    checked in some 15 ms instead of some 80)."""
+    ``small``: a frame only 16 px larger than the windows and noise offsets up to 16 (a whole frame's width
+    checked in some 10 ms instead of some 80)."""
     s, w, h = key
     maxval = noise[4]
     rng = np.random.default_rng([0x5E4D, s, w, h])
     if small:
-        fw, fh, margin = w + 64, h + 64, 32
+        fw, fh, margin = w + 16, h + 16, 16
     else:  # a frame the windows lie in
         fw, fh, margin = max(160, min(3 * w, w + 128)), max(160, min(3 * h, h + 128)), 256
     lw, lh = s * fw + 24, s * fh + 24
