@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/bench_render.py [--frames N]
 
-Rows: full 640×480 frames (translation path; rotated path), ROI mode (5 windows of
+Rows: full 640×480 frames (translation path, through the render kernel where it gives the camera's
+bits, beside the same frames by the Python path in the same process; rotated path), ROI mode (5 windows of
 48×48 px), a height-map scene (the file serration at 100X, depth-dependent blur),
 the one-off rasterization of a window (the first frame), a focal stack of the serration (Z in
 steps of Δ) against the previous per-level blend kept as the reference (``_blend_levels_reference``,
@@ -23,6 +24,7 @@ import time
 import cv2
 import numpy as np
 
+from microservo.cosim.microscope import render_native
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import electrostatic_column, file_serration
@@ -65,6 +67,10 @@ def main(argv=None):
         # sub-pixel stage motion inside the cached window, as in a servo run
         pose = lambda k: (0.013 * k * px, -0.007 * k * px, 0.0, 0.0)  # noqa: E731
         rows.append((f"{name} full frame, translation", median_ms(lambda k: cam.render(pose(k), k), n)))
+        render_native.enabled = False  # the same frames by render()'s Python path (warpAffine, noise pass)
+        rows.append((f"{name} full frame, translation, Python path (before issue 14's seventh pass)",
+                     median_ms(lambda k: cam.render(pose(k), k), n)))
+        render_native.enabled = True
         rows.append((f"{name} ROI 5 x 48x48, translation", median_ms(lambda k: cam.render(pose(k), k, rois=rois), n)))
         rows.append((f"{name} full frame, rotated 0.02 rad",
                      median_ms(lambda k: cam.render((*pose(k)[:3], 0.02), k), n)))
