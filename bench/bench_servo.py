@@ -11,7 +11,9 @@ frame, and >= 100x for the whole run), with the median cost per frame of each pa
 and the tracker's coarse searches per frame. Printed beside baselines run in the
 same process: the ROI loop on its reference paths (Master.stacked = False: the
 windows rendered into a 640x480 frame and tracked from it; lk_native.enabled =
-False: the Python Lucas-Kanade loop instead of the C kernel that gives its bits;
+False: the Python Lucas-Kanade loop instead of the C kernel that gives its bits; render_native.enabled =
+False: the camera's Python render path; fmus.stage.native_samples = False: the FMU's per-point calls
+from Python;
 the same results, bit for bit), the same ROI loop with the tracker's
 prediction-first LK off (the coarse SSD search for every feature in every frame),
 the bare FMU loop alone (one set/doStep/get per frame, no vision) and
@@ -46,20 +48,21 @@ def loop_rtf(render: str, objective: str, samples: int, lk_first: bool = True, r
     from microservo.cosim.loop.master import Master
     from microservo.cosim.microscope import render_native
     from microservo.cosim.vision import lk_native
+    from microservo.fmus import stage as stage_module
 
     sc = scenario.load(None, [f"optics.objective={objective}", f"run.render={render}",
                               f"run.stage_samples_per_frame={samples}"])
     with Master(sc) as m:
         m.tracker.lk_first = lk_first
         m.stacked = not reference
-        lk_native.enabled = render_native.enabled = not reference
+        lk_native.enabled = render_native.enabled = stage_module.native_samples = not reference
         try:
             m.camera.render(np.zeros(4), 0)  # rasterize the scene once, outside the timing
             t0 = time.perf_counter()
             run = m.run()
             wall = time.perf_counter() - t0
         finally:
-            lk_native.enabled = render_native.enabled = True
+            lk_native.enabled = render_native.enabled = stage_module.native_samples = True
         coarse = m.tracker.coarse_searches / len(run.vision.t_s)
     return (run.vision.t_s[-1] / wall, run.timings_s, (len(run.vision.t_s) / 30) / run.timings_s["loop_s"],
             coarse)
@@ -126,9 +129,13 @@ def main() -> None:
     print(f"frame loop vs its reference paths (same process): ROI {by[('roi', 10, True, False)] / by[('roi', 10, True, True)]:.2f}x"
           f" faster, full frames {by[('full', 10, True, False)] / by[('full', 10, True, True)]:.2f}x; "
           f"load average now {os.getloadavg()[0]:.2f}")
-    from microservo.cosim.microscope import render_native
+    from microservo.cosim.microscope import frame_draws, render_native
     from microservo.cosim.vision import lk_native
-    print(f"Lucas-Kanade: {lk_native.status()}; window render: {render_native.status()}")
+    from microservo.fmus import stage as stage_module
+    samples = ("C loop (fmus/kernels/fmi2_samples.c)" if stage_module._SAMPLES.fn is not None
+               else f"Python loop ({stage_module._SAMPLES.error or 'not loaded'})")
+    print(f"Lucas-Kanade: {lk_native.status()}; window render: {render_native.status()}; noise draws: "
+          f"{frame_draws.status()}; FMU sample loop: {samples}")
     print()
     print(format_table(["baseline (same process)", "median"],
                        [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],
