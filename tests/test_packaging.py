@@ -55,6 +55,10 @@ def test_the_wheel_installs_one_top_level_package_with_its_data(tmp_path):
                  "microservo/cosim/vision/kernels/lk_translation.c",
                  "microservo/analysis/data/baseline.toml", "microservo/errors.py"):
         assert data in names, data
+    kernels = [k for part in ("fmus", "cosim") for k in sorted((ROOT / part).glob("**/kernels/*.c"))]
+    assert len(kernels) >= 7  # every C kernel the package builds at run time ships with it
+    for k in kernels:
+        assert f"microservo/{k.relative_to(ROOT).as_posix()}" in names, k
     assert not any(n.startswith(("microservo/tests/", "microservo/bench/")) for n in names)
 
     lib = tmp_path / "lib"
