@@ -125,6 +125,13 @@ MAX_EXPOSURE_SAMPLES = 128
 SIGMA_STEP_REL = 0.005
 
 
+def _warp_translation(arr, s: int, tx: float, ty: float, x0: int, y0: int, w: int, h: int, out=None) -> np.ndarray:
+    """Pixel block (x0, y0, w, h) of level ``arr`` at a translation: sample ``(s (x0 + i) + tx, s (y0 + j) + ty)``,
+    bilinear (``cv2.warpAffine``, border replicated): :meth:`Camera._sample`'s translation path."""
+    return cv2.warpAffine(arr, np.array([[s, 0.0, tx + s * x0], [0.0, s, ty + s * y0]]), (w, h), dst=out,
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+
+
 def quantized_sigma_m(sigma_m: float) -> float:
     """``sigma`` rounded to the nearest power of ``1 + SIGMA_STEP_REL`` (metres)."""
     if sigma_m <= 0:
@@ -428,8 +435,7 @@ class Camera:
         noise of ``bank`` at ``(oy, ox)``, stacked: the reference of the render kernel's frames."""
         out = []
         for x0, y0, w, h in wins.tolist():
-            grey = cv2.warpAffine(arr, np.array([[s, 0.0, tx + s * x0], [0.0, s, ty + s * y0]]), (w, h),
-                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            grey = _warp_translation(arr, s, tx, ty, x0, y0, w, h)
             out.append(self._add_noise(grey, bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative))
         return np.stack(out)
 
@@ -773,9 +779,7 @@ class Camera:
         arr, k = lv
         m, tr = self._level_map(k, m_window)
         if tr is not None:
-            s, tx, ty = tr
-            return cv2.warpAffine(arr, np.array([[s, 0.0, tx + s * x0], [0.0, s, ty + s * y0]]), (w, h), dst=out,
-                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            return _warp_translation(arr, *tr, x0, y0, w, h, out)
         cols = np.arange(x0, x0 + w, dtype=np.float64)[None, :]
         rows = np.arange(y0, y0 + h, dtype=np.float64)[:, None]
         mx = np.add((m[0, 0] * cols).astype(np.float32), (m[0, 1] * rows + m[0, 2]).astype(np.float32))

@@ -190,8 +190,14 @@ __attribute__((target("avx2,fma"))) static inline __m256i saturate8(__m256 g, __
     return _mm256_cvttps_epi32(r);
 }
 
-/* sixteen at a time: two vectors of eight 32-bit values packed (unsigned saturation, which values in [0, fmax]
- * never reach) and put back in order */
+/* saturate8 of sixteen: two vectors of eight 32-bit values packed to sixteen u16 (unsigned saturation, which
+ * values in [0, fmax] never reach) and put back in order */
+__attribute__((target("avx2,fma"))) static inline __m256i saturate16(const float *row, __m256 vmax)
+{
+    const __m256i a = saturate8(_mm256_loadu_ps(row), vmax), b = saturate8(_mm256_loadu_ps(row + 8), vmax);
+    return _mm256_permute4x64_epi64(_mm256_packus_epi32(a, b), 0xD8);
+}
+
 __attribute__((target("avx2,fma"))) static void store_u8_avx2(const float *restrict row, int w, float fmax,
                                                                void *restrict out)
 {
@@ -199,10 +205,9 @@ __attribute__((target("avx2,fma"))) static void store_u8_avx2(const float *restr
     const __m256 vmax = _mm256_set1_ps(fmax);
     int i = 0;
     for (; i + 16 <= w; i += 16) {
-        const __m256i a = saturate8(_mm256_loadu_ps(row + i), vmax), b = saturate8(_mm256_loadu_ps(row + i + 8), vmax);
-        const __m256i ab = _mm256_permute4x64_epi64(_mm256_packus_epi32(a, b), 0xD8); /* 16 x u16, in order */
-        const __m128i u8 = _mm_packus_epi16(_mm256_castsi256_si128(ab), _mm256_extracti128_si256(ab, 1));
-        _mm_storeu_si128((__m128i *)(dst + i), u8);
+        const __m256i ab = saturate16(row + i, vmax);
+        _mm_storeu_si128((__m128i *)(dst + i),
+                         _mm_packus_epi16(_mm256_castsi256_si128(ab), _mm256_extracti128_si256(ab, 1)));
     }
     store_u8(row + i, w - i, fmax, dst + i);
 }
@@ -214,8 +219,7 @@ __attribute__((target("avx2,fma"))) static void store_u16_avx2(const float *rest
     const __m256 vmax = _mm256_set1_ps(fmax);
     int i = 0;
     for (; i + 16 <= w; i += 16) {
-        const __m256i a = saturate8(_mm256_loadu_ps(row + i), vmax), b = saturate8(_mm256_loadu_ps(row + i + 8), vmax);
-        _mm256_storeu_si256((__m256i *)(dst + i), _mm256_permute4x64_epi64(_mm256_packus_epi32(a, b), 0xD8));
+        _mm256_storeu_si256((__m256i *)(dst + i), saturate16(row + i, vmax));
     }
     store_u16(row + i, w - i, fmax, dst + i);
 }
