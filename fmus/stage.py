@@ -413,7 +413,7 @@ class StageFMU:
         else:
             self._send_inputs(comp, v_cmd, x_target, mode)
             t, t_s = self._step_samples_python(comp, h, rows)
-            self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf)
+            self._check("fmi2GetInteger", self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf))
         out = real_np.copy()
         out.flags.writeable = False
         sat = sat_np != 0

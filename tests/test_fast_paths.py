@@ -153,6 +153,24 @@ def test_a_failed_step_in_the_loop_names_the_fmus_message_and_keeps_the_time(mon
         assert st.step_samples(1e-3, 2).t_s[-1] == pytest.approx(6e-3, abs=1e-15)  # and it goes on from there
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_a_failed_tick_read_after_the_steps_names_it_on_both_paths(monkeypatch, native):
+    """The frame's closing fmi2GetInteger failing (here an unknown value reference) raises with the FMU's
+    message on the C loop and the Python one alike, the steps before it taken."""
+    from microservo.errors import FMUError
+    from microservo.fmus import stage as stage_module
+
+    monkeypatch.setattr(stage_module, "native_samples", native)
+    with StageFMU() as st:
+        st.step_samples(1e-3, 2)
+        good = st._vr_int_out[0]
+        st._vr_int_out[0] = 9999
+        with pytest.raises(FMUError, match="unknown Integer value reference 9999"):
+            st.step_samples(1e-3, 3)
+        st._vr_int_out[0] = good
+        assert st.time == pytest.approx(5e-3, abs=1e-15)
+
+
 @pytest.mark.parametrize("n", [0, -1, 2.5, True])
 def test_step_samples_bad_n_names_it(n):
     with StageFMU() as s, pytest.raises(FMUParameterError, match="n = "):
