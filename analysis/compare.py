@@ -1,8 +1,8 @@
 """Prediction against co-simulation: python-control's step response beside the co-simulated one.
 
-For one scenario the *prediction* is the closed loop of :mod:`microservo.analysis.design` (eq. 15
+For one scenario the *prediction* is the closed loop of :mod:`microservo.analysis.prediction` (eq. 15
 closed by eq. 17, the latency ``z^-d`` and the scenario's stage model,
-:func:`microservo.analysis.design.stage_for`: the built-in stage's linearised PID loop of
+:func:`microservo.analysis.design_stage.stage_for`: the built-in stage's linearised PID loop of
 :mod:`microservo.analysis.stage_model`, or your own stage identified) driven by the scenario's step;
 the *co-simulation* is :func:`microservo.cosim.loop.master.run_scenario` of the same scenario (seed 1
 unless the scenario says otherwise). Both responses are reduced by the same definition,
@@ -50,7 +50,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from microservo.analysis import design as dz
+from microservo.analysis.design import design_from_scenario, design_matrices
+from microservo.analysis.design_stage import stage_for
+from microservo.analysis.prediction import closed_loop, figures, step_response
 from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.loop.master import run_scenario
@@ -219,13 +221,13 @@ def paper_overrides(objective: str) -> list[str]:
 def predicted_response(scenario, n_frames: int, stage=None) -> tuple[np.ndarray, np.ndarray]:
     """python-control's predicted displacement along the step (px) at frames ``0..n_frames-1``.
 
-    The loop of :func:`microservo.analysis.design.closed_loop` (eq. 15 + eq. 17, latency, the stage
-    model of :func:`microservo.analysis.design.stage_for`) for the scenario's design, stepped by
-    ``step.px`` (:func:`microservo.analysis.design.step_response`).
+    The loop of :func:`microservo.analysis.prediction.closed_loop` (eq. 15 + eq. 17, latency, the stage
+    model of :func:`microservo.analysis.design_stage.stage_for`) for the scenario's design, stepped by
+    ``step.px`` (:func:`microservo.analysis.prediction.step_response`).
     """
-    d = dz.design_from_scenario(scenario)
-    sys = dz.closed_loop(d, stage)
-    t, y = dz.step_response(sys, dz.design_matrices(d).J, d.T_s, float(scenario.step.px), n_frames=n_frames - 1)
+    d = design_from_scenario(scenario)
+    sys = closed_loop(d, stage)
+    t, y = step_response(sys, design_matrices(d).J, d.T_s, float(scenario.step.px), n_frames=n_frames - 1)
     return np.asarray(t), np.asarray(y, dtype=float)
 
 
@@ -337,7 +339,7 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
     scenario : microservo.cosim.scenario.Scenario
     label : str, optional
         Name in tables (default: objective, latency and l).
-    stage : per-axis stage models from :func:`microservo.analysis.design.stage_for`, optional (cache).
+    stage : per-axis stage models from :func:`microservo.analysis.design_stage.stage_for`, optional (cache).
     ablate : bool
         Also re-run with each of ``mechanisms`` removed (:func:`attribute`); 1 run each.
     run : microservo.cosim.loop.master.Run, optional
@@ -347,9 +349,9 @@ def compare(scenario, label: str | None = None, stage=None, ablate: bool = False
     run = run_scenario(sc) if run is None else run
     summary = summarize(run)
     n = len(run.vision.t_s)
-    design = dz.design_from_scenario(sc)
-    stage = dz.stage_for(design) if stage is None else stage
-    f = dz.figures(design, stage)
+    design = design_from_scenario(sc)
+    stage = stage_for(design) if stage is None else stage
+    f = figures(design, stage)
     t, y_pred = predicted_response(sc, n, stage)
     step = float(sc.step.px)
     if step <= 0:
@@ -391,7 +393,7 @@ def compare_paper(objectives: Sequence[str] = OBJECTIVES, overrides: Sequence[st
     bar = progress_bar(len(it), "prediction vs co-simulation", "run", enabled=progress)
     for obj in it:
         sc = scenario_mod.load(None, [*paper_overrides(obj), *overrides])
-        stage = dz.stage_for(dz.design_from_scenario(sc)) if stage is None else stage
+        stage = stage_for(design_from_scenario(sc)) if stage is None else stage
         out.append(compare(sc, label=f"paper {obj}", stage=stage, ablate=ablate))
         bar.update(1)
     bar.close()
@@ -424,7 +426,7 @@ def sweep(objectives: Sequence[str] = SWEEP_OBJECTIVES, cases: Sequence[dict] = 
         ov = [*paper_overrides(obj), f"controller.latency_frames={d}", f"controller.l={float(case.get('l', 0.02))}",
               f"run.duration_s={sweep_duration_s(d)}"]
         sc = scenario_mod.load(None, ov)
-        stage = dz.stage_for(dz.design_from_scenario(sc)) if stage is None else stage
+        stage = stage_for(design_from_scenario(sc)) if stage is None else stage
         out.append(compare(sc, label=f"{obj} d={d} l={sc.controller.l:g}", stage=stage, ablate=ablate))
         bar.update(1)
     bar.close()

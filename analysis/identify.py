@@ -59,22 +59,33 @@ after the start and after each reversal are commanded at the bare bias and maske
 fit. The command changes by at most ``2 L`` a sample, so a set-point slew limit barely lags it.
 ``B = bias_fraction * speed`` (3 % of the speed budget), lowered so that a pass across the
 travel lasts at least ``MIN_PASS_S``; ``L = level_ratio * B`` (a third).
+
+A scenario's stage
+------------------
+:func:`identified_stage` identifies the stage a scenario builds
+(:func:`microservo.cosim.components.build_stage`) once per process for each (FMU file content,
+parameters, mapping, command, dofs, T).
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import control
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
+from microservo.analysis import stage_model
+from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
 from microservo.errors import InputError
 from microservo.fmus.axes import AXIS_INDEX
+from microservo.fmus.build import fmu_path
 from microservo.fmus.interface import Stage
 
 #: Vision period, s (the paper's 30 Hz camera).
@@ -674,3 +685,43 @@ def identify_stage(stage: Stage | Callable[[], Stage], dofs: Sequence[str] = ("x
     return StageIdentification(stage_name=st.name, command=command, T=float(T), h=h, dofs=dofs, axes=fits,
                                speed=speeds, travel=travels, bias=biases, level=levels, seconds_runs=t_runs,
                                seconds_fit=t_fit)
+
+
+#: In-memory identifications: key (see :func:`identified_stage`) -> StageIdentification.
+_IDENTIFIED: dict = {}
+#: File hashes: (path, size, mtime_ns) -> sha256 hex digest.
+_FILE_HASHES: dict = {}
+
+
+def _file_hash(path: Path) -> str:
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FILE_HASHES:
+        _FILE_HASHES[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _FILE_HASHES[key]
+
+
+def identified_stage(scenario, dofs: Sequence[str], T: float):
+    """:func:`identify_stage` of ``scenario``'s stage, cached in memory.
+
+    The key is the FMU file's content (sha256), the stage parameters
+    (``microservo.cosim.components.stage_params``), the FMU mapping and command, ``dofs`` and ``T``.
+    """
+    st = scenario.stage
+    path = Path(scenario.base_dir) / st.fmu if st.fmu else Path(fmu_path())
+    params = components.stage_params(scenario)
+    key = (_file_hash(path), tuple(sorted((k, repr(v)) for k, v in params.items())), st.command,
+           st.travel_um, st.max_speed_mm_s,
+           tuple(tuple(sorted(m.items())) for m in (st.inputs, st.outputs, st.encoder_outputs)), tuple(dofs), float(T))
+    if key not in _IDENTIFIED:
+        speed = travel = None
+        if not st.fmu:  # the built-in stage: its own velocity limits, with the scenario's overrides
+            p = stage_model.fmu_parameters(params)
+            speed = {d: p[f"{d}.v_max"] for d in dofs}
+        if st.max_speed_mm_s > 0:
+            speed = {d: st.max_speed_mm_s * 1e-3 for d in dofs}
+        if st.travel_um > 0:
+            travel = {d: st.travel_um * 1e-6 for d in dofs}
+        _IDENTIFIED[key] = identify_stage(lambda: components.build_stage(scenario), dofs, st.command,
+                                          T, speed=speed, travel=travel)
+    return _IDENTIFIED[key]

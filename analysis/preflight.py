@@ -1,6 +1,6 @@
 """The run's preflight, cached per design: in memory, and on disk so a repeated ``microservo run`` skips python-control.
 
-:func:`microservo.analysis.design.run_preflight` (the closed loop's poles and margins, eq. 15/17
+:func:`microservo.analysis.preflight_check.run_preflight` (the closed loop's poles and margins, eq. 15/17
 with the stage model) depends on the design, not on the run's seed, and costs a python-control
 import (about 1 s) and its margins (about 0.5 s). :func:`run_preflight` answers from
 
@@ -60,7 +60,7 @@ def _read(path: Path) -> list[str] | None:
 
 
 def run_preflight(scenario: Scenario) -> list[str]:
-    """:func:`microservo.analysis.design.run_preflight` of ``scenario``, from the cache where it has it."""
+    """:func:`microservo.analysis.preflight_check.run_preflight` of ``scenario``, from the cache where it has it."""
     key = design_key(scenario)
     if key in _memory:
         return list(_memory[key])
@@ -68,7 +68,7 @@ def run_preflight(scenario: Scenario) -> list[str]:
     problems = _read(path)
     if problems is None:
         # deliberate lazy import: python-control is loaded only when the cache does not have the answer
-        from microservo.analysis.design import run_preflight as compute
+        from microservo.analysis.preflight_check import run_preflight as compute
 
         problems = compute(scenario)
         try:

@@ -40,8 +40,12 @@ import numpy as np
 
 from microservo import __version__
 from microservo.analysis import compare as cmp
-from microservo.analysis import design, plots
+from microservo.analysis import plots
+from microservo.analysis.analyze import analyze
 from microservo.analysis.check import BUILTIN_SCENARIOS, metrics_of, scenario_of
+from microservo.analysis.design import design_from_scenario, design_matrices
+from microservo.analysis.design_stage import held_velocity_response, stage_for
+from microservo.analysis.prediction import SETTLING_BAND, closed_loop, figures, step_response
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.batch import summary as sweep_summary
 from microservo.cosim.experiments.figure6 import Figure6Job, dfd_experiment
@@ -117,12 +121,12 @@ def compare_section(out: Path, progress: bool) -> tuple[dict, str, list]:
 
 def design_section(out: Path, quick: bool) -> tuple[dict, str]:
     q_values = np.logspace(-2, 3, 21 if quick else 41)
-    result = design.analyze(scenario_mod.load(None), OBJECTIVES, q_values)
+    result = analyze(scenario_mod.load(None), OBJECTIVES, q_values)
     results = result.data["objectives"]
     pole_png, step_png = out / "pole_map.png", out / "predicted_steps.png"
     plots.plot_pole_map(result.loci, pole_png,
                         title="Closed-loop poles as Q varies (l = 0.02 image units, no latency, stage model)")
-    plots.plot_steps(result.steps, step_png, result.first.step_px, design.SETTLING_BAND)
+    plots.plot_steps(result.steps, step_png, result.first.step_px, SETTLING_BAND)
     rows = [[o, f["q_per_px2"], f["spectral_radius"], f["min_damping"], f["rise_time_s"], f["settling_time_s"],
              f["overshoot_pct"], f["gain_margin_db"], f["phase_margin_deg"], f["max_stable_latency_frames"]]
             for o, f in results.items()]
@@ -144,25 +148,25 @@ HELD_V_M_S, HELD_FRAMES = 1e-3, 10
 def stage_fit_section(out: Path) -> tuple[dict, str]:
     """The default scenario's stage identified, beside its physical model (the one the other sections use)."""
     sc = scenario_mod.load(None)
-    base = design.design_from_scenario(sc)
-    phys = design.stage_for(base.replace(stage_model="physical"))
-    ident = design.stage_for(base.replace(stage_model="identified"))
+    base = design_from_scenario(sc)
+    phys = stage_for(base.replace(stage_model="physical"))
+    ident = stage_for(base.replace(stage_model="identified"))
     idn = ident.identification
     png = out / "stage_fit.png"
     plots.plot_stage_fit(idn, png)
     axes = {}
     for d, gp, gi in zip(base.dofs, phys, ident):
-        yp, yi = (design.held_velocity_response(g, base.T_s, HELD_V_M_S, HELD_FRAMES) for g in (gp, gi))
+        yp, yi = (held_velocity_response(g, base.T_s, HELD_V_M_S, HELD_FRAMES) for g in (gp, gi))
         axes[d] = {**ident.summary()["axes"][d], "physical_states": int(control.ss(gp).nstates),
                    "held_step_max_diff_um": float(np.max(np.abs(yi - yp)) * 1e6)}
     objectives = {}
     for obj in OBJECTIVES:
-        d = design.design_from_scenario(sc, obj)
-        fp, fi = design.figures(d, phys), design.figures(d, ident)
+        d = design_from_scenario(sc, obj)
+        fp, fi = figures(d, phys), figures(d, ident)
         objectives[obj] = {k: {"physical": fp[k], "identified": fi[k]}
                            for k in ("settling_time_s", "overshoot_pct", "spectral_radius")}
-        J = design.design_matrices(d).J
-        yp, yi = (design.step_response(design.closed_loop(d, g), J, d.T_s, d.step_px, n_frames=15)[1]
+        J = design_matrices(d).J
+        yp, yi = (step_response(closed_loop(d, g), J, d.T_s, d.step_px, n_frames=15)[1]
                   for g in (phys, ident))
         objectives[obj]["step_max_diff_px"] = float(np.max(np.abs(yi - yp)))
     rows = [[d, f"{a['orders']['na']}, {a['orders']['nb']}, {a['orders']['nk']}", a["method"],
@@ -195,10 +199,10 @@ def stage_fit_section(out: Path) -> tuple[dict, str]:
 def latency_section(out: Path, quick: bool, progress: bool) -> tuple[dict, str]:
     table, stage = [], None
     for obj in OBJECTIVES:
-        d0 = design.design_from_scenario(scenario_mod.load(None, cmp.paper_overrides(obj)))
-        stage = design.stage_for(d0) if stage is None else stage
+        d0 = design_from_scenario(scenario_mod.load(None, cmp.paper_overrides(obj)))
+        stage = stage_for(d0) if stage is None else stage
         for lat in LATENCIES:
-            f = design.figures(d0.replace(latency_frames=lat), stage)
+            f = figures(d0.replace(latency_frames=lat), stage)
             table.append({k: f[k] for k in ("objective", "latency_frames", "spectral_radius", "stable", "min_damping",
                                             "settling_time_s", "overshoot_pct", "gain_margin_db", "phase_margin_deg")})
     lat_png = out / "latency_sensitivity.png"
@@ -252,7 +256,7 @@ def robustness_section(out: Path, quick: bool, progress: bool) -> tuple[dict, st
     seeds = 2 if quick else 5
     jitter, cosim = {}, {}
     for name in objectives:
-        d = design.design_from_scenario(jsc, name)
+        d = design_from_scenario(jsc, name)
         jitter[name] = robust.jitter_monte_carlo(d, samples=30 if quick else robust.MC_SAMPLES)
         runs = []
         for seed in range(1, seeds + 1):

@@ -16,10 +16,10 @@ Latency
 -------
 The rig's delay ``tau = d T + e/2 + readout + compute (+ jitter)`` (``e`` the exposure; its
 midpoint is where the image samples a motion linear over the exposure) is ``(d + alpha) T``:
-:func:`microservo.analysis.design.delayed_stage` (the modified z-transform of the physical stage
+:func:`microservo.analysis.design_stage.delayed_stage` (the modified z-transform of the physical stage
 model; the split hold ``G(z)((1 - alpha) + alpha z^-1)`` for an identified stage, exact for the
 ideal integrator). Jitter: the worst case is the largest delay of its range (the LTI loop at
-``delay_s + jitter_s``, what :func:`microservo.analysis.design.figures` analyses), and
+``delay_s + jitter_s``, what :func:`microservo.analysis.prediction.figures` analyses), and
 :func:`jitter_monte_carlo` simulates the time-varying loop with seeded per-frame delays drawn as
 the master draws them (:func:`microservo.cosim.loop.master.jitter_draws`): each frame's command
 held from its own instant, propagated exactly through the continuous physical model (matrix
@@ -38,8 +38,11 @@ import control
 import numpy as np
 from scipy.linalg import expm
 
-from microservo.analysis import design as dz
 from microservo.analysis import models, stage_model
+from microservo.analysis.design import DesignInputs, design_from_scenario, design_matrices
+from microservo.analysis.design_stage import StageModel, delayed_stage, stage_for
+from microservo.analysis.prediction import SETTLING_BAND, STEP_HORIZON_FRAMES, figures, step_input
+from microservo.analysis.preflight_check import map_reason
 from microservo.cosim import components
 from microservo.errors import InputError
 
@@ -60,7 +63,7 @@ MC_SAMPLES = 200
 MC_SEED = 1
 
 
-def with_error(design: dz.DesignInputs, E) -> dz.DesignInputs:
+def with_error(design: DesignInputs, E) -> DesignInputs:
     """``design`` with the map error ``E`` composed on its own: ``E @ design.map_error``."""
     E = np.asarray(E, dtype=float)
     own = np.eye(2) if design.map_error is None else np.asarray(design.map_error, dtype=float)
@@ -77,30 +80,30 @@ class Loop:
     """One design's loop parts computed once: the stage with the design's delay and whole frames,
     the true J, the step input and the period (a map then only rebuilds K)."""
 
-    design: dz.DesignInputs
+    design: DesignInputs
     stage: object
     frames: int
     J: np.ndarray
 
     @classmethod
-    def of(cls, design: dz.DesignInputs, stage=None, extra_delay_s: float = 0.0) -> "Loop":
-        stage = dz.stage_for(design) if stage is None else stage
+    def of(cls, design: DesignInputs, stage=None, extra_delay_s: float = 0.0) -> "Loop":
+        stage = stage_for(design) if stage is None else stage
         T = design.T_s
         tau = design.latency_frames * T + design.delay_s + design.jitter_s + extra_delay_s
-        st, d = dz.delayed_stage(design, stage, tau) if tau > 0 else (stage, 0)
-        return cls(design, st, d, dz.design_matrices(design).J)
+        st, d = delayed_stage(design, stage, tau) if tau > 0 else (stage, 0)
+        return cls(design, st, d, design_matrices(design).J)
 
     def system(self, E=None) -> control.StateSpace:
         """The closed loop with the map error ``E`` (None: the design's own) composed on the design's."""
         des = self.design if E is None else with_error(self.design, E)
-        K = dz.design_matrices(des).K
+        K = design_matrices(des).K
         return models.servo_loop(self.J, K, self.design.T_s, self.stage, self.frames)
 
     def radius(self, E=None) -> float:
         """Spectral radius of :meth:`system`."""
         return float(np.max(np.abs(self.system(E).poles()), initial=0.0))
 
-    def settling_s(self, E=None, horizon: int = dz.STEP_HORIZON_FRAMES) -> float | None:
+    def settling_s(self, E=None, horizon: int = STEP_HORIZON_FRAMES) -> float | None:
         """Predicted settling time (s) of :meth:`system`'s step (module docstring); None if unstable or unsettled."""
         sys = self.system(E)
         if np.max(np.abs(sys.poles()), initial=0.0) >= 1.0:
@@ -108,11 +111,11 @@ class Loop:
         return step_settling(sys, self.J, self.design.T_s, horizon)[0]
 
 
-def step_settling(sys: control.StateSpace, J: np.ndarray, T: float, horizon: int = dz.STEP_HORIZON_FRAMES,
-                  band: float = dz.SETTLING_BAND) -> tuple[float | None, float]:
-    """``(settling_s, overshoot_pct)`` of the unit step of :func:`microservo.analysis.design.step_input`,
+def step_settling(sys: control.StateSpace, J: np.ndarray, T: float, horizon: int = STEP_HORIZON_FRAMES,
+                  band: float = SETTLING_BAND) -> tuple[float | None, float]:
+    """``(settling_s, overshoot_pct)`` of the unit step of :func:`microservo.analysis.prediction.step_input`,
     simulated with numpy (feature 1's x; the 2 % band of ``control.step_info``)."""
-    r = dz.step_input(J)
+    r = step_input(J)
     A, B, C, D = sys.A, sys.B @ r, sys.C[0], float(sys.D[0] @ r)
     x = np.zeros(A.shape[0])
     y = np.empty(horizon + 1)
@@ -122,7 +125,7 @@ def step_settling(sys: control.StateSpace, J: np.ndarray, T: float, horizon: int
     return settling_of(y, T, band)
 
 
-def settling_of(y: np.ndarray, T: float, band: float = dz.SETTLING_BAND, final: float = 1.0
+def settling_of(y: np.ndarray, T: float, band: float = SETTLING_BAND, final: float = 1.0
                 ) -> tuple[float | None, float]:
     """Settling time (s; None when the last 10 samples are not all in the band) and overshoot (%) of a
     response ``y`` at the frame times ``k T`` to a step of ``final``."""
@@ -143,7 +146,7 @@ def _bisect(stable_at, lo: float, hi: float, steps: int = BISECT_STEPS) -> float
     return lo
 
 
-def robust_margins(design: dz.DesignInputs, stage=None) -> dict:
+def robust_margins(design: DesignInputs, stage=None) -> dict:
     """The map error and delay a design tolerates (stability), with its delay as designed.
 
     ``max_rotation_deg``: every rotation error in ``[-that, that]`` is stable (scale 1);
@@ -176,17 +179,17 @@ def robust_margins(design: dz.DesignInputs, stage=None) -> dict:
         des = with_error(design, error_matrix(1.0, 0.0, flip))
         rho = Loop.of(des, loop_stage(design, stage)).radius()
         flips[flip] = {"spectral_radius": rho, "stable": rho < 1.0,
-                       "reason": None if rho < 1.0 else dz.map_reason(des)}
+                       "reason": None if rho < 1.0 else map_reason(des)}
     out["flips"] = flips
     return out
 
 
 def loop_stage(design, stage):
     """The undelayed stage of a design (``stage`` itself when given)."""
-    return dz.stage_for(design) if stage is None else stage
+    return stage_for(design) if stage is None else stage
 
 
-def max_stable_delay_s(design: dz.DesignInputs, stage=None, limit_frames: int = DELAY_SCAN_FRAMES) -> float | None:
+def max_stable_delay_s(design: DesignInputs, stage=None, limit_frames: int = DELAY_SCAN_FRAMES) -> float | None:
     """The largest extra delay (s) on top of the design's own such that every delay up to it is stable.
 
     Scanned in steps of ``T / DELAY_SCAN_PER_FRAME`` up to the first unstable one, then bisected;
@@ -209,7 +212,7 @@ def max_stable_delay_s(design: dz.DesignInputs, stage=None, limit_frames: int = 
     return prev
 
 
-def calibration_map(design: dz.DesignInputs, stage=None, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG,
+def calibration_map(design: DesignInputs, stage=None, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG,
                     extra_delay_frames: float = 0.0) -> dict:
     """Stability and settling over (uniform scale error, rotation error), the design's delay plus
     ``extra_delay_frames``: JSON-ready, rows = scales, columns = rotations (settling None where unstable
@@ -231,7 +234,7 @@ def calibration_map(design: dz.DesignInputs, stage=None, scales=MAP_SCALES, rota
             "spectral_radius": rho.tolist(), "stable": (rho < 1.0).tolist(), "settling_time_s": settle}
 
 
-def latency_curve(design: dz.DesignInputs, stage=None, frames: float = 3.0, per_frame: int = 10) -> dict:
+def latency_curve(design: DesignInputs, stage=None, frames: float = 3.0, per_frame: int = 10) -> dict:
     """Spectral radius and predicted settling as the extra delay grows from 0 to ``frames`` (fractional frames)."""
     stage = loop_stage(design, stage)
     delays = np.linspace(0.0, frames, int(round(frames * per_frame)) + 1)
@@ -251,10 +254,10 @@ def latency_curve(design: dz.DesignInputs, stage=None, frames: float = 3.0, per_
 class _AxisPropagator:
     """One axis's stage over a period with its command changing inside it (module docstring)."""
 
-    def __init__(self, design: dz.DesignInputs, stage, axis: int):
+    def __init__(self, design: DesignInputs, stage, axis: int):
         T = design.T_s
         self.T = T
-        self.physical = isinstance(stage, dz.StageModel) and stage.kind == "physical"
+        self.physical = isinstance(stage, StageModel) and stage.kind == "physical"
         if self.physical:
             params = stage_model.fmu_parameters(design.stage_params)
             c = stage_model.continuous_stage(params, stage.dofs[axis])
@@ -294,7 +297,7 @@ class _AxisPropagator:
         return float(self.C @ x) + (0.0 if self.physical else self.D * u_now)
 
 
-def simulate_delays(design: dz.DesignInputs, stage, delays_s, horizon: int = dz.STEP_HORIZON_FRAMES,
+def simulate_delays(design: DesignInputs, stage, delays_s, horizon: int = STEP_HORIZON_FRAMES,
                     step_px: float = 1.0) -> np.ndarray:
     """Feature 1's x (px) at the frame times of the step response with the command of frame k taking
     effect ``delays_s[k]`` after the frame (s, including whole frames), the loop of :func:`models.servo_loop`
@@ -302,7 +305,7 @@ def simulate_delays(design: dz.DesignInputs, stage, delays_s, horizon: int = dz.
     return simulate_step(design, stage, delays_s, horizon, (step_px, 0.0))["x_px"]
 
 
-def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_vec_px) -> dict:
+def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px) -> dict:
     """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
 
     Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
@@ -312,7 +315,7 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
     ``J_ctrl int u dt``) is from where the features are a frame later, per axis (the tracker searches
     ``search_radius_px`` per axis around it), the largest over the features and axes.
     """
-    mats = dz.design_matrices(design)
+    mats = design_matrices(design)
     J, K, T, Jc = mats.J, mats.K, design.T_s, mats.J_ctrl
     n = J.shape[1]
     axes = [_AxisPropagator(design, stage, i) for i in range(n)]
@@ -357,7 +360,7 @@ def simulate_step(design: dz.DesignInputs, stage, delays_s, horizon: int, step_v
     return {"x_px": y, "error_px": err, "prediction_error_px": pred, "progress": prog}
 
 
-def predicted_status(design: dz.DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
+def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
                      diverge_px: float = 200.0, frames: int = 60, seed: int | None = None,
                      deadband_px: float = 0.0) -> dict:
     """What the linear model predicts a run of ``frames`` frames ends as: "ok", "diverged" or "lost".
@@ -403,8 +406,8 @@ def predicted_status(design: dz.DesignInputs, stage=None, step_vec_px=(50.0, 0.0
             "settling_time_s": ts, "unstable": bool(unstable)}
 
 
-def jitter_monte_carlo(design: dz.DesignInputs, stage=None, samples: int = MC_SAMPLES, seed: int = MC_SEED,
-                       horizon: int = dz.STEP_HORIZON_FRAMES) -> dict:
+def jitter_monte_carlo(design: DesignInputs, stage=None, samples: int = MC_SAMPLES, seed: int = MC_SEED,
+                       horizon: int = STEP_HORIZON_FRAMES) -> dict:
     """Settling percentiles of the step under the design's jitter, ``samples`` seeded draws.
 
     Run ``i`` draws its delays as the master draws those of a run with seed ``seed + i``
@@ -448,7 +451,7 @@ class _Timing:
     late_probability: float
 
 
-def _timing(design: dz.DesignInputs) -> _Timing:
+def _timing(design: DesignInputs) -> _Timing:
     return _Timing(design.jitter_s, design.jitter_distribution, design.late_probability)
 
 
@@ -460,9 +463,9 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
     out = {}
     stage = None
     for name in objectives:
-        d = dz.design_from_scenario(scenario, name, stage_dynamics, stage_model_choice)
-        stage = dz.stage_for(d) if stage is None else stage
-        f = dz.figures(d, stage)
+        d = design_from_scenario(scenario, name, stage_dynamics, stage_model_choice)
+        stage = stage_for(d) if stage is None else stage
+        f = figures(d, stage)
         entry = {"figures": {k: f[k] for k in ("stable", "spectral_radius", "settling_time_s", "overshoot_pct",
                                                "gain_margin_db", "phase_margin_deg", "disk_margin",
                                                "margins_per_axis", "rig_delay_s", "delay_frames", "map_error")},

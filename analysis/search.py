@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.analysis import design as dz
 from microservo.analysis import models, robust
+from microservo.analysis.design import DesignInputs, design_from_scenario, design_matrices
+from microservo.analysis.design_stage import stage_for
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.batch import spec as sweep_spec
 from microservo.cosim.batch.results import RESULTS_FILE, Results
@@ -64,14 +65,14 @@ class Constraints:
                              "overshoot >= 0 %, disk margin in [0, 2)")
 
 
-def evaluate(design: dz.DesignInputs, stage, c: Constraints) -> dict:
+def evaluate(design: DesignInputs, stage, c: Constraints) -> dict:
     """The linear figures of one design and whether it meets ``c`` (with the reason when it does not)."""
     loop = robust.Loop.of(design, stage)
     sys = loop.system()
     rho = float(np.max(np.abs(sys.poles()), initial=0.0))
     row = {"q_per_px2": float(np.asarray(design.q, dtype=float)), "spectral_radius": rho,
            "settling_time_s": None, "overshoot_pct": None, "disk_margin": None, "robust": False, "meets": False}
-    mats = dz.design_matrices(design)
+    mats = design_matrices(design)
     T = design.T_s
     row["g"] = float(np.mean(np.real(np.linalg.eigvals(T * mats.K @ mats.J_ctrl))))
     if rho >= 1.0:
@@ -99,7 +100,7 @@ def evaluate(design: dz.DesignInputs, stage, c: Constraints) -> dict:
     return row
 
 
-def search_objective(design: dz.DesignInputs, stage, c: Constraints, q_values) -> dict:
+def search_objective(design: DesignInputs, stage, c: Constraints, q_values) -> dict:
     """Every Q of ``q_values`` evaluated (:func:`evaluate`), the feasible ones ranked (module docstring)."""
     rows = [evaluate(design.replace(q=float(q)), stage, c) for q in q_values]
     feasible = sorted((r for r in rows if r["meets"]), key=lambda r: (r["settling_time_s"], -r["disk_margin"]))
@@ -181,8 +182,8 @@ def design_search(scenario, objectives, out_dir, constraints: Constraints = Cons
     deadbands = [float(scenario.controller.deadband_px)] if not deadbands else [float(v) for v in deadbands]
     results, points, stage = {}, [], None
     for name in objectives:
-        d = dz.design_from_scenario(scenario, name)
-        stage = dz.stage_for(d) if stage is None else stage
+        d = design_from_scenario(scenario, name)
+        stage = stage_for(d) if stage is None else stage
         res = search_objective(d, stage, constraints, q_values)
         cands = distinct_candidates(res, top)
         t1 = table1_q(name)

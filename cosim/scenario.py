@@ -22,11 +22,7 @@ from typing import Any
 
 import tomli_w
 
-from microservo.cosim.microscope.camera import PSFS
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.cosim.vision import tracker
-from microservo.cosim.vision.depth import DEFAULT_MIN_CONFIDENCE, INTERPOLATIONS
-from microservo.cosim.vision.focus import METHODS
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
 from microservo.fmus.mapping import mapping_problems
@@ -51,10 +47,21 @@ LENS_KEYS = ("tube_length_mm", "eyepiece_image_distance_mm", "objective_focal_mm
 FLIPS = ("none", "horizontal", "vertical")
 COMMANDS = ("velocity", "position")
 JACOBIANS = ("model", "calibrated")
-#: ``features.match``: how templates are compared (:class:`microservo.cosim.vision.tracker.SSDTracker`).
-MATCHES = tracker.MATCHES
-#: ``features.warp``: the template warp the tracker fits; "auto" = rigid when controller.dofs has theta.
-WARPS = ("auto", *tracker.WARPS)
+# The allowed values of the fields below are the schema's own, so that loading a scenario imports no
+# camera or vision code; tests/test_scenario_options.py checks each against the module that uses it.
+#: ``features.match``: how templates are compared (``microservo.cosim.vision.tracker.MATCHES``).
+MATCHES = ("ssd", "zncc")
+#: ``features.warp``: the template warp the tracker fits (``microservo.cosim.vision.tracker.WARPS``);
+#: "auto" = rigid when controller.dofs has theta.
+WARPS = ("auto", "translation", "rigid", "similarity")
+#: ``camera.psf``: the defocus model (``microservo.cosim.microscope.camera.PSFS``).
+PSFS = ("gaussian", "pupil")
+#: ``dfd.measure`` and ``focus.method``: the focus measures (``microservo.cosim.vision.focus.METHODS``).
+METHODS = ("fft", "tenengrad", "variance", "normalized_variance", "sml")
+#: ``dfd.interpolation``: the peak of a focus curve (``microservo.cosim.vision.depth.INTERPOLATIONS``).
+INTERPOLATIONS = ("gaussian", "parabolic", "argmax")
+#: ``dfd.min_confidence``'s default, σ (``microservo.cosim.vision.depth.DEFAULT_MIN_CONFIDENCE``).
+DEFAULT_MIN_CONFIDENCE = 8.0
 
 
 def _f(default, doc, check=None, unit=""):

@@ -1,11 +1,18 @@
-"""microservo.analysis.design figures / sweeps / preflight and the `microservo analyze` command."""
+"""The design's figures, sweeps and preflight (microservo.analysis.design, prediction, design_sweep, preflight_check)
+and the `microservo analyze` command."""
 import json
 import math
 
 import numpy as np
 import pytest
 
-from microservo.analysis import design as dz
+from microservo.analysis.design import DesignInputs, design_from_scenario
+from microservo.analysis.design_stage import stage_for, stage_model_kind
+from microservo.analysis.design_sweep import pole_locus, sweep
+from microservo.analysis.prediction import figures
+from microservo.analysis.preflight_check import preflight
+from microservo.analysis.tables import format_table
+from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
 from microservo.errors import InputError
 
 T = 1.0 / 30.0
@@ -20,7 +27,7 @@ def ideal(objective, **kw):
     """Ideal-integrator design with a stage-space L (the closed forms below are in those units)."""
     kw.setdefault("l", L_STAGE)
     kw.setdefault("l_space", "stage")
-    return dz.DesignInputs(objective=objective, stage_dynamics=False, **kw)
+    return DesignInputs(objective=objective, stage_dynamics=False, **kw)
 
 
 def pole(objective, q, l, n_features=1):
@@ -29,10 +36,10 @@ def pole(objective, q, l, n_features=1):
     return l / (T**2 * n_features * j**2 * q + l)
 
 
-@pytest.mark.parametrize("objective", dz.OBJECTIVES)
+@pytest.mark.parametrize("objective", OBJECTIVES)
 def test_ideal_figures_match_closed_forms(objective):
-    f = dz.figures(ideal(objective))
-    p = pole(objective, dz.TABLE1_Q[objective], L_STAGE)
+    f = figures(ideal(objective))
+    p = pole(objective, TABLE1_Q[objective], L_STAGE)
     g = 1 - p  # loop gain of g/(z - 1) per axis
     poles = np.array(f["poles"])
     # a 2x2 eig and the optics' m/s: rounding only
@@ -50,21 +57,21 @@ def test_ideal_figures_match_closed_forms(objective):
 
 def test_default_poles_per_objective():
     # the numbers the docs quote for L = 1e8 (design module docstring)
-    got = {o: dz.figures(ideal(o))["ideal_poles"][0][0] for o in dz.OBJECTIVES}
+    got = {o: figures(ideal(o))["ideal_poles"][0][0] for o in OBJECTIVES}
     assert got["20X"] == pytest.approx(1.88e-2, rel=1e-2)
     assert got["100X"] == pytest.approx(9.18e-4, rel=1e-2)
     assert got["200X"] == pytest.approx(1.72e-4, rel=1e-2)
     assert got["500X"] == pytest.approx(3.67e-5, rel=1e-2)
 
 
-@pytest.mark.parametrize("objective", dz.OBJECTIVES)
+@pytest.mark.parametrize("objective", OBJECTIVES)
 @pytest.mark.parametrize("features", [None, ((100.0, 100.0), (500.0, 140.0), (320.0, 400.0))])
 def test_image_space_weight_gives_one_pole_everywhere(objective, features):
     # L = l J^T J: p = l / (T^2 q + l) whatever the magnification and feature count (microservo.controllers.law)
-    d = dz.DesignInputs(objective=objective, stage_dynamics=False, features_px=features)
+    d = DesignInputs(objective=objective, stage_dynamics=False, features_px=features)
     assert d.l_space == "image" and d.l == pytest.approx(0.02)  # the scenario's default
-    f = dz.figures(d)
-    q = dz.TABLE1_Q[objective]
+    f = figures(d)
+    q = TABLE1_Q[objective]
     p = 0.02 / (T**2 * q + 0.02)
     np.testing.assert_allclose(np.array(f["poles"])[:, 0], [p, p], rtol=1e-9)  # rounding only
     # 2 % band: p^k <= 0.02 first at k = ceil(log 0.02 / log p) frames (3 frames = 0.1 s for p < 0.27)
@@ -73,7 +80,7 @@ def test_image_space_weight_gives_one_pole_everywhere(objective, features):
 
 
 def test_one_frame_latency_nearly_undamped():
-    f = dz.figures(ideal("500X", latency_frames=1))
+    f = figures(ideal("500X", latency_frames=1))
     g = 1 - pole("500X", 75.0, L_STAGE)
     assert f["stable"]
     assert f["spectral_radius"] == pytest.approx(math.sqrt(g), rel=1e-9)  # z^2 - z + g = 0
@@ -83,16 +90,16 @@ def test_one_frame_latency_nearly_undamped():
 
 def test_five_features_stiffen_the_loop():
     feats = tuple((100.0 + 80 * i, 120.0 + 40 * i) for i in range(5))
-    f = dz.figures(ideal("20X", features_px=feats))
+    f = figures(ideal("20X", features_px=feats))
     p = pole("20X", 90.0, L_STAGE, n_features=5)
     np.testing.assert_allclose(np.array(f["poles"])[:, 0], [p, p], rtol=1e-6)  # rounding only
 
 
 def test_preflight():
-    assert dz.preflight(ideal("100X")) == []
-    problems = dz.preflight(ideal("100X", latency_frames=2))
+    assert preflight(ideal("100X")) == []
+    problems = preflight(ideal("100X", latency_frames=2))
     assert any("unstable" in s for s in problems)
-    problems = dz.preflight(ideal("100X", latency_frames=1))
+    problems = preflight(ideal("100X", latency_frames=1))
     assert problems and all("margin" in s for s in problems)
 
 
@@ -100,33 +107,33 @@ def test_preflight_takes_a_scenario():
     from microservo.cosim import scenario
 
     # what `microservo run` calls (microservo.analysis.cli.run.PREFLIGHT): the scenario's design with the stage model
-    assert dz.preflight(scenario.load(None)) == []
-    problems = dz.preflight(scenario.load(None, ["controller.latency_frames=2"]))
+    assert preflight(scenario.load(None)) == []
+    problems = preflight(scenario.load(None, ["controller.latency_frames=2"]))
     assert any("unstable" in s for s in problems)
 
 
 def test_sweep_flags_unstable_and_tabulates():
-    rows = dz.sweep(ideal("20X"), objectives=["20X", "500X"], q_values=[0.0, 1.0, 90.0])
+    rows = sweep(ideal("20X"), objectives=["20X", "500X"], q_values=[0.0, 1.0, 90.0])
     assert len(rows) == 6
     assert [r["stable"] for r in rows] == [False, True, True, False, True, True]  # Q = 0: K = 0, pole at 1
-    table = dz.format_table(rows)
+    table = format_table(rows)
     assert table.count("NO (unstable)") == 2
 
 
 def test_pole_locus_moves_to_origin_as_Q_grows():
     qs = np.logspace(-2, 3, 11)
-    loc = dz.pole_locus(ideal("20X"), "20X", qs)
+    loc = pole_locus(ideal("20X"), "20X", qs)
     want = [pole("20X", q, L_STAGE) for q in qs]
     np.testing.assert_allclose(loc[:, 0].real, want, rtol=1e-6)  # closed form, rounding only
 
 
 def test_unknown_objective_and_non_pd_L():
     with pytest.raises(InputError, match="objective = '50X'"):
-        dz.figures(ideal("50X"))
+        figures(ideal("50X"))
 
 
     with pytest.raises(InputError, match="L"):
-        dz.figures(ideal("20X", l=np.array([[1.0, 2.0], [2.0, 1.0]])))
+        figures(ideal("20X", l=np.array([[1.0, 2.0], [2.0, 1.0]])))
 
 
 # ---- the command -------------------------------------------------------------------------
@@ -137,12 +144,13 @@ def run_cli(argv):
     return main(argv)
 
 
+@pytest.mark.slow
 def test_cli_writes_files(tmp_path, capsys):
     rc = run_cli(["analyze", "--out", str(tmp_path), "--ideal-stage", "--q-range", "0.1:100:5",
                   "--set", "controller.l=0.05"])
     assert rc == 0
     data = json.loads((tmp_path / "analysis.json").read_text())
-    assert list(data["objectives"]) == list(dz.OBJECTIVES)
+    assert list(data["objectives"]) == list(OBJECTIVES)
     for rec in data["objectives"].values():
         for key in ("poles", "stable", "damping", "settling_time_s", "overshoot_pct", "gain_margin_db",
                     "phase_margin_deg", "max_stable_latency_frames"):
@@ -183,8 +191,8 @@ def test_stage_model_keeps_the_paper_settling(tmp_path):
     # (3 frames) or less at every objective: the stage adds only ~1 tick (0.45 ms) of lag
     from microservo.cosim import scenario
 
-    for name in dz.OBJECTIVES:
-        f = dz.figures(dz.design_from_scenario(scenario.load(None), name))
+    for name in OBJECTIVES:
+        f = figures(design_from_scenario(scenario.load(None), name))
         assert f["stable"] and f["stage_model"].startswith("stage PID")
         assert f["settling_time_s"] <= 0.1 + 1e-9
         assert f["overshoot_pct"] < 0.1  # the delay pairs the pole with a fast complex one: ~0 overshoot
@@ -206,23 +214,24 @@ def test_the_default_stage_model_is_the_physical_one():
     from microservo.analysis import stage_model
     from microservo.cosim import scenario
 
-    d = dz.design_from_scenario(scenario.load(None), "100X")
-    assert dz.stage_model_kind(d) == "physical"
-    st = dz.stage_for(d)
+    d = design_from_scenario(scenario.load(None), "100X")
+    assert stage_model_kind(d) == "physical"
+    st = stage_for(d)
     assert st.kind == "physical" and st.identification is None
     for got, want in zip(st, stage_model.discrete_stage_models(T, ("x", "y"))):  # today's model, bit for bit
         np.testing.assert_array_equal(got.A, want.A)
         np.testing.assert_array_equal(got.B, want.B)
 
 
+@pytest.mark.slow
 def test_identified_once_for_every_objective_and_recorded(tmp_path, capsys):
     from microservo.cosim import scenario
 
     sc = scenario.load(None)
-    first = dz.stage_for(dz.design_from_scenario(sc, "20X", stage_model="identified"))
-    again = dz.stage_for(dz.design_from_scenario(sc, "500X", stage_model="identified"))
+    first = stage_for(design_from_scenario(sc, "20X", stage_model="identified"))
+    again = stage_for(design_from_scenario(sc, "500X", stage_model="identified"))
     assert first.identification is again.identification  # the in-memory cache: one identification
-    other = dz.stage_for(dz.design_from_scenario(scenario.load(None, ["stage.params={\"x.mass\" = 12.0}"]),
+    other = stage_for(design_from_scenario(scenario.load(None, ["stage.params={\"x.mass\" = 12.0}"]),
                                                  stage_model="identified"))
     assert other.identification is not first.identification  # other parameters, another identification
     rc = run_cli(["analyze", "--out", str(tmp_path), "--stage-model", "identified", "--objectives", "100X,500X",
@@ -249,14 +258,14 @@ def test_own_fmu_is_identified_and_cannot_take_the_physical_model(tmp_path):
     shutil.copy(fmu_path(), tmp_path / "mine.fmu")
     (tmp_path / "s.toml").write_text('[stage]\nfmu = "mine.fmu"\ninputs = { x = "x.v_cmd", y = "y.v_cmd" }\n'
                                      'outputs = { x = "x.x_true", y = "y.x_true" }\n')
-    d = dz.design_from_scenario(scenario.load(tmp_path / "s.toml"))
-    assert dz.stage_model_kind(d) == "identified"
+    d = design_from_scenario(scenario.load(tmp_path / "s.toml"))
+    assert stage_model_kind(d) == "identified"
     with pytest.raises(InputError, match="stage.fmu = 'mine.fmu'"):
-        dz.stage_model_kind(d.replace(stage_model="physical"))
+        stage_model_kind(d.replace(stage_model="physical"))
     with pytest.raises(InputError, match="stage model 'fitted'"):
-        dz.stage_model_kind(d.replace(stage_model="fitted"))
-    pos = dz.design_from_scenario(scenario.load(None, ["stage.command=position"]))
-    assert dz.stage_model_kind(pos) == "identified"  # the physical model is of the velocity mode
+        stage_model_kind(d.replace(stage_model="fitted"))
+    pos = design_from_scenario(scenario.load(None, ["stage.command=position"]))
+    assert stage_model_kind(pos) == "identified"  # the physical model is of the velocity mode
 
 
 def test_cli_prints_and_writes_the_robust_margins(tmp_path, capsys):

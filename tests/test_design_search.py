@@ -5,14 +5,16 @@ import json
 import numpy as np
 import pytest
 
-from microservo.analysis import design as dz
 from microservo.analysis import search
+from microservo.analysis.design import design_from_scenario
+from microservo.analysis.design_stage import stage_for
 from microservo.cosim import scenario as sc_mod
 
 
+@pytest.mark.slow
 def test_constraints_filter_and_rank():
-    d = dz.design_from_scenario(sc_mod.load(None))
-    stage = dz.stage_for(d)
+    d = design_from_scenario(sc_mod.load(None))
+    stage = stage_for(d)
     q = np.geomspace(1.0, 1e4, 9)
     res = search.search_objective(d, stage, search.Constraints(), q)
     best = res["best"]
@@ -38,6 +40,7 @@ def test_bad_constraints_are_input_errors():
         search.Constraints(scale_box=(1.2, 2.0)).check()
 
 
+@pytest.mark.slow
 def test_cli_search_confirms_and_writes_a_runnable_scenario(tmp_path, capsys):
     from microservo.analysis.cli import main
 

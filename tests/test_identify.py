@@ -5,9 +5,11 @@ import control
 import numpy as np
 import pytest
 
-from microservo.analysis import design as dz
 from microservo.analysis import identify as idf
 from microservo.analysis import stage_model as sm
+from microservo.analysis.design import DesignInputs, design_from_scenario, design_matrices
+from microservo.analysis.design_stage import StageModel, held_velocity_response, stage_for
+from microservo.analysis.prediction import closed_loop, figures, step_input, step_response
 from microservo.cosim import scenario
 from microservo.cosim.loop.drive import StageDrive
 from microservo.errors import InputError
@@ -228,19 +230,19 @@ def test_the_integrator_of_a_velocity_stage_is_exact(gain):
     assert np.sum(np.isclose(f.sys.poles(), 1.0, rtol=0, atol=1e-9)) == 1
     assert (f.na, f.nb) == (1, 1) and f.velocity_gain == pytest.approx(gain, abs=2e-4)
     # a held command moves exactly gain * v * T a frame once the lag has died out: no drift
-    y = dz.held_velocity_response(f.sys, T, 1e-3, 400, 400)
+    y = held_velocity_response(f.sys, T, 1e-3, 400, 400)
     np.testing.assert_allclose(np.diff(y[-50:]), f.velocity_gain * 1e-3 * T, rtol=1e-9)
 
 
 def simulate_loop(stage, design, frames=40):
     """The loop closed around ``stage`` itself, as the master closes it (no camera): feature 1's x, px."""
-    mats = dz.design_matrices(design)
+    mats = design_matrices(design)
     stage.reset()
     drive = StageDrive(stage, design.dofs, stage.commands[0])
     idx = [AXIS_INDEX[d] for d in design.dofs]
     state = stage.state()
     p0 = np.array(state.x_true)[idx]
-    r = dz.step_input(mats.J) * design.step_px
+    r = step_input(mats.J) * design.step_px
     out = []
     for _ in range(frames + 1):
         x = mats.J @ (np.array(state.x_true)[idx] - p0)
@@ -258,15 +260,15 @@ def test_a_position_commanded_stage_through_the_drive(f_hz, zeta, frames):
         for rec in ("estimation", "validation"):
             assert f.nrmse[rec]["increment"] > 0.99 and f.nrmse[rec]["position"] > 0.99
         assert f.velocity_gain == pytest.approx(1.0, abs=2e-3)  # unit DC gain times the drive's integrator
-    model = dz.StageModel("identified", r.dofs, r.systems, r)
-    design = dz.DesignInputs(objective="100X")
-    fig = dz.figures(design, model)
+    model = StageModel("identified", r.dofs, r.systems, r)
+    design = DesignInputs(objective="100X")
+    fig = figures(design, model)
     y = simulate_loop(stage, design)
     info = control.step_info(y / design.step_px, T=np.arange(len(y)) * T, yfinal=1.0, SettlingTimeThreshold=0.02)
     # the prediction settles in the same frame as the loop around the plant itself (60 Hz: like the
     # ideal stage, 3 frames; 10 Hz: two frames later, with 12 % overshoot)
     assert round(fig["settling_time_s"] / T) == round(info["SettlingTime"] / T) == frames
-    _, y_pred = dz.step_response(dz.closed_loop(design, model), dz.design_matrices(design).J, T, design.step_px, 40)
+    _, y_pred = step_response(closed_loop(design, model), design_matrices(design).J, T, design.step_px, 40)
     assert np.max(np.abs(y_pred - y)) < 0.1  # px; the 60 Hz plant's unmodelled lag within a frame: 0.05 px
 
 
@@ -299,8 +301,8 @@ def test_a_dof_or_command_the_stage_lacks_is_refused():
 @pytest.fixture(scope="module")
 def servo():
     """The default scenario's design with the physical and the identified model of the built-in stage."""
-    base = dz.design_from_scenario(scenario.load(None), "100X")
-    return base, dz.stage_for(base.replace(stage_model="physical")), dz.stage_for(base.replace(stage_model="identified"))
+    base = design_from_scenario(scenario.load(None), "100X")
+    return base, stage_for(base.replace(stage_model="physical")), stage_for(base.replace(stage_model="identified"))
 
 
 def test_stageservo_identified_against_its_physical_model(servo):
@@ -316,20 +318,20 @@ def test_stageservo_identified_against_its_physical_model(servo):
         assert f.nrmse["validation"]["position"] > 0.999
         assert f.nrmse["validation"]["increment"] > 0.95  # the PID's tick grid (73.3 ticks a frame), not the model
         # 1 mm/s held for 10 frames, frame times 0..30: within 0.15 um (1.2 encoder counts)
-        d = np.abs(dz.held_velocity_response(gi, T) - dz.held_velocity_response(gp, T)).max()
+        d = np.abs(held_velocity_response(gi, T) - held_velocity_response(gp, T)).max()
         assert d < 0.15e-6
 
 
 def test_stageservo_models_predict_the_same_loop_at_100x(servo):
     base, phys, ident = servo
-    fp, fi = dz.figures(base, phys), dz.figures(base, ident)
+    fp, fi = figures(base, phys), figures(base, ident)
     # the 50 px step with the eq. 17 controller settles in the same frame, the third
     assert fp["settling_time_s"] == fi["settling_time_s"] == pytest.approx(3 * T)
     # every closed-loop pole of both is dead within a frame or two; the largest agree within 0.01
     assert fp["spectral_radius"] < 0.12 and fi["spectral_radius"] < 0.12
     assert abs(fp["spectral_radius"] - fi["spectral_radius"]) < 0.01
-    J = dz.design_matrices(base).J
-    yp, yi = (dz.step_response(dz.closed_loop(base, g), J, T, 50.0, 15)[1] for g in (phys, ident))
+    J = design_matrices(base).J
+    yp, yi = (step_response(closed_loop(base, g), J, T, 50.0, 15)[1] for g in (phys, ident))
     assert np.max(np.abs(yp - yi)) < 0.1  # px at every frame
 
 
@@ -340,7 +342,7 @@ def test_identification_is_deterministic():
     other = idf.identify_stage(StageFMU, ("x",), seed=4).axes["x"]
     assert not np.array_equal(other.b, r1.axes["x"].b)
     # and another seed gives the same model to a fraction of an encoder count
-    d = np.abs(dz.held_velocity_response(other.sys, T) - dz.held_velocity_response(r1.axes["x"].sys, T)).max()
+    d = np.abs(held_velocity_response(other.sys, T) - held_velocity_response(r1.axes["x"].sys, T)).max()
     assert d < 0.15e-6
 
 

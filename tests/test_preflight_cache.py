@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from microservo.analysis import design, preflight
+from microservo.analysis import preflight, preflight_check
 from microservo.cosim import scenario as sc_mod
 
 
@@ -37,8 +37,8 @@ def test_cached_answers_are_the_computed_ones_and_survive_a_new_process(cache, m
     stable = sc_mod.load(None, [])
     unstable = sc_mod.load(None, ["controller.map_scale=[-1.0,-1.0]"])  # sign error: positive feedback
     calls = []
-    real = design.run_preflight
-    monkeypatch.setattr(design, "run_preflight", lambda s: calls.append(1) or real(s))
+    real = preflight_check.run_preflight
+    monkeypatch.setattr(preflight_check, "run_preflight", lambda s: calls.append(1) or real(s))
     want = [real(stable), real(unstable)]
     assert want[0] == [] and want[1] and "unstable" in want[1][0]
     assert [preflight.run_preflight(stable), preflight.run_preflight(unstable)] == want
@@ -52,7 +52,7 @@ def test_cached_answers_are_the_computed_ones_and_survive_a_new_process(cache, m
 @pytest.mark.parametrize("content", ["", "{not json", '{"a": 1}', "[1, 2]", "\xff\xfe"])
 def test_a_spoiled_entry_is_recomputed_and_rewritten(cache, content):
     sc = sc_mod.load(None, ["controller.map_scale=[-1.0,-1.0]"])
-    want = design.run_preflight(sc)
+    want = preflight_check.run_preflight(sc)
     path = cache / f"{preflight.design_key(sc)}.json"
     cache.mkdir(parents=True)
     path.write_bytes(content.encode("latin-1"))
@@ -60,6 +60,7 @@ def test_a_spoiled_entry_is_recomputed_and_rewritten(cache, content):
     assert json.loads(path.read_text()) == want
 
 
+@pytest.mark.slow
 def test_a_repeated_run_does_not_import_python_control(tmp_path):
     """... nor scipy or pandas (python-control's own imports, and what a sweep's results use)."""
     code = ("import sys; from microservo.analysis.cli import main; "

@@ -5,7 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from microservo.analysis import design, models, robust
+from microservo.analysis import models, robust
+from microservo.analysis.design import design_from_scenario, design_matrices
+from microservo.analysis.prediction import figures
+from microservo.analysis.preflight_check import run_preflight
 from microservo.cosim import components
 from microservo.cosim import scenario as sc_mod
 from microservo.cosim.loop.master import run_scenario
@@ -15,7 +18,7 @@ T = 1 / 30
 
 
 def _design(*overrides, **kw):
-    return design.design_from_scenario(sc_mod.load(None, list(overrides)), **kw)
+    return design_from_scenario(sc_mod.load(None, list(overrides)), **kw)
 
 
 def test_map_error_matrix_composes_flip_rotation_scale():
@@ -31,7 +34,7 @@ def test_ideal_stage_margins_are_closed_form(objective):
     # One feature, pure translation, ideal stage, no delay: T K J = g E^-1 with g = T^2 q/(T^2 q + l), so the loop
     # is stable for scale s > g/2 and rotation |theta| < acos(g/2).
     d = _design(f"optics.objective={objective}", "features.count=1", stage_dynamics=False)
-    q, l = design.design_matrices(d).Q[0, 0], d.l
+    q, l = design_matrices(d).Q[0, 0], d.l
     g = T**2 * q / (T**2 * q + l)
     m = robust.robust_margins(d, None)
     assert m["scale_min"] == pytest.approx(g / 2, rel=1e-6)
@@ -43,18 +46,18 @@ def test_ideal_stage_margins_are_closed_form(objective):
 def test_rotation_and_scale_margins_are_the_phase_and_gain_margins():
     # With the stage's dynamics the map error is a frequency-independent gain/phase change of each eigen-loop.
     d = _design()
-    f = design.figures(d)
+    f = figures(d)
     m = robust.robust_margins(d)
     assert m["max_rotation_deg"] == pytest.approx(f["phase_margin_deg"], abs=0.05)
     assert m["scale_min"] == pytest.approx(10 ** (-f["gain_margin_db"] / 20), rel=2e-3)
 
 
 def test_fractional_delay_of_one_frame_is_one_frame_of_latency():
-    whole = design.figures(_design("controller.latency_frames=1"))
-    frac = design.figures(_design("timing.compute_s=0.0333333333333333"))
+    whole = figures(_design("controller.latency_frames=1"))
+    frac = figures(_design("timing.compute_s=0.0333333333333333"))
     assert frac["spectral_radius"] == pytest.approx(whole["spectral_radius"], abs=1e-6)
-    ideal_whole = design.figures(_design("controller.latency_frames=1", stage_dynamics=False))
-    ideal_half = design.figures(_design("timing.readout_s=0.0166666666666667", stage_dynamics=False))
+    ideal_whole = figures(_design("controller.latency_frames=1", stage_dynamics=False))
+    ideal_half = figures(_design("timing.readout_s=0.0166666666666667", stage_dynamics=False))
     # the split hold of the integrator: z^2 - z + g(1 - alpha) z + g alpha = 0 at alpha = 1/2
     g = 1 - ideal_whole["ideal_poles"][0][0]
     roots = np.roots([1.0, -1.0 + g / 2, g / 2])
@@ -70,7 +73,7 @@ def test_split_hold_of_the_integrator_is_exact():
 
 
 def test_disk_margin_is_inside_the_classical_margins():
-    f = design.figures(_design())
+    f = figures(_design())
     for axis in f["margins_per_axis"].values():
         assert 0 < axis["disk_margin"] < 2
         assert axis["disk_gain_margin_db"] <= axis["gain_margin_db"] + 1e-9
@@ -86,11 +89,11 @@ def test_disk_margin_is_inside_the_classical_margins():
 
 
 def test_sign_error_and_reflection_are_refused_with_their_reason():
-    sign = design.run_preflight(sc_mod.load(None, ["controller.map_scale=[-1.0,-1.0]"]))
+    sign = run_preflight(sc_mod.load(None, ["controller.map_scale=[-1.0,-1.0]"]))
     assert any("positive feedback" in p and "sign error" in p for p in sign)
-    refl = design.run_preflight(sc_mod.load(None, ["controller.map_error=[[0.0,1.0],[1.0,0.0]]"]))
+    refl = run_preflight(sc_mod.load(None, ["controller.map_error=[[0.0,1.0],[1.0,0.0]]"]))
     assert any("reflection" in p for p in refl)
-    assert design.run_preflight(sc_mod.load(None, ["controller.map_rotation_deg=30"])) == []
+    assert run_preflight(sc_mod.load(None, ["controller.map_rotation_deg=30"])) == []
 
 
 def test_map_error_keys_are_checked():
@@ -130,7 +133,7 @@ POINTS = [  # (overrides, settle within one frame when both settle)
 @pytest.mark.parametrize("overrides, settle_check", POINTS, ids=[" ".join(p[0]) for p in POINTS])
 def test_prediction_agrees_with_cosimulation(overrides, settle_check):
     sc = sc_mod.load(None, BASE + overrides)
-    d = design.design_from_scenario(sc)
+    d = design_from_scenario(sc)
     a = math.radians(sc.step.direction_deg)
     pred = robust.predicted_status(d, step_vec_px=(sc.step.px * math.cos(a), sc.step.px * math.sin(a)),
                                    search_radius_px=sc.features.search_radius_px, frames=60, seed=sc.run.seed,

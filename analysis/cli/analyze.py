@@ -17,7 +17,8 @@ import math
 from microservo.analysis.cli import options
 from microservo.errors import InputError
 
-#: ``--stage-model`` choices (``microservo.analysis.design.STAGE_MODELS``, not imported: the CLI loads the library lazily).
+#: ``--stage-model`` choices (``microservo.analysis.design_stage.STAGE_MODELS``, not imported: the CLI loads the
+#: library lazily).
 STAGE_MODELS = ("auto", "physical", "identified")
 
 
@@ -81,7 +82,10 @@ def parse_floats(text: str, option: str) -> list[float]:
 def handle(args) -> int:
     import numpy as np
 
-    from microservo.analysis import design, plots, robust
+    from microservo.analysis import plots, robust, tables
+    from microservo.analysis.analyze import analyze
+    from microservo.analysis.design_sweep import sweep_table
+    from microservo.analysis.prediction import SETTLING_BAND
     from microservo.cosim.output.files import write_json
     from microservo.cosim.output.terminal import format_table
     from microservo.cosim.paper_table import OBJECTIVES
@@ -100,8 +104,7 @@ def handle(args) -> int:
                 else [float(l0) * f for f in (0.1, 1.0, 10.0)] if np.ndim(l0) == 0 else [l0])
     stage_dynamics = not args.ideal_stage
     with options.output(args, "microservo analyze") as out:
-        result = design.analyze(scenario, objectives, q_values, stage_dynamics=stage_dynamics,
-                                stage_model=args.stage_model)
+        result = analyze(scenario, objectives, q_values, stage_dynamics=stage_dynamics, stage_model=args.stage_model)
         data, first = result.data, result.first
         write_json(out / "analysis.json", data)
         if result.stage is not None and result.stage.identification is not None:
@@ -109,14 +112,13 @@ def handle(args) -> int:
         plots.plot_pole_map(result.loci, out / "pole_map.png",
                             title=f"Closed-loop poles as Q varies (l = {first.l} ({first.l_space}), "
                                   f"latency {first.latency_frames})")
-        plots.plot_steps(result.steps, out / "step_response.png", first.step_px, design.SETTLING_BAND)
+        plots.plot_steps(result.steps, out / "step_response.png", first.step_px, SETTLING_BAND)
         rob = robust.robustness(scenario, objectives, stage_dynamics, args.stage_model)
         write_json(out / "robust.json", {"tool": "microservo analyze", "scenario_source": data["scenario_source"],
                                          "objectives": rob})
         sweep_rows = None
         if args.sweep:
-            sweep_rows = design.sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics,
-                                            args.stage_model)
+            sweep_rows = sweep_table(scenario, objectives, q_factors, l_values, stage_dynamics, args.stage_model)
             write_json(out / "sweep.json", {"tool": "microservo analyze --sweep", "seed": int(scenario.run.seed),
                                             "q_factors": list(q_factors), "l_values": list(l_values),
                                             "rows": sweep_rows})
@@ -128,7 +130,7 @@ def handle(args) -> int:
             print(f"  {axis}: orders na={o['na']} nb={o['nb']} nk={o['nk']}, validation NRMSE "
                   f"{v['increment']:.4f} (increment) {v['position']:.5f} (position), velocity gain "
                   f"{a['velocity_gain']:.5f}")
-    print(design.format_table(rows))
+    print(tables.format_table(rows))
     for r in rows:
         for problem in r["preflight_problems"]:
             print(f"warning: {problem}")
@@ -136,6 +138,6 @@ def handle(args) -> int:
     print(format_table(robust.MARGIN_HEADERS, robust.margin_rows(rob)))
     if sweep_rows is not None:
         print(f"\nsweep (Q factors {args.sweep_q_factors} of each objective's Q, l in {l_values}):")
-        print(design.format_table(sweep_rows))
+        print(tables.format_table(sweep_rows))
     print(f"results in {args.out}")
     return 1 if any(not r["stable"] for r in rows) else 0

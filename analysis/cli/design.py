@@ -59,9 +59,10 @@ def handle(args) -> int:
 
     import numpy as np
 
-    from microservo.analysis import design as dz
     from microservo.analysis import plots, search
     from microservo.analysis.cli.analyze import parse_floats, parse_q_range
+    from microservo.analysis.design import design_from_scenario, design_matrices
+    from microservo.analysis.prediction import closed_loop, step_response
     from microservo.cosim.loop.master import run_scenario
     from microservo.cosim.metrics import feature_mean
     from microservo.cosim.output.files import write_json
@@ -85,13 +86,13 @@ def handle(args) -> int:
                        "seed": int(scenario.run.seed)})
         panels = {}
         for name, res in record["objectives"].items():
-            base = dz.design_from_scenario(scenario, name)
+            base = design_from_scenario(scenario, name)
             curves = {}
             for label, p in (("found", res["chosen"]), ("Table 1", res["table1_cosim"])):
                 if p is None:
                     continue
                 d = base.replace(q=p["q"])
-                pred = dz.step_response(dz.closed_loop(d), dz.design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
+                pred = step_response(closed_loop(d), design_matrices(d).J, d.T_s, d.step_px, n_frames=15)
                 run = run_scenario(scenario.replace(optics__objective=name, controller__q=float(p["q"]),
                                                     controller__deadband_px=float(p["deadband_px"])))
                 v = run.step_vector_px / max(float(np.hypot(*run.step_vector_px)), 1e-12)
