@@ -8,21 +8,19 @@ FMI 3.0: ``buildDescription.xml``; without a list, every ``*.c``) and their head
 beside the model description or in a ``sources/`` folder under it (an extracted source FMU).
 The FMI headers of that version come from the installed fmpy unless the folder has its own.
 
-The .fmu is cached by a hash of everything that goes into it (the model description, the
-sources, the FMI headers, the compiler and its flags) in ``~/.cache/microservo/fmus/``
-(override with the environment variable ``MICROSERVO_CACHE_DIR``). Files are written to a
-temporary name in the target directory and moved into place with ``os.replace``, so two
-processes building at once both end with a whole, identical file.
+The .fmu is compiled and cached by :mod:`microservo.native.build`: by a hash of everything that goes
+into it (the model description, the sources, the FMI headers, the flags, the machine) and of the
+compiler's identity and version, in ``~/.cache/microservo/fmus/`` (override with the environment
+variable ``MICROSERVO_CACHE_DIR``). The cache is looked in before a compiler is looked for, so a
+machine without one runs an FMU built before.
 """
 from __future__ import annotations
 
 import hashlib
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
-import warnings
 import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass
@@ -30,7 +28,17 @@ from pathlib import Path
 
 import fmpy
 
-from microservo.errors import BuildError, CacheRepairedWarning, InputError
+from microservo.errors import BuildError, InputError
+from microservo.native.build import (  # noqa: F401  (the compile step, re-exported for the FMU's users)
+    CFLAGS,
+    LIBS,
+    cache_dir,
+    cache_problem,
+    cached_build,
+    compile_shared_library,
+    find_compiler,
+    machine_tag,
+)
 
 MODEL_IDENTIFIER = "StageServo"
 SRC_DIR = Path(__file__).resolve().parent / "src"
@@ -43,16 +51,8 @@ FMI_HEADERS = {
     2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
 }
-CFLAGS = ("-std=c99", "-O2", "-shared", "-fPIC", "-fvisibility=default")
-LIBS = ("-lm",)
 #: FMI 3.0 source list, in the folder and in the .fmu's ``sources/``.
 BUILD_DESCRIPTION = "buildDescription.xml"
-
-
-def cache_dir() -> Path:
-    """Directory of built FMUs: ``$MICROSERVO_CACHE_DIR`` or ``~/.cache/microservo/fmus``."""
-    env = os.environ.get("MICROSERVO_CACHE_DIR")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "microservo" / "fmus"
 
 
 def binary_dir(fmi_major: int) -> str:
@@ -68,19 +68,6 @@ def fmi_header_dir(fmi_major: int = 2) -> Path:
         raise BuildError(f"fmpy at {d.parent} lacks the FMI {fmi_major}.0 headers {missing}; reinstall fmpy "
                          "(pip install fmpy)")
     return d
-
-
-def find_compiler() -> str:
-    """Path of the C compiler: ``$CC``, else ``cc``, else ``gcc``."""
-    for name in (os.environ.get("CC"), "cc", "gcc"):
-        if name:
-            path = shutil.which(name)
-            if path:
-                return path
-    raise BuildError(
-        "no C compiler found (looked for $CC, cc, gcc on PATH); FMUs are built from source: "
-        "install one, e.g. `apt-get install gcc` (Debian/Ubuntu), then run `microservo fmu build`"
-    )
 
 
 @dataclass(frozen=True)
@@ -198,51 +185,14 @@ def read_source_folder(src_dir: str | os.PathLike, fmi_version: int | None = Non
     return SourceFolder(root, major, md_path, ident, c_files, files)
 
 
-def source_hash(folder: SourceFolder, compiler: str | None = None) -> str:
-    """SHA-256 (hex, 16 characters) of the model description, the sources, the compiler and its flags."""
+def source_hash(folder: SourceFolder) -> str:
+    """SHA-256 (hex, 16 characters) of the model description, the sources, the flags and the machine."""
     h = hashlib.sha256()
     for name, path in sorted(folder.files.items()):
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     h.update(folder.model_description.read_bytes())
-    h.update(" ".join((compiler or "", *CFLAGS, *LIBS, binary_dir(folder.fmi_major))).encode())
+    h.update(" ".join((*CFLAGS, *LIBS, binary_dir(folder.fmi_major), machine_tag())).encode())
     return h.hexdigest()[:16]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _sidecar(fmu: Path) -> Path:
-    return fmu.with_name(fmu.name + ".sha256")
-
-
-def cache_problem(fmu: Path) -> str | None:
-    """What is wrong with a cached .fmu, or None: it must be a file whose SHA-256 is the one
-    written beside it when it was built (a truncated, emptied or replaced archive fails)."""
-    if not fmu.exists() and not fmu.is_symlink():
-        return "not built yet"
-    if not fmu.is_file():
-        return "is not a file"
-    side = _sidecar(fmu)
-    try:
-        expected = side.read_text(encoding="ascii").split()[0]
-    except (OSError, UnicodeDecodeError, IndexError):
-        return "has no checksum beside it"
-    if _sha256(fmu) != expected:
-        return "does not match its checksum (truncated or changed)"
-    return None
-
-
-def _remove(path: Path) -> None:
-    """Remove a file, a symlink or a folder at ``path`` (what a corrupt cache may have put there)."""
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path, ignore_errors=True)
-    else:
-        path.unlink(missing_ok=True)
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:
@@ -260,20 +210,10 @@ def _atomic_copy(src: Path, dst: Path) -> None:
         raise
 
 
-def compile_shared_library(source_dir: Path, out: Path, compiler: str | None = None,
-                           c_files=C_FILES, what: str = "the StageServo FMU") -> Path:
-    """Compile ``c_files`` in ``source_dir`` (which holds every header) to the shared library ``out``."""
-    cc = compiler or find_compiler()
-    cmd = [cc, *CFLAGS, f"-I{source_dir}", *(str(source_dir / c) for c in c_files), "-o", str(out), *LIBS]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise BuildError(f"compiling {what} failed ({' '.join(cmd)}):\n{proc.stderr.strip()}")
-    return out
-
-
-def _build_into(target: Path, folder: SourceFolder, compiler: str) -> None:
+def _package(out: Path, folder: SourceFolder, compiler: list[str]) -> None:
+    """Compile ``folder`` with ``compiler`` and write its .fmu to ``out``."""
     ident = folder.model_identifier
-    with tempfile.TemporaryDirectory(prefix=f"{ident}-", dir=target.parent) as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"{ident}-", dir=out.parent) as tmp:
         tmpdir = Path(tmp)
         srcdir = tmpdir / "sources"
         for name, path in folder.files.items():
@@ -281,21 +221,11 @@ def _build_into(target: Path, folder: SourceFolder, compiler: str) -> None:
             shutil.copyfile(path, srcdir / name)
         so = compile_shared_library(srcdir, tmpdir / f"{ident}{fmpy.sharedLibraryExtension}", compiler,
                                     folder.c_files, what=f"{ident} ({folder.root})")
-        zpath = tmpdir / "out.fmu"
-        with zipfile.ZipFile(zpath, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.write(folder.model_description, "modelDescription.xml")
             zf.write(so, f"binaries/{binary_dir(folder.fmi_major)}/{so.name}")
             for name in sorted(folder.files):
                 zf.write(srcdir / name, f"sources/{name}")
-        fd, part = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        os.close(fd)
-        shutil.move(str(zpath), part)
-        digest = _sha256(Path(part))
-        fd, side = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".sha256", dir=target.parent)
-        with os.fdopen(fd, "w", encoding="ascii") as f:
-            f.write(f"{digest}  {target.name}\n")
-        os.replace(side, _sidecar(target))  # the checksum first: a reader that sees the archive can check it
-        os.replace(part, target)
 
 
 def build_from_sources(src_dir: str | os.PathLike, out: str | os.PathLike | None = None, *,
@@ -324,17 +254,9 @@ def build_from_sources(src_dir: str | os.PathLike, out: str | os.PathLike | None
     if sys.platform != "linux":
         raise BuildError(f"building FMUs is supported on Linux only (this is {sys.platform})")
     folder = read_source_folder(src_dir, fmi_version)
-    compiler = find_compiler()
-    cdir = cache_dir()
-    cdir.mkdir(parents=True, exist_ok=True)
-    cached = cdir / f"{folder.model_identifier}-{source_hash(folder, compiler)}.fmu"
-    problem = None if force else cache_problem(cached)
-    if force or problem:
-        if problem and problem != "not built yet":
-            warnings.warn(f"the cached {cached.name} {problem}; rebuilt from its sources", CacheRepairedWarning,
-                          stacklevel=2)
-        _remove(cached)
-        _build_into(cached, folder, compiler)
+    cached = cached_build(folder.model_identifier, source_hash(folder), ".fmu",
+                          lambda out, cc: _package(out, folder, cc), what=f"the {folder.model_identifier} FMU",
+                          force=force)
     if out is None:
         return cached
     out_path = Path(out).expanduser().resolve()

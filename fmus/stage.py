@@ -43,14 +43,7 @@ from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_path
 from microservo.fmus.interface import MODE_VELOCITY, ParameterInfo, StageSamples, StageState
 from microservo.fmus.mapping import read_lenient, variable_unit
-from microservo.fmus.native import Kernel
-
-#: step_samples' loop in one C call (kernels/fmi2_samples.c) where it is built (False: the Python loop,
-#: which makes the same FMI calls; benchmarks and tests set it to run both).
-native_samples = True
-_SAMPLES = Kernel(Path(__file__).resolve().parent / "kernels" / "fmi2_samples.c", "fmi2_samples",
-                  "the FMU sample loop", ctypes.c_int, [ctypes.c_void_p] * 4)
-_FAILED_CALL = ("fmi2DoStep", "fmi2GetReal", "fmi2GetBoolean", "fmi2SetReal", "fmi2GetInteger")
+from microservo.native import fmi2_samples
 
 N_AXES = len(AXES)
 REAL_INPUTS = ("v_cmd", "x_target")
@@ -227,11 +220,9 @@ class StageFMU:
         self._arg_t, self._arg_h = ctypes.c_double(0.0), ctypes.c_double(0.0)
         self._arg_true = fmi2Boolean(1)
         self._arg_n_out, self._arg_n_axes = ctypes.c_size_t(len(out_names)), ctypes.c_size_t(N_AXES)
-        # the same functions for the C loop (doStep, getReal, getBoolean, setReal, getInteger), and the
-        # component once it is instantiated
-        self._fns = np.array([ctypes.cast(c, ctypes.c_void_p).value for c in
-                              (self._c_do_step, self._c_get_real, self._c_get_bool, self._c_set_real,
-                               self._c_get_int)] + [0], np.uint64)
+        # the same functions for the compiled loop (doStep, getReal, getBoolean, setReal, getInteger)
+        self._fn_addresses = [ctypes.cast(c, ctypes.c_void_p).value for c in
+                              (self._c_do_step, self._c_get_real, self._c_get_bool, self._c_set_real, self._c_get_int)]
 
     def _check_names(self, params: Mapping[str, float]) -> None:
         tunable = {n for n, v in self._vars.items() if v.causality == "parameter"}
@@ -359,21 +350,24 @@ class StageFMU:
             self._in_np[N_AXES:] = x_target
 
     def _sample_buffers(self, n: int):
-        """ctypes buffers for ``n`` rows of outputs, their per-row arguments and the C loop's arguments (their
-        addresses; the step's times in ``dp``), built once per n."""
+        """ctypes buffers for ``n`` rows of outputs, their per-row arguments and the compiled loop's
+        :class:`~microservo.native.fmi2_samples.SampleArgs` pointing at them (with the step's times and its
+        failure record), built once per n."""
         bufs = self._samples_cache.get(n)
         if bufs is None:
             real = (fmi2Real * self._n_out * n)()
             sat = (fmi2Boolean * N_AXES * n)()
             real_np, sat_np = np.ctypeslib.as_array(real), np.ctypeslib.as_array(sat)
-            ip, dp = np.array([n, self._n_out, N_AXES, self._n_in], np.int64), np.zeros(2)
             times, fail = np.zeros(n), np.zeros(3, np.int64)
-            ptrs = np.array([ctypes.addressof(self._vr_out), ctypes.addressof(self._vr_sat), real_np.ctypes.data,
-                             sat_np.ctypes.data, times.ctypes.data, fail.ctypes.data, ctypes.addressof(self._vr_in),
-                             self._in_np.ctypes.data, ctypes.addressof(self._vr_int_out),
-                             ctypes.addressof(self._ticks_buf)], np.uint64)
-            addrs = (self._fns.ctypes.data, ip.ctypes.data, dp.ctypes.data, ptrs.ctypes.data)
-            bufs = (real, sat, list(zip(list(real), list(sat))), real_np, sat_np, (ip, dp, times, fail, ptrs, addrs))
+            a = fmi2_samples.SampleArgs()
+            a.do_step, a.get_real, a.get_bool, a.set_real, a.get_int = self._fn_addresses
+            a.n, a.n_real, a.n_bool, a.n_in = n, self._n_out, N_AXES, self._n_in
+            a.vr_real, a.vr_bool = ctypes.addressof(self._vr_out), ctypes.addressof(self._vr_sat)
+            a.real, a.sat, a.times, a.fail = real_np.ctypes.data, sat_np.ctypes.data, times.ctypes.data, fail.ctypes.data
+            a.vr_in, a.vr_int = ctypes.addressof(self._vr_in), ctypes.addressof(self._vr_int_out)
+            setattr(a, "in", self._in_np.ctypes.data)
+            a.int_out = ctypes.addressof(self._ticks_buf)
+            bufs = (real, sat, list(zip(list(real), list(sat))), real_np, sat_np, (a, ctypes.byref(a), times, fail))
             self._samples_cache[n] = bufs
         return bufs
 
@@ -405,10 +399,9 @@ class StageFMU:
         n = int(n)
         comp = self._slave.component
         _, _, rows, real_np, sat_np, c_args = self._sample_buffers(n)
-        loop = _SAMPLES.load() if native_samples else None
-        if loop is not None:  # setReal, the steps and getInteger in one call
+        if fmi2_samples.available():  # setReal, the steps and getInteger in one call
             self._hold_inputs(comp, v_cmd, x_target, mode)
-            t_s = self._step_samples_c(loop, comp, h, c_args)
+            t_s = self._step_samples_compiled(comp, h, c_args)
             t = float(t_s[-1])
         else:
             self._send_inputs(comp, v_cmd, x_target, mode)
@@ -424,16 +417,15 @@ class StageFMU:
         return StageSamples._made(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat,
                                   last)
 
-    def _step_samples_c(self, loop, comp, h: float, c_args) -> np.ndarray:
-        """The steps by kernels/fmi2_samples.c (the same calls as :meth:`_step_samples_python`); their end times."""
-        _, dp, times, fail, _, addrs = c_args
-        self._fns[5] = comp
-        dp[0], dp[1] = self._time, h
-        if loop(*addrs) != 0:
+    def _step_samples_compiled(self, comp, h: float, c_args) -> np.ndarray:
+        """The steps by the compiled loop (the same calls as :meth:`_step_samples_python`); their end times."""
+        a, ref, times, fail = c_args
+        a.component, a.t0, a.h = comp, self._time, h
+        if fmi2_samples.run(ref) != 0:
             call, status, i = fail.tolist()
             done = 0 if call == 3 else i + (call > 0)  # the steps taken (a failed get follows its step)
             self._time = float(times[done - 1]) if done else self._time
-            self._raise(_FAILED_CALL[call], status)
+            self._raise(fmi2_samples.FAILED_CALL[call], status)
         self._time = float(times[-1])
         return times.copy()
 

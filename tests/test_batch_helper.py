@@ -55,6 +55,7 @@ def short_run():
     return run, summarize(run)
 
 
+@pytest.mark.slow
 def test_pngs_drawn_in_the_helper_are_the_files_drawn_here(tmp_path, short_run):
     run, summary = short_run
     here = write_run(run, tmp_path / "here", summary)

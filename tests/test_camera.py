@@ -81,6 +81,7 @@ def _mask(shape, rois):
 
 @pytest.mark.parametrize("name, make_scene", [("20X", scene.electrostatic_column), ("500X", scene.electrostatic_column),
                                               ("100X", scene.file_serration)])
+@pytest.mark.slow
 def test_roi_mode_equals_full_frame_exactly(name, make_scene):
     cam = Camera(optics.objective(name), make_scene(), seed=11)
     rois = [(0, 0, 48, 48), (301, 207, 48, 48), (600, 440, 48, 48), (17, 333, 5, 7), (620, -10, 48, 48)]

@@ -11,10 +11,25 @@ from microservo.errors import FMUParameterError, InputError, ScenarioError, Setu
 def test_version_prints_package_version(capsys):
     import microservo
 
-    with pytest.raises(SystemExit) as exc:
-        main(["--version"])
-    assert exc.value.code == 0
+    assert main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"microservo {microservo.__version__}"
+
+
+def test_version_verbose_says_the_compiler_the_cache_and_each_kernels_backend(capsys, monkeypatch, tmp_path):
+    from microservo import native
+
+    assert main(["--version", "--verbose"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("microservo ") and any(line.startswith("C compiler: ") for line in out)
+    assert any(line.startswith("cache: ") for line in out) and f"{native.ENV}: auto" in out
+    for name in native.KERNELS:
+        assert f"  {name}: compiled" in out, out
+
+
+def test_build_says_in_one_line_what_it_built_and_what_is_in_use(capsys):
+    assert main(["build"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and out[0].startswith("microservo build: 7 of 7 kernels compiled; stage FMU StageServo-")
 
 
 def test_help_runs_as_console_module():
@@ -38,6 +53,7 @@ def test_the_user_error_family_is_explicit():
     assert user_message(KeyError("x")) is None
 
 
+@pytest.mark.slow
 def test_user_errors_exit_2_without_traceback(tmp_path):
     (tmp_path / "afile").write_text("")
     for args in (["run", "--out", str(tmp_path / "afile")],

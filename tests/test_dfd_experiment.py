@@ -62,6 +62,7 @@ def test_repeatability_closed_form():
     assert np.isnan(repeatability(d[:1], ok[:1])["rms_sd_um"])
 
 
+@pytest.mark.slow
 def test_scenario_stack_depth_map_and_ground_truth(serration_run):
     out = serration_run
     s = json.loads((out / "summary.json").read_text())
@@ -108,6 +109,7 @@ def test_bad_dfd_input_names_the_key(tmp_path, capsys):
         "apply to a SCENARIO.toml only")
 
 
+@pytest.mark.slow
 def test_figure6_experiment_small(tmp_path):
     # 2 seeded stacks, the headline measure with two interpolations (the paper run does all 15 rows)
     r = dfd_experiment(tmp_path, repeats=2, methods=("fft",), interpolations=("gaussian", "argmax"))

@@ -1,4 +1,4 @@
-"""The fast paths of depth from focus and of the height-map render (issue 14) compute what the
+"""The fast paths of depth from focus and of the height-map render compute what the
 plain paths compute, bit for bit: depth_maps against depth_from_focus_reference (the previous
 implementation), the shared noise draws and texture energy against the per-measure ones, the
 counted median against np.median, and the camera's rectangle-wise blend of blur levels (and its
@@ -33,7 +33,7 @@ from microservo.cosim.vision.focus import (
     texture_centroid_offset,
     texture_energy,
 )
-from microservo.cosim.vision.reference import depth_from_focus_reference, focus_measure_fft_reference
+from reference import blend_levels_reference, depth_from_focus_reference, focus_measure_fft_reference
 
 W = 15
 
@@ -224,12 +224,13 @@ ZS = -235e-6 + np.arange(0, 30, 4) * O100.depth_of_field_m
 
 def blends(cam, pose, blocks):
     m_window, z, _ = cam._frame_state(pose)
-    return [(cam._blend_levels(m_window.copy(), z, *b), cam._blend_levels_reference(m_window.copy(), z, *b))
+    return [(cam._blend_levels(m_window.copy(), z, *b), blend_levels_reference(cam, m_window.copy(), z, *b))
             for b in blocks]
 
 
 @pytest.mark.parametrize("angle, theta, psf", [(0.0, 0.0, "gaussian"), (0.6, 0.0, "gaussian"),
                                                (0.0, 0.02, "gaussian"), (0.0, 0.0, "pupil")])
+@pytest.mark.slow
 def test_blend_equals_the_reference_bit_for_bit(angle, theta, psf):
     cam = Camera(O100, scene_mod.file_serration(ridge_angle_rad=angle), seed=1, psf=psf)
     blocks = [(0, 0, cam.width, cam.height), (10, 20, 48, 48), (600, 400, 40, 80)]
@@ -256,7 +257,7 @@ def test_a_stack_through_one_camera_equals_the_plain_path():
     scene_mod._RASTERS.clear()
     camera_mod._SHARED_WINDOWS.clear()
     plain = Camera(O100, scene_mod.file_serration(), seed=3)
-    plain._blend_levels = plain._blend_levels_reference
+    plain._blend_levels = lambda *a: blend_levels_reference(plain, *a)
     plain._level_store = lambda refl: ([refl], camera_mod.OrderedDict())
     for k, p in enumerate(poses):
         assert np.array_equal(plain.render(p, k), frames[k])
@@ -340,11 +341,12 @@ def test_fft_depth_maps_match_the_reference_measure(stack):
 
 @pytest.mark.parametrize("w", [5, 7, 15, 17, 31])
 def test_fft_kernel_gives_the_numpy_sums_bits(w):
-    """The C kernel of the fft grid (cosim/vision/kernels/fft_grid.c) against _fft_grid_sums, the numpy
-    definition of its sums: the same bits, for windows on its fast path (m <= 16 coefficients) and its
-    general one, strides from 1 to a whole window, uneven frame sizes, a zero and a flat frame."""
-    from microservo.cosim.vision import fft_native
+    """The compiled fft grid (native/src/fft_grid.c) against _fft_grid_sums, the numpy definition of its sums:
+    the same bits, for windows on its fast path (m <= 16 coefficients) and its general one, strides from 1 to
+    a whole window, uneven frame sizes, a zero and a flat frame."""
+    from microservo.native import fft_grid
 
+    assert fft_grid.available()
     rng = np.random.default_rng([21, w])
     stack = rng.normal(110, 35, (4, w + 29, w + 41)).astype(np.float32)
     stack[1] = 0.0
@@ -355,15 +357,13 @@ def test_fft_kernel_gives_the_numpy_sums_bits(w):
             want = focus_mod._fft_grid_sums(stack, w, s, band)
             assert got.dtype == np.float32 and np.array_equal(got, want), (s, band)
     assert (got[1] == 0).all() and got[0].min() > 0
-    assert fft_native.usable(w, focus_mod._fft_grid_sums), fft_native.status()
-    assert f"{w}" in fft_native.status()
 
 
-def test_fft_grid_is_the_fourth_passs_blas_products_to_float32_rounding(stack):
-    """The bounded change of issue 14's fifth pass: the kernel's fixed-order sums against the BLAS products
-    they replaced (reference.fft_grid_blas), on the fixture's 100X stack: within 1e-6 relative of the
+def test_fft_grid_is_the_blas_products_to_float32_rounding(stack):
+    """The grid's fixed-order sums against float32 BLAS products of the same transform
+    (reference.fft_grid_blas), on the fixture's 100X stack: within 1e-6 relative of the
     largest value (Figure 6's outputs moved in their 8th significant digit)."""
-    from microservo.cosim.vision.reference import fft_grid_blas
+    from reference import fft_grid_blas
 
     frames, _ = stack
     arr = np.ascontiguousarray(frames, dtype=np.float32)

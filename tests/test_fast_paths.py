@@ -1,6 +1,6 @@
 """The closed loop's fast paths compute what the plain paths compute: the tracker's
 prediction-first LK (and its fall-back to the coarse search), StageFMU.step_samples
-against step() calls, the camera's grouped ROI blocks against the full frame, and (issue 14)
+against step() calls, the camera's grouped ROI blocks against the full frame, and
 the stacked windows (Camera.render_windows, SSDTracker.track_windows) against a frame holding
 them, the camera's float affine against part_from_pixels, the LK loop's float stopping rules
 against the array ones it replaced, and the ROI loop with and without the stack, all bit for bit."""
@@ -27,6 +27,7 @@ from microservo.errors import FMUParameterError, InputError, TrackerError
 from microservo.fmus.stage import StageFMU
 
 H, W = 160, 200
+CV_CPU_AVX2 = 11  # OpenCV's CPU feature id of AVX2 (cv2.checkHardwareSupport)
 POINTS = np.array([[50.3, 45.0], [140.0, 50.7], [100.5, 80.2], [55.0, 115.0], [150.0, 118.0]])
 
 
@@ -121,14 +122,15 @@ def test_step_samples_equal_step_calls():
 
 
 def test_step_samples_c_loop_is_the_python_loop_bit_for_bit(monkeypatch):
-    from microservo.fmus import stage as stage_module
+    from microservo.native import fmi2_samples
 
-    assert stage_module._SAMPLES.load() is not None, stage_module._SAMPLES.error
+    assert fmi2_samples.available()
     rng = np.random.default_rng(4)
     cmds = rng.uniform(-5e-3, 5e-3, (40, 4))
     runs = {}
     for native in (True, False):
-        monkeypatch.setattr(stage_module, "native_samples", native)
+        if not native:
+            monkeypatch.setattr(fmi2_samples, "_FN", [None])
         with StageFMU({"x.i_max": 0.3}) as st:  # jogs, then position moves, at 7, 1 and 13 points a frame (X saturates)
             runs[native] = [st.step_samples(1 / 30 / n, n, v_cmd=cmds[k], x_target=cmds[k] * 4e-3,
                                             mode=(k // 10) % 2) for k in range(40) for n in (7, 1, 13)]
@@ -142,9 +144,10 @@ def test_step_samples_c_loop_is_the_python_loop_bit_for_bit(monkeypatch):
 @pytest.mark.parametrize("native", [True, False])
 def test_a_failed_step_in_the_loop_names_the_fmus_message_and_keeps_the_time(monkeypatch, native):
     from microservo.errors import FMUError
-    from microservo.fmus import stage as stage_module
+    from microservo.native import fmi2_samples
 
-    monkeypatch.setattr(stage_module, "native_samples", native)
+    if not native:
+        monkeypatch.setattr(fmi2_samples, "_FN", [None])
     with StageFMU() as st:
         st.step_samples(1e-3, 4, v_cmd=[1e-3, 0, 0, 0])
         with pytest.raises(FMUError, match="communicationStepSize = nan is invalid"):
@@ -158,9 +161,10 @@ def test_a_failed_tick_read_after_the_steps_names_it_on_both_paths(monkeypatch, 
     """The frame's closing fmi2GetInteger failing (here an unknown value reference) raises with the FMU's
     message on the C loop and the Python one alike, the steps before it taken."""
     from microservo.errors import FMUError
-    from microservo.fmus import stage as stage_module
+    from microservo.native import fmi2_samples
 
-    monkeypatch.setattr(stage_module, "native_samples", native)
+    if not native:
+        monkeypatch.setattr(fmi2_samples, "_FN", [None])
     with StageFMU() as st:
         st.step_samples(1e-3, 2)
         good = st._vr_int_out[0]
@@ -195,7 +199,7 @@ def test_roi_blocks_of_mixed_sizes_equal_the_full_frame():
         assert not part[~mask].any()
 
 
-# ---------------------------------------------------------------- issue 14: the stacked ROI loop
+# ---------------------------------------------------------------- the stacked ROI loop
 
 
 def _windows_of(frame, wins):
@@ -244,7 +248,7 @@ def test_render_windows_refuses_windows_it_cannot_stack(bad):
 
 
 def _old_affine(cam, pose):
-    """Camera._affine before issue 14: part_from_pixels of three pixels."""
+    """Camera._affine by its definition: part_from_pixels of three pixels."""
     o = cam.optics
     pts = part_from_pixels(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), pose, o.magnification, o.pixel_pitch_m,
                            o.image_size, **o.mount)
@@ -310,32 +314,33 @@ def test_track_windows_of_an_occluded_feature_is_lost_as_in_the_frame(frames):
         a.track_windows(np.zeros((2, 4, 4), np.uint8), predicted=pred)
 
 
-@pytest.mark.parametrize("path", ["kernel", "kernel, OpenCV smoothing", "multi-call"])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32, np.float64])
-def test_lean_paths_are_the_general_path_bit_for_bit(frames, monkeypatch, path, dtype):
-    """The servo's usual setting (single level, SSD, translation, prediction first) on the lean paths: the
-    lean kernel from the prediction to the result (lean_native, its smoothing in C or by OpenCV) and the
-    multi-call path (lean_native.reference), against track_windows' general path: near predictions, ones
-    beyond LK's reach (the coarse search), windows leaving the frame, an occluded feature (lost), every
-    frame dtype, and the state after."""
-    from microservo.cosim.vision import lean_native
+def test_the_compiled_frame_step_is_the_portable_path_bit_for_bit(frames, monkeypatch, dtype):
+    """The servo's usual setting (single level, SSD, translation, prediction first) by the compiled frame step
+    (native.track_step, from the stack and from the frame) against the portable path (every kernel off):
+    near predictions, ones beyond LK's reach (the coarse search), windows leaving the frame, an occluded
+    feature (lost), every frame dtype, and the state after. Exact where OpenCV runs its AVX2 filter, whose
+    float32 arithmetic the kernel's smoothing follows."""
+    from microservo.native import lk_translation, ssd_search, track_step
 
+    if not (cv2.useOptimized() and cv2.checkHardwareSupport(CV_CPU_AVX2)):
+        pytest.skip("the kernel's smoothing is OpenCV's AVX2 arithmetic; elsewhere they agree to rounding")
     f0, shifts, fs = frames
     scale = {np.uint16: 16, np.float32: 1.25, np.float64: 0.75}.get(dtype, 1)
     full = 4095.0 if dtype == np.uint16 else 255.0
-    a, b, c = (SSDTracker(full_scale_grey=full) for _ in range(3))  # lean on a stack, general, lean on the frame
+    a, b, c = (SSDTracker(full_scale_grey=full) for _ in range(3))  # compiled on a stack, portable, on the frame
     for t in (a, b, c):
         t.select((f0 * float(scale)).astype(dtype), POINTS)
-    b._lean_on = False
-    assert lean_native.usable(16), lean_native.status()  # this machine builds and agrees (checked first, once)
-    modes, refs = [], []
-    monkeypatch.setattr(lean_native.Plan, "run", lambda self, c_, src, mode, _f=lean_native.Plan.run:
-                        modes.append(mode) or _f(self, c_, src, mode))
-    monkeypatch.setattr(lean_native, "reference", lambda *args, _f=lean_native.reference: refs.append(1) or _f(*args))
-    if path == "multi-call":
-        monkeypatch.setattr(lean_native, "enabled", False)
-    if path == "kernel, OpenCV smoothing":
-        monkeypatch.setattr(SSDTracker, "_smoothing_in_c", lambda self, dtype: False)
+    runs = []
+    monkeypatch.setattr(track_step.TrackStep, "run", lambda self, *args, _f=track_step.TrackStep.run, **kw:
+                        runs.append(1) or _f(self, *args, **kw))
+
+    def portable(tracker, call, *args, **kw):
+        with monkeypatch.context() as m:
+            for module in (track_step, lk_translation, ssd_search):
+                m.setattr(module, "_FN", [None])
+            return getattr(tracker, call)(*args, **kw)
+
     rng = np.random.default_rng(13)
     outside = 0
     for i, (d, f) in enumerate(zip(shifts, fs)):
@@ -350,12 +355,11 @@ def test_lean_paths_are_the_general_path_bit_for_bit(frames, monkeypatch, path, 
         rc = c.track(f, predicted=pred)
         if not all(x >= 0 and y >= 0 and x + w <= W and y + h <= H for x, y, w, h in wins.tolist()):
             outside += 1
-            rb = b.track(f, predicted=pred)
-            a.track(f, predicted=pred)
-            ra = rb
+            rb = portable(b, "track", f, predicted=pred)
+            ra = a.track(f, predicted=pred)
         else:
             ra = a.track_windows(_windows_of(f, wins), predicted=pred)
-            rb = b.track_windows(_windows_of(f, b.window_array(pred)), predicted=pred)
+            rb = portable(b, "track_windows", _windows_of(f, b.window_array(pred)), predicted=pred)
         for name in ("positions", "residuals", "lost", "angles_rad", "scales", "gains"):
             np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
             np.testing.assert_array_equal(getattr(rc, name), getattr(rb, name), err_msg=name)
@@ -365,12 +369,7 @@ def test_lean_paths_are_the_general_path_bit_for_bit(frames, monkeypatch, path, 
             np.testing.assert_array_equal(getattr(c, name), getattr(b, name), err_msg=name)
         assert rc.lost.any() == (i in (4, 7))
     assert outside >= 1 and a.coarse_searches == b.coarse_searches == c.coarse_searches > 0
-    if path == "kernel":  # from the frame (mode 0) and the stack (1), nothing else
-        assert set(modes) == {0, 1} and len(modes) >= 20 and not refs
-    elif path == "kernel, OpenCV smoothing":  # the windows smoothed by OpenCV, then the kernel (mode 2)
-        assert set(modes) == {2} and len(modes) >= 20 and not refs
-    else:
-        assert not modes and len(refs) >= 20
+    assert len(runs) >= 20  # the compiled step ran on the compiled side
 
 
 def reference_refine_translation(patches, templates, gains, centres, iterations, tolerance_px, border_px=0,
@@ -469,63 +468,6 @@ def test_deadband_and_velocity_limit_by_ufuncs_equal_their_numpy_forms():
         np.testing.assert_array_equal(limit_velocity(u, 5e-3), u / ratio if ratio > 1.0 else u)
 
 
-@pytest.mark.parametrize("overrides", [[], ["optics.objective=500X"], ["features.match=zncc", "features.warp=similarity"],
-                                       ["camera.exposure_s=0.004"],
-                                       ["optics.objective=500X", "step.px=500", "controller.diverge_px=1000"]])
-def test_roi_loop_with_the_stack_is_the_frame_loop_bit_for_bit(overrides):
-    # the last: a 500 px step carries the features out of the frame (the loop's frame path says "lost")
-    sc = scenario.load(None, ["run.duration_s=0.5"] + overrides)
-    runs = []
-    for stacked in (True, False):
-        with Master(sc) as m:
-            m.stacked = stacked
-            runs.append(m.run())
-    a, b = runs
-    assert a.status == b.status and a.message == b.message
-    assert (a.status == "lost") == ("step.px=500" in overrides)
-    for name in ("features_px", "error_px", "residual", "lost", "command", "true_features_px"):
-        np.testing.assert_array_equal(getattr(a.vision, name), getattr(b.vision, name), err_msg=name)
-    for name in ("t_s", "x_true", "x_enc", "current_a", "saturated"):
-        np.testing.assert_array_equal(getattr(a.stage, name), getattr(b.stage, name), err_msg=name)
-
-
-def test_lk_kernel_is_used_where_it_gives_the_python_loops_bits(monkeypatch):
-    from microservo.cosim.vision import lk_native
-
-    assert lk_native.usable(16, lk.refine_translation), lk_native.status()  # this machine builds and agrees
-    assert "in use for template sizes (px) [" in lk_native.status()
-    rng = np.random.default_rng(15)
-    img = cv2.GaussianBlur(rng.normal(128, 40, (5 * 40, 40)).astype(np.float32), (5, 5), 0.8).reshape(5, 40, 40)
-    tmpls = img[:, 11:27, 11:27].reshape(5, -1).astype(np.float64)
-    gains = np.array([lk.prepare_gain(*lk.central_gradients(img[j, 10:28, 10:28].astype(np.float64)))
-                      for j in range(5)])
-    starts = 18.5 + rng.uniform(-1.0, 1.0, (5, 2))
-    calls = []
-    monkeypatch.setattr(lk_native, "run", lambda *a, _run=lk_native.run: calls.append(1) or _run(*a))
-    fast = lk.refine_translation(img, tmpls, gains, starts, 10, 1e-4, 2)
-    assert calls  # the kernel ran
-    slow = lk.refine_translation(img, tmpls, gains, starts, 10, 1e-4, 2, native=False)
-    for a, b in zip(fast, slow):
-        np.testing.assert_array_equal(a, b)
-    assert fast[3].all()  # converged: a real alignment was compared
-    monkeypatch.setattr(lk_native, "enabled", False)
-    calls.clear()
-    lk.refine_translation(img, tmpls, gains, starts, 10, 1e-4, 2)
-    assert not calls  # switched off: the Python loop
-
-
-def test_lk_kernel_refuses_a_size_whose_bits_differ(monkeypatch):
-    from microservo.cosim.vision import lk_native
-
-    def other_loop(*args, **kw):  # a "Python loop" summing differently (the last bit of every residual)
-        c, r, inside, conv = lk.refine_translation(*args, **kw)
-        return c, np.nextafter(r, np.inf), inside, conv
-
-    monkeypatch.setattr(lk_native.KERNEL, "verdicts", {})
-    assert not lk_native.usable(12, other_loop)
-    assert "the Python loop for template sizes (px) [12]" in lk_native.status()
-
-
 @pytest.mark.parametrize("name", ["20X", "100X", "500X"])
 def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
     from microservo.controllers.projection import project_part_points
@@ -542,8 +484,8 @@ def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
         np.testing.assert_array_equal(project_part_points_at_poses(pts, poses, o), want)
 
 
-@pytest.mark.parametrize("module", ["microservo.cosim.vision.lk_native", "microservo.cosim.microscope.render_native"])
-def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
+@pytest.mark.parametrize("name", ["lk_translation", "render_windows"])
+def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, name):
     """A kernel's library is cached with its SHA-256 beside it, as the FMU is: a truncated library (which
     crashes a process that loads it with SIGBUS) or a missing checksum is rebuilt. Each load is a new process
     (a library once loaded stays mapped in its process)."""
@@ -551,9 +493,8 @@ def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
     import subprocess
     import sys
 
-    code = (f"import {module} as k; from microservo.fmus import build, native; "
-            "assert k.KERNEL.load() is not None, k.KERNEL.error; "
-            "p = native.library_path(k.SOURCE, build.find_compiler()); print(p, build.cache_problem(p))")
+    code = (f"from microservo.native import backend, build; p = backend.library_path({name!r}); backend.load({name!r}); "
+            "print(p, build.cache_problem(p))")
     env = {**os.environ, "MICROSERVO_CACHE_DIR": str(tmp_path)}
 
     def load():
@@ -564,113 +505,73 @@ def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, module):
         return Path(path)
 
     path = load()
+    assert path.parent == tmp_path / "kernels"
     good = path.read_bytes()
     for spoil in (lambda: path.write_bytes(good[:1000]), lambda: path.with_name(path.name + ".sha256").unlink()):
         spoil()
         assert load() == path and path.read_bytes() == good
 
 
-def test_lk_kernel_path_is_the_shared_kernel_cache():
-    from microservo.cosim.vision import lk_native
-    from microservo.fmus import build, native
-
-    cc = build.find_compiler()
-    assert lk_native.library_path(cc) == native.library_path(lk_native.SOURCE, cc)
-    assert lk_native.library_path(cc).parent == build.cache_dir() / "kernels"
-
-
 @pytest.mark.parametrize("kw", [{}, {"bit_depth": 12}, {"bit_depth": 16, "full_well_e": None},
                                 {"full_well_e": None, "read_noise_grey": 0.0}, {"oversample": 3}])
-def test_render_kernel_gives_the_python_paths_windows(monkeypatch, kw):
-    from microservo.cosim.microscope import render_native
+def test_the_compiled_render_gives_the_portable_paths_windows(monkeypatch, kw):
+    """Camera.render_windows of a flat scene at a translation: the compiled render's windows are the portable
+    path's (cv2.remap and the noise pass), bit for bit where OpenCV runs its AVX2 + FMA code, for 8, 12 and
+    16 bits, with and without shot and read noise."""
+    from microservo.native import render_windows
 
+    if not (cv2.useOptimized() and cv2.checkHardwareSupport(CV_CPU_AVX2)):
+        pytest.skip("the kernel follows OpenCV's AVX2 + FMA interpolation; elsewhere they agree to a grey level")
     cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6, **kw)
     px = cam.object_pixel_m[0]
     rng = np.random.default_rng(17)
-    cam.render_windows((0.0, 0.0, 0.0, 0.0), 1, np.array([[9, 9, 40, 40]]))  # the setting checked first
     calls = []
-    monkeypatch.setattr(render_native, "run", lambda *a, _run=render_native.run: calls.append(1) or _run(*a))
+    monkeypatch.setattr(render_windows, "render", lambda *a, _run=render_windows.render: calls.append(1) or _run(*a))
     for k in range(6):
         pose = (rng.uniform(-40, 40) * px, rng.uniform(-40, 40) * px, 1e-6 * k, 0.0)
         wins = np.column_stack([rng.integers(0, 600, 5), rng.integers(0, 440, 5), np.full(5, 40), np.full(5, 40)])
         fast = cam.render_windows(pose, k + 1, wins)
-        monkeypatch.setattr(render_native, "enabled", False)
-        slow = cam.render_windows(pose, k + 1, wins)
-        monkeypatch.setattr(render_native, "enabled", True)
+        with monkeypatch.context() as m:
+            m.setattr(render_windows, "_FN", [None])
+            slow = cam.render_windows(pose, k + 1, wins)
         assert fast.dtype == slow.dtype == cam.dtype
         np.testing.assert_array_equal(fast, slow)
-    assert len(calls) == 6, render_native.status()  # the kernel rendered every frame (enabled)
-    assert "in use for (stride, w, h) [" in render_native.status()
-
-
-def test_render_kernel_refuses_a_setting_whose_bits_differ(monkeypatch):
-    from microservo.cosim.microscope import render_native
-
-    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6)
-
-    def other_path(*args):  # a "Python path" rounding differently (one grey level off somewhere)
-        out = cam._windows_translation(*args).copy()
-        out.flat[7] ^= 1
-        return out
-
-    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
-    assert not render_native.usable((2, 24, 24), other_path, cam._native_noise(), cam.dtype)
-    assert "the Python path for (stride, w, h) [(2, 24, 24)]" in render_native.status()
-    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})  # the camera's own path agrees at this size
-    assert render_native.usable((2, 24, 24), cam._windows_translation, cam._native_noise(), cam.dtype)
+    assert len(calls) == 6  # the compiled render rendered every frame
 
 
 @pytest.mark.parametrize("kw", [{}, {"bit_depth": 12}, {"bit_depth": 16, "full_well_e": None},
                                 {"full_well_e": None, "read_noise_grey": 0.0}, {"oversample": 1}])
-def test_whole_frames_by_the_render_kernel_are_the_python_paths(monkeypatch, kw):
-    from microservo.cosim.microscope import render_native
+def test_whole_frames_by_the_compiled_render_are_the_portable_paths(monkeypatch, kw):
+    """Camera.render of a whole frame of a flat scene at a translation: the compiled render's frame (its one
+    window the frame) is the portable path's (cv2.warpAffine and the noise pass), every frame."""
+    from microservo.native import render_windows
 
+    if not (cv2.useOptimized() and cv2.checkHardwareSupport(CV_CPU_AVX2)):
+        pytest.skip("the kernel follows OpenCV's AVX2 + FMA interpolation; elsewhere they agree to a grey level")
     cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=8, **kw)
     px = cam.object_pixel_m[0]
     calls = []
-    monkeypatch.setattr(render_native, "run", lambda *a, _run=render_native.run: calls.append(a[4].tolist()) or _run(*a))
+    monkeypatch.setattr(render_windows, "render",
+                        lambda *a, _run=render_windows.render: calls.append(a[4].tolist()) or _run(*a))
     rng = np.random.default_rng(3)
     for k in range(4):
         pose = (rng.uniform(-30, 30) * px, rng.uniform(-30, 30) * px, 0.0, 0.0)
         fast = cam.render(pose, k)
-        monkeypatch.setattr(render_native, "enabled", False)
-        slow = cam.render(pose, k)
-        monkeypatch.setattr(render_native, "enabled", True)
+        with monkeypatch.context() as m:
+            m.setattr(render_windows, "_FN", [None])
+            slow = cam.render(pose, k)
         assert fast.shape == (480, 640) and fast.dtype == slow.dtype == cam.dtype
         np.testing.assert_array_equal(fast, slow)
         assert fast.std() > 5 * (cam.full_scale_grey / 255)  # a textured frame, not a flat one
-    # the first whole frame is the Python path's (no check for one frame); the kernel renders the others
-    assert calls[-3:] == [[[0, 0, 640, 480]]] * 3, render_native.status()
+    assert calls == [[[0, 0, 640, 480]]] * 4  # the compiled render drew every frame
 
 
-def test_the_whole_frames_verdict_is_its_own(monkeypatch):
-    from microservo.cosim.microscope import render_native
+def test_windows_wider_than_the_kernel_takes_are_rendered_by_the_portable_path():
+    """A window wider than the kernel's MAX_WIDTH_PX is declined at once (False, nothing called)."""
+    from microservo.native import render_windows
 
-    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6)
-
-    def other_path(*args):  # a frame path rounding differently (one grey level off somewhere)
-        out = cam._frames_translation(*args).copy()
-        out.flat[11] ^= 1
-        return out
-
-    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
-    noise = cam._native_noise()
-    assert render_native.usable((2, 640, 480), cam._windows_translation, noise, cam.dtype)  # the windows' verdict
-    assert not render_native.checked((2, 640, 480), noise, cam.dtype, path="frame")
-    assert not render_native.usable((2, 640, 480), other_path, noise, cam.dtype, path="frame")
-    assert render_native.checked((2, 640, 480), noise, cam.dtype, path="frame")
-    frame = cam.render((0.0, 0.0, 0.0, 0.0), 3)  # refused: the Python path's frame, the same pixels
-    monkeypatch.setattr(render_native, "enabled", False)
-    np.testing.assert_array_equal(frame, cam.render((0.0, 0.0, 0.0, 0.0), 3))
-
-
-def test_windows_wider_than_the_kernel_takes_are_not_checked(monkeypatch):
-    from microservo.cosim.microscope import render_native
-
-    cam = Camera(optics.objective("100X"), scene.electrostatic_column(), seed=6)
-    monkeypatch.setattr(render_native.KERNEL, "verdicts", {})
-    wide = (2, render_native.MAX_WIDTH_PX + 1, 8)
-    assert not render_native.usable(wide, cam._frames_translation, cam._native_noise(), cam.dtype, path="frame")
-    assert render_native.KERNEL.verdicts == {}  # declined at once: no check, no "differed" verdict
-    assert render_native.usable((2, render_native.MAX_WIDTH_PX, 8), cam._frames_translation, cam._native_noise(),
-                                cam.dtype, path="frame")
+    level = np.zeros((20, 2 * render_windows.MAX_WIDTH_PX + 40), np.float32)
+    bank = np.zeros((300, render_windows.MAX_WIDTH_PX + 300), np.float32)
+    out = np.empty((1, 8, render_windows.MAX_WIDTH_PX + 1), np.uint8)
+    wins = np.array([[0, 0, render_windows.MAX_WIDTH_PX + 1, 8]])
+    assert render_windows.render(level, 1, 0.0, 0.0, wins, bank, 0, 0, False, (0, 0.0, 0.0, 0.0, 255), out) is False

@@ -92,7 +92,7 @@ def test_fmu_contains_sources_and_rebuilds_from_them(fmu, tmp_path):
     # the model description names the files to compile
     md = (tmp_path / "x" / "modelDescription.xml").read_text()
     assert re.findall(r'<File name="([^"]+)"', md) == list(build.C_FILES)
-    so = build.compile_shared_library(tmp_path / "x" / "sources", tmp_path / "rebuilt.so")
+    so = build.compile_shared_library(tmp_path / "x" / "sources", tmp_path / "rebuilt.so", c_files=build.C_FILES)
     lib = ctypes.CDLL(str(so))
     lib.fmi2GetVersion.restype = ctypes.c_char_p
     assert lib.fmi2GetVersion() == b"2.0"

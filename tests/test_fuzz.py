@@ -117,6 +117,7 @@ def check(rc, err: str, names) -> None:
         assert any(n in err for n in names), (names, err[-1000:])
 
 
+@pytest.mark.slow
 @settings(settings.get_profile(PROFILE))
 @given(key=st.sampled_from(KEYS), value=values)
 def test_any_value_of_any_scenario_key(tmp_path_factory, key, value):
@@ -165,6 +166,7 @@ def test_analyze_options(tmp_path_factory, option, value):
 @settings(settings.get_profile(PROFILE))
 @given(option=st.sampled_from(["--z-step-um", "--window", "--objective", "--measure", "--interpolation",
                                "--min-contrast"]), value=option_values)
+@pytest.mark.slow
 def test_dfd_stack_options(tmp_path_factory, option, value):
     import numpy as np
     import tifffile

@@ -61,6 +61,7 @@ def test_a_20000_point_feature_list_is_refused(tmp_path):
     assert rc == 2 and "features.points_px" in err
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("error::RuntimeWarning")
 @pytest.mark.parametrize("q", ["1e-3", "1e-6", "1e-9", "0"])  # 0: the step never moves (0/0 in step_info before)
 def test_a_slow_design_is_a_valid_design(tmp_path, q):

@@ -1,12 +1,13 @@
-"""The import graph points one way (design card): controllers and fmus import neither cosim nor analysis,
+"""The import graph points one way (design card): native imports nothing of microservo but the errors,
+controllers and fmus import neither cosim nor analysis,
 cosim never imports analysis, nothing imports the CLI, no module uses the old top-level names, and the
 top-level imports have no cycle."""
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("fmus", "controllers", "cosim", "analysis")
-OLD_NAMES = PACKAGES  # the import names before everything moved under ``microservo``
+PACKAGES = ("native", "fmus", "controllers", "cosim", "analysis")
+OLD_NAMES = PACKAGES[1:]  # the import names before everything moved under ``microservo``
 
 
 def modules():
@@ -48,11 +49,12 @@ def layer(name: str) -> str | None:
 
 #: Which layers each layer may import (besides itself and microservo.errors / the root package).
 ALLOWED = {
-    "fmus": set(),
+    "native": set(),
+    "fmus": {"native"},
     "controllers": {"fmus"},  # the axis names only (fmus.axes)
-    "cosim": {"fmus", "controllers"},
-    "analysis": {"fmus", "controllers", "cosim"},
-    "cli": {"fmus", "controllers", "cosim", "analysis"},
+    "cosim": {"native", "fmus", "controllers"},
+    "analysis": {"native", "fmus", "controllers", "cosim"},
+    "cli": {"native", "fmus", "controllers", "cosim", "analysis"},
 }
 
 

@@ -95,6 +95,7 @@ def test_error_beyond_the_divergence_limit_stops_the_run():
     assert run.status == "diverged" and "diverge_px" in run.message
 
 
+@pytest.mark.slow
 def test_run_command_writes_its_files(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "microservo", "run", "--out", str(out),

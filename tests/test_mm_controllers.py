@@ -264,6 +264,7 @@ def test_the_software_autofocus_inside_an_mda_centres_the_z_stack_on_focus():
     assert zs == pytest.approx([af.z_um - 2.0, af.z_um, af.z_um + 2.0], abs=SETTLE_UM)
 
 
+@pytest.mark.slow
 def test_an_mda_z_stack_gives_the_native_depth_map_within_a_tenth_of_delta(tmp_path):
     sc = sc_mod.load("examples/dfd_serration_100x.toml")
     native = run_dfd_scenario(sc, tmp_path / "native")

@@ -46,6 +46,7 @@ def test_without_the_extra_the_mm_commands_say_what_to_install(tmp_path, args):
     assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()  # refused before any work
 
 
+@pytest.mark.slow
 def test_without_the_extra_every_other_command_works(tmp_path):
     help_ = _without_extra("--help")
     assert help_.returncode == 0 and "mm-core" in help_.stdout and "servo-mm" in help_.stdout

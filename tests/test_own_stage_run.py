@@ -99,10 +99,11 @@ def test_the_paper_step_at_100x_settles_on_the_piezo(piezo_fmu, tmp_path):
 @pytest.mark.parametrize("omega_n_hz", [80.0, 30.0])   # a fast piezo and a slow one (the loop overshoots)
 def test_analyze_predicts_your_stages_settling_within_one_frame_of_the_cosimulation(piezo_fmu, tmp_path,
                                                                                      omega_n_hz):
-    from microservo.analysis import design
+    from microservo.analysis.design import design_from_scenario
+    from microservo.analysis.prediction import figures
 
     sc = sc_mod.load(scenario_file(tmp_path, piezo_fmu, params=f"omega_n_hz = {omega_n_hz}"))
-    f = design.figures(design.design_from_scenario(sc))
+    f = figures(design_from_scenario(sc))
     assert f["stage_model"].startswith("identified") and f["stable"]
     run = run_scenario(sc)
     m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, 1.0)

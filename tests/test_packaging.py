@@ -1,5 +1,6 @@
 """What a wheel ships: exactly one top-level import package, ``microservo``, with every subpackage and the
 data files the code loads (the FMU's C sources, the check baseline), usable from outside the repository."""
+import pytest
 import subprocess
 import sys
 import zipfile
@@ -39,6 +40,7 @@ def build_wheel(tmp_path: Path) -> Path:
     return dist / proc.stdout.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_the_wheel_installs_one_top_level_package_with_its_data(tmp_path):
     wheel = build_wheel(tmp_path)
     names = zipfile.ZipFile(wheel).namelist()
@@ -49,13 +51,13 @@ def test_the_wheel_installs_one_top_level_package_with_its_data(tmp_path):
     # every package folder of the repository is in the wheel (pyproject's package list is complete)
     for init in sorted(ROOT.glob("*/**/__init__.py")):
         rel = init.relative_to(ROOT)
-        if rel.parts[0] in ("fmus", "controllers", "cosim", "analysis"):
+        if rel.parts[0] in ("native", "fmus", "controllers", "cosim", "analysis"):
             assert f"microservo/{rel.as_posix()}" in names, rel
     for data in ("microservo/fmus/src/model.c", "microservo/fmus/src/modelDescription.xml",
-                 "microservo/cosim/vision/kernels/lk_translation.c",
+                 "microservo/native/src/lk_translation.c",
                  "microservo/analysis/data/baseline.toml", "microservo/errors.py"):
         assert data in names, data
-    kernels = [k for part in ("fmus", "cosim") for k in sorted((ROOT / part).glob("**/kernels/*.c"))]
+    kernels = sorted((ROOT / "native" / "src").glob("*.c"))
     assert len(kernels) >= 7  # every C kernel the package builds at run time ships with it
     for k in kernels:
         assert f"microservo/{k.relative_to(ROOT).as_posix()}" in names, k

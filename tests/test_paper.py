@@ -22,6 +22,7 @@ def test_figure5_plots_the_step_the_scenario_used(tmp_path, step_px):
     assert (out / "runs" / "100X" / "seed1" / "summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_paper_numbers_do_not_depend_on_the_workers(tmp_path):
     """Two worker processes (the runs and Figure 6 on a pool) give paper.json byte for byte as one
     process does; per-run PNGs only with --run-plots."""

@@ -17,6 +17,7 @@ def quick(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_html_is_self_contained(quick):
     page = (quick / "report.html").read_text(encoding="utf-8")
     # opens offline: no external reference of any kind
@@ -114,6 +115,7 @@ def test_json_holds_the_robustness_numbers(quick):
     assert rob["design_search"] == {"included": False, "skipped_quick": True}
 
 
+@pytest.mark.slow
 def test_report_numbers_do_not_depend_on_the_workers(tmp_path, monkeypatch):
     """Table 1's runs on a pool of two processes give report.json byte for byte as one process does, and
     Figure 6 is handed the same pool (its stacks' numbers on a pool: test_paper). The other sections, which

@@ -2,6 +2,7 @@
 command leaves the previous result and a sibling marked PARTIAL; a kill -9 at random instants and at each step
 of the folder swap leaves every folder complete, marked PARTIAL or empty; two runs of one seed give
 byte-identical summaries (timings go to timings.json)."""
+import pytest
 import os
 import signal
 import subprocess
@@ -57,6 +58,7 @@ def test_two_runs_of_one_seed_give_byte_identical_summaries(tmp_path):
     assert "wall" not in (a / "summary.json").read_text()
 
 
+@pytest.mark.slow
 def test_a_killed_run_leaves_the_previous_result_and_a_marked_partial_folder(tmp_path):
     out = tmp_path / "r"
     assert main(["run", "--out", str(out), *SHORT]) == 0
@@ -136,6 +138,7 @@ def _reference(tmp_path):
     return {p.name: p.read_bytes() for p in ref.iterdir()}
 
 
+@pytest.mark.slow
 def test_a_kill_at_each_step_of_the_swap_leaves_whole_folders(tmp_path):
     reference = _reference(tmp_path)
     for point in ("before-exchange", "after-exchange", "removing-1", "removing-3"):
@@ -149,6 +152,7 @@ def test_a_kill_at_each_step_of_the_swap_leaves_whole_folders(tmp_path):
         assert [p for p in case.iterdir() if p.name.startswith(".r.")], point   # the kill left its sibling
 
 
+@pytest.mark.slow
 def test_kill_9_at_random_instants_leaves_the_previous_run_a_complete_new_one_or_a_marked_partial(tmp_path):
     import numpy as np
     reference = _reference(tmp_path)

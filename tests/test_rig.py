@@ -113,6 +113,7 @@ def test_microservo_track_on_12_bit_frames_matches_8_bit(tmp_path):
     np.testing.assert_allclose(tracks[8][-2:, :2] - tracks[8][:2, :2], [[2.1, 1.2]] * 2, atol=0.05)
 
 
+@pytest.mark.slow
 def test_depth_from_focus_on_a_12_bit_stack(tmp_path):
     out = {}
     for bits in (8, 12):

@@ -134,8 +134,6 @@ def test_ties_take_the_first_placement_and_nan_is_never_the_minimum():
 def test_the_c_search_gives_the_numpy_search_minima(t):
     """All features in one kernel call, the same minima as the numpy definition (sizes, borders, uneven
     patches, several templates per stack)."""
-    from microservo.cosim.vision import ssd_native
-
     rng = np.random.default_rng([7, t])
     side = t + 2 * 11 + 3
     patches = np.stack([smooth_texture(s, shape=(side, side + 2)) for s in range(5)])
@@ -146,37 +144,26 @@ def test_the_c_search_gives_the_numpy_search_minima(t):
         got = ssd.coarse_minima(patches, templates, which, border)
         want = [ssd.ssd_minimum_reference(p, templates[i], border) for p, i in zip(patches, which)]
         np.testing.assert_array_equal(got, np.array(want, float) + (t - 1) / 2.0)
-    assert ssd_native.usable(t, ssd.ssd_minimum_reference), ssd_native.status()
-    assert f"{t}" in ssd_native.status()
 
 
-def test_the_double_precision_search_tracks_as_the_matchtemplate_search_did():
-    """The bounded change of issue 14: on seeded frames shifted up to 8 px (a coarse search for every feature in
-    every frame) the tracked positions with the double-precision search equal those with cv2.matchTemplate's
-    (its single-precision sums could only differ where two placements' SSDs are a few parts in a million apart)."""
-    from microservo.cosim.microscope.camera import Camera
-    from microservo.cosim.microscope.optics import objective
-    from microservo.cosim.microscope.scene import electrostatic_column
-    from microservo.cosim.vision.tracker import SSDTracker
-
-    opt = objective("100X")
-    cam = Camera(opt, electrostatic_column(3), seed=3, read_noise_grey=2.0, full_well_e=None)
+def test_the_double_precision_search_finds_the_minima_of_cv2_matchtemplate():
+    """On seeded textured patches shifted up to 8 px, the double-precision search's minima equal those of
+    cv2.matchTemplate's single-precision surface (which could only differ where two placements' SSDs are a
+    few parts in a million apart)."""
     rng = np.random.default_rng(3)
-    pix = opt.object_pixel_m
-    frames = [cam.render(np.array([dx * pix[0], dy * pix[1], 0.0, 0.0]), k + 1)
-              for k, (dx, dy) in enumerate(rng.uniform(-8, 8, (40, 2)))]
-    f0 = cam.render(np.zeros(4), 0)
-    out = {}
-    for mt in (False, True):
-        ssd.matchtemplate_search = mt
-        try:
-            tr = SSDTracker(template_size=16, search_radius_px=8)
-            pts0 = tr.select(f0, n=5)
-            out[mt] = np.array([tr.track(f, predicted=pts0).positions for f in frames])
-            assert tr.coarse_searches >= 5 * 35
-        finally:
-            ssd.matchtemplate_search = False
-    np.testing.assert_array_equal(out[False], out[True])
+    t, side = 16, 16 + 2 * 12
+    agree = 0
+    for k in range(40):
+        img = smooth_texture(k, shape=(side + 20, side + 20))
+        dx, dy = (int(v) for v in rng.integers(-8, 9, 2))
+        template = img[10 + 12:10 + 12 + t, 10 + 12:10 + 12 + t].copy()
+        patch = np.ascontiguousarray(img[10 + dy:10 + dy + side, 10 + dx:10 + dx + side])
+        ours = ssd.coarse_minima(patch[None], template[None], [0], 4)[0]
+        theirs = ssd.coarse_minimum_matchtemplate(patch, template, 4)
+        np.testing.assert_array_equal(ours, theirs)
+        np.testing.assert_array_equal(ours, (12 - dx + (t - 1) / 2.0, 12 - dy + (t - 1) / 2.0))
+        agree += 1
+    assert agree == 40
 
 
 @pytest.mark.parametrize("t", [3, 4, 6, 9])

@@ -175,6 +175,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 def test_a_sweep_killed_by_sigkill_and_resumed_ends_with_the_uninterrupted_table(tmp_path, capsys):
     f = sweep_file(tmp_path, repeats=4, accept='"status.ok_fraction >= 1"')
     sw = spec.load(f)

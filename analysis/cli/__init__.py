@@ -29,23 +29,69 @@ import traceback
 import warnings
 
 from microservo import __version__
-from microservo.analysis.cli import analyze, calibrate, check, design, dfd, fmu, mm, paper, report, run, sweep, track
+from microservo.analysis.cli import (analyze, build, calibrate, check, design, dfd, fmu, mm, paper, report, run, sweep,
+                                     track)
 from microservo.errors import InputError, MicroservoWarning, SetupError
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
 #: The commands, in the order ``--help`` lists them.
-COMMANDS = (paper, run, sweep, analyze, design, report, check, calibrate, track, dfd, fmu, mm)
+COMMANDS = (paper, run, sweep, analyze, design, report, check, calibrate, track, dfd, fmu, mm, build)
+#: The commands that simulate: the kernels are built or loaded before they start (:func:`prepare_kernels`).
+SIMULATING = ("paper", "run", "sweep", "design", "report", "check", "calibrate", "track", "dfd", "mm")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The whole parser: global options and one subparser per command."""
     parser = argparse.ArgumentParser(prog="microservo",
                                      description="Design, simulate and verify visually servoed microscope stages.")
-    parser.add_argument("--version", action="version", version=f"microservo {__version__}")
+    parser.add_argument("--version", action="store_true", help="print the version and exit (with --verbose: the "
+                                                                "compiler, the cache and the backends in use)")
+    parser.add_argument("--verbose", action="store_true", help="with --version: say how microservo is built here")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for command in COMMANDS:
         command.register(sub)
     return parser
+
+
+def version_text(verbose: bool) -> str:
+    """``microservo X.Y.Z``; with ``verbose`` also the Python, the C compiler, the cache, the backend mode and
+    each kernel's backend (compiled, or portable and why)."""
+    line = f"microservo {__version__}"
+    if not verbose:
+        return line
+    import platform
+
+    from microservo import native
+    from microservo.native import build as native_build
+
+    cmd = native_build.compiler_command()
+    try:
+        compiler = native_build.compiler_identity(cmd) if cmd else "none found ($CC, cc, gcc)"
+    except Exception as exc:  # a compiler that does not run is reported, not raised
+        compiler = f"{' '.join(cmd)} does not run ({exc})"
+    rows = [line, f"python {platform.python_version()} on {native_build.machine_tag()}", f"C compiler: {compiler}",
+            f"cache: {native_build.cache_dir()}", f"{native.ENV}: {native.mode()}"]
+    rows += [f"  {name}: {state}" for name, state in native.prepare().items()]
+    return "\n".join(rows)
+
+
+def prepare_kernels() -> None:
+    """Build or load every kernel before a simulating command starts (:func:`microservo.native.prepare`), and
+    say so in one line on stderr when something was compiled now or a kernel runs portable for want of a
+    compiler."""
+    import time
+
+    from microservo import native
+    from microservo.analysis.cli.build import summary_line
+    from microservo.native.build import BUILT
+
+    start, before = time.perf_counter(), len(BUILT)
+    report = native.prepare()
+    built = BUILT[before:]
+    missing = native.mode() != "off" and any(v != "compiled" for v in report.values())
+    if built or missing:
+        print(summary_line(report, built, time.perf_counter() - start).replace("microservo build:", "microservo:"),
+              file=sys.stderr)
 
 
 def user_message(exc: BaseException) -> str | None:
@@ -78,10 +124,15 @@ def main(argv: list[str] | None = None, *, helpers: bool = False) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.helpers = helpers
-    if not getattr(args, "func", None):
+    if not args.version and not getattr(args, "func", None):
         parser.print_help()
         return EXIT_OK
     try:
+        if args.version:
+            print(version_text(args.verbose))
+            return EXIT_OK
+        if args.command in SIMULATING:
+            prepare_kernels()
         return int(args.func(args) or EXIT_OK)
     except BrokenPipeError:  # output piped into `head` and closed early: not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

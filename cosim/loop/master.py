@@ -50,6 +50,7 @@ from microservo.cosim.scenario import Scenario
 from microservo.errors import InputError, TrackerError
 from microservo.fmus.axes import AXIS_INDEX
 from microservo.fmus.interface import Stage
+from microservo.native import backend as native_backend
 
 
 def exposure_motion(camera, rec: Recorder, samples_per_frame: int, offset) -> np.ndarray | None:
@@ -108,9 +109,6 @@ class Master:
         self.stage = components.build_stage(scenario) if stage is None else stage
         self.drive = StageDrive(self.stage, scenario.controller.dofs, scenario.stage.command,
                                 z_position=scenario.focus.enabled)
-        #: ROI mode renders the tracker's windows stacked and tracks the stack (False: renders them into
-        #: a frame and tracks the frame, the earlier path; the same results, kept as the benchmark's reference)
-        self.stacked = True
 
     def close(self) -> None:
         if self._owns_stage:
@@ -147,6 +145,7 @@ class Master:
     def run(self, progress: bool = False) -> Run:
         """Run the scenario from t = 0 to ``run.duration_s``; returns the frozen record."""
         sc = self.scenario
+        native_backend.prepare()  # every kernel built or loaded now, before the clock starts (once per process)
         c = sc.controller
         T = 1.0 / sc.run.frame_rate_hz
         n_frames = int(round(sc.run.duration_s * sc.run.frame_rate_hz)) + 1
@@ -157,7 +156,7 @@ class Master:
         # ROI mode without the focus servo: the camera renders the tracker's windows stacked and the
         # tracker reads them as they are (Camera.render_windows, SSDTracker.track_windows: the same
         # pixels and results as a frame holding them)
-        stack_mode = roi_mode and not sc.focus.enabled and self.stacked
+        stack_mode = roi_mode and not sc.focus.enabled
         width, height = self.optics.image_size
         off_x, off_y = offset.tolist()
         dofs = tuple(c.dofs)

@@ -86,10 +86,11 @@ from microservo.controllers.projection import (
     project_part_points,
 )
 from microservo.cosim.microscope import psf as pupil_psf
-from microservo.cosim.microscope import frame_draws, render_native
+from microservo.cosim.microscope import frame_draws
 from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
 from microservo.errors import InputError
+from microservo.native import render_windows as _compiled
 
 #: Per-axis σ of a pixel's box response, in pixels (1/sqrt(12)).
 PIXEL_BOX_SIGMA_PX = 1.0 / math.sqrt(12.0)
@@ -259,9 +260,8 @@ class Camera:
         self._resampled: dict = {}  # level key -> (map key, the level resampled over a whole frame) (_blend_levels)
         self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
         self._noise_draws: dict = {}  # frame index -> (bank row offset, column offset, sign) (_noise_draw)
-        self._whole_frames = 0  # whole frames asked of the render kernel (_frame_native)
         self._points_memo = None  # (optics, raster pitch, _affine_points())
-        self._noise_memo = None  # (noise settings, _native_noise())
+        self._noise_memo = None  # (noise settings, _kernel_noise())
 
     # ------------------------------------------------------------------ public
 
@@ -297,7 +297,7 @@ class Camera:
             return self._render_exposure(self._check_motion(motion), blocks, oy, ox, negative)
         state = self._frame_state(pose)
         if rois is None:
-            frame = self._frame_native(state, oy, ox, negative)
+            frame = self._frame_compiled(state, oy, ox, negative)
             if frame is not None:
                 return frame
             grey = self._grey_block(state, 0, 0, self.width, self.height)
@@ -366,14 +366,10 @@ class Camera:
         m, tr = self._level_map(k, state[0])
         if tr is not None:
             s, tx, ty = tr
-            if render_native.enabled and arr.flags.c_contiguous:  # one C call where it gives these bits
-                noise = self._native_noise()
-                if render_native.usable((s, w, h), self._windows_translation, noise, self.dtype):
-                    out = np.empty((n, h, w), self.dtype)
-                    wi = wins if wins.dtype == np.int64 and wins.flags.c_contiguous else np.ascontiguousarray(
-                        wins, np.int64)
-                    if render_native.run(arr, s, tx, ty, wi, self._bank, oy, ox, negative, noise, out):
-                        return out
+            if _compiled.available():  # one C call (microservo.native.render_windows)
+                out = np.empty((n, h, w), self.dtype)
+                if _compiled.render(arr, s, tx, ty, wins, self._bank, oy, ox, negative, self._kernel_noise(), out):
+                    return out
             return self._windows_translation(arr, s, tx, ty, wins, self._bank, oy, ox, negative)
         mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
         x0, y0 = wins[:, 0, None], wins[:, 1, None]
@@ -391,8 +387,8 @@ class Camera:
     def _windows_translation(self, arr, s, tx, ty, wins, bank, oy, ox, negative) -> np.ndarray:
         """:meth:`render_windows`'s Python path at a translation ``(s, tx, ty)`` of level ``arr``: one
         ``cv2.remap`` with _sample's warpAffine coordinates ``s (x0 + i) + tx`` (exact in float32), the
-        noise of ``bank`` at ``(oy, ox)`` gathered and added in one pass (the reference of the C kernel,
-        :mod:`microservo.cosim.microscope.render_native`)."""
+        noise of ``bank`` at ``(oy, ox)`` gathered and added in one pass (the portable path of the compiled
+        render, :mod:`microservo.native.render_windows`)."""
         n, w, h = len(wins), int(wins[0, 2]), int(wins[0, 3])
         mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
         x0, y0 = wins[:, 0, None], wins[:, 1, None]
@@ -403,44 +399,25 @@ class Camera:
         noise = np.concatenate([bank[oy + b:oy + b + h, ox + a:ox + a + w] for a, b in wins[:, :2].tolist()])
         return self._add_noise(grey, noise, negative).reshape(n, h, w)
 
-    def _frame_native(self, state, oy, ox, negative) -> np.ndarray | None:
-        """The whole frame of a flat scene at a translation by the render kernel (its one window the frame),
-        where the kernel gives :meth:`_frames_translation`'s bits (checked once per setting); else None.
-
-        The check (some 10 ms) is made from a camera's second whole frame on, so that a camera that
-        renders one (the ROI servo's frame 0) does not pay it; the frames are the same either way."""
+    def _frame_compiled(self, state, oy, ox, negative) -> np.ndarray | None:
+        """The whole frame of a flat scene at a translation by the compiled render (its one window the frame),
+        where the compiled backend is in use; else None (the caller's portable path renders it)."""
         lv = state[2]
-        if lv is None or not render_native.enabled or not lv[0].flags.c_contiguous:
+        if lv is None or not _compiled.available():
             return None
         _, tr = self._level_map(lv[1], state[0])
         if tr is None:
             return None
         s, tx, ty = tr
         w, h = self.width, self.height
-        noise = self._native_noise()
-        self._whole_frames += 1
-        if self._whole_frames < 2 and not render_native.checked((s, w, h), noise, self.dtype, path="frame"):
-            return None
-        if not render_native.usable((s, w, h), self._frames_translation, noise, self.dtype, path="frame"):
-            return None
         out = np.empty((1, h, w), self.dtype)
-        if not render_native.run(lv[0], s, tx, ty, np.array([[0, 0, w, h]], np.int64), self._bank, oy, ox, negative,
-                                 noise, out):
+        if not _compiled.render(lv[0], s, tx, ty, np.array([[0, 0, w, h]], np.int64), self._bank, oy, ox, negative,
+                                self._kernel_noise(), out):
             return None
         return out[0]
 
-    def _frames_translation(self, arr, s, tx, ty, wins, bank, oy, ox, negative) -> np.ndarray:
-        """:meth:`render`'s Python path for whole frames at a translation ``(s, tx, ty)`` of level ``arr``, one
-        per window ``(x0, y0, w, h)`` (the frame's block there, :meth:`_sample`'s ``cv2.warpAffine``) with the
-        noise of ``bank`` at ``(oy, ox)``, stacked: the reference of the render kernel's frames."""
-        out = []
-        for x0, y0, w, h in wins.tolist():
-            grey = _warp_translation(arr, s, tx, ty, x0, y0, w, h)
-            out.append(self._add_noise(grey, bank[oy + y0:oy + y0 + h, ox + x0:ox + x0 + w], negative))
-        return np.stack(out)
-
-    def _native_noise(self) -> tuple:
-        """:meth:`_add_noise`'s setting as the render kernel takes it: (mode, 1/gain, read variance, read σ,
+    def _kernel_noise(self) -> tuple:
+        """:meth:`_add_noise`'s setting as the compiled render takes it: (mode, 1/gain, read variance, read σ,
         largest grey level), the constants as the float32 values the Python path multiplies and adds (kept
         while the camera's noise settings stay)."""
         key = (self.gain_e_per_grey, self.read_noise_grey, self.full_scale_grey)
@@ -448,9 +425,9 @@ class Camera:
         if memo is not None and memo[0] == key:
             return memo[1]
         if self.gain_e_per_grey is not None:
-            mode = render_native.NOISE_SHOT
+            mode = _compiled.NOISE_SHOT
         else:
-            mode = render_native.NOISE_READ if self.read_noise_grey > 0 else render_native.NOISE_NONE
+            mode = _compiled.NOISE_READ if self.read_noise_grey > 0 else _compiled.NOISE_NONE
         inv_gain = float(np.float32(1.0 / self.gain_e_per_grey)) if self.gain_e_per_grey is not None else 0.0
         noise = (mode, inv_gain, float(np.float32(self.read_noise_grey ** 2)), float(np.float32(self.read_noise_grey)),
                  int(self.full_scale_grey))
@@ -852,7 +829,7 @@ class Camera:
         weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.
         A level is resampled and added only over the rectangle of the pixels that use it (a
         rectangle of a frame is the frame's pixels, :meth:`_sample`; elsewhere in it the weight is 0,
-        which adds exactly nothing): the pixels of :meth:`_blend_levels_reference`, bit for bit.
+        which adds exactly nothing): the pixels of every level's blend over the whole block, bit for bit.
         """
         height = self._resample(("height",), (self._height, 0), m_window, x0, y0, w, h)
         flat_rows = h > 1 and bool((height == height[:1]).all())  # a surface that varies along x only
@@ -912,32 +889,6 @@ class Camera:
             return arr
         ra, rb, ca, cb = part
         return arr[ra:rb, ca:cb]
-
-    def _blend_levels_reference(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
-        """:meth:`_blend_levels` as it was before issue 14 (kept as its reference: the same pixels, bit for bit):
-        every level of the frame's range resampled over the whole block and weighted there.
-
-        Depth-dependent blur from a stack of levels σ_l = σ_diff · r^l, r = LEVEL_RATIO (PUPIL_LEVEL_RATIO).
-
-        Each pixel blends the two levels that bracket its σ (from its own dz), with the
-        weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.
-        """
-        height = self._sample((self._height, 0), m_window, x0, y0, w, h)
-        dz = -(np.float64(z_stage) + height.astype(np.float64) - self.focus_z_m)
-        var = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64) ** 2
-        s0 = self._sigma_focus_m
-        ratio = self._level_ratio
-        lvl = np.floor(np.log(np.maximum(var / (s0 * s0), 1.0)) / (2.0 * math.log(ratio))).astype(np.int64)
-        v_lo = (s0 * ratio ** lvl) ** 2
-        frac = np.clip((var - v_lo) / (v_lo * (ratio ** 2 - 1.0)), 0.0, 1.0).astype(np.float32)
-        out = np.zeros((h, w), np.float32)
-        for l in range(int(lvl.min()), int(lvl.max()) + 2):
-            wgt = np.where(lvl == l, 1.0 - frac, 0.0) + np.where(lvl == l - 1, frac, 0.0)
-            if not wgt.any():
-                continue
-            arr = self._sample(self._level(("stack", l), s0 * ratio ** l), m_window, x0, y0, w, h)
-            out += wgt.astype(np.float32) * arr
-        return out
 
     # ------------------------------------------------------------------ noise
 

@@ -84,9 +84,12 @@ def summarize(run: Run) -> dict:
 
 def timings(run: Run, wall_time_s: float | None = None) -> dict:
     """The run's wall-clock figures (timings.json): median seconds per frame of each part, the frame
-    loop's wall time and real-time factor, and the whole run's wall time."""
+    loop's wall time and real-time factor, the whole run's wall time, and which backend (compiled or
+    portable, :func:`microservo.native.report`) each kernel of this process ran."""
+    from microservo.native import report
+
     out = {"median_frame_cost_s": {k: v for k, v in run.timings_s.items() if k != "loop_s"},
-           "loop_wall_s": run.timings_s.get("loop_s")}
+           "loop_wall_s": run.timings_s.get("loop_s"), "backends": report()}
     loop_s = run.timings_s.get("loop_s")
     if loop_s:
         # simulated time of the frames the loop ran (n frames span n periods) per wall second of the loop
@@ -199,7 +202,7 @@ def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: 
                   stage: Stage | None = None, scene: Scene | None = None, drawer=None) -> RunResult:
     """Run one scenario, summarize it and write its files (``out_dir`` None writes nothing).
 
-    ``preflight`` (for example :func:`microservo.analysis.design.preflight`) is called
+    ``preflight`` (for example :func:`microservo.analysis.preflight_check.preflight`) is called
     first; a design it finds problems with is refused with an :class:`InputError` listing
     them, unless ``allow_unstable``. ``stage`` and ``scene``: parts built beforehand, as
     :class:`microservo.cosim.loop.master.Master` takes them; ``drawer``: where the PNGs are drawn

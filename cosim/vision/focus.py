@@ -274,23 +274,22 @@ def _fft_grid_stack(arr: np.ndarray, window_px: int, stride_px: int, band) -> np
     -> (K, n_rows, n_cols) float32: the module docstring's ``F``, computed as the separable real
     transform of :func:`_real_dft_basis` (no FFT), its sums in the fixed order of :func:`_fft_grid_sums`.
 
-    In one C call per thread where the kernel gives :func:`_fft_grid_sums`'s bits
-    (:mod:`microservo.cosim.vision.fft_native`), else in numpy: the same numbers either way. They
-    equal the FFT of each patch (:func:`_fft_patch_energy`, kept as the reference in
-    :mod:`microservo.cosim.vision.reference`) up to float32 rounding in another order (relative 1e-5;
+    In one C call per thread where the compiled backend is in use (:mod:`microservo.native.fft_grid`), else
+    in numpy (:func:`_fft_grid_sums`): the same sums in the same order. They equal the FFT of each patch
+    (:func:`_fft_patch_energy`) up to float32 rounding in another order (relative 1e-5;
     tests/test_dfd_fast.py bounds it): an exactly zero window gives exactly 0. The frames are shared
     among :func:`frame_threads` threads (each its own frames: the same numbers with any count)."""
-    from microservo.cosim.vision import fft_native
+    from microservo.native import fft_grid
 
     k = arr.shape[0]
     w, s = window_px, stride_px
     out = np.empty((k, (arr.shape[1] - w) // s + 1, (arr.shape[2] - w) // s + 1), np.float32)
     basis = _real_dft_basis(w, (float(band[0]), float(band[1])))
-    native = arr.flags.c_contiguous and fft_native.usable(w, _fft_grid_sums)
+    compiled = fft_grid.available()
 
     def frames(ab):
         a, b = ab
-        if not (native and fft_native.run(arr[a:b], w, s, basis, out[a:b])):
+        if not (compiled and fft_grid.grid(arr[a:b], w, s, basis, out[a:b])):
             out[a:b] = _fft_grid_sums(arr[a:b], w, s, band)
 
     n = min(frame_threads(), k)

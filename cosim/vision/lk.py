@@ -52,7 +52,7 @@ import math
 import cv2
 import numpy as np
 
-from microservo.cosim.vision import lk_native
+from microservo.native import lk_translation as _compiled
 
 __all__ = ["template_grid", "central_gradients", "prepare_gain", "appearance_basis", "refine_translation",
            "refine_rigid", "refine_warp", "GAIN_RANGE", "WARP_PARAMS"]
@@ -144,7 +144,7 @@ def prepare_gain(grad_x: np.ndarray, grad_y: np.ndarray, rotation: bool = False,
 def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.ndarray, centres,
                        iterations: int, tolerance_px: float, border_px: int = 0,
                        first_step_px: float | None = None, first_residual: float = math.inf,
-                       appearance: np.ndarray | None = None, native: bool = True):
+                       appearance: np.ndarray | None = None):
     """Translation IC-LK of ``N`` templates, each in its own image patch.
 
     The warped image is one bilinear ``t x t`` sub-pixel patch per feature and
@@ -155,7 +155,7 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
 
     Parameters
     ----------
-    patches : ndarray (N, H, W), float32
+    patches : ndarray (N, H, W), float32 (other dtypes are converted)
         Image patch of each feature (pre-smoothed like its template).
     templates : ndarray (N, t * t), float
         Templates, row-major.
@@ -179,10 +179,6 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     appearance : ndarray (N, 2, t * t), optional
         Each template's :func:`appearance_basis`, with ``gains`` prepared with it: gain
         and bias are fitted (module docstring) and the gains ``1 + g`` are returned too.
-    native : bool
-        Without ``appearance``, with float32 patches and float64 templates and gains: run the
-        loop compiled from C (:mod:`microservo.cosim.vision.lk_native`) where it was found to
-        give this loop's bits on this machine (False: always this Python loop, the reference).
 
     Returns
     -------
@@ -197,14 +193,14 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     gain : ndarray (N,)
         Only with ``appearance``: ``1 + g`` at the last warp sampled (NaN where not inside).
     """
-    n = len(templates)
-    t = math.isqrt(templates.shape[1])
-    if (native and appearance is None and n and patches.dtype == np.float32 and templates.dtype == np.float64
-            and gains.dtype == np.float64 and gains.shape[1:] == (2, t * t) and patches.ndim == 3
-            and lk_native.usable(t, refine_translation)):
-        got = lk_native.run(np.ascontiguousarray(patches), np.ascontiguousarray(templates),
-                            np.ascontiguousarray(gains), centres, iterations, tolerance_px, border_px,
-                            first_step_px, first_residual)
+    n, t = _check_translation_args(patches, templates, gains, centres)
+    patches = np.asarray(patches, dtype=np.float32)
+    if n == 0:
+        empty = (np.empty((0, 2)), np.empty(0), np.empty(0, bool), np.empty(0, bool))
+        return empty if appearance is None else empty + (np.empty(0),)
+    if appearance is None and _compiled.available():  # one C call (microservo.native.lk_translation)
+        got = _compiled.refine(patches, templates, gains, centres, iterations, tolerance_px, border_px,
+                               first_step_px, first_residual)
         if got is not None:
             return got
     half = (t - 1) / 2.0
@@ -230,7 +226,7 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
         k = []
         for j in active:
             x, y = cl[j]
-            if lo <= math.floor(x - half) <= hi_x and lo <= math.floor(y - half) <= hi_y:
+            if _readable(x - half, lo, hi_x) and _readable(y - half, lo, hi_y):
                 get_sub_pix(patches[j], size, (x, y), warped[j], cv_32f)
                 k.append(j)
             else:
@@ -272,6 +268,30 @@ def refine_translation(patches: np.ndarray, templates: np.ndarray, gains: np.nda
     return c, res, inside, conv
 
 
+def _check_translation_args(patches, templates, gains, centres) -> tuple[int, int]:
+    """``(N, t)`` of :func:`refine_translation`'s arguments, or ValueError naming the one whose shape does not
+    fit: ``patches`` (N, H, W) at least ``t + 2`` px on a side, ``templates`` (N, t t), ``gains`` (N, 2, t t),
+    ``centres`` (N, 2)."""
+    p, tm, g, c = (np.shape(a) for a in (patches, templates, gains, centres))
+    n = tm[0] if len(tm) == 2 else -1
+    t = math.isqrt(tm[1]) if len(tm) == 2 else 0
+    if n < 0 or t * t != tm[1] or t < 1:
+        raise ValueError(f"templates have shape {tm}; (N, t*t) row-major square templates are required")
+    for name, shape, want in (("gains", g, (n, 2, t * t)), ("centres", c, (n, 2))):
+        if tuple(shape) != want:
+            raise ValueError(f"{name} have shape {shape}; {want} for {n} templates of {t} x {t} px are required")
+    if len(p) != 3 or p[0] != n or p[1] < t + 2 or p[2] < t + 2:
+        raise ValueError(f"patches have shape {p}; ({n}, H, W) with H, W >= {t + 2} for {n} templates of {t} x {t} "
+                         "px are required")
+    return n, t
+
+
+def _readable(top_left: float, lo: int, hi: int) -> bool:
+    """Whether a sample whose top-left corner is at ``top_left`` (px) lies within ``[lo, hi]`` after floor(); a
+    NaN or infinite position (a patch of NaN pixels moves the warp there) is not."""
+    return math.isfinite(top_left) and lo <= math.floor(top_left) <= hi
+
+
 def _f64(a: np.ndarray) -> np.ndarray:
     """``a`` as float64: itself when it is (float64 templates make the error float64), else a copy."""
     return a if a.dtype == np.float64 else a.astype(np.float64)
@@ -308,7 +328,7 @@ def _refine_translation_appearance(patches, templates, gains, c, iterations, tol
         k = []
         for j in active:
             x, y = cl[j]
-            if lo <= math.floor(x - half) <= hi_x and lo <= math.floor(y - half) <= hi_y:
+            if _readable(x - half, lo, hi_x) and _readable(y - half, lo, hi_y):
                 cv2.getRectSubPix(patches[j], (t, t), (x, y), warped[j], cv2.CV_32F)
                 k.append(j)
             else:

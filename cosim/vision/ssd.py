@@ -9,9 +9,9 @@ and its minimum is the coarse estimate that the Lucas-Kanade refinement
 (:mod:`microservo.cosim.vision.lk`) starts from. The tracker's search
 (:func:`coarse_minimum`, :func:`coarse_minima`) evaluates ``S`` in double precision in a
 fixed order of sums (:func:`ssd_minimum_reference`; all features in one C call,
-:mod:`microservo.cosim.vision.ssd_native`), so its minimum depends on the pixels alone.
+:mod:`microservo.native.ssd_search`), so its minimum depends on the pixels alone.
 :func:`ssd_surface` is ``cv2.matchTemplate(..., TM_SQDIFF)``'s single-precision surface (the
-pyramid's levels, and the search before issue 14). The pyramid variant evaluates
+pyramid's levels). The pyramid variant evaluates
 ``S`` on Gaussian pyramids (``cv2.pyrDown``) coarse to fine, so a search of
 ``radius_px`` at the top of ``L`` levels reaches ``radius_px * 2**(L - 1)`` px of
 the full-resolution image at the cost of a ``radius_px`` search per level.
@@ -35,19 +35,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from microservo.cosim.vision import ssd_native
+from microservo.native import ssd_search as _compiled
 
 __all__ = ["ssd_surface", "zncc_surface", "coarse_minimum", "coarse_minima", "ssd_minimum_reference",
            "coarse_minimum_matchtemplate", "pyramid_template", "pyramid_search", "METHODS"]
 
 #: The coarse search's criteria: SSD minimum, or ZNCC maximum.
 METHODS = ("ssd", "zncc")
-
-#: True: :func:`coarse_minima` takes the minima of ``cv2.matchTemplate``'s surface instead
-#: (:func:`coarse_minimum_matchtemplate`, the search before issue 14): only for the benchmarks
-#: and the test that bound the difference.
-matchtemplate_search = False
-
 
 def ssd_surface(image: np.ndarray, template: np.ndarray) -> np.ndarray:
     """SSD surface ``S(d)`` of ``template`` over every placement inside ``image``.
@@ -84,8 +78,8 @@ def _surface(image, template, method):
 
 def ssd_minimum_reference(patch: np.ndarray, template: np.ndarray, border_px: int) -> tuple[int, int]:
     """Top-left ``(x, y)`` of the SSD minimum over the placements with ``border_px <= x <= W - border_px - t``
-    (likewise ``y``), in numpy: the definition the C search (:mod:`microservo.cosim.vision.ssd_native`) is
-    checked against.
+    (likewise ``y``), in numpy: the portable search, and the
+    definition the compiled one (:mod:`microservo.native.ssd_search`) computes.
 
     Each ``S(x, y)`` in double: the differences ``patch - template`` of every pixel (exact for float32
     grey levels), their squares summed down each template column (rows in order), the column sums added
@@ -105,6 +99,9 @@ def ssd_minimum_reference(patch: np.ndarray, template: np.ndarray, border_px: in
     ssd = np.zeros(win.shape[:2])
     for c in range(t):
         ssd += acc[:, :, c]
+    if ssd.size == 0:
+        raise ValueError(f"a {t} x {t} px template has no placement {b} px inside every edge of a {wid} x {hgt} px "
+                         "patch; a patch of at least t + 2 border_px on each side is required")
     flat = ssd.ravel()
     j = int(np.nanargmin(flat)) if not np.isnan(flat).all() else 0
     return (b + j % ssd.shape[1], b + j // ssd.shape[1])
@@ -113,17 +110,12 @@ def ssd_minimum_reference(patch: np.ndarray, template: np.ndarray, border_px: in
 def coarse_minima(patches: np.ndarray, templates: np.ndarray, which, border_px: int) -> np.ndarray:
     """Template centres ``(M, 2)``, in patch coordinates, of the SSD minima of templates ``which`` (M,) in the
     float32 ``patches`` (M, H, W), over the placements that keep each template at least ``border_px`` px
-    inside every edge: :func:`ssd_minimum_reference` of each, in one C call where the kernel gives its
-    minima (:mod:`microservo.cosim.vision.ssd_native`), else in numpy. ``templates`` (N, t, t) float32."""
-    t = templates.shape[1]
-    h = (t - 1) / 2.0
-    which = np.ascontiguousarray(which, dtype=np.int64)
-    if matchtemplate_search:
-        return np.array([coarse_minimum_matchtemplate(p, templates[i], border_px) for p, i in
-                         zip(patches, which.tolist())], dtype=float).reshape(-1, 2)
-    if (patches.dtype == np.float32 and templates.dtype == np.float32 and len(which)
-            and ssd_native.usable(t, ssd_minimum_reference)):
-        got = ssd_native.run(np.ascontiguousarray(patches), np.ascontiguousarray(templates), which, border_px)
+    inside every edge: :func:`ssd_minimum_reference` of each, in one C call where the compiled backend is in
+    use (:mod:`microservo.native.ssd_search`). ``templates`` (N, t, t) float32."""
+    patches, templates, which, border_px = _compiled.checked(patches, templates, which, border_px)
+    h = (templates.shape[1] - 1) / 2.0
+    if _compiled.available() and len(patches):
+        got = _compiled.minima(patches, templates, which, border_px)
         if got is not None:
             return got + h
     return np.array([ssd_minimum_reference(p, templates[i], border_px) for p, i in zip(patches, which.tolist())],
@@ -165,8 +157,7 @@ def coarse_minimum_matchtemplate(patch: np.ndarray, template: np.ndarray, border
                                  method: str = "ssd") -> tuple[float, float]:
     """:func:`coarse_minimum` on ``cv2.matchTemplate``'s surface (:func:`ssd_surface` or
     :func:`zncc_surface`) of ``patch`` less ``border_px - 1`` px on each side, its outer ring of
-    placements left out of the extremum. ZNCC's search; for SSD, the search before issue 14 (kept as
-    the reference of the benchmarks): matchTemplate's single-precision sums can pick a placement
+    placements left out of the extremum. ZNCC's search; for SSD, the benchmarks' baseline: matchTemplate's single-precision sums can pick a placement
     whose SSD is a few parts in a million above the minimum's, where two are that close."""
     h = (template.shape[0] - 1) / 2.0
     b = border_px - 1

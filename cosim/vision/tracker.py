@@ -92,8 +92,9 @@ import cv2
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
-from microservo.cosim.vision import lean_native, lk, lk_native, ssd
+from microservo.cosim.vision import lk, ssd
 from microservo.errors import TrackerError
+from microservo.native import track_step
 
 __all__ = ["SSDTracker", "TrackResult", "TrackerError", "MATCHES", "WARPS", "LOST_GAIN_RANGE", "LOST_SCALE_RANGE"]
 
@@ -167,7 +168,7 @@ class TrackResult:
 
     @classmethod
     def _frozen(cls, positions, residuals, lost, angles_rad, scales, gains) -> "TrackResult":
-        """The result of read-only arrays no one can change (the lean kernel's fresh ones): neither copied
+        """The result of read-only arrays no one can change (the compiled step's fresh ones): neither copied
         nor flagged again."""
         out = object.__new__(cls)
         out.__dict__.update(positions=positions, residuals=residuals, lost=lost, angles_rad=angles_rad,
@@ -332,8 +333,7 @@ class SSDTracker:
 
     # ------------------------------------------------------------------ state
     def _clear(self):
-        self._win_memo = None  # (prediction bytes, centres, windows, prediction) of the last windows() call
-        self._lean_plan = None  # (settings, lean_native.Plan or False: not in use) of the selected features, made on use
+        self._step = None  # (settings, track_step.TrackStep) for the selected features, made on first use
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, lk.WARP_PARAMS[self.warp], self.template_size ** 2))
@@ -580,9 +580,6 @@ class SSDTracker:
         c = self._predicted_centres(pred)
         wins = self._raw_windows(c)
         wins.flags.writeable = False
-        # track() with the same prediction (the master's next call) reuses these; select() and
-        # track() clear it, since both change what the centres depend on
-        self._win_memo = (pred.tobytes(), c, wins, pred)
         return wins
 
     # --------------------------------------------------------------- tracking
@@ -602,18 +599,16 @@ class SSDTracker:
         TrackResult
         """
         f = _check_frame(frame)
-        if self._lean:  # the lean kernel from the prediction to the result (every window inside the frame)
-            got = self._track_lean(*self._peek_prediction(predicted), frame=f)
+        pred = self._predicted(predicted)
+        centres = self._predicted_centres(pred)
+        step = self._compiled_step()
+        if step is not None:  # the frame step in one C call (None where a window leaves the frame)
+            got = step.run(centres, f, from_stack=False)
             if got is not None:
-                self._win_memo = None
-                return got
+                return self._step_result(pred, *got)
         hgt, wid = f.shape
-        pred, centres, wins = self._prepared(predicted)
+        wins = self._raw_windows(centres)
         ok = (wins[:, 0] >= 0) & (wins[:, 1] >= 0) & (wins[:, 0] + wins[:, 2] <= wid) & (wins[:, 1] + wins[:, 3] <= hgt)
-        if self._lean and ok.all():
-            got = self._track_stack_lean(pred, centres, wins, frame=f)
-            if got is not None:
-                return got
         return self._measure(pred, centres, wins, ok, frame=f)
 
     def track_windows(self, stack, predicted=None) -> TrackResult:
@@ -621,21 +616,22 @@ class SSDTracker:
 
         ``stack`` is ``(N, h, w)``: window ``i``'s pixels, every window inside the frame (a
         camera's :meth:`~microservo.cosim.microscope.camera.Camera.render_windows` of this
-        prediction's windows). The result equals ``track(frame, predicted)`` on any frame with
-        those pixels there, bit for bit; the windows are not copied out of a frame first.
+        prediction's windows), in any memory layout. The result equals ``track(frame, predicted)`` on
+        any frame with those pixels there; the windows are not copied out of a frame first.
         """
-        pred, centres, wins = self._prepared(predicted)
+        pred = self._predicted(predicted)
+        centres = self._predicted_centres(pred)
+        wins = self._raw_windows(centres)
         st = np.asarray(stack)
         if (st.ndim != 3 or len(st) != len(wins) or st.shape[2] != wins[0, 2] or st.shape[1] != wins[0, 3]
                 or st.dtype.kind not in "uif" or st.dtype == np.float16):
             raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(wins)}, {wins[0, 3]}, "
                                f"{wins[0, 2]}) grey pixels of the windows of this prediction are required")
-        if self._lean:
-            got = self._track_lean(pred, centres, stack=st)
-            if got is None:
-                got = self._track_stack_lean(pred, centres, wins, st)
+        step = self._compiled_step()
+        if step is not None:
+            got = step.run(centres, st, from_stack=True)
             if got is not None:
-                return got
+                return self._step_result(pred, *got)
         if self.pyramid_levels != 1:  # the pyramid search reads sub-windows: track a frame holding them
             hgt = int(wins[:, 1].max() + wins[0, 3])
             f = np.zeros((hgt, int(wins[:, 0].max() + wins[0, 2])), st.dtype)
@@ -644,41 +640,31 @@ class SSDTracker:
             return self._measure(pred, centres, wins, np.ones(len(wins), bool), frame=f)
         return self._measure(pred, centres, wins, np.ones(len(wins), bool), stack=st)
 
-    #: track_windows may take the lean path (False: the general one, the reference the tests and bench compare with)
-    _lean_on = True
-
-    @property
-    def _lean(self) -> bool:
-        """Whether :meth:`track_windows` may take :meth:`_track_stack_lean` (the servo's usual setting:
-        single level, SSD, translation, prediction first) and the LK kernel is in use for the template size."""
-        return (self._lean_on and self.pyramid_levels == 1 and self.match == "ssd" and self.warp == "translation" and self.lk_first
-                and self._gain.dtype == np.float64 and lk_native.usable(self.template_size, lk.refine_translation))
-
-    def _track_lean(self, pred, centres, frame=None, stack=None):
-        """:meth:`_measure` of ``frame`` (or of the windows' ``stack``) for the usual setting (:attr:`_lean`)
-        in one call of the lean kernel (:mod:`~microservo.cosim.vision.lean_native`): from the predicted
-        template centres to the result, the same operations on the same values as :meth:`_track_stack_lean`.
-        None where it is not in use (the template size, the frame's dtype or layout, the smoothing), a window
-        leaves the frame, or it declines: the caller takes the other paths."""
-        plan = self._plan()
-        if plan is False:
+    def _compiled_step(self):
+        """The compiled frame step (:class:`microservo.native.track_step.TrackStep`) for the selected features
+        and the current settings, or None where it does not apply: the compiled backend not in use, or a
+        setting other than single-level SSD of translations with the prediction first and the 5-tap (or no)
+        pre-smoothing. Made on first use after :meth:`select`, and again when a setting changed."""
+        if not (self.pyramid_levels == 1 and self.match == "ssd" and self.warp == "translation" and self.lk_first
+                and self._rk in (0, track_step.SMOOTH_RADIUS_PX) and self.n_features and track_step.available()):
             return None
-        if frame is not None:
-            a, mode = frame, 0
-        else:
-            a, mode = stack.reshape(-1, stack.shape[2]), 1
-        if (a.dtype not in lean_native.KINDS or a.strides[1] != a.itemsize or a.strides[0] <= 0
-                or a.strides[0] % a.itemsize or (plan.taps is None) != (self._rk == 0)
-                or (plan.taps is not None and not self._smoothing_in_c(a.dtype))):
-            return None
-        got = plan.run(centres, a, mode)
-        if got is None:
-            return None
-        return self._lean_result(pred, *got)
+        settings = dict(first_iterations=min(_LK_FIRST_ITERATIONS, self.max_iterations),
+                        iterations=self.max_iterations, tolerance_px=self.tolerance_px, border_px=self._rk,
+                        first_step_px=_LK_FIRST_STEP_PX, first_residual=self.lost_residual,
+                        accept_residual=self.lk_first_residual, radius_px=self.search_radius_px,
+                        search_border=self._rk + _LK_MARGIN_PX, lost_residual=self.lost_residual)
+        key = (tuple(settings.values()), self.presmooth_px)
+        if self._step is None or self._step[0] != key:
+            margin = self._fine_margin(self.search_radius_px)
+            step = track_step.TrackStep(self._templates, self._gain, self._search_templates, self._offsets,
+                                        self.template_size + 2 * margin, margin, settings,
+                                        self.presmooth_px if self._rk else 0.0)
+            self._step = (key, step)
+        return self._step[1]
 
-    def _lean_result(self, pred, out, lost, n_lost, searched):
-        """The result of the lean path: ``out`` (N, 6) read-only (position, residual, angle, scale, gain per
-        feature), ``lost`` (N,) read-only; the state updated as :meth:`_measure` updates it."""
+    def _step_result(self, pred, out, lost, n_lost, searched):
+        """The result of the compiled step: ``out`` (N, 6) read-only (position, residual, angle, scale, gain
+        per feature), ``lost`` (N,) read-only; the state updated as :meth:`_measure` updates it."""
         self.coarse_searches += searched
         pos, r, ang, scl, gns = out[:, :2], out[:, 2], out[:, 3], out[:, 4], out[:, 5]
         if not n_lost:
@@ -692,100 +678,6 @@ class SSDTracker:
         self._lost = lost
         out_pos = np.where(keep[:, None] | np.isfinite(r)[:, None], pos, pred)
         return TrackResult(out_pos, r, lost, np.zeros(n), scl, np.ones(n))
-
-    def _track_stack_lean(self, pred, centres, wins, st=None, frame=None):
-        """:meth:`_measure` of a stack ``st`` (every window inside), or of the windows of ``frame``, for the
-        usual setting (:attr:`_lean`) where :meth:`_track_lean` is not taken: the windows smoothed at once by
-        :meth:`_smooth`, then the rest in one call of the lean kernel where it is in use for the template
-        size, else in its few calls (:func:`lean_native.reference`): the prediction-first LK of all features
-        in one kernel call, its acceptance rule on floats, the coarse search for the rest (as
-        :meth:`_track_single`), the result as :meth:`_measure` makes it. The same operations on the same
-        values: the same bits. None when the LK kernel declines (a sample outside the block it reads): the
-        caller takes the general path."""
-        n, w, hh = len(wins), int(wins[0, 2]), int(wins[0, 3])
-        if st is None:
-            st = np.empty((n, hh, w), frame.dtype)
-            for j, (x0, y0) in enumerate(wins[:, :2].tolist()):
-                st[j] = frame[y0:y0 + hh, x0:x0 + w]
-        patches = self._smooth(st.reshape(n * hh, w)).reshape(n, hh, w)
-        plan = self._plan()
-        if plan is not False:
-            plan.patches[:] = patches
-            got = plan.run(centres, None, 2)
-            if got is not None:
-                return self._lean_result(pred, *got)
-        origin = wins[:, :2].astype(float)
-        got = lean_native.reference(patches, self._templates, self._gain, self._search_templates,
-                                    centres - origin, *self._lean_params())
-        if got is None:
-            return None
-        c, r, inside, searched = got
-        lost = ~inside | ~(r <= self.lost_residual)
-        out = np.column_stack((origin + c + self._offsets, r, np.zeros(n), np.ones(n), np.ones(n)))
-        out.flags.writeable = False
-        lost.flags.writeable = False
-        return self._lean_result(pred, out, lost, int(lost.sum()), searched)
-
-    def _lean_params(self):
-        """:func:`lean_native.reference`'s parameters after the starts, for this tracker's settings."""
-        return (min(_LK_FIRST_ITERATIONS, self.max_iterations), self.max_iterations, self.tolerance_px, self._rk,
-                _LK_FIRST_STEP_PX, self.lost_residual, self.lk_first_residual, self.search_radius_px,
-                self._rk + _LK_MARGIN_PX)
-
-    def _plan(self):
-        """The lean kernel's :class:`lean_native.Plan` for the selected features and the current settings
-        (made on first use after :meth:`select` and again when a setting changed), or False where the
-        kernel is not in use for the template size."""
-        params = self._lean_params()  # lost_residual among them (the first-step residual)
-        key = (params, self.presmooth_px)
-        memo = self._lean_plan
-        if memo is not None and memo[0] == key:
-            return memo[1]
-        plan = False
-        if lean_native.usable(self.template_size):
-            taps = lean_native.smoothing_taps(self.presmooth_px, self._rk) if self._rk else None
-            side = self.template_size + 2 * self._fine_margin(self.search_radius_px)
-            plan = lean_native.Plan(self._templates, self._gain, self._search_templates, self._offsets, side, side,
-                                    self._fine_margin(self.search_radius_px), params, self.lost_residual, taps)
-        self._lean_plan = (key, plan)
-        return plan
-
-    def _smoothing_in_c(self, dtype) -> bool:
-        """Whether the lean kernel's smoothing gives :meth:`_smooth`'s bits for this tracker's windows of
-        ``dtype`` (lean_native.smoothing_usable, its verdict kept by the plan)."""
-        plan = self._lean_plan[1]
-        got = plan.smooth_ok.get(dtype)
-        if got is None:
-            n, hh, w = plan.patches.shape
-            got = plan.smooth_ok[dtype] = lean_native.smoothing_usable(n, hh, w, self.presmooth_px, self._rk, dtype)
-        return got
-
-    def _memo_for(self, predicted):
-        """:meth:`window_array`'s memo when it was called with this very prediction (then already validated),
-        else None."""
-        memo = self._win_memo
-        if (memo is not None and isinstance(predicted, np.ndarray) and predicted.dtype == np.float64
-                and predicted.shape == memo[3].shape and predicted.tobytes() == memo[0]):
-            return memo
-        return None
-
-    def _peek_prediction(self, predicted):
-        """(prediction, predicted template centres) as :meth:`_prepared` makes them, its memo left for it."""
-        memo = self._memo_for(predicted)
-        if memo is not None:
-            return memo[3], memo[1]
-        pred = self._predicted(predicted)
-        return pred, self._predicted_centres(pred)
-
-    def _prepared(self, predicted):
-        """(prediction, predicted template centres, windows), from :meth:`window_array`'s memo when
-        it was called with this very prediction (then already validated); the memo is cleared."""
-        memo, self._win_memo = self._memo_for(predicted), None
-        if memo is not None:
-            return memo[3], memo[1], memo[2]
-        pred = self._predicted(predicted)
-        centres = self._predicted_centres(pred)
-        return pred, centres, self._raw_windows(centres)
 
     def _turned_offsets(self, off, angles, scales):
         """Each feature's template-to-feature offset ``off`` (M, 2) turned by its angle and scaled (with
@@ -916,17 +808,13 @@ class SSDTracker:
             starts = centres[idx] - origin
             c, a, r, inside, conv, sc, g = self._refine(patches, idx, starts, angles, _LK_FIRST_ITERATIONS,
                                                         (_LK_FIRST_STEP_PX, self.lost_residual))
-            if self.match == "ssd" and self.warp != "similarity":  # the rule on floats (a NaN residual fails it)
-                redo = np.array(lean_native.not_accepted(inside, conv, r, c, starts, self.lk_first_residual,
-                                                         self.search_radius_px), dtype=np.intp)
-            else:
-                accept = inside & conv & (r <= self.lk_first_residual)
-                accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
-                if self.match == "zncc":
-                    accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
-                if self.warp == "similarity":
-                    accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
-                redo = np.flatnonzero(~accept)
+            accept = inside & conv & (r <= self.lk_first_residual)
+            accept &= np.abs(c - starts).max(axis=1) <= self.search_radius_px
+            if self.match == "zncc":
+                accept &= (g >= LOST_GAIN_RANGE[0]) & (g <= LOST_GAIN_RANGE[1])
+            if self.warp == "similarity":
+                accept &= (sc >= LOST_SCALE_RANGE[0]) & (sc <= LOST_SCALE_RANGE[1])
+            redo = np.flatnonzero(~accept)
         else:
             c, a = np.empty((m, 2)), np.empty(m)
             r, inside = np.empty(m), np.empty(m, bool)

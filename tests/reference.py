@@ -1,19 +1,21 @@
-"""The plain implementations that the fast paths of depth from focus replaced, kept as references.
+"""Plain implementations of depth from focus and the fft focus measure, kept for the tests and benchmarks.
 
-:func:`depth_from_focus_reference` is :func:`microservo.cosim.vision.depth.depth_from_focus` before
-issue 14 ("Speed"): reductions along the K axis of the (K, H, W) measures (``np.argmax``,
-``np.partition``, ``np.minimum.accumulate``) and everything redone per interpolation. The fast path
+:func:`depth_from_focus_reference` computes :func:`microservo.cosim.vision.depth.depth_from_focus` by
+reductions along the K axis of the (K, H, W) measures (``np.argmax``, ``np.partition``,
+``np.minimum.accumulate``), everything redone per interpolation. The production path
 (:func:`microservo.cosim.vision.depth.depth_maps`) gives the same maps bit for bit; tests check it on
 seeded stacks and ``bench/bench_dfd.py`` times both.
 
-:func:`focus_measure_fft_reference` is the ``"fft"`` focus measure as it was before issue 14's separable
-transform (:func:`microservo.cosim.vision.focus._fft_grid_stack`): ``scipy.fft.rfft2`` of every
-Hann-windowed patch, the mean removed in the frequency domain. The two agree to float32 rounding, not to
-the bit (the sums run in another order); tests/test_dfd_fast.py bounds the difference on seeded stacks.
-:func:`fft_grid_blas` is that transform as issue 14's fourth pass computed it (float32 matrix products through
-numpy's BLAS), before its sums were fixed in order and moved to a C kernel; ``bench/bench_dfd.py`` times both.
+:func:`focus_measure_fft_reference` is the ``"fft"`` focus measure by ``scipy.fft.rfft2`` of every
+Hann-windowed patch, the mean removed in the frequency domain, beside the separable transform of
+:func:`microservo.cosim.vision.focus._fft_grid_stack`. The two agree to float32 rounding, not to the bit (the
+sums run in another order); tests/test_dfd_fast.py bounds the difference on seeded stacks.
+:func:`fft_grid_blas` is that transform by float32 matrix products through numpy's BLAS (sums in the BLAS's
+order); ``bench/bench_dfd.py`` times it beside the production grid.
 """
 from __future__ import annotations
+
+import math
 
 import cv2
 import numpy as np
@@ -110,8 +112,8 @@ def depth_from_focus_reference(measures, z_m, interpolation: str = "gaussian", *
                      min_contrast: float | None = None, min_peak: float = 0.0, border_px: int = 0,
                      noise: FocusNoise | None = None, min_confidence: float | None = None,
                      centroid_offset_px=None) -> DepthMap:
-    """:func:`microservo.cosim.vision.depth.depth_from_focus` as it was before the shared one-pass core
-    (issue 14): argmax, partition and ``minimum.accumulate`` along the K axis, per interpolation."""
+    """:func:`microservo.cosim.vision.depth.depth_from_focus` by its definition, without the shared one-pass
+    core: argmax, partition and ``minimum.accumulate`` along the K axis, per interpolation."""
     if interpolation not in INTERPOLATIONS:
         raise InputError(
             f"interpolation={interpolation!r}: allowed: {', '.join(INTERPOLATIONS)}")
@@ -213,7 +215,7 @@ def depth_from_focus_reference(measures, z_m, interpolation: str = "gaussian", *
 def fft_grid_reference(arr: np.ndarray, window_px: int, stride_px: int, band, chunk_patches: int = 40000) -> np.ndarray:
     """The ``"fft"`` band energy of every patch on the stride grid of each frame of a float32 stack (K, H, W)
     -> (K, n_rows, n_cols): ``scipy.fft.rfft2`` of the patches of a frame at a time (in chunks of about
-    ``chunk_patches``), as before issue 14."""
+    ``chunk_patches``)."""
     w, s = window_px, stride_px
     k, h_img, w_img = arr.shape
     n_rows, n_cols = (h_img - w) // s + 1, (w_img - w) // s + 1
@@ -239,7 +241,7 @@ _GEMM_MNK = 1 << 18
 
 
 def fft_grid_blas(arr: np.ndarray, window_px: int, stride_px: int, band) -> np.ndarray:
-    """:func:`microservo.cosim.vision.focus._fft_grid_stack` as issue 14's fourth pass made it: the same
+    """:func:`microservo.cosim.vision.focus._fft_grid_stack` by BLAS: the same
     separable transform as float32 matrix products (numpy's BLAS, every product within :data:`_GEMM_MNK`),
     in this thread. Within float32 rounding of the kernel's sums (their order differs), (K, n_rows, n_cols)."""
     k0, h0, w0 = arr.shape
@@ -282,3 +284,30 @@ def focus_measure_fft_reference(stack, *, window_px: int = 15, stride_px: int | 
     arr = as_stack(stack)
     w = _check_window(window_px, arr.shape[1:])
     return _fft_measure(arr, w, stride_px, optics, band_cyc_per_px, fft_grid_reference)
+
+
+def blend_levels_reference(self, m_window, z_stage, x0, y0, w, h) -> np.ndarray:
+    """``Camera._blend_levels`` of camera ``self`` by its definition (the same pixels, bit for bit):
+    every level of the frame's range resampled over the whole block and weighted there.
+
+    Depth-dependent blur from a stack of levels σ_l = σ_diff · r^l, r = LEVEL_RATIO (PUPIL_LEVEL_RATIO).
+
+    Each pixel blends the two levels that bracket its σ (from its own dz), with the
+    weight that makes the blend's variance the pixel's: ``w = (σ² - σ_l²) / (σ_{l+1}² - σ_l²)``.
+    """
+    height = self._sample((self._height, 0), m_window, x0, y0, w, h)
+    dz = -(np.float64(z_stage) + height.astype(np.float64) - self.focus_z_m)
+    var = np.asarray(self.optics.blur_sigma_m(dz), dtype=np.float64) ** 2
+    s0 = self._sigma_focus_m
+    ratio = self._level_ratio
+    lvl = np.floor(np.log(np.maximum(var / (s0 * s0), 1.0)) / (2.0 * math.log(ratio))).astype(np.int64)
+    v_lo = (s0 * ratio ** lvl) ** 2
+    frac = np.clip((var - v_lo) / (v_lo * (ratio ** 2 - 1.0)), 0.0, 1.0).astype(np.float32)
+    out = np.zeros((h, w), np.float32)
+    for l in range(int(lvl.min()), int(lvl.max()) + 2):
+        wgt = np.where(lvl == l, 1.0 - frac, 0.0) + np.where(lvl == l - 1, frac, 0.0)
+        if not wgt.any():
+            continue
+        arr = self._sample(self._level(("stack", l), s0 * ratio ** l), m_window, x0, y0, w, h)
+        out += wgt.astype(np.float32) * arr
+    return out

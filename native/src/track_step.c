@@ -1,5 +1,6 @@
-/* One frame of the tracker's lean path in one call: microservo.cosim.vision.tracker.SSDTracker._track_stack_lean
- * (single level, SSD, translation, LK from the prediction first) for N windows of one size.
+/* One frame of the tracker's usual setting in one call: microservo.cosim.vision.tracker.SSDTracker's frame step
+ * (single level, SSD, translation, LK from the prediction first) for N windows of one size
+ * (microservo.native.track_step is its wrapper; the tests hold the two equal).
  *
  *   windows  each window's pixels read from its source (8- or 16-bit, float32 or float64 grey levels) at an
  *            element offset, rows `stride` elements apart, as float32 (SSDTracker._smooth's astype);
@@ -22,10 +23,9 @@
  *          blocks of 8, ((k0 y[0] + 0) + k1 (y[1] + y[-1])) + k2 (y[2] + y[-2]), nothing fused, past them;
  *
  * (the vector loops of 8 lanes and the scalar tails of OpenCV's SymmRowSmallFilter and SymmColumnFilter as
- * built for AVX2): microservo.cosim.vision.lean_native uses them only where they give cv2.GaussianBlur's
- * bits for the setting on this machine, and the whole call only where it gives the multi-call path's.
+ * built for AVX2): the tests check that they give cv2.GaussianBlur's bits where OpenCV runs its AVX2 code.
  *
- * Out (track_lean, below): each feature's position (its window's origin + its centre + its offset), residual
+ * Out (track_step, below): each feature's position (its window's origin + its centre + its offset), residual
  * and lost flag, and the windows; how many features took the search and how many are lost. Returns 0; -1
  * when a sample left the block LK reads without getRectSubPix's border path, or the search's sizes are not
  * the kernel's (the caller then takes the multi-call path); -2 when out of memory; -3 when a window
@@ -115,13 +115,13 @@ static inline void column_pass(const float *restrict m2, const float *restrict m
     }
 }
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(MICROSERVO_NO_SIMD)
 /* the FMA instruction where the CPU has it (libm's exact fmaf otherwise): the same bits either way */
 __attribute__((target_clones("fma", "default")))
 #endif
 /* The n windows (rows h, columns w) of src at offsets[k], rows `stride` apart, as float32 stacked in out
  * (n h, w); smoothed when taps is not NULL (k0, k1, k2). Returns 0, or -2 when out of memory. */
-int lean_windows(int n, int h, int w, const void *src, int kind, const int64_t *offsets, int64_t stride,
+int read_windows(int n, int h, int w, const void *src, int kind, const int64_t *offsets, int64_t stride,
                  const float *taps, float *out)
 {
     if (taps == NULL) {
@@ -160,12 +160,26 @@ int lean_windows(int n, int h, int w, const void *src, int kind, const int64_t *
     return 0;
 }
 
-/* The lean path (file header), from the predicted template centres to the tracker's result.
+/* The arguments of track_step (below) as one struct: one ctypes argument per call. */
+struct track_args {
+    int64_t n, h, w, t, kind, stride, mode, first_iterations, iterations, border_px, search_border, rows, cols, margin;
+    double tolerance_px, first_step_px, first_residual, accept_residual, radius_px, lost_residual;
+    const void *src;
+    const double *centres, *offsets;
+    const float *taps;
+    float *patches;
+    const double *templates, *gains;
+    const float *search_templates;
+    double *out;
+    unsigned char *flags;
+    int64_t *wins;
+    int64_t searched, lost;
+};
+
+/* The frame step (file header), from the predicted template centres to the tracker's result.
  *
- * ip (int64): 0 n, 1 h, 2 w, 3 t, 4 kind, 5 stride, 6 mode, 7 first_iterations, 8 iterations, 9 border_px,
- * 10 search_border, 11 out: searched, 12 out: lost, 13 frame rows, 14 frame columns, 15 window margin.
- * dp (double): 0 tolerance_px, 1 first_step_px, 2 first_residual, 3 accept_residual, 4 radius_px,
- * 5 lost_residual.
+ * Its arguments are one struct track_args (named fields; microservo.native.track_step mirrors it as a
+ * ctypes.Structure): the sizes and settings, the buffers, and two counts out (searched, lost).
  *
  * Window j (SSDTracker._raw_windows) has its top-left pixel at x0 = rint(cx - (t - 1) / 2) - margin (likewise
  * y0) and is w x h; its LK starts at the centre less (x0, y0). mode 0: src is the frame (rows `stride` apart;
@@ -175,16 +189,21 @@ int lean_windows(int n, int h, int w, const void *src, int kind, const int64_t *
  * centres (n, 2) and offsets (n, 2: feature less template centre) double in; out (n, 6) double: position
  * (x0 + cx + offset x, likewise y), residual, 0, 1, 1 (angle, scale, gain); flags (4 n) out: lost (not
  * inside, or residual not <= lost_residual), inside, and scratch; wins (n, 4) int64 out: the windows. */
-int track_lean(int64_t *ip, const double *dp, const void *src, const double *centres, const double *offsets,
-               const float *taps, float *patches, const double *templates, const double *gains,
-               const float *search_templates, double *out, unsigned char *flags, int64_t *wins)
+int track_step(struct track_args *a)
 {
-    int n = (int)ip[0], h = (int)ip[1], w = (int)ip[2], t = (int)ip[3], kind = (int)ip[4];
-    int64_t stride = ip[5], rows = ip[13], cols = ip[14], margin = ip[15];
-    int mode = (int)ip[6], first_iterations = (int)ip[7], iterations = (int)ip[8], border_px = (int)ip[9];
-    int search_border = (int)ip[10];
-    double tolerance_px = dp[0], first_step_px = dp[1], first_residual = dp[2], accept_residual = dp[3];
-    double radius_px = dp[4], lost_residual = dp[5];
+    int n = (int)a->n, h = (int)a->h, w = (int)a->w, t = (int)a->t, kind = (int)a->kind;
+    int64_t stride = a->stride, rows = a->rows, cols = a->cols, margin = a->margin;
+    int mode = (int)a->mode, first_iterations = (int)a->first_iterations, iterations = (int)a->iterations;
+    int border_px = (int)a->border_px, search_border = (int)a->search_border;
+    double tolerance_px = a->tolerance_px, first_step_px = a->first_step_px, first_residual = a->first_residual;
+    double accept_residual = a->accept_residual, radius_px = a->radius_px, lost_residual = a->lost_residual;
+    const void *src = a->src;
+    const double *centres = a->centres, *offsets = a->offsets, *templates = a->templates, *gains = a->gains;
+    const float *taps = a->taps, *search_templates = a->search_templates;
+    float *patches = a->patches;
+    double *out = a->out;
+    unsigned char *flags = a->flags;
+    int64_t *wins = a->wins;
     double half = (t - 1) / 2.0;
     for (int j = 0; j < n; j++) {
         double x = nearbyint(centres[2 * j] - half), y = nearbyint(centres[2 * j + 1] - half);
@@ -208,7 +227,7 @@ int track_lean(int64_t *ip, const double *dp, const void *src, const double *cen
         for (int j = 0; j < n; j++) {
             at[j] = mode == 0 ? wins[4 * j + 1] * stride + wins[4 * j] : (int64_t)j * h * w;
         }
-        int got = lean_windows(n, h, w, src, kind, at, mode == 0 ? stride : w, taps, patches);
+        int got = read_windows(n, h, w, src, kind, at, mode == 0 ? stride : w, taps, patches);
         free(at);
         if (got != 0) {
             return got;
@@ -271,14 +290,7 @@ int track_lean(int64_t *ip, const double *dp, const void *src, const double *cen
     }
     free(c);
     free(res);
-    ip[11] = count;
-    ip[12] = n_lost;
+    a->searched = count;
+    a->lost = n_lost;
     return 0;
-}
-
-/* track_lean with its 13 arguments as one array of addresses, in its order (one ctypes argument per call,
- * not 13) */
-int track_lean_packed(void *const *a)
-{
-    return track_lean(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12]);
 }

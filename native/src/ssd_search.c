@@ -1,6 +1,6 @@
 /* The coarse SSD search of N features in one call: microservo.cosim.vision.ssd.coarse_minima's reference
  * (ssd.ssd_minimum_reference), the same sums in the same order, so the same minimum
- * (microservo.cosim.vision.ssd_native checks that on this machine before using it).
+ * (the tests hold the two equal; microservo.native.ssd_search is its wrapper).
  *
  * For each feature k: its float32 patch (ph x pw, row-major, the k-th of the stack) and its float32
  * template (t x t, template which[k] of the templates given). Every placement (x, y) of the template's
@@ -78,7 +78,7 @@ typedef float v4f __attribute__((vector_size(16)));
         }                                                                                                      \
     } while (0)
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(MICROSERVO_NO_SIMD)
 /* four doubles a step where the CPU has AVX2 (the same operations, so the same bits, either way) */
 __attribute__((target_clones("avx2", "default")))
 #endif

@@ -2,7 +2,7 @@
  * microservo.cosim.vision.lk.refine_translation (its SSD case) in one call.
  *
  * Every operation is the one the Python loop makes, in the same order, so that the result is
- * the same bits (microservo.cosim.vision.lk_native checks that on this machine before using it):
+ * the same bits (the tests hold the two equal; microservo.native.lk_translation is its wrapper):
  *
  *   warped  cv2.getRectSubPix of a float32 patch at (x, y): the centre cast to float, less
  *           (t - 1) / 2 in float, floor, weights a11 = (1 - a)(1 - b), a12 = a (1 - b),
@@ -28,7 +28,7 @@
 
 #if defined(__GNUC__) && !defined(__clang__)
 /* the sampling loop vectorized (O3: IEEE arithmetic either way, no sum reordered without -ffast-math), for
- * this file only (it is included by track_lean.c) */
+ * this file only (it is included by track_step.c) */
 #pragma GCC push_options
 #pragma GCC optimize("O3")
 #endif
@@ -103,7 +103,7 @@ static void lk_sums(const double *gx, const double *gy, const double *e, int p, 
     *sq = l0 + l1;
 }
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(MICROSERVO_NO_SIMD)
 /* the FMA instruction where the CPU has it (libm's exact fmaf otherwise, several times slower): the same
  * bits either way */
 __attribute__((target_clones("fma", "default")))

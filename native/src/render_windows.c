@@ -2,8 +2,8 @@
  * microservo.cosim.microscope.camera.Camera.render_windows (its cv2.remap path with a translation's
  * coordinates) and Camera._add_noise, pixel by pixel, for N windows of one size stacked.
  *
- * Every operation is the one the Python path makes (microservo.cosim.microscope.render_native checks
- * that this machine's OpenCV gives the same bits before it is used):
+ * Every operation is the one the Python path makes (the tests hold the two equal where OpenCV runs its
+ * AVX2 code; microservo.native.render_windows is its wrapper):
  *
  *   coords  column x = (float)(s (x0 + i) + tx), row y = (float)(s (y0 + j) + ty) (doubles on the
  *           1/32-sample grid: exact), ix = floor(x), a = x - ix (likewise y, b);
@@ -20,7 +20,7 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
-#if defined(__SSE__)
+#if defined(__SSE__) && !defined(MICROSERVO_NO_SIMD)
 #include <immintrin.h>
 #endif
 
@@ -54,7 +54,7 @@
 
 SAMPLE_AFFINE(sample_stride1, 1, )
 SAMPLE_AFFINE(sample_stride2, 2, )
-#if defined(__GNUC__) && defined(__x86_64__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(MICROSERVO_NO_SIMD)
 #define HAVE_AVX2_SAMPLERS 1
 SAMPLE_AFFINE(sample_stride1_avx2, 1, __attribute__((target("avx2,fma"))))
 SAMPLE_AFFINE(sample_stride2_avx2_loop, 2, __attribute__((target("avx2,fma"))))
@@ -115,7 +115,7 @@ static inline void shot_noise(float *restrict row, const float *restrict nrow, i
                               int negative)
 {
     int i = 0;
-#if defined(__SSE__)
+#if defined(__SSE__) && !defined(MICROSERVO_NO_SIMD)
     const __m128 g = _mm_set1_ps(inv_gain), v = _mm_set1_ps(read_var);
     for (; i + 4 <= w; i += 4) {
         __m128 r = _mm_loadu_ps(row + i);
@@ -149,15 +149,15 @@ __attribute__((target("avx2,fma"))) static void shot_noise_avx2(float *restrict 
 }
 #endif
 
-/* cvRound's half-to-even and the saturation of the general integer code, branch-free: g <= 0 and NaN give 0,
- * 0 < g < ROUND_LIMIT the rounded value clipped to fmax, ROUND_LIMIT <= g < 2^31 fmax, beyond it 0 (cvRound's
- * INT_MIN saturated) */
+/* The rounding (half to even) and saturation of OpenCV's float-to-integer arithmetic (cv2.add, cv2.subtract
+ * with an integer dtype), branch-free: g <= 0 gives 0, 0 < g < ROUND_LIMIT the rounded value clipped to fmax,
+ * g >= ROUND_LIMIT and NaN fmax (as OpenCV 5 saturates them) */
 static inline float saturate(float g, float fmax)
 {
     float r = (g + ROUND_MAGIC) - ROUND_MAGIC;
     r = r > fmax ? fmax : r;
     r = g > 0.f ? r : 0.f;
-    return g < ROUND_LIMIT ? r : (g < 2147483648.f ? fmax : 0.f);
+    return g < ROUND_LIMIT ? r : (g <= 0.f ? 0.f : fmax);
 }
 
 static void store_u8(const float *restrict row, int w, float fmax, void *restrict out)
@@ -185,7 +185,7 @@ __attribute__((target("avx2,fma"))) static inline __m256i saturate8(__m256 g, __
     __m256 r = _mm256_sub_ps(_mm256_add_ps(g, magic), magic);
     r = _mm256_blendv_ps(r, fmax, _mm256_cmp_ps(r, fmax, _CMP_GT_OQ));
     r = _mm256_blendv_ps(zero, r, _mm256_cmp_ps(g, zero, _CMP_GT_OQ));
-    const __m256 big = _mm256_blendv_ps(zero, fmax, _mm256_cmp_ps(g, _mm256_set1_ps(2147483648.f), _CMP_LT_OQ));
+    const __m256 big = _mm256_blendv_ps(fmax, zero, _mm256_cmp_ps(g, zero, _CMP_LE_OQ));
     r = _mm256_blendv_ps(big, r, _mm256_cmp_ps(g, _mm256_set1_ps(ROUND_LIMIT), _CMP_LT_OQ));
     return _mm256_cvttps_epi32(r);
 }
@@ -236,11 +236,11 @@ static store_fn row_store(int out16)
     return out16 ? store_u16 : store_u8;
 }
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(MICROSERVO_NO_SIMD)
 /* the FMA instruction where the CPU has it (libm's exact fmaf otherwise): the same bits either way */
 __attribute__((target_clones("fma", "default")))
 #endif
-int render_windows(const float *level, int lw, int lh, int s, double tx, double ty, int n, const int64_t *wins,
+static int render_windows(const float *level, int lw, int lh, int s, double tx, double ty, int n, const int64_t *wins,
                    int w, int h, const float *bank, int bank_w, int oy, int ox, int negative, int mode,
                    float inv_gain, float read_var, float read_sigma, int out16, int maxval, void *out)
 {
@@ -321,13 +321,23 @@ int render_windows(const float *level, int lw, int lh, int s, double tx, double 
     return 0;
 }
 
-/* render_windows with its arguments packed (one ctypes conversion per array instead of 22 arguments'):
- * ip (int64) lw, lh, s, n, w, h, bank_w, oy, ox, negative, mode, out16, maxval; dp tx, ty; fp inv_gain,
- * read_var, read_sigma */
-int render_windows_packed(const int64_t *ip, const double *dp, const float *fp, const float *level,
-                          const int64_t *wins, const float *bank, void *out)
+/* render_windows with its arguments as one struct (named fields; microservo.native.render_windows mirrors it
+ * as a ctypes.Structure): one ctypes argument per call instead of 22 */
+struct render_args {
+    const float *level;
+    int64_t level_w, level_h, stride, n_windows, w, h;
+    double tx, ty;
+    const int64_t *windows;
+    const float *bank;
+    int64_t bank_w, bank_y, bank_x, negative, noise_mode, out16, maxval;
+    double inv_gain, read_var, read_sigma;
+    void *out;
+};
+
+int render_windows_args(const struct render_args *a)
 {
-    return render_windows(level, (int)ip[0], (int)ip[1], (int)ip[2], dp[0], dp[1], (int)ip[3], wins, (int)ip[4],
-                          (int)ip[5], bank, (int)ip[6], (int)ip[7], (int)ip[8], (int)ip[9], (int)ip[10], fp[0], fp[1],
-                          fp[2], (int)ip[11], (int)ip[12], out);
+    return render_windows(a->level, (int)a->level_w, (int)a->level_h, (int)a->stride, a->tx, a->ty, (int)a->n_windows,
+                          a->windows, (int)a->w, (int)a->h, a->bank, (int)a->bank_w, (int)a->bank_y, (int)a->bank_x,
+                          (int)a->negative, (int)a->noise_mode, (float)a->inv_gain, (float)a->read_var,
+                          (float)a->read_sigma, (int)a->out16, (int)a->maxval, a->out);
 }

@@ -1,6 +1,6 @@
 /* The "fft" focus measure of every patch of a stride grid of every frame, in one call:
- * microservo.cosim.vision.focus._fft_grid_reference's sums in its order, so the same numbers
- * (microservo.cosim.vision.fft_native checks that on this machine before using it).
+ * microservo.cosim.vision.focus._fft_grid_sums's sums in its order, so the same numbers (the tests hold
+ * the two equal; microservo.native.fft_grid is its wrapper).
  *
  * Float32 throughout, every product rounded then added (no fused multiply-add: ISO C, no FMA target),
  * for frames P (h x wi) of a stack, window w, stride s, the transform T (m x w, T[a][n]: m coefficients of
@@ -25,7 +25,7 @@ typedef float v8f __attribute__((vector_size(32)));
 #define LOADV(v, p) memcpy(&(v), (p), sizeof(v8f))
 #define STOREV(p, v) memcpy((p), &(v), sizeof(v8f))
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(MICROSERVO_NO_SIMD)
 /* eight floats a step where the CPU has AVX2 (the same operations, so the same bits, either way) */
 #define CLONES __attribute__((target_clones("avx2", "default")))
 #else

@@ -11,7 +11,7 @@
  *                  one kept for the next draw), with its rejection rule; margin 0 draws nothing;
  *   random < 0.5   the next 64-bit output's top bit is 0.
  *
- * microservo.cosim.microscope.frame_draws checks it against numpy's generator before it is used.
+ * The tests hold it equal to numpy's generator; microservo.native.frame_draws is its wrapper.
  * out[3 k + 0..2] = (row offset, column offset, negative) of frame frame0 + k.  Returns 0, or -1 when
  * there are more than MAX_SEED_WORDS seed words (the caller draws those frames the Python way).
  */

@@ -1,0 +1,101 @@
+"""The camera's windows of a flat scene at a translation, rendered and noised in one C call
+(``src/render_windows.c``): its typed, checked wrapper.
+
+The kernel makes, pixel by pixel, the arithmetic of
+:meth:`microservo.cosim.microscope.camera.Camera.render_windows`'s translation path: the bilinear sample
+of ``cv2.remap`` (or ``cv2.warpAffine``) at ``s (x0 + i) + tx``, the noise bank's sample at ``(oy, ox)``, the
+shot and read noise and the rounding and saturation to the bit depth; the tests hold the two equal.
+:func:`render` declines (returns False) where its arguments are not what the kernel reads, so the caller's
+portable path answers.
+
+The arguments travel as one :class:`RenderArgs` structure (named fields, mirrored by ``struct
+render_args`` in C), one per thread, refilled per call.
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+import threading
+
+import numpy as np
+
+from microservo.native import backend
+
+__all__ = ["MAX_WIDTH_PX", "NOISE_NONE", "NOISE_READ", "NOISE_SHOT", "RenderArgs", "available", "render"]
+
+#: The widest window the kernel renders (its MAX_W); wider ones take the portable path.
+MAX_WIDTH_PX = 4096
+#: Noise modes of the kernel: none, read noise only, shot and read noise.
+NOISE_NONE, NOISE_READ, NOISE_SHOT = 0, 1, 2
+
+_I64, _D, _P = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+
+
+class RenderArgs(ctypes.Structure):
+    """``struct render_args`` of ``src/render_windows.c``: a frame's windows and noise, by name."""
+
+    _fields_ = [("level", _P), ("level_w", _I64), ("level_h", _I64), ("stride", _I64), ("n_windows", _I64),
+                ("w", _I64), ("h", _I64), ("tx", _D), ("ty", _D), ("windows", _P), ("bank", _P), ("bank_w", _I64),
+                ("bank_y", _I64), ("bank_x", _I64), ("negative", _I64), ("noise_mode", _I64), ("out16", _I64),
+                ("maxval", _I64), ("inv_gain", _D), ("read_var", _D), ("read_sigma", _D), ("out", _P)]
+
+
+_FN = []
+_local = threading.local()
+
+
+def _fn():
+    if not _FN:
+        _FN.append(backend.function("render_windows", "render_windows_args", ctypes.c_int,
+                                    [ctypes.POINTER(RenderArgs)]))
+    return _FN[0]
+
+
+def available() -> bool:
+    """Whether the compiled render is this process's backend (:mod:`microservo.native.backend`)."""
+    return _fn() is not None
+
+
+def _args() -> tuple[RenderArgs, object]:
+    got = getattr(_local, "args", None)
+    if got is None:
+        a = RenderArgs()
+        got = _local.args = (a, ctypes.byref(a))
+    return got
+
+
+def render(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray, bank: np.ndarray, oy: int, ox: int,
+           negative: bool, noise: tuple, out: np.ndarray) -> bool:
+    """Render ``windows`` (N, 4) of ``(x0, y0, w, h)`` (one size) of the float32 ``level`` at stride ``s`` and
+    offset ``(tx, ty)`` (level samples) into ``out`` (N, h, w) uint8 or uint16, with the float32 noise ``bank``
+    sampled at ``(oy + y, ox + x)`` and ``noise = (mode, inv_gain, read_var, read_sigma, maxval)``.
+
+    False (``out`` not fully written) where the arguments are not the kernel's: another dtype or layout, a
+    window wider than :data:`MAX_WIDTH_PX`, the bank too small for a window, or a sample whose neighbours
+    leave the level (the border path)."""
+    if not (isinstance(level, np.ndarray) and level.dtype == np.float32 and level.ndim == 2
+            and level.flags.c_contiguous and isinstance(bank, np.ndarray) and bank.dtype == np.float32
+            and bank.ndim == 2 and bank.flags.c_contiguous and isinstance(out, np.ndarray) and out.ndim == 3
+            and out.dtype in (np.uint8, np.uint16) and out.flags.c_contiguous and out.flags.writeable):
+        return False
+    wins = np.asarray(windows)
+    n, h, w = out.shape
+    if wins.shape != (n, 4) or wins.dtype.kind not in "iu" or n == 0 or w < 1 or h < 1 or w > MAX_WIDTH_PX:
+        return False
+    if wins.dtype != np.int64 or not wins.flags.c_contiguous:
+        wins = np.ascontiguousarray(wins, dtype=np.int64)
+    mode, inv_gain, read_var, read_sigma, maxval = noise
+    oy, ox, s = int(oy), int(ox), int(s)
+    rows = wins.tolist()
+    xs, ys = [r[0] for r in rows], [r[1] for r in rows]
+    if (s < 1 or any(r[2] != w or r[3] != h for r in rows) or oy < 0 or ox < 0 or min(xs) < 0 or min(ys) < 0
+            or oy + max(ys) + h > bank.shape[0] or ox + max(xs) + w > bank.shape[1]
+            or mode not in (NOISE_NONE, NOISE_READ, NOISE_SHOT) or not (math.isfinite(tx) and math.isfinite(ty))):
+        return False
+    a, ref = _args()
+    a.level, a.level_w, a.level_h, a.stride = level.ctypes.data, level.shape[1], level.shape[0], s
+    a.n_windows, a.w, a.h, a.tx, a.ty = n, w, h, float(tx), float(ty)
+    a.windows, a.bank, a.bank_w, a.bank_y, a.bank_x = wins.ctypes.data, bank.ctypes.data, bank.shape[1], oy, ox
+    a.negative, a.noise_mode, a.out16, a.maxval = bool(negative), int(mode), out.dtype == np.uint16, int(maxval)
+    a.inv_gain, a.read_var, a.read_sigma, a.out = float(inv_gain), float(read_var), float(read_sigma), out.ctypes.data
+    return _fn()(ref) == 0
