@@ -9,7 +9,7 @@ shot and read noise and the rounding and saturation to the bit depth; the tests 
 portable path answers.
 
 The arguments travel as one :class:`RenderArgs` structure (named fields, mirrored by ``struct
-render_args`` in C), one per thread, refilled per call.
+render_args`` in C), one per thread, refilled per call where its arguments changed.
 """
 from __future__ import annotations
 
@@ -56,11 +56,20 @@ def available() -> bool:
     return _fn() is not None
 
 
-def _args() -> tuple[RenderArgs, object]:
-    got = getattr(_local, "args", None)
+class _Call:
+    """One thread's :class:`RenderArgs` and the level, bank and noise it was last filled with (held, so that the
+    next frame of the same camera sets only what changed: an array's address costs a microsecond to read)."""
+
+    def __init__(self):
+        self.args = RenderArgs()
+        self.ref = ctypes.byref(self.args)
+        self.level = self.bank = self.noise = self.shapes = None
+
+
+def _call() -> _Call:
+    got = getattr(_local, "call", None)
     if got is None:
-        a = RenderArgs()
-        got = _local.args = (a, ctypes.byref(a))
+        got = _local.call = _Call()
     return got
 
 
@@ -92,10 +101,18 @@ def render(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray,
             or oy + max(ys) + h > bank.shape[0] or ox + max(xs) + w > bank.shape[1]
             or mode not in (NOISE_NONE, NOISE_READ, NOISE_SHOT) or not (math.isfinite(tx) and math.isfinite(ty))):
         return False
-    a, ref = _args()
-    a.level, a.level_w, a.level_h, a.stride = level.ctypes.data, level.shape[1], level.shape[0], s
-    a.n_windows, a.w, a.h, a.tx, a.ty = n, w, h, float(tx), float(ty)
-    a.windows, a.bank, a.bank_w, a.bank_y, a.bank_x = wins.ctypes.data, bank.ctypes.data, bank.shape[1], oy, ox
-    a.negative, a.noise_mode, a.out16, a.maxval = bool(negative), int(mode), out.dtype == np.uint16, int(maxval)
-    a.inv_gain, a.read_var, a.read_sigma, a.out = float(inv_gain), float(read_var), float(read_sigma), out.ctypes.data
-    return _fn()(ref) == 0
+    c = _call()
+    a = c.args
+    shapes = (level.shape, bank.shape)
+    if c.level is not level or c.bank is not bank or c.shapes != shapes:
+        a.level, a.level_w, a.level_h = level.ctypes.data, level.shape[1], level.shape[0]
+        a.bank, a.bank_w = bank.ctypes.data, bank.shape[1]
+        c.level, c.bank, c.shapes = level, bank, shapes
+    if c.noise != noise:
+        a.noise_mode, a.inv_gain, a.read_var, a.read_sigma, a.maxval = (int(mode), float(inv_gain), float(read_var),
+                                                                        float(read_sigma), int(maxval))
+        c.noise = noise
+    a.stride, a.n_windows, a.w, a.h, a.tx, a.ty = s, n, w, h, float(tx), float(ty)
+    a.windows, a.bank_y, a.bank_x, a.negative = wins.ctypes.data, oy, ox, bool(negative)
+    a.out16, a.out = out.dtype == np.uint16, out.ctypes.data
+    return _fn()(c.ref) == 0

@@ -551,6 +551,13 @@ class SSDTracker:
         out[:, 2:] = 2 * half + 1
         return out
 
+    def _window_side(self) -> int:
+        """The side of every window :meth:`_raw_windows` makes (px)."""
+        s = 1 << (self.pyramid_levels - 1)
+        if s == 1:
+            return self.template_size + 2 * self._fine_margin(self.search_radius_px)
+        return 2 * self._pyramid_half(s) + 1
+
     def _pyramid_half(self, s: int) -> int:
         # top-level footprint: template (t*s) + search (r*s) + pyrDown border (2 s) per side,
         # and at least the level-0 patch around an estimate at the end of the search
@@ -621,17 +628,18 @@ class SSDTracker:
         """
         pred = self._predicted(predicted)
         centres = self._predicted_centres(pred)
-        wins = self._raw_windows(centres)
         st = np.asarray(stack)
-        if (st.ndim != 3 or len(st) != len(wins) or st.shape[2] != wins[0, 2] or st.shape[1] != wins[0, 3]
-                or st.dtype.kind not in "uif" or st.dtype == np.float16):
-            raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(wins)}, {wins[0, 3]}, "
-                               f"{wins[0, 2]}) grey pixels of the windows of this prediction are required")
+        side = self._window_side()
+        if (st.ndim != 3 or st.shape != (len(centres), side, side) or st.dtype.kind not in "uif"
+                or st.dtype == np.float16):
+            raise TrackerError(f"stack has shape {st.shape} and dtype {st.dtype}; the ({len(centres)}, {side}, "
+                               f"{side}) grey pixels of the windows of this prediction are required")
         step = self._compiled_step()
         if step is not None:
             got = step.run(centres, st, from_stack=True)
             if got is not None:
                 return self._step_result(pred, *got)
+        wins = self._raw_windows(centres)
         if self.pyramid_levels != 1:  # the pyramid search reads sub-windows: track a frame holding them
             hgt = int(wins[:, 1].max() + wins[0, 3])
             f = np.zeros((hgt, int(wins[:, 0].max() + wins[0, 2])), st.dtype)
