@@ -1,6 +1,6 @@
-"""Benchmark of depth from focus on the file serration at 100X (the paper's Figure 6).
+"""Benchmark of depth from focus on the file serration at 100X (the paper's Figure 6), compiled beside portable.
 
-Run:  .venv/bin/python bench/bench_dfd.py [--repeats 3] [--seed 1] [--timing-runs 5] [--figure6 5]
+Run:  .venv/bin/python bench/bench_dfd.py [--repeats 3] [--seed 1] [--timing-runs 5] [--figure6 5] [--natural PARTS]
 
 A 30-frame 640x480 focal stack of the serration scene (ridge 220 µm tall), acquired
 through the stage FMU's Z position moves in steps of the depth of field Δ (8.6 µm),
@@ -9,11 +9,15 @@ rendered by the camera with read noise σ = 2 grey levels (shot noise off), seed
 Figures, each printed as a table:
   * time per focus measure over the whole stack and per interpolation (medians of
     ``--timing-runs``), beside a plain cv2.GaussianBlur (σ = 2 px) over the same stack
-    as the baseline, and the whole depth map (fft + gaussian) against the 0.2 s goal (issue 14);
-  * the depth maps, stack models and the fft measure against the previous implementation, kept as a
-    reference (cosim/vision/reference.py), timed in the same process (the fft measure's separable
-    transform against its FFT: not the bits, float32 rounding; the largest relative difference printed;
-    and its C kernel against the BLAS products of issue 14's fourth pass, reference.fft_grid_blas);
+    as the baseline, and the whole depth map (fft + gaussian) against the 0.2 s goal;
+  * the fft measure's patch grid by the process's backend (one C call per thread,
+    microservo.native.fft_grid, where the compiled backend is in use) beside its portable numpy sums
+    (``fft_grid`` portable; the same values, checked) and beside the same transform by float32 matrix
+    products through numpy's BLAS (tests/reference.py's fft_grid_blas), alternating in the same process;
+  * the depth maps, stack models and the fft measure against their plain implementations, kept as
+    references (tests/reference.py), timed in the same process, alternating (the fft measure's
+    separable transform against its FFT: not the bits, float32 rounding; the largest relative
+    difference printed);
   * with ``--figure6 R``: the paper's Figure 6 experiment (``dfd_experiment(out, R)``, in-process) with
     the fft measure and with its FFT reference, alternately, CPU and wall time, and how far the table
     moves (largest difference per column);
@@ -22,7 +26,8 @@ Figures, each printed as a table:
     interpolation), bias, and repeatability: per-pixel standard deviation over
     ``--repeats`` stacks with different camera seeds, as an RMS over the pixels reliable
     in every stack (goal <= 1 µm; the paper reports about 8 µm).
-Rendering is not timed in the depth-map figures (it is printed once, for context).
+Rendering is not timed in the depth-map figures (it is printed once, for context). The natural
+textures need scikit-image (the project's ``bench`` extra).
 
 Natural textures (``--natural``, on by default; bench/natural_textures.py): the tuned and the
 held-out scikit-image textures on a smooth surface 40 µm deep, 100X, 16 frames in steps of Δ
@@ -31,8 +36,8 @@ it), read noise σ = 2, with both PSFs. A pixel is *textured* when its window's 
 noise-free band energy (the fft measure of the in-focus frame) is at least the mean band energy
 of the noise alone. Per texture and PSF: the textured fraction; the share of the textured
 pixels the map keeps and their RMS error (Δ) with the noise rule (``depth_from_stack``, its
-default significance) beside the contrast rule of before (the in-process baseline); the mean
-and RMS of the reported σ, and the error over them (honest: within 1.5). Goals (issue 15):
+default significance) beside the contrast rule (no noise model: the in-process baseline); the mean
+and RMS of the reported σ, and the error over them (honest: within 1.5). Goals:
 >= 80 % of the textured pixels kept, RMS <= 0.1 Δ, error / mean σ within 1.5.
 """
 from __future__ import annotations
@@ -46,6 +51,7 @@ import time
 from pathlib import Path
 from unittest import mock
 
+import _paths
 import cv2
 import numpy as np
 
@@ -56,7 +62,6 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import file_serration
 from microservo.cosim.output.terminal import format_table
-from microservo.cosim.vision import fft_native
 from microservo.cosim.vision.depth import (
     INTERPOLATIONS,
     depth_errors,
@@ -66,8 +71,11 @@ from microservo.cosim.vision.depth import (
     stack_shared,
 )
 from microservo.cosim.vision.focus import METHODS, _fft_measure, as_stack, focus_measure
-from microservo.cosim.vision.reference import depth_from_focus_reference, fft_grid_blas, focus_measure_fft_reference
 from microservo.fmus.stage import StageFMU
+from microservo.native import fft_grid
+
+_paths.use_tests_folder()
+from reference import depth_from_focus_reference, fft_grid_blas, focus_measure_fft_reference  # noqa: E402
 
 WINDOW_PX = 15
 N_FRAMES = 30
@@ -81,6 +89,19 @@ def median_time(fn, runs: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def paired_times(cases: dict, runs: int) -> dict:
+    """Median seconds of each of ``cases`` (name -> callable), ``runs`` rounds alternating between them."""
+    def timed(fn):
+        def run():
+            t0 = time.perf_counter()
+            fn()
+            return [time.perf_counter() - t0]
+        return run
+
+    got = _paths.alternating({name: timed(fn) for name, fn in cases.items()}, runs)
+    return {name: statistics.median(ts) for name, ts in got.items()}
 
 
 def truth_stage_z(optics, scene, pose, focus_z_m: float = 0.0) -> np.ndarray:
@@ -110,6 +131,7 @@ def main(argv=None) -> int:
     ap.add_argument("--figure6", type=int, default=0, metavar="R",
                     help="also time Figure 6 (R stacks) with the fft measure and with its FFT reference")
     args = ap.parse_args(argv)
+    _paths.prepare("portable rows: the fft focus measure's patch grid")
     if args.figure6:
         figure6_against_reference(args.figure6)
     if args.skip_serration:
@@ -166,8 +188,34 @@ def main(argv=None) -> int:
     print(format_table(["step", "median (ms)", "x baseline"], rows))
     print()
 
-    # ---------------------------------------------------------------- against the previous implementation
+    # ---------------------------------------------------------------- the fft grid: compiled beside portable
     f = measures["fft"]
+
+    def fft_measure():
+        return focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics)
+
+    def fft_measure_portable():
+        with _paths.portable(fft_grid):
+            return fft_measure()
+
+    if not np.array_equal(fft_measure_portable(), f):
+        raise SystemExit("the fft measure differs between the compiled and the portable patch grid")
+    t = paired_times({"compiled": fft_measure, "portable": fft_measure_portable,
+                      "blas": lambda: _fft_measure(as_stack(fs0.frames), WINDOW_PX, None, optics, None,
+                                                   fft_grid_blas)}, runs)
+    rows = [["fft focus measure, patch grid by the process's backend", t["compiled"] * 1e3, 1.0],
+            ["fft focus measure, portable patch grid (numpy)", t["portable"] * 1e3, t["portable"] / t["compiled"]],
+            ["fft focus measure, BLAS products (tests/reference.py fft_grid_blas)", t["blas"] * 1e3,
+             t["blas"] / t["compiled"]]]
+    print(f"The fft measure's patch grid, compiled ({fft_grid.available() and 'in use' or 'not in use'}) beside "
+          f"portable (the same values) and the BLAS products, {N_FRAMES} frames, medians of {runs} alternating "
+          f"runs; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(format_table(["step", "median (ms)", "x compiled"], rows))
+    print(f"compiled vs portable: {t['compiled'] * 1e3:.1f} vs {t['portable'] * 1e3:.1f} ms, "
+          f"{t['portable'] / t['compiled']:.2f}x")
+    print()
+
+    # ---------------------------------------------------------------- against the plain implementations
     model = stack_model(fs0.frames, "fft", measures=f, window_px=WINDOW_PX, optics=optics)
     kw = dict(method="fft", border_px=WINDOW_PX // 2)
     rows = []
@@ -175,9 +223,6 @@ def main(argv=None) -> int:
             ("fft focus measure (separable transform / FFT per patch)",
              lambda: focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics),
              lambda: focus_measure_fft_reference(fs0.frames, window_px=WINDOW_PX, optics=optics)),
-            (f"fft focus measure ({fft_native.status()} / the BLAS products before)",
-             lambda: focus_measure(fs0.frames, "fft", window_px=WINDOW_PX, optics=optics),
-             lambda: _fft_measure(as_stack(fs0.frames), WINDOW_PX, None, optics, None, fft_grid_blas)),
             ("depth_from_focus gaussian, contrast mask",
              lambda: depth_from_focus(f, fs0.z_encoder_m, "gaussian", **kw),
              lambda: depth_from_focus_reference(f, fs0.z_encoder_m, "gaussian", **kw)),
@@ -195,14 +240,14 @@ def main(argv=None) -> int:
                                   shared=sh) for sh in [stack_shared(fs0.frames)] for m in METHODS],
              lambda: [stack_model(fs0.frames, m, measures=measures[m], window_px=WINDOW_PX, optics=optics)
                       for m in METHODS])):
-        t_new, t_old = median_time(new, runs), median_time(old, runs)
-        rows.append([label, t_new * 1e3, t_old * 1e3, t_old / t_new])
+        t = paired_times({"new": new, "old": old}, runs)
+        rows.append([label, t["new"] * 1e3, t["old"] * 1e3, t["old"] / t["new"]])
     ref_f = focus_measure_fft_reference(fs0.frames, window_px=WINDOW_PX, optics=optics)
     rel = float(np.max(np.abs(f - ref_f) / np.maximum(ref_f, 1e-30)))
-    print("Against the previous implementation in the same process (cosim/vision/reference.py; the same maps "
-          f"bit for bit; the fft measure within {rel:.2g} relative of its FFT reference), medians; load average "
-          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
-    print(format_table(["step", "now (ms)", "previous (ms)", "speed-up"], rows))
+    print("Against the plain implementations in the same process (tests/reference.py; the same maps bit for "
+          f"bit; the fft measure within {rel:.2g} relative of its FFT reference), medians of {runs} alternating "
+          f"runs; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(format_table(["step", "microservo (ms)", "reference (ms)", "reference / microservo"], rows))
     print()
 
     # ---------------------------------------------------------------- accuracy and repeatability
@@ -244,9 +289,9 @@ def figure6_against_reference(repeats: int, rounds: int = 2) -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         figure6.stack_result(1, False, ("fft",), ("gaussian",))  # warm-up: imports, the scene's raster
-        times, tables = {"now": [], "reference": []}, {}
+        times, tables = {"microservo": [], "reference": []}, {}
         for _ in range(rounds):
-            for label in ("now", "reference"):
+            for label in ("microservo", "reference"):
                 patch = mock.patch.object(figure6, "focus_measure", reference_measure) if label == "reference" \
                     else mock.patch.object(figure6, "focus_measure", focus_measure)
                 with patch:
@@ -255,18 +300,18 @@ def figure6_against_reference(repeats: int, rounds: int = 2) -> None:
                     times[label].append((time.process_time() - c0, time.perf_counter() - t0))
                 tables[label] = r["table"]
     rows = []
-    for label in ("now", "reference"):
+    for label in ("microservo", "reference"):
         cpu = statistics.median(t[0] for t in times[label])
         wall = statistics.median(t[1] for t in times[label])
         rows.append([f"dfd_experiment(out, {repeats}), fft measure: {label}", cpu, wall])
     print(f"Figure 6 alone, in-process, medians of {rounds}; load average "
           f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(format_table(["run", "CPU (s)", "wall (s)"], rows))
-    keys = [k for k, v in tables["now"][0].items() if isinstance(v, float)]
+    keys = [k for k, v in tables["microservo"][0].items() if isinstance(v, float)]
     moves = []
     for k in keys:
-        d = [abs(a[k] - b[k]) for a, b in zip(tables["now"], tables["reference"])]
-        rel = [abs(a[k] - b[k]) / abs(b[k]) if b[k] else 0.0 for a, b in zip(tables["now"], tables["reference"])]
+        d = [abs(a[k] - b[k]) for a, b in zip(tables["microservo"], tables["reference"])]
+        rel = [abs(a[k] - b[k]) / abs(b[k]) if b[k] else 0.0 for a, b in zip(tables["microservo"], tables["reference"])]
         moves.append([k, max(d), max(rel)])
     print("How far the table moves (every measure x interpolation; fft rows only can move)")
     print(format_table(["column", "largest |difference|", "largest relative"], moves))

@@ -1,6 +1,6 @@
 """Benchmark of the StageServo FMU: PID ticks per second and the cost of one 30 Hz vision period.
 
-Run:  .venv/bin/python bench/bench_fmu.py
+Run:  .venv/bin/python bench/bench_fmu.py [--repeats 20]
 
 Figures (medians of repeated runs), each beside a baseline measured in the same process:
   * ticks/s of the 4-axis model inside one long doStep (goal >= 1e6), beside a Python
@@ -9,11 +9,13 @@ Figures (medians of repeated runs), each beside a baseline measured in the same 
     the getInteger/getBoolean of ticks and flags) via StageFMU.step (goal <= 50 us), beside
     a bare fmi2GetReal call of the 20 outputs;
   * one vision period recorded at 10 stage points via StageFMU.step_samples (10 doSteps, 10 getReals,
-    10 getBooleans: the ROI loop's stage part), its loop in one C call (fmus/kernels/fmi2_samples.c),
-    beside the same calls made from Python through ctypes, alternating in the same process.
+    10 getBooleans: the ROI loop's stage part), by the process's backend (its loop in one C call,
+    microservo.native.fmi2_samples, where the compiled backend is in use) beside the same calls made from
+    Python through ctypes (``fmi2_samples`` portable), ``--repeats`` blocks alternating in the same process.
 """
 from __future__ import annotations
 
+import argparse
 import ctypes
 import os
 import platform
@@ -21,9 +23,11 @@ import statistics
 import time
 from pathlib import Path
 
+import _paths
 import numpy as np
 
 from microservo.fmus.stage import StageFMU
+from microservo.native import fmi2_samples
 
 
 def cpu_model() -> str:
@@ -83,29 +87,34 @@ def bare_get_real_us(stage: StageFMU, calls: int = 3000) -> float:
 
 
 def sample_loop_us(stage: StageFMU, blocks: int = 20, frames: int = 300) -> tuple[float, float, int]:
-    """(C loop us, Python loop us, blocks where the C loop was faster) of step_samples(1/300, 10), alternating."""
-    from microservo.fmus import stage as stage_module
-
+    """(compiled us, portable us, blocks where the compiled loop was faster) of step_samples(1/300, 10),
+    ``blocks`` of each, alternating."""
     cmds = np.random.default_rng(1).uniform(-5e-3, 5e-3, size=(frames, 4))
-    got = {True: [], False: []}
-    try:
-        for _ in range(blocks):
-            for native in (True, False):
-                stage_module.native_samples = native
-                stage.reset()
-                times = np.empty(frames)
-                for k in range(frames):
-                    t0 = time.perf_counter()
-                    stage.step_samples(1.0 / 300.0, 10, v_cmd=cmds[k])
-                    times[k] = time.perf_counter() - t0
-                got[native].append(float(np.median(times) * 1e6))
-    finally:
-        stage_module.native_samples = True
-    wins = sum(a < b for a, b in zip(got[True], got[False]))
-    return statistics.median(got[True]), statistics.median(got[False]), wins
+
+    def block():
+        stage.reset()
+        times = np.empty(frames)
+        for k in range(frames):
+            t0 = time.perf_counter()
+            stage.step_samples(1.0 / 300.0, 10, v_cmd=cmds[k])
+            times[k] = time.perf_counter() - t0
+        return [float(np.median(times) * 1e6)]
+
+    def portable():
+        with _paths.portable(fmi2_samples):
+            return block()
+
+    got = _paths.alternating({"compiled": block, "portable": portable}, blocks)
+    wins = sum(a < b for a, b in zip(got["compiled"], got["portable"]))
+    return statistics.median(got["compiled"]), statistics.median(got["portable"]), wins
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=20,
+                    help="blocks of 300 periods of step_samples per path, alternating (20)")
+    args = ap.parse_args(argv)
+    _paths.prepare("portable rows: the FMU's per-period sample loop (the same FMI calls from Python)")
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     with StageFMU() as stage:
         print(f"fmu: {stage.fmu_file}")
@@ -113,12 +122,12 @@ def main() -> None:
         empty = python_empty_loop_rate(2_200_000)
         vis = vision_period_us(stage)
         bare = bare_get_real_us(stage)
-        c_loop, py_loop, wins = sample_loop_us(stage)
+        c_loop, py_loop, wins = sample_loop_us(stage, args.repeats)
     rows = [
         ("PID ticks/s, 4 axes, one 1 s doStep", f"{tps:,.0f}", ">= 1,000,000", "empty Python loop, iterations/s", f"{empty:,.0f}"),
         ("30 Hz vision period via StageFMU.step, us", f"{vis:.1f}", "<= 50", "bare fmi2GetReal of 20 outputs, us", f"{bare:.2f}"),
-        ("30 Hz period at 10 points via step_samples (C loop), us", f"{c_loop:.1f}", "",
-         "the same calls from Python (ctypes), us", f"{py_loop:.1f}"),
+        ("30 Hz period at 10 points via step_samples (compiled), us", f"{c_loop:.1f}", "",
+         "the same calls from Python (portable), us", f"{py_loop:.1f}"),
     ]
     w = [max(len(r[i]) for r in rows) for i in range(5)]
     head = ("figure", "median", "goal", "baseline", "median")
@@ -127,7 +136,9 @@ def main() -> None:
     print(line(head))
     for r in rows:
         print(line(r))
-    print(f"step_samples: the C loop was faster in {wins} of 20 alternating blocks; load average {os.getloadavg()[0]:.2f}")
+    print(f"step_samples compiled vs portable: {c_loop:.1f} vs {py_loop:.1f} us, {py_loop / c_loop:.2f}x; the "
+          f"compiled loop was faster in {wins} of {args.repeats} alternating blocks; load average "
+          f"{os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -10,23 +10,23 @@ script, one after the other:
   ``python -c pass`` of the same interpreter;
 * ``microservo run --out D`` of the default scenario (goal <= 1.5 s), with the preflight and the
   scene's raster answered from their disk caches (a repeated run, what a user meets from the second
-  run on); with the raster cache emptied first (the scene rasterized, as every process did before
-  the raster cache: the previous implementation); with the preflight's entry removed first
-  (python-control imported and the margins computed); and with both (a first run), beside
-  ``python -c "import numpy, cv2, fmpy"``, the least any run imports;
+  run on); the same with ``MICROSERVO_NATIVE=off`` (every kernel on its portable numpy/OpenCV code: the
+  compiled backend's share of a run); with the raster cache emptied first (the scene rasterized in the
+  process); with the preflight's entry removed first (python-control imported and the margins
+  computed); and with both (a first run), beside ``python -c "import numpy, cv2, fmpy"``, the least
+  any run imports; the variants in turn;
 * ``microservo paper --out D`` on defaults (the runs and Figure 6 on a pool of the machine's
-  cores; goal <= 10 s), beside ``paper --workers 1 --run-plots``: the previous shape of the
-  job (everything in one process, each run's PNG drawn), the two in turn after one untimed
-  process of each (:func:`alternating`);
+  cores; goal <= 10 s), beside ``paper --workers 1 --run-plots`` (everything in one process, each
+  run's PNG drawn), the two in turn after one untimed process of each (:func:`alternating`);
 * with ``--report``: ``microservo report --out D`` on defaults (Table 1's runs and Figure 6 on the
-  pool), beside ``report --workers 1`` (everything in one process, as before the pool), and whether
-  their report.json agree (every number but the one wall-clock figure, stage_fit.seconds).
+  pool), beside ``report --workers 1`` (everything in one process), and whether their report.json
+  agree (every number but the one wall-clock figure, stage_fit.seconds).
 
 The children use a cache folder of their own (``MICROSERVO_CACHE_DIR`` set to a temporary
-folder: the FMU is built there by the first, untimed run). They run with Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from
-their environment), as on a user's machine; with it off every process compiles microservo's
-~200 modules again (about 0.3-0.5 s here). The machine's load average is printed before and
-after: on a shared machine compare the figures with their baselines, not with another day's.
+folder: the kernels and the FMU are built there before anything is timed). They run with Python's
+bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from their environment), as on a user's machine;
+with it off every process compiles microservo's modules again. The machine's load average is printed
+before and after: on a shared machine compare the figures with their baselines.
 """
 from __future__ import annotations
 
@@ -42,6 +42,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import _paths
+
 EXE = [sys.executable, "-m", "microservo"]
 
 
@@ -49,11 +51,12 @@ EXE = [sys.executable, "-m", "microservo"]
 ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
 
 
-def timed(argv) -> tuple[float, float]:
-    """Wall and CPU seconds (this child and its children) of one process."""
+def timed(argv, env=None) -> tuple[float, float]:
+    """Wall and CPU seconds (this child and its children) of one process (environment ``env``, else
+    :data:`ENV`)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env or ENV)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -90,12 +93,12 @@ def row(name, figure, baseline_name, baseline, goal) -> list[str]:
             f"{baseline_name}: {baseline[0]:.2f} s ({baseline[1]:.2f} s CPU)"]
 
 
-def main() -> int:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true", help="only the CLI and run figures")
     ap.add_argument("--report", action="store_true", help="also time `report` with its pool and in one process")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="bench_main_"))
     ENV["MICROSERVO_CACHE_DIR"] = os.environ["MICROSERVO_CACHE_DIR"] = str(tmp / "cache")
     from microservo.analysis import preflight
@@ -103,11 +106,13 @@ def main() -> int:
     from microservo.cosim.microscope import raster_cache
     from microservo.cosim.output.terminal import format_table
 
-    print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores")
     n = args.repeats
     rows = []
     try:
-        # FMU built, caches filled, bytecode written
+        _paths.prepare("the children: the same (their own processes, this environment and cache); the portable "
+                       "row: MICROSERVO_NATIVE=off")  # the kernels and the FMU built in the children's cache
+        print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores", flush=True)
+        # caches filled, bytecode written
         subprocess.run([*EXE, "run", "--out", str(tmp / "warm")], check=True, capture_output=True, env=ENV)
         bare = median_of(lambda i: [sys.executable, "-c", "pass"], n)
         rows.append(row("microservo --version", median_of(lambda i: [*EXE, "--version"], n), "python -c pass", bare,
@@ -124,19 +129,25 @@ def main() -> int:
             no_rasters()
             entry.unlink(missing_ok=True)
 
-        variants = (("caches warm", None), ("raster cache cold: the previous implementation", no_rasters),
-                    ("preflight cold", lambda: entry.unlink(missing_ok=True)), ("both cold", first_run))
-        times = {name: ([], []) for name, _ in variants}
+        portable_env = {**ENV, "MICROSERVO_NATIVE": "off"}
+        variants = (("caches warm", None, None), ("caches warm, MICROSERVO_NATIVE=off", None, portable_env),
+                    ("raster cache cold", no_rasters, None),
+                    ("preflight cold", lambda: entry.unlink(missing_ok=True), None), ("both cold", first_run, None))
+        times = {name: ([], []) for name, _, _ in variants}
         for i in range(n):  # the variants in turn, so that a change of the machine's load reaches them all
-            for name, before in variants:
+            for name, before, env in variants:
                 if before is not None:
                     before()
-                w, c = timed([*EXE, "run", "--out", str(tmp / f"run_{len(times[name][0])}_{name[:4]}")])
+                w, c = timed([*EXE, "run", "--out", str(tmp / f"run_{len(times[name][0])}_{name[:4]}_{len(name)}")],
+                             env)
                 times[name][0].append(w)
                 times[name][1].append(c)  # the run filled again what its ``before`` emptied
-        for name, _ in variants:
+        for name, _, _ in variants:
             fig = statistics.median(times[name][0]), statistics.median(times[name][1])
             rows.append(row(f"microservo run ({name})", fig, "import numpy, cv2, fmpy", imports, "<= 1.5 s"))
+        warm, off = (statistics.median(times[k][0]) for k in ("caches warm", "caches warm, MICROSERVO_NATIVE=off"))
+        portable_line = (f"microservo run, caches warm, compiled vs portable (MICROSERVO_NATIVE=off): {warm:.2f} vs "
+                         f"{off:.2f} s, {off / warm:.2f}x")
         if not args.skip_paper:
             old, new = alternating(lambda i: [*EXE, "paper", "--out", str(tmp / f"p1_{i}"), "--workers", "1", "--run-plots"],
                                    lambda i: [*EXE, "paper", "--out", str(tmp / f"p_{i}")], n)
@@ -158,6 +169,7 @@ def main() -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(format_table(["command", "median (CPU)", "goal", "baseline in the same run"], rows))
+    print(portable_line)
     print(f"load average after: {os.getloadavg()}")
     return 0
 

@@ -24,6 +24,9 @@ rot+scale:
 
 * ``ssd`` / ``zncc``: microservo's SSDTracker with ``match = "ssd"`` (the default) or
   ``"zncc"`` (gain and bias compensated); ``zncc+sim``: with ``warp = "similarity"``;
+  ``ssd, portable``: the ``ssd`` tracker on its portable numpy/OpenCV code (the kernels of the frame
+  step, the Lucas-Kanade loop and the SSD search portable), in the same process: the same positions
+  (checked), its time beside the process's backends;
 * ``pyrLK``: cv2.calcOpticalFlowPyrLK, 16x16 window, 2 levels, its status flag;
 * ``ECC``: cv2.findTransformECC per feature (MOTION_TRANSLATION; MOTION_AFFINE for
   rot+scale) of the frame-0 16x16 template in a window of ±10 px, started from the
@@ -31,11 +34,14 @@ rot+scale:
   lost when it raises or its correlation is under 0.8.
 
 RMS over the feature-frames not flagged lost, both axes, px; ``lost`` the fraction
-flagged; time per frame for the 8 features (ms, cv2.setNumThreads(1)). Goal (issue 15):
+flagged; time per frame for the 8 features (ms, cv2.setNumThreads(1)). Goal:
 held-out RMS <= 0.02 px at σ = 2 with lamp drift, a lost flag where a template leaves
 the frame or is occluded.
 
     .venv/bin/python bench/bench_natural.py [--frames 40] [--seed 0] [--parts tuned,held-out]
+        [--psfs gaussian,pupil] [--conditions shift,lamp,rot+scale,lost]
+
+The textures need scikit-image (the project's ``bench`` extra).
 """
 from __future__ import annotations
 
@@ -49,10 +55,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+import _paths  # noqa: E402
 from natural_textures import HELD_OUT, PART, TUNED, Renderer  # noqa: E402
 
 from microservo.cosim.output.terminal import format_table  # noqa: E402
 from microservo.cosim.vision.tracker import SSDTracker  # noqa: E402
+from microservo.native import lk_translation, ssd_search, track_step  # noqa: E402
 
 N_FEATURES = 8
 T = 16
@@ -60,10 +68,16 @@ HALF = (T - 1) / 2.0
 ECC_RADIUS = 10
 ECC_MIN_CC = 0.8
 GOAL_RMS_PX = 0.02
+#: The tracker's kernels, portable in the ``ssd, portable`` rows.
+TRACKER_KERNELS = (track_step, lk_translation, ssd_search)
+PORTABLE = "ssd, portable"
 
 
-def ours(match, warp=None):
+def ours(match, warp=None, portable=False):
     def run(f0, frames, pts0, preds):
+        if portable:
+            with _paths.portable(*TRACKER_KERNELS):
+                return ours(match, warp)(f0, frames, pts0, preds)
         tr = SSDTracker(match=match, warp=warp)
         tr.select(f0, pts0)
         est, lost, ts = [], [], []
@@ -131,7 +145,7 @@ def ecc(motion):
 
 
 def methods(condition):
-    m = [("ssd", ours("ssd")), ("zncc", ours("zncc"))]
+    m = [("ssd", ours("ssd")), (PORTABLE, ours("ssd", portable=True)), ("zncc", ours("zncc"))]
     if condition == "rot+scale":
         m = [("zncc (translation)", ours("zncc")), ("zncc+sim", ours("zncc", "similarity"))]
     m.append(("pyrLK", pyrlk))
@@ -218,17 +232,24 @@ def main(argv=None) -> int:
     ap.add_argument("--conditions", default="shift,lamp,rot+scale,lost")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
+    _paths.prepare("portable rows: the tracker's frame step, Lucas-Kanade loop and SSD search")
     names = [n for p in args.parts.split(",") for n in (TUNED if p == "tuned" else HELD_OUT)]
     print(f"seed {args.seed}, {args.frames} frames per texture, PSF and condition, {N_FEATURES} features "
           f"{T}x{T}, σ = 2 grey, 100X; load average {os.getloadavg()[0]:.2f}")
     pooled: dict = {}
+    times: dict = {}  # method -> seconds per frame, every condition, texture and PSF
     for cond in args.conditions.split(","):
         rows = []
         for name in names:
             for psf in args.psfs.split(","):
                 f0, frames, pts, truth, preds, hidden = make(name, psf, cond, args.frames, args.seed)
+                got = {}
                 for label, fn in methods(cond):
-                    est, lost, ts = fn(f0, frames, pts, preds)
+                    est, lost, ts = got[label] = fn(f0, frames, pts, preds)
+                    times.setdefault(label, []).extend(ts)
+                    if label == PORTABLE and not (np.array_equal(est, got["ssd"][0], equal_nan=True)
+                                                  and np.array_equal(lost, got["ssd"][1])):
+                        raise SystemExit(f"{cond} {name} {psf}: the portable ssd tracker's positions differ")
                     sc = score(est, lost, truth, hidden, cond)
                     key = (cond, PART[name], psf, label)
                     pooled.setdefault(key, []).append(sc)
@@ -257,6 +278,10 @@ def main(argv=None) -> int:
     if held:
         worst = max(r[4] for r in held)
         print(f"held-out, lamp drift, zncc: worst RMS over the PSFs {worst:.4f} px (goal <= {GOAL_RMS_PX})")
+    if "ssd" in times and PORTABLE in times:
+        c, p = 1e3 * float(np.median(times["ssd"])), 1e3 * float(np.median(times[PORTABLE]))
+        print(f"ssd tracker, compiled vs portable (median over every frame tracked by both): {c:.3f} vs {p:.3f} ms "
+              f"per frame, {p / c:.2f}x; the same positions")
     return 0
 
 

@@ -16,6 +16,8 @@ seeds. Figures, each the median of ``--repeats``:
 * runs/s per core of the 2-worker sweep on this machine's cores. Goal >= 15.
 * CPU time per run (s of CPU of the workers, and of the sweep's own process, per run; from
   /proc): a figure the machine's other load changes little, beside the in-process loop's.
+* the in-process loop (parts reused) on the portable code of every kernel (microservo.native's
+  wrappers all portable), interleaved with the compiled one: the compiled backend's share of a run.
 
 Beside the 2-worker ratio: two independent processes running that in-process loop at the
 same moment against one: what this machine gives two busy processes right now (its own
@@ -33,7 +35,10 @@ import statistics
 import sys
 import tempfile
 import time
+from contextlib import nullcontext
 from pathlib import Path
+
+import _paths
 
 SWEEP = """
 [run]
@@ -105,8 +110,9 @@ def warm_pool(workers: int, folder: Path):
     return cm, pool
 
 
-def in_process_loop(sw, reuse: bool) -> float:
-    """Wall time of ``run_and_write`` on the sweep's runs in this process (s)."""
+def in_process_loop(sw, reuse: bool, portable: bool = False) -> float:
+    """Wall time of ``run_and_write`` on the sweep's runs in this process (s); ``portable``: every kernel on
+    its portable code."""
     from microservo.cosim import scenario as scenario_mod
     from microservo.cosim.batch.cache import WorkerCache
     from microservo.cosim.output.run import run_and_write
@@ -116,13 +122,14 @@ def in_process_loop(sw, reuse: bool) -> float:
     if reuse:  # warm, as a worker is after its first run
         run_and_write(scenarios[0].replace(run__seed=10_000), None, stage=cache.stage(scenarios[0]),
                       scene=cache.scene(scenarios[0]))
-    t0, c0 = time.perf_counter(), time.process_time()
-    for sc in scenarios:
-        if reuse:
-            run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc))
-        else:
-            run_and_write(sc, None)
-    wall = time.perf_counter() - t0
+    with _paths.portable(*_paths.ALL) if portable else nullcontext():
+        t0, c0 = time.perf_counter(), time.process_time()
+        for sc in scenarios:
+            if reuse:
+                run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc))
+            else:
+                run_and_write(sc, None)
+        wall = time.perf_counter() - t0
     LOOP_CPU.append(time.process_time() - c0)
     cache.close()
     return wall
@@ -160,22 +167,22 @@ def parallel_loops(k: int, runs: int) -> float:
     return total
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--runs", type=int, default=64)
     ap.add_argument("--loop-child", nargs=3, metavar=("RUNS", "SEED", "START_AT"), help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.loop_child:
         loop_child(int(args.loop_child[0]), int(args.loop_child[1]), float(args.loop_child[2]))
         return
     import cv2
 
     from microservo.cosim.output.terminal import format_table
-    from microservo.fmus.build import fmu_path
 
     cv2.setNumThreads(1)  # as in a worker (microservo.cosim.batch.process.limit_threads)
-    fmu_path()
+    _paths.prepare("the workers: the same (their own processes, this environment and cache); portable row: "
+                   "the in-process loop on every kernel's portable code")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())
     load0 = os.getloadavg()
@@ -187,7 +194,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_sweep.") as tmp:
         folder = Path(tmp)
         sw = load_sweep(folder, n, 1)
-        res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_plain", "par1", "par2")}
+        res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_portable", "loop_plain", "par1",
+                               "par2")}
         pools = {w: warm_pool(w, folder) for w in (1, 2)}
         cpu = {1: {}, 2: {}}
         loop_cpu = []
@@ -197,10 +205,12 @@ def main() -> None:
                 res["w2"].append(timed_sweep(sw, folder, pool=pools[2][1], cpu=cpu[2]))
                 res["loop_reuse"].append(in_process_loop(sw, reuse=True))
                 loop_cpu.append(LOOP_CPU[-1])
+                res["loop_portable"].append(in_process_loop(sw, reuse=True, portable=True))
                 if i == 0:
                     res["loop_plain"].append(in_process_loop(sw, reuse=False))
                 print(f"  repeat {i + 1}: 1 worker {n / res['w1'][-1]:.1f} runs/s, 2 workers "
-                      f"{n / res['w2'][-1]:.1f} runs/s, in-process loop {n / res['loop_reuse'][-1]:.1f} runs/s",
+                      f"{n / res['w2'][-1]:.1f} runs/s, in-process loop {n / res['loop_reuse'][-1]:.1f} runs/s "
+                      f"(portable {n / res['loop_portable'][-1]:.1f})",
                       file=sys.stderr, flush=True)
         finally:
             for cm, _ in pools.values():
@@ -238,6 +248,9 @@ def main() -> None:
         ["runs per CPU-second of a worker (2 workers)", f"{1e3 / per_run[2]['workers']:.1f}", "",
          f"in-process loop: {1e3 / loop_ms:.1f}"],
     ]
+    rows.append(["in-process loop, parts reused: compiled", f"{rate['loop_reuse']:.1f} runs/s", "",
+                 f"portable (every kernel): {rate['loop_portable']:.1f} runs/s, "
+                 f"{rate['loop_reuse'] / rate['loop_portable']:.2f}x"])
     print(format_table(["figure", "median", "goal", "baseline (same process)"], rows, align="left"))
     load1 = os.getloadavg()
     print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")

@@ -1,4 +1,4 @@
-"""Benchmark: SSD tracker accuracy and speed beside two OpenCV baselines, same frames, one core.
+"""Benchmark: SSD tracker accuracy and speed, compiled beside portable, and beside two OpenCV baselines, same frames, one core.
 
 Frames: the camera model (microservo.cosim.microscope.camera) looking at the electrostatic column through
 each objective, read noise sigma = 2 grey levels (no shot noise, so sigma is exactly
@@ -6,23 +6,26 @@ each objective, read noise sigma = 2 grey levels (no shot noise, so sigma is exa
 Five features chosen automatically in frame 0, 16x16 templates. Truth: the
 projection (microservo.controllers.projection) of the features' part points at each pose.
 
-Methods, all searching around the frame-0 positions (no prediction of the shift):
+Methods, all searching around the frame-0 positions (no prediction of the shift), in the same process,
+the rounds interleaved:
 
-* ``ssd+ic-lk``: microservo.cosim.vision.tracker.SSDTracker (matchTemplate in +-8 px, then
-  inverse-compositional Lucas-Kanade), the default settings; its LK loop runs in the C kernel
-  (microservo.cosim.vision.lk_native) where that gives the Python loop's bits.
-* ``ssd+ic-lk, multi-call``: the same tracker with lean_native.enabled = False, the lean path before
-  issue 14's sixth pass: the windows smoothed by ``cv2.GaussianBlur``, then the LK kernel, the acceptance
-  rule in Python, the search kernel and the LK kernel again, each its own call (lean_native.reference);
-  ours runs them in one call of microservo.cosim.vision.lean_native's kernel, reading the windows out of
-  the frame (the script checks the positions are the same bits).
-* ``ssd+ic-lk, matchTemplate search``: the same tracker with its coarse search on
-  ``cv2.matchTemplate``'s single-precision surface (ssd.matchtemplate_search = True), the search
-  before issue 14's fifth pass (its double-precision sums, all features in one C call,
-  microservo.cosim.vision.ssd_native); the script prints the largest position difference.
-* ``ssd+ic-lk, Python LK loop``: the same tracker with lk_native.enabled = False, the reference
-  of the kernel (the same positions bit for bit: the script checks it) and the time before it
-  (the tracker's lean path, SSDTracker._track_stack_lean, needs the kernel: this is the general path).
+* ``ssd+ic-lk (ours)``: microservo.cosim.vision.tracker.SSDTracker (coarse SSD search in +-8 px, then
+  inverse-compositional Lucas-Kanade), the default settings, with the process's backends: where the
+  compiled one is in use, the whole frame step in one C call (microservo.native.track_step), reading the
+  windows out of the frame.
+* ``ssd+ic-lk, separate kernel calls``: the same tracker with the frame step's portable body
+  (``track_step`` portable): the windows smoothed by ``cv2.GaussianBlur``, the Lucas-Kanade kernel
+  (microservo.native.lk_translation), the acceptance rule in Python, the search kernel
+  (microservo.native.ssd_search) and the Lucas-Kanade kernel again, each its own call.
+* ``ssd+ic-lk, portable LK loop``: also the Lucas-Kanade loop in numpy/OpenCV (``lk_translation``
+  portable), the search still compiled.
+* ``ssd+ic-lk, portable``: the tracker's portable code throughout (``track_step``, ``lk_translation`` and
+  ``ssd_search`` portable): the reference of the compiled path. The script checks that all four give
+  the same positions bit for bit.
+* ``ssd+ic-lk, matchTemplate search``: the separate-calls path with its coarse search on
+  ``cv2.matchTemplate``'s single-precision surface (:func:`microservo.cosim.vision.ssd.
+  coarse_minimum_matchtemplate` of each feature, patched in here for ``ssd.coarse_minima``) instead of
+  the double-precision sums of the tracker's search; the script prints the largest position difference.
 * ``matchTemplate+parabola``: cv2.matchTemplate TM_SQDIFF over the same window,
   then a 1-D parabola through the minimum and its neighbours, per axis.
 * ``pyrLK``: cv2.calcOpticalFlowPyrLK, 16x16 window, 2 pyramid levels (reach
@@ -31,16 +34,18 @@ Methods, all searching around the frame-0 positions (no prediction of the shift)
 
 Figures: RMS and max position error (px, over all frames, features and both axes)
 and the median time per frame for the five features (ms), cv2.setNumThreads(1).
-Goals: RMS <= 0.03 px (issue 3), median <= 0.15 ms (issue 14; 0.5 ms in issue 3).
+Goals: RMS <= 0.03 px, median <= 0.15 ms per frame.
 
-    .venv/bin/python bench/bench_tracker.py [--frames 100] [--seed 0] [--objectives 20X,100X,200X,500X]
+    .venv/bin/python bench/bench_tracker.py [--frames 100] [--seed 0] [--objectives 20X,100X,200X,500X] [--repeats 3]
 """
 from __future__ import annotations
 
 import argparse
 import statistics
 import time
+from unittest import mock
 
+import _paths
 import cv2
 import numpy as np
 
@@ -49,8 +54,9 @@ from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import objective
 from microservo.cosim.microscope.scene import electrostatic_column
 from microservo.cosim.output.terminal import format_table
-from microservo.cosim.vision import lean_native, lk_native, ssd, ssd_native
+from microservo.cosim.vision import ssd
 from microservo.cosim.vision.tracker import SSDTracker
+from microservo.native import lk_translation, ssd_search, track_step
 
 GOAL_RMS_PX = 0.03
 GOAL_MS = 0.15
@@ -92,21 +98,30 @@ def run_ours(f0, frames, pts0):
     return np.array(out), ts
 
 
-def _ours_with(module, flag: str, value: bool):
-    """run_ours with ``module.flag`` set to ``value`` for the call (a reference path of the tracker)."""
+def matchtemplate_minima(patches, templates, which, border_px):
+    """:func:`ssd.coarse_minima`'s answer by ``cv2.matchTemplate``'s surface: each feature's
+    :func:`ssd.coarse_minimum_matchtemplate` (the template centres, (M, 2))."""
+    which = np.asarray(which, dtype=np.int64).reshape(-1)
+    return np.array([ssd.coarse_minimum_matchtemplate(p, templates[i], border_px)
+                     for p, i in zip(patches, which.tolist())], dtype=float).reshape(-1, 2)
+
+
+def _ours_with(*wrappers, search=None):
+    """run_ours with the kernels ``wrappers`` on their portable bodies (and ``ssd.coarse_minima`` replaced
+    by ``search``, where given) for the call."""
     def run(f0, frames, pts0):
-        before = getattr(module, flag)
-        setattr(module, flag, value)
-        try:
-            return run_ours(f0, frames, pts0)
-        finally:
-            setattr(module, flag, before)
+        with _paths.portable(*wrappers):
+            if search is None:
+                return run_ours(f0, frames, pts0)
+            with mock.patch.object(ssd, "coarse_minima", search):
+                return run_ours(f0, frames, pts0)
     return run
 
 
-run_ours_multicall = _ours_with(lean_native, "enabled", False)
-run_ours_matchtemplate = _ours_with(ssd, "matchtemplate_search", True)
-run_ours_python_lk = _ours_with(lk_native, "enabled", False)
+run_ours_calls = _ours_with(track_step)
+run_ours_portable_lk = _ours_with(track_step, lk_translation)
+run_ours_portable = _ours_with(track_step, lk_translation, ssd_search)
+run_ours_matchtemplate = _ours_with(track_step, search=matchtemplate_minima)
 
 
 def _parabola(a, b, c):
@@ -150,10 +165,13 @@ def run_klt(f0, frames, pts0):
     return np.array(out, dtype=float), ts
 
 
+OURS = "ssd+ic-lk (ours)"
+CALLS = "ssd+ic-lk, separate kernel calls"
+PORTABLE_LK = "ssd+ic-lk, portable LK loop"
+PORTABLE = "ssd+ic-lk, portable"
 MT_SEARCH = "ssd+ic-lk, matchTemplate search"
-MULTI = "ssd+ic-lk, multi-call"
-METHODS = [("ssd+ic-lk (ours)", run_ours), (MULTI, run_ours_multicall), (MT_SEARCH, run_ours_matchtemplate),
-           ("ssd+ic-lk, Python LK loop", run_ours_python_lk),
+METHODS = [(OURS, run_ours), (CALLS, run_ours_calls), (PORTABLE_LK, run_ours_portable_lk),
+           (PORTABLE, run_ours_portable), (MT_SEARCH, run_ours_matchtemplate),
            ("matchTemplate+parabola", run_parabola), ("pyrLK", run_klt)]
 
 
@@ -162,30 +180,37 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--objectives", default="20X,100X,200X,500X")
-    ap.add_argument("--repeats", type=int, default=3, help="timing passes over the frames (medians pooled)")
+    ap.add_argument("--repeats", type=int, default=3, help="timing rounds over the frames (medians pooled)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     import os
 
-    print(f"load average {os.getloadavg()[0]:.2f}; seed {args.seed}, {args.frames} frames per objective, shifts uniform +-{SHIFT_PX:g} px, "
-          f"sigma = 2 grey, {N_FEATURES} features {TEMPLATE}x{TEMPLATE}, cv2 threads = {cv2.getNumThreads()}")
+    _paths.prepare("portable rows: the tracker's frame step (separate kernel calls), and the Lucas-Kanade "
+                   "loop and the SSD search with it")
+    print(f"load average {os.getloadavg()[0]:.2f}; seed {args.seed}, {args.frames} frames per objective, shifts "
+          f"uniform +-{SHIFT_PX:g} px, sigma = 2 grey, {N_FEATURES} features {TEMPLATE}x{TEMPLATE}, cv2 threads = "
+          f"{cv2.getNumThreads()}, {args.repeats} timing round(s)")
     rows = []
     same_mt = {}  # objective -> largest position difference from the matchTemplate search (px)
     for name in args.objectives.split(","):
         opt, f0, frames, poses = make_frames(name, args.frames, args.seed)
         pts0 = SSDTracker(template_size=TEMPLATE, search_radius_px=RADIUS).select(f0, n=N_FEATURES)
         truth = truth_px(opt, pts0, poses)
-        times = {label: [] for label, _ in METHODS}
         ests = {}
-        for _ in range(args.repeats):  # methods interleaved, so a change of load hits them alike;
-            for label, fn in METHODS:  # each pass is the same frames, so errors repeat
+
+        def case(label, fn):
+            def run():
                 ests[label], ts = fn(f0, frames, pts0)
-                times[label] += ts
-        a, b = ests["ssd+ic-lk (ours)"], ests["ssd+ic-lk, Python LK loop"]
-        if not np.array_equal(a, b, equal_nan=True):
-            raise SystemExit(f"{name}: the C kernel's positions differ from the Python loop's")
-        if not np.array_equal(a, ests[MULTI], equal_nan=True):
-            raise SystemExit(f"{name}: the lean kernel's positions differ from the multi-call path's")
+                return ts
+            return run
+
+        # methods interleaved (reversed every other round), so a change of load hits them alike; each
+        # round is the same frames, so errors repeat
+        times = _paths.alternating({label: case(label, fn) for label, fn in METHODS}, args.repeats)
+        a = ests[OURS]
+        for label in (CALLS, PORTABLE_LK, PORTABLE):
+            if not np.array_equal(a, ests[label], equal_nan=True):
+                raise SystemExit(f"{name}: the positions of {label!r} differ from those of {OURS!r}")
         same_mt[name] = float(np.nanmax(np.abs(a - ests[MT_SEARCH])))
         for label, _ in METHODS:
             est = ests[label]
@@ -195,21 +220,22 @@ def main(argv=None) -> int:
             rows.append([name, label, rms, float(np.nanmax(np.abs(err))), int((~ok).sum()),
                          1e3 * float(np.median(times[label]))])
     print(format_table(["objective", "method", "rms_err_px", "max_err_px", "frames_failed", "median_ms/frame"], rows))
-    ours = [r for r in rows if r[1] == "ssd+ic-lk (ours)"]
-    ref = [r for r in rows if r[1] == "ssd+ic-lk, Python LK loop"]
-    mt = [r for r in rows if r[1] == MT_SEARCH]
-    multi = [r for r in rows if r[1] == MULTI]
+    by = {label: [r for r in rows if r[1] == label] for label, _ in METHODS}
+    ours = by[OURS]
+
+    def ratio(label):  # median over the objectives of (its median / ours)
+        return statistics.median(m[5] / o[5] for m, o in zip(by[label], ours))
+
     worst_rms, worst_ms = max(r[2] for r in ours), max(r[5] for r in ours)
-    ratio = statistics.median(m[5] / o[5] for m, o in zip(mt, ours))
-    print(f"ours: worst RMS {worst_rms:.4f} px (goal <= {GOAL_RMS_PX}), worst median {worst_ms:.3f} ms "
-          f"(goal <= {GOAL_MS}); with the Python LK loop {max(r[5] for r in ref):.3f} ms, the same positions; "
-          f"{lk_native.status()}")
-    print(f"the multi-call path (before the sixth pass): {max(r[5] for r in multi):.3f} ms worst, ours "
-          f"{statistics.median(m[5] / o[5] for m, o in zip(multi, ours)):.2f}x faster (median over objectives), "
-          f"the same positions; lean kernel: {lean_native.status()}")
-    print(f"the matchTemplate search (before the fifth pass): {max(r[5] for r in mt):.3f} ms worst, ours {ratio:.2f}x "
-          f"faster (median over objectives); largest position difference {max(same_mt.values()):.3g} px; "
-          f"SSD search: {ssd_native.status()}")
+    print(f"ours: worst RMS {worst_rms:.4f} px (goal <= {GOAL_RMS_PX}), worst median {worst_ms:.3f} ms per frame "
+          f"(goal <= {GOAL_MS})")
+    print(f"compiled vs portable: {worst_ms:.3f} vs {max(r[5] for r in by[PORTABLE]):.3f} ms per frame worst, "
+          f"ours {ratio(PORTABLE):.2f}x faster (median over objectives), the same positions")
+    print(f"separate kernel calls: {max(r[5] for r in by[CALLS]):.3f} ms worst, ours {ratio(CALLS):.2f}x faster; "
+          f"portable LK loop: {max(r[5] for r in by[PORTABLE_LK]):.3f} ms worst, ours {ratio(PORTABLE_LK):.2f}x "
+          f"faster; the same positions")
+    print(f"the matchTemplate search: {max(r[5] for r in by[MT_SEARCH]):.3f} ms worst, ours {ratio(MT_SEARCH):.2f}x "
+          f"faster (median over objectives); largest position difference {max(same_mt.values()):.3g} px")
     return 0
 
 
