@@ -20,14 +20,27 @@ def _tampered(tmp_path, old, new, count=1):
     assert text.count(old) >= 1, old
     path = tmp_path / "baseline.toml"
     path.write_text(text.replace(old, new, count), encoding="utf-8")
+    _with_curves(path)
     return path
+
+
+def _with_curves(path):
+    """The committed reference curves beside a baseline written to ``path`` (``<stem>.curves``, named in the file
+    as ``baseline.curves``: a copy under both names)."""
+    import shutil
+
+    src = ck.default_baseline_path().parent / "baseline.curves"
+    for name in ("baseline.curves", f"{path.stem}.curves"):
+        if not (path.parent / name).exists():
+            shutil.copytree(src, path.parent / name)
 
 
 def test_committed_baseline_holds(measured):
     # CI's settling-time regression check: the same comparison `microservo check` makes
     rows = ck.check(measurements=measured)
     assert {r.scenario for r in rows} == set(ck.DEFAULT_CHECK_SCENARIOS)
-    assert len(rows) == 4 * 3 + 3
+    assert len([r for r in rows if not r.is_tube]) == 4 * 3 + 3
+    assert {r.scenario for r in rows if r.is_tube} == set(ck.DEFAULT_CHECK_SCENARIOS)  # each one's error curve
     assert ck.failures(rows) == [], ck.format_rows(rows)
 
 
@@ -74,6 +87,7 @@ def _edited(tmp_path, edit):
     edit(data)
     path = tmp_path / "edited.toml"
     path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    _with_curves(path)
     return path
 
 
@@ -118,7 +132,7 @@ def test_keys_added_to_the_schema_since_are_accepted_with_a_note(tmp_path, measu
     ("[scenarios.paper_100x.metrics]\n", "[scenarios.paper_100x.metrics]\nrise_time_ms = 3.0\n",
      "scenarios.paper_100x.metrics.rise_time_ms: unknown metric"),
     ("[scenarios.paper_200x", "[scenarios.paper_300x", "scenario 'paper_300x' is not a built-in scenario"),
-    ("format = 1", "format = [", "not valid TOML"),
+    ("format = 2", "format = [", "not valid TOML"),
     ("[tolerances.overshoot_pct]\nvalue = 1.0", "[tolerances.overshoot_pct]\nvalue = -1.0",
      r"tolerances.overshoot_pct.value = -1.0: must be a finite number >= 0"),
 ])

@@ -6,8 +6,8 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("native", "fmus", "controllers", "cosim", "analysis")
-OLD_NAMES = PACKAGES[1:]  # the import names before everything moved under ``microservo``
+PACKAGES = ("native", "fmus", "controllers", "cosim", "analysis", "testing")
+OLD_NAMES = PACKAGES[1:5]  # the import names before everything moved under ``microservo``
 
 
 def modules():
@@ -55,6 +55,7 @@ ALLOWED = {
     "cosim": {"native", "fmus", "controllers"},
     "analysis": {"native", "fmus", "controllers", "cosim"},
     "cli": {"native", "fmus", "controllers", "cosim", "analysis"},
+    "testing": {"native", "fmus", "controllers", "cosim", "analysis"},  # the pytest API, on top of analysis.check
 }
 
 

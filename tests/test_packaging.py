@@ -18,7 +18,10 @@ from microservo.analysis.check import default_baseline_path, load_baseline
 from microservo.fmus.build import build_fmu
 from microservo.fmus.parameters import parameter_defaults
 assert parameter_defaults()["pid_rate_hz"] == 2200.0
-assert load_baseline(default_baseline_path()).scenarios, "the default baseline ships"
+from microservo.analysis.check import read_curves
+base = load_baseline(default_baseline_path())
+assert base.scenarios, "the default baseline ships"
+assert len(read_curves(base, "paper_100x")[0]) == base.scenarios["paper_100x"]["curves"]["samples"]
 print(build_fmu(Path(sys.argv[1]) / "StageServo.fmu"))
 """
 
@@ -51,12 +54,15 @@ def test_the_wheel_installs_one_top_level_package_with_its_data(tmp_path):
     # every package folder of the repository is in the wheel (pyproject's package list is complete)
     for init in sorted(ROOT.glob("*/**/__init__.py")):
         rel = init.relative_to(ROOT)
-        if rel.parts[0] in ("native", "fmus", "controllers", "cosim", "analysis"):
+        if rel.parts[0] in ("native", "fmus", "controllers", "cosim", "analysis", "testing"):
             assert f"microservo/{rel.as_posix()}" in names, rel
     for data in ("microservo/fmus/src/model.c", "microservo/fmus/src/modelDescription.xml",
                  "microservo/native/src/lk_translation.c",
-                 "microservo/analysis/data/baseline.toml", "microservo/errors.py"):
+                 "microservo/analysis/data/baseline.toml", "microservo/analysis/data/baseline.curves/paper_100x.csv",
+                 "microservo/testing/plugin.py", "microservo/errors.py"):
         assert data in names, data
+    entry_points = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
+    assert "[pytest11]\nmicroservo = microservo.testing.plugin" in entry_points  # the microservo_run fixture
     kernels = sorted((ROOT / "native" / "src").glob("*.c"))
     assert len(kernels) >= 7  # every C kernel the package builds at run time ships with it
     for k in kernels:
