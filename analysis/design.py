@@ -93,6 +93,9 @@ class DesignInputs:
         ``(I_M kron E) J_map``; None is no error.
     map_keys : str
         The scenario keys that set ``map_error``, as the user wrote them (for messages).
+    online : bool
+        ``controller.jacobian = "online"``: the controller estimates its map while it servos; the design is
+        analysed with the map the estimate converges to, the true one (the learning transient is not modelled).
     delay_s : float
         The rig's delay beyond ``latency_frames``, s: the exposure's midpoint (half of
         ``camera.exposure_s``), readout and computation (``[timing]``); a fractional frame.
@@ -119,6 +122,7 @@ class DesignInputs:
     calibration: object = None
     map_error: object = None
     map_keys: str = "controller.map_*"
+    online: bool = False
     delay_s: float = 0.0
     jitter_s: float = 0.0
     jitter_distribution: str = "uniform"
@@ -185,7 +189,8 @@ def timing_of(scenario) -> dict:
     """The map error and the rig's delays of a scenario as :class:`DesignInputs` fields (module docstring)."""
     E = components.scenario_map_error(scenario)
     tm = scenario.timing
-    return {"map_error": None if np.array_equal(E, np.eye(2)) else E,
+    online = scenario.controller.jacobian == "online"  # analysed with the map it converges to
+    return {"map_error": None if online or np.array_equal(E, np.eye(2)) else E, "online": online,
             "map_keys": map_keys(scenario.controller),
             "delay_s": float(scenario.camera.exposure_s) / 2.0 + float(tm.readout_s) + float(tm.compute_s),
             "jitter_s": float(tm.jitter_s), "jitter_distribution": tm.jitter_distribution,
@@ -243,7 +248,9 @@ def design_matrices(design: DesignInputs) -> DesignMatrices:
             raise InputError(f"features_px: shape {points.shape}; must be (M, 2) pixel (col, row) pairs, M >= 1")
     pose0 = (0.0, 0.0, 0.0, 0.0)
     J = np.asarray(stage_jacobian(points, opt, pose0, dofs=tuple(design.dofs)), dtype=float)
-    if design.calibration is not None:
+    if design.online:  # controller.jacobian = "online": the map its estimate converges to, the true one
+        J_c = J.copy()
+    elif design.calibration is not None:
         J_c = calibrated_jacobian(design.calibration[1], design.calibration[0], len(points), design.dofs)
     else:
         J_c = np.asarray(stage_jacobian(points, opt.without_mount(), pose0, dofs=tuple(design.dofs)), dtype=float)

@@ -7,8 +7,9 @@ import (about 1 s) and its margins (about 0.5 s). :func:`run_preflight` answers 
 * memory: one entry per design in this process (the seeds of one design in ``paper``, a sweep's
   repeats), then
 * disk: one small JSON file per design in ``$MICROSERVO_CACHE_DIR/preflight`` (default
-  ``~/.cache/microservo/preflight``), written atomically. A file that does not parse, or that
-  holds anything but a list of sentences, is a miss: the preflight runs again and rewrites it.
+  ``~/.cache/microservo/preflight``), written atomically: the problems that refuse the run and the
+  notes it prints (the capture verdict). A file that does not parse, or that holds anything but
+  those two lists of sentences, is a miss: the preflight runs again and rewrites it.
 
 The key is the SHA-256 of: the resolved scenario's canonical JSON with the seed set to 0
 (:func:`microservo.cosim.batch.ids.canonical`), the content of every file the scenario names
@@ -49,32 +50,44 @@ def design_key(scenario: Scenario) -> str:
     return h.hexdigest()
 
 
-def _read(path: Path) -> list[str] | None:
+def _read(path: Path) -> dict | None:
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    if isinstance(value, list) and all(isinstance(s, str) for s in value):
+    if (isinstance(value, dict) and set(value) == {"problems", "notes"}
+            and all(isinstance(v, list) and all(isinstance(s, str) for s in v) for v in value.values())):
         return value
     return None
 
 
-def run_preflight(scenario: Scenario) -> list[str]:
-    """:func:`microservo.analysis.preflight_check.run_preflight` of ``scenario``, from the cache where it has it."""
+def _report(scenario: Scenario) -> dict:
     key = design_key(scenario)
     if key in _memory:
-        return list(_memory[key])
+        return _memory[key]
     path = cache_dir() / f"{key}.json"
-    problems = _read(path)
-    if problems is None:
+    report = _read(path)
+    if report is None:
         # deliberate lazy import: python-control is loaded only when the cache does not have the answer
+        from microservo.analysis.preflight_check import capture_notes
         from microservo.analysis.preflight_check import run_preflight as compute
 
-        problems = compute(scenario)
+        report = {"problems": compute(scenario), "notes": capture_notes(scenario)}
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path, json.dumps(problems))
+            atomic_write_text(path, json.dumps(report))
         except OSError:
             pass  # a read-only or full cache only costs the next run the computation
-    _memory[key] = list(problems)
-    return list(problems)
+    _memory[key] = report
+    return report
+
+
+def run_preflight(scenario: Scenario) -> list[str]:
+    """:func:`microservo.analysis.preflight_check.run_preflight` of ``scenario``, from the cache where it has it."""
+    return list(_report(scenario)["problems"])
+
+
+def preflight_notes(scenario: Scenario) -> list[str]:
+    """What the preflight says without refusing the run (:func:`microservo.analysis.preflight_check.capture_notes`:
+    a predicted loss of the features, or their wider search), from the same cache."""
+    return list(_report(scenario)["notes"])

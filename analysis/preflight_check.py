@@ -39,6 +39,24 @@ def run_preflight(scenario) -> list[str]:
     return preflight(scenario, min_gain_margin_db=0.0, min_phase_margin_deg=0.0)
 
 
+def capture_notes(scenario) -> list[str]:
+    """The capture verdict of the scenario's step at its own objective
+    (:func:`microservo.analysis.robust.capture`), as sentences: a warning that features will be lost at frame
+    k, or a note that the wider search will find them again; none when they are tracked."""
+    import math
+
+    from microservo.analysis import robust
+
+    design = design_from_scenario(scenario)
+    ang = math.radians(scenario.step.direction_deg)
+    step = (scenario.step.px * math.cos(ang), scenario.step.px * math.sin(ang))
+    c = robust.capture(design, None, step, scenario.features.search_radius_px, scenario.features.reach_px)
+    sentence = robust.capture_sentence(c, scenario.optics.objective)
+    if sentence is None:
+        return []
+    return [("warning: " if c["verdict"] == "lost" else "note: ") + sentence]
+
+
 def problems_of(f: dict, min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
                 min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG) -> list[str]:
     """:func:`preflight`'s problem sentences from an already computed :func:`figures` dict."""
@@ -87,6 +105,7 @@ def map_reason(design: DesignInputs) -> str | None:
 def mount_hint(design: DesignInputs) -> str | None:
     """Why a design with a mounted camera and the optics' model map fails, and what to do; None otherwise."""
     o = design.optics
-    if o is None or design.calibration is not None or (o.camera_rotation_rad == 0 and o.camera_flip == "none"):
+    if (o is None or design.calibration is not None or design.online
+            or (o.camera_rotation_rad == 0 and o.camera_flip == "none")):
         return None
     return components.mount_sentence(o)

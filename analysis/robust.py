@@ -360,6 +360,48 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     return {"x_px": y, "error_px": err, "prediction_error_px": pred, "progress": prog}
 
 
+def capture(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
+            reach_px: float = 0.0, frames: int = 60) -> dict:
+    """The capture verdict of a step, apart from stability: whether the tracker keeps the features.
+
+    Per frame, how far the tracker's prediction misses the features (:func:`simulate_step`'s
+    ``prediction_error_px``, the rig's worst-case delay): ``"tracked"`` when every miss stays within
+    ``search_radius_px``; ``"reacquired"`` when some go beyond it but stay within ``reach_px`` (the
+    wider search of ``features.reach_px``: ``wide_search_frames`` lists them); ``"lost"`` at
+    ``lost_frame``, the first frame whose miss passes the reach (the search radius with ``reach_px`` 0).
+    An unstable loop's growing error counts as a miss like any other."""
+    stage = loop_stage(design, stage)
+    T = design.T_s
+    delays = np.full(frames + 1, design.latency_frames * T + design.delay_s + design.jitter_s)
+    miss = simulate_step(design, stage, delays, frames, step_vec_px)["prediction_error_px"]
+    limit = max(float(search_radius_px), float(reach_px))
+    lost = np.nonzero(~(miss <= limit))[0]
+    lost_frame = int(lost[0]) if lost.size else None
+    wide = [int(k) for k in np.nonzero(miss > search_radius_px)[0] if lost_frame is None or k < lost_frame]
+    verdict = "lost" if lost_frame is not None else ("reacquired" if wide else "tracked")
+    finite = miss[np.isfinite(miss)]
+    return {"verdict": verdict, "lost_frame": lost_frame, "wide_search_frames": wide,
+            "max_prediction_error_px": float(finite.max()) if finite.size else None,
+            "first_prediction_error_px": float(miss[1]) if len(miss) > 1 and np.isfinite(miss[1]) else None,
+            "search_radius_px": float(search_radius_px), "reach_px": float(reach_px)}
+
+
+def capture_sentence(c: dict, objective: str) -> str | None:
+    """The capture verdict as a warning naming the keys to change, or None when the features are tracked."""
+    if c["verdict"] == "tracked":
+        return None
+    if c["verdict"] == "reacquired":
+        frames = ", ".join(map(str, c["wide_search_frames"][:6])) + (" ..." if len(c["wide_search_frames"]) > 6 else "")
+        return (f"{objective}: the tracker's prediction misses by up to {c['max_prediction_error_px']:.1f} px, beyond "
+                f"features.search_radius_px = {c['search_radius_px']:g}; the features are found again within "
+                f"features.reach_px = {c['reach_px']:g} (the wider search, at frame(s) {frames})")
+    return (f"{objective}: features will be lost at frame {c['lost_frame']}: the tracker's prediction misses by more "
+            f"than {max(c['search_radius_px'], c['reach_px']):g} px (features.search_radius_px = "
+            f"{c['search_radius_px']:g}, features.reach_px = {c['reach_px']:g}); raise features.reach_px, or correct "
+            "the controller's map (controller.jacobian = \"calibrated\", controller.map_*), or lower the gain "
+            "(controller.q)")
+
+
 def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
                      diverge_px: float = 200.0, frames: int = 60, seed: int | None = None,
                      deadband_px: float = 0.0) -> dict:
@@ -367,7 +409,8 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
 
     The delays: with ``seed`` None the worst case, constant (``delay_s + jitter_s``); with a seed the
     per-frame draws of the master's run with that seed (:func:`microservo.cosim.loop.master.jitter_draws`).
-    A run is "lost" when the tracker's prediction misses by more than ``search_radius_px`` before the
+    A run is "lost" when the tracker's prediction misses by more than ``search_radius_px`` (give the larger
+    of the search radius and ``features.reach_px``: a miss within the reach is searched again) before the
     error passes ``diverge_px`` ("diverged"), as a run reports whichever comes first; with a seed the
     simulated loop decides, without one the LTI loop's poles (an unstable loop is "diverged" or "lost",
     a stable one "ok" unless the tracker misses). ``settling_time_s``: the simulated step's, in the
@@ -457,7 +500,8 @@ def _timing(design: DesignInputs) -> _Timing:
 
 def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_choice: str = "auto",
                maps: bool = False, monte_carlo: int = 0, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG) -> dict:
-    """Per objective: the robust margins (:func:`robust_margins`), the figures (disk margins included);
+    """Per objective: the robust margins (:func:`robust_margins`), the figures (disk margins included), the
+    capture verdict of the scenario's step (:func:`capture`: stability and capture are separate verdicts);
     with ``maps`` the calibration maps at :data:`MAP_EXTRA_DELAYS` and the latency curve; with
     ``monte_carlo`` > 0 and jitter in the scenario, :func:`jitter_monte_carlo` of that many runs."""
     out = {}
@@ -470,6 +514,10 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
                                                "gain_margin_db", "phase_margin_deg", "disk_margin",
                                                "margins_per_axis", "rig_delay_s", "delay_frames", "map_error")},
                  "margins": robust_margins(d, stage)}
+        f_sec = scenario.features
+        ang = math.radians(scenario.step.direction_deg)
+        step_vec = (scenario.step.px * math.cos(ang), scenario.step.px * math.sin(ang))
+        entry["capture"] = capture(d, stage, step_vec, f_sec.search_radius_px, f_sec.reach_px)
         if maps:
             entry["maps"] = [calibration_map(d, stage, scales, rotations_deg, extra_delay_frames=x)
                              for x in MAP_EXTRA_DELAYS]
@@ -481,7 +529,7 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
 
 
 MARGIN_HEADERS = ["objective", "stable", "GM dB", "PM deg", "disk α", "disk GM dB", "disk PM deg",
-                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip"]
+                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip", "capture"]
 
 
 def margin_rows(rob: dict) -> list[list]:
@@ -497,8 +545,16 @@ def margin_rows(rob: dict) -> list[list]:
                      _r(axis["disk_margin"], 3), _r(axis["disk_gain_margin_db"]), _r(axis["disk_phase_margin_deg"]),
                      _r(m["max_rotation_deg"]), _r(m["scale_min"], 3), "inf" if m["stable"] and m["scale_max"] is None
                      else _r(m["scale_max"], 3), None if ms is None else round(ms * 1e3, 2),
-                     f"unstable ({flips})" if flips != "stable" else "stable"])
+                     f"unstable ({flips})" if flips != "stable" else "stable", _capture_cell(e.get("capture"))])
     return rows
+
+
+def _capture_cell(c: dict | None) -> str | None:
+    if c is None:
+        return None
+    if c["verdict"] == "lost":
+        return f"lost at frame {c['lost_frame']}"
+    return c["verdict"] + (f" (miss {c['max_prediction_error_px']:.1f} px)" if c["verdict"] == "reacquired" else "")
 
 
 def _r(v, digits: int = 2):

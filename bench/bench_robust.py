@@ -108,7 +108,8 @@ def main(argv=None) -> int:
                 d = design.design_from_scenario(sc)
                 a = math.radians(sc.step.direction_deg)
                 p = robust.predicted_status(d, step_vec_px=(sc.step.px * math.cos(a), sc.step.px * math.sin(a)),
-                                            search_radius_px=sc.features.search_radius_px,
+                                            search_radius_px=max(sc.features.search_radius_px,
+                                                                 sc.features.reach_px),  # lost beyond the reach
                                             frames=int(round(sc.run.duration_s * 30)), seed=sc.run.seed,
                                             deadband_px=sc.controller.deadband_px)
                 agree = (p["status"] == "ok") == (r["status"] == "ok")

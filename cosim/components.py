@@ -178,6 +178,8 @@ class ControllerJacobian:
     ``"model"``: eqs. 5-14 from the optics without the camera's mounting (what the datasheet
     gives; a rotated or flipped camera makes it wrong). ``"calibrated"``: the map that
     ``microservo calibrate`` fitted (``controller.calibration``), for the translation dofs.
+    ``"online"``: this object gives the starting map (the calibrated one where a calibration is
+    given, else the model's); the master then estimates it (:mod:`microservo.controllers.online_map`).
     Either is then taken through the map error of ``controller.map_*``
     (:func:`scenario_map_error`, :func:`apply_map_error`; the identity by default).
     """
@@ -189,14 +191,16 @@ class ControllerJacobian:
         self._exact = bool(np.array_equal(self.error, np.eye(2)))
         self.model_optics = optics.without_mount()
         self.calibration = None
-        if c.jacobian == "calibrated":
+        self.online = c.jacobian == "online"
+        if c.jacobian == "calibrated" or (self.online and c.calibration):
             self.calibration = load_calibration(Path(scenario.base_dir) / c.calibration)
             calibrated_jacobian(self.calibration[1], self.calibration[0], 1, self.dofs)  # the dofs are covered
 
     @property
     def constant(self) -> bool:
-        """True when J does not depend on where the features are (no rotation dof, or a calibrated map)."""
-        return self.calibration is not None or "theta" not in self.dofs
+        """True when J does not depend on where the features are (no rotation dof, or a calibrated map) nor on
+        what the run has seen (an online map changes)."""
+        return not self.online and (self.calibration is not None or "theta" not in self.dofs)
 
     def __call__(self, points_px, pose) -> np.ndarray:
         """(2M, n) px/m (px/rad) at the features ``points_px`` (M, 2) for the stage pose (encoders)."""

@@ -46,7 +46,7 @@ CUSTOM_OPTICS_KEYS = ("magnification", "numerical_aperture", "tube_length_mm", "
 LENS_KEYS = ("tube_length_mm", "eyepiece_image_distance_mm", "objective_focal_mm", "eyepiece_focal_mm")
 FLIPS = ("none", "horizontal", "vertical")
 COMMANDS = ("velocity", "position")
-JACOBIANS = ("model", "calibrated")
+JACOBIANS = ("model", "calibrated", "online")
 # The allowed values of the fields below are the schema's own, so that loading a scenario imports no
 # camera or vision code; tests/test_scenario_options.py checks each against the module that uses it.
 #: ``features.match``: how templates are compared (``microservo.cosim.vision.tracker.MATCHES``).
@@ -232,6 +232,9 @@ class FeaturesSection:
     points_px: list = _ff(list, "feature positions [[x, y], ...] in frame 0 (pixels, (0,0) = centre of top-left pixel); empty = automatic", _points, "px")
     template_px: int = _f(16, "SSD template size (paper: 16x16)", _between(4, 128), "px")
     search_radius_px: int = _f(8, "SSD search radius around the predicted position", _between(1, 128), "px")
+    reach_px: int = _f(96, "where a feature is not within search_radius_px of its prediction, the tracker searches "
+                           "again this far around it before it reports the feature lost (0: no wider search; else "
+                           "at least search_radius_px)", _between(0, 512), "px")
     match: str = _f("ssd", "template comparison: 'ssd' (the paper's) or 'zncc' (zero-mean normalised: the coarse "
                            "search by ZNCC and Lucas-Kanade fitting a gain and a bias, so a drifting or flickering "
                            "lamp does not bias the estimate)", _one_of(MATCHES))
@@ -262,8 +265,10 @@ class ControllerSection:
                                    "'feature': on each feature alone", _one_of(("set", "feature")))
     v_max_mm_s: float = _f(10.0, "velocity limit of the servo command (scales the whole vector)",
                            _between(1e-6, 1e4, "from a nanometre per second to ten metres per second"), "mm/s")
-    jacobian: str = _f("model", "the image-to-stage map the controller uses: 'model' (from the optics, eqs. 5-14) or "
-                                "'calibrated' (from controller.calibration)", _one_of(JACOBIANS))
+    jacobian: str = _f("model", "the image-to-stage map the controller uses: 'model' (from the optics, eqs. 5-14), "
+                                "'calibrated' (from controller.calibration), or 'online' (estimated while it servos "
+                                "by Broyden's update, from the calibrated map when controller.calibration is given, "
+                                "else the model's; x and y dofs only)", _one_of(JACOBIANS))
     calibration: str = _f("", "with jacobian = 'calibrated': calibration.json written by `microservo calibrate`, "
                               "relative to the scenario file")
     diverge_px: float = _f(200.0, "a feature error above this stops the run safely (status 'diverged')",
@@ -683,6 +688,10 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     if cam.exposure_s > 1.0 / run.frame_rate_hz:
         out.append(f"camera.exposure_s = {cam.exposure_s!r}: longer than a frame period (1 / run.frame_rate_hz = "
                    f"{1.0 / run.frame_rate_hz:.6g} s); allowed 0 .. one period")
+    fe = s["features"]
+    if 0 < fe.reach_px < fe.search_radius_px:
+        out.append(f"features.reach_px = {fe.reach_px!r}: less than features.search_radius_px = "
+                   f"{fe.search_radius_px!r}; give 0 (no wider search) or at least the search radius")
     margin = s["features"].template_px + 2 * s["features"].search_radius_px + 8
     for axis, size, comp in (("x", cam.width_px, math.cos), ("y", cam.height_px, math.sin)):
         reach = 1.2 * abs(step.px * comp(math.radians(step.direction_deg)))
@@ -693,14 +702,21 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     if step.px >= ctrl.diverge_px:
         out.append(f"controller.diverge_px = {ctrl.diverge_px!r}: must exceed step.px = {step.px!r} (the error at "
                    "t = 0 is the step, so the run would stop as diverged at once)")
+    if ctrl.jacobian == "online" and set(ctrl.dofs) - {"x", "y"}:
+        out.append(f"controller.jacobian = 'online': estimates the map of the x and y dofs only; controller.dofs = "
+                   f"{list(ctrl.dofs)!r} (drop {', '.join(sorted(set(ctrl.dofs) - {'x', 'y'}))})")
     if ctrl.jacobian == "calibrated":
         if not ctrl.calibration:
             out.append("controller.calibration = '': with controller.jacobian = 'calibrated' the calibration.json "
                        "written by `microservo calibrate` is required")
         elif not (base_dir / ctrl.calibration).is_file():
             out.append(f"controller.calibration = {ctrl.calibration!r}: no such file ({base_dir / ctrl.calibration})")
+    elif ctrl.calibration and ctrl.jacobian == "online":
+        if not (base_dir / ctrl.calibration).is_file():
+            out.append(f"controller.calibration = {ctrl.calibration!r}: no such file ({base_dir / ctrl.calibration})")
     elif ctrl.calibration:
-        out.append(f"controller.calibration = {ctrl.calibration!r}: used only with controller.jacobian = 'calibrated'")
+        out.append(f"controller.calibration = {ctrl.calibration!r}: used only with controller.jacobian = 'calibrated' "
+                   "or 'online' (its starting map)")
     scene = s["scene"]
     if scene.name == "image" and not scene.image:
         out.append("scene.image = '': with scene.name = 'image' a texture path is required")

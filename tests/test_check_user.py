@@ -154,6 +154,7 @@ def test_a_tube_catches_a_slower_rise_that_every_metric_lets_pass(tmp_path, caps
     assert "REGRESSION" in summary.read_text() and "**FAIL**" in summary.read_text()
 
 
+@pytest.mark.slow
 def test_a_folder_of_scenarios_on_the_pool_gives_the_serial_results(tmp_path, capsys):
     folder = tmp_path / "rigs"
     folder.mkdir()

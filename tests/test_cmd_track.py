@@ -160,3 +160,20 @@ def test_zncc_tracks_a_sequence_under_a_changing_lamp(tmp_path, capsys):
     assert main(["track", str(path), "--features", feature_arg(), "--out", str(tmp_path / "x.csv"),
                  "--match", "ncc"]) == 2
     assert "--match 'ncc'" in capsys.readouterr().err
+
+
+def test_auto_match_takes_zncc_where_the_lamp_changes_and_says_so(tmp_path, capsys):
+    """The default --match auto: the lamp sequence above is tracked as --match zncc tracks it, with a note naming the
+    frame and the lamp's gain; a steady lamp is tracked as --match ssd, with no note."""
+    lit = [f if k == 0 else np.clip(np.round(f.astype(float) * g + o), 0, 255).astype(np.uint8)
+           for k, (f, g, o) in enumerate(zip(sequence(), (1.0, 1.2, 0.85, 1.1), (0.0, -12.0, 9.0, 4.0)))]
+    for name, frames, explicit, noted in (("lamp", lit, "zncc", True), ("steady", sequence(), "ssd", False)):
+        path = tmp_path / f"{name}.tif"
+        tifffile.imwrite(path, np.stack(frames), photometric="minisblack")
+        auto, ref = tmp_path / f"{name}-auto.csv", tmp_path / f"{name}-{explicit}.csv"
+        capsys.readouterr()
+        assert main(["track", str(path), "--features", feature_arg(), "--out", str(auto)]) == 0
+        err = capsys.readouterr().err
+        assert ("the lamp changes through the recording (frame 1: gain 1.19" in err) is noted, err  # clipped at 255
+        assert main(["track", str(path), "--features", feature_arg(), "--out", str(ref), "--match", explicit]) == 0
+        assert auto.read_text() == ref.read_text()

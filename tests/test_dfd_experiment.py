@@ -83,6 +83,7 @@ def test_scenario_stack_depth_map_and_ground_truth(serration_run):
     assert (out / "depth.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_saved_stack_reads_back_through_dfd_stack(serration_run, tmp_path):
     out = serration_run
     back = tmp_path / "back"
@@ -129,6 +130,7 @@ def test_figure6_experiment_small(tmp_path):
     assert "fft *" in text and "argmax" in text
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rms_um", [0.41, 12.345])
 def test_figure6_drawn_early_and_retitled_is_the_figure_drawn_at_the_end(tmp_path, rms_um):
     """Figure 6's figure is laid out when the first stack arrives, with a placeholder title, and given the

@@ -484,6 +484,7 @@ def test_projection_at_all_poses_at_once_is_pose_by_pose_bit_for_bit(name):
         np.testing.assert_array_equal(project_part_points_at_poses(pts, poses, o), want)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["lk_translation", "render_windows"])
 def test_a_spoiled_cached_kernel_is_rebuilt_never_loaded(tmp_path, name):
     """A kernel's library is cached with its SHA-256 beside it, as the FMU is: a truncated library (which

@@ -52,6 +52,7 @@ def spoil(fmu: Path, how: str) -> None:
         (fmu / "x").write_text("")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["truncated", "empty", "garbage", "no library", "truncated library", "folder"])
 def test_a_spoiled_cache_entry_is_rebuilt_and_said_once(cache, how):
     fmu = build.build_fmu()

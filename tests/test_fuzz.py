@@ -155,6 +155,7 @@ option_values = st.one_of(st.text(max_size=20), st.sampled_from(["", "0", "-1", 
                                                                  "a,b", "1,1;", ";", "1e9,1e9"]))
 
 
+@pytest.mark.slow
 @settings(settings.get_profile(PROFILE))
 @given(option=st.sampled_from(["--q-range", "--objectives", "--sweep-q-factors", "--sweep-l"]), value=option_values)
 def test_analyze_options(tmp_path_factory, option, value):

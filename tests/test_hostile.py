@@ -162,9 +162,11 @@ def test_dfd_stage_positions_are_bounded(tmp_path, argv, named):
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_a_run_whose_features_are_all_lost_summarizes_without_a_warning(tmp_path):
-    """controller.map_scale = 2 loses every feature in the first frames: a lost frame is NaN in the mean
-    error, not numpy's 'Mean of empty slice' (found by the long fuzz profile)."""
-    rc, err = cli(["run", "--out", str(tmp_path / "r"), "--set", "controller.map_scale=2", *SHORT])
+    """controller.map_scale = 2 with no wider search (features.reach_px = 0) loses every feature in the first
+    frames: a lost frame is NaN in the mean error, not numpy's 'Mean of empty slice' (found by the long fuzz
+    profile)."""
+    rc, err = cli(["run", "--out", str(tmp_path / "r"), "--set", "controller.map_scale=2", "--set",
+                   "features.reach_px=0", *SHORT])
     assert rc == 1 and "Traceback" not in err
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["status"] == "lost" and summary["settling_time_s"] is None

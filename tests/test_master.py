@@ -78,9 +78,11 @@ def test_latency_is_whole_frames_of_command_delay():
     assert np.all(np.abs(run.stage.x_true[:2 * 10 + 1, 0]) < 1e-9)
 
 
-def test_feature_leaving_the_frame_stops_the_stage_and_keeps_the_record():
-    # a 500 px step drives the features off the 640 px frame: the run must stop safely
-    run = _run("optics.objective=500X", "step.px=500", "controller.diverge_px=1000", "run.duration_s=1.0")
+def test_a_lost_feature_stops_the_stage_and_keeps_the_record():
+    # a 500 px step at 500X outruns the search window (the stage's speed limit lags the command's prediction by
+    # far more than 8 px) and no wider search is allowed: the run must stop safely
+    run = _run("optics.objective=500X", "step.px=500", "controller.diverge_px=1000", "run.duration_s=1.0",
+               "features.reach_px=0")
     assert run.status == "lost"
     k_stop = int(np.argmax(np.isnan(run.vision.features_px[:, 0, 0])))
     assert k_stop > 0
@@ -88,6 +90,13 @@ def test_feature_leaving_the_frame_stops_the_stage_and_keeps_the_record():
     # with zero command the stage comes to rest: the last 10 stage samples barely move
     assert np.ptp(run.stage.x_true[-10:, 0]) < 1e-7
     assert len(run.vision.t_s) == 31  # the whole second is recorded
+
+
+def test_a_500px_step_at_500x_is_tracked_through_its_prediction_misses():
+    # the same step with the default reach: the misses of the first frames are searched again, the step settles
+    run = _run("optics.objective=500X", "step.px=500", "controller.diverge_px=1000", "run.duration_s=1.0")
+    assert run.status == "ok" and min(run.vision.prediction_misses[1:3].tolist()) >= 4
+    np.testing.assert_allclose(run.vision.features_px[-1], run.vision.true_features_px[-1], atol=0.2)
 
 
 def test_error_beyond_the_divergence_limit_stops_the_run():

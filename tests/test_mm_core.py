@@ -191,6 +191,7 @@ SESSION = """
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("explicit_close", [True, False])
 def test_clean_exit_and_no_log_file_in_home(tmp_path, explicit_close):
     home = tmp_path / "home"

@@ -57,7 +57,7 @@ def test_a_spoiled_entry_is_recomputed_and_rewritten(cache, content):
     cache.mkdir(parents=True)
     path.write_bytes(content.encode("latin-1"))
     assert preflight.run_preflight(sc) == want
-    assert json.loads(path.read_text()) == want
+    assert json.loads(path.read_text()) == {"problems": want, "notes": preflight_check.capture_notes(sc)}
 
 
 @pytest.mark.slow

@@ -35,6 +35,7 @@ def test_html_is_self_contained(quick):
         assert title.lower() in page.lower()
 
 
+@pytest.mark.slow
 def test_json_holds_every_section_and_the_numbers_agree(quick):
     r = json.loads((quick / "report.json").read_text())
     assert r["quick"] and r["repeats"] == 1 and r["seeds"] == [1]
@@ -74,6 +75,7 @@ def test_json_holds_every_section_and_the_numbers_agree(quick):
     assert not d["included"] and d["skipped_quick"]
 
 
+@pytest.mark.slow
 def test_dfd_section_embeds_figure6_and_its_numbers(tmp_path, monkeypatch):
     import matplotlib
 
@@ -101,6 +103,7 @@ def test_bad_repeats_is_a_user_error(tmp_path, capsys):
     assert "--repeats 0" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_json_holds_the_robustness_numbers(quick):
     rob = json.loads((quick / "report.json").read_text())["robustness"]
     m, f = rob["margins"]["100X"], rob["figures"]["100X"]

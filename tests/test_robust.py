@@ -105,6 +105,7 @@ def test_map_error_keys_are_checked():
         sc_mod.load(None, ["timing.jitter_s=0.04"])
 
 
+@pytest.mark.slow
 def test_jitter_monte_carlo_brackets_the_no_jitter_and_worst_case():
     d = _design("timing.compute_s=0.010", "timing.jitter_s=0.020")
     mc = robust.jitter_monte_carlo(d, samples=20)
@@ -136,10 +137,14 @@ def test_prediction_agrees_with_cosimulation(overrides, settle_check):
     d = design_from_scenario(sc)
     a = math.radians(sc.step.direction_deg)
     pred = robust.predicted_status(d, step_vec_px=(sc.step.px * math.cos(a), sc.step.px * math.sin(a)),
-                                   search_radius_px=sc.features.search_radius_px, frames=60, seed=sc.run.seed,
+                                   search_radius_px=max(sc.features.search_radius_px, sc.features.reach_px),
+                                   frames=60, seed=sc.run.seed,
                                    deadband_px=sc.controller.deadband_px)
     run = run_scenario(sc)
-    assert (pred["status"] == "ok") == (run.status == "ok"), (pred, run.status, run.message)
+    m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, sc.controller.deadband_px)
+    # whether the step settles within the run: a loop predicted unstable may stay bounded in the co-simulation
+    # (the velocity limit makes a limit cycle that the wider search keeps tracking), so settling is compared
+    predicted_settles = pred["status"] == "ok" and pred["settling_time_s"] is not None
+    assert predicted_settles == (run.status == "ok" and m.settled), (pred, run.status, run.message, m)
     if settle_check:
-        m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, sc.controller.deadband_px)
         assert abs(m.settling_time_s - pred["settling_time_s"]) <= T + 1e-9

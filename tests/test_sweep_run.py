@@ -58,6 +58,7 @@ def pool_sweep(tmp_path_factory):
     return sw, d / "pool", done
 
 
+@pytest.mark.slow
 def test_the_local_pool_runs_every_run_as_a_run_made_alone(pool_sweep):
     sw, out, done = pool_sweep
     assert (done.total, done.ran, done.skipped, done.failed) == (8, 8, 0, 0) and done.pool == "2 local process(es)"
@@ -77,6 +78,7 @@ def test_the_local_pool_runs_every_run_as_a_run_made_alone(pool_sweep):
     assert rows[sw.runs[7].id]["settling_time_s"] == math.inf
 
 
+@pytest.mark.slow
 def test_a_dask_local_cluster_gives_identical_rows(pool_sweep, tmp_path):
     sw, out, _ = pool_sweep
     done = run_sweep(sw, tmp_path / "dask", scheduler="local", workers=2)

@@ -134,8 +134,13 @@ def handle(args) -> int:
     for r in rows:
         for problem in r["preflight_problems"]:
             print(f"warning: {problem}")
-    print("\nrobust margins (stability; the design's map error and rig delay included):")
+    print("\nrobust margins (stability; the design's map error and rig delay included) and capture (the "
+          "tracker keeps the features):")
     print(format_table(robust.MARGIN_HEADERS, robust.margin_rows(rob)))
+    for name, e in rob.items():
+        sentence = robust.capture_sentence(e["capture"], name)
+        if sentence:
+            print(f"{'warning' if e['capture']['verdict'] == 'lost' else 'note'}: {sentence}")
     if sweep_rows is not None:
         print(f"\nsweep (Q factors {args.sweep_q_factors} of each objective's Q, l in {l_values}):")
         print(tables.format_table(sweep_rows))

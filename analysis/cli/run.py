@@ -56,6 +56,10 @@ def handle(args) -> int:
 
         scenario = options.load_scenario(args)
         options.check_out(args)
+        from microservo.analysis.preflight import preflight_notes
+
+        for note in preflight_notes(scenario):
+            print(note, file=sys.stderr)
         with options.output(args, "microservo run") as out:
             res = run_and_write(scenario, out, preflight=run_preflight, allow_unstable=args.allow_unstable,
                                 progress=sys.stderr.isatty(), drawer=drawer)

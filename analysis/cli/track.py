@@ -41,10 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lost-residual", type=float, default=400.0, metavar="GREY2",
                    help="mean squared grey-level difference above which a feature is lost, in 8-bit grey "
                         "levels (scaled to the frames' bit depth, as the file records it; default 400)")
-    p.add_argument("--match", default="ssd", metavar="ssd|zncc",
-                   help="template comparison: ssd (default) or zncc: gain and offset compensated, for a lamp "
-                        "that drifts or flickers between frames (a feature is then also lost when its fitted "
-                        "gain leaves 0.5..2 or its correlation with the template falls under 0.8)")
+    p.add_argument("--match", default="auto", metavar="auto|ssd|zncc",
+                   help="template comparison: ssd; zncc: gain and offset compensated, for a lamp that drifts or "
+                        "flickers between frames (a feature is then also lost when its fitted gain leaves 0.5..2 "
+                        "or its correlation with the template falls under 0.8); auto (default): zncc where the "
+                        "frames' lamp changes against frame 0, else ssd, and says which")
     p.add_argument("--warp", default="translation", metavar="translation|rigid|similarity",
                    help="template warp fitted: translation (default), rigid (and rotation) or similarity "
                         "(rotation and scale)")
@@ -103,8 +104,9 @@ def handle(args: argparse.Namespace) -> int:
 
     from microservo.cosim.vision.tracker import MATCHES, WARPS
 
-    if args.match not in MATCHES:
-        raise InputError(f"--match {args.match!r}: unknown; known: {', '.join(MATCHES)}")
+    if args.match not in ("auto", *MATCHES):
+        raise InputError(f"--match {args.match!r}: unknown; known: auto, {', '.join(MATCHES)}")
+    match = "ssd" if args.match == "auto" else args.match
     if args.warp not in WARPS:
         raise InputError(f"--warp {args.warp!r}: unknown; known: {', '.join(WARPS)}")
 
@@ -112,7 +114,7 @@ def handle(args: argparse.Namespace) -> int:
         return SSDTracker(template_size=args.template_size, search_radius_px=args.search_radius,
                           pyramid_levels=args.pyramid_levels, lost_residual=args.lost_residual,
                           max_features=max(len(points), 1), full_scale_grey=2 ** bits - 1,
-                          match=args.match, warp=args.warp)
+                          match=match, warp=args.warp)
 
     tracker = tracker_for(8)  # the options checked before the frames are read
     try:
@@ -135,6 +137,19 @@ def handle(args: argparse.Namespace) -> int:
         if not (-0.5 <= p[0] <= wid - 0.5 and -0.5 <= p[1] <= hgt - 0.5):
             raise InputError(f"--features: feature {j} at ({p[0]:g}, {p[1]:g}) px is outside the "
                             f"{wid}x{hgt} frame (columns -0.5..{wid - 0.5:g}, rows -0.5..{hgt - 0.5:g})")
+    if args.match == "auto":
+        import sys
+
+        from microservo.cosim.vision.recording import lamp_change
+
+        change = lamp_change(frames, 2 ** bits - 1)
+        if change is not None:
+            k, gain, offset = change
+            match = "zncc"
+            tracker = tracker_for(bits)
+            print(f"microservo: note: the lamp changes through the recording (frame {k}: gain {gain:.3f}, offset "
+                  f"{offset:+.1f} grey levels against frame 0), which biases an SSD match: tracking with "
+                  f"--match zncc (give --match ssd to keep SSD)", file=sys.stderr)
     tracker.select(frames[0], points=points)
     rows = track_sequence(frames, points, tracker)
     out = write_csv(args.out, ["frame", "feature", "x_px", "y_px", "residual", "lost"], rows)

@@ -6,9 +6,14 @@ Loop timing (:mod:`microservo.analysis.models` models exactly this): at frame k,
    ``camera.exposure_s > 0`` it integrates the true motion over [t_k - exposure_s, t_k],
    read from the stage-rate record of the last period (:func:`exposure_motion`);
 2. the tracker measures the features x(k) (px), searching around the position
-   predicted from the command that acted during the last period;
+   predicted from the command that acted during the last period; a feature not
+   within its search radius there is searched for again within ``features.reach_px``
+   (:meth:`Master._reacquire`), counted as a prediction miss, and reported lost only
+   when that search does not find it either;
 3. the controller computes u(k) = -K (x(k) - x_D(k+1)) (eq. 17) from the
-   deadbanded error, with the Jacobian at the measured features (eqs. 13-14);
+   deadbanded error, with the Jacobian at the measured features (eqs. 13-14), or with
+   ``controller.jacobian = "online"`` the map estimated from the measured motion so far
+   (:mod:`microservo.controllers.online_map`);
 4. the command applied to the FMU's velocity inputs over [kT, (k+1)T] is
    u(k - d), d = ``controller.latency_frames`` (0 is eq. 15's own timing); with the
    rig's delays of ``[timing]`` the command u(k) takes effect instead at
@@ -38,6 +43,7 @@ from collections import deque
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
+from microservo.controllers.online_map import OnlineMap
 from microservo.controllers.law import control_input, limit_velocity
 from microservo.controllers.projection import part_from_pixels
 from microservo.cosim import components
@@ -142,6 +148,32 @@ class Master:
                              f"{region[0]:.0f}..{region[2]:.0f}, rows {region[1]:.0f}..{region[3]:.0f}")
         return x0
 
+    def _reacquire(self, k, state, render_pose, motion, predicted, missed, res_positions, frame, roi_mode, focus):
+        """The features ``missed`` (bool, (M,)) were not within the search radius of their prediction (lost, or
+        found where the others' motion says they are not: :func:`strays`): search
+        ``features.reach_px`` around it (:meth:`SSDTracker.reacquire`) in frame ``k`` (rendered again with the
+        wider rectangles where only windows were rendered: the same pixels, the camera's noise is per frame) and
+        track the frame from what it found, each feature's find checked against the others' (:func:`consensus`).
+        Returns the new result and the frame."""
+        reach = self.scenario.features.reach_px
+        which = np.flatnonzero(missed)
+        if frame is None or roi_mode:
+            rois = self.tracker.windows(predicted) + self.tracker.reach_windows(predicted, which, reach)
+            if focus is not None:
+                rois = focus.rois(rois, predicted, state)
+            pose = render_pose(state.x_true)
+            frame = (self.camera.render(pose, k, rois=rois) if motion is None
+                     else self.camera.render(pose, k, rois=rois, motion=motion))
+        radius = self.tracker.search_radius_px
+        found = consensus(self.tracker.reacquire(frame, predicted, which, reach), predicted, missed, res_positions,
+                          radius)
+        res = self.tracker.track(frame, predicted=found)
+        stray = strays(res.positions - predicted, res.lost, radius)  # judged again, now that the others are found
+        if stray.any():
+            missed |= stray
+            res = self.tracker.track(frame, predicted=consensus(res.positions, predicted, stray, res.positions, radius))
+        return res, frame
+
     def run(self, progress: bool = False) -> Run:
         """Run the scenario from t = 0 to ``run.duration_s``; returns the frozen record."""
         sc = self.scenario
@@ -185,6 +217,8 @@ class Master:
         # the features are (eqs. 13-14: translation columns are m/s): J and the gain are computed once.
         constant_J = jacobian.constant
         K0 = law.gain(J0) if constant_J else None
+        # controller.jacobian = "online": the map is estimated from the measured motion (Broyden's update)
+        online = OnlineMap(J0[:2, :2]) if jacobian.online else None
 
         queue: deque = deque([np.zeros(len(dofs))] * c.latency_frames)
         fractional = timed(sc.timing)
@@ -232,6 +266,12 @@ class Master:
                                  else self.camera.render(pose_k, k, rois=rois, motion=motion))
                     t1 = time.perf_counter()
                     res = self.tracker.track(frame, predicted=predicted)
+                missed = None
+                suspect = res.lost | strays(res.positions - predicted, res.lost, self.tracker.search_radius_px)
+                if suspect.any() and sc.features.reach_px > 0:  # not where predicted: search again, wider
+                    missed = suspect
+                    res, frame = self._reacquire(k, state, render_pose, motion, predicted, missed, res.positions,
+                                                 frame, roi_mode, focus)
                 t2 = time.perf_counter()
                 x = res.positions
                 err = x - x_d
@@ -248,6 +288,10 @@ class Master:
                     if constant_J:
                         J = J0
                         u = limit_velocity(-(K0 @ e_db.ravel()), law.v_max)
+                    elif online is not None:
+                        online.observe(x, state.x_enc)
+                        J = online.jacobian(len(x))
+                        u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
                     else:
                         J = jacobian(x, np.array(state.x_enc, dtype=float))
                         u = control_input(law, J, (x_d + e_db).ravel(), x_d.ravel())
@@ -261,7 +305,7 @@ class Master:
                         predicted = x + T * (J @ u_apply).reshape(-1, 2)
                 t3 = time.perf_counter()
                 rec.costs(render=t1 - t0, track=t2 - t1, control=t3 - t2)
-                rec.frame(t_k, x, err, res.residuals, res.lost, u_apply)
+                rec.frame(t_k, x, err, res.residuals, res.lost, u_apply, missed)
             else:
                 rec.stopped_frame(t_k, u_apply)
             if focus is not None:
@@ -295,6 +339,37 @@ class Master:
         return Run(sc, status, message, rec.vision_series(true_px), rec.stage_series(), x_d, step_vec, offset,
                    part_pts, o, timings, focus=None if focus is None else focus.series(),
                    notes=tuple(getattr(self.stage, "notes", ())))
+
+
+def strays(offsets: np.ndarray, lost: np.ndarray, radius_px: float) -> np.ndarray:
+    """(M,) bool: the features found where the others' motion says they are not, a look-alike inside the search
+    window while the feature itself lies outside it. The features move together, so with three or more found,
+    a feature whose offset from its prediction (``offsets``, (M, 2) px) differs from the found features' median
+    offset by more than ``radius_px`` on an axis strays."""
+    if not lost.any():  # the usual frame: every feature found, all offsets within the radius of each other
+        xs, ys = offsets.T.tolist()
+        if max(xs) - min(xs) <= radius_px and max(ys) - min(ys) <= radius_px:
+            return np.zeros(len(lost), bool)
+    found = ~lost
+    if found.sum() < 3:
+        return np.zeros(len(lost), bool)
+    median = np.median(offsets[found], axis=0)
+    return found & (np.abs(offsets - median) > radius_px).any(axis=1)
+
+
+def consensus(found: np.ndarray, predicted: np.ndarray, missed: np.ndarray, tracked: np.ndarray,
+              radius_px: float) -> np.ndarray:
+    """The wider search's finds, each checked against the others: the features move together (a translation of
+    the part, plus a small turn), so a find whose offset from its prediction differs by more than ``radius_px``
+    (per axis) from the median offset of all features (the missed ones' finds and the tracked ones' positions)
+    is a look-alike elsewhere in the texture; its prediction becomes its own plus the median offset, which the
+    tracker's normal search then refines. ``found``, ``predicted``, ``tracked`` (M, 2) px; ``missed`` (M,) bool."""
+    offsets = np.where(missed[:, None], found - predicted, tracked - predicted)
+    median = np.median(offsets, axis=0)
+    out = found.copy()
+    wrong = missed & (np.abs(offsets - median) > radius_px).any(axis=1)
+    out[wrong] = predicted[wrong] + median
+    return out
 
 
 def _inside(wins: np.ndarray, width: int, height: int) -> bool:

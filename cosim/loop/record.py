@@ -23,6 +23,8 @@ class VisionSeries:
     residual : (K, M) the tracker's SSD residual.
     lost : (K, M) bool, the tracker's lost flags.
     command : (K, n_dofs) the command u applied over [t_k, t_k + T], m/s (rad/s for THETA).
+    missed : (K, M) bool, the feature was not where the prediction put its window (the tracker's normal
+        search lost it) and was found again by the wider search (``features.reach_px``), or lost.
     """
 
     t_s: np.ndarray
@@ -32,6 +34,12 @@ class VisionSeries:
     residual: np.ndarray
     lost: np.ndarray
     command: np.ndarray
+    missed: np.ndarray | None = None
+
+    @property
+    def prediction_misses(self) -> np.ndarray:
+        """(K,) the number of features per frame whose prediction missed (:attr:`missed`)."""
+        return np.zeros(len(self.t_s), int) if self.missed is None else self.missed.sum(axis=1)
 
 
 @dataclass(frozen=True)
@@ -125,7 +133,7 @@ class Recorder:
 
     def __init__(self, n_features: int):
         self.m = n_features
-        self.t, self.x, self.err, self.res, self.lost, self.u = [], [], [], [], [], []
+        self.t, self.x, self.err, self.res, self.lost, self.u, self.missed = [], [], [], [], [], [], []
         self.st_t, self.st_true, self.st_enc, self.st_cur, self.st_sat = [], [], [], [], []
         self.cost = {"fmu": [], "render": [], "track": [], "control": []}
 
@@ -145,8 +153,9 @@ class Recorder:
         self.st_cur.extend(samples.current.tolist())
         self.st_sat.extend(samples.saturated.tolist())
 
-    def frame(self, t_k: float, positions, error, residuals, lost, command) -> None:
-        """One frame's vision row."""
+    def frame(self, t_k: float, positions, error, residuals, lost, command, missed=None) -> None:
+        """One frame's vision row (``missed``: the features whose prediction missed, default none)."""
+        self.missed.append(np.zeros(self.m, bool) if missed is None else np.asarray(missed, dtype=bool))
         self.t.append(t_k)
         self.x.append(positions)
         self.err.append(error)
@@ -170,7 +179,8 @@ class Recorder:
 
     def vision_series(self, true_features_px) -> VisionSeries:
         return VisionSeries(np.array(self.t), np.array(self.x), true_features_px, np.array(self.err),
-                            np.array(self.res), np.array(self.lost, dtype=bool), np.array(self.u))
+                            np.array(self.res), np.array(self.lost, dtype=bool), np.array(self.u),
+                            np.array(self.missed, dtype=bool).reshape(len(self.t), self.m))
 
     def stage_series(self) -> StageSeries:
         return StageSeries(np.array(self.st_t), np.array(self.st_true), np.array(self.st_enc), np.array(self.st_cur),

@@ -72,6 +72,7 @@ def summarize(run: Run) -> dict:
         "final_error_px": m.final_error_px,
         "final_true_position_um": (run.stage.x_true[-1, :2] * 1e6).tolist(),
         "frames": int(len(v.t_s)),
+        "prediction_misses": int(v.prediction_misses.sum()),
         "simulated_s": float(v.t_s[-1]) if len(v.t_s) else 0.0,
         "notes": list(run.notes),
     }
@@ -144,19 +145,21 @@ def write_run(run: Run, out_dir: str | Path, summary: dict, timing: dict | None 
     pending = [drawer.submit(*png) for png in pngs] if drawer is not None else []
     v, s = run.vision, run.stage
     m = v.features_px.shape[1]
+    missed = v.missed if v.missed is not None else np.zeros(v.lost.shape, bool)
     rows = []
     for k in range(len(v.t_s)):
         for i in range(m):
             rows.append([k, float(v.t_s[k]), i, float(v.features_px[k, i, 0]), float(v.features_px[k, i, 1]),
                          float(v.true_features_px[k, i, 0]), float(v.true_features_px[k, i, 1]),
                          float(v.error_px[k, i, 0]), float(v.error_px[k, i, 1]), float(v.residual[k, i]),
-                         int(v.lost[k, i])] + [float(u) for u in v.command[k]])
+                         int(v.lost[k, i]), int(missed[k, i])] + [float(u) for u in v.command[k]])
     dof_cols = [f"u_{d}_{'mrad_s' if d == 'theta' else 'mm_s'}" for d in run.scenario.controller.dofs]
     cmd_scale = 1e3
     for r in rows:
-        r[11:] = [u * cmd_scale for u in r[11:]]
+        r[12:] = [u * cmd_scale for u in r[12:]]
     write_csv(out / "vision.csv", ["frame", "t_s", "feature", "x_px", "y_px", "x_true_px", "y_true_px",
-                                   "error_x_px", "error_y_px", "residual", "lost"] + dof_cols, rows)
+                                   "error_x_px", "error_y_px", "residual", "lost", "prediction_missed"] + dof_cols,
+              rows)
     axes = ["x", "y", "z"]
     header = ["t_s"] + [f"{a}_true_um" for a in axes] + ["theta_true_urad"] + [f"{a}_enc_um" for a in axes] + \
              ["theta_enc_urad"] + [f"{a}_current_A" for a in axes + ["theta"]] + [f"{a}_saturated" for a in axes + ["theta"]]

@@ -648,6 +648,54 @@ class SSDTracker:
             return self._measure(pred, centres, wins, np.ones(len(wins), bool), frame=f)
         return self._measure(pred, centres, wins, np.ones(len(wins), bool), stack=st)
 
+    def reach_windows(self, predicted, which, reach_px: int) -> list[tuple[int, int, int, int]]:
+        """The frame rectangles ``(x0, y0, w, h)`` that :meth:`reacquire` of the features ``which`` reads, with room
+        for a :meth:`track` from wherever it finds them (a camera renders these; they may reach past the frame)."""
+        pred = self._predicted(predicted)
+        centres = self._predicted_centres(pred)
+        m = reach_px + self._fine_margin(self.search_radius_px)
+        side = self.template_size + 2 * m
+        out = []
+        for i in sorted({int(i) for i in np.asarray(which, dtype=np.int64).reshape(-1).tolist()}):
+            x0, y0 = (int(np.rint(c - self._half)) - m for c in centres[i].tolist())
+            out.append((x0, y0, side, side))
+        return out
+
+    def reacquire(self, frame, predicted, which, reach_px: int) -> np.ndarray:
+        """New predictions for the features ``which`` (indices) that a :meth:`track` from ``predicted`` lost: for
+        each, the best match (SSD minimum, or ZNCC maximum with ``match = "zncc"``) of its template over every
+        integer shift within ``reach_px`` of its prediction, in ``frame`` (pre-smoothed as the windows are).
+
+        Returns ``predicted`` (N, 2) with those rows replaced by the feature positions at the best matches; a row
+        whose search region would leave no placement inside the frame stays as it was. A :meth:`track` of the
+        same frame from the result refines them (and reports lost whatever is still not there). ``reach_px``:
+        the search's reach per axis (px), at least ``search_radius_px``."""
+        f = _check_frame(frame)
+        pred = self._predicted(predicted)
+        reach = _check_int("reach_px", reach_px, self.search_radius_px)
+        idx = sorted({int(i) for i in np.asarray(which, dtype=np.int64).reshape(-1).tolist()})
+        if any(i < 0 or i >= self.n_features for i in idx):
+            raise TrackerError(f"which = {list(which)!r}: feature indices 0..{self.n_features - 1} are required")
+        centres = self._predicted_centres(pred)
+        offsets = self._turned_offsets(self._offsets, self._angles, self._scales)
+        border = self._rk + _LK_MARGIN_PX
+        t, h = self.template_size, self._half
+        hgt, wid = f.shape
+        out = pred.copy()
+        for i in idx:
+            x0, y0 = (int(np.rint(c - h)) - reach - border for c in centres[i].tolist())
+            x1, y1 = x0 + t + 2 * (reach + border), y0 + t + 2 * (reach + border)
+            x0, y0, x1, y1 = max(0, x0), max(0, y0), min(wid, x1), min(hgt, y1)
+            if x1 - x0 < t + 2 * border or y1 - y0 < t + 2 * border:
+                continue
+            patch = self._smooth(f[y0:y1, x0:x1])
+            if self.match == "zncc":
+                cx, cy = ssd.coarse_minimum(patch, self._match_templates[i], border, "zncc")
+            else:
+                cx, cy = ssd.coarse_minima(patch[None], self._search_templates, [i], border)[0].tolist()
+            out[i] = (x0 + cx + offsets[i, 0], y0 + cy + offsets[i, 1])
+        return out
+
     def _compiled_step(self):
         """The compiled frame step (:class:`microservo.native.track_step.TrackStep`) for the selected features
         and the current settings, or None where it does not apply: the compiled backend not in use, or a
