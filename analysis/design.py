@@ -152,8 +152,12 @@ def design_from_scenario(scenario, objective: str | None = None, stage_dynamics:
     c = scenario.controller
     pts = scenario.features.points_px
     name = objective or scenario.optics.objective
-    # the scenario's own objective: its optics and camera, mounting included (the plant)
-    own = components.build_optics(scenario) if name == scenario.optics.objective else None
+    # the scenario's own objective: its optics and camera, mounting included (the plant); another catalog
+    # objective: that objective on the scenario's camera and mount (the same rig, the objective changed)
+    if name == scenario.optics.objective:
+        own = components.build_optics(scenario)
+    else:
+        own = components.catalog_optics(scenario, name) if name in optics.catalog() else None
     cal = components.ControllerJacobian(scenario, own or _optics(name)).calibration
     if pts:
         features = tuple(tuple(float(v) for v in p) for p in pts)

@@ -43,6 +43,7 @@ from microservo.analysis.design import DesignInputs, design_from_scenario, desig
 from microservo.analysis.design_stage import StageModel, delayed_stage, stage_for
 from microservo.analysis.prediction import SETTLING_BAND, STEP_HORIZON_FRAMES, figures, step_input
 from microservo.analysis.preflight_check import map_reason
+from microservo.controllers.deadband import apply_deadband
 from microservo.cosim import components
 from microservo.errors import InputError
 
@@ -305,7 +306,8 @@ def simulate_delays(design: DesignInputs, stage, delays_s, horizon: int = STEP_H
     return simulate_step(design, stage, delays_s, horizon, (step_px, 0.0))["x_px"]
 
 
-def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px) -> dict:
+def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px, deadband_px: float = 0.0,
+                  deadband_mode: str = "set") -> dict:
     """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
 
     Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
@@ -314,6 +316,10 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     (the master's: the last position plus the controller's map of the commanded displacement,
     ``J_ctrl int u dt``) is from where the features are a frame later, per axis (the tracker searches
     ``search_radius_px`` per axis around it), the largest over the features and axes.
+
+    ``deadband_px`` > 0 applies the controller's deadband to the error as the master does
+    (:func:`microservo.controllers.deadband.apply_deadband`, ``deadband_mode``): inside it the command is
+    zero, which ends the ringing of an aggressive loop at its first entry.
     """
     mats = design_matrices(design)
     J, K, T, Jc = mats.J, mats.K, design.T_s, mats.J_ctrl
@@ -342,7 +348,7 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
         if predicted is not None:
             miss = (feat - predicted).reshape(-1, 2)
             pred[k] = float(np.max(np.abs(miss)))  # per axis: the tracker searches a square around its prediction
-        u = -K @ (feat - r)
+        u = -K @ (apply_deadband(e, deadband_px, deadband_mode).ravel() if deadband_px > 0 else (feat - r))
         pending.append((k * T + float(delays_s[k]) + tick, u))
         t0 = k * T
         pieces, t, cur = [], 0.0, u_now
@@ -426,7 +432,7 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
         delays = np.full(frames + 1, base + design.jitter_s)
     else:
         delays = base + jitter_draws(_timing(design), frames + 1, seed)
-    sim = simulate_step(design, stage, delays, frames, step_vec_px)
+    sim = simulate_step(design, stage, delays, frames, step_vec_px, deadband_px)
     miss = sim["prediction_error_px"]
     k_lost = np.nonzero(miss > search_radius_px)[0]
     k_div = np.nonzero(sim["error_px"] > diverge_px)[0]

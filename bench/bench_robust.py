@@ -13,7 +13,9 @@ every point co-simulated with ``--seeds`` seeds through the sweep engine
 mirror must be excited across it), a search radius of 48 px so that near the scale boundary the
 tracker's own prediction (the controller's wrong map) does not lose the features first.
 
-A point agrees when prediction and co-simulation both end "ok" or both fail (diverged or lost);
+A point agrees when both settle within the run (the prediction: a stable loop whose tracker keeps the features
+and whose simulated step settles), or neither does (a stop, a loop still ringing, or an unstable loop that
+stayed bounded in a limit cycle the tracker's wider search follows);
 its settling agrees when both settle within one frame of each other (and, for the lightly damped
 loops near a boundary, within the larger of a frame and 10 %). The *band* is the grid
 point on each side nearest the boundary (one step of the grid): the goal is every run outside
@@ -112,8 +114,9 @@ def main(argv=None) -> int:
                                                                  sc.features.reach_px),  # lost beyond the reach
                                             frames=int(round(sc.run.duration_s * 30)), seed=sc.run.seed,
                                             deadband_px=sc.controller.deadband_px)
-                agree = (p["status"] == "ok") == (r["status"] == "ok")
                 ts_c = r["settling_time_s"]
+                settled = r["status"] == "ok" and ts_c is not None and math.isfinite(ts_c)
+                agree = (p["status"] == "ok" and p["settling_time_s"] is not None) == settled
                 pair = p["settling_time_s"] is not None and ts_c is not None and math.isfinite(ts_c)
                 settle_ok = pair and abs(p["settling_time_s"] - ts_c) <= T + 1e-9
                 settle_10 = pair and abs(p["settling_time_s"] - ts_c) <= max(T, 0.1 * ts_c) + 1e-9

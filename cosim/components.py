@@ -48,11 +48,8 @@ def build_optics(scenario: Scenario) -> Optics:
     wavelength, the camera's pixel pitch and size, and its mount (``camera.rotation_deg``,
     ``camera.flip``). With every default this is ``objective(name)`` itself.
     """
-    o, c = scenario.optics, scenario.camera
-    common = {"wavelength_m": o.wavelength_um * 1e-6,
-              "pixel_pitch_m": (c.pixel_pitch_um * 1e-6, c.pixel_pitch_um * 1e-6),
-              "image_size": (c.width_px, c.height_px),
-              "camera_rotation_rad": math.radians(c.rotation_deg), "camera_flip": c.flip}
+    o = scenario.optics
+    common = _camera_fields(scenario)
     if o.objective != CUSTOM_OBJECTIVE:
         return dataclasses.replace(objective(o.objective), **common)
     if o.magnification > 0:
@@ -60,6 +57,20 @@ def build_optics(scenario: Scenario) -> Optics:
     return Optics.from_train(CUSTOM_OBJECTIVE, o.tube_length_mm * 1e-3, o.eyepiece_image_distance_mm * 1e-3,
                              o.objective_focal_mm * 1e-3, o.eyepiece_focal_mm * 1e-3, o.numerical_aperture,
                              **common)
+
+
+def _camera_fields(scenario: Scenario) -> dict:
+    o, c = scenario.optics, scenario.camera
+    return {"wavelength_m": o.wavelength_um * 1e-6,
+            "pixel_pitch_m": (c.pixel_pitch_um * 1e-6, c.pixel_pitch_um * 1e-6),
+            "image_size": (c.width_px, c.height_px),
+            "camera_rotation_rad": math.radians(c.rotation_deg), "camera_flip": c.flip}
+
+
+def catalog_optics(scenario: Scenario, name: str) -> Optics:
+    """The catalog objective ``name`` (Table 1) seen through the scenario's camera and its mount: the rig of
+    ``scenario`` with that objective fitted instead of its own."""
+    return dataclasses.replace(objective(name), **_camera_fields(scenario))
 
 
 def build_scene(scenario: Scenario) -> scenes.Scene:
@@ -89,15 +100,16 @@ def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Cam
                   exposure_s=c.exposure_s, psf=c.psf)
 
 
-def build_tracker(scenario: Scenario) -> SSDTracker:
-    """The SSD tracker of ``[features]``, its grey-level thresholds for ``camera.bit_depth``: its
-    ``match``, and its ``warp`` ("auto": rigid when ``controller.dofs`` servos theta)."""
+def build_tracker(scenario: Scenario, bit_depth: int | None = None) -> SSDTracker:
+    """The SSD tracker of ``[features]``, its grey-level thresholds for ``bit_depth`` (default
+    ``camera.bit_depth``): its ``match``, and its ``warp`` ("auto": rigid when ``controller.dofs`` servos theta)."""
     f = scenario.features
     warp = f.warp
     if warp == "auto":
         warp = "rigid" if "theta" in scenario.controller.dofs else "translation"
+    bits = scenario.camera.bit_depth if bit_depth is None else int(bit_depth)
     return SSDTracker(template_size=f.template_px, search_radius_px=f.search_radius_px,
-                      full_scale_grey=2 ** scenario.camera.bit_depth - 1, match=f.match, warp=warp)
+                      full_scale_grey=2 ** bits - 1, match=f.match, warp=warp)
 
 
 def build_stage(scenario: Scenario) -> Stage:

@@ -93,6 +93,7 @@ def test_nan_agrees_only_with_nan_and_time_past_the_reference_is_outside():
 
 # --------------------------------------------------------------------------------------- your own rig
 
+@pytest.mark.slow
 def test_your_rig_checked_against_your_baseline_fails_naming_the_metric_and_junit_holds_that_failure(rig, tmp_path,
                                                                                                       capsys):
     """custom_rig with its piezo FMU: `check --update` writes a baseline the user owns; the piezo's omega_n lowered
@@ -125,6 +126,7 @@ def test_your_rig_checked_against_your_baseline_fails_naming_the_metric_and_juni
                        "settling_time_s regressed: measured 0.2, baseline 0.1 (tolerance ±0.0334)")]
 
 
+@pytest.mark.slow
 def test_a_tube_catches_a_slower_rise_that_every_metric_lets_pass(tmp_path, capsys):
     """The paper's 100X step with the command limited to 0.95 mm/s (below its first command): the rise is about
     10 % slower and settles on the same frame, every scalar metric within its tolerance; the tube of the error

@@ -440,6 +440,7 @@ def test_writers_add_the_uncertainty_and_the_coverage_curve(tmp_path):
     assert (tmp_path / "out" / "depth.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_cli_min_confidence_picks_the_operating_point(tmp_path, capsys):
     z, truth, frames = _ramp_stack()
     src = _write_stack(tmp_path, frames, "tiff")

@@ -241,6 +241,7 @@ def test_blend_equals_the_reference_bit_for_bit(angle, theta, psf):
             assert np.array_equal(new, ref)  # the bound: 0 (the same pixels)
 
 
+@pytest.mark.slow
 def test_a_stack_through_one_camera_equals_the_plain_path():
     """The resampled levels kept across frames, and the rasters and levels shared between cameras,
     do not change a pixel: a stack (Z moves, then X) through a camera whose window another camera

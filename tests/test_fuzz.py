@@ -127,6 +127,7 @@ def test_any_value_of_any_scenario_key(tmp_path_factory, key, value):
     check(rc, err, [key, key.split(".")[1]])
 
 
+@pytest.mark.slow
 @settings(settings.get_profile(PROFILE))
 @given(pairs=st.lists(st.tuples(st.sampled_from(KEYS), values), min_size=2, max_size=3))
 def test_combinations_of_keys(tmp_path_factory, pairs):

@@ -50,6 +50,7 @@ def test_servo_mm_dry_run_sends_nothing_and_a_bad_travel_option_is_refused(tmp_p
     assert main(["servo-mm", "--out", str(tmp_path / "b"), "--travel-um", "10,-10,0"]) == 2
 
 
+@pytest.mark.slow
 def test_servo_mm_of_a_turned_camera_refuses_the_model_map_and_runs_on_the_calibrated_one(tmp_path, capsys):
     turned = ["--set", "camera.rotation_deg=90", "--set", "run.duration_s=0.3"]
     assert main(["servo-mm", "--out", str(tmp_path / "model"), *turned]) == 2  # the preflight: unstable, and why

@@ -96,6 +96,7 @@ def test_the_paper_step_at_100x_settles_on_the_piezo(piezo_fmu, tmp_path):
     assert np.all(np.isnan(run.stage.current_a)) and not run.stage.saturated.any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("omega_n_hz", [80.0, 30.0])   # a fast piezo and a slow one (the loop overshoots)
 def test_analyze_predicts_your_stages_settling_within_one_frame_of_the_cosimulation(piezo_fmu, tmp_path,
                                                                                      omega_n_hz):
@@ -111,6 +112,7 @@ def test_analyze_predicts_your_stages_settling_within_one_frame_of_the_cosimulat
     assert abs(f["settling_time_s"] - m.settling_time_s) <= T + 1e-9, (f["settling_time_s"], m.settling_time_s)
 
 
+@pytest.mark.slow
 def test_the_custom_rig_example_runs_end_to_end(piezo_fmu, tmp_path):
     from microservo.analysis.cli import main
 

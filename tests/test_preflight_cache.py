@@ -33,6 +33,7 @@ def test_key_follows_the_code(monkeypatch):
     assert preflight.design_key(sc) != before
 
 
+@pytest.mark.slow
 def test_cached_answers_are_the_computed_ones_and_survive_a_new_process(cache, monkeypatch):
     stable = sc_mod.load(None, [])
     unstable = sc_mod.load(None, ["controller.map_scale=[-1.0,-1.0]"])  # sign error: positive feedback

@@ -55,7 +55,8 @@ def test_a_camera_turned_30_degrees_settles_with_the_model_map_and_the_misses_ar
     run = run_scenario(s)
     assert run.status == "ok", run.message
     misses = run.vision.prediction_misses
-    assert misses[1] == 5 and misses[3:].sum() == 0  # the first move: every feature 20 px from its prediction
+    # the first move: every feature 20 px from its prediction; from then on the prediction has learned the turn
+    assert misses[1] == 5 and misses[2:].sum() == 0
     assert (run.vision.missed[1] & ~run.vision.lost[1]).all()
     without = run_scenario(sc_mod.load(None, ['optics.objective="100X"', "camera.rotation_deg=30.0",
                                               "features.reach_px=0"]))
@@ -75,6 +76,7 @@ def test_the_prediction_misses_are_in_the_run_files(tmp_path):
     assert "u_x_mm_s" in rows[0]
 
 
+@pytest.mark.slow
 def test_a_slow_position_stage_at_100x_settles(piezo_fmu, tmp_path):
     """The piezo stage at omega_n = 8 Hz (its first frame moves a fraction of what the command predicts) at 100X."""
     text = (EXAMPLES / "custom_rig.toml").read_text()
@@ -130,6 +132,7 @@ def test_the_paper_step_is_tracked_without_a_wider_search():
     assert run_scenario(s).vision.prediction_misses.sum() == 0
 
 
+@pytest.mark.slow
 def test_analyze_and_run_say_the_capture_verdict(tmp_path, capsys):
     from microservo.analysis.cli import main
 
@@ -142,3 +145,21 @@ def test_analyze_and_run_say_the_capture_verdict(tmp_path, capsys):
     assert main(["run", "--out", str(tmp_path / "r"), "--set", "camera.rotation_deg=30.0"]) == 0
     err = capsys.readouterr().err
     assert "note: 100X: the tracker's prediction misses by up to" in err and "features.reach_px = 96" in err
+
+
+def test_the_prediction_learns_a_turned_map_from_one_miss_and_ignores_a_stages_lag():
+    from microservo.cosim.loop.predictor import MotionPredictor
+
+    p = MotionPredictor(8.0)
+    x = np.array([[100.0, 100.0], [200.0, 120.0], [150.0, 200.0]])
+    expected = np.tile([40.0, 0.0], (3, 1))
+    turn = np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]])
+    p.predict(x, expected)
+    x1 = x + expected @ turn.T  # the camera turned 0.5 rad against the controller's map
+    p.observe(x1, np.zeros(3, bool))
+    assert p.updates == 1
+    np.testing.assert_allclose(p.predict(x1, expected), x1 + expected @ turn.T, atol=1e-9)  # along that move
+    lag = MotionPredictor(8.0)
+    lag.predict(x, expected)
+    lag.observe(x + 0.85 * expected, np.zeros(3, bool))  # the stage lags its command by 6 px: within the search
+    assert lag.identity and np.array_equal(lag.predict(x, expected), x + expected)

@@ -35,6 +35,7 @@ def test_custom_objective_on_a_1024x768_12_bit_camera_settles_the_step():
     assert np.abs(true_err).max() < 1.0  # inside the 1 px deadband, in truth as measured
 
 
+@pytest.mark.slow
 def test_a_wider_frame_takes_a_step_the_paper_frame_cannot():
     # reach 1.2 * 500 px plus the template and search margins (16 + 2 * 10 + 8 px): 644 px
     step = ["step.px=500", "controller.diverge_px=600", "controller.v_max_mm_s=2", "features.search_radius_px=10"]

@@ -122,6 +122,7 @@ def test_the_report_section_of_a_sweep(pool_sweep, tmp_path):
     assert "settling_time_s.p95 &lt;= 0.2" in body
 
 
+@pytest.mark.slow
 def test_a_run_that_raises_is_a_failed_row(tmp_path, capsys):
     f = tmp_path / "fail.toml"
     # a feature at column 625 leaves the 640 px frame during a 50 px step to the right: the master refuses it

@@ -6,7 +6,9 @@ Loop timing (:mod:`microservo.analysis.models` models exactly this): at frame k,
    ``camera.exposure_s > 0`` it integrates the true motion over [t_k - exposure_s, t_k],
    read from the stage-rate record of the last period (:func:`exposure_motion`);
 2. the tracker measures the features x(k) (px), searching around the position
-   predicted from the command that acted during the last period; a feature not
+   predicted from the command that acted during the last period, through the
+   controller's map corrected by the motion measured so far
+   (:mod:`microservo.cosim.loop.predictor`); a feature not
    within its search radius there is searched for again within ``features.reach_px``
    (:meth:`Master._reacquire`), counted as a prediction miss, and reported lost only
    when that search does not find it either;
@@ -43,12 +45,13 @@ from collections import deque
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
-from microservo.controllers.online_map import OnlineMap
 from microservo.controllers.law import control_input, limit_velocity
+from microservo.controllers.online_map import OnlineMap
 from microservo.controllers.projection import part_from_pixels
 from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
 from microservo.cosim.loop.focus_loop import FocusLoop
+from microservo.cosim.loop.predictor import MotionPredictor
 from microservo.cosim.loop.record import Recorder, Run, project_part_points_at_poses
 from microservo.cosim.microscope.scene import Scene
 from microservo.cosim.output.terminal import progress as progress_bar
@@ -217,8 +220,10 @@ class Master:
         # the features are (eqs. 13-14: translation columns are m/s): J and the gain are computed once.
         constant_J = jacobian.constant
         K0 = law.gain(J0) if constant_J else None
-        # controller.jacobian = "online": the map is estimated from the measured motion (Broyden's update)
+        # controller.jacobian = "online": the map is estimated from the measured motion (Broyden's update);
+        # otherwise the tracker's prediction learns the map's error from the motion measured (MotionPredictor)
         online = OnlineMap(J0[:2, :2]) if jacobian.online else None
+        predictor = MotionPredictor(self.tracker.search_radius_px)
 
         queue: deque = deque([np.zeros(len(dofs))] * c.latency_frames)
         fractional = timed(sc.timing)
@@ -274,6 +279,8 @@ class Master:
                                                  frame, roi_mode, focus)
                 t2 = time.perf_counter()
                 x = res.positions
+                if online is None:
+                    predictor.observe(x, res.lost)
                 err = x - x_d
                 worst = np.hypot(err[:, 0], err[:, 1]).max()
                 if res.lost.any():
@@ -298,11 +305,11 @@ class Master:
                     if fractional:
                         pending.append((t_k + delays[k], u))
                         changes, u_apply, moved = _period_changes(pending, u_now, t_k, T)
-                        predicted = x + (J @ moved).reshape(-1, 2)
+                        predicted = predictor.predict(x, (J @ moved).reshape(-1, 2))
                     else:
                         queue.append(u)
                         u_apply = queue.popleft()
-                        predicted = x + T * (J @ u_apply).reshape(-1, 2)
+                        predicted = predictor.predict(x, T * (J @ u_apply).reshape(-1, 2))
                 t3 = time.perf_counter()
                 rec.costs(render=t1 - t0, track=t2 - t1, control=t3 - t2)
                 rec.frame(t_k, x, err, res.residuals, res.lost, u_apply, missed)

@@ -20,7 +20,7 @@ from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.experiments.calibration import move_pattern
 from microservo.cosim.mm.affine import affine_from_image_map, affine_pixel_size_um, image_map_from_affine
-from microservo.cosim.mm.frames import FrameSource
+from microservo.cosim.mm.frames import FrameSource, frame_bit_depth
 from microservo.cosim.mm.safety import SafeStage, SafetyLimits
 from microservo.errors import InputError
 
@@ -58,8 +58,9 @@ def calibrate_core(core, scenario=None, *, move_um: float | None = None, move_px
     if model_px_per_m is None:
         model_px_per_m = image_map_from_affine((ps, 0.0, 0.0, 0.0, ps, 0.0)) if ps > 0 else None
     safe = SafeStage(core, limits)
-    source = FrameSource(core)
-    tracker = components.build_tracker(sc)
+    depth = frame_bit_depth(core, sc)  # the core's camera's, unless the scenario states its own
+    source = FrameSource(core, depth)
+    tracker = components.build_tracker(sc, depth)
     moves_um = move_pattern(2, float(move_um))
     start = np.array(safe.xy_um())
     frames, pos = [], []
@@ -67,7 +68,8 @@ def calibrate_core(core, scenario=None, *, move_um: float | None = None, move_px
         safe.move_xy_to(*(start + delta))
         frames.append(source.snap().image)
         pos.append(safe.xy_um())
-    x0 = tracker.select(frames[0], points=sc.features.points_px or None, n=sc.features.count)
+    region = _in_view_region(frames[0].shape, moves_um, ps if ps > 0 else move_um / move_px, tracker)
+    x0 = tracker.select(frames[0], points=sc.features.points_px or None, n=sc.features.count, region=region)
     positions, lost = [x0], np.zeros(len(x0), bool)
     for frame in frames[1:]:
         res = tracker.track(frame)
@@ -105,3 +107,13 @@ def calibrate_core(core, scenario=None, *, move_um: float | None = None, move_px
         core.setPixelSizeAffine(cfg, list(affine))
         record["applied_to_preset"] = cfg
     return record
+
+
+def _in_view_region(shape, moves_um, um_per_px: float, tracker) -> tuple[float, float, float, float]:
+    """``(x0, y0, x1, y1)`` px of frame 0 where a feature stays in view, with its window, through every move of
+    the pattern: the frame less, on each side, the largest move (in px, any direction: the camera's turn is
+    what the calibration finds) and the window's half. A selection there keeps every feature trackable."""
+    h, w = shape
+    reach = float(np.max(np.hypot(*np.asarray(moves_um, dtype=float).T))) / um_per_px
+    margin = reach + tracker.template_size / 2 + tracker.search_radius_px + 4
+    return (margin, margin, w - 1 - margin, h - 1 - margin)

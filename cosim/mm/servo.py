@@ -36,7 +36,7 @@ from microservo.cosim import components
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.loop.master import step_region
 from microservo.cosim.mm.affine import core_image_map
-from microservo.cosim.mm.frames import FrameSource
+from microservo.cosim.mm.frames import FrameSource, frame_bit_depth
 from microservo.cosim.mm.safety import SafeStage, SafetyLimits, SafetyStop
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
@@ -163,8 +163,9 @@ def servo_core(core, scenario=None, *, limits: SafetyLimits | None = None, image
     if J.shape != (2, 2):
         raise InputError(f"image_map_px_per_m: shape {J.shape}; a 2 x 2 map (px/m, columns x, y) is required")
     safe = SafeStage(core, limits)
-    source = FrameSource(core)
-    tracker = components.build_tracker(sc)
+    depth = frame_bit_depth(core, sc)  # the core's camera's, unless the scenario states its own
+    source = FrameSource(core, depth)
+    tracker = components.build_tracker(sc, depth)
 
     first = source.snap()
     ang = np.deg2rad(sc.step.direction_deg)
