@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 import pytest
+from reference import blend_levels_reference, depth_from_focus_reference, focus_measure_fft_reference
 
 from microservo.cosim.loop.focal_stack import synthetic_focal_stack
 from microservo.cosim.microscope import camera as camera_mod
@@ -33,7 +34,6 @@ from microservo.cosim.vision.focus import (
     texture_centroid_offset,
     texture_energy,
 )
-from reference import blend_levels_reference, depth_from_focus_reference, focus_measure_fft_reference
 
 W = 15
 

@@ -40,7 +40,16 @@ from microservo.cosim.microscope import optics, scene
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.vision import focus, lk, ssd
 from microservo.cosim.vision.tracker import SSDTracker
-from microservo.native import backend, fft_grid, fmi2_samples, frame_draws, lk_translation, render_windows, ssd_search, track_step
+from microservo.native import (
+    backend,
+    fft_grid,
+    fmi2_samples,
+    frame_draws,
+    lk_translation,
+    render_windows,
+    ssd_search,
+    track_step,
+)
 
 #: Deterministic hypothesis runs (the same examples every run), no example database in the tree.
 FUZZ = dict(deadline=None, derandomize=True, database=None,

@@ -200,7 +200,6 @@ def frame() -> np.ndarray:
 
 @st.composite
 def track_calls(draw):
-    f = frame()
     kw = dict(template_size=draw(st.sampled_from([4, 8, 16])), search_radius_px=draw(st.sampled_from([1, 4, 8])))
     n = draw(st.integers(1, 4))
     points = [(draw(st.integers(20, 120)), draw(st.integers(20, 100))) for _ in range(n)]

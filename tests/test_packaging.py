@@ -1,10 +1,11 @@
 """What a wheel ships: exactly one top-level import package, ``microservo``, with every subpackage and the
 data files the code loads (the FMU's C sources, the check baseline), usable from outside the repository."""
-import pytest
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 

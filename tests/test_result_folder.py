@@ -2,12 +2,13 @@
 command leaves the previous result and a sibling marked PARTIAL; a kill -9 at random instants and at each step
 of the folder swap leaves every folder complete, marked PARTIAL or empty; two runs of one seed give
 byte-identical summaries (timings go to timings.json)."""
-import pytest
 import os
 import signal
 import subprocess
 import sys
 import time
+
+import pytest
 
 from microservo.analysis.cli import main
 from microservo.cosim.output.files import PARTIAL_MARKER, RESULT_MARKER

@@ -29,8 +29,21 @@ import traceback
 import warnings
 
 from microservo import __version__
-from microservo.analysis.cli import (analyze, build, calibrate, check, design, dfd, fmu, mm, paper, report, run, sweep,
-                                     track)
+from microservo.analysis.cli import (
+    analyze,
+    build,
+    calibrate,
+    check,
+    design,
+    dfd,
+    fmu,
+    mm,
+    paper,
+    report,
+    run,
+    sweep,
+    track,
+)
 from microservo.errors import InputError, MicroservoWarning, SetupError
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2

@@ -85,8 +85,8 @@ from microservo.controllers.projection import (
     part_from_pixels,
     project_part_points,
 )
-from microservo.cosim.microscope import psf as pupil_psf
 from microservo.cosim.microscope import frame_draws
+from microservo.cosim.microscope import psf as pupil_psf
 from microservo.cosim.microscope.optics import Optics, defocus_from_sigma, diffraction_sigma
 from microservo.cosim.microscope.scene import Scene
 from microservo.errors import InputError
