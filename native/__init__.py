@@ -7,7 +7,7 @@ step in :mod:`~microservo.cosim.vision.tracker`, the camera's window render and 
 per-frame sampling in :mod:`microservo.fmus.stage`). Where a C kernel pays, that module calls the kernel's
 wrapper here when the compiled backend is in use, and otherwise runs its portable numpy/OpenCV body; the
 choice is made once per process by :mod:`microservo.native.backend` (``MICROSERVO_NATIVE=auto|off``), and the
-two are held equal by the tests, not at run time. Nothing here imports the rest of microservo.
+two are held equal by the tests, not at run time. Nothing here imports the rest of microservo but its errors.
 """
 from microservo.native.backend import ENV, KERNELS, MODES, backend_of, mode, prepare, report
 
