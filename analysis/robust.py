@@ -264,6 +264,8 @@ class _AxisPropagator:
             c = stage_model.continuous_stage(params, stage.dofs[axis])
             self.A, self.B, self.C = c.A, c.B[:, 0], c.C[0]
             self.tick = stage_model.INPUT_DELAY_TICKS / params["pid_rate_hz"]
+            ax = stage_model.axis_model(params, stage.dofs[axis])
+            self.v_max, self.a_max = ax.v_max, ax.a_max  # the set-point's clamp and slew (the FMU's jog)
             self._cache: dict = {}
         else:
             g = models.ideal_stage(T) if stage is None else control.ss(stage[axis])
@@ -271,6 +273,7 @@ class _AxisPropagator:
             self.tick = 0.0
 
     def start(self) -> np.ndarray:
+        self.v_sp = 0.0  # the set-point's velocity, slewing towards the command
         return np.zeros(self.A.shape[0])
 
     def _phi(self, h: float):
@@ -287,12 +290,32 @@ class _AxisPropagator:
         """Advance over one period: ``pieces`` = [(duration_s, u), ...] summing to T."""
         if self.physical:
             for h, u in pieces:
-                if h > 0:
-                    Phi, Gam = self._phi(h)
-                    x = Phi @ x + Gam * u
+                x = self._slewed(x, h, u)
             return x
         u_eff = sum(h * u for h, u in pieces) / self.T
         return self.A @ x + self.B * u_eff
+
+    def _slewed(self, x: np.ndarray, h: float, u: float, ramp_pieces: int = 4) -> np.ndarray:
+        """``h`` s of the command ``u``: the set-point's velocity clamped to ``v_max`` and slewed towards it at
+        ``a_max`` (the FMU's jog; a ramp integrated as ``ramp_pieces`` constant pieces at their midpoints),
+        then held."""
+        target = min(max(float(u), -self.v_max), self.v_max) if math.isfinite(self.v_max) and self.v_max > 0 else u
+        if self.a_max > 0 and math.isfinite(self.a_max) and self.v_sp != target and h > 0:
+            dv = target - self.v_sp
+            t_r = min(h, abs(dv) / self.a_max)
+            step = math.copysign(self.a_max, dv)
+            dt = t_r / ramp_pieces
+            Phi, Gam = self._phi(dt)
+            for j in range(ramp_pieces):
+                x = Phi @ x + Gam * (self.v_sp + step * dt * (j + 0.5))
+            self.v_sp = target if t_r < h or abs(self.v_sp + step * t_r - target) < 1e-15 else self.v_sp + step * t_r
+            h -= t_r
+        else:
+            self.v_sp = target
+        if h > 0:
+            Phi, Gam = self._phi(h)
+            x = Phi @ x + Gam * self.v_sp
+        return x
 
     def output(self, x: np.ndarray, u_now: float) -> float:
         return float(self.C @ x) + (0.0 if self.physical else self.D * u_now)
@@ -317,6 +340,9 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     ``J_ctrl int u dt``) is from where the features are a frame later, per axis (the tracker searches
     ``search_radius_px`` per axis around it), the largest over the features and axes.
 
+    With the physical stage model each axis's set-point velocity is clamped to the FMU's ``v_max`` and slews
+    towards the command at its ``a_max`` (the jog the FMU runs; a step of ``dv`` lags by ``dv^2 / (2 a_max)``,
+    five pixels at 20X), which the linear model of :mod:`microservo.analysis.stage_model` leaves out.
     ``deadband_px`` > 0 applies the controller's deadband to the error as the master does
     (:func:`microservo.controllers.deadband.apply_deadband`, ``deadband_mode``): inside it the command is
     zero, which ends the ringing of an aggressive loop at its first entry.
