@@ -183,8 +183,7 @@ def main(argv=None) -> int:
     t_noise = median_time(whole_noise, runs)
     rows.append(["whole depth map: fft + gaussian, noise mask, σ map, slope correction", t_noise * 1e3,
                  t_noise / base])
-    print(f"Timing, {N_FRAMES} frames of 640x480, medians of {runs} runs; load average "
-          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(f"Timing, {N_FRAMES} frames of 640x480, medians of {runs} runs")
     print(format_table(["step", "median (ms)", "x baseline"], rows))
     print()
 
@@ -209,7 +208,7 @@ def main(argv=None) -> int:
              t["blas"] / t["compiled"]]]
     print(f"The fft measure's patch grid, compiled ({fft_grid.available() and 'in use' or 'not in use'}) beside "
           f"portable (the same values) and the BLAS products, {N_FRAMES} frames, medians of {runs} alternating "
-          f"runs; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+          f"runs")
     print(format_table(["step", "median (ms)", "x compiled"], rows))
     print(f"compiled vs portable: {t['compiled'] * 1e3:.1f} vs {t['portable'] * 1e3:.1f} ms, "
           f"{t['portable'] / t['compiled']:.2f}x")
@@ -246,7 +245,7 @@ def main(argv=None) -> int:
     rel = float(np.max(np.abs(f - ref_f) / np.maximum(ref_f, 1e-30)))
     print("Against the plain implementations in the same process (tests/reference.py; the same maps bit for "
           f"bit; the fft measure within {rel:.2g} relative of its FFT reference), medians of {runs} alternating "
-          f"runs; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+          f"runs")
     print(format_table(["step", "microservo (ms)", "reference (ms)", "reference / microservo"], rows))
     print()
 
@@ -304,8 +303,7 @@ def figure6_against_reference(repeats: int, rounds: int = 2) -> None:
         cpu = statistics.median(t[0] for t in times[label])
         wall = statistics.median(t[1] for t in times[label])
         rows.append([f"dfd_experiment(out, {repeats}), fft measure: {label}", cpu, wall])
-    print(f"Figure 6 alone, in-process, medians of {rounds}; load average "
-          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(f"Figure 6 alone, in-process, medians of {rounds}")
     print(format_table(["run", "CPU (s)", "wall (s)"], rows))
     keys = [k for k, v in tables["microservo"][0].items() if isinstance(v, float)]
     moves = []
@@ -322,7 +320,6 @@ def natural(parts: str) -> int:
     """The natural-texture table (module docstring)."""
     if not parts:
         return 0
-    import os
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import natural_textures as nt

@@ -137,8 +137,7 @@ def main(argv=None) -> None:
     for r in rows:
         print(line(r))
     print(f"step_samples compiled vs portable: {c_loop:.1f} vs {py_loop:.1f} us, {py_loop / c_loop:.2f}x; the "
-          f"compiled loop was faster in {wins} of {args.repeats} alternating blocks; load average "
-          f"{os.getloadavg()[0]:.2f}")
+          f"compiled loop was faster in {wins} of {args.repeats} alternating blocks")
 
 
 if __name__ == "__main__":

@@ -25,8 +25,8 @@ script, one after the other:
 The children use a cache folder of their own (``MICROSERVO_CACHE_DIR`` set to a temporary
 folder: the kernels and the FMU are built there before anything is timed). They run with Python's
 bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from their environment), as on a user's machine;
-with it off every process compiles microservo's modules again. The machine's load average is printed
-before and after: on a shared machine compare the figures with their baselines.
+with it off every process compiles microservo's modules again. On a shared machine compare the figures
+with their baselines.
 """
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     try:
         _paths.prepare("the children: the same (their own processes, this environment and cache); the portable "
                        "row: MICROSERVO_NATIVE=off")  # the kernels and the FMU built in the children's cache
-        print(f"load average before: {os.getloadavg()}; {os.cpu_count()} cores", flush=True)
+        print(f"{os.cpu_count()} cores", flush=True)
         # caches filled, bytecode written
         subprocess.run([*EXE, "run", "--out", str(tmp / "warm")], check=True, capture_output=True, env=ENV)
         bare = median_of(lambda i: [sys.executable, "-c", "pass"], n)
@@ -170,7 +170,6 @@ def main(argv=None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     print(format_table(["command", "median (CPU)", "goal", "baseline in the same run"], rows))
     print(portable_line)
-    print(f"load average after: {os.getloadavg()}")
     return 0
 
 

@@ -235,7 +235,7 @@ def main(argv=None) -> int:
     _paths.prepare("portable rows: the tracker's frame step, Lucas-Kanade loop and SSD search")
     names = [n for p in args.parts.split(",") for n in (TUNED if p == "tuned" else HELD_OUT)]
     print(f"seed {args.seed}, {args.frames} frames per texture, PSF and condition, {N_FEATURES} features "
-          f"{T}x{T}, σ = 2 grey, 100X; load average {os.getloadavg()[0]:.2f}")
+          f"{T}x{T}, σ = 2 grey, 100X")
     pooled: dict = {}
     times: dict = {}  # method -> seconds per frame, every condition, texture and PSF
     for cond in args.conditions.split(","):

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import functools
 import itertools
-import os
 import statistics
 import time
 
@@ -183,7 +182,6 @@ def main(argv=None):
                      median_ms(lambda k: hs.render((0.0, 0.0, -110e-6 + 1e-7 * k, 0.0), k), max(n // 10, 5))))
 
     width = max(len(r[0]) for r in rows + pairs)
-    print(f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(f"{'measurement':<{width}}  median ms/frame")
     for label, ms in rows:
         print(f"{label:<{width}}  {ms:10.3f}")

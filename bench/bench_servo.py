@@ -18,8 +18,7 @@ off (the coarse SSD search for every feature in every frame), the bare FMU loop 
 (one set/doStep/get per frame, no vision) and cv2.matchTemplate of five 16x16 templates
 over a full frame, the plain way to find five features with no tracker state.
 
-The machine is shared: the load average is printed with the figures, and the
-in-process baselines are the fair comparison when it is not idle.
+On a shared machine the in-process baselines are the fair comparison.
 """
 from __future__ import annotations
 
@@ -88,8 +87,7 @@ def main(argv=None) -> None:
     _paths.prepare("portable rows: every kernel's portable code")
     cpu = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
                 if l.startswith("model name")), platform.processor())
-    load = os.getloadavg()[0]
-    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, load average {load:.2f}; "
+    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}; "
           f"objective {args.objective}, medians of {args.repeats} runs of the 1 s step (31 frames)")
     # (render, stage samples per frame, prediction-first LK, portable, goal)
     configs = [("full", 10, True, False, ">= 40x"), ("full", 1, True, False, ">= 40x"),
@@ -125,8 +123,7 @@ def main(argv=None) -> None:
           f"{ms[('roi', 10, True, False)]:.3f} vs {ms[('roi', 10, True, True)]:.3f} ms per frame, "
           f"{by[('roi', 10, True, False)] / by[('roi', 10, True, True)]:.2f}x faster; full frames "
           f"{ms[('full', 10, True, False)]:.3f} vs {ms[('full', 10, True, True)]:.3f} ms, "
-          f"{by[('full', 10, True, False)] / by[('full', 10, True, True)]:.2f}x; load average now "
-          f"{os.getloadavg()[0]:.2f}")
+          f"{by[('full', 10, True, False)] / by[('full', 10, True, True)]:.2f}x")
     print()
     print(format_table(["baseline (same process)", "median"],
                        [["FMU alone, 1 doStep per frame: real-time factor", f"{fmu_only_rtf():.0f}x"],

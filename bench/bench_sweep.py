@@ -23,8 +23,7 @@ Beside the 2-worker ratio: two independent processes running that in-process loo
 same moment against one: what this machine gives two busy processes right now (its own
 ceiling for any 2-worker figure).
 
-The machine is shared: the load average is printed before and after, and the in-process
-loops are the fair comparison when it is not idle.
+On a shared machine the in-process loops are the fair comparison.
 """
 from __future__ import annotations
 
@@ -185,10 +184,8 @@ def main(argv=None) -> None:
                    "the in-process loop on every kernel's portable code")
     cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                 if line.startswith("model name")), platform.processor())
-    load0 = os.getloadavg()
     cores = os.cpu_count() or 1
-    print(f"machine: {cpu}, {cores} cores, Python {platform.python_version()}, load average "
-          f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}; {args.runs} runs of the 1-s 100X step per sweep, "
+    print(f"machine: {cpu}, {cores} cores, Python {platform.python_version()}; {args.runs} runs of the 1-s 100X step per sweep, "
           f"medians of {args.repeats}", flush=True)
     n = args.runs
     with tempfile.TemporaryDirectory(prefix="bench_sweep.") as tmp:
@@ -252,8 +249,6 @@ def main(argv=None) -> None:
                  f"portable (every kernel): {rate['loop_portable']:.1f} runs/s, "
                  f"{rate['loop_reuse'] / rate['loop_portable']:.2f}x"])
     print(format_table(["figure", "median", "goal", "baseline (same process)"], rows, align="left"))
-    load1 = os.getloadavg()
-    print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
 
 
 if __name__ == "__main__":

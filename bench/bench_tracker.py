@@ -183,11 +183,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timing rounds over the frames (medians pooled)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    import os
 
     _paths.prepare("portable rows: the tracker's frame step (separate kernel calls), and the Lucas-Kanade "
                    "loop and the SSD search with it")
-    print(f"load average {os.getloadavg()[0]:.2f}; seed {args.seed}, {args.frames} frames per objective, shifts "
+    print(f"seed {args.seed}, {args.frames} frames per objective, shifts "
           f"uniform +-{SHIFT_PX:g} px, sigma = 2 grey, {N_FEATURES} features {TEMPLATE}x{TEMPLATE}, cv2 threads = "
           f"{cv2.getNumThreads()}, {args.repeats} timing round(s)")
     rows = []

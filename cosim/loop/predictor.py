@@ -12,6 +12,8 @@ predict exactly as the map alone does; a camera turned against the stage is lear
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from microservo.controllers.online_map import broyden_update
@@ -41,19 +43,29 @@ class MotionPredictor:
         return positions + expected_px @ self.C.T
 
     def observe(self, positions: np.ndarray, lost: np.ndarray) -> None:
-        """This frame's measured positions (M, 2) and lost flags: update ``C`` from the last prediction's miss."""
+        """This frame's measured positions (M, 2) and lost flags: update ``C`` from the last prediction's miss.
+
+        Runs every frame: the features' means in plain floats (a handful of features), numpy only to update."""
         if self._last is None:
             return
         before, expected = self._last
-        keep = ~np.asarray(lost, dtype=bool)
-        if not keep.any():
+        keep = [not v for v in np.asarray(lost, dtype=bool).tolist()]
+        n = sum(keep)
+        if not n:
             return
-        moved = (positions[keep] - before[keep]).mean(axis=0)
-        want = expected[keep].mean(axis=0)
-        miss = moved - self.C @ want
-        if float(np.hypot(*miss)) <= self.miss_px or float(np.hypot(*want)) < self.miss_px:
+        mx = my = wx = wy = 0.0
+        for k, (p, b, e) in enumerate(zip(positions.tolist(), before.tolist(), expected.tolist())):
+            if keep[k]:
+                mx += p[0] - b[0]
+                my += p[1] - b[1]
+                wx += e[0]
+                wy += e[1]
+        moved, want = (mx / n, my / n), (wx / n, wy / n)
+        (c00, c01), (c10, c11) = self.C.tolist()
+        miss = (moved[0] - (c00 * want[0] + c01 * want[1]), moved[1] - (c10 * want[0] + c11 * want[1]))
+        if math.hypot(*miss) <= self.miss_px or math.hypot(*want) < self.miss_px:
             return
         # Broyden from expected to measured image motion (the same update as the online map's, in px/px)
-        self.C = broyden_update(self.C, want, moved, min_move_px=0.0)
+        self.C = broyden_update(self.C, np.array(want), np.array(moved), min_move_px=0.0)
         self.identity = False
         self.updates += 1
