@@ -109,11 +109,11 @@ def stage_for(design: DesignInputs) -> StageModel | None:
     if stage_model_kind(design) == "physical":
         systems = stage_model.discrete_stage_models(design.T_s, dofs, design.stage_params)
         return StageModel("physical", dofs, tuple(systems))
-    ident = identified_stage(_stage_scenario(design), dofs, design.T_s)
+    ident = identified_stage(stage_scenario(design), dofs, design.T_s)
     return StageModel("identified", dofs, ident.systems, ident)
 
 
-def _stage_scenario(design: DesignInputs):
+def stage_scenario(design: DesignInputs):
     """The scenario whose stage a design identifies (the default one with ``stage_params`` if it has none)."""
     if design.scenario is not None:
         return design.scenario

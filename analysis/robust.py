@@ -41,6 +41,7 @@ from scipy.linalg import expm
 from microservo.analysis import models, stage_model
 from microservo.analysis.design import DesignInputs, design_from_scenario, design_matrices
 from microservo.analysis.design_stage import StageModel, delayed_stage, stage_for
+from microservo.analysis.fmu_plant import FmuPlant
 from microservo.analysis.prediction import SETTLING_BAND, STEP_HORIZON_FRAMES, figures, step_input
 from microservo.analysis.preflight_check import map_reason
 from microservo.controllers.deadband import apply_deadband
@@ -330,7 +331,7 @@ def simulate_delays(design: DesignInputs, stage, delays_s, horizon: int = STEP_H
 
 
 def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px, deadband_px: float = 0.0,
-                  deadband_mode: str = "set") -> dict:
+                  deadband_mode: str = "set", plant: FmuPlant | None = None) -> dict:
     """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
 
     Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
@@ -340,9 +341,12 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     ``J_ctrl int u dt``) is from where the features are a frame later, per axis (the tracker searches
     ``search_radius_px`` per axis around it), the largest over the features and axes.
 
-    With the physical stage model each axis's set-point velocity is clamped to the FMU's ``v_max`` and slews
-    towards the command at its ``a_max`` (the jog the FMU runs; a step of ``dv`` lags by ``dv^2 / (2 a_max)``,
-    five pixels at 20X), which the linear model of :mod:`microservo.analysis.stage_model` leaves out.
+    The plant: ``plant``, the stage FMU itself (:class:`microservo.analysis.fmu_plant.FmuPlant`, the
+    command timing, limits and nonlinearities of the co-simulation's stage; the law's velocity limit
+    applied as the master applies it); otherwise per axis the linear model ``stage``. With the physical
+    model each axis's set-point velocity is clamped to the FMU's ``v_max`` and slews towards the command
+    at its ``a_max`` (the jog the FMU runs; a step of ``dv`` lags by ``dv^2 / (2 a_max)``, five pixels at
+    20X), which the linear model of :mod:`microservo.analysis.stage_model` leaves out.
     ``deadband_px`` > 0 applies the controller's deadband to the error as the master does
     (:func:`microservo.controllers.deadband.apply_deadband`, ``deadband_mode``): inside it the command is
     zero, which ends the ringing of an aggressive loop at its first entry.
@@ -350,7 +354,7 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     mats = design_matrices(design)
     J, K, T, Jc = mats.J, mats.K, design.T_s, mats.J_ctrl
     n = J.shape[1]
-    axes = [_AxisPropagator(design, stage, i) for i in range(n)]
+    axes = [] if plant is not None else [_AxisPropagator(design, stage, i) for i in range(n)]
     xs = [a.start() for a in axes]
     r = np.tile(np.asarray(step_vec_px, dtype=float), J.shape[0] // 2)
     u_now = np.zeros(n)
@@ -359,10 +363,13 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     prog = np.empty(horizon + 1)
     size = float(np.hypot(*np.asarray(step_vec_px, dtype=float)))
     direction = np.asarray(step_vec_px, dtype=float) / max(size, 1e-300)
-    tick = axes[0].tick
+    tick = 0.0 if plant is not None else axes[0].tick  # the FMU's PID sees a command at its own next tick
     predicted = None
     for k in range(horizon + 1):
-        p = np.array([a.output(x, u_now[i]) for i, (a, x) in enumerate(zip(axes, xs))])
+        if plant is not None:
+            p = plant.positions()
+        else:
+            p = np.array([a.output(x, u_now[i]) for i, (a, x) in enumerate(zip(axes, xs))])
         feat = J @ p
         if not np.all(np.isfinite(feat)) or np.max(np.abs(feat)) > 1e9:
             y[k:], err[k:], pred[k:], prog[k:] = np.inf, np.inf, np.inf, np.inf
@@ -375,21 +382,38 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
             miss = (feat - predicted).reshape(-1, 2)
             pred[k] = float(np.max(np.abs(miss)))  # per axis: the tracker searches a square around its prediction
         u = -K @ (apply_deadband(e, deadband_px, deadband_mode).ravel() if deadband_px > 0 else (feat - r))
+        if plant is not None:
+            u = plant.limit(u)
         pending.append((k * T + float(delays_s[k]) + tick, u))
         t0 = k * T
-        pieces, t, cur = [], 0.0, u_now
+        changes, u_start = [], u_now
         while pending and pending[0][0] < t0 + T * (1.0 - 1e-12):
             te, un = pending.pop(0)
-            off = max(0.0, te - t0)
+            changes.append((max(0.0, te - t0), un))
+        pieces, t, cur = [], 0.0, u_start
+        for off, un in changes:
             pieces.append((off - t, cur))
             t, cur = off, un
         pieces.append((T - t, cur))
         moved = sum(h * uu for h, uu in pieces)  # the commanded displacement over the period (ticks aside)
         predicted = feat + Jc @ moved
+        if plant is not None:
+            plant.advance(T, u_start, changes)
         for i, a in enumerate(axes):
             xs[i] = a.period(xs[i], [(h, uu[i]) for h, uu in pieces])
         u_now = cur
     return {"x_px": y, "error_px": err, "prediction_error_px": pred, "progress": prog}
+
+
+def simulate_plant(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px, deadband_px: float = 0.0,
+                   deadband_mode: str = "set") -> dict:
+    """:func:`simulate_step` on the plant the co-simulation steps: the design's stage FMU
+    (:class:`~microservo.analysis.fmu_plant.FmuPlant`) when ``stage`` is a model of it (physical or
+    identified), else the linear ``stage`` (an ideal integrator, or systems given by hand)."""
+    if not isinstance(stage, StageModel):
+        return simulate_step(design, stage, delays_s, horizon, step_vec_px, deadband_px, deadband_mode)
+    with FmuPlant(design) as plant:
+        return simulate_step(design, stage, delays_s, horizon, step_vec_px, deadband_px, deadband_mode, plant)
 
 
 def capture(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
@@ -405,7 +429,7 @@ def capture(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_ra
     stage = loop_stage(design, stage)
     T = design.T_s
     delays = np.full(frames + 1, design.latency_frames * T + design.delay_s + design.jitter_s)
-    miss = simulate_step(design, stage, delays, frames, step_vec_px)["prediction_error_px"]
+    miss = simulate_plant(design, stage, delays, frames, step_vec_px)["prediction_error_px"]
     limit = max(float(search_radius_px), float(reach_px))
     lost = np.nonzero(~(miss <= limit))[0]
     lost_frame = int(lost[0]) if lost.size else None
@@ -436,8 +460,12 @@ def capture_sentence(c: dict, objective: str) -> str | None:
 
 def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
                      diverge_px: float = 200.0, frames: int = 60, seed: int | None = None,
-                     deadband_px: float = 0.0) -> dict:
-    """What the linear model predicts a run of ``frames`` frames ends as: "ok", "diverged" or "lost".
+                     deadband_px: float = 0.0, deadband_mode: str = "set") -> dict:
+    """What the analysis predicts a run of ``frames`` frames ends as: "ok", "diverged" or "lost".
+
+    The loop is :func:`simulate_plant`'s (the stage FMU with an ideal camera and tracker when ``stage``
+    models it, the linear ``stage`` otherwise), with the controller's deadband (``deadband_px``,
+    ``deadband_mode``).
 
     The delays: with ``seed`` None the worst case, constant (``delay_s + jitter_s``); with a seed the
     per-frame draws of the master's run with that seed (:func:`microservo.cosim.loop.master.jitter_draws`).
@@ -458,7 +486,7 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
         delays = np.full(frames + 1, base + design.jitter_s)
     else:
         delays = base + jitter_draws(_timing(design), frames + 1, seed)
-    sim = simulate_step(design, stage, delays, frames, step_vec_px, deadband_px)
+    sim = simulate_plant(design, stage, delays, frames, step_vec_px, deadband_px, deadband_mode)
     miss = sim["prediction_error_px"]
     k_lost = np.nonzero(miss > search_radius_px)[0]
     k_div = np.nonzero(sim["error_px"] > diverge_px)[0]
@@ -533,7 +561,9 @@ def _timing(design: DesignInputs) -> _Timing:
 def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_choice: str = "auto",
                maps: bool = False, monte_carlo: int = 0, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG) -> dict:
     """Per objective: the robust margins (:func:`robust_margins`), the figures (disk margins included), the
-    capture verdict of the scenario's step (:func:`capture`: stability and capture are separate verdicts);
+    capture verdict of the scenario's step (:func:`capture`: stability and capture are separate verdicts), what
+    the scenario's run ends as and its settling time (``run``, :func:`predicted_status` with the run's seed,
+    length and deadband, on the stage FMU);
     with ``maps`` the calibration maps at :data:`MAP_EXTRA_DELAYS` and the latency curve; with
     ``monte_carlo`` > 0 and jitter in the scenario, :func:`jitter_monte_carlo` of that many runs."""
     out = {}
@@ -550,6 +580,11 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
         ang = math.radians(scenario.step.direction_deg)
         step_vec = (scenario.step.px * math.cos(ang), scenario.step.px * math.sin(ang))
         entry["capture"] = capture(d, stage, step_vec, f_sec.search_radius_px, f_sec.reach_px)
+        entry["run"] = predicted_status(d, stage, step_vec, max(f_sec.search_radius_px, f_sec.reach_px),
+                                        scenario.controller.diverge_px,
+                                        int(round(scenario.run.duration_s * scenario.run.frame_rate_hz)),
+                                        scenario.run.seed, scenario.controller.deadband_px,
+                                        scenario.controller.deadband_mode)
         if maps:
             entry["maps"] = [calibration_map(d, stage, scales, rotations_deg, extra_delay_frames=x)
                              for x in MAP_EXTRA_DELAYS]
@@ -561,7 +596,7 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
 
 
 MARGIN_HEADERS = ["objective", "stable", "GM dB", "PM deg", "disk α", "disk GM dB", "disk PM deg",
-                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip", "capture"]
+                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip", "capture", "run settle s"]
 
 
 def margin_rows(rob: dict) -> list[list]:
@@ -577,7 +612,8 @@ def margin_rows(rob: dict) -> list[list]:
                      _r(axis["disk_margin"], 3), _r(axis["disk_gain_margin_db"]), _r(axis["disk_phase_margin_deg"]),
                      _r(m["max_rotation_deg"]), _r(m["scale_min"], 3), "inf" if m["stable"] and m["scale_max"] is None
                      else _r(m["scale_max"], 3), None if ms is None else round(ms * 1e3, 2),
-                     f"unstable ({flips})" if flips != "stable" else "stable", _capture_cell(e.get("capture"))])
+                     f"unstable ({flips})" if flips != "stable" else "stable", _capture_cell(e.get("capture")),
+                     _run_cell(e.get("run"))])
     return rows
 
 
@@ -587,6 +623,14 @@ def _capture_cell(c: dict | None) -> str | None:
     if c["verdict"] == "lost":
         return f"lost at frame {c['lost_frame']}"
     return c["verdict"] + (f" (miss {c['max_prediction_error_px']:.1f} px)" if c["verdict"] == "reacquired" else "")
+
+
+def _run_cell(p: dict | None) -> str | float | None:
+    if p is None:
+        return None
+    if p["status"] != "ok":
+        return p["status"]
+    return "not settled" if p["settling_time_s"] is None else round(p["settling_time_s"], 4)
 
 
 def _r(v, digits: int = 2):

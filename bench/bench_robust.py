@@ -9,7 +9,8 @@ smallest stable scale), the rotation error (its largest), the rig's delay (the l
 computation whose worst case is stable). Each is crossed by a grid of points on both sides,
 every point co-simulated with ``--seeds`` seeds through the sweep engine
 (:func:`microservo.cosim.batch.sweep.run_sweep`) and predicted with the same seed's delays
-(:func:`microservo.analysis.robust.predicted_status`). The runs: 2 s, a 50 px step at 30 deg (a
+(:func:`microservo.analysis.robust.predicted_status`: the loop on the stage FMU with an ideal camera and
+tracker). The runs: 2 s, a 50 px step at 30 deg (a
 mirror must be excited across it), a search radius of 48 px so that near the scale boundary the
 tracker's own prediction (the controller's wrong map) does not lose the features first.
 

@@ -127,8 +127,10 @@ def test_the_capture_verdict_on_each_side_of_the_reach_is_what_the_run_does(reac
 
 
 def test_the_paper_step_is_tracked_without_a_wider_search():
+    """The controller's map is right: the prediction misses only by the stage's lag behind the commanded
+    displacement (the FMU's PID, about a pixel), well inside the search radius."""
     c, s = _capture(['optics.objective="100X"'])
-    assert c["verdict"] == "tracked" and c["max_prediction_error_px"] < 1.0
+    assert c["verdict"] == "tracked" and 0.2 < c["max_prediction_error_px"] < s.features.search_radius_px / 4
     assert run_scenario(s).vision.prediction_misses.sum() == 0
 
 

@@ -148,3 +148,21 @@ def test_prediction_agrees_with_cosimulation(overrides, settle_check):
     assert predicted_settles == (run.status == "ok" and m.settled), (pred, run.status, run.message, m)
     if settle_check:
         assert abs(m.settling_time_s - pred["settling_time_s"]) <= T + 1e-9
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("objective", ["20X", "200X"])
+def test_analyze_predicts_the_run_settling_of_a_turned_camera(objective):
+    """A camera turned 30 deg, the model map: the linear model's settling (python-control) is a frame or two
+    short of the run's, as the FMU's ticks, friction and slew are left out; the analysis' run prediction
+    (the loop on the stage FMU) lands within one frame."""
+    from microservo.cosim.metrics import step_metrics
+
+    sc = sc_mod.load(None, ["camera.rotation_deg=30.0", f'optics.objective="{objective}"'])
+    rob = robust.robustness(sc, [objective])[objective]
+    run = run_scenario(sc)
+    m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, sc.controller.deadband_px)
+    assert run.status == "ok" and m.settled
+    assert rob["run"]["status"] == "ok"
+    assert abs(rob["run"]["settling_time_s"] - m.settling_time_s) <= T + 1e-9
+    assert rob["figures"]["settling_time_s"] < m.settling_time_s - T  # what the linear figure misses
