@@ -165,3 +165,15 @@ def test_the_prediction_learns_a_turned_map_from_one_miss_and_ignores_a_stages_l
     lag.predict(x, expected)
     lag.observe(x + 0.85 * expected, np.zeros(3, bool))  # the stage lags its command by 6 px: within the search
     assert lag.identity and np.array_equal(lag.predict(x, expected), x + expected)
+
+
+def test_features_are_chosen_where_a_turned_cameras_first_moves_keep_them():
+    """A camera turned 48 deg, the model map: the controller's first moves take the image 48 deg off the step (about
+    30 px across it) and past the step's end; features are chosen clear of both, with the search window's room, so
+    none leaves the frame and the step settles."""
+    s = sc_mod.load(None, ['optics.objective="100X"', "camera.rotation_deg=48.0", "run.duration_s=2.0"])
+    run = run_scenario(s)
+    assert run.status == "ok", run.message
+    w, h = s.camera.width_px, s.camera.height_px
+    pos = run.vision.true_features_px
+    assert pos[..., 0].max() < w - 16 and pos[..., 1].max() < h - 16 and pos.min() > 16

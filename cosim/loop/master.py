@@ -45,6 +45,7 @@ from collections import deque
 import numpy as np
 
 from microservo.controllers.deadband import apply_deadband
+from microservo.controllers.jacobian import stage_jacobian
 from microservo.controllers.law import control_input, limit_velocity
 from microservo.controllers.online_map import OnlineMap
 from microservo.controllers.projection import part_from_pixels
@@ -93,7 +94,8 @@ def timed(timing) -> bool:
 def step_region(step_vec_px, image_size, overshoot: float = 0.2) -> tuple[float, float, float, float]:
     """Where a feature may start so that the step (plus ``overshoot`` of it) keeps it in the frame.
 
-    Returns ``(x0, y0, x1, y1)`` in pixels; the tracker adds its own border margin.
+    Returns ``(x0, y0, x1, y1)`` in pixels; the tracker keeps its search window's reach inside it
+    (:meth:`microservo.cosim.vision.tracker.SSDTracker.select`).
     """
     w, h = image_size
     reach = np.asarray(step_vec_px, dtype=float) * (1.0 + overshoot)
@@ -129,10 +131,40 @@ class Master:
     def __exit__(self, *exc):
         self.close()
 
+    def _first_move_px(self, step_vec, pose0) -> np.ndarray | None:
+        """Where the controller's first moves take the image, for a step of ``step_vec`` (px, (2,)).
+
+        The controller commands the stage motion its map says gives the step, ``J_ctrl^-1 s``; the image moves by
+        the true map of it, ``J J_ctrl^-1 s`` (at the image centre, the translation dofs): the step itself when the
+        map is right, turned and scaled as the map is wrong (a camera turned against the stage, ``controller.map_*``).
+        None when the servo does not move both of X and Y."""
+        dofs = tuple(self.scenario.controller.dofs)
+        if not {"x", "y"} <= set(dofs):
+            return None
+        centre = np.array([[w / 2.0 for w in self.optics.image_size]])
+        enc = np.asarray(pose0, dtype=float)
+        cols = [dofs.index("x"), dofs.index("y")]
+        J_true = stage_jacobian(centre, self.optics, enc, dofs=dofs)[:, cols]
+        J_ctrl = components.ControllerJacobian(self.scenario, self.optics)(centre, enc)[:, cols]
+        if not np.all(np.isfinite(J_ctrl)) or abs(np.linalg.det(J_ctrl)) < 1e-12 * np.abs(J_ctrl).max() ** 2:
+            return None
+        return J_true @ np.linalg.solve(J_ctrl, np.asarray(step_vec, dtype=float))
+
     def _select(self, frame0, pose0, step_vec, focus):
-        """Features of frame 0 inside the region the step keeps in the frame (px, (M, 2))."""
+        """Features of frame 0 inside the region the step keeps in the frame (px, (M, 2)).
+
+        Chosen features (``features.points_px`` empty) also stay clear of where the controller's first moves take
+        the image (:meth:`_first_move_px`) when its map is wrong, where the frame leaves room for them."""
         sc = self.scenario
         region = step_region(step_vec, self.optics.image_size)
+        first = None if sc.features.points_px else self._first_move_px(step_vec, pose0)
+        if first is not None and not np.allclose(first, step_vec, rtol=0.0, atol=0.5):
+            both = step_region(first, self.optics.image_size)
+            both = (max(region[0], both[0]), max(region[1], both[1]), min(region[2], both[2]), min(region[3], both[3]))
+            try:
+                return self.tracker.select(frame0, n=sc.features.count, region=both)
+            except TrackerError:  # no room, or too few features there: the step's region alone
+                pass
         try:
             x0 = self.tracker.select(frame0, points=sc.features.points_px or None, n=sc.features.count, region=region)
         except TrackerError as exc:

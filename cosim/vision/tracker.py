@@ -387,9 +387,11 @@ class SSDTracker:
         n : int
             Number of features to choose automatically.
         region : (x0, y0, x1, y1), optional
-            With automatic choice: only corners inside this rectangle (pixels) are
-            taken, e.g. to keep features that a commanded step would carry out of
-            the frame from being chosen.
+            With automatic choice: where a feature may start (pixels), e.g. to keep
+            features that a commanded step would carry out of the frame from being
+            chosen; corners are taken a search window's reach inside it, so that the
+            window still fits the frame at the end of the motion (where the region
+            leaves room for that).
 
         Returns
         -------
@@ -457,10 +459,13 @@ class SSDTracker:
         margin = max(ctx, self._window_half()) + 1
         mask = np.zeros(f.shape, np.uint8)
         mask[margin:hgt - margin, margin:wid - margin] = 255
-        if region is not None:
+        if region is not None:  # where a feature may start: the window needs its room where the motion ends too
             x0, y0, x1, y1 = (int(round(v)) for v in region)
-            keep = np.zeros_like(mask)
-            keep[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = 255
+            for w in (self._window_half() + 1, 0):  # without that room where the region leaves none
+                keep = np.zeros_like(mask)
+                keep[max(0, y0 + w):max(0, y1 - w), max(0, x0 + w):max(0, x1 - w)] = 255
+                if (mask & keep).any():
+                    break
             mask &= keep
             if not mask.any():
                 raise TrackerError(f"region {tuple(region)} leaves no room for a feature in the {wid}x{hgt} frame "
