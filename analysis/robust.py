@@ -335,8 +335,9 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
 
     Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
-    ``|x - x_D|`` per frame), ``progress`` (the mean feature error along the step as a fraction of
-    it, ``1 + e.d / S``: what :func:`microservo.cosim.metrics.step_metrics` reads) and ``prediction_error_px``: per frame, how far the tracker's prediction
+    ``|x - x_D|`` per frame), ``mean_error_px`` (the features' mean error, (K, 2): what
+    :func:`microservo.cosim.metrics.step_metrics` reads), ``progress`` (that error along the step as a
+    fraction of it, ``1 + e.d / S``) and ``prediction_error_px``: per frame, how far the tracker's prediction
     (the master's: the last position plus the controller's map of the commanded displacement,
     ``J_ctrl int u dt``) is from where the features are a frame later, per axis (the tracker searches
     ``search_radius_px`` per axis around it), the largest over the features and axes.
@@ -360,7 +361,7 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     u_now = np.zeros(n)
     pending: list = []
     y, err, pred = np.empty(horizon + 1), np.empty(horizon + 1), np.zeros(horizon + 1)
-    prog = np.empty(horizon + 1)
+    prog, mean_err = np.empty(horizon + 1), np.empty((horizon + 1, 2))
     size = float(np.hypot(*np.asarray(step_vec_px, dtype=float)))
     direction = np.asarray(step_vec_px, dtype=float) / max(size, 1e-300)
     tick = 0.0 if plant is not None else axes[0].tick  # the FMU's PID sees a command at its own next tick
@@ -372,11 +373,12 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
             p = np.array([a.output(x, u_now[i]) for i, (a, x) in enumerate(zip(axes, xs))])
         feat = J @ p
         if not np.all(np.isfinite(feat)) or np.max(np.abs(feat)) > 1e9:
-            y[k:], err[k:], pred[k:], prog[k:] = np.inf, np.inf, np.inf, np.inf
+            y[k:], err[k:], pred[k:], prog[k:], mean_err[k:] = np.inf, np.inf, np.inf, np.inf, np.inf
             break
         y[k] = feat[0]
         e = (feat - r).reshape(-1, 2)
-        prog[k] = 1.0 + float(e.mean(axis=0) @ direction) / max(size, 1e-300)
+        mean_err[k] = e.mean(axis=0)
+        prog[k] = 1.0 + float(mean_err[k] @ direction) / max(size, 1e-300)
         err[k] = float(np.max(np.hypot(e[:, 0], e[:, 1])))
         if predicted is not None:
             miss = (feat - predicted).reshape(-1, 2)
@@ -402,7 +404,7 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
         for i, a in enumerate(axes):
             xs[i] = a.period(xs[i], [(h, uu[i]) for h, uu in pieces])
         u_now = cur
-    return {"x_px": y, "error_px": err, "prediction_error_px": pred, "progress": prog}
+    return {"x_px": y, "error_px": err, "prediction_error_px": pred, "progress": prog, "mean_error_px": mean_err}
 
 
 def simulate_plant(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px, deadband_px: float = 0.0,
@@ -473,11 +475,12 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
     of the search radius and ``features.reach_px``: a miss within the reach is searched again) before the
     error passes ``diverge_px`` ("diverged"), as a run reports whichever comes first; with a seed the
     simulated loop decides, without one the LTI loop's poles (an unstable loop is "diverged" or "lost",
-    a stable one "ok" unless the tracker misses). ``settling_time_s``: the simulated step's, in the
-    co-simulation's band ``max(2 %, deadband_px)`` (:func:`microservo.cosim.metrics.settling_band_px`).
+    a stable one "ok" unless the tracker misses). ``settling_time_s``: the simulated step's as the run
+    reports its own (:func:`microservo.cosim.metrics.step_metrics`: the band ``max(2 %, deadband_px)``, settled
+    when the last frame is in it), None when it is not.
     """
     from microservo.cosim.loop.master import jitter_draws
-    from microservo.cosim.metrics import settling_band_px
+    from microservo.cosim.metrics import step_metrics
 
     stage = loop_stage(design, stage)
     T = design.T_s
@@ -502,9 +505,10 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
         status = "lost" if k_lost.size and (not k_div.size or k_lost[0] <= k_div[0]) else "diverged"
     else:
         status = "diverged" if unstable else "ok"
-    size = float(np.hypot(*np.asarray(step_vec_px, dtype=float)))
-    band = settling_band_px(size, deadband_px) / size
-    ts = settling_of(sim["progress"], T, band)[0] if status == "ok" else None
+    ts = None
+    if status == "ok":  # the run's own figure: settled when its last frame is in the band
+        m = step_metrics(np.arange(frames + 1) * T, sim["mean_error_px"], step_vec_px, deadband_px)
+        ts = m.settling_time_s if m.settled else None
     return {"status": status, "spectral_radius": rho, "max_prediction_error_px": float(np.max(miss)),
             "settling_time_s": ts, "unstable": bool(unstable)}
 
