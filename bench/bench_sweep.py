@@ -1,6 +1,6 @@
 """Benchmark of the sweep machinery: runs per second with 1 and 2 local workers, its overhead per run, runs/s per core.
 
-Run:  .venv/bin/python bench/bench_sweep.py [--repeats 3] [--runs 64]
+Run:  .venv/bin/python bench/bench_sweep.py [--repeats 3] [--runs 64] [--grid 16 8]
 
 The sweep is the standard 1-s step at 100X (an empty scenario) repeated with ``--runs``
 seeds. Figures, each the median of ``--repeats``:
@@ -16,6 +16,11 @@ seeds. Figures, each the median of ``--repeats``:
 * runs/s per core of the 2-worker sweep on this machine's cores. Goal >= 15.
 * CPU time per run (s of CPU of the workers, and of the sweep's own process, per run; from
   /proc): a figure the machine's other load changes little, beside the in-process loop's.
+* CPU per run of a worker in a grid sweep (``--grid``: Q values times seeds, the same seeds at
+  every point, as a design sweep runs them), where the worker's set-up memo (noise banks, frame 0
+  and its features, laws: :mod:`microservo.cosim.loop.setup_memo`) serves every point after the
+  first of each seed. Goal <= 12.5 ms (>= 80 runs per worker CPU-second). Beside it, the
+  in-process loop over the grid with and without the memo.
 * the in-process loop (parts reused) on the portable code of every kernel (microservo.native's
   wrappers all portable), interleaved with the compiled one: the compiled backend's share of a run.
 
@@ -46,6 +51,16 @@ seed = {seed}
 [sweep]
 repeats = {runs}
 """
+#: A grid sweep: ``points`` values of Q, each run at the same ``seeds`` seeds (common random numbers).
+GRID = """
+[run]
+duration_s = 1.0
+seed = {seed}
+[sweep]
+repeats = {seeds}
+[sweep.grid]
+"controller.q" = {qs}
+"""
 
 
 def load_sweep(folder: Path, runs: int, seed: int):
@@ -53,6 +68,16 @@ def load_sweep(folder: Path, runs: int, seed: int):
 
     f = folder / f"bench_{seed}_{runs}.toml"
     f.write_text(SWEEP.format(runs=runs, seed=seed))
+    return spec.load(f)
+
+
+def load_grid(folder: Path, points: int, seeds: int, seed: int):
+    """The grid sweep of ``points`` Q values (60 .. 90) times ``seeds`` seeds."""
+    from microservo.cosim.batch import spec
+
+    f = folder / f"grid_{seed}_{points}x{seeds}.toml"
+    qs = [round(60.0 + 30.0 * i / max(points - 1, 1), 6) for i in range(points)]
+    f.write_text(GRID.format(seeds=seeds, seed=seed, qs=qs))
     return spec.load(f)
 
 
@@ -109,9 +134,9 @@ def warm_pool(workers: int, folder: Path):
     return cm, pool
 
 
-def in_process_loop(sw, reuse: bool, portable: bool = False) -> float:
+def in_process_loop(sw, reuse: bool, portable: bool = False, memo: bool = True) -> float:
     """Wall time of ``run_and_write`` on the sweep's runs in this process (s); ``portable``: every kernel on
-    its portable code."""
+    its portable code; ``memo``: with ``reuse``, the set-up memo of a worker (noise banks, frame 0, laws)."""
     from microservo.cosim import scenario as scenario_mod
     from microservo.cosim.batch.cache import WorkerCache
     from microservo.cosim.output.run import run_and_write
@@ -125,7 +150,7 @@ def in_process_loop(sw, reuse: bool, portable: bool = False) -> float:
         t0, c0 = time.perf_counter(), time.process_time()
         for sc in scenarios:
             if reuse:
-                run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc))
+                run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc), memo=cache.setup if memo else None)
             else:
                 run_and_write(sc, None)
         wall = time.perf_counter() - t0
@@ -170,6 +195,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--runs", type=int, default=64)
+    ap.add_argument("--grid", nargs=2, type=int, default=(16, 8), metavar=("POINTS", "SEEDS"),
+                    help="the grid sweep: POINTS values of Q times SEEDS seeds (16 8)")
     ap.add_argument("--loop-child", nargs=3, metavar=("RUNS", "SEED", "START_AT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.loop_child:
@@ -191,8 +218,12 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="bench_sweep.") as tmp:
         folder = Path(tmp)
         sw = load_sweep(folder, n, 1)
+        grid = load_grid(folder, *args.grid, 1)
+        n_grid = len(grid.runs)
         res = {k: [] for k in ("w1", "w2", "cold1", "cold2", "loop_reuse", "loop_portable", "loop_plain", "par1",
-                               "par2")}
+                               "par2", "grid2")}
+        grid_cpu: dict = {}
+        grid_loop_cpu: dict = {"memo": [], "no memo": []}
         pools = {w: warm_pool(w, folder) for w in (1, 2)}
         cpu = {1: {}, 2: {}}
         loop_cpu = []
@@ -205,6 +236,10 @@ def main(argv=None) -> None:
                 res["loop_portable"].append(in_process_loop(sw, reuse=True, portable=True))
                 if i == 0:
                     res["loop_plain"].append(in_process_loop(sw, reuse=False))
+                res["grid2"].append(timed_sweep(grid, folder, pool=pools[2][1], cpu=grid_cpu))
+                for memo in (True, False):
+                    in_process_loop(grid, reuse=True, memo=memo)
+                    grid_loop_cpu["memo" if memo else "no memo"].append(LOOP_CPU[-1])
                 print(f"  repeat {i + 1}: 1 worker {n / res['w1'][-1]:.1f} runs/s, 2 workers "
                       f"{n / res['w2'][-1]:.1f} runs/s, in-process loop {n / res['loop_reuse'][-1]:.1f} runs/s "
                       f"(portable {n / res['loop_portable'][-1]:.1f})",
@@ -244,6 +279,14 @@ def main(argv=None) -> None:
          f"{per_run[2]['workers']:.1f} + {per_run[2]['sweep']:.1f} ms", "", f"in-process loop: {loop_ms:.1f} ms"],
         ["runs per CPU-second of a worker (2 workers)", f"{1e3 / per_run[2]['workers']:.1f}", "",
          f"in-process loop: {1e3 / loop_ms:.1f}"],
+    ]
+    grid_ms = grid_cpu["workers"] / (args.repeats * n_grid) * 1e3
+    memo_ms, plain_ms = (statistics.median(grid_loop_cpu[k]) / n_grid * 1e3 for k in ("memo", "no memo"))
+    rows += [
+        [f"CPU per run of a worker, grid {args.grid[0]} Q x {args.grid[1]} seeds (2 workers)",
+         f"{grid_ms:.1f} ms ({1e3 / grid_ms:.1f} runs/CPU-s)", "<= 12.5 ms",
+         f"in-process loop, set-up memo: {memo_ms:.1f} ms; without: {plain_ms:.1f} ms"],
+        ["sweep of the grid, 2 workers (warm pool)", f"{n_grid / statistics.median(res['grid2']):.1f} runs/s", "", ""],
     ]
     rows.append(["in-process loop, parts reused: compiled", f"{rate['loop_reuse']:.1f} runs/s", "",
                  f"portable (every kernel): {rate['loop_portable']:.1f} runs/s, "

@@ -91,13 +91,14 @@ def build_scene(scenario: Scenario) -> scenes.Scene:
                              height_scale_m=s.height_scale_um * 1e-6 if hm else 1.0)
 
 
-def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene) -> Camera:
+def build_camera(scenario: Scenario, optics: Optics, scene: scenes.Scene, noise_bank=None) -> Camera:
     """The camera of ``[camera]`` (noise, bit depth, exposure), its noise seeded by ``run.seed``.
-    Its size, pitch and mount are those of ``optics`` (:func:`build_optics`)."""
+    Its size, pitch and mount are those of ``optics`` (:func:`build_optics`); ``noise_bank``: its
+    bank made beforehand (:class:`~microservo.cosim.microscope.camera.Camera`)."""
     c = scenario.camera
     return Camera(optics, scene, seed=scenario.run.seed, read_noise_grey=c.read_noise_grey,
                   full_well_e=FULL_WELL_E if c.shot_noise else None, bit_depth=c.bit_depth,
-                  exposure_s=c.exposure_s, psf=c.psf)
+                  exposure_s=c.exposure_s, psf=c.psf, noise_bank=noise_bank)
 
 
 def build_tracker(scenario: Scenario, bit_depth: int | None = None) -> SSDTracker:

@@ -10,18 +10,24 @@
   requested: the same arrays, bit for bit, as rasterizing again). Rasterizing the field of
   view is most of a short run's set-up; with the memo a worker pays it once per scene and
   objective. The arrays are read-only, so a part that tried to change one would fail loudly.
+  Its :meth:`~RasterMemo.cache_key` is the scene's, or for a scene of files the ``[scene]``
+  section and folder it was built from, so the cameras of its runs share the blurred levels of
+  a window (:meth:`microservo.cosim.microscope.camera.Camera._level_store`) instead of blurring
+  the raster again every run.
+* **Set-up**: a :class:`~microservo.cosim.loop.setup_memo.SetupMemo` (noise banks, frame 0 and
+  its features, laws; at most :data:`~microservo.cosim.loop.setup_memo.MAX_BYTES` of arrays).
 
 The optics are not cached: building them is a table look-up, and the rasters they call for are.
 """
 from __future__ import annotations
 
-import json
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
 from microservo.cosim import components
+from microservo.cosim.loop.setup_memo import SetupMemo
 from microservo.cosim.microscope.scene import Scene
 from microservo.cosim.scenario import Scenario
 
@@ -34,8 +40,9 @@ MAX_RASTERS, MAX_RASTER_BYTES = 64, 256 * 2**20
 class RasterMemo(Scene):
     """``scene`` with :meth:`raster` remembered per requested grid (module docstring); other attributes are the scene's."""
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, key: str | None = None):
         self.inner = scene
+        self._key = key
         self.name = scene.name
         self.has_height = scene.has_height
         self._memo: OrderedDict = OrderedDict()
@@ -44,6 +51,13 @@ class RasterMemo(Scene):
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
+
+    def cache_key(self):
+        """The scene's own key, or ("scenario scene", the key it was built under) for a scene that has none."""
+        own = self.inner.cache_key()
+        if own is not None or self._key is None:
+            return own
+        return ("scenario scene", self._key)
 
     def raster(self, pixel_m, origin_m, shape):
         key = (tuple(float(v) for v in pixel_m), tuple(float(v) for v in origin_m), tuple(int(v) for v in shape))
@@ -67,10 +81,9 @@ class RasterMemo(Scene):
 
 
 def _key(scenario: Scenario, *sections: str) -> str:
-    data = scenario.to_dict(resolve_q=False)
-    picked = {s: data[s] for s in sections}
-    picked["base_dir"] = str(Path(scenario.base_dir).resolve())
-    return json.dumps(picked, sort_keys=True, default=str)
+    """``sections`` of ``scenario`` and the folder its paths start at, as one string (``repr`` of the sections'
+    dataclasses of plain values: equal sections, equal keys)."""
+    return repr((tuple(getattr(scenario, s) for s in sections), str(Path(scenario.base_dir).resolve())))
 
 
 class WorkerCache:
@@ -80,6 +93,7 @@ class WorkerCache:
         self._stages: OrderedDict = OrderedDict()
         self._scenes: OrderedDict = OrderedDict()
         self.stages_built = 0
+        self.setup = SetupMemo()
 
     def stage(self, scenario: Scenario):
         """The scenario's stage at its start: a kept one after ``reset()``, or a new one."""
@@ -111,7 +125,7 @@ class WorkerCache:
         key = _key(scenario, "scene")
         scene = self._scenes.pop(key, None)
         if scene is None:
-            scene = RasterMemo(components.build_scene(scenario))
+            scene = RasterMemo(components.build_scene(scenario), key)
         self._scenes[key] = scene
         while len(self._scenes) > MAX_SCENES:
             self._scenes.popitem(last=False)
@@ -122,3 +136,4 @@ class WorkerCache:
         while self._stages:
             self._stages.popitem()[1].close()
         self._scenes.clear()
+        self.setup.clear()

@@ -5,7 +5,8 @@ cluster alike). It never raises for a run's own failure: a run that raised retur
 status "error", NaN metrics and the message, so a failure is a row, never a missing one.
 Each process (each thread, on a Dask worker with several) keeps a
 :class:`~microservo.cosim.batch.cache.WorkerCache`: the stage FMU loaded once per distinct
-stage and reset between runs, the scene's rasters once per scene and objective.
+stage and reset between runs, the scene's rasters once per scene and objective, and the
+set-up runs share (noise banks, frame 0 with its features, laws).
 :func:`microservo.cosim.batch.process.prepare_process` sets up a local pool's worker process.
 """
 from __future__ import annotations
@@ -53,7 +54,7 @@ def run_task(task: dict) -> dict:
     try:
         sc = scenario_mod.from_dict(task["scenario"], source=f"sweep run {task['id']}", base_dir=task["base_dir"])
         summary = run_and_write(sc, task.get("out_dir"), plots=task.get("plots", True),
-                                stage=cache.stage(sc), scene=cache.scene(sc)).summary
+                                stage=cache.stage(sc), scene=cache.scene(sc), memo=cache.setup).summary
         row["status"] = summary["status"]
         for m in METRICS:
             v = summary[m]

@@ -49,10 +49,13 @@ from microservo.controllers.law import control_input, limit_velocity
 from microservo.controllers.online_map import OnlineMap
 from microservo.controllers.projection import part_from_pixels
 from microservo.cosim import components
+from microservo.cosim.loop import setup_memo
 from microservo.cosim.loop.drive import StageDrive
 from microservo.cosim.loop.focus_loop import FocusLoop
 from microservo.cosim.loop.predictor import MotionPredictor
 from microservo.cosim.loop.record import Recorder, Run, project_part_points_at_poses
+from microservo.cosim.loop.setup_memo import SetupMemo
+from microservo.cosim.microscope.camera import make_noise_bank
 from microservo.cosim.microscope.scene import Scene
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.cosim.scenario import Scenario
@@ -106,13 +109,22 @@ class Master:
     ``stage`` and ``scene``, when given, are parts of this scenario built beforehand (a batch of
     runs reuses them): the stage at its start (new or ``reset()``), which the master does not
     close; the scene as :func:`microservo.cosim.components.build_scene` would build it.
+    ``memo``: a :class:`~microservo.cosim.loop.setup_memo.SetupMemo` the runs of a batch share,
+    from which the noise bank, frame 0 with its features, and the law are taken when an earlier
+    run made them (the same values: the run's record is the same bit for bit).
     """
 
-    def __init__(self, scenario: Scenario, *, stage: Stage | None = None, scene: Scene | None = None):
+    def __init__(self, scenario: Scenario, *, stage: Stage | None = None, scene: Scene | None = None,
+                 memo: SetupMemo | None = None):
         self.scenario = scenario
+        self.memo = memo
         self.optics = components.build_optics(scenario)
         self.scene = components.build_scene(scenario) if scene is None else scene
-        self.camera = components.build_camera(scenario, self.optics, self.scene)
+        bank = None
+        if memo is not None:
+            (w, h), seed = self.optics.image_size, scenario.run.seed
+            bank, _ = memo.get("noise bank", (seed, w, h), lambda: make_noise_bank(seed, w, h))
+        self.camera = components.build_camera(scenario, self.optics, self.scene, noise_bank=bank)
         self.tracker = components.build_tracker(scenario)
         self._owns_stage = stage is None
         self.stage = components.build_stage(scenario) if stage is None else stage
@@ -150,6 +162,33 @@ class Master:
                              f"{sc.step.px} px at {sc.step.direction_deg} deg; allowed: columns "
                              f"{region[0]:.0f}..{region[2]:.0f}, rows {region[1]:.0f}..{region[3]:.0f}")
         return x0
+
+    def _start(self, pose0, step_vec, focus):
+        """Frame 0 and the features selected in it; from the memo when an earlier run of the same start made
+        them (the camera then prepared for the frames after frame 0, the tracker given their selection)."""
+        if self.memo is None or focus is not None:
+            frame0 = self.camera.render(pose0, 0)
+            return frame0, self._select(frame0, pose0, step_vec, focus)
+
+        def make():
+            frame = self.camera.render(pose0, 0)
+            return frame, self._select(frame, pose0, step_vec, None), self.tracker.state()
+
+        (frame0, x0, state), made = self.memo.get("start", setup_memo.start_key(self.scenario, pose0), make)
+        if not made:
+            self.camera.prepare(pose0)
+            self.tracker.restore(state)
+        return frame0, x0.copy()
+
+    def _law(self, J0, constant_J):
+        """The eq. 17 law of the scenario at frame 0's Jacobian ``J0`` and, when J is constant, its gain."""
+        def make():
+            law = components.build_law(self.scenario, J0)
+            return law, (law.gain(J0) if constant_J else None)
+
+        if self.memo is None:
+            return make()
+        return self.memo.get("law", setup_memo.law_key(self.scenario, J0) + repr(constant_J), make)[0]
 
     def _reacquire(self, k, state, render_pose, motion, predicted, missed, res_positions, frame, roi_mode, focus):
         """The features ``missed`` (bool, (M,)) were not within the search radius of their prediction (lost, or
@@ -204,10 +243,9 @@ class Master:
         state = self.stage.state()
         pose0 = render_pose(state.x_true)
         focus = FocusLoop(self, state) if sc.focus.enabled else None  # sets the camera focus for the Z step
-        frame0 = self.camera.render(pose0, 0)
         ang = np.deg2rad(sc.step.direction_deg)
         step_vec = sc.step.px * np.array([np.cos(ang), np.sin(ang)])
-        x0 = self._select(frame0, pose0, step_vec, focus)
+        frame0, x0 = self._start(pose0, step_vec, focus)
         if focus is not None:
             frame0, x0 = focus.start(frame0, x0, pose0)
         o = self.optics
@@ -215,11 +253,10 @@ class Master:
         x_d = x0 + step_vec
         jacobian = components.ControllerJacobian(sc, o)  # the controller's map, not the true one
         J0 = jacobian(x0, np.array(state.x_enc, dtype=float))
-        law = components.build_law(sc, J0)
         # Without the rotation dof (or with a calibrated map) the Jacobian does not depend on where
         # the features are (eqs. 13-14: translation columns are m/s): J and the gain are computed once.
         constant_J = jacobian.constant
-        K0 = law.gain(J0) if constant_J else None
+        law, K0 = self._law(J0, constant_J)
         # controller.jacobian = "online": the map is estimated from the measured motion (Broyden's update);
         # otherwise the tracker's prediction learns the map's error from the motion measured (MotionPredictor)
         online = OnlineMap(J0[:2, :2]) if jacobian.online else None
@@ -403,7 +440,7 @@ def _period_changes(pending: list, u_now, t_k: float, T: float):
 
 
 def run_scenario(scenario: Scenario, progress: bool = False, *, stage: Stage | None = None,
-                 scene: Scene | None = None) -> Run:
+                 scene: Scene | None = None, memo: SetupMemo | None = None) -> Run:
     """Build the parts of ``scenario`` (those not given: :class:`Master`), run it, release the FMU it built."""
-    with Master(scenario, stage=stage, scene=scene) as m:
+    with Master(scenario, stage=stage, scene=scene, memo=memo) as m:
         return m.run(progress=progress)

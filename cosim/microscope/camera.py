@@ -144,6 +144,13 @@ _RAMP_VARIANCE = 1.0 / 12.0  # a scene's anti-aliased edge: a ramp one raster sa
 _BILINEAR_MEAN_VARIANCE = 1.0 / 6.0  # bilinear interpolation at offset t adds t(1 - t) samples²; mean 1/6
 
 
+def make_noise_bank(seed: int, width: int, height: int) -> np.ndarray:
+    """The camera's noise bank (module docstring, "Noise"): standard normals drawn once from
+    ``default_rng(seed)``, float32 of shape ``(height + NOISE_BANK_MARGIN, width + NOISE_BANK_MARGIN)``."""
+    return np.random.default_rng(int(seed)).standard_normal((height + NOISE_BANK_MARGIN, width + NOISE_BANK_MARGIN),
+                                                            dtype=np.float32)
+
+
 def _finite(name, value, minimum=None, strict=False):
     try:
         v = float(value)
@@ -193,13 +200,16 @@ class Camera:
     psf : str
         Defocus PSF, one of :data:`PSFS`: "gaussian" (the default) or "pupil" (module
         docstring, "Optics").
+    noise_bank : ndarray or None
+        The bank :func:`make_noise_bank` gives for ``seed`` and the image size, made beforehand
+        (a batch of runs of one seed shares it; it is only read). None: made here.
     """
 
     def __init__(self, optics: Optics, scene: Scene, *, seed: int, read_noise_grey: float = 2.0,
                  full_well_e: float | None = 20000.0, gain_e_per_grey: float | None = None,
                  white_grey: float | None = None, black_level_grey: float | None = None, focus_z_m: float = 0.0,
                  oversample: int | None = None, window_margin: float = 0.25, bit_depth: int = 8,
-                 exposure_s: float = 0.0, psf: str = "gaussian"):
+                 exposure_s: float = 0.0, psf: str = "gaussian", noise_bank: np.ndarray | None = None):
         if not isinstance(optics, Optics):
             raise InputError(f"optics = {optics!r} is not allowed; it must be a microservo.cosim.microscope.optics.Optics")
         if not isinstance(scene, Scene):
@@ -246,9 +256,13 @@ class Camera:
             raise InputError(f"oversample = {oversample!r} is not allowed; it must be an integer in 1..8")
         self.oversample = int(oversample)
         self.raster_pixel_m = (self.object_pixel_m[0] / self.oversample, self.object_pixel_m[1] / self.oversample)
-        bank_rng = np.random.default_rng(self.seed)
-        self._bank = bank_rng.standard_normal((self.height + NOISE_BANK_MARGIN, self.width + NOISE_BANK_MARGIN),
-                                              dtype=np.float32)
+        shape = (self.height + NOISE_BANK_MARGIN, self.width + NOISE_BANK_MARGIN)
+        if noise_bank is None:
+            noise_bank = make_noise_bank(self.seed, self.width, self.height)
+        elif noise_bank.shape != shape or noise_bank.dtype != np.float32:
+            raise InputError(f"noise_bank of shape {noise_bank.shape} and dtype {noise_bank.dtype} is not allowed; "
+                             f"it must be make_noise_bank(seed, {self.width}, {self.height}): float32 {shape}")
+        self._bank = noise_bank
         self._window_cache: dict = {}  # (n, w, h) -> render_windows' map buffers and index ranges
         self._window = None  # (gi0, gj0, ny, nx): global lattice index of sample (0, 0) and shape
         self._refl = self._height = None
@@ -264,6 +278,12 @@ class Camera:
         self._noise_memo = None  # (noise settings, _kernel_noise())
 
     # ------------------------------------------------------------------ public
+
+    def prepare(self, pose) -> None:
+        """Rasterize the window and blur the level a frame at ``pose`` needs (what :meth:`render` does before it
+        samples), so that the frames after it render as they do after a frame at ``pose``: for a caller that
+        has that frame already (a memo of a run's frame 0)."""
+        self._frame_state(self._check_pose(pose))
 
     def render(self, pose, frame_index: int, rois=None, motion=None) -> np.ndarray:
         """Render the frame seen at stage pose ``(X, Y, Z, theta)`` (metres, radians; the TRUE pose).

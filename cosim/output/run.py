@@ -202,13 +202,14 @@ Preflight = Callable[[Scenario], list]
 
 def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: Preflight | None = None,
                   allow_unstable: bool = False, progress: bool = False, plots: bool = True,
-                  stage: Stage | None = None, scene: Scene | None = None, drawer=None) -> RunResult:
+                  stage: Stage | None = None, scene: Scene | None = None, memo=None, drawer=None) -> RunResult:
     """Run one scenario, summarize it and write its files (``out_dir`` None writes nothing).
 
     ``preflight`` (for example :func:`microservo.analysis.preflight_check.preflight`) is called
     first; a design it finds problems with is refused with an :class:`InputError` listing
     them, unless ``allow_unstable``. ``stage`` and ``scene``: parts built beforehand, as
-    :class:`microservo.cosim.loop.master.Master` takes them; ``drawer``: where the PNGs are drawn
+    :class:`microservo.cosim.loop.master.Master` takes them, and ``memo`` (a
+    :class:`~microservo.cosim.loop.setup_memo.SetupMemo`); ``drawer``: where the PNGs are drawn
     (:func:`write_run`).
     """
     if preflight is not None:
@@ -217,7 +218,7 @@ def run_and_write(scenario: Scenario, out_dir: str | Path | None, *, preflight: 
             raise InputError("the design is predicted unstable, refusing to run (use --allow-unstable to run it "
                              "anyway):\n  " + "\n  ".join(problems))
     start = time.perf_counter()
-    run = run_scenario(scenario, progress=progress, stage=stage, scene=scene)
+    run = run_scenario(scenario, progress=progress, stage=stage, scene=scene, memo=memo)
     timing = timings(run, wall_time_s=time.perf_counter() - start)
     summary = summarize(run)
     if out_dir is not None:

@@ -85,6 +85,7 @@ frame give the same result as the full frame.
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -332,6 +333,16 @@ class SSDTracker:
         self._clear()
 
     # ------------------------------------------------------------------ state
+    def state(self) -> dict:
+        """A copy of everything the tracker holds (its settings, and the features :meth:`select` made):
+        :meth:`restore` makes a tracker of the same settings the same tracker again."""
+        return copy.deepcopy(vars(self))
+
+    def restore(self, state: dict) -> None:
+        """Become the tracker whose :meth:`state` is ``state`` (copied: it can be restored again)."""
+        vars(self).clear()
+        vars(self).update(copy.deepcopy(state))
+
     def _clear(self):
         self._step = None  # (settings, track_step.TrackStep) for the selected features, made on first use
         self._templates = np.zeros((0, self.template_size ** 2))
