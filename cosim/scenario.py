@@ -819,12 +819,16 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Scenario:
     return from_dict(data, source=source, base_dir=base)
 
 
+#: The (section, key) of every scenario key that names a file (relative to the scenario's folder).
+FILE_KEYS = (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("controller", "calibration"))
+
+
 def dumps(scenario: Scenario) -> str:
     """The resolved scenario as TOML (every key, defaults filled in), re-loadable by :func:`load`."""
     data = scenario.to_dict()
     # paths in the file are relative to it: write them absolute, so the resolved copy
     # re-runs from wherever it is saved
-    for section, key in (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("controller", "calibration")):
+    for section, key in FILE_KEYS:
         if data[section][key]:
             data[section][key] = str((Path(scenario.base_dir) / data[section][key]).resolve())
     return tomli_w.dumps(data)

@@ -8,7 +8,8 @@
 * ``"local"``: a ``dask.distributed.LocalCluster`` of ``workers`` processes with one thread each,
   on loopback (127.0.0.1), no dashboard.
 * ``"tcp://HOST:PORT"``: the Dask scheduler of an existing cluster (its workers need microservo
-  installed, and the files a scenario names at the same paths).
+  installed; the files a scenario names are sent to them by content,
+  :mod:`microservo.cosim.batch.files`).
 
 A Dask client's ``get_executor()`` is a ``concurrent.futures.Executor`` whose futures are
 ``concurrent.futures.Future``, so the sweep submits and collects through the same code
@@ -39,11 +40,14 @@ CONNECT_TIMEOUT_S = 10
 
 @dataclass(frozen=True)
 class Pool:
-    """An executor, how many runs to keep in flight on it, and what it is (for messages)."""
+    """An executor, how many runs to keep in flight on it, what it is (for messages) and, on a Dask cluster, its
+    ``distributed.Client`` (the files a sweep names are sent to the workers through it:
+    :mod:`microservo.cosim.batch.files`)."""
 
     executor: Executor
     in_flight: int
     description: str
+    client: object | None = None
 
 
 def default_workers() -> int:
@@ -108,7 +112,7 @@ def open_pool(scheduler: str | None = None, workers: int | None = None) -> Itera
             threads = sum(client.nthreads().values()) or 1
             ex = client.get_executor()
             try:
-                yield Pool(ex, IN_FLIGHT_PER_WORKER * threads, f"{where} ({threads} thread(s))")
+                yield Pool(ex, IN_FLIGHT_PER_WORKER * threads, f"{where} ({threads} thread(s))", client)
             finally:
                 ex.shutdown(wait=True)
         finally:

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from microservo import __version__
+from microservo.cosim.batch import files
 from microservo.cosim.batch import results as results_mod
 from microservo.cosim.batch.accept import METRICS
 from microservo.cosim.batch.executor import Pool, open_pool
@@ -32,11 +33,14 @@ from microservo.errors import InputError
 from microservo.fmus.stage import StageFMU
 
 RUNS_DIR = "runs"
+#: Times a run is resubmitted after its worker lacked a file (the files shipped again before each).
+MAX_RESHIPS = 3
 
 
 @dataclass(frozen=True)
 class SweepRun:
-    """What :func:`run_sweep` did: runs in the sweep, found done, run now, of those raised, and wall time (s)."""
+    """What :func:`run_sweep` did: runs in the sweep, found done, run now, of those raised, wall time (s), the
+    pool, and how many files were sent to a cluster's workers (:mod:`microservo.cosim.batch.files`)."""
 
     out_dir: Path
     total: int
@@ -45,6 +49,7 @@ class SweepRun:
     failed: int
     wall_s: float
     pool: str
+    files_sent: int = 0
 
 
 def sweep_meta(sweep: Sweep) -> dict:
@@ -108,7 +113,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
     try:
         done = db.completed_ids()
         todo = [t for t in sweep.runs if t.id not in done]
-        failed = 0
+        failed = sent = 0
         pool_name = "none (nothing left to run)"
         if todo:
             if any(not t.scenario["stage"]["fmu"] for t in todo):
@@ -116,17 +121,28 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                 StageFMU().close()
             with nullcontext(pool) if pool is not None else open_pool(scheduler, workers) as pool:
                 pool_name = pool.description
+                hashes: dict = {}  # path -> hash of every file the runs name, when they are sent by content
+                ships = pool.client is not None
+                if ships:  # every file read and hashed once, and sent to the workers that lack it
+                    task_files = {t.id: files.task_files(t.scenario, t.base_dir, hashes) for t in todo}
+                    sent = files.ship(pool.client, files.wanted_files(hashes))
                 bar = progress_bar(len(todo), "sweep", "run", enabled=progress)
                 bar.set_postfix_str("failed 0")
                 queue = iter(todo)
                 pending: dict = {}
+                resent: dict = {}  # run id -> times its files were shipped again (a worker that joined late)
+
+                def submit(task) -> None:
+                    payload = {**asdict(task), "plots": True,
+                               "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
+                    if ships:
+                        payload["files"] = task_files[task.id]
+                    pending[pool.executor.submit(run_task, payload)] = task
 
                 def submit_next() -> None:
                     task = next(queue, None)
                     if task is not None:
-                        payload = {**asdict(task), "plots": True,
-                                   "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
-                        pending[pool.executor.submit(run_task, payload)] = task
+                        submit(task)
 
                 for _ in range(pool.in_flight):
                     submit_next()
@@ -141,6 +157,12 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                                 raise
                             except Exception as exc:  # the worker itself failed (e.g. a Dask worker lost)
                                 row = failed_row(task, f"the worker failed: {error_text(exc)}")
+                            if (ships and row["status"] == "error" and (row["error"] or "").startswith(files.MISSING)
+                                    and resent.get(task.id, 0) < MAX_RESHIPS):
+                                resent[task.id] = resent.get(task.id, 0) + 1
+                                sent += files.ship(pool.client, files.wanted_files(hashes))
+                                submit(task)
+                                continue
                             db.insert(row)
                             failed += row["status"] == "error"
                             bar.update(1)
@@ -149,7 +171,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                 finally:
                     bar.close()
         return SweepRun(out, len(sweep.runs), len(sweep.runs) - len(todo), len(todo), failed,
-                        time.perf_counter() - start, pool_name)
+                        time.perf_counter() - start, pool_name, sent)
     finally:
         db.close()
 

@@ -18,6 +18,7 @@ import traceback
 from pathlib import Path
 
 from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.batch import files
 from microservo.cosim.batch.accept import METRICS
 from microservo.cosim.batch.cache import WorkerCache
 from microservo.cosim.output.run import run_and_write
@@ -45,14 +46,16 @@ def error_text(exc: BaseException) -> str:
 
 def run_task(task: dict) -> dict:
     """Run one task (:class:`microservo.cosim.batch.spec.RunTask` as a dict, plus ``out_dir`` (None: write
-    nothing) and ``plots``); return its result row (:mod:`microservo.cosim.batch.results`)."""
+    nothing), ``plots`` and, on a cluster, ``files``: its files by hash in this worker's store,
+    :func:`microservo.cosim.batch.files.localize`); return its result row (:mod:`microservo.cosim.batch.results`)."""
     start = time.perf_counter()
     row = {"id": task["id"], "point": task["point"], "sample": task["sample"], "repeat": task["repeat"],
            **task["params"], "seed": task["seed"], "error": None}
     cache = worker_cache()
     sc = None
     try:
-        sc = scenario_mod.from_dict(task["scenario"], source=f"sweep run {task['id']}", base_dir=task["base_dir"])
+        data = files.localize(task["scenario"], task["files"]) if task.get("files") else task["scenario"]
+        sc = scenario_mod.from_dict(data, source=f"sweep run {task['id']}", base_dir=task["base_dir"])
         summary = run_and_write(sc, task.get("out_dir"), plots=task.get("plots", True),
                                 stage=cache.stage(sc), scene=cache.scene(sc), memo=cache.setup).summary
         row["status"] = summary["status"]
