@@ -316,10 +316,12 @@ def _measure_task(source: Source, out_dir, signals) -> Measurement:
 
 
 def measure_all(names: Sequence[Source | str], progress: bool = False, out_dir: str | Path | None = None,
-                signals: dict | Sequence | None = None, workers: int | None = None) -> dict[str, Measurement]:
+                signals: dict | Sequence | None = None, workers: int | None = None,
+                scheduler: str | None = None) -> dict[str, Measurement]:
     """:func:`measure` of each scenario (by name, in order), with a progress bar; ``workers`` > 1 runs them on a
-    local process pool. ``out_dir``: each run's files in ``out_dir/<name>``. ``signals``: the signals to
-    record, one list for all or a dict by name (default :data:`signals.DEFAULT_SIGNALS`)."""
+    local process pool, ``scheduler`` on a Dask cluster (:func:`microservo.cosim.batch.executor.open_pool`).
+    ``out_dir``: each run's files in ``out_dir/<name>``. ``signals``: the signals to record, one list for all
+    or a dict by name (default :data:`signals.DEFAULT_SIGNALS`)."""
     sources = [builtin_source(n) if isinstance(n, str) else n for n in names]
 
     def sig(src):
@@ -332,10 +334,10 @@ def measure_all(names: Sequence[Source | str], progress: bool = False, out_dir: 
 
     out: dict[str, Measurement] = {}
     bar = progress_bar(len(sources), "check", "scenario", enabled=progress)
-    if workers is not None and workers > 1 and len(sources) > 1:
+    if scheduler is not None or (workers is not None and workers > 1 and len(sources) > 1):
         from microservo.cosim.batch.executor import open_pool
 
-        with open_pool(workers=workers) as pool:
+        with open_pool(scheduler, workers) as pool:
             futures = {src.name: pool.executor.submit(_measure_task, src, where(src), sig(src)) for src in sources}
             for src in sources:
                 out[src.name] = futures[src.name].result()
@@ -712,12 +714,13 @@ class CheckResult:
 def run_check(baseline_path: str | Path | None = None, names: Sequence[str] | None = None,
               tolerance_s: float | None = None, progress: bool = False,
               measurements: dict[str, Measurement] | None = None, sources: Sequence[Source] | None = None,
-              workers: int | None = None, out_dir: str | Path | None = None) -> CheckResult:
+              workers: int | None = None, out_dir: str | Path | None = None,
+              scheduler: str | None = None) -> CheckResult:
     """Run the baseline's scenarios (or ``names``, a subset of them, or ``sources``, the scenarios the command
     line named, each in the baseline) and compare them with it: metrics and tubes.
 
     ``measurements`` reuses runs already made (by name); ``out_dir`` keeps each run's files in
-    ``out_dir/<name>``; ``workers`` > 1 runs the scenarios on a local pool.
+    ``out_dir/<name>``; ``workers`` > 1 runs the scenarios on a local pool, ``scheduler`` on a Dask cluster.
     """
     if tolerance_s is not None and not (tolerance_s > 0 and math.isfinite(tolerance_s)):
         raise InputError(f"--tolerance-s {tolerance_s!r}: must be a finite number of seconds > 0")
@@ -728,7 +731,8 @@ def run_check(baseline_path: str | Path | None = None, names: Sequence[str] | No
     measurements = dict(measurements or {})
     todo = [by_name.get(n) or source_of(baseline, n) for n in names if n not in measurements]
     sig = {n: baseline.scenarios[n]["signals"] or signals_mod.DEFAULT_SIGNALS for n in names}
-    measurements.update(measure_all(todo, progress, out_dir=out_dir, signals=sig, workers=workers))
+    measurements.update(measure_all(todo, progress, out_dir=out_dir, signals=sig, workers=workers,
+                                    scheduler=scheduler))
     chosen = {n: measurements[n] for n in names}
     rows = compare_metrics(baseline, {n: m.metrics for n, m in chosen.items()}, tolerance_s)
     rows += compare_tubes(baseline, {n: m for n, m in chosen.items() if m.curves})

@@ -127,8 +127,9 @@ def table1_q(objective: str) -> float:
 
 
 def confirm(scenario, points: list[dict], out_dir: Path, seeds: int, workers: int | None = None,
-            progress: bool = False) -> list[dict]:
-    """Co-simulate ``points`` (each ``{"objective", "q", "deadband_px"}``) with ``seeds`` seeds via the sweep engine.
+            progress: bool = False, scheduler: str | None = None) -> list[dict]:
+    """Co-simulate ``points`` (each ``{"objective", "q", "deadband_px"}``) with ``seeds`` seeds via the sweep engine
+    (on ``workers`` and ``scheduler``: :func:`microservo.cosim.batch.executor.open_pool`).
 
     One zipped grid point per entry; returns per point the statuses and the median, 95th percentile
     and maximum of the co-simulated settling time (s; inf for a run that did not settle) and the
@@ -140,7 +141,7 @@ def confirm(scenario, points: list[dict], out_dir: Path, seeds: int, workers: in
                               "controller.q": [float(p["q"]) for p in points],
                               "controller.deadband_px": [float(p["deadband_px"]) for p in points]}}
     sweep = sweep_spec.from_dict(base, source="microservo design", base_dir=scenario.base_dir)
-    run_sweep(sweep, out_dir, workers=workers, force=True, progress=progress)
+    run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, force=True, progress=progress)
     db = Results.open(Path(out_dir) / RESULTS_FILE)
     try:
         rows = db.rows()
@@ -168,7 +169,7 @@ def _finite(v):
 
 def design_search(scenario, objectives, out_dir, constraints: Constraints = Constraints(), q_values=None,
                   top: int = 3, seeds: int = 3, deadbands=None, workers: int | None = None,
-                  progress: bool = False) -> dict:
+                  progress: bool = False, scheduler: str | None = None) -> dict:
     """The search at each objective, the confirmation of its best candidates and Table 1's Q (module docstring).
 
     Writes the sweep of the confirmation into ``out_dir/confirmation``; returns the JSON-ready
@@ -193,7 +194,8 @@ def design_search(scenario, objectives, out_dir, constraints: Constraints = Cons
         for q in cands + ([t1] if t1 not in cands else []):
             for db in deadbands:
                 points.append({"objective": name, "q": q, "deadband_px": db, "table1": q == t1 and q not in cands})
-    confirmed = confirm(scenario, points, Path(out_dir) / "confirmation", seeds, workers, progress) if points else []
+    confirmed = (confirm(scenario, points, Path(out_dir) / "confirmation", seeds, workers, progress, scheduler)
+                 if points else [])
     for name, res in results.items():
         mine = [p for p in confirmed if p["objective"] == name]
         by_q = {r["q_per_px2"]: r for r in res["rows"]}

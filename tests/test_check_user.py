@@ -170,6 +170,9 @@ def test_a_folder_of_scenarios_on_the_pool_gives_the_serial_results(tmp_path, ca
     pooled = ck.run_check(base, sources=ck.discover([str(folder)]), workers=2, out_dir=tmp_path / "runs")
     assert [(r.scenario, r.metric, r.measured, r.ok) for r in serial.rows] == \
            [(r.scenario, r.metric, r.measured, r.ok) for r in pooled.rows]
+    on_dask = ck.run_check(base, sources=ck.discover([str(folder)]), scheduler="local", workers=2)
+    assert [(r.scenario, r.metric, r.measured, r.ok) for r in on_dask.rows] == \
+           [(r.scenario, r.metric, r.measured, r.ok) for r in serial.rows]
     assert not serial.failures and len(serial.rows) == 2 * 4
     assert (tmp_path / "runs" / "b500" / "step_response.png").is_file()
     capsys.readouterr()

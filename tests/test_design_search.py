@@ -56,3 +56,16 @@ def test_cli_search_confirms_and_writes_a_runnable_scenario(tmp_path, capsys):
     sc = sc_mod.load(out / "design_100X.toml")
     assert sc.controller.q == pytest.approx(chosen["q"]) and sc.optics.objective == "100X"
     assert (out / "design_search.png").is_file() and "Q Table 1" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_design_on_a_dask_local_cluster_is_the_design_of_one_process(tmp_path):
+    from microservo.analysis.cli import main
+
+    args = ["design", "--objectives", "100X", "--q-range", "10:1000:5", "--top", "2", "--seeds", "2"]
+    assert main(args + ["--workers", "1", "--out", str(tmp_path / "one")]) == 0
+    assert main(args + ["--scheduler", "local", "--workers", "2", "--out", str(tmp_path / "dask")]) == 0
+    one, dask = (json.loads((tmp_path / d / "designs.json").read_text()) for d in ("one", "dask"))
+    assert one["objectives"]["100X"]["chosen"]["runs"] == 2
+    assert dask == one
+    assert (tmp_path / "dask" / "design_100X.toml").read_text() == (tmp_path / "one" / "design_100X.toml").read_text()

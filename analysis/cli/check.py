@@ -13,6 +13,7 @@ import argparse
 import math
 import sys
 
+from microservo.analysis.cli import options
 from microservo.errors import InputError
 
 
@@ -41,13 +42,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write a Markdown summary (a CI job summary)")
     p.add_argument("--out", default=None, metavar="DIR", help="keep each run's files (CSV, plots) in DIR/<scenario>")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="run the scenarios on N local processes")
+    options.add_pool(p, "the scenarios")
     p.set_defaults(func=handle)
 
 
 def _check_args(args) -> None:
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers {args.workers}: must be an integer >= 1")
+    from microservo.cosim.batch.executor import check_scheduler
+
+    check_scheduler(args.scheduler, args.workers)
     if args.tolerance_s is not None and not (args.tolerance_s > 0 and math.isfinite(args.tolerance_s)):
         raise InputError(f"--tolerance-s {args.tolerance_s!r}: must be a finite number of seconds > 0")
     if args.update and (args.junit or args.json or args.summary):
@@ -72,7 +74,7 @@ def handle(args) -> int:
         base = ck.load_baseline(args.baseline or ck.default_baseline_path())
         names = ck.parse_names(args.scenarios, base.scenarios)
     res = ck.run_check(args.baseline, names, args.tolerance_s, progress=sys.stderr.isatty(), sources=sources,
-                       workers=args.workers, out_dir=args.out)
+                       workers=args.workers, out_dir=args.out, scheduler=args.scheduler)
     for note in res.notes:
         print(f"note: {note}")
     print(ck.format_rows(res.rows))
@@ -116,7 +118,7 @@ def _update(args) -> int:
         tolerances["settling_time_s"] = args.tolerance_s
         reasons["settling_time_s"] = "set with --tolerance-s"
     meas = ck.measure_all(sources, progress=sys.stderr.isatty(), out_dir=args.out, signals=signals,
-                          workers=args.workers)
+                          workers=args.workers, scheduler=args.scheduler)
     ck.write_baseline(path, meas, tolerances, reasons, old=old)
     print(format_table(["scenario", "metric", "value"],
                        [[n, k, v] for n, m in meas.items() for k, v in m.metrics.items()]))

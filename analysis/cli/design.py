@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, default=3, help="seeded co-simulations per candidate (default 3)")
     p.add_argument("--deadbands", default=None, metavar="PX,...",
                    help="also search the deadband: co-simulate each candidate at these deadbands (px)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes of the sweep (default: the CPUs)")
+    options.add_pool(p, "the confirmation runs")
     p.set_defaults(func=handle)
 
 
@@ -63,12 +63,14 @@ def handle(args) -> int:
     from microservo.analysis.cli.analyze import parse_floats, parse_q_range
     from microservo.analysis.design import design_from_scenario, design_matrices
     from microservo.analysis.prediction import closed_loop, step_response
+    from microservo.cosim.batch.executor import check_scheduler
     from microservo.cosim.loop.master import run_scenario
     from microservo.cosim.metrics import feature_mean
     from microservo.cosim.output.files import write_json
     from microservo.cosim.output.terminal import format_table
     from microservo.cosim.paper_table import OBJECTIVES
 
+    check_scheduler(args.scheduler, args.workers)
     options.check_out(args)
     scenario = options.load_scenario(args)
     own = scenario.optics.objective
@@ -81,7 +83,7 @@ def handle(args) -> int:
     deadbands = parse_floats(args.deadbands, "--deadbands") if args.deadbands else None
     with options.output(args, "microservo design") as out:
         record = search.design_search(scenario, objectives, out, c, np.geomspace(lo, hi, n), args.top, args.seeds,
-                                      deadbands, args.workers, progress=True)
+                                      deadbands, args.workers, progress=True, scheduler=args.scheduler)
         record.update({"tool": "microservo design", "scenario_source": getattr(scenario, "source", None),
                        "seed": int(scenario.run.seed)})
         panels = {}

@@ -1,4 +1,4 @@
-"""Options that several commands share (``--out``, ``--set``, a scenario file, objectives) and their checks."""
+"""Options that several commands share (``--out``, ``--set``, a scenario file, objectives, the pool) and their checks."""
 from __future__ import annotations
 
 import argparse
@@ -19,6 +19,17 @@ def add_out(p: argparse.ArgumentParser, what: str = "output folder") -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help=f"{what}: written whole (a new folder, or an empty one; an earlier result only with --force)")
     p.add_argument("--force", action="store_true", help="replace an earlier result in --out whole")
+
+
+def add_pool(p: argparse.ArgumentParser, what: str = "the runs") -> None:
+    """``--workers`` and ``--scheduler``: where ``what`` run (:func:`microservo.cosim.batch.executor.open_pool`,
+    the one executor of every batch command)."""
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help=f"local worker processes for {what} (default: the machine's cores; 1: this process alone); "
+                        "with --scheduler local, Dask workers")
+    p.add_argument("--scheduler", default=None, metavar="local|tcp://HOST:PORT",
+                   help="run on Dask: 'local' starts a LocalCluster on loopback, tcp://HOST:PORT connects to a "
+                        "running scheduler (needs pip install 'microservo[dask]'; docs/sweeps.md, on a cluster)")
 
 
 def load_scenario(args):

@@ -4,7 +4,8 @@ Writes DIR/paper.json, DIR/figure5_step_responses.png, per objective and seed th
 own files under DIR/runs/<objective>/seed<k>/ (their PNGs with ``--run-plots``), and Figure 6
 (``--dfd-repeats`` seeded stacks, 0 skips it) into DIR/dfd/ and paper.json["dfd"] (``--set``
 does not apply to it). The runs and Figure 6 share ``--workers`` local processes (default: the
-machine's cores; 1 runs everything in this process); the numbers do not depend on it.
+machine's cores; 1 runs everything in this process), or the Dask cluster of ``--scheduler``; the
+numbers do not depend on it.
 """
 from __future__ import annotations
 
@@ -32,8 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objectives", default=None, help="comma-separated subset, e.g. 20X,500X (default: all four)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key for every servo run (e.g. controller.latency_frames=1)")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="local worker processes for the runs and Figure 6 (default: the machine's cores; 1: none)")
+    options.add_pool(p, "the runs and Figure 6")
     p.add_argument("--run-plots", action="store_true",
                    help="also draw each run's step_response.png under runs/ (the slowest part of a short run)")
     p.add_argument("--dfd-repeats", type=int, default=5, metavar="N",
@@ -52,12 +52,13 @@ def handle(args) -> int:
     if not 0 <= args.dfd_repeats <= MAX_DFD_REPEATS:
         raise InputError(f"--dfd-repeats {args.dfd_repeats}: must be 0 .. {MAX_DFD_REPEATS} (0 skips Figure 6; each "
                          "stack's 15 depth maps are held until the table is made, about 25 MB a stack)")
-    check_scheduler(None, args.workers)
+    check_scheduler(args.scheduler, args.workers)
     options.check_out(args)
     tty = sys.stderr.isatty()
     workers = args.workers or default_workers()
     with contextlib.ExitStack() as stack:
-        executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
+        pooled = args.scheduler is not None or workers > 1
+        executor = stack.enter_context(open_pool(args.scheduler, args.workers or None)).executor if pooled else None
         if executor is not None:  # the workers start (spawn, imports) while this process imports and checks
             for _ in range(workers):
                 executor.submit(preload, *WORKER_MODULES)

@@ -1,9 +1,9 @@
-"""``microservo report --out DIR [--repeats N] [--quick] [--sweep SWEEP_DIR] [--workers N]``: the control-design report.
+"""``microservo report --out DIR [--repeats N] [--quick] [--sweep SWEEP_DIR] [--workers N] [--scheduler S]``: the control-design report.
 
 Writes DIR/report.html (self-contained: figures embedded as base64 PNG, no external
 reference, opens offline), DIR/report.json (every number of the report), the PNG
 figures and the paper runs' own files under DIR/runs/. A progress bar goes to stderr.
-Table 1's runs and Figure 6's stacks share ``--workers`` local processes, as in ``paper``
+Table 1's runs and Figure 6's stacks share ``--workers`` local processes (or ``--scheduler``), as in ``paper``
 (default: the machine's cores; 1 runs everything in this process); report.json does not depend on it.
 """
 from __future__ import annotations
@@ -29,8 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep", default=None, metavar="DIR",
                    help="add a section on the sweep in DIR (the --out of `microservo sweep`): its per-point table, "
                         "verdicts and heat map")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="local worker processes for Table 1's runs and Figure 6 (default: the machine's cores; 1: none)")
+    options.add_pool(p, "Table 1's runs and Figure 6")
     p.set_defaults(func=handle)
 
 
@@ -44,11 +43,12 @@ def handle(args) -> int:
         summarize(args.sweep)  # a folder without sweep results fails here, before the report's runs
     if args.repeats < 1:  # before the pool starts (build_report checks it too)
         raise InputError(f"--repeats {args.repeats!r}: must be a whole number >= 1")
-    check_scheduler(None, args.workers)
+    check_scheduler(args.scheduler, args.workers)
     options.check_out(args)
     workers = args.workers or default_workers()
     with options.output(args, "microservo report") as out, contextlib.ExitStack() as stack:
-        executor = stack.enter_context(open_pool(workers=workers)).executor if workers > 1 else None
+        pooled = args.scheduler is not None or workers > 1
+        executor = stack.enter_context(open_pool(args.scheduler, args.workers or None)).executor if pooled else None
         report = build_report(out, repeats=args.repeats, quick=args.quick, progress=sys.stderr.isatty(),
                               sweep_dir=args.sweep, executor=executor)
     rows = report["table1"]["records"]

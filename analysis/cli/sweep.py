@@ -35,11 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder: results.sqlite (appended as runs finish), the report files; runs/ with "
                         "--keep-runs")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="worker processes (default: the machine's cores); with --scheduler local, Dask workers")
-    p.add_argument("--scheduler", default=None, metavar="local|tcp://HOST:PORT",
-                   help="run on Dask: 'local' starts a LocalCluster on loopback, tcp://HOST:PORT connects to a "
-                        "running scheduler (needs pip install 'microservo[dask]')")
+    options.add_pool(p)
     p.add_argument("--resume", action="store_true", help="finish the sweep in DIR: skip the runs already there")
     p.add_argument("--force", action="store_true", help="delete the results already in DIR and start over")
     p.add_argument("--keep-runs", action="store_true",

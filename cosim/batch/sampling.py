@@ -11,13 +11,14 @@ axis by the inverse of the axis's distribution function:
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import norm, qmc
 
 METHODS = ("sobol", "lhs")
 DISTRIBUTIONS = ("uniform", "normal")
 
 
 def _engine(method: str, dims: int, seed: int):
+    from scipy.stats import qmc  # deliberate lazy import: scipy.stats costs seconds, and only sampling needs it
+
     cls = qmc.Sobol if method == "sobol" else qmc.LatinHypercube
     rng = np.random.default_rng(seed)
     try:
@@ -39,4 +40,6 @@ def from_unit(u: np.ndarray, distribution: str, a: float, b: float) -> np.ndarra
     u = np.asarray(u, dtype=float)
     if distribution == "uniform":
         return a + u * (b - a)
+    from scipy.stats import norm  # deliberate lazy import (as in _engine)
+
     return norm.ppf(u, loc=a, scale=b)

@@ -6,8 +6,11 @@ holds results is refused unless ``resume`` (finish it; the sweep must be the sam
 ``force`` (delete the results and start over). The runs left are submitted to the pool of
 :func:`microservo.cosim.batch.executor.open_pool`, a bounded number at a time, and every row
 is written in its own transaction when its run finishes, so a sweep stopped at any instant
-keeps every finished run and ``resume`` runs exactly the others. The progress bar shows runs
-done of those left, failed (status "error"), runs/s and the time left.
+keeps every finished run and ``resume`` runs exactly the others. Runs are submitted seed by
+seed (every point of one repeat and sample, then the next), so that a worker's set-up memo
+serves a seed's other points. The progress bar shows runs done of those left, failed (status
+"error"), and runs/s and the time left over the last half minute
+(:class:`~microservo.cosim.batch.rate.RateWindow`).
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ import math
 import time
 from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, wait
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from microservo import __version__
@@ -23,11 +26,13 @@ from microservo.cosim.batch import files
 from microservo.cosim.batch import results as results_mod
 from microservo.cosim.batch.accept import METRICS
 from microservo.cosim.batch.executor import Pool, open_pool
+from microservo.cosim.batch.rate import RateWindow
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.spec import Sweep
 from microservo.cosim.batch.summary import HEATMAP_GLOB, PARQUET_FILE, SUMMARY_FILE
 from microservo.cosim.batch.worker import error_text, run_task
 from microservo.cosim.output.files import prepare_out_dir
+from microservo.cosim.output.terminal import OWN_RATE_FORMAT
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
 from microservo.fmus.stage import StageFMU
@@ -112,7 +117,9 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
     db = open_results(out, sweep, resume, force)
     try:
         done = db.completed_ids()
-        todo = [t for t in sweep.runs if t.id not in done]
+        # seed by seed: every point of one repeat and sample, then the next, so that a worker's set-up memo
+        # (noise bank, frame 0, features: microservo.cosim.loop.setup_memo) serves a seed's other points
+        todo = sorted((t for t in sweep.runs if t.id not in done), key=lambda t: (t.repeat, t.sample, t.point))
         failed = sent = 0
         pool_name = "none (nothing left to run)"
         if todo:
@@ -126,14 +133,17 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                 if ships:  # every file read and hashed once, and sent to the workers that lack it
                     task_files = {t.id: files.task_files(t.scenario, t.base_dir, hashes) for t in todo}
                     sent = files.ship(pool.client, files.wanted_files(hashes))
-                bar = progress_bar(len(todo), "sweep", "run", enabled=progress)
-                bar.set_postfix_str("failed 0")
+                bar = progress_bar(len(todo), "sweep", "run", enabled=progress, bar_format=OWN_RATE_FORMAT)
+                pace = RateWindow(len(todo))
+                bar.set_postfix_str(f"failed 0, {pace.text()}")
                 queue = iter(todo)
                 pending: dict = {}
+                finished_now = 0
                 resent: dict = {}  # run id -> times its files were shipped again (a worker that joined late)
 
                 def submit(task) -> None:
-                    payload = {**asdict(task), "plots": True,
+                    # the task's fields as they are (pickled on the way to the worker: no deep copy here)
+                    payload = {**{f.name: getattr(task, f.name) for f in fields(task)}, "plots": True,
                                "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
                     if ships:
                         payload["files"] = task_files[task.id]
@@ -165,8 +175,10 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                                 continue
                             db.insert(row)
                             failed += row["status"] == "error"
+                            finished_now += 1
+                            pace.update(finished_now)
                             bar.update(1)
-                            bar.set_postfix_str(f"failed {failed}")
+                            bar.set_postfix_str(f"failed {failed}, {pace.text()}", refresh=False)
                             submit_next()
                 finally:
                     bar.close()

@@ -32,7 +32,7 @@ class _NoBar:
     def update(self, n: int = 1) -> None:
         pass
 
-    def set_postfix_str(self, text: str) -> None:
+    def set_postfix_str(self, text: str, refresh: bool = True) -> None:
         pass
 
     def close(self) -> None:
@@ -45,14 +45,19 @@ class _NoBar:
         pass
 
 
-def progress(total: int, desc: str, unit: str, enabled: bool = True, leave: bool = False):
+#: A bar whose rate and time left are the caller's (in its postfix), not tqdm's own.
+OWN_RATE_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
+
+
+def progress(total: int, desc: str, unit: str, enabled: bool = True, leave: bool = False, bar_format=None):
     """A tqdm progress bar on stderr, or an object with the same ``update``/``close`` that shows nothing.
 
     ``enabled`` is usually ``sys.stderr.isatty()``: bars on a terminal, none in a pipe or a log.
+    ``bar_format``: tqdm's (for example :data:`OWN_RATE_FORMAT`).
     """
     if not enabled:
         return _NoBar()
 
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, leave=leave, file=sys.stderr)
+    return tqdm(total=total, desc=desc, unit=unit, leave=leave, file=sys.stderr, bar_format=bar_format)
