@@ -194,19 +194,26 @@ def plain(tmp_path_factory):
     return f, sw, table(d / "local")
 
 
-def test_workers_that_cannot_read_the_sweeps_folder_run_its_files_sent_by_content(cluster, tmp_path):
+def texture_sweep(folder: Path, corner: int = 0, qs: str = "[60.0, 90.0]"):
+    """A sweep file in ``folder`` naming a texture beside it (its corner pixel ``corner``: other bytes, the same
+    runs): the loaded sweep."""
     import cv2
 
+    folder.mkdir()
+    rng = np.random.default_rng(5)
+    tex = np.clip(cv2.GaussianBlur(rng.uniform(0, 255, (600, 800)).astype(np.float32), (0, 0), 2.0), 0, 255)
+    tex[0, 0] = corner
+    cv2.imwrite(str(folder / "part.png"), tex.astype(np.uint8))
+    f = folder / "texture.toml"
+    f.write_text(TEXTURE_SWEEP.format(qs=qs))
+    return spec.load(f)
+
+
+def test_workers_that_cannot_read_the_sweeps_folder_run_its_files_sent_by_content(cluster, tmp_path):
     if cluster.hide is None:
         pytest.skip("no mount namespace here (unshare) to hide the sweep's folder from the workers")
     folder = cluster.files / "mine"
-    folder.mkdir()
-    rng = np.random.default_rng(5)
-    tex = cv2.GaussianBlur(rng.uniform(0, 255, (600, 800)).astype(np.float32), (0, 0), 2.0)
-    cv2.imwrite(str(folder / "part.png"), np.clip(tex, 0, 255).astype(np.uint8))
-    f = folder / "texture.toml"
-    f.write_text(TEXTURE_SWEEP.format(qs="[60.0, 90.0]"))
-    sw = spec.load(f)
+    sw = texture_sweep(folder)
     assert (cluster.files / "probe").is_file() and (folder / "part.png").is_file()
     assert not any(cluster.client.run(os.path.exists, str(cluster.files / "probe")).values())
     assert not any(cluster.client.run(os.access, str(folder / "part.png"), os.R_OK).values())
@@ -277,3 +284,26 @@ def test_the_sweep_process_killed_mid_sweep_resumes_on_the_cluster(cluster, plai
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert f"{len(sw.runs)} runs ({n} already done, {len(sw.runs) - n} run now" in resumed.stdout
     assert table(out) == local
+
+
+def test_a_worker_lacking_a_file_gets_it_and_its_run_again(cluster, tmp_path, monkeypatch):
+    """As a worker that joined after the sweep sent its files: here no worker is sent them up front."""
+    from microservo.cosim.batch import files
+
+    if cluster.hide is None:
+        pytest.skip("no mount namespace here (unshare) to hide the sweep's folder from the workers")
+    sw = texture_sweep(cluster.files / "late", corner=255)  # bytes no worker has
+    real_ship, calls = files.ship, []
+
+    def ship_later(client, wanted):
+        calls.append(len(wanted))
+        return 0 if len(calls) == 1 else real_ship(client, wanted)
+
+    monkeypatch.setattr(files, "ship", ship_later)
+    done = run_sweep(sw, tmp_path / "late", scheduler=cluster.address)
+    rows = table(tmp_path / "late")
+    assert (done.ran, done.failed, done.files_sent) == (4, 0, 2) and len(calls) >= 2, [r["error"] for r in rows.values()]
+    assert len(rows) == 4 and {r["status"] for r in rows.values()} == {"ok"}
+    monkeypatch.undo()
+    run_sweep(sw, tmp_path / "local", workers=2)
+    assert rows == table(tmp_path / "local")

@@ -110,7 +110,7 @@ def open_pool(scheduler: str | None = None, workers: int | None = None) -> Itera
         try:
             client.run(process.limit_threads)
             threads = sum(client.nthreads().values()) or 1
-            ex = client.get_executor()
+            ex = client.get_executor(pure=False)  # a run submitted again (its worker lacked a file) runs again
             try:
                 yield Pool(ex, IN_FLIGHT_PER_WORKER * threads, f"{where} ({threads} thread(s))", client)
             finally:
