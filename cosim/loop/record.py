@@ -1,6 +1,7 @@
 """The record of one run: frozen time series at the vision and the stage rates, and the recorder that fills them."""
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,4 +188,4 @@ class Recorder:
                            np.array(self.st_sat, dtype=bool))
 
     def median_costs(self) -> dict:
-        return {k: float(np.median(v)) if v else 0.0 for k, v in self.cost.items()}
+        return {k: float(statistics.median(v)) if v else 0.0 for k, v in self.cost.items()}

@@ -10,7 +10,8 @@ point of a grid runs the same seeds: common random numbers), so a worker keeps i
 * ``"start"``: frame 0 (read-only), the features selected in it and the tracker's state after
   selecting them (:meth:`~microservo.cosim.vision.tracker.SSDTracker.state`), keyed by
   everything that decides them (:func:`start_key`): the ``[optics]``, ``[camera]``, ``[scene]``,
-  ``[features]`` and ``[step]`` sections, the folder the scene's files are in, ``run.seed``,
+  ``[features]`` and ``[step]`` sections, the folder the scene's files are in (as given: another
+  spelling of the same folder only misses), ``run.seed``,
   ``controller.dofs`` and the pose frame 0 is rendered at (about 0.3 MB);
 * ``"law"``: the eq. 17 law and its gain at frame 0's Jacobian, keyed by the ``[controller]``
   section, the resolved Q, ``run.frame_rate_hz`` and that Jacobian's bytes (:func:`law_key`).
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
@@ -86,7 +86,7 @@ class SetupMemo:
 def start_key(scenario, pose0) -> str:
     """The key of a run's frame 0 and its features (module docstring)."""
     sc = scenario
-    return repr((sc.optics, sc.camera, sc.scene, str(Path(sc.base_dir).resolve()), sc.features, sc.step,
+    return repr((sc.optics, sc.camera, sc.scene, str(sc.base_dir), sc.features, sc.step,
                  sc.run.seed, tuple(sc.controller.dofs), tuple(float(v) for v in pose0)))
 
 

@@ -18,6 +18,7 @@ at 20X, scaling as 1/m (see design.md).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -341,6 +342,12 @@ class Optics:
 
 def catalog() -> dict[str, Optics]:
     """The paper's four configurations (Table 1): ``{"20X": Optics, "100X": ..., "200X": ..., "500X": ...}``."""
+    return dict(_catalog())
+
+
+@functools.cache
+def _catalog() -> dict[str, Optics]:
+    """:func:`catalog`, made once (the optics are frozen: every caller may share them)."""
     return {name: Optics.from_magnification(name, float(row["total_magnification"]), row["numerical_aperture"])
             for name, row in TABLE1.items()}
 
