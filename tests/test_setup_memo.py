@@ -105,3 +105,19 @@ def test_a_frame_0_taken_from_the_memo_is_read_only(grid):
     assert not made and frame0.shape == (480, 640) and not frame0.flags.writeable and len(x0) == sc.features.count
     with pytest.raises(ValueError):
         frame0[0, 0] = 0
+
+
+def test_the_controllers_map_is_part_of_a_starts_key(tmp_path):
+    """A camera turned 48 deg: with the model map the chosen features stay clear of where its first moves go, with a
+    calibrated-like exact map (the map error undoing the turn) they need not; the two runs do not share a start."""
+    cache = WorkerCache()
+    base = ["run.duration_s=0.2", 'run.render="roi"', 'optics.objective="500X"', "camera.rotation_deg=48.0"]
+    runs = {}
+    for name, extra in (("model", []), ("corrected", ["controller.map_rotation_deg=48.0"])):
+        sc = scenario_mod.load(None, base + extra)
+        runs[name] = run_and_write(sc, None, stage=cache.stage(sc), scene=cache.scene(sc), memo=cache.setup).run
+        alone = run_and_write(scenario_mod.load(None, base + extra), None).run
+        records_equal(runs[name], alone)
+    assert cache.setup.misses["start"] == 2
+    assert not np.array_equal(runs["model"].vision.features_px[0], runs["corrected"].vision.features_px[0])
+    cache.close()

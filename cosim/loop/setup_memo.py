@@ -11,8 +11,9 @@ point of a grid runs the same seeds: common random numbers), so a worker keeps i
   selecting them (:meth:`~microservo.cosim.vision.tracker.SSDTracker.state`), keyed by
   everything that decides them (:func:`start_key`): the ``[optics]``, ``[camera]``, ``[scene]``,
   ``[features]`` and ``[step]`` sections, the folder the scene's files are in (as given: another
-  spelling of the same folder only misses), ``run.seed``,
-  ``controller.dofs`` and the pose frame 0 is rendered at (about 0.3 MB);
+  spelling of the same folder only misses), ``run.seed``, the controller's dofs and map
+  (``controller.dofs``, ``jacobian``, ``calibration``, ``map_*``: chosen features stay clear of where
+  its first moves take the image) and the pose frame 0 is rendered at (about 0.3 MB);
 * ``"law"``: the eq. 17 law and its gain at frame 0's Jacobian, keyed by the ``[controller]``
   section, the resolved Q, ``run.frame_rate_hz`` and that Jacobian's bytes (:func:`law_key`).
 
@@ -86,8 +87,11 @@ class SetupMemo:
 def start_key(scenario, pose0) -> str:
     """The key of a run's frame 0 and its features (module docstring)."""
     sc = scenario
+    c = sc.controller
+    controller_map = (tuple(c.dofs), c.jacobian, c.calibration, c.map_scale, c.map_rotation_deg, c.map_flip,
+                      c.map_error)
     return repr((sc.optics, sc.camera, sc.scene, str(sc.base_dir), sc.features, sc.step,
-                 sc.run.seed, tuple(sc.controller.dofs), tuple(float(v) for v in pose0)))
+                 sc.run.seed, controller_map, tuple(float(v) for v in pose0)))
 
 
 def law_key(scenario, J0: np.ndarray) -> str:
