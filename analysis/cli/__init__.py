@@ -41,6 +41,7 @@ from microservo.analysis.cli import (
     paper,
     report,
     run,
+    ssp,
     sweep,
     track,
 )
@@ -48,9 +49,9 @@ from microservo.errors import InputError, MicroservoWarning, SetupError
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
 #: The commands, in the order ``--help`` lists them.
-COMMANDS = (paper, run, sweep, analyze, design, report, check, calibrate, track, dfd, fmu, mm, build)
+COMMANDS = (paper, run, sweep, analyze, design, report, check, calibrate, track, dfd, fmu, ssp, mm, build)
 #: The commands that simulate: the kernels are built or loaded before they start (:func:`prepare_kernels`).
-SIMULATING = ("paper", "run", "sweep", "design", "report", "check", "calibrate", "track", "dfd", "mm")
+SIMULATING = ("paper", "run", "sweep", "design", "report", "check", "calibrate", "track", "dfd", "mm", "ssp")
 
 
 def build_parser() -> argparse.ArgumentParser:
