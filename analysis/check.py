@@ -186,19 +186,21 @@ def scenario_hash(scenario) -> str:
 
 
 def resolved_of(scenario) -> dict:
-    """The resolved scenario as plain TOML data (every key, defaults filled in). The stage FMU is named by its
-    file name (its contents are :func:`fmu_hash`'s), so a checkout in another folder resolves the same."""
+    """The resolved scenario as plain TOML data (every key, defaults filled in). The stage FMU (or SSP) is named
+    by its file name (its contents are :func:`fmu_hash`'s), so a checkout in another folder resolves the same."""
     data = tomllib.loads(scenario_mod.dumps(scenario))
-    fmu = data.get("stage", {}).get("fmu")
-    if fmu:
-        data["stage"]["fmu"] = Path(fmu).name
+    for key in ("fmu", "ssp"):
+        path = data.get("stage", {}).get(key)
+        if path:
+            data["stage"][key] = Path(path).name
     return data
 
 
 def fmu_file(scenario) -> Path | None:
-    """The scenario's stage FMU file, or None for the built-in stage."""
-    fmu = tomllib.loads(scenario_mod.dumps(scenario)).get("stage", {}).get("fmu")
-    return Path(fmu) if fmu else None
+    """The scenario's stage FMU (or SSP) file, or None for the built-in stage."""
+    stage = tomllib.loads(scenario_mod.dumps(scenario)).get("stage", {})
+    path = stage.get("ssp") or stage.get("fmu")
+    return Path(path) if path else None
 
 
 def fmu_hash(scenario) -> str | None:

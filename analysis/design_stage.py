@@ -80,14 +80,15 @@ def stage_model_kind(design: DesignInputs) -> str:
         An unknown choice, or "physical" for a stage the physical model does not describe.
     """
     sc = design.scenario
-    own_fmu = bool(sc is not None and sc.stage.fmu)
+    own_fmu = bool(sc is not None and (sc.stage.fmu or sc.stage.ssp))
     command = sc.stage.command if sc is not None else "velocity"
     if design.stage_model not in STAGE_MODELS:
         raise InputError(f"stage model {design.stage_model!r}: must be one of {', '.join(STAGE_MODELS)}")
     if design.stage_model == "auto":
         return "identified" if own_fmu or command != "velocity" else "physical"
     if design.stage_model == "physical" and (own_fmu or command != "velocity"):
-        what = f"stage.fmu = {sc.stage.fmu!r}" if own_fmu else f"stage.command = {command!r}"
+        what = (f"stage.ssp = {sc.stage.ssp!r}" if own_fmu and sc.stage.ssp else f"stage.fmu = {sc.stage.fmu!r}"
+                if own_fmu else f"stage.command = {command!r}")
         raise InputError(f"stage model 'physical': it models the built-in StageServo taking velocity commands, "
                          f"not {what}; use 'identified' (or 'auto')")
     return design.stage_model

@@ -708,14 +708,15 @@ def identified_stage(scenario, dofs: Sequence[str], T: float):
     (``microservo.cosim.components.stage_params``), the FMU mapping and command, ``dofs`` and ``T``.
     """
     st = scenario.stage
-    path = Path(scenario.base_dir) / st.fmu if st.fmu else Path(fmu_path())
+    own = st.ssp or st.fmu
+    path = Path(scenario.base_dir) / own if own else Path(fmu_path())
     params = components.stage_params(scenario)
     key = (_file_hash(path), tuple(sorted((k, repr(v)) for k, v in params.items())), st.command,
            st.travel_um, st.max_speed_mm_s,
            tuple(tuple(sorted(m.items())) for m in (st.inputs, st.outputs, st.encoder_outputs)), tuple(dofs), float(T))
     if key not in _IDENTIFIED:
         speed = travel = None
-        if not st.fmu:  # the built-in stage: its own velocity limits, with the scenario's overrides
+        if not own:  # the built-in stage: its own velocity limits, with the scenario's overrides
             p = stage_model.fmu_parameters(params)
             speed = {d: p[f"{d}.v_max"] for d in dofs}
         if st.max_speed_mm_s > 0:

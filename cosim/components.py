@@ -115,10 +115,18 @@ def build_tracker(scenario: Scenario, bit_depth: int | None = None) -> SSDTracke
 def build_stage(scenario: Scenario) -> Stage:
     """The scenario's stage: the built-in StageServo with :func:`stage_params` when ``stage.fmu`` is
     empty, else your own FMU (relative to the scenario file) mapped as ``[stage]`` says, its
-    ``params`` applied. What the mapping found worth saying once is the stage's ``notes``
+    ``params`` applied, or with ``stage.ssp`` your SSP system of FMUs
+    (:class:`microservo.fmus.ssp.system.SystemStage`). What the mapping found worth saying once is the stage's ``notes``
     (empty for the built-in stage); nothing is printed here.
     """
     st = scenario.stage
+    if st.ssp:
+        from microservo.fmus.ssp.read import resolve_system
+        from microservo.fmus.ssp.system import SystemStage
+
+        driven = list(scenario.controller.dofs) + (["z"] if scenario.focus.enabled else [])
+        return SystemStage(resolve_system(Path(scenario.base_dir) / st.ssp, st.command, st.inputs, st.outputs,
+                                          st.encoder_outputs, driven, key="stage", value=st.ssp))
     if not st.fmu:
         stage = StageFMU(stage_params(scenario))
         stage.notes = ()

@@ -356,6 +356,8 @@ class StageSection:
     (docs/own_stage_fmu.md)."""
     fmu: str = _f("", "path of your own stage FMU (FMI 2.0 or 3.0 co-simulation), relative to the scenario file; "
                       "empty = the built-in StageServo")
+    ssp: str = _f("", "path of an SSP 1.0 system of FMUs run as the stage (docs/ssp.md), relative to the scenario file; "
+                      "inputs/outputs then name the system's connectors and its parameter sets give the parameters")
     command: str = _f("velocity", "what the master sends your FMU's inputs: 'velocity' (the command u) or 'position' "
                                   "(a set-point, integrating u T each frame); the built-in stage takes velocity",
                       _one_of(COMMANDS))
@@ -644,8 +646,11 @@ def _optics_problems(s: dict, given: dict) -> list[str]:
 
 
 def _stage_problems(s: dict, base_dir: Path) -> list[str]:
-    """The built-in stage's parameters, or your own FMU's mapping (:mod:`microservo.fmus.mapping`)."""
+    """The built-in stage's parameters, or your own FMU's mapping (:mod:`microservo.fmus.mapping`), or your
+    SSP system's (:mod:`microservo.fmus.ssp.read`)."""
     st = s["stage"]
+    if st.ssp:
+        return _ssp_problems(s, base_dir)
     if not st.fmu:
         out = [f"stage.{k} = {getattr(st, k)!r}: only with your own stage.fmu (the built-in stage maps itself)"
                for k in ("inputs", "outputs", "encoder_outputs") if getattr(st, k)]
@@ -662,6 +667,28 @@ def _stage_problems(s: dict, base_dir: Path) -> list[str]:
                                   driven, key="stage")
 
 
+def _ssp_problems(s: dict, base_dir: Path) -> list[str]:
+    """``stage.ssp``: the system checked against the [stage] table, every problem at once."""
+    from microservo.fmus.ssp.read import check_system
+
+    st = s["stage"]
+    out = []
+    if st.fmu:
+        out.append(f"stage.fmu = {st.fmu!r} and stage.ssp = {st.ssp!r}: name either an FMU or an SSP system")
+    if st.params:
+        out.append(f"stage.params = {_show(st.params)}: with stage.ssp the parameters are the SSP's parameter sets; "
+                   "allowed: none here (bind a parameter set to the component in the SSD)")
+    if s["thermal"].dT_K > 0:
+        out.append(f"thermal.dT_K = {s['thermal'].dT_K!r}: thermal growth is modelled by the built-in StageServo "
+                   f"only, not by your SSP {st.ssp!r}; set thermal.dT_K = 0")
+    path = base_dir / st.ssp
+    if not path.is_file():
+        return out + [f"stage.ssp = {st.ssp!r}: no such file ({path})"]
+    driven = list(s["controller"].dofs) + (["z"] if s["focus"].enabled else [])
+    return out + check_system(path, st.command, st.inputs, st.outputs, st.encoder_outputs, driven, key="stage",
+                              value=st.ssp)[1]
+
+
 def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     """Problems between keys (``s`` maps section names to built sections; ``data`` is what was given)."""
     out = _optics_problems(s, data.get("optics", {}))
@@ -671,7 +698,7 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     if frames > MAX_FRAMES:
         out.append(f"run.duration_s = {run.duration_s!r} at run.frame_rate_hz = {run.frame_rate_hz!r}: {frames:.0f} "
                    f"frames; a run holds at most {MAX_FRAMES} (shorten it or lower the rate)")
-    if not s["stage"].fmu:
+    if not s["stage"].fmu and not s["stage"].ssp:
         pid = float(s["stage"].params.get("pid_rate_hz", parameter_defaults()["pid_rate_hz"]))
         if _number(pid) and pid > 0 and pid / run.frame_rate_hz < MIN_TICKS_PER_FRAME:
             out.append(f"run.frame_rate_hz = {run.frame_rate_hz!r}: the stage's PID (stage.params.pid_rate_hz = "
@@ -824,7 +851,8 @@ def dumps(scenario: Scenario) -> str:
     data = scenario.to_dict()
     # paths in the file are relative to it: write them absolute, so the resolved copy
     # re-runs from wherever it is saved
-    for section, key in (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("controller", "calibration")):
+    for section, key in (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("stage", "ssp"),
+                         ("controller", "calibration")):
         if data[section][key]:
             data[section][key] = str((Path(scenario.base_dir) / data[section][key]).resolve())
     return tomli_w.dumps(data)

@@ -46,7 +46,7 @@ from fmpy.logging import addLoggerProxy
 from microservo.errors import FMUError, FMUParameterError, InputError
 from microservo.fmus.axes import AXES, AXIS_INDEX
 from microservo.fmus.interface import MODE_POSITION, MODE_VELOCITY, ParameterInfo, StageSamples, StageState
-from microservo.fmus.mapping import ParamSetting, StageMapping, resolve_mapping, si_symbol, unit_to_si
+from microservo.fmus.mapping import FmuInfo, ParamSetting, StageMapping, resolve_mapping, si_symbol, unit_to_si
 
 N_AXES = len(AXES)
 #: Messages of the FMU kept for error reports.
@@ -60,7 +60,7 @@ class _Fmi2:
 
     real = "Real"
 
-    def __init__(self, mapping: StageMapping, unzipdir: str, instance_name: str, log):
+    def __init__(self, info: FmuInfo, unzipdir: str, instance_name: str, log):
 
         def logger(env, instance, status, category, message):
             log(int(status), (message or b"").decode("utf-8", "replace"))
@@ -72,7 +72,7 @@ class _Fmi2:
         addLoggerProxy(ctypes.byref(cb))  # formats the FMU's printf-style messages before they reach Python
         self.callbacks = cb
         self.vr_type, self.value_type = fmi2ValueReference, fmi2Real
-        self.fmu = FMU2Slave(guid=mapping.info.guid, modelIdentifier=mapping.info.model_identifier,
+        self.fmu = FMU2Slave(guid=info.guid, modelIdentifier=info.model_identifier,
                              unzipDirectory=unzipdir, instanceName=instance_name)
 
     def instantiate(self) -> None:
@@ -103,7 +103,7 @@ class _Fmi3:
 
     real = "Float64"
 
-    def __init__(self, mapping: StageMapping, unzipdir: str, instance_name: str, log):
+    def __init__(self, info: FmuInfo, unzipdir: str, instance_name: str, log):
 
         def log_message(env, status, category, message):
             log(int(status), (message or b"").decode("utf-8", "replace"))
@@ -113,7 +113,7 @@ class _Fmi3:
         self.flags = [fmi3Boolean() for _ in range(3)]
         self.last_time = fmi3Float64()
         self.refs = [ctypes.byref(f) for f in self.flags] + [ctypes.byref(self.last_time)]
-        self.fmu = FMU3Slave(guid=mapping.info.guid, modelIdentifier=mapping.info.model_identifier,
+        self.fmu = FMU3Slave(guid=info.guid, modelIdentifier=info.model_identifier,
                              unzipDirectory=unzipdir, instanceName=instance_name)
 
     def instantiate(self) -> None:
@@ -208,7 +208,7 @@ class MappedStage:
             fmpy.extract(info.path, unzipdir=self._unzipdir)
             backend = _Fmi3 if info.fmi_major >= 3 else _Fmi2
             try:
-                self._backend = backend(mapping, self._unzipdir, instance_name, self._log_message)
+                self._backend = backend(info, self._unzipdir, instance_name, self._log_message)
             except (OSError, AttributeError) as exc:  # not loadable here, a missing FMI function
                 raise FMUError(f"{self.name}: cannot load {info.expected_binary} from {self.fmu_file}: {exc}") from None
             self._prepare()

@@ -17,7 +17,8 @@ from pathlib import Path
 from microservo.cosim.scenario import Scenario
 
 #: (section, key) of the scenario keys that hold a path relative to the scenario's file.
-PATH_KEYS = (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("controller", "calibration"))
+PATH_KEYS = (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("stage", "ssp"),
+             ("controller", "calibration"))
 ID_HEX_DIGITS = 16
 
 
