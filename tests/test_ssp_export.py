@@ -116,3 +116,10 @@ def test_an_fmi3_stage_is_refused_by_the_cross_check_with_its_reason(tmp_path, p
                                          r"2.0 FMUs only"):
         ssp_check.cross_check(sc)
     assert schema.problems(read(scenario_system(sc).write(tmp_path / "s.ssp"))["SystemStructure.ssd"]) == []
+
+
+def test_what_cannot_be_exported_is_refused_naming_the_key(tmp_path):
+    with pytest.raises(InputError, match=r"^focus.enabled = true: the focus servo sends the built-in stage's Z position"):
+        scenario_system(sc_mod.from_dict({"focus": {"enabled": True}}))
+    assert main(["ssp", "export", "--set", "focus.enabled=true", "--out", str(tmp_path / "s.ssp")]) == 2
+    assert not (tmp_path / "s.ssp").exists()

@@ -275,6 +275,9 @@ MUTATIONS = st.tuples(st.integers(0, 10 ** 6), st.sampled_from(["drop element", 
 
 
 def mutate(text: str, ns: dict, cases) -> str:
+    """``text`` with the elements and attributes ``cases`` pick dropped, duplicated or set (a value may make
+    the document not XML at all: that is a case too)."""
+    import copy
     import xml.etree.ElementTree as ET
 
     for prefix, uri in ns.items():
@@ -288,7 +291,7 @@ def mutate(text: str, ns: dict, cases) -> str:
         if action == "drop element":
             parent.remove(node)
         elif action == "duplicate element":
-            parent.append(ET.fromstring(ET.tostring(node)))
+            parent.append(copy.deepcopy(node))
         elif node.attrib:
             name = sorted(node.attrib)[pick % len(node.attrib)]
             if action == "drop attribute":

@@ -223,7 +223,7 @@ def _ssv_root(c: _SystemChecker, zf: zipfile.ZipFile, names: set, binding: ET.El
         if root is None:
             c.problem(f"{what} has neither a source nor inline ssv:ParameterSet values")
         return root
-    member = posixpath.normpath(source.lstrip("./") if source.startswith("./") else source)
+    member = posixpath.normpath(source[2:] if source.startswith("./") else source)
     if member not in names:
         c.problem(f"{what} source {source!r}: no such file in the archive; allowed: a .ssv file in the archive "
                   f"({', '.join(sorted(n for n in names if n.endswith('.ssv'))) or 'it has none'})")

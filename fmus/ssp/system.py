@@ -45,12 +45,16 @@ class _Unit:
         self.plan = plan
         self.name = plan.name
         self.unzipdir = tempfile.mkdtemp(prefix=f"microservo-ssp-{plan.name}-")
-        fmpy.extract(str(plan.fmu), unzipdir=self.unzipdir)
         backend = _Fmi3 if plan.info.fmi_major >= 3 else _Fmi2
         try:
+            fmpy.extract(str(plan.fmu), unzipdir=self.unzipdir)
             self.backend = backend(plan.info, self.unzipdir, plan.name, log)
         except (OSError, AttributeError) as exc:
+            shutil.rmtree(self.unzipdir, ignore_errors=True)
             raise FMUError(f"component {plan.name!r}: cannot load {plan.info.expected_binary}: {exc}") from None
+        except BaseException:
+            shutil.rmtree(self.unzipdir, ignore_errors=True)
+            raise
         self.in_vr: list[int] = []
         self.out_vr: list[int] = []
 
