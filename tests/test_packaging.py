@@ -1,5 +1,5 @@
 """What a wheel ships: exactly one top-level import package, ``microservo``, with every subpackage and the
-data files the code loads (the FMU's C sources, the check baseline), usable from outside the repository."""
+data files the code loads (the FMU's C sources, the check baseline, the SSP schema), usable from outside the repository."""
 import subprocess
 import sys
 import zipfile
@@ -23,6 +23,9 @@ from microservo.analysis.check import read_curves
 base = load_baseline(default_baseline_path())
 assert base.scenarios, "the default baseline ships"
 assert len(read_curves(base, "paper_100x")[0]) == base.scenarios["paper_100x"]["curves"]["samples"]
+from microservo.fmus.ssp import schema
+assert schema.SCHEMA_DIR.is_relative_to(sys.argv[1]), schema.SCHEMA_DIR
+assert schema.problems("<ssd:SystemStructureDescription xmlns:ssd='%s'/>" % schema.NS["ssd"]), "the XSD ships and loads"
 print(build_fmu(Path(sys.argv[1]) / "StageServo.fmu"))
 """
 
@@ -60,7 +63,11 @@ def test_the_wheel_installs_one_top_level_package_with_its_data(tmp_path):
     for data in ("microservo/fmus/src/model.c", "microservo/fmus/src/modelDescription.xml",
                  "microservo/native/src/lk_translation.c",
                  "microservo/analysis/data/baseline.toml", "microservo/analysis/data/baseline.curves/paper_100x.csv",
-                 "microservo/testing/plugin.py", "microservo/errors.py"):
+                 "microservo/testing/plugin.py", "microservo/errors.py",
+                 "microservo/fmus/ssp/schema/SystemStructureDescription.xsd",
+                 "microservo/fmus/ssp/schema/SystemStructureCommon.xsd",
+                 "microservo/fmus/ssp/schema/SystemStructureParameterValues.xsd",
+                 "microservo/fmus/ssp/schema/LICENSE.txt"):
         assert data in names, data
     entry_points = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "[pytest11]\nmicroservo = microservo.testing.plugin" in entry_points  # the microservo_run fixture
