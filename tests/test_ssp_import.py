@@ -336,3 +336,47 @@ def test_the_worked_example_of_the_docs_builds_and_runs(tmp_path, piezo_fmu):
         stage.close()
     run, m = settle(sc)
     assert run.status == "ok" and m.settling_time_s is not None
+
+
+def test_libcosim_steps_the_internal_connection_as_microservo_does(tmp_path, piezo_fmu):
+    """The hand-made system open-loop in both masters: 50 µm/s on X for 0.3 s; the follower (PiezoXY, fed by the
+    stage's x.x_true through the m -> mm connection) agrees within 5 % of a PID tick of the stage's motion, once
+    libcosim's missing unit conversion is made up for: both hold the connection's value over a step."""
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimManipulator import CosimManipulator
+    from libcosimpy.CosimObserver import CosimObserver
+
+    from microservo.analysis.ssp_check import libcosim_copy
+
+    ssp = archive(tmp_path, piezo_fmu, ssd(stage_binding=False))
+    stage = components.build_stage(scenario(tmp_path))
+    h, n, v = 1 / 300, 90, 5e-5
+    vr_p = {x.name: x.valueReference for x in read_model_description(str(piezo_fmu)).modelVariables}
+    vr_s = {x.name: x.valueReference for x in read_model_description(str(fmu_path())).modelVariables}
+    piezo = stage._units[1]
+    ours = []
+    try:
+        for _ in range(n):
+            stage.step_samples(h, 1, v_cmd=[v, 0, 0, 0])
+            ours.append(piezo.backend.fmu.getReal([vr_p["position_x"]])[0])
+    finally:
+        stage.close()
+    log_output_level(CosimLogLevel.ERROR)
+    ex = CosimExecution.from_ssp_file(str(libcosim_copy(ssp, tmp_path / "lc.ssp")), step_size=int(np.ceil(h * 1e9)))
+    index = {i.name.decode(): i.index for i in ex.slave_infos()}
+    manip, obs = CosimManipulator.create_override(), CosimObserver.create_last_value()
+    ex.add_manipulator(manip)
+    ex.add_observer(obs)
+    manip.slave_real_values(index["stage"], [vr_s["x.v_cmd"]], [v])
+    theirs = []
+    for _ in range(n):
+        ex.step(1)
+        theirs.append(obs.last_real_values(index["piezo"], [vr_p["position_x"]])[0])
+    ours, theirs = np.array(ours), np.array(theirs)
+    assert ours[-1] == pytest.approx(v * n * h * 1e3, rel=0.05)  # mm: the follower is where the stage is
+    # libcosim passes the value across the connection without converting its unit: the stage's metres arrive
+    # as the piezo's millimetres, 1000 times too small (docs/ssp.md)
+    assert theirs[-1] == pytest.approx(ours[-1] / 1000, rel=1e-3)
+    tick_mm = v * 1e3 / 2200.0  # the stage's motion in one PID tick, mm
+    assert np.max(np.abs(ours - 1000 * theirs)) < 0.05 * tick_mm
