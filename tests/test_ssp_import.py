@@ -251,20 +251,30 @@ def test_the_camera_can_see_a_component_fed_by_an_internal_connection_fmi2_and_f
     assert run2.stage.x_enc[-1, 0] == run2.stage.x_true[-1, 0]  # no encoder mapped: the encoder is the position
 
 
-def test_an_exported_scenario_runs_as_the_plant_as_the_scenario_itself_does(tmp_path):
+@pytest.mark.parametrize("which", ["builtin", "piezo rig"])
+def test_an_exported_scenario_runs_as_the_plant_as_the_scenario_itself_does(which, tmp_path, piezo_fmu):
     from microservo.cosim.ssp_system import scenario_system
 
-    base = sc_mod.from_dict({"run": {"duration_s": 1.0}, "stage": {"params": {"x.F_coulomb": FRICTION}}})
+    if which == "builtin":
+        base = sc_mod.from_dict({"run": {"duration_s": 1.0}, "stage": {"params": {"x.F_coulomb": FRICTION}}})
+    else:  # position set-points in mm, parameters in the FMU's units
+        shutil.copyfile(piezo_fmu, tmp_path / "PiezoXY.fmu")
+        shutil.copyfile(Path(__file__).resolve().parents[1] / "examples" / "custom_rig.toml", tmp_path / "rig.toml")
+        base = sc_mod.load(tmp_path / "rig.toml", ["run.duration_s=1.0"])
     system = scenario_system(base)
     system.write(tmp_path / "exported.ssp")
     t = system.stage_table()
     table = "[run]\nduration_s = 1.0\n[stage]\nssp = \"exported.ssp\"\n" + "".join(
         f"{k} = {{ {', '.join(f'{a} = {chr(34)}{v}{chr(34)}' for a, v in val.items())} }}\n" if isinstance(val, dict)
         else f'{k} = "{val}"\n' for k, val in t.items())
-    imported = scenario(tmp_path, table)
+    body = (tmp_path / "rig.toml").read_text().split("[stage]")[0] if which != "builtin" else ""
+    imported = scenario(tmp_path, body + table)
     a, b = run_scenario(base), run_scenario(imported)
-    np.testing.assert_array_equal(a.stage.x_true, b.stage.x_true)
-    np.testing.assert_array_equal(a.stage.x_enc, b.stage.x_enc)
+    assert a.status == b.status == "ok"
+    # the built-in stage bit for bit; the piezo to rounding (its own stage steps by differences of times)
+    atol = 0.0 if which == "builtin" else 1e-18
+    np.testing.assert_allclose(a.stage.x_true, b.stage.x_true, rtol=0, atol=atol)
+    np.testing.assert_allclose(a.stage.x_enc, b.stage.x_enc, rtol=0, atol=atol)
 
 
 MUTATIONS = st.tuples(st.integers(0, 10 ** 6), st.sampled_from(["drop element", "drop attribute", "set attribute",

@@ -300,9 +300,10 @@ def _parameter(c: _SystemChecker, comp: _Comp, where: str, p: ET.Element, prefix
                       f"({_describe(dims)}); allowed: a {_describe(dims)} unit")
             return None
         si = f2 * number + o2
-    else:
-        si = factor * number + offset
-    return _within(ck, key, var, raw, ParamSetting(var_name, vr, var.type, (si - offset) / factor, si, unit))
+        value_fmu = (si - offset) / factor
+    else:  # in the FMU's own unit: set as written
+        si, value_fmu = factor * number + offset, number
+    return _within(ck, key, var, raw, ParamSetting(var_name, vr, var.type, value_fmu, si, unit))
 
 
 def _connector_unit(c: _SystemChecker, el: ET.Element, units: _Units, who: str):
@@ -445,7 +446,10 @@ def _check(c: _SystemChecker, zf, names, root, command, inputs, outputs, encs, d
             c.problem(f"{label}: connects two connectors of the system; allowed: connections with a component at "
                       "one end at least")
         elif s_port.component is None:
-            sys_feeds.setdefault(s_port.name, []).append((e_port, gain, bias))
+            # SI -> the component's unit: v = (SI - offset) / factor, of the component's unit (the system
+            # connector's with suppressUnitConversion, which passes its value unchanged)
+            unit_of = s_port if suppress else e_port
+            sys_feeds.setdefault(s_port.name, []).append((e_port, unit_of.factor, unit_of.offset))
         elif e_port.component is None:
             sys_fed[e_port.name] = s_port
         else:
@@ -648,8 +652,9 @@ def _order(c: _SystemChecker, comps: dict, links: list[Link]) -> list[str]:
 
 
 def _axis_port(c: _SystemChecker, table, axis, name, command, sys_conns, sys_feeds, sys_fed):
-    """The resolved ports of ``{key}.{table}.{axis}``: inputs -> [(component Port, gain, bias)] with the system
-    connector's SI conversion; outputs -> (component Port, SI factor, SI offset). None with the problem."""
+    """The resolved ports of ``{key}.{table}.{axis}``: inputs -> [(component Port, factor, offset)], the command
+    going in as ``(SI - offset) / factor``; outputs -> the component Port feeding the connector. None with the
+    problem."""
     key = f"{c.key}.{table}.{axis}"
     want = "input" if table == "inputs" else "output"
     cands = [n for n, v in sys_conns.items() if v[0] in (want, "inout") and v[1] in (None, "Real")]
@@ -679,8 +684,7 @@ def _axis_port(c: _SystemChecker, table, axis, name, command, sys_conns, sys_fee
         if not feeds:
             c.problems.append(f"{key} = {name!r}: no connection takes system connector {name!r} to a component input")
             return None
-        # SI -> connector unit -> component unit: v_c = gain * (SI - offset) / factor + bias
-        return [(port, gain / factor, bias - gain * offset / factor) for port, gain, bias in feeds]
+        return feeds
     port = sys_fed.get(name)
     if port is None:
         c.problems.append(f"{key} = {name!r}: no connection feeds system connector {name!r} from a component output")

@@ -124,11 +124,11 @@ class SystemStage:
             s, e = index[ln.start.component], index[ln.end.component]
             self._links.append((e, slot(e.in_vr, ln.end.value_reference), s, slot(s.out_vr, ln.start.value_reference),
                                 ln.gain, ln.bias))
-        self._cmd = []  # (unit, slot, axis index, gain, bias)
+        self._cmd = []  # (unit, slot, axis index, factor, offset): the command goes in as (SI - offset) / factor
         for axis, feeds in self.plan.inputs.items():
-            for port, gain, bias in feeds:
+            for port, factor, offset in feeds:
                 u = index[port.component]
-                self._cmd.append((u, slot(u.in_vr, port.value_reference), AXIS_INDEX[axis], gain, bias))
+                self._cmd.append((u, slot(u.in_vr, port.value_reference), AXIS_INDEX[axis], factor, offset))
         self._outs = []  # (unit, slot, row: 0 position / 1 encoder, axis index, factor, offset)
         for row, table in ((0, self.plan.outputs), (1, self.plan.encoder_outputs)):
             for axis, port in table.items():
@@ -138,8 +138,8 @@ class SystemStage:
         for u in self._units:
             u.buffers()
         self._command = np.zeros(N_AXES)
-        for u, i, a, gain, bias in self._cmd:  # until commanded, the command is 0 (SI)
-            u.in_np[i] = bias
+        for u, i, a, factor, offset in self._cmd:  # until commanded, the command is 0 (SI)
+            u.in_np[i] = (0.0 - offset) / factor
 
     def _messages(self, name: str) -> str:
         msgs = [text for who, _, text in list(self.log) if who == name][-3:]
@@ -238,8 +238,8 @@ class SystemStage:
         if cmd.shape != (N_AXES,):
             what = "x_target" if self._mode == MODE_POSITION else "v_cmd"
             raise FMUParameterError(f"{what} has shape {cmd.shape}; allowed {N_AXES} values (X, Y, Z, THETA)", what)
-        for u, i, a, gain, bias in self._cmd:
-            u.in_np[i] = gain * cmd[a] + bias
+        for u, i, a, factor, offset in self._cmd:
+            u.in_np[i] = (cmd[a] - offset) / factor
         self._propagate()
 
     @staticmethod
@@ -295,8 +295,8 @@ class SystemStage:
         self._initialized = False
         for u in self._units:
             self._call(u, "reset", u.backend.fmu.reset)
-        for u, i, a, gain, bias in self._cmd:
-            u.in_np[i] = bias
+        for u, i, a, factor, offset in self._cmd:
+            u.in_np[i] = (0.0 - offset) / factor
         self._initialize()
 
     def close(self) -> None:
