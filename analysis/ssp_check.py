@@ -44,7 +44,7 @@ from microservo.cosim.scenario import Scenario
 from microservo.cosim.ssp_system import scenario_system
 from microservo.errors import InputError, SetupError
 from microservo.fmus.axes import AXIS_INDEX
-from microservo.fmus.mapping import unit_to_si
+from microservo.fmus.mapping import unit_to_si, variable_unit
 from microservo.fmus.parameters import parameter_defaults
 
 #: The largest difference allowed, PID ticks of motion.
@@ -53,11 +53,14 @@ TOLERANCE_TICKS = 1.0
 
 @dataclass(frozen=True)
 class OutputDifference:
-    """One output's largest difference between the engines, in SI (m, rad) and in PID ticks of motion."""
+    """One output's largest difference between the engines, in SI (m, rad), in the FMU's unit of the output
+    (``unit``, None: SI) and in PID ticks of motion."""
 
     name: str
     diff_si: float
     ticks: float
+    unit: str | None = None
+    diff_unit: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -203,5 +206,7 @@ def cross_check(scenario: Scenario, ssp_out: Path | None = None) -> CrossCheck:
         x = ms[name.split(".", 1)[1]][:, AXIS_INDEX[d]]
         diff = float(np.max(np.abs(lc_arr[:, j] - x)))
         ticks = diff / (v_max * tick_s) if v_max > 0 else (0.0 if diff == 0 else math.inf)
-        results.append(OutputDifference(name, diff, ticks))
+        factor = outs[j][2][1]
+        unit = variable_unit(vars_[system.variables[d][name.split(".", 1)[1]]])
+        results.append(OutputDifference(name, diff, ticks, unit, diff / factor))
     return CrossCheck(tuple(results), tick_s, v_max, step_ns, len(lc_rows), replay_vs_run)

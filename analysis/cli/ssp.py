@@ -69,10 +69,12 @@ def handle_check(args) -> int:
 
     sc = options.load_scenario(args)
     r = cross_check(sc, args.ssp)
-    rows = [[o.name, f"{o.diff_si:.3g}", f"{o.ticks:.3g}", "ok" if o.ticks <= r.tolerance_ticks else "DIFFERS"]
-            for o in r.outputs]
-    print(format_table(["output", "largest difference (m, rad)", "PID ticks of motion", ""], rows))
-    print(f"{r.n_steps} steps of {r.step_ns} ns in libcosim; one PID tick = {r.tick_s:.6g} s at the run's fastest "
+    rows = [[o.name, f"{o.diff_si:.3g}", f"{o.diff_unit:.3g} {o.unit or '(SI)'}", f"{o.ticks:.3g}",
+             "ok" if o.ticks <= r.tolerance_ticks else "DIFFERS"] for o in r.outputs]
+    print(format_table(["output", "largest difference (m, rad)", "in the FMU's unit", "PID ticks of motion", ""],
+                       rows))
+    what = "one PID tick" if not sc.stage.fmu else "one tick (your FMU has no PID of microservo's: a stage sample)"
+    print(f"{r.n_steps} steps of {r.step_ns} ns in libcosim; {what} = {r.tick_s:.6g} s at the run's fastest "
           f"motion {r.v_max:.6g} m/s = {r.v_max * r.tick_s:.3g} m; tolerance {r.tolerance_ticks:g} tick; "
           f"microservo's open-loop replay vs its closed-loop run: {r.replay_vs_run_m:.3g} m")
     return 0 if r.ok else 1
