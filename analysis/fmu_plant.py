@@ -37,15 +37,15 @@ class FmuPlant:
         self.stage = components.build_stage(sc)
         try:
             self.drive = StageDrive(self.stage, design.dofs, sc.stage.command)
+            self.index = [AXIS_INDEX[d] for d in design.dofs]
+            self._x0 = np.asarray(self.stage.state().x_true, dtype=float)[self.index]
         except Exception:
             self.stage.close()
             raise
+        self._x = self._x0.copy()
         self.substeps = int(sc.run.stage_samples_per_frame)
         v = sc.controller.v_max_mm_s * 1e-3  # as components.velocity_limits: none for THETA
         self.v_max = np.array([v if d != "theta" else np.inf for d in design.dofs])
-        self.index = [AXIS_INDEX[d] for d in design.dofs]
-        self._x0 = np.asarray(self.stage.state().x_true, dtype=float)[self.index]
-        self._x = self._x0.copy()
 
     def positions(self) -> np.ndarray:
         """The controlled dofs' true positions relative to the start (m, rad)."""

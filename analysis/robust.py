@@ -519,7 +519,9 @@ def jitter_monte_carlo(design: DesignInputs, stage=None, samples: int = MC_SAMPL
 
     Run ``i`` draws its delays as the master draws those of a run with seed ``seed + i``
     (:func:`microservo.cosim.loop.master.jitter_draws`), so a co-simulation with that seed meets the
-    same delays. Returns the settling times (s, None = unsettled or diverged), their 50/95th
+    same delays. The plant is the linear ``stage`` (:func:`simulate_delays`): many draws, each cheap; the run
+    predictions of :func:`predicted_status` step the stage FMU. Returns the settling times (s, None = unsettled
+    or diverged), their 50/95th
     percentiles and maximum over the runs that settle, the fraction that settle, and the worst case
     (the LTI loop at the largest delay).
     """

@@ -11,8 +11,8 @@ The difference is given per output in its unit (SI) and in PID ticks of motion,
 
     ticks = max_i |x_lc(t_i) - x_ms(t_i)| / (v_max * tick_s),
 
-``v_max`` the stage's fastest motion in microservo's run (m/s or rad/s: the largest step between
-successive samples of a driven axis, over h) and
+``v_max`` the stage's fastest motion in microservo's run (the largest step between successive samples of a
+driven axis, over h; of the linear axes in m/s, and for THETA's outputs THETA's own in rad/s) and
 ``tick_s`` the built-in stage's PID period 1 / pid_rate_hz (for your own FMU, which has no PID of
 microservo's, the stage sample period h). The check passes when every output is within
 :data:`TOLERANCE_TICKS`.
@@ -69,7 +69,7 @@ class CrossCheck:
 
     outputs: tuple
     tick_s: float
-    v_max: float
+    v_max: float  # the linear axes' fastest motion (m/s), as printed; THETA's outputs use THETA's own (rad/s)
     step_ns: int
     n_steps: int
     replay_vs_run_m: float
@@ -116,6 +116,18 @@ def command_inputs(scenario: Scenario, commands: np.ndarray, start: np.ndarray, 
     return start[None, :] + np.cumsum(commands * T, axis=0)
 
 
+def _check_out(path: Path) -> None:
+    """``--ssp``: a file that can be written (its folder made if it is missing)."""
+    if path.is_dir():
+        raise InputError(f"--ssp {path}: is a folder; allowed: the path of the archive to write")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--ssp {path}: {exc.strerror or exc}; allowed: a file path in a folder you can write") from None
+    if not path.parent.is_dir():
+        raise InputError(f"--ssp {path}: {path.parent} is not a folder; allowed: a file path in a folder")
+
+
 def cross_check(scenario: Scenario, ssp_out: Path | None = None) -> CrossCheck:
     """Run the scenario, replay its commands open-loop in microservo and in libcosim, compare (module docstring).
 
@@ -135,6 +147,8 @@ def cross_check(scenario: Scenario, ssp_out: Path | None = None) -> CrossCheck:
         raise InputError(f"stage.fmu = {scenario.stage.fmu!r}: an FMI {version} FMU; libcosim (libcosimpy 0.0.6) "
                          "runs FMI 1.0 and 2.0 FMUs only, so cross-check the FMI 2.0 build of the same sources")
     CosimExecution, CosimManipulator, CosimObserver = _libcosim()
+    if ssp_out is not None:  # before the run: a bad --ssp is said at once
+        _check_out(Path(ssp_out))
     run = run_scenario(scenario)
     T = 1.0 / scenario.run.frame_rate_hz
     n = scenario.run.stage_samples_per_frame
@@ -166,7 +180,11 @@ def cross_check(scenario: Scenario, ssp_out: Path | None = None) -> CrossCheck:
 
     step_ns = math.ceil(h * 1e9)
     with tempfile.TemporaryDirectory(prefix="microservo-ssp-") as tmp:
-        ssp = system.write(Path(ssp_out) if ssp_out else Path(tmp) / "system.ssp", stop_time=len(u) * T)
+        try:
+            ssp = system.write(Path(ssp_out) if ssp_out else Path(tmp) / "system.ssp", stop_time=len(u) * T)
+        except OSError as exc:
+            raise InputError(f"--ssp {ssp_out}: {exc.strerror or exc}; allowed: a file path in a folder you can "
+                             "write") from None
         lc = libcosim_copy(ssp, Path(tmp) / "libcosim.ssp")
         try:
             ex = CosimExecution.from_ssp_file(str(lc), step_size=step_ns)
@@ -199,13 +217,18 @@ def cross_check(scenario: Scenario, ssp_out: Path | None = None) -> CrossCheck:
         tick_s = h
     else:
         tick_s = 1.0 / float(scenario.stage.params.get("pid_rate_hz", parameter_defaults()["pid_rate_hz"]))
-    idx = [AXIS_INDEX[d] for d in dofs]
-    v_max = float(np.max(np.abs(np.diff(true[:, idx], axis=0)))) / h  # the stage's fastest motion in the run
+    # the fastest motion in the run, of the linear axes (m/s) and of THETA (rad/s) apart: a tick of motion in
+    # the output's own unit
+    speed = {d: float(np.max(np.abs(np.diff(true[:, AXIS_INDEX[d]])), initial=0.0)) / h for d in dofs}
+    fastest = {kind: max((v for d, v in speed.items() if (d == "theta") == (kind == "rad")), default=0.0)
+               for kind in ("m", "rad")}
+    v_max = fastest["m"] if any(d != "theta" for d in dofs) else fastest["rad"]
     results = []
     for j, (name, d, _) in enumerate(outs):
         x = ms[name.split(".", 1)[1]][:, AXIS_INDEX[d]]
         diff = float(np.max(np.abs(lc_arr[:, j] - x)))
-        ticks = diff / (v_max * tick_s) if v_max > 0 else (0.0 if diff == 0 else math.inf)
+        v = fastest["rad" if d == "theta" else "m"]
+        ticks = diff / (v * tick_s) if v > 0 else (0.0 if diff == 0 else math.inf)
         factor = outs[j][2][1]
         unit = variable_unit(vars_[system.variables[d][name.split(".", 1)[1]]])
         results.append(OutputDifference(name, diff, ticks, unit, diff / factor))

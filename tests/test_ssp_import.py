@@ -390,3 +390,33 @@ def test_libcosim_steps_the_internal_connection_as_microservo_does(tmp_path, pie
     assert theirs[-1] == pytest.approx(ours[-1] / 1000, rel=1e-3)
     tick_mm = v * 1e3 / 2200.0  # the stage's motion in one PID tick, mm
     assert np.max(np.abs(ours - 1000 * theirs)) < 0.05 * tick_mm
+
+
+@pytest.mark.parametrize("suppress, factor", [(False, 1.0), (True, 1e-3)])
+def test_suppressed_unit_conversion_leaves_an_output_in_the_system_connectors_unit(tmp_path, piezo_fmu, suppress,
+                                                                                   factor):
+    """The stage's x.x_true (m) into a system connector in mm: converted, it reads the same length in SI; with
+    suppressUnitConversion the raw metres arrive as millimetres, so the system reads 1e-3 of it."""
+    from microservo.fmus.ssp.read import check_system
+
+    text = ssd(stage_binding=False, position_unit="mm")
+    if suppress:
+        text = text.replace('startConnector="x.x_true" endConnector="x_pos"',
+                            'startConnector="x.x_true" endConnector="x_pos" suppressUnitConversion="true"')
+        assert "suppressUnitConversion" in text
+    path = archive(tmp_path, piezo_fmu, text)
+    plan, problems = check_system(path, "velocity", {"x": "x_cmd", "y": "y_cmd"}, {"x": "x_pos", "y": "y_pos"},
+                                  {"x": "x_enc", "y": "y_enc"}, ("x", "y"))
+    assert not problems, problems
+    assert plan.outputs["x"].factor == pytest.approx(factor) and plan.outputs["y"].factor == 1.0
+
+
+def test_a_nameless_component_beside_a_broken_one_is_listed_not_a_crash(tmp_path, piezo_fmu):
+    text = ssd(stage_binding=False, stage_source="resources/StageServo.fmu").replace(
+        '<ssd:Component name="piezo" ', '<ssd:Component ')
+    archive(tmp_path, piezo_fmu, text)
+    with pytest.raises(ScenarioError) as info:
+        scenario(tmp_path)
+    text = "\n".join(info.value.problems)
+    assert "component (source 'resources/PiezoXY.fmu') has no name" in text
+    assert "component 'stage' source 'resources/StageServo.fmu': no such file in the archive" in text

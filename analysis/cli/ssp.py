@@ -41,7 +41,8 @@ def handle_export(args) -> int:
         path = system.write(args.out, stop_time=sc.run.duration_s)
     except OSError as exc:
         from microservo.errors import InputError
-        raise InputError(f"--out {args.out}: {exc.strerror or exc}") from None
+        raise InputError(f"--out {args.out}: {exc.strerror or exc}; allowed: a file path in a folder you can "
+                         "write") from None
     with zipfile.ZipFile(path) as z:
         docs = {n: z.read(n) for n in z.namelist() if n.endswith((".ssd", ".ssv"))}
     print(path)

@@ -37,7 +37,7 @@ import tempfile
 import xml.etree.ElementTree as ET
 import zipfile
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from microservo.errors import InputError, ScenarioError
@@ -391,6 +391,10 @@ def _check(c: _SystemChecker, zf, names, root, command, inputs, outputs, encs, d
             c.problem(f"element {name!r} is a {_tag(el)}; allowed: components (FMUs) only, no nested systems or "
                       "signal dictionaries")
             continue
+        if not name:
+            c.problem(f"a component (source {el.get('source')!r}) has no name; allowed: every component named, "
+                      "its name unique in the system")
+            continue
         comp = _component(c, zf, names, el, name, root)
         if comp is not None:
             comps[name] = comp
@@ -410,7 +414,8 @@ def _check(c: _SystemChecker, zf, names, root, command, inputs, outputs, encs, d
     sys_fed: dict[str, Port] = {}  # system output connector -> the component port feeding it
     links: list[Link] = []
     failed: set[str] = set()  # system connectors of connections already reported
-    elements = sorted(comps) + sorted(set(e.get("name") for e in system.iter() if _tag(e) == "Component") - set(comps))
+    elements = sorted(comps) + sorted(set(e.get("name") or "" for e in system.iter() if _tag(e) == "Component")
+                                      - set(comps) - {""})
     for i, el in enumerate(_kids(system.find("ssd:Connections", NS), "ssd", "Connection"), start=1):
         s_el, s_co, e_el, e_co = (el.get(a) for a in ("startElement", "startConnector", "endElement", "endConnector"))
         label = f"connection {i} ({s_el + '.' if s_el else ''}{s_co} -> {e_el + '.' if e_el else ''}{e_co})"
@@ -451,7 +456,9 @@ def _check(c: _SystemChecker, zf, names, root, command, inputs, outputs, encs, d
             unit_of = s_port if suppress else e_port
             sys_feeds.setdefault(s_port.name, []).append((e_port, unit_of.factor, unit_of.offset))
         elif e_port.component is None:
-            sys_fed[e_port.name] = s_port
+            # the component's unit -> SI; with suppressUnitConversion the value arrives unchanged in the system
+            # connector's unit, which then converts it
+            sys_fed[e_port.name] = replace(s_port, factor=e_port.factor, offset=e_port.offset) if suppress else s_port
         else:
             links.append(Link(s_port, e_port, gain, bias))
     order = _order(c, comps, links)
