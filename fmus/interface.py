@@ -107,6 +107,25 @@ class ParameterInfo:
 
 
 
+class ClosingStage:
+    """What every stage class shares: ``with`` closes it, and so does its collection (best effort)."""
+
+    def close(self) -> None:  # pragma: no cover - each stage has its own
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
 @runtime_checkable
 class Stage(Protocol):
     """A stage the loop can step (module docstring).

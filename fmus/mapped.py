@@ -45,7 +45,14 @@ from fmpy.logging import addLoggerProxy
 
 from microservo.errors import FMUError, FMUParameterError, InputError
 from microservo.fmus.axes import AXES, AXIS_INDEX
-from microservo.fmus.interface import MODE_POSITION, MODE_VELOCITY, ParameterInfo, StageSamples, StageState
+from microservo.fmus.interface import (
+    MODE_POSITION,
+    MODE_VELOCITY,
+    ClosingStage,
+    ParameterInfo,
+    StageSamples,
+    StageState,
+)
 from microservo.fmus.mapping import FmuInfo, ParamSetting, StageMapping, resolve_mapping, si_symbol, unit_to_si
 
 N_AXES = len(AXES)
@@ -145,7 +152,24 @@ class _Fmi3:
                            "(early return was not allowed)")
 
 
-class MappedStage:
+def release_fmu(fmu, initialized: bool) -> None:
+    """Terminate (when ``initialized``) and free an fmpy FMU instance, or unload its library when no instance
+    was made. A failed FMU may refuse either; it is released as far as it lets itself be."""
+    try:
+        if initialized:
+            fmu.terminate()
+    except Exception:
+        pass
+    try:
+        if getattr(fmu, "component", None):
+            fmu.freeInstance()
+        else:
+            fmu.freeLibrary()
+    except Exception:
+        pass
+
+
+class MappedStage(ClosingStage):
     """Your own stage FMU behind the :class:`~microservo.fmus.interface.Stage` interface (module docstring).
 
     Parameters
@@ -448,30 +472,8 @@ class MappedStage:
         """Terminate and free the instance, unload the library, delete the extracted files (idempotent)."""
         b, self._backend = self._backend, None
         if b is not None:
-            try:
-                if self._initialized:
-                    b.fmu.terminate()
-            except Exception:  # a failed FMU may refuse to terminate; it is freed all the same
-                pass
-            try:
-                if getattr(b.fmu, "component", None):
-                    b.fmu.freeInstance()
-                else:
-                    b.fmu.freeLibrary()
-            except Exception:
-                pass
+            release_fmu(b.fmu, self._initialized)
         if self._unzipdir:
             shutil.rmtree(self._unzipdir, ignore_errors=True)
             self._unzipdir = None
 
-    def __enter__(self) -> "MappedStage":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):  # pragma: no cover - best effort
-        try:
-            self.close()
-        except Exception:
-            pass

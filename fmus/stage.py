@@ -41,7 +41,7 @@ from fmpy.fmi2 import (
 from microservo.errors import FMUError, FMUParameterError
 from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_path
-from microservo.fmus.interface import MODE_VELOCITY, ParameterInfo, StageSamples, StageState
+from microservo.fmus.interface import MODE_VELOCITY, ClosingStage, ParameterInfo, StageSamples, StageState
 from microservo.fmus.mapping import read_lenient, variable_unit
 from microservo.native import fmi2_samples
 
@@ -108,7 +108,7 @@ def _extract_once(fmu: Path) -> Path:
     return target
 
 
-class StageFMU:
+class StageFMU(ClosingStage):
     """The four-axis probe-station stage (StageServo FMU), stepped by a co-simulation master.
 
     One implementation of :class:`microservo.fmus.interface.Stage`: every axis takes a velocity
@@ -486,17 +486,6 @@ class StageFMU:
         s._functions["fmi2FreeInstance"](s.component)
         s.freeLibrary()
 
-    def __enter__(self) -> "StageFMU":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):  # pragma: no cover - best effort
-        try:
-            self.close()
-        except Exception:
-            pass
 
 
 def variable_table(fmu: str | os.PathLike) -> list[dict[str, object]]:

@@ -61,7 +61,7 @@ def test_runs_sharing_their_set_up_are_the_runs_made_alone(grid):
 
 def test_rows_of_a_worker_with_its_memo_are_the_rows_without(grid):
     tasks = [{**asdict(t), "out_dir": None} for t in grid.runs]
-    with_memo = [run_task(t) for t in tasks + tasks]  # the second pass takes everything from the memo
+    with_memo = [run_task(t) for t in tasks + tasks]  # the tasks' repeats take everything from the memo
     keep = lambda row: {k: v for k, v in row.items() if k != "wall_s"}  # noqa: E731
     assert [keep(r) for r in with_memo[:8]] == [keep(r) for r in with_memo[8:]]
     cache = WorkerCache()

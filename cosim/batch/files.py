@@ -21,6 +21,7 @@ from pathlib import Path
 from microservo.cosim.output.files import atomic_write_bytes
 from microservo.cosim.scenario import FILE_KEYS
 from microservo.errors import InputError, MicroservoError
+from microservo.native.build import sha256_file
 
 #: How a run's error starts when its worker lacks a file it was to be sent.
 MISSING = "files missing on this worker: "
@@ -36,15 +37,6 @@ def store_dir() -> Path:
     return (Path(env).expanduser() if env else Path.home() / ".cache" / "microservo") / "files"
 
 
-def file_hash(path: Path) -> str:
-    """SHA-256 of the file's bytes, 64 hex digits."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def task_files(scenario: dict, base_dir: str, hashes: dict) -> dict:
     """``{"section.key": [hash, suffix]}`` of the files ``scenario`` (a task's plain data) names, each hashed
     once per path through ``hashes`` (path -> hash, filled here)."""
@@ -56,7 +48,7 @@ def task_files(scenario: dict, base_dir: str, hashes: dict) -> dict:
             if path not in hashes:
                 if not path.is_file():
                     raise InputError(f"{section}.{key} = {value!r}: no such file ({path})")
-                hashes[path] = file_hash(path)
+                hashes[path] = sha256_file(path)
             out[f"{section}.{key}"] = [hashes[path], path.suffix]
     return out
 

@@ -31,8 +31,15 @@ from fmpy.fmi1 import FMICallException
 
 from microservo.errors import FMUError, FMUParameterError
 from microservo.fmus.axes import AXES, AXIS_INDEX
-from microservo.fmus.interface import MODE_POSITION, MODE_VELOCITY, ParameterInfo, StageSamples, StageState
-from microservo.fmus.mapped import LOG_LENGTH, _Fmi2, _Fmi3
+from microservo.fmus.interface import (
+    MODE_POSITION,
+    MODE_VELOCITY,
+    ClosingStage,
+    ParameterInfo,
+    StageSamples,
+    StageState,
+)
+from microservo.fmus.mapped import LOG_LENGTH, _Fmi2, _Fmi3, release_fmu
 from microservo.fmus.ssp.read import SystemPlan
 
 N_AXES = len(AXES)
@@ -68,7 +75,7 @@ class _Unit:
         self.out_np = np.ctypeslib.as_array(self.val_out) if self.out_vr else np.zeros(0)
 
 
-class SystemStage:
+class SystemStage(ClosingStage):
     """The SSP system as the stage (module docstring).
 
     Parameters
@@ -303,29 +310,7 @@ class SystemStage:
         """Terminate and free every component, delete the extracted files (idempotent)."""
         units, self._units = self._units, []
         for u in units:
-            try:
-                if self._initialized:
-                    u.backend.fmu.terminate()
-            except Exception:
-                pass
-            try:
-                if getattr(u.backend.fmu, "component", None):
-                    u.backend.fmu.freeInstance()
-                else:
-                    u.backend.fmu.freeLibrary()
-            except Exception:
-                pass
+            release_fmu(u.backend.fmu, self._initialized)
             shutil.rmtree(u.unzipdir, ignore_errors=True)
         self._initialized = False
 
-    def __enter__(self) -> "SystemStage":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):  # pragma: no cover - best effort
-        try:
-            self.close()
-        except Exception:
-            pass
