@@ -23,11 +23,14 @@ from typing import Any
 import tomli_w
 
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
+from microservo.cosim.task.spec import parse_phases
 from microservo.errors import ScenarioError
 from microservo.fmus.axes import AXES
 from microservo.fmus.mapping import mapping_problems
 from microservo.fmus.parameters import parameter_defaults, parameter_problems
 
+#: Fields of :class:`Scenario` that are not ``[section]`` tables.
+NOT_SECTIONS = ("base_dir", "task")
 SCENES = ("electrostatic_column", "file_serration", "image")
 #: Frames in one run at most (duration x frame rate): the record is held in memory.
 MAX_FRAMES = 100_000
@@ -451,6 +454,71 @@ class FocusSection:
                                      "the sharpening image); 0 = never", _retemplate_gain)
 
 
+def _xyz_um(v):
+    ok = isinstance(v, list) and len(v) == 3 and all(_number(x) and abs(x) <= 1e5 for x in v)
+    return None if ok else "must be [x_um, y_um, z_um], finite, within +/-1e5 µm"
+
+
+def _xy_um(v):
+    ok = isinstance(v, list) and len(v) == 2 and all(_number(x) and abs(x) <= 1e5 for x in v)
+    return None if ok else "must be [x_um, y_um], finite, within +/-1e5 µm"
+
+
+def _per_objective(shape: str):
+    """A table objective -> offset: ``shape`` "xy" ([x_um, y_um]) or "z" (a number of µm)."""
+    def check(v):
+        for name, off in v.items():
+            if name not in OBJECTIVES:
+                return f"names {name!r}; the keys must be catalog objectives ({', '.join(OBJECTIVES)})"
+            bad = _xy_um(off) if shape == "xy" else (None if _number(off) and abs(off) <= 1e4 else
+                                                      "must be a finite number of µm within +/-1e4")
+            if bad:
+                return f"{name}: {bad}"
+        return None
+    return check
+
+
+@dataclass(frozen=True)
+class PartSection:
+    """A task's part (docs/tasks.md): a textured square chip held by the manipulator."""
+    size_um: float = _f(100.0, "side of the square chip", _between(1.0, 1e4), "µm")
+    thickness_um: float = _f(2.0, "the chip's thickness: its imaged top face is this far above its lower face",
+                             _between(0.0, 1e4), "µm")
+    seed: int = _f(7, "seed of the chip's texture", _between(0, 2 ** 63 - 1))
+    texture_contrast: float = _f(1.0, "contrast of the chip's texture (logit units)", _between(0.0, 10.0))
+    place_um: list = _ff(lambda: [0.0, 0.0], "where the chip's centre belongs, in the target's coordinates "
+                                           "(scene coordinates: the origin is the scene's centre)", _xy_um, "µm")
+    start_um: list = _ff(lambda: [1200.0, -900.0, 40.0], "the chip's start against its place: x, y of its centre and "
+                                                     "the height of its lower face above the target's surface",
+                         _xyz_um, "µm")
+
+
+@dataclass(frozen=True)
+class TurretSection:
+    """A task's objective turret (docs/tasks.md): the errors an objective change brings."""
+    change_s: float = _f(1.0, "time an objective change takes (no frames meanwhile)", _between(0.0, 60.0), "s")
+    parcentric_um: dict = _ff(dict, "per objective, the optical axis' offset in the object plane, e.g. "
+                                    "{ \"500X\" = [3.0, -2.0] }", _per_objective("xy"), "µm")
+    parfocal_um: dict = _ff(dict, "per objective, the focal plane's offset along Z, e.g. { \"500X\" = 2.5 }",
+                            _per_objective("z"), "µm")
+    offsets_known: bool = _f(True, "the controller knows the offsets above (a calibrated turret) and predicts the "
+                                   "features through them after a change")
+    focus_speed_um_s: float = _f(500.0, "speed of the microscope's focus drive", _between(1.0, 1e5), "µm/s")
+
+
+@dataclass(frozen=True)
+class MechanicsSection:
+    """A task's micro-mechanics (docs/tasks.md), seeded by ``run.seed``."""
+    adhesion_retract_um: float = _f(0.0, "adhesion at release: the part stays on the gripper until it has "
+                                         "retracted this far (0 = no adhesion)", _between(0.0, 1e4), "µm")
+    adhesion_jump_um: float = _f(0.0, "adhesion at release: then the part jumps by a random offset of up to this "
+                                      "size (uniform direction and length)", _between(0.0, 1e3), "µm")
+    snap_gap_um: float = _f(0.0, "electrostatic snap: within this gap above the target the part jumps towards the "
+                                 "target (0 = none)", _between(0.0, 1e3), "µm")
+    snap_jump_um: float = _f(0.0, "electrostatic snap: the size of the jump's lateral part (random direction)",
+                             _between(0.0, 1e3), "µm")
+
+
 @dataclass(frozen=True)
 class Scenario:
     run: RunSection = field(default_factory=RunSection)
@@ -465,6 +533,11 @@ class Scenario:
     stage: StageSection = field(default_factory=StageSection)
     dfd: DfdSection = field(default_factory=DfdSection)
     focus: FocusSection = field(default_factory=FocusSection)
+    part: PartSection = field(default_factory=PartSection)
+    turret: TurretSection = field(default_factory=TurretSection)
+    mechanics: MechanicsSection = field(default_factory=MechanicsSection)
+    #: the phases of a task (``[[task]]``, :mod:`microservo.cosim.task.spec`); empty for a step scenario
+    task: tuple = ()
     #: where relative paths in the file are resolved (not a key of the file)
     base_dir: str = field(default=".", compare=False)
 
@@ -480,12 +553,14 @@ class Scenario:
         ``resolve_q`` the default Q is written as Table 1's value for the objective)."""
         out = {}
         for sec in dataclasses.fields(self):
-            if sec.name == "base_dir":
+            if sec.name in NOT_SECTIONS:
                 continue
             section = getattr(self, sec.name)
             out[sec.name] = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
         if resolve_q and out["controller"]["q"] is None:
             out["controller"]["q"] = self.q_value
+        if self.task:
+            out["task"] = [{"kind": p.kind, "name": p.name, "timeout_s": p.timeout_s, **p.keys} for p in self.task]
         return out
 
     def replace(self, **sections) -> "Scenario":
@@ -493,6 +568,9 @@ class Scenario:
         data = self.to_dict(resolve_q=False)  # a default Q stays "Table 1's for the objective"
         for key, value in sections.items():
             sec, _, name = key.partition("__")
+            if sec == "task":
+                data["task"] = value
+                continue
             data[sec][name] = value
         return from_dict(data, base_dir=self.base_dir)
 
@@ -529,10 +607,14 @@ def _coerce(value, default):
 def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") -> Scenario:
     """Validate plain data (as read from TOML) into a frozen Scenario; all problems at once."""
     problems: list[str] = []
-    sections = {f.name: f for f in dataclasses.fields(Scenario) if f.name != "base_dir"}
+    sections = {f.name: f for f in dataclasses.fields(Scenario) if f.name not in NOT_SECTIONS}
     if not isinstance(data, dict):
         raise ScenarioError(["the scenario must be a table of sections"], source)
+    phases, task_problems = parse_phases(data.get("task", []))
+    problems += task_problems
     for key in data:
+        if key == "task":
+            continue
         if key not in sections:
             problems.append(_unknown(key, list(sections)))
     built = {}
@@ -572,7 +654,7 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
         problems += _cross_checks(built, data, Path(base_dir))
     if problems:
         raise ScenarioError(problems, source)
-    return Scenario(**built, base_dir=str(base_dir))
+    return Scenario(**built, task=phases, base_dir=str(base_dir))
 
 
 #: How deep ``stage.params`` tables may nest (``x.R`` is one level: TOML's dotted keys).
@@ -869,7 +951,7 @@ def describe_markdown() -> str:
            "an empty file is the paper's 100X, 50-pixel step. `--set section.key=value` overrides a key",
            "on the command line. Generated from `cosim/scenario.py` by `microservo.cosim.scenario.describe_markdown()`.", ""]
     for sec in dataclasses.fields(Scenario):
-        if sec.name == "base_dir":
+        if sec.name in NOT_SECTIONS:
             continue
         out += [f"## [{sec.name}]", "", "| key | default | unit | meaning |", "|---|---|---|---|"]
         for f in dataclasses.fields(sec.default_factory().__class__):

@@ -42,7 +42,7 @@ MEMORY_BUDGET_BYTES = 3 * 2 ** 30
 #: Wall time a case may take, s (a short run: the cases shorten every run to 0.1 s).
 TIME_BUDGET_S = 60
 
-KEYS = [f"{sec.name}.{f.name}" for sec in dataclasses.fields(sc_mod.Scenario) if sec.name != "base_dir"
+KEYS = [f"{sec.name}.{f.name}" for sec in dataclasses.fields(sc_mod.Scenario) if sec.name not in sc_mod.NOT_SECTIONS
         for f in dataclasses.fields(sec.default_factory().__class__)]
 
 

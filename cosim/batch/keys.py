@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 
-from microservo.cosim.scenario import Scenario
+from microservo.cosim.scenario import NOT_SECTIONS, Scenario
 
 PARAMS_PREFIX = "stage.params."
 
@@ -34,7 +34,7 @@ def schema() -> dict[str, dict[str, dataclasses.Field]]:
     """Scenario section name -> {key name -> its schema field}."""
     out = {}
     for sec in dataclasses.fields(Scenario):
-        if sec.name == "base_dir":
+        if sec.name in NOT_SECTIONS:
             continue
         out[sec.name] = {f.name: f for f in dataclasses.fields(sec.default_factory().__class__)}
     return out

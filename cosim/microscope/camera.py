@@ -542,6 +542,16 @@ class Camera:
             out[y0:y0 + h, x0:x0 + w] = self._grey_block(state, x0, y0, w, h)
         return out
 
+    def add_noise(self, grey: np.ndarray, frame_index: int) -> np.ndarray:
+        """Frame ``frame_index`` of the noise-free whole-frame grey levels ``grey`` (float32, (H, W), used as
+        scratch): the noise :meth:`render` adds to its own, then quantized and saturated to the bit depth. For
+        a caller that composes a frame of several scenes (:mod:`microservo.cosim.task.bodies`)."""
+        if grey.shape != (self.height, self.width) or grey.dtype != np.float32:
+            raise InputError(f"grey of shape {grey.shape} and dtype {grey.dtype} is not allowed; it must be float32 "
+                             f"({self.height}, {self.width})")
+        oy, ox, negative = self._noise_draw(int(frame_index))
+        return self._add_noise(grey, self._bank[oy:oy + self.height, ox:ox + self.width], negative)
+
     def noise_sigma_grey(self, grey):
         """Noise σ (grey levels) at mean grey level ``grey``: ``sqrt(read² + max(grey, 0) / gain)``."""
         g = np.asarray(grey, dtype=np.float32)

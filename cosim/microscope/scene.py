@@ -242,15 +242,15 @@ _COARSE = 8
 
 #: Variance of one octave of bicubic value noise over unit-variance lattice values (measured, ~0.72):
 #: weights divided by sqrt(n · this) give a texture of unit variance.
-_OCTAVE_VAR = 0.72
+OCTAVE_VAR = 0.72
 
 
-def _ramp_coverage(distance_px):
+def ramp_coverage(distance_px):
     """Anti-aliased coverage of a region whose signed distance is ``distance_px`` samples (< 0 inside)."""
     return np.clip(0.5 - distance_px, 0.0, 1.0)
 
 
-def _textured(base: np.ndarray, texture: np.ndarray, contrast: float) -> np.ndarray:
+def textured(base: np.ndarray, texture: np.ndarray, contrast: float) -> np.ndarray:
     """Texture a reflectance map in logit space: ``sigmoid(logit(base) + contrast · texture)``.
 
     Keeps reflectance inside (0, 1) without clipping (no flat saturated patches) and
@@ -295,7 +295,7 @@ class ElectrostaticColumn(Scene):
         # weights fall by 2^(-1/4) per octave from the finest: the finer octaves, seen only at high
         # magnification through a PSF that attenuates them, carry more variance
         w = 2.0 ** (-0.25 * np.arange(12))
-        self.texture = MultiscaleTexture(seed, 0.4e-6, 12, weights=w / np.sqrt((w * w).sum() * _OCTAVE_VAR))
+        self.texture = MultiscaleTexture(seed, 0.4e-6, 12, weights=w / np.sqrt((w * w).sum() * OCTAVE_VAR))
         rng = np.random.default_rng([seed, 1])
         self._hole_phase = rng.uniform(0, 2 * np.pi, len(self.holes_um))
 
@@ -314,9 +314,9 @@ class ElectrostaticColumn(Scene):
         table_r = step * np.arange(max(int(r_lo / step) - 8, 0), int(r_hi / step) + 9)
         prof = np.full(table_r.shape, self.background)
         for r0, r1, val in self.bands_um:
-            inside = _ramp_coverage((table_r - r1 * 1e-6) / px) * _ramp_coverage((r0 * 1e-6 - table_r) / px)
+            inside = ramp_coverage((table_r - r1 * 1e-6) / px) * ramp_coverage((r0 * 1e-6 - table_r) / px)
             prof += inside * (val - prof)
-        outside = _ramp_coverage((self.outer_radius_m - table_r) / px)
+        outside = ramp_coverage((self.outer_radius_m - table_r) / px)
         prof += outside * (self.substrate - prof)
         if table_r.size < 32000:  # cv2.remap's coordinate limit; linear lookup on the uniform table
             mx = ((r - table_r[0]) / step).astype(np.float32)
@@ -337,11 +337,11 @@ class ElectrostaticColumn(Scene):
                 i0 = max(int(math.floor((y_max - cy - rad) / dy)) - 1, 0)
                 i1 = min(int(math.ceil((y_max - cy + rad) / dy)) + 2, refl.shape[0])
                 d = np.hypot(x[:, j0:j1] - cx, y[i0:i1, :] - cy)
-                cov = _ramp_coverage((d - rad) / px).astype(np.float32)
+                cov = ramp_coverage((d - rad) / px).astype(np.float32)
                 sub = refl[i0:i1, j0:j1]
                 sub += cov * (np.float32(val) - sub)
         tex = self.texture.evaluate(pixel_m, origin_m, shape)
-        return _textured(refl, tex, self.texture_contrast), None
+        return textured(refl, tex, self.texture_contrast), None
 
 
 class FileSerration(Scene):
@@ -368,7 +368,7 @@ class FileSerration(Scene):
         self.period_m = float(period_m)
         self.ridge_angle_rad = float(ridge_angle_rad)
         self.texture_contrast = float(texture_contrast)
-        self.texture = MultiscaleTexture(seed, 1.0e-6, 7, weights=np.full(7, 1.0 / math.sqrt(7 * _OCTAVE_VAR)))
+        self.texture = MultiscaleTexture(seed, 1.0e-6, 7, weights=np.full(7, 1.0 / math.sqrt(7 * OCTAVE_VAR)))
 
     has_height = True
 
@@ -391,10 +391,10 @@ class FileSerration(Scene):
         height = (self.height_m * (1.0 - 2.0 * np.abs(frac))).astype(np.float32)
         px = math.sqrt(pixel_m[0] * pixel_m[1]) / self.period_m
         # flank reflectances with an anti-aliased change at crests and valleys
-        left = _ramp_coverage(frac / px)  # 1 on the flank before the crest (frac < 0)
+        left = ramp_coverage(frac / px)  # 1 on the flank before the crest (frac < 0)
         side = (0.42 + (0.55 - 0.42) * left).astype(np.float32)
         tex = self.texture.evaluate(pixel_m, origin_m, shape)
-        return _textured(side, tex, self.texture_contrast), height
+        return textured(side, tex, self.texture_contrast), height
 
 
 class UniformScene(Scene):
