@@ -92,6 +92,8 @@ def handle(args) -> int:
 
     options.check_out(args)
     scenario = options.load_scenario(args)
+    if scenario.task:
+        return analyze_task(scenario, args)
     own = scenario.optics.objective
     # a custom objective is analysed as itself; a catalog one at the paper's four by default
     objectives = options.parse_objectives(args.objectives, OBJECTIVES if own in OBJECTIVES else [own],
@@ -146,3 +148,25 @@ def handle(args) -> int:
         print(tables.format_table(sweep_rows))
     print(f"results in {args.out}")
     return 1 if any(not r["stable"] for r in rows) else 0
+
+
+def analyze_task(scenario, args) -> int:
+    """``analyze`` of a task scenario: each servo phase at its objective and the task's predicted time
+    (:mod:`microservo.analysis.task_prediction`), in DIR/task_analysis.json and a table."""
+    from microservo.analysis.task_prediction import predict_task
+    from microservo.cosim.output.files import write_json
+    from microservo.cosim.output.terminal import format_table
+
+    with options.output(args, "microservo analyze") as out:
+        pred = predict_task(scenario)
+        write_json(out / "task_analysis.json", {"tool": "microservo analyze", "seed": int(scenario.run.seed), **pred})
+    print(format_table(["phase", "kind", "objective", "predicted s"],
+                       [[p["name"], p["kind"], p["objective"], p["predicted_s"]] for p in pred["phases"]]))
+    print("\nservo phases (python-control at each phase's objective; the positioner as the stage):")
+    print(format_table(["phase", "objective", "positioner", "step px", "stable", "PM deg", "GM dB", "predicted s"],
+                       [[s["name"], s["objective"], s["positioner"], round(s["step_px"], 1), s["stable"],
+                         s["phase_margin_deg"], s["gain_margin_db"], s["predicted_s"]] for s in pred["servo"]]))
+    print(f"predicted task time: {pred['total_s']:.2f} s" + ("" if pred["complete"] else
+                                                            " (a servo phase is not predicted to end within its timeout)"))
+    print(f"results in {args.out}")
+    return 0 if pred["complete"] and all(s["stable"] for s in pred["servo"]) else 1

@@ -56,6 +56,8 @@ def handle(args) -> int:
 
         scenario = options.load_scenario(args)
         options.check_out(args)
+        if scenario.task:
+            return run_task(scenario, args)
         from microservo.analysis.preflight import preflight_notes
 
         for note in preflight_notes(scenario):
@@ -69,6 +71,36 @@ def handle(args) -> int:
     for note in summary["notes"]:
         print(f"note: {note}")
     print(format_table(["metric", "value"], summary_rows(summary, res.timings)))
+    if summary["message"]:
+        print(summary["message"])
+    print(f"results in {args.out}")
+    return 0 if summary["status"] == "ok" else 1
+
+
+def task_rows(summary: dict) -> list[list]:
+    """The terminal table of a task: one row per phase."""
+    rows = []
+    for p in summary["phases"]:
+        err = p["error_um"]
+        shown = "" if err[0] != err[0] else f"{(err[0] ** 2 + err[1] ** 2) ** 0.5:.3g}"
+        rows.append([p["name"], p["kind"], p["objective_end"], f"{p['start_s']:.2f}", f"{p['duration_s']:.2f}",
+                     "yes" if p["settled"] else "NO", shown, p["message"][:60]])
+    return rows
+
+
+def run_task(scenario, args) -> int:
+    """``run`` of a task scenario (``[[task]]``): its phases in order, task.json and task.png."""
+    from microservo.cosim.output.task_files import run_task_and_write, task_summary
+    from microservo.cosim.output.terminal import format_table
+
+    with options.output(args, "microservo run") as out:
+        record = run_task_and_write(scenario, out)
+    summary = task_summary(record)
+    print(format_table(["phase", "kind", "objective", "start s", "time s", "done", "error µm", "message"],
+                       task_rows(summary)))
+    fe = summary["final_error_um"]
+    print(f"placement error: x {fe['x']:+.3f} µm, y {fe['y']:+.3f} µm, z {fe['z']:+.3f} µm "
+          f"(lateral {fe['lateral']:.3f} µm); simulated {summary['total_time_s']:.2f} s")
     if summary["message"]:
         print(summary["message"])
     print(f"results in {args.out}")

@@ -96,6 +96,15 @@ class BodyPoses:
     axis_m: tuple = (0.0, 0.0)
 
 
+def image_map(optics: Optics) -> np.ndarray:
+    """J (2x2, px/m): how a body's displacement in the object plane moves its image (eqs. 5-6, the camera's
+    mount included); the same for either body and any pose without rotation."""
+    pts = np.array([[0.0, 0.0], [1e-6, 0.0], [0.0, 1e-6]])
+    px = project_part_points(pts, (0.0, 0.0, 0.0, 0.0), optics.magnification, optics.pixel_pitch_m, optics.image_size,
+                             **optics.mount)[0]
+    return np.column_stack([px[1] - px[0], px[2] - px[0]]) / 1e-6
+
+
 def render_pose(body_xyz, focal_z_m: float, axis_m) -> np.ndarray:
     """The camera pose that images a body at ``body_xyz`` (module docstring): moved against the optical
     axis' offset, its Z its surface against the focal plane (the camera's ``focus_z_m`` is 0)."""

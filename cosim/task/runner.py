@@ -25,6 +25,7 @@ objective in use (or ``controller.q``) and ``L = l J^T J``.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import cv2
 import numpy as np
@@ -35,7 +36,7 @@ from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
 from microservo.cosim.paper_table import TABLE1_Q
 from microservo.cosim.task import mechanics
-from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager
+from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager, image_map
 from microservo.cosim.task.record import PhaseResult, TaskRecord
 from microservo.cosim.task.spec import KINDS, Phase
 from microservo.cosim.task.turret import offsets_m
@@ -48,6 +49,14 @@ from microservo.native import backend as native_backend
 FOCUS_HALF_PX = 15
 #: Frames a positioner is given to reach a Z set-point before a ``move_z`` phase judges it (and at most).
 Z_SETTLE_FRAMES = 3
+
+
+def servo_tolerance_m(phase, deadband_px: float, px_per_m: float) -> float:
+    """A servo phase's end tolerance (m): its ``tolerance_um``, or with 0 one and a half times the controller's
+    deadband at the objective (half a pixel at least)."""
+    if phase["tolerance_um"] > 0:
+        return phase["tolerance_um"] * 1e-6
+    return 1.5 * max(deadband_px, 0.5) / px_per_m
 
 
 class TaskFailed(Exception):
@@ -136,9 +145,7 @@ class TaskRunner:
 
     def _map(self) -> np.ndarray:
         """The model's image map J (2x2, px/m) of a body's displacement, at the objective in use."""
-        im, poses = self._imager(self.objective), self._poses(True)
-        base = im.to_pixels([[0.0, 0.0], [1e-6, 0.0], [0.0, 1e-6]], poses.target, poses)
-        return np.column_stack([base[1] - base[0], base[2] - base[0]]) / 1e-6
+        return image_map(self._imager(self.objective).optics)
 
     # ------------------------------------------------------------------ time
 
@@ -197,7 +204,7 @@ class TaskRunner:
         unknown turret offset, a slipped grip), and the features are chosen again where it really is seen."""
         fe = self.sc.features
         reach = max(fe.reach_px, fe.search_radius_px)
-        believed = self._visible_mask(body, fe.template_px // 2 + 1, fe.template_px // 2 + fe.search_radius_px + 2)
+        believed = self._visible_mask(body, 0, fe.template_px // 2 + fe.search_radius_px + 2)
         if believed.sum() == 0:
             raise TaskFailed(f"acquire: no part of the {body} is in view at {self.objective} (where the controller "
                              "believes it is); move it into view first")
@@ -253,11 +260,20 @@ class TaskRunner:
         return out
 
     def _choose(self, tracker, frame, grey, mask, count: int, body: str) -> np.ndarray:
-        """Up to ``count`` Shi-Tomasi corners inside ``mask`` made the tracker's templates (px, (N, 2))."""
+        """Up to ``count`` Shi-Tomasi corners inside ``mask`` (where the body is seen) made the tracker's
+        templates (px, (N, 2))."""
         fe = self.sc.features
-        pts = cv2.goodFeaturesToTrack(grey, maxCorners=4 * count, qualityLevel=0.01, minDistance=fe.template_px,
-                                      mask=mask, blockSize=5)
-        if pts is None:  # a body a template barely fits on: the point deepest inside it
+        pts = None
+        # where the search window stays on the body; else where the template does; else its deepest point
+        for margin in (fe.template_px // 2 + fe.search_radius_px, fe.template_px // 2 + 1):
+            k = 2 * margin + 1
+            inner = cv2.erode(mask, np.ones((k, k), np.uint8), borderValue=0)
+            if inner.any():
+                pts = cv2.goodFeaturesToTrack(grey, maxCorners=4 * count, qualityLevel=0.01,
+                                              minDistance=fe.template_px, mask=inner, blockSize=5)
+                if pts is not None:
+                    break
+        if pts is None:  # a body a template barely fits on
             depth = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
             row, col = np.unravel_index(int(np.argmax(depth)), depth.shape)
             pts = np.array([[col, row]], np.float32)
@@ -404,9 +420,9 @@ class TaskRunner:
         Jp = sign * J
         K = gain_matrix(Jp, q, l * (Jp.T @ Jp), self.T)
         v_max = c.v_max_mm_s * 1e-3
-        px_m = float(np.sqrt(abs(np.linalg.det(J))))  # px per metre
-        tol_m = phase["tolerance_um"] * 1e-6 if phase["tolerance_um"] > 0 else max(c.deadband_px, 0.5) / px_m * 1.5
+        tol_m = servo_tolerance_m(phase, c.deadband_px, float(np.sqrt(abs(np.linalg.det(J)))))
         inside, t_end = 0, self.t + phase.timeout_s
+        queue = deque([np.zeros(2)] * c.latency_frames)  # eq. 15's timing, or controller.latency_frames later
         e_um = None
         while True:
             meas = self.track(self.frame())
@@ -424,8 +440,8 @@ class TaskRunner:
                 raise TaskFailed(f"not within {tol_m * 1e6:.3g} µm after {phase.timeout_s:g} s (error "
                                  f"{np.hypot(*e_um):.3g} µm)")
             e_db = apply_deadband(e[None, :], c.deadband_px, c.deadband_mode)[0]
-            u = limit_velocity(-(K @ e_db), v_max)
-            self._step(1, u, phase["positioner"], phase, e_um)
+            queue.append(limit_velocity(-(K @ e_db), v_max))
+            self._step(1, queue.popleft(), phase["positioner"], phase, e_um)
 
     def _phase_objective(self, phase: Phase, result: PhaseResult) -> None:
         sc = self.sc

@@ -1,0 +1,171 @@
+"""The analysis of a task: each servo phase predicted at its objective, and the task's total time.
+
+A servo phase is, for the analysis, the step of the visual servo (eqs. 15-17) at the objective in use when
+it runs, with its positioner as the stage: the manipulator's FMU (identified through the master's drive,
+:mod:`microservo.analysis.identify`) when the part moves, the stage's when the target moves. Its step is
+the error it starts from (px; the scenario's start for the first, the previous servo phase's tolerance
+for the others, or the error a run measured). python-control gives its poles, damping and margins
+(:func:`microservo.analysis.prediction.figures`); its duration is read from the simulated step on the
+positioner's FMU (:func:`microservo.analysis.robust.simulate_plant`) by the phase's own end rule:
+the first frame after which the error stays within ``tolerance_um`` for ``settle_frames`` frames.
+
+The other phases take the time their keys and the turret give (a focus sweep's frames and the focus
+drive's moves, an objective change's ``turret.change_s``, a lift's frames at ``controller.v_max_mm_s``).
+The sum is the task's predicted time; ``report`` and the task's own record set it beside the
+co-simulation's.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from microservo.analysis.design import design_from_scenario
+from microservo.analysis.design_stage import stage_for
+from microservo.analysis.prediction import figures
+from microservo.analysis.robust import simulate_plant
+from microservo.cosim import components
+from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.task import mechanics
+from microservo.cosim.task.bodies import image_map
+from microservo.cosim.task.runner import Z_SETTLE_FRAMES, servo_tolerance_m
+from microservo.cosim.task.turret import offsets_m
+
+#: The keys of ``[stage]`` an own FMU is mapped by (copied from ``[manipulator]`` for a phase that moves the part).
+OWN_FMU_KEYS = ("fmu", "command", "inputs", "outputs", "encoder_outputs", "params", "travel_um", "max_speed_mm_s")
+#: Frames a servo phase is simulated at most beyond its timeout's frames.
+HORIZON_MARGIN_FRAMES = 5
+
+
+def phase_objectives(scenario) -> list[str]:
+    """The objective in use when each phase of the task starts."""
+    out, current = [], scenario.optics.objective
+    for p in scenario.task:
+        out.append(current)
+        if p.kind == "objective":
+            current = p["to"]
+    return out
+
+
+def servo_scenario(scenario, phase, objective: str, error_px) -> scenario_mod.Scenario:
+    """The step scenario a servo phase amounts to (module docstring): at ``objective``, its positioner as the
+    stage, a step that removes ``error_px`` (the error it starts from, px (2,))."""
+    data = scenario.to_dict(resolve_q=False)
+    data.pop("task", None)
+    if scenario.optics.objective != objective:
+        data["optics"] = {"objective": objective, "wavelength_um": data["optics"]["wavelength_um"]}
+    if phase["positioner"] == "manipulator":
+        data["stage"] = {k: data["manipulator"][k] for k in OWN_FMU_KEYS}
+        data["thermal"]["dT_K"] = 0.0
+    e = np.asarray(error_px, dtype=float)
+    size = float(np.hypot(*e))
+    sign = -1.0 if (phase["what"] == "relative" and phase["positioner"] == "stage") else 1.0
+    step = -sign * e  # what the positioner's motion must do to the image
+    data["step"] = {"px": min(size, 500.0), "direction_deg": math.degrees(math.atan2(step[1], step[0]))}
+    data["run"]["duration_s"] = phase.timeout_s
+    data["controller"]["diverge_px"] = max(float(data["controller"]["diverge_px"]), 2.0 * size + 1.0)
+    return scenario_mod.from_dict(data, source=f"servo phase {phase.name!r}", base_dir=scenario.base_dir)
+
+
+def end_frame(error_px: np.ndarray, tol_px: float, settle_frames: int) -> int | None:
+    """The phase's end rule on an error series ((K, 2) px): the first frame that ends ``settle_frames``
+    successive frames within ``tol_px``, None when there is none."""
+    inside = np.hypot(error_px[:, 0], error_px[:, 1]) <= tol_px
+    run = 0
+    for k, ok in enumerate(inside):
+        run = run + 1 if ok else 0
+        if run >= settle_frames:
+            return k
+    return None
+
+
+def predict_servo(scenario, phase, objective: str, error_px) -> dict:
+    """One servo phase predicted (module docstring): its figures and its predicted duration (s, None when
+    it does not meet its end condition within its timeout)."""
+    sc = servo_scenario(scenario, phase, objective, error_px)
+    design = design_from_scenario(sc, objective)
+    stage = stage_for(design)
+    fig = figures(design, stage)
+    T = design.T_s
+    frames = int(math.ceil(phase.timeout_s / T)) + HORIZON_MARGIN_FRAMES
+    delays = np.full(frames + 1, design.latency_frames * T)
+    step = (sc.step.px * math.cos(math.radians(sc.step.direction_deg)),
+            sc.step.px * math.sin(math.radians(sc.step.direction_deg)))
+    sim = simulate_plant(design, stage, delays, frames, step, scenario.controller.deadband_px,
+                         scenario.controller.deadband_mode)
+    optics = components.catalog_optics(scenario, objective) if objective != scenario.optics.objective else \
+        components.build_optics(scenario)
+    px_per_m = 1.0 / optics.object_pixel_m[0]
+    tol_px = servo_tolerance_m(phase, scenario.controller.deadband_px, px_per_m) * px_per_m
+    k = end_frame(sim["mean_error_px"], tol_px, phase["settle_frames"])
+    duration = None if k is None or k * T > phase.timeout_s else k * T
+    return {"name": phase.name, "objective": objective, "positioner": phase["positioner"],
+            "step_px": float(np.hypot(*np.asarray(error_px, float))), "tolerance_px": tol_px,
+            "predicted_s": duration, "predicted_frames": None if duration is None else int(k),
+            "poles": fig["poles"], "stable": fig["stable"], "spectral_radius": fig["spectral_radius"],
+            "gain_margin_db": fig["gain_margin_db"], "phase_margin_deg": fig["phase_margin_deg"],
+            "settling_time_s": fig["settling_time_s"], "stage_model": fig["stage_model"]}
+
+
+def _sweep_frames(span_m: float, dof_m: float) -> int:
+    """Frames of a focus sweep over ``span_m`` in steps of half a depth of field (as the runner sweeps)."""
+    return max(5, int(math.ceil(span_m / (dof_m / 2.0))) + 1)
+
+
+def _move_frames(dist_m: float, speed_m_s: float, T: float) -> int:
+    return int(math.ceil(abs(dist_m) / (speed_m_s * T))) if dist_m else 0
+
+
+def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
+    """Every phase's predicted time and each servo phase's prediction (:func:`predict_servo`).
+
+    ``initial_errors_px``: phase name -> the error (px, (2,)) it started from in a run; without it the first
+    servo phase starts from ``part.start_um`` and each later one from the previous one's tolerance."""
+    T = 1.0 / scenario.run.frame_rate_hz
+    objectives = phase_objectives(scenario)
+    tu = scenario.turret
+    focus_speed = tu.focus_speed_um_s * 1e-6
+    v = scenario.controller.v_max_mm_s * 1e-3
+    gap = scenario.part.start_um[2] * 1e-6
+    start_xy = np.array(scenario.part.start_um[:2], float) * 1e-6
+    phases, servo, last_tol_m = [], [], None
+    for p, obj in zip(scenario.task, objectives):
+        optics = components.catalog_optics(scenario, obj) if obj != scenario.optics.objective else \
+            components.build_optics(scenario)
+        dof = optics.depth_of_field_m
+        px_per_m = 1.0 / optics.object_pixel_m[0]
+        entry = {"name": p.name, "kind": p.kind, "objective": obj}
+        if p.kind == "servo":
+            if initial_errors_px and p.name in initial_errors_px:
+                e0 = np.asarray(initial_errors_px[p.name], float)
+            elif last_tol_m is None:
+                e0 = image_map(optics) @ start_xy
+            else:
+                e0 = np.array([last_tol_m * px_per_m, 0.0])
+            pred = predict_servo(scenario, p, obj, e0)
+            servo.append(pred)
+            last_tol_m = pred["tolerance_px"] / px_per_m
+            entry["predicted_s"] = pred["predicted_s"]
+        elif p.kind == "objective":
+            entry["predicted_s"] = tu.change_s if p["to"] != obj else 0.0
+        elif p.kind in ("focus", "measure_height"):
+            span = p["range_dof"] * dof + (abs(gap + scenario.part.thickness_um * 1e-6)
+                                           if p.kind == "measure_height" or p["body"] == "both" else 0.0)
+            n = _sweep_frames(span, dof)
+            entry["predicted_s"] = (n + 2 * _move_frames(span / 2.0, focus_speed, T)) * T
+        elif p.kind == "move_z":
+            dz = gap - p["gap_um"] * 1e-6
+            gap = p["gap_um"] * 1e-6
+            entry["predicted_s"] = (max(1, _move_frames(dz, v, T)) + Z_SETTLE_FRAMES) * T
+        elif p.kind == "release":
+            entry["predicted_s"] = (2 * mechanics.GRIP_FRAMES + max(1, _move_frames(p["retract_um"] * 1e-6, v, T))) * T
+        elif p.kind == "hold":
+            entry["predicted_s"] = round(p["duration_s"] / T) * T
+        else:  # acquire, verify: one frame each (a verify that re-grasps takes more)
+            entry["predicted_s"] = T
+        phases.append(entry)
+    known = [e["predicted_s"] for e in phases if e["predicted_s"] is not None]
+    return {"phases": phases, "servo": servo, "total_s": float(sum(known)),
+            "complete": len(known) == len(phases),
+            "turret": {o: {"parcentric_um": (offsets_m(tu, o)[0] * 1e6).tolist(), "parfocal_um": offsets_m(tu, o)[1] * 1e6}
+                       for o in sorted(set(objectives) | {p["to"] for p in scenario.task if p.kind == "objective"})}}
