@@ -145,8 +145,8 @@ def test_cli_build_and_info(fmu, capsys):
 def test_the_piezo_sources_build_valid_fmi2_and_fmi3_fmus(piezo_fmu, piezo_fmu3):
     from fmpy.validation import validate_fmu
 
-    for path, bindir, wrapper, extra in ((piezo_fmu, "linux64", "fmi2_piezo.c", "fmi2Functions.h"),
-                                         (piezo_fmu3, "x86_64-linux", "fmi3_piezo.c", "buildDescription.xml")):
+    for path, bindir, wrapper, extra in ((piezo_fmu, "linux64", "fmi2_cosim.c", "fmi2Functions.h"),
+                                         (piezo_fmu3, "x86_64-linux", "fmi3_cosim.c", "buildDescription.xml")):
         assert validate_fmu(str(path)) == []
         with zipfile.ZipFile(path) as zf:
             names = set(zf.namelist())
@@ -177,8 +177,8 @@ def test_a_source_folder_that_is_not_one(piezo_sources, tmp_path):
         build.read_source_folder(tmp_path)
     src = tmp_path / "piezo"
     shutil.copytree(piezo_sources, src)
-    assert build.read_source_folder(src).c_files == ("piezo_model.c", "piezo_access.c", "fmi2_piezo.c")
-    assert build.read_source_folder(src, 3).c_files == ("piezo_model.c", "piezo_access.c", "fmi3_piezo.c")
+    assert build.read_source_folder(src).c_files == ("piezo_model.c", "piezo_access.c", "fmi2_cosim.c")
+    assert build.read_source_folder(src, 3).c_files == ("piezo_model.c", "piezo_access.c", "fmi3_cosim.c")
     (src / "modelDescription3.xml").unlink()
     with pytest.raises(InputError, match=r"no FMI 3.0 model description; the folder has FMI 2.0 \(modelDescription.xml\)"):
         build.read_source_folder(src, 3)

@@ -4,7 +4,7 @@
     <SourceFileSet language="C99">
       <SourceFile name="piezo_model.c" />
       <SourceFile name="piezo_access.c" />
-      <SourceFile name="fmi3_piezo.c" />
+      <SourceFile name="fmi3_cosim.c" />
     </SourceFileSet>
   </BuildConfiguration>
 </fmiBuildDescription>

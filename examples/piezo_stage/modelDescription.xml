@@ -4,7 +4,7 @@
     <SourceFiles>
       <File name="piezo_model.c" />
       <File name="piezo_access.c" />
-      <File name="fmi2_piezo.c" />
+      <File name="fmi2_cosim.c" />
     </SourceFiles>
   </CoSimulation>
   <UnitDefinitions>

@@ -23,24 +23,24 @@ double piezo_omega_n_rad_s(const PiezoParams *par)
     return 2.0 * M_PI * par->omega_n_hz;
 }
 
-static int bad(char *msg, size_t n, const char *name, double value, const char *rule)
+static int bad(char *msg, size_t n, const char *name, const char *suffix, double value, const char *rule)
 {
-    snprintf(msg, n, "parameter %s = %g is invalid: allowed %s", name, value, rule);
+    snprintf(msg, n, "parameter %s%s = %g is invalid: allowed %s", name, suffix, value, rule);
     return 1;
 }
 
-int piezo_validate(const PiezoParams *p, char *msg, size_t n)
+int piezo_validate(const PiezoParams *p, const char *suffix, char *msg, size_t n)
 {
     if (!(isfinite(p->omega_n_hz) && p->omega_n_hz > 0.0 && p->omega_n_hz <= 1e5))
-        return bad(msg, n, "omega_n_hz", p->omega_n_hz, "0 < omega_n_hz <= 1e5 (Hz)");
+        return bad(msg, n, "omega_n_hz", suffix, p->omega_n_hz, "0 < omega_n_hz <= 1e5 (Hz)");
     if (!(isfinite(p->zeta) && p->zeta >= 0.0 && p->zeta <= 100.0))
-        return bad(msg, n, "zeta", p->zeta, "0 <= zeta <= 100");
+        return bad(msg, n, "zeta", suffix, p->zeta, "0 <= zeta <= 100");
     if (!(p->slew_mm_s > 0.0)) /* also rejects NaN; +inf means no slew limit */
-        return bad(msg, n, "slew_mm_s", p->slew_mm_s, "> 0 (mm/s; inf = no limit)");
+        return bad(msg, n, "slew_mm_s", suffix, p->slew_mm_s, "> 0 (mm/s; inf = no limit)");
     if (!(isfinite(p->travel_mm) && p->travel_mm > 0.0))
-        return bad(msg, n, "travel_mm", p->travel_mm, "a finite number > 0 (mm)");
+        return bad(msg, n, "travel_mm", suffix, p->travel_mm, "a finite number > 0 (mm)");
     if (!(isfinite(p->encoder_resolution_nm) && p->encoder_resolution_nm >= 0.0))
-        return bad(msg, n, "encoder_resolution_nm", p->encoder_resolution_nm, "a finite number >= 0 (nm; 0 = unquantized)");
+        return bad(msg, n, "encoder_resolution_nm", suffix, p->encoder_resolution_nm, "a finite number >= 0 (nm; 0 = unquantized)");
     return 0;
 }
 

@@ -63,9 +63,9 @@ typedef struct {
 /* Defaults: 60 Hz, zeta 0.7, 20 mm/s, +-0.1 mm travel, 1 nm encoder. */
 void piezo_default_params(PiezoParams *par);
 
-/* Check all parameters; on the first bad one write "name = value is invalid: allowed ..."
-   into msg and return nonzero. */
-int piezo_validate(const PiezoParams *par, char *msg, size_t msg_len);
+/* Check all parameters; on the first bad one write "parameter <name><suffix> = value is invalid:
+   allowed ..." into msg and return nonzero (suffix: "" or the axis of a multi-axis model, "_z"). */
+int piezo_validate(const PiezoParams *par, const char *suffix, char *msg, size_t msg_len);
 
 /* Derive constants and start at rest on the (clamped) set-points. */
 void piezo_init(PiezoModel *m);

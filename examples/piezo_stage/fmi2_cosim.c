@@ -1,9 +1,11 @@
-/* PiezoXY: FMI 2.0 Co-Simulation wrapper around piezo_model.c.
+/* FMI 2.0 Co-Simulation wrapper around a model of the API in fmu_api.h.
  *
- * Only the FMI state machine, argument checks and logging live here; variable
- * access is piezo_access.c, physics piezo_model.c.  The fixed-step variant
- * (PZ_FIXED_COMM_STEP > 0 in piezo_config.h) rejects any other step size, as
- * an FMU with canHandleVariableCommunicationStepSize="false" may.
+ * Only the FMI state machine, argument checks and logging live here; the model
+ * (its physics and its variable access by value reference) is the folder's own:
+ * fmu_model.h names its type and identity.  PiezoXY (examples/piezo_stage) and
+ * ManipulatorXYZ (examples/manipulator_xyz) are both built with this file.  A
+ * fixed-step model (FMU_FIXED_COMM_STEP > 0) rejects any other step size, as an
+ * FMU with canHandleVariableCommunicationStepSize="false" may.
  */
 #include <math.h>
 #include <stdarg.h>
@@ -12,13 +14,13 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
-#include "piezo_access.h"
+#include "fmu_api.h"
 
 typedef enum { ST_INSTANTIATED, ST_INIT, ST_STEP, ST_TERMINATED, ST_ERROR } State;
 
 /* Everything an FMU state snapshot must hold. */
 typedef struct {
-    PiezoModel model;
+    FmuModel model;
     double time;      /* current communication point, s */
     State state;
 } Snapshot;
@@ -80,7 +82,7 @@ static int allowed(Component *c, const char *fn, unsigned mask)
 static void reset_to_defaults(Component *c)
 {
     memset(&c->s, 0, sizeof c->s);
-    piezo_default_params(&c->s.model.par);
+    fmu_defaults(&c->s.model);
     c->s.state = ST_INSTANTIATED;
 }
 
@@ -89,8 +91,8 @@ static fmi2Status refresh_initial_state(Component *c, const char *fn)
 {
     if (c->s.state != ST_INIT) return fmi2OK;
     char msg[256];
-    if (piezo_validate(&c->s.model.par, msg, sizeof msg)) return error(c, fn, msg);
-    piezo_init(&c->s.model);
+    if (fmu_validate(&c->s.model, msg, sizeof msg)) return error(c, fn, msg);
+    fmu_init(&c->s.model);
     return fmi2OK;
 }
 
@@ -106,14 +108,14 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     (void)fmuResourceLocation;
     (void)visible;
     if (!functions || !functions->logger) return NULL;
-    const char *nm = instanceName ? instanceName : PZ_MODEL_IDENTIFIER;
+    const char *nm = instanceName ? instanceName : FMU_MODEL_IDENTIFIER;
     Component tmp = { .logger = functions->logger, .env = functions->componentEnvironment, .name = (char *)nm };
     if (fmuType != fmi2CoSimulation) {
-        error(&tmp, "fmi2Instantiate", PZ_MODEL_IDENTIFIER " implements Co-Simulation only");
+        error(&tmp, "fmi2Instantiate", FMU_MODEL_IDENTIFIER " implements Co-Simulation only");
         return NULL;
     }
-    if (!fmuGUID || strcmp(fmuGUID, PZ_GUID) != 0) {
-        error(&tmp, "fmi2Instantiate", "GUID does not match " PZ_GUID);
+    if (!fmuGUID || strcmp(fmuGUID, FMU_GUID) != 0) {
+        error(&tmp, "fmi2Instantiate", "GUID does not match " FMU_GUID);
         return NULL;
     }
     Component *c = (Component *)calloc(1, sizeof *c);
@@ -174,7 +176,7 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component comp)
         return fmi2Error;
     }
     c->s.state = ST_STEP;
-    emit(c, fmi2OK, "logEvents", "initialized: wn = %g rad/s, zeta = %g", c->s.model.wn, c->s.model.par.zeta);
+    emit(c, fmi2OK, "logEvents", "initialized at t = %g s", c->s.time);
     return fmi2OK;
 }
 
@@ -203,7 +205,7 @@ fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
     if (refresh_initial_state(c, "fmi2GetReal") != fmi2OK) return fmi2Error;
     char msg[256];
     for (size_t k = 0; k < nvr; k++)
-        if (pz_get_float(&c->s.model, vr[k], c->s.time, &value[k], msg, sizeof msg) != PZ_OK)
+        if (fmu_get_float(&c->s.model, vr[k], c->s.time, &value[k], msg, sizeof msg) != FMU_OK)
             return error(c, "fmi2GetReal", msg);
     return fmi2OK;
 }
@@ -215,7 +217,7 @@ fmi2Status fmi2SetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
     const int configuring = c->s.state != ST_STEP;
     char msg[256];
     for (size_t k = 0; k < nvr; k++)
-        if (pz_set_float(&c->s.model, vr[k], value[k], configuring, msg, sizeof msg) != PZ_OK)
+        if (fmu_set_float(&c->s.model, vr[k], value[k], configuring, msg, sizeof msg) != FMU_OK)
             return error(c, "fmi2SetReal", msg);
     return fmi2OK;
 }
@@ -227,7 +229,7 @@ fmi2Status fmi2GetInteger(fmi2Component comp, const fmi2ValueReference vr[], siz
     char msg[256];
     for (size_t k = 0; k < nvr; k++) {
         int32_t v = 0;
-        if (pz_get_int(&c->s.model, vr[k], &v, msg, sizeof msg) != PZ_OK) return error(c, "fmi2GetInteger", msg);
+        if (fmu_get_int(&c->s.model, vr[k], &v, msg, sizeof msg) != FMU_OK) return error(c, "fmi2GetInteger", msg);
         value[k] = (fmi2Integer)v;
     }
     return fmi2OK;
@@ -240,7 +242,7 @@ fmi2Status fmi2GetBoolean(fmi2Component comp, const fmi2ValueReference vr[], siz
     char msg[256];
     for (size_t k = 0; k < nvr; k++) {
         int v = 0;
-        if (pz_get_bool(&c->s.model, vr[k], &v, msg, sizeof msg) != PZ_OK) return error(c, "fmi2GetBoolean", msg);
+        if (fmu_get_bool(&c->s.model, vr[k], &v, msg, sizeof msg) != FMU_OK) return error(c, "fmi2GetBoolean", msg);
         value[k] = v ? fmi2True : fmi2False;
     }
     return fmi2OK;
@@ -319,7 +321,7 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component comp, fmi2FMUstate state, fmi2Byt
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component comp, const fmi2Byte bytes[], size_t size, fmi2FMUstate *state)
 {
-    if (size != sizeof(Snapshot)) return error((Component *)comp, "fmi2DeSerializeFMUstate", "not a " PZ_MODEL_IDENTIFIER " state");
+    if (size != sizeof(Snapshot)) return error((Component *)comp, "fmi2DeSerializeFMUstate", "not a " FMU_MODEL_IDENTIFIER " state");
     Snapshot *snap = *state ? (Snapshot *)*state : (Snapshot *)malloc(sizeof(Snapshot));
     if (!snap) return error((Component *)comp, "fmi2DeSerializeFMUstate", "out of memory");
     memcpy(snap, bytes, sizeof(Snapshot));
@@ -367,12 +369,12 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint, fm
         snprintf(msg, sizeof msg, "communicationStepSize = %g is invalid: allowed a finite number >= 0", communicationStepSize);
         return error(c, "fmi2DoStep", msg);
     }
-    if (PZ_FIXED_COMM_STEP > 0.0 && fabs(communicationStepSize - PZ_FIXED_COMM_STEP) > 1e-12 * PZ_FIXED_COMM_STEP) {
+    if (FMU_FIXED_COMM_STEP > 0.0 && fabs(communicationStepSize - FMU_FIXED_COMM_STEP) > 1e-12 * FMU_FIXED_COMM_STEP) {
         snprintf(msg, sizeof msg, "communicationStepSize = %.17g is invalid: this FMU steps only by %.17g s "
-                 "(canHandleVariableCommunicationStepSize is false)", communicationStepSize, (double)PZ_FIXED_COMM_STEP);
+                 "(canHandleVariableCommunicationStepSize is false)", communicationStepSize, (double)FMU_FIXED_COMM_STEP);
         return error(c, "fmi2DoStep", msg);
     }
-    piezo_advance(&c->s.model, communicationStepSize);
+    fmu_advance(&c->s.model, communicationStepSize);
     c->s.time = currentCommunicationPoint + communicationStepSize;
     return fmi2OK;
 }

@@ -1,12 +1,12 @@
-/* PiezoXY3: FMI 3.0 Co-Simulation wrapper around piezo_model.c.
+/* FMI 3.0 Co-Simulation wrapper around a model of the API in fmu_api.h.
  *
- * Same physics and variable access as the FMI 2.0 wrapper (fmi2_piezo.c); FMI 3
- * differences: Float64/Int32/Boolean accessors with an nValues argument, the
- * start time comes with fmi3EnterInitializationMode, fmi3DoStep reports
+ * Same model API as the FMI 2.0 wrapper (fmi2_cosim.c); FMI 3 differences:
+ * Float64/Int32/Boolean accessors with an nValues argument, the start time
+ * comes with fmi3EnterInitializationMode, fmi3DoStep reports
  * eventHandlingNeeded / terminateSimulation / earlyReturn / lastSuccessfulTime,
  * the log callback takes a plain (non-format) message, and every function of
- * fmi3Functions.h must be exported (the ones this model does not support
- * return fmi3Error).
+ * fmi3Functions.h must be exported (the ones a model without event mode does
+ * not support return fmi3Error).
  */
 #include <math.h>
 #include <stdarg.h>
@@ -15,12 +15,12 @@
 #include <string.h>
 
 #include "fmi3Functions.h"
-#include "piezo_access.h"
+#include "fmu_api.h"
 
 typedef enum { ST_INSTANTIATED, ST_INIT, ST_STEP, ST_TERMINATED, ST_ERROR } State;
 
 typedef struct {
-    PiezoModel model;
+    FmuModel model;
     double time;      /* current communication point, s */
     State state;
 } Snapshot;
@@ -72,7 +72,7 @@ static int allowed(Instance *in, const char *fn, unsigned mask)
 static void reset_to_defaults(Instance *in)
 {
     memset(&in->s, 0, sizeof in->s);
-    piezo_default_params(&in->s.model.par);
+    fmu_defaults(&in->s.model);
     in->s.state = ST_INSTANTIATED;
 }
 
@@ -80,8 +80,8 @@ static fmi3Status refresh_initial_state(Instance *in, const char *fn)
 {
     if (in->s.state != ST_INIT) return fmi3OK;
     char msg[256];
-    if (piezo_validate(&in->s.model.par, msg, sizeof msg)) return error(in, fn, msg);
-    piezo_init(&in->s.model);
+    if (fmu_validate(&in->s.model, msg, sizeof msg)) return error(in, fn, msg);
+    fmu_init(&in->s.model);
     return fmi3OK;
 }
 
@@ -116,8 +116,8 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
     (void)instanceName; (void)resourcePath; (void)visible; (void)eventModeUsed; (void)earlyReturnAllowed;
     (void)requiredIntermediateVariables; (void)nRequiredIntermediateVariables; (void)intermediateUpdate;
     Instance tmp = { .log = logMessage, .env = instanceEnvironment };
-    if (!instantiationToken || strcmp(instantiationToken, PZ_GUID) != 0) {
-        error(&tmp, "fmi3InstantiateCoSimulation", "instantiationToken does not match " PZ_GUID);
+    if (!instantiationToken || strcmp(instantiationToken, FMU_GUID) != 0) {
+        error(&tmp, "fmi3InstantiateCoSimulation", "instantiationToken does not match " FMU_GUID);
         return NULL;
     }
     Instance *in = (Instance *)calloc(1, sizeof *in);
@@ -135,7 +135,7 @@ fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3String in
 {
     (void)instanceName; (void)instantiationToken; (void)resourcePath; (void)visible; (void)loggingOn;
     Instance tmp = { .log = logMessage, .env = instanceEnvironment };
-    error(&tmp, "fmi3InstantiateModelExchange", PZ_MODEL_IDENTIFIER " implements Co-Simulation only");
+    error(&tmp, "fmi3InstantiateModelExchange", FMU_MODEL_IDENTIFIER " implements Co-Simulation only");
     return NULL;
 }
 
@@ -147,7 +147,7 @@ fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, fmi3Stri
     (void)instanceName; (void)instantiationToken; (void)resourcePath; (void)visible; (void)loggingOn;
     (void)clockUpdate; (void)lockPreemption; (void)unlockPreemption;
     Instance tmp = { .log = logMessage, .env = instanceEnvironment };
-    error(&tmp, "fmi3InstantiateScheduledExecution", PZ_MODEL_IDENTIFIER " implements Co-Simulation only");
+    error(&tmp, "fmi3InstantiateScheduledExecution", FMU_MODEL_IDENTIFIER " implements Co-Simulation only");
     return NULL;
 }
 
@@ -212,7 +212,7 @@ fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     if (refresh_initial_state(in, "fmi3GetFloat64") != fmi3OK) return fmi3Error;
     char msg[256];
     for (size_t k = 0; k < nValueReferences; k++)
-        if (pz_get_float(&in->s.model, valueReferences[k], in->s.time, &values[k], msg, sizeof msg) != PZ_OK)
+        if (fmu_get_float(&in->s.model, valueReferences[k], in->s.time, &values[k], msg, sizeof msg) != FMU_OK)
             return error(in, "fmi3GetFloat64", msg);
     return fmi3OK;
 }
@@ -226,7 +226,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     const int configuring = in->s.state != ST_STEP;
     char msg[256];
     for (size_t k = 0; k < nValueReferences; k++)
-        if (pz_set_float(&in->s.model, valueReferences[k], values[k], configuring, msg, sizeof msg) != PZ_OK)
+        if (fmu_set_float(&in->s.model, valueReferences[k], values[k], configuring, msg, sizeof msg) != FMU_OK)
             return error(in, "fmi3SetFloat64", msg);
     return fmi3OK;
 }
@@ -238,7 +238,7 @@ fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference valueRef
     if (!allowed(in, "fmi3GetInt32", S_ANY) || !scalar_args(in, "fmi3GetInt32", nValueReferences, nValues)) return fmi3Error;
     char msg[256];
     for (size_t k = 0; k < nValueReferences; k++)
-        if (pz_get_int(&in->s.model, valueReferences[k], &values[k], msg, sizeof msg) != PZ_OK)
+        if (fmu_get_int(&in->s.model, valueReferences[k], &values[k], msg, sizeof msg) != FMU_OK)
             return error(in, "fmi3GetInt32", msg);
     return fmi3OK;
 }
@@ -251,7 +251,7 @@ fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference valueR
     char msg[256];
     for (size_t k = 0; k < nValueReferences; k++) {
         int v = 0;
-        if (pz_get_bool(&in->s.model, valueReferences[k], &v, msg, sizeof msg) != PZ_OK) return error(in, "fmi3GetBoolean", msg);
+        if (fmu_get_bool(&in->s.model, valueReferences[k], &v, msg, sizeof msg) != FMU_OK) return error(in, "fmi3GetBoolean", msg);
         values[k] = v ? true : false;
     }
     return fmi3OK;
@@ -362,7 +362,7 @@ fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState state, fmi3
 
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte bytes[], size_t size, fmi3FMUState *state)
 {
-    if (size != sizeof(Snapshot)) return error(instance, "fmi3DeserializeFMUState", "not a " PZ_MODEL_IDENTIFIER " state");
+    if (size != sizeof(Snapshot)) return error(instance, "fmi3DeserializeFMUState", "not a " FMU_MODEL_IDENTIFIER " state");
     Snapshot *snap = *state ? (Snapshot *)*state : (Snapshot *)malloc(sizeof(Snapshot));
     if (!snap) return error(instance, "fmi3DeserializeFMUState", "out of memory");
     memcpy(snap, bytes, sizeof(Snapshot));
@@ -401,12 +401,12 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoi
         snprintf(msg, sizeof msg, "communicationStepSize = %g is invalid: allowed a finite number >= 0", communicationStepSize);
         return error(in, "fmi3DoStep", msg);
     }
-    if (PZ_FIXED_COMM_STEP > 0.0 && fabs(communicationStepSize - PZ_FIXED_COMM_STEP) > 1e-12 * PZ_FIXED_COMM_STEP) {
+    if (FMU_FIXED_COMM_STEP > 0.0 && fabs(communicationStepSize - FMU_FIXED_COMM_STEP) > 1e-12 * FMU_FIXED_COMM_STEP) {
         snprintf(msg, sizeof msg, "communicationStepSize = %.17g is invalid: this FMU steps only by %.17g s",
-                 communicationStepSize, (double)PZ_FIXED_COMM_STEP);
+                 communicationStepSize, (double)FMU_FIXED_COMM_STEP);
         return error(in, "fmi3DoStep", msg);
     }
-    piezo_advance(&in->s.model, communicationStepSize);
+    fmu_advance(&in->s.model, communicationStepSize);
     in->s.time = currentCommunicationPoint + communicationStepSize;
     if (eventHandlingNeeded) *eventHandlingNeeded = false;
     if (terminateSimulation) *terminateSimulation = false;

@@ -1,0 +1,1 @@
+../piezo_stage/fmi2_cosim.c

@@ -1,0 +1,1 @@
+../piezo_stage/fmi3_cosim.c

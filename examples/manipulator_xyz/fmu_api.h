@@ -1,0 +1,1 @@
+../piezo_stage/fmu_api.h

@@ -1,0 +1,1 @@
+../piezo_stage/piezo_model.c
