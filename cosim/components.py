@@ -17,9 +17,10 @@ from microservo.cosim.microscope import scene as scenes
 from microservo.cosim.microscope.camera import Camera
 from microservo.cosim.microscope.optics import Optics, objective
 from microservo.cosim.output.calibration_file import load_calibration
-from microservo.cosim.scenario import CUSTOM_OBJECTIVE, Scenario
+from microservo.cosim.scenario import CUSTOM_OBJECTIVE, MANIPULATOR_AXES, Scenario
 from microservo.cosim.vision.tracker import SSDTracker
 from microservo.errors import InputError
+from microservo.fmus.build import fmu_file
 from microservo.fmus.interface import Stage
 from microservo.fmus.mapped import MappedStage
 from microservo.fmus.mapping import resolve_mapping
@@ -133,9 +134,33 @@ def build_stage(scenario: Scenario) -> Stage:
         stage.notes = ()
         return stage
     driven = list(scenario.controller.dofs) + (["z"] if scenario.focus.enabled else [])
-    mapping = resolve_mapping(Path(scenario.base_dir) / st.fmu, st.command, st.inputs, st.outputs,
+    mapping = resolve_mapping(fmu_file(Path(scenario.base_dir) / st.fmu), st.command, st.inputs, st.outputs,
                               st.encoder_outputs, st.params, driven, key="stage")
     return MappedStage(mapping)
+
+
+def build_manipulator(scenario: Scenario) -> MappedStage:
+    """The part's positioner of ``[manipulator]``: its FMU (a .fmu, or a source folder built through the cache;
+    relative to the scenario file) mapped onto x, y and z, all three driven, its ``params`` applied.
+
+    The result is a :class:`~microservo.fmus.interface.Stage`: ``step_samples(h, n, x_target=[x, y, z, 0],
+    mode=MODE_POSITION)`` in metres, and ``state().x_true`` (true position, drift included) beside ``x_enc``
+    (its encoders). What the mapping found worth saying once is its ``notes``.
+
+    Raises
+    ------
+    InputError
+        The scenario has no manipulator (``manipulator.fmu`` empty).
+    ScenarioError
+        A problem of the mapping, naming its key (``manipulator.inputs.z``, ...).
+    """
+    m = scenario.manipulator
+    if not m.fmu:
+        raise InputError("manipulator.fmu = '': the scenario has no manipulator; allowed: the path of its .fmu or "
+                         "FMU source folder, e.g. \"manipulator_xyz\" from a scenario in examples/ (docs/manipulator.md)")
+    mapping = resolve_mapping(fmu_file(Path(scenario.base_dir) / m.fmu), m.command, m.inputs, m.outputs,
+                              m.encoder_outputs, m.params, MANIPULATOR_AXES, key="manipulator")
+    return MappedStage(mapping, instance_name="manipulator")
 
 
 def velocity_limits(scenario: Scenario) -> np.ndarray:

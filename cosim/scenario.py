@@ -23,8 +23,9 @@ from typing import Any
 import tomli_w
 
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.errors import ScenarioError
+from microservo.errors import BuildError, InputError, ScenarioError
 from microservo.fmus.axes import AXES
+from microservo.fmus.build import fmu_file
 from microservo.fmus.mapping import mapping_problems
 from microservo.fmus.parameters import parameter_defaults, parameter_problems
 
@@ -351,27 +352,52 @@ def _axis_map(v):
 
 
 @dataclass(frozen=True)
-class StageSection:
-    """The stage: the built-in StageServo FMU, or your own FMU mapped onto the axes
-    (docs/own_stage_fmu.md)."""
-    fmu: str = _f("", "path of your own stage FMU (FMI 2.0 or 3.0 co-simulation), relative to the scenario file; "
-                      "empty = the built-in StageServo")
-    ssp: str = _f("", "path of an SSP 1.0 system of FMUs run as the stage (docs/ssp.md), relative to the scenario file; "
-                      "inputs/outputs then name the system's connectors and its parameter sets give the parameters")
+class OwnFmuSection:
+    """The keys that map your own positioner FMU onto the axes (docs/own_stage_fmu.md), shared by [stage] and
+    [manipulator]."""
+    fmu: str = _f("", "path of your own FMU (FMI 2.0 or 3.0 co-simulation), relative to the scenario file: a .fmu, "
+                      "or a source folder (a model description and its C sources), built through the cache on first "
+                      "use")
     command: str = _f("velocity", "what the master sends your FMU's inputs: 'velocity' (the command u) or 'position' "
                                   "(a set-point, integrating u T each frame); the built-in stage takes velocity",
                       _one_of(COMMANDS))
     inputs: dict = _ff(dict, "your FMU: axis name -> input variable, e.g. { x = \"setpoint_x\" }", _axis_map)
-    outputs: dict = _ff(dict, "your FMU: axis name -> output variable of the stage's true position", _axis_map)
+    outputs: dict = _ff(dict, "your FMU: axis name -> output variable of the true position", _axis_map)
     encoder_outputs: dict = _ff(dict, "your FMU: axis name -> output variable of the encoder reading (optional; "
                                       "without it the controller sees the position outputs)", _axis_map)
-    params: dict = _ff(dict, "FMU parameters by name, SI units (`microservo fmu info` lists the built-in stage's)")
+    params: dict = _ff(dict, "FMU parameters by name, SI units (`microservo fmu info` lists an FMU's)")
     travel_um: float = _f(0.0, "your FMU: the range of each servoed axis about its start (+/-), which the "
                                "identification of the stage for the analysis keeps within; 0 = +/-1000 µm",
                           _between(0.0, 1e6), "µm")
-    max_speed_mm_s: float = _f(0.0, "your FMU: the fastest the stage moves, the identification's speed budget; "
+    max_speed_mm_s: float = _f(0.0, "your FMU: the fastest it moves, the identification's speed budget; "
                                     "0 = its parameter <axis>.v_max if it has one, else 10 mm/s", _between(0.0, 1e4),
                                "mm/s")
+
+
+@dataclass(frozen=True)
+class StageSection(OwnFmuSection):
+    """The stage: the built-in StageServo FMU, or your own FMU mapped onto the axes
+    (docs/own_stage_fmu.md)."""
+    fmu: str = _f("", "path of your own stage FMU (FMI 2.0 or 3.0 co-simulation), relative to the scenario file: a "
+                      ".fmu, or a source folder built through the cache on first use; empty = the built-in StageServo")
+    params: dict = _ff(dict, "FMU parameters by name, SI units (`microservo fmu info` lists the built-in stage's)")
+    ssp: str = _f("", "path of an SSP 1.0 system of FMUs run as the stage (docs/ssp.md), relative to the scenario file; "
+                      "inputs/outputs then name the system's connectors and its parameter sets give the parameters")
+
+
+#: The axes a manipulator moves, all of them driven.
+MANIPULATOR_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class ManipulatorSection(OwnFmuSection):
+    """The part's positioner (docs/manipulator.md): a second FMU of your own, an XYZ positioner carrying the
+    gripper, mapped onto x, y and z as [stage] maps the stage's; the microscope is fixed above both."""
+    fmu: str = _f("", "path of the manipulator's FMU (FMI 2.0 or 3.0 co-simulation), relative to the scenario "
+                      "file: a .fmu, or a source folder built through the cache on first use (e.g. the example "
+                      "examples/manipulator_xyz); empty = no manipulator")
+    command: str = _f("position", "what the master sends the FMU's inputs: 'position' (set-points) or 'velocity'",
+                      _one_of(COMMANDS))
 
 
 def _odd_window(v):
@@ -463,6 +489,7 @@ class Scenario:
     timing: TimingSection = field(default_factory=TimingSection)
     thermal: ThermalSection = field(default_factory=ThermalSection)
     stage: StageSection = field(default_factory=StageSection)
+    manipulator: ManipulatorSection = field(default_factory=ManipulatorSection)
     dfd: DfdSection = field(default_factory=DfdSection)
     focus: FocusSection = field(default_factory=FocusSection)
     #: where relative paths in the file are resolved (not a key of the file)
@@ -561,9 +588,9 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
                 problems.append(f"{name}.{key} = {_show(value)}{unit}: {err}")
                 continue
             kwargs[key] = _coerce(value, default)
-        if name == "stage" and "params" in kwargs:
+        if name in ("stage", "manipulator") and "params" in kwargs:
             try:
-                kwargs["params"] = _flatten_params(kwargs["params"])
+                kwargs["params"] = _flatten_params(kwargs["params"], section=name)
             except ScenarioError as exc:
                 problems.extend(exc.problems)
                 kwargs.pop("params")
@@ -579,16 +606,16 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
 MAX_PARAM_DEPTH = 4
 
 
-def _flatten_params(params: dict, prefix: str = "", depth: int = 0) -> dict:
-    """``{x = {R = 1}}`` (what TOML makes of ``x.R = 1``) -> ``{"x.R": 1}``."""
+def _flatten_params(params: dict, prefix: str = "", depth: int = 0, section: str = "stage") -> dict:
+    """``{x = {R = 1}}`` (what TOML makes of ``x.R = 1``) -> ``{"x.R": 1}`` (``section``: for the messages)."""
     flat = {}
     for key, value in params.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict):
             if depth >= MAX_PARAM_DEPTH:
-                raise ScenarioError([f"stage.params.{name}: nested more than {MAX_PARAM_DEPTH} levels; parameter "
+                raise ScenarioError([f"{section}.params.{name}: nested more than {MAX_PARAM_DEPTH} levels; parameter "
                                      "names are like x.mass"])
-            flat.update(_flatten_params(value, prefix=f"{name}.", depth=depth + 1))
+            flat.update(_flatten_params(value, prefix=f"{name}.", depth=depth + 1, section=section))
         else:
             flat[name] = value
     return flat
@@ -655,9 +682,9 @@ def _stage_problems(s: dict, base_dir: Path) -> list[str]:
         out = [f"stage.{k} = {getattr(st, k)!r}: only with your own stage.fmu (the built-in stage maps itself)"
                for k in ("inputs", "outputs", "encoder_outputs") if getattr(st, k)]
         return out + _stage_param_problems(st.params)
-    path = base_dir / st.fmu
-    if not path.is_file():
-        return [f"stage.fmu = {st.fmu!r}: no such file ({path})"]
+    path, problem = _own_fmu(st, "stage", base_dir)
+    if problem:
+        return [problem]
     out = []
     if s["thermal"].dT_K > 0:
         out.append(f"thermal.dT_K = {s['thermal'].dT_K!r}: thermal growth is modelled by the built-in StageServo "
@@ -665,6 +692,32 @@ def _stage_problems(s: dict, base_dir: Path) -> list[str]:
     driven = list(s["controller"].dofs) + (["z"] if s["focus"].enabled else [])
     return out + mapping_problems(path, st.command, st.inputs, st.outputs, st.encoder_outputs, st.params,
                                   driven, key="stage")
+
+
+def _own_fmu(section: OwnFmuSection, key: str, base_dir: Path) -> tuple[Path | None, str | None]:
+    """The .fmu that ``{key}.fmu`` names (a source folder built through the cache:
+    :func:`microservo.fmus.build.fmu_file`), or the problem with it."""
+    path = base_dir / section.fmu
+    if not path.exists():
+        return None, f"{key}.fmu = {section.fmu!r}: no such file or folder ({path})"
+    try:
+        return fmu_file(path), None
+    except (InputError, BuildError) as exc:
+        return None, f"{key}.fmu = {section.fmu!r}: {exc}"
+
+
+def _manipulator_problems(s: dict, base_dir: Path) -> list[str]:
+    """``[manipulator]``: nothing but its FMU's keys when it has one, and their mapping onto x, y and z."""
+    m = s["manipulator"]
+    if not m.fmu:
+        return [f"manipulator.{k} = {_show(getattr(m, k))}: only with a manipulator.fmu (empty: no manipulator)"
+                for k in ("inputs", "outputs", "encoder_outputs", "params", "travel_um", "max_speed_mm_s")
+                if getattr(m, k)]
+    path, problem = _own_fmu(m, "manipulator", base_dir)
+    if problem:
+        return [problem]
+    return mapping_problems(path, m.command, m.inputs, m.outputs, m.encoder_outputs, m.params, MANIPULATOR_AXES,
+                            key="manipulator")
 
 
 def _ssp_problems(s: dict, base_dir: Path) -> list[str]:
@@ -693,6 +746,7 @@ def _cross_checks(s: dict, data: dict, base_dir: Path) -> list[str]:
     """Problems between keys (``s`` maps section names to built sections; ``data`` is what was given)."""
     out = _optics_problems(s, data.get("optics", {}))
     out += _stage_problems(s, base_dir)
+    out += _manipulator_problems(s, base_dir)
     cam, run, step, ctrl = s["camera"], s["run"], s["step"], s["controller"]
     frames = run.duration_s * run.frame_rate_hz
     if frames > MAX_FRAMES:
@@ -848,7 +902,7 @@ def load(path: str | Path | None = None, overrides: list[str] = ()) -> Scenario:
 
 #: The (section, key) of every scenario key that names a file (relative to the scenario's folder).
 FILE_KEYS = (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("stage", "ssp"),
-             ("controller", "calibration"))
+             ("controller", "calibration"), ("manipulator", "fmu"))
 
 
 def dumps(scenario: Scenario) -> str:

@@ -18,7 +18,7 @@ from fmpy import read_model_description
 from microservo.cosim.components import stage_params
 from microservo.cosim.scenario import Scenario
 from microservo.errors import InputError
-from microservo.fmus.build import fmu_path
+from microservo.fmus.build import fmu_file, fmu_path
 from microservo.fmus.mapping import ParamSetting, resolve_mapping
 from microservo.fmus.ssp.export import Component, Port, write_ssp
 
@@ -85,7 +85,7 @@ def scenario_system(scenario: Scenario) -> ScenarioSystem:
         component = Component(STAGE_ELEMENT, fmu, _builtin_params(fmu, stage_params(scenario)))
         command = "velocity"
     else:
-        m = resolve_mapping(Path(scenario.base_dir) / st.fmu, st.command, st.inputs, st.outputs, st.encoder_outputs,
+        m = resolve_mapping(fmu_file(Path(scenario.base_dir) / st.fmu), st.command, st.inputs, st.outputs, st.encoder_outputs,
                             st.params, driven, key="stage")
         variables = {}
         for a in m.axes:

@@ -266,6 +266,25 @@ def build_from_sources(src_dir: str | os.PathLike, out: str | os.PathLike | None
     return out_path
 
 
+def fmu_file(path: str | os.PathLike) -> Path:
+    """The .fmu that ``path`` names: a file is itself; an FMU source folder is built by
+    :func:`build_from_sources` (through the cache, so only its first use compiles) from its FMI 3.0 model
+    description, or its FMI 2.0 one when it has no other.
+
+    Raises
+    ------
+    InputError
+        A folder that is not an FMU source folder (:func:`read_source_folder`).
+    BuildError
+        As :func:`build_from_sources`.
+    """
+    p = Path(path)
+    if not p.is_dir():
+        return p
+    versions = _model_descriptions(p)
+    return build_from_sources(p, fmi_version=max(versions) if versions else None)
+
+
 def build_fmu(out: str | os.PathLike | None = None, *, force: bool = False) -> Path:
     """Build (or take from the cache) the built-in StageServo .fmu from ``fmus/src`` and return its path.
 

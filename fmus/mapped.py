@@ -203,7 +203,8 @@ class MappedStage(ClosingStage):
     Raises
     ------
     FMUParameterError
-        The FMU rejected a parameter (the message names ``stage.params.<name>`` and quotes the FMU).
+        The FMU rejected a parameter (the message names ``<key>.params.<name>``, ``key`` the mapping's table,
+        and quotes the FMU).
     FMUError
         The FMU could not be loaded, instantiated or initialized (with its last log messages).
     """
@@ -295,7 +296,7 @@ class MappedStage(ClosingStage):
                 param = next((p for n, p in self.mapping.params.items() if re.search(rf"\b{re.escape(n)}\b", text)),
                              None)
             if param is not None:
-                raise FMUParameterError(f"stage.params.{param.name} = {param.value_si!r}: {self.name} rejected it "
+                raise FMUParameterError(f"{self.mapping.key}.params.{param.name} = {param.value_si!r}: {self.name} rejected it "
                                         f"({exc}){text}", parameter=param.name) from None
             raise FMUError(f"{self.name}: {what} at t = {self._t:.9g} s failed: {exc}{text}") from None
         except FMUError:

@@ -335,6 +335,8 @@ class StageMapping:
         The FMU's DefaultExperiment stepSize when it cannot vary its communication step.
     notes : tuple of str
         What the run should say once.
+    key : str
+        The scenario table it came from (``"stage"``, ``"manipulator"``), for messages.
     """
 
     info: FmuInfo
@@ -346,6 +348,7 @@ class StageMapping:
     params: dict
     fixed_step_s: float | None
     notes: tuple = field(default=())
+    key: str = "stage"
 
     @property
     def axes(self) -> tuple:
@@ -638,7 +641,7 @@ def check_mapping(path: str | Path, command: str, inputs: Mapping, outputs: Mapp
         return None, c.problems
     fixed = info.default_step_s if info.variable_step is False else None
     return StageMapping(info, md, command, resolved["inputs"], resolved["outputs"], resolved["encoder_outputs"],
-                        settings, fixed, tuple(c.notes)), []
+                        settings, fixed, tuple(c.notes), key), []
 
 
 def _axis_problems(c: _Checker, tables: dict, driven: list[str]) -> None:

@@ -1,7 +1,9 @@
 """The files a sweep's scenarios name, sent to a cluster's workers by content: no shared file system needed.
 
 A scenario names files by path (:data:`microservo.cosim.scenario.FILE_KEYS`: its own stage FMU,
-a scene's texture and height map, a calibration). On a Dask cluster the sweep's process reads
+its manipulator's FMU, a scene's texture and height map, a calibration). An FMU named by its source
+folder travels as the .fmu built from it here, in the sweep's process (through the cache); the
+workers then run that build, so they must be machines of this one's kind (architecture, platform). On a Dask cluster the sweep's process reads
 each file once and names it by the SHA-256 of its bytes; every task carries, instead of the
 paths, ``files``: key -> (hash, the file's suffix). Before the runs are submitted, :func:`ship`
 asks every worker which of the hashes it lacks (:func:`missing`) and sends each worker only those
@@ -21,6 +23,7 @@ from pathlib import Path
 from microservo.cosim.output.files import atomic_write_bytes
 from microservo.cosim.scenario import FILE_KEYS
 from microservo.errors import InputError, MicroservoError
+from microservo.fmus.build import fmu_file
 from microservo.native.build import sha256_file
 
 #: How a run's error starts when its worker lacks a file it was to be sent.
@@ -46,16 +49,21 @@ def task_files(scenario: dict, base_dir: str, hashes: dict) -> dict:
         if value:
             path = (Path(base_dir) / value).resolve()
             if path not in hashes:
-                if not path.is_file():
+                if path.is_dir():  # an FMU source folder: its build travels (module docstring)
+                    built = fmu_file(path)
+                    hashes[path] = hashes[built] = sha256_file(built)
+                elif not path.is_file():
                     raise InputError(f"{section}.{key} = {value!r}: no such file ({path})")
-                hashes[path] = sha256_file(path)
-            out[f"{section}.{key}"] = [hashes[path], path.suffix]
+                else:
+                    hashes[path] = sha256_file(path)
+            out[f"{section}.{key}"] = [hashes[path], ".fmu" if path.is_dir() else path.suffix]
     return out
 
 
 def wanted_files(hashes: dict) -> dict:
-    """``(hash, suffix) -> path`` of the files hashed by :func:`task_files`: what :func:`ship` sends."""
-    return {(d, p.suffix): p for p, d in hashes.items()}
+    """``(hash, suffix) -> path`` of the files hashed by :func:`task_files`: what :func:`ship` sends (a source
+    folder's build, not the folder)."""
+    return {(d, p.suffix): p for p, d in hashes.items() if not p.is_dir()}
 
 
 def _path(digest: str, suffix: str) -> Path:

@@ -4,7 +4,7 @@ The id depends on what the run is, not on the sweep file that asked for it: ever
 the resolved scenario (:meth:`microservo.cosim.scenario.Scenario.to_dict`, defaults filled
 in, the seed included), written as JSON with sorted keys and no spaces. Two spellings of
 one run get one id: file paths in the scenario are made absolute (they are relative to the
-file that names them), and ``stage.params`` values are written as floats (``8000`` and
+file that names them), and ``stage.params`` and ``manipulator.params`` values are written as floats (``8000`` and
 ``8000.0`` set the same parameter). A library version that adds a scenario key therefore
 gives new ids.
 """
@@ -14,11 +14,10 @@ import hashlib
 import json
 from pathlib import Path
 
-from microservo.cosim.scenario import Scenario
+from microservo.cosim.scenario import FILE_KEYS, Scenario
 
 #: (section, key) of the scenario keys that hold a path relative to the scenario's file.
-PATH_KEYS = (("scene", "image"), ("scene", "height_map"), ("stage", "fmu"), ("stage", "ssp"),
-             ("controller", "calibration"))
+PATH_KEYS = FILE_KEYS
 ID_HEX_DIGITS = 16
 
 
@@ -28,8 +27,9 @@ def canonical(scenario: Scenario) -> dict:
     for section, key in PATH_KEYS:
         if data[section][key]:
             data[section][key] = str((Path(scenario.base_dir) / data[section][key]).resolve())
-    data["stage"]["params"] = {k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v
-                               for k, v in data["stage"]["params"].items()}
+    for section in ("stage", "manipulator"):
+        data[section]["params"] = {k: float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+                                   for k, v in data[section]["params"].items()}
     return data
 
 
