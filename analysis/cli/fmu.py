@@ -28,8 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--force", action="store_true", help="rebuild even if the cache holds these sources")
     b.set_defaults(func=handle_build)
     i = fsub.add_parser("info", help="list the FMU's variables with causality, units, start values")
-    i.add_argument("--fmu", metavar="PATH", help="a .fmu, the StageServo or your own (default: build or take "
-                                                 "the cached StageServo)")
+    i.add_argument("--fmu", metavar="PATH", help="a .fmu, the StageServo or your own, or an FMU source folder (built "
+                                                 "through the cache; default: build or take the cached StageServo)")
     i.add_argument("--causality", choices=("input", "output", "parameter"), help="show only these variables")
     i.set_defaults(func=handle_info)
     p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
@@ -65,14 +65,15 @@ def format_table(rows: list[dict[str, object]]) -> str:
 def handle_info(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from microservo.fmus.build import fmu_path
+    from microservo.fmus.build import fmu_file, fmu_path
     from microservo.fmus.mapping import inspect_fmu
     from microservo.fmus.stage import variable_table
 
     if args.fmu:
         path = Path(args.fmu)
-        if not path.is_file():
-            raise InputError(f"--fmu {args.fmu}: no such file")
+        if not path.exists():
+            raise InputError(f"--fmu {args.fmu}: no such file or folder")
+        path = fmu_file(path)
     else:
         path = fmu_path()
     try:
