@@ -51,6 +51,7 @@ from microservo.cosim.output.run import run_and_write
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
+from microservo.fmus.build import fmu_file as built_fmu
 
 #: Named scenarios as overrides of the defaults (the paper's 100X step): the paper's four
 #: objectives and the thermal hold of examples/thermal_hold.toml (full and shortened).
@@ -197,10 +198,11 @@ def resolved_of(scenario) -> dict:
 
 
 def fmu_file(scenario) -> Path | None:
-    """The scenario's stage FMU (or SSP) file, or None for the built-in stage."""
+    """The scenario's stage FMU (or SSP) file, or None for the built-in stage (an FMU named by its source
+    folder: the .fmu built from it)."""
     stage = tomllib.loads(scenario_mod.dumps(scenario)).get("stage", {})
     path = stage.get("ssp") or stage.get("fmu")
-    return Path(path) if path else None
+    return built_fmu(Path(path)) if path else None
 
 
 def fmu_hash(scenario) -> str | None:

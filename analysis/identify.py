@@ -85,7 +85,7 @@ from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
 from microservo.errors import InputError
 from microservo.fmus.axes import AXIS_INDEX
-from microservo.fmus.build import fmu_path
+from microservo.fmus.build import fmu_file, fmu_path
 from microservo.fmus.interface import Stage
 
 #: Vision period, s (the paper's 30 Hz camera).
@@ -709,7 +709,7 @@ def identified_stage(scenario, dofs: Sequence[str], T: float):
     """
     st = scenario.stage
     own = st.ssp or st.fmu
-    path = Path(scenario.base_dir) / own if own else Path(fmu_path())
+    path = fmu_file(Path(scenario.base_dir) / own) if own else Path(fmu_path())
     params = components.stage_params(scenario)
     key = (_file_hash(path), tuple(sorted((k, repr(v)) for k, v in params.items())), st.command,
            st.travel_um, st.max_speed_mm_s,

@@ -316,3 +316,7 @@ def test_the_stage_fmu_may_name_a_source_folder_too(tmp_path):
         assert stage.fmu_file == build.fmu_file(EXAMPLES / "piezo_stage")
         stage.step_samples(1e-3, 100, x_target=[5e-6, 0.0, 0.0, 0.0], mode=MODE_POSITION)
         assert stage.state().x_true[0] == pytest.approx(5e-6, abs=2e-9)
+    # `microservo check` keys a user's scenario by its stage FMU's bytes: those of the folder's build
+    from microservo.analysis.check import fmu_hash
+
+    assert fmu_hash(s) == native_build.sha256_file(build.fmu_file(EXAMPLES / "piezo_stage"))
