@@ -320,3 +320,33 @@ def test_the_stage_fmu_may_name_a_source_folder_too(tmp_path):
     from microservo.analysis.check import fmu_hash
 
     assert fmu_hash(s) == native_build.sha256_file(build.fmu_file(EXAMPLES / "piezo_stage"))
+
+
+def test_a_sweep_varies_a_manipulator_parameter(tmp_path):
+    from microservo.cosim.batch import keys, spec
+
+    assert keys.parse_key("manipulator.params") == ("must name one FMU parameter: manipulator.params.<name>, e.g. "
+                                                   "manipulator.params.drift_um_x")
+    (tmp_path / "s.toml").write_text(f"""
+[run]
+duration_s = 0.2
+
+[manipulator]
+fmu = "{SOURCES}"
+inputs = {{ x = "setpoint_x", y = "setpoint_y", z = "setpoint_z" }}
+outputs = {{ x = "position_x", y = "position_y", z = "position_z" }}
+params = {{ drift_tau_s_x = 4.0 }}
+
+[sweep.grid]
+"manipulator.params.drift_um_x" = ["0.5 um", 2e-6]  # a number is SI: metres
+""")
+    sw = spec.load(tmp_path / "s.toml")
+    assert sw.parameter_columns == ["manipulator.params.drift_um_x"]
+    scs = [sc.from_dict(t.scenario, base_dir=t.base_dir) for t in sw.runs]
+    assert [s.manipulator.params for s in scs] == [{"drift_tau_s_x": 4.0, "drift_um_x": "0.5 um"},
+                                                   {"drift_tau_s_x": 4.0, "drift_um_x": 2e-6}]
+    assert len({t.id for t in sw.runs}) == 2
+    with components.build_manipulator(scs[1]) as m:  # the value reaches the FMU
+        m.step_samples(0.01, 100, x_target=[0.0, 0.0, 0.0, 0.0], mode=MODE_POSITION)
+        assert m.state().x_true[0] == pytest.approx(2e-6 * -math.expm1(-1.0 / 4.0), rel=1e-9)
+    assert keys.numeric_kind(keys.parse_key("manipulator.params.drift_um_x")) == "float"

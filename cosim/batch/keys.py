@@ -1,9 +1,10 @@
-"""Sweep key paths: a scenario's ``section.key``, or ``stage.params.<name>`` (the name may contain dots).
+"""Sweep key paths: a scenario's ``section.key``, or ``stage.params.<name>`` / ``manipulator.params.<name>`` (the
+name may contain dots).
 
 A key path names what a sweep varies. It is checked against the scenario schema
 (:mod:`microservo.cosim.scenario`) and set into a scenario's plain data (as read from
 TOML) before the scenario is built, so every value goes through the scenario's own checks.
-A ``stage.params.<name>`` value is merged into the base file's ``stage.params``.
+A ``stage.params.<name>`` value is merged into the base file's ``stage.params`` (``manipulator.params`` likewise).
 """
 from __future__ import annotations
 
@@ -17,12 +18,13 @@ from importlib import resources
 
 from microservo.cosim.scenario import Scenario
 
-PARAMS_PREFIX = "stage.params."
+#: The sections whose ``params`` table takes one FMU parameter per key path.
+PARAM_SECTIONS = ("stage", "manipulator")
 
 
 @dataclass(frozen=True)
 class KeyPath:
-    """One key path: ``section.key``, or for a stage parameter ``param`` set (``key`` is ``"params"``)."""
+    """One key path: ``section.key``, or for an FMU parameter ``param`` set (``key`` is ``"params"``)."""
 
     text: str
     section: str
@@ -41,20 +43,21 @@ def schema() -> dict[str, dict[str, dataclasses.Field]]:
 
 
 def _known() -> list[str]:
-    return [f"{s}.{k}" for s, fields in schema().items() for k in fields if (s, k) != ("stage", "params")]
+    return [f"{s}.{k}" for s, fields in schema().items() for k in fields if not (s in PARAM_SECTIONS and k == "params")]
 
 
 def parse_key(text) -> KeyPath | str:
     """The key path of ``text``, or the problem with it (a string naming what is allowed)."""
     if not isinstance(text, str) or not text:
         return "must be a key path such as \"controller.q\" or \"stage.params.x.F_coulomb\""
-    if text.startswith(PARAMS_PREFIX):
-        name = text[len(PARAMS_PREFIX):]
-        if not name or name.startswith(".") or name.endswith("."):
-            return "must name one FMU parameter: stage.params.<name>, e.g. stage.params.x.F_coulomb"
-        return KeyPath(text, "stage", "params", name)
-    if text == "stage.params":
-        return "must name one FMU parameter: stage.params.<name>, e.g. stage.params.x.F_coulomb"
+    for owner in PARAM_SECTIONS:
+        prefix = f"{owner}.params."
+        if text.startswith(prefix) or text == prefix[:-1]:
+            name = text[len(prefix):]
+            if not name or name.startswith(".") or name.endswith("."):
+                return (f"must name one FMU parameter: {owner}.params.<name>, e.g. "
+                        + ("stage.params.x.F_coulomb" if owner == "stage" else "manipulator.params.drift_um_x"))
+            return KeyPath(text, owner, "params", name)
     section, _, key = text.partition(".")
     fields = schema()
     if section in fields and key in fields[section]:
@@ -108,7 +111,7 @@ def numeric_kind(key: KeyPath) -> str | None:
     values rounded to the nearest integer.
     """
     if key.param is not None:
-        return "int" if key.param in _integer_stage_params() else "float"
+        return "int" if key.section == "stage" and key.param in _integer_stage_params() else "float"
     f = schema()[key.section][key.key]
     if f.metadata.get("any_type") or key.key in ("q", "l"):
         return "float"
