@@ -367,7 +367,7 @@ class OwnFmuSection:
                                       "without it the controller sees the position outputs)", _axis_map)
     params: dict = _ff(dict, "FMU parameters by name, SI units (`microservo fmu info` lists an FMU's)")
     travel_um: float = _f(0.0, "your FMU: the range of each servoed axis about its start (+/-), which the "
-                               "identification of the stage for the analysis keeps within; 0 = +/-1000 µm",
+                               "identification of its closed loop for the analysis keeps within; 0 = +/-1000 µm",
                           _between(0.0, 1e6), "µm")
     max_speed_mm_s: float = _f(0.0, "your FMU: the fastest it moves, the identification's speed budget; "
                                     "0 = its parameter <axis>.v_max if it has one, else 10 mm/s", _between(0.0, 1e4),
