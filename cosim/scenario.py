@@ -23,7 +23,7 @@ from typing import Any
 import tomli_w
 
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.cosim.task.spec import parse_phases
+from microservo.cosim.task.spec import parse_phases, task_problems
 from microservo.errors import BuildError, InputError, ScenarioError
 from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_file
@@ -637,8 +637,8 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
     sections = {f.name: f for f in dataclasses.fields(Scenario) if f.name not in NOT_SECTIONS}
     if not isinstance(data, dict):
         raise ScenarioError(["the scenario must be a table of sections"], source)
-    phases, task_problems = parse_phases(data.get("task", []))
-    problems += task_problems
+    phases, phase_problems = parse_phases(data.get("task", []))
+    problems += phase_problems
     for key in data:
         if key == "task":
             continue
@@ -679,6 +679,8 @@ def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") 
         built[name] = cls(**kwargs)
     if not problems:
         problems += _cross_checks(built, data, Path(base_dir))
+        if phases:
+            problems += task_problems(built)
     if problems:
         raise ScenarioError(problems, source)
     return Scenario(**built, task=phases, base_dir=str(base_dir))

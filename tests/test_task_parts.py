@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +25,10 @@ def test_every_kind_parses_with_its_defaults_and_round_trips_through_toml():
     phases, problems = parse_phases(items)
     assert problems == [] and [p.kind for p in phases] == list(KINDS)
     assert phases[1]["positioner"] == "manipulator" and phases[1]["settle_frames"] == 3
-    sc = sc_mod.from_dict({"task": items})
+    example = Path(__file__).resolve().parents[1] / "examples" / "assembly_place_chip.toml"
+    data = sc_mod.load(example).to_dict(resolve_q=False)
+    data["task"] = items
+    sc = sc_mod.from_dict(data, base_dir=example.parent)
     back = sc_mod.from_dict(tomllib.loads(sc_mod.dumps(sc)))
     assert back.task == sc.task
 
@@ -39,6 +43,7 @@ def test_every_kind_parses_with_its_defaults_and_round_trips_through_toml():
     ([{"kind": "hold", "name": "a"}, {"kind": "hold", "name": "a"}], "the name 'a' is given to more than one phase"),
     ([{"kind": "acquire", "bodies": ["part", "part"]}], "task[0].bodies = ['part', 'part']: must be a non-empty list"),
     ({"kind": "hold"}, "task: must be an array of tables"),
+    ([{"kind": "hold"}], "manipulator.fmu = '': a task moves the part with the manipulator"),
 ])
 def test_a_bad_phase_is_named_with_its_key_value_and_what_is_allowed(items, expected):
     with pytest.raises(ScenarioError) as exc:

@@ -38,8 +38,8 @@ def task_series(record: TaskRecord) -> dict:
     t = np.array([r[0] for r in rows], float)
     true = np.array([[r[4], r[5]] for r in rows], float)
     measured = np.array([r[3] for r in rows], float)
-    bands = [(p.phase.name, p.phase.kind, p.start_s, p.end_s if p.end_s is not None else t[-1], p.objective)
-             for p in record.phases]
+    bands = [(p.phase.name, p.phase.kind, p.start_s, p.end_s if p.end_s is not None else t[-1],
+              getattr(p, "objective_end", p.objective)) for p in record.phases]
     return {"t_s": t, "true_um": np.hypot(true[:, 0], true[:, 1]), "measured_um": measured, "bands": bands,
             "status": record.status, "events": record.events}
 

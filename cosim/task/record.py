@@ -26,7 +26,8 @@ class PhaseResult:
         self.error_px, self.error_um = [float(v) for v in e_px], [float(v) for v in e_um]
 
     def finish(self, runner, settled: bool, message: str = "") -> None:
-        self.end_s, self.settled, self.message, self.done = runner.t, bool(settled), message, True
+        self.end_s, self.settled, self.done = runner.t, bool(settled), True
+        self.message = message or self.message
         self.objective_end = runner.objective
 
     def to_dict(self) -> dict:

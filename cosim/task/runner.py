@@ -211,6 +211,12 @@ class TaskRunner:
         grey = frame.astype(np.float32)
         poses = self._poses(True)
         model = self._imager(self.objective).body_grey(body, poses)
+        if body == "part" and self.held:  # where the move to its place keeps the features in view, if room
+            move = self._map() @ (poses.target[:2] + self.place_m - poses.part[:2])
+            after = cv2.warpAffine(believed, np.float32([[1, 0, -move[0]], [0, 1, -move[1]]]),
+                                   believed.shape[::-1], flags=cv2.INTER_NEAREST)
+            if (after & believed).sum() > 0.1 * believed.sum():
+                believed = after & believed
         mask = believed
         for round_ in range(2):
             tracker = components.build_tracker(self.sc)
@@ -277,10 +283,12 @@ class TaskRunner:
             depth = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
             row, col = np.unravel_index(int(np.argmax(depth)), depth.shape)
             pts = np.array([[col, row]], np.float32)
-        try:
-            return tracker.select(frame, points=pts.reshape(-1, 2)[:count].astype(float))
-        except TrackerError as exc:
-            raise TaskFailed(f"acquire: the {body}'s features: {exc}") from None
+        pts = pts.reshape(-1, 2).astype(float)
+        pts = pts[self._textured(frame, pts)][:count]
+        if not len(pts):
+            raise TaskFailed(f"acquire: no point of the {body} has texture enough to track at {self.objective} "
+                             "(out of focus? a focus phase on it comes first)")
+        return tracker.select(frame, points=pts)
 
     def _predict(self, body: str) -> np.ndarray:
         """Where ``body``'s features are expected now: their coordinates on it seen at its believed pose, moved
@@ -298,7 +306,8 @@ class TaskRunner:
             pred = self._predict(body)
             hidden = self._hidden(body, pred)
             if hidden.all():
-                raise TaskFailed(f"every feature of the {body} is hidden under the part at t = {self.t:.3f} s")
+                raise TaskFailed(f"every feature of the {body} is out of view or hidden under the part at "
+                                 f"t = {self.t:.3f} s ({self.objective})")
             tr = f["tracker"]
             res = tr.track(frame, predicted=pred)
             lost = res.lost & ~hidden
@@ -317,28 +326,50 @@ class TaskRunner:
             f["x"] = np.where(seen[:, None], res.positions, pred)
             f["bias"] = f.get("bias", 0.0) + np.median(res.positions[seen] - pred[seen], axis=0)
             p = np.mean(res.positions[seen] - f["local"][seen] @ J.T, axis=0)
-            out[body] = {"p": p, "misses": misses}
+            offset = np.median(res.positions[seen] - pred[seen], axis=0)
+            out[body] = {"p": p, "misses": misses, "offset_px": offset}
         return out
 
     def _hidden(self, body: str, points) -> np.ndarray:
-        """(N,) bool: the target's features at ``points`` that the part (where the controller believes it is)
-        covers, within a template; none of the part's."""
+        """(N,) bool: the features at ``points`` not to be tracked in this frame: whose search window leaves the
+        frame, and the target's that the part (where the controller believes it is) covers, within a template."""
+        fe = self.sc.features
+        w, h = self._imager(self.objective).optics.image_size
+        edge = fe.template_px // 2 + fe.search_radius_px + 1
+        pts = np.asarray(points, float)
+        out = (pts[:, 0] < edge) | (pts[:, 0] > w - 1 - edge) | (pts[:, 1] < edge) | (pts[:, 1] > h - 1 - edge)
         if body != "target":
-            return np.zeros(len(points), bool)
+            return out
         cover = self._imager(self.objective).coverage(self._poses(True))
-        h, w = cover.shape
-        r = self.sc.features.template_px // 2 + 2
-        out = np.zeros(len(points), bool)
-        for i, (x, y) in enumerate(np.asarray(points, float)):
+        r = fe.template_px // 2 + 2
+        for i, (x, y) in enumerate(pts):
             c0, r0 = max(0, int(x) - r), max(0, int(y) - r)
             win = cover[r0:min(h, int(y) + r + 1), c0:min(w, int(x) + r + 1)]
-            out[i] = win.size == 0 or float(win.max()) > 0.02
+            out[i] |= win.size == 0 or float(win.max()) > 0.02
         return out
 
     def recut(self, frame: np.ndarray) -> None:
-        """Cut every body's templates again at its tracked positions (after a focus or height change)."""
-        for f in self.features.values():
+        """Cut every body's templates again at its tracked positions (after a focus or height change); a
+        feature whose template has too little texture there is given up."""
+        for body, f in self.features.items():
+            keep = self._textured(frame, f["x"])
+            if not keep.any():
+                raise TaskFailed(f"no feature of the {body} has texture enough to track at t = {self.t:.3f} s "
+                                 f"({self.objective}): out of focus? a focus phase on it comes first")
+            f["x"], f["local"] = f["x"][keep], f["local"][keep]
+            f["tracker"] = components.build_tracker(self.sc)
             f["tracker"].select(frame, points=f["x"])
+
+    def _textured(self, frame, points) -> np.ndarray:
+        """(N,) bool: the points whose templates in ``frame`` the tracker accepts (texture, borders)."""
+        out = np.zeros(len(points), bool)
+        for i, p in enumerate(np.asarray(points, float)):
+            try:
+                components.build_tracker(self.sc).select(frame, points=p[None, :])
+                out[i] = True
+            except TrackerError:
+                pass
+        return out
 
     # ------------------------------------------------------------------ run
 
@@ -496,7 +527,20 @@ class TaskRunner:
             result.info["dropped"] = dropped
         if not self.features:
             return
-        self.track(self.frame())
+        try:
+            meas = self.track(self.frame())
+        except TaskFailed as exc:
+            known = "known to the controller" if sc.turret.offsets_known else \
+                "not known to the controller (turret.offsets_known = false)"
+            raise TaskFailed(f"{exc}; after the change to {new}, whose parcentric offset "
+                             f"{(pc_new * 1e6).round(2).tolist()} µm is {known}") from None
+        miss = {b: float(np.hypot(*m["offset_px"])) for b, m in meas.items()}
+        result.info["prediction_miss_px"] = miss
+        if max(miss.values()) > sc.features.search_radius_px:
+            result.message = (f"the features were found up to {max(miss.values()):.1f} px from where the controller "
+                              f"predicted them after the change (beyond features.search_radius_px = "
+                              f"{sc.features.search_radius_px}); the turret's offsets are "
+                              f"{'known' if sc.turret.offsets_known else 'not known (turret.offsets_known = false)'}")
         self.recut(self.frame())
 
     def _focus_sweep(self, phase: Phase, bodies, centre_m: float, span_m: float) -> dict:

@@ -145,3 +145,30 @@ def parse_phases(items) -> tuple[tuple[Phase, ...], list[str]]:
     for n in sorted({n for n in names if names.count(n) > 1}):
         problems.append(f"task: the name {n!r} is given to more than one phase; names must be unique")
     return tuple(phases), problems
+
+
+def task_problems(sections: dict) -> list[str]:
+    """What a task scenario's other sections must be (``sections``: name -> built section): a manipulator to
+    hold the part, the x/y servo of the model map, the frame-aligned command timing, and no focus servo of
+    the step runs (a task focuses in its own phases)."""
+    out = []
+    if not sections["manipulator"].fmu:
+        out.append("manipulator.fmu = '': a task moves the part with the manipulator; name its FMU (or FMU source "
+                   "folder) in [manipulator] (docs/manipulator.md)")
+    c = sections["controller"]
+    if sorted(c.dofs) != ["x", "y"]:
+        out.append(f"controller.dofs = {list(c.dofs)!r}: a task servos x and y (allowed: ['x', 'y'])")
+    if c.jacobian != "model":
+        out.append(f"controller.jacobian = {c.jacobian!r}: a task's servo phases use the model map of the objective "
+                   "in use (allowed: 'model')")
+    tm = sections["timing"]
+    for key in ("readout_s", "compute_s", "jitter_s"):
+        if getattr(tm, key) > 0:
+            out.append(f"timing.{key} = {getattr(tm, key)!r}: a task applies commands at frame boundaries "
+                       "(controller.latency_frames); allowed: 0")
+    if sections["focus"].enabled:
+        out.append("focus.enabled = true: a task focuses in its focus phases; allowed: false")
+    if sections["camera"].exposure_s > 0:
+        out.append(f"camera.exposure_s = {sections['camera'].exposure_s!r}: a task's frames are instantaneous; "
+                   "allowed: 0")
+    return out

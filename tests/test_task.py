@@ -1,0 +1,145 @@
+"""Microassembly tasks end to end: the ManipulatorXYZ FMU holds the chip, the StageServo FMU the target."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from microservo.cosim import scenario as sc_mod
+from microservo.cosim.output.task_files import run_task_and_write
+from microservo.errors import ScenarioError
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "assembly_place_chip.toml"
+
+
+def task(phases, **sections):
+    """The example's rig (its manipulator, turret and part) with ``phases`` and sections replaced by key."""
+    data = sc_mod.load(EXAMPLE).to_dict(resolve_q=False)
+    data["task"] = phases
+    for key, value in sections.items():
+        sec, _, name = key.partition("__")
+        data[sec][name] = value
+    return sc_mod.from_dict(data, base_dir=EXAMPLE.parent)
+
+
+FINE = [{"kind": "acquire"}, {"kind": "servo", "name": "fine"}, {"kind": "release", "retract_um": 10.0},
+        {"kind": "verify", "tolerance_um": 0.3}]
+
+
+def test_a_chip_placed_at_500x_ends_within_a_fifth_of_a_micrometre_and_its_record_says_so(tmp_path):
+    sc = task(FINE, optics__objective="500X", part__start_um=[18.0, -12.0, 0.0], mechanics__adhesion_retract_um=0.0)
+    rec = run_task_and_write(sc, tmp_path)
+    d = json.loads((tmp_path / "task.json").read_text())
+    assert d["status"] == "ok" and d["seed"] == 1
+    assert [p["kind"] for p in d["phases"]] == ["acquire", "servo", "release", "verify"]
+    assert all(p["settled"] for p in d["phases"])
+    assert d["final_error_um"]["lateral"] < 0.2 and abs(d["final_error_um"]["z"]) < 1e-9
+    fine = d["phases"][1]
+    assert fine["duration_s"] < 0.5 and np.hypot(*fine["error_um"]) < 0.3
+    # the verify phase measured what is true, to a few hundredths of a micrometre
+    att = d["phases"][3]["info"]["attempts"][0]
+    assert np.allclose(att["measured_um"], att["true_um"], atol=0.06)
+    assert sum(d["phase_share"].values()) == pytest.approx(1.0)
+    for name in ("task.png", "vision.csv", "stage.csv", "scenario.toml"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert len((tmp_path / "stage.csv").read_text().splitlines()) == len(rec.rows) + 1
+
+
+def test_the_same_seed_gives_the_same_task_record():
+    sc = task(FINE, optics__objective="500X", part__start_um=[18.0, -12.0, 0.0])
+    a, b = run_task_and_write(sc, None), run_task_and_write(sc, None)
+    assert json.dumps(a.to_dict(), default=str) == json.dumps(b.to_dict(), default=str)
+    assert np.array_equal(np.array([r[3:14] for r in a.rows], float), np.array([r[3:14] for r in b.rows], float),
+                          equal_nan=True)
+
+
+def test_a_failed_phase_stops_the_task_keeps_what_was_done_and_names_why(tmp_path):
+    phases = [{"kind": "acquire"}, {"kind": "servo", "name": "short", "tolerance_um": 0.01, "timeout_s": 0.2}]
+    sc = task(phases, optics__objective="500X", part__start_um=[18.0, -12.0, 0.0])
+    run_task_and_write(sc, tmp_path)
+    d = json.loads((tmp_path / "task.json").read_text())
+    assert d["status"] == "failed" and "phase 'short' (servo): not within 0.01 µm after 0.2 s" in d["message"]
+    assert d["phases"][0]["settled"] and not d["phases"][1]["settled"]
+    assert (tmp_path / "task.png").exists()
+
+
+def test_a_task_without_a_manipulator_or_with_the_step_runs_timing_is_refused_by_key():
+    data = {"task": [{"kind": "acquire"}], "timing": {"jitter_s": 0.001}, "controller": {"jacobian": "online"}}
+    with pytest.raises(ScenarioError) as exc:
+        sc_mod.from_dict(data)
+    text = str(exc.value)
+    assert "manipulator.fmu = '': a task moves the part with the manipulator" in text
+    assert "timing.jitter_s = 0.001: a task applies commands at frame boundaries" in text
+    assert "controller.jacobian = 'online'" in text
+
+
+def test_depth_from_focus_measures_the_chips_height_at_100x_to_a_tenth_of_the_depth_of_field():
+    phases = [{"kind": "measure_height"}]
+    sc = task(phases, optics__objective="100X", part__start_um=[60.0, -40.0, 23.0])
+    d = run_task_and_write(sc, None).to_dict()
+    info = d["phases"][0]["info"]
+    assert info["true_gap_um"] == pytest.approx(23.0, abs=0.1)  # the manipulator's drift on z
+    assert abs(info["measured_gap_um"] - info["true_gap_um"]) < 0.86  # Δ = 8.6 µm at 100X
+
+
+def test_an_unknown_parcentric_offset_beyond_the_reach_loses_the_features_and_the_record_says_why():
+    phases = [{"kind": "acquire"}, {"kind": "servo", "tolerance_um": 1.0},
+              {"kind": "objective", "to": "200X", "reacquire": False}, {"kind": "servo"}]
+    base = dict(optics__objective="100X", part__start_um=[40.0, -30.0, 0.0], turret__parfocal_um={},
+                turret__parcentric_um={"200X": [15.0, -12.0]}, features__reach_px=24)  # 34 and 27 px at 200X
+    known = run_task_and_write(task(phases, **base), None).to_dict()
+    assert known["status"] == "ok"
+    assert max(known["phases"][2]["info"]["prediction_miss_px"].values()) < 2.0
+    blind = run_task_and_write(task(phases, **base, turret__offsets_known=False), None).to_dict()
+    assert blind["status"] == "failed"
+    assert "lost" in blind["message"] and "not known to the controller (turret.offsets_known = false)" in blind["message"]
+    # a smaller offset is found by the wider search: the record shows how far the prediction missed
+    small = dict(base, turret__parcentric_um={"200X": [4.0, -3.0]})
+    found = run_task_and_write(task(phases, **small, turret__offsets_known=False), None).to_dict()
+    assert found["status"] == "ok"
+    assert max(found["phases"][2]["info"]["prediction_miss_px"].values()) == pytest.approx(11.4, abs=1.0)  # 5 µm
+    assert "beyond features.search_radius_px" in found["phases"][2]["message"]
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_adhesion_moves_the_released_chip_and_verify_sees_it(seed):
+    phases = FINE[:3] + [{"kind": "verify", "tolerance_um": 0.3, "regrasp": 0}]
+    sc = task(phases, optics__objective="500X", part__start_um=[18.0, -12.0, 0.0], run__seed=seed,
+              mechanics__adhesion_retract_um=5.0, mechanics__adhesion_jump_um=2.0)
+    d = run_task_and_write(sc, None).to_dict()
+    jump = d["phases"][2]["info"]["jump_um"]
+    att = d["phases"][3]["info"]["attempts"][0]
+    assert np.allclose(att["measured_um"], att["true_um"], atol=0.06)
+    true = np.hypot(*att["true_um"])
+    assert true == pytest.approx(np.hypot(*jump), abs=0.3)
+    assert d["status"] == ("ok" if np.hypot(*att["measured_um"]) <= 0.3 else "failed")
+    assert any(e["kind"] == "adhesion" for e in d["events"])
+
+
+@pytest.mark.slow
+def test_the_regrasp_loop_ends_within_tolerance_or_says_it_could_not():
+    phases = FINE[:3] + [{"kind": "verify", "tolerance_um": 0.3, "regrasp": 4}]
+    for seed in (1, 2, 3):
+        sc = task(phases, optics__objective="500X", part__start_um=[18.0, -12.0, 0.0], run__seed=seed,
+                  mechanics__adhesion_retract_um=5.0, mechanics__adhesion_jump_um=0.8)
+        d = run_task_and_write(sc, None).to_dict()
+        attempts = d["phases"][-1]["info"]["attempts"]
+        final = np.hypot(*attempts[-1]["measured_um"])
+        if d["status"] == "ok":
+            assert final <= 0.3 and d["final_error_um"]["lateral"] < 0.36
+        else:
+            assert len(attempts) == 5 and "after 4 re-grasp(s)" in d["message"]
+
+
+@pytest.mark.slow
+def test_the_example_places_the_chip_within_half_a_micrometre_and_a_quarter_in_height(tmp_path):
+    d = run_task_and_write(sc_mod.load(EXAMPLE), tmp_path).to_dict()
+    assert d["status"] == "ok"
+    assert d["final_error_um"]["lateral"] < 0.5
+    assert abs(d["placement_gap_error_um"]) < 0.25
+    objectives = [p["objective_end"] for p in d["phases"]]
+    assert objectives[0] == "20X" and "100X" in objectives and objectives[-1] == "500X"
+    heights = [p["info"] for p in d["phases"] if p["kind"] == "measure_height"]
+    assert abs(heights[0]["measured_gap_um"] - 40.0) < 0.86 and abs(heights[1]["measured_gap_um"] - 5.0) < 0.22
