@@ -75,8 +75,16 @@ METRICS: dict[str, str] = {
     "steady_state_error_um": "µm, true feature error over the last frames (microservo.cosim.output.run.summarize)",
     "visual_servo_max_error_px": "px, the servo's largest true error while holding against thermal growth",
     "encoder_only_drift_um": "µm, true drift of encoder-only positioning over the run (microservo.cosim.loop.thermal)",
+    "task_time_s": "s, a task's simulated time, its phases end to end (microservo.cosim.task)",
+    "placement_error_um": "µm, the part's final lateral distance from its place (true)",
+    "placement_height_error_um": "µm, the part's height against the asked gap when it was released (true; nan: "
+                                 "never released)",
+    "phase_time_s": "s, per phase (phase.<name>.time_s): how long it took",
+    "phase_error_um": "µm, per servo or verify phase (phase.<name>.error_um): its measured error when it ended",
 }
 STEP_METRICS = ("settling_time_s", "overshoot_pct", "steady_state_error_um")
+#: The metric kinds a task's metrics are named after: one per phase, ``phase.<name>.<quantity>``.
+PHASE_METRICS = {"time_s": "phase_time_s", "error_um": "phase_error_um"}
 THERMAL_METRICS = ("steady_state_error_um", "visual_servo_max_error_px", "encoder_only_drift_um")
 
 #: Default tolerances and why; ``--update`` keeps a baseline's own when it has them.
@@ -94,6 +102,15 @@ DEFAULT_TOLERANCES: dict[str, tuple[float, str]] = {
                                         "tracking noise (~0.05 px rms) and one frame of drift"),
     "encoder_only_drift_um": (0.05, "the drift is the FMU's closed form alpha L dT(t) (~3 µm after 20 s); 0.05 µm is "
                                     "under half an encoder count and under 2 % of it"),
+    "task_time_s": (0.0667, "two vision frames: each servo phase ends on the 30 Hz frame grid, and one phase "
+                            "ending a frame later on another platform moves the task's end by one frame"),
+    "placement_error_um": (0.1, "under one encoder count of the stage and a tenth of the 500X depth of field's "
+                                "lateral scale: a placement that moved by more is a change"),
+    "placement_height_error_um": (0.05, "a fiftieth of the 500X depth of field (2.2 µm): depth from focus repeats "
+                                        "to a few nm on one seed"),
+    "phase_time_s": (0.0334, "one vision frame, as the settling time"),
+    "phase_error_um": (0.1, "the deadband lets a servo phase end anywhere within its tolerance; 0.1 µm is under "
+                            "a 500X deadband"),
 }
 
 #: The baseline format this version writes; it reads these.
@@ -286,6 +303,33 @@ class Measurement:
     source: Source | None = None
 
 
+def metric_kind(metric: str) -> str | None:
+    """The kind of ``metric`` (a key of :data:`METRICS`): itself, or for ``phase.<name>.<quantity>`` the phase
+    metric of that quantity; None when it is neither."""
+    if metric in METRICS:
+        return metric
+    if metric.startswith("phase."):
+        return PHASE_METRICS.get(metric.rsplit(".", 1)[-1])
+    return None
+
+
+def task_metrics(scenario, summary: dict) -> dict:
+    """A task's metrics (``task.json``, :func:`microservo.cosim.output.task_files.task_summary`): its time, the
+    placement's errors, and per phase of the scenario its time and, for servo and verify phases, its error
+    (nan for a phase the task did not reach)."""
+    gap = summary["placement_gap_error_um"]
+    out = {"task_time_s": float(summary["total_time_s"]),
+           "placement_error_um": float(summary["final_error_um"]["lateral"]),
+           "placement_height_error_um": math.nan if gap is None else abs(float(gap))}
+    ran = {p["name"]: p for p in summary["phases"]}
+    for phase in scenario.task:
+        p = ran.get(phase.name)
+        out[f"phase.{phase.name}.time_s"] = math.nan if p is None or p["duration_s"] is None else float(p["duration_s"])
+        if phase.kind in ("servo", "verify"):
+            out[f"phase.{phase.name}.error_um"] = math.nan if p is None else float(math.hypot(*p["error_um"]))
+    return out
+
+
 def metrics_of(summary: dict) -> dict:
     """The check's metrics from a run summary (``cmd_run``-style, with ``thermal`` when it ran)."""
     if "thermal" in summary:
@@ -307,6 +351,13 @@ def measure(source: Source | str, out_dir: str | Path | None = None, signals=sig
     src = builtin_source(source) if isinstance(source, str) else source
     sc = src.load()
     start = time.perf_counter()
+    if sc.task:  # a task: its metrics per phase, no curves
+        from microservo.cosim.output.task_files import run_task_and_write, task_summary
+
+        summary = task_summary(run_task_and_write(sc, out_dir))
+        return Measurement(src.name, sc, task_metrics(sc, summary), summary, None, np.empty(0), {},
+                           None if out_dir is None else str(out_dir), time.perf_counter() - start, scenario_hash(sc),
+                           fmu_hash(sc), src)
     res = run_and_write(sc, out_dir)
     seconds = time.perf_counter() - start
     t, curves = signals_mod.run_signals(res.run, list(signals))
@@ -433,7 +484,10 @@ def load_baseline(path: str | Path) -> Baseline:
         raise InputError(f"baseline {p}: missing [scenarios] table (one [scenarios.<name>] per scenario)")
     if not isinstance(tube_raw, dict):
         raise InputError(f"baseline {p}: tubes must be a table of [tubes.<signal>] tables")
-    tolerances, relative, reasons, tubes = {}, {}, {}, {}
+    # a baseline written before a metric existed takes that metric's default tolerance
+    tolerances = {m: v for m, (v, _) in DEFAULT_TOLERANCES.items() if m not in tol_raw}
+    reasons = {m: w for m, (_, w) in DEFAULT_TOLERANCES.items() if m not in tol_raw}
+    relative, tubes = {}, {}
     for metric, t in tol_raw.items():
         if metric not in METRICS:
             raise InputError(f"baseline {p}: tolerances.{metric}: unknown metric; known: {', '.join(METRICS)}")
@@ -469,13 +523,15 @@ def _record(p: Path, name: str, rec, tolerances: dict) -> dict:
         raise InputError(f"{where}.tolerances: must be a table of [scenarios.{name}.tolerances.<metric>] tables")
     own = {}
     for m, t in own_raw.items():
-        if m not in METRICS:
-            raise InputError(f"{where}.tolerances.{m}: unknown metric; known: {', '.join(METRICS)}")
+        if metric_kind(m) is None:
+            raise InputError(f"{where}.tolerances.{m}: unknown metric; known: {', '.join(METRICS)}, "
+                             "phase.<name>.time_s, phase.<name>.error_um")
         own[m] = _tolerance(f"{where}.tolerances.{m}", t)
     for m, v in metrics.items():
-        if m not in METRICS:
-            raise InputError(f"{where}.metrics.{m}: unknown metric; known: {', '.join(METRICS)}")
-        if m not in tolerances and m not in own:
+        if metric_kind(m) is None:
+            raise InputError(f"{where}.metrics.{m}: unknown metric; known: {', '.join(METRICS)}, "
+                             "phase.<name>.time_s, phase.<name>.error_um")
+        if metric_kind(m) not in tolerances and m not in own:
             raise InputError(f"{where}.metrics.{m}: no tolerance for it in [tolerances.{m}]")
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise InputError(f"{where}.metrics.{m} = {v!r}: must be a number (nan: did not settle)")
@@ -646,7 +702,8 @@ def metric_tolerance(baseline: Baseline, name: str, metric: str, tolerance_s: fl
     """(absolute, relative) of ``metric`` for scenario ``name``: its own, else the baseline's; ``tolerance_s``
     replaces the settling time's absolute part."""
     own = baseline.scenarios[name]["tolerances"].get(metric)
-    absolute, rel = (own[0], own[1]) if own else (baseline.tolerances[metric], baseline.relative.get(metric, 0.0))
+    kind = metric_kind(metric)
+    absolute, rel = (own[0], own[1]) if own else (baseline.tolerances[kind], baseline.relative.get(kind, 0.0))
     if metric == "settling_time_s" and tolerance_s is not None:
         absolute = tolerance_s
     return absolute, rel
