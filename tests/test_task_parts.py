@@ -41,6 +41,7 @@ def test_every_kind_parses_with_its_defaults_and_round_trips_through_toml():
     ([{"kind": "hold", "timeout_s": -1}], "task[0].timeout_s = -1: must be a finite number in 0.001..3600 s"),
     ([{"kind": "servo", "what": "target", "positioner": "manipulator"}], "the target lies on the stage"),
     ([{"kind": "hold", "name": "a"}, {"kind": "hold", "name": "a"}], "the name 'a' is given to more than one phase"),
+    ([{"kind": "hold", "name": "2 fast"}], "task[0].name = '2 fast': must be a name of letters, digits and underscores"),
     ([{"kind": "acquire", "bodies": ["part", "part"]}], "task[0].bodies = ['part', 'part']: must be a non-empty list"),
     ({"kind": "hold"}, "task: must be an array of tables"),
     ([{"kind": "hold"}], "manipulator.fmu = '': a task moves the part with the manipulator"),

@@ -29,6 +29,7 @@ kind                    end condition and keys
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 from microservo.cosim.paper_table import OBJECTIVES
@@ -52,6 +53,8 @@ KINDS: dict[str, dict] = {
 WHATS = ("relative", "part", "target")
 POSITIONERS = ("manipulator", "stage")
 DEFAULT_TIMEOUT_S = 10.0
+#: A phase's name: it names the phase's metrics in checks and sweeps.
+NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
 @dataclass(frozen=True)
@@ -112,8 +115,9 @@ def parse_phases(items) -> tuple[tuple[Phase, ...], list[str]]:
             continue
         keys = {k: (list(v) if isinstance(v, list) else v) for k, v in KINDS[kind].items()}
         name = t.get("name", f"{kind}{i}")
-        if not isinstance(name, str) or not name:
-            problems.append(f"{where}.name = {name!r}: must be a non-empty string")
+        if not isinstance(name, str) or not NAME.match(name):
+            problems.append(f"{where}.name = {name!r}: must be a name of letters, digits and underscores, not "
+                            "starting with a digit (it names the phase's metrics, e.g. phase.<name>.time_s)")
         timeout = t.get("timeout_s", DEFAULT_TIMEOUT_S)
         if not _finite(timeout, 1e-3, 3600.0):
             problems.append(f"{where}.timeout_s = {timeout!r}: must be a finite number in 0.001..3600 s")
