@@ -107,13 +107,20 @@ def predict_servo(scenario, phase, objective: str, error_px) -> dict:
             "settling_time_s": fig["settling_time_s"], "stage_model": fig["stage_model"]}
 
 
-def _sweep_frames(span_m: float, dof_m: float) -> int:
-    """Frames of a focus sweep over ``span_m`` in steps of half a depth of field (as the runner sweeps)."""
-    return max(5, int(math.ceil(span_m / (dof_m / 2.0))) + 1)
-
-
 def _move_frames(dist_m: float, speed_m_s: float, T: float) -> int:
-    return int(math.ceil(abs(dist_m) / (speed_m_s * T))) if dist_m else 0
+    """Frames the focus drive (or a lift) takes over ``dist_m`` at ``speed_m_s``."""
+    return int(math.ceil(abs(dist_m) / (speed_m_s * T) - 1e-9)) if abs(dist_m) > 1e-12 else 0
+
+
+def sweep_frames(span_m: float, dof_m: float, speed_m_s: float, T: float, first_move_m: float,
+                 last_move_m: float) -> int:
+    """Frames of a focus sweep as the runner makes it: the move to its first depth, at each of its depths
+    (half a depth of field apart over ``span_m``) a frame measured after the move there, and the move to
+    where it ends (``last_move_m`` from its last depth)."""
+    step = dof_m / 2.0
+    n = max(5, int(math.ceil(span_m / step)) + 1)
+    return (_move_frames(first_move_m, speed_m_s, T) + (n - 1) * _move_frames(step, speed_m_s, T) + n
+            + _move_frames(last_move_m, speed_m_s, T))
 
 
 def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
@@ -126,7 +133,9 @@ def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
     tu = scenario.turret
     focus_speed = tu.focus_speed_um_s * 1e-6
     v = scenario.controller.v_max_mm_s * 1e-3
-    gap = scenario.part.start_um[2] * 1e-6
+    gap = scenario.part.start_um[2] * 1e-6  # the part's lower face above the target, m
+    thick = scenario.part.thickness_um * 1e-6
+    focal = 0.0  # the plane in focus above the target's surface, m (the task starts focused on the target)
     start_xy = np.array(scenario.part.start_um[:2], float) * 1e-6
     phases, servo, last_tol_m = [], [], None
     for p, obj in zip(scenario.task, objectives):
@@ -148,11 +157,22 @@ def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
             entry["predicted_s"] = pred["predicted_s"]
         elif p.kind == "objective":
             entry["predicted_s"] = tu.change_s if p["to"] != obj else 0.0
+            if p["to"] != obj:
+                focal += offsets_m(tu, p["to"])[1] - offsets_m(tu, obj)[1]
         elif p.kind in ("focus", "measure_height"):
-            span = p["range_dof"] * dof + (abs(gap + scenario.part.thickness_um * 1e-6)
-                                           if p.kind == "measure_height" or p["body"] == "both" else 0.0)
-            n = _sweep_frames(span, dof)
-            entry["predicted_s"] = (n + 2 * _move_frames(span / 2.0, focus_speed, T)) * T
+            top = gap + thick
+            span = p["range_dof"] * dof
+            if p.kind == "measure_height":
+                span += abs(top)
+                centre, end = focal + top / 2.0, 0.0  # it ends focused on the target
+            elif p["body"] == "both":
+                span += abs(top)
+                centre, end = top / 2.0, top / 2.0
+            else:
+                centre, end = focal, (0.0 if p["body"] == "target" else top)
+            frames = sweep_frames(span, dof, focus_speed, T, centre - span / 2.0 - focal, centre + span / 2.0 - end)
+            entry["predicted_s"] = frames * T
+            focal = end
         elif p.kind == "move_z":
             dz = gap - p["gap_um"] * 1e-6
             gap = p["gap_um"] * 1e-6
@@ -169,3 +189,11 @@ def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
             "complete": len(known) == len(phases),
             "turret": {o: {"parcentric_um": (offsets_m(tu, o)[0] * 1e6).tolist(), "parfocal_um": offsets_m(tu, o)[1] * 1e6}
                        for o in sorted(set(objectives) | {p["to"] for p in scenario.task if p.kind == "objective"})}}
+
+
+def with_prediction(scenario, summary: dict) -> dict:
+    """A task's summary (``task.json``) with its ``prediction``: :func:`predict_task` with each servo phase
+    started from the error it started from in the run (the phases the task did not reach from the nominal)."""
+    starts = {p["name"]: p["info"]["start_error_px"] for p in summary["phases"]
+              if p["kind"] == "servo" and "start_error_px" in p.get("info", {})}
+    return {**summary, "prediction": predict_task(scenario, starts)}

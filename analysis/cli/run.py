@@ -78,29 +78,37 @@ def handle(args) -> int:
 
 
 def task_rows(summary: dict) -> list[list]:
-    """The terminal table of a task: one row per phase."""
+    """The terminal table of a task: one row per phase, its time beside the analysis' prediction."""
+    predicted = {p["name"]: p["predicted_s"] for p in summary.get("prediction", {}).get("phases", [])}
     rows = []
     for p in summary["phases"]:
         err = p["error_um"]
         shown = "" if err[0] != err[0] else f"{(err[0] ** 2 + err[1] ** 2) ** 0.5:.3g}"
-        rows.append([p["name"], p["kind"], p["objective_end"], f"{p['start_s']:.2f}", f"{p['duration_s']:.2f}",
-                     "yes" if p["settled"] else "NO", shown, p["message"][:60]])
+        pred = predicted.get(p["name"])
+        rows.append([p["name"], p["kind"], p["objective_end"], f"{p['start_s']:.2f}", f"{p['duration_s']:.3f}",
+                     "" if pred is None else f"{pred:.3f}", "yes" if p["settled"] else "NO", shown, p["message"][:60]])
     return rows
 
 
 def run_task(scenario, args) -> int:
     """``run`` of a task scenario (``[[task]]``): its phases in order, task.json and task.png."""
+    from microservo.analysis.task_prediction import with_prediction
+    from microservo.cosim.output.files import write_json
     from microservo.cosim.output.task_files import run_task_and_write, task_summary
     from microservo.cosim.output.terminal import format_table
 
     with options.output(args, "microservo run") as out:
         record = run_task_and_write(scenario, out)
-    summary = task_summary(record)
-    print(format_table(["phase", "kind", "objective", "start s", "time s", "done", "error µm", "message"],
-                       task_rows(summary)))
-    fe = summary["final_error_um"]
-    print(f"placement error: x {fe['x']:+.3f} µm, y {fe['y']:+.3f} µm, z {fe['z']:+.3f} µm "
-          f"(lateral {fe['lateral']:.3f} µm); simulated {summary['total_time_s']:.2f} s")
+        summary = with_prediction(scenario, task_summary(record))
+        write_json(out / "task.json", summary)
+    print(format_table(["phase", "kind", "objective", "start s", "time s", "predicted s", "done", "error µm",
+                        "message"], task_rows(summary)))
+    pred = summary["prediction"]
+    print(f"task time {summary['total_time_s']:.2f} s, predicted {pred['total_s']:.2f} s (each servo phase from the "
+          "error it started with)")
+    fe, gap = summary["final_error_um"], summary["placement_gap_error_um"]
+    height = "" if gap is None else f"; its height when released {gap:+.3f} µm from the asked gap"
+    print(f"placement error: x {fe['x']:+.3f} µm, y {fe['y']:+.3f} µm (lateral {fe['lateral']:.3f} µm){height}")
     if summary["message"]:
         print(summary["message"])
     print(f"results in {args.out}")

@@ -18,6 +18,8 @@ class PhaseResult:
         self.errors: list = []  # (t_s, |e| µm, prediction misses)
 
     def trace(self, t_s: float, e_px, e_um, misses: int) -> None:
+        if not self.errors:
+            self.info.setdefault("start_error_px", [float(v) for v in e_px])
         self.error_px, self.error_um = [float(v) for v in e_px], [float(v) for v in e_um]
         self.errors.append((float(t_s), float(np.hypot(*e_um)), int(misses)))
 
