@@ -72,6 +72,18 @@ class ChipCoverage(Scene):
         return footprint(self.size_m, pixel_m, origin_m, shape), None
 
 
+class Uncached(Scene):
+    """A scene seen through a zoom: rasterized anew at each magnification, kept neither in this process nor on
+    disk (a zoom's settings are each seen for a few frames)."""
+
+    def __init__(self, inner: Scene):
+        self.inner = inner
+        self.name, self.has_height = inner.name, inner.has_height
+
+    def _raster(self, pixel_m, origin_m, shape):
+        return self.inner._raster(pixel_m, origin_m, shape)
+
+
 def footprint(size_m: float, pixel_m, origin_m, shape) -> np.ndarray:
     """Coverage (float32, 0..1) of the square ``|x|, |y| <= size_m / 2`` on a raster grid."""
     x, y = grid_coordinates(pixel_m, origin_m, shape)
@@ -119,11 +131,12 @@ class TwoBodyImager:
     (the scenario's camera); the three cameras share the seed, so frame ``k``'s noise is the one
     camera's frame ``k`` draws."""
 
-    def __init__(self, optics: Optics, target: Scene, chip: Chip, *, seed: int, camera_kwargs: dict):
+    def __init__(self, optics: Optics, target: Scene, chip: Scene, *, seed: int, camera_kwargs: dict):
         self.optics = optics
         self.target_camera = Camera(optics, target, seed=seed, **camera_kwargs)
         self.part_camera = Camera(optics, chip, seed=seed, **camera_kwargs)
-        self.coverage_camera = Camera(optics, ChipCoverage(chip.size_m), seed=seed, read_noise_grey=0.0,
+        size = chip.inner.size_m if isinstance(chip, Uncached) else chip.size_m
+        self.coverage_camera = Camera(optics, ChipCoverage(size), seed=seed, read_noise_grey=0.0,
                                       full_well_e=None, white_grey=1.0, black_level_grey=0.0,
                                       bit_depth=camera_kwargs.get("bit_depth", 8), psf=camera_kwargs.get("psf", "gaussian"))
 

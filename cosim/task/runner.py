@@ -36,10 +36,10 @@ from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
 from microservo.cosim.paper_table import TABLE1_Q
 from microservo.cosim.task import mechanics
-from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager, image_map
+from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager, Uncached, image_map
 from microservo.cosim.task.record import PhaseResult, TaskRecord
 from microservo.cosim.task.spec import KINDS, Phase
-from microservo.cosim.task.turret import offsets_m
+from microservo.cosim.task.turret import ZOOM_PREFIX, offsets_m, zoom_optics, zoom_setting, zoom_step
 from microservo.cosim.vision.depth import depth_from_focus
 from microservo.cosim.vision.focus import region_focus_measure
 from microservo.errors import InputError, TrackerError
@@ -113,8 +113,16 @@ class TaskRunner:
 
     def _imager(self, name: str) -> TwoBodyImager:
         if name not in self._imagers:
-            optics = components.catalog_optics(self.sc, name) if name != self.sc.optics.objective else \
-                components.build_optics(self.sc)
+            if name.startswith(ZOOM_PREFIX):  # one zoom setting at a time is kept
+                for old in [k for k in self._imagers if k.startswith(ZOOM_PREFIX)]:
+                    del self._imagers[old]
+                optics = zoom_optics(self._imager(self.zoom_base).optics, float(name[len(ZOOM_PREFIX):]))
+                self._imagers[name] = TwoBodyImager(optics, Uncached(self.target_scene), Uncached(self.chip),
+                                                    seed=self.sc.run.seed, camera_kwargs=self._camera_kwargs)
+                return self._imagers[name]
+            else:
+                optics = components.catalog_optics(self.sc, name) if name != self.sc.optics.objective else \
+                    components.build_optics(self.sc)
             self._imagers[name] = TwoBodyImager(optics, self.target_scene, self.chip, seed=self.sc.run.seed,
                                                 camera_kwargs=self._camera_kwargs)
         return self._imagers[name]
@@ -330,14 +338,21 @@ class TaskRunner:
             out[body] = {"p": p, "misses": misses, "offset_px": offset}
         return out
 
+    def _in_view(self, points, name: str | None = None) -> np.ndarray:
+        """(N,) bool: the points whose search window (and the refinement's margin) lies inside the frame."""
+        fe = self.sc.features
+        w, h = self._imager(name or self.objective).optics.image_size
+        edge = fe.template_px // 2 + fe.search_radius_px + 4
+        pts = np.asarray(points, float)
+        return (pts[:, 0] >= edge) & (pts[:, 0] <= w - 1 - edge) & (pts[:, 1] >= edge) & (pts[:, 1] <= h - 1 - edge)
+
     def _hidden(self, body: str, points) -> np.ndarray:
         """(N,) bool: the features at ``points`` not to be tracked in this frame: whose search window leaves the
         frame, and the target's that the part (where the controller believes it is) covers, within a template."""
         fe = self.sc.features
-        w, h = self._imager(self.objective).optics.image_size
-        edge = fe.template_px // 2 + fe.search_radius_px + 1
         pts = np.asarray(points, float)
-        out = (pts[:, 0] < edge) | (pts[:, 0] > w - 1 - edge) | (pts[:, 1] < edge) | (pts[:, 1] > h - 1 - edge)
+        out = ~self._in_view(pts)
+        w, h = self._imager(self.objective).optics.image_size
         if body != "target":
             return out
         cover = self._imager(self.objective).coverage(self._poses(True))
@@ -378,7 +393,7 @@ class TaskRunner:
         native_backend.prepare()
         sc = self.sc
         self.k = 0
-        self.objective = sc.optics.objective
+        self.objective = self.zoom_base = sc.optics.objective
         st, mn = self.stage.state(), self.manip.state()
         self._stage0 = np.array(st.x_true[:3], float)
         self.stage_z, self.manip_z = float(st.x_enc[2]), float(mn.x_enc[2])
@@ -437,7 +452,15 @@ class TaskRunner:
         corner = np.array([-half, -half]) if what == "part" else self.place_m - half
         return meas[what]["p"] + J @ corner - centre - J @ off
 
-    def _phase_servo(self, phase: Phase, result: PhaseResult) -> None:
+    def _phase_zoom(self, phase: Phase, result: PhaseResult) -> None:
+        """The servo of a ``servo`` phase while the zoom drives the magnification to ``to_x``."""
+        m0 = self._imager(self.objective).optics.magnification
+        if not self.objective.startswith(ZOOM_PREFIX):
+            self.zoom_base = self.objective
+        result.info["magnification"] = [m0, phase["to_x"]]
+        self._phase_servo(phase, result, zoom=(m0, phase["to_x"], phase["tau_s"]))
+
+    def _phase_servo(self, phase: Phase, result: PhaseResult, zoom=None) -> None:
         sc = self.sc
         need = ("part", "target") if phase["what"] == "relative" else (phase["what"],)
         for b in need:
@@ -455,11 +478,18 @@ class TaskRunner:
         inside, t_end = 0, self.t + phase.timeout_s
         queue = deque([np.zeros(2)] * c.latency_frames)  # eq. 15's timing, or controller.latency_frames later
         e_um = None
+        m = None if zoom is None else zoom[0]
         while True:
-            meas = self.track(self.frame())
+            frame = self.frame()
+            meas = self.track(frame)
+            if zoom is not None:  # the map and the gain follow the magnification
+                J = self._map()
+                Jp = sign * J
+                K = gain_matrix(Jp, q, l * (Jp.T @ Jp), self.T)
             e = self._error_px(phase, meas, J)
             e_um = np.linalg.solve(J, e) * 1e6
-            if np.hypot(*e_um) <= tol_m * 1e6:
+            zoomed = zoom is None or abs(math.log(m / zoom[1])) <= math.log(1.01)
+            if np.hypot(*e_um) <= tol_m * 1e6 and zoomed:
                 inside += 1
             else:
                 inside = 0
@@ -473,6 +503,60 @@ class TaskRunner:
             e_db = apply_deadband(e[None, :], c.deadband_px, c.deadband_mode)[0]
             queue.append(limit_velocity(-(K @ e_db), v_max))
             self._step(1, queue.popleft(), phase["positioner"], phase, e_um)
+            if zoom is not None:
+                m = zoom_step(m, zoom[1], zoom[2], self.T)
+                setting = f"{ZOOM_PREFIX}{zoom_setting(m, zoom[0]):.6g}"
+                if setting != self.objective:  # the image's scale changed: the templates follow it
+                    dropped = self._switch(setting, carry=True)
+                    need = ("part", "target") if phase["what"] == "relative" else (phase["what"],)
+                    lost = [b for b in need if b in dropped]
+                    if lost:
+                        raise TaskFailed(f"the {lost[0]}'s features at {setting}: {dropped[lost[0]]}")
+
+    def _offsets(self, name: str):
+        """The turret's offsets of the objective ``name`` (a zoom's: those of the objective it started from)."""
+        return offsets_m(self.sc.turret, self.zoom_base if name.startswith(ZOOM_PREFIX) else name)
+
+    def _switch(self, name: str, axis_belief=None, carry: bool = False) -> dict:
+        """The optics ``name`` in use from now (an objective, or a zoom's setting). What the tracking measured
+        of the belief's error is carried in metres to the new scale; with ``carry`` each body's features are
+        carried too: templates of its appearance model at the new magnification, cut where the controller
+        predicts them (:meth:`_predict`), to be found in the next frame. A body none of whose features stays in
+        view or keeps texture enough is dropped (an acquire phase takes it again); returns why, by body."""
+        J_old = self._map()
+        self.objective = name
+        if axis_belief is not None:
+            self.axis_belief = axis_belief
+        J_new = self._map()
+        for f in self.features.values():
+            f["bias"] = J_new @ np.linalg.solve(J_old, np.asarray(f.get("bias", np.zeros(2)), float))
+        dropped = {}
+        if not carry:
+            return dropped
+        sc = self.sc
+        poses = self._poses(True)
+        im = self._imager(name)
+        for body, f in list(self.features.items()):
+            pred = self._predict(body)
+            model_frame = np.clip(np.rint(im.body_grey(body, poses)), 0, 2 ** sc.camera.bit_depth - 1).astype(
+                np.uint8 if sc.camera.bit_depth == 8 else np.uint16)
+            keep = self._in_view(pred, name)
+            # the model shows each feature where the belief puts it, without what the tracking measured of the
+            # belief's error: its template is cut there, and searched for in the frame at the prediction
+            at_belief = pred - np.asarray(f.get("bias", 0.0))
+            keep &= self._in_view(at_belief, name)
+            tracker = components.build_tracker(sc)
+            try:
+                if not keep.any():
+                    raise TrackerError(f"none of them stays in view at {name}")
+                tracker.select(model_frame, points=at_belief[keep])
+                f["x"] = pred[keep]
+            except TrackerError as exc:
+                dropped[body] = str(exc)
+                del self.features[body]
+                continue
+            f["tracker"], f["local"] = tracker, f["local"][keep]
+        return dropped
 
     def _phase_objective(self, phase: Phase, result: PhaseResult) -> None:
         sc = self.sc
@@ -481,48 +565,20 @@ class TaskRunner:
             return
         n = int(round(sc.turret.change_s / self.T))
         self._step(n, phase=phase)
-        pc_old, pf_old = offsets_m(sc.turret, old)
-        pc_new, pf_new = offsets_m(sc.turret, new)
+        pc_old, pf_old = self._offsets(old)
+        pc_new, pf_new = self._offsets(new)
         self.axis = pc_new
         self.focal += pf_new - pf_old
-        J_old = self._map()
-        self.objective = new
-        if sc.turret.offsets_known:
-            self.axis_belief = pc_new
-        J_new = self._map()
-        for f in self.features.values():  # what the belief was off by, carried in metres to the new scale
-            f["bias"] = J_new @ np.linalg.solve(J_old, np.asarray(f.get("bias", np.zeros(2)), float))
         result.info["parcentric_um"] = (pc_new * 1e6).tolist()
         result.info["parfocal_um"] = (pf_new - pf_old) * 1e6
         if phase["reacquire"] or not self.features:
             bodies = list(self.features) or ["target", "part"]
             self.features = {}
+            self._switch(new, axis_belief=pc_new if sc.turret.offsets_known else None)
             frame = self.frame()
             result.info["acquired"] = [self.acquire(b, sc.features.count, frame) for b in bodies]
             return
-        # the features carried over: templates of the appearance model at the new magnification, cut where the
-        # controller predicts them, then found in the frame
-        poses = self._poses(True)
-        im = self._imager(new)
-        dropped = {}
-        for body, f in list(self.features.items()):
-            model = im.body_grey(body, poses)
-            pred = self._predict(body)
-            model_frame = np.clip(np.rint(model), 0, 2 ** sc.camera.bit_depth - 1).astype(
-                np.uint8 if sc.camera.bit_depth == 8 else np.uint16)
-            w, h = im.optics.image_size
-            edge = sc.features.template_px // 2 + sc.features.search_radius_px + 2
-            keep = (pred[:, 0] >= edge) & (pred[:, 0] <= w - 1 - edge) & (pred[:, 1] >= edge) & (pred[:, 1] <= h - 1 - edge)
-            tracker = components.build_tracker(sc)
-            try:
-                if not keep.any():
-                    raise TrackerError(f"none of them stays in view at {new}")
-                f["x"] = tracker.select(model_frame, points=pred[keep])
-            except TrackerError as exc:  # out of view or out of focus: an acquire phase takes the body again
-                dropped[body] = str(exc)
-                del self.features[body]
-                continue
-            f["tracker"], f["local"] = tracker, f["local"][keep]
+        dropped = self._switch(new, axis_belief=pc_new if sc.turret.offsets_known else None, carry=True)
         if dropped:
             result.info["dropped"] = dropped
         if not self.features:
@@ -598,10 +654,10 @@ class TaskRunner:
     @property
     def focal_drive(self) -> float:
         """The focus drive's position: the plane in focus less the objective's parfocal offset."""
-        return self.focal - offsets_m(self.sc.turret, self.objective)[1]
+        return self.focal - self._offsets(self.objective)[1]
 
     def _set_drive(self, z_m: float) -> None:
-        pf = offsets_m(self.sc.turret, self.objective)[1]
+        pf = self._offsets(self.objective)[1]
         self.focal = z_m + pf
         self.focal_belief = z_m + (pf if self.sc.turret.offsets_known else 0.0)
 

@@ -13,6 +13,9 @@ kind                    end condition and keys
                         ``settle_frames`` frames
 ``objective``           the turret turned to ``to``; features carried over (``reacquire = false``:
                         predicted through the turret's known offsets) or chosen again
+``zoom``                the magnification driven continuously to ``to_x`` by the zoom's actuator
+                        (time constant ``tau_s``) while servoing as a ``servo`` phase does; it ends
+                        when the magnification is within 1 % of ``to_x`` and the servo has settled
 ``focus``               the focus drive brought ``body``'s surface (or the plane midway between
                         both: "both") into the focal plane by the focus measure's peak, found in a
                         sweep of ``range_dof`` depths of field in steps of half of one
@@ -43,6 +46,8 @@ KINDS: dict[str, dict] = {
     "servo": {"what": "relative", "positioner": "manipulator", "tolerance_um": 0.0, "settle_frames": 3,
               "offset_um": [0.0, 0.0]},
     "objective": {"to": "100X", "reacquire": True},
+    "zoom": {"to_x": 200.0, "tau_s": 0.3, "what": "relative", "positioner": "manipulator", "tolerance_um": 0.0,
+             "settle_frames": 3, "offset_um": [0.0, 0.0]},
     "focus": {"body": "target", "range_dof": 6.0},
     "measure_height": {"range_dof": 6.0},
     "move_z": {"gap_um": 0.0},
@@ -97,7 +102,7 @@ def _key_problem(kind: str, key: str, v) -> str | None:
         return None if isinstance(v, list) and len(v) == 2 and all(_finite(x, -1e4, 1e4) for x in v) else \
             "must be [x_um, y_um], finite, within +/-1e4 µm"
     bounds = {"tolerance_um": (0.0, 1e4), "range_dof": (0.5, 200.0), "gap_um": (-1e3, 1e4),
-              "retract_um": (0.0, 1e4), "duration_s": (0.0, 3600.0)}[key]
+              "retract_um": (0.0, 1e4), "duration_s": (0.0, 3600.0), "to_x": (1.0, 1e4), "tau_s": (0.0, 60.0)}[key]
     return None if _finite(v, *bounds) else f"must be a finite number in {bounds[0]:g}..{bounds[1]:g}"
 
 
@@ -135,12 +140,10 @@ def parse_phases(items) -> tuple[tuple[Phase, ...], list[str]]:
                 problems.append(f"{where}.{k} = {v!r}: {err}")
             else:
                 keys[k] = v
-        if kind == "servo" and keys["what"] == "relative" and "positioner" not in t:
-            keys["positioner"] = "manipulator"
-        if kind == "servo" and keys["what"] == "target" and keys["positioner"] != "stage":
+        if kind in ("servo", "zoom") and keys["what"] == "target" and keys["positioner"] != "stage":
             problems.append(f"{where}.positioner = {keys['positioner']!r}: the target lies on the stage; "
                             "with what = 'target' the positioner must be 'stage'")
-        if kind == "servo" and keys["what"] == "part" and keys["positioner"] != "manipulator":
+        if kind in ("servo", "zoom") and keys["what"] == "part" and keys["positioner"] != "manipulator":
             problems.append(f"{where}.positioner = {keys['positioner']!r}: the part is held by the manipulator; "
                             "with what = 'part' the positioner must be 'manipulator'")
         phases.append(Phase(kind, name if isinstance(name, str) else f"{kind}{i}", float(timeout)

@@ -11,8 +11,17 @@ leaves the microscope with ``b``'s errors against the turret's reference:
 
 The controller's knowledge of these is ``turret.offsets_known``: with it the predicted positions of
 the features after a change include the offsets; without it they are the scaling alone.
+
+A **zoom** changes the magnification continuously instead, by an actuator of its own: a first-order lag
+in log magnification, ``ln m(k+1) = ln m* + (ln m(k) - ln m*) exp(-T / tau)`` (:func:`zoom_step`), with
+the numerical aperture and the camera of the objective it starts from (:func:`zoom_optics`) and neither
+parcentric nor parfocal error: the image scales about its centre while the servo runs, as in the paper's
+reference [6].
 """
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import numpy as np
 
@@ -30,3 +39,32 @@ def predicted_after_change(points_px, image_size, ratio: float, shift_px) -> np.
     (new / old) about the image centre, moved by ``shift_px`` (2,) (the known parcentric difference)."""
     c = np.array(image_centre_px(image_size))
     return c + ratio * (np.asarray(points_px, float) - c) + np.asarray(shift_px, float)
+
+
+#: The name of the optics a zoom has reached: ``zoom:<magnification>``.
+ZOOM_PREFIX = "zoom:"
+
+
+def zoom_step(m: float, m_target: float, tau_s: float, T: float) -> float:
+    """The zoom's magnification one period ``T`` later (module docstring); ``tau_s`` 0 reaches it at once."""
+    if tau_s <= 0:
+        return float(m_target)
+    return float(m_target * math.exp((math.log(m) - math.log(m_target)) * math.exp(-T / tau_s)))
+
+
+def zoom_optics(optics, magnification: float):
+    """``optics`` at another total magnification (its NA, wavelength and camera kept; the objective's focal
+    length follows from eq. 4)."""
+    return dataclasses.replace(optics, name=f"{ZOOM_PREFIX}{magnification:.6g}", magnification=float(magnification),
+                               objective_focal_m=float("nan"))
+
+
+#: The zoom is imaged at settings this ratio apart (its actuator moves continuously; the frames between two
+#: settings are imaged at the nearer one, a scale error under 1 %).
+ZOOM_SETTING_RATIO = 1.02
+
+
+def zoom_setting(m: float, m_start: float) -> float:
+    """The imaged setting nearest the magnification ``m`` on the grid of :data:`ZOOM_SETTING_RATIO` from ``m_start``."""
+    k = round(math.log(m / m_start) / math.log(ZOOM_SETTING_RATIO))
+    return float(m_start * ZOOM_SETTING_RATIO ** k)
