@@ -29,7 +29,7 @@ from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.task import mechanics
 from microservo.cosim.task.bodies import image_map
 from microservo.cosim.task.runner import Z_SETTLE_FRAMES, servo_tolerance_m
-from microservo.cosim.task.turret import offsets_m
+from microservo.cosim.task.turret import ZOOM_PREFIX, offsets_m, zoom_optics, zoom_setting, zoom_step
 
 #: The keys of ``[stage]`` an own FMU is mapped by (copied from ``[manipulator]`` for a phase that moves the part).
 OWN_FMU_KEYS = ("fmu", "command", "inputs", "outputs", "encoder_outputs", "params", "travel_um", "max_speed_mm_s")
@@ -38,13 +38,34 @@ HORIZON_MARGIN_FRAMES = 5
 
 
 def phase_objectives(scenario) -> list[str]:
-    """The objective in use when each phase of the task starts."""
+    """The optics in use when each phase of the task starts: an objective's name, or a zoom's setting."""
     out, current = [], scenario.optics.objective
     for p in scenario.task:
         out.append(current)
         if p.kind == "objective":
             current = p["to"]
+        elif p.kind == "zoom":
+            current = f"{ZOOM_PREFIX}{zoom_setting(p['to_x'], optics_of(scenario, current).magnification):.6g}"
     return out
+
+
+def optics_of(scenario, name: str, base: str | None = None):
+    """The optics ``name`` stands for in ``scenario``: its own objective, a catalog one, or a zoom's setting
+    (``zoom:<m>``, on the scenario's objective or ``base``)."""
+    if name.startswith(ZOOM_PREFIX):
+        return zoom_optics(optics_of(scenario, base or scenario.optics.objective), float(name[len(ZOOM_PREFIX):]))
+    if name == scenario.optics.objective:
+        return components.build_optics(scenario)
+    return components.catalog_optics(scenario, name)
+
+
+def zoom_frames(m0: float, m_target: float, tau_s: float, T: float, limit: int = 100_000) -> int:
+    """The first frame at which the zoom (:func:`microservo.cosim.task.turret.zoom_step`) from ``m0`` is within
+    1 % of ``m_target``, as the runner's zoom phase counts it."""
+    m, k = m0, 0
+    while abs(math.log(m / m_target)) > math.log(1.01) and k < limit:
+        m, k = zoom_step(m, m_target, tau_s, T), k + 1
+    return k
 
 
 def servo_scenario(scenario, phase, objective: str, error_px) -> scenario_mod.Scenario:
@@ -52,7 +73,11 @@ def servo_scenario(scenario, phase, objective: str, error_px) -> scenario_mod.Sc
     stage, a step that removes ``error_px`` (the error it starts from, px (2,))."""
     data = scenario.to_dict(resolve_q=False)
     data.pop("task", None)
-    if scenario.optics.objective != objective:
+    if objective.startswith(ZOOM_PREFIX):  # a zoom's setting: a custom objective of its magnification and NA
+        o = optics_of(scenario, objective)
+        data["optics"] = {"magnification": o.magnification, "numerical_aperture": o.numerical_aperture,
+                          "wavelength_um": data["optics"]["wavelength_um"]}
+    elif scenario.optics.objective != objective:
         data["optics"] = {"objective": objective, "wavelength_um": data["optics"]["wavelength_um"]}
     if phase["positioner"] == "manipulator":
         data["stage"] = {k: data["manipulator"][k] for k in OWN_FMU_KEYS}
@@ -83,7 +108,7 @@ def predict_servo(scenario, phase, objective: str, error_px) -> dict:
     """One servo phase predicted (module docstring): its figures and its predicted duration (s, None when
     it does not meet its end condition within its timeout)."""
     sc = servo_scenario(scenario, phase, objective, error_px)
-    design = design_from_scenario(sc, objective)
+    design = design_from_scenario(sc, None if objective.startswith(ZOOM_PREFIX) else objective)
     stage = stage_for(design)
     fig = figures(design, stage)
     T = design.T_s
@@ -93,8 +118,7 @@ def predict_servo(scenario, phase, objective: str, error_px) -> dict:
             sc.step.px * math.sin(math.radians(sc.step.direction_deg)))
     sim = simulate_plant(design, stage, delays, frames, step, scenario.controller.deadband_px,
                          scenario.controller.deadband_mode)
-    optics = components.catalog_optics(scenario, objective) if objective != scenario.optics.objective else \
-        components.build_optics(scenario)
+    optics = optics_of(scenario, objective)
     px_per_m = 1.0 / optics.object_pixel_m[0]
     tol_px = servo_tolerance_m(phase, scenario.controller.deadband_px, px_per_m) * px_per_m
     k = end_frame(sim["mean_error_px"], tol_px, phase["settle_frames"])
@@ -139,12 +163,14 @@ def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
     start_xy = np.array(scenario.part.start_um[:2], float) * 1e-6
     phases, servo, last_tol_m = [], [], None
     for p, obj in zip(scenario.task, objectives):
-        optics = components.catalog_optics(scenario, obj) if obj != scenario.optics.objective else \
-            components.build_optics(scenario)
+        optics = optics_of(scenario, obj)
         dof = optics.depth_of_field_m
         px_per_m = 1.0 / optics.object_pixel_m[0]
         entry = {"name": p.name, "kind": p.kind, "objective": obj}
-        if p.kind == "servo":
+        if p.kind == "zoom":
+            entry["predicted_s"] = (zoom_frames(optics.magnification, p["to_x"], p["tau_s"], T)
+                                    + p["settle_frames"] - 1) * T
+        elif p.kind == "servo":
             if initial_errors_px and p.name in initial_errors_px:
                 e0 = np.asarray(initial_errors_px[p.name], float)
             elif last_tol_m is None:
@@ -188,7 +214,8 @@ def predict_task(scenario, initial_errors_px: dict | None = None) -> dict:
     return {"phases": phases, "servo": servo, "total_s": float(sum(known)),
             "complete": len(known) == len(phases),
             "turret": {o: {"parcentric_um": (offsets_m(tu, o)[0] * 1e6).tolist(), "parfocal_um": offsets_m(tu, o)[1] * 1e6}
-                       for o in sorted(set(objectives) | {p["to"] for p in scenario.task if p.kind == "objective"})}}
+                       for o in sorted({o for o in objectives if not o.startswith(ZOOM_PREFIX)}
+                                       | {p["to"] for p in scenario.task if p.kind == "objective"})}}
 
 
 def with_prediction(scenario, summary: dict) -> dict:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from microservo.analysis.task_prediction import with_prediction
 from microservo.cosim import scenario as sc_mod
 from microservo.cosim.output.task_files import run_task_and_write
 from microservo.errors import ScenarioError
@@ -133,9 +134,24 @@ def test_the_regrasp_loop_ends_within_tolerance_or_says_it_could_not():
             assert len(attempts) == 5 and "after 4 re-grasp(s)" in d["message"]
 
 
+def within_a_frame_of_the_prediction(scenario, d: dict) -> None:
+    """Every servo (and zoom) phase of the run ``d`` ends within one frame of the analysis' prediction from the
+    error it started with; the task's time within a frame per phase."""
+    pred = with_prediction(scenario, d)["prediction"]
+    by_name = {p["name"]: p for p in pred["phases"]}
+    T = 1.0 / scenario.run.frame_rate_hz
+    servo = [p for p in d["phases"] if p["kind"] in ("servo", "zoom")]
+    assert servo
+    for p in servo:
+        assert abs(p["duration_s"] - by_name[p["name"]]["predicted_s"]) <= T + 1e-9, (p["name"], p["duration_s"])
+    assert abs(d["total_time_s"] - pred["total_s"]) <= T * len(d["phases"])
+
+
 @pytest.mark.slow
 def test_the_example_places_the_chip_within_half_a_micrometre_and_a_quarter_in_height(tmp_path):
-    d = run_task_and_write(sc_mod.load(EXAMPLE), tmp_path).to_dict()
+    sc = sc_mod.load(EXAMPLE)
+    d = run_task_and_write(sc, tmp_path).to_dict()
+    within_a_frame_of_the_prediction(sc, d)
     assert d["status"] == "ok"
     assert d["final_error_um"]["lateral"] < 0.5
     assert abs(d["placement_gap_error_um"]) < 0.25
@@ -143,3 +159,13 @@ def test_the_example_places_the_chip_within_half_a_micrometre_and_a_quarter_in_h
     assert objectives[0] == "20X" and "100X" in objectives and objectives[-1] == "500X"
     heights = [p["info"] for p in d["phases"] if p["kind"] == "measure_height"]
     assert abs(heights[0]["measured_gap_um"] - 40.0) < 0.86 and abs(heights[1]["measured_gap_um"] - 5.0) < 0.22
+
+
+@pytest.mark.slow
+def test_a_zoom_servoes_the_chip_while_the_magnification_changes_and_is_predicted():
+    sc = sc_mod.load(EXAMPLE.parent / "assembly_zoom.toml")
+    d = run_task_and_write(sc, None).to_dict()
+    assert d["status"] == "ok" and d["final_error_um"]["lateral"] < 0.2
+    zoom = next(p for p in d["phases"] if p["kind"] == "zoom")
+    assert zoom["info"]["magnification"] == [100.0, 250.0] and zoom["objective_end"].startswith("zoom:24")
+    within_a_frame_of_the_prediction(sc, d)
