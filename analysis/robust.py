@@ -44,6 +44,7 @@ from microservo.analysis.design_stage import StageModel, delayed_stage, stage_fo
 from microservo.analysis.fmu_plant import FmuPlant
 from microservo.analysis.prediction import SETTLING_BAND, STEP_HORIZON_FRAMES, figures, step_input
 from microservo.analysis.preflight_check import map_reason
+from microservo.analysis.tracker_noise import measured_noise_px
 from microservo.controllers.deadband import apply_deadband
 from microservo.cosim import components
 from microservo.errors import InputError
@@ -60,6 +61,10 @@ SCALE_LIMIT = 100.0
 #: Delay scan of :func:`max_stable_delay_s`: steps per frame and frames at most.
 DELAY_SCAN_PER_FRAME = 10
 DELAY_SCAN_FRAMES = 30
+#: Draws of the run's prediction with the tracker's measured noise (:func:`predicted_status`'s ``noise_draws``):
+#: a run whose settling is one more draw of the same spread falls outside the range of ``N`` draws with
+#: probability ``2 / (N + 1)``.
+RUN_NOISE_DRAWS = 20
 #: Monte-Carlo jitter runs and their seed.
 MC_SAMPLES = 200
 MC_SEED = 1
@@ -331,7 +336,8 @@ def simulate_delays(design: DesignInputs, stage, delays_s, horizon: int = STEP_H
 
 
 def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px, deadband_px: float = 0.0,
-                  deadband_mode: str = "set", plant: FmuPlant | None = None) -> dict:
+                  deadband_mode: str = "set", plant: FmuPlant | None = None, noise_px: float = 0.0,
+                  rng: np.random.Generator | None = None) -> dict:
     """The step of ``step_vec_px`` (px, (2,), every feature) under per-frame delays ``delays_s`` (s).
 
     Returns ``x_px`` (feature 1's x at the frame times), ``error_px`` (the largest feature error
@@ -351,7 +357,14 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
     ``deadband_px`` > 0 applies the controller's deadband to the error as the master does
     (:func:`microservo.controllers.deadband.apply_deadband`, ``deadband_mode``): inside it the command is
     zero, which ends the ringing of an aggressive loop at its first entry.
+
+    ``noise_px`` > 0: the tracker measures each feature's position with an error drawn per frame, feature and
+    axis from ``N(0, noise_px^2)`` (``rng``); the law, the deadband and ``mean_error_px``/``progress`` read the
+    measured positions, as the run's own metrics read its measured error (``x_px``, ``error_px`` and the
+    prediction error stay the true features').
     """
+    if noise_px > 0 and rng is None:
+        raise InputError(f"noise_px = {noise_px!r}: a seeded rng is required for the tracker's noise")
     mats = design_matrices(design)
     J, K, T, Jc = mats.J, mats.K, design.T_s, mats.J_ctrl
     n = J.shape[1]
@@ -377,13 +390,15 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
             break
         y[k] = feat[0]
         e = (feat - r).reshape(-1, 2)
+        err[k] = float(np.max(np.hypot(e[:, 0], e[:, 1])))
+        if noise_px > 0:
+            e = e + rng.normal(0.0, noise_px, e.shape)
         mean_err[k] = e.mean(axis=0)
         prog[k] = 1.0 + float(mean_err[k] @ direction) / max(size, 1e-300)
-        err[k] = float(np.max(np.hypot(e[:, 0], e[:, 1])))
         if predicted is not None:
             miss = (feat - predicted).reshape(-1, 2)
             pred[k] = float(np.max(np.abs(miss)))  # per axis: the tracker searches a square around its prediction
-        u = -K @ (apply_deadband(e, deadband_px, deadband_mode).ravel() if deadband_px > 0 else (feat - r))
+        u = -K @ (apply_deadband(e, deadband_px, deadband_mode).ravel() if deadband_px > 0 else e.ravel())
         if plant is not None:
             u = plant.limit(u)
         pending.append((k * T + float(delays_s[k]) + tick, u))
@@ -408,14 +423,17 @@ def simulate_step(design: DesignInputs, stage, delays_s, horizon: int, step_vec_
 
 
 def simulate_plant(design: DesignInputs, stage, delays_s, horizon: int, step_vec_px, deadband_px: float = 0.0,
-                   deadband_mode: str = "set") -> dict:
+                   deadband_mode: str = "set", noise_px: float = 0.0, rng: np.random.Generator | None = None) -> dict:
     """:func:`simulate_step` on the plant the co-simulation steps: the design's stage FMU
     (:class:`~microservo.analysis.fmu_plant.FmuPlant`) when ``stage`` is a model of it (physical or
-    identified), else the linear ``stage`` (an ideal integrator, or systems given by hand)."""
+    identified), else the linear ``stage`` (an ideal integrator, or systems given by hand); ``noise_px``,
+    ``rng``: the tracker's measurement noise (:func:`simulate_step`)."""
     if not isinstance(stage, StageModel):
-        return simulate_step(design, stage, delays_s, horizon, step_vec_px, deadband_px, deadband_mode)
+        return simulate_step(design, stage, delays_s, horizon, step_vec_px, deadband_px, deadband_mode,
+                             noise_px=noise_px, rng=rng)
     with FmuPlant(design) as plant:
-        return simulate_step(design, stage, delays_s, horizon, step_vec_px, deadband_px, deadband_mode, plant)
+        return simulate_step(design, stage, delays_s, horizon, step_vec_px, deadband_px, deadband_mode, plant,
+                             noise_px, rng)
 
 
 def capture(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
@@ -462,7 +480,8 @@ def capture_sentence(c: dict, objective: str) -> str | None:
 
 def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), search_radius_px: float = 8.0,
                      diverge_px: float = 200.0, frames: int = 60, seed: int | None = None,
-                     deadband_px: float = 0.0, deadband_mode: str = "set") -> dict:
+                     deadband_px: float = 0.0, deadband_mode: str = "set", noise_px: float = 0.0,
+                     noise_draws: int = 0) -> dict:
     """What the analysis predicts a run of ``frames`` frames ends as: "ok", "diverged" or "lost".
 
     The loop is :func:`simulate_plant`'s (the stage FMU with an ideal camera and tracker when ``stage``
@@ -478,9 +497,16 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
     a stable one "ok" unless the tracker misses). ``settling_time_s``: the simulated step's as the run
     reports its own (:func:`microservo.cosim.metrics.step_metrics`: the band ``max(2 %, deadband_px)``, settled
     when the last frame is in it), None when it is not.
+
+    ``noise_draws`` > 0 with ``noise_px`` > 0: the same loop again that many times with the tracker's
+    measurement noise (:func:`simulate_step`'s ``noise_px``; draw ``i`` seeded by ``[seed or 0, i]``):
+    ``noise`` holds each draw's settling time (None: not settled, or the draw lost or diverged), the fraction
+    that settles and the range ``[min, max]`` of those that do (:func:`noise_spread`). Where the loop comes to
+    rest at the edge of the settling band (a deadband as wide as the band, stick-slip of a count or two) a
+    sub-pixel difference decides when it settles: the range is where a run's settling lies, the ideal
+    tracker's ``settling_time_s`` one point in it.
     """
     from microservo.cosim.loop.master import jitter_draws
-    from microservo.cosim.metrics import step_metrics
 
     stage = loop_stage(design, stage)
     T = design.T_s
@@ -507,10 +533,37 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
         status = "diverged" if unstable else "ok"
     ts = None
     if status == "ok":  # the run's own figure: settled when its last frame is in the band
-        m = step_metrics(np.arange(frames + 1) * T, sim["mean_error_px"], step_vec_px, deadband_px)
-        ts = m.settling_time_s if m.settled else None
-    return {"status": status, "spectral_radius": rho, "max_prediction_error_px": float(np.max(miss)),
-            "settling_time_s": ts, "unstable": bool(unstable)}
+        ts = _settled_s(sim, T, step_vec_px, deadband_px)
+    out = {"status": status, "spectral_radius": rho, "max_prediction_error_px": float(np.max(miss)),
+           "settling_time_s": ts, "unstable": bool(unstable)}
+    if noise_draws > 0 and noise_px > 0:
+        draws = []
+        for i in range(int(noise_draws)):
+            rng = np.random.default_rng([0 if seed is None else int(seed), i])
+            s = simulate_plant(design, stage, delays, frames, step_vec_px, deadband_px, deadband_mode, noise_px, rng)
+            fine = not (np.any(s["prediction_error_px"] > search_radius_px) or np.any(s["error_px"] > diverge_px))
+            draws.append(_settled_s(s, T, step_vec_px, deadband_px) if fine else None)
+        out["noise"] = noise_spread(draws, noise_px)
+    return out
+
+
+def _settled_s(sim: dict, T: float, step_vec_px, deadband_px: float) -> float | None:
+    """A simulated step's settling time as a run reports its own (:func:`microservo.cosim.metrics.step_metrics`
+    on the measured mean error), None when its last frame is outside the band."""
+    from microservo.cosim.metrics import step_metrics
+
+    n = len(sim["mean_error_px"])
+    m = step_metrics(np.arange(n) * T, sim["mean_error_px"], step_vec_px, deadband_px)
+    return m.settling_time_s if m.settled else None
+
+
+def noise_spread(draws, noise_px: float) -> dict:
+    """The settling times of the noisy draws (s, None = not settled): ``draws``, ``settled_fraction`` and
+    ``settling_range_s`` = ``[min, max]`` of those that settle (None when none does)."""
+    done = [float(d) for d in draws if d is not None]
+    return {"noise_px": float(noise_px), "draws": len(draws), "settling_time_s": list(draws),
+            "settled_fraction": len(done) / max(1, len(draws)),
+            "settling_range_s": [min(done), max(done)] if done else None}
 
 
 def jitter_monte_carlo(design: DesignInputs, stage=None, samples: int = MC_SAMPLES, seed: int = MC_SEED,
@@ -565,11 +618,14 @@ def _timing(design: DesignInputs) -> _Timing:
 
 
 def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_choice: str = "auto",
-               maps: bool = False, monte_carlo: int = 0, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG) -> dict:
+               maps: bool = False, monte_carlo: int = 0, scales=MAP_SCALES, rotations_deg=MAP_ROTATIONS_DEG,
+               noise_draws: int = RUN_NOISE_DRAWS) -> dict:
     """Per objective: the robust margins (:func:`robust_margins`), the figures (disk margins included), the
     capture verdict of the scenario's step (:func:`capture`: stability and capture are separate verdicts), what
     the scenario's run ends as and its settling time (``run``, :func:`predicted_status` with the run's seed,
-    length and deadband, on the stage FMU);
+    length and deadband, on the stage FMU; with ``noise_draws`` > 0 its ``noise``: the settling range of that
+    many draws with the tracker's noise measured on the scenario's frames at that objective,
+    :func:`microservo.analysis.tracker_noise.measured_noise_px`);
     with ``maps`` the calibration maps at :data:`MAP_EXTRA_DELAYS` and the latency curve; with
     ``monte_carlo`` > 0 and jitter in the scenario, :func:`jitter_monte_carlo` of that many runs."""
     out = {}
@@ -586,11 +642,16 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
         ang = math.radians(scenario.step.direction_deg)
         step_vec = (scenario.step.px * math.cos(ang), scenario.step.px * math.sin(ang))
         entry["capture"] = capture(d, stage, step_vec, f_sec.search_radius_px, f_sec.reach_px)
+        noise = 0.0
+        if noise_draws > 0:
+            at = scenario if name == scenario.optics.objective else scenario.replace(optics__objective=name)
+            noise = measured_noise_px(at)
+            noise = noise if math.isfinite(noise) else 0.0
         entry["run"] = predicted_status(d, stage, step_vec, max(f_sec.search_radius_px, f_sec.reach_px),
                                         scenario.controller.diverge_px,
                                         int(round(scenario.run.duration_s * scenario.run.frame_rate_hz)),
                                         scenario.run.seed, scenario.controller.deadband_px,
-                                        scenario.controller.deadband_mode)
+                                        scenario.controller.deadband_mode, noise, noise_draws)
         if maps:
             entry["maps"] = [calibration_map(d, stage, scales, rotations_deg, extra_delay_frames=x)
                              for x in MAP_EXTRA_DELAYS]
@@ -602,7 +663,8 @@ def robustness(scenario, objectives, stage_dynamics: bool = True, stage_model_ch
 
 
 MARGIN_HEADERS = ["objective", "stable", "GM dB", "PM deg", "disk α", "disk GM dB", "disk PM deg",
-                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip", "capture", "run settle s"]
+                  "max rot. err deg", "scale min", "scale max", "extra delay ms", "flip", "capture", "run settle s",
+                  "run settle range s"]
 
 
 def margin_rows(rob: dict) -> list[list]:
@@ -619,7 +681,7 @@ def margin_rows(rob: dict) -> list[list]:
                      _r(m["max_rotation_deg"]), _r(m["scale_min"], 3), "inf" if m["stable"] and m["scale_max"] is None
                      else _r(m["scale_max"], 3), None if ms is None else round(ms * 1e3, 2),
                      f"unstable ({flips})" if flips != "stable" else "stable", _capture_cell(e.get("capture")),
-                     _run_cell(e.get("run"))])
+                     _run_cell(e.get("run")), _range_cell(e.get("run"))])
     return rows
 
 
@@ -637,6 +699,18 @@ def _run_cell(p: dict | None) -> str | float | None:
     if p["status"] != "ok":
         return p["status"]
     return "not settled" if p["settling_time_s"] is None else round(p["settling_time_s"], 4)
+
+
+def _range_cell(p: dict | None) -> str | None:
+    """The noisy draws' settling range, ``"lo..hi"`` (s), with the fraction that settles when some do not."""
+    if p is None or p["status"] != "ok" or not p.get("noise"):
+        return None
+    n = p["noise"]
+    if n["settling_range_s"] is None:
+        return "not settled"
+    lo, hi = n["settling_range_s"]
+    cell = f"{lo:.4g}" if lo == hi else f"{lo:.4g}..{hi:.4g}"
+    return cell if n["settled_fraction"] == 1.0 else f"{cell} ({n['settled_fraction']:.0%} settle)"
 
 
 def _r(v, digits: int = 2):

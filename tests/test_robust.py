@@ -166,3 +166,53 @@ def test_analyze_predicts_the_run_settling_of_a_turned_camera(objective):
     assert rob["run"]["status"] == "ok"
     assert abs(rob["run"]["settling_time_s"] - m.settling_time_s) <= T + 1e-9
     assert rob["figures"]["settling_time_s"] < m.settling_time_s - T  # what the linear figure misses
+
+
+# --- the tracker's measurement noise in the simulated loop ---------------------------------------------------
+
+def test_noise_enters_the_measured_error_linearly_on_the_integrator():
+    """Ideal integrator, no deadband: the loop is linear, so the noisy response minus the ideal one scales with
+    the noise's sigma (the same seeded draws), and frame 0's measured mean error is the step plus the draws' mean."""
+    d = _design()
+    delays = np.zeros(41)
+    ideal = robust.simulate_step(d, None, delays, 40, (50.0, 0.0))
+    a = robust.simulate_step(d, None, delays, 40, (50.0, 0.0), noise_px=0.05, rng=np.random.default_rng(5))
+    b = robust.simulate_step(d, None, delays, 40, (50.0, 0.0), noise_px=0.10, rng=np.random.default_rng(5))
+    m = design_matrices(d).J.shape[0] // 2
+    draw0 = np.random.default_rng(5).normal(0.0, 0.05, (m, 2)).mean(axis=0)
+    np.testing.assert_allclose(a["mean_error_px"][0], np.array([-50.0, 0.0]) + draw0, rtol=0, atol=1e-12)
+    da, db = a["mean_error_px"] - ideal["mean_error_px"], b["mean_error_px"] - ideal["mean_error_px"]
+    assert np.abs(da).max() > 0.005
+    np.testing.assert_allclose(db, 2.0 * da, rtol=0, atol=1e-9)
+    with pytest.raises(robust.InputError, match="noise_px = 0.05: a seeded rng"):
+        robust.simulate_step(d, None, delays, 40, (50.0, 0.0), noise_px=0.05)
+
+
+def test_noise_spread_of_settling_draws():
+    s = robust.noise_spread([0.2, None, 0.1, 0.3], 0.02)
+    assert s["settled_fraction"] == 0.75 and s["settling_range_s"] == [0.1, 0.3] and s["draws"] == 4
+    assert robust.noise_spread([None], 0.02)["settling_range_s"] is None
+
+
+def test_a_well_damped_step_settles_at_the_same_frame_through_the_noise():
+    d = _design()
+    p = robust.predicted_status(d, frames=40, seed=1, deadband_px=1.0, noise_px=0.02, noise_draws=4)
+    assert p["status"] == "ok" and p["noise"]["settled_fraction"] == 1.0
+    assert p["noise"]["settling_range_s"] == [p["settling_time_s"], p["settling_time_s"]]
+
+
+@pytest.mark.slow
+def test_a_turned_camera_at_500x_settles_inside_the_noisy_range_not_at_the_ideal_frame():
+    """500X, a camera turned 42 deg, the model map: the loop comes to rest at the band's edge and stick-slip of a
+    count decides when it settles; the ideal tracker's prediction misses the run by many frames, the range of the
+    draws with the tracker's measured noise holds it (and spans many frames: no one figure can be within one)."""
+    sc = sc_mod.load(None, ['optics.objective="500X"', "camera.rotation_deg=42", "run.duration_s=2.0"])
+    p = robust.robustness(sc, ["500X"])["500X"]["run"]
+    run = run_scenario(sc)
+    m = step_metrics(run.vision.t_s, run.vision.error_px, run.step_vector_px, sc.controller.deadband_px)
+    assert run.status == "ok" and m.settled and p["status"] == "ok"
+    lo, hi = p["noise"]["settling_range_s"]
+    assert 0.005 < p["noise"]["noise_px"] < 0.05
+    assert hi - lo > 3 * T
+    assert lo - T - 1e-9 <= m.settling_time_s <= hi + T + 1e-9
+    assert abs(m.settling_time_s - p["settling_time_s"]) > T
