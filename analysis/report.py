@@ -278,10 +278,10 @@ def robustness_section(out: Path, quick: bool, progress: bool) -> tuple[dict, st
             "(modified z-transform of the stage model), plus per-frame jitter ([timing]). Margins below: gain/phase "
             "(loop at a time), the symmetric disk margin α (python-control's disk_margins, per axis, smallest shown) "
             "and what the design tolerates: the largest rotation error, the uniform scale range, the extra delay "
-            "and each mirror's verdict. \"run settle s\": the scenario's run predicted on the stage FMU with an "
-            "ideal tracker; \"run settle range s\": that run again over seeded draws of the tracker's measurement "
-            "noise (measured on the scenario's frames); a wide range says the run's settling depends on sub-pixel "
-            "noise (a loop at rest at the edge of the settling band), and a run lies anywhere in it.</p>"
+            "and each mirror's verdict. \"run settle s\" and \"run settle range s\": the scenario's run "
+            "predicted on the stage FMU over seeded draws of the tracker's measurement noise (measured on the "
+            "scenario's frames), their median and range; a wide range says the run's settling depends on "
+            "sub-pixel noise (a loop at rest at the edge of the settling band), and a run lies anywhere in it.</p>"
             + html_table(robust.MARGIN_HEADERS, robust.margin_rows(rob))
             + embed_png(map_png, "Stability (red boundary) and predicted settling over scale × rotation error, at "
                                  "0, 0.5 and 1 frame of extra delay; + the nominal design")

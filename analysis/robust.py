@@ -63,8 +63,8 @@ DELAY_SCAN_PER_FRAME = 10
 DELAY_SCAN_FRAMES = 30
 #: Draws of the run's prediction with the tracker's measured noise (:func:`predicted_status`'s ``noise_draws``):
 #: a run whose settling is one more draw of the same spread falls outside the range of ``N`` draws with
-#: probability ``2 / (N + 1)``.
-RUN_NOISE_DRAWS = 20
+#: probability ``2 / (N + 1)``; odd, so that the median is one draw's.
+RUN_NOISE_DRAWS = 21
 #: Monte-Carlo jitter runs and their seed.
 MC_SAMPLES = 200
 MC_SEED = 1
@@ -501,10 +501,11 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
     ``noise_draws`` > 0 with ``noise_px`` > 0: the same loop again that many times with the tracker's
     measurement noise (:func:`simulate_step`'s ``noise_px``; draw ``i`` seeded by ``[seed or 0, i]``):
     ``noise`` holds each draw's settling time (None: not settled, or the draw lost or diverged), the fraction
-    that settles and the range ``[min, max]`` of those that do (:func:`noise_spread`). Where the loop comes to
-    rest at the edge of the settling band (a deadband as wide as the band, stick-slip of a count or two) a
-    sub-pixel difference decides when it settles: the range is where a run's settling lies, the ideal
-    tracker's ``settling_time_s`` one point in it.
+    that settles, the range ``[min, max]`` of those that do and the median of all (:func:`noise_spread`);
+    ``settling_time_s`` is then that median and ``ideal_settling_s`` the ideal tracker's. Where the loop comes
+    to rest at the edge of the settling band (a deadband as wide as the band, stick-slip of a count or two) a
+    sub-pixel difference decides when it settles: a run's settling lies anywhere in the range, and the ideal
+    tracker's, the one loop without any noise, need not be typical of it.
     """
     from microservo.cosim.loop.master import jitter_draws
 
@@ -544,6 +545,9 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
             fine = not (np.any(s["prediction_error_px"] > search_radius_px) or np.any(s["error_px"] > diverge_px))
             draws.append(_settled_s(s, T, step_vec_px, deadband_px) if fine else None)
         out["noise"] = noise_spread(draws, noise_px)
+        out["ideal_settling_s"] = ts
+        if status == "ok":
+            out["settling_time_s"] = out["noise"]["settling_median_s"]
     return out
 
 
@@ -558,12 +562,16 @@ def _settled_s(sim: dict, T: float, step_vec_px, deadband_px: float) -> float | 
 
 
 def noise_spread(draws, noise_px: float) -> dict:
-    """The settling times of the noisy draws (s, None = not settled): ``draws``, ``settled_fraction`` and
-    ``settling_range_s`` = ``[min, max]`` of those that settle (None when none does)."""
-    done = [float(d) for d in draws if d is not None]
+    """The settling times of the noisy draws (s, None = not settled): ``draws``, ``settled_fraction``,
+    ``settling_range_s`` = ``[min, max]`` of those that settle (None when none does) and ``settling_median_s``,
+    the median of all with a draw that does not settle ranked last (the lower of the middle two for an even
+    count: always one draw's time; None when that draw does not settle)."""
+    done = sorted(float(d) for d in draws if d is not None)
+    mid = (len(draws) - 1) // 2
     return {"noise_px": float(noise_px), "draws": len(draws), "settling_time_s": list(draws),
             "settled_fraction": len(done) / max(1, len(draws)),
-            "settling_range_s": [min(done), max(done)] if done else None}
+            "settling_range_s": [done[0], done[-1]] if done else None,
+            "settling_median_s": done[mid] if mid < len(done) else None}
 
 
 def jitter_monte_carlo(design: DesignInputs, stage=None, samples: int = MC_SAMPLES, seed: int = MC_SEED,

@@ -9,8 +9,9 @@ smallest stable scale), the rotation error (its largest), the rig's delay (the l
 computation whose worst case is stable). Each is crossed by a grid of points on both sides,
 every point co-simulated with ``--seeds`` seeds through the sweep engine
 (:func:`microservo.cosim.batch.sweep.run_sweep`) and predicted with the same seed's delays
-(:func:`microservo.analysis.robust.predicted_status`: the loop on the stage FMU with an ideal camera and
-tracker). The runs: 2 s, a 50 px step at 30 deg (a
+(:func:`microservo.analysis.robust.predicted_status`: the loop on the stage FMU with an ideal camera, over
+seeded draws of the tracker's noise measured on that run's frames, the draws' median settling, as the
+analysis' ``run`` entry predicts it). The runs: 2 s, a 50 px step at 30 deg (a
 mirror must be excited across it), a search radius of 48 px so that near the scale boundary the
 tracker's own prediction (the controller's wrong map) does not lose the features first.
 
@@ -79,6 +80,7 @@ def main(argv=None) -> int:
 
 
     from microservo.analysis import design, robust
+    from microservo.analysis.tracker_noise import measured_noise_px
     from microservo.cosim import scenario as sc_mod
     from microservo.cosim.batch import spec
     from microservo.cosim.batch.results import RESULTS_FILE, Results
@@ -114,7 +116,8 @@ def main(argv=None) -> int:
                                             search_radius_px=max(sc.features.search_radius_px,
                                                                  sc.features.reach_px),  # lost beyond the reach
                                             frames=int(round(sc.run.duration_s * 30)), seed=sc.run.seed,
-                                            deadband_px=sc.controller.deadband_px)
+                                            deadband_px=sc.controller.deadband_px,
+                                            noise_px=measured_noise_px(sc), noise_draws=robust.RUN_NOISE_DRAWS)
                 ts_c = r["settling_time_s"]
                 settled = r["status"] == "ok" and ts_c is not None and math.isfinite(ts_c)
                 agree = (p["status"] == "ok" and p["settling_time_s"] is not None) == settled

@@ -7,14 +7,16 @@ Run:  .venv/bin/python bench/bench_turned_camera.py [--objectives 20X,100X,200X,
 Every point is a 2 s run of the default 50 px step with ``camera.rotation_deg`` = the rotation and
 ``controller.jacobian = "model"`` (the map does not know the camera is turned: a rotation error of that
 angle; the analysis tolerates up to its ``max_rotation_deg``, about the phase margin). Per objective and
-rotation the analysis' ``run`` entry (:func:`microservo.analysis.robust.robustness`): the settling of the loop
-on the stage FMU with an ideal tracker, and the range over seeded draws of that loop with the tracker's
-measurement noise (:func:`microservo.analysis.tracker_noise.measured_noise_px`). Per seed
+rotation the analysis' ``run`` entry (:func:`microservo.analysis.robust.robustness`): the loop on the stage
+FMU over seeded draws of the tracker's measurement noise
+(:func:`microservo.analysis.tracker_noise.measured_noise_px`), their median (the prediction) and range, and
+the same loop with an ideal tracker. Per seed
 (``run.seed`` 1..``--seeds``) the co-simulation (:func:`microservo.cosim.loop.master.run_scenario`), its
 settling read by :func:`microservo.cosim.metrics.step_metrics`.
 
 Printed: a row per objective, rotation and seed (frames of 1/30 s), the run within one frame of the
-ideal tracker's prediction, and within one frame of the noisy draws' range; per objective and rotation
+prediction, of the ideal tracker's figure, and of the noisy draws' range (a run that does not settle is
+inside where some draws do not); per objective and rotation
 the spread of the runs' own settling over the seeds (the co-simulation's, not the analysis'); the counts.
 ``--texture`` puts a natural texture of bench/natural_textures.py (scikit-image's, written to a PNG) under the
 microscope instead of the default scene.
@@ -79,8 +81,8 @@ def main(argv=None) -> int:
     folder = tempfile.mkdtemp(prefix="bench_turned_")
     rows, spreads = [], []
     start = time.perf_counter()
-    print(f"{'obj':>5} {'rot':>4} {'seed':>4} | {'run':>4} {'ideal':>5} {'1 fr':>4} | {'noisy range':>11} {'in':>3}"
-          f" | noise px  (settling in frames of 1/30 s; '-' = not settled)")
+    print(f"{'obj':>5} {'rot':>4} {'seed':>4} | {'run':>4} | {'median':>6} {'1 fr':>4} | {'ideal':>5} {'1 fr':>4} | "
+          f"{'noisy range':>11} {'in':>3} | noise px  (settling in frames of 1/30 s; '-' = not settled)")
     for obj in args.objectives.split(","):
         tex = texture_keys(args.texture, obj, folder) if args.texture else []
         for rot in (float(r) for r in args.rotations.split(",")):
@@ -94,24 +96,28 @@ def main(argv=None) -> int:
                 v = run.vision
                 m = step_metrics(v.t_s, v.error_px, run.step_vector_px, sc.controller.deadband_px)
                 ts = m.settling_time_s if run.status == "ok" and m.settled else None
-                p = pred["settling_time_s"] if pred["status"] == "ok" else None
+                p = pred["settling_time_s"] if pred["status"] == "ok" else None  # the noisy draws' median
+                ideal = pred.get("ideal_settling_s", pred["settling_time_s"]) if pred["status"] == "ok" else None
                 noise = pred.get("noise") or {}
                 rng_s = noise.get("settling_range_s") if pred["status"] == "ok" else None
                 one = ts is not None and p is not None and abs(ts - p) <= T + 1e-9
+                one_ideal = ts is not None and ideal is not None and abs(ts - ideal) <= T + 1e-9
                 # inside the draws' spread: within a frame of their range, or not settled where some draws do not
                 inside = (ts is not None and rng_s is not None and rng_s[0] - T - 1e-9 <= ts <= rng_s[1] + T + 1e-9) \
                     or (ts is None and pred["status"] == "ok" and noise.get("settled_fraction", 1.0) < 1.0)
                 spread = rng_s is None or rng_s[1] - rng_s[0] > T + 1e-9 or noise.get("settled_fraction", 1.0) < 1.0
                 rows.append({"objective": obj, "rotation_deg": rot, "seed": seed, "run_status": run.status,
                              "run_settling_s": ts, "predicted_status": pred["status"], "predicted_settling_s": p,
+                             "ideal_settling_s": ideal, "within_one_frame_of_ideal": one_ideal,
                              "noise_px": noise.get("noise_px"), "noisy_settling_s": noise.get("settling_time_s"),
                              "noisy_range_s": rng_s, "noisy_settled_fraction": noise.get("settled_fraction"),
                              "draws": noise.get("draws"), "noise_dependent": spread, "within_one_frame": one,
                              "within_range": inside})
                 runs.append(ts)
                 rs = "-" if rng_s is None else f"{frames(rng_s[0])}..{frames(rng_s[1])}"
-                print(f"{obj:>5} {rot:4.0f} {seed:4d} | {frames(ts):>4} {frames(p):>5} {'yes' if one else 'NO':>4} | "
-                      f"{rs:>11} {'yes' if inside else 'NO':>3} | {noise.get('noise_px', math.nan):.4f}", flush=True)
+                print(f"{obj:>5} {rot:4.0f} {seed:4d} | {frames(ts):>4} | {frames(p):>6} {'yes' if one else 'NO':>4} | "
+                      f"{frames(ideal):>5} {'yes' if one_ideal else 'NO':>4} | {rs:>11} {'yes' if inside else 'NO':>3} | "
+                      f"{noise.get('noise_px', math.nan):.4f}", flush=True)
             if args.seeds > 1:
                 done = [r for r in runs if r is not None]
                 spreads.append({"objective": obj, "rotation_deg": rot, "settled": len(done), "runs": len(runs),
@@ -121,12 +127,13 @@ def main(argv=None) -> int:
     n = len(rows)
     settled = sum(r["run_settling_s"] is not None for r in rows)
     one = sum(r["within_one_frame"] for r in rows)
+    one_ideal = sum(r["within_one_frame_of_ideal"] for r in rows)
     inside = sum(r["within_range"] for r in rows)
     wide = sum(s["max_s"] is None or s["max_s"] - s["min_s"] > T + 1e-9 or s["settled"] < s["runs"] for s in spreads)
     dep = [r for r in rows if r["noise_dependent"]]
     n_draws = max((r["draws"] or 0 for r in rows), default=0)
-    print(f"{n} runs, {settled} settle; within one frame of the ideal tracker's prediction: {one}/{n}; within one "
-          f"frame of the noisy draws' range: {inside}/{n}" + (f"; points whose own runs spread over more than a "
+    print(f"{n} runs, {settled} settle; within one frame of the prediction (the noisy draws' median): {one}/{n}, "
+          f"of the ideal tracker's: {one_ideal}/{n}; within one frame of the noisy draws' range: {inside}/{n}" + (f"; points whose own runs spread over more than a "
           f"frame across seeds: {wide}/{len(spreads)}" if spreads else "") +
           f"; {time.perf_counter() - start:.0f} s")
     if dep:

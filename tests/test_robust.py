@@ -191,6 +191,8 @@ def test_noise_enters_the_measured_error_linearly_on_the_integrator():
 def test_noise_spread_of_settling_draws():
     s = robust.noise_spread([0.2, None, 0.1, 0.3], 0.02)
     assert s["settled_fraction"] == 0.75 and s["settling_range_s"] == [0.1, 0.3] and s["draws"] == 4
+    assert s["settling_median_s"] == 0.2  # 0.1, 0.2, 0.3, unsettled: the lower middle one
+    assert robust.noise_spread([0.4, None, None], 0.02)["settling_median_s"] is None
     assert robust.noise_spread([None], 0.02)["settling_range_s"] is None
 
 
@@ -198,14 +200,16 @@ def test_a_well_damped_step_settles_at_the_same_frame_through_the_noise():
     d = _design()
     p = robust.predicted_status(d, frames=40, seed=1, deadband_px=1.0, noise_px=0.02, noise_draws=4)
     assert p["status"] == "ok" and p["noise"]["settled_fraction"] == 1.0
-    assert p["noise"]["settling_range_s"] == [p["settling_time_s"], p["settling_time_s"]]
+    assert p["noise"]["settling_range_s"] == [p["ideal_settling_s"], p["ideal_settling_s"]]
+    assert p["settling_time_s"] == p["ideal_settling_s"]
 
 
 @pytest.mark.slow
 def test_a_turned_camera_at_500x_settles_inside_the_noisy_range_not_at_the_ideal_frame():
     """500X, a camera turned 42 deg, the model map: the loop comes to rest at the band's edge and stick-slip of a
-    count decides when it settles; the ideal tracker's prediction misses the run by many frames, the range of the
-    draws with the tracker's measured noise holds it (and spans many frames: no one figure can be within one)."""
+    count decides when it settles; the ideal tracker's figure misses the run by many frames, the range of the
+    draws with the tracker's measured noise holds it (and spans many frames: no one figure is within one frame of
+    every seed's run)."""
     sc = sc_mod.load(None, ['optics.objective="500X"', "camera.rotation_deg=42", "run.duration_s=2.0"])
     p = robust.robustness(sc, ["500X"])["500X"]["run"]
     run = run_scenario(sc)
@@ -215,4 +219,5 @@ def test_a_turned_camera_at_500x_settles_inside_the_noisy_range_not_at_the_ideal
     assert 0.005 < p["noise"]["noise_px"] < 0.05
     assert hi - lo > 3 * T
     assert lo - T - 1e-9 <= m.settling_time_s <= hi + T + 1e-9
-    assert abs(m.settling_time_s - p["settling_time_s"]) > T
+    assert abs(m.settling_time_s - p["ideal_settling_s"]) > T
+    assert lo <= p["settling_time_s"] <= hi  # the median
