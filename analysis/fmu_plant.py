@@ -10,8 +10,8 @@ response grazes the band.
 
 :func:`microservo.analysis.robust.simulate_step` therefore steps the FMU itself, through the master's
 drive (:class:`microservo.cosim.loop.drive.StageDrive`, the same command timing), when the design has
-stage dynamics; the camera and the tracker are ideal there (features at ``x = J p``, measured
-exactly). The poles, margins and the LTI step response stay python-control's, on the linear models.
+stage dynamics; the camera is ideal there (features at ``x = J p``), the tracker exact or with its
+measured noise (:mod:`microservo.analysis.tracker_noise`, the ``noise_px`` of ``simulate_step``). The poles, margins and the LTI step response stay python-control's, on the linear models.
 """
 from __future__ import annotations
 

@@ -486,7 +486,7 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
 
     The loop is :func:`simulate_plant`'s (the stage FMU with an ideal camera and tracker when ``stage``
     models it, the linear ``stage`` otherwise), with the controller's deadband (``deadband_px``,
-    ``deadband_mode``).
+    ``deadband_mode``); the tracker's noise in draws of their own (below).
 
     The delays: with ``seed`` None the worst case, constant (``delay_s + jitter_s``); with a seed the
     per-frame draws of the master's run with that seed (:func:`microservo.cosim.loop.master.jitter_draws`).

@@ -6,7 +6,9 @@ DIR/pole_map.png (closed-loop poles as Q sweeps ``--q-range``, unit circle drawn
 DIR/step_response.png (predicted steps), with an identified stage model DIR/stage_fit.png
 (measured vs simulated validation response per axis), DIR/robust.json (per objective the disk
 margins and the robust margins: the largest rotation error, the scale range and the extra delay
-the design tolerates, each flip's verdict), and the tables on stdout. Exit 0 when
+the design tolerates, each flip's verdict; the capture verdict; what the scenario's run ends as and its
+settling, the median and range over seeded draws of the tracker's noise measured on the scenario's frames),
+and the tables on stdout. Exit 0 when
 every design is stable, 1 when one is not (flagged in the table and the JSON).
 """
 from __future__ import annotations
