@@ -501,7 +501,8 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
     ``noise_draws`` > 0 with ``noise_px`` > 0: the same loop again that many times with the tracker's
     measurement noise (:func:`simulate_step`'s ``noise_px``; draw ``i`` seeded by ``[seed or 0, i]``):
     ``noise`` holds each draw's settling time (None: not settled, or the draw lost or diverged), the fraction
-    that settles, the range ``[min, max]`` of those that do and the median of all (:func:`noise_spread`);
+    that settles, the range ``[min, max]`` of those that do, the median of all (:func:`noise_spread`) and the
+    draws' ``seed``;
     ``settling_time_s`` is then that median and ``ideal_settling_s`` the ideal tracker's. Where the loop comes
     to rest at the edge of the settling band (a deadband as wide as the band, stick-slip of a count or two) a
     sub-pixel difference decides when it settles: a run's settling lies anywhere in the range, and the ideal
@@ -544,7 +545,7 @@ def predicted_status(design: DesignInputs, stage=None, step_vec_px=(50.0, 0.0), 
             s = simulate_plant(design, stage, delays, frames, step_vec_px, deadband_px, deadband_mode, noise_px, rng)
             fine = not (np.any(s["prediction_error_px"] > search_radius_px) or np.any(s["error_px"] > diverge_px))
             draws.append(_settled_s(s, T, step_vec_px, deadband_px) if fine else None)
-        out["noise"] = noise_spread(draws, noise_px)
+        out["noise"] = {**noise_spread(draws, noise_px), "seed": 0 if seed is None else int(seed)}
         out["ideal_settling_s"] = ts
         if status == "ok":
             out["settling_time_s"] = out["noise"]["settling_median_s"]

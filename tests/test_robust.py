@@ -199,7 +199,7 @@ def test_noise_spread_of_settling_draws():
 def test_a_well_damped_step_settles_at_the_same_frame_through_the_noise():
     d = _design()
     p = robust.predicted_status(d, frames=40, seed=1, deadband_px=1.0, noise_px=0.02, noise_draws=4)
-    assert p["status"] == "ok" and p["noise"]["settled_fraction"] == 1.0
+    assert p["status"] == "ok" and p["noise"]["settled_fraction"] == 1.0 and p["noise"]["seed"] == 1
     assert p["noise"]["settling_range_s"] == [p["ideal_settling_s"], p["ideal_settling_s"]]
     assert p["settling_time_s"] == p["ideal_settling_s"]
 
