@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from typing import Any
 import tomli_w
 
 from microservo.cosim.paper_table import OBJECTIVES, TABLE1_Q
-from microservo.cosim.task.spec import parse_phases, task_problems
+from microservo.cosim.task.spec import DEFAULT_TIMEOUT_S, KINDS, parse_phases, task_problems
 from microservo.errors import BuildError, InputError, ScenarioError
 from microservo.fmus.axes import AXES
 from microservo.fmus.build import fmu_file
@@ -1016,4 +1017,11 @@ def describe_markdown() -> str:
             doc = f.metadata["doc"].replace("|", "\\|")
             out.append(f"| `{f.name}` | {shown} | {f.metadata.get('unit', '')} | {doc} |")
         out.append("")
+    out += ["## [[task]]", "", "The phases of a task, in order (docs/tasks.md). Every phase takes `kind`, `name` "
+            f"(default: kind and index) and `timeout_s` (default {DEFAULT_TIMEOUT_S:g} s).", "",
+            "| kind | keys and their defaults |", "|---|---|"]
+    for kind, keys in KINDS.items():
+        shown = ", ".join(f"`{k} = {json.dumps(v)}`" for k, v in keys.items()) or "(none)"
+        out.append(f"| `{kind}` | {shown} |")
+    out.append("")
     return "\n".join(out)
