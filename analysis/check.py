@@ -104,8 +104,8 @@ DEFAULT_TOLERANCES: dict[str, tuple[float, str]] = {
                                     "under half an encoder count and under 2 % of it"),
     "task_time_s": (0.0667, "two vision frames: each servo phase ends on the 30 Hz frame grid, and one phase "
                             "ending a frame later on another platform moves the task's end by one frame"),
-    "placement_error_um": (0.1, "under one encoder count of the stage and a tenth of the 500X depth of field's "
-                                "lateral scale: a placement that moved by more is a change"),
+    "placement_error_um": (0.1, "under one encoder count of the stage (0.125 µm) and a fifth of a 0.5 µm placement "
+                                "tolerance: a placement that moved by more is a change"),
     "placement_height_error_um": (0.05, "a fiftieth of the 500X depth of field (2.2 µm): depth from focus repeats "
                                         "to a few nm on one seed"),
     "phase_time_s": (0.0334, "one vision frame, as the settling time"),

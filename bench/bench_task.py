@@ -110,9 +110,10 @@ def main(argv=None) -> int:
         adh = list(pool.map(adhesion, range(1, args.releases + 1)))
 
     print(f"1. {EXAMPLE.name} over {args.seeds} seeds")
-    print(format_table(["seed", "status", "lateral µm", "height µm", "task s", "predicted s", "servo in 1 frame",
-                        "wall s"],
+    print(format_table(["seed", "status", "lateral µm", "encoders alone µm", "height µm", "task s", "predicted s",
+                        "servo in 1 frame", "wall s"],
                        [[r["seed"], r["status"], round(r["lateral_um"], 3),
+                         None if r["encoder_only_um"] is None else round(r["encoder_only_um"], 3),
                          None if r["height_um"] is None else round(r["height_um"], 3), round(r["total_s"], 3),
                          round(r["predicted_s"], 3), f"{r['servo_within_frame']}/{r['servo_phases']}",
                          round(r["wall_s"], 1)] for r in runs]))

@@ -54,7 +54,10 @@ def release(runner, phase) -> dict:
     target = runner._target_xyz(st.x_true[:3])
     part = runner._part_xyz(mn.x_true[:3], runner.grip)
     sticks = m.adhesion_retract_um > 0
-    out = {"adhesion": sticks}
+    # where positioning by the encoders alone would have left the part: the belief's error when it is let go
+    believed = runner._poses(True)
+    drift = (part[:2] - target[:2]) - (believed.part[:2] - believed.target[:2])
+    out = {"adhesion": sticks, "encoder_only_um": float(np.hypot(*drift) * 1e6)}
     jump = np.zeros(2)
     if sticks:
         jump = _jump(runner.rng, m.adhesion_jump_um * 1e-6)
