@@ -66,8 +66,9 @@ def release(runner, phase) -> dict:
     runner.held = False
     runner.rest = np.array([part[0] - target[0] + jump[0], part[1] - target[1] + jump[1],
                             runner.thickness_m])
-    runner.rest_belief = runner.rest.copy()
-    runner.rest_belief[:2] -= jump  # the controller does not know the jump: the verify phase measures it
+    # what the controller believes: the part where its belief put it when it let go (the jump is not known to it:
+    # the verify phase measures it)
+    runner.rest_belief = np.array([*(believed.part[:2] - believed.target[:2]), runner.thickness_m])
     retract = phase["retract_um"] * 1e-6
     v = runner.sc.controller.v_max_mm_s * 1e-3
     n = max(1, int(math.ceil(retract / (v * runner.T))))

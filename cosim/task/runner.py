@@ -34,6 +34,7 @@ from microservo.controllers.deadband import apply_deadband
 from microservo.controllers.law import gain_matrix, limit_velocity
 from microservo.cosim import components
 from microservo.cosim.loop.drive import StageDrive
+from microservo.cosim.loop.master import consensus, strays
 from microservo.cosim.paper_table import TABLE1_Q
 from microservo.cosim.task import mechanics
 from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager, Uncached, image_map
@@ -318,12 +319,17 @@ class TaskRunner:
                                  f"t = {self.t:.3f} s ({self.objective})")
             tr = f["tracker"]
             res = tr.track(frame, predicted=pred)
-            lost = res.lost & ~hidden
+            radius = tr.search_radius_px
+            # not where predicted, or found where the others' motion says it is not: searched for again, wider
+            # (the body moves as one), as the step master does
+            lost = (res.lost | strays(res.positions - pred, res.lost | hidden, radius)) & ~hidden
             misses = int(lost.sum())
             if lost.any() and self.sc.features.reach_px > 0:
                 found = tr.reacquire(frame, pred, np.flatnonzero(lost), self.sc.features.reach_px)
+                found = consensus(found, pred, lost, res.positions, radius)
                 res = tr.track(frame, predicted=found)
-                lost = res.lost & ~hidden
+                lost = (res.lost | strays(res.positions - pred, res.lost | hidden, radius + self.sc.features.reach_px)) \
+                    & ~hidden
             if lost.any():
                 off = np.nanmedian(res.positions - pred, axis=0) if (~res.lost).any() else None
                 raise TaskFailed(f"the {body}'s feature(s) {np.flatnonzero(res.lost).tolist()} lost at t = {self.t:.3f} s "
