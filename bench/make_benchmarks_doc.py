@@ -47,7 +47,7 @@ DEFAULT_OUT = REPO / "docs" / "benchmarks.md"
 
 #: The order of the sections (any other bench_*.py follows, by name).
 ORDER = ("bench_fmu", "bench_tracker", "bench_render", "bench_servo", "bench_dfd", "bench_natural",
-         "bench_sweep", "bench_sweep_scale", "bench_robust", "bench_turned_camera", "bench_main")
+         "bench_sweep", "bench_sweep_scale", "bench_robust", "bench_turned_camera", "bench_task", "bench_main")
 
 #: A script's own quick switch: passed alone when its argparse declares it.
 QUICK_FLAG = "--quick"

@@ -169,3 +169,25 @@ def test_a_zoom_servoes_the_chip_while_the_magnification_changes_and_is_predicte
     zoom = next(p for p in d["phases"] if p["kind"] == "zoom")
     assert zoom["info"]["magnification"] == [100.0, 250.0] and zoom["objective_end"].startswith("zoom:24")
     within_a_frame_of_the_prediction(sc, d)
+
+
+def test_an_electrostatic_snap_closes_the_gap_and_moves_the_part_which_the_servo_then_corrects():
+    phases = [{"kind": "measure_height"}, {"kind": "move_z", "gap_um": 0.0}, {"kind": "acquire"},
+              {"kind": "servo", "name": "fine"}, {"kind": "release", "retract_um": 10.0}]
+    sc = task(phases, optics__objective="500X", part__start_um=[10.0, -8.0, 5.0], mechanics__adhesion_retract_um=0.0,
+              mechanics__snap_gap_um=2.0, mechanics__snap_jump_um=1.0)
+    rec = run_task_and_write(sc, None)
+    d = rec.to_dict()
+    assert d["status"] == "ok"
+    snap = [e for e in d["events"] if e["kind"] == "snap"]
+    assert len(snap) == 1 and "across" in snap[0]["message"]
+    t_snap = snap[0]["t_s"]
+    true = {round(r[0], 6): (r[4], r[5], r[6]) for r in rec.rows}
+    before = true[round(t_snap, 6)]  # the frame the snap came in (recorded before it)
+    after = true[round(t_snap + 1 / 30, 6)]
+    across = float(snap[0]["message"].split("across ")[1].split(" ")[0])
+    assert 0.0 < across <= 2.0 and before[2] == pytest.approx(across, abs=1e-3)
+    assert abs(after[2]) < 1e-3  # the gap closed at once (the manipulator's drift aside)
+    jump = np.hypot(after[0] - before[0], after[1] - before[1])
+    assert 0.0 < jump <= 1.0 + 0.05
+    assert d["final_error_um"]["lateral"] < 0.2

@@ -11,8 +11,8 @@ say. Visual feedback corrects the rest.
 **Registration** (``acquire``). Features are chosen on a body where the belief says that body is
 seen, and each is located on the body's appearance model: the body alone rendered noise-free at its
 believed pose (its texture is known, as from an image of the part taken once), searched by
-``cv2.matchTemplate`` (normalized correlation) within ``features.reach_px``. That gives each feature
-its coordinates on the body, ``l_i``. A body's image position is then, from its tracked features,
+``cv2.matchTemplate`` (normalized correlation) within ``features.reach_px`` and refined by the
+tracker's own Lucas-Kanade. That gives each feature its coordinates on the body, ``l_i``. A body's image position is then, from its tracked features,
 
     p_b = mean_i (x_i - J l_i),        J the model's image map (px/m, eqs. 5-6),
 
@@ -48,7 +48,7 @@ from microservo.native import backend as native_backend
 
 #: Half side of the window whose focus measure a feature contributes (px).
 FOCUS_HALF_PX = 15
-#: Frames a positioner is given to reach a Z set-point before a ``move_z`` phase judges it (and at most).
+#: Frames a ``move_z`` phase waits after its last set-point, for the manipulator to come to rest.
 Z_SETTLE_FRAMES = 3
 
 
