@@ -48,6 +48,7 @@ from microservo.analysis.tubes import TubeResult, tube_check
 from microservo.cosim import scenario as scenario_mod
 from microservo.cosim.output.files import atomic_write_text
 from microservo.cosim.output.run import run_and_write
+from microservo.cosim.output.task_files import task_figures
 from microservo.cosim.output.terminal import format_table
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
@@ -317,14 +318,12 @@ def task_metrics(scenario, summary: dict) -> dict:
     """A task's metrics (``task.json``, :func:`microservo.cosim.output.task_files.task_summary`): its time, the
     placement's errors, and per phase of the scenario its time and, for servo and verify phases, its error
     (nan for a phase the task did not reach)."""
-    gap = summary["placement_gap_error_um"]
-    out = {"task_time_s": float(summary["total_time_s"]),
-           "placement_error_um": float(summary["final_error_um"]["lateral"]),
-           "placement_height_error_um": math.nan if gap is None else abs(float(gap))}
+    fig = task_figures(summary, [p.name for p in scenario.task])
+    out = {k: fig[k] for k in ("task_time_s", "placement_error_um", "placement_height_error_um")}
     ran = {p["name"]: p for p in summary["phases"]}
     for phase in scenario.task:
         p = ran.get(phase.name)
-        out[f"phase.{phase.name}.time_s"] = math.nan if p is None or p["duration_s"] is None else float(p["duration_s"])
+        out[f"phase.{phase.name}.time_s"] = fig["phase_time_s"][phase.name]
         if phase.kind in ("servo", "verify"):
             out[f"phase.{phase.name}.error_um"] = math.nan if p is None else float(math.hypot(*p["error_um"]))
     return out

@@ -47,6 +47,7 @@ from microservo.analysis.design import design_from_scenario, design_matrices
 from microservo.analysis.design_stage import held_velocity_response, stage_for
 from microservo.analysis.prediction import SETTLING_BAND, closed_loop, figures, step_response
 from microservo.cosim import scenario as scenario_mod
+from microservo.cosim.batch import columns
 from microservo.cosim.batch import summary as sweep_summary
 from microservo.cosim.experiments.figure6 import Figure6Job, dfd_experiment
 from microservo.cosim.experiments.table1 import servo_experiment
@@ -366,12 +367,19 @@ def dfd_section(out: Path, progress: bool, repeats: int = 5, quick: bool = False
             "result": result, "figures": [str(p.relative_to(out)) for p in pngs]}, body
 
 
+def _task_rows(sm) -> tuple[list, list]:
+    """A task sweep's table (:func:`microservo.cosim.batch.summary.task_table`), a failing point's reasons shown."""
+    headers, rows = sweep_summary.task_table(sm)
+    return headers, [r[:-1] + ["pass" if p["passed"] else f"FAIL: {p['why']}"] for r, p in zip(rows, sm.points)]
+
+
 def sweep_section(out: Path, sweep_dir) -> tuple[dict, str]:
     """A finished sweep in ``sweep_dir``: its per-point table, verdicts and heat map (drawn into ``out``)."""
     sm = sweep_summary.summarize(sweep_dir)
     keys = sm.meta["grid_keys"]
     rows = []
-    for p in sm.points:
+    task = columns.is_task(sm.metrics)
+    for p in [] if task else sm.points:
         st = p["statistics"]
         rows.append([p["point"], *(p["values"][k] for k in keys), f"{p['runs']}/{p['expected_runs']}", p["ok_fraction"],
                      st["settling_time_s"]["median"], st["settling_time_s"]["p95"], st["overshoot_pct"]["max"],
@@ -383,8 +391,9 @@ def sweep_section(out: Path, sweep_dir) -> tuple[dict, str]:
             f"{sm.meta['total_runs']} runs, {sm.meta['runs_per_point']} per point (samples × repeats); statistics over "
             "the runs of a point, percentiles by numpy's linear definition, a run that did not settle counted as an "
             "infinite settling time (shown as –).</p>"
-            + html_table(["point", *keys, "runs", "ok fraction", "settle median s", "settle p95 s", "overshoot max %",
-                          "sse p95 µm", *sm.criteria, "verdict"], rows)
+            + (html_table(*_task_rows(sm)) if task else
+               html_table(["point", *keys, "runs", "ok fraction", "settle median s", "settle p95 s", "overshoot max %",
+                           "sse p95 µm", *sm.criteria, "verdict"], rows))
             + f"<ul>{verdicts}</ul>"
             + (embed_png(png, f"{sm.heatmap.quantity} over {sm.heatmap.x} × {sm.heatmap.y}") if png else
                "<p>No heat map: the sweep has fewer than two grid keys.</p>"))

@@ -18,7 +18,8 @@ from microservo.analysis.cli import options
 
 def _add_report_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--metric", default=None, metavar="METRIC.STAT",
-                   help="heat-map quantity, e.g. overshoot_pct.max (default settling_time_s.median)")
+                   help="heat-map quantity, e.g. overshoot_pct.max (default settling_time_s.median; a task "
+                        "sweep's placement_error_um.median)")
     p.add_argument("--x", default=None, metavar="KEY", help="heat-map x axis: a grid key (default controller.q "
                                                            "when Q and latency are swept, else the first grid key)")
     p.add_argument("--y", default=None, metavar="KEY", help="heat-map y axis: a grid key (default "
@@ -79,7 +80,7 @@ def handle(args) -> int:
 
     check_scheduler(args.scheduler, args.workers)
     sweep = spec.load(args.sweep)
-    summary.heatmap_choice(sweep.grid_keys, args.x, args.y, args.metric)  # a bad option fails before any run
+    summary.heatmap_choice(sweep.grid_keys, args.x, args.y, args.metric, sweep.metrics)  # fails before any run
     options.prepare_out(args.out)
     try:
         done = run_sweep(sweep, args.out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,

@@ -2,8 +2,9 @@
 
 A criterion is ``<metric>.<statistic> <op> <number>``, e.g. ``settling_time_s.p95 <= 0.133``:
 
-* metrics: the result columns :data:`METRICS` (units in their names), and ``status`` with the
-  one statistic ``ok_fraction`` (the fraction of the point's runs whose status is "ok");
+* metrics: the sweep's metric columns (units in their names): a step sweep's :data:`METRICS`, a
+  task sweep's those of :mod:`microservo.cosim.batch.columns`; and ``status`` with the one
+  statistic ``ok_fraction`` (the fraction of the point's runs whose status is "ok");
 * statistics over the point's runs (samples x repeats): ``min``, ``max``, ``mean``, ``median``,
   ``std`` (population, ddof = 0) and ``pNN`` for a percentile NN in 0..100 (``p95``, ``p99.9``);
 * ``op``: ``<=``, ``<``, ``>=``, ``>``.
@@ -18,6 +19,7 @@ missing from the table.
 """
 from __future__ import annotations
 
+import difflib
 import math
 import operator
 import re
@@ -27,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 METRICS = ("settling_time_s", "rise_time_s", "overshoot_pct", "steady_state_error_um", "final_error_px")
+#: A task sweep's metrics besides its phases' times (:mod:`microservo.cosim.batch.columns`).
+TASK_METRICS = ("task_time_s", "placement_error_um", "placement_height_error_um")
 STATUS_METRIC, STATUS_STATISTIC = "status", "ok_fraction"
 NAMED_STATISTICS = ("min", "max", "mean", "median", "std")
 #: The statistics every summary lists for every metric (criteria may ask for any other percentile).
@@ -34,6 +38,7 @@ SUMMARY_STATISTICS = ("min", "median", "mean", "p95", "max", "std")
 OPERATORS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}
 _CRITERION = re.compile(r"^\s*([A-Za-z_][\w]*)\.([A-Za-z0-9_.]+)\s*(<=|>=|<|>)\s*(\S+)\s*$")
 _PERCENTILE = re.compile(r"^p(\d+(?:\.\d+)?)$")
+_PHASE_TIME = re.compile(r"^phase_\w+_time_s$")
 
 
 @dataclass(frozen=True)
@@ -56,12 +61,21 @@ class Criterion:
         return not math.isnan(value) and OPERATORS[self.op](value, self.threshold)
 
 
-def quantity_problem(metric: str, statistic: str) -> str | None:
-    """What is wrong with ``metric.statistic``, or None."""
+def quantity_problem(metric: str, statistic: str, metrics: Sequence[str] | None = METRICS) -> str | None:
+    """What is wrong with ``metric.statistic`` in a sweep whose metric columns are ``metrics`` (None: any
+    metric name), or None."""
     if metric == STATUS_METRIC:
         return None if statistic == STATUS_STATISTIC else f"the status has one statistic, {STATUS_STATISTIC}"
-    if metric not in METRICS:
-        return f"unknown metric {metric!r}; allowed: {', '.join(METRICS)}, {STATUS_METRIC}.{STATUS_STATISTIC}"
+    if metrics is not None and metric not in metrics:
+        allowed = f"allowed: {', '.join(metrics)}, {STATUS_METRIC}.{STATUS_STATISTIC}"
+        if tuple(metrics) == METRICS:
+            task_like = metric in TASK_METRICS or _PHASE_TIME.match(metric)
+            hint = " (a task's metric: this sweep's base scenario has no [[task]] phases)" if task_like else ""
+            return f"unknown metric {metric!r}{hint}; {allowed}"
+        close = difflib.get_close_matches(metric, list(metrics), n=1)
+        hint = (" (a step's metric: this sweep's base scenario is a task)" if metric in METRICS
+                else f" (did you mean {close[0]}?)" if close else "")
+        return f"unknown metric {metric!r} in this task sweep{hint}; {allowed}"
     if statistic in NAMED_STATISTICS:
         return None
     m = _PERCENTILE.match(statistic)
@@ -70,15 +84,16 @@ def quantity_problem(metric: str, statistic: str) -> str | None:
     return f"unknown statistic {statistic!r}; allowed: {', '.join(NAMED_STATISTICS)}, pNN (percentile 0..100, e.g. p95)"
 
 
-def parse_criterion(text) -> Criterion | str:
-    """The criterion written as ``text``, or the problem with it."""
+def parse_criterion(text, metrics: Sequence[str] | None = METRICS) -> Criterion | str:
+    """The criterion written as ``text`` in a sweep whose metric columns are ``metrics`` (None: any metric
+    name), or the problem with it."""
     if not isinstance(text, str):
         return "must be a string such as \"settling_time_s.p95 <= 0.133\""
     m = _CRITERION.match(text)
     if not m:
         return "must read <metric>.<statistic> <op> <number>, e.g. \"settling_time_s.p95 <= 0.133\" (op: <=, <, >=, >)"
     metric, statistic, op, number = m.groups()
-    problem = quantity_problem(metric, statistic)
+    problem = quantity_problem(metric, statistic, metrics)
     if problem:
         return problem
     try:

@@ -2,12 +2,14 @@
 
 Table ``runs``, one row per run: ``id`` (primary key), ``point``, ``sample``, ``repeat``, one
 column per swept key path (named by it, values as given; list or table values as JSON text),
-``seed``, ``status`` ("ok", "lost", "diverged" or "error"), the metrics
-:data:`~microservo.cosim.batch.accept.METRICS` (a run that did not settle has
-settling_time_s = +inf; a run that raised has NULL, read back as NaN), ``wall_s`` (the run's
-wall time in its worker, s) and ``error`` (the message of a run that raised). Table
-``meta``: key -> JSON value (the sweep file, the base scenario, the parameter columns, the
-library version ...).
+``seed``, ``status`` ("ok", "lost", "diverged" or "error"; a task's "ok", "failed" or "error"), the
+metric columns (a step sweep's :data:`~microservo.cosim.batch.accept.METRICS`, where a run that
+did not settle has settling_time_s = +inf; a task sweep's those of
+:mod:`microservo.cosim.batch.columns`, which ``meta`` names under
+:data:`~microservo.cosim.batch.columns.META_KEY`; a run that raised has NULL, read back as NaN),
+``wall_s`` (the run's wall time in its worker, s) and ``error`` (the message of a run that
+raised). Table ``meta``: key -> JSON value (the sweep file, the base scenario, the parameter
+columns, the library version ...). A table whose ``meta`` names no metric columns is a step sweep's.
 
 Journal: write-ahead log (``journal_mode=WAL``) with ``synchronous=NORMAL``. A row is one
 transaction: once :meth:`Results.insert` returns, the row is in the log in the operating
@@ -27,15 +29,17 @@ import math
 import sqlite3
 from pathlib import Path
 
-from microservo.cosim.batch.accept import METRICS
+from microservo.cosim.batch import columns as columns_mod
 
 RESULTS_FILE = "results.sqlite"
-STATUSES = ("ok", "lost", "diverged", "error")
 HEAD = ("id", "point", "sample", "repeat")
-TAIL = ("seed", "status", *METRICS, "wall_s", "error")
 _TYPES = {"id": "TEXT PRIMARY KEY", "point": "INTEGER", "sample": "INTEGER", "repeat": "INTEGER", "seed": "INTEGER",
-          "status": "TEXT", "wall_s": "REAL", "error": "TEXT", **{m: "REAL" for m in METRICS}}
-_FLOATS = (*METRICS, "wall_s")
+          "status": "TEXT", "wall_s": "REAL", "error": "TEXT"}
+
+
+def tail(metrics) -> tuple[str, ...]:
+    """The columns after the parameter columns, for a sweep with these metric columns."""
+    return ("seed", "status", *metrics, "wall_s", "error")
 
 
 def quote(name: str) -> str:
@@ -56,7 +60,9 @@ class Results:
         meta = self.meta()
         self.parameter_columns = list(meta.get("parameter_columns", []))
         self.json_columns = set(meta.get("json_columns", []))
-        self.columns = [*HEAD, *self.parameter_columns, *TAIL]
+        self.metrics = columns_mod.of_meta(meta)
+        self.columns = [*HEAD, *self.parameter_columns, *tail(self.metrics)]
+        self._floats = (*self.metrics, "wall_s")
         cols = ", ".join(quote(c) for c in self.columns)
         self._insert_sql = f"INSERT INTO runs ({cols}) VALUES ({', '.join('?' * len(self.columns))})"
 
@@ -70,11 +76,13 @@ class Results:
     @classmethod
     def create(cls, path: str | Path, meta: dict) -> "Results":
         """A new, empty database at ``path`` (which must not exist); ``meta["parameter_columns"]`` names the
-        swept columns and ``meta["json_columns"]`` those stored as JSON text."""
+        swept columns, ``meta["json_columns"]`` those stored as JSON text, and a task sweep's
+        ``meta["metric_columns"]`` its metric columns (absent: the step metrics)."""
         path = Path(path)
         conn = cls._connect(path)
         params = [quote(c) for c in meta["parameter_columns"]]
-        cols = ([f"{quote(c)} {_TYPES[c]}" for c in HEAD] + params + [f"{quote(c)} {_TYPES[c]}" for c in TAIL])
+        cols = ([f"{quote(c)} {_TYPES[c]}" for c in HEAD] + params
+                + [f"{quote(c)} {_TYPES.get(c, 'REAL')}" for c in tail(columns_mod.of_meta(meta))])
         conn.execute("BEGIN")
         conn.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
         conn.execute(f"CREATE TABLE runs ({', '.join(cols)})")
@@ -132,7 +140,7 @@ class Results:
             for c in self.json_columns:
                 if row[c] is not None:
                     row[c] = json.loads(row[c])
-            for c in _FLOATS:
+            for c in self._floats:
                 if row[c] is None:
                     row[c] = math.nan
             out.append(row)

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from microservo.cosim import scenario as scenario_mod
-from microservo.cosim.batch import keys, sampling
+from microservo.cosim.batch import columns, keys, sampling
 from microservo.cosim.batch.accept import Criterion, parse_criterion
 from microservo.cosim.batch.ids import run_id
 from microservo.cosim.scenario import Scenario
@@ -129,6 +129,11 @@ class Sweep:
     def json_columns(self) -> list[str]:
         """Parameter columns holding a list or table value (stored as JSON text)."""
         return [a.key for a in self.grid if any(isinstance(v, (list, dict)) for v in a.values)]
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """The metric columns of the sweep's rows (:mod:`microservo.cosim.batch.columns`): a step's or a task's."""
+        return columns.metric_columns(self.base)
 
     @property
     def runs_per_point(self) -> int:
@@ -340,13 +345,15 @@ def from_dict(data: dict, source: str = "sweep", base_dir: str | Path = ".", tex
     if combine not in COMBINES:
         problems.append(f"sweep.combine = {combine!r}: must be one of {', '.join(map(repr, COMBINES))}")
     accept_in = table.get("accept", [])
+    # the metric names are checked against the base's columns (not when the base itself has problems)
+    metrics = columns.metric_columns(base_scenario) if base_scenario is not None else None
     criteria: list[Criterion] = []
     if not isinstance(accept_in, list):
         problems.append(f"sweep.accept = {accept_in!r}: must be a list of criteria such as "
                         "[\"settling_time_s.p95 <= 0.133\"]")
     else:
         for i, c in enumerate(accept_in):
-            parsed = parse_criterion(c)
+            parsed = parse_criterion(c, metrics)
             if isinstance(parsed, str):
                 problems.append(f"sweep.accept[{i}] = {c!r}: {parsed}")
             else:

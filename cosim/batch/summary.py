@@ -5,12 +5,14 @@ grid and criteria are in its ``meta`` table) and judges every point
 (:func:`microservo.cosim.batch.accept.judge`). :func:`write_outputs` writes into DIR:
 
 * ``sweep_summary.json``: per point its grid values, runs, statuses, the statistics
-  :data:`~microservo.cosim.batch.accept.SUMMARY_STATISTICS` of every metric, each criterion's
-  value and the verdict; the sweep passes when every point does;
+  :data:`~microservo.cosim.batch.accept.SUMMARY_STATISTICS` of every metric column (a step's, or
+  a task's: :mod:`microservo.cosim.batch.columns`), each criterion's value and the verdict; the
+  sweep passes when every point does;
 * ``heatmap_<metric>_<statistic>.png``: one statistic of one metric over two grid axes
-  (default: the median settling time over ``controller.q`` x ``controller.latency_frames`` when
-  both are swept, else the first two grid keys), one panel per combination of the other grid
-  axes (:func:`microservo.cosim.output.plots.plot_sweep_heatmap`);
+  (default: the median settling time, a task sweep's median placement error, over
+  ``controller.q`` x ``controller.latency_frames`` when both are swept, else the first two grid
+  keys), one panel per combination of the other grid axes
+  (:func:`microservo.cosim.output.plots.plot_sweep_heatmap`);
 * ``results.parquet``: the results table for pandas, polars or duckdb (needs pyarrow:
   ``pip install 'microservo[parquet]'``), with the ``meta`` table as JSON in the schema's metadata.
 """
@@ -23,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microservo.cosim.batch import accept
+from microservo.cosim.batch import accept, columns
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.spec import label
 from microservo.cosim.output.files import atomic_write_with, write_json
@@ -32,6 +34,8 @@ from microservo.cosim.output.terminal import format_table
 from microservo.errors import InputError, SetupError
 
 DEFAULT_METRIC = "settling_time_s.median"
+#: A task sweep's default heat-map quantity.
+DEFAULT_TASK_METRIC = "placement_error_um.median"
 DEFAULT_AXES = ("controller.q", "controller.latency_frames")
 SUMMARY_FILE, PARQUET_FILE, HEATMAP_GLOB = "sweep_summary.json", "results.parquet", "heatmap_*.png"
 
@@ -55,14 +59,16 @@ class HeatmapChoice:
 
 
 def heatmap_choice(grid_keys: list[str], x: str | None = None, y: str | None = None,
-                   metric: str | None = None) -> HeatmapChoice:
-    """The heat map's quantity and axes (module docstring for the defaults); :class:`InputError` naming the option."""
-    text = metric or DEFAULT_METRIC
+                   metric: str | None = None, metrics=accept.METRICS) -> HeatmapChoice:
+    """The heat map's quantity and axes (module docstring for the defaults; a task sweep, whose metric columns
+    ``metrics`` are a task's, shows :data:`DEFAULT_TASK_METRIC`); :class:`InputError` naming the option."""
+    default = DEFAULT_TASK_METRIC if columns.is_task(metrics) else DEFAULT_METRIC
+    text = metric or default
     m, _, stat = text.partition(".")
     stat = stat or "median"
-    problem = accept.quantity_problem(m, stat)
+    problem = accept.quantity_problem(m, stat, metrics)
     if problem:
-        raise InputError(f"--metric {text!r}: {problem} (written metric.statistic, e.g. {DEFAULT_METRIC})")
+        raise InputError(f"--metric {text!r}: {problem} (written metric.statistic, e.g. {default})")
     for opt, key in (("--x", x), ("--y", y)):
         if key is not None and key not in grid_keys:
             raise InputError(f"--{opt[2:]} {key!r}: not a grid key of this sweep; grid keys: "
@@ -104,11 +110,17 @@ class SweepSummary:
         return [p for p in self.points if not p["passed"]]
 
     @property
+    def metrics(self) -> tuple[str, ...]:
+        """The metric columns of the sweep's rows (:mod:`microservo.cosim.batch.columns`)."""
+        return columns.of_meta(self.meta)
+
+    @property
     def missing_runs(self) -> int:
         return self.meta["total_runs"] - len(self.rows)
 
     def as_dict(self) -> dict:
         """The JSON of ``sweep_summary.json``."""
+        task = {columns.META_KEY: list(self.metrics)} if columns.is_task(self.metrics) else {}
         return {"sweep_file": self.meta["sweep_file"], "version": self.meta["version"], "sweep": self.meta["sweep"],
                 "parameter_columns": self.meta["parameter_columns"], "total_runs": self.meta["total_runs"],
                 "runs_in_table": len(self.rows), "passed": self.passed,
@@ -116,7 +128,7 @@ class SweepSummary:
                 "statistics": {"percentile": "numpy's linear definition; +inf kept (not settled)",
                                "std": "population (ddof = 0)"},
                 "heatmap": {"quantity": self.heatmap.quantity, "x": self.heatmap.x, "y": self.heatmap.y},
-                "points": self.points}
+                "points": self.points, **task}
 
 
 def _why(p: dict) -> str:
@@ -145,8 +157,9 @@ def summarize(out_dir: str | Path, *, x: str | None = None, y: str | None = None
                          f"SWEEP.toml --out {out}` first")
     with Results.open(path) as db:
         meta, rows = db.meta(), db.rows()
-    choice = heatmap_choice(meta["grid_keys"], x, y, metric)
-    criteria = [accept.parse_criterion(c) for c in meta["sweep"]["accept"]]
+    metrics = columns.of_meta(meta)
+    choice = heatmap_choice(meta["grid_keys"], x, y, metric, metrics)
+    criteria = [accept.parse_criterion(c, metrics) for c in meta["sweep"]["accept"]]
     by_point: dict[int, list] = {}
     for r in rows:
         by_point.setdefault(r["point"], []).append(r)
@@ -155,8 +168,8 @@ def summarize(out_dir: str | Path, *, x: str | None = None, y: str | None = None
         pr = by_point.get(i, [])
         v = accept.judge(i, pr, criteria, meta["runs_per_point"])
         stats = {m: {s: accept.statistic([r[m] for r in pr], s) for s in accept.SUMMARY_STATISTICS}
-                 for m in accept.METRICS}
-        statuses = {s: sum(r["status"] == s for r in pr) for s in ("ok", "lost", "diverged", "error")}
+                 for m in metrics}
+        statuses = {s: sum(r["status"] == s for r in pr) for s in columns.statuses(metrics)}
         points.append({"point": i, "label": label(values), "values": values, "runs": v.runs,
                        "expected_runs": v.expected_runs, "errors": v.errors, "statuses": statuses,
                        "ok_fraction": accept.quantity_value(pr, accept.STATUS_METRIC, accept.STATUS_STATISTIC),
@@ -168,8 +181,36 @@ def summarize(out_dir: str | Path, *, x: str | None = None, y: str | None = None
     return SweepSummary(out, meta, rows, points, choice)
 
 
+def task_table(summary: SweepSummary) -> tuple[list[str], list[list]]:
+    """A task sweep's per-point columns (headers, rows): runs, ok fraction, the task's time (median, max), the
+    placement error (median, P95, max), the largest height error and each phase's P95 time, each criterion's
+    value and the verdict (the point's grid values first)."""
+    keys = summary.meta["grid_keys"]
+    phases = [m for m in summary.metrics if m not in accept.TASK_METRICS]
+    headers = ["point", *keys, "runs", "ok", "time p50 s", "time max s", "place p50 µm", "place p95 µm",
+               "place max µm", "height max µm", *(f"{m[len('phase_'):-len('_time_s')]} p95 s" for m in phases),
+               *summary.criteria, "verdict"]
+    rows = []
+    for p in summary.points:
+        st = p["statistics"]
+        rows.append([p["point"], *(_value(p["values"][k]) for k in keys), f"{p['runs']}/{p['expected_runs']}",
+                     p["ok_fraction"], *(_num(st[m][s]) for m, s in (
+                         ("task_time_s", "median"), ("task_time_s", "max"), ("placement_error_um", "median"),
+                         ("placement_error_um", "p95"), ("placement_error_um", "max"),
+                         ("placement_height_error_um", "max"))),
+                     *(_num(st[m]["p95"]) for m in phases), *(_num(p["criteria"][c]) for c in summary.criteria),
+                     "pass" if p["passed"] else "FAIL"])
+    return headers, rows
+
+
+def _value(v) -> str:
+    return v if isinstance(v, str) else json.dumps(v)
+
+
 def table(summary: SweepSummary) -> str:
     """The per-point percentile table with the verdicts, for the terminal."""
+    if columns.is_task(summary.metrics):
+        return format_table(*task_table(summary))
     keys = summary.meta["grid_keys"]
     crit = [c for c in summary.criteria]
     headers = ["point", *keys, "runs", "ok", "settle p50 s", "settle p95 s", "settle max s", "overshoot max %",
@@ -247,9 +288,9 @@ def parquet_table(summary: SweepSummary):
     except ImportError:
         raise SetupError("the Parquet export needs pyarrow: pip install 'microservo[parquet]'") from None
     meta = summary.meta
-    columns = [*("id", "point", "sample", "repeat"), *meta["parameter_columns"], "seed", "status", *accept.METRICS,
-               "wall_s", "error"]
-    data = {c: [r[c] for r in summary.rows] for c in columns}
+    names = [*("id", "point", "sample", "repeat"), *meta["parameter_columns"], "seed", "status", *summary.metrics,
+             "wall_s", "error"]
+    data = {c: [r[c] for r in summary.rows] for c in names}
     for c in meta["parameter_columns"]:
         data[c] = _arrow_values(data[c], c in meta["json_columns"])
     table_ = pa.table(data)

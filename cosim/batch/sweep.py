@@ -22,7 +22,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from microservo import __version__
-from microservo.cosim.batch import files
+from microservo.cosim.batch import columns, files
 from microservo.cosim.batch import results as results_mod
 from microservo.cosim.batch.accept import METRICS
 from microservo.cosim.batch.executor import Pool, open_pool
@@ -35,6 +35,7 @@ from microservo.cosim.output.files import prepare_out_dir
 from microservo.cosim.output.terminal import OWN_RATE_FORMAT
 from microservo.cosim.output.terminal import progress as progress_bar
 from microservo.errors import InputError
+from microservo.fmus.build import fmu_file
 from microservo.fmus.stage import StageFMU
 
 RUNS_DIR = "runs"
@@ -65,6 +66,7 @@ def sweep_meta(sweep: Sweep) -> dict:
         "json_columns": sweep.json_columns, "grid_keys": sweep.grid_keys, "points": list(sweep.points),
         "runs_per_point": sweep.runs_per_point, "total_runs": len(sweep.runs), "fingerprint": sweep.fingerprint(),
         "version": __version__,
+        **({columns.META_KEY: list(sweep.metrics)} if columns.is_task(sweep.metrics) else {}),
     }
 
 
@@ -126,6 +128,9 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
             if any(not t.scenario["stage"]["fmu"] for t in todo):
                 # built (or found) and unpacked once here, so that workers starting side by side only load it
                 StageFMU().close()
+            for folder in {Path(t.base_dir) / t.scenario["manipulator"]["fmu"] for t in todo
+                           if t.scenario["manipulator"]["fmu"]}:
+                fmu_file(folder)  # a task's manipulator: an FMU source folder built once here (a .fmu: itself)
             with nullcontext(pool) if pool is not None else open_pool(scheduler, workers) as pool:
                 pool_name = pool.description
                 hashes: dict = {}  # path -> hash of every file the runs name, when they are sent by content
@@ -145,6 +150,8 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                     # the task's fields as they are (pickled on the way to the worker: no deep copy here)
                     payload = {**{f.name: getattr(task, f.name) for f in fields(task)}, "plots": True,
                                "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
+                    if columns.is_task(db.metrics):
+                        payload["metrics"] = list(db.metrics)
                     if ships:
                         payload["files"] = task_files[task.id]
                     pending[pool.executor.submit(run_task, payload)] = task
@@ -166,7 +173,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                             except BrokenExecutor:
                                 raise
                             except Exception as exc:  # the worker itself failed (e.g. a Dask worker lost)
-                                row = failed_row(task, f"the worker failed: {error_text(exc)}")
+                                row = failed_row(task, f"the worker failed: {error_text(exc)}", db.metrics)
                             if (ships and row["status"] == "error" and (row["error"] or "").startswith(files.MISSING)
                                     and resent.get(task.id, 0) < MAX_RESHIPS):
                                 resent[task.id] = resent.get(task.id, 0) + 1
@@ -188,8 +195,8 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
         db.close()
 
 
-def failed_row(task, message: str) -> dict:
-    """The row of a run whose worker failed before it could return one."""
+def failed_row(task, message: str, metrics=METRICS) -> dict:
+    """The row of a run whose worker failed before it could return one (``metrics``: the sweep's metric columns)."""
     return {"id": task.id, "point": task.point, "sample": task.sample, "repeat": task.repeat, **task.params,
-            "seed": task.seed, "status": "error", **{m: math.nan for m in METRICS}, "wall_s": math.nan,
+            "seed": task.seed, "status": "error", **{m: math.nan for m in metrics}, "wall_s": math.nan,
             "error": message}

@@ -6,7 +6,10 @@ status "error", NaN metrics and the message, so a failure is a row, never a miss
 Each process (each thread, on a Dask worker with several) keeps a
 :class:`~microservo.cosim.batch.cache.WorkerCache`: the stage FMU loaded once per distinct
 stage and reset between runs, the scene's rasters once per scene and objective, and the
-set-up runs share (noise banks, frame 0 with its features, laws).
+set-up runs share (noise banks, frame 0 with its features, laws). A task scenario (``[[task]]``) runs
+through :func:`microservo.cosim.output.task_files.run_task_and_write` with its own positioners (loading
+them costs a hundredth of a short task), and its row carries the task's metric columns
+(:mod:`microservo.cosim.batch.columns`).
 :func:`microservo.cosim.batch.process.prepare_process` sets up a local pool's worker process.
 """
 from __future__ import annotations
@@ -18,10 +21,11 @@ import traceback
 from pathlib import Path
 
 from microservo.cosim import scenario as scenario_mod
-from microservo.cosim.batch import files
+from microservo.cosim.batch import columns, files
 from microservo.cosim.batch.accept import METRICS
 from microservo.cosim.batch.cache import WorkerCache
 from microservo.cosim.output.run import run_and_write
+from microservo.cosim.output.task_files import run_task_and_write, task_summary
 from microservo.errors import MicroservoError
 
 _local = threading.local()
@@ -46,8 +50,9 @@ def error_text(exc: BaseException) -> str:
 
 def run_task(task: dict) -> dict:
     """Run one task (:class:`microservo.cosim.batch.spec.RunTask` as a dict, plus ``out_dir`` (None: write
-    nothing), ``plots`` and, on a cluster, ``files``: its files by hash in this worker's store,
-    :func:`microservo.cosim.batch.files.localize`); return its result row (:mod:`microservo.cosim.batch.results`)."""
+    nothing), ``plots``, for a task sweep ``metrics`` (its metric columns) and, on a cluster, ``files``: its
+    files by hash in this worker's store, :func:`microservo.cosim.batch.files.localize`); return its result row
+    (:mod:`microservo.cosim.batch.results`)."""
     start = time.perf_counter()
     row = {"id": task["id"], "point": task["point"], "sample": task["sample"], "repeat": task["repeat"],
            **task["params"], "seed": task["seed"], "error": None}
@@ -56,6 +61,12 @@ def run_task(task: dict) -> dict:
     try:
         data = files.localize(task["scenario"], task["files"]) if task.get("files") else task["scenario"]
         sc = scenario_mod.from_dict(data, source=f"sweep run {task['id']}", base_dir=task["base_dir"])
+        if sc.task:
+            summary = task_summary(run_task_and_write(sc, task.get("out_dir"), plots=task.get("plots", True)))
+            row["status"] = summary["status"]
+            row.update(columns.task_values(sc, summary))
+            row["wall_s"] = time.perf_counter() - start
+            return row
         summary = run_and_write(sc, task.get("out_dir"), plots=task.get("plots", True),
                                 stage=cache.stage(sc), scene=cache.scene(sc), memo=cache.setup).summary
         row["status"] = summary["status"]
@@ -68,7 +79,7 @@ def run_task(task: dict) -> dict:
         if sc is not None:
             cache.drop_stage(sc)
         row["status"] = "error"
-        row.update({m: math.nan for m in METRICS})
+        row.update({m: math.nan for m in task.get("metrics") or METRICS})
         row["error"] = error_text(exc)
     row["wall_s"] = time.perf_counter() - start
     return row

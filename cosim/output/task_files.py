@@ -16,6 +16,7 @@ Every file is written atomically.
 """
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -30,6 +31,22 @@ from microservo.cosim.task.record import FRAME_COLUMNS, TaskRecord
 def task_summary(record: TaskRecord) -> dict:
     """``task.json``'s content (module docstring)."""
     return {"scenario_objective": record.scenario.optics.objective, **record.to_dict()}
+
+
+def task_figures(summary: dict, phase_names) -> dict:
+    """A task's figures from its ``task.json`` (:func:`task_summary`): ``task_time_s`` (the total simulated
+    time, s), ``placement_error_um`` (the final lateral error, hypot(x, y) in µm), ``placement_height_error_um``
+    (|placement_gap_error_um|, µm; nan when the task did not lower the part) and ``phase_time_s``: per name of
+    ``phase_names`` its phase's duration (s; nan for a phase the task did not reach)."""
+    gap = summary["placement_gap_error_um"]
+    ran = {p["name"]: p for p in summary["phases"]}
+    times = {}
+    for name in phase_names:
+        p = ran.get(name)
+        times[name] = math.nan if p is None or p["duration_s"] is None else float(p["duration_s"])
+    return {"task_time_s": float(summary["total_time_s"]),
+            "placement_error_um": float(summary["final_error_um"]["lateral"]),
+            "placement_height_error_um": math.nan if gap is None else abs(float(gap)), "phase_time_s": times}
 
 
 def task_series(record: TaskRecord) -> dict:
