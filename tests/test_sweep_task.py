@@ -124,6 +124,24 @@ def test_the_turrets_tables_and_the_mechanics_are_sweep_keys():
     assert "sweep.grid.\"turret.parcentric_um\"[0] = {'501X': [1.0, 0.0]}: turret.parcentric_um" in str(exc.value)
 
 
+def test_one_entry_of_a_turret_table_is_a_key_set_beside_the_bases_other_entries():
+    sw = load(fine_sweep({"grid": {"turret.parcentric_um.500X": [[1.0, -0.5], [2.0, 0.0]]},
+                          "sample": {"method": "sobol", "count": 2, "seed": 1,
+                                     "axes": {"turret.parfocal_um.500X": {"uniform": [-2.0, 2.0]}}}},
+                         turret__parcentric_um={"200X": [0.5, 0.5]}, turret__parfocal_um={"100X": 1.0}))
+    assert [t.scenario["turret"]["parcentric_um"] for t in sw.runs[::2]] == [
+        {"200X": [0.5, 0.5], "500X": [1.0, -0.5]}, {"200X": [0.5, 0.5], "500X": [2.0, 0.0]}]
+    focal = [t.scenario["turret"]["parfocal_um"] for t in sw.runs]
+    assert all(set(f) == {"100X", "500X"} and f["100X"] == 1.0 and -2.0 <= f["500X"] <= 2.0 for f in focal)
+    assert focal[0] != focal[1] and [t.params["turret.parfocal_um.500X"] for t in sw.runs] == [f["500X"] for f in focal]
+    # an entry that must be an offset pair is not sampled as a number: the scenario's check says so at the ends
+    with pytest.raises(ScenarioError) as exc:
+        load(fine_sweep({"sample": {"method": "lhs", "count": 2,
+                                    "axes": {"turret.parcentric_um.500X": {"uniform": [0.0, 1.0]}}}}))
+    assert ("sweep.sample.axes.\"turret.parcentric_um.500X\" = { uniform = [0, 1] }, at its end 0.0: "
+            "turret.parcentric_um = {'500X': 0.0} [µm]: 500X: must be [x_um, y_um]") in str(exc.value)
+
+
 def test_a_task_run_in_a_worker_is_the_run_made_alone_and_a_raising_one_is_an_error_row():
     sw = load(fine_sweep({"grid": {"mechanics.adhesion_jump_um": [0.6]}}, mechanics__adhesion_retract_um=5.0,
                          run__seed=3))

@@ -1,10 +1,11 @@
-"""Sweep key paths: a scenario's ``section.key``, or ``stage.params.<name>`` / ``manipulator.params.<name>`` (the
-name may contain dots).
+"""Sweep key paths: a scenario's ``section.key``, ``stage.params.<name>`` / ``manipulator.params.<name>`` (the
+name may contain dots), or one entry of a table-valued key, ``section.key.<entry>`` (``turret.parfocal_um.500X``).
 
 A key path names what a sweep varies. It is checked against the scenario schema
 (:mod:`microservo.cosim.scenario`) and set into a scenario's plain data (as read from
 TOML) before the scenario is built, so every value goes through the scenario's own checks.
-A ``stage.params.<name>`` value is merged into the base file's ``stage.params`` (``manipulator.params`` likewise).
+A ``stage.params.<name>`` value is merged into the base file's ``stage.params`` (``manipulator.params`` likewise);
+an entry of another table is set into a copy of the base's table, its other entries kept.
 """
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ PARAM_SECTIONS = ("stage", "manipulator")
 
 @dataclass(frozen=True)
 class KeyPath:
-    """One key path: ``section.key``, or for an FMU parameter ``param`` set (``key`` is ``"params"``)."""
+    """One key path: ``section.key``; for an FMU parameter ``param`` set (``key`` is ``"params"``), for an entry of
+    another table-valued key the entry's name in ``param``."""
 
     text: str
     section: str
@@ -62,9 +64,19 @@ def parse_key(text) -> KeyPath | str:
     fields = schema()
     if section in fields and key in fields[section]:
         return KeyPath(text, section, key)
+    table, _, entry = key.partition(".")
+    if section in fields and table in fields[section] and _is_table(fields[section][table]) and entry:
+        return KeyPath(text, section, table, entry)
     close = difflib.get_close_matches(text, _known(), n=3)
-    hint = f"did you mean {', '.join(close)}?" if close else "a scenario section.key (docs/scenarios.md) or stage.params.<name>"
+    hint = f"did you mean {', '.join(close)}?" if close else ("a scenario section.key (docs/scenarios.md), stage.params.<name> or an entry "
+                                                        "of a table, e.g. turret.parfocal_um.500X")
     return f"unknown key path; {hint}"
+
+
+def _is_table(f: dataclasses.Field) -> bool:
+    """Whether the schema field holds a table (its default is one)."""
+    return f.default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING and \
+        isinstance(f.default_factory(), dict) and not f.metadata.get("any_type")
 
 
 def flatten_params(params: dict, prefix: str = "") -> dict:
@@ -88,6 +100,9 @@ def with_values(base: dict, values: dict[KeyPath, object]) -> dict:
             continue
         if key.param is None:
             section[key.key] = copy.deepcopy(value)
+        elif key.key != "params":  # one entry of a table
+            table = section.get(key.key, {})
+            section[key.key] = {**(table if isinstance(table, dict) else {}), key.param: copy.deepcopy(value)}
         else:
             params = section.get("params", {})
             params = flatten_params(params) if isinstance(params, dict) else {}
@@ -108,8 +123,11 @@ def numeric_kind(key: KeyPath) -> str | None:
     """``"int"`` or ``"float"`` when a sampled (continuous) value can be given to the key, else None.
 
     Integer keys (``controller.latency_frames``, an FMU's Integer parameter) take sampled
-    values rounded to the nearest integer.
+    values rounded to the nearest integer. An entry of a table other than ``params`` takes a float
+    (the scenario's own check, at both ends of the axis, says when its entries must be something else).
     """
+    if key.param is not None and key.key != "params":
+        return "float"
     if key.param is not None:
         return "int" if key.section == "stage" and key.param in _integer_stage_params() else "float"
     f = schema()[key.section][key.key]
