@@ -104,7 +104,7 @@ def test_a_step_sweeps_table_has_no_task_columns_and_a_table_without_the_key_ope
     task = load(fine_sweep({"grid": {"mechanics.adhesion_jump_um": [0.0]}}))
     with Results.create(tmp_path / "task.sqlite", sweep_meta(task)) as db:
         assert db.columns == ["id", "point", "sample", "repeat", "mechanics.adhesion_jump_um", "seed", "status",
-                              *FINE_COLUMNS, "wall_s", "error"]
+                              *FINE_COLUMNS, "wall_s", "error", "message"]
     with Results.open(tmp_path / "task.sqlite") as db:
         names = [r[1] for r in db._conn.execute("PRAGMA table_info(runs)")]
     assert not set(accept.METRICS) & set(names) and set(FINE_COLUMNS) <= set(names)
@@ -149,6 +149,7 @@ def test_a_task_run_in_a_worker_is_the_run_made_alone_and_a_raising_one_is_an_er
     row = run_task({**payload(t), "metrics": list(sw.metrics)})
     ref = alone(t)
     assert row["status"] == ref["status"] and row["error"] is None and row["seed"] == 3
+    assert (row["message"] is None) == (row["status"] == "ok")
     assert all(same(row[m], ref[m]) for m in FINE_COLUMNS)
     assert 0.0 < row["placement_error_um"] < 1.0 and row["phase_fine_time_s"] > 0
     assert row["task_time_s"] == pytest.approx(sum(row[f"phase_{n}_time_s"] for n in ("acquire0", "fine", "release",
@@ -194,13 +195,16 @@ def test_sweep_report_on_a_task_sweeps_table_judges_writes_and_draws(tmp_path, c
                        "status": "ok" if place <= 0.3 else "failed", "task_time_s": 0.4 + t.repeat,
                        "placement_error_um": place, "placement_height_error_um": 0.01,
                        "phase_acquire0_time_s": 0.033, "phase_fine_time_s": 0.1, "phase_release_time_s": 0.2,
-                       "phase_verify_time_s": 0.033, "wall_s": 0.5})
+                       "phase_verify_time_s": 0.033, "wall_s": 0.5,
+                       "message": None if place <= 0.3 else f"phase 'verify' (verify): {place:.1f} µm off"})
     assert main(["sweep-report", str(out)]) == 1
     text = capsys.readouterr().out
     assert "place max µm" in text and "fine p95 s" in text and "settle" not in text
     assert "point 2 (mechanics.adhesion_jump_um=0.6, turret.change_s=0.5) fails: placement_error_um.max <= 0.3 (1); " \
            "status.ok_fraction >= 1 (0)" in text
     assert "accept [placement_error_um.max <= 0.3; status.ok_fraction >= 1]: 2 of 4 point(s) pass" in text
+    assert "  point 2: a task failed: phase 'verify' (verify): 0.4 µm off" in text
+    assert "  point 3: a task failed: phase 'verify' (verify): 1.0 µm off" in text
     js = json.loads((out / "sweep_summary.json").read_text())
     assert js["metric_columns"] == list(FINE_COLUMNS) and js["failed_points"] == [2, 3]
     p0 = js["points"][0]
@@ -225,7 +229,7 @@ def pool_sweep(tmp_path_factory):
     d = tmp_path_factory.mktemp("task_sweep")
     sw = load(fine_sweep({"repeats": 2, "grid": {"mechanics.adhesion_jump_um": [0.0, 0.8]}},
                          mechanics__adhesion_retract_um=5.0))
-    done = run_sweep(sw, d / "pool", workers=2)
+    done = run_sweep(sw, d / "pool", workers=2, keep_runs=True)
     with Results.open(d / "pool" / RESULTS_FILE) as db:
         rows = {r["id"]: r for r in db.rows()}
     return sw, d / "pool", done, rows
@@ -240,6 +244,11 @@ def test_a_task_sweep_on_the_local_pool_gives_the_rows_of_the_runs_made_alone(po
         ref, row = alone(t), rows[t.id]
         assert row["status"] == ref["status"] and row["seed"] == t.seed and row["error"] is None
         assert all(same(row[m], ref[m]) for m in FINE_COLUMNS), t.id
+    # --keep-runs: each run's own task files, as `microservo run` writes them
+    for t in sw.runs:
+        d = json.loads((out / "runs" / t.id / "task.json").read_text())
+        assert d["seed"] == t.seed and d["final_error_um"]["lateral"] == rows[t.id]["placement_error_um"]
+        assert (out / "runs" / t.id / "task.png").stat().st_size > 0
     # no adhesion: the fine servo's placement; a jump of up to 0.8 µm moves the chip further
     still = [rows[t.id]["placement_error_um"] for t in sw.runs if t.point == 0]
     assert max(still) < 0.2 and all(rows[t.id]["status"] == "ok" for t in sw.runs if t.point == 0)

@@ -7,8 +7,8 @@ metric columns (a step sweep's :data:`~microservo.cosim.batch.accept.METRICS`, w
 did not settle has settling_time_s = +inf; a task sweep's those of
 :mod:`microservo.cosim.batch.columns`, which ``meta`` names under
 :data:`~microservo.cosim.batch.columns.META_KEY`; a run that raised has NULL, read back as NaN),
-``wall_s`` (the run's wall time in its worker, s) and ``error`` (the message of a run that
-raised). Table ``meta``: key -> JSON value (the sweep file, the base scenario, the parameter
+``wall_s`` (the run's wall time in its worker, s), ``error`` (the message of a run that
+raised) and, in a task sweep, ``message`` (why a task that failed stopped, as task.json says). Table ``meta``: key -> JSON value (the sweep file, the base scenario, the parameter
 columns, the library version ...). A table whose ``meta`` names no metric columns is a step sweep's.
 
 Journal: write-ahead log (``journal_mode=WAL``) with ``synchronous=NORMAL``. A row is one
@@ -34,12 +34,13 @@ from microservo.cosim.batch import columns as columns_mod
 RESULTS_FILE = "results.sqlite"
 HEAD = ("id", "point", "sample", "repeat")
 _TYPES = {"id": "TEXT PRIMARY KEY", "point": "INTEGER", "sample": "INTEGER", "repeat": "INTEGER", "seed": "INTEGER",
-          "status": "TEXT", "wall_s": "REAL", "error": "TEXT"}
+          "status": "TEXT", "wall_s": "REAL", "error": "TEXT", "message": "TEXT"}
 
 
 def tail(metrics) -> tuple[str, ...]:
-    """The columns after the parameter columns, for a sweep with these metric columns."""
-    return ("seed", "status", *metrics, "wall_s", "error")
+    """The columns after the parameter columns, for a sweep with these metric columns (a task sweep's end with
+    ``message``: why a task that failed stopped)."""
+    return ("seed", "status", *metrics, "wall_s", "error", *(("message",) if columns_mod.is_task(metrics) else ()))
 
 
 def quote(name: str) -> str:

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from microservo.cosim.batch import accept, columns
-from microservo.cosim.batch.results import RESULTS_FILE, Results
+from microservo.cosim.batch.results import RESULTS_FILE, Results, tail
 from microservo.cosim.batch.spec import label
 from microservo.cosim.output.files import atomic_write_with, write_json
 from microservo.cosim.output.plots import plot_sweep_heatmap
@@ -176,6 +176,8 @@ def summarize(out_dir: str | Path, *, x: str | None = None, y: str | None = None
                        "statistics": stats, "criteria": v.values, "failed": list(v.failed),
                        "heatmap_value": accept.quantity_value(pr, choice.metric, choice.statistic),
                        "errors_text": sorted({r["error"] for r in pr if r["error"]})[:3],
+                       **({"failures_text": sorted({r["message"] for r in pr if r.get("message")})[:3]}
+                          if columns.is_task(metrics) else {}),
                        "passed": v.passed})
         points[-1]["why"] = "" if v.passed else _why(points[-1])
     return SweepSummary(out, meta, rows, points, choice)
@@ -233,6 +235,8 @@ def verdict_lines(summary: SweepSummary) -> list[str]:
     for p in summary.failed_points:
         for e in p["errors_text"]:
             out.append(f"  point {p['point']}: a run raised: {e}")
+        for e in p.get("failures_text", ()):
+            out.append(f"  point {p['point']}: a task failed: {e}")
     n, k = len(summary.points), len(summary.failed_points)
     crit = "; ".join(summary.criteria) or "no accept criteria (a point fails only by runs that raised or are missing)"
     out.append(f"accept [{crit}]: {n - k} of {n} point(s) pass" + ("" if k else ": the sweep passes"))
@@ -288,8 +292,7 @@ def parquet_table(summary: SweepSummary):
     except ImportError:
         raise SetupError("the Parquet export needs pyarrow: pip install 'microservo[parquet]'") from None
     meta = summary.meta
-    names = [*("id", "point", "sample", "repeat"), *meta["parameter_columns"], "seed", "status", *summary.metrics,
-             "wall_s", "error"]
+    names = [*("id", "point", "sample", "repeat"), *meta["parameter_columns"], *tail(summary.metrics)]
     data = {c: [r[c] for r in summary.rows] for c in names}
     for c in meta["parameter_columns"]:
         data[c] = _arrow_values(data[c], c in meta["json_columns"])

@@ -63,7 +63,7 @@ def run_task(task: dict) -> dict:
         sc = scenario_mod.from_dict(data, source=f"sweep run {task['id']}", base_dir=task["base_dir"])
         if sc.task:
             summary = task_summary(run_task_and_write(sc, task.get("out_dir"), plots=task.get("plots", True)))
-            row["status"] = summary["status"]
+            row["status"], row["message"] = summary["status"], summary["message"] or None
             row.update(columns.task_values(sc, summary))
             row["wall_s"] = time.perf_counter() - start
             return row
