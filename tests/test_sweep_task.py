@@ -249,9 +249,20 @@ def test_a_task_sweep_on_the_local_pool_gives_the_rows_of_the_runs_made_alone(po
         d = json.loads((out / "runs" / t.id / "task.json").read_text())
         assert d["seed"] == t.seed and d["final_error_um"]["lateral"] == rows[t.id]["placement_error_um"]
         assert (out / "runs" / t.id / "task.png").stat().st_size > 0
-    # no adhesion: the fine servo's placement; a jump of up to 0.8 µm moves the chip further
+    # no jump: the chip is left within the verify tolerance (0.3 µm) in every seed
     still = [rows[t.id]["placement_error_um"] for t in sw.runs if t.point == 0]
-    assert max(still) < 0.2 and all(rows[t.id]["status"] == "ok" for t in sw.runs if t.point == 0)
+    assert max(still) < 0.3 and all(rows[t.id]["status"] == "ok" for t in sw.runs if t.point == 0)
+
+
+@pytest.mark.slow
+def test_a_task_sweep_on_a_dask_local_cluster_gives_the_pools_rows(pool_sweep, tmp_path):
+    sw, out, done, rows = pool_sweep
+    dask = run_sweep(sw, tmp_path / "dask", scheduler="local", workers=2)
+    assert (dask.ran, dask.failed) == (4, 0)  # the built manipulator FMU went to the workers that lacked it
+    with Results.open(tmp_path / "dask" / RESULTS_FILE) as db:
+        got = {r["id"]: r for r in db.rows()}
+    for k, r in rows.items():
+        assert {c: v for c, v in got[k].items() if c != "wall_s"} == {c: v for c, v in r.items() if c != "wall_s"}
 
 
 @pytest.mark.slow
