@@ -389,8 +389,10 @@ def sweep_section(out: Path, sweep_dir) -> tuple[dict, str]:
     verdicts = "".join(f"<li>{html.escape(line)}</li>" for line in sweep_summary.verdict_lines(sm))
     body = (f"<p>The sweep {html.escape(str(sm.meta['sweep_file']))} ({html.escape(str(sweep_dir))}): "
             f"{sm.meta['total_runs']} runs, {sm.meta['runs_per_point']} per point (samples × repeats); statistics over "
-            "the runs of a point, percentiles by numpy's linear definition, a run that did not settle counted as an "
-            "infinite settling time (shown as –).</p>"
+            "the runs of a point, percentiles by numpy's linear definition, "
+            + ("a task's time, placement errors (µm) and each phase's time; a phase a task did not reach has no time "
+               "(nan).</p>" if task else "a run that did not settle counted as an infinite settling time (shown as "
+               "–).</p>")
             + (html_table(*_task_rows(sm)) if task else
                html_table(["point", *keys, "runs", "ok fraction", "settle median s", "settle p95 s", "overshoot max %",
                            "sse p95 µm", *sm.criteria, "verdict"], rows))

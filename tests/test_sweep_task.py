@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import tomli_w
 
 from microservo.analysis.cli import main
 from microservo.analysis.report import sweep_section
@@ -71,7 +72,7 @@ def test_a_task_sweeps_columns_are_its_metrics_and_each_phases_time():
         assert isinstance(accept.parse_criterion(f"{m}.p95 <= 1", sw.metrics), accept.Criterion)
 
 
-def test_an_unknown_metric_is_named_with_the_metrics_this_sweep_allows():
+def test_an_unknown_metric_is_named_with_the_metrics_this_sweep_allows(tmp_path, capsys):
     with pytest.raises(ScenarioError) as exc:
         load(fine_sweep({"accept": ["phase_fin_time_s.p95 <= 0.2", "settling_time_s.max <= 1",
                                     "placement_error_um.max <= 0.5"]}))
@@ -81,6 +82,15 @@ def test_an_unknown_metric_is_named_with_the_metrics_this_sweep_allows():
                                   "'phase_fin_time_s' in this task sweep (did you mean phase_fine_time_s?); allowed: "
                                   + ", ".join(FINE_COLUMNS) + ", status.ok_fraction")
     assert "'settling_time_s' in this task sweep (a step's metric: this sweep's base scenario is a task)" in problems[1]
+    # the command says so in one line per problem, exit 2, before any run
+    data = fine_sweep({"accept": ["phase_fin_time_s.p95 <= 0.2"]})
+    data["manipulator"]["fmu"] = str(EXAMPLES / "manipulator_xyz")
+    f = tmp_path / "bad.toml"
+    f.write_text(tomli_w.dumps(data))
+    assert main(["sweep", str(f), "--out", str(tmp_path / "out"), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "sweep.accept[0] = 'phase_fin_time_s.p95 <= 0.2': unknown metric 'phase_fin_time_s'" in err
+    assert "Traceback" not in err and not (tmp_path / "out" / RESULTS_FILE).exists()
     # a step sweep names its own metrics, and says where a task's metric comes from
     step = {"run": {"duration_s": 0.3}, "sweep": {"accept": ["placement_error_um.max <= 0.5"],
                                                   "grid": {"controller.latency_frames": [0, 1]}}}

@@ -7,8 +7,8 @@ Each process (each thread, on a Dask worker with several) keeps a
 :class:`~microservo.cosim.batch.cache.WorkerCache`: the stage FMU loaded once per distinct
 stage and reset between runs, the scene's rasters once per scene and objective, and the
 set-up runs share (noise banks, frame 0 with its features, laws). A task scenario (``[[task]]``) runs
-through :func:`microservo.cosim.output.task_files.run_task_and_write` with its own positioners (loading
-them costs a hundredth of a short task), and its row carries the task's metric columns
+through :func:`microservo.cosim.output.task_files.run_task_and_write` with its own positioners (loaded
+for the run: little beside the task's frames), and its row carries the task's metric columns
 (:mod:`microservo.cosim.batch.columns`).
 :func:`microservo.cosim.batch.process.prepare_process` sets up a local pool's worker process.
 """
