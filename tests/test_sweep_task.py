@@ -3,6 +3,8 @@ runs made alone; criteria on them judge as the numbers say; an unknown metric is
 sweep's table keeps its own columns."""
 import json
 import math
+import shutil
+import sqlite3
 import tomllib
 from pathlib import Path
 
@@ -287,12 +289,25 @@ def test_acceptance_on_a_task_sweeps_rows_holds_at_its_value_and_fails_just_belo
                                                               f"phase_fine_time_s.p95 < {p95!r}")]
     assert accept.judge(1, pr, holds, 2).passed
     assert accept.judge(1, pr, below, 2).failed == tuple(c.text for c in below)
-    # --resume on the finished sweep runs nothing and keeps the rows
-    again = run_sweep(sw, out, workers=2, resume=True)
-    assert (again.skipped, again.ran) == (4, 0)
-    with Results.open(out / RESULTS_FILE) as db:
-        assert {r["id"]: r["placement_error_um"] for r in db.rows()} == {k: r["placement_error_um"]
-                                                                         for k, r in rows.items()}
+
+
+
+@pytest.mark.slow
+def test_resume_runs_the_task_runs_missing_from_the_table_and_ends_with_the_same_rows(pool_sweep, tmp_path):
+    sw, out, done, rows = pool_sweep
+    part = tmp_path / "part"
+    part.mkdir()
+    shutil.copy(out / RESULTS_FILE, part / RESULTS_FILE)
+    gone = [t.id for t in sw.runs if t.point == 1]
+    with sqlite3.connect(part / RESULTS_FILE) as conn:
+        conn.executemany("DELETE FROM runs WHERE id = ?", [(i,) for i in gone])
+    again = run_sweep(sw, part, workers=1, resume=True)
+    assert (again.skipped, again.ran, again.failed) == (2, 2, 0)
+    with Results.open(part / RESULTS_FILE) as db:
+        assert db.metrics == FINE_COLUMNS
+        got = {r["id"]: r for r in db.rows()}
+    assert {k: {c: v for c, v in r.items() if c != "wall_s"} for k, r in got.items()} == \
+        {k: {c: v for c, v in r.items() if c != "wall_s"} for k, r in rows.items()}
 
 
 def test_the_example_sweep_checks_and_its_base_is_a_task():
