@@ -37,6 +37,7 @@ DEFAULT_METRIC = "settling_time_s.median"
 #: A task sweep's default heat-map quantity.
 DEFAULT_TASK_METRIC = "placement_error_um.median"
 DEFAULT_AXES = ("controller.q", "controller.latency_frames")
+TASK_HEATMAP_NOTE = "'-': no value (a phase not reached, a run that raised)"
 SUMMARY_FILE, PARQUET_FILE, HEATMAP_GLOB = "sweep_summary.json", "results.parquet", "heatmap_*.png"
 
 
@@ -270,6 +271,8 @@ def write_heatmap(summary: SweepSummary, path: str | Path) -> Path | None:
     if hm.x is None:
         return None
     xs, ys, panels = heatmap_panels(summary)
+    if columns.is_task(summary.metrics):  # a phase not reached, or a run that raised, has no value
+        return plot_sweep_heatmap(hm.x, xs, hm.y, ys, panels, hm.quantity, Path(path), note=TASK_HEATMAP_NOTE)
     return plot_sweep_heatmap(hm.x, xs, hm.y, ys, panels, hm.quantity, Path(path))
 
 

@@ -293,8 +293,12 @@ def plot_calibration(record: dict, path) -> Path:
     return save_figure(fig, path)
 
 
+#: What a heat map's title says of its hatched and empty cells (a task sweep's: no settling, so no +inf).
+HEATMAP_NOTE = "hatched: inf, not settled; '-': no value"
+
+
 def plot_sweep_heatmap(x_key: str, x_values: list, y_key: str, y_values: list, panels: list, quantity: str,
-                       path) -> Path:
+                       path, note: str = HEATMAP_NOTE) -> Path:
     """A sweep's heat map: ``quantity`` over two grid axes, one panel per ``(title, values)``.
 
     ``values[i][j]`` is the point at ``y_values[i]``, ``x_values[j]``; axis values are shown as
@@ -343,7 +347,7 @@ def plot_sweep_heatmap(x_key: str, x_values: list, y_key: str, y_values: list, p
     if image is not None:
         cb = fig.colorbar(image, ax=axes.ravel().tolist(), fraction=0.046, pad=0.04)
         cb.set_label(quantity, fontsize=8)
-    fig.suptitle(f"{quantity} per point (hatched: inf, not settled; '-': no value)", fontsize=9)
+    fig.suptitle(f"{quantity} per point ({note})", fontsize=9)
     return save_figure(fig, path)
 
 
