@@ -250,6 +250,7 @@ class TaskRunner:
         xyz = poses.part if body == "part" else poses.target
         local = self._imager(self.objective).to_body(x + shift, xyz, poses)
         self.features[body] = {"tracker": tracker, "x": x, "local": local}
+        self.set_aside.pop(body, None)
         return {"body": body, "features": int(len(x)), "registration_px": (-offset).tolist()}
 
     def _registered(self, frame, grey, model, x, reach: int) -> np.ndarray:
@@ -419,6 +420,7 @@ class TaskRunner:
         # the focus drive starts with the target's surface in focus
         self._set_drive(float(st.x_true[2]) - pf)
         self.features: dict = {}
+        self.set_aside: dict = {}  # body -> when and why its features were given up (a carry that failed)
         self.measured_gap_m = None
         self.desired_gap_m = 0.0
         self.record.frame(self, None, None)
@@ -471,7 +473,10 @@ class TaskRunner:
         need = ("part", "target") if phase["what"] == "relative" else (phase["what"],)
         for b in need:
             if b not in self.features:
-                raise TaskFailed(f"no features on the {b}: an acquire phase must come first")
+                why = self.set_aside.get(b)
+                raise TaskFailed(f"no features on the {b}: " + (f"they were set aside at {why} (an acquire phase after "
+                                                                "that takes it again)" if why else
+                                                                "an acquire phase must come first"))
         c = sc.controller
         q = float(c.q) if isinstance(c.q, (int, float)) else TABLE1_Q.get(self.objective, 75.0)
         l = float(c.l) if isinstance(c.l, (int, float)) else float(np.mean(c.l))
@@ -559,6 +564,7 @@ class TaskRunner:
                 f["x"] = pred[keep]
             except TrackerError as exc:
                 dropped[body] = str(exc)
+                self.set_aside[body] = f"t = {self.t:.3f} s, going to {name}: {exc}"
                 del self.features[body]
                 continue
             f["tracker"], f["local"] = tracker, f["local"][keep]
