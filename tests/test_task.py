@@ -191,3 +191,13 @@ def test_an_electrostatic_snap_closes_the_gap_and_moves_the_part_which_the_servo
     jump = np.hypot(after[0] - before[0], after[1] - before[1])
     assert 0.0 < jump <= 1.0 + 0.05
     assert d["final_error_um"]["lateral"] < 0.2
+
+
+def test_a_part_that_still_sticks_when_the_gripper_stops_retracting_fails_the_release():
+    phases = [{"kind": "acquire"}, {"kind": "servo"}, {"kind": "release", "retract_um": 3.0}]
+    sc = task(phases, optics__objective="500X", part__start_um=[18.0, -12.0, 0.0], mechanics__adhesion_retract_um=5.0,
+              mechanics__adhesion_jump_um=1.0)
+    d = run_task_and_write(sc, None).to_dict()
+    assert d["status"] == "failed"
+    assert "the part still sticks to the gripper after retracting 3 µm (mechanics.adhesion_retract_um = 5)" in d["message"]
+    assert d["final_error_um"]["z"] == pytest.approx(3.0, abs=0.1)  # lifted with the gripper

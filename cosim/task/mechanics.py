@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from microservo.cosim.task.record import TaskFailed
+
 #: Frames the gripper takes to open or close.
 GRIP_FRAMES = 2
 
@@ -47,28 +49,14 @@ def snap(runner) -> None:
 
 def release(runner, phase) -> dict:
     """Open the gripper and retract it by ``phase['retract_um']``; with adhesion the part follows until the
-    gripper has retracted ``mechanics.adhesion_retract_um``, then jumps (module docstring). Returns what happened."""
+    gripper has retracted ``mechanics.adhesion_retract_um``, then lets go and jumps (module docstring). A part
+    still on the gripper when the retraction ends fails the phase. Returns what happened."""
     m = runner.sc.mechanics
     runner._step(GRIP_FRAMES, phase=phase)
-    st, mn = runner.stage.state(), runner.manip.state()
-    target = runner._target_xyz(st.x_true[:3])
-    part = runner._part_xyz(mn.x_true[:3], runner.grip)
     sticks = m.adhesion_retract_um > 0
-    # where positioning by the encoders alone would have left the part: the belief's error when it is let go
-    believed = runner._poses(True)
-    drift = (part[:2] - target[:2]) - (believed.part[:2] - believed.target[:2])
-    out = {"adhesion": sticks, "encoder_only_um": float(np.hypot(*drift) * 1e6)}
-    jump = np.zeros(2)
-    if sticks:
-        jump = _jump(runner.rng, m.adhesion_jump_um * 1e-6)
-        out["jump_um"] = (jump * 1e6).tolist()
-    # the part comes to rest on the target where it was let go (its lower face on the target's surface)
-    runner.held = False
-    runner.rest = np.array([part[0] - target[0] + jump[0], part[1] - target[1] + jump[1],
-                            runner.thickness_m])
-    # what the controller believes: the part where its belief put it when it let go (the jump is not known to it:
-    # the verify phase measures it)
-    runner.rest_belief = np.array([*(believed.part[:2] - believed.target[:2]), runner.thickness_m])
+    out = {"adhesion": sticks}
+    if not sticks:
+        out.update(_let_go(runner, np.zeros(2)))
     retract = phase["retract_um"] * 1e-6
     v = runner.sc.controller.v_max_mm_s * 1e-3
     n = max(1, int(math.ceil(retract / (v * runner.T))))
@@ -76,12 +64,32 @@ def release(runner, phase) -> dict:
     for i in range(1, n + 1):
         runner.manip_z = z0 + retract * i / n
         runner._step(1, phase=phase)
+        if runner.held and runner.manip_z - z0 >= m.adhesion_retract_um * 1e-6 - 1e-12:
+            jump = _jump(runner.rng, m.adhesion_jump_um * 1e-6)
+            out.update(_let_go(runner, jump), jump_um=(jump * 1e6).tolist())
+            runner.record.event(runner, "adhesion", f"the part stuck to the gripper for {m.adhesion_retract_um:g} µm "
+                                                    f"and jumped {np.hypot(*jump) * 1e6:.3g} µm on letting go")
     runner.last_retract_m = retract
-    if sticks:
-        runner.record.event(runner, "adhesion", f"the part stuck to the gripper for {m.adhesion_retract_um:g} µm "
-                                                f"and jumped {np.hypot(*jump) * 1e6:.3g} µm on letting go")
+    if runner.held:
+        raise TaskFailed(f"the part still sticks to the gripper after retracting {phase['retract_um']:g} µm "
+                         f"(mechanics.adhesion_retract_um = {m.adhesion_retract_um:g}); retract further (retract_um)")
     runner._step(GRIP_FRAMES, phase=phase)
     return out
+
+
+def _let_go(runner, jump) -> dict:
+    """The part leaves the gripper now and comes to rest on the target, ``jump`` (x, y, m) from where it was;
+    the controller believes it where its belief put it (it knows nothing of the jump: a verify phase measures
+    it). Returns where positioning by the encoders alone would have left it: the belief's error then."""
+    st, mn = runner.stage.state(), runner.manip.state()
+    target = runner._target_xyz(st.x_true[:3])
+    part = runner._part_xyz(mn.x_true[:3], runner.grip)
+    believed = runner._poses(True)
+    drift = (part[:2] - target[:2]) - (believed.part[:2] - believed.target[:2])
+    runner.held = False
+    runner.rest = np.array([part[0] - target[0] + jump[0], part[1] - target[1] + jump[1], runner.thickness_m])
+    runner.rest_belief = np.array([*(believed.part[:2] - believed.target[:2]), runner.thickness_m])
+    return {"encoder_only_um": float(np.hypot(*drift) * 1e6)}
 
 
 def regrasp(runner, phase) -> None:

@@ -4,6 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 
+class TaskFailed(Exception):
+    """A phase could not meet its end condition: the task stops there (its record is kept)."""
+
+
 class PhaseResult:
     """One phase as it ran: start and end (s), objective, whether it met its end condition, its last error
     (px and µm; NaN for a phase without one), what it found (``info``) and its per-frame error trace."""

@@ -38,7 +38,7 @@ from microservo.cosim.loop.master import consensus, strays
 from microservo.cosim.paper_table import TABLE1_Q
 from microservo.cosim.task import mechanics
 from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager, Uncached, image_map
-from microservo.cosim.task.record import PhaseResult, TaskRecord
+from microservo.cosim.task.record import PhaseResult, TaskFailed, TaskRecord
 from microservo.cosim.task.spec import KINDS, Phase
 from microservo.cosim.task.turret import ZOOM_PREFIX, offsets_m, zoom_optics, zoom_setting, zoom_step
 from microservo.cosim.vision.depth import depth_from_focus
@@ -58,10 +58,6 @@ def servo_tolerance_m(phase, deadband_px: float, px_per_m: float) -> float:
     if phase["tolerance_um"] > 0:
         return phase["tolerance_um"] * 1e-6
     return 1.5 * max(deadband_px, 0.5) / px_per_m
-
-
-class TaskFailed(Exception):
-    """A phase could not meet its end condition: the task stops there (its record is kept)."""
 
 
 class TaskRunner:
