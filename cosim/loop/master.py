@@ -73,8 +73,7 @@ def exposure_motion(camera, rec: Recorder, samples_per_frame: int, offset) -> np
     (:meth:`microservo.cosim.microscope.camera.Camera.exposure_motion`)."""
     if camera.exposure_s == 0.0:
         return None
-    t = np.array(rec.st_t[-(samples_per_frame + 1):], dtype=float)
-    poses = np.array(rec.st_true[-(samples_per_frame + 1):], dtype=float)
+    t, poses = rec.last_stage_samples(samples_per_frame + 1)
     poses[:, :2] += offset
     return camera.exposure_motion(t, poses, t[-1])
 

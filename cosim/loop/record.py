@@ -135,24 +135,34 @@ class Recorder:
     def __init__(self, n_features: int):
         self.m = n_features
         self.t, self.x, self.err, self.res, self.lost, self.u, self.missed = [], [], [], [], [], [], []
-        self.st_t, self.st_true, self.st_enc, self.st_cur, self.st_sat = [], [], [], [], []
+        # the stage series in chunks (one per stage_state or stage_samples call), joined once at the end
+        self._stage = ([], [], [], [], [])  # t (n,), x_true, x_enc, current (n, 4), saturated (n, 4) bool
         self.cost = {"fmu": [], "render": [], "track": [], "control": []}
 
     def stage_state(self, state) -> None:
         """One stage sample (a :class:`microservo.fmus.stage.StageState`)."""
-        self.st_t.append(state.time)
-        self.st_true.append(np.array(state.x_true))
-        self.st_enc.append(np.array(state.x_enc))
-        self.st_cur.append(np.array(state.current))
-        self.st_sat.append(np.array(state.saturated, dtype=bool))
+        t, true, enc, cur, sat = self._stage
+        t.append(np.array([state.time], dtype=float))
+        true.append(np.array(state.x_true, dtype=float).reshape(1, -1))
+        enc.append(np.array(state.x_enc, dtype=float).reshape(1, -1))
+        cur.append(np.array(state.current, dtype=float).reshape(1, -1))
+        sat.append(np.array(state.saturated, dtype=bool).reshape(1, -1))
 
     def stage_samples(self, samples) -> None:
-        """The stage samples of one frame (a :class:`microservo.fmus.stage.StageSamples`)."""
-        self.st_t.extend(samples.t_s.tolist())  # rows as lists: one call per series, not one view per row
-        self.st_true.extend(samples.x_true.tolist())
-        self.st_enc.extend(samples.x_enc.tolist())
-        self.st_cur.extend(samples.current.tolist())
-        self.st_sat.extend(samples.saturated.tolist())
+        """The stage samples of one frame (a :class:`microservo.fmus.stage.StageSamples`): its arrays are kept as
+        they are when read-only (a stage's samples are fresh read-only arrays), else copied."""
+        for chunks, a in zip(self._stage, (samples.t_s, samples.x_true, samples.x_enc, samples.current,
+                                           samples.saturated)):
+            chunks.append(a if not a.flags.writeable else np.array(a))
+
+    def last_stage_samples(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The times (n,) and true poses (n, 4) of the last ``n`` stage samples (fewer if fewer were recorded)."""
+        t, true = self._stage[0], self._stage[1]
+        k, have = len(t), 0
+        while k > 0 and have < n:
+            k -= 1
+            have += len(t[k])
+        return (np.concatenate(t[k:]).astype(float)[-n:], np.concatenate(true[k:]).astype(float)[-n:])
 
     def frame(self, t_k: float, positions, error, residuals, lost, command, missed=None) -> None:
         """One frame's vision row (``missed``: the features whose prediction missed, default none)."""
@@ -176,7 +186,7 @@ class Recorder:
 
     def stage_at_frames(self, samples_per_frame: int) -> np.ndarray:
         """(K, 4) true stage pose at each frame time: the stage sample at t_k is index k * samples_per_frame."""
-        return np.array(self.st_true)[::samples_per_frame][:len(self.t)].copy()
+        return np.concatenate(self._stage[1]).astype(float)[::samples_per_frame][:len(self.t)].copy()
 
     def vision_series(self, true_features_px) -> VisionSeries:
         return VisionSeries(np.array(self.t), np.array(self.x), true_features_px, np.array(self.err),
@@ -184,8 +194,9 @@ class Recorder:
                             np.array(self.missed, dtype=bool).reshape(len(self.t), self.m))
 
     def stage_series(self) -> StageSeries:
-        return StageSeries(np.array(self.st_t), np.array(self.st_true), np.array(self.st_enc), np.array(self.st_cur),
-                           np.array(self.st_sat, dtype=bool))
+        t, true, enc, cur, sat = (np.concatenate(chunks) if chunks else np.array([]) for chunks in self._stage)
+        return StageSeries(t.astype(float), true.astype(float), enc.astype(float), cur.astype(float),
+                           sat.astype(bool))
 
     def median_costs(self) -> dict:
         return {k: float(statistics.median(v)) if v else 0.0 for k, v in self.cost.items()}
