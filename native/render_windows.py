@@ -21,7 +21,8 @@ import numpy as np
 
 from microservo.native import backend
 
-__all__ = ["MAX_WIDTH_PX", "NOISE_NONE", "NOISE_READ", "NOISE_SHOT", "RenderArgs", "available", "render"]
+__all__ = ["MAX_WIDTH_PX", "NOISE_NONE", "NOISE_READ", "NOISE_SHOT", "RenderArgs", "available", "render",
+           "render_stack"]
 
 #: The widest window the kernel renders (its MAX_W); wider ones take the portable path.
 MAX_WIDTH_PX = 4096
@@ -57,13 +58,16 @@ def available() -> bool:
 
 
 class _Call:
-    """One thread's :class:`RenderArgs` and the level, bank and noise it was last filled with (held, so that the
-    next frame of the same camera sets only what changed: an array's address costs a microsecond to read)."""
+    """One thread's :class:`RenderArgs` and what it was last filled with (held, so that the next frame of the same
+    camera sets only what changed: an array's address costs microseconds to read), with the windows' and the
+    stacks' buffers :func:`render_stack` fills (their addresses read once)."""
 
     def __init__(self):
         self.args = RenderArgs()
         self.ref = ctypes.byref(self.args)
-        self.level = self.bank = self.noise = self.shapes = None
+        self.level = self.bank = self.noise = None
+        self.wins: dict = {}  # n -> (int64 (n, 4) buffer, its address)
+        self.stacks: dict = {}  # (n, h, w, dtype) -> (buffer, its address)
 
 
 def _call() -> _Call:
@@ -71,6 +75,47 @@ def _call() -> _Call:
     if got is None:
         got = _local.call = _Call()
     return got
+
+
+def _arrays_ok(level, bank) -> bool:
+    return (isinstance(level, np.ndarray) and level.dtype == np.float32 and level.ndim == 2
+            and level.flags.c_contiguous and isinstance(bank, np.ndarray) and bank.dtype == np.float32
+            and bank.ndim == 2 and bank.flags.c_contiguous)
+
+
+def _fill(c: _Call, level, s, tx, ty, windows, bank, oy, ox, negative, noise, n: int, h: int, w: int) -> bool:
+    """Fill ``c.args`` with everything but the output (False where the arguments are not the kernel's)."""
+    if c.level is not level or c.bank is not bank:  # an array's dtype, shape and layout stay with the array
+        if not _arrays_ok(level, bank):
+            return False
+        a = c.args
+        a.level, a.level_w, a.level_h = level.ctypes.data, level.shape[1], level.shape[0]
+        a.bank, a.bank_w = bank.ctypes.data, bank.shape[1]
+        c.level, c.bank = level, bank
+    wins = np.asarray(windows)
+    if wins.shape != (n, 4) or wins.dtype.kind not in "iu" or n == 0 or w < 1 or h < 1 or w > MAX_WIDTH_PX:
+        return False
+    mode, inv_gain, read_var, read_sigma, maxval = noise
+    oy, ox, s = int(oy), int(ox), int(s)
+    rows = wins.tolist()
+    xs, ys = [r[0] for r in rows], [r[1] for r in rows]
+    if (s < 1 or any(r[2] != w or r[3] != h for r in rows) or oy < 0 or ox < 0 or min(xs) < 0 or min(ys) < 0
+            or oy + max(ys) + h > bank.shape[0] or ox + max(xs) + w > bank.shape[1]
+            or mode not in (NOISE_NONE, NOISE_READ, NOISE_SHOT) or not (math.isfinite(tx) and math.isfinite(ty))):
+        return False
+    a = c.args
+    if c.noise != noise:
+        a.noise_mode, a.inv_gain, a.read_var, a.read_sigma, a.maxval = (int(mode), float(inv_gain), float(read_var),
+                                                                        float(read_sigma), int(maxval))
+        c.noise = noise
+    held = c.wins.get(n)
+    if held is None:
+        buf = np.empty((n, 4), np.int64)
+        held = c.wins[n] = (buf, buf.ctypes.data)
+    held[0][:] = wins  # the windows in a buffer whose address is known
+    a.stride, a.n_windows, a.w, a.h, a.tx, a.ty = s, n, w, h, float(tx), float(ty)
+    a.windows, a.bank_y, a.bank_x, a.negative = held[1], oy, ox, bool(negative)
+    return True
 
 
 def render(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray, bank: np.ndarray, oy: int, ox: int,
@@ -82,37 +127,40 @@ def render(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray,
     False (``out`` not fully written) where the arguments are not the kernel's: another dtype or layout, a
     window wider than :data:`MAX_WIDTH_PX`, the bank too small for a window, or a sample whose neighbours
     leave the level (the border path)."""
-    if not (isinstance(level, np.ndarray) and level.dtype == np.float32 and level.ndim == 2
-            and level.flags.c_contiguous and isinstance(bank, np.ndarray) and bank.dtype == np.float32
-            and bank.ndim == 2 and bank.flags.c_contiguous and isinstance(out, np.ndarray) and out.ndim == 3
-            and out.dtype in (np.uint8, np.uint16) and out.flags.c_contiguous and out.flags.writeable):
-        return False
-    wins = np.asarray(windows)
-    n, h, w = out.shape
-    if wins.shape != (n, 4) or wins.dtype.kind not in "iu" or n == 0 or w < 1 or h < 1 or w > MAX_WIDTH_PX:
-        return False
-    if wins.dtype != np.int64 or not wins.flags.c_contiguous:
-        wins = np.ascontiguousarray(wins, dtype=np.int64)
-    mode, inv_gain, read_var, read_sigma, maxval = noise
-    oy, ox, s = int(oy), int(ox), int(s)
-    rows = wins.tolist()
-    xs, ys = [r[0] for r in rows], [r[1] for r in rows]
-    if (s < 1 or any(r[2] != w or r[3] != h for r in rows) or oy < 0 or ox < 0 or min(xs) < 0 or min(ys) < 0
-            or oy + max(ys) + h > bank.shape[0] or ox + max(xs) + w > bank.shape[1]
-            or mode not in (NOISE_NONE, NOISE_READ, NOISE_SHOT) or not (math.isfinite(tx) and math.isfinite(ty))):
+    if not (isinstance(out, np.ndarray) and out.ndim == 3 and out.dtype in (np.uint8, np.uint16)
+            and out.flags.c_contiguous and out.flags.writeable):
         return False
     c = _call()
+    n, h, w = out.shape
+    if not _fill(c, level, s, tx, ty, windows, bank, oy, ox, negative, noise, n, h, w):
+        return False
     a = c.args
-    shapes = (level.shape, bank.shape)
-    if c.level is not level or c.bank is not bank or c.shapes != shapes:
-        a.level, a.level_w, a.level_h = level.ctypes.data, level.shape[1], level.shape[0]
-        a.bank, a.bank_w = bank.ctypes.data, bank.shape[1]
-        c.level, c.bank, c.shapes = level, bank, shapes
-    if c.noise != noise:
-        a.noise_mode, a.inv_gain, a.read_var, a.read_sigma, a.maxval = (int(mode), float(inv_gain), float(read_var),
-                                                                        float(read_sigma), int(maxval))
-        c.noise = noise
-    a.stride, a.n_windows, a.w, a.h, a.tx, a.ty = s, n, w, h, float(tx), float(ty)
-    a.windows, a.bank_y, a.bank_x, a.negative = wins.ctypes.data, oy, ox, bool(negative)
     a.out16, a.out = out.dtype == np.uint16, out.ctypes.data
     return _fn()(c.ref) == 0
+
+
+def render_stack(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray, bank: np.ndarray, oy: int,
+                 ox: int, negative: bool, noise: tuple, dtype) -> np.ndarray | None:
+    """:func:`render` of ``windows`` (N, 4), all of one size ``(w, h)``, into a new ``(N, h, w)`` array of
+    ``dtype`` (uint8 or uint16), or None where :func:`render` declines. The kernel writes into a buffer this
+    thread keeps per shape (its address read once); the result is a copy of it."""
+    wins = np.asarray(windows)
+    if wins.ndim != 2 or wins.shape[1] != 4 or not len(wins) or wins.dtype.kind not in "iu":
+        return None
+    n, w, h = len(wins), int(wins[0, 2]), int(wins[0, 3])
+    dt = np.dtype(dtype)
+    if dt != np.uint8 and dt != np.uint16:
+        return None
+    c = _call()
+    if not _fill(c, level, s, tx, ty, wins, bank, oy, ox, negative, noise, n, h, w):
+        return None
+    key = (n, h, w, dt)
+    held = c.stacks.get(key)
+    if held is None:
+        buf = np.empty((n, h, w), dt)
+        held = c.stacks[key] = (buf, buf.ctypes.data)
+    a = c.args
+    a.out16, a.out = dt == np.uint16, held[1]
+    if _fn()(c.ref) != 0:
+        return None
+    return held[0].copy()

@@ -102,6 +102,7 @@ class TrackStep:
         self.wins = np.empty((n, 4), np.int64)
         self.patches = np.empty((n, side, side), np.float32)
         self._settings, self._margin = dict(settings), int(margin)
+        self._stacks: dict = {}  # dtype -> (an (n, side, side) buffer run copies a stack into, its address)
         self._init_args(n, side, t, self._margin)
 
     def _init_args(self, n, side, t, margin):
@@ -119,10 +120,12 @@ class TrackStep:
     def __getstate__(self) -> dict:  # a copy or an unpickled step points at its own buffers
         state = self.__dict__.copy()
         del state["args"], state["_ref"]
+        state["_stacks"] = {}
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("_stacks", {})
         n, side, _ = self.patches.shape
         self._init_args(n, side, self.search_templates.shape[1], self._margin)
 
@@ -142,9 +145,13 @@ class TrackStep:
         if from_stack:
             if src.shape != (n, side, side):
                 raise ValueError(f"stack has shape {src.shape}; ({n}, {side}, {side}) is required")
-            if not src.flags.c_contiguous:
-                src = np.ascontiguousarray(src)
+            held = self._stacks.get(src.dtype)
+            if held is None:  # the stack is copied into a buffer of this dtype whose address is read once
+                buf = np.empty((n, side, side), src.dtype)
+                held = self._stacks[src.dtype] = (buf, buf.ctypes.data)
+            np.copyto(held[0], src)
             a.mode, a.stride, a.rows, a.cols = FROM_STACK, side, n * side, side
+            a.kind, a.src = KINDS[src.dtype], held[1]
         else:
             if src.ndim != 2:
                 raise ValueError(f"frame has shape {src.shape}; a 2-D image is required")
@@ -153,8 +160,8 @@ class TrackStep:
                 src = np.ascontiguousarray(src)
                 st = src.strides
             a.mode, a.stride, a.rows, a.cols = FROM_FRAME, st[0] // src.itemsize, src.shape[0], src.shape[1]
-        a.kind = KINDS[src.dtype]
-        a.src = src.ctypes.data
+            a.kind = KINDS[src.dtype]
+            a.src = src.ctypes.data
         self.centres[:] = centres
         if _fn()(self._ref) != 0:
             return None

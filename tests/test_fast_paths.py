@@ -527,7 +527,13 @@ def test_the_compiled_render_gives_the_portable_paths_windows(monkeypatch, kw):
     px = cam.object_pixel_m[0]
     rng = np.random.default_rng(17)
     calls = []
-    monkeypatch.setattr(render_windows, "render", lambda *a, _run=render_windows.render: calls.append(1) or _run(*a))
+
+    def counted(*a, _run=render_windows.render_stack):
+        out = _run(*a)
+        calls.append(out is not None)
+        return out
+
+    monkeypatch.setattr(render_windows, "render_stack", counted)
     for k in range(6):
         pose = (rng.uniform(-40, 40) * px, rng.uniform(-40, 40) * px, 1e-6 * k, 0.0)
         wins = np.column_stack([rng.integers(0, 600, 5), rng.integers(0, 440, 5), np.full(5, 40), np.full(5, 40)])
@@ -537,7 +543,7 @@ def test_the_compiled_render_gives_the_portable_paths_windows(monkeypatch, kw):
             slow = cam.render_windows(pose, k + 1, wins)
         assert fast.dtype == slow.dtype == cam.dtype
         np.testing.assert_array_equal(fast, slow)
-    assert len(calls) == 6  # the compiled render rendered every frame
+    assert calls == [True] * 6  # the compiled render rendered every frame
 
 
 @pytest.mark.parametrize("kw", [{}, {"bit_depth": 12}, {"bit_depth": 16, "full_well_e": None},

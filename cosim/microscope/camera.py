@@ -270,7 +270,7 @@ class Camera:
         self._pyramid: list[np.ndarray] = []
         self._levels: OrderedDict = OrderedDict()
         self.rasterizations = 0  # how many windows were rasterized (for benchmarks and tests)
-        self._map_memo = None  # (key, _level_map result) of the last frame
+        self._map_memo = None  # (k, rows, _level_map result, exact key) of the last frame (_level_map_rows)
         self._resampled: dict = {}  # level key -> (map key, the level resampled over a whole frame) (_blend_levels)
         self._blur_memo = None  # (key, guard, sigma) of the last frame (_blur_at)
         self._noise_draws: dict = {}  # frame index -> (bank row offset, column offset, sign) (_noise_draw)
@@ -377,18 +377,19 @@ class Camera:
         pose = self._check_pose(pose)
         if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) or frame_index < 0:
             raise InputError(f"frame_index = {frame_index!r} is not allowed; it must be an integer >= 0")
-        state = None if motion is not None else self._frame_state(pose)
+        state = None if motion is not None else self._frame_rows(pose)
         if state is None or state[2] is None:  # height map or exposure: the general path, cut out
             frame = self.render(pose, frame_index, rois=[tuple(r) for r in wl], motion=motion)
             return np.stack([frame[y0:y0 + h, x0:x0 + w] for x0, y0, _, _ in wl])
         oy, ox, negative = self._noise_draw(int(frame_index))
         arr, k = state[2]
-        m, tr = self._level_map(k, state[0])
+        m, tr = self._level_map_rows(k, state[0])
         if tr is not None:
             s, tx, ty = tr
             if _compiled.available():  # one C call (microservo.native.render_windows)
-                out = np.empty((n, h, w), self.dtype)
-                if _compiled.render(arr, s, tx, ty, wins, self._bank, oy, ox, negative, self._kernel_noise(), out):
+                out = _compiled.render_stack(arr, s, tx, ty, wins, self._bank, oy, ox, negative, self._kernel_noise(),
+                                             self.dtype)
+                if out is not None:
                     return out
             return self._windows_translation(arr, s, tx, ty, wins, self._bank, oy, ox, negative)
         mx, my, ar_w, ar_h = self._window_buffers(n, w, h)
@@ -608,16 +609,26 @@ class Camera:
         floats (the same IEEE operations in the same order: the same bits, without a dozen array
         calls on three points). The three points' camera-frame coordinates do not depend on the pose:
         they are kept per optics and raster pitch (:meth:`_affine_points`)."""
-        x, y, _z, theta = (float(v) for v in pose)
-        c, s = float(np.cos(theta)), float(np.sin(theta))
+        a, b, c, d, e, f = self._affine_rows(pose)
+        return np.array([[a, b, c], [d, e, f]])
+
+    def _affine_rows(self, pose) -> tuple:
+        """:meth:`_affine`'s map ``[[a, b, c], [d, e, f]]`` as the floats ``(a, b, c, d, e, f)``."""
+        x, y, _z, theta = pose
+        x, y, theta = float(x), float(y), float(theta)
+        if theta == 0.0:  # cos(+-0) = 1 and sin(+-0) = +-0 exactly
+            c, s = 1.0, theta
+        else:
+            c, s = float(np.cos(theta)), float(np.sin(theta))
         points, dx, dy = self._affine_points()
-        row_j, row_i = [], []
-        for xt, yt in points:
-            ex, ey = xt - x, yt - y
-            row_j.append((c * ex + s * ey) / dx)  # J = p_x / dx
-            row_i.append(-(-s * ex + c * ey) / dy)  # I = -p_y / dy
-        (j0, j1, j2), (i0, i1, i2) = row_j, row_i
-        return np.array([[j1 - j0, j2 - j0, j0], [i1 - i0, i2 - i0, i0]])
+        (xt0, yt0), (xt1, yt1), (xt2, yt2) = points
+        ex, ey = xt0 - x, yt0 - y
+        j0, i0 = (c * ex + s * ey) / dx, -(-s * ex + c * ey) / dy  # J = p_x / dx, I = -p_y / dy
+        ex, ey = xt1 - x, yt1 - y
+        j1, i1 = (c * ex + s * ey) / dx, -(-s * ex + c * ey) / dy
+        ex, ey = xt2 - x, yt2 - y
+        j2, i2 = (c * ex + s * ey) / dx, -(-s * ex + c * ey) / dy
+        return (j1 - j0, j2 - j0, j0, i1 - i0, i2 - i0, i0)
 
     def _affine_points(self):
         """The camera-frame points (m, Y up) of pixels (0, 0), (1, 0) and (0, 1) and the raster pitch (dx, dy):
@@ -644,9 +655,11 @@ class Camera:
         """Raster-sample σ (x, y) of optics σ (metres) with the pixel box in quadrature."""
         return tuple(self.oversample * math.hypot(sigma_obj_m / p, PIXEL_BOX_SIGMA_PX) for p in self.object_pixel_m)
 
-    def _ensure_window(self, m_global, guard):
+    def _ensure_window(self, rows, guard):
+        """Rasterize a new window when the frame of the global map ``rows`` (:meth:`_affine_rows`), ``guard``
+        samples around it, leaves the current one; whether it did."""
         w, h = self.width, self.height
-        (a, b, c), (d, e, f) = m_global.tolist()
+        a, b, c, d, e, f = rows
         corners = ((-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5))
         js = [a * x + b * y + c for x, y in corners]
         is_ = [d * x + e * y + f for x, y in corners]
@@ -784,42 +797,53 @@ class Camera:
         return cv2.remap(arr, mx, my, dst=out, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     @staticmethod
-    def _level_map_uncached(k, m_window, oversample):
+    def _level_map_uncached(k, rows, oversample):
         scale = 2.0 ** k
-        (a, b, c), (d, e, f) = ([v / scale for v in row] for row in m_window.tolist())  # m_window / 2^k, same bits
+        a, b, c, d, e, f = (v / scale for v in rows)  # m_window / 2^k, same bits
         stride = oversample / scale
         s = int(round(stride))
         tol = 1e-9
         if (abs(stride - s) < tol and s >= 1 and abs(a - s) < tol and abs(e - s) < tol
                 and abs(b) < tol and abs(d) < tol):
             return None, (s, round(c * _INTER_TAB) / _INTER_TAB, round(f * _INTER_TAB) / _INTER_TAB)
-        return m_window / scale, None
+        return np.array([[a, b, c], [d, e, f]]), None
 
     def _level_map(self, k, m_window):
         """The pixel -> level-sample map of level ``k`` (None for a translation, which needs only the
         rest) and, for a pure translation with an integer stride, ``(s, tx, ty)``: stride and offset
-        rounded to OpenCV's 1/32-sample grid (else None).
-        Memoized for the last ``m_window`` (every block of a frame asks for the same)."""
-        key = (k, m_window.tobytes())
-        if self._map_memo is None or self._map_memo[0] != key:
-            self._map_memo = (key, self._level_map_uncached(k, m_window, self.oversample))
-        return self._map_memo[1]
+        rounded to OpenCV's 1/32-sample grid (else None)."""
+        return self._level_map_rows(k, tuple(m_window.ravel().tolist()))
+
+    def _level_map_rows(self, k, rows):
+        """:meth:`_level_map` of the window map ``rows`` (its six floats, :meth:`_frame_rows`). Memoized for the
+        last map (every block of a frame asks for the same); a map that is not a translation is kept only under
+        its exact bits (a zero's sign included)."""
+        memo = self._map_memo
+        if memo is not None and memo[0] == k and memo[1] == rows and (memo[2][1] is not None or memo[3] == repr(rows)):
+            return memo[2]
+        got = self._level_map_uncached(k, rows, self.oversample)
+        self._map_memo = (k, rows, got, None if got[1] is not None else repr(rows))
+        return got
 
     def _frame_state(self, pose):
-        """Per-frame work shared by all blocks: the window affine, and the blur level (flat scenes)."""
-        m_global = self._affine(pose)
+        """Per-frame work shared by all blocks: the window affine (2 x 3), and the blur level (flat scenes)."""
+        (a, b, c, d, e, f), z_stage, lv = self._frame_rows(pose)
+        return np.array([[a, b, c], [d, e, f]]), z_stage, lv
+
+    def _frame_rows(self, pose):
+        """:meth:`_frame_state` with the window affine as its six floats ``(a, b, c, d, e, f)``."""
+        g = self._affine_rows(pose)
         z_stage = pose[2]
         for _ in range(2):  # a height scene's dz range is known only once its window is rasterized
             guard, sig = self._blur_at(z_stage)
-            if not self._ensure_window(m_global, guard):
+            if not self._ensure_window(g, guard):
                 break
         gi0, gj0, _, _ = self._window
-        m_window = m_global
-        m_window[0, 2] -= gj0
-        m_window[1, 2] -= gi0
+        a, b, c, d, e, f = g
+        rows = (a, b, c - gj0, d, e, f - gi0)
         if self._height is None:
-            return m_window, z_stage, self._level(("exact", sig), sig)
-        return m_window, z_stage, None
+            return rows, z_stage, self._level(("exact", sig), sig)
+        return rows, z_stage, None
 
     def _blur_at(self, z_stage):
         """``(guard, sigma)`` at stage Z: the raster guard (samples) for the largest defocus over

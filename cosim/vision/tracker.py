@@ -345,6 +345,7 @@ class SSDTracker:
 
     def _clear(self):
         self._step = None  # (settings, track_step.TrackStep) for the selected features, made on first use
+        self._window_memo = None  # (predicted, its bytes, _predicted of it, its centres) of the last window_array
         self._templates = np.zeros((0, self.template_size ** 2))
         # Gauss-Newton gain H^-1 SD^T per feature, (N, k, P): dp = gain @ error.
         self._gain = np.zeros((0, lk.WARP_PARAMS[self.warp], self.template_size ** 2))
@@ -603,7 +604,19 @@ class SSDTracker:
         c = self._predicted_centres(pred)
         wins = self._raw_windows(c)
         wins.flags.writeable = False
+        if isinstance(predicted, np.ndarray):  # track_windows of the same prediction takes these again
+            self._window_memo = (predicted, predicted.tobytes(), pred, c)
         return wins
+
+    def _prediction(self, predicted) -> tuple[np.ndarray, np.ndarray]:
+        """``(_predicted(predicted), its template centres)``: those :meth:`window_array` made of the same array
+        holding the same values, else made now."""
+        memo = self._window_memo
+        if (memo is not None and memo[0] is predicted and predicted.shape == memo[2].shape
+                and predicted.tobytes() == memo[1]):
+            return memo[2], memo[3]
+        pred = self._predicted(predicted)
+        return pred, self._predicted_centres(pred)
 
     # --------------------------------------------------------------- tracking
     def track(self, frame, predicted=None) -> TrackResult:
@@ -642,8 +655,7 @@ class SSDTracker:
         prediction's windows), in any memory layout. The result equals ``track(frame, predicted)`` on
         any frame with those pixels there; the windows are not copied out of a frame first.
         """
-        pred = self._predicted(predicted)
-        centres = self._predicted_centres(pred)
+        pred, centres = self._prediction(predicted)
         st = np.asarray(stack)
         side = self._window_side()
         if (st.ndim != 3 or st.shape != (len(centres), side, side) or st.dtype.kind not in "uif"
@@ -717,6 +729,11 @@ class SSDTracker:
         and the current settings, or None where it does not apply: the compiled backend not in use, or a
         setting other than single-level SSD of translations with the prediction first and the 5-tap (or no)
         pre-smoothing. Made on first use after :meth:`select`, and again when a setting changed."""
+        key = (self.pyramid_levels, self.match, self.warp, self.lk_first, self._rk, self.max_iterations,
+               self.tolerance_px, self.lost_residual, self.lk_first_residual, self.search_radius_px, self.presmooth_px)
+        made = self._step
+        if made is not None and made[0] == key and track_step.available():  # as made for these settings
+            return made[1]
         if not (self.pyramid_levels == 1 and self.match == "ssd" and self.warp == "translation" and self.lk_first
                 and self._rk in (0, track_step.SMOOTH_RADIUS_PX) and self.n_features and track_step.available()):
             return None
@@ -725,14 +742,12 @@ class SSDTracker:
                         first_step_px=_LK_FIRST_STEP_PX, first_residual=self.lost_residual,
                         accept_residual=self.lk_first_residual, radius_px=self.search_radius_px,
                         search_border=self._rk + _LK_MARGIN_PX, lost_residual=self.lost_residual)
-        key = (tuple(settings.values()), self.presmooth_px)
-        if self._step is None or self._step[0] != key:
-            margin = self._fine_margin(self.search_radius_px)
-            step = track_step.TrackStep(self._templates, self._gain, self._search_templates, self._offsets,
-                                        self.template_size + 2 * margin, margin, settings,
-                                        self.presmooth_px if self._rk else 0.0)
-            self._step = (key, step)
-        return self._step[1]
+        margin = self._fine_margin(self.search_radius_px)
+        step = track_step.TrackStep(self._templates, self._gain, self._search_templates, self._offsets,
+                                    self.template_size + 2 * margin, margin, settings,
+                                    self.presmooth_px if self._rk else 0.0)
+        self._step = (key, step)
+        return step
 
     def _step_result(self, pred, out, lost, n_lost, searched):
         """The result of the compiled step: ``out`` (N, 6) read-only (position, residual, angle, scale, gain
