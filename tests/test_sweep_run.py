@@ -213,3 +213,26 @@ def test_a_sweep_killed_by_sigkill_and_resumed_ends_with_the_uninterrupted_table
     assert table(killed) == table(tmp_path / "whole")
     assert main(cmd[3:]) == 2  # again, without --resume or --force: refused
     assert "--resume finishes it, --force deletes them" in capsys.readouterr().err
+
+
+def test_runs_go_out_in_batches_of_one_seed_each_run_once(tmp_path):
+    """A batch holds the runs of one repeat (one seed): a worker's set-up memo serves them all after the first.
+    With fewer seeds than workers a seed is split, so every worker has work; a batch stays within
+    MAX_BATCH_RUNS runs and MAX_BATCH_SIMULATED_S of simulated time."""
+    from microservo.cosim.batch import sweep as sweep_mod
+
+    sw = spec.load(sweep_file(tmp_path, repeats=3))  # 4 points x 3 seeds
+    todo = sorted(sw.runs, key=lambda t: (t.repeat, t.sample, t.point))
+    got = sweep_mod.batches(todo, workers=2)
+    assert [[t.id for t in b] for b in got] == [[t.id for t in todo[i:i + 4]] for i in (0, 4, 8)]
+    assert all(len({t.seed for t in b}) == 1 for b in got)
+    split = sweep_mod.batches(todo[:4], workers=2)  # one seed, two workers: two halves
+    assert [len(b) for b in split] == [2, 2] and [t for b in split for t in b] == todo[:4]
+    assert [len(b) for b in sweep_mod.batches(todo, workers=8)] == [2, 2] * 3  # 8 workers, 3 seeds: halves
+    f = tmp_path / "long.toml"
+    f.write_text(SMALL.format(repeats=1, accept='"status.ok_fraction >= 1"').replace("duration_s = 0.3",
+                                                                                    "duration_s = 6.0"))
+    long = sorted(spec.load(f).runs, key=lambda t: (t.repeat, t.sample, t.point))
+    assert [len(b) for b in sweep_mod.batches(long, workers=1)] == [2, 2]  # 16 s of simulated time: 2 runs of 6 s
+    many = [todo[0]] * (sweep_mod.MAX_BATCH_RUNS + 3)
+    assert [len(b) for b in sweep_mod.batches(many, workers=1)] == [sweep_mod.MAX_BATCH_RUNS, 3]

@@ -32,15 +32,16 @@ from microservo.errors import InputError, SetupError
 
 LOCAL_SCHEDULER = "local"
 _TCP = re.compile(r"^tcp://[^\s:/]+:(\d{1,5})$")
-#: Runs kept in flight per worker thread: enough that no worker waits for the next task, few
-#: enough that a huge sweep is not all queued at once.
+#: Tasks (a sweep's are batches of runs, :func:`microservo.cosim.batch.sweep.batches`) kept in flight per
+#: worker thread: enough that no worker waits for the next task, few enough that a huge sweep is not all
+#: queued at once.
 IN_FLIGHT_PER_WORKER = 2
 CONNECT_TIMEOUT_S = 10
 
 
 @dataclass(frozen=True)
 class Pool:
-    """An executor, how many runs to keep in flight on it, what it is (for messages) and, on a Dask cluster, its
+    """An executor, how many tasks to keep in flight on it, what it is (for messages) and, on a Dask cluster, its
     ``distributed.Client`` (the files a sweep names are sent to the workers through it:
     :mod:`microservo.cosim.batch.files`)."""
 

@@ -5,10 +5,12 @@ one, or with ``resume`` the one there, whose completed ids are skipped. A folder
 holds results is refused unless ``resume`` (finish it; the sweep must be the same runs) or
 ``force`` (delete the results and start over). The runs left are submitted to the pool of
 :func:`microservo.cosim.batch.executor.open_pool`, a bounded number at a time, and every row
-is written in its own transaction when its run finishes, so a sweep stopped at any instant
-keeps every finished run and ``resume`` runs exactly the others. Runs are submitted seed by
-seed (every point of one repeat and sample, then the next), so that a worker's set-up memo
-serves a seed's other points. The progress bar shows runs done of those left, failed (status
+is written in its own transaction when it arrives, so a sweep stopped at any instant keeps
+every run that arrived and ``resume`` runs exactly the others. Runs are submitted seed by seed
+(every point of one repeat and sample, then the next), in batches of one seed's runs
+(:func:`batches`: at most :data:`MAX_BATCH_RUNS` runs and :data:`MAX_BATCH_SIMULATED_S` of
+simulated time, whose rows arrive together when the batch ends), so that the worker that makes a
+seed's set-up (:mod:`microservo.cosim.loop.setup_memo`) runs that seed's other points. The progress bar shows runs done of those left, failed (status
 "error"), and runs/s and the time left over the last half minute
 (:class:`~microservo.cosim.batch.rate.RateWindow`).
 """
@@ -25,21 +27,25 @@ from microservo import __version__
 from microservo.cosim.batch import files
 from microservo.cosim.batch import results as results_mod
 from microservo.cosim.batch.accept import METRICS
-from microservo.cosim.batch.executor import Pool, open_pool
+from microservo.cosim.batch.executor import IN_FLIGHT_PER_WORKER, Pool, open_pool
 from microservo.cosim.batch.rate import RateWindow
 from microservo.cosim.batch.results import RESULTS_FILE, Results
 from microservo.cosim.batch.spec import Sweep
 from microservo.cosim.batch.summary import HEATMAP_GLOB, PARQUET_FILE, SUMMARY_FILE
-from microservo.cosim.batch.worker import error_text, run_task
+from microservo.cosim.batch.worker import error_text, run_tasks
 from microservo.cosim.output.files import prepare_out_dir
 from microservo.cosim.output.terminal import OWN_RATE_FORMAT
 from microservo.cosim.output.terminal import progress as progress_bar
+from microservo.cosim.scenario import RunSection
 from microservo.errors import InputError
 from microservo.fmus.stage import StageFMU
 
 RUNS_DIR = "runs"
 #: Times a run is resubmitted after its worker lacked a file (the files shipped again before each).
 MAX_RESHIPS = 3
+#: A batch (:func:`batches`) holds at most this many runs, and at most this many seconds of simulated time.
+MAX_BATCH_RUNS, MAX_BATCH_SIMULATED_S = 16, 16.0
+DEFAULT_DURATION_S = RunSection.__dataclass_fields__["duration_s"].default
 
 
 @dataclass(frozen=True)
@@ -136,23 +142,26 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                 bar = progress_bar(len(todo), "sweep", "run", enabled=progress, bar_format=OWN_RATE_FORMAT)
                 pace = RateWindow(len(todo))
                 bar.set_postfix_str(f"failed 0, {pace.text()}")
-                queue = iter(todo)
+                queue = iter(batches(todo, max(1, pool.in_flight // IN_FLIGHT_PER_WORKER)))
                 pending: dict = {}
                 finished_now = 0
                 resent: dict = {}  # run id -> times its files were shipped again (a worker that joined late)
 
-                def submit(task) -> None:
+                def payload(task) -> dict:
                     # the task's fields as they are (pickled on the way to the worker: no deep copy here)
-                    payload = {**{f.name: getattr(task, f.name) for f in fields(task)}, "plots": True,
-                               "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
+                    got = {**{f.name: getattr(task, f.name) for f in fields(task)}, "plots": True,
+                           "out_dir": str(out / RUNS_DIR / task.id) if keep_runs else None}
                     if ships:
-                        payload["files"] = task_files[task.id]
-                    pending[pool.executor.submit(run_task, payload)] = task
+                        got["files"] = task_files[task.id]
+                    return got
+
+                def submit(batch: list) -> None:
+                    pending[pool.executor.submit(run_tasks, [payload(task) for task in batch])] = batch
 
                 def submit_next() -> None:
-                    task = next(queue, None)
-                    if task is not None:
-                        submit(task)
+                    batch = next(queue, None)
+                    if batch is not None:
+                        submit(batch)
 
                 for _ in range(pool.in_flight):
                     submit_next()
@@ -160,25 +169,26 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                     while pending:
                         finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
                         for fut in finished:
-                            task = pending.pop(fut)
+                            batch = pending.pop(fut)
                             try:
-                                row = fut.result()
+                                rows = fut.result()
                             except BrokenExecutor:
                                 raise
                             except Exception as exc:  # the worker itself failed (e.g. a Dask worker lost)
-                                row = failed_row(task, f"the worker failed: {error_text(exc)}")
-                            if (ships and row["status"] == "error" and (row["error"] or "").startswith(files.MISSING)
-                                    and resent.get(task.id, 0) < MAX_RESHIPS):
-                                resent[task.id] = resent.get(task.id, 0) + 1
-                                sent += files.ship(pool.client, files.wanted_files(hashes))
-                                submit(task)
-                                continue
-                            db.insert(row)
-                            failed += row["status"] == "error"
-                            finished_now += 1
-                            pace.update(finished_now)
-                            bar.update(1)
-                            bar.set_postfix_str(f"failed {failed}, {pace.text()}", refresh=False)
+                                rows = [failed_row(task, f"the worker failed: {error_text(exc)}") for task in batch]
+                            for task, row in zip(batch, rows):
+                                if (ships and row["status"] == "error" and (row["error"] or "").startswith(files.MISSING)
+                                        and resent.get(task.id, 0) < MAX_RESHIPS):
+                                    resent[task.id] = resent.get(task.id, 0) + 1
+                                    sent += files.ship(pool.client, files.wanted_files(hashes))
+                                    submit([task])
+                                    continue
+                                db.insert(row)
+                                failed += row["status"] == "error"
+                                finished_now += 1
+                                pace.update(finished_now)
+                                bar.update(1)
+                                bar.set_postfix_str(f"failed {failed}, {pace.text()}", refresh=False)
                             submit_next()
                 finally:
                     bar.close()
@@ -186,6 +196,38 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, *, workers: int | None = None, 
                         time.perf_counter() - start, pool_name, sent)
     finally:
         db.close()
+
+
+def batches(todo: list, workers: int) -> list[list]:
+    """The runs of ``todo`` (sorted seed by seed, as :func:`run_sweep` sorts them) as the batches it submits.
+
+    A batch is runs of one repeat and sample (one seed: the worker that runs them makes their set-up once,
+    :mod:`microservo.cosim.loop.setup_memo`, where runs sent one by one would each find a worker that may not
+    have it), at most :data:`MAX_BATCH_RUNS` runs and :data:`MAX_BATCH_SIMULATED_S` of ``run.duration_s``
+    (a batch's rows arrive when it ends), and, with fewer seeds than ``workers``, each seed split in parts so
+    that every worker has work."""
+    groups: list[list] = []
+    for task in todo:
+        if groups and (groups[-1][0].repeat, groups[-1][0].sample) == (task.repeat, task.sample):
+            groups[-1].append(task)
+        else:
+            groups.append([task])
+    parts = max(1, math.ceil(workers / len(groups))) if groups else 1
+    out = []
+    for group in groups:
+        size = math.ceil(len(group) / parts)
+        for i in range(0, len(group), size):
+            batch: list = []
+            simulated = 0.0
+            for task in group[i:i + size]:
+                d = float(task.scenario.get("run", {}).get("duration_s", DEFAULT_DURATION_S))
+                if batch and (len(batch) >= MAX_BATCH_RUNS or simulated + d > MAX_BATCH_SIMULATED_S):
+                    out.append(batch)
+                    batch, simulated = [], 0.0
+                batch.append(task)
+                simulated += d
+            out.append(batch)
+    return out
 
 
 def failed_row(task, message: str) -> dict:

@@ -1,8 +1,9 @@
 """What a worker runs for one run of a sweep: the scenario built from the task, run, and its result row returned.
 
 :func:`run_task` is the one function every executor calls (a local process pool and a Dask
-cluster alike). It never raises for a run's own failure: a run that raised returns a row with
-status "error", NaN metrics and the message, so a failure is a row, never a missing one.
+cluster alike), through :func:`run_tasks` for a batch of runs. It never raises for a run's own
+failure: a run that raised returns a row with status "error", NaN metrics and the message, so a
+failure is a row, never a missing one.
 Each process (each thread, on a Dask worker with several) keeps a
 :class:`~microservo.cosim.batch.cache.WorkerCache`: the stage FMU loaded once per distinct
 stage and reset between runs, the scene's rasters once per scene and objective, and the
@@ -42,6 +43,12 @@ def error_text(exc: BaseException) -> str:
     tb = traceback.extract_tb(exc.__traceback__)
     where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno} in {tb[-1].name})" if tb else ""
     return f"{type(exc).__name__}: {exc}{where}"
+
+
+def run_tasks(tasks: list[dict]) -> list[dict]:
+    """:func:`run_task` of each of ``tasks`` in turn (a batch of one seed's runs,
+    :func:`microservo.cosim.batch.sweep.batches`): their rows, in the same order."""
+    return [run_task(task) for task in tasks]
 
 
 def run_task(task: dict) -> dict:
