@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -526,23 +527,32 @@ def _coerce(value, default):
     return value
 
 
+@functools.lru_cache(maxsize=1)
+def _sections() -> dict:
+    """Section name -> (its dataclass, its fields by name), in the Scenario's order."""
+    out = {}
+    for f in dataclasses.fields(Scenario):
+        if f.name != "base_dir":
+            cls = f.default_factory().__class__
+            out[f.name] = (cls, {g.name: g for g in dataclasses.fields(cls)})
+    return out
+
+
 def from_dict(data: dict, source: str = "scenario", base_dir: str | Path = ".") -> Scenario:
     """Validate plain data (as read from TOML) into a frozen Scenario; all problems at once."""
     problems: list[str] = []
-    sections = {f.name: f for f in dataclasses.fields(Scenario) if f.name != "base_dir"}
+    sections = _sections()
     if not isinstance(data, dict):
         raise ScenarioError(["the scenario must be a table of sections"], source)
     for key in data:
         if key not in sections:
             problems.append(_unknown(key, list(sections)))
     built = {}
-    for name, sec_field in sections.items():
-        cls = sec_field.default_factory().__class__
+    for name, (cls, fields) in sections.items():
         given = data.get(name, {})
         if not isinstance(given, dict):
             problems.append(f"{name} = {given!r}: must be a table [{name}]")
             given = {}
-        fields = {f.name: f for f in dataclasses.fields(cls)}
         kwargs = {}
         for key, value in given.items():
             if key not in fields:

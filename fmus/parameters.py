@@ -22,6 +22,7 @@ def _parameters() -> dict[str, tuple[str, float, float, float]]:
     return out
 
 
+@lru_cache(maxsize=1)
 def _defaults() -> dict[str, float]:
     return {k: v[1] for k, v in _parameters().items()}
 

@@ -407,15 +407,15 @@ class StageFMU(ClosingStage):
             self._send_inputs(comp, v_cmd, x_target, mode)
             t, t_s = self._step_samples_python(comp, h, rows)
             self._check("fmi2GetInteger", self._c_get_int(comp, self._vr_int_out, 1, self._ticks_buf))
-        out = real_np.copy()
+        out = real_np.reshape(n, -1, N_AXES).copy()  # (n, 5, 4): x_true, x_enc, v, following error, current
         out.flags.writeable = False
         sat = sat_np != 0
         sat.flags.writeable = False
         o = out[-1]
-        last = StageState._made(t, o[0:4], o[4:8], o[8:12], o[12:16], o[16:20], sat[-1], int(self._ticks_buf[0]))
+        last = StageState._made(t, o[0], o[1], o[2], o[3], o[4], sat[-1], int(self._ticks_buf[0]))
         t_s.flags.writeable = False
-        return StageSamples._made(t_s, out[:, 0:4], out[:, 4:8], out[:, 8:12], out[:, 12:16], out[:, 16:20], sat,
-                                  last)
+        b = out.transpose(1, 0, 2)  # b[i] is out[:, i]: (n, 4) views of the one buffer
+        return StageSamples._made(t_s, b[0], b[1], b[2], b[3], b[4], sat, last)
 
     def _step_samples_compiled(self, comp, h: float, c_args) -> np.ndarray:
         """The steps by the compiled loop (the same calls as :meth:`_step_samples_python`); their end times."""

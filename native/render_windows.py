@@ -83,8 +83,10 @@ def _arrays_ok(level, bank) -> bool:
             and bank.ndim == 2 and bank.flags.c_contiguous)
 
 
-def _fill(c: _Call, level, s, tx, ty, windows, bank, oy, ox, negative, noise, n: int, h: int, w: int) -> bool:
-    """Fill ``c.args`` with everything but the output (False where the arguments are not the kernel's)."""
+def _fill(c: _Call, level, s, tx, ty, windows, bank, oy, ox, negative, noise, n: int, h: int, w: int,
+          rows: list | None = None) -> bool:
+    """Fill ``c.args`` with everything but the output (False where the arguments are not the kernel's);
+    ``rows``: ``windows.tolist()``, where the caller has it."""
     if c.level is not level or c.bank is not bank:  # an array's dtype, shape and layout stay with the array
         if not _arrays_ok(level, bank):
             return False
@@ -97,7 +99,8 @@ def _fill(c: _Call, level, s, tx, ty, windows, bank, oy, ox, negative, noise, n:
         return False
     mode, inv_gain, read_var, read_sigma, maxval = noise
     oy, ox, s = int(oy), int(ox), int(s)
-    rows = wins.tolist()
+    if rows is None:
+        rows = wins.tolist()
     xs, ys = [r[0] for r in rows], [r[1] for r in rows]
     if (s < 1 or any(r[2] != w or r[3] != h for r in rows) or oy < 0 or ox < 0 or min(xs) < 0 or min(ys) < 0
             or oy + max(ys) + h > bank.shape[0] or ox + max(xs) + w > bank.shape[1]
@@ -140,19 +143,22 @@ def render(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray,
 
 
 def render_stack(level: np.ndarray, s: int, tx: float, ty: float, windows: np.ndarray, bank: np.ndarray, oy: int,
-                 ox: int, negative: bool, noise: tuple, dtype) -> np.ndarray | None:
+                 ox: int, negative: bool, noise: tuple, dtype, rows: list | None = None) -> np.ndarray | None:
     """:func:`render` of ``windows`` (N, 4), all of one size ``(w, h)``, into a new ``(N, h, w)`` array of
     ``dtype`` (uint8 or uint16), or None where :func:`render` declines. The kernel writes into a buffer this
-    thread keeps per shape (its address read once); the result is a copy of it."""
+    thread keeps per shape (its address read once); the result is a copy of it. ``rows``: ``windows.tolist()``,
+    where the caller has it."""
     wins = np.asarray(windows)
     if wins.ndim != 2 or wins.shape[1] != 4 or not len(wins) or wins.dtype.kind not in "iu":
         return None
-    n, w, h = len(wins), int(wins[0, 2]), int(wins[0, 3])
-    dt = np.dtype(dtype)
+    if rows is None:
+        rows = wins.tolist()
+    n, w, h = len(rows), rows[0][2], rows[0][3]
+    dt = dtype if type(dtype) is np.dtype else np.dtype(dtype)
     if dt != np.uint8 and dt != np.uint16:
         return None
     c = _call()
-    if not _fill(c, level, s, tx, ty, wins, bank, oy, ox, negative, noise, n, h, w):
+    if not _fill(c, level, s, tx, ty, wins, bank, oy, ox, negative, noise, n, h, w, rows):
         return None
     key = (n, h, w, dt)
     held = c.stacks.get(key)

@@ -302,6 +302,8 @@ class Master:
             u_now = np.zeros(len(dofs))
         rec = Recorder(len(x0))
         rec.stage_state(state)
+        cost_render, cost_track, cost_control, cost_fmu = (rec.cost[k].append for k in ("render", "track", "control",
+                                                                                        "fmu"))
         status, message = "ok", ""
         predicted = x0.copy()
         stopped = False
@@ -379,7 +381,9 @@ class Master:
                         u_apply = queue.popleft()
                         predicted = predictor.predict(x, T * (J @ u_apply).reshape(-1, 2))
                 t3 = time.perf_counter()
-                rec.costs(render=t1 - t0, track=t2 - t1, control=t3 - t2)
+                cost_render(t1 - t0)
+                cost_track(t2 - t1)
+                cost_control(t3 - t2)
                 rec.frame(t_k, x, err, res.residuals, res.lost, u_apply, missed)
             else:
                 rec.stopped_frame(t_k, u_apply)
@@ -398,7 +402,7 @@ class Master:
                 u_now = u_apply
             state = samples.last
             rec.stage_samples(samples)
-            rec.costs(fmu=time.perf_counter() - t0)
+            cost_fmu(time.perf_counter() - t0)
             bar.update(1)
         bar.close()
         loop_s = time.perf_counter() - loop_start
@@ -449,7 +453,10 @@ def consensus(found: np.ndarray, predicted: np.ndarray, missed: np.ndarray, trac
 
 def _inside(wins: np.ndarray, width: int, height: int) -> bool:
     """Every window ``(x0, y0, w, h)`` of ``wins`` (N, 4) lies inside the ``width x height`` frame."""
-    return all(x0 >= 0 and y0 >= 0 and x0 + w <= width and y0 + h <= height for x0, y0, w, h in wins.tolist())
+    for x0, y0, w, h in wins.tolist():
+        if x0 < 0 or y0 < 0 or x0 + w > width or y0 + h > height:
+            return False
+    return True
 
 
 def _period_changes(pending: list, u_now, t_k: float, T: float):

@@ -137,7 +137,7 @@ class Recorder:
         self.t, self.x, self.err, self.res, self.lost, self.u, self.missed = [], [], [], [], [], [], []
         # the stage series in chunks (one per stage_state or stage_samples call), joined once at the end
         self._stage = ([], [], [], [], [])  # t (n,), x_true, x_enc, current (n, 4), saturated (n, 4) bool
-        self.cost = {"fmu": [], "render": [], "track": [], "control": []}
+        self.cost = {"fmu": [], "render": [], "track": [], "control": []}  # a frame's wall time of each part, s
 
     def stage_state(self, state) -> None:
         """One stage sample (a :class:`microservo.fmus.stage.StageState`)."""
@@ -178,11 +178,6 @@ class Recorder:
         """A frame after a safe stop: nothing measured."""
         self.frame(t_k, np.full((self.m, 2), np.nan), np.full((self.m, 2), np.nan), np.full(self.m, np.nan),
                    np.zeros(self.m, bool), command)
-
-    def costs(self, **seconds) -> None:
-        """Wall time of the parts of one frame (fmu, render, track, control)."""
-        for k, v in seconds.items():
-            self.cost[k].append(v)
 
     def stage_at_frames(self, samples_per_frame: int) -> np.ndarray:
         """(K, 4) true stage pose at each frame time: the stage sample at t_k is index k * samples_per_frame."""

@@ -388,7 +388,7 @@ class Camera:
             s, tx, ty = tr
             if _compiled.available():  # one C call (microservo.native.render_windows)
                 out = _compiled.render_stack(arr, s, tx, ty, wins, self._bank, oy, ox, negative, self._kernel_noise(),
-                                             self.dtype)
+                                             self.dtype, wl)
                 if out is not None:
                     return out
             return self._windows_translation(arr, s, tx, ty, wins, self._bank, oy, ox, negative)
