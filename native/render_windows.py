@@ -99,13 +99,13 @@ def _fill(c: _Call, level, s, tx, ty, windows, bank, oy, ox, negative, noise, n:
         return False
     mode, inv_gain, read_var, read_sigma, maxval = noise
     oy, ox, s = int(oy), int(ox), int(s)
-    if rows is None:
-        rows = wins.tolist()
-    xs, ys = [r[0] for r in rows], [r[1] for r in rows]
-    if (s < 1 or any(r[2] != w or r[3] != h for r in rows) or oy < 0 or ox < 0 or min(xs) < 0 or min(ys) < 0
-            or oy + max(ys) + h > bank.shape[0] or ox + max(xs) + w > bank.shape[1]
-            or mode not in (NOISE_NONE, NOISE_READ, NOISE_SHOT) or not (math.isfinite(tx) and math.isfinite(ty))):
+    if (s < 1 or oy < 0 or ox < 0 or mode not in (NOISE_NONE, NOISE_READ, NOISE_SHOT)
+            or not (math.isfinite(tx) and math.isfinite(ty))):
         return False
+    y_end, x_end = bank.shape[0] - oy - h, bank.shape[1] - ox - w  # the last window origin the bank holds
+    for x0, y0, ww, hh in wins.tolist() if rows is None else rows:
+        if ww != w or hh != h or x0 < 0 or y0 < 0 or y0 > y_end or x0 > x_end:
+            return False
     a = c.args
     if c.noise != noise:
         a.noise_mode, a.inv_gain, a.read_var, a.read_sigma, a.maxval = (int(mode), float(inv_gain), float(read_var),
