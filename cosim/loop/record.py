@@ -115,8 +115,9 @@ def project_part_points_at_poses(part_points_m, poses, optics: Optics) -> np.nda
                                             optics.image_size, **optics.mount)
         return out
     theta = poses[:, 3].tolist()
-    c = np.array([np.cos(t) for t in theta])[:, None]
-    s = np.array([np.sin(t) for t in theta])[:, None]
+    # cos(+-0) = 1 and sin(+-0) = +-0 exactly: a pose that has not turned needs no call
+    c = np.array([1.0 if t == 0.0 else np.cos(t) for t in theta])[:, None]
+    s = np.array([t if t == 0.0 else np.sin(t) for t in theta])[:, None]
     x, y = poses[:, 0, None], poses[:, 1, None]
     m = optics.magnification
     sx, sy = optics.pixel_pitch_m
