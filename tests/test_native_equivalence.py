@@ -384,6 +384,29 @@ def render_cases(draw):
                 seed=draw(st.integers(0, 2 ** 32 - 1)))
 
 
+@pytest.mark.parametrize("config", CONFIGS)
+def test_render_stack_is_the_render_kernel_into_a_new_array(config):
+    """render_windows.render_stack (the kernel into the buffer it keeps, copied out) gives render's pixels into the
+    caller's array, for strides 1..3 and windows of 3..40 px, and declines (None) exactly where render does."""
+    require_compiled(render_windows)
+    cam = camera(config)
+    rng = np.random.default_rng(23)
+    top = cam.full_scale_grey
+    for s, w, h, n in ((1, 40, 40, 5), (2, 17, 3, 2), (3, 3, 9, 4), (1, 36, 36, 1)):
+        level = blurred_noise(rng, (s * (h + 4) + 60, s * (w + 4) + 80), 1.0, mean=top * 0.45, std=top * 0.2)
+        for tx, ty in ((0.0, 0.0), (1.25, 3.5), (-0.5, 0.0)):
+            wins = np.column_stack([rng.integers(0, 20, n), rng.integers(0, 15, n), np.full(n, w), np.full(n, h)])
+            args = (level, s, tx, ty, wins, cam._bank, int(rng.integers(0, 256)), int(rng.integers(0, 256)),
+                    bool(rng.integers(0, 2)), cam._kernel_noise())
+            out = np.empty((n, h, w), cam.dtype)
+            took = render_windows.render(*args, out)
+            stack = render_windows.render_stack(*args, cam.dtype)
+            assert (stack is not None) == took == kernel_takes(level.shape, s, tx, ty, wins, w, h)
+            if took:
+                assert stack.dtype == cam.dtype and stack.shape == (n, h, w)
+                np.testing.assert_array_equal(stack, out)
+
+
 @settings(max_examples=150, **FUZZ)
 @given(render_cases())
 def test_render_kernel_is_the_translation_path(case):

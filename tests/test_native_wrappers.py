@@ -189,6 +189,33 @@ def test_render_windows_never_crashes(call):
     same_outcome(got, want)
 
 
+def test_stacks_and_track_steps_are_new_arrays_each_frame():
+    """The compiled render and track step work in buffers they keep; what they return is the caller's: a stack,
+    a result, stay as they were when the next frame is rendered and tracked into the same buffers."""
+    require_compiled(render_windows, track_step)
+    cam = camera()
+    px = cam.object_pixel_m[0]
+    wins = np.array([[100, 80, 40, 40], [300, 200, 40, 40], [500, 400, 40, 40]])
+    first = cam.render_windows((3 * px, -2 * px, 0.0, 0.0), 1, wins)
+    kept = first.copy()
+    second = cam.render_windows((7 * px, 5 * px, 0.0, 0.0), 2, wins)
+    assert not np.array_equal(first, second)  # two different frames ...
+    np.testing.assert_array_equal(first, kept)  # ... the first untouched by the second
+    tr = SSDTracker(template_size=16, search_radius_px=4)
+    f = frame()
+    tr.select(f, [(40, 40), (90, 60)])
+    steps = []
+    for shift in (0.0, 1.5):
+        pred = tr.positions + shift
+        stack = np.stack([f[y0:y0 + h, x0:x0 + w] for x0, y0, w, h in tr.window_array(pred).tolist()])
+        got = tr.track_windows(stack, pred)
+        steps.append((got, got.positions.copy(), got.residuals.copy()))
+    (r0, p0, res0), (r1, _, _) = steps
+    np.testing.assert_array_equal(r0.positions, p0)
+    np.testing.assert_array_equal(r0.residuals, res0)
+    assert r0.positions is not r1.positions
+
+
 _FRAME = []
 
 
