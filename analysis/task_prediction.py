@@ -10,9 +10,9 @@ positioner's FMU (:func:`microservo.analysis.robust.simulate_plant`) by the phas
 the first frame after which the error stays within ``tolerance_um`` for ``settle_frames`` frames.
 
 The other phases take the time their keys and the turret give (a focus sweep's frames and the focus
-drive's moves, an objective change's ``turret.change_s``, a lift's frames at ``controller.v_max_mm_s``).
-The sum is the task's predicted time; ``report`` and the task's own record set it beside the
-co-simulation's.
+drive's moves, an objective change's ``turret.change_s``, a zoom's frames to within 1 % of its
+magnification, a lift's frames at ``controller.v_max_mm_s``). The sum is the task's predicted time;
+``microservo run`` sets each phase's beside the co-simulation's (:func:`with_prediction`).
 """
 from __future__ import annotations
 
