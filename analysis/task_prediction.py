@@ -30,6 +30,7 @@ from microservo.cosim.task import mechanics
 from microservo.cosim.task.bodies import image_map
 from microservo.cosim.task.runner import Z_SETTLE_FRAMES, servo_tolerance_m
 from microservo.cosim.task.turret import ZOOM_PREFIX, offsets_m, zoom_optics, zoom_setting, zoom_step
+from microservo.errors import MicroservoError
 
 #: The keys of ``[stage]`` an own FMU is mapped by (copied from ``[manipulator]`` for a phase that moves the part).
 OWN_FMU_KEYS = ("fmu", "command", "inputs", "outputs", "encoder_outputs", "params", "travel_um", "max_speed_mm_s")
@@ -82,14 +83,20 @@ def servo_scenario(scenario, phase, objective: str, error_px) -> scenario_mod.Sc
     if phase["positioner"] == "manipulator":
         data["stage"] = {k: data["manipulator"][k] for k in OWN_FMU_KEYS}
         data["thermal"]["dT_K"] = 0.0
-    e = np.asarray(error_px, dtype=float)
-    size = float(np.hypot(*e))
-    sign = -1.0 if (phase["what"] == "relative" and phase["positioner"] == "stage") else 1.0
-    step = -sign * e  # what the positioner's motion must do to the image
-    data["step"] = {"px": min(size, 500.0), "direction_deg": math.degrees(math.atan2(step[1], step[0]))}
+    step = servo_step_px(phase, error_px)
+    size = float(np.hypot(*step))
+    # the step's own keys only name it (the simulation takes the whole vector, servo_step_px): a coarse phase's
+    # step may be longer than a step scenario's frame allows
+    data["step"] = {"px": min(size, 50.0), "direction_deg": math.degrees(math.atan2(step[1], step[0]))}
     data["run"]["duration_s"] = phase.timeout_s
     data["controller"]["diverge_px"] = max(float(data["controller"]["diverge_px"]), 2.0 * size + 1.0)
     return scenario_mod.from_dict(data, source=f"servo phase {phase.name!r}", base_dir=scenario.base_dir)
+
+
+def servo_step_px(phase, error_px) -> np.ndarray:
+    """The image motion (px, (2,)) a servo phase's positioner must make to remove ``error_px``."""
+    sign = -1.0 if (phase["what"] == "relative" and phase["positioner"] == "stage") else 1.0
+    return -sign * np.asarray(error_px, dtype=float)
 
 
 def end_frame(error_px: np.ndarray, tol_px: float, settle_frames: int) -> int | None:
@@ -114,8 +121,7 @@ def predict_servo(scenario, phase, objective: str, error_px) -> dict:
     T = design.T_s
     frames = int(math.ceil(phase.timeout_s / T)) + HORIZON_MARGIN_FRAMES
     delays = np.full(frames + 1, design.latency_frames * T)
-    step = (sc.step.px * math.cos(math.radians(sc.step.direction_deg)),
-            sc.step.px * math.sin(math.radians(sc.step.direction_deg)))
+    step = servo_step_px(phase, error_px)
     sim = simulate_plant(design, stage, delays, frames, step, scenario.controller.deadband_px,
                          scenario.controller.deadband_mode)
     optics = optics_of(scenario, objective)
@@ -223,4 +229,8 @@ def with_prediction(scenario, summary: dict) -> dict:
     started from the error it started from in the run (the phases the task did not reach from the nominal)."""
     starts = {p["name"]: p["info"]["start_error_px"] for p in summary["phases"]
               if p["kind"] == "servo" and "start_error_px" in p.get("info", {})}
-    return {**summary, "prediction": predict_task(scenario, starts)}
+    try:
+        return {**summary, "prediction": predict_task(scenario, starts)}
+    except MicroservoError as exc:  # the run's record stands without it; say why there is none
+        return {**summary, "prediction": {"error": str(exc), "phases": [], "servo": [], "total_s": None,
+                                          "complete": False}}

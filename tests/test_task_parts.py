@@ -127,3 +127,19 @@ def test_the_correlation_finds_a_known_shift_of_the_appearance_model_to_a_quarte
     # the content at x in the frame is the model's at x + shift: the body was moved by (3.3, +2.6) px
     # (y up on the part is rows down in the image)
     assert np.allclose(shifts, [-3.3, -2.6], atol=0.3)
+
+
+def test_a_prediction_the_analysis_cannot_make_leaves_the_runs_record_whole_and_says_why(tmp_path):
+    import shutil
+
+    from microservo.analysis.task_prediction import with_prediction
+
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    shutil.copytree(examples / "manipulator_xyz", tmp_path / "manipulator_xyz")
+    shutil.copy(examples / "assembly_place_chip.toml", tmp_path)
+    sc = sc_mod.load(tmp_path / "assembly_place_chip.toml")
+    shutil.rmtree(tmp_path / "manipulator_xyz")  # gone after the run: the analysis cannot identify it
+    summary = {"status": "ok", "phases": [{"name": "coarse", "kind": "servo", "info": {"start_error_px": [900.0, 0.0]}}]}
+    out = with_prediction(sc, summary)
+    assert out["phases"] == summary["phases"] and out["status"] == "ok"
+    assert out["prediction"]["total_s"] is None and "manipulator_xyz" in out["prediction"]["error"]

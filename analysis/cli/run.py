@@ -104,8 +104,11 @@ def run_task(scenario, args) -> int:
     print(format_table(["phase", "kind", "objective", "start s", "time s", "predicted s", "done", "error µm",
                         "message"], task_rows(summary)))
     pred = summary["prediction"]
-    print(f"task time {summary['total_time_s']:.2f} s, predicted {pred['total_s']:.2f} s (each servo phase from the "
-          "error it started with)")
+    if pred.get("error"):
+        print(f"task time {summary['total_time_s']:.2f} s; no prediction: {pred['error']}")
+    else:
+        print(f"task time {summary['total_time_s']:.2f} s, predicted {pred['total_s']:.2f} s (each servo phase from "
+              "the error it started with)")
     fe, gap = summary["final_error_um"], summary["placement_gap_error_um"]
     height = "" if gap is None else f"; its height when released {gap:+.3f} µm from the asked gap"
     print(f"placement error: x {fe['x']:+.3f} µm, y {fe['y']:+.3f} µm (lateral {fe['lateral']:.3f} µm){height}")
