@@ -43,12 +43,7 @@ FINE = [{"kind": "acquire"}, {"kind": "servo", "name": "fine"}, {"kind": "releas
 
 def variant(phases, **keys):
     """The example's rig with ``phases`` and keys replaced (``section__key``)."""
-    data = sc_mod.load(EXAMPLE).to_dict(resolve_q=False)
-    data["task"] = phases
-    for key, value in keys.items():
-        sec, _, name = key.partition("__")
-        data[sec][name] = value
-    return sc_mod.from_dict(data, base_dir=EXAMPLES)
+    return sc_mod.load(EXAMPLE).replace(task=phases, **keys)
 
 
 def placement(seed: int) -> dict:

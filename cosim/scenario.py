@@ -593,14 +593,15 @@ class Scenario:
         return out
 
     def replace(self, **sections) -> "Scenario":
-        """A copy with whole sections or ``section__key=value`` entries replaced (validated)."""
+        """A copy with whole sections (``stage={...}``, ``task=[...]``: the phases) or ``section__key=value``
+        entries replaced (validated)."""
         data = self.to_dict(resolve_q=False)  # a default Q stays "Table 1's for the objective"
         for key, value in sections.items():
             sec, _, name = key.partition("__")
-            if sec == "task":
-                data["task"] = value
-                continue
-            data[sec][name] = value
+            if name:
+                data[sec][name] = value
+            else:
+                data[sec] = value
         return from_dict(data, base_dir=self.base_dir)
 
 

@@ -18,6 +18,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from microservo.errors import FMUParameterError
+from microservo.fmus.axes import AXES
+
 #: ``mode`` values of :meth:`Stage.step_samples`: the axis takes a velocity, or a position target.
 MODE_VELOCITY, MODE_POSITION = 0, 1
 
@@ -105,6 +108,29 @@ class ParameterInfo:
     start: float | int
     description: str
 
+
+
+def one_mode_command(name: str, command: str, own_mode: int, axes, v_cmd, x_target, mode) -> np.ndarray | None:
+    """The command (4,) that :meth:`Stage.step_samples`' arguments give a stage whose axes all take one kind of
+    command (``command``, mode ``own_mode``): ``x_target`` for position, ``v_cmd`` for velocity, None to keep
+    the last. A ``mode`` given must be ``own_mode`` on each of ``axes`` (names); raises
+    :class:`~microservo.errors.FMUParameterError` naming the argument otherwise."""
+    if mode is not None:
+        modes = [int(mode)] * len(AXES) if np.isscalar(mode) else [int(x) for x in mode]
+        if len(modes) != len(AXES):
+            raise FMUParameterError(f"mode has {len(modes)} entries; allowed {len(AXES)} (X, Y, Z, THETA)", "mode")
+        wrong = [a for a in axes if modes[AXES.index(a)] != own_mode]
+        if wrong:
+            raise FMUParameterError(f"mode = {modes}: {name} takes {command} commands only (stage.command), so axes "
+                                    f"{wrong} must be in mode {own_mode}", "mode")
+    cmd = x_target if own_mode == MODE_POSITION else v_cmd
+    if cmd is None:
+        return None
+    cmd = np.asarray(cmd, dtype=float)
+    if cmd.shape != (len(AXES),):
+        what = "x_target" if own_mode == MODE_POSITION else "v_cmd"
+        raise FMUParameterError(f"{what} has shape {cmd.shape}; allowed {len(AXES)} values (X, Y, Z, THETA)", what)
+    return cmd
 
 
 class ClosingStage:

@@ -52,6 +52,7 @@ from microservo.fmus.interface import (
     ParameterInfo,
     StageSamples,
     StageState,
+    one_mode_command,
 )
 from microservo.fmus.mapping import FmuInfo, ParamSetting, StageMapping, resolve_mapping, si_symbol, unit_to_si
 
@@ -258,6 +259,7 @@ class MappedStage(ClosingStage):
         ins = list(m.inputs.values())
         outs = list(m.outputs.values()) + list(m.encoder_outputs.values())
         self._in_idx = np.array([AXIS_INDEX[c.axis] for c in ins], dtype=int)
+        self._in_axes = tuple(c.axis for c in ins)
         self._in_factor = np.array([c.factor for c in ins])
         self._in_offset = np.array([c.offset for c in ins])
         self._pos_idx = np.array([AXIS_INDEX[c.axis] for c in m.outputs.values()], dtype=int)
@@ -348,27 +350,11 @@ class MappedStage(ClosingStage):
             out[v.name] = ParameterInfo(v.name, int(v.valueReference), v.type, unit, start, v.description or "")
         return out
 
-    def _check_mode(self, mode) -> None:
-        if mode is None:
-            return
-        modes = [int(mode)] * N_AXES if np.isscalar(mode) else [int(x) for x in mode]
-        if len(modes) != N_AXES:
-            raise FMUParameterError(f"mode has {len(modes)} entries; allowed {N_AXES} (X, Y, Z, THETA)", "mode")
-        wrong = [AXES[i] for i in self._in_idx if modes[i] != self._mode]
-        if wrong:
-            raise FMUParameterError(f"mode = {modes}: {self.name} takes {self.mapping.command} commands only "
-                                    f"(stage.command), so axes {wrong} must be in mode {self._mode}", "mode")
-
     def _send(self, v_cmd, x_target, mode) -> None:
         """The mapped axes' commands, converted to the FMU's units, in one set (skipped when None)."""
-        self._check_mode(mode)
-        cmd = x_target if self._mode == MODE_POSITION else v_cmd
+        cmd = one_mode_command(self.name, self.mapping.command, self._mode, self._in_axes, v_cmd, x_target, mode)
         if cmd is None:
             return
-        cmd = np.asarray(cmd, dtype=float)
-        if cmd.shape != (N_AXES,):
-            what = "x_target" if self._mode == MODE_POSITION else "v_cmd"
-            raise FMUParameterError(f"{what} has shape {cmd.shape}; allowed {N_AXES} values (X, Y, Z, THETA)", what)
         self._in_np[:] = (cmd[self._in_idx] - self._in_offset) / self._in_factor
         self._call("set inputs", self._backend.set_reals, self._vr_in, self._val_in, self._n_in)
 

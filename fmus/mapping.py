@@ -576,6 +576,26 @@ def _within(c: _Checker, key: str, var: ModelVariable, raw: Any, p: ParamSetting
     return None
 
 
+def checked_command(key: str, command: str, problems: list) -> str:
+    """``<key>.command`` if it is one of :data:`COMMANDS`, else a problem and "position" (to check the rest with)."""
+    if command in COMMANDS:
+        return command
+    problems.append(f"{key}.command = {command!r}: allowed: {', '.join(map(repr, COMMANDS))}")
+    return "position"
+
+
+def axis_entries(key: str, tables: dict, problems: list):
+    """``(table, axis, variable)`` of every entry of the axis tables (``inputs`` ...: axis -> variable), in the
+    axes' order; an entry whose key is not an axis is a problem, not an entry."""
+    for table, given in tables.items():
+        for axis in sorted(given, key=lambda a: AXES.index(a) if a in AXES else len(AXES)):
+            if axis not in AXES:
+                problems.append(f"{key}.{table}.{axis} = {given[axis]!r}: {axis!r} is not an axis; allowed: "
+                                f"{', '.join(AXES)}")
+                continue
+            yield table, axis, given[axis]
+
+
 def check_mapping(path: str | Path, command: str, inputs: Mapping, outputs: Mapping,
                   encoder_outputs: Mapping | None = None, params: Mapping | None = None,
                   driven_axes: Iterable[str] = (), key: str = "stage") -> tuple[StageMapping | None, list[str]]:
@@ -616,21 +636,14 @@ def check_mapping(path: str | Path, command: str, inputs: Mapping, outputs: Mapp
                        + "; ".join(complaints[:_MAX_VALIDATION_NOTES]) + (f"; and {more} more" if more > 0 else ""))
     if not _fmu_level(c, value):
         return None, c.problems
-    if command not in COMMANDS:
-        c.problems.append(f"{key}.command = {command!r}: allowed: {', '.join(map(repr, COMMANDS))}")
-        command = "position"
+    command = checked_command(key, command, c.problems)
     tables = {"inputs": dict(inputs or {}), "outputs": dict(outputs or {}),
               "encoder_outputs": dict(encoder_outputs or {})}
     resolved: dict[str, dict[str, Channel]] = {t: {} for t in tables}
-    for table, given in tables.items():
-        for axis in sorted(given, key=lambda a: AXES.index(a) if a in AXES else len(AXES)):
-            if axis not in AXES:
-                c.problems.append(f"{key}.{table}.{axis} = {given[axis]!r}: {axis!r} is not an axis; allowed: "
-                                  f"{', '.join(AXES)}")
-                continue
-            ch = c.channel(table, axis, given[axis], command)
-            if ch is not None:
-                resolved[table][axis] = ch
+    for table, axis, variable in axis_entries(key, tables, c.problems):
+        ch = c.channel(table, axis, variable, command)
+        if ch is not None:
+            resolved[table][axis] = ch
     _axis_problems(c, tables, list(driven_axes))
     settings = {}
     for name, raw in dict(params or {}).items():

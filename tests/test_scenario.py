@@ -102,3 +102,14 @@ def test_a_q_of_the_wrong_size_names_controller_q_and_the_size_the_features_need
     with pytest.raises(ScenarioError, match=match):
         sc.from_dict({"controller": {"q": q}})
     assert sc.from_dict({"controller": {"q": [1.0] * 4}, "features": {"count": 2}}).q_value == [1.0] * 4
+
+
+def test_replace_takes_a_whole_section_or_one_key_and_validates_either():
+    from microservo.cosim.scenario import from_dict
+
+    sc = from_dict({})
+    whole = sc.replace(step={"px": 20.0})
+    assert whole.step.px == 20.0 and whole.step.direction_deg == 0.0
+    assert sc.replace(step__px=20.0) == whole
+    with pytest.raises(ScenarioError, match="step.px = 900.0"):
+        sc.replace(step={"px": 900.0})

@@ -17,12 +17,7 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "assembly_place_chi
 
 def task(phases, **sections):
     """The example's rig (its manipulator, turret and part) with ``phases`` and sections replaced by key."""
-    data = sc_mod.load(EXAMPLE).to_dict(resolve_q=False)
-    data["task"] = phases
-    for key, value in sections.items():
-        sec, _, name = key.partition("__")
-        data[sec][name] = value
-    return sc_mod.from_dict(data, base_dir=EXAMPLE.parent)
+    return sc_mod.load(EXAMPLE).replace(task=phases, **sections)
 
 
 FINE = [{"kind": "acquire"}, {"kind": "servo", "name": "fine"}, {"kind": "release", "retract_um": 10.0},
@@ -36,10 +31,11 @@ def test_a_chip_placed_at_500x_ends_within_a_fifth_of_a_micrometre_and_its_recor
     assert d["status"] == "ok" and d["seed"] == 1
     assert [p["kind"] for p in d["phases"]] == ["acquire", "servo", "release", "verify"]
     assert all(p["settled"] for p in d["phases"])
+    # the fine servo ends within 1.5 deadbands (0.26 µm at 500X) and usually well inside; the chip rests on the target
     assert d["final_error_um"]["lateral"] < 0.2 and abs(d["final_error_um"]["z"]) < 1e-9
     fine = d["phases"][1]
-    assert fine["duration_s"] < 0.5 and np.hypot(*fine["error_um"]) < 0.3
-    # the verify phase measured what is true, to a few hundredths of a micrometre
+    assert fine["duration_s"] < 0.5 and np.hypot(*fine["error_um"]) < 0.3  # a few frames; its end tolerance 0.26 µm
+    # the verify phase measured what is true: 0.06 µm is a third of a 500X pixel (the tracker's error is ~0.02 px)
     att = d["phases"][3]["info"]["attempts"][0]
     assert np.allclose(att["measured_um"], att["true_um"], atol=0.06)
     assert sum(d["phase_share"].values()) == pytest.approx(1.0)
@@ -114,7 +110,7 @@ def test_adhesion_moves_the_released_chip_and_verify_sees_it(seed):
     att = d["phases"][3]["info"]["attempts"][0]
     assert np.allclose(att["measured_um"], att["true_um"], atol=0.06)
     true = np.hypot(*att["true_um"])
-    assert true == pytest.approx(np.hypot(*jump), abs=0.3)
+    assert true == pytest.approx(np.hypot(*jump), abs=0.3)  # the jump, plus the fine servo's residual (<= 0.26 µm)
     assert d["status"] == ("ok" if np.hypot(*att["measured_um"]) <= 0.3 else "failed")
     assert any(e["kind"] == "adhesion" for e in d["events"])
 
@@ -129,7 +125,7 @@ def test_the_regrasp_loop_ends_within_tolerance_or_says_it_could_not():
         attempts = d["phases"][-1]["info"]["attempts"]
         final = np.hypot(*attempts[-1]["measured_um"])
         if d["status"] == "ok":
-            assert final <= 0.3 and d["final_error_um"]["lateral"] < 0.36
+            assert final <= 0.3 and d["final_error_um"]["lateral"] < 0.36  # the measure's 0.06 µm beside it
         else:
             assert len(attempts) == 5 and "after 4 re-grasp(s)" in d["message"]
 
@@ -158,6 +154,7 @@ def test_the_example_places_the_chip_within_half_a_micrometre_and_a_quarter_in_h
     objectives = [p["objective_end"] for p in d["phases"]]
     assert objectives[0] == "20X" and "100X" in objectives and objectives[-1] == "500X"
     heights = [p["info"] for p in d["phases"] if p["kind"] == "measure_height"]
+    # each height within 0.1 of its objective's depth of field (8.6 µm at 100X, 2.2 µm at 500X)
     assert abs(heights[0]["measured_gap_um"] - 40.0) < 0.86 and abs(heights[1]["measured_gap_um"] - 5.0) < 0.22
 
 

@@ -14,7 +14,7 @@ from microservo.cosim.microscope.scene import electrostatic_column
 from microservo.cosim.task.bodies import BodyPoses, Chip, TwoBodyImager, footprint
 from microservo.cosim.task.runner import _register
 from microservo.cosim.task.spec import KINDS, parse_phases
-from microservo.cosim.task.turret import offsets_m, predicted_after_change
+from microservo.cosim.task.turret import offsets_m
 from microservo.errors import ScenarioError
 
 CAMERA = dict(read_noise_grey=2.0, full_well_e=20000.0, bit_depth=8, psf="gaussian")
@@ -62,12 +62,6 @@ def test_turret_offsets_are_checked_per_catalog_objective():
     assert offsets_m(sc.turret, "100X")[1] == 0.0
 
 
-def test_a_magnification_change_scales_about_the_image_centre():
-    pts = np.array([[319.5, 239.5], [419.5, 239.5], [319.5, 139.5]])
-    out = predicted_after_change(pts, (640, 480), 5.0, (2.0, -1.0))
-    assert np.allclose(out, [[321.5, 238.5], [821.5, 238.5], [321.5, -261.5]])
-
-
 def test_the_camera_adds_to_a_grey_frame_the_noise_it_adds_to_its_own():
     o = objective("100X")
     cam = components.Camera(o, electrostatic_column(), seed=3, **CAMERA)
@@ -97,7 +91,7 @@ def test_the_frame_is_the_target_where_the_part_is_not_and_the_part_where_it_is(
     target, part = im.body_grey("target", poses), im.body_grey("part", poses)
     composed = target + a * (part - target)
     noisy = im.render(poses, 4).astype(float)
-    for mask in (a == 0.0, a == 1.0):
+    for mask in (a == 0.0, a == 1.0):  # zero-mean noise and rounding: a mean over thousands of pixels, 0.3 grey
         assert abs(np.mean(noisy[mask] - composed[mask])) < 0.3
     assert not np.allclose(target[a == 1.0], part[a == 1.0], atol=5.0)
 

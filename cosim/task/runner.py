@@ -64,10 +64,9 @@ class TaskRunner:
     """Runs ``scenario``'s phases (``[[task]]``) on its stage and manipulator (module docstring).
 
     ``stage`` and ``manipulator``: the positioners (:class:`microservo.fmus.interface.Stage`), at their start;
-    the runner does not close what it is given. ``manipulator_command``: how the manipulator's axes are
-    commanded ("velocity" or "position"; default ``manipulator.command``)."""
+    the runner does not close what it is given."""
 
-    def __init__(self, scenario, *, stage=None, manipulator=None, manipulator_command: str | None = None):
+    def __init__(self, scenario, *, stage=None, manipulator=None):
         if not scenario.task:
             raise InputError("task: the scenario has no [[task]] phases; a task scenario lists them in order")
         self.sc = sc = scenario
@@ -81,7 +80,7 @@ class TaskRunner:
             self._owned.append(manipulator)
         self.stage, self.manip = stage, manipulator
         self.stage_drive = StageDrive(stage, ("x", "y"), sc.stage.command, z_position=True)
-        self.manip_drive = StageDrive(manipulator, ("x", "y"), manipulator_command or sc.manipulator.command,
+        self.manip_drive = StageDrive(manipulator, ("x", "y"), sc.manipulator.command,
                                       z_position=True)
         p = sc.part
         self.size_m, self.thickness_m = p.size_um * 1e-6, p.thickness_um * 1e-6

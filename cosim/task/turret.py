@@ -25,20 +25,11 @@ import math
 
 import numpy as np
 
-from microservo.controllers.projection import image_centre_px
-
 
 def offsets_m(turret, objective: str) -> tuple[np.ndarray, float]:
     """``(parcentric (x, y) m, parfocal m)`` of ``objective`` in the turret section (0 where not given)."""
     pc = turret.parcentric_um.get(objective, [0.0, 0.0])
     return np.asarray(pc, dtype=float) * 1e-6, float(turret.parfocal_um.get(objective, 0.0)) * 1e-6
-
-
-def predicted_after_change(points_px, image_size, ratio: float, shift_px) -> np.ndarray:
-    """Where features at ``points_px`` (N, 2) are expected after a change of magnification by ``ratio``
-    (new / old) about the image centre, moved by ``shift_px`` (2,) (the known parcentric difference)."""
-    c = np.array(image_centre_px(image_size))
-    return c + ratio * (np.asarray(points_px, float) - c) + np.asarray(shift_px, float)
 
 
 #: The name of the optics a zoom has reached: ``zoom:<magnification>``.

@@ -47,7 +47,6 @@ from microservo.fmus.mapping import (
     _QUANTITY_DIMS,
     _SI_SYMBOL,
     BASE_UNITS,
-    COMMANDS,
     KNOWN_UNITS,
     FmuInfo,
     ParamSetting,
@@ -61,6 +60,8 @@ from microservo.fmus.mapping import (
     _UnitUnknown,
     _Unreadable,
     _within,
+    axis_entries,
+    checked_command,
     unit_to_si,
 )
 from microservo.fmus.ssp.schema import NS
@@ -463,22 +464,15 @@ def _check(c: _SystemChecker, zf, names, root, command, inputs, outputs, encs, d
             links.append(Link(s_port, e_port, gain, bias))
     order = _order(c, comps, links)
     # the axes
-    if command not in COMMANDS:
-        c.problems.append(f"{c.key}.command = {command!r}: allowed: {', '.join(map(repr, COMMANDS))}")
-        command = "position"
+    command = checked_command(c.key, command, c.problems)
     tables = {"inputs": inputs, "outputs": outputs, "encoder_outputs": encs}
     resolved: dict[str, dict] = {t: {} for t in tables}
-    for table, given in tables.items():
-        for axis in sorted(given, key=lambda a: AXES.index(a) if a in AXES else len(AXES)):
-            if axis not in AXES:
-                c.problems.append(f"{c.key}.{table}.{axis} = {given[axis]!r}: {axis!r} is not an axis; allowed: "
-                                  f"{', '.join(AXES)}")
-                continue
-            if given[axis] in failed:
-                continue
-            r = _axis_port(c, table, axis, given[axis], command, sys_conns, sys_feeds, sys_fed)
-            if r is not None:
-                resolved[table][axis] = r
+    for table, axis, variable in axis_entries(c.key, tables, c.problems):
+        if variable in failed:
+            continue
+        r = _axis_port(c, table, axis, variable, command, sys_conns, sys_feeds, sys_fed)
+        if r is not None:
+            resolved[table][axis] = r
     _axis_coverage(c, tables, driven, sys_conns)
     if c.problems:
         return None

@@ -38,6 +38,7 @@ from microservo.fmus.interface import (
     ParameterInfo,
     StageSamples,
     StageState,
+    one_mode_command,
 )
 from microservo.fmus.mapped import LOG_LENGTH, _Fmi2, _Fmi3, release_fmu
 from microservo.fmus.ssp.read import SystemPlan
@@ -225,26 +226,10 @@ class SystemStage(ClosingStage):
                                                            p.value_si, "")
         return out
 
-    def _check_mode(self, mode) -> None:
-        if mode is None:
-            return
-        modes = [int(mode)] * N_AXES if np.isscalar(mode) else [int(x) for x in mode]
-        if len(modes) != N_AXES:
-            raise FMUParameterError(f"mode has {len(modes)} entries; allowed {N_AXES} (X, Y, Z, THETA)", "mode")
-        wrong = [a for a in self.axes if modes[AXIS_INDEX[a]] != self._mode]
-        if wrong:
-            raise FMUParameterError(f"mode = {modes}: {self.name} takes {self.plan.command} commands only "
-                                    f"(stage.command), so axes {wrong} must be in mode {self._mode}", "mode")
-
     def _send(self, v_cmd, x_target, mode) -> None:
-        self._check_mode(mode)
-        cmd = x_target if self._mode == MODE_POSITION else v_cmd
+        cmd = one_mode_command(self.name, self.plan.command, self._mode, self.axes, v_cmd, x_target, mode)
         if cmd is None:
             return
-        cmd = np.asarray(cmd, dtype=float)
-        if cmd.shape != (N_AXES,):
-            what = "x_target" if self._mode == MODE_POSITION else "v_cmd"
-            raise FMUParameterError(f"{what} has shape {cmd.shape}; allowed {N_AXES} values (X, Y, Z, THETA)", what)
         for u, i, a, factor, offset in self._cmd:
             u.in_np[i] = (cmd[a] - offset) / factor
         self._propagate()
